@@ -1,0 +1,81 @@
+"""The exception hierarchy of batchik.
+
+Every error raised for bad input is a ``BatchikError`` and also a ``ValueError`` or ``TypeError``,
+so callers can catch either. Each carries, in its message, the argument at fault, what it got and
+what was wanted.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable
+
+__all__ = [
+    "BatchikError",
+    "InputError",
+    "InputTypeError",
+    "RobotError",
+    "UnknownRobotError",
+    "FrameNotFoundError",
+    "URDFError",
+    "UnsupportedJointError",
+]
+
+
+class BatchikError(Exception):
+    """Base class of every error batchik raises on purpose."""
+
+
+class InputError(BatchikError, ValueError):
+    """An argument has the right type but a wrong shape or value."""
+
+
+class InputTypeError(BatchikError, TypeError):
+    """An argument has the wrong type, dtype or device."""
+
+
+class RobotError(BatchikError, ValueError):
+    """A robot cannot be built as asked."""
+
+
+class URDFError(RobotError):
+    """A URDF file is missing, malformed or inconsistent."""
+
+
+class UnsupportedJointError(RobotError):
+    """The base-to-end chain holds a joint batchik cannot treat as one variable (mimic, floating...)."""
+
+
+def close_names(name: str, candidates: Iterable[str], n: int = 5) -> list[str]:
+    """The candidates that look most like ``name`` (for 'did you mean' messages)."""
+    candidates = list(candidates)
+    close = difflib.get_close_matches(name, candidates, n=n, cutoff=0.4)
+    if not close:
+        close = [c for c in candidates if name.lower() in c.lower() or c.lower() in name.lower()][:n]
+    return close
+
+
+class UnknownRobotError(RobotError):
+    """Neither a bundled robot name nor an existing URDF path."""
+
+    def __init__(self, name: str, known: Iterable[str]):
+        self.name = name
+        self.known = sorted(known)
+        close = close_names(name, self.known)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        super().__init__(
+            f"robot: {name!r} is neither a bundled robot nor an existing .urdf file{hint} "
+            f"(bundled: {', '.join(self.known)})"
+        )
+
+
+class FrameNotFoundError(RobotError):
+    """A frame (link) name asked for as ``ee`` or ``base`` is not in the URDF."""
+
+    def __init__(self, argument: str, name: str, available: Iterable[str]):
+        self.argument = argument
+        self.name = name
+        self.available = sorted(available)
+        close = close_names(name, self.available)
+        hint = f"close names: {', '.join(close)}" if close else f"links: {', '.join(self.available[:20])}"
+        super().__init__(f"{argument}: no link named {name!r} in the URDF; {hint}")

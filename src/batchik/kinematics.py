@@ -1,0 +1,114 @@
+"""Batched forward kinematics and geometric Jacobians of a :class:`~batchik.robots.Robot`.
+
+Every function takes ``q (..., dof)`` with any leading batch shape, in the robot's dtype and on
+its device (revolute and continuous joints in radians, prismatic joints in metres), and returns
+poses of the end frame in the robot's base frame.
+
+Jacobian convention (Pinocchio's ``LOCAL_WORLD_ALIGNED``): rows 0-2 are the linear velocity of the
+end-frame origin, rows 3-5 the angular velocity, both in base-frame axes; columns follow
+``robot.joint_names``. ``frame="local"`` gives Pinocchio's ``LOCAL`` (both in end-frame axes).
+
+The chain is evaluated with every joint axis turned onto its local z (see
+``robots.ChainConstants``), so a joint costs a constant 3x3 product and a two-column rotation.
+FK and Jacobian are plain differentiable torch code.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .errors import InputError, InputTypeError
+from .robots import Robot
+
+__all__ = ["fk", "jacobian", "fk_and_jacobian"]
+
+
+def check_q(robot: Robot, q: object, name: str = "q") -> torch.Tensor:
+    """``q`` as a tensor ``(..., dof)`` of the robot's dtype and device, or a clear error."""
+    if not isinstance(q, torch.Tensor):
+        raise InputTypeError(f"{name}: expected a torch.Tensor of shape (..., {robot.dof}), got {type(q).__name__}")
+    if q.ndim == 0 or q.shape[-1] != robot.dof:
+        raise InputError(
+            f"{name}: expected shape (..., {robot.dof}) for {robot.name}'s joints {list(robot.joint_names)}, "
+            f"got {tuple(q.shape)}"
+        )
+    if q.dtype != robot.dtype:
+        raise InputTypeError(f"{name}: dtype {q.dtype} does not match the robot's {robot.dtype}; use robot.to(dtype=...)")
+    if q.device != robot.device:
+        raise InputTypeError(
+            f"{name}: device {q.device} does not match the robot's {robot.device}; use robot.to(device=...)"
+        )
+    return q
+
+
+def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool):
+    """``R (N, 3, 3)``, ``p (N, 3)`` of the end frame and, if asked, the joint axes and origins."""
+    frames = robot.constants.frames  # (dof + 1, 4, 4)
+    prismatic = robot.constants.prismatic.tolist()
+    n = q.shape[0]
+    R = frames[0, :3, :3].expand(n, 3, 3)
+    p = frames[0, :3, 3].expand(n, 3)
+    axes, origins = [], []
+    for i in range(robot.dof):
+        qi = q[:, i : i + 1]  # (N, 1)
+        z = R[:, :, 2]
+        if with_jacobian:
+            axes.append(z)
+            origins.append(p)
+        if prismatic[i]:
+            p = p + qi * z
+        else:
+            c, s = torch.cos(qi), torch.sin(qi)
+            x, y = R[:, :, 0], R[:, :, 1]
+            R = torch.stack([c * x + s * y, c * y - s * x, z], dim=-1)
+        F = frames[i + 1]
+        p = p + R @ F[:3, 3]
+        R = R @ F[:3, :3]
+    return R, p, axes, origins
+
+
+def _pose(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    n = R.shape[0]
+    bottom = torch.zeros(n, 1, 4, dtype=R.dtype, device=R.device)
+    bottom[:, 0, 3] = 1
+    return torch.cat([torch.cat([R, p[:, :, None]], dim=-1), bottom], dim=1)
+
+
+def _lwa_jacobian(robot: Robot, p_ee, axes, origins) -> torch.Tensor:
+    z = torch.stack(axes, dim=-1)  # (N, 3, dof)
+    o = torch.stack(origins, dim=-1)  # (N, 3, dof)
+    lin_rev = torch.cross(z, p_ee[:, :, None] - o, dim=1)
+    pris = robot.constants.prismatic  # (dof,)
+    lin = torch.where(pris, z, lin_rev)
+    ang = torch.where(pris, torch.zeros_like(z), z)
+    return torch.cat([lin, ang], dim=1)  # (N, 6, dof)
+
+
+def fk(robot: Robot, q: torch.Tensor) -> torch.Tensor:
+    """End-frame poses ``(..., 4, 4)`` in the base frame, for ``q (..., dof)``."""
+    q = check_q(robot, q)
+    batch = q.shape[:-1]
+    R, p, _, _ = _forward(robot, q.reshape(-1, robot.dof), with_jacobian=False)
+    return _pose(R, p).reshape(*batch, 4, 4)
+
+
+def fk_and_jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_aligned"):
+    """Poses ``(..., 4, 4)`` and Jacobians ``(..., 6, dof)`` from one pass over the chain.
+
+    ``frame``: ``"local_world_aligned"`` (base axes, default) or ``"local"`` (end-frame axes).
+    """
+    q = check_q(robot, q)
+    if frame not in ("local_world_aligned", "local"):
+        raise InputError(f"frame: expected 'local_world_aligned' or 'local', got {frame!r}")
+    batch = q.shape[:-1]
+    R, p, axes, origins = _forward(robot, q.reshape(-1, robot.dof), with_jacobian=True)
+    J = _lwa_jacobian(robot, p, axes, origins)
+    if frame == "local":
+        Rt = R.transpose(1, 2)
+        J = torch.cat([Rt @ J[:, :3], Rt @ J[:, 3:]], dim=1)
+    return _pose(R, p).reshape(*batch, 4, 4), J.reshape(*batch, 6, robot.dof)
+
+
+def jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_aligned") -> torch.Tensor:
+    """Geometric Jacobians ``(..., 6, dof)`` of the end frame (see the module docstring)."""
+    return fk_and_jacobian(robot, q, frame)[1]

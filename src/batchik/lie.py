@@ -1,0 +1,322 @@
+"""Batched SO(3) / SE(3) maths on torch tensors.
+
+Conventions (see CONVENTIONS.md):
+
+* rotations are ``(..., 3, 3)`` matrices, poses ``(..., 4, 4)`` homogeneous matrices;
+* quaternions are ``(..., 4)`` ``[qx, qy, qz, qw]`` (scalar last, Pinocchio's XYZQUAT order);
+* twists and SE(3) logs are ``(..., 6)`` ``[v; w]`` (linear first, as Pinocchio's ``log6``);
+* ``so3_jlog`` / ``se3_jlog`` are the derivatives of the log under a *right* perturbation,
+  ``log(X exp(d)) ~ log(X) + Jlog(X) d`` (Pinocchio's ``Jlog3`` / ``Jlog6``).
+
+Every function takes any leading batch shape and follows the dtype and device of its input.
+Functions of the rotation angle are evaluated by Taylor series below a dtype-dependent angle, so
+values and autograd gradients stay finite at the identity.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .errors import InputError, InputTypeError
+
+__all__ = [
+    "skew",
+    "so3_exp",
+    "so3_log",
+    "so3_jlog",
+    "se3_exp",
+    "se3_log",
+    "se3_jlog",
+    "se3_inverse",
+    "quat_to_matrix",
+    "matrix_to_quat",
+    "pose7_to_matrix",
+    "matrix_to_pose7",
+    "rotation_angle",
+    "as_poses",
+]
+
+
+def _series_threshold(dtype: torch.dtype) -> float:
+    # Below this angle the closed forms lose more to cancellation than the series lose to truncation.
+    return 0.1 if dtype == torch.float64 else 1.0
+
+
+def skew(v: torch.Tensor) -> torch.Tensor:
+    """``(..., 3) -> (..., 3, 3)`` with ``skew(a) @ b == cross(a, b)``."""
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(*v.shape[:-1], 3, 3)
+
+
+def _angle(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """theta, theta^2 and a mask of the angles where series must be used; all ``(...)``."""
+    theta2 = (w * w).sum(-1)
+    small = theta2 < _series_threshold(w.dtype) ** 2
+    # The norm's gradient is undefined at 0: take it only where the closed forms are used.
+    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
+    return theta, theta2, small
+
+
+def _rodrigues_coeffs(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``sin t / t``, ``(1 - cos t) / t^2``, ``(t - sin t) / t^3`` for ``t = |w|``."""
+    theta, t2, small = _angle(w)
+    s, c = torch.sin(theta), torch.cos(theta)
+    a = torch.where(small, 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72))), s / theta)
+    b = torch.where(small, 0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90))), (1 - c) / t2)
+    cc = torch.where(
+        small, 1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110))), (theta - s) / (theta * t2)
+    )
+    return a, b, cc
+
+
+def _jlog_coeffs(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``beta(t) = 1/t^2 - (1 + cos t) / (2 t sin t)`` and ``beta'(t) / t``, for ``t = |w|``."""
+    theta, t2, small = _angle(w)
+    s, c = torch.sin(theta), torch.cos(theta)
+    beta_closed = 1 / t2 - (1 + c) / (2 * theta * s)
+    dbeta_closed = -2 / (t2 * t2) + 1 / (2 * t2 * (1 - c)) + (1 + c) / (2 * t2 * theta * s)
+    beta = torch.where(
+        small, 1 / 12 + t2 * (1 / 720 + t2 * (1 / 30240 + t2 * (1 / 1209600 + t2 / 47900160))), beta_closed
+    )
+    dbeta = torch.where(
+        small,
+        1 / 360 + t2 * (1 / 7560 + t2 * (1 / 201600 + t2 * (1 / 5987520 + t2 * 691 / 130767436800))),
+        dbeta_closed,
+    )
+    return beta, dbeta
+
+
+def so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """Rotation vector ``(..., 3)`` [rad] to rotation matrix ``(..., 3, 3)`` (Rodrigues)."""
+    a, b, _ = _rodrigues_coeffs(w)
+    K = skew(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
+    """Rotation matrix ``(..., 3, 3)`` to unit quaternion ``(..., 4)`` ``[x, y, z, w]`` with ``w >= 0``.
+
+    Shepperd's method: of the four algebraically equal formulas, the one with the largest
+    denominator is used, so the result is accurate at every angle, including pi.
+    """
+    r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
+    r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
+    r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
+    t = torch.stack(
+        [1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22, 1 + r00 + r11 + r22], dim=-1
+    )  # 4x^2, 4y^2, 4z^2, 4w^2
+    # Candidate k is v_k / (2 sqrt(t_k)); all four are the same quaternion up to sign.
+    cand = torch.stack(
+        [
+            torch.stack([t[..., 0], r01 + r10, r02 + r20, r21 - r12], dim=-1),
+            torch.stack([r01 + r10, t[..., 1], r12 + r21, r02 - r20], dim=-1),
+            torch.stack([r02 + r20, r12 + r21, t[..., 2], r10 - r01], dim=-1),
+            torch.stack([r21 - r12, r02 - r20, r10 - r01, t[..., 3]], dim=-1),
+        ],
+        dim=-2,
+    )  # (..., 4, 4)
+    k = t.argmax(dim=-1, keepdim=True)
+    v = torch.gather(cand, -2, k[..., None].expand(*k.shape, 4)).squeeze(-2)
+    tk = torch.gather(t, -1, k).clamp_min(torch.finfo(R.dtype).tiny)
+    q = v / (2 * torch.sqrt(tk))
+    q = q / q.norm(dim=-1, keepdim=True)
+    return torch.where(q[..., 3:] < 0, -q, q)
+
+
+def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Quaternion ``(..., 4)`` ``[x, y, z, w]`` (any norm > 0) to rotation matrix ``(..., 3, 3)``."""
+    q = q / q.norm(dim=-1, keepdim=True)
+    x, y, z, w = q.unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(*q.shape[:-1], 3, 3)
+
+
+def so3_log(R: torch.Tensor) -> torch.Tensor:
+    """Rotation matrix ``(..., 3, 3)`` to rotation vector ``(..., 3)``, angle in ``[0, pi]`` [rad].
+
+    Goes through the quaternion, which keeps the axis well defined near pi and the angle accurate
+    near 0 (``2 atan2(|v|, w)`` instead of ``acos`` of the trace).
+    """
+    q = matrix_to_quat(R)
+    v, w = q[..., :3], q[..., 3]
+    n2 = (v * v).sum(-1)
+    small = n2 < 1e-6
+    n = torch.sqrt(torch.where(small, torch.ones_like(n2), n2))
+    # theta / n with theta = 2 atan2(n, w); for small n, 2/w * atan(x)/x with x = n / w.
+    x2 = n2 / (w * w).clamp_min(1e-30)
+    scale = torch.where(small, 2 / w.clamp_min(1e-30) * (1 - x2 / 3 + x2 * x2 / 5), 2 * torch.atan2(n, w) / n)
+    return scale[..., None] * v
+
+
+def rotation_angle(R: torch.Tensor) -> torch.Tensor:
+    """Angle ``(...)`` [rad] of rotations ``(..., 3, 3)``: ``|so3_log(R)|``, accurate near 0 and pi."""
+    q = matrix_to_quat(R)
+    return 2 * torch.atan2(q[..., :3].norm(dim=-1), q[..., 3])
+
+
+def so3_jlog(w: torch.Tensor) -> torch.Tensor:
+    """Right Jacobian of the log ``(..., 3, 3)`` at the rotation ``exp(w)``, from ``w = so3_log(R)``.
+
+    ``Jlog3 = I + 1/2 [w]x + beta(|w|) [w]x^2``, the inverse of the right Jacobian of ``exp``.
+    """
+    beta, _ = _jlog_coeffs(w)
+    K = skew(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return eye + 0.5 * K + beta[..., None, None] * (K @ K)
+
+
+def se3_inverse(T: torch.Tensor) -> torch.Tensor:
+    """Inverse ``(..., 4, 4)`` of homogeneous poses ``(..., 4, 4)``."""
+    R, p = T[..., :3, :3], T[..., :3, 3:]
+    Rt = R.transpose(-1, -2)
+    top = torch.cat([Rt, -Rt @ p], dim=-1)
+    return torch.cat([top, T[..., 3:, :]], dim=-2)
+
+
+def _homogeneous(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    bottom = torch.zeros(*R.shape[:-2], 1, 4, dtype=R.dtype, device=R.device)
+    bottom[..., 0, 3] = 1
+    return torch.cat([torch.cat([R, p[..., None]], dim=-1), bottom], dim=-2)
+
+
+def se3_exp(xi: torch.Tensor) -> torch.Tensor:
+    """Twist ``(..., 6)`` ``[v; w]`` to pose ``(..., 4, 4)``: ``R = exp3(w)``, ``p = Jl3(w) v``."""
+    v, w = xi[..., :3], xi[..., 3:]
+    a, b, c = _rodrigues_coeffs(w)
+    K = skew(w)
+    K2 = K @ K
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device)
+    R = eye + a[..., None, None] * K + b[..., None, None] * K2
+    V = eye + b[..., None, None] * K + c[..., None, None] * K2
+    return _homogeneous(R, (V @ v[..., None])[..., 0])
+
+
+def se3_log(T: torch.Tensor) -> torch.Tensor:
+    """Pose ``(..., 4, 4)`` to twist ``(..., 6)`` ``[v; w]`` with ``se3_exp(se3_log(T)) == T``.
+
+    ``w = log3(R)``, ``v = Jl3(w)^-1 p = p - 1/2 w x p + beta(|w|) w x (w x p)``.
+    """
+    R, p = T[..., :3, :3], T[..., :3, 3]
+    w = so3_log(R)
+    beta, _ = _jlog_coeffs(w)
+    wxp = torch.cross(w, p, dim=-1)
+    v = p - 0.5 * wxp + beta[..., None] * torch.cross(w, wxp, dim=-1)
+    return torch.cat([v, w], dim=-1)
+
+
+def se3_jlog(T: torch.Tensor, xi: torch.Tensor | None = None) -> torch.Tensor:
+    """Right Jacobian of the SE(3) log ``(..., 6, 6)`` at poses ``T (..., 4, 4)`` (Pinocchio's Jlog6).
+
+    ``log6(T exp(d)) ~ log6(T) + Jlog6(T) d`` for a twist ``d = [dv; dw]`` in T's local frame.
+    With ``A = Jlog3(w)`` and ``D = d(Jl3(w)^-1 p)/dw``, ``Jlog6 = [[A, D A], [0, A]]``, where
+    ``D = 1/2 [p]x + beta (w p^T + (w.p) I - 2 p w^T) + beta'/t (w (w.p) - t^2 p) w^T``.
+    ``xi`` may pass an already computed ``se3_log(T)`` to save its rotation log.
+    """
+    p = T[..., :3, 3]
+    w = so3_log(T[..., :3, :3]) if xi is None else xi[..., 3:]
+    beta, dbeta = _jlog_coeffs(w)
+    K = skew(w)
+    eye = torch.eye(3, dtype=T.dtype, device=T.device)
+    A = eye + 0.5 * K + beta[..., None, None] * (K @ K)
+    wp = (w * p).sum(-1)
+    t2 = (w * w).sum(-1)
+    u = dbeta[..., None] * (wp[..., None] * w - t2[..., None] * p) - 2 * beta[..., None] * p
+    D = (
+        0.5 * skew(p)
+        + u[..., :, None] * w[..., None, :]
+        + beta[..., None, None] * (w[..., :, None] * p[..., None, :])
+        + (beta * wp)[..., None, None] * eye
+    )
+    top = torch.cat([A, D @ A], dim=-1)
+    bottom = torch.cat([torch.zeros_like(A), A], dim=-1)
+    return torch.cat([top, bottom], dim=-2)
+
+
+def pose7_to_matrix(x: torch.Tensor) -> torch.Tensor:
+    """``(..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` to ``(..., 4, 4)``; the quaternion is normalised."""
+    return _homogeneous(quat_to_matrix(x[..., 3:]), x[..., :3])
+
+
+def matrix_to_pose7(T: torch.Tensor) -> torch.Tensor:
+    """``(..., 4, 4)`` to ``(..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` with ``qw >= 0``."""
+    return torch.cat([T[..., :3, 3], matrix_to_quat(T[..., :3, :3])], dim=-1)
+
+
+def as_poses(
+    targets: object,
+    *,
+    name: str = "targets",
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+    rot_tol: float | None = None,
+) -> torch.Tensor:
+    """Validate target poses and return them as ``(..., 4, 4)`` homogeneous matrices.
+
+    Accepts ``(..., 4, 4)`` matrices or ``(..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` as a tensor or an
+    array. Rejects non-finite values, quaternions of norm ~0, matrices whose rotation block is not
+    a rotation (``|R^T R - I| > rot_tol`` or ``det R < 0``) or whose last row is not ``[0, 0, 0, 1]``.
+    ``rot_tol`` defaults to 1e-4 for float32 and 1e-8 for float64. The result has ``dtype`` and
+    ``device`` when given, else those of the input (float32 for non-float arrays).
+    """
+    if isinstance(targets, torch.Tensor):
+        t = targets
+    else:
+        try:
+            t = torch.as_tensor(targets)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise InputTypeError(
+                f"{name}: expected a tensor or array of poses, got {type(targets).__name__}"
+            ) from exc
+    if not (t.is_floating_point() or t.dtype in (torch.int32, torch.int64)):
+        raise InputTypeError(f"{name}: expected a real floating-point tensor, got dtype {t.dtype}")
+    if dtype is None:
+        dtype = t.dtype if t.is_floating_point() else torch.get_default_dtype()
+    t = t.to(dtype=dtype, device=device)
+    shape = tuple(t.shape)
+    if len(shape) >= 2 and shape[-2:] == (4, 4):
+        kind = "matrix"
+    elif len(shape) >= 1 and shape[-1] == 7:
+        kind = "pose7"
+    else:
+        raise InputError(
+            f"{name}: expected shape (..., 4, 4) or (..., 7) [x, y, z, qx, qy, qz, qw], got {shape}"
+        )
+    finite = torch.isfinite(t).reshape(*shape[: -2 if kind == "matrix" else -1], -1).all(-1)
+    if not bool(finite.all()):
+        bad = torch.nonzero(~finite)[0].tolist()
+        raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {bad}")
+    if kind == "pose7":
+        qn = t[..., 3:].norm(dim=-1)
+        bad_q = qn < 1e-6
+        if bool(bad_q.any()):
+            idx = torch.nonzero(bad_q)[0].tolist()
+            raise InputError(
+                f"{name}: quaternion [qx, qy, qz, qw] of norm {qn[tuple(idx)].item():.3g} at index {idx}; "
+                "a unit quaternion is wanted"
+            )
+        return pose7_to_matrix(t)
+    tol = rot_tol if rot_tol is not None else (1e-8 if dtype == torch.float64 else 1e-4)
+    R = t[..., :3, :3]
+    eye = torch.eye(3, dtype=dtype, device=t.device)
+    ortho = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
+    det = torch.linalg.det(R) if R.numel() else torch.ones(shape[:-2], dtype=dtype)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=t.device)
+    bottom_err = (t[..., 3, :] - bottom).abs().amax(dim=-1)
+    bad_r = (ortho > tol) | (det < 0) | (bottom_err > tol)
+    if bool(bad_r.any()):
+        idx = tuple(torch.nonzero(bad_r)[0].tolist())
+        raise InputError(
+            f"{name}: the pose at index {list(idx)} is not a rigid transform "
+            f"(|R^T R - I| = {ortho[idx].item():.3g}, det R = {det[idx].item():.4g}, "
+            f"last row error {bottom_err[idx].item():.3g}; wanted a rotation within {tol:g} and "
+            "last row [0, 0, 0, 1])"
+        )
+    return t

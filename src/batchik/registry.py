@@ -1,0 +1,109 @@
+"""The bundled robots: where example-robot-data's files live and which chain each name means.
+
+example-robot-data 6 on PyPI ships data only (no Python loader); its URDFs and meshes are installed
+under ``<site-packages>/cmeel.prefix/share/example-robot-data/robots``. Each bundled name below
+points at one of those URDFs with a base link and an end frame chosen so that the chain between
+them is the arm (grippers, the other arm, a head or wheels are not variables).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import site
+import sys
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+from .errors import RobotError, UnknownRobotError
+
+__all__ = ["RobotSpec", "BUNDLED_ROBOTS", "example_robot_data_dir", "robot_spec", "bundled_names"]
+
+_ERD_RELATIVE = Path("cmeel.prefix") / "share" / "example-robot-data" / "robots"
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """A bundled robot: a URDF inside example-robot-data and the chain to solve on it.
+
+    Attributes:
+        name: the name ``load_robot`` takes.
+        urdf: path of the URDF relative to example-robot-data's ``robots/`` folder.
+        ee: default end frame (a link name).
+        base: root link of the chain; ``None`` means the URDF's root link.
+        description: one line for ``batchik robots``.
+    """
+
+    name: str
+    urdf: str
+    ee: str
+    base: str | None = None
+    description: str = ""
+
+
+BUNDLED_ROBOTS: dict[str, RobotSpec] = {
+    s.name: s
+    for s in [
+        RobotSpec("panda", "panda_description/urdf/panda.urdf", "panda_hand_tcp",
+                  description="Franka Emika Panda, 7-DoF, fingers excluded"),
+        RobotSpec("ur3", "ur_description/urdf/ur3_robot.urdf", "tool0", description="Universal Robots UR3"),
+        RobotSpec("ur5", "ur_description/urdf/ur5_robot.urdf", "tool0", description="Universal Robots UR5"),
+        RobotSpec("ur10", "ur_description/urdf/ur10_robot.urdf", "tool0", description="Universal Robots UR10"),
+        RobotSpec("xarm7", "xarm_description/urdf/xarm7.urdf", "link_eef", description="UFactory xArm7"),
+        RobotSpec("kinova", "kinova_description/robots/kinova.urdf", "j2s6s200_end_effector",
+                  description="Kinova Jaco2 j2s6s200, 6-DoF, three continuous joints"),
+        RobotSpec("z1", "z1_description/urdf/z1.urdf", "gripperStator",
+                  description="Unitree Z1, 6-DoF, gripper excluded"),
+        RobotSpec("so100", "so_arm_description/urdf/so100.urdf", "gripper",
+                  description="SO-ARM100, 5-DoF, jaw excluded"),
+        RobotSpec("so101", "so_arm_description/urdf/so101.urdf", "gripper_frame_link",
+                  description="SO-ARM101, 5-DoF, jaw excluded"),
+        RobotSpec("talos_left_arm", "talos_data/robots/talos_reduced.urdf", "gripper_left_base_link",
+                  base="torso_2_link", description="PAL Talos humanoid, left arm (7-DoF) of the full tree"),
+        RobotSpec("tiago_arm", "tiago_description/robots/tiago.urdf", "arm_tool_link", base="torso_lift_link",
+                  description="PAL TIAGo arm, 7-DoF, from the torso"),
+        RobotSpec("tiago", "tiago_description/robots/tiago.urdf", "arm_tool_link",
+                  description="PAL TIAGo torso lift (prismatic) + arm, 8-DoF, from the mobile base"),
+        RobotSpec("baxter_left_arm", "baxter_description/urdf/baxter.urdf", "left_gripper",
+                  description="Rethink Baxter, left arm (7-DoF)"),
+        RobotSpec("baxter_right_arm", "baxter_description/urdf/baxter.urdf", "right_gripper",
+                  description="Rethink Baxter, right arm (7-DoF)"),
+    ]
+}
+
+
+def bundled_names() -> list[str]:
+    """Names accepted by ``load_robot`` besides URDF paths."""
+    return list(BUNDLED_ROBOTS)
+
+
+@lru_cache(maxsize=1)
+def example_robot_data_dir() -> Path:
+    """The ``robots/`` folder of the installed example-robot-data package.
+
+    Looks in ``$EXAMPLE_ROBOT_DATA_DIR`` first, then under every site-packages folder on the path
+    (the cmeel wheel puts its data in ``site-packages/cmeel.prefix``).
+    """
+    env = os.environ.get("EXAMPLE_ROBOT_DATA_DIR")
+    candidates: list[Path] = [Path(env)] if env else []
+    roots = [*site.getsitepackages(), site.getusersitepackages(), *sys.path]
+    spec = importlib.util.find_spec("cmeel")
+    if spec is not None and spec.origin is not None:
+        roots.insert(0, str(Path(spec.origin).parent.parent))
+    candidates += [Path(r) / _ERD_RELATIVE for r in roots if r]
+    for c in candidates:
+        if (c / "panda_description").is_dir():
+            return c
+    raise RobotError(
+        "example-robot-data is not installed (looked for cmeel.prefix/share/example-robot-data/robots "
+        "in site-packages); install it with `pip install example-robot-data` or set EXAMPLE_ROBOT_DATA_DIR"
+    )
+
+
+def robot_spec(name: str) -> RobotSpec:
+    """The bundled robot called ``name``; ``UnknownRobotError`` lists the names there are."""
+    try:
+        return BUNDLED_ROBOTS[name]
+    except KeyError:
+        raise UnknownRobotError(name, BUNDLED_ROBOTS) from None

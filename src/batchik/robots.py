@@ -1,0 +1,423 @@
+"""Robots: URDF reading (yourdfpy), base-to-end chain extraction, the pytorch-kinematics chain.
+
+A :class:`Robot` is one serial chain from a base link to an end frame inside a URDF, which may be
+a tree (a humanoid, a mobile manipulator): only the movable joints on the path between the two
+links are variables, in path order. Its kinematic constants are read once in float64 from the
+URDF and kept in two equal forms: a pytorch-kinematics ``SerialChain`` (``robot.chain``, for
+interoperability) and a compact list of per-joint constant transforms that ``batchik.kinematics``
+evaluates fast (see :class:`ChainConstants`).
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import FrameNotFoundError, InputError, InputTypeError, URDFError, UnsupportedJointError
+from .registry import example_robot_data_dir, robot_spec
+
+__all__ = ["Robot", "ChainConstants", "load_robot"]
+
+_SUPPORTED = ("revolute", "continuous", "prismatic", "fixed")
+
+
+@dataclass(frozen=True, eq=False)
+class ChainConstants:
+    """Constant transforms of a serial chain with every joint axis turned onto local z.
+
+    ``T_base_ee(q) = F[0] M(q_0) F[1] M(q_1) ... M(q_{n-1}) F[n]`` where ``M`` is a rotation about
+    z (revolute, continuous) or a translation along z (prismatic). Fixed joints are folded in.
+
+    Attributes:
+        frames: ``(dof + 1, 4, 4)`` the constant transforms ``F``.
+        prismatic: ``(dof,)`` bool, True where the joint translates.
+    """
+
+    frames: torch.Tensor
+    prismatic: torch.Tensor
+
+    def to(self, dtype: torch.dtype, device: torch.device) -> ChainConstants:
+        return ChainConstants(self.frames.to(dtype=dtype, device=device), self.prismatic.to(device=device))
+
+
+@dataclass(frozen=True, eq=False)
+class Robot:
+    """One serial chain of a URDF, from ``base`` to ``ee``, with its joint limits.
+
+    Attributes:
+        name: bundled name, or the URDF file's stem.
+        urdf_path: the URDF file (``None`` when built from a string).
+        urdf_xml: the URDF text (the oracle builds its Pinocchio model from it).
+        base: root link of the chain; poses are expressed in this frame.
+        ee: end frame (a link name).
+        joint_names: ``(dof,)`` movable joints from base to ee; the order of ``q``.
+        joint_types: ``(dof,)`` ``"revolute"``, ``"continuous"`` or ``"prismatic"``.
+        lower, upper: ``(dof,)`` limits [rad or m]; ``-inf`` / ``inf`` for continuous joints.
+        lower64, upper64: the same limits exactly as the URDF gives them (float64), for the oracle.
+        velocity_limits: ``(dof,)`` [rad/s or m/s] from the URDF (``inf`` where absent).
+        constants: the chain's constant transforms (see :class:`ChainConstants`).
+        chain: the same chain as a pytorch-kinematics ``SerialChain``.
+        dtype, device: of every tensor above; ``robot.to(...)`` makes a copy elsewhere.
+    """
+
+    name: str
+    urdf_path: Path | None
+    urdf_xml: str
+    base: str
+    ee: str
+    joint_names: tuple[str, ...]
+    joint_types: tuple[str, ...]
+    lower: torch.Tensor
+    upper: torch.Tensor
+    lower64: tuple[float, ...]
+    upper64: tuple[float, ...]
+    velocity_limits: torch.Tensor
+    constants: ChainConstants
+    chain: object
+    dtype: torch.dtype
+    device: torch.device
+
+    @property
+    def dof(self) -> int:
+        """Number of joint variables."""
+        return len(self.joint_names)
+
+    @property
+    def continuous(self) -> torch.Tensor:
+        """``(dof,)`` bool: joints without limits (compare these modulo 2 pi)."""
+        return torch.tensor([t == "continuous" for t in self.joint_types], device=self.device)
+
+    def __repr__(self) -> str:
+        return (
+            f"Robot({self.name!r}, dof={self.dof}, base={self.base!r}, ee={self.ee!r}, "
+            f"dtype={self.dtype}, device={self.device})"
+        )
+
+    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> Robot:
+        """A copy of this robot whose tensors have ``dtype`` and live on ``device``."""
+        dtype = dtype or self.dtype
+        device = torch.device(device) if device is not None else self.device
+        _check_dtype(dtype)
+        return replace(
+            self,
+            lower=self.lower.to(dtype=dtype, device=device),
+            upper=self.upper.to(dtype=dtype, device=device),
+            velocity_limits=self.velocity_limits.to(dtype=dtype, device=device),
+            constants=self.constants.to(dtype, device),
+            chain=self.chain.to(dtype=dtype, device=str(device)),
+            dtype=dtype,
+            device=device,
+        )
+
+    def neutral(self) -> torch.Tensor:
+        """``(dof,)`` the middle of the limits (0 for continuous joints)."""
+        mid = (self.lower + self.upper) / 2
+        return torch.where(torch.isfinite(mid), mid, torch.zeros_like(mid))
+
+    def sampling_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(dof,)`` lower and upper bounds for random draws: the limits, ``[-pi, pi]`` when unbounded."""
+        lo = torch.where(torch.isfinite(self.lower), self.lower, torch.full_like(self.lower, -math.pi))
+        hi = torch.where(torch.isfinite(self.upper), self.upper, torch.full_like(self.upper, math.pi))
+        return lo, hi
+
+    def sample(self, n: int, generator: torch.Generator | int | None = None) -> torch.Tensor:
+        """``(n, dof)`` configurations uniform within the limits (continuous joints in ``[-pi, pi]``).
+
+        ``generator`` is a ``torch.Generator`` (on this robot's device) or an int seed; the same
+        one gives the same draws.
+        """
+        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+            raise InputError(f"n: expected a non-negative int, got {n!r}")
+        gen = make_generator(generator, self.device)
+        lo, hi = self.sampling_bounds()
+        u = torch.rand(n, self.dof, generator=gen, device=self.device, dtype=self.dtype)
+        return lo + u * (hi - lo)
+
+    def within_limits(self, q: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
+        """``(...)`` bool: every joint of ``q (..., dof)`` within ``[lower - tol, upper + tol]``."""
+        return ((q >= self.lower - tol) & (q <= self.upper + tol)).all(-1)
+
+    def fk(self, q: torch.Tensor) -> torch.Tensor:
+        """End-frame pose ``(..., 4, 4)`` in the base frame for ``q (..., dof)`` [rad, m]."""
+        from .kinematics import fk
+
+        return fk(self, q)
+
+    def jacobian(self, q: torch.Tensor) -> torch.Tensor:
+        """Geometric Jacobian ``(..., 6, dof)`` in LOCAL_WORLD_ALIGNED (see ``kinematics.jacobian``)."""
+        from .kinematics import jacobian
+
+        return jacobian(self, q)
+
+
+def make_generator(generator: torch.Generator | int | None, device: torch.device) -> torch.Generator | None:
+    """A ``torch.Generator`` on ``device`` from a generator, an int seed or ``None`` (global RNG)."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return generator
+    if isinstance(generator, (int, np.integer)) and not isinstance(generator, bool):
+        g = torch.Generator(device=device)
+        g.manual_seed(int(generator))
+        return g
+    raise InputTypeError(f"generator: expected a torch.Generator, an int seed or None, got {type(generator).__name__}")
+
+
+def _check_dtype(dtype: torch.dtype) -> None:
+    if dtype not in (torch.float32, torch.float64):
+        raise InputTypeError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
+
+
+def _read_urdf(xml: str, source: str):
+    import yourdfpy
+
+    # yourdfpy reports some problems through logging and carries on; collect them to raise.
+    log = logging.getLogger("yourdfpy")
+    buf = io.StringIO()
+    handler = logging.StreamHandler(buf)
+    handler.setLevel(logging.ERROR)
+    log.addHandler(handler)
+    try:
+        urdf = yourdfpy.URDF.load(
+            io.BytesIO(xml.encode()),
+            build_scene_graph=False,
+            load_meshes=False,
+            build_collision_scene_graph=False,
+            load_collision_meshes=False,
+        )
+    except Exception as exc:  # lxml, KeyError, ValueError...: all mean the file is not a usable URDF
+        raise URDFError(f"urdf: cannot parse {source}: {type(exc).__name__}: {exc}") from exc
+    finally:
+        log.removeHandler(handler)
+    if urdf.robot is None or not urdf.robot.links:
+        raise URDFError(f"urdf: {source} has no <link>")
+    return urdf
+
+
+def _chain_path(urdf, base: str, ee: str, source: str) -> list:
+    robot = urdf.robot
+    links = {link.name for link in robot.links}
+    parent_joint: dict[str, object] = {}
+    for j in robot.joints:
+        for end in (j.parent, j.child):
+            if end not in links:
+                raise URDFError(f"urdf: joint {j.name!r} of {source} names a missing link {end!r}")
+        if j.child in parent_joint:
+            raise URDFError(
+                f"urdf: link {j.child!r} of {source} has two parent joints "
+                f"({parent_joint[j.child].name!r}, {j.name!r}): closed kinematic loops are not supported"
+            )
+        parent_joint[j.child] = j
+    if ee not in links:
+        raise FrameNotFoundError("ee", ee, links)
+    if base not in links:
+        raise FrameNotFoundError("base", base, links)
+    path = []
+    link = ee
+    seen = set()
+    while link != base:
+        if link in seen:
+            raise URDFError(f"urdf: {source} has a cycle through link {link!r}")
+        seen.add(link)
+        j = parent_joint.get(link)
+        if j is None:
+            raise URDFError(f"base: link {base!r} is not an ancestor of ee {ee!r} in {source}")
+        path.append(j)
+        link = j.parent
+    return path[::-1]
+
+
+def _rotation_z_to(axis: np.ndarray) -> np.ndarray:
+    """A rotation ``A`` with ``A @ [0, 0, 1] = axis`` (unit)."""
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(axis @ z)
+    if c > 1 - 1e-12:
+        return np.eye(3)
+    if c < -1 + 1e-12:
+        return np.diag([1.0, -1.0, -1.0])
+    v = np.cross(z, axis)
+    s = np.linalg.norm(v)
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / s
+    ang = math.atan2(s, c)
+    return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+
+
+def _homog(R: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    return T
+
+
+def _build_pk_chain(path: list, base: str, ee: str, axes: list[np.ndarray]):
+    import pytorch_kinematics as pk
+    from pytorch_kinematics.transforms import Transform3d
+
+    root = pk.Frame(base, link=pk.Link(base), joint=pk.Joint())
+    parent = root
+    for j in path:
+        origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
+        kind = {"continuous": "revolute"}.get(j.type, j.type)
+        axis = axes.pop(0) if kind != "fixed" else (0.0, 0.0, 1.0)
+        limits = None if j.limit is None or j.type == "continuous" else (j.limit.lower, j.limit.upper)
+        joint = pk.Joint(
+            j.name,
+            offset=Transform3d(matrix=torch.tensor(origin, dtype=torch.float64), dtype=torch.float64),
+            joint_type=kind,
+            axis=torch.tensor(axis, dtype=torch.float64),
+            dtype=torch.float64,
+            limits=limits,
+        )
+        frame = pk.Frame(j.child, link=pk.Link(j.child), joint=joint)
+        parent.children = [frame]
+        parent = frame
+    chain = pk.Chain(root, dtype=torch.float64)
+    return pk.SerialChain(chain, ee, dtype=torch.float64)
+
+
+def load_robot(
+    robot: str | Path,
+    ee: str | None = None,
+    base: str | None = None,
+    *,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str = "cpu",
+) -> Robot:
+    """Load a bundled robot by name (``batchik robots`` lists them) or any URDF file.
+
+    Args:
+        robot: a bundled name (``"panda"``, ``"ur5"``...) or the path of a ``.urdf`` file.
+        ee: end frame (link name); a bundled robot's default, or the URDF's last link of the
+            longest chain when not given for a plain URDF.
+        base: root link of the chain; the bundled default or the URDF's root link.
+        dtype: ``torch.float32`` or ``torch.float64`` for the robot's tensors.
+        device: where they live (``"cpu"``, ``"cuda"``, ``"cuda:1"``...).
+
+    Raises:
+        UnknownRobotError: neither a bundled name nor an existing file (close names are listed).
+        FrameNotFoundError: ``ee`` or ``base`` is not a link (close names are listed).
+        URDFError: the file is malformed, or ``base`` is not an ancestor of ``ee``.
+        UnsupportedJointError: the chain holds a mimic, floating or planar joint.
+    """
+    _check_dtype(dtype)
+    if not isinstance(robot, (str, Path)):
+        raise InputTypeError(f"robot: expected a robot name or a URDF path, got {type(robot).__name__}")
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise InputTypeError(f"device: {device!r} is not a torch device") from exc
+    path = Path(robot)
+    if path.suffix.lower() == ".urdf" or path.is_file():
+        if not path.is_file():
+            raise URDFError(f"robot: URDF file {str(path)!r} does not exist")
+        name, urdf_path = path.stem, path.resolve()
+        default_ee, default_base = None, None
+    else:
+        spec = robot_spec(str(robot))
+        name, urdf_path = spec.name, example_robot_data_dir() / spec.urdf
+        default_ee, default_base = spec.ee, spec.base
+    xml = urdf_path.read_text()
+    urdf = _read_urdf(xml, str(urdf_path))
+    base = base or default_base or _root_link(urdf, str(urdf_path))
+    ee = ee or default_ee or _deepest_link(urdf)
+    if not isinstance(ee, str):
+        raise InputTypeError(f"ee: expected a link name (str), got {type(ee).__name__}")
+    joints = _chain_path(urdf, base, ee, str(urdf_path))
+    return _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device)
+
+
+def _root_link(urdf, source: str) -> str:
+    children = {j.child for j in urdf.robot.joints}
+    roots = [link.name for link in urdf.robot.links if link.name not in children]
+    if len(roots) != 1:
+        raise URDFError(f"urdf: {source} must have exactly one root link, found {roots}")
+    return roots[0]
+
+
+def _deepest_link(urdf) -> str:
+    children: dict[str, list[str]] = {}
+    for j in urdf.robot.joints:
+        children.setdefault(j.parent, []).append(j.child)
+
+    def depth(link: str) -> tuple[int, str]:
+        kids = children.get(link, [])
+        if not kids:
+            return 0, link
+        d, leaf = max(depth(k) for k in kids)
+        return d + 1, leaf
+
+    return depth(_root_link(urdf, "the URDF"))[1]
+
+
+def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device) -> Robot:
+    names, types, lower, upper, vel, axes = [], [], [], [], [], []
+    frames = [np.eye(4)]  # F[0], accumulated as we walk
+    prismatic = []
+    for j in joints:
+        if j.type not in _SUPPORTED:
+            raise UnsupportedJointError(
+                f"urdf: joint {j.name!r} is of type {j.type!r} on the chain {base!r} -> {ee!r}; "
+                f"supported: {', '.join(_SUPPORTED)}"
+            )
+        if j.mimic is not None and j.type != "fixed":
+            raise UnsupportedJointError(
+                f"urdf: joint {j.name!r} on the chain {base!r} -> {ee!r} mimics {j.mimic.joint!r}; "
+                "mimic joints inside the chain are not supported"
+            )
+        origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
+        frames[-1] = frames[-1] @ origin
+        if j.type == "fixed":
+            continue
+        axis = np.asarray(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=np.float64)
+        norm = np.linalg.norm(axis)
+        if not np.isfinite(norm) or norm < 1e-9:
+            raise URDFError(f"urdf: joint {j.name!r} has a zero or invalid axis {axis.tolist()}")
+        axis = axis / norm
+        if j.type == "continuous":
+            lo, hi = -math.inf, math.inf
+        else:
+            if j.limit is None or j.limit.lower is None or j.limit.upper is None:
+                raise URDFError(f"urdf: {j.type} joint {j.name!r} has no <limit lower= upper=>")
+            lo, hi = float(j.limit.lower), float(j.limit.upper)
+            if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+                raise URDFError(f"urdf: joint {j.name!r} has limits [{lo}, {hi}]; wanted finite lower <= upper")
+        v = j.limit.velocity if j.limit is not None and j.limit.velocity else math.inf
+        A = _homog(_rotation_z_to(axis))
+        frames[-1] = frames[-1] @ A
+        frames.append(A.T.copy())
+        names.append(j.name)
+        types.append(j.type)
+        lower.append(lo)
+        upper.append(hi)
+        vel.append(float(v))
+        axes.append(axis)
+        prismatic.append(j.type == "prismatic")
+    if not names:
+        raise URDFError(f"urdf: no movable joint between base {base!r} and ee {ee!r}")
+    constants = ChainConstants(
+        frames=torch.tensor(np.stack(frames), dtype=torch.float64),
+        prismatic=torch.tensor(prismatic, dtype=torch.bool),
+    )
+    chain = _build_pk_chain(joints, base, ee, list(axes))
+    robot = Robot(
+        name=name,
+        urdf_path=urdf_path,
+        urdf_xml=xml,
+        base=base,
+        ee=ee,
+        joint_names=tuple(names),
+        joint_types=tuple(types),
+        lower=torch.tensor(lower, dtype=torch.float64),
+        upper=torch.tensor(upper, dtype=torch.float64),
+        lower64=tuple(lower),
+        upper64=tuple(upper),
+        velocity_limits=torch.tensor(vel, dtype=torch.float64),
+        constants=constants,
+        chain=chain,
+        dtype=torch.float64,
+        device=torch.device("cpu"),
+    )
+    return robot.to(dtype=dtype, device=device)
