@@ -263,8 +263,9 @@ def as_poses(
     Accepts ``(..., 4, 4)`` matrices or ``(..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` as a tensor or an
     array. Rejects non-finite values, quaternions of norm ~0, matrices whose rotation block is not
     a rotation (``|R^T R - I| > rot_tol`` or ``det R < 0``) or whose last row is not ``[0, 0, 0, 1]``.
-    ``rot_tol`` defaults to 1e-4 for float32 and 1e-8 for float64. The result has ``dtype`` and
-    ``device`` when given, else those of the input (float32 for non-float arrays).
+    ``rot_tol`` defaults to 1e-8 for float64 input and 1e-4 otherwise. Accepted rotations are
+    projected onto SO(3). The result has ``dtype`` and ``device`` when given, else those of the
+    input (the default dtype for integer arrays).
     """
     if isinstance(targets, torch.Tensor):
         t = targets
@@ -277,6 +278,7 @@ def as_poses(
             ) from exc
     if not (t.is_floating_point() or t.dtype in (torch.int32, torch.int64)):
         raise InputTypeError(f"{name}: expected a real floating-point tensor, got dtype {t.dtype}")
+    in_dtype = t.dtype if t.is_floating_point() else torch.float64
     if dtype is None:
         dtype = t.dtype if t.is_floating_point() else torch.get_default_dtype()
     t = t.to(dtype=dtype, device=device)
@@ -303,7 +305,7 @@ def as_poses(
                 "a unit quaternion is wanted"
             )
         return pose7_to_matrix(t)
-    tol = rot_tol if rot_tol is not None else (1e-8 if dtype == torch.float64 else 1e-4)
+    tol = rot_tol if rot_tol is not None else (1e-8 if in_dtype == torch.float64 else 1e-4)
     R = t[..., :3, :3]
     eye = torch.eye(3, dtype=dtype, device=t.device)
     ortho = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
@@ -319,4 +321,5 @@ def as_poses(
             f"last row error {bottom_err[idx].item():.3g}; wanted a rotation within {tol:g} and "
             "last row [0, 0, 0, 1])"
         )
-    return t
+    # Project onto SO(3), so that rounding in the input does not become part of every error.
+    return _homogeneous(quat_to_matrix(matrix_to_quat(R)), t[..., :3, 3])

@@ -1,0 +1,214 @@
+"""``solve()``: validate -> seed -> batched LM -> pick the best seed -> Pinocchio refine and judge."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from ..errors import InputError, InputTypeError
+from ..lie import as_poses
+from ..oracle import Oracle
+from ..robots import Robot, make_generator
+from .config import SolveConfig
+from .lm import LMOutput, lm_solve
+from .result import IKResult
+from .seeding import make_seeds
+
+__all__ = ["solve", "SolveConfig", "IKResult"]
+
+_ORACLES: "dict[int, tuple[Robot, Oracle]]" = {}
+
+
+def oracle_for(robot: Robot) -> Oracle:
+    """The Pinocchio oracle of ``robot`` (built once per robot object and reused)."""
+    hit = _ORACLES.get(id(robot))
+    if hit is None or hit[0] is not robot:
+        if len(_ORACLES) > 32:
+            _ORACLES.clear()
+        hit = (robot, Oracle(robot))
+        _ORACLES[id(robot)] = hit
+    return hit[1]
+
+
+def solve(
+    robot: Robot,
+    targets: torch.Tensor | np.ndarray,
+    config: SolveConfig | None = None,
+    *,
+    initial_q: torch.Tensor | None = None,
+    generator: torch.Generator | int | None = None,
+    **settings,
+) -> IKResult:
+    """Solve inverse kinematics for ``B`` targets at once, ``S`` seeds each, judged by Pinocchio.
+
+    Args:
+        robot: from :func:`batchik.load_robot`; its dtype and device are the solver's.
+        targets: ``(B, 4, 4)`` homogeneous poses or ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` of the
+            end frame in the robot's base frame [m]; a single pose ``(4, 4)`` / ``(7,)`` is ``B = 1``.
+            Tensors must be on the robot's device; any float dtype is accepted.
+        config: a :class:`SolveConfig`; ``settings`` override its fields by name
+            (``solve(robot, T, seeds_per_target=16, pos_tol=1e-4)``).
+        initial_q: ``(B, dof)`` or ``(B, K, dof)`` user seeds (a warm start), inside the limits;
+            they are the first of each target's seeds.
+        generator: ``torch.Generator`` or int seed for the random seeds; the same generator
+            gives the same result.
+
+    Returns:
+        :class:`IKResult` with ``q (B, dof)``, ``success (B,)``, ``pos_err``, ``rot_err`` and the
+        per-seed solutions; unreachable targets come back with ``success`` False.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(robot, Robot):
+        raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
+    config = _config(config, settings)
+    if isinstance(targets, torch.Tensor) and targets.device != robot.device:
+        raise InputTypeError(
+            f"targets: on device {targets.device}, the robot on {robot.device}; move one of them"
+        )
+    poses64 = as_poses(targets, dtype=torch.float64, device=robot.device)
+    single = poses64.ndim == 2
+    if single:
+        poses64 = poses64[None]
+    if poses64.ndim != 3:
+        raise InputError(f"targets: expected (B, 4, 4) or (B, 7), got {tuple(poses64.shape)} after conversion")
+    B = poses64.shape[0]
+    gen = make_generator(generator, robot.device)
+    if initial_q is not None and single and isinstance(initial_q, torch.Tensor) and initial_q.ndim == 1:
+        initial_q = initial_q[None]
+    seeds = make_seeds(robot, B, config.seeds_per_target, initial_q, config.seeding, gen)
+    poses = poses64.to(robot.dtype)
+
+    # Chunks bound the memory of B x S problems; each chunk is one batched solve.
+    S = seeds.shape[1]
+    per_chunk = max(1, config.max_problems // S)
+    outs = [
+        lm_solve(robot, poses[i : i + per_chunk], seeds[i : i + per_chunk], config, gen)
+        for i in range(0, B, per_chunk)
+    ]
+    lm = outs[0] if len(outs) == 1 else LMOutput(*(torch.cat(parts) for parts in zip(*(_fields(o) for o in outs))))
+    t_iter = time.perf_counter()
+
+    result = _finish(robot, poses64, lm, config, t_start, t_iter)
+    return result
+
+
+def _fields(o: LMOutput):
+    return (o.q, o.pos_err, o.rot_err, o.converged, o.iterations)
+
+
+def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
+    if config is None:
+        config = SolveConfig()
+    elif not isinstance(config, SolveConfig):
+        raise InputTypeError(f"config: expected a SolveConfig, got {type(config).__name__}")
+    unknown = sorted(set(settings) - set(SolveConfig.field_names()))
+    if unknown:
+        raise InputTypeError(
+            f"solve: unknown setting(s) {unknown}; SolveConfig has {', '.join(SolveConfig.field_names())}"
+        )
+    return replace(config, **settings) if settings else config
+
+
+def _scores(pe: torch.Tensor, re: torch.Tensor, cfg: SolveConfig) -> torch.Tensor:
+    s = pe / cfg.pos_tol
+    return s if cfg.position_only else torch.maximum(s, re / cfg.rot_tol)
+
+
+def _round_inside(q64: np.ndarray, robot: Robot) -> torch.Tensor:
+    """float64 solutions as the robot's dtype, rounded so they stay inside the exact limits."""
+    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    q = torch.as_tensor(q64).to(robot.dtype)
+    back = q.double().numpy()
+    over = torch.as_tensor(back > hi)
+    under = torch.as_tensor(back < lo)
+    q = torch.where(over, torch.nextafter(q, torch.full_like(q, -np.inf)), q)
+    q = torch.where(under, torch.nextafter(q, torch.full_like(q, np.inf)), q)
+    return q
+
+
+def _wrap_continuous(q: np.ndarray, robot: Robot) -> np.ndarray:
+    cont = np.array([t == "continuous" for t in robot.joint_types])
+    if cont.any():
+        q = q.copy()
+        q[..., cont] = np.arctan2(np.sin(q[..., cont]), np.cos(q[..., cont]))
+    return q
+
+
+def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float) -> IKResult:
+    oracle = oracle_for(robot)
+    B, S, dof = lm.q.shape
+    targets = poses64.cpu().numpy()
+    rot_tol = None if cfg.position_only else cfg.rot_tol
+    order = torch.argsort(_scores(lm.pos_err, lm.rot_err, cfg), dim=1).cpu()  # (B, S) best first
+    all_q64 = lm.q.double().cpu().numpy()
+    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+
+    def polish_and_judge(rows: np.ndarray, rank: int):
+        seed = order[rows, rank].numpy()
+        q = np.clip(_wrap_continuous(all_q64[rows, seed], robot), lo, hi)
+        if cfg.refine:
+            q = oracle.refine(q, targets[rows], rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters)
+        q_out = _round_inside(_wrap_continuous(q, robot), robot)
+        verdict = oracle.judge(q_out.double().numpy(), targets[rows], cfg.pos_tol, rot_tol)
+        return seed, q_out, verdict
+
+    rows = np.arange(B)
+    seed, q_out, v = polish_and_judge(rows, 0)
+    t_refine = time.perf_counter()
+    seed_index = seed.copy()
+    q_best = q_out.clone()
+    pos_err, rot_err, within, success = v.pos_err.copy(), v.rot_err.copy(), v.within_limits.copy(), v.success.copy()
+    # A best seed that fails in float64 (rare) gives way to the next-best ones.
+    for rank in range(1, min(S, 1 + cfg.fallback_seeds)):
+        failed = np.nonzero(~success)[0]
+        if len(failed) == 0:
+            break
+        s2, q2, v2 = polish_and_judge(failed, rank)
+        better = v2.success | (_np_score(v2, cfg) < _np_score_at(pos_err, rot_err, failed, cfg))
+        take = failed[better]
+        seed_index[take] = s2[better]
+        q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]
+        pos_err[take], rot_err[take] = v2.pos_err[better], v2.rot_err[better]
+        within[take], success[take] = v2.within_limits[better], v2.success[better]
+
+    all_success = None
+    if cfg.judge_all_seeds:
+        flat = _round_inside(np.clip(_wrap_continuous(all_q64.reshape(-1, dof), robot), lo, hi), robot)
+        vj = oracle.judge(flat.double().numpy(), np.repeat(targets, S, axis=0), cfg.pos_tol, rot_tol)
+        all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
+    t_end = time.perf_counter()
+    dev = robot.device
+    return IKResult(
+        q=q_best.to(dev),
+        success=torch.as_tensor(success, device=dev),
+        pos_err=torch.as_tensor(pos_err, device=dev),
+        rot_err=torch.as_tensor(rot_err, device=dev),
+        within_limits=torch.as_tensor(within, device=dev),
+        iterations=lm.iterations,
+        seed_index=torch.as_tensor(seed_index, device=dev),
+        all_q=lm.q,
+        all_converged=lm.converged,
+        all_success=all_success,
+        pos_tol=cfg.pos_tol,
+        rot_tol=cfg.rot_tol,
+        config=cfg,
+        timings={
+            "iterate": t_iter - t_start,
+            "refine": t_refine - t_iter,
+            "judge": t_end - t_refine,
+            "total": t_end - t_start,
+        },
+    )
+
+
+def _np_score(v, cfg: SolveConfig) -> np.ndarray:
+    s = v.pos_err / cfg.pos_tol
+    return s if cfg.position_only else np.maximum(s, v.rot_err / cfg.rot_tol)
+
+
+def _np_score_at(pos_err, rot_err, rows, cfg: SolveConfig) -> np.ndarray:
+    s = pos_err[rows] / cfg.pos_tol
+    return s if cfg.position_only else np.maximum(s, rot_err[rows] / cfg.rot_tol)

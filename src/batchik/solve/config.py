@@ -1,0 +1,94 @@
+"""``SolveConfig``: every setting of a batched IK solve, with its default and unit."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from ..errors import InputError
+
+__all__ = ["SolveConfig"]
+
+
+@dataclass(frozen=True)
+class SolveConfig:
+    """Settings of :func:`batchik.solve`. Every field can also be passed to ``solve`` by keyword."""
+
+    seeds_per_target: int = 8
+    """Problems started per target ``S``: user seeds first, then random draws within the limits."""
+
+    seeding: str = "uniform"
+    """Random seeds: ``"uniform"`` (i.i.d. in the limits) or ``"sobol"`` (scrambled Sobol points)."""
+
+    restarts: bool = True
+    """Re-seed a problem at random when it stalls in a local minimum while its target is unsolved."""
+
+    max_iters: int = 100
+    """Iteration budget of the batched Levenberg-Marquardt loop (each iteration: one FK + Jacobian)."""
+
+    pos_tol: float = 1e-5
+    """Success tolerance on ``|p - p_target|`` [m], judged by Pinocchio in float64."""
+
+    rot_tol: float = 1e-4
+    """Success tolerance on the rotation angle of ``R_target^T R`` [rad], judged by Pinocchio."""
+
+    pos_weight: float = 1.0
+    """Weight of the translational rows of the residual [1/m]."""
+
+    rot_weight: float = 1.0
+    """Weight of the rotational rows [1/rad]; 0 solves for position only (``rot_err`` is reported
+    but not part of ``success``)."""
+
+    stop_when_solved: bool = True
+    """Stop all of a target's seeds as soon as one reaches the tolerances (per-target early exit);
+    False lets every seed run to its own convergence (for multi-solution use)."""
+
+    init_damping: float = 1e-2
+    """Initial Levenberg damping ``lambda`` of ``(J J^T + lambda I)`` (per problem, adapted)."""
+
+    max_damping: float = 1e4
+    """A problem whose damping grows past this has stalled (no step lowers its error)."""
+
+    max_step: float = 0.5
+    """Largest change of any joint in one iteration [rad or m]."""
+
+    refine: bool = True
+    """Polish each target's best solution with Pinocchio in float64 before judging it."""
+
+    refine_iters: int = 8
+    """Iterations of the float64 polish."""
+
+    fallback_seeds: int = 2
+    """For a target whose best seed fails the float64 check, how many next-best seeds to polish."""
+
+    judge_all_seeds: bool = False
+    """Also judge every seed's solution with Pinocchio (fills ``IKResult.all_success``; costs B x S
+    float64 checks)."""
+
+    max_problems: int = 262144
+    """Largest number of problems (targets x seeds) iterated at once; larger batches are chunked."""
+
+    def __post_init__(self) -> None:
+        ints = {"seeds_per_target": 1, "max_iters": 0, "refine_iters": 0, "fallback_seeds": 0, "max_problems": 1}
+        for name, least in ints.items():
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < least:
+                raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
+        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v > 0):
+                raise InputError(f"{name}: expected a finite number > 0, got {v!r}")
+        v = self.rot_weight
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v >= 0):
+            raise InputError(f"rot_weight: expected a finite number >= 0, got {v!r}")
+        if self.seeding not in ("uniform", "sobol"):
+            raise InputError(f"seeding: expected 'uniform' or 'sobol', got {self.seeding!r}")
+
+    @property
+    def position_only(self) -> bool:
+        """True when orientation is not part of the problem (``rot_weight == 0``)."""
+        return self.rot_weight == 0
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))

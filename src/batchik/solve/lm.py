@@ -1,0 +1,250 @@
+"""Batched Levenberg-Marquardt on the SE(3) log error, for B targets x S seeds at once.
+
+For one problem (a target ``oMdes`` and a configuration ``q``) the residual is
+
+    e(q) = W log6(oMdes^-1 oMf(q))          (6,)  [v; w], W = diag(pos_weight I3, rot_weight I3)
+    J(q) = W Jlog6(oMdes^-1 oMf) J_local(q) (6, dof)
+
+which is the exact derivative of ``e`` (``log6(dMf exp(J_local dq)) ~ e + Jlog6 J_local dq``);
+with ``rot_weight == 0`` it is the base-frame position error ``p - p_des`` with the linear rows of
+the LOCAL_WORLD_ALIGNED Jacobian. A step solves ``min |e + J dq|^2 + lambda |dq|^2`` through the
+smaller of the two equal forms ``-J^T (J J^T + lambda I)^-1 e`` / ``-(J^T J + lambda I)^-1 J^T e``,
+is capped at ``max_step`` per joint, and is projected into the joint limits. A trial is accepted
+only if it lowers ``|e|^2``: accepted, lambda shrinks; rejected, it grows. A problem stops when it
+meets the tolerances, when it stalls (no relative progress for several iterations, or lambda past
+``max_damping``), or when the budget ends. Stalled problems of unsolved targets are re-seeded
+(``restarts``); with ``stop_when_solved`` a target's seeds all stop once one has converged, so
+solved targets cost nothing more. Active problems are compacted every iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..kinematics import fk_and_jacobian
+from ..lie import rotation_angle, se3_jlog, se3_log
+from ..robots import Robot
+from .config import SolveConfig
+from .seeding import random_seeds
+
+__all__ = ["LMOutput", "lm_solve", "pose_residual", "damped_step", "spd_solve"]
+
+_STALL_PATIENCE = 5  # iterations without 0.1% progress before a problem counts as stalled
+_MIN_ITERS_FOR_RESTART = 10  # a restart needs this many iterations left to be worth it
+_CONVERGE_MARGIN = 0.5  # the solver stops at this fraction of the tolerances, leaving room to rounding
+
+
+@dataclass(frozen=True, eq=False)
+class LMOutput:
+    """Per-seed outcome of :func:`lm_solve`.
+
+    Attributes:
+        q: ``(B, S, dof)`` best configuration each seed reached (over its restarts).
+        pos_err: ``(B, S)`` [m] and ``rot_err``: ``(B, S)`` [rad] at ``q``, in the working dtype.
+        converged: ``(B, S)`` bool, tolerances met in the working dtype.
+        iterations: ``(B,)`` int64, iterations during which the target had an active seed.
+    """
+
+    q: torch.Tensor
+    pos_err: torch.Tensor
+    rot_err: torch.Tensor
+    converged: torch.Tensor
+    iterations: torch.Tensor
+
+
+def spd_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Solve ``A x = b`` for symmetric positive definite ``A (N, n, n)``, ``b (N, n)`` -> ``(N, n)``.
+
+    A Cholesky factorisation vectorised over the batch (loops over the small ``n`` only): for
+    many tiny systems it is several times faster than batched LAPACK calls on the CPU.
+    """
+    n = A.shape[-1]
+    tiny = torch.finfo(A.dtype).tiny
+    L = torch.zeros_like(A)
+    for j in range(n):
+        v = A[:, j:, j] - (L[:, j:, :j] @ L[:, j, :j, None])[..., 0]  # (N, n - j)
+        d = torch.sqrt(v[:, 0].clamp_min(tiny))
+        L[:, j, j] = d
+        L[:, j + 1 :, j] = v[:, 1:] / d[:, None]
+    y = torch.zeros_like(b)
+    for i in range(n):
+        y[:, i] = (b[:, i] - (L[:, i, :i] * y[:, :i]).sum(-1)) / L[:, i, i]
+    x = torch.zeros_like(b)
+    for i in reversed(range(n)):
+        x[:, i] = (y[:, i] - (L[:, i + 1 :, i] * x[:, i + 1 :]).sum(-1)) / L[:, i, i]
+    return x
+
+
+def damped_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor) -> torch.Tensor:
+    """Levenberg step ``(N, dof)`` minimising ``|e + J dq|^2 + damping |dq|^2``.
+
+    ``J (N, m, dof)``, ``e (N, m)``, ``damping (N,)``; solves an ``min(m, dof)``-sized system.
+    """
+    m, n = J.shape[-2:]
+    if n >= m:
+        A = J @ J.transpose(1, 2)
+        A.diagonal(dim1=1, dim2=2).add_(damping[:, None])
+        return -(J.transpose(1, 2) @ spd_solve(A, e)[..., None])[..., 0]
+    A = J.transpose(1, 2) @ J
+    A.diagonal(dim1=1, dim2=2).add_(damping[:, None])
+    return -spd_solve(A, (J.transpose(1, 2) @ e[..., None])[..., 0])
+
+
+def pose_residual(
+    robot: Robot,
+    q: torch.Tensor,
+    R_des: torch.Tensor,
+    p_des: torch.Tensor,
+    weights: torch.Tensor,
+    position_only: bool,
+):
+    """Weighted residual, its Jacobian, and the pose errors of ``q (N, dof)``.
+
+    ``R_des (N, 3, 3)``, ``p_des (N, 3)`` are the targets in the base frame, ``weights (m,)``.
+    Returns ``e (N, m)``, ``J (N, m, dof)``, ``pos_err (N,)`` [m], ``rot_err (N,)`` [rad], with
+    ``m = 3`` for position only and 6 otherwise.
+    """
+    if position_only:
+        T, J = fk_and_jacobian(robot, q, frame="local_world_aligned")
+        R, p = T[:, :3, :3], T[:, :3, 3]
+        e = p - p_des
+        rot_err = rotation_angle(R_des.transpose(1, 2) @ R)
+        return e * weights, J[:, :3] * weights[:, None], e.norm(dim=-1), rot_err
+    T, J_local = fk_and_jacobian(robot, q, frame="local")
+    R, p = T[:, :3, :3], T[:, :3, 3]
+    Rdt = R_des.transpose(1, 2)
+    dMf = torch.zeros_like(T)
+    dMf[:, :3, :3] = Rdt @ R
+    dMf[:, :3, 3] = (Rdt @ (p - p_des)[..., None])[..., 0]
+    dMf[:, 3, 3] = 1
+    e = se3_log(dMf)
+    Je = se3_jlog(dMf, e) @ J_local
+    return e * weights, Je * weights[:, None], (p - p_des).norm(dim=-1), e[:, 3:].norm(dim=-1)
+
+
+def lm_solve(
+    robot: Robot,
+    poses: torch.Tensor,
+    q0: torch.Tensor,
+    config: SolveConfig,
+    generator: torch.Generator | None = None,
+) -> LMOutput:
+    """Run the batched LM from seeds ``q0 (B, S, dof)`` towards ``poses (B, 4, 4)`` (base frame)."""
+    with torch.no_grad():
+        return _lm_solve(robot, poses, q0, config, generator)
+
+
+def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
+    B, S, n = q0.shape
+    N = B * S
+    dtype, device = robot.dtype, robot.device
+    pos_only = cfg.position_only
+    w = [cfg.pos_weight] * 3 + ([] if pos_only else [cfg.rot_weight] * 3)
+    weights = torch.tensor(w, dtype=dtype, device=device)
+    lo, hi = robot.lower, robot.upper
+    ptol = cfg.pos_tol * _CONVERGE_MARGIN
+    rtol = cfg.rot_tol * _CONVERGE_MARGIN
+    min_damping = 1e-6 if dtype == torch.float32 else 1e-10
+
+    def score(pe, re):
+        s = pe / cfg.pos_tol
+        return s if pos_only else torch.maximum(s, re / cfg.rot_tol)
+
+    # Per-problem records, written when a problem stops or restarts.
+    best_q = q0.reshape(N, n).clone()
+    best_pe = torch.full((N,), float("inf"), dtype=dtype, device=device)
+    best_re = torch.full((N,), float("inf"), dtype=dtype, device=device)
+    best_score = torch.full((N,), float("inf"), dtype=dtype, device=device)
+    solved = torch.zeros(B, dtype=torch.bool, device=device)
+    iterations = torch.zeros(B, dtype=torch.long, device=device)
+
+    # Active set, compacted as problems stop.
+    idx = torch.arange(N, device=device)
+    tgt = idx // S
+    q = best_q.clone()
+    R_des, p_des = poses[tgt, :3, :3], poses[tgt, :3, 3]
+    lam = torch.full((N,), cfg.init_damping, dtype=dtype, device=device)
+    patience = torch.zeros(N, dtype=torch.long, device=device)
+    e, J, pe, re = pose_residual(robot, q, R_des, p_des, weights, pos_only)
+    cost = (e * e).sum(-1)
+
+    def record(mask):
+        """Keep the stopping problems' state as their best if it beats what they had."""
+        ids = idx[mask]
+        sc = score(pe[mask], re[mask])
+        better = sc < best_score[ids]
+        ids, sel = ids[better], torch.nonzero(mask)[:, 0][better]
+        best_q[ids], best_pe[ids], best_re[ids], best_score[ids] = q[sel], pe[sel], re[sel], sc[better]
+
+    for it in range(cfg.max_iters + 1):
+        conv = pe <= ptol
+        if not pos_only:
+            conv &= re <= rtol
+        solved[tgt[conv]] = True
+        stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~torch.isfinite(cost))
+        last = it == cfg.max_iters
+        stop = conv | stalled | last
+        if cfg.stop_when_solved:
+            stop |= solved[tgt]
+        restart = stalled & ~solved[tgt] if cfg.restarts and cfg.max_iters - it >= _MIN_ITERS_FOR_RESTART else None
+        if bool(stop.any()):
+            record(stop)
+        if restart is not None and bool(restart.any()):
+            r = torch.nonzero(restart)[:, 0]
+            q[r] = random_seeds(robot, len(r), cfg.seeding, generator)
+            lam[r] = cfg.init_damping
+            patience[r] = 0
+            e_r, J_r, pe_r, re_r = pose_residual(robot, q[r], R_des[r], p_des[r], weights, pos_only)
+            e[r], J[r], pe[r], re[r] = e_r, J_r, pe_r, re_r
+            cost[r] = (e_r * e_r).sum(-1)
+            stop &= ~restart
+        if last:
+            break
+        keep = ~stop
+        if not bool(keep.all()):
+            idx, tgt, q, R_des, p_des = idx[keep], tgt[keep], q[keep], R_des[keep], p_des[keep]
+            lam, patience, e, J, pe, re, cost = (
+                lam[keep], patience[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep]
+            )
+        if idx.numel() == 0:
+            break
+        iterations[tgt] = it + 1
+
+        dq = damped_step(J, e, lam)
+        # Joints on a limit that the step would push out are held (their columns dropped), so the
+        # others still move instead of the projected step stalling.
+        blocked = ((q <= lo) & (dq < 0)) | ((q >= hi) & (dq > 0))
+        rows = torch.nonzero(blocked.any(-1))[:, 0]
+        if rows.numel():
+            free = (~blocked[rows]).to(dtype)[:, None, :]
+            dq[rows] = damped_step(J[rows] * free, e[rows], lam[rows])
+        big = dq.abs().amax(-1, keepdim=True)
+        dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
+        q_t = torch.minimum(torch.maximum(q + dq, lo), hi)
+        e_t, J_t, pe_t, re_t = pose_residual(robot, q_t, R_des, p_des, weights, pos_only)
+        cost_t = (e_t * e_t).sum(-1)
+
+        accept = cost_t < cost
+        progress = accept & (cost - cost_t > 1e-3 * cost)
+        patience = torch.where(progress, torch.zeros_like(patience), patience + 1)
+        lam = torch.where(accept, (lam / 3).clamp_min(min_damping), lam * 4)
+        a1 = accept[:, None]
+        q = torch.where(a1, q_t, q)
+        e = torch.where(a1, e_t, e)
+        J = torch.where(accept[:, None, None], J_t, J)
+        pe = torch.where(accept, pe_t, pe)
+        re = torch.where(accept, re_t, re)
+        cost = torch.where(accept, cost_t, cost)
+
+    conv_all = best_pe <= ptol
+    if not pos_only:
+        conv_all &= best_re <= rtol
+    return LMOutput(
+        q=best_q.reshape(B, S, n),
+        pos_err=best_pe.reshape(B, S),
+        rot_err=best_re.reshape(B, S),
+        converged=conv_all.reshape(B, S),
+        iterations=iterations,
+    )

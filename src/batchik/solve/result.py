@@ -1,0 +1,71 @@
+"""``IKResult``: everything a batched solve found, judged by Pinocchio in float64."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from .config import SolveConfig
+
+__all__ = ["IKResult"]
+
+
+@dataclass(frozen=True, eq=False)
+class IKResult:
+    """The outcome of :func:`batchik.solve` for ``B`` targets and ``S`` seeds per target.
+
+    ``q`` is in the robot's dtype and on its device; errors are float64 values computed by
+    Pinocchio for exactly that ``q``. Failing to reach a target is a result (``success`` False,
+    ``q`` the closest solution found), not an exception.
+
+    Attributes:
+        q: ``(B, dof)`` best solution per target, inside the joint limits.
+        success: ``(B,)`` bool, ``pos_err <= pos_tol`` and ``rot_err <= rot_tol`` (position only
+            when ``rot_weight == 0``) and within limits, from the float64 check.
+        pos_err: ``(B,)`` float64 ``|p - p_target|`` [m].
+        rot_err: ``(B,)`` float64 rotation angle of ``R_target^T R`` [rad].
+        within_limits: ``(B,)`` bool.
+        iterations: ``(B,)`` int64, LM iterations the target was worked on.
+        seed_index: ``(B,)`` int64, which seed gave ``q``.
+        all_q: ``(B, S, dof)`` every seed's final solution (after restarts: the last attempt).
+        all_converged: ``(B, S)`` bool, seeds that met the tolerances in the solver's own dtype
+            (not verified; ``all_success`` is).
+        all_success: ``(B, S)`` bool from Pinocchio when ``judge_all_seeds`` was set, else None.
+        pos_tol, rot_tol: the tolerances ``success`` means [m], [rad].
+        config: the settings used.
+        timings: seconds spent in ``"iterate"``, ``"refine"`` and ``"judge"`` and ``"total"``.
+    """
+
+    q: torch.Tensor
+    success: torch.Tensor
+    pos_err: torch.Tensor
+    rot_err: torch.Tensor
+    within_limits: torch.Tensor
+    iterations: torch.Tensor
+    seed_index: torch.Tensor
+    all_q: torch.Tensor
+    all_converged: torch.Tensor
+    all_success: torch.Tensor | None
+    pos_tol: float
+    rot_tol: float
+    config: SolveConfig
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def success_rate(self) -> float:
+        """Fraction of targets solved."""
+        return float(self.success.double().mean()) if self.success.numel() else float("nan")
+
+    def summary(self) -> dict[str, float]:
+        """Success rate, error percentiles [m, rad], iterations and timings, as plain numbers."""
+        pe, re = self.pos_err.double().cpu(), self.rot_err.double().cpu()
+        out: dict[str, float] = {"targets": float(len(pe)), "success_rate": self.success_rate}
+        if len(pe):
+            for name, v in (("pos_err", pe), ("rot_err", re)):
+                out[f"{name}_median"] = float(v.median())
+                out[f"{name}_p99"] = float(torch.quantile(v, 0.99))
+                out[f"{name}_max"] = float(v.max())
+            out["iterations_mean"] = float(self.iterations.double().mean())
+        out.update({f"{k}_s": v for k, v in self.timings.items()})
+        return out
