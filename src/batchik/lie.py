@@ -61,11 +61,12 @@ def _angle(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 def _rodrigues_coeffs(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``sin t / t``, ``(1 - cos t) / t^2``, ``(t - sin t) / t^3`` for ``t = |w|``."""
     theta, t2, small = _angle(w)
+    ts2 = theta * theta  # t2 where the closed forms are used, 1 elsewhere (no inf, no NaN gradient)
     s, c = torch.sin(theta), torch.cos(theta)
     a = torch.where(small, 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72))), s / theta)
-    b = torch.where(small, 0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90))), (1 - c) / t2)
+    b = torch.where(small, 0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90))), (1 - c) / ts2)
     cc = torch.where(
-        small, 1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110))), (theta - s) / (theta * t2)
+        small, 1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110))), (theta - s) / (theta * ts2)
     )
     return a, b, cc
 
@@ -73,9 +74,10 @@ def _rodrigues_coeffs(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
 def _jlog_coeffs(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``beta(t) = 1/t^2 - (1 + cos t) / (2 t sin t)`` and ``beta'(t) / t``, for ``t = |w|``."""
     theta, t2, small = _angle(w)
+    ts2 = theta * theta
     s, c = torch.sin(theta), torch.cos(theta)
-    beta_closed = 1 / t2 - (1 + c) / (2 * theta * s)
-    dbeta_closed = -2 / (t2 * t2) + 1 / (2 * t2 * (1 - c)) + (1 + c) / (2 * t2 * theta * s)
+    beta_closed = 1 / ts2 - (1 + c) / (2 * theta * s)
+    dbeta_closed = -2 / (ts2 * ts2) + 1 / (2 * ts2 * (1 - c)) + (1 + c) / (2 * ts2 * theta * s)
     beta = torch.where(
         small, 1 / 12 + t2 * (1 / 720 + t2 * (1 / 30240 + t2 * (1 / 1209600 + t2 / 47900160))), beta_closed
     )
@@ -263,8 +265,8 @@ def as_poses(
     Accepts ``(..., 4, 4)`` matrices or ``(..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` as a tensor or an
     array. Rejects non-finite values, quaternions of norm ~0, matrices whose rotation block is not
     a rotation (``|R^T R - I| > rot_tol`` or ``det R < 0``) or whose last row is not ``[0, 0, 0, 1]``.
-    ``rot_tol`` defaults to 1e-8 for float64 input and 1e-4 otherwise. Accepted rotations are
-    projected onto SO(3). The result has ``dtype`` and ``device`` when given, else those of the
+    ``rot_tol`` defaults to 1e-5 (float32 rounding of a chain of transforms stays well below it, a
+    scaled or sheared matrix does not). Accepted rotations are projected onto SO(3). The result has ``dtype`` and ``device`` when given, else those of the
     input (the default dtype for integer arrays).
     """
     if isinstance(targets, torch.Tensor):
@@ -278,7 +280,6 @@ def as_poses(
             ) from exc
     if not (t.is_floating_point() or t.dtype in (torch.int32, torch.int64)):
         raise InputTypeError(f"{name}: expected a real floating-point tensor, got dtype {t.dtype}")
-    in_dtype = t.dtype if t.is_floating_point() else torch.float64
     if dtype is None:
         dtype = t.dtype if t.is_floating_point() else torch.get_default_dtype()
     t = t.to(dtype=dtype, device=device)
@@ -305,7 +306,7 @@ def as_poses(
                 "a unit quaternion is wanted"
             )
         return pose7_to_matrix(t)
-    tol = rot_tol if rot_tol is not None else (1e-8 if in_dtype == torch.float64 else 1e-4)
+    tol = 1e-5 if rot_tol is None else rot_tol
     R = t[..., :3, :3]
     eye = torch.eye(3, dtype=dtype, device=t.device)
     ortho = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))

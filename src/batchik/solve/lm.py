@@ -212,14 +212,15 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             break
         iterations[tgt] = it + 1
 
-        dq = damped_step(J, e, lam)
+        damping = lam * cost + min_damping  # vanishes with the error: Gauss-Newton near a solution
+        dq = damped_step(J, e, damping)
         # Joints on a limit that the step would push out are held (their columns dropped), so the
         # others still move instead of the projected step stalling.
         blocked = ((q <= lo) & (dq < 0)) | ((q >= hi) & (dq > 0))
         rows = torch.nonzero(blocked.any(-1))[:, 0]
         if rows.numel():
             free = (~blocked[rows]).to(dtype)[:, None, :]
-            dq[rows] = damped_step(J[rows] * free, e[rows], lam[rows])
+            dq[rows] = damped_step(J[rows] * free, e[rows], damping[rows])
         big = dq.abs().amax(-1, keepdim=True)
         dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
         q_t = torch.minimum(torch.maximum(q + dq, lo), hi)

@@ -1,0 +1,198 @@
+"""The ``batchik`` command line: argument parsing and printing only; the library does the work.
+
+    batchik robots
+    batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] ...
+    batchik demo --robot panda --n 10000
+
+Errors in the input are printed as one line (``batchik: error: ...``) with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+class _CliError(Exception):
+    pass
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="batchik", description="Batched, verified inverse kinematics.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    sub.add_parser("robots", help="list the bundled robots: name, dof, base and default end frame")
+
+    def robot_args(sp):
+        sp.add_argument("--robot", required=True, help="bundled robot name or URDF path")
+        sp.add_argument("--ee", default=None, help="end frame (link name); default: the robot's")
+        sp.add_argument("--base", default=None, help="root link of the chain; default: the robot's")
+        sp.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
+        sp.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
+
+    def solve_args(sp):
+        sp.add_argument("--seeds", type=int, default=None, help="seeds per target (default 8)")
+        sp.add_argument("--pos-tol", type=float, default=None, help="position tolerance [m] (default 1e-5)")
+        sp.add_argument("--rot-tol", type=float, default=None, help="rotation tolerance [rad] (default 1e-4)")
+        sp.add_argument("--max-iters", type=int, default=None, help="LM iteration budget (default 100)")
+        sp.add_argument("--rot-weight", type=float, default=None, help="0 solves for position only")
+        sp.add_argument("--no-refine", action="store_true", help="skip the Pinocchio float64 polish")
+        sp.add_argument("--seed", type=int, default=0, help="random seed (reproducible results)")
+
+    s = sub.add_parser("solve", help="solve IK for the poses in a .npy file and write a .npz")
+    robot_args(s)
+    s.add_argument("--targets", required=True, help=".npy of (B, 4, 4) poses or (B, 7) [x y z qx qy qz qw]")
+    s.add_argument("--out", required=True, help="output .npz: q, success, pos_err, rot_err, joint_names ...")
+    solve_args(s)
+
+    d = sub.add_parser("demo", help="solve n reachable random targets (FK of random q) and print a summary")
+    robot_args(d)
+    d.add_argument("--n", type=int, default=10000, help="number of targets")
+    solve_args(d)
+    return p
+
+
+def _settings(args) -> dict:
+    out = {}
+    for arg, name in [
+        ("seeds", "seeds_per_target"),
+        ("pos_tol", "pos_tol"),
+        ("rot_tol", "rot_tol"),
+        ("max_iters", "max_iters"),
+        ("rot_weight", "rot_weight"),
+    ]:
+        v = getattr(args, arg)
+        if v is not None:
+            out[name] = v
+    if args.no_refine:
+        out["refine"] = False
+    return out
+
+
+def _load(args):
+    import torch
+
+    import batchik
+
+    return batchik.load_robot(
+        args.robot, ee=args.ee, base=args.base, dtype=getattr(torch, args.dtype), device=_device(args.device)
+    )
+
+
+def _device(name: str):
+    import torch
+
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError) as exc:
+        raise _CliError(f"--device: {name!r} is not a torch device") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise _CliError(f"--device: {name!r} asked for, but CUDA is not available here")
+    return dev
+
+
+def _print_summary(robot, res, wall: float) -> None:
+    s = res.summary()
+    n = int(s["targets"])
+    print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}), {n} targets, "
+          f"{res.all_q.shape[1]} seeds each, {robot.dtype}, {robot.device}")
+    print(f"  success    {100 * s['success_rate']:.2f}%  (pos_tol {res.pos_tol:g} m, rot_tol {res.rot_tol:g} rad, "
+          "judged by Pinocchio in float64)")
+    if n:
+        print(f"  pos_err    median {s['pos_err_median']:.2e} m   p99 {s['pos_err_p99']:.2e}   max {s['pos_err_max']:.2e}")
+        print(f"  rot_err    median {s['rot_err_median']:.2e} rad p99 {s['rot_err_p99']:.2e}   max {s['rot_err_max']:.2e}")
+        print(f"  limits     {'all respected' if bool(res.within_limits.all()) else 'VIOLATED'}; "
+              f"mean LM iterations {s['iterations_mean']:.1f}")
+    t = res.timings
+    print(f"  time       {wall:.3f} s ({n / wall if wall > 0 else float('inf'):.0f} targets/s): iterate "
+          f"{t['iterate']:.3f} s, refine {t['refine']:.3f} s, judge {t['judge']:.3f} s")
+
+
+def _cmd_robots(args) -> None:
+    import batchik
+
+    rows = []
+    for spec in batchik.BUNDLED_ROBOTS.values():
+        r = batchik.load_robot(spec.name)
+        rows.append((spec.name, str(r.dof), r.base, r.ee, spec.description))
+    widths = [max(len(row[i]) for row in rows + [("name", "dof", "base", "ee", "")]) for i in range(4)]
+    print(f"{'name':{widths[0]}}  {'dof':>{widths[1]}}  {'base':{widths[2]}}  {'ee':{widths[3]}}  description")
+    for row in rows:
+        print(f"{row[0]:{widths[0]}}  {row[1]:>{widths[1]}}  {row[2]:{widths[2]}}  {row[3]:{widths[3]}}  {row[4]}")
+
+
+def _cmd_solve(args) -> None:
+    import batchik
+
+    path = Path(args.targets)
+    if not path.is_file():
+        raise _CliError(f"--targets: no file {str(path)!r}")
+    try:
+        targets = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise _CliError(f"--targets: cannot read {str(path)!r} as .npy: {exc}") from exc
+    robot = _load(args)
+    import torch
+
+    t0 = time.perf_counter()
+    res = batchik.solve(robot, torch.as_tensor(targets, device=robot.device), generator=args.seed, **_settings(args))
+    wall = time.perf_counter() - t0
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        out = out.with_name(out.name + ".npz")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".part.npz")
+    np.savez(
+        tmp,
+        q=res.q.double().cpu().numpy(),
+        success=res.success.cpu().numpy(),
+        pos_err=res.pos_err.cpu().numpy(),
+        rot_err=res.rot_err.cpu().numpy(),
+        within_limits=res.within_limits.cpu().numpy(),
+        iterations=res.iterations.cpu().numpy(),
+        joint_names=np.array(robot.joint_names),
+        ee=np.array(robot.ee),
+        base=np.array(robot.base),
+        pos_tol=np.array(res.pos_tol),
+        rot_tol=np.array(res.rot_tol),
+    )
+    tmp.replace(out)  # a complete file or none
+    _print_summary(robot, res, wall)
+    print(f"  wrote      {out}")
+
+
+def _cmd_demo(args) -> None:
+    import batchik
+
+    if args.n < 1:
+        raise _CliError(f"--n: expected a positive number of targets, got {args.n}")
+    robot = _load(args)
+    q = robot.sample(args.n, generator=args.seed + 1)
+    targets = robot.fk(q)
+    batchik.solve(robot, targets[: min(64, args.n)], generator=args.seed, **_settings(args))  # warm-up
+    t0 = time.perf_counter()
+    res = batchik.solve(robot, targets, generator=args.seed, **_settings(args))
+    _print_summary(robot, res, time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``batchik`` command; returns the exit status."""
+    args = _parser().parse_args(argv)
+    from .errors import BatchikError
+
+    try:
+        {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo}[args.command](args)
+    except (_CliError, BatchikError, ValueError, TypeError, OSError) as exc:
+        print(f"batchik: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

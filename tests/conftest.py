@@ -1,0 +1,34 @@
+"""Shared fixtures: robots are loaded once per test session (URDF parsing is the slow part)."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+import torch
+
+import batchik
+
+ALL_ROBOTS = list(batchik.BUNDLED_ROBOTS)
+
+
+@functools.lru_cache(maxsize=None)
+def robot(name: str, dtype: torch.dtype = torch.float64) -> batchik.Robot:
+    """A bundled robot, cached (Robot is immutable)."""
+    return batchik.load_robot(name, dtype=dtype)
+
+
+@functools.lru_cache(maxsize=None)
+def oracle(name: str) -> batchik.Oracle:
+    return batchik.Oracle(robot(name))
+
+
+@pytest.fixture(params=ALL_ROBOTS)
+def robot_name(request) -> str:
+    return request.param
+
+
+@pytest.fixture(autouse=True)
+def _two_threads():
+    torch.set_num_threads(2)
+    yield

@@ -1,0 +1,91 @@
+"""The Pinocchio oracle: configuration conversion, refinement and judging."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from .conftest import oracle, robot
+
+
+def test_continuous_joints_convert_to_cos_sin_and_back():
+    r, o = robot("kinova"), oracle("kinova")
+    assert o.model.nq == r.dof + 3 and o.model.nv == r.dof
+    q = r.sample(20, generator=0).numpy()
+    for x in q:
+        qp = o.to_pinocchio(x)
+        assert qp.shape == (o.model.nq,)
+        np.testing.assert_allclose(o.from_pinocchio(qp), x, atol=1e-12)
+    # 2 pi apart is the same configuration for a continuous joint
+    x = q[0].copy()
+    x[0] += 2 * math.pi
+    np.testing.assert_allclose(o.fk(x), o.fk(q[0]), atol=1e-12)
+
+
+def test_joints_off_the_chain_do_not_move_the_end_frame():
+    o = oracle("baxter_left_arm")
+    assert o.model.nq > robot("baxter_left_arm").dof  # the whole robot is modelled
+    q = robot("baxter_left_arm").sample(1, generator=0).numpy()[0]
+    T = o.fk(q)
+    o._q_ref = pin.randomConfiguration(o.model)  # move every other joint
+    np.testing.assert_allclose(o.fk(q), T, atol=1e-12)
+
+
+def test_refine_reaches_machine_precision_inside_limits(robot_name):
+    r, o = robot(robot_name), oracle(robot_name)
+    q = r.sample(20, generator=1).numpy()
+    targets = o.fk(q)
+    rng = np.random.default_rng(0)
+    q0 = np.clip(q + 1e-3 * rng.standard_normal(q.shape), o.lower, o.upper)
+    before = o.judge(q0, targets, 1e-10, 1e-10)
+    assert not before.success.any()
+    after = o.judge(o.refine(q0, targets), targets, 1e-10, 1e-10)
+    assert after.success.all() and after.within_limits.all()
+
+
+def test_refine_never_makes_things_worse_and_keeps_limits():
+    r, o = robot("panda"), oracle("panda")
+    q0 = r.sample(20, generator=2).numpy()
+    far = o.fk(r.sample(20, generator=3).numpy())  # targets far from q0
+    q1 = o.refine(q0, far, max_iters=2)
+    e0 = o.judge(q0, far, 1, 1)
+    e1 = o.judge(q1, far, 1, 1)
+    assert e1.within_limits.all()
+    assert (e1.pos_err**2 + e1.rot_err**2 <= e0.pos_err**2 + e0.rot_err**2 + 1e-12).all()
+
+
+def test_judge_reports_exact_errors_and_limits():
+    r, o = robot("ur5"), oracle("ur5")
+    q = r.sample(3, generator=4).numpy()
+    T = o.fk(q)
+    shifted = T.copy()
+    shifted[:, 0, 3] += 2e-5
+    j = o.judge(q, shifted, 1e-5, 1e-4)
+    np.testing.assert_allclose(j.pos_err, 2e-5, rtol=1e-9)
+    assert not j.success.any()
+    rot = T.copy()
+    rot[:, :3, :3] = rot[:, :3, :3] @ pin.exp3(np.array([0, 0, 3e-4]))
+    j = o.judge(q, rot, 1e-5, 1e-4)
+    np.testing.assert_allclose(j.rot_err, 3e-4, rtol=1e-9)
+    assert not j.success.any()
+    assert o.judge(q, rot, 1e-5, None).success.all()  # position only
+    q_out = q.copy()
+    q_out[0, 1] = r.upper64[1] + 1e-9
+    j = o.judge(q_out, o.fk(q_out), 1e-5, 1e-4)
+    assert j.success.tolist() == [False, True, True] and j.within_limits.tolist() == [False, True, True]
+
+
+@pytest.mark.parametrize("rot_weight", [0.0, 1.0])
+def test_refine_position_only(rot_weight):
+    r, o = robot("panda"), oracle("panda")
+    q = r.sample(5, generator=5).numpy()
+    T = o.fk(q)
+    T[:, :3, :3] = np.eye(3)  # orientation not reachable together with the position, in general
+    q0 = np.clip(q + 1e-2, o.lower, o.upper)
+    q1 = o.refine(q0, T, rot_weight=rot_weight)
+    j = o.judge(q1, T, 1e-9, None)
+    if rot_weight == 0.0:
+        assert j.success.all()

@@ -1,0 +1,133 @@
+"""Robot loading: bundled names, URDF chains, limits, sampling, clear errors."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+import batchik
+from batchik import FrameNotFoundError, InputError, InputTypeError, UnknownRobotError, UnsupportedJointError, URDFError
+
+from .conftest import robot
+
+DATA = Path(__file__).parent / "data"
+
+EXPECTED_DOF = {
+    "panda": 7, "ur3": 6, "ur5": 6, "ur10": 6, "xarm7": 7, "kinova": 6, "z1": 6, "so100": 5, "so101": 5,
+    "talos_left_arm": 7, "tiago_arm": 7, "tiago": 8, "baxter_left_arm": 7, "baxter_right_arm": 7,
+}
+
+
+def test_every_bundled_robot_loads_with_its_arm_joints(robot_name):
+    r = robot(robot_name)
+    assert r.dof == EXPECTED_DOF[robot_name]
+    assert len(r.joint_names) == len(set(r.joint_names)) == r.dof
+    assert r.lower.shape == r.upper.shape == (r.dof,)
+    assert bool((r.lower <= r.upper).all())
+    # grippers, fingers, heads and the other arm are not variables
+    for word in ("finger", "gripper", "jaw", "head", "hand_", "wheel"):
+        assert not any(word in n for n in r.joint_names), r.joint_names
+
+
+def test_requested_arms_are_bundled():
+    names = set(batchik.bundled_names())
+    for n in ["panda", "ur3", "ur5", "ur10", "xarm7", "kinova", "z1", "so100", "so101", "talos_left_arm",
+              "tiago_arm", "baxter_left_arm", "baxter_right_arm"]:
+        assert n in names
+
+
+def test_continuous_joints_are_unbounded_one_angle_each():
+    r = robot("kinova")
+    cont = [t == "continuous" for t in r.joint_types]
+    assert sum(cont) == 3
+    assert all(math.isinf(lo) for lo, c in zip(r.lower.tolist(), cont) if c)
+    q = r.sample(1000, generator=0)
+    assert bool((q[:, r.continuous].abs() <= math.pi).all())
+
+
+def test_trees_pick_the_right_chain():
+    left, right = robot("baxter_left_arm"), robot("baxter_right_arm")
+    assert all(n.startswith("left_") for n in left.joint_names)
+    assert all(n.startswith("right_") for n in right.joint_names)
+    talos = robot("talos_left_arm")
+    assert talos.joint_names == tuple(f"arm_left_{i}_joint" for i in range(1, 8))
+    tiago = robot("tiago")
+    assert tiago.joint_types[0] == "prismatic" and tiago.joint_names[0] == "torso_lift_joint"
+
+
+def test_ee_and_base_overrides():
+    r = batchik.load_robot("panda", ee="panda_link7")
+    assert r.ee == "panda_link7" and r.dof == 7
+    r = batchik.load_robot("panda", ee="panda_link4", base="panda_link2")
+    assert r.joint_names == ("panda_joint3", "panda_joint4")
+    talos = batchik.load_robot("talos_left_arm", base="base_link")
+    assert talos.joint_names[:2] == ("torso_1_joint", "torso_2_joint") and talos.dof == 9
+
+
+def test_load_any_urdf_with_every_joint_type():
+    r = batchik.load_robot(DATA / "mixed.urdf", ee="tool", dtype=torch.float64)
+    assert r.joint_names == ("lift", "yaw", "pitch", "elbow", "wrist")
+    assert r.joint_types == ("prismatic", "continuous", "revolute", "revolute", "revolute")
+    assert r.name == "mixed" and r.base == "base"
+
+
+def test_dtype_and_device_follow_the_arguments():
+    r = batchik.load_robot("ur5", dtype=torch.float64, device="cpu")
+    assert r.lower.dtype == torch.float64 and r.constants.frames.dtype == torch.float64
+    r32 = r.to(dtype=torch.float32)
+    assert r32.dtype == torch.float32 and r32.upper.dtype == torch.float32
+    with pytest.raises(InputTypeError, match="dtype"):
+        batchik.load_robot("ur5", dtype=torch.int32)
+
+
+def test_sample_is_reproducible_and_inside_limits(robot_name):
+    r = robot(robot_name)
+    a, b = r.sample(500, generator=7), r.sample(500, generator=7)
+    assert torch.equal(a, b)
+    assert bool(r.within_limits(a).all())
+    assert not torch.equal(a, r.sample(500, generator=8))
+    assert bool(r.within_limits(r.neutral()).all())
+
+
+def test_unknown_robot_lists_close_names():
+    with pytest.raises(UnknownRobotError, match="pandaa.*did you mean panda") as info:
+        batchik.load_robot("pandaa")
+    assert isinstance(info.value, ValueError)
+
+
+def test_unknown_frame_lists_close_names():
+    with pytest.raises(FrameNotFoundError, match="ee: no link named 'panda_hnd'.*panda_hand") as info:
+        batchik.load_robot("panda", ee="panda_hnd")
+    assert "panda_hand" in info.value.available
+
+
+def test_base_must_be_an_ancestor_of_ee():
+    with pytest.raises(URDFError, match="not an ancestor"):
+        batchik.load_robot("baxter_left_arm", base="right_arm_mount")
+
+
+def test_missing_and_malformed_urdf_files():
+    with pytest.raises(URDFError, match="does not exist"):
+        batchik.load_robot(DATA / "nope.urdf")
+    with pytest.raises(URDFError, match="cannot parse"):
+        batchik.load_robot(DATA / "malformed.urdf")
+
+
+def test_closed_loops_and_mimic_joints_are_refused():
+    with pytest.raises(URDFError, match="closed kinematic loop"):
+        batchik.load_robot(DATA / "loop.urdf", ee="c")
+    with pytest.raises(UnsupportedJointError, match="mimic"):
+        batchik.load_robot(DATA / "mimic.urdf", ee="l2")
+    # a mimic joint outside the chain is fine (the Panda's second finger mimics the first)
+    assert batchik.load_robot("panda").dof == 7
+
+
+def test_sample_rejects_bad_arguments():
+    r = robot("ur5")
+    with pytest.raises(InputError, match="n:"):
+        r.sample(-1)
+    with pytest.raises(InputTypeError, match="generator"):
+        r.sample(3, generator="seed")

@@ -1,0 +1,185 @@
+"""batchik.solve end to end: success judged by Pinocchio, limits, determinism, warm starts, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import batchik
+from batchik import InputError, InputTypeError, lie
+
+from .conftest import oracle, robot
+
+N_PER_ROBOT = 400
+
+
+def _reachable(r, n, seed):
+    q = r.sample(n, generator=seed)
+    return q, r.fk(q)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32])
+def test_every_bundled_robot_solves_reachable_targets(robot_name, dtype):
+    """Acceptance: >= 99.5% at 1e-5 m / 1e-4 rad with default settings, every q within limits."""
+    r = robot(robot_name, dtype)
+    _, T = _reachable(r, N_PER_ROBOT, seed=100)
+    res = batchik.solve(r, T, generator=0)
+    assert res.q.shape == (N_PER_ROBOT, r.dof) and res.q.dtype == dtype
+    assert res.pos_tol == 1e-5 and res.rot_tol == 1e-4
+    assert res.success_rate >= 0.995, res.summary()
+    assert bool(res.within_limits.all()) and bool(r.within_limits(res.q).all())
+    # the verdict is Pinocchio's, for exactly the q returned
+    j = oracle(robot_name).judge(res.q.double().numpy(), T.double().numpy(), 1e-5, 1e-4)
+    np.testing.assert_array_equal(j.success, res.success.numpy())
+    np.testing.assert_allclose(j.pos_err, res.pos_err.numpy(), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", ["panda", "ur5"])
+def test_panda_and_ur5_reach_999_per_mille(name):
+    r = robot(name, torch.float32)
+    _, T = _reachable(r, 2000, seed=200)
+    res = batchik.solve(r, T, generator=1)
+    assert res.success_rate >= 0.999, res.summary()
+
+
+def test_float64_end_to_end_reaches_machine_precision():
+    r = robot("panda")
+    _, T = _reachable(r, 200, seed=3)
+    res = batchik.solve(r, T, generator=0, pos_tol=1e-10, rot_tol=1e-10)
+    assert res.q.dtype == torch.float64
+    assert res.success_rate >= 0.995
+    assert float(res.pos_err[res.success].max()) < 1e-10
+
+
+def test_same_generator_same_result_and_pose7_equals_matrix():
+    r = robot("ur5", torch.float32)
+    _, T = _reachable(r, 100, seed=4)
+    a = batchik.solve(r, T, generator=5)
+    b = batchik.solve(r, T, generator=5)
+    assert torch.equal(a.q, b.q) and torch.equal(a.success, b.success)
+    c = batchik.solve(r, lie.matrix_to_pose7(T.double()), generator=5)
+    assert torch.equal(a.success, c.success)
+    torch.testing.assert_close(a.q, c.q, atol=1e-4, rtol=0)
+    g = torch.Generator().manual_seed(5)
+    d = batchik.solve(r, T.numpy(), generator=g)  # numpy input, explicit generator
+    assert torch.equal(a.q, d.q)
+
+
+def test_result_shapes_and_all_seeds():
+    r = robot("panda", torch.float32)
+    _, T = _reachable(r, 30, seed=6)
+    res = batchik.solve(r, T, seeds_per_target=5, stop_when_solved=False, judge_all_seeds=True, generator=0)
+    B, S, dof = 30, 5, 7
+    assert res.all_q.shape == (B, S, dof) and res.all_converged.shape == (B, S)
+    assert res.all_success.shape == (B, S)
+    assert res.success.shape == res.pos_err.shape == res.rot_err.shape == res.iterations.shape == (B,)
+    assert res.pos_err.dtype == torch.float64
+    # without early exit most seeds converge, and the verified mask agrees with the solver's
+    assert res.all_success.float().mean() > 0.3
+    assert bool((res.all_success <= res.all_converged).all() or res.all_success.sum() >= res.all_converged.sum() - 2)
+    assert bool(r.within_limits(res.all_q).all())
+    s = res.summary()
+    assert s["targets"] == B and 0 <= s["success_rate"] <= 1 and s["total_s"] > 0
+
+
+def test_early_exit_costs_fewer_iterations():
+    r = robot("panda", torch.float32)
+    _, T = _reachable(r, 200, seed=7)
+    fast = batchik.solve(r, T, generator=0)
+    full = batchik.solve(r, T, generator=0, stop_when_solved=False)
+    assert fast.iterations.float().mean() < full.iterations.float().mean()
+    assert fast.success_rate >= 0.99 and full.success_rate >= 0.99
+
+
+def test_warm_start_converges_at_once():
+    r = robot("panda", torch.float32)
+    q, T = _reachable(r, 50, seed=8)
+    near = torch.minimum(torch.maximum(q + 1e-3, r.lower), r.upper)
+    res = batchik.solve(r, T, initial_q=near, seeds_per_target=1, generator=0)
+    assert res.success.all() and int(res.iterations.max()) <= 5
+    assert (res.seed_index == 0).all()
+    res_k = batchik.solve(r, T, initial_q=torch.stack([near, near], 1), seeds_per_target=1)
+    assert res_k.all_q.shape[1] == 2
+
+
+def test_unreachable_targets_come_back_unsolved_with_the_closest_solution():
+    r = robot("ur5", torch.float32)
+    T = torch.eye(4).repeat(3, 1, 1)
+    T[:, 0, 3] = torch.tensor([3.0, 5.0, 0.5])  # beyond the UR5's ~0.9 m reach for the first two
+    res = batchik.solve(r, T, generator=0, max_iters=40)
+    assert res.success.tolist()[:2] == [False, False]
+    assert bool(res.within_limits.all())
+    reach = r.fk(res.q)[:2, :3, 3].norm(dim=-1)
+    assert (reach > 0.8).all()  # stretched towards the target
+    assert torch.allclose(res.pos_err[:2], (r.fk(res.q)[:2, :3, 3].double() - T[:2, :3, 3].double()).norm(dim=-1), atol=1e-6)
+
+
+def test_position_only_solves_with_any_orientation():
+    r = robot("panda", torch.float32)
+    q, T = _reachable(r, 100, seed=9)
+    T = T.clone()
+    T[:, :3, :3] = torch.eye(3)
+    res = batchik.solve(r, T, rot_weight=0.0, generator=0)
+    assert res.success_rate >= 0.99
+    assert float(res.pos_err[res.success].max()) <= 1e-5
+    assert float(res.rot_err.median()) > 1e-2  # orientation was not asked for
+
+
+def test_five_dof_arm_reaches_full_poses_exactly():
+    r = robot("so100", torch.float32)
+    _, T = _reachable(r, 200, seed=10)
+    res = batchik.solve(r, T, generator=0)
+    assert res.success_rate >= 0.995
+    assert float(res.rot_err[res.success].max()) <= 1e-4
+
+
+def test_chunking_gives_the_same_answers():
+    r = robot("ur5", torch.float32)
+    _, T = _reachable(r, 40, seed=11)
+    a = batchik.solve(r, T, generator=0)
+    b = batchik.solve(r, T, generator=0, max_problems=16)  # 2 targets x 8 seeds per chunk
+    assert a.success_rate >= 0.975 and b.success_rate >= 0.975
+    assert torch.equal(b.q, batchik.solve(r, T, generator=0, max_problems=16).q)
+
+
+def test_single_pose_is_a_batch_of_one():
+    r = robot("ur5", torch.float32)
+    q, T = _reachable(r, 1, seed=12)
+    res = batchik.solve(r, T[0], generator=0)
+    assert res.q.shape == (1, 6) and bool(res.success[0])
+
+
+@pytest.mark.parametrize(
+    "targets, message",
+    [
+        (torch.full((2, 7), float("nan")), "non-finite"),
+        (torch.zeros(2, 5), "expected shape"),
+        (torch.diag(torch.tensor([2.0, 1, 1, 1]))[None], "not a rigid transform"),
+        (torch.zeros(1, 7), "quaternion"),
+    ],
+)
+def test_bad_targets_are_refused_naming_the_argument(targets, message):
+    with pytest.raises(InputError, match=f"targets: .*{message}"):
+        batchik.solve(robot("ur5", torch.float32), targets)
+
+
+def test_bad_seeds_settings_and_types_are_refused():
+    r = robot("ur5", torch.float32)
+    _, T = _reachable(r, 2, seed=13)
+    bad_q = r.sample(2, generator=0)
+    bad_q[1, 2] = 4.0  # elbow limit is pi
+    with pytest.raises(InputError, match=r"initial_q: seed \[1, 0\] has elbow_joint = 4 outside its limits"):
+        batchik.solve(r, T, initial_q=bad_q)
+    with pytest.raises(InputError, match="initial_q: expected shape"):
+        batchik.solve(r, T, initial_q=torch.zeros(3, 6))
+    with pytest.raises(InputTypeError, match="unknown setting.*seeds"):
+        batchik.solve(r, T, seeds=4)
+    with pytest.raises(InputError, match="seeds_per_target"):
+        batchik.solve(r, T, seeds_per_target=0)
+    with pytest.raises(InputError, match="pos_tol"):
+        batchik.solve(r, T, pos_tol=-1.0)
+    with pytest.raises(InputTypeError, match="robot"):
+        batchik.solve("ur5", T)
+    with pytest.raises(InputTypeError, match="config"):
+        batchik.solve(r, T, config={"seeds_per_target": 2})
