@@ -44,7 +44,7 @@ def check_q(robot: Robot, q: object, name: str = "q") -> torch.Tensor:
 def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool):
     """``R (N, 3, 3)``, ``p (N, 3)`` of the end frame and, if asked, the joint axes and origins."""
     frames = robot.constants.frames  # (dof + 1, 4, 4)
-    prismatic = robot.constants.prismatic.tolist()
+    prismatic = robot.constants.prismatic_flags
     n = q.shape[0]
     R = frames[0, :3, :3].expand(n, 3, 3)
     p = frames[0, :3, 3].expand(n, 3)

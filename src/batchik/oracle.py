@@ -66,7 +66,11 @@ class Oracle:
             unbounded.append(joint.nq == 2)
         self._idx_q = np.array(idx_q)
         self._idx_v = np.array(idx_v)
-        self._unbounded = np.array(unbounded)
+        self._unbounded = np.array(unbounded, dtype=bool)
+        self._plain = ~self._unbounded
+        self._iq_plain = self._idx_q[self._plain]
+        self._iq_cos = self._idx_q[self._unbounded]
+        self._n_unbounded = int(self._unbounded.sum())
         for link in (robot.base, robot.ee):
             if not self.model.existFrame(link, pin.BODY):
                 raise RobotError(f"robot: Pinocchio's model of {robot.name} has no link frame {link!r}")
@@ -84,11 +88,11 @@ class Oracle:
     def to_pinocchio(self, q: np.ndarray) -> np.ndarray:
         """``(dof,)`` one angle per joint -> Pinocchio's ``(nq,)`` (``cos, sin`` for continuous)."""
         out = self._q_ref.copy()
-        for k, (iq, unb) in enumerate(zip(self._idx_q, self._unbounded)):
-            if unb:
-                out[iq], out[iq + 1] = math.cos(q[k]), math.sin(q[k])
-            else:
-                out[iq] = q[k]
+        out[self._iq_plain] = q[self._plain]
+        if self._n_unbounded:
+            qc = q[self._unbounded]
+            out[self._iq_cos] = np.cos(qc)
+            out[self._iq_cos + 1] = np.sin(qc)
         return out
 
     def from_pinocchio(self, qp: np.ndarray) -> np.ndarray:
@@ -146,16 +150,18 @@ class Oracle:
         if len(q) != len(targets):
             raise InputError(f"q: {len(q)} configurations for {len(targets)} targets")
         w = np.array([1.0, 1.0, 1.0] + [math.sqrt(rot_weight)] * 3)
-        eye = np.eye(self.robot.dof)
+        eye = damping * np.eye(self.robot.dof)
+        tol2 = tol * tol
         for b in range(len(q)):
             des = pin.SE3(targets[b])
             qb = q[b]
-            err, J = self._residual(qb, des, w, jac=True)
+            err = self._residual(qb, des, w, jac=False)
             cost = err @ err
             for _ in range(max_iters):
-                if cost <= tol * tol:
+                if cost <= tol2:
                     break
-                dq = self._bounded_step(qb, J, err, damping * eye)
+                _, J = self._residual(qb, des, w, jac=True)  # at qb, whose error is already known
+                dq = self._bounded_step(qb, J, err, eye)
                 improved = False
                 for _ in range(4):  # backtracking: Newton steps near a solution are accepted at once
                     q_new = np.clip(qb + dq, self.lower, self.upper)
@@ -167,8 +173,7 @@ class Oracle:
                     dq *= 0.5
                 if not improved:
                     break
-                qb, cost = q_new, cost_new
-                err, J = self._residual(qb, des, w, jac=True)
+                qb, err, cost = q_new, err_new, cost_new
             q[b] = qb
         return q
 

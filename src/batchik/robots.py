@@ -42,6 +42,14 @@ class ChainConstants:
     frames: torch.Tensor
     prismatic: torch.Tensor
 
+    @property
+    def prismatic_flags(self) -> tuple[bool, ...]:
+        """``prismatic`` as Python bools (read without a device round trip)."""
+        return self._flags
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_flags", tuple(bool(x) for x in self.prismatic.cpu().tolist()))
+
     def to(self, dtype: torch.dtype, device: torch.device) -> ChainConstants:
         return ChainConstants(self.frames.to(dtype=dtype, device=device), self.prismatic.to(device=device))
 
