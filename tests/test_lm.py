@@ -38,22 +38,20 @@ def _targets(r, n, seed):
     return T[:, :3, :3], T[:, :3, 3]
 
 
+def _central_differences(residual, q, h=1e-6):
+    """``(N, m, dof)`` derivative of ``residual(q) (N, m)`` by central differences."""
+    eye = torch.eye(q.shape[-1], dtype=q.dtype)
+    return torch.stack([(residual(q + h * d) - residual(q - h * d)) / (2 * h) for d in eye], dim=-1)
+
+
 @pytest.mark.parametrize("name", ["panda", "ur5", "kinova", "so100", "tiago"])
 def test_residual_jacobian_matches_finite_differences(name):
     r = robot(name)
     q = r.sample(6, generator=11)
     R_des, p_des = _targets(r, 6, 12)
     w = torch.ones(6, dtype=torch.float64)
-    e, J, _, _ = pose_residual(r, q, R_des, p_des, w, position_only=False)
-    h = 1e-6
-    fd = torch.stack(
-        [
-            (pose_residual(r, q + h * d, R_des, p_des, w, False)[0] - pose_residual(r, q - h * d, R_des, p_des, w, False)[0])
-            / (2 * h)
-            for d in torch.eye(r.dof, dtype=torch.float64)
-        ],
-        dim=-1,
-    )
+    _, J, _, _ = pose_residual(r, q, R_des, p_des, w, position_only=False)
+    fd = _central_differences(lambda x: pose_residual(r, x, R_des, p_des, w, False)[0], q)
     torch.testing.assert_close(J, fd, atol=1e-6, rtol=1e-6)
 
 
@@ -81,15 +79,7 @@ def test_position_only_residual_jacobian_matches_finite_differences():
     R_des, p_des = _targets(r, 4, 16)
     w = torch.ones(3, dtype=torch.float64)
     _, J, _, _ = pose_residual(r, q, R_des, p_des, w, position_only=True)
-    h = 1e-6
-    fd = torch.stack(
-        [
-            (pose_residual(r, q + h * d, R_des, p_des, w, True)[0] - pose_residual(r, q - h * d, R_des, p_des, w, True)[0])
-            / (2 * h)
-            for d in torch.eye(r.dof, dtype=torch.float64)
-        ],
-        dim=-1,
-    )
+    fd = _central_differences(lambda x: pose_residual(r, x, R_des, p_des, w, True)[0], q)
     torch.testing.assert_close(J, fd, atol=1e-7, rtol=1e-6)
 
 

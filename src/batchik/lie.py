@@ -27,6 +27,7 @@ __all__ = [
     "se3_exp",
     "se3_log",
     "se3_jlog",
+    "se3_log_blocks",
     "se3_inverse",
     "quat_to_matrix",
     "matrix_to_quat",
@@ -71,7 +72,7 @@ def _rodrigues_coeffs(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     return a, b, cc
 
 
-def _jlog_coeffs(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def jlog_coefficients(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``beta(t) = 1/t^2 - (1 + cos t) / (2 t sin t)`` and ``beta'(t) / t``, for ``t = |w|``."""
     theta, t2, small = _angle(w)
     ts2 = theta * theta
@@ -169,7 +170,7 @@ def so3_jlog(w: torch.Tensor) -> torch.Tensor:
 
     ``Jlog3 = I + 1/2 [w]x + beta(|w|) [w]x^2``, the inverse of the right Jacobian of ``exp``.
     """
-    beta, _ = _jlog_coeffs(w)
+    beta, _ = jlog_coefficients(w)
     K = skew(w)
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
     return eye + 0.5 * K + beta[..., None, None] * (K @ K)
@@ -208,25 +209,25 @@ def se3_log(T: torch.Tensor) -> torch.Tensor:
     """
     R, p = T[..., :3, :3], T[..., :3, 3]
     w = so3_log(R)
-    beta, _ = _jlog_coeffs(w)
+    beta, _ = jlog_coefficients(w)
     wxp = torch.cross(w, p, dim=-1)
     v = p - 0.5 * wxp + beta[..., None] * torch.cross(w, wxp, dim=-1)
     return torch.cat([v, w], dim=-1)
 
 
-def se3_jlog(T: torch.Tensor, xi: torch.Tensor | None = None) -> torch.Tensor:
-    """Right Jacobian of the SE(3) log ``(..., 6, 6)`` at poses ``T (..., 4, 4)`` (Pinocchio's Jlog6).
+def se3_log_blocks(R: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The SE(3) log of ``(R, p)`` and the two blocks of its Jacobian, for any batch shape.
 
-    ``log6(T exp(d)) ~ log6(T) + Jlog6(T) d`` for a twist ``d = [dv; dw]`` in T's local frame.
-    With ``A = Jlog3(w)`` and ``D = d(Jl3(w)^-1 p)/dw``, ``Jlog6 = [[A, D A], [0, A]]``, where
+    Returns ``xi (..., 6)`` (as ``se3_log``), ``A (..., 3, 3)`` and ``D (..., 3, 3)`` with
+    ``Jlog6 = [[A, D A], [0, A]]``: ``A = Jlog3(w)`` and ``D = d(Jl3(w)^-1 p)/dw``, i.e.
     ``D = 1/2 [p]x + beta (w p^T + (w.p) I - 2 p w^T) + beta'/t (w (w.p) - t^2 p) w^T``.
-    ``xi`` may pass an already computed ``se3_log(T)`` to save its rotation log.
     """
-    p = T[..., :3, 3]
-    w = so3_log(T[..., :3, :3]) if xi is None else xi[..., 3:]
-    beta, dbeta = _jlog_coeffs(w)
+    w = so3_log(R)
+    beta, dbeta = jlog_coefficients(w)
     K = skew(w)
-    eye = torch.eye(3, dtype=T.dtype, device=T.device)
+    wxp = torch.cross(w, p, dim=-1)
+    v = p - 0.5 * wxp + beta[..., None] * torch.cross(w, wxp, dim=-1)
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
     A = eye + 0.5 * K + beta[..., None, None] * (K @ K)
     wp = (w * p).sum(-1)
     t2 = (w * w).sum(-1)
@@ -237,6 +238,16 @@ def se3_jlog(T: torch.Tensor, xi: torch.Tensor | None = None) -> torch.Tensor:
         + beta[..., None, None] * (w[..., :, None] * p[..., None, :])
         + (beta * wp)[..., None, None] * eye
     )
+    return torch.cat([v, w], dim=-1), A, D
+
+
+def se3_jlog(T: torch.Tensor) -> torch.Tensor:
+    """Right Jacobian of the SE(3) log ``(..., 6, 6)`` at poses ``T (..., 4, 4)`` (Pinocchio's Jlog6).
+
+    ``log6(T exp(d)) ~ log6(T) + Jlog6(T) d`` for a twist ``d = [dv; dw]`` in T's local frame;
+    ``Jlog6 = [[A, D A], [0, A]]`` with the blocks of :func:`se3_log_blocks`.
+    """
+    _, A, D = se3_log_blocks(T[..., :3, :3], T[..., :3, 3])
     top = torch.cat([A, D @ A], dim=-1)
     bottom = torch.cat([torch.zeros_like(A), A], dim=-1)
     return torch.cat([top, bottom], dim=-2)

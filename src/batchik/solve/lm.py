@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from ..kinematics import fk_and_jacobian
-from ..lie import rotation_angle, se3_jlog, se3_log
+from ..lie import rotation_angle, se3_log_blocks
 from ..robots import Robot
 from .config import SolveConfig
 from .seeding import random_seeds
@@ -112,15 +112,17 @@ def pose_residual(
         e = p - p_des
         rot_err = rotation_angle(R_des.transpose(1, 2) @ R)
         return e * weights, J[:, :3] * weights[:, None], e.norm(dim=-1), rot_err
-    T, J_local = fk_and_jacobian(robot, q, frame="local")
+    T, J = fk_and_jacobian(robot, q, frame="local_world_aligned")
     R, p = T[:, :3, :3], T[:, :3, 3]
     Rdt = R_des.transpose(1, 2)
-    dMf = torch.zeros_like(T)
-    dMf[:, :3, :3] = Rdt @ R
-    dMf[:, :3, 3] = (Rdt @ (p - p_des)[..., None])[..., 0]
-    dMf[:, 3, 3] = 1
-    e = se3_log(dMf)
-    Je = se3_jlog(dMf, e) @ J_local
+    dp = (Rdt @ (p - p_des)[..., None])[..., 0]
+    e, A, D = se3_log_blocks(Rdt @ R, dp)  # log6(oMdes^-1 oMf) and the blocks of its Jlog6
+    # Jlog6 J_local with J_local = diag(R^T, R^T) J is [[A R^T Jv + D A R^T Jw], [A R^T Jw]],
+    # grouped so that every batched product stays 3 x 3 on the left.
+    U = (A @ R.transpose(1, 2)) @ J.reshape(-1, 2, 3, J.shape[-1]).transpose(1, 2).reshape(-1, 3, 2 * J.shape[-1])
+    n = J.shape[-1]
+    Uv, Uw = U[..., :n], U[..., n:]
+    Je = torch.cat([Uv + D @ Uw, Uw], dim=1)
     return e * weights, Je * weights[:, None], (p - p_des).norm(dim=-1), e[:, 3:].norm(dim=-1)
 
 
