@@ -7,8 +7,9 @@ Solvers ("peers"):
   rtb       roboticstoolbox-python's C++ ETS.ik_LM, one call per target, its defaults
             (ilimit=30, slimit=100, tol=1e-6 on E = 0.5 e^T e, joint_limits=True)
   pin       a Pinocchio damped-least-squares loop per target (the classic Pinocchio IK example on the
-            end frame), up to 10 random starts within the limits, 1000 iterations each, clipping
-            to the limits, stopping at |log6 error| < 1e-6
+            end frame, damping 1e-3, full steps), up to 10 random starts within the limits, 1000
+            iterations each (a start is dropped when its error has not halved in 50), clipping to
+            the limits, stopping at |log6 error| < 1e-6
 Optional (not run unless named in --peers):
   pk_tight  PseudoInverseIK as above with pos_tolerance=1e-5, rot_tolerance=1e-4
   rtb_tight ik_LM as above with tol=1e-12
@@ -16,6 +17,9 @@ Optional (not run unless named in --peers):
 Targets: q = robot.sample(B, generator=1234) (the float32 robot's draw, uniform in the limits), and
 T = FK(q) evaluated in float64 (batchik robot loaded with dtype=float64, equal to Pinocchio's FK to
 ~1e-15), so every target is exactly reachable.
+
+Timing: each solver runs --repeats (batched) / --loop-repeats (per-target loops) times after an
+untimed warm-up; the table shows the fastest run, the JSON every run (the host is shared and noisy).
 
 Judging: every solver's q (B, dof) goes, as float64, through batchik.Oracle(robot).judge at two
 tolerances: 1e-3 m / 1e-2 rad (the peers' defaults) and 1e-5 m / 1e-4 rad (batchik's defaults).
@@ -86,8 +90,18 @@ def environment() -> dict:
     except AttributeError:
         affinity = os.cpu_count()
     import pinocchio
+    import subprocess
+
+    def git(*a):
+        try:
+            return subprocess.run(["git", *a], cwd=HERE.parent, capture_output=True, text=True, timeout=10).stdout.strip()
+        except Exception:
+            return "?"
 
     return {
+        "git_commit": git("rev-parse", "--short", "HEAD"),
+        "src_dirty": bool(git("status", "--porcelain", "--", "src")),
+        "loadavg_start": list(os.getloadavg()),
         "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
         "cpu": cpu,
         "logical_cpus": os.cpu_count(),
@@ -115,6 +129,7 @@ def judge(oracle: batchik.Oracle, q: np.ndarray, targets: np.ndarray) -> dict:
     for key, (pt, rt) in TOLS.items():
         j = oracle.judge(q, targets, pt, rt)
         out[f"success_{key}"] = float(j.success.mean())
+        out[f"failures_{key}"] = int((~j.success).sum())
     # errors and limits do not depend on the tolerances
     out["median_pos_err"] = float(np.median(j.pos_err))
     out["median_rot_err"] = float(np.median(j.rot_err))
@@ -123,6 +138,13 @@ def judge(oracle: batchik.Oracle, q: np.ndarray, targets: np.ndarray) -> dict:
     out["max_pos_err"] = float(np.max(j.pos_err))
     out["max_rot_err"] = float(np.max(j.rot_err))
     out["within_limits"] = float(j.within_limits.mean())
+    lo, hi = oracle.lower, oracle.upper
+    viol = np.maximum(lo - q, q - hi).max(-1) if len(q) else np.zeros(0)
+    out["max_limit_violation"] = float(max(viol.max(), 0.0)) if len(q) else 0.0
+    out["within_limits_slack_1e-6"] = float((viol <= 1e-6).mean())
+    for key, (pt, rt) in TOLS.items():  # the same success, limits checked with a 1e-6 slack
+        ok = (j.pos_err <= pt) & (j.rot_err <= rt) & (viol <= 1e-6)
+        out[f"success_{key}_slack_1e-6"] = float(ok.mean())
     out["nonfinite"] = int((~np.isfinite(q)).any(-1).sum())
     return out
 
@@ -130,12 +152,20 @@ def judge(oracle: batchik.Oracle, q: np.ndarray, targets: np.ndarray) -> dict:
 # --------------------------------------------------------------------------------------------
 # batchik
 # --------------------------------------------------------------------------------------------
-def run_batchik(robot, targets64: np.ndarray, warm: np.ndarray) -> tuple[np.ndarray, float, dict]:
+def repeat(fn, repeats: int):
+    """Run ``fn`` ``repeats`` times (same seeds, same result); its output and every wall time."""
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        walls.append(time.perf_counter() - t0)
+    return out, walls
+
+
+def run_batchik(robot, targets64: np.ndarray, warm: np.ndarray, repeats: int = 1):
     batchik.solve(robot, torch.as_tensor(warm), generator=0)  # warm-up, not timed
     T = torch.as_tensor(targets64)
-    t0 = time.perf_counter()
-    res = batchik.solve(robot, T, generator=0)
-    wall = time.perf_counter() - t0
+    res, wall = repeat(lambda: batchik.solve(robot, T, generator=0), repeats)
     extra = {
         "own_success": float(res.success.float().mean()),
         "own_timings": {k: round(v, 4) for k, v in res.timings.items()},
@@ -147,7 +177,7 @@ def run_batchik(robot, targets64: np.ndarray, warm: np.ndarray) -> tuple[np.ndar
 # --------------------------------------------------------------------------------------------
 # pytorch-kinematics PseudoInverseIK
 # --------------------------------------------------------------------------------------------
-def run_pk(robot, targets64: np.ndarray, warm: np.ndarray, tight: bool = False):
+def run_pk(robot, targets64: np.ndarray, warm: np.ndarray, tight: bool = False, repeats: int = 1):
     import pytorch_kinematics as pk
 
     chain = robot.chain
@@ -163,19 +193,19 @@ def run_pk(robot, targets64: np.ndarray, warm: np.ndarray, tight: bool = False):
         sol = ik.solve(goal)
         return ik, sol
 
+    def solve_and_pick():
+        torch.manual_seed(0)  # the retry configs come from torch's global RNG
+        ik, sol = solve(targets64)
+        # per target: the retry it marks converged with the smallest error, else the smallest error
+        score = torch.maximum(sol.err_pos / ik.pos_tolerance, sol.err_rot / ik.rot_tolerance)
+        score = torch.where(torch.isfinite(score), score, torch.full_like(score, math.inf))
+        score = torch.where(sol.converged, score - 1e9, score)  # converged retries first
+        best = score.argmin(dim=1)
+        return sol, sol.solutions[torch.arange(len(best)), best]
+
     torch.manual_seed(0)
     solve(warm)  # warm-up, not timed
-    torch.manual_seed(0)  # the retry configs come from torch's global RNG
-    t0 = time.perf_counter()
-    ik, sol = solve(targets64)
-    # per target: the retry it marks converged with the smallest error, else the smallest error
-    pos_tol, rot_tol = ik.pos_tolerance, ik.rot_tolerance
-    score = torch.maximum(sol.err_pos / pos_tol, sol.err_rot / rot_tol)
-    score = torch.where(torch.isfinite(score), score, torch.full_like(score, math.inf))
-    score = torch.where(sol.converged, score - 1e9, score)  # converged retries first
-    best = score.argmin(dim=1)
-    q = sol.solutions[torch.arange(len(best)), best]
-    wall = time.perf_counter() - t0
+    (sol, q), wall = repeat(solve_and_pick, repeats)
     extra = {
         "own_converged_any": float(sol.converged_any.float().mean()),
         "iterations": int(sol.iterations),
@@ -247,23 +277,32 @@ def check_rtb(robot, model: RTBModel, n: int = 20) -> dict:
     }
 
 
-def run_rtb(robot, targets64: np.ndarray, warm: np.ndarray, model: RTBModel, tight: bool = False):
+def run_rtb(robot, targets64: np.ndarray, warm: np.ndarray, model: RTBModel, tight: bool = False,
+            repeats: int = 1):
     rng = np.random.default_rng(0)
     lo, hi = model.qlim[0], model.qlim[1]
     kwargs = dict(ilimit=30, slimit=100, tol=1e-12 if tight else 1e-6, joint_limits=True)
     q0s = rng.uniform(lo, hi, size=(len(targets64), len(lo)))  # first search of each target
     for T in warm:  # warm-up, not timed
         model.ets.ik_LM(T, q0=rng.uniform(lo, hi), **kwargs)
-    out = np.empty((len(targets64), robot.dof))
-    ok = np.zeros(len(targets64), dtype=bool)
-    searches = np.zeros(len(targets64), dtype=int)
-    t0 = time.perf_counter()
-    for b in range(len(targets64)):
-        sol = model.ets.ik_LM(targets64[b], q0=q0s[b], **kwargs)
-        out[b] = np.asarray(sol.q)[model.to_batchik]
-        ok[b] = bool(sol.success)
-        searches[b] = int(sol.searches)
-    wall = time.perf_counter() - t0
+    def loop():
+        out = np.empty((len(targets64), robot.dof))
+        ok = np.zeros(len(targets64), dtype=bool)
+        searches = np.zeros(len(targets64), dtype=int)
+        for b in range(len(targets64)):
+            sol = model.ets.ik_LM(targets64[b], q0=q0s[b], **kwargs)
+            out[b] = np.asarray(sol.q)[model.to_batchik]
+            ok[b] = bool(sol.success)
+            searches[b] = int(sol.searches)
+        return out, ok, searches
+
+    # (ik_LM's later searches draw from its own C++ RNG: repeats may differ; the first run is judged)
+    runs, wall = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        runs.append(loop())
+        wall.append(time.perf_counter() - t0)
+    out, ok, searches = runs[0]
     extra = {
         "own_success": float(ok.mean()),
         "mean_searches": float(searches.mean()),
@@ -275,12 +314,17 @@ def run_rtb(robot, targets64: np.ndarray, warm: np.ndarray, model: RTBModel, tig
 # --------------------------------------------------------------------------------------------
 # Pinocchio DLS loop
 # --------------------------------------------------------------------------------------------
-def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Oracle,
-            tries: int = 10, it_max: int = 1000, eps: float = 1e-6, dt: float = 1.0, damp: float = 1e-12):
+def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Oracle, repeats: int = 1,
+            tries: int = 10, it_max: int = 1000, eps: float = 1e-6, dt: float = 1.0, damp: float = 1e-3,
+            stall: int = 50):
     """Per target: the classic Pinocchio CLIK example on the end frame, with restarts and clipping.
 
     err = log6(oMdes^-1 oMf), J = Jlog6(oMdes^-1 oMf) . J_frame(LOCAL), v = -J^T (J J^T + damp I)^-1 err,
     q <- clip(q + dt v) (all the benchmark robots' chain joints are revolute with nq = nv = 1).
+    A try ends at |err| < eps, after it_max iterations, or when its best |err| has not halved in
+    ``stall`` iterations (stuck on a limit or in a local minimum); then the next random start.
+    (Tried on 200 targets: without the stall test, dt=1/damp=1e-12 or the example's dt=0.1, it was
+    about 10x slower for the same or 1-5 points lower success; damp 1e-3 was the best of 1e-12..1e-3.)
     """
     import pinocchio as pin
 
@@ -292,7 +336,7 @@ def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Orac
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
     q_ref = pin.neutral(model)
     eye6 = np.eye(6)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(0)  # reseeded before each timed run: every repeat is the same
 
     def one(Tb: np.ndarray):
         oMdes = oracle.oMbase * pin.SE3(Tb)
@@ -300,14 +344,20 @@ def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Orac
         for _ in range(tries):
             q = rng.uniform(lo, hi)
             qp = q_ref.copy()
-            for _ in range(it_max):
+            best, best_it = math.inf, 0
+            for it in range(it_max):
                 qp[idx_q] = q
                 pin.computeJointJacobians(model, data, qp)
                 dMf = oMdes.actInv(pin.updateFramePlacement(model, data, fid))
                 err = pin.log6(dMf).vector
                 iters += 1
-                if np.linalg.norm(err) < eps:
+                e = np.linalg.norm(err)
+                if e < eps:
                     return q, True, iters
+                if e < 0.5 * best:
+                    best, best_it = e, it
+                elif it - best_it > stall:
+                    break
                 J = pin.Jlog6(dMf) @ pin.getFrameJacobian(model, data, fid, pin.LOCAL)[:, idx_v]
                 v = -J.T @ np.linalg.solve(J @ J.T + damp * eye6, err)
                 q = np.clip(q + dt * v, lo, hi)
@@ -315,17 +365,23 @@ def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Orac
 
     for T in warm:  # warm-up, not timed
         one(T)
-    out = np.empty((len(targets64), robot.dof))
-    ok = np.zeros(len(targets64), dtype=bool)
-    its = np.zeros(len(targets64), dtype=int)
-    t0 = time.perf_counter()
-    for b in range(len(targets64)):
-        out[b], ok[b], its[b] = one(targets64[b])
-    wall = time.perf_counter() - t0
+
+    def loop():
+        nonlocal rng
+        rng = np.random.default_rng(0)
+        out = np.empty((len(targets64), robot.dof))
+        ok = np.zeros(len(targets64), dtype=bool)
+        its = np.zeros(len(targets64), dtype=int)
+        for b in range(len(targets64)):
+            out[b], ok[b], its[b] = one(targets64[b])
+        return out, ok, its
+
+    (out, ok, its), wall = repeat(loop, repeats)
     extra = {
         "own_success": float(ok.mean()),
         "mean_iterations": float(its.mean()),
-        "config": f"tries={tries}, it_max={it_max}, |log6|<{eps:g}, dt={dt:g}, damp={damp:g}, clip to limits",
+        "config": f"tries={tries}, it_max={it_max}, |log6|<{eps:g}, dt={dt:g}, damp={damp:g}, "
+        f"restart when stalled {stall} it, clip to limits",
     }
     return out, wall, extra
 
@@ -335,7 +391,7 @@ def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Orac
 # --------------------------------------------------------------------------------------------
 HEADERS = [
     "robot", "B", "solver", "ok% 1mm/0.01rad", "ok% 1e-5m/1e-4rad", "wall s", "targets/s",
-    "median pos_err [m]", "median rot_err [rad]", "in limits %",
+    "median pos_err [m]", "median rot_err [rad]", "in limits %", "ok% 1mm, limits+-1e-6",
 ]
 
 
@@ -343,17 +399,17 @@ def table_rows(rows: list[dict]) -> list[list[str]]:
     out = []
     for r in rows:
         if "error" in r:
-            out.append([r["robot"], str(r["B"]), r["solver"], "error: " + r["error"][:60], "", "", "", "", "", ""])
+            out.append([r["robot"], str(r["B"]), r["solver"], "error: " + r["error"][:60], "", "", "", "", "", "", ""])
             continue
         solver = r["solver"]
         if r["n"] != r["B"]:
             solver += f" (on first {r['n']})"
         out.append([
             r["robot"], str(r["B"]), solver,
-            f"{100 * r['success_loose']:.1f}", f"{100 * r['success_tight']:.1f}",
+            f"{100 * r['success_loose']:.2f}", f"{100 * r['success_tight']:.2f}",
             f"{r['wall_s']:.2f}", f"{r['targets_per_s']:,.0f}",
             f"{r['median_pos_err']:.1e}", f"{r['median_rot_err']:.1e}",
-            f"{100 * r['within_limits']:.1f}",
+            f"{100 * r['within_limits']:.2f}", f"{100 * r['success_loose_slack_1e-6']:.2f}",
         ])
     return out
 
@@ -361,7 +417,8 @@ def table_rows(rows: list[dict]) -> list[list[str]]:
 def header_lines(env: dict) -> list[str]:
     v = env["versions"]
     return [
-        f"date: {env['date']}",
+        f"date: {env['date']}; batchik tree: git {env['git_commit']}"
+        + (" + uncommitted src changes" if env["src_dirty"] else " (src clean)"),
         f"hardware: {env['cpu']}, {env['logical_cpus']} logical CPUs ({env['cpus_usable']} usable), "
         f"torch threads {env['torch_threads']}, no GPU (CPU only)",
         "versions: " + ", ".join(f"{k} {val}" for k, val in v.items()),
@@ -391,7 +448,15 @@ NOTES = [
     "Targets: FK (float64) of q = robot.sample(B, generator=1234), uniform in the joint limits: all reachable.",
     "Every solver's q is judged by batchik.Oracle (Pinocchio, float64) at 1 mm / 0.01 rad and at 1e-5 m / 1e-4 rad; "
     "success also requires all joints inside the URDF limits.",
-    "wall s: the solve call(s) only, after an untimed warm-up; targets/s = judged targets / wall s.",
+    "wall s: the solve call(s) only, after an untimed warm-up; targets/s = judged targets / wall s. "
+    "Each solver is timed several times (--repeats for batchik/pk, --loop-repeats for rtb/pin; same seeds) "
+    "and the FASTEST run is shown, every time is in the JSON (wall_all_s): this 2-vCPU VM is shared, and "
+    "2-thread torch runs were seen to stall for seconds to minutes (a 0.25-s pk solve once took 24 s, a "
+    "25-s one 147 s) while other work ran on the host; the answers judged are those of the first run.",
+    "in limits %: every joint inside the exact URDF limits. pytorch-kinematics clamps to its float32 limits, "
+    "which lie up to ~6e-8 rad outside the float64 ones, so a clamped joint can count as outside; the JSON "
+    "has max_limit_violation and within_limits_slack_1e-6; the last column is the 1 mm / 0.01 rad success "
+    "with the limits checked with a 1e-6 slack.",
     "batchik: solve(robot, T, generator=0), default SolveConfig (8 seeds, pos_tol 1e-5, rot_tol 1e-4), "
     "float32 robot, float64 Pinocchio polish included in the time.",
     "pk: pytorch_kinematics.PseudoInverseIK(robot.chain [float32], num_retries=10, joint_limits=...), "
@@ -399,8 +464,11 @@ NOTES = [
     "(else the smallest error) is taken.",
     "rtb: roboticstoolbox-python ETS.ik_LM (C++), one call per target, defaults (ilimit 30, slimit 100, "
     "tol 1e-6 on E = 0.5|e|^2, joint_limits=True); q0 uniform in the limits.",
-    "pin: per-target Pinocchio damped least squares (log6 error, Jlog6 . LOCAL frame Jacobian, damping 1e-12, "
-    "full step, clipped to limits), up to 10 random starts x 1000 iterations, stop at |log6| < 1e-6.",
+    "pin: per-target Pinocchio damped least squares (log6 error, Jlog6 . LOCAL frame Jacobian, damping 1e-3, "
+    "full step, clipped to limits), up to 10 random starts x 1000 iterations (a start is abandoned when its "
+    "error has not halved in 50 iterations), stop at |log6| < 1e-6.",
+    "pk_tight: pk with pos_tolerance=1e-5, rot_tolerance=1e-4 (batchik's); rtb_tight: rtb with tol=1e-12 "
+    "(|e| < ~1.4e-6); both otherwise as pk / rtb.",
     "'(on first N)': a per-target loop timed and judged on the first N targets only (--max-loop-targets).",
     "The peers stop at their own default tolerances (1 mm-ish), so the 1e-5 column measures what they deliver "
     "by default, not what they could reach with tighter settings (see pk_tight / rtb_tight where run).",
@@ -417,6 +485,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="smoke run: B = 100 only")
     ap.add_argument("--max-loop-targets", type=int, default=None,
                     help="time the per-target loops (rtb, pin) on the first N targets only")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timed runs of each batched solver (batchik, pk); the table shows the fastest")
+    ap.add_argument("--loop-repeats", type=int, default=2,
+                    help="timed runs of each per-target loop (rtb, pin); the table shows the fastest")
     ap.add_argument("--out", default=str(RESULTS), help="folder for bench_ik.json and bench_ik.md")
     args = ap.parse_args(argv)
 
@@ -460,29 +532,38 @@ def main(argv: list[str] | None = None) -> int:
                 row = {"robot": name, "dof": robot.dof, "B": B, "n": n, "solver": peer}
                 try:
                     if peer == "batchik":
-                        q, wall, extra = run_batchik(robot, T, warm)
+                        q, walls, extra = run_batchik(robot, T, warm, args.repeats)
                     elif peer in ("pk", "pk_tight"):
-                        q, wall, extra = run_pk(robot, T, warm, tight=peer == "pk_tight")
+                        q, walls, extra = run_pk(robot, T, warm, tight=peer == "pk_tight", repeats=args.repeats)
                     elif peer in ("rtb", "rtb_tight"):
                         if isinstance(rtb_model, Exception):
                             raise rtb_model
-                        q, wall, extra = run_rtb(robot, T, warm[:4], rtb_model, tight=peer == "rtb_tight")
+                        q, walls, extra = run_rtb(robot, T, warm[:4], rtb_model, tight=peer == "rtb_tight",
+                                                     repeats=args.loop_repeats)
                     elif peer == "pin":
-                        q, wall, extra = run_pin(robot, T, warm[:4], oracle)
+                        q, walls, extra = run_pin(robot, T, warm[:4], oracle, repeats=args.loop_repeats)
                     else:  # pragma: no cover
                         raise ValueError(peer)
                     row.update(judge(oracle, q, T))
-                    row.update(wall_s=wall, targets_per_s=n / wall, extra=extra)
+                    wall = float(np.min(walls))
+                    row.update(wall_s=wall, targets_per_s=n / wall, wall_all_s=walls, repeats=len(walls),
+                               extra=extra)
                 except Exception as exc:
                     row["error"] = f"{type(exc).__name__}: {exc}"
                 log("   ", {k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()})
                 rows.append(row)
 
+    env["loadavg_end"] = list(os.getloadavg())
     text = render_text(env, rows)
     print(text)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cmd = [Path(sys.executable).name, "benchmarks/bench_ik.py", *argv]
+    exe = Path(sys.executable)
+    try:
+        exe = exe.relative_to(Path.cwd())
+    except ValueError:
+        pass
+    cmd = [str(exe), "benchmarks/bench_ik.py", *argv]
     (out / "bench_ik.json").write_text(json.dumps(
         {"environment": env, "command": cmd, "args": vars(args), "tolerances": TOLS,
          "rtb_fk_checks": checks, "notes": NOTES, "results": rows}, indent=2) + "\n")

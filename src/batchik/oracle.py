@@ -135,7 +135,7 @@ class Oracle:
         *,
         rot_weight: float = 1.0,
         max_iters: int = 8,
-        tol: float = 1e-12,
+        tol: float = 1e-10,
         damping: float = 1e-12,
     ) -> np.ndarray:
         """Polish ``q (B, dof)`` towards ``targets (B, 4, 4)`` with float64 damped Gauss-Newton.
@@ -150,46 +150,50 @@ class Oracle:
         if len(q) != len(targets):
             raise InputError(f"q: {len(q)} configurations for {len(targets)} targets")
         w = np.array([1.0, 1.0, 1.0] + [math.sqrt(rot_weight)] * 3)
-        eye = damping * np.eye(self.robot.dof)
-        tol2 = tol * tol
-        for b in range(len(q)):
-            des = pin.SE3(targets[b])
-            qb = q[b]
-            err = self._residual(qb, des, w, jac=False)
-            cost = err @ err
-            for _ in range(max_iters):
-                if cost <= tol2:
+        des = [pin.SE3(t) for t in targets]
+        n, dof = q.shape
+        err = np.empty((n, 6))
+        J = np.empty((n, 6, dof))
+        # Pinocchio evaluates target by target; the linear algebra runs on all of them at once.
+        active = np.arange(n)
+        for b in active:
+            err[b], J[b] = self._residual(q[b], des[b], w, jac=True)
+        cost = (err * err).sum(-1)
+        for _ in range(max_iters):
+            active = active[cost[active] > tol * tol]
+            if len(active) == 0:
+                break
+            dq = self._bounded_steps(q[active], J[active], err[active], damping)
+            moved = np.zeros(len(active), dtype=bool)
+            for _ in range(4):  # backtracking: Newton steps near a solution are accepted at once
+                todo = np.nonzero(~moved)[0]
+                if len(todo) == 0:
                     break
-                _, J = self._residual(qb, des, w, jac=True)  # at qb, whose error is already known
-                dq = self._bounded_step(qb, J, err, eye)
-                improved = False
-                for _ in range(4):  # backtracking: Newton steps near a solution are accepted at once
-                    q_new = np.clip(qb + dq, self.lower, self.upper)
-                    err_new = self._residual(q_new, des, w, jac=False)
-                    cost_new = err_new @ err_new
-                    if cost_new < cost:
-                        improved = True
-                        break
-                    dq *= 0.5
-                if not improved:
-                    break
-                qb, err, cost = q_new, err_new, cost_new
-            q[b] = qb
+                for k in todo:
+                    b = active[k]
+                    q_new = np.clip(q[b] + dq[k], self.lower, self.upper)
+                    e_new = self._residual(q_new, des[b], w, jac=False)
+                    c_new = e_new @ e_new
+                    if c_new < cost[b]:
+                        q[b], err[b], cost[b], moved[k] = q_new, e_new, c_new, True
+                dq[~moved] *= 0.5
+            active = active[moved]  # a target no step improves is as good as it gets
+            for b in active[cost[active] > tol * tol]:
+                _, J[b] = self._residual(q[b], des[b], w, jac=True)
         return q
 
-    def _bounded_step(self, q: np.ndarray, J: np.ndarray, err: np.ndarray, damping: np.ndarray) -> np.ndarray:
-        """Gauss-Newton step with the joints that sit on a limit and would leave it held fixed."""
-        free = np.ones(len(q), dtype=bool)
-        for _ in range(len(q)):
-            Jf = J[:, free]
-            dq = np.zeros(len(q))
-            dq[free] = -np.linalg.solve(Jf.T @ Jf + damping[np.ix_(free, free)], Jf.T @ err)
+    def _bounded_steps(self, q: np.ndarray, J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
+        """Gauss-Newton steps ``(n, dof)``, holding the joints that sit on a limit and would leave it."""
+        dof = q.shape[-1]
+        reg = damping * np.eye(dof)
+        free = np.ones_like(q, dtype=bool)
+        for _ in range(dof + 1):
+            Jf = J * free[:, None, :]  # a held joint's column is zero, so its step is zero
+            dq = -np.linalg.solve(Jf.transpose(0, 2, 1) @ Jf + reg, (Jf.transpose(0, 2, 1) @ err[..., None]))[..., 0]
             leaving = free & (((q <= self.lower) & (dq < 0)) | ((q >= self.upper) & (dq > 0)))
             if not leaving.any():
-                return dq
+                break
             free &= ~leaving
-            if not free.any():
-                return np.zeros(len(q))
         return dq
 
     def _residual(self, q: np.ndarray, des: pin.SE3, w: np.ndarray, jac: bool):

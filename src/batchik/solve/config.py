@@ -21,7 +21,12 @@ class SolveConfig:
     """Random seeds: ``"uniform"`` (i.i.d. in the limits) or ``"sobol"`` (scrambled Sobol points)."""
 
     restarts: bool = True
-    """Re-seed a problem at random when it stalls in a local minimum while its target is unsolved."""
+    """Re-seed a problem at random when it stalls in a local minimum, or has not converged within
+    ``attempt_iters``, while its target is unsolved: S problems per target, any number of seeds."""
+
+    attempt_iters: int = 20
+    """Iterations one seed gets before it is replaced (with ``restarts``): seeds that converge
+    almost all do so within ~15 iterations."""
 
     max_iters: int = 100
     """Iteration budget of the batched Levenberg-Marquardt loop (each iteration: one FK + Jacobian)."""
@@ -49,7 +54,7 @@ class SolveConfig:
     max_damping: float = 1e4
     """A problem whose damping grows past this has stalled (no step lowers its error)."""
 
-    max_step: float = 0.5
+    max_step: float = 1.0
     """Largest change of any joint in one iteration [rad or m]."""
 
     refine: bool = True
@@ -69,7 +74,7 @@ class SolveConfig:
     """Largest number of problems (targets x seeds) iterated at once; larger batches are chunked."""
 
     def __post_init__(self) -> None:
-        ints = {"seeds_per_target": 1, "max_iters": 0, "refine_iters": 0, "fallback_seeds": 0, "max_problems": 1}
+        ints = {"seeds_per_target": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0, "fallback_seeds": 0, "max_problems": 1}
         for name, least in ints.items():
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < least:

@@ -57,24 +57,39 @@ class LMOutput:
 def spd_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Solve ``A x = b`` for symmetric positive definite ``A (N, n, n)``, ``b (N, n)`` -> ``(N, n)``.
 
-    A Cholesky factorisation vectorised over the batch (loops over the small ``n`` only): for
-    many tiny systems it is several times faster than batched LAPACK calls on the CPU.
+    Cholesky, unrolled over the small ``n`` with every entry a batch vector ``(N,)``: for many
+    tiny systems this is several times faster on the CPU than batched LAPACK calls, and it runs
+    unchanged on CUDA.
     """
     n = A.shape[-1]
     tiny = torch.finfo(A.dtype).tiny
-    L = torch.zeros_like(A)
+    L: list[list[torch.Tensor]] = [[] for _ in range(n)]  # L[i][j], j <= i
+    inv_diag = []
     for j in range(n):
-        v = A[:, j:, j] - (L[:, j:, :j] @ L[:, j, :j, None])[..., 0]  # (N, n - j)
-        d = torch.sqrt(v[:, 0].clamp_min(tiny))
-        L[:, j, j] = d
-        L[:, j + 1 :, j] = v[:, 1:] / d[:, None]
-    y = torch.zeros_like(b)
-    for i in range(n):
-        y[:, i] = (b[:, i] - (L[:, i, :i] * y[:, :i]).sum(-1)) / L[:, i, i]
-    x = torch.zeros_like(b)
-    for i in reversed(range(n)):
-        x[:, i] = (y[:, i] - (L[:, i + 1 :, i] * x[:, i + 1 :]).sum(-1)) / L[:, i, i]
-    return x
+        s = A[:, j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        inv = torch.rsqrt(s.clamp_min(tiny))
+        inv_diag.append(inv)
+        L[j].append(s * inv)  # sqrt(s)
+        for i in range(j + 1, n):
+            s = A[:, i, j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            L[i].append(s * inv)
+    y = []
+    for i in range(n):  # L y = b
+        s = b[:, i]
+        for k in range(i):
+            s = s - L[i][k] * y[k]
+        y.append(s * inv_diag[i])
+    x: list[torch.Tensor] = [torch.empty(0)] * n
+    for i in reversed(range(n)):  # L^T x = y
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - L[k][i] * x[k]
+        x[i] = s * inv_diag[i]
+    return torch.stack(x, dim=-1)
 
 
 def damped_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor) -> torch.Tensor:
@@ -169,6 +184,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
     R_des, p_des = poses[tgt, :3, :3], poses[tgt, :3, 3]
     lam = torch.full((N,), cfg.init_damping, dtype=dtype, device=device)
     patience = torch.zeros(N, dtype=torch.long, device=device)
+    age = torch.zeros(N, dtype=torch.long, device=device)  # iterations since the seed was drawn
     e, J, pe, re = pose_residual(robot, q, R_des, p_des, weights, pos_only)
     cost = (e * e).sum(-1)
 
@@ -186,6 +202,8 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             conv &= re <= rtol
         solved[tgt[conv]] = True
         stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~torch.isfinite(cost))
+        if cfg.restarts:
+            stalled |= ~conv & (age >= cfg.attempt_iters)
         last = it == cfg.max_iters
         stop = conv | stalled | last
         if cfg.stop_when_solved:
@@ -198,6 +216,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             q[r] = random_seeds(robot, len(r), cfg.seeding, generator)
             lam[r] = cfg.init_damping
             patience[r] = 0
+            age[r] = 0
             e_r, J_r, pe_r, re_r = pose_residual(robot, q[r], R_des[r], p_des[r], weights, pos_only)
             e[r], J[r], pe[r], re[r] = e_r, J_r, pe_r, re_r
             cost[r] = (e_r * e_r).sum(-1)
@@ -207,12 +226,13 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
         keep = ~stop
         if not bool(keep.all()):
             idx, tgt, q, R_des, p_des = idx[keep], tgt[keep], q[keep], R_des[keep], p_des[keep]
-            lam, patience, e, J, pe, re, cost = (
-                lam[keep], patience[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep]
+            lam, patience, age, e, J, pe, re, cost = (
+                lam[keep], patience[keep], age[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep]
             )
         if idx.numel() == 0:
             break
         iterations[tgt] = it + 1
+        age += 1
 
         damping = lam * cost + min_damping  # vanishes with the error: Gauss-Newton near a solution
         dq = damped_step(J, e, damping)
