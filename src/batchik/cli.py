@@ -37,10 +37,10 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
 
     def solve_args(sp):
-        sp.add_argument("--seeds", type=int, default=None, help="seeds per target (default 8)")
+        sp.add_argument("--seeds", type=int, default=None, help="seeds per target (default 6)")
         sp.add_argument("--pos-tol", type=float, default=None, help="position tolerance [m] (default 1e-5)")
         sp.add_argument("--rot-tol", type=float, default=None, help="rotation tolerance [rad] (default 1e-4)")
-        sp.add_argument("--max-iters", type=int, default=None, help="LM iteration budget (default 100)")
+        sp.add_argument("--max-iters", type=int, default=None, help="LM iteration budget (default 150)")
         sp.add_argument("--rot-weight", type=float, default=None, help="0 solves for position only")
         sp.add_argument("--no-refine", action="store_true", help="skip the Pinocchio float64 polish")
         sp.add_argument("--seed", type=int, default=0, help="random seed (reproducible results)")

@@ -48,17 +48,17 @@ def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool):
     n = q.shape[0]
     R = frames[0, :3, :3].expand(n, 3, 3)
     p = frames[0, :3, 3].expand(n, 3)
+    cos, sin = torch.cos(q), torch.sin(q)  # (N, dof), all joints at once
     axes, origins = [], []
     for i in range(robot.dof):
-        qi = q[:, i : i + 1]  # (N, 1)
         z = R[:, :, 2]
         if with_jacobian:
             axes.append(z)
             origins.append(p)
         if prismatic[i]:
-            p = p + qi * z
+            p = p + q[:, i : i + 1] * z
         else:
-            c, s = torch.cos(qi), torch.sin(qi)
+            c, s = cos[:, i : i + 1], sin[:, i : i + 1]
             x, y = R[:, :, 0], R[:, :, 1]
             R = torch.stack([c * x + s * y, c * y - s * x, z], dim=-1)
         F = frames[i + 1]
@@ -77,10 +77,12 @@ def _pose(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
 def _lwa_jacobian(robot: Robot, p_ee, axes, origins) -> torch.Tensor:
     z = torch.stack(axes, dim=-1)  # (N, 3, dof)
     o = torch.stack(origins, dim=-1)  # (N, 3, dof)
-    lin_rev = torch.cross(z, p_ee[:, :, None] - o, dim=1)
-    pris = robot.constants.prismatic  # (dof,)
-    lin = torch.where(pris, z, lin_rev)
-    ang = torch.where(pris, torch.zeros_like(z), z)
+    lin = torch.cross(z, p_ee[:, :, None] - o, dim=1)
+    ang = z
+    if any(robot.constants.prismatic_flags):
+        pris = robot.constants.prismatic  # (dof,)
+        lin = torch.where(pris, z, lin)
+        ang = torch.where(pris, torch.zeros_like(z), z)
     return torch.cat([lin, ang], dim=1)  # (N, 6, dof)
 
 

@@ -10,6 +10,7 @@ evaluates fast (see :class:`ChainConstants`).
 
 from __future__ import annotations
 
+import copy
 import io
 import logging
 import math
@@ -72,6 +73,8 @@ class Robot:
         constants: the chain's constant transforms (see :class:`ChainConstants`).
         chain: the same chain as a pytorch-kinematics ``SerialChain``.
         dtype, device: of every tensor above; ``robot.to(...)`` makes a copy elsewhere.
+        source: the float64 CPU originals ``to()`` converts from, so that no conversion loses
+            precision (a float32 robot turned float64 equals one loaded as float64).
     """
 
     name: str
@@ -90,6 +93,7 @@ class Robot:
     chain: object
     dtype: torch.dtype
     device: torch.device
+    source: Robot | None = None
 
     @property
     def dof(self) -> int:
@@ -112,15 +116,17 @@ class Robot:
         dtype = dtype or self.dtype
         device = torch.device(device) if device is not None else self.device
         _check_dtype(dtype)
+        src = self.source or self
         return replace(
-            self,
-            lower=self.lower.to(dtype=dtype, device=device),
-            upper=self.upper.to(dtype=dtype, device=device),
-            velocity_limits=self.velocity_limits.to(dtype=dtype, device=device),
-            constants=self.constants.to(dtype, device),
-            chain=self.chain.to(dtype=dtype, device=str(device)),
+            src,
+            lower=src.lower.to(dtype=dtype, device=device),
+            upper=src.upper.to(dtype=dtype, device=device),
+            velocity_limits=src.velocity_limits.to(dtype=dtype, device=device),
+            constants=src.constants.to(dtype, device),
+            chain=copy.deepcopy(src.chain).to(dtype=dtype, device=str(device)),
             dtype=dtype,
             device=device,
+            source=src,
         )
 
     def neutral(self) -> torch.Tensor:

@@ -146,18 +146,23 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
     all_q64 = lm.q.double().cpu().numpy()
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
 
+    spent = {"refine": 0.0, "judge": 0.0}
+
     def polish_and_judge(rows: np.ndarray, rank: int):
+        t0 = time.perf_counter()
         seed = order[rows, rank].numpy()
         q = np.clip(_wrap_continuous(all_q64[rows, seed], robot), lo, hi)
         if cfg.refine:
             q = oracle.refine(q, targets[rows], rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters)
         q_out = _round_inside(_wrap_continuous(q, robot), robot)
+        t1 = time.perf_counter()
         verdict = oracle.judge(q_out.double().numpy(), targets[rows], cfg.pos_tol, rot_tol)
+        spent["refine"] += t1 - t0
+        spent["judge"] += time.perf_counter() - t1
         return seed, q_out, verdict
 
     rows = np.arange(B)
     seed, q_out, v = polish_and_judge(rows, 0)
-    t_refine = time.perf_counter()
     seed_index = seed.copy()
     q_best = q_out.clone()
     pos_err, rot_err, within, success = v.pos_err.copy(), v.rot_err.copy(), v.within_limits.copy(), v.success.copy()
@@ -176,9 +181,11 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
 
     all_success = None
     if cfg.judge_all_seeds:
+        t_all = time.perf_counter()
         flat = _round_inside(np.clip(_wrap_continuous(all_q64.reshape(-1, dof), robot), lo, hi), robot)
         vj = oracle.judge(flat.double().numpy(), np.repeat(targets, S, axis=0), cfg.pos_tol, rot_tol)
         all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
+        spent["judge"] += time.perf_counter() - t_all
     t_end = time.perf_counter()
     dev = robot.device
     return IKResult(
@@ -197,8 +204,8 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
         config=cfg,
         timings={
             "iterate": t_iter - t_start,
-            "refine": t_refine - t_iter,
-            "judge": t_end - t_refine,
+            "refine": spent["refine"],
+            "judge": spent["judge"],
             "total": t_end - t_start,
         },
     )

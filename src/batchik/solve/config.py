@@ -14,7 +14,7 @@ __all__ = ["SolveConfig"]
 class SolveConfig:
     """Settings of :func:`batchik.solve`. Every field can also be passed to ``solve`` by keyword."""
 
-    seeds_per_target: int = 8
+    seeds_per_target: int = 6
     """Problems started per target ``S``: user seeds first, then random draws within the limits."""
 
     seeding: str = "uniform"
@@ -28,7 +28,7 @@ class SolveConfig:
     """Iterations one seed gets before it is replaced (with ``restarts``): seeds that converge
     almost all do so within ~15 iterations."""
 
-    max_iters: int = 100
+    max_iters: int = 150
     """Iteration budget of the batched Levenberg-Marquardt loop (each iteration: one FK + Jacobian)."""
 
     pos_tol: float = 1e-5

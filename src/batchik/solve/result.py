@@ -34,7 +34,8 @@ class IKResult:
         all_success: ``(B, S)`` bool from Pinocchio when ``judge_all_seeds`` was set, else None.
         pos_tol, rot_tol: the tolerances ``success`` means [m], [rad].
         config: the settings used.
-        timings: seconds spent in ``"iterate"``, ``"refine"`` and ``"judge"`` and ``"total"``.
+        timings: seconds: ``"iterate"`` (validation, seeding, batched LM), ``"refine"`` (the
+            Pinocchio polish), ``"judge"`` (the Pinocchio check) and ``"total"``.
     """
 
     q: torch.Tensor
