@@ -457,8 +457,9 @@ NOTES = [
     "which lie up to ~6e-8 rad outside the float64 ones, so a clamped joint can count as outside; the JSON "
     "has max_limit_violation and within_limits_slack_1e-6; the last column is the 1 mm / 0.01 rad success "
     "with the limits checked with a 1e-6 slack.",
-    "batchik: solve(robot, T, generator=0), default SolveConfig (8 seeds, pos_tol 1e-5, rot_tol 1e-4), "
-    "float32 robot, float64 Pinocchio polish included in the time.",
+    f"batchik: solve(robot, T, generator=0), default SolveConfig ({batchik.SolveConfig().seeds_per_target} "
+    f"seeds, {batchik.SolveConfig().max_iters} iterations, pos_tol 1e-5, rot_tol 1e-4), float32 robot, "
+    "float64 Pinocchio polish and judge included in the time.",
     "pk: pytorch_kinematics.PseudoInverseIK(robot.chain [float32], num_retries=10, joint_limits=...), "
     "its defaults otherwise (pos 1e-3 m, rot 1e-2 rad, max_iterations 50); per target the converged retry "
     "(else the smallest error) is taken.",

@@ -131,3 +131,25 @@ def test_sample_rejects_bad_arguments():
         r.sample(-1)
     with pytest.raises(InputTypeError, match="generator"):
         r.sample(3, generator="seed")
+
+
+def test_converting_a_float32_robot_loses_nothing():
+    r32 = batchik.load_robot("ur5")
+    r64 = r32.to(torch.float64)
+    direct = robot("ur5")
+    torch.testing.assert_close(r64.constants.frames, direct.constants.frames, atol=0, rtol=0)
+    torch.testing.assert_close(r64.upper, direct.upper, atol=0, rtol=0)
+    q = direct.sample(8, generator=0)
+    torch.testing.assert_close(r64.chain.forward_kinematics(q).get_matrix(), direct.fk(q), atol=1e-15, rtol=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_robot_keeps_everything_on_the_device():
+    r = batchik.load_robot("panda", device="cuda")
+    q = r.sample(64, generator=0)
+    assert q.device.type == "cuda" and r.fk(q).device.type == "cuda"
+    res = batchik.solve(r, r.fk(q), generator=0)
+    assert res.q.device.type == "cuda" and res.success.device.type == "cuda"
+    assert res.success_rate >= 0.98
+    with pytest.raises(InputTypeError, match="device"):
+        r.fk(q.cpu())

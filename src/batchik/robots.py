@@ -11,6 +11,7 @@ evaluates fast (see :class:`ChainConstants`).
 from __future__ import annotations
 
 import copy
+import functools
 import io
 import logging
 import math
@@ -156,6 +157,13 @@ class Robot:
     def within_limits(self, q: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
         """``(...)`` bool: every joint of ``q (..., dof)`` within ``[lower - tol, upper + tol]``."""
         return ((q >= self.lower - tol) & (q <= self.upper + tol)).all(-1)
+
+    @functools.cached_property
+    def oracle(self):
+        """The Pinocchio float64 model of this chain (:class:`batchik.Oracle`), built on first use."""
+        from .oracle import Oracle
+
+        return Oracle(self)
 
     def fk(self, q: torch.Tensor) -> torch.Tensor:
         """End-frame pose ``(..., 4, 4)`` in the base frame for ``q (..., dof)`` [rad, m]."""

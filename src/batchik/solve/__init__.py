@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import torch
 
 from ..errors import InputError, InputTypeError
 from ..lie import as_poses
-from ..oracle import Oracle
 from ..robots import Robot, make_generator
 from .config import SolveConfig
 from .lm import LMOutput, lm_solve
@@ -18,20 +17,6 @@ from .result import IKResult
 from .seeding import make_seeds
 
 __all__ = ["solve", "SolveConfig", "IKResult"]
-
-_ORACLES: "dict[int, tuple[Robot, Oracle]]" = {}
-
-
-def oracle_for(robot: Robot) -> Oracle:
-    """The Pinocchio oracle of ``robot`` (built once per robot object and reused)."""
-    hit = _ORACLES.get(id(robot))
-    if hit is None or hit[0] is not robot:
-        if len(_ORACLES) > 32:
-            _ORACLES.clear()
-        hit = (robot, Oracle(robot))
-        _ORACLES[id(robot)] = hit
-    return hit[1]
-
 
 def solve(
     robot: Robot,
@@ -78,8 +63,8 @@ def solve(
     gen = make_generator(generator, robot.device)
     if initial_q is not None and single and isinstance(initial_q, torch.Tensor) and initial_q.ndim == 1:
         initial_q = initial_q[None]
-    seeds = make_seeds(robot, B, config.seeds_per_target, initial_q, config.seeding, gen)
     poses = poses64.to(robot.dtype)
+    seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size)
 
     # Chunks bound the memory of B x S problems; each chunk is one batched solve.
     S = seeds.shape[1]
@@ -88,15 +73,12 @@ def solve(
         lm_solve(robot, poses[i : i + per_chunk], seeds[i : i + per_chunk], config, gen)
         for i in range(0, B, per_chunk)
     ]
-    lm = outs[0] if len(outs) == 1 else LMOutput(*(torch.cat(parts) for parts in zip(*(_fields(o) for o in outs))))
+    lm = outs[0] if len(outs) == 1 else LMOutput(
+        **{f.name: torch.cat([getattr(o, f.name) for o in outs]) for f in fields(LMOutput)}
+    )
     t_iter = time.perf_counter()
 
-    result = _finish(robot, poses64, lm, config, t_start, t_iter)
-    return result
-
-
-def _fields(o: LMOutput):
-    return (o.q, o.pos_err, o.rot_err, o.converged, o.iterations)
+    return _finish(robot, poses64, lm, config, t_start, t_iter)
 
 
 def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
@@ -138,7 +120,7 @@ def _wrap_continuous(q: np.ndarray, robot: Robot) -> np.ndarray:
 
 
 def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float) -> IKResult:
-    oracle = oracle_for(robot)
+    oracle = robot.oracle
     B, S, dof = lm.q.shape
     targets = poses64.cpu().numpy()
     rot_tol = None if cfg.position_only else cfg.rot_tol
@@ -172,7 +154,7 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
         if len(failed) == 0:
             break
         s2, q2, v2 = polish_and_judge(failed, rank)
-        better = v2.success | (_np_score(v2, cfg) < _np_score_at(pos_err, rot_err, failed, cfg))
+        better = v2.success | (_np_scores(v2.pos_err, v2.rot_err, cfg) < _np_scores(pos_err[failed], rot_err[failed], cfg))
         take = failed[better]
         seed_index[take] = s2[better]
         q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]
@@ -211,11 +193,6 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
     )
 
 
-def _np_score(v, cfg: SolveConfig) -> np.ndarray:
-    s = v.pos_err / cfg.pos_tol
-    return s if cfg.position_only else np.maximum(s, v.rot_err / cfg.rot_tol)
-
-
-def _np_score_at(pos_err, rot_err, rows, cfg: SolveConfig) -> np.ndarray:
-    s = pos_err[rows] / cfg.pos_tol
-    return s if cfg.position_only else np.maximum(s, rot_err[rows] / cfg.rot_tol)
+def _np_scores(pos_err: np.ndarray, rot_err: np.ndarray, cfg: SolveConfig) -> np.ndarray:
+    s = pos_err / cfg.pos_tol
+    return s if cfg.position_only else np.maximum(s, rot_err / cfg.rot_tol)

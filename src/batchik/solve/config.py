@@ -17,8 +17,13 @@ class SolveConfig:
     seeds_per_target: int = 6
     """Problems started per target ``S``: user seeds first, then random draws within the limits."""
 
-    seeding: str = "uniform"
-    """Random seeds: ``"uniform"`` (i.i.d. in the limits) or ``"sobol"`` (scrambled Sobol points)."""
+    seeding: str = "library"
+    """Drawn seeds: ``"library"`` (half of them the configurations of a random library whose poses
+    lie nearest each target, the rest uniform), ``"uniform"`` (i.i.d. in the limits) or ``"sobol"``
+    (scrambled Sobol points). Restarts always draw uniformly."""
+
+    library_size: int = 1024
+    """Configurations in the ``"library"`` seeding's lookup table (drawn per solve)."""
 
     restarts: bool = True
     """Re-seed a problem at random when it stalls in a local minimum, or has not converged within
@@ -49,10 +54,10 @@ class SolveConfig:
     False lets every seed run to its own convergence (for multi-solution use)."""
 
     init_damping: float = 1e-2
-    """Initial Levenberg damping ``lambda`` of ``(J J^T + lambda I)`` (per problem, adapted)."""
+    """Initial ``lambda`` of the Levenberg damping ``lambda |e|^2`` (per problem, adapted)."""
 
     max_damping: float = 1e4
-    """A problem whose damping grows past this has stalled (no step lowers its error)."""
+    """A problem whose ``lambda`` grows past this has stalled (no step lowers its error)."""
 
     max_step: float = 1.0
     """Largest change of any joint in one iteration [rad or m]."""
@@ -74,7 +79,7 @@ class SolveConfig:
     """Largest number of problems (targets x seeds) iterated at once; larger batches are chunked."""
 
     def __post_init__(self) -> None:
-        ints = {"seeds_per_target": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0, "fallback_seeds": 0, "max_problems": 1}
+        ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0, "fallback_seeds": 0, "max_problems": 1}
         for name, least in ints.items():
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < least:
@@ -86,8 +91,8 @@ class SolveConfig:
         v = self.rot_weight
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v >= 0):
             raise InputError(f"rot_weight: expected a finite number >= 0, got {v!r}")
-        if self.seeding not in ("uniform", "sobol"):
-            raise InputError(f"seeding: expected 'uniform' or 'sobol', got {self.seeding!r}")
+        if self.seeding not in ("library", "uniform", "sobol"):
+            raise InputError(f"seeding: expected 'library', 'uniform' or 'sobol', got {self.seeding!r}")
 
     @property
     def position_only(self) -> bool:

@@ -7,14 +7,19 @@ For one problem (a target ``oMdes`` and a configuration ``q``) the residual is
 
 which is the exact derivative of ``e`` (``log6(dMf exp(J_local dq)) ~ e + Jlog6 J_local dq``);
 with ``rot_weight == 0`` it is the base-frame position error ``p - p_des`` with the linear rows of
-the LOCAL_WORLD_ALIGNED Jacobian. A step solves ``min |e + J dq|^2 + lambda |dq|^2`` through the
-smaller of the two equal forms ``-J^T (J J^T + lambda I)^-1 e`` / ``-(J^T J + lambda I)^-1 J^T e``,
-is capped at ``max_step`` per joint, and is projected into the joint limits. A trial is accepted
-only if it lowers ``|e|^2``: accepted, lambda shrinks; rejected, it grows. A problem stops when it
-meets the tolerances, when it stalls (no relative progress for several iterations, or lambda past
-``max_damping``), or when the budget ends. Stalled problems of unsolved targets are re-seeded
-(``restarts``); with ``stop_when_solved`` a target's seeds all stop once one has converged, so
-solved targets cost nothing more. Active problems are compacted every iteration.
+the LOCAL_WORLD_ALIGNED Jacobian. A step solves ``min |e + J dq|^2 + d |dq|^2`` with the damping
+``d = lambda |e|^2 + d_min`` (it vanishes with the error, so the last steps are Gauss-Newton's),
+through the smaller of the two equal forms ``-J^T (J J^T + d I)^-1 e`` / ``-(J^T J + d I)^-1 J^T e``.
+Joints on a limit that the step would push outwards are held (their columns dropped), the step is
+capped at ``max_step`` per joint and projected into the limits. A trial is accepted only if it
+lowers ``|e|^2``: accepted, lambda shrinks (/3); rejected, it grows (x4), per problem.
+
+A problem stops when it meets the tolerances, when it stalls (no 0.1% progress for several
+iterations, lambda past ``max_damping``, or ``attempt_iters`` spent), or when the budget ends. A
+stalled problem of an unsolved target is re-seeded (``restarts``): each target keeps S problems
+going, drawing as many seeds as it needs. With ``stop_when_solved`` a target's problems all stop
+once one has converged, so solved targets cost nothing more; active problems are compacted every
+iteration.
 """
 
 from __future__ import annotations
@@ -213,7 +218,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             record(stop)
         if restart is not None and bool(restart.any()):
             r = torch.nonzero(restart)[:, 0]
-            q[r] = random_seeds(robot, len(r), cfg.seeding, generator)
+            q[r] = random_seeds(robot, len(r), "sobol" if cfg.seeding == "sobol" else "uniform", generator)
             lam[r] = cfg.init_damping
             patience[r] = 0
             age[r] = 0

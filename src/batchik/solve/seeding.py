@@ -7,7 +7,9 @@ import torch
 from ..errors import InputError, InputTypeError
 from ..robots import Robot
 
-__all__ = ["random_seeds", "make_seeds"]
+__all__ = ["random_seeds", "library_seeds", "make_seeds"]
+
+_ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
 
 
 def random_seeds(
@@ -28,18 +30,46 @@ def random_seeds(
     return lo + u * (hi - lo)
 
 
+def library_seeds(
+    robot: Robot, poses: torch.Tensor, k: int, library_size: int, generator: torch.Generator | None
+) -> torch.Tensor:
+    """``(B, k, dof)`` seeds whose end-frame poses are nearest to ``poses (B, 4, 4)``.
+
+    A library of ``library_size`` random configurations is drawn and its FK computed; each
+    target takes the ``k`` entries with the smallest ``|dp|^2 + (0.3 m/rad * angle)^2``. Starting
+    near the target in pose space starts, more often than a uniform draw, in a solution's basin.
+    """
+    from ..lie import matrix_to_quat
+
+    lib_q = random_seeds(robot, library_size, "uniform", generator)  # (M, dof)
+    lib_T = robot.fk(lib_q)
+    p_t, p_l = poses[:, :3, 3].to(lib_T.dtype), lib_T[:, :3, 3]
+    # |dp|^2 + (rot_scale * angle)^2, with angle^2 ~ 8 (1 - |<q1, q2>|) (exact to 4th order); as
+    # matrix products, since B x M is large.
+    dist = (p_t * p_t).sum(-1)[:, None] + (p_l * p_l).sum(-1)[None, :] - 2 * p_t @ p_l.T  # (B, M)
+    cos_half = (matrix_to_quat(poses[:, :3, :3].to(lib_T.dtype)) @ matrix_to_quat(lib_T[:, :3, :3]).T).abs_()
+    dist.add_(cos_half.neg_().add_(1.0), alpha=8 * _ROT_SCALE**2)
+    idx = dist.topk(min(k, library_size), dim=1, largest=False).indices  # (B, k)
+    return lib_q[idx]
+
+
 def make_seeds(
     robot: Robot,
-    n_targets: int,
+    poses: torch.Tensor,
     seeds_per_target: int,
     initial_q: torch.Tensor | None,
     method: str,
     generator: torch.Generator | None,
+    library_size: int = 1024,
 ) -> torch.Tensor:
-    """``(B, S, dof)`` seeds: the user's ``initial_q`` (``(B, dof)`` or ``(B, K, dof)``) first, then draws.
+    """``(B, S, dof)`` seeds for ``poses (B, 4, 4)``: the user's ``initial_q`` first, then draws.
 
-    ``S = max(seeds_per_target, K)``. User seeds must be finite and inside the joint limits.
+    ``initial_q`` is ``(B, dof)`` or ``(B, K, dof)``, finite and inside the joint limits;
+    ``S = max(seeds_per_target, K)``. ``method``: ``"uniform"`` or ``"sobol"`` draws (see
+    :func:`random_seeds`), or ``"library"``: half of the drawn seeds (rounded up) are the library
+    configurations nearest to each target (:func:`library_seeds`), the rest uniform.
     """
+    n_targets = poses.shape[0]
     dof = robot.dof
     user = None
     if initial_q is not None:
@@ -69,6 +99,12 @@ def make_seeds(
                 f"[{float(robot.lower[j]):.6g}, {float(robot.upper[j]):.6g}]"
             )
     k = 0 if user is None else user.shape[1]
-    s = max(seeds_per_target, k)
-    drawn = random_seeds(robot, n_targets * (s - k), method, generator).reshape(n_targets, s - k, dof)
-    return drawn if user is None else torch.cat([user, drawn], dim=1)
+    n_drawn = max(seeds_per_target, k) - k
+    parts = [] if user is None else [user]
+    if method == "library" and n_drawn > 0:
+        n_near = (n_drawn + 1) // 2
+        parts.append(library_seeds(robot, poses, n_near, library_size, generator))
+        n_drawn -= n_near
+        method = "uniform"
+    parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
+    return torch.cat(parts, dim=1)
