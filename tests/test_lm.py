@@ -44,14 +44,17 @@ def _central_differences(residual, q, h=1e-6):
     return torch.stack([(residual(q + h * d) - residual(q - h * d)) / (2 * h) for d in eye], dim=-1)
 
 
-@pytest.mark.parametrize("name", ["panda", "ur5", "kinova", "so100", "tiago"])
-def test_residual_jacobian_matches_finite_differences(name):
+@pytest.mark.parametrize(
+    "name, position_only",
+    [("panda", False), ("ur5", False), ("kinova", False), ("so100", False), ("tiago", False), ("panda", True)],
+)
+def test_residual_jacobian_matches_finite_differences(name, position_only):
     r = robot(name)
     q = r.sample(6, generator=11)
     R_des, p_des = _targets(r, 6, 12)
-    w = torch.ones(6, dtype=torch.float64)
-    _, J, _, _ = pose_residual(r, q, R_des, p_des, w, position_only=False)
-    fd = _central_differences(lambda x: pose_residual(r, x, R_des, p_des, w, False)[0], q)
+    w = torch.tensor([1.0, 1.0, 1.0] + ([] if position_only else [0.5] * 3), dtype=torch.float64)
+    _, J, _, _ = pose_residual(r, q, R_des, p_des, w, position_only)
+    fd = _central_differences(lambda x: pose_residual(r, x, R_des, p_des, w, position_only)[0], q)
     torch.testing.assert_close(J, fd, atol=1e-6, rtol=1e-6)
 
 
@@ -71,16 +74,6 @@ def test_the_published_world_aligned_gradient_is_wrong():
     dMf = lie.se3_inverse(torch.cat([torch.cat([R_des, p_des[..., None]], -1), T[:, 3:]], 1)) @ T
     (0.5 * (lie.se3_log(dMf) ** 2).sum()).backward()
     torch.testing.assert_close(qg.grad, true_grad, atol=1e-9, rtol=1e-7)
-
-
-def test_position_only_residual_jacobian_matches_finite_differences():
-    r = robot("panda")
-    q = r.sample(4, generator=15)
-    R_des, p_des = _targets(r, 4, 16)
-    w = torch.ones(3, dtype=torch.float64)
-    _, J, _, _ = pose_residual(r, q, R_des, p_des, w, position_only=True)
-    fd = _central_differences(lambda x: pose_residual(r, x, R_des, p_des, w, True)[0], q)
-    torch.testing.assert_close(J, fd, atol=1e-7, rtol=1e-6)
 
 
 def test_a_reached_target_gives_a_zero_step():

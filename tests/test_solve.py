@@ -183,3 +183,12 @@ def test_bad_seeds_settings_and_types_are_refused():
         batchik.solve("ur5", T)
     with pytest.raises(InputTypeError, match="config"):
         batchik.solve(r, T, config={"seeds_per_target": 2})
+
+
+def test_continuous_joints_come_back_wrapped():
+    r = robot("kinova", torch.float32)
+    _, T = _reachable(r, 100, seed=14)
+    res = batchik.solve(r, T, generator=0)
+    assert res.success_rate >= 0.99
+    cont = r.continuous
+    assert bool((res.q[:, cont].abs() <= np.pi).all()) and bool((res.all_q[..., cont].abs() <= np.pi).all())

@@ -119,6 +119,13 @@ def _wrap_continuous(q: np.ndarray, robot: Robot) -> np.ndarray:
     return q
 
 
+def _wrap_continuous_torch(q: torch.Tensor, robot: Robot) -> torch.Tensor:
+    cont = robot.continuous
+    if not bool(cont.any()):
+        return q
+    return torch.where(cont, torch.atan2(torch.sin(q), torch.cos(q)), q)
+
+
 def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float) -> IKResult:
     oracle = robot.oracle
     B, S, dof = lm.q.shape
@@ -178,7 +185,7 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
         within_limits=torch.as_tensor(within, device=dev),
         iterations=lm.iterations,
         seed_index=torch.as_tensor(seed_index, device=dev),
-        all_q=lm.q,
+        all_q=_wrap_continuous_torch(lm.q, robot),
         all_converged=lm.converged,
         all_success=all_success,
         pos_tol=cfg.pos_tol,
