@@ -109,3 +109,16 @@ def test_every_iterate_stays_inside_the_limits():
     for iters in (1, 3, 10, 50):
         out = lm_solve(r, T, q0, SolveConfig(max_iters=iters, stop_when_solved=False))
         assert bool(r.within_limits(out.q).all())
+
+
+def test_the_hard_tail_gets_a_wider_search():
+    """With one seed per target, restarts plus spare problems for the last targets still solve nearly all."""
+    r = robot("panda", torch.float32)
+    T = r.fk(r.sample(200, generator=21))
+    q0 = r.sample(200, generator=22)[:, None, :]
+    out = lm_solve(r, T, q0, SolveConfig(seeds_per_target=1), torch.Generator().manual_seed(0))
+    assert out.q.shape == (200, 1, r.dof)
+    assert out.converged.float().mean() >= 0.99
+    assert bool(r.within_limits(out.q).all())
+    no_restarts = lm_solve(r, T, q0, SolveConfig(seeds_per_target=1, restarts=False))
+    assert no_restarts.converged.float().mean() < 0.8  # a single seed alone fails often

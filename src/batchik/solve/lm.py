@@ -39,6 +39,9 @@ __all__ = ["LMOutput", "lm_solve", "pose_residual", "damped_step", "spd_solve"]
 _STALL_PATIENCE = 5  # iterations without 0.1% progress before a problem counts as stalled
 _MIN_ITERS_FOR_RESTART = 10  # a restart needs this many iterations left to be worth it
 _CONVERGE_MARGIN = 0.5  # the solver stops at this fraction of the tolerances, leaving room to rounding
+_TAIL_WIDTH = 1024  # spare problems for the last unsolved targets (added when fewer than half are active)
+_TAIL_EXTRA = 8  # extra problems per unsolved target at a time
+_TAIL_START = 10  # not before this iteration: most targets are solved by then
 
 
 @dataclass(frozen=True, eq=False)
@@ -174,18 +177,23 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
         s = pe / cfg.pos_tol
         return s if pos_only else torch.maximum(s, re / cfg.rot_tol)
 
-    # Per-problem records, written when a problem stops or restarts.
-    best_q = q0.reshape(N, n).clone()
-    best_pe = torch.full((N,), float("inf"), dtype=dtype, device=device)
-    best_re = torch.full((N,), float("inf"), dtype=dtype, device=device)
-    best_score = torch.full((N,), float("inf"), dtype=dtype, device=device)
+    # Per-problem records, written when a problem stops or restarts. Slots past N are spare: once
+    # few problems are left, each costs almost nothing more than the iteration's fixed overhead, so
+    # unsolved targets get extra problems there (a wider search for the hard tail).
+    spare = min(_TAIL_WIDTH, N) if cfg.restarts and cfg.stop_when_solved else 0
+    best_q = torch.cat([q0.reshape(N, n), q0.new_zeros(spare, n)])
+    best_pe = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
+    best_re = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
+    best_score = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
+    slot_target = torch.cat([torch.arange(N, device=device) // S, torch.full((spare,), -1, device=device)])
+    next_spare = N
     solved = torch.zeros(B, dtype=torch.bool, device=device)
     iterations = torch.zeros(B, dtype=torch.long, device=device)
 
     # Active set, compacted as problems stop.
     idx = torch.arange(N, device=device)
     tgt = idx // S
-    q = best_q.clone()
+    q = best_q[:N].clone()
     R_des, p_des = poses[tgt, :3, :3], poses[tgt, :3, 3]
     lam = torch.full((N,), cfg.init_damping, dtype=dtype, device=device)
     patience = torch.zeros(N, dtype=torch.long, device=device)
@@ -236,6 +244,22 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             )
         if idx.numel() == 0:
             break
+        tail = idx.numel() < _TAIL_WIDTH // 2 and _TAIL_START <= it <= cfg.max_iters - _MIN_ITERS_FOR_RESTART
+        if tail and next_spare < N + spare:
+            new_tgt = torch.unique(tgt).repeat_interleave(_TAIL_EXTRA)[: N + spare - next_spare]
+            k = len(new_tgt)
+            new_idx = torch.arange(next_spare, next_spare + k, device=device)
+            next_spare += k
+            slot_target[new_idx] = new_tgt
+            q_new = random_seeds(robot, k, "sobol" if cfg.seeding == "sobol" else "uniform", generator)
+            R_new, p_new = poses[new_tgt, :3, :3], poses[new_tgt, :3, 3]
+            e_n, J_n, pe_n, re_n = pose_residual(robot, q_new, R_new, p_new, weights, pos_only)
+            idx, tgt, q = torch.cat([idx, new_idx]), torch.cat([tgt, new_tgt]), torch.cat([q, q_new])
+            R_des, p_des = torch.cat([R_des, R_new]), torch.cat([p_des, p_new])
+            lam = torch.cat([lam, torch.full((k,), cfg.init_damping, dtype=dtype, device=device)])
+            patience, age = torch.cat([patience, patience.new_zeros(k)]), torch.cat([age, age.new_zeros(k)])
+            e, J, pe, re = torch.cat([e, e_n]), torch.cat([J, J_n]), torch.cat([pe, pe_n]), torch.cat([re, re_n])
+            cost = torch.cat([cost, (e_n * e_n).sum(-1)])
         iterations[tgt] = it + 1
         age += 1
 
@@ -266,6 +290,14 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
         re = torch.where(accept, re_t, re)
         cost = torch.where(accept, cost_t, cost)
 
+    if next_spare > N:  # a spare slot that beats its target's worst seed takes that seed's place
+        sc = best_score.view(-1)
+        for j in range(N, next_spare):
+            t = int(slot_target[j])
+            worst = t * S + int(torch.argmax(sc[t * S : (t + 1) * S]))
+            if sc[j] < sc[worst]:
+                best_q[worst], best_pe[worst], best_re[worst], sc[worst] = best_q[j], best_pe[j], best_re[j], sc[j]
+    best_q, best_pe, best_re = best_q[:N], best_pe[:N], best_re[:N]
     conv_all = best_pe <= ptol
     if not pos_only:
         conv_all &= best_re <= rtol
