@@ -4,7 +4,8 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-# A CPU build of torch; pip would otherwise pull a CUDA build of several GB.
+# Pinned so that pip takes the CPU build on this project's machines' disk; an unpinned torch
+# (or a range admitting a newer release) would pull a CUDA build of several GB.
 TORCH  ?= torch==2.13.0
 
 .PHONY: demo test bench install install-test install-bench

@@ -54,7 +54,7 @@ def test_solve_writes_the_public_npz_contract(tmp_path, form):
         (["solve", "--robot", "panda", "--targets", "bad.npy", "--out", "S.npz"], "targets: expected shape"),
         (["solve", "--robot", "panda", "--targets", "nan.npy", "--out", "S.npz"], "non-finite"),
         (["demo", "--robot", "panda", "--n", "0"], "--n"),
-        (["demo", "--robot", "panda", "--n", "5", "--device", "cuda:7"], "--device"),
+        (["demo", "--robot", "panda", "--n", "5", "--device", "cuda:7"], "device"),
     ],
 )
 def test_bad_input_is_one_line_and_a_nonzero_exit(tmp_path, args, message):

@@ -102,7 +102,7 @@ def test_error_falls_and_converges_within_budget():
     assert out.iterations.max() <= 10  # quadratic convergence from nearby
 
 
-def test_every_iterate_stays_inside_the_limits():
+def test_solutions_stay_inside_the_limits_at_every_budget():
     r = robot("panda")
     T = r.fk(r.sample(64, generator=19))
     q0 = r.sample(64 * 4, generator=20).reshape(64, 4, r.dof)

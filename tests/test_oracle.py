@@ -8,6 +8,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+import batchik
+
 from .conftest import oracle, robot
 
 
@@ -25,12 +27,17 @@ def test_continuous_joints_convert_to_cos_sin_and_back():
     np.testing.assert_allclose(o.fk(x), o.fk(q[0]), atol=1e-12)
 
 
-def test_joints_off_the_chain_do_not_move_the_end_frame():
-    o = oracle("baxter_left_arm")
-    assert o.model.nq > robot("baxter_left_arm").dof  # the whole robot is modelled
-    q = robot("baxter_left_arm").sample(1, generator=0).numpy()[0]
+@pytest.mark.parametrize("name", ["baxter_left_arm", "talos_left_arm"])
+def test_joints_off_the_chain_do_not_move_the_end_frame(name):
+    """Also those above the base (Talos' torso): poses are expressed in the base link."""
+    o = batchik.Oracle(robot(name))  # a private copy: the test moves its reference configuration
+    assert o.model.nq > robot(name).dof  # the whole robot is modelled
+    q = robot(name).sample(3, generator=0).numpy()
     T = o.fk(q)
-    o._q_ref = pin.randomConfiguration(o.model)  # move every other joint
+    o._q_ref = pin.randomConfiguration(o.model)  # move every other joint, the base link too
+    pin.forwardKinematics(o.model, o.data, o._q_ref)
+    pin.updateFramePlacements(o.model, o.data)
+    o.oMbase = o.data.oMf[o.base_id].copy()
     np.testing.assert_allclose(o.fk(q), T, atol=1e-12)
 
 
@@ -46,15 +53,18 @@ def test_refine_reaches_machine_precision_inside_limits(robot_name):
     assert after.success.all() and after.within_limits.all()
 
 
-def test_refine_never_makes_things_worse_and_keeps_limits():
+def test_refine_never_makes_its_cost_worse_and_keeps_limits():
     r, o = robot("panda"), oracle("panda")
     q0 = r.sample(20, generator=2).numpy()
     far = o.fk(r.sample(20, generator=3).numpy())  # targets far from q0
     q1 = o.refine(q0, far, max_iters=2)
-    e0 = o.judge(q0, far, 1, 1)
-    e1 = o.judge(q1, far, 1, 1)
-    assert e1.within_limits.all()
-    assert (e1.pos_err**2 + e1.rot_err**2 <= e0.pos_err**2 + e0.rot_err**2 + 1e-12).all()
+    assert o.judge(q1, far, 1, 1).within_limits.all()
+
+    def log6_cost(q):
+        return np.array([np.sum(pin.log6(pin.SE3(t).actInv(pin.SE3(f))).vector ** 2) for t, f in zip(far, o.fk(q))])
+
+    assert (log6_cost(q1) <= log6_cost(q0) + 1e-12).all()
+    assert (log6_cost(q1) < log6_cost(q0)).mean() > 0.5
 
 
 def test_judge_reports_exact_errors_and_limits():
@@ -78,14 +88,11 @@ def test_judge_reports_exact_errors_and_limits():
     assert j.success.tolist() == [False, True, True] and j.within_limits.tolist() == [False, True, True]
 
 
-@pytest.mark.parametrize("rot_weight", [0.0, 1.0])
-def test_refine_position_only(rot_weight):
+def test_refine_position_only_reaches_the_position_whatever_the_orientation():
     r, o = robot("panda"), oracle("panda")
     q = r.sample(5, generator=5).numpy()
     T = o.fk(q)
     T[:, :3, :3] = np.eye(3)  # orientation not reachable together with the position, in general
     q0 = np.clip(q + 1e-2, o.lower, o.upper)
-    q1 = o.refine(q0, T, rot_weight=rot_weight)
-    j = o.judge(q1, T, 1e-9, None)
-    if rot_weight == 0.0:
-        assert j.success.all()
+    assert o.judge(o.refine(q0, T, rot_weight=0.0), T, 1e-9, None).success.all()
+    assert not o.judge(o.refine(q0, T, rot_weight=1.0), T, 1e-9, None).success.all()

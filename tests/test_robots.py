@@ -153,3 +153,26 @@ def test_cuda_robot_keeps_everything_on_the_device():
     assert res.success_rate >= 0.98
     with pytest.raises(InputTypeError, match="device"):
         r.fk(q.cpu())
+    with pytest.raises(InputTypeError, match="generator"):
+        r.sample(4, generator=torch.Generator())  # a CPU generator for a CUDA robot
+
+
+def test_devices_are_canonical_and_checked():
+    r = batchik.load_robot("ur5", device="cpu:0")
+    assert r.fk(r.sample(2, generator=0)).shape == (2, 4, 4)  # 'cpu:0' and 'cpu' are one device
+    with pytest.raises(InputTypeError, match="device"):
+        batchik.load_robot("ur5", device="nonsense")
+    if not torch.cuda.is_available():
+        with pytest.raises(InputTypeError, match="device: 'cuda'"):
+            batchik.load_robot("ur5", device="cuda")
+
+
+def test_duplicate_names_and_bad_frame_arguments_are_refused(tmp_path):
+    text = (DATA / "mimic.urdf").read_text().replace('name="l2"', 'name="l1"')
+    (tmp_path / "dup.urdf").write_text(text)
+    with pytest.raises(URDFError, match="duplicate link names"):
+        batchik.load_robot(tmp_path / "dup.urdf")
+    with pytest.raises(InputTypeError, match="base"):
+        batchik.load_robot("panda", base=5)
+    with pytest.raises(InputTypeError, match="ee"):
+        batchik.load_robot("panda", ee="")

@@ -49,7 +49,7 @@ def test_float64_end_to_end_reaches_machine_precision():
     res = batchik.solve(r, T, generator=0, pos_tol=1e-10, rot_tol=1e-10)
     assert res.q.dtype == torch.float64
     assert res.success_rate >= 0.995
-    assert float(res.pos_err[res.success].max()) < 1e-10
+    assert float(res.pos_err.median()) < 1e-12  # the polish goes far below the tolerance
 
 
 def test_same_generator_same_result_and_pose7_equals_matrix():
@@ -77,7 +77,8 @@ def test_result_shapes_and_all_seeds():
     assert res.pos_err.dtype == torch.float64
     # without early exit most seeds converge, and the verified mask agrees with the solver's
     assert res.all_success.float().mean() > 0.3
-    assert bool((res.all_success <= res.all_converged).all() or res.all_success.sum() >= res.all_converged.sum() - 2)
+    # converged in float32 at half the tolerances implies verified in float64 (bar float32 rounding)
+    assert int((res.all_converged & ~res.all_success).sum()) <= 2
     assert bool(r.within_limits(res.all_q).all())
     s = res.summary()
     assert s["targets"] == B and 0 <= s["success_rate"] <= 1 and s["total_s"] > 0
@@ -121,8 +122,9 @@ def test_position_only_solves_with_any_orientation():
     T = T.clone()
     T[:, :3, :3] = torch.eye(3)
     res = batchik.solve(r, T, rot_weight=0.0, generator=0)
-    assert res.success_rate >= 0.99
-    assert float(res.pos_err[res.success].max()) <= 1e-5
+    assert res.success_rate >= 0.99 and res.rot_tol is None
+    j = oracle("panda").judge(res.q.double().numpy(), T.double().numpy(), 1e-5, None)
+    np.testing.assert_array_equal(j.success, res.success.numpy())
     assert float(res.rot_err.median()) > 1e-2  # orientation was not asked for
 
 
@@ -131,16 +133,20 @@ def test_five_dof_arm_reaches_full_poses_exactly():
     _, T = _reachable(r, 200, seed=10)
     res = batchik.solve(r, T, generator=0)
     assert res.success_rate >= 0.995
-    assert float(res.rot_err[res.success].max()) <= 1e-4
+    assert float(res.rot_err.median()) <= 1e-6  # full 6-D poses reached exactly by 5 joints
 
 
 def test_chunking_gives_the_same_answers():
     r = robot("ur5", torch.float32)
     _, T = _reachable(r, 40, seed=11)
-    a = batchik.solve(r, T, generator=0)
-    b = batchik.solve(r, T, generator=0, max_problems=16)  # 2 targets x 8 seeds per chunk
-    assert a.success_rate >= 0.975 and b.success_rate >= 0.975
-    assert torch.equal(b.q, batchik.solve(r, T, generator=0, max_problems=16).q)
+    q0 = r.sample(40, generator=3)
+    a = batchik.solve(r, T, generator=0, initial_q=q0, seeds_per_target=1, restarts=False)
+    b = batchik.solve(r, T, generator=0, initial_q=q0, seeds_per_target=1, restarts=False, max_problems=7)
+    # with only user seeds and no random draws, chunking must not change a single answer
+    assert torch.equal(a.q, b.q) and torch.equal(a.success, b.success)
+    c = batchik.solve(r, T, generator=0, max_problems=16)  # 2 targets x 6 seeds per chunk
+    assert c.success_rate >= 0.975
+    assert torch.equal(c.q, batchik.solve(r, T, generator=0, max_problems=16).q)
 
 
 def test_single_pose_is_a_batch_of_one():
@@ -192,3 +198,14 @@ def test_continuous_joints_come_back_wrapped():
     assert res.success_rate >= 0.99
     cont = r.continuous
     assert bool((res.q[:, cont].abs() <= np.pi).all()) and bool((res.all_q[..., cont].abs() <= np.pi).all())
+
+
+def test_targets_that_require_grad_and_empty_batches():
+    r = robot("ur5", torch.float32)
+    _, T = _reachable(r, 5, seed=15)
+    res = batchik.solve(r, T.clone().requires_grad_(True), generator=0)
+    assert res.success.all()
+    with pytest.raises(InputError, match="empty batch"):
+        batchik.solve(r, torch.zeros(0, 4, 4))
+    with pytest.raises(InputError, match=r"expected shape \(B, 4, 4\) or \(B, 7\).*got \(2, 2, 7\)"):
+        batchik.solve(r, torch.zeros(2, 2, 7))

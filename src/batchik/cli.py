@@ -102,7 +102,8 @@ def _print_summary(robot, res, wall: float) -> None:
     n = int(s["targets"])
     print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}), {n} targets, "
           f"{res.all_q.shape[1]} seeds each, {robot.dtype}, {robot.device}")
-    print(f"  success    {100 * s['success_rate']:.2f}%  (pos_tol {res.pos_tol:g} m, rot_tol {res.rot_tol:g} rad, "
+    rot = "position only" if res.rot_tol is None else f"rot_tol {res.rot_tol:g} rad"
+    print(f"  success    {100 * s['success_rate']:.2f}%  (pos_tol {res.pos_tol:g} m, {rot}, "
           "judged by Pinocchio in float64)")
     if n:
         print(f"  pos_err    median {s['pos_err_median']:.2e} m   p99 {s['pos_err_p99']:.2e}   max {s['pos_err_max']:.2e}")
@@ -160,7 +161,7 @@ def _cmd_solve(args) -> None:
         ee=np.array(robot.ee),
         base=np.array(robot.base),
         pos_tol=np.array(res.pos_tol),
-        rot_tol=np.array(res.rot_tol),
+        rot_tol=np.array(np.nan if res.rot_tol is None else res.rot_tol),
     )
     tmp.replace(out)  # a complete file or none
     _print_summary(robot, res, wall)

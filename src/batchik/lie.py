@@ -274,7 +274,7 @@ def as_poses(
     """Validate target poses and return them as ``(..., 4, 4)`` homogeneous matrices.
 
     Accepts ``(..., 4, 4)`` matrices or ``(..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` as a tensor or an
-    array. Rejects non-finite values, quaternions of norm ~0, matrices whose rotation block is not
+    array. A quaternion of any non-zero norm is normalised (q and -q are the same rotation). Rejects non-finite values, quaternions of norm ~0, matrices whose rotation block is not
     a rotation (``|R^T R - I| > rot_tol`` or ``det R < 0``) or whose last row is not ``[0, 0, 0, 1]``.
     ``rot_tol`` defaults to 1e-5 (float32 rounding of a chain of transforms stays well below it, a
     scaled or sheared matrix does not). Accepted rotations are projected onto SO(3). The result has ``dtype`` and ``device`` when given, else those of the
@@ -303,7 +303,7 @@ def as_poses(
         raise InputError(
             f"{name}: expected shape (..., 4, 4) or (..., 7) [x, y, z, qx, qy, qz, qw], got {shape}"
         )
-    finite = torch.isfinite(t).reshape(*shape[: -2 if kind == "matrix" else -1], -1).all(-1)
+    finite = torch.isfinite(t).reshape(*shape[: -2 if kind == "matrix" else -1], 16 if kind == "matrix" else 7).all(-1)
     if not bool(finite.all()):
         bad = torch.nonzero(~finite)[0].tolist()
         raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {bad}")
@@ -321,7 +321,7 @@ def as_poses(
     R = t[..., :3, :3]
     eye = torch.eye(3, dtype=dtype, device=t.device)
     ortho = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
-    det = torch.linalg.det(R) if R.numel() else torch.ones(shape[:-2], dtype=dtype)
+    det = torch.linalg.det(R) if R.numel() else torch.ones(shape[:-2], dtype=dtype, device=t.device)
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=t.device)
     bottom_err = (t[..., 3, :] - bottom).abs().amax(dim=-1)
     bad_r = (ortho > tol) | (det < 0) | (bottom_err > tol)

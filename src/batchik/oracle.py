@@ -1,8 +1,9 @@
 """Pinocchio, in float64, as the ground truth: FK, Jacobians, final refinement and judging.
 
-The oracle builds a Pinocchio model from the robot's URDF, locks every joint that is not on the
-robot's base-to-end chain (``buildReducedModel``), and checks that the remaining joints are the
-robot's, by name and in order. Continuous joints, which Pinocchio stores as ``(cos, sin)``
+The oracle builds a Pinocchio model of the robot's whole URDF and holds every joint that is not
+on the robot's base-to-end chain at its neutral value; the chain's joints are found by name and
+read and written through index maps (``buildReducedModel`` is not used: it fails on URDFs where
+a link and a joint share a name, as in the SO-ARM100). Continuous joints, which Pinocchio stores as ``(cos, sin)``
 (``nq = 2``, ``nv = 1``), are converted here: callers only ever see one angle per joint.
 
 Poses are expressed in the robot's base link: ``baseMf = oMbase^-1 oMf``, where ``oMbase`` is
@@ -133,6 +134,7 @@ class Oracle:
         q: np.ndarray,
         targets: np.ndarray,
         *,
+        pos_weight: float = 1.0,
         rot_weight: float = 1.0,
         max_iters: int = 8,
         tol: float = 1e-10,
@@ -140,7 +142,8 @@ class Oracle:
     ) -> np.ndarray:
         """Polish ``q (B, dof)`` towards ``targets (B, 4, 4)`` with float64 damped Gauss-Newton.
 
-        The residual is ``log6(baseMdes^-1 baseMf)`` with Jacobian ``Jlog6 . J_local`` (position-only,
+        The residual is ``W log6(baseMdes^-1 baseMf)`` with Jacobian ``W Jlog6 . J_local``,
+        ``W = diag(pos_weight I3, rot_weight I3)`` as in the batched solver (position only,
         ``rot_weight == 0``: the base-frame position error with the position rows of the Jacobian).
         Every iterate is clamped into the joint limits and a step is kept only if it lowers the
         error, so the result is never worse than ``q``. Returns the refined ``(B, dof)``.
@@ -149,7 +152,7 @@ class Oracle:
         targets = np.asarray(targets, dtype=np.float64).reshape(-1, 4, 4)
         if len(q) != len(targets):
             raise InputError(f"q: {len(q)} configurations for {len(targets)} targets")
-        w = np.array([1.0, 1.0, 1.0] + [math.sqrt(rot_weight)] * 3)
+        w = np.array([pos_weight] * 3 + [rot_weight] * 3)  # the batched solver's weights
         des = [pin.SE3(t) for t in targets]
         n, dof = q.shape
         err = np.empty((n, 6))

@@ -13,7 +13,6 @@ from __future__ import annotations
 import copy
 import functools
 import io
-import logging
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -68,7 +67,9 @@ class Robot:
         ee: end frame (a link name).
         joint_names: ``(dof,)`` movable joints from base to ee; the order of ``q``.
         joint_types: ``(dof,)`` ``"revolute"``, ``"continuous"`` or ``"prismatic"``.
-        lower, upper: ``(dof,)`` limits [rad or m]; ``-inf`` / ``inf`` for continuous joints.
+        lower, upper: ``(dof,)`` limits [rad or m]; ``-inf`` / ``inf`` for continuous joints. In
+            float32 they are the URDF's values rounded, possibly 1 ulp outside them; ``solve``
+            rounds its answers so they stay inside the exact limits.
         lower64, upper64: the same limits exactly as the URDF gives them (float64), for the oracle.
         velocity_limits: ``(dof,)`` [rad/s or m/s] from the URDF (``inf`` where absent).
         constants: the chain's constant transforms (see :class:`ChainConstants`).
@@ -115,7 +116,7 @@ class Robot:
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> Robot:
         """A copy of this robot whose tensors have ``dtype`` and live on ``device``."""
         dtype = dtype or self.dtype
-        device = torch.device(device) if device is not None else self.device
+        device = canonical_device(device) if device is not None else self.device
         _check_dtype(dtype)
         src = self.source or self
         return replace(
@@ -147,8 +148,9 @@ class Robot:
         ``generator`` is a ``torch.Generator`` (on this robot's device) or an int seed; the same
         one gives the same draws.
         """
-        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
             raise InputError(f"n: expected a non-negative int, got {n!r}")
+        n = int(n)
         gen = make_generator(generator, self.device)
         lo, hi = self.sampling_bounds()
         u = torch.rand(n, self.dof, generator=gen, device=self.device, dtype=self.dtype)
@@ -178,9 +180,24 @@ class Robot:
         return jacobian(self, q)
 
 
+def canonical_device(device: torch.device | str) -> torch.device:
+    """``device`` with its index filled in (``"cuda"`` -> ``cuda:0``), checked to be usable here."""
+    try:
+        return torch.empty(0, device=torch.device(device)).device
+    except (RuntimeError, AssertionError, TypeError, ValueError, NotImplementedError) as exc:
+        raise InputTypeError(f"device: {device!r} is not usable here ({exc})".replace("\n", " ")) from exc
+
+
 def make_generator(generator: torch.Generator | int | None, device: torch.device) -> torch.Generator | None:
     """A ``torch.Generator`` on ``device`` from a generator, an int seed or ``None`` (global RNG)."""
-    if generator is None or isinstance(generator, torch.Generator):
+    if isinstance(generator, torch.Generator):
+        if generator.device.type != device.type:
+            raise InputTypeError(
+                f"generator: on {generator.device}, the robot on {device}; "
+                "pass torch.Generator(device=robot.device) or an int seed"
+            )
+        return generator
+    if generator is None:
         return generator
     if isinstance(generator, (int, np.integer)) and not isinstance(generator, bool):
         g = torch.Generator(device=device)
@@ -197,12 +214,6 @@ def _check_dtype(dtype: torch.dtype) -> None:
 def _read_urdf(xml: str, source: str):
     import yourdfpy
 
-    # yourdfpy reports some problems through logging and carries on; collect them to raise.
-    log = logging.getLogger("yourdfpy")
-    buf = io.StringIO()
-    handler = logging.StreamHandler(buf)
-    handler.setLevel(logging.ERROR)
-    log.addHandler(handler)
     try:
         urdf = yourdfpy.URDF.load(
             io.BytesIO(xml.encode()),
@@ -213,8 +224,6 @@ def _read_urdf(xml: str, source: str):
         )
     except Exception as exc:  # lxml, KeyError, ValueError...: all mean the file is not a usable URDF
         raise URDFError(f"urdf: cannot parse {source}: {type(exc).__name__}: {exc}") from exc
-    finally:
-        log.removeHandler(handler)
     if urdf.robot is None or not urdf.robot.links:
         raise URDFError(f"urdf: {source} has no <link>")
     return urdf
@@ -222,6 +231,10 @@ def _read_urdf(xml: str, source: str):
 
 def _chain_path(urdf, base: str, ee: str, source: str) -> list:
     robot = urdf.robot
+    for kind, names in (("link", [lk.name for lk in robot.links]), ("joint", [j.name for j in robot.joints])):
+        dup = sorted({x for x in names if names.count(x) > 1})
+        if dup:
+            raise URDFError(f"urdf: {source} has duplicate {kind} names {dup}")
     links = {link.name for link in robot.links}
     parent_joint: dict[str, object] = {}
     for j in robot.joints:
@@ -327,10 +340,10 @@ def load_robot(
     _check_dtype(dtype)
     if not isinstance(robot, (str, Path)):
         raise InputTypeError(f"robot: expected a robot name or a URDF path, got {type(robot).__name__}")
-    try:
-        device = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise InputTypeError(f"device: {device!r} is not a torch device") from exc
+    device = canonical_device(device)
+    for arg, value in (("ee", ee), ("base", base)):
+        if value is not None and (not isinstance(value, str) or not value):
+            raise InputTypeError(f"{arg}: expected a link name (non-empty str), got {value!r}")
     path = Path(robot)
     if path.suffix.lower() == ".urdf" or path.is_file():
         if not path.is_file():
@@ -442,4 +455,9 @@ def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device) -> R
         dtype=torch.float64,
         device=torch.device("cpu"),
     )
-    return robot.to(dtype=dtype, device=device)
+    robot = robot.to(dtype=dtype, device=device)
+    try:
+        robot.oracle  # Pinocchio must read the same URDF: fail here, not at the first solve
+    except Exception as exc:  # Pinocchio raises plain ValueError/RuntimeError for bad XML
+        raise URDFError(f"urdf: Pinocchio cannot build a model of {urdf_path}: {exc}") from exc
+    return robot

@@ -49,17 +49,22 @@ def solve(
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
     config = _config(config, settings)
-    if isinstance(targets, torch.Tensor) and targets.device != robot.device:
-        raise InputTypeError(
-            f"targets: on device {targets.device}, the robot on {robot.device}; move one of them"
-        )
+    if isinstance(targets, torch.Tensor):
+        if targets.device != robot.device:
+            raise InputTypeError(f"targets: on device {targets.device}, the robot on {robot.device}; move one of them")
+        targets = targets.detach()  # solutions carry no gradient (yet)
+    shape = tuple(np.shape(targets)) if not isinstance(targets, torch.Tensor) else tuple(targets.shape)
+    if shape not in ((4, 4), (7,)) and not (len(shape) == 3 and shape[1:] == (4, 4)) and not (
+        len(shape) == 2 and shape[1] == 7
+    ):
+        raise InputError(f"targets: expected shape (B, 4, 4) or (B, 7) [x, y, z, qx, qy, qz, qw], got {shape}")
     poses64 = as_poses(targets, dtype=torch.float64, device=robot.device)
     single = poses64.ndim == 2
     if single:
         poses64 = poses64[None]
-    if poses64.ndim != 3:
-        raise InputError(f"targets: expected (B, 4, 4) or (B, 7), got {tuple(poses64.shape)} after conversion")
     B = poses64.shape[0]
+    if B == 0:
+        raise InputError("targets: empty batch (B = 0); pass at least one pose")
     gen = make_generator(generator, robot.device)
     if initial_q is not None and single and isinstance(initial_q, torch.Tensor) and initial_q.ndim == 1:
         initial_q = initial_q[None]
@@ -142,7 +147,9 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
         seed = order[rows, rank].numpy()
         q = np.clip(_wrap_continuous(all_q64[rows, seed], robot), lo, hi)
         if cfg.refine:
-            q = oracle.refine(q, targets[rows], rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters)
+            q = oracle.refine(
+                q, targets[rows], pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters
+            )
         q_out = _round_inside(_wrap_continuous(q, robot), robot)
         t1 = time.perf_counter()
         verdict = oracle.judge(q_out.double().numpy(), targets[rows], cfg.pos_tol, rot_tol)
@@ -189,7 +196,7 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
         all_converged=lm.converged,
         all_success=all_success,
         pos_tol=cfg.pos_tol,
-        rot_tol=cfg.rot_tol,
+        rot_tol=rot_tol,
         config=cfg,
         timings={
             "iterate": t_iter - t_start,

@@ -20,7 +20,7 @@ class SolveConfig:
     seeding: str = "library"
     """Drawn seeds: ``"library"`` (half of them the configurations of a random library whose poses
     lie nearest each target, the rest uniform), ``"uniform"`` (i.i.d. in the limits) or ``"sobol"``
-    (scrambled Sobol points). Restarts always draw uniformly."""
+    (scrambled Sobol points). Restarts draw uniformly (Sobol with ``"sobol"``)."""
 
     library_size: int = 1024
     """Configurations in the ``"library"`` seeding's lookup table (drawn per solve)."""

@@ -19,7 +19,9 @@ iterations, lambda past ``max_damping``, or ``attempt_iters`` spent), or when th
 stalled problem of an unsolved target is re-seeded (``restarts``): each target keeps S problems
 going, drawing as many seeds as it needs. With ``stop_when_solved`` a target's problems all stop
 once one has converged, so solved targets cost nothing more; active problems are compacted every
-iteration.
+iteration. Once few problems are left (the hard tail), an iteration costs mostly its fixed
+overhead, so each unsolved target gets extra problems in spare slots; at the end a spare result
+that beats one of its target's S slots takes that slot's place.
 """
 
 from __future__ import annotations
@@ -180,7 +182,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
     # Per-problem records, written when a problem stops or restarts. Slots past N are spare: once
     # few problems are left, each costs almost nothing more than the iteration's fixed overhead, so
     # unsolved targets get extra problems there (a wider search for the hard tail).
-    spare = min(_TAIL_WIDTH, N) if cfg.restarts and cfg.stop_when_solved else 0
+    spare = _TAIL_WIDTH if cfg.restarts and cfg.stop_when_solved else 0
     best_q = torch.cat([q0.reshape(N, n), q0.new_zeros(spare, n)])
     best_pe = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
     best_re = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
@@ -290,13 +292,18 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
         re = torch.where(accept, re_t, re)
         cost = torch.where(accept, cost_t, cost)
 
-    if next_spare > N:  # a spare slot that beats its target's worst seed takes that seed's place
-        sc = best_score.view(-1)
+    if next_spare > N:  # a spare slot that beats its target's worst slot takes that slot's place
+        sc, tg = best_score.cpu(), slot_target.cpu()  # a short host loop over at most _TAIL_WIDTH slots
+        moves: dict[int, int] = {}  # slot -> the spare slot it takes; a later, better one wins
         for j in range(N, next_spare):
-            t = int(slot_target[j])
+            t = int(tg[j])
             worst = t * S + int(torch.argmax(sc[t * S : (t + 1) * S]))
             if sc[j] < sc[worst]:
-                best_q[worst], best_pe[worst], best_re[worst], sc[worst] = best_q[j], best_pe[j], best_re[j], sc[j]
+                sc[worst] = sc[j]
+                moves[worst] = j
+        if moves:
+            dst, src = (torch.tensor(list(m), device=device) for m in (moves.keys(), moves.values()))
+            best_q[dst], best_pe[dst], best_re[dst] = best_q[src], best_pe[src], best_re[src]
     best_q, best_pe, best_re = best_q[:N], best_pe[:N], best_re[:N]
     conv_all = best_pe <= ptol
     if not pos_only:

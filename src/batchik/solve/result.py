@@ -28,11 +28,15 @@ class IKResult:
         within_limits: ``(B,)`` bool.
         iterations: ``(B,)`` int64, LM iterations the target was worked on.
         seed_index: ``(B,)`` int64, which seed gave ``q``.
-        all_q: ``(B, S, dof)`` every seed's final solution (after restarts: the last attempt).
-        all_converged: ``(B, S)`` bool, seeds that met the tolerances in the solver's own dtype
-            (not verified; ``all_success`` is).
-        all_success: ``(B, S)`` bool from Pinocchio when ``judge_all_seeds`` was set, else None.
-        pos_tol, rot_tol: the tolerances ``success`` means [m], [rad].
+        all_q: ``(B, S, dof)`` per seed slot, the best configuration any problem run in that slot
+            reached (its seed, its restarts, and spare problems the solver gave a hard target),
+            unpolished, inside the robot's (dtype-rounded) limits, continuous joints wrapped.
+        all_converged: ``(B, S)`` bool, slots whose ``all_q`` met half the tolerances in the
+            solver's own dtype (not verified; ``all_success`` is).
+        all_success: ``(B, S)`` bool from Pinocchio when ``judge_all_seeds`` was set (for
+            ``all_q`` clipped and rounded into the exact limits), else None.
+        pos_tol, rot_tol: the tolerances ``success`` means [m], [rad]; ``rot_tol`` is None for a
+            position-only solve.
         config: the settings used.
         timings: seconds: ``"iterate"`` (validation, seeding, batched LM), ``"refine"`` (the
             Pinocchio polish), ``"judge"`` (the Pinocchio check) and ``"total"``.
@@ -49,7 +53,7 @@ class IKResult:
     all_converged: torch.Tensor
     all_success: torch.Tensor | None
     pos_tol: float
-    rot_tol: float
+    rot_tol: float | None
     config: SolveConfig
     timings: dict[str, float] = field(default_factory=dict)
 

@@ -43,13 +43,21 @@ def library_seeds(
 
     lib_q = random_seeds(robot, library_size, "uniform", generator)  # (M, dof)
     lib_T = robot.fk(lib_q)
-    p_t, p_l = poses[:, :3, 3].to(lib_T.dtype), lib_T[:, :3, 3]
-    # |dp|^2 + (rot_scale * angle)^2, with angle^2 ~ 8 (1 - |<q1, q2>|) (exact to 4th order); as
-    # matrix products, since B x M is large.
-    dist = (p_t * p_t).sum(-1)[:, None] + (p_l * p_l).sum(-1)[None, :] - 2 * p_t @ p_l.T  # (B, M)
-    cos_half = (matrix_to_quat(poses[:, :3, :3].to(lib_T.dtype)) @ matrix_to_quat(lib_T[:, :3, :3]).T).abs_()
-    dist.add_(cos_half.neg_().add_(1.0), alpha=8 * _ROT_SCALE**2)
-    idx = dist.topk(min(k, library_size), dim=1, largest=False).indices  # (B, k)
+    p_l = lib_T[:, :3, 3]
+    q_l = matrix_to_quat(lib_T[:, :3, :3])
+    k = min(k, library_size)
+    rows = max(1, 2**24 // library_size)  # targets per block: bounds the (rows, M) distance matrix
+    picks = []
+    for i in range(0, poses.shape[0], rows):
+        block = poses[i : i + rows].to(lib_T.dtype)
+        p_t = block[:, :3, 3]
+        # |dp|^2 + (rot_scale * angle)^2, with angle^2 ~ 8 (1 - |<q1, q2>|) (exact to 4th order),
+        # as matrix products since rows x M is large.
+        dist = (p_t * p_t).sum(-1)[:, None] + (p_l * p_l).sum(-1)[None, :] - 2 * p_t @ p_l.T
+        cos_half = (matrix_to_quat(block[:, :3, :3]) @ q_l.T).abs_()
+        dist.add_(cos_half.neg_().add_(1.0), alpha=8 * _ROT_SCALE**2)
+        picks.append(dist.topk(k, dim=1, largest=False).indices)  # (rows, k)
+    idx = torch.cat(picks)
     return lib_q[idx]
 
 
@@ -102,7 +110,7 @@ def make_seeds(
     n_drawn = max(seeds_per_target, k) - k
     parts = [] if user is None else [user]
     if method == "library" and n_drawn > 0:
-        n_near = (n_drawn + 1) // 2
+        n_near = min((n_drawn + 1) // 2, library_size)
         parts.append(library_seeds(robot, poses, n_near, library_size, generator))
         n_drawn -= n_near
         method = "uniform"
