@@ -203,6 +203,14 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
     e, J, pe, re = pose_residual(robot, q, R_des, p_des, weights, pos_only)
     cost = (e * e).sum(-1)
 
+    restart_seeding = "sobol" if cfg.seeding == "sobol" else "uniform"
+
+    def fresh(R, p):
+        """New random seeds for targets ``(R, p)`` and their residuals: q, e, J, pos_err, rot_err, cost."""
+        q_new = random_seeds(robot, len(R), restart_seeding, generator)
+        e_n, J_n, pe_n, re_n = pose_residual(robot, q_new, R, p, weights, pos_only)
+        return q_new, e_n, J_n, pe_n, re_n, (e_n * e_n).sum(-1)
+
     def record(mask):
         """Keep the stopping problems' state as their best if it beats what they had."""
         ids = idx[mask]
@@ -228,13 +236,8 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             record(stop)
         if restart is not None and bool(restart.any()):
             r = torch.nonzero(restart)[:, 0]
-            q[r] = random_seeds(robot, len(r), "sobol" if cfg.seeding == "sobol" else "uniform", generator)
-            lam[r] = cfg.init_damping
-            patience[r] = 0
-            age[r] = 0
-            e_r, J_r, pe_r, re_r = pose_residual(robot, q[r], R_des[r], p_des[r], weights, pos_only)
-            e[r], J[r], pe[r], re[r] = e_r, J_r, pe_r, re_r
-            cost[r] = (e_r * e_r).sum(-1)
+            q[r], e[r], J[r], pe[r], re[r], cost[r] = fresh(R_des[r], p_des[r])
+            lam[r], patience[r], age[r] = cfg.init_damping, 0, 0
             stop &= ~restart
         if last:
             break
@@ -253,15 +256,14 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             new_idx = torch.arange(next_spare, next_spare + k, device=device)
             next_spare += k
             slot_target[new_idx] = new_tgt
-            q_new = random_seeds(robot, k, "sobol" if cfg.seeding == "sobol" else "uniform", generator)
             R_new, p_new = poses[new_tgt, :3, :3], poses[new_tgt, :3, 3]
-            e_n, J_n, pe_n, re_n = pose_residual(robot, q_new, R_new, p_new, weights, pos_only)
+            q_new, e_n, J_n, pe_n, re_n, cost_n = fresh(R_new, p_new)
             idx, tgt, q = torch.cat([idx, new_idx]), torch.cat([tgt, new_tgt]), torch.cat([q, q_new])
             R_des, p_des = torch.cat([R_des, R_new]), torch.cat([p_des, p_new])
             lam = torch.cat([lam, torch.full((k,), cfg.init_damping, dtype=dtype, device=device)])
             patience, age = torch.cat([patience, patience.new_zeros(k)]), torch.cat([age, age.new_zeros(k)])
             e, J, pe, re = torch.cat([e, e_n]), torch.cat([J, J_n]), torch.cat([pe, pe_n]), torch.cat([re, re_n])
-            cost = torch.cat([cost, (e_n * e_n).sum(-1)])
+            cost = torch.cat([cost, cost_n])
         iterations[tgt] = it + 1
         age += 1
 
