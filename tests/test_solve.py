@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import batchik
 from batchik import InputError, InputTypeError, lie
@@ -209,3 +211,16 @@ def test_targets_that_require_grad_and_empty_batches():
         batchik.solve(r, torch.zeros(0, 4, 4))
     with pytest.raises(InputError, match=r"expected shape \(B, 4, 4\) or \(B, 7\).*got \(2, 2, 7\)"):
         batchik.solve(r, torch.zeros(2, 2, 7))
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.sampled_from(["panda", "ur5", "kinova", "so101", "tiago"]), st.integers(0, 2**31 - 1))
+def test_any_reachable_pose_is_solved_and_verified(name, seed):
+    """Property: FK of a random q is solved, and the verdict is Pinocchio's for the returned q."""
+    r = robot(name, torch.float32)
+    _, T = _reachable(r, 8, seed=seed)
+    res = batchik.solve(r, T, generator=seed)
+    assert res.success_rate >= 7 / 8
+    j = oracle(name).judge(res.q.double().numpy(), T.double().numpy(), 1e-5, 1e-4)
+    np.testing.assert_array_equal(j.success, res.success.numpy())
+    assert bool(r.within_limits(res.q).all())
