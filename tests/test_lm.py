@@ -5,8 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-import batchik
-from batchik import fk_and_jacobian, lie
+from batchik import lie
 from batchik.solve.config import SolveConfig
 from batchik.solve.lm import damped_step, lm_solve, pose_residual, spd_solve
 
