@@ -99,15 +99,11 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
     return replace(config, **settings) if settings else config
 
 
-def _scores(pe: torch.Tensor, re: torch.Tensor, cfg: SolveConfig) -> torch.Tensor:
-    s = pe / cfg.pos_tol
-    return s if cfg.position_only else torch.maximum(s, re / cfg.rot_tol)
-
-
 def _round_inside(q64: np.ndarray, robot: Robot) -> torch.Tensor:
-    """float64 solutions as the robot's dtype, rounded so they stay inside the exact limits."""
+    """float64 solutions as the robot's dtype (continuous joints wrapped to ``(-pi, pi]``), rounded
+    so they stay inside the exact limits; on the CPU."""
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-    q = torch.as_tensor(q64).to(robot.dtype)
+    q = _wrap_continuous(torch.as_tensor(q64), robot.continuous.cpu()).to(robot.dtype)
     back = q.double().numpy()
     over = torch.as_tensor(back > hi)
     under = torch.as_tensor(back < lo)
@@ -116,19 +112,11 @@ def _round_inside(q64: np.ndarray, robot: Robot) -> torch.Tensor:
     return q
 
 
-def _wrap_continuous(q: np.ndarray, robot: Robot) -> np.ndarray:
-    cont = np.array([t == "continuous" for t in robot.joint_types])
-    if cont.any():
-        q = q.copy()
-        q[..., cont] = np.arctan2(np.sin(q[..., cont]), np.cos(q[..., cont]))
-    return q
-
-
-def _wrap_continuous_torch(q: torch.Tensor, robot: Robot) -> torch.Tensor:
-    cont = robot.continuous
-    if not bool(cont.any()):
+def _wrap_continuous(q: torch.Tensor, continuous: torch.Tensor) -> torch.Tensor:
+    """``q (..., dof)`` with the ``continuous (dof,)`` joints wrapped to ``(-pi, pi]``."""
+    if not bool(continuous.any()):
         return q
-    return torch.where(cont, torch.atan2(torch.sin(q), torch.cos(q)), q)
+    return torch.where(continuous, torch.atan2(torch.sin(q), torch.cos(q)), q)
 
 
 def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float) -> IKResult:
@@ -136,8 +124,9 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
     B, S, dof = lm.q.shape
     targets = poses64.cpu().numpy()
     rot_tol = None if cfg.position_only else cfg.rot_tol
-    order = torch.argsort(_scores(lm.pos_err, lm.rot_err, cfg), dim=1).cpu()  # (B, S) best first
-    all_q64 = lm.q.double().cpu().numpy()
+    order = torch.argsort(cfg.score(lm.pos_err, lm.rot_err), dim=1).cpu()  # (B, S) best first
+    all_q = _wrap_continuous(lm.q, robot.continuous)
+    all_q64 = all_q.double().cpu().numpy()
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
 
     spent = {"refine": 0.0, "judge": 0.0}
@@ -145,12 +134,12 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
     def polish_and_judge(rows: np.ndarray, rank: int):
         t0 = time.perf_counter()
         seed = order[rows, rank].numpy()
-        q = np.clip(_wrap_continuous(all_q64[rows, seed], robot), lo, hi)
+        q = np.clip(all_q64[rows, seed], lo, hi)
         if cfg.refine:
             q = oracle.refine(
                 q, targets[rows], pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters
             )
-        q_out = _round_inside(_wrap_continuous(q, robot), robot)
+        q_out = _round_inside(q, robot)
         t1 = time.perf_counter()
         verdict = oracle.judge(q_out.double().numpy(), targets[rows], cfg.pos_tol, rot_tol)
         spent["refine"] += t1 - t0
@@ -168,7 +157,7 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
         if len(failed) == 0:
             break
         s2, q2, v2 = polish_and_judge(failed, rank)
-        better = v2.success | (_np_scores(v2.pos_err, v2.rot_err, cfg) < _np_scores(pos_err[failed], rot_err[failed], cfg))
+        better = v2.success | (cfg.score(v2.pos_err, v2.rot_err) < cfg.score(pos_err[failed], rot_err[failed]))
         take = failed[better]
         seed_index[take] = s2[better]
         q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]
@@ -178,7 +167,7 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
     all_success = None
     if cfg.judge_all_seeds:
         t_all = time.perf_counter()
-        flat = _round_inside(np.clip(_wrap_continuous(all_q64.reshape(-1, dof), robot), lo, hi), robot)
+        flat = _round_inside(np.clip(all_q64.reshape(-1, dof), lo, hi), robot)
         vj = oracle.judge(flat.double().numpy(), np.repeat(targets, S, axis=0), cfg.pos_tol, rot_tol)
         all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
         spent["judge"] += time.perf_counter() - t_all
@@ -192,7 +181,7 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
         within_limits=torch.as_tensor(within, device=dev),
         iterations=lm.iterations,
         seed_index=torch.as_tensor(seed_index, device=dev),
-        all_q=_wrap_continuous_torch(lm.q, robot),
+        all_q=all_q,
         all_converged=lm.converged,
         all_success=all_success,
         pos_tol=cfg.pos_tol,
@@ -205,8 +194,3 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
             "total": t_end - t_start,
         },
     )
-
-
-def _np_scores(pos_err: np.ndarray, rot_err: np.ndarray, cfg: SolveConfig) -> np.ndarray:
-    s = pos_err / cfg.pos_tol
-    return s if cfg.position_only else np.maximum(s, rot_err / cfg.rot_tol)

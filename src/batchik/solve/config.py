@@ -5,6 +5,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+import numpy as np
+import torch
+
 from ..errors import InputError
 
 __all__ = ["SolveConfig"]
@@ -93,6 +96,18 @@ class SolveConfig:
             raise InputError(f"rot_weight: expected a finite number >= 0, got {v!r}")
         if self.seeding not in ("library", "uniform", "sobol"):
             raise InputError(f"seeding: expected 'library', 'uniform' or 'sobol', got {self.seeding!r}")
+
+    def score(self, pos_err, rot_err):
+        """How far errors are from success, per problem: ``max(pos_err / pos_tol, rot_err / rot_tol)``
+        (the position term alone for a position-only solve); <= 1 means within tolerance.
+
+        Works on torch tensors and numpy arrays alike (same shape in, same shape out).
+        """
+        s = pos_err / self.pos_tol
+        if self.position_only:
+            return s
+        r = rot_err / self.rot_tol
+        return torch.maximum(s, r) if isinstance(s, torch.Tensor) else np.maximum(s, r)
 
     @property
     def position_only(self) -> bool:

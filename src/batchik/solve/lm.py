@@ -175,10 +175,6 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
     rtol = cfg.rot_tol * _CONVERGE_MARGIN
     min_damping = 1e-6 if dtype == torch.float32 else 1e-10
 
-    def score(pe, re):
-        s = pe / cfg.pos_tol
-        return s if pos_only else torch.maximum(s, re / cfg.rot_tol)
-
     # Per-problem records, written when a problem stops or restarts. Slots past N are spare: once
     # few problems are left, each costs almost nothing more than the iteration's fixed overhead, so
     # unsolved targets get extra problems there (a wider search for the hard tail).
@@ -214,7 +210,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
     def record(mask):
         """Keep the stopping problems' state as their best if it beats what they had."""
         ids = idx[mask]
-        sc = score(pe[mask], re[mask])
+        sc = cfg.score(pe[mask], re[mask])
         better = sc < best_score[ids]
         ids, sel = ids[better], torch.nonzero(mask)[:, 0][better]
         best_q[ids], best_pe[ids], best_re[ids], best_score[ids] = q[sel], pe[sel], re[sel], sc[better]
