@@ -7,9 +7,11 @@
 >>> res.success.float().mean()  # judged by Pinocchio in float64
 """
 
-from . import lie
+from . import datasets, lie
+from .datasets import DatasetInfo, VerifyReport, generate_dataset, read_dataset, verify_dataset
 from .errors import (
     BatchikError,
+    DatasetError,
     FrameNotFoundError,
     InputError,
     InputTypeError,
@@ -23,12 +25,16 @@ from .oracle import Judgement, Oracle
 from .registry import BUNDLED_ROBOTS, bundled_names, example_robot_data_dir
 from .robots import Robot, load_robot
 from .solve import IKResult, SolveConfig, solve
+from .solve.distinct import DistinctSolutions, distinct_solutions
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BUNDLED_ROBOTS",
     "BatchikError",
+    "DatasetError",
+    "DatasetInfo",
+    "DistinctSolutions",
     "FrameNotFoundError",
     "IKResult",
     "InputError",
@@ -41,12 +47,18 @@ __all__ = [
     "URDFError",
     "UnknownRobotError",
     "UnsupportedJointError",
+    "VerifyReport",
     "bundled_names",
+    "datasets",
+    "distinct_solutions",
     "example_robot_data_dir",
     "fk",
     "fk_and_jacobian",
+    "generate_dataset",
     "jacobian",
     "lie",
     "load_robot",
+    "read_dataset",
     "solve",
+    "verify_dataset",
 ]

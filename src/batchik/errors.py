@@ -19,6 +19,7 @@ __all__ = [
     "FrameNotFoundError",
     "URDFError",
     "UnsupportedJointError",
+    "DatasetError",
 ]
 
 
@@ -79,3 +80,8 @@ class FrameNotFoundError(RobotError):
         close = close_names(name, self.available)
         hint = f"close names: {', '.join(close)}" if close else f"links: {', '.join(self.available[:20])}"
         super().__init__(f"{argument}: no link named {name!r} in the URDF; {hint}")
+
+
+class DatasetError(BatchikError, ValueError):
+    """A dataset directory cannot be used as asked: not a dataset, a resume with other settings,
+    a missing or corrupt shard."""

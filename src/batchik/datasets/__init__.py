@@ -1,0 +1,39 @@
+"""IK datasets at scale: sharded Parquet files with a manifest, resumable, verified, on local or Ray workers.
+
+>>> import batchik
+>>> info = batchik.generate_dataset("panda", 200_000, "panda_ds")    # Parquet shards + manifest.json
+>>> report = batchik.verify_dataset("panda_ds")                      # every row re-judged in float64
+>>> table = batchik.read_dataset("panda_ds")                         # pyarrow.Table, target order
+
+Modules: ``settings`` (what decides the content, how it is cut into shards and pieces), ``schema``
+(columns and metadata), ``piece`` (the task: draw, solve, rows), ``manifest`` (atomic files, the
+record of finished shards), ``engines`` (inline, process pool, Ray), ``progress``, ``generate``
+(the driver and resume), ``verify``, ``read``.
+"""
+
+from .engines import ENGINES, make_engine
+from .generate import DatasetInfo, dataset_settings, generate_dataset
+from .manifest import Manifest, ShardRecord, read_manifest
+from .read import read_dataset
+from .schema import COLUMNS, column_numpy, shard_schema
+from .settings import DatasetSettings
+from .verify import RowFailure, VerifyReport, verify_dataset
+
+__all__ = [
+    "COLUMNS",
+    "ENGINES",
+    "DatasetInfo",
+    "DatasetSettings",
+    "Manifest",
+    "RowFailure",
+    "ShardRecord",
+    "VerifyReport",
+    "column_numpy",
+    "dataset_settings",
+    "generate_dataset",
+    "make_engine",
+    "read_dataset",
+    "read_manifest",
+    "shard_schema",
+    "verify_dataset",
+]

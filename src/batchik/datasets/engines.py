@@ -1,0 +1,133 @@
+"""Engines that run a dataset's pieces: inline, a local process pool, or Ray tasks.
+
+An engine takes ``(key, args)`` tasks and yields ``(key, fn(*args))`` as tasks finish, in any
+order, with at most ``window`` tasks in flight (so results waiting to be written stay bounded).
+Every engine runs the same pure task function, so the dataset does not depend on the engine.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+from ..errors import InputError
+
+__all__ = ["Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "make_engine", "ENGINES"]
+
+ENGINES = ("local", "ray")
+
+
+class Engine:
+    """Base class: ``run`` yields ``(key, result)`` pairs; ``close`` releases workers."""
+
+    workers: int = 1
+
+    def run(self, fn: Callable, tasks: Iterable[tuple[object, tuple]]) -> Iterator[tuple[object, object]]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> Engine:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def window(self) -> int:
+        """Tasks kept in flight: two per worker, so no worker waits for the driver."""
+        return 2 * self.workers
+
+
+class InlineEngine(Engine):
+    """Runs the tasks one after the other in this process (``--workers 1``)."""
+
+    def run(self, fn, tasks):
+        for key, args in tasks:
+            yield key, fn(*args)
+
+
+class LocalPoolEngine(Engine):
+    """A pool of ``workers`` processes on this machine (started with ``spawn``: no forked torch state)."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def run(self, fn, tasks):
+        tasks = iter(tasks)
+        pending: dict = {}
+        while True:
+            for key, args in tasks:
+                pending[self._pool.submit(fn, *args)] = key
+                if len(pending) >= self.window:
+                    break
+            if not pending:
+                return
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                yield pending.pop(fut), fut.result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayEngine(Engine):
+    """Ray tasks of one CPU each, on the cluster at ``address`` or on a local Ray started here.
+
+    A local Ray gets ``workers`` CPUs (default: this machine's CPU count). When Ray is already
+    initialised in this process, that session is used and left running.
+    """
+
+    def __init__(self, workers: int | None, address: str | None):
+        try:
+            import ray
+        except ImportError as exc:
+            raise InputError("engine: 'ray' needs the ray package: pip install 'batchik[ray]'") from exc
+        self._ray = ray
+        self._owns_session = not ray.is_initialized()
+        if self._owns_session:
+            if address is None:
+                ray.init(num_cpus=workers or os.cpu_count() or 1, include_dashboard=False)
+            else:
+                ray.init(address=address)
+        self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self._remote: dict = {}
+
+    def run(self, fn, tasks):
+        ray = self._ray
+        remote = self._remote.setdefault(fn, ray.remote(num_cpus=1)(fn))
+        tasks = iter(tasks)
+        pending: dict = {}
+        while True:
+            for key, args in tasks:
+                pending[remote.remote(*args)] = key
+                if len(pending) >= self.window:
+                    break
+            if not pending:
+                return
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                yield pending.pop(ref), ray.get(ref)
+
+    def close(self) -> None:
+        if self._owns_session:
+            self._ray.shutdown()
+
+
+def make_engine(engine: str, workers: int | None = None, address: str | None = None) -> Engine:
+    """An engine by name: ``"local"`` (``workers`` processes; 1 runs inline; default: the CPU
+    count) or ``"ray"`` (``address`` of a cluster, or a local Ray with ``workers`` CPUs)."""
+    if engine not in ENGINES:
+        raise InputError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
+    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
+        raise InputError(f"workers: expected an int >= 1, got {workers!r}")
+    if address is not None and engine != "ray":
+        raise InputError(f"address: only the ray engine connects to a cluster, got engine {engine!r}")
+    if engine == "ray":
+        return RayEngine(workers, address)
+    workers = workers or os.cpu_count() or 1
+    return InlineEngine() if workers == 1 else LocalPoolEngine(workers)

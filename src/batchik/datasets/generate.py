@@ -1,0 +1,325 @@
+"""``generate_dataset``: solve ``n`` targets into a sharded Parquet dataset, resumable at any point."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from ..errors import DatasetError, InputError, InputTypeError
+from ..lie import as_poses, matrix_to_pose7
+from ..robots import Robot, load_robot
+from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
+from ..solve.config import SolveConfig
+from .engines import make_engine
+from .manifest import (
+    MANIFEST,
+    Manifest,
+    file_sha256,
+    read_manifest,
+    remove_temporaries,
+    write_manifest,
+    write_shard,
+)
+from .piece import solve_piece
+from .progress import PROGRESS_MODES, Progress
+from .schema import shard_schema
+from .settings import SOLUTION_MODES, DatasetSettings, sha256_text
+
+__all__ = ["generate_dataset", "DatasetInfo", "dataset_settings"]
+
+DEFAULT_SEEDS_ALL = 32
+"""Seeds per target with ``solutions="all"`` (``"best"`` uses :class:`SolveConfig`'s default)."""
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """What :func:`generate_dataset` left in the directory, and what this run did.
+
+    Attributes:
+        path: the dataset directory.
+        settings: its recorded settings.
+        targets, rows, solved: totals over the finished dataset (solved: targets with at least
+            one successful row).
+        shards_written, shards_kept: shards this run generated, and finished ones it resumed from.
+        rows_written: rows this run generated.
+        elapsed_s: wall time of this run [s]; ``rows_per_s`` = rows_written / elapsed_s.
+    """
+
+    path: Path
+    settings: DatasetSettings
+    targets: int
+    rows: int
+    solved: int
+    shards_written: int
+    shards_kept: int
+    rows_written: int
+    elapsed_s: float
+
+    @property
+    def rows_per_s(self) -> float:
+        return self.rows_written / self.elapsed_s if self.elapsed_s > 0 else float("nan")
+
+    @property
+    def success_rate(self) -> float:
+        return self.solved / self.targets if self.targets else float("nan")
+
+
+def _robot_source(robot: Robot) -> str:
+    """How workers load ``robot``: its bundled name when it is one, else its URDF path."""
+    spec = BUNDLED_ROBOTS.get(robot.name)
+    if spec is not None and robot.urdf_path == (example_robot_data_dir() / spec.urdf).resolve():
+        return robot.name
+    if robot.urdf_path is None:
+        raise InputError("robot: a robot built from a URDF string cannot be reloaded by workers; pass a file")
+    return str(robot.urdf_path)
+
+
+def _check_int(name: str, v, least: int) -> int:
+    if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < least:
+        raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
+    return int(v)
+
+
+def _targets7(targets, device: torch.device) -> np.ndarray:
+    """User targets as ``(N, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]`` (validated, unit quaternions)."""
+    if isinstance(targets, (str, Path)):
+        path = Path(targets)
+        if not path.is_file():
+            raise InputError(f"targets: no file {str(path)!r}")
+        try:
+            targets = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise InputError(f"targets: cannot read {str(path)!r} as .npy: {exc}") from exc
+    poses = as_poses(targets, dtype=torch.float64, device=device)
+    if poses.ndim != 3 or len(poses) == 0:
+        raise InputError(f"targets: expected (N, 4, 4) or (N, 7) poses with N >= 1, got shape {tuple(poses.shape)}")
+    return matrix_to_pose7(poses).cpu().numpy()
+
+
+def dataset_settings(
+    robot: str | Path | Robot,
+    n: int | None,
+    *,
+    targets: np.ndarray | str | Path | None = None,
+    shard_size: int = 100_000,
+    batch_size: int = 5_000,
+    solutions: str = "best",
+    seeds_per_target: int | None = None,
+    seed: int = 0,
+    ee: str | None = None,
+    base: str | None = None,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+    distinct_tol: float = 1e-3,
+    config: SolveConfig | None = None,
+    **solve_settings,
+) -> tuple[DatasetSettings, np.ndarray | None]:
+    """The :class:`DatasetSettings` of a run (see :func:`generate_dataset` for the arguments) and
+    the user's targets as ``(n, 7)`` float64, or None when targets are drawn."""
+    if isinstance(robot, Robot):
+        dtype, device = dtype or robot.dtype, device or robot.device
+        r = load_robot(_robot_source(robot), ee=ee or robot.ee, base=base or robot.base, dtype=dtype, device=device)
+    elif isinstance(robot, (str, Path)):
+        dtype, device = dtype or torch.float32, device or "cpu"
+        r = load_robot(robot, ee=ee, base=base, dtype=dtype, device=device)
+    else:
+        raise InputTypeError(f"robot: expected a Robot, a bundled name or a URDF path, got {type(robot).__name__}")
+    device = r.device
+    if solutions not in SOLUTION_MODES:
+        raise InputError(f"solutions: expected 'best' or 'all', got {solutions!r}")
+    seed = _check_int("seed", seed, 0)
+    target7 = None
+    if targets is not None:
+        target7 = _targets7(targets, device)
+        if n is None:
+            n = len(target7)
+        if _check_int("n", n, 1) > len(target7):
+            raise InputError(f"n: {n} targets asked for, the targets hold {len(target7)}")
+        target7 = target7[:n]
+    elif n is None:
+        raise InputError("n: the number of targets is needed when no targets are given")
+    n = _check_int("n", n, 1)
+    shard_size = _check_int("shard_size", shard_size, 1)
+    batch_size = min(_check_int("batch_size", batch_size, 1), shard_size)
+    if not isinstance(distinct_tol, (int, float)) or isinstance(distinct_tol, bool) or not (
+        math.isfinite(distinct_tol) and distinct_tol > 0
+    ):
+        raise InputError(f"distinct_tol: expected a finite distance > 0 [rad or m], got {distinct_tol!r}")
+    cfg = config if config is not None else SolveConfig()
+    if not isinstance(cfg, SolveConfig):
+        raise InputTypeError(f"config: expected a SolveConfig, got {type(cfg).__name__}")
+    if solutions == "all":
+        # Every seed runs to its own convergence: the point is to find the other branches too.
+        cfg = replace(cfg, stop_when_solved=False, seeds_per_target=DEFAULT_SEEDS_ALL)
+    if seeds_per_target is not None:
+        solve_settings["seeds_per_target"] = seeds_per_target
+    unknown = sorted(set(solve_settings) - set(SolveConfig.field_names()))
+    if unknown:
+        raise InputTypeError(f"generate_dataset: unknown setting(s) {unknown}; SolveConfig has "
+                             f"{', '.join(SolveConfig.field_names())}")
+    cfg = replace(cfg, **solve_settings)
+    from .. import __version__
+
+    settings = DatasetSettings(
+        robot=_robot_source(r),
+        urdf_sha256=sha256_text(r.urdf_xml),
+        ee=r.ee,
+        base=r.base,
+        joint_names=tuple(r.joint_names),
+        dtype=str(dtype).removeprefix("torch."),
+        device=str(device),
+        n=n,
+        shard_size=shard_size,
+        batch_size=batch_size,
+        solutions=solutions,
+        seed=seed,
+        targets_sha256=None if target7 is None else sha256_text(np.ascontiguousarray(target7).tobytes()),
+        distinct_tol=float(distinct_tol),
+        solve=cfg,
+        batchik_version=__version__,
+    )
+    return settings, target7
+
+
+def _open(directory: Path, settings: DatasetSettings) -> tuple[Manifest, int]:
+    """The manifest to continue from (a new one for a new dataset), and how many finished shards
+    it keeps; refuses a directory of something else or of other settings."""
+    if (directory / MANIFEST).is_file():
+        manifest = read_manifest(directory)
+        diff = manifest.settings.differences(settings)
+        if diff:
+            raise DatasetError(
+                f"out: {str(directory)!r} holds a dataset made with other settings; refusing to resume it "
+                f"(recorded != asked: {'; '.join(diff)}). Use another --out directory, or the same settings."
+            )
+        remove_temporaries(directory)
+        kept = {}
+        for i, rec in manifest.shards.items():
+            path = directory / rec.file
+            if path.is_file() and file_sha256(path) == rec.sha256:
+                kept[i] = rec  # a shard whose file is gone or altered is made again
+        return Manifest(settings, kept), len(kept)
+    if directory.exists() and (not directory.is_dir() or any(directory.iterdir())):
+        raise DatasetError(f"out: {str(directory)!r} exists and is not a batchik dataset (no {MANIFEST}); "
+                           "give a new or empty directory")
+    directory.mkdir(parents=True, exist_ok=True)
+    return Manifest(settings), 0
+
+
+def generate_dataset(
+    robot: str | Path | Robot,
+    n: int | None,
+    out: str | Path,
+    *,
+    targets: np.ndarray | str | Path | None = None,
+    shard_size: int = 100_000,
+    batch_size: int = 5_000,
+    solutions: str = "best",
+    seeds_per_target: int | None = None,
+    seed: int = 0,
+    ee: str | None = None,
+    base: str | None = None,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+    engine: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    distinct_tol: float = 1e-3,
+    config: SolveConfig | None = None,
+    progress: str = "auto",
+    **solve_settings,
+) -> DatasetInfo:
+    """Solve IK for ``n`` targets and write them as a sharded Parquet dataset in ``out``.
+
+    Running it again with the same arguments on the same ``out`` resumes where a killed run
+    stopped and leaves exactly the dataset an uninterrupted run would have (same rows, order and
+    values); a directory made with other settings is refused with :class:`DatasetError`.
+
+    Args:
+        robot: a bundled name, a URDF path or a :class:`Robot` (workers reload it by name or path).
+        n: number of targets; with ``targets``, the first ``n`` of them (None: all).
+        out: the dataset directory (created; must be new, empty, or this dataset's).
+        targets: ``(N, 4, 4)`` / ``(N, 7)`` ``[x, y, z, qx, qy, qz, qw]`` poses [m] of the end frame
+            in the base frame, or a ``.npy`` file of them; None draws reachable targets, the FK
+            (float64) of configurations uniform in the joint limits.
+        shard_size: targets per Parquet shard.
+        batch_size: targets per task (one batched solve); part of the settings, since each
+            task's random draws are its own.
+        solutions: ``"best"``: one row per target (its best solution; failed targets keep their
+            row with ``success`` False). ``"all"``: every distinct successful solution among the
+            seeds (each seed polished and judged by Pinocchio in float64, deduplicated within
+            ``distinct_tol``, continuous joints modulo 2 pi), each a row with its
+            ``solution_index``; a target with none keeps one failed row.
+        seeds_per_target: seeds per target (default: 6 for ``"best"``, 32 for ``"all"``).
+        seed: root of all randomness (targets and solver seeds of piece ``p`` of shard ``s``
+            derive from ``(seed, s, p)``).
+        ee, base, dtype, device: the chain, the solver's dtype and its torch device (default: the
+            robot's when ``robot`` is a Robot, else float32 on the CPU).
+        engine: ``"local"`` (a process pool of ``workers``, default the CPU count; 1 runs in this
+            process) or ``"ray"`` (``address`` of a cluster, else a local Ray of ``workers`` CPUs).
+        distinct_tol: [rad or m], see ``solutions``.
+        config, solve_settings: the :class:`SolveConfig` of the solves, and fields overriding it.
+        progress: ``"auto"`` (a bar on a terminal, log lines otherwise), ``"bar"``, ``"log"``, ``"none"``.
+
+    Returns:
+        :class:`DatasetInfo` with the totals and this run's rate.
+
+    Each task runs torch on one thread, so results are bit-identical across engines and resumes
+    on the CPU (CUDA kernels are not guaranteed to be deterministic).
+    """
+    t0 = time.perf_counter()
+    if progress not in PROGRESS_MODES:
+        raise InputError(f"progress: expected one of {', '.join(PROGRESS_MODES)}, got {progress!r}")
+    settings, target7 = dataset_settings(
+        robot, n, targets=targets, shard_size=shard_size, batch_size=batch_size, solutions=solutions,
+        seeds_per_target=seeds_per_target, seed=seed, ee=ee, base=base, dtype=dtype, device=device,
+        distinct_tol=distinct_tol, config=config, **solve_settings,
+    )
+    directory = Path(out)
+    manifest, kept = _open(directory, settings)
+    write_manifest(directory, manifest)  # a run killed before its first shard still records its settings
+
+    todo = [s for s in range(settings.n_shards) if s not in manifest.shards]
+    pieces = {s: settings.pieces(s) for s in todo}
+    tasks = (
+        ((s, p), (settings, s, p, None if target7 is None else target7[a:b]))
+        for s in todo
+        for p, (a, b) in enumerate(pieces[s])
+    )
+    bar = Progress(settings.n, manifest.targets, manifest.rows, manifest.solved, mode=progress)
+    waiting: dict[int, dict[int, pa.Table]] = {s: {} for s in todo}
+    written = rows_written = 0
+    try:
+        with make_engine(engine, workers, address) as eng:
+            for (s, p), table in eng.run(solve_piece, tasks):
+                waiting[s][p] = table
+                solved = len(np.unique(table.column("target_index").to_numpy()[table.column("success").to_numpy()]))
+                bar.update(pieces[s][p][1] - pieces[s][p][0], table.num_rows, solved)
+                if len(waiting[s]) == len(pieces[s]):
+                    parts = waiting.pop(s)
+                    shard = pa.concat_tables([parts[i] for i in range(len(parts))])
+                    shard = shard.replace_schema_metadata(shard_schema(settings, s).metadata)
+                    manifest = manifest.with_shard(write_shard(directory, s, shard))
+                    write_manifest(directory, manifest)
+                    written += 1
+                    rows_written += shard.num_rows
+    finally:
+        bar.close()
+    return DatasetInfo(
+        path=directory,
+        settings=settings,
+        targets=manifest.targets,
+        rows=manifest.rows,
+        solved=manifest.solved,
+        shards_written=written,
+        shards_kept=kept,
+        rows_written=rows_written,
+        elapsed_s=time.perf_counter() - t0,
+    )
+

@@ -1,0 +1,126 @@
+"""``DatasetSettings``: everything that decides a dataset's content, and how it is split into work.
+
+A dataset of ``n`` targets is cut into shards of ``shard_size`` targets (one Parquet file each), and
+each shard into pieces of ``batch_size`` targets (one task for an engine, one batched solve). The
+randomness of a piece (its targets and its solver seeds) derives from ``(seed, shard, piece)`` only,
+so pieces can run anywhere, in any order, and a resumed run repeats exactly what an uninterrupted
+one would have done.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+from ..solve.config import SolveConfig
+
+__all__ = ["DatasetSettings", "SOLUTION_MODES", "piece_seeds", "sha256_text"]
+
+SOLUTION_MODES = ("best", "all")
+
+
+@dataclass(frozen=True)
+class DatasetSettings:
+    """The recorded settings of a dataset (the manifest's ``"settings"``); a resume must match them.
+
+    Attributes:
+        robot: a bundled robot name or the URDF path the workers load.
+        urdf_sha256: SHA-256 of the URDF text (workers check it: same robot everywhere).
+        ee, base: end frame and base link of the chain; targets are ``ee`` poses in ``base``.
+        joint_names: ``(dof,)`` the order of the ``q`` column.
+        dtype: the solver's dtype, ``"float32"`` or ``"float64"``.
+        device: the solver's torch device (``"cpu"``, ``"cuda:0"``...).
+        n: number of targets (rows with ``solutions="best"``; at least as many with ``"all"``).
+        shard_size: targets per shard (per Parquet file).
+        batch_size: targets per piece (one engine task, one batched solve).
+        solutions: ``"best"`` (one row per target) or ``"all"`` (every distinct solution found).
+        seed: the root of every random draw.
+        targets_sha256: SHA-256 of the user's ``(n, 7)`` float64 targets; ``None`` when targets
+            are drawn (FK of configurations uniform in the limits).
+        distinct_tol: with ``solutions="all"``, two solutions closer than this (largest joint
+            difference, continuous joints modulo 2 pi) are one [rad or m].
+        solve: the :class:`SolveConfig` of every piece's solve.
+        batchik_version: the version that wrote the dataset.
+    """
+
+    robot: str
+    urdf_sha256: str
+    ee: str
+    base: str
+    joint_names: tuple[str, ...]
+    dtype: str
+    device: str
+    n: int
+    shard_size: int
+    batch_size: int
+    solutions: str
+    seed: int
+    targets_sha256: str | None
+    distinct_tol: float
+    solve: SolveConfig
+    batchik_version: str
+
+    @property
+    def dof(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def n_shards(self) -> int:
+        return math.ceil(self.n / self.shard_size)
+
+    def shard_range(self, shard: int) -> tuple[int, int]:
+        """Global target indices ``[start, stop)`` of a shard."""
+        start = shard * self.shard_size
+        return start, min(self.n, start + self.shard_size)
+
+    def pieces(self, shard: int) -> list[tuple[int, int]]:
+        """Global target ranges ``[start, stop)`` of a shard's pieces, in order."""
+        start, stop = self.shard_range(shard)
+        return [(a, min(stop, a + self.batch_size)) for a in range(start, stop, self.batch_size)]
+
+    def to_json(self) -> dict:
+        """A JSON-ready dict (the solve config as a dict of its fields)."""
+        d = asdict(self)
+        d["joint_names"] = list(self.joint_names)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> DatasetSettings:
+        names = {f.name for f in fields(cls)}
+        d = {k: v for k, v in d.items() if k in names}
+        d["joint_names"] = tuple(d["joint_names"])
+        d["solve"] = SolveConfig(**d["solve"])
+        return cls(**d)
+
+    def differences(self, other: DatasetSettings) -> list[str]:
+        """``"key: this != other"`` for every setting that differs (solve fields as ``solve.x``)."""
+        a, b = _flat(self.to_json()), _flat(other.to_json())
+        return [f"{k}: {a.get(k)!r} != {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def piece_seeds(seed: int, shard: int, piece: int) -> tuple[int, int]:
+    """Two independent 63-bit seeds (targets, solver) of a piece, from ``(seed, shard, piece)`` only."""
+    a, b = np.random.SeedSequence([seed, shard, piece]).generate_state(2, dtype=np.uint64)
+    return int(a >> np.uint64(1)), int(b >> np.uint64(1))
+
+
+def sha256_text(text: str | bytes) -> str:
+    return hashlib.sha256(text.encode() if isinstance(text, str) else text).hexdigest()
+
+
+def canonical_json(obj) -> str:
+    return json.dumps(obj, sort_keys=True, indent=1)

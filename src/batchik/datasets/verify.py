@@ -1,0 +1,200 @@
+"""``verify_dataset``: re-check every row of a dataset with Pinocchio in float64."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from ..errors import DatasetError
+from ..lie import pose7_to_matrix
+from .manifest import file_sha256, read_manifest, shard_file
+from .piece import dataset_robot
+from .schema import COLUMNS, column_numpy, shard_schema
+
+__all__ = ["verify_dataset", "VerifyReport", "RowFailure"]
+
+_ERR_AGREE = 1e-9
+"""Recorded and recomputed errors agree to this [m, rad] (both are Pinocchio float64 of the same q)."""
+
+
+@dataclass(frozen=True)
+class RowFailure:
+    """A row that fails its recorded tolerance or whose recorded values are not what Pinocchio finds."""
+
+    shard: int
+    target_index: int
+    solution_index: int
+    pos_err: float
+    rot_err: float
+    reason: str
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """The outcome of :func:`verify_dataset`.
+
+    Attributes:
+        path: the dataset directory.
+        n_shards: shards the dataset has (finished or not).
+        shards_checked: shards read and re-judged.
+        bad_shards: ``{shard: reason}`` missing, altered (hash), unreadable or malformed shards,
+            and the shards not finished yet.
+        rows, targets: rows and distinct targets re-judged.
+        solved_targets: targets with at least one row that succeeds on re-judging.
+        recorded_failures: rows recorded with ``success`` False (failed targets keep a row).
+        failures: rows recorded as successes that fail the recorded tolerances now, and rows
+            whose recorded ``success``/``pos_err``/``rot_err`` disagree with Pinocchio's
+            (first 100 listed; ``n_failures`` counts all).
+        pos_err, rot_err: percentiles ``{"p50", "p90", "p99", "max"}`` of the recomputed errors
+            of all rows [m], [rad].
+        pos_tol, rot_tol: the recorded tolerances.
+    """
+
+    path: Path
+    n_shards: int
+    shards_checked: int
+    bad_shards: dict[int, str]
+    rows: int
+    targets: int
+    solved_targets: int
+    recorded_failures: int
+    n_failures: int
+    failures: list[RowFailure] = field(default_factory=list)
+    pos_err: dict[str, float] = field(default_factory=dict)
+    rot_err: dict[str, float] = field(default_factory=dict)
+    pos_tol: float = float("nan")
+    rot_tol: float | None = None
+
+    @property
+    def ok(self) -> bool:
+        """True when every shard is there and intact and every row is what it says."""
+        return not self.bad_shards and self.n_failures == 0
+
+    def lines(self) -> list[str]:
+        """A human-readable report."""
+        rot = "position only" if self.rot_tol is None else f"rot_tol {self.rot_tol:g} rad"
+        out = [
+            f"dataset {self.path}: {self.shards_checked}/{self.n_shards} shards checked, {self.rows:,} rows, "
+            f"{self.targets:,} targets (pos_tol {self.pos_tol:g} m, {rot}; re-judged by Pinocchio in float64)",
+            f"  solved     {self.solved_targets:,} targets"
+            + (f" ({100 * self.solved_targets / self.targets:.2f}%)" if self.targets else "")
+            + f"; {self.recorded_failures:,} rows recorded as failed",
+        ]
+        for name, unit, p in (("pos_err", "m", self.pos_err), ("rot_err", "rad", self.rot_err)):
+            if p:
+                out.append(f"  {name:10} p50 {p['p50']:.2e} {unit}  p90 {p['p90']:.2e}  p99 {p['p99']:.2e}  "
+                           f"max {p['max']:.2e}")
+        for s, why in sorted(self.bad_shards.items()):
+            out.append(f"  BAD SHARD  {s}: {why}")
+        for f in self.failures:
+            out.append(f"  BAD ROW    shard {f.shard}, target {f.target_index}, solution {f.solution_index}: "
+                       f"{f.reason} (pos_err {f.pos_err:.3e} m, rot_err {f.rot_err:.3e} rad)")
+        if self.n_failures > len(self.failures):
+            out.append(f"  ... {self.n_failures - len(self.failures)} more bad rows")
+        out.append("  OK" if self.ok else f"  FAILED: {len(self.bad_shards)} bad shards, {self.n_failures} bad rows")
+        return out
+
+
+def _check_structure(table: pa.Table, settings, shard: int) -> str | None:
+    """Why a shard's table is not the shard it should be, or None."""
+    expected = shard_schema(settings, shard)
+    if not table.schema.equals(expected, check_metadata=False):
+        return f"schema {table.schema.names} is not the dataset's {list(COLUMNS)}"
+    meta = table.schema.metadata or {}
+    if meta.get(b"batchik.joint_names") != expected.metadata[b"batchik.joint_names"]:
+        return "its batchik.joint_names metadata is not the manifest's"
+    start, stop = settings.shard_range(shard)
+    ti = column_numpy(table, "target_index")
+    si = column_numpy(table, "solution_index")
+    targets = np.unique(ti)
+    if len(ti) and (np.any(np.diff(ti) < 0) or targets[0] != start or targets[-1] != stop - 1
+                    or len(targets) != stop - start):
+        return f"target_index does not run through {start}..{stop - 1} in order"
+    first = np.r_[True, ti[1:] != ti[:-1]] if len(ti) else np.zeros(0, bool)
+    run_start = np.maximum.accumulate(np.where(first, np.arange(len(ti)), 0)) if len(ti) else first
+    if np.any(si != np.arange(len(ti)) - run_start):
+        return "solution_index is not 0, 1, ... within each target (rows doubled or lost)"
+    return None
+
+
+def verify_dataset(directory: str | Path) -> VerifyReport:
+    """Re-check every row of the dataset in ``directory`` with Pinocchio in float64.
+
+    Each finished shard's file must exist, match the SHA-256 in the manifest, read as Parquet in
+    the dataset's schema and hold the shard's targets in order; each row's ``q`` is re-judged
+    against its ``target`` at the recorded tolerances. Raises :class:`DatasetError` only when
+    ``directory`` is not a dataset; everything else is reported.
+    """
+    directory = Path(directory)
+    manifest = read_manifest(directory)
+    st = manifest.settings
+    cfg = st.solve
+    rot_tol = None if cfg.position_only else cfg.rot_tol
+    oracle = dataset_robot(st.robot, st.ee, st.base, "float64", "cpu", st.urdf_sha256).oracle
+    bad: dict[int, str] = {}
+    failures: list[RowFailure] = []
+    n_failures = rows = n_targets = solved = recorded_failed = checked = 0
+    pos_all, rot_all = [], []
+    for s in range(st.n_shards):
+        rec = manifest.shards.get(s)
+        if rec is None:
+            bad[s] = "not finished (missing from the manifest)"
+            continue
+        path = directory / rec.file
+        if rec.file != shard_file(s) or not path.is_file():
+            bad[s] = f"file {rec.file} is missing"
+            continue
+        if file_sha256(path) != rec.sha256:
+            bad[s] = f"file {rec.file} was altered (SHA-256 differs from the manifest's)"
+            continue
+        try:
+            table = pq.read_table(path)
+        except (pa.ArrowException, OSError) as exc:
+            bad[s] = f"file {rec.file} is not readable Parquet: {exc}"
+            continue
+        why = _check_structure(table, st, s)
+        if why is None and table.num_rows != rec.rows:
+            why = f"{table.num_rows} rows, the manifest says {rec.rows}"
+        if why is not None:
+            bad[s] = why
+            continue
+        checked += 1
+        q = column_numpy(table, "q")
+        T = pose7_to_matrix(torch.from_numpy(np.array(column_numpy(table, "target")))).numpy()
+        v = oracle.judge(q, T, cfg.pos_tol, rot_tol)
+        ok_rec = column_numpy(table, "success")
+        pe_rec, re_rec = column_numpy(table, "pos_err"), column_numpy(table, "rot_err")
+        lies = (ok_rec != v.success) | ~np.isclose(pe_rec, v.pos_err, rtol=1e-6, atol=_ERR_AGREE) | ~np.isclose(
+            re_rec, v.rot_err, rtol=1e-6, atol=_ERR_AGREE
+        )
+        ti, si = column_numpy(table, "target_index"), column_numpy(table, "solution_index")
+        for r in np.nonzero(lies)[0]:
+            n_failures += 1
+            if len(failures) < 100:
+                reason = ("recorded as a success, fails its tolerance" if ok_rec[r] and not v.success[r]
+                          else "recorded values differ from Pinocchio's")
+                failures.append(RowFailure(s, int(ti[r]), int(si[r]), float(v.pos_err[r]), float(v.rot_err[r]), reason))
+        rows += len(q)
+        n_targets += len(np.unique(ti))
+        solved += len(np.unique(ti[v.success]))
+        recorded_failed += int((~ok_rec).sum())
+        pos_all.append(v.pos_err)
+        rot_all.append(v.rot_err)
+
+    def pct(chunks) -> dict[str, float]:
+        if not chunks or not sum(len(c) for c in chunks):
+            return {}
+        x = np.concatenate(chunks)
+        return {"p50": float(np.quantile(x, 0.5)), "p90": float(np.quantile(x, 0.9)),
+                "p99": float(np.quantile(x, 0.99)), "max": float(x.max())}
+
+    return VerifyReport(
+        path=directory, n_shards=st.n_shards, shards_checked=checked, bad_shards=bad, rows=rows,
+        targets=n_targets, solved_targets=solved, recorded_failures=recorded_failed, n_failures=n_failures,
+        failures=failures, pos_err=pct(pos_all), rot_err=pct(rot_all), pos_tol=cfg.pos_tol, rot_tol=rot_tol,
+    )
