@@ -3,6 +3,8 @@
     batchik robots
     batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] ...
     batchik demo --robot panda --n 10000
+    batchik dataset --robot panda --n 1000000 --out DIR [--shard-size 100000] [--solutions all|best] ...
+    batchik verify DIR
 
 Errors in the input are printed as one line (``batchik: error: ...``) with exit status 2.
 """
@@ -55,6 +57,28 @@ def _parser() -> argparse.ArgumentParser:
     robot_args(d)
     d.add_argument("--n", type=int, default=10000, help="number of targets")
     solve_args(d)
+
+    ds = sub.add_parser("dataset", help="solve n targets into a sharded Parquet dataset (resumable)")
+    robot_args(ds)
+    ds.add_argument("--n", type=int, default=None, help="number of targets (default: all of --targets)")
+    ds.add_argument("--out", required=True, help="dataset directory; run the same command again to resume")
+    ds.add_argument("--targets", default=None, help=".npy of (N, 4, 4) or (N, 7) poses; default: FK of random q")
+    ds.add_argument("--shard-size", type=int, default=100_000, help="targets per Parquet shard (default 100000)")
+    ds.add_argument("--batch-size", type=int, default=5_000, help="targets per task (default 5000)")
+    ds.add_argument("--solutions", choices=["best", "all"], default="best",
+                    help="best: one row per target; all: every distinct solution found")
+    ds.add_argument("--distinct-tol", type=float, default=1e-3,
+                    help="with --solutions all, solutions closer than this are one [rad or m] (default 1e-3)")
+    ds.add_argument("--engine", choices=["local", "ray"], default="local", help="local process pool or Ray")
+    ds.add_argument("--workers", type=int, default=None, help="local processes (1: in this process) or local Ray CPUs")
+    ds.add_argument("--address", default=None, help="with --engine ray: address of an existing Ray cluster")
+    ds.add_argument("--progress", choices=["auto", "bar", "log", "none"], default="auto",
+                    help="a bar on a terminal, log lines otherwise (auto)")
+    solve_args(ds)
+    ds.set_defaults(dtype="float32")
+
+    v = sub.add_parser("verify", help="re-check every row of a dataset with Pinocchio in float64")
+    v.add_argument("dir", help="dataset directory")
     return p
 
 
@@ -182,17 +206,54 @@ def _cmd_demo(args) -> None:
     _print_summary(robot, res, time.perf_counter() - t0)
 
 
+def _cmd_dataset(args) -> None:
+    import torch
+
+    import batchik
+
+    if args.targets is not None and not Path(args.targets).is_file():
+        raise _CliError(f"--targets: no file {args.targets!r}")
+    if args.targets is None and args.n is None:
+        raise _CliError("--n: the number of targets is needed (or --targets FILE)")
+    if args.n is not None and args.n < 1:
+        raise _CliError(f"--n: expected a positive number of targets, got {args.n}")
+    info = batchik.generate_dataset(
+        args.robot, args.n, args.out, targets=args.targets, shard_size=args.shard_size,
+        batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=args.ee, base=args.base,
+        dtype=getattr(torch, args.dtype), device=_device(args.device), engine=args.engine,
+        workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
+        **_settings(args),
+    )
+    st = info.settings
+    print(f"dataset {info.path}: robot {st.robot} ({len(st.joint_names)} dof, {st.base} -> {st.ee}), "
+          f"solutions {st.solutions}, {st.solve.seeds_per_target} seeds per target")
+    print(f"  targets    {info.targets:,} in {st.n_shards} shards, {info.rows:,} rows, "
+          f"success {100 * info.success_rate:.2f}% (judged by Pinocchio in float64)")
+    print(f"  this run   {info.shards_written} shards written, {info.shards_kept} kept from before, "
+          f"{info.rows_written:,} rows in {info.elapsed_s:.1f} s ({info.rows_per_s:,.0f} rows/s)")
+
+
+def _cmd_verify(args) -> int:
+    import batchik
+
+    report = batchik.verify_dataset(args.dir)
+    print("\n".join(report.lines()))
+    return 0 if report.ok else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``batchik`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     from .errors import BatchikError
 
     try:
-        {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo}[args.command](args)
+        commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "dataset": _cmd_dataset,
+                    "verify": _cmd_verify}
+        status = commands[args.command](args)
     except (_CliError, BatchikError, ValueError, TypeError, OSError) as exc:
         print(f"batchik: error: {exc}", file=sys.stderr)
         return 2
-    return 0
+    return status or 0
 
 
 if __name__ == "__main__":

@@ -92,9 +92,10 @@ def rows_table(
 
 
 def column_numpy(table: pa.Table, name: str) -> np.ndarray:
-    """A column as numpy: ``(R,)`` for scalars, ``(R, width)`` float64 for ``target`` and ``q``."""
+    """A column as a (writable) numpy array: ``(R,)`` for scalars, ``(R, width)`` float64 for
+    ``target`` and ``q``."""
     col = table.column(name).combine_chunks()
     if pa.types.is_fixed_size_list(col.type):
         width = col.type.list_size
-        return np.asarray(col.flatten().to_numpy(zero_copy_only=False)).reshape(-1, width)
-    return col.to_numpy(zero_copy_only=False)
+        return np.array(col.flatten().to_numpy(zero_copy_only=False)).reshape(-1, width)
+    return np.array(col.to_numpy(zero_copy_only=False))

@@ -99,7 +99,12 @@ class DatasetSettings:
     def differences(self, other: DatasetSettings) -> list[str]:
         """``"key: this != other"`` for every setting that differs (solve fields as ``solve.x``)."""
         a, b = _flat(self.to_json()), _flat(other.to_json())
-        return [f"{k}: {a.get(k)!r} != {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        return [f"{k}: {_short(a.get(k))} != {_short(b.get(k))}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def _short(v) -> str:
+    r = repr(v)
+    return r if len(r) <= 40 else r[:37] + "..."
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

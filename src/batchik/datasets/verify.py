@@ -165,7 +165,7 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
             continue
         checked += 1
         q = column_numpy(table, "q")
-        T = pose7_to_matrix(torch.from_numpy(np.array(column_numpy(table, "target")))).numpy()
+        T = pose7_to_matrix(torch.from_numpy(column_numpy(table, "target"))).numpy()
         v = oracle.judge(q, T, cfg.pos_tol, rot_tol)
         ok_rec = column_numpy(table, "success")
         pe_rec, re_rec = column_numpy(table, "pos_err"), column_numpy(table, "rot_err")

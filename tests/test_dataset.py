@@ -1,0 +1,271 @@
+"""Datasets: the Parquet contract, resume (nothing lost, nothing doubled), refusals, verification."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+import batchik
+from batchik.datasets import column_numpy, read_manifest
+from batchik.datasets.manifest import file_sha256
+from batchik.datasets.progress import Progress
+
+from .conftest import robot
+
+# A small UR5 dataset: 3 shards of 40 targets, pieces of 20, 4 seeds per target.
+SMALL = dict(shard_size=40, batch_size=20, seeds_per_target=4, seed=7, workers=1, progress="none")
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "ur5"
+    info = batchik.generate_dataset("ur5", 120, out, **SMALL)
+    return out, info
+
+
+def same_dataset(a, b) -> None:
+    """Same rows, order and values, byte-identical shard files, identical manifests."""
+    assert batchik.read_dataset(a).equals(batchik.read_dataset(b), check_metadata=True)
+    ma, mb = read_manifest(a), read_manifest(b)
+    assert ma == mb
+    for rec in ma.shards.values():
+        assert file_sha256(a / rec.file) == file_sha256(b / rec.file) == rec.sha256
+    assert (a / "manifest.json").read_text() == (b / "manifest.json").read_text()
+
+
+def test_shards_hold_the_documented_columns_and_metadata(small):
+    out, info = small
+    r = robot("ur5")
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"] + [f"shard-0000{i}.parquet" for i in range(3)]
+    table = pq.read_table(out / "shard-00001.parquet")
+    s = table.schema
+    assert s.names == list(batchik.datasets.COLUMNS)
+    assert s.field("target_index").type == pa.int64() and s.field("solution_index").type == pa.int32()
+    assert s.field("target").type == pa.list_(pa.float64(), 7)
+    assert s.field("q").type == pa.list_(pa.float64(), r.dof)
+    assert s.field("success").type == pa.bool_()
+    assert s.field("pos_err").type == s.field("rot_err").type == pa.float64()
+    meta = s.metadata
+    assert json.loads(meta[b"batchik.joint_names"]) == list(r.joint_names)
+    assert meta[b"batchik.ee"] == b"tool0" and meta[b"batchik.base"] == r.base.encode()
+    assert meta[b"batchik.urdf_sha256"].decode() == batchik.datasets.settings.sha256_text(r.urdf_xml)
+    assert meta[b"batchik.shard"] == b"1" and float(meta[b"batchik.pos_tol"]) == 1e-5
+    # best mode: one row per target, global indices in order
+    assert column_numpy(table, "target_index").tolist() == list(range(40, 80))
+    assert not column_numpy(table, "solution_index").any()
+    assert info.targets == info.rows == 120 and info.shards_written == 3 and info.shards_kept == 0
+
+
+def test_rows_are_what_pinocchio_says_of_reachable_targets(small):
+    out, _ = small
+    t = batchik.read_dataset(out)
+    r = robot("ur5")
+    q, target = column_numpy(t, "q"), column_numpy(t, "target")
+    assert np.allclose(np.linalg.norm(target[:, 3:], axis=1), 1.0, atol=1e-12)  # unit xyzw quaternions
+    v = r.oracle.judge(q, batchik.lie.pose7_to_matrix(torch.from_numpy(target)).numpy(), 1e-5, 1e-4)
+    assert np.array_equal(v.success, column_numpy(t, "success"))
+    assert np.array_equal(v.pos_err, column_numpy(t, "pos_err"))
+    assert column_numpy(t, "success").mean() >= 0.97  # FK of random q: reachable
+    assert bool(r.within_limits(torch.from_numpy(q)).all())
+
+
+def test_the_same_seed_gives_the_same_dataset_and_another_seed_another(small, tmp_path):
+    out, _ = small
+    batchik.generate_dataset("ur5", 120, tmp_path / "again", **SMALL)
+    same_dataset(out, tmp_path / "again")
+    batchik.generate_dataset("ur5", 40, tmp_path / "other", **{**SMALL, "seed": 8})
+    a = column_numpy(batchik.read_dataset(out), "target")[:40]
+    assert not np.allclose(a, column_numpy(batchik.read_dataset(tmp_path / "other"), "target"))
+
+
+def test_resume_makes_only_the_missing_shards_and_ends_identical(small, tmp_path):
+    out, _ = small
+    part = tmp_path / "part"
+    shutil.copytree(out, part)
+    # As a kill leaves it: shard 1 not in the manifest, shard 2 renamed but unrecorded, a temp file.
+    m = json.loads((part / "manifest.json").read_text())
+    m["shards"] = [s for s in m["shards"] if s["index"] == 0]
+    (part / "manifest.json").write_text(json.dumps(m))
+    (part / "shard-00001.parquet").unlink()
+    (part / "shard-00003.parquet.tmp").write_bytes(b"half a file")
+    info = batchik.generate_dataset("ur5", 120, part, **SMALL)
+    assert (info.shards_kept, info.shards_written, info.rows_written) == (1, 2, 80)
+    assert not list(part.glob("*.tmp"))
+    same_dataset(out, part)
+    # A finished shard whose file was altered is made again, not trusted.
+    with open(part / "shard-00000.parquet", "r+b") as f:
+        f.seek(100)
+        f.write(b"\0\0\0\0")
+    info = batchik.generate_dataset("ur5", 120, part, **SMALL)
+    assert (info.shards_kept, info.shards_written) == (2, 1)
+    same_dataset(out, part)
+    # Finished: running it again does nothing.
+    assert batchik.generate_dataset("ur5", 120, part, **SMALL).shards_written == 0
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(robot="ur10"), "robot: 'ur5' != 'ur10'"),
+        (dict(seed=8), "seed: 7 != 8"),
+        (dict(seeds_per_target=5), "solve.seeds_per_target: 4 != 5"),
+        (dict(n=121), "n: 120 != 121"),
+        (dict(solutions="all"), "solutions: 'best' != 'all'"),
+        (dict(pos_tol=1e-4), "solve.pos_tol"),
+    ],
+)
+def test_a_resume_with_other_settings_is_refused(small, change, message):
+    out, _ = small
+    args = {"robot": "ur5", "n": 120, **SMALL, **change}
+    before = (out / "manifest.json").read_text()
+    with pytest.raises(batchik.DatasetError, match="other settings") as exc:
+        batchik.generate_dataset(args.pop("robot"), args.pop("n"), out, **args)
+    assert message in str(exc.value)
+    assert (out / "manifest.json").read_text() == before
+
+
+def test_a_directory_that_is_not_a_dataset_is_refused(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(batchik.DatasetError, match="not a batchik dataset"):
+        batchik.generate_dataset("ur5", 10, tmp_path, progress="none")
+    with pytest.raises(batchik.DatasetError, match="no manifest.json"):
+        batchik.verify_dataset(tmp_path)
+    with pytest.raises(batchik.DatasetError, match="no manifest.json"):
+        batchik.read_dataset(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "kwargs, exc, message",
+    [
+        (dict(n=0), batchik.InputError, "n: expected an int >= 1"),
+        (dict(n=None), batchik.InputError, "n: the number of targets"),
+        (dict(shard_size=0), batchik.InputError, "shard_size"),
+        (dict(solutions="some"), batchik.InputError, "solutions: expected 'best' or 'all'"),
+        (dict(seed=-1), batchik.InputError, "seed"),
+        (dict(engine="spark"), batchik.InputError, "engine: expected one of local, ray"),
+        (dict(workers=0), batchik.InputError, "workers"),
+        (dict(address="ray://x:1"), batchik.InputError, "address: only the ray engine"),
+        (dict(distinct_tol=-1.0), batchik.InputError, "distinct_tol"),
+        (dict(max_iter=3), batchik.InputTypeError, "unknown setting"),
+        (dict(targets=np.zeros((3, 5))), batchik.InputError, "targets: expected shape"),
+        (dict(n=5, targets=np.tile([0.3, 0, 0.3, 0, 0, 0, 1.0], (4, 1))), batchik.InputError, "n: 5 targets"),
+    ],
+)
+def test_bad_arguments_raise_errors_that_name_them(tmp_path, kwargs, exc, message):
+    args = {"n": 10, "progress": "none", **kwargs}
+    with pytest.raises(exc, match=message):
+        batchik.generate_dataset("ur5", args.pop("n"), tmp_path / "d", **args)
+
+
+def test_user_targets_are_stored_as_given_and_recorded_by_hash(tmp_path):
+    r = robot("ur5")
+    T = r.fk(r.sample(30, generator=3)).numpy()
+    np.save(tmp_path / "T.npy", T)
+    info = batchik.generate_dataset("ur5", None, tmp_path / "d", targets=tmp_path / "T.npy", shard_size=16,
+                                    workers=1, progress="none")
+    t = batchik.read_dataset(tmp_path / "d")
+    back = batchik.lie.pose7_to_matrix(torch.from_numpy(column_numpy(t, "target"))).numpy()
+    assert np.allclose(back, T, atol=1e-12)
+    assert info.targets == 30 and info.settings.targets_sha256 is not None and info.success_rate >= 0.95
+    T2 = T.copy()
+    T2[0, 0, 3] += 0.01  # other targets, same everything else
+    with pytest.raises(batchik.DatasetError, match="targets_sha256"):
+        batchik.generate_dataset("ur5", None, tmp_path / "d", targets=T2, shard_size=16, workers=1, progress="none")
+
+
+def _rewrite(path, table):
+    pq.write_table(table, path, compression="zstd")
+
+
+def test_verify_reports_tampered_missing_and_unfinished_shards(small, tmp_path):
+    out, _ = small
+    report = batchik.verify_dataset(out)
+    assert report.ok and report.rows == report.targets == 120 and report.shards_checked == 3
+    assert report.pos_err["max"] <= 1e-5 and set(report.pos_err) == {"p50", "p90", "p99", "max"}
+
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    # 1. A row's q moved by 1e-3 rad, file hash updated in the manifest: only re-judging catches it.
+    path = bad / "shard-00001.parquet"
+    t = pq.read_table(path)
+    q = column_numpy(t, "q")
+    q[5, 0] += 1e-3
+    qcol = pa.FixedSizeListArray.from_arrays(pa.array(q.reshape(-1)), q.shape[1])
+    _rewrite(path, t.set_column(t.schema.get_field_index("q"), t.schema.field("q"), qcol))
+    m = json.loads((bad / "manifest.json").read_text())
+    m["shards"][1]["sha256"] = file_sha256(path)
+    (bad / "manifest.json").write_text(json.dumps(m))
+    report = batchik.verify_dataset(bad)
+    assert not report.ok and report.n_failures == 1 and not report.bad_shards
+    f = report.failures[0]
+    assert (f.shard, f.target_index, f.solution_index) == (1, 45, 0) and "fails its tolerance" in f.reason
+    # 2. Bytes changed behind the manifest's back; 3. a shard gone; 4. a row doubled.
+    with open(bad / "shard-00000.parquet", "r+b") as fh:
+        fh.seek(200)
+        fh.write(b"\xff\xff")
+    (bad / "shard-00002.parquet").unlink()
+    report = batchik.verify_dataset(bad)
+    assert set(report.bad_shards) == {0, 2}
+    assert "altered" in report.bad_shards[0] and "missing" in report.bad_shards[2]
+    assert "BAD SHARD" in "\n".join(report.lines()) and "FAILED" in report.lines()[-1]
+
+    dup = tmp_path / "dup"
+    shutil.copytree(out, dup)
+    t = pq.read_table(dup / "shard-00000.parquet")
+    _rewrite(dup / "shard-00000.parquet", pa.concat_tables([t, t.slice(3, 1)]))
+    m = json.loads((dup / "manifest.json").read_text())
+    m["shards"][0]["sha256"] = file_sha256(dup / "shard-00000.parquet")
+    (dup / "manifest.json").write_text(json.dumps(m))
+    report = batchik.verify_dataset(dup)
+    assert "target_index does not run through" in report.bad_shards[0]
+
+    # The command: exit 0 when intact, non-zero when not.
+    ok = subprocess.run([sys.executable, "-m", "batchik.cli", "verify", str(out)], capture_output=True, text=True)
+    assert ok.returncode == 0 and "OK" in ok.stdout, ok.stderr
+    no = subprocess.run([sys.executable, "-m", "batchik.cli", "verify", str(bad)], capture_output=True, text=True)
+    assert no.returncode == 1 and "BAD ROW" in no.stdout and "BAD SHARD" in no.stdout
+
+
+def test_an_unfinished_dataset_is_reported_and_read_only_on_request(small, tmp_path):
+    out, _ = small
+    part = tmp_path / "part"
+    shutil.copytree(out, part)
+    m = json.loads((part / "manifest.json").read_text())
+    m["shards"] = m["shards"][:2]
+    (part / "manifest.json").write_text(json.dumps(m))
+    report = batchik.verify_dataset(part)
+    assert not report.ok and "not finished" in report.bad_shards[2]
+    with pytest.raises(batchik.DatasetError, match="unfinished"):
+        batchik.read_dataset(part)
+    t = batchik.read_dataset(part, ["target_index", "q"], partial=True)
+    assert t.column_names == ["target_index", "q"] and t.num_rows == 80
+
+
+def test_progress_shows_rate_success_and_eta():
+    log = io.StringIO()
+    p = Progress(1000, done=200, rows=200, solved=190, mode="log", stream=log, interval=0.0)
+    p.update(100, 100, 99)
+    p.close()
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 2
+    assert "300/1,000 targets (30.0%)" in lines[-1] and "rows/s" in lines[-1] and "ETA" in lines[-1]
+    assert "success 96.33%" in lines[-1]
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    term = Terminal()
+    p = Progress(1000, mode="auto", stream=term)
+    p.update(500, 700, 500)
+    p.close()
+    assert p.mode == "bar" and "target" in term.getvalue() and "rows/s" in term.getvalue()
