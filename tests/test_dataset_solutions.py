@@ -1,0 +1,106 @@
+"""Distinct solutions: deduplication rules, and the UR5's analytic branches found by ``solutions="all"``.
+
+How branches are counted: the closed form (``ur5_analytic.ik``) gives each target's real branches
+(up to 8) with angles in ``(-pi, pi]``. The UR5's limits are +-2 pi (the elbow +-pi), so every
+branch lies within them, and also appears as ``q +- 2 pi`` variants on the joints whose limits
+allow it; those variants are distinct rows of the dataset (bounded joints are not wrapped) but the
+same branch. A branch counts as found when some successful row equals it modulo 2 pi on every
+joint (to 1e-4 rad).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import batchik
+from batchik.datasets import column_numpy
+from batchik.solve.distinct import joint_distance
+
+from . import ur5_analytic
+from .conftest import robot
+
+
+def angle_diff(a, b):
+    return np.abs(np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b)))))
+
+
+def test_the_closed_form_matches_pinocchio():
+    r = robot("ur5")
+    rng = np.random.default_rng(0)
+    for q in rng.uniform(-np.pi, np.pi, (20, 6)):
+        T = r.oracle.fk(q)
+        assert np.abs(ur5_analytic.fk(q) - T).max() < 1e-9
+        branches = ur5_analytic.ik(T)
+        assert 2 <= len(branches) <= 8
+        for b in branches:
+            assert np.abs(r.oracle.fk(b) - T).max() < 1e-9  # each branch reaches the pose
+        assert min(angle_diff(b, q).max() for b in branches) < 1e-6  # the generating q is one of them
+        # the branches are distinct configurations
+        assert all(angle_diff(a, b).max() > 1e-3 for i, a in enumerate(branches) for b in branches[i + 1 :])
+
+
+def test_joint_distance_compares_continuous_joints_modulo_two_pi():
+    r = robot("kinova")
+    cont = r.continuous.numpy()
+    assert cont.sum() == 3
+    q = r.sample(1, generator=0).numpy()[0]
+    shifted = q + 2 * np.pi * cont
+    assert joint_distance(q, shifted, cont) < 1e-12
+    bounded = q.copy()
+    bounded[np.nonzero(~cont)[0][0]] += 0.5
+    assert joint_distance(q, bounded, cont) == pytest.approx(0.5)
+    # on the UR5 (no continuous joint) q and q + 2 pi are two solutions
+    u = np.zeros(6)
+    assert joint_distance(u, u + 2 * np.pi, robot("ur5").continuous.numpy()) == pytest.approx(2 * np.pi)
+
+
+def test_distinct_solutions_keeps_successes_apart_and_one_row_for_a_failed_target():
+    r = robot("kinova", torch.float32)
+    T = r.fk(r.sample(6, generator=1)).double()
+    T[5, :3, 3] = torch.tensor([5.0, 0.0, 0.0])  # out of reach
+    res = batchik.solve(r, T.float(), seeds_per_target=12, stop_when_solved=False, generator=0)
+    sols = batchik.distinct_solutions(r, T, res, tol=1e-3)
+    cont = r.continuous.numpy()
+    assert np.all(np.diff(sols.target_index) >= 0)
+    counts = np.bincount(sols.target_index, minlength=6)
+    assert counts[5] == 1 and not sols.success[sols.target_index == 5].any()
+    assert np.all(sols.counts(6)[:5] >= 1)
+    for b in range(5):
+        rows = np.nonzero(sols.target_index == b)[0]
+        assert sols.solution_index[rows].tolist() == list(range(len(rows)))
+        assert sols.success[rows].all()
+        q = sols.q[rows]
+        d = joint_distance(q[:, None], q[None], cont)
+        assert np.all(d[~np.eye(len(rows), dtype=bool)] > 1e-3)
+        v = r.oracle.judge(q, np.repeat(T[b : b + 1].numpy(), len(rows), 0), 1e-5, 1e-4)
+        assert v.success.all() and np.array_equal(v.pos_err, sols.pos_err[rows])
+        assert np.all(np.abs(q[:, cont]) <= np.pi)  # continuous joints wrapped
+    score = res.config.score(sols.pos_err, sols.rot_err)
+    first = np.r_[True, sols.target_index[1:] != sols.target_index[:-1]]
+    assert np.all(score[first][:5] <= 1)  # best first
+    with pytest.raises(batchik.InputError, match="tol"):
+        batchik.distinct_solutions(r, T, res, tol=0.0)
+    with pytest.raises(batchik.InputError, match="targets"):
+        batchik.distinct_solutions(r, T[:3], res)
+
+
+def test_all_mode_finds_the_ur5_analytic_branches(tmp_path):
+    info = batchik.generate_dataset("ur5", 25, tmp_path / "all", solutions="all", seeds_per_target=64, seed=3,
+                                    shard_size=25, batch_size=25, workers=1, progress="none")
+    t = batchik.read_dataset(tmp_path / "all")
+    ti, ok, Q = column_numpy(t, "target_index"), column_numpy(t, "success"), column_numpy(t, "q")
+    targets = batchik.lie.pose7_to_matrix(torch.from_numpy(column_numpy(t, "target"))).numpy()
+    assert info.settings.solve.stop_when_solved is False and info.solved == 25
+    fractions = []
+    for b in range(25):
+        rows = np.nonzero(ti == b)[0]
+        branches = ur5_analytic.ik(targets[rows[0]])
+        assert len(branches) >= 2
+        found = sum(bool((angle_diff(Q[rows][ok[rows]], br).max(-1) < 1e-4).any()) for br in branches)
+        fractions.append(found / len(branches))
+    print(f"UR5 branches found: mean {np.mean(fractions):.3f}, min {np.min(fractions):.3f}, "
+          f"rows per target {len(t) / 25:.1f}")
+    assert np.mean(fractions) >= 0.95
+    assert batchik.verify_dataset(tmp_path / "all").ok
