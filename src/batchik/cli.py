@@ -75,7 +75,6 @@ def _parser() -> argparse.ArgumentParser:
     ds.add_argument("--progress", choices=["auto", "bar", "log", "none"], default="auto",
                     help="a bar on a terminal, log lines otherwise (auto)")
     solve_args(ds)
-    ds.set_defaults(dtype="float32")
 
     v = sub.add_parser("verify", help="re-check every row of a dataset with Pinocchio in float64")
     v.add_argument("dir", help="dataset directory")

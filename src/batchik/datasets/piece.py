@@ -73,7 +73,7 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
             )
             pose7 = matrix_to_pose7(robot64.fk(robot64.sample(m, generator=target_seed)))
         else:
-            pose7 = torch.as_tensor(np.asarray(targets, dtype=np.float64), device=robot.device)
+            pose7 = torch.tensor(np.asarray(targets, dtype=np.float64), device=robot.device)  # a copy: Ray's are read-only
         if pose7.shape != (m, 7):
             raise DatasetError(f"targets: piece {piece} of shard {shard} needs ({m}, 7) poses, got {tuple(pose7.shape)}")
         poses = pose7_to_matrix(pose7)  # (m, 4, 4) float64, exactly the stored targets
