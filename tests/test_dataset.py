@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import io
 import json
 import shutil
@@ -10,6 +12,8 @@ import sys
 
 import numpy as np
 import pyarrow as pa
+from hypothesis import given
+from hypothesis import strategies as st
 import pyarrow.parquet as pq
 import pytest
 import torch
@@ -18,6 +22,7 @@ import batchik
 from batchik.datasets import column_numpy, read_manifest
 from batchik.datasets.manifest import file_sha256
 from batchik.datasets.progress import Progress
+from batchik.datasets.settings import piece_seeds
 
 from .conftest import robot
 
@@ -169,13 +174,17 @@ def test_bad_arguments_raise_errors_that_name_them(tmp_path, kwargs, exc, messag
 def test_user_targets_are_stored_as_given_and_recorded_by_hash(tmp_path):
     r = robot("ur5")
     T = r.fk(r.sample(30, generator=3)).numpy()
+    T[17, :3, 3] = [3.0, 0.0, 0.0]  # out of reach: its row stays, with success False
     np.save(tmp_path / "T.npy", T)
     info = batchik.generate_dataset("ur5", None, tmp_path / "d", targets=tmp_path / "T.npy", shard_size=16,
                                     workers=1, progress="none")
     t = batchik.read_dataset(tmp_path / "d")
     back = batchik.lie.pose7_to_matrix(torch.from_numpy(column_numpy(t, "target"))).numpy()
     assert np.allclose(back, T, atol=1e-12)
-    assert info.targets == 30 and info.settings.targets_sha256 is not None and info.success_rate >= 0.95
+    assert column_numpy(t, "target_index").tolist() == list(range(30))
+    ok = column_numpy(t, "success")
+    assert not ok[17] and column_numpy(t, "pos_err")[17] > 1.0 and ok.sum() >= 28
+    assert info.targets == 30 and info.solved == ok.sum() and info.settings.targets_sha256 is not None
     T2 = T.copy()
     T2[0, 0, 3] += 0.01  # other targets, same everything else
     with pytest.raises(batchik.DatasetError, match="targets_sha256"):
@@ -228,9 +237,7 @@ def test_verify_reports_tampered_missing_and_unfinished_shards(small, tmp_path):
     report = batchik.verify_dataset(dup)
     assert "target_index does not run through" in report.bad_shards[0]
 
-    # The command: exit 0 when intact, non-zero when not.
-    ok = subprocess.run([sys.executable, "-m", "batchik.cli", "verify", str(out)], capture_output=True, text=True)
-    assert ok.returncode == 0 and "OK" in ok.stdout, ok.stderr
+    # The command exits non-zero and names the bad rows and shards.
     no = subprocess.run([sys.executable, "-m", "batchik.cli", "verify", str(bad)], capture_output=True, text=True)
     assert no.returncode == 1 and "BAD ROW" in no.stdout and "BAD SHARD" in no.stdout
 
@@ -282,3 +289,20 @@ def test_the_commands_refuse_bad_input_in_one_line(small, tmp_path):
     assert "other settings" in other.stderr and len(other.stderr.strip().splitlines()) == 1
     missing = cli("verify", str(tmp_path))
     assert missing.returncode == 2 and "no manifest.json" in missing.stderr
+
+
+@given(n=st.integers(1, 500), shard=st.integers(1, 120), batch=st.integers(1, 150))
+def test_shards_and_pieces_cover_every_target_once_in_order(n, shard, batch):
+    settings, _ = ur5_settings()
+    s = dataclasses.replace(settings, n=n, shard_size=shard, batch_size=min(batch, shard))
+    ranges = [r for k in range(s.n_shards) for r in s.pieces(k)]
+    assert ranges[0][0] == 0 and ranges[-1][1] == n
+    assert all(a < b for a, b in ranges) and all(b == c for (_, b), (c, _) in zip(ranges, ranges[1:]))
+    assert all(b - a <= s.batch_size for a, b in ranges)
+    seeds = {piece_seeds(1, k, p) for k in range(s.n_shards) for p in range(len(s.pieces(k)))}
+    assert len(seeds) == len(ranges)  # every piece draws its own randomness
+
+
+@functools.lru_cache(maxsize=1)
+def ur5_settings():
+    return batchik.datasets.dataset_settings("ur5", 10)

@@ -151,12 +151,14 @@ def dataset_settings(
         math.isfinite(distinct_tol) and distinct_tol > 0
     ):
         raise InputError(f"distinct_tol: expected a finite distance > 0 [rad or m], got {distinct_tol!r}")
+    if config is not None and not isinstance(config, SolveConfig):
+        raise InputTypeError(f"config: expected a SolveConfig, got {type(config).__name__}")
     cfg = config if config is not None else SolveConfig()
-    if not isinstance(cfg, SolveConfig):
-        raise InputTypeError(f"config: expected a SolveConfig, got {type(cfg).__name__}")
     if solutions == "all":
         # Every seed runs to its own convergence: the point is to find the other branches too.
-        cfg = replace(cfg, stop_when_solved=False, seeds_per_target=DEFAULT_SEEDS_ALL)
+        cfg = replace(cfg, stop_when_solved=False)
+        if config is None:
+            cfg = replace(cfg, seeds_per_target=DEFAULT_SEEDS_ALL)
     if seeds_per_target is not None:
         solve_settings["seeds_per_target"] = seeds_per_target
     unknown = sorted(set(solve_settings) - set(SolveConfig.field_names()))
@@ -256,7 +258,8 @@ def generate_dataset(
             seeds (each seed polished and judged by Pinocchio in float64, deduplicated within
             ``distinct_tol``, continuous joints modulo 2 pi), each a row with its
             ``solution_index``; a target with none keeps one failed row.
-        seeds_per_target: seeds per target (default: 6 for ``"best"``, 32 for ``"all"``).
+        seeds_per_target: seeds per target (default: ``config``'s, else 6 for ``"best"`` and 32
+            for ``"all"``).
         seed: root of all randomness (targets and solver seeds of piece ``p`` of shard ``s``
             derive from ``(seed, s, p)``).
         ee, base, dtype, device: the chain, the solver's dtype and its torch device (default: the
