@@ -18,7 +18,7 @@ from batchik.datasets import read_manifest
 
 from .test_dataset import same_dataset
 
-N, SHARD, BATCH, SEEDS, SEED = 600, 100, 50, 4, 5
+N, SHARD, BATCH, SEEDS, SEED = 1000, 100, 50, 4, 5
 ARGS = ["dataset", "--robot", "ur5", "--n", str(N), "--shard-size", str(SHARD), "--batch-size", str(BATCH),
         "--seeds", str(SEEDS), "--seed", str(SEED), "--workers", "2", "--progress", "log"]
 
@@ -37,7 +37,7 @@ def test_a_run_killed_mid_way_resumes_to_the_uninterrupted_dataset(tmp_path):
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.monotonic() + 240
     while finished_shards(out) < 1 and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.02)
+        time.sleep(0.005)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
