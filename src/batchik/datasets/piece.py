@@ -73,9 +73,12 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
             )
             pose7 = matrix_to_pose7(robot64.fk(robot64.sample(m, generator=target_seed)))
         else:
-            pose7 = torch.tensor(np.asarray(targets, dtype=np.float64), device=robot.device)  # a copy: Ray's are read-only
+            # a copy: the arrays Ray hands over are read-only
+            pose7 = torch.tensor(np.asarray(targets, dtype=np.float64), device=robot.device)
         if pose7.shape != (m, 7):
-            raise DatasetError(f"targets: piece {piece} of shard {shard} needs ({m}, 7) poses, got {tuple(pose7.shape)}")
+            raise DatasetError(
+                f"targets: piece {piece} of shard {shard} needs ({m}, 7) poses, got {tuple(pose7.shape)}"
+            )
         poses = pose7_to_matrix(pose7)  # (m, 4, 4) float64, exactly the stored targets
         res = solve(robot, poses, settings.solve, generator=solver_seed)
         pose7_np = pose7.cpu().numpy()

@@ -99,7 +99,8 @@ class DatasetSettings:
     def differences(self, other: DatasetSettings) -> list[str]:
         """``"key: this != other"`` for every setting that differs (solve fields as ``solve.x``)."""
         a, b = _flat(self.to_json()), _flat(other.to_json())
-        return [f"{k}: {_short(a.get(k))} != {_short(b.get(k))}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        return [f"{k}: {_short(a.get(k))} != {_short(b.get(k))}" for k in keys]
 
 
 def _short(v) -> str:

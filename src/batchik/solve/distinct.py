@@ -88,7 +88,9 @@ def distinct_solutions(
     seeds = np.clip(result.all_q.double().cpu().numpy().reshape(B * S, dof), lo, hi)
     rep = np.repeat(targets, S, axis=0)
     if cfg.refine:
-        seeds = oracle.refine(seeds, rep, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters)
+        seeds = oracle.refine(
+            seeds, rep, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters
+        )
     cont = robot.continuous.cpu().numpy()
     seeds = _wrap_continuous(torch.as_tensor(seeds), torch.as_tensor(cont)).numpy()  # to (-pi, pi]
     verdict = oracle.judge(seeds, rep, result.pos_tol, result.rot_tol)
