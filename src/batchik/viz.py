@@ -1,0 +1,317 @@
+"""3D views of a robot and its targets in a web viewer (meshcat, through Pinocchio's MeshcatVisualizer).
+
+Needs the ``viz`` extra (``pip install batchik[viz]``: meshcat); ``import batchik`` does not import
+it, and the functions here import it on first use.
+
+The scene is Pinocchio's world (the URDF's root link) with the robot's real meshes, resolved from
+the URDF's ``package://`` paths under example-robot-data's share folder (and the URDF's own folder).
+Targets are poses in the robot's base frame, as everywhere in batchik, and are drawn at
+``oMbase @ target`` so that they sit where the end frame reaches them. Joints that are not on the
+robot's chain (the other arm, a head, fingers) are drawn at Pinocchio's neutral configuration, as
+the oracle holds them.
+
+>>> viewer = batchik.viz.view(robot, res.q[:3], targets=T[:3], success=res.success[:3])
+>>> viewer.save_html("scene.html")          # a standalone page, the scene embedded
+>>> viewer.notebook()                        # the same page inline in a Jupyter cell
+"""
+
+from __future__ import annotations
+
+import html
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import InputError, InputTypeError
+from .lie import as_poses
+from .registry import example_robot_data_dir
+from .robots import Robot
+
+__all__ = ["Viewer", "view", "visual_model", "SUCCESS_COLOR", "FAILURE_COLOR", "TARGET_COLOR"]
+
+SUCCESS_COLOR = 0x2CA02C  # targets judged solved
+FAILURE_COLOR = 0xD62728  # targets judged failed
+TARGET_COLOR = 0x1F77B4  # targets without a verdict
+
+_ROOT = "batchik"  # every node this module draws lives under this one
+
+
+def _require_meshcat():
+    try:
+        import meshcat  # noqa: F401
+        from pinocchio.visualize import MeshcatVisualizer  # noqa: F401
+    except ImportError as exc:  # the optional extra is missing
+        raise ImportError("batchik.viz needs meshcat: pip install 'batchik[viz]'") from exc
+
+
+def _package_dirs(robot: Robot) -> list[str]:
+    """Folders ``package://`` mesh paths are resolved against: example-robot-data's ``share``
+    folder (its URDFs say ``package://example-robot-data/robots/...``) and, for a URDF file, the
+    folders above it (``package://my_robot/meshes/...`` beside ``my_robot/urdf/x.urdf``)."""
+    dirs = [str(example_robot_data_dir().parent.parent)]
+    if robot.urdf_path is not None:
+        p = Path(robot.urdf_path).resolve().parent
+        dirs += [str(p), str(p.parent), str(p.parent.parent)]
+    return dirs
+
+
+def visual_model(robot: Robot):
+    """Pinocchio ``GeometryModel`` of the robot's visual meshes, for the oracle's model.
+
+    Built with ``pinocchio.buildGeomFromUrdfString`` on ``robot.urdf_xml`` so that its frames are
+    those of ``robot.oracle.model``; mesh paths are absolute files on this machine.
+    """
+    import pinocchio as pin
+
+    try:
+        return pin.buildGeomFromUrdfString(
+            robot.oracle.model, robot.urdf_xml, pin.GeometryType.VISUAL, package_dirs=_package_dirs(robot)
+        )
+    except (RuntimeError, ValueError) as exc:  # a mesh that cannot be found or read
+        raise InputError(f"robot: cannot build the visual model of {robot.name}: {exc}".replace("\n", " ")) from exc
+
+
+def _as_q(robot: Robot, q, name: str = "q") -> np.ndarray:
+    """``q`` as float64 ``(K, dof)`` (a single ``(dof,)`` is ``K = 1``), checked."""
+    if isinstance(q, torch.Tensor):
+        q = q.detach().double().cpu().numpy()
+    try:
+        arr = np.asarray(q, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputTypeError(f"{name}: expected a (dof,) or (K, dof) array of numbers, got {type(q).__name__}") from exc
+    if arr.ndim == 1:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[1] != robot.dof:
+        raise InputError(f"{name}: expected shape ({robot.dof},) or (K, {robot.dof}) for {robot.name}, got {np.shape(q)}")
+    if not np.isfinite(arr).all():
+        raise InputError(f"{name}: has non-finite values")
+    return arr
+
+
+def _as_success(success, n: int) -> np.ndarray | None:
+    if success is None:
+        return None
+    if isinstance(success, torch.Tensor):
+        success = success.detach().cpu().numpy()
+    arr = np.asarray(success)
+    if arr.shape != (n,) or arr.dtype != np.bool_:
+        raise InputError(f"success: expected a ({n},) bool array (one verdict per target), got {arr.dtype} {arr.shape}")
+    return arr
+
+
+class Viewer:
+    """A meshcat scene of one robot: configurations, target markers and animations.
+
+    A viewer owns a meshcat server process when it started one (``close()`` or leaving a ``with``
+    block ends it; it also ends with the Python process). Drawing methods return the viewer, so
+    calls chain: ``Viewer(robot).show(q).show_targets(T).save_html("scene.html")``.
+
+    Args:
+        robot: the robot to draw (its URDF, chain and Pinocchio model).
+        zmq_url: a running ``meshcat-server``'s address; ``None`` starts a local server
+            (127.0.0.1, free ports) as a subprocess.
+    """
+
+    def __init__(self, robot: Robot, *, zmq_url: str | None = None):
+        if not isinstance(robot, Robot):
+            raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
+        _require_meshcat()
+        import meshcat
+
+        self.robot = robot
+        self._visual_model = visual_model(robot)
+        self._copies: list = []  # one Pinocchio MeshcatVisualizer per robot drawn
+        self._q = np.zeros((0, robot.dof))
+        self._target_points = np.zeros((0, 3))
+        self.visualizer = meshcat.Visualizer(zmq_url=zmq_url)  # prints the URL, as meshcat does
+        self._owns_server = zmq_url is None
+        self.visualizer[_ROOT].delete()
+
+    # ----- drawing ------------------------------------------------------------------------
+    def show(self, q, *, max_robots: int = 16) -> Viewer:
+        """Draw the robot at ``q (dof,)``, or one copy per row of ``q (K, dof)`` [rad, m].
+
+        Replaces the configurations drawn before. Each copy carries every visual mesh, so ``K``
+        is capped at ``max_robots`` (the page grows by the meshes' size per copy).
+        """
+        from pinocchio.visualize import MeshcatVisualizer
+
+        qs = _as_q(self.robot, q)
+        if not 1 <= len(qs) <= max_robots:
+            raise InputError(f"q: expected 1 to max_robots={max_robots} configurations, got {len(qs)}")
+        oracle = self.robot.oracle
+        while len(self._copies) < len(qs):
+            copy = MeshcatVisualizer(oracle.model, None, self._visual_model)
+            copy.initViewer(viewer=self.visualizer)
+            copy.loadViewerModel(rootNodeName=f"{_ROOT}/robots/{len(self._copies)}")
+            self._copies.append(copy)
+        while len(self._copies) > len(qs):
+            self._copies.pop()
+            self.visualizer[f"{_ROOT}/robots/{len(self._copies)}"].delete()
+        for copy, qk in zip(self._copies, qs):
+            copy.display(oracle.to_pinocchio(qk))
+        self._q = qs
+        self._frame_camera()
+        return self
+
+    def show_targets(
+        self,
+        targets,
+        success=None,
+        *,
+        max_axes: int = 32,
+        axis_length: float = 0.05,
+        point_size: float = 0.02,
+    ) -> Viewer:
+        """Draw target poses ``(B, 4, 4)`` or ``(B, 7)`` (base frame) as markers.
+
+        Every target is a point, green where ``success (B,)`` is True, red where False, blue
+        without a verdict; the first ``max_axes`` targets also get a triad of their axes (x red,
+        y green, z blue) of ``axis_length`` [m]. Replaces the targets drawn before.
+        """
+        import meshcat.geometry as mg
+
+        if isinstance(targets, torch.Tensor):
+            targets = targets.detach().cpu()
+        poses = as_poses(targets, name="targets", dtype=torch.float64, device="cpu").numpy()
+        if poses.ndim == 2:
+            poses = poses[None]
+        if poses.ndim != 3:
+            raise InputError(f"targets: expected (B, 4, 4) or (B, 7) poses, got {tuple(np.shape(targets))}")
+        ok = _as_success(success, len(poses))
+        world = self.robot.oracle.oMbase.homogeneous @ poses  # (B, 4, 4) in Pinocchio's world
+        node = self.visualizer[f"{_ROOT}/targets"]
+        node.delete()
+        colors = np.empty((len(poses), 3))
+        if ok is None:
+            colors[:] = _rgb(TARGET_COLOR)
+        else:
+            colors[ok], colors[~ok] = _rgb(SUCCESS_COLOR), _rgb(FAILURE_COLOR)
+        if len(poses):
+            node["points"].set_object(
+                mg.PointCloud(world[:, :3, 3].T.astype(np.float32), colors.T.astype(np.float32), size=point_size)
+            )
+        for i, T in enumerate(world[:max_axes]):
+            axes = node["axes"][str(i)]
+            axes.set_object(mg.triad(axis_length))
+            axes.set_transform(T)
+        self._target_points = world[:, :3, 3]
+        self._frame_camera()
+        return self
+
+    def animate(self, q_path, *, fps: float = 10.0, repetitions: int = 1, play: bool = True) -> Viewer:
+        """Animate the first robot copy along ``q_path (T, dof)``, one configuration per frame.
+
+        The animation is part of the scene (and of ``static_html()``): meshcat's controls replay it.
+        """
+        import meshcat.animation as ma
+        import pinocchio as pin
+        from pinocchio.visualize.meshcat_visualizer import applyScalingOnHomegeneousTransform
+
+        qs = _as_q(self.robot, q_path, "q_path")
+        if fps <= 0:
+            raise InputError(f"fps: expected a positive frame rate, got {fps}")
+        if not self._copies:
+            self.show(qs[0])
+        copy = self._copies[0]
+        oracle = self.robot.oracle
+        anim = ma.Animation(default_framerate=fps)
+        for k, qk in enumerate(qs):
+            pin.forwardKinematics(copy.model, copy.data, oracle.to_pinocchio(qk))
+            pin.updateGeometryPlacements(copy.model, copy.data, copy.visual_model, copy.visual_data)
+            with anim.at_frame(self.visualizer, k) as frame:
+                for gid, geom in enumerate(copy.visual_model.geometryObjects):
+                    name = copy.getViewerNodeName(geom, pin.GeometryType.VISUAL)
+                    T = copy.visual_data.oMg[gid].homogeneous  # meshcat takes the mesh scale in the transform:
+                    frame[name].set_transform(applyScalingOnHomegeneousTransform(T, geom.meshScale))
+        self.visualizer.set_animation(anim, play=play, repetitions=repetitions)
+        return self
+
+    def _frame_camera(self) -> None:
+        """Centre the scene on the robot and the targets, and put the camera where it sees both."""
+        import pinocchio as pin
+
+        oracle = self.robot.oracle
+        model, data = oracle.model, oracle.model.createData()
+        joint_ids = [model.getJointId(n) for n in self.robot.joint_names]
+        ee_world = (oracle.oMbase.homogeneous @ oracle.fk(self._q))[:, :3, 3]
+        pts = [self._target_points, oracle.oMbase.translation[None], ee_world]
+        for qk in self._q:
+            pin.forwardKinematics(model, data, oracle.to_pinocchio(qk))
+            pts.append(np.array([data.oMi[j].translation for j in joint_ids]))
+        pts = np.concatenate([p for p in pts if len(p)])
+        lo, hi = pts.min(0), pts.max(0)
+        centre = (lo + hi) / 2
+        radius = max(float(np.linalg.norm(hi - lo)) / 2, 0.25)
+        shift = np.eye(4)
+        shift[:3, 3] = -centre
+        self.visualizer[_ROOT].set_transform(shift)
+        # meshcat's camera sits in three.js axes (y up): [x, z, -y] of the scene's [x, y, z].
+        eye = radius * 1.7 * np.array([0.75, 0.45, 0.5]) / np.linalg.norm([0.75, 0.45, 0.5])
+        self.visualizer["/Cameras/default/rotated/<object>"].set_property("position", [eye[0], eye[2], -eye[1]])
+
+    # ----- output ---------------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        """The live viewer's page (the scene streams to it over a websocket)."""
+        return self.visualizer.url()
+
+    def static_html(self) -> str:
+        """The scene as one standalone HTML page (three.js and every mesh embedded; no server needed)."""
+        return self.visualizer.static_html()
+
+    def save_html(self, path: str | os.PathLike) -> Path:
+        """Write :meth:`static_html` to ``path``; returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(self.static_html(), encoding="utf-8")
+        return path
+
+    def notebook(self, height: int = 420):
+        """The scene inline in a Jupyter cell (an ``IPython.display.HTML`` iframe of the static
+        page): it needs no connection to the kernel's server, so it works in saved notebooks."""
+        from IPython.display import HTML
+
+        srcdoc = html.escape(self.static_html(), quote=True)
+        return HTML(
+            f'<iframe srcdoc="{srcdoc}" style="width: 100%; height: {int(height)}px; border: none"></iframe>'
+        )
+
+    def close(self) -> None:
+        """End the meshcat server this viewer started (a server given by ``zmq_url`` is left alone)."""
+        proc = getattr(self.visualizer.window, "server_proc", None)
+        if self._owns_server and proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+    def __enter__(self) -> Viewer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Viewer({self.robot.name!r}, robots={len(self._copies)}, targets={len(self._target_points)}, url={self.url!r})"
+
+
+def view(robot: Robot, q=None, targets=None, success=None, *, zmq_url: str | None = None, **show) -> Viewer:
+    """A :class:`Viewer` of ``robot`` at ``q (dof,)`` or ``(K, dof)`` (default: the middle of the
+    limits) with ``targets (B, 4, 4) | (B, 7)`` as markers coloured by ``success (B,)``.
+
+    ``show`` passes ``max_robots`` to :meth:`Viewer.show`.
+    """
+    viewer = Viewer(robot, zmq_url=zmq_url)
+    try:
+        viewer.show(robot.neutral() if q is None else q, **show)
+        if targets is not None:
+            viewer.show_targets(targets, success)
+    except BaseException:
+        viewer.close()
+        raise
+    return viewer
+
+
+def _rgb(color: int) -> np.ndarray:
+    return np.array([(color >> 16) & 255, (color >> 8) & 255, color & 255]) / 255.0
