@@ -1,0 +1,361 @@
+"""Plots of batch IK evaluations (matplotlib): success against seeds and tolerance, error
+histograms, time against batch size, and where in the workspace the failures are.
+
+Needs the ``plots`` extra (matplotlib); ``import batchik`` does not import it. Every function
+returns a ``matplotlib.figure.Figure`` built without pyplot, so it works under any backend (Agg
+included, no display needed): ``fig.savefig("x.png")`` writes it, a notebook shows it.
+
+The data are either :class:`batchik.IKResult` objects (with their targets where positions are
+needed: a result does not keep its targets) or a *dataset*: a table with the columns
+``target_index`` (int), ``target`` (7 floats ``x, y, z, qx, qy, qz, qw`` in the base frame),
+``success`` (bool), ``pos_err`` [m], ``rot_err`` [rad] and optionally ``within_limits``, given as a
+pyarrow ``Table``, a pandas ``DataFrame`` or a mapping of column name to array. A dataset may hold
+several solutions per target; a target counts as solved when any of its rows is, and its errors
+are those of its best row (solved first, then the smallest ``pos_err + rot_err``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .errors import InputError, InputTypeError
+from .lie import as_poses
+from .solve.result import IKResult
+
+__all__ = [
+    "Outcomes",
+    "outcomes",
+    "success_vs_seeds",
+    "success_vs_tolerance",
+    "error_histograms",
+    "time_vs_batch",
+    "failures_in_workspace",
+]
+
+_ERR_FLOOR = 1e-16  # errors of exactly 0 are drawn here on log axes
+_FAIL, _OK = "#d62728", "#9a9a9a"
+
+
+@dataclass(frozen=True)
+class Outcomes:
+    """One row per target: what a solve or a dataset says about it (numpy arrays).
+
+    Attributes:
+        success: ``(N,)`` bool, judged by Pinocchio in float64.
+        pos_err: ``(N,)`` float64 ``|p - p_target|`` [m].
+        rot_err: ``(N,)`` float64 rotation angle of ``R_target^T R`` [rad].
+        within_limits: ``(N,)`` bool (all True for a dataset without that column: batchik's
+            solutions are always inside the limits).
+        positions: ``(N, 3)`` float64 target positions in the base frame [m], or None when unknown.
+        pos_tol, rot_tol: the tolerances ``success`` was judged with [m], [rad], or None when
+            unknown (a dataset) or unused (``rot_tol`` of a position-only solve).
+    """
+
+    success: np.ndarray
+    pos_err: np.ndarray
+    rot_err: np.ndarray
+    within_limits: np.ndarray
+    positions: np.ndarray | None
+    pos_tol: float | None
+    rot_tol: float | None
+
+    def __len__(self) -> int:
+        return len(self.success)
+
+    def success_at(self, pos_tol: float | None, rot_tol: float | None) -> np.ndarray:
+        """``(N,)`` bool: solved at these tolerances (``None`` ignores that error)."""
+        ok = self.within_limits.copy()
+        if pos_tol is not None:
+            ok &= self.pos_err <= pos_tol
+        if rot_tol is not None:
+            ok &= self.rot_err <= rot_tol
+        return ok
+
+
+def outcomes(data, targets=None, *, pos_tol: float | None = None, rot_tol: float | None = None) -> Outcomes:
+    """:class:`Outcomes` of an ``IKResult`` (with its ``targets (B, 4, 4) | (B, 7)`` when
+    positions are wanted) or of a dataset table (see the module docstring), or an ``Outcomes``
+    as it is. ``pos_tol``/``rot_tol`` override the tolerances recorded with the data.
+    """
+    if isinstance(data, Outcomes):
+        out = data
+    elif isinstance(data, IKResult):
+        out = _result_outcomes(data, targets)
+    else:
+        out = _dataset_outcomes(data)
+    if pos_tol is not None or rot_tol is not None:
+        out = Outcomes(out.success, out.pos_err, out.rot_err, out.within_limits, out.positions,
+                       out.pos_tol if pos_tol is None else float(pos_tol),
+                       out.rot_tol if rot_tol is None else float(rot_tol))
+    return out
+
+
+def _numpy(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def _result_outcomes(res: IKResult, targets) -> Outcomes:
+    positions = None
+    if targets is not None:
+        if isinstance(targets, torch.Tensor):
+            targets = targets.detach().cpu()
+        poses = as_poses(targets, name="targets", dtype=torch.float64, device="cpu").numpy()
+        if poses.ndim != 3 or len(poses) != len(res.q):
+            raise InputError(
+                f"targets: expected ({len(res.q)}, 4, 4) or ({len(res.q)}, 7) poses, one per result row, "
+                f"got {tuple(np.shape(targets))}"
+            )
+        positions = poses[:, :3, 3]
+    return Outcomes(
+        success=_numpy(res.success).astype(bool),
+        pos_err=_numpy(res.pos_err).astype(np.float64),
+        rot_err=_numpy(res.rot_err).astype(np.float64),
+        within_limits=_numpy(res.within_limits).astype(bool),
+        positions=positions,
+        pos_tol=res.pos_tol,
+        rot_tol=res.rot_tol,
+    )
+
+
+def _columns(data) -> tuple[list[str], object]:
+    """Column names and a getter of one column as numpy, for a pyarrow Table, a DataFrame or a mapping."""
+    if hasattr(data, "column_names") and hasattr(data, "column"):  # pyarrow.Table
+        return list(data.column_names), lambda name: data.column(name).to_numpy(zero_copy_only=False)
+    if hasattr(data, "columns") and hasattr(data, "to_numpy"):  # pandas.DataFrame
+        return [str(c) for c in data.columns], lambda name: data[name].to_numpy()
+    if isinstance(data, Mapping):
+        return list(data), lambda name: _numpy(data[name])
+    raise InputTypeError(
+        "data: expected an IKResult, a dataset (pyarrow Table, pandas DataFrame or mapping of columns) "
+        f"or Outcomes, got {type(data).__name__}"
+    )
+
+
+def _dataset_outcomes(data) -> Outcomes:
+    names, column = _columns(data)
+    missing = [c for c in ("target_index", "success", "pos_err", "rot_err") if c not in names]
+    if missing:
+        raise InputError(f"data: dataset lacks the column(s) {missing}; it has {names}")
+    index = np.asarray(column("target_index")).astype(np.int64)
+    n = len(index)
+    success = np.asarray(column("success")).astype(bool)
+    pos_err = np.asarray(column("pos_err"), dtype=np.float64)
+    rot_err = np.asarray(column("rot_err"), dtype=np.float64)
+    within = np.asarray(column("within_limits")).astype(bool) if "within_limits" in names else np.ones(n, bool)
+    positions = None
+    if "target" in names:
+        raw = column("target")
+        target = np.stack([np.asarray(t, dtype=np.float64) for t in raw]) if raw.dtype == object else np.asarray(raw)
+        if target.shape != (n, 7):
+            raise InputError(f"data: column 'target' must hold 7 numbers [x y z qx qy qz qw] per row, got {target.shape}")
+        positions = target[:, :3]
+    for name, col in (("success", success), ("pos_err", pos_err), ("rot_err", rot_err), ("within_limits", within)):
+        if col.shape != (n,):
+            raise InputError(f"data: column {name!r} has shape {col.shape}, expected ({n},) like target_index")
+    # Best row of each target: sorted by target, then solved rows first, then the smallest error,
+    # so a target's first row is solved exactly when any of its rows is.
+    order = np.lexsort((pos_err + rot_err, ~success, index))
+    first = order[np.r_[True, index[order][1:] != index[order][:-1]]] if n else order
+    return Outcomes(
+        success=success[first],
+        pos_err=pos_err[first],
+        rot_err=rot_err[first],
+        within_limits=within[first],
+        positions=None if positions is None else positions[first],
+        pos_tol=None,
+        rot_tol=None,
+    )
+
+
+def _labelled(data) -> list[tuple[str | None, object]]:
+    """``[(label, item)]`` from one item or a mapping of labels to items."""
+    if isinstance(data, Mapping) and data and all(isinstance(k, str) for k in data) and not _is_dataset(data):
+        return list(data.items())
+    return [(None, data)]
+
+
+def _is_dataset(data) -> bool:
+    return isinstance(data, Mapping) and "target_index" in data
+
+
+def _figure(ncols: int = 1, nrows: int = 1, size=(5.0, 3.6)):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(size[0] * ncols, size[1] * nrows), layout="constrained")
+    return fig
+
+
+def _results_list(results, name: str) -> list[IKResult]:
+    items = list(results) if isinstance(results, Sequence) else None
+    if not items or not all(isinstance(r, IKResult) for r in items):
+        raise InputTypeError(f"{name}: expected a non-empty sequence of IKResult, got {type(results).__name__}")
+    return items
+
+
+# ----- the plots ------------------------------------------------------------------------------
+def success_vs_seeds(results, *, title: str | None = None):
+    """Success rate [%] against seeds per target.
+
+    Args:
+        results: a sequence of :class:`IKResult` from solves of the same targets with different
+            ``seeds_per_target`` (read from each result's config), or a mapping of a label (a
+            robot name) to such a sequence: one line each.
+    """
+    fig = _figure()
+    ax = fig.add_subplot()
+    seeds: set[int] = set()
+    for label, items in _labelled(results):
+        rs = sorted(_results_list(items, "results"), key=lambda r: r.config.seeds_per_target)
+        x = [r.all_q.shape[1] for r in rs]
+        y = [100 * r.success_rate for r in rs]
+        ax.plot(x, y, marker="o", label=label)
+        seeds.update(x)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(sorted(seeds), [str(s) for s in sorted(seeds)])
+    ax.yaxis.get_major_formatter().set_useOffset(False)
+    ax.set_xlabel("seeds per target")
+    ax.set_ylabel("success [%]")
+    ax.set_title(title or "Success rate vs seeds per target")
+    ax.grid(True, which="both", alpha=0.3)
+    if ax.get_legend_handles_labels()[1]:
+        ax.legend()
+    return fig
+
+
+def success_vs_tolerance(data, targets=None, *, tolerances=None, title: str | None = None):
+    """Success rate [%] of the returned solutions against the position and the rotation tolerance.
+
+    Left: success against ``pos_tol`` (rotation judged at the data's ``rot_tol``, when known);
+    right: against ``rot_tol`` (position at the data's ``pos_tol``). It re-judges the same
+    solutions with other tolerances, from their float64 errors; it does not solve again.
+
+    Args:
+        data: an ``IKResult``, a dataset or ``Outcomes``, or a mapping of labels to them.
+        tolerances: the tolerance grid for both axes (default ``logspace(-10, -1, 91)``) [m], [rad].
+    """
+    grid = np.logspace(-10, -1, 91) if tolerances is None else np.asarray(tolerances, dtype=np.float64)
+    fig = _figure(ncols=2)
+    ax_p, ax_r = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    for label, item in _labelled(data):
+        o = outcomes(item, targets)
+        ax_p.plot(grid, [100 * o.success_at(t, o.rot_tol).mean() for t in grid], label=label)
+        ax_r.plot(grid, [100 * o.success_at(o.pos_tol, t).mean() for t in grid], label=label)
+        for ax, tol in ((ax_p, o.pos_tol), (ax_r, o.rot_tol)):
+            if tol is not None:
+                ax.axvline(tol, color="k", ls=":", lw=1)
+    ax_p.set_xlabel("position tolerance [m]")
+    ax_r.set_xlabel("rotation tolerance [rad]")
+    for ax in (ax_p, ax_r):
+        ax.set_xscale("log")
+        ax.set_ylabel("success [%]")
+        ax.set_ylim(-2, 102)
+        ax.grid(True, which="both", alpha=0.3)
+    if ax_p.get_legend_handles_labels()[1]:
+        ax_p.legend()
+    fig.suptitle(title or "Success rate vs tolerance (dotted: the tolerance solved for)")
+    return fig
+
+
+def error_histograms(data, *, bins: int = 60, title: str | None = None):
+    """Histograms of ``pos_err`` [m] and ``rot_err`` [rad] on log axes (zero errors at 1e-16).
+
+    Args:
+        data: an ``IKResult``, a dataset or ``Outcomes``, or a mapping of labels to them.
+        bins: number of log-spaced bins per histogram.
+    """
+    fig = _figure(ncols=2)
+    axes = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    items = [(label, outcomes(item)) for label, item in _labelled(data)]
+    for ax, field, unit in ((axes[0], "pos_err", "m"), (axes[1], "rot_err", "rad")):
+        values = [np.maximum(getattr(o, field), _ERR_FLOOR) for _, o in items]
+        finite = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.zeros(0)
+        lo, hi = (finite.min(), finite.max()) if len(finite) else (1e-10, 1.0)
+        edges = np.logspace(np.log10(lo) - 0.05, np.log10(max(hi, lo * 10)) + 0.05, bins + 1)
+        for (label, o), v in zip(items, values):
+            ax.hist(v[np.isfinite(v)], bins=edges, histtype="step", lw=1.5, label=label)
+            tol = o.pos_tol if field == "pos_err" else o.rot_tol
+            if tol is not None:
+                ax.axvline(tol, color="k", ls=":", lw=1)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"{field} [{unit}]")
+        ax.set_ylabel("targets")
+        ax.grid(True, which="both", alpha=0.3)
+    if axes[0].get_legend_handles_labels()[1]:
+        axes[0].legend()
+    fig.suptitle(title or "Final errors, Pinocchio float64 (dotted: tolerance)")
+    return fig
+
+
+def time_vs_batch(results, *, title: str | None = None):
+    """Wall time [s] and throughput [targets/s] against batch size, from ``IKResult.timings``.
+
+    Args:
+        results: a sequence of :class:`IKResult` of different batch sizes, or a mapping of labels
+            to such sequences. Left: total time (solid) and, with one line only, its parts
+            (iterate, refine, judge; dashed); right: targets per second.
+    """
+    fig = _figure(ncols=2)
+    ax_t, ax_s = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    groups = _labelled(results)
+    for label, items in groups:
+        rs = sorted(_results_list(items, "results"), key=lambda r: len(r.q))
+        b = np.array([len(r.q) for r in rs])
+        total = np.array([r.timings["total"] for r in rs])
+        (line,) = ax_t.plot(b, total, marker="o", label=label or "total")
+        if len(groups) == 1:
+            for part in ("iterate", "refine", "judge"):
+                ax_t.plot(b, [r.timings[part] for r in rs], ls="--", marker=".", label=part)
+        ax_s.plot(b, b / np.maximum(total, 1e-12), marker="o", color=line.get_color(), label=label)
+    ax_t.set_ylabel("wall time [s]")
+    ax_s.set_ylabel("targets / s")
+    for ax in (ax_t, ax_s):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("batch size B (targets)")
+        ax.grid(True, which="both", alpha=0.3)
+    ax_t.legend()
+    if ax_s.get_legend_handles_labels()[1]:
+        ax_s.legend()
+    fig.suptitle(title or "Solve time vs batch size")
+    return fig
+
+
+def failures_in_workspace(data, targets=None, *, max_solved: int = 3000, title: str | None = None):
+    """Where the failed targets are: a 3D scatter and its three projections (base frame, [m]).
+
+    Failed targets are red; solved ones grey (at most ``max_solved`` of them, evenly
+    subsampled, to keep the figure light).
+
+    Args:
+        data: an ``IKResult`` with its ``targets (B, 4, 4) | (B, 7)``, or a dataset with a
+            ``target`` column, or ``Outcomes`` with positions.
+    """
+    o = outcomes(data, targets)
+    if o.positions is None:
+        raise InputError("targets: the failure plot needs the target positions; pass targets= with an IKResult")
+    failed, solved = o.positions[~o.success], o.positions[o.success]
+    if len(solved) > max_solved:
+        solved = solved[np.linspace(0, len(solved) - 1, max_solved).astype(int)]
+    fig = _figure(ncols=2, nrows=2, size=(4.2, 3.8))
+    ax3 = fig.add_subplot(2, 2, 1, projection="3d")
+    ax3.scatter(*solved.T, s=2, c=_OK, alpha=0.25, label="solved")
+    ax3.scatter(*failed.T, s=10, c=_FAIL, label="failed")
+    ax3.set_xlabel("x [m]")
+    ax3.set_ylabel("y [m]")
+    ax3.set_zlabel("z [m]")
+    ax3.legend(loc="upper left", fontsize="small")
+    for k, (i, j) in enumerate(((0, 1), (0, 2), (1, 2))):
+        ax = fig.add_subplot(2, 2, k + 2)
+        ax.scatter(solved[:, i], solved[:, j], s=2, c=_OK, alpha=0.25)
+        ax.scatter(failed[:, i], failed[:, j], s=10, c=_FAIL)
+        ax.set_xlabel(f"{'xyz'[i]} [m]")
+        ax.set_ylabel(f"{'xyz'[j]} [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+    fig.suptitle(title or f"Failed targets: {len(failed)} of {len(o)} ({100 * len(failed) / max(len(o), 1):.2f}%)")
+    return fig
