@@ -3,6 +3,7 @@
     batchik robots
     batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] ...
     batchik demo --robot panda --n 10000
+    batchik report --robot panda ur5 [--out DIR] [--n 1000] [--format html|md]
 
 Errors in the input are printed as one line (``batchik: error: ...``) with exit status 2.
 """
@@ -55,6 +56,17 @@ def _parser() -> argparse.ArgumentParser:
     robot_args(d)
     d.add_argument("--n", type=int, default=10000, help="number of targets")
     solve_args(d)
+
+    r = sub.add_parser("report", help="evaluate robots on random reachable targets; write an HTML/Markdown report "
+                       "with plots (needs batchik[plots])")
+    r.add_argument("--robot", required=True, nargs="+", help="bundled robot names or URDF paths")
+    r.add_argument("--out", default="batchik-report", help="output folder (default batchik-report)")
+    r.add_argument("--n", type=int, default=1000, help="targets per robot (default 1000)")
+    r.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 4, 8], help="seeds-per-target sweep (default 1 2 4 8)")
+    r.add_argument("--format", default="html", help="html (index.html) or md (report.md)")
+    r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
+    r.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
+    r.add_argument("--seed", type=int, default=0, help="random seed (reproducible results)")
     return p
 
 
@@ -182,13 +194,38 @@ def _cmd_demo(args) -> None:
     _print_summary(robot, res, time.perf_counter() - t0)
 
 
+def _cmd_report(args) -> None:
+    import torch
+
+    import batchik
+    from batchik import report
+
+    if args.format not in report.REPORT_FORMATS:
+        raise _CliError(f"--format: expected one of {', '.join(report.REPORT_FORMATS)}, got {args.format!r}")
+    if args.n < 1:
+        raise _CliError(f"--n: expected a positive number of targets, got {args.n}")
+    if any(s < 1 for s in args.seeds):
+        raise _CliError(f"--seeds: expected positive seeds per target, got {args.seeds}")
+    device = _device(args.device)
+    robots = [batchik.load_robot(name, dtype=getattr(torch, args.dtype), device=device) for name in args.robot]
+    evaluations = []
+    for robot in robots:
+        e = report.evaluate_robot(robot, args.n, seeds=args.seeds, generator=args.seed)
+        s = e.summary()
+        print(f"{robot.name}: {100 * s['success_rate']:.2f}% of {s['targets']} targets, "
+              f"{s['targets_per_s']:,.0f} targets/s (evaluation {e.wall:.1f} s)")
+        evaluations.append(e)
+    path = report.write_report(evaluations, args.out, fmt=args.format)
+    print(f"wrote {path}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``batchik`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     from .errors import BatchikError
 
     try:
-        {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo}[args.command](args)
+        {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "report": _cmd_report}[args.command](args)
     except (_CliError, BatchikError, ValueError, TypeError, OSError) as exc:
         print(f"batchik: error: {exc}", file=sys.stderr)
         return 2
