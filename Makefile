@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 # (or a range admitting a newer release) would pull a CUDA build of several GB.
 TORCH  ?= torch==2.13.0
 
-.PHONY: demo test bench install install-test install-bench
+.PHONY: demo test bench install install-test install-bench install-browser
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -18,8 +18,18 @@ install: $(PY)
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet "$(TORCH)"
 	$(PY) -m pip install --quiet -e .
 
-install-test: install
+install-test: install install-browser
 	$(PY) -m pip install --quiet -e ".[test]"
+
+# The 3D viewer's screenshot test needs a headless browser: Debian's chromium, installed when absent
+# and this runs as root with apt-get; elsewhere that test is skipped (and fails under CI=true).
+install-browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing chromium (apt-get) for the viewer screenshot test"; \
+	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } >/dev/null \
+	      || echo "warning: could not install chromium; the screenshot test will not run"; \
+	  else echo "note: no chromium and not root with apt-get; the screenshot test will not run"; fi; }
 
 install-bench: install
 	$(PY) -m pip install --quiet -e ".[bench]"

@@ -19,6 +19,9 @@ from __future__ import annotations
 
 import html
 import os
+import shutil
+import subprocess
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +32,8 @@ from .lie import as_poses
 from .registry import example_robot_data_dir
 from .robots import Robot
 
-__all__ = ["Viewer", "view", "visual_model", "SUCCESS_COLOR", "FAILURE_COLOR", "TARGET_COLOR"]
+__all__ = ["Viewer", "view", "visual_model", "screenshot", "find_browser", "SUCCESS_COLOR", "FAILURE_COLOR",
+           "TARGET_COLOR"]
 
 SUCCESS_COLOR = 0x2CA02C  # targets judged solved
 FAILURE_COLOR = 0xD62728  # targets judged failed
@@ -247,10 +251,17 @@ class Viewer:
         radius = max(float(np.linalg.norm(hi - lo)) / 2, 0.25)
         shift = np.eye(4)
         shift[:3, 3] = -centre
-        self.visualizer[_ROOT].set_transform(shift)
+        for node in (_ROOT, "/Axes"):  # the world axes stay at the world's origin
+            self.visualizer[node].set_transform(shift)
+        self.visualizer["/Grid"].set_property("visible", False)  # meshcat's grid, at the origin, would cut the robot
         # meshcat's camera sits in three.js axes (y up): [x, z, -y] of the scene's [x, y, z].
         eye = radius * 1.7 * np.array([0.75, 0.45, 0.5]) / np.linalg.norm([0.75, 0.45, 0.5])
         self.visualizer["/Cameras/default/rotated/<object>"].set_property("position", [eye[0], eye[2], -eye[1]])
+
+    @property
+    def target_positions(self) -> np.ndarray:
+        """``(B, 3)`` where the target markers are, in Pinocchio's world frame [m] (``oMbase @ target``)."""
+        return self._target_points.copy()
 
     # ----- output ---------------------------------------------------------------------------
     @property
@@ -276,8 +287,15 @@ class Viewer:
 
         srcdoc = html.escape(self.static_html(), quote=True)
         return HTML(
-            f'<iframe srcdoc="{srcdoc}" style="width: 100%; height: {int(height)}px; border: none"></iframe>'
+            f'<div style="width: 100%; height: {int(height)}px"><iframe srcdoc="{srcdoc}" '
+            'style="width: 100%; height: 100%; border: none"></iframe></div>'
         )
+
+    def screenshot(self, path: str | os.PathLike, *, width: int = 640, height: int = 480, **kwargs) -> Path:
+        """A PNG of the scene as a headless browser draws it (see :func:`screenshot`)."""
+        with tempfile.TemporaryDirectory(prefix="batchik-viz-") as tmp:
+            page = self.save_html(Path(tmp) / "scene.html")
+            return screenshot(page, path, width=width, height=height, **kwargs)
 
     def close(self) -> None:
         """End the meshcat server this viewer started (a server given by ``zmq_url`` is left alone)."""
@@ -311,6 +329,57 @@ def view(robot: Robot, q=None, targets=None, success=None, *, zmq_url: str | Non
         viewer.close()
         raise
     return viewer
+
+
+_BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+
+
+def find_browser() -> str | None:
+    """Path of a Chromium-family browser on ``PATH`` (Debian's ``chromium`` first), or None."""
+    for name in _BROWSERS:
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+def screenshot(
+    page: str | os.PathLike,
+    path: str | os.PathLike,
+    *,
+    width: int = 640,
+    height: int = 480,
+    wait_ms: int = 10000,
+    browser: str | None = None,
+    timeout: float = 120.0,
+) -> Path:
+    """Render the HTML file ``page`` in headless Chromium and write a ``width x height`` PNG to ``path``.
+
+    WebGL runs on SwiftShader (software GL), so no GPU or display is needed. ``wait_ms`` is the
+    page's virtual-time budget: scripts and animations run that long (in virtual time) first.
+    Raises ``FileNotFoundError`` when no browser is found (``apt-get install chromium``) and
+    ``RuntimeError`` when it writes no image.
+    """
+    browser = browser or find_browser()
+    if browser is None:
+        raise FileNotFoundError("screenshot: no Chromium browser on PATH (Debian: apt-get install chromium)")
+    page, path = Path(page).resolve(), Path(path).resolve()
+    if not page.is_file():
+        raise InputError(f"page: no file {str(page)!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.unlink(missing_ok=True)
+    with tempfile.TemporaryDirectory(prefix="batchik-chromium-") as profile:  # no clash with other browsers
+        cmd = [
+            browser, "--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--no-first-run",
+            "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist",
+            f"--user-data-dir={profile}", f"--window-size={int(width)},{int(height)}", "--hide-scrollbars",
+            f"--virtual-time-budget={int(wait_ms)}", f"--screenshot={path}", page.as_uri(),
+        ]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    if not path.is_file():
+        raise RuntimeError(f"screenshot: {Path(browser).name} wrote no image (exit {proc.returncode}): "
+                           f"{proc.stderr.strip()[-500:]}")
+    return path
 
 
 def _rgb(color: int) -> np.ndarray:

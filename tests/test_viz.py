@@ -1,0 +1,145 @@
+"""The 3D viewer: real meshes, markers where the end frame reaches them, and a headless-browser
+screenshot that shows the robot drawn."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("meshcat")
+
+import pinocchio as pin
+
+import batchik
+from batchik import viz
+
+from .conftest import robot
+
+
+def test_importing_batchik_imports_no_viewer_or_plotting_package():
+    code = ("import sys, batchik; bad = [m for m in ('meshcat', 'matplotlib', 'IPython', 'batchik.viz', "
+            "'batchik.plots') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("name", ["panda", "talos_left_arm", "so100"])
+def test_visual_model_resolves_every_mesh_to_a_file(name):
+    gm = viz.visual_model(robot(name))
+    meshes = [g.meshPath for g in gm.geometryObjects if Path(g.meshPath).suffix]  # primitives: "CYLINDER"
+    assert gm.ngeoms > 0 and meshes
+    assert all(Path(p).is_file() for p in meshes)
+
+
+@pytest.fixture(scope="module")
+def talos_viewer():
+    """A viewer of the Talos left arm (its base is not Pinocchio's world: the markers must be moved)."""
+    r = robot("talos_left_arm")
+    with viz.Viewer(r) as v:
+        yield v
+
+
+def test_markers_sit_where_the_solved_end_frame_is_in_the_world(talos_viewer):
+    r = talos_viewer.robot
+    q = r.sample(3, generator=5)
+    targets = r.fk(q)
+    talos_viewer.show(q[:1]).show_targets(targets, success=torch.tensor([True, False, True]))
+    oracle = r.oracle
+    model, data = oracle.model, oracle.model.createData()
+    for k in range(3):  # Pinocchio's world placement of the end frame at q
+        pin.framesForwardKinematics(model, data, oracle.to_pinocchio(q[k].numpy()))
+        np.testing.assert_allclose(talos_viewer.target_positions[k], data.oMf[oracle.ee_id].translation, atol=1e-9)
+    # base frame != world here, so the test catches a marker drawn at the base-frame pose
+    assert np.abs(talos_viewer.target_positions - targets[:, :3, 3].numpy()).max() > 0.05
+
+
+def test_show_draws_one_copy_per_configuration_and_replaces_them(talos_viewer):
+    r = talos_viewer.robot
+    talos_viewer.show(r.sample(3, generator=1))
+    assert len(talos_viewer._copies) == 3
+    three = talos_viewer.static_html()
+    talos_viewer.show(r.neutral())
+    assert len(talos_viewer._copies) == 1
+    one = talos_viewer.static_html()
+    assert len(one) < len(three)  # the extra copies' meshes left the scene
+
+
+def test_animation_is_part_of_the_scene(talos_viewer):
+    r = talos_viewer.robot
+    before = talos_viewer.show(r.neutral()).static_html()
+    after = talos_viewer.animate(r.sample(4, generator=2), fps=5).static_html()
+    assert len(after) > len(before)
+
+
+def test_bad_input_raises_errors_naming_the_argument(talos_viewer):
+    r = talos_viewer.robot
+    with pytest.raises(batchik.InputError, match=r"q: expected shape \(7,\)"):
+        talos_viewer.show(torch.zeros(2, 3))
+    with pytest.raises(batchik.InputError, match="max_robots"):
+        talos_viewer.show(r.sample(3, generator=0), max_robots=2)
+    with pytest.raises(batchik.InputError, match="non-finite"):
+        talos_viewer.show(torch.full((7,), float("nan")))
+    with pytest.raises(batchik.InputError, match="success"):
+        talos_viewer.show_targets(r.fk(r.sample(2, generator=0)), success=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(batchik.InputError, match="targets"):
+        talos_viewer.show_targets(torch.zeros(2, 5))
+    with pytest.raises(batchik.InputError, match="fps"):
+        talos_viewer.animate(r.sample(2, generator=0), fps=0)
+    with pytest.raises(batchik.InputTypeError, match="robot"):
+        viz.Viewer("panda")
+
+
+def test_notebook_output_embeds_the_static_scene(talos_viewer):
+    out = talos_viewer.notebook(height=300)
+    assert "<iframe srcdoc=" in out.data and "MeshCat.Viewer" in out.data and "300px" in out.data
+
+
+def test_close_ends_the_server_it_started():
+    with viz.Viewer(robot("ur5")) as v:
+        proc = v.visualizer.window.server_proc
+        assert proc.poll() is None
+    assert proc.poll() is not None
+
+
+# ----- the screenshot -------------------------------------------------------------------------
+def _browser_or_skip() -> str:
+    browser = viz.find_browser()
+    if browser is None:
+        if os.environ.get("CI"):
+            pytest.fail("no chromium under CI: `make install-test` installs it as root with apt-get")
+        pytest.skip("no chromium on PATH (apt-get install chromium)")
+    return browser
+
+
+def _png(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(path).convert("RGB")).astype(np.int16)
+
+
+def test_headless_browser_screenshot_shows_the_solved_panda(tmp_path):
+    """The acceptance test: a real headless Chromium draws the viewer's page (WebGL on SwiftShader);
+    the solved robot changes the canvas against the same scene without the robot."""
+    browser = _browser_or_skip()
+    r = robot("panda", torch.float32)
+    targets = r.fk(r.sample(24, generator=11))
+    res = batchik.solve(r, targets, generator=0)
+    assert bool(res.success.all())
+    with viz.view(r, res.q[:1], targets=targets, success=res.success) as v:
+        shot = v.screenshot(tmp_path / "robot.png", width=480, height=360, browser=browser)
+        v.visualizer["batchik/robots"].delete()  # the same scene and camera, without the robot
+        empty = v.screenshot(tmp_path / "empty.png", width=480, height=360, browser=browser)
+    a, b = _png(shot), _png(empty)
+    assert a.shape == b.shape == (360, 480, 3)
+    canvas = np.s_[40:, :]  # below meshcat's "Open Controls" bar
+    assert b[canvas].std() > 5  # WebGL drew the background and grid: the empty scene is not blank
+    changed = np.abs(a[canvas] - b[canvas]).max(-1) > 40
+    assert changed.mean() > 0.01, f"only {changed.mean():.4f} of the canvas changed: the robot was not drawn"
+    rows, cols = np.nonzero(changed)
+    assert 0.2 * a.shape[1] < cols.mean() < 0.8 * a.shape[1]  # the robot is in the middle of the view
