@@ -342,6 +342,7 @@ def failures_in_workspace(data, targets=None, *, max_solved: int = 3000, title: 
     if len(solved) > max_solved:
         solved = solved[np.linspace(0, len(solved) - 1, max_solved).astype(int)]
     fig = _figure(ncols=2, nrows=2, size=(4.2, 3.8))
+    fig.get_layout_engine().set(wspace=0.12)  # room for the 3D panel's z label
     ax3 = fig.add_subplot(2, 2, 1, projection="3d")
     ax3.scatter(*solved.T, s=2, c=_OK, alpha=0.25, label="solved")
     ax3.scatter(*failed.T, s=10, c=_FAIL, label="failed")

@@ -5,7 +5,7 @@
 reachable); they are solved once per entry of ``seeds`` with plain multi-start (uniform seeds, no
 restarts: :data:`SEED_SWEEP`), so that the success-vs-seeds curve shows what the seeds alone do
 (the solver's defaults add library seeds and restarts, and solve nearly all of them with any
-count); the fewest-seeds solve shows where failures cluster. Prefixes of the targets of the
+count); the solve with the most seeds that still fails some targets shows where the hard ones are. Prefixes of the targets of the
 ``batch_sizes`` are solved with the default settings (the time-vs-batch curve, and the table). The report has the four plot kinds of
 :mod:`batchik.plots` as PNG files, a table of numbers and the settings; ``report.json`` holds the
 numbers too. Needs the ``plots`` extra (matplotlib).
@@ -152,7 +152,8 @@ def _plots(evaluations: list[RobotEvaluation], out: Path, dpi: int) -> list[tupl
          plots.time_vs_batch({k: e.by_batch for k, e in by_name.items()})),
     ]
     for k, e in by_name.items():
-        hard = e.by_seeds[0]  # the fewest seeds: where failures show
+        # the most seeds that still leave failures: where the hard targets are
+        hard = next((r for r in reversed(e.by_seeds) if not bool(r.success.all())), e.by_seeds[0])
         figures.append((
             f"failures_{k}.png", f"{k}: targets failed with {hard.all_q.shape[1]} uniform seed(s) per target, no restarts",
             plots.failures_in_workspace(hard, e.targets, title=f"{k}: failed targets with {hard.all_q.shape[1]} "
