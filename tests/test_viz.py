@@ -62,10 +62,10 @@ def test_markers_sit_where_the_solved_end_frame_is_in_the_world(talos_viewer):
 def test_show_draws_one_copy_per_configuration_and_replaces_them(talos_viewer):
     r = talos_viewer.robot
     talos_viewer.show(r.sample(3, generator=1))
-    assert len(talos_viewer._copies) == 3
+    assert talos_viewer.n_robots == 3
     three = talos_viewer.static_html()
     talos_viewer.show(r.neutral())
-    assert len(talos_viewer._copies) == 1
+    assert talos_viewer.n_robots == 1
     one = talos_viewer.static_html()
     assert len(one) < len(three)  # the extra copies' meshes left the scene
 

@@ -195,11 +195,15 @@ def _cmd_demo(args) -> None:
 
 
 def _cmd_report(args) -> None:
+    import importlib.util
+
     import torch
 
     import batchik
     from batchik import report
 
+    if importlib.util.find_spec("matplotlib") is None:
+        raise _CliError("report: needs matplotlib; pip install 'batchik[plots]'")
     if args.format not in report.REPORT_FORMATS:
         raise _CliError(f"--format: expected one of {', '.join(report.REPORT_FORMATS)}, got {args.format!r}")
     if args.n < 1:

@@ -183,7 +183,10 @@ def _is_dataset(data) -> bool:
 
 
 def _figure(ncols: int = 1, nrows: int = 1, size=(5.0, 3.6)):
-    from matplotlib.figure import Figure
+    try:
+        from matplotlib.figure import Figure
+    except ImportError as exc:  # the optional extra is missing
+        raise ImportError("batchik.plots needs matplotlib: pip install 'batchik[plots]'") from exc
 
     fig = Figure(figsize=(size[0] * ncols, size[1] * nrows), layout="constrained")
     return fig

@@ -259,6 +259,11 @@ class Viewer:
         self.visualizer["/Cameras/default/rotated/<object>"].set_property("position", [eye[0], eye[2], -eye[1]])
 
     @property
+    def n_robots(self) -> int:
+        """How many copies of the robot the scene holds (the rows of the last ``show``)."""
+        return len(self._copies)
+
+    @property
     def target_positions(self) -> np.ndarray:
         """``(B, 3)`` where the target markers are, in Pinocchio's world frame [m] (``oMbase @ target``)."""
         return self._target_points.copy()
@@ -311,7 +316,7 @@ class Viewer:
         self.close()
 
     def __repr__(self) -> str:
-        return f"Viewer({self.robot.name!r}, robots={len(self._copies)}, targets={len(self._target_points)}, url={self.url!r})"
+        return f"Viewer({self.robot.name!r}, robots={self.n_robots}, targets={len(self._target_points)}, url={self.url!r})"
 
 
 def view(robot: Robot, q=None, targets=None, success=None, *, zmq_url: str | None = None, **show) -> Viewer:
