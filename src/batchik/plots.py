@@ -257,8 +257,9 @@ def success_vs_tolerance(data, targets=None, *, tolerances=None, title: str | No
         ax.set_ylabel("success [%]")
         ax.set_ylim(-2, 102)
         ax.grid(True, which="both", alpha=0.3)
-    if ax_p.get_legend_handles_labels()[1]:
-        ax_p.legend()
+    labels = ax_p.get_legend_handles_labels()[1]
+    if labels:  # the curves rise on the left: the lower right is free
+        ax_p.legend(loc="lower right", fontsize="small", ncol=2 if len(labels) > 6 else 1)
     fig.suptitle(title or "Success rate vs tolerance (dotted: the tolerance solved for)")
     return fig
 
