@@ -11,7 +11,9 @@ needed: a result does not keep its targets) or a *dataset*: a table with the col
 ``success`` (bool), ``pos_err`` [m], ``rot_err`` [rad] and optionally ``within_limits``, given as a
 pyarrow ``Table``, a pandas ``DataFrame`` or a mapping of column name to array. A dataset may hold
 several solutions per target; a target counts as solved when any of its rows is, and its errors
-are those of its best row (solved first, then the smallest ``pos_err + rot_err``).
+are those of its best row (solved first, then the smallest ``pos_err + rot_err``). A dataset
+records no tolerances: ``outcomes(table, pos_tol=1e-5, rot_tol=1e-4)`` gives :class:`Outcomes`
+that carry them, and every plot takes ``Outcomes`` too.
 """
 
 from __future__ import annotations
