@@ -141,5 +141,5 @@ def test_headless_browser_screenshot_shows_the_solved_panda(tmp_path):
     assert b[canvas].std() > 5  # WebGL drew the background and grid: the empty scene is not blank
     changed = np.abs(a[canvas] - b[canvas]).max(-1) > 40
     assert changed.mean() > 0.01, f"only {changed.mean():.4f} of the canvas changed: the robot was not drawn"
-    rows, cols = np.nonzero(changed)
+    cols = np.nonzero(changed)[1]
     assert 0.2 * a.shape[1] < cols.mean() < 0.8 * a.shape[1]  # the robot is in the middle of the view

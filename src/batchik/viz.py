@@ -380,7 +380,7 @@ def screenshot(
             f"--user-data-dir={profile}", f"--window-size={int(width)},{int(height)}", "--hide-scrollbars",
             f"--virtual-time-budget={int(wait_ms)}", f"--screenshot={path}", page.as_uri(),
         ]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     if not path.is_file():
         raise RuntimeError(f"screenshot: {Path(browser).name} wrote no image (exit {proc.returncode}): "
                            f"{proc.stderr.strip()[-500:]}")
