@@ -5,6 +5,9 @@
 >>> q = robot.sample(1000, generator=0)
 >>> res = batchik.solve(robot, robot.fk(q), seeds_per_target=8)
 >>> res.success.float().mean()  # judged by Pinocchio in float64
+
+``batchik.viz`` (3D viewer, extra ``viz``), ``batchik.plots`` and ``batchik.report`` (extra
+``plots``) are imported on first use, so ``import batchik`` needs neither meshcat nor matplotlib.
 """
 
 from . import datasets, lie
@@ -28,6 +31,16 @@ from .solve import IKResult, SolveConfig, solve
 from .solve.distinct import DistinctSolutions, distinct_solutions
 
 __version__ = "0.1.0"
+
+_LAZY_MODULES = ("viz", "plots", "report")  # need optional packages: imported on first attribute access
+
+
+def __getattr__(name: str):
+    if name in _LAZY_MODULES:
+        import importlib
+
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "BUNDLED_ROBOTS",
