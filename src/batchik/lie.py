@@ -35,6 +35,7 @@ __all__ = [
     "matrix_to_pose7",
     "rotation_angle",
     "as_poses",
+    "se3_interpolate",
 ]
 
 
@@ -335,3 +336,30 @@ def as_poses(
         )
     # Project onto SO(3), so that rounding in the input does not become part of every error.
     return _homogeneous(quat_to_matrix(matrix_to_quat(R)), t[..., :3, 3])
+
+
+def se3_interpolate(T0: torch.Tensor, T1: torch.Tensor, t: torch.Tensor | float, *, mode: str = "geodesic") -> torch.Tensor:
+    """Poses ``(..., 4, 4)`` a fraction ``t`` of the way from ``T0`` to ``T1``.
+
+    ``mode="geodesic"`` (Pinocchio's ``SE3.Interpolate``): ``T0 exp6(t log6(T0^-1 T1))``, the
+    constant-twist (screw) motion; its origin moves on a straight line only when the rotation is
+    constant. ``mode="straight"``: the origin moves on the straight line ``p0 + t (p1 - p0)`` and
+    the rotation along its own geodesic ``R0 exp3(t log3(R0^T R1))`` (the two are equal when
+    ``R0 == R1``).
+
+    ``T0``, ``T1`` are ``(..., 4, 4)``; ``t`` a float or a tensor; all three broadcast against each
+    other (``t`` over the batch dims ``...``). For K paths of W waypoints pass ``T0[:, None]``,
+    ``T1[:, None]`` (``(K, 1, 4, 4)``) and ``t = torch.linspace(0, 1, W)``: the result is
+    ``(K, W, 4, 4)``. ``t`` outside ``[0, 1]`` extrapolates along the same motion.
+    """
+    if mode not in ("geodesic", "straight"):
+        raise InputError(f"mode: expected 'geodesic' or 'straight', got {mode!r}")
+    t = torch.as_tensor(t, dtype=T0.dtype, device=T0.device)
+    batch = torch.broadcast_shapes(T0.shape[:-2], T1.shape[:-2], t.shape)
+    T0, T1, t = T0.expand(*batch, 4, 4), T1.expand(*batch, 4, 4), t.expand(batch)
+    if mode == "geodesic":
+        return T0 @ se3_exp(t[..., None] * se3_log(se3_inverse(T0) @ T1))
+    R0 = T0[..., :3, :3]
+    w = so3_log(R0.transpose(-1, -2) @ T1[..., :3, :3])
+    p = T0[..., :3, 3] + t[..., None] * (T1[..., :3, 3] - T0[..., :3, 3])
+    return _homogeneous(R0 @ so3_exp(t[..., None] * w), p)

@@ -8,6 +8,7 @@ from dataclasses import fields, replace
 import numpy as np
 import torch
 
+from ..diagnostics import near_singular
 from ..errors import InputError, InputTypeError
 from ..lie import as_poses
 from ..robots import Robot, make_generator
@@ -193,4 +194,5 @@ def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_it
             "judge": spent["judge"],
             "total": t_end - t_start,
         },
+        near_singular=near_singular(robot, q_best.to(dev)),
     )

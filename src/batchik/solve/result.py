@@ -40,6 +40,9 @@ class IKResult:
         config: the settings used.
         timings: seconds: ``"iterate"`` (validation, seeding, batched LM), ``"refine"`` (the
             Pinocchio polish), ``"judge"`` (the Pinocchio check) and ``"total"``.
+        near_singular: ``(B,)`` bool, ``q`` is near a singularity: the smallest singular value of
+            the geometric Jacobian there is below ``batchik.diagnostics.NEAR_SINGULAR_THRESHOLD``
+            (see :func:`batchik.diagnostics.diagnose` for the measures).
     """
 
     q: torch.Tensor
@@ -56,6 +59,7 @@ class IKResult:
     rot_tol: float | None
     config: SolveConfig
     timings: dict[str, float] = field(default_factory=dict)
+    near_singular: torch.Tensor | None = None
 
     @property
     def success_rate(self) -> float:

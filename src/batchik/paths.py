@@ -1,0 +1,378 @@
+"""Cartesian paths: K paths of W waypoints solved waypoint by waypoint, all K paths at once.
+
+Waypoint ``w`` of every path is one batched :func:`batchik.solve` call (LM, Pinocchio float64
+polish and judgement), warm-started from waypoint ``w - 1``'s solution with a single seed and no
+random restarts, so that each path follows one branch of solutions and its joint path stays
+continuous. The first waypoint starts from ``q_start`` or, without it, from a multi-start solve.
+
+A waypoint whose warm-started solution fails the Pinocchio check, or moves some joint by more than
+``jump_threshold`` from the previous waypoint, is solved again with ``retry_seeds`` seeds (the
+previous solution among them); of the seeds that succeed, the one nearest the previous
+configuration (smallest largest-joint change) is kept. A jump that remains is flagged, not hidden.
+
+Continuous joints are unwrapped along each path (each waypoint's angle is the previous one plus
+the short-way change), so the joint path is continuous for them too.
+
+Redundancy: with a ``posture``, each waypoint is first approached by a few closed-loop steps of
+:mod:`batchik.velocity` (Gauss-Newton on the pose error plus the posture task projected into the
+Jacobian's null space), then solved as above; the LM and the polish take minimum-norm steps, so the
+posture gained in the null space is kept while the end frame reaches the waypoint.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+import torch
+
+from .diagnostics import near_singular
+from .errors import InputError, InputTypeError
+from .kinematics import check_q
+from .lie import as_poses, se3_interpolate
+from .robots import Robot, make_generator
+from .solve import SolveConfig, _round_inside, solve
+from .velocity import _control, joint_difference
+
+__all__ = ["PathConfig", "PathResult", "solve_path", "interpolate_path"]
+
+
+@dataclass(frozen=True)
+class PathConfig:
+    """Settings of :func:`solve_path`; its keyword arguments may name these fields or any
+    :class:`SolveConfig` field (tolerances, weights, iterations of the per-waypoint solves)."""
+
+    jump_threshold: float = 0.2
+    """Largest change of any joint between neighbouring waypoints [rad or m] before the step
+    counts as a jump: the waypoint is retried with more seeds, and flagged if the jump remains."""
+
+    retry_seeds: int = 16
+    """Seeds of a retried waypoint (the previous solution is the first of them)."""
+
+    retry_iters: int = 20
+    """LM iteration budget of a retry (every seed runs to its own convergence or stall)."""
+
+    recovery_iters: int = 60
+    """LM iteration budget of the final multi-start solve of every still-failed waypoint (an
+    unreachable waypoint uses all of it; a reachable one is solved within ~20)."""
+
+    posture_steps: int = 3
+    """Closed-loop steps towards each waypoint with the null-space posture task (with ``posture``)."""
+
+    posture_gain: float = 0.3
+    """Fraction of the posture error each of those steps removes in the null space (0 to 1)."""
+
+    solve: SolveConfig = field(default_factory=SolveConfig)
+    """Settings of the per-waypoint solves; the first waypoint without ``q_start`` uses them as
+    they are (multi-start), later ones with one warm-start seed and no restarts."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.jump_threshold, (int, float)) and not isinstance(self.jump_threshold, bool)
+                and math.isfinite(self.jump_threshold) and self.jump_threshold > 0):
+            raise InputError(f"jump_threshold: expected a finite number > 0, got {self.jump_threshold!r}")
+        for name, least in (("retry_seeds", 1), ("retry_iters", 1), ("recovery_iters", 1), ("posture_steps", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
+        g = self.posture_gain
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0 <= g <= 1:
+            raise InputError(f"posture_gain: expected a number in [0, 1], got {g!r}")
+        if not isinstance(self.solve, SolveConfig):
+            raise InputTypeError(f"solve: expected a SolveConfig, got {type(self.solve).__name__}")
+
+
+@dataclass(frozen=True, eq=False)
+class PathResult:
+    """The outcome of :func:`solve_path` for ``K`` paths of ``W`` waypoints.
+
+    Attributes:
+        q: ``(K, W, dof)`` joint path, robot dtype and device, inside the limits (continuous
+            joints unwrapped along the path: not folded into ``(-pi, pi]``).
+        success: ``(K, W)`` bool, Pinocchio float64 verdict for exactly that ``q`` (tolerances of
+            ``config.solve``; within limits).
+        pos_err: ``(K, W)`` float64 [m]; rot_err: ``(K, W)`` float64 [rad], from Pinocchio.
+        joint_step: ``(K, W)`` largest joint change from the previous waypoint [rad or m]; at
+            ``w = 0`` from ``q_start`` (0 without it).
+        jumps: ``(K, W)`` bool, ``joint_step > jump_threshold`` (after retries).
+        retried: ``(K, W)`` bool, waypoints solved again with ``retry_seeds`` seeds.
+        max_step: ``(K,)`` the largest ``joint_step`` of each path.
+        near_singular: ``(K, W)`` bool, see :func:`batchik.diagnostics.near_singular`.
+        config: the settings used.
+        timings: seconds, ``"total"`` and ``"retry"`` (of which the retries took).
+    """
+
+    q: torch.Tensor
+    success: torch.Tensor
+    pos_err: torch.Tensor
+    rot_err: torch.Tensor
+    joint_step: torch.Tensor
+    jumps: torch.Tensor
+    retried: torch.Tensor
+    max_step: torch.Tensor
+    near_singular: torch.Tensor
+    config: PathConfig
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def success_rate(self) -> float:
+        """Fraction of all ``K x W`` waypoints solved."""
+        return float(self.success.double().mean())
+
+    @property
+    def path_success(self) -> torch.Tensor:
+        """``(K,)`` bool: every waypoint of the path solved and no jump flagged."""
+        return self.success.all(-1) & ~self.jumps.any(-1)
+
+
+def interpolate_path(start: object, end: object, n_waypoints: int, *, mode: str = "straight") -> torch.Tensor:
+    """``(K, W, 4, 4)`` waypoints from ``start`` to ``end`` poses ``(K, 4, 4)`` or ``(K, 7)``
+    (both included), evenly spaced in ``t``; ``mode`` as in :func:`batchik.lie.se3_interpolate`
+    (``"straight"``: the origin on the straight segment; ``"geodesic"``: Pinocchio's
+    ``SE3.Interpolate``). Dtype and device follow ``start``."""
+    if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, int) or n_waypoints < 2:
+        raise InputError(f"n_waypoints: expected an int >= 2, got {n_waypoints!r}")
+    T0 = as_poses(start, name="start")
+    T1 = as_poses(end, name="end", dtype=T0.dtype, device=T0.device)
+    if T0.ndim != 3 or T1.shape != T0.shape:
+        raise InputError(f"start, end: expected two batches of K poses of the same shape, got {tuple(T0.shape)} and {tuple(T1.shape)}")
+    t = torch.linspace(0, 1, n_waypoints, dtype=T0.dtype, device=T0.device)
+    return se3_interpolate(T0[:, None], T1[:, None], t, mode=mode)
+
+
+def _path_config(config: PathConfig | None, settings: dict) -> PathConfig:
+    if config is None:
+        config = PathConfig()
+    elif not isinstance(config, PathConfig):
+        raise InputTypeError(f"config: expected a PathConfig, got {type(config).__name__}")
+    own = {f.name for f in fields(PathConfig)} - {"solve"}
+    path_settings = {k: v for k, v in settings.items() if k in own}
+    solve_settings = {k: v for k, v in settings.items() if k not in own}
+    unknown = sorted(set(solve_settings) - set(SolveConfig.field_names()))
+    if unknown:
+        raise InputTypeError(
+            f"solve_path: unknown setting(s) {unknown}; PathConfig has {', '.join(sorted(own))} "
+            f"and SolveConfig has {', '.join(SolveConfig.field_names())}"
+        )
+    if solve_settings:
+        path_settings["solve"] = replace(config.solve, **solve_settings)
+    return replace(config, **path_settings) if path_settings else config
+
+
+def _check_start(robot: Robot, q_start: object, K: int) -> torch.Tensor:
+    q = check_q(robot, q_start, "q_start")
+    if tuple(q.shape) != (K, robot.dof):
+        raise InputError(f"q_start: expected shape ({K}, {robot.dof}) (one configuration per path), got {tuple(q.shape)}")
+    if not bool(torch.isfinite(q).all()):
+        raise InputError("q_start: holds NaN or inf")
+    inside = robot.within_limits(q)
+    if not bool(inside.all()):
+        k = int(torch.nonzero(~inside)[0])
+        raise InputError(f"q_start: path {k}'s configuration {q[k].tolist()} is outside the joint limits")
+    return q.detach()
+
+
+def solve_path(
+    robot: Robot,
+    waypoints: torch.Tensor | np.ndarray,
+    q_start: torch.Tensor | None = None,
+    config: PathConfig | None = None,
+    *,
+    posture: torch.Tensor | None = None,
+    generator: torch.Generator | int | None = None,
+    **settings,
+) -> PathResult:
+    """Solve ``K`` Cartesian paths of ``W`` waypoints each, all paths in parallel.
+
+    Args:
+        robot: from :func:`batchik.load_robot`.
+        waypoints: ``(K, W, 4, 4)`` or ``(K, W, 7)`` end-frame poses in the base frame [m]
+            (:func:`interpolate_path` makes straight-line or geodesic ones).
+        q_start: ``(K, dof)`` configuration each path starts from (inside the limits), or None
+            for a multi-start solve of the first waypoint.
+        config: :class:`PathConfig`; ``settings`` override its fields or those of its
+            ``solve`` :class:`SolveConfig` by name (``jump_threshold=0.1, pos_tol=1e-4``).
+        posture: ``(dof,)`` or ``(K, dof)`` preferred configuration of a redundant arm, pursued in
+            the null space of the end-frame task (``robot.neutral()`` keeps away from the limits).
+        generator: ``torch.Generator`` or int seed for the random seeds.
+
+    Returns:
+        :class:`PathResult`; unreachable waypoints come back with ``success`` False.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(robot, Robot):
+        raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
+    cfg = _path_config(config, settings)
+    if isinstance(waypoints, torch.Tensor):
+        if waypoints.device != robot.device:
+            raise InputTypeError(f"waypoints: on device {waypoints.device}, the robot on {robot.device}; move one of them")
+        waypoints = waypoints.detach()
+    shape = tuple(waypoints.shape) if isinstance(waypoints, torch.Tensor) else tuple(np.shape(waypoints))
+    if not ((len(shape) == 4 and shape[2:] == (4, 4)) or (len(shape) == 3 and shape[2] == 7)):
+        raise InputError(f"waypoints: expected shape (K, W, 4, 4) or (K, W, 7) [x, y, z, qx, qy, qz, qw], got {shape}")
+    if shape[0] == 0 or shape[1] == 0:
+        raise InputError(f"waypoints: expected at least one path of at least one waypoint, got shape {shape}")
+    poses64 = as_poses(waypoints, name="waypoints", dtype=torch.float64, device=robot.device)
+    K, W = poses64.shape[:2]
+    prev = None if q_start is None else _check_start(robot, q_start, K)
+    P = None
+    if posture is not None:
+        if not isinstance(posture, torch.Tensor):
+            raise InputTypeError(f"posture: expected a torch.Tensor of shape (dof,) or (K, dof), got {type(posture).__name__}")
+        if tuple(posture.shape) not in ((robot.dof,), (K, robot.dof)):
+            raise InputError(f"posture: expected shape ({robot.dof},) or ({K}, {robot.dof}), got {tuple(posture.shape)}")
+        P = posture.to(dtype=robot.dtype, device=robot.device).expand(K, robot.dof)
+    gen = make_generator(generator, robot.device)
+    warm_cfg = replace(cfg.solve, seeds_per_target=1, restarts=False)
+    # Retries run every seed to its own end (to choose the nearest solution), without restarts and
+    # with a short budget: seeds that converge do so within ~20 iterations, the rest is waste.
+    retry_cfg = replace(
+        cfg.solve, seeds_per_target=cfg.retry_seeds, restarts=False, stop_when_solved=False, judge_all_seeds=True,
+        max_iters=min(cfg.solve.max_iters, cfg.retry_iters),
+    )
+    poses = poses64.to(robot.dtype)
+    dev, n = robot.device, robot.dof
+    q_out = torch.empty(K, W, n, dtype=robot.dtype, device=dev)
+    success = torch.empty(K, W, dtype=torch.bool, device=dev)
+    pos_err = torch.empty(K, W, dtype=torch.float64, device=dev)
+    rot_err = torch.empty(K, W, dtype=torch.float64, device=dev)
+    retried = torch.zeros(K, W, dtype=torch.bool, device=dev)
+    t_retry = 0.0
+    q_start_ = prev
+    lost = torch.zeros(K, dtype=torch.bool, device=dev)  # the previous waypoint failed, after its retry
+    for w in range(W):
+        if prev is None:  # the first waypoint, from scratch
+            res = solve(robot, poses64[:, w], cfg.solve, generator=gen)
+            q_w, ok, pe, re = res.q, res.success, res.pos_err, res.rot_err
+        else:
+            init = prev
+            if P is not None:
+                init = _posture_steps(robot, prev, poses[:, w], P, cfg)
+            res = solve(robot, poses64[:, w], warm_cfg, initial_q=init, generator=gen)
+            q_w, ok, pe, re = _unwrap(robot, res.q, prev), res.success, res.pos_err, res.rot_err
+            d = joint_difference(robot, q_w, prev).abs().amax(-1)
+            # A path that left the reachable set fails waypoint after waypoint: its failures are
+            # retried once, and left to the final recovery pass after that.
+            bad = (~ok & ~lost) | (ok & (d > cfg.jump_threshold))
+            if bool(bad.any()):
+                t0 = time.perf_counter()
+                rows = torch.nonzero(bad)[:, 0]
+                cand = _retry(robot, poses64[rows, w], prev[rows], retry_cfg, gen)
+                q_w, ok, pe, re = _take_nearer(robot, (q_w, ok, pe, re), cand, rows, prev, cfg)
+                retried[rows, w] = True
+                t_retry += time.perf_counter() - t0
+        q_out[:, w], success[:, w], pos_err[:, w], rot_err[:, w] = q_w, ok, pe, re
+        lost = ~ok
+        prev = q_w
+    failed = torch.nonzero(~success)
+    if len(failed):
+        # One multi-start solve (the previous waypoint's solution among its seeds) for every
+        # waypoint still failed, of every path: those it solves were reachable, off the branch.
+        t0 = time.perf_counter()
+        k, w = failed[:, 0], failed[:, 1]
+        near = torch.where((w > 0)[:, None], q_out[k, (w - 1).clamp_min(0)], q_out[k, w])
+        if q_start_ is not None:
+            near = torch.where((w == 0)[:, None], q_start_[k], near)
+        recover_cfg = replace(cfg.solve, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters))
+        res = solve(robot, poses64[k, w], recover_cfg, initial_q=near, generator=gen)
+        cand = (_unwrap(robot, res.q, near), res.success, res.pos_err, res.rot_err)
+        current = (q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w])
+        q_f, ok_f, pe_f, re_f = _take_nearer(robot, current, cand, torch.arange(len(k), device=dev), near, cfg)
+        q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w] = q_f, ok_f, pe_f, re_f
+        retried[k, w] = True
+        t_retry += time.perf_counter() - t0
+    if bool(robot.continuous.any()):
+        # Unwrapped angles round differently from the ones judged: judge exactly what is returned.
+        v = robot.oracle.judge(
+            q_out.reshape(-1, n).double().cpu().numpy(), poses64.reshape(-1, 4, 4).cpu().numpy(),
+            cfg.solve.pos_tol, None if cfg.solve.position_only else cfg.solve.rot_tol,
+        )
+        success = torch.as_tensor(v.success.reshape(K, W), device=dev)
+        pos_err = torch.as_tensor(v.pos_err.reshape(K, W), device=dev)
+        rot_err = torch.as_tensor(v.rot_err.reshape(K, W), device=dev)
+    step = torch.zeros(K, W, dtype=robot.dtype, device=dev)
+    step[:, 1:] = joint_difference(robot, q_out[:, 1:], q_out[:, :-1]).abs().amax(-1)
+    if q_start_ is not None:
+        step[:, 0] = joint_difference(robot, q_out[:, 0], q_start_).abs().amax(-1)
+    jumps = step > cfg.jump_threshold
+    return PathResult(
+        q=q_out,
+        success=success,
+        pos_err=pos_err,
+        rot_err=rot_err,
+        joint_step=step,
+        jumps=jumps,
+        retried=retried,
+        max_step=step.amax(-1),
+        near_singular=near_singular(robot, q_out),
+        config=cfg,
+        timings={"total": time.perf_counter() - t_start, "retry": t_retry},
+    )
+
+
+def _take_nearer(robot: Robot, current, candidate, rows: torch.Tensor, prev: torch.Tensor, cfg: PathConfig):
+    """``current`` = ``(q (N, dof), success, pos_err, rot_err)``, with its ``rows`` replaced by the
+    ``candidate`` (the same four for ``len(rows)``) where the candidate succeeds and ``current``
+    does not, where both succeed and it is nearer ``prev (N, dof)`` (largest joint change), or
+    where both fail and it scores better."""
+    q, ok, pe, re = (x.clone() for x in current)
+    q_c, ok_c, pe_c, re_c = candidate
+    d_now = joint_difference(robot, q[rows], prev[rows]).abs().amax(-1)
+    d_c = joint_difference(robot, q_c, prev[rows]).abs().amax(-1)
+    ok_now = ok[rows]
+    better_fail = cfg.solve.score(pe_c, re_c) < cfg.solve.score(pe[rows], re[rows])
+    take = (ok_c & (~ok_now | (d_c < d_now))) | (~ok_c & ~ok_now & better_fail)
+    r = rows[take]
+    q[r], ok[r], pe[r], re[r] = q_c[take], ok_c[take], pe_c[take], re_c[take]
+    return q, ok, pe, re
+
+
+def _unwrap(robot: Robot, q: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
+    """``q (N, dof)`` with continuous joints moved by whole turns to lie within pi of ``prev``."""
+    if not bool(robot.continuous.any()):
+        return q
+    return torch.where(robot.continuous, prev + joint_difference(robot, q, prev), q)
+
+
+def _posture_steps(robot: Robot, q: torch.Tensor, T: torch.Tensor, posture: torch.Tensor, cfg: PathConfig) -> torch.Tensor:
+    """Closed-loop steps (``gain dt = 1``: Gauss-Newton) from ``q (K, dof)`` towards ``T (K, 4, 4)``
+    with the posture task in the null space, clamped into the limits."""
+    for _ in range(cfg.posture_steps):
+        v, _, _, _ = _control(robot, q, T, 1.0, 1e-8, posture, cfg.posture_gain)
+        q = torch.minimum(torch.maximum(q + v, robot.lower), robot.upper)
+    return q
+
+
+def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen):
+    """Multi-start solves of ``targets64 (n, 4, 4)`` seeded with ``prev (n, dof)``; per row, the
+    successful seed nearest ``prev`` (else the best one), polished and judged by Pinocchio.
+
+    Returns ``q (n, dof)`` (continuous joints unwrapped next to ``prev``), ``success``, ``pos_err``,
+    ``rot_err`` ``(n,)``."""
+    res = solve(robot, targets64, cfg, initial_q=prev, generator=gen)
+    cand = _unwrap(robot, res.all_q, prev[:, None, :])  # (n, S, dof)
+    dist = joint_difference(robot, cand, prev[:, None, :]).abs().amax(-1)  # (n, S)
+    dist = torch.where(res.all_success, dist, torch.full_like(dist, math.inf))
+    nearest = dist.argmin(-1)
+    any_ok = res.all_success.any(-1)
+    chosen = cand[torch.arange(len(cand), device=cand.device), nearest]
+    # The solve's own answer is its best seed, polished; use it where it is also the nearest.
+    keep_best = ~any_ok | (nearest == res.seed_index)
+    oracle = robot.oracle
+    rows = torch.nonzero(~keep_best)[:, 0]
+    q = _unwrap(robot, res.q, prev)
+    ok, pe, re = res.success.clone(), res.pos_err.clone(), res.rot_err.clone()
+    if len(rows):
+        lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+        t = targets64[rows].cpu().numpy()
+        q64 = np.clip(chosen[rows].double().cpu().numpy(), lo, hi)
+        q64 = oracle.refine(q64, t, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters)
+        q_new = _round_inside(q64, robot).to(robot.device)
+        q_new = _unwrap(robot, q_new, prev[rows])
+        v = oracle.judge(q_new.double().cpu().numpy(), t, cfg.pos_tol, None if cfg.position_only else cfg.rot_tol)
+        q[rows] = q_new
+        ok[rows] = torch.as_tensor(v.success, device=q.device)
+        pe[rows] = torch.as_tensor(v.pos_err, device=q.device)
+        re[rows] = torch.as_tensor(v.rot_err, device=q.device)
+    return q, ok, pe, re

@@ -1,0 +1,258 @@
+"""Velocity-level (closed-loop) IK for B robots at once: the damped pseudo-inverse control step,
+with a null-space posture task for redundant arms, and a tracking loop.
+
+For one robot at ``q`` and a target ``oMdes`` (Pinocchio's classic closed-loop IK example):
+
+    e  = log6(oMdes^-1 oMf(q))           (6,)  [v; w] in the end frame (LOCAL), [m, rad]
+    Je = Jlog6(oMdes^-1 oMf) J_local(q)  (6, dof), the exact derivative de/dq
+    v  = -gain Je^T (Je Je^T + damping I)^-1 e  +  (I - Je^+ Je) z      [rad/s or m/s]
+    q_next = clamp(q + v dt, lower, upper)
+
+With ``Je = U diag(s) V^T`` the damped pseudo-inverse is ``V diag(s / (s^2 + damping)) U^T``: one
+SVD gives it, the undamped pseudo-inverse (``damping = 0``: ``1 / s``, singular values below
+``rcond * s_max`` dropped) and the null-space projector ``I - V_r V_r^T`` over the rank-``r`` row
+space. The secondary task ``z = -posture_gain (q - posture)`` pulls towards a preferred posture
+(``robot.neutral()``, the middle of the limits, keeps a redundant arm away from them); projected,
+it cannot move the end frame to first order. The damping bounds the step near a singularity:
+``|v| <= gain |e| / (2 sqrt(damping))``, where the undamped step grows as ``1 / s_min``.
+
+Limits: a joint velocity over ``robot.velocity_limits`` scales the WHOLE ``v`` down (the direction
+of motion, and so the end-frame path, is kept); then ``q + v dt`` is clamped into the position
+limits joint by joint (a joint on a limit stops there).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .errors import InputError, InputTypeError
+from .kinematics import check_q
+from .lie import as_poses
+from .robots import Robot
+from .solve import _wrap_continuous
+from .solve.lm import pose_residual
+
+__all__ = ["velocity", "step", "track", "TrackResult", "limit_velocity", "joint_difference"]
+
+
+def _positive(name: str, v: float, allow_zero: bool = False) -> float:
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
+    if not ok:
+        raise InputError(f"{name}: expected a finite number {'>=' if allow_zero else '>'} 0, got {v!r}")
+    return float(v)
+
+
+def _targets(robot: Robot, target: object, batch: torch.Size) -> torch.Tensor:
+    """Targets ``(N, 4, 4)`` in the robot's dtype for the flattened batch ``batch`` of ``q``."""
+    if isinstance(target, torch.Tensor) and target.device != robot.device:
+        raise InputTypeError(f"target: on device {target.device}, the robot on {robot.device}; move one of them")
+    T = as_poses(target, name="target", dtype=robot.dtype, device=robot.device)
+    try:
+        T = T.expand(*batch, 4, 4)
+    except RuntimeError as exc:
+        raise InputError(
+            f"target: poses of batch shape {tuple(T.shape[:-2])} do not broadcast to q's batch shape {tuple(batch)}"
+        ) from exc
+    return T.reshape(-1, 4, 4)
+
+
+def _posture(robot: Robot, posture: object, batch: torch.Size) -> torch.Tensor:
+    if not isinstance(posture, torch.Tensor):
+        raise InputTypeError(f"posture: expected a torch.Tensor of shape (..., {robot.dof}), got {type(posture).__name__}")
+    posture = posture.to(dtype=robot.dtype, device=robot.device)
+    if posture.ndim == 0 or posture.shape[-1] != robot.dof:
+        raise InputError(f"posture: expected shape (..., {robot.dof}), got {tuple(posture.shape)}")
+    try:
+        return posture.expand(*batch, robot.dof).reshape(-1, robot.dof)
+    except RuntimeError as exc:
+        raise InputError(f"posture: shape {tuple(posture.shape)} does not broadcast to q's {tuple(batch)} + ({robot.dof},)") from exc
+
+
+def joint_difference(robot: Robot, q: torch.Tensor, q_ref: torch.Tensor) -> torch.Tensor:
+    """``q - q_ref`` ``(..., dof)``, continuous joints taken the short way round (in ``(-pi, pi]``)."""
+    return _wrap_continuous(q - q_ref, robot.continuous)
+
+
+def velocity(
+    robot: Robot,
+    q: torch.Tensor,
+    target: torch.Tensor,
+    *,
+    gain: float = 1.0,
+    damping: float = 1e-4,
+    posture: torch.Tensor | None = None,
+    posture_gain: float = 1.0,
+    rcond: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Joint velocities ``v (..., dof)`` that drive ``q (..., dof)`` towards ``target`` and the
+    pose errors ``e (..., 6)`` (``log6(oMdes^-1 oMf)``, LOCAL frame, ``[v; w]`` [m, rad]) at ``q``.
+
+    Args:
+        target: ``(..., 4, 4)`` or ``(..., 7)`` poses of the end frame in the base frame,
+            broadcastable to ``q``'s batch shape (one pose for every robot is fine).
+        gain: convergence rate [1/s]: ``e`` decays as ``exp(-gain t)`` (per step ``1 - gain dt``).
+        damping: ``lambda`` of ``Je^T (Je Je^T + lambda I)^-1`` (unit of ``Je^2``); 0 is the
+            undamped pseudo-inverse.
+        posture: ``(..., dof)`` preferred configuration for the null-space task, or None.
+        posture_gain: rate [1/s] of the secondary task ``z = -posture_gain (q - posture)``.
+        rcond: singular values below ``rcond * s_max`` count as zero (rank cut of the projector
+            and of the undamped inverse); default ``1e-10`` in float64, ``1e-5`` in float32.
+
+    The module docstring gives the maths. No limits are applied here (see :func:`step`).
+    """
+    q = check_q(robot, q)
+    batch = q.shape[:-1]
+    T = _targets(robot, target, batch)
+    P = None if posture is None else _posture(robot, posture, batch)
+    v, e, _, _ = _control(robot, q.reshape(-1, robot.dof), T, gain, damping, P, posture_gain, rcond)
+    return v.reshape(*batch, robot.dof), e.reshape(*batch, 6)
+
+
+def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None):
+    """``v (N, dof)``, ``e (N, 6)``, ``pos_err (N,)``, ``rot_err (N,)`` for flat ``q (N, dof)``,
+    ``T (N, 4, 4)``, ``posture (N, dof)`` or None (the maths of the module docstring)."""
+    gain = _positive("gain", gain, allow_zero=True)
+    damping = _positive("damping", damping, allow_zero=True)
+    posture_gain = _positive("posture_gain", posture_gain, allow_zero=True)
+    if rcond is None:
+        rcond = 1e-10 if robot.dtype == torch.float64 else 1e-5
+    weights = torch.ones(6, dtype=robot.dtype, device=robot.device)
+    with torch.no_grad():
+        e, Je, pe, re = pose_residual(robot, q.detach(), T[:, :3, :3], T[:, :3, 3], weights, False)
+        U, s, Vh = torch.linalg.svd(Je, full_matrices=False)  # (N, 6, r), (N, r), (N, r, dof)
+        kept = s > rcond * s[:, :1]
+        if damping > 0:
+            inv = s / (s * s + damping)
+        else:
+            inv = torch.where(kept, 1 / torch.where(kept, s, torch.ones_like(s)), torch.zeros_like(s))
+        coeff = inv * (U.transpose(1, 2) @ e[..., None])[..., 0]  # (N, r)
+        v = -gain * (Vh.transpose(1, 2) @ coeff[..., None])[..., 0]
+        if posture is not None and posture_gain > 0:
+            z = -posture_gain * joint_difference(robot, q, posture)
+            Vr = Vh * kept[..., None].to(Vh.dtype)  # the rank-cut row space of Je
+            v = v + z - (Vr.transpose(1, 2) @ (Vr @ z[..., None]))[..., 0]
+    return v, e, pe, re
+
+
+def limit_velocity(robot: Robot, v: torch.Tensor) -> torch.Tensor:
+    """``v (..., dof)`` scaled down as a whole, per robot, so that ``|v_i| <= robot.velocity_limits[i]``."""
+    ratio = (v.abs() / robot.velocity_limits).amax(-1, keepdim=True)  # inf limits give 0
+    return v / ratio.clamp_min(1.0)
+
+
+def step(
+    robot: Robot,
+    q: torch.Tensor,
+    target: torch.Tensor,
+    dt: float = 0.1,
+    gain: float = 1.0,
+    damping: float = 1e-4,
+    *,
+    posture: torch.Tensor | None = None,
+    posture_gain: float = 1.0,
+    velocity_limits: bool = True,
+) -> torch.Tensor:
+    """One closed-loop IK control step: ``q_next (..., dof)`` from ``q (..., dof)``.
+
+    ``v`` from :func:`velocity` (same ``target``, ``gain``, ``damping``, ``posture`` arguments),
+    scaled as a whole to the robot's joint velocity limits (``velocity_limits=False`` skips this),
+    integrated over ``dt`` [s] and clamped into the joint position limits.
+    """
+    dt = _positive("dt", dt)
+    v, _ = velocity(robot, q, target, gain=gain, damping=damping, posture=posture, posture_gain=posture_gain)
+    if velocity_limits:
+        v = limit_velocity(robot, v)
+    return torch.minimum(torch.maximum(q.detach() + v * dt, robot.lower), robot.upper)
+
+
+@dataclass(frozen=True, eq=False)
+class TrackResult:
+    """The run of :func:`track` for ``B`` robots over at most ``T`` steps.
+
+    Attributes:
+        q: ``(B, dof)`` final configurations.
+        pos_err: ``(T + 1, B)`` ``|p - p_target|`` [m] before each step and after the last.
+        rot_err: ``(T + 1, B)`` rotation angle to the target [rad], likewise.
+        error: ``(T + 1, B)`` ``|log6(oMdes^-1 oMf)|``, the norm the control law makes decay.
+        converged: ``(B,)`` bool, ``pos_err <= pos_tol`` and ``rot_err <= rot_tol`` reached.
+        steps: ``(B,)`` int64 steps taken (a converged robot stops moving; its rows repeat).
+        q_history: ``(T + 1, B, dof)`` configurations, when ``keep_history`` was asked, else None.
+
+    ``T`` is the number of steps run: ``max_steps``, or fewer when every robot converged. Errors
+    are in the robot's dtype (not the Pinocchio check of :func:`batchik.solve`).
+    """
+
+    q: torch.Tensor
+    pos_err: torch.Tensor
+    rot_err: torch.Tensor
+    error: torch.Tensor
+    converged: torch.Tensor
+    steps: torch.Tensor
+    q_history: torch.Tensor | None = None
+
+
+def track(
+    robot: Robot,
+    q0: torch.Tensor,
+    target: torch.Tensor,
+    dt: float = 0.1,
+    gain: float = 1.0,
+    damping: float = 1e-4,
+    *,
+    max_steps: int = 200,
+    pos_tol: float = 1e-5,
+    rot_tol: float = 1e-4,
+    posture: torch.Tensor | None = None,
+    posture_gain: float = 1.0,
+    velocity_limits: bool = True,
+    keep_history: bool = False,
+) -> TrackResult:
+    """Run :func:`step` for ``B`` robots ``q0 (B, dof)`` towards ``target`` ``(B, 4, 4)``/``(B, 7)``
+    (or one pose for all) until each meets ``pos_tol`` [m] and ``rot_tol`` [rad], or ``max_steps``.
+
+    A robot that has converged stops moving. With a ``posture`` every robot runs the whole
+    ``max_steps`` (the secondary task has no end point); ``converged`` then tells whether the pose
+    tolerances hold at the end. Arguments as in :func:`step`; see :class:`TrackResult`.
+    """
+    q = check_q(robot, q0, "q0").detach()
+    if q.ndim != 2:
+        raise InputError(f"q0: expected shape (B, {robot.dof}), got {tuple(q.shape)}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
+        raise InputError(f"max_steps: expected an int >= 0, got {max_steps!r}")
+    dt = _positive("dt", dt)
+    pos_tol, rot_tol = _positive("pos_tol", pos_tol), _positive("rot_tol", rot_tol)
+    B = q.shape[0]
+    T = _targets(robot, target, q.shape[:-1])
+    P = None if posture is None else _posture(robot, posture, q.shape[:-1])
+    steps = torch.zeros(B, dtype=torch.long, device=robot.device)
+    pe_h, re_h, e_h, q_h = [], [], [], []
+    moving = torch.ones(B, dtype=torch.bool, device=robot.device)
+    for k in range(max_steps + 1):
+        v, e, pe, re = _control(robot, q, T, gain, damping, P, posture_gain)
+        pe_h.append(pe)
+        re_h.append(re)
+        e_h.append(e.norm(dim=-1))
+        if keep_history:
+            q_h.append(q)
+        converged = (pe <= pos_tol) & (re <= rot_tol)
+        if P is None:
+            moving = ~converged
+        if k == max_steps or not bool(moving.any()):
+            break
+        if velocity_limits:
+            v = limit_velocity(robot, v)
+        q_new = torch.minimum(torch.maximum(q + v * dt, robot.lower), robot.upper)
+        q = torch.where(moving[:, None], q_new, q)
+        steps += moving.long()
+    return TrackResult(
+        q=q,
+        pos_err=torch.stack(pe_h),
+        rot_err=torch.stack(re_h),
+        error=torch.stack(e_h),
+        converged=converged,
+        steps=steps,
+        q_history=torch.stack(q_h) if keep_history else None,
+    )

@@ -1,0 +1,79 @@
+"""Diagnostics against Pinocchio's float64 Jacobian and numpy's SVD; the near-singular flag of solve()."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import batchik
+from batchik import InputError, diagnostics
+
+from .conftest import oracle, robot
+
+
+@pytest.mark.parametrize("name", ["panda", "ur5", "so101", "kinova"])
+def test_measures_match_pinocchio_jacobian_svd(name):
+    r = robot(name)
+    q = r.sample(64, generator=3)
+    d = diagnostics.diagnose(r, q)
+    J = oracle(name).jacobian(q.numpy())  # (64, 6, dof) float64, LOCAL_WORLD_ALIGNED
+    s = np.linalg.svd(J, compute_uv=False)
+    np.testing.assert_allclose(d.singular_values.numpy(), s, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(d.linear_singular_values.numpy(), np.linalg.svd(J[:, :3], compute_uv=False), atol=1e-12)
+    np.testing.assert_allclose(d.angular_singular_values.numpy(), np.linalg.svd(J[:, 3:], compute_uv=False), atol=1e-12)
+    gram = J @ J.transpose(0, 2, 1) if r.dof >= 6 else J.transpose(0, 2, 1) @ J
+    np.testing.assert_allclose(d.manipulability.numpy(), np.sqrt(np.linalg.det(gram).clip(0)), rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(d.condition_number.numpy(), s[:, 0] / s[:, -1], rtol=1e-7)
+    lo, hi = np.array(r.lower64), np.array(r.upper64)
+    dist = np.minimum(q.numpy() - lo, hi - q.numpy())
+    np.testing.assert_allclose(d.limit_distance.numpy(), dist)
+    np.testing.assert_allclose(d.min_limit_distance.numpy(), dist.min(-1))
+    assert d.near_singular.dtype == torch.bool and d.near_singular.shape == (64,)
+    if name == "kinova":  # continuous joints: no limit to be near
+        assert bool(torch.isinf(d.limit_distance[:, r.continuous]).all())
+
+
+def test_singular_values_do_not_depend_on_the_frame_the_jacobian_is_written_in():
+    r = robot("panda")
+    q = r.sample(16, generator=4)
+    s_lwa = torch.linalg.svdvals(batchik.jacobian(r, q))
+    s_local = torch.linalg.svdvals(batchik.jacobian(r, q, frame="local"))
+    torch.testing.assert_close(s_lwa, s_local)
+
+
+def test_stretched_ur5_is_near_singular_and_a_bent_one_is_not():
+    r = robot("ur5")
+    stretched = torch.zeros(6, dtype=torch.float64)  # elbow straight, wrist axes aligned
+    bent = torch.tensor([0.0, -1.2, 1.5, -1.0, 1.2, 0.3], dtype=torch.float64)
+    d = diagnostics.diagnose(r, torch.stack([stretched, bent]))
+    assert d.near_singular.tolist() == [True, False]
+    assert float(d.singular_values[0, -1]) < 1e-8 and float(d.manipulability[0]) < 1e-8
+    assert bool(torch.isinf(d.condition_number[0])) or float(d.condition_number[0]) > 1e8
+    assert diagnostics.near_singular(r, stretched).item() is True
+
+
+def test_batch_shapes_are_kept():
+    r = robot("panda", torch.float32)
+    q = r.sample(6, generator=0).reshape(3, 1, 2, 7)
+    d = diagnostics.diagnose(r, q)
+    assert d.singular_values.shape == (3, 1, 2, 6) and d.manipulability.shape == (3, 1, 2)
+    assert d.limit_distance.shape == (3, 1, 2, 7) and d.singular_values.dtype == torch.float32
+
+
+def test_solve_flags_near_singular_solutions():
+    r = robot("ur5")
+    q = torch.stack([torch.zeros(6, dtype=torch.float64), torch.tensor([0.0, -1.2, 1.5, -1.0, 1.2, 0.3], dtype=torch.float64)])
+    res = batchik.solve(r, r.fk(q), generator=0)
+    assert res.near_singular.shape == (2,) and res.near_singular.dtype == torch.bool
+    expected = diagnostics.near_singular(r, res.q)
+    assert res.near_singular.tolist() == expected.tolist()
+    assert bool(res.near_singular[1]) is False
+
+
+def test_bad_input_is_named():
+    r = robot("panda")
+    with pytest.raises(InputError, match="q: expected shape"):
+        diagnostics.diagnose(r, torch.zeros(3, dtype=torch.float64))
+    with pytest.raises(InputError, match="threshold"):
+        diagnostics.diagnose(r, torch.zeros(7, dtype=torch.float64), threshold=-1)
