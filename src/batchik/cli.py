@@ -3,6 +3,7 @@
     batchik robots
     batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] ...
     batchik demo --robot panda --n 10000
+    batchik inspect --robot panda --q 0 -0.8 0 -2.4 0 1.6 0.8 | --q-file Q.npy
 
 Errors in the input are printed as one line (``batchik: error: ...``) with exit status 2.
 """
@@ -55,6 +56,13 @@ def _parser() -> argparse.ArgumentParser:
     robot_args(d)
     d.add_argument("--n", type=int, default=10000, help="number of targets")
     solve_args(d)
+
+    i = sub.add_parser("inspect", help="singular values, manipulability, condition number and limit distances at q")
+    robot_args(i)
+    group = i.add_mutually_exclusive_group(required=True)
+    group.add_argument("--q", type=float, nargs="+", help="one configuration: dof joint values [rad or m]")
+    group.add_argument("--q-file", default=None, help=".npy of (N, dof) configurations")
+    i.add_argument("--threshold", type=float, default=None, help="near-singular threshold on sigma_min (default 1e-2)")
     return p
 
 
@@ -182,13 +190,58 @@ def _cmd_demo(args) -> None:
     _print_summary(robot, res, time.perf_counter() - t0)
 
 
+def _cmd_inspect(args) -> None:
+    import torch
+
+    from . import diagnostics
+
+    robot = _load(args)
+    if args.q_file is not None:
+        path = Path(args.q_file)
+        if not path.is_file():
+            raise _CliError(f"--q-file: no file {str(path)!r}")
+        try:
+            q = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise _CliError(f"--q-file: cannot read {str(path)!r} as .npy: {exc}") from exc
+        if q.ndim == 1:
+            q = q[None]
+        if q.ndim != 2 or q.shape[1] != robot.dof or not np.issubdtype(q.dtype, np.number):
+            raise _CliError(f"--q-file: expected an (N, {robot.dof}) array of numbers for {robot.name}, got shape {q.shape}")
+    else:
+        if len(args.q) != robot.dof:
+            raise _CliError(
+                f"--q: expected {robot.dof} values for {robot.name}'s joints {list(robot.joint_names)}, got {len(args.q)}"
+            )
+        q = np.array([args.q])
+    if not np.isfinite(q).all():
+        raise _CliError("--q: holds NaN or inf")
+    threshold = diagnostics.NEAR_SINGULAR_THRESHOLD if args.threshold is None else args.threshold
+    d = diagnostics.diagnose(robot, torch.as_tensor(q, dtype=robot.dtype, device=robot.device), threshold)
+    print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}); geometric Jacobian (LOCAL / "
+          "LOCAL_WORLD_ALIGNED: same singular values), rows [m/rad; rad/rad]")
+    head = (f"{'#':>4}  {'sigma_max':>9}  {'sigma_min':>9}  {'lin_min':>9}  {'ang_min':>9}  {'manip':>9}  "
+            f"{'cond':>9}  {'limit_dist':>10}  nearest_joint  near_singular")
+    print(head)
+    for k in range(len(q)):
+        s = d.singular_values[k]
+        print(f"{k:>4}  {float(s[0]):9.3e}  {float(s[-1]):9.3e}  {float(d.linear_singular_values[k, -1]):9.3e}  "
+              f"{float(d.angular_singular_values[k, -1]):9.3e}  {float(d.manipulability[k]):9.3e}  "
+              f"{float(d.condition_number[k]):9.3e}  {float(d.min_limit_distance[k]):10.4f}  "
+              f"{robot.joint_names[int(d.nearest_limit_joint[k])]:13}  {'YES' if bool(d.near_singular[k]) else 'no'}")
+    outside = ~robot.within_limits(torch.as_tensor(q, dtype=robot.dtype, device=robot.device))
+    if bool(outside.any()):
+        print(f"  note: {int(outside.sum())} configuration(s) outside the joint limits (negative limit_dist)")
+    print(f"  near_singular: sigma_min < {threshold:g}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``batchik`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     from .errors import BatchikError
 
     try:
-        {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo}[args.command](args)
+        {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "inspect": _cmd_inspect}[args.command](args)
     except (_CliError, BatchikError, ValueError, TypeError, OSError) as exc:
         print(f"batchik: error: {exc}", file=sys.stderr)
         return 2

@@ -48,15 +48,26 @@ class PathConfig:
     """Largest change of any joint between neighbouring waypoints [rad or m] before the step
     counts as a jump: the waypoint is retried with more seeds, and flagged if the jump remains."""
 
+    warm_iters: int = 20
+    """LM iteration budget of a warm-started waypoint: from the previous waypoint's solution a few
+    iterations suffice; a waypoint that is not reached within them is retried or recovered."""
+
     retry_seeds: int = 16
     """Seeds of a retried waypoint (the previous solution is the first of them)."""
 
     retry_iters: int = 20
     """LM iteration budget of a retry (every seed runs to its own convergence or stall)."""
 
+    recovery_seeds: int = 6
+    """Seeds of the final multi-start solve (with restarts) of every still-failed waypoint."""
+
     recovery_iters: int = 60
     """LM iteration budget of the final multi-start solve of every still-failed waypoint (an
     unreachable waypoint uses all of it; a reachable one is solved within ~20)."""
+
+    retry_seeding: str = "uniform"
+    """Seeding of retries (see :attr:`SolveConfig.seeding`); uniform draws skip the library's
+    per-call FK, which costs more than it saves at these small batches."""
 
     posture_steps: int = 3
     """Closed-loop steps towards each waypoint with the null-space posture task (with ``posture``)."""
@@ -72,7 +83,8 @@ class PathConfig:
         if not (isinstance(self.jump_threshold, (int, float)) and not isinstance(self.jump_threshold, bool)
                 and math.isfinite(self.jump_threshold) and self.jump_threshold > 0):
             raise InputError(f"jump_threshold: expected a finite number > 0, got {self.jump_threshold!r}")
-        for name, least in (("retry_seeds", 1), ("retry_iters", 1), ("recovery_iters", 1), ("posture_steps", 0)):
+        counts = ("warm_iters", "retry_seeds", "retry_iters", "recovery_seeds", "recovery_iters")
+        for name, least in [(c, 1) for c in counts] + [("posture_steps", 0)]:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < least:
                 raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
@@ -100,7 +112,8 @@ class PathResult:
         max_step: ``(K,)`` the largest ``joint_step`` of each path.
         near_singular: ``(K, W)`` bool, see :func:`batchik.diagnostics.near_singular`.
         config: the settings used.
-        timings: seconds, ``"total"`` and ``"retry"`` (of which the retries took).
+        timings: seconds: ``"total"``, of which ``"retry"`` (retried waypoints) and
+            ``"recovery"`` (the final multi-start solve of the waypoints still failed).
     """
 
     q: torch.Tensor
@@ -224,12 +237,12 @@ def solve_path(
             raise InputError(f"posture: expected shape ({robot.dof},) or ({K}, {robot.dof}), got {tuple(posture.shape)}")
         P = posture.to(dtype=robot.dtype, device=robot.device).expand(K, robot.dof)
     gen = make_generator(generator, robot.device)
-    warm_cfg = replace(cfg.solve, seeds_per_target=1, restarts=False)
+    warm_cfg = replace(cfg.solve, seeds_per_target=1, restarts=False, max_iters=min(cfg.solve.max_iters, cfg.warm_iters))
     # Retries run every seed to its own end (to choose the nearest solution), without restarts and
     # with a short budget: seeds that converge do so within ~20 iterations, the rest is waste.
     retry_cfg = replace(
         cfg.solve, seeds_per_target=cfg.retry_seeds, restarts=False, stop_when_solved=False, judge_all_seeds=True,
-        max_iters=min(cfg.solve.max_iters, cfg.retry_iters),
+        max_iters=min(cfg.solve.max_iters, cfg.retry_iters), seeding=cfg.retry_seeding,
     )
     poses = poses64.to(robot.dtype)
     dev, n = robot.device, robot.dof
@@ -238,7 +251,7 @@ def solve_path(
     pos_err = torch.empty(K, W, dtype=torch.float64, device=dev)
     rot_err = torch.empty(K, W, dtype=torch.float64, device=dev)
     retried = torch.zeros(K, W, dtype=torch.bool, device=dev)
-    t_retry = 0.0
+    t_retry = t_recover = 0.0
     q_start_ = prev
     lost = torch.zeros(K, dtype=torch.bool, device=dev)  # the previous waypoint failed, after its retry
     for w in range(W):
@@ -274,14 +287,16 @@ def solve_path(
         near = torch.where((w > 0)[:, None], q_out[k, (w - 1).clamp_min(0)], q_out[k, w])
         if q_start_ is not None:
             near = torch.where((w == 0)[:, None], q_start_[k], near)
-        recover_cfg = replace(cfg.solve, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters))
+        recover_cfg = replace(
+            cfg.solve, seeds_per_target=cfg.recovery_seeds, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters)
+        )
         res = solve(robot, poses64[k, w], recover_cfg, initial_q=near, generator=gen)
         cand = (_unwrap(robot, res.q, near), res.success, res.pos_err, res.rot_err)
         current = (q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w])
         q_f, ok_f, pe_f, re_f = _take_nearer(robot, current, cand, torch.arange(len(k), device=dev), near, cfg)
         q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w] = q_f, ok_f, pe_f, re_f
         retried[k, w] = True
-        t_retry += time.perf_counter() - t0
+        t_recover = time.perf_counter() - t0
     if bool(robot.continuous.any()):
         # Unwrapped angles round differently from the ones judged: judge exactly what is returned.
         v = robot.oracle.judge(
@@ -307,7 +322,7 @@ def solve_path(
         max_step=step.amax(-1),
         near_singular=near_singular(robot, q_out),
         config=cfg,
-        timings={"total": time.perf_counter() - t_start, "retry": t_retry},
+        timings={"total": time.perf_counter() - t_start, "retry": t_retry, "recovery": t_recover},
     )
 
 

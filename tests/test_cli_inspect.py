@@ -1,0 +1,49 @@
+"""`batchik inspect`: the table's values are Pinocchio's (float64 Jacobian, numpy SVD); bad input is one line."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .conftest import oracle
+from .test_cli import run
+
+
+def _rows(stdout: str) -> list[list[str]]:
+    lines = stdout.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.lstrip().startswith("#")) + 1
+    return [line.split() for line in lines[start:] if line[:5].strip().isdigit()]
+
+
+def test_inspect_prints_pinocchios_singular_values_for_q_on_the_command_line():
+    q = [0.0, -0.8, 0.0, -2.4, 0.0, 1.6, 0.8]
+    out = run("inspect", "--robot", "panda", "--dtype", "float64", "--q", *map(str, q))
+    assert out.returncode == 0, out.stderr
+    (row,) = _rows(out.stdout)
+    J = oracle("panda").jacobian(np.array(q))
+    s = np.linalg.svd(J, compute_uv=False)
+    assert np.isclose(float(row[1]), s[0], rtol=1e-3) and np.isclose(float(row[2]), s[-1], rtol=1e-3)
+    assert np.isclose(float(row[5]), np.prod(s), rtol=1e-3)
+    assert np.isclose(float(row[6]), s[0] / s[-1], rtol=1e-3)
+    assert row[-1] == "no"
+
+
+def test_inspect_reads_a_file_and_flags_the_stretched_arm(tmp_path):
+    q = np.array([[0.0] * 6, [0.0, -1.2, 1.5, -1.0, 1.2, 0.3]])
+    np.save(tmp_path / "q.npy", q)
+    out = run("inspect", "--robot", "ur5", "--q-file", str(tmp_path / "q.npy"))
+    assert out.returncode == 0, out.stderr
+    rows = _rows(out.stdout)
+    assert [r[-1] for r in rows] == ["YES", "no"]
+    s = np.linalg.svd(oracle("ur5").jacobian(q[1]), compute_uv=False)
+    assert np.isclose(float(rows[1][2]), s[-1], rtol=1e-3)
+
+
+def test_inspect_bad_input_is_one_line_and_exit_2(tmp_path):
+    out = run("inspect", "--robot", "panda", "--q", "0", "1")
+    assert out.returncode == 2 and out.stderr.strip().startswith("batchik: error: --q: expected 7 values")
+    assert len(out.stderr.strip().splitlines()) == 1
+    np.save(tmp_path / "bad.npy", np.zeros((3, 4)))
+    out = run("inspect", "--robot", "panda", "--q-file", str(tmp_path / "bad.npy"))
+    assert out.returncode == 2 and "--q-file: expected an (N, 7) array" in out.stderr
+    out = run("inspect", "--robot", "panda", "--q-file", str(tmp_path / "missing.npy"))
+    assert out.returncode == 2 and "--q-file: no file" in out.stderr
