@@ -142,17 +142,21 @@ def test_null_space_posture_keeps_the_end_frame_and_lowers_the_posture_error():
     q0, T0, T1 = _panda_moves(r, K, seed=5, length=0.1)
     wp = paths.interpolate_path(T0, T1, W)
     plain = paths.solve_path(r, wp, q_start=q0, generator=0)
-    posture = r.neutral()
+    posture = q0.clone()  # the start turned about the shoulder-wrist line (elbow swivel): mostly a self-motion
+    posture[:, 0] += 0.5
+    posture[:, 2] -= 0.5
     held = paths.solve_path(r, wp, q_start=q0, posture=posture, generator=0)
     both = plain.success & held.success
     assert float(both.double().mean()) >= 0.95
     # end-frame error unchanged, to 1e-6 (both are at the polish's precision)
     assert float((held.pos_err - plain.pos_err)[both].abs().max()) < 1e-6
     assert float((held.rot_err - plain.rot_err)[both].abs().max()) < 1e-6
-    err_plain = (plain.q - posture).norm(dim=-1)[:, -1]
-    err_held = (held.q - posture).norm(dim=-1)[:, -1]
-    assert float(err_held.mean()) < 0.8 * float(err_plain.mean())
-    assert float((err_held <= err_plain + 1e-9).double().mean()) >= 0.9
+    err_plain = (plain.q - posture[:, None]).norm(dim=-1)  # (K, W)
+    err_held = (held.q - posture[:, None]).norm(dim=-1)
+    assert float(err_held[:, -1].mean()) < 0.85 * float(err_plain[:, -1].mean())
+    assert float((err_held[:, -1] < err_plain[:, -1]).double().mean()) >= 0.9
+    assert float(err_held[:, 5].mean()) < float(err_held[:, 0].mean())  # it falls from the start
+    assert not bool(held.jumps.any())  # the posture is approached without jumps
 
 
 def test_bad_input_is_named():

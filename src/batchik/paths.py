@@ -72,7 +72,7 @@ class PathConfig:
     posture_steps: int = 3
     """Closed-loop steps towards each waypoint with the null-space posture task (with ``posture``)."""
 
-    posture_gain: float = 0.3
+    posture_gain: float = 0.5
     """Fraction of the posture error each of those steps removes in the null space (0 to 1)."""
 
     solve: SolveConfig = field(default_factory=SolveConfig)
@@ -352,9 +352,14 @@ def _unwrap(robot: Robot, q: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
 
 def _posture_steps(robot: Robot, q: torch.Tensor, T: torch.Tensor, posture: torch.Tensor, cfg: PathConfig) -> torch.Tensor:
     """Closed-loop steps (``gain dt = 1``: Gauss-Newton) from ``q (K, dof)`` towards ``T (K, 4, 4)``
-    with the posture task in the null space, clamped into the limits."""
+    with the posture task in the null space, clamped into the limits. The posture pull is capped
+    so that all steps together move no joint by more than half ``jump_threshold``: the posture is
+    approached along the path, without jumps."""
+    cap = 0.5 * cfg.jump_threshold / max(1, cfg.posture_steps)
     for _ in range(cfg.posture_steps):
-        v, _, _, _ = _control(robot, q, T, 1.0, 1e-8, posture, cfg.posture_gain)
+        pull = cfg.posture_gain * joint_difference(robot, posture, q)  # the secondary step z, before projection
+        pull = pull * (cap / pull.abs().amax(-1, keepdim=True).clamp_min(cap))
+        v, _, _, _ = _control(robot, q, T, 1.0, 1e-8, q + pull, 1.0)
         q = torch.minimum(torch.maximum(q + v, robot.lower), robot.upper)
     return q
 
