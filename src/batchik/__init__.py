@@ -7,7 +7,7 @@
 >>> res.success.float().mean()  # judged by Pinocchio in float64
 """
 
-from . import lie
+from . import diagnostics, lie, paths, velocity
 from .errors import (
     BatchikError,
     FrameNotFoundError,
@@ -22,7 +22,10 @@ from .kinematics import fk, fk_and_jacobian, jacobian
 from .oracle import Judgement, Oracle
 from .registry import BUNDLED_ROBOTS, bundled_names, example_robot_data_dir
 from .robots import Robot, load_robot
+from .diagnostics import JacobianDiagnostics, diagnose
+from .paths import PathConfig, PathResult, interpolate_path, solve_path
 from .solve import IKResult, SolveConfig, solve
+from .velocity import TrackResult, track
 
 __version__ = "0.1.0"
 
@@ -33,20 +36,31 @@ __all__ = [
     "IKResult",
     "InputError",
     "InputTypeError",
+    "JacobianDiagnostics",
     "Judgement",
     "Oracle",
+    "PathConfig",
+    "PathResult",
     "Robot",
     "RobotError",
     "SolveConfig",
+    "TrackResult",
     "URDFError",
     "UnknownRobotError",
     "UnsupportedJointError",
     "bundled_names",
+    "diagnose",
+    "diagnostics",
     "example_robot_data_dir",
     "fk",
     "fk_and_jacobian",
+    "interpolate_path",
     "jacobian",
     "lie",
     "load_robot",
+    "paths",
     "solve",
+    "solve_path",
+    "track",
+    "velocity",
 ]

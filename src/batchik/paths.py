@@ -9,6 +9,9 @@ A waypoint whose warm-started solution fails the Pinocchio check, or moves some 
 ``jump_threshold`` from the previous waypoint, is solved again with ``retry_seeds`` seeds (the
 previous solution among them); of the seeds that succeed, the one nearest the previous
 configuration (smallest largest-joint change) is kept. A jump that remains is flagged, not hidden.
+A path whose previous waypoint failed even so has most likely left the reachable set: its next
+failures are not retried one by one; after the last waypoint, one batched multi-start solve takes
+every waypoint still failed, of every path (those it solves were reachable off the path's branch).
 
 Continuous joints are unwrapped along each path (each waypoint's angle is the previous one plus
 the short-way change), so the joint path is continuous for them too.
@@ -108,7 +111,8 @@ class PathResult:
         joint_step: ``(K, W)`` largest joint change from the previous waypoint [rad or m]; at
             ``w = 0`` from ``q_start`` (0 without it).
         jumps: ``(K, W)`` bool, ``joint_step > jump_threshold`` (after retries).
-        retried: ``(K, W)`` bool, waypoints solved again with ``retry_seeds`` seeds.
+        retried: ``(K, W)`` bool, waypoints solved again: with ``retry_seeds`` seeds at once, or
+            in the final multi-start solve of the waypoints still failed.
         max_step: ``(K,)`` the largest ``joint_step`` of each path.
         near_singular: ``(K, W)`` bool, see :func:`batchik.diagnostics.near_singular`.
         config: the settings used.
@@ -228,7 +232,8 @@ def solve_path(
         raise InputError(f"waypoints: expected at least one path of at least one waypoint, got shape {shape}")
     poses64 = as_poses(waypoints, name="waypoints", dtype=torch.float64, device=robot.device)
     K, W = poses64.shape[:2]
-    prev = None if q_start is None else _check_start(robot, q_start, K)
+    start = None if q_start is None else _check_start(robot, q_start, K)
+    prev = start
     P = None
     if posture is not None:
         if not isinstance(posture, torch.Tensor):
@@ -252,7 +257,6 @@ def solve_path(
     rot_err = torch.empty(K, W, dtype=torch.float64, device=dev)
     retried = torch.zeros(K, W, dtype=torch.bool, device=dev)
     t_retry = t_recover = 0.0
-    q_start_ = prev
     lost = torch.zeros(K, dtype=torch.bool, device=dev)  # the previous waypoint failed, after its retry
     for w in range(W):
         if prev is None:  # the first waypoint, from scratch
@@ -285,8 +289,8 @@ def solve_path(
         t0 = time.perf_counter()
         k, w = failed[:, 0], failed[:, 1]
         near = torch.where((w > 0)[:, None], q_out[k, (w - 1).clamp_min(0)], q_out[k, w])
-        if q_start_ is not None:
-            near = torch.where((w == 0)[:, None], q_start_[k], near)
+        if start is not None:
+            near = torch.where((w == 0)[:, None], start[k], near)
         recover_cfg = replace(
             cfg.solve, seeds_per_target=cfg.recovery_seeds, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters)
         )
@@ -308,8 +312,8 @@ def solve_path(
         rot_err = torch.as_tensor(v.rot_err.reshape(K, W), device=dev)
     step = torch.zeros(K, W, dtype=robot.dtype, device=dev)
     step[:, 1:] = joint_difference(robot, q_out[:, 1:], q_out[:, :-1]).abs().amax(-1)
-    if q_start_ is not None:
-        step[:, 0] = joint_difference(robot, q_out[:, 0], q_start_).abs().amax(-1)
+    if start is not None:
+        step[:, 0] = joint_difference(robot, q_out[:, 0], start).abs().amax(-1)
     jumps = step > cfg.jump_threshold
     return PathResult(
         q=q_out,
