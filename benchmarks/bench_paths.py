@@ -31,7 +31,7 @@ from bench_ik import environment, header_lines, log  # noqa: E402
 
 PANDA_READY = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
 HEADERS = ["robot", "dtype", "mode", "paths", "waypoints", "time [s]", "paths/s", "waypoints/s",
-           "waypoint success", "paths all solved", "paths with a jump", "median max step [rad]"]
+           "waypoint success", "paths all solved", "paths with a jump", "... between solved waypoints", "median max step [rad]"]
 
 
 def make_paths(robot, K: int, W: int, seed: int = 0, length: float = 0.3):
@@ -50,14 +50,19 @@ def row(robot, mode: str, K: int, W: int, wall: float, success, jumps, max_step)
         "robot": robot.name, "dtype": str(robot.dtype).replace("torch.", ""), "mode": mode, "paths": K,
         "waypoints": W, "time_s": wall, "paths_per_s": K / wall, "waypoints_per_s": K * W / wall,
         "waypoint_success": float(success.double().mean()), "paths_all_solved": float(success.all(-1).double().mean()),
-        "paths_with_jump": float(jumps.any(-1).double().mean()), "median_max_step": float(max_step.double().median()),
+        "paths_with_jump": float(jumps.any(-1).double().mean()),
+        "paths_with_jump_between_solved": float(
+            (jumps[:, 1:] & success[:, 1:] & success[:, :-1]).any(-1).double().mean()
+        ),
+        "median_max_step": float(max_step.double().median()),
     }
 
 
 def fmt(r: dict) -> list[str]:
     return [r["robot"], r["dtype"], r["mode"], str(r["paths"]), str(r["waypoints"]), f"{r['time_s']:.2f}",
             f"{r['paths_per_s']:.2f}", f"{r['waypoints_per_s']:.0f}", f"{100 * r['waypoint_success']:.2f}%",
-            f"{100 * r['paths_all_solved']:.1f}%", f"{100 * r['paths_with_jump']:.1f}%", f"{r['median_max_step']:.3f}"]
+            f"{100 * r['paths_all_solved']:.1f}%", f"{100 * r['paths_with_jump']:.1f}%",
+            f"{100 * r['paths_with_jump_between_solved']:.1f}%", f"{r['median_max_step']:.3f}"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
            "Paths: the Panda's straight 0.3 m moves at constant orientation from configurations near its ready "
            "pose, in random directions (some leave the workspace: those waypoints fail). Success: Pinocchio "
            "float64 at 1e-5 m / 1e-4 rad. A jump: a joint moving more than 0.2 rad between neighbouring "
-           "waypoints. The host CPU was shared with other jobs: rerun on a quiet machine for timings."]
+           "waypoints (most are next to a failed waypoint; the next column counts those between two solved ones). The host CPU was shared with other jobs: rerun on a quiet machine for timings."]
     (out / "bench_paths.md").write_text("\n".join(md) + "\n")
     return 0
 
