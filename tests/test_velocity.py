@@ -91,6 +91,29 @@ def test_velocity_and_position_limits_are_respected():
     assert bool((cos > 1 - 1e-9).all())
 
 
+def test_a_joint_on_its_limit_is_held_and_the_others_take_over():
+    r = robot("panda")
+    q = _interior(r, 16, seed=9, margin=0.3)
+    j = 2  # panda_joint3 on its upper limit: the six other joints can still do the 6-D task
+    q[:, j] = r.upper[j]
+    q_pushed = q.clone()
+    q_pushed[:, j] += 0.05  # the targets ask for more than the limit allows
+    T = r.fk(q_pushed.clamp(max=r.upper + 0.05))
+    v, _ = velocity.velocity(r, q, T, damping=1e-10)  # unconstrained: pushes joint 4 out
+    assert bool((v[:, j] > 0).all())
+    dt = 0.05
+    q_next = velocity.step(r, q, T, dt=dt, gain=1.0, damping=1e-4, velocity_limits=False)
+    assert bool((q_next[:, j] == r.upper[j]).all()) and bool(r.within_limits(q_next).all())
+    naive = torch.minimum(torch.maximum(q + v * dt, r.lower), r.upper)  # clamping alone
+
+    def err(qq):
+        F = r.fk(qq)
+        return (F[:, :3, 3] - T[:, :3, 3]).norm(dim=-1)
+
+    assert bool((err(q_next) < err(q)).all())
+    assert float(err(q_next).mean()) < float(err(naive).mean())
+
+
 def test_posture_task_moves_only_in_the_null_space():
     r = robot("panda")  # 7 dof: one-dimensional null space
     q = _interior(r, 32, seed=7, margin=0.3)

@@ -363,7 +363,7 @@ def _posture_steps(robot: Robot, q: torch.Tensor, T: torch.Tensor, posture: torc
     for _ in range(cfg.posture_steps):
         pull = cfg.posture_gain * joint_difference(robot, posture, q)  # the secondary step z, before projection
         pull = pull * (cap / pull.abs().amax(-1, keepdim=True).clamp_min(cap))
-        v, _, _, _ = _control(robot, q, T, 1.0, 1e-8, q + pull, 1.0)
+        v, _, _, _ = _control(robot, q, T, 1.0, 1e-8, q + pull, 1.0, hold_limits=True)
         q = torch.minimum(torch.maximum(q + v, robot.lower), robot.upper)
     return q
 

@@ -16,9 +16,11 @@ space. The secondary task ``z = -posture_gain (q - posture)`` pulls towards a pr
 it cannot move the end frame to first order. The damping bounds the step near a singularity:
 ``|v| <= gain |e| / (2 sqrt(damping))``, where the undamped step grows as ``1 / s_min``.
 
-Limits: a joint velocity over ``robot.velocity_limits`` scales the WHOLE ``v`` down (the direction
-of motion, and so the end-frame path, is kept); then ``q + v dt`` is clamped into the position
-limits joint by joint (a joint on a limit stops there).
+Limits (:func:`step`, :func:`track`): a joint on a position limit that ``v`` would push outwards
+is held and ``v`` solved again without it (the other joints take over); a joint velocity over
+``robot.velocity_limits`` scales the WHOLE ``v`` down (the direction of motion, and so the
+end-frame path, is kept); then ``q + v dt`` is clamped into the position limits joint by joint (a
+joint that reaches its limit stops there, and is held from the next step on).
 """
 
 from __future__ import annotations
@@ -111,9 +113,13 @@ def velocity(
     return v.reshape(*batch, robot.dof), e.reshape(*batch, 6)
 
 
-def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None):
+def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None, hold_limits=False):
     """``v (N, dof)``, ``e (N, 6)``, ``pos_err (N,)``, ``rot_err (N,)`` for flat ``q (N, dof)``,
-    ``T (N, 4, 4)``, ``posture (N, dof)`` or None (the maths of the module docstring)."""
+    ``T (N, 4, 4)``, ``posture (N, dof)`` or None (the maths of the module docstring).
+
+    ``hold_limits``: a joint on a limit that ``v`` would push outwards is held (its column of
+    ``Je`` and its posture pull dropped) and ``v`` solved again, so the other joints take over its
+    share of the motion (as the batched LM does)."""
     gain = _positive("gain", gain, allow_zero=True)
     damping = _positive("damping", damping, allow_zero=True)
     posture_gain = _positive("posture_gain", posture_gain, allow_zero=True)
@@ -122,19 +128,34 @@ def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None):
     weights = torch.ones(6, dtype=robot.dtype, device=robot.device)
     with torch.no_grad():
         e, Je, pe, re = pose_residual(robot, q.detach(), T[:, :3, :3], T[:, :3, 3], weights, False)
-        U, s, Vh = torch.linalg.svd(Je, full_matrices=False)  # (N, 6, r), (N, r), (N, r, dof)
-        kept = s > rcond * s[:, :1]
-        if damping > 0:
-            inv = s / (s * s + damping)
-        else:
-            inv = torch.where(kept, 1 / torch.where(kept, s, torch.ones_like(s)), torch.zeros_like(s))
-        coeff = inv * (U.transpose(1, 2) @ e[..., None])[..., 0]  # (N, r)
-        v = -gain * (Vh.transpose(1, 2) @ coeff[..., None])[..., 0]
+        z = None
         if posture is not None and posture_gain > 0:
             z = -posture_gain * joint_difference(robot, q, posture)
-            Vr = Vh * kept[..., None].to(Vh.dtype)  # the rank-cut row space of Je
-            v = v + z - (Vr.transpose(1, 2) @ (Vr @ z[..., None]))[..., 0]
+        v = _damped_velocity(Je, e, z, gain, damping, rcond)
+        if hold_limits:
+            blocked = ((q <= robot.lower) & (v < 0)) | ((q >= robot.upper) & (v > 0))
+            rows = torch.nonzero(blocked.any(-1))[:, 0]
+            if rows.numel():
+                free = (~blocked[rows]).to(Je.dtype)
+                z_r = None if z is None else z[rows] * free
+                v[rows] = _damped_velocity(Je[rows] * free[:, None, :], e[rows], z_r, gain, damping, rcond) * free
     return v, e, pe, re
+
+
+def _damped_velocity(Je, e, z, gain: float, damping: float, rcond: float) -> torch.Tensor:
+    """``-gain Je^+_damping e + (I - Je^+ Je) z`` ``(N, dof)`` from one SVD of ``Je (N, 6, dof)``."""
+    U, s, Vh = torch.linalg.svd(Je, full_matrices=False)  # (N, 6, r), (N, r), (N, r, dof)
+    kept = s > rcond * s[:, :1]
+    if damping > 0:
+        inv = s / (s * s + damping)
+    else:
+        inv = torch.where(kept, 1 / torch.where(kept, s, torch.ones_like(s)), torch.zeros_like(s))
+    coeff = inv * (U.transpose(1, 2) @ e[..., None])[..., 0]  # (N, r)
+    v = -gain * (Vh.transpose(1, 2) @ coeff[..., None])[..., 0]
+    if z is not None:
+        Vr = Vh * kept[..., None].to(Vh.dtype)  # the rank-cut row space of Je
+        v = v + z - (Vr.transpose(1, 2) @ (Vr @ z[..., None]))[..., 0]
+    return v
 
 
 def limit_velocity(robot: Robot, v: torch.Tensor) -> torch.Tensor:
@@ -157,15 +178,22 @@ def step(
 ) -> torch.Tensor:
     """One closed-loop IK control step: ``q_next (..., dof)`` from ``q (..., dof)``.
 
-    ``v`` from :func:`velocity` (same ``target``, ``gain``, ``damping``, ``posture`` arguments),
-    scaled as a whole to the robot's joint velocity limits (``velocity_limits=False`` skips this),
-    integrated over ``dt`` [s] and clamped into the joint position limits.
+    ``v`` as in :func:`velocity` (same ``target``, ``gain``, ``damping``, ``posture`` arguments),
+    with the joints on a limit that it would push outwards held, scaled as a whole to the robot's
+    joint velocity limits (``velocity_limits=False`` skips this), integrated over ``dt`` [s] and
+    clamped into the joint position limits.
     """
     dt = _positive("dt", dt)
-    v, _ = velocity(robot, q, target, gain=gain, damping=damping, posture=posture, posture_gain=posture_gain)
+    q = check_q(robot, q)
+    batch = q.shape[:-1]
+    T = _targets(robot, target, batch)
+    P = None if posture is None else _posture(robot, posture, batch)
+    qf = q.reshape(-1, robot.dof).detach()
+    v, _, _, _ = _control(robot, qf, T, gain, damping, P, posture_gain, hold_limits=True)
     if velocity_limits:
         v = limit_velocity(robot, v)
-    return torch.minimum(torch.maximum(q.detach() + v * dt, robot.lower), robot.upper)
+    q_next = torch.minimum(torch.maximum(qf + v * dt, robot.lower), robot.upper)
+    return q_next.reshape(*batch, robot.dof)
 
 
 @dataclass(frozen=True, eq=False)
@@ -231,7 +259,7 @@ def track(
     pe_h, re_h, e_h, q_h = [], [], [], []
     moving = torch.ones(B, dtype=torch.bool, device=robot.device)
     for k in range(max_steps + 1):
-        v, e, pe, re = _control(robot, q, T, gain, damping, P, posture_gain)
+        v, e, pe, re = _control(robot, q, T, gain, damping, P, posture_gain, hold_limits=True)
         pe_h.append(pe)
         re_h.append(re)
         e_h.append(e.norm(dim=-1))
