@@ -8,6 +8,7 @@
 """
 
 from . import diagnostics, lie, paths, velocity
+from .diagnostics import JacobianDiagnostics, diagnose
 from .errors import (
     BatchikError,
     FrameNotFoundError,
@@ -20,10 +21,9 @@ from .errors import (
 )
 from .kinematics import fk, fk_and_jacobian, jacobian
 from .oracle import Judgement, Oracle
+from .paths import PathConfig, PathResult, interpolate_path, solve_path
 from .registry import BUNDLED_ROBOTS, bundled_names, example_robot_data_dir
 from .robots import Robot, load_robot
-from .diagnostics import JacobianDiagnostics, diagnose
-from .paths import PathConfig, PathResult, interpolate_path, solve_path
 from .solve import IKResult, SolveConfig, solve
 from .velocity import TrackResult, track
 
