@@ -10,8 +10,9 @@
 ``plots``) are imported on first use, so ``import batchik`` needs neither meshcat nor matplotlib.
 """
 
-from . import datasets, lie
+from . import datasets, diagnostics, lie, paths, velocity
 from .datasets import DatasetInfo, VerifyReport, generate_dataset, read_dataset, verify_dataset
+from .diagnostics import JacobianDiagnostics, diagnose
 from .errors import (
     BatchikError,
     DatasetError,
@@ -25,10 +26,12 @@ from .errors import (
 )
 from .kinematics import fk, fk_and_jacobian, jacobian
 from .oracle import Judgement, Oracle
+from .paths import PathConfig, PathResult, interpolate_path, solve_path
 from .registry import BUNDLED_ROBOTS, bundled_names, example_robot_data_dir
 from .robots import Robot, load_robot
 from .solve import IKResult, SolveConfig, solve
 from .solve.distinct import DistinctSolutions, distinct_solutions
+from .velocity import TrackResult, track
 
 __version__ = "0.1.0"
 
@@ -42,6 +45,7 @@ def __getattr__(name: str):
         return importlib.import_module(f"{__name__}.{name}")
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
+
 __all__ = [
     "BUNDLED_ROBOTS",
     "BatchikError",
@@ -52,26 +56,37 @@ __all__ = [
     "IKResult",
     "InputError",
     "InputTypeError",
+    "JacobianDiagnostics",
     "Judgement",
     "Oracle",
+    "PathConfig",
+    "PathResult",
     "Robot",
     "RobotError",
     "SolveConfig",
+    "TrackResult",
     "URDFError",
     "UnknownRobotError",
     "UnsupportedJointError",
     "VerifyReport",
     "bundled_names",
     "datasets",
+    "diagnose",
+    "diagnostics",
     "distinct_solutions",
     "example_robot_data_dir",
     "fk",
     "fk_and_jacobian",
     "generate_dataset",
+    "interpolate_path",
     "jacobian",
     "lie",
     "load_robot",
+    "paths",
     "read_dataset",
     "solve",
+    "solve_path",
+    "track",
+    "velocity",
     "verify_dataset",
 ]
