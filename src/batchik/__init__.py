@@ -22,7 +22,16 @@ from .kinematics import fk, fk_and_jacobian, jacobian
 from .oracle import Judgement, Oracle
 from .registry import BUNDLED_ROBOTS, bundled_names, example_robot_data_dir
 from .robots import Robot, load_robot
-from .solve import IKResult, SolveConfig, solve
+from .solve import (
+    IKResult,
+    LimitMarginCost,
+    PostureCost,
+    ResidualCost,
+    ScalarCost,
+    SolveConfig,
+    UnsolvedTargetWarning,
+    solve,
+)
 
 __version__ = "0.1.0"
 
@@ -34,12 +43,17 @@ __all__ = [
     "InputError",
     "InputTypeError",
     "Judgement",
+    "LimitMarginCost",
     "Oracle",
+    "PostureCost",
+    "ResidualCost",
     "Robot",
     "RobotError",
+    "ScalarCost",
     "SolveConfig",
     "URDFError",
     "UnknownRobotError",
+    "UnsolvedTargetWarning",
     "UnsupportedJointError",
     "bundled_names",
     "example_robot_data_dir",

@@ -1,4 +1,4 @@
-"""``solve()``: validate -> seed -> batched LM -> pick the best seed -> Pinocchio refine and judge."""
+"""``solve()``: validate -> seed -> batched LM (or autograd) -> pick the best seed -> Pinocchio refine and judge."""
 
 from __future__ import annotations
 
@@ -11,12 +11,25 @@ import torch
 from ..errors import InputError, InputTypeError
 from ..lie import as_poses
 from ..robots import Robot, make_generator
+from .autograd import autograd_solve
 from .config import SolveConfig
+from .costs import LimitMarginCost, PostureCost, ResidualCost, ScalarCost, check_costs, total_cost
+from .implicit import UnsolvedTargetWarning, attach_gradients
 from .lm import LMOutput, lm_solve
 from .result import IKResult
+from .secondary import lower_costs_in_null_space
 from .seeding import make_seeds
 
-__all__ = ["solve", "SolveConfig", "IKResult"]
+__all__ = [
+    "solve",
+    "SolveConfig",
+    "IKResult",
+    "PostureCost",
+    "LimitMarginCost",
+    "ResidualCost",
+    "ScalarCost",
+    "UnsolvedTargetWarning",
+]
 
 def solve(
     robot: Robot,
@@ -25,6 +38,7 @@ def solve(
     *,
     initial_q: torch.Tensor | None = None,
     generator: torch.Generator | int | None = None,
+    differentiable: bool = False,
     **settings,
 ) -> IKResult:
     """Solve inverse kinematics for ``B`` targets at once, ``S`` seeds each, judged by Pinocchio.
@@ -40,6 +54,14 @@ def solve(
             they are the first of each target's seeds.
         generator: ``torch.Generator`` or int seed for the random seeds; the same generator
             gives the same result.
+        differentiable: return ``q`` carrying gradients with respect to ``targets`` (and to
+            ``initial_q``) by the implicit function theorem at the solution: ``dq/dT = -P dr/dT``
+            with ``P`` the minimum-norm inverse of the pose residual's Jacobian (the least joint
+            change for a redundant arm); unsolved targets get zero gradient and an
+            :class:`UnsolvedTargetWarning`. See ``batchik.solve.implicit``.
+
+    ``method="autograd"`` (a setting) optimises with Adam or L-BFGS instead of the LM;
+    ``costs=[PostureCost(ref, 1e-2), ...]`` adds cost terms on q (see ``batchik.solve.costs``).
 
     Returns:
         :class:`IKResult` with ``q (B, dof)``, ``success (B,)``, ``pos_err``, ``rot_err`` and the
@@ -49,10 +71,16 @@ def solve(
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
     config = _config(config, settings)
+    if not isinstance(differentiable, bool):
+        raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}")
+    if differentiable and not isinstance(targets, torch.Tensor):
+        raise InputTypeError(f"targets: differentiable=True needs a torch.Tensor, got {type(targets).__name__}")
+    graph_targets = None
     if isinstance(targets, torch.Tensor):
         if targets.device != robot.device:
             raise InputTypeError(f"targets: on device {targets.device}, the robot on {robot.device}; move one of them")
-        targets = targets.detach()  # solutions carry no gradient (yet)
+        graph_targets = targets
+        targets = targets.detach()  # the solve itself is not differentiated (see differentiable)
     shape = tuple(np.shape(targets)) if not isinstance(targets, torch.Tensor) else tuple(targets.shape)
     if shape not in ((4, 4), (7,)) and not (len(shape) == 3 and shape[1:] == (4, 4)) and not (
         len(shape) == 2 and shape[1] == 7
@@ -68,22 +96,36 @@ def solve(
     gen = make_generator(generator, robot.device)
     if initial_q is not None and single and isinstance(initial_q, torch.Tensor) and initial_q.ndim == 1:
         initial_q = initial_q[None]
+    graph_q0 = initial_q
+    if isinstance(initial_q, torch.Tensor):
+        initial_q = initial_q.detach()
+    check_costs(config.costs, robot, config.method)
     poses = poses64.to(robot.dtype)
     seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size)
 
     # Chunks bound the memory of B x S problems; each chunk is one batched solve.
     S = seeds.shape[1]
     per_chunk = max(1, config.max_problems // S)
+    iterate = lm_solve if config.method == "lm" else autograd_solve
     outs = [
-        lm_solve(robot, poses[i : i + per_chunk], seeds[i : i + per_chunk], config, gen)
+        iterate(robot, poses[i : i + per_chunk], seeds[i : i + per_chunk], config, gen)
         for i in range(0, B, per_chunk)
     ]
     lm = outs[0] if len(outs) == 1 else LMOutput(
         **{f.name: torch.cat([getattr(o, f.name) for o in outs]) for f in fields(LMOutput)}
     )
+    seed_cost = None
+    if config.costs:
+        if config.method == "lm" and config.cost_iters:
+            lm = replace(lm, q=lower_costs_in_null_space(robot, poses, lm.q, config, config.cost_iters))
+        with torch.no_grad():
+            seed_cost = total_cost(config.costs, robot, lm.q)  # (B, S)
     t_iter = time.perf_counter()
 
-    return _finish(robot, poses64, lm, config, t_start, t_iter)
+    result = _finish(robot, poses64, lm, config, t_start, t_iter, seed_cost)
+    if differentiable:
+        result = attach_gradients(robot, result, graph_targets, config, graph_q0)
+    return result
 
 
 def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
@@ -119,12 +161,19 @@ def _wrap_continuous(q: torch.Tensor, continuous: torch.Tensor) -> torch.Tensor:
     return torch.where(continuous, torch.atan2(torch.sin(q), torch.cos(q)), q)
 
 
-def _finish(robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float) -> IKResult:
+def _finish(
+    robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float, seed_cost=None
+) -> IKResult:
     oracle = robot.oracle
     B, S, dof = lm.q.shape
     targets = poses64.cpu().numpy()
     rot_tol = None if cfg.position_only else cfg.rot_tol
-    order = torch.argsort(cfg.score(lm.pos_err, lm.rot_err), dim=1).cpu()  # (B, S) best first
+    score = cfg.score(lm.pos_err, lm.rot_err)
+    order = torch.argsort(score, dim=1)  # (B, S) best first
+    if seed_cost is not None:  # seeds within tolerance first, the cheapest first; then by error
+        key = torch.where(score <= 1, seed_cost, torch.full_like(seed_cost, float("inf"))).gather(1, order)
+        order = order.gather(1, torch.argsort(key, dim=1, stable=True))
+    order = order.cpu()
     all_q = _wrap_continuous(lm.q, robot.continuous)
     all_q64 = all_q.double().cpu().numpy()
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from ..errors import InputError
+from ..errors import InputError, InputTypeError
 
 __all__ = ["SolveConfig"]
 
@@ -81,13 +81,39 @@ class SolveConfig:
     max_problems: int = 262144
     """Largest number of problems (targets x seeds) iterated at once; larger batches are chunked."""
 
+    method: str = "lm"
+    """``"lm"``: the batched Levenberg-Marquardt (Gauss-Newton) solver; ``"autograd"``: a torch
+    optimiser on a differentiable pose loss (``batchik.solve.autograd``). Both end in the same
+    Pinocchio polish and judge."""
+
+    optimizer: str = "adam"
+    """Optimiser of ``method="autograd"``: ``"adam"`` or ``"lbfgs"`` (strong-Wolfe line search)."""
+
+    learning_rate: float = 0.1
+    """Adam's initial step [rad in the reparameterised joints]; it decays to 1% over the budget."""
+
+    autograd_steps: int = 300
+    """Optimiser steps of ``method="autograd"`` (L-BFGS: iterations, each one or more evaluations)."""
+
+    handoff_scale: float = 100.0
+    """``method="autograd"`` stops a problem within this many times the tolerances (``score <=
+    handoff_scale``) and leaves the rest to the Pinocchio polish (0.5 when ``refine`` is off)."""
+
+    costs: tuple = ()
+    """Extra cost terms on q (``batchik.PostureCost``, ``LimitMarginCost``, ``ResidualCost``,
+    ``ScalarCost`` for the autograd method only); see ``batchik.solve.costs``."""
+
+    cost_iters: int = 30
+    """Null-space iterations that lower ``costs`` at the LM's pose solutions (``method="lm"``)."""
+
     def __post_init__(self) -> None:
         ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0, "fallback_seeds": 0, "max_problems": 1}
+        ints.update({"autograd_steps": 0, "cost_iters": 0})
         for name, least in ints.items():
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < least:
                 raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
-        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight"):
+        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate", "handoff_scale"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v > 0):
                 raise InputError(f"{name}: expected a finite number > 0, got {v!r}")
@@ -96,6 +122,13 @@ class SolveConfig:
             raise InputError(f"rot_weight: expected a finite number >= 0, got {v!r}")
         if self.seeding not in ("library", "uniform", "sobol"):
             raise InputError(f"seeding: expected 'library', 'uniform' or 'sobol', got {self.seeding!r}")
+        if self.method not in ("lm", "autograd"):
+            raise InputError(f"method: expected 'lm' or 'autograd', got {self.method!r}")
+        if self.optimizer not in ("adam", "lbfgs"):
+            raise InputError(f"optimizer: expected 'adam' or 'lbfgs', got {self.optimizer!r}")
+        if not isinstance(self.costs, (tuple, list)):
+            raise InputTypeError(f"costs: expected a list or tuple of cost terms, got {type(self.costs).__name__}")
+        object.__setattr__(self, "costs", tuple(self.costs))
 
     def score(self, pos_err, rot_err):
         """How far errors are from success, per problem: ``max(pos_err / pos_tol, rot_err / rot_tol)``

@@ -1,0 +1,173 @@
+"""The autograd solver: all B x S problems optimised at once by a torch optimiser.
+
+Each problem's loss is the squared weighted SE(3) log error of the Gauss-Newton path plus the
+user costs,
+
+    loss(q) = |W log6(oMdes^-1 oMf(q))|^2 + sum_terms cost(q),
+
+differentiated by torch autograd through the batched FK. Joint limits are kept by the
+reparameterisation ``q = mid + half sin(u)`` of every bounded joint (continuous joints are ``q = u``,
+unbounded), so any optimiser step stays inside the limits. The optimiser minimises the sum of the
+losses: Adam (``optimizer="adam"``) adapts its step per coordinate, so the problems do not interact;
+L-BFGS (``optimizer="lbfgs"``, strong-Wolfe line search) treats the sum as one problem, its curvature
+pairs and step length shared by all problems.
+
+Every ``_CHECK_EVERY`` steps the errors are measured: each problem's best configuration is kept,
+and without costs a problem stops once it is within ``handoff_scale`` times the tolerances (the
+float64 Pinocchio polish that ``solve`` runs next finishes it; at 1e-3 m a few Gauss-Newton steps
+reach 1e-10 m) and, with ``stop_when_solved``, once any seed of its target has. With costs every
+problem runs the whole budget, since a pose hand-off would cut the descent of the cost short.
+The result is the same :class:`~batchik.solve.lm.LMOutput` as the LM's, so ``solve`` picks, polishes
+and judges it exactly as it does the LM's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..kinematics import fk
+from ..lie import rotation_angle, se3_inverse, se3_log
+from ..robots import Robot
+from .config import SolveConfig
+from .costs import total_cost
+from .lm import _CONVERGE_MARGIN, LMOutput
+
+__all__ = ["autograd_solve", "pose_loss"]
+
+_CHECK_EVERY = 10  # optimiser steps between error checks (and active-set compaction)
+_EDGE = 1 - 1e-6  # seeds on a limit start just inside it (sin' vanishes on the limit itself)
+
+
+def pose_loss(
+    robot: Robot, q: torch.Tensor, T_des: torch.Tensor, weights: torch.Tensor, position_only: bool
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Differentiable loss ``(N,)`` and errors ``pos_err (N,)`` [m], ``rot_err (N,)`` [rad] of ``q (N, dof)``.
+
+    The loss is ``|W log6(oMdes^-1 oMf)|^2`` (``|W (p - p_des)|^2`` for position only), with
+    ``T_des (N, 4, 4)`` the targets in the base frame and ``weights (m,)`` as in the LM.
+    """
+    T = fk(robot, q)
+    dp = T[:, :3, 3] - T_des[:, :3, 3]
+    if position_only:
+        e = dp * weights
+        rot_err = rotation_angle(T_des[:, :3, :3].transpose(1, 2) @ T[:, :3, :3])
+        return (e * e).sum(-1), dp.detach().norm(dim=-1), rot_err.detach()
+    xi = se3_log(se3_inverse(T_des) @ T)
+    e = xi * weights
+    return (e * e).sum(-1), dp.detach().norm(dim=-1), xi[:, 3:].detach().norm(dim=-1)
+
+
+def autograd_solve(
+    robot: Robot, poses: torch.Tensor, q0: torch.Tensor, config: SolveConfig, generator: torch.Generator | None = None
+) -> LMOutput:
+    """Optimise from seeds ``q0 (B, S, dof)`` towards ``poses (B, 4, 4)`` (see the module docstring)."""
+    del generator  # no random draws: restarts are the LM's
+    B, S, n = q0.shape
+    N = B * S
+    cfg = config
+    dtype, device = robot.dtype, robot.device
+    pos_only = cfg.position_only
+    w = [cfg.pos_weight] * 3 + ([] if pos_only else [cfg.rot_weight] * 3)
+    weights = torch.tensor(w, dtype=dtype, device=device)
+    bounded = torch.isfinite(robot.lower) & torch.isfinite(robot.upper)
+    mid = torch.where(bounded, (robot.lower + robot.upper) / 2, torch.zeros_like(robot.lower))
+    half = torch.where(bounded, (robot.upper - robot.lower) / 2, torch.ones_like(robot.lower))
+
+    def to_q(u):
+        return torch.where(bounded, mid + half * torch.sin(u), u)
+
+    def to_u(q):
+        return torch.where(bounded, torch.asin(((q - mid) / half).clamp(-_EDGE, _EDGE)), q)
+
+    stop_scale = cfg.handoff_scale if cfg.refine else _CONVERGE_MARGIN
+    early_exit = not cfg.costs
+
+    tgt = torch.arange(N, device=device) // S
+    idx = torch.arange(N, device=device)
+    T_all = poses[tgt]
+    u = to_u(q0.reshape(N, n))
+    best_q = q0.reshape(N, n).clone()
+    best_pe = torch.full((N,), math.inf, dtype=dtype, device=device)
+    best_re = torch.full((N,), math.inf, dtype=dtype, device=device)
+    best_score = torch.full((N,), math.inf, dtype=dtype, device=device)
+    iterations = torch.zeros(B, dtype=torch.long, device=device)
+    solved = torch.zeros(B, dtype=torch.bool, device=device)
+
+    def losses(u_act, T_des):
+        q = to_q(u_act)
+        loss, pe, re = pose_loss(robot, q, T_des, weights, pos_only)
+        if cfg.costs:
+            loss = loss + total_cost(cfg.costs, robot, q)
+        return loss, pe, re, q
+
+    state: dict = {}
+    step = 0
+    while True:
+        # Measure, keep the best, and drop the problems that are done.
+        with torch.no_grad():
+            _, pe, re, q = losses(u, T_all[idx])
+        sc = cfg.score(pe, re)
+        better = sc < best_score[idx]
+        ids = idx[better]
+        best_q[ids], best_pe[ids], best_re[ids], best_score[ids] = q[better], pe[better], re[better], sc[better]
+        if step >= cfg.autograd_steps:
+            break
+        keep = torch.isfinite(sc)
+        if early_exit:
+            near = sc <= stop_scale
+            solved[tgt[idx[near]]] = True
+            keep &= ~near
+            if cfg.stop_when_solved:
+                keep &= ~solved[tgt[idx]]
+        if not bool(keep.all()):
+            idx, u = idx[keep], u[keep]
+            state = {k: v if k == "step" else v[keep] for k, v in state.items()}
+        if idx.numel() == 0:
+            break
+        iterations[tgt[idx]] += min(_CHECK_EVERY, cfg.autograd_steps - step)
+        rounds = min(_CHECK_EVERY, cfg.autograd_steps - step)
+        u, state = _optimise(losses, u, T_all[idx], cfg, state, step, rounds)
+        step += rounds
+
+    conv = best_pe <= cfg.pos_tol * _CONVERGE_MARGIN
+    if not pos_only:
+        conv &= best_re <= cfg.rot_tol * _CONVERGE_MARGIN
+    return LMOutput(
+        q=best_q.reshape(B, S, n),
+        pos_err=best_pe.reshape(B, S),
+        rot_err=best_re.reshape(B, S),
+        converged=conv.reshape(B, S),
+        iterations=iterations,
+    )
+
+
+def _optimise(losses, u, T_des, cfg: SolveConfig, state: dict, step: int, rounds: int):
+    """``rounds`` optimiser steps on the active problems from ``u``; returns ``u`` and Adam's moments."""
+    param = u.detach().clone().requires_grad_(True)
+
+    def closure():
+        opt.zero_grad(set_to_none=True)
+        loss = losses(param, T_des)[0].sum()
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():
+        if cfg.optimizer == "lbfgs":
+            opt = torch.optim.LBFGS(
+                [param], lr=1.0, max_iter=rounds, history_size=10, line_search_fn="strong_wolfe",
+                tolerance_grad=0.0, tolerance_change=0.0,
+            )
+            opt.step(closure)
+            return param.detach(), {}
+        opt = torch.optim.Adam([param], lr=cfg.learning_rate)
+        if state:
+            opt.state[param] = dict(state)  # the moments of the problems still active
+        for k in range(rounds):
+            # Exponential decay to 1% of the rate over the budget: large early steps, fine late ones.
+            frac = (step + k) / max(1, cfg.autograd_steps)
+            opt.param_groups[0]["lr"] = cfg.learning_rate * 0.01**frac
+            opt.step(closure)
+        st = opt.state[param]
+        return param.detach(), {"step": st["step"], "exp_avg": st["exp_avg"], "exp_avg_sq": st["exp_avg_sq"]}

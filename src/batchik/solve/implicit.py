@@ -1,0 +1,140 @@
+"""Gradients through IK solutions, by the implicit function theorem (``solve(..., differentiable=True)``).
+
+At a returned solution ``q*`` of target ``T`` the weighted pose residual of the solver vanishes,
+``r(q*, T) = W log6(T^-1 f(q*)) = 0``. Differentiating, ``dr/dq dq* + dr/dT dT = 0``, so
+
+    dq*/dT = -P dr/dT,   P = (dr/dq)^+   (minimum-norm pseudo-inverse, lightly damped)
+
+which ``solve`` attaches to its answer as ``q = q* + (c - c.detach())`` with ``c = -P r(q*, T)``:
+the value is exactly ``q*``, the gradient with respect to ``T`` is exactly ``-P dr/dT``.
+
+* Redundancy (7-DoF arms): ``dr/dq`` (6 x 7) has a one-dimensional null space, and ``P`` picks the
+  least joint change -- the first-order result of Gauss-Newton warm-started at ``q*`` (which is what
+  the float64 polish does), not of a solve from fresh random seeds, which may land anywhere on the
+  self-motion manifold. With ``costs`` the gradient is still this minimum-norm one; the sensitivity
+  of the costs' optimum along the null space is not included.
+* Fewer joints than task rows (a 5-DoF arm): ``P`` is the weighted least-squares inverse, the
+  derivative of the least-squares solution while the residual stays small.
+* Joints held on a limit (active set, as in the solver) have zero sensitivity: their columns are
+  dropped from ``dr/dq`` before the inversion.
+* Targets not solved (``success`` False) get zero gradient and a :class:`UnsolvedTargetWarning`;
+  ``result.success`` is the per-target flag.
+* Near singular configurations ``P`` is damped (``_DAMPING``): gradients stay finite but large.
+* ``(B, 7)`` targets: the gradient flows through the quaternion normalisation; ``(B, 4, 4)``
+  targets: through the projection of the rotation block onto SO(3) (``lie.as_poses``), which is
+  exact for perturbations along SO(3); the bottom row gets zero gradient.
+* User seeds (``initial_q``): a solution warm-started from a user seed moves with it along the
+  null space, ``dq*/dq0 = I - P dr/dq`` (zero for a 6-DoF arm at a regular pose), for the targets
+  whose returned ``q`` came from that seed; other targets' seeds get zero gradient.
+
+The residual and ``P`` are evaluated in float64 whatever the robot's dtype; the gradient reaches
+the targets in their own dtype and device.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+
+import torch
+
+from ..kinematics import fk
+from ..lie import as_poses, se3_inverse, se3_log
+from ..robots import Robot
+from .config import SolveConfig
+from .lm import pose_residual
+from .result import IKResult
+
+__all__ = ["UnsolvedTargetWarning", "attach_gradients", "solution_sensitivity"]
+
+_DAMPING = 1e-12  # lambda of P = J^T (J J^T + lambda I)^-1, relative to J's unit scale (1/m, 1/rad)
+
+
+class UnsolvedTargetWarning(UserWarning):
+    """Some targets of a ``differentiable=True`` solve were not solved: their ``q`` has zero gradient."""
+
+
+def solution_sensitivity(
+    robot: Robot, q: torch.Tensor, poses: torch.Tensor, config: SolveConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The implicit-function pieces at solutions ``q (B, dof)`` of ``poses (B, 4, 4)``, float64.
+
+    Returns ``P (B, dof, m)`` the damped minimum-norm inverse of the weighted residual Jacobian
+    ``J (B, m, dof)`` with the columns of joints on a limit dropped (their rows of ``P`` are 0),
+    ``J`` itself, and ``free (B, dof)`` (False for those held joints); ``m`` is 3 for a
+    position-only solve, else 6.
+    """
+    r64 = robot if robot.dtype == torch.float64 else robot.to(dtype=torch.float64)
+    q64 = q.detach().to(torch.float64)
+    poses = poses.detach().to(torch.float64)
+    weights = _weights(config, q64)
+    _, J, _, _ = pose_residual(r64, q64, poses[:, :3, :3], poses[:, :3, 3], weights, config.position_only)
+    # On a limit: within a few ulps of the robot's dtype (solve rounds q inside the limits).
+    ulp = 4 * torch.finfo(robot.dtype).eps
+    lo, hi = r64.lower, r64.upper
+    held = (q64 <= lo + ulp * lo.abs().clamp_min(1)) | (q64 >= hi - ulp * hi.abs().clamp_min(1))
+    free = ~held
+    Jf = J * free[:, None, :].to(J.dtype)
+    U, s, Vh = torch.linalg.svd(Jf, full_matrices=False)
+    P = Vh.transpose(1, 2) @ ((s / (s * s + _DAMPING))[..., None] * U.transpose(1, 2))
+    return P, J, free
+
+
+def _weights(config: SolveConfig, like: torch.Tensor) -> torch.Tensor:
+    w = [config.pos_weight] * 3 + ([] if config.position_only else [config.rot_weight] * 3)
+    return torch.tensor(w, dtype=like.dtype, device=like.device)
+
+
+def _residual_wrt_targets(robot: Robot, q: torch.Tensor, poses: torch.Tensor, config: SolveConfig) -> torch.Tensor:
+    """``(B, m)`` the weighted residual at fixed ``q (B, dof)``, differentiable in ``poses (B, 4, 4)`` (float64)."""
+    r64 = robot if robot.dtype == torch.float64 else robot.to(dtype=torch.float64)
+    T = fk(r64, q.detach().to(torch.float64))
+    w = _weights(config, T)
+    if config.position_only:
+        return (T[:, :3, 3] - poses[:, :3, 3]) * w
+    return se3_log(se3_inverse(poses) @ T) * w
+
+
+def attach_gradients(
+    robot: Robot,
+    result: IKResult,
+    targets: torch.Tensor,
+    config: SolveConfig,
+    initial_q: torch.Tensor | None = None,
+) -> IKResult:
+    """``result`` with ``q`` carrying the implicit gradients (see the module docstring).
+
+    ``targets`` is the user's target tensor (``(B, 4, 4)``, ``(B, 7)`` or a single pose) with its
+    autograd graph; ``initial_q`` the user's seeds ``(B, dof)`` / ``(B, K, dof)`` with theirs, or None.
+    """
+    poses = as_poses(targets, dtype=torch.float64, device=robot.device)  # differentiable in targets
+    if poses.ndim == 2:
+        poses = poses[None]
+    q_star = result.q
+    P, J, free = solution_sensitivity(robot, q_star, poses, config)
+    solved = result.success.to(P.device)
+    P = P * solved[:, None, None].to(P.dtype)
+    r = _residual_wrt_targets(robot, q_star, poses, config)
+    c = -(P @ r[..., None])[..., 0]  # (B, dof); the value is ~0, the gradient -P dr/dT
+    q = q_star + (c - c.detach()).to(q_star.dtype)
+    if initial_q is not None and initial_q.requires_grad:
+        seeds = initial_q if initial_q.ndim == 3 else initial_q[:, None] if initial_q.ndim == 2 else initial_q[None, None]
+        B, K, dof = seeds.shape
+        k = result.seed_index.to(seeds.device)
+        from_user = solved & (k < K)
+        seed = seeds[torch.arange(B, device=seeds.device), k.clamp_max(K - 1)].to(torch.float64)  # (B, dof)
+        fm = free.to(torch.float64)
+        eye = torch.eye(dof, dtype=torch.float64, device=seeds.device)
+        N = fm[:, :, None] * (eye - P @ (J * fm[:, None, :])) * fm[:, None, :]  # null-space projector
+        N = N * from_user[:, None, None].to(N.dtype)
+        d = seed - seed.detach()
+        q = q + (N @ d[..., None])[..., 0].to(q_star.dtype)
+    unsolved = int((~solved).sum())
+    if unsolved:
+        warnings.warn(
+            f"solve(differentiable=True): {unsolved} of {len(solved)} targets were not solved; their q "
+            "carries zero gradient (see result.success)",
+            UnsolvedTargetWarning,
+            stacklevel=3,
+        )
+    return replace(result, q=q)
