@@ -33,10 +33,14 @@ from ..robots import Robot
 from .config import SolveConfig
 from .costs import total_cost
 from .lm import _CONVERGE_MARGIN, LMOutput
+from .seeding import random_seeds
 
 __all__ = ["autograd_solve", "pose_loss"]
 
 _CHECK_EVERY = 10  # optimiser steps between error checks (and active-set compaction)
+_STALL_RATIO = 0.99  # a problem whose loss fell by less than 1% since the last check has stalled...
+_RESTART_UNTIL = 0.5  # ...and is re-seeded (restarts), in the first half of the budget only
+_ADAM_BETAS = (0.5, 0.9)  # short memories: the loss is deterministic, its curvature changes fast
 _EDGE = 1 - 1e-6  # seeds on a limit start just inside it (sin' vanishes on the limit itself)
 
 
@@ -63,7 +67,6 @@ def autograd_solve(
     robot: Robot, poses: torch.Tensor, q0: torch.Tensor, config: SolveConfig, generator: torch.Generator | None = None
 ) -> LMOutput:
     """Optimise from seeds ``q0 (B, S, dof)`` towards ``poses (B, 4, 4)`` (see the module docstring)."""
-    del generator  # no random draws: restarts are the LM's
     B, S, n = q0.shape
     N = B * S
     cfg = config
@@ -104,10 +107,11 @@ def autograd_solve(
 
     state: dict = {}
     step = 0
+    last = torch.full((N,), math.inf, dtype=dtype, device=device)  # loss at the previous check
     while True:
-        # Measure, keep the best, and drop the problems that are done.
+        # Measure, keep the best, re-seed the stalled, and drop the problems that are done.
         with torch.no_grad():
-            _, pe, re, q = losses(u, T_all[idx])
+            loss, pe, re, q = losses(u, T_all[idx])
         sc = cfg.score(pe, re)
         better = sc < best_score[idx]
         ids = idx[better]
@@ -121,8 +125,18 @@ def autograd_solve(
             keep &= ~near
             if cfg.stop_when_solved:
                 keep &= ~solved[tgt[idx]]
+        if cfg.restarts and step <= _RESTART_UNTIL * cfg.autograd_steps:
+            stalled = keep & (sc > stop_scale) & (loss > _STALL_RATIO * last)
+            if bool(stalled.any()):
+                r = torch.nonzero(stalled)[:, 0]
+                u[r] = to_u(random_seeds(robot, len(r), "uniform", generator))
+                loss[r] = math.inf
+                for k in ("exp_avg", "exp_avg_sq"):
+                    if k in state:
+                        state[k][r] = 0
+        last = loss
         if not bool(keep.all()):
-            idx, u = idx[keep], u[keep]
+            idx, u, last = idx[keep], u[keep], last[keep]
             state = {k: v if k == "step" else v[keep] for k, v in state.items()}
         if idx.numel() == 0:
             break
@@ -161,7 +175,7 @@ def _optimise(losses, u, T_des, cfg: SolveConfig, state: dict, step: int, rounds
             )
             opt.step(closure)
             return param.detach(), {}
-        opt = torch.optim.Adam([param], lr=cfg.learning_rate)
+        opt = torch.optim.Adam([param], lr=cfg.learning_rate, betas=_ADAM_BETAS)
         if state:
             opt.state[param] = dict(state)  # the moments of the problems still active
         for k in range(rounds):

@@ -77,6 +77,7 @@ def solution_sensitivity(
     Jf = J * free[:, None, :].to(J.dtype)
     U, s, Vh = torch.linalg.svd(Jf, full_matrices=False)
     P = Vh.transpose(1, 2) @ ((s / (s * s + _DAMPING))[..., None] * U.transpose(1, 2))
+    P = P * free[:, :, None].to(P.dtype)  # exactly zero, not SVD round-off over a small singular value
     return P, J, free
 
 
