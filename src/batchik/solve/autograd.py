@@ -38,8 +38,8 @@ from .seeding import random_seeds
 __all__ = ["autograd_solve", "pose_loss"]
 
 _CHECK_EVERY = 10  # optimiser steps between error checks (and active-set compaction)
-_STALL_RATIO = 0.99  # a problem whose loss fell by less than 1% since the last check has stalled...
-_RESTART_UNTIL = 0.5  # ...and is re-seeded (restarts), in the first half of the budget only
+_CYCLE = 100  # steps of one attempt: Adam's rate decays over it, then restarts from the top
+_KEEP_SCALE = 10  # at a cycle's end a problem within this x the hand-off goes on, others are re-seeded
 _ADAM_BETAS = (0.5, 0.9)  # short memories: the loss is deterministic, its curvature changes fast
 _EDGE = 1 - 1e-6  # seeds on a limit start just inside it (sin' vanishes on the limit itself)
 
@@ -84,7 +84,9 @@ def autograd_solve(
     def to_u(q):
         return torch.where(bounded, torch.asin(((q - mid) / half).clamp(-_EDGE, _EDGE)), q)
 
-    stop_scale = cfg.handoff_scale if cfg.refine else _CONVERGE_MARGIN
+    # Hand-off errors [m], [rad]; ``score`` units (multiples of the tolerances) from here on.
+    hand_p = max(cfg.handoff_tol, _CONVERGE_MARGIN * cfg.pos_tol) if cfg.refine else _CONVERGE_MARGIN * cfg.pos_tol
+    hand_r = max(10 * cfg.handoff_tol, _CONVERGE_MARGIN * cfg.rot_tol) if cfg.refine else _CONVERGE_MARGIN * cfg.rot_tol
     early_exit = not cfg.costs
 
     tgt = torch.arange(N, device=device) // S
@@ -107,11 +109,10 @@ def autograd_solve(
 
     state: dict = {}
     step = 0
-    last = torch.full((N,), math.inf, dtype=dtype, device=device)  # loss at the previous check
     while True:
         # Measure, keep the best, re-seed the stalled, and drop the problems that are done.
         with torch.no_grad():
-            loss, pe, re, q = losses(u, T_all[idx])
+            _, pe, re, q = losses(u, T_all[idx])
         sc = cfg.score(pe, re)
         better = sc < best_score[idx]
         ids = idx[better]
@@ -120,23 +121,24 @@ def autograd_solve(
             break
         keep = torch.isfinite(sc)
         if early_exit:
-            near = sc <= stop_scale
+            near = pe <= hand_p
+            if not pos_only:
+                near &= re <= hand_r
             solved[tgt[idx[near]]] = True
             keep &= ~near
             if cfg.stop_when_solved:
                 keep &= ~solved[tgt[idx]]
-        if cfg.restarts and step <= _RESTART_UNTIL * cfg.autograd_steps:
-            stalled = keep & (sc > stop_scale) & (loss > _STALL_RATIO * last)
-            if bool(stalled.any()):
-                r = torch.nonzero(stalled)[:, 0]
+        if cfg.restarts and step % _CYCLE == 0 and 0 < step <= cfg.autograd_steps - _CYCLE:
+            far = keep & ((pe > _KEEP_SCALE * hand_p) | ((re > _KEEP_SCALE * hand_r) & (not pos_only)))
+            # ... this attempt failed: a fresh seed
+            if bool(far.any()):
+                r = torch.nonzero(far)[:, 0]
                 u[r] = to_u(random_seeds(robot, len(r), "uniform", generator))
-                loss[r] = math.inf
                 for k in ("exp_avg", "exp_avg_sq"):
                     if k in state:
                         state[k][r] = 0
-        last = loss
         if not bool(keep.all()):
-            idx, u, last = idx[keep], u[keep], last[keep]
+            idx, u = idx[keep], u[keep]
             state = {k: v if k == "step" else v[keep] for k, v in state.items()}
         if idx.numel() == 0:
             break
@@ -179,8 +181,8 @@ def _optimise(losses, u, T_des, cfg: SolveConfig, state: dict, step: int, rounds
         if state:
             opt.state[param] = dict(state)  # the moments of the problems still active
         for k in range(rounds):
-            # Exponential decay to 1% of the rate over the budget: large early steps, fine late ones.
-            frac = (step + k) / max(1, cfg.autograd_steps)
+            # Exponential decay to 1% of the rate over a cycle: large early steps, fine late ones.
+            frac = ((step + k) % _CYCLE) / _CYCLE
             opt.param_groups[0]["lr"] = cfg.learning_rate * 0.01**frac
             opt.step(closure)
         st = opt.state[param]

@@ -95,9 +95,11 @@ class SolveConfig:
     autograd_steps: int = 300
     """Optimiser steps of ``method="autograd"`` (L-BFGS: iterations, each one or more evaluations)."""
 
-    handoff_scale: float = 100.0
-    """``method="autograd"`` stops a problem within this many times the tolerances (``score <=
-    handoff_scale``) and leaves the rest to the Pinocchio polish (0.5 when ``refine`` is off)."""
+    handoff_tol: float = 1e-3
+    """[m] ``method="autograd"`` hands a problem to the Pinocchio polish once ``pos_err <=
+    handoff_tol`` and ``rot_err <= 10 handoff_tol`` [rad] (or half the tolerances, if looser;
+    only those when ``refine`` is off). Looser hand-offs let local minima on a joint limit, whose
+    residual the polish cannot remove, pass for solutions."""
 
     costs: tuple = ()
     """Extra cost terms on q (``batchik.PostureCost``, ``LimitMarginCost``, ``ResidualCost``,
@@ -113,7 +115,7 @@ class SolveConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < least:
                 raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
-        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate", "handoff_scale"):
+        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate", "handoff_tol"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v > 0):
                 raise InputError(f"{name}: expected a finite number > 0, got {v!r}")
