@@ -14,6 +14,16 @@ from .conftest import robot
 TIGHT = dict(pos_tol=1e-10, rot_tol=1e-10)  # the float64 polish then converges to machine precision
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """These tests iterate many small tensors: one thread avoids OpenMP's per-op overhead, which on
+    a shared 2-core machine costs up to 10x."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _solved(name: str, n: int, seed: int, min_sigma: float = 0.05):
     """``n`` reachable float64 targets of ``name`` away from singularities and their solutions."""
     r = robot(name)

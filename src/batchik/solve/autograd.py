@@ -13,9 +13,9 @@ L-BFGS (``optimizer="lbfgs"``, strong-Wolfe line search) treats the sum as one p
 pairs and step length shared by all problems.
 
 Every ``_CHECK_EVERY`` steps the errors are measured: each problem's best configuration is kept,
-and without costs a problem stops once it is within ``handoff_scale`` times the tolerances (the
-float64 Pinocchio polish that ``solve`` runs next finishes it; at 1e-3 m a few Gauss-Newton steps
-reach 1e-10 m) and, with ``stop_when_solved``, once any seed of its target has. With costs every
+and without costs a problem stops once it is within ``handoff_tol`` (3 mm, 0.03 rad; the float64
+Pinocchio polish that ``solve`` runs next finishes it in a few Gauss-Newton steps) unless a joint is
+pressed on a limit (a local minimum there is not a solution) and, with ``stop_when_solved``, once any seed of its target has. With costs every
 problem runs the whole budget, since a pose hand-off would cut the descent of the cost short.
 The result is the same :class:`~batchik.solve.lm.LMOutput` as the LM's, so ``solve`` picks, polishes
 and judges it exactly as it does the LM's.
@@ -41,7 +41,8 @@ _CHECK_EVERY = 10  # optimiser steps between error checks (and active-set compac
 _CYCLE = 100  # steps of one attempt: Adam's rate decays over it, then restarts from the top
 _KEEP_SCALE = 10  # at a cycle's end a problem within this x the hand-off goes on, others are re-seeded
 _ADAM_BETAS = (0.5, 0.9)  # short memories: the loss is deterministic, its curvature changes fast
-_EDGE = 1 - 1e-6  # seeds on a limit start just inside it (sin' vanishes on the limit itself)
+_EDGE = 1 - 1e-6
+_PRESSED = 1 - 1e-3  # a joint this close to a limit (fraction of its half range) is pressed on it  # seeds on a limit start just inside it (sin' vanishes on the limit itself)
 
 
 def pose_loss(
@@ -78,8 +79,8 @@ def autograd_solve(
     mid = torch.where(bounded, (robot.lower + robot.upper) / 2, torch.zeros_like(robot.lower))
     half = torch.where(bounded, (robot.upper - robot.lower) / 2, torch.ones_like(robot.lower))
 
-    def to_q(u):
-        return torch.where(bounded, mid + half * torch.sin(u), u)
+    def to_q(u):  # clamped: float rounding of mid + half sin(u) may step 1 ulp outside
+        return torch.minimum(torch.maximum(torch.where(bounded, mid + half * torch.sin(u), u), robot.lower), robot.upper)
 
     def to_u(q):
         return torch.where(bounded, torch.asin(((q - mid) / half).clamp(-_EDGE, _EDGE)), q)
@@ -124,6 +125,9 @@ def autograd_solve(
             near = pe <= hand_p
             if not pos_only:
                 near &= re <= hand_r
+            # A joint pressed on a limit short of the target is a local minimum the polish cannot leave.
+            pressed = (bounded & ((q - mid).abs() >= half * _PRESSED)).any(-1)
+            near &= ~pressed | (sc <= 1)
             solved[tgt[idx[near]]] = True
             keep &= ~near
             if cfg.stop_when_solved:

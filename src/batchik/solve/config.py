@@ -95,7 +95,7 @@ class SolveConfig:
     autograd_steps: int = 300
     """Optimiser steps of ``method="autograd"`` (L-BFGS: iterations, each one or more evaluations)."""
 
-    handoff_tol: float = 1e-3
+    handoff_tol: float = 3e-3
     """[m] ``method="autograd"`` hands a problem to the Pinocchio polish once ``pos_err <=
     handoff_tol`` and ``rot_err <= 10 handoff_tol`` [rad] (or half the tolerances, if looser;
     only those when ``refine`` is off). Looser hand-offs let local minima on a joint limit, whose

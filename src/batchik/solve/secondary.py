@@ -9,9 +9,11 @@ Gauss-Newton step
 with ``e, J`` the weighted pose residual and its Jacobian (as in ``lm.pose_residual``) and ``r, C``
 the stacked cost residuals and their Jacobian: the first part keeps the pose exact, the second
 moves in the pose task's null space (the self-motion of a redundant arm) to lower the costs. A
-step is kept only if the pose still meets the tolerances and the cost fell (``mu`` shrinks /3),
-otherwise ``mu`` grows x4 and the step is retried the next iteration: the pose never degrades,
-the cost never rises. A 6-DoF arm has no null space at a regular pose, so there the costs only
+step is kept only if the cost fell and the pose stayed within a band (1 mm, 0.01 rad: a null-space
+step of 0.05 rad leaves second-order pose errors of that size, the tolerances would let it move
+by ~1e-3 rad only); kept, ``mu`` shrinks /3, else it grows x4. A few minimum-norm Gauss-Newton
+steps then bring the pose back within the tolerances (a problem that does not make it keeps its
+LM solution), and the float64 polish finishes it. A 6-DoF arm has no null space at a regular pose, so there the costs only
 choose among the seeds' solutions (``solve`` ranks solved seeds by cost).
 """
 
@@ -28,6 +30,9 @@ __all__ = ["lower_costs_in_null_space"]
 
 _INIT_MU = 1e-3
 _MAX_MU = 1e6
+_BAND_POS = 1e-3  # [m] the pose may drift this far during the cost steps (each step's -P e pulls it
+_BAND_ROT = 1e-2  # [rad] back; the restoring steps at the end and the float64 polish remove it)
+_RESTORE_ITERS = 5
 
 
 def lower_costs_in_null_space(
@@ -51,57 +56,58 @@ def _descend(robot, poses, q, cfg: SolveConfig, iters: int, S: int) -> torch.Ten
     w = [cfg.pos_weight] * 3 + ([] if pos_only else [cfg.rot_weight] * 3)
     weights = torch.tensor(w, dtype=dtype, device=device)
     ptol, rtol = cfg.pos_tol * _CONVERGE_MARGIN, cfg.rot_tol * _CONVERGE_MARGIN
+    band_p, band_r = max(_BAND_POS, ptol), max(_BAND_ROT, rtol)
     lo, hi = robot.lower, robot.upper
     tgt = torch.arange(q.shape[0], device=device) // S
-    R_des, p_des = poses[tgt, :3, :3], poses[tgt, :3, 3]
     min_damping = 1e-6 if dtype == torch.float32 else 1e-10
+
+    def within(pe, re, tp, tr):
+        return pe <= tp if pos_only else (pe <= tp) & (re <= tr)
 
     def evaluate(qx, R, p):
         e, J, pe, re = pose_residual(robot, qx, R, p, weights, pos_only)
-        ok = pe <= ptol
-        if not pos_only:
-            ok &= re <= rtol
         r, C = stacked_residuals(cfg.costs, robot, qx)
-        return e, J, ok, r, C, (r * r).sum(-1)
+        return e, J, pe, re, r, C, (r * r).sum(-1)
 
-    e, J, ok, r, C, cost = evaluate(q, R_des, p_des)
-    idx = torch.nonzero(ok)[:, 0]  # the problems worked on: solved ones
-    q_out = q.clone()
-    qa, R, p = q[idx], R_des[idx], p_des[idx]
-    e, J, r, C, cost = e[idx], J[idx], r[idx], C[idx], cost[idx]
+    _, _, pe, re, _, _, _ = evaluate(q, poses[tgt, :3, :3], poses[tgt, :3, 3])
+    idx = torch.nonzero(within(pe, re, ptol, rtol))[:, 0]  # the problems worked on: solved ones
+    qa = q[idx]
+    R, p = poses[tgt[idx], :3, :3], poses[tgt[idx], :3, 3]
+    e, J, pe, re, r, C, cost = evaluate(qa, R, p)
     mu = torch.full((len(idx),), _INIT_MU, dtype=dtype, device=device)
+    d = torch.full((len(idx),), min_damping, dtype=dtype, device=device)
     eye = torch.eye(n, dtype=dtype, device=device)
-    for _ in range(iters):
-        if idx.numel() == 0:
-            break
-        d = torch.full((len(idx),), min_damping, dtype=dtype, device=device)
+    for _ in range(iters if len(idx) else 0):
         dq_pose = damped_step(J, e, d)  # -P e
         A = J @ J.transpose(1, 2)
         A.diagonal(dim1=1, dim2=2).add_(d[:, None])
         # P J = J^T (J J^T + d)^-1 J, column by column through the same small SPD solves.
         PJ = J.transpose(1, 2) @ torch.stack([spd_solve(A, J[:, :, j]) for j in range(n)], dim=-1)
         N = eye - PJ  # (M, n, n) projector onto the pose task's null space
-        CN = C @ N
-        z = damped_step(CN, r + (C @ dq_pose[..., None])[..., 0], mu)
+        z = damped_step(C @ N, r + (C @ dq_pose[..., None])[..., 0], mu)
         dq = dq_pose + (N @ z[..., None])[..., 0]
-        big = dq.abs().amax(-1, keepdim=True)
-        dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
-        q_t = torch.minimum(torch.maximum(qa + dq, lo), hi)
-        e_t, J_t, ok_t, r_t, C_t, cost_t = evaluate(q_t, R, p)
-        accept = ok_t & (cost_t < cost)
-        mu = torch.where(accept, mu / 3, mu * 4)
-        a1 = accept[:, None]
-        qa = torch.where(a1, q_t, qa)
-        e = torch.where(a1, e_t, e)
-        J = torch.where(accept[:, None, None], J_t, J)
-        r = torch.where(a1, r_t, r)
-        C = torch.where(accept[:, None, None], C_t, C)
-        cost = torch.where(accept, cost_t, cost)
-        keep = mu <= _MAX_MU  # a problem no step improves is done
-        if not bool(keep.all()):
-            q_out[idx[~keep]] = qa[~keep]
-            idx, qa, R, p, e, J, r, C, cost, mu = (
-                idx[keep], qa[keep], R[keep], p[keep], e[keep], J[keep], r[keep], C[keep], cost[keep], mu[keep]
-            )
-    q_out[idx] = qa
+        q_t, accept, e, J, pe, re, r, C, cost = _trial(qa, dq, cfg, lo, hi, evaluate, R, p, (e, J, pe, re, r, C, cost),
+                                                      lambda t: within(t[2], t[3], band_p, band_r) & (t[6] < cost))
+        mu = torch.where(accept, mu / 3, (mu * 4).clamp_max(_MAX_MU))
+        qa = q_t
+    # Back onto the pose exactly (Gauss-Newton, minimum-norm steps that barely move the costs).
+    for _ in range(_RESTORE_ITERS if len(idx) else 0):
+        ee = (e * e).sum(-1)
+        qa, _, e, J, pe, re, r, C, cost = _trial(qa, damped_step(J, e, d), cfg, lo, hi, evaluate, R, p,
+                                                (e, J, pe, re, r, C, cost), lambda t: (t[0] * t[0]).sum(-1) < ee)
+    q_out = q.clone()
+    done = within(pe, re, ptol, rtol)  # a problem that did not get back keeps its LM solution
+    q_out[idx[done]] = qa[done]
     return q_out
+
+
+def _trial(q, dq, cfg, lo, hi, evaluate, R, p, current, accept_fn):
+    """Try ``q + dq`` (capped at ``max_step``, clamped into the limits); keep it where ``accept_fn``
+    of the new evaluation is True. Returns the kept ``q``, the mask, and the kept evaluation."""
+    big = dq.abs().amax(-1, keepdim=True)
+    dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
+    q_t = torch.minimum(torch.maximum(q + dq, lo), hi)
+    trial = evaluate(q_t, R, p)
+    accept = accept_fn(trial)
+    out = [torch.where(accept.reshape(-1, *[1] * (t.ndim - 1)), t, c) for t, c in zip(trial, current)]
+    return (torch.where(accept[:, None], q_t, q), accept, *out)

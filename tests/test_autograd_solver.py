@@ -1,0 +1,90 @@
+"""solve(..., method="autograd"): torch optimisers on a differentiable pose loss, judged like the LM."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import batchik
+from batchik.solve.autograd import pose_loss
+from batchik.solve.lm import pose_residual
+
+from .conftest import oracle, robot
+
+LOOSE = dict(pos_tol=1e-4, rot_tol=1e-3)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """These tests iterate many small tensors: one thread avoids OpenMP's per-op overhead, which on
+    a shared 2-core machine costs up to 10x."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_pose_loss_gradient_is_twice_the_gauss_newton_gradient():
+    """d|e|^2/dq = 2 J^T e with the LM's residual and Jacobian: the two solvers share one error."""
+    r = robot("panda")
+    q = r.sample(32, generator=1).requires_grad_(True)
+    T = r.fk(r.sample(32, generator=2))
+    w = torch.tensor([1.0, 1.0, 1.0, 0.5, 0.5, 0.5], dtype=r.dtype)
+    loss, pe, re = pose_loss(r, q, T, w, False)
+    (g,) = torch.autograd.grad(loss.sum(), q)
+    e, J, pe2, re2 = pose_residual(r, q.detach(), T[:, :3, :3], T[:, :3, 3], w, False)
+    torch.testing.assert_close(g, 2 * (J.transpose(1, 2) @ e[..., None])[..., 0], atol=1e-10, rtol=1e-8)
+    torch.testing.assert_close(loss.detach(), (e * e).sum(-1))
+    torch.testing.assert_close(pe, pe2) and torch.testing.assert_close(re, re2)
+
+
+def test_lbfgs_reaches_99_percent_on_1000_panda_targets():
+    """Acceptance: >= 99% at 1e-4 m / 1e-3 rad after the Pinocchio polish (L-BFGS, every seed
+    run to its hand-off, five fallback seeds)."""
+    r = robot("panda", torch.float32)
+    T = r.fk(r.sample(1000, generator=1))
+    res = batchik.solve(
+        r, T, generator=0, method="autograd", optimizer="lbfgs", stop_when_solved=False, fallback_seeds=5, **LOOSE
+    )
+    assert res.success_rate >= 0.99, res.summary()
+    assert bool(res.within_limits.all())
+
+
+@pytest.mark.parametrize("name", ["panda", "kinova"])
+def test_adam_solves_and_its_answers_are_pinocchios_verdict(name):
+    """Adam on the Panda and on the Kinova (continuous joints, unbounded in the parameterisation):
+    the result type, limits and Pinocchio's verdict for exactly the q returned, as for the LM."""
+    r = robot(name, torch.float32)
+    T = r.fk(r.sample(200, generator=3))
+    res = batchik.solve(r, T, generator=0, method="autograd", **LOOSE)
+    assert res.success_rate >= 0.95, res.summary()
+    assert res.q.shape == (200, r.dof) and res.all_q.shape == (200, 6, r.dof) and res.q.dtype == torch.float32
+    assert bool(r.within_limits(res.q).all()) and bool(r.within_limits(res.all_q).all())
+    j = oracle(name).judge(res.q.double().numpy(), T.double().numpy(), 1e-4, 1e-3)
+    np.testing.assert_array_equal(j.success, res.success.numpy())
+    assert res.config.method == "autograd"
+
+
+def test_autograd_position_only_and_float64_and_determinism():
+    r = robot("ur5")
+    T = r.fk(r.sample(50, generator=4))
+    T_far = T.clone()
+    T_far[:, :3, :3] = torch.eye(3, dtype=r.dtype)  # any orientation: position only
+    a = batchik.solve(r, T_far, generator=1, method="autograd", rot_weight=0.0, **LOOSE)
+    assert a.success_rate >= 0.95 and a.rot_tol is None
+    b = batchik.solve(r, T, generator=1, method="autograd", optimizer="lbfgs", **LOOSE)
+    c = batchik.solve(r, T, generator=1, method="autograd", optimizer="lbfgs", **LOOSE)
+    assert b.success_rate >= 0.95 and b.q.dtype == torch.float64
+    assert torch.equal(b.q, c.q)
+
+
+def test_autograd_settings_are_validated():
+    r = robot("ur5")
+    T = r.fk(r.sample(2, generator=0))
+    with pytest.raises(batchik.InputError, match="method"):
+        batchik.solve(r, T, method="newton")
+    with pytest.raises(batchik.InputError, match="optimizer"):
+        batchik.solve(r, T, method="autograd", optimizer="sgd")
+    with pytest.raises(batchik.InputError, match="learning_rate"):
+        batchik.solve(r, T, method="autograd", learning_rate=0.0)
