@@ -28,6 +28,9 @@ METHODS = {
     "gauss-newton (lm)": {},
     "autograd adam": {"method": "autograd", "optimizer": "adam"},
     "autograd lbfgs": {"method": "autograd", "optimizer": "lbfgs"},
+    "autograd adam, all seeds run": {
+        "method": "autograd", "optimizer": "adam", "stop_when_solved": False, "fallback_seeds": 5,
+    },
     "autograd lbfgs, all seeds run": {
         "method": "autograd", "optimizer": "lbfgs", "stop_when_solved": False, "fallback_seeds": 5,
     },

@@ -32,3 +32,13 @@ def robot_name(request) -> str:
 def _two_threads():
     torch.set_num_threads(2)
     yield
+
+
+@pytest.fixture
+def one_thread():
+    """One torch thread for tests that iterate many small tensors (autograd solver, costs, implicit
+    gradients): OpenMP's per-op overhead on a shared 2-core machine costs them up to 10x."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

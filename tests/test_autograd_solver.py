@@ -15,14 +15,7 @@ from .conftest import oracle, robot
 LOOSE = dict(pos_tol=1e-4, rot_tol=1e-3)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These tests iterate many small tensors: one thread avoids OpenMP's per-op overhead, which on
-    a shared 2-core machine costs up to 10x."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_pose_loss_gradient_is_twice_the_gauss_newton_gradient():

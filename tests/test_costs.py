@@ -11,14 +11,7 @@ from batchik.solve.costs import CostTerm, stacked_residuals
 from .conftest import robot
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These tests iterate many small tensors: one thread avoids OpenMP's per-op overhead, which on
-    a shared 2-core machine costs up to 10x."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _fd_jacobian(term, r, q, h=1e-6):

@@ -14,14 +14,7 @@ from .conftest import robot
 TIGHT = dict(pos_tol=1e-10, rot_tol=1e-10)  # the float64 polish then converges to machine precision
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These tests iterate many small tensors: one thread avoids OpenMP's per-op overhead, which on
-    a shared 2-core machine costs up to 10x."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _solved(name: str, n: int, seed: int, min_sigma: float = 0.05):

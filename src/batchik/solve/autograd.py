@@ -151,16 +151,7 @@ def autograd_solve(
         u, state = _optimise(losses, u, T_all[idx], cfg, state, step, rounds)
         step += rounds
 
-    conv = best_pe <= cfg.pos_tol * _CONVERGE_MARGIN
-    if not pos_only:
-        conv &= best_re <= cfg.rot_tol * _CONVERGE_MARGIN
-    return LMOutput(
-        q=best_q.reshape(B, S, n),
-        pos_err=best_pe.reshape(B, S),
-        rot_err=best_re.reshape(B, S),
-        converged=conv.reshape(B, S),
-        iterations=iterations,
-    )
+    return LMOutput.from_best(best_q, best_pe, best_re, iterations, cfg, S)
 
 
 def _optimise(losses, u, T_des, cfg: SolveConfig, state: dict, step: int, rounds: int):

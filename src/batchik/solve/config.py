@@ -90,7 +90,8 @@ class SolveConfig:
     """Optimiser of ``method="autograd"``: ``"adam"`` or ``"lbfgs"`` (strong-Wolfe line search)."""
 
     learning_rate: float = 0.1
-    """Adam's initial step [rad in the reparameterised joints]; it decays to 1% over the budget."""
+    """Adam's initial step [rad in the reparameterised joints]; it decays to 1% over each cycle of 100
+    steps, after which the problems still far from their targets are re-seeded (``restarts``)."""
 
     autograd_steps: int = 300
     """Optimiser steps of ``method="autograd"`` (L-BFGS: iterations, each one or more evaluations)."""

@@ -176,8 +176,7 @@ class ResidualCost(CostTerm):
     weight: float = 1.0
 
     def __post_init__(self) -> None:
-        if not callable(self.fn):
-            raise InputTypeError(f"fn: expected a callable (N, dof) -> (N, k), got {type(self.fn).__name__}")
+        _check_callable(self.fn, "(N, dof) -> (N, k)")
         _check_weight("weight", self.weight)
 
     def residual(self, robot, q):
@@ -200,14 +199,18 @@ class ScalarCost(CostTerm):
     has_residual = False
 
     def __post_init__(self) -> None:
-        if not callable(self.fn):
-            raise InputTypeError(f"fn: expected a callable (N, dof) -> (N,), got {type(self.fn).__name__}")
+        _check_callable(self.fn, "(N, dof) -> (N,)")
         _check_weight("weight", self.weight)
 
     def value(self, robot, q):
         c = self.fn(q)
         _check_output(c, q, 1, self)
         return c * self.weight
+
+
+def _check_callable(fn: object, signature: str) -> None:
+    if not callable(fn):
+        raise InputTypeError(f"fn: expected a callable {signature}, got {type(fn).__name__}")
 
 
 def _describe(x: object) -> str:

@@ -63,6 +63,15 @@ class LMOutput:
     converged: torch.Tensor
     iterations: torch.Tensor
 
+    @classmethod
+    def from_best(cls, q, pos_err, rot_err, iterations, config: SolveConfig, S: int) -> LMOutput:
+        """From the flat ``(B S, dof)``, ``(B S,)`` best records; converged = half the tolerances met."""
+        conv = pos_err <= config.pos_tol * _CONVERGE_MARGIN
+        if not config.position_only:
+            conv &= rot_err <= config.rot_tol * _CONVERGE_MARGIN
+        B = q.shape[0] // S
+        return cls(q.reshape(B, S, -1), pos_err.reshape(B, S), rot_err.reshape(B, S), conv.reshape(B, S), iterations)
+
 
 def spd_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Solve ``A x = b`` for symmetric positive definite ``A (N, n, n)``, ``b (N, n)`` -> ``(N, n)``.
@@ -302,14 +311,4 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
         if moves:
             dst, src = (torch.tensor(list(m), device=device) for m in (moves.keys(), moves.values()))
             best_q[dst], best_pe[dst], best_re[dst] = best_q[src], best_pe[src], best_re[src]
-    best_q, best_pe, best_re = best_q[:N], best_pe[:N], best_re[:N]
-    conv_all = best_pe <= ptol
-    if not pos_only:
-        conv_all &= best_re <= rtol
-    return LMOutput(
-        q=best_q.reshape(B, S, n),
-        pos_err=best_pe.reshape(B, S),
-        rot_err=best_re.reshape(B, S),
-        converged=conv_all.reshape(B, S),
-        iterations=iterations,
-    )
+    return LMOutput.from_best(best_q[:N], best_pe[:N], best_re[:N], iterations, cfg, S)
