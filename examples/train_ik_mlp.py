@@ -62,9 +62,9 @@ def main(argv: list[str] | None = None) -> list[float]:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         if step % 10 == 0 or step == args.steps - 1:
-            print(f"step {step:4d}  loss {float(loss):.3e}  solved {float(ok.double().mean()) * 100:.0f}%", flush=True)
+            print(f"step {step:4d}  loss {losses[-1]:.3e}  solved {float(ok.double().mean()) * 100:.0f}%", flush=True)
     return losses
 
 
