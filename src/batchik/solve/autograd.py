@@ -12,11 +12,14 @@ losses: Adam (``optimizer="adam"``) adapts its step per coordinate, so the probl
 L-BFGS (``optimizer="lbfgs"``, strong-Wolfe line search) treats the sum as one problem, its curvature
 pairs and step length shared by all problems.
 
-Every ``_CHECK_EVERY`` steps the errors are measured: each problem's best configuration is kept,
-and without costs a problem stops once it is within ``handoff_tol`` (3 mm, 0.03 rad; the float64
-Pinocchio polish that ``solve`` runs next finishes it in a few Gauss-Newton steps) unless a joint is
-pressed on a limit (a local minimum there is not a solution) and, with ``stop_when_solved``, once any seed of its target has. With costs every
-problem runs the whole budget, since a pose hand-off would cut the descent of the cost short.
+Adam's rate decays from ``learning_rate`` to 1% over cycles of ``_CYCLE`` steps; between cycles
+(``restarts``) the problems still far from their targets are re-seeded at random. Every
+``_CHECK_EVERY`` steps the errors are measured and each problem's best configuration is kept.
+Without costs a problem stops once it is within ``handoff_tol`` (3 mm, 0.03 rad: the float64
+Pinocchio polish that ``solve`` runs next finishes it in a few Gauss-Newton steps) unless a joint
+is pressed on a limit (a local minimum there is not a solution), and with ``stop_when_solved``
+once any seed of its target has. With costs every problem runs the whole budget, since a pose
+hand-off would cut the descent of the cost short.
 The result is the same :class:`~batchik.solve.lm.LMOutput` as the LM's, so ``solve`` picks, polishes
 and judges it exactly as it does the LM's.
 """
@@ -41,8 +44,8 @@ _CHECK_EVERY = 10  # optimiser steps between error checks (and active-set compac
 _CYCLE = 100  # steps of one attempt: Adam's rate decays over it, then restarts from the top
 _KEEP_SCALE = 10  # at a cycle's end a problem within this x the hand-off goes on, others are re-seeded
 _ADAM_BETAS = (0.5, 0.9)  # short memories: the loss is deterministic, its curvature changes fast
-_EDGE = 1 - 1e-6
-_PRESSED = 1 - 1e-3  # a joint this close to a limit (fraction of its half range) is pressed on it  # seeds on a limit start just inside it (sin' vanishes on the limit itself)
+_EDGE = 1 - 1e-6  # seeds on a limit start just inside it (sin' vanishes on the limit itself)
+_PRESSED = 1 - 1e-3  # a joint this close to a limit (fraction of its half range) is pressed on it
 
 
 def pose_loss(
@@ -85,7 +88,7 @@ def autograd_solve(
     def to_u(q):
         return torch.where(bounded, torch.asin(((q - mid) / half).clamp(-_EDGE, _EDGE)), q)
 
-    # Hand-off errors [m], [rad]; ``score`` units (multiples of the tolerances) from here on.
+    # Hand-off errors [m], [rad]: never tighter than half the tolerances (the LM's convergence test).
     hand_p = max(cfg.handoff_tol, _CONVERGE_MARGIN * cfg.pos_tol) if cfg.refine else _CONVERGE_MARGIN * cfg.pos_tol
     hand_r = max(10 * cfg.handoff_tol, _CONVERGE_MARGIN * cfg.rot_tol) if cfg.refine else _CONVERGE_MARGIN * cfg.rot_tol
     early_exit = not cfg.costs
@@ -111,7 +114,7 @@ def autograd_solve(
     state: dict = {}
     step = 0
     while True:
-        # Measure, keep the best, re-seed the stalled, and drop the problems that are done.
+        # Measure, keep the best, drop the problems that are done, re-seed the failed attempts.
         with torch.no_grad():
             _, pe, re, q = losses(u, T_all[idx])
         sc = cfg.score(pe, re)
@@ -133,8 +136,8 @@ def autograd_solve(
             if cfg.stop_when_solved:
                 keep &= ~solved[tgt[idx]]
         if cfg.restarts and step % _CYCLE == 0 and 0 < step <= cfg.autograd_steps - _CYCLE:
+            # This attempt failed: a fresh seed, with Adam's moments cleared.
             far = keep & ((pe > _KEEP_SCALE * hand_p) | ((re > _KEEP_SCALE * hand_r) & (not pos_only)))
-            # ... this attempt failed: a fresh seed
             if bool(far.any()):
                 r = torch.nonzero(far)[:, 0]
                 u[r] = to_u(random_seeds(robot, len(r), "uniform", generator))
@@ -146,8 +149,8 @@ def autograd_solve(
             state = {k: v if k == "step" else v[keep] for k, v in state.items()}
         if idx.numel() == 0:
             break
-        iterations[tgt[idx]] += min(_CHECK_EVERY, cfg.autograd_steps - step)
         rounds = min(_CHECK_EVERY, cfg.autograd_steps - step)
+        iterations[torch.unique(tgt[idx])] += rounds
         u, state = _optimise(losses, u, T_all[idx], cfg, state, step, rounds)
         step += rounds
 

@@ -13,8 +13,9 @@ step is kept only if the cost fell and the pose stayed within a band (1 mm, 0.01
 step of 0.05 rad leaves second-order pose errors of that size, the tolerances would let it move
 by ~1e-3 rad only); kept, ``mu`` shrinks /3, else it grows x4. A few minimum-norm Gauss-Newton
 steps then bring the pose back within the tolerances (a problem that does not make it keeps its
-LM solution), and the float64 polish finishes it. A 6-DoF arm has no null space at a regular pose, so there the costs only
-choose among the seeds' solutions (``solve`` ranks solved seeds by cost).
+LM solution), and the float64 polish finishes it. A 6-DoF arm has no null space at a regular
+pose, so there the costs only choose among the seeds' solutions (``solve`` ranks solved seeds by
+cost).
 """
 
 from __future__ import annotations
