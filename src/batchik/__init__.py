@@ -29,7 +29,16 @@ from .oracle import Judgement, Oracle
 from .paths import PathConfig, PathResult, interpolate_path, solve_path
 from .registry import BUNDLED_ROBOTS, bundled_names, example_robot_data_dir
 from .robots import Robot, load_robot
-from .solve import IKResult, SolveConfig, solve
+from .solve import (
+    IKResult,
+    LimitMarginCost,
+    PostureCost,
+    ResidualCost,
+    ScalarCost,
+    SolveConfig,
+    UnsolvedTargetWarning,
+    solve,
+)
 from .solve.distinct import DistinctSolutions, distinct_solutions
 from .velocity import TrackResult, track
 
@@ -58,15 +67,20 @@ __all__ = [
     "InputTypeError",
     "JacobianDiagnostics",
     "Judgement",
+    "LimitMarginCost",
     "Oracle",
     "PathConfig",
     "PathResult",
+    "PostureCost",
+    "ResidualCost",
     "Robot",
     "RobotError",
+    "ScalarCost",
     "SolveConfig",
     "TrackResult",
     "URDFError",
     "UnknownRobotError",
+    "UnsolvedTargetWarning",
     "UnsupportedJointError",
     "VerifyReport",
     "bundled_names",
