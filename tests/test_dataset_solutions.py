@@ -104,3 +104,21 @@ def test_all_mode_finds_the_ur5_analytic_branches(tmp_path):
           f"rows per target {len(t) / 25:.1f}")
     assert np.mean(fractions) >= 0.95
     assert batchik.verify_dataset(tmp_path / "all").ok
+
+
+def test_distinct_solutions_takes_pose7_targets_and_compares_by_identity():
+    r = robot("ur5", torch.float32)
+    T = r.fk(r.sample(4, generator=5)).double()
+    res = batchik.solve(r, T.float(), seeds_per_target=8, stop_when_solved=False, generator=0)
+    from_matrix = batchik.distinct_solutions(r, T, res)
+    from_pose7 = batchik.distinct_solutions(r, batchik.lie.matrix_to_pose7(T), res)  # (B, 7)
+    from_array = batchik.distinct_solutions(r, batchik.lie.matrix_to_pose7(T).numpy(), res)
+    for other in (from_pose7, from_array):
+        np.testing.assert_array_equal(other.target_index, from_matrix.target_index)
+        np.testing.assert_array_equal(other.success, from_matrix.success)
+        np.testing.assert_allclose(other.q, from_matrix.q, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(other.pos_err, from_matrix.pos_err, atol=1e-9, rtol=0)
+    # eq=False like every result: == is identity, never an elementwise comparison of arrays
+    assert from_matrix == from_matrix and from_matrix != from_pose7
+    with pytest.raises(batchik.InputError, match=r"targets: expected the solved poses, shape \(4, 4, 4\) or \(4, 7\)"):
+        batchik.distinct_solutions(r, batchik.lie.matrix_to_pose7(T)[:3], res)

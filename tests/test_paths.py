@@ -173,7 +173,48 @@ def test_bad_input_is_named():
         paths.solve_path(r, wp, jump_threshold=-1.0)
     with pytest.raises(InputTypeError, match="unknown setting"):
         paths.solve_path(r, wp, jump_treshold=0.1)
+    with pytest.raises(InputError, match="posture_fraction"):
+        paths.solve_path(r, wp, posture=r.neutral(), posture_fraction=1.5)
+    with pytest.raises(InputTypeError, match="unknown setting"):  # the old name of posture_fraction
+        paths.solve_path(r, wp, posture=r.neutral(), posture_gain=0.5)
+    with pytest.raises(InputTypeError, match="posture: on device meta"):  # never moved silently
+        paths.solve_path(r, wp, posture=torch.zeros(7, device="meta"))
     with pytest.raises(InputError, match="n_waypoints"):
         paths.interpolate_path(T, T, 1)
     with pytest.raises(InputError, match="mode"):
         lie.se3_interpolate(T, T, 0.5, mode="linear")
+
+
+def test_posture_fraction_sets_the_share_of_the_posture_error_each_step_removes():
+    assert paths.PathConfig().posture_fraction == 0.5
+    r = robot("panda")
+    K, W = 4, 6
+    q0, T0, T1 = _panda_moves(r, K, seed=7, length=0.05)
+    wp = paths.interpolate_path(T0, T1, W)
+    posture = q0.clone()
+    posture[:, 0] += 0.5
+    posture[:, 2] -= 0.5
+    none = paths.solve_path(r, wp, q_start=q0, posture=posture, posture_fraction=0.0, generator=0)
+    pulled = paths.solve_path(r, wp, q_start=q0, posture=posture, posture_fraction=1.0, generator=0)
+    assert bool(none.success.all() & pulled.success.all())
+
+    def posture_error(res):
+        return (res.q[:, -1] - posture).norm(dim=-1)  # (K,)
+
+    assert float(posture_error(pulled).mean()) < 0.9 * float(posture_error(none).mean())
+
+
+def test_retries_honour_refine_false(monkeypatch):
+    """A retried waypoint's chosen seed is polished only when ``refine`` is on, like every solve."""
+    r = robot("panda", torch.float32)
+    K, W = 8, 4
+    wp = r.fk(r.sample(K * W, generator=11)).reshape(K, W, 4, 4)  # unrelated poses: every step is far
+    q0 = r.sample(K, generator=12)
+    calls = []
+    refine = r.oracle.refine
+    monkeypatch.setattr(r.oracle, "refine", lambda *a, **k: calls.append(1) or refine(*a, **k))
+    res = paths.solve_path(r, wp, q_start=q0, generator=0, refine=False, recovery_seeds=2)
+    assert bool(res.retried[:, 1:].any())
+    assert calls == []
+    paths.solve_path(r, wp, q_start=q0, generator=0, recovery_seeds=2)
+    assert calls  # and with refine on (the default), the oracle polishes

@@ -224,3 +224,46 @@ def test_any_reachable_pose_is_solved_and_verified(name, seed):
     j = oracle(name).judge(res.q.double().numpy(), T.double().numpy(), 1e-5, 1e-4)
     np.testing.assert_array_equal(j.success, res.success.numpy())
     assert bool(r.within_limits(res.q).all())
+
+
+def test_polish_and_judge_clips_polishes_only_when_asked_and_judges_what_it_returns(monkeypatch):
+    from batchik.solve.finish import polish_and_judge
+
+    r = robot("kinova", torch.float32)  # continuous joints: wrapped on the way out
+    q_true = r.sample(6, generator=3)
+    T64 = r.fk(q_true).double().numpy()
+    start = q_true.double() + 0.01  # near the solutions, not on them
+    start[0, ~r.continuous] = torch.as_tensor(r.upper64)[~r.continuous] + 0.5  # outside the limits: clipped
+    start[1, r.continuous] += 2 * np.pi  # a whole turn off: wrapped
+    cfg = batchik.SolveConfig()
+    spent = {}
+    q_out, v = polish_and_judge(r, start, T64, cfg, timings=spent)
+    assert q_out.dtype == torch.float32 and q_out.shape == (6, r.dof) and set(spent) == {"refine", "judge"}
+    assert bool(r.within_limits(q_out).all()) and bool((q_out[:, r.continuous].abs() <= np.pi).all())
+    again = r.oracle.judge(q_out.double().numpy(), T64, cfg.pos_tol, cfg.rot_tol)
+    np.testing.assert_array_equal(again.pos_err, v.pos_err)
+    assert v.success[1:].all()  # polished onto the targets
+    q64, v64 = polish_and_judge(r, start, T64, cfg, dtype=torch.float64)
+    assert q64.dtype == torch.float64 and np.array_equal(v64.success, v.success)
+
+    def no_polish(*args, **kwargs):
+        raise AssertionError("refine=False must not polish")
+
+    monkeypatch.setattr(r.oracle, "refine", no_polish)
+    q_raw, v_raw = polish_and_judge(r, start, T64, batchik.SolveConfig(refine=False))
+    lo, hi = np.array(r.lower64), np.array(r.upper64)
+    expect = batchik.robots.wrap_continuous(r, torch.as_tensor(np.clip(start.numpy(), lo, hi))).float()
+    torch.testing.assert_close(q_raw, expect, atol=1e-6, rtol=0)
+    assert not v_raw.success[1:].any()  # 0.01 rad off: not within 1e-5 m
+
+
+def test_round_inside_keeps_float32_values_inside_the_exact_limits():
+    from batchik.robots import round_inside
+
+    r = robot("panda", torch.float32)
+    hi, lo = np.array(r.upper64), np.array(r.lower64)
+    q = round_inside(r, np.stack([hi, lo]))
+    assert q.dtype == torch.float32
+    back = q.double().numpy()
+    assert np.all(back[0] <= hi) and np.all(back[1] >= lo)
+    assert np.all(np.abs(back - np.stack([hi, lo])) < 1e-6)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from batchik import InputError, velocity
+from batchik import InputError, InputTypeError, velocity
 
 from .conftest import robot
 
@@ -30,9 +30,10 @@ def test_error_decays_per_step_by_one_minus_gain_dt(gain):
     T = _near_targets(r, q, 0.05, seed=1)
     dt = 0.1
     res = velocity.track(r, q, T, dt=dt, gain=gain, damping=1e-10, max_steps=12, velocity_limits=False)
-    ratio = res.error[4:12] / res.error[3:11]  # past the first steps, where |dq|^2 terms matter
+    assert res.error.shape == (32, 13)  # (B, T + 1): batch first
+    ratio = res.error[:, 4:12] / res.error[:, 3:11]  # past the first steps, where |dq|^2 terms matter
     assert float((ratio - (1 - gain * dt)).abs().max()) < 0.02, ratio
-    assert bool((res.error[1:] < res.error[:-1]).all())
+    assert bool((res.error[:, 1:] < res.error[:, :-1]).all())
 
 
 def test_track_converges_for_a_batch_and_stops_each_robot_when_done():
@@ -41,9 +42,9 @@ def test_track_converges_for_a_batch_and_stops_each_robot_when_done():
     T = _near_targets(r, q, 0.1, seed=3)
     res = velocity.track(r, q, T, dt=0.2, gain=4.0, max_steps=100)
     assert bool(res.converged.all())
-    assert res.error.shape[1] == 16 and res.pos_err.shape == res.rot_err.shape == res.error.shape
-    assert int(res.steps.max()) == res.error.shape[0] - 1 < 100
-    assert bool((res.pos_err[-1] <= 1e-5).all() & (res.rot_err[-1] <= 1e-4).all())
+    assert res.error.shape[0] == 16 and res.pos_err.shape == res.rot_err.shape == res.error.shape
+    assert int(res.steps.max()) == res.error.shape[1] - 1 < 100
+    assert bool((res.pos_err[:, -1] <= 1e-5).all() & (res.rot_err[:, -1] <= 1e-4).all())
     torch.testing.assert_close(r.fk(res.q)[:, :3, 3], T[:, :3, 3], atol=1e-5, rtol=0)
 
 
@@ -70,9 +71,10 @@ def test_damped_step_stays_bounded_at_a_singularity_where_the_pseudo_inverse_blo
     assert float(v_pinv.norm()) > 100 * float(v_damped.norm())
     # over a whole run, the damped loop's joint speed stays bounded too
     res = velocity.track(r, q, T, dt=0.05, gain=2.0, damping=lam, max_steps=40, keep_history=True, velocity_limits=False)
-    speeds = (res.q_history[1:] - res.q_history[:-1]).norm(dim=-1) / 0.05
+    assert res.q_history.shape == (1, res.error.shape[1], 6)  # (B, T + 1, dof)
+    speeds = (res.q_history[:, 1:] - res.q_history[:, :-1]).norm(dim=-1) / 0.05
     assert float(speeds.max()) <= 2.0 * float(res.error.max()) / (2 * lam**0.5) + 1e-9
-    assert float(res.error[-1]) < float(res.error[0])  # and it still closes the error it can
+    assert float(res.error[0, -1]) < float(res.error[0, 0])  # and it still closes the error it can
 
 
 def test_velocity_and_position_limits_are_respected():
@@ -130,9 +132,9 @@ def test_posture_task_moves_only_in_the_null_space():
         velocity_limits=False, keep_history=True,
     )
     assert float(res.pos_err.max()) < 1e-6 and float(res.rot_err.max()) < 1e-6
-    post = (res.q_history - posture).norm(dim=-1)  # (T + 1, B)
-    assert bool((post[-1] < post[0]).all())
-    assert float((post[-1] / post[0]).median()) < 0.99
+    post = (res.q_history - posture).norm(dim=-1)  # (B, T + 1)
+    assert bool((post[:, -1] < post[:, 0]).all())
+    assert float((post[:, -1] / post[:, 0]).median()) < 0.99
 
 
 def test_batch_shapes_dtype_and_broadcast_target():
@@ -158,3 +160,30 @@ def test_bad_input_is_named():
         velocity.velocity(r, q, T, posture=torch.zeros(3, dtype=torch.float64))
     with pytest.raises(InputError, match="q0"):
         velocity.track(r, q[0], T)
+
+
+def test_tensors_on_another_device_raise_and_are_never_moved():
+    r = robot("panda")
+    q = torch.zeros(2, 7, dtype=torch.float64)
+    T = r.fk(q)
+    elsewhere = torch.zeros(7, dtype=torch.float64, device="meta")  # any device but the robot's
+    for fn in (velocity.velocity, velocity.step):
+        with pytest.raises(InputTypeError, match="posture: on device meta"):
+            fn(r, q, T, posture=elsewhere)
+        with pytest.raises(InputTypeError, match="target: on device meta"):
+            fn(r, q, T.to("meta"))
+    with pytest.raises(InputTypeError, match="posture: on device meta"):
+        velocity.track(r, q, T, posture=elsewhere)
+
+
+def test_joint_difference_is_the_one_in_robots_and_wraps_continuous_joints_only():
+    from batchik import robots
+
+    assert velocity.joint_difference is robots.joint_difference  # re-exported, not a twin
+    r = robot("kinova")  # three continuous joints
+    a = r.sample(5, generator=0)
+    b = a + 2 * torch.pi * r.continuous
+    torch.testing.assert_close(velocity.joint_difference(r, b, a), torch.zeros_like(a), atol=1e-12, rtol=0)
+    bounded = ~r.continuous
+    c = a + 0.1 * bounded
+    torch.testing.assert_close(velocity.joint_difference(r, c, a), 0.1 * bounded.to(a.dtype).expand_as(a))

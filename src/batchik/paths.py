@@ -35,9 +35,10 @@ from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
 from .kinematics import check_q
 from .lie import as_poses, se3_interpolate
-from .robots import Robot, make_generator
-from .solve import SolveConfig, _round_inside, solve
-from .velocity import _control, joint_difference
+from .robots import Robot, check_device, joint_difference, make_generator
+from .solve import SolveConfig, solve
+from .solve.finish import polish_and_judge
+from .velocity import _control
 
 __all__ = ["PathConfig", "PathResult", "solve_path", "interpolate_path"]
 
@@ -75,8 +76,9 @@ class PathConfig:
     posture_steps: int = 3
     """Closed-loop steps towards each waypoint with the null-space posture task (with ``posture``)."""
 
-    posture_gain: float = 0.5
-    """Fraction of the posture error each of those steps removes in the null space (0 to 1)."""
+    posture_fraction: float = 0.5
+    """Fraction of the posture error each of those steps removes in the null space (0 to 1,
+    dimensionless: per step, not a rate like ``posture_gain`` [1/s] of :mod:`batchik.velocity`)."""
 
     solve: SolveConfig = field(default_factory=SolveConfig)
     """Settings of the per-waypoint solves; the first waypoint without ``q_start`` uses them as
@@ -91,9 +93,9 @@ class PathConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < least:
                 raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
-        g = self.posture_gain
+        g = self.posture_fraction
         if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0 <= g <= 1:
-            raise InputError(f"posture_gain: expected a number in [0, 1], got {g!r}")
+            raise InputError(f"posture_fraction: expected a number in [0, 1], got {g!r}")
         if not isinstance(self.solve, SolveConfig):
             raise InputTypeError(f"solve: expected a SolveConfig, got {type(self.solve).__name__}")
 
@@ -210,8 +212,9 @@ def solve_path(
             for a multi-start solve of the first waypoint.
         config: :class:`PathConfig`; ``settings`` override its fields or those of its
             ``solve`` :class:`SolveConfig` by name (``jump_threshold=0.1, pos_tol=1e-4``).
-        posture: ``(dof,)`` or ``(K, dof)`` preferred configuration of a redundant arm, pursued in
-            the null space of the end-frame task (``robot.neutral()`` keeps away from the limits).
+        posture: ``(dof,)`` or ``(K, dof)`` preferred configuration of a redundant arm, on the
+            robot's device, pursued in the null space of the end-frame task (``robot.neutral()``
+            keeps away from the limits).
         generator: ``torch.Generator`` or int seed for the random seeds.
 
     Returns:
@@ -222,8 +225,7 @@ def solve_path(
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
     cfg = _path_config(config, settings)
     if isinstance(waypoints, torch.Tensor):
-        if waypoints.device != robot.device:
-            raise InputTypeError(f"waypoints: on device {waypoints.device}, the robot on {robot.device}; move one of them")
+        check_device(robot, waypoints, "waypoints")
         waypoints = waypoints.detach()
     shape = tuple(waypoints.shape) if isinstance(waypoints, torch.Tensor) else tuple(np.shape(waypoints))
     if not ((len(shape) == 4 and shape[2:] == (4, 4)) or (len(shape) == 3 and shape[2] == 7)):
@@ -238,9 +240,10 @@ def solve_path(
     if posture is not None:
         if not isinstance(posture, torch.Tensor):
             raise InputTypeError(f"posture: expected a torch.Tensor of shape (dof,) or (K, dof), got {type(posture).__name__}")
+        check_device(robot, posture, "posture")
         if tuple(posture.shape) not in ((robot.dof,), (K, robot.dof)):
             raise InputError(f"posture: expected shape ({robot.dof},) or ({K}, {robot.dof}), got {tuple(posture.shape)}")
-        P = posture.to(dtype=robot.dtype, device=robot.device).expand(K, robot.dof)
+        P = posture.to(dtype=robot.dtype).expand(K, robot.dof)
     gen = make_generator(generator, robot.device)
     warm_cfg = replace(cfg.solve, seeds_per_target=1, restarts=False, max_iters=min(cfg.solve.max_iters, cfg.warm_iters))
     # Retries run every seed to its own end (to choose the nearest solution), without restarts and
@@ -361,7 +364,7 @@ def _posture_steps(robot: Robot, q: torch.Tensor, T: torch.Tensor, posture: torc
     approached along the path, without jumps."""
     cap = 0.5 * cfg.jump_threshold / max(1, cfg.posture_steps)
     for _ in range(cfg.posture_steps):
-        pull = cfg.posture_gain * joint_difference(robot, posture, q)  # the secondary step z, before projection
+        pull = cfg.posture_fraction * joint_difference(robot, posture, q)  # the secondary step z, before projection
         pull = pull * (cap / pull.abs().amax(-1, keepdim=True).clamp_min(cap))
         v, _, _, _ = _control(robot, q, T, 1.0, 1e-8, q + pull, 1.0, hold_limits=True)
         q = torch.minimum(torch.maximum(q + v, robot.lower), robot.upper)
@@ -383,19 +386,12 @@ def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: Solve
     chosen = cand[torch.arange(len(cand), device=cand.device), nearest]
     # The solve's own answer is its best seed, polished; use it where it is also the nearest.
     keep_best = ~any_ok | (nearest == res.seed_index)
-    oracle = robot.oracle
     rows = torch.nonzero(~keep_best)[:, 0]
     q = _unwrap(robot, res.q, prev)
     ok, pe, re = res.success.clone(), res.pos_err.clone(), res.rot_err.clone()
     if len(rows):
-        lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-        t = targets64[rows].cpu().numpy()
-        q64 = np.clip(chosen[rows].double().cpu().numpy(), lo, hi)
-        q64 = oracle.refine(q64, t, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters)
-        q_new = _round_inside(q64, robot).to(robot.device)
-        q_new = _unwrap(robot, q_new, prev[rows])
-        v = oracle.judge(q_new.double().cpu().numpy(), t, cfg.pos_tol, None if cfg.position_only else cfg.rot_tol)
-        q[rows] = q_new
+        q_new, v = polish_and_judge(robot, chosen[rows], targets64[rows], cfg)
+        q[rows] = _unwrap(robot, q_new.to(q.device), prev[rows])
         ok[rows] = torch.as_tensor(v.success, device=q.device)
         pe[rows] = torch.as_tensor(v.pos_err, device=q.device)
         re[rows] = torch.as_tensor(v.rot_err, device=q.device)

@@ -206,6 +206,51 @@ def make_generator(generator: torch.Generator | int | None, device: torch.device
     raise InputTypeError(f"generator: expected a torch.Generator, an int seed or None, got {type(generator).__name__}")
 
 
+def check_device(robot: Robot, x: torch.Tensor, name: str) -> None:
+    """Raise :class:`InputTypeError` naming the argument ``name`` unless the tensor ``x`` is on the
+    robot's device: inputs are never moved silently. Public-internal (not in ``__all__``)."""
+    if x.device != robot.device:
+        raise InputTypeError(f"{name}: on device {x.device}, the robot on {robot.device}; move one of them")
+
+
+def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``q (..., dof)`` with the joints where ``mask (dof,)`` (bool) is True wrapped to ``[-pi, pi]``
+    (``atan2(sin q, cos q)``, differentiable); the others unchanged. Public-internal: the one
+    wrapping of the package; :func:`wrap_continuous` applies it to a robot's continuous joints."""
+    mask = mask.to(device=q.device)
+    if not bool(mask.any()):
+        return q
+    return torch.where(mask, torch.atan2(torch.sin(q), torch.cos(q)), q)
+
+
+def wrap_continuous(robot: Robot, q: torch.Tensor) -> torch.Tensor:
+    """``q (..., dof)`` [rad, m] with ``robot``'s continuous joints wrapped to ``[-pi, pi]``
+    (bounded joints untouched, even where their limits span more than 2 pi). Any device and
+    dtype; public-internal (not in ``__all__``)."""
+    return wrap_angles(q, robot.continuous)
+
+
+def joint_difference(robot: Robot, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a - b`` ``(..., dof)`` (broadcast) [rad, m], the continuous joints' differences taken
+    the short way round (in ``[-pi, pi]``). Public-internal; ``batchik.velocity`` re-exports it."""
+    return wrap_continuous(robot, a - b)
+
+
+def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """``q64 (..., dof)`` float64 configurations inside the exact limits (``robot.lower64``,
+    ``robot.upper64``) as a CPU tensor of ``dtype`` (default the robot's), continuous joints
+    wrapped to ``[-pi, pi]`` and every rounded value that lands outside its limit moved back by
+    one ulp, so that the result stays inside the limits Pinocchio judges. Public-internal."""
+    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    q = wrap_continuous(robot, torch.as_tensor(q64, dtype=torch.float64)).to(dtype or robot.dtype)
+    back = q.double().numpy()
+    over = torch.as_tensor(back > hi)
+    under = torch.as_tensor(back < lo)
+    q = torch.where(over, torch.nextafter(q, torch.full_like(q, -np.inf)), q)
+    q = torch.where(under, torch.nextafter(q, torch.full_like(q, np.inf)), q)
+    return q
+
+
 def _check_dtype(dtype: torch.dtype) -> None:
     if dtype not in (torch.float32, torch.float64):
         raise InputTypeError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")

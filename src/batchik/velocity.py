@@ -33,8 +33,7 @@ import torch
 from .errors import InputError, InputTypeError
 from .kinematics import check_q
 from .lie import as_poses
-from .robots import Robot
-from .solve import _wrap_continuous
+from .robots import Robot, check_device, joint_difference
 from .solve.lm import pose_residual
 
 __all__ = ["velocity", "step", "track", "TrackResult", "limit_velocity", "joint_difference"]
@@ -49,8 +48,8 @@ def _positive(name: str, v: float, allow_zero: bool = False) -> float:
 
 def _targets(robot: Robot, target: object, batch: torch.Size) -> torch.Tensor:
     """Targets ``(N, 4, 4)`` in the robot's dtype for the flattened batch ``batch`` of ``q``."""
-    if isinstance(target, torch.Tensor) and target.device != robot.device:
-        raise InputTypeError(f"target: on device {target.device}, the robot on {robot.device}; move one of them")
+    if isinstance(target, torch.Tensor):
+        check_device(robot, target, "target")
     T = as_poses(target, name="target", dtype=robot.dtype, device=robot.device)
     try:
         T = T.expand(*batch, 4, 4)
@@ -64,18 +63,14 @@ def _targets(robot: Robot, target: object, batch: torch.Size) -> torch.Tensor:
 def _posture(robot: Robot, posture: object, batch: torch.Size) -> torch.Tensor:
     if not isinstance(posture, torch.Tensor):
         raise InputTypeError(f"posture: expected a torch.Tensor of shape (..., {robot.dof}), got {type(posture).__name__}")
-    posture = posture.to(dtype=robot.dtype, device=robot.device)
+    check_device(robot, posture, "posture")
+    posture = posture.to(dtype=robot.dtype)
     if posture.ndim == 0 or posture.shape[-1] != robot.dof:
         raise InputError(f"posture: expected shape (..., {robot.dof}), got {tuple(posture.shape)}")
     try:
         return posture.expand(*batch, robot.dof).reshape(-1, robot.dof)
     except RuntimeError as exc:
         raise InputError(f"posture: shape {tuple(posture.shape)} does not broadcast to q's {tuple(batch)} + ({robot.dof},)") from exc
-
-
-def joint_difference(robot: Robot, q: torch.Tensor, q_ref: torch.Tensor) -> torch.Tensor:
-    """``q - q_ref`` ``(..., dof)``, continuous joints taken the short way round (in ``(-pi, pi]``)."""
-    return _wrap_continuous(q - q_ref, robot.continuous)
 
 
 def velocity(
@@ -98,7 +93,8 @@ def velocity(
         gain: convergence rate [1/s]: ``e`` decays as ``exp(-gain t)`` (per step ``1 - gain dt``).
         damping: ``lambda`` of ``Je^T (Je Je^T + lambda I)^-1`` (unit of ``Je^2``); 0 is the
             undamped pseudo-inverse.
-        posture: ``(..., dof)`` preferred configuration for the null-space task, or None.
+        posture: ``(..., dof)`` preferred configuration for the null-space task (on the robot's
+            device, like ``q`` and ``target``), or None.
         posture_gain: rate [1/s] of the secondary task ``z = -posture_gain (q - posture)``.
         rcond: singular values below ``rcond * s_max`` count as zero (rank cut of the projector
             and of the undamped inverse); default ``1e-10`` in float64, ``1e-5`` in float32.
@@ -202,15 +198,16 @@ class TrackResult:
 
     Attributes:
         q: ``(B, dof)`` final configurations.
-        pos_err: ``(T + 1, B)`` ``|p - p_target|`` [m] before each step and after the last.
-        rot_err: ``(T + 1, B)`` rotation angle to the target [rad], likewise.
-        error: ``(T + 1, B)`` ``|log6(oMdes^-1 oMf)|``, the norm the control law makes decay.
+        pos_err: ``(B, T + 1)`` ``|p - p_target|`` [m] before each step and after the last.
+        rot_err: ``(B, T + 1)`` rotation angle to the target [rad], likewise.
+        error: ``(B, T + 1)`` ``|log6(oMdes^-1 oMf)|``, the norm the control law makes decay.
         converged: ``(B,)`` bool, ``pos_err <= pos_tol`` and ``rot_err <= rot_tol`` reached.
-        steps: ``(B,)`` int64 steps taken (a converged robot stops moving; its rows repeat).
-        q_history: ``(T + 1, B, dof)`` configurations, when ``keep_history`` was asked, else None.
+        steps: ``(B,)`` int64 steps taken (a converged robot stops moving; its later entries repeat).
+        q_history: ``(B, T + 1, dof)`` configurations, when ``keep_history`` was asked, else None.
 
-    ``T`` is the number of steps run: ``max_steps``, or fewer when every robot converged. Errors
-    are in the robot's dtype (not the Pinocchio check of :func:`batchik.solve`).
+    ``T`` is the number of steps run: ``max_steps``, or fewer when every robot converged; batch
+    first, then time (``error[b, k]`` is robot ``b`` before step ``k``). Errors are in the robot's
+    dtype (not the Pinocchio check of :func:`batchik.solve`).
     """
 
     q: torch.Tensor
@@ -277,10 +274,10 @@ def track(
         steps += moving.long()
     return TrackResult(
         q=q,
-        pos_err=torch.stack(pe_h),
-        rot_err=torch.stack(re_h),
-        error=torch.stack(e_h),
+        pos_err=torch.stack(pe_h, dim=1),  # (B, T + 1)
+        rot_err=torch.stack(re_h, dim=1),
+        error=torch.stack(e_h, dim=1),
         converged=converged,
         steps=steps,
-        q_history=torch.stack(q_h) if keep_history else None,
+        q_history=torch.stack(q_h, dim=1) if keep_history else None,  # (B, T + 1, dof)
     )

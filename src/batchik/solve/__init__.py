@@ -11,10 +11,11 @@ import torch
 from ..diagnostics import near_singular
 from ..errors import InputError, InputTypeError
 from ..lie import as_poses
-from ..robots import Robot, make_generator
+from ..robots import Robot, make_generator, wrap_continuous
 from .autograd import autograd_solve
 from .config import SolveConfig
 from .costs import LimitMarginCost, PostureCost, ResidualCost, ScalarCost, check_costs, total_cost
+from .finish import polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
 from .lm import LMOutput, lm_solve
 from .result import IKResult
@@ -142,30 +143,9 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
     return replace(config, **settings) if settings else config
 
 
-def _round_inside(q64: np.ndarray, robot: Robot) -> torch.Tensor:
-    """float64 solutions as the robot's dtype (continuous joints wrapped to ``(-pi, pi]``), rounded
-    so they stay inside the exact limits; on the CPU."""
-    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-    q = _wrap_continuous(torch.as_tensor(q64), robot.continuous.cpu()).to(robot.dtype)
-    back = q.double().numpy()
-    over = torch.as_tensor(back > hi)
-    under = torch.as_tensor(back < lo)
-    q = torch.where(over, torch.nextafter(q, torch.full_like(q, -np.inf)), q)
-    q = torch.where(under, torch.nextafter(q, torch.full_like(q, np.inf)), q)
-    return q
-
-
-def _wrap_continuous(q: torch.Tensor, continuous: torch.Tensor) -> torch.Tensor:
-    """``q (..., dof)`` with the ``continuous (dof,)`` joints wrapped to ``(-pi, pi]``."""
-    if not bool(continuous.any()):
-        return q
-    return torch.where(continuous, torch.atan2(torch.sin(q), torch.cos(q)), q)
-
-
 def _finish(
     robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float, seed_cost=None
 ) -> IKResult:
-    oracle = robot.oracle
     B, S, dof = lm.q.shape
     targets = poses64.cpu().numpy()
     rot_tol = None if cfg.position_only else cfg.rot_tol
@@ -175,29 +155,18 @@ def _finish(
         key = torch.where(score <= 1, seed_cost, torch.full_like(seed_cost, float("inf"))).gather(1, order)
         order = order.gather(1, torch.argsort(key, dim=1, stable=True))
     order = order.cpu()
-    all_q = _wrap_continuous(lm.q, robot.continuous)
+    all_q = wrap_continuous(robot, lm.q)
     all_q64 = all_q.double().cpu().numpy()
-    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
 
     spent = {"refine": 0.0, "judge": 0.0}
 
-    def polish_and_judge(rows: np.ndarray, rank: int):
-        t0 = time.perf_counter()
+    def polish(rows: np.ndarray, rank: int):
         seed = order[rows, rank].numpy()
-        q = np.clip(all_q64[rows, seed], lo, hi)
-        if cfg.refine:
-            q = oracle.refine(
-                q, targets[rows], pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters
-            )
-        q_out = _round_inside(q, robot)
-        t1 = time.perf_counter()
-        verdict = oracle.judge(q_out.double().numpy(), targets[rows], cfg.pos_tol, rot_tol)
-        spent["refine"] += t1 - t0
-        spent["judge"] += time.perf_counter() - t1
+        q_out, verdict = polish_and_judge(robot, all_q64[rows, seed], targets[rows], cfg, timings=spent)
         return seed, q_out, verdict
 
     rows = np.arange(B)
-    seed, q_out, v = polish_and_judge(rows, 0)
+    seed, q_out, v = polish(rows, 0)
     seed_index = seed.copy()
     q_best = q_out.clone()
     pos_err, rot_err, within, success = v.pos_err.copy(), v.rot_err.copy(), v.within_limits.copy(), v.success.copy()
@@ -206,7 +175,7 @@ def _finish(
         failed = np.nonzero(~success)[0]
         if len(failed) == 0:
             break
-        s2, q2, v2 = polish_and_judge(failed, rank)
+        s2, q2, v2 = polish(failed, rank)
         better = v2.success | (cfg.score(v2.pos_err, v2.rot_err) < cfg.score(pos_err[failed], rot_err[failed]))
         take = failed[better]
         seed_index[take] = s2[better]
@@ -216,9 +185,8 @@ def _finish(
 
     all_success = None
     if cfg.judge_all_seeds:
-        t_all = time.perf_counter()
-        flat = _round_inside(np.clip(all_q64.reshape(-1, dof), lo, hi), robot)
-        vj = oracle.judge(flat.double().numpy(), np.repeat(targets, S, axis=0), cfg.pos_tol, rot_tol)
+        t_all = time.perf_counter()  # every seed as it is (no polish), all of it judging time
+        _, vj = polish_and_judge(robot, all_q64.reshape(-1, dof), np.repeat(targets, S, axis=0), replace(cfg, refine=False))
         all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
         spent["judge"] += time.perf_counter() - t_all
     t_end = time.perf_counter()

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import InputError, InputTypeError
-from ..robots import Robot
+from ..robots import Robot, joint_difference
 
 __all__ = ["CostTerm", "PostureCost", "LimitMarginCost", "ResidualCost", "ScalarCost", "check_costs", "total_cost"]
 
@@ -116,9 +116,7 @@ class PostureCost(CostTerm):
         return s if self.joint_weights is None else s * self.joint_weights.to(q).sqrt()
 
     def residual(self, robot: Robot, q: torch.Tensor) -> torch.Tensor:
-        d = q - self.reference.to(q)
-        d = torch.where(robot.continuous, torch.atan2(torch.sin(d), torch.cos(d)), d)
-        return d * self._scale(q)
+        return joint_difference(robot, q, self.reference.to(q)) * self._scale(q)
 
     def residual_and_jacobian(self, robot, q):
         s = self._scale(q)

@@ -15,14 +15,15 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..robots import Robot
+from ..lie import as_poses
+from ..robots import Robot, wrap_angles
+from .finish import polish_and_judge
 from .result import IKResult
-from . import _wrap_continuous
 
 __all__ = ["DistinctSolutions", "distinct_solutions", "joint_distance"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DistinctSolutions:
     """``R`` rows: the distinct successful solutions of ``B`` targets, best first within a target.
 
@@ -54,7 +55,7 @@ class DistinctSolutions:
 def joint_distance(a: np.ndarray, b: np.ndarray, continuous: np.ndarray) -> np.ndarray:
     """Largest per-joint difference ``max_j |a_j - b_j|`` of ``a, b (..., dof)`` (broadcast), with
     the ``continuous (dof,)`` joints' differences taken modulo 2 pi (in ``[0, pi]``) [rad or m]."""
-    d = _wrap_continuous(torch.as_tensor(np.asarray(a) - np.asarray(b)), torch.as_tensor(continuous))
+    d = wrap_angles(torch.as_tensor(np.asarray(a) - np.asarray(b)), torch.as_tensor(continuous))
     return d.abs().amax(-1).numpy()
 
 
@@ -65,7 +66,8 @@ def distinct_solutions(
 
     Args:
         robot: the robot ``result`` was solved for.
-        targets: the ``(B, 4, 4)`` poses that were solved (base frame, metres).
+        targets: the ``B`` poses that were solved, ``(B, 4, 4)`` or ``(B, 7)``
+            ``[x, y, z, qx, qy, qz, qw]`` (end frame in the base frame [m]), tensor or array.
         result: from :func:`batchik.solve` on those targets; its ``all_q (B, S, dof)`` are the
             candidates, with the best ``q`` (already polished and judged) among them.
         tol: two successful solutions of a target closer than this in :func:`joint_distance`
@@ -76,24 +78,21 @@ def distinct_solutions(
     """
     if not isinstance(tol, (int, float)) or isinstance(tol, bool) or not np.isfinite(tol) or tol <= 0:
         raise InputError(f"tol: expected a finite distance > 0 [rad or m], got {tol!r}")
-    targets = (targets.detach().cpu().numpy() if isinstance(targets, torch.Tensor) else np.asarray(targets))
-    targets = targets.astype(np.float64)
     B, S, dof = result.all_q.shape
+    if isinstance(targets, torch.Tensor):
+        targets = targets.detach()
+    shape = tuple(np.shape(targets))
+    targets = as_poses(targets, name="targets", dtype=torch.float64, device="cpu").numpy()
     if targets.shape != (B, 4, 4):
-        raise InputError(f"targets: expected the solved poses, shape ({B}, 4, 4), got {targets.shape}")
+        raise InputError(f"targets: expected the solved poses, shape ({B}, 4, 4) or ({B}, 7), got {shape}")
     cfg = result.config
-    oracle = robot.oracle
-    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-
-    seeds = np.clip(result.all_q.double().cpu().numpy().reshape(B * S, dof), lo, hi)
-    rep = np.repeat(targets, S, axis=0)
-    if cfg.refine:
-        seeds = oracle.refine(
-            seeds, rep, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters
-        )
     cont = robot.continuous.cpu().numpy()
-    seeds = _wrap_continuous(torch.as_tensor(seeds), torch.as_tensor(cont)).numpy()  # to (-pi, pi]
-    verdict = oracle.judge(seeds, rep, result.pos_tol, result.rot_tol)
+
+    # Every seed's candidate polished (when cfg.refine) in float64 and judged on exactly that q.
+    seeds, verdict = polish_and_judge(
+        robot, result.all_q.reshape(B * S, dof), np.repeat(targets, S, axis=0), cfg, dtype=torch.float64
+    )
+    seeds = seeds.numpy()
 
     # Candidate 0 of every target is the solve's best answer; then the S polished seeds.
     def with_best(best: torch.Tensor, per_seed: np.ndarray) -> np.ndarray:

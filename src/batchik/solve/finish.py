@@ -1,0 +1,69 @@
+"""Polish and judge: the last stage of every solve, shared by ``solve()``, ``solve_path``'s retries
+and ``distinct_solutions``.
+
+Candidates are clipped into the joint limits, polished by the Pinocchio float64 refine (when
+``cfg.refine``), rounded to the output dtype so that they stay inside the exact limits (continuous
+joints wrapped to ``[-pi, pi]``), and judged by Pinocchio in float64 on exactly the returned values.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from ..robots import Robot, round_inside
+from .config import SolveConfig
+
+if TYPE_CHECKING:
+    from ..oracle import Judgement
+
+__all__ = ["polish_and_judge"]
+
+
+def polish_and_judge(
+    robot: Robot,
+    q: torch.Tensor | np.ndarray,
+    targets64: torch.Tensor | np.ndarray,
+    cfg: SolveConfig,
+    *,
+    dtype: torch.dtype | None = None,
+    timings: dict[str, float] | None = None,
+) -> tuple[torch.Tensor, Judgement]:
+    """Clip, polish (if ``cfg.refine``), round inside the limits and judge ``n`` candidates.
+
+    Args:
+        robot: the robot the candidates belong to.
+        q: ``(n, dof)`` candidate configurations [rad, m], any float dtype and device.
+        targets64: ``(n, 4, 4)`` target poses of the end frame in the base frame [m], float64.
+        cfg: the solve's settings: ``refine``, ``refine_iters``, ``pos_weight``, ``rot_weight``
+            for the polish; ``pos_tol``, ``rot_tol`` and ``position_only`` for the verdict.
+        dtype: of the returned ``q`` (default the robot's dtype); ``torch.float64`` keeps the
+            polish's full precision.
+        timings: if given, its ``"refine"`` and ``"judge"`` entries [s] are increased by the time
+            spent clipping, polishing and rounding, and judging.
+
+    Returns:
+        ``q_out (n, dof)`` on the CPU in ``dtype``, inside ``robot.lower64``/``robot.upper64``,
+        continuous joints wrapped; and Pinocchio's :class:`batchik.Judgement` of exactly ``q_out``.
+    """
+    t0 = time.perf_counter()
+    if isinstance(q, torch.Tensor):
+        q = q.detach().double().cpu().numpy()
+    if isinstance(targets64, torch.Tensor):
+        targets64 = targets64.detach().double().cpu().numpy()
+    q64 = np.clip(np.asarray(q, dtype=np.float64), np.array(robot.lower64), np.array(robot.upper64))
+    oracle = robot.oracle
+    if cfg.refine:
+        q64 = oracle.refine(
+            q64, targets64, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters
+        )
+    q_out = round_inside(robot, q64, dtype)
+    t1 = time.perf_counter()
+    verdict = oracle.judge(q_out.double().numpy(), targets64, cfg.pos_tol, None if cfg.position_only else cfg.rot_tol)
+    if timings is not None:
+        timings["refine"] = timings.get("refine", 0.0) + (t1 - t0)
+        timings["judge"] = timings.get("judge", 0.0) + (time.perf_counter() - t1)
+    return q_out, verdict
