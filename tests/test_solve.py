@@ -233,7 +233,7 @@ def test_polish_and_judge_clips_polishes_only_when_asked_and_judges_what_it_retu
     q_true = r.sample(6, generator=3)
     T64 = r.fk(q_true).double().numpy()
     start = q_true.double() + 0.01  # near the solutions, not on them
-    start[0, ~r.continuous] = torch.as_tensor(r.upper64)[~r.continuous] + 0.5  # outside the limits: clipped
+    start[0, ~r.continuous] = torch.tensor(r.upper64, dtype=torch.float64)[~r.continuous] + 0.5  # outside the limits: clipped
     start[1, r.continuous] += 2 * np.pi  # a whole turn off: wrapped
     cfg = batchik.SolveConfig()
     spent = {}

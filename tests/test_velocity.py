@@ -182,7 +182,7 @@ def test_joint_difference_is_the_one_in_robots_and_wraps_continuous_joints_only(
     assert velocity.joint_difference is robots.joint_difference  # re-exported, not a twin
     r = robot("kinova")  # three continuous joints
     a = r.sample(5, generator=0)
-    b = a + 2 * torch.pi * r.continuous
+    b = a + 2 * torch.pi * r.continuous.to(a.dtype)
     torch.testing.assert_close(velocity.joint_difference(r, b, a), torch.zeros_like(a), atol=1e-12, rtol=0)
     bounded = ~r.continuous
     c = a + 0.1 * bounded

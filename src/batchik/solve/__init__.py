@@ -186,7 +186,8 @@ def _finish(
     all_success = None
     if cfg.judge_all_seeds:
         t_all = time.perf_counter()  # every seed as it is (no polish), all of it judging time
-        _, vj = polish_and_judge(robot, all_q64.reshape(-1, dof), np.repeat(targets, S, axis=0), replace(cfg, refine=False))
+        every = np.repeat(targets, S, axis=0)
+        _, vj = polish_and_judge(robot, all_q64.reshape(-1, dof), every, replace(cfg, refine=False))
         all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
         spent["judge"] += time.perf_counter() - t_all
     t_end = time.perf_counter()
