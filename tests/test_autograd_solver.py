@@ -29,7 +29,8 @@ def test_pose_loss_gradient_is_twice_the_gauss_newton_gradient():
     e, J, pe2, re2 = pose_residual(r, q.detach(), T[:, :3, :3], T[:, :3, 3], w, False)
     torch.testing.assert_close(g, 2 * (J.transpose(1, 2) @ e[..., None])[..., 0], atol=1e-10, rtol=1e-8)
     torch.testing.assert_close(loss.detach(), (e * e).sum(-1))
-    torch.testing.assert_close(pe, pe2) and torch.testing.assert_close(re, re2)
+    torch.testing.assert_close(pe, pe2)
+    torch.testing.assert_close(re, re2)
 
 
 @pytest.mark.parametrize("optimizer,seeds", [("adam", 8), ("lbfgs", 6)])
@@ -83,3 +84,26 @@ def test_autograd_settings_are_validated():
         batchik.solve(r, T, method="autograd", optimizer="sgd")
     with pytest.raises(batchik.InputError, match="learning_rate"):
         batchik.solve(r, T, method="autograd", learning_rate=0.0)
+
+
+@pytest.mark.parametrize("method", ["autograd", "lm"])
+@pytest.mark.parametrize("seeding,drawn", [("sobol", "sobol"), ("uniform", "uniform"), ("library", "uniform")])
+def test_restarts_draw_as_the_seeding_asks_in_both_solvers(monkeypatch, method, seeding, drawn):
+    """Restarts (an unreachable target: every attempt fails) draw through the one helper the LM
+    and the autograd solver share: Sobol points with seeding="sobol", else uniform."""
+    from batchik.solve import lm
+
+    calls = []
+    draw = lm.random_seeds
+
+    def spy(robot, n, how="uniform", generator=None):
+        calls.append(how)
+        return draw(robot, n, how, generator)
+
+    monkeypatch.setattr(lm, "random_seeds", spy)
+    r = robot("ur5")
+    T = r.fk(r.sample(2, generator=0))
+    T[:, :3, 3] += 5.0  # 5 m beyond the reach
+    res = batchik.solve(r, T, generator=0, method=method, seeding=seeding, seeds_per_target=2, autograd_steps=210)
+    assert not bool(res.success.any())
+    assert calls and set(calls) == {drawn}

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 import torch
+
+import batchik
 
 from .conftest import robot
 
@@ -77,3 +80,100 @@ def test_demo_prints_a_summary():
     out = run("demo", "--robot", "ur5", "--n", "200", "--seeds", "4")
     assert out.returncode == 0, out.stderr
     assert "success" in out.stdout and "targets/s" in out.stdout
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    "error, status, message",
+    [
+        (ImportError("No module named 'meshcat'"), 1, "batchik: error: No module named 'meshcat'"),
+        (ModuleNotFoundError("No module named 'ray'"), 1, "pip install"),
+        (RuntimeError("CUDA error: out of memory\nCUDA kernel errors might be..."), 1,
+         "batchik: error: RuntimeError: CUDA error: out of memory CUDA kernel"),
+        (None, 1, "batchik: error: BrokenProcessPool: "),
+        (KeyboardInterrupt(), 130, "batchik: interrupted; run the same command again to resume"),
+    ],
+)
+def test_a_failing_run_is_one_line_and_its_own_exit_status(monkeypatch, capsys, tmp_path, error, status, message):
+    from concurrent.futures.process import BrokenProcessPool
+
+    from batchik import cli
+
+    error = BrokenProcessPool("A process in the process pool was terminated abruptly") if error is None else error
+
+    def boom(args):
+        raise error
+
+    monkeypatch.setattr(cli, "_cmd_dataset", boom)
+    assert cli.main(["dataset", "--robot", "ur5", "--n", "10", "--out", str(tmp_path / "d")]) == status
+    line = _one_line_error(capsys)
+    assert line.startswith("batchik: ") and message in line, line
+
+
+def test_an_interrupted_command_other_than_dataset_says_so_in_one_line(monkeypatch, capsys):
+    from batchik import cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_cmd_demo", interrupted)
+    assert cli.main(["demo", "--robot", "ur5", "--n", "5"]) == 130
+    assert _one_line_error(capsys) == "batchik: interrupted"
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--out", "d"], "--n: the number of targets is needed"),
+        (["--n", "0", "--out", "d"], "--n: expected an int >= 1, got 0"),
+        (["--targets", "missing.npy", "--out", "d"], "--targets: no file 'missing.npy'"),
+        (["--targets", "words.npy", "--out", "d"], "--targets: 'words.npy' holds <U3 values, expected numbers"),
+        (["--n", "10", "--shard-size", "0", "--out", "d"], "--shard-size: expected an int >= 1"),
+        (["--n", "10", "--seeds", "0", "--out", "d"], "--seeds: expected an int >= 1"),
+        (["--n", "10", "--workers", "0", "--out", "d"], "--workers: expected an int >= 1"),
+        (["--n", "10", "--solutions", "some", "--out", "d"], "argument --solutions: invalid choice"),
+    ],
+)
+def test_dataset_bad_input_gets_the_librarys_message_naming_the_flag(monkeypatch, capsys, tmp_path, args, message):
+    from batchik import cli
+
+    monkeypatch.chdir(tmp_path)
+    np.save(tmp_path / "words.npy", np.array(["abc", "def"]))
+    assert cli.main(["dataset", "--robot", "ur5", "--progress", "none", *args]) == 2
+    line = _one_line_error(capsys)
+    assert line.startswith("batchik: error: ") and message in line, line
+    assert not (tmp_path / "d").exists()
+
+
+def test_seeds_help_gives_each_commands_true_default(capsys):
+    from batchik import cli
+    from batchik.datasets.generate import DEFAULT_SEEDS_ALL
+
+    default = batchik.SolveConfig().seeds_per_target
+
+    def help_of(command: str) -> str:
+        with pytest.raises(SystemExit):
+            cli.main([command, "--help"])
+        return " ".join(capsys.readouterr().out.split())
+
+    for command in ("solve", "demo"):
+        assert f"seeds per target (default {default})" in help_of(command)
+    text = help_of("dataset")
+    assert f"default {default} with --solutions best, {DEFAULT_SEEDS_ALL} with --solutions all" in text
+    cfg = batchik.SolveConfig()
+    for flag, want in (("--pos-tol", cfg.pos_tol), ("--rot-tol", cfg.rot_tol), ("--max-iters", cfg.max_iters)):
+        (shown,) = re.findall(rf"{flag} \S+ [^(]*\(default ([^)]+)\)", text)
+        assert float(shown) == want, (flag, shown)
+
+
+def test_report_format_choices_are_the_report_formats():
+    from batchik import cli, report
+
+    (fmt,) = [a for a in cli._parser()._subparsers._group_actions[0].choices["report"]._actions if a.dest == "format"]
+    assert tuple(fmt.choices) == report.REPORT_FORMATS

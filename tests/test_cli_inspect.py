@@ -47,3 +47,15 @@ def test_inspect_bad_input_is_one_line_and_exit_2(tmp_path):
     assert out.returncode == 2 and "--q-file: expected an (N, 7) array" in out.stderr
     out = run("inspect", "--robot", "panda", "--q-file", str(tmp_path / "missing.npy"))
     assert out.returncode == 2 and "--q-file: no file" in out.stderr
+
+
+def test_inspect_names_the_flag_that_held_nan_and_reads_files_with_the_shared_loader(tmp_path):
+    np.save(tmp_path / "nan.npy", np.full((2, 7), np.nan))
+    out = run("inspect", "--robot", "panda", "--q-file", str(tmp_path / "nan.npy"))
+    assert out.returncode == 2 and out.stderr.strip() == "batchik: error: --q-file: holds NaN or inf"
+    out = run("inspect", "--robot", "panda", "--q", "0", "0", "0", "nan", "0", "0", "0")
+    assert out.returncode == 2 and out.stderr.strip() == "batchik: error: --q: holds NaN or inf"
+    (tmp_path / "junk.npy").write_bytes(b"not an array")
+    out = run("inspect", "--robot", "panda", "--q-file", str(tmp_path / "junk.npy"))
+    assert out.returncode == 2 and "--q-file: cannot read" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1

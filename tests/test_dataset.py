@@ -163,12 +163,31 @@ def test_a_directory_that_is_not_a_dataset_is_refused(tmp_path):
         (dict(max_iter=3), batchik.InputTypeError, "unknown setting"),
         (dict(targets=np.zeros((3, 5))), batchik.InputError, "targets: expected shape"),
         (dict(n=5, targets=np.tile([0.3, 0, 0.3, 0, 0, 0, 1.0], (4, 1))), batchik.InputError, "n: 5 targets"),
+        (dict(targets="missing.npy"), batchik.InputError, "targets: no file"),
+        (dict(costs=[batchik.PostureCost(torch.zeros(6))]), batchik.InputError, "costs: datasets do not take cost"),
+        (dict(config=batchik.SolveConfig(costs=[batchik.LimitMarginCost(margin=0.2)])), batchik.InputError, "config.costs"),
+        (dict(engine="ray", workers=0), batchik.InputError, "workers"),
+        (dict(progress="loud"), batchik.InputError, "progress"),
     ],
 )
 def test_bad_arguments_raise_errors_that_name_them(tmp_path, kwargs, exc, message):
+    """...before anything is written: the output directory is not even created."""
     args = {"n": 10, "progress": "none", **kwargs}
+    n = args.pop("n")
     with pytest.raises(exc, match=message):
-        batchik.generate_dataset("ur5", args.pop("n"), tmp_path / "d", **args)
+        batchik.generate_dataset("ur5", n, tmp_path / "d", **args)
+    assert not (tmp_path / "d").exists()
+    (tmp_path / "e").mkdir()
+    with pytest.raises(exc, match=message):  # an existing empty directory stays empty
+        batchik.generate_dataset("ur5", n, tmp_path / "e", **args)
+    assert list((tmp_path / "e").iterdir()) == []
+
+
+def test_dataset_settings_refuse_costs_and_no_costs_is_fine():
+    with pytest.raises(batchik.InputError, match="costs: datasets do not take cost terms"):
+        batchik.datasets.dataset_settings("ur5", 10, costs=[batchik.PostureCost(torch.zeros(6))])
+    settings, _ = batchik.datasets.dataset_settings("ur5", 10, costs=())
+    assert settings.solve.costs == () and json.dumps(settings.to_json())
 
 
 def test_user_targets_are_stored_as_given_and_recorded_by_hash(tmp_path):

@@ -7,7 +7,9 @@ import torch
 
 import batchik
 from batchik import lie
+from batchik.solve.config import SolveConfig
 from batchik.solve.implicit import solution_sensitivity
+from batchik.solve.lm import lm_solve
 
 from .conftest import robot
 
@@ -171,6 +173,32 @@ def test_seed_gradient_is_the_null_space_motion_of_a_redundant_arm():
     res6 = batchik.solve(r6, T6, initial_q=s6, seeds_per_target=1, differentiable=True, **TIGHT)
     (g6,) = torch.autograd.grad(res6.q.sum(), s6)
     assert float(g6.abs().max()) < 1e-8
+
+
+def test_seed_gradient_is_zero_when_the_returned_q_came_from_a_restart():
+    """With restarts (the default) a user seed that stalls is replaced by a random draw, and the q
+    returned then does not depend on the user's seed: its gradient is zero (the solver records
+    each slot's origin, LMOutput.from_seed). Here every attempt stalls at once (the damping starts
+    above max_damping), so the user's seed is replaced before its first step and the solutions
+    come from restarts; the same seeds solved without the trick carry the null-space gradient."""
+    r, T, q_star = _solved("panda", 6, seed=93)
+    seeds = q_star.roll(1, 0)  # another target's solution: far from this target
+    stall = dict(init_damping=1.0, max_damping=0.5, refine_iters=30)
+    q0 = seeds.clone().requires_grad_(True)
+    res = batchik.solve(r, T, initial_q=q0, seeds_per_target=1, generator=0, differentiable=True, **stall)
+    assert bool(res.success.sum() >= 3), res.success
+    (g,) = torch.autograd.grad(res.q.sum(), q0)
+    assert float(g.abs().max()) == 0.0
+
+    out = lm_solve(r, T, seeds[:, None], SolveConfig(seeds_per_target=1, **stall), torch.Generator().manual_seed(0))
+    assert not bool(out.from_seed.any())  # every slot's best is a restart's
+    out = lm_solve(r, T, seeds[:, None], SolveConfig(seeds_per_target=1, restarts=False))
+    assert bool(out.from_seed.all())
+
+    q0 = seeds.clone().requires_grad_(True)  # control: the seeds' own solutions move with them
+    res = batchik.solve(r, T, initial_q=q0, seeds_per_target=1, restarts=False, differentiable=True)
+    (g,) = torch.autograd.grad(res.q[res.success].sum(), q0)
+    assert bool(res.success.any()) and float(g[res.success].abs().max()) > 1e-3
 
 
 def test_differentiable_input_checks():

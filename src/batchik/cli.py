@@ -8,7 +8,10 @@
     batchik report --robot panda ur5 [--out DIR] [--n 1000] [--format html|md]
     batchik inspect --robot panda --q 0 -0.8 0 -2.4 0 1.6 0.8 | --q-file Q.npy
 
-Errors in the input are printed as one line (``batchik: error: ...``) with exit status 2.
+Errors in the input are printed as one line (``batchik: error: ...``, naming the flag at fault)
+with exit status 2; a failure of the run itself (a missing optional package, a torch or CUDA
+error, a worker process that died) as one line with exit status 1; Ctrl-C as one line
+(``batchik: interrupted``) with exit status 130.
 """
 
 from __future__ import annotations
@@ -27,8 +30,20 @@ class _CliError(Exception):
     pass
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its usage errors raised (printed by ``main`` as one line, exit status 2)."""
+
+    def error(self, message: str):
+        raise _CliError(f"{message} (see {self.prog} --help)")
+
+
+# Defaults shown in the --seeds help (tests check them against SolveConfig and DEFAULT_SEEDS_ALL).
+_SEEDS_DEFAULT = 6
+_SEEDS_DEFAULT_ALL = 32
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="batchik", description="Batched, verified inverse kinematics.")
+    p = _Parser(prog="batchik", description="Batched, verified inverse kinematics.")
     sub = p.add_subparsers(dest="command", required=True)
 
     sub.add_parser("robots", help="list the bundled robots: name, dof, base and default end frame")
@@ -40,8 +55,8 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
         sp.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
 
-    def solve_args(sp):
-        sp.add_argument("--seeds", type=int, default=None, help="seeds per target (default 6)")
+    def solve_args(sp, seeds_default=f"default {_SEEDS_DEFAULT}"):
+        sp.add_argument("--seeds", type=int, default=None, help=f"seeds per target ({seeds_default})")
         sp.add_argument("--pos-tol", type=float, default=None, help="position tolerance [m] (default 1e-5)")
         sp.add_argument("--rot-tol", type=float, default=None, help="rotation tolerance [rad] (default 1e-4)")
         sp.add_argument("--max-iters", type=int, default=None, help="LM iteration budget (default 150)")
@@ -76,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     ds.add_argument("--address", default=None, help="with --engine ray: address of an existing Ray cluster")
     ds.add_argument("--progress", choices=["auto", "bar", "log", "none"], default="auto",
                     help="a bar on a terminal, log lines otherwise (auto)")
-    solve_args(ds)
+    solve_args(ds, f"default {_SEEDS_DEFAULT} with --solutions best, {_SEEDS_DEFAULT_ALL} with --solutions all")
 
     v = sub.add_parser("verify", help="re-check every row of a dataset with Pinocchio in float64")
     v.add_argument("dir", help="dataset directory")
@@ -86,7 +101,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="batchik-report", help="output folder (default batchik-report)")
     r.add_argument("--n", type=int, default=1000, help="targets per robot (default 1000)")
     r.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 4, 8], help="seeds-per-target sweep (default 1 2 4 8)")
-    r.add_argument("--format", default="html", help="html (index.html) or md (report.md)")
+    r.add_argument("--format", default="html", choices=["html", "md"], help="html (index.html) or md (report.md)")
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
     r.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
     r.add_argument("--seed", type=int, default=0, help="random seed (reproducible results)")
@@ -172,13 +187,9 @@ def _cmd_robots(args) -> None:
 def _cmd_solve(args) -> None:
     import batchik
 
-    path = Path(args.targets)
-    if not path.is_file():
-        raise _CliError(f"--targets: no file {str(path)!r}")
-    try:
-        targets = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as exc:
-        raise _CliError(f"--targets: cannot read {str(path)!r} as .npy: {exc}") from exc
+    from .io import load_npy
+
+    targets = load_npy(args.targets, "--targets")
     robot = _load(args)
     import torch
 
@@ -228,12 +239,6 @@ def _cmd_dataset(args) -> None:
 
     import batchik
 
-    if args.targets is not None and not Path(args.targets).is_file():
-        raise _CliError(f"--targets: no file {args.targets!r}")
-    if args.targets is None and args.n is None:
-        raise _CliError("--n: the number of targets is needed (or --targets FILE)")
-    if args.n is not None and args.n < 1:
-        raise _CliError(f"--n: expected a positive number of targets, got {args.n}")
     info = batchik.generate_dataset(
         args.robot, args.n, args.out, targets=args.targets, shard_size=args.shard_size,
         batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=args.ee, base=args.base,
@@ -268,12 +273,6 @@ def _cmd_report(args) -> None:
 
     if importlib.util.find_spec("matplotlib") is None:
         raise _CliError("report: needs matplotlib; pip install 'batchik[plots]'")
-    if args.format not in report.REPORT_FORMATS:
-        raise _CliError(f"--format: expected one of {', '.join(report.REPORT_FORMATS)}, got {args.format!r}")
-    if args.n < 1:
-        raise _CliError(f"--n: expected a positive number of targets, got {args.n}")
-    if any(s < 1 for s in args.seeds):
-        raise _CliError(f"--seeds: expected positive seeds per target, got {args.seeds}")
     device = _device(args.device)
     robots = [batchik.load_robot(name, dtype=getattr(torch, args.dtype), device=device) for name in args.robot]
     evaluations = []
@@ -291,28 +290,25 @@ def _cmd_inspect(args) -> None:
     import torch
 
     from . import diagnostics
+    from .io import load_npy
 
     robot = _load(args)
     if args.q_file is not None:
-        path = Path(args.q_file)
-        if not path.is_file():
-            raise _CliError(f"--q-file: no file {str(path)!r}")
-        try:
-            q = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise _CliError(f"--q-file: cannot read {str(path)!r} as .npy: {exc}") from exc
+        flag = "--q-file"
+        q = load_npy(args.q_file, flag)
         if q.ndim == 1:
             q = q[None]
-        if q.ndim != 2 or q.shape[1] != robot.dof or not np.issubdtype(q.dtype, np.number):
+        if q.ndim != 2 or q.shape[1] != robot.dof:
             raise _CliError(f"--q-file: expected an (N, {robot.dof}) array of numbers for {robot.name}, got shape {q.shape}")
     else:
+        flag = "--q"
         if len(args.q) != robot.dof:
             raise _CliError(
                 f"--q: expected {robot.dof} values for {robot.name}'s joints {list(robot.joint_names)}, got {len(args.q)}"
             )
         q = np.array([args.q])
     if not np.isfinite(q).all():
-        raise _CliError("--q: holds NaN or inf")
+        raise _CliError(f"{flag}: holds NaN or inf")
     threshold = diagnostics.NEAR_SINGULAR_THRESHOLD if args.threshold is None else args.threshold
     d = diagnostics.diagnose(robot, torch.as_tensor(q, dtype=robot.dtype, device=robot.device), threshold)
     print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}); geometric Jacobian (LOCAL / "
@@ -332,19 +328,58 @@ def _cmd_inspect(args) -> None:
     print(f"  near_singular: sigma_min < {threshold:g}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``batchik`` command; returns the exit status."""
-    args = _parser().parse_args(argv)
-    from .errors import BatchikError
+# Library argument names whose flag is spelt otherwise (the rest: ``n`` -> ``--n``, ``shard_size``
+# -> ``--shard-size``, when the command has that flag).
+_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format"}
 
+
+def _one_line(exc: BaseException) -> str:
+    """The exception's message on one line (its type's name when it has none)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _as_flag(message: str, args) -> str:
+    """A library message ``"name: ..."`` about an argument the command takes as a flag, as
+    ``"--name: ..."`` (so the user sees the flag to fix)."""
+    head, sep, rest = message.partition(": ")
+    dest = _FLAG_OF.get(head, head)
+    if sep and args is not None and dest.isidentifier() and dest in vars(args) and dest not in ("command", "dir"):
+        return f"--{dest.replace('_', '-')}: {rest}"
+    return message
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``batchik`` command; returns the exit status.
+
+    0: done (``verify``: every row passed; 1 otherwise); 2: bad input (a one-line
+    ``batchik: error: ...`` on stderr); 1: the run failed (optional package missing, torch or
+    CUDA error, worker process died), also one line; 130: interrupted (Ctrl-C).
+    """
+    from .errors import BatchikError, InputError, InputTypeError
+
+    args = None
     try:
+        args = _parser().parse_args(argv)
         commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "dataset": _cmd_dataset,
                     "verify": _cmd_verify, "report": _cmd_report, "inspect": _cmd_inspect}
-        status = commands[args.command](args)
-    except (_CliError, BatchikError, ValueError, TypeError, OSError) as exc:
-        print(f"batchik: error: {exc}", file=sys.stderr)
+        return commands[args.command](args) or 0
+    except (InputError, InputTypeError) as exc:
+        print(f"batchik: error: {_as_flag(_one_line(exc), args)}", file=sys.stderr)
         return 2
-    return status or 0
+    except (_CliError, BatchikError, ValueError, TypeError, OSError) as exc:
+        print(f"batchik: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except ImportError as exc:  # an optional extra (matplotlib, meshcat, ray) is missing
+        print(f"batchik: error: {_one_line(exc)} (a missing optional package? see the extras: "
+              "pip install 'batchik[plots,viz,ray]')", file=sys.stderr)
+        return 1
+    except RuntimeError as exc:  # torch / CUDA, BrokenProcessPool, Ray
+        print(f"batchik: error: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        resume = "; run the same command again to resume" if args is not None and args.command == "dataset" else ""
+        print(f"batchik: interrupted{resume}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Every engine runs the same pure task function, so the dataset does not depend on
 
 from __future__ import annotations
 
+import importlib.util
 import multiprocessing
 import os
 from collections.abc import Callable, Iterable, Iterator
@@ -14,9 +15,10 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from ..errors import InputError
 
-__all__ = ["Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "make_engine", "ENGINES"]
+__all__ = ["Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "check_engine", "make_engine", "ENGINES"]
 
 ENGINES = ("local", "ray")
+_NO_RAY = "engine: 'ray' needs the ray package: pip install 'batchik[ray]'"
 
 
 class Engine:
@@ -86,7 +88,7 @@ class RayEngine(Engine):
         try:
             import ray
         except ImportError as exc:
-            raise InputError("engine: 'ray' needs the ray package: pip install 'batchik[ray]'") from exc
+            raise InputError(_NO_RAY) from exc
         self._ray = ray
         self._owns_session = not ray.is_initialized()
         if self._owns_session:
@@ -118,15 +120,25 @@ class RayEngine(Engine):
             self._ray.shutdown()
 
 
-def make_engine(engine: str, workers: int | None = None, address: str | None = None) -> Engine:
-    """An engine by name: ``"local"`` (``workers`` processes; 1 runs inline; default: the CPU
-    count) or ``"ray"`` (``address`` of a cluster, or a local Ray with ``workers`` CPUs)."""
+def check_engine(engine: str, workers: int | None = None, address: str | None = None) -> None:
+    """Raise :class:`~batchik.errors.InputError` unless :func:`make_engine` can start an engine of
+    these arguments (without starting it: no processes, no Ray)."""
     if engine not in ENGINES:
         raise InputError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
     if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
         raise InputError(f"workers: expected an int >= 1, got {workers!r}")
     if address is not None and engine != "ray":
         raise InputError(f"address: only the ray engine connects to a cluster, got engine {engine!r}")
+    if address is not None and not isinstance(address, str):
+        raise InputError(f"address: expected a Ray address string, got {type(address).__name__}")
+    if engine == "ray" and importlib.util.find_spec("ray") is None:
+        raise InputError(_NO_RAY)
+
+
+def make_engine(engine: str, workers: int | None = None, address: str | None = None) -> Engine:
+    """An engine by name: ``"local"`` (``workers`` processes; 1 runs inline; default: the CPU
+    count) or ``"ray"`` (``address`` of a cluster, or a local Ray with ``workers`` CPUs)."""
+    check_engine(engine, workers, address)
     if engine == "ray":
         return RayEngine(workers, address)
     workers = workers or os.cpu_count() or 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -12,11 +13,12 @@ import pyarrow as pa
 import torch
 
 from ..errors import DatasetError, InputError, InputTypeError
+from ..io import load_npy
 from ..lie import as_poses, matrix_to_pose7
 from ..robots import Robot, load_robot
 from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
 from ..solve.config import SolveConfig
-from .engines import make_engine
+from .engines import check_engine, make_engine
 from .manifest import (
     MANIFEST,
     Manifest,
@@ -89,17 +91,17 @@ def _check_int(name: str, v, least: int) -> int:
 def _targets7(targets, device: torch.device) -> np.ndarray:
     """User targets as ``(N, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]`` (validated, unit quaternions)."""
     if isinstance(targets, (str, Path)):
-        path = Path(targets)
-        if not path.is_file():
-            raise InputError(f"targets: no file {str(path)!r}")
-        try:
-            targets = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise InputError(f"targets: cannot read {str(path)!r} as .npy: {exc}") from exc
+        targets = load_npy(targets, "targets")
     poses = as_poses(targets, dtype=torch.float64, device=device)
     if poses.ndim != 3 or len(poses) == 0:
         raise InputError(f"targets: expected (N, 4, 4) or (N, 7) poses with N >= 1, got shape {tuple(poses.shape)}")
     return matrix_to_pose7(poses).cpu().numpy()
+
+
+def _describe(costs) -> str:
+    if isinstance(costs, (tuple, list)):
+        return f"{len(costs)} term(s): {', '.join(type(c).__name__ for c in costs)}"
+    return type(costs).__name__
 
 
 def dataset_settings(
@@ -121,7 +123,20 @@ def dataset_settings(
     **solve_settings,
 ) -> tuple[DatasetSettings, np.ndarray | None]:
     """The :class:`DatasetSettings` of a run (see :func:`generate_dataset` for the arguments) and
-    the user's targets as ``(n, 7)`` float64, or None when targets are drawn."""
+    the user's targets as ``(n, 7)`` float64, or None when targets are drawn.
+
+    Cost terms (``costs``, in ``config`` or as a setting) are refused: they hold tensors and
+    callables that the recorded settings cannot store nor a resume compare.
+    """
+    if config is not None and not isinstance(config, SolveConfig):
+        raise InputTypeError(f"config: expected a SolveConfig, got {type(config).__name__}")
+    for where, costs in (("costs", solve_settings.get("costs")), ("config.costs", getattr(config, "costs", None))):
+        if costs is None or (isinstance(costs, (tuple, list)) and len(costs) == 0):
+            continue  # none asked for
+        raise InputError(
+            f"{where}: datasets do not take cost terms (got {_describe(costs)}): the recorded settings "
+            "cannot store tensors or callables; solve with batchik.solve(..., costs=...) instead"
+        )
     if isinstance(robot, Robot):
         dtype, device = dtype or robot.dtype, device or robot.device
         r = load_robot(_robot_source(robot), ee=ee or robot.ee, base=base or robot.base, dtype=dtype, device=device)
@@ -151,8 +166,6 @@ def dataset_settings(
         math.isfinite(distinct_tol) and distinct_tol > 0
     ):
         raise InputError(f"distinct_tol: expected a finite distance > 0 [rad or m], got {distinct_tol!r}")
-    if config is not None and not isinstance(config, SolveConfig):
-        raise InputTypeError(f"config: expected a SolveConfig, got {type(config).__name__}")
     cfg = config if config is not None else SolveConfig()
     if solutions == "all":
         # Every seed runs to its own convergence: the point is to find the other branches too.
@@ -267,11 +280,16 @@ def generate_dataset(
         engine: ``"local"`` (a process pool of ``workers``, default the CPU count; 1 runs in this
             process) or ``"ray"`` (``address`` of a cluster, else a local Ray of ``workers`` CPUs).
         distinct_tol: [rad or m], see ``solutions``.
-        config, solve_settings: the :class:`SolveConfig` of the solves, and fields overriding it.
+        config, solve_settings: the :class:`SolveConfig` of the solves, and fields overriding it
+            (not ``costs``: cost terms are refused, see :func:`dataset_settings`).
         progress: ``"auto"`` (a bar on a terminal, log lines otherwise), ``"bar"``, ``"log"``, ``"none"``.
 
     Returns:
         :class:`DatasetInfo` with the totals and this run's rate.
+
+    Every argument is checked before anything is written: bad input raises
+    :class:`~batchik.errors.InputError` / :class:`~batchik.errors.InputTypeError` and leaves
+    ``out`` untouched.
 
     Each task runs torch on one thread, so results are bit-identical across engines and resumes
     on the CPU (CUDA kernels are not guaranteed to be deterministic).
@@ -279,11 +297,15 @@ def generate_dataset(
     t0 = time.perf_counter()
     if progress not in PROGRESS_MODES:
         raise InputError(f"progress: expected one of {', '.join(PROGRESS_MODES)}, got {progress!r}")
+    check_engine(engine, workers, address)
+    if not isinstance(out, (str, os.PathLike)):
+        raise InputTypeError(f"out: expected a directory path, got {type(out).__name__}")
     settings, target7 = dataset_settings(
         robot, n, targets=targets, shard_size=shard_size, batch_size=batch_size, solutions=solutions,
         seeds_per_target=seeds_per_target, seed=seed, ee=ee, base=base, dtype=dtype, device=device,
         distinct_tol=distinct_tol, config=config, **solve_settings,
     )
+    # Every argument is valid from here on: only now is the disk touched.
     directory = Path(out)
     manifest, kept = _open(directory, settings)
     write_manifest(directory, manifest)  # a run killed before its first shard still records its settings

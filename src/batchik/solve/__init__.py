@@ -125,7 +125,7 @@ def solve(
 
     result = _finish(robot, poses64, lm, config, t_start, t_iter, seed_cost)
     if differentiable:
-        result = attach_gradients(robot, result, graph_targets, config, graph_q0)
+        result = attach_gradients(robot, result, graph_targets, config, graph_q0, lm.from_seed)
     return result
 
 

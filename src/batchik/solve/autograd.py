@@ -13,7 +13,8 @@ L-BFGS (``optimizer="lbfgs"``, strong-Wolfe line search) treats the sum as one p
 pairs and step length shared by all problems.
 
 Adam's rate decays from ``learning_rate`` to 1% over cycles of ``_CYCLE`` steps; between cycles
-(``restarts``) the problems still far from their targets are re-seeded at random. Every
+(``restarts``) the problems still far from their targets are re-seeded at random (drawn as
+``seeding`` asks, as the LM's restarts: :func:`~batchik.solve.lm.restart_seeds`). Every
 ``_CHECK_EVERY`` steps the errors are measured and each problem's best configuration is kept.
 Without costs a problem stops once it is within ``handoff_tol`` (3 mm, 0.03 rad: the float64
 Pinocchio polish that ``solve`` runs next finishes it in a few Gauss-Newton steps) unless a joint
@@ -35,8 +36,7 @@ from ..lie import rotation_angle, se3_inverse, se3_log
 from ..robots import Robot
 from .config import SolveConfig
 from .costs import total_cost
-from .lm import _CONVERGE_MARGIN, LMOutput
-from .seeding import random_seeds
+from .lm import _CONVERGE_MARGIN, LMOutput, restart_seeds
 
 __all__ = ["autograd_solve", "pose_loss"]
 
@@ -46,6 +46,8 @@ _KEEP_SCALE = 10  # at a cycle's end a problem within this x the hand-off goes o
 _ADAM_BETAS = (0.5, 0.9)  # short memories: the loss is deterministic, its curvature changes fast
 _EDGE = 1 - 1e-6  # seeds on a limit start just inside it (sin' vanishes on the limit itself)
 _PRESSED = 1 - 1e-3  # a joint this close to a limit (fraction of its half range) is pressed on it
+_STOP_NEAR = 1
+_STOP_WITHIN_TOL = False
 
 
 def pose_loss(
@@ -101,8 +103,11 @@ def autograd_solve(
     best_pe = torch.full((N,), math.inf, dtype=dtype, device=device)
     best_re = torch.full((N,), math.inf, dtype=dtype, device=device)
     best_score = torch.full((N,), math.inf, dtype=dtype, device=device)
+    best_orig = torch.ones(N, dtype=torch.bool, device=device)  # the best descends from the slot's seed
+    orig = torch.ones(N, dtype=torch.bool, device=device)  # active problems: still their slot's seed
     iterations = torch.zeros(B, dtype=torch.long, device=device)
     solved = torch.zeros(B, dtype=torch.bool, device=device)
+    n_near = torch.zeros(B, dtype=torch.long, device=device)  # seeds of each target handed off so far
 
     def losses(u_act, T_des):
         q = to_q(u_act)
@@ -121,6 +126,7 @@ def autograd_solve(
         better = sc < best_score[idx]
         ids = idx[better]
         best_q[ids], best_pe[ids], best_re[ids], best_score[ids] = q[better], pe[better], re[better], sc[better]
+        best_orig[ids] = orig[better]
         if step >= cfg.autograd_steps:
             break
         keep = torch.isfinite(sc)
@@ -131,7 +137,11 @@ def autograd_solve(
             # A joint pressed on a limit short of the target is a local minimum the polish cannot leave.
             pressed = (bounded & ((q - mid).abs() >= half * _PRESSED)).any(-1)
             near &= ~pressed | (sc <= 1)
-            solved[tgt[idx[near]]] = True
+            hits = tgt[idx[near]]
+            n_near.index_add_(0, hits, torch.ones_like(hits))
+            solved |= n_near >= _STOP_NEAR
+            if _STOP_WITHIN_TOL:
+                solved[tgt[idx[near & (sc <= 1)]]] = True
             keep &= ~near
             if cfg.stop_when_solved:
                 keep &= ~solved[tgt[idx]]
@@ -140,12 +150,13 @@ def autograd_solve(
             far = keep & ((pe > _KEEP_SCALE * hand_p) | ((re > _KEEP_SCALE * hand_r) & (not pos_only)))
             if bool(far.any()):
                 r = torch.nonzero(far)[:, 0]
-                u[r] = to_u(random_seeds(robot, len(r), "uniform", generator))
+                u[r] = to_u(restart_seeds(robot, len(r), cfg, generator))
+                orig[r] = False
                 for k in ("exp_avg", "exp_avg_sq"):
                     if k in state:
                         state[k][r] = 0
         if not bool(keep.all()):
-            idx, u = idx[keep], u[keep]
+            idx, u, orig = idx[keep], u[keep], orig[keep]
             state = {k: v if k == "step" else v[keep] for k, v in state.items()}
         if idx.numel() == 0:
             break
@@ -154,7 +165,7 @@ def autograd_solve(
         u, state = _optimise(losses, u, T_all[idx], cfg, state, step, rounds)
         step += rounds
 
-    return LMOutput.from_best(best_q, best_pe, best_re, iterations, cfg, S)
+    return LMOutput.from_best(best_q, best_pe, best_re, iterations, cfg, S, best_orig)
 
 
 def _optimise(losses, u, T_des, cfg: SolveConfig, state: dict, step: int, rounds: int):

@@ -25,7 +25,10 @@ the value is exactly ``q*``, the gradient with respect to ``T`` is exactly ``-P 
   exact for perturbations along SO(3); the bottom row gets zero gradient.
 * User seeds (``initial_q``): a solution warm-started from a user seed moves with it along the
   null space, ``dq*/dq0 = I - P dr/dq`` (zero for a 6-DoF arm at a regular pose), for the targets
-  whose returned ``q`` came from that seed; other targets' seeds get zero gradient.
+  whose returned ``q`` descends from that seed. The solver records this per seed slot
+  (``LMOutput.from_seed``): a slot whose seed stalled and was re-seeded at random (``restarts``),
+  or that a spare problem's result replaced, holds a ``q`` that does not depend on the user's
+  seed, and its target's seeds get zero gradient, as do the targets whose best slot is a drawn seed.
 
 The residual and ``P`` are evaluated in float64 whatever the robot's dtype; the gradient reaches
 the targets in their own dtype and device.
@@ -102,11 +105,14 @@ def attach_gradients(
     targets: torch.Tensor,
     config: SolveConfig,
     initial_q: torch.Tensor | None = None,
+    from_seed: torch.Tensor | None = None,
 ) -> IKResult:
     """``result`` with ``q`` carrying the implicit gradients (see the module docstring).
 
     ``targets`` is the user's target tensor (``(B, 4, 4)``, ``(B, 7)`` or a single pose) with its
-    autograd graph; ``initial_q`` the user's seeds ``(B, dof)`` / ``(B, K, dof)`` with theirs, or None.
+    autograd graph; ``initial_q`` the user's seeds ``(B, dof)`` / ``(B, K, dof)`` with theirs, or None;
+    ``from_seed (B, S)`` bool, which seed slots' solutions descend from their own seed
+    (``LMOutput.from_seed``; None: none is known to, so ``initial_q`` gets zero gradient).
     """
     poses = as_poses(targets, dtype=torch.float64, device=robot.device)  # differentiable in targets
     if poses.ndim == 2:
@@ -122,7 +128,11 @@ def attach_gradients(
         seeds = initial_q if initial_q.ndim == 3 else initial_q[:, None] if initial_q.ndim == 2 else initial_q[None, None]
         B, K, dof = seeds.shape
         k = result.seed_index.to(seeds.device)
-        from_user = solved & (k < K)
+        from_user = solved & (k < K)  # slots k < K started from the user's seeds...
+        if from_seed is None:
+            from_user = torch.zeros_like(from_user)
+        else:  # ...and still hold what descends from them (no restart, no spare result)
+            from_user &= from_seed.to(seeds.device).gather(1, k[:, None])[:, 0]
         seed = seeds[torch.arange(B, device=seeds.device), k.clamp_max(K - 1)].to(torch.float64)  # (B, dof)
         fm = free.to(torch.float64)
         eye = torch.eye(dof, dtype=torch.float64, device=seeds.device)

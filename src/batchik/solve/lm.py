@@ -21,7 +21,9 @@ going, drawing as many seeds as it needs. With ``stop_when_solved`` a target's p
 once one has converged, so solved targets cost nothing more; active problems are compacted every
 iteration. Once few problems are left (the hard tail), an iteration costs mostly its fixed
 overhead, so each unsolved target gets extra problems in spare slots; at the end a spare result
-that beats one of its target's S slots takes that slot's place.
+that beats one of its target's S slots takes that slot's place. Each slot records whether its best
+configuration descends from its own seed or from a random draw (``LMOutput.from_seed``: the seed
+gradients of ``solve(..., differentiable=True)`` need it).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from ..robots import Robot
 from .config import SolveConfig
 from .seeding import random_seeds
 
-__all__ = ["LMOutput", "lm_solve", "pose_residual", "damped_step", "spd_solve"]
+__all__ = ["LMOutput", "lm_solve", "pose_residual", "damped_step", "spd_solve", "restart_seeds"]
 
 _STALL_PATIENCE = 5  # iterations without 0.1% progress before a problem counts as stalled
 _MIN_ITERS_FOR_RESTART = 10  # a restart needs this many iterations left to be worth it
@@ -55,6 +57,8 @@ class LMOutput:
         pos_err: ``(B, S)`` [m] and ``rot_err``: ``(B, S)`` [rad] at ``q``, in the working dtype.
         converged: ``(B, S)`` bool, tolerances met in the working dtype.
         iterations: ``(B,)`` int64, iterations during which the target had an active seed.
+        from_seed: ``(B, S)`` bool, True where ``q`` descends from the slot's own seed ``q0[b, s]``
+            (False where a restart or a spare problem's random draw gave it).
     """
 
     q: torch.Tensor
@@ -62,15 +66,26 @@ class LMOutput:
     rot_err: torch.Tensor
     converged: torch.Tensor
     iterations: torch.Tensor
+    from_seed: torch.Tensor
 
     @classmethod
-    def from_best(cls, q, pos_err, rot_err, iterations, config: SolveConfig, S: int) -> LMOutput:
+    def from_best(cls, q, pos_err, rot_err, iterations, config: SolveConfig, S: int, from_seed) -> LMOutput:
         """From the flat ``(B S, dof)``, ``(B S,)`` best records; converged = half the tolerances met."""
         conv = pos_err <= config.pos_tol * _CONVERGE_MARGIN
         if not config.position_only:
             conv &= rot_err <= config.rot_tol * _CONVERGE_MARGIN
         B = q.shape[0] // S
-        return cls(q.reshape(B, S, -1), pos_err.reshape(B, S), rot_err.reshape(B, S), conv.reshape(B, S), iterations)
+        return cls(
+            q.reshape(B, S, -1), pos_err.reshape(B, S), rot_err.reshape(B, S), conv.reshape(B, S), iterations,
+            from_seed.reshape(B, S),
+        )
+
+
+def restart_seeds(robot: Robot, n: int, config: SolveConfig, generator: torch.Generator | None) -> torch.Tensor:
+    """``(n, dof)`` fresh seeds for restarts, drawn as ``config.seeding`` asks: scrambled Sobol
+    points with ``"sobol"``, else uniform in the limits (``"library"`` seeds are only drawn at the
+    start: a restart replaces a seed that failed, and wants one unlike the library's nearest)."""
+    return random_seeds(robot, n, "sobol" if config.seeding == "sobol" else "uniform", generator)
 
 
 def spd_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -193,6 +208,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
     best_re = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
     best_score = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
     slot_target = torch.cat([torch.arange(N, device=device) // S, torch.full((spare,), -1, device=device)])
+    best_orig = torch.arange(N + spare, device=device) < N  # the best record descends from the slot's seed
     next_spare = N
     solved = torch.zeros(B, dtype=torch.bool, device=device)
     iterations = torch.zeros(B, dtype=torch.long, device=device)
@@ -205,14 +221,13 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
     lam = torch.full((N,), cfg.init_damping, dtype=dtype, device=device)
     patience = torch.zeros(N, dtype=torch.long, device=device)
     age = torch.zeros(N, dtype=torch.long, device=device)  # iterations since the seed was drawn
+    orig = torch.ones(N, dtype=torch.bool, device=device)  # still the slot's own seed, not a restart
     e, J, pe, re = pose_residual(robot, q, R_des, p_des, weights, pos_only)
     cost = (e * e).sum(-1)
 
-    restart_seeding = "sobol" if cfg.seeding == "sobol" else "uniform"
-
     def fresh(R, p):
         """New random seeds for targets ``(R, p)`` and their residuals: q, e, J, pos_err, rot_err, cost."""
-        q_new = random_seeds(robot, len(R), restart_seeding, generator)
+        q_new = restart_seeds(robot, len(R), cfg, generator)
         e_n, J_n, pe_n, re_n = pose_residual(robot, q_new, R, p, weights, pos_only)
         return q_new, e_n, J_n, pe_n, re_n, (e_n * e_n).sum(-1)
 
@@ -223,6 +238,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
         better = sc < best_score[ids]
         ids, sel = ids[better], torch.nonzero(mask)[:, 0][better]
         best_q[ids], best_pe[ids], best_re[ids], best_score[ids] = q[sel], pe[sel], re[sel], sc[better]
+        best_orig[ids] = orig[sel]
 
     for it in range(cfg.max_iters + 1):
         conv = pe <= ptol
@@ -242,15 +258,15 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
         if restart is not None and bool(restart.any()):
             r = torch.nonzero(restart)[:, 0]
             q[r], e[r], J[r], pe[r], re[r], cost[r] = fresh(R_des[r], p_des[r])
-            lam[r], patience[r], age[r] = cfg.init_damping, 0, 0
+            lam[r], patience[r], age[r], orig[r] = cfg.init_damping, 0, 0, False
             stop &= ~restart
         if last:
             break
         keep = ~stop
         if not bool(keep.all()):
             idx, tgt, q, R_des, p_des = idx[keep], tgt[keep], q[keep], R_des[keep], p_des[keep]
-            lam, patience, age, e, J, pe, re, cost = (
-                lam[keep], patience[keep], age[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep]
+            lam, patience, age, orig, e, J, pe, re, cost = (
+                lam[keep], patience[keep], age[keep], orig[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep]
             )
         if idx.numel() == 0:
             break
@@ -267,6 +283,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             R_des, p_des = torch.cat([R_des, R_new]), torch.cat([p_des, p_new])
             lam = torch.cat([lam, torch.full((k,), cfg.init_damping, dtype=dtype, device=device)])
             patience, age = torch.cat([patience, patience.new_zeros(k)]), torch.cat([age, age.new_zeros(k)])
+            orig = torch.cat([orig, orig.new_zeros(k)])
             e, J, pe, re = torch.cat([e, e_n]), torch.cat([J, J_n]), torch.cat([pe, pe_n]), torch.cat([re, re_n])
             cost = torch.cat([cost, cost_n])
         iterations[tgt] = it + 1
@@ -311,4 +328,5 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
         if moves:
             dst, src = (torch.tensor(list(m), device=device) for m in (moves.keys(), moves.values()))
             best_q[dst], best_pe[dst], best_re[dst] = best_q[src], best_pe[src], best_re[src]
-    return LMOutput.from_best(best_q[:N], best_pe[:N], best_re[:N], iterations, cfg, S)
+            best_orig[dst] = False  # a spare problem's random draw
+    return LMOutput.from_best(best_q[:N], best_pe[:N], best_re[:N], iterations, cfg, S, best_orig[:N])

@@ -1,0 +1,34 @@
+"""Reading user files: one ``.npy`` loader for the library and the command line."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["load_npy"]
+
+
+def load_npy(path: str | os.PathLike, name: str) -> np.ndarray:
+    """The numeric array stored in the ``.npy`` file ``path`` (no pickles).
+
+    ``name`` is the argument or flag that gave the path (``"targets"``, ``"--q-file"``); every
+    error is an :class:`~batchik.errors.InputError` starting with it: the file is missing, it
+    cannot be read as ``.npy``, or it holds no numbers (strings, objects, booleans).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{name}: no file {str(p)!r}")
+    try:
+        a = np.load(p, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise InputError(f"{name}: cannot read {str(p)!r} as .npy: {exc}") from exc
+    if not isinstance(a, np.ndarray):  # an .npz archive
+        a.close()
+        raise InputError(f"{name}: {str(p)!r} is an .npz archive, expected a single .npy array")
+    if not np.issubdtype(a.dtype, np.number):
+        raise InputError(f"{name}: {str(p)!r} holds {a.dtype} values, expected numbers")
+    return a
