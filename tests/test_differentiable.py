@@ -180,7 +180,7 @@ def test_seed_gradient_is_zero_when_the_returned_q_came_from_a_restart():
     returned then does not depend on the user's seed: its gradient is zero (the solver records
     each slot's origin, LMOutput.from_seed). Here every attempt stalls at once (the damping starts
     above max_damping), so the user's seed is replaced before its first step and the solutions
-    come from restarts; the same seeds solved without the trick carry the null-space gradient."""
+    come from restarts; seeds solved from where they are (no restarts) carry the null-space gradient."""
     r, T, q_star = _solved("panda", 6, seed=93)
     seeds = q_star.roll(1, 0)  # another target's solution: far from this target
     stall = dict(init_damping=1.0, max_damping=0.5, refine_iters=30)
@@ -195,10 +195,14 @@ def test_seed_gradient_is_zero_when_the_returned_q_came_from_a_restart():
     out = lm_solve(r, T, seeds[:, None], SolveConfig(seeds_per_target=1, restarts=False))
     assert bool(out.from_seed.all())
 
-    q0 = seeds.clone().requires_grad_(True)  # control: the seeds' own solutions move with them
+    # Control: seeds near the targets' solutions, solved from there, move with their seeds.
+    step = 0.05 * torch.randn(q_star.shape, generator=torch.Generator().manual_seed(1), dtype=q_star.dtype)
+    near = torch.minimum(torch.maximum(q_star + step, r.lower), r.upper)
+    q0 = near.clone().requires_grad_(True)
     res = batchik.solve(r, T, initial_q=q0, seeds_per_target=1, restarts=False, differentiable=True)
-    (g,) = torch.autograd.grad(res.q[res.success].sum(), q0)
-    assert bool(res.success.any()) and float(g[res.success].abs().max()) > 1e-3
+    assert bool(res.success.all())
+    (g,) = torch.autograd.grad(res.q.sum(), q0)
+    assert float(g.abs().amax(-1).min()) > 1e-3
 
 
 def test_differentiable_input_checks():

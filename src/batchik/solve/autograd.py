@@ -46,8 +46,6 @@ _KEEP_SCALE = 10  # at a cycle's end a problem within this x the hand-off goes o
 _ADAM_BETAS = (0.5, 0.9)  # short memories: the loss is deterministic, its curvature changes fast
 _EDGE = 1 - 1e-6  # seeds on a limit start just inside it (sin' vanishes on the limit itself)
 _PRESSED = 1 - 1e-3  # a joint this close to a limit (fraction of its half range) is pressed on it
-_STOP_NEAR = 1
-_STOP_WITHIN_TOL = False
 
 
 def pose_loss(
@@ -107,7 +105,6 @@ def autograd_solve(
     orig = torch.ones(N, dtype=torch.bool, device=device)  # active problems: still their slot's seed
     iterations = torch.zeros(B, dtype=torch.long, device=device)
     solved = torch.zeros(B, dtype=torch.bool, device=device)
-    n_near = torch.zeros(B, dtype=torch.long, device=device)  # seeds of each target handed off so far
 
     def losses(u_act, T_des):
         q = to_q(u_act)
@@ -137,11 +134,7 @@ def autograd_solve(
             # A joint pressed on a limit short of the target is a local minimum the polish cannot leave.
             pressed = (bounded & ((q - mid).abs() >= half * _PRESSED)).any(-1)
             near &= ~pressed | (sc <= 1)
-            hits = tgt[idx[near]]
-            n_near.index_add_(0, hits, torch.ones_like(hits))
-            solved |= n_near >= _STOP_NEAR
-            if _STOP_WITHIN_TOL:
-                solved[tgt[idx[near & (sc <= 1)]]] = True
+            solved[tgt[idx[near]]] = True
             keep &= ~near
             if cfg.stop_when_solved:
                 keep &= ~solved[tgt[idx]]
