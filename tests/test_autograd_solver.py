@@ -33,15 +33,14 @@ def test_pose_loss_gradient_is_twice_the_gauss_newton_gradient():
     torch.testing.assert_close(re, re2)
 
 
-@pytest.mark.parametrize("optimizer,seeds", [("adam", 8), ("lbfgs", 6)])
-def test_autograd_reaches_99_percent_on_1000_panda_targets(optimizer, seeds):
-    """Acceptance: >= 99% at 1e-4 m / 1e-3 rad after the Pinocchio polish (every seed run to its
-    hand-off, five fallback seeds; Adam with 8 seeds per target, L-BFGS with the default 6)."""
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_autograd_reaches_99_percent_on_1000_panda_targets(optimizer):
+    """Acceptance: >= 99% at 1e-4 m / 1e-3 rad after the Pinocchio polish, with the default
+    settings (6 seeds per target, stop when solved, 5 fallback seeds, 16 polish iterations)."""
     r = robot("panda", torch.float32)
     T = r.fk(r.sample(1000, generator=1))
     res = batchik.solve(
-        r, T, generator=0, method="autograd", optimizer=optimizer, seeds_per_target=seeds,
-        stop_when_solved=False, fallback_seeds=5, **LOOSE,
+        r, T, generator=0, method="autograd", optimizer=optimizer, **LOOSE,
     )
     assert res.success_rate >= 0.99, res.summary()
     assert bool(res.within_limits.all())

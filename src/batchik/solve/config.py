@@ -68,11 +68,15 @@ class SolveConfig:
     refine: bool = True
     """Polish each target's best solution with Pinocchio in float64 before judging it."""
 
-    refine_iters: int = 8
-    """Iterations of the float64 polish."""
+    refine_iters: int = 16
+    """Iterations of the float64 polish (at most: a configuration stops once converged, so only
+    the ones still short of their target use many; 16 lets the polish finish the autograd
+    solver's seeds left a few cm away)."""
 
-    fallback_seeds: int = 2
-    """For a target whose best seed fails the float64 check, how many next-best seeds to polish."""
+    fallback_seeds: int = 5
+    """For a target whose best seed fails the float64 check, how many next-best seeds to polish
+    (each costs only for those failed targets; 5 with ``refine_iters=16`` brings the autograd
+    solver's default settings from ~97.5% to >= 99% on 1,000 Panda targets)."""
 
     judge_all_seeds: bool = False
     """Also judge every seed's solution with Pinocchio (fills ``IKResult.all_success``; costs B x S
