@@ -168,6 +168,7 @@ def test_a_directory_that_is_not_a_dataset_is_refused(tmp_path):
         (dict(config=batchik.SolveConfig(costs=[batchik.LimitMarginCost(margin=0.2)])), batchik.InputError, "config.costs"),
         (dict(engine="ray", workers=0), batchik.InputError, "workers"),
         (dict(progress="loud"), batchik.InputError, "progress"),
+        (dict(engine="ray", address=6379), batchik.InputTypeError, "address: expected a Ray address string"),
     ],
 )
 def test_bad_arguments_raise_errors_that_name_them(tmp_path, kwargs, exc, message):

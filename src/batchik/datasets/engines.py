@@ -13,7 +13,7 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-from ..errors import InputError
+from ..errors import InputError, InputTypeError
 
 __all__ = ["Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "check_engine", "make_engine", "ENGINES"]
 
@@ -121,7 +121,7 @@ class RayEngine(Engine):
 
 
 def check_engine(engine: str, workers: int | None = None, address: str | None = None) -> None:
-    """Raise :class:`~batchik.errors.InputError` unless :func:`make_engine` can start an engine of
+    """Raise :class:`~batchik.errors.InputError` (or ``InputTypeError``) unless :func:`make_engine` can start an engine of
     these arguments (without starting it: no processes, no Ray)."""
     if engine not in ENGINES:
         raise InputError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
@@ -130,7 +130,7 @@ def check_engine(engine: str, workers: int | None = None, address: str | None = 
     if address is not None and engine != "ray":
         raise InputError(f"address: only the ray engine connects to a cluster, got engine {engine!r}")
     if address is not None and not isinstance(address, str):
-        raise InputError(f"address: expected a Ray address string, got {type(address).__name__}")
+        raise InputTypeError(f"address: expected a Ray address string, got {type(address).__name__}")
     if engine == "ray" and importlib.util.find_spec("ray") is None:
         raise InputError(_NO_RAY)
 
