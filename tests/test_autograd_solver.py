@@ -29,18 +29,18 @@ def test_pose_loss_gradient_is_twice_the_gauss_newton_gradient():
     e, J, pe2, re2 = pose_residual(r, q.detach(), T[:, :3, :3], T[:, :3, 3], w, False)
     torch.testing.assert_close(g, 2 * (J.transpose(1, 2) @ e[..., None])[..., 0], atol=1e-10, rtol=1e-8)
     torch.testing.assert_close(loss.detach(), (e * e).sum(-1))
-    torch.testing.assert_close(pe, pe2) and torch.testing.assert_close(re, re2)
+    torch.testing.assert_close(pe, pe2)
+    torch.testing.assert_close(re, re2)
 
 
-@pytest.mark.parametrize("optimizer,seeds", [("adam", 8), ("lbfgs", 6)])
-def test_autograd_reaches_99_percent_on_1000_panda_targets(optimizer, seeds):
-    """Acceptance: >= 99% at 1e-4 m / 1e-3 rad after the Pinocchio polish (every seed run to its
-    hand-off, five fallback seeds; Adam with 8 seeds per target, L-BFGS with the default 6)."""
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_autograd_reaches_99_percent_on_1000_panda_targets(optimizer):
+    """Acceptance: >= 99% at 1e-4 m / 1e-3 rad after the Pinocchio polish, with the default
+    settings (6 seeds per target, stop when solved, 5 fallback seeds, 16 polish iterations)."""
     r = robot("panda", torch.float32)
     T = r.fk(r.sample(1000, generator=1))
     res = batchik.solve(
-        r, T, generator=0, method="autograd", optimizer=optimizer, seeds_per_target=seeds,
-        stop_when_solved=False, fallback_seeds=5, **LOOSE,
+        r, T, generator=0, method="autograd", optimizer=optimizer, **LOOSE,
     )
     assert res.success_rate >= 0.99, res.summary()
     assert bool(res.within_limits.all())
@@ -83,3 +83,26 @@ def test_autograd_settings_are_validated():
         batchik.solve(r, T, method="autograd", optimizer="sgd")
     with pytest.raises(batchik.InputError, match="learning_rate"):
         batchik.solve(r, T, method="autograd", learning_rate=0.0)
+
+
+@pytest.mark.parametrize("method", ["autograd", "lm"])
+@pytest.mark.parametrize("seeding,drawn", [("sobol", "sobol"), ("uniform", "uniform"), ("library", "uniform")])
+def test_restarts_draw_as_the_seeding_asks_in_both_solvers(monkeypatch, method, seeding, drawn):
+    """Restarts (an unreachable target: every attempt fails) draw through the one helper the LM
+    and the autograd solver share: Sobol points with seeding="sobol", else uniform."""
+    from batchik.solve import lm
+
+    calls = []
+    draw = lm.random_seeds
+
+    def spy(robot, n, how="uniform", generator=None):
+        calls.append(how)
+        return draw(robot, n, how, generator)
+
+    monkeypatch.setattr(lm, "random_seeds", spy)
+    r = robot("ur5")
+    T = r.fk(r.sample(2, generator=0))
+    T[:, :3, 3] += 5.0  # 5 m beyond the reach
+    res = batchik.solve(r, T, generator=0, method=method, seeding=seeding, seeds_per_target=2, autograd_steps=210)
+    assert not bool(res.success.any())
+    assert calls and set(calls) == {drawn}
