@@ -30,6 +30,7 @@ from .paths import PathConfig, PathResult, interpolate_path, solve_path
 from .registry import BUNDLED_ROBOTS, bundled_names, example_robot_data_dir
 from .robots import Robot, load_robot
 from .solve import (
+    CostTerm,
     IKResult,
     LimitMarginCost,
     PostureCost,
@@ -55,9 +56,14 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY_MODULES))
+
+
 __all__ = [
     "BUNDLED_ROBOTS",
     "BatchikError",
+    "CostTerm",
     "DatasetError",
     "DatasetInfo",
     "DistinctSolutions",

@@ -14,7 +14,7 @@ from ..lie import as_poses
 from ..robots import Robot, make_generator, wrap_continuous
 from .autograd import autograd_solve
 from .config import SolveConfig
-from .costs import LimitMarginCost, PostureCost, ResidualCost, ScalarCost, check_costs, total_cost
+from .costs import CostTerm, LimitMarginCost, PostureCost, ResidualCost, ScalarCost, check_costs, total_cost
 from .finish import polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
 from .lm import LMOutput, lm_solve
@@ -26,6 +26,7 @@ __all__ = [
     "solve",
     "SolveConfig",
     "IKResult",
+    "CostTerm",
     "PostureCost",
     "LimitMarginCost",
     "ResidualCost",
