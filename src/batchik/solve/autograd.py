@@ -76,8 +76,7 @@ def autograd_solve(
     cfg = config
     dtype, device = robot.dtype, robot.device
     pos_only = cfg.position_only
-    w = [cfg.pos_weight] * 3 + ([] if pos_only else [cfg.rot_weight] * 3)
-    weights = torch.tensor(w, dtype=dtype, device=device)
+    weights = cfg.residual_weights(dtype, device)
     bounded = torch.isfinite(robot.lower) & torch.isfinite(robot.upper)
     mid = torch.where(bounded, (robot.lower + robot.upper) / 2, torch.zeros_like(robot.lower))
     half = torch.where(bounded, (robot.upper - robot.lower) / 2, torch.ones_like(robot.lower))

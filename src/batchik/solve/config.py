@@ -154,6 +154,12 @@ class SolveConfig:
         """True when orientation is not part of the problem (``rot_weight == 0``)."""
         return self.rot_weight == 0
 
+    def residual_weights(self, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
+        """``(6,)`` weights ``[pos_weight x 3, rot_weight x 3]`` of the pose residual ``[v; w]``, or
+        ``(3,)`` position weights when :attr:`position_only`: every solver weighs it this way."""
+        w = [self.pos_weight] * 3 + ([] if self.position_only else [self.rot_weight] * 3)
+        return torch.tensor(w, dtype=dtype, device=device)
+
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))

@@ -70,7 +70,7 @@ def solution_sensitivity(
     r64 = robot if robot.dtype == torch.float64 else robot.to(dtype=torch.float64)
     q64 = q.detach().to(torch.float64)
     poses = poses.detach().to(torch.float64)
-    weights = _weights(config, q64)
+    weights = config.residual_weights(q64.dtype, q64.device)
     _, J, _, _ = pose_residual(r64, q64, poses[:, :3, :3], poses[:, :3, 3], weights, config.position_only)
     # On a limit: within a few ulps of the robot's dtype (solve rounds q inside the limits).
     ulp = 4 * torch.finfo(robot.dtype).eps
@@ -84,16 +84,13 @@ def solution_sensitivity(
     return P, J, free
 
 
-def _weights(config: SolveConfig, like: torch.Tensor) -> torch.Tensor:
-    w = [config.pos_weight] * 3 + ([] if config.position_only else [config.rot_weight] * 3)
-    return torch.tensor(w, dtype=like.dtype, device=like.device)
 
 
 def _residual_wrt_targets(robot: Robot, q: torch.Tensor, poses: torch.Tensor, config: SolveConfig) -> torch.Tensor:
     """``(B, m)`` the weighted residual at fixed ``q (B, dof)``, differentiable in ``poses (B, 4, 4)`` (float64)."""
     r64 = robot if robot.dtype == torch.float64 else robot.to(dtype=torch.float64)
     T = fk(r64, q.detach().to(torch.float64))
-    w = _weights(config, T)
+    w = config.residual_weights(T.dtype, T.device)
     if config.position_only:
         return (T[:, :3, 3] - poses[:, :3, 3]) * w
     return se3_log(se3_inverse(poses) @ T) * w

@@ -192,8 +192,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
     N = B * S
     dtype, device = robot.dtype, robot.device
     pos_only = cfg.position_only
-    w = [cfg.pos_weight] * 3 + ([] if pos_only else [cfg.rot_weight] * 3)
-    weights = torch.tensor(w, dtype=dtype, device=device)
+    weights = cfg.residual_weights(dtype, device)
     lo, hi = robot.lower, robot.upper
     ptol = cfg.pos_tol * _CONVERGE_MARGIN
     rtol = cfg.rot_tol * _CONVERGE_MARGIN

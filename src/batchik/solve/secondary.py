@@ -54,8 +54,7 @@ def _descend(robot, poses, q, cfg: SolveConfig, iters: int, S: int) -> torch.Ten
     dtype, device = robot.dtype, robot.device
     n = q.shape[1]
     pos_only = cfg.position_only
-    w = [cfg.pos_weight] * 3 + ([] if pos_only else [cfg.rot_weight] * 3)
-    weights = torch.tensor(w, dtype=dtype, device=device)
+    weights = cfg.residual_weights(dtype, device)
     ptol, rtol = cfg.pos_tol * _CONVERGE_MARGIN, cfg.rot_tol * _CONVERGE_MARGIN
     band_p, band_r = max(_BAND_POS, ptol), max(_BAND_ROT, rtol)
     lo, hi = robot.lower, robot.upper
