@@ -24,7 +24,19 @@ __all__ = [
 
 
 class BatchikError(Exception):
-    """Base class of every error batchik raises on purpose."""
+    """Base class of every error batchik raises on purpose.
+
+    Attributes:
+        argument: the name of the argument at fault (``"targets"``, ``"pos_tol"``...), or None when
+            the error is not about one argument. The CLI maps it to its flag; no message parsing.
+    """
+
+    def __init__(self, message: str = "", *, argument: str | None = None):
+        super().__init__(message)
+        if argument is None and isinstance(message, str):
+            head = message.split(":", 1)[0]
+            argument = head if head.isidentifier() else None
+        self.argument = argument
 
 
 class InputError(BatchikError, ValueError):
