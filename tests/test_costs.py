@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import batchik
-from batchik.solve.costs import CostTerm, stacked_residuals
+from batchik.tasks import CostTerm, stacked_residuals
 
 from .conftest import robot
 

@@ -10,6 +10,7 @@ from batchik import lie
 from batchik.solve.config import SolveConfig
 from batchik.solve.implicit import solution_sensitivity
 from batchik.solve.lm import lm_solve
+from batchik.tasks import frame_task
 
 from .conftest import robot
 
@@ -144,7 +145,7 @@ def test_joints_held_on_a_limit_have_zero_sensitivity():
     assert float(g.abs().max()) == 0.0
     (g_other,) = torch.autograd.grad(res.q[:, 1].sum(), X)
     assert float(g_other.abs().max()) > 0.0
-    P, _, free = solution_sensitivity(r, res.q, T, batchik.SolveConfig())
+    P, _, free = solution_sensitivity(r, res.q, frame_task(T))
     assert not bool(free[:, 0].any()) and bool(free[:, 1:].all()) and float(P[:, 0].abs().max()) == 0.0
 
 
@@ -190,9 +191,9 @@ def test_seed_gradient_is_zero_when_the_returned_q_came_from_a_restart():
     (g,) = torch.autograd.grad(res.q.sum(), q0)
     assert float(g.abs().max()) == 0.0
 
-    out = lm_solve(r, T, seeds[:, None], SolveConfig(seeds_per_target=1, **stall), torch.Generator().manual_seed(0))
+    out = lm_solve(r, frame_task(T), seeds[:, None], SolveConfig(seeds_per_target=1, **stall), torch.Generator().manual_seed(0))
     assert not bool(out.from_seed.any())  # every slot's best is a restart's
-    out = lm_solve(r, T, seeds[:, None], SolveConfig(seeds_per_target=1, restarts=False))
+    out = lm_solve(r, frame_task(T), seeds[:, None], SolveConfig(seeds_per_target=1, restarts=False))
     assert bool(out.from_seed.all())
 
     # Control: seeds near the targets' solutions, solved from there, move with their seeds.

@@ -7,7 +7,8 @@ import torch
 
 from batchik import lie
 from batchik.solve.config import SolveConfig
-from batchik.solve.lm import damped_step, lm_solve, pose_residual, spd_solve
+from batchik.solve.lm import lm_solve
+from batchik.tasks import PoseTask, PositionTask, damped_step, evaluate_frame_task, frame_task, spd_solve
 
 from .conftest import robot
 
@@ -30,6 +31,22 @@ def test_damped_step_is_the_levenberg_minimiser(dof):
     H = J.transpose(1, 2) @ J + lam[:, None, None] * torch.eye(dof, dtype=torch.float64)
     ref = -torch.linalg.solve(H, (J.transpose(1, 2) @ e[..., None])[..., 0])
     torch.testing.assert_close(damped_step(J, e, lam), ref, atol=1e-10, rtol=1e-10)
+
+
+def pose_residual(r, q, R_des, p_des, w, position_only):
+    """The frame task's evaluation (residual, Jacobian, errors) for poses or positions."""
+    task = PositionTask(R_des, p_des, pos_weight=float(w[0])) if position_only else PoseTask(
+        R_des, p_des, pos_weight=float(w[0]), rot_weight=float(w[3])
+    )
+    return evaluate_frame_task(r, task, q)
+
+
+def test_spd_solve_takes_several_right_hand_sides():
+    gen = torch.Generator().manual_seed(1)
+    M = torch.randn(30, 6, 6, generator=gen, dtype=torch.float64)
+    A = M @ M.transpose(1, 2) + 0.1 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(30, 6, 4, generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(spd_solve(A, b), torch.linalg.solve(A, b), atol=1e-9, rtol=1e-9)
 
 
 def _targets(r, n, seed):
@@ -92,11 +109,11 @@ def test_error_falls_and_converges_within_budget():
     q0 = torch.minimum(torch.maximum(q0, r.lower), r.upper)[:, None, :]
     errs = []
     for iters in (0, 1, 2, 4, 8):
-        out = lm_solve(r, T, q0, SolveConfig(max_iters=iters, restarts=False, seeds_per_target=1))
+        out = lm_solve(r, frame_task(T), q0, SolveConfig(max_iters=iters, restarts=False, seeds_per_target=1))
         errs.append(out.pos_err.max().item())
     assert errs[-1] < 1e-5 < errs[0]
     assert all(b <= a * 1.0001 for a, b in zip(errs, errs[1:]))
-    out = lm_solve(r, T, q0, SolveConfig(seeds_per_target=1, restarts=False))
+    out = lm_solve(r, frame_task(T), q0, SolveConfig(seeds_per_target=1, restarts=False))
     assert out.converged.all()
     assert out.iterations.max() <= 10  # quadratic convergence from nearby
 
@@ -106,7 +123,7 @@ def test_solutions_stay_inside_the_limits_at_every_budget():
     T = r.fk(r.sample(64, generator=19))
     q0 = r.sample(64 * 4, generator=20).reshape(64, 4, r.dof)
     for iters in (1, 3, 10, 50):
-        out = lm_solve(r, T, q0, SolveConfig(max_iters=iters, stop_when_solved=False))
+        out = lm_solve(r, frame_task(T), q0, SolveConfig(max_iters=iters, stop_when_solved=False))
         assert bool(r.within_limits(out.q).all())
 
 
@@ -115,9 +132,9 @@ def test_the_hard_tail_gets_a_wider_search():
     r = robot("panda", torch.float32)
     T = r.fk(r.sample(200, generator=21))
     q0 = r.sample(200, generator=22)[:, None, :]
-    out = lm_solve(r, T, q0, SolveConfig(seeds_per_target=1), torch.Generator().manual_seed(0))
+    out = lm_solve(r, frame_task(T), q0, SolveConfig(seeds_per_target=1), torch.Generator().manual_seed(0))
     assert out.q.shape == (200, 1, r.dof)
     assert out.converged.float().mean() >= 0.99
     assert bool(r.within_limits(out.q).all())
-    no_restarts = lm_solve(r, T, q0, SolveConfig(seeds_per_target=1, restarts=False))
+    no_restarts = lm_solve(r, frame_task(T), q0, SolveConfig(seeds_per_target=1, restarts=False))
     assert no_restarts.converged.float().mean() < 0.8  # a single seed alone fails often

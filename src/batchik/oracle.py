@@ -17,9 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+import torch
 
 from .errors import InputError, RobotError
 from .robots import Robot
+from .tasks import FrameTask, frame_task, held_step
 
 __all__ = ["Oracle", "Judgement"]
 
@@ -30,7 +32,8 @@ class Judgement:
 
     Attributes:
         pos_err: ``(B,)`` ``|p - p_target|`` [m].
-        rot_err: ``(B,)`` ``|log3(R_target^T R)|`` [rad].
+        rot_err: ``(B,)`` ``|log3(R_target^T R)|`` [rad] (for other target kinds, the kind's rotation
+            error: the axis angle of a free axis, the excess outside a box).
         within_limits: ``(B,)`` every joint inside ``[lower, upper]``.
         success: ``(B,)`` ``pos_err <= pos_tol`` and ``rot_err <= rot_tol`` (ignored when
             ``rot_tol`` is ``None``: position-only) and within limits.
@@ -107,32 +110,54 @@ class Oracle:
         pin.forwardKinematics(self.model, self.data, self.to_pinocchio(q))
         return self.oMbase.actInv(pin.updateFramePlacement(self.model, self.data, self.ee_id))
 
+    def frames(self, q: np.ndarray, jacobian: bool = False):
+        """End-frame rotations ``R (n, 3, 3)``, positions ``p (n, 3)`` [m] in the base frame and, if
+        asked, Jacobians ``J (n, 6, dof)`` (LOCAL_WORLD_ALIGNED, base-frame axes) of ``q (n, dof)``,
+        float64 numpy: one Pinocchio pass per configuration."""
+        q = np.asarray(q, dtype=np.float64).reshape(-1, self.robot.dof)
+        n = len(q)
+        R, p = np.empty((n, 3, 3)), np.empty((n, 3))
+        J = np.empty((n, 6, self.robot.dof)) if jacobian else None
+        for b in range(n):
+            qp = self.to_pinocchio(q[b])
+            if jacobian:
+                pin.computeJointJacobians(self.model, self.data, qp)
+            else:
+                pin.forwardKinematics(self.model, self.data, qp)
+            f = self.oMbase.actInv(pin.updateFramePlacement(self.model, self.data, self.ee_id))
+            R[b], p[b] = f.rotation, f.translation
+            if jacobian:
+                Jw = pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL_WORLD_ALIGNED)[:, self._idx_v]
+                J[b, :3], J[b, 3:] = self._Rbase_t @ Jw[:3], self._Rbase_t @ Jw[3:]
+        return R, p, J
+
     def fk(self, q: np.ndarray) -> np.ndarray:
         """End-frame poses ``(..., 4, 4)`` in the base frame for ``q (..., dof)``, float64."""
         q = np.asarray(q, dtype=np.float64)
-        flat = q.reshape(-1, self.robot.dof)
-        out = np.stack([self._placement(x).homogeneous for x in flat]) if len(flat) else np.zeros((0, 4, 4))
+        R, p, _ = self.frames(q)
+        out = np.zeros((len(p), 4, 4))
+        out[:, :3, :3], out[:, :3, 3], out[:, 3, 3] = R, p, 1.0
         return out.reshape(*q.shape[:-1], 4, 4)
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Jacobians ``(..., 6, dof)`` in LOCAL_WORLD_ALIGNED with base-frame axes, float64."""
         q = np.asarray(q, dtype=np.float64)
-        flat = q.reshape(-1, self.robot.dof)
-        rows = []
-        for x in flat:
-            J = pin.computeFrameJacobian(
-                self.model, self.data, self.to_pinocchio(x), self.ee_id, pin.LOCAL_WORLD_ALIGNED
-            )
-            J = J[:, self._idx_v]
-            rows.append(np.vstack([self._Rbase_t @ J[:3], self._Rbase_t @ J[3:]]))
-        out = np.stack(rows) if rows else np.zeros((0, 6, self.robot.dof))
-        return out.reshape(*q.shape[:-1], 6, self.robot.dof)
+        _, _, J = self.frames(q, jacobian=True)
+        return J.reshape(*q.shape[:-1], 6, self.robot.dof)
 
     # ----- refinement and judging -------------------------------------------------------------
+    def task(self, targets: np.ndarray | FrameTask, rot_weight: float = 1.0, pos_weight: float = 1.0) -> FrameTask:
+        """``targets`` as a float64 CPU frame task: a task is converted, ``(B, 4, 4)`` poses become a
+        full-pose task (position only when ``rot_weight == 0``)."""
+        if isinstance(targets, FrameTask):
+            return targets.to(torch.float64, "cpu")
+        T = torch.as_tensor(np.asarray(targets, dtype=np.float64).reshape(-1, 4, 4))
+        return frame_task(T, pos_weight=pos_weight, rot_weight=rot_weight)
+
     def refine(
         self,
         q: np.ndarray,
-        targets: np.ndarray,
+        targets: np.ndarray | FrameTask,
         *,
         pos_weight: float = 1.0,
         rot_weight: float = 1.0,
@@ -140,108 +165,82 @@ class Oracle:
         tol: float = 1e-10,
         damping: float = 1e-12,
     ) -> np.ndarray:
-        """Polish ``q (B, dof)`` towards ``targets (B, 4, 4)`` with float64 damped Gauss-Newton.
+        """Polish ``q (B, dof)`` on ``targets`` with float64 damped Gauss-Newton on Pinocchio's kinematics.
 
-        The residual is ``W log6(baseMdes^-1 baseMf)`` with Jacobian ``W Jlog6 . J_local``,
-        ``W = diag(pos_weight I3, rot_weight I3)`` as in the batched solver (position only,
-        ``rot_weight == 0``: the base-frame position error with the position rows of the Jacobian).
-        Every iterate is clamped into the joint limits and a step is kept only if it lowers the
-        error, so the result is never worse than ``q``. Returns the refined ``(B, dof)``.
+        ``targets`` is a frame task (``batchik.tasks``, B targets: its float64 mirror
+        ``FrameTask.residual64`` of the batched solver's residual and Jacobian, on Pinocchio's
+        placements and Jacobians) or
+        ``(B, 4, 4)`` poses for a full-pose task weighted by ``pos_weight``, ``rot_weight``. Joints on
+        a limit that a step would push out are held (exact active set), every iterate is clamped
+        into the limits and a step is kept only if it lowers the error (halved up to 4 times), so the
+        result is never worse than ``q``. Returns the refined ``(B, dof)``.
         """
         q = np.array(q, dtype=np.float64, copy=True).reshape(-1, self.robot.dof)
-        targets = np.asarray(targets, dtype=np.float64).reshape(-1, 4, 4)
-        if len(q) != len(targets):
-            raise InputError(f"q: {len(q)} configurations for {len(targets)} targets")
-        w = np.array([pos_weight] * 3 + [rot_weight] * 3)  # the batched solver's weights
-        des = [pin.SE3(t) for t in targets]
+        task = self.task(targets, rot_weight=rot_weight, pos_weight=pos_weight)
+        if len(q) != task.rows:
+            raise InputError(f"q: {len(q)} configurations for {task.rows} targets", argument="q")
+        lo, hi = torch.as_tensor(self.lower), torch.as_tensor(self.upper)
         n, dof = q.shape
-        err = np.empty((n, 6))
-        J = np.empty((n, 6, dof))
-        # Pinocchio evaluates target by target; the linear algebra runs on all of them at once.
+
+        def evaluate(rows: np.ndarray, qx: np.ndarray, jac: bool):
+            R, p, J = self.frames(qx, jacobian=jac)
+            e, Je = task.take(torch.as_tensor(rows)).residual64(R, p, J)
+            cost = (e * e).sum(-1)
+            return e, Je, np.where(np.isfinite(cost), cost, np.inf)
+
         active = np.arange(n)
-        for b in active:
-            err[b], J[b] = self._residual(q[b], des[b], w, jac=True)
-        cost = (err * err).sum(-1)
+        err, Jac, cost = evaluate(active, q, True)
         for _ in range(max_iters):
-            active = active[cost[active] > tol * tol]
+            keep = cost[active] > tol * tol
+            active = active[keep]
             if len(active) == 0:
                 break
-            dq = self._bounded_steps(q[active], J[active], err[active], damping)
+            err_a, J_a = err[active], Jac[active]
+            dq = held_step(
+                torch.as_tensor(J_a), torch.as_tensor(err_a), torch.full((len(active),), damping, dtype=torch.float64),
+                torch.as_tensor(q[active]), lo, hi, rounds=dof,
+            ).numpy()
+            dq = np.where(np.isfinite(dq), dq, 0.0)
             moved = np.zeros(len(active), dtype=bool)
             for _ in range(4):  # backtracking: Newton steps near a solution are accepted at once
                 todo = np.nonzero(~moved)[0]
                 if len(todo) == 0:
                     break
-                for k in todo:
-                    b = active[k]
-                    q_new = np.clip(q[b] + dq[k], self.lower, self.upper)
-                    e_new = self._residual(q_new, des[b], w, jac=False)
-                    c_new = e_new @ e_new
-                    if c_new < cost[b]:
-                        q[b], err[b], cost[b], moved[k] = q_new, e_new, c_new, True
+                rows = active[todo]
+                q_new = np.clip(q[rows] + dq[todo], self.lower, self.upper)
+                e_new, _, c_new = evaluate(rows, q_new, False)
+                better = c_new < cost[rows]
+                b = rows[better]
+                q[b], err[b], cost[b] = q_new[better], e_new[better], c_new[better]
+                moved[todo[better]] = True
                 dq[~moved] *= 0.5
             active = active[moved]  # a target no step improves is as good as it gets
-            for b in active[cost[active] > tol * tol]:
-                _, J[b] = self._residual(q[b], des[b], w, jac=True)
+            again = active[cost[active] > tol * tol]
+            if len(again):
+                _, Jac[again], _ = evaluate(again, q[again], True)
         return q
-
-    def _bounded_steps(self, q: np.ndarray, J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
-        """Gauss-Newton steps ``(n, dof)``, holding the joints that sit on a limit and would leave it."""
-        dof = q.shape[-1]
-        reg = damping * np.eye(dof)
-        free = np.ones_like(q, dtype=bool)
-        for _ in range(dof + 1):
-            Jf = J * free[:, None, :]  # a held joint's column is zero, so its step is zero
-            dq = -np.linalg.solve(Jf.transpose(0, 2, 1) @ Jf + reg, (Jf.transpose(0, 2, 1) @ err[..., None]))[..., 0]
-            leaving = free & (((q <= self.lower) & (dq < 0)) | ((q >= self.upper) & (dq > 0)))
-            if not leaving.any():
-                break
-            free &= ~leaving
-        return dq
-
-    def _residual(self, q: np.ndarray, des: pin.SE3, w: np.ndarray, jac: bool):
-        qp = self.to_pinocchio(q)
-        if jac:
-            pin.computeJointJacobians(self.model, self.data, qp)
-        else:
-            pin.forwardKinematics(self.model, self.data, qp)
-        f = self.oMbase.actInv(pin.updateFramePlacement(self.model, self.data, self.ee_id))
-        if w[3] == 0.0:  # position only: base-frame position error
-            err = np.concatenate([f.translation - des.translation, np.zeros(3)])
-            if not jac:
-                return err
-            J = pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL_WORLD_ALIGNED)[:, self._idx_v]
-            Jp = np.vstack([self._Rbase_t @ J[:3], np.zeros((3, J.shape[1]))])
-            return err, Jp
-        dMf = des.actInv(f)
-        err = pin.log6(dMf).vector * w
-        if not jac:
-            return err
-        J = pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL)[:, self._idx_v]
-        return err, (pin.Jlog6(dMf) @ J) * w[:, None]
 
     def judge(
         self,
         q: np.ndarray,
-        targets: np.ndarray,
+        targets: np.ndarray | FrameTask,
         pos_tol: float,
         rot_tol: float | None,
     ) -> Judgement:
-        """Pinocchio float64 errors and success of ``q (B, dof)`` against ``targets (B, 4, 4)``.
+        """Pinocchio float64 errors and success of ``q (B, dof)`` against ``targets``.
 
-        ``rot_tol=None`` judges position only. Limits are checked exactly (no tolerance).
+        ``targets``: a frame task (its kind's errors, ``FrameTask.judge``, computed from Pinocchio's
+        placements) or ``(B, 4, 4)`` poses (full pose). ``rot_tol=None`` judges position only.
+        Limits are checked exactly (no tolerance).
         """
         q = np.asarray(q, dtype=np.float64).reshape(-1, self.robot.dof)
-        targets = np.asarray(targets, dtype=np.float64).reshape(-1, 4, 4)
-        n = len(q)
-        pos_err = np.empty(n)
-        rot_err = np.empty(n)
-        for b in range(n):
-            f = self._placement(q[b])
-            pos_err[b] = np.linalg.norm(f.translation - targets[b, :3, 3])
-            rot_err[b] = np.linalg.norm(pin.log3(targets[b, :3, :3].T @ f.rotation))
+        task = self.task(targets)
+        if len(q) != task.rows:
+            raise InputError(f"q: {len(q)} configurations for {task.rows} targets", argument="q")
+        R, p, _ = self.frames(q)
+        pos_err, rot_err = task.judge(R, p)
         within = np.all((q >= self.lower) & (q <= self.upper), axis=-1)
         ok = (pos_err <= pos_tol) & within & np.isfinite(pos_err)
         if rot_tol is not None:
-            ok &= rot_err <= rot_tol
+            ok &= (rot_err <= rot_tol) & np.isfinite(rot_err)
         return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok)

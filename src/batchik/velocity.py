@@ -8,10 +8,10 @@ For one robot at ``q`` and a target ``oMdes`` (Pinocchio's classic closed-loop I
     v  = -gain Je^T (Je Je^T + damping I)^-1 e  +  (I - Je^+ Je) z      [rad/s or m/s]
     q_next = clamp(q + v dt, lower, upper)
 
-With ``Je = U diag(s) V^T`` the damped pseudo-inverse is ``V diag(s / (s^2 + damping)) U^T``: one
-SVD gives it, the undamped pseudo-inverse (``damping = 0``: ``1 / s``, singular values below
-``rcond * s_max`` dropped) and the null-space projector ``I - V_r V_r^T`` over the rank-``r`` row
-space. The secondary task ``z = -posture_gain (q - posture)`` pulls towards a preferred posture
+With ``Je = U diag(s) V^T`` the damped pseudo-inverse is ``V diag(s / (s^2 + damping)) U^T``, the
+undamped one (``damping = 0``) ``1 / s`` with singular values below ``rcond * s_max`` dropped, and
+the null-space projector ``I - Je^+ Je = I - V_r V_r^T`` over the rank-``r`` row space (all from
+``batchik.tasks.linalg``; the pose residual is ``batchik.tasks.PoseTask``). The secondary task ``z = -posture_gain (q - posture)`` pulls towards a preferred posture
 (``robot.neutral()``, the middle of the limits, keeps a redundant arm away from them); projected,
 it cannot move the end frame to first order. The damping bounds the step near a singularity:
 ``|v| <= gain |e| / (2 sqrt(damping))``, where the undamped step grows as ``1 / s_min``.
@@ -34,7 +34,7 @@ from .errors import InputError, InputTypeError
 from .kinematics import check_q
 from .lie import as_poses
 from .robots import Robot, check_device, joint_difference
-from .solve.lm import pose_residual
+from .tasks import PoseTask, evaluate_frame_task, held_joints, null_space_projector, pseudo_inverse
 
 __all__ = ["velocity", "step", "track", "TrackResult", "limit_velocity", "joint_difference"]
 
@@ -119,17 +119,14 @@ def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None, hold
     gain = _positive("gain", gain, allow_zero=True)
     damping = _positive("damping", damping, allow_zero=True)
     posture_gain = _positive("posture_gain", posture_gain, allow_zero=True)
-    if rcond is None:
-        rcond = 1e-10 if robot.dtype == torch.float64 else 1e-5
-    weights = torch.ones(6, dtype=robot.dtype, device=robot.device)
     with torch.no_grad():
-        e, Je, pe, re = pose_residual(robot, q.detach(), T[:, :3, :3], T[:, :3, 3], weights, False)
+        e, Je, pe, re = evaluate_frame_task(robot, PoseTask(T[:, :3, :3], T[:, :3, 3]), q.detach())
         z = None
         if posture is not None and posture_gain > 0:
             z = -posture_gain * joint_difference(robot, q, posture)
         v = _damped_velocity(Je, e, z, gain, damping, rcond)
         if hold_limits:
-            blocked = ((q <= robot.lower) & (v < 0)) | ((q >= robot.upper) & (v > 0))
+            blocked = held_joints(q, robot.lower, robot.upper, v)
             rows = torch.nonzero(blocked.any(-1))[:, 0]
             if rows.numel():
                 free = (~blocked[rows]).to(Je.dtype)
@@ -138,19 +135,13 @@ def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None, hold
     return v, e, pe, re
 
 
-def _damped_velocity(Je, e, z, gain: float, damping: float, rcond: float) -> torch.Tensor:
-    """``-gain Je^+_damping e + (I - Je^+ Je) z`` ``(N, dof)`` from one SVD of ``Je (N, 6, dof)``."""
-    U, s, Vh = torch.linalg.svd(Je, full_matrices=False)  # (N, 6, r), (N, r), (N, r, dof)
-    kept = s > rcond * s[:, :1]
-    if damping > 0:
-        inv = s / (s * s + damping)
-    else:
-        inv = torch.where(kept, 1 / torch.where(kept, s, torch.ones_like(s)), torch.zeros_like(s))
-    coeff = inv * (U.transpose(1, 2) @ e[..., None])[..., 0]  # (N, r)
-    v = -gain * (Vh.transpose(1, 2) @ coeff[..., None])[..., 0]
+def _damped_velocity(Je, e, z, gain: float, damping: float, rcond: float | None) -> torch.Tensor:
+    """``-gain Je^+_damping e + (I - Je^+ Je) z`` ``(N, dof)`` for ``Je (N, 6, dof)``: the damped
+    pseudo-inverse for the task, the undamped (rank-cut at ``rcond``) one for the projector."""
+    v = -gain * (pseudo_inverse(Je, damping, rcond) @ e[..., None])[..., 0]
     if z is not None:
-        Vr = Vh * kept[..., None].to(Vh.dtype)  # the rank-cut row space of Je
-        v = v + z - (Vr.transpose(1, 2) @ (Vr @ z[..., None]))[..., 0]
+        N = null_space_projector(Je, pseudo_inverse(Je, 0.0, rcond))
+        v = v + (N @ z[..., None])[..., 0]
     return v
 
 

@@ -12,9 +12,19 @@ from ..diagnostics import near_singular
 from ..errors import InputError, InputTypeError
 from ..lie import as_poses
 from ..robots import Robot, make_generator, wrap_continuous
+from ..tasks import (
+    CostTerm,
+    FrameTask,
+    LimitMarginCost,
+    PostureCost,
+    ResidualCost,
+    ScalarCost,
+    check_costs,
+    frame_task,
+    total_cost,
+)
 from .autograd import autograd_solve
 from .config import SolveConfig
-from .costs import CostTerm, LimitMarginCost, PostureCost, ResidualCost, ScalarCost, check_costs, total_cost
 from .finish import polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
 from .lm import LMOutput, lm_solve
@@ -42,6 +52,9 @@ def solve(
     initial_q: torch.Tensor | None = None,
     generator: torch.Generator | int | None = None,
     differentiable: bool = False,
+    free_axis: str | None = None,
+    pos_bounds: tuple | None = None,
+    rot_bounds: tuple | None = None,
     **settings,
 ) -> IKResult:
     """Solve inverse kinematics for ``B`` targets at once, ``S`` seeds each, judged by Pinocchio.
@@ -62,9 +75,18 @@ def solve(
             with ``P`` the minimum-norm inverse of the pose residual's Jacobian (the least joint
             change for a redundant arm); unsolved targets get zero gradient and an
             :class:`UnsolvedTargetWarning`. See ``batchik.solve.implicit``.
+        free_axis: ``"x"``, ``"y"`` or ``"z"``: the rotation about that axis of each target frame
+            is free (a symmetric gripper, a suction cup). Success: ``pos_err <= pos_tol`` and the
+            angle between the end frame's axis and the target's ``<= rot_tol``; ``rot_err`` is
+            that angle.
+        pos_bounds: ``(lo, hi)``, each ``(3,)`` or ``(B, 3)`` [m]: the position error in the target
+            frame, ``R_t^T (p - p_t)``, may lie anywhere in ``[lo, hi]`` (component-wise, within
+            ``pos_tol``); ``pos_err`` is then the largest excess outside the box.
+        rot_bounds: ``(lo, hi)`` [rad] for ``log3(R_t^T R)``, likewise (``rot_err`` the largest
+            excess). Given one of the two boxes, the other is zero-width (that part must match).
 
     ``method="autograd"`` (a setting) optimises with Adam or L-BFGS instead of the LM;
-    ``costs=[PostureCost(ref, 1e-2), ...]`` adds cost terms on q (see ``batchik.solve.costs``).
+    ``costs=[PostureCost(ref, 1e-2), ...]`` adds cost terms on q (see ``batchik.tasks.joint``).
 
     Returns:
         :class:`IKResult` with ``q (B, dof)``, ``success (B,)``, ``pos_err``, ``rot_err`` and the
@@ -103,7 +125,12 @@ def solve(
     if isinstance(initial_q, torch.Tensor):
         initial_q = initial_q.detach()
     check_costs(config.costs, robot, config.method)
+    task64 = frame_task(
+        poses64, free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
+        pos_weight=config.pos_weight, rot_weight=config.rot_weight,
+    )
     poses = poses64.to(robot.dtype)
+    task = task64.to(robot.dtype)
     seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size)
 
     # Chunks bound the memory of B x S problems; each chunk is one batched solve.
@@ -111,7 +138,7 @@ def solve(
     per_chunk = max(1, config.max_problems // S)
     iterate = lm_solve if config.method == "lm" else autograd_solve
     outs = [
-        iterate(robot, poses[i : i + per_chunk], seeds[i : i + per_chunk], config, gen)
+        iterate(robot, task.take(slice(i, i + per_chunk)), seeds[i : i + per_chunk], config, gen)
         for i in range(0, B, per_chunk)
     ]
     lm = outs[0] if len(outs) == 1 else LMOutput(
@@ -120,14 +147,14 @@ def solve(
     seed_cost = None
     if config.costs:
         if config.method == "lm" and config.cost_iters:
-            lm = replace(lm, q=lower_costs_in_null_space(robot, poses, lm.q, config, config.cost_iters))
+            lm = replace(lm, q=lower_costs_in_null_space(robot, task, lm.q, config, config.cost_iters))
         with torch.no_grad():
             seed_cost = total_cost(config.costs, robot, lm.q)  # (B, S)
     t_iter = time.perf_counter()
 
-    result = _finish(robot, poses64, lm, config, t_start, t_iter, seed_cost)
+    result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost)
     if differentiable:
-        result = attach_gradients(robot, result, graph_targets, config, graph_q0, lm.from_seed)
+        result = attach_gradients(robot, result, graph_targets, task64, graph_q0, lm.from_seed)
     return result
 
 
@@ -145,15 +172,19 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
 
 
 def _finish(
-    robot, poses64, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float, seed_cost=None
+    robot, task64: FrameTask, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float, seed_cost=None
 ) -> IKResult:
     B, S, dof = lm.q.shape
-    targets = poses64.cpu().numpy()
-    rot_tol = None if cfg.position_only else cfg.rot_tol
-    score = cfg.score(lm.pos_err, lm.rot_err)
-    order = torch.argsort(score, dim=1)  # (B, S) best first
+    task64 = task64.to(torch.float64, "cpu")
+    rot_tol = task64.rot_tol(cfg.rot_tol)
+
+    def score(pe, re):
+        return task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
+
+    score_all = score(lm.pos_err, lm.rot_err)
+    order = torch.argsort(score_all, dim=1)  # (B, S) best first
     if seed_cost is not None:  # seeds within tolerance first, the cheapest first; then by error
-        key = torch.where(score <= 1, seed_cost, torch.full_like(seed_cost, float("inf"))).gather(1, order)
+        key = torch.where(score_all <= 1, seed_cost, torch.full_like(seed_cost, float("inf"))).gather(1, order)
         order = order.gather(1, torch.argsort(key, dim=1, stable=True))
     order = order.cpu()
     all_q = wrap_continuous(robot, lm.q)
@@ -163,7 +194,7 @@ def _finish(
 
     def polish(rows: np.ndarray, rank: int):
         seed = order[rows, rank].numpy()
-        q_out, verdict = polish_and_judge(robot, all_q64[rows, seed], targets[rows], cfg, timings=spent)
+        q_out, verdict = polish_and_judge(robot, all_q64[rows, seed], task64.take(torch.as_tensor(rows)), cfg, timings=spent)
         return seed, q_out, verdict
 
     rows = np.arange(B)
@@ -177,7 +208,7 @@ def _finish(
         if len(failed) == 0:
             break
         s2, q2, v2 = polish(failed, rank)
-        better = v2.success | (cfg.score(v2.pos_err, v2.rot_err) < cfg.score(pos_err[failed], rot_err[failed]))
+        better = v2.success | (score(v2.pos_err, v2.rot_err) < score(pos_err[failed], rot_err[failed]))
         take = failed[better]
         seed_index[take] = s2[better]
         q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]
@@ -187,7 +218,7 @@ def _finish(
     all_success = None
     if cfg.judge_all_seeds:
         t_all = time.perf_counter()  # every seed as it is (no polish), all of it judging time
-        every = np.repeat(targets, S, axis=0)
+        every = task64.take(torch.arange(B).repeat_interleave(S))
         _, vj = polish_and_judge(robot, all_q64.reshape(-1, dof), every, replace(cfg, refine=False))
         all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
         spent["judge"] += time.perf_counter() - t_all
@@ -214,4 +245,5 @@ def _finish(
             "total": t_end - t_start,
         },
         near_singular=near_singular(robot, q_best.to(dev)),
+        task=task64.describe(),
     )

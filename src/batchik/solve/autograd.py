@@ -1,9 +1,9 @@
 """The autograd solver: all B x S problems optimised at once by a torch optimiser.
 
-Each problem's loss is the squared weighted SE(3) log error of the Gauss-Newton path plus the
-user costs,
+Each problem's loss is the squared residual of its frame task (the one the Gauss-Newton path
+uses: ``batchik.tasks``) plus the user costs,
 
-    loss(q) = |W log6(oMdes^-1 oMf(q))|^2 + sum_terms cost(q),
+    loss(q) = |e(q)|^2 + sum_terms cost(q),      e.g. e = W log6(oMdes^-1 oMf(q)) for a full pose,
 
 differentiated by torch autograd through the batched FK. Joint limits are kept by the
 reparameterisation ``q = mid + half sin(u)`` of every bounded joint (continuous joints are ``q = u``,
@@ -31,14 +31,12 @@ import math
 
 import torch
 
-from ..kinematics import fk
-from ..lie import rotation_angle, se3_inverse, se3_log
 from ..robots import Robot
-from .config import SolveConfig
-from .costs import total_cost
-from .lm import _CONVERGE_MARGIN, LMOutput, restart_seeds
+from ..tasks import FrameTask, evaluate_frame_task, total_cost
+from .config import CONVERGE_MARGIN, SolveConfig
+from .lm import LMOutput, restart_seeds
 
-__all__ = ["autograd_solve", "pose_loss"]
+__all__ = ["autograd_solve", "task_loss"]
 
 _CHECK_EVERY = 10  # optimiser steps between error checks (and active-set compaction)
 _CYCLE = 100  # steps of one attempt: Adam's rate decays over it, then restarts from the top
@@ -48,35 +46,25 @@ _EDGE = 1 - 1e-6  # seeds on a limit start just inside it (sin' vanishes on the 
 _PRESSED = 1 - 1e-3  # a joint this close to a limit (fraction of its half range) is pressed on it
 
 
-def pose_loss(
-    robot: Robot, q: torch.Tensor, T_des: torch.Tensor, weights: torch.Tensor, position_only: bool
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def task_loss(robot: Robot, task: FrameTask, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Differentiable loss ``(N,)`` and errors ``pos_err (N,)`` [m], ``rot_err (N,)`` [rad] of ``q (N, dof)``.
 
-    The loss is ``|W log6(oMdes^-1 oMf)|^2`` (``|W (p - p_des)|^2`` for position only), with
-    ``T_des (N, 4, 4)`` the targets in the base frame and ``weights (m,)`` as in the LM.
+    The loss is ``|e|^2`` of the frame task's residual (``task`` with N rows), differentiable in
+    ``q`` through the batched FK (and in the task's targets).
     """
-    T = fk(robot, q)
-    dp = T[:, :3, 3] - T_des[:, :3, 3]
-    if position_only:
-        e = dp * weights
-        rot_err = rotation_angle(T_des[:, :3, :3].transpose(1, 2) @ T[:, :3, :3])
-        return (e * e).sum(-1), dp.detach().norm(dim=-1), rot_err.detach()
-    xi = se3_log(se3_inverse(T_des) @ T)
-    e = xi * weights
-    return (e * e).sum(-1), dp.detach().norm(dim=-1), xi[:, 3:].detach().norm(dim=-1)
+    e, _, pos_err, rot_err = evaluate_frame_task(robot, task, q, jacobian=False)
+    return (e * e).sum(-1), pos_err, rot_err
 
 
 def autograd_solve(
-    robot: Robot, poses: torch.Tensor, q0: torch.Tensor, config: SolveConfig, generator: torch.Generator | None = None
+    robot: Robot, task: FrameTask, q0: torch.Tensor, config: SolveConfig, generator: torch.Generator | None = None
 ) -> LMOutput:
-    """Optimise from seeds ``q0 (B, S, dof)`` towards ``poses (B, 4, 4)`` (see the module docstring)."""
+    """Optimise from seeds ``q0 (B, S, dof)`` on ``task`` (B targets; see the module docstring)."""
     B, S, n = q0.shape
     N = B * S
     cfg = config
     dtype, device = robot.dtype, robot.device
-    pos_only = cfg.position_only
-    weights = cfg.residual_weights(dtype, device)
+    judge_rot = task.judges_rotation
     bounded = torch.isfinite(robot.lower) & torch.isfinite(robot.upper)
     mid = torch.where(bounded, (robot.lower + robot.upper) / 2, torch.zeros_like(robot.lower))
     half = torch.where(bounded, (robot.upper - robot.lower) / 2, torch.ones_like(robot.lower))
@@ -88,13 +76,13 @@ def autograd_solve(
         return torch.where(bounded, torch.asin(((q - mid) / half).clamp(-_EDGE, _EDGE)), q)
 
     # Hand-off errors [m], [rad]: never tighter than half the tolerances (the LM's convergence test).
-    hand_p = max(cfg.handoff_tol, _CONVERGE_MARGIN * cfg.pos_tol) if cfg.refine else _CONVERGE_MARGIN * cfg.pos_tol
-    hand_r = max(10 * cfg.handoff_tol, _CONVERGE_MARGIN * cfg.rot_tol) if cfg.refine else _CONVERGE_MARGIN * cfg.rot_tol
+    hand_p = max(cfg.handoff_tol, CONVERGE_MARGIN * cfg.pos_tol) if cfg.refine else CONVERGE_MARGIN * cfg.pos_tol
+    hand_r = max(10 * cfg.handoff_tol, CONVERGE_MARGIN * cfg.rot_tol) if cfg.refine else CONVERGE_MARGIN * cfg.rot_tol
     early_exit = not cfg.costs
 
     tgt = torch.arange(N, device=device) // S
     idx = torch.arange(N, device=device)
-    T_all = poses[tgt]
+    rows_all = task.take(tgt)
     u = to_u(q0.reshape(N, n))
     best_q = q0.reshape(N, n).clone()
     best_pe = torch.full((N,), math.inf, dtype=dtype, device=device)
@@ -105,9 +93,9 @@ def autograd_solve(
     iterations = torch.zeros(B, dtype=torch.long, device=device)
     solved = torch.zeros(B, dtype=torch.bool, device=device)
 
-    def losses(u_act, T_des):
+    def losses(u_act, rows):
         q = to_q(u_act)
-        loss, pe, re = pose_loss(robot, q, T_des, weights, pos_only)
+        loss, pe, re = task_loss(robot, rows, q)
         if cfg.costs:
             loss = loss + total_cost(cfg.costs, robot, q)
         return loss, pe, re, q
@@ -117,8 +105,8 @@ def autograd_solve(
     while True:
         # Measure, keep the best, drop the problems that are done, re-seed the failed attempts.
         with torch.no_grad():
-            _, pe, re, q = losses(u, T_all[idx])
-        sc = cfg.score(pe, re)
+            _, pe, re, q = losses(u, rows_all.take(idx))
+        sc = task.score(pe, re, cfg.pos_tol, cfg.rot_tol)
         better = sc < best_score[idx]
         ids = idx[better]
         best_q[ids], best_pe[ids], best_re[ids], best_score[ids] = q[better], pe[better], re[better], sc[better]
@@ -128,7 +116,7 @@ def autograd_solve(
         keep = torch.isfinite(sc)
         if early_exit:
             near = pe <= hand_p
-            if not pos_only:
+            if judge_rot:
                 near &= re <= hand_r
             # A joint pressed on a limit short of the target is a local minimum the polish cannot leave.
             pressed = (bounded & ((q - mid).abs() >= half * _PRESSED)).any(-1)
@@ -139,7 +127,7 @@ def autograd_solve(
                 keep &= ~solved[tgt[idx]]
         if cfg.restarts and step % _CYCLE == 0 and 0 < step <= cfg.autograd_steps - _CYCLE:
             # This attempt failed: a fresh seed, with Adam's moments cleared.
-            far = keep & ((pe > _KEEP_SCALE * hand_p) | ((re > _KEEP_SCALE * hand_r) & (not pos_only)))
+            far = keep & ((pe > _KEEP_SCALE * hand_p) | ((re > _KEEP_SCALE * hand_r) & judge_rot))
             if bool(far.any()):
                 r = torch.nonzero(far)[:, 0]
                 u[r] = to_u(restart_seeds(robot, len(r), cfg, generator))
@@ -154,19 +142,19 @@ def autograd_solve(
             break
         rounds = min(_CHECK_EVERY, cfg.autograd_steps - step)
         iterations[torch.unique(tgt[idx])] += rounds
-        u, state = _optimise(losses, u, T_all[idx], cfg, state, step, rounds)
+        u, state = _optimise(losses, u, rows_all.take(idx), cfg, state, step, rounds)
         step += rounds
 
-    return LMOutput.from_best(best_q, best_pe, best_re, iterations, cfg, S, best_orig)
+    return LMOutput.from_best(best_q, best_pe, best_re, iterations, cfg, task, S, best_orig)
 
 
-def _optimise(losses, u, T_des, cfg: SolveConfig, state: dict, step: int, rounds: int):
+def _optimise(losses, u, rows: FrameTask, cfg: SolveConfig, state: dict, step: int, rounds: int):
     """``rounds`` optimiser steps on the active problems from ``u``; returns ``u`` and Adam's moments."""
     param = u.detach().clone().requires_grad_(True)
 
     def closure():
         opt.zero_grad(set_to_none=True)
-        loss = losses(param, T_des)[0].sum()
+        loss = losses(param, rows)[0].sum()
         loss.backward()
         return loss
 

@@ -9,8 +9,12 @@ import numpy as np
 import torch
 
 from ..errors import InputError, InputTypeError
+from ..tasks import tolerance_score
 
-__all__ = ["SolveConfig"]
+__all__ = ["SolveConfig", "CONVERGE_MARGIN"]
+
+CONVERGE_MARGIN = 0.5
+"""The solvers stop at this fraction of the tolerances, leaving room to rounding and the polish."""
 
 
 @dataclass(frozen=True)
@@ -108,7 +112,7 @@ class SolveConfig:
 
     costs: tuple = ()
     """Extra cost terms on q (``batchik.PostureCost``, ``LimitMarginCost``, ``ResidualCost``,
-    ``ScalarCost`` for the autograd method only); see ``batchik.solve.costs``."""
+    ``ScalarCost`` for the autograd method only); see ``batchik.tasks.joint``."""
 
     cost_iters: int = 30
     """Null-space iterations that lower ``costs`` at the LM's pose solutions (``method="lm"``)."""
@@ -138,27 +142,15 @@ class SolveConfig:
         object.__setattr__(self, "costs", tuple(self.costs))
 
     def score(self, pos_err, rot_err):
-        """How far errors are from success, per problem: ``max(pos_err / pos_tol, rot_err / rot_tol)``
-        (the position term alone for a position-only solve); <= 1 means within tolerance.
-
-        Works on torch tensors and numpy arrays alike (same shape in, same shape out).
-        """
-        s = pos_err / self.pos_tol
-        if self.position_only:
-            return s
-        r = rot_err / self.rot_tol
-        return torch.maximum(s, r) if isinstance(s, torch.Tensor) else np.maximum(s, r)
+        """How far errors are from success for a full pose (position only when ``rot_weight == 0``):
+        :func:`batchik.tasks.tolerance_score` with these tolerances; <= 1 is within tolerance.
+        Other target kinds score through their task (``FrameTask.score``)."""
+        return tolerance_score(pos_err, rot_err, self.pos_tol, None if self.position_only else self.rot_tol)
 
     @property
     def position_only(self) -> bool:
         """True when orientation is not part of the problem (``rot_weight == 0``)."""
         return self.rot_weight == 0
-
-    def residual_weights(self, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
-        """``(6,)`` weights ``[pos_weight x 3, rot_weight x 3]`` of the pose residual ``[v; w]``, or
-        ``(3,)`` position weights when :attr:`position_only`: every solver weighs it this way."""
-        w = [self.pos_weight] * 3 + ([] if self.position_only else [self.rot_weight] * 3)
-        return torch.tensor(w, dtype=dtype, device=device)
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:

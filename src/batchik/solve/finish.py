@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ..robots import Robot, round_inside
+from ..tasks import FrameTask
 from .config import SolveConfig
 
 if TYPE_CHECKING:
@@ -26,7 +27,7 @@ __all__ = ["polish_and_judge"]
 def polish_and_judge(
     robot: Robot,
     q: torch.Tensor | np.ndarray,
-    targets64: torch.Tensor | np.ndarray,
+    targets64: torch.Tensor | np.ndarray | FrameTask,
     cfg: SolveConfig,
     *,
     dtype: torch.dtype | None = None,
@@ -37,9 +38,11 @@ def polish_and_judge(
     Args:
         robot: the robot the candidates belong to.
         q: ``(n, dof)`` candidate configurations [rad, m], any float dtype and device.
-        targets64: ``(n, 4, 4)`` target poses of the end frame in the base frame [m], float64.
+        targets64: the frame task of the ``n`` targets (``batchik.tasks``), or ``(n, 4, 4)`` target
+            poses of the end frame in the base frame [m] for a full pose (position only when
+            ``cfg.rot_weight == 0``).
         cfg: the solve's settings: ``refine``, ``refine_iters``, ``pos_weight``, ``rot_weight``
-            for the polish; ``pos_tol``, ``rot_tol`` and ``position_only`` for the verdict.
+            for the polish; ``pos_tol``, ``rot_tol`` for the verdict.
         dtype: of the returned ``q`` (default the robot's dtype); ``torch.float64`` keeps the
             polish's full precision.
         timings: if given, its ``"refine"`` and ``"judge"`` entries [s] are increased by the time
@@ -54,15 +57,14 @@ def polish_and_judge(
         q = q.detach().double().cpu().numpy()
     if isinstance(targets64, torch.Tensor):
         targets64 = targets64.detach().double().cpu().numpy()
-    q64 = np.clip(np.asarray(q, dtype=np.float64), np.array(robot.lower64), np.array(robot.upper64))
     oracle = robot.oracle
+    task = oracle.task(targets64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
+    q64 = np.clip(np.asarray(q, dtype=np.float64), np.array(robot.lower64), np.array(robot.upper64))
     if cfg.refine:
-        q64 = oracle.refine(
-            q64, targets64, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, max_iters=cfg.refine_iters
-        )
+        q64 = oracle.refine(q64, task, max_iters=cfg.refine_iters)
     q_out = round_inside(robot, q64, dtype)
     t1 = time.perf_counter()
-    verdict = oracle.judge(q_out.double().numpy(), targets64, cfg.pos_tol, None if cfg.position_only else cfg.rot_tol)
+    verdict = oracle.judge(q_out.double().numpy(), task, cfg.pos_tol, task.rot_tol(cfg.rot_tol))
     if timings is not None:
         timings["refine"] = timings.get("refine", 0.0) + (t1 - t0)
         timings["judge"] = timings.get("judge", 0.0) + (time.perf_counter() - t1)

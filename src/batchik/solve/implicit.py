@@ -1,7 +1,7 @@
 """Gradients through IK solutions, by the implicit function theorem (``solve(..., differentiable=True)``).
 
-At a returned solution ``q*`` of target ``T`` the weighted pose residual of the solver vanishes,
-``r(q*, T) = W log6(T^-1 f(q*)) = 0``. Differentiating, ``dr/dq dq* + dr/dT dT = 0``, so
+At a returned solution ``q*`` of target ``T`` the residual of the solve's frame task vanishes
+(``batchik.tasks``; for a full pose ``r(q*, T) = W log6(T^-1 f(q*)) = 0``). Differentiating, ``dr/dq dq* + dr/dT dT = 0``, so
 
     dq*/dT = -P dr/dT,   P = (dr/dq)^+   (minimum-norm pseudo-inverse, lightly damped)
 
@@ -17,6 +17,8 @@ the value is exactly ``q*``, the gradient with respect to ``T`` is exactly ``-P 
   derivative of the least-squares solution while the residual stays small.
 * Joints held on a limit (active set, as in the solver) have zero sensitivity: their columns are
   dropped from ``dr/dq`` before the inversion.
+* Free axes and boxes: the residual does not change with a rotation of the target about its free
+  axis, nor with a target motion that keeps the frame inside its box, so neither moves ``q``.
 * Targets not solved (``success`` False) get zero gradient and a :class:`UnsolvedTargetWarning`;
   ``result.success`` is the per-target flag.
 * Near singular configurations ``P`` is damped (``_DAMPING``): gradients stay finite but large.
@@ -42,10 +44,9 @@ from dataclasses import replace
 import torch
 
 from ..kinematics import fk
-from ..lie import as_poses, se3_inverse, se3_log
+from ..lie import as_poses
 from ..robots import Robot
-from .config import SolveConfig
-from .lm import pose_residual
+from ..tasks import FrameTask, evaluate_frame_task, held_joints, null_space_projector, pseudo_inverse
 from .result import IKResult
 
 __all__ = ["UnsolvedTargetWarning", "attach_gradients", "solution_sensitivity"]
@@ -58,56 +59,46 @@ class UnsolvedTargetWarning(UserWarning):
 
 
 def solution_sensitivity(
-    robot: Robot, q: torch.Tensor, poses: torch.Tensor, config: SolveConfig
+    robot: Robot, q: torch.Tensor, task: FrameTask
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The implicit-function pieces at solutions ``q (B, dof)`` of ``poses (B, 4, 4)``, float64.
+    """The implicit-function pieces at solutions ``q (B, dof)`` of ``task`` (B targets), float64.
 
-    Returns ``P (B, dof, m)`` the damped minimum-norm inverse of the weighted residual Jacobian
+    Returns ``P (B, dof, m)`` the damped minimum-norm inverse of the task's residual Jacobian
     ``J (B, m, dof)`` with the columns of joints on a limit dropped (their rows of ``P`` are 0),
-    ``J`` itself, and ``free (B, dof)`` (False for those held joints); ``m`` is 3 for a
-    position-only solve, else 6.
+    ``J`` itself, and ``free (B, dof)`` (False for those held joints).
     """
     r64 = robot if robot.dtype == torch.float64 else robot.to(dtype=torch.float64)
     q64 = q.detach().to(torch.float64)
-    poses = poses.detach().to(torch.float64)
-    weights = config.residual_weights(q64.dtype, q64.device)
-    _, J, _, _ = pose_residual(r64, q64, poses[:, :3, :3], poses[:, :3, 3], weights, config.position_only)
+    _, J, _, _ = evaluate_frame_task(r64, task.to(torch.float64).take(slice(None)), q64)
     # On a limit: within a few ulps of the robot's dtype (solve rounds q inside the limits).
     ulp = 4 * torch.finfo(robot.dtype).eps
     lo, hi = r64.lower, r64.upper
-    held = (q64 <= lo + ulp * lo.abs().clamp_min(1)) | (q64 >= hi - ulp * hi.abs().clamp_min(1))
-    free = ~held
-    Jf = J * free[:, None, :].to(J.dtype)
-    U, s, Vh = torch.linalg.svd(Jf, full_matrices=False)
-    P = Vh.transpose(1, 2) @ ((s / (s * s + _DAMPING))[..., None] * U.transpose(1, 2))
-    P = P * free[:, :, None].to(P.dtype)  # exactly zero, not SVD round-off over a small singular value
+    free = ~held_joints(q64, lo, hi, tol=ulp * torch.maximum(lo.abs(), hi.abs()).clamp_min(1))
+    P = pseudo_inverse(J * free[:, None, :].to(J.dtype), _DAMPING)
+    P = P * free[:, :, None].to(P.dtype)  # exactly zero, not round-off over a small singular value
     return P, J, free
 
 
-
-
-def _residual_wrt_targets(robot: Robot, q: torch.Tensor, poses: torch.Tensor, config: SolveConfig) -> torch.Tensor:
-    """``(B, m)`` the weighted residual at fixed ``q (B, dof)``, differentiable in ``poses (B, 4, 4)`` (float64)."""
+def _residual_wrt_targets(robot: Robot, q: torch.Tensor, task: FrameTask, poses: torch.Tensor) -> torch.Tensor:
+    """``(B, m)`` the task's residual at fixed ``q (B, dof)``, differentiable in ``poses (B, 4, 4)`` (float64)."""
     r64 = robot if robot.dtype == torch.float64 else robot.to(dtype=torch.float64)
     T = fk(r64, q.detach().to(torch.float64))
-    w = config.residual_weights(T.dtype, T.device)
-    if config.position_only:
-        return (T[:, :3, 3] - poses[:, :3, 3]) * w
-    return se3_log(se3_inverse(poses) @ T) * w
+    graph_task = task.to(torch.float64).with_targets(poses[:, :3, :3], poses[:, :3, 3])
+    return graph_task.evaluate(T[:, :3, :3], T[:, :3, 3]).residual
 
 
 def attach_gradients(
     robot: Robot,
     result: IKResult,
     targets: torch.Tensor,
-    config: SolveConfig,
+    task: FrameTask,
     initial_q: torch.Tensor | None = None,
     from_seed: torch.Tensor | None = None,
 ) -> IKResult:
     """``result`` with ``q`` carrying the implicit gradients (see the module docstring).
 
     ``targets`` is the user's target tensor (``(B, 4, 4)``, ``(B, 7)`` or a single pose) with its
-    autograd graph; ``initial_q`` the user's seeds ``(B, dof)`` / ``(B, K, dof)`` with theirs, or None;
+    autograd graph, ``task`` the solve's frame task (its kind and parameters); ``initial_q`` the user's seeds ``(B, dof)`` / ``(B, K, dof)`` with theirs, or None;
     ``from_seed (B, S)`` bool, which seed slots' solutions descend from their own seed
     (``LMOutput.from_seed``; None: none is known to, so ``initial_q`` gets zero gradient).
     """
@@ -115,10 +106,10 @@ def attach_gradients(
     if poses.ndim == 2:
         poses = poses[None]
     q_star = result.q
-    P, J, free = solution_sensitivity(robot, q_star, poses, config)
+    P, J, free = solution_sensitivity(robot, q_star, task)
     solved = result.success.to(P.device)
     P = P * solved[:, None, None].to(P.dtype)
-    r = _residual_wrt_targets(robot, q_star, poses, config)
+    r = _residual_wrt_targets(robot, q_star, task, poses)
     c = -(P @ r[..., None])[..., 0]  # (B, dof); the value is ~0, the gradient -P dr/dT
     q = q_star + (c - c.detach()).to(q_star.dtype)
     if initial_q is not None and initial_q.requires_grad:
@@ -132,8 +123,7 @@ def attach_gradients(
             from_user &= from_seed.to(seeds.device).gather(1, k[:, None])[:, 0]
         seed = seeds[torch.arange(B, device=seeds.device), k.clamp_max(K - 1)].to(torch.float64)  # (B, dof)
         fm = free.to(torch.float64)
-        eye = torch.eye(dof, dtype=torch.float64, device=seeds.device)
-        N = fm[:, :, None] * (eye - P @ (J * fm[:, None, :])) * fm[:, None, :]  # null-space projector
+        N = fm[:, :, None] * null_space_projector(J * fm[:, None, :], P) * fm[:, None, :]
         N = N * from_user[:, None, None].to(N.dtype)
         d = seed - seed.detach()
         q = q + (N @ d[..., None])[..., 0].to(q_star.dtype)

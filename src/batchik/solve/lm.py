@@ -1,13 +1,9 @@
-"""Batched Levenberg-Marquardt on the SE(3) log error, for B targets x S seeds at once.
+"""Batched Levenberg-Marquardt on a frame task, for B targets x S seeds at once.
 
-For one problem (a target ``oMdes`` and a configuration ``q``) the residual is
-
-    e(q) = W log6(oMdes^-1 oMf(q))          (6,)  [v; w], W = diag(pos_weight I3, rot_weight I3)
-    J(q) = W Jlog6(oMdes^-1 oMf) J_local(q) (6, dof)
-
-which is the exact derivative of ``e`` (``log6(dMf exp(J_local dq)) ~ e + Jlog6 J_local dq``);
-with ``rot_weight == 0`` it is the base-frame position error ``p - p_des`` with the linear rows of
-the LOCAL_WORLD_ALIGNED Jacobian. A step solves ``min |e + J dq|^2 + d |dq|^2`` with the damping
+For one problem (a target and a configuration ``q``) the residual ``e(q)`` and its exact Jacobian
+``J(q)`` are the frame task's (``batchik.tasks``: the SE(3) log error ``W log6(oMdes^-1 oMf)`` of a
+full pose, the position error, a free axis, a box). A step solves ``min |e + J dq|^2 + d |dq|^2``
+with the damping
 ``d = lambda |e|^2 + d_min`` (it vanishes with the error, so the last steps are Gauss-Newton's),
 through the smaller of the two equal forms ``-J^T (J J^T + d I)^-1 e`` / ``-(J^T J + d I)^-1 J^T e``.
 Joints on a limit that the step would push outwards are held (their columns dropped), the step is
@@ -32,17 +28,15 @@ from dataclasses import dataclass
 
 import torch
 
-from ..kinematics import fk_and_jacobian
-from ..lie import rotation_angle, se3_log_blocks
 from ..robots import Robot
-from .config import SolveConfig
+from ..tasks import FrameTask, evaluate_frame_task, held_step
+from .config import CONVERGE_MARGIN, SolveConfig
 from .seeding import random_seeds
 
-__all__ = ["LMOutput", "lm_solve", "pose_residual", "damped_step", "spd_solve", "restart_seeds"]
+__all__ = ["LMOutput", "lm_solve", "restart_seeds"]
 
 _STALL_PATIENCE = 5  # iterations without 0.1% progress before a problem counts as stalled
 _MIN_ITERS_FOR_RESTART = 10  # a restart needs this many iterations left to be worth it
-_CONVERGE_MARGIN = 0.5  # the solver stops at this fraction of the tolerances, leaving room to rounding
 _TAIL_WIDTH = 1024  # spare problems for the last unsolved targets (added when fewer than half are active)
 _TAIL_EXTRA = 8  # extra problems per unsolved target at a time
 _TAIL_START = 10  # not before this iteration: most targets are solved by then
@@ -69,11 +63,11 @@ class LMOutput:
     from_seed: torch.Tensor
 
     @classmethod
-    def from_best(cls, q, pos_err, rot_err, iterations, config: SolveConfig, S: int, from_seed) -> LMOutput:
+    def from_best(
+        cls, q, pos_err, rot_err, iterations, config: SolveConfig, task: FrameTask, S: int, from_seed
+    ) -> LMOutput:
         """From the flat ``(B S, dof)``, ``(B S,)`` best records; converged = half the tolerances met."""
-        conv = pos_err <= config.pos_tol * _CONVERGE_MARGIN
-        if not config.position_only:
-            conv &= rot_err <= config.rot_tol * _CONVERGE_MARGIN
+        conv = task.score(pos_err, rot_err, config.pos_tol * CONVERGE_MARGIN, config.rot_tol * CONVERGE_MARGIN) <= 1
         B = q.shape[0] // S
         return cls(
             q.reshape(B, S, -1), pos_err.reshape(B, S), rot_err.reshape(B, S), conv.reshape(B, S), iterations,
@@ -88,114 +82,27 @@ def restart_seeds(robot: Robot, n: int, config: SolveConfig, generator: torch.Ge
     return random_seeds(robot, n, "sobol" if config.seeding == "sobol" else "uniform", generator)
 
 
-def spd_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Solve ``A x = b`` for symmetric positive definite ``A (N, n, n)``, ``b (N, n)`` -> ``(N, n)``.
-
-    Cholesky, unrolled over the small ``n`` with every entry a batch vector ``(N,)``: for many
-    tiny systems this is several times faster on the CPU than batched LAPACK calls, and it runs
-    unchanged on CUDA.
-    """
-    n = A.shape[-1]
-    tiny = torch.finfo(A.dtype).tiny
-    L: list[list[torch.Tensor]] = [[] for _ in range(n)]  # L[i][j], j <= i
-    inv_diag = []
-    for j in range(n):
-        s = A[:, j, j]
-        for k in range(j):
-            s = s - L[j][k] * L[j][k]
-        inv = torch.rsqrt(s.clamp_min(tiny))
-        inv_diag.append(inv)
-        L[j].append(s * inv)  # sqrt(s)
-        for i in range(j + 1, n):
-            s = A[:, i, j]
-            for k in range(j):
-                s = s - L[i][k] * L[j][k]
-            L[i].append(s * inv)
-    y = []
-    for i in range(n):  # L y = b
-        s = b[:, i]
-        for k in range(i):
-            s = s - L[i][k] * y[k]
-        y.append(s * inv_diag[i])
-    x: list[torch.Tensor] = [torch.empty(0)] * n
-    for i in reversed(range(n)):  # L^T x = y
-        s = y[i]
-        for k in range(i + 1, n):
-            s = s - L[k][i] * x[k]
-        x[i] = s * inv_diag[i]
-    return torch.stack(x, dim=-1)
-
-
-def damped_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor) -> torch.Tensor:
-    """Levenberg step ``(N, dof)`` minimising ``|e + J dq|^2 + damping |dq|^2``.
-
-    ``J (N, m, dof)``, ``e (N, m)``, ``damping (N,)``; solves an ``min(m, dof)``-sized system.
-    """
-    m, n = J.shape[-2:]
-    if n >= m:
-        A = J @ J.transpose(1, 2)
-        A.diagonal(dim1=1, dim2=2).add_(damping[:, None])
-        return -(J.transpose(1, 2) @ spd_solve(A, e)[..., None])[..., 0]
-    A = J.transpose(1, 2) @ J
-    A.diagonal(dim1=1, dim2=2).add_(damping[:, None])
-    return -spd_solve(A, (J.transpose(1, 2) @ e[..., None])[..., 0])
-
-
-def pose_residual(
-    robot: Robot,
-    q: torch.Tensor,
-    R_des: torch.Tensor,
-    p_des: torch.Tensor,
-    weights: torch.Tensor,
-    position_only: bool,
-):
-    """Weighted residual, its Jacobian, and the pose errors of ``q (N, dof)``.
-
-    ``R_des (N, 3, 3)``, ``p_des (N, 3)`` are the targets in the base frame, ``weights (m,)``.
-    Returns ``e (N, m)``, ``J (N, m, dof)``, ``pos_err (N,)`` [m], ``rot_err (N,)`` [rad], with
-    ``m = 3`` for position only and 6 otherwise.
-    """
-    if position_only:
-        T, J = fk_and_jacobian(robot, q, frame="local_world_aligned")
-        R, p = T[:, :3, :3], T[:, :3, 3]
-        e = p - p_des
-        rot_err = rotation_angle(R_des.transpose(1, 2) @ R)
-        return e * weights, J[:, :3] * weights[:, None], e.norm(dim=-1), rot_err
-    T, J = fk_and_jacobian(robot, q, frame="local_world_aligned")
-    R, p = T[:, :3, :3], T[:, :3, 3]
-    Rdt = R_des.transpose(1, 2)
-    dp = (Rdt @ (p - p_des)[..., None])[..., 0]
-    e, A, D = se3_log_blocks(Rdt @ R, dp)  # log6(oMdes^-1 oMf) and the blocks of its Jlog6
-    # Jlog6 J_local with J_local = diag(R^T, R^T) J is [[A R^T Jv + D A R^T Jw], [A R^T Jw]],
-    # grouped so that every batched product stays 3 x 3 on the left.
-    U = (A @ R.transpose(1, 2)) @ J.reshape(-1, 2, 3, J.shape[-1]).transpose(1, 2).reshape(-1, 3, 2 * J.shape[-1])
-    n = J.shape[-1]
-    Uv, Uw = U[..., :n], U[..., n:]
-    Je = torch.cat([Uv + D @ Uw, Uw], dim=1)
-    return e * weights, Je * weights[:, None], (p - p_des).norm(dim=-1), e[:, 3:].norm(dim=-1)
-
-
 def lm_solve(
     robot: Robot,
-    poses: torch.Tensor,
+    task: FrameTask,
     q0: torch.Tensor,
     config: SolveConfig,
     generator: torch.Generator | None = None,
 ) -> LMOutput:
-    """Run the batched LM from seeds ``q0 (B, S, dof)`` towards ``poses (B, 4, 4)`` (base frame)."""
+    """Run the batched LM from seeds ``q0 (B, S, dof)`` on ``task`` (B targets, the robot's dtype
+    and device; ``batchik.tasks.frame_task``)."""
     with torch.no_grad():
-        return _lm_solve(robot, poses, q0, config, generator)
+        return _lm_solve(robot, task, q0, config, generator)
 
 
-def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
+def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutput:
     B, S, n = q0.shape
     N = B * S
     dtype, device = robot.dtype, robot.device
-    pos_only = cfg.position_only
-    weights = cfg.residual_weights(dtype, device)
     lo, hi = robot.lower, robot.upper
-    ptol = cfg.pos_tol * _CONVERGE_MARGIN
-    rtol = cfg.rot_tol * _CONVERGE_MARGIN
+    ptol = cfg.pos_tol * CONVERGE_MARGIN
+    rtol = cfg.rot_tol * CONVERGE_MARGIN
+    judge_rot = task.judges_rotation
     min_damping = 1e-6 if dtype == torch.float32 else 1e-10
 
     # Per-problem records, written when a problem stops or restarts. Slots past N are spare: once
@@ -216,24 +123,24 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
     idx = torch.arange(N, device=device)
     tgt = idx // S
     q = best_q[:N].clone()
-    R_des, p_des = poses[tgt, :3, :3], poses[tgt, :3, 3]
+    rows = task.take(tgt)  # the active problems' targets
     lam = torch.full((N,), cfg.init_damping, dtype=dtype, device=device)
     patience = torch.zeros(N, dtype=torch.long, device=device)
     age = torch.zeros(N, dtype=torch.long, device=device)  # iterations since the seed was drawn
     orig = torch.ones(N, dtype=torch.bool, device=device)  # still the slot's own seed, not a restart
-    e, J, pe, re = pose_residual(robot, q, R_des, p_des, weights, pos_only)
+    e, J, pe, re = evaluate_frame_task(robot, rows, q)
     cost = (e * e).sum(-1)
 
-    def fresh(R, p):
-        """New random seeds for targets ``(R, p)`` and their residuals: q, e, J, pos_err, rot_err, cost."""
-        q_new = restart_seeds(robot, len(R), cfg, generator)
-        e_n, J_n, pe_n, re_n = pose_residual(robot, q_new, R, p, weights, pos_only)
+    def fresh(targets: FrameTask):
+        """New random seeds for ``targets`` and their residuals: q, e, J, pos_err, rot_err, cost."""
+        q_new = restart_seeds(robot, targets.rows, cfg, generator)
+        e_n, J_n, pe_n, re_n = evaluate_frame_task(robot, targets, q_new)
         return q_new, e_n, J_n, pe_n, re_n, (e_n * e_n).sum(-1)
 
     def record(mask):
         """Keep the stopping problems' state as their best if it beats what they had."""
         ids = idx[mask]
-        sc = cfg.score(pe[mask], re[mask])
+        sc = task.score(pe[mask], re[mask], cfg.pos_tol, cfg.rot_tol)
         better = sc < best_score[ids]
         ids, sel = ids[better], torch.nonzero(mask)[:, 0][better]
         best_q[ids], best_pe[ids], best_re[ids], best_score[ids] = q[sel], pe[sel], re[sel], sc[better]
@@ -241,7 +148,7 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
 
     for it in range(cfg.max_iters + 1):
         conv = pe <= ptol
-        if not pos_only:
+        if judge_rot:
             conv &= re <= rtol
         solved[tgt[conv]] = True
         stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~torch.isfinite(cost))
@@ -256,14 +163,14 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             record(stop)
         if restart is not None and bool(restart.any()):
             r = torch.nonzero(restart)[:, 0]
-            q[r], e[r], J[r], pe[r], re[r], cost[r] = fresh(R_des[r], p_des[r])
+            q[r], e[r], J[r], pe[r], re[r], cost[r] = fresh(rows.take(r))
             lam[r], patience[r], age[r], orig[r] = cfg.init_damping, 0, 0, False
             stop &= ~restart
         if last:
             break
         keep = ~stop
         if not bool(keep.all()):
-            idx, tgt, q, R_des, p_des = idx[keep], tgt[keep], q[keep], R_des[keep], p_des[keep]
+            idx, tgt, q, rows = idx[keep], tgt[keep], q[keep], rows.take(keep)
             lam, patience, age, orig, e, J, pe, re, cost = (
                 lam[keep], patience[keep], age[keep], orig[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep]
             )
@@ -276,10 +183,10 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             new_idx = torch.arange(next_spare, next_spare + k, device=device)
             next_spare += k
             slot_target[new_idx] = new_tgt
-            R_new, p_new = poses[new_tgt, :3, :3], poses[new_tgt, :3, 3]
-            q_new, e_n, J_n, pe_n, re_n, cost_n = fresh(R_new, p_new)
+            new_rows = task.take(new_tgt)
+            q_new, e_n, J_n, pe_n, re_n, cost_n = fresh(new_rows)
             idx, tgt, q = torch.cat([idx, new_idx]), torch.cat([tgt, new_tgt]), torch.cat([q, q_new])
-            R_des, p_des = torch.cat([R_des, R_new]), torch.cat([p_des, p_new])
+            rows = rows.cat(new_rows)
             lam = torch.cat([lam, torch.full((k,), cfg.init_damping, dtype=dtype, device=device)])
             patience, age = torch.cat([patience, patience.new_zeros(k)]), torch.cat([age, age.new_zeros(k)])
             orig = torch.cat([orig, orig.new_zeros(k)])
@@ -289,18 +196,13 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
         age += 1
 
         damping = lam * cost + min_damping  # vanishes with the error: Gauss-Newton near a solution
-        dq = damped_step(J, e, damping)
         # Joints on a limit that the step would push out are held (their columns dropped), so the
         # others still move instead of the projected step stalling.
-        blocked = ((q <= lo) & (dq < 0)) | ((q >= hi) & (dq > 0))
-        rows = torch.nonzero(blocked.any(-1))[:, 0]
-        if rows.numel():
-            free = (~blocked[rows]).to(dtype)[:, None, :]
-            dq[rows] = damped_step(J[rows] * free, e[rows], damping[rows])
+        dq = held_step(J, e, damping, q, lo, hi)
         big = dq.abs().amax(-1, keepdim=True)
         dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
         q_t = torch.minimum(torch.maximum(q + dq, lo), hi)
-        e_t, J_t, pe_t, re_t = pose_residual(robot, q_t, R_des, p_des, weights, pos_only)
+        e_t, J_t, pe_t, re_t = evaluate_frame_task(robot, rows, q_t)
         cost_t = (e_t * e_t).sum(-1)
 
         accept = cost_t < cost
@@ -328,4 +230,4 @@ def _lm_solve(robot, poses, q0, cfg: SolveConfig, generator) -> LMOutput:
             dst, src = (torch.tensor(list(m), device=device) for m in (moves.keys(), moves.values()))
             best_q[dst], best_pe[dst], best_re[dst] = best_q[src], best_pe[src], best_re[src]
             best_orig[dst] = False  # a spare problem's random draw
-    return LMOutput.from_best(best_q[:N], best_pe[:N], best_re[:N], iterations, cfg, S, best_orig[:N])
+    return LMOutput.from_best(best_q[:N], best_pe[:N], best_re[:N], iterations, cfg, task, S, best_orig[:N])

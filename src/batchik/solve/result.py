@@ -43,6 +43,10 @@ class IKResult:
         near_singular: ``(B,)`` bool, ``q`` is near a singularity: the smallest singular value of
             the geometric Jacobian there is below ``batchik.diagnostics.NEAR_SINGULAR_THRESHOLD``
             (see :func:`batchik.diagnostics.diagnose` for the measures).
+        task: the target kind that ``success``, ``pos_err`` and ``rot_err`` refer to, as plain
+            values (``FrameTask.describe()``: ``{"kind": "pose" | "position" | "free_axis" |
+            "bounds", ...}``); for a free axis ``rot_err`` is the angle between the axes, for
+            bounds both errors are the largest excess outside the box.
     """
 
     q: torch.Tensor
@@ -60,6 +64,7 @@ class IKResult:
     config: SolveConfig
     timings: dict[str, float] = field(default_factory=dict)
     near_singular: torch.Tensor | None = None
+    task: dict = field(default_factory=lambda: {"kind": "pose"})
 
     @property
     def success_rate(self) -> float:

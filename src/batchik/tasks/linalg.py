@@ -1,0 +1,163 @@
+"""The linear algebra every solver step shares, written once: damped least squares, the damped
+pseudo-inverse, the null-space projector and the mask of joints held on a limit.
+
+Batched over the leading dimension ``N``; ``J (N, m, n)`` is a task Jacobian (m task rows, n
+joints), ``e (N, m)`` its residual. Every function runs unchanged on CPU and CUDA, in float32 and
+float64, and is plain torch (differentiable where that means anything).
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["spd_solve", "damped_step", "pseudo_inverse", "null_space_projector", "held_joints", "held_step"]
+
+
+def spd_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Solve ``A x = b`` for symmetric positive definite ``A (N, n, n)``; ``b (N, n)`` -> ``(N, n)``
+    or ``b (N, n, k)`` -> ``(N, n, k)``.
+
+    Cholesky, unrolled over the small ``n`` with every entry a batch vector: for many tiny systems
+    this is several times faster on the CPU than batched LAPACK calls, and it runs unchanged on
+    CUDA. A pivot that is not positive (a singular ``A``) is clamped to the dtype's smallest normal
+    number instead of failing: the caller's damping keeps ``A`` definite.
+    """
+    n = A.shape[-1]
+    tiny = torch.finfo(A.dtype).tiny
+    if b.ndim == 3:  # several right-hand sides: every entry of L a column (N, 1) against (N, k)
+        A = A[..., None]
+    L: list[list[torch.Tensor]] = [[] for _ in range(n)]  # L[i][j], j <= i
+    inv_diag = []
+    for j in range(n):
+        s = A[:, j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        inv = torch.rsqrt(s.clamp_min(tiny))
+        inv_diag.append(inv)
+        L[j].append(s * inv)  # sqrt(s)
+        for i in range(j + 1, n):
+            s = A[:, i, j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            L[i].append(s * inv)
+    y = []
+    for i in range(n):  # L y = b
+        s = b[:, i]
+        for k in range(i):
+            s = s - L[i][k] * y[k]
+        y.append(s * inv_diag[i])
+    x: list[torch.Tensor] = [torch.empty(0)] * n
+    for i in reversed(range(n)):  # L^T x = y
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - L[k][i] * x[k]
+        x[i] = s * inv_diag[i]
+    return torch.stack(x, dim=1)
+
+
+def _damped_normal(J: torch.Tensor, damping: torch.Tensor) -> tuple[torch.Tensor, bool]:
+    """The smaller damped normal matrix of ``J (N, m, n)``: ``J J^T + d I`` (m x m, returns True)
+    when ``n >= m``, else ``J^T J + d I`` (n x n, False); both give the same damped inverse."""
+    m, n = J.shape[-2:]
+    A = J @ J.transpose(1, 2) if n >= m else J.transpose(1, 2) @ J
+    A.diagonal(dim1=1, dim2=2).add_(damping[:, None])
+    return A, n >= m
+
+
+def damped_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor) -> torch.Tensor:
+    """The Levenberg step ``dq (N, n)`` minimising ``|e + J dq|^2 + damping |dq|^2``.
+
+    ``J (N, m, n)``, ``e (N, m)``, ``damping (N,)`` [units of ``J^2``]. Equal to
+    ``-pseudo_inverse(J, damping) @ e``, without forming the inverse; solves an ``min(m, n)``-sized
+    system. A residual too large for the dtype gives a non-finite step: callers reject a trial
+    whose error is not lower, which a NaN never is.
+    """
+    A, row_form = _damped_normal(J, damping)
+    Jt = J.transpose(1, 2)
+    if row_form:
+        return -(Jt @ spd_solve(A, e)[..., None])[..., 0]
+    return -spd_solve(A, (Jt @ e[..., None])[..., 0])
+
+
+def pseudo_inverse(J: torch.Tensor, damping: float | torch.Tensor, rcond: float | None = None) -> torch.Tensor:
+    """The damped pseudo-inverse ``P (N, n, m)`` of ``J (N, m, n)``: ``J^T (J J^T + damping I)^-1``.
+
+    ``damping`` (a number or ``(N,)``) > 0 uses the Cholesky forms of :func:`damped_step`. With
+    ``damping == 0`` it is the Moore-Penrose inverse from an SVD, singular values below
+    ``rcond * s_max`` counted as zero (default ``rcond``: 1e-10 in float64, 1e-5 in float32).
+    """
+    N, m, n = J.shape
+    if isinstance(damping, torch.Tensor) or damping > 0:
+        d = damping if isinstance(damping, torch.Tensor) else torch.full((N,), float(damping), dtype=J.dtype, device=J.device)
+        A, row_form = _damped_normal(J, d)
+        Jt = J.transpose(1, 2)
+        if row_form:
+            return Jt @ spd_solve(A, torch.eye(m, dtype=J.dtype, device=J.device).expand(N, m, m))
+        return spd_solve(A, Jt)
+    if rcond is None:
+        rcond = 1e-10 if J.dtype == torch.float64 else 1e-5
+    U, s, Vh = torch.linalg.svd(J, full_matrices=False)  # (N, m, r), (N, r), (N, r, n)
+    kept = s > rcond * s[:, :1]
+    inv = torch.where(kept, 1 / torch.where(kept, s, torch.ones_like(s)), torch.zeros_like(s))
+    return Vh.transpose(1, 2) @ (inv[..., None] * U.transpose(1, 2))
+
+
+def null_space_projector(J: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+    """``N = I - P J`` ``(N, n, n)``: joint motions ``N z`` that leave the task ``J (N, m, n)`` still to
+    first order, for ``P (N, n, m)`` a pseudo-inverse of ``J`` (:func:`pseudo_inverse`; undamped it
+    is the orthogonal projector onto the null space of ``J``)."""
+    n = J.shape[-1]
+    return torch.eye(n, dtype=J.dtype, device=J.device) - P @ J
+
+
+def held_joints(
+    q: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    motion: torch.Tensor | None = None,
+    tol: torch.Tensor | float = 0.0,
+) -> torch.Tensor:
+    """``(..., n)`` bool: the joints of ``q (..., n)`` on a limit (within ``tol``) that are held.
+
+    With ``motion (..., n)`` (a step or a velocity), only those it would push outwards are held (the
+    solvers' active set); without it, every joint on a limit (zero sensitivity at a solution).
+    Unbounded joints (``inf`` limits) are never held.
+    """
+    at_lo = q <= lower + tol
+    at_hi = q >= upper - tol
+    if motion is None:
+        return at_lo | at_hi
+    return (at_lo & (motion < 0)) | (at_hi & (motion > 0))
+
+
+def held_step(
+    J: torch.Tensor,
+    e: torch.Tensor,
+    damping: torch.Tensor,
+    q: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    rounds: int = 1,
+) -> torch.Tensor:
+    """:func:`damped_step` with the joints on a limit that it would push outwards held.
+
+    A held joint's column of ``J`` is dropped and the step solved again, so the other joints take
+    over its share instead of the clamped step stalling; ``rounds`` re-solves (each may hold more
+    joints; the polish uses ``n`` of them for the exact active set, the batched LM one). Held joints
+    get a zero step. Shapes as in :func:`damped_step`, ``q (N, n)``, limits ``(n,)``.
+    """
+    dq = damped_step(J, e, damping)
+    held = held_joints(q, lower, upper, dq)
+    for r in range(rounds):
+        rows = torch.nonzero(held.any(-1))[:, 0]
+        if rows.numel() == 0:
+            break
+        free = ~held[rows]
+        dq[rows] = damped_step(J[rows] * free.to(J.dtype)[:, None, :], e[rows], damping[rows])
+        if r + 1 == rounds:
+            break
+        more = held_joints(q[rows], lower, upper, dq[rows]) & free
+        if not bool(more.any()):
+            break
+        held[rows] |= more
+    return dq
