@@ -11,6 +11,11 @@ end-frame origin, rows 3-5 the angular velocity, both in base-frame axes; column
 The chain is evaluated with every joint axis turned onto its local z (see
 ``robots.ChainConstants``), so a joint costs a constant 3x3 product and a two-column rotation.
 FK and Jacobian are plain differentiable torch code.
+
+Locked and mimic joints: the chain is evaluated on ``robot.expand(q)`` (``n_chain`` joints) and
+the Jacobian's columns are folded onto the variables, ``J = J_chain @ robot.chain_map``
+(``(..., 6, dof)``), so callers only ever see the variables. Without locked or mimic joints both
+steps are skipped.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from __future__ import annotations
 import torch
 
 from .errors import InputError, InputTypeError
-from .robots import Robot
+from .robots import Robot, chain_values
 
 __all__ = ["fk", "jacobian", "fk_and_jacobian"]
 
@@ -42,15 +47,16 @@ def check_q(robot: Robot, q: object, name: str = "q") -> torch.Tensor:
 
 
 def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool):
-    """``R (N, 3, 3)``, ``p (N, 3)`` of the end frame and, if asked, the joint axes and origins."""
-    frames = robot.constants.frames  # (dof + 1, 4, 4)
+    """``R (N, 3, 3)``, ``p (N, 3)`` of the end frame and, if asked, the joint axes and origins,
+    for the chain joints ``q (N, n_chain)``."""
+    frames = robot.constants.frames  # (n_chain + 1, 4, 4)
     prismatic = robot.constants.prismatic_flags
     n = q.shape[0]
     R = frames[0, :3, :3].expand(n, 3, 3)
     p = frames[0, :3, 3].expand(n, 3)
     cos, sin = torch.cos(q), torch.sin(q)  # (N, dof), all joints at once
     axes, origins = [], []
-    for i in range(robot.dof):
+    for i in range(len(prismatic)):
         z = R[:, :, 2]
         if with_jacobian:
             axes.append(z)
@@ -75,22 +81,23 @@ def _pose(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
 
 
 def _lwa_jacobian(robot: Robot, p_ee, axes, origins) -> torch.Tensor:
-    z = torch.stack(axes, dim=-1)  # (N, 3, dof)
-    o = torch.stack(origins, dim=-1)  # (N, 3, dof)
+    z = torch.stack(axes, dim=-1)  # (N, 3, n_chain)
+    o = torch.stack(origins, dim=-1)  # (N, 3, n_chain)
     lin = torch.cross(z, p_ee[:, :, None] - o, dim=1)
     ang = z
     if any(robot.constants.prismatic_flags):
-        pris = robot.constants.prismatic  # (dof,)
+        pris = robot.constants.prismatic  # (n_chain,)
         lin = torch.where(pris, z, lin)
         ang = torch.where(pris, torch.zeros_like(z), z)
-    return torch.cat([lin, ang], dim=1)  # (N, 6, dof)
+    J = torch.cat([lin, ang], dim=1)  # (N, 6, n_chain)
+    return J if robot.chain_is_identity else J @ robot.chain_map  # (N, 6, dof)
 
 
 def fk(robot: Robot, q: torch.Tensor) -> torch.Tensor:
     """End-frame poses ``(..., 4, 4)`` in the base frame, for ``q (..., dof)``."""
     q = check_q(robot, q)
     batch = q.shape[:-1]
-    R, p, _, _ = _forward(robot, q.reshape(-1, robot.dof), with_jacobian=False)
+    R, p, _, _ = _forward(robot, chain_values(robot, q.reshape(-1, robot.dof)), with_jacobian=False)
     return _pose(R, p).reshape(*batch, 4, 4)
 
 
@@ -103,7 +110,7 @@ def fk_and_jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_ali
     if frame not in ("local_world_aligned", "local"):
         raise InputError(f"frame: expected 'local_world_aligned' or 'local', got {frame!r}")
     batch = q.shape[:-1]
-    R, p, axes, origins = _forward(robot, q.reshape(-1, robot.dof), with_jacobian=True)
+    R, p, axes, origins = _forward(robot, chain_values(robot, q.reshape(-1, robot.dof)), with_jacobian=True)
     J = _lwa_jacobian(robot, p, axes, origins)
     if frame == "local":
         Rt = R.transpose(1, 2)

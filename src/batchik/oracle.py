@@ -6,6 +6,11 @@ read and written through index maps (``buildReducedModel`` is not used: it fails
 a link and a joint share a name, as in the SO-ARM100). Continuous joints, which Pinocchio stores as ``(cos, sin)``
 (``nq = 2``, ``nv = 1``), are converted here: callers only ever see one angle per joint.
 
+Locked and mimic joints: the model is built as Pinocchio's plain URDF parser does by default
+(``mimic=False``), a mimic follower being an independent joint. ``to_pinocchio`` writes every
+chain joint from ``robot.expand(q)`` in float64 (locked values and followers included) and the
+off-chain leaders from ``q``; Jacobians are folded onto the variables with :meth:`Oracle.fold`.
+
 Poses are expressed in the robot's base link: ``baseMf = oMbase^-1 oMf``, where ``oMbase`` is
 constant because no joint above the base is a variable.
 """
@@ -55,8 +60,16 @@ class Oracle:
         # reduced model, without buildReducedModel's trouble with links named like joints.
         self.model = pin.buildModelFromXML(robot.urdf_xml)
         self.data = self.model.createData()
+        src = robot.source or robot
+        self._plain_map = robot.chain_is_identity
+        self._map = src.chain_map.double().cpu().numpy()  # (n_chain, dof), float64 exactly
+        self._offset = src.chain_offset.double().cpu().numpy()
+        # Written joints: the chain's, then the variables off the chain (leaders of chain followers).
+        self._off_chain = np.array([i for i, n in enumerate(robot.joint_names) if n not in robot.chain_joint_names],
+                                   dtype=int)
+        written = [*robot.chain_joint_names, *(robot.joint_names[i] for i in self._off_chain)]
         idx_q, idx_v, unbounded = [], [], []
-        for name in robot.joint_names:
+        for name in written:
             if not self.model.existJointName(name):
                 raise RobotError(f"robot: Pinocchio's model of {robot.name} lacks the joint {name!r}")
             joint = self.model.joints[self.model.getJointId(name)]
@@ -65,8 +78,11 @@ class Oracle:
             idx_q.append(joint.idx_q)
             idx_v.append(joint.idx_v)
             unbounded.append(joint.nq == 2)
+        n_chain = len(robot.chain_joint_names)
+        pos = {n: k for k, n in enumerate(written)}
+        self._var_at = np.array([pos[n] for n in robot.joint_names], dtype=int)  # variable -> written joint
         self._idx_q = np.array(idx_q)
-        self._idx_v = np.array(idx_v)
+        self._idx_v = np.array(idx_v)[:n_chain]  # the chain's velocity columns
         self._unbounded = np.array(unbounded, dtype=bool)
         self._plain = ~self._unbounded
         self._iq_plain = self._idx_q[self._plain]
@@ -81,13 +97,21 @@ class Oracle:
         pin.forwardKinematics(self.model, self.data, self._q_ref)
         pin.updateFramePlacements(self.model, self.data)
         self.oMbase = self.data.oMf[self.base_id].copy()
+        above_base = set(self.model.supports[self.model.frames[self.base_id].parentJoint])
+        for i in self._off_chain:  # writing it would move the base, which is held constant
+            if self.model.getJointId(robot.joint_names[i]) in above_base:
+                raise RobotError(f"robot: the mimic leader {robot.joint_names[i]!r} is above the base {robot.base!r}")
         self.lower = np.array(robot.lower64)
         self.upper = np.array(robot.upper64)
         self._Rbase_t = self.oMbase.rotation.T.copy()
 
     # ----- configuration conversion -------------------------------------------------------
     def to_pinocchio(self, q: np.ndarray) -> np.ndarray:
-        """``(dof,)`` one angle per joint -> Pinocchio's ``(nq,)`` (``cos, sin`` for continuous)."""
+        """``(dof,)`` one angle per variable -> Pinocchio's ``(nq,)`` (``cos, sin`` for continuous):
+        every chain joint from ``expand(q)`` (float64), the off-chain leaders from ``q``."""
+        q = np.asarray(q, dtype=np.float64)
+        if not self._plain_map:
+            q = np.concatenate([self._map @ q + self._offset, q[self._off_chain]])
         out = self._q_ref.copy()
         out[self._iq_plain] = q[self._plain]
         if self._n_unbounded:
@@ -97,10 +121,17 @@ class Oracle:
         return out
 
     def from_pinocchio(self, qp: np.ndarray) -> np.ndarray:
-        """Pinocchio's ``(nq,)`` -> ``(dof,)`` one angle per joint."""
+        """Pinocchio's ``(nq,)`` -> ``(dof,)`` one angle per variable (read from its own joint)."""
         return np.array(
-            [math.atan2(qp[iq + 1], qp[iq]) if unb else qp[iq] for iq, unb in zip(self._idx_q, self._unbounded)]
+            [math.atan2(qp[iq + 1], qp[iq]) if unb else qp[iq]
+             for iq, unb in zip(self._idx_q[self._var_at], self._unbounded[self._var_at])]
         )
+
+    def fold(self, J: np.ndarray) -> np.ndarray:
+        """A model Jacobian ``(6, nv)`` -> the variables' ``(6, dof)``: ``J[:, chain] @ chain_map``
+        in float64 (the chain's columns, when nothing is locked or mimicked)."""
+        J = J[:, self._idx_v]
+        return J if self._plain_map else J @ self._map
 
     # ----- kinematics -----------------------------------------------------------------------
     def _placement(self, q: np.ndarray) -> pin.SE3:
@@ -123,7 +154,7 @@ class Oracle:
             J = pin.computeFrameJacobian(
                 self.model, self.data, self.to_pinocchio(x), self.ee_id, pin.LOCAL_WORLD_ALIGNED
             )
-            J = J[:, self._idx_v]
+            J = self.fold(J)
             rows.append(np.vstack([self._Rbase_t @ J[:3], self._Rbase_t @ J[3:]]))
         out = np.stack(rows) if rows else np.zeros((0, 6, self.robot.dof))
         return out.reshape(*q.shape[:-1], 6, self.robot.dof)
@@ -210,14 +241,14 @@ class Oracle:
             err = np.concatenate([f.translation - des.translation, np.zeros(3)])
             if not jac:
                 return err
-            J = pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL_WORLD_ALIGNED)[:, self._idx_v]
+            J = self.fold(pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL_WORLD_ALIGNED))
             Jp = np.vstack([self._Rbase_t @ J[:3], np.zeros((3, J.shape[1]))])
             return err, Jp
         dMf = des.actInv(f)
         err = pin.log6(dMf).vector * w
         if not jac:
             return err
-        J = pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL)[:, self._idx_v]
+        J = self.fold(pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL))
         return err, (pin.Jlog6(dMf) @ J) * w[:, None]
 
     def judge(

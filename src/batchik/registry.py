@@ -69,6 +69,10 @@ BUNDLED_ROBOTS: dict[str, RobotSpec] = {
                   description="Rethink Baxter, left arm (7-DoF)"),
         RobotSpec("baxter_right_arm", "baxter_description/urdf/baxter.urdf", "right_gripper",
                   description="Rethink Baxter, right arm (7-DoF)"),
+        RobotSpec("pr2_right_finger", "pr2_description/urdf/pr2.urdf", "r_gripper_r_finger_tip_link",
+                  base="torso_lift_link",
+                  description="PR2 right arm to the right finger tip, 8-DoF: 7 arm joints + the gripper "
+                              "r_gripper_l_finger_joint (off the chain), which the two finger joints mimic"),
     ]
 }
 

@@ -2,10 +2,19 @@
 
 A :class:`Robot` is one serial chain from a base link to an end frame inside a URDF, which may be
 a tree (a humanoid, a mobile manipulator): only the movable joints on the path between the two
-links are variables, in path order. Its kinematic constants are read once in float64 from the
-URDF and kept in two equal forms: a pytorch-kinematics ``SerialChain`` (``robot.chain``, for
-interoperability) and a compact list of per-joint constant transforms that ``batchik.kinematics``
-evaluates fast (see :class:`ChainConstants`).
+links drive it. Its kinematic constants are read once in float64 from the URDF and kept in two
+equal forms: a pytorch-kinematics ``SerialChain`` (``robot.chain``, for interoperability) and a
+compact list of per-joint constant transforms that ``batchik.kinematics`` evaluates fast (see
+:class:`ChainConstants`).
+
+Variables and chain joints. The chain's movable joints (``robot.chain_joint_names``, path order)
+are not all variables: a locked joint is a constant, and a mimic follower (URDF ``<mimic
+joint= multiplier= offset=>``) is ``multiplier * leader + offset``, its leader being the variable
+(also when the leader itself is not on the chain, as for the PR2's finger tips; chains of mimics
+resolve to the root leader). The variables ``robot.joint_names`` (the order of ``q``) give the
+chain joints through one linear map, ``q_chain = q @ chain_map.T + chain_offset``
+(:meth:`Robot.expand`). A joint whose limits have zero range (``lower == upper``) is locked at
+that value when the robot is loaded.
 """
 
 from __future__ import annotations
@@ -14,13 +23,16 @@ import copy
 import functools
 import io
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import torch
 
-from .errors import FrameNotFoundError, InputError, InputTypeError, URDFError, UnsupportedJointError
+from .checks import check_number
+from .errors import FrameNotFoundError, InputError, InputTypeError, URDFError, UnsupportedJointError, close_names
 from .registry import example_robot_data_dir, robot_spec
 
 __all__ = ["Robot", "ChainConstants", "load_robot"]
@@ -34,10 +46,11 @@ class ChainConstants:
 
     ``T_base_ee(q) = F[0] M(q_0) F[1] M(q_1) ... M(q_{n-1}) F[n]`` where ``M`` is a rotation about
     z (revolute, continuous) or a translation along z (prismatic). Fixed joints are folded in.
+    ``q`` here are the chain joints (``robot.chain_joint_names``, ``n = n_chain``), not the variables.
 
     Attributes:
-        frames: ``(dof + 1, 4, 4)`` the constant transforms ``F``.
-        prismatic: ``(dof,)`` bool, True where the joint translates.
+        frames: ``(n_chain + 1, 4, 4)`` the constant transforms ``F``.
+        prismatic: ``(n_chain,)`` bool, True where the joint translates.
     """
 
     frames: torch.Tensor
@@ -65,15 +78,33 @@ class Robot:
         urdf_xml: the URDF text (the oracle builds its Pinocchio model from it).
         base: root link of the chain; poses are expressed in this frame.
         ee: end frame (a link name).
-        joint_names: ``(dof,)`` movable joints from base to ee; the order of ``q``.
-        joint_types: ``(dof,)`` ``"revolute"``, ``"continuous"`` or ``"prismatic"``.
-        lower, upper: ``(dof,)`` limits [rad or m]; ``-inf`` / ``inf`` for continuous joints. In
-            float32 they are the URDF's values rounded, possibly 1 ulp outside them; ``solve``
-            rounds its answers so they stay inside the exact limits.
-        lower64, upper64: the same limits exactly as the URDF gives them (float64), for the oracle.
-        velocity_limits: ``(dof,)`` [rad/s or m/s] from the URDF (``inf`` where absent).
+        joint_names: ``(dof,)`` the variables, the order of ``q``: the chain's movable joints that
+            are neither locked nor mimic followers, and the leaders of followers (a leader off the
+            chain sits where its first follower is), in path order.
+        joint_types: ``(dof,)`` ``"revolute"``, ``"continuous"`` or ``"prismatic"`` (a continuous
+            leader whose followers bound it, or that a non-integer multiplier drives, counts as
+            ``"revolute"``: it must not be wrapped).
+        lower, upper: ``(dof,)`` limits [rad or m]; ``-inf`` / ``inf`` for continuous joints. A
+            leader's limits are the intersection of its own and of every follower's mapped back
+            through ``(x - offset) / multiplier``, so that all of them hold. In float32 they are
+            the values rounded, possibly 1 ulp outside them; ``solve`` rounds its answers so they
+            stay inside the exact limits.
+        lower64, upper64: the same limits exactly (float64), for the oracle.
+        velocity_limits: ``(dof,)`` [rad/s or m/s] from the URDF (``inf`` where absent; a
+            leader's is the least of its own and every ``|v_follower / multiplier|``).
+        chain_joint_names: ``(n_chain,)`` the movable joints of the chain, base to ee (what
+            ``constants`` and ``chain`` evaluate).
+        chain_joint_types: ``(n_chain,)`` their URDF types.
+        chain_map, chain_offset: ``(n_chain, dof)`` and ``(n_chain,)``: ``q_chain = q @ chain_map.T
+            + chain_offset`` (a variable maps to itself, a follower to ``multiplier * leader +
+            offset``, a locked joint to its value) [rad, m].
+        locked: read-only mapping ``{chain joint name: value [rad or m]}`` of the locked joints,
+            those asked for (``load_robot(..., locked=)``, :meth:`lock`) and those of zero range.
+        mimic: read-only mapping ``{follower: (leader, multiplier, offset)}`` of the chain's mimic
+            joints, the leader resolved to the root of a chain of mimics.
         constants: the chain's constant transforms (see :class:`ChainConstants`).
-        chain: the same chain as a pytorch-kinematics ``SerialChain``.
+        chain: the same chain as a pytorch-kinematics ``SerialChain`` (of the chain joints: feed
+            it ``robot.expand(q)``).
         dtype, device: of every tensor above; ``robot.to(...)`` makes a copy elsewhere.
         source: the float64 CPU originals ``to()`` converts from, so that no conversion loses
             precision (a float32 robot turned float64 equals one loaded as float64).
@@ -91,11 +122,22 @@ class Robot:
     lower64: tuple[float, ...]
     upper64: tuple[float, ...]
     velocity_limits: torch.Tensor
+    chain_joint_names: tuple[str, ...]
+    chain_joint_types: tuple[str, ...]
+    chain_map: torch.Tensor
+    chain_offset: torch.Tensor
+    locked: Mapping[str, float]
+    mimic: Mapping[str, tuple[str, float, float]]
     constants: ChainConstants
     chain: object
     dtype: torch.dtype
     device: torch.device
     source: Robot | None = None
+
+    @property
+    def chain_is_identity(self) -> bool:
+        """True when nothing is locked or mimicked: the variables are the chain joints."""
+        return not self.locked and not self.mimic
 
     @property
     def dof(self) -> int:
@@ -108,10 +150,37 @@ class Robot:
         return torch.tensor([t == "continuous" for t in self.joint_types], device=self.device)
 
     def __repr__(self) -> str:
+        extra = ""
+        if self.locked:
+            extra += f", locked={dict(self.locked)}"
+        if self.mimic:
+            extra += f", mimic={ {f: m[0] for f, m in self.mimic.items()} }"
         return (
-            f"Robot({self.name!r}, dof={self.dof}, base={self.base!r}, ee={self.ee!r}, "
+            f"Robot({self.name!r}, dof={self.dof}, base={self.base!r}, ee={self.ee!r}{extra}, "
             f"dtype={self.dtype}, device={self.device})"
         )
+
+    def expand(self, q: torch.Tensor) -> torch.Tensor:
+        """The chain joints ``(..., n_chain)`` [rad, m] for the variables ``q (..., dof)``:
+        ``q @ chain_map.T + chain_offset`` (``q`` itself when nothing is locked or mimicked)."""
+        from .kinematics import check_q
+
+        return chain_values(self, check_q(self, q))
+
+    def lock(self, locked: Mapping[str, float]) -> Robot:
+        """A copy of this robot with the variables in ``locked`` (``{name: value [rad or m]}``)
+        held at those values; those already locked stay locked (locking a joint again at the same
+        value is allowed). A mimic follower cannot be locked: lock its leader.
+
+        Raises:
+            InputTypeError: ``locked`` is not a mapping of str to real numbers.
+            InputError: an unknown or follower name, a value outside the joint's limits or not
+                finite, another value for a joint already locked, or every variable locked.
+        """
+        values = _check_locked(self, locked)
+        if not values:
+            return self
+        return _lock_variables(self.source or self, values).to(self.dtype, self.device)
 
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> Robot:
         """A copy of this robot whose tensors have ``dtype`` and live on ``device``."""
@@ -124,6 +193,8 @@ class Robot:
             lower=src.lower.to(dtype=dtype, device=device),
             upper=src.upper.to(dtype=dtype, device=device),
             velocity_limits=src.velocity_limits.to(dtype=dtype, device=device),
+            chain_map=src.chain_map.to(dtype=dtype, device=device),
+            chain_offset=src.chain_offset.to(dtype=dtype, device=device),
             constants=src.constants.to(dtype, device),
             chain=copy.deepcopy(src.chain).to(dtype=dtype, device=str(device)),
             dtype=dtype,
@@ -178,6 +249,87 @@ class Robot:
         from .kinematics import jacobian
 
         return jacobian(self, q)
+
+
+def chain_values(robot: Robot, q: torch.Tensor) -> torch.Tensor:
+    """``q (..., dof)`` -> chain joints ``(..., n_chain)``, unchecked (see :meth:`Robot.expand`);
+    no product at all when nothing is locked or mimicked. Public-internal."""
+    if robot.chain_is_identity:
+        return q
+    return q @ robot.chain_map.T + robot.chain_offset
+
+
+def _check_locked(robot: Robot, locked: object) -> dict[str, float]:
+    """``locked`` checked against ``robot``'s variables: ``{name: float}`` of the new locks."""
+    if not isinstance(locked, Mapping):
+        raise InputTypeError(
+            f"locked: expected a mapping {{joint name: value [rad or m]}}, got {type(locked).__name__}",
+            argument="locked",
+        )
+    out: dict[str, float] = {}
+    for name, value in locked.items():
+        if not isinstance(name, str):
+            raise InputTypeError(f"locked: joint names must be str, got {name!r} ({type(name).__name__})",
+                                 argument="locked")
+        try:
+            v = check_number("locked", value)
+        except (InputError, InputTypeError) as exc:
+            raise type(exc)(f"locked: {name!r}: {str(exc).removeprefix('locked: ')}", argument="locked") from None
+        if name in robot.locked:
+            if v == robot.locked[name]:
+                continue  # already locked there
+            raise InputError(
+                f"locked: {name!r} is already locked at {robot.locked[name]!r}; a lock cannot be changed "
+                "(load the robot again to lock it elsewhere)", argument="locked",
+            )
+        if name in robot.mimic:
+            leader = robot.mimic[name][0]
+            raise InputError(
+                f"locked: {name!r} is a mimic joint following {leader!r}; lock the leader {leader!r} instead",
+                argument="locked",
+            )
+        if name not in robot.joint_names:
+            close = close_names(name, robot.joint_names)
+            hint = f"; close names: {', '.join(close)}" if close else ""
+            raise InputError(
+                f"locked: {name!r} is not a joint variable of {robot.name} ({robot.base} -> {robot.ee}){hint} "
+                f"(variables: {', '.join(robot.joint_names)})", argument="locked",
+            )
+        i = robot.joint_names.index(name)
+        lo, hi = robot.lower64[i], robot.upper64[i]
+        if not lo <= v <= hi:
+            raise InputError(f"locked: {name!r} = {v!r} is outside its limits [{lo!r}, {hi!r}]", argument="locked")
+        out[name] = v
+    if out and len(out) == robot.dof:
+        raise InputError(
+            f"locked: locks every variable of {robot.name} ({', '.join(robot.joint_names)}); "
+            "at least one must stay free", argument="locked",
+        )
+    return out
+
+
+def _lock_variables(src: Robot, values: dict[str, float]) -> Robot:
+    """The float64 CPU robot ``src`` with the variables ``values`` turned into constants (checked)."""
+    drop = [src.joint_names.index(n) for n in values]
+    keep = [i for i in range(src.dof) if i not in drop]
+    x = torch.tensor([values[n] for n in values], dtype=torch.float64)
+    offset = src.chain_offset + src.chain_map[:, drop] @ x
+    k = torch.tensor(keep, dtype=torch.long)
+    pick = lambda seq: tuple(seq[i] for i in keep)  # noqa: E731
+    return replace(
+        src,
+        joint_names=pick(src.joint_names),
+        joint_types=pick(src.joint_types),
+        lower=src.lower[k],
+        upper=src.upper[k],
+        lower64=pick(src.lower64),
+        upper64=pick(src.upper64),
+        velocity_limits=src.velocity_limits[k],
+        chain_map=src.chain_map[:, k].contiguous(),
+        chain_offset=offset,
+        locked=MappingProxyType({**src.locked, **values}),
+        source=None,
+    )
 
 
 def canonical_device(device: torch.device | str) -> torch.device:
@@ -365,6 +517,7 @@ def load_robot(
     *,
     dtype: torch.dtype = torch.float32,
     device: torch.device | str = "cpu",
+    locked: Mapping[str, float] | None = None,
 ) -> Robot:
     """Load a bundled robot by name (``batchik robots`` lists them) or any URDF file.
 
@@ -375,12 +528,16 @@ def load_robot(
         base: root link of the chain; the bundled default or the URDF's root link.
         dtype: ``torch.float32`` or ``torch.float64`` for the robot's tensors.
         device: where they live (``"cpu"``, ``"cuda"``, ``"cuda:1"``...).
+        locked: ``{joint name: value [rad or m]}`` variables to hold fixed (see
+            :meth:`Robot.lock`); joints of zero range (``lower == upper``) are locked anyway.
 
     Raises:
         UnknownRobotError: neither a bundled name nor an existing file (close names are listed).
         FrameNotFoundError: ``ee`` or ``base`` is not a link (close names are listed).
-        URDFError: the file is malformed, or ``base`` is not an ancestor of ``ee``.
-        UnsupportedJointError: the chain holds a mimic, floating or planar joint.
+        URDFError: the file is malformed, ``base`` is not an ancestor of ``ee``, a mimic leader's
+            limits and its followers' have no value in common, or every joint has zero range.
+        UnsupportedJointError: the chain holds a floating or planar joint (or a mimic of one).
+        InputError, InputTypeError: a bad ``locked`` (see :meth:`Robot.lock`).
     """
     _check_dtype(dtype)
     if not isinstance(robot, (str, Path)):
@@ -406,7 +563,8 @@ def load_robot(
     if not isinstance(ee, str):
         raise InputTypeError(f"ee: expected a link name (str), got {type(ee).__name__}")
     joints = _chain_path(urdf, base, ee, str(urdf_path))
-    return _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device)
+    robot = _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf)
+    return robot if locked is None else robot.lock(locked)
 
 
 def _root_link(urdf, source: str) -> str:
@@ -432,20 +590,58 @@ def _deepest_link(urdf) -> str:
     return depth(_root_link(urdf, "the URDF"))[1]
 
 
-def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device) -> Robot:
-    names, types, lower, upper, vel, axes = [], [], [], [], [], []
+def _root_leader(urdf, j, source: str) -> tuple[object, float, float]:
+    """The joint that ``j`` (a mimic follower) finally follows, and the composed ``multiplier``
+    and ``offset``: ``q_j = multiplier * q_leader + offset``."""
+    joints = {x.name: x for x in urdf.robot.joints}
+    mult, off, seen, cur = 1.0, 0.0, [j.name], j
+    while cur.mimic is not None:
+        m = 1.0 if cur.mimic.multiplier is None else float(cur.mimic.multiplier)
+        o = 0.0 if cur.mimic.offset is None else float(cur.mimic.offset)
+        if not (math.isfinite(m) and math.isfinite(o)) or m == 0.0:
+            raise URDFError(f"urdf: joint {cur.name!r} of {source} has <mimic multiplier={m} offset={o}>; "
+                            "wanted finite values and a non-zero multiplier")
+        mult, off = mult * m, mult * o + off  # q_cur = m q_next + o, composed into q_j
+        nxt = joints.get(cur.mimic.joint)
+        if nxt is None:
+            raise URDFError(f"urdf: joint {cur.name!r} of {source} mimics {cur.mimic.joint!r}, which is not a joint")
+        if nxt.name in seen:
+            raise URDFError(f"urdf: the mimic joints {seen} of {source} follow each other in a cycle")
+        seen.append(nxt.name)
+        cur = nxt
+    if cur.type not in ("revolute", "continuous", "prismatic"):
+        raise UnsupportedJointError(f"urdf: joint {j.name!r} mimics {cur.name!r} of type {cur.type!r}; "
+                                    "a leader must be revolute, continuous or prismatic")
+    return cur, mult, off
+
+
+def _own_limits(j) -> tuple[float, float, float]:
+    """``lower, upper, velocity`` of one movable URDF joint (continuous: infinite limits)."""
+    if j.type == "continuous":
+        lo, hi = -math.inf, math.inf
+    else:
+        if j.limit is None or j.limit.lower is None or j.limit.upper is None:
+            raise URDFError(f"urdf: {j.type} joint {j.name!r} has no <limit lower= upper=>")
+        lo, hi = float(j.limit.lower), float(j.limit.upper)
+        if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+            raise URDFError(f"urdf: joint {j.name!r} has limits [{lo}, {hi}]; wanted finite lower <= upper")
+    v = j.limit.velocity if j.limit is not None and j.limit.velocity else math.inf
+    return lo, hi, float(v)
+
+
+def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf=None) -> Robot:
+    chain_names, chain_types, axes = [], [], []
     frames = [np.eye(4)]  # F[0], accumulated as we walk
     prismatic = []
+    # Variables in order of the first chain joint they drive: name -> [type, lo, hi, vel, integral]
+    variables: dict[str, list] = {}
+    drive: list[tuple[str, float, float]] = []  # per chain joint: (variable, multiplier, offset)
+    mimic: dict[str, tuple[str, float, float]] = {}
     for j in joints:
         if j.type not in _SUPPORTED:
             raise UnsupportedJointError(
                 f"urdf: joint {j.name!r} is of type {j.type!r} on the chain {base!r} -> {ee!r}; "
                 f"supported: {', '.join(_SUPPORTED)}"
-            )
-        if j.mimic is not None and j.type != "fixed":
-            raise UnsupportedJointError(
-                f"urdf: joint {j.name!r} on the chain {base!r} -> {ee!r} mimics {j.mimic.joint!r}; "
-                "mimic joints inside the chain are not supported"
             )
         origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
         frames[-1] = frames[-1] @ origin
@@ -456,32 +652,53 @@ def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device) -> R
         if not np.isfinite(norm) or norm < 1e-9:
             raise URDFError(f"urdf: joint {j.name!r} has a zero or invalid axis {axis.tolist()}")
         axis = axis / norm
-        if j.type == "continuous":
-            lo, hi = -math.inf, math.inf
+        lo, hi, v = _own_limits(j)
+        if j.mimic is None:
+            leader, mult, off = j, 1.0, 0.0
         else:
-            if j.limit is None or j.limit.lower is None or j.limit.upper is None:
-                raise URDFError(f"urdf: {j.type} joint {j.name!r} has no <limit lower= upper=>")
-            lo, hi = float(j.limit.lower), float(j.limit.upper)
-            if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
-                raise URDFError(f"urdf: joint {j.name!r} has limits [{lo}, {hi}]; wanted finite lower <= upper")
-        v = j.limit.velocity if j.limit is not None and j.limit.velocity else math.inf
+            leader, mult, off = _root_leader(urdf, j, str(urdf_path))
+            mimic[j.name] = (leader.name, mult, off)
+        if leader.name not in variables:
+            variables[leader.name] = [leader.type, *_own_limits(leader), True]
+        var = variables[leader.name]
+        if j is not leader:
+            # the follower's limits, mapped back onto the leader: both must hold
+            a, b = (lo - off) / mult, (hi - off) / mult
+            var[1], var[2] = max(var[1], min(a, b)), min(var[2], max(a, b))
+            var[3] = min(var[3], abs(v / mult))
+            var[4] = var[4] and j.type == "continuous" and float(mult).is_integer()
+            if var[1] > var[2]:
+                raise URDFError(
+                    f"urdf: joint {leader.name!r} cannot keep its mimic follower {j.name!r} inside its "
+                    f"limits [{lo}, {hi}]: no value of {leader.name!r} satisfies both"
+                )
+        drive.append((leader.name, mult, off))
         A = _homog(_rotation_z_to(axis))
         frames[-1] = frames[-1] @ A
         frames.append(A.T.copy())
-        names.append(j.name)
-        types.append(j.type)
-        lower.append(lo)
-        upper.append(hi)
-        vel.append(float(v))
+        chain_names.append(j.name)
+        chain_types.append(j.type)
         axes.append(axis)
         prismatic.append(j.type == "prismatic")
-    if not names:
+    if not chain_names:
         raise URDFError(f"urdf: no movable joint between base {base!r} and ee {ee!r}")
+    names = list(variables)
+    types = []
+    for n in names:  # a continuous leader that must not be wrapped is a revolute joint without limits
+        t, lo, hi, _, integral = variables[n]
+        types.append("revolute" if t == "continuous" and not (integral and math.isinf(lo) and math.isinf(hi)) else t)
+    chain_map = torch.zeros(len(chain_names), len(names), dtype=torch.float64)
+    chain_offset = torch.zeros(len(chain_names), dtype=torch.float64)
+    for i, (n, mult, off) in enumerate(drive):
+        chain_map[i, names.index(n)] = mult
+        chain_offset[i] = off
     constants = ChainConstants(
         frames=torch.tensor(np.stack(frames), dtype=torch.float64),
         prismatic=torch.tensor(prismatic, dtype=torch.bool),
     )
     chain = _build_pk_chain(joints, base, ee, list(axes))
+    lower = [variables[n][1] for n in names]
+    upper = [variables[n][2] for n in names]
     robot = Robot(
         name=name,
         urdf_path=urdf_path,
@@ -494,12 +711,26 @@ def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device) -> R
         upper=torch.tensor(upper, dtype=torch.float64),
         lower64=tuple(lower),
         upper64=tuple(upper),
-        velocity_limits=torch.tensor(vel, dtype=torch.float64),
+        velocity_limits=torch.tensor([variables[n][3] for n in names], dtype=torch.float64),
+        chain_joint_names=tuple(chain_names),
+        chain_joint_types=tuple(chain_types),
+        chain_map=chain_map,
+        chain_offset=chain_offset,
+        locked=MappingProxyType({}),
+        mimic=MappingProxyType(mimic),
         constants=constants,
         chain=chain,
         dtype=torch.float64,
         device=torch.device("cpu"),
     )
+    zero = {n: lo for n, lo, hi in zip(names, lower, upper) if lo == hi}  # zero range: locked at that value
+    if zero and len(zero) == len(names):
+        raise URDFError(
+            f"urdf: every movable joint between base {base!r} and ee {ee!r} has zero range (lower == upper: "
+            f"{', '.join(f'{n} = {v!r}' for n, v in zero.items())}); there is nothing to solve"
+        )
+    if zero:
+        robot = _lock_variables(robot, zero)
     robot = robot.to(dtype=dtype, device=device)
     try:
         robot.oracle  # Pinocchio must read the same URDF: fail here, not at the first solve

@@ -42,6 +42,7 @@ def solve(
     initial_q: torch.Tensor | None = None,
     generator: torch.Generator | int | None = None,
     differentiable: bool = False,
+    locked: dict[str, float] | None = None,
     **settings,
 ) -> IKResult:
     """Solve inverse kinematics for ``B`` targets at once, ``S`` seeds each, judged by Pinocchio.
@@ -62,6 +63,9 @@ def solve(
             with ``P`` the minimum-norm inverse of the pose residual's Jacobian (the least joint
             change for a redundant arm); unsolved targets get zero gradient and an
             :class:`UnsolvedTargetWarning`. See ``batchik.solve.implicit``.
+        locked: ``{joint name: value [rad or m]}``: solve on ``robot.lock(locked)`` (those joints
+            held fixed; ``q``, ``initial_q`` and the result's ``joint_names`` are the remaining
+            variables); ``IKResult.locked`` records every locked value.
 
     ``method="autograd"`` (a setting) optimises with Adam or L-BFGS instead of the LM;
     ``costs=[PostureCost(ref, 1e-2), ...]`` adds cost terms on q (see ``batchik.solve.costs``).
@@ -73,6 +77,8 @@ def solve(
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
+    if locked is not None:
+        robot = robot.lock(locked)
     config = _config(config, settings)
     if not isinstance(differentiable, bool):
         raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}")
@@ -214,4 +220,6 @@ def _finish(
             "total": t_end - t_start,
         },
         near_singular=near_singular(robot, q_best.to(dev)),
+        locked=dict(robot.locked),
+        joint_names=robot.joint_names,
     )

@@ -43,6 +43,10 @@ class IKResult:
         near_singular: ``(B,)`` bool, ``q`` is near a singularity: the smallest singular value of
             the geometric Jacobian there is below ``batchik.diagnostics.NEAR_SINGULAR_THRESHOLD``
             (see :func:`batchik.diagnostics.diagnose` for the measures).
+        locked: ``{joint name: value [rad or m]}`` the locked joints of the robot solved on (those
+            asked for and those of zero range); ``q``'s columns are ``robot.joint_names``, the
+            variables, which exclude them and every mimic follower.
+        joint_names: ``(dof,)`` the columns of ``q`` (the variables of the robot solved on).
     """
 
     q: torch.Tensor
@@ -60,6 +64,8 @@ class IKResult:
     config: SolveConfig
     timings: dict[str, float] = field(default_factory=dict)
     near_singular: torch.Tensor | None = None
+    locked: dict[str, float] = field(default_factory=dict)
+    joint_names: tuple[str, ...] = ()
 
     @property
     def success_rate(self) -> float:
