@@ -35,8 +35,9 @@ def test_mixed_joint_types_match_pinocchio():
 def test_matches_the_pytorch_kinematics_chain(robot_name):
     r = robot(robot_name)
     q = r.sample(16, generator=4)
-    torch.testing.assert_close(r.fk(q), r.chain.forward_kinematics(q).get_matrix(), atol=1e-12, rtol=0)
-    torch.testing.assert_close(r.jacobian(q), r.chain.jacobian(q), atol=1e-12, rtol=0)
+    qc = r.expand(q)  # the pk chain holds the chain joints (mimic followers included)
+    torch.testing.assert_close(r.fk(q), r.chain.forward_kinematics(qc).get_matrix(), atol=1e-12, rtol=0)
+    torch.testing.assert_close(r.jacobian(q), r.chain.jacobian(qc) @ r.chain_map, atol=1e-12, rtol=0)
 
 
 def _fd_jacobian(r, q, h=1e-6):

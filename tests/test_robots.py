@@ -18,7 +18,9 @@ DATA = Path(__file__).parent / "data"
 EXPECTED_DOF = {
     "panda": 7, "ur3": 6, "ur5": 6, "ur10": 6, "xarm7": 7, "kinova": 6, "z1": 6, "so100": 5, "so101": 5,
     "talos_left_arm": 7, "tiago_arm": 7, "tiago": 8, "baxter_left_arm": 7, "baxter_right_arm": 7,
+    "pr2_right_finger": 8,
 }
+FINGER_ROBOTS = {"pr2_right_finger"}  # the point of these chains is the gripper
 
 
 def test_every_bundled_robot_loads_with_its_arm_joints(robot_name):
@@ -28,7 +30,8 @@ def test_every_bundled_robot_loads_with_its_arm_joints(robot_name):
     assert r.lower.shape == r.upper.shape == (r.dof,)
     assert bool((r.lower <= r.upper).all())
     # grippers, fingers, heads and the other arm are not variables
-    for word in ("finger", "gripper", "jaw", "head", "hand_", "wheel"):
+    words = ("head", "wheel") if robot_name in FINGER_ROBOTS else ("finger", "gripper", "jaw", "head", "hand_", "wheel")
+    for word in words:
         assert not any(word in n for n in r.joint_names), r.joint_names
 
 
@@ -116,13 +119,21 @@ def test_missing_and_malformed_urdf_files():
         batchik.load_robot(DATA / "malformed.urdf")
 
 
-def test_closed_loops_and_mimic_joints_are_refused():
+def test_closed_loops_are_refused_and_mimic_joints_follow_their_leader():
     with pytest.raises(URDFError, match="closed kinematic loop"):
         batchik.load_robot(DATA / "loop.urdf", ee="c")
-    with pytest.raises(UnsupportedJointError, match="mimic"):
-        batchik.load_robot(DATA / "mimic.urdf", ee="l2")
-    # a mimic joint outside the chain is fine (the Panda's second finger mimics the first)
+    r = batchik.load_robot(DATA / "mimic.urdf", ee="l2")  # j2 mimics j1: one variable
+    assert r.joint_names == ("j1",) and r.chain_joint_names == ("j1", "j2")
+    assert dict(r.mimic) == {"j2": ("j1", 1.0, 0.0)}
+    # a mimic joint outside the chain is no concern (the Panda's second finger mimics the first)
     assert batchik.load_robot("panda").dof == 7
+
+
+def test_planar_joints_are_refused(tmp_path):
+    text = (DATA / "mimic.urdf").read_text().replace('type="revolute"', 'type="planar"', 1)
+    (tmp_path / "planar.urdf").write_text(text)
+    with pytest.raises(UnsupportedJointError, match="planar"):
+        batchik.load_robot(tmp_path / "planar.urdf", ee="l2")
 
 
 def test_sample_rejects_bad_arguments():

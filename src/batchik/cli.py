@@ -1,7 +1,7 @@
 """The ``batchik`` command line: argument parsing and printing only; the library does the work.
 
     batchik robots
-    batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] ...
+    batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] [--lock NAME=VALUE] ...
     batchik demo --robot panda --n 10000
     batchik dataset --robot panda --n 1000000 --out DIR [--shard-size 100000] [--solutions all|best] ...
     batchik verify DIR
@@ -46,7 +46,8 @@ def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="batchik", description="Batched, verified inverse kinematics.")
     sub = p.add_subparsers(dest="command", required=True)
 
-    sub.add_parser("robots", help="list the bundled robots: name, dof, base and default end frame")
+    sub.add_parser("robots", help="list the bundled robots: name, dof, base and default end frame, "
+                   "locked (zero-range) and mimic joints")
 
     def robot_args(sp):
         sp.add_argument("--robot", required=True, help="bundled robot name or URDF path")
@@ -54,6 +55,8 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--base", default=None, help="root link of the chain; default: the robot's")
         sp.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
         sp.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
+        sp.add_argument("--lock", action="append", default=None, metavar="NAME=VALUE",
+                        help="hold a joint fixed at VALUE [rad or m] (repeatable): e.g. --lock torso_lift_joint=0.15")
 
     def solve_args(sp, seeds_default=f"default {_SEEDS_DEFAULT}"):
         sp.add_argument("--seeds", type=int, default=None, help=f"seeds per target ({seeds_default})")
@@ -131,14 +134,49 @@ def _settings(args) -> dict:
     return out
 
 
+def _locked(args) -> dict[str, float] | None:
+    """``--lock NAME=VALUE`` (repeated) as ``{name: value}``, or None when not given."""
+    if not args.lock:
+        return None
+    out: dict[str, float] = {}
+    for text in args.lock:
+        name, sep, value = text.partition("=")
+        name, value = name.strip(), value.strip()
+        try:
+            v = float(value)
+        except ValueError:
+            v = None
+        if not sep or not name or v is None:
+            raise _CliError(f"--lock: expected NAME=VALUE (a joint name and a number, e.g. "
+                            f"torso_lift_joint=0.15), got {text!r}")
+        if name in out and out[name] != v:
+            raise _CliError(f"--lock: {name!r} given twice ({out[name]!r} and {v!r})")
+        out[name] = v
+    return out
+
+
 def _load(args):
     import torch
 
     import batchik
 
     return batchik.load_robot(
-        args.robot, ee=args.ee, base=args.base, dtype=getattr(torch, args.dtype), device=_device(args.device)
+        args.robot, ee=args.ee, base=args.base, dtype=getattr(torch, args.dtype), device=_device(args.device),
+        locked=_locked(args),
     )
+
+
+def _joints_note(robot) -> str:
+    """``locked: a=0.15; mimic: b, c follow d`` (empty when nothing is locked or mimicked)."""
+    parts = []
+    if robot.locked:
+        parts.append("locked: " + ", ".join(f"{n}={v:g}" for n, v in robot.locked.items()))
+    if robot.mimic:
+        leaders: dict[str, list[str]] = {}
+        for follower, (leader, _, _) in robot.mimic.items():
+            leaders.setdefault(leader, []).append(follower)
+        parts.append("mimic: " + "; ".join(f"{', '.join(f)} follow {ld}" for ld, f in leaders.items()))
+    return "; ".join(parts)
 
 
 def _device(name: str):
@@ -158,6 +196,8 @@ def _print_summary(robot, res, wall: float) -> None:
     n = int(s["targets"])
     print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}), {n} targets, "
           f"{res.all_q.shape[1]} seeds each, {robot.dtype}, {robot.device}")
+    if _joints_note(robot):
+        print(f"  joints     {_joints_note(robot)}")
     rot = "position only" if res.rot_tol is None else f"rot_tol {res.rot_tol:g} rad"
     print(f"  success    {100 * s['success_rate']:.2f}%  (pos_tol {res.pos_tol:g} m, {rot}, "
           "judged by Pinocchio in float64)")
@@ -177,7 +217,8 @@ def _cmd_robots(args) -> None:
     rows = []
     for spec in batchik.BUNDLED_ROBOTS.values():
         r = batchik.load_robot(spec.name)
-        rows.append((spec.name, str(r.dof), r.base, r.ee, spec.description))
+        note = _joints_note(r)
+        rows.append((spec.name, str(r.dof), r.base, r.ee, spec.description + (f" [{note}]" if note else "")))
     widths = [max(len(row[i]) for row in rows + [("name", "dof", "base", "ee", "")]) for i in range(4)]
     print(f"{'name':{widths[0]}}  {'dof':>{widths[1]}}  {'base':{widths[2]}}  {'ee':{widths[3]}}  description")
     for row in rows:
@@ -210,6 +251,8 @@ def _cmd_solve(args) -> None:
         within_limits=res.within_limits.cpu().numpy(),
         iterations=res.iterations.cpu().numpy(),
         joint_names=np.array(robot.joint_names),
+        locked_names=np.array(list(res.locked), dtype=str),
+        locked_values=np.array(list(res.locked.values()), dtype=np.float64),
         ee=np.array(robot.ee),
         base=np.array(robot.base),
         pos_tol=np.array(res.pos_tol),
@@ -244,11 +287,13 @@ def _cmd_dataset(args) -> None:
         batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=args.ee, base=args.base,
         dtype=getattr(torch, args.dtype), device=_device(args.device), engine=args.engine,
         workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
-        **_settings(args),
+        locked=_locked(args), **_settings(args),
     )
     st = info.settings
     print(f"dataset {info.path}: robot {st.robot} ({len(st.joint_names)} dof, {st.base} -> {st.ee}), "
           f"solutions {st.solutions}, {st.solve.seeds_per_target} seeds per target")
+    if st.locked:
+        print("  locked     " + ", ".join(f"{n}={v:g}" for n, v in st.locked.items()))
     print(f"  targets    {info.targets:,} in {st.n_shards} shards, {info.rows:,} rows, "
           f"success {100 * info.success_rate:.2f}% (judged by Pinocchio in float64)")
     print(f"  this run   {info.shards_written} shards written, {info.shards_kept} kept from before, "
@@ -330,7 +375,7 @@ def _cmd_inspect(args) -> None:
 
 # Library argument names whose flag is spelt otherwise (the rest: ``n`` -> ``--n``, ``shard_size``
 # -> ``--shard-size``, when the command has that flag).
-_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format"}
+_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format", "locked": "lock"}
 
 
 def _one_line(exc: BaseException) -> str:

@@ -120,6 +120,7 @@ def dataset_settings(
     device: torch.device | str | None = None,
     distinct_tol: float = 1e-3,
     config: SolveConfig | None = None,
+    locked: dict[str, float] | None = None,
     **solve_settings,
 ) -> tuple[DatasetSettings, np.ndarray | None]:
     """The :class:`DatasetSettings` of a run (see :func:`generate_dataset` for the arguments) and
@@ -139,10 +140,12 @@ def dataset_settings(
         )
     if isinstance(robot, Robot):
         dtype, device = dtype or robot.dtype, device or robot.device
-        r = load_robot(_robot_source(robot), ee=ee or robot.ee, base=base or robot.base, dtype=dtype, device=device)
+        r = load_robot(_robot_source(robot), ee=ee or robot.ee, base=base or robot.base, dtype=dtype, device=device,
+                       locked=dict(robot.locked) or None)  # the robot's own locks are kept
+        r = r if locked is None else r.lock(locked)
     elif isinstance(robot, (str, Path)):
         dtype, device = dtype or torch.float32, device or "cpu"
-        r = load_robot(robot, ee=ee, base=base, dtype=dtype, device=device)
+        r = load_robot(robot, ee=ee, base=base, dtype=dtype, device=device, locked=locked)
     else:
         raise InputTypeError(f"robot: expected a Robot, a bundled name or a URDF path, got {type(robot).__name__}")
     device = r.device
@@ -198,6 +201,7 @@ def dataset_settings(
         distinct_tol=float(distinct_tol),
         solve=cfg,
         batchik_version=__version__,
+        locked=dict(r.locked),
     )
     return settings, target7
 
@@ -248,6 +252,7 @@ def generate_dataset(
     distinct_tol: float = 1e-3,
     config: SolveConfig | None = None,
     progress: str = "auto",
+    locked: dict[str, float] | None = None,
     **solve_settings,
 ) -> DatasetInfo:
     """Solve IK for ``n`` targets and write them as a sharded Parquet dataset in ``out``.
@@ -283,6 +288,9 @@ def generate_dataset(
         config, solve_settings: the :class:`SolveConfig` of the solves, and fields overriding it
             (not ``costs``: cost terms are refused, see :func:`dataset_settings`).
         progress: ``"auto"`` (a bar on a terminal, log lines otherwise), ``"bar"``, ``"log"``, ``"none"``.
+        locked: ``{joint name: value [rad or m]}`` joints held fixed (added to a Robot's own locks);
+            every locked value (zero-range joints too) is recorded in the settings, and a resume
+            with other locks is refused.
 
     Returns:
         :class:`DatasetInfo` with the totals and this run's rate.
@@ -303,7 +311,7 @@ def generate_dataset(
     settings, target7 = dataset_settings(
         robot, n, targets=targets, shard_size=shard_size, batch_size=batch_size, solutions=solutions,
         seeds_per_target=seeds_per_target, seed=seed, ee=ee, base=base, dtype=dtype, device=device,
-        distinct_tol=distinct_tol, config=config, **solve_settings,
+        distinct_tol=distinct_tol, config=config, locked=locked, **solve_settings,
     )
     # Every argument is valid from here on: only now is the disk touched.
     directory = Path(out)

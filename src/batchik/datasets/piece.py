@@ -27,9 +27,12 @@ __all__ = ["solve_piece", "dataset_robot"]
 
 
 @functools.lru_cache(maxsize=4)
-def dataset_robot(robot: str, ee: str, base: str, dtype: str, device: str, urdf_sha256: str) -> Robot:
-    """The robot of a dataset (cached per process), checked to be the URDF the dataset was made with."""
-    r = load_robot(robot, ee=ee, base=base, dtype=getattr(torch, dtype), device=device)
+def dataset_robot(
+    robot: str, ee: str, base: str, dtype: str, device: str, urdf_sha256: str, locked: tuple = ()
+) -> Robot:
+    """The robot of a dataset (cached per process), checked to be the URDF the dataset was made with;
+    ``locked``: ``((name, value), ...)`` its locked joints."""
+    r = load_robot(robot, ee=ee, base=base, dtype=getattr(torch, dtype), device=device, locked=dict(locked) or None)
     if sha256_text(r.urdf_xml) != urdf_sha256:
         raise DatasetError(
             f"robot: the URDF of {robot!r} here (sha256 {sha256_text(r.urdf_xml)[:12]}...) is not the one "
@@ -63,13 +66,15 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
     start, stop = settings.pieces(shard)[piece]
     m = stop - start
     robot = dataset_robot(
-        settings.robot, settings.ee, settings.base, settings.dtype, settings.device, settings.urdf_sha256
+        settings.robot, settings.ee, settings.base, settings.dtype, settings.device, settings.urdf_sha256,
+        tuple(settings.locked.items()),
     )
     target_seed, solver_seed = piece_seeds(settings.seed, shard, piece)
     with _one_thread():
         if targets is None:
             robot64 = dataset_robot(
-                settings.robot, settings.ee, settings.base, "float64", settings.device, settings.urdf_sha256
+                settings.robot, settings.ee, settings.base, "float64", settings.device, settings.urdf_sha256,
+                tuple(settings.locked.items()),
             )
             pose7 = matrix_to_pose7(robot64.fk(robot64.sample(m, generator=target_seed)))
         else:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
@@ -45,6 +45,8 @@ class DatasetSettings:
             difference, continuous joints modulo 2 pi) are one [rad or m].
         solve: the :class:`SolveConfig` of every piece's solve.
         batchik_version: the version that wrote the dataset.
+        locked: ``{joint name: value [rad or m]}`` the robot's locked joints (asked for and
+            zero-range); ``joint_names`` excludes them. Empty in datasets from before locking.
     """
 
     robot: str
@@ -63,6 +65,7 @@ class DatasetSettings:
     distinct_tol: float
     solve: SolveConfig
     batchik_version: str
+    locked: dict[str, float] = field(default_factory=dict)
 
     @property
     def dof(self) -> int:

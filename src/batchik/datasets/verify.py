@@ -135,7 +135,9 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
     st = manifest.settings
     cfg = st.solve
     rot_tol = None if cfg.position_only else cfg.rot_tol
-    oracle = dataset_robot(st.robot, st.ee, st.base, "float64", "cpu", st.urdf_sha256).oracle
+    oracle = dataset_robot(
+        st.robot, st.ee, st.base, "float64", "cpu", st.urdf_sha256, tuple(st.locked.items())
+    ).oracle
     bad: dict[int, str] = {}
     failures: list[RowFailure] = []
     n_failures = rows = n_targets = solved = recorded_failed = checked = 0
