@@ -229,6 +229,8 @@ def test_nothing_locked_or_mimicked_keeps_the_fast_path():
     q = r.sample(4, generator=0)
     assert r.expand(q) is q
     torch.testing.assert_close(r.chain_map, torch.eye(7, dtype=torch.float64), atol=0, rtol=0)
+    res = batchik.solve(r, r.fk(q), generator=0)
+    assert res.locked == {} and res.joint_names == r.joint_names and "locked" not in repr(r)
 
 
 @pytest.mark.parametrize(
@@ -394,3 +396,15 @@ def test_datasets_record_the_locks_and_refuse_a_resume_with_others(tmp_path):
     assert again.shards_kept == 1 and again.shards_written == 0
     with pytest.raises(batchik.DatasetError, match="locked.torso_lift_joint: 0.15 != 0.2"):
         batchik.generate_dataset("tiago", 12, tmp_path / "ds", locked={"torso_lift_joint": 0.2}, **kw)
+
+
+def test_cli_dataset_lock_is_recorded(tmp_path, capsys):
+    out = tmp_path / "ds"
+    args = ["dataset", "--robot", "tiago", "--n", "6", "--out", str(out), "--shard-size", "6", "--batch-size", "6",
+            "--seeds", "2", "--workers", "1", "--progress", "none", "--lock", "torso_lift_joint=0.15"]
+    assert main(args) == 0
+    assert "locked     torso_lift_joint=0.15" in capsys.readouterr().out
+    st = batchik.datasets.read_manifest(out).settings
+    assert st.locked == {"torso_lift_joint": 0.15} and "torso_lift_joint" not in st.joint_names
+    assert main(args[:-2]) == 2  # the same directory without the lock: refused
+    assert "locked.torso_lift_joint: 0.15 != None" in capsys.readouterr().err

@@ -629,7 +629,7 @@ def _own_limits(j) -> tuple[float, float, float]:
     return lo, hi, float(v)
 
 
-def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf=None) -> Robot:
+def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf) -> Robot:
     chain_names, chain_types, axes = [], [], []
     frames = [np.eye(4)]  # F[0], accumulated as we walk
     prismatic = []
