@@ -257,7 +257,8 @@ def test_bad_locks_are_refused_naming_locked(locked, exc, message):
 
 def test_a_follower_cannot_be_locked_and_a_lock_cannot_move():
     with pytest.raises(InputError, match=r"locked: 'r_gripper_r_finger_tip_joint' is a mimic joint following "
-                                         r"'r_gripper_l_finger_joint'; lock the leader") as info:
+                                         r"'r_gripper_l_finger_joint'; lock the leader: lock "
+                                         r"'r_gripper_l_finger_joint' instead") as info:
         robot("pr2_right_finger").lock({"r_gripper_r_finger_tip_joint": 0.1})
     assert info.value.argument == "locked"
     r = robot("tiago").lock({"torso_lift_joint": 0.15})
@@ -279,7 +280,6 @@ def test_zero_range_joints_are_locked_and_float32_targets_succeed(tmp_path):
     text = PENDULUM.read_text().replace('lower="0"\n      upper="0"', 'lower="0.3"\n      upper="0.3"', 1)
     text = text.replace('lower="0"\n      upper="0"', 'lower="-3"\n      upper="3"', 1)
     (tmp_path / "pendulum.urdf").write_text(text)
-    assert float(np.float32(0.3)) != 0.3
     r = batchik.load_robot(tmp_path / "pendulum.urdf")
     assert r.dof == 1 and r.joint_names == ("joint2",) and dict(r.locked) == {"joint1": 0.3}
     assert "locked={'joint1': 0.3}" in repr(r)

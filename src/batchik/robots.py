@@ -284,9 +284,9 @@ def _check_locked(robot: Robot, locked: object) -> dict[str, float]:
             )
         if name in robot.mimic:
             leader = robot.mimic[name][0]
+            fix = f"it is locked at {robot.locked[leader]!r}" if leader in robot.locked else f"lock {leader!r} instead"
             raise InputError(
-                f"locked: {name!r} is a mimic joint following {leader!r}; lock the leader {leader!r} instead",
-                argument="locked",
+                f"locked: {name!r} is a mimic joint following {leader!r}; lock the leader: {fix}", argument="locked"
             )
         if name not in robot.joint_names:
             close = close_names(name, robot.joint_names)
