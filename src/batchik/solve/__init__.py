@@ -55,6 +55,7 @@ def solve(
     free_axis: str | None = None,
     pos_bounds: tuple | None = None,
     rot_bounds: tuple | None = None,
+    locked: dict[str, float] | None = None,
     **settings,
 ) -> IKResult:
     """Solve inverse kinematics for ``B`` targets at once, ``S`` seeds each, judged by Pinocchio.
@@ -84,6 +85,9 @@ def solve(
             ``pos_tol``); ``pos_err`` is then the largest excess outside the box.
         rot_bounds: ``(lo, hi)`` [rad] for ``log3(R_t^T R)``, likewise (``rot_err`` the largest
             excess). Given one of the two boxes, the other is zero-width (that part must match).
+        locked: ``{joint name: value [rad or m]}``: solve on ``robot.lock(locked)`` (those joints
+            held fixed; ``q``, ``initial_q`` and the result's ``joint_names`` are the remaining
+            variables); ``IKResult.locked`` records every locked value.
 
     ``method="autograd"`` (a setting) optimises with Adam or L-BFGS instead of the LM;
     ``costs=[PostureCost(ref, 1e-2), ...]`` adds cost terms on q (see ``batchik.tasks.joint``).
@@ -95,6 +99,8 @@ def solve(
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
+    if locked is not None:
+        robot = robot.lock(locked)
     config = _config(config, settings)
     if not isinstance(differentiable, bool):
         raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}")
@@ -246,4 +252,6 @@ def _finish(
         },
         near_singular=near_singular(robot, q_best.to(dev)),
         task=task64.describe(),
+        locked=dict(robot.locked),
+        joint_names=robot.joint_names,
     )

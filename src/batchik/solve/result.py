@@ -47,6 +47,10 @@ class IKResult:
             values (``FrameTask.describe()``: ``{"kind": "pose" | "position" | "free_axis" |
             "bounds", ...}``); for a free axis ``rot_err`` is the angle between the axes, for
             bounds both errors are the largest excess outside the box.
+        locked: ``{joint name: value [rad or m]}`` the locked joints of the robot solved on (those
+            asked for and those of zero range); ``q``'s columns are ``robot.joint_names``, the
+            variables, which exclude them and every mimic follower.
+        joint_names: ``(dof,)`` the columns of ``q`` (the variables of the robot solved on).
     """
 
     q: torch.Tensor
@@ -65,6 +69,8 @@ class IKResult:
     timings: dict[str, float] = field(default_factory=dict)
     near_singular: torch.Tensor | None = None
     task: dict = field(default_factory=lambda: {"kind": "pose"})
+    locked: dict[str, float] = field(default_factory=dict)
+    joint_names: tuple[str, ...] = ()
 
     @property
     def success_rate(self) -> float:
