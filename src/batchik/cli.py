@@ -17,6 +17,7 @@ error, a worker process that died) as one line with exit status 1; Ctrl-C as one
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -67,16 +68,27 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--no-refine", action="store_true", help="skip the Pinocchio float64 polish")
         sp.add_argument("--seed", type=int, default=0, help="random seed (reproducible results)")
 
+    def task_args(sp):
+        sp.add_argument("--free-axis", choices=["x", "y", "z"], default=None,
+                        help="rotation about this axis of the target frame is free (success: position and "
+                             "the angle between the axes)")
+        sp.add_argument("--pos-bounds", type=float, nargs=6, default=None, metavar=("XLO", "XHI", "YLO", "YHI", "ZLO", "ZHI"),
+                        help="the position in the target frame may lie anywhere in this box [m]")
+        sp.add_argument("--rot-bounds", type=float, nargs=6, default=None, metavar=("XLO", "XHI", "YLO", "YHI", "ZLO", "ZHI"),
+                        help="log3(R_target^T R) may lie anywhere in this box [rad]")
+
     s = sub.add_parser("solve", help="solve IK for the poses in a .npy file and write a .npz")
     robot_args(s)
     s.add_argument("--targets", required=True, help=".npy of (B, 4, 4) poses or (B, 7) [x y z qx qy qz qw]")
     s.add_argument("--out", required=True, help="output .npz: q, success, pos_err, rot_err, joint_names ...")
     solve_args(s)
+    task_args(s)
 
     d = sub.add_parser("demo", help="solve n reachable random targets (FK of random q) and print a summary")
     robot_args(d)
     d.add_argument("--n", type=int, default=10000, help="number of targets")
     solve_args(d)
+    task_args(d)
 
     ds = sub.add_parser("dataset", help="solve n targets into a sharded Parquet dataset (resumable)")
     robot_args(ds)
@@ -95,6 +107,7 @@ def _parser() -> argparse.ArgumentParser:
     ds.add_argument("--progress", choices=["auto", "bar", "log", "none"], default="auto",
                     help="a bar on a terminal, log lines otherwise (auto)")
     solve_args(ds, f"default {_SEEDS_DEFAULT} with --solutions best, {_SEEDS_DEFAULT_ALL} with --solutions all")
+    task_args(ds)
 
     v = sub.add_parser("verify", help="re-check every row of a dataset with Pinocchio in float64")
     v.add_argument("dir", help="dataset directory")
@@ -155,6 +168,18 @@ def _locked(args) -> dict[str, float] | None:
     return out
 
 
+def _task(args) -> dict:
+    """The target kind asked for: ``free_axis``, ``pos_bounds``, ``rot_bounds`` keyword arguments."""
+    out = {}
+    if args.free_axis is not None:
+        out["free_axis"] = args.free_axis
+    for flag in ("pos_bounds", "rot_bounds"):
+        v = getattr(args, flag)
+        if v is not None:  # XLO XHI YLO YHI ZLO ZHI -> (lo, hi)
+            out[flag] = (v[0::2], v[1::2])
+    return out
+
+
 def _load(args):
     import torch
 
@@ -198,6 +223,13 @@ def _print_summary(robot, res, wall: float) -> None:
           f"{res.all_q.shape[1]} seeds each, {robot.dtype}, {robot.device}")
     if _joints_note(robot):
         print(f"  joints     {_joints_note(robot)}")
+    kind = res.task.get("kind", "pose")
+    if kind == "free_axis":
+        print(f"  target     position, free rotation about {res.task['free_axis']} (rot_err: angle between the axes)")
+    elif kind == "bounds":
+        print(f"  target     box in the target frame: position {res.task['pos_bounds']} m"
+              + (f", rotation {res.task['rot_bounds']} rad" if "rot_bounds" in res.task else "")
+              + " (errors: largest excess outside it)")
     rot = "position only" if res.rot_tol is None else f"rot_tol {res.rot_tol:g} rad"
     print(f"  success    {100 * s['success_rate']:.2f}%  (pos_tol {res.pos_tol:g} m, {rot}, "
           "judged by Pinocchio in float64)")
@@ -235,7 +267,9 @@ def _cmd_solve(args) -> None:
     import torch
 
     t0 = time.perf_counter()
-    res = batchik.solve(robot, torch.as_tensor(targets, device=robot.device), generator=args.seed, **_settings(args))
+    res = batchik.solve(
+        robot, torch.as_tensor(targets, device=robot.device), generator=args.seed, **_settings(args), **_task(args)
+    )
     wall = time.perf_counter() - t0
     out = Path(args.out)
     if out.suffix != ".npz":
@@ -257,6 +291,7 @@ def _cmd_solve(args) -> None:
         base=np.array(robot.base),
         pos_tol=np.array(res.pos_tol),
         rot_tol=np.array(np.nan if res.rot_tol is None else res.rot_tol),
+        task=np.array(json.dumps(res.task)),
     )
     tmp.replace(out)  # a complete file or none
     _print_summary(robot, res, wall)
@@ -271,9 +306,9 @@ def _cmd_demo(args) -> None:
     robot = _load(args)
     q = robot.sample(args.n, generator=args.seed + 1)
     targets = robot.fk(q)
-    batchik.solve(robot, targets[: min(64, args.n)], generator=args.seed, **_settings(args))  # warm-up
+    batchik.solve(robot, targets[: min(64, args.n)], generator=args.seed, **_settings(args), **_task(args))  # warm-up
     t0 = time.perf_counter()
-    res = batchik.solve(robot, targets, generator=args.seed, **_settings(args))
+    res = batchik.solve(robot, targets, generator=args.seed, **_settings(args), **_task(args))
     _print_summary(robot, res, time.perf_counter() - t0)
 
 

@@ -17,6 +17,7 @@ import torch
 from ..errors import InputError
 from ..lie import as_poses
 from ..robots import Robot, wrap_angles
+from ..tasks import frame_task, kind_arguments
 from .finish import polish_and_judge
 from .result import IKResult
 
@@ -87,10 +88,14 @@ def distinct_solutions(
         raise InputError(f"targets: expected the solved poses, shape ({B}, 4, 4) or ({B}, 7), got {shape}")
     cfg = result.config
     cont = robot.continuous.cpu().numpy()
+    task = frame_task(  # the kind the result was solved for
+        torch.as_tensor(targets), pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind_arguments(result.task)
+    )
 
     # Every seed's candidate polished (when cfg.refine) in float64 and judged on exactly that q.
     seeds, verdict = polish_and_judge(
-        robot, result.all_q.reshape(B * S, dof), np.repeat(targets, S, axis=0), cfg, dtype=torch.float64
+        robot, result.all_q.reshape(B * S, dof), task.take(torch.arange(B).repeat_interleave(S)), cfg,
+        dtype=torch.float64,
     )
     seeds = seeds.numpy()
 
@@ -103,7 +108,7 @@ def distinct_solutions(
     success = with_best(result.success, verdict.success)  # (B, K)
     pos_err = with_best(result.pos_err, verdict.pos_err)
     rot_err = with_best(result.rot_err, verdict.rot_err)
-    score = cfg.score(pos_err, rot_err)
+    score = task.score(pos_err, rot_err, cfg.pos_tol, cfg.rot_tol)
     order = np.argsort(np.where(success, score, np.inf), axis=1, kind="stable")  # successes best first
     take = np.take_along_axis
     q = take(q, order[..., None], axis=1)

@@ -22,6 +22,7 @@ from .frame import (
     PositionTask,
     evaluate_frame_task,
     frame_task,
+    kind_arguments,
     tolerance_score,
 )
 from .joint import CostTerm, LimitMarginCost, PostureCost, ResidualCost, ScalarCost, check_costs, stacked_residuals, total_cost
@@ -37,6 +38,7 @@ __all__ = [
     "BoundsTask",
     "frame_task",
     "evaluate_frame_task",
+    "kind_arguments",
     "tolerance_score",
     "CostTerm",
     "PostureCost",

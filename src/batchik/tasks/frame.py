@@ -53,6 +53,7 @@ __all__ = [
     "BoundsTask",
     "frame_task",
     "evaluate_frame_task",
+    "kind_arguments",
     "tolerance_score",
     "AXES",
 ]
@@ -520,3 +521,16 @@ def evaluate_frame_task(robot, task: FrameTask, q: torch.Tensor, jacobian: bool 
         return task.evaluate(T[:, :3, :3], T[:, :3, 3], J)
     T = fk(robot, q)
     return task.evaluate(T[:, :3, :3], T[:, :3, 3])
+
+
+def kind_arguments(description: dict) -> dict:
+    """The :func:`frame_task` (and ``solve``) keyword arguments that rebuild the kind of a task from
+    its :meth:`FrameTask.describe` (or from an ``IKResult.task``): ``free_axis``, ``pos_bounds``,
+    ``rot_bounds``; the weights come from the solve's settings."""
+    out: dict = {}
+    if description.get("free_axis") is not None:
+        out["free_axis"] = description["free_axis"]
+    for key in ("pos_bounds", "rot_bounds"):
+        if description.get(key) is not None:
+            out[key] = tuple(description[key])
+    return out
