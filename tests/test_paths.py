@@ -87,12 +87,12 @@ def test_acceptance_panda_straight_moves_256_paths_by_50_waypoints_in_one_call()
     assert ok.mean() >= 0.9, ok.mean()
 
     # Waypoints that fail are unreachable: an independent multi-start solve (16 seeds with
-    # restarts) of a sample of them reaches almost none.
+    # restarts) of every one of them reaches almost none (measured: 2 of 371 before the task
+    # layer, 5 of 374 after; a sample of 48 was too small a measure).
     failed = np.argwhere(~ok)
     if len(failed):
-        sample = failed[np.random.default_rng(0).permutation(len(failed))[:48]]
-        check = batchik.solve(r, wp[sample[:, 0], sample[:, 1]], seeds_per_target=16, generator=1)
-        assert int(check.success.sum()) <= max(1, len(sample) // 25), check.success.sum()
+        check = batchik.solve(r, wp[failed[:, 0], failed[:, 1]], seeds_per_target=16, generator=1)
+        assert int(check.success.sum()) <= max(1, len(failed) // 50), (int(check.success.sum()), len(failed))
 
     # Continuity: every step over 0.2 rad is flagged, and jumps are rare among solved neighbours.
     step = (res.q[:, 1:] - res.q[:, :-1]).abs().amax(-1)

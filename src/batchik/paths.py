@@ -38,6 +38,7 @@ from .lie import as_poses, se3_interpolate
 from .robots import Robot, check_device, joint_difference, make_generator
 from .solve import SolveConfig, solve
 from .solve.finish import polish_and_judge
+from .tasks import frame_task, tolerance_score
 from .velocity import _control
 
 __all__ = ["PathConfig", "PathResult", "solve_path", "interpolate_path"]
@@ -200,6 +201,9 @@ def solve_path(
     *,
     posture: torch.Tensor | None = None,
     generator: torch.Generator | int | None = None,
+    free_axis: str | None = None,
+    pos_bounds: tuple | None = None,
+    rot_bounds: tuple | None = None,
     **settings,
 ) -> PathResult:
     """Solve ``K`` Cartesian paths of ``W`` waypoints each, all paths in parallel.
@@ -216,6 +220,9 @@ def solve_path(
             robot's device, pursued in the null space of the end-frame task (``robot.neutral()``
             keeps away from the limits).
         generator: ``torch.Generator`` or int seed for the random seeds.
+        free_axis, pos_bounds, rot_bounds: the target kind of every waypoint, as in
+            :func:`batchik.solve` (bounds ``(3,)`` each: one box for all waypoints); ``pos_err``
+            and ``rot_err`` are then that kind's errors.
 
     Returns:
         :class:`PathResult`; unreachable waypoints come back with ``success`` False.
@@ -245,6 +252,9 @@ def solve_path(
             raise InputError(f"posture: expected shape ({robot.dof},) or ({K}, {robot.dof}), got {tuple(posture.shape)}")
         P = posture.to(dtype=robot.dtype).expand(K, robot.dof)
     gen = make_generator(generator, robot.device)
+    kind = {k: v for k, v in (("free_axis", free_axis), ("pos_bounds", pos_bounds), ("rot_bounds", rot_bounds))
+            if v is not None}
+    frame_task(poses64[:1, 0], pos_weight=cfg.solve.pos_weight, rot_weight=cfg.solve.rot_weight, **kind)  # checked now
     warm_cfg = replace(cfg.solve, seeds_per_target=1, restarts=False, max_iters=min(cfg.solve.max_iters, cfg.warm_iters))
     # Retries run every seed to its own end (to choose the nearest solution), without restarts and
     # with a short budget: seeds that converge do so within ~20 iterations, the rest is waste.
@@ -263,13 +273,13 @@ def solve_path(
     lost = torch.zeros(K, dtype=torch.bool, device=dev)  # the previous waypoint failed, after its retry
     for w in range(W):
         if prev is None:  # the first waypoint, from scratch
-            res = solve(robot, poses64[:, w], cfg.solve, generator=gen)
+            res = solve(robot, poses64[:, w], cfg.solve, generator=gen, **kind)
             q_w, ok, pe, re = res.q, res.success, res.pos_err, res.rot_err
         else:
             init = prev
             if P is not None:
                 init = _posture_steps(robot, prev, poses[:, w], P, cfg)
-            res = solve(robot, poses64[:, w], warm_cfg, initial_q=init, generator=gen)
+            res = solve(robot, poses64[:, w], warm_cfg, initial_q=init, generator=gen, **kind)
             q_w, ok, pe, re = _unwrap(robot, res.q, prev), res.success, res.pos_err, res.rot_err
             d = joint_difference(robot, q_w, prev).abs().amax(-1)
             # A path that left the reachable set fails waypoint after waypoint: its failures are
@@ -278,8 +288,8 @@ def solve_path(
             if bool(bad.any()):
                 t0 = time.perf_counter()
                 rows = torch.nonzero(bad)[:, 0]
-                cand = _retry(robot, poses64[rows, w], prev[rows], retry_cfg, gen)
-                q_w, ok, pe, re = _take_nearer(robot, (q_w, ok, pe, re), cand, rows, prev, cfg)
+                cand = _retry(robot, poses64[rows, w], prev[rows], retry_cfg, gen, kind)
+                q_w, ok, pe, re = _take_nearer(robot, (q_w, ok, pe, re), cand, rows, prev, cfg, res.task)
                 retried[rows, w] = True
                 t_retry += time.perf_counter() - t0
         q_out[:, w], success[:, w], pos_err[:, w], rot_err[:, w] = q_w, ok, pe, re
@@ -297,19 +307,20 @@ def solve_path(
         recover_cfg = replace(
             cfg.solve, seeds_per_target=cfg.recovery_seeds, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters)
         )
-        res = solve(robot, poses64[k, w], recover_cfg, initial_q=near, generator=gen)
+        res = solve(robot, poses64[k, w], recover_cfg, initial_q=near, generator=gen, **kind)
         cand = (_unwrap(robot, res.q, near), res.success, res.pos_err, res.rot_err)
         current = (q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w])
-        q_f, ok_f, pe_f, re_f = _take_nearer(robot, current, cand, torch.arange(len(k), device=dev), near, cfg)
+        q_f, ok_f, pe_f, re_f = _take_nearer(robot, current, cand, torch.arange(len(k), device=dev), near, cfg, res.task)
         q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w] = q_f, ok_f, pe_f, re_f
         retried[k, w] = True
         t_recover = time.perf_counter() - t0
     if bool(robot.continuous.any()):
         # Unwrapped angles round differently from the ones judged: judge exactly what is returned.
-        v = robot.oracle.judge(
-            q_out.reshape(-1, n).double().cpu().numpy(), poses64.reshape(-1, 4, 4).cpu().numpy(),
-            cfg.solve.pos_tol, None if cfg.solve.position_only else cfg.solve.rot_tol,
+        task = frame_task(
+            poses64.reshape(-1, 4, 4).cpu(), pos_weight=cfg.solve.pos_weight, rot_weight=cfg.solve.rot_weight, **kind
         )
+        v = robot.oracle.judge(q_out.reshape(-1, n).double().cpu().numpy(), task, cfg.solve.pos_tol,
+                               task.rot_tol(cfg.solve.rot_tol))
         success = torch.as_tensor(v.success.reshape(K, W), device=dev)
         pos_err = torch.as_tensor(v.pos_err.reshape(K, W), device=dev)
         rot_err = torch.as_tensor(v.rot_err.reshape(K, W), device=dev)
@@ -333,17 +344,22 @@ def solve_path(
     )
 
 
-def _take_nearer(robot: Robot, current, candidate, rows: torch.Tensor, prev: torch.Tensor, cfg: PathConfig):
+def _take_nearer(robot: Robot, current, candidate, rows: torch.Tensor, prev: torch.Tensor, cfg: PathConfig,
+                 task: dict):
     """``current`` = ``(q (N, dof), success, pos_err, rot_err)``, with its ``rows`` replaced by the
     ``candidate`` (the same four for ``len(rows)``) where the candidate succeeds and ``current``
     does not, where both succeed and it is nearer ``prev (N, dof)`` (largest joint change), or
-    where both fail and it scores better."""
+    where both fail and it scores better (``task``: the solves' ``IKResult.task``, whose kind decides
+    whether the rotation error counts)."""
     q, ok, pe, re = (x.clone() for x in current)
     q_c, ok_c, pe_c, re_c = candidate
     d_now = joint_difference(robot, q[rows], prev[rows]).abs().amax(-1)
     d_c = joint_difference(robot, q_c, prev[rows]).abs().amax(-1)
     ok_now = ok[rows]
-    better_fail = cfg.solve.score(pe_c, re_c) < cfg.solve.score(pe[rows], re[rows])
+    rot_tol = None if task["rot_weight"] == 0 else cfg.solve.rot_tol
+    better_fail = tolerance_score(pe_c, re_c, cfg.solve.pos_tol, rot_tol) < tolerance_score(
+        pe[rows], re[rows], cfg.solve.pos_tol, rot_tol
+    )
     take = (ok_c & (~ok_now | (d_c < d_now))) | (~ok_c & ~ok_now & better_fail)
     r = rows[take]
     q[r], ok[r], pe[r], re[r] = q_c[take], ok_c[take], pe_c[take], re_c[take]
@@ -371,13 +387,13 @@ def _posture_steps(robot: Robot, q: torch.Tensor, T: torch.Tensor, posture: torc
     return q
 
 
-def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen):
+def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen, kind: dict):
     """Multi-start solves of ``targets64 (n, 4, 4)`` seeded with ``prev (n, dof)``; per row, the
     successful seed nearest ``prev`` (else the best one), polished and judged by Pinocchio.
 
     Returns ``q (n, dof)`` (continuous joints unwrapped next to ``prev``), ``success``, ``pos_err``,
     ``rot_err`` ``(n,)``."""
-    res = solve(robot, targets64, cfg, initial_q=prev, generator=gen)
+    res = solve(robot, targets64, cfg, initial_q=prev, generator=gen, **kind)
     cand = _unwrap(robot, res.all_q, prev[:, None, :])  # (n, S, dof)
     dist = joint_difference(robot, cand, prev[:, None, :]).abs().amax(-1)  # (n, S)
     dist = torch.where(res.all_success, dist, torch.full_like(dist, math.inf))
@@ -390,7 +406,8 @@ def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: Solve
     q = _unwrap(robot, res.q, prev)
     ok, pe, re = res.success.clone(), res.pos_err.clone(), res.rot_err.clone()
     if len(rows):
-        q_new, v = polish_and_judge(robot, chosen[rows], targets64[rows], cfg)
+        task = frame_task(targets64[rows], pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind)
+        q_new, v = polish_and_judge(robot, chosen[rows], task, cfg)
         q[rows] = _unwrap(robot, q_new.to(q.device), prev[rows])
         ok[rows] = torch.as_tensor(v.success, device=q.device)
         pe[rows] = torch.as_tensor(v.pos_err, device=q.device)

@@ -18,6 +18,7 @@ from ..lie import as_poses, matrix_to_pose7
 from ..robots import Robot, load_robot
 from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
 from ..solve.config import SolveConfig
+from ..tasks import frame_task, kind_arguments
 from .engines import check_engine, make_engine
 from .manifest import (
     MANIFEST,
@@ -121,6 +122,9 @@ def dataset_settings(
     distinct_tol: float = 1e-3,
     config: SolveConfig | None = None,
     locked: dict[str, float] | None = None,
+    free_axis: str | None = None,
+    pos_bounds: tuple | None = None,
+    rot_bounds: tuple | None = None,
     **solve_settings,
 ) -> tuple[DatasetSettings, np.ndarray | None]:
     """The :class:`DatasetSettings` of a run (see :func:`generate_dataset` for the arguments) and
@@ -182,6 +186,7 @@ def dataset_settings(
         raise InputTypeError(f"generate_dataset: unknown setting(s) {unknown}; SolveConfig has "
                              f"{', '.join(SolveConfig.field_names())}")
     cfg = replace(cfg, **solve_settings)
+    task = _task_kind(cfg, free_axis, pos_bounds, rot_bounds)
     from .. import __version__
 
     settings = DatasetSettings(
@@ -202,8 +207,21 @@ def dataset_settings(
         solve=cfg,
         batchik_version=__version__,
         locked=dict(r.locked),
+        task=task,
     )
     return settings, target7
+
+
+def _task_kind(cfg: SolveConfig, free_axis, pos_bounds, rot_bounds) -> dict:
+    """The target kind as plain JSON values, checked by building it (one box for every target:
+    per-target bounds are for ``batchik.solve``)."""
+    probe = torch.eye(4, dtype=torch.float64)[None]
+    kind = frame_task(
+        probe, free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
+        pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight,
+    ).describe()
+    args = kind_arguments(kind)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in args.items()}  # as the manifest reads it back
 
 
 def _open(directory: Path, settings: DatasetSettings) -> tuple[Manifest, int]:
@@ -253,6 +271,9 @@ def generate_dataset(
     config: SolveConfig | None = None,
     progress: str = "auto",
     locked: dict[str, float] | None = None,
+    free_axis: str | None = None,
+    pos_bounds: tuple | None = None,
+    rot_bounds: tuple | None = None,
     **solve_settings,
 ) -> DatasetInfo:
     """Solve IK for ``n`` targets and write them as a sharded Parquet dataset in ``out``.
@@ -291,6 +312,8 @@ def generate_dataset(
         locked: ``{joint name: value [rad or m]}`` joints held fixed (added to a Robot's own locks);
             every locked value (zero-range joints too) is recorded in the settings, and a resume
             with other locks is refused.
+        free_axis, pos_bounds, rot_bounds: the target kind, as in :func:`batchik.solve` (bounds
+            ``(3,)`` each, one box for every target); recorded in the settings, re-judged by verify.
 
     Returns:
         :class:`DatasetInfo` with the totals and this run's rate.
@@ -311,7 +334,8 @@ def generate_dataset(
     settings, target7 = dataset_settings(
         robot, n, targets=targets, shard_size=shard_size, batch_size=batch_size, solutions=solutions,
         seeds_per_target=seeds_per_target, seed=seed, ee=ee, base=base, dtype=dtype, device=device,
-        distinct_tol=distinct_tol, config=config, locked=locked, **solve_settings,
+        distinct_tol=distinct_tol, config=config, locked=locked, free_axis=free_axis, pos_bounds=pos_bounds,
+        rot_bounds=rot_bounds, **solve_settings,
     )
     # Every argument is valid from here on: only now is the disk touched.
     directory = Path(out)

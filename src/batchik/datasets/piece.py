@@ -20,6 +20,7 @@ from ..lie import matrix_to_pose7, pose7_to_matrix
 from ..robots import Robot, load_robot
 from ..solve import solve
 from ..solve.distinct import distinct_solutions
+from ..tasks import kind_arguments
 from .schema import rows_table
 from .settings import DatasetSettings, piece_seeds, sha256_text
 
@@ -85,7 +86,7 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
                 f"targets: piece {piece} of shard {shard} needs ({m}, 7) poses, got {tuple(pose7.shape)}"
             )
         poses = pose7_to_matrix(pose7)  # (m, 4, 4) float64, exactly the stored targets
-        res = solve(robot, poses, settings.solve, generator=solver_seed)
+        res = solve(robot, poses, settings.solve, generator=solver_seed, **kind_arguments(settings.task))
         pose7_np = pose7.cpu().numpy()
         if settings.solutions == "best":
             return rows_table(

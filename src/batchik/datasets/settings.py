@@ -45,6 +45,9 @@ class DatasetSettings:
             difference, continuous joints modulo 2 pi) are one [rad or m].
         solve: the :class:`SolveConfig` of every piece's solve.
         batchik_version: the version that wrote the dataset.
+        task: the target kind, as ``batchik.solve``'s keyword arguments in JSON values:
+            ``{}`` (full pose), ``{"free_axis": "z"}``, ``{"pos_bounds": [lo, hi], "rot_bounds":
+            [lo, hi]}`` (each a 3-list); every piece solves, and ``verify`` re-judges, this kind.
         locked: ``{joint name: value [rad or m]}`` the robot's locked joints (asked for and
             zero-range); ``joint_names`` excludes them. Empty in datasets from before locking.
     """
@@ -66,6 +69,7 @@ class DatasetSettings:
     solve: SolveConfig
     batchik_version: str
     locked: dict[str, float] = field(default_factory=dict)
+    task: dict = field(default_factory=dict)
 
     @property
     def dof(self) -> int:

@@ -12,6 +12,7 @@ import torch
 
 from ..errors import DatasetError
 from ..lie import pose7_to_matrix
+from ..tasks import frame_task, kind_arguments
 from .manifest import file_sha256, read_manifest, shard_file
 from .piece import dataset_robot
 from .schema import COLUMNS, column_numpy, shard_schema
@@ -168,7 +169,9 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
         checked += 1
         q = column_numpy(table, "q")
         T = pose7_to_matrix(torch.from_numpy(column_numpy(table, "target"))).numpy()
-        v = oracle.judge(q, T, cfg.pos_tol, rot_tol)
+        task = frame_task(torch.as_tensor(T), pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight,
+                          **kind_arguments(st.task))
+        v = oracle.judge(q, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol))
         ok_rec = column_numpy(table, "success")
         pe_rec, re_rec = column_numpy(table, "pos_err"), column_numpy(table, "rot_err")
         lies = (ok_rec != v.success) | ~np.isclose(pe_rec, v.pos_err, rtol=1e-6, atol=_ERR_AGREE) | ~np.isclose(
