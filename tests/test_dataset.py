@@ -326,3 +326,20 @@ def test_shards_and_pieces_cover_every_target_once_in_order(n, shard, batch):
 @functools.lru_cache(maxsize=1)
 def ur5_settings():
     return batchik.datasets.dataset_settings("ur5", 10)
+
+
+def test_a_free_axis_dataset_records_its_kind_and_verify_rejudges_it(tmp_path):
+    out = tmp_path / "free"
+    info = batchik.generate_dataset("ur5", 30, out, free_axis="z", **{**SMALL, "shard_size": 15, "batch_size": 15})
+    assert info.success_rate >= 0.95
+    assert read_manifest(out).settings.task == {"free_axis": "z"}
+    report = batchik.verify_dataset(out)
+    assert report.ok, report.lines()
+    table = batchik.read_dataset(out)
+    q = column_numpy(table, "q")
+    T = batchik.lie.pose7_to_matrix(torch.from_numpy(column_numpy(table, "target"))).numpy()
+    F = robot("ur5").oracle.fk(q)
+    angle = np.arccos(np.clip((F[:, :3, 2] * T[:, :3, 2]).sum(-1), -1, 1))
+    np.testing.assert_allclose(column_numpy(table, "rot_err"), angle, atol=2e-7)  # the axis angle, not the pose's
+    with pytest.raises(batchik.DatasetError, match="task"):
+        batchik.generate_dataset("ur5", 30, out, free_axis="x", **{**SMALL, "shard_size": 15, "batch_size": 15})

@@ -213,3 +213,33 @@ def test_differentiable_input_checks():
         batchik.solve(r, T.numpy(), differentiable=True)
     with pytest.raises(batchik.InputTypeError, match="differentiable"):
         batchik.solve(r, T, differentiable="yes")
+
+
+@pytest.mark.parametrize(
+    "kind", [dict(free_axis="z"), dict(pos_bounds=((-0.02, -0.02, -0.02), (0.02, 0.02, 0.02)))], ids=["free_axis", "bounds"]
+)
+def test_gradcheck_for_free_axis_and_bounds(kind):
+    """The implicit gradient of other target kinds against central differences of re-solves
+    warm-started from q* (gradcheck, float64): a free axis leaves the UR5 one redundant joint, a
+    box (the frame at its centre) leaves the position free and the rotation bound."""
+    r, T, q_star = _solved("ur5", 2, seed=61)
+    X = _as_form(T, "pose7")
+
+    def solution(X):
+        return batchik.solve(r, X, initial_q=q_star, seeds_per_target=1, differentiable=True, **kind, **TIGHT).q
+
+    assert torch.autograd.gradcheck(solution, (X,), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_turning_a_target_about_its_free_axis_does_not_move_the_solution():
+    r, T, _ = _solved("panda", 3, seed=71)
+    X = T.clone().requires_grad_(True)
+    res = batchik.solve(r, X, generator=0, differentiable=True, free_axis="z")
+    hat_z = torch.zeros(4, 4, dtype=T.dtype)
+    hat_z[0, 1], hat_z[1, 0] = -1.0, 1.0  # d/dt T exp(t [z]) at t = 0 is T [z]^
+    spin = T @ hat_z
+    for j in range(r.dof):
+        (g,) = torch.autograd.grad(res.q[:, j].sum(), X, retain_graph=True)
+        assert float((g * spin).sum((-1, -2)).abs().max()) < 1e-8
+    (g,) = torch.autograd.grad(res.q.sum(), X)
+    assert float(g[:, :3, 3].abs().max()) > 1e-3  # the position still moves it

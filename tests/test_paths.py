@@ -218,3 +218,26 @@ def test_retries_honour_refine_false(monkeypatch):
     assert calls == []
     paths.solve_path(r, wp, q_start=q0, generator=0, recovery_seeds=2)
     assert calls  # and with refine on (the default), the oracle polishes
+
+
+def test_paths_with_a_free_axis_reach_every_waypoint_up_to_the_axis():
+    """UR5 lines whose waypoints keep the start's position track but spin about the tool's z: with
+    free_axis="z" the spin costs nothing; errors are the free-axis ones (checked here)."""
+    r = robot("ur5", torch.float32)
+    q0 = r.sample(8, generator=3)
+    T0 = r.fk(q0).double()
+    T1 = T0.clone()
+    T1[:, :3, 3] += torch.tensor([0.02, -0.02, 0.03], dtype=torch.float64)
+    wp = paths.interpolate_path(T0, T1, 10, mode="straight")
+    spin = torch.zeros(8, 10, 6, dtype=torch.float64)
+    spin[..., 5] = torch.linspace(0, 2.5, 10, dtype=torch.float64)
+    wp = wp @ batchik.lie.se3_exp(spin)
+    res = paths.solve_path(r, wp, q_start=q0, generator=0, free_axis="z")
+    assert res.success.float().mean() >= 0.95
+    F = oracle("ur5").fk(res.q.double().numpy())
+    angle = np.arccos(np.clip((F[..., :3, 2] * wp[..., :3, 2].numpy()).sum(-1), -1, 1))
+    np.testing.assert_allclose(res.rot_err.numpy(), angle, atol=2e-7)
+    # spinning about the free axis needs no joint motion: the paths are smooth (one of 8 starts
+    # next to a singularity jumps; jumps are flagged, not hidden)
+    assert int((res.max_step < 0.2).sum()) >= 7
+    assert torch.equal(res.jumps.any(-1), res.max_step > 0.2)
