@@ -69,7 +69,7 @@ def solution_sensitivity(
     """
     r64 = robot if robot.dtype == torch.float64 else robot.to(dtype=torch.float64)
     q64 = q.detach().to(torch.float64)
-    _, J, _, _ = evaluate_frame_task(r64, task.to(torch.float64).take(slice(None)), q64)
+    _, J, _, _ = evaluate_frame_task(r64, task.to(torch.float64), q64)
     # On a limit: within a few ulps of the robot's dtype (solve rounds q inside the limits).
     ulp = 4 * torch.finfo(robot.dtype).eps
     lo, hi = r64.lower, r64.upper
