@@ -44,13 +44,13 @@ def same_dataset(a, b) -> None:
     assert ma == mb
     for rec in ma.shards.values():
         assert file_sha256(a / rec.file) == file_sha256(b / rec.file) == rec.sha256
-    assert (a / "manifest.json").read_text() == (b / "manifest.json").read_text()
+    assert (a / "_manifest.json").read_text() == (b / "_manifest.json").read_text()
 
 
 def test_shards_hold_the_documented_columns_and_metadata(small):
     out, info = small
     r = robot("ur5")
-    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"] + [f"shard-0000{i}.parquet" for i in range(3)]
+    assert sorted(p.name for p in out.iterdir()) == [".batchik.lock", "_manifest.json"] + [f"shard-0000{i}.parquet" for i in range(3)]
     table = pq.read_table(out / "shard-00001.parquet")
     s = table.schema
     assert s.names == list(batchik.datasets.COLUMNS)
@@ -97,9 +97,9 @@ def test_resume_makes_only_the_missing_shards_and_ends_identical(small, tmp_path
     part = tmp_path / "part"
     shutil.copytree(out, part)
     # As a kill leaves it: shard 1 not in the manifest, shard 2 renamed but unrecorded, a temp file.
-    m = json.loads((part / "manifest.json").read_text())
+    m = json.loads((part / "_manifest.json").read_text())
     m["shards"] = [s for s in m["shards"] if s["index"] == 0]
-    (part / "manifest.json").write_text(json.dumps(m))
+    (part / "_manifest.json").write_text(json.dumps(m))
     (part / "shard-00001.parquet").unlink()
     (part / "shard-00003.parquet.tmp").write_bytes(b"half a file")
     info = batchik.generate_dataset("ur5", 120, part, **SMALL)
@@ -131,20 +131,20 @@ def test_resume_makes_only_the_missing_shards_and_ends_identical(small, tmp_path
 def test_a_resume_with_other_settings_is_refused(small, change, message):
     out, _ = small
     args = {"robot": "ur5", "n": 120, **SMALL, **change}
-    before = (out / "manifest.json").read_text()
+    before = (out / "_manifest.json").read_text()
     with pytest.raises(batchik.DatasetError, match="other settings") as exc:
         batchik.generate_dataset(args.pop("robot"), args.pop("n"), out, **args)
     assert message in str(exc.value)
-    assert (out / "manifest.json").read_text() == before
+    assert (out / "_manifest.json").read_text() == before
 
 
 def test_a_directory_that_is_not_a_dataset_is_refused(tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(batchik.DatasetError, match="not a batchik dataset"):
         batchik.generate_dataset("ur5", 10, tmp_path, progress="none")
-    with pytest.raises(batchik.DatasetError, match="no manifest.json"):
+    with pytest.raises(batchik.DatasetError, match="no _manifest.json"):
         batchik.verify_dataset(tmp_path)
-    with pytest.raises(batchik.DatasetError, match="no manifest.json"):
+    with pytest.raises(batchik.DatasetError, match="no _manifest.json"):
         batchik.read_dataset(tmp_path)
 
 
@@ -230,9 +230,9 @@ def test_verify_reports_tampered_missing_and_unfinished_shards(small, tmp_path):
     q[5, 0] += 1e-3
     qcol = pa.FixedSizeListArray.from_arrays(pa.array(q.reshape(-1)), q.shape[1])
     _rewrite(path, t.set_column(t.schema.get_field_index("q"), t.schema.field("q"), qcol))
-    m = json.loads((bad / "manifest.json").read_text())
+    m = json.loads((bad / "_manifest.json").read_text())
     m["shards"][1]["sha256"] = file_sha256(path)
-    (bad / "manifest.json").write_text(json.dumps(m))
+    (bad / "_manifest.json").write_text(json.dumps(m))
     report = batchik.verify_dataset(bad)
     assert not report.ok and report.n_failures == 1 and not report.bad_shards
     f = report.failures[0]
@@ -251,9 +251,9 @@ def test_verify_reports_tampered_missing_and_unfinished_shards(small, tmp_path):
     shutil.copytree(out, dup)
     t = pq.read_table(dup / "shard-00000.parquet")
     _rewrite(dup / "shard-00000.parquet", pa.concat_tables([t, t.slice(3, 1)]))
-    m = json.loads((dup / "manifest.json").read_text())
+    m = json.loads((dup / "_manifest.json").read_text())
     m["shards"][0]["sha256"] = file_sha256(dup / "shard-00000.parquet")
-    (dup / "manifest.json").write_text(json.dumps(m))
+    (dup / "_manifest.json").write_text(json.dumps(m))
     report = batchik.verify_dataset(dup)
     assert "target_index does not run through" in report.bad_shards[0]
 
@@ -266,9 +266,9 @@ def test_an_unfinished_dataset_is_reported_and_read_only_on_request(small, tmp_p
     out, _ = small
     part = tmp_path / "part"
     shutil.copytree(out, part)
-    m = json.loads((part / "manifest.json").read_text())
+    m = json.loads((part / "_manifest.json").read_text())
     m["shards"] = m["shards"][:2]
-    (part / "manifest.json").write_text(json.dumps(m))
+    (part / "_manifest.json").write_text(json.dumps(m))
     report = batchik.verify_dataset(part)
     assert not report.ok and "not finished" in report.bad_shards[2]
     with pytest.raises(batchik.DatasetError, match="unfinished"):
@@ -308,7 +308,7 @@ def test_the_commands_refuse_bad_input_in_one_line(small, tmp_path):
     assert other.returncode == 2 and other.stderr.startswith("batchik: error: out:")
     assert "other settings" in other.stderr and len(other.stderr.strip().splitlines()) == 1
     missing = cli("verify", str(tmp_path))
-    assert missing.returncode == 2 and "no manifest.json" in missing.stderr
+    assert missing.returncode == 2 and "no _manifest.json" in missing.stderr
 
 
 @given(n=st.integers(1, 500), shard=st.integers(1, 120), batch=st.integers(1, 150))

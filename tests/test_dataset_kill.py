@@ -25,7 +25,7 @@ ARGS = ["dataset", "--robot", "ur5", "--n", str(N), "--shard-size", str(SHARD), 
 
 def finished_shards(out) -> int:
     try:
-        return len(json.loads((out / "manifest.json").read_text())["shards"])
+        return len(json.loads((out / "_manifest.json").read_text())["shards"])
     except (OSError, ValueError, KeyError):
         return 0  # not written yet (or being replaced)
 

@@ -20,6 +20,7 @@ __all__ = [
     "URDFError",
     "UnsupportedJointError",
     "DatasetError",
+    "StorageError",
 ]
 
 
@@ -97,3 +98,12 @@ class FrameNotFoundError(RobotError):
 class DatasetError(BatchikError, ValueError):
     """A dataset directory cannot be used as asked: not a dataset, a resume with other settings,
     a missing or corrupt shard."""
+
+
+class StorageError(BatchikError, OSError):
+    """Writing a file failed (a full disk, a read-only folder, an I/O error): the run failed, not
+    its input (the CLI exits with status 1). ``path`` is the file that could not be written."""
+
+    def __init__(self, message: str = "", *, path=None, argument: str | None = None):
+        super().__init__(message, argument=argument)
+        self.path = path

@@ -1,7 +1,7 @@
 """IK datasets at scale: sharded Parquet files with a manifest, resumable, verified, on local or Ray workers.
 
 >>> import batchik
->>> info = batchik.generate_dataset("panda", 200_000, "panda_ds")    # Parquet shards + manifest.json
+>>> info = batchik.generate_dataset("panda", 200_000, "panda_ds")    # Parquet shards + _manifest.json
 >>> report = batchik.verify_dataset("panda_ds")                      # every row re-judged in float64
 >>> table = batchik.read_dataset("panda_ds")                         # pyarrow.Table, target order
 

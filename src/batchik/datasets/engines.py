@@ -3,6 +3,13 @@
 An engine takes ``(key, args)`` tasks and yields ``(key, fn(*args))`` as tasks finish, in any
 order, with at most ``window`` tasks in flight (so results waiting to be written stay bounded).
 Every engine runs the same pure task function, so the dataset does not depend on the engine.
+
+Leaving an engine's ``with`` block on an exception (Ctrl-C, SIGTERM turned into one by the CLI, an
+error) stops its workers at once instead of waiting for their tasks: the driver is stopping, and a
+resume redoes the unfinished pieces. The local pool's workers also watch their driver: when it dies
+by any signal, SIGKILL included, they exit within a fraction of a second (a spawned worker is not
+told otherwise: it would wait forever on its task queue, holding its memory and the caller's
+stdout/stderr).
 """
 
 from __future__ import annotations
@@ -10,6 +17,9 @@ from __future__ import annotations
 import importlib.util
 import multiprocessing
 import os
+import signal
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
@@ -29,14 +39,14 @@ class Engine:
     def run(self, fn: Callable, tasks: Iterable[tuple[object, tuple]]) -> Iterator[tuple[object, object]]:
         raise NotImplementedError
 
-    def close(self) -> None:
-        pass
+    def close(self, abort: bool = False) -> None:
+        """Release the workers; ``abort``: stop them now, dropping the tasks in flight."""
 
     def __enter__(self) -> Engine:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(abort=exc_type is not None)
 
     @property
     def window(self) -> int:
@@ -52,12 +62,34 @@ class InlineEngine(Engine):
             yield key, fn(*args)
 
 
+PARENT_POLL_S = 0.2
+"""How often a pool worker checks that its driver is alive [s]."""
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Pool worker initializer: exit as soon as the process ``parent`` is gone (the worker is
+    re-parented, so ``os.getppid()`` changes), whatever signal ended it; and leave Ctrl-C to the
+    driver, which stops the pool itself (no traceback from every worker)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=watch, name="batchik-parent-watch", daemon=True).start()
+
+
 class LocalPoolEngine(Engine):
-    """A pool of ``workers`` processes on this machine (started with ``spawn``: no forked torch state)."""
+    """A pool of ``workers`` processes on this machine (started with ``spawn``: no forked torch
+    state), each ending itself when this process dies."""
 
     def __init__(self, workers: int):
         self.workers = workers
-        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_exit_with_parent, initargs=(os.getpid(),))
 
     def run(self, fn, tasks):
         tasks = iter(tasks)
@@ -73,7 +105,16 @@ class LocalPoolEngine(Engine):
             for fut in done:
                 yield pending.pop(fut), fut.result()
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        if abort and hasattr(self._pool, "terminate_workers"):  # Python >= 3.14
+            self._pool.terminate_workers()
+        elif abort:
+            # Before Python 3.14 the pool has no public way to stop running tasks; its process
+            # table is the one handle on them.
+            procs = getattr(self._pool, "_processes", None) or {}
+            for p in list(procs.values()):
+                if p.is_alive():
+                    p.terminate()
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -115,7 +156,7 @@ class RayEngine(Engine):
             for ref in done:
                 yield pending.pop(ref), ray.get(ref)
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         if self._owns_session:
             self._ray.shutdown()
 

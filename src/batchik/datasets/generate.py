@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -12,17 +13,20 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from ..errors import DatasetError, InputError, InputTypeError
+from ..errors import DatasetError, InputError, InputTypeError, StorageError
 from ..io import load_npy
 from ..lie import as_poses, matrix_to_pose7
 from ..robots import Robot, load_robot
 from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
 from ..solve.config import SolveConfig
 from .engines import check_engine, make_engine
+from .lock import LOCK, DatasetLock, lock_dataset
 from .manifest import (
     MANIFEST,
     Manifest,
+    ShardRecord,
     file_sha256,
+    manifest_path,
     read_manifest,
     remove_temporaries,
     write_manifest,
@@ -202,29 +206,59 @@ def dataset_settings(
     return settings, target7
 
 
-def _open(directory: Path, settings: DatasetSettings) -> tuple[Manifest, int]:
-    """The manifest to continue from (a new one for a new dataset), and how many finished shards
-    it keeps; refuses a directory of something else or of other settings."""
-    if (directory / MANIFEST).is_file():
-        manifest = read_manifest(directory)
-        diff = manifest.settings.differences(settings)
-        if diff:
-            raise DatasetError(
-                f"out: {str(directory)!r} holds a dataset made with other settings; refusing to resume it "
-                f"(recorded != asked: {'; '.join(diff)}). Use another --out directory, or the same settings."
-            )
-        remove_temporaries(directory)
-        kept = {}
-        for i, rec in manifest.shards.items():
-            path = directory / rec.file
-            if path.is_file() and file_sha256(path) == rec.sha256:
-                kept[i] = rec  # a shard whose file is gone or altered is made again
-        return Manifest(settings, kept), len(kept)
-    if directory.exists() and (not directory.is_dir() or any(directory.iterdir())):
+def _recorded(directory: Path, settings: DatasetSettings) -> Manifest:
+    """The directory's manifest, refused unless it was made with ``settings``."""
+    manifest = read_manifest(directory)
+    diff = manifest.settings.differences(settings)
+    if diff:
+        raise DatasetError(
+            f"out: {str(directory)!r} holds a dataset made with other settings; refusing to resume it "
+            f"(recorded != asked: {'; '.join(diff)}). Use another --out directory, or the same settings."
+        )
+    return manifest
+
+
+def _intact(directory: Path, manifest: Manifest) -> dict[int, ShardRecord]:
+    """The manifest's shards whose file is there with its recorded hash (the others are made again)."""
+    kept = {}
+    for i, rec in manifest.shards.items():
+        path = directory / rec.file
+        if path.is_file() and file_sha256(path) == rec.sha256:
+            kept[i] = rec
+    return kept
+
+
+def _open(directory: Path, settings: DatasetSettings) -> tuple[Manifest, int, DatasetLock | None]:
+    """The manifest to continue from (a new one for a new dataset), how many finished shards it
+    keeps, and the directory's lock, held from here on; refuses a directory of something else, of
+    other settings, or that another run is writing.
+
+    A complete dataset whose shards are intact is left as it is: no lock taken, nothing written
+    (so a finished dataset in a read-only folder "resumes" to nothing to do)."""
+    if manifest_path(directory) is not None:
+        manifest = _recorded(directory, settings)
+        if manifest.complete and len(_intact(directory, manifest)) == len(manifest.shards):
+            return manifest, len(manifest.shards), None
+    elif directory.exists() and (not directory.is_dir() or any(p.name != LOCK for p in directory.iterdir())):
         raise DatasetError(f"out: {str(directory)!r} exists and is not a batchik dataset (no {MANIFEST}); "
                            "give a new or empty directory")
-    directory.mkdir(parents=True, exist_ok=True)
-    return Manifest(settings), 0
+    else:
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StorageError(f"cannot create {str(directory)!r}: {exc.strerror or exc}", path=directory) from exc
+    lock = lock_dataset(directory)
+    try:
+        # Under the lock, from the start: another run may have written the directory meanwhile.
+        if manifest_path(directory) is None:
+            return Manifest(settings), 0, lock
+        manifest = _recorded(directory, settings)
+        remove_temporaries(directory)
+        kept = _intact(directory, manifest)
+        return Manifest(settings, kept), len(kept), lock
+    except BaseException:
+        lock.release()
+        raise
 
 
 def generate_dataset(
@@ -307,35 +341,12 @@ def generate_dataset(
     )
     # Every argument is valid from here on: only now is the disk touched.
     directory = Path(out)
-    manifest, kept = _open(directory, settings)
-    write_manifest(directory, manifest)  # a run killed before its first shard still records its settings
-
-    todo = [s for s in range(settings.n_shards) if s not in manifest.shards]
-    pieces = {s: settings.pieces(s) for s in todo}
-    tasks = (
-        ((s, p), (settings, s, p, None if target7 is None else target7[a:b]))
-        for s in todo
-        for p, (a, b) in enumerate(pieces[s])
-    )
-    bar = Progress(settings.n, manifest.targets, manifest.rows, manifest.solved, mode=progress)
-    waiting: dict[int, dict[int, pa.Table]] = {s: {} for s in todo}
-    written = rows_written = 0
-    try:
-        with make_engine(engine, workers, address) as eng:
-            for (s, p), table in eng.run(solve_piece, tasks):
-                waiting[s][p] = table
-                solved = len(np.unique(table.column("target_index").to_numpy()[table.column("success").to_numpy()]))
-                bar.update(pieces[s][p][1] - pieces[s][p][0], table.num_rows, solved)
-                if len(waiting[s]) == len(pieces[s]):
-                    parts = waiting.pop(s)
-                    shard = pa.concat_tables([parts[i] for i in range(len(parts))])
-                    shard = shard.replace_schema_metadata(shard_schema(settings, s).metadata)
-                    manifest = manifest.with_shard(write_shard(directory, s, shard))
-                    write_manifest(directory, manifest)
-                    written += 1
-                    rows_written += shard.num_rows
-    finally:
-        bar.close()
+    manifest, kept, lock = _open(directory, settings)
+    with lock or contextlib.nullcontext():
+        if lock is not None:
+            write_manifest(directory, manifest)  # a run killed before its first shard still records its settings
+        manifest, written, rows_written = _run(directory, settings, manifest, target7, engine, workers, address,
+                                               progress)
     return DatasetInfo(
         path=directory,
         settings=settings,
@@ -347,4 +358,46 @@ def generate_dataset(
         rows_written=rows_written,
         elapsed_s=time.perf_counter() - t0,
     )
+
+
+def _run(directory: Path, settings: DatasetSettings, manifest: Manifest, target7: np.ndarray | None,
+         engine: str, workers: int | None, address: str | None, progress: str) -> tuple[Manifest, int, int]:
+    """Make the shards ``manifest`` lacks (the directory's lock held); returns the manifest as
+    written, the shards and the rows this run wrote.
+
+    Ctrl-C (or SIGTERM, which the CLI turns into one) once every shard is written, while the
+    workers are being stopped, does not interrupt anything: the dataset is done."""
+    todo = [s for s in range(settings.n_shards) if s not in manifest.shards]
+    pieces = {s: settings.pieces(s) for s in todo}
+    tasks = (
+        ((s, p), (settings, s, p, None if target7 is None else target7[a:b]))
+        for s in todo
+        for p, (a, b) in enumerate(pieces[s])
+    )
+    bar = Progress(settings.n, manifest.targets, manifest.rows, manifest.solved, mode=progress)
+    waiting: dict[int, dict[int, pa.Table]] = {s: {} for s in todo}
+    written = rows_written = 0
+    try:
+        if todo:  # a finished dataset starts no workers (nor a Ray cluster)
+            with make_engine(engine, workers, address) as eng:
+                for (s, p), table in eng.run(solve_piece, tasks):
+                    waiting[s][p] = table
+                    ok = table.column("success").to_numpy()
+                    solved = len(np.unique(table.column("target_index").to_numpy()[ok]))
+                    bar.update(pieces[s][p][1] - pieces[s][p][0], table.num_rows, solved)
+                    if len(waiting[s]) == len(pieces[s]):
+                        parts = waiting.pop(s)
+                        shard = pa.concat_tables([parts[i] for i in range(len(parts))])
+                        shard = shard.replace_schema_metadata(shard_schema(settings, s).metadata)
+                        record = write_shard(directory, s, shard)
+                        write_manifest(directory, manifest.with_shard(record))
+                        manifest = manifest.with_shard(record)  # only once it is on disk
+                        written += 1
+                        rows_written += shard.num_rows
+    except KeyboardInterrupt:
+        if not manifest.complete:
+            raise
+    finally:
+        bar.close()
+    return manifest, written, rows_written
 

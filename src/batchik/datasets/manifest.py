@@ -1,19 +1,27 @@
-"""The dataset directory: ``manifest.json`` and the shard files, written so that nothing is lost or doubled.
+"""The dataset directory: ``_manifest.json`` and the shard files, written so that nothing is lost or doubled.
 
 Layout::
 
-    DIR/manifest.json           settings + finished shards (file, rows, targets, solved, sha256)
+    DIR/_manifest.json          settings + finished shards (file, rows, targets, solved, sha256)
     DIR/shard-00000.parquet     one file per shard, rows in target order
     ...
+    DIR/.batchik.lock           held by the run writing the directory (see ``lock.py``)
 
-Every file is written to a temporary name in ``DIR``, flushed to disk and renamed over its final
-name (``os.replace`` is atomic), so a kill at any moment leaves complete files or none; the
-manifest is rewritten after each finished shard, and a shard counts as finished only when the
-manifest lists it with the hash of its file.
+Only the shards have names that do not start with ``_`` or ``.``: Parquet readers that take a
+directory (``pyarrow.dataset``, pandas, polars, Hugging Face ``datasets``) skip such names, so
+they read ``DIR`` itself. Datasets written before this layout have ``DIR/manifest.json``: they are
+read, verified and resumed as they are (a resume that writes moves the manifest to its new name).
+
+Every file is written to a temporary name in ``DIR`` (``.NAME.tmp``), flushed to disk and renamed
+over its final name (``os.replace`` is atomic), so a kill at any moment leaves complete files or
+none; the manifest is rewritten after each finished shard, and a shard counts as finished only when
+the manifest lists it with the hash of its file. A write that fails (a full disk, a read-only
+folder) raises :class:`~batchik.errors.StorageError` naming the file, and leaves no temporary.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -24,12 +32,15 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from ..errors import DatasetError
+from ..errors import DatasetError, StorageError
 from .settings import DatasetSettings, canonical_json
 
-__all__ = ["Manifest", "ShardRecord", "MANIFEST", "shard_file", "read_manifest", "write_manifest", "write_shard"]
+__all__ = ["Manifest", "ShardRecord", "MANIFEST", "OLD_MANIFEST", "manifest_path", "shard_file", "read_manifest",
+           "write_manifest", "write_shard"]
 
-MANIFEST = "manifest.json"
+MANIFEST = "_manifest.json"
+OLD_MANIFEST = "manifest.json"
+"""The manifest's name before the layout that Parquet readers read directly (still read)."""
 FORMAT = "batchik-dataset"
 FORMAT_VERSION = 1
 _TMP = ".tmp"
@@ -49,7 +60,7 @@ class ShardRecord:
 
 @dataclass(frozen=True)
 class Manifest:
-    """``manifest.json``: the settings and the finished shards, keyed by shard index."""
+    """``_manifest.json``: the settings and the finished shards, keyed by shard index."""
 
     settings: DatasetSettings
     shards: dict[int, ShardRecord] = field(default_factory=dict)
@@ -99,10 +110,20 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def manifest_path(directory: str | Path) -> Path | None:
+    """The manifest file of ``directory`` (``_manifest.json``, else an older layout's
+    ``manifest.json``), or None when it has neither."""
+    for name in (MANIFEST, OLD_MANIFEST):
+        path = Path(directory) / name
+        if path.is_file():
+            return path
+    return None
+
+
 def read_manifest(directory: str | Path) -> Manifest:
     """The manifest of a dataset directory; :class:`DatasetError` when it is missing or unreadable."""
-    path = Path(directory) / MANIFEST
-    if not path.is_file():
+    path = manifest_path(directory)
+    if path is None:
         raise DatasetError(f"dataset: {str(directory)!r} has no {MANIFEST}; not a batchik dataset (or not started)")
     try:
         d = json.loads(path.read_text())
@@ -118,18 +139,39 @@ def read_manifest(directory: str | Path) -> Manifest:
 
 
 def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + _TMP)
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """``write(f)`` into a temporary file beside ``path``, flushed to disk and renamed to ``path``;
+    :class:`StorageError` naming ``path`` when the disk refuses (full, read-only, I/O error)."""
+    tmp = path.with_name("." + path.name + _TMP)  # a hidden name: readers of the directory skip it
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        why = exc.strerror or str(exc) or type(exc).__name__
+        raise StorageError(f"cannot write {str(path)!r}: {why}", path=path) from exc
 
 
-def write_manifest(directory: Path, manifest: Manifest) -> None:
-    """Write ``manifest.json`` atomically."""
+def write_manifest(directory: Path, manifest: Manifest) -> bool:
+    """Write ``_manifest.json`` atomically, unless it already holds exactly this manifest; then
+    remove an older layout's ``manifest.json``. Returns whether anything was written."""
+    directory = Path(directory)
     text = canonical_json(manifest.to_json()) + "\n"
-    _atomic_write(Path(directory) / MANIFEST, lambda f: f.write(text.encode()))
+    path = directory / MANIFEST
+    with contextlib.suppress(OSError):
+        if path.read_text() == text:
+            return False
+    _atomic_write(path, lambda f: f.write(text.encode()))
+    old = directory / OLD_MANIFEST
+    if old.is_file():
+        try:
+            old.unlink()
+        except OSError as exc:
+            raise StorageError(f"cannot remove {str(old)!r}: {exc.strerror or exc}", path=old) from exc
+    return True
 
 
 def write_shard(directory: Path, index: int, table: pa.Table) -> ShardRecord:
@@ -142,6 +184,11 @@ def write_shard(directory: Path, index: int, table: pa.Table) -> ShardRecord:
 
 
 def remove_temporaries(directory: Path) -> None:
-    """Delete the half-written files a killed run left behind."""
-    for p in Path(directory).glob(f"*{_TMP}"):
-        p.unlink()
+    """Delete the half-written files a killed run left behind (``.NAME.tmp``, and an older
+    layout's ``NAME.tmp``)."""
+    for p in Path(directory).iterdir():
+        if p.name.endswith(_TMP) and p.is_file():
+            try:
+                p.unlink()
+            except OSError as exc:
+                raise StorageError(f"cannot remove {str(p)!r}: {exc.strerror or exc}", path=p) from exc
