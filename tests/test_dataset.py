@@ -50,8 +50,9 @@ def same_dataset(a, b) -> None:
 def test_shards_hold_the_documented_columns_and_metadata(small):
     out, info = small
     r = robot("ur5")
-    assert sorted(p.name for p in out.iterdir()) == [".batchik.lock", "_manifest.json"] + [f"shard-0000{i}.parquet" for i in range(3)]
-    table = pq.read_table(out / "shard-00001.parquet")
+    assert sorted(p.name for p in out.iterdir()) == [".batchik.lock", "_manifest.json", "data"]
+    assert sorted(p.name for p in (out / "data").iterdir()) == [f"shard-0000{i}.parquet" for i in range(3)]
+    table = pq.read_table(out / "data" / "shard-00001.parquet")
     s = table.schema
     assert s.names == list(batchik.datasets.COLUMNS)
     assert s.field("target_index").type == pa.int64() and s.field("solution_index").type == pa.int32()
@@ -100,14 +101,14 @@ def test_resume_makes_only_the_missing_shards_and_ends_identical(small, tmp_path
     m = json.loads((part / "_manifest.json").read_text())
     m["shards"] = [s for s in m["shards"] if s["index"] == 0]
     (part / "_manifest.json").write_text(json.dumps(m))
-    (part / "shard-00001.parquet").unlink()
-    (part / "shard-00003.parquet.tmp").write_bytes(b"half a file")
+    (part / "data" / "shard-00001.parquet").unlink()
+    (part / "data" / ".shard-00003.parquet.tmp").write_bytes(b"half a file")
     info = batchik.generate_dataset("ur5", 120, part, **SMALL)
     assert (info.shards_kept, info.shards_written, info.rows_written) == (1, 2, 80)
-    assert not list(part.glob("*.tmp"))
+    assert not list(part.rglob("*.tmp"))
     same_dataset(out, part)
     # A finished shard whose file was altered is made again, not trusted.
-    with open(part / "shard-00000.parquet", "r+b") as f:
+    with open(part / "data" / "shard-00000.parquet", "r+b") as f:
         f.seek(100)
         f.write(b"\0\0\0\0")
     info = batchik.generate_dataset("ur5", 120, part, **SMALL)
@@ -224,7 +225,7 @@ def test_verify_reports_tampered_missing_and_unfinished_shards(small, tmp_path):
     bad = tmp_path / "bad"
     shutil.copytree(out, bad)
     # 1. A row's q moved by 1e-3 rad, file hash updated in the manifest: only re-judging catches it.
-    path = bad / "shard-00001.parquet"
+    path = bad / "data" / "shard-00001.parquet"
     t = pq.read_table(path)
     q = column_numpy(t, "q")
     q[5, 0] += 1e-3
@@ -238,10 +239,10 @@ def test_verify_reports_tampered_missing_and_unfinished_shards(small, tmp_path):
     f = report.failures[0]
     assert (f.shard, f.target_index, f.solution_index) == (1, 45, 0) and "fails its tolerance" in f.reason
     # 2. Bytes changed behind the manifest's back; 3. a shard gone; 4. a row doubled.
-    with open(bad / "shard-00000.parquet", "r+b") as fh:
+    with open(bad / "data" / "shard-00000.parquet", "r+b") as fh:
         fh.seek(200)
         fh.write(b"\xff\xff")
-    (bad / "shard-00002.parquet").unlink()
+    (bad / "data" / "shard-00002.parquet").unlink()
     report = batchik.verify_dataset(bad)
     assert set(report.bad_shards) == {0, 2}
     assert "altered" in report.bad_shards[0] and "missing" in report.bad_shards[2]
@@ -249,10 +250,10 @@ def test_verify_reports_tampered_missing_and_unfinished_shards(small, tmp_path):
 
     dup = tmp_path / "dup"
     shutil.copytree(out, dup)
-    t = pq.read_table(dup / "shard-00000.parquet")
-    _rewrite(dup / "shard-00000.parquet", pa.concat_tables([t, t.slice(3, 1)]))
+    t = pq.read_table(dup / "data" / "shard-00000.parquet")
+    _rewrite(dup / "data" / "shard-00000.parquet", pa.concat_tables([t, t.slice(3, 1)]))
     m = json.loads((dup / "_manifest.json").read_text())
-    m["shards"][0]["sha256"] = file_sha256(dup / "shard-00000.parquet")
+    m["shards"][0]["sha256"] = file_sha256(dup / "data" / "shard-00000.parquet")
     (dup / "_manifest.json").write_text(json.dumps(m))
     report = batchik.verify_dataset(dup)
     assert "target_index does not run through" in report.bad_shards[0]
@@ -326,3 +327,165 @@ def test_shards_and_pieces_cover_every_target_once_in_order(n, shard, batch):
 @functools.lru_cache(maxsize=1)
 def ur5_settings():
     return batchik.datasets.dataset_settings("ur5", 10)
+
+
+# --- the folder as other tools see it, old layouts, read-only folders, full disks, one writer ---
+
+
+def test_parquet_readers_read_the_folder_directly(small, tmp_path, monkeypatch):
+    """pandas, pyarrow, polars and Hugging Face datasets read DIR/data (pandas and pyarrow DIR too):
+    the same rows as read_dataset, in target order."""
+    import pandas as pd
+    import pyarrow.dataset as pads
+
+    polars = pytest.importorskip("polars")
+    hf = pytest.importorskip("datasets")
+    out, _ = small
+    want = batchik.read_dataset(out)
+    ti = column_numpy(want, "target_index")
+    for folder in (out, out / "data"):
+        df = pd.read_parquet(folder)
+        assert df["target_index"].tolist() == ti.tolist() and list(df.columns) == list(batchik.datasets.COLUMNS)
+        assert pads.dataset(folder).to_table().equals(want)
+    pl_df = polars.read_parquet(out / "data")
+    assert pl_df["target_index"].to_list() == ti.tolist()
+    assert np.array_equal(np.stack(pl_df["q"].to_list()), column_numpy(want, "q"))
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")  # no network: the parquet builder is packaged
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
+    train = hf.load_dataset("parquet", data_dir=str(out / "data"), cache_dir=str(tmp_path / "hf"))["train"]
+    assert train["target_index"] == ti.tolist() and train.column_names == list(batchik.datasets.COLUMNS)
+
+
+def _as_old_layout(src, dst):
+    """A copy of a dataset as batchik wrote it before DIR/data: DIR/manifest.json, shards beside it."""
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "_manifest.json").read_text())
+    for rec in m["shards"]:
+        (dst / rec["file"]).rename(dst / rec["file"].removeprefix("data/"))
+        rec["file"] = rec["file"].removeprefix("data/")
+    (dst / "manifest.json").write_text(json.dumps(m, sort_keys=True, indent=1) + "\n")
+    (dst / "_manifest.json").unlink()
+    (dst / ".batchik.lock").unlink()
+    (dst / "data").rmdir()
+    return m
+
+
+def test_old_layout_datasets_still_verify_read_and_resume(small, tmp_path):
+    out, _ = small
+    old = tmp_path / "old"
+    m = _as_old_layout(out, old)
+    assert batchik.verify_dataset(old).ok
+    assert batchik.read_dataset(old).equals(batchik.read_dataset(out))
+    assert batchik.generate_dataset("ur5", 120, old, **SMALL).shards_written == 0  # finished: nothing to do
+    # Unfinished (shard 2 not recorded): the resume makes it in the old layout, as the rest.
+    m["shards"] = m["shards"][:2]
+    (old / "manifest.json").write_text(json.dumps(m))
+    (old / "shard-00002.parquet").unlink()
+    info = batchik.generate_dataset("ur5", 120, old, **SMALL)
+    assert (info.shards_kept, info.shards_written) == (2, 1)
+    assert (old / "shard-00002.parquet").is_file() and not (old / "_manifest.json").exists()
+    assert not (old / "data").exists()
+    assert batchik.verify_dataset(old).ok
+    assert batchik.read_dataset(old).equals(batchik.read_dataset(out), check_metadata=True)
+
+
+def _snapshot(folder):
+    return {p: (p.stat().st_ino, p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(folder.rglob("*"))}
+
+
+def test_a_finished_dataset_in_a_read_only_folder_verifies_and_resumes_to_nothing(small, tmp_path):
+    """Nothing is written, created or replaced (checked by inode and mtime: the permission bits
+    alone do not stop root)."""
+    import stat
+
+    out, _ = small
+    ro = tmp_path / "ro"
+    shutil.copytree(out, ro)
+    (ro / ".batchik.lock").unlink()
+    before = _snapshot(ro)
+    folders = [ro, ro / "data"]
+    for p in before:
+        p.chmod(0o444) if p.is_file() else None
+    for f in folders:
+        f.chmod(stat.S_IRUSR | stat.S_IXUSR)
+    try:
+        info = batchik.generate_dataset("ur5", 120, ro, **SMALL)
+        assert (info.shards_written, info.shards_kept, info.rows) == (0, 3, 120)
+        assert batchik.verify_dataset(ro).ok
+        assert _snapshot(ro) == before
+    finally:
+        for f in folders:
+            f.chmod(0o755)
+
+
+def test_a_full_disk_is_a_run_failure_naming_the_file(tmp_path, monkeypatch, capsys):
+    import errno
+
+    from batchik import cli
+    from batchik.datasets import manifest as manifest_module
+    from batchik.datasets.manifest import StorageError
+
+    def full(table, where, **kwargs):
+        where.write(b"PAR1")  # part of a file, then the disk is full
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(manifest_module.pq, "write_table", full)
+    with pytest.raises(StorageError, match=r"cannot write '.*shard-00000\.parquet': No space left on device"):
+        batchik.generate_dataset("ur5", 20, tmp_path / "lib", shard_size=10, seeds_per_target=2, workers=1,
+                                 progress="none")
+    assert not list((tmp_path / "lib").rglob("*.tmp"))  # no half-written file stays
+    status = cli.main(["dataset", "--robot", "ur5", "--n", "20", "--shard-size", "10", "--seeds", "2",
+                       "--workers", "1", "--progress", "none", "--out", str(tmp_path / "cli")])
+    line = _one_line(capsys)
+    assert status == 1, line  # the run failed; its input was fine (2)
+    assert "shard-00000.parquet" in line and "No space left on device" in line and "resume" in line
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_a_second_writer_is_refused_at_once_naming_the_first(tmp_path, capsys):
+    """Two processes: a `batchik dataset` run holds the folder; a second run (here, in this
+    process) is refused with its pid and host; once the first is killed, its stale lock file
+    blocks nobody."""
+    import os
+    import signal
+    import socket
+    import time
+
+    from batchik import cli
+    from batchik.datasets.lock import LOCK, lock_dataset
+
+    out = tmp_path / "d"
+    args = ["dataset", "--robot", "ur5", "--n", "100000", "--shard-size", "1000", "--batch-size", "100",
+            "--seeds", "2", "--workers", "1", "--progress", "none", "--out", str(out)]
+    first = subprocess.Popen([sys.executable, "-m", "batchik.cli", *args], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while first.poll() is None and time.monotonic() < deadline:
+            try:
+                if json.loads((out / LOCK).read_text())["pid"] == first.pid:
+                    break
+            except (OSError, ValueError, KeyError):
+                pass
+            time.sleep(0.05)
+        assert first.poll() is None, first.stderr.read().decode()
+        t0 = time.monotonic()
+        with pytest.raises(batchik.DatasetError, match=f"being written by another batchik dataset run "
+                                                       f"\\(pid {first.pid} on {socket.gethostname()}, started "):
+            batchik.generate_dataset("ur5", 100000, out, shard_size=1000, batch_size=100, seeds_per_target=2,
+                                     workers=1, progress="none")
+        assert time.monotonic() - t0 < 30  # refused at once, not after waiting for the lock
+        assert cli.main(args) == 2
+        line = _one_line(capsys)
+        assert line.startswith("batchik: error: out: ") and f"pid {first.pid}" in line
+    finally:
+        os.killpg(first.pid, signal.SIGKILL)
+        first.wait(timeout=60)
+    assert (out / LOCK).is_file()  # left behind by the killed run...
+    lock_dataset(out).release()  # ...and it blocks nobody: the flock died with its process

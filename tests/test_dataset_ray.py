@@ -30,7 +30,7 @@ def test_ray_gives_the_local_dataset_and_resumes_it(ray_session, tmp_path):
     assert ray.is_initialized()  # a session it did not start is left running
 
     # A Ray run resumes a dataset the local engine started (the engine is not a setting).
-    (on_ray / "shard-00001.parquet").unlink()
+    (on_ray / "data" / "shard-00001.parquet").unlink()
     info = batchik.generate_dataset("ur5", 100, on_ray, engine="ray", **SETTINGS)
     assert (info.shards_kept, info.shards_written) == (2, 1)
     same_dataset(local, on_ray)

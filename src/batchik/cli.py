@@ -10,13 +10,15 @@
 
 Errors in the input are printed as one line (``batchik: error: ...``, naming the flag at fault)
 with exit status 2; a failure of the run itself (a missing optional package, a torch or CUDA
-error, a worker process that died) as one line with exit status 1; Ctrl-C as one line
-(``batchik: interrupted``) with exit status 130.
+error, a worker process that died, a file that cannot be written: a full disk) as one line with
+exit status 1; Ctrl-C as one line (``batchik: interrupted``) with exit status 130, and SIGTERM the
+same way (``batchik: terminated``) with exit status 143.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from pathlib import Path
@@ -28,6 +30,26 @@ __all__ = ["main"]
 
 class _CliError(Exception):
     pass
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread where Ctrl-C raises KeyboardInterrupt: the same clean stop."""
+
+
+def _on_sigterm(signum, frame):
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    raise _Terminated
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("batchik")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        from . import __version__
+
+        return __version__
 
 
 class _Parser(argparse.ArgumentParser):
@@ -44,6 +66,7 @@ _SEEDS_DEFAULT_ALL = 32
 
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="batchik", description="Batched, verified inverse kinematics.")
+    p.add_argument("--version", action="version", version=f"batchik {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
 
     sub.add_parser("robots", help="list the bundled robots: name, dof, base and default end frame")
@@ -189,6 +212,14 @@ def _cmd_solve(args) -> None:
 
     from .io import load_npy
 
+    from .errors import StorageError
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        out = out.with_name(out.name + ".npz")
+    for path in dict.fromkeys((Path(args.out), out)):
+        if path.is_dir():
+            raise _CliError(f"--out: {str(path)!r} is a directory; give the path of the .npz file to write")
     targets = load_npy(args.targets, "--targets")
     robot = _load(args)
     import torch
@@ -196,26 +227,28 @@ def _cmd_solve(args) -> None:
     t0 = time.perf_counter()
     res = batchik.solve(robot, torch.as_tensor(targets, device=robot.device), generator=args.seed, **_settings(args))
     wall = time.perf_counter() - t0
-    out = Path(args.out)
-    if out.suffix != ".npz":
-        out = out.with_name(out.name + ".npz")
-    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".part.npz")
-    np.savez(
-        tmp,
-        q=res.q.double().cpu().numpy(),
-        success=res.success.cpu().numpy(),
-        pos_err=res.pos_err.cpu().numpy(),
-        rot_err=res.rot_err.cpu().numpy(),
-        within_limits=res.within_limits.cpu().numpy(),
-        iterations=res.iterations.cpu().numpy(),
-        joint_names=np.array(robot.joint_names),
-        ee=np.array(robot.ee),
-        base=np.array(robot.base),
-        pos_tol=np.array(res.pos_tol),
-        rot_tol=np.array(np.nan if res.rot_tol is None else res.rot_tol),
-    )
-    tmp.replace(out)  # a complete file or none
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(
+            tmp,
+            q=res.q.double().cpu().numpy(),
+            success=res.success.cpu().numpy(),
+            pos_err=res.pos_err.cpu().numpy(),
+            rot_err=res.rot_err.cpu().numpy(),
+            within_limits=res.within_limits.cpu().numpy(),
+            iterations=res.iterations.cpu().numpy(),
+            joint_names=np.array(robot.joint_names),
+            ee=np.array(robot.ee),
+            base=np.array(robot.base),
+            pos_tol=np.array(res.pos_tol),
+            rot_tol=np.array(np.nan if res.rot_tol is None else res.rot_tol),
+        )
+        tmp.replace(out)  # a complete file or none
+    except OSError as exc:
+        raise StorageError(f"cannot write {str(out)!r}: {exc.strerror or exc}", path=out) from exc
+    finally:
+        tmp.unlink(missing_ok=True)
     _print_summary(robot, res, wall)
     print(f"  wrote      {out}")
 
@@ -246,13 +279,16 @@ def _cmd_dataset(args) -> None:
         workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
         **_settings(args),
     )
+    from .datasets.progress import plural as _plural
+
     st = info.settings
     print(f"dataset {info.path}: robot {st.robot} ({len(st.joint_names)} dof, {st.base} -> {st.ee}), "
-          f"solutions {st.solutions}, {st.solve.seeds_per_target} seeds per target")
-    print(f"  targets    {info.targets:,} in {st.n_shards} shards, {info.rows:,} rows, "
+          f"solutions {st.solutions}, {_plural(st.solve.seeds_per_target, 'seed')} per target")
+    print(f"  targets    {info.targets:,} in {_plural(st.n_shards, 'shard')}, {_plural(info.rows, 'row')}, "
           f"success {100 * info.success_rate:.2f}% (judged by Pinocchio in float64)")
-    print(f"  this run   {info.shards_written} shards written, {info.shards_kept} kept from before, "
-          f"{info.rows_written:,} rows in {info.elapsed_s:.1f} s ({info.rows_per_s:,.0f} rows/s)")
+    rate = f"{info.rows_per_s:,.0f} rows/s" if info.rows_written else "nothing left to do"
+    print(f"  this run   {_plural(info.shards_written, 'shard')} written, {info.shards_kept:,} kept from before, "
+          f"{_plural(info.rows_written, 'row')} in {info.elapsed_s:.1f} s ({rate})")
 
 
 def _cmd_verify(args) -> int:
@@ -353,11 +389,18 @@ def main(argv: list[str] | None = None) -> int:
 
     0: done (``verify``: every row passed; 1 otherwise); 2: bad input (a one-line
     ``batchik: error: ...`` on stderr); 1: the run failed (optional package missing, torch or
-    CUDA error, worker process died), also one line; 130: interrupted (Ctrl-C).
+    CUDA error, worker process died, a file that cannot be written), also one line; 130:
+    interrupted (Ctrl-C); 143: terminated (SIGTERM).
     """
-    from .errors import BatchikError, InputError, InputTypeError
+    from .errors import BatchikError, InputError, InputTypeError, StorageError
 
     args = None
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+        handled = True
+    except ValueError:  # not the main thread (main() called from a thread): SIGTERM keeps its handler
+        handled = False
     try:
         args = _parser().parse_args(argv)
         commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "dataset": _cmd_dataset,
@@ -366,6 +409,10 @@ def main(argv: list[str] | None = None) -> int:
     except (InputError, InputTypeError) as exc:
         print(f"batchik: error: {_as_flag(_one_line(exc), args)}", file=sys.stderr)
         return 2
+    except StorageError as exc:  # a full disk, a read-only folder: the run failed, not its input
+        resume = "; run the same command again to resume" if args is not None and args.command == "dataset" else ""
+        print(f"batchik: error: {_one_line(exc)}{resume}", file=sys.stderr)
+        return 1
     except (_CliError, BatchikError, ValueError, TypeError, OSError) as exc:
         print(f"batchik: error: {_one_line(exc)}", file=sys.stderr)
         return 2
@@ -376,10 +423,14 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as exc:  # torch / CUDA, BrokenProcessPool, Ray
         print(f"batchik: error: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (_Terminated)
         resume = "; run the same command again to resume" if args is not None and args.command == "dataset" else ""
-        print(f"batchik: interrupted{resume}", file=sys.stderr)
-        return 130
+        what, status = ("terminated", 143) if isinstance(exc, _Terminated) else ("interrupted", 130)
+        print(f"batchik: {what}{resume}", file=sys.stderr)
+        return status
+    finally:
+        if handled:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 if __name__ == "__main__":

@@ -2,17 +2,18 @@
 
 Layout::
 
-    DIR/_manifest.json          settings + finished shards (file, rows, targets, solved, sha256)
-    DIR/shard-00000.parquet     one file per shard, rows in target order
+    DIR/_manifest.json               settings + finished shards (file, rows, targets, solved, sha256)
+    DIR/data/shard-00000.parquet     one file per shard, rows in target order
     ...
-    DIR/.batchik.lock           held by the run writing the directory (see ``lock.py``)
+    DIR/.batchik.lock                held by the run writing the directory (see ``lock.py``)
 
-Only the shards have names that do not start with ``_`` or ``.``: Parquet readers that take a
-directory (``pyarrow.dataset``, pandas, polars, Hugging Face ``datasets``) skip such names, so
-they read ``DIR`` itself. Datasets written before this layout have ``DIR/manifest.json``: they are
-read, verified and resumed as they are (a resume that writes moves the manifest to its new name).
+``DIR/data`` holds nothing but the shards, so every Parquet reader that takes a folder reads it
+directly (pyarrow, pandas, polars, Hugging Face ``datasets``); pyarrow and pandas also read ``DIR``
+itself, since they skip names that start with ``_`` or ``.``. Datasets written before this layout
+(``DIR/manifest.json`` and ``DIR/shard-00000.parquet``) are read, verified and resumed in their
+own layout.
 
-Every file is written to a temporary name in ``DIR`` (``.NAME.tmp``), flushed to disk and renamed
+Every file is written to a temporary name beside it (``.NAME.tmp``), flushed to disk and renamed
 over its final name (``os.replace`` is atomic), so a kill at any moment leaves complete files or
 none; the manifest is rewritten after each finished shard, and a shard counts as finished only when
 the manifest lists it with the hash of its file. A write that fails (a full disk, a read-only
@@ -35,12 +36,14 @@ import pyarrow.parquet as pq
 from ..errors import DatasetError, StorageError
 from .settings import DatasetSettings, canonical_json
 
-__all__ = ["Manifest", "ShardRecord", "MANIFEST", "OLD_MANIFEST", "manifest_path", "shard_file", "read_manifest",
-           "write_manifest", "write_shard"]
+__all__ = ["Manifest", "ShardRecord", "MANIFEST", "DATA", "OLD_MANIFEST", "is_legacy", "manifest_path", "shard_file",
+           "read_manifest", "write_manifest", "write_shard"]
 
 MANIFEST = "_manifest.json"
+DATA = "data"
+"""The folder of the shards (and of nothing else)."""
 OLD_MANIFEST = "manifest.json"
-"""The manifest's name before the layout that Parquet readers read directly (still read)."""
+"""The manifest of the layout before ``data/``, whose shards sit beside it (still read and resumed)."""
 FORMAT = "batchik-dataset"
 FORMAT_VERSION = 1
 _TMP = ".tmp"
@@ -98,8 +101,16 @@ class Manifest:
         }
 
 
-def shard_file(index: int) -> str:
-    return f"shard-{index:05d}.parquet"
+def shard_file(index: int, legacy: bool = False) -> str:
+    """The file of shard ``index``, relative to the dataset directory (``legacy``: the layout
+    before ``data/``)."""
+    name = f"shard-{index:05d}.parquet"
+    return name if legacy else f"{DATA}/{name}"
+
+
+def is_legacy(directory: str | Path) -> bool:
+    """Whether ``directory`` holds a dataset of the layout before ``data/`` (``manifest.json``)."""
+    return (Path(directory) / OLD_MANIFEST).is_file() and not (Path(directory) / MANIFEST).is_file()
 
 
 def file_sha256(path: Path) -> str:
@@ -156,39 +167,42 @@ def _atomic_write(path: Path, write) -> None:
 
 
 def write_manifest(directory: Path, manifest: Manifest) -> bool:
-    """Write ``_manifest.json`` atomically, unless it already holds exactly this manifest; then
-    remove an older layout's ``manifest.json``. Returns whether anything was written."""
+    """Write the manifest atomically (``_manifest.json``; an older layout's ``manifest.json`` in
+    such a dataset), unless it already holds exactly this manifest. Returns whether it wrote."""
     directory = Path(directory)
     text = canonical_json(manifest.to_json()) + "\n"
-    path = directory / MANIFEST
+    path = directory / (OLD_MANIFEST if is_legacy(directory) else MANIFEST)
     with contextlib.suppress(OSError):
         if path.read_text() == text:
             return False
     _atomic_write(path, lambda f: f.write(text.encode()))
-    old = directory / OLD_MANIFEST
-    if old.is_file():
-        try:
-            old.unlink()
-        except OSError as exc:
-            raise StorageError(f"cannot remove {str(old)!r}: {exc.strerror or exc}", path=old) from exc
     return True
 
 
 def write_shard(directory: Path, index: int, table: pa.Table) -> ShardRecord:
     """Write a shard's table atomically to its Parquet file; returns its record for the manifest."""
-    path = Path(directory) / shard_file(index)
+    directory = Path(directory)
+    file = shard_file(index, legacy=is_legacy(directory))
+    path = directory / file
+    try:
+        path.parent.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise StorageError(f"cannot create {str(path.parent)!r}: {exc.strerror or exc}", path=path.parent) from exc
     _atomic_write(path, lambda f: pq.write_table(table, f, compression="zstd"))
     solved = int(pc.count_distinct(table.filter(table.column("success")).column("target_index")).as_py())
     n_targets = int(pc.count_distinct(table.column("target_index")).as_py())
-    return ShardRecord(index, path.name, n_targets, table.num_rows, solved, file_sha256(path))
+    return ShardRecord(index, file, n_targets, table.num_rows, solved, file_sha256(path))
 
 
 def remove_temporaries(directory: Path) -> None:
-    """Delete the half-written files a killed run left behind (``.NAME.tmp``, and an older
-    layout's ``NAME.tmp``)."""
-    for p in Path(directory).iterdir():
-        if p.name.endswith(_TMP) and p.is_file():
-            try:
-                p.unlink()
-            except OSError as exc:
-                raise StorageError(f"cannot remove {str(p)!r}: {exc.strerror or exc}", path=p) from exc
+    """Delete the half-written files a killed run left behind (``.NAME.tmp``; ``NAME.tmp`` in the
+    older layout)."""
+    for folder in (Path(directory), Path(directory) / DATA):
+        if not folder.is_dir():
+            continue
+        for p in folder.iterdir():
+            if p.name.endswith(_TMP) and p.is_file():
+                try:
+                    p.unlink()
+                except OSError as exc:
+                    raise StorageError(f"cannot remove {str(p)!r}: {exc.strerror or exc}", path=p) from exc

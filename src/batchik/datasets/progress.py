@@ -11,9 +11,14 @@ import sys
 import time
 from typing import TextIO
 
-__all__ = ["Progress", "PROGRESS_MODES"]
+__all__ = ["Progress", "PROGRESS_MODES", "plural"]
 
 PROGRESS_MODES = ("auto", "bar", "log", "none")
+
+
+def plural(n: int, word: str) -> str:
+    """``"1 shard"``, ``"2 shards"``, ``"1,000 targets"``: a count and its noun, for printed text."""
+    return f"{n:,} {word}{'' if n == 1 else 's'}"
 
 
 def _duration(seconds: float) -> str:
@@ -75,14 +80,15 @@ class Progress:
         return self.solved / self.done if self.done else float("nan")
 
     def _postfix(self) -> str:
-        return f"rows {self.rows:,}, {self.rows_per_s:,.0f} rows/s, success {100 * self.success_rate:.2f}%"
+        success = f"{100 * self.success_rate:.2f}%" if self.done else "-"  # no target finished yet
+        return f"rows {self.rows:,}, {self.rows_per_s:,.0f} rows/s, success {success}"
 
     def _line(self) -> str:
         new = self.done - self._start_done
         rate = new / self.elapsed if self.elapsed > 0 else 0.0
         eta = (self.total - self.done) / rate if rate > 0 else float("inf")
         pct = 100 * self.done / self.total if self.total else 100.0
-        return (f"batchik dataset: {self.done:,}/{self.total:,} targets ({pct:.1f}%), {self._postfix()}, "
+        return (f"batchik dataset: {self.done:,}/{plural(self.total, 'target')} ({pct:.1f}%), {self._postfix()}, "
                 f"elapsed {_duration(self.elapsed)}, ETA {_duration(eta)}")
 
     def update(self, targets: int, rows: int, solved: int) -> None:

@@ -14,6 +14,7 @@ from ..errors import DatasetError
 from ..lie import pose7_to_matrix
 from .manifest import file_sha256, read_manifest, shard_file
 from .piece import dataset_robot
+from .progress import plural
 from .schema import COLUMNS, column_numpy, shard_schema
 
 __all__ = ["verify_dataset", "VerifyReport", "RowFailure"]
@@ -79,11 +80,12 @@ class VerifyReport:
         """A human-readable report."""
         rot = "position only" if self.rot_tol is None else f"rot_tol {self.rot_tol:g} rad"
         out = [
-            f"dataset {self.path}: {self.shards_checked}/{self.n_shards} shards checked, {self.rows:,} rows, "
-            f"{self.targets:,} targets (pos_tol {self.pos_tol:g} m, {rot}; re-judged by Pinocchio in float64)",
-            f"  solved     {self.solved_targets:,} targets"
+            f"dataset {self.path}: {self.shards_checked:,}/{plural(self.n_shards, 'shard')} checked, "
+            f"{plural(self.rows, 'row')}, {plural(self.targets, 'target')} (pos_tol {self.pos_tol:g} m, {rot}; "
+            "re-judged by Pinocchio in float64)",
+            f"  solved     {plural(self.solved_targets, 'target')}"
             + (f" ({100 * self.solved_targets / self.targets:.2f}%)" if self.targets else "")
-            + f"; {self.recorded_failures:,} rows recorded as failed",
+            + f"; {plural(self.recorded_failures, 'row')} recorded as failed",
         ]
         for name, unit, p in (("pos_err", "m", self.pos_err), ("rot_err", "rad", self.rot_err)):
             if p:
@@ -95,8 +97,9 @@ class VerifyReport:
             out.append(f"  BAD ROW    shard {f.shard}, target {f.target_index}, solution {f.solution_index}: "
                        f"{f.reason} (pos_err {f.pos_err:.3e} m, rot_err {f.rot_err:.3e} rad)")
         if self.n_failures > len(self.failures):
-            out.append(f"  ... {self.n_failures - len(self.failures)} more bad rows")
-        out.append("  OK" if self.ok else f"  FAILED: {len(self.bad_shards)} bad shards, {self.n_failures} bad rows")
+            out.append(f"  ... {plural(self.n_failures - len(self.failures), 'more bad row')}")
+        out.append("  OK" if self.ok else f"  FAILED: {plural(len(self.bad_shards), 'bad shard')}, "
+                   f"{plural(self.n_failures, 'bad row')}")
         return out
 
 
@@ -146,7 +149,7 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
             bad[s] = "not finished (missing from the manifest)"
             continue
         path = directory / rec.file
-        if rec.file != shard_file(s) or not path.is_file():
+        if rec.file not in (shard_file(s), shard_file(s, legacy=True)) or not path.is_file():
             bad[s] = f"file {rec.file} is missing"
             continue
         if file_sha256(path) != rec.sha256:
