@@ -177,3 +177,80 @@ def test_report_format_choices_are_the_report_formats():
 
     (fmt,) = [a for a in cli._parser()._subparsers._group_actions[0].choices["report"]._actions if a.dest == "format"]
     assert tuple(fmt.choices) == report.REPORT_FORMATS
+
+
+def test_version_is_the_package_metadata():
+    from importlib.metadata import version
+
+    out = run("--version")
+    assert out.returncode == 0 and out.stdout.strip() == f"batchik {version('batchik')}"
+
+
+@pytest.mark.parametrize("name", ["S.npz", "results"])
+def test_solve_refuses_a_directory_as_out_before_solving(monkeypatch, capsys, tmp_path, name):
+    from batchik import cli
+
+    np.save(tmp_path / "T.npy", np.tile(np.eye(4), (2, 1, 1)))
+    (tmp_path / name).mkdir()
+
+    def no_solve(*args, **kwargs):
+        raise AssertionError("solved before refusing --out")
+
+    monkeypatch.setattr(batchik, "solve", no_solve)
+    status = cli.main(["solve", "--robot", "ur5", "--targets", str(tmp_path / "T.npy"), "--out", str(tmp_path / name)])
+    line = _one_line_error(capsys)
+    assert status == 2 and line.startswith("batchik: error: --out: ") and "is a directory" in line, line
+    assert not list(tmp_path.rglob("*.part.npz"))
+
+
+def test_solve_on_a_full_disk_is_a_run_failure_and_leaves_no_part_file(monkeypatch, capsys, tmp_path):
+    import errno
+
+    from batchik import cli
+
+    np.save(tmp_path / "T.npy", np.tile(np.eye(4), (2, 1, 1)))
+
+    def full(path, **arrays):
+        with open(path, "wb") as f:
+            f.write(b"PK")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", full)
+    status = cli.main(["solve", "--robot", "ur5", "--targets", str(tmp_path / "T.npy"), "--out", str(tmp_path / "S.npz"),
+                       "--seeds", "1", "--max-iters", "2"])
+    line = _one_line_error(capsys)
+    assert status == 1 and "S.npz" in line and "No space left on device" in line, line
+    assert not list(tmp_path.glob("*.npz"))
+
+
+def test_dataset_text_counts_one_shard_one_target_in_the_singular(tmp_path, capsys):
+    from batchik import cli
+
+    out = tmp_path / "one"
+    assert cli.main(["dataset", "--robot", "ur5", "--n", "1", "--seeds", "2", "--workers", "1", "--progress", "log",
+                     "--out", str(out)]) == 0
+    text = capsys.readouterr()
+    assert "1/1 target (100.0%)" in text.err
+    assert "1 in 1 shard, 1 row," in text.out and "1 shard written" in text.out and "2 seeds per target" in text.out
+    assert cli.main(["verify", str(out)]) == 0
+    report = capsys.readouterr().out
+    assert "1/1 shard checked, 1 row, 1 target " in report
+    assert not re.search(r"\b1 (shards|targets|rows|seeds)\b", text.out + text.err + report)
+
+
+def test_ctrl_c_once_the_dataset_is_complete_is_not_an_interruption(monkeypatch, capsys, tmp_path):
+    """A Ctrl-C while the workers are being stopped after the last shard: the dataset is done, so
+    the command says so (exit 0, the summary), not 'interrupted' (130)."""
+    from batchik import cli
+    from batchik.datasets import engines
+
+    def interrupted_while_closing(self, abort=False):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(engines.InlineEngine, "close", interrupted_while_closing)
+    status = cli.main(["dataset", "--robot", "ur5", "--n", "4", "--shard-size", "2", "--seeds", "2", "--workers", "1",
+                       "--progress", "none", "--out", str(tmp_path / "d")])
+    text = capsys.readouterr()
+    assert status == 0 and "interrupted" not in text.err, text.err
+    assert "2 shards written" in text.out
+    assert batchik.datasets.read_manifest(tmp_path / "d").complete

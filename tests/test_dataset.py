@@ -489,3 +489,12 @@ def test_a_second_writer_is_refused_at_once_naming_the_first(tmp_path, capsys):
         first.wait(timeout=60)
     assert (out / LOCK).is_file()  # left behind by the killed run...
     lock_dataset(out).release()  # ...and it blocks nobody: the flock died with its process
+
+
+def test_progress_shows_no_success_rate_before_the_first_target():
+    log = io.StringIO()
+    p = Progress(1, mode="log", stream=log, interval=0.0)
+    assert "success -" in p._line() and "0/1 target (0.0%)" in p._line() and "nan" not in p._line()
+    p.update(1, 1, 1)
+    p.close()
+    assert "1/1 target (100.0%)" in log.getvalue() and "success 100.00%" in log.getvalue()
