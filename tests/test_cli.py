@@ -254,3 +254,15 @@ def test_ctrl_c_once_the_dataset_is_complete_is_not_an_interruption(monkeypatch,
     assert status == 0 and "interrupted" not in text.err, text.err
     assert "2 shards written" in text.out
     assert batchik.datasets.read_manifest(tmp_path / "d").complete
+
+
+def test_the_license_file_is_the_declared_bsd_3_clause():
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
+    from pathlib import Path
+
+    root = Path(__file__).parent.parent
+    project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
+    text = (root / "LICENSE").read_text()
+    assert project["license"] == "BSD-3-Clause" and project["license-files"] == ["LICENSE"]
+    assert text.startswith("BSD 3-Clause License") and "the batchik developers" in text.splitlines()[2]
+    assert "Neither the name of the copyright holder" in text

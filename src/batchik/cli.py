@@ -71,12 +71,16 @@ def _parser() -> argparse.ArgumentParser:
 
     sub.add_parser("robots", help="list the bundled robots: name, dof, base and default end frame")
 
-    def robot_args(sp):
-        sp.add_argument("--robot", required=True, help="bundled robot name or URDF path")
+    def robot_args(sp, package_dirs=True):
+        sp.add_argument("--robot", required=True, help="bundled robot name, URDF or xacro path")
         sp.add_argument("--ee", default=None, help="end frame (link name); default: the robot's")
         sp.add_argument("--base", default=None, help="root link of the chain; default: the robot's")
         sp.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
         sp.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
+        if package_dirs:
+            sp.add_argument("--package-dir", action="append", default=None, metavar="DIR",
+                            help="folder holding the packages a xacro file names ($(find PKG), package://PKG); "
+                            "repeatable")
 
     def solve_args(sp, seeds_default=f"default {_SEEDS_DEFAULT}"):
         sp.add_argument("--seeds", type=int, default=None, help=f"seeds per target ({seeds_default})")
@@ -99,7 +103,7 @@ def _parser() -> argparse.ArgumentParser:
     solve_args(d)
 
     ds = sub.add_parser("dataset", help="solve n targets into a sharded Parquet dataset (resumable)")
-    robot_args(ds)
+    robot_args(ds, package_dirs=False)  # workers reload the robot by its path alone
     ds.add_argument("--n", type=int, default=None, help="number of targets (default: all of --targets)")
     ds.add_argument("--out", required=True, help="dataset directory; run the same command again to resume")
     ds.add_argument("--targets", default=None, help=".npy of (N, 4, 4) or (N, 7) poses; default: FK of random q")
@@ -160,7 +164,8 @@ def _load(args):
     import batchik
 
     return batchik.load_robot(
-        args.robot, ee=args.ee, base=args.base, dtype=getattr(torch, args.dtype), device=_device(args.device)
+        args.robot, ee=args.ee, base=args.base, dtype=getattr(torch, args.dtype), device=_device(args.device),
+        package_dirs=getattr(args, "package_dir", None),
     )
 
 
@@ -366,7 +371,7 @@ def _cmd_inspect(args) -> None:
 
 # Library argument names whose flag is spelt otherwise (the rest: ``n`` -> ``--n``, ``shard_size``
 # -> ``--shard-size``, when the command has that flag).
-_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format"}
+_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format", "package_dirs": "package_dir"}
 
 
 def _one_line(exc: BaseException) -> str:

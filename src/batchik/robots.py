@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from .errors import FrameNotFoundError, InputError, InputTypeError, URDFError, UnsupportedJointError
+from .loading import DESCRIPTION_SUFFIXES, read_description
 from .registry import example_robot_data_dir, robot_spec
 
 __all__ = ["Robot", "ChainConstants", "load_robot"]
@@ -365,21 +366,26 @@ def load_robot(
     *,
     dtype: torch.dtype = torch.float32,
     device: torch.device | str = "cpu",
+    package_dirs: str | Path | list[str | Path] | None = None,
 ) -> Robot:
-    """Load a bundled robot by name (``batchik robots`` lists them) or any URDF file.
+    """Load a bundled robot by name (``batchik robots`` lists them) or any URDF or xacro file.
 
     Args:
-        robot: a bundled name (``"panda"``, ``"ur5"``...) or the path of a ``.urdf`` file.
+        robot: a bundled name (``"panda"``, ``"ur5"``...) or the path of a ``.urdf`` file or a
+            ``.xacro`` file (expanded, see :mod:`batchik.loading`).
         ee: end frame (link name); a bundled robot's default, or the URDF's last link of the
             longest chain when not given for a plain URDF.
         base: root link of the chain; the bundled default or the URDF's root link.
         dtype: ``torch.float32`` or ``torch.float64`` for the robot's tensors.
         device: where they live (``"cpu"``, ``"cuda"``, ``"cuda:1"``...).
+        package_dirs: folders holding the packages a xacro file names (``$(find PKG)``,
+            ``package://PKG/...`` includes): ``PKG`` is looked up as ``DIR/PKG``.
 
     Raises:
         UnknownRobotError: neither a bundled name nor an existing file (close names are listed).
         FrameNotFoundError: ``ee`` or ``base`` is not a link (close names are listed).
-        URDFError: the file is malformed, or ``base`` is not an ancestor of ``ee``.
+        URDFError: the file is malformed, holds xacro without being a ``.xacro`` file, or
+            ``base`` is not an ancestor of ``ee``.
         UnsupportedJointError: the chain holds a mimic, floating or planar joint.
     """
     _check_dtype(dtype)
@@ -390,7 +396,7 @@ def load_robot(
         if value is not None and (not isinstance(value, str) or not value):
             raise InputTypeError(f"{arg}: expected a link name (non-empty str), got {value!r}")
     path = Path(robot)
-    if path.suffix.lower() == ".urdf" or path.is_file():
+    if path.suffix.lower() in DESCRIPTION_SUFFIXES or path.is_file():
         if not path.is_file():
             raise URDFError(f"robot: URDF file {str(path)!r} does not exist")
         name, urdf_path = path.stem, path.resolve()
@@ -399,7 +405,7 @@ def load_robot(
         spec = robot_spec(str(robot))
         name, urdf_path = spec.name, example_robot_data_dir() / spec.urdf
         default_ee, default_base = spec.ee, spec.base
-    xml = urdf_path.read_text()
+    xml = read_description(urdf_path, package_dirs)
     urdf = _read_urdf(xml, str(urdf_path))
     base = base or default_base or _root_link(urdf, str(urdf_path))
     ee = ee or default_ee or _deepest_link(urdf)
