@@ -498,3 +498,18 @@ def test_progress_shows_no_success_rate_before_the_first_target():
     p.update(1, 1, 1)
     p.close()
     assert "1/1 target (100.0%)" in log.getvalue() and "success 100.00%" in log.getvalue()
+
+
+def test_leaving_a_pool_on_an_exception_stops_its_running_task_at_once():
+    """Ctrl-C or SIGTERM in the driver: its workers are stopped, not waited for."""
+    import time
+
+    from batchik.datasets.engines import LocalPoolEngine
+
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        with LocalPoolEngine(1) as eng:
+            running = eng._pool.submit(time.sleep, 300)  # a task that would hold the pool for 5 minutes
+            time.sleep(0.5)
+            raise KeyboardInterrupt
+    assert time.monotonic() - t0 < 120 and running.done()

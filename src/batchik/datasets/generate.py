@@ -288,12 +288,15 @@ def generate_dataset(
 
     Running it again with the same arguments on the same ``out`` resumes where a killed run
     stopped and leaves exactly the dataset an uninterrupted run would have (same rows, order and
-    values); a directory made with other settings is refused with :class:`DatasetError`.
+    values); a directory made with other settings, or that another run is writing (see
+    :mod:`batchik.datasets.lock`), is refused with :class:`DatasetError`. A finished dataset is
+    left untouched (nothing is written: a read-only folder is fine).
 
     Args:
         robot: a bundled name, a URDF path or a :class:`Robot` (workers reload it by name or path).
         n: number of targets; with ``targets``, the first ``n`` of them (None: all).
-        out: the dataset directory (created; must be new, empty, or this dataset's).
+        out: the dataset directory (created; must be new, empty, or this dataset's); the shards go
+            to ``out/data`` (see :mod:`batchik.datasets.manifest`).
         targets: ``(N, 4, 4)`` / ``(N, 7)`` ``[x, y, z, qx, qy, qz, qw]`` poses [m] of the end frame
             in the base frame, or a ``.npy`` file of them; None draws reachable targets, the FK
             (float64) of configurations uniform in the joint limits.
@@ -323,7 +326,8 @@ def generate_dataset(
 
     Every argument is checked before anything is written: bad input raises
     :class:`~batchik.errors.InputError` / :class:`~batchik.errors.InputTypeError` and leaves
-    ``out`` untouched.
+    ``out`` untouched. A file that cannot be written (a full disk) raises
+    :class:`~batchik.errors.StorageError` naming it; the run can be resumed once there is room.
 
     Each task runs torch on one thread, so results are bit-identical across engines and resumes
     on the CPU (CUDA kernels are not guaranteed to be deterministic).
