@@ -33,7 +33,7 @@ from .manifest import (
     write_shard,
 )
 from .piece import solve_piece
-from .progress import PROGRESS_MODES, Progress
+from .progress import PROGRESS_MODES, Progress, plural
 from .schema import shard_schema
 from .settings import SOLUTION_MODES, DatasetSettings, sha256_text
 
@@ -159,7 +159,7 @@ def dataset_settings(
         if n is None:
             n = len(target7)
         if _check_int("n", n, 1) > len(target7):
-            raise InputError(f"n: {n} targets asked for, the targets hold {len(target7)}")
+            raise InputError(f"n: {plural(n, 'target')} asked for, the targets hold {len(target7):,}")
         target7 = target7[:n]
     elif n is None:
         raise InputError("n: the number of targets is needed when no targets are given")

@@ -9,6 +9,7 @@ import pyarrow.parquet as pq
 
 from ..errors import DatasetError
 from .manifest import read_manifest
+from .progress import plural
 from .schema import COLUMNS, shard_schema
 
 __all__ = ["read_dataset"]
@@ -29,7 +30,7 @@ def read_dataset(directory: str | Path, columns: list[str] | None = None, *, par
     manifest = read_manifest(directory)
     if not manifest.complete and not partial:
         raise DatasetError(
-            f"dataset: {str(directory)!r} is unfinished ({len(manifest.shards)}/{manifest.settings.n_shards} shards); "
+            f"dataset: {str(directory)!r} is unfinished ({len(manifest.shards):,}/{plural(manifest.settings.n_shards, 'shard')}); "
             "finish it by running the same command again, or pass partial=True"
         )
     if columns is not None:

@@ -162,7 +162,7 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
             continue
         why = _check_structure(table, st, s)
         if why is None and table.num_rows != rec.rows:
-            why = f"{table.num_rows} rows, the manifest says {rec.rows}"
+            why = f"{plural(table.num_rows, 'row')}, the manifest says {rec.rows:,}"
         if why is not None:
             bad[s] = why
             continue
