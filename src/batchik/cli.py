@@ -215,11 +215,10 @@ def _cmd_robots(args) -> None:
 def _cmd_solve(args) -> None:
     import batchik
 
+    from .errors import StorageError
     from .io import load_npy
 
-    from .errors import StorageError
-
-    out = Path(args.out)
+    out = Path(args.out)  # refused now if it cannot be written, not after the solve
     if out.suffix != ".npz":
         out = out.with_name(out.name + ".npz")
     for path in dict.fromkeys((Path(args.out), out)):
@@ -277,6 +276,8 @@ def _cmd_dataset(args) -> None:
 
     import batchik
 
+    from .datasets.progress import plural
+
     info = batchik.generate_dataset(
         args.robot, args.n, args.out, targets=args.targets, shard_size=args.shard_size,
         batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=args.ee, base=args.base,
@@ -284,16 +285,14 @@ def _cmd_dataset(args) -> None:
         workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
         **_settings(args),
     )
-    from .datasets.progress import plural as _plural
-
     st = info.settings
     print(f"dataset {info.path}: robot {st.robot} ({len(st.joint_names)} dof, {st.base} -> {st.ee}), "
-          f"solutions {st.solutions}, {_plural(st.solve.seeds_per_target, 'seed')} per target")
-    print(f"  targets    {info.targets:,} in {_plural(st.n_shards, 'shard')}, {_plural(info.rows, 'row')}, "
+          f"solutions {st.solutions}, {plural(st.solve.seeds_per_target, 'seed')} per target")
+    print(f"  targets    {info.targets:,} in {plural(st.n_shards, 'shard')}, {plural(info.rows, 'row')}, "
           f"success {100 * info.success_rate:.2f}% (judged by Pinocchio in float64)")
     rate = f"{info.rows_per_s:,.0f} rows/s" if info.rows_written else "nothing left to do"
-    print(f"  this run   {_plural(info.shards_written, 'shard')} written, {info.shards_kept:,} kept from before, "
-          f"{_plural(info.rows_written, 'row')} in {info.elapsed_s:.1f} s ({rate})")
+    print(f"  this run   {plural(info.shards_written, 'shard')} written, {info.shards_kept:,} kept from before, "
+          f"{plural(info.rows_written, 'row')} in {info.elapsed_s:.1f} s ({rate})")
 
 
 def _cmd_verify(args) -> int:
