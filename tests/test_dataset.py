@@ -513,3 +513,31 @@ def test_leaving_a_pool_on_an_exception_stops_its_running_task_at_once():
             time.sleep(0.5)
             raise KeyboardInterrupt
     assert time.monotonic() - t0 < 120 and running.done()
+
+
+def test_a_really_full_disk_exits_1_naming_the_shard_and_resumes_once_there_is_room(tmp_path):
+    """The same on a real 12 KiB tmpfs (root only; skipped where mounting is not allowed): room for
+    the lock and the manifest, not for the first shard; grown, the same command finishes."""
+    import os
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=12k", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        cmd = [sys.executable, "-m", "batchik.cli", "dataset", "--robot", "ur5", "--n", "20", "--seeds", "2",
+               "--workers", "1", "--progress", "none", "--out", str(disk / "d")]
+        full = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert full.returncode == 1, full.stderr
+        assert full.stderr.strip().splitlines() == [
+            f"batchik: error: cannot write '{disk / 'd' / 'data' / 'shard-00000.parquet'}': No space left on device; "
+            "run the same command again to resume"]
+        assert not list((disk / "d").rglob("*.tmp"))
+        subprocess.run(["mount", "-o", "remount,size=1m", str(disk)], check=True)
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert batchik.verify_dataset(disk / "d").ok
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
