@@ -6,7 +6,7 @@ refusal of xacro left in a plain URDF (which URDF parsers skip silently, droppin
 A ``.xacro`` file is expanded with the ``xacro`` package (``pip install 'batchik[xacro]'``), the
 one ROS maintains, run without ROS: ``$(find PKG)`` and ``package://PKG/...`` in include filenames
 resolve to ``DIR/PKG`` for the first of ``package_dirs`` that has it (or to a given directory
-named ``PKG`` itself). xacro has no hook for package look-ups, so while a file is expanded its
+named ``PKG`` itself; ``$(find PKG)`` then asks a sourced ROS 2 workspace, where there is one). xacro has no hook for package look-ups, so while a file is expanded its
 ``$(find)`` function and include-path function are swapped for these (under a lock: xacro keeps
 its state in module globals), and restored afterwards.
 """
@@ -126,10 +126,17 @@ def expand_xacro(path: Path, package_dirs: Iterable[Path] = ()) -> str:
     if not path.is_file():
         raise URDFError(f"robot: xacro file {str(path)!r} does not exist")
     dirs = tuple(package_dirs)
-    own_abs = xacro.abs_filename_spec
+    own_abs, own_find = xacro.abs_filename_spec, substitution_args._eval_find
 
     def find(pkg: str) -> str:
-        return str(find_package(pkg, dirs))
+        try:
+            return str(find_package(pkg, dirs))
+        except URDFError:
+            try:
+                return own_find(pkg)  # a sourced ROS 2 workspace (ament), where there is one
+            except Exception:
+                pass
+            raise
 
     def include_path(spec: str) -> str:
         if spec.startswith(_PACKAGE):
