@@ -216,8 +216,8 @@ def test_solve_on_a_full_disk_is_a_run_failure_and_leaves_no_part_file(monkeypat
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(np, "savez", full)
-    status = cli.main(["solve", "--robot", "ur5", "--targets", str(tmp_path / "T.npy"), "--out", str(tmp_path / "S.npz"),
-                       "--seeds", "1", "--max-iters", "2"])
+    status = cli.main(["solve", "--robot", "ur5", "--targets", str(tmp_path / "T.npy"),
+                       "--out", str(tmp_path / "S.npz"), "--seeds", "1", "--max-iters", "2"])
     line = _one_line_error(capsys)
     assert status == 1 and "S.npz" in line and "No space left on device" in line, line
     assert not list(tmp_path.glob("*.npz"))

@@ -26,7 +26,8 @@ PLAIN = """<?xml version="1.0"?>
     <axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="1" velocity="1"/></joint>
   <joint name="j3" type="revolute"><parent link="l2"/><child link="l3"/><origin xyz="0 0 0.25" rpy="0 0 0"/>
     <axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="1" velocity="1"/></joint>
-  <joint name="tool_joint" type="fixed"><parent link="l3"/><child link="tool"/><origin xyz="0.05 0 0" rpy="0 0 0"/></joint>
+  <joint name="tool_joint" type="fixed"><parent link="l3"/><child link="tool"/>
+    <origin xyz="0.05 0 0" rpy="0 0 0"/></joint>
 </robot>
 """
 
@@ -45,7 +46,8 @@ MACROS = f"""<?xml version="1.0"?>
 TOOL = """<?xml version="1.0"?>
 <robot xmlns:xacro="http://www.ros.org/wiki/xacro">
   <link name="tool"/>
-  <joint name="tool_joint" type="fixed"><parent link="l3"/><child link="tool"/><origin xyz="0.05 0 0" rpy="0 0 0"/></joint>
+  <joint name="tool_joint" type="fixed"><parent link="l3"/><child link="tool"/>
+    <origin xyz="0.05 0 0" rpy="0 0 0"/></joint>
 </robot>
 """
 
@@ -133,8 +135,8 @@ def test_a_plain_urdf_reads_as_it_is_and_bundled_robots_are_plain(workspace):
 
 def test_the_command_takes_package_dirs(workspace):
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "batchik.cli", "inspect", "--robot", str(workspace / "arm.urdf.xacro"),
-                               "--q", "0", "0", "0", *args], capture_output=True, text=True, timeout=300)
+        cmd = ["inspect", "--robot", str(workspace / "arm.urdf.xacro"), "--q", "0", "0", "0", *args]
+        return subprocess.run([sys.executable, "-m", "batchik.cli", *cmd], capture_output=True, text=True, timeout=300)
 
     ok = run("--package-dir", str(workspace / "nowhere_else"), "--package-dir", str(workspace / "ws"))
     assert ok.returncode == 2 and "--package-dir: " in ok.stderr and "is not a directory" in ok.stderr

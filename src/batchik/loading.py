@@ -6,9 +6,10 @@ refusal of xacro left in a plain URDF (which URDF parsers skip silently, droppin
 A ``.xacro`` file is expanded with the ``xacro`` package (``pip install 'batchik[xacro]'``), the
 one ROS maintains, run without ROS: ``$(find PKG)`` and ``package://PKG/...`` in include filenames
 resolve to ``DIR/PKG`` for the first of ``package_dirs`` that has it (or to a given directory
-named ``PKG`` itself; ``$(find PKG)`` then asks a sourced ROS 2 workspace, where there is one). xacro has no hook for package look-ups, so while a file is expanded its
-``$(find)`` function and include-path function are swapped for these (under a lock: xacro keeps
-its state in module globals), and restored afterwards.
+named ``PKG`` itself; ``$(find PKG)`` then asks a sourced ROS 2 workspace, where there is one).
+xacro has no hook for package look-ups, so while a file is expanded its ``$(find)`` function and
+include-path function are swapped for these (under a lock: xacro keeps its state in module
+globals), and restored afterwards.
 """
 
 from __future__ import annotations
@@ -144,7 +145,8 @@ def expand_xacro(path: Path, package_dirs: Iterable[Path] = ()) -> str:
             return str(find_package(pkg, dirs) / rest)
         return own_abs(spec)
 
-    with _XACRO_LOCK, _swapped(substitution_args, "_eval_find", find), _swapped(xacro, "abs_filename_spec", include_path):
+    with (_XACRO_LOCK, _swapped(substitution_args, "_eval_find", find),
+          _swapped(xacro, "abs_filename_spec", include_path)):
         try:
             xacro.init_stacks(str(path))
             doc = xacro.parse(None, str(path))

@@ -30,7 +30,8 @@ def read_dataset(directory: str | Path, columns: list[str] | None = None, *, par
     manifest = read_manifest(directory)
     if not manifest.complete and not partial:
         raise DatasetError(
-            f"dataset: {str(directory)!r} is unfinished ({len(manifest.shards):,}/{plural(manifest.settings.n_shards, 'shard')}); "
+            f"dataset: {str(directory)!r} is unfinished "
+            f"({len(manifest.shards):,}/{plural(manifest.settings.n_shards, 'shard')}); "
             "finish it by running the same command again, or pass partial=True"
         )
     if columns is not None:
