@@ -1,19 +1,28 @@
-"""The dataset directory: ``manifest.json`` and the shard files, written so that nothing is lost or doubled.
+"""The dataset directory: ``_manifest.json`` and the shard files, written so that nothing is lost or doubled.
 
 Layout::
 
-    DIR/manifest.json           settings + finished shards (file, rows, targets, solved, sha256)
-    DIR/shard-00000.parquet     one file per shard, rows in target order
+    DIR/_manifest.json               settings + finished shards (file, rows, targets, solved, sha256)
+    DIR/data/shard-00000.parquet     one file per shard, rows in target order
     ...
+    DIR/.batchik.lock                held by the run writing the directory (see ``lock.py``)
 
-Every file is written to a temporary name in ``DIR``, flushed to disk and renamed over its final
-name (``os.replace`` is atomic), so a kill at any moment leaves complete files or none; the
-manifest is rewritten after each finished shard, and a shard counts as finished only when the
-manifest lists it with the hash of its file.
+``DIR/data`` holds nothing but the shards, so every Parquet reader that takes a folder reads it
+directly (pyarrow, pandas, polars, Hugging Face ``datasets``); pyarrow and pandas also read ``DIR``
+itself, since they skip names that start with ``_`` or ``.``. Datasets written before this layout
+(``DIR/manifest.json`` and ``DIR/shard-00000.parquet``) are read, verified and resumed in their
+own layout.
+
+Every file is written to a temporary name beside it (``.NAME.tmp``), flushed to disk and renamed
+over its final name (``os.replace`` is atomic), so a kill at any moment leaves complete files or
+none; the manifest is rewritten after each finished shard, and a shard counts as finished only when
+the manifest lists it with the hash of its file. A write that fails (a full disk, a read-only
+folder) raises :class:`~batchik.errors.StorageError` naming the file, and leaves no temporary.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -24,12 +33,17 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from ..errors import DatasetError
+from ..errors import DatasetError, StorageError
 from .settings import DatasetSettings, canonical_json
 
-__all__ = ["Manifest", "ShardRecord", "MANIFEST", "shard_file", "read_manifest", "write_manifest", "write_shard"]
+__all__ = ["Manifest", "ShardRecord", "MANIFEST", "DATA", "OLD_MANIFEST", "is_legacy", "manifest_path", "shard_file",
+           "read_manifest", "write_manifest", "write_shard"]
 
-MANIFEST = "manifest.json"
+MANIFEST = "_manifest.json"
+DATA = "data"
+"""The folder of the shards (and of nothing else)."""
+OLD_MANIFEST = "manifest.json"
+"""The manifest of the layout before ``data/``, whose shards sit beside it (still read and resumed)."""
 FORMAT = "batchik-dataset"
 FORMAT_VERSION = 1
 _TMP = ".tmp"
@@ -49,7 +63,7 @@ class ShardRecord:
 
 @dataclass(frozen=True)
 class Manifest:
-    """``manifest.json``: the settings and the finished shards, keyed by shard index."""
+    """``_manifest.json``: the settings and the finished shards, keyed by shard index."""
 
     settings: DatasetSettings
     shards: dict[int, ShardRecord] = field(default_factory=dict)
@@ -87,8 +101,16 @@ class Manifest:
         }
 
 
-def shard_file(index: int) -> str:
-    return f"shard-{index:05d}.parquet"
+def shard_file(index: int, legacy: bool = False) -> str:
+    """The file of shard ``index``, relative to the dataset directory (``legacy``: the layout
+    before ``data/``)."""
+    name = f"shard-{index:05d}.parquet"
+    return name if legacy else f"{DATA}/{name}"
+
+
+def is_legacy(directory: str | Path) -> bool:
+    """Whether ``directory`` holds a dataset of the layout before ``data/`` (``manifest.json``)."""
+    return (Path(directory) / OLD_MANIFEST).is_file() and not (Path(directory) / MANIFEST).is_file()
 
 
 def file_sha256(path: Path) -> str:
@@ -99,10 +121,20 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def manifest_path(directory: str | Path) -> Path | None:
+    """The manifest file of ``directory`` (``_manifest.json``, else an older layout's
+    ``manifest.json``), or None when it has neither."""
+    for name in (MANIFEST, OLD_MANIFEST):
+        path = Path(directory) / name
+        if path.is_file():
+            return path
+    return None
+
+
 def read_manifest(directory: str | Path) -> Manifest:
     """The manifest of a dataset directory; :class:`DatasetError` when it is missing or unreadable."""
-    path = Path(directory) / MANIFEST
-    if not path.is_file():
+    path = manifest_path(directory)
+    if path is None:
         raise DatasetError(f"dataset: {str(directory)!r} has no {MANIFEST}; not a batchik dataset (or not started)")
     try:
         d = json.loads(path.read_text())
@@ -118,30 +150,59 @@ def read_manifest(directory: str | Path) -> Manifest:
 
 
 def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + _TMP)
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """``write(f)`` into a temporary file beside ``path``, flushed to disk and renamed to ``path``;
+    :class:`StorageError` naming ``path`` when the disk refuses (full, read-only, I/O error)."""
+    tmp = path.with_name("." + path.name + _TMP)  # a hidden name: readers of the directory skip it
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        why = exc.strerror or str(exc) or type(exc).__name__
+        raise StorageError(f"cannot write {str(path)!r}: {why}", path=path) from exc
 
 
-def write_manifest(directory: Path, manifest: Manifest) -> None:
-    """Write ``manifest.json`` atomically."""
+def write_manifest(directory: Path, manifest: Manifest) -> bool:
+    """Write the manifest atomically (``_manifest.json``; an older layout's ``manifest.json`` in
+    such a dataset), unless it already holds exactly this manifest. Returns whether it wrote."""
+    directory = Path(directory)
     text = canonical_json(manifest.to_json()) + "\n"
-    _atomic_write(Path(directory) / MANIFEST, lambda f: f.write(text.encode()))
+    path = directory / (OLD_MANIFEST if is_legacy(directory) else MANIFEST)
+    with contextlib.suppress(OSError):
+        if path.read_text() == text:
+            return False
+    _atomic_write(path, lambda f: f.write(text.encode()))
+    return True
 
 
 def write_shard(directory: Path, index: int, table: pa.Table) -> ShardRecord:
     """Write a shard's table atomically to its Parquet file; returns its record for the manifest."""
-    path = Path(directory) / shard_file(index)
+    directory = Path(directory)
+    file = shard_file(index, legacy=is_legacy(directory))
+    path = directory / file
+    try:
+        path.parent.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise StorageError(f"cannot create {str(path.parent)!r}: {exc.strerror or exc}", path=path.parent) from exc
     _atomic_write(path, lambda f: pq.write_table(table, f, compression="zstd"))
     solved = int(pc.count_distinct(table.filter(table.column("success")).column("target_index")).as_py())
     n_targets = int(pc.count_distinct(table.column("target_index")).as_py())
-    return ShardRecord(index, path.name, n_targets, table.num_rows, solved, file_sha256(path))
+    return ShardRecord(index, file, n_targets, table.num_rows, solved, file_sha256(path))
 
 
 def remove_temporaries(directory: Path) -> None:
-    """Delete the half-written files a killed run left behind."""
-    for p in Path(directory).glob(f"*{_TMP}"):
-        p.unlink()
+    """Delete the half-written files a killed run left behind (``.NAME.tmp``; ``NAME.tmp`` in the
+    older layout)."""
+    for folder in (Path(directory), Path(directory) / DATA):
+        if not folder.is_dir():
+            continue
+        for p in folder.iterdir():
+            if p.name.endswith(_TMP) and p.is_file():
+                try:
+                    p.unlink()
+                except OSError as exc:
+                    raise StorageError(f"cannot remove {str(p)!r}: {exc.strerror or exc}", path=p) from exc
