@@ -118,6 +118,36 @@ def test_unreachable_targets_come_back_unsolved_with_the_closest_solution():
     assert torch.allclose(res.pos_err[:2], (r.fk(res.q)[:2, :3, 3].double() - T[:2, :3, 3].double()).norm(dim=-1), atol=1e-6)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_far_targets_come_back_unsolved_and_the_rest_of_the_batch_solved(dtype):
+    """A target 1e4 m or 1e30 m away made the float64 polish's normal equations singular
+    (numpy LinAlgError) and aborted the whole batch."""
+    r = robot("panda", dtype)
+    T = r.fk(r.sample(4, generator=0))
+    T[1, 0, 3] += 1e4
+    T[2, 0, 3] += 1e30
+    res = batchik.solve(r, T, generator=0)
+    assert res.success.tolist() == [True, False, False, True]
+    assert torch.isfinite(res.q).all() and torch.isfinite(res.all_q).all()
+    assert bool(res.within_limits.all())
+    assert res.pos_err[1] == pytest.approx(1e4, rel=1e-3) and res.pos_err[2] == pytest.approx(1e30, rel=1e-6)
+    one = r.fk(r.sample(1, generator=0))
+    one[:, 0, 3] += 1e4
+    assert batchik.solve(r, one, generator=0).success.tolist() == [False]
+
+
+def test_far_target_in_a_dataset_is_a_failed_row(tmp_path):
+    r = robot("panda", torch.float32)
+    T = r.fk(r.sample(6, generator=1)).double().numpy()
+    T[2, 0, 3] += 1e4
+    batchik.generate_dataset("panda", None, tmp_path / "d", targets=T, shard_size=6, seeds_per_target=2,
+                             workers=1, progress="none")
+    from batchik.datasets import column_numpy
+
+    ok = column_numpy(batchik.read_dataset(tmp_path / "d"), "success")
+    assert not ok[2] and ok.sum() == 5
+
+
 def test_position_only_solves_with_any_orientation():
     r = robot("panda", torch.float32)
     q, T = _reachable(r, 100, seed=9)

@@ -188,11 +188,25 @@ class Oracle:
     def _bounded_steps(self, q: np.ndarray, J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
         """Gauss-Newton steps ``(n, dof)``, holding the joints that sit on a limit and would leave it."""
         dof = q.shape[-1]
-        reg = damping * np.eye(dof)
+        with np.errstate(over="ignore", invalid="ignore"):  # a target ~1e300 m away overflows J^T J
+            return self._bounded_steps_of(q, J, err, damping, dof)
+
+    def _bounded_steps_of(self, q, J, err, damping, dof):
+        ok = np.isfinite(J).all(axis=(1, 2)) & np.isfinite(err).all(axis=1)  # overflowed rows: no step
+        J, err = np.where(ok[:, None, None], J, 0.0), np.where(ok[:, None], err, 0.0)
         free = np.ones_like(q, dtype=bool)
         for _ in range(dof + 1):
             Jf = J * free[:, None, :]  # a held joint's column is zero, so its step is zero
-            dq = -np.linalg.solve(Jf.transpose(0, 2, 1) @ Jf + reg, (Jf.transpose(0, 2, 1) @ err[..., None]))[..., 0]
+            A = Jf.transpose(0, 2, 1) @ Jf
+            # Damping relative to |J^T J| (a target 1e4 m away makes J^T J ~1e8: an absolute 1e-12
+            # is lost in its rounding and the rank-deficient system is singular).
+            scale = np.maximum(1.0, np.abs(A).max(axis=(1, 2)))
+            A = A + (damping * scale)[:, None, None] * np.eye(dof)
+            b = Jf.transpose(0, 2, 1) @ err[..., None]
+            try:
+                dq = -np.linalg.solve(A, b)[..., 0]
+            except np.linalg.LinAlgError:  # exactly singular despite the damping: least squares
+                dq = -(np.linalg.pinv(A) @ b)[..., 0]
             leaving = free & (((q <= self.lower) & (dq < 0)) | ((q >= self.upper) & (dq > 0)))
             if not leaving.any():
                 break
