@@ -57,5 +57,5 @@ def test_inspect_names_the_flag_that_held_nan_and_reads_files_with_the_shared_lo
     assert out.returncode == 2 and out.stderr.strip() == "batchik: error: --q: holds NaN or inf"
     (tmp_path / "junk.npy").write_bytes(b"not an array")
     out = run("inspect", "--robot", "panda", "--q-file", str(tmp_path / "junk.npy"))
-    assert out.returncode == 2 and "--q-file: cannot read" in out.stderr
+    assert out.returncode == 2 and "is not a .npy array file" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1

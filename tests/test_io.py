@@ -22,11 +22,17 @@ def test_load_npy_refuses_what_is_not_a_numeric_npy_naming_the_argument(tmp_path
     with pytest.raises(batchik.InputError, match="^--q-file: no file"):
         load_npy(tmp_path, "--q-file")  # a directory is no file
     (tmp_path / "junk.npy").write_bytes(b"\x00junk")
-    with pytest.raises(batchik.InputError, match="^targets: cannot read .* as .npy"):
+    with pytest.raises(batchik.InputError, match=r"^targets: .*junk.npy' is not a .npy array file") as info:
         load_npy(tmp_path / "junk.npy", "targets")
+    assert "pickle" not in str(info.value)  # not numpy's advice to load it unsafely
+    (tmp_path / "text.npy").write_text("1 2 3\n4 5 6\n")
+    with pytest.raises(batchik.InputError, match="is not a .npy array file") as info:
+        load_npy(tmp_path / "text.npy", "targets")
+    assert "pickle" not in str(info.value)
     np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
-    with pytest.raises(batchik.InputError, match="^targets: cannot read"):  # pickles are not loaded
-        load_npy(tmp_path / "obj.npy", "targets")
+    with pytest.raises(batchik.InputError, match="^targets: cannot read .* holds Python objects") as info:
+        load_npy(tmp_path / "obj.npy", "targets")  # pickles are not loaded
+    assert "allow_pickle" not in str(info.value)
     np.save(tmp_path / "words.npy", np.array(["x", "y"]))
     with pytest.raises(batchik.InputError, match="holds <U1 values, expected numbers"):
         load_npy(tmp_path / "words.npy", "targets")

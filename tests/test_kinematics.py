@@ -96,7 +96,23 @@ def test_bad_q_is_refused_with_the_shape_wanted():
     r = robot("panda")
     with pytest.raises(InputError, match=r"q: expected shape \(\.\.\., 7\).*got \(2, 6\)"):
         r.fk(torch.zeros(2, 6, dtype=torch.float64))
-    with pytest.raises(InputTypeError, match="dtype"):
-        r.fk(torch.zeros(2, 7, dtype=torch.float32))
-    with pytest.raises(InputTypeError, match="torch.Tensor"):
-        r.fk(np.zeros((2, 7)))
+    with pytest.raises(InputTypeError, match="floating-point"):
+        r.fk(np.zeros((2, 7), dtype=np.int64))
+    with pytest.raises(InputTypeError, match="q: on device meta, the robot on cpu"):
+        r.fk(torch.zeros(2, 7, device="meta"))
+
+
+def test_q_of_any_float_dtype_tensor_or_array_is_converted_to_the_robots_dtype():
+    """One rule for q, as for solve's targets: any float tensor or array, in the robot's dtype."""
+    r32, r64 = robot("panda", torch.float32), robot("panda")
+    q64 = r64.sample(5, generator=0)
+    for r in (r32, r64):
+        want_T, want_J = r.fk(q64.to(r.dtype)), r.jacobian(q64.to(r.dtype))
+        for q in (q64, q64.float(), q64.numpy(), q64.float().numpy()):
+            T, J = r.fk(q), r.jacobian(q)
+            assert T.dtype == J.dtype == r.dtype
+            torch.testing.assert_close(T, want_T)
+            torch.testing.assert_close(J, want_J)
+    q = q64.clone().requires_grad_(True)
+    r32.fk(q).sum().backward()  # the conversion keeps the graph
+    assert q.grad is not None and q.grad.dtype == torch.float64

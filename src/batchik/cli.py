@@ -142,15 +142,9 @@ def _load(args):
 
 
 def _device(name: str):
-    import torch
+    from .checks import check_device
 
-    try:
-        dev = torch.device(name)
-    except (RuntimeError, TypeError) as exc:
-        raise _CliError(f"--device: {name!r} is not a torch device") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise _CliError(f"--device: {name!r} asked for, but CUDA is not available here")
-    return dev
+    return check_device("device", name)
 
 
 def _print_summary(robot, res, wall: float) -> None:
@@ -226,7 +220,7 @@ def _cmd_demo(args) -> None:
     if args.n < 1:
         raise _CliError(f"--n: expected a positive number of targets, got {args.n}")
     robot = _load(args)
-    q = robot.sample(args.n, generator=args.seed + 1)
+    q = robot.sample(args.n, generator=(args.seed + 1) % 2**64)
     targets = robot.fk(q)
     batchik.solve(robot, targets[: min(64, args.n)], generator=args.seed, **_settings(args))  # warm-up
     t0 = time.perf_counter()
@@ -330,7 +324,7 @@ def _cmd_inspect(args) -> None:
 
 # Library argument names whose flag is spelt otherwise (the rest: ``n`` -> ``--n``, ``shard_size``
 # -> ``--shard-size``, when the command has that flag).
-_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format"}
+_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format", "urdf": "robot"}
 
 
 def _one_line(exc: BaseException) -> str:
@@ -338,14 +332,38 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
-def _as_flag(message: str, args) -> str:
-    """A library message ``"name: ..."`` about an argument the command takes as a flag, as
-    ``"--name: ..."`` (so the user sees the flag to fix)."""
-    head, sep, rest = message.partition(": ")
-    dest = _FLAG_OF.get(head, head)
-    if sep and args is not None and dest.isidentifier() and dest in vars(args) and dest not in ("command", "dir"):
-        return f"--{dest.replace('_', '-')}: {rest}"
-    return message
+def _one_short_line(exc: BaseException, limit: int = 400) -> str:
+    """:func:`_one_line`, cut to ``limit`` characters (torch's dispatcher errors run to kilobytes)."""
+    text = _one_line(exc)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _as_flag(exc: BaseException, args) -> str:
+    """The message of a library error about an argument the command takes as a flag, with that
+    flag in front (``"--pos-tol: expected ..."``), from the error's ``argument`` (its data, not
+    its wording): the user sees the flag to fix."""
+    message = _one_short_line(exc)
+    arg = getattr(exc, "argument", None)
+    dest = _FLAG_OF.get(arg, arg)
+    if not dest or args is None or dest not in vars(args) or dest in ("command", "dir"):
+        return message
+    flag = f"--{dest.replace('_', '-')}"
+    head = f"{arg}: "
+    return f"{flag}: {message[len(head):]}" if message.startswith(head) else f"{flag}: {message}"
+
+
+def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one line each on stderr (``batchik: warning: ...``), without source lines."""
+    text = " ".join(str(message).split())
+    print(f"batchik: warning: {text}", file=sys.stderr)
+
+
+def _check_common(args) -> None:
+    """Flags that several commands share, checked before any work (the seed: a 64-bit int)."""
+    from .checks import check_seed
+
+    if getattr(args, "seed", None) is not None:
+        check_seed("seed", args.seed)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -355,26 +373,31 @@ def main(argv: list[str] | None = None) -> int:
     ``batchik: error: ...`` on stderr); 1: the run failed (optional package missing, torch or
     CUDA error, worker process died), also one line; 130: interrupted (Ctrl-C).
     """
-    from .errors import BatchikError, InputError, InputTypeError
+    import warnings
+
+    from .errors import BatchikError
 
     args = None
     try:
-        args = _parser().parse_args(argv)
-        commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "dataset": _cmd_dataset,
-                    "verify": _cmd_verify, "report": _cmd_report, "inspect": _cmd_inspect}
-        return commands[args.command](args) or 0
-    except (InputError, InputTypeError) as exc:
-        print(f"batchik: error: {_as_flag(_one_line(exc), args)}", file=sys.stderr)
+        with warnings.catch_warnings():
+            warnings.showwarning = _warning_line
+            args = _parser().parse_args(argv)
+            _check_common(args)
+            commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "dataset": _cmd_dataset,
+                        "verify": _cmd_verify, "report": _cmd_report, "inspect": _cmd_inspect}
+            return commands[args.command](args) or 0
+    except BatchikError as exc:
+        print(f"batchik: error: {_as_flag(exc, args)}", file=sys.stderr)
         return 2
-    except (_CliError, BatchikError, ValueError, TypeError, OSError) as exc:
-        print(f"batchik: error: {_one_line(exc)}", file=sys.stderr)
+    except (_CliError, ValueError, TypeError, OSError) as exc:
+        print(f"batchik: error: {_one_short_line(exc)}", file=sys.stderr)
         return 2
     except ImportError as exc:  # an optional extra (matplotlib, meshcat, ray) is missing
-        print(f"batchik: error: {_one_line(exc)} (a missing optional package? see the extras: "
+        print(f"batchik: error: {_one_short_line(exc)} (a missing optional package? see the extras: "
               "pip install 'batchik[plots,viz,ray]')", file=sys.stderr)
         return 1
     except RuntimeError as exc:  # torch / CUDA, BrokenProcessPool, Ray
-        print(f"batchik: error: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
+        print(f"batchik: error: {type(exc).__name__}: {_one_short_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         resume = "; run the same command again to resume" if args is not None and args.command == "dataset" else ""

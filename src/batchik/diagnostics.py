@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import InputError
+from .checks import check_number
 from .kinematics import check_q, jacobian
 from .robots import Robot
 
@@ -66,8 +66,7 @@ class JacobianDiagnostics:
 
 
 def _check_threshold(threshold: float) -> float:
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not threshold >= 0:
-        raise InputError(f"threshold: expected a number >= 0, got {threshold!r}")
+    threshold = check_number("threshold", threshold, low=0, finite=False)
     return float(threshold)
 
 

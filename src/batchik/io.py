@@ -22,10 +22,15 @@ def load_npy(path: str | os.PathLike, name: str) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{name}: no file {str(p)!r}")
+    with open(p, "rb") as f:
+        magic = f.read(6)
+    if magic != b"\x93NUMPY" and not magic.startswith(b"PK"):  # neither .npy nor .npz (a zip)
+        raise InputError(f"{name}: {str(p)!r} is not a .npy array file (save one with numpy.save)")
     try:
         a = np.load(p, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
-        raise InputError(f"{name}: cannot read {str(p)!r} as .npy: {exc}") from exc
+        why = "it holds Python objects (pickles), not numbers" if "pickle" in str(exc) else str(exc).split("\n")[0]
+        raise InputError(f"{name}: cannot read {str(p)!r} as a .npy array: {why}") from exc
     if not isinstance(a, np.ndarray):  # an .npz archive
         a.close()
         raise InputError(f"{name}: {str(p)!r} is an .npz archive, expected a single .npy array")

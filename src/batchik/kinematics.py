@@ -1,8 +1,10 @@
 """Batched forward kinematics and geometric Jacobians of a :class:`~batchik.robots.Robot`.
 
-Every function takes ``q (..., dof)`` with any leading batch shape, in the robot's dtype and on
-its device (revolute and continuous joints in radians, prismatic joints in metres), and returns
-poses of the end frame in the robot's base frame.
+Every function takes ``q (..., dof)`` with any leading batch shape (revolute and continuous joints
+in radians, prismatic joints in metres) and returns poses of the end frame in the robot's base
+frame. The one rule for ``q``, as for ``solve``'s inputs: a tensor or a numpy array of any
+floating-point dtype, converted to the robot's dtype (float64 input to a float32 robot is computed
+in float32); a tensor on another device than the robot's is refused, never moved.
 
 Jacobian convention (Pinocchio's ``LOCAL_WORLD_ALIGNED``): rows 0-2 are the linear velocity of the
 end-frame origin, rows 3-5 the angular velocity, both in base-frame axes; columns follow
@@ -17,28 +19,18 @@ from __future__ import annotations
 
 import torch
 
-from .errors import InputError, InputTypeError
+from . import checks
+from .errors import InputError
 from .robots import Robot
 
 __all__ = ["fk", "jacobian", "fk_and_jacobian"]
 
 
 def check_q(robot: Robot, q: object, name: str = "q") -> torch.Tensor:
-    """``q`` as a tensor ``(..., dof)`` of the robot's dtype and device, or a clear error."""
-    if not isinstance(q, torch.Tensor):
-        raise InputTypeError(f"{name}: expected a torch.Tensor of shape (..., {robot.dof}), got {type(q).__name__}")
-    if q.ndim == 0 or q.shape[-1] != robot.dof:
-        raise InputError(
-            f"{name}: expected shape (..., {robot.dof}) for {robot.name}'s joints {list(robot.joint_names)}, "
-            f"got {tuple(q.shape)}"
-        )
-    if q.dtype != robot.dtype:
-        raise InputTypeError(f"{name}: dtype {q.dtype} does not match the robot's {robot.dtype}; use robot.to(dtype=...)")
-    if q.device != robot.device:
-        raise InputTypeError(
-            f"{name}: device {q.device} does not match the robot's {robot.device}; use robot.to(device=...)"
-        )
-    return q
+    """``q (..., dof)`` as a tensor of the robot's dtype and device (see
+    :func:`batchik.checks.check_q`: any float tensor or array, converted to the robot's dtype; a
+    tensor on another device is refused)."""
+    return checks.check_q(name, q, robot)
 
 
 def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool):

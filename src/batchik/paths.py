@@ -32,9 +32,10 @@ import numpy as np
 import torch
 
 from .diagnostics import near_singular
+from .checks import check_int, check_number, check_poses
 from .errors import InputError, InputTypeError
 from .kinematics import check_q
-from .lie import as_poses, se3_interpolate
+from .lie import se3_interpolate
 from .robots import Robot, check_device, joint_difference, make_generator
 from .solve import SolveConfig, solve
 from .solve.finish import polish_and_judge
@@ -85,17 +86,11 @@ class PathConfig:
     they are (multi-start), later ones with one warm-start seed and no restarts."""
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.jump_threshold, (int, float)) and not isinstance(self.jump_threshold, bool)
-                and math.isfinite(self.jump_threshold) and self.jump_threshold > 0):
-            raise InputError(f"jump_threshold: expected a finite number > 0, got {self.jump_threshold!r}")
+        object.__setattr__(self, "jump_threshold", check_number("jump_threshold", self.jump_threshold, low=0, strict=True))
         counts = ("warm_iters", "retry_seeds", "retry_iters", "recovery_seeds", "recovery_iters")
         for name, least in [(c, 1) for c in counts] + [("posture_steps", 0)]:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < least:
-                raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
-        g = self.posture_fraction
-        if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0 <= g <= 1:
-            raise InputError(f"posture_fraction: expected a number in [0, 1], got {g!r}")
+            object.__setattr__(self, name, check_int(name, getattr(self, name), low=least))
+        object.__setattr__(self, "posture_fraction", check_number("posture_fraction", self.posture_fraction, low=0, high=1))
         if not isinstance(self.solve, SolveConfig):
             raise InputTypeError(f"solve: expected a SolveConfig, got {type(self.solve).__name__}")
 
@@ -150,11 +145,11 @@ def interpolate_path(start: object, end: object, n_waypoints: int, *, mode: str 
     (both included), evenly spaced in ``t``; ``mode`` as in :func:`batchik.lie.se3_interpolate`
     (``"straight"``: the origin on the straight segment; ``"geodesic"``: Pinocchio's
     ``SE3.Interpolate``). Dtype and device follow ``start``."""
-    if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, int) or n_waypoints < 2:
-        raise InputError(f"n_waypoints: expected an int >= 2, got {n_waypoints!r}")
-    T0 = as_poses(start, name="start")
-    T1 = as_poses(end, name="end", dtype=T0.dtype, device=T0.device)
-    if T0.ndim != 3 or T1.shape != T0.shape:
+    n_waypoints = check_int("n_waypoints", n_waypoints, low=2)
+    dtype = start.dtype if isinstance(start, torch.Tensor) and start.is_floating_point() else torch.get_default_dtype()
+    T0 = check_poses("start", start, dims=("K",), dtype=dtype)
+    T1 = check_poses("end", end, dims=("K",), dtype=T0.dtype, device=T0.device)
+    if T1.shape != T0.shape:
         raise InputError(f"start, end: expected two batches of K poses of the same shape, got {tuple(T0.shape)} and {tuple(T1.shape)}")
     t = torch.linspace(0, 1, n_waypoints, dtype=T0.dtype, device=T0.device)
     return se3_interpolate(T0[:, None], T1[:, None], t, mode=mode)
@@ -225,14 +220,8 @@ def solve_path(
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
     cfg = _path_config(config, settings)
     if isinstance(waypoints, torch.Tensor):
-        check_device(robot, waypoints, "waypoints")
         waypoints = waypoints.detach()
-    shape = tuple(waypoints.shape) if isinstance(waypoints, torch.Tensor) else tuple(np.shape(waypoints))
-    if not ((len(shape) == 4 and shape[2:] == (4, 4)) or (len(shape) == 3 and shape[2] == 7)):
-        raise InputError(f"waypoints: expected shape (K, W, 4, 4) or (K, W, 7) [x, y, z, qx, qy, qz, qw], got {shape}")
-    if shape[0] == 0 or shape[1] == 0:
-        raise InputError(f"waypoints: expected at least one path of at least one waypoint, got shape {shape}")
-    poses64 = as_poses(waypoints, name="waypoints", dtype=torch.float64, device=robot.device)
+    poses64 = check_poses("waypoints", waypoints, dims=("K", "W"), device=robot.device)
     K, W = poses64.shape[:2]
     start = None if q_start is None else _check_start(robot, q_start, K)
     prev = start

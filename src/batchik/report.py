@@ -26,6 +26,7 @@ from types import MappingProxyType
 
 import torch
 
+from .checks import check_choice, check_int
 from .errors import InputError, InputTypeError
 from .robots import Robot, load_robot
 from .solve import IKResult, SolveConfig, solve
@@ -109,8 +110,7 @@ def evaluate_robot(
         robot = load_robot(robot)
     elif not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a Robot or a robot name, got {type(robot).__name__}")
-    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-        raise InputError(f"n: expected a positive number of targets, got {n!r}")
+    n = check_int("n", n, low=1)
     if "seeds_per_target" in settings:
         raise InputError("settings: seeds_per_target is set by seeds=")
     sweep = {**settings, **SEED_SWEEP}
@@ -182,8 +182,7 @@ def write_report(
     """Write the report for ``evaluations`` into ``out_dir``: ``index.html`` (``fmt="html"``) or
     ``report.md`` (``fmt="md"``), the PNG figures beside it and ``report.json``. Returns the
     report file's path."""
-    if fmt not in REPORT_FORMATS:
-        raise InputError(f"fmt: expected one of {list(REPORT_FORMATS)}, got {fmt!r}")
+    check_choice("fmt", fmt, REPORT_FORMATS)
     evaluations = list(evaluations)
     if not evaluations or not all(isinstance(e, RobotEvaluation) for e in evaluations):
         raise InputTypeError("evaluations: expected a non-empty sequence of RobotEvaluation (from evaluate)")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import functools
 import io
+import logging
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -20,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import checks
 from .errors import FrameNotFoundError, InputError, InputTypeError, URDFError, UnsupportedJointError
 from .registry import example_robot_data_dir, robot_spec
 
@@ -148,9 +150,7 @@ class Robot:
         ``generator`` is a ``torch.Generator`` (on this robot's device) or an int seed; the same
         one gives the same draws.
         """
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
-            raise InputError(f"n: expected a non-negative int, got {n!r}")
-        n = int(n)
+        n = checks.check_int("n", n, low=0)
         gen = make_generator(generator, self.device)
         lo, hi = self.sampling_bounds()
         u = torch.rand(n, self.dof, generator=gen, device=self.device, dtype=self.dtype)
@@ -181,36 +181,21 @@ class Robot:
 
 
 def canonical_device(device: torch.device | str) -> torch.device:
-    """``device`` with its index filled in (``"cuda"`` -> ``cuda:0``), checked to be usable here."""
-    try:
-        return torch.empty(0, device=torch.device(device)).device
-    except (RuntimeError, AssertionError, TypeError, ValueError, NotImplementedError) as exc:
-        raise InputTypeError(f"device: {device!r} is not usable here ({exc})".replace("\n", " ")) from exc
+    """``device`` with its index filled in (``"cuda"`` -> ``cuda:0``), checked to be usable here
+    (:func:`batchik.checks.check_device`)."""
+    return checks.check_device("device", device)
 
 
 def make_generator(generator: torch.Generator | int | None, device: torch.device) -> torch.Generator | None:
-    """A ``torch.Generator`` on ``device`` from a generator, an int seed or ``None`` (global RNG)."""
-    if isinstance(generator, torch.Generator):
-        if generator.device.type != device.type:
-            raise InputTypeError(
-                f"generator: on {generator.device}, the robot on {device}; "
-                "pass torch.Generator(device=robot.device) or an int seed"
-            )
-        return generator
-    if generator is None:
-        return generator
-    if isinstance(generator, (int, np.integer)) and not isinstance(generator, bool):
-        g = torch.Generator(device=device)
-        g.manual_seed(int(generator))
-        return g
-    raise InputTypeError(f"generator: expected a torch.Generator, an int seed or None, got {type(generator).__name__}")
+    """A ``torch.Generator`` on ``device`` from a generator, an int seed or ``None`` (global RNG)
+    (:func:`batchik.checks.check_generator`)."""
+    return checks.check_generator("generator", generator, device)
 
 
 def check_device(robot: Robot, x: torch.Tensor, name: str) -> None:
     """Raise :class:`InputTypeError` naming the argument ``name`` unless the tensor ``x`` is on the
-    robot's device: inputs are never moved silently. Public-internal (not in ``__all__``)."""
-    if x.device != robot.device:
-        raise InputTypeError(f"{name}: on device {x.device}, the robot on {robot.device}; move one of them")
+    robot's device (:func:`batchik.checks.check_on_device`). Public-internal (not in ``__all__``)."""
+    checks.check_on_device(name, x, robot.device)
 
 
 def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -258,7 +243,15 @@ def _check_dtype(dtype: torch.dtype) -> None:
 
 def _read_urdf(xml: str, source: str):
     import yourdfpy
+    from lxml import etree
 
+    try:
+        etree.fromstring(xml.encode())
+    except etree.XMLSyntaxError as exc:  # truncated, empty, not XML: say so before yourdfpy retries
+        raise URDFError(f"urdf: {source} is not well-formed XML ({exc})") from exc
+    quiet = logging.getLogger("yourdfpy")  # it logs lxml's complaint, then retries: our error says it
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL + 1)
     try:
         urdf = yourdfpy.URDF.load(
             io.BytesIO(xml.encode()),
@@ -269,6 +262,8 @@ def _read_urdf(xml: str, source: str):
         )
     except Exception as exc:  # lxml, KeyError, ValueError...: all mean the file is not a usable URDF
         raise URDFError(f"urdf: cannot parse {source}: {type(exc).__name__}: {exc}") from exc
+    finally:
+        quiet.setLevel(level)
     if urdf.robot is None or not urdf.robot.links:
         raise URDFError(f"urdf: {source} has no <link>")
     return urdf
@@ -383,8 +378,7 @@ def load_robot(
         UnsupportedJointError: the chain holds a mimic, floating or planar joint.
     """
     _check_dtype(dtype)
-    if not isinstance(robot, (str, Path)):
-        raise InputTypeError(f"robot: expected a robot name or a URDF path, got {type(robot).__name__}")
+    robot = checks.check_robot_name("robot", robot)
     device = canonical_device(device)
     for arg, value in (("ee", ee), ("base", base)):
         if value is not None and (not isinstance(value, str) or not value):

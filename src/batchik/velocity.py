@@ -25,14 +25,13 @@ joint that reaches its limit stops there, and is held from the next step on).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 
+from .checks import check_int, check_number, check_poses
 from .errors import InputError, InputTypeError
 from .kinematics import check_q
-from .lie import as_poses
 from .robots import Robot, check_device, joint_difference
 from .solve.lm import pose_residual
 
@@ -40,17 +39,12 @@ __all__ = ["velocity", "step", "track", "TrackResult", "limit_velocity", "joint_
 
 
 def _positive(name: str, v: float, allow_zero: bool = False) -> float:
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
-    if not ok:
-        raise InputError(f"{name}: expected a finite number {'>=' if allow_zero else '>'} 0, got {v!r}")
-    return float(v)
+    return check_number(name, v, low=0, strict=not allow_zero)
 
 
 def _targets(robot: Robot, target: object, batch: torch.Size) -> torch.Tensor:
     """Targets ``(N, 4, 4)`` in the robot's dtype for the flattened batch ``batch`` of ``q``."""
-    if isinstance(target, torch.Tensor):
-        check_device(robot, target, "target")
-    T = as_poses(target, name="target", dtype=robot.dtype, device=robot.device)
+    T = check_poses("target", target, dims=None, device=robot.device, dtype=robot.dtype)
     try:
         T = T.expand(*batch, 4, 4)
     except RuntimeError as exc:
@@ -245,8 +239,7 @@ def track(
     q = check_q(robot, q0, "q0").detach()
     if q.ndim != 2:
         raise InputError(f"q0: expected shape (B, {robot.dof}), got {tuple(q.shape)}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
-        raise InputError(f"max_steps: expected an int >= 0, got {max_steps!r}")
+    max_steps = check_int("max_steps", max_steps, low=0)
     dt = _positive("dt", dt)
     pos_tol, rot_tol = _positive("pos_tol", pos_tol), _positive("rot_tol", rot_tol)
     B = q.shape[0]

@@ -13,6 +13,7 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
+from ..checks import check_choice, check_int
 from ..errors import InputError, InputTypeError
 
 __all__ = ["Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "check_engine", "make_engine", "ENGINES"]
@@ -123,10 +124,9 @@ class RayEngine(Engine):
 def check_engine(engine: str, workers: int | None = None, address: str | None = None) -> None:
     """Raise :class:`~batchik.errors.InputError` (or ``InputTypeError``) unless :func:`make_engine` can start an engine of
     these arguments (without starting it: no processes, no Ray)."""
-    if engine not in ENGINES:
-        raise InputError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
-    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
-        raise InputError(f"workers: expected an int >= 1, got {workers!r}")
+    check_choice("engine", engine, ENGINES)
+    if workers is not None:
+        check_int("workers", workers, low=1)
     if address is not None and engine != "ray":
         raise InputError(f"address: only the ray engine connects to a cluster, got engine {engine!r}")
     if address is not None and not isinstance(address, str):

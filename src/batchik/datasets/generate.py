@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from dataclasses import dataclass, replace
@@ -12,9 +11,10 @@ import numpy as np
 import pyarrow as pa
 import torch
 
+from ..checks import SEED_MAX, check_choice, check_int, check_number, check_poses
 from ..errors import DatasetError, InputError, InputTypeError
 from ..io import load_npy
-from ..lie import as_poses, matrix_to_pose7
+from ..lie import matrix_to_pose7
 from ..robots import Robot, load_robot
 from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
 from ..solve.config import SolveConfig
@@ -83,18 +83,14 @@ def _robot_source(robot: Robot) -> str:
 
 
 def _check_int(name: str, v, least: int) -> int:
-    if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < least:
-        raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
-    return int(v)
+    return check_int(name, v, low=least)
 
 
 def _targets7(targets, device: torch.device) -> np.ndarray:
     """User targets as ``(N, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]`` (validated, unit quaternions)."""
     if isinstance(targets, (str, Path)):
         targets = load_npy(targets, "targets")
-    poses = as_poses(targets, dtype=torch.float64, device=device)
-    if poses.ndim != 3 or len(poses) == 0:
-        raise InputError(f"targets: expected (N, 4, 4) or (N, 7) poses with N >= 1, got shape {tuple(poses.shape)}")
+    poses = check_poses("targets", targets, dims=("N",), device=device)
     return matrix_to_pose7(poses).cpu().numpy()
 
 
@@ -146,9 +142,8 @@ def dataset_settings(
     else:
         raise InputTypeError(f"robot: expected a Robot, a bundled name or a URDF path, got {type(robot).__name__}")
     device = r.device
-    if solutions not in SOLUTION_MODES:
-        raise InputError(f"solutions: expected 'best' or 'all', got {solutions!r}")
-    seed = _check_int("seed", seed, 0)
+    check_choice("solutions", solutions, SOLUTION_MODES)
+    seed = check_int("seed", seed, low=0, high=SEED_MAX)
     target7 = None
     if targets is not None:
         target7 = _targets7(targets, device)
@@ -162,10 +157,7 @@ def dataset_settings(
     n = _check_int("n", n, 1)
     shard_size = _check_int("shard_size", shard_size, 1)
     batch_size = min(_check_int("batch_size", batch_size, 1), shard_size)
-    if not isinstance(distinct_tol, (int, float)) or isinstance(distinct_tol, bool) or not (
-        math.isfinite(distinct_tol) and distinct_tol > 0
-    ):
-        raise InputError(f"distinct_tol: expected a finite distance > 0 [rad or m], got {distinct_tol!r}")
+    distinct_tol = check_number("distinct_tol", distinct_tol, low=0, strict=True)
     cfg = config if config is not None else SolveConfig()
     if solutions == "all":
         # Every seed runs to its own convergence: the point is to find the other branches too.
@@ -295,8 +287,7 @@ def generate_dataset(
     on the CPU (CUDA kernels are not guaranteed to be deterministic).
     """
     t0 = time.perf_counter()
-    if progress not in PROGRESS_MODES:
-        raise InputError(f"progress: expected one of {', '.join(PROGRESS_MODES)}, got {progress!r}")
+    check_choice("progress", progress, PROGRESS_MODES)
     check_engine(engine, workers, address)
     if not isinstance(out, (str, os.PathLike)):
         raise InputTypeError(f"out: expected a directory path, got {type(out).__name__}")

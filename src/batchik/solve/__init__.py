@@ -8,9 +8,9 @@ from dataclasses import fields, replace
 import numpy as np
 import torch
 
+from ..checks import check_poses
 from ..diagnostics import near_singular
 from ..errors import InputError, InputTypeError
-from ..lie import as_poses
 from ..robots import Robot, make_generator, wrap_continuous
 from .autograd import autograd_solve
 from .config import SolveConfig
@@ -84,12 +84,7 @@ def solve(
             raise InputTypeError(f"targets: on device {targets.device}, the robot on {robot.device}; move one of them")
         graph_targets = targets
         targets = targets.detach()  # the solve itself is not differentiated (see differentiable)
-    shape = tuple(np.shape(targets)) if not isinstance(targets, torch.Tensor) else tuple(targets.shape)
-    if shape not in ((4, 4), (7,)) and not (len(shape) == 3 and shape[1:] == (4, 4)) and not (
-        len(shape) == 2 and shape[1] == 7
-    ):
-        raise InputError(f"targets: expected shape (B, 4, 4) or (B, 7) [x, y, z, qx, qy, qz, qw], got {shape}")
-    poses64 = as_poses(targets, dtype=torch.float64, device=robot.device)
+    poses64 = check_poses("targets", targets, single=True, device=robot.device)
     single = poses64.ndim == 2
     if single:
         poses64 = poses64[None]

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 
-from ..errors import InputError, InputTypeError
+from ..checks import check_bool, check_choice, check_int, check_number
+from ..errors import InputTypeError
 
 __all__ = ["SolveConfig"]
 
@@ -114,25 +114,19 @@ class SolveConfig:
     """Null-space iterations that lower ``costs`` at the LM's pose solutions (``method="lm"``)."""
 
     def __post_init__(self) -> None:
-        ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0, "fallback_seeds": 0, "max_problems": 1}
-        ints.update({"autograd_steps": 0, "cost_iters": 0})
+        ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0,
+                "fallback_seeds": 0, "max_problems": 1, "autograd_steps": 0, "cost_iters": 0}
         for name, least in ints.items():
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < least:
-                raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
-        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate", "handoff_tol"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v > 0):
-                raise InputError(f"{name}: expected a finite number > 0, got {v!r}")
-        v = self.rot_weight
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v >= 0):
-            raise InputError(f"rot_weight: expected a finite number >= 0, got {v!r}")
-        if self.seeding not in ("library", "uniform", "sobol"):
-            raise InputError(f"seeding: expected 'library', 'uniform' or 'sobol', got {self.seeding!r}")
-        if self.method not in ("lm", "autograd"):
-            raise InputError(f"method: expected 'lm' or 'autograd', got {self.method!r}")
-        if self.optimizer not in ("adam", "lbfgs"):
-            raise InputError(f"optimizer: expected 'adam' or 'lbfgs', got {self.optimizer!r}")
+            object.__setattr__(self, name, check_int(name, getattr(self, name), low=least))
+        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate",
+                     "handoff_tol"):
+            object.__setattr__(self, name, check_number(name, getattr(self, name), low=0, strict=True))
+        object.__setattr__(self, "rot_weight", check_number("rot_weight", self.rot_weight, low=0))
+        for name in ("restarts", "stop_when_solved", "refine", "judge_all_seeds"):
+            object.__setattr__(self, name, check_bool(name, getattr(self, name)))
+        check_choice("seeding", self.seeding, ("library", "uniform", "sobol"))
+        check_choice("method", self.method, ("lm", "autograd"))
+        check_choice("optimizer", self.optimizer, ("adam", "lbfgs"))
         if not isinstance(self.costs, (tuple, list)):
             raise InputTypeError(f"costs: expected a list or tuple of cost terms, got {type(self.costs).__name__}")
         object.__setattr__(self, "costs", tuple(self.costs))

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..checks import check_number
 from ..errors import InputError, InputTypeError
 from ..robots import Robot, joint_difference
 
@@ -74,9 +75,7 @@ def _check_output(out: object, q: torch.Tensor, ndim: int, term: CostTerm) -> No
 
 
 def _check_weight(name: str, weight: float) -> float:
-    if not isinstance(weight, (int, float)) or isinstance(weight, bool) or not (math.isfinite(weight) and weight >= 0):
-        raise InputError(f"{name}: expected a finite weight >= 0, got {weight!r}")
-    return float(weight)
+    return check_number(name, weight, low=0)
 
 
 @dataclass(frozen=True, eq=False)

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..checks import check_number, check_poses
 from ..errors import InputError
-from ..lie import as_poses
 from ..robots import Robot, wrap_angles
 from .finish import polish_and_judge
 from .result import IKResult
@@ -76,13 +76,12 @@ def distinct_solutions(
     Returns:
         :class:`DistinctSolutions`, every target's rows together, targets in order.
     """
-    if not isinstance(tol, (int, float)) or isinstance(tol, bool) or not np.isfinite(tol) or tol <= 0:
-        raise InputError(f"tol: expected a finite distance > 0 [rad or m], got {tol!r}")
+    tol = check_number("tol", tol, low=0, strict=True)
     B, S, dof = result.all_q.shape
     if isinstance(targets, torch.Tensor):
         targets = targets.detach()
     shape = tuple(np.shape(targets))
-    targets = as_poses(targets, name="targets", dtype=torch.float64, device="cpu").numpy()
+    targets = check_poses("targets", targets, dims=("B",)).cpu().numpy()
     if targets.shape != (B, 4, 4):
         raise InputError(f"targets: expected the solved poses, shape ({B}, 4, 4) or ({B}, 7), got {shape}")
     cfg = result.config

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from ..checks import check_on_device
 from ..errors import InputError, InputTypeError
 from ..robots import Robot
 
@@ -90,8 +91,7 @@ def make_seeds(
             raise InputError(
                 f"initial_q: expected shape ({n_targets}, {dof}) or ({n_targets}, K, {dof}), got {tuple(initial_q.shape)}"
             )
-        if user.device != robot.device:
-            raise InputTypeError(f"initial_q: device {user.device} does not match the robot's {robot.device}")
+        check_on_device("initial_q", user, robot.device)
         if not user.is_floating_point():
             raise InputTypeError(f"initial_q: expected a floating-point tensor, got dtype {user.dtype}")
         user = user.to(robot.dtype)
