@@ -13,6 +13,7 @@ import math
 import numbers
 from collections.abc import Iterable
 
+import numpy as np
 import torch
 
 from .errors import InputError, InputTypeError
@@ -82,7 +83,7 @@ def check_int(name: str, value: object, *, low: int | None = None, high: int | N
 
 def check_bool(name: str, value: object) -> bool:
     """``value`` if it is a bool (or numpy bool); strings and numbers are refused."""
-    if isinstance(value, bool) or type(value).__name__ == "bool_":
+    if isinstance(value, (bool, np.bool_)):
         return bool(value)
     raise InputTypeError(f"{name}: expected True or False, got {_show(value)}", argument=name)
 
@@ -238,8 +239,6 @@ def check_q(name: str, q: object, robot) -> torch.Tensor:
 
 
 def _shape_of(name: str, value: object) -> tuple[int, ...]:
-    import numpy as np
-
     try:
         return tuple(np.shape(value))
     except (TypeError, ValueError) as exc:  # ragged lists
