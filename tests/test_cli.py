@@ -177,3 +177,96 @@ def test_report_format_choices_are_the_report_formats():
 
     (fmt,) = [a for a in cli._parser()._subparsers._group_actions[0].choices["report"]._actions if a.dest == "format"]
     assert tuple(fmt.choices) == report.REPORT_FORMATS
+
+
+# Every command, fed bad input, answers with exactly one short line on stderr and a non-zero exit:
+# no traceback, no library chatter (yourdfpy/lxml logging, torch's dispatcher dumps, numpy advice).
+# The cases run in one fresh process (cli.main per case, file descriptor 2 captured per case), so
+# that what a C library or the logging module's last-resort handler prints is caught too.
+_DRIVER = r"""
+import json, os, sys, tempfile, traceback
+from batchik import cli
+results = []
+for argv in json.load(sys.stdin):
+    with tempfile.TemporaryFile(mode="w+") as err:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(err.fileno(), 2)
+        try:
+            try:
+                rc = cli.main(argv)
+            except SystemExit as exc:
+                rc = exc.code
+            except BaseException:
+                traceback.print_exc()
+                rc = None
+            sys.stderr.flush()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        err.seek(0)
+        results.append([rc, err.read()])
+print(json.dumps(results))
+"""
+
+_S = ["--targets", "T.npy", "--out", "S.npz"]
+_BAD_INPUT = {
+    "no command": [],
+    "robots: unknown flag": ["robots", "--bogus"],
+    "solve: no targets file": ["solve", "--robot", "panda", "--targets", "missing.npy", "--out", "S.npz"],
+    "solve: a text file named .npy": ["solve", "--robot", "panda", "--targets", "text.npy", "--out", "S.npz"],
+    "solve: targets of a wrong shape": ["solve", "--robot", "panda", "--targets", "bad.npy", "--out", "S.npz"],
+    "solve: NaN targets": ["solve", "--robot", "panda", "--targets", "nan.npy", "--out", "S.npz"],
+    "solve: truncated URDF": ["solve", "--robot", "trunc.urdf", *_S],
+    "solve: empty URDF": ["solve", "--robot", "empty.urdf", *_S],
+    "solve: a 100 kB robot name": ["solve", "--robot", "x" * 100_000, *_S],
+    "solve: unknown robot": ["solve", "--robot", "pandaa", *_S],
+    "solve: unknown end frame": ["solve", "--robot", "panda", "--ee", "panda_hnd", *_S],
+    "solve: mps": ["solve", "--robot", "panda", "--device", "mps", *_S],
+    "solve: meta": ["solve", "--robot", "panda", "--device", "meta", *_S],
+    "solve: seed of 70 bits": ["solve", "--robot", "panda", "--seed", str(2**70), *_S],
+    "solve: negative tolerance": ["solve", "--robot", "panda", "--pos-tol", "-1", *_S],
+    "solve: no seeds": ["solve", "--robot", "panda", "--seeds", "0", *_S],
+    "demo: no targets": ["demo", "--robot", "ur5", "--n", "0"],
+    "demo: missing GPU": ["demo", "--robot", "ur5", "--n", "5", "--device", "cuda:7"],
+    "demo: NaN rot weight": ["demo", "--robot", "ur5", "--n", "5", "--rot-weight", "nan"],
+    "demo: seed too large": ["demo", "--robot", "ur5", "--n", "5", "--seed", str(2**64)],
+    "dataset: no targets": ["dataset", "--robot", "ur5", "--n", "0", "--out", "d", "--progress", "none"],
+    "dataset: text targets": ["dataset", "--robot", "ur5", "--targets", "text.npy", "--out", "d"],
+    "dataset: no workers": ["dataset", "--robot", "ur5", "--n", "5", "--workers", "0", "--out", "d"],
+    "dataset: truncated URDF": ["dataset", "--robot", "trunc.urdf", "--n", "5", "--out", "d"],
+    "dataset: seed of 70 bits": ["dataset", "--robot", "ur5", "--n", "5", "--seed", str(2**70), "--out", "d"],
+    "verify: no directory": ["verify", "missing-dir"],
+    "verify: not a dataset": ["verify", "."],
+    "report: no targets": ["report", "--robot", "ur5", "--n", "0", "--out", "r"],
+    "report: unknown robot": ["report", "--robot", "nope", "--out", "r"],
+    "report: meta": ["report", "--robot", "ur5", "--device", "meta", "--out", "r"],
+    "inspect: wrong number of joints": ["inspect", "--robot", "panda", "--q", "0", "0"],
+    "inspect: a text file named .npy": ["inspect", "--robot", "panda", "--q-file", "text.npy"],
+    "inspect: NaN": ["inspect", "--robot", "ur5", "--q", "0", "0", "0", "nan", "0", "0"],
+    "inspect: mps": ["inspect", "--robot", "ur5", "--device", "mps", "--q", "0", "0", "0", "0", "0", "0"],
+}
+
+
+def test_every_command_answers_bad_input_with_exactly_one_short_line(tmp_path):
+    import json
+
+    urdf = (batchik.registry.example_robot_data_dir() / batchik.BUNDLED_ROBOTS["ur5"].urdf).read_text()
+    (tmp_path / "trunc.urdf").write_text(urdf[: len(urdf) // 3])
+    (tmp_path / "empty.urdf").write_text("")
+    (tmp_path / "text.npy").write_text("0 0 0 0 0 0 1\n")
+    np.save(tmp_path / "T.npy", np.tile(np.eye(4), (2, 1, 1)))
+    np.save(tmp_path / "bad.npy", np.zeros((2, 5)))
+    np.save(tmp_path / "nan.npy", np.full((2, 7), np.nan))
+    out = subprocess.run([sys.executable, "-c", _DRIVER], input=json.dumps(list(_BAD_INPUT.values())),
+                         capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    results = json.loads(out.stdout.strip().splitlines()[-1])
+    bad = {}
+    for (case, argv), (rc, err) in zip(_BAD_INPUT.items(), results):
+        lines = err.strip().splitlines()
+        if not (rc not in (0, None) and len(lines) == 1 and lines[0].startswith("batchik: error: ")
+                and len(lines[0]) <= 300 and "Traceback" not in err):
+            bad[case] = (rc, err[:600])
+    assert bad == {}
+    assert not (tmp_path / "S.npz").exists() and not (tmp_path / "d").exists()
