@@ -82,8 +82,22 @@ def test_result_shapes_and_all_seeds():
     # converged in float32 at half the tolerances implies verified in float64 (bar float32 rounding)
     assert int((res.all_converged & ~res.all_success).sum()) <= 2
     assert bool(r.within_limits(res.all_q).all())
-    s = res.summary()
+    s = res.stats()
     assert s["targets"] == B and 0 <= s["success_rate"] <= 1 and s["total_s"] > 0
+
+
+def test_summary_is_a_readable_multi_line_text_and_stats_the_numbers():
+    r = robot("ur5", torch.float32)
+    _, T = _reachable(r, 20, seed=3)
+    res = batchik.solve(r, T, generator=0, seeds_per_target=2)
+    text = res.summary()
+    assert isinstance(text, str)
+    lines = text.splitlines()
+    assert lines[0] == "IKResult: 20 targets, 2 seeds each, torch.float32, cpu"
+    assert [ln.split()[0] for ln in lines[1:]] == ["success", "pos_err", "rot_err", "limits", "time"]
+    assert f"{100 * res.success_rate:.2f}%" in lines[1] and "pos_tol 1e-05 m" in lines[1]
+    assert f"{res.stats()['pos_err_median']:.2e}" in lines[2]
+    assert "position only" in batchik.solve(r, T, generator=0, rot_weight=0.0).summary()
 
 
 def test_early_exit_costs_fewer_iterations():

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -147,22 +146,10 @@ def _device(name: str):
     return check_device("device", name)
 
 
-def _print_summary(robot, res, wall: float) -> None:
-    s = res.summary()
-    n = int(s["targets"])
-    print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}), {n} targets, "
+def _print_summary(robot, res) -> None:
+    print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}), {len(res.q)} targets, "
           f"{res.all_q.shape[1]} seeds each, {robot.dtype}, {robot.device}")
-    rot = "position only" if res.rot_tol is None else f"rot_tol {res.rot_tol:g} rad"
-    print(f"  success    {100 * s['success_rate']:.2f}%  (pos_tol {res.pos_tol:g} m, {rot}, "
-          "judged by Pinocchio in float64)")
-    if n:
-        print(f"  pos_err    median {s['pos_err_median']:.2e} m   p99 {s['pos_err_p99']:.2e}   max {s['pos_err_max']:.2e}")
-        print(f"  rot_err    median {s['rot_err_median']:.2e} rad p99 {s['rot_err_p99']:.2e}   max {s['rot_err_max']:.2e}")
-        print(f"  limits     {'all respected' if bool(res.within_limits.all()) else 'VIOLATED'}; "
-              f"mean LM iterations {s['iterations_mean']:.1f}")
-    t = res.timings
-    print(f"  time       {wall:.3f} s ({n / wall if wall > 0 else float('inf'):.0f} targets/s): iterate "
-          f"{t['iterate']:.3f} s, refine {t['refine']:.3f} s, judge {t['judge']:.3f} s")
+    print(res.summary(header=False))
 
 
 def _cmd_robots(args) -> None:
@@ -187,9 +174,7 @@ def _cmd_solve(args) -> None:
     robot = _load(args)
     import torch
 
-    t0 = time.perf_counter()
     res = batchik.solve(robot, torch.as_tensor(targets, device=robot.device), generator=args.seed, **_settings(args))
-    wall = time.perf_counter() - t0
     out = Path(args.out)
     if out.suffix != ".npz":
         out = out.with_name(out.name + ".npz")
@@ -210,7 +195,7 @@ def _cmd_solve(args) -> None:
         rot_tol=np.array(np.nan if res.rot_tol is None else res.rot_tol),
     )
     tmp.replace(out)  # a complete file or none
-    _print_summary(robot, res, wall)
+    _print_summary(robot, res)
     print(f"  wrote      {out}")
 
 
@@ -223,9 +208,8 @@ def _cmd_demo(args) -> None:
     q = robot.sample(args.n, generator=(args.seed + 1) % 2**64)
     targets = robot.fk(q)
     batchik.solve(robot, targets[: min(64, args.n)], generator=args.seed, **_settings(args))  # warm-up
-    t0 = time.perf_counter()
     res = batchik.solve(robot, targets, generator=args.seed, **_settings(args))
-    _print_summary(robot, res, time.perf_counter() - t0)
+    _print_summary(robot, res)
 
 
 def _cmd_dataset(args) -> None:

@@ -61,7 +61,7 @@ class RobotEvaluation:
 
     def summary(self) -> dict:
         """The numbers of the report for this robot, as plain values."""
-        s = self.main.summary()
+        s = self.main.stats()
         return {
             "robot": self.robot.name,
             "dof": self.robot.dof,

@@ -66,8 +66,35 @@ class IKResult:
         """Fraction of targets solved."""
         return float(self.success.double().mean()) if self.success.numel() else float("nan")
 
-    def summary(self) -> dict[str, float]:
-        """Success rate, error percentiles [m, rad], iterations and timings, as plain numbers."""
+    def summary(self, header: bool = True) -> str:
+        """A readable multi-line summary, as ``batchik solve`` prints it: success rate and
+        tolerances, error percentiles [m, rad], limits, iterations and time (``header``: a first
+        line with the batch size, seeds, dtype and device). The numbers: :meth:`stats`."""
+        s = self.stats()
+        n = int(s["targets"])
+        lines = [f"IKResult: {n} targets, {self.all_q.shape[1]} seeds each, {self.q.dtype}, {self.q.device}"] if header else []
+        rot = "position only" if self.rot_tol is None else f"rot_tol {self.rot_tol:g} rad"
+        lines.append(f"  success    {100 * s['success_rate']:.2f}%  (pos_tol {self.pos_tol:g} m, {rot}, "
+                     "judged by Pinocchio in float64)")
+        if n:
+            lines.append(f"  pos_err    median {s['pos_err_median']:.2e} m   p99 {s['pos_err_p99']:.2e}   "
+                         f"max {s['pos_err_max']:.2e}")
+            lines.append(f"  rot_err    median {s['rot_err_median']:.2e} rad p99 {s['rot_err_p99']:.2e}   "
+                         f"max {s['rot_err_max']:.2e}")
+            lines.append(f"  limits     {'all respected' if bool(self.within_limits.all()) else 'VIOLATED'}; "
+                         f"mean LM iterations {s['iterations_mean']:.1f}")
+        t = self.timings
+        if t:
+            total = t.get("total", 0.0)
+            rate = f"{n / total:.0f}" if total > 0 else "inf"
+            lines.append(f"  time       {total:.3f} s ({rate} targets/s): iterate {t.get('iterate', 0.0):.3f} s, "
+                         f"refine {t.get('refine', 0.0):.3f} s, judge {t.get('judge', 0.0):.3f} s")
+        return "\n".join(lines)
+
+    def stats(self) -> dict[str, float]:
+        """Success rate, error percentiles [m, rad], iterations and timings, as plain numbers
+        (``targets``, ``success_rate``, ``pos_err_median``/``_p99``/``_max``, the same for
+        ``rot_err``, ``iterations_mean``, ``<timing>_s``)."""
         pe, re = self.pos_err.double().cpu(), self.rot_err.double().cpu()
         out: dict[str, float] = {"targets": float(len(pe)), "success_rate": self.success_rate}
         if len(pe):
