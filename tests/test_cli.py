@@ -270,3 +270,15 @@ def test_every_command_answers_bad_input_with_exactly_one_short_line(tmp_path):
             bad[case] = (rc, err[:600])
     assert bad == {}
     assert not (tmp_path / "S.npz").exists() and not (tmp_path / "d").exists()
+
+
+def test_a_warning_is_one_line_and_the_command_still_runs(capsys):
+    from batchik import cli
+
+    assert cli.main(["demo", "--robot", "ur5", "--n", "3", "--pos-tol", "1e-9", "--max-iters", "2"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.splitlines() == [
+        "batchik: warning: pos_tol 1e-09 m below what a float32 q can meet (~3e-07 m, 1e-06 rad): most targets "
+        "will fail; load the robot with dtype=torch.float64 (--dtype float64)"
+    ]
+    assert "success    0.00%" in captured.out

@@ -176,3 +176,21 @@ def test_duplicate_names_and_bad_frame_arguments_are_refused(tmp_path):
         batchik.load_robot("panda", base=5)
     with pytest.raises(InputTypeError, match="ee"):
         batchik.load_robot("panda", ee="")
+
+
+def test_a_urdf_with_several_driven_leaves_and_no_ee_warns_listing_them(tmp_path):
+    import warnings
+
+    with pytest.warns(batchik.EndFrameWarning, match=r"ee: not given; took 'tool', the deepest of the 2 leaf "
+                      r"links that joints move \(side, tool\); pass ee="):
+        r = batchik.load_robot(DATA / "mixed.urdf")
+    assert r.ee == "tool"
+    # one driven leaf and an undriven one (fixed to the base): nothing to choose
+    xml = (DATA / "mixed.urdf").read_text().replace('<joint name="side_joint" type="revolute">',
+                                                    '<joint name="side_joint" type="fixed">')
+    xml = xml.replace('<parent link="l1"/><child link="side"/>', '<parent link="base"/><child link="side"/>')
+    (tmp_path / "one_leaf.urdf").write_text(xml)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batchik.load_robot(DATA / "mixed.urdf", ee="tool")  # chosen: no warning
+        assert batchik.load_robot(tmp_path / "one_leaf.urdf").ee == "tool"

@@ -100,6 +100,22 @@ def test_summary_is_a_readable_multi_line_text_and_stats_the_numbers():
     assert "position only" in batchik.solve(r, T, generator=0, rot_weight=0.0).summary()
 
 
+def test_float32_with_tolerances_it_cannot_meet_warns_to_use_float64():
+    import warnings
+
+    r = robot("ur5", torch.float32)
+    _, T = _reachable(r, 4, seed=5)
+    with pytest.warns(batchik.PrecisionWarning, match=r"pos_tol 1e-09 m below what a float32 q can meet.*float64"):
+        batchik.solve(r, T, pos_tol=1e-9, max_iters=3)
+    with pytest.warns(batchik.PrecisionWarning, match=r"^rot_tol 1e-08 rad below"):
+        batchik.solve(r, T, rot_tol=1e-8, max_iters=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batchik.solve(r, T, max_iters=3)  # the defaults are fine
+        batchik.solve(r, T, rot_weight=0.0, rot_tol=1e-9, max_iters=3)  # position only: rot_tol unused
+        batchik.solve(robot("ur5"), T.double(), pos_tol=1e-9, max_iters=3)  # float64 can
+
+
 def test_early_exit_costs_fewer_iterations():
     r = robot("panda", torch.float32)
     _, T = _reachable(r, 200, seed=7)

@@ -336,10 +336,16 @@ def _as_flag(exc: BaseException, args) -> str:
     return f"{flag}: {message[len(head):]}" if message.startswith(head) else f"{flag}: {message}"
 
 
+_WARNED: set[str] = set()
+
+
 def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
-    """Warnings as one line each on stderr (``batchik: warning: ...``), without source lines."""
+    """Warnings as one line each on stderr (``batchik: warning: ...``), without source lines, each
+    text once per run."""
     text = " ".join(str(message).split())
-    print(f"batchik: warning: {text}", file=sys.stderr)
+    if text not in _WARNED:
+        _WARNED.add(text)
+        print(f"batchik: warning: {text}", file=sys.stderr)
 
 
 def _check_common(args) -> None:
@@ -362,6 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     from .errors import BatchikError
 
     args = None
+    _WARNED.clear()
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _warning_line

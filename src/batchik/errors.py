@@ -20,6 +20,9 @@ __all__ = [
     "URDFError",
     "UnsupportedJointError",
     "DatasetError",
+    "BatchikWarning",
+    "PrecisionWarning",
+    "EndFrameWarning",
 ]
 
 
@@ -97,3 +100,18 @@ class FrameNotFoundError(RobotError):
 class DatasetError(BatchikError, ValueError):
     """A dataset directory cannot be used as asked: not a dataset, a resume with other settings,
     a missing or corrupt shard."""
+
+
+class BatchikWarning(UserWarning):
+    """Base class of batchik's warnings: a call that runs, but probably not as its caller meant.
+    The CLI prints each as one line (``batchik: warning: ...``)."""
+
+
+class PrecisionWarning(BatchikWarning):
+    """Tolerances tighter than the solver's dtype can meet: a float32 ``q`` is rounded to ~1e-7
+    rad, which moves the end frame by ~1e-7 m; use ``dtype=torch.float64`` (``--dtype float64``)."""
+
+
+class EndFrameWarning(BatchikWarning):
+    """No end frame was given for a URDF with several leaf links that movable joints drive: one
+    was chosen (the deepest); the warning lists the candidates, pass ``ee=`` (``--ee``) to choose."""

@@ -15,6 +15,7 @@ import functools
 import io
 import logging
 import math
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 
 from . import checks
-from .errors import FrameNotFoundError, InputError, InputTypeError, URDFError, UnsupportedJointError
+from .errors import EndFrameWarning, FrameNotFoundError, InputTypeError, URDFError, UnsupportedJointError
 from .registry import example_robot_data_dir, robot_spec
 
 __all__ = ["Robot", "ChainConstants", "load_robot"]
@@ -248,7 +249,7 @@ def _read_urdf(xml: str, source: str):
     try:
         etree.fromstring(xml.encode())
     except etree.XMLSyntaxError as exc:  # truncated, empty, not XML: say so before yourdfpy retries
-        raise URDFError(f"urdf: {source} is not well-formed XML ({exc})") from exc
+        raise URDFError(f"urdf: cannot parse {source}: not well-formed XML ({exc})") from exc
     quiet = logging.getLogger("yourdfpy")  # it logs lxml's complaint, then retries: our error says it
     level = quiet.level
     quiet.setLevel(logging.CRITICAL + 1)
@@ -366,7 +367,8 @@ def load_robot(
     Args:
         robot: a bundled name (``"panda"``, ``"ur5"``...) or the path of a ``.urdf`` file.
         ee: end frame (link name); a bundled robot's default, or the URDF's last link of the
-            longest chain when not given for a plain URDF.
+            longest chain when not given for a plain URDF (an :class:`EndFrameWarning` lists the
+            other leaf links that joints move, when there are any: pass ``ee`` to choose).
         base: root link of the chain; the bundled default or the URDF's root link.
         dtype: ``torch.float32`` or ``torch.float64`` for the robot's tensors.
         device: where they live (``"cpu"``, ``"cuda"``, ``"cuda:1"``...).
@@ -423,7 +425,25 @@ def _deepest_link(urdf) -> str:
         d, leaf = max(depth(k) for k in kids)
         return d + 1, leaf
 
-    return depth(_root_link(urdf, "the URDF"))[1]
+    leaf = depth(_root_link(urdf, "the URDF"))[1]
+    # Leaves that movable joints drive are the candidate end frames: several means a guess.
+    parent = {j.child: j for j in urdf.robot.joints}
+
+    def driven(link: str) -> bool:
+        while link in parent:
+            if parent[link].type != "fixed":
+                return True
+            link = parent[link].parent
+        return False
+
+    leaves = sorted(lk.name for lk in urdf.robot.links if lk.name not in children and driven(lk.name))
+    if len(leaves) > 1:
+        shown = ", ".join(leaves[:12]) + (f" and {len(leaves) - 12} more" if len(leaves) > 12 else "")
+        warnings.warn(
+            f"ee: not given; took {leaf!r}, the deepest of the {len(leaves)} leaf links that joints move "
+            f"({shown}); pass ee= (--ee) to choose", EndFrameWarning, stacklevel=3,
+        )
+    return leaf
 
 
 def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device) -> Robot:

@@ -13,7 +13,7 @@ from ..diagnostics import near_singular
 from ..errors import InputError, InputTypeError
 from ..robots import Robot, make_generator, wrap_continuous
 from .autograd import autograd_solve
-from .config import SolveConfig
+from .config import SolveConfig, warn_if_beyond_dtype
 from .costs import CostTerm, LimitMarginCost, PostureCost, ResidualCost, ScalarCost, check_costs, total_cost
 from .finish import polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
@@ -74,6 +74,7 @@ def solve(
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
     config = _config(config, settings)
+    warn_if_beyond_dtype(config, robot.dtype)
     if not isinstance(differentiable, bool):
         raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}")
     if differentiable and not isinstance(targets, torch.Tensor):

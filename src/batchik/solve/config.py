@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 
 from ..checks import check_bool, check_choice, check_int, check_number
-from ..errors import InputTypeError
+from ..errors import InputTypeError, PrecisionWarning
 
-__all__ = ["SolveConfig"]
+__all__ = ["SolveConfig", "warn_if_beyond_dtype"]
+
+# Tightest tolerances a float32 q meets reliably: q rounds to ~1e-7 rad, the end frame moves ~1e-7 m
+# (1,000 Panda/UR5 targets: 100% at pos_tol 3e-7 m and rot_tol 9e-7 rad, 65-76% at 3e-8 / 9e-8).
+FLOAT32_POS_TOL = 3e-7
+FLOAT32_ROT_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -157,3 +163,22 @@ class SolveConfig:
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
+
+def warn_if_beyond_dtype(config: SolveConfig, dtype: torch.dtype, stacklevel: int = 3) -> None:
+    """Warn (:class:`~batchik.errors.PrecisionWarning`) when ``config``'s tolerances are tighter
+    than a ``dtype`` (float32) ``q`` can meet: such a solve fails most targets with no other hint."""
+    if dtype != torch.float32:
+        return
+    tight = []
+    if config.pos_tol < FLOAT32_POS_TOL:
+        tight.append(f"pos_tol {config.pos_tol:g} m")
+    if not config.position_only and config.rot_tol < FLOAT32_ROT_TOL:
+        tight.append(f"rot_tol {config.rot_tol:g} rad")
+    if tight:
+        warnings.warn(
+            f"{' and '.join(tight)} below what a float32 q can meet (~{FLOAT32_POS_TOL:g} m, {FLOAT32_ROT_TOL:g} rad): "
+            "most targets will fail; load the robot with dtype=torch.float64 (--dtype float64)",
+            PrecisionWarning,
+            stacklevel=stacklevel,
+        )
