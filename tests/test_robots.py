@@ -194,3 +194,24 @@ def test_a_urdf_with_several_driven_leaves_and_no_ee_warns_listing_them(tmp_path
         warnings.simplefilter("error")
         batchik.load_robot(DATA / "mixed.urdf", ee="tool")  # chosen: no warning
         assert batchik.load_robot(tmp_path / "one_leaf.urdf").ee == "tool"
+
+
+def test_loading_again_and_again_does_not_grow_memory():
+    """pytorch-kinematics' lru_caches on Chain methods kept every loaded chain alive (~45 KB per
+    load_robot, up to 128 of them)."""
+    import gc
+    import tracemalloc
+
+    for _ in range(3):
+        batchik.load_robot("ur5")
+    gc.collect()
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for _ in range(50):
+            batchik.load_robot("ur5")
+        gc.collect()
+        grown = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    assert grown < 300_000, f"{grown / 50 / 1024:.1f} KB per load"

@@ -122,7 +122,7 @@ class Robot:
         device = canonical_device(device) if device is not None else self.device
         _check_dtype(dtype)
         src = self.source or self
-        return replace(
+        robot = replace(
             src,
             lower=src.lower.to(dtype=dtype, device=device),
             upper=src.upper.to(dtype=dtype, device=device),
@@ -133,6 +133,8 @@ class Robot:
             device=device,
             source=src,
         )
+        _forget_chain_caches()
+        return robot
 
     def neutral(self) -> torch.Tensor:
         """``(dof,)`` the middle of the limits (0 for continuous joints)."""
@@ -179,6 +181,18 @@ class Robot:
         from .kinematics import jacobian
 
         return jacobian(self, q)
+
+
+def _forget_chain_caches() -> None:
+    """Empty pytorch-kinematics' method caches (``functools.lru_cache`` on ``Chain`` methods, keyed
+    by the chain): each holds up to 128 chains alive, ~45 KB per ``load_robot`` until full.
+    batchik's kinematics never calls them; a user's own chains only recompute their names."""
+    import pytorch_kinematics as pk
+
+    for name in ("get_joint_parameter_names", "get_frame_indices"):
+        cached = getattr(pk.Chain, name, None)
+        if hasattr(cached, "cache_clear"):
+            cached.cache_clear()
 
 
 def canonical_device(device: torch.device | str) -> torch.device:
