@@ -5,7 +5,8 @@ and degrees). Recorded pairs (world pose w, joint configuration q the robot used
 the data. An MLP maps w to a pose correction T = exp(MLP(w)) w in the robot's base frame; IK turns
 T into q_hat, and the loss |q_hat - q|^2 is on joint configurations, so its gradient has to pass
 through the IK solution (the implicit function theorem at q_hat). The printed loss falls as the
-MLP learns the base offset.
+MLP learns the base offset; at the end the learned offset (the inverse of the MLP's correction,
+as a twist [x y z | rx ry rz], averaged over fresh poses) is printed beside the true one.
 
     python examples/train_ik_mlp.py --steps 200
 """
@@ -22,6 +23,21 @@ import batchik
 from batchik import lie
 
 
+def learned_offset(net, robot, n: int = 256, seed: int = 12345) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and standard deviation ``(6,)`` of ``log6(C(w)^-1)`` over ``n`` reachable poses ``w``,
+    ``C(w) = exp(0.1 MLP(w))`` the learned correction: the base offset the MLP has learned."""
+    with torch.no_grad():
+        w = robot.fk(robot.sample(n, generator=seed))
+        C = lie.se3_exp(0.1 * net(lie.matrix_to_pose7(w)))
+        xi = lie.se3_log(lie.se3_inverse(C))  # (n, 6) [m; rad]
+    return xi.mean(0), xi.std(0)
+
+
+def _twist(x: torch.Tensor, fmt: str = "+.4f") -> str:
+    v = [f"{float(a):{fmt}}" for a in x]
+    return f"[{' '.join(v[:3])} | {' '.join(v[3:])}]"
+
+
 def main(argv: list[str] | None = None) -> list[float]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=200, help="training steps")
@@ -33,7 +49,8 @@ def main(argv: list[str] | None = None) -> list[float]:
     torch.manual_seed(args.seed)
     robot = batchik.load_robot(args.robot, dtype=torch.float64)
     # The unknown base offset: 2 cm, 1 cm, -1 cm and a 2 degree tilt.
-    offset = lie.se3_exp(torch.tensor([0.02, 0.01, -0.01, 0.0, math.radians(2), 0.0], dtype=torch.float64))
+    true_xi = torch.tensor([0.02, 0.01, -0.01, 0.0, math.radians(2), 0.0], dtype=torch.float64)
+    offset = lie.se3_exp(true_xi)
 
     net = torch.nn.Sequential(
         torch.nn.Linear(7, 64), torch.nn.Tanh(), torch.nn.Linear(64, 64), torch.nn.Tanh(), torch.nn.Linear(64, 6)
@@ -65,6 +82,9 @@ def main(argv: list[str] | None = None) -> list[float]:
         losses.append(float(loss.detach()))
         if step % 10 == 0 or step == args.steps - 1:
             print(f"step {step:4d}  loss {losses[-1]:.3e}  solved {float(ok.double().mean()) * 100:.0f}%", flush=True)
+    mean, std = learned_offset(net, robot)
+    print(f"true offset    {_twist(lie.se3_log(offset))}  [m | rad]")
+    print(f"learned offset {_twist(mean)}  (mean over 256 fresh poses; spread {_twist(std, '.4f')})")
     return losses
 
 
