@@ -326,3 +326,19 @@ def test_shards_and_pieces_cover_every_target_once_in_order(n, shard, batch):
 @functools.lru_cache(maxsize=1)
 def ur5_settings():
     return batchik.datasets.dataset_settings("ur5", 10)
+
+
+def test_a_script_without_the_main_guard_gets_an_error_naming_the_guard(tmp_path):
+    """Spawned workers run the script again; without ``if __name__ == "__main__":`` they died in
+    multiprocessing's bootstrapping RuntimeError and the caller only saw BrokenProcessPool."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "make_data.py"
+    script.write_text('import batchik\nbatchik.generate_dataset("ur5", 4, "d", shard_size=2, batch_size=2, '
+                      'seeds_per_target=1, workers=2, progress="none")\n')
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert out.returncode != 0
+    last = out.stderr.strip().splitlines()[-1]
+    assert last.startswith("batchik.errors.DatasetError: workers: ") and 'if __name__ == "__main__":' in last, last
+    assert "BrokenProcessPool" not in last

@@ -10,16 +10,37 @@ from __future__ import annotations
 import importlib.util
 import multiprocessing
 import os
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 
 from ..checks import check_choice, check_int
-from ..errors import InputError, InputTypeError
+from ..errors import DatasetError, InputError, InputTypeError
 
 __all__ = ["Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "check_engine", "make_engine", "ENGINES"]
 
 ENGINES = ("local", "ray")
 _NO_RAY = "engine: 'ray' needs the ray package: pip install 'batchik[ray]'"
+_GUARD = (
+    "workers: the local engine's worker processes died at start: a script that calls generate_dataset with "
+    "workers > 1 must do it under `if __name__ == \"__main__\":` (workers start with spawn, which runs the "
+    "script again in each of them), or pass workers=1"
+)
+
+
+def _in_a_rerun_of_the_main_script() -> bool:
+    """True in a spawned worker that is running the user's main script again (multiprocessing runs
+    it as ``__mp_main__`` while the worker starts): a pool started there can never work."""
+    starting = getattr(multiprocessing.current_process(), "_inheriting", False)  # multiprocessing's own test
+    return bool(starting) and "__mp_main__" in sys.modules  # runpy's module of the script, while it runs
+
+
+def _main_is_a_script() -> bool:
+    """True when ``__main__`` is a script file that spawned workers run again (not a REPL,
+    ``python -c``, or a module run with ``-m``, whose guard is its own business)."""
+    main = sys.modules.get("__main__")
+    return getattr(main, "__file__", None) is not None and getattr(main, "__spec__", None) is None
 
 
 class Engine:
@@ -59,6 +80,7 @@ class LocalPoolEngine(Engine):
     def __init__(self, workers: int):
         self.workers = workers
         self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        self._started = False
 
     def run(self, fn, tasks):
         tasks = iter(tasks)
@@ -72,7 +94,14 @@ class LocalPoolEngine(Engine):
                 return
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
-                yield pending.pop(fut), fut.result()
+                try:
+                    result = fut.result()
+                except BrokenProcessPool as exc:  # the workers died before any result came back
+                    if not self._started and _main_is_a_script():
+                        raise DatasetError(_GUARD) from exc
+                    raise
+                self._started = True
+                yield pending.pop(fut), result
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
@@ -125,6 +154,8 @@ def check_engine(engine: str, workers: int | None = None, address: str | None = 
     """Raise :class:`~batchik.errors.InputError` (or ``InputTypeError``) unless :func:`make_engine` can start an engine of
     these arguments (without starting it: no processes, no Ray)."""
     check_choice("engine", engine, ENGINES)
+    if engine == "local" and workers != 1 and _in_a_rerun_of_the_main_script():
+        raise DatasetError(_GUARD)  # before anything is written: this worker would only race its parent
     if workers is not None:
         check_int("workers", workers, low=1)
     if address is not None and engine != "ray":
