@@ -305,7 +305,7 @@ def test_the_commands_refuse_bad_input_in_one_line(small, tmp_path):
         return subprocess.run([sys.executable, "-m", "batchik.cli", *args], capture_output=True, text=True, timeout=300)
 
     other = cli("dataset", "--robot", "ur5", "--n", "120", "--out", str(out), "--seeds", "5", "--progress", "none")
-    assert other.returncode == 2 and other.stderr.startswith("batchik: error: out:")
+    assert other.returncode == 2 and other.stderr.startswith("batchik: error: --out:")
     assert "other settings" in other.stderr and len(other.stderr.strip().splitlines()) == 1
     missing = cli("verify", str(tmp_path))
     assert missing.returncode == 2 and "no manifest.json" in missing.stderr
