@@ -68,7 +68,7 @@ def test_report_has_the_table_and_every_plot_kind(tmp_path, evaluation, fmt, nam
 
 def test_bad_arguments_raise_errors_naming_them(evaluation, tmp_path):
     r = evaluation.robot
-    with pytest.raises(batchik.InputError, match="n: expected a positive"):
+    with pytest.raises(batchik.InputError, match="n: expected an int >= 1, got 0"):
         report.evaluate_robot(r, 0)
     with pytest.raises(batchik.InputError, match="seeds"):
         report.evaluate_robot(r, 5, seeds=(0, 2))

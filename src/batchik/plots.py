@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .checks import check_poses
 from .errors import InputError, InputTypeError
-from .lie import as_poses
 from .solve.result import IKResult
 
 __all__ = [
@@ -105,8 +105,8 @@ def _result_outcomes(res: IKResult, targets) -> Outcomes:
     if targets is not None:
         if isinstance(targets, torch.Tensor):
             targets = targets.detach().cpu()
-        poses = as_poses(targets, name="targets", dtype=torch.float64, device="cpu").numpy()
-        if poses.ndim != 3 or len(poses) != len(res.q):
+        poses = check_poses("targets", targets, dims=("B",)).cpu().numpy()
+        if len(poses) != len(res.q):
             raise InputError(
                 f"targets: expected ({len(res.q)}, 4, 4) or ({len(res.q)}, 7) poses, one per result row, "
                 f"got {tuple(np.shape(targets))}"

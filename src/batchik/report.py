@@ -79,11 +79,10 @@ class RobotEvaluation:
 
 
 def _check_sizes(name: str, values, n: int | None = None) -> tuple[int, ...]:
-    try:
-        out = tuple(int(v) for v in values)
-    except (TypeError, ValueError) as exc:
-        raise InputTypeError(f"{name}: expected a sequence of positive ints, got {values!r}") from exc
-    if not out or any(v < 1 for v in out) or any(int(v) != v for v in values):
+    if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
+        raise InputTypeError(f"{name}: expected a sequence of positive ints, got {type(values).__name__}")
+    out = tuple(check_int(name, v, low=1) for v in values)
+    if not out:
         raise InputError(f"{name}: expected a non-empty sequence of positive ints, got {list(values)}")
     if n is not None and max(out) > n:
         raise InputError(f"{name}: batch sizes must be at most n={n}, got {list(out)}")

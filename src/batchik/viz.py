@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .checks import check_number, check_poses
 from .errors import InputError, InputTypeError
-from .lie import as_poses
 from .registry import example_robot_data_dir
 from .robots import Robot
 
@@ -179,11 +179,9 @@ class Viewer:
 
         if isinstance(targets, torch.Tensor):
             targets = targets.detach().cpu()
-        poses = as_poses(targets, name="targets", dtype=torch.float64, device="cpu").numpy()
+        poses = check_poses("targets", targets, dims=("B",), single=True).cpu().numpy()
         if poses.ndim == 2:
             poses = poses[None]
-        if poses.ndim != 3:
-            raise InputError(f"targets: expected (B, 4, 4) or (B, 7) poses, got {tuple(np.shape(targets))}")
         ok = _as_success(success, len(poses))
         world = self.robot.oracle.oMbase.homogeneous @ poses  # (B, 4, 4) in Pinocchio's world
         node = self.visualizer[f"{_ROOT}/targets"]
@@ -215,8 +213,7 @@ class Viewer:
         from pinocchio.visualize.meshcat_visualizer import applyScalingOnHomegeneousTransform
 
         qs = _as_q(self.robot, q_path, "q_path")
-        if fps <= 0:
-            raise InputError(f"fps: expected a positive frame rate, got {fps}")
+        fps = check_number("fps", fps, low=0, strict=True)
         if not self._copies:
             self.show(qs[0])
         copy = self._copies[0]
