@@ -80,6 +80,17 @@ def test_flags_take_bools_only(field, value):
     assert getattr(batchik.SolveConfig(**{field: np.bool_(False)}), field) is False
 
 
+def test_flags_of_velocity_paths_and_datasets_take_bools_only():
+    r = robot("ur5", torch.float32)
+    q = r.sample(2, generator=0)
+    with pytest.raises(InputTypeError, match="^velocity_limits: expected True or False, got 'False'"):
+        velocity.step(r, q, r.fk(q), velocity_limits="False")
+    with pytest.raises(InputTypeError, match="^keep_history: expected True or False, got 1"):
+        velocity.track(r, q, r.fk(q), keep_history=1)
+    with pytest.raises(InputTypeError, match="^refine: expected True or False"):
+        paths.solve_path(r, r.fk(q)[:, None], refine="no")
+
+
 def test_numbers_are_checked_and_stored_as_numbers():
     cfg = batchik.SolveConfig(seeds_per_target=np.int64(3), pos_tol=np.float32(1e-4))
     assert type(cfg.seeds_per_target) is int and type(cfg.pos_tol) is float

@@ -166,6 +166,18 @@ def test_far_targets_come_back_unsolved_and_the_rest_of_the_batch_solved(dtype):
     assert batchik.solve(r, one, generator=0).success.tolist() == [False]
 
 
+def test_far_target_through_the_command_line_is_a_failed_row(tmp_path, capsys):
+    from batchik import cli
+
+    r = robot("panda", torch.float32)
+    T = r.fk(r.sample(3, generator=2)).double().numpy()
+    T[1, 0, 3] += 1e4
+    np.save(tmp_path / "T.npy", T)
+    assert cli.main(["solve", "--robot", "panda", "--targets", str(tmp_path / "T.npy"),
+                     "--out", str(tmp_path / "S.npz"), "--seeds", "2"]) == 0, capsys.readouterr().err
+    assert np.load(tmp_path / "S.npz")["success"].tolist() == [True, False, True]
+
+
 def test_far_target_in_a_dataset_is_a_failed_row(tmp_path):
     r = robot("panda", torch.float32)
     T = r.fk(r.sample(6, generator=1)).double().numpy()

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .checks import check_int, check_number, check_poses
+from .checks import check_bool, check_int, check_number, check_poses
 from .errors import InputError, InputTypeError
 from .kinematics import check_q
 from .robots import Robot, check_device, joint_difference
@@ -174,6 +174,7 @@ def step(
     clamped into the joint position limits.
     """
     dt = _positive("dt", dt)
+    velocity_limits = check_bool("velocity_limits", velocity_limits)
     q = check_q(robot, q)
     batch = q.shape[:-1]
     T = _targets(robot, target, batch)
@@ -240,6 +241,7 @@ def track(
     if q.ndim != 2:
         raise InputError(f"q0: expected shape (B, {robot.dof}), got {tuple(q.shape)}")
     max_steps = check_int("max_steps", max_steps, low=0)
+    velocity_limits, keep_history = check_bool("velocity_limits", velocity_limits), check_bool("keep_history", keep_history)
     dt = _positive("dt", dt)
     pos_tol, rot_tol = _positive("pos_tol", pos_tol), _positive("rot_tol", rot_tol)
     B = q.shape[0]

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checks import check_number, check_poses
+from .checks import check_bool, check_int, check_number, check_poses
 from .errors import InputError, InputTypeError
 from .registry import example_robot_data_dir
 from .robots import Robot
@@ -214,6 +214,7 @@ class Viewer:
 
         qs = _as_q(self.robot, q_path, "q_path")
         fps = check_number("fps", fps, low=0, strict=True)
+        repetitions, play = check_int("repetitions", repetitions, low=1), check_bool("play", play)
         if not self._copies:
             self.show(qs[0])
         copy = self._copies[0]

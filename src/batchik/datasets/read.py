@@ -7,6 +7,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..checks import check_bool
 from ..errors import DatasetError
 from .manifest import read_manifest
 from .schema import COLUMNS, shard_schema
@@ -27,7 +28,7 @@ def read_dataset(directory: str | Path, columns: list[str] | None = None, *, par
     """
     directory = Path(directory)
     manifest = read_manifest(directory)
-    if not manifest.complete and not partial:
+    if not manifest.complete and not check_bool("partial", partial):
         raise DatasetError(
             f"dataset: {str(directory)!r} is unfinished ({len(manifest.shards)}/{manifest.settings.n_shards} shards); "
             "finish it by running the same command again, or pass partial=True"
