@@ -282,3 +282,19 @@ def test_a_warning_is_one_line_and_the_command_still_runs(capsys):
         "will fail; load the robot with dtype=torch.float64 (--dtype float64)"
     ]
     assert "success    0.00%" in captured.out
+
+
+def test_the_flag_comes_from_the_errors_argument_not_its_wording():
+    import argparse
+
+    from batchik import cli
+    from batchik.errors import InputError
+
+    args = argparse.Namespace(command="solve", pos_tol=1.0, seeds=None, robot="panda")
+    assert cli._as_flag(InputError("a tolerance of -1 m", argument="pos_tol"), args) == "--pos-tol: a tolerance of -1 m"
+    assert cli._as_flag(InputError("seeds_per_target: expected an int >= 1, got 0"), args) == (
+        "--seeds: expected an int >= 1, got 0")
+    assert cli._as_flag(InputError("urdf: cannot parse x.urdf"), args) == "--robot: cannot parse x.urdf"
+    # an argument the command has no flag for keeps its own name
+    assert cli._as_flag(InputError("initial_q: holds NaN", argument="initial_q"), args) == "initial_q: holds NaN"
+    assert cli._as_flag(InputError("targets: bad", argument=None), args) == "targets: bad"

@@ -180,7 +180,7 @@ def check_poses(
     dims: tuple[str, ...] | None = ("B",),
     single: bool = False,
     device: torch.device | None = None,
-    dtype: torch.dtype = torch.float64,
+    dtype: torch.dtype | None = torch.float64,
     rot_tol: float | None = None,
 ) -> torch.Tensor:
     """The one validation of target poses: ``targets`` as ``(*dims, 4, 4)`` homogeneous matrices.
@@ -191,7 +191,8 @@ def check_poses(
     also accepts one pose ``(4, 4)`` / ``(7,)``, returned as it is. A tensor must be on ``device``
     (when given). Values are checked by :func:`batchik.lie.as_poses`: finite, a quaternion of
     non-zero norm, a rotation block that is a rotation to ``rot_tol`` (1e-5), last row
-    ``[0, 0, 0, 1]``. Returns ``dtype`` (default float64) poses on ``device`` (else the input's).
+    ``[0, 0, 0, 1]``. Returns ``dtype`` poses (default float64; None: the input's) on ``device``
+    (else the input's).
     """
     from .lie import as_poses
 

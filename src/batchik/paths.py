@@ -146,8 +146,7 @@ def interpolate_path(start: object, end: object, n_waypoints: int, *, mode: str 
     (``"straight"``: the origin on the straight segment; ``"geodesic"``: Pinocchio's
     ``SE3.Interpolate``). Dtype and device follow ``start``."""
     n_waypoints = check_int("n_waypoints", n_waypoints, low=2)
-    dtype = start.dtype if isinstance(start, torch.Tensor) and start.is_floating_point() else torch.get_default_dtype()
-    T0 = check_poses("start", start, dims=("K",), dtype=dtype)
+    T0 = check_poses("start", start, dims=("K",), dtype=None)
     T1 = check_poses("end", end, dims=("K",), dtype=T0.dtype, device=T0.device)
     if T1.shape != T0.shape:
         raise InputError(f"start, end: expected two batches of K poses of the same shape, got {tuple(T0.shape)} and {tuple(T1.shape)}")
