@@ -168,13 +168,12 @@ def _cmd_robots(args) -> None:
 def _cmd_solve(args) -> None:
     import batchik
 
+    from .checks import check_poses
     from .io import load_npy
 
-    targets = load_npy(args.targets, "--targets")
+    targets = check_poses("targets", load_npy(args.targets, "--targets"), single=True)  # before the robot loads
     robot = _load(args)
-    import torch
-
-    res = batchik.solve(robot, torch.as_tensor(targets, device=robot.device), generator=args.seed, **_settings(args))
+    res = batchik.solve(robot, targets.to(robot.device), generator=args.seed, **_settings(args))
     out = Path(args.out)
     if out.suffix != ".npz":
         out = out.with_name(out.name + ".npz")

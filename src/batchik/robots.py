@@ -171,7 +171,8 @@ class Robot:
         return Oracle(self)
 
     def fk(self, q: torch.Tensor) -> torch.Tensor:
-        """End-frame pose ``(..., 4, 4)`` in the base frame for ``q (..., dof)`` [rad, m]."""
+        """End-frame pose ``(..., 4, 4)`` in the base frame for ``q (..., dof)`` [rad, m]: a tensor or
+        array of any float dtype, computed in the robot's dtype (a tensor on another device is refused)."""
         from .kinematics import fk
 
         return fk(self, q)
