@@ -31,8 +31,8 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import torch
 
-from .diagnostics import near_singular
 from .checks import check_int, check_number, check_poses
+from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
 from .kinematics import check_q
 from .lie import se3_interpolate
