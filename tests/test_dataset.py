@@ -342,3 +342,14 @@ def test_a_script_without_the_main_guard_gets_an_error_naming_the_guard(tmp_path
     last = out.stderr.strip().splitlines()[-1]
     assert last.startswith("batchik.errors.DatasetError: workers: ") and 'if __name__ == "__main__":' in last, last
     assert "BrokenProcessPool" not in last
+
+
+def test_a_dataset_with_tolerances_float32_cannot_meet_warns_once(tmp_path):
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        batchik.generate_dataset("ur5", 4, tmp_path / "d", shard_size=2, batch_size=1, seeds_per_target=1,
+                                 max_iters=2, pos_tol=1e-9, workers=1, progress="none")
+    precision = [w for w in caught if issubclass(w.category, batchik.PrecisionWarning)]
+    assert len(precision) == 1 and "pos_tol 1e-09 m" in str(precision[0].message)

@@ -17,7 +17,7 @@ from ..io import load_npy
 from ..lie import matrix_to_pose7
 from ..robots import Robot, load_robot
 from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
-from ..solve.config import SolveConfig
+from ..solve.config import SolveConfig, warn_if_beyond_dtype
 from .engines import check_engine, make_engine
 from .manifest import (
     MANIFEST,
@@ -171,6 +171,7 @@ def dataset_settings(
         raise InputTypeError(f"generate_dataset: unknown setting(s) {unknown}; SolveConfig has "
                              f"{', '.join(SolveConfig.field_names())}")
     cfg = replace(cfg, **solve_settings)
+    warn_if_beyond_dtype(cfg, r.dtype, stacklevel=4)  # here, once: the workers' solves stay quiet
     from .. import __version__
 
     settings = DatasetSettings(

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import warnings
 
 import numpy as np
 import pyarrow as pa
 import torch
 
-from ..errors import DatasetError
+from ..errors import DatasetError, PrecisionWarning
 from ..lie import matrix_to_pose7, pose7_to_matrix
 from ..robots import Robot, load_robot
 from ..solve import solve
@@ -80,7 +81,9 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
                 f"targets: piece {piece} of shard {shard} needs ({m}, 7) poses, got {tuple(pose7.shape)}"
             )
         poses = pose7_to_matrix(pose7)  # (m, 4, 4) float64, exactly the stored targets
-        res = solve(robot, poses, settings.solve, generator=solver_seed)
+        with warnings.catch_warnings():  # generate_dataset has warned once already
+            warnings.simplefilter("ignore", PrecisionWarning)
+            res = solve(robot, poses, settings.solve, generator=solver_seed)
         pose7_np = pose7.cpu().numpy()
         if settings.solutions == "best":
             return rows_table(
