@@ -18,6 +18,17 @@ from .conftest import robot
 SRC = Path(batchik.__file__).parent
 
 
+def test_initial_q_follows_the_one_q_rule():
+    r = robot("ur5", torch.float32)
+    q = r.sample(3, generator=0)
+    T = r.fk(q)
+    for seed in (q.double(), q.numpy(), q.double().numpy()):
+        res = batchik.solve(r, T, initial_q=seed, seeds_per_target=1, restarts=False, max_iters=5)
+        assert res.success.all() and res.q.dtype == torch.float32
+    with pytest.raises(InputTypeError, match="^initial_q: expected a floating-point"):
+        batchik.solve(r, T, initial_q=np.zeros((3, 6), dtype=np.int64))
+
+
 def test_a_seed_beyond_64_bits_is_refused_naming_the_generator():
     r = robot("panda", torch.float32)
     T = r.fk(r.sample(2, generator=0))

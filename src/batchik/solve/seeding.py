@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from ..checks import check_on_device
-from ..errors import InputError, InputTypeError
+from ..checks import check_q
+from ..errors import InputError
 from ..robots import Robot
 
 __all__ = ["random_seeds", "library_seeds", "make_seeds"]
@@ -82,19 +82,13 @@ def make_seeds(
     dof = robot.dof
     user = None
     if initial_q is not None:
-        if not isinstance(initial_q, torch.Tensor):
-            raise InputTypeError(f"initial_q: expected a torch.Tensor, got {type(initial_q).__name__}")
-        user = initial_q
+        user = check_q("initial_q", initial_q, robot)  # any float tensor/array, in the robot's dtype
         if user.ndim == 2:
             user = user[:, None, :]
         if user.ndim != 3 or user.shape[0] != n_targets or user.shape[2] != dof:
             raise InputError(
                 f"initial_q: expected shape ({n_targets}, {dof}) or ({n_targets}, K, {dof}), got {tuple(initial_q.shape)}"
             )
-        check_on_device("initial_q", user, robot.device)
-        if not user.is_floating_point():
-            raise InputTypeError(f"initial_q: expected a floating-point tensor, got dtype {user.dtype}")
-        user = user.to(robot.dtype)
         if not bool(torch.isfinite(user).all()):
             raise InputError("initial_q: holds NaN or inf")
         inside = robot.within_limits(user)
