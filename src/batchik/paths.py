@@ -36,7 +36,7 @@ from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
 from .kinematics import check_q
 from .lie import se3_interpolate
-from .robots import Robot, check_device, joint_difference, make_generator
+from .robots import Robot, joint_difference, make_generator
 from .solve import SolveConfig, solve
 from .solve.finish import polish_and_judge
 from .velocity import _control
@@ -226,9 +226,7 @@ def solve_path(
     prev = start
     P = None
     if posture is not None:
-        if not isinstance(posture, torch.Tensor):
-            raise InputTypeError(f"posture: expected a torch.Tensor of shape (dof,) or (K, dof), got {type(posture).__name__}")
-        check_device(robot, posture, "posture")
+        posture = check_q(robot, posture, "posture")
         if tuple(posture.shape) not in ((robot.dof,), (K, robot.dof)):
             raise InputError(f"posture: expected shape ({robot.dof},) or ({K}, {robot.dof}), got {tuple(posture.shape)}")
         P = posture.to(dtype=robot.dtype).expand(K, robot.dof)

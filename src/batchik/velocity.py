@@ -30,9 +30,9 @@ from dataclasses import dataclass
 import torch
 
 from .checks import check_bool, check_int, check_number, check_poses
-from .errors import InputError, InputTypeError
+from .errors import InputError
 from .kinematics import check_q
-from .robots import Robot, check_device, joint_difference
+from .robots import Robot, joint_difference
 from .solve.lm import pose_residual
 
 __all__ = ["velocity", "step", "track", "TrackResult", "limit_velocity", "joint_difference"]
@@ -55,12 +55,7 @@ def _targets(robot: Robot, target: object, batch: torch.Size) -> torch.Tensor:
 
 
 def _posture(robot: Robot, posture: object, batch: torch.Size) -> torch.Tensor:
-    if not isinstance(posture, torch.Tensor):
-        raise InputTypeError(f"posture: expected a torch.Tensor of shape (..., {robot.dof}), got {type(posture).__name__}")
-    check_device(robot, posture, "posture")
-    posture = posture.to(dtype=robot.dtype)
-    if posture.ndim == 0 or posture.shape[-1] != robot.dof:
-        raise InputError(f"posture: expected shape (..., {robot.dof}), got {tuple(posture.shape)}")
+    posture = check_q(robot, posture, "posture")
     try:
         return posture.expand(*batch, robot.dof).reshape(-1, robot.dof)
     except RuntimeError as exc:
