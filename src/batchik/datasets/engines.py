@@ -36,11 +36,18 @@ def _in_a_rerun_of_the_main_script() -> bool:
     return bool(starting) and "__mp_main__" in sys.modules  # runpy's module of the script, while it runs
 
 
-def _main_is_a_script() -> bool:
-    """True when ``__main__`` is a script file that spawned workers run again (not a REPL,
-    ``python -c``, or a module run with ``-m``, whose guard is its own business)."""
+def _main_lacks_the_guard() -> bool:
+    """True when ``__main__`` is a script file (not a REPL, ``python -c``, or a module run with
+    ``-m``) whose text has no ``__main__`` guard: spawned workers running it again die at start."""
     main = sys.modules.get("__main__")
-    return getattr(main, "__file__", None) is not None and getattr(main, "__spec__", None) is None
+    path = getattr(main, "__file__", None)
+    if path is None or getattr(main, "__spec__", None) is not None:
+        return False
+    try:
+        with open(path, encoding="utf-8") as f:
+            return "__main__" not in f.read()
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 class Engine:
@@ -97,7 +104,7 @@ class LocalPoolEngine(Engine):
                 try:
                     result = fut.result()
                 except BrokenProcessPool as exc:  # the workers died before any result came back
-                    if not self._started and _main_is_a_script():
+                    if not self._started and _main_lacks_the_guard():
                         raise DatasetError(_GUARD) from exc
                     raise
                 self._started = True
