@@ -14,7 +14,8 @@ from ..errors import InputTypeError, PrecisionWarning
 __all__ = ["SolveConfig", "warn_if_beyond_dtype"]
 
 # Tightest tolerances a float32 q meets reliably: q rounds to ~1e-7 rad, the end frame moves ~1e-7 m
-# (1,000 Panda/UR5 targets: 100% at pos_tol 3e-7 m and rot_tol 9e-7 rad, 65-76% at 3e-8 / 9e-8).
+# (300 Panda and 300 UR5 targets: 98-100% at pos_tol 1e-7 m / rot_tol 3e-7 rad, 100% at 3e-7 / 9e-7,
+# 65-86% at 3e-8 / 9e-8, 10-24% at 1e-8 / 3e-8).
 FLOAT32_POS_TOL = 3e-7
 FLOAT32_ROT_TOL = 1e-6
 
