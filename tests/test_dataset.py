@@ -155,9 +155,9 @@ def test_a_directory_that_is_not_a_dataset_is_refused(tmp_path):
         (dict(n=0), batchik.InputError, "n: expected an int >= 1"),
         (dict(n=None), batchik.InputError, "n: the number of targets"),
         (dict(shard_size=0), batchik.InputError, "shard_size"),
-        (dict(solutions="some"), batchik.InputError, "solutions: expected 'best' or 'all'"),
+        (dict(solutions="some"), batchik.InputError, "solutions: expected one of 'best', 'all'"),
         (dict(seed=-1), batchik.InputError, "seed"),
-        (dict(engine="spark"), batchik.InputError, "engine: expected one of local, ray"),
+        (dict(engine="spark"), batchik.InputError, "engine: expected one of 'local', 'ray'"),
         (dict(workers=0), batchik.InputError, "workers"),
         (dict(address="ray://x:1"), batchik.InputError, "address: only the ray engine"),
         (dict(distinct_tol=-1.0), batchik.InputError, "distinct_tol"),
@@ -306,7 +306,7 @@ def test_the_commands_refuse_bad_input_in_one_line(small, tmp_path):
         return subprocess.run([sys.executable, "-m", "batchik.cli", *args], capture_output=True, text=True, timeout=300)
 
     other = cli("dataset", "--robot", "ur5", "--n", "120", "--out", str(out), "--seeds", "5", "--progress", "none")
-    assert other.returncode == 2 and other.stderr.startswith("batchik: error: out:")
+    assert other.returncode == 2 and other.stderr.startswith("batchik: error: --out:")
     assert "other settings" in other.stderr and len(other.stderr.strip().splitlines()) == 1
     missing = cli("verify", str(tmp_path))
     assert missing.returncode == 2 and "no _manifest.json" in missing.stderr
@@ -558,3 +558,30 @@ def test_a_really_full_disk_exits_1_naming_the_shard_and_resumes_once_there_is_r
         assert batchik.verify_dataset(disk / "d").ok
     finally:
         subprocess.run(["umount", str(disk)], capture_output=True)
+
+
+def test_a_script_without_the_main_guard_gets_an_error_naming_the_guard(tmp_path):
+    """Spawned workers run the script again; without ``if __name__ == "__main__":`` they died in
+    multiprocessing's bootstrapping RuntimeError and the caller only saw BrokenProcessPool."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "make_data.py"
+    script.write_text('import batchik\nbatchik.generate_dataset("ur5", 4, "d", shard_size=2, batch_size=2, '
+                      'seeds_per_target=1, workers=2, progress="none")\n')
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert out.returncode != 0
+    last = out.stderr.strip().splitlines()[-1]
+    assert last.startswith("batchik.errors.DatasetError: workers: ") and 'if __name__ == "__main__":' in last, last
+    assert "BrokenProcessPool" not in last
+
+
+def test_a_dataset_with_tolerances_float32_cannot_meet_warns_once(tmp_path):
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        batchik.generate_dataset("ur5", 4, tmp_path / "d", shard_size=2, batch_size=1, seeds_per_target=1,
+                                 max_iters=2, pos_tol=1e-9, workers=1, progress="none")
+    precision = [w for w in caught if issubclass(w.category, batchik.PrecisionWarning)]
+    assert len(precision) == 1 and "pos_tol 1e-09 m" in str(precision[0].message)

@@ -187,3 +187,42 @@ def test_duplicate_names_and_bad_frame_arguments_are_refused(tmp_path):
         batchik.load_robot("panda", base=5)
     with pytest.raises(InputTypeError, match="ee"):
         batchik.load_robot("panda", ee="")
+
+
+def test_a_urdf_with_several_driven_leaves_and_no_ee_warns_listing_them(tmp_path):
+    import warnings
+
+    with pytest.warns(batchik.EndFrameWarning, match=r"ee: not given; took 'tool', the deepest of the 2 leaf "
+                      r"links that joints move \(side, tool\); pass ee="):
+        r = batchik.load_robot(DATA / "mixed.urdf")
+    assert r.ee == "tool"
+    # one driven leaf and an undriven one (fixed to the base): nothing to choose
+    xml = (DATA / "mixed.urdf").read_text().replace('<joint name="side_joint" type="revolute">',
+                                                    '<joint name="side_joint" type="fixed">')
+    xml = xml.replace('<parent link="l1"/><child link="side"/>', '<parent link="base"/><child link="side"/>')
+    (tmp_path / "one_leaf.urdf").write_text(xml)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batchik.load_robot(DATA / "mixed.urdf", ee="tool")  # chosen: no warning
+        assert batchik.load_robot(tmp_path / "one_leaf.urdf").ee == "tool"
+
+
+def test_loading_again_and_again_does_not_grow_memory():
+    """pytorch-kinematics' lru_caches on Chain methods kept every loaded chain alive (~45 KB per
+    load_robot, up to 128 of them)."""
+    import gc
+    import tracemalloc
+
+    for _ in range(3):
+        batchik.load_robot("ur5")
+    gc.collect()
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for _ in range(50):
+            batchik.load_robot("ur5")
+        gc.collect()
+        grown = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    assert grown < 300_000, f"{grown / 50 / 1024:.1f} KB per load"

@@ -82,8 +82,38 @@ def test_result_shapes_and_all_seeds():
     # converged in float32 at half the tolerances implies verified in float64 (bar float32 rounding)
     assert int((res.all_converged & ~res.all_success).sum()) <= 2
     assert bool(r.within_limits(res.all_q).all())
-    s = res.summary()
+    s = res.stats()
     assert s["targets"] == B and 0 <= s["success_rate"] <= 1 and s["total_s"] > 0
+
+
+def test_summary_is_a_readable_multi_line_text_and_stats_the_numbers():
+    r = robot("ur5", torch.float32)
+    _, T = _reachable(r, 20, seed=3)
+    res = batchik.solve(r, T, generator=0, seeds_per_target=2)
+    text = res.summary()
+    assert isinstance(text, str)
+    lines = text.splitlines()
+    assert lines[0] == "IKResult: 20 targets, 2 seeds each, torch.float32, cpu"
+    assert [ln.split()[0] for ln in lines[1:]] == ["success", "pos_err", "rot_err", "limits", "time"]
+    assert f"{100 * res.success_rate:.2f}%" in lines[1] and "pos_tol 1e-05 m" in lines[1]
+    assert f"{res.stats()['pos_err_median']:.2e}" in lines[2]
+    assert "position only" in batchik.solve(r, T, generator=0, rot_weight=0.0).summary()
+
+
+def test_float32_with_tolerances_it_cannot_meet_warns_to_use_float64():
+    import warnings
+
+    r = robot("ur5", torch.float32)
+    _, T = _reachable(r, 4, seed=5)
+    with pytest.warns(batchik.PrecisionWarning, match=r"pos_tol 1e-09 m below what a float32 q can meet.*float64"):
+        batchik.solve(r, T, pos_tol=1e-9, max_iters=3)
+    with pytest.warns(batchik.PrecisionWarning, match=r"^rot_tol 1e-08 rad below"):
+        batchik.solve(r, T, rot_tol=1e-8, max_iters=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batchik.solve(r, T, max_iters=3)  # the defaults are fine
+        batchik.solve(r, T, rot_weight=0.0, rot_tol=1e-9, max_iters=3)  # position only: rot_tol unused
+        batchik.solve(robot("ur5"), T.double(), pos_tol=1e-9, max_iters=3)  # float64 can
 
 
 def test_early_exit_costs_fewer_iterations():
@@ -116,6 +146,48 @@ def test_unreachable_targets_come_back_unsolved_with_the_closest_solution():
     reach = r.fk(res.q)[:2, :3, 3].norm(dim=-1)
     assert (reach > 0.8).all()  # stretched towards the target
     assert torch.allclose(res.pos_err[:2], (r.fk(res.q)[:2, :3, 3].double() - T[:2, :3, 3].double()).norm(dim=-1), atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_far_targets_come_back_unsolved_and_the_rest_of_the_batch_solved(dtype):
+    """A target 1e4 m or 1e30 m away made the float64 polish's normal equations singular
+    (numpy LinAlgError) and aborted the whole batch."""
+    r = robot("panda", dtype)
+    T = r.fk(r.sample(4, generator=0))
+    T[1, 0, 3] += 1e4
+    T[2, 0, 3] += 1e30
+    res = batchik.solve(r, T, generator=0)
+    assert res.success.tolist() == [True, False, False, True]
+    assert torch.isfinite(res.q).all() and torch.isfinite(res.all_q).all()
+    assert bool(res.within_limits.all())
+    assert res.pos_err[1] == pytest.approx(1e4, rel=1e-3) and res.pos_err[2] == pytest.approx(1e30, rel=1e-6)
+    one = r.fk(r.sample(1, generator=0))
+    one[:, 0, 3] += 1e4
+    assert batchik.solve(r, one, generator=0).success.tolist() == [False]
+
+
+def test_far_target_through_the_command_line_is_a_failed_row(tmp_path, capsys):
+    from batchik import cli
+
+    r = robot("panda", torch.float32)
+    T = r.fk(r.sample(3, generator=2)).double().numpy()
+    T[1, 0, 3] += 1e4
+    np.save(tmp_path / "T.npy", T)
+    assert cli.main(["solve", "--robot", "panda", "--targets", str(tmp_path / "T.npy"),
+                     "--out", str(tmp_path / "S.npz"), "--seeds", "2"]) == 0, capsys.readouterr().err
+    assert np.load(tmp_path / "S.npz")["success"].tolist() == [True, False, True]
+
+
+def test_far_target_in_a_dataset_is_a_failed_row(tmp_path):
+    r = robot("panda", torch.float32)
+    T = r.fk(r.sample(6, generator=1)).double().numpy()
+    T[2, 0, 3] += 1e4
+    batchik.generate_dataset("panda", None, tmp_path / "d", targets=T, shard_size=6, seeds_per_target=2,
+                             workers=1, progress="none")
+    from batchik.datasets import column_numpy
+
+    ok = column_numpy(batchik.read_dataset(tmp_path / "d"), "success")
+    assert not ok[2] and ok.sum() == 5
 
 
 def test_position_only_solves_with_any_orientation():

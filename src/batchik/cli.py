@@ -21,7 +21,6 @@ import argparse
 import json
 import signal
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -233,42 +232,17 @@ def _joints_note(robot) -> str:
 
 
 def _device(name: str):
-    import torch
+    from .checks import check_device
 
-    try:
-        dev = torch.device(name)
-    except (RuntimeError, TypeError) as exc:
-        raise _CliError(f"--device: {name!r} is not a torch device") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise _CliError(f"--device: {name!r} asked for, but CUDA is not available here")
-    return dev
+    return check_device("device", name)
 
 
-def _print_summary(robot, res, wall: float) -> None:
-    s = res.summary()
-    n = int(s["targets"])
-    print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}), {n} targets, "
+def _print_summary(robot, res) -> None:
+    print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}), {len(res.q)} targets, "
           f"{res.all_q.shape[1]} seeds each, {robot.dtype}, {robot.device}")
     if _joints_note(robot):
         print(f"  joints     {_joints_note(robot)}")
-    kind = res.task.get("kind", "pose")
-    if kind == "free_axis":
-        print(f"  target     position, free rotation about {res.task['free_axis']} (rot_err: angle between the axes)")
-    elif kind == "bounds":
-        print(f"  target     box in the target frame: position {res.task['pos_bounds']} m"
-              + (f", rotation {res.task['rot_bounds']} rad" if "rot_bounds" in res.task else "")
-              + " (errors: largest excess outside it)")
-    rot = "position only" if res.rot_tol is None else f"rot_tol {res.rot_tol:g} rad"
-    print(f"  success    {100 * s['success_rate']:.2f}%  (pos_tol {res.pos_tol:g} m, {rot}, "
-          "judged by Pinocchio in float64)")
-    if n:
-        print(f"  pos_err    median {s['pos_err_median']:.2e} m   p99 {s['pos_err_p99']:.2e}   max {s['pos_err_max']:.2e}")
-        print(f"  rot_err    median {s['rot_err_median']:.2e} rad p99 {s['rot_err_p99']:.2e}   max {s['rot_err_max']:.2e}")
-        print(f"  limits     {'all respected' if bool(res.within_limits.all()) else 'VIOLATED'}; "
-              f"mean LM iterations {s['iterations_mean']:.1f}")
-    t = res.timings
-    print(f"  time       {wall:.3f} s ({n / wall if wall > 0 else float('inf'):.0f} targets/s): iterate "
-          f"{t['iterate']:.3f} s, refine {t['refine']:.3f} s, judge {t['judge']:.3f} s")
+    print(res.summary(header=False))
 
 
 def _cmd_robots(args) -> None:
@@ -288,6 +262,7 @@ def _cmd_robots(args) -> None:
 def _cmd_solve(args) -> None:
     import batchik
 
+    from .checks import check_poses
     from .errors import StorageError
     from .io import load_npy
 
@@ -297,15 +272,9 @@ def _cmd_solve(args) -> None:
     for path in dict.fromkeys((Path(args.out), out)):
         if path.is_dir():
             raise _CliError(f"--out: {str(path)!r} is a directory; give the path of the .npz file to write")
-    targets = load_npy(args.targets, "--targets")
+    targets = check_poses("targets", load_npy(args.targets, "--targets"), single=True)  # before the robot loads
     robot = _load(args)
-    import torch
-
-    t0 = time.perf_counter()
-    res = batchik.solve(
-        robot, torch.as_tensor(targets, device=robot.device), generator=args.seed, **_settings(args), **_task(args)
-    )
-    wall = time.perf_counter() - t0
+    res = batchik.solve(robot, targets.to(robot.device), generator=args.seed, **_settings(args), **_task(args))
     tmp = out.with_name(out.name + ".part.npz")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -331,7 +300,7 @@ def _cmd_solve(args) -> None:
         raise StorageError(f"cannot write {str(out)!r}: {exc.strerror or exc}", path=out) from exc
     finally:
         tmp.unlink(missing_ok=True)
-    _print_summary(robot, res, wall)
+    _print_summary(robot, res)
     print(f"  wrote      {out}")
 
 
@@ -341,12 +310,11 @@ def _cmd_demo(args) -> None:
     if args.n < 1:
         raise _CliError(f"--n: expected a positive number of targets, got {args.n}")
     robot = _load(args)
-    q = robot.sample(args.n, generator=args.seed + 1)
+    q = robot.sample(args.n, generator=(args.seed + 1) % 2**64)
     targets = robot.fk(q)
     batchik.solve(robot, targets[: min(64, args.n)], generator=args.seed, **_settings(args), **_task(args))  # warm-up
-    t0 = time.perf_counter()
     res = batchik.solve(robot, targets, generator=args.seed, **_settings(args), **_task(args))
-    _print_summary(robot, res, time.perf_counter() - t0)
+    _print_summary(robot, res)
 
 
 def _cmd_dataset(args) -> None:
@@ -450,7 +418,7 @@ def _cmd_inspect(args) -> None:
 
 # Library argument names whose flag is spelt otherwise (the rest: ``n`` -> ``--n``, ``shard_size``
 # -> ``--shard-size``, when the command has that flag).
-_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format", "locked": "lock", "package_dirs": "package_dir"}
+_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format", "locked": "lock", "package_dirs": "package_dir", "urdf": "robot"}
 
 
 def _one_line(exc: BaseException) -> str:
@@ -458,14 +426,44 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
-def _as_flag(message: str, args) -> str:
-    """A library message ``"name: ..."`` about an argument the command takes as a flag, as
-    ``"--name: ..."`` (so the user sees the flag to fix)."""
-    head, sep, rest = message.partition(": ")
-    dest = _FLAG_OF.get(head, head)
-    if sep and args is not None and dest.isidentifier() and dest in vars(args) and dest not in ("command", "dir"):
-        return f"--{dest.replace('_', '-')}: {rest}"
-    return message
+def _one_short_line(exc: BaseException, limit: int = 400) -> str:
+    """:func:`_one_line`, cut to ``limit`` characters (torch's dispatcher errors run to kilobytes)."""
+    text = _one_line(exc)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _as_flag(exc: BaseException, args) -> str:
+    """The message of a library error about an argument the command takes as a flag, with that
+    flag in front (``"--pos-tol: expected ..."``), from the error's ``argument`` (its data, not
+    its wording): the user sees the flag to fix."""
+    message = _one_short_line(exc)
+    arg = getattr(exc, "argument", None)
+    dest = _FLAG_OF.get(arg, arg)
+    if not dest or args is None or dest not in vars(args) or dest in ("command", "dir"):
+        return message
+    flag = f"--{dest.replace('_', '-')}"
+    head = f"{arg}: "
+    return f"{flag}: {message[len(head):]}" if message.startswith(head) else f"{flag}: {message}"
+
+
+_WARNED: set[str] = set()
+
+
+def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one line each on stderr (``batchik: warning: ...``), without source lines, each
+    text once per run."""
+    text = " ".join(str(message).split())
+    if text not in _WARNED:
+        _WARNED.add(text)
+        print(f"batchik: warning: {text}", file=sys.stderr)
+
+
+def _check_common(args) -> None:
+    """Flags that several commands share, checked before any work (the seed: a 64-bit int)."""
+    from .checks import check_seed
+
+    if getattr(args, "seed", None) is not None:
+        check_seed("seed", args.seed)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -476,9 +474,12 @@ def main(argv: list[str] | None = None) -> int:
     CUDA error, worker process died, a file that cannot be written), also one line; 130:
     interrupted (Ctrl-C); 143: terminated (SIGTERM).
     """
-    from .errors import BatchikError, InputError, InputTypeError, StorageError
+    import warnings
+
+    from .errors import BatchikError, StorageError
 
     args = None
+    _WARNED.clear()
     previous = signal.getsignal(signal.SIGTERM)
     try:
         signal.signal(signal.SIGTERM, _on_sigterm)
@@ -486,26 +487,29 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:  # not the main thread (main() called from a thread): SIGTERM keeps its handler
         handled = False
     try:
-        args = _parser().parse_args(argv)
-        commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "dataset": _cmd_dataset,
-                    "verify": _cmd_verify, "report": _cmd_report, "inspect": _cmd_inspect}
-        return commands[args.command](args) or 0
-    except (InputError, InputTypeError) as exc:
-        print(f"batchik: error: {_as_flag(_one_line(exc), args)}", file=sys.stderr)
-        return 2
+        with warnings.catch_warnings():
+            warnings.showwarning = _warning_line
+            args = _parser().parse_args(argv)
+            _check_common(args)
+            commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "dataset": _cmd_dataset,
+                        "verify": _cmd_verify, "report": _cmd_report, "inspect": _cmd_inspect}
+            return commands[args.command](args) or 0
     except StorageError as exc:  # a full disk, a read-only folder: the run failed, not its input
         resume = "; run the same command again to resume" if args is not None and args.command == "dataset" else ""
-        print(f"batchik: error: {_one_line(exc)}{resume}", file=sys.stderr)
+        print(f"batchik: error: {_one_short_line(exc)}{resume}", file=sys.stderr)
         return 1
-    except (_CliError, BatchikError, ValueError, TypeError, OSError) as exc:
-        print(f"batchik: error: {_one_line(exc)}", file=sys.stderr)
+    except BatchikError as exc:
+        print(f"batchik: error: {_as_flag(exc, args)}", file=sys.stderr)
+        return 2
+    except (_CliError, ValueError, TypeError, OSError) as exc:
+        print(f"batchik: error: {_one_short_line(exc)}", file=sys.stderr)
         return 2
     except ImportError as exc:  # an optional extra (matplotlib, meshcat, ray) is missing
-        print(f"batchik: error: {_one_line(exc)} (a missing optional package? see the extras: "
+        print(f"batchik: error: {_one_short_line(exc)} (a missing optional package? see the extras: "
               "pip install 'batchik[plots,viz,ray]')", file=sys.stderr)
         return 1
     except RuntimeError as exc:  # torch / CUDA, BrokenProcessPool, Ray
-        print(f"batchik: error: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
+        print(f"batchik: error: {type(exc).__name__}: {_one_short_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (_Terminated)
         resume = "; run the same command again to resume" if args is not None and args.command == "dataset" else ""

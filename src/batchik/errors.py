@@ -21,6 +21,9 @@ __all__ = [
     "UnsupportedJointError",
     "DatasetError",
     "StorageError",
+    "BatchikWarning",
+    "PrecisionWarning",
+    "EndFrameWarning",
 ]
 
 
@@ -107,3 +110,18 @@ class StorageError(BatchikError, OSError):
     def __init__(self, message: str = "", *, path=None, argument: str | None = None):
         super().__init__(message, argument=argument)
         self.path = path
+
+
+class BatchikWarning(UserWarning):
+    """Base class of batchik's warnings: a call that runs, but probably not as its caller meant.
+    The CLI prints each as one line (``batchik: warning: ...``)."""
+
+
+class PrecisionWarning(BatchikWarning):
+    """Tolerances tighter than the solver's dtype can meet: a float32 ``q`` is rounded to ~1e-7
+    rad, which moves the end frame by ~1e-7 m; use ``dtype=torch.float64`` (``--dtype float64``)."""
+
+
+class EndFrameWarning(BatchikWarning):
+    """No end frame was given for a URDF with several leaf links that movable joints drive: one
+    was chosen (the deepest); the warning lists the candidates, pass ``ee=`` (``--ee``) to choose."""

@@ -22,7 +22,9 @@ from __future__ import annotations
 import copy
 import functools
 import io
+import logging
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -31,8 +33,9 @@ from types import MappingProxyType
 import numpy as np
 import torch
 
+from . import checks
 from .checks import check_number
-from .errors import FrameNotFoundError, InputError, InputTypeError, URDFError, UnsupportedJointError, close_names
+from .errors import EndFrameWarning, FrameNotFoundError, InputError, InputTypeError, URDFError, UnsupportedJointError, close_names
 from .loading import DESCRIPTION_SUFFIXES, read_description
 from .registry import example_robot_data_dir, robot_spec
 
@@ -189,7 +192,7 @@ class Robot:
         device = canonical_device(device) if device is not None else self.device
         _check_dtype(dtype)
         src = self.source or self
-        return replace(
+        robot = replace(
             src,
             lower=src.lower.to(dtype=dtype, device=device),
             upper=src.upper.to(dtype=dtype, device=device),
@@ -202,6 +205,8 @@ class Robot:
             device=device,
             source=src,
         )
+        _forget_chain_caches()
+        return robot
 
     def neutral(self) -> torch.Tensor:
         """``(dof,)`` the middle of the limits (0 for continuous joints)."""
@@ -220,9 +225,7 @@ class Robot:
         ``generator`` is a ``torch.Generator`` (on this robot's device) or an int seed; the same
         one gives the same draws.
         """
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
-            raise InputError(f"n: expected a non-negative int, got {n!r}")
-        n = int(n)
+        n = checks.check_int("n", n, low=0)
         gen = make_generator(generator, self.device)
         lo, hi = self.sampling_bounds()
         u = torch.rand(n, self.dof, generator=gen, device=self.device, dtype=self.dtype)
@@ -240,7 +243,8 @@ class Robot:
         return Oracle(self)
 
     def fk(self, q: torch.Tensor) -> torch.Tensor:
-        """End-frame pose ``(..., 4, 4)`` in the base frame for ``q (..., dof)`` [rad, m]."""
+        """End-frame pose ``(..., 4, 4)`` in the base frame for ``q (..., dof)`` [rad, m]: a tensor or
+        array of any float dtype, computed in the robot's dtype (a tensor on another device is refused)."""
         from .kinematics import fk
 
         return fk(self, q)
@@ -333,37 +337,34 @@ def _lock_variables(src: Robot, values: dict[str, float]) -> Robot:
     )
 
 
+def _forget_chain_caches() -> None:
+    """Empty pytorch-kinematics' method caches (``functools.lru_cache`` on ``Chain`` methods, keyed
+    by the chain): each holds up to 128 chains alive, ~45 KB per ``load_robot`` until full.
+    batchik's kinematics never calls them; a user's own chains only recompute their names."""
+    import pytorch_kinematics as pk
+
+    for name in ("get_joint_parameter_names", "get_frame_indices"):
+        cached = getattr(pk.Chain, name, None)
+        if hasattr(cached, "cache_clear"):
+            cached.cache_clear()
+
+
 def canonical_device(device: torch.device | str) -> torch.device:
-    """``device`` with its index filled in (``"cuda"`` -> ``cuda:0``), checked to be usable here."""
-    try:
-        return torch.empty(0, device=torch.device(device)).device
-    except (RuntimeError, AssertionError, TypeError, ValueError, NotImplementedError) as exc:
-        raise InputTypeError(f"device: {device!r} is not usable here ({exc})".replace("\n", " ")) from exc
+    """``device`` with its index filled in (``"cuda"`` -> ``cuda:0``), checked to be usable here
+    (:func:`batchik.checks.check_device`)."""
+    return checks.check_device("device", device)
 
 
 def make_generator(generator: torch.Generator | int | None, device: torch.device) -> torch.Generator | None:
-    """A ``torch.Generator`` on ``device`` from a generator, an int seed or ``None`` (global RNG)."""
-    if isinstance(generator, torch.Generator):
-        if generator.device.type != device.type:
-            raise InputTypeError(
-                f"generator: on {generator.device}, the robot on {device}; "
-                "pass torch.Generator(device=robot.device) or an int seed"
-            )
-        return generator
-    if generator is None:
-        return generator
-    if isinstance(generator, (int, np.integer)) and not isinstance(generator, bool):
-        g = torch.Generator(device=device)
-        g.manual_seed(int(generator))
-        return g
-    raise InputTypeError(f"generator: expected a torch.Generator, an int seed or None, got {type(generator).__name__}")
+    """A ``torch.Generator`` on ``device`` from a generator, an int seed or ``None`` (global RNG)
+    (:func:`batchik.checks.check_generator`)."""
+    return checks.check_generator("generator", generator, device)
 
 
 def check_device(robot: Robot, x: torch.Tensor, name: str) -> None:
     """Raise :class:`InputTypeError` naming the argument ``name`` unless the tensor ``x`` is on the
-    robot's device: inputs are never moved silently. Public-internal (not in ``__all__``)."""
-    if x.device != robot.device:
-        raise InputTypeError(f"{name}: on device {x.device}, the robot on {robot.device}; move one of them")
+    robot's device (:func:`batchik.checks.check_on_device`). Public-internal (not in ``__all__``)."""
+    checks.check_on_device(name, x, robot.device)
 
 
 def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -411,7 +412,15 @@ def _check_dtype(dtype: torch.dtype) -> None:
 
 def _read_urdf(xml: str, source: str):
     import yourdfpy
+    from lxml import etree
 
+    try:
+        etree.fromstring(xml.encode())
+    except etree.XMLSyntaxError as exc:  # truncated, empty, not XML: say so before yourdfpy retries
+        raise URDFError(f"urdf: cannot parse {source}: not well-formed XML ({exc})") from exc
+    quiet = logging.getLogger("yourdfpy")  # it logs lxml's complaint, then retries: our error says it
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL + 1)
     try:
         urdf = yourdfpy.URDF.load(
             io.BytesIO(xml.encode()),
@@ -422,6 +431,8 @@ def _read_urdf(xml: str, source: str):
         )
     except Exception as exc:  # lxml, KeyError, ValueError...: all mean the file is not a usable URDF
         raise URDFError(f"urdf: cannot parse {source}: {type(exc).__name__}: {exc}") from exc
+    finally:
+        quiet.setLevel(level)
     if urdf.robot is None or not urdf.robot.links:
         raise URDFError(f"urdf: {source} has no <link>")
     return urdf
@@ -527,7 +538,8 @@ def load_robot(
         robot: a bundled name (``"panda"``, ``"ur5"``...) or the path of a ``.urdf`` file or a
             ``.xacro`` file (expanded, see :mod:`batchik.loading`).
         ee: end frame (link name); a bundled robot's default, or the URDF's last link of the
-            longest chain when not given for a plain URDF.
+            longest chain when not given for a plain URDF (an :class:`EndFrameWarning` lists the
+            other leaf links that joints move, when there are any: pass ``ee`` to choose).
         base: root link of the chain; the bundled default or the URDF's root link.
         dtype: ``torch.float32`` or ``torch.float64`` for the robot's tensors.
         device: where they live (``"cpu"``, ``"cuda"``, ``"cuda:1"``...).
@@ -546,8 +558,7 @@ def load_robot(
         InputError, InputTypeError: a bad ``locked`` (see :meth:`Robot.lock`).
     """
     _check_dtype(dtype)
-    if not isinstance(robot, (str, Path)):
-        raise InputTypeError(f"robot: expected a robot name or a URDF path, got {type(robot).__name__}")
+    robot = checks.check_robot_name("robot", robot)
     device = canonical_device(device)
     for arg, value in (("ee", ee), ("base", base)):
         if value is not None and (not isinstance(value, str) or not value):
@@ -593,7 +604,25 @@ def _deepest_link(urdf) -> str:
         d, leaf = max(depth(k) for k in kids)
         return d + 1, leaf
 
-    return depth(_root_link(urdf, "the URDF"))[1]
+    leaf = depth(_root_link(urdf, "the URDF"))[1]
+    # Leaves that movable joints drive are the candidate end frames: several means a guess.
+    parent = {j.child: j for j in urdf.robot.joints}
+
+    def driven(link: str) -> bool:
+        while link in parent:
+            if parent[link].type != "fixed":
+                return True
+            link = parent[link].parent
+        return False
+
+    leaves = sorted(lk.name for lk in urdf.robot.links if lk.name not in children and driven(lk.name))
+    if len(leaves) > 1:
+        shown = ", ".join(leaves[:12]) + (f" and {len(leaves) - 12} more" if len(leaves) > 12 else "")
+        warnings.warn(
+            f"ee: not given; took {leaf!r}, the deepest of the {len(leaves)} leaf links that joints move "
+            f"({shown}); pass ee= (--ee) to choose", EndFrameWarning, stacklevel=3,
+        )
+    return leaf
 
 
 def _root_leader(urdf, j, source: str) -> tuple[object, float, float]:

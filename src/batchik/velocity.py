@@ -25,32 +25,26 @@ joint that reaches its limit stops there, and is held from the next step on).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 
-from .errors import InputError, InputTypeError
+from .checks import check_bool, check_int, check_number, check_poses
+from .errors import InputError
 from .kinematics import check_q
-from .lie import as_poses
-from .robots import Robot, check_device, joint_difference
+from .robots import Robot, joint_difference
 from .tasks import PoseTask, evaluate_frame_task, held_joints, null_space_projector, pseudo_inverse
 
 __all__ = ["velocity", "step", "track", "TrackResult", "limit_velocity", "joint_difference"]
 
 
 def _positive(name: str, v: float, allow_zero: bool = False) -> float:
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
-    if not ok:
-        raise InputError(f"{name}: expected a finite number {'>=' if allow_zero else '>'} 0, got {v!r}")
-    return float(v)
+    return check_number(name, v, low=0, strict=not allow_zero)
 
 
 def _targets(robot: Robot, target: object, batch: torch.Size) -> torch.Tensor:
     """Targets ``(N, 4, 4)`` in the robot's dtype for the flattened batch ``batch`` of ``q``."""
-    if isinstance(target, torch.Tensor):
-        check_device(robot, target, "target")
-    T = as_poses(target, name="target", dtype=robot.dtype, device=robot.device)
+    T = check_poses("target", target, dims=None, device=robot.device, dtype=robot.dtype)
     try:
         T = T.expand(*batch, 4, 4)
     except RuntimeError as exc:
@@ -61,12 +55,7 @@ def _targets(robot: Robot, target: object, batch: torch.Size) -> torch.Tensor:
 
 
 def _posture(robot: Robot, posture: object, batch: torch.Size) -> torch.Tensor:
-    if not isinstance(posture, torch.Tensor):
-        raise InputTypeError(f"posture: expected a torch.Tensor of shape (..., {robot.dof}), got {type(posture).__name__}")
-    check_device(robot, posture, "posture")
-    posture = posture.to(dtype=robot.dtype)
-    if posture.ndim == 0 or posture.shape[-1] != robot.dof:
-        raise InputError(f"posture: expected shape (..., {robot.dof}), got {tuple(posture.shape)}")
+    posture = check_q(robot, posture, "posture")
     try:
         return posture.expand(*batch, robot.dof).reshape(-1, robot.dof)
     except RuntimeError as exc:
@@ -171,6 +160,7 @@ def step(
     clamped into the joint position limits.
     """
     dt = _positive("dt", dt)
+    velocity_limits = check_bool("velocity_limits", velocity_limits)
     q = check_q(robot, q)
     batch = q.shape[:-1]
     T = _targets(robot, target, batch)
@@ -236,8 +226,8 @@ def track(
     q = check_q(robot, q0, "q0").detach()
     if q.ndim != 2:
         raise InputError(f"q0: expected shape (B, {robot.dof}), got {tuple(q.shape)}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
-        raise InputError(f"max_steps: expected an int >= 0, got {max_steps!r}")
+    max_steps = check_int("max_steps", max_steps, low=0)
+    velocity_limits, keep_history = check_bool("velocity_limits", velocity_limits), check_bool("keep_history", keep_history)
     dt = _positive("dt", dt)
     pos_tol, rot_tol = _positive("pos_tol", pos_tol), _positive("rot_tol", rot_tol)
     B = q.shape[0]

@@ -18,17 +18,46 @@ import importlib.util
 import multiprocessing
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 
-from ..errors import InputError, InputTypeError
+from ..checks import check_choice, check_int
+from ..errors import DatasetError, InputError, InputTypeError
 
 __all__ = ["Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "check_engine", "make_engine", "ENGINES"]
 
 ENGINES = ("local", "ray")
 _NO_RAY = "engine: 'ray' needs the ray package: pip install 'batchik[ray]'"
+_GUARD = (
+    "workers: the local engine's worker processes died at start: a script that calls generate_dataset with "
+    "workers > 1 must do it under `if __name__ == \"__main__\":` (workers start with spawn, which runs the "
+    "script again in each of them), or pass workers=1"
+)
+
+
+def _in_a_rerun_of_the_main_script() -> bool:
+    """True in a spawned worker that is running the user's main script again (multiprocessing runs
+    it as ``__mp_main__`` while the worker starts): a pool started there can never work."""
+    starting = getattr(multiprocessing.current_process(), "_inheriting", False)  # multiprocessing's own test
+    return bool(starting) and "__mp_main__" in sys.modules  # runpy's module of the script, while it runs
+
+
+def _main_lacks_the_guard() -> bool:
+    """True when ``__main__`` is a script file (not a REPL, ``python -c``, or a module run with
+    ``-m``) whose text has no ``__main__`` guard: spawned workers running it again die at start."""
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    if path is None or getattr(main, "__spec__", None) is not None:
+        return False
+    try:
+        with open(path, encoding="utf-8") as f:
+            return "__main__" not in f.read()
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 class Engine:
@@ -90,6 +119,7 @@ class LocalPoolEngine(Engine):
         self.workers = workers
         self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                          initializer=_exit_with_parent, initargs=(os.getpid(),))
+        self._started = False
 
     def run(self, fn, tasks):
         tasks = iter(tasks)
@@ -103,7 +133,14 @@ class LocalPoolEngine(Engine):
                 return
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
-                yield pending.pop(fut), fut.result()
+                try:
+                    result = fut.result()
+                except BrokenProcessPool as exc:  # the workers died before any result came back
+                    if not self._started and _main_lacks_the_guard():
+                        raise DatasetError(_GUARD) from exc
+                    raise
+                self._started = True
+                yield pending.pop(fut), result
 
     def close(self, abort: bool = False) -> None:
         if abort and hasattr(self._pool, "terminate_workers"):  # Python >= 3.14
@@ -164,10 +201,11 @@ class RayEngine(Engine):
 def check_engine(engine: str, workers: int | None = None, address: str | None = None) -> None:
     """Raise :class:`~batchik.errors.InputError` (or ``InputTypeError``) unless :func:`make_engine` can start an engine of
     these arguments (without starting it: no processes, no Ray)."""
-    if engine not in ENGINES:
-        raise InputError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
-    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
-        raise InputError(f"workers: expected an int >= 1, got {workers!r}")
+    check_choice("engine", engine, ENGINES)
+    if engine == "local" and workers != 1 and _in_a_rerun_of_the_main_script():
+        raise DatasetError(_GUARD)  # before anything is written: this worker would only race its parent
+    if workers is not None:
+        check_int("workers", workers, low=1)
     if address is not None and engine != "ray":
         raise InputError(f"address: only the ray engine connects to a cluster, got engine {engine!r}")
     if address is not None and not isinstance(address, str):

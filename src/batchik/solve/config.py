@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
-import math
+import warnings
 from dataclasses import dataclass, fields
 
-import numpy as np
 import torch
 
-from ..errors import InputError, InputTypeError
+from ..checks import check_bool, check_choice, check_int, check_number
+from ..errors import InputTypeError, PrecisionWarning
 from ..tasks import tolerance_score
 
-__all__ = ["SolveConfig", "CONVERGE_MARGIN"]
+__all__ = ["SolveConfig", "CONVERGE_MARGIN", "warn_if_beyond_dtype"]
 
 CONVERGE_MARGIN = 0.5
 """The solvers stop at this fraction of the tolerances, leaving room to rounding and the polish."""
+
+# Tightest tolerances a float32 q meets reliably: q rounds to ~1e-7 rad, the end frame moves ~1e-7 m
+# (300 Panda and 300 UR5 targets: 98-100% at pos_tol 1e-7 m / rot_tol 3e-7 rad, 100% at 3e-7 / 9e-7,
+# 65-86% at 3e-8 / 9e-8, 10-24% at 1e-8 / 3e-8).
+FLOAT32_POS_TOL = 3e-7
+FLOAT32_ROT_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -118,25 +124,19 @@ class SolveConfig:
     """Null-space iterations that lower ``costs`` at the LM's pose solutions (``method="lm"``)."""
 
     def __post_init__(self) -> None:
-        ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0, "fallback_seeds": 0, "max_problems": 1}
-        ints.update({"autograd_steps": 0, "cost_iters": 0})
+        ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0,
+                "fallback_seeds": 0, "max_problems": 1, "autograd_steps": 0, "cost_iters": 0}
         for name, least in ints.items():
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < least:
-                raise InputError(f"{name}: expected an int >= {least}, got {v!r}")
-        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate", "handoff_tol"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v > 0):
-                raise InputError(f"{name}: expected a finite number > 0, got {v!r}")
-        v = self.rot_weight
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v >= 0):
-            raise InputError(f"rot_weight: expected a finite number >= 0, got {v!r}")
-        if self.seeding not in ("library", "uniform", "sobol"):
-            raise InputError(f"seeding: expected 'library', 'uniform' or 'sobol', got {self.seeding!r}")
-        if self.method not in ("lm", "autograd"):
-            raise InputError(f"method: expected 'lm' or 'autograd', got {self.method!r}")
-        if self.optimizer not in ("adam", "lbfgs"):
-            raise InputError(f"optimizer: expected 'adam' or 'lbfgs', got {self.optimizer!r}")
+            object.__setattr__(self, name, check_int(name, getattr(self, name), low=least))
+        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate",
+                     "handoff_tol"):
+            object.__setattr__(self, name, check_number(name, getattr(self, name), low=0, strict=True))
+        object.__setattr__(self, "rot_weight", check_number("rot_weight", self.rot_weight, low=0))
+        for name in ("restarts", "stop_when_solved", "refine", "judge_all_seeds"):
+            object.__setattr__(self, name, check_bool(name, getattr(self, name)))
+        check_choice("seeding", self.seeding, ("library", "uniform", "sobol"))
+        check_choice("method", self.method, ("lm", "autograd"))
+        check_choice("optimizer", self.optimizer, ("adam", "lbfgs"))
         if not isinstance(self.costs, (tuple, list)):
             raise InputTypeError(f"costs: expected a list or tuple of cost terms, got {type(self.costs).__name__}")
         object.__setattr__(self, "costs", tuple(self.costs))
@@ -155,3 +155,22 @@ class SolveConfig:
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
+
+def warn_if_beyond_dtype(config: SolveConfig, dtype: torch.dtype, stacklevel: int = 3) -> None:
+    """Warn (:class:`~batchik.errors.PrecisionWarning`) when ``config``'s tolerances are tighter
+    than a ``dtype`` (float32) ``q`` can meet: such a solve fails most targets with no other hint."""
+    if dtype != torch.float32:
+        return
+    tight = []
+    if config.pos_tol < FLOAT32_POS_TOL:
+        tight.append(f"pos_tol {config.pos_tol:g} m")
+    if not config.position_only and config.rot_tol < FLOAT32_ROT_TOL:
+        tight.append(f"rot_tol {config.rot_tol:g} rad")
+    if tight:
+        warnings.warn(
+            f"{' and '.join(tight)} below what a float32 q can meet (~{FLOAT32_POS_TOL:g} m, {FLOAT32_ROT_TOL:g} rad): "
+            "most targets will fail; load the robot with dtype=torch.float64 (--dtype float64)",
+            PrecisionWarning,
+            stacklevel=stacklevel,
+        )

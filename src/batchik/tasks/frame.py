@@ -410,7 +410,7 @@ class BoundsTask(FrameTask):
         return pos_err, np.maximum(np.maximum(rlo - w, w - rhi), 0).max(-1)
 
     def residual64(self, R, p, J=None):
-        Rd, Rdt = self._numpy("R"), self._numpy("R").transpose(0, 2, 1)
+        Rdt = self._numpy("R").transpose(0, 2, 1)
         dp = (Rdt @ (p - self._numpy("p"))[..., None])[..., 0]
         over_p = dp - np.clip(dp, self._numpy("pos_lo"), self._numpy("pos_hi"))
         rel = Rdt @ R
