@@ -500,7 +500,7 @@ def test_a_second_writer_is_refused_at_once_naming_the_first(tmp_path, capsys):
         assert time.monotonic() - t0 < 30  # refused at once, not after waiting for the lock
         assert cli.main(args) == 2
         line = _one_line(capsys)
-        assert line.startswith("batchik: error: out: ") and f"pid {first.pid}" in line
+        assert line.startswith("batchik: error: --out: ") and f"pid {first.pid}" in line
     finally:
         os.killpg(first.pid, signal.SIGKILL)
         first.wait(timeout=60)

@@ -191,6 +191,7 @@ def test_pseudo_inverse_matches_the_svd_definition(m, n):
     U, s, Vh = torch.linalg.svd(J, full_matrices=False)
     ref = Vh.transpose(1, 2) @ ((s / (s * s + d))[..., None] * U.transpose(1, 2))
     torch.testing.assert_close(pseudo_inverse(J, d), ref, atol=1e-10, rtol=1e-9)
+    torch.testing.assert_close(pseudo_inverse(J, d, cholesky=True), ref, atol=1e-9, rtol=1e-8)
     torch.testing.assert_close(pseudo_inverse(J, 0.0), torch.linalg.pinv(J), atol=1e-10, rtol=1e-9)
     e = torch.randn(12, m, generator=g, dtype=torch.float64)
     torch.testing.assert_close(damped_step(J, e, torch.full((12,), d, dtype=torch.float64)), -(ref @ e[..., None])[..., 0])

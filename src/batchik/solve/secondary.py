@@ -74,7 +74,7 @@ def _descend(robot, task: FrameTask, q, cfg: SolveConfig, iters: int, S: int) ->
     mu = torch.full((len(idx),), _INIT_MU, dtype=dtype, device=device)
     d = torch.full((len(idx),), min_damping, dtype=dtype, device=device)
     for _ in range(iters if len(idx) else 0):
-        P = pseudo_inverse(J, d)
+        P = pseudo_inverse(J, d, cholesky=True)  # many problems, damping definite in the dtype
         dq_pose = -(P @ e[..., None])[..., 0]
         N = null_space_projector(J, P)  # (M, n, n) the frame task's null space
         z = damped_step(C @ N, r + (C @ dq_pose[..., None])[..., 0], mu)

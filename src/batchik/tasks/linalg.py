@@ -79,26 +79,36 @@ def damped_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor) -> torc
     return -spd_solve(A, (Jt @ e[..., None])[..., 0])
 
 
-def pseudo_inverse(J: torch.Tensor, damping: float | torch.Tensor, rcond: float | None = None) -> torch.Tensor:
+def pseudo_inverse(
+    J: torch.Tensor, damping: float | torch.Tensor, rcond: float | None = None, *, cholesky: bool = False
+) -> torch.Tensor:
     """The damped pseudo-inverse ``P (N, n, m)`` of ``J (N, m, n)``: ``J^T (J J^T + damping I)^-1``.
 
-    ``damping`` (a number or ``(N,)``) > 0 uses the Cholesky forms of :func:`damped_step`. With
-    ``damping == 0`` it is the Moore-Penrose inverse from an SVD, singular values below
-    ``rcond * s_max`` counted as zero (default ``rcond``: 1e-10 in float64, 1e-5 in float32).
+    From an SVD ``J = U diag(s) V^T``: ``P = V diag(s / (s^2 + damping)) U^T``, robust at singular
+    configurations whatever the dtype; with ``damping == 0`` it is the Moore-Penrose inverse,
+    singular values below ``rcond * s_max`` counted as zero (default ``rcond``: 1e-10 in float64,
+    1e-5 in float32). ``damping`` is a number or ``(N,)``.
+
+    ``cholesky=True`` solves the smaller damped normal equations instead (as :func:`damped_step`):
+    several times faster for large batches on the CPU, for callers whose ``damping`` keeps them
+    definite in their dtype (not ~1e-8 in float32, which rounds away against ``|J|^2 ~ 1``).
     """
     N, m, n = J.shape
-    if isinstance(damping, torch.Tensor) or damping > 0:
-        d = damping if isinstance(damping, torch.Tensor) else torch.full((N,), float(damping), dtype=J.dtype, device=J.device)
+    d = damping if isinstance(damping, torch.Tensor) else torch.full((N,), float(damping), dtype=J.dtype, device=J.device)
+    if cholesky:
         A, row_form = _damped_normal(J, d)
         Jt = J.transpose(1, 2)
         if row_form:
             return Jt @ spd_solve(A, torch.eye(m, dtype=J.dtype, device=J.device).expand(N, m, m))
         return spd_solve(A, Jt)
-    if rcond is None:
-        rcond = 1e-10 if J.dtype == torch.float64 else 1e-5
     U, s, Vh = torch.linalg.svd(J, full_matrices=False)  # (N, m, r), (N, r), (N, r, n)
-    kept = s > rcond * s[:, :1]
-    inv = torch.where(kept, 1 / torch.where(kept, s, torch.ones_like(s)), torch.zeros_like(s))
+    if isinstance(damping, torch.Tensor) or damping > 0:
+        inv = s / (s * s + d[:, None])
+    else:
+        if rcond is None:
+            rcond = 1e-10 if J.dtype == torch.float64 else 1e-5
+        kept = s > rcond * s[:, :1]
+        inv = torch.where(kept, 1 / torch.where(kept, s, torch.ones_like(s)), torch.zeros_like(s))
     return Vh.transpose(1, 2) @ (inv[..., None] * U.transpose(1, 2))
 
 
