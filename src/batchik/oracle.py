@@ -107,6 +107,7 @@ class Oracle:
         self.lower = np.array(robot.lower64)
         self.upper = np.array(robot.upper64)
         self._Rbase_t = self.oMbase.rotation.T.copy()
+        self._base_is_world = bool(np.array_equal(self._Rbase_t, np.eye(3)))
 
     # ----- configuration conversion -------------------------------------------------------
     def to_pinocchio(self, q: np.ndarray) -> np.ndarray:
@@ -158,8 +159,9 @@ class Oracle:
             f = self.oMbase.actInv(pin.updateFramePlacement(self.model, self.data, self.ee_id))
             R[b], p[b] = f.rotation, f.translation
             if jacobian:
-                Jw = self.fold(pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL_WORLD_ALIGNED))
-                J[b, :3], J[b, 3:] = self._Rbase_t @ Jw[:3], self._Rbase_t @ Jw[3:]
+                J[b] = self.fold(pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL_WORLD_ALIGNED))
+        if jacobian and not self._base_is_world:  # world axes -> base axes, all rows at once
+            J = np.concatenate([self._Rbase_t @ J[:, :3], self._Rbase_t @ J[:, 3:]], axis=1)
         return R, p, J
 
     def fk(self, q: np.ndarray) -> np.ndarray:

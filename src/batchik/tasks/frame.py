@@ -226,18 +226,22 @@ class PoseTask(FrameTask):
         return np.linalg.norm(p - self.p.detach().cpu().numpy(), axis=-1), _angle64(Rt.transpose(0, 2, 1) @ R)
 
     def residual64(self, R, p, J=None):
-        Rd, pd = self._numpy("R"), self._numpy("p")
+        Rdt = self._numpy("R").transpose(0, 2, 1)
+        R_rel, p_rel = Rdt @ R, (Rdt @ (p - self._numpy("p"))[..., None])[..., 0]  # oMdes^-1 oMf
         n = len(p)
         e = np.empty((n, 6))
-        Je = None if J is None else np.empty((n, 6, J.shape[-1]))
-        for b in range(n):
-            dMf = pin.SE3(Rd[b], pd[b]).actInv(pin.SE3(R[b], p[b]))
+        Jlog = None if J is None else np.empty((n, 6, 6))
+        for b in range(n):  # Pinocchio's log6 and Jlog6, one C++ call each
+            dMf = pin.SE3(R_rel[b], p_rel[b])
             e[b] = pin.log6(dMf).vector
             if J is not None:
-                Rt = R[b].T
-                Je[b] = pin.Jlog6(dMf) @ np.vstack([Rt @ J[b, :3], Rt @ J[b, 3:]])  # Jlog6 J_local
+                Jlog[b] = pin.Jlog6(dMf)
         w = self._weights64(6)
-        return e * w, None if Je is None else Je * w[:, None]
+        if J is None:
+            return e * w, None
+        Rt = R.transpose(0, 2, 1)
+        J_local = np.concatenate([Rt @ J[:, :3], Rt @ J[:, 3:]], axis=1)
+        return e * w, (Jlog @ J_local) * w[:, None]
 
 
 @dataclass(frozen=True, eq=False)
