@@ -296,3 +296,60 @@ def test_cli_position_bounds_solve_995_percent_inside_the_box(tmp_path):
     assert not np.any(out["success"] & ~ok)
     # the solver stops at the box, not at its centre: many answers sit well off the middle
     assert np.mean(np.abs(dp[ok, 2] - 0.04) > 0.02) > 0.3
+
+
+# ----- review follow-ups ------------------------------------------------------------------------
+def test_cli_dataset_records_the_free_axis(tmp_path):
+    from batchik import cli
+    from batchik.datasets import read_manifest
+
+    out = tmp_path / "d"
+    assert cli.main(["dataset", "--robot", "ur5", "--n", "6", "--seeds", "2", "--workers", "1", "--progress", "none",
+                     "--free-axis", "z", "--out", str(out)]) == 0
+    assert read_manifest(out).settings.task == {"free_axis": "z"}
+
+
+def test_numpy_seeds_work_with_differentiable_and_a_single_target():
+    r = robot("ur5")
+    q = r.sample(1, generator=4)
+    X = r.fk(q)[0].clone().requires_grad_(True)
+    res = batchik.solve(r, X, initial_q=q[0].numpy(), seeds_per_target=1, differentiable=True)
+    assert bool(res.success.all())
+    (g,) = torch.autograd.grad(res.q.sum(), X)
+    assert bool(torch.isfinite(g).all())
+
+
+def test_distinct_solutions_of_a_locked_solve_take_the_unlocked_robot():
+    from batchik.solve.distinct import distinct_solutions
+
+    tiago = batchik.load_robot("tiago")
+    q = tiago.sample(4, generator=2)
+    q[:, 0] = 0.15
+    T = tiago.fk(q)
+    res = batchik.solve(tiago, T, locked={"torso_lift_joint": 0.15}, generator=0, stop_when_solved=False)
+    sols = distinct_solutions(tiago, T, res)
+    assert sols.q.shape[1] == tiago.dof - 1 and bool(sols.success.any())
+
+
+def test_the_free_axis_gradient_is_finite_when_the_axes_agree():
+    r = robot("panda")
+    q = r.sample(3, generator=5).requires_grad_(True)
+    T = r.fk(q.detach())
+    e = evaluate_frame_task(r, frame_task(T, free_axis="z"), q, jacobian=False).residual
+    (g,) = torch.autograd.grad((e * e).sum() + e.sum(), q)
+    assert bool(torch.isfinite(g).all())
+
+
+def test_posture_paths_with_a_free_axis_drive_the_free_axis_task():
+    from batchik import paths
+
+    r = robot("panda", torch.float32)
+    q0 = r.sample(4, generator=6)
+    T0 = r.fk(q0).double()
+    T1 = T0.clone()
+    T1[:, :3, 3] += 0.02
+    wp = paths.interpolate_path(T0, T1, 5, mode="straight")
+    spin = torch.zeros(4, 5, 6, dtype=torch.float64)
+    spin[..., 5] = torch.linspace(0, 1.0, 5, dtype=torch.float64)
+    res = paths.solve_path(r, wp @ se3_exp(spin), q_start=q0, posture=r.neutral(), free_axis="z", generator=0)
+    assert res.success.float().mean() >= 0.9

@@ -218,10 +218,11 @@ def _load(args):
     )
 
 
-def _joints_note(robot) -> str:
-    """``locked: a=0.15; mimic: b, c follow d`` (empty when nothing is locked or mimicked)."""
+def _joints_note(robot, locked: bool = True) -> str:
+    """``locked: a=0.15; mimic: b, c follow d`` (empty when nothing is locked or mimicked; the
+    mimic part only without ``locked``)."""
     parts = []
-    if robot.locked:
+    if locked and robot.locked:
         parts.append("locked: " + ", ".join(f"{n}={v:g}" for n, v in robot.locked.items()))
     if robot.mimic:
         leaders: dict[str, list[str]] = {}
@@ -240,8 +241,8 @@ def _device(name: str):
 def _print_summary(robot, res) -> None:
     print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}), {len(res.q)} targets, "
           f"{res.all_q.shape[1]} seeds each, {robot.dtype}, {robot.device}")
-    if _joints_note(robot):
-        print(f"  joints     {_joints_note(robot)}")
+    if robot.mimic:  # the locked joints are in the summary
+        print(f"  joints     {_joints_note(robot, locked=False)}")
     print(res.summary(header=False))
 
 
@@ -329,7 +330,7 @@ def _cmd_dataset(args) -> None:
         batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=args.ee, base=args.base,
         dtype=getattr(torch, args.dtype), device=_device(args.device), engine=args.engine,
         workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
-        locked=_locked(args), **_settings(args),
+        locked=_locked(args), **_settings(args), **_task(args),
     )
     st = info.settings
     print(f"dataset {info.path}: robot {st.robot} ({len(st.joint_names)} dof, {st.base} -> {st.ee}), "

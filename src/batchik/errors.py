@@ -60,7 +60,7 @@ class URDFError(RobotError):
 
 
 class UnsupportedJointError(RobotError):
-    """The base-to-end chain holds a joint batchik cannot treat as one variable (mimic, floating...)."""
+    """The base-to-end chain holds a joint batchik cannot treat as variables (floating, planar...)."""
 
 
 def close_names(name: str, candidates: Iterable[str], n: int = 5) -> list[str]:

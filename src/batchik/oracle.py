@@ -36,7 +36,8 @@ class Judgement:
     """Pinocchio float64 verdict on ``B`` configurations against ``B`` targets.
 
     Attributes:
-        pos_err: ``(B,)`` ``|p - p_target|`` [m].
+        pos_err: ``(B,)`` ``|p - p_target|`` [m] (for a box: the largest excess of the position
+            outside it, see ``batchik.tasks.BoundsTask``).
         rot_err: ``(B,)`` ``|log3(R_target^T R)|`` [rad] (for other target kinds, the kind's rotation
             error: the axis angle of a free axis, the excess outside a box).
         within_limits: ``(B,)`` every joint inside ``[lower, upper]``.

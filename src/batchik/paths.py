@@ -264,7 +264,7 @@ def solve_path(
         else:
             init = prev
             if P is not None:
-                init = _posture_steps(robot, prev, poses[:, w], P, cfg)
+                init = _posture_steps(robot, prev, poses[:, w], P, cfg, kind)
             res = solve(robot, poses64[:, w], warm_cfg, initial_q=init, generator=gen, **kind)
             q_w, ok, pe, re = _unwrap(robot, res.q, prev), res.success, res.pos_err, res.rot_err
             d = joint_difference(robot, q_w, prev).abs().amax(-1)
@@ -359,16 +359,20 @@ def _unwrap(robot: Robot, q: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
     return torch.where(robot.continuous, prev + joint_difference(robot, q, prev), q)
 
 
-def _posture_steps(robot: Robot, q: torch.Tensor, T: torch.Tensor, posture: torch.Tensor, cfg: PathConfig) -> torch.Tensor:
+def _posture_steps(
+    robot: Robot, q: torch.Tensor, T: torch.Tensor, posture: torch.Tensor, cfg: PathConfig, kind: dict
+) -> torch.Tensor:
     """Closed-loop steps (``gain dt = 1``: Gauss-Newton) from ``q (K, dof)`` towards ``T (K, 4, 4)``
     with the posture task in the null space, clamped into the limits. The posture pull is capped
     so that all steps together move no joint by more than half ``jump_threshold``: the posture is
-    approached along the path, without jumps."""
+    approached along the path, without jumps. ``kind``: the target kind (free axis, bounds), whose
+    task the steps drive and whose null space (larger than a full pose's) the posture uses."""
+    task = frame_task(T, pos_weight=cfg.solve.pos_weight, rot_weight=cfg.solve.rot_weight, **kind)
     cap = 0.5 * cfg.jump_threshold / max(1, cfg.posture_steps)
     for _ in range(cfg.posture_steps):
         pull = cfg.posture_fraction * joint_difference(robot, posture, q)  # the secondary step z, before projection
         pull = pull * (cap / pull.abs().amax(-1, keepdim=True).clamp_min(cap))
-        v, _, _, _ = _control(robot, q, T, 1.0, 1e-8, q + pull, 1.0, hold_limits=True)
+        v, _, _, _ = _control(robot, q, T, 1.0, 1e-8, q + pull, 1.0, hold_limits=True, task=task)
         q = torch.minimum(torch.maximum(q + v, robot.lower), robot.upper)
     return q
 

@@ -35,7 +35,16 @@ import torch
 
 from . import checks
 from .checks import check_number
-from .errors import EndFrameWarning, FrameNotFoundError, InputError, InputTypeError, URDFError, UnsupportedJointError, close_names
+from .errors import (
+    EndFrameWarning,
+    FrameNotFoundError,
+    InputError,
+    InputTypeError,
+    RobotError,
+    URDFError,
+    UnsupportedJointError,
+    close_names,
+)
 from .loading import DESCRIPTION_SUFFIXES, read_description
 from .registry import example_robot_data_dir, robot_spec
 
@@ -769,6 +778,8 @@ def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf
     robot = robot.to(dtype=dtype, device=device)
     try:
         robot.oracle  # Pinocchio must read the same URDF: fail here, not at the first solve
+    except RobotError:  # the oracle's own verdict (a mimic leader above the base...): as it is
+        raise
     except Exception as exc:  # Pinocchio raises plain ValueError/RuntimeError for bad XML
         raise URDFError(f"urdf: Pinocchio cannot build a model of {urdf_path}: {exc}") from exc
     return robot

@@ -98,18 +98,20 @@ def velocity(
     return v.reshape(*batch, robot.dof), e.reshape(*batch, 6)
 
 
-def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None, hold_limits=False):
+def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None, hold_limits=False, task=None):
     """``v (N, dof)``, ``e (N, 6)``, ``pos_err (N,)``, ``rot_err (N,)`` for flat ``q (N, dof)``,
     ``T (N, 4, 4)``, ``posture (N, dof)`` or None (the maths of the module docstring).
 
     ``hold_limits``: a joint on a limit that ``v`` would push outwards is held (its column of
     ``Je`` and its posture pull dropped) and ``v`` solved again, so the other joints take over its
-    share of the motion (as the batched LM does)."""
+    share of the motion (as the batched LM does). ``task``: a frame task of the ``N`` targets
+    (``batchik.tasks``) to drive instead of the full pose ``T`` (``e`` then has its rows)."""
     gain = _positive("gain", gain, allow_zero=True)
     damping = _positive("damping", damping, allow_zero=True)
     posture_gain = _positive("posture_gain", posture_gain, allow_zero=True)
     with torch.no_grad():
-        e, Je, pe, re = evaluate_frame_task(robot, PoseTask(T[:, :3, :3], T[:, :3, 3]), q.detach())
+        task = PoseTask(T[:, :3, :3], T[:, :3, 3]) if task is None else task
+        e, Je, pe, re = evaluate_frame_task(robot, task, q.detach())
         z = None
         if posture is not None and posture_gain > 0:
             z = -posture_gain * joint_difference(robot, q, posture)

@@ -28,8 +28,9 @@ def read_dataset(directory: str | Path, columns: list[str] | None = None, *, par
     Use :func:`batchik.datasets.column_numpy` for ``(R, 7)`` / ``(R, dof)`` numpy arrays.
     """
     directory = Path(directory)
+    partial = check_bool("partial", partial)
     manifest = read_manifest(directory)
-    if not manifest.complete and not check_bool("partial", partial):
+    if not manifest.complete and not partial:
         raise DatasetError(
             f"dataset: {str(directory)!r} is unfinished "
             f"({len(manifest.shards):,}/{plural(manifest.settings.n_shards, 'shard')}); "

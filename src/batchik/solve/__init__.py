@@ -10,7 +10,7 @@ import torch
 
 from ..checks import check_poses
 from ..diagnostics import near_singular
-from ..errors import InputError, InputTypeError
+from ..errors import InputTypeError
 from ..robots import Robot, make_generator, wrap_continuous
 from ..tasks import (
     CostTerm,
@@ -73,7 +73,7 @@ def solve(
             gives the same result.
         differentiable: return ``q`` carrying gradients with respect to ``targets`` (and to
             ``initial_q``) by the implicit function theorem at the solution: ``dq/dT = -P dr/dT``
-            with ``P`` the minimum-norm inverse of the pose residual's Jacobian (the least joint
+            with ``P`` the minimum-norm inverse of the task residual's Jacobian (the least joint
             change for a redundant arm); unsolved targets get zero gradient and an
             :class:`UnsolvedTargetWarning`. See ``batchik.solve.implicit``.
         free_axis: ``"x"``, ``"y"`` or ``"z"``: the rotation about that axis of each target frame
@@ -118,12 +118,10 @@ def solve(
     if single:
         poses64 = poses64[None]
     B = poses64.shape[0]
-    if B == 0:
-        raise InputError("targets: empty batch (B = 0); pass at least one pose")
     gen = make_generator(generator, robot.device)
-    if initial_q is not None and single and isinstance(initial_q, torch.Tensor) and initial_q.ndim == 1:
-        initial_q = initial_q[None]
-    graph_q0 = initial_q
+    if initial_q is not None and single and np.ndim(initial_q) == 1:
+        initial_q = initial_q[None] if isinstance(initial_q, torch.Tensor) else np.asarray(initial_q)[None]
+    graph_q0 = initial_q if isinstance(initial_q, torch.Tensor) else None  # only a tensor carries a graph
     if isinstance(initial_q, torch.Tensor):
         initial_q = initial_q.detach()
     check_costs(config.costs, robot, config.method)

@@ -53,7 +53,8 @@ class SolveConfig:
     """Success tolerance on ``|p - p_target|`` [m], judged by Pinocchio in float64."""
 
     rot_tol: float = 1e-4
-    """Success tolerance on the rotation angle of ``R_target^T R`` [rad], judged by Pinocchio."""
+    """Success tolerance on the rotation angle of ``R_target^T R`` [rad] (a free axis: on the angle
+    between the axes; a box: on the excess outside its rotation interval), judged by Pinocchio."""
 
     pos_weight: float = 1.0
     """Weight of the translational rows of the residual [1/m]."""

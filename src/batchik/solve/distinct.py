@@ -78,6 +78,13 @@ def distinct_solutions(
         :class:`DistinctSolutions`, every target's rows together, targets in order.
     """
     tol = check_number("tol", tol, low=0, strict=True)
+    if result.locked and dict(robot.locked) != result.locked:
+        robot = robot.lock(result.locked)  # the robot the result was solved on (solve(..., locked=))
+    if tuple(robot.joint_names) != tuple(result.joint_names):
+        raise InputError(
+            f"robot: its variables {list(robot.joint_names)} are not the result's {list(result.joint_names)}",
+            argument="robot",
+        )
     B, S, dof = result.all_q.shape
     if isinstance(targets, torch.Tensor):
         targets = targets.detach()

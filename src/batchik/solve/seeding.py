@@ -87,7 +87,7 @@ def make_seeds(
             user = user[:, None, :]
         if user.ndim != 3 or user.shape[0] != n_targets or user.shape[2] != dof:
             raise InputError(
-                f"initial_q: expected shape ({n_targets}, {dof}) or ({n_targets}, K, {dof}), got {tuple(initial_q.shape)}"
+                f"initial_q: expected shape ({n_targets}, {dof}) or ({n_targets}, K, {dof}), got {tuple(user.shape)}"
             )
         if not bool(torch.isfinite(user).all()):
             raise InputError("initial_q: holds NaN or inf")

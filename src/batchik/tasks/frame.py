@@ -13,7 +13,7 @@ the frame origin, rows 3-5 the angular velocity, base-frame axes):
 * :meth:`FrameTask.judge`: the same errors in float64 numpy from Pinocchio's placements,
   written independently of the residual (the oracle's verdict must not share the solver's maths).
 
-The kinds (``CONVENTIONS.md`` states them), with ``dp = R_t^T (p - p_t)`` and ``w = log3(R_t^T R)``:
+The kinds (the README's "Target kinds" and "Conventions" state them), with ``dp = R_t^T (p - p_t)`` and ``w = log3(R_t^T R)``:
 
 ========== ================================================= ==========================================
 kind       residual ``e``                                    errors judged
@@ -200,6 +200,12 @@ def _angle64(R: np.ndarray) -> np.ndarray:
     return np.arctan2(sin, cos)
 
 
+def _pose_errors64(task: FrameTask, R: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``|p - p_t|`` [m] and the rotation angle of ``R_t^T R`` [rad], float64 numpy."""
+    Rt = task._numpy("R")
+    return np.linalg.norm(p - task._numpy("p"), axis=-1), _angle64(Rt.transpose(0, 2, 1) @ R)
+
+
 @dataclass(frozen=True, eq=False)
 class PoseTask(FrameTask):
     """The full pose: ``e = W log6(T_target^-1 T)`` ``[v; w]``, ``J = W Jlog6 J_local``."""
@@ -222,8 +228,7 @@ class PoseTask(FrameTask):
         return Evaluation(e, Je, dp.detach().norm(dim=-1), xi[:, 3:].detach().norm(dim=-1))
 
     def judge(self, R, p):
-        Rt = self.R.detach().cpu().numpy()
-        return np.linalg.norm(p - self.p.detach().cpu().numpy(), axis=-1), _angle64(Rt.transpose(0, 2, 1) @ R)
+        return _pose_errors64(self, R, p)
 
     def residual64(self, R, p, J=None):
         Rdt = self._numpy("R").transpose(0, 2, 1)
@@ -262,8 +267,7 @@ class PositionTask(FrameTask):
         return Evaluation(e, Je, dp.detach().norm(dim=-1), rot_err.detach())
 
     def judge(self, R, p):
-        Rt = self.R.detach().cpu().numpy()
-        return np.linalg.norm(p - self.p.detach().cpu().numpy(), axis=-1), _angle64(Rt.transpose(0, 2, 1) @ R)
+        return _pose_errors64(self, R, p)
 
     def residual64(self, R, p, J=None):
         w = self.pos_weight
@@ -299,7 +303,7 @@ class FreeAxisTask(FrameTask):
         u = (Rdt @ R[:, :, k : k + 1])[..., 0]  # (N, 3) the frame's axis in target axes
         v = u[:, (i, j)]  # (N, 2)
         s2 = (v * v).sum(-1)
-        s, c = torch.sqrt(s2), u[:, k]
+        s, c = torch.sqrt(s2.clamp_min(torch.finfo(u.dtype).tiny)), u[:, k]  # finite gradient when aligned
         angle = torch.atan2(s, c)
         small = angle < _series_threshold(u.dtype)
         s_safe = torch.where(small, torch.ones_like(s), s)
