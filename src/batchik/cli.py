@@ -507,7 +507,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except ImportError as exc:  # an optional extra (matplotlib, meshcat, ray) is missing
         print(f"batchik: error: {_one_short_line(exc)} (a missing optional package? see the extras: "
-              "pip install 'batchik[plots,viz,ray]')", file=sys.stderr)
+              "pip install 'batchik[plots,viz,ray,xacro]')", file=sys.stderr)
         return 1
     except RuntimeError as exc:  # torch / CUDA, BrokenProcessPool, Ray
         print(f"batchik: error: {type(exc).__name__}: {_one_short_line(exc)}", file=sys.stderr)

@@ -129,11 +129,10 @@ def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None, hold
 def _damped_velocity(Je, e, z, gain: float, damping: float, rcond: float | None) -> torch.Tensor:
     """``-gain Je^+_damping e + (I - Je^+ Je) z`` ``(N, dof)`` for ``Je (N, 6, dof)``: the damped
     pseudo-inverse for the task, the undamped (rank-cut at ``rcond``) one for the projector."""
-    v = -gain * (pseudo_inverse(Je, damping, rcond) @ e[..., None])[..., 0]
-    if z is not None:
-        N = null_space_projector(Je, pseudo_inverse(Je, 0.0, rcond))
-        v = v + (N @ z[..., None])[..., 0]
-    return v
+    if z is None:
+        return -gain * (pseudo_inverse(Je, damping, rcond) @ e[..., None])[..., 0]
+    P, P0 = pseudo_inverse(Je, damping, rcond, with_undamped=True)  # one SVD for both
+    return -gain * (P @ e[..., None])[..., 0] + (null_space_projector(Je, P0) @ z[..., None])[..., 0]
 
 
 def limit_velocity(robot: Robot, v: torch.Tensor) -> torch.Tensor:

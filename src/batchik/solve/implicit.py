@@ -45,6 +45,7 @@ import torch
 
 from ..kinematics import fk
 from ..lie import as_poses
+from ..errors import BatchikWarning
 from ..robots import Robot
 from ..tasks import FrameTask, evaluate_frame_task, held_joints, null_space_projector, pseudo_inverse
 from .result import IKResult
@@ -54,7 +55,7 @@ __all__ = ["UnsolvedTargetWarning", "attach_gradients", "solution_sensitivity"]
 _DAMPING = 1e-12  # lambda of P = J^T (J J^T + lambda I)^-1, relative to J's unit scale (1/m, 1/rad)
 
 
-class UnsolvedTargetWarning(UserWarning):
+class UnsolvedTargetWarning(BatchikWarning):
     """Some targets of a ``differentiable=True`` solve were not solved: their ``q`` has zero gradient."""
 
 

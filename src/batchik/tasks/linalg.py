@@ -80,14 +80,21 @@ def damped_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor) -> torc
 
 
 def pseudo_inverse(
-    J: torch.Tensor, damping: float | torch.Tensor, rcond: float | None = None, *, cholesky: bool = False
-) -> torch.Tensor:
+    J: torch.Tensor,
+    damping: float | torch.Tensor,
+    rcond: float | None = None,
+    *,
+    cholesky: bool = False,
+    with_undamped: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """The damped pseudo-inverse ``P (N, n, m)`` of ``J (N, m, n)``: ``J^T (J J^T + damping I)^-1``.
 
     From an SVD ``J = U diag(s) V^T``: ``P = V diag(s / (s^2 + damping)) U^T``, robust at singular
     configurations whatever the dtype; with ``damping == 0`` it is the Moore-Penrose inverse,
     singular values below ``rcond * s_max`` counted as zero (default ``rcond``: 1e-10 in float64,
-    1e-5 in float32). ``damping`` is a number or ``(N,)``.
+    1e-5 in float32). ``damping`` is a number (0 for that inverse) or an ``(N,)`` tensor of values
+    > 0, applied as given. ``with_undamped`` also returns the undamped (rank-cut) inverse from the
+    same SVD, as ``(P, P0)``: what a null-space projector of the same ``J`` needs.
 
     ``cholesky=True`` solves the smaller damped normal equations instead (as :func:`damped_step`):
     several times faster for large batches on the CPU, for callers whose ``damping`` keeps them
@@ -102,14 +109,17 @@ def pseudo_inverse(
             return Jt @ spd_solve(A, torch.eye(m, dtype=J.dtype, device=J.device).expand(N, m, m))
         return spd_solve(A, Jt)
     U, s, Vh = torch.linalg.svd(J, full_matrices=False)  # (N, m, r), (N, r), (N, r, n)
-    if isinstance(damping, torch.Tensor) or damping > 0:
-        inv = s / (s * s + d[:, None])
-    else:
-        if rcond is None:
-            rcond = 1e-10 if J.dtype == torch.float64 else 1e-5
-        kept = s > rcond * s[:, :1]
-        inv = torch.where(kept, 1 / torch.where(kept, s, torch.ones_like(s)), torch.zeros_like(s))
-    return Vh.transpose(1, 2) @ (inv[..., None] * U.transpose(1, 2))
+
+    def inverse(coeff: torch.Tensor) -> torch.Tensor:
+        return Vh.transpose(1, 2) @ (coeff[..., None] * U.transpose(1, 2))
+
+    if rcond is None:
+        rcond = 1e-10 if J.dtype == torch.float64 else 1e-5
+    kept = s > rcond * s[:, :1]
+    rank_cut = torch.where(kept, 1 / torch.where(kept, s, torch.ones_like(s)), torch.zeros_like(s))
+    damped = isinstance(damping, torch.Tensor) or damping > 0
+    P = inverse(s / (s * s + d[:, None]) if damped else rank_cut)
+    return (P, inverse(rank_cut)) if with_undamped else P
 
 
 def null_space_projector(J: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
