@@ -16,10 +16,11 @@ import pytest
 import torch
 
 import batchik
-from batchik import InputError, InputTypeError, URDFError, lie
+from batchik import InputError, InputTypeError, URDFError
 from batchik.cli import main
 
 from .conftest import robot
+from .test_kinematics import _fd_jacobian
 
 ERD = batchik.example_robot_data_dir()
 PR2 = ERD / "pr2_description/urdf/pr2.urdf"
@@ -90,18 +91,6 @@ def pr2_values(q: np.ndarray) -> dict[str, float]:
         assert m.get("joint") == LEADER
         values[f] = float(m.get("multiplier", 1)) * q[7] + float(m.get("offset", 0))
     return values
-
-
-def _fd_jacobian(r, q, h=1e-6):
-    cols = []
-    for i in range(r.dof):
-        dq = torch.zeros_like(q)
-        dq[..., i] = h
-        Tp, Tm = r.fk(q + dq), r.fk(q - dq)
-        lin = (Tp[..., :3, 3] - Tm[..., :3, 3]) / (2 * h)
-        ang = lie.so3_log(Tp[..., :3, :3] @ Tm[..., :3, :3].transpose(-1, -2)) / (2 * h)
-        cols.append(torch.cat([lin, ang], -1))
-    return torch.stack(cols, -1)
 
 
 # ----- mimic chains -------------------------------------------------------------------------------
