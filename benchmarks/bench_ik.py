@@ -314,17 +314,16 @@ def run_rtb(robot, targets64: np.ndarray, warm: np.ndarray, model: RTBModel, tig
 # --------------------------------------------------------------------------------------------
 # Pinocchio DLS loop
 # --------------------------------------------------------------------------------------------
-def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Oracle, repeats: int = 1,
-            tries: int = 10, it_max: int = 1000, eps: float = 1e-6, dt: float = 1.0, damp: float = 1e-3,
-            stall: int = 50):
-    """Per target: the classic Pinocchio CLIK example on the end frame, with restarts and clipping.
+def pin_dls(robot, oracle: batchik.Oracle, tries: int = 10, it_max: int = 1000, eps: float = 1e-6,
+            dt: float = 1.0, damp: float = 1e-3, stall: int = 50):
+    """The per-target Pinocchio DLS solver of ``run_pin``: ``one(T (4, 4) float64, rng) -> (q (dof,),
+    converged, iterations)``, random starts drawn from ``rng`` (a numpy Generator). Also the peer of
+    bench_collision.py.
 
     err = log6(oMdes^-1 oMf), J = Jlog6(oMdes^-1 oMf) . J_frame(LOCAL), v = -J^T (J J^T + damp I)^-1 err,
     q <- clip(q + dt v) (all the benchmark robots' chain joints are revolute with nq = nv = 1).
     A try ends at |err| < eps, after it_max iterations, or when its best |err| has not halved in
     ``stall`` iterations (stuck on a limit or in a local minimum); then the next random start.
-    (Tried on 200 targets: without the stall test, dt=1/damp=1e-12 or the example's dt=0.1, it was
-    about 10x slower for the same or 1-5 points lower success; damp 1e-3 was the best of 1e-12..1e-3.)
     """
     import pinocchio as pin
 
@@ -336,9 +335,8 @@ def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Orac
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
     q_ref = pin.neutral(model)
     eye6 = np.eye(6)
-    rng = np.random.default_rng(0)  # reseeded before each timed run: every repeat is the same
 
-    def one(Tb: np.ndarray):
+    def one(Tb: np.ndarray, rng: np.random.Generator):
         oMdes = oracle.oMbase * pin.SE3(Tb)
         iters = 0
         for _ in range(tries):
@@ -363,17 +361,30 @@ def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Orac
                 q = np.clip(q + dt * v, lo, hi)
         return q, False, iters
 
+    return one
+
+
+def run_pin(robot, targets64: np.ndarray, warm: np.ndarray, oracle: batchik.Oracle, repeats: int = 1,
+            tries: int = 10, it_max: int = 1000, eps: float = 1e-6, dt: float = 1.0, damp: float = 1e-3,
+            stall: int = 50):
+    """Per target: the classic Pinocchio CLIK example on the end frame, with restarts and clipping
+    (``pin_dls``), random starts from numpy's ``default_rng(0)``, reseeded before each timed run.
+
+    (Tried on 200 targets: without the stall test, dt=1/damp=1e-12 or the example's dt=0.1, it was
+    about 10x slower for the same or 1-5 points lower success; damp 1e-3 was the best of 1e-12..1e-3.)
+    """
+    one = pin_dls(robot, oracle, tries=tries, it_max=it_max, eps=eps, dt=dt, damp=damp, stall=stall)
+    rng = np.random.default_rng(0)
     for T in warm:  # warm-up, not timed
-        one(T)
+        one(T, rng)
 
     def loop():
-        nonlocal rng
-        rng = np.random.default_rng(0)
+        rng = np.random.default_rng(0)  # every repeat is the same
         out = np.empty((len(targets64), robot.dof))
         ok = np.zeros(len(targets64), dtype=bool)
         its = np.zeros(len(targets64), dtype=int)
         for b in range(len(targets64)):
-            out[b], ok[b], its[b] = one(targets64[b])
+            out[b], ok[b], its[b] = one(targets64[b], rng)
         return out, ok, its
 
     (out, ok, its), wall = repeat(loop, repeats)
