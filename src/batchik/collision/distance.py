@@ -155,8 +155,9 @@ def world_distances(
     return d.reshape(*lead, K, M), None if grad is None else grad.reshape(*lead, K, M, 3)
 
 
-# Elements of one (n, K, 3M) intermediate per CPU block (float32: 1 MiB).
-_CPU_BLOCK = 2**18
+# Elements of one (n, K, 3M) intermediate per CPU block (float32: 16 MiB). Measured on the 2-core
+# dev CPU for N = 40,000, K = 60, M = 6: 2**22 takes 160 ms, 2**20 170 ms, one block 290 ms.
+_CPU_BLOCK = 2**22
 # Up to this many obstacles the gradients are rotated back by one block-diagonal matrix product
 # (O(M^2) flops, one pass); above, by three multiply-adds (O(M)).
 _GEMM_MAX_M = 8
@@ -244,14 +245,26 @@ def self_distances(
             f"pair_i, pair_j: expected two (P,) index tensors, got {tuple(pair_i.shape)} and {tuple(pair_j.shape)}",
             argument="pair_i",
         )
-    ct = centers.transpose(-1, -2)  # (..., 3, K)
-    v = ct[..., pair_i] - ct[..., pair_j]  # (..., 3, P)
-    n = torch.linalg.vector_norm(v, dim=-2)  # (..., P)
+    lead, K, P = centers.shape[:-2], centers.shape[-2], pair_i.shape[0]
+    c = centers.reshape(-1, K, 3).transpose(1, 2)  # (N, 3, K)
+    N = c.shape[0]
     rad = torch.as_tensor(radii, dtype=centers.dtype, device=centers.device)
-    d = n - (rad[..., pair_i] + rad[..., pair_j])
-    g = v.div_(n.clamp_min(torch.finfo(v.dtype).tiny).unsqueeze(-2))
-    g[..., 0, :] += n == 0  # coincident centres: +x
-    return d, g.transpose(-1, -2)
+    rsum = rad[..., pair_i] + rad[..., pair_j]  # (P,) or (*B, P)
+    d = centers.new_empty(N, P)
+    grad = centers.new_empty(N, P, 3)
+    step = N if centers.device.type != "cpu" else max(1, _CPU_BLOCK // (3 * max(P, 1)))
+    for a in range(0, N, step):
+        b = min(N, a + step)
+        cb = c[a:b]
+        v = cb.index_select(2, pair_i).sub_(cb.index_select(2, pair_j))  # (n, 3, P)
+        n = v[:, 0] * v[:, 0]
+        n.addcmul_(v[:, 1], v[:, 1]).addcmul_(v[:, 2], v[:, 2]).sqrt_()  # (n, P)
+        torch.sub(n, rsum if rsum.ndim <= 1 else rsum.reshape(N, P)[a:b], out=d[a:b])
+        zero = n == 0
+        v.div_(n.clamp_min_(torch.finfo(v.dtype).tiny).unsqueeze(1))
+        v[:, 0] += zero  # coincident centres: +x
+        grad[a:b] = v.transpose(1, 2)
+    return d.reshape(*lead, P), grad.reshape(*lead, P, 3)
 
 
 # -- helpers ----------------------------------------------------------------------------------------

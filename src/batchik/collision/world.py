@@ -144,7 +144,7 @@ class World:
             "capsule_poses": (7,), "capsule_radii": (), "capsule_lengths": (),
         }
         arrays = {name: _as_array(name, getattr(self, name), tail) for name, tail in specs.items()}
-        with_rows = {n: a.shape for n, (a, has_rows) in ((n, v) for n, v in arrays.items() if v is not None) if has_rows}
+        with_rows = {n: v[0].shape for n, v in arrays.items() if v is not None and v[1]}
         rows = {s[0] for s in with_rows.values()}
         if len(rows) > 1:
             raise InputError(f"world: the arrays disagree on the number of rows R: {with_rows}", argument="world")
@@ -181,7 +181,9 @@ class World:
             else:
                 mask = np.asarray(mask)
                 if mask.dtype != np.bool_:
-                    raise InputTypeError(f"{mask_name}: expected a bool array, got dtype {mask.dtype}", argument=mask_name)
+                    raise InputTypeError(
+                        f"{mask_name}: expected a bool array, got dtype {mask.dtype}", argument=mask_name
+                    )
                 if mask.shape == (n,):
                     mask = np.broadcast_to(mask, (R, n))
                 if mask.shape != (R, n):
@@ -349,7 +351,9 @@ class World:
             for c, rad in zip(self.sphere_centers[r][sp], self.sphere_radii[r][sp])
         ]
         bp = self.box_present[r]
-        out["boxes"] = [{"pose": _floats(p), "size": _floats(s)} for p, s in zip(self.box_poses[r][bp], self.box_sizes[r][bp])]
+        out["boxes"] = [
+            {"pose": _floats(p), "size": _floats(s)} for p, s in zip(self.box_poses[r][bp], self.box_sizes[r][bp])
+        ]
         cp = self.capsule_present[r]
         out["capsules"] = [
             {"pose": _floats(p), "radius": float(rad), "length": float(ln)}
@@ -609,7 +613,9 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     :func:`batchik.lie.quat_to_matrix`)."""
     from ..lie import quat_to_matrix
 
-    return quat_to_matrix(torch.tensor(np.array(q), dtype=torch.float64)).numpy() if q.size else np.zeros(q.shape[:-1] + (3, 3))
+    if not q.size:
+        return np.zeros(q.shape[:-1] + (3, 3))
+    return quat_to_matrix(torch.tensor(np.array(q), dtype=torch.float64)).numpy()
 
 
 def _se3(pose: np.ndarray):
