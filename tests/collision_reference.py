@@ -161,12 +161,12 @@ def reference_model(robot, srdf, world=None, margin: float = 0.0, self_collision
     request (a pair closer than it counts as colliding); ``self_collision=False``: world pairs only."""
     import pinocchio as pin
 
-    from batchik.viz import _package_dirs
+    from batchik.loading import mesh_package_dirs
 
     world = load_world(world)
     model = pin.buildModelFromXML(robot.urdf_xml)
     geom = pin.buildGeomFromUrdfString(model, robot.urdf_xml, pin.GeometryType.COLLISION,
-                                       package_dirs=_package_dirs(robot))
+                                       package_dirs=mesh_package_dirs(robot.urdf_path))
     n_robot = len(geom.geometryObjects)
     if self_collision:
         geom.addAllCollisionPairs()

@@ -10,7 +10,8 @@
 ``plots``) are imported on first use, so ``import batchik`` needs neither meshcat nor matplotlib.
 """
 
-from . import datasets, diagnostics, lie, paths, velocity
+from . import collision, datasets, diagnostics, lie, paths, velocity
+from .collision import CollisionModel, World, collision_model
 from .datasets import DatasetInfo, VerifyReport, generate_dataset, read_dataset, verify_dataset
 from .diagnostics import JacobianDiagnostics, diagnose
 from .errors import (
@@ -68,6 +69,7 @@ __all__ = [
     "BUNDLED_ROBOTS",
     "BatchikError",
     "BatchikWarning",
+    "CollisionModel",
     "CostTerm",
     "DatasetError",
     "DatasetInfo",
@@ -97,7 +99,10 @@ __all__ = [
     "UnsolvedTargetWarning",
     "UnsupportedJointError",
     "VerifyReport",
+    "World",
     "bundled_names",
+    "collision",
+    "collision_model",
     "datasets",
     "diagnose",
     "diagnostics",

@@ -22,13 +22,16 @@ steps are skipped.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from . import checks
 from .errors import InputError
 from .robots import Robot, chain_values
 
-__all__ = ["fk", "jacobian", "fk_and_jacobian"]
+__all__ = ["fk", "jacobian", "fk_and_jacobian", "SegmentFrames", "segment_frames", "end_frame",
+           "point_jacobians"]
 
 
 def check_q(robot: Robot, q: object, name: str = "q") -> torch.Tensor:
@@ -38,9 +41,10 @@ def check_q(robot: Robot, q: object, name: str = "q") -> torch.Tensor:
     return checks.check_q(name, q, robot)
 
 
-def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool):
+def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool, segments: list | None = None):
     """``R (N, 3, 3)``, ``p (N, 3)`` of the end frame and, if asked, the joint axes and origins,
-    for the chain joints ``q (N, n_chain)``."""
+    for the chain joints ``q (N, n_chain)``. A list ``segments`` receives the ``(R, p)`` of every
+    segment frame (see :func:`segment_frames`)."""
     frames = robot.constants.frames  # (n_chain + 1, 4, 4)
     prismatic = robot.constants.prismatic_flags
     n = q.shape[0]
@@ -48,6 +52,8 @@ def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool):
     p = frames[0, :3, 3].expand(n, 3)
     cos, sin = torch.cos(q), torch.sin(q)  # (N, dof), all joints at once
     axes, origins = [], []
+    if segments is not None:
+        segments.append((torch.eye(3, dtype=q.dtype, device=q.device).expand(n, 3, 3), torch.zeros_like(p)))
     for i in range(len(prismatic)):
         z = R[:, :, 2]
         if with_jacobian:
@@ -59,6 +65,8 @@ def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool):
             c, s = cos[:, i : i + 1], sin[:, i : i + 1]
             x, y = R[:, :, 0], R[:, :, 1]
             R = torch.stack([c * x + s * y, c * y - s * x, z], dim=-1)
+        if segments is not None:
+            segments.append((R, p))
         F = frames[i + 1]
         p = p + R @ F[:3, 3]
         R = R @ F[:3, :3]
@@ -73,8 +81,9 @@ def _pose(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
 
 
 def _lwa_jacobian(robot: Robot, p_ee, axes, origins) -> torch.Tensor:
-    z = torch.stack(axes, dim=-1)  # (N, 3, n_chain)
-    o = torch.stack(origins, dim=-1)  # (N, 3, n_chain)
+    """``axes``, ``origins``: lists of ``(N, 3)`` per chain joint, or stacked ``(N, 3, n_chain)``."""
+    z = axes if isinstance(axes, torch.Tensor) else torch.stack(axes, dim=-1)  # (N, 3, n_chain)
+    o = origins if isinstance(origins, torch.Tensor) else torch.stack(origins, dim=-1)  # (N, 3, n_chain)
     lin = torch.cross(z, p_ee[:, :, None] - o, dim=1)
     ang = z
     if any(robot.constants.prismatic_flags):
@@ -113,3 +122,74 @@ def fk_and_jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_ali
 def jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_aligned") -> torch.Tensor:
     """Geometric Jacobians ``(..., 6, dof)`` of the end frame (see the module docstring)."""
     return fk_and_jacobian(robot, q, frame)[1]
+
+
+class SegmentFrames(NamedTuple):
+    """The chain's rigid segments at ``N`` configurations, for points attached to them (collision
+    spheres), in the base frame.
+
+    Segment 0 is the base link (identity); segment ``k >= 1`` is the body that chain joint ``k - 1``
+    moves last (its child link and everything rigidly attached, joints off the chain held), with its
+    frame the joint's frame after the joint's motion (the joint axis on its local z).
+
+    Attributes:
+        R: ``(N, n_chain + 1, 3, 3)`` segment rotations.
+        p: ``(N, n_chain + 1, 3)`` segment origins [m].
+        axes: ``(N, n_chain, 3)`` unit axis of every chain joint.
+        origins: ``(N, n_chain, 3)`` a point on every chain joint's axis [m].
+        q: ``(N, dof)`` the variables these were computed for.
+    """
+
+    R: torch.Tensor
+    p: torch.Tensor
+    axes: torch.Tensor
+    origins: torch.Tensor
+    q: torch.Tensor
+
+
+def segment_frames(robot: Robot, q: torch.Tensor) -> SegmentFrames:
+    """Every segment frame of the chain (see :class:`SegmentFrames`) for ``q (N, dof)``, one pass
+    over the chain (plain differentiable torch code)."""
+    q = check_q(robot, q)
+    if q.ndim != 2:
+        raise InputError(f"q: expected (N, {robot.dof}), got {tuple(q.shape)}", argument="q")
+    segs: list = []
+    _, _, axes, origins = _forward(robot, chain_values(robot, q), with_jacobian=True, segments=segs)
+    n = q.shape[0]
+    empty = q.new_zeros(n, 0, 3)
+    return SegmentFrames(
+        R=torch.stack([r for r, _ in segs], dim=1),
+        p=torch.stack([t for _, t in segs], dim=1),
+        axes=torch.stack(axes, dim=1) if axes else empty,
+        origins=torch.stack(origins, dim=1) if origins else empty,
+        q=q,
+    )
+
+
+def end_frame(robot: Robot, frames: SegmentFrames) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The end frame's ``R (N, 3, 3)``, ``p (N, 3)`` and Jacobian ``(N, 6, dof)``
+    (LOCAL_WORLD_ALIGNED, as :func:`fk_and_jacobian`) from the segment frames: the same pass serves
+    the frame task and the collision spheres."""
+    F = robot.constants.frames[-1]
+    R_last, p_last = frames.R[:, -1], frames.p[:, -1]
+    p = p_last + R_last @ F[:3, 3]
+    R = R_last @ F[:3, :3]
+    J = _lwa_jacobian(robot, p, frames.axes.transpose(1, 2), frames.origins.transpose(1, 2))
+    return R, p, J
+
+
+def point_jacobians(robot: Robot, frames: SegmentFrames, points: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
+    """Jacobians ``(N, m, 3, dof)`` of the base-frame velocity of points ``points (N, m, 3)`` [m]
+    rigidly attached to segments ``segment (N, m)`` (long), with respect to the variables:
+    column ``j`` is ``axis_j x (x - origin_j)`` (revolute) or ``axis_j`` (prismatic) for the chain
+    joints before the point's segment (``j < segment``), zero after it, folded through
+    ``robot.chain_map``."""
+    n_chain = frames.axes.shape[1]
+    z = frames.axes[:, None]  # (N, 1, n_chain, 3)
+    lever = points[:, :, None, :] - frames.origins[:, None]  # (N, m, n_chain, 3)
+    cols = torch.cross(z.expand_as(lever), lever, dim=-1)
+    if any(robot.constants.prismatic_flags):
+        cols = torch.where(robot.constants.prismatic[:, None], z, cols)
+    moves = torch.arange(n_chain, device=points.device) < segment[..., None]  # (N, m, n_chain)
+    J = (cols * moves[..., None]).transpose(-1, -2)  # (N, m, 3, n_chain)
+    return J if robot.chain_is_identity else J @ robot.chain_map

@@ -22,9 +22,10 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from .errors import InputError, InputTypeError, URDFError
+from .registry import example_robot_data_dir
 
 __all__ = ["DESCRIPTION_SUFFIXES", "check_package_dirs", "expand_xacro", "find_package", "read_description",
-           "refuse_xacro"]
+           "refuse_xacro", "mesh_package_dirs"]
 
 DESCRIPTION_SUFFIXES = (".urdf", ".xacro")
 """File suffixes :func:`batchik.load_robot` takes for a description file (``arm.urdf.xacro`` is a xacro)."""
@@ -171,3 +172,15 @@ def _swapped(module, name: str, value):
         yield
     finally:
         setattr(module, name, before)
+
+
+def mesh_package_dirs(urdf_path: Path | None) -> list[str]:
+    """Folders ``package://`` mesh paths are resolved against (Pinocchio's ``package_dirs``):
+    example-robot-data's ``share`` folder (its URDFs say ``package://example-robot-data/robots/...``)
+    and, for a URDF file, the folders above it (``package://my_robot/meshes/...`` beside
+    ``my_robot/urdf/x.urdf``)."""
+    dirs = [str(example_robot_data_dir().parent.parent)]
+    if urdf_path is not None:
+        p = Path(urdf_path).resolve().parent
+        dirs += [str(p), str(p.parent), str(p.parent.parent)]
+    return dirs

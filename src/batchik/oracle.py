@@ -25,6 +25,7 @@ import pinocchio as pin
 import torch
 
 from .errors import InputError, RobotError
+from .loading import mesh_package_dirs
 from .robots import Robot
 from .tasks import FrameTask, frame_task, held_step
 
@@ -42,13 +43,20 @@ class Judgement:
             error: the axis angle of a free axis, the excess outside a box).
         within_limits: ``(B,)`` every joint inside ``[lower, upper]``.
         success: ``(B,)`` ``pos_err <= pos_tol`` and ``rot_err <= rot_tol`` (ignored when
-            ``rot_tol`` is ``None``: position-only) and within limits.
+            ``rot_tol`` is ``None``: position-only) and within limits (and collision-free, where
+            collisions are judged).
+        collision_free: ``(B,)`` no checked pair of the real collision geometry closer than the
+            margin (coal), or ``None`` when collisions were not judged.
+        min_distance: ``(B,)`` [m] the smallest distance over the checked pairs (negative or 0 when
+            in contact), or ``None`` when not asked.
     """
 
     pos_err: np.ndarray
     rot_err: np.ndarray
     within_limits: np.ndarray
     success: np.ndarray
+    collision_free: np.ndarray | None = None
+    min_distance: np.ndarray | None = None
 
 
 class Oracle:
@@ -109,6 +117,82 @@ class Oracle:
         self.upper = np.array(robot.upper64)
         self._Rbase_t = self.oMbase.rotation.T.copy()
         self._base_is_world = bool(np.array_equal(self._Rbase_t, np.eye(3)))
+
+    def geometry_model(self, kind: str = "collision") -> pin.GeometryModel:
+        """Pinocchio's ``GeometryModel`` of the URDF's ``"collision"`` or ``"visual"`` geometry on
+        this oracle's model (its frames and joints), mesh paths resolved to files on this machine
+        (:func:`batchik.loading.mesh_package_dirs`); built once per kind."""
+        cache = self.__dict__.setdefault("_geometry_models", {})
+        if kind not in cache:
+            gtype = {"collision": pin.GeometryType.COLLISION, "visual": pin.GeometryType.VISUAL}[kind]
+            try:
+                cache[kind] = pin.buildGeomFromUrdfString(
+                    self.model, self.robot.urdf_xml, gtype, package_dirs=mesh_package_dirs(self.robot.urdf_path)
+                )
+            except (RuntimeError, ValueError) as exc:  # a mesh that cannot be found or read
+                raise InputError(
+                    f"robot: cannot build the {kind} model of {self.robot.name}: {exc}".replace("\n", " "),
+                    argument="robot",
+                ) from exc
+        return cache[kind]
+
+    def _collision_geometry(self, task, row: int | None) -> tuple[pin.GeometryModel, pin.GeometryData]:
+        """The collision model with the task's pairs: the checked link pairs' geometry pairs (with
+        self-collision) and every robot geometry against every obstacle of world row ``row``,
+        coal's security margin set to the task's margin. Built once per task and row."""
+        cache = self.__dict__.setdefault("_collision_cache", {})
+        key = (id(task.model), id(task.world), task.self_collision, task.margin, row)
+        if key in cache:
+            return cache[key][1]
+        gm = self.geometry_model("collision").copy()
+        n_robot = gm.ngeoms
+        if task.self_collision:
+            by_link: dict[str, list[int]] = {}
+            for gi, link in enumerate(task.model.geometry_links):
+                by_link.setdefault(link, []).append(gi)
+            for a, b in task.model.link_pairs:
+                for ga in by_link.get(a, ()):
+                    for gb in by_link.get(b, ()):
+                        gm.addCollisionPair(pin.CollisionPair(ga, gb))
+        if task.world is not None and row is not None:
+            for name, shape, pose in task.world.coal_objects(row):
+                gid = gm.addGeometryObject(pin.GeometryObject(f"world/{name}", 0, 0, self.oMbase * pose, shape))
+                for gi in range(n_robot):
+                    gm.addCollisionPair(pin.CollisionPair(gi, gid))
+        gd = gm.createData()
+        for req in gd.collisionRequests:
+            req.security_margin = task.margin
+        if len(cache) > 64:  # per-row worlds: keep the memory bounded
+            cache.clear()
+        cache[key] = (task, (gm, gd))  # the task is kept so that its id stays unique while cached
+        return gm, gd
+
+    def collisions(self, q: np.ndarray, task, distances: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """Whether each of ``q (n, dof)`` is collision-free on the URDF's real collision geometry
+        (Pinocchio + coal), for the ``n`` problems of a :class:`batchik.tasks.CollisionTask`: its
+        model's link pairs (with self-collision), its world row's obstacles, its margin (coal's
+        ``security_margin``: closer than it counts as contact). With ``distances``, also the smallest
+        distance [m] over the checked pairs (coal's; a penetration gives 0 or less).
+
+        Returns ``collision_free (n,)`` bool and ``min_distance (n,)`` or ``None``.
+        """
+        q = np.asarray(q, dtype=np.float64).reshape(-1, self.robot.dof)
+        if len(q) != task.rows:
+            raise InputError(f"q: {len(q)} configurations for {task.rows} problems", argument="q")
+        rows = task.world_rows64() if task.world is not None else np.zeros(len(q), dtype=int)
+        free = np.ones(len(q), dtype=bool)
+        dist = np.full(len(q), np.inf) if distances else None
+        for row in np.unique(rows):
+            gm, gd = self._collision_geometry(task, int(row) if task.world is not None else None)
+            if gm.collisionPairs.__len__() == 0:
+                continue
+            for b in np.nonzero(rows == row)[0]:
+                qp = self.to_pinocchio(q[b])
+                free[b] = not pin.computeCollisions(self.model, self.data, gm, gd, qp, True)
+                if distances:
+                    pin.computeDistances(self.model, self.data, gm, gd, qp)
+                    dist[b] = min(r.min_distance for r in gd.distanceResults)
+        return free, dist
 
     # ----- configuration conversion -------------------------------------------------------
     def to_pinocchio(self, q: np.ndarray) -> np.ndarray:

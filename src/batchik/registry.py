@@ -18,7 +18,7 @@ from pathlib import Path
 
 from .errors import RobotError, UnknownRobotError
 
-__all__ = ["RobotSpec", "BUNDLED_ROBOTS", "example_robot_data_dir", "robot_spec", "bundled_names"]
+__all__ = ["RobotSpec", "BUNDLED_ROBOTS", "example_robot_data_dir", "robot_spec", "bundled_names", "bundled_srdf"]
 
 _ERD_RELATIVE = Path("cmeel.prefix") / "share" / "example-robot-data" / "robots"
 
@@ -33,6 +33,8 @@ class RobotSpec:
         ee: default end frame (a link name).
         base: root link of the chain; ``None`` means the URDF's root link.
         description: one line for ``batchik robots``.
+        srdf: the robot's SRDF relative to ``robots/`` (its ``disable_collisions`` pairs are not
+            checked for self-collision), ``None`` where example-robot-data ships none for it.
     """
 
     name: str
@@ -40,37 +42,47 @@ class RobotSpec:
     ee: str
     base: str | None = None
     description: str = ""
+    srdf: str | None = None
 
 
 BUNDLED_ROBOTS: dict[str, RobotSpec] = {
     s.name: s
     for s in [
         RobotSpec("panda", "panda_description/urdf/panda.urdf", "panda_hand_tcp",
+                  srdf="panda_description/srdf/panda.srdf",
                   description="Franka Emika Panda, 7-DoF, fingers excluded"),
         RobotSpec("ur3", "ur_description/urdf/ur3_robot.urdf", "tool0", description="Universal Robots UR3"),
-        RobotSpec("ur5", "ur_description/urdf/ur5_robot.urdf", "tool0", description="Universal Robots UR5"),
+        RobotSpec("ur5", "ur_description/urdf/ur5_robot.urdf", "tool0", srdf="ur_description/srdf/ur5.srdf",
+                  description="Universal Robots UR5"),
         RobotSpec("ur10", "ur_description/urdf/ur10_robot.urdf", "tool0", description="Universal Robots UR10"),
-        RobotSpec("xarm7", "xarm_description/urdf/xarm7.urdf", "link_eef", description="UFactory xArm7"),
+        RobotSpec("xarm7", "xarm_description/urdf/xarm7.urdf", "link_eef", srdf="xarm_description/srdf/xarm7.srdf",
+                  description="UFactory xArm7"),
         RobotSpec("kinova", "kinova_description/robots/kinova.urdf", "j2s6s200_end_effector",
+                  srdf="kinova_description/srdf/kinova.srdf",
                   description="Kinova Jaco2 j2s6s200, 6-DoF, three continuous joints"),
         RobotSpec("z1", "z1_description/urdf/z1.urdf", "gripperStator",
+                  srdf="z1_description/srdf/z1.srdf",
                   description="Unitree Z1, 6-DoF, gripper excluded"),
         RobotSpec("so100", "so_arm_description/urdf/so100.urdf", "gripper",
                   description="SO-ARM100, 5-DoF, jaw excluded"),
         RobotSpec("so101", "so_arm_description/urdf/so101.urdf", "gripper_frame_link",
                   description="SO-ARM101, 5-DoF, jaw excluded"),
         RobotSpec("talos_left_arm", "talos_data/robots/talos_reduced.urdf", "gripper_left_base_link",
-                  base="torso_2_link", description="PAL Talos humanoid, left arm (7-DoF) of the full tree"),
+                  base="torso_2_link", srdf="talos_data/srdf/talos.srdf",
+                  description="PAL Talos humanoid, left arm (7-DoF) of the full tree"),
         RobotSpec("tiago_arm", "tiago_description/robots/tiago.urdf", "arm_tool_link", base="torso_lift_link",
                   description="PAL TIAGo arm, 7-DoF, from the torso"),
         RobotSpec("tiago", "tiago_description/robots/tiago.urdf", "arm_tool_link",
                   description="PAL TIAGo torso lift (prismatic) + arm, 8-DoF, from the mobile base"),
         RobotSpec("baxter_left_arm", "baxter_description/urdf/baxter.urdf", "left_gripper",
+                  srdf="baxter_description/srdf/baxter_manipulation.srdf",
                   description="Rethink Baxter, left arm (7-DoF)"),
         RobotSpec("baxter_right_arm", "baxter_description/urdf/baxter.urdf", "right_gripper",
+                  srdf="baxter_description/srdf/baxter_manipulation.srdf",
                   description="Rethink Baxter, right arm (7-DoF)"),
         RobotSpec("pr2_right_finger", "pr2_description/urdf/pr2.urdf", "r_gripper_r_finger_tip_link",
                   base="torso_lift_link",
+                  srdf="pr2_description/srdf/pr2.srdf",
                   description="PR2 right arm to the right finger tip, 8-DoF: 7 arm joints + the gripper "
                               "r_gripper_l_finger_joint (off the chain), which the two finger joints mimic"),
     ]
@@ -111,3 +123,15 @@ def robot_spec(name: str) -> RobotSpec:
         return BUNDLED_ROBOTS[name]
     except KeyError:
         raise UnknownRobotError(name, BUNDLED_ROBOTS) from None
+
+
+def bundled_srdf(name: str, urdf_path: Path | None) -> Path | None:
+    """The SRDF example-robot-data ships for the bundled robot ``name``, if ``urdf_path`` is that
+    robot's URDF (a user file that happens to share a bundled name gets none)."""
+    spec = BUNDLED_ROBOTS.get(name)
+    if spec is None or spec.srdf is None or urdf_path is None:
+        return None
+    root = example_robot_data_dir()
+    if Path(urdf_path).resolve() != (root / spec.urdf).resolve():
+        return None
+    return root / spec.srdf

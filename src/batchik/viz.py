@@ -29,7 +29,6 @@ import torch
 
 from .checks import check_bool, check_int, check_number, check_poses
 from .errors import InputError, InputTypeError
-from .registry import example_robot_data_dir
 from .robots import Robot
 
 __all__ = ["Viewer", "view", "visual_model", "screenshot", "find_browser", "SUCCESS_COLOR", "FAILURE_COLOR",
@@ -50,31 +49,13 @@ def _require_meshcat():
         raise ImportError("batchik.viz needs meshcat: pip install 'batchik[viz]'") from exc
 
 
-def _package_dirs(robot: Robot) -> list[str]:
-    """Folders ``package://`` mesh paths are resolved against: example-robot-data's ``share``
-    folder (its URDFs say ``package://example-robot-data/robots/...``) and, for a URDF file, the
-    folders above it (``package://my_robot/meshes/...`` beside ``my_robot/urdf/x.urdf``)."""
-    dirs = [str(example_robot_data_dir().parent.parent)]
-    if robot.urdf_path is not None:
-        p = Path(robot.urdf_path).resolve().parent
-        dirs += [str(p), str(p.parent), str(p.parent.parent)]
-    return dirs
-
-
 def visual_model(robot: Robot):
     """Pinocchio ``GeometryModel`` of the robot's visual meshes, for the oracle's model.
 
     Built with ``pinocchio.buildGeomFromUrdfString`` on ``robot.urdf_xml`` so that its frames are
     those of ``robot.oracle.model``; mesh paths are absolute files on this machine.
     """
-    import pinocchio as pin
-
-    try:
-        return pin.buildGeomFromUrdfString(
-            robot.oracle.model, robot.urdf_xml, pin.GeometryType.VISUAL, package_dirs=_package_dirs(robot)
-        )
-    except (RuntimeError, ValueError) as exc:  # a mesh that cannot be found or read
-        raise InputError(f"robot: cannot build the visual model of {robot.name}: {exc}".replace("\n", " ")) from exc
+    return robot.oracle.geometry_model("visual")
 
 
 def _as_q(robot: Robot, q, name: str = "q") -> np.ndarray:

@@ -8,9 +8,11 @@ from dataclasses import fields, replace
 import numpy as np
 import torch
 
-from ..checks import check_poses
+from ..checks import check_bool, check_number, check_poses
+from ..collision.world import World, check_world
 from ..diagnostics import near_singular
-from ..errors import InputTypeError
+from ..errors import InputError, InputTypeError
+from ..kinematics import segment_frames
 from ..robots import Robot, make_generator, wrap_continuous
 from ..tasks import (
     CostTerm,
@@ -27,10 +29,11 @@ from .autograd import autograd_solve
 from .config import SolveConfig, warn_if_beyond_dtype
 from .finish import polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
-from .lm import LMOutput, lm_solve
+from ..tasks.collision import collision_score, collision_task
+from .lm import LMOutput, lm_solve, prefer_clear
 from .result import IKResult
 from .secondary import lower_costs_in_null_space
-from .seeding import make_seeds
+from .seeding import make_seeds, random_seeds
 
 __all__ = [
     "solve",
@@ -56,6 +59,11 @@ def solve(
     pos_bounds: tuple | None = None,
     rot_bounds: tuple | None = None,
     locked: dict[str, float] | None = None,
+    self_collision: bool = False,
+    world: World | dict | str | None = None,
+    margin: float = 0.0,
+    srdf: str | None = None,
+    min_distance: bool = False,
     **settings,
 ) -> IKResult:
     """Solve inverse kinematics for ``B`` targets at once, ``S`` seeds each, judged by Pinocchio.
@@ -88,6 +96,22 @@ def solve(
         locked: ``{joint name: value [rad or m]}``: solve on ``robot.lock(locked)`` (those joints
             held fixed; ``q``, ``initial_q`` and the result's ``joint_names`` are the remaining
             variables); ``IKResult.locked`` records every locked value.
+
+        self_collision: keep the robot clear of itself: the link pairs of its collision model
+            (``batchik.collision.collision_model``: the SRDF's ``disable_collisions``, adjacent
+            and rigidly joined links excluded) must not touch.
+        world: obstacles in the base frame (:class:`batchik.World`, its dict or JSON file; one
+            world for the batch, or one row per target) the robot must not touch.
+        margin: clearance [m] required from both: the solver keeps its spheres this far apart,
+            and the oracle judges the real meshes with it (coal's security margin).
+        srdf: the SRDF file of the robot's self-collision pairs (default: the one
+            example-robot-data ships for a bundled robot; else pairs are excluded automatically).
+        min_distance: also return ``IKResult.min_distance`` (coal's distances, slower).
+
+    With ``self_collision`` or a ``world``, the batched solver stacks the collision task (a hinge on
+    the spheres' signed distances, ``batchik.tasks.collision``) under the frame task, prefers
+    collision-free seeds, and ``success`` also requires ``collision_free``: no contact on the URDF's
+    real collision geometry, checked by Pinocchio + coal.
 
     ``method="autograd"`` (a setting) optimises with Adam or L-BFGS instead of the LM;
     ``costs=[PostureCost(ref, 1e-2), ...]`` adds cost terms on q (see ``batchik.tasks.joint``).
@@ -125,6 +149,14 @@ def solve(
     if isinstance(initial_q, torch.Tensor):
         initial_q = initial_q.detach()
     check_costs(config.costs, robot, config.method)
+    self_collision = check_bool("self_collision", self_collision)
+    margin = check_number("margin", margin, low=0.0, high=1.0)
+    min_distance = check_bool("min_distance", min_distance)
+    world = check_world("world", world)
+    if srdf is not None and not self_collision:
+        raise InputError("srdf: given without self_collision=True (it only names self-collision pairs)",
+                         argument="srdf")
+    collision = collision_task(robot, B, self_collision=self_collision, world=world, margin=margin, srdf=srdf)
     task64 = frame_task(
         poses64, free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
         pos_weight=config.pos_weight, rot_weight=config.rot_weight,
@@ -132,29 +164,36 @@ def solve(
     poses = poses64.to(robot.dtype)
     task = task64.to(robot.dtype)
     seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size)
+    if collision is not None:
+        seeds = _clear_drawn_seeds(robot, collision, seeds, initial_q, config, gen)
 
-    # Chunks bound the memory of B x S problems; each chunk is one batched solve.
-    S = seeds.shape[1]
-    per_chunk = max(1, config.max_problems // S)
-    iterate = lm_solve if config.method == "lm" else autograd_solve
-    outs = [
-        iterate(robot, task.take(slice(i, i + per_chunk)), seeds[i : i + per_chunk], config, gen)
-        for i in range(0, B, per_chunk)
-    ]
-    lm = outs[0] if len(outs) == 1 else LMOutput(
-        **{f.name: torch.cat([getattr(o, f.name) for o in outs]) for f in fields(LMOutput)}
-    )
-    seed_cost = None
-    if config.costs:
-        if config.method == "lm" and config.cost_iters:
-            lm = replace(lm, q=lower_costs_in_null_space(robot, task, lm.q, config, config.cost_iters))
-        with torch.no_grad():
-            seed_cost = total_cost(config.costs, robot, lm.q)  # (B, S)
+    lm, seed_cost = _iterate(robot, task, seeds, config, gen, None)
+    from_seed = lm.from_seed
+    if collision is not None:  # candidates whose spheres are clear are judged first
+        lm = replace(lm, depth=_depth(robot, collision, lm.q))
     t_iter = time.perf_counter()
+    result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
 
-    result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost)
+    if collision is not None and not bool(result.success.all()):
+        # Second pass for the targets without a collision-free answer: the collision task stacked
+        # under the frame task, from fresh seeds whose spheres are clear.
+        t2 = time.perf_counter()
+        failed = torch.nonzero(~result.success)[:, 0]
+        S = seeds.shape[1]
+        rows2 = collision.take(failed.repeat_interleave(S))
+        q2 = prefer_clear(robot, rows2, random_seeds(robot, len(failed) * S, "uniform", gen),
+                          lambda k: random_seeds(robot, k, "uniform", gen))
+        lm2, cost2 = _iterate(robot, task.take(failed), q2.reshape(len(failed), S, -1), config, gen,
+                              collision.take(failed))
+        t2_iter = time.perf_counter()
+        sub = _finish(robot, task64.take(failed.cpu()), lm2, config, t2, t2_iter, cost2, collision.take(failed),
+                      min_distance)
+        result = _merge_rows(result, failed, sub, t2_iter - t2)
+        from_seed = from_seed.clone()
+        from_seed[failed[sub.success.to(failed.device)]] = False  # random draws, not the user's seeds
+    result = replace(result, timings={**result.timings, "total": time.perf_counter() - t_start})
     if differentiable:
-        result = attach_gradients(robot, result, graph_targets, task64, graph_q0, lm.from_seed)
+        result = attach_gradients(robot, result, graph_targets, task64, graph_q0, from_seed)
     return result
 
 
@@ -171,8 +210,81 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
     return replace(config, **settings) if settings else config
 
 
+def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collision):
+    """The batched LM (or autograd) on ``seeds (B, S, dof)``, in chunks that bound the memory of
+    B x S problems, then the costs' null-space pass; returns the :class:`LMOutput` and the costs of
+    every seed ``(B, S)`` (``None`` without costs)."""
+    B, S = seeds.shape[:2]
+    per_chunk = max(1, config.max_problems // S)
+    iterate = lm_solve if config.method == "lm" else autograd_solve
+    outs = [
+        iterate(
+            robot, task.take(slice(i, i + per_chunk)), seeds[i : i + per_chunk], config, gen,
+            None if collision is None else collision.take(slice(i, i + per_chunk)),
+        )
+        for i in range(0, B, per_chunk)
+    ]
+    lm = outs[0] if len(outs) == 1 else LMOutput(
+        **{f.name: torch.cat([getattr(o, f.name) for o in outs]) for f in fields(LMOutput)}
+    )
+    seed_cost = None
+    if config.costs:
+        if config.method == "lm" and config.cost_iters:
+            lm = replace(lm, q=lower_costs_in_null_space(robot, task, lm.q, config, config.cost_iters))
+            if collision is not None:  # the null-space moves may have changed the contacts
+                lm = replace(lm, depth=_depth(robot, collision, lm.q))
+        with torch.no_grad():
+            seed_cost = total_cost(config.costs, robot, lm.q)  # (B, S)
+    return lm, seed_cost
+
+
+def _depth(robot, collision, q: torch.Tensor) -> torch.Tensor:
+    """``(B, S)`` the collision depth of the spheres at ``q (B, S, dof)`` (0: clear)."""
+    B, S, dof = q.shape
+    every = collision.take(torch.arange(B, device=q.device).repeat_interleave(S))
+    with torch.no_grad():
+        return every.evaluate(robot, segment_frames(robot, q.reshape(B * S, dof)), jacobian=False).depth.reshape(B, S)
+
+
+def _merge_rows(result: IKResult, rows: torch.Tensor, sub: IKResult, extra_iterate: float) -> IKResult:
+    """``result`` with the targets ``rows`` taken from ``sub`` (a solve of just those) where ``sub``
+    succeeded; the iterations add up, and so do the timings."""
+    take = sub.success.to(rows.device)
+    dst, src = rows[take], torch.nonzero(take)[:, 0]
+    out = {}
+    for f in ("q", "success", "pos_err", "rot_err", "within_limits", "seed_index", "all_q", "all_converged",
+              "all_success", "near_singular", "collision_free", "min_distance"):
+        mine, theirs = getattr(result, f), getattr(sub, f)
+        if mine is None or theirs is None:
+            continue
+        mine = mine.clone()
+        mine[dst.to(mine.device)] = theirs[src.to(theirs.device)].to(mine.dtype)
+        out[f] = mine
+    iterations = result.iterations.clone()
+    iterations[rows.to(iterations.device)] += sub.iterations.to(iterations.device)
+    t, ts = result.timings, sub.timings
+    timings = {**t, "iterate": t["iterate"] + extra_iterate, "refine": t["refine"] + ts["refine"],
+               "judge": t["judge"] + ts["judge"]}
+    return replace(result, **out, iterations=iterations, timings=timings)
+
+
+def _clear_drawn_seeds(robot, collision, seeds: torch.Tensor, initial_q, cfg: SolveConfig, gen) -> torch.Tensor:
+    """``seeds (B, S, dof)`` with the drawn ones (after the user's) whose spheres collide redrawn
+    (uniformly) where a clear draw is found (:func:`batchik.solve.lm.prefer_clear`)."""
+    B, S, dof = seeds.shape
+    n_user = 0 if initial_q is None else (1 if initial_q.ndim == 2 else int(initial_q.shape[1]))
+    n_user = min(n_user, S)
+    if n_user == S:
+        return seeds
+    drawn = seeds[:, n_user:].reshape(-1, dof).clone()
+    rows = collision.take(torch.arange(B, device=robot.device).repeat_interleave(S - n_user))
+    drawn = prefer_clear(robot, rows, drawn, lambda k: random_seeds(robot, k, "uniform", gen))
+    return torch.cat([seeds[:, :n_user], drawn.reshape(B, S - n_user, dof)], dim=1)
+
+
 def _finish(
-    robot, task64: FrameTask, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float, seed_cost=None
+    robot, task64: FrameTask, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float, seed_cost=None,
+    collision=None, distances: bool = False,
 ) -> IKResult:
     B, S, dof = lm.q.shape
     task64 = task64.to(torch.float64, "cpu")
@@ -181,7 +293,7 @@ def _finish(
     def score(pe, re):
         return task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
 
-    score_all = score(lm.pos_err, lm.rot_err)
+    score_all = collision_score(score(lm.pos_err, lm.rot_err), lm.depth)
     order = torch.argsort(score_all, dim=1)  # (B, S) best first
     if seed_cost is not None:  # seeds within tolerance first, the cheapest first; then by error
         key = torch.where(score_all <= 1, seed_cost, torch.full_like(seed_cost, float("inf"))).gather(1, order)
@@ -194,7 +306,11 @@ def _finish(
 
     def polish(rows: np.ndarray, rank: int):
         seed = order[rows, rank].numpy()
-        q_out, verdict = polish_and_judge(robot, all_q64[rows, seed], task64.take(torch.as_tensor(rows)), cfg, timings=spent)
+        q_out, verdict = polish_and_judge(
+            robot, all_q64[rows, seed], task64.take(torch.as_tensor(rows)), cfg, timings=spent,
+            collision=None if collision is None else collision.take(torch.as_tensor(rows, device=robot.device)),
+            distances=distances,
+        )
         return seed, q_out, verdict
 
     rows = np.arange(B)
@@ -202,8 +318,11 @@ def _finish(
     seed_index = seed.copy()
     q_best = q_out.clone()
     pos_err, rot_err, within, success = v.pos_err.copy(), v.rot_err.copy(), v.within_limits.copy(), v.success.copy()
+    free = None if v.collision_free is None else v.collision_free.copy()
+    dist = None if v.min_distance is None else v.min_distance.copy()
     # A best seed that fails in float64 (rare) gives way to the next-best ones.
-    for rank in range(1, min(S, 1 + cfg.fallback_seeds)):
+    # With collisions judged, every seed is a candidate: another solution may be the clear one.
+    for rank in range(1, S if collision is not None else min(S, 1 + cfg.fallback_seeds)):
         failed = np.nonzero(~success)[0]
         if len(failed) == 0:
             break
@@ -214,12 +333,20 @@ def _finish(
         q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]
         pos_err[take], rot_err[take] = v2.pos_err[better], v2.rot_err[better]
         within[take], success[take] = v2.within_limits[better], v2.success[better]
+        if free is not None:
+            free[take] = v2.collision_free[better]
+        if dist is not None:
+            dist[take] = v2.min_distance[better]
 
     all_success = None
     if cfg.judge_all_seeds:
         t_all = time.perf_counter()  # every seed as it is (no polish), all of it judging time
         every = task64.take(torch.arange(B).repeat_interleave(S))
-        _, vj = polish_and_judge(robot, all_q64.reshape(-1, dof), every, replace(cfg, refine=False))
+        _, vj = polish_and_judge(
+            robot, all_q64.reshape(-1, dof), every, replace(cfg, refine=False),
+            collision=None if collision is None else collision.take(
+                torch.arange(B, device=robot.device).repeat_interleave(S)),
+        )
         all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
         spent["judge"] += time.perf_counter() - t_all
     t_end = time.perf_counter()
@@ -248,4 +375,7 @@ def _finish(
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,
+        collision_free=None if free is None else torch.as_tensor(free, device=dev),
+        min_distance=None if dist is None else torch.as_tensor(dist, device=dev),
+        collision=None if collision is None else collision.describe(),
     )

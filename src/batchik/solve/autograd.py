@@ -32,7 +32,9 @@ import math
 import torch
 
 from ..robots import Robot
+from ..kinematics import segment_frames
 from ..tasks import FrameTask, evaluate_frame_task, total_cost
+from ..tasks.collision import CollisionTask, collision_score
 from .config import CONVERGE_MARGIN, SolveConfig
 from .lm import LMOutput, restart_seeds
 
@@ -57,9 +59,16 @@ def task_loss(robot: Robot, task: FrameTask, q: torch.Tensor) -> tuple[torch.Ten
 
 
 def autograd_solve(
-    robot: Robot, task: FrameTask, q0: torch.Tensor, config: SolveConfig, generator: torch.Generator | None = None
+    robot: Robot,
+    task: FrameTask,
+    q0: torch.Tensor,
+    config: SolveConfig,
+    generator: torch.Generator | None = None,
+    collision: CollisionTask | None = None,
 ) -> LMOutput:
-    """Optimise from seeds ``q0 (B, S, dof)`` on ``task`` (B targets; see the module docstring)."""
+    """Optimise from seeds ``q0 (B, S, dof)`` on ``task`` (B targets; see the module docstring);
+    a collision task of the B targets adds its hinge cost ``weight^2 sum h^2`` to the loss, and a
+    problem counts as done only with its spheres clear."""
     B, S, n = q0.shape
     N = B * S
     cfg = config
@@ -83,39 +92,47 @@ def autograd_solve(
     tgt = torch.arange(N, device=device) // S
     idx = torch.arange(N, device=device)
     rows_all = task.take(tgt)
+    coll_all = None if collision is None else collision.take(tgt)
     u = to_u(q0.reshape(N, n))
     best_q = q0.reshape(N, n).clone()
     best_pe = torch.full((N,), math.inf, dtype=dtype, device=device)
     best_re = torch.full((N,), math.inf, dtype=dtype, device=device)
     best_score = torch.full((N,), math.inf, dtype=dtype, device=device)
+    best_depth = torch.zeros(N, dtype=dtype, device=device)
     best_orig = torch.ones(N, dtype=torch.bool, device=device)  # the best descends from the slot's seed
     orig = torch.ones(N, dtype=torch.bool, device=device)  # active problems: still their slot's seed
     iterations = torch.zeros(B, dtype=torch.long, device=device)
     solved = torch.zeros(B, dtype=torch.bool, device=device)
 
-    def losses(u_act, rows):
+    def losses(u_act, act):
+        """Loss, errors, configurations and collision depth of the problems ``act`` at ``u_act``."""
         q = to_q(u_act)
-        loss, pe, re = task_loss(robot, rows, q)
+        loss, pe, re = task_loss(robot, rows_all.take(act), q)
         if cfg.costs:
             loss = loss + total_cost(cfg.costs, robot, q)
-        return loss, pe, re, q
+        depth = torch.zeros_like(pe)
+        if coll_all is not None:
+            c = coll_all.take(act).evaluate(robot, segment_frames(robot, q), jacobian=False)
+            loss, depth = loss + c.cost, c.depth
+        return loss, pe, re, q, depth
 
     state: dict = {}
     step = 0
     while True:
         # Measure, keep the best, drop the problems that are done, re-seed the failed attempts.
         with torch.no_grad():
-            _, pe, re, q = losses(u, rows_all.take(idx))
-        sc = task.score(pe, re, cfg.pos_tol, cfg.rot_tol)
+            _, pe, re, q, depth = losses(u, idx)
+        sc = collision_score(task.score(pe, re, cfg.pos_tol, cfg.rot_tol), depth)
         better = sc < best_score[idx]
         ids = idx[better]
         best_q[ids], best_pe[ids], best_re[ids], best_score[ids] = q[better], pe[better], re[better], sc[better]
+        best_depth[ids] = depth[better]
         best_orig[ids] = orig[better]
         if step >= cfg.autograd_steps:
             break
         keep = torch.isfinite(sc)
         if early_exit:
-            near = pe <= hand_p
+            near = (pe <= hand_p) & (depth <= 0)
             if judge_rot:
                 near &= re <= hand_r
             # A joint pressed on a limit short of the target is a local minimum the polish cannot leave.
@@ -130,7 +147,7 @@ def autograd_solve(
             far = keep & ((pe > _KEEP_SCALE * hand_p) | ((re > _KEEP_SCALE * hand_r) & judge_rot))
             if bool(far.any()):
                 r = torch.nonzero(far)[:, 0]
-                u[r] = to_u(restart_seeds(robot, len(r), cfg, generator))
+                u[r] = to_u(restart_seeds(robot, len(r), cfg, generator, None if coll_all is None else coll_all.take(idx[r])))
                 orig[r] = False
                 for k in ("exp_avg", "exp_avg_sq"):
                     if k in state:
@@ -142,13 +159,13 @@ def autograd_solve(
             break
         rounds = min(_CHECK_EVERY, cfg.autograd_steps - step)
         iterations[torch.unique(tgt[idx])] += rounds
-        u, state = _optimise(losses, u, rows_all.take(idx), cfg, state, step, rounds)
+        u, state = _optimise(losses, u, idx, cfg, state, step, rounds)
         step += rounds
 
-    return LMOutput.from_best(best_q, best_pe, best_re, iterations, cfg, task, S, best_orig)
+    return LMOutput.from_best(best_q, best_pe, best_re, iterations, cfg, task, S, best_orig, best_depth)
 
 
-def _optimise(losses, u, rows: FrameTask, cfg: SolveConfig, state: dict, step: int, rounds: int):
+def _optimise(losses, u, rows: torch.Tensor, cfg: SolveConfig, state: dict, step: int, rounds: int):
     """``rounds`` optimiser steps on the active problems from ``u``; returns ``u`` and Adam's moments."""
     param = u.detach().clone().requires_grad_(True)
 

@@ -9,6 +9,7 @@ joints wrapped to ``[-pi, pi]``), and judged by Pinocchio in float64 on exactly 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -16,6 +17,7 @@ import torch
 
 from ..robots import Robot, round_inside
 from ..tasks import FrameTask
+from ..tasks.collision import CollisionTask
 from .config import SolveConfig
 
 if TYPE_CHECKING:
@@ -32,6 +34,8 @@ def polish_and_judge(
     *,
     dtype: torch.dtype | None = None,
     timings: dict[str, float] | None = None,
+    collision: CollisionTask | None = None,
+    distances: bool = False,
 ) -> tuple[torch.Tensor, Judgement]:
     """Clip, polish (if ``cfg.refine``), round inside the limits and judge ``n`` candidates.
 
@@ -47,6 +51,9 @@ def polish_and_judge(
             polish's full precision.
         timings: if given, its ``"refine"`` and ``"judge"`` entries [s] are increased by the time
             spent clipping, polishing and rounding, and judging.
+        collision: the collision task of the ``n`` problems (``batchik.tasks.collision``): the
+            verdict then also judges collisions on the real meshes (:meth:`batchik.Oracle.collisions`)
+            and ``success`` requires them clear; ``distances`` adds ``min_distance``.
 
     Returns:
         ``q_out (n, dof)`` on the CPU in ``dtype``, inside ``robot.lower64``/``robot.upper64``,
@@ -65,6 +72,9 @@ def polish_and_judge(
     q_out = round_inside(robot, q64, dtype)
     t1 = time.perf_counter()
     verdict = oracle.judge(q_out.double().numpy(), task, cfg.pos_tol, task.rot_tol(cfg.rot_tol))
+    if collision is not None:
+        free, dist = oracle.collisions(q_out.double().numpy(), collision, distances=distances)
+        verdict = replace(verdict, success=verdict.success & free, collision_free=free, min_distance=dist)
     if timings is not None:
         timings["refine"] = timings.get("refine", 0.0) + (t1 - t0)
         timings["judge"] = timings.get("judge", 0.0) + (time.perf_counter() - t1)

@@ -28,12 +28,14 @@ from dataclasses import dataclass
 
 import torch
 
+from ..kinematics import end_frame, segment_frames
 from ..robots import Robot
 from ..tasks import FrameTask, evaluate_frame_task, held_step
+from ..tasks.collision import CollisionTask, collision_score
 from .config import CONVERGE_MARGIN, SolveConfig
 from .seeding import random_seeds
 
-__all__ = ["LMOutput", "lm_solve", "restart_seeds"]
+__all__ = ["LMOutput", "lm_solve", "restart_seeds", "prefer_clear", "evaluate_tasks"]
 
 _STALL_PATIENCE = 5  # iterations without 0.1% progress before a problem counts as stalled
 _MIN_ITERS_FOR_RESTART = 10  # a restart needs this many iterations left to be worth it
@@ -53,6 +55,8 @@ class LMOutput:
         iterations: ``(B,)`` int64, iterations during which the target had an active seed.
         from_seed: ``(B, S)`` bool, True where ``q`` descends from the slot's own seed ``q0[b, s]``
             (False where a restart or a spare problem's random draw gave it).
+        depth: ``(B, S)`` [m] the collision task's depth at ``q`` (0: the spheres are clear; all 0
+            when no collision task was given).
     """
 
     q: torch.Tensor
@@ -61,25 +65,56 @@ class LMOutput:
     converged: torch.Tensor
     iterations: torch.Tensor
     from_seed: torch.Tensor
+    depth: torch.Tensor
 
     @classmethod
     def from_best(
-        cls, q, pos_err, rot_err, iterations, config: SolveConfig, task: FrameTask, S: int, from_seed
+        cls, q, pos_err, rot_err, iterations, config: SolveConfig, task: FrameTask, S: int, from_seed, depth=None
     ) -> LMOutput:
-        """From the flat ``(B S, dof)``, ``(B S,)`` best records; converged = half the tolerances met."""
+        """From the flat ``(B S, dof)``, ``(B S,)`` best records; converged = half the tolerances met
+        (and the spheres clear)."""
         conv = task.score(pos_err, rot_err, config.pos_tol * CONVERGE_MARGIN, config.rot_tol * CONVERGE_MARGIN) <= 1
+        depth = torch.zeros_like(pos_err) if depth is None else depth
+        conv &= depth <= 0
         B = q.shape[0] // S
         return cls(
             q.reshape(B, S, -1), pos_err.reshape(B, S), rot_err.reshape(B, S), conv.reshape(B, S), iterations,
-            from_seed.reshape(B, S),
+            from_seed.reshape(B, S), depth.reshape(B, S),
         )
 
 
-def restart_seeds(robot: Robot, n: int, config: SolveConfig, generator: torch.Generator | None) -> torch.Tensor:
+def restart_seeds(
+    robot: Robot, n: int, config: SolveConfig, generator: torch.Generator | None, collision: CollisionTask | None = None
+) -> torch.Tensor:
     """``(n, dof)`` fresh seeds for restarts, drawn as ``config.seeding`` asks: scrambled Sobol
     points with ``"sobol"``, else uniform in the limits (``"library"`` seeds are only drawn at the
-    start: a restart replaces a seed that failed, and wants one unlike the library's nearest)."""
-    return random_seeds(robot, n, "sobol" if config.seeding == "sobol" else "uniform", generator)
+    start: a restart replaces a seed that failed, and wants one unlike the library's nearest).
+    With a collision task (``n`` rows), a seed whose spheres collide is redrawn, up to
+    ``_CLEAR_DRAWS`` draws in all (the least deep kept)."""
+    kind = "sobol" if config.seeding == "sobol" else "uniform"
+    q = random_seeds(robot, n, kind, generator)
+    if collision is None or n == 0:
+        return q
+    return prefer_clear(robot, collision, q, lambda k: random_seeds(robot, k, kind, generator))
+
+
+_CLEAR_DRAWS = 4
+
+
+def prefer_clear(robot: Robot, collision: CollisionTask, q: torch.Tensor, draw) -> torch.Tensor:
+    """``q (n, dof)`` with every configuration whose spheres collide replaced by a clear draw of
+    ``draw(k) -> (k, dof)`` where one of ``_CLEAR_DRAWS - 1`` more draws is clear (else the least
+    deep of them). ``collision`` has ``n`` rows."""
+    depth = collision.evaluate(robot, segment_frames(robot, q), jacobian=False).depth
+    for _ in range(_CLEAR_DRAWS - 1):
+        bad = torch.nonzero(depth > 0)[:, 0]
+        if bad.numel() == 0:
+            break
+        q_new = draw(bad.numel())
+        d_new = collision.take(bad).evaluate(robot, segment_frames(robot, q_new), jacobian=False).depth
+        better = d_new < depth[bad]
+        q[bad[better]], depth[bad[better]] = q_new[better], d_new[better]
+    return q
 
 
 def lm_solve(
@@ -88,14 +123,34 @@ def lm_solve(
     q0: torch.Tensor,
     config: SolveConfig,
     generator: torch.Generator | None = None,
+    collision: CollisionTask | None = None,
 ) -> LMOutput:
     """Run the batched LM from seeds ``q0 (B, S, dof)`` on ``task`` (B targets, the robot's dtype
-    and device; ``batchik.tasks.frame_task``)."""
+    and device; ``batchik.tasks.frame_task``), with the collision task of the B targets' problems
+    stacked under it if given (``batchik.tasks.collision``: a problem converges only with its
+    spheres clear)."""
     with torch.no_grad():
-        return _lm_solve(robot, task, q0, config, generator)
+        return _lm_solve(robot, task, q0, config, generator, collision)
 
 
-def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutput:
+def evaluate_tasks(robot: Robot, task: FrameTask, collision: CollisionTask | None, q: torch.Tensor):
+    """Both tasks at ``q (N, dof)`` from one pass over the chain: residual ``(N, m)`` and Jacobian
+    ``(N, m, dof)`` stacked, the frame errors ``pos_err``, ``rot_err`` ``(N,)``, the cost ``|e|^2``
+    (the collision part over every pair, see ``CollisionTask``) and the collision depth ``(N,)``."""
+    if collision is None:
+        e, J, pe, re = evaluate_frame_task(robot, task, q)
+        return e, J, pe, re, (e * e).sum(-1), torch.zeros_like(pe)
+    frames = segment_frames(robot, q)
+    R, p, J_ee = end_frame(robot, frames)
+    e, J, pe, re = task.evaluate(R, p, J_ee)
+    c = collision.evaluate(robot, frames)
+    return (
+        torch.cat([e, c.residual], dim=1), torch.cat([J, c.jacobian], dim=1), pe, re,
+        (e * e).sum(-1) + c.cost, c.depth,
+    )
+
+
+def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision: CollisionTask | None) -> LMOutput:
     B, S, n = q0.shape
     N = B * S
     dtype, device = robot.dtype, robot.device
@@ -113,6 +168,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutp
     best_pe = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
     best_re = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
     best_score = torch.full((N + spare,), float("inf"), dtype=dtype, device=device)
+    best_depth = torch.zeros(N + spare, dtype=dtype, device=device)
     slot_target = torch.cat([torch.arange(N, device=device) // S, torch.full((spare,), -1, device=device)])
     best_orig = torch.arange(N + spare, device=device) < N  # the best record descends from the slot's seed
     next_spare = N
@@ -124,30 +180,30 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutp
     tgt = idx // S
     q = best_q[:N].clone()
     rows = task.take(tgt)  # the active problems' targets
+    crows = None if collision is None else collision.take(tgt)
     lam = torch.full((N,), cfg.init_damping, dtype=dtype, device=device)
     patience = torch.zeros(N, dtype=torch.long, device=device)
     age = torch.zeros(N, dtype=torch.long, device=device)  # iterations since the seed was drawn
     orig = torch.ones(N, dtype=torch.bool, device=device)  # still the slot's own seed, not a restart
-    e, J, pe, re = evaluate_frame_task(robot, rows, q)
-    cost = (e * e).sum(-1)
+    e, J, pe, re, cost, depth = evaluate_tasks(robot, rows, crows, q)
 
-    def fresh(targets: FrameTask):
-        """New random seeds for ``targets`` and their residuals: q, e, J, pos_err, rot_err, cost."""
-        q_new = restart_seeds(robot, targets.rows, cfg, generator)
-        e_n, J_n, pe_n, re_n = evaluate_frame_task(robot, targets, q_new)
-        return q_new, e_n, J_n, pe_n, re_n, (e_n * e_n).sum(-1)
+    def fresh(targets: FrameTask, ctargets: CollisionTask | None):
+        """New random seeds for ``targets`` and their residuals: q, e, J, pos_err, rot_err, cost, depth."""
+        q_new = restart_seeds(robot, targets.rows, cfg, generator, ctargets)
+        return (q_new, *evaluate_tasks(robot, targets, ctargets, q_new))
 
     def record(mask):
         """Keep the stopping problems' state as their best if it beats what they had."""
         ids = idx[mask]
-        sc = task.score(pe[mask], re[mask], cfg.pos_tol, cfg.rot_tol)
+        sc = collision_score(task.score(pe[mask], re[mask], cfg.pos_tol, cfg.rot_tol), depth[mask])
         better = sc < best_score[ids]
         ids, sel = ids[better], torch.nonzero(mask)[:, 0][better]
         best_q[ids], best_pe[ids], best_re[ids], best_score[ids] = q[sel], pe[sel], re[sel], sc[better]
+        best_depth[ids] = depth[sel]
         best_orig[ids] = orig[sel]
 
     for it in range(cfg.max_iters + 1):
-        conv = pe <= ptol
+        conv = (pe <= ptol) & (depth <= 0)
         if judge_rot:
             conv &= re <= rtol
         solved[tgt[conv]] = True
@@ -163,7 +219,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutp
             record(stop)
         if restart is not None and bool(restart.any()):
             r = torch.nonzero(restart)[:, 0]
-            q[r], e[r], J[r], pe[r], re[r], cost[r] = fresh(rows.take(r))
+            q[r], e[r], J[r], pe[r], re[r], cost[r], depth[r] = fresh(rows.take(r), None if crows is None else crows.take(r))
             lam[r], patience[r], age[r], orig[r] = cfg.init_damping, 0, 0, False
             stop &= ~restart
         if last:
@@ -171,8 +227,10 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutp
         keep = ~stop
         if not bool(keep.all()):
             idx, tgt, q, rows = idx[keep], tgt[keep], q[keep], rows.take(keep)
-            lam, patience, age, orig, e, J, pe, re, cost = (
-                lam[keep], patience[keep], age[keep], orig[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep]
+            crows = None if crows is None else crows.take(keep)
+            lam, patience, age, orig, e, J, pe, re, cost, depth = (
+                lam[keep], patience[keep], age[keep], orig[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep],
+                depth[keep],
             )
         if idx.numel() == 0:
             break
@@ -184,9 +242,12 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutp
             next_spare += k
             slot_target[new_idx] = new_tgt
             new_rows = task.take(new_tgt)
-            q_new, e_n, J_n, pe_n, re_n, cost_n = fresh(new_rows)
+            new_crows = None if collision is None else collision.take(new_tgt)
+            q_new, e_n, J_n, pe_n, re_n, cost_n, depth_n = fresh(new_rows, new_crows)
             idx, tgt, q = torch.cat([idx, new_idx]), torch.cat([tgt, new_tgt]), torch.cat([q, q_new])
             rows = rows.cat(new_rows)
+            crows = None if crows is None else crows.cat(new_crows)
+            depth = torch.cat([depth, depth_n])
             lam = torch.cat([lam, torch.full((k,), cfg.init_damping, dtype=dtype, device=device)])
             patience, age = torch.cat([patience, patience.new_zeros(k)]), torch.cat([age, age.new_zeros(k)])
             orig = torch.cat([orig, orig.new_zeros(k)])
@@ -202,8 +263,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutp
         big = dq.abs().amax(-1, keepdim=True)
         dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
         q_t = torch.minimum(torch.maximum(q + dq, lo), hi)
-        e_t, J_t, pe_t, re_t = evaluate_frame_task(robot, rows, q_t)
-        cost_t = (e_t * e_t).sum(-1)
+        e_t, J_t, pe_t, re_t, cost_t, depth_t = evaluate_tasks(robot, rows, crows, q_t)
 
         accept = cost_t < cost
         progress = accept & (cost - cost_t > 1e-3 * cost)
@@ -216,6 +276,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutp
         pe = torch.where(accept, pe_t, pe)
         re = torch.where(accept, re_t, re)
         cost = torch.where(accept, cost_t, cost)
+        depth = torch.where(accept, depth_t, depth)
 
     if next_spare > N:  # a spare slot that beats its target's worst slot takes that slot's place
         sc, tg = best_score.cpu(), slot_target.cpu()  # a short host loop over at most _TAIL_WIDTH slots
@@ -229,5 +290,8 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator) -> LMOutp
         if moves:
             dst, src = (torch.tensor(list(m), device=device) for m in (moves.keys(), moves.values()))
             best_q[dst], best_pe[dst], best_re[dst] = best_q[src], best_pe[src], best_re[src]
+            best_depth[dst] = best_depth[src]
             best_orig[dst] = False  # a spare problem's random draw
-    return LMOutput.from_best(best_q[:N], best_pe[:N], best_re[:N], iterations, cfg, task, S, best_orig[:N])
+    return LMOutput.from_best(
+        best_q[:N], best_pe[:N], best_re[:N], iterations, cfg, task, S, best_orig[:N], best_depth[:N]
+    )

@@ -51,6 +51,13 @@ class IKResult:
             asked for and those of zero range); ``q``'s columns are ``robot.joint_names``, the
             variables, which exclude them and every mimic follower.
         joint_names: ``(dof,)`` the columns of ``q`` (the variables of the robot solved on).
+        collision_free: ``(B,)`` bool, ``q`` clear of the checked collisions (self and world, by
+            the margin) on the real collision geometry, judged by Pinocchio + coal; ``success``
+            requires it. ``None`` when the solve checked no collisions.
+        min_distance: ``(B,)`` float64 [m], the smallest distance over the checked pairs at ``q``
+            (coal's; 0 or less in contact), when asked (``solve(..., min_distance=True)``), else None.
+        collision: what was checked, as plain values (``CollisionTask.describe()``: self-collision,
+            world, margin, SRDF, spheres), or ``None``.
     """
 
     q: torch.Tensor
@@ -71,6 +78,9 @@ class IKResult:
     task: dict = field(default_factory=lambda: {"kind": "pose"})
     locked: dict[str, float] = field(default_factory=dict)
     joint_names: tuple[str, ...] = ()
+    collision_free: torch.Tensor | None = None
+    min_distance: torch.Tensor | None = None
+    collision: dict | None = None
 
     @property
     def success_rate(self) -> float:
@@ -93,6 +103,13 @@ class IKResult:
             if "rot_bounds" in self.task:
                 box += f", rotation {self.task['rot_bounds']} rad"
             lines.append(f"  target     box in the target frame: {box} (errors: the largest excess outside it)")
+        if self.collision is not None:
+            c = self.collision
+            what = " and ".join(x for x in ("self" if c["self_collision"] else "",
+                                            "world" if c["world"] is not None else "") if x)
+            free = self.collision_free.double().mean().item() * 100 if self.collision_free.numel() else float("nan")
+            lines.append(f"  collision  {what} (margin {c['margin']:g} m, {c['spheres']} spheres): "
+                         f"{free:.2f}% of answers collision-free on the meshes (coal)")
         if self.locked:
             lines.append("  locked     " + ", ".join(f"{n}={v:g}" for n, v in self.locked.items()))
         rot = "position only" if self.rot_tol is None else f"rot_tol {self.rot_tol:g} rad"
@@ -119,6 +136,8 @@ class IKResult:
         ``rot_err``, ``iterations_mean``, ``<timing>_s``)."""
         pe, re = self.pos_err.double().cpu(), self.rot_err.double().cpu()
         out: dict[str, float] = {"targets": float(len(pe)), "success_rate": self.success_rate}
+        if self.collision_free is not None and len(pe):
+            out["collision_free_rate"] = float(self.collision_free.double().mean())
         if len(pe):
             for name, v in (("pos_err", pe), ("rot_err", re)):
                 out[f"{name}_median"] = float(v.median())

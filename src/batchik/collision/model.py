@@ -1,0 +1,369 @@
+"""A robot's collision model for the batched solver: spheres covering every link's collision
+geometry, each attached to a segment of the chain, and the link pairs that are checked.
+
+>>> model = collision_model(robot)                      # the bundled robot's SRDF found by itself
+>>> model = collision_model(robot, srdf="my_arm.srdf")  # or given
+
+Spheres are fitted (:func:`batchik.collision.spheres.fit_spheres`) to every collision geometry
+object of Pinocchio's ``GeometryModel`` of the URDF, so that their union contains the geometry and
+reaches at most ``tolerance`` beyond it: a configuration whose spheres are clear is clear on the
+real meshes. The fits are cached on disk, keyed by a hash of the URDF text and its mesh files
+(``$BATCHIK_CACHE_DIR``, default ``~/.cache/batchik``).
+
+Segments (see :class:`batchik.kinematics.SegmentFrames`): a link belongs to the segment of the last
+chain joint above it (segment 0, the base, when none is); joints off the chain are held where the
+oracle holds them, so the link is rigid in its segment. Links moved by a variable that is not on the
+chain (an off-chain mimic leader) are left out of the sphere model; the oracle still checks them.
+
+Link pairs checked for self-collision are all pairs of links with geometry except (``excluded``,
+with the reason): ``"srdf"`` (the SRDF's ``disable_collisions``), ``"adjacent"`` (joined by a
+joint), ``"rigid"`` (no variable moves one relative to the other, so their contact never changes)
+and, for a URDF without an SRDF, as MoveIt's setup assistant does, ``"neutral"`` (in contact on the
+real meshes at the reference configuration) and ``"often"`` (in contact in most of 200 random
+configurations). The oracle checks the same pairs on the real meshes.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Mapping
+
+import numpy as np
+import pinocchio as pin
+import torch
+
+from ..checks import check_number
+from ..errors import InputError, InputTypeError
+from ..registry import bundled_srdf
+from .spheres import fit_spheres, geometry_mesh
+
+__all__ = ["CollisionModel", "collision_model", "cache_dir"]
+
+_FIT_VERSION = 1  # bump when the fit changes: cached fits of another version are ignored
+_AUTO_SAMPLES = 200  # random configurations for the auto-exclusion of a URDF without an SRDF
+_AUTO_OFTEN = 0.5  # a pair in contact in more than this fraction of them is excluded
+
+
+@dataclass(frozen=True, eq=False)
+class CollisionModel:
+    """Spheres on the chain's segments and the link pairs checked (float64 numpy, base frame units m).
+
+    Attributes:
+        links: ``(L,)`` links with collision geometry covered by spheres.
+        sphere_link: ``(K,)`` index into ``links`` of every sphere.
+        sphere_segment: ``(K,)`` the chain segment (0 = base) every sphere is attached to.
+        centers: ``(K, 3)`` sphere centres in their segment's frame [m].
+        radii: ``(K,)`` [m].
+        link_pairs: ``(link_a, link_b)`` pairs checked for self-collision (names).
+        excluded: read-only ``{(link_a, link_b): reason}`` of the pairs not checked (see the module
+            docstring), ``link_a < link_b``.
+        pair_i, pair_j: ``(P,)`` sphere indices of the sphere pairs of ``link_pairs``.
+        skipped: links with geometry left out of the spheres (moved by an off-chain variable).
+        geometry_links: ``(G,)`` the link of every geometry object of the oracle's collision model.
+        tolerance: requested bound [m] on how far the spheres reach beyond the geometry.
+        overshoot: achieved bound [m] (the largest over the geometry objects).
+        srdf: the SRDF file used, or ``None``.
+    """
+
+    links: tuple[str, ...]
+    sphere_link: np.ndarray
+    sphere_segment: np.ndarray
+    centers: np.ndarray
+    radii: np.ndarray
+    link_pairs: tuple[tuple[str, str], ...]
+    excluded: Mapping[tuple[str, str], str]
+    pair_i: np.ndarray
+    pair_j: np.ndarray
+    skipped: tuple[str, ...]
+    geometry_links: tuple[str, ...]
+    tolerance: float
+    overshoot: float
+    srdf: Path | None
+
+    @property
+    def n_spheres(self) -> int:
+        return len(self.radii)
+
+    def describe(self) -> dict:
+        """JSON-able summary: spheres per link, pairs checked and excluded (with reasons)."""
+        counts = np.bincount(self.sphere_link, minlength=len(self.links))
+        return {
+            "spheres": int(self.n_spheres),
+            "spheres_per_link": {link: int(c) for link, c in zip(self.links, counts)},
+            "tolerance": self.tolerance,
+            "overshoot": self.overshoot,
+            "pairs_checked": [list(p) for p in self.link_pairs],
+            "pairs_excluded": {f"{a} {b}": why for (a, b), why in sorted(self.excluded.items())},
+            "skipped_links": list(self.skipped),
+            "srdf": None if self.srdf is None else str(self.srdf),
+        }
+
+
+def cache_dir() -> Path:
+    """Where sphere fits are cached: ``$BATCHIK_CACHE_DIR``, else ``~/.cache/batchik``."""
+    env = os.environ.get("BATCHIK_CACHE_DIR")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "batchik"
+
+
+def collision_model(robot, srdf: str | Path | None = None, tolerance: float = 0.01) -> CollisionModel:
+    """The collision model of ``robot`` (see the module docstring).
+
+    Args:
+        robot: a :class:`batchik.Robot`.
+        srdf: an SRDF file whose ``disable_collisions`` pairs are not checked; ``None`` takes the
+            SRDF example-robot-data ships for a bundled robot, or excludes pairs automatically.
+        tolerance: how far [m] the spheres may reach beyond the collision geometry (smaller: more
+            spheres).
+    """
+    tolerance = check_number("tolerance", tolerance, low=1e-4, high=0.1)
+    if srdf is None:
+        srdf_path = bundled_srdf(robot.name, robot.urdf_path)
+    else:
+        if not isinstance(srdf, (str, os.PathLike)):
+            raise InputTypeError(f"srdf: expected a path to an SRDF file, got {type(srdf).__name__}", argument="srdf")
+        srdf_path = Path(srdf).expanduser()
+        if not srdf_path.is_file():
+            raise InputError(f"srdf: no file {str(srdf)!r}", argument="srdf")
+    src = robot.source or robot
+    return _build(src, None if srdf_path is None else srdf_path.resolve(), float(tolerance))
+
+
+@functools.lru_cache(maxsize=32)
+def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
+    oracle = robot.oracle
+    gmodel = oracle.geometry_model("collision")
+    model = oracle.model
+    geometry_links = tuple(model.frames[g.parentFrame].name for g in gmodel.geometryObjects)
+    if not geometry_links:
+        raise InputError(f"robot: {robot.name}'s URDF has no collision geometry", argument="robot")
+
+    # The segment of every geometry object: the last chain joint above it; None if a variable off
+    # the chain moves it.
+    chain_ids = {model.getJointId(n): k for k, n in enumerate(robot.chain_joint_names)}
+    off_chain_vars = {model.getJointId(n) for n in robot.joint_names if n not in robot.chain_joint_names}
+    segment_of_geom: list[int | None] = []
+    for g in gmodel.geometryObjects:
+        supports = list(model.supports[g.parentJoint])
+        if off_chain_vars & set(supports):
+            segment_of_geom.append(None)
+            continue
+        ks = [chain_ids[j] for j in supports if j in chain_ids]
+        segment_of_geom.append(max(ks) + 1 if ks else 0)
+
+    # Geometry placements in their segment frames, at the reference configuration.
+    q_ref = robot.to(torch.float64).neutral()
+    from ..kinematics import segment_frames
+
+    seg = segment_frames(robot.to(torch.float64), q_ref[None])
+    seg_R, seg_p = seg.R[0].numpy(), seg.p[0].numpy()
+    gdata = gmodel.createData()
+    pin.forwardKinematics(model, oracle.data, oracle.to_pinocchio(q_ref.numpy()))
+    pin.updateGeometryPlacements(model, oracle.data, gmodel, gdata)
+
+    fits = _cached_fits(robot, gmodel, tolerance)
+    links, sphere_link, sphere_segment, centers, radii = [], [], [], [], []
+    skipped, overshoot = set(), 0.0
+    link_segment: dict[str, int] = {}
+    for gi, g in enumerate(gmodel.geometryObjects):
+        link, k = geometry_links[gi], segment_of_geom[gi]
+        if k is None:
+            skipped.add(link)
+            continue
+        c_geom, r = fits[gi]
+        base_M_g = oracle.oMbase.actInv(gdata.oMg[gi])
+        x_base = c_geom @ base_M_g.rotation.T + base_M_g.translation
+        x_seg = (x_base - seg_p[k]) @ seg_R[k]  # S_k^-1 x
+        if link not in link_segment:
+            link_segment[link] = k
+            links.append(link)
+        li = links.index(link)
+        sphere_link += [li] * len(r)
+        sphere_segment += [k] * len(r)
+        centers.append(x_seg)
+        radii.append(r)
+        overshoot = max(overshoot, fits["overshoot"][gi])
+    sphere_link = np.array(sphere_link, dtype=np.int64)
+    sphere_segment = np.array(sphere_segment, dtype=np.int64)
+    centers = np.concatenate(centers) if centers else np.zeros((0, 3))
+    radii = np.concatenate(radii) if radii else np.zeros(0)
+
+    # Which link pairs are checked.
+    all_links = sorted(set(geometry_links))
+    excluded: dict[tuple[str, str], str] = {}
+    adjacent = _adjacent_links(robot.urdf_xml)
+    movable = np.abs(robot.chain_map.double().cpu().numpy()).sum(1) > 0  # (n_chain,) a variable drives it
+    srdf_pairs = _srdf_disabled(srdf) if srdf is not None else set()
+    for ia, a in enumerate(all_links):
+        for b in all_links[ia + 1 :]:
+            pair = (a, b)
+            if pair in srdf_pairs:
+                excluded[pair] = "srdf"
+            elif pair in adjacent:
+                excluded[pair] = "adjacent"
+            elif a in link_segment and b in link_segment and not _moves_between(
+                movable, link_segment[a], link_segment[b]
+            ):
+                excluded[pair] = "rigid"
+    candidates = [(a, b) for ia, a in enumerate(all_links) for b in all_links[ia + 1 :] if (a, b) not in excluded]
+    if srdf is None and candidates:
+        excluded.update(_auto_excluded(robot, gmodel, geometry_links, candidates))
+    link_pairs = tuple(p for p in candidates if p not in excluded)
+
+    # Sphere pairs of the checked link pairs (links without spheres are the oracle's alone).
+    pi, pj = [], []
+    index = {link: i for i, link in enumerate(links)}
+    for a, b in link_pairs:
+        if a in index and b in index:
+            ia = np.nonzero(sphere_link == index[a])[0]
+            ib = np.nonzero(sphere_link == index[b])[0]
+            pi.append(np.repeat(ia, len(ib)))
+            pj.append(np.tile(ib, len(ia)))
+    return CollisionModel(
+        links=tuple(links),
+        sphere_link=sphere_link,
+        sphere_segment=sphere_segment,
+        centers=centers,
+        radii=radii,
+        link_pairs=link_pairs,
+        excluded=MappingProxyType(excluded),
+        pair_i=np.concatenate(pi) if pi else np.zeros(0, dtype=np.int64),
+        pair_j=np.concatenate(pj) if pj else np.zeros(0, dtype=np.int64),
+        skipped=tuple(sorted(skipped)),
+        geometry_links=geometry_links,
+        tolerance=tolerance,
+        overshoot=overshoot,
+        srdf=srdf,
+    )
+
+
+def _moves_between(movable: np.ndarray, ka: int, kb: int) -> bool:
+    """Whether a variable drives a chain joint between segments ``ka`` and ``kb``."""
+    lo, hi = sorted((ka, kb))
+    return bool(movable[lo:hi].any())
+
+
+def _adjacent_links(urdf_xml: str) -> set[tuple[str, str]]:
+    """Link pairs joined by a URDF joint (sorted names)."""
+    root = ET.fromstring(urdf_xml)
+    out = set()
+    for j in root.iter("joint"):
+        parent, child = j.find("parent"), j.find("child")
+        if parent is not None and child is not None:
+            a, b = parent.get("link"), child.get("link")
+            out.add((min(a, b), max(a, b)))
+    return out
+
+
+def _srdf_disabled(srdf: Path) -> set[tuple[str, str]]:
+    """The ``disable_collisions`` link pairs of an SRDF file (sorted names)."""
+    try:
+        root = ET.parse(srdf).getroot()
+    except ET.ParseError as exc:
+        raise InputError(f"srdf: {str(srdf)!r} is not valid XML: {exc}", argument="srdf") from None
+    if root.tag != "robot":
+        raise InputError(f"srdf: {str(srdf)!r} has root <{root.tag}>, expected <robot>", argument="srdf")
+    out = set()
+    for d in root.iter("disable_collisions"):
+        a, b = d.get("link1"), d.get("link2")
+        if a and b:
+            out.add((min(a, b), max(a, b)))
+    return out
+
+
+def _file_digest(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        h.update(f.read())
+    return h.hexdigest()
+
+
+def _cached_fits(robot, gmodel, tolerance: float) -> dict:
+    """Sphere fits ``{geometry index: (centers (k, 3) in the geometry's frame, radii (k,))}`` and
+    ``"overshoot": [per geometry]``, from the disk cache when the URDF and its meshes are unchanged."""
+    h = hashlib.sha256(f"{_FIT_VERSION} {tolerance!r}\n{robot.urdf_xml}".encode())
+    for g in gmodel.geometryObjects:
+        h.update(f"{g.name} {list(g.meshScale)} ".encode())
+        if g.meshPath and os.path.isfile(g.meshPath):
+            h.update(_file_digest(g.meshPath).encode())
+    key = h.hexdigest()[:32]
+    path = cache_dir() / "spheres" / f"{robot.name}-{key}.json"
+    if path.is_file():
+        try:
+            data = json.loads(path.read_text())
+            return _fits_from_json(data, len(gmodel.geometryObjects))
+        except (ValueError, KeyError, TypeError):  # a damaged cache file is refitted
+            pass
+    out: dict = {"overshoot": []}
+    for gi, g in enumerate(gmodel.geometryObjects):
+        vertices, faces = geometry_mesh(g)
+        fit = fit_spheres(vertices, faces, tolerance=tolerance)
+        out[gi] = (np.asarray(fit.centers, dtype=np.float64), np.asarray(fit.radii, dtype=np.float64))
+        out["overshoot"].append(float(fit.overshoot))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(_fits_to_json(out, len(gmodel.geometryObjects))))
+        os.replace(tmp, path)  # atomic: a concurrent reader sees the old file or the whole new one
+    except OSError:  # a read-only home: fit again next time
+        pass
+    return out
+
+
+def _fits_to_json(fits: dict, n: int) -> dict:
+    return {
+        "version": _FIT_VERSION,
+        "geometries": [
+            {"centers": fits[i][0].tolist(), "radii": fits[i][1].tolist(), "overshoot": fits["overshoot"][i]}
+            for i in range(n)
+        ],
+    }
+
+
+def _fits_from_json(data: dict, n: int) -> dict:
+    if data["version"] != _FIT_VERSION or len(data["geometries"]) != n:
+        raise ValueError("stale cache")
+    out: dict = {"overshoot": []}
+    for i, g in enumerate(data["geometries"]):
+        out[i] = (np.asarray(g["centers"], dtype=np.float64).reshape(-1, 3), np.asarray(g["radii"], dtype=np.float64))
+        out["overshoot"].append(float(g["overshoot"]))
+    return out
+
+
+def _auto_excluded(robot, gmodel, geometry_links, candidates) -> dict[tuple[str, str], str]:
+    """MoveIt-style exclusion for a URDF without an SRDF: pairs in contact on the real meshes at the
+    reference configuration, or in most of ``_AUTO_SAMPLES`` random ones."""
+    oracle = robot.oracle
+    gm = gmodel.copy()  # built without collision pairs: only the candidates are added
+    pair_links = []
+    by_link: dict[str, list[int]] = {}
+    for gi, link in enumerate(geometry_links):
+        by_link.setdefault(link, []).append(gi)
+    for a, b in candidates:
+        for ga in by_link[a]:
+            for gb in by_link[b]:
+                gm.addCollisionPair(pin.CollisionPair(ga, gb))
+                pair_links.append((a, b))
+    gd = gm.createData()
+    q_ref = robot.to(torch.float64).neutral().numpy()
+    qs = np.concatenate([q_ref[None], robot.to(torch.float64).sample(_AUTO_SAMPLES, 0).numpy()])
+    hits = np.zeros((len(qs), len(candidates)), dtype=bool)
+    col = {p: i for i, p in enumerate(candidates)}
+    for s, q in enumerate(qs):
+        pin.computeCollisions(oracle.model, oracle.data, gm, gd, oracle.to_pinocchio(q), False)
+        for k, res in enumerate(gd.collisionResults):
+            if res.isCollision():
+                hits[s, col[pair_links[k]]] = True
+    out = {}
+    for p, i in col.items():
+        if hits[0, i]:
+            out[p] = "neutral"
+        elif hits[1:, i].mean() > _AUTO_OFTEN:
+            out[p] = "often"
+    return out

@@ -1,0 +1,351 @@
+"""Collision avoidance as an inequality task: the robot's spheres clear of each other and of the
+world by ``margin``.
+
+For one problem (a configuration ``q`` and its row of the world), every checked sphere pair has a
+signed distance ``d`` [m] (robot-robot: the collision model's sphere pairs; robot-world: every
+sphere against every obstacle of the row), and the inequality ``d >= margin`` becomes the hinge
+``h = max(0, margin - d)``: zero when clear, the missing clearance otherwise. The task's cost is
+``weight^2 sum h^2`` over every pair; its residual rows, for a Gauss-Newton step, are the
+``max_rows`` largest hinges (``weight * h``, the others are zero anyway where fewer pairs are in
+contact) with their exact Jacobians
+``-weight * grad_d . (J_a - J_b)`` (``J_a``, ``J_b`` the point Jacobians of the two sphere centres,
+``batchik.kinematics.point_jacobians``; ``J_b = 0`` for an obstacle). ``depth`` is the largest
+hinge: 0 means the spheres are clear, and so the real geometry (the spheres cover it).
+
+The float64 judgement is not here but in the oracle (Pinocchio + coal on the real meshes,
+:meth:`batchik.Oracle.collisions`), which reads the model, world, rows and margin of this task.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ..collision.distance import world_distances
+from ..collision.model import CollisionModel
+from ..collision.world import World
+from ..kinematics import SegmentFrames, point_jacobians
+
+__all__ = ["CollisionTask", "CollisionEvaluation", "SphereGeometry", "collision_task", "sphere_centers", "collision_score"]
+
+_MAX_ROWS = 12  # residual rows per problem: the deepest contacts (more rarely help one step)
+
+
+class CollisionEvaluation(NamedTuple):
+    """A collision task at ``N`` configurations.
+
+    Attributes:
+        residual: ``(N, m)`` the ``m`` largest weighted hinges [m] (``None`` when not asked).
+        jacobian: ``(N, m, dof)`` their Jacobians (``None`` when not asked).
+        cost: ``(N,)`` ``weight^2 sum h^2`` over every checked pair [m^2].
+        depth: ``(N,)`` the largest hinge ``max(0, margin - d)`` [m]: 0 when clear.
+    """
+
+    residual: torch.Tensor | None
+    jacobian: torch.Tensor | None
+    cost: torch.Tensor
+    depth: torch.Tensor
+
+
+@dataclass(frozen=True, eq=False)
+class CollisionTask:
+    """Clearance of ``N`` problems' spheres (see the module docstring).
+
+    Attributes:
+        model: the robot's :class:`~batchik.collision.CollisionModel` (float64, for the oracle).
+        world: the obstacles (:class:`~batchik.collision.World`, float64) or ``None``.
+        self_collision: whether the model's robot-robot pairs are checked.
+        margin: required clearance [m] (the oracle judges with it too).
+        world_row: ``(N,)`` long, the world row of every problem (0 for a shared world).
+        geometry: the spheres and their grouping in the solver's dtype and device
+            (:class:`SphereGeometry`).
+        obstacles: ``world.tensors(dtype, device)`` or ``None``.
+        weight: weight of the hinge rows [1/m].
+    """
+
+    model: CollisionModel
+    world: World | None
+    self_collision: bool
+    margin: float
+    world_row: torch.Tensor
+    geometry: SphereGeometry
+    obstacles: object | None
+    weight: float = 1.0
+
+    @property
+    def rows(self) -> int:
+        return int(self.world_row.shape[0])
+
+    def take(self, index) -> CollisionTask:
+        """The problems ``index`` (an index tensor, a bool mask or a slice)."""
+        if not isinstance(index, slice):
+            index = torch.as_tensor(index, device=self.world_row.device)
+        return replace(self, world_row=self.world_row[index])
+
+    def cat(self, other: CollisionTask) -> CollisionTask:
+        return replace(self, world_row=torch.cat([self.world_row, other.world_row]))
+
+    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> CollisionTask:
+        dtype = dtype or self.geometry.radii.dtype
+        device = torch.device(device) if device is not None else self.geometry.radii.device
+        return replace(
+            self,
+            world_row=self.world_row.to(device),
+            geometry=self.geometry.to(dtype, device),
+            obstacles=None if self.world is None else self.world.tensors(dtype, device),
+        )
+
+    def world_rows64(self) -> np.ndarray:
+        """``(N,)`` the world rows as numpy (for the oracle)."""
+        return self.world_row.cpu().numpy()
+
+    def describe(self) -> dict:
+        """JSON-able: what is checked (recorded in results, npz files and dataset settings)."""
+        return {
+            "self_collision": self.self_collision,
+            "world": None if self.world is None else self.world.describe(),
+            "margin": self.margin,
+            "srdf": None if self.model.srdf is None else str(self.model.srdf),
+            "spheres": self.model.n_spheres,
+        }
+
+    @property
+    def n_rows(self) -> int:
+        """Candidate rows per problem: one per checked link pair, one per link and obstacle."""
+        M = 0 if self.obstacles is None else self.obstacles.n_obstacles
+        g = self.geometry
+        return int(g.pair_a.numel()) + int(g.link_segment.numel()) * M
+
+    # ----- what the solvers use --------------------------------------------------------------
+    def evaluate(self, robot, frames: SegmentFrames, jacobian: bool = True) -> CollisionEvaluation:
+        """The task at the configurations whose segment frames are ``frames`` (``N`` = ``rows``).
+
+        One candidate row per checked link pair and per (link, obstacle): its hinge is that of the
+        pair's deepest sphere pair. A pair whose bounding spheres are clear by the margin is clear
+        (every sphere of a link lies in its bounding sphere), so only the others are evaluated
+        sphere by sphere.
+        """
+        g = self.geometry
+        x = sphere_centers(frames, g.segment, g.centers)  # (N, K, 3)
+        n = x.shape[0]
+        L, Lp = int(g.link_segment.numel()), int(g.pair_a.numel())
+        M = 0 if self.obstacles is None else self.obstacles.n_obstacles
+        G = Lp + L * M
+        h_rows = x.new_zeros(n, G)
+        if jacobian:
+            row_a = torch.zeros(n, G, dtype=torch.long, device=x.device)
+            row_b = torch.zeros_like(row_a)
+            row_g = x.new_zeros(n, G, 3)
+        if G:
+            bc = sphere_centers(frames, g.link_segment, g.link_center)  # (N, L, 3) bounding spheres
+        if Lp:
+            gap = (bc[:, g.pair_a] - bc[:, g.pair_b]).norm(dim=-1) - g.link_radius[g.pair_a] - g.link_radius[g.pair_b]
+            pn, pl = torch.nonzero(gap < self.margin, as_tuple=True)  # (A,) problem, link pair
+            if pn.numel():
+                ia, ib = g.pair_spheres[pl, :, 0], g.pair_spheres[pl, :, 1]  # (A, Pmax)
+                diff = x[pn[:, None], ia] - x[pn[:, None], ib]
+                dist = diff.norm(dim=-1)
+                d = torch.where(g.pair_valid[pl], dist - g.radii[ia] - g.radii[ib], torch.inf)
+                h, arg = (self.margin - d).clamp_min(0.0).max(dim=-1)
+                h_rows = h_rows.index_put((pn, pl), h)
+                if jacobian:
+                    sel = arg[:, None]
+                    row_a[pn, pl] = ia.gather(1, sel)[:, 0]
+                    row_b[pn, pl] = ib.gather(1, sel)[:, 0]
+                    dsel = diff.gather(1, sel[..., None].expand(-1, 1, 3))[:, 0]
+                    row_g[pn, pl] = dsel / dist.gather(1, sel).clamp_min(1e-12)  # dd/dx_a
+        if M:
+            gap_w, _ = world_distances(bc, g.link_radius, self.obstacles, self.world_row, with_grad=False)
+            near = (gap_w < self.margin) & g.link_moves[:, None]
+            wn, wl, wm = torch.nonzero(near, as_tuple=True)  # (A,) problem, link, obstacle
+            if wn.numel():
+                sph = g.link_spheres[wl]  # (A, Kmax)
+                d_all, g_all = world_distances(
+                    x[wn[:, None], sph], g.radii[sph], self.obstacles, self.world_row[wn], with_grad=jacobian
+                )  # (A, Kmax, M)
+                pick = wm[:, None, None].expand(-1, sph.shape[1], 1)
+                d = torch.where(g.link_valid[wl], d_all.gather(2, pick)[..., 0], torch.inf)
+                h, arg = (self.margin - d).clamp_min(0.0).max(dim=-1)
+                col = Lp + wl * M + wm
+                h_rows = h_rows.index_put((wn, col), h)
+                if jacobian:
+                    a = sph.gather(1, arg[:, None])[:, 0]
+                    row_a[wn, col] = a
+                    row_b[wn, col] = a
+                    row_g[wn, col] = g_all[torch.arange(len(wn), device=x.device), arg, wm]
+        w = self.weight
+        h_rows = torch.nan_to_num(h_rows, posinf=0.0)
+        cost = (w * w) * (h_rows * h_rows).sum(-1)
+        depth = h_rows.amax(-1) if G else x.new_zeros(n)
+        if not jacobian:
+            return CollisionEvaluation(None, None, cost, depth)
+        m = min(_MAX_ROWS, G)
+        if m == 0:
+            return CollisionEvaluation(x.new_zeros(n, 0), x.new_zeros(n, 0, robot.dof), cost, depth)
+        val, idx = h_rows.topk(m, dim=1)  # (N, m) the deepest contacts
+        a, b = row_a.gather(1, idx), row_b.gather(1, idx)
+        grad = row_g.gather(1, idx[..., None].expand(n, m, 3))
+        is_self = (idx < Lp)[..., None, None]
+        Ja = point_jacobians(robot, frames, x.gather(1, a[..., None].expand(n, m, 3)), g.segment[a])  # (N, m, 3, dof)
+        Jb = point_jacobians(robot, frames, x.gather(1, b[..., None].expand(n, m, 3)), g.segment[b])
+        dd = (grad[..., None] * torch.where(is_self, Ja - Jb, Ja)).sum(-2)  # (N, m, dof)
+        active = (val > 0)[..., None]
+        return CollisionEvaluation(w * val, torch.where(active, -w * dd, 0.0), cost, depth)
+
+    def loss(self, robot, frames: SegmentFrames) -> torch.Tensor:
+        """``(N,)`` the cost ``weight^2 sum h^2``, differentiable by autograd (the autograd solver's term)."""
+        return self.evaluate(robot, frames, jacobian=False).cost
+
+
+@dataclass(frozen=True, eq=False)
+class SphereGeometry:
+    """The collision model's spheres as the solver evaluates them (one dtype and device).
+
+    Attributes:
+        segment: ``(K,)`` long sphere segments, sorted; ``centers (K, 3)`` [m] in their segment
+            frames; ``radii (K,)`` [m].
+        link_segment: ``(L,)`` long, sorted; ``link_center (L, 3)`` [m] and ``link_radius (L,)``
+            [m]: every link's bounding sphere (it holds all of the link's spheres).
+        link_spheres: ``(L, Kmax)`` long sphere indices of every link, ``link_valid (L, Kmax)``
+            bool (False: padding).
+        link_moves: ``(L,)`` bool, a variable moves the link; the others (the base and what is
+            rigid with it) are not checked against the world here: no step can change their contact,
+            which the oracle still judges on the meshes.
+        pair_a, pair_b: ``(Lp,)`` long link indices of the checked link pairs (empty without
+            self-collision); ``pair_spheres (Lp, Pmax, 2)`` long their sphere pairs,
+            ``pair_valid (Lp, Pmax)`` bool.
+    """
+
+    segment: torch.Tensor
+    centers: torch.Tensor
+    radii: torch.Tensor
+    link_segment: torch.Tensor
+    link_center: torch.Tensor
+    link_radius: torch.Tensor
+    link_spheres: torch.Tensor
+    link_valid: torch.Tensor
+    link_moves: torch.Tensor
+    pair_a: torch.Tensor
+    pair_b: torch.Tensor
+    pair_spheres: torch.Tensor
+    pair_valid: torch.Tensor
+
+    def to(self, dtype: torch.dtype, device: torch.device) -> SphereGeometry:
+        return SphereGeometry(
+            **{
+                f: (v.to(dtype=dtype, device=device) if v.is_floating_point() else v.to(device))
+                for f, v in self.__dict__.items()
+            }
+        )
+
+    @classmethod
+    def of(cls, model: CollisionModel, self_collision: bool, movable: np.ndarray) -> SphereGeometry:
+        """From the float64 model: spheres sorted by segment, links by segment, padded tables;
+        ``movable (n_chain,)`` bool, the chain joints a variable drives."""
+        order = np.argsort(model.sphere_segment, kind="stable")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        seg, cen, rad = model.sphere_segment[order], model.centers[order], model.radii[order]
+        link_of = model.sphere_link[order]
+        L = len(model.links)
+        link_seg = np.array([seg[link_of == li][0] for li in range(L)], dtype=np.int64)
+        link_order = np.argsort(link_seg, kind="stable")
+        new_link = np.empty_like(link_order)
+        new_link[link_order] = np.arange(L)
+        link_of = new_link[link_of]
+        members = [np.nonzero(link_of == li)[0] for li in range(L)]
+        kmax = max(len(m) for m in members)
+        link_spheres = np.zeros((L, kmax), dtype=np.int64)
+        link_valid = np.zeros((L, kmax), dtype=bool)
+        link_center, link_radius = np.zeros((L, 3)), np.zeros(L)
+        for li, m in enumerate(members):
+            link_spheres[li, : len(m)], link_valid[li, : len(m)] = m, True
+            c = (cen[m].min(0) + cen[m].max(0)) / 2
+            link_center[li] = c
+            link_radius[li] = (np.linalg.norm(cen[m] - c, axis=1) + rad[m]).max()
+        index = {name: new_link[i] for i, name in enumerate(model.links)}
+        pairs = [(index[a], index[b]) for a, b in model.link_pairs if a in index and b in index] if self_collision else []
+        pmax = max([len(members[a]) * len(members[b]) for a, b in pairs], default=1)
+        pair_spheres = np.zeros((len(pairs), pmax, 2), dtype=np.int64)
+        pair_valid = np.zeros((len(pairs), pmax), dtype=bool)
+        for k, (a, b) in enumerate(pairs):
+            ia, ib = np.repeat(members[a], len(members[b])), np.tile(members[b], len(members[a]))
+            pair_spheres[k, : len(ia), 0], pair_spheres[k, : len(ia), 1] = ia, ib
+            pair_valid[k, : len(ia)] = True
+        t = torch.as_tensor
+        return cls(
+            segment=t(seg), centers=t(cen), radii=t(rad),
+            link_segment=t(link_seg[link_order]), link_center=t(link_center), link_radius=t(link_radius),
+            link_spheres=t(link_spheres), link_valid=t(link_valid),
+            link_moves=t(np.array([bool(movable[:k].any()) for k in link_seg[link_order]], dtype=bool)),
+            pair_a=t(np.array([a for a, _ in pairs], dtype=np.int64)),
+            pair_b=t(np.array([b for _, b in pairs], dtype=np.int64)),
+            pair_spheres=t(pair_spheres), pair_valid=t(pair_valid),
+        )
+
+
+def sphere_centers(frames: SegmentFrames, segment: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+    """``(N, K, 3)`` base-frame sphere centres for spheres ``centers (K, 3)`` in the frames of their
+    segments ``segment (K,)`` (sorted, so that each segment is one product)."""
+    out = []
+    ks = segment.tolist() if segment.numel() else []
+    start = 0
+    while start < len(ks):
+        k = ks[start]
+        end = start
+        while end < len(ks) and ks[end] == k:
+            end += 1
+        c = centers[start:end]  # (K_k, 3)
+        out.append(frames.p[:, k, None, :] + c @ frames.R[:, k].transpose(-1, -2))
+        start = end
+    if not out:
+        return frames.p.new_zeros(frames.p.shape[0], 0, 3)
+    return torch.cat(out, dim=1)
+
+
+def collision_score(score: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """A frame task's tolerance score made worse by a collision: clear configurations keep theirs,
+    colliding ones rank after every clear one within tolerance, the deeper the worse."""
+    return torch.where(depth > 0, score.clamp_min(1.0) + 1.0 + 100.0 * depth, score)
+
+
+def collision_task(
+    robot,
+    rows: int,
+    *,
+    self_collision: bool = False,
+    world: World | None = None,
+    margin: float = 0.0,
+    srdf=None,
+    tolerance: float = 0.01,
+) -> CollisionTask | None:
+    """The collision task of ``rows`` problems of ``robot`` (its dtype and device), or ``None`` when
+    nothing is checked. ``world`` has one row (shared) or ``rows`` rows (one per problem)."""
+    from ..collision.model import collision_model
+
+    if not self_collision and world is None:
+        return None
+    model = collision_model(robot, srdf=srdf, tolerance=tolerance)
+    dev = robot.device
+    if world is not None and world.per_row:
+        from ..errors import InputError
+
+        if world.rows != rows:
+            raise InputError(f"world: {world.rows} rows of obstacles for {rows} targets; give one world or one per target",
+                             argument="world")
+        world_row = torch.arange(rows, device=dev)
+    else:
+        world_row = torch.zeros(rows, dtype=torch.long, device=dev)
+    task = CollisionTask(
+        model=model,
+        world=world,
+        self_collision=bool(self_collision),
+        margin=float(margin),
+        world_row=world_row,
+        geometry=SphereGeometry.of(model, self_collision, robot.chain_map.abs().sum(1).cpu().numpy() > 0),
+        obstacles=None,
+    )
+    return task.to(robot.dtype, dev)
