@@ -11,7 +11,7 @@ Pinocchio's neutral, as ``robot.oracle.to_pinocchio`` does), ``pin.buildGeomFrom
 COLLISION)`` with ``package://`` resolved against example-robot-data (as ``batchik.viz``),
 ``addAllCollisionPairs`` then ``removeCollisionPairs(srdf)``; world obstacles (given in the robot's
 base frame, placed at ``oMbase * pose``) are GeometryObjects on the universe joint, paired with
-every robot geometry (base link's included). World format (as issue 12):
+every robot geometry that one of the robot's variables moves (a base bolted to a table is not). World format (as issue 12):
 ``{"spheres": [{"center": [x, y, z], "radius": r}], "boxes": [{"pose": [x, y, z, qx, qy, qz, qw],
 "size": [sx, sy, sz]}], "capsules": [{"pose": [...], "radius": r, "length": l}]}``; box size = full
 edge lengths, capsule axis = local z, length = distance between the hemisphere centres
@@ -157,8 +157,9 @@ class CollisionReference:
 
 def reference_model(robot, srdf, world=None, margin: float = 0.0, self_collision: bool = True) -> CollisionReference:
     """Build the judge. ``srdf``: a path (its disabled pairs are removed) or None (no pair removed);
-    ``world``: dict / JSON path / None; ``margin`` [m]: coal's ``security_margin`` of every collision
-    request (a pair closer than it counts as colliding); ``self_collision=False``: world pairs only."""
+    ``world``: dict / JSON path / None; ``margin`` [m]: coal's ``security_margin`` of every robot-world
+    collision request (a pair closer than it counts as colliding; robot-robot pairs collide on contact,
+    as batchik's margin is a clearance from obstacles); ``self_collision=False``: world pairs only."""
     import pinocchio as pin
 
     from batchik.loading import mesh_package_dirs
@@ -174,14 +175,19 @@ def reference_model(robot, srdf, world=None, margin: float = 0.0, self_collision
             pin.removeCollisionPairs(model, geom, str(srdf))
     n_self = len(geom.collisionPairs)
     oMbase = robot.oracle.oMbase
+    # A geometry no variable moves (the base on its table) is not paired with the world: its contact
+    # cannot change. Variables: the robot's joints, looked up by name in this model.
+    variables = {model.getJointId(n) for n in robot.joint_names}
+    moves = [bool(variables & set(model.supports[g.parentJoint])) for g in geom.geometryObjects]
     for name, shape, pose in _world_objects(world):
         placement = oMbase * pin.XYZQUATToSE3(np.asarray(pose, dtype=np.float64))
         wid = geom.addGeometryObject(pin.GeometryObject(name, 0, 0, placement, shape))
         for k in range(n_robot):
-            geom.addCollisionPair(pin.CollisionPair(k, wid))
+            if moves[k]:
+                geom.addCollisionPair(pin.CollisionPair(k, wid))
     data = model.createData()
     gdata = geom.createData()
-    for req in gdata.collisionRequests:
-        req.security_margin = float(margin)
+    for k, req in enumerate(gdata.collisionRequests):
+        req.security_margin = float(margin) if k >= n_self else 0.0
     return CollisionReference(robot=robot, model=model, data=data, geom_model=geom, geom_data=gdata,
                               n_robot_geoms=n_robot, n_self_pairs=n_self, margin=float(margin), world=world)

@@ -98,11 +98,9 @@ def test_benchmark_scenes_parse_and_leave_neutral_base_clear(scene):
     assert set(world) <= {"spheres", "boxes", "capsules"}
     name = scene.split("_")[0]
     ref = reference_model(robot(name), srdf_path(name), world)
-    assert len(ref.geom_model.collisionPairs) == ref.n_self_pairs + ref.n_robot_geoms * sum(map(len, world.values()))
-    # no obstacle touches the fixed base link (it would make every configuration collide)
+    # every moving geometry against every obstacle; the fixed base link against none
     base = [k for k, g in enumerate(ref.geom_model.geometryObjects) if g.parentJoint == 0 and not g.name.startswith("world")]
+    n_moving = ref.n_robot_geoms - len(base)
+    assert len(ref.geom_model.collisionPairs) == ref.n_self_pairs + n_moving * sum(map(len, world.values()))
     for k in range(ref.n_self_pairs, len(ref.geom_model.collisionPairs)):
-        cp = ref.geom_model.collisionPairs[k]
-        if cp.first in base:
-            ref._update(np.zeros(robot(name).dof))
-            assert not pin.computeCollision(ref.geom_model, ref.geom_data, k)
+        assert ref.geom_model.collisionPairs[k].first not in base

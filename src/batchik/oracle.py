@@ -138,7 +138,8 @@ class Oracle:
 
     def _collision_geometry(self, task, row: int | None) -> tuple[pin.GeometryModel, pin.GeometryData]:
         """The collision model with the task's pairs: the checked link pairs' geometry pairs (with
-        self-collision) and every robot geometry against every obstacle of world row ``row``,
+        self-collision) and every robot geometry that a variable moves against every obstacle of
+        world row ``row``,
         coal's security margin set to the task's margin. Built once per task and row."""
         cache = self.__dict__.setdefault("_collision_cache", {})
         key = (id(task.model), id(task.world), task.self_collision, task.margin, row)
@@ -154,14 +155,16 @@ class Oracle:
                 for ga in by_link.get(a, ()):
                     for gb in by_link.get(b, ()):
                         gm.addCollisionPair(pin.CollisionPair(ga, gb))
+        n_self = len(gm.collisionPairs)
         if task.world is not None and row is not None:
             for name, shape, pose in task.world.coal_objects(row):
                 gid = gm.addGeometryObject(pin.GeometryObject(f"world/{name}", 0, 0, self.oMbase * pose, shape))
                 for gi in range(n_robot):
-                    gm.addCollisionPair(pin.CollisionPair(gi, gid))
+                    if task.model.geometry_moves[gi]:  # a static base's contact cannot change
+                        gm.addCollisionPair(pin.CollisionPair(gi, gid))
         gd = gm.createData()
-        for req in gd.collisionRequests:
-            req.security_margin = task.margin
+        for k, req in enumerate(gd.collisionRequests):  # the margin is a clearance from obstacles
+            req.security_margin = task.margin if k >= n_self else 0.0
         if len(cache) > 64:  # per-row worlds: keep the memory bounded
             cache.clear()
         cache[key] = (task, (gm, gd))  # the task is kept so that its id stays unique while cached
@@ -170,8 +173,8 @@ class Oracle:
     def collisions(self, q: np.ndarray, task, distances: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """Whether each of ``q (n, dof)`` is collision-free on the URDF's real collision geometry
         (Pinocchio + coal), for the ``n`` problems of a :class:`batchik.tasks.CollisionTask`: its
-        model's link pairs (with self-collision), its world row's obstacles, its margin (coal's
-        ``security_margin``: closer than it counts as contact). With ``distances``, also the smallest
+        model's link pairs (with self-collision: in contact counts), its world row's obstacles (closer
+        than the task's margin counts: coal's ``security_margin``). With ``distances``, also the smallest
         distance [m] over the checked pairs (coal's; a penetration gives 0 or less).
 
         Returns ``collision_free (n,)`` bool and ``min_distance (n,)`` or ``None``.

@@ -67,6 +67,9 @@ class CollisionModel:
         pair_i, pair_j: ``(P,)`` sphere indices of the sphere pairs of ``link_pairs``.
         skipped: links with geometry left out of the spheres (moved by an off-chain variable).
         geometry_links: ``(G,)`` the link of every geometry object of the oracle's collision model.
+        geometry_moves: ``(G,)`` bool, a variable moves the geometry object. Those that none moves
+            (the base, a mount, what is rigid with them) are not checked against the world: their
+            contact with it cannot change (a robot bolted to a table touches the table).
         tolerance: requested bound [m] on how far the spheres reach beyond the geometry.
         overshoot: achieved bound [m] (the largest over the geometry objects).
         srdf: the SRDF file used, or ``None``.
@@ -83,6 +86,7 @@ class CollisionModel:
     pair_j: np.ndarray
     skipped: tuple[str, ...]
     geometry_links: tuple[str, ...]
+    geometry_moves: tuple[bool, ...]
     tolerance: float
     overshoot: float
     srdf: Path | None
@@ -112,21 +116,25 @@ def cache_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "batchik"
 
 
-def collision_model(robot, srdf: str | Path | None = None, tolerance: float = 0.01) -> CollisionModel:
+def collision_model(robot, srdf: str | Path | None | bool = None, tolerance: float = 0.01) -> CollisionModel:
     """The collision model of ``robot`` (see the module docstring).
 
     Args:
         robot: a :class:`batchik.Robot`.
         srdf: an SRDF file whose ``disable_collisions`` pairs are not checked; ``None`` takes the
-            SRDF example-robot-data ships for a bundled robot, or excludes pairs automatically.
+            SRDF example-robot-data ships for a bundled robot, or, where there is none, excludes
+            pairs automatically (see the module docstring); ``False`` excludes them automatically
+            even for a bundled robot.
         tolerance: how far [m] the spheres may reach beyond the collision geometry (smaller: more
             spheres).
     """
     tolerance = check_number("tolerance", tolerance, low=1e-4, high=0.1)
-    if srdf is None:
+    if srdf is False:
+        srdf_path = None
+    elif srdf is None:
         srdf_path = bundled_srdf(robot.name, robot.urdf_path)
     else:
-        if not isinstance(srdf, (str, os.PathLike)):
+        if isinstance(srdf, bool) or not isinstance(srdf, (str, os.PathLike)):
             raise InputTypeError(f"srdf: expected a path to an SRDF file, got {type(srdf).__name__}", argument="srdf")
         srdf_path = Path(srdf).expanduser()
         if not srdf_path.is_file():
@@ -237,6 +245,7 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
         pair_j=np.concatenate(pj) if pj else np.zeros(0, dtype=np.int64),
         skipped=tuple(sorted(skipped)),
         geometry_links=geometry_links,
+        geometry_moves=tuple(k is None or bool(movable[:k].any()) for k in segment_of_geom),
         tolerance=tolerance,
         overshoot=overshoot,
         srdf=srdf,

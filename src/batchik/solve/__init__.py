@@ -102,8 +102,9 @@ def solve(
             and rigidly joined links excluded) must not touch.
         world: obstacles in the base frame (:class:`batchik.World`, its dict or JSON file; one
             world for the batch, or one row per target) the robot must not touch.
-        margin: clearance [m] required from both: the solver keeps its spheres this far apart,
-            and the oracle judges the real meshes with it (coal's security margin).
+        margin: clearance [m] required from the world's obstacles: the solver keeps its spheres
+            this far from them, and the oracle judges the real meshes with it (coal's security
+            margin). The robot's own links only must not touch (they sit millimetres apart by design).
         srdf: the SRDF file of the robot's self-collision pairs (default: the one
             example-robot-data ships for a bundled robot; else pairs are excluded automatically).
         min_distance: also return ``IKResult.min_distance`` (coal's distances, slower).
@@ -183,8 +184,13 @@ def solve(
         rows2 = collision.take(failed.repeat_interleave(S))
         q2 = prefer_clear(robot, rows2, random_seeds(robot, len(failed) * S, "uniform", gen),
                           lambda k: random_seeds(robot, k, "uniform", gen))
-        lm2, cost2 = _iterate(robot, task.take(failed), q2.reshape(len(failed), S, -1), config, gen,
-                              collision.take(failed))
+        coll2 = collision.take(failed)
+
+        def clear_on_meshes(rows: torch.Tensor, q: torch.Tensor) -> np.ndarray:
+            return robot.oracle.collisions(q.double().cpu().numpy(), coll2.take(rows))[0]
+
+        lm2, cost2 = _iterate(robot, task.take(failed), q2.reshape(len(failed), S, -1), config, gen, coll2,
+                              clear_on_meshes)
         t2_iter = time.perf_counter()
         sub = _finish(robot, task64.take(failed.cpu()), lm2, config, t2, t2_iter, cost2, collision.take(failed),
                       min_distance)
@@ -210,20 +216,22 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
     return replace(config, **settings) if settings else config
 
 
-def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collision):
+def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collision, verify=None):
     """The batched LM (or autograd) on ``seeds (B, S, dof)``, in chunks that bound the memory of
     B x S problems, then the costs' null-space pass; returns the :class:`LMOutput` and the costs of
-    every seed ``(B, S)`` (``None`` without costs)."""
+    every seed ``(B, S)`` (``None`` without costs). ``verify``: see :func:`batchik.solve.lm.lm_solve`
+    (``targets`` index ``task``'s rows)."""
     B, S = seeds.shape[:2]
     per_chunk = max(1, config.max_problems // S)
-    iterate = lm_solve if config.method == "lm" else autograd_solve
-    outs = [
-        iterate(
-            robot, task.take(slice(i, i + per_chunk)), seeds[i : i + per_chunk], config, gen,
-            None if collision is None else collision.take(slice(i, i + per_chunk)),
-        )
-        for i in range(0, B, per_chunk)
-    ]
+    outs = []
+    for i in range(0, B, per_chunk):
+        chunk = slice(i, i + per_chunk)
+        ctask = None if collision is None else collision.take(chunk)
+        if config.method == "lm":
+            check = None if verify is None else (lambda t, q, i=i: verify(t + i, q))
+            outs.append(lm_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask, check))
+        else:
+            outs.append(autograd_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask))
     lm = outs[0] if len(outs) == 1 else LMOutput(
         **{f.name: torch.cat([getattr(o, f.name) for o in outs]) for f in fields(LMOutput)}
     )

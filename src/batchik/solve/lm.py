@@ -124,13 +124,17 @@ def lm_solve(
     config: SolveConfig,
     generator: torch.Generator | None = None,
     collision: CollisionTask | None = None,
+    verify=None,
 ) -> LMOutput:
     """Run the batched LM from seeds ``q0 (B, S, dof)`` on ``task`` (B targets, the robot's dtype
     and device; ``batchik.tasks.frame_task``), with the collision task of the B targets' problems
     stacked under it if given (``batchik.tasks.collision``: a problem converges only with its
-    spheres clear)."""
+    spheres clear). The spheres cover the geometry with some room to spare, so a configuration whose
+    spheres touch may still be clear on the real meshes: ``verify(targets (n,), q (n, dof)) -> (n,)
+    bool`` (the oracle's check on the meshes) is asked about the problems that reach the frame task's
+    tolerances with their spheres in contact, and those it clears count as converged."""
     with torch.no_grad():
-        return _lm_solve(robot, task, q0, config, generator, collision)
+        return _lm_solve(robot, task, q0, config, generator, collision, verify)
 
 
 def evaluate_tasks(robot: Robot, task: FrameTask, collision: CollisionTask | None, q: torch.Tensor):
@@ -150,7 +154,8 @@ def evaluate_tasks(robot: Robot, task: FrameTask, collision: CollisionTask | Non
     )
 
 
-def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision: CollisionTask | None) -> LMOutput:
+def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision: CollisionTask | None,
+              verify=None) -> LMOutput:
     B, S, n = q0.shape
     N = B * S
     dtype, device = robot.dtype, robot.device
@@ -203,9 +208,15 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         best_orig[ids] = orig[sel]
 
     for it in range(cfg.max_iters + 1):
-        conv = (pe <= ptol) & (depth <= 0)
+        conv = pe <= ptol
         if judge_rot:
             conv &= re <= rtol
+        if verify is not None:
+            ask = torch.nonzero(conv & (depth > 0))[:, 0]
+            if ask.numel():
+                cleared = torch.as_tensor(verify(tgt[ask], q[ask]), device=device)
+                depth[ask[cleared]] = 0.0  # clear on the meshes: as good as clear spheres
+        conv &= depth <= 0
         solved[tgt[conv]] = True
         stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~torch.isfinite(cost))
         if cfg.restarts:

@@ -3,14 +3,15 @@ world by ``margin``.
 
 For one problem (a configuration ``q`` and its row of the world), every checked sphere pair has a
 signed distance ``d`` [m] (robot-robot: the collision model's sphere pairs; robot-world: every
-sphere against every obstacle of the row), and the inequality ``d >= margin`` becomes the hinge
-``h = max(0, margin - d)``: zero when clear, the missing clearance otherwise. The task's cost is
-``weight^2 sum h^2`` over every pair; its residual rows, for a Gauss-Newton step, are the
-``max_rows`` largest hinges (``weight * h``, the others are zero anyway where fewer pairs are in
-contact) with their exact Jacobians
-``-weight * grad_d . (J_a - J_b)`` (``J_a``, ``J_b`` the point Jacobians of the two sphere centres,
-``batchik.kinematics.point_jacobians``; ``J_b = 0`` for an obstacle). ``depth`` is the largest
-hinge: 0 means the spheres are clear, and so the real geometry (the spheres cover it).
+sphere against every obstacle of the row), and the inequality ``d >= margin`` (``d >= 0`` for
+robot-robot pairs) becomes the hinge ``h = max(0, margin - d)``: zero when clear, the missing
+clearance otherwise. Candidate rows are one per checked link pair and one per (link, obstacle),
+each the hinge of its deepest sphere pair; a pair whose bounding spheres are clear is skipped
+without looking at its spheres. The task's cost is ``weight^2 sum h^2`` over the rows; its
+residual rows, for a Gauss-Newton step, are the ``_MAX_ROWS`` largest (``weight * h``) with their
+exact Jacobians ``-weight * grad_d . (J_a - J_b)`` (``J_a``, ``J_b`` the point Jacobians of the two
+sphere centres, ``batchik.kinematics.point_jacobians``; ``J_b = 0`` for an obstacle). ``depth`` is
+the largest hinge: 0 means the spheres are clear, and so the real geometry (the spheres cover it).
 
 The float64 judgement is not here but in the oracle (Pinocchio + coal on the real meshes,
 :meth:`batchik.Oracle.collisions`), which reads the model, world, rows and margin of this task.
@@ -58,7 +59,9 @@ class CollisionTask:
         model: the robot's :class:`~batchik.collision.CollisionModel` (float64, for the oracle).
         world: the obstacles (:class:`~batchik.collision.World`, float64) or ``None``.
         self_collision: whether the model's robot-robot pairs are checked.
-        margin: required clearance [m] (the oracle judges with it too).
+        margin: required clearance from the world's obstacles [m] (the oracle judges with it too);
+            robot-robot pairs must not touch (no margin: a robot's own links sit millimetres apart by
+            design).
         world_row: ``(N,)`` long, the world row of every problem (0 for a shared world).
         geometry: the spheres and their grouping in the solver's dtype and device
             (:class:`SphereGeometry`).
@@ -143,13 +146,13 @@ class CollisionTask:
             bc = sphere_centers(frames, g.link_segment, g.link_center)  # (N, L, 3) bounding spheres
         if Lp:
             gap = (bc[:, g.pair_a] - bc[:, g.pair_b]).norm(dim=-1) - g.link_radius[g.pair_a] - g.link_radius[g.pair_b]
-            pn, pl = torch.nonzero(gap < self.margin, as_tuple=True)  # (A,) problem, link pair
+            pn, pl = torch.nonzero(gap < 0, as_tuple=True)  # (A,) problem, link pair
             if pn.numel():
                 ia, ib = g.pair_spheres[pl, :, 0], g.pair_spheres[pl, :, 1]  # (A, Pmax)
                 diff = x[pn[:, None], ia] - x[pn[:, None], ib]
                 dist = diff.norm(dim=-1)
                 d = torch.where(g.pair_valid[pl], dist - g.radii[ia] - g.radii[ib], torch.inf)
-                h, arg = (self.margin - d).clamp_min(0.0).max(dim=-1)
+                h, arg = (-d).clamp_min(0.0).max(dim=-1)
                 h_rows = h_rows.index_put((pn, pl), h)
                 if jacobian:
                     sel = arg[:, None]
