@@ -2,11 +2,13 @@
 
     batchik robots
     batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] [--lock NAME=VALUE] ...
+                  [--self-collision] [--world W.json] [--srdf S.srdf] [--margin M] [--min-distance]
     batchik demo --robot panda --n 10000
     batchik dataset --robot panda --n 1000000 --out DIR [--shard-size 100000] [--solutions all|best] ...
     batchik verify DIR
     batchik report --robot panda ur5 [--out DIR] [--n 1000] [--format html|md]
     batchik inspect --robot panda --q 0 -0.8 0 -2.4 0 1.6 0.8 | --q-file Q.npy
+    batchik inspect --robot panda --self-collision [--world W.json] [--q ...]   (the collision model)
 
 Errors in the input are printed as one line (``batchik: error: ...``, naming the flag at fault)
 with exit status 2; a failure of the run itself (a missing optional package, a torch or CUDA
@@ -103,18 +105,35 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--rot-bounds", type=float, nargs=6, default=None, metavar=("XLO", "XHI", "YLO", "YHI", "ZLO", "ZHI"),
                         help="log3(R_target^T R) may lie anywhere in this box [rad]")
 
+    def collision_args(sp, distances=True):
+        sp.add_argument("--self-collision", action="store_true",
+                        help="answers must keep the robot clear of itself (the SRDF's pairs, adjacent links excluded)")
+        sp.add_argument("--world", default=None, metavar="W.json",
+                        help='obstacles in the base frame: {"spheres": [...], "boxes": [...], "capsules": [...]}')
+        sp.add_argument("--srdf", default=None, help="SRDF of the self-collision pairs to skip (default: the one "
+                        "example-robot-data ships for a bundled robot, else chosen automatically); needs --self-collision")
+        sp.add_argument("--margin", type=float, default=None,
+                        help="clearance required from the robot itself and the world [m] (default 0)")
+        if distances:
+            sp.add_argument("--min-distance", action="store_true",
+                            help="also report the smallest distance over the checked pairs [m] (coal; slower)")
+
     s = sub.add_parser("solve", help="solve IK for the poses in a .npy file and write a .npz")
     robot_args(s)
     s.add_argument("--targets", required=True, help=".npy of (B, 4, 4) poses or (B, 7) [x y z qx qy qz qw]")
-    s.add_argument("--out", required=True, help="output .npz: q, success, pos_err, rot_err, joint_names ...")
+    s.add_argument("--out", required=True, help="output .npz: q, success, pos_err, rot_err, joint_names ... "
+                   "(collision_free with collision checking)")
     solve_args(s)
     task_args(s)
+    collision_args(s)
 
     d = sub.add_parser("demo", help="solve n reachable random targets (FK of random q) and print a summary")
     robot_args(d)
-    d.add_argument("--n", type=int, default=10000, help="number of targets")
+    d.add_argument("--n", type=int, default=10000, help="number of targets (with collision checking: FK of "
+                   "collision-free random q)")
     solve_args(d)
     task_args(d)
+    collision_args(d)
 
     ds = sub.add_parser("dataset", help="solve n targets into a sharded Parquet dataset (resumable)")
     robot_args(ds, package_dirs=False)  # workers reload the robot by its path alone
@@ -134,6 +153,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="a bar on a terminal, log lines otherwise (auto)")
     solve_args(ds, f"default {_SEEDS_DEFAULT} with --solutions best, {_SEEDS_DEFAULT_ALL} with --solutions all")
     task_args(ds)
+    collision_args(ds, distances=False)
 
     v = sub.add_parser("verify", help="re-check every row of a dataset with Pinocchio in float64")
     v.add_argument("dir", help="dataset directory")
@@ -147,9 +167,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
     r.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
     r.add_argument("--seed", type=int, default=0, help="random seed (reproducible results)")
-    i = sub.add_parser("inspect", help="singular values, manipulability, condition number and limit distances at q")
+    i = sub.add_parser("inspect", help="singular values, manipulability, condition number and limit distances at q; "
+                       "with --self-collision / --world the collision model (and collisions at q)")
     robot_args(i)
-    group = i.add_mutually_exclusive_group(required=True)
+    collision_args(i, distances=False)
+    group = i.add_mutually_exclusive_group()
     group.add_argument("--q", type=float, nargs="+", help="one configuration: dof joint values [rad or m]")
     group.add_argument("--q-file", default=None, help=".npy of (N, dof) configurations")
     i.add_argument("--threshold", type=float, default=None, help="near-singular threshold on sigma_min (default 1e-2)")
@@ -203,6 +225,31 @@ def _task(args) -> dict:
         v = getattr(args, flag)
         if v is not None:  # XLO XHI YLO YHI ZLO ZHI -> (lo, hi)
             out[flag] = (v[0::2], v[1::2])
+    return out
+
+
+def _collision(args) -> dict:
+    """The collision checks asked for: ``self_collision``, ``world`` (a :class:`batchik.World`,
+    read and checked here, before the robot loads), ``margin``, ``srdf`` keyword arguments
+    (``{}`` when none), and ``min_distance`` where the command has the flag."""
+    from .checks import check_number
+    from .collision import check_world
+
+    checks = args.self_collision or args.world is not None
+    if args.srdf is not None and not args.self_collision:
+        raise _CliError("--srdf: given without --self-collision (it only names self-collision pairs)")
+    if args.margin is not None:
+        check_number("margin", args.margin, low=0.0, high=1.0)
+        if not checks:
+            raise _CliError("--margin: given without --self-collision or --world (nothing to keep clear of)")
+    if getattr(args, "min_distance", False) and not checks:
+        raise _CliError("--min-distance: given without --self-collision or --world (no pairs to measure)")
+    if not checks:
+        return {}
+    out = {"self_collision": bool(args.self_collision), "world": check_world("world", args.world),
+           "margin": 0.0 if args.margin is None else float(args.margin), "srdf": args.srdf}
+    if getattr(args, "min_distance", False):
+        out["min_distance"] = True
     return out
 
 
@@ -274,8 +321,15 @@ def _cmd_solve(args) -> None:
         if path.is_dir():
             raise _CliError(f"--out: {str(path)!r} is a directory; give the path of the .npz file to write")
     targets = check_poses("targets", load_npy(args.targets, "--targets"), single=True)  # before the robot loads
+    collision = _collision(args)
     robot = _load(args)
-    res = batchik.solve(robot, targets.to(robot.device), generator=args.seed, **_settings(args), **_task(args))
+    res = batchik.solve(robot, targets.to(robot.device), generator=args.seed, **_settings(args), **_task(args),
+                        **collision)
+    extra = {}
+    if res.collision_free is not None:
+        extra["collision_free"] = res.collision_free.cpu().numpy()
+    if res.min_distance is not None:
+        extra["min_distance"] = res.min_distance.double().cpu().numpy()
     tmp = out.with_name(out.name + ".part.npz")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -295,6 +349,8 @@ def _cmd_solve(args) -> None:
             pos_tol=np.array(res.pos_tol),
             rot_tol=np.array(np.nan if res.rot_tol is None else res.rot_tol),
             task=np.array(json.dumps(res.task)),
+            collision=np.array(json.dumps(res.collision)),  # "null": no collision checked
+            **extra,
         )
         tmp.replace(out)  # a complete file or none
     except OSError as exc:
@@ -310,11 +366,18 @@ def _cmd_demo(args) -> None:
 
     if args.n < 1:
         raise _CliError(f"--n: expected a positive number of targets, got {args.n}")
+    collision = _collision(args)
     robot = _load(args)
-    q = robot.sample(args.n, generator=(args.seed + 1) % 2**64)
+    if collision:  # targets a collision-free answer reaches
+        from .datasets.piece import clear_configurations
+
+        q = clear_configurations(robot, collision, args.n, (args.seed + 1) % 2**64)
+    else:
+        q = robot.sample(args.n, generator=(args.seed + 1) % 2**64)
     targets = robot.fk(q)
-    batchik.solve(robot, targets[: min(64, args.n)], generator=args.seed, **_settings(args), **_task(args))  # warm-up
-    res = batchik.solve(robot, targets, generator=args.seed, **_settings(args), **_task(args))
+    batchik.solve(robot, targets[: min(64, args.n)], generator=args.seed, **_settings(args), **_task(args),
+                  **collision)  # warm-up
+    res = batchik.solve(robot, targets, generator=args.seed, **_settings(args), **_task(args), **collision)
     _print_summary(robot, res)
 
 
@@ -330,13 +393,19 @@ def _cmd_dataset(args) -> None:
         batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=args.ee, base=args.base,
         dtype=getattr(torch, args.dtype), device=_device(args.device), engine=args.engine,
         workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
-        locked=_locked(args), **_settings(args), **_task(args),
+        locked=_locked(args), **_settings(args), **_task(args), **_collision(args),
     )
     st = info.settings
     print(f"dataset {info.path}: robot {st.robot} ({len(st.joint_names)} dof, {st.base} -> {st.ee}), "
           f"solutions {st.solutions}, {plural(st.solve.seeds_per_target, 'seed')} per target")
     if st.locked:
         print("  locked     " + ", ".join(f"{n}={v:g}" for n, v in st.locked.items()))
+    if st.collision:
+        c = st.collision
+        what = " and ".join(x for x in ("self" if c["self_collision"] else "",
+                                        "world" if c["world"] is not None else "") if x)
+        print(f"  collision  {what} (margin {c['margin']:g} m{', srdf ' + c['srdf'] if c['srdf'] else ''}): "
+              "a row succeeds only collision-free (Pinocchio + coal)")
     print(f"  targets    {info.targets:,} in {plural(st.n_shards, 'shard')}, {plural(info.rows, 'row')}, "
           f"success {100 * info.success_rate:.2f}% (judged by Pinocchio in float64)")
     rate = f"{info.rows_per_s:,.0f} rows/s" if info.rows_written else "nothing left to do"
@@ -381,7 +450,14 @@ def _cmd_inspect(args) -> None:
     from . import diagnostics
     from .io import load_npy
 
+    collision = _collision(args)
+    if args.q is None and args.q_file is None and not collision:
+        raise _CliError("inspect: one of the arguments --q, --q-file, --self-collision or --world is required")
     robot = _load(args)
+    if collision:
+        _print_collision_model(robot, collision)
+    if args.q is None and args.q_file is None:
+        return
     if args.q_file is not None:
         flag = "--q-file"
         q = load_npy(args.q_file, flag)
@@ -415,6 +491,44 @@ def _cmd_inspect(args) -> None:
     if bool(outside.any()):
         print(f"  note: {int(outside.sum())} configuration(s) outside the joint limits (negative limit_dist)")
     print(f"  near_singular: sigma_min < {threshold:g}")
+    if collision:
+        from .tasks.collision import collision_task
+
+        task = collision_task(robot, len(q), **{k: v for k, v in collision.items() if k != "min_distance"})
+        free, dist = robot.oracle.collisions(q, task, distances=True)
+        print(f"collisions on the meshes (Pinocchio + coal, margin {collision['margin']:g} m)")
+        print(f"{'#':>4}  {'collision_free':>14}  {'min_distance':>12}")
+        for k in range(len(q)):
+            print(f"{k:>4}  {'yes' if free[k] else 'NO':>14}  {dist[k]:12.4f}")
+
+
+def _print_collision_model(robot, collision: dict) -> None:
+    """The collision model as the solver sees it: spheres per link, overshoot, the pairs checked
+    and the pairs excluded with their reasons, and the world's obstacles."""
+    from .collision import collision_model
+
+    d = collision_model(robot, srdf=collision["srdf"]).describe()
+    print(f"collision model of {robot.name}: {d['spheres']} spheres on {len(d['spheres_per_link'])} links "
+          f"(tolerance {d['tolerance']:g} m, overshoot {d['overshoot']:.4f} m), srdf {d['srdf'] or 'none (automatic)'}")
+    print("  spheres    " + ", ".join(f"{link} {n}" for link, n in d["spheres_per_link"].items()))
+    if d["skipped_links"]:
+        print("  no geometry " + ", ".join(d["skipped_links"]))
+    if collision["self_collision"]:
+        print(f"  checked    {len(d['pairs_checked'])} link pairs: "
+              + ", ".join(f"{a}-{b}" for a, b in d["pairs_checked"]))
+        reasons: dict[str, list[str]] = {}
+        for pair, why in d["pairs_excluded"].items():
+            reasons.setdefault(why, []).append(pair.replace(" ", "-"))
+        print(f"  excluded   {len(d['pairs_excluded'])} link pairs")
+        for why, pairs in sorted(reasons.items()):
+            print(f"    {why:9} {len(pairs):3}: {', '.join(pairs)}")
+    else:
+        print("  self-collision not checked (no --self-collision)")
+    w = collision["world"]
+    if w is not None:
+        print(f"  world      {int(w.sphere_present.sum())} spheres, {int(w.box_present.sum())} boxes, "
+              f"{int(w.capsule_present.sum())} capsules "
+              f"(margin {collision['margin']:g} m)")
 
 
 # Library argument names whose flag is spelt otherwise (the rest: ``n`` -> ``--n``, ``shard_size``

@@ -12,7 +12,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from ..checks import SEED_MAX, check_choice, check_int, check_number, check_poses
+from ..checks import SEED_MAX, check_bool, check_choice, check_int, check_number, check_poses
 from ..errors import DatasetError, InputError, InputTypeError, StorageError
 from ..io import load_npy
 from ..lie import matrix_to_pose7
@@ -125,6 +125,10 @@ def dataset_settings(
     free_axis: str | None = None,
     pos_bounds: tuple | None = None,
     rot_bounds: tuple | None = None,
+    self_collision: bool = False,
+    world=None,
+    margin: float = 0.0,
+    srdf: str | Path | None = None,
     **solve_settings,
 ) -> tuple[DatasetSettings, np.ndarray | None]:
     """The :class:`DatasetSettings` of a run (see :func:`generate_dataset` for the arguments) and
@@ -183,6 +187,7 @@ def dataset_settings(
                              f"{', '.join(SolveConfig.field_names())}")
     cfg = replace(cfg, **solve_settings)
     task = _task_kind(cfg, free_axis, pos_bounds, rot_bounds)
+    collision = _collision_settings(r, self_collision, world, margin, srdf)
     warn_if_beyond_dtype(cfg, r.dtype, stacklevel=4)  # here, once: the workers' solves stay quiet
     from .. import __version__
 
@@ -205,6 +210,7 @@ def dataset_settings(
         batchik_version=__version__,
         locked=dict(r.locked),
         task=task,
+        collision=collision,
     )
     return settings, target7
 
@@ -219,6 +225,44 @@ def _task_kind(cfg: SolveConfig, free_axis, pos_bounds, rot_bounds) -> dict:
     ).describe()
     args = kind_arguments(kind)
     return {k: list(v) if isinstance(v, tuple) else v for k, v in args.items()}  # as the manifest reads it back
+
+
+def _collision_settings(robot: Robot, self_collision, world, margin, srdf) -> dict:
+    """The collision settings as plain JSON values (``{}``: nothing checked), checked here: one
+    world for every target, an SRDF only with self-collision, a margin in [0, 1] m only with
+    something to keep it from. The collision model is built once (its sphere fit cached on disk
+    for the workers)."""
+    from ..collision import check_world
+    from ..tasks.collision import collision_task
+
+    self_collision = check_bool("self_collision", self_collision)
+    margin = check_number("margin", margin, low=0.0, high=1.0)
+    w = check_world("world", world)
+    if w is not None and w.per_row:
+        raise InputError(
+            f"world: a per-row world ({w.rows} rows) is not supported in datasets: give one world for every "
+            "target (per-row worlds are for batchik.solve)", argument="world")
+    if srdf is not None and not self_collision:
+        raise InputError("srdf: given without self_collision=True (it only names self-collision pairs)",
+                         argument="srdf")
+    if not self_collision and w is None:
+        if margin:
+            raise InputError(f"margin: {margin:g} m given without self_collision or a world (nothing to keep "
+                             "clear of)", argument="margin")
+        return {}
+    srdf_path = None
+    if srdf is not None:
+        if not isinstance(srdf, (str, os.PathLike)):
+            raise InputTypeError(f"srdf: expected a path to an SRDF file, got {type(srdf).__name__}", argument="srdf")
+        srdf_path = Path(srdf).expanduser().resolve()
+    collision_task(robot, 1, self_collision=self_collision, world=w, margin=margin, srdf=srdf_path)  # checks srdf
+    return {
+        "self_collision": self_collision,
+        "world": None if w is None else w.to_dict(),
+        "margin": float(margin),
+        "srdf": None if srdf_path is None else str(srdf_path),
+        "srdf_sha256": None if srdf_path is None else sha256_text(srdf_path.read_bytes()),
+    }
 
 
 def _recorded(directory: Path, settings: DatasetSettings) -> Manifest:
@@ -301,6 +345,10 @@ def generate_dataset(
     free_axis: str | None = None,
     pos_bounds: tuple | None = None,
     rot_bounds: tuple | None = None,
+    self_collision: bool = False,
+    world=None,
+    margin: float = 0.0,
+    srdf: str | Path | None = None,
     **solve_settings,
 ) -> DatasetInfo:
     """Solve IK for ``n`` targets and write them as a sharded Parquet dataset in ``out``.
@@ -344,6 +392,13 @@ def generate_dataset(
             with other locks is refused.
         free_axis, pos_bounds, rot_bounds: the target kind, as in :func:`batchik.solve` (bounds
             ``(3,)`` each, one box for every target); recorded in the settings, re-judged by verify.
+        self_collision, world, margin, srdf: collision checking, as in :func:`batchik.solve` (one
+            world for every target: a :class:`~batchik.World`, its dict or a JSON path; per-row
+            worlds are refused). A row then succeeds only when collision-free on the real meshes
+            (Pinocchio + coal), drawn targets are FK of collision-free configurations, and with
+            ``solutions="all"`` colliding solutions are dropped. The world (``World.to_dict()``),
+            the margin and the SRDF path (with its hash) are recorded in the settings: a resume
+            with other collision settings is refused, and ``verify`` re-checks every row with coal.
 
     Returns:
         :class:`DatasetInfo` with the totals and this run's rate.
@@ -365,7 +420,8 @@ def generate_dataset(
         robot, n, targets=targets, shard_size=shard_size, batch_size=batch_size, solutions=solutions,
         seeds_per_target=seeds_per_target, seed=seed, ee=ee, base=base, dtype=dtype, device=device,
         distinct_tol=distinct_tol, config=config, locked=locked, free_axis=free_axis, pos_bounds=pos_bounds,
-        rot_bounds=rot_bounds, **solve_settings,
+        rot_bounds=rot_bounds, self_collision=self_collision, world=world, margin=margin, srdf=srdf,
+        **solve_settings,
     )
     # Every argument is valid from here on: only now is the disk touched.
     directory = Path(out)

@@ -18,14 +18,17 @@ import torch
 
 from ..errors import DatasetError, PrecisionWarning
 from ..lie import matrix_to_pose7, pose7_to_matrix
-from ..robots import Robot, load_robot
+from ..robots import Robot, load_robot, make_generator
 from ..solve import solve
 from ..solve.distinct import distinct_solutions
 from ..tasks import kind_arguments
 from .schema import rows_table
 from .settings import DatasetSettings, piece_seeds, sha256_text
 
-__all__ = ["solve_piece", "dataset_robot"]
+__all__ = ["solve_piece", "dataset_robot", "collision_arguments", "dataset_collision_task", "clear_configurations"]
+
+_MAX_DRAW_ROUNDS = 50
+"""Rounds of rejection sampling for collision-free configurations before giving up."""
 
 
 @functools.lru_cache(maxsize=4)
@@ -41,6 +44,99 @@ def dataset_robot(
             f"the dataset was made with (sha256 {urdf_sha256[:12]}...)"
         )
     return r
+
+
+def collision_arguments(collision: dict) -> dict:
+    """``batchik.solve``'s collision keyword arguments from a dataset's recorded ``collision``
+    settings (``{}``: none)."""
+    if not collision:
+        return {}
+    return {"self_collision": bool(collision["self_collision"]), "world": collision["world"],
+            "margin": float(collision["margin"]), "srdf": collision["srdf"]}
+
+
+def check_srdf_hash(collision: dict) -> None:
+    """Raise :class:`DatasetError` unless the recorded SRDF file is here with its recorded hash
+    (workers and ``verify`` may run on another machine than the one that made the dataset)."""
+    path = collision.get("srdf") if collision else None
+    if path is None:
+        return
+    try:
+        text = open(path, "rb").read()
+    except OSError as exc:
+        raise DatasetError(f"srdf: the dataset's SRDF {path!r} cannot be read here ({exc.strerror or exc})") from exc
+    if sha256_text(text) != collision.get("srdf_sha256"):
+        raise DatasetError(f"srdf: {path!r} here (sha256 {sha256_text(text)[:12]}...) is not the SRDF the dataset "
+                           f"was made with (sha256 {str(collision.get('srdf_sha256'))[:12]}...)")
+
+
+def dataset_collision_task(robot: Robot, rows: int, collision: dict):
+    """The :class:`~batchik.tasks.collision.CollisionTask` of ``rows`` problems under a dataset's
+    recorded ``collision`` settings (one world shared by every row), or None when nothing is checked."""
+    from ..collision import check_world
+    from ..tasks.collision import collision_task
+
+    args = collision_arguments(collision)
+    if not args:
+        return None
+    world = check_world("world", args.pop("world"))
+    return collision_task(robot, rows, world=world, **args)
+
+
+def clear_configurations(robot: Robot, collision: dict, m: int, generator) -> torch.Tensor:
+    """``(m, dof)`` configurations uniform in the joint limits that are collision-free on the real
+    meshes (Pinocchio + coal) under ``collision`` (a dataset's recorded settings, or
+    ``batchik.solve``'s keyword arguments ``self_collision``/``world``/``margin``/``srdf``):
+    rejection sampling, the same ``generator`` giving the same draws. Raises
+    :class:`DatasetError` when too few draws are clear (a scene that fills the workspace)."""
+    gen = make_generator(generator, robot.device)
+    one = dataset_collision_task(robot, 1, collision)
+    if one is None:
+        return robot.sample(m, generator=gen)
+    kept: list[torch.Tensor] = []
+    have = drawn = 0
+    for _ in range(_MAX_DRAW_ROUNDS):
+        if have >= m:
+            break
+        k = max(16, 2 * (m - have))
+        q = robot.sample(k, generator=gen)
+        free, _ = robot.oracle.collisions(q.double().cpu().numpy(), one.take(torch.zeros(k, dtype=torch.long)))
+        kept.append(q[torch.as_tensor(free, device=q.device)])
+        have += int(free.sum())
+        drawn += k
+    if have < m:
+        margin = float(collision.get("margin", 0.0))
+        raise DatasetError(
+            f"cannot draw {m:,} targets from collision-free configurations: only {have:,} of {drawn:,} random "
+            f"ones are clear (margin {margin:g} m); a link that never moves, such as the base, within the margin "
+            "of an obstacle or of another link makes every configuration collide"
+        )
+    return torch.cat(kept)[:m]
+
+
+def _drop_colliding(robot: Robot, collision: dict, sols):
+    """``sols`` (:class:`DistinctSolutions`) without the successful rows that collide (coal):
+    ``distinct_solutions`` judges poses only. A target left with no row keeps its first one,
+    marked failed; solution indices are renumbered 0, 1, ... within each target."""
+    task = dataset_collision_task(robot, int(sols.success.sum()), collision)
+    if task is None or not sols.success.any():
+        return sols
+    ok = sols.success.copy()
+    free, _ = robot.oracle.collisions(sols.q[ok], task)
+    ok[np.nonzero(ok)[0][~free]] = False
+    keep = ok.copy()
+    ti = sols.target_index
+    first = np.r_[True, ti[1:] != ti[:-1]]
+    has = np.zeros(ti.max() + 1 if len(ti) else 0, dtype=bool)
+    has[ti[keep]] = True
+    keep |= first & ~has[ti]  # a target without a clear success keeps one (failed) row
+    ti = ti[keep]
+    start = np.r_[True, ti[1:] != ti[:-1]]
+    run_start = np.maximum.accumulate(np.where(start, np.arange(len(ti)), 0))
+    return type(sols)(
+        target_index=ti, solution_index=(np.arange(len(ti)) - run_start).astype(np.int32), q=sols.q[keep],
+        success=ok[keep], pos_err=sols.pos_err[keep], rot_err=sols.rot_err[keep],
+    )
 
 
 @contextlib.contextmanager
@@ -67,6 +163,7 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
     """
     start, stop = settings.pieces(shard)[piece]
     m = stop - start
+    check_srdf_hash(settings.collision)
     robot = dataset_robot(
         settings.robot, settings.ee, settings.base, settings.dtype, settings.device, settings.urdf_sha256,
         tuple(settings.locked.items()),
@@ -78,7 +175,11 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
                 settings.robot, settings.ee, settings.base, "float64", settings.device, settings.urdf_sha256,
                 tuple(settings.locked.items()),
             )
-            pose7 = matrix_to_pose7(robot64.fk(robot64.sample(m, generator=target_seed)))
+            if settings.collision:  # FK of collision-free configurations: targets a clear answer reaches
+                q_true = clear_configurations(robot64, settings.collision, m, target_seed)
+            else:
+                q_true = robot64.sample(m, generator=target_seed)
+            pose7 = matrix_to_pose7(robot64.fk(q_true))
         else:
             # a copy: the arrays Ray hands over are read-only
             pose7 = torch.tensor(np.asarray(targets, dtype=np.float64), device=robot.device)
@@ -89,7 +190,8 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
         poses = pose7_to_matrix(pose7)  # (m, 4, 4) float64, exactly the stored targets
         with warnings.catch_warnings():  # generate_dataset has warned once already
             warnings.simplefilter("ignore", PrecisionWarning)
-            res = solve(robot, poses, settings.solve, generator=solver_seed, **kind_arguments(settings.task))
+            res = solve(robot, poses, settings.solve, generator=solver_seed, **kind_arguments(settings.task),
+                        **collision_arguments(settings.collision))
         pose7_np = pose7.cpu().numpy()
         if settings.solutions == "best":
             return rows_table(
@@ -102,7 +204,8 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
                 pos_err=res.pos_err.cpu().numpy(),
                 rot_err=res.rot_err.cpu().numpy(),
             )
-        sols = distinct_solutions(robot, poses, res, tol=settings.distinct_tol)
+        sols = _drop_colliding(robot, settings.collision,
+                               distinct_solutions(robot, poses, res, tol=settings.distinct_tol))
         return rows_table(
             settings,
             target_index=start + sols.target_index,

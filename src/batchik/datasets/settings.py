@@ -50,6 +50,12 @@ class DatasetSettings:
             [lo, hi]}`` (each a 3-list); every piece solves, and ``verify`` re-judges, this kind.
         locked: ``{joint name: value [rad or m]}`` the robot's locked joints (asked for and
             zero-range); ``joint_names`` excludes them. Empty in datasets from before locking.
+        collision: what every row must be clear of, ``{}`` when nothing is checked (and in
+            datasets from before collision checking), else ``{"self_collision": bool, "world":
+            World.to_dict() or None, "margin": [m], "srdf": the SRDF path given or None,
+            "srdf_sha256": its SHA-256 or None}``; every piece solves with it (a row succeeds only
+            collision-free, judged by Pinocchio + coal), drawn targets are FK of collision-free
+            configurations, and ``verify`` re-checks every row with coal.
     """
 
     robot: str
@@ -70,6 +76,7 @@ class DatasetSettings:
     batchik_version: str
     locked: dict[str, float] = field(default_factory=dict)
     task: dict = field(default_factory=dict)
+    collision: dict = field(default_factory=dict)
 
     @property
     def dof(self) -> int:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +14,7 @@ from ..errors import DatasetError
 from ..lie import pose7_to_matrix
 from ..tasks import frame_task, kind_arguments
 from .manifest import file_sha256, read_manifest, shard_file
-from .piece import dataset_robot
+from .piece import check_srdf_hash, dataset_collision_task, dataset_robot
 from .progress import plural
 from .schema import COLUMNS, column_numpy, shard_schema
 
@@ -55,6 +55,10 @@ class VerifyReport:
         pos_err, rot_err: percentiles ``{"p50", "p90", "p99", "max"}`` of the recomputed errors
             of all rows [m], [rad].
         pos_tol, rot_tol: the recorded tolerances.
+        collision: the recorded collision settings (``{}``: none checked).
+        colliding_rows: rows whose ``q`` collides on the real meshes (Pinocchio + coal, the
+            recorded pairs, world and margin), recorded failures included; a recorded success
+            among them is a failure.
     """
 
     path: Path
@@ -71,6 +75,8 @@ class VerifyReport:
     rot_err: dict[str, float] = field(default_factory=dict)
     pos_tol: float = float("nan")
     rot_tol: float | None = None
+    collision: dict = field(default_factory=dict)
+    colliding_rows: int = 0
 
     @property
     def ok(self) -> bool:
@@ -88,6 +94,12 @@ class VerifyReport:
             + (f" ({100 * self.solved_targets / self.targets:.2f}%)" if self.targets else "")
             + f"; {plural(self.recorded_failures, 'row')} recorded as failed",
         ]
+        if self.collision:
+            c = self.collision
+            what = " and ".join(x for x in ("self" if c.get("self_collision") else "",
+                                            "world" if c.get("world") is not None else "") if x)
+            out.append(f"  collision  {what} (margin {c.get('margin', 0.0):g} m), re-checked by Pinocchio + coal: "
+                       f"{plural(self.colliding_rows, 'row')} collide")
         for name, unit, p in (("pos_err", "m", self.pos_err), ("rot_err", "rad", self.rot_err)):
             if p:
                 out.append(f"  {name:10} p50 {p['p50']:.2e} {unit}  p90 {p['p90']:.2e}  p99 {p['p99']:.2e}  "
@@ -131,7 +143,9 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
 
     Each finished shard's file must exist, match the SHA-256 in the manifest, read as Parquet in
     the dataset's schema and hold the shard's targets in order; each row's ``q`` is re-judged
-    against its ``target`` at the recorded tolerances. Raises :class:`DatasetError` only when
+    against its ``target`` at the recorded tolerances, and, in a dataset made with collision
+    checking, on the real collision meshes (Pinocchio + coal, the recorded self-collision pairs,
+    world and margin): a recorded success that collides is a failure. Raises :class:`DatasetError` only when
     ``directory`` is not a dataset; everything else is reported.
     """
     directory = Path(directory)
@@ -139,9 +153,10 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
     st = manifest.settings
     cfg = st.solve
     rot_tol = None if cfg.position_only else cfg.rot_tol
-    oracle = dataset_robot(
-        st.robot, st.ee, st.base, "float64", "cpu", st.urdf_sha256, tuple(st.locked.items())
-    ).oracle
+    robot64 = dataset_robot(st.robot, st.ee, st.base, "float64", "cpu", st.urdf_sha256, tuple(st.locked.items()))
+    oracle = robot64.oracle
+    check_srdf_hash(st.collision)
+    collides_rows = 0
     bad: dict[int, str] = {}
     failures: list[RowFailure] = []
     n_failures = rows = n_targets = solved = recorded_failed = checked = 0
@@ -175,6 +190,12 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
         task = frame_task(torch.as_tensor(T), pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight,
                           **kind_arguments(st.task))
         v = oracle.judge(q, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol))
+        collides = np.zeros(len(q), dtype=bool)
+        if st.collision:  # every row's q on the real meshes (coal); a success must be clear
+            ctask = dataset_collision_task(robot64, len(q), st.collision)
+            free, _ = oracle.collisions(q, ctask)
+            collides = ~free
+            v = replace(v, success=v.success & free)
         ok_rec = column_numpy(table, "success")
         pe_rec, re_rec = column_numpy(table, "pos_err"), column_numpy(table, "rot_err")
         lies = (ok_rec != v.success) | ~np.isclose(pe_rec, v.pos_err, rtol=1e-6, atol=_ERR_AGREE) | ~np.isclose(
@@ -184,13 +205,18 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
         for r in np.nonzero(lies)[0]:
             n_failures += 1
             if len(failures) < 100:
-                reason = ("recorded as a success, fails its tolerance" if ok_rec[r] and not v.success[r]
-                          else "recorded values differ from Pinocchio's")
+                if ok_rec[r] and collides[r]:
+                    reason = "recorded as a success, collides (Pinocchio + coal on the collision meshes)"
+                elif ok_rec[r] and not v.success[r]:
+                    reason = "recorded as a success, fails its tolerance"
+                else:
+                    reason = "recorded values differ from Pinocchio's"
                 failures.append(RowFailure(s, int(ti[r]), int(si[r]), float(v.pos_err[r]), float(v.rot_err[r]), reason))
         rows += len(q)
         n_targets += len(np.unique(ti))
         solved += len(np.unique(ti[v.success]))
         recorded_failed += int((~ok_rec).sum())
+        collides_rows += int(collides.sum())
         pos_all.append(v.pos_err)
         rot_all.append(v.rot_err)
 
@@ -205,4 +231,5 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
         path=directory, n_shards=st.n_shards, shards_checked=checked, bad_shards=bad, rows=rows,
         targets=n_targets, solved_targets=solved, recorded_failures=recorded_failed, n_failures=n_failures,
         failures=failures, pos_err=pct(pos_all), rot_err=pct(rot_all), pos_tol=cfg.pos_tol, rot_tol=rot_tol,
+        collision=dict(st.collision), colliding_rows=collides_rows,
     )
