@@ -143,3 +143,98 @@ def test_headless_browser_screenshot_shows_the_solved_panda(tmp_path):
     assert changed.mean() > 0.01, f"only {changed.mean():.4f} of the canvas changed: the robot was not drawn"
     cols = np.nonzero(changed)[1]
     assert 0.2 * a.shape[1] < cols.mean() < 0.8 * a.shape[1]  # the robot is in the middle of the view
+
+
+# ----- world obstacles ------------------------------------------------------------------------
+CELL = Path(__file__).parent.parent / "benchmarks" / "scenes" / "panda_cell.json"
+
+
+def _scene_commands(page: str) -> dict[str, list[dict]]:
+    """The meshcat commands embedded in a static page (base64 msgpack blobs), by node path."""
+    import base64
+    import re
+
+    import umsgpack
+
+    out: dict[str, list[dict]] = {}
+    for blob in re.findall(r'base64,([A-Za-z0-9+/=]+)"', page):
+        cmd = umsgpack.unpackb(base64.b64decode(blob))
+        if "path" in cmd:
+            out.setdefault(cmd["path"].removeprefix("/meshcat/"), []).append(cmd)
+    return out
+
+
+def _geometry(cmds: list[dict]) -> dict:
+    obj = [c for c in cmds if c["type"] == "set_object"][-1]["object"]
+    return {**obj["geometries"][0], "material": obj["materials"][0]}
+
+
+def _matrix(cmds: list[dict]) -> np.ndarray:
+    return np.array([c for c in cmds if c["type"] == "set_transform"][-1]["matrix"]).reshape(4, 4).T
+
+
+def test_show_world_draws_every_obstacle_semi_transparent_where_coal_places_it(talos_viewer):
+    """The saved page's scene holds each obstacle of a world with spheres, boxes and a capsule, of
+    its size, at ``oMbase @ pose`` (Talos' arm base is not Pinocchio's world)."""
+    r = talos_viewer.robot
+    world = batchik.World.from_json(CELL)
+    talos_viewer.show(r.neutral()).show_world(world, opacity=0.4)
+    scene = _scene_commands(talos_viewer.static_html())
+    names = [n for n, _, _ in world.coal_objects()]
+    assert sorted(talos_viewer.obstacles) == sorted(names) and len(names) == 9
+    oMbase = r.oracle.oMbase.homogeneous
+    assert np.abs(oMbase[:3, 3]).max() > 0.05  # a drawing in the base frame would be caught
+    for name, geom, placement in world.coal_objects():
+        node = f"batchik/world/{name}"
+        expected = oMbase @ placement.homogeneous
+        np.testing.assert_allclose(_matrix(scene[node]), expected, atol=1e-6)
+        np.testing.assert_allclose(talos_viewer.obstacles[name], expected, atol=1e-12)
+        if name.startswith("world_sphere"):
+            g = _geometry(scene[node])
+            assert g["type"] == "SphereGeometry" and g["radius"] == pytest.approx(geom.radius)
+        elif name.startswith("world_box"):
+            g = _geometry(scene[node])
+            assert g["type"] == "BoxGeometry"
+            np.testing.assert_allclose([g["width"], g["height"], g["depth"]], 2 * geom.halfSide)
+        else:  # a capsule: a cylinder turned onto the local z, a sphere at each hemisphere centre
+            cyl = _geometry(scene[f"{node}/cylinder"])
+            assert cyl["type"] == "CylinderGeometry"
+            assert cyl["height"] == pytest.approx(2 * geom.halfLength) and cyl["radiusTop"] == pytest.approx(geom.radius)
+            axis = _matrix(scene[f"{node}/cylinder"])[:3, :3] @ np.array([0.0, 1.0, 0.0])  # three.js: along y
+            np.testing.assert_allclose(axis, [0, 0, 1], atol=1e-12)
+            for end, sign in (("end_a", -1), ("end_b", 1)):
+                centre = (expected @ _matrix(scene[f"{node}/{end}"]))[:3, 3]
+                np.testing.assert_allclose(centre, (expected @ [0, 0, sign * geom.halfLength, 1])[:3], atol=1e-6)
+                assert _geometry(scene[f"{node}/{end}"])["radius"] == pytest.approx(geom.radius)
+            g = cyl
+        assert g["material"]["transparent"] and g["material"]["opacity"] == pytest.approx(0.4)
+
+
+def test_show_world_replaces_the_obstacles_and_picks_a_per_row_worlds_row(talos_viewer):
+    two = batchik.World.from_dict([{"spheres": [{"center": [0.1, 0.2, 0.3], "radius": 0.05}]},
+                                   {"boxes": [{"pose": [0.3, 0, 0, 0, 0, 0, 1], "size": [0.1, 0.2, 0.3]}]}])
+    before = talos_viewer.show_world(CELL).static_html()
+    talos_viewer.show_world(two, row=1)
+    scene = _scene_commands(talos_viewer.static_html())
+    assert list(talos_viewer.obstacles) == ["world_box_0"]
+    drawn = sorted(n.split("/")[2] for n in scene if n.startswith("batchik/world/"))
+    assert set(drawn) == {"world_box_0"}  # the cell's obstacles left the scene
+    assert "BoxGeometry" == _geometry(scene["batchik/world/world_box_0"])["type"]
+    assert len(talos_viewer.static_html()) < len(before)
+    with pytest.raises(batchik.InputError, match="row"):
+        talos_viewer.show_world(two)
+    with pytest.raises(batchik.InputError, match="row"):
+        talos_viewer.show_world(two, row=2)
+    with pytest.raises(batchik.InputError, match="opacity"):
+        talos_viewer.show_world(CELL, opacity=0)
+    with pytest.raises(batchik.InputTypeError, match="world"):
+        talos_viewer.show_world(None)
+
+
+def test_view_with_a_world_draws_robot_targets_and_obstacles():
+    r = robot("panda")
+    q = r.sample(2, generator=3)
+    with viz.view(r, q, targets=r.fk(q), world={"spheres": [{"center": [0.4, 0, 0.4], "radius": 0.1}]}) as v:
+        scene = _scene_commands(v.static_html())
+    assert v.n_robots == 2 and list(v.obstacles) == ["world_sphere_0"]
+    assert "batchik/world/world_sphere_0" in scene and "batchik/targets/points" in scene

@@ -13,6 +13,14 @@ A path whose previous waypoint failed even so has most likely left the reachable
 failures are not retried one by one; after the last waypoint, one batched multi-start solve takes
 every waypoint still failed, of every path (those it solves were reachable off the path's branch).
 
+Collisions: with ``self_collision`` or a ``world``, every solve above (the first waypoint's, the
+warm starts, the retries, the final recovery) is :func:`batchik.solve` with the same collision
+arguments, so a waypoint's ``success`` is Pinocchio's verdict including coal's on the URDF's real
+collision geometry (``collision_free``); a warm-started answer that collides is a failure, retried
+like any other (the nearest collision-free seed wins). The posture steps' start for a waypoint falls
+back to the previous waypoint's (clear) solution where the steps put the spheres in contact. The
+world is one for every waypoint of every path, or one per path (``K`` rows).
+
 Continuous joints are unwrapped along each path (each waypoint's angle is the previous one plus
 the short-way change), so the joint path is continuous for them too.
 
@@ -31,15 +39,18 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import torch
 
-from .checks import check_int, check_number, check_poses
+from .checks import check_bool, check_int, check_number, check_poses
+from .collision.world import World, check_world
 from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
-from .kinematics import check_q
+from .kinematics import check_q, segment_frames
 from .lie import se3_interpolate
 from .robots import Robot, joint_difference, make_generator
 from .solve import SolveConfig, solve
 from .solve.finish import polish_and_judge
+from .solve.lm import lm_solve
 from .tasks import frame_task, tolerance_score
+from .tasks.collision import CollisionTask, collision_task
 from .velocity import _control
 
 __all__ = ["PathConfig", "PathResult", "solve_path", "interpolate_path"]
@@ -116,6 +127,10 @@ class PathResult:
         config: the settings used.
         timings: seconds: ``"total"``, of which ``"retry"`` (retried waypoints) and
             ``"recovery"`` (the final multi-start solve of the waypoints still failed).
+        collision_free: ``(K, W)`` bool, coal's verdict on the real collision geometry for exactly
+            that ``q`` (``success`` requires it), when collisions were checked; else None.
+        collision: what was checked (``CollisionTask.describe()``: ``self_collision``, ``world``,
+            ``margin``, ``srdf``, ``spheres``), or None.
     """
 
     q: torch.Tensor
@@ -129,6 +144,8 @@ class PathResult:
     near_singular: torch.Tensor
     config: PathConfig
     timings: dict[str, float] = field(default_factory=dict)
+    collision_free: torch.Tensor | None = None
+    collision: dict | None = None
 
     @property
     def success_rate(self) -> float:
@@ -187,6 +204,42 @@ def _check_start(robot: Robot, q_start: object, K: int) -> torch.Tensor:
     return q.detach()
 
 
+class _PathCollision:
+    """The collision arguments of a path solve, for any subset of its ``K`` paths: the
+    :func:`batchik.solve` keyword arguments and the :class:`CollisionTask` of those paths."""
+
+    def __init__(self, robot: Robot, K: int, self_collision: bool, world: World | None, margin: float, srdf):
+        self.self_collision, self.world, self.margin, self.srdf = self_collision, world, margin, srdf
+        self.task: CollisionTask = collision_task(robot, K, self_collision=self_collision, world=world,
+                                                  margin=margin, srdf=srdf)
+
+    def solve_args(self, paths: torch.Tensor | None = None) -> dict:
+        """Keyword arguments of :func:`batchik.solve` for the targets of ``paths (n,)`` (all K: None)."""
+        world = self.world
+        if world is not None and world.per_row and paths is not None:
+            world = world.take(paths.cpu().numpy())
+        return {"self_collision": self.self_collision, "world": world, "margin": self.margin, "srdf": self.srdf}
+
+    def take(self, paths: torch.Tensor) -> CollisionTask:
+        return self.task.take(paths)
+
+
+def _check_collision(robot: Robot, K: int, self_collision, world, margin, srdf) -> _PathCollision | None:
+    self_collision = check_bool("self_collision", self_collision)
+    margin = check_number("margin", margin, low=0.0, high=1.0)
+    world = check_world("world", world)
+    if srdf is not None and not self_collision:
+        raise InputError("srdf: given without self_collision=True (it only names self-collision pairs)",
+                         argument="srdf")
+    if world is not None and world.per_row and world.rows != K:
+        raise InputError(
+            f"world: {world.rows} rows of obstacles for {K} paths; give one world for every path, or one per "
+            "path (K rows: every waypoint of a path shares its path's row)", argument="world")
+    if not self_collision and world is None:
+        return None
+    return _PathCollision(robot, K, self_collision, world, margin, srdf)
+
+
 def solve_path(
     robot: Robot,
     waypoints: torch.Tensor | np.ndarray,
@@ -198,6 +251,10 @@ def solve_path(
     free_axis: str | None = None,
     pos_bounds: tuple | None = None,
     rot_bounds: tuple | None = None,
+    self_collision: bool = False,
+    world: World | dict | str | None = None,
+    margin: float = 0.0,
+    srdf: str | None = None,
     **settings,
 ) -> PathResult:
     """Solve ``K`` Cartesian paths of ``W`` waypoints each, all paths in parallel.
@@ -217,9 +274,14 @@ def solve_path(
         free_axis, pos_bounds, rot_bounds: the target kind of every waypoint, as in
             :func:`batchik.solve` (bounds ``(3,)`` each: one box for all waypoints); ``pos_err``
             and ``rot_err`` are then that kind's errors.
+        self_collision, world, margin, srdf: as in :func:`batchik.solve`: every waypoint must be
+            collision-free (judged by Pinocchio + coal on the real collision geometry) to count as
+            solved. ``world``: one for all paths, or a per-row world of ``K`` rows (one per path,
+            shared by its waypoints). ``q_start`` itself is not checked.
 
     Returns:
-        :class:`PathResult`; unreachable waypoints come back with ``success`` False.
+        :class:`PathResult`; unreachable waypoints (and those without a collision-free solution
+        found) come back with ``success`` False.
     """
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):
@@ -230,6 +292,7 @@ def solve_path(
     poses64 = check_poses("waypoints", waypoints, dims=("K", "W"), device=robot.device)
     K, W = poses64.shape[:2]
     start = None if q_start is None else _check_start(robot, q_start, K)
+    coll = _check_collision(robot, K, self_collision, world, margin, srdf)
     prev = start
     P = None
     if posture is not None:
@@ -248,25 +311,49 @@ def solve_path(
         cfg.solve, seeds_per_target=cfg.retry_seeds, restarts=False, stop_when_solved=False, judge_all_seeds=True,
         max_iters=min(cfg.solve.max_iters, cfg.retry_iters), seeding=cfg.retry_seeding,
     )
+    deflect_cfg = replace(warm_cfg, max_iters=min(cfg.solve.max_iters, cfg.retry_iters))
     poses = poses64.to(robot.dtype)
     dev, n = robot.device, robot.dof
+    every = torch.arange(K, device=dev)
+
+    def solve_rows(paths: torch.Tensor | None, targets64, scfg, init=None) -> tuple:
+        """One :func:`batchik.solve` of the targets of ``paths`` (None: all K), with the collision
+        arguments of those paths; ``(res, (q, success, pos_err, rot_err, collision_free))``."""
+        extra = {} if coll is None else coll.solve_args(paths)
+        res = solve(robot, targets64, scfg, initial_q=init, generator=gen, **kind, **extra)
+        free = res.collision_free if res.collision_free is not None else torch.ones_like(res.success)
+        return res, (res.q, res.success, res.pos_err, res.rot_err, free.to(res.success.device))
+
     q_out = torch.empty(K, W, n, dtype=robot.dtype, device=dev)
     success = torch.empty(K, W, dtype=torch.bool, device=dev)
     pos_err = torch.empty(K, W, dtype=torch.float64, device=dev)
     rot_err = torch.empty(K, W, dtype=torch.float64, device=dev)
+    free_out = torch.ones(K, W, dtype=torch.bool, device=dev)
     retried = torch.zeros(K, W, dtype=torch.bool, device=dev)
     t_retry = t_recover = 0.0
     lost = torch.zeros(K, dtype=torch.bool, device=dev)  # the previous waypoint failed, after its retry
     for w in range(W):
         if prev is None:  # the first waypoint, from scratch
-            res = solve(robot, poses64[:, w], cfg.solve, generator=gen, **kind)
-            q_w, ok, pe, re = res.q, res.success, res.pos_err, res.rot_err
+            _, (q_w, ok, pe, re, fr) = solve_rows(None, poses64[:, w], cfg.solve)
         else:
             init = prev
             if P is not None:
                 init = _posture_steps(robot, prev, poses[:, w], P, cfg, kind)
-            res = solve(robot, poses64[:, w], warm_cfg, initial_q=init, generator=gen, **kind)
-            q_w, ok, pe, re = _unwrap(robot, res.q, prev), res.success, res.pos_err, res.rot_err
+                if coll is not None:  # steps into contact: start from the previous (clear) solution
+                    with torch.no_grad():
+                        depth = coll.task.evaluate(robot, segment_frames(robot, init), jacobian=False).depth
+                    init = torch.where((depth > 0)[:, None], prev, init)
+            res, (q_w, ok, pe, re, fr) = solve_rows(None, poses64[:, w], warm_cfg, init)
+            q_w = _unwrap(robot, q_w, prev)
+            if coll is not None and not bool(fr.all()):
+                # A warm answer in contact: the LM again from the previous (clear) solution with the
+                # collision task stacked, which slides the arm off the obstacle along the path
+                # (the solve's own collision pass starts from random seeds, off the path's branch).
+                t0 = time.perf_counter()
+                rows = torch.nonzero(~fr)[:, 0]
+                cand = _deflect(robot, poses64[rows, w], prev[rows], deflect_cfg, gen, kind, coll.take(rows))
+                q_w, ok, pe, re, fr = _take_nearer(robot, (q_w, ok, pe, re, fr), cand, rows, prev, cfg, res.task)
+                t_retry += time.perf_counter() - t0
             d = joint_difference(robot, q_w, prev).abs().amax(-1)
             # A path that left the reachable set fails waypoint after waypoint: its failures are
             # retried once, and left to the final recovery pass after that.
@@ -274,11 +361,12 @@ def solve_path(
             if bool(bad.any()):
                 t0 = time.perf_counter()
                 rows = torch.nonzero(bad)[:, 0]
-                cand = _retry(robot, poses64[rows, w], prev[rows], retry_cfg, gen, kind)
-                q_w, ok, pe, re = _take_nearer(robot, (q_w, ok, pe, re), cand, rows, prev, cfg, res.task)
+                cand = _retry(robot, poses64[rows, w], prev[rows], retry_cfg, gen, kind,
+                              None if coll is None else (coll.solve_args(rows), coll.take(rows)))
+                q_w, ok, pe, re, fr = _take_nearer(robot, (q_w, ok, pe, re, fr), cand, rows, prev, cfg, res.task)
                 retried[rows, w] = True
                 t_retry += time.perf_counter() - t0
-        q_out[:, w], success[:, w], pos_err[:, w], rot_err[:, w] = q_w, ok, pe, re
+        q_out[:, w], success[:, w], pos_err[:, w], rot_err[:, w], free_out[:, w] = q_w, ok, pe, re, fr
         lost = ~ok
         prev = q_w
     failed = torch.nonzero(~success)
@@ -293,11 +381,11 @@ def solve_path(
         recover_cfg = replace(
             cfg.solve, seeds_per_target=cfg.recovery_seeds, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters)
         )
-        res = solve(robot, poses64[k, w], recover_cfg, initial_q=near, generator=gen, **kind)
-        cand = (_unwrap(robot, res.q, near), res.success, res.pos_err, res.rot_err)
-        current = (q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w])
-        q_f, ok_f, pe_f, re_f = _take_nearer(robot, current, cand, torch.arange(len(k), device=dev), near, cfg, res.task)
-        q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w] = q_f, ok_f, pe_f, re_f
+        res, (q_r, ok_r, pe_r, re_r, fr_r) = solve_rows(k, poses64[k, w], recover_cfg, near)
+        cand = (_unwrap(robot, q_r, near), ok_r, pe_r, re_r, fr_r)
+        current = (q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w], free_out[k, w])
+        chosen = _take_nearer(robot, current, cand, torch.arange(len(k), device=dev), near, cfg, res.task)
+        q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w], free_out[k, w] = chosen
         retried[k, w] = True
         t_recover = time.perf_counter() - t0
     if bool(robot.continuous.any()):
@@ -305,9 +393,14 @@ def solve_path(
         task = frame_task(
             poses64.reshape(-1, 4, 4).cpu(), pos_weight=cfg.solve.pos_weight, rot_weight=cfg.solve.rot_weight, **kind
         )
-        v = robot.oracle.judge(q_out.reshape(-1, n).double().cpu().numpy(), task, cfg.solve.pos_tol,
-                               task.rot_tol(cfg.solve.rot_tol))
-        success = torch.as_tensor(v.success.reshape(K, W), device=dev)
+        q_flat = q_out.reshape(-1, n).double().cpu().numpy()
+        v = robot.oracle.judge(q_flat, task, cfg.solve.pos_tol, task.rot_tol(cfg.solve.rot_tol))
+        ok_flat = v.success
+        if coll is not None:
+            fr_flat, _ = robot.oracle.collisions(q_flat, coll.take(every.repeat_interleave(W)))
+            free_out = torch.as_tensor(fr_flat.reshape(K, W), device=dev)
+            ok_flat = ok_flat & fr_flat
+        success = torch.as_tensor(ok_flat.reshape(K, W), device=dev)
         pos_err = torch.as_tensor(v.pos_err.reshape(K, W), device=dev)
         rot_err = torch.as_tensor(v.rot_err.reshape(K, W), device=dev)
     step = torch.zeros(K, W, dtype=robot.dtype, device=dev)
@@ -327,29 +420,31 @@ def solve_path(
         near_singular=near_singular(robot, q_out),
         config=cfg,
         timings={"total": time.perf_counter() - t_start, "retry": t_retry, "recovery": t_recover},
+        collision_free=None if coll is None else free_out,
+        collision=None if coll is None else coll.task.describe(),
     )
 
 
 def _take_nearer(robot: Robot, current, candidate, rows: torch.Tensor, prev: torch.Tensor, cfg: PathConfig,
                  task: dict):
-    """``current`` = ``(q (N, dof), success, pos_err, rot_err)``, with its ``rows`` replaced by the
-    ``candidate`` (the same four for ``len(rows)``) where the candidate succeeds and ``current``
-    does not, where both succeed and it is nearer ``prev (N, dof)`` (largest joint change), or
-    where both fail and it scores better (``task``: the solves' ``IKResult.task``, whose kind decides
-    whether the rotation error counts)."""
-    q, ok, pe, re = (x.clone() for x in current)
-    q_c, ok_c, pe_c, re_c = candidate
+    """``current`` = ``(q (N, dof), success, pos_err, rot_err, collision_free)``, with its ``rows``
+    replaced by the ``candidate`` (the same five for ``len(rows)``) where the candidate succeeds and
+    ``current`` does not, where both succeed and it is nearer ``prev (N, dof)`` (largest joint
+    change), or where both fail and it scores better (``task``: the solves' ``IKResult.task``, whose
+    kind decides whether the rotation error counts; a colliding answer ranks after a clear one)."""
+    q, ok, pe, re, fr = (x.clone() for x in current)
+    q_c, ok_c, pe_c, re_c, fr_c = candidate
     d_now = joint_difference(robot, q[rows], prev[rows]).abs().amax(-1)
     d_c = joint_difference(robot, q_c, prev[rows]).abs().amax(-1)
     ok_now = ok[rows]
     rot_tol = None if task["rot_weight"] == 0 else cfg.solve.rot_tol
-    better_fail = tolerance_score(pe_c, re_c, cfg.solve.pos_tol, rot_tol) < tolerance_score(
-        pe[rows], re[rows], cfg.solve.pos_tol, rot_tol
-    )
+    s_c = tolerance_score(pe_c, re_c, cfg.solve.pos_tol, rot_tol)
+    s_now = tolerance_score(pe[rows], re[rows], cfg.solve.pos_tol, rot_tol)
+    better_fail = (fr_c & ~fr[rows]) | ((fr_c == fr[rows]) & (s_c < s_now))
     take = (ok_c & (~ok_now | (d_c < d_now))) | (~ok_c & ~ok_now & better_fail)
     r = rows[take]
-    q[r], ok[r], pe[r], re[r] = q_c[take], ok_c[take], pe_c[take], re_c[take]
-    return q, ok, pe, re
+    q[r], ok[r], pe[r], re[r], fr[r] = q_c[take], ok_c[take], pe_c[take], re_c[take], fr_c[take]
+    return q, ok, pe, re, fr
 
 
 def _unwrap(robot: Robot, q: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
@@ -377,13 +472,32 @@ def _posture_steps(
     return q
 
 
-def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen, kind: dict):
+def _deflect(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen, kind: dict,
+             ctask: CollisionTask):
+    """The batched LM from ``prev (n, dof)`` towards ``targets64 (n, 4, 4)`` with the collision task
+    ``ctask`` (``n`` rows) stacked under the frame task, then polished and judged by Pinocchio with
+    coal (:func:`batchik.solve.finish.polish_and_judge`). Returns ``q``, ``success``, ``pos_err``,
+    ``rot_err``, ``collision_free`` as :func:`_retry` does."""
+    task64 = frame_task(targets64, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind)
+    lm = lm_solve(robot, task64.to(robot.dtype), prev[:, None, :], cfg, gen, ctask)
+    q_new, v = polish_and_judge(robot, lm.q[:, 0], task64, cfg, collision=ctask)
+    dev = prev.device
+    return (_unwrap(robot, q_new.to(dev), prev), torch.as_tensor(v.success, device=dev),
+            torch.as_tensor(v.pos_err, device=dev), torch.as_tensor(v.rot_err, device=dev),
+            torch.as_tensor(v.collision_free, device=dev))
+
+
+def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen, kind: dict,
+           coll: tuple[dict, CollisionTask] | None = None):
     """Multi-start solves of ``targets64 (n, 4, 4)`` seeded with ``prev (n, dof)``; per row, the
     successful seed nearest ``prev`` (else the best one), polished and judged by Pinocchio.
+    ``coll``: the collision arguments of :func:`batchik.solve` for these ``n`` targets and their
+    collision task: every seed's success then includes coal's verdict, and so does the polished one's.
 
     Returns ``q (n, dof)`` (continuous joints unwrapped next to ``prev``), ``success``, ``pos_err``,
-    ``rot_err`` ``(n,)``."""
-    res = solve(robot, targets64, cfg, initial_q=prev, generator=gen, **kind)
+    ``rot_err``, ``collision_free`` ``(n,)``."""
+    args, ctask = ({}, None) if coll is None else coll
+    res = solve(robot, targets64, cfg, initial_q=prev, generator=gen, **kind, **args)
     cand = _unwrap(robot, res.all_q, prev[:, None, :])  # (n, S, dof)
     dist = joint_difference(robot, cand, prev[:, None, :]).abs().amax(-1)  # (n, S)
     dist = torch.where(res.all_success, dist, torch.full_like(dist, math.inf))
@@ -395,11 +509,17 @@ def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: Solve
     rows = torch.nonzero(~keep_best)[:, 0]
     q = _unwrap(robot, res.q, prev)
     ok, pe, re = res.success.clone(), res.pos_err.clone(), res.rot_err.clone()
+    fr = torch.ones_like(ok) if res.collision_free is None else res.collision_free.clone().to(ok.device)
     if len(rows):
         task = frame_task(targets64[rows], pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind)
-        q_new, v = polish_and_judge(robot, chosen[rows], task, cfg)
-        q[rows] = _unwrap(robot, q_new.to(q.device), prev[rows])
-        ok[rows] = torch.as_tensor(v.success, device=q.device)
-        pe[rows] = torch.as_tensor(v.pos_err, device=q.device)
-        re[rows] = torch.as_tensor(v.rot_err, device=q.device)
-    return q, ok, pe, re
+        q_new, v = polish_and_judge(robot, chosen[rows], task, cfg,
+                                    collision=None if ctask is None else ctask.take(rows))
+        # The polish may move a clear seed into contact: keep it only where it stays solved.
+        better = torch.as_tensor(v.success, device=q.device)
+        r = rows[better]
+        q[r] = _unwrap(robot, q_new.to(q.device)[better], prev[r])
+        ok[r] = True
+        pe[r] = torch.as_tensor(v.pos_err, device=q.device)[better]
+        re[r] = torch.as_tensor(v.rot_err, device=q.device)[better]
+        fr[r] = True
+    return q, ok, pe, re, fr

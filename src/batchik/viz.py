@@ -11,6 +11,7 @@ robot's chain (the other arm, a head, fingers) are drawn at Pinocchio's neutral 
 the oracle holds them.
 
 >>> viewer = batchik.viz.view(robot, res.q[:3], targets=T[:3], success=res.success[:3])
+>>> viewer.show_world(world)                  # obstacles (batchik.World), semi-transparent
 >>> viewer.save_html("scene.html")          # a standalone page, the scene embedded
 >>> viewer.notebook()                        # the same page inline in a Jupyter cell
 """
@@ -32,11 +33,12 @@ from .errors import InputError, InputTypeError
 from .robots import Robot
 
 __all__ = ["Viewer", "view", "visual_model", "screenshot", "find_browser", "SUCCESS_COLOR", "FAILURE_COLOR",
-           "TARGET_COLOR"]
+           "TARGET_COLOR", "OBSTACLE_COLOR"]
 
 SUCCESS_COLOR = 0x2CA02C  # targets judged solved
 FAILURE_COLOR = 0xD62728  # targets judged failed
 TARGET_COLOR = 0x1F77B4  # targets without a verdict
+OBSTACLE_COLOR = 0xFF7F0E  # world obstacles (drawn semi-transparent)
 
 _ROOT = "batchik"  # every node this module draws lives under this one
 
@@ -110,6 +112,7 @@ class Viewer:
         self._copies: list = []  # one Pinocchio MeshcatVisualizer per robot drawn
         self._q = np.zeros((0, robot.dof))
         self._target_points = np.zeros((0, 3))
+        self._obstacles: dict[str, np.ndarray] = {}
         self.visualizer = meshcat.Visualizer(zmq_url=zmq_url)  # prints the URL, as meshcat does
         self._owns_server = zmq_url is None
         self.visualizer[_ROOT].delete()
@@ -183,6 +186,65 @@ class Viewer:
         self._target_points = world[:, :3, 3]
         self._frame_camera()
         return self
+
+    def show_world(self, world, *, row: int | None = None, color: int = OBSTACLE_COLOR,
+                   opacity: float = 0.35) -> Viewer:
+        """Draw the obstacles of a world (:class:`batchik.World`, its dict or JSON file) as meshcat
+        spheres, boxes and capsules (a cylinder between two spheres, along the local z), placed at
+        ``oMbase @ pose`` like the targets, under ``batchik/world/<name>`` with the names of
+        :meth:`batchik.World.coal_objects` (``world_box_0``, ...). ``row``: which row of a per-row
+        world (one per target) to draw; a shared world has one. ``opacity`` in ``(0, 1]``: below 1
+        the robot stays visible through them. Replaces the obstacles drawn before.
+        """
+        import meshcat.geometry as mg
+
+        from .collision.world import check_world
+
+        world = check_world("world", world)
+        if world is None:
+            raise InputTypeError("world: expected a World, a dict, a list of dicts or a JSON path, got None")
+        if row is None:
+            if world.per_row:
+                raise InputError(f"row: the world has one row per target ({world.rows}); pass row= to say which to draw")
+            row = 0
+        row = check_int("row", row, low=0)
+        if row >= world.rows:
+            raise InputError(f"row: {row} out of range for a world of {world.rows} rows")
+        opacity = check_number("opacity", opacity, low=0, high=1, strict=True)
+        color = check_int("color", color, low=0)
+        material = mg.MeshLambertMaterial(color=color, opacity=float(opacity), transparent=bool(opacity < 1))
+        node = self.visualizer[f"{_ROOT}/world"]
+        node.delete()
+        oMbase = self.robot.oracle.oMbase.homogeneous
+        drawn = {}
+        for name, geom, placement in world.coal_objects(row):
+            T = oMbase @ placement.homogeneous
+            kind, j = name.split("_")[1], int(name.split("_")[2])
+            if kind == "sphere":
+                node[name].set_object(mg.Sphere(float(world.sphere_radii[row, j])), material)
+            elif kind == "box":
+                node[name].set_object(mg.Box([float(x) for x in world.box_sizes[row, j]]), material)
+            else:
+                radius, length = float(world.capsule_radii[row, j]), float(world.capsule_lengths[row, j])
+                # meshcat's cylinder stands along its local y: turn it onto the capsule's z
+                to_z = np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
+                node[name]["cylinder"].set_object(mg.Cylinder(length, radius), material)
+                node[name]["cylinder"].set_transform(to_z)
+                for end, z in (("end_a", -length / 2), ("end_b", length / 2)):
+                    node[name][end].set_object(mg.Sphere(radius), material)
+                    shift = np.eye(4)
+                    shift[2, 3] = z
+                    node[name][end].set_transform(shift)
+            node[name].set_transform(T)
+            drawn[name] = T
+        self._obstacles = drawn
+        return self
+
+    @property
+    def obstacles(self) -> dict[str, np.ndarray]:
+        """``{name: (4, 4) placement in Pinocchio's world frame}`` of the obstacles drawn by
+        :meth:`show_world` (``oMbase @ pose`` of each; a capsule's is its centre)."""
+        return {k: v.copy() for k, v in self._obstacles.items()}
 
     def animate(self, q_path, *, fps: float = 10.0, repetitions: int = 1, play: bool = True) -> Viewer:
         """Animate the first robot copy along ``q_path (T, dof)``, one configuration per frame.
@@ -298,9 +360,11 @@ class Viewer:
         return f"Viewer({self.robot.name!r}, robots={self.n_robots}, targets={len(self._target_points)}, url={self.url!r})"
 
 
-def view(robot: Robot, q=None, targets=None, success=None, *, zmq_url: str | None = None, **show) -> Viewer:
+def view(robot: Robot, q=None, targets=None, success=None, *, world=None, world_row: int | None = None,
+         zmq_url: str | None = None, **show) -> Viewer:
     """A :class:`Viewer` of ``robot`` at ``q (dof,)`` or ``(K, dof)`` (default: the middle of the
-    limits) with ``targets (B, 4, 4) | (B, 7)`` as markers coloured by ``success (B,)``.
+    limits) with ``targets (B, 4, 4) | (B, 7)`` as markers coloured by ``success (B,)`` and the
+    obstacles of ``world`` (:meth:`Viewer.show_world`; ``world_row`` picks a per-row world's row).
 
     ``show`` passes ``max_robots`` to :meth:`Viewer.show`.
     """
@@ -309,6 +373,8 @@ def view(robot: Robot, q=None, targets=None, success=None, *, zmq_url: str | Non
         viewer.show(robot.neutral() if q is None else q, **show)
         if targets is not None:
             viewer.show_targets(targets, success)
+        if world is not None:
+            viewer.show_world(world, row=world_row)
     except BaseException:
         viewer.close()
         raise
