@@ -14,8 +14,9 @@ pytest.importorskip("matplotlib")
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
-def test_there_are_the_three_notebooks():
-    assert [p.name for p in NOTEBOOKS] == ["01_quick_start.ipynb", "02_batch_evaluation.ipynb", "03_trajectory.ipynb"]
+def test_there_are_the_four_notebooks():
+    assert [p.name for p in NOTEBOOKS] == ["01_quick_start.ipynb", "02_batch_evaluation.ipynb", "03_trajectory.ipynb",
+                                           "04_cluttered_cell.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
