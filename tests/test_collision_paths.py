@@ -87,6 +87,9 @@ def test_a_per_path_world_is_each_paths_own():
     assert refs[1].collides(res.q[0]).all()  # path 0 was not pushed off path 1's obstacle
     torch.testing.assert_close(res.q[0], free.q[0])
     assert res.collision["world"][1] == batchik.World.from_dict(near).to_dict()
+    # with the null-space posture steps too (their start falls back to the clear previous waypoint)
+    pos = batchik.solve_path(r, wp[1:], q_start=ready, world=near, posture=r.neutral(), generator=0)
+    assert not (pos.success.numpy() & refs[1].collides(pos.q[0])).any() and pos.success_rate >= 0.9
 
 
 def test_collision_arguments_are_checked():
