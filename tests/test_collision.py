@@ -124,9 +124,9 @@ def _dense_rows(task, r, q):
     x = sphere_centers(segment_frames(r, q), g.segment, g.centers)
     d = torch.cdist(x, x) - g.radii[None, :, None] - g.radii[None, None, :]
     rows = []
-    for k in range(len(g.pair_a)):
-        v = g.pair_spheres[k][g.pair_valid[k]]
-        rows.append((-d[:, v[:, 0], v[:, 1]]).clamp_min(0).amax(-1))
+    for la, lb in zip(g.pair_a.tolist(), g.pair_b.tolist()):
+        va, vb = g.link_spheres[la][g.link_valid[la]], g.link_spheres[lb][g.link_valid[lb]]
+        rows.append((-d[:, va][:, :, vb]).clamp_min(0).flatten(1).amax(-1))
     dw, _ = world_distances(x, g.radii, task.obstacles, task.world_row)
     for li in range(len(g.link_segment)):
         v = g.link_spheres[li][g.link_valid[li]]

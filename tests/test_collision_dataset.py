@@ -193,9 +193,10 @@ def test_the_dataset_command_takes_the_collision_flags(tmp_path):
 
 
 def test_a_scene_where_nothing_is_clear_is_an_error_naming_the_margin(tmp_path):
-    # The cell's floor is 5 mm below the Panda's base link: with a 1 cm margin every configuration collides.
+    # A sphere around the Panda's first moving link: with a 1 cm margin every configuration collides.
+    walled = {"spheres": [{"center": [0.0, 0.0, 0.333], "radius": 0.12}]}
     with pytest.raises(batchik.DatasetError, match="margin 0.01 m"):
-        batchik.generate_dataset("panda", 5, tmp_path / "x", **{**SMALL, "margin": 0.01})
+        batchik.generate_dataset("panda", 5, tmp_path / "x", **{**SMALL, "world": walled, "margin": 0.01})
 
 
 def test_ray_workers_get_the_collision_settings_and_write_the_local_dataset(cell, tmp_path):

@@ -18,7 +18,6 @@ from scipy.spatial import cKDTree
 
 from batchik.collision.spheres import SphereFit, fit_geometry, fit_spheres, geometry_mesh
 from batchik.errors import InputError, InputTypeError, RobotError
-from batchik.viz import _package_dirs
 
 from .conftest import robot
 
@@ -28,8 +27,7 @@ EPS = 1e-9  # [m] float64 round-off allowed in containment
 @functools.lru_cache(maxsize=None)
 def collision_objects(name: str) -> dict[str, pin.GeometryObject]:
     r = robot(name)
-    g = pin.buildGeomFromUrdfString(r.oracle.model, r.urdf_xml, pin.GeometryType.COLLISION,
-                                    package_dirs=_package_dirs(r))
+    g = r.oracle.geometry_model("collision")
     return {go.name: go for go in g.geometryObjects}
 
 

@@ -137,10 +137,14 @@ def lm_solve(
         return _lm_solve(robot, task, q0, config, generator, collision, verify)
 
 
-def evaluate_tasks(robot: Robot, task: FrameTask, collision: CollisionTask | None, q: torch.Tensor):
+def evaluate_tasks(
+    robot: Robot, task: FrameTask, collision: CollisionTask | None, q: torch.Tensor, use: torch.Tensor | None = None
+):
     """Both tasks at ``q (N, dof)`` from one pass over the chain: residual ``(N, m)`` and Jacobian
     ``(N, m, dof)`` stacked, the frame errors ``pos_err``, ``rot_err`` ``(N,)``, the cost ``|e|^2``
-    (the collision part over every pair, see ``CollisionTask``) and the collision depth ``(N,)``."""
+    (the collision part over every pair, see ``CollisionTask``) and the collision depth ``(N,)``.
+    ``use (N,)`` bool: problems whose collision rows count (the others get zero rows; their depth is
+    still measured)."""
     if collision is None:
         e, J, pe, re = evaluate_frame_task(robot, task, q)
         return e, J, pe, re, (e * e).sum(-1), torch.zeros_like(pe)
@@ -148,10 +152,11 @@ def evaluate_tasks(robot: Robot, task: FrameTask, collision: CollisionTask | Non
     R, p, J_ee = end_frame(robot, frames)
     e, J, pe, re = task.evaluate(R, p, J_ee)
     c = collision.evaluate(robot, frames)
-    return (
-        torch.cat([e, c.residual], dim=1), torch.cat([J, c.jacobian], dim=1), pe, re,
-        (e * e).sum(-1) + c.cost, c.depth,
-    )
+    res, jac, cost = c.residual, c.jacobian, c.cost
+    if use is not None:
+        w = use.to(res.dtype)
+        res, jac, cost = res * w[:, None], jac * w[:, None, None], cost * w
+    return torch.cat([e, res], dim=1), torch.cat([J, jac], dim=1), pe, re, (e * e).sum(-1) + cost, c.depth
 
 
 def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision: CollisionTask | None,
@@ -191,6 +196,11 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
     age = torch.zeros(N, dtype=torch.long, device=device)  # iterations since the seed was drawn
     orig = torch.ones(N, dtype=torch.bool, device=device)  # still the slot's own seed, not a restart
     e, J, pe, re, cost, depth = evaluate_tasks(robot, rows, crows, q)
+    # Problems whose collision rows count. The spheres cover the meshes with room to spare, so the
+    # frame task and the spheres can disagree where the meshes are clear: a problem that stalls with
+    # its spheres in contact finishes on the frame task alone, and the meshes decide (``verify``).
+    use = torch.ones(N, dtype=torch.bool, device=device)
+    m_frame = e.shape[1] - (0 if collision is None else collision.residual_rows)
 
     def fresh(targets: FrameTask, ctargets: CollisionTask | None):
         """New random seeds for ``targets`` and their residuals: q, e, J, pos_err, rot_err, cost, depth."""
@@ -221,6 +231,15 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~torch.isfinite(cost))
         if cfg.restarts:
             stalled |= ~conv & (age >= cfg.attempt_iters)
+        if verify is not None:
+            release = stalled & use & (depth > 0) & torch.isfinite(cost)
+            if bool(release.any()):
+                r = torch.nonzero(release)[:, 0]
+                use[r] = False
+                e[r, m_frame:], J[r, m_frame:] = 0.0, 0.0
+                cost[r] = (e[r] * e[r]).sum(-1)
+                lam[r], patience[r], age[r] = cfg.init_damping, 0, 0
+                stalled &= ~release
         last = it == cfg.max_iters
         stop = conv | stalled | last
         if cfg.stop_when_solved:
@@ -231,7 +250,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         if restart is not None and bool(restart.any()):
             r = torch.nonzero(restart)[:, 0]
             q[r], e[r], J[r], pe[r], re[r], cost[r], depth[r] = fresh(rows.take(r), None if crows is None else crows.take(r))
-            lam[r], patience[r], age[r], orig[r] = cfg.init_damping, 0, 0, False
+            lam[r], patience[r], age[r], orig[r], use[r] = cfg.init_damping, 0, 0, False, True
             stop &= ~restart
         if last:
             break
@@ -239,9 +258,9 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         if not bool(keep.all()):
             idx, tgt, q, rows = idx[keep], tgt[keep], q[keep], rows.take(keep)
             crows = None if crows is None else crows.take(keep)
-            lam, patience, age, orig, e, J, pe, re, cost, depth = (
+            lam, patience, age, orig, e, J, pe, re, cost, depth, use = (
                 lam[keep], patience[keep], age[keep], orig[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep],
-                depth[keep],
+                depth[keep], use[keep],
             )
         if idx.numel() == 0:
             break
@@ -259,6 +278,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
             rows = rows.cat(new_rows)
             crows = None if crows is None else crows.cat(new_crows)
             depth = torch.cat([depth, depth_n])
+            use = torch.cat([use, use.new_ones(k)])
             lam = torch.cat([lam, torch.full((k,), cfg.init_damping, dtype=dtype, device=device)])
             patience, age = torch.cat([patience, patience.new_zeros(k)]), torch.cat([age, age.new_zeros(k)])
             orig = torch.cat([orig, orig.new_zeros(k)])
@@ -274,7 +294,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         big = dq.abs().amax(-1, keepdim=True)
         dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
         q_t = torch.minimum(torch.maximum(q + dq, lo), hi)
-        e_t, J_t, pe_t, re_t, cost_t, depth_t = evaluate_tasks(robot, rows, crows, q_t)
+        e_t, J_t, pe_t, re_t, cost_t, depth_t = evaluate_tasks(robot, rows, crows, q_t, use)
 
         accept = cost_t < cost
         progress = accept & (cost - cost_t > 1e-3 * cost)

@@ -122,6 +122,11 @@ class CollisionTask:
         g = self.geometry
         return int(g.pair_a.numel()) + int(g.link_segment.numel()) * M
 
+    @property
+    def residual_rows(self) -> int:
+        """Width ``m`` of :attr:`CollisionEvaluation.residual`."""
+        return min(_MAX_ROWS, self.n_rows)
+
     # ----- what the solvers use --------------------------------------------------------------
     def evaluate(self, robot, frames: SegmentFrames, jacobian: bool = True) -> CollisionEvaluation:
         """The task at the configurations whose segment frames are ``frames`` (``N`` = ``rows``).
@@ -148,18 +153,20 @@ class CollisionTask:
             gap = (bc[:, g.pair_a] - bc[:, g.pair_b]).norm(dim=-1) - g.link_radius[g.pair_a] - g.link_radius[g.pair_b]
             pn, pl = torch.nonzero(gap < 0, as_tuple=True)  # (A,) problem, link pair
             if pn.numel():
-                ia, ib = g.pair_spheres[pl, :, 0], g.pair_spheres[pl, :, 1]  # (A, Pmax)
-                diff = x[pn[:, None], ia] - x[pn[:, None], ib]
-                dist = diff.norm(dim=-1)
-                d = torch.where(g.pair_valid[pl], dist - g.radii[ia] - g.radii[ib], torch.inf)
-                h, arg = (-d).clamp_min(0.0).max(dim=-1)
+                sa, sb = g.link_spheres[g.pair_a[pl]], g.link_spheres[g.pair_b[pl]]  # (A, Kmax)
+                xa, xb = x[pn[:, None], sa], x[pn[:, None], sb]
+                ra, rb = g.link_radii[g.pair_a[pl]], g.link_radii[g.pair_b[pl]]  # padding: far away
+                d = torch.cdist(xa, xb, compute_mode="donot_use_mm_for_euclid_dist") - (ra[:, :, None] + rb[:, None, :])
+                d_min, arg = d.flatten(1).min(dim=-1)  # the deepest sphere pair
+                h = (-d_min).clamp_min(0.0)
                 h_rows = h_rows.index_put((pn, pl), h)
                 if jacobian:
-                    sel = arg[:, None]
-                    row_a[pn, pl] = ia.gather(1, sel)[:, 0]
-                    row_b[pn, pl] = ib.gather(1, sel)[:, 0]
-                    dsel = diff.gather(1, sel[..., None].expand(-1, 1, 3))[:, 0]
-                    row_g[pn, pl] = dsel / dist.gather(1, sel).clamp_min(1e-12)  # dd/dx_a
+                    kmax = sa.shape[1]
+                    a = sa.gather(1, (arg // kmax)[:, None])[:, 0]
+                    b = sb.gather(1, (arg % kmax)[:, None])[:, 0]
+                    row_a[pn, pl], row_b[pn, pl] = a, b
+                    diff = x[pn, a] - x[pn, b]
+                    row_g[pn, pl] = diff / diff.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # dd/dx_a
         if M:
             gap_w, _ = world_distances(bc, g.link_radius, self.obstacles, self.world_row, with_grad=False)
             near = (gap_w < self.margin) & g.link_moves[:, None]
@@ -213,13 +220,13 @@ class SphereGeometry:
         link_segment: ``(L,)`` long, sorted; ``link_center (L, 3)`` [m] and ``link_radius (L,)``
             [m]: every link's bounding sphere (it holds all of the link's spheres).
         link_spheres: ``(L, Kmax)`` long sphere indices of every link, ``link_valid (L, Kmax)``
-            bool (False: padding).
+            bool (False: padding), ``link_radii (L, Kmax)`` their radii [m] (padding: ``-1e6``, so
+            that a padded sphere is never near anything).
         link_moves: ``(L,)`` bool, a variable moves the link; the others (the base and what is
             rigid with it) are not checked against the world here: no step can change their contact,
             which the oracle still judges on the meshes.
         pair_a, pair_b: ``(Lp,)`` long link indices of the checked link pairs (empty without
-            self-collision); ``pair_spheres (Lp, Pmax, 2)`` long their sphere pairs,
-            ``pair_valid (Lp, Pmax)`` bool.
+            self-collision).
     """
 
     segment: torch.Tensor
@@ -230,11 +237,10 @@ class SphereGeometry:
     link_radius: torch.Tensor
     link_spheres: torch.Tensor
     link_valid: torch.Tensor
+    link_radii: torch.Tensor
     link_moves: torch.Tensor
     pair_a: torch.Tensor
     pair_b: torch.Tensor
-    pair_spheres: torch.Tensor
-    pair_valid: torch.Tensor
 
     def to(self, dtype: torch.dtype, device: torch.device) -> SphereGeometry:
         return SphereGeometry(
@@ -271,22 +277,15 @@ class SphereGeometry:
             link_radius[li] = (np.linalg.norm(cen[m] - c, axis=1) + rad[m]).max()
         index = {name: new_link[i] for i, name in enumerate(model.links)}
         pairs = [(index[a], index[b]) for a, b in model.link_pairs if a in index and b in index] if self_collision else []
-        pmax = max([len(members[a]) * len(members[b]) for a, b in pairs], default=1)
-        pair_spheres = np.zeros((len(pairs), pmax, 2), dtype=np.int64)
-        pair_valid = np.zeros((len(pairs), pmax), dtype=bool)
-        for k, (a, b) in enumerate(pairs):
-            ia, ib = np.repeat(members[a], len(members[b])), np.tile(members[b], len(members[a]))
-            pair_spheres[k, : len(ia), 0], pair_spheres[k, : len(ia), 1] = ia, ib
-            pair_valid[k, : len(ia)] = True
         t = torch.as_tensor
         return cls(
             segment=t(seg), centers=t(cen), radii=t(rad),
             link_segment=t(link_seg[link_order]), link_center=t(link_center), link_radius=t(link_radius),
             link_spheres=t(link_spheres), link_valid=t(link_valid),
+            link_radii=t(np.where(link_valid, rad[link_spheres], -1e6)),
             link_moves=t(np.array([bool(movable[:k].any()) for k in link_seg[link_order]], dtype=bool)),
             pair_a=t(np.array([a for a, _ in pairs], dtype=np.int64)),
             pair_b=t(np.array([b for _, b in pairs], dtype=np.int64)),
-            pair_spheres=t(pair_spheres), pair_valid=t(pair_valid),
         )
 
 
