@@ -8,7 +8,6 @@ import pinocchio as pin
 import pytest
 import torch
 
-import batchik
 from batchik.kinematics import end_frame, fk_and_jacobian, point_jacobians, segment_frames
 
 from .conftest import robot
@@ -68,7 +67,6 @@ def test_point_jacobian_of_a_link_origin_is_pinocchios_frame_jacobian():
     r = robot("panda")
     o = r.oracle
     q = r.sample(4, generator=4)
-    f = segment_frames(r, q)
     k = 4  # the child link of the 4th chain joint: panda_link4, its frame at joint 4's origin
     link = o.model.frames[o.model.getFrameId("panda_link4")]
     for b in range(len(q)):

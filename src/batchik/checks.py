@@ -51,7 +51,7 @@ def check_number(
 ) -> float:
     """``value`` as a float: a real number (not a bool), finite unless ``finite=False``, with
     ``value >= low`` (``> low`` when ``strict``) and ``value <= high`` where those are given."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    ok = is_real(value)
     if ok:
         v = float(value)
         ok = not math.isnan(v) and (math.isfinite(v) or not finite)
@@ -65,14 +65,24 @@ def check_number(
             want += f" {'>' if strict else '>='} {low:g}"
         if high is not None:
             want += f"{' and' if low is not None else ''} <= {high:g}"
-        err = InputTypeError if not isinstance(value, numbers.Real) or isinstance(value, bool) else InputError
+        err = InputTypeError if not is_real(value) else InputError
         raise err(f"{name}: expected {want}, got {_show(value)}", argument=name)
     return v
 
 
+def is_real(value: object) -> bool:
+    """A real number that is not a bool (Python's ``True`` is an int): the one test of it."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def is_integer(value: object) -> bool:
+    """An integer (Python or numpy) that is not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 def check_int(name: str, value: object, *, low: int | None = None, high: int | None = None) -> int:
     """``value`` as an int (Python or numpy integer, not a bool) within ``[low, high]``."""
-    if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+    if not is_integer(value):
         raise InputTypeError(f"{name}: expected an int, got {_show(value)}", argument=name)
     v = int(value)
     if (low is not None and v < low) or (high is not None and v > high):

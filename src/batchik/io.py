@@ -1,7 +1,9 @@
-"""Reading user files: one ``.npy`` loader for the library and the command line."""
+"""Reading user files: one ``.npy`` loader for the library and the command line, and the file digest
+that caches and manifests key on."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -9,7 +11,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["load_npy"]
+__all__ = ["load_npy", "file_sha256"]
 
 
 def load_npy(path: str | os.PathLike, name: str) -> np.ndarray:
@@ -37,3 +39,12 @@ def load_npy(path: str | os.PathLike, name: str) -> np.ndarray:
     if not np.issubdtype(a.dtype, np.number):
         raise InputError(f"{name}: {str(p)!r} holds {a.dtype} values, expected numbers")
     return a
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 hex digest of the file ``path``'s bytes, read in blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

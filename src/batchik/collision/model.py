@@ -41,6 +41,7 @@ import torch
 
 from ..checks import check_number
 from ..errors import InputError, InputTypeError
+from ..io import file_sha256
 from ..registry import bundled_srdf
 from .spheres import fit_spheres, geometry_mesh
 
@@ -134,7 +135,7 @@ def collision_model(robot, srdf: str | Path | None | bool = None, tolerance: flo
     elif srdf is None:
         srdf_path = bundled_srdf(robot.name, robot.urdf_path)
     else:
-        if isinstance(srdf, bool) or not isinstance(srdf, (str, os.PathLike)):
+        if srdf is True or not isinstance(srdf, (str, os.PathLike)):
             raise InputTypeError(f"srdf: expected a path to an SRDF file, got {type(srdf).__name__}", argument="srdf")
         srdf_path = Path(srdf).expanduser()
         if not srdf_path.is_file():
@@ -286,13 +287,6 @@ def _srdf_disabled(srdf: Path) -> set[tuple[str, str]]:
     return out
 
 
-def _file_digest(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        h.update(f.read())
-    return h.hexdigest()
-
-
 def _cached_fits(robot, gmodel, tolerance: float) -> dict:
     """Sphere fits ``{geometry index: (centers (k, 3) in the geometry's frame, radii (k,))}`` and
     ``"overshoot": [per geometry]``, from the disk cache when the URDF and its meshes are unchanged."""
@@ -300,7 +294,7 @@ def _cached_fits(robot, gmodel, tolerance: float) -> dict:
     for g in gmodel.geometryObjects:
         h.update(f"{g.name} {list(g.meshScale)} ".encode())
         if g.meshPath and os.path.isfile(g.meshPath):
-            h.update(_file_digest(g.meshPath).encode())
+            h.update(file_sha256(g.meshPath).encode())
     key = h.hexdigest()[:32]
     path = cache_dir() / "spheres" / f"{robot.name}-{key}.json"
     if path.is_file():

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import math
-import numbers
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..checks import _show
+from ..checks import _show, check_bool, check_int, is_integer, is_real
 from ..errors import InputError, InputTypeError, StorageError, close_names
 
 __all__ = ["World", "WorldTensors", "check_world", "QUAT_TOL"]
@@ -152,8 +151,7 @@ class World:
         if R == 0:
             raise InputError("world: expected at least one row, got R = 0", argument="world")
         per_row = R > 1 if self.per_row is None else self.per_row
-        if not isinstance(per_row, (bool, np.bool_)):
-            raise InputTypeError(f"per_row: expected True, False or None, got {_show(per_row)}", argument="per_row")
+        per_row = check_bool("per_row", per_row)
         if not per_row and R != 1:
             raise InputError(f"per_row: a shared world has one row, got R = {R}; pass per_row=True", argument="per_row")
         arrays = {n: None if v is None else np.broadcast_to(v[0], (R,) + v[0].shape[1:]) for n, v in arrays.items()}
@@ -311,7 +309,7 @@ class World:
         R = self.rows
         if isinstance(index, torch.Tensor):
             index = index.detach().cpu().numpy()
-        if isinstance(index, numbers.Integral) and not isinstance(index, bool):
+        if is_integer(index):
             i = int(index)
             if not -R <= i < R:
                 raise InputError(f"index: row {i} out of range for a world of {R} rows", argument="index")
@@ -449,9 +447,7 @@ class World:
         return World(**arrays, per_row=self.per_row) if changed else self
 
     def _row_index(self, row: object) -> int:
-        if not isinstance(row, numbers.Integral) or isinstance(row, bool):
-            raise InputTypeError(f"row: expected an int, got {_show(row)}", argument="row")
-        row = int(row)
+        row = check_int("row", row)
         if row < 0 or (self.per_row and row >= self.rows):
             raise InputError(f"row: {row} out of range for a world of {self.rows} rows", argument="row")
         return row if self.per_row else 0
@@ -675,7 +671,7 @@ def _value(at: str, v: object, key: str, argument: str):
     """One field of an obstacle: its numbers checked (count, finite, sign, unit quaternion)."""
     n = {"center": 3, "pose": 7, "size": 3}.get(key)
     if n is None:  # radius, length: one number
-        if not _is_real(v):
+        if not is_real(v):
             raise InputTypeError(f"{at}: expected a number [m], got {_show(v)}", argument=argument)
         x = float(v)
         if not math.isfinite(x):
@@ -685,7 +681,7 @@ def _value(at: str, v: object, key: str, argument: str):
                              argument=argument)
         return x
     what = {"center": "[x, y, z]", "pose": "[x, y, z, qx, qy, qz, qw]", "size": "[sx, sy, sz] (full edges)"}[key]
-    if not isinstance(v, (list, tuple)) or not all(_is_real(x) for x in v):
+    if not isinstance(v, (list, tuple)) or not all(is_real(x) for x in v):
         raise InputTypeError(f"{at}: expected a list of {n} numbers {what}, got {_show_list(v)}", argument=argument)
     if len(v) != n:
         raise InputError(f"{at}: expected {n} numbers {what}, got {len(v)}: {_show_list(v)}", argument=argument)
@@ -705,8 +701,6 @@ def _value(at: str, v: object, key: str, argument: str):
     return x
 
 
-def _is_real(x: object) -> bool:
-    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 def _show_list(v: object) -> str:

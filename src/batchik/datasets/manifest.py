@@ -23,7 +23,6 @@ folder) raises :class:`~batchik.errors.StorageError` naming the file, and leaves
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 from dataclasses import dataclass, field, replace
@@ -34,6 +33,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ..errors import DatasetError, StorageError
+from ..io import file_sha256
 from .settings import DatasetSettings, canonical_json
 
 __all__ = ["Manifest", "ShardRecord", "MANIFEST", "DATA", "OLD_MANIFEST", "is_legacy", "manifest_path", "shard_file",
@@ -111,14 +111,6 @@ def shard_file(index: int, legacy: bool = False) -> str:
 def is_legacy(directory: str | Path) -> bool:
     """Whether ``directory`` holds a dataset of the layout before ``data/`` (``manifest.json``)."""
     return (Path(directory) / OLD_MANIFEST).is_file() and not (Path(directory) / MANIFEST).is_file()
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def manifest_path(directory: str | Path) -> Path | None:
