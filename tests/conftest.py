@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import functools
+import os
+import tempfile
 
 import pytest
 import torch
 
-import batchik
+# Sphere fits (batchik.collision) are cached on disk: the tests keep theirs in a folder of their own
+# (shared with the processes they start), not in the user's ~/.cache. Set BATCHIK_CACHE_DIR to reuse one.
+os.environ.setdefault("BATCHIK_CACHE_DIR", tempfile.mkdtemp(prefix="batchik-test-cache-"))
+
+import batchik  # noqa: E402
 
 ALL_ROBOTS = list(batchik.BUNDLED_ROBOTS)
 

@@ -5,6 +5,8 @@ acceptance of issue 12 (every claimed success collision-free on the real meshes)
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from functools import lru_cache
 from pathlib import Path
 
@@ -187,24 +189,39 @@ def test_oracle_collisions_agree_with_an_independent_judge(margin):
 
 
 # ----- acceptance ----------------------------------------------------------------------------------------
-@pytest.mark.parametrize(
-    "name,scene_name",
-    [("panda", None), ("panda", "panda_cell"), ("ur5", "ur5_cell")],
-    ids=["panda-self", "panda-cell", "ur5-cell"],
-)
-def test_acceptance_collision_free_targets_are_solved_without_a_false_claim(name, scene_name):
-    q_true, T = free_targets(name, scene_name, 300)
-    r32 = batchik.load_robot(name)
-    world = None if scene_name is None else World.from_json(SCENES / f"{scene_name}.json")
-    res = batchik.solve(r32, T.float(), self_collision=True, world=world, srdf=srdf_path(name), generator=1)
-    ref = reference(name, scene_name)
-    collides = ref.collides(res.q.double().numpy())
-    success = res.success.numpy()
+def _check_acceptance(name, scene_name, q, success, collision_free, pos_err, rot_err):
+    r = robot(name)
+    collides = reference(name, scene_name).collides(q)
     assert not (success & collides).any(), "a claimed success collides on the real meshes"
-    np.testing.assert_array_equal(res.collision_free.numpy(), ~collides)
-    assert success.mean() >= 0.99, res.summary()
-    assert bool(res.within_limits[res.success].all())
-    assert (res.pos_err[res.success] <= 1e-5).all() and (res.rot_err[res.success] <= 1e-4).all()
+    np.testing.assert_array_equal(collision_free, ~collides)
+    assert success.mean() >= 0.99, f"{100 * success.mean():.1f}% solved"
+    assert bool(r.within_limits(torch.as_tensor(q)[torch.as_tensor(success)]).all())
+    assert (pos_err[success] <= 1e-5).all() and (rot_err[success] <= 1e-4).all()
+
+
+def test_acceptance_panda_self_collision_from_the_command_line(tmp_path):
+    """``batchik solve --self-collision --srdf ...`` on 300 Panda targets from collision-free configurations."""
+    _, T = free_targets("panda", None, 300)
+    np.save(tmp_path / "T.npy", T.numpy())
+    out = subprocess.run(
+        [sys.executable, "-m", "batchik.cli", "solve", "--robot", "panda", "--targets", str(tmp_path / "T.npy"),
+         "--out", str(tmp_path / "S.npz"), "--self-collision", "--srdf", str(srdf_path("panda"))],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert out.returncode == 0, out.stderr
+    S = np.load(tmp_path / "S.npz")
+    _check_acceptance("panda", None, S["q"].astype(np.float64), S["success"], S["collision_free"], S["pos_err"],
+                      S["rot_err"])
+
+
+@pytest.mark.parametrize("name,scene_name", [("panda", "panda_cell"), ("ur5", "ur5_cell")], ids=["panda-cell", "ur5-cell"])
+def test_acceptance_collision_free_targets_are_solved_without_a_false_claim(name, scene_name):
+    """300 targets each: the Panda among boxes, spheres and a capsule; the UR5 with a floor, a wall and a sphere."""
+    _, T = free_targets(name, scene_name, 300)
+    res = batchik.solve(batchik.load_robot(name), T.float(), self_collision=True,
+                        world=World.from_json(SCENES / f"{scene_name}.json"), srdf=srdf_path(name), generator=1)
+    _check_acceptance(name, scene_name, res.q.double().numpy(), res.success.numpy(), res.collision_free.numpy(),
+                      res.pos_err.numpy(), res.rot_err.numpy())
 
 
 def test_without_collision_checking_answers_collide_and_with_it_none_does():
