@@ -47,6 +47,12 @@ __all__ = [
     "UnsolvedTargetWarning",
 ]
 
+_SECOND_PASS_ITERS = 60
+"""Iteration budget of the collision-aware second pass: its targets that are solved at all are
+almost all solved within 30 iterations (UR5 in a cell, 531 of 10,000 targets), and the last few
+would otherwise keep the hard-tail machinery running at the collision task's cost."""
+
+
 def solve(
     robot: Robot,
     targets: torch.Tensor | np.ndarray,
@@ -165,13 +171,11 @@ def solve(
     poses = poses64.to(robot.dtype)
     task = task64.to(robot.dtype)
     seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size)
-    if collision is not None:
-        seeds = _clear_drawn_seeds(robot, collision, seeds, initial_q, config, gen)
 
+    # First pass: the frame task alone (most answers are clear); coal judges each target's candidates
+    # best first until one is clear.
     lm, seed_cost = _iterate(robot, task, seeds, config, gen, None)
     from_seed = lm.from_seed
-    if collision is not None:  # candidates whose spheres are clear are judged first
-        lm = replace(lm, depth=_depth(robot, collision, lm.q))
     t_iter = time.perf_counter()
     result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
 
@@ -189,7 +193,8 @@ def solve(
         def clear_on_meshes(rows: torch.Tensor, q: torch.Tensor) -> np.ndarray:
             return robot.oracle.collisions(q.double().cpu().numpy(), coll2.take(rows))[0]
 
-        lm2, cost2 = _iterate(robot, task.take(failed), q2.reshape(len(failed), S, -1), config, gen, coll2,
+        config2 = replace(config, max_iters=min(config.max_iters, _SECOND_PASS_ITERS))
+        lm2, cost2 = _iterate(robot, task.take(failed), q2.reshape(len(failed), S, -1), config2, gen, coll2,
                               clear_on_meshes)
         t2_iter = time.perf_counter()
         sub = _finish(robot, task64.take(failed.cpu()), lm2, config, t2, t2_iter, cost2, collision.take(failed),
@@ -274,20 +279,6 @@ def _merge_rows(result: IKResult, rows: torch.Tensor, sub: IKResult, extra_itera
     timings = {**t, "iterate": t["iterate"] + extra_iterate, "refine": t["refine"] + ts["refine"],
                "judge": t["judge"] + ts["judge"]}
     return replace(result, **out, iterations=iterations, timings=timings)
-
-
-def _clear_drawn_seeds(robot, collision, seeds: torch.Tensor, initial_q, cfg: SolveConfig, gen) -> torch.Tensor:
-    """``seeds (B, S, dof)`` with the drawn ones (after the user's) whose spheres collide redrawn
-    (uniformly) where a clear draw is found (:func:`batchik.solve.lm.prefer_clear`)."""
-    B, S, dof = seeds.shape
-    n_user = 0 if initial_q is None else (1 if initial_q.ndim == 2 else int(initial_q.shape[1]))
-    n_user = min(n_user, S)
-    if n_user == S:
-        return seeds
-    drawn = seeds[:, n_user:].reshape(-1, dof).clone()
-    rows = collision.take(torch.arange(B, device=robot.device).repeat_interleave(S - n_user))
-    drawn = prefer_clear(robot, rows, drawn, lambda k: random_seeds(robot, k, "uniform", gen))
-    return torch.cat([seeds[:, :n_user], drawn.reshape(B, S - n_user, dof)], dim=1)
 
 
 def _finish(

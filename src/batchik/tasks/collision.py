@@ -155,8 +155,7 @@ class CollisionTask:
             if pn.numel():
                 sa, sb = g.link_spheres[g.pair_a[pl]], g.link_spheres[g.pair_b[pl]]  # (A, Kmax)
                 xa, xb = x[pn[:, None], sa], x[pn[:, None], sb]
-                ra, rb = g.link_radii[g.pair_a[pl]], g.link_radii[g.pair_b[pl]]  # padding: far away
-                d = torch.cdist(xa, xb, compute_mode="donot_use_mm_for_euclid_dist") - (ra[:, :, None] + rb[:, None, :])
+                d = torch.cdist(xa, xb, compute_mode="donot_use_mm_for_euclid_dist") - g.pair_radii[pl]
                 d_min, arg = d.flatten(1).min(dim=-1)  # the deepest sphere pair
                 h = (-d_min).clamp_min(0.0)
                 h_rows = h_rows.index_put((pn, pl), h)
@@ -226,7 +225,8 @@ class SphereGeometry:
             rigid with it) are not checked against the world here: no step can change their contact,
             which the oracle still judges on the meshes.
         pair_a, pair_b: ``(Lp,)`` long link indices of the checked link pairs (empty without
-            self-collision).
+            self-collision); ``pair_radii (Lp, Kmax, Kmax)`` [m] the sums of their spheres' radii
+            (padding: ``-2e6``).
     """
 
     segment: torch.Tensor
@@ -241,6 +241,7 @@ class SphereGeometry:
     link_moves: torch.Tensor
     pair_a: torch.Tensor
     pair_b: torch.Tensor
+    pair_radii: torch.Tensor
 
     def to(self, dtype: torch.dtype, device: torch.device) -> SphereGeometry:
         return SphereGeometry(
@@ -277,15 +278,18 @@ class SphereGeometry:
             link_radius[li] = (np.linalg.norm(cen[m] - c, axis=1) + rad[m]).max()
         index = {name: new_link[i] for i, name in enumerate(model.links)}
         pairs = [(index[a], index[b]) for a, b in model.link_pairs if a in index and b in index] if self_collision else []
+        link_r = np.where(link_valid, rad[link_spheres], -1e6)
         t = torch.as_tensor
         return cls(
             segment=t(seg), centers=t(cen), radii=t(rad),
             link_segment=t(link_seg[link_order]), link_center=t(link_center), link_radius=t(link_radius),
             link_spheres=t(link_spheres), link_valid=t(link_valid),
-            link_radii=t(np.where(link_valid, rad[link_spheres], -1e6)),
+            link_radii=t(link_r),
             link_moves=t(np.array([bool(movable[:k].any()) for k in link_seg[link_order]], dtype=bool)),
             pair_a=t(np.array([a for a, _ in pairs], dtype=np.int64)),
             pair_b=t(np.array([b for _, b in pairs], dtype=np.int64)),
+            pair_radii=t(np.stack([link_r[a][:, None] + link_r[b][None, :] for a, b in pairs])
+                         if pairs else np.zeros((0, kmax, kmax))),
         )
 
 
