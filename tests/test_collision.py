@@ -272,11 +272,30 @@ def test_min_distance_when_asked():
 
 def test_the_autograd_solver_takes_the_collision_cost():
     _, T = free_targets("panda", "panda_cell", 40, seed=51)
+    T = torch.cat([T, T[:1]])
+    T[-1, :3, 3] = torch.tensor([3.0, 0.0, 0.5], dtype=T.dtype)  # out of reach: it goes to the second pass
     res = batchik.solve(batchik.load_robot("panda"), T.float(), method="autograd", self_collision=True,
                         world=scene("panda_cell"), generator=6)
     collides = reference("panda", "panda_cell").collides(res.q.double().numpy())
     assert not (collides & res.success.numpy()).any()
-    assert res.success.double().mean() >= 0.9
+    assert not bool(res.success[-1]) and res.success[:-1].double().mean() >= 0.9
+
+
+def test_the_collision_loss_gradient_is_the_derivative_of_the_cost():
+    r = robot("panda")
+    task = collision_task(r, 64, self_collision=True, world=World.from_dict(scene("panda_cell")))
+    q = r.sample(64, generator=17)
+    depth = task.evaluate(r, segment_frames(r, q), jacobian=False).depth
+    q, task = q[depth > 0][:8], task.take(torch.nonzero(depth > 0)[:8, 0])
+    assert len(q) == 8
+    q = q.requires_grad_(True)
+    task.loss(r, segment_frames(r, q)).sum().backward()
+    h = 1e-7
+    eye = torch.eye(r.dof, dtype=torch.float64)
+    fd = torch.stack([
+        (task.loss(r, segment_frames(r, q.detach() + h * eye[j])) - task.loss(r, segment_frames(r, q.detach() - h * eye[j])))
+        / (2 * h) for j in range(r.dof)], dim=-1)
+    torch.testing.assert_close(q.grad, fd, atol=1e-6, rtol=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -288,6 +307,8 @@ def test_the_autograd_solver_takes_the_collision_cost():
         ({"self_collision": "yes"}, "self_collision"),
         ({"world": {"spheres": [{"center": [0, 0, 1], "radius": -1}]}}, "world"),
         ({"world": [{"spheres": []}, {"spheres": []}, {"spheres": []}]}, "world"),  # 3 rows for 2 targets
+        ({"self_collision": True, "margin": 0.01}, "margin"),  # a clearance from obstacles: needs a world
+        ({"min_distance": True}, "min_distance"),  # nothing to measure
     ],
 )
 def test_bad_collision_arguments_name_themselves(kwargs, argument):

@@ -15,7 +15,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from batchik.collision.distance import (
-    self_distances,
     sphere_box_distance,
     sphere_capsule_distance,
     sphere_sphere_distance,
@@ -288,33 +287,6 @@ def test_world_distances_errors():
         world_distances(c, torch.ones(3, dtype=F64), wp.tensors())
     with pytest.raises(InputError, match=r"^row: expected shape \(2,\), got \(3,\)"):
         world_distances(c, torch.ones(3, dtype=F64), wp.tensors(), torch.zeros(3, dtype=torch.long))
-
-
-# -- self_distances -------------------------------------------------------------------------------
-
-
-def test_self_distances():
-    gen = torch.Generator().manual_seed(1)
-    c = torch.randn(2, 4, 6, 3, generator=gen, dtype=F64)
-    r = torch.rand(6, generator=gen, dtype=F64) * 0.2
-    pi, pj = torch.tensor([0, 0, 1, 2, 5]), torch.tensor([1, 3, 4, 5, 3])
-    d, g = self_distances(c, r, pi, pj)
-    dr, gr = sphere_sphere_distance(c[..., pi, :], r[pi], c[..., pj, :], r[pj])
-    assert d.shape == (2, 4, 5) and g.shape == (2, 4, 5, 3)
-    assert torch.allclose(d, dr) and torch.allclose(g, gr)
-    for k, (i, j) in enumerate(zip(pi.tolist(), pj.tolist())):
-        assert d[0, 0, k].item() == pytest.approx(coal_distance(coal.Sphere(float(r[i])), at(c[0, 0, i].numpy()),
-                                                                coal.Sphere(float(r[j])), at(c[0, 0, j].numpy())))
-    # grad_i is dd/dc_i and dd/dc_j = -grad_i
-    dc = torch.zeros_like(c)
-    dc[..., 3, 1] = 1e-6  # sphere 3 is pair 1's j and pair 4's j
-    fd = (self_distances(c + dc, r, pi, pj)[0] - self_distances(c - dc, r, pi, pj)[0]) / 2e-6
-    assert torch.allclose(fd[..., 1], -g[..., 1, 1], atol=1e-7) and torch.allclose(fd[..., 4], -g[..., 4, 1], atol=1e-7)
-    same = torch.zeros(1, 2, 3, dtype=F64)
-    d0, g0 = self_distances(same, torch.tensor([0.1, 0.2], dtype=F64), torch.tensor([0]), torch.tensor([1]))
-    assert d0.item() == pytest.approx(-0.3) and torch.equal(g0[0, 0], torch.tensor([1.0, 0.0, 0.0], dtype=F64))
-    with pytest.raises(InputError, match=r"^pair_i, pair_j: expected two \(P,\) index tensors"):
-        self_distances(c, r, pi, pj[:2])
 
 
 # -- World: forms, rows, coal objects ---------------------------------------------------------------

@@ -20,6 +20,9 @@ from .errors import InputError, InputTypeError
 
 __all__ = [
     "check_number",
+    "show_value",
+    "is_real",
+    "is_integer",
     "check_int",
     "check_bool",
     "check_choice",
@@ -66,7 +69,7 @@ def check_number(
         if high is not None:
             want += f"{' and' if low is not None else ''} <= {high:g}"
         err = InputTypeError if not is_real(value) else InputError
-        raise err(f"{name}: expected {want}, got {_show(value)}", argument=name)
+        raise err(f"{name}: expected {want}, got {show_value(value)}", argument=name)
     return v
 
 
@@ -83,7 +86,7 @@ def is_integer(value: object) -> bool:
 def check_int(name: str, value: object, *, low: int | None = None, high: int | None = None) -> int:
     """``value`` as an int (Python or numpy integer, not a bool) within ``[low, high]``."""
     if not is_integer(value):
-        raise InputTypeError(f"{name}: expected an int, got {_show(value)}", argument=name)
+        raise InputTypeError(f"{name}: expected an int, got {show_value(value)}", argument=name)
     v = int(value)
     if (low is not None and v < low) or (high is not None and v > high):
         rng = f">= {low}" if high is None else f"<= {high}" if low is None else f"in [{low}, {high}]"
@@ -95,7 +98,7 @@ def check_bool(name: str, value: object) -> bool:
     """``value`` if it is a bool (or numpy bool); strings and numbers are refused."""
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
-    raise InputTypeError(f"{name}: expected True or False, got {_show(value)}", argument=name)
+    raise InputTypeError(f"{name}: expected True or False, got {show_value(value)}", argument=name)
 
 
 def check_choice(name: str, value: object, choices: Iterable[str]) -> str:
@@ -103,7 +106,7 @@ def check_choice(name: str, value: object, choices: Iterable[str]) -> str:
     choices = tuple(choices)
     if not isinstance(value, str) or value not in choices:
         listed = ", ".join(repr(c) for c in choices)
-        raise InputError(f"{name}: expected one of {listed}, got {_show(value)}", argument=name)
+        raise InputError(f"{name}: expected one of {listed}, got {show_value(value)}", argument=name)
     return value
 
 
@@ -112,7 +115,7 @@ def check_device(name: str, device: object) -> torch.device:
     ``torch.device`` with its index filled in (``"cuda"`` -> ``cuda:0``). The one device check:
     ``"device: 'mps' is not a usable torch device here (...)"``, one short line."""
     if not isinstance(device, (str, torch.device)):
-        raise InputTypeError(f"{name}: expected a torch device or its name (str), got {_show(device)}", argument=name)
+        raise InputTypeError(f"{name}: expected a torch device or its name (str), got {show_value(device)}", argument=name)
     try:
         dev = torch.device(device)
         if dev.type not in _DEVICE_TYPES:
@@ -124,7 +127,7 @@ def check_device(name: str, device: object) -> torch.device:
         return torch.empty(0, device=dev).device
     except (RuntimeError, AssertionError, TypeError, ValueError, NotImplementedError) as exc:
         raise InputTypeError(
-            f"{name}: {_show(device)} is not a usable torch device here ({_short(exc)})", argument=name
+            f"{name}: {show_value(device)} is not a usable torch device here ({_short(exc)})", argument=name
         ) from exc
 
 
@@ -139,10 +142,10 @@ def check_seed(name: str, value: object) -> int:
     """``value`` as an int seed a ``torch.Generator`` takes: an int (not a bool) of 64 bits,
     ``-2**63 <= seed < 2**64``."""
     if not isinstance(value, numbers.Integral) or isinstance(value, bool):
-        raise InputTypeError(f"{name}: expected an int seed, got {_show(value)}", argument=name)
+        raise InputTypeError(f"{name}: expected an int seed, got {show_value(value)}", argument=name)
     v = int(value)
     if not SEED_MIN <= v <= SEED_MAX:
-        raise InputError(f"{name}: expected a 64-bit seed, -2**63 <= seed < 2**64, got {_show(v)}", argument=name)
+        raise InputError(f"{name}: expected a 64-bit seed, -2**63 <= seed < 2**64, got {show_value(v)}", argument=name)
     return v
 
 
@@ -161,7 +164,7 @@ def check_generator(name: str, generator: object, device: torch.device) -> torch
         return generator
     if not isinstance(generator, numbers.Integral) or isinstance(generator, bool):
         raise InputTypeError(
-            f"{name}: expected a torch.Generator, an int seed or None, got {_show(generator)}", argument=name
+            f"{name}: expected a torch.Generator, an int seed or None, got {show_value(generator)}", argument=name
         )
     g = torch.Generator(device=device)
     g.manual_seed(check_seed(name, generator))
@@ -176,10 +179,10 @@ def check_robot_name(name: str, value: object) -> str:
     if isinstance(value, os.PathLike):
         value = os.fspath(value)
     if not isinstance(value, str):
-        raise InputTypeError(f"{name}: expected a robot name or a URDF path, got {_show(value)}", argument=name)
+        raise InputTypeError(f"{name}: expected a robot name or a URDF path, got {show_value(value)}", argument=name)
     if not value or len(value) > MAX_ROBOT_NAME or "\0" in value:
         why = "empty" if not value else "a NUL character" if "\0" in value else f"over {MAX_ROBOT_NAME} characters"
-        raise InputError(f"{name}: expected a robot name or a URDF path, got {_show(value)} ({why})", argument=name)
+        raise InputError(f"{name}: expected a robot name or a URDF path, got {show_value(value)} ({why})", argument=name)
     return value
 
 
@@ -236,7 +239,7 @@ def check_q(name: str, q: object, robot) -> torch.Tensor:
             t = torch.as_tensor(q)
         except (TypeError, ValueError, RuntimeError) as exc:
             raise InputTypeError(
-                f"{name}: expected a tensor or array of shape (..., {robot.dof}), got {_show(q)}", argument=name
+                f"{name}: expected a tensor or array of shape (..., {robot.dof}), got {show_value(q)}", argument=name
             ) from exc
     if not t.is_floating_point():
         raise InputTypeError(f"{name}: expected a floating-point tensor or array, got dtype {t.dtype}", argument=name)
@@ -253,7 +256,7 @@ def _shape_of(name: str, value: object) -> tuple[int, ...]:
     try:
         return tuple(np.shape(value))
     except (TypeError, ValueError) as exc:  # ragged lists
-        raise InputTypeError(f"{name}: expected a tensor or array of poses, got {_show(value)}", argument=name) from exc
+        raise InputTypeError(f"{name}: expected a tensor or array of poses, got {show_value(value)}", argument=name) from exc
 
 
 def _short(exc: BaseException, limit: int = 120) -> str:
@@ -263,7 +266,7 @@ def _short(exc: BaseException, limit: int = 120) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _show(value: object) -> str:
+def show_value(value: object) -> str:
     """A short description of ``value`` for messages (long strings are cut, never echoed whole)."""
     if isinstance(value, (str, bytes)):
         text = repr(value)

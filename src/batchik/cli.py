@@ -113,7 +113,7 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--srdf", default=None, help="SRDF of the self-collision pairs to skip (default: the one "
                         "example-robot-data ships for a bundled robot, else chosen automatically); needs --self-collision")
         sp.add_argument("--margin", type=float, default=None,
-                        help="clearance required from the robot itself and the world [m] (default 0)")
+                        help="clearance required from the world's obstacles [m] (default 0; needs --world)")
         if distances:
             sp.add_argument("--min-distance", action="store_true",
                             help="also report the smallest distance over the checked pairs [m] (coal; slower)")
@@ -232,22 +232,15 @@ def _collision(args) -> dict:
     """The collision checks asked for: ``self_collision``, ``world`` (a :class:`batchik.World`,
     read and checked here, before the robot loads), ``margin``, ``srdf`` keyword arguments
     (``{}`` when none), and ``min_distance`` where the command has the flag."""
-    from .checks import check_number
-    from .collision import check_world
+    from .tasks.collision import check_collision_arguments
 
-    checks = args.self_collision or args.world is not None
-    if args.srdf is not None and not args.self_collision:
-        raise _CliError("--srdf: given without --self-collision (it only names self-collision pairs)")
-    if args.margin is not None:
-        check_number("margin", args.margin, low=0.0, high=1.0)
-        if not checks:
-            raise _CliError("--margin: given without --self-collision or --world (nothing to keep clear of)")
-    if getattr(args, "min_distance", False) and not checks:
-        raise _CliError("--min-distance: given without --self-collision or --world (no pairs to measure)")
-    if not checks:
+    checked = check_collision_arguments(
+        args.self_collision, args.world, 0.0 if args.margin is None else args.margin, args.srdf,
+        getattr(args, "min_distance", False),
+    )
+    if checked is None:
         return {}
-    out = {"self_collision": bool(args.self_collision), "world": check_world("world", args.world),
-           "margin": 0.0 if args.margin is None else float(args.margin), "srdf": args.srdf}
+    out = checked.solve_kwargs()
     if getattr(args, "min_distance", False):
         out["min_distance"] = True
     return out
@@ -512,7 +505,7 @@ def _print_collision_model(robot, collision: dict) -> None:
           f"(tolerance {d['tolerance']:g} m, overshoot {d['overshoot']:.4f} m), srdf {d['srdf'] or 'none (automatic)'}")
     print("  spheres    " + ", ".join(f"{link} {n}" for link, n in d["spheres_per_link"].items()))
     if d["skipped_links"]:
-        print("  no geometry " + ", ".join(d["skipped_links"]))
+        print("  not in the spheres (moved by an off-chain variable; the oracle checks them) " + ", ".join(d["skipped_links"]))
     if collision["self_collision"]:
         print(f"  checked    {len(d['pairs_checked'])} link pairs: "
               + ", ".join(f"{a}-{b}" for a, b in d["pairs_checked"]))

@@ -140,11 +140,16 @@ class Oracle:
         """The collision model with the task's pairs: the checked link pairs' geometry pairs (with
         self-collision) and every robot geometry that a variable moves against every obstacle of
         world row ``row``,
-        coal's security margin set to the task's margin. Built once per task and row."""
+        coal's security margin set to the task's margin. Built once per model, world and row."""
         cache = self.__dict__.setdefault("_collision_cache", {})
-        key = (id(task.model), id(task.world), task.self_collision, task.margin, row)
-        if key in cache:
-            return cache[key][1]
+        key = (id(task.model), id(task.world), task.self_collision, task.margin)
+        if key not in cache:
+            if len(cache) >= 4:  # a few tasks at a time: the oldest goes
+                cache.pop(next(iter(cache)))
+            cache[key] = {"kept": (task.model, task.world), "rows": {}}  # kept: their ids stay unique
+        rows = cache[key]["rows"]
+        if row in rows:
+            return rows[row]
         gm = self.geometry_model("collision").copy()
         n_robot = gm.ngeoms
         if task.self_collision:
@@ -165,9 +170,7 @@ class Oracle:
         gd = gm.createData()
         for k, req in enumerate(gd.collisionRequests):  # the margin is a clearance from obstacles
             req.security_margin = task.margin if k >= n_self else 0.0
-        if len(cache) > 64:  # per-row worlds: keep the memory bounded
-            cache.clear()
-        cache[key] = (task, (gm, gd))  # the task is kept so that its id stays unique while cached
+        rows[row] = (gm, gd)  # one per world row (the robot's meshes are shared, not copied)
         return gm, gd
 
     def collisions(self, q: np.ndarray, task, distances: bool = False) -> tuple[np.ndarray, np.ndarray | None]:

@@ -39,18 +39,18 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import torch
 
-from .checks import check_bool, check_int, check_number, check_poses
-from .collision.world import World, check_world
+from .checks import check_int, check_number, check_poses
+from .collision.world import World
 from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
 from .kinematics import check_q, segment_frames
 from .lie import se3_interpolate
 from .robots import Robot, joint_difference, make_generator
 from .solve import SolveConfig, solve
-from .solve.finish import polish_and_judge
+from .solve.finish import mesh_check, polish_and_judge
 from .solve.lm import lm_solve
 from .tasks import frame_task, tolerance_score
-from .tasks.collision import CollisionTask, collision_task
+from .tasks.collision import CollisionTask, check_collision_arguments, collision_task
 from .velocity import _control
 
 __all__ = ["PathConfig", "PathResult", "solve_path", "interpolate_path"]
@@ -225,19 +225,8 @@ class _PathCollision:
 
 
 def _check_collision(robot: Robot, K: int, self_collision, world, margin, srdf) -> _PathCollision | None:
-    self_collision = check_bool("self_collision", self_collision)
-    margin = check_number("margin", margin, low=0.0, high=1.0)
-    world = check_world("world", world)
-    if srdf is not None and not self_collision:
-        raise InputError("srdf: given without self_collision=True (it only names self-collision pairs)",
-                         argument="srdf")
-    if world is not None and world.per_row and world.rows != K:
-        raise InputError(
-            f"world: {world.rows} rows of obstacles for {K} paths; give one world for every path, or one per "
-            "path (K rows: every waypoint of a path shares its path's row)", argument="world")
-    if not self_collision and world is None:
-        return None
-    return _PathCollision(robot, K, self_collision, world, margin, srdf)
+    checked = check_collision_arguments(self_collision, world, margin, srdf, rows=K, rows_are="paths")
+    return None if checked is None else _PathCollision(robot, K, **checked.solve_kwargs())
 
 
 def solve_path(
@@ -479,7 +468,7 @@ def _deflect(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: Sol
     coal (:func:`batchik.solve.finish.polish_and_judge`). Returns ``q``, ``success``, ``pos_err``,
     ``rot_err``, ``collision_free`` as :func:`_retry` does."""
     task64 = frame_task(targets64, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind)
-    lm = lm_solve(robot, task64.to(robot.dtype), prev[:, None, :], cfg, gen, ctask)
+    lm = lm_solve(robot, task64.to(robot.dtype), prev[:, None, :], cfg, gen, ctask, mesh_check(robot, ctask))
     q_new, v = polish_and_judge(robot, lm.q[:, 0], task64, cfg, collision=ctask)
     dev = prev.device
     return (_unwrap(robot, q_new.to(dev), prev), torch.as_tensor(v.success, device=dev),

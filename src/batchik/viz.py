@@ -202,14 +202,16 @@ class Viewer:
 
         world = check_world("world", world)
         if world is None:
-            raise InputTypeError("world: expected a World, a dict, a list of dicts or a JSON path, got None")
+            raise InputTypeError("world: expected a World, a dict, a list of dicts or a JSON path, got None",
+                                 argument="world")
         if row is None:
             if world.per_row:
-                raise InputError(f"row: the world has one row per target ({world.rows}); pass row= to say which to draw")
+                raise InputError(f"row: the world has one row per target ({world.rows}); pass row= to say which to draw",
+                                 argument="row")
             row = 0
         row = check_int("row", row, low=0)
         if row >= world.rows:
-            raise InputError(f"row: {row} out of range for a world of {world.rows} rows")
+            raise InputError(f"row: {row} out of range for a world of {world.rows} rows", argument="row")
         opacity = check_number("opacity", opacity, low=0, high=1, strict=True)
         color = check_int("color", color, low=0)
         material = mg.MeshLambertMaterial(color=color, opacity=float(opacity), transparent=bool(opacity < 1))

@@ -13,7 +13,6 @@ The solver's collision task is :mod:`batchik.tasks.collision`; the judge on the 
 """
 
 from .distance import (
-    self_distances,
     sphere_box_distance,
     sphere_capsule_distance,
     sphere_sphere_distance,
@@ -38,5 +37,4 @@ __all__ = [
     "sphere_box_distance",
     "sphere_capsule_distance",
     "world_distances",
-    "self_distances",
 ]

@@ -31,7 +31,6 @@ __all__ = [
     "sphere_box_distance",
     "sphere_capsule_distance",
     "world_distances",
-    "self_distances",
 ]
 
 
@@ -222,52 +221,6 @@ def _world_block(c, rad, world: WorldTensors, r, G, rr, d_out, g_out) -> None:
         sign = torch.where(pl.gather(1, axis[:, None]) >= 0, 1.0, -1.0).to(e.dtype)  # (S, 1)
         B = world.back_map[0][axis, :, m] if r is None else world.back_map[r[nk // K], axis, :, m]  # (S, 3)
         g_out.view(-1, 3)[inside] = sign * B
-
-
-def self_distances(
-    centers: torch.Tensor, radii: torch.Tensor, pair_i: torch.Tensor, pair_j: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Signed distances of robot sphere pairs ``(pair_i[p], pair_j[p])``.
-
-    Args:
-        centers: ``(N, K, 3)`` [m] (any leading shape ``(*B, K, 3)``).
-        radii: ``(K,)`` [m].
-        pair_i, pair_j: ``(P,)`` long sphere indices in ``[0, K)``.
-
-    Returns:
-        ``d (N, P)`` [m] and ``grad_i (N, P, 3)`` = ``dd/dcenters[:, pair_i]``
-        (``dd/dcenters[:, pair_j] = -grad_i``; coincident centres give ``+x``).
-    """
-    if centers.ndim < 2 or centers.shape[-1] != 3:
-        raise InputError(f"centers: expected shape (N, K, 3), got {tuple(centers.shape)}", argument="centers")
-    if pair_i.shape != pair_j.shape or pair_i.ndim != 1:
-        raise InputError(
-            f"pair_i, pair_j: expected two (P,) index tensors, got {tuple(pair_i.shape)} and {tuple(pair_j.shape)}",
-            argument="pair_i",
-        )
-    lead, K, P = centers.shape[:-2], centers.shape[-2], pair_i.shape[0]
-    c = centers.reshape(-1, K, 3).transpose(1, 2)  # (N, 3, K)
-    N = c.shape[0]
-    rad = torch.as_tensor(radii, dtype=centers.dtype, device=centers.device)
-    rsum = rad[..., pair_i] + rad[..., pair_j]  # (P,) or (*B, P)
-    d = centers.new_empty(N, P)
-    grad = centers.new_empty(N, P, 3)
-    step = N if centers.device.type != "cpu" else max(1, _CPU_BLOCK // (3 * max(P, 1)))
-    for a in range(0, N, step):
-        b = min(N, a + step)
-        cb = c[a:b]
-        v = cb.index_select(2, pair_i).sub_(cb.index_select(2, pair_j))  # (n, 3, P)
-        n = v[:, 0] * v[:, 0]
-        n.addcmul_(v[:, 1], v[:, 1]).addcmul_(v[:, 2], v[:, 2]).sqrt_()  # (n, P)
-        torch.sub(n, rsum if rsum.ndim <= 1 else rsum.reshape(N, P)[a:b], out=d[a:b])
-        zero = n == 0
-        v.div_(n.clamp_min_(torch.finfo(v.dtype).tiny).unsqueeze(1))
-        v[:, 0] += zero  # coincident centres: +x
-        grad[a:b] = v.transpose(1, 2)
-    return d.reshape(*lead, P), grad.reshape(*lead, P, 3)
-
-
-# -- helpers ----------------------------------------------------------------------------------------
 
 
 def _unit(v: torch.Tensor, n: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:

@@ -5,9 +5,10 @@ geometry, each attached to a segment of the chain, and the link pairs that are c
 >>> model = collision_model(robot, srdf="my_arm.srdf")  # or given
 
 Spheres are fitted (:func:`batchik.collision.spheres.fit_spheres`) to every collision geometry
-object of Pinocchio's ``GeometryModel`` of the URDF, so that their union contains the geometry and
-reaches at most ``tolerance`` beyond it: a configuration whose spheres are clear is clear on the
-real meshes. The fits are cached on disk, keyed by a hash of the URDF text and its mesh files
+object of Pinocchio's ``GeometryModel`` of the URDF, so that their union contains the geometry: a
+configuration whose spheres are clear is clear on the real meshes. They reach at most ``tolerance``
+beyond it where 32 spheres per geometry allow, else as little as they can (``overshoot``, the
+achieved bound: 2 cm for the Panda, 3 cm for the UR5 at ``tolerance=0.01``). The fits are cached on disk, keyed by a hash of the URDF text and its mesh files
 (``$BATCHIK_CACHE_DIR``, default ``~/.cache/batchik``).
 
 Segments (see :class:`batchik.kinematics.SegmentFrames`): a link belongs to the segment of the last
@@ -65,7 +66,6 @@ class CollisionModel:
         link_pairs: ``(link_a, link_b)`` pairs checked for self-collision (names).
         excluded: read-only ``{(link_a, link_b): reason}`` of the pairs not checked (see the module
             docstring), ``link_a < link_b``.
-        pair_i, pair_j: ``(P,)`` sphere indices of the sphere pairs of ``link_pairs``.
         skipped: links with geometry left out of the spheres (moved by an off-chain variable).
         geometry_links: ``(G,)`` the link of every geometry object of the oracle's collision model.
         geometry_moves: ``(G,)`` bool, a variable moves the geometry object. Those that none moves
@@ -83,8 +83,6 @@ class CollisionModel:
     radii: np.ndarray
     link_pairs: tuple[tuple[str, str], ...]
     excluded: Mapping[tuple[str, str], str]
-    pair_i: np.ndarray
-    pair_j: np.ndarray
     skipped: tuple[str, ...]
     geometry_links: tuple[str, ...]
     geometry_moves: tuple[bool, ...]
@@ -225,15 +223,6 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
         excluded.update(_auto_excluded(robot, gmodel, geometry_links, candidates))
     link_pairs = tuple(p for p in candidates if p not in excluded)
 
-    # Sphere pairs of the checked link pairs (links without spheres are the oracle's alone).
-    pi, pj = [], []
-    index = {link: i for i, link in enumerate(links)}
-    for a, b in link_pairs:
-        if a in index and b in index:
-            ia = np.nonzero(sphere_link == index[a])[0]
-            ib = np.nonzero(sphere_link == index[b])[0]
-            pi.append(np.repeat(ia, len(ib)))
-            pj.append(np.tile(ib, len(ia)))
     return CollisionModel(
         links=tuple(links),
         sphere_link=sphere_link,
@@ -242,8 +231,6 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
         radii=radii,
         link_pairs=link_pairs,
         excluded=MappingProxyType(excluded),
-        pair_i=np.concatenate(pi) if pi else np.zeros(0, dtype=np.int64),
-        pair_j=np.concatenate(pj) if pj else np.zeros(0, dtype=np.int64),
         skipped=tuple(sorted(skipped)),
         geometry_links=geometry_links,
         geometry_moves=tuple(k is None or bool(movable[:k].any()) for k in segment_of_geom),

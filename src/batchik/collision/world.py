@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..checks import _show, check_bool, check_int, is_integer, is_real
+from ..checks import show_value, check_bool, check_int, is_integer, is_real
 from ..errors import InputError, InputTypeError, StorageError, close_names
 
 __all__ = ["World", "WorldTensors", "check_world", "QUAT_TOL"]
@@ -212,13 +212,13 @@ class World:
             for i, s in enumerate(spec):
                 if not isinstance(s, dict):
                     raise InputTypeError(
-                        f"{name}: [{i}]: expected a dict with keys 'spheres', 'boxes', 'capsules', got {_show(s)}",
+                        f"{name}: [{i}]: expected a dict with keys 'spheres', 'boxes', 'capsules', got {show_value(s)}",
                         argument=name,
                     )
                 rows.append(_row_from_dict(s, f"{name}: [{i}]", argument=name))
             return cls.stack(rows)
         raise InputTypeError(
-            f"{name}: expected a dict with keys 'spheres', 'boxes', 'capsules' or a list of them, got {_show(spec)}",
+            f"{name}: expected a dict with keys 'spheres', 'boxes', 'capsules' or a list of them, got {show_value(spec)}",
             argument=name,
         )
 
@@ -248,7 +248,7 @@ class World:
         worlds = list(worlds) if isinstance(worlds, (list, tuple)) else worlds
         if not isinstance(worlds, list) or not all(isinstance(w, World) for w in worlds):
             bad = worlds if not isinstance(worlds, list) else next(w for w in worlds if not isinstance(w, World))
-            raise InputTypeError(f"worlds: expected a list of World, got {_show(bad)}", argument="worlds")
+            raise InputTypeError(f"worlds: expected a list of World, got {show_value(bad)}", argument="worlds")
         if not worlds:
             raise InputError("worlds: expected at least one World, got []", argument="worlds")
         fields = {}
@@ -321,14 +321,14 @@ class World:
             try:
                 idx = np.asarray(index)
             except (TypeError, ValueError) as exc:
-                raise InputTypeError(f"index: expected an int, a slice, ints or a bool mask, got {_show(index)}",
+                raise InputTypeError(f"index: expected an int, a slice, ints or a bool mask, got {show_value(index)}",
                                      argument="index") from exc
             if idx.dtype == np.bool_:
                 if idx.shape != (R,):
                     raise InputError(f"index: a bool mask of shape ({R},) is wanted, got {idx.shape}", argument="index")
                 idx = np.nonzero(idx)[0]
             elif idx.ndim != 1 or not (np.issubdtype(idx.dtype, np.integer) or idx.size == 0):
-                raise InputTypeError(f"index: expected an int, a slice, ints or a bool mask, got {_show(index)}",
+                raise InputTypeError(f"index: expected an int, a slice, ints or a bool mask, got {show_value(index)}",
                                      argument="index")
             idx = idx.astype(np.int64)
             if idx.size and (idx.min() < -R or idx.max() >= R):
@@ -403,7 +403,7 @@ class World:
         """The torch form for :func:`~batchik.collision.distance.world_distances` (cached per
         dtype and device: the world is immutable)."""
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise InputTypeError(f"dtype: expected a floating-point torch dtype, got {_show(dtype)}", argument="dtype")
+            raise InputTypeError(f"dtype: expected a floating-point torch dtype, got {show_value(dtype)}", argument="dtype")
         dev = torch.empty(0, device=device).device
         key = (dtype, str(dev))
         if key not in self._tensor_cache:
@@ -520,7 +520,7 @@ def check_world(name: str, world: object) -> World | None:
     if isinstance(world, (dict, list, tuple)):
         return World.from_dict(world, name=name)
     raise InputTypeError(
-        f"{name}: expected a World, a dict, a list of dicts, a JSON path or None, got {_show(world)}", argument=name
+        f"{name}: expected a World, a dict, a list of dicts, a JSON path or None, got {show_value(world)}", argument=name
     )
 
 
@@ -537,7 +537,7 @@ def _as_array(name: str, value: object, tail: tuple[int, ...]) -> tuple[np.ndarr
     try:
         a = np.asarray(value)
     except (TypeError, ValueError) as exc:
-        raise InputTypeError(f"{name}: expected an array, got {_show(value)}", argument=name) from exc
+        raise InputTypeError(f"{name}: expected an array, got {show_value(value)}", argument=name) from exc
     if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
         raise InputTypeError(f"{name}: expected a real array, got dtype {a.dtype}", argument=name)
     a = a.astype(np.float64)
@@ -632,13 +632,13 @@ def _row_from_dict(spec: dict, where: str, argument: str | None = None) -> World
     for kind in _KINDS:
         items = spec.get(kind, [])
         if not isinstance(items, (list, tuple)):
-            raise InputTypeError(f"{where}: {kind}: expected a list of dicts, got {_show(items)}", argument=argument)
+            raise InputTypeError(f"{where}: {kind}: expected a list of dicts, got {show_value(items)}", argument=argument)
         parsed = []
         for i, item in enumerate(items):
             at = f"{where}: {kind}[{i}]"
             if not isinstance(item, dict):
                 keys = ", ".join(repr(k) for k in _KEYS[kind])
-                raise InputTypeError(f"{at}: expected a dict with keys {keys}, got {_show(item)}", argument=argument)
+                raise InputTypeError(f"{at}: expected a dict with keys {keys}, got {show_value(item)}", argument=argument)
             for k in item:
                 if k not in _KEYS[kind]:
                     raise InputError(_unknown(at, k, _KEYS[kind]), argument=argument)
@@ -672,7 +672,7 @@ def _value(at: str, v: object, key: str, argument: str):
     n = {"center": 3, "pose": 7, "size": 3}.get(key)
     if n is None:  # radius, length: one number
         if not is_real(v):
-            raise InputTypeError(f"{at}: expected a number [m], got {_show(v)}", argument=argument)
+            raise InputTypeError(f"{at}: expected a number [m], got {show_value(v)}", argument=argument)
         x = float(v)
         if not math.isfinite(x):
             raise InputError(f"{at}: expected a finite number [m], got {x}", argument=argument)
@@ -705,6 +705,6 @@ def _value(at: str, v: object, key: str, argument: str):
 
 def _show_list(v: object) -> str:
     if isinstance(v, (list, tuple)):
-        text = json.dumps(v, default=lambda o: _show(o))
+        text = json.dumps(v, default=lambda o: show_value(o))
         return text if len(text) <= 80 else text[:60] + f"... ({len(v)} items)"
-    return _show(v)
+    return show_value(v)

@@ -12,7 +12,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from ..checks import SEED_MAX, check_bool, check_choice, check_int, check_number, check_poses
+from ..checks import SEED_MAX, check_choice, check_int, check_number, check_poses
 from ..errors import DatasetError, InputError, InputTypeError, StorageError
 from ..io import load_npy
 from ..lie import matrix_to_pose7
@@ -232,24 +232,16 @@ def _collision_settings(robot: Robot, self_collision, world, margin, srdf) -> di
     world for every target, an SRDF only with self-collision, a margin in [0, 1] m only with
     something to keep it from. The collision model is built once (its sphere fit cached on disk
     for the workers)."""
-    from ..collision import check_world
-    from ..tasks.collision import collision_task
+    from ..tasks.collision import check_collision_arguments, collision_task
 
-    self_collision = check_bool("self_collision", self_collision)
-    margin = check_number("margin", margin, low=0.0, high=1.0)
-    w = check_world("world", world)
+    checked = check_collision_arguments(self_collision, world, margin, srdf)
+    if checked is None:
+        return {}
+    self_collision, w, margin = checked.self_collision, checked.world, checked.margin
     if w is not None and w.per_row:
         raise InputError(
             f"world: a per-row world ({w.rows} rows) is not supported in datasets: give one world for every "
             "target (per-row worlds are for batchik.solve)", argument="world")
-    if srdf is not None and not self_collision:
-        raise InputError("srdf: given without self_collision=True (it only names self-collision pairs)",
-                         argument="srdf")
-    if not self_collision and w is None:
-        if margin:
-            raise InputError(f"margin: {margin:g} m given without self_collision or a world (nothing to keep "
-                             "clear of)", argument="margin")
-        return {}
     srdf_path = None
     if srdf is not None:
         if not isinstance(srdf, (str, os.PathLike)):

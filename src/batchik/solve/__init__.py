@@ -8,10 +8,10 @@ from dataclasses import fields, replace
 import numpy as np
 import torch
 
-from ..checks import check_bool, check_number, check_poses
-from ..collision.world import World, check_world
+from ..checks import check_poses
+from ..collision.world import World
 from ..diagnostics import near_singular
-from ..errors import InputError, InputTypeError
+from ..errors import InputTypeError
 from ..kinematics import segment_frames
 from ..robots import Robot, make_generator, wrap_continuous
 from ..tasks import (
@@ -27,9 +27,9 @@ from ..tasks import (
 )
 from .autograd import autograd_solve
 from .config import SolveConfig, warn_if_beyond_dtype
-from .finish import polish_and_judge
+from .finish import mesh_check, polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
-from ..tasks.collision import collision_score, collision_task
+from ..tasks.collision import check_collision_arguments, collision_score, collision_task
 from .lm import LMOutput, lm_solve, prefer_clear
 from .result import IKResult
 from .secondary import lower_costs_in_null_space
@@ -107,7 +107,8 @@ def solve(
             (``batchik.collision.collision_model``: the SRDF's ``disable_collisions``, adjacent
             and rigidly joined links excluded) must not touch.
         world: obstacles in the base frame (:class:`batchik.World`, its dict or JSON file; one
-            world for the batch, or one row per target) the robot must not touch.
+            world for the batch, or one row per target) the robot must not touch. Geometry that no
+            variable moves (the base bolted to a table) is not checked against it.
         margin: clearance [m] required from the world's obstacles: the solver keeps its spheres
             this far from them, and the oracle judges the real meshes with it (coal's security
             margin). The robot's own links only must not touch (they sit millimetres apart by design).
@@ -156,14 +157,8 @@ def solve(
     if isinstance(initial_q, torch.Tensor):
         initial_q = initial_q.detach()
     check_costs(config.costs, robot, config.method)
-    self_collision = check_bool("self_collision", self_collision)
-    margin = check_number("margin", margin, low=0.0, high=1.0)
-    min_distance = check_bool("min_distance", min_distance)
-    world = check_world("world", world)
-    if srdf is not None and not self_collision:
-        raise InputError("srdf: given without self_collision=True (it only names self-collision pairs)",
-                         argument="srdf")
-    collision = collision_task(robot, B, self_collision=self_collision, world=world, margin=margin, srdf=srdf)
+    checked = check_collision_arguments(self_collision, world, margin, srdf, min_distance, rows=B)
+    collision = None if checked is None else collision_task(robot, B, **checked.solve_kwargs())
     task64 = frame_task(
         poses64, free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
         pos_weight=config.pos_weight, rot_weight=config.rot_weight,
@@ -181,21 +176,20 @@ def solve(
 
     if collision is not None and not bool(result.success.all()):
         # Second pass for the targets without a collision-free answer: the collision task stacked
-        # under the frame task, from fresh seeds whose spheres are clear.
+        # under the frame task, from the user's seeds and fresh ones whose spheres are clear.
         t2 = time.perf_counter()
         failed = torch.nonzero(~result.success)[:, 0]
         S = seeds.shape[1]
         rows2 = collision.take(failed.repeat_interleave(S))
         q2 = prefer_clear(robot, rows2, random_seeds(robot, len(failed) * S, "uniform", gen),
-                          lambda k: random_seeds(robot, k, "uniform", gen))
+                          lambda k: random_seeds(robot, k, "uniform", gen)).reshape(len(failed), S, -1)
+        if initial_q is not None:  # the user's seeds first again (a warm start stays on its branch)
+            n_user = min(S, 1 if initial_q.ndim == 2 else int(initial_q.shape[1]))
+            q2[:, :n_user] = seeds[failed, :n_user]
         coll2 = collision.take(failed)
-
-        def clear_on_meshes(rows: torch.Tensor, q: torch.Tensor) -> np.ndarray:
-            return robot.oracle.collisions(q.double().cpu().numpy(), coll2.take(rows))[0]
-
         config2 = replace(config, max_iters=min(config.max_iters, _SECOND_PASS_ITERS))
-        lm2, cost2 = _iterate(robot, task.take(failed), q2.reshape(len(failed), S, -1), config2, gen, coll2,
-                              clear_on_meshes)
+        lm2, cost2 = _iterate(robot, task.take(failed), q2, config2, gen, coll2,
+                              mesh_check(robot, coll2))
         t2_iter = time.perf_counter()
         sub = _finish(robot, task64.take(failed.cpu()), lm2, config, t2, t2_iter, cost2, collision.take(failed),
                       min_distance)

@@ -23,7 +23,7 @@ from .config import SolveConfig
 if TYPE_CHECKING:
     from ..oracle import Judgement
 
-__all__ = ["polish_and_judge"]
+__all__ = ["polish_and_judge", "mesh_check"]
 
 
 def polish_and_judge(
@@ -79,3 +79,14 @@ def polish_and_judge(
         timings["refine"] = timings.get("refine", 0.0) + (t1 - t0)
         timings["judge"] = timings.get("judge", 0.0) + (time.perf_counter() - t1)
     return q_out, verdict
+
+
+def mesh_check(robot: Robot, collision: CollisionTask):
+    """The ``verify`` callback of :func:`batchik.solve.lm.lm_solve` for the problems of
+    ``collision``: ``(rows (n,), q (n, dof)) -> (n,)`` bool, clear on the real meshes (the oracle's
+    :meth:`~batchik.Oracle.collisions`, Pinocchio + coal)."""
+
+    def check(rows: torch.Tensor, q: torch.Tensor) -> np.ndarray:
+        return robot.oracle.collisions(q.double().cpu().numpy(), collision.take(rows))[0]
+
+    return check

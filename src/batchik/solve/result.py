@@ -22,7 +22,8 @@ class IKResult:
     Attributes:
         q: ``(B, dof)`` best solution per target, inside the joint limits.
         success: ``(B,)`` bool, ``pos_err <= pos_tol`` and ``rot_err <= rot_tol`` (position only
-            when ``rot_weight == 0``) and within limits, from the float64 check.
+            when ``rot_weight == 0``) and within limits, from the float64 check (and
+            ``collision_free`` where collisions were checked).
         pos_err: ``(B,)`` float64 ``|p - p_target|`` [m].
         rot_err: ``(B,)`` float64 rotation angle of ``R_target^T R`` [rad].
         within_limits: ``(B,)`` bool.
@@ -53,7 +54,8 @@ class IKResult:
         joint_names: ``(dof,)`` the columns of ``q`` (the variables of the robot solved on).
         collision_free: ``(B,)`` bool, ``q`` clear of the checked collisions (self and world, by
             the margin) on the real collision geometry, judged by Pinocchio + coal; ``success``
-            requires it. ``None`` when the solve checked no collisions.
+            requires it. ``None`` when the solve checked no collisions. Geometry that no variable
+            moves (the base, a mount) is not checked against the world: its contact cannot change.
         min_distance: ``(B,)`` float64 [m], the smallest distance over the checked pairs at ``q``
             (coal's; 0 or less in contact), when asked (``solve(..., min_distance=True)``), else None.
         collision: what was checked, as plain values (``CollisionTask.describe()``: self-collision,

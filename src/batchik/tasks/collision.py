@@ -30,7 +30,8 @@ from ..collision.model import CollisionModel
 from ..collision.world import World
 from ..kinematics import SegmentFrames, point_jacobians
 
-__all__ = ["CollisionTask", "CollisionEvaluation", "SphereGeometry", "collision_task", "sphere_centers", "collision_score"]
+__all__ = ["CollisionTask", "CollisionEvaluation", "CollisionArguments", "SphereGeometry", "check_collision_arguments",
+           "collision_task", "sphere_centers", "collision_score"]
 
 _MAX_ROWS = 12  # residual rows per problem: the deepest contacts (more rarely help one step)
 
@@ -66,7 +67,8 @@ class CollisionTask:
         geometry: the spheres and their grouping in the solver's dtype and device
             (:class:`SphereGeometry`).
         obstacles: ``world.tensors(dtype, device)`` or ``None``.
-        weight: weight of the hinge rows [1/m].
+        weight: weight of the hinge rows (dimensionless: a hinge in metres weighs as a position
+            error does with ``pos_weight = 1``).
     """
 
     model: CollisionModel
@@ -167,14 +169,18 @@ class CollisionTask:
                     diff = x[pn, a] - x[pn, b]
                     row_g[pn, pl] = diff / diff.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # dd/dx_a
         if M:
-            gap_w, _ = world_distances(bc, g.link_radius, self.obstacles, self.world_row, with_grad=False)
+            with torch.no_grad():  # the broad phase only selects the pairs to look at
+                gap_w, _ = world_distances(bc, g.link_radius, self.obstacles, self.world_row, with_grad=False)
             near = (gap_w < self.margin) & g.link_moves[:, None]
             wn, wl, wm = torch.nonzero(near, as_tuple=True)  # (A,) problem, link, obstacle
             if wn.numel():
                 sph = g.link_spheres[wl]  # (A, Kmax)
-                d_all, g_all = world_distances(
-                    x[wn[:, None], sph], g.radii[sph], self.obstacles, self.world_row[wn], with_grad=jacobian
-                )  # (A, Kmax, M)
+                xs = x[wn[:, None], sph]
+                if xs.requires_grad and torch.is_grad_enabled():  # the autograd solver's loss
+                    d_all, g_all = _WorldDistance.apply(xs, g.radii[sph], self.obstacles, self.world_row[wn]), None
+                else:
+                    d_all, g_all = world_distances(xs, g.radii[sph], self.obstacles, self.world_row[wn],
+                                                   with_grad=jacobian)  # (A, Kmax, M)
                 pick = wm[:, None, None].expand(-1, sph.shape[1], 1)
                 d = torch.where(g.link_valid[wl], d_all.gather(2, pick)[..., 0], torch.inf)
                 h, arg = (self.margin - d).clamp_min(0.0).max(dim=-1)
@@ -186,7 +192,7 @@ class CollisionTask:
                     row_b[wn, col] = a
                     row_g[wn, col] = g_all[torch.arange(len(wn), device=x.device), arg, wm]
         w = self.weight
-        h_rows = torch.nan_to_num(h_rows, posinf=0.0)
+        h_rows = torch.nan_to_num(h_rows, nan=torch.inf, posinf=torch.inf)  # a diverged q is not clear
         cost = (w * w) * (h_rows * h_rows).sum(-1)
         depth = h_rows.amax(-1) if G else x.new_zeros(n)
         if not jacobian:
@@ -256,8 +262,6 @@ class SphereGeometry:
         """From the float64 model: spheres sorted by segment, links by segment, padded tables;
         ``movable (n_chain,)`` bool, the chain joints a variable drives."""
         order = np.argsort(model.sphere_segment, kind="stable")
-        rank = np.empty_like(order)
-        rank[order] = np.arange(len(order))
         seg, cen, rad = model.sphere_segment[order], model.centers[order], model.radii[order]
         link_of = model.sphere_link[order]
         L = len(model.links)
@@ -293,6 +297,24 @@ class SphereGeometry:
         )
 
 
+class _WorldDistance(torch.autograd.Function):
+    """``world_distances`` as a differentiable function of the sphere centres, its backward the
+    closed-form gradient (the kernel itself writes into preallocated outputs, which autograd cannot
+    trace)."""
+
+    @staticmethod
+    def forward(ctx, centers, radii, obstacles, row):
+        d, grad = world_distances(centers.detach(), radii, obstacles, row, with_grad=True)
+        ctx.save_for_backward(grad)
+        return d
+
+    @staticmethod
+    def backward(ctx, d_out):
+        (grad,) = ctx.saved_tensors  # (..., K, M, 3): zero for absent obstacles
+        d_out = torch.nan_to_num(d_out, nan=0.0, posinf=0.0, neginf=0.0)
+        return (d_out[..., None] * grad).sum(-2), None, None, None
+
+
 def sphere_centers(frames: SegmentFrames, segment: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
     """``(N, K, 3)`` base-frame sphere centres for spheres ``centers (K, 3)`` in the frames of their
     segments ``segment (K,)`` (sorted, so that each segment is one product)."""
@@ -318,6 +340,67 @@ def collision_score(score: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
     return torch.where(depth > 0, score.clamp_min(1.0) + 1.0 + 100.0 * depth, score)
 
 
+@dataclass(frozen=True)
+class CollisionArguments:
+    """What a solve checks for collisions, validated (:func:`check_collision_arguments`).
+
+    Attributes:
+        self_collision: the robot's own link pairs must not touch.
+        world: the obstacles, or ``None``.
+        margin: clearance from the world's obstacles [m].
+        srdf: the SRDF of the self-collision pairs (``None``: the bundled one, or automatic).
+    """
+
+    self_collision: bool
+    world: World | None
+    margin: float
+    srdf: object
+
+    def solve_kwargs(self) -> dict:
+        """As keyword arguments of :func:`batchik.solve` (and ``solve_path``, ``generate_dataset``)."""
+        return {"self_collision": self.self_collision, "world": self.world, "margin": self.margin, "srdf": self.srdf}
+
+
+def check_collision_arguments(
+    self_collision: object = False,
+    world: object = None,
+    margin: object = 0.0,
+    srdf: object = None,
+    min_distance: object = False,
+    *,
+    rows: int | None = None,
+    rows_are: str = "targets",
+) -> CollisionArguments | None:
+    """The collision arguments every entry point takes (``solve``, ``solve_path``, datasets, the
+    command line), checked once: ``self_collision`` a bool; ``world`` a :class:`World`, its dict or
+    list of dicts, or a JSON path (:func:`batchik.collision.check_world`), with one row or ``rows``
+    rows when a per-row world is given; ``margin`` in ``[0, 1]`` m, only with a world (it is a
+    clearance from obstacles); ``srdf`` only with ``self_collision``; ``min_distance`` a bool, only
+    with something to measure. Returns ``None`` when nothing is checked."""
+    from ..checks import check_bool, check_number
+    from ..collision.world import check_world
+    from ..errors import InputError
+
+    self_collision = check_bool("self_collision", self_collision)
+    margin = check_number("margin", margin, low=0.0, high=1.0)
+    min_distance = check_bool("min_distance", min_distance)
+    world = check_world("world", world)
+    if srdf is not None and not self_collision:
+        raise InputError("srdf: given without self_collision (it only names self-collision pairs)", argument="srdf")
+    if margin and world is None:
+        raise InputError(f"margin: {margin:g} m given without a world (it is the clearance from obstacles; the "
+                         "robot's own links only must not touch)", argument="margin")
+    if min_distance and not self_collision and world is None:
+        raise InputError("min_distance: asked without self_collision or a world (no pairs to measure)",
+                         argument="min_distance")
+    if world is not None and world.per_row and rows is not None and world.rows != rows:
+        raise InputError(f"world: {world.rows} rows of obstacles for {rows} {rows_are}; give one world for all "
+                         f"of them or one per {rows_are.rstrip('s')}", argument="world")
+    if not self_collision and world is None:
+        return None
+    return CollisionArguments(self_collision, world, margin, srdf)
+
+
 def collision_task(
     robot,
     rows: int,
@@ -337,11 +420,10 @@ def collision_task(
     model = collision_model(robot, srdf=srdf, tolerance=tolerance)
     dev = robot.device
     if world is not None and world.per_row:
-        from ..errors import InputError
-
         if world.rows != rows:
-            raise InputError(f"world: {world.rows} rows of obstacles for {rows} targets; give one world or one per target",
-                             argument="world")
+            from ..errors import InputError
+
+            raise InputError(f"world: {world.rows} rows of obstacles for {rows} problems", argument="world")
         world_row = torch.arange(rows, device=dev)
     else:
         world_row = torch.zeros(rows, dtype=torch.long, device=dev)
