@@ -20,6 +20,14 @@ overhead, so each unsolved target gets extra problems in spare slots; at the end
 that beats one of its target's S slots takes that slot's place. Each slot records whether its best
 configuration descends from its own seed or from a random draw (``LMOutput.from_seed``: the seed
 gradients of ``solve(..., differentiable=True)`` need it).
+
+With a collision task (``batchik.tasks.collision``) its hinge rows are stacked under the frame
+task's, its cost counts in ``|e|^2``, restarts draw seeds whose spheres are clear, and a problem
+converges only with its spheres clear, or, when it reaches the frame task's tolerances with its
+(conservative) spheres in contact, once the real meshes are found clear (``verify``). A problem that
+stalls with its spheres in contact drops its collision rows and finishes on the frame task alone,
+the meshes deciding at the end: the spheres cover the geometry with centimetres to spare, and the
+frame task and the spheres can disagree where the meshes do not.
 """
 
 from __future__ import annotations
