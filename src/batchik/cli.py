@@ -3,7 +3,7 @@
     batchik robots
     batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] [--lock NAME=VALUE] ...
                   [--self-collision] [--world W.json] [--srdf S.srdf] [--margin M] [--min-distance]
-    batchik demo --robot panda --n 10000
+    batchik demo --robot panda --n 10000 [--threads N]
     batchik dataset --robot panda --n 1000000 --out DIR [--shard-size 100000] [--solutions all|best] ...
     batchik verify DIR
     batchik report --robot panda ur5 [--out DIR] [--n 1000] [--format html|md]
@@ -87,7 +87,7 @@ def _parser() -> argparse.ArgumentParser:
                             help="folder holding the packages a xacro file names ($(find PKG), package://PKG); "
                             "repeatable")
 
-    def solve_args(sp, seeds_default=f"default {_SEEDS_DEFAULT}"):
+    def solve_args(sp, seeds_default=f"default {_SEEDS_DEFAULT}", threads=True):
         sp.add_argument("--seeds", type=int, default=None, help=f"seeds per target ({seeds_default})")
         sp.add_argument("--pos-tol", type=float, default=None, help="position tolerance [m] (default 1e-5)")
         sp.add_argument("--rot-tol", type=float, default=None, help="rotation tolerance [rad] (default 1e-4)")
@@ -95,6 +95,9 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--rot-weight", type=float, default=None, help="0 solves for position only")
         sp.add_argument("--no-refine", action="store_true", help="skip the Pinocchio float64 polish")
         sp.add_argument("--seed", type=int, default=0, help="random seed (reproducible results)")
+        if threads:
+            sp.add_argument("--threads", type=int, default=None,
+                            help="torch threads of the solve (default: 1 for small batches, else the free cores)")
 
     def task_args(sp):
         sp.add_argument("--free-axis", choices=["x", "y", "z"], default=None,
@@ -151,7 +154,8 @@ def _parser() -> argparse.ArgumentParser:
     ds.add_argument("--address", default=None, help="with --engine ray: address of an existing Ray cluster")
     ds.add_argument("--progress", choices=["auto", "bar", "log", "none"], default="auto",
                     help="a bar on a terminal, log lines otherwise (auto)")
-    solve_args(ds, f"default {_SEEDS_DEFAULT} with --solutions best, {_SEEDS_DEFAULT_ALL} with --solutions all")
+    solve_args(ds, f"default {_SEEDS_DEFAULT} with --solutions best, {_SEEDS_DEFAULT_ALL} with --solutions all",
+               threads=False)  # each task runs on one torch thread; --workers sets the parallelism
     task_args(ds)
     collision_args(ds, distances=False)
 
@@ -186,8 +190,9 @@ def _settings(args) -> dict:
         ("rot_tol", "rot_tol"),
         ("max_iters", "max_iters"),
         ("rot_weight", "rot_weight"),
+        ("threads", "threads"),
     ]:
-        v = getattr(args, arg)
+        v = getattr(args, arg, None)
         if v is not None:
             out[name] = v
     if args.no_refine:

@@ -186,6 +186,10 @@ def dataset_settings(
         raise InputTypeError(f"generate_dataset: unknown setting(s) {unknown}; SolveConfig has "
                              f"{', '.join(SolveConfig.field_names())}")
     cfg = replace(cfg, **solve_settings)
+    if cfg.threads not in (None, 1):
+        raise InputError(f"threads: a dataset runs each task on one torch thread (bit-identical rows across engines "
+                         f"and resumes), got {cfg.threads}; set the parallelism with workers", argument="threads")
+    cfg = replace(cfg, threads=None)  # recorded as such: 1 and None are the same dataset
     task = _task_kind(cfg, free_axis, pos_bounds, rot_bounds)
     collision = _collision_settings(r, self_collision, world, margin, srdf)
     warn_if_beyond_dtype(cfg, r.dtype, stacklevel=4)  # here, once: the workers' solves stay quiet

@@ -190,7 +190,7 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
         poses = pose7_to_matrix(pose7)  # (m, 4, 4) float64, exactly the stored targets
         with warnings.catch_warnings():  # generate_dataset has warned once already
             warnings.simplefilter("ignore", PrecisionWarning)
-            res = solve(robot, poses, settings.solve, generator=solver_seed, **kind_arguments(settings.task),
+            res = solve(robot, poses, settings.solve, threads=1, generator=solver_seed, **kind_arguments(settings.task),
                         **collision_arguments(settings.collision))
         pose7_np = pose7.cpu().numpy()
         if settings.solutions == "best":

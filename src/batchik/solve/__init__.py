@@ -34,6 +34,7 @@ from .lm import LMOutput, lm_solve, prefer_clear
 from .result import IKResult
 from .secondary import lower_costs_in_null_space
 from .seeding import make_seeds, random_seeds
+from .threads import solve_threads, torch_threads
 
 __all__ = [
     "solve",
@@ -123,6 +124,8 @@ def solve(
 
     ``method="autograd"`` (a setting) optimises with Adam or L-BFGS instead of the LM;
     ``costs=[PostureCost(ref, 1e-2), ...]`` adds cost terms on q (see ``batchik.tasks.joint``).
+    ``threads=N`` runs the solve on N torch threads (default: chosen from the batch size and the
+    free cores, see :attr:`SolveConfig.threads`), the process's setting restored after.
 
     Returns:
         :class:`IKResult` with ``q (B, dof)``, ``success (B,)``, ``pos_err``, ``rot_err`` and the
@@ -134,7 +137,25 @@ def solve(
     if locked is not None:
         robot = robot.lock(locked)
     config = _config(config, settings)
-    warn_if_beyond_dtype(config, robot.dtype)
+    n_threads = solve_threads(config.threads, _target_count(targets) * config.seeds_per_target, robot.device)
+    with torch_threads(n_threads):
+        return _solve(robot, targets, config, t_start, initial_q, generator, differentiable, free_axis, pos_bounds,
+                      rot_bounds, self_collision, world, margin, srdf, min_distance)
+
+
+def _target_count(targets) -> int:
+    """``B`` of ``targets`` as :func:`solve` reads them (1 for a single pose or an odd shape, which
+    the checks refuse later), without converting them."""
+    shape = tuple(getattr(targets, "shape", None) or np.shape(targets))
+    if len(shape) == 3 or (len(shape) == 2 and shape != (4, 4)):
+        return max(1, int(shape[0]))
+    return 1
+
+
+def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, generator, differentiable, free_axis,
+           pos_bounds, rot_bounds, self_collision, world, margin, srdf, min_distance) -> IKResult:
+    """:func:`solve` after the robot, the locked joints and the settings are resolved."""
+    warn_if_beyond_dtype(config, robot.dtype, stacklevel=4)
     if not isinstance(differentiable, bool):
         raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}")
     if differentiable and not isinstance(targets, torch.Tensor):

@@ -124,6 +124,13 @@ class SolveConfig:
     cost_iters: int = 30
     """Null-space iterations that lower ``costs`` at the LM's pose solutions (``method="lm"``)."""
 
+    threads: int | None = None
+    """Torch intra-op threads of the solve, set for its duration and restored after (the CPU's
+    operations; on a GPU only its CPU-side bookkeeping). None: automatic, one thread below
+    ``batchik.solve.threads.SMALL_PROBLEMS`` problems (targets x seeds), else the cores that are
+    free (usable cores less the other processes' load), at least 1 and at most
+    ``torch.get_num_threads()``. See ``batchik.solve.threads``."""
+
     def __post_init__(self) -> None:
         ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0,
                 "fallback_seeds": 0, "max_problems": 1, "autograd_steps": 0, "cost_iters": 0}
@@ -132,6 +139,8 @@ class SolveConfig:
         for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate",
                      "handoff_tol"):
             object.__setattr__(self, name, check_number(name, getattr(self, name), low=0, strict=True))
+        if self.threads is not None:
+            object.__setattr__(self, "threads", check_int("threads", self.threads, low=1))
         object.__setattr__(self, "rot_weight", check_number("rot_weight", self.rot_weight, low=0))
         for name in ("restarts", "stop_when_solved", "refine", "judge_all_seeds"):
             object.__setattr__(self, name, check_bool(name, getattr(self, name)))
