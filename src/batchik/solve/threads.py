@@ -12,8 +12,9 @@ The automatic choice (``threads=None``):
   respected).
 
 Threads waiting on a core held by another process make every parallel operation wait for the
-slowest of them: beside two CPU-bound processes on two cores, two threads ran 1,000 UR5 targets
-5.8x and 10,000 Panda targets 4.4x slower than one thread (benchmarks/bench_busy.py). Fewer threads
+slowest of them: beside two CPU-bound processes on two cores, two threads ran 1,000 and 10,000
+Panda and UR5 targets 1.4-6x slower than one thread, varying from run to run
+(benchmarks/bench_busy.py). Fewer threads
 than free cores costs at most the parallel speedup (1.3-1.4x at 10,000 targets on 2 cores).
 
 The load average lags: a load that ended within the last minute or two still counts, and the
