@@ -59,6 +59,7 @@ class CollisionModel:
 
     Attributes:
         links: ``(L,)`` links with collision geometry covered by spheres.
+        link_moves: ``(L,)`` whether a variable moves each of ``links`` (see ``geometry_moves``).
         sphere_link: ``(K,)`` index into ``links`` of every sphere.
         sphere_segment: ``(K,)`` the chain segment (0 = base) every sphere is attached to.
         centers: ``(K, 3)`` sphere centres in their segment's frame [m].
@@ -77,6 +78,7 @@ class CollisionModel:
     """
 
     links: tuple[str, ...]
+    link_moves: tuple[bool, ...]
     sphere_link: np.ndarray
     sphere_segment: np.ndarray
     centers: np.ndarray
@@ -225,6 +227,7 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
 
     return CollisionModel(
         links=tuple(links),
+        link_moves=tuple(_moves_between(movable, 0, link_segment[link]) for link in links),
         sphere_link=sphere_link,
         sphere_segment=sphere_segment,
         centers=centers,
@@ -233,7 +236,7 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
         excluded=MappingProxyType(excluded),
         skipped=tuple(sorted(skipped)),
         geometry_links=geometry_links,
-        geometry_moves=tuple(k is None or bool(movable[:k].any()) for k in segment_of_geom),
+        geometry_moves=tuple(k is None or _moves_between(movable, 0, k) for k in segment_of_geom),
         tolerance=tolerance,
         overshoot=overshoot,
         srdf=srdf,

@@ -139,7 +139,7 @@ class CollisionTask:
         sphere by sphere.
         """
         g = self.geometry
-        x = sphere_centers(frames, g.segment, g.centers)  # (N, K, 3)
+        x = sphere_centers(frames, g.segment, g.centers, g.sphere_groups)  # (N, K, 3)
         n = x.shape[0]
         L, Lp = int(g.link_segment.numel()), int(g.pair_a.numel())
         M = 0 if self.obstacles is None else self.obstacles.n_obstacles
@@ -150,7 +150,7 @@ class CollisionTask:
             row_b = torch.zeros_like(row_a)
             row_g = x.new_zeros(n, G, 3)
         if G:
-            bc = sphere_centers(frames, g.link_segment, g.link_center)  # (N, L, 3) bounding spheres
+            bc = sphere_centers(frames, g.link_segment, g.link_center, g.link_groups)  # (N, L, 3) bounding spheres
         if Lp:
             gap = (bc[:, g.pair_a] - bc[:, g.pair_b]).norm(dim=-1) - g.link_radius[g.pair_a] - g.link_radius[g.pair_b]
             pn, pl = torch.nonzero(gap < 0, as_tuple=True)  # (A,) problem, link pair
@@ -230,6 +230,8 @@ class SphereGeometry:
         link_moves: ``(L,)`` bool, a variable moves the link; the others (the base and what is
             rigid with it) are not checked against the world here: no step can change their contact,
             which the oracle still judges on the meshes.
+        sphere_groups, link_groups: ``(segment, start, end)`` of the runs of ``segment`` and of
+            ``link_segment``, read once so that an evaluation needs no device round trip.
         pair_a, pair_b: ``(Lp,)`` long link indices of the checked link pairs (empty without
             self-collision); ``pair_radii (Lp, Kmax, Kmax)`` [m] the sums of their spheres' radii
             (padding: ``-2e6``).
@@ -248,19 +250,21 @@ class SphereGeometry:
     pair_a: torch.Tensor
     pair_b: torch.Tensor
     pair_radii: torch.Tensor
+    sphere_groups: tuple
+    link_groups: tuple
 
     def to(self, dtype: torch.dtype, device: torch.device) -> SphereGeometry:
         return SphereGeometry(
             **{
-                f: (v.to(dtype=dtype, device=device) if v.is_floating_point() else v.to(device))
+                f: v if not isinstance(v, torch.Tensor)
+                else v.to(dtype=dtype, device=device) if v.is_floating_point() else v.to(device)
                 for f, v in self.__dict__.items()
             }
         )
 
     @classmethod
-    def of(cls, model: CollisionModel, self_collision: bool, movable: np.ndarray) -> SphereGeometry:
-        """From the float64 model: spheres sorted by segment, links by segment, padded tables;
-        ``movable (n_chain,)`` bool, the chain joints a variable drives."""
+    def of(cls, model: CollisionModel, self_collision: bool) -> SphereGeometry:
+        """From the float64 model: spheres sorted by segment, links by segment, padded tables."""
         order = np.argsort(model.sphere_segment, kind="stable")
         seg, cen, rad = model.sphere_segment[order], model.centers[order], model.radii[order]
         link_of = model.sphere_link[order]
@@ -289,7 +293,8 @@ class SphereGeometry:
             link_segment=t(link_seg[link_order]), link_center=t(link_center), link_radius=t(link_radius),
             link_spheres=t(link_spheres), link_valid=t(link_valid),
             link_radii=t(link_r),
-            link_moves=t(np.array([bool(movable[:k].any()) for k in link_seg[link_order]], dtype=bool)),
+            link_moves=t(np.array(model.link_moves, dtype=bool)[link_order]),
+            sphere_groups=_segment_groups(seg), link_groups=_segment_groups(link_seg[link_order]),
             pair_a=t(np.array([a for a, _ in pairs], dtype=np.int64)),
             pair_b=t(np.array([b for _, b in pairs], dtype=np.int64)),
             pair_radii=t(np.stack([link_r[a][:, None] + link_r[b][None, :] for a, b in pairs])
@@ -315,20 +320,29 @@ class _WorldDistance(torch.autograd.Function):
         return (d_out[..., None] * grad).sum(-2), None, None, None
 
 
-def sphere_centers(frames: SegmentFrames, segment: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
-    """``(N, K, 3)`` base-frame sphere centres for spheres ``centers (K, 3)`` in the frames of their
-    segments ``segment (K,)`` (sorted, so that each segment is one product)."""
-    out = []
-    ks = segment.tolist() if segment.numel() else []
-    start = 0
+def _segment_groups(segment) -> tuple[tuple[int, int, int], ...]:
+    """``(segment, start, end)`` of every run of equal values of the sorted ``segment (K,)``."""
+    ks = [int(k) for k in segment]
+    groups, start = [], 0
     while start < len(ks):
-        k = ks[start]
         end = start
-        while end < len(ks) and ks[end] == k:
+        while end < len(ks) and ks[end] == ks[start]:
             end += 1
-        c = centers[start:end]  # (K_k, 3)
-        out.append(frames.p[:, k, None, :] + c @ frames.R[:, k].transpose(-1, -2))
+        groups.append((ks[start], start, end))
         start = end
+    return tuple(groups)
+
+
+def sphere_centers(
+    frames: SegmentFrames, segment: torch.Tensor, centers: torch.Tensor, groups: tuple | None = None
+) -> torch.Tensor:
+    """``(N, K, 3)`` base-frame sphere centres for spheres ``centers (K, 3)`` in the frames of their
+    segments ``segment (K,)`` (sorted, so that each segment is one product); ``groups``: its runs
+    (``SphereGeometry.sphere_groups``), derived from ``segment`` when not given."""
+    if groups is None:
+        groups = _segment_groups(segment.tolist())
+    out = [frames.p[:, k, None, :] + centers[start:end] @ frames.R[:, k].transpose(-1, -2)
+           for k, start, end in groups]
     if not out:
         return frames.p.new_zeros(frames.p.shape[0], 0, 3)
     return torch.cat(out, dim=1)
@@ -433,7 +447,7 @@ def collision_task(
         self_collision=bool(self_collision),
         margin=float(margin),
         world_row=world_row,
-        geometry=SphereGeometry.of(model, self_collision, robot.chain_map.abs().sum(1).cpu().numpy() > 0),
+        geometry=SphereGeometry.of(model, self_collision),
         obstacles=None,
     )
     return task.to(robot.dtype, dev)
