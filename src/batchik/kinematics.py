@@ -18,6 +18,16 @@ Locked and mimic joints: the chain is evaluated on ``robot.expand(q)`` (``n_chai
 the Jacobian's columns are folded onto the variables, ``J = J_chain @ robot.chain_map``
 (``(..., 6, dof)``), so callers only ever see the variables. Without locked or mimic joints both
 steps are skipped.
+
+Trees and floating bases. A robot loaded with a list of end frames (``robot.frames``) is evaluated
+in one pass over its tree of joints (``robots.ChainConstants``): poses ``(..., F, 4, 4)`` and
+Jacobians ``(..., F, 6, dof)``, a column zero where the joint does not move the frame. A floating
+base's pose ``base_pose (..., 7)`` / ``(..., 4, 4)`` (the root link in the world, identity by
+default) puts every pose in the world frame; its Jacobian then has ``6 + dof`` columns, those of
+``robot.solver_robot``'s variables: the base position ``p_b`` [m] (columns ``[I; 0]``) and
+rotation vector ``w`` [rad] (``R_b = exp(w)``, columns ``[-[p - p_b]x J_l(w); J_l(w)]`` with
+``J_l`` the left Jacobian of the exponential map), then the joints. The solvers work on those
+coordinates directly (:func:`frame_states`).
 """
 
 from __future__ import annotations
@@ -28,10 +38,11 @@ import torch
 
 from . import checks
 from .errors import InputError
+from .lie import matrix_to_quat, pose7_to_matrix, so3_exp, so3_left_jacobian, so3_log
 from .robots import Robot, chain_values
 
-__all__ = ["fk", "jacobian", "fk_and_jacobian", "SegmentFrames", "segment_frames", "end_frame",
-           "point_jacobians"]
+__all__ = ["fk", "jacobian", "fk_and_jacobian", "frame_states", "base_coordinates", "base_pose7",
+           "SegmentFrames", "segment_frames", "end_frame", "point_jacobians"]
 
 
 def check_q(robot: Robot, q: object, name: str = "q") -> torch.Tensor:
@@ -94,34 +105,158 @@ def _lwa_jacobian(robot: Robot, p_ee, axes, origins) -> torch.Tensor:
     return J if robot.chain_is_identity else J @ robot.chain_map  # (N, 6, dof)
 
 
-def fk(robot: Robot, q: torch.Tensor) -> torch.Tensor:
-    """End-frame poses ``(..., 4, 4)`` in the base frame, for ``q (..., dof)``."""
+def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True):
+    """Every end frame of ``robot`` at ``x (N, n)``, ``robot``'s variables unchecked (for a floating
+    base, ``robot`` is the ``solver_robot`` and ``x`` starts with the base's coordinates): rotations
+    ``R (N, F, 3, 3)``, positions ``p (N, F, 3)`` [m] and, when asked, Jacobians ``J (N, F, 6, n)``
+    (LOCAL_WORLD_ALIGNED), from one pass over the tree. Plain differentiable torch code."""
+    c = robot.constants
+    n = x.shape[0]
+    q = chain_values(robot, x)
+    if robot.base_coordinates:
+        pb, w = x[:, :3], x[:, 3:6]
+        Rb = so3_exp(w)
+    else:
+        Rb = torch.eye(3, dtype=x.dtype, device=x.device).expand(n, 3, 3)
+        pb = x.new_zeros(n, 3)
+    cos, sin = torch.cos(q), torch.sin(q)
+    seg_R, seg_p, axes, origins = [], [], [], []
+    for i, parent in enumerate(c.parents):
+        Rp, pp = (Rb, pb) if parent < 0 else (seg_R[parent], seg_p[parent])
+        F = c.frames[i]
+        R, p = Rp @ F[:3, :3], pp + Rp @ F[:3, 3]
+        z = R[:, :, 2]
+        axes.append(z)
+        origins.append(p)
+        if c.prismatic_flags[i]:
+            p = p + q[:, i : i + 1] * z
+        else:
+            co, si = cos[:, i : i + 1], sin[:, i : i + 1]
+            xa, ya = R[:, :, 0], R[:, :, 1]
+            R = torch.stack([co * xa + si * ya, co * ya - si * xa, z], dim=-1)
+        seg_R.append(R)
+        seg_p.append(p)
+    n_chain = len(c.parents)
+    Rf, pf = [], []
+    for f, parent in enumerate(c.frame_parents):
+        Rp, pp = (Rb, pb) if parent < 0 else (seg_R[parent], seg_p[parent])
+        F = c.frames[n_chain + f]
+        Rf.append(Rp @ F[:3, :3])
+        pf.append(pp + Rp @ F[:3, 3])
+    R, p = torch.stack(Rf, dim=1), torch.stack(pf, dim=1)
+    if not jacobian:
+        return R, p, None
+    z = torch.stack(axes, dim=-1)[:, None]  # (N, 1, 3, n_chain)
+    o = torch.stack(origins, dim=-1)[:, None]
+    lin = torch.cross(z.expand(-1, p.shape[1], -1, -1), p[..., None] - o, dim=2)  # (N, F, 3, n_chain)
+    ang = z.expand_as(lin)
+    if any(c.prismatic_flags):
+        lin = torch.where(c.prismatic, ang, lin)
+        ang = torch.where(c.prismatic, torch.zeros_like(ang), ang)
+    J = torch.cat([lin, ang], dim=2) * c.ancestors[:, None, :].to(x.dtype)  # (N, F, 6, n_chain)
+    if robot.locked or robot.mimic:
+        J = J @ robot.chain_map
+    if robot.base_coordinates:
+        Jl = so3_left_jacobian(w)[:, None].expand(-1, p.shape[1], -1, -1)  # (N, F, 3, 3)
+        d = (p - pb[:, None])[..., None].expand_as(Jl)  # lever from the base origin
+        eye = torch.eye(3, dtype=x.dtype, device=x.device).expand_as(Jl)
+        J_base = torch.cat([torch.cat([eye, torch.cross(Jl, d, dim=2)], dim=-1),
+                            torch.cat([torch.zeros_like(eye), Jl], dim=-1)], dim=2)  # (N, F, 6, 6)
+        J = torch.cat([J_base, J], dim=-1)
+    return R, p, J
+
+
+def base_coordinates(base_pose: torch.Tensor) -> torch.Tensor:
+    """``(..., 6)`` ``[x, y, z, wx, wy, wz]`` (position [m], rotation vector [rad], ``|w| <= pi``)
+    of base poses ``(..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` or ``(..., 4, 4)``: the coordinates
+    of ``Robot.solver_robot``'s floating base."""
+    T = base_pose if base_pose.shape[-2:] == (4, 4) else pose7_to_matrix(base_pose)
+    return torch.cat([T[..., :3, 3], so3_log(T[..., :3, :3])], dim=-1)
+
+
+def base_pose7(coords: torch.Tensor) -> torch.Tensor:
+    """``(..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` (``qw >= 0``) of base coordinates ``(..., 6)``
+    (the inverse of :func:`base_coordinates`)."""
+    return torch.cat([coords[..., :3], matrix_to_quat(so3_exp(coords[..., 3:6]))], dim=-1)
+
+
+def _variables(robot: Robot, q: object, base_pose: object) -> tuple[Robot, torch.Tensor]:
+    """The solver robot and its variables ``(..., n)`` for the user's ``q (..., dof)`` and base pose."""
     q = check_q(robot, q)
+    if robot.base_coordinates or not robot.floating:
+        if base_pose is not None:
+            raise InputError(f"base_pose: {robot.name} has a fixed base (load it with floating_base=True)",
+                             argument="base_pose")
+        return robot, q
+    from .checks import check_poses
+
     batch = q.shape[:-1]
-    R, p, _, _ = _forward(robot, chain_values(robot, q.reshape(-1, robot.dof)), with_jacobian=False)
-    return _pose(R, p).reshape(*batch, 4, 4)
+    if base_pose is None:
+        coords = q.new_zeros(*batch, 6)
+    else:
+        T = check_poses("base_pose", base_pose, dims=None, device=robot.device, dtype=robot.dtype)
+        coords = base_coordinates(T)
+        try:
+            coords = coords.expand(*batch, 6)
+        except RuntimeError:
+            raise InputError(f"base_pose: batch shape {tuple(coords.shape[:-1])} does not match q's {tuple(batch)}",
+                             argument="base_pose") from None
+    return robot.solver_robot, torch.cat([coords, q], dim=-1)
 
 
-def fk_and_jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_aligned"):
-    """Poses ``(..., 4, 4)`` and Jacobians ``(..., 6, dof)`` from one pass over the chain.
+def _frames_shape(robot: Robot) -> tuple[int, ...]:
+    return (robot.n_frames,) if robot.frame_dim else ()
+
+
+def fk(robot: Robot, q: torch.Tensor, base_pose: torch.Tensor | None = None) -> torch.Tensor:
+    """End-frame poses ``(..., 4, 4)`` in the base frame for ``q (..., dof)``; ``(..., F, 4, 4)``
+    for a robot of several frames; in the world frame at ``base_pose`` for a floating base."""
+    if robot.serial and base_pose is None:
+        q = check_q(robot, q)
+        batch = q.shape[:-1]
+        R, p, _, _ = _forward(robot, chain_values(robot, q.reshape(-1, robot.dof)), with_jacobian=False)
+        return _pose(R, p).reshape(*batch, 4, 4)
+    solver, x = _variables(robot, q, base_pose)
+    batch = x.shape[:-1]
+    R, p, _ = frame_states(solver, x.reshape(-1, solver.dof), jacobian=False)
+    return _pose(R.reshape(-1, 3, 3), p.reshape(-1, 3)).reshape(*batch, *_frames_shape(robot), 4, 4)
+
+
+def fk_and_jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_aligned",
+                    base_pose: torch.Tensor | None = None):
+    """Poses ``(..., 4, 4)`` and Jacobians ``(..., 6, dof)`` from one pass over the chain; for
+    several frames ``(..., F, 4, 4)`` and ``(..., F, 6, dof)``; for a floating base ``6 + dof``
+    columns (see the module docstring).
 
     ``frame``: ``"local_world_aligned"`` (base axes, default) or ``"local"`` (end-frame axes).
     """
-    q = check_q(robot, q)
     if frame not in ("local_world_aligned", "local"):
         raise InputError(f"frame: expected 'local_world_aligned' or 'local', got {frame!r}")
-    batch = q.shape[:-1]
-    R, p, axes, origins = _forward(robot, chain_values(robot, q.reshape(-1, robot.dof)), with_jacobian=True)
-    J = _lwa_jacobian(robot, p, axes, origins)
+    if robot.serial and base_pose is None:
+        q = check_q(robot, q)
+        batch = q.shape[:-1]
+        R, p, axes, origins = _forward(robot, chain_values(robot, q.reshape(-1, robot.dof)), with_jacobian=True)
+        J = _lwa_jacobian(robot, p, axes, origins)
+        if frame == "local":
+            Rt = R.transpose(1, 2)
+            J = torch.cat([Rt @ J[:, :3], Rt @ J[:, 3:]], dim=1)
+        return _pose(R, p).reshape(*batch, 4, 4), J.reshape(*batch, 6, robot.dof)
+    solver, x = _variables(robot, q, base_pose)
+    batch = x.shape[:-1]
+    R, p, J = frame_states(solver, x.reshape(-1, solver.dof))
     if frame == "local":
-        Rt = R.transpose(1, 2)
-        J = torch.cat([Rt @ J[:, :3], Rt @ J[:, 3:]], dim=1)
-    return _pose(R, p).reshape(*batch, 4, 4), J.reshape(*batch, 6, robot.dof)
+        Rt = R.transpose(-1, -2)
+        J = torch.cat([Rt @ J[:, :, :3], Rt @ J[:, :, 3:]], dim=2)
+    fs = _frames_shape(robot)
+    T = _pose(R.reshape(-1, 3, 3), p.reshape(-1, 3)).reshape(*batch, *fs, 4, 4)
+    return T, J.reshape(*batch, *fs, 6, solver.dof)
 
 
-def jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_aligned") -> torch.Tensor:
-    """Geometric Jacobians ``(..., 6, dof)`` of the end frame (see the module docstring)."""
-    return fk_and_jacobian(robot, q, frame)[1]
+def jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_aligned",
+             base_pose: torch.Tensor | None = None) -> torch.Tensor:
+    """Geometric Jacobians ``(..., 6, dof)`` of the end frame (``(..., F, 6, dof)`` for several
+    frames, ``6 + dof`` columns for a floating base; see the module docstring)."""
+    return fk_and_jacobian(robot, q, frame, base_pose)[1]
 
 
 class SegmentFrames(NamedTuple):
@@ -153,6 +288,10 @@ def segment_frames(robot: Robot, q: torch.Tensor) -> SegmentFrames:
     q = check_q(robot, q)
     if q.ndim != 2:
         raise InputError(f"q: expected (N, {robot.dof}), got {tuple(q.shape)}", argument="q")
+    if not robot.serial:
+        raise InputError(f"robot: collision spheres need one end frame on a fixed base; {robot.name} has "
+                         f"frames {list(robot.frames)}{' and a floating base' if robot.floating else ''}",
+                         argument="robot")
     segs: list = []
     _, _, axes, origins = _forward(robot, chain_values(robot, q), with_jacobian=True, segments=segs)
     n = q.shape[0]

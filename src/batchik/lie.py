@@ -24,6 +24,7 @@ __all__ = [
     "so3_exp",
     "so3_log",
     "so3_jlog",
+    "so3_left_jacobian",
     "se3_exp",
     "se3_log",
     "se3_jlog",
@@ -97,6 +98,18 @@ def so3_exp(w: torch.Tensor) -> torch.Tensor:
     K = skew(w)
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def so3_left_jacobian(w: torch.Tensor) -> torch.Tensor:
+    """Left Jacobian ``(..., 3, 3)`` of the exponential map at ``w (..., 3)`` [rad]: the angular
+    velocity of ``R = exp(w)`` in the outer (world) axes is ``J_l(w) dw/dt``.
+
+    ``J_l = I + (1 - cos t)/t^2 [w]x + (t - sin t)/t^3 [w]x^2``, ``t = |w|`` (invertible for
+    ``t < 2 pi``)."""
+    _, b, c = _rodrigues_coeffs(w)
+    K = skew(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return eye + b[..., None, None] * K + c[..., None, None] * (K @ K)
 
 
 def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:

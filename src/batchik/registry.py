@@ -30,8 +30,10 @@ class RobotSpec:
     Attributes:
         name: the name ``load_robot`` takes.
         urdf: path of the URDF relative to example-robot-data's ``robots/`` folder.
-        ee: default end frame (a link name).
+        ee: default end frame (a link name), or a tuple of them for a whole-body robot (targets
+            then have an ``F`` dimension).
         base: root link of the chain; ``None`` means the URDF's root link.
+        floating: the root link floats in the world by default (``load_robot(floating_base=)``).
         description: one line for ``batchik robots``.
         srdf: the robot's SRDF relative to ``robots/`` (its ``disable_collisions`` pairs are not
             checked for self-collision), ``None`` where example-robot-data ships none for it.
@@ -39,10 +41,11 @@ class RobotSpec:
 
     name: str
     urdf: str
-    ee: str
+    ee: str | tuple[str, ...]
     base: str | None = None
     description: str = ""
     srdf: str | None = None
+    floating: bool = False
 
 
 BUNDLED_ROBOTS: dict[str, RobotSpec] = {

@@ -25,7 +25,7 @@ import io
 import logging
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
@@ -55,30 +55,60 @@ _SUPPORTED = ("revolute", "continuous", "prismatic", "fixed")
 
 @dataclass(frozen=True, eq=False)
 class ChainConstants:
-    """Constant transforms of a serial chain with every joint axis turned onto local z.
+    """Constant transforms of a tree of joints with every joint axis turned onto local z.
 
-    ``T_base_ee(q) = F[0] M(q_0) F[1] M(q_1) ... M(q_{n-1}) F[n]`` where ``M`` is a rotation about
-    z (revolute, continuous) or a translation along z (prismatic). Fixed joints are folded in.
-    ``q`` here are the chain joints (``robot.chain_joint_names``, ``n = n_chain``), not the variables.
+    Joint ``i``'s frame is ``S[parents[i]] F[i]`` (``S[-1]``: the base link), and its segment frame
+    after its motion is ``S[i] = S[parents[i]] F[i] M(q_i)``, where ``M`` is a rotation about z
+    (revolute, continuous) or a translation along z (prismatic); end frame ``f`` is
+    ``S[frame_parents[f]] F[n_chain + f]``. Fixed joints are folded in. For one end frame of a
+    serial chain this is ``T_base_ee(q) = F[0] M(q_0) F[1] M(q_1) ... M(q_{n-1}) F[n]``. ``q`` here
+    are the chain joints (``robot.chain_joint_names``, ``n = n_chain``), not the variables.
 
     Attributes:
-        frames: ``(n_chain + 1, 4, 4)`` the constant transforms ``F``.
+        frames: ``(n_chain + F, 4, 4)`` the constant transforms ``F``: the joints', then the end frames'.
         prismatic: ``(n_chain,)`` bool, True where the joint translates.
+        parents: ``(n_chain,)`` the chain joint each joint hangs from (-1: the base link);
+            default the serial chain ``(-1, 0, 1, ...)``.
+        frame_parents: ``(F,)`` the chain joint each end frame hangs from (default ``(n - 1,)``).
+        ancestors: ``(F, n_chain)`` bool, True where the joint moves the end frame (derived).
     """
 
     frames: torch.Tensor
     prismatic: torch.Tensor
+    parents: tuple[int, ...] = ()
+    frame_parents: tuple[int, ...] = ()
+    ancestors: torch.Tensor | None = None
 
     @property
     def prismatic_flags(self) -> tuple[bool, ...]:
         """``prismatic`` as Python bools (read without a device round trip)."""
         return self._flags
 
+    @property
+    def serial(self) -> bool:
+        """True for one end frame at the end of a serial chain (the layout ``F[0] ... F[n]``)."""
+        n = len(self._flags)
+        return self.parents == tuple(range(-1, n - 1)) and self.frame_parents == (n - 1,)
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "_flags", tuple(bool(x) for x in self.prismatic.cpu().tolist()))
+        n = len(self._flags)
+        if not self.parents:  # a serial chain
+            object.__setattr__(self, "parents", tuple(range(-1, n - 1)))
+            object.__setattr__(self, "frame_parents", (n - 1,))
+        if self.ancestors is None:
+            anc = torch.zeros(len(self.frame_parents), n, dtype=torch.bool)
+            for f, j in enumerate(self.frame_parents):
+                while j >= 0:
+                    anc[f, j] = True
+                    j = self.parents[j]
+            object.__setattr__(self, "ancestors", anc.to(self.prismatic.device))
 
     def to(self, dtype: torch.dtype, device: torch.device) -> ChainConstants:
-        return ChainConstants(self.frames.to(dtype=dtype, device=device), self.prismatic.to(device=device))
+        return ChainConstants(
+            self.frames.to(dtype=dtype, device=device), self.prismatic.to(device=device), self.parents,
+            self.frame_parents, self.ancestors.to(device=device),
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,11 +176,57 @@ class Robot:
     dtype: torch.dtype
     device: torch.device
     source: Robot | None = None
+    frames: tuple[str, ...] = ()
+    frame_dim: bool = False
+    floating: bool = False
+    base_coordinates: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.frames:
+            object.__setattr__(self, "frames", (self.ee,))
 
     @property
     def chain_is_identity(self) -> bool:
         """True when nothing is locked or mimicked: the variables are the chain joints."""
-        return not self.locked and not self.mimic
+        return not self.locked and not self.mimic and not self.base_coordinates
+
+    @property
+    def n_frames(self) -> int:
+        """``F``, the number of end frames."""
+        return len(self.frames)
+
+    @property
+    def serial(self) -> bool:
+        """One end frame at the end of a serial chain, on a fixed base, without an F dimension:
+        the single-frame layout every part of batchik handles."""
+        return self.constants.serial and not self.frame_dim and not self.floating
+
+    @functools.cached_property
+    def solver_robot(self) -> Robot:
+        """The robot whose variables the solvers work on: this robot, or for a floating base the same
+        robot with the base's six coordinates in front of the joints (see :data:`BASE_COORDINATES`)."""
+        if not self.floating or self.base_coordinates:
+            return self
+        inf = torch.full((6,), math.inf, dtype=self.dtype, device=self.device)
+        return replace(
+            self,
+            joint_names=BASE_COORDINATES + self.joint_names,
+            joint_types=("base_position",) * 3 + ("base_rotation",) * 3 + self.joint_types,
+            lower=torch.cat([-inf, self.lower]),
+            upper=torch.cat([inf, self.upper]),
+            lower64=(-math.inf,) * 6 + self.lower64,
+            upper64=(math.inf,) * 6 + self.upper64,
+            velocity_limits=torch.cat([inf, self.velocity_limits]),
+            base_coordinates=True,
+            source=None,
+        )
+
+    @property
+    def joint_robot(self) -> Robot:
+        """The robot as users see it: without the base coordinates of :attr:`solver_robot`."""
+        if not self.base_coordinates:
+            return self
+        raise RobotError("robot: the solver's view of a floating robot has no user view; keep the robot you loaded")
 
     @property
     def dof(self) -> int:
@@ -164,12 +240,17 @@ class Robot:
 
     def __repr__(self) -> str:
         extra = ""
+        if self.frame_dim or self.n_frames > 1:
+            extra += f", frames={list(self.frames)}"
+        if self.floating:
+            extra += ", floating_base=True"
         if self.locked:
             extra += f", locked={dict(self.locked)}"
         if self.mimic:
             extra += f", mimic={ {f: m[0] for f, m in self.mimic.items()} }"
         return (
-            f"Robot({self.name!r}, dof={self.dof}, base={self.base!r}, ee={self.ee!r}{extra}, "
+            f"Robot({self.name!r}, dof={self.dof}, base={self.base!r}"
+            f"{'' if self.frame_dim or self.n_frames > 1 else f', ee={self.ee!r}'}{extra}, "
             f"dtype={self.dtype}, device={self.device})"
         )
 
@@ -190,6 +271,8 @@ class Robot:
             InputError: an unknown or follower name, a value outside the joint's limits or not
                 finite, another value for a joint already locked, or every variable locked.
         """
+        if self.base_coordinates:
+            raise RobotError("robot: lock joints on the robot you loaded, not on its solver view")
         values = _check_locked(self, locked)
         if not values:
             return self
@@ -251,24 +334,39 @@ class Robot:
 
         return Oracle(self)
 
-    def fk(self, q: torch.Tensor) -> torch.Tensor:
-        """End-frame pose ``(..., 4, 4)`` in the base frame for ``q (..., dof)`` [rad, m]: a tensor or
-        array of any float dtype, computed in the robot's dtype (a tensor on another device is refused)."""
+    def fk(self, q: torch.Tensor, base_pose: torch.Tensor | None = None) -> torch.Tensor:
+        """End-frame poses for ``q (..., dof)`` [rad, m] (a tensor or array of any float dtype,
+        computed in the robot's dtype; a tensor on another device is refused): ``(..., 4, 4)`` in the
+        base frame, or ``(..., F, 4, 4)`` in ``robot.frames`` order when the robot was loaded with a
+        list of frames. A floating base's pose in the world, ``base_pose (..., 7)`` ``[x, y, z, qx,
+        qy, qz, qw]`` or ``(..., 4, 4)`` (default the identity), places the poses in the world frame."""
         from .kinematics import fk
 
-        return fk(self, q)
+        return fk(self, q, base_pose)
 
-    def jacobian(self, q: torch.Tensor) -> torch.Tensor:
-        """Geometric Jacobian ``(..., 6, dof)`` in LOCAL_WORLD_ALIGNED (see ``kinematics.jacobian``)."""
+    def jacobian(self, q: torch.Tensor, base_pose: torch.Tensor | None = None) -> torch.Tensor:
+        """Geometric Jacobians in LOCAL_WORLD_ALIGNED (see ``kinematics.jacobian``): ``(..., 6, dof)``,
+        or ``(..., F, 6, dof)`` for a list of frames; for a floating base ``(..., F, 6, 6 + dof)``,
+        the columns of :attr:`solver_robot`'s variables (the base's coordinates first)."""
         from .kinematics import jacobian
 
-        return jacobian(self, q)
+        return jacobian(self, q, base_pose=base_pose)
+
+
+BASE_COORDINATES = ("base_x", "base_y", "base_z", "base_rx", "base_ry", "base_rz")
+"""The six variables of a floating base in :attr:`Robot.solver_robot`: the root link's position in
+the world [m] and its rotation vector ``w`` [rad] (``R = exp(w)``, the SO(3) exponential map)."""
 
 
 def chain_values(robot: Robot, q: torch.Tensor) -> torch.Tensor:
     """``q (..., dof)`` -> chain joints ``(..., n_chain)``, unchecked (see :meth:`Robot.expand`);
-    no product at all when nothing is locked or mimicked. Public-internal."""
-    if robot.chain_is_identity:
+    no product at all when nothing is locked or mimicked; a floating base's coordinates are
+    dropped. Public-internal."""
+    if robot.base_coordinates:
+        q = q[..., 6:]
+        if not robot.locked and not robot.mimic:
+            return q
+    elif robot.chain_is_identity:
         return q
     return q @ robot.chain_map.T + robot.chain_offset
 
@@ -505,37 +603,54 @@ def _homog(R: np.ndarray) -> np.ndarray:
     return T
 
 
-def _build_pk_chain(path: list, base: str, ee: str, axes: list[np.ndarray]):
+def _shown(frames: tuple[str, ...]) -> str:
+    return repr(frames[0]) if len(frames) == 1 else str(list(frames))
+
+
+def _build_pk_chain(paths: list[list], base: str, frames: tuple[str, ...], axes: dict[str, np.ndarray]):
+    """The pytorch-kinematics chain of the paths: a ``SerialChain`` for one frame, else the tree
+    ``Chain`` of every link on the paths."""
     import pytorch_kinematics as pk
     from pytorch_kinematics.transforms import Transform3d
 
     root = pk.Frame(base, link=pk.Link(base), joint=pk.Joint())
-    parent = root
-    for j in path:
-        origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
-        kind = {"continuous": "revolute"}.get(j.type, j.type)
-        axis = axes.pop(0) if kind != "fixed" else (0.0, 0.0, 1.0)
-        limits = None if j.limit is None or j.type == "continuous" else (j.limit.lower, j.limit.upper)
-        joint = pk.Joint(
-            j.name,
-            offset=Transform3d(matrix=torch.tensor(origin, dtype=torch.float64), dtype=torch.float64),
-            joint_type=kind,
-            axis=torch.tensor(axis, dtype=torch.float64),
-            dtype=torch.float64,
-            limits=limits,
-        )
-        frame = pk.Frame(j.child, link=pk.Link(j.child), joint=joint)
-        parent.children = [frame]
-        parent = frame
+    made = {base: root}
+    for path in paths:
+        parent = root
+        for j in path:
+            if j.child in made:
+                parent = made[j.child]
+                continue
+            parent = made[j.child] = _pk_frame(pk, Transform3d, j, axes, parent)
     chain = pk.Chain(root, dtype=torch.float64)
-    return pk.SerialChain(chain, ee, dtype=torch.float64)
+    return pk.SerialChain(chain, frames[0], dtype=torch.float64) if len(frames) == 1 else chain
+
+
+def _pk_frame(pk, Transform3d, j, axes: dict[str, np.ndarray], parent):
+    """A pk ``Frame`` for URDF joint ``j`` under ``parent``."""
+    origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
+    kind = {"continuous": "revolute"}.get(j.type, j.type)
+    axis = axes[j.name] if kind != "fixed" else (0.0, 0.0, 1.0)
+    limits = None if j.limit is None or j.type == "continuous" else (j.limit.lower, j.limit.upper)
+    joint = pk.Joint(
+        j.name,
+        offset=Transform3d(matrix=torch.tensor(origin, dtype=torch.float64), dtype=torch.float64),
+        joint_type=kind,
+        axis=torch.tensor(axis, dtype=torch.float64),
+        dtype=torch.float64,
+        limits=limits,
+    )
+    frame = pk.Frame(j.child, link=pk.Link(j.child), joint=joint)
+    parent.children = [*parent.children, frame]
+    return frame
 
 
 def load_robot(
     robot: str | Path,
-    ee: str | None = None,
+    ee: str | Sequence[str] | None = None,
     base: str | None = None,
     *,
+    floating_base: bool | None = None,
     dtype: torch.dtype = torch.float32,
     device: torch.device | str = "cpu",
     locked: Mapping[str, float] | None = None,
@@ -549,7 +664,15 @@ def load_robot(
         ee: end frame (link name); a bundled robot's default, or the URDF's last link of the
             longest chain when not given for a plain URDF (an :class:`EndFrameWarning` lists the
             other leaf links that joints move, when there are any: pass ``ee`` to choose).
+            A list of link names makes a robot of several end frames of the tree (``robot.frames``,
+            in that order): the variables are the movable joints on every path base -> frame, a
+            shared trunk once, in order of first appearance; FK, Jacobians, targets and errors gain
+            an ``F`` dimension (also for a list of one).
         base: root link of the chain; the bundled default or the URDF's root link.
+        floating_base: the root link floats in the world: six more variables (its pose, see
+            ``Robot.solver_robot``), targets and poses in the world frame, results with
+            ``base_pose``. Needs ``base`` to be the root link. Default: the bundled robot's
+            setting (``talos``, ``g1``), else False.
         dtype: ``torch.float32`` or ``torch.float64`` for the robot's tensors.
         device: where they live (``"cpu"``, ``"cuda"``, ``"cuda:1"``...).
         locked: ``{joint name: value [rad or m]}`` variables to hold fixed (see
@@ -569,27 +692,48 @@ def load_robot(
     _check_dtype(dtype)
     robot = checks.check_robot_name("robot", robot)
     device = canonical_device(device)
-    for arg, value in (("ee", ee), ("base", base)):
+    frame_list = None
+    if ee is not None and not isinstance(ee, str):
+        if not isinstance(ee, (list, tuple)) or not ee:
+            raise InputTypeError(f"ee: expected a link name or a non-empty list of them, got {checks.show_value(ee)}",
+                                 argument="ee")
+        frame_list = tuple(ee)
+        dup = sorted({f for f in frame_list if frame_list.count(f) > 1})
+        if dup:
+            raise InputError(f"ee: frames listed twice: {dup}", argument="ee")
+    for arg, value in (("base", base), *(("ee", f) for f in (frame_list or (ee,)))):
         if value is not None and (not isinstance(value, str) or not value):
-            raise InputTypeError(f"{arg}: expected a link name (non-empty str), got {value!r}")
+            raise InputTypeError(f"{arg}: expected a link name (non-empty str), got {value!r}", argument=arg)
+    if floating_base is not None:
+        floating_base = checks.check_bool("floating_base", floating_base)
     path = Path(robot)
     if path.suffix.lower() in DESCRIPTION_SUFFIXES or path.is_file():
         if not path.is_file():
             raise URDFError(f"robot: URDF file {str(path)!r} does not exist")
         name, urdf_path = path.stem, path.resolve()
-        default_ee, default_base = None, None
+        default_ee, default_base, default_floating = None, None, False
     else:
         spec = robot_spec(str(robot))
         name, urdf_path = spec.name, example_robot_data_dir() / spec.urdf
-        default_ee, default_base = spec.ee, spec.base
+        default_ee, default_base, default_floating = spec.ee, spec.base, spec.floating
     xml = read_description(urdf_path, package_dirs)
     urdf = _read_urdf(xml, str(urdf_path))
-    base = base or default_base or _root_link(urdf, str(urdf_path))
-    ee = ee or default_ee or _deepest_link(urdf)
-    if not isinstance(ee, str):
-        raise InputTypeError(f"ee: expected a link name (str), got {type(ee).__name__}")
-    joints = _chain_path(urdf, base, ee, str(urdf_path))
-    robot = _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf)
+    root = _root_link(urdf, str(urdf_path))
+    floating = default_floating if floating_base is None else floating_base
+    base = base or default_base or root
+    if floating and base != root:
+        raise InputError(
+            f"base: a floating base is the URDF's root link {root!r}, got base={base!r}", argument="base"
+        )
+    if frame_list is None:
+        if ee is None and isinstance(default_ee, tuple):
+            frame_list = default_ee
+        else:
+            frame_list = (ee or default_ee or _deepest_link(urdf),)
+    frame_dim = not isinstance(ee, str) and (ee is not None or isinstance(default_ee, tuple))
+    paths = [_chain_path(urdf, base, f, str(urdf_path)) for f in frame_list]
+    robot = _robot_from_paths(name, urdf_path, xml, base, frame_list, paths, dtype, device, urdf,
+                              frame_dim=frame_dim, floating=floating)
     return robot if locked is None else robot.lock(locked)
 
 
@@ -673,29 +817,52 @@ def _own_limits(j) -> tuple[float, float, float]:
     return lo, hi, float(v)
 
 
-def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf) -> Robot:
-    chain_names, chain_types, axes = [], [], []
-    frames = [np.eye(4)]  # F[0], accumulated as we walk
+def _tree_joints(base: str, frames: tuple[str, ...], paths: list[list]):
+    """The movable joints of the paths base -> frame, each once in order of first appearance, with
+    the constant transforms of :class:`ChainConstants`: ``(joints, axes, parents, offsets,
+    frame_parents, frame_offsets)``."""
+    index: dict[str, int] = {}
+    joints, axes, parents, offsets = [], [], [], []
+    frame_parents, frame_offsets = [], []
+    for ee, path in zip(frames, paths):
+        acc, parent = np.eye(4), -1  # the transform since the last movable joint's segment frame
+        for j in path:
+            if j.type not in _SUPPORTED:
+                raise UnsupportedJointError(
+                    f"urdf: joint {j.name!r} is of type {j.type!r} on the chain {base!r} -> {ee!r}; "
+                    f"supported: {', '.join(_SUPPORTED)}"
+                )
+            acc = acc @ (np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64))
+            if j.type == "fixed":
+                continue
+            if j.name not in index:
+                axis = np.asarray(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=np.float64)
+                norm = np.linalg.norm(axis)
+                if not np.isfinite(norm) or norm < 1e-9:
+                    raise URDFError(f"urdf: joint {j.name!r} has a zero or invalid axis {axis.tolist()}")
+                index[j.name] = len(joints)
+                joints.append(j)
+                axes.append(axis / norm)
+                parents.append(parent)
+                offsets.append(acc @ _homog(_rotation_z_to(axes[-1])))
+            i = index[j.name]
+            acc, parent = _homog(_rotation_z_to(axes[i])).T.copy(), i
+        frame_parents.append(parent)
+        frame_offsets.append(acc)
+    return joints, axes, parents, offsets, frame_parents, frame_offsets
+
+
+def _robot_from_paths(name, urdf_path, xml, base, frames, paths, dtype, device, urdf, frame_dim=False,
+                      floating=False) -> Robot:
+    ee = frames[0]
+    chain_names, chain_types = [], []
     prismatic = []
     # Variables in order of the first chain joint they drive: name -> [type, lo, hi, vel, integral]
     variables: dict[str, list] = {}
     drive: list[tuple[str, float, float]] = []  # per chain joint: (variable, multiplier, offset)
     mimic: dict[str, tuple[str, float, float]] = {}
-    for j in joints:
-        if j.type not in _SUPPORTED:
-            raise UnsupportedJointError(
-                f"urdf: joint {j.name!r} is of type {j.type!r} on the chain {base!r} -> {ee!r}; "
-                f"supported: {', '.join(_SUPPORTED)}"
-            )
-        origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
-        frames[-1] = frames[-1] @ origin
-        if j.type == "fixed":
-            continue
-        axis = np.asarray(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=np.float64)
-        norm = np.linalg.norm(axis)
-        if not np.isfinite(norm) or norm < 1e-9:
-            raise URDFError(f"urdf: joint {j.name!r} has a zero or invalid axis {axis.tolist()}")
-        axis = axis / norm
+    movable, axes, parents, offsets, frame_parents, frame_offsets = _tree_joints(base, frames, paths)
+    for j in movable:
         lo, hi, v = _own_limits(j)
         if j.mimic is None:
             leader, mult, off = j, 1.0, 0.0
@@ -717,15 +884,11 @@ def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf
                     f"limits [{lo}, {hi}]: no value of {leader.name!r} satisfies both"
                 )
         drive.append((leader.name, mult, off))
-        A = _homog(_rotation_z_to(axis))
-        frames[-1] = frames[-1] @ A
-        frames.append(A.T.copy())
         chain_names.append(j.name)
         chain_types.append(j.type)
-        axes.append(axis)
         prismatic.append(j.type == "prismatic")
     if not chain_names:
-        raise URDFError(f"urdf: no movable joint between base {base!r} and ee {ee!r}")
+        raise URDFError(f"urdf: no movable joint between base {base!r} and ee {_shown(frames)}")
     names = list(variables)
     types = []
     for n in names:  # a continuous leader that must not be wrapped is a revolute joint without limits
@@ -737,10 +900,12 @@ def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf
         chain_map[i, names.index(n)] = mult
         chain_offset[i] = off
     constants = ChainConstants(
-        frames=torch.tensor(np.stack(frames), dtype=torch.float64),
+        frames=torch.tensor(np.stack(offsets + frame_offsets), dtype=torch.float64),
         prismatic=torch.tensor(prismatic, dtype=torch.bool),
+        parents=tuple(parents),
+        frame_parents=tuple(frame_parents),
     )
-    chain = _build_pk_chain(joints, base, ee, list(axes))
+    chain = _build_pk_chain(paths, base, frames, dict(zip(chain_names, axes)))
     lower = [variables[n][1] for n in names]
     upper = [variables[n][2] for n in names]
     robot = Robot(
@@ -766,11 +931,14 @@ def _robot_from_path(name, urdf_path, xml, base, ee, joints, dtype, device, urdf
         chain=chain,
         dtype=torch.float64,
         device=torch.device("cpu"),
+        frames=tuple(frames),
+        frame_dim=frame_dim,
+        floating=floating,
     )
     zero = {n: lo for n, lo, hi in zip(names, lower, upper) if lo == hi}  # zero range: locked at that value
     if zero and len(zero) == len(names):
         raise URDFError(
-            f"urdf: every movable joint between base {base!r} and ee {ee!r} has zero range (lower == upper: "
+            f"urdf: every movable joint between base {base!r} and ee {_shown(frames)} has zero range (lower == upper: "
             f"{', '.join(f'{n} = {v!r}' for n, v in zero.items())}); there is nothing to solve"
         )
     if zero:
