@@ -13,6 +13,14 @@ off-chain leaders from ``q``; Jacobians are folded onto the variables with :meth
 
 Poses are expressed in the robot's base link: ``baseMf = oMbase^-1 oMf``, where ``oMbase`` is
 constant because no joint above the base is a variable.
+
+Several frames and a floating base: with ``robot.frame_dim`` the placements and Jacobians of every
+end frame come from one Pinocchio pass (``R (n, F, 3, 3)``, ``J (n, F, 6, dof)``). A floating
+robot's model has Pinocchio's free-flyer root joint; for its ``solver_robot`` the variables start
+with the base's position and rotation vector ``w``, written as the free flyer's ``[x, y, z, qx,
+qy, qz, qw]``, and the free flyer's columns (its velocity is in the root's local axes) are turned
+into those coordinates' columns: ``J_v R^T`` for the position, ``J_w Jexp3(w)`` for ``w``
+(Pinocchio's right Jacobian of ``exp3``). The user's floating robot has its base at the origin.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ import torch
 from .errors import InputError, RobotError
 from .loading import mesh_package_dirs
 from .robots import Robot
-from .tasks import FrameTask, frame_task, held_step
+from .tasks import FramesTask, FrameTask, frame_task, held_step
 
 __all__ = ["Oracle", "Judgement"]
 
@@ -70,16 +78,20 @@ class Oracle:
         self.robot = robot
         # The full model with joints off the chain held at neutral: the same kinematics as a
         # reduced model, without buildReducedModel's trouble with links named like joints.
-        self.model = pin.buildModelFromXML(robot.urdf_xml)
+        self.model = (pin.buildModelFromXML(robot.urdf_xml, pin.JointModelFreeFlyer()) if robot.floating
+                      else pin.buildModelFromXML(robot.urdf_xml))
         self.data = self.model.createData()
+        self._nb = 6 if robot.base_coordinates else 0  # the floating base's coordinates, in front
+        self._frame_dim = robot.frame_dim
+        joint_names = robot.joint_names[self._nb:]
         src = robot.source or robot
         self._plain_map = robot.chain_is_identity
         self._map = src.chain_map.double().cpu().numpy()  # (n_chain, dof), float64 exactly
         self._offset = src.chain_offset.double().cpu().numpy()
         # Written joints: the chain's, then the variables off the chain (leaders of chain followers).
-        self._off_chain = np.array([i for i, n in enumerate(robot.joint_names) if n not in robot.chain_joint_names],
+        self._off_chain = np.array([i for i, n in enumerate(joint_names) if n not in robot.chain_joint_names],
                                    dtype=int)
-        written = [*robot.chain_joint_names, *(robot.joint_names[i] for i in self._off_chain)]
+        written = [*robot.chain_joint_names, *(joint_names[i] for i in self._off_chain)]
         idx_q, idx_v, unbounded = [], [], []
         for name in written:
             if not self.model.existJointName(name):
@@ -92,7 +104,7 @@ class Oracle:
             unbounded.append(joint.nq == 2)
         n_chain = len(robot.chain_joint_names)
         pos = {n: k for k, n in enumerate(written)}
-        self._var_at = np.array([pos[n] for n in robot.joint_names], dtype=int)  # variable -> written joint
+        self._var_at = np.array([pos[n] for n in joint_names], dtype=int)  # variable -> written joint
         self._idx_q = np.array(idx_q)
         self._idx_v = np.array(idx_v)[:n_chain]  # the chain's velocity columns
         self._unbounded = np.array(unbounded, dtype=bool)
@@ -100,10 +112,11 @@ class Oracle:
         self._iq_plain = self._idx_q[self._plain]
         self._iq_cos = self._idx_q[self._unbounded]
         self._n_unbounded = int(self._unbounded.sum())
-        for link in (robot.base, robot.ee):
+        for link in (robot.base, *robot.frames):
             if not self.model.existFrame(link, pin.BODY):
                 raise RobotError(f"robot: Pinocchio's model of {robot.name} has no link frame {link!r}")
-        self.ee_id = self.model.getFrameId(robot.ee, pin.BODY)
+        self.frame_ids = [self.model.getFrameId(f, pin.BODY) for f in robot.frames]
+        self.ee_id = self.frame_ids[0]
         self.base_id = self.model.getFrameId(robot.base, pin.BODY)
         self._q_ref = pin.neutral(self.model)
         pin.forwardKinematics(self.model, self.data, self._q_ref)
@@ -111,8 +124,8 @@ class Oracle:
         self.oMbase = self.data.oMf[self.base_id].copy()
         above_base = set(self.model.supports[self.model.frames[self.base_id].parentJoint])
         for i in self._off_chain:  # writing it would move the base, which is held constant
-            if self.model.getJointId(robot.joint_names[i]) in above_base:
-                raise RobotError(f"robot: the mimic leader {robot.joint_names[i]!r} is above the base {robot.base!r}")
+            if self.model.getJointId(joint_names[i]) in above_base:
+                raise RobotError(f"robot: the mimic leader {joint_names[i]!r} is above the base {robot.base!r}")
         self.lower = np.array(robot.lower64)
         self.upper = np.array(robot.upper64)
         self._Rbase_t = self.oMbase.rotation.T.copy()
@@ -203,11 +216,16 @@ class Oracle:
     # ----- configuration conversion -------------------------------------------------------
     def to_pinocchio(self, q: np.ndarray) -> np.ndarray:
         """``(dof,)`` one angle per variable -> Pinocchio's ``(nq,)`` (``cos, sin`` for continuous):
-        every chain joint from ``expand(q)`` (float64), the off-chain leaders from ``q``."""
+        every chain joint from ``expand(q)`` (float64), the off-chain leaders from ``q``; a floating
+        base's coordinates as the free flyer's ``[x, y, z, qx, qy, qz, qw]``."""
         q = np.asarray(q, dtype=np.float64)
+        out = self._q_ref.copy()
+        if self._nb:
+            out[:3] = q[:3]
+            out[3:7] = pin.Quaternion(pin.exp3(q[3:6])).coeffs()
+            q = q[6:]
         if not self._plain_map:
             q = np.concatenate([self._map @ q + self._offset, q[self._off_chain]])
-        out = self._q_ref.copy()
         out[self._iq_plain] = q[self._plain]
         if self._n_unbounded:
             qc = q[self._unbounded]
@@ -217,16 +235,25 @@ class Oracle:
 
     def from_pinocchio(self, qp: np.ndarray) -> np.ndarray:
         """Pinocchio's ``(nq,)`` -> ``(dof,)`` one angle per variable (read from its own joint)."""
-        return np.array(
+        joints = np.array(
             [math.atan2(qp[iq + 1], qp[iq]) if unb else qp[iq]
              for iq, unb in zip(self._idx_q[self._var_at], self._unbounded[self._var_at])]
         )
+        if not self._nb:
+            return joints
+        R = pin.Quaternion(np.asarray(qp[3:7], dtype=np.float64)).normalized().matrix()
+        return np.concatenate([qp[:3], pin.log3(R), joints])
 
-    def fold(self, J: np.ndarray) -> np.ndarray:
+    def fold(self, J: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
         """A model Jacobian ``(6, nv)`` -> the variables' ``(6, dof)``: ``J[:, chain] @ chain_map``
-        in float64 (the chain's columns, when nothing is locked or mimicked)."""
-        J = J[:, self._idx_v]
-        return J if self._plain_map else J @ self._map
+        in float64 (the chain's columns, when nothing is locked or mimicked); a floating base's
+        columns in front, turned into its coordinates' at ``q`` (see the module docstring)."""
+        Jc = J[:, self._idx_v]
+        Jc = Jc if self._plain_map else Jc @ self._map
+        if not self._nb:
+            return Jc
+        w = np.asarray(q[3:6], dtype=np.float64)
+        return np.concatenate([J[:, :3] @ pin.exp3(w).T, J[:, 3:6] @ pin.Jexp3(w), Jc], axis=1)
 
     # ----- kinematics -----------------------------------------------------------------------
     def _placement(self, q: np.ndarray) -> pin.SE3:
@@ -236,8 +263,11 @@ class Oracle:
     def frames(self, q: np.ndarray, jacobian: bool = False):
         """End-frame rotations ``R (n, 3, 3)``, positions ``p (n, 3)`` [m] in the base frame and, if
         asked, Jacobians ``J (n, 6, dof)`` (LOCAL_WORLD_ALIGNED, base-frame axes) of ``q (n, dof)``,
-        float64 numpy: one Pinocchio pass per configuration."""
+        float64 numpy: one Pinocchio pass per configuration. With ``robot.frame_dim``: every end
+        frame, ``R (n, F, 3, 3)``, ``p (n, F, 3)``, ``J (n, F, 6, dof)``."""
         q = np.asarray(q, dtype=np.float64).reshape(-1, self.robot.dof)
+        if self._frame_dim or self._nb:
+            return self._tree_frames(q, jacobian)
         n = len(q)
         R, p = np.empty((n, 3, 3)), np.empty((n, 3))
         J = np.empty((n, 6, self.robot.dof)) if jacobian else None
@@ -255,25 +285,49 @@ class Oracle:
             J = np.concatenate([self._Rbase_t @ J[:, :3], self._Rbase_t @ J[:, 3:]], axis=1)
         return R, p, J
 
+    def _tree_frames(self, q: np.ndarray, jacobian: bool):
+        """:meth:`frames` for every end frame: ``(n, F, ...)`` (``F`` squeezed without ``frame_dim``)."""
+        n, F = len(q), len(self.frame_ids)
+        R, p = np.empty((n, F, 3, 3)), np.empty((n, F, 3))
+        J = np.empty((n, F, 6, self.robot.dof)) if jacobian else None
+        for b in range(n):
+            qp = self.to_pinocchio(q[b])
+            if jacobian:
+                pin.computeJointJacobians(self.model, self.data, qp)
+            else:
+                pin.forwardKinematics(self.model, self.data, qp)
+            for f, fid in enumerate(self.frame_ids):
+                m = self.oMbase.actInv(pin.updateFramePlacement(self.model, self.data, fid))
+                R[b, f], p[b, f] = m.rotation, m.translation
+                if jacobian:
+                    J[b, f] = self.fold(pin.getFrameJacobian(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED), q[b])
+        if jacobian and not self._base_is_world:
+            J = np.concatenate([self._Rbase_t @ J[:, :, :3], self._Rbase_t @ J[:, :, 3:]], axis=2)
+        if not self._frame_dim:
+            return R[:, 0], p[:, 0], None if J is None else J[:, 0]
+        return R, p, J
+
     def fk(self, q: np.ndarray) -> np.ndarray:
-        """End-frame poses ``(..., 4, 4)`` in the base frame for ``q (..., dof)``, float64."""
+        """End-frame poses ``(..., 4, 4)`` (``(..., F, 4, 4)`` for several frames) in the base frame
+        for ``q (..., dof)``, float64."""
         q = np.asarray(q, dtype=np.float64)
         R, p, _ = self.frames(q)
-        out = np.zeros((len(p), 4, 4))
-        out[:, :3, :3], out[:, :3, 3], out[:, 3, 3] = R, p, 1.0
-        return out.reshape(*q.shape[:-1], 4, 4)
+        out = np.zeros((*p.shape[:-1], 4, 4))
+        out[..., :3, :3], out[..., :3, 3], out[..., 3, 3] = R, p, 1.0
+        return out.reshape(*q.shape[:-1], *out.shape[1:])
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
-        """Jacobians ``(..., 6, dof)`` in LOCAL_WORLD_ALIGNED with base-frame axes, float64."""
+        """Jacobians ``(..., 6, dof)`` (``(..., F, 6, dof)``) in LOCAL_WORLD_ALIGNED with base-frame
+        axes, float64."""
         q = np.asarray(q, dtype=np.float64)
         _, _, J = self.frames(q, jacobian=True)
-        return J.reshape(*q.shape[:-1], 6, self.robot.dof)
+        return J.reshape(*q.shape[:-1], *J.shape[1:])
 
     # ----- refinement and judging -------------------------------------------------------------
     def task(self, targets: np.ndarray | FrameTask, rot_weight: float = 1.0, pos_weight: float = 1.0) -> FrameTask:
         """``targets`` as a float64 CPU frame task: a task is converted, ``(B, 4, 4)`` poses become a
         full-pose task (position only when ``rot_weight == 0``)."""
-        if isinstance(targets, FrameTask):
+        if isinstance(targets, (FrameTask, FramesTask)):
             return targets.to(torch.float64, "cpu")
         T = torch.as_tensor(np.asarray(targets, dtype=np.float64).reshape(-1, 4, 4))
         return frame_task(T, pos_weight=pos_weight, rot_weight=rot_weight)
@@ -364,6 +418,10 @@ class Oracle:
         R, p, _ = self.frames(q)
         pos_err, rot_err = task.judge(R, p)
         within = np.all((q >= self.lower) & (q <= self.upper), axis=-1)
+        if pos_err.ndim == 2:  # several frames: each within its own tolerances
+            finite = np.isfinite(pos_err).all(-1) & np.isfinite(rot_err).all(-1)
+            ok = (task.frame_score(pos_err, rot_err, pos_tol, rot_tol if rot_tol is not None else 1.0) <= 1) & within & finite
+            return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok)
         ok = (pos_err <= pos_tol) & within & np.isfinite(pos_err)
         if rot_tol is not None:
             ok &= (rot_err <= rot_tol) & np.isfinite(rot_err)

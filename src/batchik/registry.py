@@ -88,6 +88,21 @@ BUNDLED_ROBOTS: dict[str, RobotSpec] = {
                   srdf="pr2_description/srdf/pr2.srdf",
                   description="PR2 right arm to the right finger tip, 8-DoF: 7 arm joints + the gripper "
                               "r_gripper_l_finger_joint (off the chain), which the two finger joints mimic"),
+        # Whole-body robots: several end frames of the tree (targets (B, F, ...)).
+        RobotSpec("talos", "talos_data/robots/talos_reduced.urdf",
+                  ("gripper_left_base_link", "gripper_right_base_link", "left_sole_link", "right_sole_link"),
+                  srdf="talos_data/srdf/talos.srdf", floating=True,
+                  description="PAL Talos humanoid, floating base, both grippers and both soles (28 joints)"),
+        RobotSpec("g1", "g1_description/urdf/g1_29dof_rev_1_0.urdf",
+                  ("left_rubber_hand", "right_rubber_hand", "left_ankle_roll_link", "right_ankle_roll_link"),
+                  floating=True,
+                  description="Unitree G1 humanoid, floating base, both hands and both ankles (29 joints)"),
+        RobotSpec("baxter", "baxter_description/urdf/baxter.urdf", ("left_gripper", "right_gripper"),
+                  srdf="baxter_description/srdf/baxter_manipulation.srdf",
+                  description="Rethink Baxter, both arms (14 joints)"),
+        RobotSpec("allegro", "allegro_hand_description/urdf/allegro_right_hand.urdf",
+                  ("link_3.0_tip", "link_7.0_tip", "link_11.0_tip", "link_15.0_tip"),
+                  description="Wonik Allegro right hand, four fingertips (16 joints; solve position only)"),
     ]
 }
 

@@ -222,13 +222,6 @@ class Robot:
         )
 
     @property
-    def joint_robot(self) -> Robot:
-        """The robot as users see it: without the base coordinates of :attr:`solver_robot`."""
-        if not self.base_coordinates:
-            return self
-        raise RobotError("robot: the solver's view of a floating robot has no user view; keep the robot you loaded")
-
-    @property
     def dof(self) -> int:
         """Number of joint variables."""
         return len(self.joint_names)

@@ -8,11 +8,11 @@ from dataclasses import fields, replace
 import numpy as np
 import torch
 
-from ..checks import check_poses
+from ..checks import check_on_device, check_poses, check_q
 from ..collision.world import World
 from ..diagnostics import near_singular
-from ..errors import InputTypeError
-from ..kinematics import segment_frames
+from ..errors import InputError, InputTypeError
+from ..kinematics import base_pose7, segment_frames
 from ..robots import Robot, make_generator, wrap_continuous
 from ..tasks import (
     CostTerm,
@@ -23,6 +23,7 @@ from ..tasks import (
     ScalarCost,
     check_costs,
     frame_task,
+    frames_task,
     total_cost,
 )
 from .autograd import autograd_solve
@@ -71,6 +72,8 @@ def solve(
     margin: float = 0.0,
     srdf: str | None = None,
     min_distance: bool = False,
+    frame_mask: torch.Tensor | np.ndarray | None = None,
+    frame_options: dict | None = None,
     **settings,
 ) -> IKResult:
     """Solve inverse kinematics for ``B`` targets at once, ``S`` seeds each, judged by Pinocchio.
@@ -116,6 +119,17 @@ def solve(
         srdf: the SRDF file of the robot's self-collision pairs (default: the one
             example-robot-data ships for a bundled robot; else pairs are excluded automatically).
         min_distance: also return ``IKResult.min_distance`` (coal's distances, slower).
+        frame_mask: ``(B, F)`` bool, for a robot of several frames: False where a row has no target
+            for that frame (its entry of ``targets`` is ignored, its errors are 0).
+        frame_options: ``{frame: {setting: value}}``, for a robot of several frames: that frame's own
+            kind and tolerances (keys ``free_axis``, ``pos_bounds``, ``rot_bounds``, ``pos_weight``,
+            ``rot_weight``, ``pos_tol``, ``rot_tol``), over the solve's.
+
+    Several frames (``load_robot(ee=[...])``): ``targets`` are ``(B, F, 4, 4)`` / ``(B, F, 7)`` in
+    ``robot.frames`` order (a single ``(F, 4, 4)`` is ``B = 1``); ``success`` needs every frame
+    within its tolerances, and ``pos_err``, ``rot_err`` are ``(B, F)``. A floating base: targets in
+    the world frame; the base's pose is solved too (``IKResult.base_pose (B, 7)``), seeded from the
+    targets; ``initial_q`` holds the joints only.
 
     With ``self_collision`` or a ``world``, the batched solver stacks the collision task (a hinge on
     the spheres' signed distances, ``batchik.tasks.collision``) under the frame task, prefers
@@ -139,8 +153,76 @@ def solve(
     config = _config(config, settings)
     n_threads = solve_threads(config.threads, _target_count(targets) * config.seeds_per_target, robot.device)
     with torch_threads(n_threads):
+        if not robot.serial:
+            return _solve_tree(robot, targets, config, t_start, initial_q, generator, differentiable, free_axis,
+                               pos_bounds, rot_bounds, self_collision, world, frame_mask, frame_options)
+        if frame_mask is not None or frame_options is not None:
+            name = "frame_mask" if frame_mask is not None else "frame_options"
+            raise InputError(f"{name}: {robot.name} has one end frame ({robot.ee!r}); load it with a list of frames",
+                             argument=name)
         return _solve(robot, targets, config, t_start, initial_q, generator, differentiable, free_axis, pos_bounds,
                       rot_bounds, self_collision, world, margin, srdf, min_distance)
+
+
+def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, generator, differentiable, free_axis,
+                pos_bounds, rot_bounds, self_collision, world, frame_mask, frame_options) -> IKResult:
+    """:func:`solve` for a robot of several frames or a floating base: the frame tasks of every frame
+    stacked (``batchik.tasks.FramesTask``) on the solver's variables (``robot.solver_robot``)."""
+    warn_if_beyond_dtype(config, robot.dtype, stacklevel=4)
+    for name, value in (("differentiable", differentiable), ("self_collision", self_collision)):
+        if value:
+            raise InputError(f"{name}: not supported yet for a robot of several frames or a floating base "
+                             f"({robot.name})", argument=name)
+    if world is not None:
+        raise InputError(f"world: not supported yet for a robot of several frames or a floating base ({robot.name})",
+                         argument="world")
+    if config.costs and robot.floating:
+        raise InputError("costs: not supported yet with a floating base", argument="costs")
+    if isinstance(targets, torch.Tensor):
+        check_on_device("targets", targets, robot.device)
+        targets = targets.detach()
+    F = robot.n_frames
+    dims = ("B", "F") if robot.frame_dim else ("B",)
+    shape = tuple(np.shape(targets))
+    single = shape in (((F, 4, 4), (F, 7)) if robot.frame_dim else ((4, 4), (7,)))
+    poses64 = check_poses("targets", targets[None] if single else targets, dims=dims, device=robot.device)
+    if robot.frame_dim and poses64.shape[1] != F:
+        raise InputError(f"targets: expected {F} frames {list(robot.frames)} in dimension 1, got shape {shape}",
+                         argument="targets")
+    if not robot.frame_dim:
+        poses64 = poses64[:, None]
+    B = poses64.shape[0]
+    gen = make_generator(generator, robot.device)
+    if frame_mask is not None and isinstance(frame_mask, torch.Tensor):
+        frame_mask = frame_mask.detach().cpu()
+    task64 = frames_task(
+        poses64, robot.frames, mask=None if frame_mask is None else torch.as_tensor(np.asarray(frame_mask)),
+        frame_options=frame_options, pos_tol=config.pos_tol, rot_tol=config.rot_tol, free_axis=free_axis,
+        pos_bounds=pos_bounds, rot_bounds=rot_bounds, pos_weight=config.pos_weight, rot_weight=config.rot_weight,
+    )
+    solver = robot.solver_robot
+    task = task64.to(robot.dtype)
+    check_costs(config.costs, solver, config.method)
+    if initial_q is not None:
+        q_user = check_q("initial_q", initial_q[None] if single and np.ndim(initial_q) == 1 else initial_q, robot)
+        if solver is not robot:
+            q_user = torch.cat([q_user.new_zeros(*q_user.shape[:-1], 6), q_user], dim=-1)
+        initial_q = q_user
+    seeds = make_seeds(solver, poses64[:, 0].to(robot.dtype), config.seeds_per_target, initial_q, config.seeding, gen,
+                       config.library_size, task=task)
+    lm, seed_cost = _iterate(solver, task, seeds, config, gen, None)
+    result = _finish(solver, task64, lm, config, t_start, time.perf_counter(), seed_cost)
+    base_pose = None
+    q, all_q = result.q, result.all_q
+    if solver is not robot:
+        base_pose = base_pose7(q[:, :6].double()).to(q.dtype)
+        q, all_q = q[:, 6:], all_q[..., 6:]
+    if not robot.frame_dim:
+        result = replace(result, pos_err=result.pos_err[:, 0], rot_err=result.rot_err[:, 0])
+    return replace(
+        result, q=q, all_q=all_q, base_pose=base_pose, frames=robot.frames, joint_names=robot.joint_names,
+        timings={**result.timings, "total": time.perf_counter() - t_start},
+    )
 
 
 def _target_count(targets) -> int:
@@ -307,6 +389,9 @@ def _finish(
     def score(pe, re):
         return task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
 
+    def verdict_score(pe, re):  # Pinocchio's errors: (n,), or (n, F) for several frames
+        return task64.frame_score(pe, re, cfg.pos_tol, cfg.rot_tol) if pe.ndim == 2 else score(pe, re)
+
     score_all = collision_score(score(lm.pos_err, lm.rot_err), lm.depth)
     order = torch.argsort(score_all, dim=1)  # (B, S) best first
     if seed_cost is not None:  # seeds within tolerance first, the cheapest first; then by error
@@ -341,7 +426,7 @@ def _finish(
         if len(failed) == 0:
             break
         s2, q2, v2 = polish(failed, rank)
-        better = v2.success | (score(v2.pos_err, v2.rot_err) < score(pos_err[failed], rot_err[failed]))
+        better = v2.success | (verdict_score(v2.pos_err, v2.rot_err) < verdict_score(pos_err[failed], rot_err[failed]))
         take = failed[better]
         seed_index[take] = s2[better]
         q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]
@@ -385,7 +470,7 @@ def _finish(
             "judge": spent["judge"],
             "total": t_end - t_start,
         },
-        near_singular=near_singular(robot, q_best.to(dev)),
+        near_singular=near_singular(robot, q_best.to(dev)) if robot.serial else None,
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,

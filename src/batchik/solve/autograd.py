@@ -147,7 +147,8 @@ def autograd_solve(
             far = keep & ((pe > _KEEP_SCALE * hand_p) | ((re > _KEEP_SCALE * hand_r) & judge_rot))
             if bool(far.any()):
                 r = torch.nonzero(far)[:, 0]
-                u[r] = to_u(restart_seeds(robot, len(r), cfg, generator, None if coll_all is None else coll_all.take(idx[r])))
+                u[r] = to_u(restart_seeds(robot, len(r), cfg, generator, None if coll_all is None else coll_all.take(idx[r]),
+                                           rows_all.take(idx[r])))
                 orig[r] = False
                 for k in ("exp_avg", "exp_avg_sq"):
                     if k in state:

@@ -41,7 +41,7 @@ from ..robots import Robot
 from ..tasks import FrameTask, evaluate_frame_task, held_step
 from ..tasks.collision import CollisionTask, collision_score
 from .config import CONVERGE_MARGIN, SolveConfig
-from .seeding import random_seeds
+from .seeding import align_base, random_seeds
 
 __all__ = ["LMOutput", "lm_solve", "restart_seeds", "prefer_clear", "evaluate_tasks"]
 
@@ -92,15 +92,19 @@ class LMOutput:
 
 
 def restart_seeds(
-    robot: Robot, n: int, config: SolveConfig, generator: torch.Generator | None, collision: CollisionTask | None = None
+    robot: Robot, n: int, config: SolveConfig, generator: torch.Generator | None, collision: CollisionTask | None = None,
+    targets=None,
 ) -> torch.Tensor:
     """``(n, dof)`` fresh seeds for restarts, drawn as ``config.seeding`` asks: scrambled Sobol
     points with ``"sobol"``, else uniform in the limits (``"library"`` seeds are only drawn at the
     start: a restart replaces a seed that failed, and wants one unlike the library's nearest).
     With a collision task (``n`` rows), a seed whose spheres collide is redrawn, up to
-    ``_CLEAR_DRAWS`` draws in all (the least deep kept)."""
+    ``_CLEAR_DRAWS`` draws in all (the least deep kept). A floating base is placed on the targets
+    of the ``n`` rows of ``targets`` (the frame task, see ``seeding.align_base``)."""
     kind = "sobol" if config.seeding == "sobol" else "uniform"
     q = random_seeds(robot, n, kind, generator)
+    if robot.base_coordinates:
+        q = align_base(robot, q, targets)
     if collision is None or n == 0:
         return q
     return prefer_clear(robot, collision, q, lambda k: random_seeds(robot, k, kind, generator))
@@ -212,7 +216,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
 
     def fresh(targets: FrameTask, ctargets: CollisionTask | None):
         """New random seeds for ``targets`` and their residuals: q, e, J, pos_err, rot_err, cost, depth."""
-        q_new = restart_seeds(robot, targets.rows, cfg, generator, ctargets)
+        q_new = restart_seeds(robot, targets.rows, cfg, generator, ctargets, targets)
         return (q_new, *evaluate_tasks(robot, targets, ctargets, q_new))
 
     def record(mask):

@@ -60,6 +60,12 @@ class IKResult:
             (coal's; 0 or less in contact), when asked (``solve(..., min_distance=True)``), else None.
         collision: what was checked, as plain values (``CollisionTask.describe()``: self-collision,
             world, margin, SRDF, spheres), or ``None``.
+        frames: ``(F,)`` the end frames of a robot loaded with a list of them (``robot.frames``):
+            ``pos_err`` and ``rot_err`` are then ``(B, F)``, each frame's own kind's errors, and
+            ``success`` needs every frame within its tolerances; ``()`` for one end frame.
+        base_pose: ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` the floating base's pose in the world
+            (Pinocchio's free-flyer ``q[:7]``, ``qw >= 0``) that goes with ``q``, or ``None`` for a
+            fixed base. ``all_q`` then holds the joints only.
     """
 
     q: torch.Tensor
@@ -83,6 +89,8 @@ class IKResult:
     collision_free: torch.Tensor | None = None
     min_distance: torch.Tensor | None = None
     collision: dict | None = None
+    frames: tuple[str, ...] = ()
+    base_pose: torch.Tensor | None = None
 
     @property
     def success_rate(self) -> float:

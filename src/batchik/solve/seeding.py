@@ -1,4 +1,8 @@
-"""Initial configurations: uniform or quasi-random draws in the limits, and user (warm-start) seeds."""
+"""Initial configurations: uniform or quasi-random draws in the limits, and user (warm-start) seeds.
+
+A floating base is not drawn from a box: for each drawn joint configuration the base pose that
+best lays the end frames onto the row's targets is computed (:func:`align_base`), so every seed
+starts with its frames around their targets."""
 
 from __future__ import annotations
 
@@ -8,9 +12,49 @@ from ..checks import check_q
 from ..errors import InputError
 from ..robots import Robot
 
-__all__ = ["random_seeds", "library_seeds", "make_seeds"]
+__all__ = ["random_seeds", "library_seeds", "make_seeds", "align_base"]
 
 _ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
+_ALIGN_ROT_WEIGHT = 0.05  # [m^2]: a frame's orientation weighs like points ~0.2 m around it
+
+
+def align_base(robot: Robot, x: torch.Tensor, task) -> torch.Tensor:
+    """``x (N, 6 + dof)`` with the floating base's coordinates replaced by the base pose that best
+    lays the end frames, at ``x``'s joints, onto the targets of ``task``'s ``N`` rows.
+
+    The rotation ``R`` and position ``t`` minimise ``sum_f |R c_f + t - p_f|^2 + a sum_f |R R_f -
+    R_t,f|^2`` over the frames with a target (positions ``c_f``, rotations ``R_f`` of the frames
+    with the base at the origin; the rotation term for the frames whose rotation is judged,
+    ``a = 0.05 m^2``): the closed form of Kabsch's problem, one 3x3 SVD per row. ``robot`` is a
+    ``solver_robot`` (``robot.base_coordinates``); ``task`` a frame task or a ``FramesTask``."""
+    from ..kinematics import frame_states
+    from ..lie import so3_log
+
+    x = x.clone()
+    x[:, :6] = 0.0
+    R_c, c, _ = frame_states(robot, x, jacobian=False)  # (N, F, 3, 3), (N, F, 3) with the base at the origin
+    if hasattr(task, "tasks"):
+        R_t, p_t = task.targets
+        w = torch.ones(c.shape[:2], dtype=x.dtype, device=x.device) if task.mask is None else task.mask.to(x.dtype)
+        rot = torch.tensor([t.judges_rotation for t in task.tasks], dtype=x.dtype, device=x.device)
+    else:
+        R_t, p_t = task.R[:, None], task.p[:, None]
+        w = torch.ones(c.shape[:2], dtype=x.dtype, device=x.device)
+        rot = torch.tensor([float(task.judges_rotation)], dtype=x.dtype, device=x.device)
+    R_t, p_t = R_t.to(x.dtype), p_t.to(x.dtype)
+    wsum = w.sum(1, keepdim=True).clamp_min(1e-12)
+    c_bar = (w[..., None] * c).sum(1) / wsum
+    t_bar = (w[..., None] * p_t).sum(1) / wsum
+    H = torch.einsum("nf,nfi,nfj->nij", w, c - c_bar[:, None], p_t - t_bar[:, None])
+    H = H + _ALIGN_ROT_WEIGHT * torch.einsum("nf,nfik,nfjk->nij", w * rot, R_c, R_t)
+    U, _, Vh = torch.linalg.svd(H)
+    V = Vh.transpose(-1, -2)
+    d = torch.linalg.det(V @ U.transpose(-1, -2))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1))
+    R = V @ D @ U.transpose(-1, -2)
+    x[:, :3] = t_bar - (R @ c_bar[..., None])[..., 0]
+    x[:, 3:6] = so3_log(R)
+    return x
 
 
 def random_seeds(
@@ -22,6 +66,9 @@ def random_seeds(
     joint box), its scrambling drawn from ``generator``.
     """
     lo, hi = robot.sampling_bounds()
+    if robot.base_coordinates:  # a floating base is placed by align_base, not drawn: 0 until then
+        lo, hi = lo.clone(), hi.clone()
+        lo[:6], hi[:6] = 0.0, 0.0
     if method == "sobol":
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator, device=generator.device if generator else "cpu"))
         engine = torch.quasirandom.SobolEngine(robot.dof, scramble=True, seed=seed)
@@ -70,6 +117,7 @@ def make_seeds(
     method: str,
     generator: torch.Generator | None,
     library_size: int = 1024,
+    task=None,
 ) -> torch.Tensor:
     """``(B, S, dof)`` seeds for ``poses (B, 4, 4)``: the user's ``initial_q`` first, then draws.
 
@@ -77,9 +125,15 @@ def make_seeds(
     ``S = max(seeds_per_target, K)``. ``method``: ``"uniform"`` or ``"sobol"`` draws (see
     :func:`random_seeds`), or ``"library"``: half of the drawn seeds (rounded up) are the library
     configurations nearest to each target (:func:`library_seeds`), the rest uniform.
+
+    A robot of several frames or a floating base (its ``solver_robot``) draws uniformly (no
+    library), and a floating base is placed on ``task``'s targets (:func:`align_base`), the
+    user's seeds' too (their base coordinates are overwritten).
     """
     n_targets = poses.shape[0]
     dof = robot.dof
+    if not robot.serial and method == "library":
+        method = "uniform"
     user = None
     if initial_q is not None:
         user = check_q("initial_q", initial_q, robot)  # any float tensor/array, in the robot's dtype
@@ -109,4 +163,9 @@ def make_seeds(
         n_drawn -= n_near
         method = "uniform"
     parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
-    return torch.cat(parts, dim=1)
+    seeds = torch.cat(parts, dim=1)
+    if robot.base_coordinates:
+        S = seeds.shape[1]
+        rows = task.take(torch.arange(n_targets, device=seeds.device).repeat_interleave(S))
+        seeds = align_base(robot, seeds.reshape(n_targets * S, dof), rows).reshape(n_targets, S, dof)
+    return seeds

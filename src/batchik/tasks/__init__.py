@@ -3,6 +3,8 @@
 * :mod:`~batchik.tasks.frame` -- what an end frame must reach: :class:`PoseTask`,
   :class:`PositionTask`, :class:`FreeAxisTask`, :class:`BoundsTask` (residual, Jacobian, errors,
   and the oracle's float64 judgement), built by :func:`frame_task`.
+* :mod:`~batchik.tasks.frames` -- several end frames of a tree at once: :class:`FramesTask`, one
+  frame task per frame, stacked, with a mask and per-frame tolerances.
 * :mod:`~batchik.tasks.joint` -- terms on the configuration itself: :class:`PostureCost`,
   :class:`LimitMarginCost`, :class:`ResidualCost` (user residual), :class:`ScalarCost`.
 * :mod:`~batchik.tasks.linalg` -- the damped least-squares step, the pseudo-inverse, the null-space
@@ -25,6 +27,7 @@ from .frame import (
     kind_arguments,
     tolerance_score,
 )
+from .frames import FramesTask, frames_task
 from .joint import CostTerm, LimitMarginCost, PostureCost, ResidualCost, ScalarCost, check_costs, stacked_residuals, total_cost
 from .linalg import damped_step, held_joints, held_step, null_space_projector, pseudo_inverse, spd_solve
 
@@ -32,6 +35,8 @@ __all__ = [
     "AXES",
     "Evaluation",
     "FrameTask",
+    "FramesTask",
+    "frames_task",
     "PoseTask",
     "PositionTask",
     "FreeAxisTask",

@@ -41,7 +41,7 @@ import pinocchio as pin
 import torch
 
 from ..errors import InputError, InputTypeError
-from ..kinematics import fk, fk_and_jacobian
+from ..kinematics import fk, fk_and_jacobian, frame_states
 from ..lie import rotation_angle, se3_log_blocks, skew, so3_jlog, so3_log
 
 __all__ = [
@@ -523,7 +523,15 @@ def frame_task(
 
 def evaluate_frame_task(robot, task: FrameTask, q: torch.Tensor, jacobian: bool = True) -> Evaluation:
     """``task`` at configurations ``q (N, dof)`` of ``robot`` (its batched torch kinematics), row by
-    row: residual, Jacobian with respect to ``q`` (when ``jacobian``), errors."""
+    row: residual, Jacobian with respect to ``q`` (when ``jacobian``), errors. A robot of several
+    frames or a floating base (its ``solver_robot``, ``q`` its variables) is evaluated in one pass
+    over its tree, and ``task`` is then a :class:`batchik.tasks.FramesTask` (or a frame task, for
+    its one frame)."""
+    if not robot.serial:
+        R, p, J = frame_states(robot, q, jacobian)
+        if isinstance(task, FrameTask):
+            return task.evaluate(R[:, 0], p[:, 0], None if J is None else J[:, 0])
+        return task.evaluate(R, p, J)
     if jacobian:
         T, J = fk_and_jacobian(robot, q)
         return task.evaluate(T[:, :3, :3], T[:, :3, 3], J)
