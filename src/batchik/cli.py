@@ -76,8 +76,12 @@ def _parser() -> argparse.ArgumentParser:
 
     def robot_args(sp, package_dirs=True):
         sp.add_argument("--robot", required=True, help="bundled robot name, URDF or xacro path")
-        sp.add_argument("--ee", default=None, help="end frame (link name); default: the robot's")
+        sp.add_argument("--ee", default=None, nargs="+", metavar="FRAME",
+                        help="end frame (link name), or several: a whole-body robot whose targets are (B, F, 4, 4) "
+                        "or (B, F, 7) in this order; default: the robot's")
         sp.add_argument("--base", default=None, help="root link of the chain; default: the robot's")
+        sp.add_argument("--floating-base", action="store_true", default=None,
+                        help="the root link floats in the world (its pose is solved too; targets in the world frame)")
         sp.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
         sp.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
         sp.add_argument("--lock", action="append", default=None, metavar="NAME=VALUE",
@@ -257,10 +261,23 @@ def _load(args):
     import batchik
 
     return batchik.load_robot(
-        args.robot, ee=args.ee, base=args.base, dtype=getattr(torch, args.dtype), device=_device(args.device),
-        locked=_locked(args),
+        args.robot, ee=_ee(args.ee), base=args.base, floating_base=getattr(args, "floating_base", None),
+        dtype=getattr(torch, args.dtype), device=_device(args.device), locked=_locked(args),
         package_dirs=getattr(args, "package_dir", None),
     )
+
+
+def _ee(ee):
+    """``--ee``: None, one frame (a string: shapes as for one end frame) or a list of them."""
+    if ee is None:
+        return None
+    return ee[0] if len(ee) == 1 else list(ee)
+
+
+def _frames_text(robot) -> str:
+    """``base -> ee`` or ``base -> [f1, f2, ...]`` (and ``floating``)."""
+    ends = robot.ee if not (robot.frame_dim or robot.n_frames > 1) else "[" + ", ".join(robot.frames) + "]"
+    return f"{robot.base}{' (floating)' if robot.floating else ''} -> {ends}"
 
 
 def _joints_note(robot, locked: bool = True) -> str:
@@ -284,7 +301,7 @@ def _device(name: str):
 
 
 def _print_summary(robot, res) -> None:
-    print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}), {len(res.q)} targets, "
+    print(f"robot {robot.name} ({robot.dof} dof, {_frames_text(robot)}), {len(res.q)} targets, "
           f"{res.all_q.shape[1]} seeds each, {robot.dtype}, {robot.device}")
     if robot.mimic:  # the locked joints are in the summary
         print(f"  joints     {_joints_note(robot, locked=False)}")
@@ -298,7 +315,9 @@ def _cmd_robots(args) -> None:
     for spec in batchik.BUNDLED_ROBOTS.values():
         r = batchik.load_robot(spec.name)
         note = _joints_note(r)
-        rows.append((spec.name, str(r.dof), r.base, r.ee, spec.description + (f" [{note}]" if note else "")))
+        ends = ", ".join(r.frames) if r.frame_dim else r.ee
+        base = r.base + (" (floating)" if r.floating else "")
+        rows.append((spec.name, str(r.dof), base, ends, spec.description + (f" [{note}]" if note else "")))
     widths = [max(len(row[i]) for row in rows + [("name", "dof", "base", "ee", "")]) for i in range(4)]
     print(f"{'name':{widths[0]}}  {'dof':>{widths[1]}}  {'base':{widths[2]}}  {'ee':{widths[3]}}  description")
     for row in rows:
@@ -318,7 +337,7 @@ def _cmd_solve(args) -> None:
     for path in dict.fromkeys((Path(args.out), out)):
         if path.is_dir():
             raise _CliError(f"--out: {str(path)!r} is a directory; give the path of the .npz file to write")
-    targets = check_poses("targets", load_npy(args.targets, "--targets"), single=True)  # before the robot loads
+    targets = check_poses("targets", load_npy(args.targets, "--targets"), dims=None)  # before the robot loads
     collision = _collision(args)
     robot = _load(args)
     res = batchik.solve(robot, targets.to(robot.device), generator=args.seed, **_settings(args), **_task(args),
@@ -328,6 +347,10 @@ def _cmd_solve(args) -> None:
         extra["collision_free"] = res.collision_free.cpu().numpy()
     if res.min_distance is not None:
         extra["min_distance"] = res.min_distance.double().cpu().numpy()
+    if res.frames:
+        extra["frames"] = np.array(res.frames)
+    if res.base_pose is not None:
+        extra["base_pose"] = res.base_pose.double().cpu().numpy()
     tmp = out.with_name(out.name + ".part.npz")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -388,7 +411,7 @@ def _cmd_dataset(args) -> None:
 
     info = batchik.generate_dataset(
         args.robot, args.n, args.out, targets=args.targets, shard_size=args.shard_size,
-        batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=args.ee, base=args.base,
+        batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=_ee(args.ee), base=args.base,
         dtype=getattr(torch, args.dtype), device=_device(args.device), engine=args.engine,
         workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
         locked=_locked(args), **_settings(args), **_task(args), **_collision(args),

@@ -21,7 +21,7 @@ import torch
 
 from .checks import check_number
 from .kinematics import check_q, jacobian
-from .robots import Robot
+from .robots import Robot, require_single_frame
 
 __all__ = ["JacobianDiagnostics", "diagnose", "near_singular", "NEAR_SINGULAR_THRESHOLD"]
 
@@ -88,6 +88,7 @@ def diagnose(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THR
     Computed from batchik's geometric Jacobian in the robot's dtype (checked against Pinocchio's in
     float64 by the tests); see :class:`JacobianDiagnostics` for shapes and units.
     """
+    require_single_frame(robot, "diagnose")
     threshold = _check_threshold(threshold)
     q = check_q(robot, q)
     J = jacobian(robot, q)  # (..., 6, dof) LOCAL_WORLD_ALIGNED

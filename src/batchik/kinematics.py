@@ -41,7 +41,7 @@ from .errors import InputError
 from .lie import matrix_to_quat, pose7_to_matrix, so3_exp, so3_left_jacobian, so3_log
 from .robots import Robot, chain_values
 
-__all__ = ["fk", "jacobian", "fk_and_jacobian", "frame_states", "base_coordinates", "base_pose7",
+__all__ = ["fk", "jacobian", "fk_and_jacobian", "frame_states", "FrameJacobians", "base_coordinates", "base_pose7",
            "SegmentFrames", "segment_frames", "end_frame", "point_jacobians"]
 
 
@@ -105,11 +105,43 @@ def _lwa_jacobian(robot: Robot, p_ee, axes, origins) -> torch.Tensor:
     return J if robot.chain_is_identity else J @ robot.chain_map  # (N, 6, dof)
 
 
-def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True):
+class FrameJacobians(NamedTuple):
+    """The Jacobians of ``F`` end frames by their non-zero columns (a frame of a tree moves with a
+    few of the variables): ``blocks[f] (N, 6, v_f)`` (LOCAL_WORLD_ALIGNED) are the columns
+    ``columns[f] (v_f,)`` (long) of frame ``f``'s ``(N, 6, n)`` Jacobian, the others zero."""
+
+    blocks: list
+    columns: list
+    n: int
+
+    def dense(self) -> torch.Tensor:
+        """``(N, F, 6, n)``."""
+        b0 = self.blocks[0]
+        J = b0.new_zeros(b0.shape[0], len(self.blocks), 6, self.n)
+        for f, (b, c) in enumerate(zip(self.blocks, self.columns)):
+            J[:, f, :, c] = b
+        return J
+
+    @staticmethod
+    def place(out: torch.Tensor, rows: slice, block: torch.Tensor, columns: torch.Tensor) -> None:
+        """``out[:, rows][..., columns] = block``, as slice copies over the runs of consecutive
+        ``columns`` (a frame's variables are a few runs: base, trunk, limb), much cheaper than an
+        indexed assignment."""
+        cols = columns.tolist() if columns.device.type == "cpu" else columns.cpu().tolist()
+        start = 0
+        for k in range(1, len(cols) + 1):
+            if k == len(cols) or cols[k] != cols[k - 1] + 1:
+                out[:, rows, cols[start] : cols[k - 1] + 1] = block[..., start:k]
+                start = k
+
+
+def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True, compact: bool = False):
     """Every end frame of ``robot`` at ``x (N, n)``, ``robot``'s variables unchecked (for a floating
     base, ``robot`` is the ``solver_robot`` and ``x`` starts with the base's coordinates): rotations
     ``R (N, F, 3, 3)``, positions ``p (N, F, 3)`` [m] and, when asked, Jacobians ``J (N, F, 6, n)``
-    (LOCAL_WORLD_ALIGNED), from one pass over the tree. Plain differentiable torch code."""
+    (LOCAL_WORLD_ALIGNED), from one pass over the tree; with ``compact`` the Jacobians as
+    :class:`FrameJacobians` (their non-zero columns only: what the solvers use). Plain
+    differentiable torch code."""
     c = robot.constants
     n = x.shape[0]
     q = chain_values(robot, x)
@@ -146,6 +178,9 @@ def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True):
     R, p = torch.stack(Rf, dim=1), torch.stack(pf, dim=1)
     if not jacobian:
         return R, p, None
+    if compact:
+        return R, p, _compact_jacobians(robot, x, p, torch.stack(axes, dim=-1), torch.stack(origins, dim=-1),
+                                        pb, w if robot.base_coordinates else None)
     z = torch.stack(axes, dim=-1)[:, None]  # (N, 1, 3, n_chain)
     o = torch.stack(origins, dim=-1)[:, None]
     lin = torch.cross(z.expand(-1, p.shape[1], -1, -1), p[..., None] - o, dim=2)  # (N, F, 3, n_chain)
@@ -164,6 +199,34 @@ def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True):
                             torch.cat([torch.zeros_like(eye), Jl], dim=-1)], dim=2)  # (N, F, 6, 6)
         J = torch.cat([J_base, J], dim=-1)
     return R, p, J
+
+
+def _compact_jacobians(robot: Robot, x, p, z, o, pb, w) -> FrameJacobians:
+    """:class:`FrameJacobians` of the frames at ``p (N, F, 3)`` from the chain's axes and origins
+    ``(N, 3, n_chain)`` (and a floating base at ``pb``, ``w``)."""
+    c = robot.constants
+    blocks, columns = [], []
+    Jl = None if w is None else so3_left_jacobian(w)  # (N, 3, 3)
+    for f, (chain, variables, fold) in enumerate(robot.frame_columns):
+        zf, of = z[:, :, chain], o[:, :, chain]
+        lin = torch.cross(zf, p[:, f, :, None] - of, dim=1)
+        ang = zf
+        if any(c.prismatic_flags):
+            pris = c.prismatic[chain]
+            lin = torch.where(pris, zf, lin)
+            ang = torch.where(pris, torch.zeros_like(zf), zf)
+        J = torch.cat([lin, ang], dim=1)  # (N, 6, k)
+        if fold is not None:
+            J = J @ fold
+        if Jl is not None:
+            d = (p[:, f] - pb)[:, :, None].expand_as(Jl)
+            eye = torch.eye(3, dtype=x.dtype, device=x.device).expand_as(Jl)
+            J_base = torch.cat([torch.cat([eye, torch.cross(Jl, d, dim=1)], dim=-1),
+                                torch.cat([torch.zeros_like(eye), Jl], dim=-1)], dim=1)
+            J = torch.cat([J_base, J], dim=-1)
+        blocks.append(J)
+        columns.append(variables)
+    return FrameJacobians(blocks, columns, x.shape[-1])
 
 
 def base_coordinates(base_pose: torch.Tensor) -> torch.Tensor:

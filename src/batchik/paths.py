@@ -45,7 +45,7 @@ from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
 from .kinematics import check_q, segment_frames
 from .lie import se3_interpolate
-from .robots import Robot, joint_difference, make_generator
+from .robots import Robot, joint_difference, make_generator, require_single_frame
 from .solve import SolveConfig, solve
 from .solve.finish import mesh_check, polish_and_judge
 from .solve.lm import lm_solve
@@ -272,6 +272,7 @@ def solve_path(
         :class:`PathResult`; unreachable waypoints (and those without a collision-free solution
         found) come back with ``success`` False.
     """
+    require_single_frame(robot, "solve_path")
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")

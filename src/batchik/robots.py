@@ -221,6 +221,26 @@ class Robot:
             source=None,
         )
 
+    @functools.cached_property
+    def frame_columns(self) -> tuple[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None], ...]:
+        """Per end frame, what its Jacobian's non-zero columns are: ``(chain, variables, fold)``,
+        the chain joints that move it ``(k,)``, the variables that drive those ``(v,)`` (a floating
+        base's six first) and ``fold (k, v)``, the slice of ``chain_map`` between them (``None``
+        when they are the same joints). Long tensors on the robot's device."""
+        out = []
+        nb = 6 if self.base_coordinates else 0
+        cmap = self.chain_map.cpu()
+        for f in range(self.n_frames):
+            chain = torch.nonzero(self.constants.ancestors[f].cpu())[:, 0]
+            if self.locked or self.mimic:
+                used = torch.nonzero((cmap[chain] != 0).any(0))[:, 0]
+                fold = cmap[chain][:, used].to(dtype=self.dtype, device=self.device)
+            else:
+                used, fold = chain, None
+            variables = torch.cat([torch.arange(nb), used + nb])
+            out.append((chain.to(self.device), variables.to(self.device), fold))
+        return tuple(out)
+
     @property
     def dof(self) -> int:
         """Number of joint variables."""
@@ -362,6 +382,18 @@ def chain_values(robot: Robot, q: torch.Tensor) -> torch.Tensor:
     elif robot.chain_is_identity:
         return q
     return q @ robot.chain_map.T + robot.chain_offset
+
+
+def require_single_frame(robot: Robot, what: str) -> None:
+    """Raise :class:`InputError` (argument ``robot``) unless ``robot`` has one end frame on a fixed
+    base (``robot.serial``): ``what`` (``"solve_path"``...) is built for those only, so far.
+    Public-internal (a non-Robot passes: the caller's own type check names it)."""
+    if isinstance(robot, Robot) and not robot.serial:
+        extra = " and a floating base" if robot.floating else ""
+        raise InputError(
+            f"robot: {what} takes a robot of one end frame on a fixed base; {robot.name} has frames "
+            f"{list(robot.frames)}{extra} (load it with one ee to use {what})", argument="robot",
+        )
 
 
 def _check_locked(robot: Robot, locked: object) -> dict[str, float]:

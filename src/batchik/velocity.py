@@ -32,7 +32,7 @@ import torch
 from .checks import check_bool, check_int, check_number, check_poses
 from .errors import InputError
 from .kinematics import check_q
-from .robots import Robot, joint_difference
+from .robots import Robot, joint_difference, require_single_frame
 from .tasks import PoseTask, evaluate_frame_task, held_joints, null_space_projector, pseudo_inverse
 
 __all__ = ["velocity", "step", "track", "TrackResult", "limit_velocity", "joint_difference"]
@@ -160,6 +160,7 @@ def step(
     joint velocity limits (``velocity_limits=False`` skips this), integrated over ``dt`` [s] and
     clamped into the joint position limits.
     """
+    require_single_frame(robot, "velocity.step")
     dt = _positive("dt", dt)
     velocity_limits = check_bool("velocity_limits", velocity_limits)
     q = check_q(robot, q)
@@ -224,6 +225,7 @@ def track(
     ``max_steps`` (the secondary task has no end point); ``converged`` then tells whether the pose
     tolerances hold at the end. Arguments as in :func:`step`; see :class:`TrackResult`.
     """
+    require_single_frame(robot, "velocity.track")
     q = check_q(robot, q0, "q0").detach()
     if q.ndim != 2:
         raise InputError(f"q0: expected shape (B, {robot.dof}), got {tuple(q.shape)}")

@@ -16,7 +16,7 @@ from ..checks import SEED_MAX, check_choice, check_int, check_number, check_pose
 from ..errors import DatasetError, InputError, InputTypeError, StorageError
 from ..io import load_npy
 from ..lie import matrix_to_pose7
-from ..robots import Robot, load_robot
+from ..robots import Robot, load_robot, require_single_frame
 from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
 from ..solve.config import SolveConfig, warn_if_beyond_dtype
 from ..tasks import frame_task, kind_arguments
@@ -156,6 +156,7 @@ def dataset_settings(
         r = load_robot(robot, ee=ee, base=base, dtype=dtype, device=device, locked=locked)
     else:
         raise InputTypeError(f"robot: expected a Robot, a bundled name or a URDF path, got {type(robot).__name__}")
+    require_single_frame(r, "generate_dataset")
     device = r.device
     check_choice("solutions", solutions, SOLUTION_MODES)
     seed = check_int("seed", seed, low=0, high=SEED_MAX)

@@ -191,7 +191,6 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
                          argument="targets")
     if not robot.frame_dim:
         poses64 = poses64[:, None]
-    B = poses64.shape[0]
     gen = make_generator(generator, robot.device)
     if frame_mask is not None and isinstance(frame_mask, torch.Tensor):
         frame_mask = frame_mask.detach().cpu()

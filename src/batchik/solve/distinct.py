@@ -16,7 +16,7 @@ import torch
 
 from ..checks import check_number, check_poses
 from ..errors import InputError
-from ..robots import Robot, wrap_angles
+from ..robots import Robot, require_single_frame, wrap_angles
 from ..tasks import frame_task, kind_arguments
 from .finish import polish_and_judge
 from .result import IKResult
@@ -77,6 +77,7 @@ def distinct_solutions(
     Returns:
         :class:`DistinctSolutions`, every target's rows together, targets in order.
     """
+    require_single_frame(robot, "distinct_solutions")
     tol = check_number("tol", tol, low=0, strict=True)
     if result.locked and dict(robot.locked) != result.locked:
         robot = robot.lock(result.locked)  # the robot the result was solved on (solve(..., locked=))

@@ -120,6 +120,11 @@ class IKResult:
             free = self.collision_free.double().mean().item() * 100 if self.collision_free.numel() else float("nan")
             lines.append(f"  collision  {what} (margin {c['margin']:g} m, {c['spheres']} spheres): "
                          f"{free:.2f}% of answers collision-free on the meshes (coal)")
+        if self.frames:
+            kinds = [t.get("kind", "pose") for t in self.task.get("frames", [])] or ["pose"] * len(self.frames)
+            lines.append("  frames     " + ", ".join(f"{f} ({k})" for f, k in zip(self.frames, kinds))
+                         + (" from a floating base" if self.base_pose is not None else "")
+                         + "; errors over every frame")
         if self.locked:
             lines.append("  locked     " + ", ".join(f"{n}={v:g}" for n, v in self.locked.items()))
         rot = "position only" if self.rot_tol is None else f"rot_tol {self.rot_tol:g} rad"

@@ -528,10 +528,10 @@ def evaluate_frame_task(robot, task: FrameTask, q: torch.Tensor, jacobian: bool 
     over its tree, and ``task`` is then a :class:`batchik.tasks.FramesTask` (or a frame task, for
     its one frame)."""
     if not robot.serial:
-        R, p, J = frame_states(robot, q, jacobian)
         if isinstance(task, FrameTask):
+            R, p, J = frame_states(robot, q, jacobian)
             return task.evaluate(R[:, 0], p[:, 0], None if J is None else J[:, 0])
-        return task.evaluate(R, p, J)
+        return task.evaluate(*frame_states(robot, q, jacobian, compact=True))
     if jacobian:
         T, J = fk_and_jacobian(robot, q)
         return task.evaluate(T[:, :3, :3], T[:, :3, 3], J)

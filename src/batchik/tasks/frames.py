@@ -53,11 +53,16 @@ class FramesTask:
 
     # ----- what the solvers use --------------------------------------------------------------
     def evaluate(self, R: torch.Tensor, p: torch.Tensor, J: torch.Tensor | None = None) -> Evaluation:
-        """Residual ``(N, sum m_f)``, its Jacobian (if ``J (N, F, 6, n)`` is given) and the worst
-        frame's scaled errors ``(N,)`` at the states ``R (N, F, 3, 3)``, ``p (N, F, 3)``."""
+        """Residual ``(N, sum m_f)``, its Jacobian ``(N, sum m_f, n)`` (if ``J``, ``(N, F, 6, n)`` or
+        ``kinematics.FrameJacobians``, is given) and the worst frame's scaled errors ``(N,)`` at the
+        states ``R (N, F, 3, 3)``, ``p (N, F, 3)``."""
+        from ..kinematics import FrameJacobians
+
+        compact = isinstance(J, FrameJacobians)
         es, Js, pes, res = [], [], [], []
         for f, task in enumerate(self.tasks):
-            ev = task.evaluate(R[:, f], p[:, f], None if J is None else J[:, f])
+            Jf = None if J is None else (J.blocks[f] if compact else J[:, f])
+            ev = task.evaluate(R[:, f], p[:, f], Jf)
             e, Je, pe, re = ev.residual, ev.jacobian, ev.pos_err * self.pos_scale[f], ev.rot_err * self.rot_scale[f]
             if self.mask is not None:
                 m = self.mask[:, f].to(e.dtype)
@@ -70,7 +75,16 @@ class FramesTask:
             pes.append(pe)
             res.append(re)
         e = torch.cat(es, dim=1)
-        Jall = None if J is None else torch.cat(Js, dim=1)
+        if J is None:
+            Jall = None
+        elif compact:  # each frame's rows hold its own columns, the rest zero
+            Jall = e.new_zeros(e.shape[0], e.shape[1], J.n)
+            r0 = 0
+            for Je, cols in zip(Js, J.columns):
+                J.place(Jall, slice(r0, r0 + Je.shape[1]), Je, cols)
+                r0 += Je.shape[1]
+        else:
+            Jall = torch.cat(Js, dim=1)
         return Evaluation(e, Jall, torch.stack(pes, -1).amax(-1), torch.stack(res, -1).amax(-1))
 
     def judge(self, R: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
