@@ -23,8 +23,8 @@ Trees and floating bases. A robot loaded with a list of end frames (``robot.fram
 in one pass over its tree of joints (``robots.ChainConstants``): poses ``(..., F, 4, 4)`` and
 Jacobians ``(..., F, 6, dof)``, a column zero where the joint does not move the frame. A floating
 base's pose ``base_pose (..., 7)`` / ``(..., 4, 4)`` (the root link in the world, identity by
-default) puts every pose in the world frame; its Jacobian then has ``6 + dof`` columns, those of
-``robot.solver_robot``'s variables: the base position ``p_b`` [m] (columns ``[I; 0]``) and
+default) puts every pose in the world frame. The Jacobian of ``robot.solver_robot`` (which the
+solvers use) has ``6 + dof`` columns, those of its variables: the base position ``p_b`` [m] (columns ``[I; 0]``) and
 rotation vector ``w`` [rad] (``R_b = exp(w)``, columns ``[-[p - p_b]x J_l(w); J_l(w)]`` with
 ``J_l`` the left Jacobian of the exponential map), then the joints. The solvers work on those
 coordinates directly (:func:`frame_states`).
@@ -288,8 +288,9 @@ def fk(robot: Robot, q: torch.Tensor, base_pose: torch.Tensor | None = None) -> 
 def fk_and_jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_aligned",
                     base_pose: torch.Tensor | None = None):
     """Poses ``(..., 4, 4)`` and Jacobians ``(..., 6, dof)`` from one pass over the chain; for
-    several frames ``(..., F, 4, 4)`` and ``(..., F, 6, dof)``; for a floating base ``6 + dof``
-    columns (see the module docstring).
+    several frames ``(..., F, 4, 4)`` and ``(..., F, 6, dof)``. For a floating base the columns are
+    the joints' (the base held); ``robot.solver_robot`` also has the base coordinates' (see the
+    module docstring).
 
     ``frame``: ``"local_world_aligned"`` (base axes, default) or ``"local"`` (end-frame axes).
     """
@@ -310,15 +311,17 @@ def fk_and_jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_ali
     if frame == "local":
         Rt = R.transpose(-1, -2)
         J = torch.cat([Rt @ J[:, :, :3], Rt @ J[:, :, 3:]], dim=2)
+    if solver is not robot:  # the user's floating robot: the joints' columns, the base held
+        J = J[..., 6:]
     fs = _frames_shape(robot)
     T = _pose(R.reshape(-1, 3, 3), p.reshape(-1, 3)).reshape(*batch, *fs, 4, 4)
-    return T, J.reshape(*batch, *fs, 6, solver.dof)
+    return T, J.reshape(*batch, *fs, 6, robot.dof)
 
 
 def jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_aligned",
              base_pose: torch.Tensor | None = None) -> torch.Tensor:
     """Geometric Jacobians ``(..., 6, dof)`` of the end frame (``(..., F, 6, dof)`` for several
-    frames, ``6 + dof`` columns for a floating base; see the module docstring)."""
+    frames; see :func:`fk_and_jacobian` for a floating base)."""
     return fk_and_jacobian(robot, q, frame, base_pose)[1]
 
 

@@ -359,8 +359,8 @@ class Robot:
 
     def jacobian(self, q: torch.Tensor, base_pose: torch.Tensor | None = None) -> torch.Tensor:
         """Geometric Jacobians in LOCAL_WORLD_ALIGNED (see ``kinematics.jacobian``): ``(..., 6, dof)``,
-        or ``(..., F, 6, dof)`` for a list of frames; for a floating base ``(..., F, 6, 6 + dof)``,
-        the columns of :attr:`solver_robot`'s variables (the base's coordinates first)."""
+        or ``(..., F, 6, dof)`` for a list of frames; for a floating base the joints' columns (the
+        base held; :attr:`solver_robot`'s Jacobian also has the base coordinates')."""
         from .kinematics import jacobian
 
         return jacobian(self, q, base_pose=base_pose)

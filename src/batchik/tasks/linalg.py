@@ -13,6 +13,9 @@ import torch
 __all__ = ["spd_solve", "damped_step", "pseudo_inverse", "null_space_projector", "held_joints", "held_step"]
 
 
+_UNROLLED_MAX = 16  # up to this size the unrolled Cholesky is faster (several frames stack 12-24 rows)
+
+
 def spd_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Solve ``A x = b`` for symmetric positive definite ``A (N, n, n)``; ``b (N, n)`` -> ``(N, n)``
     or ``b (N, n, k)`` -> ``(N, n, k)``.
@@ -20,9 +23,16 @@ def spd_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     Cholesky, unrolled over the small ``n`` with every entry a batch vector: for many tiny systems
     this is several times faster on the CPU than batched LAPACK calls, and it runs unchanged on
     CUDA. A pivot that is not positive (a singular ``A``) is clamped to the dtype's smallest normal
-    number instead of failing: the caller's damping keeps ``A`` definite.
+    number instead of failing: the caller's damping keeps ``A`` definite. Above ``n = 16`` (the
+    stacked rows of several frames) LAPACK's batched Cholesky is used; a matrix it finds not definite
+    gives a non-finite result, which the solvers reject as a trial.
     """
     n = A.shape[-1]
+    if n > _UNROLLED_MAX:  # the unrolled form's n^3 / 6 vector operations lose to LAPACK's batched calls
+        L, _ = torch.linalg.cholesky_ex(A)
+        if b.ndim == 2:
+            return torch.cholesky_solve(b[..., None], L)[..., 0]
+        return torch.cholesky_solve(b, L)
     tiny = torch.finfo(A.dtype).tiny
     if b.ndim == 3:  # several right-hand sides: every entry of L a column (N, 1) against (N, k)
         A = A[..., None]
