@@ -75,7 +75,7 @@ def _parser() -> argparse.ArgumentParser:
                    "locked (zero-range) and mimic joints")
 
     def robot_args(sp, package_dirs=True):
-        sp.add_argument("--robot", required=True, help="bundled robot name, URDF or xacro path")
+        sp.add_argument("--robot", required=True, help="bundled robot name, URDF, xacro or MJCF path")
         sp.add_argument("--ee", default=None, help="end frame (link name); default: the robot's")
         sp.add_argument("--base", default=None, help="root link of the chain; default: the robot's")
         sp.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
@@ -619,7 +619,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except ImportError as exc:  # an optional extra (matplotlib, meshcat, ray) is missing
         print(f"batchik: error: {_one_short_line(exc)} (a missing optional package? see the extras: "
-              "pip install 'batchik[plots,viz,ray,xacro]')", file=sys.stderr)
+              "pip install 'batchik[plots,viz,ray,xacro,mjcf]')", file=sys.stderr)
         return 1
     except RuntimeError as exc:  # torch / CUDA, BrokenProcessPool, Ray
         print(f"batchik: error: {type(exc).__name__}: {_one_short_line(exc)}", file=sys.stderr)

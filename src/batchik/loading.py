@@ -10,24 +10,44 @@ named ``PKG`` itself; ``$(find PKG)`` then asks a sourced ROS 2 workspace, where
 xacro has no hook for package look-ups, so while a file is expanded its ``$(find)`` function and
 include-path function are swapped for these (under a lock: xacro keeps its state in module
 globals), and restored afterwards.
+
+Two other descriptions are converted to URDF text, so that everything downstream (the chain, the
+Pinocchio oracle) reads one format:
+
+- :func:`chain_to_urdf`: a ``pytorch_kinematics.Chain`` (what that library's users already have);
+  the URDF reproduces the chain's own ``forward_kinematics`` for every frame, and is checked
+  against it (through Pinocchio) before it is returned.
+- :func:`mjcf_to_urdf`: a MuJoCo MJCF file (``.xml`` or ``.mjcf`` whose root is ``<mujoco>``) with
+  hinge and slide joints, compiled by MuJoCo itself (``pip install 'batchik[mjcf]'``) so that
+  defaults, angle units, every orientation form and includes mean what they mean to MuJoCo.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
+import math
 import os
 import re
 import threading
+import warnings
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import InputError, InputTypeError, URDFError
+import numpy as np
+
+from .errors import BatchikWarning, InputError, InputTypeError, URDFError, UnsupportedJointError
 from .registry import example_robot_data_dir
 
-__all__ = ["DESCRIPTION_SUFFIXES", "check_package_dirs", "expand_xacro", "find_package", "read_description",
-           "refuse_xacro", "mesh_package_dirs"]
+__all__ = ["DESCRIPTION_SUFFIXES", "MJCF_SUFFIXES", "chain_to_urdf", "check_package_dirs", "expand_xacro",
+           "find_package", "is_chain", "is_mjcf", "mjcf_to_urdf", "read_description", "refuse_xacro",
+           "mesh_package_dirs"]
 
-DESCRIPTION_SUFFIXES = (".urdf", ".xacro")
+MJCF_SUFFIXES = (".xml", ".mjcf")
+"""Suffixes of an MJCF file (read as MJCF when its root element is ``<mujoco>``)."""
+
+DESCRIPTION_SUFFIXES = (".urdf", ".xacro", *MJCF_SUFFIXES)
 """File suffixes :func:`batchik.load_robot` takes for a description file (``arm.urdf.xacro`` is a xacro)."""
 
 _PACKAGE = "package://"
@@ -74,11 +94,14 @@ def find_package(name: str, package_dirs: Iterable[Path]) -> Path:
 
 def read_description(path: Path, package_dirs=None) -> str:
     """The URDF text of the description file ``path``: a ``.xacro`` file expanded (see the module
-    docstring), a plain URDF as it is, unless it holds xacro (then :class:`URDFError`)."""
+    docstring), an MJCF file converted (:func:`mjcf_to_urdf`), a plain URDF as it is, unless it
+    holds xacro (then :class:`URDFError`)."""
     path = Path(path)
     dirs = check_package_dirs(package_dirs)
     if path.suffix.lower() == ".xacro":
         return expand_xacro(path, dirs)
+    if path.suffix.lower() in MJCF_SUFFIXES and is_mjcf(path):
+        return mjcf_to_urdf(path)
     try:
         xml = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
@@ -184,3 +207,455 @@ def mesh_package_dirs(urdf_path: Path | None) -> list[str]:
         p = Path(urdf_path).resolve().parent
         dirs += [str(p), str(p.parent), str(p.parent.parent)]
     return dirs
+
+
+# --- Converters to URDF text: a pytorch-kinematics Chain, an MJCF file ---------------------------
+
+ROTATION_TOLERANCE = 1e-5
+"""Largest entry of ``|R^T R - I|`` (and of ``|last row - [0, 0, 0, 1]|``) of a transform a converter
+takes as rigid: pytorch-kinematics computes its offsets in float32 unless told otherwise (~1e-7
+off); what is written is the nearest rotation."""
+
+CHAIN_CHECK_TOLERANCE = 1e-5
+"""Largest entry of the difference between a chain's ``forward_kinematics`` and the converted
+URDF's (Pinocchio, float64) that :func:`chain_to_urdf` accepts [m, and unitless for the rotation
+entries]: a check against misreading the chain (off by a link offset), not a precision bound
+(a float32 chain agrees to ~1e-6, a float64 one to ~1e-15)."""
+
+_RPY_TOLERANCE = 1e-12
+
+
+@dataclass(frozen=True)
+class _Joint:
+    """One URDF joint. ``origin`` ``(4, 4)`` places the joint frame in the parent link's frame; the
+    child link's frame is the joint frame turned about (moved along) ``axis`` by ``q``.
+    ``velocity = effort = 0`` means unknown (batchik reads no velocity limit)."""
+
+    name: str
+    type: str  # fixed, revolute, continuous, prismatic
+    parent: str
+    child: str
+    origin: np.ndarray
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    lower: float = 0.0
+    upper: float = 0.0
+    velocity: float = 0.0
+    effort: float = 0.0
+
+
+def _unique(name: str, taken: set[str]) -> str:
+    """``name``, or ``name_1``, ``name_2``... the first not in ``taken`` (which it joins)."""
+    out, i = name, 0
+    while out in taken:
+        i += 1
+        out = f"{name}_{i}"
+    taken.add(out)
+    return out
+
+
+def _rpy_matrix(rpy) -> np.ndarray:
+    """URDF's ``rpy``: ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
+    (cr, cp, cy), (sr, sp, sy) = np.cos(rpy), np.sin(rpy)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def _rpy(R: np.ndarray) -> np.ndarray:
+    """``[roll, pitch, yaw]`` of the rotation ``R``, precise at and near gimbal lock: the yaw is
+    taken first, then pitch and roll from ``Rz(-yaw) @ R = Ry(pitch) @ Rx(roll)``, whose entries
+    used are of order one (at ``pitch = +-pi/2`` any yaw does, and the roll makes up for it)."""
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    c, s = math.cos(yaw), math.sin(yaw)
+    M = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+    return np.array([math.atan2(-M[1, 2], M[1, 1]), math.atan2(-M[2, 0], M[0, 0]), yaw])
+
+
+def _xyz_rpy(T, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """The URDF ``<origin xyz= rpy=>`` of the rigid transform ``T (4, 4)``; :class:`URDFError` for
+    one that is not rigid (to :data:`ROTATION_TOLERANCE`)."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise URDFError(f"{what}: expected a finite 4x4 transform, got {T.tolist()}")
+    R = T[:3, :3]
+    off = max(float(np.abs(R.T @ R - np.eye(3)).max()), float(np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max()))
+    det = float(np.linalg.det(R))
+    if off > ROTATION_TOLERANCE or det <= 0:
+        raise URDFError(f"{what}: the transform is not rigid (|R^T R - I| or its last row off by {off:.3g}, "
+                        f"det R = {det:.6g}); a URDF origin is a rotation and a translation")
+    U, _, Vt = np.linalg.svd(R)
+    R = U @ Vt  # the nearest rotation (R itself, to rounding, for a float64 one)
+    rpy = _rpy(R)
+    err = float(np.abs(_rpy_matrix(rpy) - R).max())
+    if err > _RPY_TOLERANCE:  # cannot happen: the check that says so
+        raise URDFError(f"{what}: the rpy {rpy.tolist()} found reproduces the rotation only to {err:.3g}")
+    return T[:3, 3].copy(), rpy
+
+
+def _floats(values) -> str:
+    return " ".join(repr(float(v) + 0.0) for v in values)  # the shortest text that reads back the same; no -0.0
+
+
+def _write_urdf(name: str, links: list[str], joints: list[_Joint]) -> str:
+    from lxml import etree
+
+    try:
+        robot = etree.Element("robot", name=name)
+        for link in links:
+            etree.SubElement(robot, "link", name=link)
+        for j in joints:
+            el = etree.SubElement(robot, "joint", name=j.name, type=j.type)
+            etree.SubElement(el, "parent", link=j.parent)
+            etree.SubElement(el, "child", link=j.child)
+            xyz, rpy = _xyz_rpy(j.origin, f"joint {j.name!r}")
+            etree.SubElement(el, "origin", xyz=_floats(xyz), rpy=_floats(rpy))
+            if j.type != "fixed":
+                etree.SubElement(el, "axis", xyz=_floats(j.axis))
+            # URDF parsers (urdfdom, Pinocchio's) want effort and velocity in every <limit>
+            if j.type in ("revolute", "prismatic"):
+                etree.SubElement(el, "limit", lower=repr(float(j.lower)), upper=repr(float(j.upper)),
+                                 effort=repr(float(j.effort)), velocity=repr(float(j.velocity)))
+            elif j.type == "continuous" and (j.velocity or j.effort):
+                etree.SubElement(el, "limit", effort=repr(float(j.effort)), velocity=repr(float(j.velocity)))
+    except ValueError as exc:  # a name that XML cannot hold (a control character...)
+        raise URDFError(f"robot: cannot write the URDF of {name!r}: {exc}") from exc
+    return '<?xml version="1.0"?>\n' + etree.tostring(robot, pretty_print=True, encoding="unicode")
+
+
+def _unit_axis(axis, what: str) -> tuple[float, float, float]:
+    a = np.asarray(axis, dtype=np.float64).reshape(-1)
+    n = float(np.linalg.norm(a)) if a.shape == (3,) else math.nan
+    if not math.isfinite(n) or n < 1e-9:
+        raise URDFError(f"{what}: has a zero or invalid axis {a.tolist()}")
+    return tuple(float(x) for x in a / n)
+
+
+# --- pytorch-kinematics Chain -------------------------------------------------------------------
+
+def is_chain(obj) -> bool:
+    """True for a ``pytorch_kinematics.Chain`` (a ``SerialChain`` is one)."""
+    if isinstance(obj, (str, os.PathLike)):
+        return False
+    try:
+        from pytorch_kinematics.chain import Chain
+    except ImportError:
+        return False
+    return isinstance(obj, Chain)
+
+
+def chain_to_urdf(chain, name: str = "robot") -> str:
+    """The URDF text of the ``pytorch_kinematics.Chain`` ``chain``, whose links are the chain's
+    frames (by name) and whose joints are theirs: ``forward_kinematics`` of the chain and
+    Pinocchio's of the URDF agree for every frame.
+
+    pytorch-kinematics places a frame in its parent's as ``link.offset @ joint.offset @ motion(q)``
+    (both offsets optional); the joint's origin is the two offsets composed, its axis the chain's.
+    A root frame that is not at the chain's origin (an offset, or a joint of its own) hangs below an
+    added root link ``world`` (``world_1``... when a frame has that name), so that poses in the
+    URDF's root link are the chain's. Fixed joints without a name (or with a taken one) are named
+    ``CHILD_fixed``. A ``SerialChain`` holds only its own frames, root to end: that is what it
+    converts to.
+
+    Limits: a revolute joint without limits (``None`` or infinite) becomes ``continuous``; a
+    prismatic joint must have finite ones (URDF and batchik want them). A revolute joint with
+    limits ``(0, 0)`` is what pytorch-kinematics makes of a URDF ``continuous`` joint that has a
+    ``<limit effort= velocity=>`` tag: it is written as it is (zero range, which
+    :func:`batchik.load_robot` locks) with a :class:`~batchik.errors.BatchikWarning`: load such a
+    URDF from its file. Velocity and effort limits are kept where the chain has them. Visuals and
+    inertias are not converted.
+
+    The result is checked against the chain's own ``forward_kinematics`` at random configurations
+    (a float64 copy; to :data:`CHAIN_CHECK_TOLERANCE`), so that a pytorch-kinematics version that
+    composes offsets otherwise gives an error, not a wrong robot.
+
+    Raises:
+        InputTypeError: ``chain`` is not a Chain, or ``name`` not a non-empty str.
+        URDFError: duplicate frame or joint names, a movable joint without a name, an offset that
+            is not rigid (or a batch of them), a zero axis, bad limits, or the check failing.
+    """
+    if not is_chain(chain):
+        raise InputTypeError(f"chain: expected a pytorch_kinematics Chain, got {type(chain).__name__}",
+                             argument="chain")
+    if not isinstance(name, str) or not name:
+        raise InputTypeError(f"name: expected a non-empty str, got {name!r}", argument="name")
+    pairs = []  # (frame, its name, its parent's name or None), parents first
+    stack = [(chain._root, None)]  # pytorch-kinematics has no public accessor for the root frame
+    while stack:
+        frame, parent = stack.pop()
+        fname = str(frame.name).strip("\n")  # the names forward_kinematics returns
+        pairs.append((frame, fname, parent))
+        stack.extend((c, fname) for c in reversed(frame.children))
+    names = [n for _, n, _ in pairs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise URDFError(f"chain: frame names {dup} appear more than once; URDF link names must be unique")
+    movable = [f.joint.name for f, _, _ in pairs if f.joint.joint_type != "fixed"]
+    if any(not isinstance(n, str) or not n for n in movable):
+        raise URDFError(f"chain: a movable joint has no name (joint names {movable})")
+    dup = sorted({n for n in movable if movable.count(n) > 1})
+    if dup:
+        raise URDFError(f"chain: movable joint names {dup} appear more than once")
+    taken_links, taken_joints = set(names), set(movable)
+    links, joints = list(names), []
+    for frame, fname, parent in pairs:
+        origin = (_offset(frame.link.offset, f"chain: link offset of frame {fname!r}")
+                  @ _offset(frame.joint.offset, f"chain: joint offset of frame {fname!r}"))
+        if parent is None:
+            if frame.joint.joint_type == "fixed" and np.array_equal(origin, np.eye(4)):
+                continue
+            parent = _unique("world", taken_links)
+            links.insert(0, parent)
+        joints.append(_chain_joint(frame, fname, parent, origin, taken_joints))
+    xml = _write_urdf(name, links, joints)
+    _check_chain(chain, xml, names)
+    return xml
+
+
+def _offset(t, what: str) -> np.ndarray:
+    """A pytorch-kinematics ``Transform3d`` (or ``None``) as one float64 ``(4, 4)`` matrix."""
+    if t is None:
+        return np.eye(4)
+    import torch
+
+    m = t.get_matrix().detach().to(device="cpu", dtype=torch.float64).numpy()
+    if m.shape != (1, 4, 4):
+        raise URDFError(f"{what}: a batch of {m.shape[0]} transforms; a chain's offset is one")
+    return m[0]
+
+
+def _limit_pair(value, what: str) -> tuple[float | None, float | None]:
+    if value is None:
+        return None, None
+    try:
+        lo, hi = value
+        return (None if lo is None else float(lo)), (None if hi is None else float(hi))
+    except (TypeError, ValueError) as exc:
+        raise URDFError(f"{what}: expected (lower, upper), got {value!r}") from exc
+
+
+def _chain_joint(frame, child: str, parent: str, origin: np.ndarray, taken: set[str]) -> _Joint:
+    j = frame.joint
+    if j.joint_type == "fixed":
+        own = j.name if isinstance(j.name, str) and j.name and j.name not in taken else f"{child}_fixed"
+        return _Joint(_unique(own, taken), "fixed", parent, child, origin)
+    what = f"chain: joint {j.name!r}"
+    if j.joint_type not in ("revolute", "prismatic"):
+        raise UnsupportedJointError(f"{what} is of type {j.joint_type!r}; supported: fixed, revolute, prismatic")
+    axis = _unit_axis(j.axis.detach().cpu().double().numpy() if hasattr(j.axis, "detach") else j.axis, what)
+    lo, hi = _limit_pair(j.limits, f"{what} limits")
+    speed = [abs(v) for v in _limit_pair(j.velocity_limits, f"{what} velocity_limits") if v is not None]
+    force = [abs(v) for v in _limit_pair(j.effort_limits, f"{what} effort_limits") if v is not None]
+    velocity = max(speed) if speed and math.isfinite(max(speed)) else 0.0
+    effort = max(force) if force and math.isfinite(max(force)) else 0.0
+    kind = j.joint_type
+    if kind == "revolute" and (lo is None or hi is None or (lo == -math.inf and hi == math.inf)):
+        return _Joint(j.name, "continuous", parent, child, origin, axis, velocity=velocity, effort=effort)
+    if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+        raise URDFError(f"{what} ({kind}) has limits ({lo}, {hi}); wanted finite lower <= upper"
+                        + (" (a URDF prismatic joint has limits)" if kind == "prismatic" else ""))
+    if kind == "revolute" and lo == hi == 0.0:
+        warnings.warn(f"{what} has limits (0, 0), which is what pytorch-kinematics makes of a URDF continuous "
+                      "joint with a <limit> tag: it is taken as a zero-range joint (locked); load the URDF file "
+                      "itself to keep it continuous", BatchikWarning, stacklevel=3)
+    return _Joint(j.name, kind, parent, child, origin, axis, lo, hi, velocity, effort)
+
+
+def _check_chain(chain, xml: str, frames: list[str]) -> None:
+    """:class:`URDFError` unless Pinocchio's FK of the URDF ``xml`` equals ``chain``'s own
+    ``forward_kinematics`` (in float64) for every frame, at a few random configurations."""
+    import pinocchio as pin
+    import torch
+    from pytorch_kinematics.chain import Chain
+
+    c64 = copy.deepcopy(chain).to(dtype=torch.float64, device="cpu")  # to() changes a chain in place
+    names = c64.get_joint_parameter_names()
+    lo, hi = (np.asarray(v, dtype=np.float64) for v in c64.get_joint_limits())
+    u = np.random.default_rng(0).uniform(size=(3, len(names)))
+    bounded = np.isfinite(lo) & np.isfinite(hi)
+    th = np.where(bounded, np.nan_to_num(lo) + u * np.nan_to_num(hi - lo), (2 * u - 1) * math.pi)
+    poses = Chain.forward_kinematics(c64, torch.tensor(th))  # every frame (SerialChain's own takes end_only)
+    model = pin.buildModelFromXML(xml)
+    data = model.createData()
+    worst, where = 0.0, None
+    for b in range(th.shape[0]):
+        q = pin.neutral(model)
+        for k, n in enumerate(names):
+            jm = model.joints[model.getJointId(n)]
+            if jm.nq == 2:  # continuous: (cos, sin)
+                q[jm.idx_q:jm.idx_q + 2] = math.cos(th[b, k]), math.sin(th[b, k])
+            else:
+                q[jm.idx_q] = th[b, k]
+        pin.framesForwardKinematics(model, data, q)
+        for f in frames:
+            mine = data.oMf[model.getFrameId(f, pin.BODY)].homogeneous
+            err = float(np.abs(mine - poses[f].get_matrix()[b].numpy()).max())
+            if err > worst:
+                worst, where = err, f
+    if worst > CHAIN_CHECK_TOLERANCE:
+        from importlib.metadata import version
+
+        raise URDFError(f"chain: the URDF written puts frame {where!r} {worst:.3g} away from the chain's "
+                        f"forward_kinematics; this pytorch-kinematics ({version('pytorch-kinematics')}) composes "
+                        "frame offsets otherwise than batchik reads them (link.offset @ joint.offset @ motion)")
+
+
+# --- MJCF -----------------------------------------------------------------------------------------
+
+def is_mjcf(path) -> bool:
+    """True when the root element of the file ``path`` is ``<mujoco>`` (read only up to it)."""
+    from lxml import etree
+
+    try:
+        for _, el in etree.iterparse(str(path), events=("start",)):
+            return etree.QName(el).localname == "mujoco"
+    except (OSError, etree.XMLSyntaxError):
+        return False
+    return False
+
+
+def _compile_mjcf(path: Path):
+    try:
+        import mujoco
+    except ImportError as exc:
+        raise ImportError(f"robot: {str(path)!r} is an MJCF file; reading it needs the mujoco package: "
+                          "pip install 'batchik[mjcf]'") from exc
+    if not path.is_file():
+        raise URDFError(f"robot: MJCF file {str(path)!r} does not exist")
+    try:
+        if path.suffix.lower() == ".xml":
+            spec = mujoco.MjSpec.from_file(str(path))
+        else:  # MuJoCo reads files by their suffix and knows no .mjcf: the text, assets beside it
+            spec = mujoco.MjSpec.from_string(path.read_text())
+            spec.modelfiledir = str(path.resolve().parent)
+        # MuJoCo's compiler refuses a moving body without mass or inertia (a file that describes
+        # kinematics only); neither matters here, so both get a floor far below any real one.
+        spec.compiler.boundmass = max(spec.compiler.boundmass, 1e-9)
+        spec.compiler.boundinertia = max(spec.compiler.boundinertia, 1e-12)
+        return spec.compile()
+    except Exception as exc:  # ValueError (XML, compiler), mujoco.FatalError
+        raise URDFError(f"mjcf: MuJoCo cannot read {str(path)!r}: {' '.join(str(exc).split())}") from exc
+
+
+def _quat_pose(pos, quat) -> np.ndarray:
+    """``(4, 4)`` of a position and a MuJoCo quaternion ``[w, x, y, z]`` (normalised)."""
+    w, x, y, z = np.asarray(quat, dtype=np.float64) / np.linalg.norm(quat)
+    T = np.eye(4)
+    T[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    T[:3, 3] = pos
+    return T
+
+
+def _translation(p) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = p
+    return T
+
+
+def mjcf_to_urdf(path: str | os.PathLike) -> str:
+    """The URDF text of the MJCF file ``path`` (hinge and slide joints), compiled by MuJoCo (the
+    ``mujoco`` package: ``pip install 'batchik[mjcf]'``) so that ``<default>`` classes, the
+    ``<compiler angle=>`` unit (degrees unless it says radians), every orientation form (``quat``,
+    ``euler`` with ``eulerseq``, ``axisangle``, ``xyaxes``, ``zaxis``), ``<frame>``, ``<include>``
+    and ``limited="auto"`` mean what they mean to MuJoCo (MuJoCo opens only ``.xml`` files by
+    name: a ``.mjcf`` file is given to it as text, its meshes found beside it, but an
+    ``<include>`` in it resolves against the working directory: name such a file ``.xml``).
+
+    - Each body is a link of its name (an unnamed one ``body<i>``), the world ``world``; the links
+      of the URDF sit where MuJoCo puts the bodies (its ``xpos``, ``xquat``) at every ``qpos``.
+    - A body without joints hangs from its parent by a fixed joint ``BODY_fixed``.
+    - A hinge or slide joint keeps its name (an unnamed one ``joint<i>``), axis and ``range``
+      (radians or metres); a hinge without limits is ``continuous``; a slide needs a range.
+      A hinge's ``pos`` (the axis off the body's origin) is written as the joint at that point and
+      a fixed joint back to the body's origin, through a link ``BODY_JOINT``; several joints in
+      one body are chained the same way, in MuJoCo's order.
+    - A named site is a link of its name (``SITE_site`` where a body has that name), fixed to its
+      body: the end frames MJCF files usually mark with sites.
+    - The free joint of the root body, the one body in ``<worldbody>``, is dropped: that body is
+      the URDF's root and poses are in its frame (its pose in the world is a floating base's:
+      ``floating_base=True``, CONVENTIONS.md's ``base_pose``). Its sites on the world are dropped
+      with the world.
+    - Geometry, inertia, actuators, tendons and equality constraints are not converted.
+
+    Raises:
+        ImportError: ``mujoco`` is not installed.
+        URDFError: MuJoCo cannot compile the file (its message: a nested free joint, a bad
+            attribute...), or a slide joint without a range.
+        UnsupportedJointError: a ball joint, a free joint elsewhere than on the only top body, or
+            a joint with a non-zero ``ref`` (batchik's ``q`` would not be MuJoCo's ``qpos``).
+    """
+    path = Path(path)
+    m = _compile_mjcf(path)  # first: an ImportError that says which extra to install
+    import mujoco
+
+    src = str(path)
+    kinds = {mujoco.mjtJoint.mjJNT_HINGE: "hinge", mujoco.mjtJoint.mjJNT_SLIDE: "slide",
+             mujoco.mjtJoint.mjJNT_BALL: "ball", mujoco.mjtJoint.mjJNT_FREE: "free"}
+    parent = [int(p) for p in m.body_parentid]
+    links = {m.body(i).name for i in range(m.nbody) if m.body(i).name}
+    body = [m.body(i).name or _unique(f"body{i}", links) for i in range(m.nbody)]
+    taken = {m.joint(j).name for j in range(m.njnt) if m.joint(j).name}
+    joint = [m.joint(j).name or _unique(f"joint{j}", taken) for j in range(m.njnt)]
+    top = [b for b in range(1, m.nbody) if parent[b] == 0]
+    root = 0
+    for j in range(m.njnt):
+        b, kind = int(m.jnt_bodyid[j]), kinds.get(int(m.jnt_type[j]), f"type {int(m.jnt_type[j])}")
+        where = f"mjcf: joint {joint[j]!r} of body {body[b]!r} of {src}"
+        if kind == "free":
+            if parent[b] == 0 and len(top) == 1:
+                root = b
+                continue
+            raise UnsupportedJointError(
+                f"{where} is a free joint: batchik takes only the root body's, the one body in <worldbody> "
+                f"(there are {len(top)}: {', '.join(body[t] for t in top)}), and makes it the base")
+        if kind not in ("hinge", "slide"):
+            raise UnsupportedJointError(f"{where} is a {kind} joint; supported: hinge, slide (and the root body's "
+                                        "free joint, dropped)")
+        ref = float(m.qpos0[m.jnt_qposadr[j]])
+        if ref != 0.0:
+            raise UnsupportedJointError(f"{where} has ref={ref}: a URDF joint has no reference value, so batchik's "
+                                        "q would not be MuJoCo's qpos; move the reference into the body's pose")
+    sites = {}
+    for s in range(m.nsite):
+        if m.site(s).name:
+            sites[s] = _unique(m.site(s).name if m.site(s).name not in links else f"{m.site(s).name}_site", links)
+    out_links, out_joints, inside = [body[root]], [], {root}
+    for b in range(root + 1, m.nbody):  # MuJoCo numbers bodies depth first, parents first
+        if parent[b] not in inside:
+            continue
+        inside.add(b)
+        T, prev = _quat_pose(m.body_pos[b], m.body_quat[b]), body[parent[b]]
+        first, count = int(m.body_jntadr[b]), int(m.body_jntnum[b])
+        for j in range(first, first + count):
+            hinge = int(m.jnt_type[j]) == mujoco.mjtJoint.mjJNT_HINGE
+            pos = np.array(m.jnt_pos[j], dtype=np.float64) if hinge else np.zeros(3)  # a slide's pos moves nothing
+            T = T @ _translation(pos)
+            child = body[b] if j == first + count - 1 and not pos.any() else _unique(f"{body[b]}_{joint[j]}", links)
+            what = f"mjcf: joint {joint[j]!r} of body {body[b]!r} of {src}"
+            axis = _unit_axis(m.jnt_axis[j], what)
+            lo, hi = (float(x) for x in m.jnt_range[j])
+            if not m.jnt_limited[j]:
+                if not hinge:
+                    raise URDFError(f"{what} is a slide joint without a range; give it one (range=\"lower upper\" "
+                                    "[m]): batchik needs finite limits for a prismatic joint")
+                out_joints.append(_Joint(joint[j], "continuous", prev, child, T, axis))
+            else:
+                out_joints.append(_Joint(joint[j], "revolute" if hinge else "prismatic", prev, child, T, axis, lo, hi))
+            if child != body[b]:
+                out_links.append(child)
+            prev, T = child, _translation(-pos)
+        if prev != body[b]:  # no joint, or the last one off the body's origin
+            out_joints.append(_Joint(_unique(f"{body[b]}_fixed", taken), "fixed", prev, body[b], T))
+        out_links.append(body[b])
+    for s, name in sites.items():
+        b = int(m.site_bodyid[s])
+        if b in inside:
+            out_links.append(name)
+            out_joints.append(_Joint(_unique(f"{name}_fixed", taken), "fixed", body[b], name,
+                                     _quat_pose(m.site_pos[s], m.site_quat[s])))
+    return _write_urdf(path.stem, out_links, out_joints)

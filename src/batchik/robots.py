@@ -29,6 +29,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -45,8 +46,11 @@ from .errors import (
     UnsupportedJointError,
     close_names,
 )
-from .loading import DESCRIPTION_SUFFIXES, read_description
+from .loading import DESCRIPTION_SUFFIXES, chain_to_urdf, is_chain, read_description
 from .registry import example_robot_data_dir, robot_spec
+
+if TYPE_CHECKING:
+    import pytorch_kinematics
 
 __all__ = ["Robot", "ChainConstants", "load_robot"]
 
@@ -86,8 +90,8 @@ class Robot:
     """One serial chain of a URDF, from ``base`` to ``ee``, with its joint limits.
 
     Attributes:
-        name: bundled name, or the URDF file's stem.
-        urdf_path: the URDF file (``None`` when built from a string).
+        name: bundled name, or the description file's stem (``"chain"`` for a pytorch-kinematics chain).
+        urdf_path: the description file, URDF, xacro or MJCF (``None`` when built from a string or a chain).
         urdf_xml: the URDF text (the oracle builds its Pinocchio model from it).
         base: root link of the chain; poses are expressed in this frame.
         ee: end frame (a link name).
@@ -531,8 +535,24 @@ def _build_pk_chain(path: list, base: str, ee: str, axes: list[np.ndarray]):
     return pk.SerialChain(chain, ee, dtype=torch.float64)
 
 
+def _load_chain(chain, ee, base, dtype, device, locked) -> Robot:
+    """:func:`load_robot` of a pytorch-kinematics Chain: the URDF text it converts to
+    (:func:`batchik.loading.chain_to_urdf`), named ``"chain"``, without a file."""
+    device = canonical_device(device)
+    for arg, value in (("ee", ee), ("base", base)):
+        if value is not None and (not isinstance(value, str) or not value):
+            raise InputTypeError(f"{arg}: expected a link name (non-empty str), got {value!r}")
+    xml = chain_to_urdf(chain, "chain")
+    urdf = _read_urdf(xml, "the chain")
+    base = base or _root_link(urdf, "the chain")
+    ee = ee or _deepest_link(urdf)
+    joints = _chain_path(urdf, base, ee, "the chain")
+    robot = _robot_from_path("chain", None, xml, base, ee, joints, dtype, device, urdf)
+    return robot if locked is None else robot.lock(locked)
+
+
 def load_robot(
-    robot: str | Path,
+    robot: str | Path | pytorch_kinematics.Chain,
     ee: str | None = None,
     base: str | None = None,
     *,
@@ -541,11 +561,14 @@ def load_robot(
     locked: Mapping[str, float] | None = None,
     package_dirs: str | Path | list[str | Path] | None = None,
 ) -> Robot:
-    """Load a bundled robot by name (``batchik robots`` lists them) or any URDF or xacro file.
+    """Load a bundled robot by name (``batchik robots`` lists them), any URDF, xacro or MJCF file,
+    or a pytorch-kinematics chain.
 
     Args:
-        robot: a bundled name (``"panda"``, ``"ur5"``...) or the path of a ``.urdf`` file or a
-            ``.xacro`` file (expanded, see :mod:`batchik.loading`).
+        robot: a bundled name (``"panda"``, ``"ur5"``...), the path of a ``.urdf`` file, a
+            ``.xacro`` file (expanded) or an MJCF ``.xml`` / ``.mjcf`` file (converted: hinge and
+            slide joints, named after the file), or a ``pytorch_kinematics.Chain`` (a
+            ``SerialChain``: its own frames), named ``"chain"`` (see :mod:`batchik.loading`).
         ee: end frame (link name); a bundled robot's default, or the URDF's last link of the
             longest chain when not given for a plain URDF (an :class:`EndFrameWarning` lists the
             other leaf links that joints move, when there are any: pass ``ee`` to choose).
@@ -567,6 +590,8 @@ def load_robot(
         InputError, InputTypeError: a bad ``locked`` (see :meth:`Robot.lock`).
     """
     _check_dtype(dtype)
+    if is_chain(robot):  # a pytorch-kinematics Chain: no file, the URDF text it converts to
+        return _load_chain(robot, ee, base, dtype, device, locked)
     robot = checks.check_robot_name("robot", robot)
     device = canonical_device(device)
     for arg, value in (("ee", ee), ("base", base)):
