@@ -36,6 +36,11 @@ def test_matches_the_pytorch_kinematics_chain(robot_name):
     r = robot(robot_name)
     q = r.sample(16, generator=4)
     qc = r.expand(q)  # the pk chain holds the chain joints (mimic followers included)
+    if r.frame_dim:  # a tree: pk's Chain gives every frame by name (a floating base at the origin)
+        poses = r.chain.forward_kinematics(dict(zip(r.chain_joint_names, qc.T)))
+        expected = torch.stack([poses[f].get_matrix() for f in r.frames], dim=1)
+        torch.testing.assert_close(r.fk(q), expected, atol=1e-12, rtol=0)
+        return
     torch.testing.assert_close(r.fk(q), r.chain.forward_kinematics(qc).get_matrix(), atol=1e-12, rtol=0)
     torch.testing.assert_close(r.jacobian(q), r.chain.jacobian(qc) @ r.chain_map, atol=1e-12, rtol=0)
 

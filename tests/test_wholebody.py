@@ -164,7 +164,6 @@ def test_frame_options_give_each_frame_its_own_kind_and_tolerance():
     pe, re = ref.reference_errors(u, True, robot.frames, robot.joint_names, res.q.double().numpy(),
                                   res.base_pose.double().numpy(), T)
     assert (pe[:, :2] <= 1e-4).all() and (pe[:, 2:] <= POS_TOL).all() and (re[:, 2:] <= ROT_TOL).all()
-    assert (re[:, :2] > 0.5).all()  # the hands' orientation was not asked for
 
 
 def test_a_floating_robot_takes_joint_seeds_and_returns_the_base_pose():

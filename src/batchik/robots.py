@@ -29,6 +29,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -45,8 +46,11 @@ from .errors import (
     UnsupportedJointError,
     close_names,
 )
-from .loading import DESCRIPTION_SUFFIXES, read_description
+from .loading import DESCRIPTION_SUFFIXES, chain_to_urdf, is_chain, read_description
 from .registry import example_robot_data_dir, robot_spec
+
+if TYPE_CHECKING:
+    import pytorch_kinematics
 
 __all__ = ["Robot", "ChainConstants", "load_robot"]
 
@@ -116,8 +120,8 @@ class Robot:
     """One serial chain of a URDF, from ``base`` to ``ee``, with its joint limits.
 
     Attributes:
-        name: bundled name, or the URDF file's stem.
-        urdf_path: the URDF file (``None`` when built from a string).
+        name: bundled name, or the description file's stem (``"chain"`` for a pytorch-kinematics chain).
+        urdf_path: the description file, URDF, xacro or MJCF (``None`` when built from a string or a chain).
         urdf_xml: the URDF text (the oracle builds its Pinocchio model from it).
         base: root link of the chain; poses are expressed in this frame.
         ee: end frame (a link name).
@@ -671,7 +675,7 @@ def _pk_frame(pk, Transform3d, j, axes: dict[str, np.ndarray], parent):
 
 
 def load_robot(
-    robot: str | Path,
+    robot: str | Path | pytorch_kinematics.Chain,
     ee: str | Sequence[str] | None = None,
     base: str | None = None,
     *,
@@ -681,11 +685,14 @@ def load_robot(
     locked: Mapping[str, float] | None = None,
     package_dirs: str | Path | list[str | Path] | None = None,
 ) -> Robot:
-    """Load a bundled robot by name (``batchik robots`` lists them) or any URDF or xacro file.
+    """Load a bundled robot by name (``batchik robots`` lists them), any URDF, xacro or MJCF file,
+    or a pytorch-kinematics chain.
 
     Args:
-        robot: a bundled name (``"panda"``, ``"ur5"``...) or the path of a ``.urdf`` file or a
-            ``.xacro`` file (expanded, see :mod:`batchik.loading`).
+        robot: a bundled name (``"panda"``, ``"ur5"``...), the path of a ``.urdf`` file, a
+            ``.xacro`` file (expanded) or an MJCF ``.xml`` / ``.mjcf`` file (converted: hinge and
+            slide joints, named after the file), or a ``pytorch_kinematics.Chain`` (a
+            ``SerialChain``: its own frames), named ``"chain"`` (see :mod:`batchik.loading`).
         ee: end frame (link name); a bundled robot's default, or the URDF's last link of the
             longest chain when not given for a plain URDF (an :class:`EndFrameWarning` lists the
             other leaf links that joints move, when there are any: pass ``ee`` to choose).
@@ -715,7 +722,9 @@ def load_robot(
         InputError, InputTypeError: a bad ``locked`` (see :meth:`Robot.lock`).
     """
     _check_dtype(dtype)
-    robot = checks.check_robot_name("robot", robot)
+    chain = is_chain(robot)
+    if not chain:
+        robot = checks.check_robot_name("robot", robot)
     device = canonical_device(device)
     frame_list = None
     if ee is not None and not isinstance(ee, str):
@@ -731,8 +740,11 @@ def load_robot(
             raise InputTypeError(f"{arg}: expected a link name (non-empty str), got {value!r}", argument=arg)
     if floating_base is not None:
         floating_base = checks.check_bool("floating_base", floating_base)
-    path = Path(robot)
-    if path.suffix.lower() in DESCRIPTION_SUFFIXES or path.is_file():
+    path = None if chain else Path(robot)
+    if chain:  # a pytorch-kinematics Chain: no file, the URDF text it converts to
+        name, urdf_path = "chain", None
+        default_ee, default_base, default_floating = None, None, False
+    elif path.suffix.lower() in DESCRIPTION_SUFFIXES or path.is_file():
         if not path.is_file():
             raise URDFError(f"robot: URDF file {str(path)!r} does not exist")
         name, urdf_path = path.stem, path.resolve()
@@ -741,9 +753,10 @@ def load_robot(
         spec = robot_spec(str(robot))
         name, urdf_path = spec.name, example_robot_data_dir() / spec.urdf
         default_ee, default_base, default_floating = spec.ee, spec.base, spec.floating
-    xml = read_description(urdf_path, package_dirs)
-    urdf = _read_urdf(xml, str(urdf_path))
-    root = _root_link(urdf, str(urdf_path))
+    xml = chain_to_urdf(robot, "chain") if chain else read_description(urdf_path, package_dirs)
+    source = "the chain" if chain else str(urdf_path)
+    urdf = _read_urdf(xml, source)
+    root = _root_link(urdf, source)
     floating = default_floating if floating_base is None else floating_base
     base = base or default_base or root
     if floating and base != root:
@@ -756,7 +769,7 @@ def load_robot(
         else:
             frame_list = (ee or default_ee or _deepest_link(urdf),)
     frame_dim = not isinstance(ee, str) and (ee is not None or isinstance(default_ee, tuple))
-    paths = [_chain_path(urdf, base, f, str(urdf_path)) for f in frame_list]
+    paths = [_chain_path(urdf, base, f, source) for f in frame_list]
     robot = _robot_from_paths(name, urdf_path, xml, base, frame_list, paths, dtype, device, urdf,
                               frame_dim=frame_dim, floating=floating)
     return robot if locked is None else robot.lock(locked)

@@ -214,7 +214,7 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
     base_pose = None
     q, all_q = result.q, result.all_q
     if solver is not robot:
-        base_pose = base_pose7(q[:, :6].double()).to(q.dtype)
+        base_pose = base_pose7(q[:, :6].double())  # float64: the pose judged, not rounded again
         q, all_q = q[:, 6:], all_q[..., 6:]
     if not robot.frame_dim:
         result = replace(result, pos_err=result.pos_err[:, 0], rot_err=result.rot_err[:, 0])

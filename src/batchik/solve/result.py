@@ -64,8 +64,9 @@ class IKResult:
             ``pos_err`` and ``rot_err`` are then ``(B, F)``, each frame's own kind's errors, and
             ``success`` needs every frame within its tolerances; ``()`` for one end frame.
         base_pose: ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` the floating base's pose in the world
-            (Pinocchio's free-flyer ``q[:7]``, ``qw >= 0``) that goes with ``q``, or ``None`` for a
-            fixed base. ``all_q`` then holds the joints only.
+            (Pinocchio's free-flyer ``q[:7]``, ``qw >= 0``) that goes with ``q``, float64 (the pose
+            Pinocchio judged, not rounded to the robot's dtype), or ``None`` for a fixed base.
+            ``all_q`` then holds the joints only.
     """
 
     q: torch.Tensor
