@@ -16,6 +16,8 @@ os.environ.setdefault("BATCHIK_CACHE_DIR", tempfile.mkdtemp(prefix="batchik-test
 import batchik  # noqa: E402
 
 ALL_ROBOTS = list(batchik.BUNDLED_ROBOTS)
+SINGLE_FRAME_ROBOTS = [n for n, spec in batchik.BUNDLED_ROBOTS.items() if isinstance(spec.ee, str)]
+"""The bundled robots of one end frame (the whole-body ones, several frames, have their own tests)."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -29,8 +31,14 @@ def oracle(name: str) -> batchik.Oracle:
     return batchik.Oracle(robot(name))
 
 
-@pytest.fixture(params=ALL_ROBOTS)
+@pytest.fixture(params=SINGLE_FRAME_ROBOTS)
 def robot_name(request) -> str:
+    return request.param
+
+
+@pytest.fixture(params=ALL_ROBOTS)
+def any_robot_name(request) -> str:
+    """Every bundled robot, whole-body ones included."""
     return request.param
 
 

@@ -16,8 +16,8 @@ from .conftest import oracle, robot
 DATA = Path(__file__).parent / "data"
 
 
-def test_fk_and_jacobian_match_pinocchio_float64(robot_name):
-    r, o = robot(robot_name), oracle(robot_name)
+def test_fk_and_jacobian_match_pinocchio_float64(any_robot_name):
+    r, o = robot(any_robot_name), oracle(any_robot_name)
     q = r.sample(64, generator=3)
     np.testing.assert_allclose(r.fk(q).numpy(), o.fk(q.numpy()), atol=1e-10, rtol=0)
     np.testing.assert_allclose(r.jacobian(q).numpy(), o.jacobian(q.numpy()), atol=1e-10, rtol=0)
@@ -32,8 +32,8 @@ def test_mixed_joint_types_match_pinocchio():
     np.testing.assert_allclose(r.jacobian(q).numpy(), o.jacobian(q.numpy()), atol=1e-12, rtol=0)
 
 
-def test_matches_the_pytorch_kinematics_chain(robot_name):
-    r = robot(robot_name)
+def test_matches_the_pytorch_kinematics_chain(any_robot_name):
+    r = robot(any_robot_name)
     q = r.sample(16, generator=4)
     qc = r.expand(q)  # the pk chain holds the chain joints (mimic followers included)
     if r.frame_dim:  # a tree: pk's Chain gives every frame by name (a floating base at the origin)

@@ -245,15 +245,15 @@ class Oracle:
         return np.concatenate([qp[:3], pin.log3(R), joints])
 
     def fold(self, J: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
-        """A model Jacobian ``(6, nv)`` -> the variables' ``(6, dof)``: ``J[:, chain] @ chain_map``
+        """A model Jacobian ``(..., 6, nv)`` -> the variables' ``(..., 6, dof)``: ``J[:, chain] @ chain_map``
         in float64 (the chain's columns, when nothing is locked or mimicked); a floating base's
         columns in front, turned into its coordinates' at ``q`` (see the module docstring)."""
-        Jc = J[:, self._idx_v]
+        Jc = J[..., self._idx_v]
         Jc = Jc if self._plain_map else Jc @ self._map
         if not self._nb:
             return Jc
         w = np.asarray(q[3:6], dtype=np.float64)
-        return np.concatenate([J[:, :3] @ pin.exp3(w).T, J[:, 3:6] @ pin.Jexp3(w), Jc], axis=1)
+        return np.concatenate([J[..., :3] @ pin.exp3(w).T, J[..., 3:6] @ pin.Jexp3(w), Jc], axis=-1)
 
     # ----- kinematics -----------------------------------------------------------------------
     def _placement(self, q: np.ndarray) -> pin.SE3:
@@ -290,6 +290,8 @@ class Oracle:
         n, F = len(q), len(self.frame_ids)
         R, p = np.empty((n, F, 3, 3)), np.empty((n, F, 3))
         J = np.empty((n, F, 6, self.robot.dof)) if jacobian else None
+        Jf = np.empty((F, 6, self.model.nv))
+        base_at_origin = self.oMbase.isIdentity()
         for b in range(n):
             qp = self.to_pinocchio(q[b])
             if jacobian:
@@ -297,10 +299,14 @@ class Oracle:
             else:
                 pin.forwardKinematics(self.model, self.data, qp)
             for f, fid in enumerate(self.frame_ids):
-                m = self.oMbase.actInv(pin.updateFramePlacement(self.model, self.data, fid))
+                m = pin.updateFramePlacement(self.model, self.data, fid)
+                if not base_at_origin:
+                    m = self.oMbase.actInv(m)
                 R[b, f], p[b, f] = m.rotation, m.translation
                 if jacobian:
-                    J[b, f] = self.fold(pin.getFrameJacobian(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED), q[b])
+                    Jf[f] = pin.getFrameJacobian(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED)
+            if jacobian:  # every frame's columns folded at once
+                J[b] = self.fold(Jf, q[b])
         if jacobian and not self._base_is_world:
             J = np.concatenate([self._Rbase_t @ J[:, :, :3], self._Rbase_t @ J[:, :, 3:]], axis=2)
         if not self._frame_dim:

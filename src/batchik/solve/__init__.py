@@ -317,6 +317,12 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
     return replace(config, **settings) if settings else config
 
 
+_FIRST_WAVE = 2
+"""Seeds per target the LM starts with on a robot of several frames or a floating base (the rest
+join for the targets unsolved after a few iterations: ``lm_solve(first_wave=)``): a humanoid's
+problem-iteration costs ~10x a single arm's, and one of the first seeds solves most targets."""
+
+
 def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collision, verify=None):
     """The batched LM (or autograd) on ``seeds (B, S, dof)``, in chunks that bound the memory of
     B x S problems, then the costs' null-space pass; returns the :class:`LMOutput` and the costs of
@@ -330,7 +336,8 @@ def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collisi
         ctask = None if collision is None else collision.take(chunk)
         if config.method == "lm":
             check = None if verify is None else (lambda t, q, i=i: verify(t + i, q))
-            outs.append(lm_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask, check))
+            outs.append(lm_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask, check,
+                                 first_wave=None if robot.serial else _FIRST_WAVE))
         else:
             outs.append(autograd_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask))
     lm = outs[0] if len(outs) == 1 else LMOutput(

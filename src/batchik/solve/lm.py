@@ -38,7 +38,7 @@ import torch
 
 from ..kinematics import end_frame, segment_frames
 from ..robots import Robot
-from ..tasks import FrameTask, evaluate_frame_task, held_step
+from ..tasks import FrameTask, FramesTask, evaluate_frame_task, held_step
 from ..tasks.collision import CollisionTask, collision_score
 from .config import CONVERGE_MARGIN, SolveConfig
 from .seeding import align_base, random_seeds
@@ -50,6 +50,7 @@ _MIN_ITERS_FOR_RESTART = 10  # a restart needs this many iterations left to be w
 _TAIL_WIDTH = 1024  # spare problems for the last unsolved targets (added when fewer than half are active)
 _TAIL_EXTRA = 8  # extra problems per unsolved target at a time
 _TAIL_START = 10  # not before this iteration: most targets are solved by then
+_WAVE_AT = 6  # iteration at which a target's held-back seeds join, if it is still unsolved
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,6 +138,7 @@ def lm_solve(
     generator: torch.Generator | None = None,
     collision: CollisionTask | None = None,
     verify=None,
+    first_wave: int | None = None,
 ) -> LMOutput:
     """Run the batched LM from seeds ``q0 (B, S, dof)`` on ``task`` (B targets, the robot's dtype
     and device; ``batchik.tasks.frame_task``), with the collision task of the B targets' problems
@@ -144,9 +146,14 @@ def lm_solve(
     spheres clear). The spheres cover the geometry with some room to spare, so a configuration whose
     spheres touch may still be clear on the real meshes: ``verify(targets (n,), q (n, dof)) -> (n,)
     bool`` (the oracle's check on the meshes) is asked about the problems that reach the frame task's
-    tolerances with their spheres in contact, and those it clears count as converged."""
+    tolerances with their spheres in contact, and those it clears count as converged.
+
+    ``first_wave``: start only each target's first ``first_wave`` seeds; the others join at
+    iteration ``_WAVE_AT`` for the targets still unsolved then (most targets are solved by one of
+    the first seeds within a few iterations, and on a large problem, such as a humanoid's, every
+    problem-iteration counts). A slot that never ran keeps its seed, unscored."""
     with torch.no_grad():
-        return _lm_solve(robot, task, q0, config, generator, collision, verify)
+        return _lm_solve(robot, task, q0, config, generator, collision, verify, first_wave)
 
 
 def evaluate_tasks(
@@ -172,7 +179,7 @@ def evaluate_tasks(
 
 
 def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision: CollisionTask | None,
-              verify=None) -> LMOutput:
+              verify=None, first_wave: int | None = None) -> LMOutput:
     B, S, n = q0.shape
     N = B * S
     dtype, device = robot.dtype, robot.device
@@ -199,19 +206,27 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
 
     # Active set, compacted as problems stop.
     idx = torch.arange(N, device=device)
+    waiting = None
+    if first_wave is not None and first_wave < S:
+        waiting = idx[idx % S >= first_wave]  # held back until _WAVE_AT
+        idx = idx[idx % S < first_wave]
     tgt = idx // S
-    q = best_q[:N].clone()
+    q = best_q[idx].clone()
     rows = task.take(tgt)  # the active problems' targets
     crows = None if collision is None else collision.take(tgt)
-    lam = torch.full((N,), cfg.init_damping, dtype=dtype, device=device)
-    patience = torch.zeros(N, dtype=torch.long, device=device)
-    age = torch.zeros(N, dtype=torch.long, device=device)  # iterations since the seed was drawn
-    orig = torch.ones(N, dtype=torch.bool, device=device)  # still the slot's own seed, not a restart
+    n0 = idx.numel()
+    lam = torch.full((n0,), cfg.init_damping, dtype=dtype, device=device)
+    patience = torch.zeros(n0, dtype=torch.long, device=device)
+    age = torch.zeros(n0, dtype=torch.long, device=device)  # iterations since the seed was drawn
+    orig = torch.ones(n0, dtype=torch.bool, device=device)  # still the slot's own seed, not a restart
     e, J, pe, re, cost, depth = evaluate_tasks(robot, rows, crows, q)
     # Problems whose collision rows count. The spheres cover the meshes with room to spare, so the
     # frame task and the spheres can disagree where the meshes are clear: a problem that stalls with
     # its spheres in contact finishes on the frame task alone, and the meshes decide (``verify``).
-    use = torch.ones(N, dtype=torch.bool, device=device)
+    use = torch.ones(n0, dtype=torch.bool, device=device)
+    # Several frames of a tree: the step solved frame by frame (the rows of one frame touch its own
+    # limb's columns and the shared base and trunk only).
+    blocks = task.block_structure(robot) if isinstance(task, FramesTask) and collision is None else None
     m_frame = e.shape[1] - (0 if collision is None else collision.residual_rows)
 
     def fresh(targets: FrameTask, ctargets: CollisionTask | None):
@@ -274,10 +289,23 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
                 lam[keep], patience[keep], age[keep], orig[keep], e[keep], J[keep], pe[keep], re[keep], cost[keep],
                 depth[keep], use[keep],
             )
-        if idx.numel() == 0:
+        joining = None
+        if waiting is not None and (it + 1 == _WAVE_AT or idx.numel() == 0):  # held-back seeds, unsolved targets
+            joining = waiting[~solved[waiting // S]]
+            waiting = None
+            if joining.numel():
+                new_tgt = joining // S
+                new_rows = task.take(new_tgt)
+                new_crows = None if collision is None else collision.take(new_tgt)
+                q_new = best_q[joining].clone()
+                joining = (joining, new_tgt, new_rows, new_crows, q_new, True,
+                           evaluate_tasks(robot, new_rows, new_crows, q_new))
+            else:
+                joining = None
+        if joining is None and idx.numel() == 0:
             break
         tail = idx.numel() < _TAIL_WIDTH // 2 and _TAIL_START <= it <= cfg.max_iters - _MIN_ITERS_FOR_RESTART
-        if tail and next_spare < N + spare:
+        if joining is None and tail and next_spare < N + spare:
             new_tgt = torch.unique(tgt).repeat_interleave(_TAIL_EXTRA)[: N + spare - next_spare]
             k = len(new_tgt)
             new_idx = torch.arange(next_spare, next_spare + k, device=device)
@@ -285,7 +313,11 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
             slot_target[new_idx] = new_tgt
             new_rows = task.take(new_tgt)
             new_crows = None if collision is None else collision.take(new_tgt)
-            q_new, e_n, J_n, pe_n, re_n, cost_n, depth_n = fresh(new_rows, new_crows)
+            q_new, *evaluated = fresh(new_rows, new_crows)
+            joining = (new_idx, new_tgt, new_rows, new_crows, q_new, False, evaluated)
+        if joining is not None:
+            new_idx, new_tgt, new_rows, new_crows, q_new, own_seed, (e_n, J_n, pe_n, re_n, cost_n, depth_n) = joining
+            k = len(new_idx)
             idx, tgt, q = torch.cat([idx, new_idx]), torch.cat([tgt, new_tgt]), torch.cat([q, q_new])
             rows = rows.cat(new_rows)
             crows = None if crows is None else crows.cat(new_crows)
@@ -293,7 +325,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
             use = torch.cat([use, use.new_ones(k)])
             lam = torch.cat([lam, torch.full((k,), cfg.init_damping, dtype=dtype, device=device)])
             patience, age = torch.cat([patience, patience.new_zeros(k)]), torch.cat([age, age.new_zeros(k)])
-            orig = torch.cat([orig, orig.new_zeros(k)])
+            orig = torch.cat([orig, orig.new_full((k,), own_seed)])
             e, J, pe, re = torch.cat([e, e_n]), torch.cat([J, J_n]), torch.cat([pe, pe_n]), torch.cat([re, re_n])
             cost = torch.cat([cost, cost_n])
         iterations[tgt] = it + 1
@@ -302,7 +334,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         damping = lam * cost + min_damping  # vanishes with the error: Gauss-Newton near a solution
         # Joints on a limit that the step would push out are held (their columns dropped), so the
         # others still move instead of the projected step stalling.
-        dq = held_step(J, e, damping, q, lo, hi)
+        dq = held_step(J, e, damping, q, lo, hi, blocks=blocks)
         big = dq.abs().amax(-1, keepdim=True)
         dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
         q_t = torch.minimum(torch.maximum(q + dq, lo), hi)
