@@ -238,3 +238,126 @@ def test_view_with_a_world_draws_robot_targets_and_obstacles():
         scene = _scene_commands(v.static_html())
     assert v.n_robots == 2 and list(v.obstacles) == ["world_sphere_0"]
     assert "batchik/world/world_sphere_0" in scene and "batchik/targets/points" in scene
+
+
+# ----- whole body: several frames, a floating base --------------------------------------------
+from . import wholebody_reference as ref  # noqa: E402
+
+
+def _point_cloud(cmds: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """``(n, 3)`` positions and ``(n, 3)`` colours of a meshcat point cloud's set_object."""
+    attrs = [c for c in cmds if c["type"] == "set_object"][-1]["object"]["geometries"][0]["data"]["attributes"]
+    pos, col = (np.frombuffer(attrs[k]["array"].data, dtype=np.float32).reshape(-1, 3) for k in ("position", "color"))
+    return pos, col
+
+
+@pytest.fixture(scope="module")
+def humanoid_viewer():
+    """A viewer of the floating Talos (four frames: both grippers, both soles)."""
+    with viz.Viewer(robot("talos")) as v:
+        yield v
+
+
+def test_floating_robot_drawn_whole_on_its_base_pose_with_every_frames_target(humanoid_viewer):
+    """Each copy's every visual mesh sits where an independent Pinocchio model (free flyer at
+    ``base_pose``) puts its link, and each row gets F markers at the world targets (no ``oMbase``)."""
+    v = humanoid_viewer
+    r = v.robot
+    q, base_pose, targets = ref.reachable_targets(str(r.urdf_path), True, r.frames, r.joint_names, 2, seed=4)
+    ok = np.array([True, False])
+    v.show(q, base_pose=base_pose).show_targets(targets, success=ok)
+    assert v.n_robots == 2
+    np.testing.assert_allclose(v.base_poses, base_pose, atol=1e-12)
+    np.testing.assert_allclose(v.target_positions, targets[..., :3, 3], atol=1e-12)  # (B, F, 3), world frame
+    scene = _scene_commands(v.static_html())
+
+    pos, col = _point_cloud(scene["batchik/targets/points"])  # B * F points, row by row
+    np.testing.assert_allclose(pos, targets[..., :3, 3].reshape(-1, 3), atol=1e-6)
+    np.testing.assert_allclose(col[:4], np.tile(viz._rgb(viz.SUCCESS_COLOR), (4, 1)), atol=1e-6)
+    np.testing.assert_allclose(col[4:], np.tile(viz._rgb(viz.FAILURE_COLOR), (4, 1)), atol=1e-6)
+    for b in range(2):
+        for f in range(len(r.frames)):
+            np.testing.assert_allclose(_matrix(scene[f"batchik/targets/axes/{b}/{f}"]), targets[b, f], atol=1e-6)
+
+    gm = viz.visual_model(r)
+    model = r.oracle.model
+    links = sorted({model.frames[g.parentFrame].name for g in gm.geometryObjects})
+    assert {"base_link", "leg_left_6_link", "leg_right_6_link", "head_2_link"} <= set(links)  # the whole robot
+    link_poses = ref.frame_poses(str(r.urdf_path), True, links, r.joint_names, q, base_pose)  # (B, L, 4, 4)
+    checked = 0
+    for k in range(2):
+        drawn = {n.split("/")[-1] for n in scene if n.startswith(f"batchik/robots/{k}/visuals/")}
+        assert len(drawn) == gm.ngeoms
+        for g in gm.geometryObjects:
+            if not np.allclose(g.meshScale, 1.0):  # meshcat takes a mirrored mesh's scale in its transform
+                continue
+            fMg = model.frames[g.parentFrame].placement.inverse() * g.placement  # the mesh on its link
+            expected = link_poses[k, links.index(model.frames[g.parentFrame].name)] @ fMg.homogeneous
+            np.testing.assert_allclose(_matrix(scene[f"batchik/robots/{k}/visuals/{g.name}"]), expected, atol=1e-6)
+            checked += 1
+    assert checked > gm.ngeoms  # most meshes of both copies
+
+
+def test_view_of_a_whole_body_result_takes_its_q_base_pose_and_success():
+    r = robot("talos", torch.float32)
+    _, _, targets = ref.reachable_targets(str(r.urdf_path), True, r.frames, r.joint_names, 2, seed=6)
+    res = batchik.solve(r, targets, generator=0)
+    with viz.view(r, res, targets=targets) as v:
+        scene = _scene_commands(v.static_html())
+    assert v.n_robots == 2
+    np.testing.assert_allclose(v.base_poses, res.base_pose.numpy(), atol=1e-12)
+    _, col = _point_cloud(scene["batchik/targets/points"])
+    expected = np.where(res.success.numpy()[:, None, None], viz._rgb(viz.SUCCESS_COLOR), viz._rgb(viz.FAILURE_COLOR))
+    np.testing.assert_allclose(col, np.broadcast_to(expected, (2, 4, 3)).reshape(-1, 3), atol=1e-6)
+
+
+def test_whole_body_bad_input_names_base_pose_targets_and_success(humanoid_viewer, talos_viewer):
+    v = humanoid_viewer
+    r = v.robot
+    q = r.sample(2, generator=0)
+    with pytest.raises(batchik.InputError, match="base_pose: talos has a floating base"):
+        v.show(q)
+    with pytest.raises(batchik.InputError, match="base_pose: talos has a floating base"):
+        viz.view(r, q)
+    with pytest.raises(batchik.InputError, match="base_path"):
+        v.animate(q)
+    with pytest.raises(batchik.InputError, match="base_pose: 3 poses for 2"):
+        v.show(q, base_pose=torch.tensor([[0.0, 0, 1, 0, 0, 0, 1]]).repeat(3, 1))
+    with pytest.raises(batchik.InputError, match="base_pose: .* fixed base"):
+        talos_viewer.show(talos_viewer.robot.neutral(), base_pose=[0, 0, 0, 0, 0, 0, 1])
+    T = r.fk(q)
+    with pytest.raises(batchik.InputError, match="targets: expected 4 frames"):
+        v.show_targets(T[:, :3])
+    with pytest.raises(batchik.InputError, match="targets"):
+        v.show_targets(T[:, 0])  # one pose per row: the frame dimension is missing
+    with pytest.raises(batchik.InputError, match="success"):
+        v.show_targets(T, success=torch.ones(2, 3, dtype=torch.bool))
+    # one base pose for every row; per-frame verdicts; one row of F targets
+    v.show(q, base_pose=[0.0, 0, 1, 0, 0, 0, 1]).show_targets(T[0], success=torch.tensor([[True, False, True, True]]))
+    np.testing.assert_allclose(v.base_poses, [[0, 0, 1, 0, 0, 0, 1]] * 2)
+    assert v.target_positions.shape == (1, 4, 3)
+    before = v.static_html()
+    assert len(v.animate(q, base_path=[0.0, 0, 1, 0, 0, 0, 1]).static_html()) > len(before)
+
+
+def test_view_of_a_floating_robot_without_q_draws_it_at_the_origin():
+    r = robot("talos")
+    with viz.view(r) as v:
+        np.testing.assert_allclose(v.base_poses, [[0, 0, 0, 0, 0, 0, 1]])
+
+
+def test_fixed_base_tree_targets_sit_where_each_end_frame_is_in_the_world():
+    """Two arms on a fixed base that is not Pinocchio's world: each frame's marker at ``oMbase @ target``."""
+    r = batchik.load_robot("talos", ee=["gripper_left_base_link", "gripper_right_base_link"], base="torso_2_link",
+                           floating_base=False, dtype=torch.float64)
+    q = r.sample(2, generator=7)
+    targets = r.fk(q)  # (2, 2, 4, 4) in the base frame
+    with viz.view(r, q, targets=targets, success=torch.tensor([True, False])) as v:
+        assert v.target_positions.shape == (2, 2, 3) and v.base_poses is None
+        oracle = r.oracle
+        model, data = oracle.model, oracle.model.createData()
+        for k in range(2):
+            pin.framesForwardKinematics(model, data, oracle.to_pinocchio(q[k].numpy()))
+            for f, fid in enumerate(oracle.frame_ids):
+                np.testing.assert_allclose(v.target_positions[k, f], data.oMf[fid].translation, atol=1e-9)
+    assert np.abs(v.target_positions - targets[..., :3, 3].numpy()).max() > 0.05  # base frame != world

@@ -10,7 +10,16 @@ Targets are poses in the robot's base frame, as everywhere in batchik, and are d
 robot's chain (the other arm, a head, fingers) are drawn at Pinocchio's neutral configuration, as
 the oracle holds them.
 
+Several end frames and a floating base (``load_robot(ee=[...])``, ``robot.floating``): targets are
+``(B, F, 4, 4)`` / ``(B, F, 7)``, one marker per frame and row. A floating robot is drawn on its
+free flyer at ``base_pose (K, 7)`` ``[x, y, z, qx, qy, qz, qw]`` (or ``(K, 4, 4)``), the root
+link's pose in the world (``IKResult.base_pose``), and its targets are world poses. ``show(q)``
+of a floating robot needs ``base_pose``: a configuration without it is half an answer (pass
+``[0, 0, 0, 0, 0, 0, 1]`` for the origin); ``view(robot)`` without ``q`` draws the middle of the
+limits at the origin.
+
 >>> viewer = batchik.viz.view(robot, res.q[:3], targets=T[:3], success=res.success[:3])
+>>> viewer = batchik.viz.view(talos, res, targets=T)   # an IKResult: its q, base_pose and success
 >>> viewer.show_world(world)                  # obstacles (batchik.World), semi-transparent
 >>> viewer.save_html("scene.html")          # a standalone page, the scene embedded
 >>> viewer.notebook()                        # the same page inline in a Jupyter cell
@@ -77,15 +86,50 @@ def _as_q(robot: Robot, q, name: str = "q") -> np.ndarray:
     return arr
 
 
-def _as_success(success, n: int) -> np.ndarray | None:
+def _as_success(success, n: int, frames: int | None = None) -> np.ndarray | None:
+    """``success`` as a bool ``(n,)``; with ``frames``, ``(n,)`` (one verdict per row) or
+    ``(n, frames)`` (one per frame), returned as ``(n, frames)``."""
     if success is None:
         return None
     if isinstance(success, torch.Tensor):
         success = success.detach().cpu().numpy()
     arr = np.asarray(success)
-    if arr.shape != (n,) or arr.dtype != np.bool_:
-        raise InputError(f"success: expected a ({n},) bool array (one verdict per target), got {arr.dtype} {arr.shape}")
-    return arr
+    if frames is None:
+        if arr.shape != (n,) or arr.dtype != np.bool_:
+            raise InputError(f"success: expected a ({n},) bool array (one verdict per target), "
+                             f"got {arr.dtype} {arr.shape}")
+        return arr
+    if arr.shape not in ((n,), (n, frames)) or arr.dtype != np.bool_:
+        raise InputError(f"success: expected a ({n},) bool array (one verdict per row of targets) or ({n}, {frames}) "
+                         f"(one per frame), got {arr.dtype} {arr.shape}")
+    return np.broadcast_to(arr[:, None], (n, frames)) if arr.ndim == 1 else arr
+
+
+def _as_base(robot: Robot, base_pose, k: int, name: str = "base_pose", q_name: str = "q") -> np.ndarray | None:
+    """``base_pose`` of a floating robot as float64 ``(k, 7)`` ``[x, y, z, qx, qy, qz, qw]`` (the
+    quaternion normalised, as Pinocchio's free flyer takes it, ``qw >= 0``); one pose is used for every row.
+    ``None`` for a fixed base (which refuses a ``base_pose``)."""
+    import pinocchio as pin
+
+    if not robot.floating:
+        if base_pose is not None:
+            raise InputError(f"{name}: {robot.name} has a fixed base (load it with floating_base=True)", argument=name)
+        return None
+    if base_pose is None:
+        raise InputError(
+            f"{name}: {robot.name} has a floating base: pass its pose with {q_name}, (K, 7) [x, y, z, qx, qy, qz, qw] "
+            f"or (K, 4, 4) in the world (IKResult.base_pose), or [0, 0, 0, 0, 0, 0, 1] for the origin", argument=name,
+        )
+    if isinstance(base_pose, torch.Tensor):
+        base_pose = base_pose.detach().cpu()
+    T = check_poses(name, base_pose, dims=("K",), single=True).cpu().numpy()
+    if T.ndim == 2:
+        T = np.broadcast_to(T, (k, 4, 4))
+    if len(T) != k:
+        raise InputError(f"{name}: {len(T)} poses for {k} configurations of {q_name}", argument=name)
+    out = np.stack([pin.SE3ToXYZQUAT(pin.SE3(Tk[:3, :3].copy(), Tk[:3, 3].copy())) for Tk in T])
+    out[out[:, 6] < 0, 3:] *= -1.0  # the same rotation, written with qw >= 0 as IKResult.base_pose is
+    return out
 
 
 class Viewer:
@@ -111,6 +155,7 @@ class Viewer:
         self._visual_model = visual_model(robot)
         self._copies: list = []  # one Pinocchio MeshcatVisualizer per robot drawn
         self._q = np.zeros((0, robot.dof))
+        self._qp = np.zeros((0, robot.oracle.model.nq))  # the drawn configurations, Pinocchio's (K, nq)
         self._target_points = np.zeros((0, 3))
         self._obstacles: dict[str, np.ndarray] = {}
         self.visualizer = meshcat.Visualizer(zmq_url=zmq_url)  # prints the URL, as meshcat does
@@ -118,9 +163,19 @@ class Viewer:
         self.visualizer[_ROOT].delete()
 
     # ----- drawing ------------------------------------------------------------------------
-    def show(self, q, *, max_robots: int = 16) -> Viewer:
+    def _pinocchio_q(self, qs: np.ndarray, base: np.ndarray | None) -> np.ndarray:
+        """Pinocchio's ``(K, nq)`` of ``qs (K, dof)``, a floating base's free flyer set to ``base (K, 7)``."""
+        qp = np.stack([self.robot.oracle.to_pinocchio(qk) for qk in qs])
+        if base is not None:
+            qp[:, :7] = base  # the user's robot holds its free flyer at the origin: write the pose drawn
+        return qp
+
+    def show(self, q, *, base_pose=None, max_robots: int = 16) -> Viewer:
         """Draw the robot at ``q (dof,)``, or one copy per row of ``q (K, dof)`` [rad, m].
 
+        A floating robot also needs ``base_pose (K, 7)`` ``[x, y, z, qx, qy, qz, qw]`` or
+        ``(K, 4, 4)`` (one ``(7,)`` / ``(4, 4)`` for every row): the root link's pose in the
+        world, as ``IKResult.base_pose``; a fixed-base robot refuses one.
         Replaces the configurations drawn before. Each copy carries every visual mesh, so ``K``
         is capped at ``max_robots`` (the page grows by the meshes' size per copy).
         """
@@ -129,6 +184,7 @@ class Viewer:
         qs = _as_q(self.robot, q)
         if not 1 <= len(qs) <= max_robots:
             raise InputError(f"q: expected 1 to max_robots={max_robots} configurations, got {len(qs)}")
+        qp = self._pinocchio_q(qs, _as_base(self.robot, base_pose, len(qs)))
         oracle = self.robot.oracle
         while len(self._copies) < len(qs):
             copy = MeshcatVisualizer(oracle.model, None, self._visual_model)
@@ -138,9 +194,9 @@ class Viewer:
         while len(self._copies) > len(qs):
             self._copies.pop()
             self.visualizer[f"{_ROOT}/robots/{len(self._copies)}"].delete()
-        for copy, qk in zip(self._copies, qs):
-            copy.display(oracle.to_pinocchio(qk))
-        self._q = qs
+        for copy, qpk in zip(self._copies, qp):
+            copy.display(qpk)
+        self._q, self._qp = qs, qp
         self._frame_camera()
         return self
 
@@ -158,34 +214,57 @@ class Viewer:
         Every target is a point, green where ``success (B,)`` is True, red where False, blue
         without a verdict; the first ``max_axes`` targets also get a triad of their axes (x red,
         y green, z blue) of ``axis_length`` [m]. Replaces the targets drawn before.
+
+        A robot of several frames takes ``(B, F, 4, 4)`` / ``(B, F, 7)`` (one ``(F, 4, 4)`` is
+        ``B = 1``), frames in ``robot.frames`` order (world poses for a floating base): a point
+        per frame and row, coloured by ``success (B,)`` (the row's verdict) or ``(B, F)`` (each
+        frame's), and the first ``max_axes`` rows' frames get triads (``axes/<row>/<frame index>``).
         """
         import meshcat.geometry as mg
 
         if isinstance(targets, torch.Tensor):
             targets = targets.detach().cpu()
-        poses = check_poses("targets", targets, dims=("B",), single=True).cpu().numpy()
-        if poses.ndim == 2:
-            poses = poses[None]
-        ok = _as_success(success, len(poses))
-        world = self.robot.oracle.oMbase.homogeneous @ poses  # (B, 4, 4) in Pinocchio's world
+        F = self.robot.n_frames if self.robot.frame_dim else None
+        if F is None:
+            poses = check_poses("targets", targets, dims=("B",), single=True).cpu().numpy()
+            if poses.ndim == 2:
+                poses = poses[None]
+        else:
+            shape = tuple(np.shape(targets))
+            one = shape in ((F, 4, 4), (F, 7))  # one row of F poses
+            poses = check_poses("targets", targets, dims=("F",) if one else ("B", "F")).cpu().numpy()
+            if one:
+                poses = poses[None]
+            if poses.shape[1] != F:
+                raise InputError(f"targets: expected {F} frames {list(self.robot.frames)} in dimension 1, got shape "
+                                 f"{shape}", argument="targets")
+        ok = _as_success(success, len(poses), F)
+        world = self._target_world() @ poses  # (B, 4, 4) or (B, F, 4, 4) in Pinocchio's world
         node = self.visualizer[f"{_ROOT}/targets"]
         node.delete()
-        colors = np.empty((len(poses), 3))
+        colors = np.empty((*poses.shape[:-2], 3))
         if ok is None:
             colors[:] = _rgb(TARGET_COLOR)
         else:
             colors[ok], colors[~ok] = _rgb(SUCCESS_COLOR), _rgb(FAILURE_COLOR)
-        if len(poses):
+        points = world[..., :3, 3].reshape(-1, 3)
+        if len(points):
             node["points"].set_object(
-                mg.PointCloud(world[:, :3, 3].T.astype(np.float32), colors.T.astype(np.float32), size=point_size)
+                mg.PointCloud(points.T.astype(np.float32), colors.reshape(-1, 3).T.astype(np.float32), size=point_size)
             )
         for i, T in enumerate(world[:max_axes]):
-            axes = node["axes"][str(i)]
-            axes.set_object(mg.triad(axis_length))
-            axes.set_transform(T)
-        self._target_points = world[:, :3, 3]
+            for f, Tf in ((None, T),) if F is None else enumerate(T):
+                axes = node["axes"][str(i)] if f is None else node["axes"][str(i)][str(f)]
+                axes.set_object(mg.triad(axis_length))
+                axes.set_transform(Tf)
+        self._target_points = world[..., :3, 3]
         self._frame_camera()
         return self
+
+    def _target_world(self) -> np.ndarray:
+        """``(4, 4)`` the placement in Pinocchio's world of the frame targets are given in: the base
+        link (``oMbase``) for a fixed base, the world itself for a floating one."""
+        return np.eye(4) if self.robot.floating else self.robot.oracle.oMbase.homogeneous
 
     def show_world(self, world, *, row: int | None = None, color: int = OBSTACLE_COLOR,
                    opacity: float = 0.35) -> Viewer:
@@ -248,8 +327,10 @@ class Viewer:
         :meth:`show_world` (``oMbase @ pose`` of each; a capsule's is its centre)."""
         return {k: v.copy() for k, v in self._obstacles.items()}
 
-    def animate(self, q_path, *, fps: float = 10.0, repetitions: int = 1, play: bool = True) -> Viewer:
-        """Animate the first robot copy along ``q_path (T, dof)``, one configuration per frame.
+    def animate(self, q_path, *, base_path=None, fps: float = 10.0, repetitions: int = 1,
+                play: bool = True) -> Viewer:
+        """Animate the first robot copy along ``q_path (T, dof)``, one configuration per frame; a
+        floating robot's base along ``base_path (T, 7)`` / ``(T, 4, 4)`` (one pose: held).
 
         The animation is part of the scene (and of ``static_html()``): meshcat's controls replay it.
         """
@@ -258,15 +339,15 @@ class Viewer:
         from pinocchio.visualize.meshcat_visualizer import applyScalingOnHomegeneousTransform
 
         qs = _as_q(self.robot, q_path, "q_path")
+        qps = self._pinocchio_q(qs, _as_base(self.robot, base_path, len(qs), "base_path", "q_path"))
         fps = check_number("fps", fps, low=0, strict=True)
         repetitions, play = check_int("repetitions", repetitions, low=1), check_bool("play", play)
         if not self._copies:
-            self.show(qs[0])
+            self.show(qs[0], base_pose=qps[0, :7] if self.robot.floating else None)
         copy = self._copies[0]
-        oracle = self.robot.oracle
         anim = ma.Animation(default_framerate=fps)
-        for k, qk in enumerate(qs):
-            pin.forwardKinematics(copy.model, copy.data, oracle.to_pinocchio(qk))
+        for k, qpk in enumerate(qps):
+            pin.forwardKinematics(copy.model, copy.data, qpk)
             pin.updateGeometryPlacements(copy.model, copy.data, copy.visual_model, copy.visual_data)
             with anim.at_frame(self.visualizer, k) as frame:
                 for gid, geom in enumerate(copy.visual_model.geometryObjects):
@@ -282,14 +363,19 @@ class Viewer:
 
         oracle = self.robot.oracle
         model, data = oracle.model, oracle.model.createData()
-        joint_ids = [model.getJointId(n) for n in self.robot.joint_names]
-        ee_world = (oracle.oMbase.homogeneous @ oracle.fk(self._q))[:, :3, 3]
-        pts = [self._target_points, oracle.oMbase.translation[None], ee_world]
-        for qk in self._q:
-            pin.forwardKinematics(model, data, oracle.to_pinocchio(qk))
+        if self.robot.serial:  # the chain's joints: an arm on a larger robot is framed alone
+            joint_ids = [model.getJointId(n) for n in self.robot.joint_names]
+        else:  # a tree (a humanoid, two arms): every joint of the whole robot, the free flyer included
+            joint_ids = list(range(1, model.njoints))
+        pts = [self._target_points.reshape(-1, 3), oracle.oMbase.translation[None]]
+        for qpk in self._qp:
+            pin.forwardKinematics(model, data, qpk)
             pts.append(np.array([data.oMi[j].translation for j in joint_ids]))
+            pts.append(np.array([pin.updateFramePlacement(model, data, f).translation for f in oracle.frame_ids]))
         pts = np.concatenate([p for p in pts if len(p)])
         lo, hi = pts.min(0), pts.max(0)
+        if not self.robot.serial:  # meshes reach past the outer joints (a head, hands, feet)
+            lo, hi = lo - 0.1, hi + 0.1
         centre = (lo + hi) / 2
         radius = max(float(np.linalg.norm(hi - lo)) / 2, 0.25)
         shift = np.eye(4)
@@ -307,8 +393,15 @@ class Viewer:
         return len(self._copies)
 
     @property
+    def base_poses(self) -> np.ndarray | None:
+        """``(K, 7)`` ``[x, y, z, qx, qy, qz, qw]`` (``qw >= 0``) the floating base of each drawn copy
+        (Pinocchio's free flyer), or ``None`` for a fixed base."""
+        return self._qp[:, :7].copy() if self.robot.floating else None
+
+    @property
     def target_positions(self) -> np.ndarray:
-        """``(B, 3)`` where the target markers are, in Pinocchio's world frame [m] (``oMbase @ target``)."""
+        """``(B, 3)`` where the target markers are, in Pinocchio's world frame [m] (``oMbase @ target``);
+        ``(B, F, 3)`` for a robot of several frames (a floating robot's targets are world poses)."""
         return self._target_points.copy()
 
     # ----- output ---------------------------------------------------------------------------
@@ -362,17 +455,30 @@ class Viewer:
         return f"Viewer({self.robot.name!r}, robots={self.n_robots}, targets={len(self._target_points)}, url={self.url!r})"
 
 
-def view(robot: Robot, q=None, targets=None, success=None, *, world=None, world_row: int | None = None,
-         zmq_url: str | None = None, **show) -> Viewer:
+def view(robot: Robot, q=None, targets=None, success=None, *, base_pose=None, world=None,
+         world_row: int | None = None, zmq_url: str | None = None, **show) -> Viewer:
     """A :class:`Viewer` of ``robot`` at ``q (dof,)`` or ``(K, dof)`` (default: the middle of the
-    limits) with ``targets (B, 4, 4) | (B, 7)`` as markers coloured by ``success (B,)`` and the
-    obstacles of ``world`` (:meth:`Viewer.show_world`; ``world_row`` picks a per-row world's row).
+    limits) with ``targets (B, 4, 4) | (B, 7)`` (``(B, F, 4, 4) | (B, F, 7)`` for several frames)
+    as markers coloured by ``success (B,)`` and the obstacles of ``world``
+    (:meth:`Viewer.show_world`; ``world_row`` picks a per-row world's row).
+
+    A floating robot's ``q`` goes with ``base_pose (K, 7)`` (see :meth:`Viewer.show`); without
+    ``q`` it is drawn at the middle of the limits with its base at the origin. ``q`` may be an
+    :class:`batchik.IKResult`: its ``q``, ``base_pose`` and (unless given) ``success`` are drawn.
 
     ``show`` passes ``max_robots`` to :meth:`Viewer.show`.
     """
+    from .solve.result import IKResult
+
+    if isinstance(q, IKResult):
+        if base_pose is not None:
+            raise InputError("base_pose: q is an IKResult, which carries its own base_pose", argument="base_pose")
+        q, base_pose, success = q.q, q.base_pose, q.success if success is None else success
+    elif q is None and base_pose is None and isinstance(robot, Robot) and robot.floating:
+        base_pose = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # the neutral drawing: the base at the origin
     viewer = Viewer(robot, zmq_url=zmq_url)
     try:
-        viewer.show(robot.neutral() if q is None else q, **show)
+        viewer.show(robot.neutral() if q is None else q, base_pose=base_pose, **show)
         if targets is not None:
             viewer.show_targets(targets, success)
         if world is not None:
