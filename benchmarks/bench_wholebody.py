@@ -1,9 +1,6 @@
-"""Benchmark (SKELETON): whole-body IK (issue 11), several frames of a kinematic tree, fixed or
-floating base, batchik against a per-target Pinocchio damped-least-squares loop on the same tree, in
-one run, on the same targets, judged the same way.
-
-batchik's multi-frame API has not landed: ``run_batchik`` raises NotImplementedError and its rows say
-so; the peer rows, the judging, the table and the JSON/MD are the real thing.
+"""Benchmark: whole-body IK (issue 11), several frames of a kinematic tree, fixed or floating base,
+batchik against a per-target Pinocchio damped-least-squares loop on the same tree, in one run, on the
+same targets, judged the same way.
 
 Robots (example-robot-data URDFs; wholebody_peer.ROBOTS):
   talos    talos_reduced.urdf, floating (free-flyer), gripper_left_base_link, gripper_right_base_link,
@@ -32,7 +29,8 @@ Solvers:
                  clipped to the limits, stop when every frame is within 1e-5 m / 1e-4 rad
   pin_dls_stall  the same with bench_ik's restart rule: a start is dropped when its error has not halved
                  in 50 iterations (faster, a few points of success either way)
-  batchik        NOT IMPLEMENTED YET (run_batchik)
+  batchik        batchik.solve on the bundled robot (load_robot("talos"), ...) with its defaults, one call
+                 for the batch; a floating base's pose from res.base_pose
 The per-target loops run on the first --max-loop-targets (default 200) targets only, once per robot
 (the same 200 for every B): their targets/s is measured on those 200 and "est. wall s" extrapolates it
 to B; the table says so.
@@ -104,15 +102,34 @@ def run_loop(model, frames, joints, rot_weight: float, T: np.ndarray, warm: np.n
 
 def run_batchik(robot_name: str, model, frames: list[str], joints: list[str], rot_weight: float, T: np.ndarray,
                 warm: np.ndarray, repeats: int):
-    """TODO(issue 11): batchik's multi-frame solve, once its API lands.
+    """``batchik.solve`` on the bundled whole-body robot, default settings (seeds, threads), one
+    call for the whole batch: an untimed warm-up on ``warm``, then ``repeats`` timed calls with
+    ``generator=0``. Returns Pinocchio's layout: the free flyer ``[x, y, z, qx, qy, qz, qw]`` from
+    ``res.base_pose``, the joints by name, the others at ``pin.neutral``."""
+    import pinocchio as pin
 
-    Must return (q_pin (n, model.nq) float64 in PINOCCHIO's layout, claimed success (n,) bool, walls
-    (list of seconds, one per timed run), extra dict): the free-flyer first as [x, y, z, qx, qy, qz, qw]
-    (Pinocchio's quaternion order), a continuous joint as (cos, sin), the joints not in ``joints`` at
-    pin.neutral(model); position only when rot_weight == 0. Time it like bench_collision.run_batchik: an
-    untimed warm-up on ``warm``, then ``repeat(lambda: solve(...), repeats)`` with generator=0.
-    """
-    raise NotImplementedError("batchik's multi-frame (whole-body) API has not landed yet (issue 11)")
+    import batchik
+
+    robot = batchik.load_robot(robot_name)
+    assert list(robot.frames) == list(frames), (robot.frames, frames)
+    assert sorted(robot.joint_names) == sorted(joints), "batchik's variables are the peer's joints"
+    idx_q = np.array([model.joints[model.getJointId(n)].idx_q for n in robot.joint_names])
+    batchik.solve(robot, torch.as_tensor(warm), generator=0, rot_weight=rot_weight)
+    targets = torch.as_tensor(T)
+    res, walls = repeat(lambda: batchik.solve(robot, targets, generator=0, rot_weight=rot_weight), repeats)
+    q = np.tile(pin.neutral(model), (len(T), 1))
+    if robot.floating:
+        q[:, :7] = res.base_pose.double().numpy()
+    q[:, idx_q] = res.q.double().numpy()
+    extra = {
+        "timings": {k: round(v, 4) for k, v in res.timings.items()},
+        "median_iterations": float(res.iterations.double().median()),
+        "max_iterations": int(res.iterations.max()),
+        "seeds_per_target": int(res.all_q.shape[1]),
+        "torch_threads_default": "auto (batchik.solve threads=None)",
+        "config": f"batchik.solve(robot, T, generator=0, rot_weight={rot_weight:g}) (defaults)",
+    }
+    return q, res.success.cpu().numpy(), walls, extra
 
 
 # --------------------------------------------------------------------------------------------
@@ -270,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
                         row.update(fields)
                         if loop:
                             loop_done[solver] = (n, T[:n].copy(), fields, B)
-                except Exception as exc:  # batchik's multi-frame API not in this tree yet: say so in the table
+                except Exception as exc:  # a solver that fails: its row says why, the others still run
                     row["error"] = f"{type(exc).__name__}: {exc}"
                 log("   ", {k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()})
                 rows.append(row)
