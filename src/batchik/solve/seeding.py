@@ -12,7 +12,7 @@ from ..checks import check_q
 from ..errors import InputError
 from ..robots import Robot
 
-__all__ = ["random_seeds", "library_seeds", "make_seeds", "align_base"]
+__all__ = ["random_seeds", "library_seeds", "tree_library_seeds", "make_seeds", "align_base"]
 
 _ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
 _ALIGN_ROT_WEIGHT = 0.05  # [m^2]: a frame's orientation weighs like points ~0.2 m around it
@@ -109,6 +109,86 @@ def library_seeds(
     return lib_q[idx]
 
 
+def _pose_distances(p_t, q_t, p_l, q_l, rotation: bool) -> torch.Tensor:
+    """``(R, M)`` ``|dp|^2 + (0.3 m/rad angle)^2`` between ``R`` target poses (positions ``p_t (R,
+    3)``, quaternions ``q_t (R, 4)``) and ``M`` library poses, as matrix products (``angle^2 ~ 8 (1
+    - |<q1, q2>|)``, exact to 4th order); the position term alone without ``rotation``."""
+    dist = (p_t * p_t).sum(-1)[:, None] + (p_l * p_l).sum(-1)[None, :] - 2 * p_t @ p_l.T
+    if rotation:
+        cos_half = (q_t @ q_l.T).abs_()
+        dist.add_(cos_half.neg_().add_(1.0), alpha=8 * _ROT_SCALE**2)
+    return dist
+
+
+def tree_library_seeds(robot: Robot, task, k: int, library_size: int, generator: torch.Generator | None) -> torch.Tensor:
+    """``(B, k, n)`` seeds for the ``B`` rows of ``task`` (a ``FramesTask``) on a robot of several
+    frames (its ``solver_robot``), built limb by limb from a library of random configurations.
+
+    Each frame picks, from ``library_size`` configurations, the ``k`` whose pose of that frame
+    (relative to the base) lies nearest its target (:func:`library_seeds`' distance); a joint takes
+    its value from the nearest pick among the frames it moves (a limb's joints from its frame, a
+    shared trunk's from the closest of its frames), and a floating base is then fitted onto the
+    targets (:func:`align_base`), twice: the targets are first seen from the base fitted to the
+    middle of the limits, then from the base of the first composition. A humanoid's limbs are
+    independent given the base, so this finds each limb near its branch, which one uniform draw
+    of all of them together rarely does.
+    """
+    from ..kinematics import frame_states
+    from ..lie import matrix_to_quat, so3_exp
+
+    B, F = task.rows, len(task.tasks)
+    k = min(k, library_size)
+    lib = random_seeds(robot, library_size, "uniform", generator)  # the base (if any) at the origin
+    R_l, p_l, _ = frame_states(robot, lib, jacobian=False)  # (M, F, ...), in the base frame
+    q_l = matrix_to_quat(R_l)
+    R_t, p_t = task.targets
+    R_t, p_t = R_t.to(lib.dtype), p_t.to(lib.dtype)
+    mask = task.mask
+    users = [[] for _ in range(robot.dof)]  # the frames each variable moves
+    for f, (_, variables, _) in enumerate(robot.frame_columns):
+        for v in variables.tolist():
+            users[v].append(f)
+    nb = 6 if robot.base_coordinates else 0
+    if nb:
+        mid = robot.neutral().expand(B, -1).clone()
+        x = align_base(robot, mid, task)
+    rounds = 2 if nb else 1
+    rows = max(1, 2**22 // (library_size * F))  # targets per block: bounds the (rows, M) distances
+    for _ in range(rounds):
+        if nb:  # the targets seen from each row's current base
+            Rb = so3_exp(x[:, 3:6])
+            Rbt = Rb.transpose(1, 2)[:, None]
+            pt_b = (Rbt @ (p_t - x[:, None, :3])[..., None])[..., 0]
+            qt_b = matrix_to_quat(Rbt @ R_t)
+        else:
+            pt_b, qt_b = p_t, matrix_to_quat(R_t)
+        picks = torch.empty(B, F, k, dtype=torch.long, device=lib.device)
+        dists = torch.empty(B, F, k, dtype=lib.dtype, device=lib.device)
+        for i in range(0, B, rows):
+            for f in range(F):
+                d = _pose_distances(pt_b[i : i + rows, f], qt_b[i : i + rows, f], p_l[:, f], q_l[:, f],
+                                    task.tasks[f].judges_rotation)
+                top = d.topk(k, dim=1, largest=False)
+                picks[i : i + rows, f], dists[i : i + rows, f] = top.indices, top.values
+        if mask is not None:  # a frame without a target picks nothing
+            dists = torch.where(mask[:, :, None].to(dists.device), dists, torch.full_like(dists, float("inf")))
+        seeds = lib[picks[:, 0]].clone()  # (B, k, n); every variable overwritten below but the unused
+        for v in range(nb, robot.dof):
+            fs = users[v]
+            if len(fs) == 1:
+                best = torch.full((B, k), fs[0], dtype=torch.long, device=lib.device)
+            else:
+                best = torch.tensor(fs, device=lib.device)[dists[:, fs].argmin(1)]  # (B, k)
+            chosen = picks.gather(1, best[:, None, :])[:, 0]  # (B, k) library rows
+            seeds[:, :, v] = lib[chosen, v]
+        if nb:
+            flat = seeds.reshape(B * k, -1)
+            rows_task = task.take(torch.arange(B, device=lib.device).repeat_interleave(k))
+            seeds = align_base(robot, flat, rows_task).reshape(B, k, -1)
+            x = seeds[:, 0]
+    return seeds
+
+
 def make_seeds(
     robot: Robot,
     poses: torch.Tensor,
@@ -132,8 +212,7 @@ def make_seeds(
     """
     n_targets = poses.shape[0]
     dof = robot.dof
-    if not robot.serial and method == "library":
-        method = "uniform"
+    tree = not robot.serial
     user = None
     if initial_q is not None:
         user = check_q("initial_q", initial_q, robot)  # any float tensor/array, in the robot's dtype
@@ -159,12 +238,15 @@ def make_seeds(
     parts = [] if user is None else [user]
     if method == "library" and n_drawn > 0:
         n_near = min((n_drawn + 1) // 2, library_size)
-        parts.append(library_seeds(robot, poses, n_near, library_size, generator))
+        if tree:
+            parts.append(tree_library_seeds(robot, task, n_near, library_size, generator))
+        else:
+            parts.append(library_seeds(robot, poses, n_near, library_size, generator))
         n_drawn -= n_near
         method = "uniform"
     parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
     seeds = torch.cat(parts, dim=1)
-    if robot.base_coordinates:
+    if robot.base_coordinates and n_drawn:  # the uniform draws (and user seeds) placed on the targets
         S = seeds.shape[1]
         rows = task.take(torch.arange(n_targets, device=seeds.device).repeat_interleave(S))
         seeds = align_base(robot, seeds.reshape(n_targets * S, dof), rows).reshape(n_targets, S, dof)
