@@ -199,8 +199,8 @@ def test_bad_whole_body_input_names_the_argument():
         batchik.solve(talos, torch.as_tensor(T), frame_options={"hand": {}})
     with pytest.raises(InputError, match="self_collision: not supported yet"):
         batchik.solve(talos, torch.as_tensor(T), self_collision=True)
-    with pytest.raises(InputError, match="robot: solve_path takes a robot of one end frame"):
-        batchik.solve_path(talos, torch.as_tensor(T))
+    with pytest.raises(InputError, match="self_collision: not supported yet"):
+        batchik.solve_path(talos, torch.as_tensor(T[None]), self_collision=True)
     with pytest.raises(InputError, match="base: a floating base is the URDF's root link"):
         batchik.load_robot("talos", base="torso_2_link", floating_base=True)
     with pytest.raises(InputError, match="ee: frames listed twice"):

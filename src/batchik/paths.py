@@ -28,6 +28,14 @@ Redundancy: with a ``posture``, each waypoint is first approached by a few close
 :mod:`batchik.velocity` (Gauss-Newton on the pose error plus the posture task projected into the
 Jacobian's null space), then solved as above; the LM and the polish take minimum-norm steps, so the
 posture gained in the null space is kept while the end frame reaches the waypoint.
+
+Several end frames (``load_robot(ee=[...])``, a humanoid's hands and feet): a waypoint holds one
+pose per frame, ``(F, 4, 4)``; each frame moves along its own path, and a frame whose pose is the
+same at every waypoint holds still (the feet on the floor). A floating base is solved with the
+joints: each waypoint is warm-started from the previous waypoint's joints *and* base pose
+(``batchik.solve(..., initial_base_pose=)``), the base's motion between waypoints counts towards a
+jump (``base_step``: its displacement [m] or rotation angle [rad], whichever is larger), and the
+result carries the base pose of every waypoint. Collisions are not available for these robots yet.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, fields, replace
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -43,13 +52,13 @@ from .checks import check_int, check_number, check_poses
 from .collision.world import World
 from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
-from .kinematics import check_q, segment_frames
-from .lie import se3_interpolate
-from .robots import Robot, joint_difference, make_generator, require_single_frame
+from .kinematics import base_coordinates, base_pose7, check_q, segment_frames
+from .lie import pose7_to_matrix, se3_interpolate, so3_log
+from .robots import Robot, joint_difference, make_generator
 from .solve import SolveConfig, solve
 from .solve.finish import mesh_check, polish_and_judge
 from .solve.lm import lm_solve
-from .tasks import frame_task, tolerance_score
+from .tasks import frame_task, frames_task, tolerance_score
 from .tasks.collision import CollisionTask, check_collision_arguments, collision_task
 from .velocity import _control
 
@@ -115,15 +124,18 @@ class PathResult:
         q: ``(K, W, dof)`` joint path, robot dtype and device, inside the limits (continuous
             joints unwrapped along the path: not folded into ``(-pi, pi]``).
         success: ``(K, W)`` bool, Pinocchio float64 verdict for exactly that ``q`` (tolerances of
-            ``config.solve``; within limits).
-        pos_err: ``(K, W)`` float64 [m]; rot_err: ``(K, W)`` float64 [rad], from Pinocchio.
+            ``config.solve``; within limits; every frame within its tolerances).
+        pos_err: ``(K, W)`` float64 [m]; rot_err: ``(K, W)`` float64 [rad], from Pinocchio;
+            ``(K, W, F)`` for a robot of several frames (``frames``).
         joint_step: ``(K, W)`` largest joint change from the previous waypoint [rad or m]; at
             ``w = 0`` from ``q_start`` (0 without it).
-        jumps: ``(K, W)`` bool, ``joint_step > jump_threshold`` (after retries).
+        jumps: ``(K, W)`` bool, ``joint_step > jump_threshold`` (or ``base_step`` over it) after
+            retries.
         retried: ``(K, W)`` bool, waypoints solved again: with ``retry_seeds`` seeds at once, or
             in the final multi-start solve of the waypoints still failed.
         max_step: ``(K,)`` the largest ``joint_step`` of each path.
-        near_singular: ``(K, W)`` bool, see :func:`batchik.diagnostics.near_singular`.
+        near_singular: ``(K, W)`` bool, see :func:`batchik.diagnostics.near_singular`; None for a
+            robot of several frames or a floating base (as ``IKResult.near_singular``).
         config: the settings used.
         timings: seconds: ``"total"``, of which ``"retry"`` (retried waypoints) and
             ``"recovery"`` (the final multi-start solve of the waypoints still failed).
@@ -131,6 +143,15 @@ class PathResult:
             that ``q`` (``success`` requires it), when collisions were checked; else None.
         collision: what was checked (``CollisionTask.describe()``: ``self_collision``, ``world``,
             ``margin``, ``srdf``, ``spheres``), or None.
+        frames: ``(F,)`` the end frames of a robot loaded with a list of them, else ``()``.
+        base_pose: ``(K, W, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]``, a floating base's pose in
+            the world at each waypoint (the pose Pinocchio judged with ``q``), or None for a fixed
+            base. The quaternion's sign is kept continuous along each path (``q`` and ``-q`` are
+            the same rotation; the first waypoint has ``qw >= 0``), so the 7-vectors themselves
+            change little between neighbouring waypoints.
+        base_step: ``(K, W)`` float64, the base's motion from the previous waypoint: the larger of
+            its displacement [m] and its rotation angle [rad] (at ``w = 0`` from ``base_start``, 0
+            without it); None for a fixed base.
     """
 
     q: torch.Tensor
@@ -146,6 +167,9 @@ class PathResult:
     timings: dict[str, float] = field(default_factory=dict)
     collision_free: torch.Tensor | None = None
     collision: dict | None = None
+    frames: tuple[str, ...] = ()
+    base_pose: torch.Tensor | None = None
+    base_step: torch.Tensor | None = None
 
     @property
     def success_rate(self) -> float:
@@ -162,13 +186,21 @@ def interpolate_path(start: object, end: object, n_waypoints: int, *, mode: str 
     """``(K, W, 4, 4)`` waypoints from ``start`` to ``end`` poses ``(K, 4, 4)`` or ``(K, 7)``
     (both included), evenly spaced in ``t``; ``mode`` as in :func:`batchik.lie.se3_interpolate`
     (``"straight"``: the origin on the straight segment; ``"geodesic"``: Pinocchio's
-    ``SE3.Interpolate``). Dtype and device follow ``start``."""
+    ``SE3.Interpolate``). Dtype and device follow ``start``.
+
+    For several frames, ``(K, F, 4, 4)`` / ``(K, F, 7)`` poses give ``(K, W, F, 4, 4)``: each
+    frame on its own segment (a frame whose start and end are equal stays there)."""
     n_waypoints = check_int("n_waypoints", n_waypoints, low=2)
-    T0 = check_poses("start", start, dims=("K",), dtype=None)
-    T1 = check_poses("end", end, dims=("K",), dtype=T0.dtype, device=T0.device)
+    T0 = check_poses("start", start, dims=None, dtype=None)
+    T1 = check_poses("end", end, dims=None, dtype=T0.dtype, device=T0.device)
+    if T0.ndim not in (3, 4) or 0 in T0.shape:
+        raise InputError(f"start: expected shape (K, 4, 4) or (K, 7), or (K, F, 4, 4) or (K, F, 7) for several "
+                         f"frames, got poses of batch shape {tuple(T0.shape[:-2])}", argument="start")
     if T1.shape != T0.shape:
         raise InputError(f"start, end: expected two batches of K poses of the same shape, got {tuple(T0.shape)} and {tuple(T1.shape)}")
     t = torch.linspace(0, 1, n_waypoints, dtype=T0.dtype, device=T0.device)
+    if T0.ndim == 4:
+        t = t[:, None]  # (W, 1): broadcast over the frames
     return se3_interpolate(T0[:, None], T1[:, None], t, mode=mode)
 
 
@@ -226,7 +258,99 @@ class _PathCollision:
 
 def _check_collision(robot: Robot, K: int, self_collision, world, margin, srdf) -> _PathCollision | None:
     checked = check_collision_arguments(self_collision, world, margin, srdf, rows=K, rows_are="paths")
+    if checked is not None and not robot.serial:
+        name = "self_collision" if self_collision else "world"
+        raise InputError(f"{name}: not supported yet for a robot of several frames or a floating base ({robot.name})",
+                         argument=name)
     return None if checked is None else _PathCollision(robot, K, **checked.solve_kwargs())
+
+
+def _check_waypoints(robot: Robot, waypoints: object) -> torch.Tensor:
+    """``(K, W, 4, 4)`` (``(K, W, F, 4, 4)`` for several frames) float64 waypoints on the robot's
+    device; for several frames one path ``(W, F, 4, 4)`` / ``(W, F, 7)`` is ``K = 1``."""
+    if not robot.frame_dim:
+        return check_poses("waypoints", waypoints, dims=("K", "W"), device=robot.device)
+    F = robot.n_frames
+    shape = tuple(waypoints.shape) if isinstance(waypoints, torch.Tensor) else tuple(np.shape(waypoints))
+    one_path = (len(shape) == 4 and shape[-3:] == (F, 4, 4)) or (len(shape) == 3 and shape[-2:] == (F, 7))
+    if one_path:
+        waypoints = waypoints[None] if isinstance(waypoints, torch.Tensor) else np.asarray(waypoints)[None]
+    poses = check_poses("waypoints", waypoints, dims=("K", "W", "F"), device=robot.device)
+    if poses.shape[2] != F:
+        raise InputError(f"waypoints: expected {F} frames {list(robot.frames)} in dimension 2 of (K, W, F, 4, 4), "
+                         f"got shape {shape}", argument="waypoints")
+    return poses
+
+
+def _check_base_start(robot: Robot, base_start: object, K: int, q_start) -> torch.Tensor | None:
+    """``(K, 7)`` float64 start poses of a floating base (``qw >= 0``), or None."""
+    if base_start is None:
+        return None
+    if not robot.floating:
+        raise InputError(f"base_start: {robot.name} has a fixed base (load it with floating_base=True)",
+                         argument="base_start")
+    if q_start is None:
+        raise InputError("base_start: goes with q_start (the joints the base starts with)", argument="base_start")
+    T = check_poses("base_start", base_start.detach() if isinstance(base_start, torch.Tensor) else base_start,
+                    dims=("K",), device=robot.device)
+    if T.shape[0] != K:
+        raise InputError(f"base_start: expected {K} poses (one per path), got {T.shape[0]}", argument="base_start")
+    return base_pose7(base_coordinates(T))
+
+
+class _Answers(NamedTuple):
+    """Answers for ``n`` waypoints: ``q (n, dof)``, a floating base's ``base (n, 7)`` float64 (else
+    None), ``ok (n,)`` bool, Pinocchio's ``pe``, ``re`` ``(n,)`` or ``(n, F)`` float64, ``fr (n,)``
+    collision-free."""
+
+    q: torch.Tensor
+    base: torch.Tensor | None
+    ok: torch.Tensor
+    pe: torch.Tensor
+    re: torch.Tensor
+    fr: torch.Tensor
+
+    @staticmethod
+    def of(res) -> _Answers:
+        """The answers of an :class:`IKResult`."""
+        free = res.collision_free if res.collision_free is not None else torch.ones_like(res.success)
+        return _Answers(res.q, res.base_pose, res.success, res.pos_err, res.rot_err, free.to(res.success.device))
+
+    def take(self, rows) -> _Answers:
+        return _Answers(*(None if x is None else x[rows] for x in self))
+
+    def put(self, rows, other: _Answers) -> None:
+        """Write ``other`` into the rows ``rows`` (in place)."""
+        for mine, theirs in zip(self, other):
+            if mine is not None:
+                mine[rows] = theirs.to(mine.dtype)
+
+
+def _base_step(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(...)`` float64: the larger of the displacement [m] and the rotation angle [rad] between
+    base poses ``a``, ``b`` ``(..., 7)``."""
+    Ra, Rb = pose7_to_matrix(a.double())[..., :3, :3], pose7_to_matrix(b.double())[..., :3, :3]
+    angle = so3_log(Ra.transpose(-1, -2) @ Rb).norm(dim=-1)
+    return torch.maximum((a[..., :3] - b[..., :3]).double().norm(dim=-1), angle)
+
+
+def _distance(robot: Robot, q: torch.Tensor, base, q_ref: torch.Tensor, base_ref) -> torch.Tensor:
+    """``(...)`` float64 how far ``(q, base)`` is from ``(q_ref, base_ref)``: the largest joint change
+    [rad or m], or the base's motion (:func:`_base_step`) where that is larger."""
+    d = joint_difference(robot, q, q_ref).abs().amax(-1).double()
+    if base is None or base_ref is None:
+        return d
+    return torch.maximum(d, _base_step(base, base_ref))
+
+
+def _continuous_quaternions(base: torch.Tensor) -> torch.Tensor:
+    """Base poses ``(K, W, 7)`` with each quaternion's sign flipped where needed to lie next to the
+    previous waypoint's (the first keeps ``qw >= 0``)."""
+    base = base.clone()
+    for w in range(1, base.shape[1]):
+        flip = (base[:, w, 3:] * base[:, w - 1, 3:]).sum(-1) < 0
+        base[flip, w, 3:] *= -1.0
+    return base
 
 
 def solve_path(
@@ -244,6 +368,8 @@ def solve_path(
     world: World | dict | str | None = None,
     margin: float = 0.0,
     srdf: str | None = None,
+    base_start: torch.Tensor | np.ndarray | None = None,
+    frame_options: dict | None = None,
     **settings,
 ) -> PathResult:
     """Solve ``K`` Cartesian paths of ``W`` waypoints each, all paths in parallel.
@@ -251,14 +377,17 @@ def solve_path(
     Args:
         robot: from :func:`batchik.load_robot`.
         waypoints: ``(K, W, 4, 4)`` or ``(K, W, 7)`` end-frame poses in the base frame [m]
-            (:func:`interpolate_path` makes straight-line or geodesic ones).
+            (:func:`interpolate_path` makes straight-line or geodesic ones). For a robot of
+            several frames ``(K, W, F, 4, 4)`` / ``(K, W, F, 7)`` in ``robot.frames`` order (one
+            path ``(W, F, ...)`` is ``K = 1``): each frame's own path, a frame whose pose repeats
+            holds still; in the world frame for a floating base.
         q_start: ``(K, dof)`` configuration each path starts from (inside the limits), or None
             for a multi-start solve of the first waypoint.
         config: :class:`PathConfig`; ``settings`` override its fields or those of its
             ``solve`` :class:`SolveConfig` by name (``jump_threshold=0.1, pos_tol=1e-4``).
         posture: ``(dof,)`` or ``(K, dof)`` preferred configuration of a redundant arm, on the
             robot's device, pursued in the null space of the end-frame task (``robot.neutral()``
-            keeps away from the limits).
+            keeps away from the limits); the joints only for a floating base.
         generator: ``torch.Generator`` or int seed for the random seeds.
         free_axis, pos_bounds, rot_bounds: the target kind of every waypoint, as in
             :func:`batchik.solve` (bounds ``(3,)`` each: one box for all waypoints); ``pos_err``
@@ -266,24 +395,33 @@ def solve_path(
         self_collision, world, margin, srdf: as in :func:`batchik.solve`: every waypoint must be
             collision-free (judged by Pinocchio + coal on the real collision geometry) to count as
             solved. ``world``: one for all paths, or a per-row world of ``K`` rows (one per path,
-            shared by its waypoints). ``q_start`` itself is not checked.
+            shared by its waypoints). ``q_start`` itself is not checked. Single-frame fixed-base
+            robots only, for now.
+        base_start: ``(K, 7)`` / ``(K, 4, 4)`` a floating base's pose with ``q_start`` (the first
+            waypoint is warm-started from both); without it the first waypoint's base is placed
+            on its targets.
+        frame_options: ``{frame: {setting: value}}`` for a robot of several frames, as in
+            :func:`batchik.solve` (each frame's kind and tolerances, at every waypoint).
 
     Returns:
         :class:`PathResult`; unreachable waypoints (and those without a collision-free solution
         found) come back with ``success`` False.
     """
-    require_single_frame(robot, "solve_path")
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
     cfg = _path_config(config, settings)
     if isinstance(waypoints, torch.Tensor):
         waypoints = waypoints.detach()
-    poses64 = check_poses("waypoints", waypoints, dims=("K", "W"), device=robot.device)
+    poses64 = _check_waypoints(robot, waypoints)  # (K, W, [F,] 4, 4)
     K, W = poses64.shape[:2]
     start = None if q_start is None else _check_start(robot, q_start, K)
+    base0 = _check_base_start(robot, base_start, K, start)
     coll = _check_collision(robot, K, self_collision, world, margin, srdf)
-    prev = start
+    tree, floating = not robot.serial, robot.floating
+    if frame_options is not None and not tree:
+        raise InputError(f"frame_options: {robot.name} has one end frame ({robot.ee!r}); load it with a list of frames",
+                         argument="frame_options")
     P = None
     if posture is not None:
         posture = check_q(robot, posture, "posture")
@@ -293,7 +431,29 @@ def solve_path(
     gen = make_generator(generator, robot.device)
     kind = {k: v for k, v in (("free_axis", free_axis), ("pos_bounds", pos_bounds), ("rot_bounds", rot_bounds))
             if v is not None}
-    frame_task(poses64[:1, 0], pos_weight=cfg.solve.pos_weight, rot_weight=cfg.solve.rot_weight, **kind)  # checked now
+    if tree:
+        kind_frames = {**kind, "frame_options": frame_options}
+
+        def make_task(targets):  # (n, [F,] 4, 4) -> FramesTask
+            frames = targets if robot.frame_dim else targets[:, None]
+            return frames_task(frames, robot.frames, pos_tol=cfg.solve.pos_tol, rot_tol=cfg.solve.rot_tol,
+                               pos_weight=cfg.solve.pos_weight, rot_weight=cfg.solve.rot_weight, **kind_frames)
+    else:
+        kind_frames = kind
+
+        def make_task(targets):  # (n, 4, 4) -> frame task
+            return frame_task(targets, pos_weight=cfg.solve.pos_weight, rot_weight=cfg.solve.rot_weight, **kind)
+    template = make_task(poses64[:1, 0])  # the kind checked now, and the score of every waypoint
+
+    def score(pe, re):
+        """How far from success (<= 1: solved) of Pinocchio's errors ``(n,)`` / ``(n, F)``."""
+        if not tree:
+            return tolerance_score(pe, re, cfg.solve.pos_tol, template.rot_tol(cfg.solve.rot_tol))
+        if pe.ndim == 1:
+            pe, re = pe[:, None], re[:, None]
+        s = template.frame_score(pe.cpu().numpy(), re.cpu().numpy(), cfg.solve.pos_tol, cfg.solve.rot_tol)
+        return torch.as_tensor(s, device=pe.device)
+
     warm_cfg = replace(cfg.solve, seeds_per_target=1, restarts=False, max_iters=min(cfg.solve.max_iters, cfg.warm_iters))
     # Retries run every seed to its own end (to choose the nearest solution), without restarts and
     # with a short budget: seeds that converge do so within ~20 iterations, the rest is waste.
@@ -306,135 +466,160 @@ def solve_path(
     dev, n = robot.device, robot.dof
     every = torch.arange(K, device=dev)
 
-    def solve_rows(paths: torch.Tensor | None, targets64, scfg, init=None) -> tuple:
+    def solve_rows(paths: torch.Tensor | None, targets64, scfg, init=None, init_base=None) -> tuple:
         """One :func:`batchik.solve` of the targets of ``paths`` (None: all K), with the collision
-        arguments of those paths; ``(res, (q, success, pos_err, rot_err, collision_free))``."""
+        arguments of those paths, from ``init`` (and a floating base's ``init_base``); ``(res, answers)``."""
         extra = {} if coll is None else coll.solve_args(paths)
-        res = solve(robot, targets64, scfg, initial_q=init, generator=gen, **kind, **extra)
-        free = res.collision_free if res.collision_free is not None else torch.ones_like(res.success)
-        return res, (res.q, res.success, res.pos_err, res.rot_err, free.to(res.success.device))
+        if init_base is not None:
+            extra["initial_base_pose"] = init_base
+        res = solve(robot, targets64, scfg, initial_q=init, generator=gen, **kind_frames, **extra)
+        return res, _Answers.of(res)
 
     q_out = torch.empty(K, W, n, dtype=robot.dtype, device=dev)
-    success = torch.empty(K, W, dtype=torch.bool, device=dev)
-    pos_err = torch.empty(K, W, dtype=torch.float64, device=dev)
-    rot_err = torch.empty(K, W, dtype=torch.float64, device=dev)
-    free_out = torch.ones(K, W, dtype=torch.bool, device=dev)
+    err_shape = (K, W, robot.n_frames) if robot.frame_dim else (K, W)
+    out = _Answers(
+        q_out.view(K * W, n),
+        torch.empty(K * W, 7, dtype=torch.float64, device=dev) if floating else None,
+        torch.empty(K * W, dtype=torch.bool, device=dev),
+        torch.empty(K * W, *err_shape[2:], dtype=torch.float64, device=dev),
+        torch.empty(K * W, *err_shape[2:], dtype=torch.float64, device=dev),
+        torch.ones(K * W, dtype=torch.bool, device=dev),
+    )  # row k * W + w
     retried = torch.zeros(K, W, dtype=torch.bool, device=dev)
     t_retry = t_recover = 0.0
     lost = torch.zeros(K, dtype=torch.bool, device=dev)  # the previous waypoint failed, after its retry
+    prev_q, prev_b = start, base0
     for w in range(W):
-        if prev is None:  # the first waypoint, from scratch
-            _, (q_w, ok, pe, re, fr) = solve_rows(None, poses64[:, w], cfg.solve)
+        if prev_q is None:  # the first waypoint, from scratch
+            _, ans = solve_rows(None, poses64[:, w], cfg.solve)
         else:
-            init = prev
+            init, init_b = prev_q, prev_b
             if P is not None:
-                init = _posture_steps(robot, prev, poses[:, w], P, cfg, kind)
+                init, init_b = _posture_steps(robot, prev_q, prev_b, make_task(poses[:, w]), P, cfg)
                 if coll is not None:  # steps into contact: start from the previous (clear) solution
                     with torch.no_grad():
                         depth = coll.task.evaluate(robot, segment_frames(robot, init), jacobian=False).depth
-                    init = torch.where((depth > 0)[:, None], prev, init)
-            res, (q_w, ok, pe, re, fr) = solve_rows(None, poses64[:, w], warm_cfg, init)
-            q_w = _unwrap(robot, q_w, prev)
-            if coll is not None and not bool(fr.all()):
+                    init = torch.where((depth > 0)[:, None], prev_q, init)
+            res, ans = solve_rows(None, poses64[:, w], warm_cfg, init, init_b)
+            ans = ans._replace(q=_unwrap(robot, ans.q, prev_q))
+            if coll is not None and not bool(ans.fr.all()):
                 # A warm answer in contact: the LM again from the previous (clear) solution with the
                 # collision task stacked, which slides the arm off the obstacle along the path
                 # (the solve's own collision pass starts from random seeds, off the path's branch).
                 t0 = time.perf_counter()
-                rows = torch.nonzero(~fr)[:, 0]
-                cand = _deflect(robot, poses64[rows, w], prev[rows], deflect_cfg, gen, kind, coll.take(rows))
-                q_w, ok, pe, re, fr = _take_nearer(robot, (q_w, ok, pe, re, fr), cand, rows, prev, cfg, res.task)
+                rows = torch.nonzero(~ans.fr)[:, 0]
+                cand = _deflect(robot, poses64[rows, w], prev_q[rows], deflect_cfg, gen, kind, coll.take(rows))
+                ans = _take_nearer(robot, ans, cand, rows, prev_q, prev_b, score)
                 t_retry += time.perf_counter() - t0
-            d = joint_difference(robot, q_w, prev).abs().amax(-1)
+            d = _distance(robot, ans.q, ans.base, prev_q, ans.base if prev_b is None else prev_b)
             # A path that left the reachable set fails waypoint after waypoint: its failures are
             # retried once, and left to the final recovery pass after that.
-            bad = (~ok & ~lost) | (ok & (d > cfg.jump_threshold))
+            bad = (~ans.ok & ~lost) | (ans.ok & (d > cfg.jump_threshold))
             if bool(bad.any()):
                 t0 = time.perf_counter()
                 rows = torch.nonzero(bad)[:, 0]
-                cand = _retry(robot, poses64[rows, w], prev[rows], retry_cfg, gen, kind,
+                cand = _retry(robot, poses64[rows, w], prev_q[rows], None if prev_b is None else prev_b[rows],
+                              retry_cfg, gen, kind_frames, make_task,
                               None if coll is None else (coll.solve_args(rows), coll.take(rows)))
-                q_w, ok, pe, re, fr = _take_nearer(robot, (q_w, ok, pe, re, fr), cand, rows, prev, cfg, res.task)
+                ans = _take_nearer(robot, ans, cand, rows, prev_q, prev_b, score)
                 retried[rows, w] = True
                 t_retry += time.perf_counter() - t0
-        q_out[:, w], success[:, w], pos_err[:, w], rot_err[:, w], free_out[:, w] = q_w, ok, pe, re, fr
-        lost = ~ok
-        prev = q_w
-    failed = torch.nonzero(~success)
+        out.put(every * W + w, ans)
+        lost = ~ans.ok
+        prev_q, prev_b = ans.q, ans.base
+    failed = torch.nonzero(~out.ok.view(K, W))
     if len(failed):
         # One multi-start solve (the previous waypoint's solution among its seeds) for every
         # waypoint still failed, of every path: those it solves were reachable, off the branch.
         t0 = time.perf_counter()
         k, w = failed[:, 0], failed[:, 1]
-        near = torch.where((w > 0)[:, None], q_out[k, (w - 1).clamp_min(0)], q_out[k, w])
+        here, before = k * W + w, k * W + (w - 1).clamp_min(0)
+        first = (w == 0)[:, None]
+        near = torch.where(first, out.q[here], out.q[before])
+        near_b = None if out.base is None else torch.where(first, out.base[here], out.base[before])
         if start is not None:
-            near = torch.where((w == 0)[:, None], start[k], near)
+            near = torch.where(first, start[k], near)
+        if base0 is not None:
+            near_b = torch.where(first, base0[k], near_b)
         recover_cfg = replace(
             cfg.solve, seeds_per_target=cfg.recovery_seeds, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters)
         )
-        res, (q_r, ok_r, pe_r, re_r, fr_r) = solve_rows(k, poses64[k, w], recover_cfg, near)
-        cand = (_unwrap(robot, q_r, near), ok_r, pe_r, re_r, fr_r)
-        current = (q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w], free_out[k, w])
-        chosen = _take_nearer(robot, current, cand, torch.arange(len(k), device=dev), near, cfg, res.task)
-        q_out[k, w], success[k, w], pos_err[k, w], rot_err[k, w], free_out[k, w] = chosen
+        res, cand = solve_rows(k, poses64[k, w], recover_cfg, near, near_b)
+        cand = cand._replace(q=_unwrap(robot, cand.q, near))
+        chosen = _take_nearer(robot, out.take(here), cand, torch.arange(len(k), device=dev), near, near_b, score)
+        out.put(here, chosen)
         retried[k, w] = True
         t_recover = time.perf_counter() - t0
     if bool(robot.continuous.any()):
         # Unwrapped angles round differently from the ones judged: judge exactly what is returned.
-        task = frame_task(
-            poses64.reshape(-1, 4, 4).cpu(), pos_weight=cfg.solve.pos_weight, rot_weight=cfg.solve.rot_weight, **kind
-        )
-        q_flat = q_out.reshape(-1, n).double().cpu().numpy()
-        v = robot.oracle.judge(q_flat, task, cfg.solve.pos_tol, task.rot_tol(cfg.solve.rot_tol))
+        task = make_task(poses64.reshape(K * W, *poses64.shape[2:]).cpu())
+        x_flat = out.q.double()
+        if floating:
+            x_flat = torch.cat([base_coordinates(out.base), x_flat], dim=-1)
+        x_flat = x_flat.cpu().numpy()
+        v = robot.solver_robot.oracle.judge(x_flat, task, cfg.solve.pos_tol, task.rot_tol(cfg.solve.rot_tol))
         ok_flat = v.success
         if coll is not None:
-            fr_flat, _ = robot.oracle.collisions(q_flat, coll.take(every.repeat_interleave(W)))
-            free_out = torch.as_tensor(fr_flat.reshape(K, W), device=dev)
+            fr_flat, _ = robot.oracle.collisions(x_flat, coll.take(every.repeat_interleave(W)))
+            out.fr[:] = torch.as_tensor(fr_flat, device=dev)
             ok_flat = ok_flat & fr_flat
-        success = torch.as_tensor(ok_flat.reshape(K, W), device=dev)
-        pos_err = torch.as_tensor(v.pos_err.reshape(K, W), device=dev)
-        rot_err = torch.as_tensor(v.rot_err.reshape(K, W), device=dev)
+        pe, re = v.pos_err, v.rot_err
+        if tree and not robot.frame_dim:
+            pe, re = pe[:, 0], re[:, 0]
+        out.ok[:] = torch.as_tensor(ok_flat, device=dev)
+        out.pe[:] = torch.as_tensor(pe, device=dev)
+        out.re[:] = torch.as_tensor(re, device=dev)
     step = torch.zeros(K, W, dtype=robot.dtype, device=dev)
     step[:, 1:] = joint_difference(robot, q_out[:, 1:], q_out[:, :-1]).abs().amax(-1)
     if start is not None:
         step[:, 0] = joint_difference(robot, q_out[:, 0], start).abs().amax(-1)
     jumps = step > cfg.jump_threshold
+    base_out = base_step = None
+    if floating:
+        base_out = _continuous_quaternions(out.base.view(K, W, 7))
+        base_step = torch.zeros(K, W, dtype=torch.float64, device=dev)
+        base_step[:, 1:] = _base_step(base_out[:, 1:], base_out[:, :-1])
+        if base0 is not None:
+            base_step[:, 0] = _base_step(base_out[:, 0], base0)
+        jumps = jumps | (base_step > cfg.jump_threshold)
     return PathResult(
         q=q_out,
-        success=success,
-        pos_err=pos_err,
-        rot_err=rot_err,
+        success=out.ok.view(K, W),
+        pos_err=out.pe.view(err_shape),
+        rot_err=out.re.view(err_shape),
         joint_step=step,
         jumps=jumps,
         retried=retried,
         max_step=step.amax(-1),
-        near_singular=near_singular(robot, q_out),
+        near_singular=near_singular(robot, q_out) if robot.serial else None,
         config=cfg,
         timings={"total": time.perf_counter() - t_start, "retry": t_retry, "recovery": t_recover},
-        collision_free=None if coll is None else free_out,
+        collision_free=None if coll is None else out.fr.view(K, W),
         collision=None if coll is None else coll.task.describe(),
+        frames=robot.frames if robot.frame_dim else (),
+        base_pose=base_out,
+        base_step=base_step,
     )
 
 
-def _take_nearer(robot: Robot, current, candidate, rows: torch.Tensor, prev: torch.Tensor, cfg: PathConfig,
-                 task: dict):
-    """``current`` = ``(q (N, dof), success, pos_err, rot_err, collision_free)``, with its ``rows``
-    replaced by the ``candidate`` (the same five for ``len(rows)``) where the candidate succeeds and
-    ``current`` does not, where both succeed and it is nearer ``prev (N, dof)`` (largest joint
-    change), or where both fail and it scores better (``task``: the solves' ``IKResult.task``, whose
-    kind decides whether the rotation error counts; a colliding answer ranks after a clear one)."""
-    q, ok, pe, re, fr = (x.clone() for x in current)
-    q_c, ok_c, pe_c, re_c, fr_c = candidate
-    d_now = joint_difference(robot, q[rows], prev[rows]).abs().amax(-1)
-    d_c = joint_difference(robot, q_c, prev[rows]).abs().amax(-1)
-    ok_now = ok[rows]
-    rot_tol = None if task["rot_weight"] == 0 else cfg.solve.rot_tol
-    s_c = tolerance_score(pe_c, re_c, cfg.solve.pos_tol, rot_tol)
-    s_now = tolerance_score(pe[rows], re[rows], cfg.solve.pos_tol, rot_tol)
-    better_fail = (fr_c & ~fr[rows]) | ((fr_c == fr[rows]) & (s_c < s_now))
-    take = (ok_c & (~ok_now | (d_c < d_now))) | (~ok_c & ~ok_now & better_fail)
-    r = rows[take]
-    q[r], ok[r], pe[r], re[r], fr[r] = q_c[take], ok_c[take], pe_c[take], re_c[take], fr_c[take]
-    return q, ok, pe, re, fr
+def _take_nearer(robot: Robot, current: _Answers, candidate: _Answers, rows: torch.Tensor, prev: torch.Tensor,
+                 prev_base: torch.Tensor | None, score) -> _Answers:
+    """``current`` (answers for ``N`` waypoints), with its ``rows`` replaced by the ``candidate``
+    (answers for ``len(rows)``) where the candidate succeeds and ``current`` does not, where both
+    succeed and it is nearer ``prev (N, dof)`` (and a floating base's ``prev_base (N, 7)``; see
+    :func:`_distance`), or where both fail and it scores better (``score(pe, re)``: how far from the
+    tolerances; a colliding answer ranks after a clear one)."""
+    out = _Answers(*(None if x is None else x.clone() for x in current))
+    now = current.take(rows)
+    pb = None if prev_base is None else prev_base[rows]
+    d_now = _distance(robot, now.q, now.base, prev[rows], now.base if pb is None else pb)
+    d_c = _distance(robot, candidate.q, candidate.base, prev[rows], candidate.base if pb is None else pb)
+    s_c, s_now = score(candidate.pe, candidate.re), score(now.pe, now.re)
+    fr_c, fr_now = candidate.fr, now.fr
+    better_fail = (fr_c & ~fr_now) | ((fr_c == fr_now) & (s_c < s_now))
+    take = (candidate.ok & (~now.ok | (d_c < d_now))) | (~candidate.ok & ~now.ok & better_fail)
+    out.put(rows[take], candidate.take(take))
+    return out
 
 
 def _unwrap(robot: Robot, q: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
@@ -444,72 +629,83 @@ def _unwrap(robot: Robot, q: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
     return torch.where(robot.continuous, prev + joint_difference(robot, q, prev), q)
 
 
-def _posture_steps(
-    robot: Robot, q: torch.Tensor, T: torch.Tensor, posture: torch.Tensor, cfg: PathConfig, kind: dict
-) -> torch.Tensor:
-    """Closed-loop steps (``gain dt = 1``: Gauss-Newton) from ``q (K, dof)`` towards ``T (K, 4, 4)``
-    with the posture task in the null space, clamped into the limits. The posture pull is capped
-    so that all steps together move no joint by more than half ``jump_threshold``: the posture is
-    approached along the path, without jumps. ``kind``: the target kind (free axis, bounds), whose
-    task the steps drive and whose null space (larger than a full pose's) the posture uses."""
-    task = frame_task(T, pos_weight=cfg.solve.pos_weight, rot_weight=cfg.solve.rot_weight, **kind)
+def _posture_steps(robot: Robot, q: torch.Tensor, base: torch.Tensor | None, task, posture: torch.Tensor,
+                   cfg: PathConfig) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Closed-loop steps (``gain dt = 1``: Gauss-Newton) from ``q (K, dof)`` (and a floating base at
+    ``base (K, 7)``) towards the frame task ``task`` of the next waypoint (its kind: free axis,
+    bounds, several frames, whose null space the posture uses) with the posture task in the null
+    space, clamped into the limits; returns the new ``q`` and base pose (float64, or None). The
+    posture pull (on the joints only) is capped so that all steps together move no joint by more
+    than half ``jump_threshold``: the posture is approached along the path, without jumps."""
+    solver = robot.solver_robot
+    x = q if base is None else torch.cat([base_coordinates(base).to(q.dtype), q], dim=-1)
     cap = 0.5 * cfg.jump_threshold / max(1, cfg.posture_steps)
     for _ in range(cfg.posture_steps):
-        pull = cfg.posture_fraction * joint_difference(robot, posture, q)  # the secondary step z, before projection
+        pull = cfg.posture_fraction * joint_difference(robot, posture, x[:, -robot.dof:])  # z, before projection
         pull = pull * (cap / pull.abs().amax(-1, keepdim=True).clamp_min(cap))
-        v, _, _, _ = _control(robot, q, T, 1.0, 1e-8, q + pull, 1.0, hold_limits=True, task=task)
-        q = torch.minimum(torch.maximum(q + v, robot.lower), robot.upper)
-    return q
+        if base is not None:
+            pull = torch.cat([torch.zeros_like(x[:, :6]), pull], dim=-1)  # no pull on the base
+        v, _, _, _ = _control(solver, x, task, 1.0, 1e-8, x + pull, 1.0, hold_limits=True)
+        x = torch.minimum(torch.maximum(x + v, solver.lower), solver.upper)
+    if base is None:
+        return x, None
+    return x[:, 6:], base_pose7(x[:, :6].double())
 
 
 def _deflect(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen, kind: dict,
-             ctask: CollisionTask):
+             ctask: CollisionTask) -> _Answers:
     """The batched LM from ``prev (n, dof)`` towards ``targets64 (n, 4, 4)`` with the collision task
     ``ctask`` (``n`` rows) stacked under the frame task, then polished and judged by Pinocchio with
-    coal (:func:`batchik.solve.finish.polish_and_judge`). Returns ``q``, ``success``, ``pos_err``,
-    ``rot_err``, ``collision_free`` as :func:`_retry` does."""
+    coal (:func:`batchik.solve.finish.polish_and_judge`); a single-frame fixed-base robot."""
     task64 = frame_task(targets64, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind)
     lm = lm_solve(robot, task64.to(robot.dtype), prev[:, None, :], cfg, gen, ctask, mesh_check(robot, ctask))
     q_new, v = polish_and_judge(robot, lm.q[:, 0], task64, cfg, collision=ctask)
     dev = prev.device
-    return (_unwrap(robot, q_new.to(dev), prev), torch.as_tensor(v.success, device=dev),
-            torch.as_tensor(v.pos_err, device=dev), torch.as_tensor(v.rot_err, device=dev),
-            torch.as_tensor(v.collision_free, device=dev))
+    return _Answers(_unwrap(robot, q_new.to(dev), prev), None, torch.as_tensor(v.success, device=dev),
+                    torch.as_tensor(v.pos_err, device=dev), torch.as_tensor(v.rot_err, device=dev),
+                    torch.as_tensor(v.collision_free, device=dev))
 
 
-def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen, kind: dict,
-           coll: tuple[dict, CollisionTask] | None = None):
-    """Multi-start solves of ``targets64 (n, 4, 4)`` seeded with ``prev (n, dof)``; per row, the
-    successful seed nearest ``prev`` (else the best one), polished and judged by Pinocchio.
-    ``coll``: the collision arguments of :func:`batchik.solve` for these ``n`` targets and their
-    collision task: every seed's success then includes coal's verdict, and so does the polished one's.
-
-    Returns ``q (n, dof)`` (continuous joints unwrapped next to ``prev``), ``success``, ``pos_err``,
-    ``rot_err``, ``collision_free`` ``(n,)``."""
+def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, prev_base: torch.Tensor | None,
+           cfg: SolveConfig, gen, kind: dict, make_task, coll: tuple[dict, CollisionTask] | None = None) -> _Answers:
+    """Multi-start solves of ``targets64 (n, [F,] 4, 4)`` seeded with ``prev (n, dof)`` (and a
+    floating base's ``prev_base (n, 7)``); per row, the successful seed nearest the previous
+    waypoint's answer (else the best one), polished and judged by Pinocchio. ``make_task``: the
+    frame task of targets; ``coll``: the collision arguments of :func:`batchik.solve` for these
+    ``n`` targets and their collision task: every seed's success then includes coal's verdict, and
+    so does the polished one's. Continuous joints come back unwrapped next to ``prev``."""
     args, ctask = ({}, None) if coll is None else coll
+    if prev_base is not None:
+        args = {**args, "initial_base_pose": prev_base}
     res = solve(robot, targets64, cfg, initial_q=prev, generator=gen, **kind, **args)
     cand = _unwrap(robot, res.all_q, prev[:, None, :])  # (n, S, dof)
-    dist = joint_difference(robot, cand, prev[:, None, :]).abs().amax(-1)  # (n, S)
+    cand_b = res.all_base_pose  # (n, S, 7) float64 or None
+    dist = _distance(robot, cand, cand_b, prev[:, None, :], None if prev_base is None else prev_base[:, None, :])
     dist = torch.where(res.all_success, dist, torch.full_like(dist, math.inf))
     nearest = dist.argmin(-1)
     any_ok = res.all_success.any(-1)
-    chosen = cand[torch.arange(len(cand), device=cand.device), nearest]
+    pick = torch.arange(len(cand), device=cand.device), nearest
     # The solve's own answer is its best seed, polished; use it where it is also the nearest.
     keep_best = ~any_ok | (nearest == res.seed_index)
     rows = torch.nonzero(~keep_best)[:, 0]
-    q = _unwrap(robot, res.q, prev)
-    ok, pe, re = res.success.clone(), res.pos_err.clone(), res.rot_err.clone()
-    fr = torch.ones_like(ok) if res.collision_free is None else res.collision_free.clone().to(ok.device)
+    ans = _Answers.of(res)
+    ans = _Answers(*(None if x is None else x.clone() for x in ans._replace(q=_unwrap(robot, res.q, prev))))
     if len(rows):
-        task = frame_task(targets64[rows], pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind)
-        q_new, v = polish_and_judge(robot, chosen[rows], task, cfg,
+        chosen = cand[pick][rows]
+        if cand_b is not None:  # the solver's variables: the base's coordinates first
+            chosen = torch.cat([base_coordinates(cand_b[pick][rows]).to(chosen.dtype), chosen], dim=-1)
+        solver = robot.solver_robot
+        x_new, v = polish_and_judge(solver, chosen, make_task(targets64[rows]), cfg,
                                     collision=None if ctask is None else ctask.take(rows))
         # The polish may move a clear seed into contact: keep it only where it stays solved.
-        better = torch.as_tensor(v.success, device=q.device)
+        dev = ans.q.device
+        better = torch.as_tensor(v.success, device=dev)
         r = rows[better]
-        q[r] = _unwrap(robot, q_new.to(q.device)[better], prev[r])
-        ok[r] = True
-        pe[r] = torch.as_tensor(v.pos_err, device=q.device)[better]
-        re[r] = torch.as_tensor(v.rot_err, device=q.device)[better]
-        fr[r] = True
-    return q, ok, pe, re, fr
+        x_new = x_new.to(dev)[better]
+        pe, re = torch.as_tensor(v.pos_err, device=dev)[better], torch.as_tensor(v.rot_err, device=dev)[better]
+        if not robot.frame_dim and pe.ndim == 2:  # a floating base with one end frame
+            pe, re = pe[:, 0], re[:, 0]
+        base = None if cand_b is None else base_pose7(x_new[:, :6].double())
+        ans.put(r, _Answers(_unwrap(robot, x_new[:, -robot.dof:], prev[r]), base, torch.ones_like(r, dtype=torch.bool),
+                            pe, re, torch.ones_like(r, dtype=torch.bool)))
+    return ans

@@ -21,6 +21,16 @@ is held and ``v`` solved again without it (the other joints take over); a joint 
 ``robot.velocity_limits`` scales the WHOLE ``v`` down (the direction of motion, and so the
 end-frame path, is kept); then ``q + v dt`` is clamped into the position limits joint by joint (a
 joint that reaches its limit stops there, and is held from the next step on).
+
+Several end frames (``load_robot(ee=[...])``): the frames' pose errors are stacked, ``e (F, 6)``
+(each frame's ``log6(oMdes_f^-1 oMf_f)``), over the stacked Jacobian ``Je (6 F, n)`` of one pass
+over the tree (``kinematics.frame_states``): a frame whose target is its current pose holds still
+to first order (the feet), the others move towards theirs; with more task rows than variables the
+damped step is the least-squares compromise. A floating base (``robot.floating``) moves too: its
+six coordinates (``robot.solver_robot``: position [m] and rotation vector [rad] of the base in the
+world, see ``kinematics.base_coordinates``) are variables in front of the joints, never held nor
+limited, integrated with them (``coords + v_base dt``) into the new ``base_pose``; the posture task
+pulls the joints only.
 """
 
 from __future__ import annotations
@@ -31,9 +41,9 @@ import torch
 
 from .checks import check_bool, check_int, check_number, check_poses
 from .errors import InputError
-from .kinematics import check_q
-from .robots import Robot, joint_difference, require_single_frame
-from .tasks import PoseTask, evaluate_frame_task, held_joints, null_space_projector, pseudo_inverse
+from .kinematics import base_coordinates, base_pose7, check_q
+from .robots import Robot, joint_difference
+from .tasks import PoseTask, evaluate_frame_task, frames_task, held_joints, null_space_projector, pseudo_inverse
 
 __all__ = ["velocity", "step", "track", "TrackResult", "limit_velocity", "joint_difference"]
 
@@ -43,15 +53,58 @@ def _positive(name: str, v: float, allow_zero: bool = False) -> float:
 
 
 def _targets(robot: Robot, target: object, batch: torch.Size) -> torch.Tensor:
-    """Targets ``(N, 4, 4)`` in the robot's dtype for the flattened batch ``batch`` of ``q``."""
+    """Targets ``(N, 4, 4)`` (``(N, F, 4, 4)`` for a robot of several frames) in the robot's dtype
+    for the flattened batch ``batch`` of ``q``."""
     T = check_poses("target", target, dims=None, device=robot.device, dtype=robot.dtype)
+    frames = (robot.n_frames,) if robot.frame_dim else ()
+    if frames and (T.ndim < 3 or T.shape[-3] != robot.n_frames):
+        raise InputError(
+            f"target: expected poses (..., {robot.n_frames}, 4, 4) or (..., {robot.n_frames}, 7) of the frames "
+            f"{list(robot.frames)}, got batch shape {tuple(T.shape[:-2])}", argument="target"
+        )
     try:
-        T = T.expand(*batch, 4, 4)
+        T = T.expand(*batch, *frames, 4, 4)
     except RuntimeError as exc:
         raise InputError(
-            f"target: poses of batch shape {tuple(T.shape[:-2])} do not broadcast to q's batch shape {tuple(batch)}"
+            f"target: poses of batch shape {tuple(T.shape[:-2 - len(frames)])} do not broadcast to q's batch shape "
+            f"{tuple(batch)}", argument="target"
         ) from exc
-    return T.reshape(-1, 4, 4)
+    return T.reshape(-1, *frames, 4, 4)
+
+
+def _task(robot: Robot, T: torch.Tensor):
+    """The full-pose task of every end frame at the targets ``T (N, 4, 4)`` / ``(N, F, 4, 4)``."""
+    if robot.frame_dim:  # the tolerances only scale the reported errors: 1 keeps them as they are
+        return frames_task(T, robot.frames, pos_tol=1.0, rot_tol=1.0)
+    return PoseTask(T[:, :3, :3], T[:, :3, 3])
+
+
+def _variables(robot: Robot, q: torch.Tensor, base_pose: object, batch: torch.Size) -> torch.Tensor:
+    """The solver's variables ``x (N, n)`` for ``q (..., dof)`` of the flattened ``batch``: ``q`` itself,
+    or for a floating base its coordinates at ``base_pose`` (default: the identity) in front."""
+    qf = q.reshape(-1, robot.dof).detach()
+    if not robot.floating:
+        if base_pose is not None:
+            raise InputError(f"base_pose: {robot.name} has a fixed base (load it with floating_base=True)",
+                             argument="base_pose")
+        return qf
+    if base_pose is None:
+        return torch.cat([qf.new_zeros(qf.shape[0], 6), qf], dim=-1)
+    B = check_poses("base_pose", base_pose, dims=None, device=robot.device, dtype=torch.float64)
+    try:
+        coords = base_coordinates(B).expand(*batch, 6).reshape(-1, 6)
+    except RuntimeError as exc:
+        raise InputError(f"base_pose: batch shape {tuple(B.shape[:-2])} does not broadcast to q's {tuple(batch)}",
+                         argument="base_pose") from exc
+    return torch.cat([coords.to(robot.dtype), qf], dim=-1)
+
+
+def _posture_variables(robot: Robot, x: torch.Tensor, posture: torch.Tensor | None) -> torch.Tensor | None:
+    """The posture ``(N, dof)`` as the solver's variables ``(N, n)``: a floating base's coordinates
+    are ``x``'s own (no pull on the base)."""
+    if posture is None or not robot.floating:
+        return posture
+    return torch.cat([x[:, :6], posture], dim=-1)
 
 
 def _posture(robot: Robot, posture: object, batch: torch.Size) -> torch.Tensor:
@@ -60,6 +113,10 @@ def _posture(robot: Robot, posture: object, batch: torch.Size) -> torch.Tensor:
         return posture.expand(*batch, robot.dof).reshape(-1, robot.dof)
     except RuntimeError as exc:
         raise InputError(f"posture: shape {tuple(posture.shape)} does not broadcast to q's {tuple(batch)} + ({robot.dof},)") from exc
+
+
+def _error_shape(robot: Robot) -> tuple[int, ...]:
+    return (robot.n_frames, 6) if robot.frame_dim else (6,)
 
 
 def velocity(
@@ -72,13 +129,20 @@ def velocity(
     posture: torch.Tensor | None = None,
     posture_gain: float = 1.0,
     rcond: float | None = None,
+    base_pose: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Joint velocities ``v (..., dof)`` that drive ``q (..., dof)`` towards ``target`` and the
     pose errors ``e (..., 6)`` (``log6(oMdes^-1 oMf)``, LOCAL frame, ``[v; w]`` [m, rad]) at ``q``.
 
+    For a robot of several frames ``e`` is ``(..., F, 6)``, one row per frame; for a floating base
+    ``v`` is ``(..., 6 + dof)``: the rates of the base's coordinates first (position [m/s], rotation
+    vector [rad/s], ``robot.solver_robot.joint_names`` order), then the joints'.
+
     Args:
-        target: ``(..., 4, 4)`` or ``(..., 7)`` poses of the end frame in the base frame,
-            broadcastable to ``q``'s batch shape (one pose for every robot is fine).
+        target: ``(..., 4, 4)`` or ``(..., 7)`` poses of the end frame in the base frame (the world
+            for a floating base), ``(..., F, 4, 4)`` / ``(..., F, 7)`` for several frames in
+            ``robot.frames`` order, broadcastable to ``q``'s batch shape (one pose for every robot
+            is fine).
         gain: convergence rate [1/s]: ``e`` decays as ``exp(-gain t)`` (per step ``1 - gain dt``).
         damping: ``lambda`` of ``Je^T (Je Je^T + lambda I)^-1`` (unit of ``Je^2``); 0 is the
             undamped pseudo-inverse.
@@ -87,6 +151,8 @@ def velocity(
         posture_gain: rate [1/s] of the secondary task ``z = -posture_gain (q - posture)``.
         rcond: singular values below ``rcond * s_max`` count as zero (rank cut of the projector
             and of the undamped inverse); default ``1e-10`` in float64, ``1e-5`` in float32.
+        base_pose: for a floating base, ``(..., 7)`` / ``(..., 4, 4)`` the base's pose in the
+            world, broadcastable to ``q``'s batch shape (default: the identity).
 
     The module docstring gives the maths. No limits are applied here (see :func:`step`).
     """
@@ -94,23 +160,27 @@ def velocity(
     batch = q.shape[:-1]
     T = _targets(robot, target, batch)
     P = None if posture is None else _posture(robot, posture, batch)
-    v, e, _, _ = _control(robot, q.reshape(-1, robot.dof), T, gain, damping, P, posture_gain, rcond)
-    return v.reshape(*batch, robot.dof), e.reshape(*batch, 6)
+    x = _variables(robot, q, base_pose, batch)
+    solver = robot.solver_robot
+    v, e, _, _ = _control(solver, x, _task(robot, T), gain, damping, _posture_variables(robot, x, P), posture_gain,
+                          rcond)
+    return v.reshape(*batch, solver.dof), e.reshape(*batch, *_error_shape(robot))
 
 
-def _control(robot, q, T, gain, damping, posture, posture_gain, rcond=None, hold_limits=False, task=None):
-    """``v (N, dof)``, ``e (N, 6)``, ``pos_err (N,)``, ``rot_err (N,)`` for flat ``q (N, dof)``,
-    ``T (N, 4, 4)``, ``posture (N, dof)`` or None (the maths of the module docstring).
+def _control(robot, q, task, gain, damping, posture, posture_gain, rcond=None, hold_limits=False):
+    """``v (N, n)``, ``e (N, m)``, ``pos_err (N,)``, ``rot_err (N,)`` for the flat variables
+    ``q (N, n)`` of ``robot`` (a ``solver_robot``: a floating base's coordinates first), the frame
+    task ``task`` of ``N`` rows (``batchik.tasks``: a frame task, or a ``FramesTask`` for several
+    frames, ``e`` its stacked residual), ``posture (N, n)`` or None (the maths of the module
+    docstring; ``pos_err``, ``rot_err``: the worst frame's).
 
     ``hold_limits``: a joint on a limit that ``v`` would push outwards is held (its column of
     ``Je`` and its posture pull dropped) and ``v`` solved again, so the other joints take over its
-    share of the motion (as the batched LM does). ``task``: a frame task of the ``N`` targets
-    (``batchik.tasks``) to drive instead of the full pose ``T`` (``e`` then has its rows)."""
+    share of the motion (as the batched LM does)."""
     gain = _positive("gain", gain, allow_zero=True)
     damping = _positive("damping", damping, allow_zero=True)
     posture_gain = _positive("posture_gain", posture_gain, allow_zero=True)
     with torch.no_grad():
-        task = PoseTask(T[:, :3, :3], T[:, :3, 3]) if task is None else task
         e, Je, pe, re = evaluate_frame_task(robot, task, q.detach())
         z = None
         if posture is not None and posture_gain > 0:
@@ -136,7 +206,10 @@ def _damped_velocity(Je, e, z, gain: float, damping: float, rcond: float | None)
 
 
 def limit_velocity(robot: Robot, v: torch.Tensor) -> torch.Tensor:
-    """``v (..., dof)`` scaled down as a whole, per robot, so that ``|v_i| <= robot.velocity_limits[i]``."""
+    """``v (..., dof)`` scaled down as a whole, per robot, so that ``|v_i| <= robot.velocity_limits[i]``
+    (for a floating base ``v`` may also be ``(..., 6 + dof)``, the base's rates first: unlimited)."""
+    if robot.floating and v.shape[-1] == robot.dof + 6:
+        robot = robot.solver_robot
     ratio = (v.abs() / robot.velocity_limits).amax(-1, keepdim=True)  # inf limits give 0
     return v / ratio.clamp_min(1.0)
 
@@ -152,27 +225,42 @@ def step(
     posture: torch.Tensor | None = None,
     posture_gain: float = 1.0,
     velocity_limits: bool = True,
-) -> torch.Tensor:
+    base_pose: torch.Tensor | None = None,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """One closed-loop IK control step: ``q_next (..., dof)`` from ``q (..., dof)``.
 
-    ``v`` as in :func:`velocity` (same ``target``, ``gain``, ``damping``, ``posture`` arguments),
-    with the joints on a limit that it would push outwards held, scaled as a whole to the robot's
-    joint velocity limits (``velocity_limits=False`` skips this), integrated over ``dt`` [s] and
-    clamped into the joint position limits.
+    ``v`` as in :func:`velocity` (same ``target``, ``gain``, ``damping``, ``posture``,
+    ``base_pose`` arguments), with the joints on a limit that it would push outwards held, scaled
+    as a whole to the robot's joint velocity limits (``velocity_limits=False`` skips this),
+    integrated over ``dt`` [s] and clamped into the joint position limits.
+
+    For a floating base it returns ``(q_next, base_pose_next)``: the base's coordinates
+    integrated as well, ``base_pose_next (..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` (``qw >= 0``) in
+    the robot's dtype.
     """
-    require_single_frame(robot, "velocity.step")
     dt = _positive("dt", dt)
     velocity_limits = check_bool("velocity_limits", velocity_limits)
     q = check_q(robot, q)
     batch = q.shape[:-1]
     T = _targets(robot, target, batch)
     P = None if posture is None else _posture(robot, posture, batch)
-    qf = q.reshape(-1, robot.dof).detach()
-    v, _, _, _ = _control(robot, qf, T, gain, damping, P, posture_gain, hold_limits=True)
+    x = _variables(robot, q, base_pose, batch)
+    solver = robot.solver_robot
+    v, _, _, _ = _control(solver, x, _task(robot, T), gain, damping, _posture_variables(robot, x, P), posture_gain,
+                          hold_limits=True)
+    x_next = _integrate(solver, x, v, dt, velocity_limits)
+    q_next = x_next[:, -robot.dof:].reshape(*batch, robot.dof)
+    if not robot.floating:
+        return q_next
+    return q_next, base_pose7(x_next[:, :6]).reshape(*batch, 7)
+
+
+def _integrate(solver: Robot, x: torch.Tensor, v: torch.Tensor, dt: float, velocity_limits: bool) -> torch.Tensor:
+    """``x + v dt`` for the variables ``x (N, n)`` of ``solver`` (``v`` scaled to the velocity limits
+    first when asked), clamped into the position limits (a floating base's coordinates have none)."""
     if velocity_limits:
-        v = limit_velocity(robot, v)
-    q_next = torch.minimum(torch.maximum(qf + v * dt, robot.lower), robot.upper)
-    return q_next.reshape(*batch, robot.dof)
+        v = limit_velocity(solver, v)
+    return torch.minimum(torch.maximum(x + v * dt, solver.lower), solver.upper)
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,10 +275,15 @@ class TrackResult:
         converged: ``(B,)`` bool, ``pos_err <= pos_tol`` and ``rot_err <= rot_tol`` reached.
         steps: ``(B,)`` int64 steps taken (a converged robot stops moving; its later entries repeat).
         q_history: ``(B, T + 1, dof)`` configurations, when ``keep_history`` was asked, else None.
+        base_pose: ``(B, 7)`` the floating base's final pose ``[x, y, z, qx, qy, qz, qw]`` (robot
+            dtype), or None for a fixed base.
+        base_history: ``(B, T + 1, 7)`` the base's poses, for a floating base with
+            ``keep_history``, else None.
 
     ``T`` is the number of steps run: ``max_steps``, or fewer when every robot converged; batch
     first, then time (``error[b, k]`` is robot ``b`` before step ``k``). Errors are in the robot's
-    dtype (not the Pinocchio check of :func:`batchik.solve`).
+    dtype (not the Pinocchio check of :func:`batchik.solve`); for several frames the worst frame's
+    (``error`` the norm of every frame's stacked).
     """
 
     q: torch.Tensor
@@ -200,6 +293,8 @@ class TrackResult:
     converged: torch.Tensor
     steps: torch.Tensor
     q_history: torch.Tensor | None = None
+    base_pose: torch.Tensor | None = None
+    base_history: torch.Tensor | None = None
 
 
 def track(
@@ -217,15 +312,17 @@ def track(
     posture_gain: float = 1.0,
     velocity_limits: bool = True,
     keep_history: bool = False,
+    base_pose: torch.Tensor | None = None,
 ) -> TrackResult:
     """Run :func:`step` for ``B`` robots ``q0 (B, dof)`` towards ``target`` ``(B, 4, 4)``/``(B, 7)``
-    (or one pose for all) until each meets ``pos_tol`` [m] and ``rot_tol`` [rad], or ``max_steps``.
+    (or one pose for all; ``(B, F, 4, 4)`` for several frames) until each meets ``pos_tol`` [m]
+    and ``rot_tol`` [rad] (every frame), or ``max_steps``.
 
     A robot that has converged stops moving. With a ``posture`` every robot runs the whole
     ``max_steps`` (the secondary task has no end point); ``converged`` then tells whether the pose
-    tolerances hold at the end. Arguments as in :func:`step`; see :class:`TrackResult`.
+    tolerances hold at the end. Arguments as in :func:`step` (``base_pose (B, 7)``: a floating
+    base's start, default the identity); see :class:`TrackResult`.
     """
-    require_single_frame(robot, "velocity.track")
     q = check_q(robot, q0, "q0").detach()
     if q.ndim != 2:
         raise InputError(f"q0: expected shape (B, {robot.dof}), got {tuple(q.shape)}")
@@ -236,32 +333,39 @@ def track(
     B = q.shape[0]
     T = _targets(robot, target, q.shape[:-1])
     P = None if posture is None else _posture(robot, posture, q.shape[:-1])
+    solver = robot.solver_robot
+    x = _variables(robot, q, base_pose, q.shape[:-1])
+    task = _task(robot, T)
+    Px = _posture_variables(robot, x, P)
     steps = torch.zeros(B, dtype=torch.long, device=robot.device)
-    pe_h, re_h, e_h, q_h = [], [], [], []
+    pe_h, re_h, e_h, x_h = [], [], [], []
     moving = torch.ones(B, dtype=torch.bool, device=robot.device)
     for k in range(max_steps + 1):
-        v, e, pe, re = _control(robot, q, T, gain, damping, P, posture_gain, hold_limits=True)
+        if Px is not None and robot.floating:
+            Px = _posture_variables(robot, x, P)  # the base follows x: no pull on it
+        v, e, pe, re = _control(solver, x, task, gain, damping, Px, posture_gain, hold_limits=True)
         pe_h.append(pe)
         re_h.append(re)
         e_h.append(e.norm(dim=-1))
         if keep_history:
-            q_h.append(q)
+            x_h.append(x)
         converged = (pe <= pos_tol) & (re <= rot_tol)
         if P is None:
             moving = ~converged
         if k == max_steps or not bool(moving.any()):
             break
-        if velocity_limits:
-            v = limit_velocity(robot, v)
-        q_new = torch.minimum(torch.maximum(q + v * dt, robot.lower), robot.upper)
-        q = torch.where(moving[:, None], q_new, q)
+        x = torch.where(moving[:, None], _integrate(solver, x, v, dt, velocity_limits), x)
         steps += moving.long()
+    hist = torch.stack(x_h, dim=1) if keep_history else None  # (B, T + 1, n)
+    floating = robot.floating
     return TrackResult(
-        q=q,
+        q=x[:, -robot.dof:],
         pos_err=torch.stack(pe_h, dim=1),  # (B, T + 1)
         rot_err=torch.stack(re_h, dim=1),
         error=torch.stack(e_h, dim=1),
         converged=converged,
         steps=steps,
-        q_history=torch.stack(q_h, dim=1) if keep_history else None,  # (B, T + 1, dof)
+        q_history=None if hist is None else hist[..., -robot.dof:],  # (B, T + 1, dof)
+        base_pose=base_pose7(x[:, :6]) if floating else None,
+        base_history=base_pose7(hist[..., :6]) if floating and hist is not None else None,
     )

@@ -12,7 +12,7 @@ from ..checks import check_on_device, check_poses, check_q
 from ..collision.world import World
 from ..diagnostics import near_singular
 from ..errors import InputError, InputTypeError
-from ..kinematics import base_pose7, segment_frames
+from ..kinematics import base_coordinates, base_pose7, segment_frames
 from ..robots import Robot, make_generator, wrap_continuous
 from ..tasks import (
     CostTerm,
@@ -74,6 +74,7 @@ def solve(
     min_distance: bool = False,
     frame_mask: torch.Tensor | np.ndarray | None = None,
     frame_options: dict | None = None,
+    initial_base_pose: torch.Tensor | np.ndarray | None = None,
     **settings,
 ) -> IKResult:
     """Solve inverse kinematics for ``B`` targets at once, ``S`` seeds each, judged by Pinocchio.
@@ -124,12 +125,18 @@ def solve(
         frame_options: ``{frame: {setting: value}}``, for a robot of several frames: that frame's own
             kind and tolerances (keys ``free_axis``, ``pos_bounds``, ``rot_bounds``, ``pos_weight``,
             ``rot_weight``, ``pos_tol``, ``rot_tol``), over the solve's.
+        initial_base_pose: for a floating base, with ``initial_q``: the base pose of each user seed
+            in the world, ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` / ``(B, 4, 4)`` (one for all of a
+            target's seeds) or ``(B, K, 7)`` / ``(B, K, 4, 4)`` (one per seed of ``initial_q (B, K,
+            dof)``). Those seeds start from it (a warm start: the previous waypoint's base); without
+            it, and for every drawn seed, the base is placed on the targets
+            (``batchik.solve.seeding.align_base``).
 
     Several frames (``load_robot(ee=[...])``): ``targets`` are ``(B, F, 4, 4)`` / ``(B, F, 7)`` in
     ``robot.frames`` order (a single ``(F, 4, 4)`` is ``B = 1``); ``success`` needs every frame
     within its tolerances, and ``pos_err``, ``rot_err`` are ``(B, F)``. A floating base: targets in
     the world frame; the base's pose is solved too (``IKResult.base_pose (B, 7)``), seeded from the
-    targets; ``initial_q`` holds the joints only.
+    targets or from ``initial_base_pose``; ``initial_q`` holds the joints only.
 
     With ``self_collision`` or a ``world``, the batched solver stacks the collision task (a hinge on
     the spheres' signed distances, ``batchik.tasks.collision``) under the frame task, prefers
@@ -153,9 +160,13 @@ def solve(
     config = _config(config, settings)
     n_threads = solve_threads(config.threads, _target_count(targets) * config.seeds_per_target, robot.device)
     with torch_threads(n_threads):
+        if initial_base_pose is not None and not robot.floating:
+            raise InputError(f"initial_base_pose: {robot.name} has a fixed base (load it with floating_base=True)",
+                             argument="initial_base_pose")
         if not robot.serial:
             return _solve_tree(robot, targets, config, t_start, initial_q, generator, differentiable, free_axis,
-                               pos_bounds, rot_bounds, self_collision, world, frame_mask, frame_options)
+                               pos_bounds, rot_bounds, self_collision, world, frame_mask, frame_options,
+                               initial_base_pose)
         if frame_mask is not None or frame_options is not None:
             name = "frame_mask" if frame_mask is not None else "frame_options"
             raise InputError(f"{name}: {robot.name} has one end frame ({robot.ee!r}); load it with a list of frames",
@@ -165,7 +176,8 @@ def solve(
 
 
 def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, generator, differentiable, free_axis,
-                pos_bounds, rot_bounds, self_collision, world, frame_mask, frame_options) -> IKResult:
+                pos_bounds, rot_bounds, self_collision, world, frame_mask, frame_options,
+                initial_base_pose=None) -> IKResult:
     """:func:`solve` for a robot of several frames or a floating base: the frame tasks of every frame
     stacked (``batchik.tasks.FramesTask``) on the solver's variables (``robot.solver_robot``)."""
     warn_if_beyond_dtype(config, robot.dtype, stacklevel=4)
@@ -202,26 +214,54 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
     solver = robot.solver_robot
     task = task64.to(robot.dtype)
     check_costs(config.costs, solver, config.method)
+    if initial_base_pose is not None and initial_q is None:
+        raise InputError("initial_base_pose: goes with initial_q (the joints of the seeds it places)",
+                         argument="initial_base_pose")
     if initial_q is not None:
         q_user = check_q("initial_q", initial_q[None] if single and np.ndim(initial_q) == 1 else initial_q, robot)
         if solver is not robot:
-            q_user = torch.cat([q_user.new_zeros(*q_user.shape[:-1], 6), q_user], dim=-1)
+            coords = q_user.new_zeros(*q_user.shape[:-1], 6)
+            if initial_base_pose is not None:
+                coords = _user_base(initial_base_pose, q_user.shape[:-1], single, robot)
+            q_user = torch.cat([coords, q_user], dim=-1)
         initial_q = q_user
     seeds = make_seeds(solver, poses64[:, 0].to(robot.dtype), config.seeds_per_target, initial_q, config.seeding, gen,
-                       config.library_size, task=task)
+                       config.library_size, task=task, user_base=initial_base_pose is not None)
     lm, seed_cost = _iterate(solver, task, seeds, config, gen, None)
     result = _finish(solver, task64, lm, config, t_start, time.perf_counter(), seed_cost)
-    base_pose = None
+    base_pose = all_base_pose = None
     q, all_q = result.q, result.all_q
     if solver is not robot:
         base_pose = base_pose7(q[:, :6].double())  # float64: the pose judged, not rounded again
+        all_base_pose = base_pose7(all_q[..., :6].double())
         q, all_q = q[:, 6:], all_q[..., 6:]
     if not robot.frame_dim:
         result = replace(result, pos_err=result.pos_err[:, 0], rot_err=result.rot_err[:, 0])
     return replace(
-        result, q=q, all_q=all_q, base_pose=base_pose, frames=robot.frames, joint_names=robot.joint_names,
+        result, q=q, all_q=all_q, base_pose=base_pose, all_base_pose=all_base_pose, frames=robot.frames,
+        joint_names=robot.joint_names,
         timings={**result.timings, "total": time.perf_counter() - t_start},
     )
+
+
+def _user_base(base_pose, batch: torch.Size, single: bool, robot: Robot) -> torch.Tensor:
+    """The base coordinates ``(*batch, 6)`` (``batch`` = ``initial_q``'s ``(B,)`` or ``(B, K)``) of the
+    user's ``initial_base_pose`` ``(B, 7)`` / ``(B, 4, 4)`` (every seed of a target) or ``(B, K, ...)``."""
+    if isinstance(base_pose, torch.Tensor):
+        base_pose = base_pose.detach()
+    shape = tuple(np.shape(base_pose))
+    if single and shape in ((7,), (4, 4)):
+        base_pose = base_pose[None] if isinstance(base_pose, torch.Tensor) else np.asarray(base_pose)[None]
+    T = check_poses("initial_base_pose", base_pose, dims=None, device=robot.device)
+    lead = tuple(T.shape[:-2])
+    if lead != tuple(batch) and not (len(batch) == 2 and lead == tuple(batch[:1])):
+        want = f"({batch[0]}, 7)" + (f" or ({batch[0]}, {batch[1]}, 7)" if len(batch) == 2 else "")
+        raise InputError(f"initial_base_pose: expected shape {want} (or 4 x 4 poses) for initial_q of shape "
+                         f"{tuple(batch) + (robot.dof,)}, got {shape}", argument="initial_base_pose")
+    coords = base_coordinates(T)  # float64, then the solver's dtype
+    if len(batch) == 2 and coords.ndim == 2:
+        coords = coords[:, None].expand(*batch, 6)
+    return coords.to(robot.dtype)
 
 
 def _target_count(targets) -> int:

@@ -67,6 +67,8 @@ class IKResult:
             (Pinocchio's free-flyer ``q[:7]``, ``qw >= 0``) that goes with ``q``, float64 (the pose
             Pinocchio judged, not rounded to the robot's dtype), or ``None`` for a fixed base.
             ``all_q`` then holds the joints only.
+        all_base_pose: ``(B, S, 7)`` float64, the floating base's pose that goes with each of
+            ``all_q``'s slots (unpolished, like them), or ``None`` for a fixed base.
     """
 
     q: torch.Tensor
@@ -92,6 +94,7 @@ class IKResult:
     collision: dict | None = None
     frames: tuple[str, ...] = ()
     base_pose: torch.Tensor | None = None
+    all_base_pose: torch.Tensor | None = None
 
     @property
     def success_rate(self) -> float:

@@ -118,6 +118,7 @@ def make_seeds(
     generator: torch.Generator | None,
     library_size: int = 1024,
     task=None,
+    user_base: bool = False,
 ) -> torch.Tensor:
     """``(B, S, dof)`` seeds for ``poses (B, 4, 4)``: the user's ``initial_q`` first, then draws.
 
@@ -128,7 +129,8 @@ def make_seeds(
 
     A robot of several frames or a floating base (its ``solver_robot``) draws uniformly (no
     library), and a floating base is placed on ``task``'s targets (:func:`align_base`), the
-    user's seeds' too (their base coordinates are overwritten).
+    user's seeds' too (their base coordinates are overwritten) unless ``user_base``: the user's
+    seeds then keep the base coordinates they carry (a warm start of the base).
     """
     n_targets = poses.shape[0]
     dof = robot.dof
@@ -165,7 +167,11 @@ def make_seeds(
     parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
     seeds = torch.cat(parts, dim=1)
     if robot.base_coordinates:
-        S = seeds.shape[1]
-        rows = task.take(torch.arange(n_targets, device=seeds.device).repeat_interleave(S))
-        seeds = align_base(robot, seeds.reshape(n_targets * S, dof), rows).reshape(n_targets, S, dof)
+        first = k if user_base else 0  # the seeds whose base is placed on the targets
+        placed = seeds[:, first:]
+        S = placed.shape[1]
+        if S:
+            rows = task.take(torch.arange(n_targets, device=seeds.device).repeat_interleave(S))
+            placed = align_base(robot, placed.reshape(n_targets * S, dof), rows).reshape(n_targets, S, dof)
+            seeds = torch.cat([seeds[:, :first], placed], dim=1)
     return seeds
