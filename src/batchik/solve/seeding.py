@@ -198,6 +198,7 @@ def make_seeds(
     generator: torch.Generator | None,
     library_size: int = 1024,
     task=None,
+    user_base: bool = False,
 ) -> torch.Tensor:
     """``(B, S, dof)`` seeds for ``poses (B, 4, 4)``: the user's ``initial_q`` first, then draws.
 
@@ -208,7 +209,8 @@ def make_seeds(
 
     A robot of several frames or a floating base (its ``solver_robot``) draws uniformly (no
     library), and a floating base is placed on ``task``'s targets (:func:`align_base`), the
-    user's seeds' too (their base coordinates are overwritten).
+    user's seeds' too (their base coordinates are overwritten) unless ``user_base``: the user's
+    seeds then keep the base coordinates they carry (a warm start of the base).
     """
     n_targets = poses.shape[0]
     dof = robot.dof
@@ -246,8 +248,18 @@ def make_seeds(
         method = "uniform"
     parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
     seeds = torch.cat(parts, dim=1)
-    if robot.base_coordinates and n_drawn:  # the uniform draws (and user seeds) placed on the targets
-        S = seeds.shape[1]
-        rows = task.take(torch.arange(n_targets, device=seeds.device).repeat_interleave(S))
-        seeds = align_base(robot, seeds.reshape(n_targets * S, dof), rows).reshape(n_targets, S, dof)
+    if robot.base_coordinates:  # user seeds (without their own base) and uniform draws placed on the targets
+        placed = [seeds[:, :k]] if k and not user_base else []
+        if n_drawn:
+            placed.append(seeds[:, seeds.shape[1] - n_drawn:])
+        if placed:
+            part = torch.cat(placed, dim=1)
+            S = part.shape[1]
+            rows = task.take(torch.arange(n_targets, device=seeds.device).repeat_interleave(S))
+            part = align_base(robot, part.reshape(n_targets * S, dof), rows).reshape(n_targets, S, dof)
+            keep = seeds[:, k : seeds.shape[1] - n_drawn]  # the library's, already placed (and the user's bases)
+            if k and not user_base:
+                seeds = torch.cat([part[:, :k], keep, part[:, k:]], dim=1)
+            else:
+                seeds = torch.cat([seeds[:, :k], keep, part], dim=1)
     return seeds
