@@ -158,6 +158,11 @@ def _parser() -> argparse.ArgumentParser:
     ds.add_argument("--address", default=None, help="with --engine ray: address of an existing Ray cluster")
     ds.add_argument("--progress", choices=["auto", "bar", "log", "none"], default="auto",
                     help="a bar on a terminal, log lines otherwise (auto)")
+    ds.add_argument("--base-box", type=float, nargs=6, default=None, metavar=("XLO", "XHI", "YLO", "YHI", "ZLO", "ZHI"),
+                    help="a floating base's drawn position is uniform in this box of the world [m] (default +-0.5)")
+    ds.add_argument("--base-rotation", choices=["uniform", "yaw", "identity"], default=None,
+                    help="a floating base's drawn orientation: uniform on SO(3) (default), a yaw about the world's "
+                         "z axis, or the identity")
     solve_args(ds, f"default {_SEEDS_DEFAULT} with --solutions best, {_SEEDS_DEFAULT_ALL} with --solutions all",
                threads=False)  # each task runs on one torch thread; --workers sets the parallelism
     task_args(ds)
@@ -409,16 +414,24 @@ def _cmd_dataset(args) -> None:
 
     from .datasets.progress import plural
 
+    box = None if args.base_box is None else (args.base_box[0::2], args.base_box[1::2])  # XLO XHI ... -> (lo, hi)
     info = batchik.generate_dataset(
         args.robot, args.n, args.out, targets=args.targets, shard_size=args.shard_size,
         batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=_ee(args.ee), base=args.base,
+        floating_base=args.floating_base, base_box=box, base_rotation=args.base_rotation,
         dtype=getattr(torch, args.dtype), device=_device(args.device), engine=args.engine,
         workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
         locked=_locked(args), **_settings(args), **_task(args), **_collision(args),
     )
     st = info.settings
-    print(f"dataset {info.path}: robot {st.robot} ({len(st.joint_names)} dof, {st.base} -> {st.ee}), "
+    ends = "[" + ", ".join(st.frames) + "]" if st.whole_body else st.ee
+    print(f"dataset {info.path}: robot {st.robot} ({len(st.joint_names)} dof, "
+          f"{st.base}{' (floating)' if st.floating_base else ''} -> {ends}), "
           f"solutions {st.solutions}, {plural(st.solve.seeds_per_target, 'seed')} per target")
+    if st.base_sampling:
+        lo, hi = st.base_sampling["box"]
+        print(f"  base       drawn in [{', '.join(f'{v:g}' for v in lo)}] .. [{', '.join(f'{v:g}' for v in hi)}] m, "
+              f"rotation {st.base_sampling['rotation']}")
     if st.locked:
         print("  locked     " + ", ".join(f"{n}={v:g}" for n, v in st.locked.items()))
     if st.collision:

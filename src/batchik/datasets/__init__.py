@@ -9,13 +9,17 @@ Modules: ``settings`` (what decides the content, how it is cut into shards and p
 (columns and metadata), ``piece`` (the task: draw, solve, rows), ``manifest`` (atomic files, the
 record of finished shards), ``engines`` (inline, process pool, Ray), ``progress``, ``generate``
 (the driver and resume), ``verify``, ``read``.
+
+Whole-body robots (several end frames, a floating base: ``"talos"``, ``"baxter"``) make datasets
+whose ``target`` is ``(F, 7)`` per row, with per-frame errors and, for a floating base, a
+``base_pose`` column (see :mod:`batchik.datasets.schema`).
 """
 
 from .engines import ENGINES, make_engine
 from .generate import DatasetInfo, dataset_settings, generate_dataset
 from .manifest import Manifest, ShardRecord, read_manifest
 from .read import read_dataset
-from .schema import COLUMNS, column_numpy, shard_schema
+from .schema import COLUMNS, column_numpy, dataset_columns, shard_schema
 from .settings import DatasetSettings
 from .verify import RowFailure, VerifyReport, verify_dataset
 
@@ -29,6 +33,7 @@ __all__ = [
     "ShardRecord",
     "VerifyReport",
     "column_numpy",
+    "dataset_columns",
     "dataset_settings",
     "generate_dataset",
     "make_engine",

@@ -16,7 +16,7 @@ from ..checks import SEED_MAX, check_choice, check_int, check_number, check_pose
 from ..errors import DatasetError, InputError, InputTypeError, StorageError
 from ..io import load_npy
 from ..lie import matrix_to_pose7
-from ..robots import Robot, load_robot, require_single_frame
+from ..robots import Robot, load_robot
 from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
 from ..solve.config import SolveConfig, warn_if_beyond_dtype
 from ..tasks import frame_task, kind_arguments
@@ -36,7 +36,7 @@ from .manifest import (
 from .piece import solve_piece
 from .progress import PROGRESS_MODES, Progress, plural
 from .schema import shard_schema
-from .settings import SOLUTION_MODES, DatasetSettings, sha256_text
+from .settings import BASE_BOX, BASE_ROTATIONS, SOLUTION_MODES, DatasetSettings, sha256_text
 
 __all__ = ["generate_dataset", "DatasetInfo", "dataset_settings"]
 
@@ -91,12 +91,59 @@ def _check_int(name: str, v, least: int) -> int:
     return check_int(name, v, low=least)
 
 
-def _targets7(targets, device: torch.device) -> np.ndarray:
-    """User targets as ``(N, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]`` (validated, unit quaternions)."""
+def _targets7(targets, robot: Robot) -> np.ndarray:
+    """User targets as ``(N, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]`` (validated, unit
+    quaternions); ``(N, F, 7)`` for a whole-body robot (``robot.frames`` order)."""
     if isinstance(targets, (str, Path)):
         targets = load_npy(targets, "targets")
-    poses = check_poses("targets", targets, dims=("N",), device=device)
+    if robot.serial:
+        poses = check_poses("targets", targets, dims=("N",), device=robot.device)
+    else:
+        poses = check_poses("targets", targets, dims=("N", "F"), device=robot.device)
+        if poses.shape[1] != robot.n_frames:
+            raise InputError(f"targets: expected {robot.n_frames} frames {list(robot.frames)} in dimension 1, got "
+                             f"shape {tuple(np.shape(targets))}", argument="targets")
     return matrix_to_pose7(poses).cpu().numpy()
+
+
+def _base_sampling(robot: Robot, drawn: bool, base_box, base_rotation) -> dict:
+    """A floating base's recorded ``base_sampling`` (``{}`` for a fixed base or user targets, where
+    ``base_box`` and ``base_rotation`` are refused), checked."""
+    given = [name for name, v in (("base_box", base_box), ("base_rotation", base_rotation)) if v is not None]
+    if given and not robot.floating:
+        raise InputError(f"{given[0]}: {robot.name} has a fixed base; a base pose is drawn only for a floating base",
+                         argument=given[0])
+    if given and not drawn:
+        raise InputError(f"{given[0]}: the targets are given; a base pose is drawn only for drawn targets",
+                         argument=given[0])
+    if not robot.floating or not drawn:
+        return {}
+    rotation = "uniform" if base_rotation is None else check_choice("base_rotation", base_rotation, BASE_ROTATIONS)
+    box = BASE_BOX if base_box is None else base_box
+    try:
+        lo, hi = (np.asarray(v, dtype=np.float64) for v in box)
+    except (TypeError, ValueError):
+        lo = hi = None
+    if lo is None or lo.shape != (3,) or hi.shape != (3,):
+        raise InputError(f"base_box: expected (lo, hi), each 3 numbers [m], got {box!r}", argument="base_box")
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or (lo > hi).any():
+        raise InputError(f"base_box: expected finite lo <= hi component-wise, got lo {lo.tolist()}, hi {hi.tolist()}",
+                         argument="base_box")
+    return {"box": [lo.tolist(), hi.tolist()], "rotation": rotation}
+
+
+def _check_whole_body(robot: Robot, solutions: str, self_collision, world) -> None:
+    """Refuse what a whole-body dataset (several frames or a floating base) does not support yet."""
+    if robot.serial:
+        return
+    what = f"{robot.name} (frames {list(robot.frames)}{', a floating base' if robot.floating else ''})"
+    if solutions == "all":
+        raise InputError(
+            f"solutions: 'all' takes a robot of one end frame on a fixed base (distinct_solutions), not {what}; "
+            "use solutions='best'", argument="solutions")
+    if self_collision or world is not None:
+        name = "self_collision" if self_collision else "world"
+        raise InputError(f"{name}: collision checking is not supported yet in a dataset of {what}", argument=name)
 
 
 def _describe(costs) -> str:
@@ -115,8 +162,11 @@ def dataset_settings(
     solutions: str = "best",
     seeds_per_target: int | None = None,
     seed: int = 0,
-    ee: str | None = None,
+    ee: str | list[str] | None = None,
     base: str | None = None,
+    floating_base: bool | None = None,
+    base_box: tuple | None = None,
+    base_rotation: str | None = None,
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
     distinct_tol: float = 1e-3,
@@ -147,22 +197,28 @@ def dataset_settings(
             "cannot store tensors or callables; solve with batchik.solve(..., costs=...) instead"
         )
     if isinstance(robot, Robot):
+        if robot.base_coordinates:
+            raise InputError("robot: pass the robot you loaded, not its solver view (robot.solver_robot)",
+                             argument="robot")
         dtype, device = dtype or robot.dtype, device or robot.device
-        r = load_robot(_robot_source(robot), ee=ee or robot.ee, base=base or robot.base, dtype=dtype, device=device,
+        own_ee = list(robot.frames) if robot.frame_dim else robot.ee
+        r = load_robot(_robot_source(robot), ee=ee or own_ee, base=base or robot.base, dtype=dtype, device=device,
+                       floating_base=robot.floating if floating_base is None else floating_base,
                        locked=dict(robot.locked) or None)  # the robot's own locks are kept
         r = r if locked is None else r.lock(locked)
     elif isinstance(robot, (str, Path)):
         dtype, device = dtype or torch.float32, device or "cpu"
-        r = load_robot(robot, ee=ee, base=base, dtype=dtype, device=device, locked=locked)
+        r = load_robot(robot, ee=ee, base=base, floating_base=floating_base, dtype=dtype, device=device,
+                       locked=locked)
     else:
         raise InputTypeError(f"robot: expected a Robot, a bundled name or a URDF path, got {type(robot).__name__}")
-    require_single_frame(r, "generate_dataset")
     device = r.device
     check_choice("solutions", solutions, SOLUTION_MODES)
+    _check_whole_body(r, solutions, self_collision, world)
     seed = check_int("seed", seed, low=0, high=SEED_MAX)
     target7 = None
     if targets is not None:
-        target7 = _targets7(targets, device)
+        target7 = _targets7(targets, r)
         if n is None:
             n = len(target7)
         if _check_int("n", n, 1) > len(target7):
@@ -171,6 +227,7 @@ def dataset_settings(
     elif n is None:
         raise InputError("n: the number of targets is needed when no targets are given")
     n = _check_int("n", n, 1)
+    base_sampling = _base_sampling(r, target7 is None, base_box, base_rotation)
     shard_size = _check_int("shard_size", shard_size, 1)
     batch_size = min(_check_int("batch_size", batch_size, 1), shard_size)
     distinct_tol = check_number("distinct_tol", distinct_tol, low=0, strict=True)
@@ -216,6 +273,9 @@ def dataset_settings(
         locked=dict(r.locked),
         task=task,
         collision=collision,
+        frames=() if r.serial else tuple(r.frames),
+        floating_base=r.floating,
+        base_sampling=base_sampling,
     )
     return settings, target7
 
@@ -328,8 +388,11 @@ def generate_dataset(
     solutions: str = "best",
     seeds_per_target: int | None = None,
     seed: int = 0,
-    ee: str | None = None,
+    ee: str | list[str] | None = None,
     base: str | None = None,
+    floating_base: bool | None = None,
+    base_box: tuple | None = None,
+    base_rotation: str | None = None,
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
     engine: str = "local",
@@ -362,8 +425,10 @@ def generate_dataset(
         out: the dataset directory (created; must be new, empty, or this dataset's); the shards go
             to ``out/data`` (see :mod:`batchik.datasets.manifest`).
         targets: ``(N, 4, 4)`` / ``(N, 7)`` ``[x, y, z, qx, qy, qz, qw]`` poses [m] of the end frame
-            in the base frame, or a ``.npy`` file of them; None draws reachable targets, the FK
-            (float64) of configurations uniform in the joint limits.
+            in the base frame (a whole-body robot: ``(N, F, 4, 4)`` / ``(N, F, 7)``, every frame's,
+            world frame for a floating base), or a ``.npy`` file of them; None draws reachable
+            targets, the FK (float64) of configurations uniform in the joint limits (for a floating
+            base, placed by a base pose drawn as ``base_box`` and ``base_rotation`` say).
         shard_size: targets per Parquet shard.
         batch_size: targets per task (one batched solve); part of the settings, since each
             task's random draws are its own.
@@ -371,13 +436,27 @@ def generate_dataset(
             row with ``success`` False). ``"all"``: every distinct successful solution among the
             seeds (each seed polished and judged by Pinocchio in float64, deduplicated within
             ``distinct_tol``, continuous joints modulo 2 pi), each a row with its
-            ``solution_index``; a target with none keeps one failed row.
+            ``solution_index``; a target with none keeps one failed row. ``"all"`` takes a robot
+            of one end frame on a fixed base (as ``distinct_solutions`` does): refused for a
+            whole-body robot.
         seeds_per_target: seeds per target (default: ``config``'s, else 6 for ``"best"`` and 32
             for ``"all"``).
         seed: root of all randomness (targets and solver seeds of piece ``p`` of shard ``s``
             derive from ``(seed, s, p)``).
         ee, base, dtype, device: the chain, the solver's dtype and its torch device (default: the
-            robot's when ``robot`` is a Robot, else float32 on the CPU).
+            robot's when ``robot`` is a Robot, else float32 on the CPU). A list of frames for
+            ``ee`` (or a bundled whole-body robot's default, ``talos``...) makes a whole-body
+            dataset: see :mod:`batchik.datasets.schema` for its columns.
+        floating_base: the root link floats in the world, as in :func:`batchik.load_robot`
+            (default: a Robot's own, else the bundled robot's setting); a floating base makes a
+            whole-body dataset (also for one frame) with a ``base_pose`` column.
+        base_box: ``(lo, hi)``, each 3 numbers [m]: drawn targets place a floating base's position
+            uniformly in this box of the world (default ``((-0.5,) * 3, (0.5,) * 3)``; ``lo == hi``
+            pins a coordinate).
+        base_rotation: how drawn targets orient a floating base: ``"uniform"`` on SO(3) (default),
+            ``"yaw"`` (upright, the yaw about the world's z axis uniform in [-pi, pi)) or
+            ``"identity"``. ``base_box`` and ``base_rotation`` are recorded in the settings
+            (``base_sampling``); both are refused for a fixed base or given targets.
         engine: ``"local"`` (a process pool of ``workers``, default the CPU count; 1 runs in this
             process) or ``"ray"`` (``address`` of a cluster, else a local Ray of ``workers`` CPUs).
         distinct_tol: [rad or m], see ``solutions``.
@@ -415,7 +494,8 @@ def generate_dataset(
         raise InputTypeError(f"out: expected a directory path, got {type(out).__name__}")
     settings, target7 = dataset_settings(
         robot, n, targets=targets, shard_size=shard_size, batch_size=batch_size, solutions=solutions,
-        seeds_per_target=seeds_per_target, seed=seed, ee=ee, base=base, dtype=dtype, device=device,
+        seeds_per_target=seeds_per_target, seed=seed, ee=ee, base=base, floating_base=floating_base,
+        base_box=base_box, base_rotation=base_rotation, dtype=dtype, device=device,
         distinct_tol=distinct_tol, config=config, locked=locked, free_axis=free_axis, pos_bounds=pos_bounds,
         rot_bounds=rot_bounds, self_collision=self_collision, world=world, margin=margin, srdf=srdf,
         **solve_settings,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 import warnings
 
 import numpy as np
@@ -25,7 +26,8 @@ from ..tasks import kind_arguments
 from .schema import rows_table
 from .settings import DatasetSettings, piece_seeds, sha256_text
 
-__all__ = ["solve_piece", "dataset_robot", "collision_arguments", "dataset_collision_task", "clear_configurations"]
+__all__ = ["solve_piece", "dataset_robot", "settings_robot", "draw_base_poses", "collision_arguments",
+           "dataset_collision_task", "clear_configurations"]
 
 _MAX_DRAW_ROUNDS = 50
 """Rounds of rejection sampling for collision-free configurations before giving up."""
@@ -33,11 +35,15 @@ _MAX_DRAW_ROUNDS = 50
 
 @functools.lru_cache(maxsize=4)
 def dataset_robot(
-    robot: str, ee: str, base: str, dtype: str, device: str, urdf_sha256: str, locked: tuple = ()
+    robot: str, ee: str, base: str, dtype: str, device: str, urdf_sha256: str, locked: tuple = (),
+    frames: tuple = (), floating: bool = False,
 ) -> Robot:
     """The robot of a dataset (cached per process), checked to be the URDF the dataset was made with;
-    ``locked``: ``((name, value), ...)`` its locked joints."""
-    r = load_robot(robot, ee=ee, base=base, dtype=getattr(torch, dtype), device=device, locked=dict(locked) or None)
+    ``locked``: ``((name, value), ...)`` its locked joints; ``frames``: a whole-body dataset's end
+    frames (loaded as a list: an ``F`` dimension), ``()`` for the single frame ``ee``; ``floating``:
+    its base floats (a single-frame dataset's never does, whatever the bundled robot's default)."""
+    r = load_robot(robot, ee=list(frames) if frames else ee, base=base, floating_base=bool(floating),
+                   dtype=getattr(torch, dtype), device=device, locked=dict(locked) or None)
     if sha256_text(r.urdf_xml) != urdf_sha256:
         raise DatasetError(
             f"robot: the URDF of {robot!r} here (sha256 {sha256_text(r.urdf_xml)[:12]}...) is not the one "
@@ -149,14 +155,65 @@ def _one_thread():
         torch.set_num_threads(before)
 
 
+def settings_robot(settings: DatasetSettings, dtype: str | None = None, device: str | None = None) -> Robot:
+    """:func:`dataset_robot` of a dataset's ``settings`` (in ``dtype`` on ``device``, default the
+    recorded ones)."""
+    return dataset_robot(
+        settings.robot, settings.ee, settings.base, dtype or settings.dtype, device or settings.device,
+        settings.urdf_sha256, tuple(settings.locked.items()), tuple(settings.frames), settings.floating_base,
+    )
+
+
+def draw_base_poses(base_sampling: dict, m: int, generator: torch.Generator, device) -> torch.Tensor:
+    """``(m, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]`` floating-base poses drawn as a dataset's
+    ``base_sampling`` says, from ``generator`` (after the configurations): the position uniform in
+    the box ``[lo, hi]`` (``lo + u * (hi - lo)``, ``u`` uniform in [0, 1)^3), then the orientation:
+    ``"uniform"`` on SO(3) (a standard normal 4-vector normalised, sign flipped so that ``qw >= 0``),
+    ``"yaw"`` about the world's z axis (the angle uniform in [-pi, pi)), ``"identity"`` (nothing drawn)."""
+    lo, hi = (torch.tensor(v, dtype=torch.float64, device=device) for v in base_sampling["box"])
+    pos = lo + torch.rand(m, 3, generator=generator, dtype=torch.float64, device=device) * (hi - lo)
+    kind = base_sampling["rotation"]
+    if kind == "uniform":
+        quat = torch.randn(m, 4, generator=generator, dtype=torch.float64, device=device)
+        quat = quat / quat.norm(dim=1, keepdim=True)
+        quat = torch.where(quat[:, 3:] < 0, -quat, quat)
+    elif kind == "yaw":
+        yaw = math.pi * (2 * torch.rand(m, generator=generator, dtype=torch.float64, device=device) - 1)
+        zero = torch.zeros_like(yaw)
+        quat = torch.stack([zero, zero, torch.sin(yaw / 2), torch.cos(yaw / 2)], dim=1)
+    elif kind == "identity":
+        quat = torch.zeros(m, 4, dtype=torch.float64, device=device)
+        quat[:, 3] = 1.0
+    else:
+        raise DatasetError(f"base_sampling: unknown rotation {kind!r}")
+    return torch.cat([pos, quat], dim=1)
+
+
+def _drawn_targets(settings: DatasetSettings, m: int, target_seed: int) -> torch.Tensor:
+    """The float64 FK of ``m`` configurations uniform in the joint limits (collision-free under the
+    dataset's collision settings), ``(m, 7)``; in a whole-body dataset every frame's ``(m, F, 7)``,
+    with a floating base placed by :func:`draw_base_poses` (from the same generator, after the
+    configurations)."""
+    robot64 = settings_robot(settings, "float64")
+    if settings.collision:  # FK of collision-free configurations: targets a clear answer reaches
+        return matrix_to_pose7(robot64.fk(clear_configurations(robot64, settings.collision, m, target_seed)))
+    if not settings.floating_base:
+        return matrix_to_pose7(robot64.fk(robot64.sample(m, generator=target_seed)))
+    gen = make_generator(target_seed, robot64.device)
+    q_true = robot64.sample(m, generator=gen)
+    return matrix_to_pose7(robot64.fk(q_true, draw_base_poses(settings.base_sampling, m, gen, robot64.device)))
+
+
 def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.ndarray | None = None) -> pa.Table:
     """Rows of piece ``piece`` of shard ``shard`` (see :meth:`DatasetSettings.pieces`).
 
     Args:
         settings: the dataset's settings.
         shard, piece: which piece; its randomness derives from ``(settings.seed, shard, piece)``.
-        targets: ``(m, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]`` poses of the piece's targets, or
-            None to draw them: FK (float64) of configurations uniform in the joint limits.
+        targets: ``(m, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]`` poses of the piece's targets
+            (``(m, F, 7)`` in a whole-body dataset), or None to draw them: FK (float64) of
+            configurations uniform in the joint limits (a floating base's pose drawn too, see
+            :func:`draw_base_poses`).
 
     Returns:
         A ``pyarrow.Table`` in the shard schema, targets in order, best solution first.
@@ -164,30 +221,20 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
     start, stop = settings.pieces(shard)[piece]
     m = stop - start
     check_srdf_hash(settings.collision)
-    robot = dataset_robot(
-        settings.robot, settings.ee, settings.base, settings.dtype, settings.device, settings.urdf_sha256,
-        tuple(settings.locked.items()),
-    )
+    robot = settings_robot(settings)
     target_seed, solver_seed = piece_seeds(settings.seed, shard, piece)
     with _one_thread():
         if targets is None:
-            robot64 = dataset_robot(
-                settings.robot, settings.ee, settings.base, "float64", settings.device, settings.urdf_sha256,
-                tuple(settings.locked.items()),
-            )
-            if settings.collision:  # FK of collision-free configurations: targets a clear answer reaches
-                q_true = clear_configurations(robot64, settings.collision, m, target_seed)
-            else:
-                q_true = robot64.sample(m, generator=target_seed)
-            pose7 = matrix_to_pose7(robot64.fk(q_true))
+            pose7 = _drawn_targets(settings, m, target_seed)
         else:
             # a copy: the arrays Ray hands over are read-only
             pose7 = torch.tensor(np.asarray(targets, dtype=np.float64), device=robot.device)
-        if pose7.shape != (m, 7):
+        shape = (m, settings.n_frames, 7) if settings.whole_body else (m, 7)
+        if pose7.shape != shape:
             raise DatasetError(
-                f"targets: piece {piece} of shard {shard} needs ({m}, 7) poses, got {tuple(pose7.shape)}"
+                f"targets: piece {piece} of shard {shard} needs {shape} poses, got {tuple(pose7.shape)}"
             )
-        poses = pose7_to_matrix(pose7)  # (m, 4, 4) float64, exactly the stored targets
+        poses = pose7_to_matrix(pose7)  # (m, 4, 4) or (m, F, 4, 4) float64, exactly the stored targets
         with warnings.catch_warnings():  # generate_dataset has warned once already
             warnings.simplefilter("ignore", PrecisionWarning)
             res = solve(robot, poses, settings.solve, threads=1, generator=solver_seed, **kind_arguments(settings.task),
@@ -203,6 +250,7 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
                 success=res.success.cpu().numpy(),
                 pos_err=res.pos_err.cpu().numpy(),
                 rot_err=res.rot_err.cpu().numpy(),
+                base_pose=None if res.base_pose is None else res.base_pose.double().cpu().numpy(),
             )
         sols = _drop_colliding(robot, settings.collision,
                                distinct_solutions(robot, poses, res, tol=settings.distinct_tol))

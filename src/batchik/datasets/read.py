@@ -11,7 +11,7 @@ from ..checks import check_bool
 from ..errors import DatasetError
 from .manifest import read_manifest
 from .progress import plural
-from .schema import COLUMNS, shard_schema
+from .schema import dataset_columns, shard_schema
 
 __all__ = ["read_dataset"]
 
@@ -25,7 +25,10 @@ def read_dataset(directory: str | Path, columns: list[str] | None = None, *, par
         columns: the columns to read (default all, see :mod:`batchik.datasets.schema`).
         partial: read the finished shards of an unfinished dataset instead of refusing it.
 
-    Use :func:`batchik.datasets.column_numpy` for ``(R, 7)`` / ``(R, dof)`` numpy arrays.
+    Use :func:`batchik.datasets.column_numpy` for numpy arrays: ``target (R, 7)``, ``q (R, dof)``,
+    ``pos_err`` and ``rot_err (R,)``; in a whole-body dataset (``batchik.frames`` in the metadata)
+    ``target (R, F, 7)``, ``pos_err`` and ``rot_err (R, F)`` per frame, and for a floating base
+    ``base_pose (R, 7)`` ``[x, y, z, qx, qy, qz, qw]`` float64 (the root link's world pose).
     """
     directory = Path(directory)
     partial = check_bool("partial", partial)
@@ -37,9 +40,10 @@ def read_dataset(directory: str | Path, columns: list[str] | None = None, *, par
             "finish it by running the same command again, or pass partial=True"
         )
     if columns is not None:
-        unknown = sorted(set(columns) - set(COLUMNS))
+        names = dataset_columns(manifest.settings)
+        unknown = sorted(set(columns) - set(names))
         if unknown:
-            raise DatasetError(f"columns: no column(s) {unknown}; a dataset has {', '.join(COLUMNS)}")
+            raise DatasetError(f"columns: no column(s) {unknown}; this dataset has {', '.join(names)}")
     tables = []
     for s in sorted(manifest.shards):
         path = directory / manifest.shards[s].file

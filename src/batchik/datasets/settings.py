@@ -18,9 +18,19 @@ import numpy as np
 
 from ..solve.config import SolveConfig
 
-__all__ = ["DatasetSettings", "SOLUTION_MODES", "piece_seeds", "sha256_text"]
+__all__ = ["DatasetSettings", "SOLUTION_MODES", "BASE_ROTATIONS", "BASE_BOX", "piece_seeds", "sha256_text"]
 
 SOLUTION_MODES = ("best", "all")
+
+BASE_ROTATIONS = ("uniform", "yaw", "identity")
+"""How a floating base's orientation is drawn: uniform on SO(3), uniform yaw about the world's z
+axis (the base upright), or the identity."""
+
+BASE_BOX = ((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5))
+"""The default box ``(lo, hi)`` [m] a floating base's position is drawn uniformly in."""
+
+_WHOLE_BODY_KEYS = ("frames", "floating_base", "base_sampling")
+"""Settings recorded only in a whole-body dataset: a single-frame dataset's JSON stays as before."""
 
 
 @dataclass(frozen=True)
@@ -30,7 +40,8 @@ class DatasetSettings:
     Attributes:
         robot: a bundled robot name or the URDF path the workers load.
         urdf_sha256: SHA-256 of the URDF text (workers check it: same robot everywhere).
-        ee, base: end frame and base link of the chain; targets are ``ee`` poses in ``base``.
+        ee, base: end frame and base link of the chain; targets are ``ee`` poses in ``base``
+            (a whole-body dataset: ``ee`` is the first of ``frames``).
         joint_names: ``(dof,)`` the order of the ``q`` column.
         dtype: the solver's dtype, ``"float32"`` or ``"float64"``.
         device: the solver's torch device (``"cpu"``, ``"cuda:0"``...).
@@ -56,6 +67,18 @@ class DatasetSettings:
             "srdf_sha256": its SHA-256 or None}``; every piece solves with it (a row succeeds only
             collision-free, judged by Pinocchio + coal), drawn targets are FK of collision-free
             configurations, and ``verify`` re-checks every row with coal.
+        frames: ``(F,)`` the end frames of a whole-body dataset (a robot loaded with a list of
+            frames, or with a floating base), in ``robot.frames`` order: targets are ``(F, 7)``
+            per row and errors ``(F,)``; ``()`` for the single-frame layout (one ``ee``).
+        floating_base: the robot's root link floats in the world (targets in the world frame, a
+            ``base_pose`` column); only True in a whole-body dataset.
+        base_sampling: how drawn targets place a floating base, ``{"box": [lo, hi]`` (each a
+            3-list [m]: the position uniform in that box), ``"rotation": "uniform" | "yaw" |
+            "identity"}`` (see :data:`BASE_ROTATIONS`); ``{}`` for a fixed base or user targets.
+
+    ``frames``, ``floating_base`` and ``base_sampling`` are recorded (in the manifest and the
+    schema metadata's ``batchik.settings``) only in a whole-body dataset, so a single-frame
+    dataset's files are byte-for-byte those of before them.
     """
 
     robot: str
@@ -77,10 +100,23 @@ class DatasetSettings:
     locked: dict[str, float] = field(default_factory=dict)
     task: dict = field(default_factory=dict)
     collision: dict = field(default_factory=dict)
+    frames: tuple[str, ...] = ()
+    floating_base: bool = False
+    base_sampling: dict = field(default_factory=dict)
 
     @property
     def dof(self) -> int:
         return len(self.joint_names)
+
+    @property
+    def whole_body(self) -> bool:
+        """Targets ``(F, 7)`` and errors ``(F,)`` per row (several frames or a floating base)."""
+        return bool(self.frames)
+
+    @property
+    def n_frames(self) -> int:
+        """``F`` (1 in the single-frame layout)."""
+        return len(self.frames) or 1
 
     @property
     def n_shards(self) -> int:
@@ -100,6 +136,11 @@ class DatasetSettings:
         """A JSON-ready dict (the solve config as a dict of its fields)."""
         d = asdict(self)
         d["joint_names"] = list(self.joint_names)
+        if self.whole_body:
+            d["frames"] = list(self.frames)
+        else:
+            for k in _WHOLE_BODY_KEYS:
+                del d[k]
         return d
 
     @classmethod
@@ -107,6 +148,7 @@ class DatasetSettings:
         names = {f.name for f in fields(cls)}
         d = {k: v for k, v in d.items() if k in names}
         d["joint_names"] = tuple(d["joint_names"])
+        d["frames"] = tuple(d.get("frames", ()))
         d["solve"] = SolveConfig(**d["solve"])
         return cls(**d)
 

@@ -11,22 +11,26 @@ import pyarrow.parquet as pq
 import torch
 
 from ..errors import DatasetError
+from ..kinematics import base_coordinates
 from ..lie import pose7_to_matrix
-from ..tasks import frame_task, kind_arguments
+from ..tasks import frame_task, frames_task, kind_arguments
 from .manifest import file_sha256, read_manifest, shard_file
-from .piece import check_srdf_hash, dataset_collision_task, dataset_robot
+from .piece import check_srdf_hash, dataset_collision_task, settings_robot
 from .progress import plural
-from .schema import COLUMNS, column_numpy, shard_schema
+from .schema import BASE_POSE, column_numpy, dataset_columns, shard_schema
 
 __all__ = ["verify_dataset", "VerifyReport", "RowFailure"]
 
 _ERR_AGREE = 1e-9
 """Recorded and recomputed errors agree to this [m, rad] (both are Pinocchio float64 of the same q)."""
+_UNIT_QUAT = 1e-9
+"""A recorded base pose's quaternion has unit norm to this."""
 
 
 @dataclass(frozen=True)
 class RowFailure:
-    """A row that fails its recorded tolerance or whose recorded values are not what Pinocchio finds."""
+    """A row that fails its recorded tolerance or whose recorded values are not what Pinocchio finds
+    (``pos_err``, ``rot_err``: Pinocchio's, the worst frame's in a whole-body dataset)."""
 
     shard: int
     target_index: int
@@ -53,7 +57,7 @@ class VerifyReport:
             whose recorded ``success``/``pos_err``/``rot_err`` disagree with Pinocchio's
             (first 100 listed; ``n_failures`` counts all).
         pos_err, rot_err: percentiles ``{"p50", "p90", "p99", "max"}`` of the recomputed errors
-            of all rows [m], [rad].
+            of all rows [m], [rad] (of every frame of every row in a whole-body dataset).
         pos_tol, rot_tol: the recorded tolerances.
         collision: the recorded collision settings (``{}``: none checked).
         colliding_rows: rows whose ``q`` collides on the real meshes (Pinocchio + coal, the
@@ -120,10 +124,11 @@ def _check_structure(table: pa.Table, settings, shard: int) -> str | None:
     """Why a shard's table is not the shard it should be, or None."""
     expected = shard_schema(settings, shard)
     if not table.schema.equals(expected, check_metadata=False):
-        return f"schema {table.schema.names} is not the dataset's {list(COLUMNS)}"
+        return f"schema {table.schema.names} is not the dataset's {list(dataset_columns(settings))}"
     meta = table.schema.metadata or {}
-    if meta.get(b"batchik.joint_names") != expected.metadata[b"batchik.joint_names"]:
-        return "its batchik.joint_names metadata is not the manifest's"
+    for key in (b"batchik.joint_names", b"batchik.frames", b"batchik.floating_base"):
+        if meta.get(key) != expected.metadata.get(key):
+            return f"its {key.decode()} metadata is not the manifest's"
     start, stop = settings.shard_range(shard)
     ti = column_numpy(table, "target_index")
     si = column_numpy(table, "solution_index")
@@ -147,14 +152,19 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
     checking, on the real collision meshes (Pinocchio + coal, the recorded self-collision pairs,
     world and margin): a recorded success that collides is a failure. Raises :class:`DatasetError` only when
     ``directory`` is not a dataset; everything else is reported.
+
+    A whole-body dataset's rows are judged frame by frame (every frame within its tolerances, the
+    joints within their limits) and, for a floating base, with the recorded ``base_pose`` as
+    Pinocchio's free flyer (``robot.solver_robot``'s oracle); a ``base_pose`` that is not finite
+    with a unit quaternion is a failure.
     """
     directory = Path(directory)
     manifest = read_manifest(directory)
     st = manifest.settings
     cfg = st.solve
     rot_tol = None if cfg.position_only else cfg.rot_tol
-    robot64 = dataset_robot(st.robot, st.ee, st.base, "float64", "cpu", st.urdf_sha256, tuple(st.locked.items()))
-    oracle = robot64.oracle
+    robot64 = settings_robot(st, "float64", "cpu")
+    oracle = robot64.solver_robot.oracle  # robot64's own for a fixed base
     check_srdf_hash(st.collision)
     collides_rows = 0
     bad: dict[int, str] = {}
@@ -186,10 +196,22 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
             continue
         checked += 1
         q = column_numpy(table, "q")
-        T = pose7_to_matrix(torch.from_numpy(column_numpy(table, "target"))).numpy()
-        task = frame_task(torch.as_tensor(T), pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight,
-                          **kind_arguments(st.task))
-        v = oracle.judge(q, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol))
+        T = pose7_to_matrix(torch.from_numpy(column_numpy(table, "target")))  # (R, 4, 4) or (R, F, 4, 4)
+        bad_base = np.zeros(len(q), dtype=bool)
+        if st.whole_body:
+            task = frames_task(T, st.frames, pos_tol=cfg.pos_tol, rot_tol=cfg.rot_tol, pos_weight=cfg.pos_weight,
+                               rot_weight=cfg.rot_weight, **kind_arguments(st.task))
+            x = q
+            if st.floating_base:
+                base = column_numpy(table, BASE_POSE)
+                bad_base = ~np.isfinite(base).all(1) | (np.abs(np.linalg.norm(base[:, 3:], axis=1) - 1) > _UNIT_QUAT)
+                base[bad_base] = [0, 0, 0, 0, 0, 0, 1]  # judged anyway, and failed below
+                x = np.concatenate([base_coordinates(torch.from_numpy(base)).numpy(), q], axis=1)
+            v = oracle.judge(x, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol))
+            v = replace(v, success=v.success & ~bad_base)
+        else:
+            task = frame_task(T, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind_arguments(st.task))
+            v = oracle.judge(q, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol))
         collides = np.zeros(len(q), dtype=bool)
         if st.collision:  # every row's q on the real meshes (coal); a success must be clear
             ctask = dataset_collision_task(robot64, len(q), st.collision)
@@ -198,27 +220,32 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
             v = replace(v, success=v.success & free)
         ok_rec = column_numpy(table, "success")
         pe_rec, re_rec = column_numpy(table, "pos_err"), column_numpy(table, "rot_err")
-        lies = (ok_rec != v.success) | ~np.isclose(pe_rec, v.pos_err, rtol=1e-6, atol=_ERR_AGREE) | ~np.isclose(
+        differ = ~np.isclose(pe_rec, v.pos_err, rtol=1e-6, atol=_ERR_AGREE) | ~np.isclose(
             re_rec, v.rot_err, rtol=1e-6, atol=_ERR_AGREE
         )
+        lies = (ok_rec != v.success) | bad_base | (differ.any(-1) if differ.ndim == 2 else differ)
+        pe_row = v.pos_err.max(-1) if v.pos_err.ndim == 2 else v.pos_err  # the worst frame's
+        re_row = v.rot_err.max(-1) if v.rot_err.ndim == 2 else v.rot_err
         ti, si = column_numpy(table, "target_index"), column_numpy(table, "solution_index")
         for r in np.nonzero(lies)[0]:
             n_failures += 1
             if len(failures) < 100:
-                if ok_rec[r] and collides[r]:
+                if bad_base[r]:
+                    reason = "base_pose is not a finite pose with a unit quaternion"
+                elif ok_rec[r] and collides[r]:
                     reason = "recorded as a success, collides (Pinocchio + coal on the collision meshes)"
                 elif ok_rec[r] and not v.success[r]:
                     reason = "recorded as a success, fails its tolerance"
                 else:
                     reason = "recorded values differ from Pinocchio's"
-                failures.append(RowFailure(s, int(ti[r]), int(si[r]), float(v.pos_err[r]), float(v.rot_err[r]), reason))
+                failures.append(RowFailure(s, int(ti[r]), int(si[r]), float(pe_row[r]), float(re_row[r]), reason))
         rows += len(q)
         n_targets += len(np.unique(ti))
         solved += len(np.unique(ti[v.success]))
         recorded_failed += int((~ok_rec).sum())
         collides_rows += int(collides.sum())
-        pos_all.append(v.pos_err)
-        rot_all.append(v.rot_err)
+        pos_all.append(v.pos_err.ravel())
+        rot_all.append(v.rot_err.ravel())
 
     def pct(chunks) -> dict[str, float]:
         if not chunks or not sum(len(c) for c in chunks):
