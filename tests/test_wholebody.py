@@ -214,3 +214,18 @@ def test_cli_whole_body_errors_are_one_line(tmp_path, capsys):
     code = cli.main(["solve", "--robot", "talos", "--targets", str(tmp_path / "T.npy"), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "targets: expected 4 frames" in err[0]
+
+
+def test_one_frame_on_a_floating_base_keeps_the_single_frame_shapes():
+    robot = batchik.load_robot("talos", ee="gripper_left_base_link", floating_base=True)
+    assert not robot.frame_dim and robot.dof == 9
+    gen = torch.Generator().manual_seed(0)
+    base = torch.tensor([0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0]).expand(6, 7)
+    T = robot.fk(robot.sample(6, generator=gen), base)
+    assert T.shape == (6, 4, 4)
+    res = batchik.solve(robot, T, generator=0)
+    assert res.pos_err.shape == (6,) and res.base_pose.shape == (6, 7) and bool(res.success.all())
+    q_ref = res.q.double().numpy()
+    pe, re = ref.reference_errors(str(robot.urdf_path), True, robot.frames, robot.joint_names, q_ref,
+                                  res.base_pose.double().numpy(), T.double().numpy()[:, None])
+    assert (pe <= POS_TOL).all() and (re <= ROT_TOL).all()

@@ -286,7 +286,8 @@ class Oracle:
         return R, p, J
 
     def _tree_frames(self, q: np.ndarray, jacobian: bool):
-        """:meth:`frames` for every end frame: ``(n, F, ...)`` (``F`` squeezed without ``frame_dim``)."""
+        """:meth:`frames` for every end frame: ``(n, F, ...)`` (``F`` squeezed without ``frame_dim``,
+        except for a floating base's solver robot, whose solves always carry it)."""
         n, F = len(q), len(self.frame_ids)
         R, p = np.empty((n, F, 3, 3)), np.empty((n, F, 3))
         J = np.empty((n, F, 6, self.robot.dof)) if jacobian else None
@@ -309,7 +310,7 @@ class Oracle:
                 J[b] = self.fold(Jf, q[b])
         if jacobian and not self._base_is_world:
             J = np.concatenate([self._Rbase_t @ J[:, :, :3], self._Rbase_t @ J[:, :, 3:]], axis=2)
-        if not self._frame_dim:
+        if not self._frame_dim and not self._nb:  # the user's view of one frame; the solver's keeps F
             return R[:, 0], p[:, 0], None if J is None else J[:, 0]
         return R, p, J
 
