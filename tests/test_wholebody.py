@@ -229,3 +229,17 @@ def test_one_frame_on_a_floating_base_keeps_the_single_frame_shapes():
     pe, re = ref.reference_errors(str(robot.urdf_path), True, robot.frames, robot.joint_names, q_ref,
                                   res.base_pose.double().numpy(), T.double().numpy()[:, None])
     assert (pe <= POS_TOL).all() and (re <= ROT_TOL).all()
+
+
+def test_a_long_rotation_vector_is_wrapped_to_the_same_rotation():
+    from batchik.kinematics import wrap_base_rotation
+
+    gen = torch.Generator().manual_seed(1)
+    x = torch.zeros(200, 7, dtype=torch.float64)
+    x[:, 3:6] = torch.randn(200, 3, generator=gen, dtype=torch.float64) * 2.5
+    y = wrap_base_rotation(x)
+    assert float(y[:, 3:6].norm(dim=-1).max()) <= np.pi + 1e-12
+    R0, R1 = batchik.lie.so3_exp(x[:, 3:6]), batchik.lie.so3_exp(y[:, 3:6])
+    np.testing.assert_allclose(R1.numpy(), R0.numpy(), atol=1e-12)
+    short = x[:, 3:6].norm(dim=-1) <= np.pi
+    assert torch.equal(y[short], x[short])

@@ -32,6 +32,7 @@ coordinates directly (:func:`frame_states`).
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -41,7 +42,7 @@ from .errors import InputError
 from .lie import matrix_to_quat, pose7_to_matrix, so3_exp, so3_left_jacobian, so3_log
 from .robots import Robot, chain_values
 
-__all__ = ["fk", "jacobian", "fk_and_jacobian", "frame_states", "FrameJacobians", "base_coordinates", "base_pose7",
+__all__ = ["fk", "jacobian", "fk_and_jacobian", "frame_states", "FrameJacobians", "base_coordinates", "base_pose7", "wrap_base_rotation",
            "SegmentFrames", "segment_frames", "end_frame", "point_jacobians"]
 
 
@@ -235,6 +236,20 @@ def base_coordinates(base_pose: torch.Tensor) -> torch.Tensor:
     of ``Robot.solver_robot``'s floating base."""
     T = base_pose if base_pose.shape[-2:] == (4, 4) else pose7_to_matrix(base_pose)
     return torch.cat([T[..., :3, 3], so3_log(T[..., :3, :3])], dim=-1)
+
+
+def wrap_base_rotation(x: torch.Tensor) -> torch.Tensor:
+    """``x (N, 6 + dof)`` of a floating base's solver robot with every rotation vector longer than
+    pi replaced by the same rotation's shorter one, ``w (1 - 2 pi / |w|)``: the chart's Jacobian
+    ``J_l(w)`` is singular at ``|w| = 2 pi``, which LM steps would otherwise creep towards."""
+    w = x[:, 3:6]
+    angle = w.norm(dim=-1, keepdim=True)
+    long = angle > math.pi
+    if not bool(long.any()):
+        return x
+    x = x.clone()
+    x[:, 3:6] = torch.where(long, w * (1 - 2 * math.pi / angle.clamp_min(1e-12)), w)
+    return x
 
 
 def base_pose7(coords: torch.Tensor) -> torch.Tensor:

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..kinematics import end_frame, segment_frames
+from ..kinematics import end_frame, segment_frames, wrap_base_rotation
 from ..robots import Robot
 from ..tasks import FrameTask, FramesTask, evaluate_frame_task, held_step
 from ..tasks.collision import CollisionTask, collision_score
@@ -338,6 +338,8 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         big = dq.abs().amax(-1, keepdim=True)
         dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
         q_t = torch.minimum(torch.maximum(q + dq, lo), hi)
+        if robot.base_coordinates:
+            q_t = wrap_base_rotation(q_t)
         e_t, J_t, pe_t, re_t, cost_t, depth_t = evaluate_tasks(robot, rows, crows, q_t, use)
 
         accept = cost_t < cost
