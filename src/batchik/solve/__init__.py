@@ -129,7 +129,9 @@ def solve(
     ``robot.frames`` order (a single ``(F, 4, 4)`` is ``B = 1``); ``success`` needs every frame
     within its tolerances, and ``pos_err``, ``rot_err`` are ``(B, F)``. A floating base: targets in
     the world frame; the base's pose is solved too (``IKResult.base_pose (B, 7)``), seeded from the
-    targets; ``initial_q`` holds the joints only.
+    targets; ``initial_q`` holds the joints only. ``differentiable``: ``q`` and ``base_pose`` carry
+    the gradients (the theorem on the base's coordinates and the joints together; see
+    ``batchik.solve.implicit``).
 
     With ``self_collision`` or a ``world``, the batched solver stacks the collision task (a hinge on
     the spheres' signed distances, ``batchik.tasks.collision``) under the frame task, prefers
@@ -169,18 +171,23 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
     """:func:`solve` for a robot of several frames or a floating base: the frame tasks of every frame
     stacked (``batchik.tasks.FramesTask``) on the solver's variables (``robot.solver_robot``)."""
     warn_if_beyond_dtype(config, robot.dtype, stacklevel=4)
-    for name, value in (("differentiable", differentiable), ("self_collision", self_collision)):
-        if value:
-            raise InputError(f"{name}: not supported yet for a robot of several frames or a floating base "
-                             f"({robot.name})", argument=name)
+    if self_collision:
+        raise InputError(f"self_collision: not supported yet for a robot of several frames or a floating base "
+                         f"({robot.name})", argument="self_collision")
+    if not isinstance(differentiable, bool):
+        raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}")
+    if differentiable and not isinstance(targets, torch.Tensor):
+        raise InputTypeError(f"targets: differentiable=True needs a torch.Tensor, got {type(targets).__name__}")
     if world is not None:
         raise InputError(f"world: not supported yet for a robot of several frames or a floating base ({robot.name})",
                          argument="world")
     if config.costs and robot.floating:
         raise InputError("costs: not supported yet with a floating base", argument="costs")
+    graph_targets = None
     if isinstance(targets, torch.Tensor):
         check_on_device("targets", targets, robot.device)
-        targets = targets.detach()
+        graph_targets = targets
+        targets = targets.detach()  # the solve itself is not differentiated (see differentiable)
     F = robot.n_frames
     dims = ("B", "F") if robot.frame_dim else ("B",)
     shape = tuple(np.shape(targets))
@@ -202,8 +209,10 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
     solver = robot.solver_robot
     task = task64.to(robot.dtype)
     check_costs(config.costs, solver, config.method)
+    graph_q0 = None  # the user's seeds (joints) with their graph, for differentiable
     if initial_q is not None:
         q_user = check_q("initial_q", initial_q[None] if single and np.ndim(initial_q) == 1 else initial_q, robot)
+        graph_q0, q_user = q_user, q_user.detach()
         if solver is not robot:
             q_user = torch.cat([q_user.new_zeros(*q_user.shape[:-1], 6), q_user], dim=-1)
         initial_q = q_user
@@ -211,10 +220,12 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
                        config.library_size, task=task)
     lm, seed_cost = _iterate(solver, task, seeds, config, gen, None)
     result = _finish(solver, task64, lm, config, t_start, time.perf_counter(), seed_cost)
+    if differentiable:  # on the solver's variables: the base's coordinates carry gradients too
+        result = attach_gradients(solver, result, graph_targets, task64, graph_q0, lm.from_seed)
     base_pose = None
     q, all_q = result.q, result.all_q
     if solver is not robot:
-        base_pose = base_pose7(q[:, :6].double())  # float64: the pose judged, not rounded again
+        base_pose = base_pose7(q[:, :6].double())  # float64: the pose judged, not rounded again (and its gradient)
         q, all_q = q[:, 6:], all_q[..., 6:]
     if not robot.frame_dim:
         result = replace(result, pos_err=result.pos_err[:, 0], rot_err=result.rot_err[:, 0])
@@ -388,8 +399,10 @@ def _finish(
     def score(pe, re):
         return task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
 
-    def verdict_score(pe, re):  # Pinocchio's errors: (n,), or (n, F) for several frames
-        return task64.frame_score(pe, re, cfg.pos_tol, cfg.rot_tol) if pe.ndim == 2 else score(pe, re)
+    def verdict_score(pe, re, rows):  # Pinocchio's errors of task64's rows: (n,), or (n, F) for several frames
+        if pe.ndim == 2:  # (the frame mask's rows too)
+            return task64.take(torch.as_tensor(rows)).frame_score(pe, re, cfg.pos_tol, cfg.rot_tol)
+        return score(pe, re)
 
     score_all = collision_score(score(lm.pos_err, lm.rot_err), lm.depth)
     order = torch.argsort(score_all, dim=1)  # (B, S) best first
@@ -425,7 +438,8 @@ def _finish(
         if len(failed) == 0:
             break
         s2, q2, v2 = polish(failed, rank)
-        better = v2.success | (verdict_score(v2.pos_err, v2.rot_err) < verdict_score(pos_err[failed], rot_err[failed]))
+        better = v2.success | (verdict_score(v2.pos_err, v2.rot_err, failed) < verdict_score(pos_err[failed], rot_err[failed],
+                                                                                           failed))
         take = failed[better]
         seed_index[take] = s2[better]
         q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]

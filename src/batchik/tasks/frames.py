@@ -163,6 +163,11 @@ class FramesTask:
         mask = None if self.mask is None else self.mask.to(device=device)
         return replace(self, tasks=tuple(t.to(dtype, device) for t in self.tasks), mask=mask)
 
+    def with_targets(self, R: torch.Tensor, p: torch.Tensor) -> FramesTask:
+        """The same kinds, parameters, mask and tolerances for other targets ``R (N, F, 3, 3)``,
+        ``p (N, F, 3)`` (differentiable in them: ``batchik.solve.implicit``)."""
+        return replace(self, tasks=tuple(t.with_targets(R[:, f], p[:, f]) for f, t in enumerate(self.tasks)))
+
     def describe(self) -> dict:
         """Each frame's kind and parameters, and its tolerance scales, as plain JSON values."""
         return {
