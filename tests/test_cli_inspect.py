@@ -59,3 +59,49 @@ def test_inspect_names_the_flag_that_held_nan_and_reads_files_with_the_shared_lo
     out = run("inspect", "--robot", "panda", "--q-file", str(tmp_path / "junk.npy"))
     assert out.returncode == 2 and "is not a .npy array file" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_inspect_a_whole_body_robot_lists_its_frames_and_each_frames_singular_values(tmp_path):
+    """Talos (floating, 4 frames): a row per frame (its own singular values, Pinocchio's, the base
+    held) and one for the stacked Jacobian per configuration, then the limits' table."""
+    from .conftest import robot
+    from . import wholebody_reference as ref
+
+    r = robot("talos")
+    q, base_pose, _ = ref.reachable_targets(str(r.urdf_path), True, r.frames, r.joint_names, 2, seed=4)
+    np.save(tmp_path / "q.npy", q)
+    out = run("inspect", "--robot", "talos", "--dtype", "float64", "--q-file", str(tmp_path / "q.npy"))
+    assert out.returncode == 0, out.stderr
+    assert "4 frames" in out.stdout and "floating" in out.stdout
+    for name, n in zip(r.frames, (9, 9, 6, 6)):
+        assert f"{name}: {n} joints on its path" in out.stdout
+    rows = _rows(out.stdout)
+    jac, limits = rows[: 2 * 5], rows[2 * 5 :]
+    assert [row[1] for row in jac[:5]] == [*r.frames, "stacked"]
+    J = ref.frame_jacobians(str(r.urdf_path), True, r.frames, r.joint_names, q, base_pose)  # (2, 4, 6, 28)
+    for k in range(2):
+        for f in range(4):
+            row = jac[5 * k + f]
+            own = np.linalg.svd(J[k, f][:, np.abs(J[k, f]).max(0) > 0], compute_uv=False)
+            assert int(row[0]) == k
+            assert np.isclose(float(row[2]), own[0], rtol=1e-3) and np.isclose(float(row[3]), own[-1], rtol=1e-3)
+            assert np.isclose(float(row[6]), np.prod(own), rtol=1e-3)
+            assert row[-1] == ("YES" if own[-1] < 1e-2 else "no")
+        stacked = jac[5 * k + 4]
+        s = np.linalg.svd(J[k].reshape(24, 28), compute_uv=False)
+        assert stacked[2:5] == ["(24", "x", "28)"] and np.isclose(float(stacked[6]), s[-1], rtol=1e-3)
+    lo, hi = np.array(r.lower64), np.array(r.upper64)
+    dist = np.minimum(q - lo, hi - q)
+    assert len(limits) == 2 and [np.isclose(float(row[1]), d.min(), atol=1e-4) for row, d in zip(limits, dist)] == [True] * 2
+    assert [row[2] for row in limits] == [r.joint_names[int(i)] for i in dist.argmin(1)]
+
+
+def test_inspect_a_fixed_base_tree_takes_q_on_the_command_line():
+    q = [0.0, -0.5, 0.0, 1.0, 0.0, 0.5, 0.0] * 2
+    out = run("inspect", "--robot", "baxter", "--q", *map(str, q))
+    assert out.returncode == 0, out.stderr
+    assert "left_gripper: 7 joints on its path" in out.stdout and "floating" not in out.stdout
+    rows = _rows(out.stdout)
+    assert [row[1] for row in rows[:3]] == ["left_gripper", "right_gripper", "stacked"] and len(rows) == 4
+    out = run("inspect", "--robot", "baxter", "--q", "0", "1")
+    assert out.returncode == 2 and "--q: expected 14 values" in out.stderr

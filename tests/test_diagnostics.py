@@ -77,3 +77,54 @@ def test_bad_input_is_named():
         diagnostics.diagnose(r, torch.zeros(3, dtype=torch.float64))
     with pytest.raises(InputError, match="threshold"):
         diagnostics.diagnose(r, torch.zeros(7, dtype=torch.float64), threshold=-1)
+
+
+# ----- several end frames, a floating base (issue 11) ----------------------------------------
+@pytest.mark.parametrize("name", ["talos", "baxter", "allegro"])
+def test_per_frame_and_stacked_measures_match_pinocchio(name):
+    """Per frame ``(N, F, ...)``: the singular values of that frame's Jacobian (the joints' columns,
+    a floating base held, at a random base pose: they do not depend on it), the measures of its own
+    min(6, frame_dof) values; the stacked Jacobian's singular values; limits as for one frame."""
+    from . import wholebody_reference as ref
+
+    r = robot(name)
+    q, base_pose, _ = ref.reachable_targets(str(r.urdf_path), r.floating, r.frames, r.joint_names, 8, seed=3)
+    d = diagnostics.diagnose(r, torch.as_tensor(q))
+    J = ref.frame_jacobians(str(r.urdf_path), r.floating, r.frames, r.joint_names, q, base_pose)  # (8, F, 6, dof)
+    F, dof = r.n_frames, r.dof
+    assert d.frames == r.frames and len(d.frame_dof) == F
+    # a frame's path: the columns its Jacobian has (some configuration moves them)
+    assert d.frame_dof == tuple(int(n) for n in (np.abs(J).max((0, 2)) > 0).sum(-1))
+    s = np.linalg.svd(J, compute_uv=False)  # (8, F, 6)
+    np.testing.assert_allclose(d.singular_values.numpy(), s, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(d.linear_singular_values.numpy(), np.linalg.svd(J[:, :, :3], compute_uv=False), atol=1e-12)
+    np.testing.assert_allclose(d.angular_singular_values.numpy(), np.linalg.svd(J[:, :, 3:], compute_uv=False), atol=1e-12)
+    for f, v in enumerate(d.frame_dof):
+        own = np.linalg.svd(J[:, f][..., np.abs(J[:, f]).max((0, 1)) > 0], compute_uv=False)  # its own columns
+        np.testing.assert_allclose(d.sigma_min[:, f].numpy(), own[:, -1], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(d.manipulability[:, f].numpy(), own.prod(-1), rtol=1e-7, atol=1e-14)
+        np.testing.assert_allclose(d.condition_number[:, f].numpy(), own[:, 0] / own[:, -1], rtol=1e-7)
+        assert d.near_singular[:, f].tolist() == (own[:, -1] < d.threshold).tolist()
+    np.testing.assert_allclose(d.stacked_singular_values.numpy(),
+                               np.linalg.svd(J.reshape(8, 6 * F, dof), compute_uv=False), rtol=1e-9, atol=1e-12)
+    assert d.near_singular.shape == (8, F) and d.limit_distance.shape == (8, dof)
+    assert diagnostics.near_singular(r, torch.as_tensor(q)).tolist() == d.near_singular.tolist()
+    if name == "allegro":  # 4 joints per finger: 2 zero singular values, yet not singular for it
+        assert d.frame_dof == (4, 4, 4, 4) and float(d.singular_values[..., 4:].abs().max()) < 1e-12
+        assert float(d.sigma_min.min()) > 0
+
+
+def test_a_stretched_leg_is_near_singular_for_its_foot_only():
+    r = robot("talos")
+    q = torch.zeros(1, r.dof, dtype=torch.float64)
+    bent = {"leg_left_4_joint": 0.8, "leg_left_3_joint": -0.4, "leg_left_5_joint": -0.4}  # left knee bent
+    for joint, value in bent.items():
+        q[0, r.joint_names.index(joint)] = value
+    for j, joint in enumerate(r.joint_names):  # the arms' elbows bent too
+        if joint.startswith("arm_") and joint.endswith("_4_joint"):
+            q[0, j] = -1.0
+    d = diagnostics.diagnose(r, q)
+    flags = dict(zip(d.frames, d.near_singular[0].tolist()))
+    assert flags == {"gripper_left_base_link": False, "gripper_right_base_link": False,
+                     "left_sole_link": False, "right_sole_link": True}, flags
+    assert float(d.sigma_min[0, 3]) < 1e-8 and float(d.stacked_singular_values[0, -1]) < 1e-8

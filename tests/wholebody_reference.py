@@ -6,6 +6,7 @@ judge it). A robot is a kinematic tree with ``F`` end frames and, optionally, a 
     model = reference_model(urdf, floating)                    # cached by (path, floating)
     x = to_pinocchio_q(model, joint_names, q, base_pose)       # (nq,) Pinocchio configuration
     T = frame_poses(urdf, floating, frames, joint_names, q, base_pose)          # (N, F, 4, 4)
+    J = frame_jacobians(urdf, floating, frames, joint_names, q, base_pose)      # (N, F, 6, dof)
     pos_err, rot_err = reference_errors(urdf, floating, frames, joint_names, q, base_pose, targets)
     ok = within_limits(urdf, floating, joint_names, q)                          # (N,) bool
     q, base_pose, targets = reachable_targets(urdf, floating, frames, joint_names, n, seed)
@@ -57,6 +58,7 @@ __all__ = [
     "reference_model",
     "to_pinocchio_q",
     "frame_poses",
+    "frame_jacobians",
     "reference_errors",
     "within_limits",
     "reachable_targets",
@@ -218,6 +220,35 @@ def frame_poses(urdf_path, floating: bool, frames: Sequence[str], joint_names: S
         pin.forwardKinematics(model, data, x)
         for k, fid in enumerate(ids):
             out[i, k] = pin.updateFramePlacement(model, data, fid).homogeneous
+    return out
+
+
+def frame_jacobians(urdf_path, floating: bool, frames: Sequence[str], joint_names: Sequence[str],
+                    q: np.ndarray, base_pose: np.ndarray | None) -> np.ndarray:
+    """``(N, F, 6, dof)`` Pinocchio's ``LOCAL_WORLD_ALIGNED`` Jacobians of ``frames`` (rows ``[v; w]``)
+    with respect to ``joint_names`` (columns by ``idx_v``; the base held; a mimic follower's column,
+    times its multiplier, added to its named leader's)."""
+    model = reference_model(urdf_path, floating)
+    q, base_pose = _batch(q, base_pose, len(joint_names), floating)
+    ids = _frame_ids(model, frames)
+    cols = [_joint(model, name).idx_v for name in joint_names]
+    entry = _INFO.get(id(model))
+    folded = []  # (follower's idx_v, leader's column, multiplier)
+    if entry is not None and entry[0] is model:
+        for follower, (leader, mult, _) in entry[1].mimic.items():
+            if follower not in joint_names and leader in joint_names and model.existJointName(follower):
+                folded.append((_joint(model, follower).idx_v, list(joint_names).index(leader), mult))
+    data = model.createData()
+    out = np.empty((q.shape[0], len(ids), 6, len(joint_names)))
+    for i in range(q.shape[0]):
+        x = to_pinocchio_q(model, joint_names, q[i], None if base_pose is None else base_pose[i])
+        pin.computeJointJacobians(model, data, x)
+        pin.updateFramePlacements(model, data)
+        for k, fid in enumerate(ids):
+            J = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+            out[i, k] = J[:, cols]
+            for v, j, mult in folded:
+                out[i, k, :, j] += mult * J[:, v]
     return out
 
 

@@ -497,17 +497,10 @@ def _cmd_inspect(args) -> None:
         raise _CliError(f"{flag}: holds NaN or inf")
     threshold = diagnostics.NEAR_SINGULAR_THRESHOLD if args.threshold is None else args.threshold
     d = diagnostics.diagnose(robot, torch.as_tensor(q, dtype=robot.dtype, device=robot.device), threshold)
-    print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}); geometric Jacobian (LOCAL / "
-          "LOCAL_WORLD_ALIGNED: same singular values), rows [m/rad; rad/rad]")
-    head = (f"{'#':>4}  {'sigma_max':>9}  {'sigma_min':>9}  {'lin_min':>9}  {'ang_min':>9}  {'manip':>9}  "
-            f"{'cond':>9}  {'limit_dist':>10}  nearest_joint  near_singular")
-    print(head)
-    for k in range(len(q)):
-        s = d.singular_values[k]
-        print(f"{k:>4}  {float(s[0]):9.3e}  {float(s[-1]):9.3e}  {float(d.linear_singular_values[k, -1]):9.3e}  "
-              f"{float(d.angular_singular_values[k, -1]):9.3e}  {float(d.manipulability[k]):9.3e}  "
-              f"{float(d.condition_number[k]):9.3e}  {float(d.min_limit_distance[k]):10.4f}  "
-              f"{robot.joint_names[int(d.nearest_limit_joint[k])]:13}  {'YES' if bool(d.near_singular[k]) else 'no'}")
+    if d.frames:
+        _print_frames_diagnostics(robot, d, len(q))
+    else:
+        _print_diagnostics(robot, d, len(q))
     outside = ~robot.within_limits(torch.as_tensor(q, dtype=robot.dtype, device=robot.device))
     if bool(outside.any()):
         print(f"  note: {int(outside.sum())} configuration(s) outside the joint limits (negative limit_dist)")
@@ -521,6 +514,50 @@ def _cmd_inspect(args) -> None:
         print(f"{'#':>4}  {'collision_free':>14}  {'min_distance':>12}")
         for k in range(len(q)):
             print(f"{k:>4}  {'yes' if free[k] else 'NO':>14}  {dist[k]:12.4f}")
+
+
+def _print_diagnostics(robot, d, n: int) -> None:
+    """The single-frame table of :func:`batchik.diagnostics.diagnose`: one row per configuration."""
+    print(f"robot {robot.name} ({robot.dof} dof, {robot.base} -> {robot.ee}); geometric Jacobian (LOCAL / "
+          "LOCAL_WORLD_ALIGNED: same singular values), rows [m/rad; rad/rad]")
+    head = (f"{'#':>4}  {'sigma_max':>9}  {'sigma_min':>9}  {'lin_min':>9}  {'ang_min':>9}  {'manip':>9}  "
+            f"{'cond':>9}  {'limit_dist':>10}  nearest_joint  near_singular")
+    print(head)
+    for k in range(n):
+        s = d.singular_values[k]
+        print(f"{k:>4}  {float(s[0]):9.3e}  {float(s[-1]):9.3e}  {float(d.linear_singular_values[k, -1]):9.3e}  "
+              f"{float(d.angular_singular_values[k, -1]):9.3e}  {float(d.manipulability[k]):9.3e}  "
+              f"{float(d.condition_number[k]):9.3e}  {float(d.min_limit_distance[k]):10.4f}  "
+              f"{robot.joint_names[int(d.nearest_limit_joint[k])]:13}  {'YES' if bool(d.near_singular[k]) else 'no'}")
+
+
+def _print_frames_diagnostics(robot, d, n: int) -> None:
+    """The tables of :func:`batchik.diagnostics.diagnose` for a robot of several frames: per
+    configuration one row per frame (its own singular values) and one for the frames' Jacobians
+    stacked, then the joint limits' table."""
+    F = len(d.frames)
+    base = f"{robot.base} (floating: held, the values do not depend on its pose)" if robot.floating else robot.base
+    print(f"robot {robot.name} ({robot.dof} dof, base {base}, {F} frames); geometric Jacobians (LOCAL / "
+          "LOCAL_WORLD_ALIGNED: same singular values), the joints' columns, rows [m/rad; rad/rad]")
+    for f, (name, v) in enumerate(zip(d.frames, d.frame_dof)):
+        print(f"  frame {f}  {name}: {v} joint{'s' if v != 1 else ''} on its path")
+    stacked = f"stacked ({6 * F} x {robot.dof})"
+    width = max(len(stacked), *(len(name) for name in d.frames))
+    print(f"{'#':>4}  {'frame':{width}}  {'sigma_max':>9}  {'sigma_min':>9}  {'lin_min':>9}  {'ang_min':>9}  "
+          f"{'manip':>9}  {'cond':>9}  near_singular")
+    lin, ang, smin = d.linear_sigma_min, d.angular_sigma_min, d.sigma_min
+    for k in range(n):
+        for f, name in enumerate(d.frames):
+            print(f"{k:>4}  {name:{width}}  {float(d.singular_values[k, f, 0]):9.3e}  {float(smin[k, f]):9.3e}  "
+                  f"{float(lin[k, f]):9.3e}  {float(ang[k, f]):9.3e}  {float(d.manipulability[k, f]):9.3e}  "
+                  f"{float(d.condition_number[k, f]):9.3e}  {'YES' if bool(d.near_singular[k, f]) else 'no'}")
+        s = d.stacked_singular_values[k]
+        cond = float(s[0] / s[-1]) if float(s[-1]) > 0 else float("inf")
+        print(f"{k:>4}  {stacked:{width}}  {float(s[0]):9.3e}  {float(s[-1]):9.3e}  {'-':>9}  {'-':>9}  "
+              f"{float(s.prod()):9.3e}  {cond:9.3e}  {'YES' if float(s[-1]) < d.threshold else 'no'}")
+    print(f"{'#':>4}  {'limit_dist':>10}  nearest_joint")
+    for k in range(n):
+        print(f"{k:>4}  {float(d.min_limit_distance[k]):10.4f}  {robot.joint_names[int(d.nearest_limit_joint[k])]}")
 
 
 def _print_collision_model(robot, collision: dict) -> None:

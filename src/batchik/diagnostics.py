@@ -11,6 +11,18 @@ singular values of the whole Jacobian mix units: they change when lengths are re
 singular values of the linear block ``J[:3]`` [m/rad] and of the angular block ``J[3:]`` [rad/rad]
 are reported apart as well; ``near_singular`` is a threshold on the smallest singular value of the
 whole Jacobian (the direction of motion the arm can least produce), documented with its unit.
+
+Several end frames (``load_robot(ee=[...])``, ``robot.frame_dim``): every measure of the Jacobian
+gets a frame dimension ``F`` before its own, in ``robot.frames`` order: frame ``f``'s Jacobian
+``(6, dof)`` (``robot.jacobian``'s ``[..., f, :, :]``) has non-zero columns only for the
+``frame_dof[f]`` variables on its path from the base, so of its ``min(6, dof)`` singular values
+those past ``min(6, frame_dof[f])`` are 0 by construction; its smallest singular value,
+manipulability, condition number and ``near_singular`` are those of its own ``min(6,
+frame_dof[f])`` (a gripper at the end of a 4-joint finger is not singular for lacking 6 joints).
+The frames' Jacobians stacked ``(6F, dof)`` (every frame moved at once: a shared trunk couples
+them) have their own singular values, ``stacked_singular_values``. A floating base is held: the
+columns are the joints' (as ``robot.jacobian``), whose singular values do not depend on the
+base's pose, so none is asked for.
 """
 
 from __future__ import annotations
@@ -21,7 +33,7 @@ import torch
 
 from .checks import check_number
 from .kinematics import check_q, jacobian
-from .robots import Robot, require_single_frame
+from .robots import Robot
 
 __all__ = ["JacobianDiagnostics", "diagnose", "near_singular", "NEAR_SINGULAR_THRESHOLD"]
 
@@ -36,21 +48,31 @@ about 7% of the Panda's and 12% of the UR5's random configurations fall below 1e
 class JacobianDiagnostics:
     """Measures of configurations ``q (..., dof)``, all float tensors of the robot's dtype and device.
 
+    For a robot of several end frames the Jacobian's measures have a frame dimension ``F``
+    (``robot.frames`` order) before their own, written ``[F]`` below (see the module docstring).
+
     Attributes:
-        singular_values: ``(..., r)`` of the geometric Jacobian ``(6, dof)``, descending,
-            ``r = min(6, dof)``, mixed units (see the module docstring).
-        linear_singular_values: ``(..., min(3, dof))`` of the linear block ``J[:3]`` [m/rad].
-        angular_singular_values: ``(..., min(3, dof))`` of the angular block ``J[3:]`` [rad/rad].
-        manipulability: ``(...)`` Yoshikawa's ``sqrt(det(J J^T))`` for ``dof >= 6`` (the product of
-            the singular values; ``sqrt(det(J^T J))`` for an arm of fewer than 6 joints, whose
-            ``J J^T`` is always singular).
-        condition_number: ``(...)`` ``sigma_max / sigma_min`` (``inf`` at an exact singularity).
+        singular_values: ``(..., [F,] r)`` of the geometric Jacobian ``(6, dof)``, descending,
+            ``r = min(6, dof)``, mixed units (see the module docstring); a frame's values past
+            ``min(6, frame_dof[f])`` are 0 (its path has fewer joints).
+        linear_singular_values: ``(..., [F,] min(3, dof))`` of the linear block ``J[:3]`` [m/rad].
+        angular_singular_values: ``(..., [F,] min(3, dof))`` of the angular block ``J[3:]`` [rad/rad].
+        manipulability: ``(..., [F])`` Yoshikawa's ``sqrt(det(J J^T))`` for ``dof >= 6`` (the
+            product of the singular values; ``sqrt(det(J^T J))`` for an arm of fewer than 6 joints,
+            whose ``J J^T`` is always singular); per frame, of its own ``min(6, frame_dof[f])``.
+        condition_number: ``(..., [F])`` ``sigma_max / sigma_min`` (``inf`` at an exact
+            singularity), ``sigma_min`` a frame's own smallest.
         limit_distance: ``(..., dof)`` distance of each joint to its nearer limit [rad or m],
             ``inf`` for continuous joints, negative outside the limits.
         min_limit_distance: ``(...)`` the smallest of ``limit_distance`` over the joints.
         nearest_limit_joint: ``(...)`` int64 index of that joint (in ``robot.joint_names``).
-        near_singular: ``(...)`` bool, ``singular_values[..., -1] < threshold``.
+        near_singular: ``(..., [F])`` bool, ``sigma_min < threshold`` (per frame: its own).
         threshold: the threshold ``near_singular`` used.
+        frames: ``(F,)`` the end frames of a robot of several, else ``()``.
+        frame_dof: ``(F,)`` how many variables move each frame (those on its path from the base;
+            a floating base's coordinates not counted), else ``()``.
+        stacked_singular_values: ``(..., min(6F, dof))`` of the frames' Jacobians stacked
+            ``(6F, dof)``, descending, for a robot of several frames; else ``None``.
     """
 
     singular_values: torch.Tensor
@@ -63,6 +85,39 @@ class JacobianDiagnostics:
     nearest_limit_joint: torch.Tensor
     near_singular: torch.Tensor
     threshold: float
+    frames: tuple[str, ...] = ()
+    frame_dof: tuple[int, ...] = ()
+    stacked_singular_values: torch.Tensor | None = None
+
+    @property
+    def sigma_min(self) -> torch.Tensor:
+        """``(..., [F])`` the smallest singular value ``near_singular`` compares (per frame: of its own
+        ``min(6, frame_dof[f])``)."""
+        return _own_smallest(self.singular_values, self.frame_dof, 6)
+
+    @property
+    def linear_sigma_min(self) -> torch.Tensor:
+        """``(..., [F])`` the smallest of ``linear_singular_values`` (a frame's own ``min(3, frame_dof[f])``)."""
+        return _own_smallest(self.linear_singular_values, self.frame_dof, 3)
+
+    @property
+    def angular_sigma_min(self) -> torch.Tensor:
+        """``(..., [F])`` the smallest of ``angular_singular_values`` (likewise)."""
+        return _own_smallest(self.angular_singular_values, self.frame_dof, 3)
+
+
+def _own_rank(s: torch.Tensor, frame_dof: tuple[int, ...], rows: int) -> torch.Tensor:
+    """``(F,)`` long: how many of each frame's singular values ``s (..., F, r)`` are its own
+    (``min(rows, frame_dof[f], r)``, at least 1)."""
+    k = torch.tensor(frame_dof, device=s.device).clamp(max=min(rows, s.shape[-1]))
+    return k.clamp_min(1)
+
+
+def _own_smallest(s: torch.Tensor, frame_dof: tuple[int, ...], rows: int) -> torch.Tensor:
+    if not frame_dof:
+        return s[..., -1]
+    k = _own_rank(s, frame_dof, rows)
+    return s.gather(-1, (k - 1).expand(*s.shape[:-1])[..., None])[..., 0]
 
 
 def _check_threshold(threshold: float) -> float:
@@ -82,19 +137,34 @@ def limit_distance(robot: Robot, q: torch.Tensor) -> torch.Tensor:
     return torch.minimum(q - robot.lower, robot.upper - q)
 
 
+def _frame_dof(robot: Robot) -> tuple[int, ...]:
+    """``(F,)`` the variables on each end frame's path (a floating base's coordinates not counted);
+    ``()`` for a robot without a frame dimension."""
+    if not robot.frame_dim:
+        return ()
+    nb = 6 if robot.base_coordinates else 0
+    return tuple(len(variables) - nb for _, variables, _ in robot.frame_columns)
+
+
 def diagnose(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THRESHOLD) -> JacobianDiagnostics:
     """Singular values, manipulability, condition number and limit distances at ``q (..., dof)``.
 
     Computed from batchik's geometric Jacobian in the robot's dtype (checked against Pinocchio's in
-    float64 by the tests); see :class:`JacobianDiagnostics` for shapes and units.
+    float64 by the tests); see :class:`JacobianDiagnostics` for shapes and units. For a robot of
+    several end frames the Jacobian's measures are per frame ``(..., F, ...)``, plus the stacked
+    Jacobian's singular values; a floating base is held (the joints' columns).
     """
-    require_single_frame(robot, "diagnose")
     threshold = _check_threshold(threshold)
     q = check_q(robot, q)
-    J = jacobian(robot, q)  # (..., 6, dof) LOCAL_WORLD_ALIGNED
+    J = jacobian(robot, q)  # (..., [F,] 6, dof) LOCAL_WORLD_ALIGNED, a floating base held
+    frame_dof = _frame_dof(robot)
     s = singular_values(J)
-    manip = s.prod(-1)  # sqrt(det J J^T) for dof >= 6, sqrt(det J^T J) below (J J^T has rank dof)
-    smin = s[..., -1]
+    if frame_dof:  # each frame's own singular values: the first min(6, frame_dof[f])
+        own = torch.arange(s.shape[-1], device=s.device) < _own_rank(s, frame_dof, 6)[:, None]  # (F, r)
+        manip = torch.where(own, s, torch.ones_like(s)).prod(-1)
+    else:
+        manip = s.prod(-1)  # sqrt(det J J^T) for dof >= 6, sqrt(det J^T J) below (J J^T has rank dof)
+    smin = _own_smallest(s, frame_dof, 6)
     cond = torch.where(smin > 0, s[..., 0] / smin.clamp_min(torch.finfo(s.dtype).tiny), torch.full_like(smin, torch.inf))
     dist = limit_distance(robot, q)
     min_dist, nearest = dist.min(-1)
@@ -109,11 +179,16 @@ def diagnose(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THR
         nearest_limit_joint=nearest,
         near_singular=smin < threshold,
         threshold=threshold,
+        frames=robot.frames if frame_dof else (),
+        frame_dof=frame_dof,
+        stacked_singular_values=singular_values(J.flatten(-3, -2)) if frame_dof else None,
     )
 
 
 def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THRESHOLD) -> torch.Tensor:
-    """``(...)`` bool: the smallest singular value of the geometric Jacobian at ``q (..., dof)`` is
-    below ``threshold`` (see :data:`NEAR_SINGULAR_THRESHOLD`)."""
+    """``(..., [F])`` bool: the smallest singular value of the geometric Jacobian at ``q (..., dof)`` is
+    below ``threshold`` (see :data:`NEAR_SINGULAR_THRESHOLD`); per end frame for a robot of several
+    (each frame's own, see :func:`diagnose`)."""
     threshold = _check_threshold(threshold)
-    return singular_values(jacobian(robot, check_q(robot, q)))[..., -1] < threshold
+    s = singular_values(jacobian(robot, check_q(robot, q)))
+    return _own_smallest(s, _frame_dof(robot), 6) < threshold
