@@ -92,7 +92,8 @@ def test_inspect_a_whole_body_robot_lists_its_frames_and_each_frames_singular_va
         assert stacked[2:5] == ["(24", "x", "28)"] and np.isclose(float(stacked[6]), s[-1], rtol=1e-3)
     lo, hi = np.array(r.lower64), np.array(r.upper64)
     dist = np.minimum(q - lo, hi - q)
-    assert len(limits) == 2 and [np.isclose(float(row[1]), d.min(), atol=1e-4) for row, d in zip(limits, dist)] == [True] * 2
+    assert len(limits) == 2
+    np.testing.assert_allclose([float(row[1]) for row in limits], dist.min(1), atol=1e-4)
     assert [row[2] for row in limits] == [r.joint_names[int(i)] for i in dist.argmin(1)]
 
 

@@ -97,8 +97,8 @@ def test_per_frame_and_stacked_measures_match_pinocchio(name):
     assert d.frame_dof == tuple(int(n) for n in (np.abs(J).max((0, 2)) > 0).sum(-1))
     s = np.linalg.svd(J, compute_uv=False)  # (8, F, 6)
     np.testing.assert_allclose(d.singular_values.numpy(), s, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(d.linear_singular_values.numpy(), np.linalg.svd(J[:, :, :3], compute_uv=False), atol=1e-12)
-    np.testing.assert_allclose(d.angular_singular_values.numpy(), np.linalg.svd(J[:, :, 3:], compute_uv=False), atol=1e-12)
+    for got, block in ((d.linear_singular_values, J[:, :, :3]), (d.angular_singular_values, J[:, :, 3:])):
+        np.testing.assert_allclose(got.numpy(), np.linalg.svd(block, compute_uv=False), atol=1e-12)
     for f, v in enumerate(d.frame_dof):
         own = np.linalg.svd(J[:, f][..., np.abs(J[:, f]).max((0, 1)) > 0], compute_uv=False)  # its own columns
         np.testing.assert_allclose(d.sigma_min[:, f].numpy(), own[:, -1], rtol=1e-9, atol=1e-12)

@@ -197,3 +197,85 @@ def test_targets_must_match_the_result(solved):
     with pytest.raises(batchik.InputError, match="one per result row"):
         plots.outcomes(res, targets[:3])
     assert dataclasses.is_dataclass(plots.Outcomes)
+
+
+# ----- several end frames (issue 11) ----------------------------------------------------------
+@pytest.fixture(scope="module")
+def wholebody():
+    """A real solve of 12 Baxter targets (2 frames), 3 of them with the left gripper 2 m away; the
+    right gripper judged at its own 1 mm."""
+    r = robot("baxter", torch.float32)
+    targets = r.fk(r.sample(12, generator=5)).double()  # (12, 2, 4, 4)
+    targets[:3, 0, 0, 3] += 2.0
+    res = batchik.solve(r, targets.float(), generator=0, restarts=False, max_iters=40,
+                        frame_options={"right_gripper": {"pos_tol": 1e-3}})
+    assert res.pos_err.shape == (12, 2) and res.success[:3].tolist() == [False] * 3 and bool(res.success[3:].any())
+    return res, targets
+
+
+def test_whole_body_outcomes_keep_each_frame_and_judge_by_the_worst_scaled_frame(wholebody):
+    res, targets = wholebody
+    o = plots.outcomes(res, targets)
+    assert o.frames == ("left_gripper", "right_gripper") == res.frames
+    np.testing.assert_array_equal(o.frame_pos_err, res.pos_err.numpy())
+    np.testing.assert_allclose(o.frame_pos_tol, [1e-5, 1e-3])
+    np.testing.assert_allclose(o.frame_rot_tol, [1e-4, 1e-4])
+    pe = res.pos_err.numpy()
+    np.testing.assert_allclose(o.pos_err, np.maximum(pe[:, 0], pe[:, 1] * 1e-2))  # scaled to the solve's 1e-5
+    np.testing.assert_array_equal(o.rot_err, res.rot_err.numpy().max(1))
+    np.testing.assert_array_equal(o.success_at(o.pos_tol, o.rot_tol), res.success.numpy())  # the verdict
+    assert o.positions.shape == (12, 2, 3)
+    np.testing.assert_allclose(o.positions, targets[..., :3, 3].numpy())
+    within = o.frame_within(o.pos_tol, o.rot_tol)
+    assert not within[:3, 0].any() and (within.all(1) == o.success).all()
+    looser = plots.outcomes(res, pos_tol=1e-4)  # a tolerance override moves every frame's in proportion
+    np.testing.assert_allclose(looser.frame_pos_tol, [1e-4, 1e-2])
+    with pytest.raises(batchik.InputError, match=r"\(B, F, 4, 4\)"):
+        plots.outcomes(res, targets[:, 0])
+    with pytest.raises(batchik.InputError, match=r"\(12, 2, 4, 4\).*one per result row"):
+        plots.outcomes(res, targets[:3])
+
+
+def test_whole_body_error_histograms_draw_one_series_per_frame(wholebody):
+    res, _ = wholebody
+    fig = plots.error_histograms({"baxter": res})
+    for ax, errors in zip(fig.axes[:2], (res.pos_err.numpy(), res.rot_err.numpy())):
+        assert [p.get_label() for p in ax.patches] == ["baxter: left_gripper", "baxter: right_gripper"]
+        edges = np.unique(ax.patches[0].get_path().vertices[:, 0])
+        for f, patch in enumerate(ax.patches):
+            counts, _ = np.histogram(np.maximum(errors[:, f], 1e-16), bins=edges)
+            assert counts.sum() == len(res.q)
+    tolerances = sorted(line.get_xdata()[0] for line in fig.axes[0].lines)
+    np.testing.assert_allclose(tolerances, [1e-5, 1e-3])  # each frame's own, once
+
+
+def test_whole_body_success_vs_tolerance_draws_every_frame_and_all_frames(wholebody):
+    res, _ = wholebody
+    grid = [1e-6, 1e-3, 1.0]
+    fig = plots.success_vs_tolerance(res, tolerances=grid)
+    ax_p = fig.axes[0]
+    lines = {line.get_label(): line for line in ax_p.lines}
+    o = plots.outcomes(res)
+    np.testing.assert_allclose(lines["all frames"].get_ydata(), [100 * o.success_at(t, o.rot_tol).mean() for t in grid])
+    pe, re = res.pos_err.numpy(), res.rot_err.numpy()
+    left = [100 * ((pe[:, 0] <= t) & (re[:, 0] <= 1e-4)).mean() for t in grid]
+    np.testing.assert_allclose(lines["left_gripper"].get_ydata(), left)
+    right = [100 * ((pe[:, 1] * 1e-2 <= t) & (re[:, 1] <= 1e-4)).mean() for t in grid]
+    np.testing.assert_allclose(lines["right_gripper"].get_ydata(), right)
+
+
+def test_whole_body_failures_are_the_frames_out_of_tolerance(wholebody):
+    res, targets = wholebody
+    fig = plots.failures_in_workspace(res, targets)
+    red = plots.outcomes(res, targets).failed_frames()
+    assert red[:3, 0].all() and not red[res.success.numpy()].any()
+    np.testing.assert_allclose(fig.axes[1].collections[1].get_offsets(), targets[..., :2, 3].numpy()[red])
+    assert f"{int((~res.success).sum())} of 12" in fig._suptitle.get_text()
+
+
+def test_whole_body_results_in_the_seed_and_batch_plots(wholebody):
+    res, _ = wholebody
+    fig = plots.success_vs_seeds([res])
+    np.testing.assert_allclose(fig.axes[0].lines[0].get_ydata(), [100 * res.success_rate])
+    fig = plots.time_vs_batch([res])
+    np.testing.assert_allclose(fig.axes[1].lines[0].get_ydata(), [12 / res.timings["total"]])

@@ -113,3 +113,31 @@ def test_cli_report_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, mes
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("batchik: error:") and message in lines[0], err
     assert not (tmp_path / "r").exists()
+
+
+def test_report_of_a_whole_body_robot(tmp_path):
+    """Baxter (2 frames): (n, F, 4, 4) targets, worst-frame errors in the table and the summary,
+    every plot kind (per-frame series), the verdicts by the independent reference model."""
+    from . import wholebody_reference as ref
+
+    e = report.evaluate_robot(robot("baxter", torch.float32), 8, seeds=(1, 2), batch_sizes=(4, 8), generator=1)
+    assert e.targets.shape == (8, 2, 4, 4) and e.main.pos_err.shape == (8, 2)
+    r = e.robot
+    pe, re = ref.reference_errors(str(r.urdf_path), False, r.frames, r.joint_names, e.main.q.double().numpy(), None,
+                                  e.targets.numpy())
+    ok = (pe <= e.main.pos_tol).all(1) & (re <= e.main.rot_tol).all(1)
+    np.testing.assert_array_equal(ok, e.main.success.numpy())
+    s = e.summary()
+    assert s["frames"] == ["left_gripper", "right_gripper"] and s["floating"] is False and s["dof"] == 14
+    assert s["pos_err_median"] == float(np.median(e.main.pos_err.numpy().max(1)))
+    assert s["rot_err_p99"] == float(np.quantile(e.main.rot_err.numpy().max(1), 0.99))
+    path = report.write_report([e], tmp_path, fmt="md", dpi=40)
+    text = path.read_text()
+    assert set(re_images(text)) == set(PLOT_KINDS) | {"failures_baxter.png"}
+    assert "| baxter (2 frames) | 14 | 8 |" in text and "worst frame" in text
+    numbers = json.loads((tmp_path / "report.json").read_text())
+    assert numbers["robots"][0]["frames"] == ["left_gripper", "right_gripper"]
+
+
+def re_images(markdown: str) -> list[str]:
+    return re.findall(r"\]\(([^)]+\.png)\)", markdown)

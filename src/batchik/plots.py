@@ -14,12 +14,21 @@ several solutions per target; a target counts as solved when any of its rows is,
 are those of its best row (solved first, then the smallest ``pos_err + rot_err``). A dataset
 records no tolerances: ``outcomes(table, pos_tol=1e-5, rot_tol=1e-4)`` gives :class:`Outcomes`
 that carry them, and every plot takes ``Outcomes`` too.
+
+A result of several end frames (``load_robot(ee=[...])``: ``pos_err``, ``rot_err`` ``(B, F)``,
+``IKResult.frames``) keeps its per-frame errors (``Outcomes.frame_pos_err`` ...), and its
+``pos_err``/``rot_err`` are the worst frame's, each frame's error scaled to the solve's tolerance
+(by ``pos_tol`` over that frame's own, 1 unless ``frame_options`` set one), so that re-judging them
+at the solve's tolerances gives its verdict. The histograms then draw one series per frame
+(labelled by its name), the success-vs-tolerance plot every frame's own curve beside the curve of
+all frames, and the failure plot the target positions of every frame (red: the frames out of
+tolerance in the failed targets). Targets are then ``(B, F, 4, 4)`` or ``(B, F, 7)``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -48,13 +57,22 @@ class Outcomes:
 
     Attributes:
         success: ``(N,)`` bool, judged by Pinocchio in float64.
-        pos_err: ``(N,)`` float64 ``|p - p_target|`` [m].
-        rot_err: ``(N,)`` float64 rotation angle of ``R_target^T R`` [rad].
+        pos_err: ``(N,)`` float64 ``|p - p_target|`` [m]; for several frames the worst frame's,
+            scaled (see the module docstring).
+        rot_err: ``(N,)`` float64 rotation angle of ``R_target^T R`` [rad]; likewise, over the
+            frames whose rotation is judged.
         within_limits: ``(N,)`` bool (all True for a dataset without that column: batchik's
             solutions are always inside the limits).
-        positions: ``(N, 3)`` float64 target positions in the base frame [m], or None when unknown.
+        positions: ``(N, 3)`` float64 target positions in the base frame [m] (``(N, F, 3)`` for
+            several frames), or None when unknown.
         pos_tol, rot_tol: the tolerances ``success`` was judged with [m], [rad], or None when
             unknown (a dataset) or unused (``rot_tol`` of a position-only solve).
+        frames: ``(F,)`` the end frames of a result of several, else ``()``; then:
+        frame_pos_err, frame_rot_err: ``(N, F)`` each frame's own errors [m], [rad] (a masked
+            frame's are 0).
+        frame_pos_tol: ``(F,)`` each frame's own position tolerance [m].
+        frame_rot_tol: ``(F,)`` each frame's own rotation tolerance [rad], ``nan`` where the
+            frame's rotation is not judged (position only).
     """
 
     success: np.ndarray
@@ -64,9 +82,36 @@ class Outcomes:
     positions: np.ndarray | None
     pos_tol: float | None
     rot_tol: float | None
+    frames: tuple[str, ...] = ()
+    frame_pos_err: np.ndarray | None = None
+    frame_rot_err: np.ndarray | None = None
+    frame_pos_tol: np.ndarray | None = None
+    frame_rot_tol: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.success)
+
+    def frame_within(self, pos_tol: float | None, rot_tol: float | None) -> np.ndarray:
+        """``(N, F)`` bool: each frame's errors within these tolerances, each frame's scaled to
+        the solve's as for ``pos_err`` (``None`` ignores that error; limits not included)."""
+        if not self.frames:
+            raise InputError("frame_within: these outcomes have no frames (one end frame)")
+        ok = np.ones(self.frame_pos_err.shape, bool)
+        if pos_tol is not None:
+            ok &= self.frame_pos_err * (self.pos_tol / self.frame_pos_tol) <= pos_tol
+        judged = np.isfinite(self.frame_rot_tol)
+        if rot_tol is not None and self.rot_tol is not None:
+            scale = np.where(judged, self.rot_tol / np.where(judged, self.frame_rot_tol, 1.0), 0.0)
+            ok &= self.frame_rot_err * scale <= rot_tol
+        return ok
+
+    def failed_frames(self) -> np.ndarray:
+        """``(N, F)`` bool: the frames of the failed targets that are out of their own tolerance
+        (every frame of a failed target that has none: it failed on its limits)."""
+        out = ~self.frame_within(self.pos_tol, self.rot_tol) & ~self.success[:, None]
+        none = ~self.success & ~out.any(1)
+        out[none] = True
+        return out
 
     def success_at(self, pos_tol: float | None, rot_tol: float | None) -> np.ndarray:
         """``(N,)`` bool: solved at these tolerances (``None`` ignores that error)."""
@@ -90,9 +135,14 @@ def outcomes(data, targets=None, *, pos_tol: float | None = None, rot_tol: float
     else:
         out = _dataset_outcomes(data)
     if pos_tol is not None or rot_tol is not None:
-        out = Outcomes(out.success, out.pos_err, out.rot_err, out.within_limits, out.positions,
-                       out.pos_tol if pos_tol is None else float(pos_tol),
-                       out.rot_tol if rot_tol is None else float(rot_tol))
+        new_pos = out.pos_tol if pos_tol is None else float(pos_tol)
+        new_rot = out.rot_tol if rot_tol is None else float(rot_tol)
+        frame_tols = {}
+        if out.frames:  # each frame's own tolerance follows in proportion
+            frame_tols = {"frame_pos_tol": out.frame_pos_tol * (new_pos / out.pos_tol)}
+            if out.rot_tol is not None and new_rot is not None:
+                frame_tols["frame_rot_tol"] = out.frame_rot_tol * (new_rot / out.rot_tol)
+        out = replace(out, pos_tol=new_pos, rot_tol=new_rot, **frame_tols)
     return out
 
 
@@ -101,25 +151,38 @@ def _numpy(x) -> np.ndarray:
 
 
 def _result_outcomes(res: IKResult, targets) -> Outcomes:
+    pos_err = _numpy(res.pos_err).astype(np.float64)
+    rot_err = _numpy(res.rot_err).astype(np.float64)
+    several = pos_err.ndim == 2  # (B, F): a robot of several frames
+    F = pos_err.shape[1] if several else 0
     positions = None
     if targets is not None:
         if isinstance(targets, torch.Tensor):
             targets = targets.detach().cpu()
-        poses = check_poses("targets", targets, dims=("B",)).cpu().numpy()
-        if len(poses) != len(res.q):
+        poses = check_poses("targets", targets, dims=("B", "F") if several else ("B",)).cpu().numpy()
+        if len(poses) != len(res.q) or (several and poses.shape[1] != F):
+            frames = f"{F}, " if several else ""
             raise InputError(
-                f"targets: expected ({len(res.q)}, 4, 4) or ({len(res.q)}, 7) poses, one per result row, "
-                f"got {tuple(np.shape(targets))}"
+                f"targets: expected ({len(res.q)}, {frames}4, 4) or ({len(res.q)}, {frames}7) poses, one per result "
+                f"row, got {tuple(np.shape(targets))}"
             )
-        positions = poses[:, :3, 3]
+        positions = poses[..., :3, 3]
+    common = dict(success=_numpy(res.success).astype(bool), within_limits=_numpy(res.within_limits).astype(bool),
+                  positions=positions, pos_tol=res.pos_tol, rot_tol=res.rot_tol)
+    if not several:
+        return Outcomes(pos_err=pos_err, rot_err=rot_err, **common)
+    frames = tuple(res.frames) if len(res.frames) == F else tuple(f"frame {f}" for f in range(F))
+    described = res.task.get("frames") or [{}] * F
+    pos_scale = np.asarray(res.task.get("pos_scale") or [1.0] * F, dtype=np.float64)
+    rot_scale = np.asarray(res.task.get("rot_scale") or [1.0] * F, dtype=np.float64)
+    judged = np.array([float(t.get("rot_weight", 1.0)) > 0 for t in described]) & (res.rot_tol is not None)
+    rot_tol = 1.0 if res.rot_tol is None else res.rot_tol
+    frame_rot_tol = np.where(judged, rot_tol / rot_scale, np.nan)
     return Outcomes(
-        success=_numpy(res.success).astype(bool),
-        pos_err=_numpy(res.pos_err).astype(np.float64),
-        rot_err=_numpy(res.rot_err).astype(np.float64),
-        within_limits=_numpy(res.within_limits).astype(bool),
-        positions=positions,
-        pos_tol=res.pos_tol,
-        rot_tol=res.rot_tol,
+        pos_err=(pos_err * pos_scale).max(1, initial=0.0),
+        rot_err=np.where(judged, rot_err * rot_scale, 0.0).max(1, initial=0.0),
+        frames=frames, frame_pos_err=pos_err, frame_rot_err=rot_err,
+        frame_pos_tol=res.pos_tol / pos_scale, frame_rot_tol=frame_rot_tol, **common,
     )
 
 
@@ -238,6 +301,10 @@ def success_vs_tolerance(data, targets=None, *, tolerances=None, title: str | No
     right: against ``rot_tol`` (position at the data's ``pos_tol``). It re-judges the same
     solutions with other tolerances, from their float64 errors; it does not solve again.
 
+    Several frames: the curve of all frames (the verdict) and, for one item, each frame's own
+    (dashed, labelled by the frame, its errors only), the frames' errors scaled to the solve's
+    tolerance (see the module docstring).
+
     Args:
         data: an ``IKResult``, a dataset or ``Outcomes``, or a mapping of labels to them.
         tolerances: the tolerance grid for both axes (default ``logspace(-10, -1, 91)``) [m], [rad].
@@ -245,10 +312,19 @@ def success_vs_tolerance(data, targets=None, *, tolerances=None, title: str | No
     grid = np.logspace(-10, -1, 91) if tolerances is None else np.asarray(tolerances, dtype=np.float64)
     fig = _figure(ncols=2)
     ax_p, ax_r = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
-    for label, item in _labelled(data):
+    items = _labelled(data)
+    for label, item in items:
         o = outcomes(item, targets)
-        ax_p.plot(grid, [100 * o.success_at(t, o.rot_tol).mean() for t in grid], label=label)
-        ax_r.plot(grid, [100 * o.success_at(o.pos_tol, t).mean() for t in grid], label=label)
+        every = label if not o.frames else f"{label}: all frames" if label else "all frames"
+        (line,) = ax_p.plot(grid, [100 * o.success_at(t, o.rot_tol).mean() for t in grid], label=every)
+        ax_r.plot(grid, [100 * o.success_at(o.pos_tol, t).mean() for t in grid], label=every, color=line.get_color())
+        if o.frames and len(items) == 1:  # each frame's own curve (its errors only, not the limits)
+            for f, name in enumerate(o.frames):
+                (fl,) = ax_p.plot(grid, [100 * o.frame_within(t, o.rot_tol)[:, f].mean() for t in grid], ls="--",
+                                  lw=1, label=name)
+                if np.isfinite(o.frame_rot_tol[f]):
+                    ax_r.plot(grid, [100 * o.frame_within(o.pos_tol, t)[:, f].mean() for t in grid], ls="--", lw=1,
+                              label=name, color=fl.get_color())
         for ax, tol in ((ax_p, o.pos_tol), (ax_r, o.rot_tol)):
             if tol is not None:
                 ax.axvline(tol, color="k", ls=":", lw=1)
@@ -269,6 +345,10 @@ def success_vs_tolerance(data, targets=None, *, tolerances=None, title: str | No
 def error_histograms(data, *, bins: int = 60, title: str | None = None):
     """Histograms of ``pos_err`` [m] and ``rot_err`` [rad] on log axes (zero errors at 1e-16).
 
+    Several frames: one series per frame, labelled by its name (``"label: frame"`` for a mapping),
+    each frame's own errors against its own tolerance (a frame whose rotation is not judged has no
+    ``rot_err`` series; a masked frame's zeros sit at the floor).
+
     Args:
         data: an ``IKResult``, a dataset or ``Outcomes``, or a mapping of labels to them.
         bins: number of log-spaced bins per histogram.
@@ -277,14 +357,25 @@ def error_histograms(data, *, bins: int = 60, title: str | None = None):
     axes = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     items = [(label, outcomes(item)) for label, item in _labelled(data)]
     for ax, field, unit in ((axes[0], "pos_err", "m"), (axes[1], "rot_err", "rad")):
-        values = [np.maximum(getattr(o, field), _ERR_FLOOR) for _, o in items]
+        series = []  # (label, errors, tolerance)
+        for label, o in items:
+            if not o.frames:
+                series.append((label, getattr(o, field), o.pos_tol if field == "pos_err" else o.rot_tol))
+                continue
+            errors = o.frame_pos_err if field == "pos_err" else o.frame_rot_err
+            tols = o.frame_pos_tol if field == "pos_err" else o.frame_rot_tol
+            for f, name in enumerate(o.frames):
+                if np.isfinite(tols[f]):
+                    series.append((f"{label}: {name}" if label else name, errors[:, f], float(tols[f])))
+        values = [np.maximum(v, _ERR_FLOOR) for _, v, _ in series]
         finite = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.zeros(0)
         lo, hi = (finite.min(), finite.max()) if len(finite) else (1e-10, 1.0)
         edges = np.logspace(np.log10(lo) - 0.05, np.log10(max(hi, lo * 10)) + 0.05, bins + 1)
-        for (label, o), v in zip(items, values):
+        drawn = set()
+        for (label, _, tol), v in zip(series, values):
             ax.hist(v[np.isfinite(v)], bins=edges, histtype="step", lw=1.5, label=label)
-            tol = o.pos_tol if field == "pos_err" else o.rot_tol
-            if tol is not None:
+            if tol is not None and tol not in drawn:
+                drawn.add(tol)
                 ax.axvline(tol, color="k", ls=":", lw=1)
         ax.set_xscale("log")
         ax.set_yscale("log")
@@ -335,16 +426,22 @@ def failures_in_workspace(data, targets=None, *, max_solved: int = 3000, title: 
     """Where the failed targets are: a 3D scatter and its three projections (base frame, [m]).
 
     Failed targets are red; solved ones grey (at most ``max_solved`` of them, evenly
-    subsampled, to keep the figure light).
+    subsampled, to keep the figure light). Several frames: every frame's target position is a
+    point, red for the frames out of tolerance in a failed target (all of its frames when it
+    failed on its limits alone: :meth:`Outcomes.failed_frames`), grey for the others.
 
     Args:
-        data: an ``IKResult`` with its ``targets (B, 4, 4) | (B, 7)``, or a dataset with a
-            ``target`` column, or ``Outcomes`` with positions.
+        data: an ``IKResult`` with its ``targets (B, 4, 4) | (B, 7)`` (``(B, F, ...)`` for several
+            frames), or a dataset with a ``target`` column, or ``Outcomes`` with positions.
     """
     o = outcomes(data, targets)
     if o.positions is None:
         raise InputError("targets: the failure plot needs the target positions; pass targets= with an IKResult")
-    failed, solved = o.positions[~o.success], o.positions[o.success]
+    if o.frames:
+        red = o.failed_frames()
+        failed, solved = o.positions[red], o.positions[~red]
+    else:
+        failed, solved = o.positions[~o.success], o.positions[o.success]
     if len(solved) > max_solved:
         solved = solved[np.linspace(0, len(solved) - 1, max_solved).astype(int)]
     fig = _figure(ncols=2, nrows=2, size=(4.2, 3.8))
@@ -364,5 +461,7 @@ def failures_in_workspace(data, targets=None, *, max_solved: int = 3000, title: 
         ax.set_ylabel(f"{'xyz'[j]} [m]")
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(True, alpha=0.3)
-    fig.suptitle(title or f"Failed targets: {len(failed)} of {len(o)} ({100 * len(failed) / max(len(o), 1):.2f}%)")
+    n_failed = int((~o.success).sum())
+    which = "; red: the frames out of tolerance" if o.frames else ""
+    fig.suptitle(title or f"Failed targets: {n_failed} of {len(o)} ({100 * n_failed / max(len(o), 1):.2f}%){which}")
     return fig

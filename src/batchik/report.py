@@ -9,6 +9,12 @@ count); the solve with the most seeds that still fails some targets shows where 
 ``batch_sizes`` are solved with the default settings (the time-vs-batch curve, and the table). The report has the four plot kinds of
 :mod:`batchik.plots` as PNG files, a table of numbers and the settings; ``report.json`` holds the
 numbers too. Needs the ``plots`` extra (matplotlib).
+
+A robot of several end frames (``load_robot(ee=[...])``, the bundled ``talos``, ``baxter`` ...):
+its targets are every frame's pose ``(n, F, 4, 4)`` at the random configurations (a floating base
+at the identity, targets in the world frame); the table's errors are each target's worst frame's,
+the histograms and the tolerance curves per frame, and the failure plot shows every frame's target
+position (red: the frames out of tolerance). See :mod:`batchik.plots`.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from types import MappingProxyType
 
+import numpy as np
 import torch
 
 from .checks import check_choice, check_int
@@ -44,7 +51,8 @@ class RobotEvaluation:
 
     Attributes:
         robot: the robot solved for.
-        targets: ``(n, 4, 4)`` float64 target poses in the base frame (FK of random ``q``).
+        targets: ``(n, 4, 4)`` float64 target poses in the base frame (FK of random ``q``);
+            ``(n, F, 4, 4)`` for a robot of several end frames.
         by_seeds: one :class:`IKResult` per seeds-per-target setting, all on ``targets``, in
             increasing seeds, solved with :data:`SEED_SWEEP` on top of the settings.
         by_batch: one :class:`IKResult` per batch size (the first ``B`` targets, default seeds).
@@ -60,11 +68,23 @@ class RobotEvaluation:
     wall: float
 
     def summary(self) -> dict:
-        """The numbers of the report for this robot, as plain values."""
+        """The numbers of the report for this robot, as plain values (for several end frames the
+        errors' percentiles are of each target's worst frame; ``frames`` lists them, ``floating``
+        says whether the base floats)."""
         s = self.main.stats()
+        if self.main.pos_err.ndim == 2:  # (B, F): the worst frame of each target
+            from .plots import outcomes
+
+            o = outcomes(self.main)
+            for name, v in (("pos_err", o.pos_err), ("rot_err", o.rot_err)):
+                if len(v):
+                    s[f"{name}_median"] = float(np.median(v))
+                    s[f"{name}_p99"] = float(np.quantile(v, 0.99))
         return {
             "robot": self.robot.name,
             "dof": self.robot.dof,
+            "frames": list(self.robot.frames),
+            "floating": self.robot.floating,
             "targets": len(self.targets),
             "success_rate": s["success_rate"],
             "pos_err_median": s.get("pos_err_median"),
@@ -169,7 +189,10 @@ def _rows(evaluations: list[RobotEvaluation]) -> tuple[list[str], list[list[str]
     rows = []
     for e in evaluations:
         s = e.summary()
-        rows.append([s["robot"], str(s["dof"]), str(s["targets"]), f"{100 * s['success_rate']:.2f}",
+        name = s["robot"]
+        if e.robot.frame_dim:
+            name += f" ({len(s['frames'])} frames{', floating' if s['floating'] else ''})"
+        rows.append([name, str(s["dof"]), str(s["targets"]), f"{100 * s['success_rate']:.2f}",
                      f"{s['pos_err_median']:.1e}", f"{s['pos_err_p99']:.1e}", f"{s['rot_err_median']:.1e}",
                      f"{s['rot_err_p99']:.1e}", f"{s['seconds']:.2f}", f"{s['targets_per_s']:,.0f}"])
     return head, rows
@@ -207,6 +230,9 @@ def write_report(
              f"rot_err <= {meta['rot_tol']:g} rad and inside the limits, judged by Pinocchio in float64. "
              f"Default solve: {meta['default_seeds']} seeds per target (library seeding, restarts); the seeds sweep "
              "uses plain multi-start (uniform seeds, no restarts) to show what the seeds alone do.")
+    if any(e.robot.frame_dim for e in evaluations):
+        intro += (" For a robot of several end frames every frame must be within the tolerances; the table's "
+                  "errors are each target's worst frame's, the plots show each frame.")
     if fmt == "md":
         lines = ["# batchik evaluation report", "", intro, "",
                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

@@ -438,8 +438,8 @@ def _finish(
         if len(failed) == 0:
             break
         s2, q2, v2 = polish(failed, rank)
-        better = v2.success | (verdict_score(v2.pos_err, v2.rot_err, failed) < verdict_score(pos_err[failed], rot_err[failed],
-                                                                                           failed))
+        before = verdict_score(pos_err[failed], rot_err[failed], failed)
+        better = v2.success | (verdict_score(v2.pos_err, v2.rot_err, failed) < before)
         take = failed[better]
         seed_index[take] = s2[better]
         q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]

@@ -66,7 +66,8 @@ class IKResult:
         base_pose: ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` the floating base's pose in the world
             (Pinocchio's free-flyer ``q[:7]``, ``qw >= 0``) that goes with ``q``, float64 (the pose
             Pinocchio judged, not rounded to the robot's dtype), or ``None`` for a fixed base.
-            ``all_q`` then holds the joints only.
+            ``all_q`` then holds the joints only. With ``differentiable=True`` it carries the
+            base's implicit gradients, as ``q`` does (``batchik.solve.implicit``).
     """
 
     q: torch.Tensor
