@@ -41,16 +41,20 @@ def _jacobian(y: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
                         for j in range(y.shape[1])], dim=1)
 
 
-@pytest.mark.parametrize("name", ["baxter", "talos"])
-def test_implicit_gradient_matches_central_differences_of_re_solves(name):
+@pytest.mark.parametrize("name,own_base", [("baxter", False), ("talos", False), ("talos", True)],
+                         ids=["baxter", "talos", "talos-initial_base_pose"])
+def test_implicit_gradient_matches_central_differences_of_re_solves(name, own_base):
     """Acceptance: relative error < 1e-4 against central differences of re-solves warm-started from
     the same joints (the redundant trees' null-space choice assumed, as for the Panda), the base's
     pose included for Talos: its gradient holds the warm start's base, which the solve lays onto
-    the targets (seeding.align_base), through the null space."""
+    the targets (seeding.align_base), through the null space; or, with initial_base_pose, the
+    user's base, which does not move with the targets."""
     r = robot(name)
     q_ref, base_ref, T = _reachable(r, 2, seed=5)
     X = lie.matrix_to_pose7(T).requires_grad_(True)  # (B, F, 7)
     kw = dict(initial_q=q_ref, seeds_per_target=1, **TIGHT)
+    if own_base:
+        kw["initial_base_pose"] = base_ref
     res = batchik.solve(r, X, differentiable=True, **kw)
     assert bool(res.success.all())
     assert res.q.requires_grad
@@ -153,3 +157,27 @@ def test_fixed_base_tree_seed_gradient_and_input_checks():
     with pytest.raises(batchik.InputTypeError, match="differentiable"):
         batchik.solve(r, T, differentiable="yes")
     assert np.isfinite(g.numpy()).all()
+
+
+def test_initial_base_pose_gradient_is_the_null_space_motion_of_the_base_seed():
+    """Warm-started from (q0, base0) on the solution, d (q*, base*) / d base0 matches central
+    differences of re-solves: the seed's base motion projected on the self-motions of the frames."""
+    r = robot("talos")
+    q_ref, base_ref, T = _reachable(r, 2, seed=15)
+    B0 = base_ref.clone().requires_grad_(True)
+    kw = dict(initial_q=q_ref, seeds_per_target=1, **TIGHT)
+    res = batchik.solve(r, T, initial_base_pose=B0, differentiable=True, **kw)
+    assert bool(res.success.all())
+    G = _jacobian(_outputs(res), B0)  # (2, dof + 7, 7)
+    h = 1e-6
+    fd = torch.zeros_like(G)
+    with torch.no_grad():
+        for k in range(7):  # position, then the quaternion (normalised by the solve)
+            d = torch.zeros_like(base_ref)
+            d[:, k] = h
+            plus = batchik.solve(r, T, initial_base_pose=base_ref + d, **kw)
+            minus = batchik.solve(r, T, initial_base_pose=base_ref - d, **kw)
+            fd[:, :, k] = (_outputs(plus) - _outputs(minus)) / (2 * h)
+    rel = (G - fd).flatten(1).norm(dim=1) / fd.flatten(1).norm(dim=1)
+    assert float(rel.max()) < 1e-4, rel
+    assert float(G.abs().max()) > 1e-2  # a real null-space motion of the base

@@ -199,8 +199,8 @@ def test_bad_whole_body_input_names_the_argument():
         batchik.solve(talos, torch.as_tensor(T), frame_options={"hand": {}})
     with pytest.raises(InputError, match="self_collision: not supported yet"):
         batchik.solve(talos, torch.as_tensor(T), self_collision=True)
-    with pytest.raises(InputError, match="robot: solve_path takes a robot of one end frame"):
-        batchik.solve_path(talos, torch.as_tensor(T))
+    with pytest.raises(InputError, match="self_collision: not supported yet"):
+        batchik.solve_path(talos, torch.as_tensor(T[None]), self_collision=True)
     with pytest.raises(InputError, match="base: a floating base is the URDF's root link"):
         batchik.load_robot("talos", base="torso_2_link", floating_base=True)
     with pytest.raises(InputError, match="ee: frames listed twice"):
@@ -214,3 +214,18 @@ def test_cli_whole_body_errors_are_one_line(tmp_path, capsys):
     code = cli.main(["solve", "--robot", "talos", "--targets", str(tmp_path / "T.npy"), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "targets: expected 4 frames" in err[0]
+
+
+def test_one_frame_on_a_floating_base_keeps_the_single_frame_shapes():
+    robot = batchik.load_robot("talos", ee="gripper_left_base_link", floating_base=True)
+    assert not robot.frame_dim and robot.dof == 9
+    gen = torch.Generator().manual_seed(0)
+    base = torch.tensor([0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0]).expand(6, 7)
+    T = robot.fk(robot.sample(6, generator=gen), base)
+    assert T.shape == (6, 4, 4)
+    res = batchik.solve(robot, T, generator=0)
+    assert res.pos_err.shape == (6,) and res.base_pose.shape == (6, 7) and bool(res.success.all())
+    q_ref = res.q.double().numpy()
+    pe, re = ref.reference_errors(str(robot.urdf_path), True, robot.frames, robot.joint_names, q_ref,
+                                  res.base_pose.double().numpy(), T.double().numpy()[:, None])
+    assert (pe <= POS_TOL).all() and (re <= ROT_TOL).all()

@@ -44,11 +44,14 @@ base has only ``q``) and the stacked residual of every frame (``batchik.tasks.Fr
   ``kinematics.base_pose7`` (position, rotation vector -> quaternion, ``qw >= 0``); its value is
   unchanged. Minimum norm is measured in ``x``: metres and radians of the base's coordinates and
   the joints' radians (metres) alike.
-* User seeds with a floating base: the base's part of a seed is not the user's but the pose that
-  lays the seed's frames onto the targets (``seeding.align_base``), a function of the targets
-  and of the seed's joints. For a target whose ``q`` descends from a user seed the gradient
-  includes that dependence through the null space, ``N d x_seed`` (``N = I - P dr/dx``): exactly
-  the first-order change of a re-solve warm-started from the same joints. Drawn seeds' bases
+* User seeds with a floating base: without ``initial_base_pose`` the base's part of a seed is
+  the pose that lays the seed's frames onto the targets (``seeding.align_base``), a function of
+  the targets and of the seed's joints. For a target whose ``q`` descends from a user seed the
+  gradient includes that dependence through the null space, ``N d x_seed`` (``N = I - P dr/dx``):
+  exactly the first-order change of a re-solve warm-started from the same joints. With
+  ``initial_base_pose`` the seed's base is the user's and does not follow the targets; the
+  gradient with respect to ``initial_base_pose`` (through ``kinematics.base_coordinates``) is that
+  null-space part, as for ``initial_q``. Drawn seeds' bases
   also follow the targets, but a solution far from its seed does not follow its seed to first
   order; those targets get the minimum-norm gradient alone, as for a fixed base.
 
@@ -141,6 +144,7 @@ def attach_gradients(
     task: FrameTask | FramesTask,
     initial_q: torch.Tensor | None = None,
     from_seed: torch.Tensor | None = None,
+    initial_base: torch.Tensor | None = None,
 ) -> IKResult:
     """``result`` with ``q`` carrying the implicit gradients (see the module docstring).
 
@@ -151,7 +155,9 @@ def attach_gradients(
     (its kind and parameters); ``initial_q`` the user's seeds ``(B, dof)`` / ``(B, K, dof)`` (the
     joints only) with their graph, or None; ``from_seed (B, S)`` bool, which seed slots' solutions
     descend from their own seed (``LMOutput.from_seed``; None: none is known to, so ``initial_q``
-    gets zero gradient).
+    gets zero gradient); ``initial_base`` the base coordinates ``(B, 6)`` / ``(B, K, 6)`` of the
+    user's seeds (``solve(initial_base_pose=)``, with its graph) for a floating base, or None: the
+    seeds' bases were laid onto the targets (``seeding.align_base``).
     """
     poses = as_poses(targets, dtype=torch.float64, device=robot.device)  # differentiable in targets
     if isinstance(task, FramesTask):
@@ -177,8 +183,12 @@ def attach_gradients(
             from_user = torch.zeros_like(from_user)
         else:  # ...and still hold what descends from them (no restart, no spare result)
             from_user &= from_seed.to(seeds.device).gather(1, k[:, None])[:, 0]
-        seed = seeds[torch.arange(B, device=seeds.device), k.clamp_max(K - 1)].to(torch.float64)  # (B, dof)
-        if robot.base_coordinates:  # the base placed as the solve placed it, now with the graph
+        rows, slot = torch.arange(B, device=seeds.device), k.clamp_max(K - 1)
+        seed = seeds[rows, slot].to(torch.float64)  # (B, dof)
+        if robot.base_coordinates and initial_base is not None:  # the user's own base
+            base = initial_base if initial_base.ndim == 3 else initial_base[:, None].expand(B, K, 6)
+            seed = torch.cat([base[rows, slot].to(torch.float64), seed], dim=1)
+        elif robot.base_coordinates:  # the base placed as the solve placed it, now with the graph
             from .seeding import align_base
 
             seed = align_base(_in_float64(robot), torch.cat([seed.new_zeros(B, 6), seed], dim=1), graph_task)
