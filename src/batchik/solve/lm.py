@@ -38,7 +38,7 @@ import torch
 
 from ..kinematics import end_frame, segment_frames, wrap_base_rotation
 from ..robots import Robot
-from ..tasks import FrameTask, FramesTask, evaluate_frame_task, held_step
+from ..tasks import FrameTask, evaluate_frame_task, held_step
 from ..tasks.collision import CollisionTask, collision_score
 from .config import CONVERGE_MARGIN, SolveConfig
 from .seeding import align_base, random_seeds
@@ -224,9 +224,6 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
     # frame task and the spheres can disagree where the meshes are clear: a problem that stalls with
     # its spheres in contact finishes on the frame task alone, and the meshes decide (``verify``).
     use = torch.ones(n0, dtype=torch.bool, device=device)
-    # Several frames of a tree: the step solved frame by frame (the rows of one frame touch its own
-    # limb's columns and the shared base and trunk only).
-    blocks = task.block_structure(robot) if isinstance(task, FramesTask) and collision is None else None
     m_frame = e.shape[1] - (0 if collision is None else collision.residual_rows)
 
     def fresh(targets: FrameTask, ctargets: CollisionTask | None):
@@ -334,7 +331,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         damping = lam * cost + min_damping  # vanishes with the error: Gauss-Newton near a solution
         # Joints on a limit that the step would push out are held (their columns dropped), so the
         # others still move instead of the projected step stalling.
-        dq = held_step(J, e, damping, q, lo, hi, blocks=blocks)
+        dq = held_step(J, e, damping, q, lo, hi)
         big = dq.abs().amax(-1, keepdim=True)
         dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
         q_t = torch.minimum(torch.maximum(q + dq, lo), hi)

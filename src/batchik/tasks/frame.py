@@ -99,7 +99,6 @@ class FrameTask:
     rot_weight: float = 1.0
 
     kind: ClassVar[str] = ""
-    residual_rows: ClassVar[int] = 0  # rows of the kind's residual
     _row_fields: ClassVar[tuple[str, ...]] = ("R", "p")
 
     # ----- what the solvers use --------------------------------------------------------------
@@ -212,7 +211,6 @@ class PoseTask(FrameTask):
     """The full pose: ``e = W log6(T_target^-1 T)`` ``[v; w]``, ``J = W Jlog6 J_local``."""
 
     kind: ClassVar[str] = "pose"
-    residual_rows: ClassVar[int] = 6
 
     def evaluate(self, R, p, J=None):
         Rdt = self.R.transpose(1, 2)
@@ -258,7 +256,6 @@ class PositionTask(FrameTask):
 
     rot_weight: float = 0.0
     kind: ClassVar[str] = "position"
-    residual_rows: ClassVar[int] = 3
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rot_weight", 0.0)
@@ -297,7 +294,6 @@ class FreeAxisTask(FrameTask):
 
     axis: int = 2
     kind: ClassVar[str] = "free_axis"
-    residual_rows: ClassVar[int] = 5
 
     def evaluate(self, R, p, J=None):
         k = self.axis
@@ -387,7 +383,6 @@ class BoundsTask(FrameTask):
     rot_lo: torch.Tensor | None = None
     rot_hi: torch.Tensor | None = None
     kind: ClassVar[str] = "bounds"
-    residual_rows: ClassVar[int] = 6
     _row_fields: ClassVar[tuple[str, ...]] = ("R", "p", "pos_lo", "pos_hi", "rot_lo", "rot_hi")
 
     def evaluate(self, R, p, J=None):

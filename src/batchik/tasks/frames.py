@@ -23,7 +23,6 @@ import numpy as np
 import torch
 
 from .frame import Evaluation, FrameTask, tolerance_score
-from .linalg import BlockStructure
 
 __all__ = ["FramesTask", "frames_task"]
 
@@ -178,29 +177,6 @@ class FramesTask:
             "rot_scale": list(self.rot_scale),
             "masked": self.mask is not None,
         }
-
-    def block_structure(self, robot) -> BlockStructure | None:
-        """The :class:`~batchik.tasks.linalg.BlockStructure` of this task's Jacobian on ``robot``
-        (its ``solver_robot``): each frame's rows, its private columns, the columns several frames
-        share; ``None`` when it would not pay (one frame, or shared columns as many as the rows)."""
-        columns = [set(c.tolist()) for _, c, _ in robot.frame_columns]
-        if len(columns) < 2:
-            return None
-        count: dict[int, int] = {}
-        for cols in columns:
-            for c in cols:
-                count[c] = count.get(c, 0) + 1
-        shared = sorted(c for c, k in count.items() if k > 1)
-        sizes = [t.residual_rows for t in self.tasks]
-        if len(shared) >= sum(sizes) or max(sizes) > 6:
-            return None
-        device = robot.device
-        rows, start = [], 0
-        for m in sizes:
-            rows.append(slice(start, start + m))
-            start += m
-        private = tuple(torch.tensor(sorted(c - set(shared)), dtype=torch.long, device=device) for c in columns)
-        return BlockStructure(tuple(rows), private, torch.tensor(shared, dtype=torch.long, device=device))
 
     @property
     def targets(self) -> tuple[torch.Tensor, torch.Tensor]:

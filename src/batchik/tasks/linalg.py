@@ -8,12 +8,9 @@ float64, and is plain torch (differentiable where that means anything).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
-__all__ = ["spd_solve", "damped_step", "pseudo_inverse", "null_space_projector", "held_joints", "held_step",
-           "BlockStructure"]
+__all__ = ["spd_solve", "damped_step", "pseudo_inverse", "null_space_projector", "held_joints", "held_step"]
 
 
 _UNROLLED_MAX = 16  # up to this size the unrolled Cholesky is faster (several frames stack 12-24 rows)
@@ -77,59 +74,14 @@ def _damped_normal(J: torch.Tensor, damping: torch.Tensor) -> tuple[torch.Tensor
     return A, n >= m
 
 
-@dataclass(frozen=True, eq=False)
-class BlockStructure:
-    """Where a Jacobian's non-zeros lie when it stacks the tasks of several frames of a tree: row
-    block ``k`` (``rows[k]``, a slice) has non-zero columns only in ``private[k]`` (columns no
-    other block touches) and ``shared`` (the base and trunk: columns of several blocks). Long
-    tensors on the Jacobian's device."""
-
-    rows: tuple[slice, ...]
-    private: tuple[torch.Tensor, ...]
-    shared: torch.Tensor
-
-
-def structured_damped_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor, blocks: BlockStructure):
-    """:func:`damped_step` for a Jacobian of :class:`BlockStructure`: ``J J^T + d I = D + S S^T``
-    with ``D`` block diagonal (each block's private columns) and ``S`` the shared columns, solved by
-    Woodbury's identity, ``(D + S S^T)^-1 = D^-1 - D^-1 S (I + S^T D^-1 S)^-1 S^T D^-1``: a few
-    small Cholesky factorisations (6 x 6 per frame, s x s shared) instead of one of every row."""
-    S = J[:, :, blocks.shared]  # (N, m, s)
-    s = S.shape[-1]
-    Ze, ZS = [], []
-    for rows, cols in zip(blocks.rows, blocks.private):
-        P = J[:, rows][:, :, cols]
-        D = P @ P.transpose(1, 2)
-        D.diagonal(dim1=1, dim2=2).add_(damping[:, None])
-        Z = spd_solve(D, torch.cat([e[:, rows, None], S[:, rows]], dim=-1))  # (N, m_k, 1 + s)
-        Ze.append(Z[..., 0])
-        ZS.append(Z[..., 1:])
-    if s:
-        C = torch.eye(s, dtype=J.dtype, device=J.device).expand(J.shape[0], s, s).clone()
-        r = e.new_zeros(e.shape[0], s)
-        for rows, ze, zs in zip(blocks.rows, Ze, ZS):
-            St = S[:, rows].transpose(1, 2)
-            C = C + St @ zs
-            r = r + (St @ ze[..., None])[..., 0]
-        w = spd_solve(C, r)
-        y = torch.cat([ze - (zs @ w[..., None])[..., 0] for ze, zs in zip(Ze, ZS)], dim=1)
-    else:
-        y = torch.cat(Ze, dim=1)
-    return -(J.transpose(1, 2) @ y[..., None])[..., 0]
-
-
-def damped_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor,
-                blocks: BlockStructure | None = None) -> torch.Tensor:
+def damped_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor) -> torch.Tensor:
     """The Levenberg step ``dq (N, n)`` minimising ``|e + J dq|^2 + damping |dq|^2``.
 
     ``J (N, m, n)``, ``e (N, m)``, ``damping (N,)`` [units of ``J^2``]. Equal to
     ``-pseudo_inverse(J, damping) @ e``, without forming the inverse; solves an ``min(m, n)``-sized
     system. A residual too large for the dtype gives a non-finite step: callers reject a trial
-    whose error is not lower, which a NaN never is. With ``blocks`` (the frames of a tree, see
-    :class:`BlockStructure`) the same step is solved block by block.
+    whose error is not lower, which a NaN never is.
     """
-    if blocks is not None:
-        return structured_damped_step(J, e, damping, blocks)
     A, row_form = _damped_normal(J, damping)
     Jt = J.transpose(1, 2)
     if row_form:
@@ -216,7 +168,6 @@ def held_step(
     lower: torch.Tensor,
     upper: torch.Tensor,
     rounds: int = 1,
-    blocks: BlockStructure | None = None,
 ) -> torch.Tensor:
     """:func:`damped_step` with the joints on a limit that it would push outwards held.
 
@@ -225,14 +176,14 @@ def held_step(
     joints; the polish uses ``n`` of them for the exact active set, the batched LM one). Held joints
     get a zero step. Shapes as in :func:`damped_step`, ``q (N, n)``, limits ``(n,)``.
     """
-    dq = damped_step(J, e, damping, blocks)
+    dq = damped_step(J, e, damping)
     held = held_joints(q, lower, upper, dq)
     for r in range(rounds):
         rows = torch.nonzero(held.any(-1))[:, 0]
         if rows.numel() == 0:
             break
         free = ~held[rows]
-        dq[rows] = damped_step(J[rows] * free.to(J.dtype)[:, None, :], e[rows], damping[rows], blocks)
+        dq[rows] = damped_step(J[rows] * free.to(J.dtype)[:, None, :], e[rows], damping[rows])
         if r + 1 == rounds:
             break
         more = held_joints(q[rows], lower, upper, dq[rows]) & free
