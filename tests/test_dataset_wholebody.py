@@ -50,11 +50,8 @@ def _reference(robot, table, position_only=False):
     q = column_numpy(table, "q")
     base = column_numpy(table, "base_pose") if robot.floating else None
     T = pose7_to_matrix(torch.from_numpy(column_numpy(table, "target"))).numpy()
-    u = str(robot.urdf_path)
-    pe, re = ref.reference_errors(u, robot.floating, robot.frames, robot.joint_names, q, base, T)
-    ok = (pe <= POS_TOL).all(1) & ref.within_limits(u, robot.floating, robot.joint_names, q)
-    if not position_only:
-        ok &= (re <= ROT_TOL).all(1)
+    ok, pe, re = ref.reference_success(str(robot.urdf_path), robot.floating, robot.frames, robot.joint_names, q, base,
+                                       T, POS_TOL, None if position_only else ROT_TOL)
     return pe, re, ok
 
 

@@ -30,12 +30,8 @@ def _targets(robot, n: int, seed: int):
 
 def _reference_success(robot, q, base_pose, targets, position_only=False):
     """Success by the independent model: every frame within tolerance, inside the limits."""
-    u = str(robot.urdf_path)
-    pe, re = ref.reference_errors(u, robot.floating, robot.frames, robot.joint_names, q, base_pose, targets)
-    ok = (pe <= POS_TOL).all(1) & ref.within_limits(u, robot.floating, robot.joint_names, q)
-    if not position_only:
-        ok &= (re <= ROT_TOL).all(1)
-    return ok, pe, re
+    return ref.reference_success(str(robot.urdf_path), robot.floating, robot.frames, robot.joint_names, q, base_pose,
+                                 targets, POS_TOL, None if position_only else ROT_TOL)
 
 
 # ----- robots over trees ----------------------------------------------------------------------

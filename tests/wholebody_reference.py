@@ -61,6 +61,7 @@ __all__ = [
     "frame_jacobians",
     "reference_errors",
     "within_limits",
+    "reference_success",
     "reachable_targets",
 ]
 
@@ -287,6 +288,18 @@ def within_limits(urdf_path, floating: bool, joint_names: Sequence[str], q: np.n
     lo, hi, cont = _limits(model, joint_names)
     inside = ((q >= lo) & (q <= hi)) | cont
     return inside.all(axis=1)
+
+
+def reference_success(urdf_path, floating: bool, frames: Sequence[str], joint_names: Sequence[str],
+                      q: np.ndarray, base_pose: np.ndarray | None, targets: np.ndarray, pos_tol: float = 1e-5,
+                      rot_tol: float | None = 1e-4):
+    """``(ok (N,), pos_err (N, F), rot_err (N, F))``: every frame within ``pos_tol`` [m] and
+    ``rot_tol`` [rad] (``None``: position only) and every named joint inside its limits."""
+    pe, re = reference_errors(urdf_path, floating, frames, joint_names, q, base_pose, targets)
+    ok = (pe <= pos_tol).all(1) & within_limits(urdf_path, floating, joint_names, q)
+    if rot_tol is not None:
+        ok &= (re <= rot_tol).all(1)
+    return ok, pe, re
 
 
 def reachable_targets(urdf_path, floating: bool, frames: Sequence[str], joint_names: Sequence[str],
