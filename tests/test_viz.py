@@ -321,7 +321,7 @@ def test_whole_body_bad_input_names_base_pose_targets_and_success(humanoid_viewe
         viz.view(r, q)
     with pytest.raises(batchik.InputError, match="base_path"):
         v.animate(q)
-    with pytest.raises(batchik.InputError, match="base_pose: 3 poses for 2"):
+    with pytest.raises(batchik.InputError, match="base_pose: batch shape \\(3,\\) does not broadcast to \\(2,\\)"):
         v.show(q, base_pose=torch.tensor([[0.0, 0, 1, 0, 0, 0, 1]]).repeat(3, 1))
     with pytest.raises(batchik.InputError, match="base_pose: .* fixed base"):
         talos_viewer.show(talos_viewer.robot.neutral(), base_pose=[0, 0, 0, 0, 0, 0, 1])

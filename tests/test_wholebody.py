@@ -239,3 +239,22 @@ def test_a_long_rotation_vector_is_wrapped_to_the_same_rotation():
     np.testing.assert_allclose(R1.numpy(), R0.numpy(), atol=1e-12)
     short = x[:, 3:6].norm(dim=-1) <= np.pi
     assert torch.equal(y[short], x[short])
+
+
+def test_frame_options_and_masks_of_the_wrong_kind_are_named():
+    robot = _robot("baxter")
+    _, _, T = _targets(robot, 3, seed=1)
+    T = torch.as_tensor(T)
+    for options, match in (({"left_gripper": {"rot_weight": -1.0}}, r"frame_options\['left_gripper'\]\['rot_weight'\]"),
+                           ({"left_gripper": {"pos_tol": 0.0}}, r"frame_options\['left_gripper'\]\['pos_tol'\]"),
+                           ({"left_gripper": {"pos_weight": "x"}}, r"frame_options\['left_gripper'\]\['pos_weight'\]")):
+        with pytest.raises((InputError, batchik.errors.InputTypeError), match=match):
+            batchik.solve(robot, T, frame_options=options)
+    with pytest.raises(batchik.errors.InputTypeError, match="frame_mask: expected a bool array"):
+        batchik.solve(robot, T, frame_mask=[[True], [True, False], []])
+    with pytest.raises(InputError, match=r"initial_q: expected shape \(3, 14\)"):
+        batchik.solve(robot, T, initial_q=torch.zeros(2, 14))
+    talos = _robot("talos")
+    _, _, Tt = _targets(talos, 1, seed=2)
+    res = batchik.solve(talos, torch.as_tensor(Tt[0]), initial_q=list(talos.neutral().tolist()), generator=0)
+    assert res.q.shape == (1, talos.dof)  # one target (F, 4, 4) with a list as its seed

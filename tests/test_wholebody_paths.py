@@ -239,8 +239,8 @@ def test_bad_whole_body_path_input_is_named():
         paths.solve_path(talos, wp[:, :, :3])
     with pytest.raises(InputError, match="base_start: goes with q_start"):
         paths.solve_path(talos, wp, base_start=bp0)
-    with pytest.raises(InputError, match="base_start: expected 2 poses"):
-        paths.solve_path(talos, wp, q_start=q0, base_start=bp0[:1])
+    with pytest.raises(InputError, match="base_start: batch shape \\(3,\\) does not broadcast to \\(2,\\)"):
+        paths.solve_path(talos, wp, q_start=q0, base_start=torch.cat([bp0, bp0[:1]]))
     with pytest.raises(InputError, match="base_start: baxter has a fixed base"):
         paths.solve_path(baxter, baxter.fk(baxter.neutral())[None, None].double(), q_start=baxter.neutral()[None],
                          base_start=bp0[:1])

@@ -33,6 +33,7 @@ __all__ = [
     "check_robot_name",
     "check_poses",
     "check_q",
+    "check_base_pose",
 ]
 
 # The range torch.Generator.manual_seed accepts (a 64-bit seed, signed or unsigned).
@@ -225,6 +226,25 @@ def check_poses(
         if 0 in shape[:n]:
             raise InputError(f"{name}: empty batch, shape {shape}; pass at least one pose", argument=name)
     return as_poses(targets, name=name, dtype=dtype, device=device, rot_tol=rot_tol)
+
+
+def check_base_pose(name: str, value: object, robot, batch: tuple[int, ...]) -> torch.Tensor:
+    """A floating base's pose ``value`` (``(..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` or ``(..., 4, 4)``,
+    in the world; see :func:`check_poses`) as float64 ``(*batch, 4, 4)`` on the robot's device, a
+    single pose or any shape that broadcasts to ``batch`` accepted (a tensor keeps its graph).
+    Refused for a robot of fixed base, and for a solver robot (``robot.solver_robot``), whose
+    variables hold the base already."""
+    if robot.base_coordinates:
+        raise InputError(f"{name}: {robot.name}'s solver robot carries its base in its variables (its first six); "
+                         "pass the robot you loaded", argument=name)
+    if not robot.floating:
+        raise InputError(f"{name}: {robot.name} has a fixed base (load it with floating_base=True)", argument=name)
+    T = check_poses(name, value, dims=None, device=robot.device)
+    try:
+        return T.expand(*batch, 4, 4)
+    except RuntimeError:
+        raise InputError(f"{name}: batch shape {tuple(T.shape[:-2])} does not broadcast to {tuple(batch)}",
+                         argument=name) from None
 
 
 def check_q(name: str, q: object, robot) -> torch.Tensor:

@@ -80,8 +80,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="end frame (link name), or several: a whole-body robot whose targets are (B, F, 4, 4) "
                         "or (B, F, 7) in this order; default: the robot's")
         sp.add_argument("--base", default=None, help="root link of the chain; default: the robot's")
-        sp.add_argument("--floating-base", action="store_true", default=None,
-                        help="the root link floats in the world (its pose is solved too; targets in the world frame)")
+        sp.add_argument("--floating-base", action=argparse.BooleanOptionalAction, default=None,
+                        help="the root link floats in the world (its pose is solved too; targets in the world "
+                        "frame); default: the robot's (talos and g1 float)")
         sp.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
         sp.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
         sp.add_argument("--lock", action="append", default=None, metavar="NAME=VALUE",

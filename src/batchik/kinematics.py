@@ -114,6 +114,7 @@ class FrameJacobians(NamedTuple):
     blocks: list
     columns: list
     n: int
+    runs: tuple = ()
 
     def dense(self) -> torch.Tensor:
         """``(N, F, 6, n)``."""
@@ -123,17 +124,12 @@ class FrameJacobians(NamedTuple):
             J[:, f, :, c] = b
         return J
 
-    @staticmethod
-    def place(out: torch.Tensor, rows: slice, block: torch.Tensor, columns: torch.Tensor) -> None:
-        """``out[:, rows][..., columns] = block``, as slice copies over the runs of consecutive
-        ``columns`` (a frame's variables are a few runs: base, trunk, limb), much cheaper than an
+    def place(self, out: torch.Tensor, rows: slice, block: torch.Tensor, f: int) -> None:
+        """``out[:, rows][..., columns[f]] = block``, as slice copies over frame ``f``'s runs of
+        consecutive columns (``Robot.frame_column_runs``: base, trunk, limb), much cheaper than an
         indexed assignment."""
-        cols = columns.tolist() if columns.device.type == "cpu" else columns.cpu().tolist()
-        start = 0
-        for k in range(1, len(cols) + 1):
-            if k == len(cols) or cols[k] != cols[k - 1] + 1:
-                out[:, rows, cols[start] : cols[k - 1] + 1] = block[..., start:k]
-                start = k
+        for first, end, offset in self.runs[f]:
+            out[:, rows, first:end] = block[..., offset : offset + end - first]
 
 
 def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True, compact: bool = False):
@@ -227,7 +223,7 @@ def _compact_jacobians(robot: Robot, x, p, z, o, pb, w) -> FrameJacobians:
             J = torch.cat([J_base, J], dim=-1)
         blocks.append(J)
         columns.append(variables)
-    return FrameJacobians(blocks, columns, x.shape[-1])
+    return FrameJacobians(blocks, columns, x.shape[-1], robot.frame_column_runs)
 
 
 def base_coordinates(base_pose: torch.Tensor) -> torch.Tensor:
@@ -240,15 +236,17 @@ def base_coordinates(base_pose: torch.Tensor) -> torch.Tensor:
 
 def wrap_base_rotation(x: torch.Tensor) -> torch.Tensor:
     """``x (N, 6 + dof)`` of a floating base's solver robot with every rotation vector longer than
-    pi replaced by the same rotation's shorter one, ``w (1 - 2 pi / |w|)``: the chart's Jacobian
-    ``J_l(w)`` is singular at ``|w| = 2 pi``, which LM steps would otherwise creep towards."""
+    pi replaced by the same rotation's one of angle in ``[-pi, pi]`` along the same axis (whole turns
+    taken off): the chart's Jacobian ``J_l(w)`` is singular at ``|w| = 2 pi``, which steps would
+    otherwise creep towards."""
     w = x[:, 3:6]
     angle = w.norm(dim=-1, keepdim=True)
     long = angle > math.pi
     if not bool(long.any()):
         return x
     x = x.clone()
-    x[:, 3:6] = torch.where(long, w * (1 - 2 * math.pi / angle.clamp_min(1e-12)), w)
+    turned = torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+    x[:, 3:6] = torch.where(long, w * (turned / angle.clamp_min(1e-12)), w)
     return x
 
 
@@ -261,24 +259,13 @@ def base_pose7(coords: torch.Tensor) -> torch.Tensor:
 def _variables(robot: Robot, q: object, base_pose: object) -> tuple[Robot, torch.Tensor]:
     """The solver robot and its variables ``(..., n)`` for the user's ``q (..., dof)`` and base pose."""
     q = check_q(robot, q)
-    if robot.base_coordinates or not robot.floating:
-        if base_pose is not None:
-            raise InputError(f"base_pose: {robot.name} has a fixed base (load it with floating_base=True)",
-                             argument="base_pose")
-        return robot, q
-    from .checks import check_poses
-
     batch = q.shape[:-1]
-    if base_pose is None:
-        coords = q.new_zeros(*batch, 6)
+    if base_pose is not None:
+        coords = base_coordinates(checks.check_base_pose("base_pose", base_pose, robot, batch)).to(q.dtype)
+    elif robot.base_coordinates or not robot.floating:
+        return robot, q
     else:
-        T = check_poses("base_pose", base_pose, dims=None, device=robot.device, dtype=robot.dtype)
-        coords = base_coordinates(T)
-        try:
-            coords = coords.expand(*batch, 6)
-        except RuntimeError:
-            raise InputError(f"base_pose: batch shape {tuple(coords.shape[:-1])} does not match q's {tuple(batch)}",
-                             argument="base_pose") from None
+        coords = q.new_zeros(*batch, 6)
     return robot.solver_robot, torch.cat([coords, q], dim=-1)
 
 

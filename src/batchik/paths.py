@@ -48,7 +48,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .checks import check_int, check_number, check_poses
+from .checks import check_base_pose, check_int, check_number, check_poses
 from .collision.world import World
 from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
@@ -286,15 +286,10 @@ def _check_base_start(robot: Robot, base_start: object, K: int, q_start) -> torc
     """``(K, 7)`` float64 start poses of a floating base (``qw >= 0``), or None."""
     if base_start is None:
         return None
-    if not robot.floating:
-        raise InputError(f"base_start: {robot.name} has a fixed base (load it with floating_base=True)",
-                         argument="base_start")
-    if q_start is None:
+    if q_start is None and robot.floating:
         raise InputError("base_start: goes with q_start (the joints the base starts with)", argument="base_start")
-    T = check_poses("base_start", base_start.detach() if isinstance(base_start, torch.Tensor) else base_start,
-                    dims=("K",), device=robot.device)
-    if T.shape[0] != K:
-        raise InputError(f"base_start: expected {K} poses (one per path), got {T.shape[0]}", argument="base_start")
+    T = check_base_pose("base_start", base_start.detach() if isinstance(base_start, torch.Tensor) else base_start,
+                        robot, (K,))
     return base_pose7(base_coordinates(T))
 
 
@@ -494,7 +489,7 @@ def solve_path(
             _, ans = solve_rows(None, poses64[:, w], cfg.solve)
         else:
             init, init_b = prev_q, prev_b
-            if P is not None:
+            if P is not None and (prev_b is not None or not robot.floating):  # a base to step from
                 init, init_b = _posture_steps(robot, prev_q, prev_b, make_task(poses[:, w]), P, cfg)
                 if coll is not None:  # steps into contact: start from the previous (clear) solution
                     with torch.no_grad():

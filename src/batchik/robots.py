@@ -117,14 +117,15 @@ class ChainConstants:
 
 @dataclass(frozen=True, eq=False)
 class Robot:
-    """One serial chain of a URDF, from ``base`` to ``ee``, with its joint limits.
+    """A URDF's joints from ``base`` to one end frame ``ee`` (a serial chain) or to several
+    (``frames``: a tree, a shared trunk once), with its joint limits; the base fixed or floating.
 
     Attributes:
         name: bundled name, or the description file's stem (``"chain"`` for a pytorch-kinematics chain).
         urdf_path: the description file, URDF, xacro or MJCF (``None`` when built from a string or a chain).
         urdf_xml: the URDF text (the oracle builds its Pinocchio model from it).
         base: root link of the chain; poses are expressed in this frame.
-        ee: end frame (a link name).
+        ee: end frame (a link name); the first of ``frames`` for a tree.
         joint_names: ``(dof,)`` the variables, the order of ``q``: the chain's movable joints that
             are neither locked nor mimic followers, and the leaders of followers (a leader off the
             chain sits where its first follower is), in path order.
@@ -155,6 +156,14 @@ class Robot:
         dtype, device: of every tensor above; ``robot.to(...)`` makes a copy elsewhere.
         source: the float64 CPU originals ``to()`` converts from, so that no conversion loses
             precision (a float32 robot turned float64 equals one loaded as float64).
+        frames: ``(F,)`` the end frames (link names): ``(ee,)`` for one; the paths base -> frame make a
+            tree (``constants.parents``), every frame in one pass (``kinematics.frame_states``).
+        frame_dim: the robot was loaded with a list of frames: targets, poses, Jacobians and errors
+            have an ``F`` dimension (also for a list of one).
+        floating: the root link floats in the world (Pinocchio's free flyer): targets and poses are
+            in the world frame, ``solver_robot`` adds the base's six coordinates.
+        base_coordinates: this is a floating robot's ``solver_robot``: its first six variables are
+            the base's position [m] and rotation vector [rad] (:data:`BASE_COORDINATES`).
     """
 
     name: str
@@ -222,7 +231,8 @@ class Robot:
             upper64=(math.inf,) * 6 + self.upper64,
             velocity_limits=torch.cat([inf, self.velocity_limits]),
             base_coordinates=True,
-            source=None,
+            # to() converts from the float64 originals: the loaded robot's own view of them
+            source=None if self.source is None else self.source.solver_robot,
         )
 
     @functools.cached_property
@@ -230,7 +240,8 @@ class Robot:
         """Per end frame, what its Jacobian's non-zero columns are: ``(chain, variables, fold)``,
         the chain joints that move it ``(k,)``, the variables that drive those ``(v,)`` (a floating
         base's six first) and ``fold (k, v)``, the slice of ``chain_map`` between them (``None``
-        when they are the same joints). Long tensors on the robot's device."""
+        when they are the same joints). Long tensors on the robot's device (the runs of consecutive
+        variables as Python ranges: :attr:`frame_column_runs`)."""
         out = []
         nb = 6 if self.base_coordinates else 0
         cmap = self.chain_map.cpu()
@@ -243,6 +254,21 @@ class Robot:
                 used, fold = chain, None
             variables = torch.cat([torch.arange(nb), used + nb])
             out.append((chain.to(self.device), variables.to(self.device), fold))
+        return tuple(out)
+
+    @functools.cached_property
+    def frame_column_runs(self) -> tuple[tuple[tuple[int, int, int], ...], ...]:
+        """Per end frame, its Jacobian's non-zero columns (:attr:`frame_columns`) as runs of
+        consecutive variables ``(first, end, offset)``: variables ``first:end`` are the frame's
+        compact columns ``offset:offset + end - first`` (a base, a trunk, a limb: a few runs)."""
+        out = []
+        for _, variables, _ in self.frame_columns:
+            cols, runs, start = variables.cpu().tolist(), [], 0
+            for k in range(1, len(cols) + 1):
+                if k == len(cols) or cols[k] != cols[k - 1] + 1:
+                    runs.append((cols[start], cols[k - 1] + 1, start))
+                    start = k
+            out.append(tuple(runs))
         return tuple(out)
 
     @property

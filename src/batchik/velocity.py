@@ -39,9 +39,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .checks import check_bool, check_int, check_number, check_poses
+from .checks import check_base_pose, check_bool, check_int, check_number, check_poses
 from .errors import InputError
-from .kinematics import base_coordinates, base_pose7, check_q
+from .kinematics import base_coordinates, base_pose7, check_q, wrap_base_rotation
 from .robots import Robot, joint_difference
 from .tasks import PoseTask, evaluate_frame_task, frames_task, held_joints, null_space_projector, pseudo_inverse
 
@@ -83,20 +83,13 @@ def _variables(robot: Robot, q: torch.Tensor, base_pose: object, batch: torch.Si
     """The solver's variables ``x (N, n)`` for ``q (..., dof)`` of the flattened ``batch``: ``q`` itself,
     or for a floating base its coordinates at ``base_pose`` (default: the identity) in front."""
     qf = q.reshape(-1, robot.dof).detach()
+    if base_pose is not None:
+        T = check_base_pose("base_pose", base_pose, robot, tuple(batch))
+        coords = base_coordinates(T.detach()).reshape(-1, 6)
+        return torch.cat([coords.to(robot.dtype), qf], dim=-1)
     if not robot.floating:
-        if base_pose is not None:
-            raise InputError(f"base_pose: {robot.name} has a fixed base (load it with floating_base=True)",
-                             argument="base_pose")
         return qf
-    if base_pose is None:
-        return torch.cat([qf.new_zeros(qf.shape[0], 6), qf], dim=-1)
-    B = check_poses("base_pose", base_pose, dims=None, device=robot.device, dtype=torch.float64)
-    try:
-        coords = base_coordinates(B).expand(*batch, 6).reshape(-1, 6)
-    except RuntimeError as exc:
-        raise InputError(f"base_pose: batch shape {tuple(B.shape[:-2])} does not broadcast to q's {tuple(batch)}",
-                         argument="base_pose") from exc
-    return torch.cat([coords.to(robot.dtype), qf], dim=-1)
+    return torch.cat([qf.new_zeros(qf.shape[0], 6), qf], dim=-1)
 
 
 def _posture_variables(robot: Robot, x: torch.Tensor, posture: torch.Tensor | None) -> torch.Tensor | None:
@@ -260,7 +253,8 @@ def _integrate(solver: Robot, x: torch.Tensor, v: torch.Tensor, dt: float, veloc
     first when asked), clamped into the position limits (a floating base's coordinates have none)."""
     if velocity_limits:
         v = limit_velocity(solver, v)
-    return torch.minimum(torch.maximum(x + v * dt, solver.lower), solver.upper)
+    x = torch.minimum(torch.maximum(x + v * dt, solver.lower), solver.upper)
+    return wrap_base_rotation(x) if solver.base_coordinates else x
 
 
 @dataclass(frozen=True, eq=False)

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checks import check_bool, check_int, check_number, check_poses
+from .checks import check_base_pose, check_bool, check_int, check_number, check_poses
 from .errors import InputError, InputTypeError
 from .robots import Robot
 
@@ -111,9 +111,7 @@ def _as_base(robot: Robot, base_pose, k: int, name: str = "base_pose", q_name: s
     ``None`` for a fixed base (which refuses a ``base_pose``)."""
     import pinocchio as pin
 
-    if not robot.floating:
-        if base_pose is not None:
-            raise InputError(f"{name}: {robot.name} has a fixed base (load it with floating_base=True)", argument=name)
+    if not robot.floating and base_pose is None:
         return None
     if base_pose is None:
         raise InputError(
@@ -122,11 +120,7 @@ def _as_base(robot: Robot, base_pose, k: int, name: str = "base_pose", q_name: s
         )
     if isinstance(base_pose, torch.Tensor):
         base_pose = base_pose.detach().cpu()
-    T = check_poses(name, base_pose, dims=("K",), single=True).cpu().numpy()
-    if T.ndim == 2:
-        T = np.broadcast_to(T, (k, 4, 4))
-    if len(T) != k:
-        raise InputError(f"{name}: {len(T)} poses for {k} configurations of {q_name}", argument=name)
+    T = check_base_pose(name, base_pose, robot, (k,)).cpu().numpy()
     out = np.stack([pin.SE3ToXYZQUAT(pin.SE3(Tk[:3, :3].copy(), Tk[:3, 3].copy())) for Tk in T])
     out[out[:, 6] < 0, 3:] *= -1.0  # the same rotation, written with qw >= 0 as IKResult.base_pose is
     return out

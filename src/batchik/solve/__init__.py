@@ -8,7 +8,7 @@ from dataclasses import fields, replace
 import numpy as np
 import torch
 
-from ..checks import check_on_device, check_poses, check_q
+from ..checks import check_base_pose, check_on_device, check_poses, check_q
 from ..collision.world import World
 from ..diagnostics import near_singular
 from ..errors import InputError, InputTypeError
@@ -164,8 +164,7 @@ def solve(
     n_threads = solve_threads(config.threads, _target_count(targets) * config.seeds_per_target, robot.device)
     with torch_threads(n_threads):
         if initial_base_pose is not None and not robot.floating:
-            raise InputError(f"initial_base_pose: {robot.name} has a fixed base (load it with floating_base=True)",
-                             argument="initial_base_pose")
+            check_base_pose("initial_base_pose", initial_base_pose, robot, ())  # refused: says why
         if not robot.serial:
             return _solve_tree(robot, targets, config, t_start, initial_q, generator, differentiable, free_axis,
                                pos_bounds, rot_bounds, self_collision, world, frame_mask, frame_options,
@@ -188,9 +187,11 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
         raise InputError(f"self_collision: not supported yet for a robot of several frames or a floating base "
                          f"({robot.name})", argument="self_collision")
     if not isinstance(differentiable, bool):
-        raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}")
+        raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}",
+                             argument="differentiable")
     if differentiable and not isinstance(targets, torch.Tensor):
-        raise InputTypeError(f"targets: differentiable=True needs a torch.Tensor, got {type(targets).__name__}")
+        raise InputTypeError(f"targets: differentiable=True needs a torch.Tensor, got {type(targets).__name__}",
+                             argument="targets")
     if world is not None:
         raise InputError(f"world: not supported yet for a robot of several frames or a floating base ({robot.name})",
                          argument="world")
@@ -215,7 +216,7 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
     if frame_mask is not None and isinstance(frame_mask, torch.Tensor):
         frame_mask = frame_mask.detach().cpu()
     task64 = frames_task(
-        poses64, robot.frames, mask=None if frame_mask is None else torch.as_tensor(np.asarray(frame_mask)),
+        poses64, robot.frames, mask=frame_mask,
         frame_options=frame_options, pos_tol=config.pos_tol, rot_tol=config.rot_tol, free_axis=free_axis,
         pos_bounds=pos_bounds, rot_bounds=rot_bounds, pos_weight=config.pos_weight, rot_weight=config.rot_weight,
     )
@@ -227,7 +228,13 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
                          argument="initial_base_pose")
     graph_q0 = graph_base = None  # the user's seeds (joints, base coordinates) with their graph, for differentiable
     if initial_q is not None:
-        q_user = check_q("initial_q", initial_q[None] if single and np.ndim(initial_q) == 1 else initial_q, robot)
+        if single and np.ndim(initial_q) == 1:
+            initial_q = initial_q[None] if isinstance(initial_q, torch.Tensor) else np.asarray(initial_q)[None]
+        q_user = check_q("initial_q", initial_q, robot)
+        B = poses64.shape[0]
+        if q_user.ndim not in (2, 3) or q_user.shape[0] != B:
+            raise InputError(f"initial_q: expected shape ({B}, {robot.dof}) or ({B}, K, {robot.dof}), got "
+                             f"{tuple(q_user.shape)}", argument="initial_q")
         graph_q0, q_user = q_user, q_user.detach()
         if solver is not robot:
             coords = q_user.new_zeros(*q_user.shape[:-1], 6)

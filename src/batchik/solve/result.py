@@ -24,8 +24,8 @@ class IKResult:
         success: ``(B,)`` bool, ``pos_err <= pos_tol`` and ``rot_err <= rot_tol`` (position only
             when ``rot_weight == 0``) and within limits, from the float64 check (and
             ``collision_free`` where collisions were checked).
-        pos_err: ``(B,)`` float64 ``|p - p_target|`` [m].
-        rot_err: ``(B,)`` float64 rotation angle of ``R_target^T R`` [rad].
+        pos_err: ``(B,)`` float64 ``|p - p_target|`` [m] (``(B, F)`` for several frames, see ``frames``).
+        rot_err: ``(B,)`` float64 rotation angle of ``R_target^T R`` [rad] (``(B, F)`` likewise).
         within_limits: ``(B,)`` bool.
         iterations: ``(B,)`` int64, LM iterations the target was worked on.
         seed_index: ``(B,)`` int64, which seed gave ``q``.
@@ -60,9 +60,10 @@ class IKResult:
             (coal's; 0 or less in contact), when asked (``solve(..., min_distance=True)``), else None.
         collision: what was checked, as plain values (``CollisionTask.describe()``: self-collision,
             world, margin, SRDF, spheres), or ``None``.
-        frames: ``(F,)`` the end frames of a robot loaded with a list of them (``robot.frames``):
-            ``pos_err`` and ``rot_err`` are then ``(B, F)``, each frame's own kind's errors, and
-            ``success`` needs every frame within its tolerances; ``()`` for one end frame.
+        frames: ``(F,)`` the end frames (``robot.frames``) of a solve on a whole-body robot (several
+            frames, or a floating base); with a list of frames (``robot.frame_dim``) ``pos_err`` and
+            ``rot_err`` are ``(B, F)``, each frame's own kind's errors, and ``success`` needs every
+            frame within its tolerances; ``()`` for one end frame on a fixed base.
         base_pose: ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` the floating base's pose in the world
             (Pinocchio's free-flyer ``q[:7]``, ``qw >= 0``) that goes with ``q``, float64 (the pose
             Pinocchio judged, not rounded to the robot's dtype), or ``None`` for a fixed base.

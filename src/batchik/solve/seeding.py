@@ -207,8 +207,9 @@ def make_seeds(
     :func:`random_seeds`), or ``"library"``: half of the drawn seeds (rounded up) are the library
     configurations nearest to each target (:func:`library_seeds`), the rest uniform.
 
-    A robot of several frames or a floating base (its ``solver_robot``) draws uniformly (no
-    library), and a floating base is placed on ``task``'s targets (:func:`align_base`), the
+    A robot of several frames or a floating base (its ``solver_robot``) takes its library seeds
+    limb by limb (:func:`tree_library_seeds`), and a floating base is placed on ``task``'s targets
+    (:func:`align_base`), the
     user's seeds' too (their base coordinates are overwritten) unless ``user_base``: the user's
     seeds then keep the base coordinates they carry (a warm start of the base).
     """

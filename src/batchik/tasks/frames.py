@@ -80,8 +80,8 @@ class FramesTask:
         elif compact:  # each frame's rows hold its own columns, the rest zero
             Jall = e.new_zeros(e.shape[0], e.shape[1], J.n)
             r0 = 0
-            for Je, cols in zip(Js, J.columns):
-                J.place(Jall, slice(r0, r0 + Je.shape[1]), Je, cols)
+            for f, Je in enumerate(Js):
+                J.place(Jall, slice(r0, r0 + Je.shape[1]), Je, f)
                 r0 += Je.shape[1]
         else:
             Jall = torch.cat(Js, dim=1)
@@ -155,7 +155,11 @@ class FramesTask:
 
     def cat(self, other: FramesTask) -> FramesTask:
         """This task's rows followed by ``other``'s."""
-        mask = None if self.mask is None else torch.cat([self.mask, other.mask])
+        mask = None
+        if self.mask is not None or other.mask is not None:
+            mine = self.mask if self.mask is not None else torch.ones(self.rows, len(self.tasks), dtype=torch.bool)
+            theirs = other.mask if other.mask is not None else torch.ones(other.rows, len(other.tasks), dtype=torch.bool)
+            mask = torch.cat([mine, theirs.to(mine.device)])
         return replace(self, tasks=tuple(a.cat(b) for a, b in zip(self.tasks, other.tasks)), mask=mask)
 
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> FramesTask:
@@ -222,18 +226,25 @@ def frames_task(
         if not isinstance(own, dict) or set(own) - set(_FRAME_KEYS):
             raise InputError(f"frame_options: {name!r}: expected a dict with keys among {list(_FRAME_KEYS)}, got "
                              f"{own!r}", argument="frame_options")
+        own = dict(own)
+        for key in ("pos_weight", "rot_weight", "pos_tol", "rot_tol"):  # numbers: checked, the key named
+            if key in own:
+                positive = key.endswith("_tol")
+                own[key] = check_number(f"frame_options[{name!r}][{key!r}]", own[key], low=0.0, strict=positive)
         settings = {**kind, **{k: v for k, v in own.items() if k not in ("pos_tol", "rot_tol")}}
         try:
             tasks.append(frame_task(poses[:, f], **settings))
         except (InputError, InputTypeError) as exc:
             raise type(exc)(f"frame_options: {name!r}: {exc}", argument="frame_options") from None
-        ptol = check_number("frame_options", own.get("pos_tol", pos_tol), low=0.0, strict=True)
-        rtol = check_number("frame_options", own.get("rot_tol", rot_tol), low=0.0, strict=True)
-        pos_scale.append(pos_tol / ptol)
-        rot_scale.append(rot_tol / rtol)
+        pos_scale.append(pos_tol / own.get("pos_tol", pos_tol))
+        rot_scale.append(rot_tol / own.get("rot_tol", rot_tol))
     if mask is not None:
         if not isinstance(mask, torch.Tensor):
-            mask = torch.as_tensor(np.asarray(mask))
+            try:
+                mask = torch.as_tensor(np.asarray(mask))
+            except (TypeError, ValueError, RuntimeError):
+                raise InputTypeError(f"frame_mask: expected a bool array of shape {tuple(poses.shape[:2])} "
+                                     f"(targets, frames), got {type(mask).__name__}", argument="frame_mask") from None
         if mask.dtype != torch.bool or tuple(mask.shape) != tuple(poses.shape[:2]):
             raise InputError(f"frame_mask: expected a bool array of shape {tuple(poses.shape[:2])} (targets, frames), "
                              f"got {mask.dtype} {tuple(mask.shape)}", argument="frame_mask")

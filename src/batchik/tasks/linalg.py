@@ -29,10 +29,13 @@ def spd_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """
     n = A.shape[-1]
     if n > _UNROLLED_MAX:  # the unrolled form's n^3 / 6 vector operations lose to LAPACK's batched calls
-        L, _ = torch.linalg.cholesky_ex(A)
-        if b.ndim == 2:
-            return torch.cholesky_solve(b[..., None], L)[..., 0]
-        return torch.cholesky_solve(b, L)
+        L, info = torch.linalg.cholesky_ex(A)
+        x = torch.cholesky_solve(b[..., None] if b.ndim == 2 else b, L)
+        x = x[..., 0] if b.ndim == 2 else x
+        bad = info > 0  # not definite: LAPACK leaves a partial factor, whose solution is finite garbage
+        if bool(bad.any()):
+            x = torch.where(bad.reshape(-1, *([1] * (x.ndim - 1))), torch.full_like(x, float("nan")), x)
+        return x
     tiny = torch.finfo(A.dtype).tiny
     if b.ndim == 3:  # several right-hand sides: every entry of L a column (N, 1) against (N, k)
         A = A[..., None]
