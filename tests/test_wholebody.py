@@ -258,3 +258,26 @@ def test_frame_options_and_masks_of_the_wrong_kind_are_named():
     _, _, Tt = _targets(talos, 1, seed=2)
     res = batchik.solve(talos, torch.as_tensor(Tt[0]), initial_q=list(talos.neutral().tolist()), generator=0)
     assert res.q.shape == (1, talos.dof)  # one target (F, 4, 4) with a list as its seed
+
+
+def test_independent_groups_of_frames_are_solved_apart_and_judged_together():
+    # A fixed-base Talos: the hands share the torso (one group), each foot is a group of its own.
+    robot = batchik.load_robot("talos", floating_base=False)
+    assert robot.frame_groups == ((0, 1), (2,), (3,))
+    assert batchik.load_robot("talos").frame_groups == ((0, 1, 2, 3),)  # the floating base joins them
+    assert _robot("baxter").frame_groups == ((0,), (1,))
+    q, _, T = _targets(robot, 40, seed=21)
+    mask = np.ones((40, 4), dtype=bool)
+    mask[:10, 2:] = False  # rows without feet targets: the legs' groups skip them
+    mask[10:20, 0] = False
+    options = {"right_sole_link": {"rot_weight": 0.0}, "gripper_right_base_link": {"pos_tol": 1e-4}}
+    res = batchik.solve(robot, torch.as_tensor(T), generator=0, frame_mask=mask, frame_options=options,
+                        initial_q=torch.as_tensor(q, dtype=torch.float32) * 0.5)
+    assert bool(res.success.all()) and res.pos_err.shape == (40, 4)
+    assert float(res.pos_err[:10, 2:].abs().max()) == 0.0  # masked: no error
+    pe, re = ref.reference_errors(str(robot.urdf_path), False, robot.frames, robot.joint_names,
+                                  res.q.double().numpy(), None, T)
+    np.testing.assert_allclose(res.pos_err.numpy()[mask], pe[mask], atol=1e-12)
+    assert (pe[mask[:, 0], 0] <= POS_TOL).all() and (re[mask[:, 0], 0] <= ROT_TOL).all()
+    assert (pe[:, 1] <= 1e-4).all() and (pe[10:, 3] <= POS_TOL).all()
+    assert ref.within_limits(str(robot.urdf_path), False, robot.joint_names, res.q.double().numpy()).all()

@@ -271,6 +271,39 @@ class Robot:
             out.append(tuple(runs))
         return tuple(out)
 
+    @functools.cached_property
+    def frame_groups(self) -> tuple[tuple[int, ...], ...]:
+        """The end frames (indices into ``frames``) in groups that share no variable: a robot's
+        independent parts (Baxter's two arms, a hand's fingers; one group when a floating base or a
+        trunk joins them), each solvable on its own."""
+        if self.floating:
+            return (tuple(range(self.n_frames)),)
+        groups: list[tuple[set[int], set[int]]] = []  # (frames, variables)
+        for f, (_, variables, _) in enumerate(self.frame_columns):
+            mine = ({f}, set(variables.tolist()))
+            for g in [g for g in groups if g[1] & mine[1]]:
+                groups.remove(g)
+                mine = (mine[0] | g[0], mine[1] | g[1])
+            groups.append(mine)
+        return tuple(sorted(tuple(sorted(fs)) for fs, _ in groups))
+
+    def sub_robot(self, frames: tuple[str, ...], frame_dim: bool) -> Robot:
+        """The robot of some of this robot's end frames (a group of :attr:`frame_groups`), on the
+        same base, its locked joints kept, in this robot's dtype and device: ``frame_dim=False`` for
+        one frame gives the single-frame robot (the serial fast path). Built once per choice."""
+        cache = self.__dict__.setdefault("_sub_robots", {})
+        key = (tuple(frames), frame_dim)
+        if key not in cache:
+            if self.floating:
+                raise RobotError(f"robot: {self.name}'s floating base joins all its frames; it has no sub-robots")
+            urdf = _read_urdf(self.urdf_xml, self.name)
+            paths = [_chain_path(urdf, self.base, f, self.name) for f in frames]
+            part = _robot_from_paths(self.name, self.urdf_path, self.urdf_xml, self.base, tuple(frames), paths,
+                                     torch.float64, torch.device("cpu"), urdf, frame_dim=frame_dim)
+            locks = {n: v for n, v in self.locked.items() if n in part.joint_names}
+            cache[key] = (part.lock(locks) if locks else part).to(self.dtype, self.device)
+        return cache[key]
+
     @property
     def dof(self) -> int:
         """Number of joint variables."""

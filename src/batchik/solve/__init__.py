@@ -223,6 +223,9 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
     solver = robot.solver_robot
     task = task64.to(robot.dtype)
     check_costs(config.costs, solver, config.method)
+    if len(robot.frame_groups) > 1 and not differentiable and not config.costs:
+        return _solve_groups(robot, poses64, task64, config, t_start, initial_q, single, gen, frame_mask,
+                             frame_options, free_axis, pos_bounds, rot_bounds)
     if initial_base_pose is not None and initial_q is None:
         raise InputError("initial_base_pose: goes with initial_q (the joints of the seeds it places)",
                          argument="initial_base_pose")
@@ -261,6 +264,84 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
         result, q=q, all_q=all_q, base_pose=base_pose, all_base_pose=all_base_pose, frames=robot.frames,
         joint_names=robot.joint_names,
         timings={**result.timings, "total": time.perf_counter() - t_start},
+    )
+
+
+_OPTION_SETTINGS = ("pos_weight", "rot_weight", "pos_tol", "rot_tol")  # frame_options that are SolveConfig fields
+
+
+def _solve_groups(robot, poses64, task64, config: SolveConfig, t_start: float, initial_q, single: bool, gen,
+                  frame_mask, frame_options, free_axis, pos_bounds, rot_bounds) -> IKResult:
+    """:func:`solve` for a robot whose frames fall into groups that share no variable
+    (``robot.frame_groups``: Baxter's two arms, a hand's fingers): each group is solved on its own
+    (``robot.sub_robot``; one frame takes the single-frame path), every row where one of its frames
+    has a target, so that no seed must fit every arm at once; Pinocchio then judges the assembled
+    answers on the whole robot. ``seed_index`` and the per-seed records are each group's slot
+    ``s``, side by side."""
+    B, F = poses64.shape[:2]
+    dof = robot.dof
+    mask = None if frame_mask is None else task64.mask.cpu()
+    options = frame_options or {}
+    user = None
+    if initial_q is not None:
+        if single and np.ndim(initial_q) == 1:
+            initial_q = initial_q[None] if isinstance(initial_q, torch.Tensor) else np.asarray(initial_q)[None]
+        user = check_q("initial_q", initial_q, robot).detach()
+        if user.ndim not in (2, 3) or user.shape[0] != B:
+            raise InputError(f"initial_q: expected shape ({B}, {dof}) or ({B}, K, {dof}), got {tuple(user.shape)}",
+                             argument="initial_q")
+    S = max(config.seeds_per_target, 1 if user is None or user.ndim == 2 else int(user.shape[1]))
+    q = robot.neutral().expand(B, dof).clone()
+    all_q = q[:, None].expand(B, S, dof).clone()
+    all_converged = torch.ones(B, S, dtype=torch.bool, device=robot.device)
+    iterations = torch.zeros(B, dtype=torch.long, device=robot.device)
+    seed_index = torch.zeros(B, dtype=torch.long, device=robot.device)
+    spent = {"iterate": 0.0, "refine": 0.0, "judge": 0.0}
+    for k, group in enumerate(robot.frame_groups):
+        frames = tuple(robot.frames[f] for f in group)
+        one = len(group) == 1
+        part = robot.sub_robot(frames, frame_dim=not one)
+        rows = torch.arange(B) if mask is None else torch.nonzero(mask[:, list(group)].any(1))[:, 0]
+        if rows.numel() == 0:
+            continue
+        cols = torch.tensor([robot.joint_names.index(n) for n in part.joint_names], device=robot.device)
+        targets = poses64[rows.to(poses64.device)][:, list(group)]
+        kwargs: dict = {}
+        cfg = config
+        if one:  # one frame: its options are the solve's own settings
+            own = dict(options.get(frames[0], {}))
+            cfg = replace(config, **{key: own.pop(key) for key in _OPTION_SETTINGS if key in own})
+            kwargs = {"free_axis": free_axis, "pos_bounds": pos_bounds, "rot_bounds": rot_bounds, **own}
+            targets = targets[:, 0]
+        else:
+            kwargs = {"free_axis": free_axis, "pos_bounds": pos_bounds, "rot_bounds": rot_bounds,
+                      "frame_options": {f: v for f, v in options.items() if f in frames} or None,
+                      "frame_mask": None if mask is None else mask[rows][:, list(group)]}
+        seeds = None if user is None else user[rows.to(user.device)][..., cols]
+        res = solve(part, targets, cfg, initial_q=seeds, generator=gen, **kwargs)
+        r = rows.to(robot.device)
+        q[r[:, None], cols] = res.q.to(q.dtype)
+        all_q[r[:, None, None], torch.arange(S, device=robot.device)[None, :, None], cols] = res.all_q.to(q.dtype)
+        all_converged[r] &= res.all_converged.to(robot.device)
+        iterations[r] = torch.maximum(iterations[r], res.iterations.to(robot.device))
+        if k == 0:
+            seed_index[r] = res.seed_index.to(robot.device)
+        for key in spent:
+            spent[key] += res.timings.get(key, 0.0)
+    t_judge = time.perf_counter()  # the assembled answers, judged on the whole robot
+    q_out, v = polish_and_judge(robot, q, task64, replace(config, refine=False))
+    spent["judge"] += time.perf_counter() - t_judge
+    dev = robot.device
+    pos_err, rot_err = torch.as_tensor(v.pos_err, device=dev), torch.as_tensor(v.rot_err, device=dev)
+    if not robot.frame_dim:
+        pos_err, rot_err = pos_err[:, 0], rot_err[:, 0]
+    return IKResult(
+        q=q_out.to(dev), success=torch.as_tensor(v.success, device=dev), pos_err=pos_err, rot_err=rot_err,
+        within_limits=torch.as_tensor(v.within_limits, device=dev), iterations=iterations, seed_index=seed_index,
+        all_q=all_q, all_converged=all_converged, all_success=None, pos_tol=config.pos_tol,
+        rot_tol=task64.rot_tol(config.rot_tol), config=config,
+        timings={**spent, "total": time.perf_counter() - t_start}, near_singular=None, task=task64.describe(),
+        locked=dict(robot.locked), joint_names=robot.joint_names, frames=robot.frames,
     )
 
 
