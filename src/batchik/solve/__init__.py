@@ -226,7 +226,8 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
     # Groups of frames that share no variable are solved apart when some frame's rotation is judged: a
     # seed rarely fits two arms' poses at once (Baxter 1,000: 2.3x faster apart), while position-only
     # fingertips converge together in a few iterations (Allegro 10,000: 1.9x slower apart).
-    if len(robot.frame_groups) > 1 and task64.judges_rotation and not differentiable and not config.costs:
+    if (len(robot.frame_groups) > 1 and task64.judges_rotation and not differentiable and not config.costs
+            and not config.judge_all_seeds):
         return _solve_groups(robot, poses64, task64, config, t_start, initial_q, single, gen, frame_mask,
                              frame_options, free_axis, pos_bounds, rot_bounds)
     if initial_base_pose is not None and initial_q is None:
