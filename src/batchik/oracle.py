@@ -266,26 +266,9 @@ class Oracle:
         float64 numpy: one Pinocchio pass per configuration. With ``robot.frame_dim``: every end
         frame, ``R (n, F, 3, 3)``, ``p (n, F, 3)``, ``J (n, F, 6, dof)``."""
         q = np.asarray(q, dtype=np.float64).reshape(-1, self.robot.dof)
-        if self._frame_dim or self._nb:
-            return self._tree_frames(q, jacobian)
-        n = len(q)
-        R, p = np.empty((n, 3, 3)), np.empty((n, 3))
-        J = np.empty((n, 6, self.robot.dof)) if jacobian else None
-        for b in range(n):
-            qp = self.to_pinocchio(q[b])
-            if jacobian:
-                pin.computeJointJacobians(self.model, self.data, qp)
-            else:
-                pin.forwardKinematics(self.model, self.data, qp)
-            f = self.oMbase.actInv(pin.updateFramePlacement(self.model, self.data, self.ee_id))
-            R[b], p[b] = f.rotation, f.translation
-            if jacobian:
-                J[b] = self.fold(pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL_WORLD_ALIGNED))
-        if jacobian and not self._base_is_world:  # world axes -> base axes, all rows at once
-            J = np.concatenate([self._Rbase_t @ J[:, :3], self._Rbase_t @ J[:, 3:]], axis=1)
-        return R, p, J
+        return self._frames(q, jacobian)
 
-    def _tree_frames(self, q: np.ndarray, jacobian: bool):
+    def _frames(self, q: np.ndarray, jacobian: bool):
         """:meth:`frames` for every end frame: ``(n, F, ...)`` (``F`` squeezed without ``frame_dim``,
         except for a floating base's solver robot, whose solves always carry it)."""
         n, F = len(q), len(self.frame_ids)
