@@ -42,7 +42,7 @@ from .errors import InputError
 from .lie import matrix_to_quat, pose7_to_matrix, so3_exp, so3_left_jacobian, so3_log
 from .robots import Robot, chain_values
 
-__all__ = ["fk", "jacobian", "fk_and_jacobian", "frame_states", "FrameJacobians", "base_coordinates", "base_pose7", "wrap_base_rotation",
+__all__ = ["fk", "jacobian", "fk_and_jacobian", "frame_states", "FrameJacobians", "base_coordinates", "base_pose7", "wrap_base_rotation", "solver_variables",
            "SegmentFrames", "segment_frames", "end_frame", "point_jacobians"]
 
 
@@ -114,14 +114,14 @@ class FrameJacobians(NamedTuple):
     blocks: list
     columns: list
     n: int
-    runs: tuple = ()
+    runs: tuple
 
     def dense(self) -> torch.Tensor:
-        """``(N, F, 6, n)``."""
+        """``(N, F, 6, n)``, the zeros written out."""
         b0 = self.blocks[0]
         J = b0.new_zeros(b0.shape[0], len(self.blocks), 6, self.n)
-        for f, (b, c) in enumerate(zip(self.blocks, self.columns)):
-            J[:, f, :, c] = b
+        for f, b in enumerate(self.blocks):
+            self.place(J[:, f], slice(None), b, f)
         return J
 
     def place(self, out: torch.Tensor, rows: slice, block: torch.Tensor, f: int) -> None:
@@ -175,27 +175,9 @@ def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True, compact: 
     R, p = torch.stack(Rf, dim=1), torch.stack(pf, dim=1)
     if not jacobian:
         return R, p, None
-    if compact:
-        return R, p, _compact_jacobians(robot, x, p, torch.stack(axes, dim=-1), torch.stack(origins, dim=-1),
-                                        pb, w if robot.base_coordinates else None)
-    z = torch.stack(axes, dim=-1)[:, None]  # (N, 1, 3, n_chain)
-    o = torch.stack(origins, dim=-1)[:, None]
-    lin = torch.cross(z.expand(-1, p.shape[1], -1, -1), p[..., None] - o, dim=2)  # (N, F, 3, n_chain)
-    ang = z.expand_as(lin)
-    if any(c.prismatic_flags):
-        lin = torch.where(c.prismatic, ang, lin)
-        ang = torch.where(c.prismatic, torch.zeros_like(ang), ang)
-    J = torch.cat([lin, ang], dim=2) * c.ancestors[:, None, :].to(x.dtype)  # (N, F, 6, n_chain)
-    if robot.locked or robot.mimic:
-        J = J @ robot.chain_map
-    if robot.base_coordinates:
-        Jl = so3_left_jacobian(w)[:, None].expand(-1, p.shape[1], -1, -1)  # (N, F, 3, 3)
-        d = (p - pb[:, None])[..., None].expand_as(Jl)  # lever from the base origin
-        eye = torch.eye(3, dtype=x.dtype, device=x.device).expand_as(Jl)
-        J_base = torch.cat([torch.cat([eye, torch.cross(Jl, d, dim=2)], dim=-1),
-                            torch.cat([torch.zeros_like(eye), Jl], dim=-1)], dim=2)  # (N, F, 6, 6)
-        J = torch.cat([J_base, J], dim=-1)
-    return R, p, J
+    J = _compact_jacobians(robot, x, p, torch.stack(axes, dim=-1), torch.stack(origins, dim=-1), pb,
+                           w if robot.base_coordinates else None)
+    return R, p, (J if compact else J.dense())
 
 
 def _compact_jacobians(robot: Robot, x, p, z, o, pb, w) -> FrameJacobians:
@@ -215,7 +197,7 @@ def _compact_jacobians(robot: Robot, x, p, z, o, pb, w) -> FrameJacobians:
         J = torch.cat([lin, ang], dim=1)  # (N, 6, k)
         if fold is not None:
             J = J @ fold
-        if Jl is not None:
+        if Jl is not None:  # the base: [I; 0] for its position, [-[p - p_b]x J_l; J_l] for w
             d = (p[:, f] - pb)[:, :, None].expand_as(Jl)
             eye = torch.eye(3, dtype=x.dtype, device=x.device).expand_as(Jl)
             J_base = torch.cat([torch.cat([eye, torch.cross(Jl, d, dim=1)], dim=-1),
@@ -256,8 +238,11 @@ def base_pose7(coords: torch.Tensor) -> torch.Tensor:
     return torch.cat([coords[..., :3], matrix_to_quat(so3_exp(coords[..., 3:6]))], dim=-1)
 
 
-def _variables(robot: Robot, q: object, base_pose: object) -> tuple[Robot, torch.Tensor]:
-    """The solver robot and its variables ``(..., n)`` for the user's ``q (..., dof)`` and base pose."""
+def solver_variables(robot: Robot, q: object, base_pose: object = None) -> tuple[Robot, torch.Tensor]:
+    """The solver robot (``robot.solver_robot``) and its variables ``x (..., n)`` for the user's
+    ``q (..., dof)`` and, for a floating base, its pose ``base_pose`` (``(..., 7)`` / ``(..., 4, 4)``,
+    default the identity; checked by :func:`batchik.checks.check_base_pose`), the base's
+    coordinates in front. Differentiable in both."""
     q = check_q(robot, q)
     batch = q.shape[:-1]
     if base_pose is not None:
@@ -281,7 +266,7 @@ def fk(robot: Robot, q: torch.Tensor, base_pose: torch.Tensor | None = None) -> 
         batch = q.shape[:-1]
         R, p, _, _ = _forward(robot, chain_values(robot, q.reshape(-1, robot.dof)), with_jacobian=False)
         return _pose(R, p).reshape(*batch, 4, 4)
-    solver, x = _variables(robot, q, base_pose)
+    solver, x = solver_variables(robot, q, base_pose)
     batch = x.shape[:-1]
     R, p, _ = frame_states(solver, x.reshape(-1, solver.dof), jacobian=False)
     return _pose(R.reshape(-1, 3, 3), p.reshape(-1, 3)).reshape(*batch, *_frames_shape(robot), 4, 4)
@@ -307,7 +292,7 @@ def fk_and_jacobian(robot: Robot, q: torch.Tensor, frame: str = "local_world_ali
             Rt = R.transpose(1, 2)
             J = torch.cat([Rt @ J[:, :3], Rt @ J[:, 3:]], dim=1)
         return _pose(R, p).reshape(*batch, 4, 4), J.reshape(*batch, 6, robot.dof)
-    solver, x = _variables(robot, q, base_pose)
+    solver, x = solver_variables(robot, q, base_pose)
     batch = x.shape[:-1]
     R, p, J = frame_states(solver, x.reshape(-1, solver.dof))
     if frame == "local":

@@ -130,6 +130,7 @@ class Oracle:
         self.upper = np.array(robot.upper64)
         self._Rbase_t = self.oMbase.rotation.T.copy()
         self._base_is_world = bool(np.array_equal(self._Rbase_t, np.eye(3)))
+        self._base_at_origin = self.oMbase.isIdentity()  # placements need no change of frame
 
     def geometry_model(self, kind: str = "collision") -> pin.GeometryModel:
         """Pinocchio's ``GeometryModel`` of the URDF's ``"collision"`` or ``"visual"`` geometry on
@@ -275,7 +276,6 @@ class Oracle:
         R, p = np.empty((n, F, 3, 3)), np.empty((n, F, 3))
         J = np.empty((n, F, 6, self.robot.dof)) if jacobian else None
         Jf = np.empty((F, 6, self.model.nv))
-        base_at_origin = self.oMbase.isIdentity()
         for b in range(n):
             qp = self.to_pinocchio(q[b])
             if jacobian:
@@ -284,7 +284,7 @@ class Oracle:
                 pin.forwardKinematics(self.model, self.data, qp)
             for f, fid in enumerate(self.frame_ids):
                 m = pin.updateFramePlacement(self.model, self.data, fid)
-                if not base_at_origin:
+                if not self._base_at_origin:
                     m = self.oMbase.actInv(m)
                 R[b, f], p[b, f] = m.rotation, m.translation
                 if jacobian:

@@ -39,9 +39,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .checks import check_base_pose, check_bool, check_int, check_number, check_poses
+from .checks import check_bool, check_int, check_number, check_poses
 from .errors import InputError
-from .kinematics import base_coordinates, base_pose7, check_q, wrap_base_rotation
+from .kinematics import base_pose7, check_q, solver_variables, wrap_base_rotation
 from .robots import Robot, joint_difference
 from .tasks import PoseTask, evaluate_frame_task, frames_task, held_joints, null_space_projector, pseudo_inverse
 
@@ -82,14 +82,10 @@ def _task(robot: Robot, T: torch.Tensor):
 def _variables(robot: Robot, q: torch.Tensor, base_pose: object, batch: torch.Size) -> torch.Tensor:
     """The solver's variables ``x (N, n)`` for ``q (..., dof)`` of the flattened ``batch``: ``q`` itself,
     or for a floating base its coordinates at ``base_pose`` (default: the identity) in front."""
-    qf = q.reshape(-1, robot.dof).detach()
-    if base_pose is not None:
-        T = check_base_pose("base_pose", base_pose, robot, tuple(batch))
-        coords = base_coordinates(T.detach()).reshape(-1, 6)
-        return torch.cat([coords.to(robot.dtype), qf], dim=-1)
-    if not robot.floating:
-        return qf
-    return torch.cat([qf.new_zeros(qf.shape[0], 6), qf], dim=-1)
+    if isinstance(base_pose, torch.Tensor):
+        base_pose = base_pose.detach()
+    solver, x = solver_variables(robot, q.reshape(*batch, robot.dof).detach(), base_pose)
+    return x.reshape(-1, solver.dof)
 
 
 def _posture_variables(robot: Robot, x: torch.Tensor, posture: torch.Tensor | None) -> torch.Tensor | None:

@@ -223,17 +223,7 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
     solver = robot.solver_robot
     task = task64.to(robot.dtype)
     check_costs(config.costs, solver, config.method)
-    # Groups of frames that share no variable are solved apart when some frame's rotation is judged: a
-    # seed rarely fits two arms' poses at once (Baxter 1,000: 2.3x faster apart), while position-only
-    # fingertips converge together in a few iterations (Allegro 10,000: 1.9x slower apart).
-    if (len(robot.frame_groups) > 1 and task64.judges_rotation and not differentiable and not config.costs
-            and not config.judge_all_seeds):
-        return _solve_groups(robot, poses64, task64, config, t_start, initial_q, single, gen, frame_mask,
-                             frame_options, free_axis, pos_bounds, rot_bounds)
-    if initial_base_pose is not None and initial_q is None:
-        raise InputError("initial_base_pose: goes with initial_q (the joints of the seeds it places)",
-                         argument="initial_base_pose")
-    graph_q0 = graph_base = None  # the user's seeds (joints, base coordinates) with their graph, for differentiable
+    q_user = None  # the user's joint seeds (B, dof) or (B, K, dof), with their graph
     if initial_q is not None:
         if single and np.ndim(initial_q) == 1:
             initial_q = initial_q[None] if isinstance(initial_q, torch.Tensor) else np.asarray(initial_q)[None]
@@ -242,6 +232,18 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
         if q_user.ndim not in (2, 3) or q_user.shape[0] != B:
             raise InputError(f"initial_q: expected shape ({B}, {robot.dof}) or ({B}, K, {robot.dof}), got "
                              f"{tuple(q_user.shape)}", argument="initial_q")
+    # Groups of frames that share no variable are solved apart when some frame's rotation is judged: a
+    # seed rarely fits two arms' poses at once (Baxter 1,000: 2.3x faster apart), while position-only
+    # fingertips converge together in a few iterations (Allegro 10,000: 1.9x slower apart).
+    if (len(robot.frame_groups) > 1 and task64.judges_rotation and not differentiable and not config.costs
+            and not config.judge_all_seeds):
+        return _solve_groups(robot, poses64, task64, config, t_start, None if q_user is None else q_user.detach(),
+                             gen, frame_mask, frame_options, free_axis, pos_bounds, rot_bounds)
+    if initial_base_pose is not None and initial_q is None:
+        raise InputError("initial_base_pose: goes with initial_q (the joints of the seeds it places)",
+                         argument="initial_base_pose")
+    graph_q0 = graph_base = None  # the user's seeds (joints, base coordinates) with their graph, for differentiable
+    if q_user is not None:
         graph_q0, q_user = q_user, q_user.detach()
         if solver is not robot:
             coords = q_user.new_zeros(*q_user.shape[:-1], 6)
@@ -274,26 +276,18 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
 _OPTION_SETTINGS = ("pos_weight", "rot_weight", "pos_tol", "rot_tol")  # frame_options that are SolveConfig fields
 
 
-def _solve_groups(robot, poses64, task64, config: SolveConfig, t_start: float, initial_q, single: bool, gen,
+def _solve_groups(robot, poses64, task64, config: SolveConfig, t_start: float, user: torch.Tensor | None, gen,
                   frame_mask, frame_options, free_axis, pos_bounds, rot_bounds) -> IKResult:
     """:func:`solve` for a robot whose frames fall into groups that share no variable
     (``robot.frame_groups``: Baxter's two arms, a hand's fingers): each group is solved on its own
     (``robot.sub_robot``; one frame takes the single-frame path), every row where one of its frames
     has a target, so that no seed must fit every arm at once; Pinocchio then judges the assembled
     answers on the whole robot. ``seed_index`` and the per-seed records are each group's slot
-    ``s``, side by side."""
+    ``s``, side by side. ``user``: the checked joint seeds ``(B, dof)`` / ``(B, K, dof)`` or None."""
     B, F = poses64.shape[:2]
     dof = robot.dof
     mask = None if frame_mask is None else task64.mask.cpu()
     options = frame_options or {}
-    user = None
-    if initial_q is not None:
-        if single and np.ndim(initial_q) == 1:
-            initial_q = initial_q[None] if isinstance(initial_q, torch.Tensor) else np.asarray(initial_q)[None]
-        user = check_q("initial_q", initial_q, robot).detach()
-        if user.ndim not in (2, 3) or user.shape[0] != B:
-            raise InputError(f"initial_q: expected shape ({B}, {dof}) or ({B}, K, {dof}), got {tuple(user.shape)}",
-                             argument="initial_q")
     S = max(config.seeds_per_target, 1 if user is None or user.ndim == 2 else int(user.shape[1]))
     q = robot.neutral().expand(B, dof).clone()
     all_q = q[:, None].expand(B, S, dof).clone()

@@ -98,12 +98,7 @@ def library_seeds(
     picks = []
     for i in range(0, poses.shape[0], rows):
         block = poses[i : i + rows].to(lib_T.dtype)
-        p_t = block[:, :3, 3]
-        # |dp|^2 + (rot_scale * angle)^2, with angle^2 ~ 8 (1 - |<q1, q2>|) (exact to 4th order),
-        # as matrix products since rows x M is large.
-        dist = (p_t * p_t).sum(-1)[:, None] + (p_l * p_l).sum(-1)[None, :] - 2 * p_t @ p_l.T
-        cos_half = (matrix_to_quat(block[:, :3, :3]) @ q_l.T).abs_()
-        dist.add_(cos_half.neg_().add_(1.0), alpha=8 * _ROT_SCALE**2)
+        dist = _pose_distances(block[:, :3, 3], matrix_to_quat(block[:, :3, :3]), p_l, q_l, rotation=True)
         picks.append(dist.topk(k, dim=1, largest=False).indices)  # (rows, k)
     idx = torch.cat(picks)
     return lib_q[idx]
@@ -250,17 +245,14 @@ def make_seeds(
     parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
     seeds = torch.cat(parts, dim=1)
     if robot.base_coordinates:  # user seeds (without their own base) and uniform draws placed on the targets
-        placed = [seeds[:, :k]] if k and not user_base else []
-        if n_drawn:
-            placed.append(seeds[:, seeds.shape[1] - n_drawn:])
-        if placed:
-            part = torch.cat(placed, dim=1)
-            S = part.shape[1]
-            rows = task.take(torch.arange(n_targets, device=seeds.device).repeat_interleave(S))
-            part = align_base(robot, part.reshape(n_targets * S, dof), rows).reshape(n_targets, S, dof)
-            keep = seeds[:, k : seeds.shape[1] - n_drawn]  # the library's, already placed (and the user's bases)
-            if k and not user_base:
-                seeds = torch.cat([part[:, :k], keep, part[:, k:]], dim=1)
-            else:
-                seeds = torch.cat([seeds[:, :k], keep, part], dim=1)
+        S = seeds.shape[1]
+        place = torch.ones(S, dtype=torch.bool)
+        place[: k if user_base else 0] = False  # the user's bases are kept
+        place[k : S - n_drawn] = False  # the library's are placed already
+        slots = torch.nonzero(place)[:, 0].to(seeds.device)
+        if slots.numel():
+            m = slots.numel()
+            rows = task.take(torch.arange(n_targets, device=seeds.device).repeat_interleave(m))
+            seeds[:, slots] = align_base(robot, seeds[:, slots].reshape(n_targets * m, dof), rows).reshape(
+                n_targets, m, dof)
     return seeds
