@@ -1,0 +1,351 @@
+"""Closed-form inverse kinematics of the Universal Robots geometry, batched: every branch as seeds.
+
+The geometry is Hawkins' ("Analytic inverse kinematics for the Universal Robots UR-5/UR-10 arms",
+2013) standard DH chain: ``alpha = (pi/2, 0, 0, pi/2, -pi/2, 0)``, ``a = (0, a2, a3, 0, 0, 0)``,
+``d = (d1, 0, 0, d4, d5, d6)``, joint ``i``'s transform ``Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``.
+A robot has it when axes 2, 3, 4 are parallel, axis 1 meets axis 2 at a right angle, axis 4 meets
+axis 5 and axis 5 meets axis 6 at right angles; its URDF then differs from the DH chain by
+constant transforms at both ends and by per-joint zero offsets (and axis directions):
+``T_robot(q) = base @ T_dh(sign * q + offset) @ tool``.
+
+:func:`ur_geometry` reads these from the robot's own kinematics (Pinocchio's Jacobian at ``q = 0``:
+the joint axes and points on them), not from its name, and keeps them only when the closed-form FK
+matches Pinocchio on random configurations. :func:`ur_ik` solves ``(B, 4, 4)`` poses for all 8
+branches at once with numpy; :func:`ur_seeds` turns them into solver seeds inside the joint limits.
+
+Units: metres, radians; poses ``(..., 4, 4)`` in the robot's base frame; float64.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..robots import Robot, round_inside
+
+__all__ = ["URGeometry", "ur_geometry", "ur_fk", "ur_ik", "ur_seeds", "BRANCHES"]
+
+BRANCHES = tuple((s1, s5, s3) for s1 in (1, -1) for s5 in (1, -1) for s3 in (1, -1))
+"""The 8 branches in :func:`ur_ik`'s order, ``(shoulder, wrist, elbow)`` signs: branch ``k`` is
+``4 * i1 + 2 * i5 + i3`` with ``i = 0`` for ``+`` and 1 for ``-``, where theta1 = atan2(p05y, p05x)
++ s1 acos(d4 / r) + pi/2, theta5 = s5 acos(cos theta5), theta3 = s3 acos(.) (DH angles). The order of
+``tests/ur5_analytic.py``'s loops."""
+
+_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+_VERIFY_TOL = 1e-9  # [m, and rotation-matrix entries]: the closed form must be Pinocchio's FK
+_VERIFY_SAMPLES = 32
+_DEGENERATE = 1e-9  # lines closer to parallel than this (1 - cos^2), links shorter [m]: not a UR
+_WRIST_SINGULAR = 1e-9  # |sin theta5| below this: axes 4 and 6 line up, theta6 is free
+_BLOCK = 16384  # targets per pass of ur_ik: ~60 MB of temporaries, in cache-friendly pieces
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: compared and hashed by identity (arrays inside), as Robot
+class URGeometry:
+    """A robot of the UR geometry: ``T_robot(q) = base @ T_dh(sign * q + offset) @ tool``.
+
+    Attributes:
+        d1, a2, a3, d4, d5, d6: the standard DH parameters [m] of Hawkins' chain (see the module
+            docstring); ``a2, a3`` are negative for the URs (the arm points along ``-x`` at 0).
+            ``d1`` is measured from the point of axis 1 nearest the robot's base origin, ``d6`` to
+            the point of axis 6 nearest the end frame's origin (both choices are free in DH).
+        base: ``(4, 4)`` the DH base frame 0 in the robot's base frame.
+        tool: ``(4, 4)`` the end frame in the DH frame 6.
+        offset: ``(6,)`` [rad] the DH angles at the robot's ``q = 0``.
+        sign: ``(6,)`` ``+1`` or ``-1``: ``-1`` where the robot's joint turns the other way round
+            the DH axis. ``q_dh = sign * q + offset``, ``q = sign * (q_dh - offset)``. The DH
+            frames are built on the robot's own axis directions, so only joints 3 and 4 can have
+            ``-1`` (Hawkins' chain needs axes 2, 3, 4 pointing the same way).
+
+    All float64 numpy arrays (read-only).
+    """
+
+    d1: float
+    a2: float
+    a3: float
+    d4: float
+    d5: float
+    d6: float
+    base: np.ndarray
+    tool: np.ndarray
+    offset: np.ndarray
+    sign: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("base", "tool", "offset", "sign"):
+            value = np.array(getattr(self, name), dtype=np.float64)
+            value.flags.writeable = False  # frozen means the arrays too
+            object.__setattr__(self, name, value)
+
+    @property
+    def a(self) -> tuple[float, ...]:
+        """``(6,)`` the DH ``a`` [m]."""
+        return (0.0, self.a2, self.a3, 0.0, 0.0, 0.0)
+
+    @property
+    def d(self) -> tuple[float, ...]:
+        """``(6,)`` the DH ``d`` [m]."""
+        return (self.d1, 0.0, 0.0, self.d4, self.d5, self.d6)
+
+
+# ----- geometry of lines and frames (float64, small) ------------------------------------------------
+
+
+def _unit(v: np.ndarray) -> np.ndarray | None:
+    n = float(np.linalg.norm(v))
+    return None if n < _DEGENERATE else v / n
+
+
+def _foot(x: np.ndarray, c: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The point of the line ``c + t u`` (``|u| = 1``) nearest ``x``."""
+    return c + u * float(u @ (x - c))
+
+
+def _meet(c_a: np.ndarray, u_a: np.ndarray, c_b: np.ndarray, u_b: np.ndarray) -> np.ndarray | None:
+    """The midpoint of the closest points of two lines (their intersection when they meet), or
+    ``None`` when they are parallel. Whether they really meet is left to the FK check."""
+    w, b = c_a - c_b, float(u_a @ u_b)
+    den = 1.0 - b * b
+    if den < _DEGENERATE:
+        return None
+    d, e = float(u_a @ w), float(u_b @ w)
+    s, t = (b * e - d) / den, (e - b * d) / den
+    return 0.5 * (c_a + s * u_a + c_b + t * u_b)
+
+
+def _angle(x_from: np.ndarray, x_to: np.ndarray, z: np.ndarray) -> float:
+    """Signed angle [rad] turning ``x_from`` onto ``x_to`` about ``z`` (both ``x`` orthogonal to it)."""
+    return math.atan2(float(np.cross(x_from, x_to) @ z), float(x_from @ x_to))
+
+
+def _frame(x: np.ndarray, z: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, origin
+    return T
+
+
+def _normal_step(o_prev: np.ndarray, x_prev: np.ndarray, z: np.ndarray, o_next: np.ndarray):
+    """DH step between parallel axes: ``x`` along the common normal ``o_next - o_prev``, pointed
+    the way that makes the zero offset smallest (so that the URs come out as in Hawkins, arm along
+    ``-x``, ``a < 0``, offsets 0). Returns ``(x, a, offset)`` or ``None`` for a zero-length link."""
+    u = _unit(o_next - o_prev)
+    if u is None:
+        return None
+    x = min((u, -u), key=lambda c: abs(_angle(x_prev, c, z)))
+    return x, float((o_next - o_prev) @ x), _angle(x_prev, x, z)
+
+
+def _axes_at_zero(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint axes ``(6, 3)`` (unit, the positive rotation's direction), a point on each ``(6, 3)``
+    and the end-frame pose ``(4, 4)``, in the base frame at ``q = 0``, from Pinocchio: a revolute
+    column of the LOCAL_WORLD_ALIGNED Jacobian is ``[w x (p - c); w]``, so ``c = p + w x v``."""
+    q0 = np.zeros((1, 6))
+    T0 = robot.oracle.fk(q0)[0]
+    J = robot.oracle.jacobian(q0)[0]  # (6, 6)
+    w = J[3:].T
+    w = w / np.linalg.norm(w, axis=1, keepdims=True)
+    c = T0[:3, 3] + np.cross(w, J[:3].T)
+    return w, c, T0
+
+
+def _fit(robot: Robot) -> URGeometry | None:
+    """The DH frames built on the robot's axes at ``q = 0`` (unchecked: :func:`ur_geometry` checks)."""
+    w, c, T0 = _axes_at_zero(robot)
+    if np.any(~np.isfinite(w)) or np.any(~np.isfinite(c)):
+        return None
+    sign = np.ones(6)
+    # Axes 3 and 4 must point as axis 2 does (alpha2 = alpha3 = 0, not pi): flip the joint otherwise.
+    sign[2], sign[3] = (1.0 if w[2] @ w[1] >= 0 else -1.0), (1.0 if w[3] @ w[1] >= 0 else -1.0)
+    z = w * sign[:, None]  # z[i] is DH frame i's z, joint i+1's axis
+    o1 = _meet(c[0], z[0], c[1], z[1])
+    o4 = _meet(c[3], z[3], c[4], z[4])
+    o5 = _meet(c[4], z[4], c[5], z[5])
+    if o1 is None or o4 is None or o5 is None:
+        return None
+    x1 = _unit(np.cross(z[0], z[1]))  # alpha1 = +pi/2: x1 = z0 x z1
+    x4 = _unit(np.cross(z[3], z[4]))  # alpha4 = +pi/2
+    x5 = _unit(np.cross(z[5], z[4]))  # alpha5 = -pi/2: z5 = z4 x x5
+    if x1 is None or x4 is None or x5 is None:
+        return None
+    o0 = _foot(np.zeros(3), c[0], z[0])  # frame 0 under the robot's base origin, x0 = x1: offset1 = 0
+    o2 = _foot(o1, c[2], z[2])  # d2 = 0: the normal from axis 2 to axis 3 through o1
+    o3 = _foot(o2, c[3], z[3])  # d3 = 0
+    step2 = _normal_step(o1, x1, z[1], o2)
+    step3 = None if step2 is None else _normal_step(o2, step2[0], z[2], o3)
+    if step3 is None:
+        return None
+    (_, a2, off2), (x3, a3, off3) = step2, step3
+    o6 = _foot(T0[:3, 3], o5, z[5])  # the flange under the end frame's origin, x6 = x5: offset6 = 0
+    offset = np.array([0.0, off2, off3, _angle(x3, x4, z[3]), _angle(x4, x5, z[4]), 0.0])
+    base = _frame(x1, z[0], o0)
+    tool = np.linalg.inv(_frame(x5, z[5], o6)) @ T0
+    return URGeometry(
+        d1=float((o1 - o0) @ z[0]), a2=a2, a3=a3, d4=float((o4 - o3) @ z[3]),
+        d5=float((o5 - o4) @ z[4]), d6=float((o6 - o5) @ z[5]),
+        base=base, tool=tool, offset=offset, sign=sign,
+    )
+
+
+def ur_geometry(robot: Robot) -> URGeometry | None:
+    """The UR geometry of ``robot`` (:class:`URGeometry`), or ``None`` when it has none.
+
+    Detected from the kinematics, not the name: the robot must be a serial single-frame chain on a
+    fixed base with 6 revolute (or continuous) variables and nothing locked or mimicked; the DH
+    frames are built on its joint axes at ``q = 0`` (Pinocchio); then the closed-form FK ``base @
+    T_dh(sign * q + offset) @ tool`` must equal Pinocchio's FK within 1e-9 (m and rotation entries)
+    on 32 random configurations (``robot.sample(32, generator=0)``), else ``None``. Never raises
+    for a robot of another geometry. Nothing is cached: the caller may cache per robot.
+    """
+    if (not robot.serial or robot.floating or robot.base_coordinates or not robot.chain_is_identity
+            or robot.dof != 6 or any(t not in ("revolute", "continuous") for t in robot.joint_types)):
+        return None
+    geometry = _fit(robot)
+    if geometry is None or abs(geometry.a2) < _DEGENERATE or abs(geometry.a3) < _DEGENERATE:
+        return None  # the elbow's law of cosines divides by a2 a3
+    q = robot.sample(_VERIFY_SAMPLES, generator=0).detach().cpu().double().numpy()
+    err = np.abs(ur_fk(geometry, q) - robot.oracle.fk(q)).max()
+    return geometry if err <= _VERIFY_TOL else None
+
+
+# ----- batched closed forms ---------------------------------------------------------------------------
+
+
+def _dh(theta: np.ndarray, d: float, a: float, alpha: float) -> np.ndarray:
+    """``(..., 4, 4)`` standard DH transforms ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``."""
+    ct, st = np.cos(theta), np.sin(theta)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    out = np.zeros((*np.shape(theta), 4, 4))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2], out[..., 0, 3] = ct, -st * ca, st * sa, a * ct
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2], out[..., 1, 3] = st, ct * ca, -ct * sa, a * st
+    out[..., 2, 1], out[..., 2, 2], out[..., 2, 3] = sa, ca, d
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def ur_fk(geometry: URGeometry, q: np.ndarray) -> np.ndarray:
+    """Closed-form FK: ``(..., 4, 4)`` end-frame poses in the robot's base frame for ``q (..., 6)``
+    [rad] in the robot's convention, float64 (``base @ T_dh(sign * q + offset) @ tool``)."""
+    q = np.asarray(q, dtype=np.float64)
+    theta = q * geometry.sign + geometry.offset
+    T = np.broadcast_to(geometry.base, (*q.shape[:-1], 4, 4))
+    for i, (d, a, alpha) in enumerate(zip(geometry.d, geometry.a, _ALPHA)):
+        T = T @ _dh(theta[..., i], d, a, alpha)
+    return T @ geometry.tool
+
+
+def _wrap(x: np.ndarray) -> np.ndarray:
+    """Angles wrapped to ``(-pi, pi]``."""
+    y = math.pi - np.mod(math.pi - x, 2 * math.pi)
+    return np.where(y <= -math.pi, y + 2 * math.pi, y)  # mod can round up to 2 pi
+
+
+def _acos(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``acos`` of the argument clamped to ``[-1, 1]`` (finite for any input) and where it was in."""
+    ok = np.abs(x) <= 1.0
+    return np.arccos(np.clip(x, -1.0, 1.0)), ok
+
+
+def ur_ik(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every IK branch of ``T (B, 4, 4)`` end-frame poses (robot's base frame, float64), vectorised.
+
+    Returns:
+        q: ``(B, 8, 6)`` [rad] in the robot's variable convention (``sign``, ``offset`` undone),
+            wrapped to ``(-pi, pi]``, branches in :data:`BRANCHES` order (shoulder, wrist, elbow
+            ``+`` before ``-``). Always finite: an ``acos`` argument outside ``[-1, 1]`` is clamped
+            (an unreachable elbow is stretched straight, ``r < |d4|`` gives ``acos(1)``), so
+            invalid branches can still seed a solver.
+        valid: ``(B, 8)`` bool, False where the branch does not exist (the wrist centre within
+            ``|d4|`` of axis 1: no theta1; the elbow's cosine outside ``[-1, 1]``: out of reach)
+            or sits at the wrist singularity ``|sin theta5| < 1e-9``. There theta6 is free: it is
+            set to 0 and theta4 takes the rest, which is still a solution, but one of a continuum,
+            marked invalid (as ``tests/ur5_analytic.py`` drops it).
+
+    Hawkins' closed form, with theta5 from the rotation (``atan2(|sin|, cos)`` of ``z1`` in frame
+    6, exact near ``sin theta5 = 0`` and with no division by d6; Hawkins' position formula gives the
+    same cosine) and theta4 from ``theta2 + theta3 + theta4`` (the direction of x4 in frame 1), so
+    that no ``(B, 8, 4, 4)`` products are formed.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise InputError(f"T: expected (B, 4, 4) poses, got shape {T.shape}", argument="T")
+    q, valid = np.empty((T.shape[0], 8, 6)), np.empty((T.shape[0], 8), dtype=bool)
+    for i in range(0, T.shape[0], _BLOCK):  # blocks of targets, not targets: bounded temporaries
+        q[i : i + _BLOCK], valid[i : i + _BLOCK] = _ik_block(geometry, T[i : i + _BLOCK])
+    return q, valid
+
+
+def _ik_block(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ur_ik` on one block of ``T (b, 4, 4)``."""
+    g = geometry
+    M = np.linalg.inv(g.base) @ T @ np.linalg.inv(g.tool)  # DH frame 6 in DH frame 0
+    n, o, a, p = M[:, :3, 0], M[:, :3, 1], M[:, :3, 2], M[:, :3, 3]
+    # theta1 (B, 2): the wrist centre p05 lies in the plane at distance d4 from axis 1.
+    p05 = p - g.d6 * a
+    r = np.hypot(p05[:, 0], p05[:, 1])
+    ok1 = (r >= abs(g.d4)) & (r > 0)  # r = 0 = d4: the wrist centre on axis 1, theta1 free
+    phi, _ = _acos(np.divide(g.d4, r, out=np.ones_like(r), where=r > 0))
+    s1 = np.array([1.0, -1.0])
+    t1 = np.arctan2(p05[:, 1], p05[:, 0])[:, None] + s1 * phi[:, None] + math.pi / 2
+    c1, sn1 = np.cos(t1), np.sin(t1)
+    # theta5 (B, 2, 2): z1 = (s1, -c1, 0) seen from frame 6 is (s5 c6, -s5 s6, c5) (Hawkins), so
+    # cos theta5 = z6 . z1 and |sin theta5| = |(x6 . z1, y6 . z1)|: atan2 keeps theta5 exact near
+    # the wrist singularity, where acos(cos theta5) loses half the digits. It exists with theta1.
+    nz = n[:, 0, None] * sn1 - n[:, 1, None] * c1  # (B, 2)
+    oz = o[:, 0, None] * sn1 - o[:, 1, None] * c1
+    az = a[:, 0, None] * sn1 - a[:, 1, None] * c1
+    s5 = np.array([1.0, -1.0])
+    t5 = s5 * np.arctan2(np.hypot(nz, oz), az)[..., None]
+    sn5, cs5 = np.sin(t5), np.cos(t5)
+    regular = np.abs(sn5) >= _WRIST_SINGULAR
+    # theta6 = atan2(-oz / s5, nz / s5): the sign of s5 carried instead of dividing by it.
+    t6 = np.where(regular, np.arctan2(-oz[..., None] * s5, nz[..., None] * s5), 0.0)
+    c1e, sn1e = c1[..., None], sn1[..., None]
+    cs6, sn6 = np.cos(t6), np.sin(t6)
+    # Frame 4 from frame 6 (B, 2, 2, 3): x4 = R06 (c5 c6, -c5 s6, -s5), z4 = R06 (-s6, -c6, 0).
+    n4, o4_, a4, p4 = (v[:, None, None, :] for v in (n, o, a, p05))  # (B, 1, 1, 3)
+    x4 = (cs5 * cs6)[..., None] * n4 - (cs5 * sn6)[..., None] * o4_ - sn5[..., None] * a4
+    z4 = -sn6[..., None] * n4 - cs6[..., None] * o4_
+    o4 = p4 - g.d5 * z4
+    # The planar arm in frame 1 (x1 = (c1, s1, 0), y1 = (0, 0, 1)): joints 2-4 are parallel.
+    px = o4[..., 0] * c1e + o4[..., 1] * sn1e
+    py = o4[..., 2] - g.d1
+    t234 = np.arctan2(x4[..., 2], x4[..., 0] * c1e + x4[..., 1] * sn1e)
+    t3, ok3 = _acos((px * px + py * py - g.a2 * g.a2 - g.a3 * g.a3) / (2.0 * g.a2 * g.a3))
+    t3 = t3[..., None] * np.array([1.0, -1.0])  # (B, 2, 2, 2)
+    t2 = (np.arctan2(py, px)[..., None]
+          - np.arctan2(g.a3 * np.sin(t3), g.a2 + g.a3 * np.cos(t3)))
+    t4 = t234[..., None] - t2 - t3
+    B = T.shape[0]
+    full = (B, 2, 2, 2)
+    theta = np.stack([np.broadcast_to(t1[:, :, None, None], full), t2, t3, t4,
+                      np.broadcast_to(t5[..., None], full), np.broadcast_to(t6[..., None], full)], axis=-1)
+    q = _wrap((theta.reshape(B, 8, 6) - g.offset) * g.sign)
+    valid = ok1[:, None, None, None] & regular[..., None] & ok3[..., None]
+    return q, np.broadcast_to(valid, full).reshape(B, 8)
+
+
+def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """The 8 branches of :func:`ur_ik` as seeds for ``T (B, 4, 4)`` (robot's base frame).
+
+    Each joint's angle is moved by a multiple of 2 pi to the representative nearest the middle of
+    its limits (``robot.lower64``, ``robot.upper64``; that one is inside whenever any is); joints
+    without finite limits keep the ``(-pi, pi]`` value.
+
+    Returns:
+        seeds: ``(B, 8, dof)`` in the robot's dtype and device (rounded so as to stay inside the
+            exact limits), branches in :data:`BRANCHES` order.
+        valid: ``(B, 8)`` bool on the robot's device: the branch exists (``ur_ik``'s ``valid``)
+            and lies inside the limits.
+    """
+    T64 = T.detach().cpu().double().numpy() if isinstance(T, torch.Tensor) else np.asarray(T, dtype=np.float64)
+    q, valid = ur_ik(geometry, T64)
+    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    bounded = np.isfinite(lo) & np.isfinite(hi)
+    mid = np.where(bounded, 0.5 * (lo + hi), 0.0)
+    q = q + 2 * math.pi * np.where(bounded, np.round((mid - q) / (2 * math.pi)), 0.0)
+    valid &= ((q >= lo) & (q <= hi)).all(-1)
+    seeds = round_inside(robot, q)  # float32: a value rounded past a limit goes back inside
+    return seeds.to(robot.device), torch.as_tensor(valid).to(robot.device)
