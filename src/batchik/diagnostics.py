@@ -185,10 +185,12 @@ def diagnose(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THR
     )
 
 
-def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THRESHOLD) -> torch.Tensor:
+def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THRESHOLD,
+                  J: torch.Tensor | None = None) -> torch.Tensor:
     """``(..., [F])`` bool: the smallest singular value of the geometric Jacobian at ``q (..., dof)`` is
     below ``threshold`` (see :data:`NEAR_SINGULAR_THRESHOLD`); per end frame for a robot of several
-    (each frame's own, see :func:`diagnose`)."""
+    (each frame's own, see :func:`diagnose`). ``J``: that Jacobian ``(..., [F,] 6, dof)`` where the
+    caller has it (Pinocchio's, in any frame's axes: rotating them leaves the singular values)."""
     threshold = _check_threshold(threshold)
-    s = singular_values(jacobian(robot, check_q(robot, q)))
+    s = singular_values(jacobian(robot, check_q(robot, q)) if J is None else J)
     return _own_smallest(s, _frame_dof(robot), 6) < threshold

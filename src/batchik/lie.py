@@ -15,6 +15,7 @@ values and autograd gradients stay finite at the identity.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from .errors import InputError, InputTypeError
@@ -112,48 +113,71 @@ def so3_left_jacobian(w: torch.Tensor) -> torch.Tensor:
     return eye + b[..., None, None] * K + c[..., None, None] * (K @ K)
 
 
+def _quat_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Constant linear maps of :func:`matrix_to_quat` and :func:`quat_to_matrix`.
+
+    ``K = R.flat @ C + c`` is Shepperd's symmetric 4 x 4 matrix of a rotation (row ``k`` is ``2
+    sqrt(t_k) q`` with ``t = diag K = [4x^2, 4y^2, 4z^2, 4w^2]``); ``R.flat = (q q^T).flat @ D + d``
+    for a unit quaternion. Written as matrices so that either is a handful of batched operations
+    whatever the batch size (one small pose costs microseconds, not a hundred)."""
+    C, c = np.zeros((9, 16)), np.zeros(16)
+    r = lambda i, j: 3 * i + j  # noqa: E731  (index of R[i, j] in R.flat)
+
+    def put(k: int, l: int, terms: dict[tuple[int, int], float]) -> None:
+        for (i, j), sign in terms.items():
+            C[r(i, j), 4 * k + l] += sign
+            if k != l:
+                C[r(i, j), 4 * l + k] += sign
+
+    for k, signs in enumerate([(1, -1, -1), (-1, 1, -1), (-1, -1, 1), (1, 1, 1)]):
+        put(k, k, {(0, 0): signs[0], (1, 1): signs[1], (2, 2): signs[2]})
+        c[5 * k] = 1.0
+    put(0, 1, {(0, 1): 1, (1, 0): 1})
+    put(0, 2, {(0, 2): 1, (2, 0): 1})
+    put(0, 3, {(2, 1): 1, (1, 2): -1})
+    put(1, 2, {(1, 2): 1, (2, 1): 1})
+    put(1, 3, {(0, 2): 1, (2, 0): -1})
+    put(2, 3, {(1, 0): 1, (0, 1): -1})
+    # R = I + 2 [[-(yy + zz), xy - zw, xz + yw], [xy + zw, -(xx + zz), yz - xw], [xz - yw, yz + xw, -(xx + yy)]]
+    D, d = np.zeros((16, 9)), np.eye(3).reshape(9)
+    x, y, z, w = range(4)
+    entries = {
+        (0, 0): {(y, y): -2, (z, z): -2}, (0, 1): {(x, y): 2, (z, w): -2}, (0, 2): {(x, z): 2, (y, w): 2},
+        (1, 0): {(x, y): 2, (z, w): 2}, (1, 1): {(x, x): -2, (z, z): -2}, (1, 2): {(y, z): 2, (x, w): -2},
+        (2, 0): {(x, z): 2, (y, w): -2}, (2, 1): {(y, z): 2, (x, w): 2}, (2, 2): {(x, x): -2, (y, y): -2},
+    }
+    for (i, j), terms in entries.items():
+        for (a, b), coef in terms.items():
+            D[4 * a + b, r(i, j)] += coef
+    return C, c, D, d
+
+
+_M2Q_C, _M2Q_c, _Q2M_D, _Q2M_d = _quat_maps()
+
+
+def _const(a: np.ndarray, like: torch.Tensor) -> torch.Tensor:
+    return torch.as_tensor(a, dtype=like.dtype, device=like.device)
+
+
 def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
     """Rotation matrix ``(..., 3, 3)`` to unit quaternion ``(..., 4)`` ``[x, y, z, w]`` with ``w >= 0``.
 
-    Shepperd's method: of the four algebraically equal formulas, the one with the largest
-    denominator is used, so the result is accurate at every angle, including pi.
+    Shepperd's method: of the four algebraically equal formulas (the rows of a symmetric 4 x 4
+    matrix linear in ``R``, see :func:`_quat_maps`), the one with the largest diagonal entry is
+    used, so the result is accurate at every angle, including pi.
     """
-    r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
-    r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
-    r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
-    t = torch.stack(
-        [1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22, 1 + r00 + r11 + r22], dim=-1
-    )  # 4x^2, 4y^2, 4z^2, 4w^2
-    # Candidate k is v_k / (2 sqrt(t_k)); all four are the same quaternion up to sign.
-    cand = torch.stack(
-        [
-            torch.stack([t[..., 0], r01 + r10, r02 + r20, r21 - r12], dim=-1),
-            torch.stack([r01 + r10, t[..., 1], r12 + r21, r02 - r20], dim=-1),
-            torch.stack([r02 + r20, r12 + r21, t[..., 2], r10 - r01], dim=-1),
-            torch.stack([r21 - r12, r02 - r20, r10 - r01, t[..., 3]], dim=-1),
-        ],
-        dim=-2,
-    )  # (..., 4, 4)
-    k = t.argmax(dim=-1, keepdim=True)
-    v = torch.gather(cand, -2, k[..., None].expand(*k.shape, 4)).squeeze(-2)
-    tk = torch.gather(t, -1, k).clamp_min(torch.finfo(R.dtype).tiny)
-    q = v / (2 * torch.sqrt(tk))
-    q = q / q.norm(dim=-1, keepdim=True)
+    K = (R.reshape(*R.shape[:-2], 9) @ _const(_M2Q_C, R) + _const(_M2Q_c, R)).reshape(*R.shape[:-2], 4, 4)
+    k = K.diagonal(dim1=-2, dim2=-1).argmax(dim=-1)
+    v = torch.gather(K, -2, k[..., None, None].expand(*k.shape, 1, 4))[..., 0, :]  # 2 sqrt(t_k) q
+    q = v / v.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(R.dtype).tiny)
     return torch.where(q[..., 3:] < 0, -q, q)
 
 
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """Quaternion ``(..., 4)`` ``[x, y, z, w]`` (any norm > 0) to rotation matrix ``(..., 3, 3)``."""
     q = q / q.norm(dim=-1, keepdim=True)
-    x, y, z, w = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)
+    outer = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16)
+    return (outer @ _const(_Q2M_D, q) + _const(_Q2M_d, q)).reshape(*q.shape[:-1], 3, 3)
 
 
 def so3_log(R: torch.Tensor) -> torch.Tensor:

@@ -131,6 +131,7 @@ class Oracle:
         self._Rbase_t = self.oMbase.rotation.T.copy()
         self._base_is_world = bool(np.array_equal(self._Rbase_t, np.eye(3)))
         self._base_at_origin = self.oMbase.isIdentity()  # placements need no change of frame
+        self._libraries: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 
     def geometry_model(self, kind: str = "collision") -> pin.GeometryModel:
         """Pinocchio's ``GeometryModel`` of the URDF's ``"collision"`` or ``"visual"`` geometry on
@@ -261,6 +262,22 @@ class Oracle:
         pin.forwardKinematics(self.model, self.data, self.to_pinocchio(q))
         return self.oMbase.actInv(pin.updateFramePlacement(self.model, self.data, self.ee_id))
 
+    def placement(self, q: np.ndarray, jacobian: bool = False) -> tuple[pin.SE3, np.ndarray | None]:
+        """The end frame of one configuration ``q (dof,)`` of a single-frame, fixed-base robot: its
+        placement in the base frame (a ``pin.SE3``) and, if asked, its Jacobian ``(6, dof)`` in the
+        LOCAL frame (end-frame axes, ``[v; w]``). The per-target solver's one call per iteration."""
+        qp = self.to_pinocchio(q)
+        if jacobian:
+            pin.computeJointJacobians(self.model, self.data, qp)
+        else:
+            pin.forwardKinematics(self.model, self.data, qp)
+        M = pin.updateFramePlacement(self.model, self.data, self.ee_id)
+        if not self._base_at_origin:
+            M = self.oMbase.actInv(M)
+        if not jacobian:
+            return M, None
+        return M, self.fold(pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL), q)
+
     def frames(self, q: np.ndarray, jacobian: bool = False):
         """End-frame rotations ``R (n, 3, 3)``, positions ``p (n, 3)`` [m] in the base frame and, if
         asked, Jacobians ``J (n, 6, dof)`` (LOCAL_WORLD_ALIGNED, base-frame axes) of ``q (n, dof)``,
@@ -312,6 +329,21 @@ class Oracle:
         q = np.asarray(q, dtype=np.float64)
         _, _, J = self.frames(q, jacobian=True)
         return J.reshape(*q.shape[:-1], *J.shape[1:])
+
+    def seed_library(self, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``size`` configurations drawn uniformly in the robot's sampling bounds (once per oracle,
+        from a fixed seed) and their end frames: ``q (size, dof)``, positions ``(size, 3)`` [m] and
+        quaternions ``(size, 4)`` ``[qx, qy, qz, qw]`` in the base frame, float64 CPU tensors. The
+        per-target solver looks its first seeds up here instead of drawing and evaluating a library
+        every call."""
+        if size not in self._libraries:
+            from .lie import matrix_to_quat
+
+            lo, hi = (np.asarray(b.double().cpu()) for b in self.robot.sampling_bounds())
+            q = np.random.default_rng(0).uniform(lo, hi, size=(size, self.robot.dof))
+            T = torch.from_numpy(self.fk(q))
+            self._libraries[size] = (torch.from_numpy(q), T[:, :3, 3].contiguous(), matrix_to_quat(T[:, :3, :3]))
+        return self._libraries[size]
 
     # ----- refinement and judging -------------------------------------------------------------
     def task(self, targets: np.ndarray | FrameTask, rot_weight: float = 1.0, pos_weight: float = 1.0) -> FrameTask:

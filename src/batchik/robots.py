@@ -591,13 +591,16 @@ def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None
     wrapped to ``[-pi, pi]`` and every rounded value that lands outside its limit moved back by
     one ulp, so that the result stays inside the limits Pinocchio judges. Public-internal."""
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-    q = wrap_continuous(robot, torch.as_tensor(q64, dtype=torch.float64)).to(dtype or robot.dtype)
-    back = q.double().numpy()
-    over = torch.as_tensor(back > hi)
-    under = torch.as_tensor(back < lo)
-    q = torch.where(over, torch.nextafter(q, torch.full_like(q, -np.inf)), q)
-    q = torch.where(under, torch.nextafter(q, torch.full_like(q, np.inf)), q)
-    return q
+    q = np.array(q64, dtype=np.float64)
+    wrap = np.array([t == "continuous" for t in robot.joint_types], dtype=bool)
+    if wrap.any():  # as wrap_angles: atan2(sin q, cos q)
+        q[..., wrap] = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
+    np_dtype = torch.empty((), dtype=dtype or robot.dtype).numpy().dtype
+    out = q.astype(np_dtype)
+    back = out.astype(np.float64)
+    out = np.where(back > hi, np.nextafter(out, np_dtype.type(-np.inf)), out)
+    out = np.where(back < lo, np.nextafter(out, np_dtype.type(np.inf)), out)
+    return torch.from_numpy(np.ascontiguousarray(out))
 
 
 def _check_dtype(dtype: torch.dtype) -> None:

@@ -32,6 +32,7 @@ from .finish import mesh_check, polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
 from ..tasks.collision import check_collision_arguments, collision_score, collision_task
 from .lm import LMOutput, lm_solve, prefer_clear
+from .pinocchio_lm import PINOCCHIO_MAX_TARGETS, pinocchio_lm
 from .result import IKResult
 from .secondary import lower_costs_in_null_space
 from .seeding import make_seeds, random_seeds
@@ -405,11 +406,17 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
     )
     poses = poses64.to(robot.dtype)
     task = task64.to(robot.dtype)
-    seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size)
+    per_target = _per_target_engine(config, B, collision)
+    seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size,
+                       fixed_library=per_target)
 
     # First pass: the frame task alone (most answers are clear); coal judges each target's candidates
     # best first until one is clear.
-    lm, seed_cost = _iterate(robot, task, seeds, config, gen, None)
+    if per_target:
+        lm, seed_cost = pinocchio_lm(robot, task64.to(torch.float64, "cpu"), seeds.double().cpu().numpy(), config,
+                                     gen), None
+    else:
+        lm, seed_cost = _iterate(robot, task, seeds, config, gen, None)
     from_seed = lm.from_seed
     t_iter = time.perf_counter()
     result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
@@ -442,9 +449,19 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
     return result
 
 
+def _per_target_engine(config: SolveConfig, n_targets: int, collision) -> bool:
+    """Whether a single-frame solve iterates on the per-target Pinocchio LM (``SolveConfig.engine``)."""
+    if config.method != "lm" or config.costs or collision is not None or config.engine == "batched":
+        return False
+    return config.engine == "pinocchio" or n_targets <= PINOCCHIO_MAX_TARGETS
+
+
+_DEFAULTS = SolveConfig()  # immutable: built once, as its validation costs a one-target solve ~50 us
+
+
 def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
     if config is None:
-        config = SolveConfig()
+        config = _DEFAULTS
     elif not isinstance(config, SolveConfig):
         raise InputTypeError(f"config: expected a SolveConfig, got {type(config).__name__}")
     unknown = sorted(set(settings) - set(SolveConfig.field_names()))
@@ -554,7 +571,7 @@ def _finish(
         q_out, verdict = polish_and_judge(
             robot, all_q64[rows, seed], task64.take(torch.as_tensor(rows)), cfg, timings=spent,
             collision=None if collision is None else collision.take(torch.as_tensor(rows, device=robot.device)),
-            distances=distances,
+            distances=distances, polished=lm.polished,
         )
         return seed, q_out, verdict
 
@@ -605,7 +622,7 @@ def _finish(
         within_limits=torch.as_tensor(within, device=dev),
         iterations=lm.iterations,
         seed_index=torch.as_tensor(seed_index, device=dev),
-        all_q=all_q,
+        all_q=all_q.to(robot.dtype),  # (the per-target LM's are float64)
         all_converged=lm.converged,
         all_success=all_success,
         pos_tol=cfg.pos_tol,
@@ -617,7 +634,9 @@ def _finish(
             "judge": spent["judge"],
             "total": t_end - t_start,
         },
-        near_singular=near_singular(robot, q_best.to(dev)) if robot.serial else None,
+        near_singular=None if not robot.serial else near_singular(  # the per-target LM's from Pinocchio's Jacobian
+            robot, q_best.to(dev), J=torch.from_numpy(robot.oracle.jacobian(q_best.double().numpy())).to(dev)
+            if lm.polished else None),
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,

@@ -124,6 +124,14 @@ class SolveConfig:
     cost_iters: int = 30
     """Null-space iterations that lower ``costs`` at the LM's pose solutions (``method="lm"``)."""
 
+    engine: str = "auto"
+    """Where ``method="lm"`` iterates on a single-frame robot: ``"batched"``, the torch LM over every
+    target x seed at once (``batchik.solve.lm``, on the robot's device); ``"pinocchio"``, one problem
+    per target at a time on Pinocchio's float64 C++ kinematics (``batchik.solve.pinocchio_lm``, on the
+    CPU: far less overhead per iteration); ``"auto"``: ``"pinocchio"`` up to
+    ``batchik.solve.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets, else ``"batched"``. Collision
+    tasks, costs and several frames always take the batched LM."""
+
     threads: int | None = None
     """Torch intra-op threads of the solve, set for its duration and restored after (the CPU's
     operations; on a GPU only its CPU-side bookkeeping). None: automatic, one thread below
@@ -146,6 +154,7 @@ class SolveConfig:
             object.__setattr__(self, name, check_bool(name, getattr(self, name)))
         check_choice("seeding", self.seeding, ("library", "uniform", "sobol"))
         check_choice("method", self.method, ("lm", "autograd"))
+        check_choice("engine", self.engine, ("auto", "batched", "pinocchio"))
         check_choice("optimizer", self.optimizer, ("adam", "lbfgs"))
         if not isinstance(self.costs, (tuple, list)):
             raise InputTypeError(f"costs: expected a list or tuple of cost terms, got {type(self.costs).__name__}")

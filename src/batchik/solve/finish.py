@@ -36,6 +36,7 @@ def polish_and_judge(
     timings: dict[str, float] | None = None,
     collision: CollisionTask | None = None,
     distances: bool = False,
+    polished: bool = False,
 ) -> tuple[torch.Tensor, Judgement]:
     """Clip, polish (if ``cfg.refine``), round inside the limits and judge ``n`` candidates.
 
@@ -54,6 +55,8 @@ def polish_and_judge(
         collision: the collision task of the ``n`` problems (``batchik.tasks.collision``): the
             verdict then also judges collisions on the real meshes (:meth:`batchik.Oracle.collisions`)
             and ``success`` requires them clear; ``distances`` adds ``min_distance``.
+        polished: the candidates were polished in float64 already (the per-target Pinocchio LM
+            runs the polish's iterations itself): no refine.
 
     Returns:
         ``q_out (n, dof)`` on the CPU in ``dtype``, inside ``robot.lower64``/``robot.upper64``,
@@ -67,7 +70,7 @@ def polish_and_judge(
     oracle = robot.oracle
     task = oracle.task(targets64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
     q64 = np.clip(np.asarray(q, dtype=np.float64), np.array(robot.lower64), np.array(robot.upper64))
-    if cfg.refine:
+    if cfg.refine and not polished:
         q64 = oracle.refine(q64, task, max_iters=cfg.refine_iters)
     q_out = round_inside(robot, q64, dtype)
     t1 = time.perf_counter()

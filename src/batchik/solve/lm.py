@@ -66,6 +66,8 @@ class LMOutput:
             (False where a restart or a spare problem's random draw gave it).
         depth: ``(B, S)`` [m] the collision task's depth at ``q`` (0: the spheres are clear; all 0
             when no collision task was given).
+        polished: ``q`` is float64 and went through the polish's iterations already (the per-target
+            Pinocchio LM, ``batchik.solve.pinocchio_lm``).
     """
 
     q: torch.Tensor
@@ -75,6 +77,7 @@ class LMOutput:
     iterations: torch.Tensor
     from_seed: torch.Tensor
     depth: torch.Tensor
+    polished: bool = False
 
     @classmethod
     def from_best(

@@ -12,7 +12,7 @@ from ..checks import check_q
 from ..errors import InputError
 from ..robots import Robot
 
-__all__ = ["random_seeds", "library_seeds", "tree_library_seeds", "make_seeds", "align_base"]
+__all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "tree_library_seeds", "make_seeds", "align_base"]
 
 _ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
 _ALIGN_ROT_WEIGHT = 0.05  # [m^2]: a frame's orientation weighs like points ~0.2 m around it
@@ -102,6 +102,20 @@ def library_seeds(
         picks.append(dist.topk(k, dim=1, largest=False).indices)  # (rows, k)
     idx = torch.cat(picks)
     return lib_q[idx]
+
+
+def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size: int) -> torch.Tensor:
+    """``(B, k, dof)`` in the robot's dtype and device: :func:`library_seeds` from the library of
+    :meth:`batchik.Oracle.seed_library` (``library_size`` configurations drawn once per robot and
+    evaluated by Pinocchio), nearest first: no library FK per call, which is most of a one-target
+    solve's seeding time."""
+    from ..lie import matrix_to_quat
+
+    lib_q, p_l, q_l = robot.oracle.seed_library(library_size)
+    T = poses.detach().to("cpu", torch.float64)
+    dist = _pose_distances(T[:, :3, 3], matrix_to_quat(T[:, :3, :3]), p_l, q_l, rotation=True)
+    idx = dist.topk(min(k, library_size), dim=1, largest=False).indices
+    return lib_q[idx].to(dtype=robot.dtype, device=robot.device)
 
 
 def _pose_distances(p_t, q_t, p_l, q_l, rotation: bool) -> torch.Tensor:
@@ -194,6 +208,7 @@ def make_seeds(
     library_size: int = 1024,
     task=None,
     user_base: bool = False,
+    fixed_library: bool = False,
 ) -> torch.Tensor:
     """``(B, S, dof)`` seeds for ``poses (B, 4, 4)``: the user's ``initial_q`` first, then draws.
 
@@ -238,6 +253,8 @@ def make_seeds(
         n_near = min((n_drawn + 1) // 2, library_size)
         if tree:
             parts.append(tree_library_seeds(robot, task, n_near, library_size, generator))
+        elif fixed_library:
+            parts.append(fixed_library_seeds(robot, poses, n_near, library_size))
         else:
             parts.append(library_seeds(robot, poses, n_near, library_size, generator))
         n_drawn -= n_near

@@ -118,8 +118,20 @@ class FrameTask:
         targets a polish often holds). The tests hold it equal to :meth:`evaluate`."""
         raise NotImplementedError
 
+    def residual_errors64(self, R: np.ndarray, p: np.ndarray, J: np.ndarray):
+        """:meth:`residual64` with its Jacobian and :meth:`judge`'s errors together: ``e (N, m)``,
+        ``de/dq (N, m, dof)``, ``pos_err``, ``rot_err`` ``(N,)`` (the per-target solver's one
+        evaluation per iteration; kinds share what the two compute alike)."""
+        e, Je = self.residual64(R, p, J)
+        return (e, Je, *self.judge(R, p))
+
     def _numpy(self, name: str) -> np.ndarray:
-        return getattr(self, name).detach().cpu().double().numpy()
+        """The float64 numpy mirror of a tensor field, converted once per task (tasks are immutable,
+        and the per-target solver and the polish read it every iteration)."""
+        cache = self.__dict__.setdefault("_numpy_cache", {})  # not a field: replace() starts afresh
+        if name not in cache:
+            cache[name] = getattr(self, name).detach().cpu().double().numpy()
+        return cache[name]
 
     def _weights64(self, m: int, n_pos: int = 3) -> np.ndarray:
         return np.array([self.pos_weight] * n_pos + [self.rot_weight] * (m - n_pos))
@@ -194,16 +206,19 @@ def _side_by_side(J: torch.Tensor) -> torch.Tensor:
 def _angle64(R: np.ndarray) -> np.ndarray:
     """Rotation angles ``(N,)`` [rad] of ``R (N, 3, 3)``: ``atan2(sin, cos)`` from the skew part and
     the trace, accurate near 0 and near pi (float64 numpy, the judge's own formula)."""
-    skew_part = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
-    sin = 0.5 * np.linalg.norm(skew_part, axis=-1)
-    cos = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1)
+    skew_part = R[:, _SKEW_I, _SKEW_J] - R[:, _SKEW_J, _SKEW_I]
+    sin = 0.5 * np.sqrt((skew_part * skew_part).sum(-1))
+    cos = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1)
     return np.arctan2(sin, cos)
+
+
+_SKEW_I, _SKEW_J = np.array([2, 0, 1]), np.array([1, 2, 0])  # R[i, j] - R[j, i]: the axis times 2 sin
 
 
 def _pose_errors64(task: FrameTask, R: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``|p - p_t|`` [m] and the rotation angle of ``R_t^T R`` [rad], float64 numpy."""
-    Rt = task._numpy("R")
-    return np.linalg.norm(p - task._numpy("p"), axis=-1), _angle64(Rt.transpose(0, 2, 1) @ R)
+    dp = p - task._numpy("p")
+    return np.sqrt((dp * dp).sum(-1)), _angle64(task._numpy("R").transpose(0, 2, 1) @ R)
 
 
 @dataclass(frozen=True, eq=False)
@@ -230,9 +245,27 @@ class PoseTask(FrameTask):
     def judge(self, R, p):
         return _pose_errors64(self, R, p)
 
+    def row64(self, b: int) -> PoseRow64:
+        """Target ``b`` alone, for the per-target solver (:class:`PoseRow64`)."""
+        R, p = self._numpy("R")[b], self._numpy("p")[b]
+        return PoseRow64(pin.SE3(R, p).inverse(), p.copy(), self._weights64(6), self.rot_weight)
+
+    def residual_errors64(self, R, p, J):
+        e, Je, dp = self._residual64(R, p, J)
+        if self.rot_weight <= 0:
+            return (e, Je, *self.judge(R, p))
+        # |log3(R_t^T R)| is the judge's angle of R_t^T R; |p - p_t| its position error
+        w = e[:, 3:] / self.rot_weight
+        return e, Je, np.sqrt((dp * dp).sum(-1)), np.sqrt((w * w).sum(-1))
+
     def residual64(self, R, p, J=None):
+        e, Je, _ = self._residual64(R, p, J)
+        return e, Je
+
+    def _residual64(self, R, p, J):
+        dp = p - self._numpy("p")
         Rdt = self._numpy("R").transpose(0, 2, 1)
-        R_rel, p_rel = Rdt @ R, (Rdt @ (p - self._numpy("p"))[..., None])[..., 0]  # oMdes^-1 oMf
+        R_rel, p_rel = Rdt @ R, (Rdt @ dp[..., None])[..., 0]  # oMdes^-1 oMf
         n = len(p)
         e = np.empty((n, 6))
         Jlog = None if J is None else np.empty((n, 6, 6))
@@ -243,10 +276,43 @@ class PoseTask(FrameTask):
                 Jlog[b] = pin.Jlog6(dMf)
         w = self._weights64(6)
         if J is None:
-            return e * w, None
-        Rt = R.transpose(0, 2, 1)
-        J_local = np.concatenate([Rt @ J[:, :3], Rt @ J[:, 3:]], axis=1)
-        return e * w, (Jlog @ J_local) * w[:, None]
+            return e * w, None, dp
+        n_q = J.shape[-1]  # J_local = diag(R^T, R^T) J, as one product over both halves
+        J_local = (R.transpose(0, 2, 1)[:, None] @ J.reshape(n, 2, 3, n_q)).reshape(n, 6, n_q)
+        return e * w, (Jlog @ J_local) * w[:, None], dp
+
+
+@dataclass(frozen=True, eq=False)
+class PoseRow64:
+    """One target of a :class:`PoseTask` on Pinocchio's objects, for a loop over one configuration
+    at a time (``batchik.solve.pinocchio_lm``): :meth:`PoseTask.residual64` for one row, without the
+    arrays around it. The tests hold the two equal.
+
+    Attributes:
+        target_inv: ``oMdes^-1``, the inverse of the target pose in the base frame.
+        p: ``(3,)`` the target position [m].
+        w: ``(6,)`` the residual's weights ``[w_p] * 3 + [w_r] * 3``.
+        rot_weight: ``w_r`` (> 0: the rotation is judged).
+    """
+
+    target_inv: pin.SE3
+    p: np.ndarray
+    w: np.ndarray
+    rot_weight: float
+
+    def residual(self, M: pin.SE3, J_local: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """``e = W log6(oMdes^-1 M)`` ``(6,)`` and ``W Jlog6 J_local`` ``(6, dof)`` for the end
+        frame's placement ``M`` and LOCAL Jacobian ``J_local (6, dof)`` (None: no Jacobian)."""
+        dMf = self.target_inv * M
+        e = pin.log6(dMf).vector * self.w
+        return e, None if J_local is None else (pin.Jlog6(dMf) @ J_local) * self.w[:, None]
+
+    def errors(self, M: pin.SE3, e: np.ndarray) -> tuple[float, float]:
+        """``pos_err = |p - p_t|`` [m] and ``rot_err`` the angle of ``R_t^T R`` [rad] (``|log3|``,
+        from the residual ``e`` of ``M``), as :meth:`PoseTask.judge` measures them."""
+        dp = M.translation - self.p
+        w = e[3:] / self.rot_weight
+        return math.sqrt(dp @ dp), math.sqrt(w @ w)
 
 
 @dataclass(frozen=True, eq=False)

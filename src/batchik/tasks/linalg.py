@@ -3,14 +3,17 @@ pseudo-inverse, the null-space projector and the mask of joints held on a limit.
 
 Batched over the leading dimension ``N``; ``J (N, m, n)`` is a task Jacobian (m task rows, n
 joints), ``e (N, m)`` its residual. Every function runs unchanged on CPU and CUDA, in float32 and
-float64, and is plain torch (differentiable where that means anything).
+float64, and is plain torch (differentiable where that means anything); :func:`held_step` also takes
+float64 numpy arrays (:func:`damped_step64`).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from scipy.linalg.lapack import dposv as _dposv
 
-__all__ = ["spd_solve", "damped_step", "pseudo_inverse", "null_space_projector", "held_joints", "held_step"]
+__all__ = ["spd_solve", "damped_step", "pseudo_inverse", "null_space_projector", "held_joints", "held_step", "damped_step64"]
 
 
 _UNROLLED_MAX = 16  # up to this size the unrolled Cholesky is faster (several frames stack 12-24 rows)
@@ -164,29 +167,32 @@ def held_joints(
 
 
 def held_step(
-    J: torch.Tensor,
-    e: torch.Tensor,
-    damping: torch.Tensor,
-    q: torch.Tensor,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
+    J: torch.Tensor | np.ndarray,
+    e: torch.Tensor | np.ndarray,
+    damping: torch.Tensor | np.ndarray,
+    q: torch.Tensor | np.ndarray,
+    lower: torch.Tensor | np.ndarray,
+    upper: torch.Tensor | np.ndarray,
     rounds: int = 1,
-) -> torch.Tensor:
+) -> torch.Tensor | np.ndarray:
     """:func:`damped_step` with the joints on a limit that it would push outwards held.
 
     A held joint's column of ``J`` is dropped and the step solved again, so the other joints take
     over its share instead of the clamped step stalling; ``rounds`` re-solves (each may hold more
     joints; the polish uses ``n`` of them for the exact active set, the batched LM one). Held joints
-    get a zero step. Shapes as in :func:`damped_step`, ``q (N, n)``, limits ``(n,)``.
+    get a zero step. Shapes as in :func:`damped_step`, ``q (N, n)``, limits ``(n,)``. Torch tensors,
+    or float64 numpy arrays (the Pinocchio LM's few problems, where a torch call's overhead would
+    cost more than the arithmetic).
     """
-    dq = damped_step(J, e, damping)
+    step = damped_step64 if isinstance(J, np.ndarray) else damped_step
+    dq = step(J, e, damping)
     held = held_joints(q, lower, upper, dq)
     for r in range(rounds):
-        rows = torch.nonzero(held.any(-1))[:, 0]
-        if rows.numel() == 0:
+        rows = held.any(-1)
+        if not bool(rows.any()):
             break
         free = ~held[rows]
-        dq[rows] = damped_step(J[rows] * free.to(J.dtype)[:, None, :], e[rows], damping[rows])
+        dq[rows] = step(J[rows] * free[:, None, :], e[rows], damping[rows])
         if r + 1 == rounds:
             break
         more = held_joints(q[rows], lower, upper, dq[rows]) & free
@@ -194,3 +200,28 @@ def held_step(
             break
         held[rows] |= more
     return dq
+
+
+def damped_step64(J: np.ndarray, e: np.ndarray, damping: np.ndarray) -> np.ndarray:
+    """:func:`damped_step` in float64 numpy: the same smaller normal system, by LAPACK's Cholesky
+    (``dposv``) one problem at a time for a few problems (a batched numpy solve costs ~8 us of
+    overhead even for one), by a batched solve for many. A matrix that is not definite gives NaN."""
+    N, m, n = J.shape
+    Jt = J.transpose(0, 2, 1)
+    row_form = n >= m
+    A = J @ Jt if row_form else Jt @ J
+    k = A.shape[-1]
+    A.reshape(N, k * k)[:, :: k + 1] += damping[:, None]
+    b = e if row_form else (Jt @ e[..., None])[..., 0]
+    if N <= _POSV_LOOP_MAX:
+        x = np.empty((N, k))
+        for i in range(N):
+            _, x[i], info = _dposv(A[i], b[i])
+            if info:
+                x[i] = np.nan
+    else:
+        x = np.linalg.solve(A, b[..., None])[..., 0]
+    return -(Jt @ x[..., None])[..., 0] if row_form else -x
+
+
+_POSV_LOOP_MAX = 32

@@ -1,0 +1,234 @@
+"""Levenberg-Marquardt on Pinocchio's C++ kinematics in float64: the per-target path of ``solve()``.
+
+Below a few hundred targets the batched torch LM (``batchik.solve.lm``) costs its ~250 small torch
+operations per iteration whatever the batch: ~2.5 ms an iteration, ~12 ms for one target. Pinocchio
+evaluates one configuration's end frame and Jacobian in about a microsecond, so a loop over the
+problems in numpy, one Pinocchio call per problem and one vectorised numpy step for all of them,
+solves one target in a fraction of a millisecond and a few hundred at ~10 us per iteration each.
+
+The iteration is the batched LM's (same residuals: the frame task's float64 mirror
+``FrameTask.residual64``; same step: :func:`batchik.tasks.held_step` on numpy arrays; same damping
+``lambda |e|^2 + d_min``, /3 on an accepted trial and x4 on a rejected one, the same step cap and
+stall rules), with one problem per target at a time: a target starts on its first seed (the nearest
+library pose), and a seed that stalls or spends ``attempt_iters`` gives way to the target's next
+seed, then to random draws (``restarts``), until the target converges or has spent ``max_iters``.
+Most targets converge on their first seed, so a target costs one seed's iterations, not ``S``.
+
+Success is still Pinocchio's float64 verdict on the returned (polished, rounded) ``q``: the output
+is an :class:`~batchik.solve.lm.LMOutput` in float64 that ``solve()`` finishes as it finishes the
+batched LM's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..robots import Robot
+from ..tasks import FrameTask, held_step
+from ..tasks.frame import PoseTask
+from .config import CONVERGE_MARGIN, SolveConfig
+from .lm import LMOutput, restart_seeds
+
+__all__ = ["pinocchio_lm", "PINOCCHIO_MAX_TARGETS"]
+
+PINOCCHIO_MAX_TARGETS = 256
+"""``SolveConfig(engine="auto")`` solves up to this many targets on the Pinocchio LM (measured: see
+``benchmarks/bench_latency.py``)."""
+
+_STALL_PATIENCE = 5  # as the batched LM: iterations without 0.1% progress before a seed counts as stalled
+_MIN_DAMPING = 1e-10  # float64's floor of the damping (the batched LM's for float64)
+_MIN_ITERS_FOR_RESTART = 10  # a new seed needs this many iterations left in the target's budget
+_ONE_BY_ONE_MAX = 8  # full-pose targets up to which a plain loop over targets beats arrays of problems
+_POLISHED_COST = 1e-20  # |e|^2 at which the polish stops (``Oracle.refine``'s tolerance, squared)
+
+
+def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConfig,
+                 generator: torch.Generator | None) -> LMOutput:
+    """Solve ``task64``'s ``B`` targets from ``seeds (B, S, dof)`` (float64, inside the limits), one
+    problem per target at a time, on Pinocchio's float64 kinematics.
+
+    ``task64``: a float64 CPU frame task of ``B`` rows. A problem that meets half the tolerances goes
+    on, with ``cfg.refine``, as the polish would (``Oracle.refine``: until ``|e| <= 1e-10``, a step
+    fails to lower it, or ``refine_iters`` more iterations). Returns the :class:`LMOutput` of the
+    ``S`` seed slots, float64 on the robot's device: a slot's ``q`` is the best its seed reached (a
+    slot no problem ran keeps its seed, ``converged`` False); random draws after the ``S`` seeds take
+    the slots in turn (``from_seed`` False there). ``iterations (B,)`` counts every iteration a target
+    ran.
+    """
+    oracle = robot.oracle
+    B, S, n = seeds.shape
+    if isinstance(task64, PoseTask) and task64.rot_weight > 0 and B <= _ONE_BY_ONE_MAX:
+        return _one_by_one(robot, task64, seeds, cfg, generator)
+    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
+    polish_iters = cfg.refine_iters if cfg.refine else 0
+
+    best_q = seeds.copy()
+    best_score = np.full((B, S), np.inf)
+    best_pe = np.full((B, S), np.inf)
+    best_re = np.full((B, S), np.inf)
+    converged = np.zeros((B, S), dtype=bool)
+    from_seed = np.ones((B, S), dtype=bool)
+    iterations = np.zeros(B, dtype=np.int64)
+    draws = np.zeros(B, dtype=np.int64)  # seeds a target has started; its problem's slot is draws % S
+
+    def evaluate(rows_task: FrameTask, qx: np.ndarray):
+        R, p, J = oracle.frames(qx, jacobian=True)
+        e, Je, pe, re = rows_task.residual_errors64(R, p, J)
+        cost = (e * e).sum(-1)
+        return e, Je, np.where(np.isfinite(cost), cost, np.inf), pe, re
+
+    # The active problems, one per target: their targets, task rows and LM state.
+    tgt = np.arange(B)
+    rows = task64
+    q = seeds[:, 0].copy()
+    e, J, cost, pe, re = evaluate(rows, q)
+    lam = np.full(B, cfg.init_damping)
+    patience = np.zeros(B, dtype=np.int64)
+    age = np.zeros(B, dtype=np.int64)
+    polished = np.full(B, -1, dtype=np.int64)  # iterations since the problem met the tolerances (-1: not yet)
+    accept = np.ones(B, dtype=bool)
+
+    while len(tgt):
+        conv = rows.score(pe, re, ptol, rtol) <= 1
+        polished = np.where(conv, polished + 1, -1)
+        done = conv & ((cost <= _POLISHED_COST) | (polished >= polish_iters) | ((polished > 0) & ~accept))
+        stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~np.isfinite(cost))
+        if cfg.restarts:
+            stalled |= ~conv & (age >= cfg.attempt_iters)
+        spent = iterations[tgt]
+        stop = done | stalled | (spent >= cfg.max_iters)
+        if stop.any():
+            s = np.nonzero(stop)[0]
+            b, slot = tgt[s], draws[tgt[s]] % S
+            score = rows.score(pe[s], re[s], cfg.pos_tol, cfg.rot_tol)
+            better = score < best_score[b, slot]
+            bb, ss, sl = b[better], s[better], slot[better]
+            best_q[bb, sl], best_score[bb, sl] = q[ss], score[better]
+            best_pe[bb, sl], best_re[bb, sl] = pe[ss], re[ss]
+            converged[bb, sl] = conv[ss]
+            from_seed[bb, sl] = draws[bb] < S
+            # A stalled seed of a target with budget left gives way to its next seed.
+            more = stalled & (cfg.max_iters - spent >= _MIN_ITERS_FOR_RESTART)
+            more &= (draws[tgt] + 1 < S) | cfg.restarts
+            go = np.nonzero(more)[0]
+            if len(go):
+                gb = tgt[go]
+                draws[gb] += 1
+                nxt = draws[gb]
+                q_new = seeds[gb, np.minimum(nxt, S - 1)].copy()
+                drawn = nxt >= S
+                if drawn.any():
+                    q_new[drawn] = restart_seeds(robot, int(drawn.sum()), cfg, generator).double().cpu().numpy()
+                e[go], J[go], cost[go], pe[go], re[go] = evaluate(rows.take(torch.as_tensor(go)), q_new)
+                q[go] = q_new
+                lam[go], patience[go], age[go], polished[go] = cfg.init_damping, 0, 0, -1
+                stop[go] = False
+            keep = ~stop
+            if not keep.any():
+                break
+            tgt, q, e, J, cost, pe, re = tgt[keep], q[keep], e[keep], J[keep], cost[keep], pe[keep], re[keep]
+            lam, patience, age, polished = lam[keep], patience[keep], age[keep], polished[keep]
+            rows = rows.take(torch.as_tensor(keep))
+        iterations[tgt] += 1
+        age += 1
+        dq = held_step(J, e, lam * cost + _MIN_DAMPING, q, lo, hi)
+        big = np.abs(dq).max(-1, keepdims=True)
+        dq *= cfg.max_step / np.maximum(big, cfg.max_step)
+        q_t = np.clip(q + dq, lo, hi)
+        e_t, J_t, cost_t, pe_t, re_t = evaluate(rows, q_t)
+        accept = cost_t < cost
+        patience = np.where(accept & (cost - cost_t > 1e-3 * cost), 0, patience + 1)
+        lam = np.where(accept, np.maximum(lam / 3, _MIN_DAMPING), lam * 4)
+        a = np.nonzero(accept)[0]
+        q[a], e[a], J[a], cost[a], pe[a], re[a] = q_t[a], e_t[a], J_t[a], cost_t[a], pe_t[a], re_t[a]
+
+    return _output(robot, best_q, best_pe, best_re, converged, iterations, from_seed)
+
+
+def _output(robot: Robot, q, pos_err, rot_err, converged, iterations, from_seed) -> LMOutput:
+    def out(x):
+        return torch.as_tensor(x, device=robot.device)
+
+    return LMOutput(
+        q=out(q), pos_err=out(pos_err), rot_err=out(rot_err), converged=out(converged),
+        iterations=out(iterations), from_seed=out(from_seed), depth=out(np.zeros(pos_err.shape)),
+        polished=True,
+    )
+
+
+def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveConfig,
+                generator: torch.Generator | None) -> LMOutput:
+    """:func:`pinocchio_lm` for a few full-pose targets, one target and one seed at a time on
+    Pinocchio's objects (:class:`~batchik.tasks.frame.PoseRow64`): no arrays of problems to keep,
+    which for one target costs more than its iterations. Same iteration, stopping and records."""
+    oracle = robot.oracle
+    B, S, n = seeds.shape
+    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    best_q = seeds.copy()
+    best_pe, best_re = np.full((B, S), np.inf), np.full((B, S), np.inf)
+    best_score = np.full((B, S), np.inf)
+    converged = np.zeros((B, S), dtype=bool)
+    from_seed = np.ones((B, S), dtype=bool)
+    iterations = np.zeros(B, dtype=np.int64)
+    for b in range(B):
+        row = task64.row64(b)
+        draw = 0
+        while True:
+            slot = draw % S
+            q0 = seeds[b, draw] if draw < S else restart_seeds(robot, 1, cfg, generator)[0].double().cpu().numpy()
+            q, pe, re, conv, used = _run_seed(oracle, row, q0, cfg, lo, hi, cfg.max_iters - int(iterations[b]))
+            iterations[b] += used
+            score = task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
+            if score < best_score[b, slot]:
+                best_q[b, slot], best_pe[b, slot], best_re[b, slot], best_score[b, slot] = q, pe, re, score
+                converged[b, slot], from_seed[b, slot] = conv, draw < S
+            if conv or cfg.max_iters - iterations[b] < _MIN_ITERS_FOR_RESTART or not (draw + 1 < S or cfg.restarts):
+                break
+            draw += 1
+    return _output(robot, best_q, best_pe, best_re, converged, iterations, from_seed)
+
+
+def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: np.ndarray, budget: int):
+    """One seed's LM on one target (the iteration of :func:`pinocchio_lm`): returns its last
+    ``q (dof,)``, ``pos_err``, ``rot_err``, whether it converged, and the iterations it ran."""
+    ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
+    polish_iters = cfg.refine_iters if cfg.refine else 0
+    q = np.array(q, dtype=np.float64)
+    M, J = oracle.placement(q, jacobian=True)
+    e, Je = row.residual(M, J)
+    cost = float(e @ e)
+    lam, patience, polished, accepted, it = cfg.init_damping, 0, -1, True, 0
+    while True:
+        pe, re = row.errors(M, e)
+        conv = pe <= ptol and re <= rtol
+        if conv:
+            polished += 1
+            if cost <= _POLISHED_COST or polished >= polish_iters or (polished > 0 and not accepted):
+                break
+        elif (patience >= _STALL_PATIENCE or lam > cfg.max_damping or not math.isfinite(cost)
+              or (cfg.restarts and it >= cfg.attempt_iters)):
+            break
+        if it >= budget:
+            break
+        it += 1
+        dq = held_step(Je[None], e[None], np.array([lam * cost + _MIN_DAMPING]), q[None], lo, hi)[0]
+        big = np.abs(dq).max()
+        if big > cfg.max_step:
+            dq *= cfg.max_step / big
+        q_t = np.clip(q + dq, lo, hi)
+        M_t, J_t = oracle.placement(q_t, jacobian=True)
+        e_t, Je_t = row.residual(M_t, J_t)
+        cost_t = float(e_t @ e_t)
+        accepted = cost_t < cost
+        if accepted:
+            patience = 0 if cost - cost_t > 1e-3 * cost else patience + 1
+            lam = max(lam / 3, _MIN_DAMPING)
+            q, M, e, Je, cost = q_t, M_t, e_t, Je_t, cost_t
+        else:
+            patience += 1
+            lam *= 4
+    return q, pe, re, conv, it
