@@ -315,7 +315,8 @@ def as_poses(
     array. A quaternion of any non-zero norm is normalised (q and -q are the same rotation). Rejects non-finite values, quaternions of norm ~0, matrices whose rotation block is not
     a rotation (``|R^T R - I| > rot_tol`` or ``det R < 0``) or whose last row is not ``[0, 0, 0, 1]``.
     ``rot_tol`` defaults to 1e-5 (float32 rounding of a chain of transforms stays well below it, a
-    scaled or sheared matrix does not). Accepted rotations are projected onto SO(3). The result has ``dtype`` and ``device`` when given, else those of the
+    scaled or sheared matrix does not). Accepted rotations are projected onto SO(3) (a batch whose
+    blocks are orthonormal to 1e-14, with an exact last row, is returned as it is). The result has ``dtype`` and ``device`` when given, else those of the
     input (the default dtype for integer arrays).
     """
     if isinstance(targets, torch.Tensor):
@@ -371,8 +372,14 @@ def as_poses(
             f"last row error {bottom_err[idx].item():.3g}; wanted a rotation within {tol:g} and "
             "last row [0, 0, 0, 1])"
         )
-    # Project onto SO(3), so that rounding in the input does not become part of every error.
+    # Project onto SO(3), so that rounding in the input does not become part of every error; a
+    # block orthonormal to float64 rounding already (FK's output) would only change by rounding.
+    if R.numel() and float(ortho.max()) <= _ORTHONORMAL and float(bottom_err.max()) == 0.0:
+        return t.clone()  # (never the caller's own memory)
     return _homogeneous(quat_to_matrix(matrix_to_quat(R)), t[..., :3, 3])
+
+
+_ORTHONORMAL = 1e-14  # |R^T R - I| below which as_poses keeps a rotation block as it is
 
 
 def se3_interpolate(T0: torch.Tensor, T1: torch.Tensor, t: torch.Tensor | float, *, mode: str = "geodesic") -> torch.Tensor:

@@ -11,8 +11,9 @@ The iteration is the batched LM's (same residuals: the frame task's float64 mirr
 ``lambda |e|^2 + d_min``, /3 on an accepted trial and x4 on a rejected one, the same step cap and
 stall rules), with one problem per target at a time: a target starts on its first seed (the nearest
 library pose), and a seed that stalls or spends ``attempt_iters`` gives way to the target's next
-seed, then to random draws (``restarts``), until the target converges or has spent ``max_iters``.
-Most targets converge on their first seed, so a target costs one seed's iterations, not ``S``.
+seed, then to random draws (``restarts``), until the target converges or has spent ``max_iters``
+(without ``stop_when_solved``, every one of its ``S`` seeds runs). Most targets converge on their
+first seed, so a target costs one seed's iterations, not ``S``.
 
 Success is still Pinocchio's float64 verdict on the returned (polished, rounded) ``q``: the output
 is an :class:`~batchik.solve.lm.LMOutput` in float64 that ``solve()`` finishes as it finishes the
@@ -73,6 +74,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     converged = np.zeros((B, S), dtype=bool)
     from_seed = np.ones((B, S), dtype=bool)
     iterations = np.zeros(B, dtype=np.int64)
+    solved = np.zeros(B, dtype=bool)
     draws = np.zeros(B, dtype=np.int64)  # seeds a target has started; its problem's slot is draws % S
 
     def evaluate(rows_task: FrameTask, qx: np.ndarray):
@@ -111,9 +113,13 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
             best_pe[bb, sl], best_re[bb, sl] = pe[ss], re[ss]
             converged[bb, sl] = conv[ss]
             from_seed[bb, sl] = draws[bb] < S
-            # A stalled seed of a target with budget left gives way to its next seed.
-            more = stalled & (cfg.max_iters - spent >= _MIN_ITERS_FOR_RESTART)
-            more &= (draws[tgt] + 1 < S) | cfg.restarts
+            solved[b[done[s]]] = True
+            # A target with budget left goes on to its next seed when this one stalled (or, without
+            # stop_when_solved, converged), then to random draws while it is unsolved.
+            unsolved = ~solved[tgt]
+            next_seed = (draws[tgt] + 1 < S) & (unsolved | (not cfg.stop_when_solved))
+            more = (stalled | done) & (cfg.max_iters - spent >= _MIN_ITERS_FOR_RESTART)
+            more &= next_seed | (stalled & unsolved & cfg.restarts)
             go = np.nonzero(more)[0]
             if len(go):
                 gb = tgt[go]
@@ -176,7 +182,7 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
     iterations = np.zeros(B, dtype=np.int64)
     for b in range(B):
         row = task64.row64(b)
-        draw = 0
+        draw, solved = 0, False
         while True:
             slot = draw % S
             q0 = seeds[b, draw] if draw < S else restart_seeds(robot, 1, cfg, generator)[0].double().cpu().numpy()
@@ -186,7 +192,11 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
             if score < best_score[b, slot]:
                 best_q[b, slot], best_pe[b, slot], best_re[b, slot], best_score[b, slot] = q, pe, re, score
                 converged[b, slot], from_seed[b, slot] = conv, draw < S
-            if conv or cfg.max_iters - iterations[b] < _MIN_ITERS_FOR_RESTART or not (draw + 1 < S or cfg.restarts):
+            solved = solved or conv
+            if cfg.max_iters - iterations[b] < _MIN_ITERS_FOR_RESTART:
+                break
+            next_seed = draw + 1 < S and (not solved or not cfg.stop_when_solved)
+            if not (next_seed or (not solved and cfg.restarts)):
                 break
             draw += 1
     return _output(robot, best_q, best_pe, best_re, converged, iterations, from_seed)
