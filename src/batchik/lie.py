@@ -316,7 +316,8 @@ def as_poses(
     a rotation (``|R^T R - I| > rot_tol`` or ``det R < 0``) or whose last row is not ``[0, 0, 0, 1]``.
     ``rot_tol`` defaults to 1e-5 (float32 rounding of a chain of transforms stays well below it, a
     scaled or sheared matrix does not). Accepted rotations are projected onto SO(3) (a batch whose
-    blocks are orthonormal to 1e-14, with an exact last row, is returned as it is). The result has ``dtype`` and ``device`` when given, else those of the
+    blocks are orthonormal to 1e-14, with an exact last row, is returned as it is, unless it carries
+    gradients). The result has ``dtype`` and ``device`` when given, else those of the
     input (the default dtype for integer arrays).
     """
     if isinstance(targets, torch.Tensor):
@@ -374,7 +375,8 @@ def as_poses(
         )
     # Project onto SO(3), so that rounding in the input does not become part of every error; a
     # block orthonormal to float64 rounding already (FK's output) would only change by rounding.
-    if R.numel() and float(ortho.max()) <= _ORTHONORMAL and float(bottom_err.max()) == 0.0:
+    # (Not for a tensor that carries gradients: they go through the projection.)
+    if not t.requires_grad and R.numel() and float(ortho.max()) <= _ORTHONORMAL and float(bottom_err.max()) == 0.0:
         return t.clone()  # (never the caller's own memory)
     return _homogeneous(quat_to_matrix(matrix_to_quat(R)), t[..., :3, 3])
 

@@ -333,16 +333,14 @@ class Oracle:
     def seed_library(self, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``size`` configurations drawn uniformly in the robot's sampling bounds (once per oracle,
         from a fixed seed) and their end frames: ``q (size, dof)``, positions ``(size, 3)`` [m] and
-        quaternions ``(size, 4)`` ``[qx, qy, qz, qw]`` in the base frame, float64 CPU tensors. The
+        rotations flattened ``(size, 9)`` (row-major) in the base frame, float64 CPU tensors. The
         per-target solver looks its first seeds up here instead of drawing and evaluating a library
         every call."""
         if size not in self._libraries:
-            from .lie import matrix_to_quat
-
             lo, hi = (np.asarray(b.double().cpu()) for b in self.robot.sampling_bounds())
             q = np.random.default_rng(0).uniform(lo, hi, size=(size, self.robot.dof))
             T = torch.from_numpy(self.fk(q))
-            self._libraries[size] = (torch.from_numpy(q), T[:, :3, 3].contiguous(), matrix_to_quat(T[:, :3, :3]))
+            self._libraries[size] = (torch.from_numpy(q), T[:, :3, 3].contiguous(), T[:, :3, :3].reshape(size, 9))
         return self._libraries[size]
 
     # ----- refinement and judging -------------------------------------------------------------

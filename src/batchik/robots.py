@@ -404,6 +404,15 @@ class Robot:
         return ((q >= self.lower - tol) & (q <= self.upper + tol)).all(-1)
 
     @functools.cached_property
+    def closed_form(self):
+        """The robot's closed-form IK geometry, found from its kinematics once
+        (:func:`batchik.solve.analytic.ur_geometry`: the UR family's), or None. The seeding starts
+        from its branches (``SolveConfig.seeding="library"``)."""
+        from .solve.analytic import ur_geometry
+
+        return ur_geometry(self)
+
+    @functools.cached_property
     def oracle(self):
         """The Pinocchio float64 model of this chain (:class:`batchik.Oracle`), built on first use."""
         from .oracle import Oracle

@@ -406,9 +406,9 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
     )
     poses = poses64.to(robot.dtype)
     task = task64.to(robot.dtype)
-    per_target = _per_target_engine(config, B, collision)
-    seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size,
-                       fixed_library=per_target)
+    per_target = _per_target_engine(robot, config, B, collision)
+    seeds = make_seeds(robot, poses64 if per_target else poses, config.seeds_per_target, initial_q, config.seeding,
+                       gen, config.library_size, fixed_library=per_target, dtype=torch.float64 if per_target else None)
 
     # First pass: the frame task alone (most answers are clear); coal judges each target's candidates
     # best first until one is clear.
@@ -449,11 +449,13 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
     return result
 
 
-def _per_target_engine(config: SolveConfig, n_targets: int, collision) -> bool:
-    """Whether a single-frame solve iterates on the per-target Pinocchio LM (``SolveConfig.engine``)."""
+def _per_target_engine(robot, config: SolveConfig, n_targets: int, collision) -> bool:
+    """Whether a single-frame solve iterates on the per-target Pinocchio LM (``SolveConfig.engine``):
+    a few targets, or a robot whose closed form seeds every target with exact branches."""
     if config.method != "lm" or config.costs or collision is not None or config.engine == "batched":
         return False
-    return config.engine == "pinocchio" or n_targets <= PINOCCHIO_MAX_TARGETS
+    return (config.engine == "pinocchio" or n_targets <= PINOCCHIO_MAX_TARGETS
+            or (config.seeding == "library" and robot.closed_form is not None))
 
 
 _DEFAULTS = SolveConfig()  # immutable: built once, as its validation costs a one-target solve ~50 us
@@ -634,9 +636,9 @@ def _finish(
             "judge": spent["judge"],
             "total": t_end - t_start,
         },
-        near_singular=None if not robot.serial else near_singular(  # the per-target LM's from Pinocchio's Jacobian
+        near_singular=None if not robot.serial else near_singular(  # a few targets': Pinocchio's Jacobian, cheaper
             robot, q_best.to(dev), J=torch.from_numpy(robot.oracle.jacobian(q_best.double().numpy())).to(dev)
-            if lm.polished else None),
+            if B <= PINOCCHIO_MAX_TARGETS else None),
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,

@@ -327,7 +327,8 @@ def _ik_block(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return q, np.broadcast_to(valid, full).reshape(B, 8)
 
 
-def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray,
+             dtype: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The 8 branches of :func:`ur_ik` as seeds for ``T (B, 4, 4)`` (robot's base frame).
 
     Each joint's angle is moved by a multiple of 2 pi to the representative nearest the middle of
@@ -335,8 +336,8 @@ def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray) -
     without finite limits keep the ``(-pi, pi]`` value.
 
     Returns:
-        seeds: ``(B, 8, dof)`` in the robot's dtype and device (rounded so as to stay inside the
-            exact limits), branches in :data:`BRANCHES` order.
+        seeds: ``(B, 8, dof)`` in ``dtype`` (default the robot's) on the robot's device (rounded
+            so as to stay inside the exact limits), branches in :data:`BRANCHES` order.
         valid: ``(B, 8)`` bool on the robot's device: the branch exists (``ur_ik``'s ``valid``)
             and lies inside the limits.
     """
@@ -347,5 +348,5 @@ def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray) -
     mid = np.where(bounded, 0.5 * (lo + hi), 0.0)
     q = q + 2 * math.pi * np.where(bounded, np.round((mid - q) / (2 * math.pi)), 0.0)
     valid &= ((q >= lo) & (q <= hi)).all(-1)
-    seeds = round_inside(robot, q)  # float32: a value rounded past a limit goes back inside
+    seeds = round_inside(robot, q, dtype)  # float32: a value rounded past a limit goes back inside
     return seeds.to(robot.device), torch.as_tensor(valid).to(robot.device)

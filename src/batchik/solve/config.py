@@ -129,8 +129,10 @@ class SolveConfig:
     target x seed at once (``batchik.solve.lm``, on the robot's device); ``"pinocchio"``, one problem
     per target at a time on Pinocchio's float64 C++ kinematics (``batchik.solve.pinocchio_lm``, on the
     CPU: far less overhead per iteration); ``"auto"``: ``"pinocchio"`` up to
-    ``batchik.solve.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets, else ``"batched"``. Collision
-    tasks, costs and several frames always take the batched LM."""
+    ``batchik.solve.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets, and for a robot with a closed
+    form (``Robot.closed_form``, with ``seeding="library"``: its exact branches are the seeds, most
+    targets need no iteration), else ``"batched"``. Collision tasks, costs and several frames
+    always take the batched LM."""
 
     threads: int | None = None
     """Torch intra-op threads of the solve, set for its duration and restored after (the CPU's

@@ -11,7 +11,8 @@ The iteration is the batched LM's (same residuals: the frame task's float64 mirr
 ``lambda |e|^2 + d_min``, /3 on an accepted trial and x4 on a rejected one, the same step cap and
 stall rules), with one problem per target at a time: a target starts on its first seed (the nearest
 library pose), and a seed that stalls or spends ``attempt_iters`` gives way to the target's next
-seed, then to random draws (``restarts``), until the target converges or has spent ``max_iters``
+seed, then to random draws (``restarts``), until the target converges or has spent ``S x max_iters``
+iterations (the problem-iterations the batched LM may give it: ``S`` problems of ``max_iters``)
 (without ``stop_when_solved``, every one of its ``S`` seeds runs). Most targets converge on their
 first seed, so a target costs one seed's iterations, not ``S``.
 
@@ -43,6 +44,9 @@ _STALL_PATIENCE = 5  # as the batched LM: iterations without 0.1% progress befor
 _MIN_DAMPING = 1e-10  # float64's floor of the damping (the batched LM's for float64)
 _MIN_ITERS_FOR_RESTART = 10  # a new seed needs this many iterations left in the target's budget
 _ONE_BY_ONE_MAX = 8  # full-pose targets up to which a plain loop over targets beats arrays of problems
+_TAIL_START = 6  # from this iteration on, the last unsolved targets get more problems at once
+_TAIL_PROBLEMS = 64  # ... while fewer problems than this are running (an iteration is then mostly overhead)
+_TAIL_EXTRA = 4  # ... up to this many per target
 _POLISHED_COST = 1e-20  # |e|^2 at which the polish stops (``Oracle.refine``'s tolerance, squared)
 
 
@@ -51,7 +55,8 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     """Solve ``task64``'s ``B`` targets from ``seeds (B, S, dof)`` (float64, inside the limits), one
     problem per target at a time, on Pinocchio's float64 kinematics.
 
-    ``task64``: a float64 CPU frame task of ``B`` rows. A problem that meets half the tolerances goes
+    ``task64``: a float64 CPU frame task of ``B`` rows. Once fewer than 64 problems are running,
+    each unsolved target runs up to 4 seeds at once. A problem that meets half the tolerances goes
     on, with ``cfg.refine``, as the polish would (``Oracle.refine``: until ``|e| <= 1e-10``, a step
     fails to lower it, or ``refine_iters`` more iterations). Returns the :class:`LMOutput` of the
     ``S`` seed slots, float64 on the robot's device: a slot's ``q`` is the best its seed reached (a
@@ -66,6 +71,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
     ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
     polish_iters = cfg.refine_iters if cfg.refine else 0
+    budget = S * cfg.max_iters
 
     best_q = seeds.copy()
     best_score = np.full((B, S), np.inf)
@@ -73,26 +79,67 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     best_re = np.full((B, S), np.inf)
     converged = np.zeros((B, S), dtype=bool)
     from_seed = np.ones((B, S), dtype=bool)
-    iterations = np.zeros(B, dtype=np.int64)
+    iterations = np.zeros(B, dtype=np.int64)  # iterations during which the target had a problem running
+    work = np.zeros(B, dtype=np.int64)  # its problem-iterations, against the budget
     solved = np.zeros(B, dtype=bool)
-    draws = np.zeros(B, dtype=np.int64)  # seeds a target has started; its problem's slot is draws % S
+    next_draw = np.ones(B, dtype=np.int64)  # a target's next seed (>= S: a random draw); a problem's slot is draw % S
 
-    def evaluate(rows_task: FrameTask, qx: np.ndarray):
-        R, p, J = oracle.frames(qx, jacobian=True)
+    def evaluate(rows_task: FrameTask, qx: np.ndarray, jacobian: bool = True):
+        R, p, J = oracle.frames(qx, jacobian=jacobian)
         e, Je, pe, re = rows_task.residual_errors64(R, p, J)
         cost = (e * e).sum(-1)
         return e, Je, np.where(np.isfinite(cost), cost, np.inf), pe, re
 
-    # The active problems, one per target: their targets, task rows and LM state.
+    def draw_seeds(targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The next seed of each of ``targets`` (a target may appear more than once) and its draw."""
+        order = np.argsort(targets, kind="stable")
+        rank = np.empty(len(targets), dtype=np.int64)
+        t_sorted = targets[order]
+        starts = np.r_[0, np.nonzero(np.diff(t_sorted))[0] + 1]
+        rank[order] = np.arange(len(targets)) - np.repeat(starts, np.diff(np.r_[starts, len(targets)]))
+        draw = next_draw[targets] + rank
+        np.add.at(next_draw, targets, 1)
+        q_new = seeds[targets, np.minimum(draw, S - 1)].copy()
+        drawn = draw >= S
+        if drawn.any():
+            q_new[drawn] = restart_seeds(robot, int(drawn.sum()), cfg, generator).double().cpu().numpy()
+        return q_new, draw
+
+    def record(s: np.ndarray, conv_s: np.ndarray) -> None:
+        """Keep problems ``s``'s state as their slots' best where it beats it."""
+        b, slot = tgt[s], pdraw[s] % S
+        score = rows.score(pe[s], re[s], cfg.pos_tol, cfg.rot_tol)
+        order = np.argsort(score)[::-1]  # several problems of one slot: the best written last
+        s, b, slot, score, conv_s = s[order], b[order], slot[order], score[order], conv_s[order]
+        better = score < best_score[b, slot]
+        bb, ss, sl = b[better], s[better], slot[better]
+        best_q[bb, sl], best_score[bb, sl] = q[ss], score[better]
+        best_pe[bb, sl], best_re[bb, sl] = pe[ss], re[ss]
+        converged[bb, sl] = conv_s[better]
+        from_seed[bb, sl] = pdraw[ss] < S
+
+    # The active problems: their targets, draws, task rows and LM state. Each target starts with
+    # one; the last unsolved ones get more (the hard tail, when an iteration costs mostly overhead).
     tgt = np.arange(B)
+    pdraw = np.zeros(B, dtype=np.int64)
     rows = task64
     q = seeds[:, 0].copy()
-    e, J, cost, pe, re = evaluate(rows, q)
-    lam = np.full(B, cfg.init_damping)
-    patience = np.zeros(B, dtype=np.int64)
-    age = np.zeros(B, dtype=np.int64)
-    polished = np.full(B, -1, dtype=np.int64)  # iterations since the problem met the tolerances (-1: not yet)
-    accept = np.ones(B, dtype=bool)
+    if cfg.stop_when_solved:  # first seeds that need no step (a closed form's branches) need no Jacobian
+        _, _, cost, pe, re = evaluate(rows, q, jacobian=False)
+        ready = (rows.score(pe, re, ptol, rtol) <= 1) & ((cost <= _POLISHED_COST) | (polish_iters == 0))
+        if ready.any():
+            record(np.nonzero(ready)[0], np.ones(int(ready.sum()), dtype=bool))
+            solved[ready] = True
+            keep = ~ready
+            tgt, pdraw, q, rows = tgt[keep], pdraw[keep], q[keep], rows.take(torch.as_tensor(keep))
+    m = len(tgt)
+    e, J, cost, pe, re = evaluate(rows, q) if m else (None,) * 5
+    lam = np.full(m, cfg.init_damping)
+    patience = np.zeros(m, dtype=np.int64)
+    age = np.zeros(m, dtype=np.int64)
+    polished = np.full(m, -1, dtype=np.int64)  # iterations since the problem met the tolerances (-1: not yet)
+    accept = np.ones(m, dtype=bool)
+    it = 0
 
     while len(tgt):
         conv = rows.score(pe, re, ptol, rtol) <= 1
@@ -101,45 +148,57 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
         stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~np.isfinite(cost))
         if cfg.restarts:
             stalled |= ~conv & (age >= cfg.attempt_iters)
-        spent = iterations[tgt]
-        stop = done | stalled | (spent >= cfg.max_iters)
-        if stop.any():
+        solved[tgt[done]] = True
+        left = budget - work[tgt]
+        stop = done | stalled | (left <= 0)
+        if cfg.stop_when_solved:
+            stop |= solved[tgt]
+        add = None
+        if it >= _TAIL_START and len(tgt) < _TAIL_PROBLEMS:  # a wider search for the last targets
+            unsolved = np.unique(tgt[~stop & ~solved[tgt] & (left >= _MIN_ITERS_FOR_RESTART)])
+            if len(unsolved):
+                running = np.bincount(tgt[~stop], minlength=B)[unsolved]
+                add = np.repeat(unsolved, np.maximum(_TAIL_EXTRA - running, 0))
+        if stop.any() or (add is not None and len(add)):
             s = np.nonzero(stop)[0]
-            b, slot = tgt[s], draws[tgt[s]] % S
-            score = rows.score(pe[s], re[s], cfg.pos_tol, cfg.rot_tol)
-            better = score < best_score[b, slot]
-            bb, ss, sl = b[better], s[better], slot[better]
-            best_q[bb, sl], best_score[bb, sl] = q[ss], score[better]
-            best_pe[bb, sl], best_re[bb, sl] = pe[ss], re[ss]
-            converged[bb, sl] = conv[ss]
-            from_seed[bb, sl] = draws[bb] < S
-            solved[b[done[s]]] = True
-            # A target with budget left goes on to its next seed when this one stalled (or, without
-            # stop_when_solved, converged), then to random draws while it is unsolved.
-            unsolved = ~solved[tgt]
-            next_seed = (draws[tgt] + 1 < S) & (unsolved | (not cfg.stop_when_solved))
-            more = (stalled | done) & (cfg.max_iters - spent >= _MIN_ITERS_FOR_RESTART)
-            more &= next_seed | (stalled & unsolved & cfg.restarts)
-            go = np.nonzero(more)[0]
+            record(s, conv[s])
+            # A problem with budget left goes on to its target's next seed when it stalled (or,
+            # without stop_when_solved, converged), and to random draws while the target is unsolved.
+            unsolved = ~solved[tgt[s]]
+            next_seed = (next_draw[tgt[s]] < S) & (unsolved | (not cfg.stop_when_solved))
+            more = (stalled[s] | (done[s] & (not cfg.stop_when_solved))) & (left[s] >= _MIN_ITERS_FOR_RESTART)
+            more &= next_seed | (stalled[s] & unsolved & cfg.restarts)
+            go = s[more]
             if len(go):
-                gb = tgt[go]
-                draws[gb] += 1
-                nxt = draws[gb]
-                q_new = seeds[gb, np.minimum(nxt, S - 1)].copy()
-                drawn = nxt >= S
-                if drawn.any():
-                    q_new[drawn] = restart_seeds(robot, int(drawn.sum()), cfg, generator).double().cpu().numpy()
+                q_new, d_new = draw_seeds(tgt[go])
                 e[go], J[go], cost[go], pe[go], re[go] = evaluate(rows.take(torch.as_tensor(go)), q_new)
-                q[go] = q_new
-                lam[go], patience[go], age[go], polished[go] = cfg.init_damping, 0, 0, -1
+                q[go], pdraw[go] = q_new, d_new
+                lam[go], patience[go], age[go], polished[go], accept[go] = cfg.init_damping, 0, 0, -1, True
                 stop[go] = False
             keep = ~stop
-            if not keep.any():
-                break
-            tgt, q, e, J, cost, pe, re = tgt[keep], q[keep], e[keep], J[keep], cost[keep], pe[keep], re[keep]
-            lam, patience, age, polished = lam[keep], patience[keep], age[keep], polished[keep]
+            tgt, pdraw, q, e, J, cost, pe, re = (tgt[keep], pdraw[keep], q[keep], e[keep], J[keep], cost[keep],
+                                                  pe[keep], re[keep])
+            lam, patience, age, polished, accept = lam[keep], patience[keep], age[keep], polished[keep], accept[keep]
             rows = rows.take(torch.as_tensor(keep))
-        iterations[tgt] += 1
+            if add is not None and len(add):
+                q_new, d_new = draw_seeds(add)
+                rows_new = task64.take(torch.as_tensor(add))
+                e_n, J_n, cost_n, pe_n, re_n = evaluate(rows_new, q_new)
+                k = len(add)
+                tgt, pdraw, q = np.r_[tgt, add], np.r_[pdraw, d_new], np.concatenate([q, q_new])
+                e, J, cost = np.concatenate([e, e_n]), np.concatenate([J, J_n]), np.r_[cost, cost_n]
+                pe, re = np.r_[pe, pe_n], np.r_[re, re_n]
+                lam, patience = np.r_[lam, np.full(k, cfg.init_damping)], np.r_[patience, np.zeros(k, np.int64)]
+                age, polished = np.r_[age, np.zeros(k, np.int64)], np.r_[polished, np.full(k, -1, np.int64)]
+                accept = np.r_[accept, np.ones(k, dtype=bool)]
+                rows = rows.cat(rows_new)
+            if not len(tgt):
+                break
+        it += 1
+        running = np.zeros(B, dtype=bool)
+        running[tgt] = True
+        iterations += running
+        np.add.at(work, tgt, 1)
         age += 1
         dq = held_step(J, e, lam * cost + _MIN_DAMPING, q, lo, hi)
         big = np.abs(dq).max(-1, keepdims=True)
@@ -174,6 +233,7 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
     oracle = robot.oracle
     B, S, n = seeds.shape
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    budget = S * cfg.max_iters
     best_q = seeds.copy()
     best_pe, best_re = np.full((B, S), np.inf), np.full((B, S), np.inf)
     best_score = np.full((B, S), np.inf)
@@ -186,14 +246,14 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
         while True:
             slot = draw % S
             q0 = seeds[b, draw] if draw < S else restart_seeds(robot, 1, cfg, generator)[0].double().cpu().numpy()
-            q, pe, re, conv, used = _run_seed(oracle, row, q0, cfg, lo, hi, cfg.max_iters - int(iterations[b]))
+            q, pe, re, conv, used = _run_seed(oracle, row, q0, cfg, lo, hi, budget - int(iterations[b]))
             iterations[b] += used
             score = task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
             if score < best_score[b, slot]:
                 best_q[b, slot], best_pe[b, slot], best_re[b, slot], best_score[b, slot] = q, pe, re, score
                 converged[b, slot], from_seed[b, slot] = conv, draw < S
             solved = solved or conv
-            if cfg.max_iters - iterations[b] < _MIN_ITERS_FOR_RESTART:
+            if budget - iterations[b] < _MIN_ITERS_FOR_RESTART:
                 break
             next_seed = draw + 1 < S and (not solved or not cfg.stop_when_solved)
             if not (next_seed or (not solved and cfg.restarts)):

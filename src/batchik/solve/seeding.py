@@ -87,18 +87,16 @@ def library_seeds(
     target takes the ``k`` entries with the smallest ``|dp|^2 + (0.3 m/rad * angle)^2``. Starting
     near the target in pose space starts, more often than a uniform draw, in a solution's basin.
     """
-    from ..lie import matrix_to_quat
-
     lib_q = random_seeds(robot, library_size, "uniform", generator)  # (M, dof)
     lib_T = robot.fk(lib_q)
     p_l = lib_T[:, :3, 3]
-    q_l = matrix_to_quat(lib_T[:, :3, :3])
+    r_l = lib_T[:, :3, :3].reshape(-1, 9)
     k = min(k, library_size)
     rows = max(1, 2**24 // library_size)  # targets per block: bounds the (rows, M) distance matrix
     picks = []
     for i in range(0, poses.shape[0], rows):
         block = poses[i : i + rows].to(lib_T.dtype)
-        dist = _pose_distances(block[:, :3, 3], matrix_to_quat(block[:, :3, :3]), p_l, q_l, rotation=True)
+        dist = _pose_distances(block[:, :3, 3], block[:, :3, :3].reshape(-1, 9), p_l, r_l, rotation=True)
         picks.append(dist.topk(k, dim=1, largest=False).indices)  # (rows, k)
     idx = torch.cat(picks)
     return lib_q[idx]
@@ -109,22 +107,21 @@ def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size:
     :meth:`batchik.Oracle.seed_library` (``library_size`` configurations drawn once per robot and
     evaluated by Pinocchio), nearest first: no library FK per call, which is most of a one-target
     solve's seeding time."""
-    from ..lie import matrix_to_quat
-
-    lib_q, p_l, q_l = robot.oracle.seed_library(library_size)
+    lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
     T = poses.detach().to("cpu", torch.float64)
-    dist = _pose_distances(T[:, :3, 3], matrix_to_quat(T[:, :3, :3]), p_l, q_l, rotation=True)
+    dist = _pose_distances(T[:, :3, 3], T[:, :3, :3].reshape(-1, 9), p_l, r_l, rotation=True)
     idx = dist.topk(min(k, library_size), dim=1, largest=False).indices
     return lib_q[idx].to(dtype=robot.dtype, device=robot.device)
 
 
-def _pose_distances(p_t, q_t, p_l, q_l, rotation: bool) -> torch.Tensor:
+def _pose_distances(p_t, r_t, p_l, r_l, rotation: bool) -> torch.Tensor:
     """``(R, M)`` ``|dp|^2 + (0.3 m/rad angle)^2`` between ``R`` target poses (positions ``p_t (R,
-    3)``, quaternions ``q_t (R, 4)``) and ``M`` library poses, as matrix products (``angle^2 ~ 8 (1
-    - |<q1, q2>|)``, exact to 4th order); the position term alone without ``rotation``."""
+    3)``, rotations flattened ``r_t (R, 9)``) and ``M`` library poses, as matrix products: ``angle^2 ~
+    8 (1 - cos(angle / 2))`` (exact to 4th order), with ``cos(angle / 2) = sqrt(tr(R_t^T R_l) + 1) / 2``
+    and the trace the flattened rotations' dot product; the position term alone without ``rotation``."""
     dist = (p_t * p_t).sum(-1)[:, None] + (p_l * p_l).sum(-1)[None, :] - 2 * p_t @ p_l.T
     if rotation:
-        cos_half = (q_t @ q_l.T).abs_()
+        cos_half = (r_t @ r_l.T).add_(1.0).clamp_min_(0.0).sqrt_().mul_(0.5)
         dist.add_(cos_half.neg_().add_(1.0), alpha=8 * _ROT_SCALE**2)
     return dist
 
@@ -143,13 +140,13 @@ def tree_library_seeds(robot: Robot, task, k: int, library_size: int, generator:
     of all of them together rarely does.
     """
     from ..kinematics import frame_states
-    from ..lie import matrix_to_quat, so3_exp
+    from ..lie import so3_exp
 
     B, F = task.rows, len(task.tasks)
     k = min(k, library_size)
     lib = random_seeds(robot, library_size, "uniform", generator)  # the base (if any) at the origin
     R_l, p_l, _ = frame_states(robot, lib, jacobian=False)  # (M, F, ...), in the base frame
-    q_l = matrix_to_quat(R_l)
+    r_l = R_l.reshape(*R_l.shape[:-2], 9)
     R_t, p_t = task.targets
     R_t, p_t = R_t.to(lib.dtype), p_t.to(lib.dtype)
     mask = task.mask
@@ -168,14 +165,14 @@ def tree_library_seeds(robot: Robot, task, k: int, library_size: int, generator:
             Rb = so3_exp(x[:, 3:6])
             Rbt = Rb.transpose(1, 2)[:, None]
             pt_b = (Rbt @ (p_t - x[:, None, :3])[..., None])[..., 0]
-            qt_b = matrix_to_quat(Rbt @ R_t)
+            rt_b = (Rbt @ R_t).reshape(B, F, 9)
         else:
-            pt_b, qt_b = p_t, matrix_to_quat(R_t)
+            pt_b, rt_b = p_t, R_t.reshape(B, F, 9)
         picks = torch.empty(B, F, k, dtype=torch.long, device=lib.device)
         dists = torch.empty(B, F, k, dtype=lib.dtype, device=lib.device)
         for i in range(0, B, rows):
             for f in range(F):
-                d = _pose_distances(pt_b[i : i + rows, f], qt_b[i : i + rows, f], p_l[:, f], q_l[:, f],
+                d = _pose_distances(pt_b[i : i + rows, f], rt_b[i : i + rows, f], p_l[:, f], r_l[:, f],
                                     task.tasks[f].judges_rotation)
                 top = d.topk(k, dim=1, largest=False)
                 picks[i : i + rows, f], dists[i : i + rows, f] = top.indices, top.values
@@ -209,6 +206,7 @@ def make_seeds(
     task=None,
     user_base: bool = False,
     fixed_library: bool = False,
+    dtype: torch.dtype | None = None,
 ) -> torch.Tensor:
     """``(B, S, dof)`` seeds for ``poses (B, 4, 4)``: the user's ``initial_q`` first, then draws.
 
@@ -222,6 +220,14 @@ def make_seeds(
     (:func:`align_base`), the
     user's seeds' too (their base coordinates are overwritten) unless ``user_base``: the user's
     seeds then keep the base coordinates they carry (a warm start of the base).
+
+    A robot with a closed form (``robot.closed_form``: the UR family) starts, with ``"library"``,
+    from its exact branches (as many as there are drawn seeds, those inside the limits first; a
+    missing one is a library seed), then the library's and uniform seeds as above.
+    ``fixed_library``: a single-frame robot's library seeds come from its Pinocchio oracle's
+    library, drawn once (:func:`fixed_library_seeds`), instead of a library drawn and evaluated for
+    this call. ``dtype``: of the seeds (default the robot's; float64 keeps the closed form's
+    branches exact for the Pinocchio LM).
     """
     n_targets = poses.shape[0]
     dof = robot.dof
@@ -249,6 +255,26 @@ def make_seeds(
     k = 0 if user is None else user.shape[1]
     n_drawn = max(seeds_per_target, k) - k
     parts = [] if user is None else [user]
+    closed_form = robot.closed_form if method == "library" and n_drawn > 0 and not tree else None
+    if closed_form is not None:  # the exact branches first; the library's nearest where one is missing
+        from .analytic import ur_seeds
+
+        branches, valid = ur_seeds(robot, closed_form, poses, dtype=dtype)
+        order = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)[:, :n_drawn]  # valid ones first
+        branches = branches.gather(1, order[..., None].expand(-1, -1, dof))
+        missing = ~valid.gather(1, order)
+        k_cf = branches.shape[1]
+        n_drawn -= k_cf
+        n_near = min((n_drawn + 1) // 2, library_size)
+        rows = torch.nonzero(missing.any(1))[:, 0] if n_near == 0 else torch.arange(n_targets, device=poses.device)
+        near = branches.new_empty(n_targets, n_near + k_cf, dof)
+        if rows.numel():
+            near[rows] = (fixed_library_seeds(robot, poses[rows], n_near + k_cf, library_size) if fixed_library
+                          else library_seeds(robot, poses[rows], n_near + k_cf, library_size, generator)).to(near.dtype)
+        branches = torch.where(missing[..., None], near[:, n_near:n_near + k_cf], branches)
+        parts += [branches, near[:, :n_near]]
+        n_drawn -= n_near
+        method = "uniform"
     if method == "library" and n_drawn > 0:
         n_near = min((n_drawn + 1) // 2, library_size)
         if tree:
@@ -260,7 +286,7 @@ def make_seeds(
         n_drawn -= n_near
         method = "uniform"
     parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
-    seeds = torch.cat(parts, dim=1)
+    seeds = torch.cat([p.to(dtype or robot.dtype) for p in parts], dim=1)
     if robot.base_coordinates:  # user seeds (without their own base) and uniform draws placed on the targets
         S = seeds.shape[1]
         place = torch.ones(S, dtype=torch.bool)
