@@ -21,14 +21,23 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _solved(name: str, n: int, seed: int, min_sigma: float = 0.05):
-    """``n`` reachable float64 targets of ``name`` away from singularities and their solutions."""
+    """``n`` reachable float64 targets of ``name`` away from singularities and their solutions, off
+    the joint limits (on a limit the solution map is not smooth: its active set changes; a target
+    solved onto one is solved again from other seeds)."""
     r = robot(name)
     q = r.sample(4 * n, generator=seed)
     keep = torch.linalg.svdvals(r.jacobian(q))[:, -1] > min_sigma
     T = r.fk(q[keep][:n])
-    res = batchik.solve(r, T, generator=0, **TIGHT)
-    assert bool(res.success.all())
-    return r, T, res.q
+    q_star = torch.empty(n, r.dof, dtype=r.dtype)
+    for i in range(n):
+        for attempt in range(8):
+            # (uniform draws: the library and closed-form seeds do not depend on the generator)
+            res = batchik.solve(r, T[i], generator=attempt, seeding="uniform", **TIGHT)
+            if bool(res.success) and float(torch.minimum(res.q - r.lower, r.upper - res.q).min()) > 1e-3:
+                break
+        assert bool(res.success)
+        q_star[i] = res.q
+    return r, T, q_star
 
 
 def _as_form(T: torch.Tensor, form: str) -> torch.Tensor:

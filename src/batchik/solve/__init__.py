@@ -416,7 +416,7 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
         lm, seed_cost = pinocchio_lm(robot, task64.to(torch.float64, "cpu"), seeds.double().cpu().numpy(), config,
                                      gen), None
     else:
-        lm, seed_cost = _iterate(robot, task, seeds, config, gen, None)
+        lm, seed_cost = _iterate(robot, task, seeds, config, gen, None, all_seeds=collision is not None)
     from_seed = lm.from_seed
     t_iter = time.perf_counter()
     result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
@@ -475,18 +475,25 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
 
 
 _FIRST_WAVE = 2
-"""Seeds per target the LM starts with on a robot of several frames or a floating base (the rest
-join for the targets unsolved after a few iterations: ``lm_solve(first_wave=)``): a humanoid's
-problem-iteration costs ~10x a single arm's, and one of the first seeds solves most targets."""
+"""Seeds per target the batched LM starts with (the rest join for the targets unsolved after a few
+iterations: ``lm_solve(first_wave=)``): one of the first two (the nearest library poses) solves
+most targets, and each problem less makes every iteration cheaper (a humanoid's problem-iteration
+costs ~10x a single arm's; Panda 1,000 / 10,000 targets: 1.15x / 1.2-1.4x faster than all six at once)."""
 
 
-def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collision, verify=None):
+def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collision, verify=None,
+             all_seeds: bool = False):
     """The batched LM (or autograd) on ``seeds (B, S, dof)``, in chunks that bound the memory of
     B x S problems, then the costs' null-space pass; returns the :class:`LMOutput` and the costs of
     every seed ``(B, S)`` (``None`` without costs). ``verify``: see :func:`batchik.solve.lm.lm_solve`
-    (``targets`` index ``task``'s rows)."""
+    (``targets`` index ``task``'s rows). ``all_seeds``: every seed runs from the first iteration
+    (collisions judged later pick among them), not :data:`_FIRST_WAVE` first."""
     B, S = seeds.shape[:2]
     per_chunk = max(1, config.max_problems // S)
+    # Every seed from the start where they all count: a cost picks among the converged ones, the
+    # collision pass among the clear ones, and stop_when_solved=False asks for all of them.
+    every = robot.serial and (all_seeds or collision is not None or bool(config.costs) or not config.stop_when_solved)
+    first_wave = None if every else _FIRST_WAVE
     outs = []
     for i in range(0, B, per_chunk):
         chunk = slice(i, i + per_chunk)
@@ -494,7 +501,7 @@ def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collisi
         if config.method == "lm":
             check = None if verify is None else (lambda t, q, i=i: verify(t + i, q))
             outs.append(lm_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask, check,
-                                 first_wave=None if robot.serial else _FIRST_WAVE))
+                                 first_wave=first_wave))
         else:
             outs.append(autograd_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask))
     lm = outs[0] if len(outs) == 1 else LMOutput(

@@ -47,7 +47,7 @@ _ONE_BY_ONE_MAX = 8  # full-pose targets up to which a plain loop over targets b
 _TAIL_START = 6  # from this iteration on, the last unsolved targets get more problems at once
 _TAIL_PROBLEMS = 64  # ... while fewer problems than this are running (an iteration is then mostly overhead)
 _TAIL_EXTRA = 4  # ... up to this many per target
-_POLISHED_COST = 1e-20  # |e|^2 at which the polish stops (``Oracle.refine``'s tolerance, squared)
+_POLISHED_COST = 1e-26  # |e|^2 at which the polish stops: |e| <= 1e-13, near float64's floor (solutions that gradcheck can difference)
 
 
 def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConfig,
@@ -246,7 +246,7 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
         while True:
             slot = draw % S
             q0 = seeds[b, draw] if draw < S else restart_seeds(robot, 1, cfg, generator)[0].double().cpu().numpy()
-            q, pe, re, conv, used = _run_seed(oracle, row, q0, cfg, lo, hi, budget - int(iterations[b]))
+            q, pe, re, conv, used = _run_seed(oracle, row, q0, cfg, lo, hi, budget - int(iterations[b]), draw == 0)
             iterations[b] += used
             score = task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
             if score < best_score[b, slot]:
@@ -262,9 +262,11 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
     return _output(robot, best_q, best_pe, best_re, converged, iterations, from_seed)
 
 
-def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: np.ndarray, budget: int):
+def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: np.ndarray, budget: int,
+              first: bool):
     """One seed's LM on one target (the iteration of :func:`pinocchio_lm`): returns its last
-    ``q (dof,)``, ``pos_err``, ``rot_err``, whether it converged, and the iterations it ran."""
+    ``q (dof,)``, ``pos_err``, ``rot_err``, whether it converged, and the iterations it ran. The
+    target's ``first`` seed may stall before its first step; a later one steps once first."""
     ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
     polish_iters = cfg.refine_iters if cfg.refine else 0
     q = np.array(q, dtype=np.float64)
@@ -279,9 +281,9 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
             polished += 1
             if cost <= _POLISHED_COST or polished >= polish_iters or (polished > 0 and not accepted):
                 break
-        elif (patience >= _STALL_PATIENCE or lam > cfg.max_damping or not math.isfinite(cost)
-              or (cfg.restarts and it >= cfg.attempt_iters)):
-            break
+        elif (it or first) and (patience >= _STALL_PATIENCE or lam > cfg.max_damping or not math.isfinite(cost)
+                                or (cfg.restarts and it >= cfg.attempt_iters)):
+            break  # (a later seed takes a step first, as the batched LM's restarts do: the budget shrinks)
         if it >= budget:
             break
         it += 1

@@ -285,8 +285,9 @@ def make_seeds(
             parts.append(library_seeds(robot, poses, n_near, library_size, generator))
         n_drawn -= n_near
         method = "uniform"
-    parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
-    seeds = torch.cat([p.to(dtype or robot.dtype) for p in parts], dim=1)
+    if n_drawn > 0 or not parts:
+        parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
+    seeds = torch.cat([p.to(dtype or robot.dtype) for p in parts], dim=1)  # (a copy, never the user's tensor)
     if robot.base_coordinates:  # user seeds (without their own base) and uniform draws placed on the targets
         S = seeds.shape[1]
         place = torch.ones(S, dtype=torch.bool)

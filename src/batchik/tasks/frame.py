@@ -164,13 +164,15 @@ class FrameTask:
         return replace(self, **{f: torch.cat([getattr(self, f), getattr(other, f)]) for f in self._row_fields})
 
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> FrameTask:
-        """The task with every tensor in ``dtype`` on ``device``."""
+        """The task with every tensor in ``dtype`` on ``device`` (this task itself when they are)."""
         out = {}
         for f in fields(self):
             v = getattr(self, f.name)
             if isinstance(v, torch.Tensor):
-                out[f.name] = v.to(dtype=dtype if v.is_floating_point() else None, device=device)
-        return replace(self, **out)
+                w = v.to(dtype=dtype if v.is_floating_point() else None, device=device)
+                if w is not v:
+                    out[f.name] = w
+        return replace(self, **out) if out else self
 
     def with_targets(self, R: torch.Tensor, p: torch.Tensor) -> FrameTask:
         """The same kind and parameters for other targets ``R (N, 3, 3)``, ``p (N, 3)``."""
