@@ -178,3 +178,18 @@ def test_direct_call_returns_float64_slots_marked_polished():
     assert out.iterations.shape == (3,) and bool((out.iterations > 0).all())
     assert not bool(out.converged[~out.converged.any(1)].any())
     assert pin.__version__  # Pinocchio is what ran
+
+
+@pytest.mark.parametrize("engine", ["batched", "pinocchio"])
+def test_cli_lm_engine_picks_where_the_lm_iterates(tmp_path, engine):
+    from batchik import cli
+
+    r, T = _targets("panda", 4, seed=12)
+    np.save(tmp_path / "T.npy", T)
+    out = tmp_path / "out.npz"
+    assert cli.main(["solve", "--robot", "panda", "--targets", str(tmp_path / "T.npy"), "--out", str(out),
+                     "--lm-engine", engine]) == 0
+    with np.load(out) as z:
+        assert z["success"].all()
+    assert cli.main(["solve", "--robot", "panda", "--targets", str(tmp_path / "T.npy"), "--out", str(out),
+                     "--lm-engine", "gpu"]) == 2

@@ -19,15 +19,16 @@ solve_module = importlib.import_module("batchik.solve")  # ``batchik.solve`` is 
 
 @pytest.fixture
 def seen_threads(monkeypatch) -> list[int]:
-    """The torch threads each LM call of a solve ran on."""
+    """The torch threads each LM call of a solve ran on (the batched LM's or the per-target one's)."""
     seen: list[int] = []
-    real = solve_module.lm_solve
+    for name in ("lm_solve", "pinocchio_lm"):
+        real = getattr(solve_module, name)
 
-    def spy(*args, **kwargs):
-        seen.append(torch.get_num_threads())
-        return real(*args, **kwargs)
+        def spy(*args, real=real, **kwargs):
+            seen.append(torch.get_num_threads())
+            return real(*args, **kwargs)
 
-    monkeypatch.setattr(solve_module, "lm_solve", spy)
+        monkeypatch.setattr(solve_module, name, spy)
     return seen
 
 
@@ -59,6 +60,7 @@ def test_the_setting_is_restored_when_the_solve_raises(monkeypatch):
         raise RuntimeError("boom")
 
     monkeypatch.setattr(solve_module, "lm_solve", boom)
+    monkeypatch.setattr(solve_module, "pinocchio_lm", boom)
     with pytest.raises(RuntimeError, match="boom"):
         batchik.solve(robot("ur5", torch.float32), _targets(4), threads=1)
     assert torch.get_num_threads() == 2

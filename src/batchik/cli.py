@@ -100,6 +100,9 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--rot-weight", type=float, default=None, help="0 solves for position only")
         sp.add_argument("--no-refine", action="store_true", help="skip the Pinocchio float64 polish")
         sp.add_argument("--seed", type=int, default=0, help="random seed (reproducible results)")
+        sp.add_argument("--lm-engine", choices=["auto", "batched", "pinocchio"], default=None,
+                        help="where the LM iterates (SolveConfig.engine): the batched torch LM, the per-target "
+                             "Pinocchio LM, or auto (default: per-target for few targets and closed-form arms)")
         if threads:
             sp.add_argument("--threads", type=int, default=None,
                             help="torch threads of the solve (default: 1 for small batches, else the free cores)")
@@ -201,6 +204,7 @@ def _settings(args) -> dict:
         ("max_iters", "max_iters"),
         ("rot_weight", "rot_weight"),
         ("threads", "threads"),
+        ("lm_engine", "engine"),
     ]:
         v = getattr(args, arg, None)
         if v is not None:
