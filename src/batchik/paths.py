@@ -449,7 +449,11 @@ def solve_path(
         s = template.frame_score(pe.cpu().numpy(), re.cpu().numpy(), cfg.solve.pos_tol, cfg.solve.rot_tol)
         return torch.as_tensor(s, device=pe.device)
 
-    warm_cfg = replace(cfg.solve, seeds_per_target=1, restarts=False, max_iters=min(cfg.solve.max_iters, cfg.warm_iters))
+    # The batched LM by default: the per-target one (fewer than 256 paths) left more paths with a jump
+    # between two solved waypoints (bench_paths: 9.0% vs 5.5% of 256 Panda paths), cause not found.
+    engine = "batched" if cfg.solve.engine == "auto" else cfg.solve.engine
+    warm_cfg = replace(cfg.solve, seeds_per_target=1, restarts=False, max_iters=min(cfg.solve.max_iters, cfg.warm_iters),
+                       engine=engine)
     # Retries run every seed to its own end (to choose the nearest solution), without restarts and
     # with a short budget: seeds that converge do so within ~20 iterations, the rest is waste.
     retry_cfg = replace(

@@ -12,7 +12,8 @@ The iteration is the batched LM's (same residuals: the frame task's float64 mirr
 stall rules), with one problem per target at a time: a target starts on its first seed (the nearest
 library pose), and a seed that stalls or spends ``attempt_iters`` gives way to the target's next
 seed, then to random draws (``restarts``), until the target converges or has spent ``S x max_iters``
-iterations (the problem-iterations the batched LM may give it: ``S`` problems of ``max_iters``)
+iterations (the problem-iterations the batched LM may give it: ``S`` problems of ``max_iters``; one
+seed runs ``max_iters`` at most)
 (without ``stop_when_solved``, every one of its ``S`` seeds runs). Most targets converge on their
 first seed, so a target costs one seed's iterations, not ``S``.
 
@@ -56,7 +57,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     problem per target at a time, on Pinocchio's float64 kinematics.
 
     ``task64``: a float64 CPU frame task of ``B`` rows. Once fewer than 64 problems are running,
-    each unsolved target runs up to 4 seeds at once. A problem that meets half the tolerances goes
+    each unsolved target runs up to 4 seeds at once (with ``restarts`` and ``stop_when_solved``). A problem that meets half the tolerances goes
     on, with ``cfg.refine``, as the polish would (``Oracle.refine``: until ``|e| <= 1e-10``, a step
     fails to lower it, or ``refine_iters`` more iterations). Returns the :class:`LMOutput` of the
     ``S`` seed slots, float64 on the robot's device: a slot's ``q`` is the best its seed reached (a
@@ -140,6 +141,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     polished = np.full(m, -1, dtype=np.int64)  # iterations since the problem met the tolerances (-1: not yet)
     accept = np.ones(m, dtype=bool)
     it = 0
+    widen = cfg.restarts and cfg.stop_when_solved  # (as the batched LM's spare problems: random draws)
 
     while len(tgt):
         conv = rows.score(pe, re, ptol, rtol) <= 1
@@ -148,13 +150,14 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
         stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~np.isfinite(cost))
         if cfg.restarts:
             stalled |= ~conv & (age >= cfg.attempt_iters)
+        stalled |= ~conv & (age >= cfg.max_iters)  # a seed's own budget, as a batched problem's
         solved[tgt[done]] = True
         left = budget - work[tgt]
         stop = done | stalled | (left <= 0)
         if cfg.stop_when_solved:
             stop |= solved[tgt]
         add = None
-        if it >= _TAIL_START and len(tgt) < _TAIL_PROBLEMS:  # a wider search for the last targets
+        if widen and it >= _TAIL_START and len(tgt) < _TAIL_PROBLEMS:  # a wider search for the last targets
             unsolved = np.unique(tgt[~stop & ~solved[tgt] & (left >= _MIN_ITERS_FOR_RESTART)])
             if len(unsolved):
                 running = np.bincount(tgt[~stop], minlength=B)[unsolved]
@@ -246,7 +249,8 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
         while True:
             slot = draw % S
             q0 = seeds[b, draw] if draw < S else restart_seeds(robot, 1, cfg, generator)[0].double().cpu().numpy()
-            q, pe, re, conv, used = _run_seed(oracle, row, q0, cfg, lo, hi, budget - int(iterations[b]), draw == 0)
+            left = min(cfg.max_iters, budget - int(iterations[b]))  # a seed's own budget, as a batched problem's
+            q, pe, re, conv, used = _run_seed(oracle, row, q0, cfg, lo, hi, left, draw == 0)
             iterations[b] += used
             score = task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
             if score < best_score[b, slot]:
