@@ -1,25 +1,25 @@
 """Levenberg-Marquardt on Pinocchio's C++ kinematics in float64: the per-target path of ``solve()``.
 
-Below a few hundred targets the batched torch LM (``batchik.solve.lm``) costs its ~250 small torch
-operations per iteration whatever the batch: ~2.5 ms an iteration, ~12 ms for one target. Pinocchio
-evaluates one configuration's end frame and Jacobian in about a microsecond, so a loop over the
-problems in numpy, one Pinocchio call per problem and one vectorised numpy step for all of them,
-solves one target in a fraction of a millisecond and a few hundred at ~10 us per iteration each.
+The batched torch LM (``batchik.solve.lm``) costs its ~250 small torch operations per iteration
+whatever the batch: ~2.5 ms an iteration, ~12 ms for one target. Pinocchio evaluates one
+configuration's end frame and Jacobian in a few microseconds, so a loop over the problems in numpy
+(one Pinocchio call per problem, one vectorised numpy step for all of them) solves one target in
+~1-2 ms all told and a few hundred at ~15 us per problem-iteration.
 
-The iteration is the batched LM's (same residuals: the frame task's float64 mirror
-``FrameTask.residual64``; same step: :func:`batchik.tasks.held_step` on numpy arrays; same damping
-``lambda |e|^2 + d_min``, /3 on an accepted trial and x4 on a rejected one, the same step cap and
-stall rules), with one problem per target at a time: a target starts on its first seed (the nearest
-library pose), and a seed that stalls or spends ``attempt_iters`` gives way to the target's next
-seed, then to random draws (``restarts``), until the target converges or has spent ``S x max_iters``
-iterations (the problem-iterations the batched LM may give it: ``S`` problems of ``max_iters``; one
-seed runs ``max_iters`` at most)
-(without ``stop_when_solved``, every one of its ``S`` seeds runs). Most targets converge on their
-first seed, so a target costs one seed's iterations, not ``S``.
+The iteration is the batched LM's: the same residuals (the frame task's float64 mirror,
+``FrameTask.residual64``), the same step (:func:`batchik.tasks.held_step` on numpy arrays), the same
+damping ``lambda |e|^2 + d_min`` (/3 on an accepted trial, x4 on a rejected one), step cap and stall
+rules. A target starts with one problem, on its first seed (a closed form's branch, or the nearest
+library pose); a seed that stalls, or spends ``attempt_iters`` (``restarts``) or ``max_iters``, gives
+way to the target's next seed, then to random draws (``restarts``), until the target converges or has
+spent ``S x max_iters`` problem-iterations (what the batched LM may give it: ``S`` problems of
+``max_iters``). Without ``stop_when_solved`` every one of its ``S`` seeds runs. Most targets converge
+on their first seed, so a target costs one seed's iterations, not ``S``; the last unsolved ones run
+several seeds at once. A converged problem goes on with the polish's iterations (to ``|e| <= 1e-13``).
 
-Success is still Pinocchio's float64 verdict on the returned (polished, rounded) ``q``: the output
-is an :class:`~batchik.solve.lm.LMOutput` in float64 that ``solve()`` finishes as it finishes the
-batched LM's.
+Success is still Pinocchio's float64 verdict on the returned (rounded) ``q``: the output is an
+:class:`~batchik.solve.lm.LMOutput` in float64 (``polished``) that ``solve()`` finishes as it
+finishes the batched LM's, without a second polish.
 """
 
 from __future__ import annotations
@@ -48,22 +48,21 @@ _ONE_BY_ONE_MAX = 8  # full-pose targets up to which a plain loop over targets b
 _TAIL_START = 6  # from this iteration on, the last unsolved targets get more problems at once
 _TAIL_PROBLEMS = 64  # ... while fewer problems than this are running (an iteration is then mostly overhead)
 _TAIL_EXTRA = 4  # ... up to this many per target
-_POLISHED_COST = 1e-26  # |e|^2 at which the polish stops: |e| <= 1e-13, near float64's floor (solutions that gradcheck can difference)
+_POLISHED_COST = 1e-26  # |e|^2 at which the polish stops: |e| <= 1e-13, near float64's floor (gradcheck differences it)
 
 
 def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConfig,
                  generator: torch.Generator | None) -> LMOutput:
-    """Solve ``task64``'s ``B`` targets from ``seeds (B, S, dof)`` (float64, inside the limits), one
-    problem per target at a time, on Pinocchio's float64 kinematics.
+    """Solve ``task64``'s ``B`` targets from ``seeds (B, S, dof)`` (float64, inside the limits) on
+    Pinocchio's float64 kinematics (see the module's docstring).
 
-    ``task64``: a float64 CPU frame task of ``B`` rows. Once fewer than 64 problems are running,
-    each unsolved target runs up to 4 seeds at once (with ``restarts`` and ``stop_when_solved``). A problem that meets half the tolerances goes
-    on, with ``cfg.refine``, as the polish would (``Oracle.refine``: until ``|e| <= 1e-10``, a step
-    fails to lower it, or ``refine_iters`` more iterations). Returns the :class:`LMOutput` of the
-    ``S`` seed slots, float64 on the robot's device: a slot's ``q`` is the best its seed reached (a
-    slot no problem ran keeps its seed, ``converged`` False); random draws after the ``S`` seeds take
-    the slots in turn (``from_seed`` False there). ``iterations (B,)`` counts every iteration a target
-    ran.
+    ``task64``: a float64 CPU frame task of ``B`` rows (up to 8 full-pose targets run one after the
+    other on Pinocchio's objects, :func:`_one_by_one`). Once fewer than 64 problems are running, each
+    unsolved target runs up to 4 seeds at once (with ``restarts`` and ``stop_when_solved``). Returns
+    the :class:`LMOutput` of the ``S`` seed slots, float64 on the robot's device: a slot's ``q`` is the
+    best its seeds reached (a slot no problem ran keeps its seed, ``converged`` False); random draws
+    after the ``S`` seeds take the slots in turn (``from_seed`` False there). ``iterations (B,)``:
+    the iterations during which the target had a problem running.
     """
     oracle = robot.oracle
     B, S, n = seeds.shape
