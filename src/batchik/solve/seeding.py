@@ -115,15 +115,16 @@ def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size:
 
 
 def _pose_distances(p_t, r_t, p_l, r_l, rotation: bool) -> torch.Tensor:
-    """``(R, M)`` ``|dp|^2 + (0.3 m/rad angle)^2`` between ``R`` target poses (positions ``p_t (R,
-    3)``, rotations flattened ``r_t (R, 9)``) and ``M`` library poses, as matrix products: ``angle^2 ~
-    8 (1 - cos(angle / 2))`` (exact to 4th order), with ``cos(angle / 2) = sqrt(tr(R_t^T R_l) + 1) / 2``
-    and the trace the flattened rotations' dot product; the position term alone without ``rotation``."""
-    dist = (p_t * p_t).sum(-1)[:, None] + (p_l * p_l).sum(-1)[None, :] - 2 * p_t @ p_l.T
-    if rotation:
-        cos_half = (r_t @ r_l.T).add_(1.0).clamp_min_(0.0).sqrt_().mul_(0.5)
-        dist.add_(cos_half.neg_().add_(1.0), alpha=8 * _ROT_SCALE**2)
-    return dist
+    """``(R, M)`` ``|dp|^2 + (0.3 m/rad)^2 (3 - tr(R_t^T R_l))`` between ``R`` target poses (positions
+    ``p_t (R, 3)``, rotations flattened ``r_t (R, 9)``) and ``M`` library poses: ``3 - tr = 2 (1 -
+    cos angle)`` is ``angle^2`` to 4th order, and the trace is the flattened rotations' dot product,
+    so the whole distance is one matrix product of augmented rows; the position term alone without
+    ``rotation``."""
+    s2 = _ROT_SCALE**2 if rotation else 0.0
+    one_t, one_l = p_t.new_ones(p_t.shape[0], 1), p_l.new_ones(p_l.shape[0], 1)
+    left = torch.cat([-2 * p_t, -s2 * r_t, one_t, (p_t * p_t).sum(-1, keepdim=True) + 3 * s2], dim=1)
+    right = torch.cat([p_l, r_l, (p_l * p_l).sum(-1, keepdim=True), one_l], dim=1)
+    return left @ right.T
 
 
 def tree_library_seeds(robot: Robot, task, k: int, library_size: int, generator: torch.Generator | None) -> torch.Tensor:
