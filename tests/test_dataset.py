@@ -37,6 +37,17 @@ def small(tmp_path_factory):
     return out, info
 
 
+def interrupted_copy(out, dest):
+    """A copy of the dataset ``out`` at ``dest`` as a kill after its first shard leaves it: only
+    shard 0 in the manifest, shard 1's file gone. Returns ``dest``."""
+    shutil.copytree(out, dest)
+    m = json.loads((dest / "_manifest.json").read_text())
+    m["shards"] = [s for s in m["shards"] if s["index"] == 0]
+    (dest / "_manifest.json").write_text(json.dumps(m))
+    (dest / "data" / "shard-00001.parquet").unlink()
+    return dest
+
+
 def same_dataset(a, b) -> None:
     """Same rows, order and values, byte-identical shard files, identical manifests."""
     assert batchik.read_dataset(a).equals(batchik.read_dataset(b), check_metadata=True)
@@ -95,13 +106,8 @@ def test_the_same_seed_gives_the_same_dataset_and_another_seed_another(small, tm
 
 def test_resume_makes_only_the_missing_shards_and_ends_identical(small, tmp_path):
     out, _ = small
-    part = tmp_path / "part"
-    shutil.copytree(out, part)
     # As a kill leaves it: shard 1 not in the manifest, shard 2 renamed but unrecorded, a temp file.
-    m = json.loads((part / "_manifest.json").read_text())
-    m["shards"] = [s for s in m["shards"] if s["index"] == 0]
-    (part / "_manifest.json").write_text(json.dumps(m))
-    (part / "data" / "shard-00001.parquet").unlink()
+    part = interrupted_copy(out, tmp_path / "part")
     (part / "data" / ".shard-00003.parquet.tmp").write_bytes(b"half a file")
     info = batchik.generate_dataset("ur5", 120, part, **SMALL)
     assert (info.shards_kept, info.shards_written, info.rows_written) == (1, 2, 80)

@@ -31,7 +31,7 @@ from batchik.lie import pose7_to_matrix
 from batchik.robots import make_generator
 
 from . import wholebody_reference as ref
-from .test_dataset import same_dataset
+from .test_dataset import interrupted_copy, same_dataset
 
 POS_TOL, ROT_TOL = 1e-5, 1e-4
 TALOS = dict(shard_size=12, batch_size=6, seeds_per_target=4, seed=3, workers=1, progress="none")
@@ -195,12 +195,7 @@ def test_verify_passes_and_judges_with_the_recorded_base_pose(talos, tmp_path):
 # ----- resume ----------------------------------------------------------------------------------
 def test_resume_makes_only_the_missing_shard_and_ends_identical(talos, tmp_path):
     out, _ = talos
-    part = tmp_path / "part"
-    shutil.copytree(out, part)
-    m = json.loads((part / "_manifest.json").read_text())
-    m["shards"] = [s for s in m["shards"] if s["index"] == 0]
-    (part / "_manifest.json").write_text(json.dumps(m))
-    (part / "data" / "shard-00001.parquet").unlink()
+    part = interrupted_copy(out, tmp_path / "part")
     info = batchik.generate_dataset("talos", N, part, **TALOS)
     assert (info.shards_kept, info.shards_written, info.rows_written) == (1, 1, 12)
     same_dataset(out, part)
