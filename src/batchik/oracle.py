@@ -258,10 +258,6 @@ class Oracle:
         return np.concatenate([J[..., :3] @ pin.exp3(w).T, J[..., 3:6] @ pin.Jexp3(w), Jc], axis=-1)
 
     # ----- kinematics -----------------------------------------------------------------------
-    def _placement(self, q: np.ndarray) -> pin.SE3:
-        pin.forwardKinematics(self.model, self.data, self.to_pinocchio(q))
-        return self.oMbase.actInv(pin.updateFramePlacement(self.model, self.data, self.ee_id))
-
     def placement(self, q: np.ndarray, jacobian: bool = False) -> tuple[pin.SE3, np.ndarray | None]:
         """The end frame of one configuration ``q (dof,)`` of a single-frame, fixed-base robot: its
         placement in the base frame (a ``pin.SE3``) and, if asked, its Jacobian ``(6, dof)`` in the

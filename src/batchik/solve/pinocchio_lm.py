@@ -73,12 +73,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     polish_iters = cfg.refine_iters if cfg.refine else 0
     budget = S * cfg.max_iters
 
-    best_q = seeds.copy()
-    best_score = np.full((B, S), np.inf)
-    best_pe = np.full((B, S), np.inf)
-    best_re = np.full((B, S), np.inf)
-    converged = np.zeros((B, S), dtype=bool)
-    from_seed = np.ones((B, S), dtype=bool)
+    slots = _Slots(seeds)
     iterations = np.zeros(B, dtype=np.int64)  # iterations during which the target had a problem running
     work = np.zeros(B, dtype=np.int64)  # its problem-iterations, against the budget
     solved = np.zeros(B, dtype=bool)
@@ -107,16 +102,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
 
     def record(s: np.ndarray, conv_s: np.ndarray) -> None:
         """Keep problems ``s``'s state as their slots' best where it beats it."""
-        b, slot = tgt[s], pdraw[s] % S
-        score = rows.score(pe[s], re[s], cfg.pos_tol, cfg.rot_tol)
-        order = np.argsort(score)[::-1]  # several problems of one slot: the best written last
-        s, b, slot, score, conv_s = s[order], b[order], slot[order], score[order], conv_s[order]
-        better = score < best_score[b, slot]
-        bb, ss, sl = b[better], s[better], slot[better]
-        best_q[bb, sl], best_score[bb, sl] = q[ss], score[better]
-        best_pe[bb, sl], best_re[bb, sl] = pe[ss], re[ss]
-        converged[bb, sl] = conv_s[better]
-        from_seed[bb, sl] = pdraw[ss] < S
+        slots.keep(tgt[s], pdraw[s], q[s], pe[s], re[s], rows.score(pe[s], re[s], cfg.pos_tol, cfg.rot_tol), conv_s)
 
     # The active problems: their targets, draws, task rows and LM state. Each target starts with
     # one; the last unsolved ones get more (the hard tail, when an iteration costs mostly overhead).
@@ -213,18 +199,46 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
         a = np.nonzero(accept)[0]
         q[a], e[a], J[a], cost[a], pe[a], re[a] = q_t[a], e_t[a], J_t[a], cost_t[a], pe_t[a], re_t[a]
 
-    return _output(robot, best_q, best_pe, best_re, converged, iterations, from_seed)
+    return slots.output(robot, iterations)
 
 
-def _output(robot: Robot, q, pos_err, rot_err, converged, iterations, from_seed) -> LMOutput:
-    def out(x):
-        return torch.as_tensor(x, device=robot.device)
+class _Slots:
+    """Each target's ``S`` seed slots: the best configuration a slot's problems reached, its errors,
+    score, whether it converged and whether it came from the slot's own seed (float64 arrays, ``(B,
+    S, ...)``); a slot no problem ran keeps its seed."""
 
-    return LMOutput(
-        q=out(q), pos_err=out(pos_err), rot_err=out(rot_err), converged=out(converged),
-        iterations=out(iterations), from_seed=out(from_seed), depth=out(np.zeros(pos_err.shape)),
-        polished=True,
-    )
+    def __init__(self, seeds: np.ndarray):
+        B, S, _ = seeds.shape
+        self.q = seeds.copy()
+        self.pos_err, self.rot_err, self.score = (np.full((B, S), np.inf) for _ in range(3))
+        self.converged = np.zeros((B, S), dtype=bool)
+        self.from_seed = np.ones((B, S), dtype=bool)
+
+    def keep(self, b, draw, q, pos_err, rot_err, score, conv) -> None:
+        """Problems of targets ``b`` and draws ``draw`` (slot ``draw % S``; >= S: a random draw) with
+        these states: each is kept where it beats its slot's best (of several for one slot, the best)."""
+        rows = (b, draw, q, pos_err, rot_err, score, conv)
+        b, draw, q, pos_err, rot_err, score, conv = (np.atleast_1d(x) for x in rows)
+        q = q.reshape(len(b), self.q.shape[-1])
+        S = self.q.shape[1]
+        order = np.argsort(score)[::-1]  # written worst first, so that the best stays
+        b, draw, q, pos_err, rot_err, score, conv = (x[order] for x in (b, draw, q, pos_err, rot_err, score, conv))
+        slot = draw % S
+        better = score < self.score[b, slot]
+        b, slot = b[better], slot[better]
+        self.q[b, slot], self.score[b, slot] = q[better], score[better]
+        self.pos_err[b, slot], self.rot_err[b, slot] = pos_err[better], rot_err[better]
+        self.converged[b, slot], self.from_seed[b, slot] = conv[better], draw[better] < S
+
+    def output(self, robot: Robot, iterations: np.ndarray) -> LMOutput:
+        def out(x):
+            return torch.as_tensor(x, device=robot.device)
+
+        return LMOutput(
+            q=out(self.q), pos_err=out(self.pos_err), rot_err=out(self.rot_err), converged=out(self.converged),
+            iterations=out(iterations), from_seed=out(self.from_seed), depth=out(np.zeros(self.pos_err.shape)),
+            polished=True,
+        )
 
 
 def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveConfig,
@@ -236,25 +250,17 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
     B, S, n = seeds.shape
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
     budget = S * cfg.max_iters
-    best_q = seeds.copy()
-    best_pe, best_re = np.full((B, S), np.inf), np.full((B, S), np.inf)
-    best_score = np.full((B, S), np.inf)
-    converged = np.zeros((B, S), dtype=bool)
-    from_seed = np.ones((B, S), dtype=bool)
+    slots = _Slots(seeds)
     iterations = np.zeros(B, dtype=np.int64)
     for b in range(B):
         row = task64.row64(b)
         draw, solved = 0, False
         while True:
-            slot = draw % S
             q0 = seeds[b, draw] if draw < S else restart_seeds(robot, 1, cfg, generator)[0].double().cpu().numpy()
             left = min(cfg.max_iters, budget - int(iterations[b]))  # a seed's own budget, as a batched problem's
             q, pe, re, conv, used = _run_seed(oracle, row, q0, cfg, lo, hi, left, draw == 0)
             iterations[b] += used
-            score = task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
-            if score < best_score[b, slot]:
-                best_q[b, slot], best_pe[b, slot], best_re[b, slot], best_score[b, slot] = q, pe, re, score
-                converged[b, slot], from_seed[b, slot] = conv, draw < S
+            slots.keep(b, draw, q, pe, re, task64.score(pe, re, cfg.pos_tol, cfg.rot_tol), conv)
             solved = solved or conv
             if budget - iterations[b] < _MIN_ITERS_FOR_RESTART:
                 break
@@ -262,7 +268,7 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
             if not (next_seed or (not solved and cfg.restarts)):
                 break
             draw += 1
-    return _output(robot, best_q, best_pe, best_re, converged, iterations, from_seed)
+    return slots.output(robot, iterations)
 
 
 def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: np.ndarray, budget: int,
