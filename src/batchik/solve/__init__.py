@@ -31,6 +31,7 @@ from .config import SolveConfig, warn_if_beyond_dtype
 from .finish import mesh_check, polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
 from ..tasks.collision import check_collision_arguments, collision_score, collision_task
+from ..tasks.frames import FRAME_NUMBERS
 from .lm import LMOutput, lm_solve, prefer_clear
 from .pinocchio_lm import PINOCCHIO_MAX_TARGETS, pinocchio_lm
 from .result import IKResult
@@ -274,7 +275,6 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
     )
 
 
-_OPTION_SETTINGS = ("pos_weight", "rot_weight", "pos_tol", "rot_tol")  # frame_options that are SolveConfig fields
 
 
 def _solve_groups(robot, poses64, task64, config: SolveConfig, t_start: float, user: torch.Tensor | None, gen,
@@ -309,7 +309,7 @@ def _solve_groups(robot, poses64, task64, config: SolveConfig, t_start: float, u
         cfg = config
         if one:  # one frame: its options are the solve's own settings
             own = dict(options.get(frames[0], {}))
-            cfg = replace(config, **{key: own.pop(key) for key in _OPTION_SETTINGS if key in own})
+            cfg = replace(config, **{key: own.pop(key) for key in FRAME_NUMBERS if key in own})
             kwargs = {"free_axis": free_axis, "pos_bounds": pos_bounds, "rot_bounds": rot_bounds, **own}
             targets = targets[:, 0]
         else:
@@ -404,11 +404,11 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
         poses64, free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
         pos_weight=config.pos_weight, rot_weight=config.rot_weight,
     )
-    poses = poses64.to(robot.dtype)
-    task = task64.to(robot.dtype)
     per_target = _per_target_engine(robot, config, B, collision)
-    seeds = make_seeds(robot, poses64 if per_target else poses, config.seeds_per_target, initial_q, config.seeding,
-                       gen, config.library_size, fixed_library=per_target, dtype=torch.float64 if per_target else None)
+    poses = poses64 if per_target else poses64.to(robot.dtype)  # the per-target LM works in float64
+    task = task64 if per_target else task64.to(robot.dtype)
+    seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size,
+                       fixed_library=per_target, dtype=torch.float64 if per_target else None)
 
     # First pass: the frame task alone (most answers are clear); coal judges each target's candidates
     # best first until one is clear.

@@ -67,7 +67,6 @@ from dataclasses import replace
 import torch
 
 from ..errors import BatchikWarning
-from ..kinematics import fk, frame_states
 from ..lie import as_poses
 from ..robots import Robot
 from ..tasks import FrameTask, evaluate_frame_task, held_joints, null_space_projector, pseudo_inverse
@@ -128,13 +127,7 @@ def _graph_task(task: FrameTask | FramesTask, poses: torch.Tensor) -> FrameTask 
 
 def _residual_wrt_targets(robot: Robot, q: torch.Tensor, task: FrameTask | FramesTask) -> torch.Tensor:
     """``(B, m)`` the residual of ``task`` (a :func:`_graph_task`) at fixed ``q (B, n)``, float64."""
-    r64 = _in_float64(robot)
-    q64 = q.detach().to(torch.float64)
-    if isinstance(task, FramesTask):
-        R, p, _ = frame_states(r64, q64, jacobian=False)
-        return task.evaluate(R, p).residual
-    T = fk(r64, q64)
-    return task.evaluate(T[:, :3, :3], T[:, :3, 3]).residual
+    return evaluate_frame_task(_in_float64(robot), task, q.detach().to(torch.float64), jacobian=False).residual
 
 
 def attach_gradients(

@@ -33,7 +33,7 @@ from ..robots import Robot
 from ..tasks import FrameTask, held_step
 from ..tasks.frame import PoseTask
 from .config import CONVERGE_MARGIN, SolveConfig
-from .lm import LMOutput, restart_seeds
+from .lm import _MIN_ITERS_FOR_RESTART, _STALL_PATIENCE, LMOutput, restart_seeds
 
 __all__ = ["pinocchio_lm", "PINOCCHIO_MAX_TARGETS"]
 
@@ -41,9 +41,7 @@ PINOCCHIO_MAX_TARGETS = 256
 """``SolveConfig(engine="auto")`` solves up to this many targets on the Pinocchio LM (measured: see
 ``benchmarks/bench_latency.py``)."""
 
-_STALL_PATIENCE = 5  # as the batched LM: iterations without 0.1% progress before a seed counts as stalled
 _MIN_DAMPING = 1e-10  # float64's floor of the damping (the batched LM's for float64)
-_MIN_ITERS_FOR_RESTART = 10  # a new seed needs this many iterations left in the target's budget
 _ONE_BY_ONE_MAX = 8  # full-pose targets up to which a plain loop over targets beats arrays of problems
 _TAIL_START = 6  # from this iteration on, the last unsolved targets get more problems at once
 _TAIL_PROBLEMS = 64  # ... while fewer problems than this are running (an iteration is then mostly overhead)
@@ -110,7 +108,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     pdraw = np.zeros(B, dtype=np.int64)
     rows = task64
     q = seeds[:, 0].copy()
-    if cfg.stop_when_solved:  # first seeds that need no step (a closed form's branches) need no Jacobian
+    if cfg.stop_when_solved and robot.closed_form is not None:  # exact first seeds (its branches) need no Jacobian
         _, _, cost, pe, re = evaluate(rows, q, jacobian=False)
         ready = (rows.score(pe, re, ptol, rtol) <= 1) & ((cost <= _POLISHED_COST) | (polish_iters == 0))
         if ready.any():

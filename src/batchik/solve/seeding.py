@@ -89,17 +89,7 @@ def library_seeds(
     """
     lib_q = random_seeds(robot, library_size, "uniform", generator)  # (M, dof)
     lib_T = robot.fk(lib_q)
-    p_l = lib_T[:, :3, 3]
-    r_l = lib_T[:, :3, :3].reshape(-1, 9)
-    k = min(k, library_size)
-    rows = max(1, 2**24 // library_size)  # targets per block: bounds the (rows, M) distance matrix
-    picks = []
-    for i in range(0, poses.shape[0], rows):
-        block = poses[i : i + rows].to(lib_T.dtype)
-        dist = _pose_distances(block[:, :3, 3], block[:, :3, :3].reshape(-1, 9), p_l, r_l, rotation=True)
-        picks.append(dist.topk(k, dim=1, largest=False).indices)  # (rows, k)
-    idx = torch.cat(picks)
-    return lib_q[idx]
+    return lib_q[_nearest(poses.to(lib_T.dtype), lib_T[:, :3, 3], lib_T[:, :3, :3].reshape(-1, 9), k)]
 
 
 def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size: int) -> torch.Tensor:
@@ -108,10 +98,22 @@ def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size:
     evaluated by Pinocchio), nearest first: no library FK per call, which is most of a one-target
     solve's seeding time."""
     lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
-    T = poses.detach().to("cpu", torch.float64)
-    dist = _pose_distances(T[:, :3, 3], T[:, :3, :3].reshape(-1, 9), p_l, r_l, rotation=True)
-    idx = dist.topk(min(k, library_size), dim=1, largest=False).indices
+    idx = _nearest(poses.detach().to("cpu", torch.float64), p_l, r_l, k)
     return lib_q[idx].to(dtype=robot.dtype, device=robot.device)
+
+
+def _nearest(poses: torch.Tensor, p_l: torch.Tensor, r_l: torch.Tensor, k: int) -> torch.Tensor:
+    """``(B, k)`` indices of the library poses (positions ``p_l (M, 3)``, rotations flattened ``r_l
+    (M, 9)``) nearest to ``poses (B, 4, 4)`` by :func:`_pose_distances`, nearest first, in blocks of
+    targets that bound the ``(rows, M)`` distance matrix."""
+    M = p_l.shape[0]
+    rows = max(1, 2**24 // M)
+    picks = []
+    for i in range(0, poses.shape[0], rows):
+        block = poses[i : i + rows]
+        dist = _pose_distances(block[:, :3, 3], block[:, :3, :3].reshape(-1, 9), p_l, r_l, rotation=True)
+        picks.append(dist.topk(min(k, M), dim=1, largest=False).indices)
+    return torch.cat(picks)
 
 
 def _pose_distances(p_t, r_t, p_l, r_l, rotation: bool) -> torch.Tensor:

@@ -188,7 +188,9 @@ class FramesTask:
         return torch.stack([t.R for t in self.tasks], dim=1), torch.stack([t.p for t in self.tasks], dim=1)
 
 
-_FRAME_KEYS = ("free_axis", "pos_bounds", "rot_bounds", "pos_weight", "rot_weight", "pos_tol", "rot_tol")
+FRAME_NUMBERS = ("pos_weight", "rot_weight", "pos_tol", "rot_tol")
+"""The ``frame_options`` that are numbers (and ``SolveConfig`` fields)."""
+_FRAME_KEYS = ("free_axis", "pos_bounds", "rot_bounds", *FRAME_NUMBERS)
 
 
 def frames_task(
@@ -227,7 +229,7 @@ def frames_task(
             raise InputError(f"frame_options: {name!r}: expected a dict with keys among {list(_FRAME_KEYS)}, got "
                              f"{own!r}", argument="frame_options")
         own = dict(own)
-        for key in ("pos_weight", "rot_weight", "pos_tol", "rot_tol"):  # numbers: checked, the key named
+        for key in FRAME_NUMBERS:  # numbers: checked, the key named
             if key in own:
                 positive = key.endswith("_tol")
                 own[key] = check_number(f"frame_options[{name!r}][{key!r}]", own[key], low=0.0, strict=positive)
