@@ -280,11 +280,8 @@ class Oracle:
         float64 numpy: one Pinocchio pass per configuration. With ``robot.frame_dim``: every end
         frame, ``R (n, F, 3, 3)``, ``p (n, F, 3)``, ``J (n, F, 6, dof)``."""
         q = np.asarray(q, dtype=np.float64).reshape(-1, self.robot.dof)
-        return self._frames(q, jacobian)
-
-    def _frames(self, q: np.ndarray, jacobian: bool):
-        """:meth:`frames` for every end frame: ``(n, F, ...)`` (``F`` squeezed without ``frame_dim``,
-        except for a floating base's solver robot, whose solves always carry it)."""
+        # Computed as (n, F, ...); F squeezed without frame_dim, except for a floating base's solver
+        # robot, whose solves always carry it.
         n, F = len(q), len(self.frame_ids)
         R, p = np.empty((n, F, 3, 3)), np.empty((n, F, 3))
         J = np.empty((n, F, 6, self.robot.dof)) if jacobian else None

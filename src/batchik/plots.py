@@ -319,12 +319,13 @@ def success_vs_tolerance(data, targets=None, *, tolerances=None, title: str | No
         (line,) = ax_p.plot(grid, [100 * o.success_at(t, o.rot_tol).mean() for t in grid], label=every)
         ax_r.plot(grid, [100 * o.success_at(o.pos_tol, t).mean() for t in grid], label=every, color=line.get_color())
         if o.frames and len(items) == 1:  # each frame's own curve (its errors only, not the limits)
+            # (T, F): each frame's share within every tolerance of the grid, computed once for all frames
+            by_pos = 100 * np.stack([o.frame_within(t, o.rot_tol).mean(0) for t in grid])
+            by_rot = 100 * np.stack([o.frame_within(o.pos_tol, t).mean(0) for t in grid])
             for f, name in enumerate(o.frames):
-                (fl,) = ax_p.plot(grid, [100 * o.frame_within(t, o.rot_tol)[:, f].mean() for t in grid], ls="--",
-                                  lw=1, label=name)
+                (fl,) = ax_p.plot(grid, by_pos[:, f], ls="--", lw=1, label=name)
                 if np.isfinite(o.frame_rot_tol[f]):
-                    ax_r.plot(grid, [100 * o.frame_within(o.pos_tol, t)[:, f].mean() for t in grid], ls="--", lw=1,
-                              label=name, color=fl.get_color())
+                    ax_r.plot(grid, by_rot[:, f], ls="--", lw=1, label=name, color=fl.get_color())
         for ax, tol in ((ax_p, o.pos_tol), (ax_r, o.rot_tol)):
             if tol is not None:
                 ax.axvline(tol, color="k", ls=":", lw=1)

@@ -601,7 +601,7 @@ def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None
     one ulp, so that the result stays inside the limits Pinocchio judges. Public-internal."""
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
     q = np.array(q64, dtype=np.float64)
-    wrap = np.array([t == "continuous" for t in robot.joint_types], dtype=bool)
+    wrap = robot.continuous.cpu().numpy()
     if wrap.any():  # as wrap_angles: atan2(sin q, cos q)
         q[..., wrap] = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
     np_dtype = torch.empty((), dtype=dtype or robot.dtype).numpy().dtype
