@@ -53,7 +53,7 @@ from .collision.world import World
 from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
 from .kinematics import base_coordinates, base_pose7, check_q, segment_frames
-from .lie import pose7_to_matrix, se3_interpolate, so3_log
+from .lie import matrix_to_pose7, pose7_to_matrix, se3_interpolate, so3_log
 from .robots import Robot, joint_difference, make_generator
 from .solve import SolveConfig, solve
 from .solve.finish import mesh_check, polish_and_judge
@@ -290,7 +290,7 @@ def _check_base_start(robot: Robot, base_start: object, K: int, q_start) -> torc
         raise InputError("base_start: goes with q_start (the joints the base starts with)", argument="base_start")
     T = check_base_pose("base_start", base_start.detach() if isinstance(base_start, torch.Tensor) else base_start,
                         robot, (K,))
-    return base_pose7(base_coordinates(T))
+    return matrix_to_pose7(T)
 
 
 class _Answers(NamedTuple):

@@ -39,6 +39,7 @@ import torch
 
 from .checks import check_base_pose, check_bool, check_int, check_number, check_poses
 from .errors import InputError, InputTypeError
+from .lie import matrix_to_pose7
 from .robots import Robot
 
 __all__ = ["Viewer", "view", "visual_model", "screenshot", "find_browser", "SUCCESS_COLOR", "FAILURE_COLOR",
@@ -120,10 +121,7 @@ def _as_base(robot: Robot, base_pose, k: int, name: str = "base_pose", q_name: s
         )
     if isinstance(base_pose, torch.Tensor):
         base_pose = base_pose.detach().cpu()
-    T = check_base_pose(name, base_pose, robot, (k,)).cpu().numpy()
-    out = np.stack([pin.SE3ToXYZQUAT(pin.SE3(Tk[:3, :3].copy(), Tk[:3, 3].copy())) for Tk in T])
-    out[out[:, 6] < 0, 3:] *= -1.0  # the same rotation, written with qw >= 0 as IKResult.base_pose is
-    return out
+    return matrix_to_pose7(check_base_pose(name, base_pose, robot, (k,)).cpu()).numpy()  # qw >= 0, as IKResult's
 
 
 class Viewer:
