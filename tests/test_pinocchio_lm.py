@@ -66,7 +66,7 @@ def test_auto_engine_takes_few_targets_and_closed_forms():
     panda, ur5 = robot("panda", torch.float32), robot("ur5", torch.float32)
     cfg = SolveConfig()
     assert _per_target_engine(panda, cfg, PINOCCHIO_MAX_TARGETS, None)
-    assert not _per_target_engine(panda, cfg, PINOCCHIO_MAX_TARGETS + 1, None)
+    assert not _per_target_engine(robot("kinova", torch.float32), cfg, PINOCCHIO_MAX_TARGETS + 1, None)
     assert _per_target_engine(ur5, cfg, 10**6, None)  # the UR5's closed form seeds every target
     assert not _per_target_engine(ur5, SolveConfig(seeding="uniform"), 10**6, None)
     assert not _per_target_engine(panda, SolveConfig(engine="batched"), 1, None)

@@ -406,11 +406,11 @@ class Robot:
     @functools.cached_property
     def closed_form(self):
         """The robot's closed-form IK geometry, found from its kinematics once
-        (:func:`batchik.solve.analytic.ur_geometry`: the UR family's), or None. The seeding starts
-        from its branches (``SolveConfig.seeding="library"``)."""
-        from .solve.analytic import ur_geometry
+        (:func:`batchik.solve.analytic.closed_form_geometry`: the UR family's or the Panda's), or
+        None. The seeding starts from its branches (``SolveConfig.seeding="library"``)."""
+        from .solve.analytic import closed_form_geometry
 
-        return ur_geometry(self)
+        return closed_form_geometry(self)
 
     @functools.cached_property
     def oracle(self):
@@ -605,6 +605,8 @@ def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None
     if wrap.any():  # as wrap_angles: atan2(sin q, cos q)
         q[..., wrap] = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
     np_dtype = torch.empty((), dtype=dtype or robot.dtype).numpy().dtype
+    if np_dtype == np.float64:  # nothing is rounded
+        return torch.from_numpy(q)
     out = q.astype(np_dtype)
     back = out.astype(np.float64)
     out = np.where(back > hi, np.nextafter(out, np_dtype.type(-np.inf)), out)

@@ -1,6 +1,7 @@
-"""Closed-form inverse kinematics of the Universal Robots geometry, batched: every branch as seeds.
+"""Closed-form inverse kinematics, batched, every branch as seeds: the Universal Robots geometry
+(6 joints, 8 branches) and the Franka Panda geometry (7 joints: 8 branches per angle of joint 7).
 
-The geometry is Hawkins' ("Analytic inverse kinematics for the Universal Robots UR-5/UR-10 arms",
+**UR.** The geometry is Hawkins' ("Analytic inverse kinematics for the Universal Robots UR-5/UR-10 arms",
 2013) standard DH chain: ``alpha = (pi/2, 0, 0, pi/2, -pi/2, 0)``, ``a = (0, a2, a3, 0, 0, 0)``,
 ``d = (d1, 0, 0, d4, d5, d6)``, joint ``i``'s transform ``Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``.
 A robot has it when axes 2, 3, 4 are parallel, axis 1 meets axis 2 at a right angle, axis 4 meets
@@ -12,6 +13,14 @@ constant transforms at both ends and by per-joint zero offsets (and axis directi
 the joint axes and points on them), not from its name, and keeps them only when the closed-form FK
 matches Pinocchio on random configurations. :func:`ur_ik` solves ``(B, 4, 4)`` poses for all 8
 branches at once with numpy; :func:`ur_seeds` turns them into solver seeds inside the joint limits.
+
+**Panda.** Craig's modified DH chain ``alpha = (0, -pi/2, pi/2, pi/2, -pi/2, pi/2, pi/2)``, ``a =
+(0, 0, 0, a4, a5, 0, a7)``, ``d = (0, 0, d3, 0, d5, 0, 0)``, joint ``i``'s transform ``Rx(alpha_i)
+Tx(a_i) Tz(d_i) Rz(theta_i)``, read and verified the same way by :func:`panda_geometry`. With
+``theta7`` given the other six follow in closed form (:func:`panda_ik`, after Tittel's and He and
+Liu's analyses of the Panda); :func:`panda_seeds` tries angles of joint 7 in turn until a branch
+lies inside the limits. :func:`closed_form_geometry` and :func:`closed_form_seeds` dispatch to
+whichever family a robot belongs to.
 
 Units: metres, radians; poses ``(..., 4, 4)`` in the robot's base frame; float64.
 """
@@ -27,7 +36,8 @@ import torch
 from ..errors import InputError
 from ..robots import Robot, round_inside
 
-__all__ = ["URGeometry", "ur_geometry", "ur_fk", "ur_ik", "ur_seeds", "BRANCHES"]
+__all__ = ["URGeometry", "ur_geometry", "ur_fk", "ur_ik", "ur_seeds", "BRANCHES", "PandaGeometry",
+           "panda_geometry", "panda_fk", "panda_ik", "panda_seeds", "closed_form_geometry", "closed_form_seeds"]
 
 BRANCHES = tuple((s1, s5, s3) for s1 in (1, -1) for s5 in (1, -1) for s3 in (1, -1))
 """The 8 branches in :func:`ur_ik`'s order, ``(shoulder, wrist, elbow)`` signs: branch ``k`` is
@@ -238,8 +248,8 @@ def ur_fk(geometry: URGeometry, q: np.ndarray) -> np.ndarray:
 
 def _wrap(x: np.ndarray) -> np.ndarray:
     """Angles wrapped to ``(-pi, pi]``."""
-    y = math.pi - np.mod(math.pi - x, 2 * math.pi)
-    return np.where(y <= -math.pi, y + 2 * math.pi, y)  # mod can round up to 2 pi
+    y = x - (2 * math.pi) * np.rint(x * (0.5 / math.pi))  # [-pi, pi]: rint is ~10x cheaper than mod
+    return np.where(y <= -math.pi, y + 2 * math.pi, y)
 
 
 def _acos(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -332,8 +342,7 @@ def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray,
     """The 8 branches of :func:`ur_ik` as seeds for ``T (B, 4, 4)`` (robot's base frame).
 
     Each joint's angle is moved by a multiple of 2 pi to the representative nearest the middle of
-    its limits (``robot.lower64``, ``robot.upper64``; that one is inside whenever any is); joints
-    without finite limits keep the ``(-pi, pi]`` value.
+    its limits (:func:`_into_limits`).
 
     Returns:
         seeds: ``(B, 8, dof)`` in ``dtype`` (default the robot's) on the robot's device (rounded
@@ -341,12 +350,389 @@ def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray,
         valid: ``(B, 8)`` bool on the robot's device: the branch exists (``ur_ik``'s ``valid``)
             and lies inside the limits.
     """
-    T64 = T.detach().cpu().double().numpy() if isinstance(T, torch.Tensor) else np.asarray(T, dtype=np.float64)
-    q, valid = ur_ik(geometry, T64)
+    q, valid = ur_ik(geometry, _poses64(T))
+    return _as_seeds(robot, *_into_limits(robot, q, valid), dtype)
+
+
+def _poses64(T: torch.Tensor | np.ndarray) -> np.ndarray:
+    return T.detach().cpu().double().numpy() if isinstance(T, torch.Tensor) else np.asarray(T, dtype=np.float64)
+
+
+def _into_limits(robot: Robot, q: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``q (..., dof)`` with each angle moved by a multiple of 2 pi to the representative nearest the
+    middle of its limits (``robot.lower64``, ``robot.upper64``; that one is inside whenever any
+    is; joints without finite limits keep their value), and ``valid (...)`` where that lies inside."""
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
     bounded = np.isfinite(lo) & np.isfinite(hi)
     mid = np.where(bounded, 0.5 * (lo + hi), 0.0)
     q = q + 2 * math.pi * np.where(bounded, np.round((mid - q) / (2 * math.pi)), 0.0)
-    valid &= ((q >= lo) & (q <= hi)).all(-1)
+    return q, valid & ((q >= lo) & (q <= hi)).all(-1)
+
+
+def _as_seeds(robot: Robot, q: np.ndarray, valid: np.ndarray, dtype: torch.dtype | None):
     seeds = round_inside(robot, q, dtype)  # float32: a value rounded past a limit goes back inside
     return seeds.to(robot.device), torch.as_tensor(valid).to(robot.device)
+
+
+# ----- the Panda geometry: 7 joints, the last one's angle as the free parameter ----------------------
+
+_PANDA_ALPHA = (0.0, -math.pi / 2, math.pi / 2, math.pi / 2, -math.pi / 2, math.pi / 2, math.pi / 2)
+# Which modified-DH lengths the closed form needs free; the others must be 0 (axes 1, 2, 3 meet at
+# the shoulder, axes 5, 6 at the wrist, and the links 3-4 and 6-7 have no length along the axes).
+_PANDA_FREE_A = (False, False, False, True, True, False, True)
+_PANDA_FREE_D = (False, False, True, False, True, False, False)
+# Where in joint 7's limits the Panda closed form tries q7: 128 values in van der Corput order (the
+# middle first, then halving the gaps). On 20,000 random Panda targets 99.7% / 99.94% / 99.98% have
+# exact seeds after 32 / 64 / 128 tries (~3 on average: one finds ~37%).
+_PANDA_Q7_FRACTIONS = tuple((int(f"{k:07b}"[::-1], 2) / 128 + 0.5) % 1.0 + 1 / 256 for k in range(128))
+_PANDA_LAST_ROWS = 4096  # (targets left) x (tries left) at which the remaining tries run as one batch
+
+
+@dataclass(frozen=True, eq=False)
+class PandaGeometry:
+    """A robot of the Franka Panda geometry: modified (Craig) DH joints
+    ``A_i Rz(theta_i)``, ``A_i = Rx(alpha_i) Tx(a_i) Tz(d_i)``, with ``alpha = (0, -pi/2, pi/2,
+    pi/2, -pi/2, pi/2, pi/2)``, ``a = (0, 0, 0, a4, a5, 0, a7)``, ``d = (0, 0, d3, 0, d5, 0, 0)``:
+    ``T_robot(q) = base @ A_1 Rz(theta_1) ... A_7 Rz(theta_7) @ tool``, ``theta = sign * q``.
+
+    The DH frames are the robot's own joint frames (as in Franka's URDFs), so there are no zero
+    offsets; ``d1`` is inside ``base``.
+
+    Attributes:
+        d3, a4, a5, d5, a7: the DH lengths [m] (Panda: 0.316, 0.0825, -0.0825, 0.384, 0.088).
+        base: ``(4, 4)`` joint 1's frame at ``q = 0`` in the robot's base frame.
+        tool: ``(4, 4)`` the end frame in joint 7's frame (after its rotation).
+        sign: ``(7,)`` ``+1``, or ``-1`` where the joint turns about ``-z`` of its frame.
+
+    All float64 numpy arrays (read-only).
+    """
+
+    d3: float
+    a4: float
+    a5: float
+    d5: float
+    a7: float
+    base: np.ndarray
+    tool: np.ndarray
+    sign: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("base", "tool", "sign"):
+            value = np.array(getattr(self, name), dtype=np.float64)
+            value.flags.writeable = False
+            object.__setattr__(self, name, value)
+
+    @property
+    def a(self) -> tuple[float, ...]:
+        """``(7,)`` the DH ``a`` [m]."""
+        return (0.0, 0.0, 0.0, self.a4, self.a5, 0.0, self.a7)
+
+    @property
+    def d(self) -> tuple[float, ...]:
+        """``(7,)`` the DH ``d`` [m]."""
+        return (0.0, 0.0, self.d3, 0.0, self.d5, 0.0, 0.0)
+
+
+def _joint_frames_at_zero(robot: Robot) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray] | None:
+    """Each variable's joint frame at ``q = 0`` ``(4, 4)`` in the robot's base frame, its axis in that
+    frame ``(3,)`` (Pinocchio's LOCAL motion subspace) and the end frame in the base frame; None
+    unless every variable is a one-column Pinocchio joint on the path to the end frame."""
+    import pinocchio as pin
+
+    oracle = robot.oracle
+    model, data = oracle.model, oracle.data
+    ids = [model.getJointId(name) for name in robot.joint_names]
+    if any(j >= model.njoints or model.nvs[j] != 1 for j in ids):
+        return None
+    pin.computeJointJacobians(model, data, oracle.to_pinocchio(np.zeros(robot.dof)))
+    base_inv = oracle.oMbase.inverse()
+    frames = [(base_inv * data.oMi[j]).homogeneous for j in ids]
+    axes = [pin.getJointJacobian(model, data, j, pin.LOCAL)[3:, model.idx_vs[j]] for j in ids]
+    end = (base_inv * pin.updateFramePlacement(model, data, oracle.ee_id)).homogeneous
+    return frames, axes, end
+
+
+def _panda_fit(robot: Robot) -> PandaGeometry | None:
+    """The Panda's DH lengths read from the robot's joint frames (unchecked: :func:`panda_geometry`
+    checks the FK)."""
+    read = _joint_frames_at_zero(robot)
+    if read is None:
+        return None
+    frames, axes, end = read
+    sign = np.empty(7)
+    for i, w in enumerate(axes):
+        if abs(abs(w[2]) - 1.0) > _VERIFY_TOL:  # the frames must turn about their own z
+            return None
+        sign[i] = math.copysign(1.0, w[2])
+    a, d = np.zeros(7), np.zeros(7)
+    for i in range(1, 7):
+        A = np.linalg.inv(frames[i - 1]) @ frames[i]
+        ca, sa = math.cos(_PANDA_ALPHA[i]), math.sin(_PANDA_ALPHA[i])
+        Rx = np.array([[1.0, 0.0, 0.0], [0.0, ca, -sa], [0.0, sa, ca]])
+        if np.abs(A[:3, :3] - Rx).max() > _VERIFY_TOL:
+            return None
+        local = Rx.T @ A[:3, 3]  # Tx(a) Tz(d) after Rx(alpha): (a, 0, d)
+        if abs(local[1]) > _VERIFY_TOL:
+            return None
+        a[i], d[i] = local[0], local[2]
+    for values, free in ((a, _PANDA_FREE_A), (d, _PANDA_FREE_D)):
+        for value, is_free in zip(values, free):
+            if is_free != (abs(value) > _DEGENERATE):
+                return None
+    return PandaGeometry(d3=d[2], a4=a[3], a5=a[4], d5=d[4], a7=a[6], base=frames[0],
+                         tool=np.linalg.inv(frames[6]) @ end, sign=sign)
+
+
+def panda_geometry(robot: Robot) -> PandaGeometry | None:
+    """The Panda geometry of ``robot`` (:class:`PandaGeometry`), or ``None`` when it has none.
+
+    Detected from the kinematics, not the name: a serial single-frame chain on a fixed base with 7
+    revolute variables, nothing locked or mimicked, whose joint frames at ``q = 0`` (Pinocchio) are
+    the modified DH frames of the Panda's pattern; then the closed-form FK must equal Pinocchio's
+    within 1e-9 on 32 random configurations, as for :func:`ur_geometry`. Never raises.
+    """
+    if (not robot.serial or robot.floating or robot.base_coordinates or not robot.chain_is_identity
+            or robot.dof != 7 or any(t != "revolute" for t in robot.joint_types)):
+        return None
+    geometry = _panda_fit(robot)
+    if geometry is None:
+        return None
+    q = robot.sample(_VERIFY_SAMPLES, generator=0).detach().cpu().double().numpy()
+    err = np.abs(panda_fk(geometry, q) - robot.oracle.fk(q)).max()
+    return geometry if err <= _VERIFY_TOL else None
+
+
+def _mdh(theta: np.ndarray, d: float, a: float, alpha: float) -> np.ndarray:
+    """``(..., 4, 4)`` modified DH transforms ``Rx(alpha) Tx(a) Rz(theta) Tz(d)``."""
+    ct, st = np.cos(theta), np.sin(theta)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    out = np.zeros((*np.shape(theta), 4, 4))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 3] = ct, -st, a
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2], out[..., 1, 3] = st * ca, ct * ca, -sa, -sa * d
+    out[..., 2, 0], out[..., 2, 1], out[..., 2, 2], out[..., 2, 3] = st * sa, ct * sa, ca, ca * d
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def panda_fk(geometry: PandaGeometry, q: np.ndarray) -> np.ndarray:
+    """Closed-form FK: ``(..., 4, 4)`` end-frame poses in the robot's base frame for ``q (..., 7)``
+    [rad], float64 (``base @ prod_i A_i Rz(sign_i q_i) @ tool``)."""
+    q = np.asarray(q, dtype=np.float64)
+    theta = q * geometry.sign
+    T = np.broadcast_to(geometry.base, (*q.shape[:-1], 4, 4))
+    for i, (d, a, alpha) in enumerate(zip(geometry.d, geometry.a, _PANDA_ALPHA)):
+        T = T @ _mdh(theta[..., i], d, a, alpha)
+    return T @ geometry.tool
+
+
+def _rz(theta: np.ndarray) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    out = np.zeros((*np.shape(theta), 3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1.0
+    return out
+
+
+def panda_ik(geometry: PandaGeometry, T: np.ndarray, q7: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every IK branch of ``T (B, 4, 4)`` end-frame poses (robot's base frame, float64) for each
+    given angle of joint 7, ``q7 (B, K)`` [rad], vectorised.
+
+    Returns:
+        q: ``(B, K, 8, 7)`` [rad] in the robot's convention, wrapped to ``(-pi, pi]`` (``q7`` itself
+            as given), branches ordered (elbow ``theta4``, wrist ``theta5``, shoulder ``theta2``)
+            ``+`` before ``-``. Always finite: invalid branches still seed a solver.
+        valid: ``(B, K, 8)`` bool, False where the branch does not exist for this ``q7`` (the
+            wrist point out of the elbow's reach, or no ``theta5`` for the elbow's angle).
+
+    With ``theta7`` fixed, frame 6 is known: its origin ``P6`` sits ``a7`` back along frame 6's
+    ``x`` from frame 7's. The shoulder ``S`` (where axes 1, 2, 3 meet, joint 1's origin) is at a
+    distance from ``P6`` that depends on ``theta4`` alone, ``A cos4 + B sin4 = c``: two elbows.
+    Seen from frame 6, ``S`` is ``Rz(-theta6) (w cos5, Y, w sin5)`` with ``w, Y`` known from
+    ``theta4``: two wrists, ``w cos5 = +-sqrt(|S_xy|^2 - Y^2)``. Then ``R_03 = Rz(theta1)
+    Ry(theta2) Rz(theta3)``, ZYZ Euler angles: two shoulders (at ``theta2 = 0`` only ``theta1 +
+    theta3`` is fixed: ``theta1 = 0``). The second of each pair is the first turned by ``pi``, so
+    each ``atan2`` is taken once; cosines and sines come from the same ratios, not from angles.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    q7 = np.asarray(q7, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise InputError(f"T: expected (B, 4, 4) poses, got shape {T.shape}", argument="T")
+    if q7.ndim != 2 or q7.shape[0] != T.shape[0]:
+        raise InputError(f"q7: expected ({T.shape[0]}, K) angles, got shape {q7.shape}", argument="q7")
+    B, K = q7.shape
+    q, valid = _panda_branches(geometry, np.repeat(_flange_poses(geometry, T), K, axis=0), q7.reshape(-1))
+    q[..., :6] = np.where(q[..., :6] <= -math.pi, q[..., :6] + 2 * math.pi, q[..., :6])  # (-pi, pi]
+    return q.reshape(B, K, 8, 7), valid.reshape(B, K, 8)
+
+
+def _flange_poses(geometry: PandaGeometry, T: np.ndarray) -> np.ndarray:
+    """``(B, 4, 4)`` frame 7 in joint 1's frame at ``theta1 = 0``, for end-frame poses ``T``."""
+    return np.linalg.inv(geometry.base) @ T @ np.linalg.inv(geometry.tool)
+
+
+def _panda_branches(g: PandaGeometry, M: np.ndarray, q7: np.ndarray, lo: np.ndarray | None = None,
+                    hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`panda_ik` on one row per problem: ``M (N, 4, 4)`` (:func:`_flange_poses`), ``q7 (N,)``
+    -> ``q (N, 8, 7)``, ``valid (N, 8)``. Each angle is centred on the middle of ``[lo, hi]`` (7,)
+    (a multiple of 2 pi away: the representative inside whenever one is) and ``valid`` also asks
+    it inside; without limits the angles are wrapped to ``[-pi, pi]``. Done joint by joint, on the
+    branch pieces (2-8x smaller than ``q``)."""
+    N = len(q7)
+    mid = np.zeros(7) if lo is None else np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+    inside = {}  # joint -> where its angle is inside its limits
+
+    def joint(i: int, theta: np.ndarray) -> np.ndarray:  # DH angle -> joint i's angle, centred (and its limits)
+        x = theta * g.sign[i]
+        x = x - (2 * math.pi) * np.rint((x - mid[i]) * (0.5 / math.pi))  # rint: ~10x cheaper than mod
+        if lo is not None:
+            inside[i] = (x >= lo[i]) & (x <= hi[i])
+        return x
+
+    Rm, pm = M[:, :3, :3], M[:, :3, 3]
+    x7 = joint(6, q7 * g.sign[6])
+    t7 = q7 * g.sign[6]
+    c7, s7 = np.cos(t7)[:, None], np.sin(t7)[:, None]
+    x6 = c7 * Rm[..., 0] - s7 * Rm[..., 1]  # frame 6's axes: R6 = Rm Rz(-theta7) Rx(-pi/2)
+    y6 = -Rm[..., 2]
+    z6 = s7 * Rm[..., 0] + c7 * Rm[..., 1]
+    p6 = pm - g.a7 * x6  # (N, 3)
+    sx, sy, sz = (-np.einsum("ni,ni->n", v, p6) for v in (x6, y6, z6))  # the shoulder in frame 6
+    # Elbow (N, 2): |P6|^2 = a4^2 + a5^2 + d3^2 + d5^2 + A cos4 + Bs sin4.
+    A = 2.0 * (g.a4 * g.a5 + g.d3 * g.d5)
+    Bs = 2.0 * (g.d3 * g.a5 - g.a4 * g.d5)
+    rhs = np.einsum("ni,ni->n", p6, p6) - (g.a4**2 + g.a5**2 + g.d3**2 + g.d5**2)
+    half, ok4 = _acos(rhs / math.hypot(A, Bs))
+    t4 = math.atan2(Bs, A) + half[:, None] * np.array([1.0, -1.0])
+    c4, s4 = np.cos(t4), np.sin(t4)
+    w = -g.a4 * c4 - g.d3 * s4 - g.a5
+    Y = g.a4 * s4 - g.d3 * c4 - g.d5
+    # Wrist (N, 2 elbows, 2 wrists): X = w cos5 = +-sqrt(sx^2 + sy^2 - Y^2), sz = w sin5, and
+    # Rz(-theta6) turns (X, Y) onto (sx, sy).
+    h2 = (sx * sx + sy * sy)[:, None]
+    X2 = h2 - Y * Y
+    ok = ok4[:, None] & (X2 >= -1e-12) & (np.abs(w) > _DEGENERATE) & (h2 > _DEGENERATE**2)
+    X = np.sqrt(np.maximum(X2, 0.0))
+    wsafe = np.where(ok, w, 1.0)
+    t5p = np.arctan2(sz[:, None] / wsafe, X / wsafe)  # theta5 for +X; -X gives pi - theta5
+    a6 = np.arctan2(Y, X)
+    t6p = a6 - np.arctan2(sy, sx)[:, None]  # -X: pi - atan2(Y, X) - atan2(sy, sx)
+    t5 = np.stack([t5p, math.pi - t5p], axis=-1)
+    t6 = np.stack([t6p, t6p + (math.pi - 2 * a6)], axis=-1)
+    pm1 = np.array([1.0, -1.0])
+    Xs = X[..., None] * pm1  # (N, 2, 2)
+    c5, s5 = Xs / wsafe[..., None], (sz[:, None] / wsafe)[..., None] * np.ones(2)
+    hsafe = np.where(ok, h2, 1.0)[..., None]
+    c6 = (Xs * sx[:, None, None] + Y[..., None] * sy[:, None, None]) / hsafe
+    s6 = (Y[..., None] * sx[:, None, None] - Xs * sy[:, None, None]) / hsafe
+    q4, q5, q6 = joint(3, t4), joint(4, t5), joint(5, t6)
+    # The shoulder only where the elbow and wrist exist (and are inside the limits): ~1/4 of them.
+    live = ok[..., None] & np.ones(2, dtype=bool)
+    if lo is not None:
+        live &= inside[3][..., None] & inside[4] & inside[5]
+    n_i, e_i, w_i = np.nonzero(live)
+    # R_03 = R6 C^T, C = Rx(pi/2) Rz4 Rx(-pi/2) Rz5 Rx(pi/2) Rz6 multiplied out by hand; only R_03's
+    # third column and its upper-left 2x2 block are needed.
+    c4, s4 = c4[n_i, e_i], s4[n_i, e_i]
+    c5, s5, c6, s6 = c5[n_i, e_i, w_i], s5[n_i, e_i, w_i], c6[n_i, e_i, w_i], s6[n_i, e_i, w_i]
+    c5c6, c5s6 = c5 * c6, c5 * s6
+    C0 = (c4 * c5c6 - s4 * s6, -c4 * c5s6 - s4 * c6, c4 * s5)
+    C1 = (s5 * c6, -s5 * s6, -c5)
+    C2 = (s4 * c5c6 + c4 * s6, c4 * c6 - s4 * c5s6, s4 * s5)
+    x6, y6, z6 = x6[n_i], y6[n_i], z6[n_i]
+
+    def r03(row: int, Cj):  # R_03[row, j] = R6[row, :] . C[j, :]
+        return x6[:, row] * Cj[0] + y6[:, row] * Cj[1] + z6[:, row] * Cj[2]
+
+    r00, r01, r10, r11 = r03(0, C0), r03(0, C1), r03(1, C0), r03(1, C1)
+    r02, r12, r22 = r03(0, C2), r03(1, C2), r03(2, C2)
+    sb = np.hypot(r02, r12)
+    t2 = np.arctan2(sb, r22)
+    # ZYZ: theta1 from the third column; theta3 from theta1 +- theta3, which the 2x2 block gives
+    # well conditioned ((1 + cos2) cos(theta1 + theta3) = r00 + r11, ...), so that near theta2 = 0
+    # (axes 1 and 3 nearly in line) the pair stays exact although each angle alone is not.
+    t1 = np.where(sb <= _WRIST_SINGULAR, 0.0, np.arctan2(r12, r02))  # singular: only the sum is fixed
+    t3 = np.where(r22 >= 0.0, np.arctan2(r10 - r01, r00 + r11) - t1,
+                  t1 - np.arctan2(-(r10 + r01), r11 - r00))
+    q = np.zeros((N, 2, 2, 2, 7))  # joints 1-3 stay 0 where the shoulder was not solved
+    sub = q[n_i, e_i, w_i]  # (n, 2, 7): the live branches' two shoulders
+    sub[..., 0] = joint(0, np.stack([t1, t1 + math.pi], axis=-1))
+    sub[..., 1] = joint(1, np.stack([t2, -t2], axis=-1))
+    sub[..., 2] = joint(2, np.stack([t3, t3 + math.pi], axis=-1))
+    q[n_i, e_i, w_i] = sub
+    q[..., 3] = q4[..., None, None]
+    q[..., 4] = q5[..., None]
+    q[..., 5] = q6[..., None]
+    q[..., 6] = x7[:, None, None, None]
+    valid = np.zeros((N, 2, 2, 2), dtype=bool)
+    shoulder_ok = np.ones((len(n_i), 2), dtype=bool)
+    if lo is not None:
+        shoulder_ok = inside[0] & inside[1] & inside[2]
+    valid[n_i, e_i, w_i] = shoulder_ok
+    return q.reshape(N, 8, 7), valid.reshape(N, 8)
+
+
+def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndarray,
+                dtype: torch.dtype | None = None, hint: torch.Tensor | np.ndarray | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact seeds for ``T (B, 4, 4)`` (robot's base frame): the 8 branches of :func:`panda_ik` at
+    the first angle of joint 7 that gives one inside the limits.
+
+    The angles of joint 7 tried, in turn, only for the targets still without a branch inside the
+    limits: ``hint``'s, if given (``(B, k, 7)`` configurations near each target), then 128 values
+    spread over joint 7's limits (van der Corput order: the middle first, then halving the gaps).
+    Each try is one vectorised closed form over the targets left (the last few targets' remaining
+    tries at once). On 20,000 random reachable Panda targets 99.98% get exact seeds, after ~3
+    tries on average (one try finds ~37%).
+
+    Returns:
+        seeds: ``(B, 8, 7)`` in ``dtype`` (default the robot's) on the robot's device, angles moved
+            into the limits as in :func:`ur_seeds`.
+        valid: ``(B, 8)`` bool on the robot's device: the branch exists and lies inside the limits
+            (all False for a target where no try found one; its seeds are still finite).
+    """
+    M = _flange_poses(geometry, _poses64(T))
+    B = M.shape[0]
+    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    grid = (np.array([lo[6] + f * (hi[6] - lo[6]) for f in _PANDA_Q7_FRACTIONS]) if np.isfinite(hi[6] - lo[6])
+            else np.array(_PANDA_Q7_FRACTIONS) * (2 * math.pi) - math.pi)
+    tries = np.broadcast_to(grid, (B, grid.size))
+    if hint is not None:
+        hint64 = hint.detach().cpu().double().numpy() if isinstance(hint, torch.Tensor) else np.asarray(hint)
+        tries = np.concatenate([hint64[..., 6].reshape(B, -1), tries], axis=1)
+    q = np.zeros((B, 8, 7))
+    valid = np.zeros((B, 8), dtype=bool)
+    left = np.arange(B)
+    n_tries = tries.shape[1]
+    for t in range(n_tries):
+        rest = n_tries - t
+        if len(left) * rest <= _PANDA_LAST_ROWS:  # a few targets left: all their remaining tries at once
+            qt, vt = _panda_branches(geometry, np.repeat(M[left], rest, axis=0), tries[left, t:].reshape(-1), lo, hi)
+            qt, vt = qt.reshape(len(left), rest, 8, 7), vt.reshape(len(left), rest, 8)
+            first = vt.any(2).argmax(1)  # the first try that found one (0 where none did)
+            pick = np.arange(len(left))
+            q[left], valid[left] = qt[pick, first], vt[pick, first]
+            break
+        qt, vt = _panda_branches(geometry, M[left], tries[left, t], lo, hi)
+        found = vt.any(1)
+        if t == 0:
+            q[left] = qt  # a target never found keeps its first try's (finite) branches
+        q[left[found]], valid[left[found]] = qt[found], vt[found]
+        left = left[~found]
+        if left.size == 0:
+            break
+    return _as_seeds(robot, q, valid, dtype)
+
+
+def closed_form_geometry(robot: Robot) -> URGeometry | PandaGeometry | None:
+    """The closed form ``robot`` has (:func:`ur_geometry`, then :func:`panda_geometry`), or None."""
+    return ur_geometry(robot) or panda_geometry(robot)
+
+
+def closed_form_seeds(robot: Robot, geometry: URGeometry | PandaGeometry, T: torch.Tensor | np.ndarray,
+                      dtype: torch.dtype | None = None, hint: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(B, 8, dof)`` exact seeds and ``(B, 8)`` where they are valid (inside the limits), from the
+    closed form of ``geometry`` (:func:`ur_seeds` or :func:`panda_seeds`; ``hint``: configurations
+    near each target ``(B, k, dof)``, which the Panda's free joint 7 starts from)."""
+    if isinstance(geometry, URGeometry):
+        return ur_seeds(robot, geometry, T, dtype=dtype)
+    return panda_seeds(robot, geometry, T, dtype=dtype, hint=hint)

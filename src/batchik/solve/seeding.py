@@ -224,7 +224,7 @@ def make_seeds(
     user's seeds' too (their base coordinates are overwritten) unless ``user_base``: the user's
     seeds then keep the base coordinates they carry (a warm start of the base).
 
-    A robot with a closed form (``robot.closed_form``: the UR family) starts, with ``"library"``,
+    A robot with a closed form (``robot.closed_form``: the UR and Panda families) starts, with ``"library"``,
     from its exact branches (as many as there are drawn seeds, those inside the limits first; a
     missing one is a library seed), then the library's and uniform seeds as above.
     ``fixed_library``: a single-frame robot's library seeds come from its Pinocchio oracle's
@@ -260,23 +260,33 @@ def make_seeds(
     parts = [] if user is None else [user]
     closed_form = robot.closed_form if method == "library" and n_drawn > 0 and not tree else None
     if closed_form is not None:  # the exact branches first; the library's nearest where one is missing
-        from .analytic import ur_seeds
+        from .analytic import closed_form_seeds
 
-        branches, valid = ur_seeds(robot, closed_form, poses, dtype=dtype)
-        order = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)[:, :n_drawn]  # valid ones first
+        def nearest(rows: torch.Tensor, k: int) -> torch.Tensor:
+            return (fixed_library_seeds(robot, poses[rows], k, library_size) if fixed_library
+                    else library_seeds(robot, poses[rows], k, library_size, generator))
+
+        k_cf = min(8, n_drawn)
+        n_near = min((n_drawn - k_cf + 1) // 2, library_size)
+        near = nearest(torch.arange(n_targets, device=poses.device), n_near + k_cf) if n_near else None
+        branches, valid = closed_form_seeds(robot, closed_form, poses, dtype=dtype)
+        order = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)[:, :k_cf]  # valid ones first
         branches = branches.gather(1, order[..., None].expand(-1, -1, dof))
         missing = ~valid.gather(1, order)
-        k_cf = branches.shape[1]
-        n_drawn -= k_cf
-        n_near = min((n_drawn + 1) // 2, library_size)
-        rows = torch.nonzero(missing.any(1))[:, 0] if n_near == 0 else torch.arange(n_targets, device=poses.device)
-        near = branches.new_empty(n_targets, n_near + k_cf, dof)
-        if rows.numel():
-            near[rows] = (fixed_library_seeds(robot, poses[rows], n_near + k_cf, library_size) if fixed_library
-                          else library_seeds(robot, poses[rows], n_near + k_cf, library_size, generator)).to(near.dtype)
+        if near is None:
+            near = branches.new_empty(n_targets, k_cf, dof)
+            rows = torch.nonzero(missing.any(1))[:, 0]
+            if rows.numel():
+                near[rows] = nearest(rows, k_cf).to(near.dtype)
+        near = near.to(branches.dtype)
+        none = torch.nonzero(missing.all(1))[:, 0]  # no branch at all: half library, half uniform, as without one
+        n_lib = (k_cf + 1) // 2
+        if none.numel() and k_cf > n_lib:
+            drawn = random_seeds(robot, none.numel() * (k_cf - n_lib), "uniform", generator)
+            near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.numel(), k_cf - n_lib, dof).to(near)
         branches = torch.where(missing[..., None], near[:, n_near:n_near + k_cf], branches)
         parts += [branches, near[:, :n_near]]
-        n_drawn -= n_near
+        n_drawn -= k_cf + n_near
         method = "uniform"
     if method == "library" and n_drawn > 0:
         n_near = min((n_drawn + 1) // 2, library_size)
