@@ -199,7 +199,10 @@ def test_position_only_solves_with_any_orientation():
     assert res.success_rate >= 0.99 and res.rot_tol is None
     j = oracle("panda").judge(res.q.double().numpy(), T.double().numpy(), 1e-5, None)
     np.testing.assert_array_equal(j.success, res.success.numpy())
-    assert float(res.rot_err.median()) > 1e-2  # orientation was not asked for
+    # The Panda's closed form seeds with exact branches of the whole pose given (so answers often
+    # keep its orientation); from uniform seeds nothing pulls towards it: orientation is not asked for.
+    free = batchik.solve(r, T, rot_weight=0.0, generator=0, seeding="uniform")
+    assert free.success_rate >= 0.99 and float(free.rot_err.median()) > 1e-2
 
 
 def test_five_dof_arm_reaches_full_poses_exactly():

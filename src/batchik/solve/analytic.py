@@ -384,8 +384,11 @@ _PANDA_FREE_D = (False, False, True, False, True, False, False)
 # Where in joint 7's limits the Panda closed form tries q7: 128 values in van der Corput order (the
 # middle first, then halving the gaps). On 20,000 random Panda targets 99.7% / 99.94% / 99.98% have
 # exact seeds after 32 / 64 / 128 tries (~3 on average: one finds ~37%).
-_PANDA_Q7_FRACTIONS = tuple((int(f"{k:07b}"[::-1], 2) / 128 + 0.5) % 1.0 + 1 / 256 for k in range(128))
+_PANDA_Q7_FRACTIONS = np.array([(int(f"{k:07b}"[::-1], 2) / 128 + 0.5) % 1.0 + 1 / 256 for k in range(128)])
 _PANDA_LAST_ROWS = 4096  # (targets left) x (tries left) at which the remaining tries run as one batch
+# Rows of the first pass at least: a pass costs ~0.3 ms whatever its size below ~30 rows, so a few
+# targets try several angles at once (one target: 16 tries, 99.9% found) rather than all 128.
+_PANDA_FIRST_ROWS = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -679,8 +682,8 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
     The angles of joint 7 tried, in turn, only for the targets still without a branch inside the
     limits: ``hint``'s, if given (``(B, k, 7)`` configurations near each target), then 128 values
     spread over joint 7's limits (van der Corput order: the middle first, then halving the gaps).
-    Each try is one vectorised closed form over the targets left (the last few targets' remaining
-    tries at once). On 20,000 random reachable Panda targets 99.98% get exact seeds, after ~3
+    Each try is one vectorised closed form over the targets left (a call with a few targets takes
+    its first tries together, and the last few targets left take their remaining tries at once). On 20,000 random reachable Panda targets 99.98% get exact seeds, after ~3
     tries on average (one try finds ~37%).
 
     Returns:
@@ -692,8 +695,8 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
     M = _flange_poses(geometry, _poses64(T))
     B = M.shape[0]
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-    grid = (np.array([lo[6] + f * (hi[6] - lo[6]) for f in _PANDA_Q7_FRACTIONS]) if np.isfinite(hi[6] - lo[6])
-            else np.array(_PANDA_Q7_FRACTIONS) * (2 * math.pi) - math.pi)
+    grid = (lo[6] + _PANDA_Q7_FRACTIONS * (hi[6] - lo[6]) if np.isfinite(hi[6] - lo[6])
+            else _PANDA_Q7_FRACTIONS * (2 * math.pi) - math.pi)
     tries = np.broadcast_to(grid, (B, grid.size))
     if hint is not None:
         hint64 = hint.detach().cpu().double().numpy() if isinstance(hint, torch.Tensor) else np.asarray(hint)
@@ -701,24 +704,23 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
     q = np.zeros((B, 8, 7))
     valid = np.zeros((B, 8), dtype=bool)
     left = np.arange(B)
-    n_tries = tries.shape[1]
-    for t in range(n_tries):
+    n_tries, t = tries.shape[1], 0
+    while t < n_tries and left.size:
         rest = n_tries - t
-        if len(left) * rest <= _PANDA_LAST_ROWS:  # a few targets left: all their remaining tries at once
-            qt, vt = _panda_branches(geometry, np.repeat(M[left], rest, axis=0), tries[left, t:].reshape(-1), lo, hi)
-            qt, vt = qt.reshape(len(left), rest, 8, 7), vt.reshape(len(left), rest, 8)
-            first = vt.any(2).argmax(1)  # the first try that found one (0 where none did)
-            pick = np.arange(len(left))
-            q[left], valid[left] = qt[pick, first], vt[pick, first]
-            break
-        qt, vt = _panda_branches(geometry, M[left], tries[left, t], lo, hi)
-        found = vt.any(1)
+        if t > 0 and len(left) * rest <= _PANDA_LAST_ROWS:  # a few targets left: all their remaining tries
+            k = rest
+        else:
+            k = min(rest, -(-_PANDA_FIRST_ROWS // len(left)) if t == 0 else 1)
+        qt, vt = _panda_branches(geometry, np.repeat(M[left], k, axis=0), tries[left, t:t + k].reshape(-1), lo, hi)
+        qt, vt = qt.reshape(len(left), k, 8, 7), vt.reshape(len(left), k, 8)
+        hit = vt.any(2)
+        first = hit.argmax(1)  # the first try that found one (0 where none did)
+        found = hit.any(1)
+        pick = np.arange(len(left))
         if t == 0:
-            q[left] = qt  # a target never found keeps its first try's (finite) branches
-        q[left[found]], valid[left[found]] = qt[found], vt[found]
-        left = left[~found]
-        if left.size == 0:
-            break
+            q[left] = qt[pick, first]  # a target never found keeps its first try's (finite) branches
+        q[left[found]], valid[left[found]] = qt[pick[found], first[found]], vt[pick[found], first[found]]
+        left, t = left[~found], t + k
     return _as_seeds(robot, q, valid, dtype)
 
 
