@@ -50,18 +50,23 @@ def _angle_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(d).max(-1)
 
 
+def _aligned_as_sum(q: np.ndarray) -> np.ndarray:
+    """``q (..., 7)`` with ``(q1, q3)`` as ``(0, q1 + q3)`` where ``|q2| < 1e-6``: there axes 1 and 3
+    nearly line up, only the sum is well defined (the closed form answers ``q1 = 0`` at ``q2 = 0``)."""
+    q = q.copy()
+    aligned = np.abs(q[..., 1]) < 1e-6
+    q[..., 2] = np.where(aligned, q[..., 0] + q[..., 2], q[..., 2])
+    q[..., 0] = np.where(aligned, 0.0, q[..., 0])
+    return q
+
+
 def _check_round_trip(r: batchik.Robot, g: PandaGeometry, q: np.ndarray) -> None:
     """At each configuration's own q7 one valid branch is that configuration; every valid branch, at
     that q7 and at 4 others, reaches the target (Pinocchio's FK)."""
     T = r.oracle.fk(q)
     Q, valid = panda_ik(g, T, q[:, 6:7])
     assert (_fk_errors(r, Q[:, 0], T)[valid[:, 0]] <= TOL).all()
-    # At q2 = 0 only q1 + q3 is fixed and the closed form answers q1 = 0: compare with that twin.
-    twin = q.copy()
-    aligned = np.abs(q[:, 1]) <= 1e-9
-    twin[aligned, 2] += twin[aligned, 0]
-    twin[aligned, 0] = 0.0
-    own = (_angle_distance(Q[:, 0], twin[:, None]) <= 1e-7) & valid[:, 0]
+    own = (_angle_distance(_aligned_as_sum(Q[:, 0]), _aligned_as_sum(q)[:, None]) <= 1e-7) & valid[:, 0]
     assert own.any(1).all()
     q7 = np.broadcast_to(np.linspace(-2.5, 2.5, 4), (len(q), 4))
     Q, valid = panda_ik(g, T, q7)
@@ -144,7 +149,8 @@ def _modified_panda(tmp_path, joint: str, old: str, new: str) -> batchik.Robot:
         # a longer forearm: d5 follows the geometry, not the name
         ("panda_joint5", 'xyz="-0.0825 0.384 0"', 'xyz="-0.0825 0.45 0"', lambda g: abs(g.d5 - 0.45) < 1e-12),
         # the elbow turning about -z: sign -1
-        ("panda_joint4", '<axis xyz="0 0 1"/>', '<axis xyz="0 0 -1"/>', lambda g: g.sign.tolist() == [1, 1, 1, -1, 1, 1, 1]),
+        ("panda_joint4", '<axis xyz="0 0 1"/>', '<axis xyz="0 0 -1"/>',
+         lambda g: g.sign.tolist() == [1, 1, 1, -1, 1, 1, 1]),
     ],
     ids=["d5", "flipped_axis"],
 )

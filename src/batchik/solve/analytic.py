@@ -50,7 +50,7 @@ _VERIFY_TOL = 1e-9  # [m, and rotation-matrix entries]: the closed form must be 
 _VERIFY_SAMPLES = 32
 _DEGENERATE = 1e-9  # lines closer to parallel than this (1 - cos^2), links shorter [m]: not a UR
 _WRIST_SINGULAR = 1e-9  # |sin theta5| below this: axes 4 and 6 line up, theta6 is free
-_BLOCK = 16384  # targets per pass of ur_ik: ~60 MB of temporaries, in cache-friendly pieces
+_BLOCK = 16384  # targets per pass of ur_ik and panda_seeds: ~60 MB of temporaries, in cache-friendly pieces
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: compared and hashed by identity (arrays inside), as Robot
@@ -683,8 +683,9 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
     limits: ``hint``'s, if given (``(B, k, 7)`` configurations near each target), then 128 values
     spread over joint 7's limits (van der Corput order: the middle first, then halving the gaps).
     Each try is one vectorised closed form over the targets left (a call with a few targets takes
-    its first tries together, and the last few targets left take their remaining tries at once). On 20,000 random reachable Panda targets 99.98% get exact seeds, after ~3
-    tries on average (one try finds ~37%).
+    its first tries together, and the last few targets left take their remaining tries at once),
+    in blocks of 16,384 targets. On 20,000 random reachable Panda targets 99.98% get exact seeds,
+    after ~3 tries on average (one try finds ~37%).
 
     Returns:
         seeds: ``(B, 8, 7)`` in ``dtype`` (default the robot's) on the robot's device, angles moved
@@ -703,24 +704,26 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
         tries = np.concatenate([hint64[..., 6].reshape(B, -1), tries], axis=1)
     q = np.zeros((B, 8, 7))
     valid = np.zeros((B, 8), dtype=bool)
-    left = np.arange(B)
-    n_tries, t = tries.shape[1], 0
-    while t < n_tries and left.size:
-        rest = n_tries - t
-        if t > 0 and len(left) * rest <= _PANDA_LAST_ROWS:  # a few targets left: all their remaining tries
-            k = rest
-        else:
-            k = min(rest, -(-_PANDA_FIRST_ROWS // len(left)) if t == 0 else 1)
-        qt, vt = _panda_branches(geometry, np.repeat(M[left], k, axis=0), tries[left, t:t + k].reshape(-1), lo, hi)
-        qt, vt = qt.reshape(len(left), k, 8, 7), vt.reshape(len(left), k, 8)
-        hit = vt.any(2)
-        first = hit.argmax(1)  # the first try that found one (0 where none did)
-        found = hit.any(1)
-        pick = np.arange(len(left))
-        if t == 0:
-            q[left] = qt[pick, first]  # a target never found keeps its first try's (finite) branches
-        q[left[found]], valid[left[found]] = qt[pick[found], first[found]], vt[pick[found], first[found]]
-        left, t = left[~found], t + k
+    n_tries = tries.shape[1]
+    for start in range(0, B, _BLOCK):  # blocks of targets: bounded temporaries (~3 KB per row)
+        left, t = np.arange(start, min(B, start + _BLOCK)), 0
+        while t < n_tries and left.size:
+            rest = n_tries - t
+            if t > 0 and len(left) * rest <= _PANDA_LAST_ROWS:  # a few targets left: all their remaining tries
+                k = rest
+            else:
+                k = min(rest, -(-_PANDA_FIRST_ROWS // len(left)) if t == 0 else 1)
+            qt, vt = _panda_branches(geometry, np.repeat(M[left], k, axis=0), tries[left, t:t + k].reshape(-1),
+                                     lo, hi)
+            qt, vt = qt.reshape(len(left), k, 8, 7), vt.reshape(len(left), k, 8)
+            hit = vt.any(2)
+            first = hit.argmax(1)  # the first try that found one (0 where none did)
+            found = hit.any(1)
+            pick = np.arange(len(left))
+            if t == 0:
+                q[left] = qt[pick, first]  # a target never found keeps its first try's (finite) branches
+            q[left[found]], valid[left[found]] = qt[pick[found], first[found]], vt[pick[found], first[found]]
+            left, t = left[~found], t + k
     return _as_seeds(robot, q, valid, dtype)
 
 
