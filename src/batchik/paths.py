@@ -540,8 +540,11 @@ def solve_path(
             near = torch.where(first, start[k], near)
         if base0 is not None:
             near_b = torch.where(first, base0[k], near_b)
+        # (The batched LM too: these waypoints are mostly out of reach, and an unreachable target's
+        # full multi-start budget costs the per-target LM ~2x the batched one's.)
         recover_cfg = replace(
-            cfg.solve, seeds_per_target=cfg.recovery_seeds, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters)
+            cfg.solve, seeds_per_target=cfg.recovery_seeds, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters),
+            engine=engine,
         )
         res, cand = solve_rows(k, poses64[k, w], recover_cfg, near, near_b)
         cand = cand._replace(q=_unwrap(robot, cand.q, near))
