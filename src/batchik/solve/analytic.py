@@ -215,8 +215,14 @@ def ur_geometry(robot: Robot) -> URGeometry | None:
     geometry = _fit(robot)
     if geometry is None or abs(geometry.a2) < _DEGENERATE or abs(geometry.a3) < _DEGENERATE:
         return None  # the elbow's law of cosines divides by a2 a3
+    return _verified(robot, geometry, ur_fk)
+
+
+def _verified(robot: Robot, geometry, fk):
+    """``geometry`` if its closed-form FK ``fk(geometry, q)`` equals Pinocchio's on random
+    configurations of ``robot`` (to :data:`_VERIFY_TOL`), else None."""
     q = robot.sample(_VERIFY_SAMPLES, generator=0).detach().cpu().double().numpy()
-    err = np.abs(ur_fk(geometry, q) - robot.oracle.fk(q)).max()
+    err = np.abs(fk(geometry, q) - robot.oracle.fk(q)).max()
     return geometry if err <= _VERIFY_TOL else None
 
 
@@ -498,11 +504,7 @@ def panda_geometry(robot: Robot) -> PandaGeometry | None:
             or robot.dof != 7 or any(t != "revolute" for t in robot.joint_types)):
         return None
     geometry = _panda_fit(robot)
-    if geometry is None:
-        return None
-    q = robot.sample(_VERIFY_SAMPLES, generator=0).detach().cpu().double().numpy()
-    err = np.abs(panda_fk(geometry, q) - robot.oracle.fk(q)).max()
-    return geometry if err <= _VERIFY_TOL else None
+    return None if geometry is None else _verified(robot, geometry, panda_fk)
 
 
 def _mdh(theta: np.ndarray, d: float, a: float, alpha: float) -> np.ndarray:
