@@ -17,9 +17,9 @@ branches at once with numpy; :func:`ur_seeds` turns them into solver seeds insid
 **Panda.** Craig's modified DH chain ``alpha = (0, -pi/2, pi/2, pi/2, -pi/2, pi/2, pi/2)``, ``a =
 (0, 0, 0, a4, a5, 0, a7)``, ``d = (0, 0, d3, 0, d5, 0, 0)``, joint ``i``'s transform ``Rx(alpha_i)
 Tx(a_i) Tz(d_i) Rz(theta_i)``, read and verified the same way by :func:`panda_geometry`. With
-``theta7`` given the other six follow in closed form (:func:`panda_ik`, after Tittel's and He and
-Liu's analyses of the Panda); :func:`panda_seeds` tries angles of joint 7 in turn until a branch
-lies inside the limits. :func:`closed_form_geometry` and :func:`closed_form_seeds` dispatch to
+``theta7`` given the other six follow in closed form (:func:`panda_ik`; the Panda's joint 7 as the
+free parameter, as in He and Liu's geometric solver, 2021, derived here anew);
+:func:`panda_seeds` tries angles of joint 7 in turn until a branch lies inside the limits. :func:`closed_form_geometry` and :func:`closed_form_seeds` dispatch to
 whichever family a robot belongs to.
 
 Units: metres, radians; poses ``(..., 4, 4)`` in the robot's base frame; float64.
