@@ -235,7 +235,8 @@ def test_dataset_text_counts_one_shard_one_target_in_the_singular(tmp_path, caps
     assert cli.main(["verify", str(out)]) == 0
     report = capsys.readouterr().out
     assert "1/1 shard checked, 1 row, 1 target " in report
-    assert not re.search(r"\b1 (shards|targets|rows|seeds)\b", text.out + text.err + report)
+    # (A rate is a unit, "rows/s", at any value: "1 rows/s" on a slow host is not a count.)
+    assert not re.search(r"\b1 (shards|targets|rows|seeds)\b(?!/s)", text.out + text.err + report)
 
 
 def test_ctrl_c_once_the_dataset_is_complete_is_not_an_interruption(monkeypatch, capsys, tmp_path):
