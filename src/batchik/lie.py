@@ -343,11 +343,10 @@ def as_poses(
         raise InputError(
             f"{name}: expected shape (..., 4, 4) or (..., 7) [x, y, z, qx, qy, qz, qw], got {shape}"
         )
-    finite = torch.isfinite(t).reshape(*shape[: -2 if kind == "matrix" else -1], 16 if kind == "matrix" else 7).all(-1)
-    if not bool(finite.all()):
-        bad = torch.nonzero(~finite)[0].tolist()
-        raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {bad}")
     if kind == "pose7":
+        finite = torch.isfinite(t).all(-1)
+        if not bool(finite.all()):
+            raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {torch.nonzero(~finite)[0].tolist()}")
         qn = t[..., 3:].norm(dim=-1)
         bad_q = qn < 1e-6
         if bool(bad_q.any()):
@@ -358,30 +357,57 @@ def as_poses(
             )
         return pose7_to_matrix(t)
     tol = 1e-5 if rot_tol is None else rot_tol
-    R = t[..., :3, :3]
-    eye = torch.eye(3, dtype=dtype, device=t.device)
-    ortho = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
-    det = torch.linalg.det(R) if R.numel() else torch.ones(shape[:-2], dtype=dtype, device=t.device)
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=t.device)
-    bottom_err = (t[..., 3, :] - bottom).abs().amax(dim=-1)
+    finite, ortho, det, bottom_err = _rigid_errors(t)
+    if not bool(finite.all()):
+        raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {_first(~finite)}")
     bad_r = (ortho > tol) | (det < 0) | (bottom_err > tol)
     if bool(bad_r.any()):
-        idx = tuple(torch.nonzero(bad_r)[0].tolist())
+        idx = tuple(_first(bad_r))
         raise InputError(
             f"{name}: the pose at index {list(idx)} is not a rigid transform "
-            f"(|R^T R - I| = {ortho[idx].item():.3g}, det R = {det[idx].item():.4g}, "
-            f"last row error {bottom_err[idx].item():.3g}; wanted a rotation within {tol:g} and "
+            f"(|R^T R - I| = {float(ortho[idx]):.3g}, det R = {float(det[idx]):.4g}, "
+            f"last row error {float(bottom_err[idx]):.3g}; wanted a rotation within {tol:g} and "
             "last row [0, 0, 0, 1])"
         )
     # Project onto SO(3), so that rounding in the input does not become part of every error; a
     # block orthonormal to float64 rounding already (FK's output) would only change by rounding.
     # (Not for a tensor that carries gradients: they go through the projection.)
-    if not t.requires_grad and R.numel() and float(ortho.max()) <= _ORTHONORMAL and float(bottom_err.max()) == 0.0:
+    if not t.requires_grad and t.numel() and float(ortho.max()) <= _ORTHONORMAL and float(bottom_err.max()) == 0.0:
         return t.clone()  # (never the caller's own memory)
+    R = t[..., :3, :3]
     return _homogeneous(quat_to_matrix(matrix_to_quat(R)), t[..., :3, 3])
 
 
 _ORTHONORMAL = 1e-14  # |R^T R - I| below which as_poses keeps a rotation block as it is
+
+
+def _first(mask) -> list[int]:
+    """The index of the first True entry of a numpy or torch boolean ``mask``."""
+    return (torch.nonzero(mask)[0] if isinstance(mask, torch.Tensor) else np.argwhere(mask)[0]).tolist()
+
+
+def _rigid_errors(t: torch.Tensor):
+    """For ``t (..., 4, 4)``: where every entry is finite, ``|R^T R - I|`` (max entry), ``det R`` and
+    the last row's largest deviation from ``[0, 0, 0, 1]``, each ``(...)``: numpy arrays for a CPU
+    tensor (a few targets' checks then cost microseconds, not torch's per-operation overhead), else
+    tensors on its device."""
+    if t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64):
+        a = t.detach().numpy()
+        finite = np.isfinite(a).all(axis=(-1, -2))
+        R = a[..., :3, :3]
+        with np.errstate(invalid="ignore", over="ignore"):  # (non-finite poses are refused on ``finite``)
+            ortho = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-1, -2), initial=0.0)
+            det = np.linalg.det(R) if R.size else np.ones(a.shape[:-2])
+            bottom_err = np.abs(a[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1, initial=0.0)
+        return finite, ortho, det, bottom_err
+    finite = torch.isfinite(t).flatten(-2).all(-1)
+    R = t[..., :3, :3]
+    eye = torch.eye(3, dtype=t.dtype, device=t.device)
+    ortho = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2)).detach()
+    det = torch.linalg.det(R).detach() if R.numel() else torch.ones(t.shape[:-2], dtype=t.dtype, device=t.device)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=t.dtype, device=t.device)
+    bottom_err = (t[..., 3, :] - bottom).abs().amax(dim=-1).detach()
+    return finite, ortho, det, bottom_err
 
 
 def se3_interpolate(T0: torch.Tensor, T1: torch.Tensor, t: torch.Tensor | float, *, mode: str = "geodesic") -> torch.Tensor:

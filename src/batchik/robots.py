@@ -309,9 +309,10 @@ class Robot:
         """Number of joint variables."""
         return len(self.joint_names)
 
-    @property
+    @functools.cached_property
     def continuous(self) -> torch.Tensor:
-        """``(dof,)`` bool: joints without limits (compare these modulo 2 pi)."""
+        """``(dof,)`` bool: joints without limits (compare these modulo 2 pi). (Built once: every
+        solve reads it; not to be modified in place.)"""
         return torch.tensor([t == "continuous" for t in self.joint_types], device=self.device)
 
     def __repr__(self) -> str:
@@ -604,7 +605,7 @@ def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None
     wrap = robot.continuous.cpu().numpy()
     if wrap.any():  # as wrap_angles: atan2(sin q, cos q)
         q[..., wrap] = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
-    np_dtype = torch.empty((), dtype=dtype or robot.dtype).numpy().dtype
+    np_dtype = np.dtype(np.float64 if (dtype or robot.dtype) == torch.float64 else np.float32)
     if np_dtype == np.float64:  # nothing is rounded
         return torch.from_numpy(q)
     out = q.astype(np_dtype)

@@ -443,7 +443,7 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
         result = _merge_rows(result, failed, sub, t2_iter - t2)
         from_seed = from_seed.clone()
         from_seed[failed[sub.success.to(failed.device)]] = False  # random draws, not the user's seeds
-    result = replace(result, timings={**result.timings, "total": time.perf_counter() - t_start})
+    result.timings["total"] = time.perf_counter() - t_start  # (the result's own dict, built by _finish)
     if differentiable:
         result = attach_gradients(robot, result, graph_targets, task64, graph_q0, from_seed)
     return result
@@ -564,7 +564,9 @@ def _finish(
             return task64.take(torch.as_tensor(rows)).frame_score(pe, re, cfg.pos_tol, cfg.rot_tol)
         return score(pe, re)
 
-    score_all = collision_score(score(lm.pos_err, lm.rot_err), lm.depth)
+    score_all = score(lm.pos_err, lm.rot_err)
+    if collision is not None:
+        score_all = collision_score(score_all, lm.depth)
     order = torch.argsort(score_all, dim=1)  # (B, S) best first
     if seed_cost is not None:  # seeds within tolerance first, the cheapest first; then by error
         key = torch.where(score_all <= 1, seed_cost, torch.full_like(seed_cost, float("inf"))).gather(1, order)
@@ -578,7 +580,8 @@ def _finish(
     def polish(rows: np.ndarray, rank: int):
         seed = order[rows, rank].numpy()
         q_out, verdict = polish_and_judge(
-            robot, all_q64[rows, seed], task64.take(torch.as_tensor(rows)), cfg, timings=spent,
+            robot, all_q64[rows, seed], task64 if len(rows) == B else task64.take(torch.as_tensor(rows)), cfg,
+            timings=spent,
             collision=None if collision is None else collision.take(torch.as_tensor(rows, device=robot.device)),
             distances=distances, polished=lm.polished,
         )

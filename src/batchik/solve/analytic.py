@@ -50,6 +50,8 @@ _VERIFY_TOL = 1e-9  # [m, and rotation-matrix entries]: the closed form must be 
 _VERIFY_SAMPLES = 32
 _DEGENERATE = 1e-9  # lines closer to parallel than this (1 - cos^2), links shorter [m]: not a UR
 _WRIST_SINGULAR = 1e-9  # |sin theta5| below this: axes 4 and 6 line up, theta6 is free
+# The two values of a branch, broadcast onto a new last axis (built once: every solve uses them).
+_PLUS_MINUS, _ZERO_PI, _ZERO_ONE = np.array([1.0, -1.0]), np.array([0.0, math.pi]), np.array([0.0, 1.0])
 _BLOCK = 16384  # targets per pass of ur_ik and panda_seeds: ~60 MB of temporaries, in cache-friendly pieces
 
 
@@ -85,10 +87,7 @@ class URGeometry:
     sign: np.ndarray
 
     def __post_init__(self) -> None:
-        for name in ("base", "tool", "offset", "sign"):
-            value = np.array(getattr(self, name), dtype=np.float64)
-            value.flags.writeable = False  # frozen means the arrays too
-            object.__setattr__(self, name, value)
+        _freeze(self, ("base", "tool", "offset", "sign"))
 
     @property
     def a(self) -> tuple[float, ...]:
@@ -99,6 +98,24 @@ class URGeometry:
     def d(self) -> tuple[float, ...]:
         """``(6,)`` the DH ``d`` [m]."""
         return (self.d1, 0.0, 0.0, self.d4, self.d5, self.d6)
+
+
+def _freeze(geometry: URGeometry | PandaGeometry, names: tuple[str, ...]) -> None:
+    """A geometry's array fields ``names`` as read-only float64 arrays (frozen means the arrays too),
+    and the inverses of its ``base`` and ``tool``, which every solve maps its targets by
+    (:func:`_chain_poses`), kept beside them."""
+    for name in names:
+        value = np.array(getattr(geometry, name), dtype=np.float64)
+        value.flags.writeable = False
+        object.__setattr__(geometry, name, value)
+    object.__setattr__(geometry, "_base_inv", np.linalg.inv(geometry.base))
+    object.__setattr__(geometry, "_tool_inv", np.linalg.inv(geometry.tool))
+
+
+def _chain_poses(geometry: URGeometry | PandaGeometry, T: np.ndarray) -> np.ndarray:
+    """``(B, 4, 4)`` the chain's last DH frame in its first, ``base^-1 T tool^-1``, for end-frame
+    poses ``T (B, 4, 4)`` in the robot's base frame."""
+    return geometry._base_inv @ T @ geometry._tool_inv
 
 
 # ----- geometry of lines and frames (float64, small) ------------------------------------------------
@@ -296,15 +313,14 @@ def ur_ik(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _ik_block(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`ur_ik` on one block of ``T (b, 4, 4)``."""
     g = geometry
-    M = np.linalg.inv(g.base) @ T @ np.linalg.inv(g.tool)  # DH frame 6 in DH frame 0
+    M = _chain_poses(g, T)  # DH frame 6 in DH frame 0
     n, o, a, p = M[:, :3, 0], M[:, :3, 1], M[:, :3, 2], M[:, :3, 3]
     # theta1 (B, 2): the wrist centre p05 lies in the plane at distance d4 from axis 1.
     p05 = p - g.d6 * a
     r = np.hypot(p05[:, 0], p05[:, 1])
     ok1 = (r >= abs(g.d4)) & (r > 0)  # r = 0 = d4: the wrist centre on axis 1, theta1 free
     phi, _ = _acos(np.divide(g.d4, r, out=np.ones_like(r), where=r > 0))
-    s1 = np.array([1.0, -1.0])
-    t1 = np.arctan2(p05[:, 1], p05[:, 0])[:, None] + s1 * phi[:, None] + math.pi / 2
+    t1 = np.arctan2(p05[:, 1], p05[:, 0])[:, None] + _PLUS_MINUS * phi[:, None] + math.pi / 2
     c1, sn1 = np.cos(t1), np.sin(t1)
     # theta5 (B, 2, 2): z1 = (s1, -c1, 0) seen from frame 6 is (s5 c6, -s5 s6, c5) (Hawkins), so
     # cos theta5 = z6 . z1 and |sin theta5| = |(x6 . z1, y6 . z1)|: atan2 keeps theta5 exact near
@@ -312,7 +328,7 @@ def _ik_block(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarr
     nz = n[:, 0, None] * sn1 - n[:, 1, None] * c1  # (B, 2)
     oz = o[:, 0, None] * sn1 - o[:, 1, None] * c1
     az = a[:, 0, None] * sn1 - a[:, 1, None] * c1
-    s5 = np.array([1.0, -1.0])
+    s5 = _PLUS_MINUS
     t5 = s5 * np.arctan2(np.hypot(nz, oz), az)[..., None]
     sn5, cs5 = np.sin(t5), np.cos(t5)
     regular = np.abs(sn5) >= _WRIST_SINGULAR
@@ -330,14 +346,15 @@ def _ik_block(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarr
     py = o4[..., 2] - g.d1
     t234 = np.arctan2(x4[..., 2], x4[..., 0] * c1e + x4[..., 1] * sn1e)
     t3, ok3 = _acos((px * px + py * py - g.a2 * g.a2 - g.a3 * g.a3) / (2.0 * g.a2 * g.a3))
-    t3 = t3[..., None] * np.array([1.0, -1.0])  # (B, 2, 2, 2)
+    t3 = t3[..., None] * _PLUS_MINUS  # (B, 2, 2, 2)
     t2 = (np.arctan2(py, px)[..., None]
           - np.arctan2(g.a3 * np.sin(t3), g.a2 + g.a3 * np.cos(t3)))
     t4 = t234[..., None] - t2 - t3
     B = T.shape[0]
     full = (B, 2, 2, 2)
-    theta = np.stack([np.broadcast_to(t1[:, :, None, None], full), t2, t3, t4,
-                      np.broadcast_to(t5[..., None], full), np.broadcast_to(t6[..., None], full)], axis=-1)
+    theta = np.empty((*full, 6))
+    theta[..., 0], theta[..., 1], theta[..., 2] = t1[:, :, None, None], t2, t3
+    theta[..., 3], theta[..., 4], theta[..., 5] = t4, t5[..., None], t6[..., None]
     q = _wrap((theta.reshape(B, 8, 6) - g.offset) * g.sign)
     valid = ok1[:, None, None, None] & regular[..., None] & ok3[..., None]
     return q, np.broadcast_to(valid, full).reshape(B, 8)
@@ -426,10 +443,7 @@ class PandaGeometry:
     sign: np.ndarray
 
     def __post_init__(self) -> None:
-        for name in ("base", "tool", "sign"):
-            value = np.array(getattr(self, name), dtype=np.float64)
-            value.flags.writeable = False
-            object.__setattr__(self, name, value)
+        _freeze(self, ("base", "tool", "sign"))
 
     @property
     def a(self) -> tuple[float, ...]:
@@ -564,19 +578,14 @@ def panda_ik(geometry: PandaGeometry, T: np.ndarray, q7: np.ndarray) -> tuple[np
     if q7.ndim != 2 or q7.shape[0] != T.shape[0]:
         raise InputError(f"q7: expected ({T.shape[0]}, K) angles, got shape {q7.shape}", argument="q7")
     B, K = q7.shape
-    q, valid = _panda_branches(geometry, np.repeat(_flange_poses(geometry, T), K, axis=0), q7.reshape(-1))
+    q, valid = _panda_branches(geometry, np.repeat(_chain_poses(geometry, T), K, axis=0), q7.reshape(-1))
     q[..., :6] = np.where(q[..., :6] <= -math.pi, q[..., :6] + 2 * math.pi, q[..., :6])  # (-pi, pi]
     return q.reshape(B, K, 8, 7), valid.reshape(B, K, 8)
 
 
-def _flange_poses(geometry: PandaGeometry, T: np.ndarray) -> np.ndarray:
-    """``(B, 4, 4)`` frame 7 in joint 1's frame at ``theta1 = 0``, for end-frame poses ``T``."""
-    return np.linalg.inv(geometry.base) @ T @ np.linalg.inv(geometry.tool)
-
-
 def _panda_branches(g: PandaGeometry, M: np.ndarray, q7: np.ndarray, lo: np.ndarray | None = None,
                     hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`panda_ik` on one row per problem: ``M (N, 4, 4)`` (:func:`_flange_poses`), ``q7 (N,)``
+    """:func:`panda_ik` on one row per problem: ``M (N, 4, 4)`` (:func:`_chain_poses`: frame 7 in joint 1's frame at theta1 = 0), ``q7 (N,)``
     -> ``q (N, 8, 7)``, ``valid (N, 8)``. Each angle is centred on the middle of ``[lo, hi]`` (7,)
     (a multiple of 2 pi away: the representative inside whenever one is) and ``valid`` also asks
     it inside; without limits the angles are wrapped to ``[-pi, pi]``. Done joint by joint, on the
@@ -606,7 +615,7 @@ def _panda_branches(g: PandaGeometry, M: np.ndarray, q7: np.ndarray, lo: np.ndar
     Bs = 2.0 * (g.d3 * g.a5 - g.a4 * g.d5)
     rhs = np.einsum("ni,ni->n", p6, p6) - (g.a4**2 + g.a5**2 + g.d3**2 + g.d5**2)
     half, ok4 = _acos(rhs / math.hypot(A, Bs))
-    t4 = math.atan2(Bs, A) + half[:, None] * np.array([1.0, -1.0])
+    t4 = math.atan2(Bs, A) + half[:, None] * _PLUS_MINUS
     c4, s4 = np.cos(t4), np.sin(t4)
     w = -g.a4 * c4 - g.d3 * s4 - g.a5
     Y = g.a4 * s4 - g.d3 * c4 - g.d5
@@ -620,10 +629,9 @@ def _panda_branches(g: PandaGeometry, M: np.ndarray, q7: np.ndarray, lo: np.ndar
     t5p = np.arctan2(sz[:, None] / wsafe, X / wsafe)  # theta5 for +X; -X gives pi - theta5
     a6 = np.arctan2(Y, X)
     t6p = a6 - np.arctan2(sy, sx)[:, None]  # -X: pi - atan2(Y, X) - atan2(sy, sx)
-    t5 = np.stack([t5p, math.pi - t5p], axis=-1)
-    t6 = np.stack([t6p, t6p + (math.pi - 2 * a6)], axis=-1)
-    pm1 = np.array([1.0, -1.0])
-    Xs = X[..., None] * pm1  # (N, 2, 2)
+    t5 = t5p[..., None] * _PLUS_MINUS + _ZERO_PI  # (stacked by broadcasting: np.stack costs ~5x more here)
+    t6 = t6p[..., None] + (math.pi - 2 * a6)[..., None] * _ZERO_ONE
+    Xs = X[..., None] * _PLUS_MINUS  # (N, 2, 2)
     c5, s5 = Xs / wsafe[..., None], (sz[:, None] / wsafe)[..., None] * np.ones(2)
     hsafe = np.where(ok, h2, 1.0)[..., None]
     c6 = (Xs * sx[:, None, None] + Y[..., None] * sy[:, None, None]) / hsafe
@@ -659,9 +667,9 @@ def _panda_branches(g: PandaGeometry, M: np.ndarray, q7: np.ndarray, lo: np.ndar
                   t1 - np.arctan2(-(r10 + r01), r11 - r00))
     q = np.zeros((N, 2, 2, 2, 7))  # joints 1-3 stay 0 where the shoulder was not solved
     sub = q[n_i, e_i, w_i]  # (n, 2, 7): the live branches' two shoulders
-    sub[..., 0] = joint(0, np.stack([t1, t1 + math.pi], axis=-1))
-    sub[..., 1] = joint(1, np.stack([t2, -t2], axis=-1))
-    sub[..., 2] = joint(2, np.stack([t3, t3 + math.pi], axis=-1))
+    sub[..., 0] = joint(0, t1[:, None] + _ZERO_PI)
+    sub[..., 1] = joint(1, t2[:, None] * _PLUS_MINUS)
+    sub[..., 2] = joint(2, t3[:, None] + _ZERO_PI)
     q[n_i, e_i, w_i] = sub
     q[..., 3] = q4[..., None, None]
     q[..., 4] = q5[..., None]
@@ -695,7 +703,7 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
         valid: ``(B, 8)`` bool on the robot's device: the branch exists and lies inside the limits
             (all False for a target where no try found one; its seeds are still finite).
     """
-    M = _flange_poses(geometry, _poses64(T))
+    M = _chain_poses(geometry, _poses64(T))
     B = M.shape[0]
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
     grid = (lo[6] + _PANDA_Q7_FRACTIONS * (hi[6] - lo[6]) if np.isfinite(hi[6] - lo[6])

@@ -215,10 +215,17 @@ class _Slots:
     def keep(self, b, draw, q, pos_err, rot_err, score, conv) -> None:
         """Problems of targets ``b`` and draws ``draw`` (slot ``draw % S``; >= S: a random draw) with
         these states: each is kept where it beats its slot's best (of several for one slot, the best)."""
+        S = self.q.shape[1]
+        if np.ndim(b) == 0:  # one problem (the one-by-one loop): no arrays to sort
+            slot = draw % S
+            if score < self.score[b, slot]:
+                self.q[b, slot], self.score[b, slot] = q, score
+                self.pos_err[b, slot], self.rot_err[b, slot] = pos_err, rot_err
+                self.converged[b, slot], self.from_seed[b, slot] = conv, draw < S
+            return
         rows = (b, draw, q, pos_err, rot_err, score, conv)
         b, draw, q, pos_err, rot_err, score, conv = (np.atleast_1d(x) for x in rows)
         q = q.reshape(len(b), self.q.shape[-1])
-        S = self.q.shape[1]
         order = np.argsort(score)[::-1]  # written worst first, so that the best stays
         b, draw, q, pos_err, rot_err, score, conv = (x[order] for x in (b, draw, q, pos_err, rot_err, score, conv))
         slot = draw % S
@@ -230,11 +237,12 @@ class _Slots:
 
     def output(self, robot: Robot, iterations: np.ndarray) -> LMOutput:
         def out(x):
-            return torch.as_tensor(x, device=robot.device)
+            return torch.from_numpy(x).to(robot.device)
 
         return LMOutput(
             q=out(self.q), pos_err=out(self.pos_err), rot_err=out(self.rot_err), converged=out(self.converged),
-            iterations=out(iterations), from_seed=out(self.from_seed), depth=out(np.zeros(self.pos_err.shape)),
+            iterations=out(np.asarray(iterations)), from_seed=out(self.from_seed),
+            depth=out(np.zeros(self.pos_err.shape)),
             polished=True,
         )
 
@@ -277,8 +285,8 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
     ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
     polish_iters = cfg.refine_iters if cfg.refine else 0
     q = np.array(q, dtype=np.float64)
-    M, J = oracle.placement(q, jacobian=True)
-    e, Je = row.residual(M, J)
+    M, _ = oracle.placement(q)  # the Jacobian only once a step is taken: an exact seed needs none
+    e, Je = row.residual(M)
     cost = float(e @ e)
     lam, patience, polished, accepted, it = cfg.init_damping, 0, -1, True, 0
     while True:
@@ -294,6 +302,9 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
         if it >= budget:
             break
         it += 1
+        if Je is None:
+            M, J = oracle.placement(q, jacobian=True)
+            e, Je = row.residual(M, J)
         dq = held_step(Je[None], e[None], np.array([lam * cost + _MIN_DAMPING]), q[None], lo, hi)[0]
         big = np.abs(dq).max()
         if big > cfg.max_step:
