@@ -466,7 +466,7 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
         config = _DEFAULTS
     elif not isinstance(config, SolveConfig):
         raise InputTypeError(f"config: expected a SolveConfig, got {type(config).__name__}")
-    unknown = sorted(set(settings) - set(SolveConfig.field_names()))
+    unknown = sorted(set(settings) - set(SolveConfig.field_names())) if settings else None
     if unknown:
         raise InputTypeError(
             f"solve: unknown setting(s) {unknown}; SolveConfig has {', '.join(SolveConfig.field_names())}"
