@@ -383,7 +383,12 @@ class Robot:
         return torch.where(torch.isfinite(mid), mid, torch.zeros_like(mid))
 
     def sampling_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(dof,)`` lower and upper bounds for random draws: the limits, ``[-pi, pi]`` when unbounded."""
+        """``(dof,)`` lower and upper bounds for random draws: the limits, ``[-pi, pi]`` when unbounded
+        (built once: every solve's draws read them; not to be modified in place)."""
+        return self._sampling_bounds
+
+    @functools.cached_property
+    def _sampling_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         lo = torch.where(torch.isfinite(self.lower), self.lower, torch.full_like(self.lower, -math.pi))
         hi = torch.where(torch.isfinite(self.upper), self.upper, torch.full_like(self.upper, math.pi))
         return lo, hi

@@ -319,7 +319,7 @@ def _ik_block(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarr
     p05 = p - g.d6 * a
     r = np.hypot(p05[:, 0], p05[:, 1])
     ok1 = (r >= abs(g.d4)) & (r > 0)  # r = 0 = d4: the wrist centre on axis 1, theta1 free
-    phi, _ = _acos(np.divide(g.d4, r, out=np.ones_like(r), where=r > 0))
+    phi, _ = _acos(g.d4 / np.maximum(r, _DEGENERATE))  # (finite at r = 0, where ok1 is False)
     t1 = np.arctan2(p05[:, 1], p05[:, 0])[:, None] + _PLUS_MINUS * phi[:, None] + math.pi / 2
     c1, sn1 = np.cos(t1), np.sin(t1)
     # theta5 (B, 2, 2): z1 = (s1, -c1, 0) seen from frame 6 is (s5 c6, -s5 s6, c5) (Hawkins), so
