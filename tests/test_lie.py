@@ -22,6 +22,14 @@ def _se3(axis, theta, p) -> pin.SE3:
     return pin.SE3(pin.exp3(a * theta), np.asarray(p, dtype=float))
 
 
+def _jlog6_central_differences(M: pin.SE3, h: float = 1e-6) -> np.ndarray:
+    """``d log6(M exp6(d)) / dd`` at 0 by central differences of Pinocchio's log6 (error ~1e-10)."""
+    def log6(d):
+        return pin.log6(M * pin.exp6(pin.Motion(d))).vector
+
+    return np.stack([(log6(h * e) - log6(-h * e)) / (2 * h) for e in np.eye(6)], axis=1)
+
+
 @settings(max_examples=200, deadline=None)
 @given(unit, angle, trans)
 def test_log6_and_jlog6_match_pinocchio(axis, theta, p):
@@ -33,9 +41,10 @@ def test_log6_and_jlog6_match_pinocchio(axis, theta, p):
         assert np.allclose(lie.se3_exp(torch.tensor(xi)).numpy(), M.homogeneous, atol=1e-9)
     else:
         np.testing.assert_allclose(xi, ref, atol=1e-9)
-        # Pinocchio 4.1's Jlog6 is off by up to ~3e-8 near 1e-3 rad (its series is shorter); ours
-        # matches central differences to 1e-12 there (test_jlog6_is_the_derivative...).
-        np.testing.assert_allclose(lie.se3_jlog(T).numpy(), pin.Jlog6(M), atol=1e-7)
+        # Pinocchio 4.1's Jlog6 is off by up to ~2.3e-6 between 3e-4 and 2e-3 rad (its series is
+        # shorter): there the reference is central differences of Pinocchio's log6 instead.
+        ref_J = _jlog6_central_differences(M) if 1e-4 < theta < 3e-3 else pin.Jlog6(M)
+        np.testing.assert_allclose(lie.se3_jlog(T).numpy(), ref_J, atol=1e-7)
         np.testing.assert_allclose(lie.so3_jlog(torch.tensor(ref[3:])).numpy(), pin.Jlog3(M.rotation), atol=1e-8)
 
 
