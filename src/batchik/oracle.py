@@ -57,6 +57,8 @@ class Judgement:
             margin (coal), or ``None`` when collisions were not judged.
         min_distance: ``(B,)`` [m] the smallest distance over the checked pairs (negative or 0 when
             in contact), or ``None`` when not asked.
+        jacobian: ``(B, 6, dof)`` (``(B, F, 6, dof)``) the end frames' Jacobians at the judged
+            configurations (:meth:`Oracle.jacobian`'s), or ``None`` when not asked.
     """
 
     pos_err: np.ndarray
@@ -65,6 +67,7 @@ class Judgement:
     success: np.ndarray
     collision_free: np.ndarray | None = None
     min_distance: np.ndarray | None = None
+    jacobian: np.ndarray | None = None
 
 
 class Oracle:
@@ -417,25 +420,27 @@ class Oracle:
         targets: np.ndarray | FrameTask,
         pos_tol: float,
         rot_tol: float | None,
+        jacobian: bool = False,
     ) -> Judgement:
         """Pinocchio float64 errors and success of ``q (B, dof)`` against ``targets``.
 
         ``targets``: a frame task (its kind's errors, ``FrameTask.judge``, computed from Pinocchio's
         placements) or ``(B, 4, 4)`` poses (full pose). ``rot_tol=None`` judges position only.
-        Limits are checked exactly (no tolerance).
+        Limits are checked exactly (no tolerance). ``jacobian``: also return the Jacobians at ``q``
+        (from the same Pinocchio pass).
         """
         q = np.asarray(q, dtype=np.float64).reshape(-1, self.robot.dof)
         task = self.task(targets)
         if len(q) != task.rows:
             raise InputError(f"q: {len(q)} configurations for {task.rows} targets", argument="q")
-        R, p, _ = self.frames(q)
+        R, p, J = self.frames(q, jacobian=jacobian)
         pos_err, rot_err = task.judge(R, p)
         within = np.all((q >= self.lower) & (q <= self.upper), axis=-1)
         if pos_err.ndim == 2:  # several frames: each within its own tolerances
             finite = np.isfinite(pos_err).all(-1) & np.isfinite(rot_err).all(-1)
             ok = (task.frame_score(pos_err, rot_err, pos_tol, rot_tol if rot_tol is not None else 1.0) <= 1) & within & finite
-            return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok)
+            return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok, jacobian=J)
         ok = (pos_err <= pos_tol) & within & np.isfinite(pos_err)
         if rot_tol is not None:
             ok &= (rot_err <= rot_tol) & np.isfinite(rot_err)
-        return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok)
+        return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok, jacobian=J)

@@ -576,6 +576,9 @@ def _finish(
     all_q64 = all_q.double().cpu().numpy()
 
     spent = {"refine": 0.0, "judge": 0.0}
+    # A few targets' near_singular from the Jacobians of the judge's own Pinocchio pass (cheaper than
+    # batchik's batched Jacobian there; rotating the axes leaves the singular values).
+    judge_jacobian = robot.serial and B <= PINOCCHIO_MAX_TARGETS
 
     def polish(rows: np.ndarray, rank: int):
         seed = order[rows, rank].numpy()
@@ -583,7 +586,7 @@ def _finish(
             robot, all_q64[rows, seed], task64 if len(rows) == B else task64.take(torch.as_tensor(rows)), cfg,
             timings=spent,
             collision=None if collision is None else collision.take(torch.as_tensor(rows, device=robot.device)),
-            distances=distances, polished=lm.polished,
+            distances=distances, polished=lm.polished, jacobian=judge_jacobian,
         )
         return seed, q_out, verdict
 
@@ -594,6 +597,7 @@ def _finish(
     pos_err, rot_err, within, success = v.pos_err.copy(), v.rot_err.copy(), v.within_limits.copy(), v.success.copy()
     free = None if v.collision_free is None else v.collision_free.copy()
     dist = None if v.min_distance is None else v.min_distance.copy()
+    J_best = None if v.jacobian is None else v.jacobian.copy()
     # A best seed that fails in float64 (rare) gives way to the next-best ones.
     # With collisions judged, every seed is a candidate: another solution may be the clear one.
     for rank in range(1, S if collision is not None else min(S, 1 + cfg.fallback_seeds)):
@@ -612,6 +616,8 @@ def _finish(
             free[take] = v2.collision_free[better]
         if dist is not None:
             dist[take] = v2.min_distance[better]
+        if J_best is not None:
+            J_best[take] = v2.jacobian[better]
 
     all_success = None
     if cfg.judge_all_seeds:
@@ -646,9 +652,8 @@ def _finish(
             "judge": spent["judge"],
             "total": t_end - t_start,
         },
-        near_singular=None if not robot.serial else near_singular(  # a few targets': Pinocchio's Jacobian, cheaper
-            robot, q_best.to(dev), J=torch.from_numpy(robot.oracle.jacobian(q_best.double().numpy())).to(dev)
-            if B <= PINOCCHIO_MAX_TARGETS else None),
+        near_singular=None if not robot.serial else near_singular(
+            robot, q_best.to(dev), J=None if J_best is None else torch.from_numpy(J_best).to(dev)),
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,

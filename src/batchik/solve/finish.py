@@ -37,6 +37,7 @@ def polish_and_judge(
     collision: CollisionTask | None = None,
     distances: bool = False,
     polished: bool = False,
+    jacobian: bool = False,
 ) -> tuple[torch.Tensor, Judgement]:
     """Clip, polish (if ``cfg.refine``), round inside the limits and judge ``n`` candidates.
 
@@ -57,6 +58,7 @@ def polish_and_judge(
             and ``success`` requires them clear; ``distances`` adds ``min_distance``.
         polished: the candidates were polished in float64 already (the per-target Pinocchio LM
             runs the polish's iterations itself): no refine.
+        jacobian: the verdict also carries the Jacobians at ``q_out`` (``Judgement.jacobian``).
 
     Returns:
         ``q_out (n, dof)`` on the CPU in ``dtype``, inside ``robot.lower64``/``robot.upper64``,
@@ -74,7 +76,7 @@ def polish_and_judge(
         q64 = oracle.refine(q64, task, max_iters=cfg.refine_iters)
     q_out = round_inside(robot, q64, dtype)
     t1 = time.perf_counter()
-    verdict = oracle.judge(q_out.double().numpy(), task, cfg.pos_tol, task.rot_tol(cfg.rot_tol))
+    verdict = oracle.judge(q_out.double().numpy(), task, cfg.pos_tol, task.rot_tol(cfg.rot_tol), jacobian=jacobian)
     if collision is not None:
         free, dist = oracle.collisions(q_out.double().numpy(), collision, distances=distances)
         verdict = replace(verdict, success=verdict.success & free, collision_free=free, min_distance=dist)
