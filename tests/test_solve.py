@@ -214,16 +214,19 @@ def test_five_dof_arm_reaches_full_poses_exactly():
 
 
 def test_chunking_gives_the_same_answers():
+    # The batched LM's chunks (the UR5's closed form would take it to the per-target engine)
     r = robot("ur5", torch.float32)
     _, T = _reachable(r, 40, seed=11)
     q0 = r.sample(40, generator=3)
-    a = batchik.solve(r, T, generator=0, initial_q=q0, seeds_per_target=1, restarts=False)
-    b = batchik.solve(r, T, generator=0, initial_q=q0, seeds_per_target=1, restarts=False, max_problems=7)
+    kw = dict(generator=0, engine="batched")
+    a = batchik.solve(r, T, initial_q=q0, seeds_per_target=1, restarts=False, **kw)
+    b = batchik.solve(r, T, initial_q=q0, seeds_per_target=1, restarts=False, max_problems=7, **kw)
     # with only user seeds and no random draws, chunking must not change a single answer
     assert torch.equal(a.q, b.q) and torch.equal(a.success, b.success)
-    c = batchik.solve(r, T, generator=0, max_problems=16)  # 2 targets x 6 seeds per chunk
+    assert torch.equal(a.iterations, b.iterations)
+    c = batchik.solve(r, T, max_problems=16, **kw)  # 2 targets x 6 seeds per chunk
     assert c.success_rate >= 0.975
-    assert torch.equal(c.q, batchik.solve(r, T, generator=0, max_problems=16).q)
+    assert torch.equal(c.q, batchik.solve(r, T, max_problems=16, **kw).q)
 
 
 def test_single_pose_is_a_batch_of_one():

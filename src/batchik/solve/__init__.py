@@ -504,9 +504,9 @@ def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collisi
                                  first_wave=first_wave))
         else:
             outs.append(autograd_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask))
-    lm = outs[0] if len(outs) == 1 else LMOutput(
-        **{f.name: torch.cat([getattr(o, f.name) for o in outs]) for f in fields(LMOutput)}
-    )
+    lm = outs[0] if len(outs) == 1 else replace(outs[0], **{  # the chunks' tensors end to end (``polished`` alike)
+        f.name: torch.cat([getattr(o, f.name) for o in outs]) for f in fields(LMOutput)
+        if isinstance(getattr(outs[0], f.name), torch.Tensor)})
     seed_cost = None
     if config.costs:
         if config.method == "lm" and config.cost_iters:
