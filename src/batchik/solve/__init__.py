@@ -564,14 +564,15 @@ def _finish(
             return task64.take(torch.as_tensor(rows)).frame_score(pe, re, cfg.pos_tol, cfg.rot_tol)
         return score(pe, re)
 
-    score_all = score(lm.pos_err, lm.rot_err)
+    # The seeds' ranking (B, S), best first, on the host (a few targets' in microseconds): by score,
+    # and with costs the seeds within tolerance first, the cheapest first; ties by seed slot.
+    score_all = score(lm.pos_err.detach().cpu().numpy(), lm.rot_err.detach().cpu().numpy())
     if collision is not None:
-        score_all = collision_score(score_all, lm.depth)
-    order = torch.argsort(score_all, dim=1)  # (B, S) best first
-    if seed_cost is not None:  # seeds within tolerance first, the cheapest first; then by error
-        key = torch.where(score_all <= 1, seed_cost, torch.full_like(seed_cost, float("inf"))).gather(1, order)
-        order = order.gather(1, torch.argsort(key, dim=1, stable=True))
-    order = order.cpu()
+        score_all = collision_score(torch.from_numpy(score_all), lm.depth.detach().cpu().double()).numpy()
+    order = np.argsort(score_all, axis=1, kind="stable")
+    if seed_cost is not None:
+        key = np.where(score_all <= 1, seed_cost.detach().cpu().double().numpy(), np.inf)
+        order = np.take_along_axis(order, np.argsort(np.take_along_axis(key, order, 1), axis=1, kind="stable"), 1)
     all_q = wrap_continuous(robot, lm.q)
     all_q64 = all_q.double().cpu().numpy()
 
@@ -581,7 +582,7 @@ def _finish(
     judge_jacobian = robot.serial and B <= PINOCCHIO_MAX_TARGETS
 
     def polish(rows: np.ndarray, rank: int):
-        seed = order[rows, rank].numpy()
+        seed = order[rows, rank]
         q_out, verdict = polish_and_judge(
             robot, all_q64[rows, seed], task64 if len(rows) == B else task64.take(torch.as_tensor(rows)), cfg,
             timings=spent,

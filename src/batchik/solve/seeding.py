@@ -6,6 +6,7 @@ starts with its frames around their targets."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ..checks import check_q
@@ -271,32 +272,34 @@ def make_seeds(
         n_near = min((n_drawn - k_cf + 1) // 2, library_size)
         near = nearest(torch.arange(n_targets, device=poses.device), n_near + k_cf) if n_near else None
         branches, valid = closed_form_seeds(robot, closed_form, poses, dtype=dtype)
+        valid = valid.cpu().numpy()  # (the bookkeeping on the host: a few targets' in microseconds)
         if near is not None:
             near = near.to(branches.dtype)
-        if bool(valid[:, :k_cf].all()):  # (the common case for a UR: no branch to move or replace)
+        if valid[:, :k_cf].all():  # (the common case for a UR: no branch to move or replace)
             branches = branches[:, :k_cf]
         else:
-            order = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)[:, :k_cf]  # valid ones first
-            branches = branches.gather(1, order[..., None].expand(-1, -1, dof))
-            missing = ~valid.gather(1, order)
+            order = np.argsort(~valid, axis=1, kind="stable")[:, :k_cf]  # valid ones first
+            missing = ~np.take_along_axis(valid, order, 1)
+            branches = branches[np.arange(n_targets)[:, None], order]
             if near is None:
                 near = branches.new_empty(n_targets, k_cf, dof)
                 # With the fixed library (the per-target engine, which stops at its first converged
                 # seed: an exact branch) a target that has a branch fills the missing ones with uniform
                 # draws, rarely run: a lookup would cost a third of a one-target solve's seeding.
                 lookup = missing.all(1) if fixed_library else missing.any(1)
-                rows = torch.nonzero(lookup)[:, 0]
-                if rows.numel():
-                    near[rows] = nearest(rows, k_cf).to(near.dtype)
-                rows = torch.nonzero(missing.any(1) & ~lookup)[:, 0]
-                if rows.numel():
-                    near[rows] = random_seeds(robot, rows.numel() * k_cf, "uniform", generator).reshape(
-                        rows.numel(), k_cf, dof).to(near)
-            none = torch.nonzero(missing.all(1))[:, 0]  # no branch at all: half library, half uniform, as without one
+                rows = np.nonzero(lookup)[0]
+                if rows.size:
+                    near[rows] = nearest(torch.from_numpy(rows).to(poses.device), k_cf).to(near.dtype)
+                rows = np.nonzero(missing.any(1) & ~lookup)[0]
+                if rows.size:
+                    near[rows] = random_seeds(robot, rows.size * k_cf, "uniform", generator).reshape(
+                        rows.size, k_cf, dof).to(near)
+            none = np.nonzero(missing.all(1))[0]  # no branch at all: half library, half uniform, as without one
             n_lib = (k_cf + 1) // 2
-            if none.numel() and k_cf > n_lib:
-                drawn = random_seeds(robot, none.numel() * (k_cf - n_lib), "uniform", generator)
-                near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.numel(), k_cf - n_lib, dof).to(near)
+            if none.size and k_cf > n_lib:
+                drawn = random_seeds(robot, none.size * (k_cf - n_lib), "uniform", generator)
+                near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.size, k_cf - n_lib, dof).to(near)
+            missing = torch.from_numpy(missing).to(branches.device)
             branches = torch.where(missing[..., None], near[:, n_near:n_near + k_cf], branches)
         parts += [branches] if near is None else [branches, near[:, :n_near]]
         n_drawn -= k_cf + n_near
