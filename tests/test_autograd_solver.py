@@ -88,9 +88,9 @@ def test_autograd_settings_are_validated():
         batchik.solve(r, T, method="autograd", learning_rate=0.0)
 
 
-@pytest.mark.parametrize("method", ["autograd", "lm"])
+@pytest.mark.parametrize("method,engine", [("autograd", "auto"), ("lm", "auto"), ("lm", "batched")])
 @pytest.mark.parametrize("seeding,drawn", [("sobol", "sobol"), ("uniform", "uniform"), ("library", "uniform")])
-def test_restarts_draw_as_the_seeding_asks_in_both_solvers(monkeypatch, method, seeding, drawn):
+def test_restarts_draw_as_the_seeding_asks_in_both_solvers(monkeypatch, method, engine, seeding, drawn):
     """Restarts (an unreachable target: every attempt fails) draw through the one helper the LM
     and the autograd solver share: Sobol points with seeding="sobol", else uniform."""
     from batchik.solve import lm
@@ -106,6 +106,7 @@ def test_restarts_draw_as_the_seeding_asks_in_both_solvers(monkeypatch, method, 
     r = robot("ur5")
     T = r.fk(r.sample(2, generator=0))
     T[:, :3, 3] += 5.0  # 5 m beyond the reach
-    res = batchik.solve(r, T, generator=0, method=method, seeding=seeding, seeds_per_target=2, autograd_steps=210)
+    res = batchik.solve(r, T, generator=0, method=method, seeding=seeding, seeds_per_target=2, autograd_steps=210,
+                        engine=engine)
     assert not bool(res.success.any())
     assert calls and set(calls) == {drawn}

@@ -185,7 +185,8 @@ def test_seed_gradient_is_the_null_space_motion_of_a_redundant_arm():
     assert float(g6.abs().max()) < 1e-8
 
 
-def test_seed_gradient_is_zero_when_the_returned_q_came_from_a_restart():
+@pytest.mark.parametrize("engine", ["auto", "batched"])
+def test_seed_gradient_is_zero_when_the_returned_q_came_from_a_restart(engine):
     """With restarts (the default) a user seed that stalls is replaced by a random draw, and the q
     returned then does not depend on the user's seed: its gradient is zero (the solver records
     each slot's origin, LMOutput.from_seed). Here every attempt stalls at once (the damping starts
@@ -195,7 +196,8 @@ def test_seed_gradient_is_zero_when_the_returned_q_came_from_a_restart():
     seeds = q_star.roll(1, 0)  # another target's solution: far from this target
     stall = dict(init_damping=1.0, max_damping=0.5, refine_iters=30)
     q0 = seeds.clone().requires_grad_(True)
-    res = batchik.solve(r, T, initial_q=q0, seeds_per_target=1, generator=0, differentiable=True, **stall)
+    res = batchik.solve(r, T, initial_q=q0, seeds_per_target=1, generator=0, differentiable=True, engine=engine,
+                        **stall)
     assert bool(res.success.sum() >= 3), res.success
     (g,) = torch.autograd.grad(res.q.sum(), q0)
     assert float(g.abs().max()) == 0.0
@@ -209,7 +211,7 @@ def test_seed_gradient_is_zero_when_the_returned_q_came_from_a_restart():
     step = 0.05 * torch.randn(q_star.shape, generator=torch.Generator().manual_seed(1), dtype=q_star.dtype)
     near = torch.minimum(torch.maximum(q_star + step, r.lower), r.upper)
     q0 = near.clone().requires_grad_(True)
-    res = batchik.solve(r, T, initial_q=q0, seeds_per_target=1, restarts=False, differentiable=True)
+    res = batchik.solve(r, T, initial_q=q0, seeds_per_target=1, restarts=False, differentiable=True, engine=engine)
     assert bool(res.success.all())
     (g,) = torch.autograd.grad(res.q.sum(), q0)
     assert float(g.abs().amax(-1).min()) > 1e-3

@@ -54,24 +54,27 @@ def test_float64_end_to_end_reaches_machine_precision():
     assert float(res.pos_err.median()) < 1e-12  # the polish goes far below the tolerance
 
 
-def test_same_generator_same_result_and_pose7_equals_matrix():
+@pytest.mark.parametrize("engine", ["auto", "batched"])  # (auto: these arms' closed forms go per target)
+def test_same_generator_same_result_and_pose7_equals_matrix(engine):
     r = robot("ur5", torch.float32)
     _, T = _reachable(r, 100, seed=4)
-    a = batchik.solve(r, T, generator=5)
-    b = batchik.solve(r, T, generator=5)
+    a = batchik.solve(r, T, generator=5, engine=engine)
+    b = batchik.solve(r, T, generator=5, engine=engine)
     assert torch.equal(a.q, b.q) and torch.equal(a.success, b.success)
-    c = batchik.solve(r, lie.matrix_to_pose7(T.double()), generator=5)
+    c = batchik.solve(r, lie.matrix_to_pose7(T.double()), generator=5, engine=engine)
     assert torch.equal(a.success, c.success)
     torch.testing.assert_close(a.q, c.q, atol=1e-4, rtol=0)
     g = torch.Generator().manual_seed(5)
-    d = batchik.solve(r, T.numpy(), generator=g)  # numpy input, explicit generator
+    d = batchik.solve(r, T.numpy(), generator=g, engine=engine)  # numpy input, explicit generator
     assert torch.equal(a.q, d.q)
 
 
 def test_result_shapes_and_all_seeds():
     r = robot("panda", torch.float32)
     _, T = _reachable(r, 30, seed=6)
-    res = batchik.solve(r, T, seeds_per_target=5, stop_when_solved=False, judge_all_seeds=True, generator=0)
+    # (the batched engine: its float32 convergence is what is compared with the verdict below)
+    res = batchik.solve(r, T, seeds_per_target=5, stop_when_solved=False, judge_all_seeds=True, generator=0,
+                        engine="batched")
     B, S, dof = 30, 5, 7
     assert res.all_q.shape == (B, S, dof) and res.all_converged.shape == (B, S)
     assert res.all_success.shape == (B, S)
@@ -116,31 +119,34 @@ def test_float32_with_tolerances_it_cannot_meet_warns_to_use_float64():
         batchik.solve(robot("ur5"), T.double(), pos_tol=1e-9, max_iters=3)  # float64 can
 
 
-def test_early_exit_costs_fewer_iterations():
+@pytest.mark.parametrize("engine", ["auto", "batched"])  # (auto: these arms' closed forms go per target)
+def test_early_exit_costs_fewer_iterations(engine):
     r = robot("panda", torch.float32)
     _, T = _reachable(r, 200, seed=7)
-    fast = batchik.solve(r, T, generator=0)
-    full = batchik.solve(r, T, generator=0, stop_when_solved=False)
+    fast = batchik.solve(r, T, generator=0, engine=engine)
+    full = batchik.solve(r, T, generator=0, stop_when_solved=False, engine=engine)
     assert fast.iterations.float().mean() < full.iterations.float().mean()
     assert fast.success_rate >= 0.99 and full.success_rate >= 0.99
 
 
-def test_warm_start_converges_at_once():
+@pytest.mark.parametrize("engine", ["auto", "batched"])  # (auto: these arms' closed forms go per target)
+def test_warm_start_converges_at_once(engine):
     r = robot("panda", torch.float32)
     q, T = _reachable(r, 50, seed=8)
     near = torch.minimum(torch.maximum(q + 1e-3, r.lower), r.upper)
-    res = batchik.solve(r, T, initial_q=near, seeds_per_target=1, generator=0)
+    res = batchik.solve(r, T, initial_q=near, seeds_per_target=1, generator=0, engine=engine)
     assert res.success.all() and int(res.iterations.max()) <= 5
     assert (res.seed_index == 0).all()
-    res_k = batchik.solve(r, T, initial_q=torch.stack([near, near], 1), seeds_per_target=1)
+    res_k = batchik.solve(r, T, initial_q=torch.stack([near, near], 1), seeds_per_target=1, engine=engine)
     assert res_k.all_q.shape[1] == 2
 
 
-def test_unreachable_targets_come_back_unsolved_with_the_closest_solution():
+@pytest.mark.parametrize("engine", ["auto", "batched"])  # (auto: these arms' closed forms go per target)
+def test_unreachable_targets_come_back_unsolved_with_the_closest_solution(engine):
     r = robot("ur5", torch.float32)
     T = torch.eye(4).repeat(3, 1, 1)
     T[:, 0, 3] = torch.tensor([3.0, 5.0, 0.5])  # beyond the UR5's ~0.9 m reach for the first two
-    res = batchik.solve(r, T, generator=0, max_iters=40)
+    res = batchik.solve(r, T, generator=0, max_iters=40, engine=engine)
     assert res.success.tolist()[:2] == [False, False]
     assert bool(res.within_limits.all())
     reach = r.fk(res.q)[:2, :3, 3].norm(dim=-1)
@@ -148,22 +154,23 @@ def test_unreachable_targets_come_back_unsolved_with_the_closest_solution():
     assert torch.allclose(res.pos_err[:2], (r.fk(res.q)[:2, :3, 3].double() - T[:2, :3, 3].double()).norm(dim=-1), atol=1e-6)
 
 
+@pytest.mark.parametrize("engine", ["auto", "batched"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_far_targets_come_back_unsolved_and_the_rest_of_the_batch_solved(dtype):
+def test_far_targets_come_back_unsolved_and_the_rest_of_the_batch_solved(dtype, engine):
     """A target 1e4 m or 1e30 m away made the float64 polish's normal equations singular
     (numpy LinAlgError) and aborted the whole batch."""
     r = robot("panda", dtype)
     T = r.fk(r.sample(4, generator=0))
     T[1, 0, 3] += 1e4
     T[2, 0, 3] += 1e30
-    res = batchik.solve(r, T, generator=0)
+    res = batchik.solve(r, T, generator=0, engine=engine)
     assert res.success.tolist() == [True, False, False, True]
     assert torch.isfinite(res.q).all() and torch.isfinite(res.all_q).all()
     assert bool(res.within_limits.all())
     assert res.pos_err[1] == pytest.approx(1e4, rel=1e-3) and res.pos_err[2] == pytest.approx(1e30, rel=1e-6)
     one = r.fk(r.sample(1, generator=0))
     one[:, 0, 3] += 1e4
-    assert batchik.solve(r, one, generator=0).success.tolist() == [False]
+    assert batchik.solve(r, one, generator=0, engine=engine).success.tolist() == [False]
 
 
 def test_far_target_through_the_command_line_is_a_failed_row(tmp_path, capsys):

@@ -564,12 +564,15 @@ def _finish(
             return task64.take(torch.as_tensor(rows)).frame_score(pe, re, cfg.pos_tol, cfg.rot_tol)
         return score(pe, re)
 
-    # The seeds' ranking (B, S), best first, on the host (a few targets' in microseconds): by score,
-    # and with costs the seeds within tolerance first, the cheapest first; ties by seed slot.
+    # The seeds' ranking (B, S), best first, on the host (a few targets' in microseconds): the seeds
+    # within tolerance first, in slot order (the user's seeds, then the closed form's branches, as the
+    # per-target engine stops at its first converged seed: among exact answers the working dtype's
+    # errors are rounding noise, and ranking by them would jump between branches as a target moves);
+    # with costs, the cheapest of those first. Then the others by score.
     score_all = score(lm.pos_err.detach().cpu().numpy(), lm.rot_err.detach().cpu().numpy())
     if collision is not None:
         score_all = collision_score(torch.from_numpy(score_all), lm.depth.detach().cpu().double()).numpy()
-    order = np.argsort(score_all, axis=1, kind="stable")
+    order = np.argsort(np.where(score_all <= 1, 0.0, score_all), axis=1, kind="stable")
     if seed_cost is not None:
         key = np.where(score_all <= 1, seed_cost.detach().cpu().double().numpy(), np.inf)
         order = np.take_along_axis(order, np.argsort(np.take_along_axis(key, order, 1), axis=1, kind="stable"), 1)
