@@ -64,6 +64,11 @@ from .velocity import _control
 
 __all__ = ["PathConfig", "PathResult", "solve_path", "interpolate_path"]
 
+_RECOVERY_PER_TARGET_ROWS = 96
+"""Recovery rows up to which the recovery keeps the solve's engine ("auto": the per-target LM) rather
+than the batched LM. Measured on the Panda at the recovery's 6 seeds x 60 iterations, about half the
+targets out of reach: 64 rows 0.14 s per-target vs 0.22 s batched, 128 rows 0.31 s vs 0.27 s."""
+
 
 @dataclass(frozen=True)
 class PathConfig:
@@ -540,11 +545,12 @@ def solve_path(
             near = torch.where(first, start[k], near)
         if base0 is not None:
             near_b = torch.where(first, base0[k], near_b)
-        # (The batched LM too: these waypoints are mostly out of reach, and an unreachable target's
-        # full multi-start budget costs the per-target LM ~2x the batched one's.)
+        # Many rows on the batched LM: these waypoints are mostly out of reach, and an unreachable
+        # target's whole multi-start budget costs the per-target LM more than the batched one's from
+        # ~100 rows on; a few stay with the solve's engine (see _RECOVERY_PER_TARGET_ROWS).
         recover_cfg = replace(
             cfg.solve, seeds_per_target=cfg.recovery_seeds, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters),
-            engine=engine,
+            engine=engine if len(k) > _RECOVERY_PER_TARGET_ROWS else cfg.solve.engine,
         )
         res, cand = solve_rows(k, poses64[k, w], recover_cfg, near, near_b)
         cand = cand._replace(q=_unwrap(robot, cand.q, near))
