@@ -436,23 +436,43 @@ def header_lines(env: dict) -> list[str]:
     ]
 
 
-def render_text(env: dict, rows: list[dict]) -> str:
-    body = table_rows(rows)
-    widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(HEADERS)]
+def text_table(headers, body: list[list[str]]) -> list[str]:
+    """A plain-text table, columns padded to their widest cell (the benchmarks' console output)."""
+    widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(headers)]
     fmt = "  ".join("{:<%d}" % w for w in widths)
-    lines = header_lines(env) + ["", fmt.format(*HEADERS), fmt.format(*("-" * w for w in widths))]
-    lines += [fmt.format(*b) for b in body]
-    return "\n".join(lines)
+    return [fmt.format(*headers), fmt.format(*("-" * w for w in widths))] + [fmt.format(*b) for b in body]
+
+
+def md_table(headers, body: list[list[str]]) -> list[str]:
+    """A Markdown table (the benchmarks' results files)."""
+    return ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)] + ["| " + " | ".join(b) + " |" for b in body]
+
+
+def render_text(env: dict, rows: list[dict]) -> str:
+    return "\n".join(header_lines(env) + [""] + text_table(HEADERS, table_rows(rows)))
 
 
 def render_md(env: dict, rows: list[dict], argv: list[str], notes: list[str]) -> str:
     lines = ["# IK benchmark: batchik vs pytorch-kinematics, roboticstoolbox, Pinocchio loop", ""]
     lines += [f"- {h}" for h in header_lines(env)]
     lines += [f"- command: `{' '.join(argv)}`", ""]
-    lines += ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
-    lines += ["| " + " | ".join(b) + " |" for b in table_rows(rows)]
+    lines += md_table(HEADERS, table_rows(rows))
     lines += [""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
+
+
+def write_results(out: str | Path, stem: str, title: str, env: dict, argv: list[str], headers, body: list[list[str]],
+                  rows: list[dict], notes: list[str]) -> None:
+    """Print a benchmark's table under the run's header and write ``out/stem.json`` (environment,
+    argv, rows) and ``out/stem.md`` (title, header, command, table, notes)."""
+    print("\n".join(header_lines(env) + [""] + text_table(headers, body)))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.json").write_text(json.dumps({"environment": env, "argv": argv, "rows": rows}, indent=1))
+    md = [f"# {title}", ""] + [f"- {h}" for h in header_lines(env)]
+    md += [f"- command: `{' '.join([f'{stem}.py', *argv])}`", ""] + md_table(headers, body)
+    md += [""] + [f"- {n}" for n in notes]
+    (out / f"{stem}.md").write_text("\n".join(md) + "\n")
 
 
 NOTES = [

@@ -25,7 +25,6 @@ Needs the bench extra (roboticstoolbox-python): pip install -e ".[bench]".
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -129,19 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name in [s for s in args.robots.split(",") if s]:
         rows += run(name, [int(s) for s in args.sizes.split(",") if s], 0.1 if args.quick else 1.0, solvers)
-    body = table(rows)
-    widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(HEADERS)]
-    fmt = "  ".join("{:<%d}" % w for w in widths)
-    print("\n".join(bench_ik.header_lines(env) + ["", fmt.format(*HEADERS), fmt.format(*("-" * w for w in widths))]
-                    + [fmt.format(*b) for b in body]))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_latency.json").write_text(json.dumps({"environment": env, "argv": argv, "rows": rows}, indent=1))
-    md = ["# Latency per call: batchik vs roboticstoolbox ik_LM (C++), small batches", ""]
-    md += [f"- {h}" for h in bench_ik.header_lines(env)] + [f"- command: `{' '.join(['bench_latency.py', *argv])}`", ""]
-    md += ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)] + ["| " + " | ".join(b) + " |" for b in body]
-    md += ["", "- " + __doc__.split("\n\n")[1].replace("\n", " ")]
-    (out / "bench_latency.md").write_text("\n".join(md) + "\n")
+    bench_ik.write_results(args.out, "bench_latency", "Latency per call: batchik vs roboticstoolbox ik_LM (C++), small batches", env, argv, HEADERS,
+                           table(rows), rows, [__doc__.split("\n\n")[1].replace("\n", " ")])
     return 0
 
 

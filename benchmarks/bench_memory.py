@@ -103,19 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     env = bench_ik.environment()
     rows = [measure(name, B, args.device, engine) for name in args.robots.split(",") if name
             for engine in args.engines.split(",") if engine for B in sizes]
-    body = table(rows)
-    widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(HEADERS)]
-    fmt = "  ".join("{:<%d}" % w for w in widths)
-    print("\n".join(bench_ik.header_lines(env) + ["", fmt.format(*HEADERS), fmt.format(*("-" * w for w in widths))]
-                    + [fmt.format(*b) for b in body]))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_memory.json").write_text(json.dumps({"environment": env, "argv": argv, "rows": rows}, indent=1))
-    md = ["# Peak memory per problem of a default solve", ""]
-    md += [f"- {h}" for h in bench_ik.header_lines(env)] + [f"- command: `{' '.join(['bench_memory.py', *argv])}`", ""]
-    md += ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)] + ["| " + " | ".join(b) + " |" for b in body]
-    md += ["", "- " + __doc__.split("\n\n")[1].replace("\n", " ")]
-    (out / "bench_memory.md").write_text("\n".join(md) + "\n")
+    bench_ik.write_results(args.out, "bench_memory", "Peak memory per problem of a default solve", env, argv, HEADERS,
+                           table(rows), rows, [__doc__.split("\n\n")[1].replace("\n", " ")])
     return 0
 
 
