@@ -269,9 +269,20 @@ def ur_fk(geometry: URGeometry, q: np.ndarray) -> np.ndarray:
     return T @ geometry.tool
 
 
+def _turned_towards(x: np.ndarray, centre: np.ndarray | float) -> np.ndarray:
+    """Each angle of ``x`` moved by a multiple of 2 pi to the representative nearest ``centre``
+    (within pi of it; rint is ~10x cheaper than mod)."""
+    return x - (2 * math.pi) * np.rint((x - centre) * (0.5 / math.pi))
+
+
+def _limit_middles(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The middle of each joint's limits, 0 where a limit is not finite."""
+    return np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+
+
 def _wrap(x: np.ndarray) -> np.ndarray:
     """Angles wrapped to ``(-pi, pi]``."""
-    y = x - (2 * math.pi) * np.rint(x * (0.5 / math.pi))  # [-pi, pi]: rint is ~10x cheaper than mod
+    y = _turned_towards(x, 0.0)  # [-pi, pi]
     return np.where(y <= -math.pi, y + 2 * math.pi, y)
 
 
@@ -386,9 +397,7 @@ def _into_limits(robot: Robot, q: np.ndarray, valid: np.ndarray) -> tuple[np.nda
     middle of its limits (``robot.lower64``, ``robot.upper64``; that one is inside whenever any
     is; joints without finite limits keep their value), and ``valid (...)`` where that lies inside."""
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-    bounded = np.isfinite(lo) & np.isfinite(hi)
-    mid = np.where(bounded, 0.5 * (lo + hi), 0.0)
-    q = q + 2 * math.pi * np.where(bounded, np.round((mid - q) / (2 * math.pi)), 0.0)
+    q = np.where(np.isfinite(lo) & np.isfinite(hi), _turned_towards(q, _limit_middles(lo, hi)), q)
     return q, valid & ((q >= lo) & (q <= hi)).all(-1)
 
 
@@ -585,18 +594,17 @@ def panda_ik(geometry: PandaGeometry, T: np.ndarray, q7: np.ndarray) -> tuple[np
 
 def _panda_branches(g: PandaGeometry, M: np.ndarray, q7: np.ndarray, lo: np.ndarray | None = None,
                     hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`panda_ik` on one row per problem: ``M (N, 4, 4)`` (:func:`_chain_poses`: frame 7 in joint 1's frame at theta1 = 0), ``q7 (N,)``
-    -> ``q (N, 8, 7)``, ``valid (N, 8)``. Each angle is centred on the middle of ``[lo, hi]`` (7,)
+    """:func:`panda_ik` on one row per problem: ``M (N, 4, 4)`` (:func:`_chain_poses`: frame 7 in
+    joint 1's frame at theta1 = 0), ``q7 (N,)`` -> ``q (N, 8, 7)``, ``valid (N, 8)``. Each angle is centred on the middle of ``[lo, hi]`` (7,)
     (a multiple of 2 pi away: the representative inside whenever one is) and ``valid`` also asks
     it inside; without limits the angles are wrapped to ``[-pi, pi]``. Done joint by joint, on the
     branch pieces (2-8x smaller than ``q``)."""
     N = len(q7)
-    mid = np.zeros(7) if lo is None else np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+    mid = np.zeros(7) if lo is None else _limit_middles(lo, hi)
     inside = {}  # joint -> where its angle is inside its limits
 
     def joint(i: int, theta: np.ndarray) -> np.ndarray:  # DH angle -> joint i's angle, centred (and its limits)
-        x = theta * g.sign[i]
-        x = x - (2 * math.pi) * np.rint((x - mid[i]) * (0.5 / math.pi))  # rint: ~10x cheaper than mod
+        x = _turned_towards(theta * g.sign[i], mid[i])
         if lo is not None:
             inside[i] = (x >= lo[i]) & (x <= hi[i])
         return x
