@@ -256,17 +256,28 @@ def test_batch_shapes():
         ur_ik(g, np.eye(4))
 
 
-def test_blocks_agree_with_one_pass(monkeypatch):
-    """Targets are solved in blocks: the block edges change nothing."""
-    import importlib
+def _into_limits(r: batchik.Robot, q: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The reference of a seed inside the limits: each angle a multiple of 2 pi away from ``q``,
+    nearest the middle of the joint's limits, and valid where that lies inside them."""
+    lo, hi = np.array(r.lower64), np.array(r.upper64)
+    mid = 0.5 * (lo + hi)
+    q = q - 2 * math.pi * np.round((q - mid) / (2 * math.pi))
+    return q, valid & ((q >= lo) & (q <= hi)).all(-1)
 
-    analytic = importlib.import_module("batchik.solve.analytic")  # batchik.solve is also a function's name
 
-    r = robot("ur10")
-    g = _geometry("ur10")
-    T = r.oracle.fk(r.sample(50, generator=17).numpy())
+def test_seeds_are_the_branches_moved_into_the_limits():
+    """ur_seeds = ur_ik's branches, each angle turned by whole turns towards the middle of its limits
+    (the elbow's are +-pi, the others +-2 pi), valid only there; every target the same alone as in a
+    batch (the compiled loop carries nothing from one target to the next)."""
+    r = robot("ur5")
+    g = _geometry("ur5")
+    T = r.oracle.fk(r.sample(200, generator=17).numpy())
     Q, valid = ur_ik(g, T)
-    monkeypatch.setattr(analytic, "_BLOCK", 7)
-    Q7, valid7 = ur_ik(g, T)
-    np.testing.assert_array_equal(Q, Q7)
-    np.testing.assert_array_equal(valid, valid7)
+    seeds, sv = ur_seeds(r, g, T, dtype=torch.float64)
+    ref_q, ref_valid = _into_limits(r, Q, valid)
+    np.testing.assert_allclose(seeds.numpy(), ref_q, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(sv.numpy(), ref_valid)
+    for b in (0, 57, 199):
+        Qb, vb = ur_ik(g, T[b : b + 1])
+        np.testing.assert_array_equal(Qb[0], Q[b])
+        np.testing.assert_array_equal(vb[0], valid[b])

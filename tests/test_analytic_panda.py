@@ -188,17 +188,31 @@ def test_seeds_are_exact_inside_the_limits_for_nearly_every_target(dtype):
     assert own.any(1).all()
 
 
-def test_the_last_tries_in_one_batch_agree_with_one_by_one(monkeypatch):
-    import importlib
-
-    analytic = importlib.import_module("batchik.solve.analytic")
+def test_seeds_take_the_first_angle_of_joint_7_that_has_a_branch_inside_the_limits():
+    """panda_seeds against its definition, built here from panda_ik: the 128 angles of joint 7 in
+    van der Corput order over its limits, each branch's angles moved by whole turns towards the
+    middle of the limits; a target's seeds are the branches of the first angle with one inside."""
     r = robot("panda")
+    g = _geometry()
     T = r.oracle.fk(r.sample(300, generator=26).numpy())
-    seeds, valid = panda_seeds(r, _geometry(), T)
-    monkeypatch.setattr(analytic, "_PANDA_LAST_ROWS", 0)
-    seeds1, valid1 = panda_seeds(r, _geometry(), T)
-    torch.testing.assert_close(seeds, seeds1, rtol=0, atol=0)
-    assert torch.equal(valid, valid1)
+    seeds, valid = panda_seeds(r, g, T, dtype=torch.float64)
+    lo, hi = np.array(r.lower64), np.array(r.upper64)
+    fractions = (np.array([int(f"{k:07b}"[::-1], 2) for k in range(128)]) / 128 + 0.5) % 1.0 + 1 / 256
+    grid = lo[6] + fractions * (hi[6] - lo[6])  # the middle first, then halving the gaps
+    Q, V = panda_ik(g, T, np.broadcast_to(grid, (300, 128)))  # (300, 128, 8, 7)
+    mid = 0.5 * (lo + hi)
+    Q = Q - 2 * math.pi * np.round((Q - mid) / (2 * math.pi))
+    V = V & ((Q >= lo) & (Q <= hi)).all(-1)
+    hit = V.any(2)
+    first = hit.argmax(1)
+    found = hit.any(1)
+    rows = np.arange(300)
+    assert found.mean() >= 0.99
+    np.testing.assert_array_equal(valid.numpy()[found], V[rows, first][found])
+    np.testing.assert_allclose(seeds.numpy()[found][V[rows, first][found]], Q[rows, first][found][V[rows, first][found]],
+                               rtol=0, atol=1e-12)
+    assert not valid.numpy()[~found].any()
+
 
 
 def test_panda_targets_start_exact():

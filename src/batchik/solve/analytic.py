@@ -12,7 +12,8 @@ constant transforms at both ends and by per-joint zero offsets (and axis directi
 :func:`ur_geometry` reads these from the robot's own kinematics (Pinocchio's Jacobian at ``q = 0``:
 the joint axes and points on them), not from its name, and keeps them only when the closed-form FK
 matches Pinocchio on random configurations. :func:`ur_ik` solves ``(B, 4, 4)`` poses for all 8
-branches at once with numpy; :func:`ur_seeds` turns them into solver seeds inside the joint limits.
+branches, target by target in compiled code (numba); :func:`ur_seeds` turns them into solver seeds
+inside the joint limits.
 
 **Panda.** Craig's modified DH chain ``alpha = (0, -pi/2, pi/2, pi/2, -pi/2, pi/2, pi/2)``, ``a =
 (0, 0, 0, a4, a5, 0, a7)``, ``d = (0, 0, d3, 0, d5, 0, 0)``, joint ``i``'s transform ``Rx(alpha_i)
@@ -32,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numba import njit
 
 from ..errors import InputError
 from ..robots import Robot, round_inside
@@ -50,9 +52,6 @@ _VERIFY_TOL = 1e-9  # [m, and rotation-matrix entries]: the closed form must be 
 _VERIFY_SAMPLES = 32
 _DEGENERATE = 1e-9  # lines closer to parallel than this (1 - cos^2), links shorter [m]: not a UR
 _WRIST_SINGULAR = 1e-9  # |sin theta5| below this: axes 4 and 6 line up, theta6 is free
-# The two values of a branch, broadcast onto a new last axis (built once: every solve uses them).
-_PLUS_MINUS, _ZERO_PI, _ZERO_ONE = np.array([1.0, -1.0]), np.array([0.0, math.pi]), np.array([0.0, 1.0])
-_BLOCK = 16384  # targets per pass of ur_ik and panda_seeds: ~60 MB of temporaries, in cache-friendly pieces
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: compared and hashed by identity (arrays inside), as Robot
@@ -269,10 +268,97 @@ def ur_fk(geometry: URGeometry, q: np.ndarray) -> np.ndarray:
     return T @ geometry.tool
 
 
-def _turned_towards(x: np.ndarray, centre: np.ndarray | float) -> np.ndarray:
+# ----- compiled kernels: the closed forms target by target (numba, float64) --------------------------
+# One target's branches are ~100 scalar operations: as numpy arrays of a few elements each such
+# operation costs ~1 us of dispatch (a one-target solve spent 60 us in the UR closed form, 120 us in
+# the Panda's first tries); compiled, a target costs ~1 us and a large batch half numpy's time.
+# cache=True keeps the machine code beside the module (compiled once, ~0.5 s for the UR form and
+# ~4 s for the Panda's, then loaded in ~0.2 s); nogil: other threads run meanwhile.
+
+_TWO_PI = 2 * math.pi
+
+
+@njit(cache=True, nogil=True)
+def _turned_towards(x, centre):
     """Each angle of ``x`` moved by a multiple of 2 pi to the representative nearest ``centre``
-    (within pi of it; rint is ~10x cheaper than mod)."""
-    return x - (2 * math.pi) * np.rint((x - centre) * (0.5 / math.pi))
+    (within pi of it; scalars or arrays)."""
+    return x - _TWO_PI * np.rint((x - centre) * (1.0 / _TWO_PI))
+
+
+@njit(cache=True, nogil=True)
+def _acos_clamped(x):
+    """``acos`` of ``x`` clamped to ``[-1, 1]`` (finite for any input) and whether ``x`` was inside."""
+    return math.acos(min(1.0, max(-1.0, x))), abs(x) <= 1.0
+
+
+@njit(cache=True, nogil=True)
+def _joint_angle(theta, sign, mid, lo, hi, limits):
+    """A DH angle as the joint's angle (``sign * theta``) nearest ``mid``, and whether it lies in
+    ``[lo, hi]`` (always True without ``limits``)."""
+    x = _turned_towards(theta * sign, mid)
+    return x, (not limits) or (lo <= x <= hi)
+
+
+@njit(cache=True, nogil=True)
+def _ur_kernel(M, d1, a2, a3, d4, d5, d6, offset, sign, lo, hi, mid, limits, q, valid):
+    """:func:`ur_ik` on ``M (B, 4, 4)`` (:func:`_chain_poses`: DH frame 6 in DH frame 0), into
+    ``q (B, 8, 6)`` and ``valid (B, 8)``; with ``limits`` each angle is centred on ``mid`` where
+    the limits are finite and ``valid`` asks it inside ``[lo, hi]`` (:func:`ur_seeds`), else it is
+    wrapped to ``(-pi, pi]``."""
+    for b in range(M.shape[0]):
+        nx, ny, nz_ = M[b, 0, 0], M[b, 1, 0], M[b, 2, 0]
+        ox, oy, oz_ = M[b, 0, 1], M[b, 1, 1], M[b, 2, 1]
+        ax, ay, az_ = M[b, 0, 2], M[b, 1, 2], M[b, 2, 2]
+        # theta1: the wrist centre p05 lies in the plane at distance d4 from axis 1.
+        px05, py05, pz05 = M[b, 0, 3] - d6 * ax, M[b, 1, 3] - d6 * ay, M[b, 2, 3] - d6 * az_
+        r = math.hypot(px05, py05)
+        ok1 = r >= abs(d4) and r > 0.0  # r = 0 = d4: the wrist centre on axis 1, theta1 free
+        phi = _acos_clamped(d4 / max(r, _DEGENERATE))[0]
+        t1_base = math.atan2(py05, px05) + math.pi / 2
+        for i1 in range(2):
+            t1 = t1_base + (1.0 - 2.0 * i1) * phi
+            c1, s1 = math.cos(t1), math.sin(t1)
+            # theta5: z1 = (s1, -c1, 0) seen from frame 6 is (s5 c6, -s5 s6, c5) (Hawkins), so cos
+            # theta5 = z6 . z1 and |sin theta5| = |(x6 . z1, y6 . z1)|: atan2 keeps theta5 exact near
+            # the wrist singularity, where acos(cos theta5) loses half the digits.
+            nz = nx * s1 - ny * c1
+            oz = ox * s1 - oy * c1
+            az = ax * s1 - ay * c1
+            t5_abs = math.atan2(math.hypot(nz, oz), az)
+            for i5 in range(2):
+                s5 = 1.0 - 2.0 * i5
+                t5 = s5 * t5_abs
+                sn5, cs5 = math.sin(t5), math.cos(t5)
+                regular = abs(sn5) >= _WRIST_SINGULAR
+                # theta6 = atan2(-oz / s5, nz / s5): the sign of s5 carried instead of dividing by it.
+                t6 = math.atan2(-oz * s5, nz * s5) if regular else 0.0
+                cs6, sn6 = math.cos(t6), math.sin(t6)
+                # Frame 4 from frame 6: x4 = R06 (c5 c6, -c5 s6, -s5), z4 = R06 (-s6, -c6, 0).
+                x4x = cs5 * cs6 * nx - cs5 * sn6 * ox - sn5 * ax
+                x4y = cs5 * cs6 * ny - cs5 * sn6 * oy - sn5 * ay
+                x4z = cs5 * cs6 * nz_ - cs5 * sn6 * oz_ - sn5 * az_
+                o4x = px05 + d5 * (sn6 * nx + cs6 * ox)
+                o4y = py05 + d5 * (sn6 * ny + cs6 * oy)
+                o4z = pz05 + d5 * (sn6 * nz_ + cs6 * oz_)
+                # The planar arm in frame 1 (x1 = (c1, s1, 0), y1 = (0, 0, 1)): joints 2-4 are parallel.
+                px, py = o4x * c1 + o4y * s1, o4z - d1
+                t234 = math.atan2(x4z, x4x * c1 + x4y * s1)
+                t3_abs, ok3 = _acos_clamped((px * px + py * py - a2 * a2 - a3 * a3) / (2.0 * a2 * a3))
+                t2_base = math.atan2(py, px)
+                for i3 in range(2):
+                    t3 = (1.0 - 2.0 * i3) * t3_abs
+                    t2 = t2_base - math.atan2(a3 * math.sin(t3), a2 + a3 * math.cos(t3))
+                    k = 4 * i1 + 2 * i5 + i3  # BRANCHES order
+                    inside = ok1 and regular and ok3
+                    for j, theta in enumerate((t1, t2, t3, t234 - t2 - t3, t5, t6)):
+                        x = _turned_towards((theta - offset[j]) * sign[j], 0.0)  # [-pi, pi]
+                        x = x + _TWO_PI if x <= -math.pi else x
+                        if limits:
+                            if math.isfinite(lo[j]) and math.isfinite(hi[j]):
+                                x = _turned_towards(x, mid[j])
+                            inside = inside and lo[j] <= x <= hi[j]
+                        q[b, k, j] = x
+                    valid[b, k] = inside
 
 
 def _limit_middles(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -280,20 +366,30 @@ def _limit_middles(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
 
 
-def _wrap(x: np.ndarray) -> np.ndarray:
-    """Angles wrapped to ``(-pi, pi]``."""
-    y = _turned_towards(x, 0.0)  # [-pi, pi]
-    return np.where(y <= -math.pi, y + 2 * math.pi, y)
+def _limits(robot: Robot | None, dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``robot``'s exact limits and their middles (:func:`_limit_middles`), each ``(dof,)``
+    float64, as the kernels take them; infinite ones without a robot."""
+    if robot is None:
+        inf = np.full(dof, np.inf)
+        return -inf, inf, np.zeros(dof)
+    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    return lo, hi, _limit_middles(lo, hi)
 
 
-def _acos(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``acos`` of the argument clamped to ``[-1, 1]`` (finite for any input) and where it was in."""
-    ok = np.abs(x) <= 1.0
-    return np.arccos(np.clip(x, -1.0, 1.0)), ok
+def _ur_branches(geometry: URGeometry, T: np.ndarray, robot: Robot | None) -> tuple[np.ndarray, np.ndarray]:
+    """``(B, 8, 6)`` branches and ``(B, 8)`` valid of ``T (B, 4, 4)``: :func:`ur_ik`'s without
+    ``robot``, :func:`ur_seeds`' (centred in and checked against ``robot``'s limits) with it."""
+    M = np.ascontiguousarray(_chain_poses(geometry, T))
+    q, valid = np.empty((M.shape[0], 8, 6)), np.empty((M.shape[0], 8), dtype=bool)
+    g = geometry
+    _ur_kernel(M, g.d1, g.a2, g.a3, g.d4, g.d5, g.d6, g.offset, g.sign, *_limits(robot, 6), robot is not None,
+               q, valid)
+    return q, valid
 
 
 def ur_ik(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Every IK branch of ``T (B, 4, 4)`` end-frame poses (robot's base frame, float64), vectorised.
+    """Every IK branch of ``T (B, 4, 4)`` end-frame poses (robot's base frame, float64), target by
+    target in compiled code.
 
     Returns:
         q: ``(B, 8, 6)`` [rad] in the robot's variable convention (``sign``, ``offset`` undone),
@@ -309,66 +405,12 @@ def ur_ik(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Hawkins' closed form, with theta5 from the rotation (``atan2(|sin|, cos)`` of ``z1`` in frame
     6, exact near ``sin theta5 = 0`` and with no division by d6; Hawkins' position formula gives the
-    same cosine) and theta4 from ``theta2 + theta3 + theta4`` (the direction of x4 in frame 1), so
-    that no ``(B, 8, 4, 4)`` products are formed.
+    same cosine) and theta4 from ``theta2 + theta3 + theta4`` (the direction of x4 in frame 1).
     """
     T = np.asarray(T, dtype=np.float64)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise InputError(f"T: expected (B, 4, 4) poses, got shape {T.shape}", argument="T")
-    q, valid = np.empty((T.shape[0], 8, 6)), np.empty((T.shape[0], 8), dtype=bool)
-    for i in range(0, T.shape[0], _BLOCK):  # blocks of targets, not targets: bounded temporaries
-        q[i : i + _BLOCK], valid[i : i + _BLOCK] = _ik_block(geometry, T[i : i + _BLOCK])
-    return q, valid
-
-
-def _ik_block(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`ur_ik` on one block of ``T (b, 4, 4)``."""
-    g = geometry
-    M = _chain_poses(g, T)  # DH frame 6 in DH frame 0
-    n, o, a, p = M[:, :3, 0], M[:, :3, 1], M[:, :3, 2], M[:, :3, 3]
-    # theta1 (B, 2): the wrist centre p05 lies in the plane at distance d4 from axis 1.
-    p05 = p - g.d6 * a
-    r = np.hypot(p05[:, 0], p05[:, 1])
-    ok1 = (r >= abs(g.d4)) & (r > 0)  # r = 0 = d4: the wrist centre on axis 1, theta1 free
-    phi, _ = _acos(g.d4 / np.maximum(r, _DEGENERATE))  # (finite at r = 0, where ok1 is False)
-    t1 = np.arctan2(p05[:, 1], p05[:, 0])[:, None] + _PLUS_MINUS * phi[:, None] + math.pi / 2
-    c1, sn1 = np.cos(t1), np.sin(t1)
-    # theta5 (B, 2, 2): z1 = (s1, -c1, 0) seen from frame 6 is (s5 c6, -s5 s6, c5) (Hawkins), so
-    # cos theta5 = z6 . z1 and |sin theta5| = |(x6 . z1, y6 . z1)|: atan2 keeps theta5 exact near
-    # the wrist singularity, where acos(cos theta5) loses half the digits. It exists with theta1.
-    nz = n[:, 0, None] * sn1 - n[:, 1, None] * c1  # (B, 2)
-    oz = o[:, 0, None] * sn1 - o[:, 1, None] * c1
-    az = a[:, 0, None] * sn1 - a[:, 1, None] * c1
-    s5 = _PLUS_MINUS
-    t5 = s5 * np.arctan2(np.hypot(nz, oz), az)[..., None]
-    sn5, cs5 = np.sin(t5), np.cos(t5)
-    regular = np.abs(sn5) >= _WRIST_SINGULAR
-    # theta6 = atan2(-oz / s5, nz / s5): the sign of s5 carried instead of dividing by it.
-    t6 = np.where(regular, np.arctan2(-oz[..., None] * s5, nz[..., None] * s5), 0.0)
-    c1e, sn1e = c1[..., None], sn1[..., None]
-    cs6, sn6 = np.cos(t6), np.sin(t6)
-    # Frame 4 from frame 6 (B, 2, 2, 3): x4 = R06 (c5 c6, -c5 s6, -s5), z4 = R06 (-s6, -c6, 0).
-    n4, o4_, a4, p4 = (v[:, None, None, :] for v in (n, o, a, p05))  # (B, 1, 1, 3)
-    x4 = (cs5 * cs6)[..., None] * n4 - (cs5 * sn6)[..., None] * o4_ - sn5[..., None] * a4
-    z4 = -sn6[..., None] * n4 - cs6[..., None] * o4_
-    o4 = p4 - g.d5 * z4
-    # The planar arm in frame 1 (x1 = (c1, s1, 0), y1 = (0, 0, 1)): joints 2-4 are parallel.
-    px = o4[..., 0] * c1e + o4[..., 1] * sn1e
-    py = o4[..., 2] - g.d1
-    t234 = np.arctan2(x4[..., 2], x4[..., 0] * c1e + x4[..., 1] * sn1e)
-    t3, ok3 = _acos((px * px + py * py - g.a2 * g.a2 - g.a3 * g.a3) / (2.0 * g.a2 * g.a3))
-    t3 = t3[..., None] * _PLUS_MINUS  # (B, 2, 2, 2)
-    t2 = (np.arctan2(py, px)[..., None]
-          - np.arctan2(g.a3 * np.sin(t3), g.a2 + g.a3 * np.cos(t3)))
-    t4 = t234[..., None] - t2 - t3
-    B = T.shape[0]
-    full = (B, 2, 2, 2)
-    theta = np.empty((*full, 6))
-    theta[..., 0], theta[..., 1], theta[..., 2] = t1[:, :, None, None], t2, t3
-    theta[..., 3], theta[..., 4], theta[..., 5] = t4, t5[..., None], t6[..., None]
-    q = _wrap((theta.reshape(B, 8, 6) - g.offset) * g.sign)
-    valid = ok1[:, None, None, None] & regular[..., None] & ok3[..., None]
-    return q, np.broadcast_to(valid, full).reshape(B, 8)
+    return _ur_branches(geometry, T, None)
 
 
 def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray,
@@ -376,7 +418,7 @@ def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray,
     """The 8 branches of :func:`ur_ik` as seeds for ``T (B, 4, 4)`` (robot's base frame).
 
     Each joint's angle is moved by a multiple of 2 pi to the representative nearest the middle of
-    its limits (:func:`_into_limits`).
+    its limits (that one is inside whenever any is; joints without finite limits keep their value).
 
     Returns:
         seeds: ``(B, 8, dof)`` in ``dtype`` (default the robot's) on the robot's device (rounded
@@ -384,26 +426,16 @@ def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray,
         valid: ``(B, 8)`` bool on the robot's device: the branch exists (``ur_ik``'s ``valid``)
             and lies inside the limits.
     """
-    q, valid = ur_ik(geometry, _poses64(T))
-    return _as_seeds(robot, *_into_limits(robot, q, valid), dtype)
+    return _as_seeds(robot, *_ur_branches(geometry, _poses64(T), robot), dtype)
 
 
 def _poses64(T: torch.Tensor | np.ndarray) -> np.ndarray:
     return T.detach().cpu().double().numpy() if isinstance(T, torch.Tensor) else np.asarray(T, dtype=np.float64)
 
 
-def _into_limits(robot: Robot, q: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``q (..., dof)`` with each angle moved by a multiple of 2 pi to the representative nearest the
-    middle of its limits (``robot.lower64``, ``robot.upper64``; that one is inside whenever any
-    is; joints without finite limits keep their value), and ``valid (...)`` where that lies inside."""
-    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-    q = np.where(np.isfinite(lo) & np.isfinite(hi), _turned_towards(q, _limit_middles(lo, hi)), q)
-    return q, valid & ((q >= lo) & (q <= hi)).all(-1)
-
-
 def _as_seeds(robot: Robot, q: np.ndarray, valid: np.ndarray, dtype: torch.dtype | None):
     seeds = round_inside(robot, q, dtype)  # float32: a value rounded past a limit goes back inside
-    return seeds.to(robot.device), torch.as_tensor(valid).to(robot.device)
+    return seeds.to(robot.device), torch.from_numpy(valid).to(robot.device)
 
 
 # ----- the Panda geometry: 7 joints, the last one's angle as the free parameter ----------------------
@@ -417,10 +449,6 @@ _PANDA_FREE_D = (False, False, True, False, True, False, False)
 # middle first, then halving the gaps). On 20,000 random Panda targets 99.7% / 99.94% / 99.98% have
 # exact seeds after 32 / 64 / 128 tries (~3 on average: one finds ~37%).
 _PANDA_Q7_FRACTIONS = np.array([(int(f"{k:07b}"[::-1], 2) / 128 + 0.5) % 1.0 + 1 / 256 for k in range(128)])
-_PANDA_LAST_ROWS = 4096  # (targets left) x (tries left) at which the remaining tries run as one batch
-# Rows of the first pass at least: a pass costs ~0.3 ms whatever its size below ~30 rows, so a few
-# targets try several angles at once (one target: 16 tries, 99.9% found) rather than all 128.
-_PANDA_FIRST_ROWS = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -453,6 +481,7 @@ class PandaGeometry:
 
     def __post_init__(self) -> None:
         _freeze(self, ("base", "tool", "sign"))
+        object.__setattr__(self, "_lengths", np.array([self.d3, self.a4, self.a5, self.d5, self.a7]))  # the kernels'
 
     @property
     def a(self) -> tuple[float, ...]:
@@ -553,16 +582,9 @@ def panda_fk(geometry: PandaGeometry, q: np.ndarray) -> np.ndarray:
     return T @ geometry.tool
 
 
-def _rz(theta: np.ndarray) -> np.ndarray:
-    c, s = np.cos(theta), np.sin(theta)
-    out = np.zeros((*np.shape(theta), 3, 3))
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1.0
-    return out
-
-
 def panda_ik(geometry: PandaGeometry, T: np.ndarray, q7: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Every IK branch of ``T (B, 4, 4)`` end-frame poses (robot's base frame, float64) for each
-    given angle of joint 7, ``q7 (B, K)`` [rad], vectorised.
+    given angle of joint 7, ``q7 (B, K)`` [rad], target by target in compiled code.
 
     Returns:
         q: ``(B, K, 8, 7)`` [rad] in the robot's convention, wrapped to ``(-pi, pi]`` (``q7`` itself
@@ -587,108 +609,129 @@ def panda_ik(geometry: PandaGeometry, T: np.ndarray, q7: np.ndarray) -> tuple[np
     if q7.ndim != 2 or q7.shape[0] != T.shape[0]:
         raise InputError(f"q7: expected ({T.shape[0]}, K) angles, got shape {q7.shape}", argument="q7")
     B, K = q7.shape
-    q, valid = _panda_branches(geometry, np.repeat(_chain_poses(geometry, T), K, axis=0), q7.reshape(-1))
+    M = np.ascontiguousarray(np.repeat(_chain_poses(geometry, T), K, axis=0))
+    q, valid = np.empty((B * K, 8, 7)), np.empty((B * K, 8), dtype=bool)
+    _panda_rows(geometry._lengths, geometry.sign, M, np.ascontiguousarray(q7.reshape(-1)), *_limits(None, 7),
+                False, q, valid)
     q[..., :6] = np.where(q[..., :6] <= -math.pi, q[..., :6] + 2 * math.pi, q[..., :6])  # (-pi, pi]
     return q.reshape(B, K, 8, 7), valid.reshape(B, K, 8)
 
 
-def _panda_branches(g: PandaGeometry, M: np.ndarray, q7: np.ndarray, lo: np.ndarray | None = None,
-                    hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`panda_ik` on one row per problem: ``M (N, 4, 4)`` (:func:`_chain_poses`: frame 7 in
-    joint 1's frame at theta1 = 0), ``q7 (N,)`` -> ``q (N, 8, 7)``, ``valid (N, 8)``. Each angle is centred on the middle of ``[lo, hi]`` (7,)
-    (a multiple of 2 pi away: the representative inside whenever one is) and ``valid`` also asks
-    it inside; without limits the angles are wrapped to ``[-pi, pi]``. Done joint by joint, on the
-    branch pieces (2-8x smaller than ``q``)."""
-    N = len(q7)
-    mid = np.zeros(7) if lo is None else _limit_middles(lo, hi)
-    inside = {}  # joint -> where its angle is inside its limits
+@njit(cache=True, nogil=True)
+def _panda_row(lengths, sign, M, q7, lo, hi, mid, limits, q, valid):
+    """One target's 8 branches at one angle ``q7`` of joint 7, into ``q (8, 7)`` and ``valid (8,)``;
+    returns whether any is valid. ``M (4, 4)``: :func:`_chain_poses` (frame 7 in joint 1's frame at
+    theta1 = 0); ``lengths``: ``(d3, a4, a5, d5, a7)``. Each angle is centred on ``mid`` (a multiple
+    of 2 pi away: the representative inside whenever one is) and, with ``limits``, ``valid`` also asks
+    it inside ``[lo, hi]``. A branch whose elbow or wrist does not exist (or lies outside the limits)
+    keeps joints 1-3 at 0."""
+    d3, a4, a5, d5, a7 = lengths[0], lengths[1], lengths[2], lengths[3], lengths[4]
+    x7 = _joint_angle(q7 * sign[6], sign[6], mid[6], lo[6], hi[6], limits)[0]
+    t7 = q7 * sign[6]
+    c7, s7 = math.cos(t7), math.sin(t7)
+    # Frame 6's axes (R6 = Rm Rz(-theta7) Rx(-pi/2)) and origin, and the shoulder seen from frame 6.
+    x6, y6, z6 = np.empty(3), np.empty(3), np.empty(3)
+    for i in range(3):
+        x6[i] = c7 * M[i, 0] - s7 * M[i, 1]
+        y6[i] = -M[i, 2]
+        z6[i] = s7 * M[i, 0] + c7 * M[i, 1]
+    p6x, p6y, p6z = M[0, 3] - a7 * x6[0], M[1, 3] - a7 * x6[1], M[2, 3] - a7 * x6[2]
+    sx = -(x6[0] * p6x + x6[1] * p6y + x6[2] * p6z)
+    sy = -(y6[0] * p6x + y6[1] * p6y + y6[2] * p6z)
+    sz = -(z6[0] * p6x + z6[1] * p6y + z6[2] * p6z)
+    # Elbow: |P6|^2 = a4^2 + a5^2 + d3^2 + d5^2 + A cos4 + Bs sin4.
+    A = 2.0 * (a4 * a5 + d3 * d5)
+    Bs = 2.0 * (d3 * a5 - a4 * d5)
+    rhs = p6x * p6x + p6y * p6y + p6z * p6z - (a4 * a4 + a5 * a5 + d3 * d3 + d5 * d5)
+    half, ok4 = _acos_clamped(rhs / math.hypot(A, Bs))
+    t4_base = math.atan2(Bs, A)
+    h2 = sx * sx + sy * sy
+    s_angle = math.atan2(sy, sx)
+    found = False
+    for e in range(2):
+        t4 = t4_base + (1.0 - 2.0 * e) * half
+        c4, s4 = math.cos(t4), math.sin(t4)
+        w = -a4 * c4 - d3 * s4 - a5
+        Y = a4 * s4 - d3 * c4 - d5
+        # Wrist: X = w cos5 = +-sqrt(sx^2 + sy^2 - Y^2), sz = w sin5, and Rz(-theta6) turns (X, Y)
+        # onto (sx, sy).
+        X2 = h2 - Y * Y
+        ok = ok4 and X2 >= -1e-12 and abs(w) > _DEGENERATE and h2 > _DEGENERATE * _DEGENERATE
+        X = math.sqrt(max(X2, 0.0))
+        w_safe = w if ok else 1.0
+        h_safe = h2 if ok else 1.0
+        t5_plus = math.atan2(sz / w_safe, X / w_safe)  # theta5 for +X; -X gives pi - theta5
+        a6 = math.atan2(Y, X)
+        t6_plus = a6 - s_angle  # -X: pi - atan2(Y, X) - atan2(sy, sx)
+        q4, in4 = _joint_angle(t4, sign[3], mid[3], lo[3], hi[3], limits)
+        for wi in range(2):
+            Xs = X * (1.0 - 2.0 * wi)
+            q5, in5 = _joint_angle(t5_plus * (1.0 - 2.0 * wi) + math.pi * wi, sign[4], mid[4], lo[4], hi[4], limits)
+            q6, in6 = _joint_angle(t6_plus + (math.pi - 2 * a6) * wi, sign[5], mid[5], lo[5], hi[5], limits)
+            k = 4 * e + 2 * wi
+            for s in range(2):
+                q[k + s, 0] = q[k + s, 1] = q[k + s, 2] = 0.0
+                q[k + s, 3], q[k + s, 4], q[k + s, 5], q[k + s, 6] = q4, q5, q6, x7
+                valid[k + s] = False
+            if not (ok and in4 and in5 and in6):
+                continue  # the shoulder only where the elbow and wrist exist (and are inside the limits)
+            c5, s5 = Xs / w_safe, sz / w_safe
+            c6 = (Xs * sx + Y * sy) / h_safe
+            s6 = (Y * sx - Xs * sy) / h_safe
+            # R_03 = R6 C^T, C = Rx(pi/2) Rz4 Rx(-pi/2) Rz5 Rx(pi/2) Rz6 multiplied out by hand; only
+            # R_03's third column and its upper-left 2x2 block are needed.
+            c5c6, c5s6 = c5 * c6, c5 * s6
+            C00, C01, C02 = c4 * c5c6 - s4 * s6, -c4 * c5s6 - s4 * c6, c4 * s5
+            C10, C11, C12 = s5 * c6, -s5 * s6, -c5
+            C20, C21, C22 = s4 * c5c6 + c4 * s6, c4 * c6 - s4 * c5s6, s4 * s5
+            r00 = x6[0] * C00 + y6[0] * C01 + z6[0] * C02
+            r01 = x6[0] * C10 + y6[0] * C11 + z6[0] * C12
+            r10 = x6[1] * C00 + y6[1] * C01 + z6[1] * C02
+            r11 = x6[1] * C10 + y6[1] * C11 + z6[1] * C12
+            r02 = x6[0] * C20 + y6[0] * C21 + z6[0] * C22
+            r12 = x6[1] * C20 + y6[1] * C21 + z6[1] * C22
+            r22 = x6[2] * C20 + y6[2] * C21 + z6[2] * C22
+            # ZYZ: theta1 from the third column; theta3 from theta1 +- theta3, which the 2x2 block
+            # gives well conditioned ((1 + cos2) cos(theta1 + theta3) = r00 + r11, ...), so that
+            # near theta2 = 0 (axes 1 and 3 nearly in line) the pair stays exact although each
+            # angle alone is not.
+            sb = math.hypot(r02, r12)
+            t2 = math.atan2(sb, r22)
+            t1 = 0.0 if sb <= _WRIST_SINGULAR else math.atan2(r12, r02)  # singular: only the sum is fixed
+            if r22 >= 0.0:
+                t3 = math.atan2(r10 - r01, r00 + r11) - t1
+            else:
+                t3 = t1 - math.atan2(-(r10 + r01), r11 - r00)
+            for s in range(2):
+                q1, in1 = _joint_angle(t1 + math.pi * s, sign[0], mid[0], lo[0], hi[0], limits)
+                q2, in2 = _joint_angle(t2 * (1.0 - 2.0 * s), sign[1], mid[1], lo[1], hi[1], limits)
+                q3, in3 = _joint_angle(t3 + math.pi * s, sign[2], mid[2], lo[2], hi[2], limits)
+                q[k + s, 0], q[k + s, 1], q[k + s, 2] = q1, q2, q3
+                valid[k + s] = in1 and in2 and in3
+                found = found or valid[k + s]
+    return found
 
-    def joint(i: int, theta: np.ndarray) -> np.ndarray:  # DH angle -> joint i's angle, centred (and its limits)
-        x = _turned_towards(theta * g.sign[i], mid[i])
-        if lo is not None:
-            inside[i] = (x >= lo[i]) & (x <= hi[i])
-        return x
 
-    Rm, pm = M[:, :3, :3], M[:, :3, 3]
-    x7 = joint(6, q7 * g.sign[6])
-    t7 = q7 * g.sign[6]
-    c7, s7 = np.cos(t7)[:, None], np.sin(t7)[:, None]
-    x6 = c7 * Rm[..., 0] - s7 * Rm[..., 1]  # frame 6's axes: R6 = Rm Rz(-theta7) Rx(-pi/2)
-    y6 = -Rm[..., 2]
-    z6 = s7 * Rm[..., 0] + c7 * Rm[..., 1]
-    p6 = pm - g.a7 * x6  # (N, 3)
-    sx, sy, sz = (-np.einsum("ni,ni->n", v, p6) for v in (x6, y6, z6))  # the shoulder in frame 6
-    # Elbow (N, 2): |P6|^2 = a4^2 + a5^2 + d3^2 + d5^2 + A cos4 + Bs sin4.
-    A = 2.0 * (g.a4 * g.a5 + g.d3 * g.d5)
-    Bs = 2.0 * (g.d3 * g.a5 - g.a4 * g.d5)
-    rhs = np.einsum("ni,ni->n", p6, p6) - (g.a4**2 + g.a5**2 + g.d3**2 + g.d5**2)
-    half, ok4 = _acos(rhs / math.hypot(A, Bs))
-    t4 = math.atan2(Bs, A) + half[:, None] * _PLUS_MINUS
-    c4, s4 = np.cos(t4), np.sin(t4)
-    w = -g.a4 * c4 - g.d3 * s4 - g.a5
-    Y = g.a4 * s4 - g.d3 * c4 - g.d5
-    # Wrist (N, 2 elbows, 2 wrists): X = w cos5 = +-sqrt(sx^2 + sy^2 - Y^2), sz = w sin5, and
-    # Rz(-theta6) turns (X, Y) onto (sx, sy).
-    h2 = (sx * sx + sy * sy)[:, None]
-    X2 = h2 - Y * Y
-    ok = ok4[:, None] & (X2 >= -1e-12) & (np.abs(w) > _DEGENERATE) & (h2 > _DEGENERATE**2)
-    X = np.sqrt(np.maximum(X2, 0.0))
-    wsafe = np.where(ok, w, 1.0)
-    t5p = np.arctan2(sz[:, None] / wsafe, X / wsafe)  # theta5 for +X; -X gives pi - theta5
-    a6 = np.arctan2(Y, X)
-    t6p = a6 - np.arctan2(sy, sx)[:, None]  # -X: pi - atan2(Y, X) - atan2(sy, sx)
-    t5 = t5p[..., None] * _PLUS_MINUS + _ZERO_PI  # (stacked by broadcasting: np.stack costs ~5x more here)
-    t6 = t6p[..., None] + (math.pi - 2 * a6)[..., None] * _ZERO_ONE
-    Xs = X[..., None] * _PLUS_MINUS  # (N, 2, 2)
-    c5, s5 = Xs / wsafe[..., None], (sz[:, None] / wsafe)[..., None] * np.ones(2)
-    hsafe = np.where(ok, h2, 1.0)[..., None]
-    c6 = (Xs * sx[:, None, None] + Y[..., None] * sy[:, None, None]) / hsafe
-    s6 = (Y[..., None] * sx[:, None, None] - Xs * sy[:, None, None]) / hsafe
-    q4, q5, q6 = joint(3, t4), joint(4, t5), joint(5, t6)
-    # The shoulder only where the elbow and wrist exist (and are inside the limits): ~1/4 of them.
-    live = ok[..., None] & np.ones(2, dtype=bool)
-    if lo is not None:
-        live &= inside[3][..., None] & inside[4] & inside[5]
-    n_i, e_i, w_i = np.nonzero(live)
-    # R_03 = R6 C^T, C = Rx(pi/2) Rz4 Rx(-pi/2) Rz5 Rx(pi/2) Rz6 multiplied out by hand; only R_03's
-    # third column and its upper-left 2x2 block are needed.
-    c4, s4 = c4[n_i, e_i], s4[n_i, e_i]
-    c5, s5, c6, s6 = c5[n_i, e_i, w_i], s5[n_i, e_i, w_i], c6[n_i, e_i, w_i], s6[n_i, e_i, w_i]
-    c5c6, c5s6 = c5 * c6, c5 * s6
-    C0 = (c4 * c5c6 - s4 * s6, -c4 * c5s6 - s4 * c6, c4 * s5)
-    C1 = (s5 * c6, -s5 * s6, -c5)
-    C2 = (s4 * c5c6 + c4 * s6, c4 * c6 - s4 * c5s6, s4 * s5)
-    x6, y6, z6 = x6[n_i], y6[n_i], z6[n_i]
+@njit(cache=True, nogil=True)
+def _panda_rows(lengths, sign, M, q7, lo, hi, mid, limits, q, valid):
+    """:func:`_panda_row` for each row of ``M (N, 4, 4)``, ``q7 (N,)``, into ``q (N, 8, 7)``, ``valid (N, 8)``."""
+    for n in range(M.shape[0]):
+        _panda_row(lengths, sign, M[n], q7[n], lo, hi, mid, limits, q[n], valid[n])
 
-    def r03(row: int, Cj):  # R_03[row, j] = R6[row, :] . C[j, :]
-        return x6[:, row] * Cj[0] + y6[:, row] * Cj[1] + z6[:, row] * Cj[2]
 
-    r00, r01, r10, r11 = r03(0, C0), r03(0, C1), r03(1, C0), r03(1, C1)
-    r02, r12, r22 = r03(0, C2), r03(1, C2), r03(2, C2)
-    sb = np.hypot(r02, r12)
-    t2 = np.arctan2(sb, r22)
-    # ZYZ: theta1 from the third column; theta3 from theta1 +- theta3, which the 2x2 block gives
-    # well conditioned ((1 + cos2) cos(theta1 + theta3) = r00 + r11, ...), so that near theta2 = 0
-    # (axes 1 and 3 nearly in line) the pair stays exact although each angle alone is not.
-    t1 = np.where(sb <= _WRIST_SINGULAR, 0.0, np.arctan2(r12, r02))  # singular: only the sum is fixed
-    t3 = np.where(r22 >= 0.0, np.arctan2(r10 - r01, r00 + r11) - t1,
-                  t1 - np.arctan2(-(r10 + r01), r11 - r00))
-    q = np.zeros((N, 2, 2, 2, 7))  # joints 1-3 stay 0 where the shoulder was not solved
-    sub = q[n_i, e_i, w_i]  # (n, 2, 7): the live branches' two shoulders
-    sub[..., 0] = joint(0, t1[:, None] + _ZERO_PI)
-    sub[..., 1] = joint(1, t2[:, None] * _PLUS_MINUS)
-    sub[..., 2] = joint(2, t3[:, None] + _ZERO_PI)
-    q[n_i, e_i, w_i] = sub
-    q[..., 3] = q4[..., None, None]
-    q[..., 4] = q5[..., None]
-    q[..., 5] = q6[..., None]
-    q[..., 6] = x7[:, None, None, None]
-    valid = np.zeros((N, 2, 2, 2), dtype=bool)
-    shoulder_ok = np.ones((len(n_i), 2), dtype=bool)
-    if lo is not None:
-        shoulder_ok = inside[0] & inside[1] & inside[2]
-    valid[n_i, e_i, w_i] = shoulder_ok
-    return q.reshape(N, 8, 7), valid.reshape(N, 8)
+@njit(cache=True, nogil=True)
+def _panda_first_found(lengths, sign, M, tries, lo, hi, mid, q, valid):
+    """For each target ``M[b]`` the branches (inside the limits) at the first of its ``tries[b]``
+    angles of joint 7 that gives one, into ``q (B, 8, 7)``, ``valid (B, 8)``; a target no try finds
+    keeps its first try's branches, all invalid."""
+    q_try, valid_try = np.empty((8, 7)), np.empty(8, dtype=np.bool_)
+    for b in range(M.shape[0]):
+        for t in range(tries.shape[1]):
+            found = _panda_row(lengths, sign, M[b], tries[b, t], lo, hi, mid, True, q_try, valid_try)
+            if t == 0 or found:
+                q[b], valid[b] = q_try, valid_try
+            if found:
+                break
 
 
 def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndarray,
@@ -697,13 +740,10 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
     """Exact seeds for ``T (B, 4, 4)`` (robot's base frame): the 8 branches of :func:`panda_ik` at
     the first angle of joint 7 that gives one inside the limits.
 
-    The angles of joint 7 tried, in turn, only for the targets still without a branch inside the
-    limits: ``hint``'s, if given (``(B, k, 7)`` configurations near each target), then 128 values
-    spread over joint 7's limits (van der Corput order: the middle first, then halving the gaps).
-    Each try is one vectorised closed form over the targets left (a call with a few targets takes
-    its first tries together, and the last few targets left take their remaining tries at once),
-    in blocks of 16,384 targets. On 20,000 random reachable Panda targets 99.98% get exact seeds,
-    after ~3 tries on average (one try finds ~37%).
+    The angles of joint 7 tried, in turn, target by target (compiled): ``hint``'s, if given
+    (``(B, k, 7)`` configurations near each target), then 128 values spread over joint 7's limits
+    (van der Corput order: the middle first, then halving the gaps). On 20,000 random reachable
+    Panda targets 99.98% get exact seeds, after ~3 tries on average (one try finds ~37%).
 
     Returns:
         seeds: ``(B, 8, 7)`` in ``dtype`` (default the robot's) on the robot's device, angles moved
@@ -711,37 +751,17 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
         valid: ``(B, 8)`` bool on the robot's device: the branch exists and lies inside the limits
             (all False for a target where no try found one; its seeds are still finite).
     """
-    M = _chain_poses(geometry, _poses64(T))
+    M = np.ascontiguousarray(_chain_poses(geometry, _poses64(T)))
     B = M.shape[0]
-    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    lo, hi, mid = _limits(robot, 7)
     grid = (lo[6] + _PANDA_Q7_FRACTIONS * (hi[6] - lo[6]) if np.isfinite(hi[6] - lo[6])
             else _PANDA_Q7_FRACTIONS * (2 * math.pi) - math.pi)
     tries = np.broadcast_to(grid, (B, grid.size))
     if hint is not None:
         hint64 = hint.detach().cpu().double().numpy() if isinstance(hint, torch.Tensor) else np.asarray(hint)
         tries = np.concatenate([hint64[..., 6].reshape(B, -1), tries], axis=1)
-    q = np.zeros((B, 8, 7))
-    valid = np.zeros((B, 8), dtype=bool)
-    n_tries = tries.shape[1]
-    for start in range(0, B, _BLOCK):  # blocks of targets: bounded temporaries (~3 KB per row)
-        left, t = np.arange(start, min(B, start + _BLOCK)), 0
-        while t < n_tries and left.size:
-            rest = n_tries - t
-            if t > 0 and len(left) * rest <= _PANDA_LAST_ROWS:  # a few targets left: all their remaining tries
-                k = rest
-            else:
-                k = min(rest, -(-_PANDA_FIRST_ROWS // len(left)) if t == 0 else 1)
-            qt, vt = _panda_branches(geometry, np.repeat(M[left], k, axis=0), tries[left, t:t + k].reshape(-1),
-                                     lo, hi)
-            qt, vt = qt.reshape(len(left), k, 8, 7), vt.reshape(len(left), k, 8)
-            hit = vt.any(2)
-            first = hit.argmax(1)  # the first try that found one (0 where none did)
-            found = hit.any(1)
-            pick = np.arange(len(left))
-            if t == 0:
-                q[left] = qt[pick, first]  # a target never found keeps its first try's (finite) branches
-            q[left[found]], valid[left[found]] = qt[pick[found], first[found]], vt[pick[found], first[found]]
-            left, t = left[~found], t + k
+    q, valid = np.empty((B, 8, 7)), np.empty((B, 8), dtype=bool)
+    _panda_first_found(geometry._lengths, geometry.sign, M, np.ascontiguousarray(tries), lo, hi, mid, q, valid)
     return _as_seeds(robot, q, valid, dtype)
 
 
