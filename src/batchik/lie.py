@@ -15,8 +15,11 @@ values and autograd gradients stay finite at the identity.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
+from numba import njit
 
 from .errors import InputError, InputTypeError
 
@@ -389,17 +392,12 @@ def _first(mask) -> list[int]:
 def _rigid_errors(t: torch.Tensor):
     """For ``t (..., 4, 4)``: where every entry is finite, ``|R^T R - I|`` (max entry), ``det R`` and
     the last row's largest deviation from ``[0, 0, 0, 1]``, each ``(...)``: numpy arrays for a CPU
-    tensor (a few targets' checks then cost microseconds, not torch's per-operation overhead), else
-    tensors on its device."""
+    tensor (compiled, :func:`_rigid_errors_kernel`: a few targets' checks then cost a microsecond,
+    not torch's or numpy's per-operation overhead), else tensors on its device."""
     if t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64):
         a = t.detach().numpy()
-        finite = np.isfinite(a).all(axis=(-1, -2))
-        R = a[..., :3, :3]
-        with np.errstate(invalid="ignore", over="ignore"):  # (non-finite poses are refused on ``finite``)
-            ortho = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-1, -2), initial=0.0)
-            det = np.linalg.det(R) if R.size else np.ones(a.shape[:-2])
-            bottom_err = np.abs(a[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1, initial=0.0)
-        return finite, ortho, det, bottom_err
+        out = _rigid_errors_kernel(np.ascontiguousarray(a.reshape(-1, 4, 4)))
+        return tuple(x.reshape(a.shape[:-2]) for x in out)
     finite = torch.isfinite(t).flatten(-2).all(-1)
     R = t[..., :3, :3]
     eye = torch.eye(3, dtype=t.dtype, device=t.device)
@@ -407,6 +405,33 @@ def _rigid_errors(t: torch.Tensor):
     det = torch.linalg.det(R).detach() if R.numel() else torch.ones(t.shape[:-2], dtype=t.dtype, device=t.device)
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=t.dtype, device=t.device)
     bottom_err = (t[..., 3, :] - bottom).abs().amax(dim=-1).detach()
+    return finite, ortho, det, bottom_err
+
+
+@njit(cache=True, nogil=True)
+def _rigid_errors_kernel(a):
+    """:func:`_rigid_errors` of ``a (N, 4, 4)`` (float32 or float64), in float64: ``finite``,
+    ``ortho``, ``det``, ``bottom_err`` ``(N,)`` (the last three meaningless where not finite)."""
+    n_poses = a.shape[0]
+    finite = np.empty(n_poses, dtype=np.bool_)
+    ortho, det, bottom_err = np.empty(n_poses), np.empty(n_poses), np.empty(n_poses)
+    for n in range(n_poses):
+        ok = True
+        for i in range(4):
+            for j in range(4):
+                ok = ok and math.isfinite(a[n, i, j])
+        finite[n] = ok
+        R = a[n].astype(np.float64)
+        worst = 0.0
+        for i in range(3):
+            for j in range(3):
+                dot = R[0, i] * R[0, j] + R[1, i] * R[1, j] + R[2, i] * R[2, j]
+                worst = max(worst, abs(dot - (1.0 if i == j else 0.0)))
+        ortho[n] = worst
+        det[n] = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1])
+                  - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+                  + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
+        bottom_err[n] = max(abs(R[3, 0]), abs(R[3, 1]), abs(R[3, 2]), abs(R[3, 3] - 1.0))
     return finite, ortho, det, bottom_err
 
 

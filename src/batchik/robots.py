@@ -315,6 +315,22 @@ class Robot:
         solve reads it; not to be modified in place.)"""
         return torch.tensor([t == "continuous" for t in self.joint_types], device=self.device)
 
+    @functools.cached_property
+    def limits64(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lower, upper)``: ``lower64``, ``upper64`` as read-only float64 numpy arrays ``(dof,)`` on
+        the host, built once (the polish, the judge and the closed forms read them every call)."""
+        out = np.array(self.lower64, dtype=np.float64), np.array(self.upper64, dtype=np.float64)
+        for a in out:
+            a.flags.writeable = False
+        return out
+
+    @functools.cached_property
+    def _continuous64(self) -> np.ndarray | None:
+        """:attr:`continuous` as a read-only host bool array, or None where no joint is continuous."""
+        mask = np.array([t == "continuous" for t in self.joint_types], dtype=bool)
+        mask.flags.writeable = False
+        return mask if mask.any() else None
+
     def __repr__(self) -> str:
         extra = ""
         if self.frame_dim or self.n_frames > 1:
@@ -605,19 +621,20 @@ def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None
     ``robot.upper64``) as a CPU tensor of ``dtype`` (default the robot's), continuous joints
     wrapped to ``[-pi, pi]`` and every rounded value that lands outside its limit moved back by
     one ulp, so that the result stays inside the limits Pinocchio judges. Public-internal."""
-    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    lo, hi = robot.limits64
     q = np.array(q64, dtype=np.float64)
-    wrap = robot.continuous.cpu().numpy()
-    if wrap.any():  # as wrap_angles: atan2(sin q, cos q)
+    wrap = robot._continuous64
+    if wrap is not None:  # as wrap_angles: atan2(sin q, cos q)
         q[..., wrap] = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
-    np_dtype = np.dtype(np.float64 if (dtype or robot.dtype) == torch.float64 else np.float32)
-    if np_dtype == np.float64:  # nothing is rounded
+    if (dtype or robot.dtype) == torch.float64:  # nothing is rounded
         return torch.from_numpy(q)
-    out = q.astype(np_dtype)
+    out = q.astype(np.float32)
     back = out.astype(np.float64)
-    out = np.where(back > hi, np.nextafter(out, np_dtype.type(-np.inf)), out)
-    out = np.where(back < lo, np.nextafter(out, np_dtype.type(np.inf)), out)
-    return torch.from_numpy(np.ascontiguousarray(out))
+    above, below = back > hi, back < lo
+    if above.any() or below.any():
+        out[above] = np.nextafter(out[above], np.float32(-np.inf))
+        out[below] = np.nextafter(out[below], np.float32(np.inf))
+    return torch.from_numpy(out)
 
 
 def _check_dtype(dtype: torch.dtype) -> None:

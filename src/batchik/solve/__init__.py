@@ -31,9 +31,10 @@ from .config import SolveConfig, warn_if_beyond_dtype
 from .finish import mesh_check, polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
 from ..tasks.collision import check_collision_arguments, collision_score, collision_task
+from ..tasks.frame import PoseTask
 from ..tasks.frames import FRAME_NUMBERS
 from .lm import LMOutput, lm_solve, prefer_clear
-from .pinocchio_lm import PINOCCHIO_MAX_TARGETS, pinocchio_lm
+from .pinocchio_lm import PINOCCHIO_MAX_TARGETS, first_seeds_converged, pinocchio_lm
 from .result import IKResult
 from .secondary import lower_costs_in_null_space
 from .seeding import make_seeds, random_seeds
@@ -412,14 +413,22 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
 
     # First pass: the frame task alone (most answers are clear); coal judges each target's candidates
     # best first until one is clear.
+    result = None
     if per_target:
-        lm, seed_cost = pinocchio_lm(robot, task64.to(torch.float64, "cpu"), seeds.double().cpu().numpy(), config,
-                                     gen), None
+        seeds64 = seeds.double().cpu().numpy()
+        if (initial_q is None and robot.closed_form is not None and B <= _EXACT_MAX_TARGETS and config.stop_when_solved
+                and not config.judge_all_seeds and isinstance(task64, PoseTask) and task64.rot_weight > 0):
+            result = _exact_answers(robot, task64, seeds64, config, t_start)
+        if result is None:
+            lm, seed_cost = pinocchio_lm(robot, task64.to(torch.float64, "cpu"), seeds64, config, gen), None
     else:
         lm, seed_cost = _iterate(robot, task, seeds, config, gen, None, all_seeds=collision is not None)
-    from_seed = lm.from_seed
-    t_iter = time.perf_counter()
-    result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
+    if result is None:
+        from_seed = lm.from_seed
+        t_iter = time.perf_counter()
+        result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
+    else:
+        from_seed = torch.ones(seeds.shape[:2], dtype=torch.bool, device=robot.device)
 
     if collision is not None and not bool(result.success.all()):
         # Second pass for the targets without a collision-free answer: the collision task stacked
@@ -447,6 +456,36 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
     if differentiable:
         result = attach_gradients(robot, result, graph_targets, task64, graph_q0, from_seed)
     return result
+
+
+_EXACT_MAX_TARGETS = 8
+"""Targets up to which a closed-form robot's solve first tries :func:`_exact_answers` (the per-target
+LM's loop over a few targets, ``pinocchio_lm._one_by_one``, is what it stands in for)."""
+
+
+def _exact_answers(robot, task64: PoseTask, seeds64: np.ndarray, cfg: SolveConfig, t_start: float) -> IKResult | None:
+    """The per-target engine's result, without its machinery, where every target's first seed
+    ``seeds64[:, 0]`` (the closed form's first branch inside the limits) is exact and Pinocchio
+    accepts it; None otherwise (the engine then runs as usual). The same result: the LM would stop
+    on those seeds at its first evaluation (:func:`first_seeds_converged`), keep every other slot's
+    seed, and :func:`_finish` would pick slot 0 and judge it as here; a one-target solve costs a
+    third of the engine's path (its bookkeeping is most of a call where nothing iterates)."""
+    all_q = wrap_continuous(robot, torch.from_numpy(seeds64))
+    q0 = all_q[:, 0].numpy()
+    if not first_seeds_converged(robot, task64, q0, cfg):
+        return None
+    t_iter = time.perf_counter()
+    spent = {"refine": 0.0, "judge": 0.0}
+    q, v = polish_and_judge(robot, q0, task64, cfg, timings=spent, polished=True, jacobian=True)
+    if not v.success.all():
+        return None
+    B, S = seeds64.shape[:2]
+    zeros = np.zeros(B, dtype=np.int64)
+    converged = torch.zeros(B, S, dtype=torch.bool, device=robot.device)
+    converged[:, 0] = True
+    timings = {"iterate": t_iter - t_start, **spent}
+    return _result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits,
+                   torch.from_numpy(zeros).to(robot.device), zeros, all_q, converged, None, timings, t_start, v.jacobian)
 
 
 def _per_target_engine(robot, config: SolveConfig, n_targets: int, collision) -> bool:
@@ -554,7 +593,6 @@ def _finish(
 ) -> IKResult:
     B, S, dof = lm.q.shape
     task64 = task64.to(torch.float64, "cpu")
-    rot_tol = task64.rot_tol(cfg.rot_tol)
 
     def score(pe, re):
         return task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
@@ -634,30 +672,38 @@ def _finish(
         )
         all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
         spent["judge"] += time.perf_counter() - t_all
-    t_end = time.perf_counter()
+    timings = {"iterate": t_iter - t_start, "refine": spent["refine"], "judge": spent["judge"]}
+    return _result(robot, task64, cfg, q_best, success, pos_err, rot_err, within, lm.iterations, seed_index, all_q,
+                   lm.converged, all_success, timings, t_start, J_best, free, dist, collision)
+
+
+def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success: np.ndarray, pos_err: np.ndarray,
+            rot_err: np.ndarray, within: np.ndarray, iterations: torch.Tensor, seed_index: np.ndarray,
+            all_q: torch.Tensor, all_converged: torch.Tensor, all_success: torch.Tensor | None, timings: dict,
+            t_start: float, J: np.ndarray | None = None, free: np.ndarray | None = None, dist: np.ndarray | None = None,
+            collision=None) -> IKResult:
+    """The :class:`IKResult` of a solve's chosen answers (Pinocchio's verdict on them: ``success``,
+    ``pos_err``, ``rot_err``, ``within``, ``free``, ``dist`` numpy ``(B,)``; ``J`` their Jacobians, for
+    ``near_singular``), on the robot's device; ``timings`` gets its ``"total"``."""
     dev = robot.device
+    timings["total"] = time.perf_counter() - t_start
     return IKResult(
-        q=q_best.to(dev),
+        q=q.to(dev),
         success=torch.as_tensor(success, device=dev),
         pos_err=torch.as_tensor(pos_err, device=dev),
         rot_err=torch.as_tensor(rot_err, device=dev),
         within_limits=torch.as_tensor(within, device=dev),
-        iterations=lm.iterations,
+        iterations=iterations,
         seed_index=torch.as_tensor(seed_index, device=dev),
         all_q=all_q.to(robot.dtype),  # (the per-target LM's are float64)
-        all_converged=lm.converged,
+        all_converged=all_converged,
         all_success=all_success,
         pos_tol=cfg.pos_tol,
-        rot_tol=rot_tol,
+        rot_tol=task64.rot_tol(cfg.rot_tol),
         config=cfg,
-        timings={
-            "iterate": t_iter - t_start,
-            "refine": spent["refine"],
-            "judge": spent["judge"],
-            "total": t_end - t_start,
-        },
+        timings=timings,
         near_singular=None if not robot.serial else near_singular(
-            robot, q_best.to(dev), J=None if J_best is None else torch.from_numpy(J_best).to(dev)),
+            robot, q.to(dev), J=None if J is None else torch.from_numpy(J).to(dev)),
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,

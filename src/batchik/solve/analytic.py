@@ -39,7 +39,8 @@ from ..errors import InputError
 from ..robots import Robot, round_inside
 
 __all__ = ["URGeometry", "ur_geometry", "ur_fk", "ur_ik", "ur_seeds", "BRANCHES", "PandaGeometry",
-           "panda_geometry", "panda_fk", "panda_ik", "panda_seeds", "closed_form_geometry", "closed_form_seeds"]
+           "panda_geometry", "panda_fk", "panda_ik", "panda_seeds", "closed_form_geometry", "closed_form_seeds",
+           "closed_form_branches"]
 
 BRANCHES = tuple((s1, s5, s3) for s1 in (1, -1) for s5 in (1, -1) for s3 in (1, -1))
 """The 8 branches in :func:`ur_ik`'s order, ``(shoulder, wrist, elbow)`` signs: branch ``k`` is
@@ -368,12 +369,16 @@ def _limit_middles(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 def _limits(robot: Robot | None, dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``robot``'s exact limits and their middles (:func:`_limit_middles`), each ``(dof,)``
-    float64, as the kernels take them; infinite ones without a robot."""
-    if robot is None:
-        inf = np.full(dof, np.inf)
-        return -inf, inf, np.zeros(dof)
-    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-    return lo, hi, _limit_middles(lo, hi)
+    float64, as the kernels take them (built once per robot); infinite ones without a robot."""
+    if robot is not None and "_closed_form_limits" in robot.__dict__:
+        return robot.__dict__["_closed_form_limits"]
+    lo, hi = (np.full(dof, -np.inf), np.full(dof, np.inf)) if robot is None else robot.limits64
+    out = lo, hi, _limit_middles(lo, hi)
+    for a in out:  # (read-only, as the robot's: one compiled signature)
+        a.flags.writeable = False
+    if robot is not None:
+        robot.__dict__["_closed_form_limits"] = out  # (as a cached_property keeps its value)
+    return out
 
 
 def _ur_branches(geometry: URGeometry, T: np.ndarray, robot: Robot | None) -> tuple[np.ndarray, np.ndarray]:
@@ -720,14 +725,16 @@ def _panda_rows(lengths, sign, M, q7, lo, hi, mid, limits, q, valid):
 
 
 @njit(cache=True, nogil=True)
-def _panda_first_found(lengths, sign, M, tries, lo, hi, mid, q, valid):
-    """For each target ``M[b]`` the branches (inside the limits) at the first of its ``tries[b]``
-    angles of joint 7 that gives one, into ``q (B, 8, 7)``, ``valid (B, 8)``; a target no try finds
-    keeps its first try's branches, all invalid."""
+def _panda_first_found(lengths, sign, M, hint, grid, lo, hi, mid, q, valid):
+    """For each target ``M[b]`` the branches (inside the limits) at the first angle of joint 7 that
+    gives one, trying its ``hint[b] (k,)`` angles, then ``grid (K,)``'s, into ``q (B, 8, 7)``,
+    ``valid (B, 8)``; a target no try finds keeps its first try's branches, all invalid."""
     q_try, valid_try = np.empty((8, 7)), np.empty(8, dtype=np.bool_)
+    n_hint = hint.shape[1]
     for b in range(M.shape[0]):
-        for t in range(tries.shape[1]):
-            found = _panda_row(lengths, sign, M[b], tries[b, t], lo, hi, mid, True, q_try, valid_try)
+        for t in range(n_hint + grid.shape[0]):
+            q7 = hint[b, t] if t < n_hint else grid[t - n_hint]
+            found = _panda_row(lengths, sign, M[b], q7, lo, hi, mid, True, q_try, valid_try)
             if t == 0 or found:
                 q[b], valid[b] = q_try, valid_try
             if found:
@@ -751,18 +758,34 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
         valid: ``(B, 8)`` bool on the robot's device: the branch exists and lies inside the limits
             (all False for a target where no try found one; its seeds are still finite).
     """
-    M = np.ascontiguousarray(_chain_poses(geometry, _poses64(T)))
+    return _as_seeds(robot, *_panda_first_branches(robot, geometry, _poses64(T), hint), dtype)
+
+
+def _panda_first_branches(robot: Robot, geometry: PandaGeometry, T: np.ndarray,
+                          hint: torch.Tensor | np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`panda_seeds` as float64 host arrays: ``q (B, 8, 7)``, ``valid (B, 8)``."""
+    M = np.ascontiguousarray(_chain_poses(geometry, T))
     B = M.shape[0]
     lo, hi, mid = _limits(robot, 7)
-    grid = (lo[6] + _PANDA_Q7_FRACTIONS * (hi[6] - lo[6]) if np.isfinite(hi[6] - lo[6])
-            else _PANDA_Q7_FRACTIONS * (2 * math.pi) - math.pi)
-    tries = np.broadcast_to(grid, (B, grid.size))
-    if hint is not None:
+    if hint is None:
+        hint7 = np.empty((B, 0))
+    else:
         hint64 = hint.detach().cpu().double().numpy() if isinstance(hint, torch.Tensor) else np.asarray(hint)
-        tries = np.concatenate([hint64[..., 6].reshape(B, -1), tries], axis=1)
+        hint7 = np.ascontiguousarray(hint64[..., 6].reshape(B, -1), dtype=np.float64)
     q, valid = np.empty((B, 8, 7)), np.empty((B, 8), dtype=bool)
-    _panda_first_found(geometry._lengths, geometry.sign, M, np.ascontiguousarray(tries), lo, hi, mid, q, valid)
-    return _as_seeds(robot, q, valid, dtype)
+    _panda_first_found(geometry._lengths, geometry.sign, M, hint7, _panda_grid(robot), lo, hi, mid, q, valid)
+    return q, valid
+
+
+def _panda_grid(robot: Robot) -> np.ndarray:
+    """``(128,)`` the angles of joint 7 the Panda closed form tries (built once per robot)."""
+    if "_panda_grid" not in robot.__dict__:
+        lo, hi, _ = _limits(robot, 7)
+        grid = (lo[6] + _PANDA_Q7_FRACTIONS * (hi[6] - lo[6]) if np.isfinite(hi[6] - lo[6])
+                else _PANDA_Q7_FRACTIONS * (2 * math.pi) - math.pi)
+        grid.flags.writeable = False
+        robot.__dict__["_panda_grid"] = grid
+    return robot.__dict__["_panda_grid"]
 
 
 def closed_form_geometry(robot: Robot) -> URGeometry | PandaGeometry | None:
@@ -776,6 +799,13 @@ def closed_form_seeds(robot: Robot, geometry: URGeometry | PandaGeometry, T: tor
     """``(B, 8, dof)`` exact seeds and ``(B, 8)`` where they are valid (inside the limits), from the
     closed form of ``geometry`` (:func:`ur_seeds` or :func:`panda_seeds`; ``hint``: configurations
     near each target ``(B, k, dof)``, which the Panda's free joint 7 starts from)."""
+    return _as_seeds(robot, *closed_form_branches(robot, geometry, T, hint), dtype)
+
+
+def closed_form_branches(robot: Robot, geometry: URGeometry | PandaGeometry, T: torch.Tensor | np.ndarray,
+                         hint: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`closed_form_seeds` before rounding, as host arrays: ``q (B, 8, dof)`` float64 (centred in
+    the limits) and ``valid (B, 8)`` bool (the seeding's bookkeeping works on these)."""
     if isinstance(geometry, URGeometry):
-        return ur_seeds(robot, geometry, T, dtype=dtype)
-    return panda_seeds(robot, geometry, T, dtype=dtype, hint=hint)
+        return _ur_branches(geometry, _poses64(T), robot)
+    return _panda_first_branches(robot, geometry, _poses64(T), hint)

@@ -35,7 +35,7 @@ from ..tasks.frame import PoseTask
 from .config import CONVERGE_MARGIN, SolveConfig
 from .lm import _MIN_ITERS_FOR_RESTART, _STALL_PATIENCE, LMOutput, restart_seeds
 
-__all__ = ["pinocchio_lm", "PINOCCHIO_MAX_TARGETS"]
+__all__ = ["pinocchio_lm", "first_seeds_converged", "PINOCCHIO_MAX_TARGETS"]
 
 PINOCCHIO_MAX_TARGETS = 256
 """``SolveConfig(engine="auto")`` solves up to this many targets on the Pinocchio LM (measured: see
@@ -66,7 +66,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     B, S, n = seeds.shape
     if isinstance(task64, PoseTask) and task64.rot_weight > 0 and B <= _ONE_BY_ONE_MAX:
         return _one_by_one(robot, task64, seeds, cfg, generator)
-    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    lo, hi = robot.limits64
     ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
     polish_iters = cfg.refine_iters if cfg.refine else 0
     budget = S * cfg.max_iters
@@ -254,7 +254,7 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
     which for one target costs more than its iterations. Same iteration, stopping and records."""
     oracle = robot.oracle
     B, S, n = seeds.shape
-    lo, hi = np.array(robot.lower64), np.array(robot.upper64)
+    lo, hi = robot.limits64
     budget = S * cfg.max_iters
     slots = _Slots(seeds)
     iterations = np.zeros(B, dtype=np.int64)
@@ -277,13 +277,35 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
     return slots.output(robot, iterations)
 
 
+def first_seeds_converged(robot: Robot, task64: PoseTask, q: np.ndarray, cfg: SolveConfig) -> bool:
+    """Whether the per-target LM stops on every target's first seed ``q (B, dof)`` (float64) at its
+    first evaluation, converged and polished (an exact answer, a closed form's branch): its output
+    is then the seeds themselves, slot 0 converged, no iteration (as :func:`_one_by_one` returns)."""
+    oracle = robot.oracle
+    for b in range(len(q)):
+        row = task64.row64(b)
+        M, _ = oracle.placement(q[b])
+        e, _ = row.residual(M)
+        if not _stops(cfg, *row.errors(M, e), float(e @ e), 0, True):
+            return False
+    return True
+
+
+def _stops(cfg: SolveConfig, pos_err: float, rot_err: float, cost: float, polished: int, accepted: bool) -> bool:
+    """Whether a converged seed's LM stops (the ``polished``-th evaluation since it converged: the
+    polish is done, spent or stalled); False for a seed not converged."""
+    if not (pos_err <= cfg.pos_tol * CONVERGE_MARGIN and rot_err <= cfg.rot_tol * CONVERGE_MARGIN):
+        return False
+    polish_iters = cfg.refine_iters if cfg.refine else 0
+    return cost <= _POLISHED_COST or polished >= polish_iters or (polished > 0 and not accepted)
+
+
 def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: np.ndarray, budget: int,
               first: bool):
     """One seed's LM on one target (the iteration of :func:`pinocchio_lm`): returns its last
     ``q (dof,)``, ``pos_err``, ``rot_err``, whether it converged, and the iterations it ran. The
     target's ``first`` seed may stall before its first step; a later one steps once first."""
     ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
-    polish_iters = cfg.refine_iters if cfg.refine else 0
     q = np.array(q, dtype=np.float64)
     M, _ = oracle.placement(q)  # the Jacobian only once a step is taken: an exact seed needs none
     e, Je = row.residual(M)
@@ -294,7 +316,7 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
         conv = pe <= ptol and re <= rtol
         if conv:
             polished += 1
-            if cost <= _POLISHED_COST or polished >= polish_iters or (polished > 0 and not accepted):
+            if _stops(cfg, pe, re, cost, polished, accepted):
                 break
         elif (it or first) and (patience >= _STALL_PATIENCE or lam > cfg.max_damping or not math.isfinite(cost)
                                 or (cfg.restarts and it >= cfg.attempt_iters)):

@@ -11,7 +11,7 @@ import torch
 
 from ..checks import check_q
 from ..errors import InputError
-from ..robots import Robot
+from ..robots import Robot, round_inside
 
 __all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "tree_library_seeds", "make_seeds", "align_base"]
 
@@ -262,46 +262,49 @@ def make_seeds(
     parts = [] if user is None else [user]
     closed_form = robot.closed_form if method == "library" and n_drawn > 0 and not tree else None
     if closed_form is not None:  # the exact branches first; the library's nearest where one is missing
-        from .analytic import closed_form_seeds
+        from .analytic import closed_form_branches
 
-        def nearest(rows: torch.Tensor, k: int) -> torch.Tensor:
-            return (fixed_library_seeds(robot, poses[rows], k, library_size) if fixed_library
-                    else library_seeds(robot, poses[rows], k, library_size, generator))
+        def nearest(rows: np.ndarray, k: int) -> np.ndarray:
+            rows = torch.from_numpy(rows).to(poses.device)
+            seeds = (fixed_library_seeds(robot, poses[rows], k, library_size) if fixed_library
+                     else library_seeds(robot, poses[rows], k, library_size, generator))
+            return seeds.cpu().numpy()
 
+        # (The bookkeeping on the host, in numpy: a few targets' in microseconds.)
         k_cf = min(8, n_drawn)
         n_near = min((n_drawn - k_cf + 1) // 2, library_size)
-        near = nearest(torch.arange(n_targets, device=poses.device), n_near + k_cf) if n_near else None
-        branches, valid = closed_form_seeds(robot, closed_form, poses, dtype=dtype)
-        valid = valid.cpu().numpy()  # (the bookkeeping on the host: a few targets' in microseconds)
+        near = nearest(np.arange(n_targets), n_near + k_cf) if n_near else None
+        q64, valid = closed_form_branches(robot, closed_form, poses)
+        branches = round_inside(robot, q64, dtype).numpy()  # float32: a value rounded past a limit goes back inside
         if near is not None:
-            near = near.to(branches.dtype)
+            near = near.astype(branches.dtype)
         if valid[:, :k_cf].all():  # (the common case for a UR: no branch to move or replace)
             branches = branches[:, :k_cf]
         else:
             order = np.argsort(~valid, axis=1, kind="stable")[:, :k_cf]  # valid ones first
             missing = ~np.take_along_axis(valid, order, 1)
-            branches = branches[np.arange(n_targets)[:, None], order]
+            branches = np.take_along_axis(branches, order[..., None], 1)
             if near is None:
-                near = branches.new_empty(n_targets, k_cf, dof)
+                near = np.empty((n_targets, k_cf, dof), dtype=branches.dtype)
                 # With the fixed library (the per-target engine, which stops at its first converged
                 # seed: an exact branch) a target that has a branch fills the missing ones with uniform
                 # draws, rarely run: a lookup would cost a third of a one-target solve's seeding.
                 lookup = missing.all(1) if fixed_library else missing.any(1)
                 rows = np.nonzero(lookup)[0]
                 if rows.size:
-                    near[rows] = nearest(torch.from_numpy(rows).to(poses.device), k_cf).to(near.dtype)
+                    near[rows] = nearest(rows, k_cf)
                 rows = np.nonzero(missing.any(1) & ~lookup)[0]
                 if rows.size:
                     near[rows] = random_seeds(robot, rows.size * k_cf, "uniform", generator).reshape(
-                        rows.size, k_cf, dof).to(near)
+                        rows.size, k_cf, dof).cpu().numpy()
             none = np.nonzero(missing.all(1))[0]  # no branch at all: half library, half uniform, as without one
             n_lib = (k_cf + 1) // 2
             if none.size and k_cf > n_lib:
                 drawn = random_seeds(robot, none.size * (k_cf - n_lib), "uniform", generator)
-                near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.size, k_cf - n_lib, dof).to(near)
-            missing = torch.from_numpy(missing).to(branches.device)
-            branches = torch.where(missing[..., None], near[:, n_near:n_near + k_cf], branches)
-        parts += [branches] if near is None else [branches, near[:, :n_near]]
+                near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.size, k_cf - n_lib, dof).cpu().numpy()
+            branches = np.where(missing[..., None], near[:, n_near:n_near + k_cf], branches)
+        parts += [torch.from_numpy(np.ascontiguousarray(a)).to(poses.device)
+                  for a in ([branches] if near is None else [branches, near[:, :n_near]])]
         n_drawn -= k_cf + n_near
         method = "uniform"
     if method == "library" and n_drawn > 0:
