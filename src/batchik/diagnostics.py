@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .checks import check_number
@@ -186,11 +187,17 @@ def diagnose(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THR
 
 
 def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THRESHOLD,
-                  J: torch.Tensor | None = None) -> torch.Tensor:
+                  J: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
     """``(..., [F])`` bool: the smallest singular value of the geometric Jacobian at ``q (..., dof)`` is
     below ``threshold`` (see :data:`NEAR_SINGULAR_THRESHOLD`); per end frame for a robot of several
     (each frame's own, see :func:`diagnose`). ``J``: that Jacobian ``(..., [F,] 6, dof)`` where the
-    caller has it (Pinocchio's, in any frame's axes: rotating them leaves the singular values)."""
-    threshold = _check_threshold(threshold)
-    s = singular_values(jacobian(robot, check_q(robot, q)) if J is None else J)
-    return _own_smallest(s, _frame_dof(robot), 6) < threshold
+    caller has it (Pinocchio's, in any frame's axes: rotating them leaves the singular values; a
+    numpy array or a CPU tensor: numpy's SVD, a third of torch's cost for a few); the result is on
+    ``q``'s device."""
+    if threshold is not NEAR_SINGULAR_THRESHOLD:  # (the default needs no check: a one-target solve asks it)
+        threshold = _check_threshold(threshold)
+    if isinstance(J, np.ndarray) or (J is not None and J.device.type == "cpu" and not J.requires_grad):
+        s = torch.from_numpy(np.linalg.svd(np.asarray(J, dtype=np.float64), compute_uv=False))
+    else:
+        s = singular_values(jacobian(robot, check_q(robot, q)) if J is None else J)
+    return (_own_smallest(s, _frame_dof(robot), 6) < threshold).to(q.device)

@@ -606,8 +606,8 @@ def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def wrap_continuous(robot: Robot, q: torch.Tensor) -> torch.Tensor:
     """``q (..., dof)`` [rad, m] with ``robot``'s continuous joints wrapped to ``[-pi, pi]``
     (bounded joints untouched, even where their limits span more than 2 pi). Any device and
-    dtype; public-internal (not in ``__all__``)."""
-    return wrap_angles(q, robot.continuous)
+    dtype; public-internal (not in ``__all__``). ``q`` itself where no joint is continuous."""
+    return q if robot._continuous64 is None else wrap_angles(q, robot.continuous)
 
 
 def joint_difference(robot: Robot, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

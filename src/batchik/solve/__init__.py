@@ -427,8 +427,8 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
         from_seed = lm.from_seed
         t_iter = time.perf_counter()
         result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
-    else:
-        from_seed = torch.ones(seeds.shape[:2], dtype=torch.bool, device=robot.device)
+    elif differentiable:
+        from_seed = torch.ones(seeds.shape[:2], dtype=torch.bool, device=robot.device)  # every slot its seed
 
     if collision is not None and not bool(result.success.all()):
         # Second pass for the targets without a collision-free answer: the collision task stacked
@@ -481,11 +481,12 @@ def _exact_answers(robot, task64: PoseTask, seeds64: np.ndarray, cfg: SolveConfi
         return None
     B, S = seeds64.shape[:2]
     zeros = np.zeros(B, dtype=np.int64)
-    converged = torch.zeros(B, S, dtype=torch.bool, device=robot.device)
+    converged = np.zeros((B, S), dtype=bool)
     converged[:, 0] = True
     timings = {"iterate": t_iter - t_start, **spent}
     return _result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits,
-                   torch.from_numpy(zeros).to(robot.device), zeros, all_q, converged, None, timings, t_start, v.jacobian)
+                   torch.from_numpy(zeros).to(robot.device), zeros, all_q, torch.from_numpy(converged).to(robot.device),
+                   None, timings, t_start, v.jacobian)
 
 
 def _per_target_engine(robot, config: SolveConfig, n_targets: int, collision) -> bool:
@@ -702,8 +703,7 @@ def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success
         rot_tol=task64.rot_tol(cfg.rot_tol),
         config=cfg,
         timings=timings,
-        near_singular=None if not robot.serial else near_singular(
-            robot, q.to(dev), J=None if J is None else torch.from_numpy(J).to(dev)),
+        near_singular=None if not robot.serial else near_singular(robot, q.to(dev), J=J),
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,

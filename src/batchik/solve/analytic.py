@@ -108,14 +108,31 @@ def _freeze(geometry: URGeometry | PandaGeometry, names: tuple[str, ...]) -> Non
         value = np.array(getattr(geometry, name), dtype=np.float64)
         value.flags.writeable = False
         object.__setattr__(geometry, name, value)
-    object.__setattr__(geometry, "_base_inv", np.linalg.inv(geometry.base))
-    object.__setattr__(geometry, "_tool_inv", np.linalg.inv(geometry.tool))
+    object.__setattr__(geometry, "_base_inv", np.ascontiguousarray(np.linalg.inv(geometry.base)))
+    object.__setattr__(geometry, "_tool_inv", np.ascontiguousarray(np.linalg.inv(geometry.tool)))
 
 
 def _chain_poses(geometry: URGeometry | PandaGeometry, T: np.ndarray) -> np.ndarray:
     """``(B, 4, 4)`` the chain's last DH frame in its first, ``base^-1 T tool^-1``, for end-frame
-    poses ``T (B, 4, 4)`` in the robot's base frame."""
-    return geometry._base_inv @ T @ geometry._tool_inv
+    poses ``T (B, 4, 4)`` in the robot's base frame (C-contiguous, as the kernels take it)."""
+    return _chain_poses_kernel(geometry._base_inv, np.ascontiguousarray(T, dtype=np.float64), geometry._tool_inv)
+
+
+@njit(cache=True, nogil=True)
+def _chain_poses_kernel(base_inv, T, tool_inv):
+    """``base_inv @ T[b] @ tool_inv`` for each ``T[b] (4, 4)``: ``(B, 4, 4)``."""
+    M = np.empty_like(T)
+    left = np.empty((4, 4))
+    for b in range(T.shape[0]):
+        for i in range(4):
+            for j in range(4):
+                left[i, j] = (base_inv[i, 0] * T[b, 0, j] + base_inv[i, 1] * T[b, 1, j]
+                              + base_inv[i, 2] * T[b, 2, j] + base_inv[i, 3] * T[b, 3, j])
+        for i in range(4):
+            for j in range(4):
+                M[b, i, j] = (left[i, 0] * tool_inv[0, j] + left[i, 1] * tool_inv[1, j]
+                              + left[i, 2] * tool_inv[2, j] + left[i, 3] * tool_inv[3, j])
+    return M
 
 
 # ----- geometry of lines and frames (float64, small) ------------------------------------------------
@@ -364,7 +381,10 @@ def _ur_kernel(M, d1, a2, a3, d4, d5, d6, offset, sign, lo, hi, mid, limits, q, 
 
 def _limit_middles(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """The middle of each joint's limits, 0 where a limit is not finite."""
-    return np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+    finite = np.isfinite(lo) & np.isfinite(hi)
+    mid = np.zeros(np.shape(lo))
+    mid[finite] = 0.5 * (lo[finite] + hi[finite])
+    return mid
 
 
 def _limits(robot: Robot | None, dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -384,7 +404,7 @@ def _limits(robot: Robot | None, dof: int) -> tuple[np.ndarray, np.ndarray, np.n
 def _ur_branches(geometry: URGeometry, T: np.ndarray, robot: Robot | None) -> tuple[np.ndarray, np.ndarray]:
     """``(B, 8, 6)`` branches and ``(B, 8)`` valid of ``T (B, 4, 4)``: :func:`ur_ik`'s without
     ``robot``, :func:`ur_seeds`' (centred in and checked against ``robot``'s limits) with it."""
-    M = np.ascontiguousarray(_chain_poses(geometry, T))
+    M = _chain_poses(geometry, T)
     q, valid = np.empty((M.shape[0], 8, 6)), np.empty((M.shape[0], 8), dtype=bool)
     g = geometry
     _ur_kernel(M, g.d1, g.a2, g.a3, g.d4, g.d5, g.d6, g.offset, g.sign, *_limits(robot, 6), robot is not None,
@@ -614,7 +634,7 @@ def panda_ik(geometry: PandaGeometry, T: np.ndarray, q7: np.ndarray) -> tuple[np
     if q7.ndim != 2 or q7.shape[0] != T.shape[0]:
         raise InputError(f"q7: expected ({T.shape[0]}, K) angles, got shape {q7.shape}", argument="q7")
     B, K = q7.shape
-    M = np.ascontiguousarray(np.repeat(_chain_poses(geometry, T), K, axis=0))
+    M = np.repeat(_chain_poses(geometry, T), K, axis=0)
     q, valid = np.empty((B * K, 8, 7)), np.empty((B * K, 8), dtype=bool)
     _panda_rows(geometry._lengths, geometry.sign, M, np.ascontiguousarray(q7.reshape(-1)), *_limits(None, 7),
                 False, q, valid)
@@ -764,7 +784,7 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
 def _panda_first_branches(robot: Robot, geometry: PandaGeometry, T: np.ndarray,
                           hint: torch.Tensor | np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`panda_seeds` as float64 host arrays: ``q (B, 8, 7)``, ``valid (B, 8)``."""
-    M = np.ascontiguousarray(_chain_poses(geometry, T))
+    M = _chain_poses(geometry, T)
     B = M.shape[0]
     lo, hi, mid = _limits(robot, 7)
     if hint is None:

@@ -282,8 +282,8 @@ def make_seeds(
             branches = branches[:, :k_cf]
         else:
             order = np.argsort(~valid, axis=1, kind="stable")[:, :k_cf]  # valid ones first
-            missing = ~np.take_along_axis(valid, order, 1)
-            branches = np.take_along_axis(branches, order[..., None], 1)
+            each = np.arange(n_targets)[:, None]
+            missing, branches = ~valid[each, order], branches[each, order]
             if near is None:
                 near = np.empty((n_targets, k_cf, dof), dtype=branches.dtype)
                 # With the fixed library (the per-target engine, which stops at its first converged
@@ -319,7 +319,10 @@ def make_seeds(
         method = "uniform"
     if n_drawn > 0 or not parts:
         parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
-    seeds = torch.cat([p.to(dtype or robot.dtype) for p in parts], dim=1)  # (a copy, never the user's tensor)
+    if len(parts) == 1 and user is None:  # (the closed form's branches alone: a fresh tensor already)
+        seeds = parts[0].to(dtype or robot.dtype)
+    else:
+        seeds = torch.cat([p.to(dtype or robot.dtype) for p in parts], dim=1)  # (a copy, never the user's tensor)
     if robot.base_coordinates:  # user seeds (without their own base) and uniform draws placed on the targets
         S = seeds.shape[1]
         place = torch.ones(S, dtype=torch.bool)

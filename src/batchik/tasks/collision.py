@@ -391,6 +391,9 @@ def check_collision_arguments(
     rows when a per-row world is given; ``margin`` in ``[0, 1]`` m, only with a world (it is a
     clearance from obstacles); ``srdf`` only with ``self_collision``; ``min_distance`` a bool, only
     with something to measure. Returns ``None`` when nothing is checked."""
+    if self_collision is False and world is None and srdf is None and min_distance is False and (
+            type(margin) in (int, float) and margin == 0):
+        return None  # (the defaults: a one-target solve asks this every call)
     from ..checks import check_bool, check_number
     from ..collision.world import check_world
     from ..errors import InputError

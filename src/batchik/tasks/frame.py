@@ -39,6 +39,7 @@ from typing import ClassVar, NamedTuple
 import numpy as np
 import pinocchio as pin
 import torch
+from numba import njit
 
 from ..errors import InputError, InputTypeError
 from ..kinematics import fk, fk_and_jacobian, frame_states
@@ -130,11 +131,19 @@ class FrameTask:
         and the per-target solver and the polish read it every iteration)."""
         cache = self.__dict__.setdefault("_numpy_cache", {})  # not a field: replace() starts afresh
         if name not in cache:
-            cache[name] = getattr(self, name).detach().cpu().double().numpy()
+            cache[name] = np.ascontiguousarray(getattr(self, name).detach().cpu().double().numpy())
         return cache[name]
 
     def _weights64(self, m: int, n_pos: int = 3) -> np.ndarray:
-        return np.array([self.pos_weight] * n_pos + [self.rot_weight] * (m - n_pos))
+        """``(m,)`` the residual's weights, ``[pos_weight] * n_pos + [rot_weight] * (m - n_pos)``
+        (built once per task and shape; read-only)."""
+        cache = self.__dict__.setdefault("_numpy_cache", {})
+        key = ("weights", m, n_pos)
+        if key not in cache:
+            w = np.array([self.pos_weight] * n_pos + [self.rot_weight] * (m - n_pos))
+            w.flags.writeable = False
+            cache[key] = w
+        return cache[key]
 
     @property
     def judges_rotation(self) -> bool:
@@ -211,20 +220,37 @@ def _side_by_side(J: torch.Tensor) -> torch.Tensor:
 
 def _angle64(R: np.ndarray) -> np.ndarray:
     """Rotation angles ``(N,)`` [rad] of ``R (N, 3, 3)``: ``atan2(sin, cos)`` from the skew part and
-    the trace, accurate near 0 and near pi (float64 numpy, the judge's own formula)."""
-    skew_part = R[:, _SKEW_I, _SKEW_J] - R[:, _SKEW_J, _SKEW_I]
-    sin = 0.5 * np.sqrt((skew_part * skew_part).sum(-1))
-    cos = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1)
-    return np.arctan2(sin, cos)
+    the trace, accurate near 0 and near pi (float64, the judge's own formula)."""
+    Rt = np.broadcast_to(np.eye(3), R.shape)
+    return _pose_errors_kernel(np.ascontiguousarray(Rt), np.zeros((len(R), 3)), np.ascontiguousarray(R, dtype=np.float64),
+                               np.zeros((len(R), 3)))[1]
 
 
-_SKEW_I, _SKEW_J = np.array([2, 0, 1]), np.array([1, 2, 0])  # R[i, j] - R[j, i]: the axis times 2 sin
+@njit(cache=True, nogil=True)
+def _pose_errors_kernel(R_t, p_t, R, p):
+    """``|p - p_t|`` [m] and the rotation angle of ``R_t^T R`` [rad] (:func:`_angle64`'s formula) of
+    ``R_t, R (N, 3, 3)``, ``p_t, p (N, 3)``, float64: one compiled pass (a few targets' judge costs
+    a microsecond, not numpy's ~10 operations)."""
+    n_rows = R.shape[0]
+    pos_err, rot_err = np.empty(n_rows), np.empty(n_rows)
+    for n in range(n_rows):
+        d0, d1, d2 = p[n, 0] - p_t[n, 0], p[n, 1] - p_t[n, 1], p[n, 2] - p_t[n, 2]
+        pos_err[n] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        M = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                M[i, j] = R_t[n, 0, i] * R[n, 0, j] + R_t[n, 1, i] * R[n, 1, j] + R_t[n, 2, i] * R[n, 2, j]
+        s0, s1, s2 = M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]  # the axis times 2 sin
+        sin = 0.5 * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        cos = 0.5 * (M[0, 0] + M[1, 1] + M[2, 2] - 1.0)
+        rot_err[n] = math.atan2(sin, cos)
+    return pos_err, rot_err
 
 
 def _pose_errors64(task: FrameTask, R: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``|p - p_t|`` [m] and the rotation angle of ``R_t^T R`` [rad], float64 numpy."""
-    dp = p - task._numpy("p")
-    return np.sqrt((dp * dp).sum(-1)), _angle64(task._numpy("R").transpose(0, 2, 1) @ R)
+    return _pose_errors_kernel(task._numpy("R"), task._numpy("p"), np.ascontiguousarray(R, dtype=np.float64),
+                               np.ascontiguousarray(p, dtype=np.float64))
 
 
 @dataclass(frozen=True, eq=False)
