@@ -19,9 +19,10 @@ solve_module = importlib.import_module("batchik.solve")  # ``batchik.solve`` is 
 
 @pytest.fixture
 def seen_threads(monkeypatch) -> list[int]:
-    """The torch threads each LM call of a solve ran on (the batched LM's or the per-target one's)."""
+    """The torch threads each solver stage of a solve ran on (the batched LM, the per-target one, or
+    the closed form's exact answers, which a few targets of a UR take without an LM)."""
     seen: list[int] = []
-    for name in ("lm_solve", "pinocchio_lm"):
+    for name in ("lm_solve", "pinocchio_lm", "_exact_answers"):
         real = getattr(solve_module, name)
 
         def spy(*args, real=real, **kwargs):
@@ -42,7 +43,7 @@ def test_the_setting_holds_during_the_solve_and_is_restored_after(seen_threads, 
     r = robot("ur5", torch.float32)
     assert torch.get_num_threads() == 2  # conftest
     res = batchik.solve(r, _targets(8), generator=0, threads=threads, seeds_per_target=2)
-    assert seen_threads == [threads]
+    assert seen_threads and set(seen_threads) == {threads}
     assert torch.get_num_threads() == 2
     assert res.config.threads == threads and bool(res.success.all())
 
@@ -50,7 +51,7 @@ def test_the_setting_holds_during_the_solve_and_is_restored_after(seen_threads, 
 def test_a_small_batch_runs_on_one_thread_by_default(seen_threads):
     r = robot("ur5", torch.float32)
     batchik.solve(r, _targets(8), generator=0, seeds_per_target=2)
-    assert seen_threads == [1]
+    assert seen_threads and set(seen_threads) == {1}
     assert torch.get_num_threads() == 2
 
 
@@ -59,8 +60,8 @@ def test_the_setting_is_restored_when_the_solve_raises(monkeypatch):
         assert torch.get_num_threads() == 1
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(solve_module, "lm_solve", boom)
-    monkeypatch.setattr(solve_module, "pinocchio_lm", boom)
+    for name in ("lm_solve", "pinocchio_lm", "_exact_answers"):
+        monkeypatch.setattr(solve_module, name, boom)
     with pytest.raises(RuntimeError, match="boom"):
         batchik.solve(robot("ur5", torch.float32), _targets(4), threads=1)
     assert torch.get_num_threads() == 2
