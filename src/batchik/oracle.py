@@ -115,6 +115,16 @@ class Oracle:
         self._iq_plain = self._idx_q[self._plain]
         self._iq_cos = self._idx_q[self._unbounded]
         self._n_unbounded = int(self._unbounded.sum())
+        # The variables are Pinocchio's first q and v coordinates (a plain arm, perhaps with fingers
+        # after it: most robots): slices instead of index arrays; no mapping at all when they are all.
+        plain_arm = not self._nb and self._plain_map and not self._n_unbounded and len(self._off_chain) == 0
+        self._q_slice = (slice(0, robot.dof) if plain_arm and np.array_equal(self._iq_plain, np.arange(robot.dof))
+                         else None)
+        self._q_is_pinocchio = self._q_slice is not None and self.model.nq == robot.dof
+        self._v_slice = (slice(0, n_chain) if not self._nb and np.array_equal(self._idx_v, np.arange(n_chain))
+                         else self._idx_v)
+        self._v_is_pinocchio = not self._nb and self._plain_map and self.model.nv == n_chain and isinstance(
+            self._v_slice, slice)
         for link in (robot.base, *robot.frames):
             if not self.model.existFrame(link, pin.BODY):
                 raise RobotError(f"robot: Pinocchio's model of {robot.name} has no link frame {link!r}")
@@ -224,7 +234,12 @@ class Oracle:
         every chain joint from ``expand(q)`` (float64), the off-chain leaders from ``q``; a floating
         base's coordinates as the free flyer's ``[x, y, z, qx, qy, qz, qw]``."""
         q = np.asarray(q, dtype=np.float64)
+        if self._q_is_pinocchio:
+            return np.ascontiguousarray(q)
         out = self._q_ref.copy()
+        if self._q_slice is not None:
+            out[self._q_slice] = q
+            return out
         if self._nb:
             out[:3] = q[:3]
             out[3:7] = pin.Quaternion(pin.exp3(q[3:6])).coeffs()
@@ -253,7 +268,9 @@ class Oracle:
         """A model Jacobian ``(..., 6, nv)`` -> the variables' ``(..., 6, dof)``: ``J[:, chain] @ chain_map``
         in float64 (the chain's columns, when nothing is locked or mimicked); a floating base's
         columns in front, turned into its coordinates' at ``q`` (see the module docstring)."""
-        Jc = J[..., self._idx_v]
+        if self._v_is_pinocchio:
+            return J  # (the caller's array: Pinocchio's own is copied before it is folded)
+        Jc = J[..., self._v_slice]
         Jc = Jc if self._plain_map else Jc @ self._map
         if not self._nb:
             return Jc

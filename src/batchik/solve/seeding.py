@@ -304,7 +304,7 @@ def make_seeds(
                 near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.size, k_cf - n_lib, dof).cpu().numpy()
             branches = np.where(missing[..., None], near[:, n_near:n_near + k_cf], branches)
         parts += [torch.from_numpy(np.ascontiguousarray(a)).to(poses.device)
-                  for a in ([branches] if near is None else [branches, near[:, :n_near]])]
+                  for a in ([branches] if n_near == 0 else [branches, near[:, :n_near]])]
         n_drawn -= k_cf + n_near
         method = "uniform"
     if method == "library" and n_drawn > 0:

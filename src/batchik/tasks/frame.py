@@ -176,16 +176,23 @@ class FrameTask:
         """The task with every tensor in ``dtype`` on ``device`` (this task itself when they are)."""
         device = None if device is None else torch.device(device)
         out = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
+        for name in self._field_names():
+            v = getattr(self, name)
             if isinstance(v, torch.Tensor):
                 if (dtype is None or v.dtype == dtype or not v.is_floating_point()) and (
                         device is None or v.device == device):
                     continue  # (the check costs a tenth of a no-op .to())
                 w = v.to(dtype=dtype if v.is_floating_point() else None, device=device)
                 if w is not v:
-                    out[f.name] = w
+                    out[name] = w
         return replace(self, **out) if out else self
+
+    @classmethod
+    def _field_names(cls) -> tuple[str, ...]:
+        """The kind's dataclass field names (read once per kind: ``fields()`` builds them every call)."""
+        if "_names" not in cls.__dict__:
+            cls._names = tuple(f.name for f in fields(cls))
+        return cls._names
 
     def with_targets(self, R: torch.Tensor, p: torch.Tensor) -> FrameTask:
         """The same kind and parameters for other targets ``R (N, 3, 3)``, ``p (N, 3)``."""
