@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numba import njit
 
 from .checks import check_number
 from .kinematics import check_q, jacobian
@@ -186,6 +187,16 @@ def diagnose(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THR
     )
 
 
+@njit(cache=True, nogil=True)
+def _singular_values64(J):
+    """``(N, min(m, n))`` singular values, descending, of ``J (N, m, n)`` float64 (LAPACK, compiled:
+    a few Jacobians' in microseconds, without numpy's per-call checks)."""
+    out = np.empty((J.shape[0], min(J.shape[1], J.shape[2])))
+    for b in range(J.shape[0]):
+        out[b] = np.linalg.svd(J[b], full_matrices=False)[1]
+    return out
+
+
 def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THRESHOLD,
                   J: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
     """``(..., [F])`` bool: the smallest singular value of the geometric Jacobian at ``q (..., dof)`` is
@@ -197,7 +208,9 @@ def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULA
     if threshold is not NEAR_SINGULAR_THRESHOLD:  # (the default needs no check: a one-target solve asks it)
         threshold = _check_threshold(threshold)
     if isinstance(J, np.ndarray) or (J is not None and J.device.type == "cpu" and not J.requires_grad):
-        s = torch.from_numpy(np.linalg.svd(np.asarray(J, dtype=np.float64), compute_uv=False))
+        J = np.asarray(J, dtype=np.float64)
+        s = torch.from_numpy(_singular_values64(np.ascontiguousarray(J.reshape(-1, *J.shape[-2:]))).reshape(
+            *J.shape[:-2], min(J.shape[-2:])))
     else:
         s = singular_values(jacobian(robot, check_q(robot, q)) if J is None else J)
     return (_own_smallest(s, _frame_dof(robot), 6) < threshold).to(q.device)
