@@ -209,8 +209,11 @@ def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULA
         threshold = _check_threshold(threshold)
     if isinstance(J, np.ndarray) or (J is not None and J.device.type == "cpu" and not J.requires_grad):
         J = np.asarray(J, dtype=np.float64)
-        s = torch.from_numpy(_singular_values64(np.ascontiguousarray(J.reshape(-1, *J.shape[-2:]))).reshape(
-            *J.shape[:-2], min(J.shape[-2:])))
+        s = _singular_values64(np.ascontiguousarray(J.reshape(-1, *J.shape[-2:]))).reshape(*J.shape[:-2], min(J.shape[-2:]))
+        frame_dof = _frame_dof(robot)
+        if not frame_dof:  # (one frame: its smallest, on the host)
+            return torch.from_numpy(s[..., -1] < threshold).to(q.device)
+        s = torch.from_numpy(s)
     else:
         s = singular_values(jacobian(robot, check_q(robot, q)) if J is None else J)
     return (_own_smallest(s, _frame_dof(robot), 6) < threshold).to(q.device)

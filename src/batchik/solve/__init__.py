@@ -690,12 +690,12 @@ def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success
     timings["total"] = time.perf_counter() - t_start
     return IKResult(
         q=q.to(dev),
-        success=torch.as_tensor(success, device=dev),
-        pos_err=torch.as_tensor(pos_err, device=dev),
-        rot_err=torch.as_tensor(rot_err, device=dev),
-        within_limits=torch.as_tensor(within, device=dev),
+        success=_on(dev, success),
+        pos_err=_on(dev, pos_err),
+        rot_err=_on(dev, rot_err),
+        within_limits=_on(dev, within),
         iterations=iterations,
-        seed_index=torch.as_tensor(seed_index, device=dev),
+        seed_index=_on(dev, seed_index),
         all_q=all_q.to(robot.dtype),  # (the per-target LM's are float64)
         all_converged=all_converged,
         all_success=all_success,
@@ -707,7 +707,14 @@ def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,
-        collision_free=None if free is None else torch.as_tensor(free, device=dev),
-        min_distance=None if dist is None else torch.as_tensor(dist, device=dev),
+        collision_free=None if free is None else _on(dev, free),
+        min_distance=None if dist is None else _on(dev, dist),
         collision=None if collision is None else collision.describe(),
     )
+
+
+def _on(dev: torch.device, x: np.ndarray) -> torch.Tensor:
+    """A host array as a tensor on ``dev`` (sharing its memory on the CPU: ``torch.as_tensor`` costs
+    twice as much there, and a one-target solve makes a dozen)."""
+    t = torch.from_numpy(np.asarray(x))
+    return t if dev.type == "cpu" else t.to(dev)

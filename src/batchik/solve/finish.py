@@ -76,9 +76,10 @@ def polish_and_judge(
         q64 = oracle.refine(q64, task, max_iters=cfg.refine_iters)
     q_out = round_inside(robot, q64, dtype)
     t1 = time.perf_counter()
-    verdict = oracle.judge(q_out.double().numpy(), task, cfg.pos_tol, task.rot_tol(cfg.rot_tol), jacobian=jacobian)
+    q_judged = np.asarray(q_out.numpy(), dtype=np.float64)  # (numpy's cast: a third of torch's for a few)
+    verdict = oracle.judge(q_judged, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol), jacobian=jacobian)
     if collision is not None:
-        free, dist = oracle.collisions(q_out.double().numpy(), collision, distances=distances)
+        free, dist = oracle.collisions(q_judged, collision, distances=distances)
         verdict = replace(verdict, success=verdict.success & free, collision_free=free, min_distance=dist)
     if timings is not None:
         timings["refine"] = timings.get("refine", 0.0) + (t1 - t0)
