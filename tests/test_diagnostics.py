@@ -128,3 +128,16 @@ def test_a_stretched_leg_is_near_singular_for_its_foot_only():
     assert flags == {"gripper_left_base_link": False, "gripper_right_base_link": False,
                      "left_sole_link": False, "right_sole_link": True}, flags
     assert float(d.sigma_min[0, 3]) < 1e-8 and float(d.stacked_singular_values[0, -1]) < 1e-8
+
+
+@pytest.mark.parametrize("shape", [(6, 7), (6, 6), (6, 5), (3, 7)])
+def test_host_singular_values_are_numpys_svd(shape):
+    """near_singular's singular values of Pinocchio's Jacobians (square roots of the Gram matrix's
+    eigenvalues) equal numpy's SVD, on random and on rank-deficient matrices."""
+    from batchik.diagnostics import _singular_values64
+
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(40, *shape))
+    J[:10, :, -1] = J[:10, :, 0]  # two equal columns: rank one less
+    J[10:20, :, -1] = J[10:20, :, 0] + 1e-4 * J[10:20, :, 1]  # nearly so
+    np.testing.assert_allclose(_singular_values64(J), np.linalg.svd(J, compute_uv=False), rtol=0, atol=1e-7)

@@ -27,6 +27,7 @@ base's pose, so none is asked for.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -189,11 +190,17 @@ def diagnose(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THR
 
 @njit(cache=True, nogil=True)
 def _singular_values64(J):
-    """``(N, min(m, n))`` singular values, descending, of ``J (N, m, n)`` float64 (LAPACK, compiled:
-    a few Jacobians' in microseconds, without numpy's per-call checks)."""
-    out = np.empty((J.shape[0], min(J.shape[1], J.shape[2])))
+    """``(N, min(m, n))`` singular values, descending, of ``J (N, m, n)`` float64: the square roots
+    of the eigenvalues of the smaller Gram matrix ``J J^T`` or ``J^T J`` (LAPACK's ``syevd``,
+    compiled: a quarter of an SVD's cost for a 6 x n Jacobian, without numpy's per-call checks;
+    accurate to ``~1e-8 s_max``, far below the thresholds they are compared with)."""
+    m, n = J.shape[1], J.shape[2]
+    out = np.empty((J.shape[0], min(m, n)))
     for b in range(J.shape[0]):
-        out[b] = np.linalg.svd(J[b], full_matrices=False)[1]
+        G = J[b] @ J[b].T if m <= n else J[b].T @ J[b]
+        w = np.linalg.eigvalsh(G)  # ascending
+        for k in range(out.shape[1]):
+            out[b, k] = math.sqrt(max(w[w.shape[0] - 1 - k], 0.0))
     return out
 
 

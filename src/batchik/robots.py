@@ -409,6 +409,12 @@ class Robot:
         hi = torch.where(torch.isfinite(self.upper), self.upper, torch.full_like(self.upper, math.pi))
         return lo, hi
 
+    @functools.cached_property
+    def _sampling_span(self) -> torch.Tensor:
+        """``hi - lo`` of :meth:`sampling_bounds` (built once: every draw scales by it)."""
+        lo, hi = self._sampling_bounds
+        return hi - lo
+
     def sample(self, n: int, generator: torch.Generator | int | None = None) -> torch.Tensor:
         """``(n, dof)`` configurations uniform within the limits (continuous joints in ``[-pi, pi]``).
 
@@ -417,9 +423,8 @@ class Robot:
         """
         n = checks.check_int("n", n, low=0)
         gen = make_generator(generator, self.device)
-        lo, hi = self.sampling_bounds()
         u = torch.rand(n, self.dof, generator=gen, device=self.device, dtype=self.dtype)
-        return lo + u * (hi - lo)
+        return self.sampling_bounds()[0] + u * self._sampling_span
 
     def within_limits(self, q: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
         """``(...)`` bool: every joint of ``q (..., dof)`` within ``[lower - tol, upper + tol]``."""

@@ -66,17 +66,17 @@ def random_seeds(
     ``"uniform"``: i.i.d. uniform. ``"sobol"``: a scrambled Sobol sequence (even coverage of the
     joint box), its scrambling drawn from ``generator``.
     """
-    lo, hi = robot.sampling_bounds()
+    lo, span = robot.sampling_bounds()[0], robot._sampling_span
     if robot.base_coordinates:  # a floating base is placed by align_base, not drawn: 0 until then
-        lo, hi = lo.clone(), hi.clone()
-        lo[:6], hi[:6] = 0.0, 0.0
+        lo, span = lo.clone(), span.clone()
+        lo[:6], span[:6] = 0.0, 0.0
     if method == "sobol":
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator, device=generator.device if generator else "cpu"))
         engine = torch.quasirandom.SobolEngine(robot.dof, scramble=True, seed=seed)
         u = engine.draw(n, dtype=torch.float64).to(dtype=robot.dtype, device=robot.device)
     else:
         u = torch.rand(n, robot.dof, generator=generator, dtype=robot.dtype, device=robot.device)
-    return lo + u * (hi - lo)
+    return lo + u * span
 
 
 def library_seeds(
