@@ -360,25 +360,31 @@ def as_poses(
             )
         return pose7_to_matrix(t)
     tol = 1e-5 if rot_tol is None else rot_tol
-    finite, ortho, det, bottom_err = _rigid_errors(t)
-    if not bool(finite.all()):
-        raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {_first(~finite)}")
-    bad_r = (ortho > tol) | (det < 0) | (bottom_err > tol)
-    if bool(bad_r.any()):
-        idx = tuple(_first(bad_r))
-        raise InputError(
-            f"{name}: the pose at index {list(idx)} is not a rigid transform "
-            f"(|R^T R - I| = {float(ortho[idx]):.3g}, det R = {float(det[idx]):.4g}, "
-            f"last row error {float(bottom_err[idx]):.3g}; wanted a rotation within {tol:g} and "
-            "last row [0, 0, 0, 1])"
-        )
+    bad, exact = _rigid_verdict(t, tol)
+    if bad:
+        _refuse_poses(name, t, tol)
     # Project onto SO(3), so that rounding in the input does not become part of every error; a
     # block orthonormal to float64 rounding already (FK's output) would only change by rounding.
     # (Not for a tensor that carries gradients: they go through the projection.)
-    if not t.requires_grad and t.numel() and float(ortho.max()) <= _ORTHONORMAL and float(bottom_err.max()) == 0.0:
+    if not t.requires_grad and t.numel() and exact:
         return t.clone()  # (never the caller's own memory)
     R = t[..., :3, :3]
     return _homogeneous(quat_to_matrix(matrix_to_quat(R)), t[..., :3, 3])
+
+
+def _refuse_poses(name: str, t: torch.Tensor, tol: float) -> None:
+    """Raise the :class:`InputError` saying which pose of ``t (..., 4, 4)`` is refused and why
+    (:func:`_rigid_verdict` found one)."""
+    finite, ortho, det, bottom_err = _rigid_errors(t)
+    if not bool(finite.all()):
+        raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {_first(~finite)}")
+    idx = tuple(_first((ortho > tol) | (det < 0) | (bottom_err > tol)))
+    raise InputError(
+        f"{name}: the pose at index {list(idx)} is not a rigid transform "
+        f"(|R^T R - I| = {float(ortho[idx]):.3g}, det R = {float(det[idx]):.4g}, "
+        f"last row error {float(bottom_err[idx]):.3g}; wanted a rotation within {tol:g} and "
+        "last row [0, 0, 0, 1])"
+    )
 
 
 _ORTHONORMAL = 1e-14  # |R^T R - I| below which as_poses keeps a rotation block as it is
@@ -387,6 +393,32 @@ _ORTHONORMAL = 1e-14  # |R^T R - I| below which as_poses keeps a rotation block 
 def _first(mask) -> list[int]:
     """The index of the first True entry of a numpy or torch boolean ``mask``."""
     return (torch.nonzero(mask)[0] if isinstance(mask, torch.Tensor) else np.argwhere(mask)[0]).tolist()
+
+
+def _rigid_verdict(t: torch.Tensor, tol: float) -> tuple[bool, bool]:
+    """Whether some pose of ``t (..., 4, 4)`` is refused (not finite, ``|R^T R - I| > tol``,
+    ``det R < 0`` or a last row off ``[0, 0, 0, 1]`` by more than ``tol``), and whether all are
+    exact (orthonormal to :data:`_ORTHONORMAL`, last row exactly ``[0, 0, 0, 1]``): one compiled
+    pass for a CPU tensor (:func:`_rigid_verdict_kernel`), :func:`_rigid_errors` otherwise."""
+    if t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64):
+        a = t.detach().numpy()
+        return _rigid_verdict_kernel(np.ascontiguousarray(a.reshape(-1, 4, 4)), tol, _ORTHONORMAL)
+    finite, ortho, det, bottom_err = _rigid_errors(t)
+    bad = (~finite) | (ortho > tol) | (det < 0) | (bottom_err > tol)
+    exact = bool(t.numel() == 0) or (float(ortho.max()) <= _ORTHONORMAL and float(bottom_err.max()) == 0.0)
+    return bool(bad.any()), exact
+
+
+@njit(cache=True, nogil=True)
+def _rigid_verdict_kernel(a, tol, exact_tol):
+    """:func:`_rigid_verdict` of ``a (N, 4, 4)``."""
+    finite, ortho, det, bottom_err = _rigid_errors_kernel(a)
+    bad, exact = False, True
+    for n in range(a.shape[0]):
+        if not finite[n] or ortho[n] > tol or det[n] < 0 or bottom_err[n] > tol:
+            bad = True
+        exact = exact and ortho[n] <= exact_tol and bottom_err[n] == 0.0
+    return bad, exact
 
 
 def _rigid_errors(t: torch.Tensor):
