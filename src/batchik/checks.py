@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from .errors import InputError, InputTypeError
+from .lie import as_poses
 
 __all__ = [
     "check_number",
@@ -208,8 +209,6 @@ def check_poses(
     ``[0, 0, 0, 1]``. Returns ``dtype`` poses (default float64; None: the input's) on ``device``
     (else the input's).
     """
-    from .lie import as_poses
-
     if device is not None and isinstance(targets, torch.Tensor):
         check_on_device(name, targets, device)
     if dims is not None:

@@ -12,6 +12,7 @@ import torch
 from ..checks import check_q
 from ..errors import InputError
 from ..robots import Robot, round_inside
+from .analytic import closed_form_branches
 
 __all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "tree_library_seeds", "make_seeds", "align_base"]
 
@@ -262,8 +263,6 @@ def make_seeds(
     parts = [] if user is None else [user]
     closed_form = robot.closed_form if method == "library" and n_drawn > 0 and not tree else None
     if closed_form is not None:  # the exact branches first; the library's nearest where one is missing
-        from .analytic import closed_form_branches
-
         def nearest(rows: np.ndarray, k: int) -> np.ndarray:
             rows = torch.from_numpy(rows).to(poses.device)
             seeds = (fixed_library_seeds(robot, poses[rows], k, library_size) if fixed_library
