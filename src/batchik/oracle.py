@@ -452,12 +452,12 @@ class Oracle:
             raise InputError(f"q: {len(q)} configurations for {task.rows} targets", argument="q")
         R, p, J = self.frames(q, jacobian=jacobian)
         pos_err, rot_err = task.judge(R, p)
-        within = np.all((q >= self.lower) & (q <= self.upper), axis=-1)
+        within = ((q >= self.lower) & (q <= self.upper)).all(-1)
         if pos_err.ndim == 2:  # several frames: each within its own tolerances
             finite = np.isfinite(pos_err).all(-1) & np.isfinite(rot_err).all(-1)
             ok = (task.frame_score(pos_err, rot_err, pos_tol, rot_tol if rot_tol is not None else 1.0) <= 1) & within & finite
             return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok, jacobian=J)
-        ok = (pos_err <= pos_tol) & within & np.isfinite(pos_err)
+        ok = (pos_err <= pos_tol) & within  # (NaN compares False: a non-finite error fails)
         if rot_tol is not None:
-            ok &= (rot_err <= rot_tol) & np.isfinite(rot_err)
+            ok &= rot_err <= rot_tol
         return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok, jacobian=J)

@@ -621,6 +621,15 @@ def joint_difference(robot: Robot, a: torch.Tensor, b: torch.Tensor) -> torch.Te
     return wrap_continuous(robot, a - b)
 
 
+def host64(t: torch.Tensor) -> np.ndarray:
+    """``t`` as a float64 numpy array on the host (detached): its own memory where it is one already
+    (a CPU float64 tensor: no copy, and none of the three no-op conversions, ~0.5 us each).
+    Public-internal."""
+    if t.device.type != "cpu" or t.dtype != torch.float64 or t.requires_grad:
+        t = t.detach().cpu().double()
+    return t.numpy()
+
+
 def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
     """``q64 (..., dof)`` float64 configurations inside the exact limits (``robot.lower64``,
     ``robot.upper64``) as a CPU tensor of ``dtype`` (default the robot's), continuous joints

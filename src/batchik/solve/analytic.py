@@ -36,7 +36,7 @@ import torch
 from numba import njit
 
 from ..errors import InputError
-from ..robots import Robot, round_inside
+from ..robots import Robot, host64, round_inside
 
 __all__ = ["URGeometry", "ur_geometry", "ur_fk", "ur_ik", "ur_seeds", "BRANCHES", "PandaGeometry",
            "panda_geometry", "panda_fk", "panda_ik", "panda_seeds", "closed_form_geometry", "closed_form_seeds",
@@ -455,7 +455,7 @@ def ur_seeds(robot: Robot, geometry: URGeometry, T: torch.Tensor | np.ndarray,
 
 
 def _poses64(T: torch.Tensor | np.ndarray) -> np.ndarray:
-    return T.detach().cpu().double().numpy() if isinstance(T, torch.Tensor) else np.asarray(T, dtype=np.float64)
+    return host64(T) if isinstance(T, torch.Tensor) else np.asarray(T, dtype=np.float64)
 
 
 def _as_seeds(robot: Robot, q: np.ndarray, valid: np.ndarray, dtype: torch.dtype | None):

@@ -71,7 +71,8 @@ def polish_and_judge(
         targets64 = targets64.detach().double().cpu().numpy()
     oracle = robot.oracle
     task = oracle.task(targets64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
-    q64 = np.clip(np.asarray(q, dtype=np.float64), *robot.limits64)
+    lo, hi = robot.limits64
+    q64 = np.minimum(np.maximum(np.asarray(q, dtype=np.float64), lo), hi)  # (np.clip's wrapper costs more)
     if cfg.refine and not polished:
         q64 = oracle.refine(q64, task, max_iters=cfg.refine_iters)
     q_out = round_inside(robot, q64, dtype)

@@ -44,6 +44,7 @@ from numba import njit
 from ..errors import InputError, InputTypeError
 from ..kinematics import fk, fk_and_jacobian, frame_states
 from ..lie import rotation_angle, se3_log_blocks, skew, so3_jlog, so3_log
+from ..robots import host64
 
 __all__ = [
     "Evaluation",
@@ -131,7 +132,7 @@ class FrameTask:
         and the per-target solver and the polish read it every iteration)."""
         cache = self.__dict__.setdefault("_numpy_cache", {})  # not a field: replace() starts afresh
         if name not in cache:
-            cache[name] = np.ascontiguousarray(getattr(self, name).detach().cpu().double().numpy())
+            cache[name] = np.ascontiguousarray(host64(getattr(self, name)))
         return cache[name]
 
     def _weights64(self, m: int, n_pos: int = 3) -> np.ndarray:
