@@ -7,9 +7,15 @@ Every engine runs the same pure task function, so the dataset does not depend on
 Leaving an engine's ``with`` block on an exception (Ctrl-C, SIGTERM turned into one by the CLI, an
 error) stops its workers at once instead of waiting for their tasks: the driver is stopping, and a
 resume redoes the unfinished pieces. The local pool's workers also watch their driver: when it dies
-by any signal, SIGKILL included, they exit within a fraction of a second (a spawned worker is not
-told otherwise: it would wait forever on its task queue, holding its memory and the caller's
+by any signal, SIGKILL included, they exit within a fraction of a second (a worker is not told
+otherwise: it would wait forever on its task queue, holding its memory and the caller's
 stdout/stderr).
+
+The local pool's workers are forked from a fork server (``multiprocessing``'s ``forkserver``, where
+the platform has one; else ``spawn``) that has imported what they need once
+(:mod:`batchik.datasets.worker_start`): a worker starts in milliseconds instead of ~2 s of imports.
+As with ``spawn``, each worker runs the user's main script again (it must be guarded) and inherits no
+torch state: the server never runs torch.
 """
 
 from __future__ import annotations
@@ -34,13 +40,13 @@ ENGINES = ("local", "ray")
 _NO_RAY = "engine: 'ray' needs the ray package: pip install 'batchik[ray]'"
 _GUARD = (
     "workers: the local engine's worker processes died at start: a script that calls generate_dataset with "
-    "workers > 1 must do it under `if __name__ == \"__main__\":` (workers start with spawn, which runs the "
+    "workers > 1 must do it under `if __name__ == \"__main__\":` (each worker runs the script again as it starts, "
     "script again in each of them), or pass workers=1"
 )
 
 
 def _in_a_rerun_of_the_main_script() -> bool:
-    """True in a spawned worker that is running the user's main script again (multiprocessing runs
+    """True in a pool worker that is running the user's main script again (multiprocessing runs
     it as ``__mp_main__`` while the worker starts): a pool started there can never work."""
     starting = getattr(multiprocessing.current_process(), "_inheriting", False)  # multiprocessing's own test
     return bool(starting) and "__mp_main__" in sys.modules  # runpy's module of the script, while it runs
@@ -48,7 +54,7 @@ def _in_a_rerun_of_the_main_script() -> bool:
 
 def _main_lacks_the_guard() -> bool:
     """True when ``__main__`` is a script file (not a REPL, ``python -c``, or a module run with
-    ``-m``) whose text has no ``__main__`` guard: spawned workers running it again die at start."""
+    ``-m``) whose text has no ``__main__`` guard: pool workers running it again die at start."""
     main = sys.modules.get("__main__")
     path = getattr(main, "__file__", None)
     if path is None or getattr(main, "__spec__", None) is not None:
@@ -94,30 +100,50 @@ class InlineEngine(Engine):
 PARENT_POLL_S = 0.2
 """How often a pool worker checks that its driver is alive [s]."""
 
+_START_METHOD = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+_PRELOAD = ["batchik.datasets.worker_start"]  # what the fork server imports once for every worker
 
-def _exit_with_parent(parent: int) -> None:
-    """Pool worker initializer: exit as soon as the process ``parent`` is gone (the worker is
-    re-parented, so ``os.getppid()`` changes), whatever signal ended it; and leave Ctrl-C to the
-    driver, which stops the pool itself (no traceback from every worker)."""
+
+def _exit_with_parent(driver: int) -> None:
+    """Pool worker initializer: exit as soon as the driver process ``driver`` is gone, whatever
+    signal ended it (the worker's own parent, the driver or the fork server, which exits with the
+    driver, is then gone too: the worker is re-parented and ``os.getppid()`` changes); and leave
+    Ctrl-C to the driver, which stops the pool itself (no traceback from every worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def alive() -> bool:
+        if os.getppid() != parent:
+            return False
+        try:
+            os.kill(driver, 0)  # (signal 0: only whether it exists)
+        except ProcessLookupError:
+            return False
+        except PermissionError:  # it exists, as someone else's: not ours to judge
+            pass
+        return True
 
     def watch() -> None:
-        while os.getppid() == parent:
+        while alive():
             time.sleep(PARENT_POLL_S)
         os._exit(1)
 
-    if os.getppid() != parent:
+    if not alive():
         os._exit(1)
     threading.Thread(target=watch, name="batchik-parent-watch", daemon=True).start()
 
 
 class LocalPoolEngine(Engine):
-    """A pool of ``workers`` processes on this machine (started with ``spawn``: no forked torch
-    state), each ending itself when this process dies."""
+    """A pool of ``workers`` processes on this machine (forked from a fork server that imported
+    batchik once, see the module's docstring; no torch state inherited), each ending itself when
+    this process dies."""
 
     def __init__(self, workers: int):
         self.workers = workers
-        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+        context = multiprocessing.get_context(_START_METHOD)
+        if _START_METHOD == "forkserver":
+            context.set_forkserver_preload(_PRELOAD)  # (read when the server starts: the first pool)
+        self._pool = ProcessPoolExecutor(workers, mp_context=context,
                                          initializer=_exit_with_parent, initargs=(os.getpid(),))
         self._started = False
 
