@@ -3,8 +3,11 @@
 
 Solvers:
   batchik          batchik.solve(robot, T, generator=0): default settings (engine "auto": a few targets
-                   go to the per-target Pinocchio LM, batchik.solve.pinocchio_lm), float32 robot,
-                   pos_tol 1e-5 m, rot_tol 1e-4 rad, Pinocchio's polish and judge included
+                   go to the per-target Pinocchio LM, batchik.solve.pinocchio_lm; up to 8 targets of a
+                   closed-form robot whose first branch is exact take the LM's result without its
+                   machinery, solve._exact_answers), float32 robot, pos_tol 1e-5 m, rot_tol 1e-4 rad,
+                   Pinocchio's polish and judge included. The warm-up call (untimed) pays numba's
+                   start in the process (~0.2 s), as any first solve does
   batchik_batched  the same with engine="batched" (the torch LM over all targets x seeds at once: the
                    path every call took before the per-target engine)
   rtb              ETS.ik_LM (C++), one call per target, tol=1e-6 on E = 0.5 |e|^2 (its default),
