@@ -210,8 +210,8 @@ def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULA
     below ``threshold`` (see :data:`NEAR_SINGULAR_THRESHOLD`); per end frame for a robot of several
     (each frame's own, see :func:`diagnose`). ``J``: that Jacobian ``(..., [F,] 6, dof)`` where the
     caller has it (Pinocchio's, in any frame's axes: rotating them leaves the singular values; a
-    numpy array or a CPU tensor: numpy's SVD, a third of torch's cost for a few); the result is on
-    ``q``'s device."""
+    numpy array or a CPU tensor: its singular values on the host, :func:`_singular_values64`);
+    the result is on ``q``'s device."""
     if threshold is not NEAR_SINGULAR_THRESHOLD:  # (the default needs no check: a one-target solve asks it)
         threshold = _check_threshold(threshold)
     if isinstance(J, np.ndarray) or (J is not None and J.device.type == "cpu" and not J.requires_grad):

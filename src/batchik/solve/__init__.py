@@ -696,7 +696,7 @@ def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success
         within_limits=_on(dev, within),
         iterations=iterations,
         seed_index=_on(dev, seed_index),
-        all_q=all_q.to(robot.dtype),  # (the per-target LM's are float64)
+        all_q=all_q.to(dev, robot.dtype),  # (the per-target LM's are float64; the exact answers' on the host)
         all_converged=all_converged,
         all_success=all_success,
         pos_tol=cfg.pos_tol,

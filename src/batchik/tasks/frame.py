@@ -228,30 +228,40 @@ def _side_by_side(J: torch.Tensor) -> torch.Tensor:
 
 def _angle64(R: np.ndarray) -> np.ndarray:
     """Rotation angles ``(N,)`` [rad] of ``R (N, 3, 3)``: ``atan2(sin, cos)`` from the skew part and
-    the trace, accurate near 0 and near pi (float64, the judge's own formula)."""
-    Rt = np.broadcast_to(np.eye(3), R.shape)
-    return _pose_errors_kernel(np.ascontiguousarray(Rt), np.zeros((len(R), 3)), np.ascontiguousarray(R, dtype=np.float64),
-                               np.zeros((len(R), 3)))[1]
+    the trace, accurate near 0 and near pi (float64, the judge's own formula, :func:`_angle_of`)."""
+    return _angles_kernel(np.ascontiguousarray(R, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _angle_of(M):
+    """The rotation angle [rad] of one rotation matrix ``M (3, 3)`` (see :func:`_angle64`)."""
+    s0, s1, s2 = M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]  # the axis times 2 sin
+    return math.atan2(0.5 * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2), 0.5 * (M[0, 0] + M[1, 1] + M[2, 2] - 1.0))
+
+
+@njit(cache=True, nogil=True)
+def _angles_kernel(R):
+    out = np.empty(R.shape[0])
+    for n in range(R.shape[0]):
+        out[n] = _angle_of(R[n])
+    return out
 
 
 @njit(cache=True, nogil=True)
 def _pose_errors_kernel(R_t, p_t, R, p):
-    """``|p - p_t|`` [m] and the rotation angle of ``R_t^T R`` [rad] (:func:`_angle64`'s formula) of
+    """``|p - p_t|`` [m] and the rotation angle of ``R_t^T R`` [rad] (:func:`_angle_of`) of
     ``R_t, R (N, 3, 3)``, ``p_t, p (N, 3)``, float64: one compiled pass (a few targets' judge costs
     a microsecond, not numpy's ~10 operations)."""
     n_rows = R.shape[0]
     pos_err, rot_err = np.empty(n_rows), np.empty(n_rows)
+    M = np.empty((3, 3))
     for n in range(n_rows):
         d0, d1, d2 = p[n, 0] - p_t[n, 0], p[n, 1] - p_t[n, 1], p[n, 2] - p_t[n, 2]
         pos_err[n] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        M = np.empty((3, 3))
         for i in range(3):
             for j in range(3):
                 M[i, j] = R_t[n, 0, i] * R[n, 0, j] + R_t[n, 1, i] * R[n, 1, j] + R_t[n, 2, i] * R[n, 2, j]
-        s0, s1, s2 = M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]  # the axis times 2 sin
-        sin = 0.5 * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
-        cos = 0.5 * (M[0, 0] + M[1, 1] + M[2, 2] - 1.0)
-        rot_err[n] = math.atan2(sin, cos)
+        rot_err[n] = _angle_of(M)
     return pos_err, rot_err
 
 
