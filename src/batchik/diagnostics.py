@@ -214,13 +214,13 @@ def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULA
     the result is on ``q``'s device."""
     if threshold is not NEAR_SINGULAR_THRESHOLD:  # (the default needs no check: a one-target solve asks it)
         threshold = _check_threshold(threshold)
+    frame_dof = _frame_dof(robot)
     if isinstance(J, np.ndarray) or (J is not None and J.device.type == "cpu" and not J.requires_grad):
         J = np.asarray(J, dtype=np.float64)
         s = _singular_values64(np.ascontiguousarray(J.reshape(-1, *J.shape[-2:]))).reshape(*J.shape[:-2], min(J.shape[-2:]))
-        frame_dof = _frame_dof(robot)
         if not frame_dof:  # (one frame: its smallest, on the host)
             return torch.from_numpy(s[..., -1] < threshold).to(q.device)
         s = torch.from_numpy(s)
     else:
         s = singular_values(jacobian(robot, check_q(robot, q)) if J is None else J)
-    return (_own_smallest(s, _frame_dof(robot), 6) < threshold).to(q.device)
+    return (_own_smallest(s, frame_dof, 6) < threshold).to(q.device)

@@ -378,7 +378,7 @@ def _refuse_poses(name: str, t: torch.Tensor, tol: float) -> None:
     finite, ortho, det, bottom_err = _rigid_errors(t)
     if not bool(finite.all()):
         raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {_first(~finite)}")
-    idx = tuple(_first((ortho > tol) | (det < 0) | (bottom_err > tol)))
+    idx = tuple(_first(_not_rigid(ortho, det, bottom_err, tol)))
     raise InputError(
         f"{name}: the pose at index {list(idx)} is not a rigid transform "
         f"(|R^T R - I| = {float(ortho[idx]):.3g}, det R = {float(det[idx]):.4g}, "
@@ -395,6 +395,13 @@ def _first(mask) -> list[int]:
     return (torch.nonzero(mask)[0] if isinstance(mask, torch.Tensor) else np.argwhere(mask)[0]).tolist()
 
 
+def _not_rigid(ortho, det, bottom_err, tol: float):
+    """Where a finite pose's errors (:func:`_rigid_errors`) refuse it: not a rotation within ``tol``,
+    a reflection, or a last row off ``[0, 0, 0, 1]`` (numpy or torch; the kernel's own copy is
+    :func:`_rigid_verdict_kernel`'s test)."""
+    return (ortho > tol) | (det < 0) | (bottom_err > tol)
+
+
 def _rigid_verdict(t: torch.Tensor, tol: float) -> tuple[bool, bool]:
     """Whether some pose of ``t (..., 4, 4)`` is refused (not finite, ``|R^T R - I| > tol``,
     ``det R < 0`` or a last row off ``[0, 0, 0, 1]`` by more than ``tol``), and whether all are
@@ -404,7 +411,7 @@ def _rigid_verdict(t: torch.Tensor, tol: float) -> tuple[bool, bool]:
         a = t.detach().numpy()
         return _rigid_verdict_kernel(np.ascontiguousarray(a.reshape(-1, 4, 4)), tol, _ORTHONORMAL)
     finite, ortho, det, bottom_err = _rigid_errors(t)
-    bad = (~finite) | (ortho > tol) | (det < 0) | (bottom_err > tol)
+    bad = (~finite) | _not_rigid(ortho, det, bottom_err, tol)
     exact = bool(t.numel() == 0) or (float(ortho.max()) <= _ORTHONORMAL and float(bottom_err.max()) == 0.0)
     return bool(bad.any()), exact
 

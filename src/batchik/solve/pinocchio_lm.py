@@ -110,7 +110,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     q = seeds[:, 0].copy()
     if cfg.stop_when_solved and robot.closed_form is not None:  # exact first seeds (its branches) need no Jacobian
         _, _, cost, pe, re = evaluate(rows, q, jacobian=False)
-        ready = (rows.score(pe, re, ptol, rtol) <= 1) & ((cost <= _POLISHED_COST) | (polish_iters == 0))
+        ready = (rows.score(pe, re, ptol, rtol) <= 1) & _polish_done(cost, 0, True, polish_iters)
         if ready.any():
             record(np.nonzero(ready)[0], np.ones(int(ready.sum()), dtype=bool))
             solved[ready] = True
@@ -129,7 +129,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     while len(tgt):
         conv = rows.score(pe, re, ptol, rtol) <= 1
         polished = np.where(conv, polished + 1, -1)
-        done = conv & ((cost <= _POLISHED_COST) | (polished >= polish_iters) | ((polished > 0) & ~accept))
+        done = conv & _polish_done(cost, polished, accept, polish_iters)
         stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~np.isfinite(cost))
         if cfg.restarts:
             stalled |= ~conv & (age >= cfg.attempt_iters)
@@ -292,12 +292,17 @@ def first_seeds_converged(robot: Robot, task64: PoseTask, q: np.ndarray, cfg: So
 
 
 def _stops(cfg: SolveConfig, pos_err: float, rot_err: float, cost: float, polished: int, accepted: bool) -> bool:
-    """Whether a converged seed's LM stops (the ``polished``-th evaluation since it converged: the
-    polish is done, spent or stalled); False for a seed not converged."""
+    """Whether one converged seed's LM stops (:func:`_polish_done`); False for a seed not converged."""
     if not (pos_err <= cfg.pos_tol * CONVERGE_MARGIN and rot_err <= cfg.rot_tol * CONVERGE_MARGIN):
         return False
-    polish_iters = cfg.refine_iters if cfg.refine else 0
-    return cost <= _POLISHED_COST or polished >= polish_iters or (polished > 0 and not accepted)
+    return bool(_polish_done(cost, polished, accepted, cfg.refine_iters if cfg.refine else 0))
+
+
+def _polish_done(cost, polished, accepted, polish_iters: int):
+    """Whether a converged problem's polish is over at its ``polished``-th evaluation since it
+    converged: polished to |e| <= 1e-13, its ``polish_iters`` spent, or its last step rejected
+    (floats or numpy arrays alike: the one-by-one loop's and the array path's one rule)."""
+    return (cost <= _POLISHED_COST) | (polished >= polish_iters) | ((polished > 0) & np.logical_not(accepted))
 
 
 def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: np.ndarray, budget: int,
