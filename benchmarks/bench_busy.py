@@ -41,7 +41,8 @@ sys.path.insert(0, str(HERE))
 
 import batchik  # noqa: E402
 from batchik.solve import threads as solve_threads  # noqa: E402
-from bench_ik import RTBModel, check_rtb, environment, header_lines, judge, log, run_rtb  # noqa: E402
+from bench_ik import (RTBModel, check_rtb, environment, header_lines, judge, log, md_table,  # noqa: E402
+                      run_rtb, text_table)
 
 RESULTS = HERE / "results"
 SOLVERS = {"batchik auto": None, "batchik 2": 2, "batchik 1": 1, "rtb": "rtb"}
@@ -174,17 +175,6 @@ def threshold_rows(sweep: list[dict]) -> list[list[str]]:
              f"{1e3 * s['wall_2_s']:.1f}", f"{s['speedup_2_over_1']:.2f}x"] for s in sweep]
 
 
-def render_text(headers, body) -> str:
-    widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(headers)]
-    fmt = "  ".join("{:<%d}" % w for w in widths)
-    return "\n".join([fmt.format(*headers), fmt.format(*("-" * w for w in widths))] + [fmt.format(*b) for b in body])
-
-
-def render_md_table(headers, body) -> list[str]:
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    return lines + ["| " + " | ".join(b) + " |" for b in body]
-
-
 NOTES = [
     "busy: LOAD CPU-bound processes (python -c 'while True: pass') run beside the benchmark, started SETTLE s "
     "before the busy rows; quiet: none (other work on the shared host may still run: see load_at_start in the JSON).",
@@ -272,10 +262,10 @@ def main(argv: list[str] | None = None) -> int:
     env["loadavg_end"] = list(os.getloadavg())
     notes = [n.replace("LOAD", str(args.load)).replace("SETTLE", f"{args.settle:g}") for n in NOTES]
     body = table_rows(rows)
-    text = "\n".join(header_lines(env)) + "\n\n" + render_text(HEADERS, body)
+    text = "\n".join(header_lines(env)) + "\n\n" + "\n".join(text_table(HEADERS, body))
     if sweep:
         text += "\n\nquiet machine, 1 vs 2 threads (SMALL_PROBLEMS = " \
-                f"{solve_threads.SMALL_PROBLEMS:,}):\n" + render_text(T_HEADERS, threshold_rows(sweep))
+                f"{solve_threads.SMALL_PROBLEMS:,}):\n" + "\n".join(text_table(T_HEADERS, threshold_rows(sweep)))
     print(text)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -285,11 +275,11 @@ def main(argv: list[str] | None = None) -> int:
          "results": rows, "threshold": sweep}, indent=2) + "\n")
     md = ["# Busy-machine benchmark: batchik's threads beside ik_LM, quiet and with competing processes", ""]
     md += [f"- {h}" for h in header_lines(env)] + [f"- command: `{' '.join(cmd)}`", ""]
-    md += render_md_table(HEADERS, body)
+    md += md_table(HEADERS, body)
     if sweep:
         md += ["", f"Quiet machine, batchik with 1 and 2 threads (the automatic choice is 1 thread below "
                f"SMALL_PROBLEMS = {solve_threads.SMALL_PROBLEMS:,} problems):", ""]
-        md += render_md_table(T_HEADERS, threshold_rows(sweep))
+        md += md_table(T_HEADERS, threshold_rows(sweep))
     md += [""] + [f"- {n}" for n in notes]
     (out / "bench_busy.md").write_text("\n".join(md) + "\n")
     log(f"wrote {out / 'bench_busy.json'} and {out / 'bench_busy.md'}")
