@@ -36,7 +36,7 @@ from numba import njit
 
 from .checks import check_number
 from .kinematics import check_q, jacobian
-from .robots import Robot
+from .robots import Robot, from_host
 
 __all__ = ["JacobianDiagnostics", "diagnose", "near_singular", "NEAR_SINGULAR_THRESHOLD"]
 
@@ -219,7 +219,7 @@ def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULA
         J = np.asarray(J, dtype=np.float64)
         s = _singular_values64(np.ascontiguousarray(J.reshape(-1, *J.shape[-2:]))).reshape(*J.shape[:-2], min(J.shape[-2:]))
         if not frame_dof:  # (one frame: its smallest, on the host)
-            return torch.from_numpy(s[..., -1] < threshold).to(q.device)
+            return from_host(s[..., -1] < threshold, q.device)
         s = torch.from_numpy(s)
     else:
         s = singular_values(jacobian(robot, check_q(robot, q)) if J is None else J)

@@ -323,6 +323,17 @@ def as_poses(
     gradients). The result has ``dtype`` and ``device`` when given, else those of the
     input (the default dtype for integer arrays).
     """
+    tol = 1e-5 if rot_tol is None else rot_tol
+    host = isinstance(targets, np.ndarray) and targets.dtype in (np.float32, np.float64)
+    if host and targets.shape[-2:] == (4, 4) and (device is None or torch.device(device).type == "cpu") and (
+            dtype in (None, torch.float32, torch.float64)):
+        # A host array of matrices, the common input: judged in place, one copy made (torch's
+        # conversions around the same verdict cost a one-target solve 3 us).
+        a = np.ascontiguousarray(targets.reshape(-1, 4, 4))
+        bad, exact = _rigid_verdict_kernel(a, tol, _ORTHONORMAL)
+        if not bad and exact and a.size:
+            out = np.array(targets, dtype=targets.dtype if dtype is None else _NUMPY_FLOATS[dtype])
+            return torch.from_numpy(out)
     if isinstance(targets, torch.Tensor):
         t = targets
     else:
@@ -359,7 +370,6 @@ def as_poses(
                 "a unit quaternion is wanted"
             )
         return pose7_to_matrix(t)
-    tol = 1e-5 if rot_tol is None else rot_tol
     bad, exact = _rigid_verdict(t, tol)
     if bad:
         _refuse_poses(name, t, tol)
@@ -388,6 +398,7 @@ def _refuse_poses(name: str, t: torch.Tensor, tol: float) -> None:
 
 
 _ORTHONORMAL = 1e-14  # |R^T R - I| below which as_poses keeps a rotation block as it is
+_NUMPY_FLOATS = {torch.float32: np.float32, torch.float64: np.float64}
 
 
 def _first(mask) -> list[int]:

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 import torch
+from numba import njit
 
 from .errors import InputError, RobotError
 from .loading import mesh_package_dirs
@@ -452,12 +453,29 @@ class Oracle:
             raise InputError(f"q: {len(q)} configurations for {task.rows} targets", argument="q")
         R, p, J = self.frames(q, jacobian=jacobian)
         pos_err, rot_err = task.judge(R, p)
-        within = ((q >= self.lower) & (q <= self.upper)).all(-1)
         if pos_err.ndim == 2:  # several frames: each within its own tolerances
+            within = ((q >= self.lower) & (q <= self.upper)).all(-1)
             finite = np.isfinite(pos_err).all(-1) & np.isfinite(rot_err).all(-1)
             ok = (task.frame_score(pos_err, rot_err, pos_tol, rot_tol if rot_tol is not None else 1.0) <= 1) & within & finite
             return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok, jacobian=J)
-        ok = (pos_err <= pos_tol) & within  # (NaN compares False: a non-finite error fails)
-        if rot_tol is not None:
-            ok &= rot_err <= rot_tol
+        within, ok = _verdict_kernel(np.ascontiguousarray(q), self.lower, self.upper, pos_err, rot_err, float(pos_tol),
+                                     -1.0 if rot_tol is None else float(rot_tol))
         return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok, jacobian=J)
+
+
+@njit(cache=True, nogil=True)
+def _verdict_kernel(q, lower, upper, pos_err, rot_err, pos_tol, rot_tol):
+    """One end frame's verdict (:meth:`Oracle.judge`): ``within (B,)``, every joint of ``q (B, dof)``
+    inside ``[lower, upper]`` exactly, and ``success (B,)``, within and ``pos_err <= pos_tol`` and
+    (where ``rot_tol >= 0``; negative: position only) ``rot_err <= rot_tol``; a NaN error fails (its
+    comparisons are False). Compiled: a few targets' verdict costs a microsecond, not numpy's ~6
+    operations."""
+    n_rows = q.shape[0]
+    within, ok = np.empty(n_rows, dtype=np.bool_), np.empty(n_rows, dtype=np.bool_)
+    for b in range(n_rows):
+        inside = True
+        for j in range(q.shape[1]):
+            inside = inside and lower[j] <= q[b, j] <= upper[j]
+        within[b] = inside
+        ok[b] = inside and pos_err[b] <= pos_tol and (rot_tol < 0 or rot_err[b] <= rot_tol)
+    return within, ok

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from numba import njit
 
 from . import checks
 from .checks import check_number
@@ -630,6 +631,13 @@ def host64(t: torch.Tensor) -> np.ndarray:
     return t.numpy()
 
 
+def from_host(x: np.ndarray, device: torch.device) -> torch.Tensor:
+    """A host array as a tensor on ``device`` (sharing its memory on the CPU: ``torch.as_tensor``
+    costs twice as much there, and a one-target solve makes a dozen). Public-internal."""
+    t = torch.from_numpy(np.asarray(x))
+    return t if device.type == "cpu" else t.to(device)
+
+
 def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
     """``q64 (..., dof)`` float64 configurations inside the exact limits (``robot.lower64``,
     ``robot.upper64``) as a CPU tensor of ``dtype`` (default the robot's), continuous joints
@@ -642,13 +650,24 @@ def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None
         q[..., wrap] = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
     if (dtype or robot.dtype) == torch.float64:  # nothing is rounded
         return torch.from_numpy(q)
-    out = q.astype(np.float32)
-    back = out.astype(np.float64)
-    above, below = back > hi, back < lo
-    if above.any() or below.any():
-        out[above] = np.nextafter(out[above], np.float32(-np.inf))
-        out[below] = np.nextafter(out[below], np.float32(np.inf))
-    return torch.from_numpy(out)
+    return torch.from_numpy(_float32_inside(q.reshape(-1, q.shape[-1]), lo, hi).reshape(q.shape))
+
+
+@njit(cache=True, nogil=True)
+def _float32_inside(q, lo, hi):
+    """``q (N, dof)`` float64 rounded to float32, a value rounded past its limit ``lo``/``hi``
+    ``(dof,)`` moved back by one ulp (:func:`round_inside`; compiled: a few rows cost a
+    microsecond, not numpy's eight operations)."""
+    out = np.empty(q.shape, dtype=np.float32)
+    for i in range(q.shape[0]):
+        for j in range(q.shape[1]):
+            v = np.float32(q[i, j])
+            if np.float64(v) > hi[j]:
+                v = np.nextafter(v, np.float32(-np.inf))
+            elif np.float64(v) < lo[j]:
+                v = np.nextafter(v, np.float32(np.inf))
+            out[i, j] = v
+    return out
 
 
 def _check_dtype(dtype: torch.dtype) -> None:

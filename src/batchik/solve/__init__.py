@@ -13,7 +13,7 @@ from ..collision.world import World
 from ..diagnostics import near_singular
 from ..errors import InputError, InputTypeError
 from ..kinematics import base_coordinates, base_pose7, segment_frames
-from ..robots import Robot, make_generator, wrap_continuous
+from ..robots import Robot, from_host, host64, make_generator, wrap_continuous
 from ..tasks import (
     CostTerm,
     FrameTask,
@@ -415,7 +415,7 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
     # best first until one is clear.
     result = None
     if per_target:
-        seeds64 = seeds.double().cpu().numpy()
+        seeds64 = host64(seeds)
         if (initial_q is None and robot.closed_form is not None and B <= _EXACT_MAX_TARGETS and config.stop_when_solved
                 and not config.judge_all_seeds and isinstance(task64, PoseTask) and task64.rot_weight > 0):
             result = _exact_answers(robot, task64, seeds64, config, t_start)
@@ -471,7 +471,7 @@ def _exact_answers(robot, task64: PoseTask, seeds64: np.ndarray, cfg: SolveConfi
     seed, and :func:`_finish` would pick slot 0 and judge it as here; a one-target solve costs a
     third of the engine's path (its bookkeeping is most of a call where nothing iterates)."""
     all_q = wrap_continuous(robot, torch.from_numpy(seeds64))
-    q0 = all_q[:, 0].numpy()
+    q0 = all_q.numpy()[:, 0]
     if not first_seeds_converged(robot, task64, q0, cfg):
         return None
     t_iter = time.perf_counter()
@@ -485,7 +485,7 @@ def _exact_answers(robot, task64: PoseTask, seeds64: np.ndarray, cfg: SolveConfi
     converged[:, 0] = True
     timings = {"iterate": t_iter - t_start, **spent}
     return _result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits,
-                   torch.from_numpy(zeros).to(robot.device), zeros, all_q, torch.from_numpy(converged).to(robot.device),
+                   from_host(zeros, robot.device), zeros, all_q, from_host(converged, robot.device),
                    None, timings, t_start, v.jacobian)
 
 
@@ -688,14 +688,15 @@ def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success
     ``near_singular``), on the robot's device; ``timings`` gets its ``"total"``."""
     dev = robot.device
     timings["total"] = time.perf_counter() - t_start
+    q = q if q.device == dev else q.to(dev)  # (a no-op .to() costs a one-target solve 0.7 us, twice)
     return IKResult(
-        q=q.to(dev),
-        success=_on(dev, success),
-        pos_err=_on(dev, pos_err),
-        rot_err=_on(dev, rot_err),
-        within_limits=_on(dev, within),
+        q=q,
+        success=from_host(success, dev),
+        pos_err=from_host(pos_err, dev),
+        rot_err=from_host(rot_err, dev),
+        within_limits=from_host(within, dev),
         iterations=iterations,
-        seed_index=_on(dev, seed_index),
+        seed_index=from_host(seed_index, dev),
         all_q=all_q.to(dev, robot.dtype),  # (the per-target LM's are float64; the exact answers' on the host)
         all_converged=all_converged,
         all_success=all_success,
@@ -703,18 +704,11 @@ def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success
         rot_tol=task64.rot_tol(cfg.rot_tol),
         config=cfg,
         timings=timings,
-        near_singular=None if not robot.serial else near_singular(robot, q.to(dev), J=J),
+        near_singular=None if not robot.serial else near_singular(robot, q, J=J),
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,
-        collision_free=None if free is None else _on(dev, free),
-        min_distance=None if dist is None else _on(dev, dist),
+        collision_free=None if free is None else from_host(free, dev),
+        min_distance=None if dist is None else from_host(dist, dev),
         collision=None if collision is None else collision.describe(),
     )
-
-
-def _on(dev: torch.device, x: np.ndarray) -> torch.Tensor:
-    """A host array as a tensor on ``dev`` (sharing its memory on the CPU: ``torch.as_tensor`` costs
-    twice as much there, and a one-target solve makes a dozen)."""
-    t = torch.from_numpy(np.asarray(x))
-    return t if dev.type == "cpu" else t.to(dev)

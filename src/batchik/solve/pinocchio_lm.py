@@ -302,7 +302,8 @@ def _polish_done(cost, polished, accepted, polish_iters: int):
     """Whether a converged problem's polish is over at its ``polished``-th evaluation since it
     converged: polished to |e| <= 1e-13, its ``polish_iters`` spent, or its last step rejected
     (floats or numpy arrays alike: the one-by-one loop's and the array path's one rule)."""
-    return (cost <= _POLISHED_COST) | (polished >= polish_iters) | ((polished > 0) & np.logical_not(accepted))
+    rejected = accepted == False  # noqa: E712  (elementwise for arrays; np.logical_not costs a one-target solve 1 us)
+    return (cost <= _POLISHED_COST) | (polished >= polish_iters) | ((polished > 0) & rejected)
 
 
 def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: np.ndarray, budget: int,

@@ -11,7 +11,7 @@ import torch
 
 from ..checks import check_q
 from ..errors import InputError
-from ..robots import Robot, round_inside
+from ..robots import Robot, from_host, round_inside
 from .analytic import closed_form_branches
 
 __all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "tree_library_seeds", "make_seeds", "align_base"]
@@ -277,7 +277,8 @@ def make_seeds(
         branches = round_inside(robot, q64, dtype).numpy()  # float32: a value rounded past a limit goes back inside
         if near is not None:
             near = near.astype(branches.dtype)
-        if valid[:, :k_cf].all():  # (the common case for a UR: no branch to move or replace)
+        first = valid[:, :k_cf]
+        if np.count_nonzero(first) == first.size:  # all valid, the common case for a UR: nothing to move or replace
             branches = branches[:, :k_cf]
         else:
             order = np.argsort(~valid, axis=1, kind="stable")[:, :k_cf]  # valid ones first
@@ -302,7 +303,7 @@ def make_seeds(
                 drawn = random_seeds(robot, none.size * (k_cf - n_lib), "uniform", generator)
                 near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.size, k_cf - n_lib, dof).cpu().numpy()
             branches = np.where(missing[..., None], near[:, n_near:n_near + k_cf], branches)
-        parts += [torch.from_numpy(np.ascontiguousarray(a)).to(poses.device)
+        parts += [from_host(np.ascontiguousarray(a), poses.device)
                   for a in ([branches] if n_near == 0 else [branches, near[:, :n_near]])]
         n_drawn -= k_cf + n_near
         method = "uniform"
@@ -319,7 +320,7 @@ def make_seeds(
     if n_drawn > 0 or not parts:
         parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
     if len(parts) == 1 and user is None:  # (the closed form's branches alone: a fresh tensor already)
-        seeds = parts[0].to(dtype or robot.dtype)
+        seeds = parts[0] if parts[0].dtype == (dtype or robot.dtype) else parts[0].to(dtype or robot.dtype)
     else:
         seeds = torch.cat([p.to(dtype or robot.dtype) for p in parts], dim=1)  # (a copy, never the user's tensor)
     if robot.base_coordinates:  # user seeds (without their own base) and uniform draws placed on the targets

@@ -26,12 +26,9 @@ threads of one process share (and overwrite) it.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import time
-from collections.abc import Iterator
-
 import torch
 
 __all__ = ["SMALL_PROBLEMS", "usable_cores", "other_load", "auto_threads", "solve_threads", "torch_threads"]
@@ -152,16 +149,22 @@ def solve_threads(threads: int | None, problems: int, device: torch.device) -> i
     return auto_threads(problems)
 
 
-@contextlib.contextmanager
-def torch_threads(n: int | None) -> Iterator[None]:
-    """``torch.set_num_threads(n)`` inside the block, the previous setting restored after (also when
-    the block raises); None leaves the setting alone."""
-    before = torch.get_num_threads()
-    if n is None or n == before:
-        yield
-        return
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+class torch_threads:  # noqa: N801  (a context manager, named as the function it replaced)
+    """``torch.set_num_threads(n)`` inside the ``with`` block, the previous setting restored after
+    (also when the block raises); None leaves the setting alone. (A class, not a
+    ``contextlib.contextmanager``: its generator costs a one-target solve ~1.5 us.)"""
+
+    __slots__ = ("n", "before")
+
+    def __init__(self, n: int | None) -> None:
+        self.n, self.before = n, None
+
+    def __enter__(self) -> None:
+        before = torch.get_num_threads()
+        if self.n is not None and self.n != before:
+            self.before = before
+            torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc) -> None:
+        if self.before is not None:
+            torch.set_num_threads(self.before)

@@ -32,6 +32,7 @@ when they are opposite (a residual like ``e_a x u``, of norm ``sin angle``, woul
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields, replace
 from typing import ClassVar, NamedTuple
@@ -137,14 +138,8 @@ class FrameTask:
 
     def _weights64(self, m: int, n_pos: int = 3) -> np.ndarray:
         """``(m,)`` the residual's weights, ``[pos_weight] * n_pos + [rot_weight] * (m - n_pos)``
-        (built once per task and shape; read-only)."""
-        cache = self.__dict__.setdefault("_numpy_cache", {})
-        key = ("weights", m, n_pos)
-        if key not in cache:
-            w = np.array([self.pos_weight] * n_pos + [self.rot_weight] * (m - n_pos))
-            w.flags.writeable = False
-            cache[key] = w
-        return cache[key]
+        (read-only, built once per weights and shape)."""
+        return _weights(self.pos_weight, self.rot_weight, m, n_pos)
 
     @property
     def judges_rotation(self) -> bool:
@@ -217,6 +212,15 @@ class FrameTask:
         if Je is None:
             return e * w, None
         return e * w, Je * (w[:, None] if isinstance(w, torch.Tensor) else w)
+
+
+@functools.lru_cache(maxsize=64)
+def _weights(pos_weight: float, rot_weight: float, m: int, n_pos: int) -> np.ndarray:
+    """:meth:`FrameTask._weights64`, built once per weights and shape (a pure function of them:
+    every solve's task is new, and a one-target solve reads them twice)."""
+    w = np.array([pos_weight] * n_pos + [rot_weight] * (m - n_pos), dtype=np.float64)
+    w.flags.writeable = False
+    return w
 
 
 def _side_by_side(J: torch.Tensor) -> torch.Tensor:
@@ -360,9 +364,16 @@ class PoseRow64:
     def errors(self, M: pin.SE3, e: np.ndarray) -> tuple[float, float]:
         """``pos_err = |p - p_t|`` [m] and ``rot_err`` the angle of ``R_t^T R`` [rad] (``|log3|``,
         from the residual ``e`` of ``M``), as :meth:`PoseTask.judge` measures them."""
-        dp = M.translation - self.p
-        w = e[3:] / self.rot_weight
-        return math.sqrt(dp @ dp), math.sqrt(w @ w)
+        return _row_errors(M.translation, self.p, e, self.rot_weight)
+
+
+@njit(cache=True, nogil=True)
+def _row_errors(t, p, e, rot_weight):
+    """:meth:`PoseRow64.errors` from the placement's translation ``t (3,)``, compiled (the per-target
+    LM asks it at every evaluation; numpy's five operations cost four times as much)."""
+    d0, d1, d2 = t[0] - p[0], t[1] - p[1], t[2] - p[2]
+    w0, w1, w2 = e[3] / rot_weight, e[4] / rot_weight, e[5] / rot_weight
+    return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -613,7 +624,7 @@ def frame_task(
             (position only; a free axis or rotation bounds then make no sense and are refused).
     """
     B = poses.shape[0]
-    R, p = poses[:, :3, :3], poses[:, :3, 3]
+    R, p = _rotations_positions(poses)
     weights = {"pos_weight": float(pos_weight), "rot_weight": float(rot_weight)}
     if free_axis is not None:
         if free_axis not in AXES:
@@ -635,6 +646,17 @@ def frame_task(
     if rot_weight == 0:
         return PositionTask(R, p, pos_weight=float(pos_weight))
     return PoseTask(R, p, **weights)
+
+
+def _rotations_positions(poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``R (B, 3, 3)`` and ``p (B, 3)`` of ``poses (B, 4, 4)``: views, carrying their graph; for a
+    CPU tensor without one, contiguous copies made in numpy (a fifth of torch's two slicings for a
+    few targets, and the task's float64 mirrors, :meth:`FrameTask._numpy`, need no copy then)."""
+    if poses.device.type != "cpu" or poses.requires_grad:
+        return poses[:, :3, :3], poses[:, :3, 3]
+    a = poses.numpy()
+    return torch.from_numpy(np.ascontiguousarray(a[:, :3, :3])), torch.from_numpy(np.ascontiguousarray(a[:, :3, 3]))
+
 
 
 def evaluate_frame_task(robot, task: FrameTask, q: torch.Tensor, jacobian: bool = True) -> Evaluation:
