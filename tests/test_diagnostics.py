@@ -141,3 +141,25 @@ def test_host_singular_values_are_numpys_svd(shape):
     J[:10, :, -1] = J[:10, :, 0]  # two equal columns: rank one less
     J[10:20, :, -1] = J[10:20, :, 0] + 1e-4 * J[10:20, :, 1]  # nearly so
     np.testing.assert_allclose(_singular_values64(J), np.linalg.svd(J, compute_uv=False), rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("shape", [(6, 7), (6, 6), (6, 5), (3, 7)])
+def test_host_near_singular_flag_is_numpys_smallest_singular_value_below(shape):
+    """The one-frame flag without eigenvalues (a Cholesky factor of ``G - t^2 I`` exists exactly when
+    ``s_min > t``) agrees with numpy's SVD on random, rank-deficient and scaled matrices, at several
+    thresholds, except within 1e-9 of the threshold itself."""
+    from batchik.diagnostics import _smallest_below
+
+    rng = np.random.default_rng(4)
+    J = rng.normal(size=(600, *shape)) * rng.uniform(1e-3, 1.0, size=(600, 1, 1))
+    J[:100, :, -1] = J[:100, :, 0]  # rank one less
+    J[100:200, :, -1] = J[100:200, :, 0] + 1e-3 * J[100:200, :, 1]  # nearly so
+    s_min = np.linalg.svd(J, compute_uv=False)[:, -1]
+    flagged = 0
+    for threshold in (1e-3, 1e-2, 0.1, 0.5):
+        clear = np.abs(s_min - threshold) > 1e-9
+        got = _smallest_below(J, threshold)
+        assert got.dtype == np.bool_ and got.shape == (600,)
+        assert np.array_equal(got[clear], (s_min < threshold)[clear])
+        flagged += int(got.sum())
+    assert 0 < flagged < 4 * 600  # both verdicts occur

@@ -156,6 +156,8 @@ def check_generator(name: str, generator: object, device: torch.device) -> torch
     (:func:`check_seed`) or ``None`` (torch's global generator)."""
     if generator is None:
         return None
+    if type(generator) is int and SEED_MIN <= generator <= SEED_MAX:  # (the common case, without the ABC checks)
+        return torch.Generator(device=device).manual_seed(generator)
     if isinstance(generator, torch.Generator):
         if generator.device.type != device.type:
             raise InputTypeError(

@@ -204,6 +204,48 @@ def _singular_values64(J):
     return out
 
 
+@njit(cache=True, nogil=True)
+def _smallest_below(J, threshold):
+    """``(N,)`` bool: the smallest singular value of each ``J (N, m, n)`` float64 is below
+    ``threshold``: ``s_min^2``, the smallest eigenvalue of the smaller Gram matrix ``G``, is below
+    ``threshold^2`` exactly when ``G - threshold^2 I`` has no Cholesky factor (a pivot turns
+    negative). No eigenvalue is computed: a 6 x 6 factorisation in compiled code costs a twentieth
+    of LAPACK's ``syevd`` (:func:`_singular_values64`) for the one flag a solve reports."""
+    m, n = J.shape[1], J.shape[2]
+    k = min(m, n)
+    out = np.empty(J.shape[0], dtype=np.bool_)
+    A = np.empty((k, k))
+    t2 = threshold * threshold
+    for b in range(J.shape[0]):
+        for i in range(k):  # G - t^2 I, written out (BLAS's call costs more than a 6 x 6 product)
+            for j in range(i + 1):
+                v = 0.0
+                if m <= n:
+                    for c in range(n):
+                        v += J[b, i, c] * J[b, j, c]
+                else:
+                    for c in range(m):
+                        v += J[b, c, i] * J[b, c, j]
+                A[i, j] = v - t2 if i == j else v
+        below = False
+        for j in range(k):  # in-place Cholesky, lower triangle
+            pivot = A[j, j]
+            for c in range(j):
+                pivot -= A[j, c] * A[j, c]
+            if pivot < 0.0:
+                below = True
+                break
+            d = math.sqrt(pivot)
+            for i in range(j + 1, k):
+                v = A[i, j]
+                for c in range(j):
+                    v -= A[i, c] * A[j, c]
+                A[i, j] = v / d
+            A[j, j] = d
+        out[b] = below
+    return out
+
+
 def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULAR_THRESHOLD,
                   J: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
     """``(..., [F])`` bool: the smallest singular value of the geometric Jacobian at ``q (..., dof)`` is
@@ -217,10 +259,10 @@ def near_singular(robot: Robot, q: torch.Tensor, threshold: float = NEAR_SINGULA
     frame_dof = _frame_dof(robot)
     if isinstance(J, np.ndarray) or (J is not None and J.device.type == "cpu" and not J.requires_grad):
         J = np.asarray(J, dtype=np.float64)
-        s = _singular_values64(np.ascontiguousarray(J.reshape(-1, *J.shape[-2:]))).reshape(*J.shape[:-2], min(J.shape[-2:]))
+        rows = np.ascontiguousarray(J.reshape(-1, *J.shape[-2:]))
         if not frame_dof:  # (one frame: its smallest, on the host)
-            return from_host(s[..., -1] < threshold, q.device)
-        s = torch.from_numpy(s)
+            return from_host(_smallest_below(rows, float(threshold)).reshape(J.shape[:-2]), q.device)
+        s = torch.from_numpy(_singular_values64(rows).reshape(*J.shape[:-2], min(J.shape[-2:])))
     else:
         s = singular_values(jacobian(robot, check_q(robot, q)) if J is None else J)
     return (_own_smallest(s, frame_dof, 6) < threshold).to(q.device)

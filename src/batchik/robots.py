@@ -89,7 +89,7 @@ class ChainConstants:
         """``prismatic`` as Python bools (read without a device round trip)."""
         return self._flags
 
-    @property
+    @functools.cached_property
     def serial(self) -> bool:
         """True for one end frame at the end of a serial chain (the layout ``F[0] ... F[n]``)."""
         n = len(self._flags)
@@ -209,10 +209,10 @@ class Robot:
         """``F``, the number of end frames."""
         return len(self.frames)
 
-    @property
+    @functools.cached_property
     def serial(self) -> bool:
         """One end frame at the end of a serial chain, on a fixed base, without an F dimension:
-        the single-frame layout every part of batchik handles."""
+        the single-frame layout every part of batchik handles (read many times a solve: kept)."""
         return self.constants.serial and not self.frame_dim and not self.floating
 
     @functools.cached_property

@@ -480,13 +480,12 @@ def _exact_answers(robot, task64: PoseTask, seeds64: np.ndarray, cfg: SolveConfi
     if not v.success.all():
         return None
     B, S = seeds64.shape[:2]
-    zeros = np.zeros(B, dtype=np.int64)
     converged = np.zeros((B, S), dtype=bool)
     converged[:, 0] = True
     timings = {"iterate": t_iter - t_start, **spent}
     return _result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits,
-                   from_host(zeros, robot.device), zeros, all_q, from_host(converged, robot.device),
-                   None, timings, t_start, v.jacobian)
+                   from_host(np.zeros(B, dtype=np.int64), robot.device), np.zeros(B, dtype=np.int64), all_q,
+                   from_host(converged, robot.device), None, timings, t_start, v.jacobian)
 
 
 def _per_target_engine(robot, config: SolveConfig, n_targets: int, collision) -> bool:

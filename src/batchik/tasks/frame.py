@@ -336,11 +336,11 @@ class PoseTask(FrameTask):
         return e * w, (Jlog @ J_local) * w[:, None], dp
 
 
-@dataclass(frozen=True, eq=False)
-class PoseRow64:
+class PoseRow64(NamedTuple):
     """One target of a :class:`PoseTask` on Pinocchio's objects, for a loop over one configuration
     at a time (``batchik.solve.pinocchio_lm``): :meth:`PoseTask.residual64` for one row, without the
-    arrays around it. The tests hold the two equal.
+    arrays around it. The tests hold the two equal. (A named tuple: a one-target solve builds one,
+    and a frozen dataclass's construction costs three times as much.)
 
     Attributes:
         target_inv: ``oMdes^-1``, the inverse of the target pose in the base frame.
