@@ -150,3 +150,26 @@ def test_as_poses_rejects_wrong_type():
         lie.as_poses("not a pose")
     with pytest.raises(InputTypeError, match="targets"):
         lie.as_poses(torch.zeros(2, 7, dtype=torch.complex64))
+
+
+@pytest.mark.parametrize("dtype", [None, torch.float32, torch.float64])
+@pytest.mark.parametrize("array_dtype", [np.float32, np.float64])
+def test_as_poses_of_an_array_is_as_poses_of_its_tensor(dtype, array_dtype):
+    """The host path for arrays (verdict in place, one copy) returns what the tensor path returns: the
+    same values and dtype, a copy (never the caller's memory), exact poses as they are and rounded
+    ones projected; a refused array is refused alike."""
+    rng = np.random.default_rng(7)
+    exact = np.stack([pin.SE3.Random().homogeneous for _ in range(5)])
+    rounded = exact.copy()
+    rounded[:, :3, :3] += 1e-9 * rng.normal(size=(5, 3, 3))  # within the tolerance, not orthonormal
+    for batch in (exact, rounded, exact[0]):
+        a = batch.astype(array_dtype)
+        got, want = lie.as_poses(a, dtype=dtype), lie.as_poses(torch.from_numpy(a.copy()), dtype=dtype)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        torch.testing.assert_close(got, want, atol=0, rtol=0)
+        got[..., 0, 3] += 1.0
+        assert np.array_equal(a, batch.astype(array_dtype))  # the caller's array untouched
+    bad = exact.copy()
+    bad[2, :3, :3] *= 1.01
+    with pytest.raises(InputError, match=r"index \[2\]"):
+        lie.as_poses(bad)

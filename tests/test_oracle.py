@@ -96,3 +96,22 @@ def test_refine_position_only_reaches_the_position_whatever_the_orientation():
     q0 = np.clip(q + 1e-2, o.lower, o.upper)
     assert o.judge(o.refine(q0, T, rot_weight=0.0), T, 1e-9, None).success.all()
     assert not o.judge(o.refine(q0, T, rot_weight=1.0), T, 1e-9, None).success.all()
+
+
+def test_judge_fails_non_finite_configurations_and_errors():
+    """A NaN joint is outside the limits and fails; a target that leaves NaN errors fails; position
+    only ignores the rotation error."""
+    r, o = robot("ur5"), oracle("ur5")
+    q = r.sample(3, generator=6).numpy()
+    T = o.fk(q)
+    bad_q = q.copy()
+    bad_q[1, 2] = np.nan
+    j = o.judge(bad_q, T, 1e-5, 1e-4)
+    assert j.within_limits.tolist() == [True, False, True] and j.success.tolist() == [True, False, True]
+    far = T.copy()
+    far[2, :3, 3] = np.nan
+    j = o.judge(q, far, 1e-5, None)
+    assert j.success.tolist() == [True, True, False] and j.within_limits.all()
+    rot = T.copy()
+    rot[0, :3, :3] = rot[0, :3, :3] @ pin.exp3(np.array([0.5, 0, 0]))
+    assert o.judge(q, rot, 1e-5, None).success.all() and not o.judge(q, rot, 1e-5, 1e-4).success[0]

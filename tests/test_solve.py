@@ -400,3 +400,28 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
         batchik.solve(r, target, generator=0, differentiable=True).q.sum().backward()
         grads.append(target.grad)
     assert answered[-1] and torch.equal(grads[0], grads[1])
+
+
+def test_round_inside_is_float32_rounding_with_each_value_past_a_limit_moved_back_one_ulp():
+    """round_inside's compiled rounding (robots._float32_inside) against its definition in numpy:
+    values on, just inside and just outside the limits, random ones, NaN, any batch shape."""
+    from batchik.robots import round_inside
+
+    r = robot("ur5", torch.float32)
+    lo, hi = np.array(r.lower64), np.array(r.upper64)
+    rng = np.random.default_rng(5)
+    q = rng.uniform(lo, hi, size=(40, 6))
+    q[:5], q[5:10] = hi, lo
+    q[10:15] = hi - 1e-9
+    q[15:20] = lo + 1e-9
+    q[20, 3] = np.nan
+    want = q.astype(np.float32)
+    back = want.astype(np.float64)
+    above, below = back > hi, back < lo
+    want[above] = np.nextafter(want[above], np.float32(-np.inf))
+    want[below] = np.nextafter(want[below], np.float32(np.inf))
+    assert above.any() or below.any()  # some values do round past a limit
+    got = round_inside(r, q)
+    assert got.dtype == torch.float32 and np.array_equal(got.numpy(), want, equal_nan=True)
+    assert np.array_equal(round_inside(r, q.reshape(4, 10, 6)).numpy(), want.reshape(4, 10, 6), equal_nan=True)
+    assert np.array_equal(round_inside(r, q[0]).numpy(), want[0])

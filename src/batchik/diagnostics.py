@@ -209,8 +209,8 @@ def _smallest_below(J, threshold):
     """``(N,)`` bool: the smallest singular value of each ``J (N, m, n)`` float64 is below
     ``threshold``: ``s_min^2``, the smallest eigenvalue of the smaller Gram matrix ``G``, is below
     ``threshold^2`` exactly when ``G - threshold^2 I`` has no Cholesky factor (a pivot turns
-    negative). No eigenvalue is computed: a 6 x 6 factorisation in compiled code costs a twentieth
-    of LAPACK's ``syevd`` (:func:`_singular_values64`) for the one flag a solve reports."""
+    negative). No eigenvalue is computed: the Gram matrix and its factor written out cost a 6 x 6
+    Jacobian's flag a third of :func:`_singular_values64`'s LAPACK call (0.7 against 2.5 us)."""
     m, n = J.shape[1], J.shape[2]
     k = min(m, n)
     out = np.empty(J.shape[0], dtype=np.bool_)

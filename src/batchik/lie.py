@@ -327,12 +327,12 @@ def as_poses(
     host = isinstance(targets, np.ndarray) and targets.dtype in (np.float32, np.float64)
     if host and targets.shape[-2:] == (4, 4) and (device is None or torch.device(device).type == "cpu") and (
             dtype in (None, torch.float32, torch.float64)):
-        # A host array of matrices, the common input: judged in place, one copy made (torch's
-        # conversions around the same verdict cost a one-target solve 3 us).
-        a = np.ascontiguousarray(targets.reshape(-1, 4, 4))
-        bad, exact = _rigid_verdict_kernel(a, tol, _ORTHONORMAL)
-        if not bad and exact and a.size:
-            out = np.array(targets, dtype=targets.dtype if dtype is None else _NUMPY_FLOATS[dtype])
+        # A host array of matrices, the common input: converted (one copy, the one returned) and
+        # judged on the host, as the tensor path below would (its conversions cost a one-target
+        # solve 3 us); anything but exact poses goes on to that path.
+        out = np.array(targets, dtype=targets.dtype if dtype is None else _NUMPY_FLOATS[dtype])
+        bad, exact = _rigid_verdict_kernel(out.reshape(-1, 4, 4), tol, _ORTHONORMAL)
+        if not bad and exact and out.size:
             return torch.from_numpy(out)
     if isinstance(targets, torch.Tensor):
         t = targets
