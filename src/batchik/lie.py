@@ -327,13 +327,11 @@ def as_poses(
     host = isinstance(targets, np.ndarray) and targets.dtype in (np.float32, np.float64)
     if host and targets.shape[-2:] == (4, 4) and (device is None or torch.device(device).type == "cpu") and (
             dtype in (None, torch.float32, torch.float64)):
-        # A host array of matrices, the common input: converted (one copy, the one returned) and
-        # judged on the host, as the tensor path below would (its conversions cost a one-target
-        # solve 3 us); anything but exact poses goes on to that path.
+        # A host array of matrices, the common input: converted in numpy (one copy, its own) and
+        # judged there (the tensor path's conversions cost a one-target solve 3 us).
         out = np.array(targets, dtype=targets.dtype if dtype is None else _NUMPY_FLOATS[dtype])
-        bad, exact = _rigid_verdict_kernel(out.reshape(-1, 4, 4), tol, _ORTHONORMAL)
-        if not bad and exact and out.size:
-            return torch.from_numpy(out)
+        verdict = _rigid_verdict_kernel(out.reshape(-1, 4, 4), tol, _ORTHONORMAL)
+        return _checked_matrices(name, torch.from_numpy(out), tol, *verdict, own=True)
     if isinstance(targets, torch.Tensor):
         t = targets
     else:
@@ -370,14 +368,20 @@ def as_poses(
                 "a unit quaternion is wanted"
             )
         return pose7_to_matrix(t)
-    bad, exact = _rigid_verdict(t, tol)
+    return _checked_matrices(name, t, tol, *_rigid_verdict(t, tol), own=False)
+
+
+def _checked_matrices(name: str, t: torch.Tensor, tol: float, bad: bool, exact: bool, own: bool) -> torch.Tensor:
+    """:func:`as_poses`' end for matrices ``t (..., 4, 4)`` (its dtype and device) and their verdict
+    (:func:`_rigid_verdict`): refused, returned as they are, or projected. ``own``: ``t`` is a copy
+    made for this call, returned as it is (else an exact ``t`` is cloned)."""
     if bad:
         _refuse_poses(name, t, tol)
     # Project onto SO(3), so that rounding in the input does not become part of every error; a
     # block orthonormal to float64 rounding already (FK's output) would only change by rounding.
     # (Not for a tensor that carries gradients: they go through the projection.)
     if not t.requires_grad and t.numel() and exact:
-        return t.clone()  # (never the caller's own memory)
+        return t if own else t.clone()  # (never the caller's own memory)
     R = t[..., :3, :3]
     return _homogeneous(quat_to_matrix(matrix_to_quat(R)), t[..., :3, 3])
 

@@ -140,8 +140,7 @@ class Oracle:
         for i in self._off_chain:  # writing it would move the base, which is held constant
             if self.model.getJointId(joint_names[i]) in above_base:
                 raise RobotError(f"robot: the mimic leader {joint_names[i]!r} is above the base {robot.base!r}")
-        self.lower = np.array(robot.lower64)
-        self.upper = np.array(robot.upper64)
+        self.lower, self.upper = robot.limits64  # (the robot's read-only host copies)
         self._Rbase_t = self.oMbase.rotation.T.copy()
         self._base_is_world = bool(np.array_equal(self._Rbase_t, np.eye(3)))
         self._base_at_origin = self.oMbase.isIdentity()  # placements need no change of frame
@@ -391,7 +390,7 @@ class Oracle:
         task = self.task(targets, rot_weight=rot_weight, pos_weight=pos_weight)
         if len(q) != task.rows:
             raise InputError(f"q: {len(q)} configurations for {task.rows} targets", argument="q")
-        lo, hi = torch.as_tensor(self.lower), torch.as_tensor(self.upper)
+        lo, hi = torch.tensor(self.lower), torch.tensor(self.upper)  # (copies: the limits are read-only)
         n, dof = q.shape
 
         def evaluate(rows: np.ndarray, qx: np.ndarray, jac: bool):
