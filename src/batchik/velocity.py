@@ -20,7 +20,10 @@ Limits (:func:`step`, :func:`track`): a joint on a position limit that ``v`` wou
 is held and ``v`` solved again without it (the other joints take over); a joint velocity over
 ``robot.velocity_limits`` scales the WHOLE ``v`` down (the direction of motion, and so the
 end-frame path, is kept); then ``q + v dt`` is clamped into the position limits joint by joint (a
-joint that reaches its limit stops there, and is held from the next step on).
+joint that reaches its limit stops there, and is held from the next step on). The limits are the
+URDF's exact (float64) ones as the robot's dtype holds them from the inside: in float32 a limit
+whose rounding falls outside the URDF's is moved one ulp in, so that every returned ``q`` lies
+within the limits Pinocchio judges.
 
 Several end frames (``load_robot(ee=[...])``): the frames' pose errors are stacked, ``e (F, 6)``
 (each frame's ``log6(oMdes_f^-1 oMf_f)``), over the stacked Jacobian ``Je (6 F, n)`` of one pass
@@ -37,6 +40,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .checks import check_bool, check_int, check_number, check_poses
@@ -52,10 +56,35 @@ def _positive(name: str, v: float, allow_zero: bool = False) -> float:
     return check_number(name, v, low=0, strict=not allow_zero)
 
 
-def _targets(robot: Robot, target: object, batch: torch.Size) -> torch.Tensor:
-    """Targets ``(N, 4, 4)`` (``(N, F, 4, 4)`` for a robot of several frames) in the robot's dtype
-    for the flattened batch ``batch`` of ``q``."""
-    T = check_poses("target", target, dims=None, device=robot.device, dtype=robot.dtype)
+def _finite_q(robot: Robot, q: torch.Tensor, name: str) -> torch.Tensor:
+    """``q`` if every entry is finite; else :class:`InputError` naming ``name``, the first bad entry
+    and its joint (a NaN would otherwise reach the SVD as a torch LinAlgError)."""
+    bad = ~torch.isfinite(q.detach())
+    if bool(bad.any()):
+        where = tuple(int(i) for i in torch.nonzero(bad)[0])
+        raise InputError(f"{name}: expected finite joint values [rad, m], got {float(q.detach()[where])} at index "
+                         f"{list(where)} ({robot.joint_names[where[-1]]})", argument=name)
+    return q
+
+
+def _inside_limits(robot: Robot) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(lower, upper)`` ``(n,)`` in the robot's dtype and on its device: the exact (float64) URDF
+    limits, each rounded towards the inside of its interval (``robot.lower`` / ``upper`` are
+    rounded to nearest, possibly one ulp outside). Clamping into these keeps ``q`` inside the
+    limits Pinocchio judges, as :func:`batchik.robots.round_inside` does for ``solve``."""
+    if robot.dtype == torch.float64:
+        return robot.lower, robot.upper
+    lo64, hi64 = (torch.from_numpy(np.array(a)) for a in robot.limits64)
+    lo, hi = lo64.to(robot.dtype), hi64.to(robot.dtype)
+    lo = torch.where(lo.double() < lo64, torch.nextafter(lo, torch.full_like(lo, torch.inf)), lo)
+    hi = torch.where(hi.double() > hi64, torch.nextafter(hi, torch.full_like(hi, -torch.inf)), hi)
+    return lo.to(robot.device), hi.to(robot.device)
+
+
+def _targets(robot: Robot, target: object, batch: torch.Size, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """Targets ``(N, 4, 4)`` (``(N, F, 4, 4)`` for a robot of several frames) in ``dtype`` (default
+    the robot's) for the flattened batch ``batch`` of ``q``."""
+    T = check_poses("target", target, dims=None, device=robot.device, dtype=dtype or robot.dtype)
     frames = (robot.n_frames,) if robot.frame_dim else ()
     if frames and (T.ndim < 3 or T.shape[-3] != robot.n_frames):
         raise InputError(
@@ -88,6 +117,15 @@ def _variables(robot: Robot, q: torch.Tensor, base_pose: object, batch: torch.Si
     return x.reshape(-1, solver.dof)
 
 
+def _task64(robot: Robot, T64: torch.Tensor):
+    """The float64 task Pinocchio judges ``track``'s answers on, of the targets as given (not rounded
+    to the robot's dtype) ``T64 (N, 4, 4)`` / ``(N, F, 4, 4)``: the oracle of a robot that is not
+    serial (several frames, or a floating base) judges a stack of frames, as ``solve`` does."""
+    if robot.serial:
+        return _task(robot, T64)
+    return frames_task(T64 if robot.frame_dim else T64[:, None], robot.frames, pos_tol=1.0, rot_tol=1.0)
+
+
 def _posture_variables(robot: Robot, x: torch.Tensor, posture: torch.Tensor | None) -> torch.Tensor | None:
     """The posture ``(N, dof)`` as the solver's variables ``(N, n)``: a floating base's coordinates
     are ``x``'s own (no pull on the base)."""
@@ -97,7 +135,7 @@ def _posture_variables(robot: Robot, x: torch.Tensor, posture: torch.Tensor | No
 
 
 def _posture(robot: Robot, posture: object, batch: torch.Size) -> torch.Tensor:
-    posture = check_q(robot, posture, "posture")
+    posture = _finite_q(robot, check_q(robot, posture, "posture"), "posture")
     try:
         return posture.expand(*batch, robot.dof).reshape(-1, robot.dof)
     except RuntimeError as exc:
@@ -145,7 +183,7 @@ def velocity(
 
     The module docstring gives the maths. No limits are applied here (see :func:`step`).
     """
-    q = check_q(robot, q)
+    q = _finite_q(robot, check_q(robot, q), "q")
     batch = q.shape[:-1]
     T = _targets(robot, target, batch)
     P = None if posture is None else _posture(robot, posture, batch)
@@ -156,16 +194,16 @@ def velocity(
     return v.reshape(*batch, solver.dof), e.reshape(*batch, *_error_shape(robot))
 
 
-def _control(robot, q, task, gain, damping, posture, posture_gain, rcond=None, hold_limits=False):
+def _control(robot, q, task, gain, damping, posture, posture_gain, rcond=None, hold_limits=False, limits=None):
     """``v (N, n)``, ``e (N, m)``, ``pos_err (N,)``, ``rot_err (N,)`` for the flat variables
     ``q (N, n)`` of ``robot`` (a ``solver_robot``: a floating base's coordinates first), the frame
     task ``task`` of ``N`` rows (``batchik.tasks``: a frame task, or a ``FramesTask`` for several
     frames, ``e`` its stacked residual), ``posture (N, n)`` or None (the maths of the module
     docstring; ``pos_err``, ``rot_err``: the worst frame's).
 
-    ``hold_limits``: a joint on a limit that ``v`` would push outwards is held (its column of
-    ``Je`` and its posture pull dropped) and ``v`` solved again, so the other joints take over its
-    share of the motion (as the batched LM does)."""
+    ``hold_limits``: a joint on a limit (``limits``, default :func:`_inside_limits`) that ``v`` would
+    push outwards is held (its column of ``Je`` and its posture pull dropped) and ``v`` solved again,
+    so the other joints take over its share of the motion (as the batched LM does)."""
     gain = _positive("gain", gain, allow_zero=True)
     damping = _positive("damping", damping, allow_zero=True)
     posture_gain = _positive("posture_gain", posture_gain, allow_zero=True)
@@ -176,7 +214,8 @@ def _control(robot, q, task, gain, damping, posture, posture_gain, rcond=None, h
             z = -posture_gain * joint_difference(robot, q, posture)
         v = _damped_velocity(Je, e, z, gain, damping, rcond)
         if hold_limits:
-            blocked = held_joints(q, robot.lower, robot.upper, v)
+            lower, upper = _inside_limits(robot) if limits is None else limits
+            blocked = held_joints(q, lower, upper, v)
             rows = torch.nonzero(blocked.any(-1))[:, 0]
             if rows.numel():
                 free = (~blocked[rows]).to(Je.dtype)
@@ -223,33 +262,39 @@ def step(
     as a whole to the robot's joint velocity limits (``velocity_limits=False`` skips this),
     integrated over ``dt`` [s] and clamped into the joint position limits.
 
+    ``q_next`` lies inside the URDF's exact (float64) limits, also in float32 (see the module
+    docstring).
+
     For a floating base it returns ``(q_next, base_pose_next)``: the base's coordinates
     integrated as well, ``base_pose_next (..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` (``qw >= 0``) in
     the robot's dtype.
     """
     dt = _positive("dt", dt)
     velocity_limits = check_bool("velocity_limits", velocity_limits)
-    q = check_q(robot, q)
+    q = _finite_q(robot, check_q(robot, q), "q")
     batch = q.shape[:-1]
     T = _targets(robot, target, batch)
     P = None if posture is None else _posture(robot, posture, batch)
     x = _variables(robot, q, base_pose, batch)
     solver = robot.solver_robot
+    limits = _inside_limits(solver)
     v, _, _, _ = _control(solver, x, _task(robot, T), gain, damping, _posture_variables(robot, x, P), posture_gain,
-                          hold_limits=True)
-    x_next = _integrate(solver, x, v, dt, velocity_limits)
+                          hold_limits=True, limits=limits)
+    x_next = _integrate(solver, x, v, dt, velocity_limits, limits)
     q_next = x_next[:, -robot.dof:].reshape(*batch, robot.dof)
     if not robot.floating:
         return q_next
     return q_next, base_pose7(x_next[:, :6]).reshape(*batch, 7)
 
 
-def _integrate(solver: Robot, x: torch.Tensor, v: torch.Tensor, dt: float, velocity_limits: bool) -> torch.Tensor:
+def _integrate(solver: Robot, x: torch.Tensor, v: torch.Tensor, dt: float, velocity_limits: bool,
+               limits: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
     """``x + v dt`` for the variables ``x (N, n)`` of ``solver`` (``v`` scaled to the velocity limits
-    first when asked), clamped into the position limits (a floating base's coordinates have none)."""
+    first when asked), clamped into the position limits ``limits`` (:func:`_inside_limits`; a
+    floating base's coordinates have none)."""
     if velocity_limits:
         v = limit_velocity(solver, v)
-    x = torch.minimum(torch.maximum(x + v * dt, solver.lower), solver.upper)
+    x = torch.minimum(torch.maximum(x + v * dt, limits[0]), limits[1])
     return wrap_base_rotation(x) if solver.base_coordinates else x
 
 
@@ -258,11 +303,15 @@ class TrackResult:
     """The run of :func:`track` for ``B`` robots over at most ``T`` steps.
 
     Attributes:
-        q: ``(B, dof)`` final configurations.
+        q: ``(B, dof)`` final configurations, inside the URDF's exact (float64) limits.
         pos_err: ``(B, T + 1)`` ``|p - p_target|`` [m] before each step and after the last.
         rot_err: ``(B, T + 1)`` rotation angle to the target [rad], likewise.
         error: ``(B, T + 1)`` ``|log6(oMdes^-1 oMf)|``, the norm the control law makes decay.
-        converged: ``(B,)`` bool, ``pos_err <= pos_tol`` and ``rot_err <= rot_tol`` reached.
+        converged: ``(B,)`` bool, Pinocchio's float64 verdict on exactly ``q`` (and the base's
+            coordinates) against the targets as given: every frame within ``pos_tol`` [m] and
+            ``rot_tol`` [rad], and ``q`` inside the exact limits. (Not the robot's-dtype errors
+            above: in float32 those can sit a hair under a tolerance that the float64 error is
+            just over.)
         steps: ``(B,)`` int64 steps taken (a converged robot stops moving; its later entries repeat).
         q_history: ``(B, T + 1, dof)`` configurations, when ``keep_history`` was asked, else None.
         base_pose: ``(B, 7)`` the floating base's final pose ``[x, y, z, qx, qy, qz, qw]`` (robot
@@ -271,9 +320,9 @@ class TrackResult:
             ``keep_history``, else None.
 
     ``T`` is the number of steps run: ``max_steps``, or fewer when every robot converged; batch
-    first, then time (``error[b, k]`` is robot ``b`` before step ``k``). Errors are in the robot's
-    dtype (not the Pinocchio check of :func:`batchik.solve`); for several frames the worst frame's
-    (``error`` the norm of every frame's stacked).
+    first, then time (``error[b, k]`` is robot ``b`` before step ``k``). The error histories are in
+    the robot's dtype (``converged`` is Pinocchio's check, as :func:`batchik.solve`'s ``success``);
+    for several frames the worst frame's (``error`` the norm of every frame's stacked).
     """
 
     q: torch.Tensor
@@ -312,8 +361,16 @@ def track(
     ``max_steps`` (the secondary task has no end point); ``converged`` then tells whether the pose
     tolerances hold at the end. Arguments as in :func:`step` (``base_pose (B, 7)``: a floating
     base's start, default the identity); see :class:`TrackResult`.
+
+    ``converged`` is Pinocchio's float64 verdict on the returned ``q``, and a robot stops only on
+    that verdict, so a robot that stopped is one reported converged: each step the robot's-dtype
+    errors (which the control law computes anyway) nominate the moving robots within the
+    tolerances, and Pinocchio judges those few rows; a nominee it rejects (a float32 error a hair
+    under a tolerance) keeps moving and is nominated again. The robots still moving after the last
+    step (every robot, with a ``posture``) are judged once at the end. So Pinocchio sees each robot
+    about once per run, never every row at every step.
     """
-    q = check_q(robot, q0, "q0").detach()
+    q = _finite_q(robot, check_q(robot, q0, "q0"), "q0").detach()
     if q.ndim != 2:
         raise InputError(f"q0: expected shape (B, {robot.dof}), got {tuple(q.shape)}")
     max_steps = check_int("max_steps", max_steps, low=0)
@@ -324,28 +381,36 @@ def track(
     T = _targets(robot, target, q.shape[:-1])
     P = None if posture is None else _posture(robot, posture, q.shape[:-1])
     solver = robot.solver_robot
+    limits = _inside_limits(solver)
     x = _variables(robot, q, base_pose, q.shape[:-1])
     task = _task(robot, T)
+    task64 = _task64(robot, _targets(robot, target, q.shape[:-1], torch.float64).cpu())
     Px = _posture_variables(robot, x, P)
     steps = torch.zeros(B, dtype=torch.long, device=robot.device)
     pe_h, re_h, e_h, x_h = [], [], [], []
     moving = torch.ones(B, dtype=torch.bool, device=robot.device)
+    converged = np.zeros(B, dtype=bool)  # Pinocchio's verdict; a robot stops only on it
     for k in range(max_steps + 1):
         if Px is not None and robot.floating:
             Px = _posture_variables(robot, x, P)  # the base follows x: no pull on it
-        v, e, pe, re = _control(solver, x, task, gain, damping, Px, posture_gain, hold_limits=True)
+        v, e, pe, re = _control(solver, x, task, gain, damping, Px, posture_gain, hold_limits=True, limits=limits)
         pe_h.append(pe)
         re_h.append(re)
         e_h.append(e.norm(dim=-1))
         if keep_history:
             x_h.append(x)
-        converged = (pe <= pos_tol) & (re <= rot_tol)
         if P is None:
-            moving = ~converged
+            nominees = torch.nonzero(moving & (pe <= pos_tol) & (re <= rot_tol))[:, 0].cpu().numpy()
+            if len(nominees):
+                converged[nominees] = _judge64(solver, x, task64, nominees, pos_tol, rot_tol)
+                moving = torch.from_numpy(~converged).to(robot.device)
         if k == max_steps or not bool(moving.any()):
             break
-        x = torch.where(moving[:, None], _integrate(solver, x, v, dt, velocity_limits), x)
+        x = torch.where(moving[:, None], _integrate(solver, x, v, dt, velocity_limits, limits), x)
         steps += moving.long()
+    rest = np.nonzero(~converged)[0]  # still moving at the end (every robot with a posture)
+    if len(rest):
+        converged[rest] = _judge64(solver, x, task64, rest, pos_tol, rot_tol)
     hist = torch.stack(x_h, dim=1) if keep_history else None  # (B, T + 1, n)
     floating = robot.floating
     return TrackResult(
@@ -353,9 +418,18 @@ def track(
         pos_err=torch.stack(pe_h, dim=1),  # (B, T + 1)
         rot_err=torch.stack(re_h, dim=1),
         error=torch.stack(e_h, dim=1),
-        converged=converged,
+        converged=torch.from_numpy(converged).to(robot.device),
         steps=steps,
         q_history=None if hist is None else hist[..., -robot.dof:],  # (B, T + 1, dof)
         base_pose=base_pose7(x[:, :6]) if floating else None,
         base_history=base_pose7(hist[..., :6]) if floating and hist is not None else None,
     )
+
+
+def _judge64(solver: Robot, x: torch.Tensor, task64, rows: np.ndarray, pos_tol: float, rot_tol: float) -> np.ndarray:
+    """``(n,)`` bool: Pinocchio's float64 verdict (:meth:`batchik.Oracle.judge`) on exactly the
+    variables ``x[rows]`` against the float64 frame task ``task64``'s rows: every frame within the
+    tolerances, and inside the exact limits."""
+    q64 = x.detach()[torch.as_tensor(rows, device=x.device)].double().cpu().numpy()
+    part = task64.take(torch.as_tensor(rows))
+    return solver.oracle.judge(q64, part, pos_tol, part.rot_tol(rot_tol)).success

@@ -3,7 +3,7 @@ and ``distinct_solutions``.
 
 Candidates are clipped into the joint limits, polished by the Pinocchio float64 refine (when
 ``cfg.refine``), rounded to the output dtype so that they stay inside the exact limits (continuous
-joints wrapped to ``[-pi, pi]``), and judged by Pinocchio in float64 on exactly the returned values.
+joints wrapped to ``(-pi, pi]``), and judged by Pinocchio in float64 on exactly the returned values.
 """
 
 from __future__ import annotations

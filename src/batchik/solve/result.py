@@ -31,11 +31,12 @@ class IKResult:
         seed_index: ``(B,)`` int64, which seed gave ``q``.
         all_q: ``(B, S, dof)`` per seed slot, the best configuration any problem run in that slot
             reached (its seed, its restarts, and spare problems the solver gave a hard target),
-            unpolished, inside the robot's (dtype-rounded) limits, continuous joints wrapped.
+            unpolished, inside the robot's (dtype-rounded) limits, continuous joints wrapped; with
+            ``judge_all_seeds``, inside the exact (float64) limits: the values ``all_success`` judged.
         all_converged: ``(B, S)`` bool, slots whose ``all_q`` met half the tolerances in the
             solver's own dtype (not verified; ``all_success`` is).
-        all_success: ``(B, S)`` bool from Pinocchio when ``judge_all_seeds`` was set (for
-            ``all_q`` clipped and rounded into the exact limits), else None.
+        all_success: ``(B, S)`` bool from Pinocchio when ``judge_all_seeds`` was set (for exactly
+            ``all_q``, which is then clipped and rounded into the exact limits), else None.
         pos_tol, rot_tol: the tolerances ``success`` means [m], [rad]; ``rot_tol`` is None for a
             position-only solve.
         config: the settings used.
