@@ -24,6 +24,8 @@ __all__ = [
     "BatchikWarning",
     "PrecisionWarning",
     "EndFrameWarning",
+    "SRDFWarning",
+    "StaticCollisionWarning",
 ]
 
 
@@ -124,4 +126,18 @@ class PrecisionWarning(BatchikWarning):
 
 class EndFrameWarning(BatchikWarning):
     """No end frame was given for a URDF with several leaf links that movable joints drive: one
-    was chosen (the deepest); the warning lists the candidates, pass ``ee=`` (``--ee``) to choose."""
+    was chosen (the deepest); the warning lists the candidates (those leaves, and the driven links
+    whose names say tool, tcp, ee, eef, end, effector or flange, leaves or not), pass ``ee=``
+    (``--ee``) to choose."""
+
+
+class StaticCollisionWarning(BatchikWarning):
+    """Links that no variable moves but a locked joint holds (TIAGo's torso with the torso lift
+    locked) touch the world's obstacles: those targets cannot have a collision-free answer
+    (``collision_free`` and ``success`` are False); move the obstacle or lock the joint elsewhere."""
+
+
+class SRDFWarning(BatchikWarning):
+    """The SRDF names links the robot does not have: their ``disable_collisions`` pairs are ignored
+    (an SRDF of another robot, or of another version of its URDF). One where every pair names an
+    unknown link is refused."""

@@ -166,8 +166,8 @@ class Oracle:
 
     def _collision_geometry(self, task, row: int | None) -> tuple[pin.GeometryModel, pin.GeometryData]:
         """The collision model with the task's pairs: the checked link pairs' geometry pairs (with
-        self-collision) and every robot geometry that a variable moves against every obstacle of
-        world row ``row``,
+        self-collision) and every robot geometry checked against the world (``geometry_world``: above
+        a chain joint, a locked one too) against every obstacle of world row ``row``,
         coal's security margin set to the task's margin. Built once per model, world and row."""
         cache = self.__dict__.setdefault("_collision_cache", {})
         key = (id(task.model), id(task.world), task.self_collision, task.margin)
@@ -193,7 +193,7 @@ class Oracle:
             for name, shape, pose in task.world.coal_objects(row):
                 gid = gm.addGeometryObject(pin.GeometryObject(f"world/{name}", 0, 0, self.oMbase * pose, shape))
                 for gi in range(n_robot):
-                    if task.model.geometry_moves[gi]:  # a static base's contact cannot change
+                    if task.model.geometry_world[gi]:  # a static base's contact cannot change
                         gm.addCollisionPair(pin.CollisionPair(gi, gid))
         gd = gm.createData()
         for k, req in enumerate(gd.collisionRequests):  # the margin is a clearance from obstacles
@@ -227,6 +227,30 @@ class Oracle:
                     pin.computeDistances(self.model, self.data, gm, gd, qp)
                     dist[b] = min(r.min_distance for r in gd.distanceResults)
         return free, dist
+
+    def held_contacts(self, task) -> tuple[np.ndarray, tuple[str, ...]]:
+        """The problems of a :class:`batchik.tasks.CollisionTask` that no configuration makes clear: a
+        link that no variable moves but a locked joint holds (``CollisionModel.held_geometry``)
+        touches an obstacle of their world row (closer than the margin, as :meth:`collisions` judges).
+
+        Returns ``blocked (N,)`` bool and the names of those links (sorted); nothing blocked without
+        a world or such links (then without a coal call)."""
+        blocked = np.zeros(task.rows, dtype=bool)
+        held = set(task.model.held_geometry)
+        if task.world is None or not held:
+            return blocked, ()
+        rows = task.world_rows64()
+        n_robot = self.geometry_model("collision").ngeoms
+        qp = self.to_pinocchio(self.robot.neutral().detach().double().cpu().numpy())  # any q: those links are static
+        links = set()
+        for row in np.unique(rows):
+            gm, gd = self._collision_geometry(task, int(row))
+            pin.updateGeometryPlacements(self.model, self.data, gm, gd, qp)
+            for k, pair in enumerate(gm.collisionPairs):
+                if pair.first in held and pair.second >= n_robot and pin.computeCollision(gm, gd, k):
+                    links.add(task.model.geometry_links[pair.first])
+                    blocked[rows == row] = True
+        return blocked, tuple(sorted(links))
 
     # ----- configuration conversion -------------------------------------------------------
     def to_pinocchio(self, q: np.ndarray) -> np.ndarray:
@@ -292,7 +316,8 @@ class Oracle:
             M = self.oMbase.actInv(M)
         if not jacobian:
             return M, None
-        return M, self.fold(pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL), q)
+        # (Pinocchio returns a model of one velocity's Jacobian as a (6,) vector: reshaped to (6, 1).)
+        return M, self.fold(pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL).reshape(6, -1), q)
 
     def frames(self, q: np.ndarray, jacobian: bool = False):
         """End-frame rotations ``R (n, 3, 3)``, positions ``p (n, 3)`` [m] in the base frame and, if
@@ -318,7 +343,7 @@ class Oracle:
                     m = self.oMbase.actInv(m)
                 R[b, f], p[b, f] = m.rotation, m.translation
                 if jacobian:
-                    Jf[f] = pin.getFrameJacobian(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED)
+                    Jf[f] = pin.getFrameJacobian(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED).reshape(6, -1)
             if jacobian:  # every frame's columns folded at once
                 J[b] = self.fold(Jf, q[b])
         if jacobian and not self._base_is_world:

@@ -54,10 +54,11 @@ from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
 from .kinematics import base_coordinates, base_pose7, check_q, segment_frames
 from .lie import matrix_to_pose7, pose7_to_matrix, se3_interpolate, so3_log
-from .robots import Robot, joint_difference, make_generator
+from .robots import Robot, joint_difference
 from .solve import SolveConfig, solve
 from .solve.finish import mesh_check, polish_and_judge
 from .solve.lm import lm_solve
+from .solve.seeding import solver_generator
 from .tasks import frame_task, frames_task, tolerance_score
 from .tasks.collision import CollisionTask, check_collision_arguments, collision_task
 from .velocity import _control
@@ -428,7 +429,7 @@ def solve_path(
         if tuple(posture.shape) not in ((robot.dof,), (K, robot.dof)):
             raise InputError(f"posture: expected shape ({robot.dof},) or ({K}, {robot.dof}), got {tuple(posture.shape)}")
         P = posture.to(dtype=robot.dtype).expand(K, robot.dof)
-    gen = make_generator(generator, robot.device)
+    gen = solver_generator(generator, robot.device)  # (its retries draw from the solve's streams too)
     kind = {k: v for k, v in (("free_axis", free_axis), ("pos_bounds", pos_bounds), ("rot_bounds", rot_bounds))
             if v is not None}
     if tree:

@@ -24,6 +24,7 @@ import functools
 import io
 import logging
 import math
+import re
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -47,7 +48,8 @@ from .errors import (
     UnsupportedJointError,
     close_names,
 )
-from .loading import DESCRIPTION_SUFFIXES, chain_to_urdf, is_chain, read_description
+from .loading import (DESCRIPTION_SUFFIXES, captured_stderr, chain_to_urdf, check_description_file, is_chain,
+                      parser_complaint, read_description)
 from .registry import example_robot_data_dir, robot_spec
 
 if TYPE_CHECKING:
@@ -326,6 +328,17 @@ class Robot:
         return out
 
     @functools.cached_property
+    def _rounding_limits64(self) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`limits64` with a continuous joint's ``[-pi, pi]`` (its wrapped range) in place of
+        its infinite limits: the bounds :func:`round_inside` keeps a rounded value within."""
+        lo, hi = (np.array(a) for a in self.limits64)
+        if self._continuous64 is not None:
+            lo[self._continuous64], hi[self._continuous64] = -math.pi, math.pi
+        for a in (lo, hi):
+            a.flags.writeable = False
+        return lo, hi
+
+    @functools.cached_property
     def _continuous64(self) -> np.ndarray | None:
         """:attr:`continuous` as a read-only host bool array, or None where no joint is continuous."""
         mask = np.array([t == "continuous" for t in self.joint_types], dtype=bool)
@@ -589,7 +602,8 @@ def canonical_device(device: torch.device | str) -> torch.device:
 
 def make_generator(generator: torch.Generator | int | None, device: torch.device) -> torch.Generator | None:
     """A ``torch.Generator`` on ``device`` from a generator, an int seed or ``None`` (global RNG)
-    (:func:`batchik.checks.check_generator`)."""
+    (:func:`batchik.checks.check_generator`): :meth:`Robot.sample`'s stream. A solve draws from its
+    own, derived from it (:func:`batchik.solve.seeding.solver_generator`)."""
     return checks.check_generator("generator", generator, device)
 
 
@@ -599,18 +613,34 @@ def check_device(robot: Robot, x: torch.Tensor, name: str) -> None:
     checks.check_on_device(name, x, robot.device)
 
 
+@functools.lru_cache(maxsize=None)
+def _below_pi(dtype: torch.dtype) -> float:
+    """The largest value of ``dtype`` not above pi (float32's nearest to pi lies above it)."""
+    t = torch.tensor(math.pi, dtype=dtype)
+    if float(t) > math.pi:
+        t = torch.nextafter(t, torch.zeros((), dtype=dtype))
+    return float(t)
+
+
 def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """``q (..., dof)`` with the joints where ``mask (dof,)`` (bool) is True wrapped to ``[-pi, pi]``
-    (``atan2(sin q, cos q)``, differentiable); the others unchanged. Public-internal: the one
-    wrapping of the package; :func:`wrap_continuous` applies it to a robot's continuous joints."""
+    """``q (..., dof)`` with the joints where ``mask (dof,)`` (bool) is True wrapped to ``(-pi, pi]``
+    (``atan2(sin q, cos q)``, differentiable), exactly as float64 reads it: ``-pi`` becomes ``pi``, and in
+    float32 (whose nearest value to pi lies above it) the ends become the largest float32 below pi
+    and its negative; the others unchanged. Public-internal: the one wrapping of the package;
+    :func:`wrap_continuous` applies it to a robot's continuous joints."""
     mask = mask.to(device=q.device)
     if not bool(mask.any()):
         return q
-    return torch.where(mask, torch.atan2(torch.sin(q), torch.cos(q)), q)
+    w = torch.atan2(torch.sin(q), torch.cos(q))  # [-pi, pi] in q's dtype
+    w = torch.where(w <= -math.pi, w + 2 * math.pi, w)  # (the scalar in q's dtype: -pi rounded as w is)
+    top = _below_pi(w.dtype)
+    if top != math.pi:  # float32's pi: one ulp down (the shift detached, the gradient kept)
+        w = w - (w.detach() - top).clamp_min(0.0)
+    return torch.where(mask, w, q)
 
 
 def wrap_continuous(robot: Robot, q: torch.Tensor) -> torch.Tensor:
-    """``q (..., dof)`` [rad, m] with ``robot``'s continuous joints wrapped to ``[-pi, pi]``
+    """``q (..., dof)`` [rad, m] with ``robot``'s continuous joints wrapped to ``(-pi, pi]``
     (bounded joints untouched, even where their limits span more than 2 pi). Any device and
     dtype; public-internal (not in ``__all__``). ``q`` itself where no joint is continuous."""
     return q if robot._continuous64 is None else wrap_angles(q, robot.continuous)
@@ -618,7 +648,7 @@ def wrap_continuous(robot: Robot, q: torch.Tensor) -> torch.Tensor:
 
 def joint_difference(robot: Robot, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a - b`` ``(..., dof)`` (broadcast) [rad, m], the continuous joints' differences taken
-    the short way round (in ``[-pi, pi]``). Public-internal; ``batchik.velocity`` re-exports it."""
+    the short way round (in ``(-pi, pi]``). Public-internal; ``batchik.velocity`` re-exports it."""
     return wrap_continuous(robot, a - b)
 
 
@@ -641,15 +671,17 @@ def from_host(x: np.ndarray, device: torch.device) -> torch.Tensor:
 def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
     """``q64 (..., dof)`` float64 configurations inside the exact limits (``robot.lower64``,
     ``robot.upper64``) as a CPU tensor of ``dtype`` (default the robot's), continuous joints
-    wrapped to ``[-pi, pi]`` and every rounded value that lands outside its limit moved back by
-    one ulp, so that the result stays inside the limits Pinocchio judges. Public-internal."""
-    lo, hi = robot.limits64
+    wrapped to ``(-pi, pi]`` and every rounded value that lands outside its limit (a continuous
+    joint's: outside ``(-pi, pi]``) moved back by one ulp, so that the result stays inside the
+    limits Pinocchio judges. Public-internal."""
     q = np.array(q64, dtype=np.float64)
     wrap = robot._continuous64
-    if wrap is not None:  # as wrap_angles: atan2(sin q, cos q)
-        q[..., wrap] = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
+    if wrap is not None:  # as wrap_angles: atan2(sin q, cos q), -pi to pi
+        w = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
+        q[..., wrap] = np.where(w <= -math.pi, w + 2 * math.pi, w)
     if (dtype or robot.dtype) == torch.float64:  # nothing is rounded
         return torch.from_numpy(q)
+    lo, hi = robot._rounding_limits64
     return torch.from_numpy(_float32_inside(q.reshape(-1, q.shape[-1]), lo, hi).reshape(q.shape))
 
 
@@ -824,7 +856,8 @@ def load_robot(
             ``SerialChain``: its own frames), named ``"chain"`` (see :mod:`batchik.loading`).
         ee: end frame (link name); a bundled robot's default, or the URDF's last link of the
             longest chain when not given for a plain URDF (an :class:`EndFrameWarning` lists the
-            other leaf links that joints move, when there are any: pass ``ee`` to choose).
+            other leaf links that joints move and the links named as tool frames, ``*tool*``,
+            ``*tcp*``, ``*ee*``, ``*end_effector*``..., when there are any: pass ``ee`` to choose).
             A list of link names makes a robot of several end frames of the tree (``robot.frames``,
             in that order): the variables are the movable joints on every path base -> frame, a
             shared trunk once, in order of first appearance; FK, Jacobians, targets and errors gain
@@ -874,8 +907,7 @@ def load_robot(
         name, urdf_path = "chain", None
         default_ee, default_base, default_floating = None, None, False
     elif path.suffix.lower() in DESCRIPTION_SUFFIXES or path.is_file():
-        if not path.is_file():
-            raise URDFError(f"robot: URDF file {str(path)!r} does not exist")
+        check_description_file(path)  # missing, a directory, a FIFO, empty: said as it is
         name, urdf_path = path.stem, path.resolve()
         default_ee, default_base, default_floating = None, None, False
     else:
@@ -936,13 +968,31 @@ def _deepest_link(urdf) -> str:
         return False
 
     leaves = sorted(lk.name for lk in urdf.robot.links if lk.name not in children and driven(lk.name))
-    if len(leaves) > 1:
-        shown = ", ".join(leaves[:12]) + (f" and {len(leaves) - 12} more" if len(leaves) > 12 else "")
-        warnings.warn(
-            f"ee: not given; took {leaf!r}, the deepest of the {len(leaves)} leaf links that joints move "
-            f"({shown}); pass ee= (--ee) to choose", EndFrameWarning, stacklevel=3,
-        )
+    # A tool frame is often not a leaf (TIAGo Pro's arm_right_tool_link carries the gripper): links
+    # named as one are candidates too (listed apart from the leaves).
+    tools = sorted(lk.name for lk in urdf.robot.links
+                   if lk.name in children and driven(lk.name) and _names_tool_frame(lk.name))
+    if len(leaves) + len(tools) > 1:
+        def show(names):
+            return ", ".join(names[:12]) + (f" and {len(names) - 12} more" if len(names) > 12 else "")
+
+        which = (f"the deepest of the {len(leaves)} leaf links that joints move ({show(leaves)})" if len(leaves) > 1
+                 else "the only leaf link that joints move")
+        named = f"; links named as tool frames: {show(tools)}" if tools else ""
+        warnings.warn(f"ee: not given; took {leaf!r}, {which}{named}; pass ee= (--ee) to choose",
+                      EndFrameWarning, stacklevel=3)
     return leaf
+
+
+_TOOL_WORDS = frozenset({"tool", "tcp", "ee", "eef", "end", "effector", "endeffector", "flange"})
+"""Words of a link name (split at ``_``, ``-``, ``.``, digits and camelCase) that name a tool frame."""
+
+
+def _names_tool_frame(name: str) -> bool:
+    """Whether a link's name says it is a tool frame: ``arm_tool_link``, ``tool0``, ``panda_hand_tcp``,
+    ``link_eef``, ``ee_link``, ``j2s6s200_end_effector``, ``EndEffector`` (not ``gripper_finger``)."""
+    words = re.split(r"[^a-z]+", re.sub(r"([a-z])([A-Z])", r"\1_\2", name).lower())
+    return not _TOOL_WORDS.isdisjoint(words)
 
 
 def _root_leader(urdf, j, source: str) -> tuple[object, float, float]:
@@ -1111,10 +1161,13 @@ def _robot_from_paths(name, urdf_path, xml, base, frames, paths, dtype, device, 
     if zero:
         robot = _lock_variables(robot, zero)
     robot = robot.to(dtype=dtype, device=device)
+    chatter: list[str] = []
     try:
-        robot.oracle  # Pinocchio must read the same URDF: fail here, not at the first solve
+        with captured_stderr() as chatter:  # urdfdom's own lines: the first goes into the error
+            robot.oracle  # Pinocchio must read the same URDF: fail here, not at the first solve
     except RobotError:  # the oracle's own verdict (a mimic leader above the base...): as it is
         raise
     except Exception as exc:  # Pinocchio raises plain ValueError/RuntimeError for bad XML
-        raise URDFError(f"urdf: Pinocchio cannot build a model of {urdf_path}: {exc}") from exc
+        raise URDFError(f"urdf: Pinocchio cannot build a model of {urdf_path}: {exc}{parser_complaint(chatter)}"
+                        ) from exc
     return robot

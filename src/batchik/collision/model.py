@@ -21,7 +21,14 @@ with the reason): ``"srdf"`` (the SRDF's ``disable_collisions``), ``"adjacent"``
 joint), ``"rigid"`` (no variable moves one relative to the other, so their contact never changes)
 and, for a URDF without an SRDF, as MoveIt's setup assistant does, ``"neutral"`` (in contact on the
 real meshes at the reference configuration) and ``"often"`` (in contact in most of 200 random
-configurations). The oracle checks the same pairs on the real meshes.
+configurations). The oracle checks the same pairs on the real meshes. An SRDF naming links the
+robot does not have gives an :class:`SRDFWarning` naming them (those pairs are ignored), or, where
+every pair does, an ``InputError``.
+
+Against the world, every geometry above a joint of the chain is checked, not the base's segment
+(``geometry_world``); a link that a locked joint holds is checked although no variable moves it, and
+a solve whose world it touches warns (:class:`StaticCollisionWarning`, from
+:meth:`batchik.Oracle.held_contacts`).
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ import functools
 import hashlib
 import json
 import os
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +49,7 @@ import pinocchio as pin
 import torch
 
 from ..checks import check_number
-from ..errors import InputError, InputTypeError
+from ..errors import InputError, InputTypeError, SRDFWarning, StaticCollisionWarning
 from ..io import file_sha256
 from ..registry import bundled_srdf
 from .spheres import fit_spheres, geometry_mesh
@@ -69,9 +77,13 @@ class CollisionModel:
             docstring), ``link_a < link_b``.
         skipped: links with geometry left out of the spheres (moved by an off-chain variable).
         geometry_links: ``(G,)`` the link of every geometry object of the oracle's collision model.
-        geometry_moves: ``(G,)`` bool, a variable moves the geometry object. Those that none moves
-            (the base, a mount, what is rigid with them) are not checked against the world: their
-            contact with it cannot change (a robot bolted to a table touches the table).
+        geometry_moves: ``(G,)`` bool, a variable moves the geometry object.
+        geometry_world: ``(G,)`` bool, the geometry object is checked against the world: every one
+            above a joint of the chain (a variable or a locked joint); not those of the base's
+            segment (the base, a mount, what is rigid with them, parts off the chain hanging from
+            them), whose contact cannot change (a robot bolted to a table touches the table).
+            Geometry that a locked joint holds is checked although no variable moves it: the user
+            placed it, and where it touches an obstacle no answer is clear.
         tolerance: requested bound [m] on how far the spheres reach beyond the geometry.
         overshoot: achieved bound [m] (the largest over the geometry objects).
         srdf: the SRDF file used, or ``None``.
@@ -88,6 +100,7 @@ class CollisionModel:
     skipped: tuple[str, ...]
     geometry_links: tuple[str, ...]
     geometry_moves: tuple[bool, ...]
+    geometry_world: tuple[bool, ...]
     tolerance: float
     overshoot: float
     srdf: Path | None
@@ -95,6 +108,12 @@ class CollisionModel:
     @property
     def n_spheres(self) -> int:
         return len(self.radii)
+
+    @functools.cached_property
+    def held_geometry(self) -> tuple[int, ...]:
+        """Indices of the geometry objects checked against the world that no variable moves (held
+        by a locked joint): their contact with an obstacle is the same at every configuration."""
+        return tuple(i for i, (w, m) in enumerate(zip(self.geometry_world, self.geometry_moves)) if w and not m)
 
     def describe(self) -> dict:
         """JSON-able summary: spheres per link, pairs checked and excluded (with reasons)."""
@@ -208,7 +227,7 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
     excluded: dict[tuple[str, str], str] = {}
     adjacent = _adjacent_links(robot.urdf_xml)
     movable = np.abs(robot.chain_map.double().cpu().numpy()).sum(1) > 0  # (n_chain,) a variable drives it
-    srdf_pairs = _srdf_disabled(srdf) if srdf is not None else set()
+    srdf_pairs = _srdf_disabled(srdf, _urdf_links(robot.urdf_xml)) if srdf is not None else set()
     for ia, a in enumerate(all_links):
         for b in all_links[ia + 1 :]:
             pair = (a, b)
@@ -237,6 +256,7 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
         skipped=tuple(sorted(skipped)),
         geometry_links=geometry_links,
         geometry_moves=tuple(k is None or _moves_between(movable, 0, k) for k in segment_of_geom),
+        geometry_world=tuple(k is None or k > 0 for k in segment_of_geom),
         tolerance=tolerance,
         overshoot=overshoot,
         srdf=srdf,
@@ -261,8 +281,15 @@ def _adjacent_links(urdf_xml: str) -> set[tuple[str, str]]:
     return out
 
 
-def _srdf_disabled(srdf: Path) -> set[tuple[str, str]]:
-    """The ``disable_collisions`` link pairs of an SRDF file (sorted names)."""
+def _urdf_links(urdf_xml: str) -> set[str]:
+    """The names of a URDF's links."""
+    return {link.get("name") for link in ET.fromstring(urdf_xml).iter("link")}
+
+
+def _srdf_disabled(srdf: Path, links: set[str]) -> set[tuple[str, str]]:
+    """The ``disable_collisions`` link pairs of an SRDF file (sorted names), for a robot of ``links``:
+    pairs naming other links give an :class:`SRDFWarning` naming them, or, where every pair does,
+    an ``InputError`` (the SRDF is not this robot's)."""
     try:
         root = ET.parse(srdf).getroot()
     except ET.ParseError as exc:
@@ -274,6 +301,17 @@ def _srdf_disabled(srdf: Path) -> set[tuple[str, str]]:
         a, b = d.get("link1"), d.get("link2")
         if a and b:
             out.add((min(a, b), max(a, b)))
+    unknown = sorted({name for pair in out for name in pair} - links)
+    if unknown:
+        shown = ", ".join(unknown[:8]) + (f" and {len(unknown) - 8} more" if len(unknown) > 8 else "")
+        known = {p for p in out if p[0] in links and p[1] in links}
+        if not known:
+            raise InputError(f"srdf: {str(srdf)!r} names links the robot does not have ({shown}) in every one of "
+                             f"its {len(out)} disable_collisions pairs: is it another robot's SRDF?", argument="srdf")
+        warnings.warn(f"srdf: {str(srdf)!r} names {len(unknown)} link(s) the robot does not have ({shown}); "
+                      f"their {len(out) - len(known)} disable_collisions pair(s) are ignored", SRDFWarning,
+                      stacklevel=4)
+        out = known
     return out
 
 

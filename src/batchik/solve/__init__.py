@@ -3,17 +3,19 @@
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import fields, replace
 
 import numpy as np
 import torch
 
 from ..checks import check_base_pose, check_on_device, check_poses, check_q
+from ..errors import StaticCollisionWarning
 from ..collision.world import World
 from ..diagnostics import near_singular
 from ..errors import InputError, InputTypeError
 from ..kinematics import base_coordinates, base_pose7, segment_frames
-from ..robots import Robot, from_host, host64, make_generator, wrap_continuous
+from ..robots import Robot, from_host, host64, wrap_continuous
 from ..tasks import (
     CostTerm,
     FrameTask,
@@ -37,7 +39,7 @@ from .lm import LMOutput, lm_solve, prefer_clear
 from .pinocchio_lm import PINOCCHIO_MAX_TARGETS, first_seeds_converged, pinocchio_lm
 from .result import IKResult
 from .secondary import lower_costs_in_null_space
-from .seeding import make_seeds, random_seeds
+from .seeding import make_seeds, random_seeds, solver_generator
 from .threads import solve_threads, torch_threads
 
 __all__ = [
@@ -92,7 +94,9 @@ def solve(
         initial_q: ``(B, dof)`` or ``(B, K, dof)`` user seeds (a warm start), inside the limits;
             they are the first of each target's seeds.
         generator: ``torch.Generator`` or int seed for the random seeds; the same generator
-            gives the same result.
+            gives the same result. The solve draws from its own generator derived from it
+            (:func:`batchik.solve.seeding.solver_generator`), so ``robot.sample(B, generator=s)`` and
+            ``solve(..., generator=s)`` never share draws.
         differentiable: return ``q`` carrying gradients with respect to ``targets`` (and to
             ``initial_q``) by the implicit function theorem at the solution: ``dq/dT = -P dr/dT``
             with ``P`` the minimum-norm inverse of the task residual's Jacobian (the least joint
@@ -115,8 +119,10 @@ def solve(
             (``batchik.collision.collision_model``: the SRDF's ``disable_collisions``, adjacent
             and rigidly joined links excluded) must not touch.
         world: obstacles in the base frame (:class:`batchik.World`, its dict or JSON file; one
-            world for the batch, or one row per target) the robot must not touch. Geometry that no
-            variable moves (the base bolted to a table) is not checked against it.
+            world for the batch, or one row per target) the robot must not touch. The base and what
+            is rigid with it (bolted to a table) are not checked against it; a link that a locked
+            joint holds is, and where it touches an obstacle no answer is clear (a
+            :class:`batchik.StaticCollisionWarning` names it before the solve).
         margin: clearance [m] required from the world's obstacles: the solver keeps its spheres
             this far from them, and the oracle judges the real meshes with it (coal's security
             margin). The robot's own links only must not touch (they sit millimetres apart by design).
@@ -215,7 +221,7 @@ def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, 
                          argument="targets")
     if not robot.frame_dim:
         poses64 = poses64[:, None]
-    gen = make_generator(generator, robot.device)
+    gen = solver_generator(generator, robot.device)
     if frame_mask is not None and isinstance(frame_mask, torch.Tensor):
         frame_mask = frame_mask.detach().cpu()
     task64 = frames_task(
@@ -392,7 +398,7 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
     if single:
         poses64 = poses64[None]
     B = poses64.shape[0]
-    gen = make_generator(generator, robot.device)
+    gen = solver_generator(generator, robot.device)
     if initial_q is not None and single and np.ndim(initial_q) == 1:
         initial_q = initial_q[None] if isinstance(initial_q, torch.Tensor) else np.asarray(initial_q)[None]
     graph_q0 = initial_q if isinstance(initial_q, torch.Tensor) else None  # only a tensor carries a graph
@@ -401,6 +407,15 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
     check_costs(config.costs, robot, config.method)
     checked = check_collision_arguments(self_collision, world, margin, srdf, min_distance, rows=B)
     collision = None if checked is None else collision_task(robot, B, **checked.solve_kwargs())
+    blocked = None  # (B,) targets whose world touches a link that a locked joint holds: never clear
+    if collision is not None:
+        blocked, held = robot.oracle.held_contacts(collision)
+        if held:
+            warnings.warn(
+                f"world: link(s) {', '.join(held)}, which no variable moves (locked: {', '.join(robot.locked)}), "
+                f"touch an obstacle in the world of {int(blocked.sum())} of {B} targets: those can have no "
+                f"collision-free answer", StaticCollisionWarning, stacklevel=3)
+        blocked = torch.from_numpy(blocked).to(robot.device) if held else None
     task64 = frame_task(
         poses64, free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
         pos_weight=config.pos_weight, rot_weight=config.rot_weight,
@@ -430,11 +445,14 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
     elif differentiable:
         from_seed = torch.ones(seeds.shape[:2], dtype=torch.bool, device=robot.device)  # every slot its seed
 
-    if collision is not None and not bool(result.success.all()):
+    unsolved = None if collision is None else ~result.success
+    if blocked is not None:  # no seed can clear them: not worth a second pass
+        unsolved = unsolved & ~blocked
+    if unsolved is not None and bool(unsolved.any()):
         # Second pass for the targets without a collision-free answer: the collision task stacked
         # under the frame task, from the user's seeds and fresh ones whose spheres are clear.
         t2 = time.perf_counter()
-        failed = torch.nonzero(~result.success)[:, 0]
+        failed = torch.nonzero(unsolved)[:, 0]
         S = seeds.shape[1]
         rows2 = collision.take(failed.repeat_interleave(S))
         q2 = prefer_clear(robot, rows2, random_seeds(robot, len(failed) * S, "uniform", gen),
@@ -665,11 +683,14 @@ def _finish(
     if cfg.judge_all_seeds:
         t_all = time.perf_counter()  # every seed as it is (no polish), all of it judging time
         every = task64.take(torch.arange(B).repeat_interleave(S))
-        _, vj = polish_and_judge(
+        # all_q becomes the judged copy (clipped into the exact limits, rounded inside them): the
+        # verdict is on exactly the returned values, not on a neighbour a float32 ulp away.
+        all_q, vj = polish_and_judge(
             robot, all_q64.reshape(-1, dof), every, replace(cfg, refine=False),
             collision=None if collision is None else collision.take(
                 torch.arange(B, device=robot.device).repeat_interleave(S)),
         )
+        all_q = all_q.reshape(B, S, dof)
         all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
         spent["judge"] += time.perf_counter() - t_all
     timings = {"iterate": t_iter - t_start, "refine": spent["refine"], "judge": spent["judge"]}
@@ -688,6 +709,9 @@ def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success
     dev = robot.device
     timings["total"] = time.perf_counter() - t_start
     q = q if q.device == dev else q.to(dev)  # (a no-op .to() costs a one-target solve 0.7 us, twice)
+    if all_q.dtype != robot.dtype:  # (the per-target LM's are float64; the exact answers' on the host)
+        # wrapped again once rounded: a float64 angle just above -pi becomes float32's -pi, below it
+        all_q = wrap_continuous(robot, all_q.to(dev, robot.dtype))
     return IKResult(
         q=q,
         success=from_host(success, dev),
@@ -696,7 +720,7 @@ def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success
         within_limits=from_host(within, dev),
         iterations=iterations,
         seed_index=from_host(seed_index, dev),
-        all_q=all_q.to(dev, robot.dtype),  # (the per-target LM's are float64; the exact answers' on the host)
+        all_q=all_q.to(dev),
         all_converged=all_converged,
         all_success=all_success,
         pos_tol=cfg.pos_tol,

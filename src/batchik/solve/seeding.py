@@ -11,10 +11,51 @@ import torch
 
 from ..checks import check_q
 from ..errors import InputError
-from ..robots import Robot, from_host, round_inside
+from ..robots import Robot, from_host, make_generator, round_inside
 from .analytic import closed_form_branches
 
-__all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "tree_library_seeds", "make_seeds", "align_base"]
+__all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "tree_library_seeds", "make_seeds", "align_base",
+           "solver_generator"]
+
+_STREAM_KEY = 0x6261_7463_6869_6B21  # "batchik!" in ASCII: the solver's streams' key (see solver_generator)
+_MASK64 = (1 << 64) - 1
+
+
+def _splitmix64(x: int) -> int:
+    """SplitMix64's output function of the 64-bit state ``x + golden gamma`` (Steele, Lea and Flood,
+    2014): a bijection of 64-bit ints whose nearby inputs give unrelated outputs."""
+    z = (x + 0x9E37_79B9_7F4A_7C15) & _MASK64
+    z = ((z ^ (z >> 30)) * 0xBF58_476D_1CE4_E5B9) & _MASK64
+    z = ((z ^ (z >> 27)) * 0x94D0_49BB_1331_11EB) & _MASK64
+    return z ^ (z >> 31)
+
+
+def solver_generator(generator: torch.Generator | int | None, device: torch.device) -> torch.Generator:
+    """The solve's own ``torch.Generator`` on ``device``, derived from the user's ``generator``: every
+    random draw of a solve (seeds, libraries, restarts, paths' retries) comes from it, never from
+    ``generator`` itself.
+
+    Why: the usual benchmark draws targets with ``robot.sample(B, generator=s)`` and solves them with
+    ``generator=s``; drawing the solve's seeds from the same stream would start it from the very
+    configurations that made the targets (Kinova, 1,000 targets: no iteration at all).
+
+    An int seed ``s`` gives a generator seeded with ``splitmix64((s mod 2**64) xor K)``,
+    ``K = 0x6261746368696B21``; a ``torch.Generator`` gives one 64-bit draw ``v`` from it (advancing it)
+    and a generator seeded with ``splitmix64(v xor K)``, so that two generators seeded alike, one for
+    the targets and one for the solve, still give the solve other draws; ``None`` draws ``v`` from
+    torch's global generator of the device. The same ``generator`` (the same seed, or a generator in
+    the same state) gives the same solve. The checks are :func:`batchik.checks.check_generator`'s."""
+    if type(generator) is int and -(1 << 63) <= generator < (1 << 64):  # (the common case, checked cheaply)
+        seed = generator
+    else:
+        g = make_generator(generator, device)
+        if g is not None and not isinstance(generator, torch.Generator):  # an int-like seed
+            seed = int(generator)
+        else:
+            seed = int(torch.empty((), dtype=torch.int64, device=device if g is None else g.device).random_(
+                -(1 << 63), None, generator=g))
+    return torch.Generator(device=device).manual_seed(_splitmix64((seed & _MASK64) ^ _STREAM_KEY))
+
 
 _ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
 _ALIGN_ROT_WEIGHT = 0.05  # [m^2]: a frame's orientation weighs like points ~0.2 m around it
@@ -263,15 +304,21 @@ def make_seeds(
     parts = [] if user is None else [user]
     closed_form = robot.closed_form if method == "library" and n_drawn > 0 and not tree else None
     if closed_form is not None:  # the exact branches first; the library's nearest where one is missing
-        def nearest(rows: np.ndarray, k: int) -> np.ndarray:
-            rows = torch.from_numpy(rows).to(poses.device)
-            seeds = (fixed_library_seeds(robot, poses[rows], k, library_size) if fixed_library
-                     else library_seeds(robot, poses[rows], k, library_size, generator))
+        def nearest(rows: np.ndarray, k: int) -> np.ndarray:  # (len(rows), k, dof), uniform past the library
+            rows_t = torch.from_numpy(rows).to(poses.device)
+            m = min(k, library_size)
+            seeds = (fixed_library_seeds(robot, poses[rows_t], m, library_size) if fixed_library
+                     else library_seeds(robot, poses[rows_t], m, library_size, generator))
+            if m < k:
+                extra = random_seeds(robot, len(rows) * (k - m), "uniform", generator).reshape(len(rows), k - m, dof)
+                seeds = torch.cat([seeds, extra.to(seeds)], dim=1)
             return seeds.cpu().numpy()
 
         # (The bookkeeping on the host, in numpy: a few targets' in microseconds.)
         k_cf = min(8, n_drawn)
-        n_near = min((n_drawn - k_cf + 1) // 2, library_size)
+        # The library's nearest poses and the stand-ins for missing branches are drawn together
+        # from it: at most library_size of them (the rest of the seeds are uniform draws).
+        n_near = max(0, min((n_drawn - k_cf + 1) // 2, library_size - k_cf))
         near = nearest(np.arange(n_targets), n_near + k_cf) if n_near else None
         q64, valid = closed_form_branches(robot, closed_form, poses)
         branches = round_inside(robot, q64, dtype).numpy()  # float32: a value rounded past a limit goes back inside
