@@ -204,7 +204,9 @@ def check_poses(
 
     Accepts ``(*dims, 4, 4)`` matrices or ``(*dims, 7)`` ``[x, y, z, qx, qy, qz, qw]``, a tensor or
     an array of any real dtype; ``dims`` names the batch dimensions (``("B",)``, ``("K", "W")``;
-    ``None``: any batch shape, broadcasting is the caller's) and none may be empty. ``single``
+    ``None``: any batch shape, broadcasting is the caller's) and none may be empty (an empty batch is
+    reported in the shape given, ``(0, 7)`` as ``(0, 7)``); an array in the other byte order (a
+    big-endian file's) is converted. ``single``
     also accepts one pose ``(4, 4)`` / ``(7,)``, returned as it is. A tensor must be on ``device``
     (when given). Values are checked by :func:`batchik.lie.as_poses`: finite, a quaternion of
     non-zero norm, a rotation block that is a rotation to ``rot_tol`` (1e-5), last row
@@ -213,8 +215,15 @@ def check_poses(
     """
     if device is not None and isinstance(targets, torch.Tensor):
         check_on_device(name, targets, device)
-    if dims is not None:
-        shape = tuple(targets.shape) if isinstance(targets, torch.Tensor) else _shape_of(name, targets)
+    targets = _native(targets)
+    shape = tuple(targets.shape) if isinstance(targets, torch.Tensor) else _shape_of(name, targets)
+    if dims is None:
+        # An empty batch is refused here, in the shape given: (0, 7) must not be reported later as
+        # the (0, 4, 4) it converts to.
+        batch = shape[:-2] if shape[-2:] == (4, 4) else shape[:-1] if shape[-1:] == (7,) else ()
+        if 0 in batch:
+            raise InputError(f"{name}: empty batch, shape {shape}; pass at least one pose", argument=name)
+    else:
         n = len(dims)
         ok = (len(shape) == n + 2 and shape[-2:] == (4, 4)) or (len(shape) == n + 1 and shape[-1] == 7)
         if single and shape in ((4, 4), (7,)):
@@ -257,7 +266,7 @@ def check_q(name: str, q: object, robot) -> torch.Tensor:
         t = q
     else:
         try:
-            t = torch.as_tensor(q)
+            t = torch.as_tensor(_native(q))
         except (TypeError, ValueError, RuntimeError) as exc:
             raise InputTypeError(
                 f"{name}: expected a tensor or array of shape (..., {robot.dof}), got {show_value(q)}", argument=name
@@ -271,6 +280,14 @@ def check_q(name: str, q: object, robot) -> torch.Tensor:
             argument=name,
         )
     return t.to(dtype=robot.dtype, device=robot.device)
+
+
+def _native(value: object) -> object:
+    """A numpy array in this machine's byte order (a big-endian file's array converted: torch takes
+    native byte order only); anything else as it is."""
+    if isinstance(value, np.ndarray) and not value.dtype.isnative:
+        return value.astype(value.dtype.newbyteorder("="))
+    return value
 
 
 def _shape_of(name: str, value: object) -> tuple[int, ...]:

@@ -11,6 +11,15 @@ xacro has no hook for package look-ups, so while a file is expanded its ``$(find
 include-path function are swapped for these (under a lock: xacro keeps its state in module
 globals), and restored afterwards.
 
+A xacro file reads other files (``<xacro:include>``, ``xacro.load_yaml``) only from its own folder
+(and below), the package folders (``package_dirs``, and a package a sourced ROS workspace finds) and
+the folders given as ``allow_paths``; any other path, ``/etc/passwd`` say, is refused in one line
+naming it, before it is opened (symbolic links are followed to where they lead first).
+
+Every description's numbers are checked before a URDF parser sees them (:func:`check_urdf_numbers`):
+urdfdom, which Pinocchio builds its model with, prints several lines to stderr for a NaN or a vector
+of two numbers and then fails without saying where; batchik names the joint or link and the attribute.
+
 Two other descriptions are converted to URDF text, so that everything downstream (the chain, the
 Pinocchio oracle) reads one format:
 
@@ -26,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import glob as globlib
 import math
 import os
 import re
@@ -38,11 +48,16 @@ from pathlib import Path
 import numpy as np
 
 from .errors import BatchikWarning, InputError, InputTypeError, URDFError, UnsupportedJointError
+from .io import open_regular_file, read_regular_file
 from .registry import example_robot_data_dir
 
-__all__ = ["DESCRIPTION_SUFFIXES", "MJCF_SUFFIXES", "chain_to_urdf", "check_package_dirs", "expand_xacro",
-           "find_package", "is_chain", "is_mjcf", "mjcf_to_urdf", "read_description", "refuse_xacro",
+__all__ = ["DESCRIPTION_SUFFIXES", "MJCF_SUFFIXES", "MAX_DESCRIPTION_BYTES", "captured_stderr", "chain_to_urdf",
+           "check_description_file", "check_package_dirs", "check_urdf_numbers", "expand_xacro", "find_package",
+           "is_chain", "is_mjcf", "mjcf_to_urdf", "parser_complaint", "read_description", "refuse_xacro",
            "mesh_package_dirs"]
+
+MAX_DESCRIPTION_BYTES = 64 << 20
+"""Largest description file read (64 MiB; a humanoid's URDF is well under 1 MiB)."""
 
 MJCF_SUFFIXES = (".xml", ".mjcf")
 """Suffixes of an MJCF file (read as MJCF when its root element is ``<mujoco>``)."""
@@ -56,24 +71,25 @@ _HINT = ("name the file .xacro so that batchik expands it (load_robot(path, pack
          "batchik --package-dir DIR), or expand it first: xacro FILE > robot.urdf")
 
 
-def check_package_dirs(package_dirs) -> tuple[Path, ...]:
+def check_package_dirs(package_dirs, argument: str = "package_dirs") -> tuple[Path, ...]:
     """``package_dirs`` (None, one directory, or an iterable of them) as a tuple of existing
-    directories; :class:`~batchik.errors.InputError` naming the first that is not one."""
+    directories; :class:`~batchik.errors.InputError` naming the first that is not one (the
+    argument called ``argument``)."""
     if package_dirs is None:
         return ()
     if isinstance(package_dirs, (str, os.PathLike)):
         package_dirs = [package_dirs]
     if not isinstance(package_dirs, Iterable):
-        raise InputTypeError(f"package_dirs: expected a directory or a list of them, got {type(package_dirs).__name__}",
-                             argument="package_dirs")
+        raise InputTypeError(f"{argument}: expected a directory or a list of them, got {type(package_dirs).__name__}",
+                             argument=argument)
     out = []
     for d in package_dirs:
         if not isinstance(d, (str, os.PathLike)):
-            raise InputTypeError(f"package_dirs: expected directory paths, got a {type(d).__name__}",
-                                 argument="package_dirs")
+            raise InputTypeError(f"{argument}: expected directory paths, got a {type(d).__name__}",
+                                 argument=argument)
         p = Path(d).expanduser()
         if not p.is_dir():
-            raise InputError(f"package_dirs: {str(d)!r} is not a directory", argument="package_dirs")
+            raise InputError(f"{argument}: {str(d)!r} is not a directory", argument=argument)
         out.append(p.resolve())
     return tuple(out)
 
@@ -92,22 +108,194 @@ def find_package(name: str, package_dirs: Iterable[Path]) -> Path:
                     "that holds it with package_dirs=[...] (batchik --package-dir DIR)")
 
 
-def read_description(path: Path, package_dirs=None) -> str:
+def check_description_file(path: str | os.PathLike) -> Path:
+    """``path`` if it is a regular, non-empty file of at most :data:`MAX_DESCRIPTION_BYTES`;
+    :class:`URDFError` saying what it is otherwise (missing, a directory, a FIFO or device, empty,
+    too large). Nothing is read: a FIFO is judged without blocking."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        raise URDFError(f"robot: URDF file {str(path)!r} does not exist", argument="robot")
+    f, _ = open_regular_file(path, "robot", what="URDF, xacro or MJCF file",
+                             limit=MAX_DESCRIPTION_BYTES, error=URDFError)
+    f.close()
+    return path
+
+
+def read_description(path: Path, package_dirs=None, *, allow_paths=None) -> str:
     """The URDF text of the description file ``path``: a ``.xacro`` file expanded (see the module
-    docstring), an MJCF file converted (:func:`mjcf_to_urdf`), a plain URDF as it is, unless it
-    holds xacro (then :class:`URDFError`)."""
+    docstring; ``allow_paths``: folders besides its own and the packages' it may read), an MJCF
+    file converted (:func:`mjcf_to_urdf`), a plain URDF as it is, unless it holds xacro (then
+    :class:`URDFError`). ``path`` must be a regular, non-empty file (:func:`check_description_file`),
+    and the text's numbers are checked (:func:`check_urdf_numbers`)."""
     path = Path(path)
     dirs = check_package_dirs(package_dirs)
+    allowed = check_package_dirs(allow_paths, argument="allow_paths")
+    check_description_file(path)
     if path.suffix.lower() == ".xacro":
-        return expand_xacro(path, dirs)
+        xml = expand_xacro(path, dirs, allow_paths=allowed)
+        check_urdf_numbers(xml, f"{path} (expanded)", lines=False)
+        return xml
     if path.suffix.lower() in MJCF_SUFFIXES and is_mjcf(path):
         return mjcf_to_urdf(path)
+    data = read_regular_file(path, "robot", what="URDF, xacro or MJCF file",
+                             limit=MAX_DESCRIPTION_BYTES, error=URDFError)
     try:
-        xml = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise URDFError(f"robot: cannot read {str(path)!r}: {exc}") from exc
+        xml = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise URDFError(f"robot: cannot read {str(path)!r}: not UTF-8 text ({exc.reason} at byte {exc.start})",
+                        argument="robot") from None
+    if not xml.strip():
+        raise URDFError(f"robot: {str(path)!r} holds only white space, not a URDF", argument="robot")
     refuse_xacro(xml, str(path))
+    check_urdf_numbers(xml, str(path))
     return xml
+
+
+# The numbers urdfdom reads, by element: attribute -> count (None: one number). Elements are found
+# where urdfdom looks for them (a <gazebo> or <transmission> block is not read by it).
+_JOINT_NUMBERS = {
+    "origin": {"xyz": 3, "rpy": 3},
+    "axis": {"xyz": 3},
+    "limit": {"lower": None, "upper": None, "effort": None, "velocity": None},
+    "safety_controller": {"soft_lower_limit": None, "soft_upper_limit": None, "k_position": None,
+                          "k_velocity": None},
+    "calibration": {"rising": None, "falling": None},
+    "dynamics": {"damping": None, "friction": None},
+    "mimic": {"multiplier": None, "offset": None},
+}
+_GEOMETRY_NUMBERS = {
+    "sphere": {"radius": None},
+    "box": {"size": 3},
+    "cylinder": {"radius": None, "length": None},
+    "capsule": {"radius": None, "length": None},
+    "mesh": {"scale": 3},
+}
+_INERTIAL_NUMBERS = {
+    "origin": {"xyz": 3, "rpy": 3},
+    "mass": {"value": None},
+    "inertia": {k: None for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")},
+}
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_COUNTS = {3: "three", 4: "four"}
+
+
+def check_urdf_numbers(xml: str, source: str, *, lines: bool = True) -> None:
+    """:class:`URDFError` naming the joint or link, the element and the attribute of the first
+    number of the URDF text ``xml`` that urdfdom (Pinocchio's parser) would choke on: a word, NaN
+    or inf, a vector of other than three numbers (``<axis xyz="0 1">``), an axis of length 0.
+    A root element other than ``<robot>`` is refused too (yourdfpy's complaint would be a
+    ``KeyError``). Text that is not well-formed XML is left to the parser that reports it.
+    ``lines``: say the line (of ``source``'s text) where the element is."""
+    from lxml import etree
+
+    try:
+        root = etree.fromstring(xml.encode())
+    except (etree.XMLSyntaxError, ValueError):
+        return
+    if not isinstance(root.tag, str) or etree.QName(root).localname != "robot":
+        raise URDFError(f"urdf: {source}: the root element is <{etree.QName(root).localname}>, not <robot>: not a "
+                        "URDF", argument="urdf")
+
+    def check(el, spec: dict, owner: str) -> None:
+        for key, count in spec.items():
+            value = el.get(key)
+            if value is None:
+                continue
+            where = f"urdf: {owner} of {source}: <{el.tag} {key}={value!r}>"
+            if lines and el.sourceline:
+                where += f" (line {el.sourceline})"
+            words = value.split()
+            want = "one finite number" if count is None else f"{_COUNTS[count]} finite numbers"
+            if el.tag == "axis":
+                want = "three numbers 'x y z', not all zero (e.g. '0 0 1')"
+            for w in words:
+                try:
+                    finite = math.isfinite(float(w))
+                except ValueError:
+                    finite = True  # not a number at all: said below
+                if not finite:
+                    raise URDFError(f"{where}: {w!r} is not a finite number; wanted {want}", argument="urdf")
+                if not _NUMBER.fullmatch(w):
+                    raise URDFError(f"{where}: {w!r} is not a number; wanted {want}", argument="urdf")
+            n = 1 if count is None else count
+            if len(words) != n:
+                raise URDFError(f"{where}: {len(words)} numbers; wanted {want}", argument="urdf")
+            if el.tag == "axis" and not any(float(w) for w in words):
+                raise URDFError(f"{where}: the zero vector; an axis wants {want}", argument="urdf")
+
+    for joint in root.findall("joint"):
+        owner = f"joint {joint.get('name')!r}"
+        for tag, spec in _JOINT_NUMBERS.items():
+            if tag == "axis" and joint.get("type") in ("fixed", "floating"):
+                continue  # urdfdom reads no axis of these (bundled URDFs give fixed joints '0 0 0')
+            for el in joint.findall(tag):
+                check(el, spec, owner)
+    for link in root.findall("link"):
+        owner = f"link {link.get('name')!r}"
+        for inertial in link.findall("inertial"):
+            for tag, spec in _INERTIAL_NUMBERS.items():
+                for el in inertial.findall(tag):
+                    check(el, spec, owner)
+        for part in (*link.findall("visual"), *link.findall("collision")):
+            for el in part.findall("origin"):
+                check(el, {"xyz": 3, "rpy": 3}, owner)
+            for geometry in part.findall("geometry"):
+                for tag, spec in _GEOMETRY_NUMBERS.items():
+                    for el in geometry.findall(tag):
+                        check(el, spec, owner)
+            for el in part.findall("material/color"):
+                check(el, {"rgba": 4}, owner)
+    for el in root.findall("material/color"):
+        check(el, {"rgba": 4}, "a material")
+
+
+_STDERR_LOCK = threading.RLock()  # re-entrant: a capture inside a capture (a robot built while one is)
+
+
+@contextlib.contextmanager
+def captured_stderr(limit: int = 1 << 16):
+    """Capture what is written to file descriptor 2 (C++ libraries' own output: urdfdom's
+    ``Error:`` lines) while the block runs; yields a list that receives the captured lines (at most
+    ``limit`` bytes of them) when the block ends. Python's ``sys.stderr`` is flushed first, so
+    that nothing written before is swallowed. The descriptor is the process's: another thread's
+    output in that time is captured too (Pinocchio's parse of a URDF takes milliseconds)."""
+    import sys
+    import tempfile
+
+    lines: list[str] = []
+    with _STDERR_LOCK:
+        try:
+            sys.stderr.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+        try:
+            saved = os.dup(2)
+        except OSError:  # no descriptor 2 (a daemon): nothing to capture
+            yield lines
+            return
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                yield lines
+            finally:
+                try:
+                    sys.stderr.flush()
+                except (AttributeError, OSError, ValueError):
+                    pass
+                os.dup2(saved, 2)
+                os.close(saved)
+                tmp.seek(0)
+                lines.extend(tmp.read(limit).decode("utf-8", "replace").splitlines())
+
+
+def parser_complaint(lines: list[str]) -> str:
+    """The first ``Error:`` line of urdfdom's output (captured by :func:`captured_stderr`), as
+    ``" (urdfdom: ...)"``, or ``""``."""
+    for line in lines:
+        text = line.strip()
+        if text.startswith("Error:"):
+            return f" (urdfdom: {' '.join(text[len('Error:'):].split())})"
+    return ""
 
 
 def refuse_xacro(xml: str, source: str) -> None:
@@ -139,18 +327,19 @@ def refuse_xacro(xml: str, source: str) -> None:
                                 f"{el.sourceline} is not URDF; {_HINT}")
 
 
-def expand_xacro(path: Path, package_dirs: Iterable[Path] = ()) -> str:
-    """The URDF text of the xacro file ``path``, packages found in ``package_dirs``."""
+def expand_xacro(path: Path, package_dirs: Iterable[Path] = (), *, allow_paths: Iterable[Path] = ()) -> str:
+    """The URDF text of the xacro file ``path``, packages found in ``package_dirs``; the files it
+    includes or loads must lie in its folder, a package folder or one of ``allow_paths`` (see the
+    module docstring)."""
     try:
         import xacro
         from xacro import substitution_args
     except ImportError as exc:
         raise ImportError(f"robot: {str(path)!r} is a xacro file; expanding it needs the xacro package: "
                           "pip install 'batchik[xacro]'") from exc
-    path = Path(path).resolve()
-    if not path.is_file():
-        raise URDFError(f"robot: xacro file {str(path)!r} does not exist")
+    path = check_description_file(path).resolve()
     dirs = tuple(package_dirs)
+    roots = [path.parent, *(Path(d).resolve() for d in (*dirs, *allow_paths))]
     own_abs, own_find = xacro.abs_filename_spec, substitution_args._eval_find
 
     def find(pkg: str) -> str:
@@ -158,16 +347,32 @@ def expand_xacro(path: Path, package_dirs: Iterable[Path] = ()) -> str:
             return str(find_package(pkg, dirs))
         except URDFError:
             try:
-                return own_find(pkg)  # a sourced ROS 2 workspace (ament), where there is one
+                found = own_find(pkg)  # a sourced ROS 2 workspace (ament), where there is one
             except Exception:
                 pass
+            else:
+                roots.append(Path(found).resolve())  # a package the workspace provides may be read
+                return found
             raise
+
+    def allowed(file: str) -> None:
+        real = Path(os.path.realpath(file))
+        if not any(real == r or r in real.parents for r in roots):
+            raise URDFError(f"robot: xacro file {str(path)!r} reads {os.path.normpath(file)!r}, outside its folder "
+                            "and the package folders; to allow it, pass its folder with package_dirs=[...] "
+                            "(batchik --package-dir DIR)", argument="robot")
 
     def include_path(spec: str) -> str:
         if spec.startswith(_PACKAGE):
             pkg, _, rest = spec[len(_PACKAGE):].partition("/")
-            return str(find_package(pkg, dirs) / rest)
-        return own_abs(spec)
+            out = str(find_package(pkg, dirs) / rest)
+        else:
+            out = own_abs(spec)
+        # Checked before xacro opens anything: an include (a glob: each file it matches) or a
+        # load_yaml, both of which ask for their path here.
+        for file in (globlib.glob(out) if re.search(r"[*?\[]", out) else [out]):
+            allowed(file)
+        return out
 
     with (_XACRO_LOCK, _swapped(substitution_args, "_eval_find", find),
           _swapped(xacro, "abs_filename_spec", include_path)):
@@ -179,12 +384,24 @@ def expand_xacro(path: Path, package_dirs: Iterable[Path] = ()) -> str:
         except URDFError:
             raise
         except Exception as exc:  # XacroException, expat errors, a failing expression...
-            cause = getattr(exc, "exc", None)
-            if isinstance(cause, URDFError):  # a package not found, wrapped by xacro
+            cause = _wrapped_urdf_error(exc)
+            if cause is not None:  # a package not found, a path refused: wrapped by xacro
                 raise cause from None
             raise URDFError(f"robot: cannot expand xacro file {str(path)!r}: {' '.join(str(exc).split())}") from exc
         finally:
             xacro.all_includes.clear()
+
+
+def _wrapped_urdf_error(exc: BaseException) -> URDFError | None:
+    """The URDFError that xacro wrapped into ``exc`` (its ``exc`` attribute, or the chain of
+    causes: an expression's error is wrapped once per enclosing expression), if any."""
+    seen = 0
+    while exc is not None and seen < 50:
+        if isinstance(exc, URDFError):
+            return exc
+        seen += 1
+        exc = getattr(exc, "exc", None) or exc.__cause__ or exc.__context__
+    return None
 
 
 @contextlib.contextmanager
@@ -521,8 +738,7 @@ def _compile_mjcf(path: Path):
     except ImportError as exc:
         raise ImportError(f"robot: {str(path)!r} is an MJCF file; reading it needs the mujoco package: "
                           "pip install 'batchik[mjcf]'") from exc
-    if not path.is_file():
-        raise URDFError(f"robot: MJCF file {str(path)!r} does not exist")
+    check_description_file(path)
     try:
         if path.suffix.lower() == ".xml":
             spec = mujoco.MjSpec.from_file(str(path))

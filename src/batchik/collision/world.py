@@ -15,6 +15,23 @@ between its two hemisphere centres, as coal's ``Capsule(radius, length)``). A li
 is a per-row world, one dict per batch element. Every key of a row is optional; unknown keys are
 refused.
 
+Bounds, checked before any obstacle reaches coal or the solver:
+
+- :data:`MAX_WORLD_EXTENT` (1e4 m): every coordinate and size (radius, edge, length). Beyond it a
+  world is no robot's workspace, float32 distances lose millimetres (float32's spacing at 1e4 is
+  ~1e-3), and at ~1e150 m coal's bounding volumes overflow (hundreds of lines of ``eigen: too
+  many iterations`` on stderr).
+- :data:`MAX_WORLD_OBSTACLES` (1000) present obstacles in one row. The Pinocchio judge builds a
+  collision model per row whose cost grows about cubically with its geometries
+  (``GeometryModel.addGeometryObject``, measured on 2 cores: 0.04 s for 500 obstacles, 0.6 s for
+  1000, 4 s for 1500, 13 s for 2000, 82 s for 4000); a 10,000-sphere row did not finish within
+  600 s for 4 UR5 targets, and a long C++ call lets no signal (SIGTERM, Ctrl-C) through.
+- :data:`MAX_WORLD_SLOTS` (10**6) obstacle slots ``R * M`` (padding included): the torch form
+  holds ~40 numbers per slot (~0.3 GB in float64 at the bound).
+- :data:`MAX_WORLD_FILE_BYTES` (64 MiB) for a JSON file, which must be a regular file (a FIFO or
+  ``/dev/zero`` is refused unread); JSON nested deeper than Python's recursion limit, or
+  integers beyond float64's range, are refused in one line.
+
 :meth:`World.tensors` gives the torch form the solver evaluates every iteration
 (:class:`WorldTensors`, rotations precomputed); :func:`batchik.collision.distance.world_distances`
 takes it.
@@ -33,11 +50,25 @@ import torch
 
 from ..checks import show_value, check_bool, check_int, is_integer, is_real
 from ..errors import InputError, InputTypeError, StorageError, close_names
+from ..io import read_regular_file
 
-__all__ = ["World", "WorldTensors", "check_world", "QUAT_TOL"]
+__all__ = ["World", "WorldTensors", "check_world", "QUAT_TOL", "MAX_WORLD_EXTENT", "MAX_WORLD_OBSTACLES",
+           "MAX_WORLD_SLOTS", "MAX_WORLD_FILE_BYTES"]
 
 # A quaternion whose norm is within QUAT_TOL of 1 is normalised; any other is refused.
 QUAT_TOL = 1e-6
+
+MAX_WORLD_EXTENT = 1e4
+"""Largest coordinate magnitude and size (radius, box edge, capsule length) of an obstacle [m]."""
+
+MAX_WORLD_OBSTACLES = 1000
+"""Most present obstacles one row of a world may hold (see the module docstring for the cost)."""
+
+MAX_WORLD_SLOTS = 1_000_000
+"""Most obstacle slots ``R * M`` (rows times columns, padding included) a world may hold."""
+
+MAX_WORLD_FILE_BYTES = 64 << 20
+"""Largest world JSON file read (64 MiB: over a million spheres)."""
 
 _IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
 _KINDS = ("spheres", "boxes", "capsules")
@@ -46,6 +77,8 @@ _KEYS = {
     "boxes": ("pose", "size"),
     "capsules": ("pose", "radius", "length"),
 }
+_ONE = {"spheres": "sphere", "boxes": "box", "capsules": "capsule"}
+_MANY = {one: many for many, one in _ONE.items()}
 
 
 @dataclass(frozen=True)
@@ -110,7 +143,9 @@ class World:
     Arrays may be given with their row axis, ``(R, N, ...)``, or without it for one row
     (``(N, ...)``); omitted kinds are empty, omitted masks all True. ``per_row`` defaults to
     ``R > 1``; a per-row world of one row is a batch of one. Values are checked (finite, radii and
-    sizes > 0, lengths >= 0, quaternions of norm 1 within :data:`QUAT_TOL`, normalised).
+    sizes > 0, lengths >= 0, quaternions of norm 1 within :data:`QUAT_TOL`, normalised; coordinates
+    and sizes within :data:`MAX_WORLD_EXTENT`), and so are the counts (:data:`MAX_WORLD_OBSTACLES`
+    present obstacles a row, :data:`MAX_WORLD_SLOTS` slots in all; see the module docstring).
 
     Attributes:
         sphere_centers: ``(R, Ns, 3)`` [m].
@@ -155,6 +190,9 @@ class World:
         if not per_row and R != 1:
             raise InputError(f"per_row: a shared world has one row, got R = {R}; pass per_row=True", argument="per_row")
         arrays = {n: None if v is None else np.broadcast_to(v[0], (R,) + v[0].shape[1:]) for n, v in arrays.items()}
+        columns = sum(max((arrays[n].shape[1] for n in names if arrays[n] is not None), default=0)
+                      for names in _FIELDS.values())
+        _check_slots(R, columns)
         out = {}
         for kind, names, tails in (
             ("sphere", ("sphere_centers", "sphere_radii"), ((3,), ())),
@@ -166,7 +204,7 @@ class World:
                 arrs = [np.zeros((R, 0) + t) for t in tails]
             elif any(a is None for a in arrs):
                 missing = [n for n, a in zip(names, arrs) if a is None]
-                raise InputError(f"{missing[0]}: missing; {kind}s need {', '.join(names)}", argument=missing[0])
+                raise InputError(f"{missing[0]}: missing; {_MANY[kind]} need {', '.join(names)}", argument=missing[0])
             counts = {a.shape[1] for a in arrs}
             if len(counts) > 1:
                 got = ", ".join(f"{n} {a.shape}" for n, a in zip(names, arrs))
@@ -194,6 +232,16 @@ class World:
             for nm, a in zip(names, arrs):
                 out[nm] = a
             out[mask_name] = mask
+        present = sum(out[f"{kind}_present"].sum(1) for kind in _FIELDS)  # (R,)
+        if present.size and present.max() > MAX_WORLD_OBSTACLES:
+            r = int(np.argmax(present))
+            where = f"row {r} holds" if R > 1 else "holds"
+            raise InputError(
+                f"world: {where} {int(present[r])} obstacles, over the {MAX_WORLD_OBSTACLES} a row may hold "
+                "(MAX_WORLD_OBSTACLES: the collision judge's model costs ~1 s at that count, and grows about "
+                "cubically); merge small obstacles into boxes or capsules, or keep those near the robot",
+                argument="world",
+            )
         for nm, a in out.items():
             object.__setattr__(self, nm, a)
         object.__setattr__(self, "per_row", bool(per_row))
@@ -208,6 +256,7 @@ class World:
         if isinstance(spec, (list, tuple)):
             if not spec:
                 raise InputError(f"{name}: expected at least one row (a list of world dicts), got []", argument=name)
+            _check_slots(len(spec), 0)
             rows = []
             for i, s in enumerate(spec):
                 if not isinstance(s, dict):
@@ -226,19 +275,25 @@ class World:
     def from_json(cls, path: str | os.PathLike, *, name: str = "world") -> World:
         """A world from a JSON file holding its dict form (or a list of them: per row)."""
         p = Path(os.fspath(path))
+        data = read_regular_file(p, name, what="world JSON file", limit=MAX_WORLD_FILE_BYTES, empty_ok=True,
+                                 missing="no such file")
         try:
-            text = p.read_text()
-        except FileNotFoundError:
-            raise InputError(f"{name}: no such file {str(p)!r} (expected a world JSON file)", argument=name) from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"{name}: cannot read {str(p)!r} ({exc})", argument=name) from exc
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise InputError(f"{name}: cannot read {str(p)!r}: not UTF-8 text ({exc.reason} at byte {exc.start})",
+                             argument=name) from None
         try:
-            spec = json.loads(text)
+            # Integers too long for int() (Python's 4300-digit limit) or for a float read as
+            # +-inf, which the value checks refuse with the key that holds them.
+            spec = json.loads(text, parse_int=_json_int)
         except json.JSONDecodeError as exc:
             raise InputError(
                 f"{name}: {str(p)!r} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})",
                 argument=name,
-            ) from exc
+            ) from None
+        except RecursionError:
+            raise InputError(f"{name}: {str(p)!r} nests lists or objects too deeply to be a world (a world is a "
+                             "dict of lists of obstacle dicts)", argument=name) from None
         return cls.from_dict(spec, name=name)
 
     @classmethod
@@ -251,6 +306,8 @@ class World:
             raise InputTypeError(f"worlds: expected a list of World, got {show_value(bad)}", argument="worlds")
         if not worlds:
             raise InputError("worlds: expected at least one World, got []", argument="worlds")
+        _check_slots(sum(w.rows for w in worlds),
+                     sum(max(getattr(w, f"{kind}_present").shape[1] for w in worlds) for kind in _FIELDS))
         fields = {}
         for kind, names in _FIELDS.items():
             n = max(getattr(w, f"{kind}_present").shape[1] for w in worlds)
@@ -582,11 +639,15 @@ def _check_values(kind: str, names: tuple[str, ...], arrs: list[np.ndarray], mas
                     argument=nm,
                 )
             a[..., 3:] /= qn[..., None]
+            _check_extent(nm, a[..., :3], mask, "coordinates")
+        elif nm == "sphere_centers":
+            _check_extent(nm, a, mask, "coordinates")
         elif nm.endswith("_lengths"):
             _check_positive(nm, a, mask, strict=False)
+            _check_extent(nm, a, mask, "sizes")
         else:
-            if nm != "sphere_centers":
-                _check_positive(nm, a, mask, strict=True)
+            _check_positive(nm, a, mask, strict=True)
+            _check_extent(nm, a, mask, "sizes")
 
 
 def _check_positive(nm: str, a: np.ndarray, mask: np.ndarray, strict: bool) -> None:
@@ -598,6 +659,37 @@ def _check_positive(nm: str, a: np.ndarray, mask: np.ndarray, strict: bool) -> N
         v = float(v) if v.ndim == 0 else _floats(v)
         raise InputError(f"{nm}: expected {'> 0' if strict else '>= 0'} [m], got {v} at row {r}, index {i}",
                          argument=nm)
+
+
+def _check_extent(nm: str, a: np.ndarray, mask: np.ndarray, what: str) -> None:
+    flat = np.abs(a.reshape(mask.shape + (int(np.prod(a.shape[2:])),)))
+    bad = (flat > MAX_WORLD_EXTENT).any(-1) & mask
+    if bad.any():
+        r, i = np.argwhere(bad)[0]
+        v = a[r, i]
+        v = float(v) if v.ndim == 0 else _floats(v)
+        raise InputError(f"{nm}: {what} within +-{MAX_WORLD_EXTENT:g} m are wanted (MAX_WORLD_EXTENT), got {v} at "
+                         f"row {r}, index {i}", argument=nm)
+
+
+def _check_slots(rows: int, columns: int) -> None:
+    if rows * columns > MAX_WORLD_SLOTS or rows > MAX_WORLD_SLOTS:
+        raise InputError(
+            f"world: {rows} rows of {columns} obstacle columns ({rows * columns} slots, padding included), over the "
+            f"{MAX_WORLD_SLOTS} a world may hold (MAX_WORLD_SLOTS)", argument="world",
+        )
+
+
+def _json_int(text: str) -> int | float:
+    return int(text) if len(text) <= 300 else float(text)  # (float of 309+ digits is inf)
+
+
+def _to_float(x) -> float:
+    """``float(x)`` of a real number, +-inf for an int beyond float64's range (never OverflowError)."""
+    try:
+        return float(x)
+    except OverflowError:
+        return math.inf if x > 0 else -math.inf
 
 
 def _floats(a) -> list[float]:
@@ -633,6 +725,11 @@ def _row_from_dict(spec: dict, where: str, argument: str | None = None) -> World
         items = spec.get(kind, [])
         if not isinstance(items, (list, tuple)):
             raise InputTypeError(f"{where}: {kind}: expected a list of dicts, got {show_value(items)}", argument=argument)
+        if len(items) > MAX_WORLD_OBSTACLES:
+            raise InputError(f"{where}: {kind}: {len(items)} {kind}, over the {MAX_WORLD_OBSTACLES} obstacles a row "
+                             "may hold (MAX_WORLD_OBSTACLES: the collision judge's model costs ~1 s at that count, and "
+                             "grows about cubically); merge small obstacles into boxes or capsules, or keep those near "
+                             "the robot", argument=argument)
         parsed = []
         for i, item in enumerate(items):
             at = f"{where}: {kind}[{i}]"
@@ -645,7 +742,7 @@ def _row_from_dict(spec: dict, where: str, argument: str | None = None) -> World
             for k in _KEYS[kind]:
                 if k not in item:
                     keys = ", ".join(repr(k) for k in _KEYS[kind])
-                    raise InputError(f"{at}: missing key {k!r} (a {kind[:-1]} has {keys})", argument=argument)
+                    raise InputError(f"{at}: missing key {k!r} (a {_ONE[kind]} has {keys})", argument=argument)
             parsed.append({k: _value(f"{at}.{k}", item[k], k, argument) for k in _KEYS[kind]})
         out[kind] = parsed
     sp, bx, cp = out["spheres"], out["boxes"], out["capsules"]
@@ -673,11 +770,15 @@ def _value(at: str, v: object, key: str, argument: str):
     if n is None:  # radius, length: one number
         if not is_real(v):
             raise InputTypeError(f"{at}: expected a number [m], got {show_value(v)}", argument=argument)
-        x = float(v)
+        x = _to_float(v)
         if not math.isfinite(x):
-            raise InputError(f"{at}: expected a finite number [m], got {x}", argument=argument)
+            raise InputError(f"{at}: expected a finite number [m], got {x}{_INF_HINT if math.isinf(x) else ''}",
+                             argument=argument)
         if (key == "radius" and x <= 0) or (key == "length" and x < 0):
             raise InputError(f"{at}: expected a number {'> 0' if key == 'radius' else '>= 0'} [m], got {x:g}",
+                             argument=argument)
+        if x > MAX_WORLD_EXTENT:
+            raise InputError(f"{at}: expected a number <= {MAX_WORLD_EXTENT:g} [m] (MAX_WORLD_EXTENT), got {x:g}",
                              argument=argument)
         return x
     what = {"center": "[x, y, z]", "pose": "[x, y, z, qx, qy, qz, qw]", "size": "[sx, sy, sz] (full edges)"}[key]
@@ -685,11 +786,15 @@ def _value(at: str, v: object, key: str, argument: str):
         raise InputTypeError(f"{at}: expected a list of {n} numbers {what}, got {_show_list(v)}", argument=argument)
     if len(v) != n:
         raise InputError(f"{at}: expected {n} numbers {what}, got {len(v)}: {_show_list(v)}", argument=argument)
-    x = [float(e) for e in v]
+    x = [_to_float(e) for e in v]
     if not all(math.isfinite(e) for e in x):
-        raise InputError(f"{at}: expected finite numbers {what}, got {x}", argument=argument)
+        hint = _INF_HINT if any(math.isinf(e) for e in x) else ""
+        raise InputError(f"{at}: expected finite numbers {what}, got {x}{hint}", argument=argument)
     if key == "size" and min(x) <= 0:
         raise InputError(f"{at}: expected edge lengths > 0 [m], got {x}", argument=argument)
+    if max(abs(e) for e in x[:3]) > MAX_WORLD_EXTENT:
+        raise InputError(f"{at}: expected {'edge lengths' if key == 'size' else 'coordinates'} within "
+                         f"+-{MAX_WORLD_EXTENT:g} m (MAX_WORLD_EXTENT), got {x}", argument=argument)
     if key == "pose":
         qn = math.sqrt(sum(e * e for e in x[3:]))
         if abs(qn - 1) > QUAT_TOL:
@@ -703,8 +808,14 @@ def _value(at: str, v: object, key: str, argument: str):
 
 
 
+_INF_HINT = " (a number beyond float64's +-1.8e308 reads as inf)"
+
+
 def _show_list(v: object) -> str:
     if isinstance(v, (list, tuple)):
-        text = json.dumps(v, default=lambda o: show_value(o))
+        try:
+            text = json.dumps(v, default=lambda o: show_value(o))
+        except (RecursionError, ValueError, OverflowError):  # deeply nested (or circular) lists
+            return f"a nested list of {len(v)} items"
         return text if len(text) <= 80 else text[:60] + f"... ({len(v)} items)"
     return show_value(v)

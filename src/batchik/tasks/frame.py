@@ -42,6 +42,7 @@ import pinocchio as pin
 import torch
 from numba import njit
 
+from ..checks import show_value
 from ..errors import InputError, InputTypeError
 from ..kinematics import fk, fk_and_jacobian, frame_states
 from ..lie import rotation_angle, se3_log_blocks, skew, so3_jlog, so3_log
@@ -627,8 +628,11 @@ def frame_task(
     R, p = _rotations_positions(poses)
     weights = {"pos_weight": float(pos_weight), "rot_weight": float(rot_weight)}
     if free_axis is not None:
-        if free_axis not in AXES:
-            raise InputError(f"free_axis: expected 'x', 'y' or 'z', got {free_axis!r}", argument="free_axis")
+        if not isinstance(free_axis, str) or free_axis not in AXES:
+            err = InputError if isinstance(free_axis, str) else InputTypeError
+            raise err(f"free_axis: expected 'x', 'y' or 'z' (an axis of the target frame), got "
+                      f"{show_value(free_axis) if isinstance(free_axis, str) else type(free_axis).__name__}",
+                      argument="free_axis")
         if pos_bounds is not None or rot_bounds is not None:
             raise InputError("free_axis: cannot be combined with pos_bounds / rot_bounds", argument="free_axis")
         if rot_weight == 0:

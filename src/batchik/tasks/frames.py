@@ -237,6 +237,8 @@ def frames_task(
         try:
             tasks.append(frame_task(poses[:, f], **settings))
         except (InputError, InputTypeError) as exc:
+            if not set(own) - {"pos_tol", "rot_tol"}:  # the call's own free_axis / bounds: its own argument
+                raise
             raise type(exc)(f"frame_options: {name!r}: {exc}", argument="frame_options") from None
         pos_scale.append(pos_tol / own.get("pos_tol", pos_tol))
         rot_scale.append(rot_tol / own.get("rot_tol", rot_tol))
