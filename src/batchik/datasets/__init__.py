@@ -4,6 +4,7 @@
 >>> info = batchik.generate_dataset("panda", 200_000, "panda_ds")    # Parquet shards + _manifest.json
 >>> report = batchik.verify_dataset("panda_ds")                      # every row re-judged in float64
 >>> table = batchik.read_dataset("panda_ds")                         # pyarrow.Table, target order
+>>> arrays = batchik.read_dataset("panda_ds", format="numpy")        # {"q": (N, dof), "target": (N, 7), ...}
 
 Modules: ``settings`` (what decides the content, how it is cut into shards and pieces), ``schema``
 (columns and metadata), ``piece`` (the task: draw, solve, rows), ``manifest`` (atomic files, the
@@ -15,7 +16,7 @@ whose ``target`` is ``(F, 7)`` per row, with per-frame errors and, for a floatin
 ``base_pose`` column (see :mod:`batchik.datasets.schema`).
 """
 
-from .engines import ENGINES, make_engine
+from .engines import ENGINES, ClusterError, make_engine
 from .generate import DatasetInfo, dataset_settings, generate_dataset
 from .manifest import Manifest, ShardRecord, read_manifest
 from .read import read_dataset
@@ -26,6 +27,7 @@ from .verify import RowFailure, VerifyReport, verify_dataset
 __all__ = [
     "COLUMNS",
     "ENGINES",
+    "ClusterError",
     "DatasetInfo",
     "DatasetSettings",
     "Manifest",

@@ -9,7 +9,8 @@ error) stops its workers at once instead of waiting for their tasks: the driver 
 resume redoes the unfinished pieces. The local pool's workers also watch their driver: when it dies
 by any signal, SIGKILL included, they exit within a fraction of a second (a worker is not told
 otherwise: it would wait forever on its task queue, holding its memory and the caller's
-stdout/stderr).
+stdout/stderr). Each holds the read end of a pipe whose write end only the driver has: end-of-file
+when the driver is gone, even while it is an unreaped zombie.
 
 The local pool's workers are forked from a fork server (``multiprocessing``'s ``forkserver``, where
 the platform has one; else ``spawn``) that has imported what they need once
@@ -20,21 +21,24 @@ torch state: the server never runs torch.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import multiprocessing
 import os
 import signal
+import socket
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from multiprocessing.connection import Connection
 
 from ..checks import check_choice, check_int
 from ..errors import DatasetError, InputError, InputTypeError
 
-__all__ = ["Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "check_engine", "make_engine", "ENGINES"]
+__all__ = ["ClusterError", "Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "check_engine", "make_engine",
+           "ENGINES"]
 
 ENGINES = ("local", "ray")
 _NO_RAY = "engine: 'ray' needs the ray package: pip install 'batchik[ray]'"
@@ -97,40 +101,29 @@ class InlineEngine(Engine):
             yield key, fn(*args)
 
 
-PARENT_POLL_S = 0.2
-"""How often a pool worker checks that its driver is alive [s]."""
-
 _START_METHOD = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
 _PRELOAD = ["batchik.datasets.worker_start"]  # what the fork server imports once for every worker
 
 
-def _exit_with_parent(driver: int) -> None:
-    """Pool worker initializer: exit as soon as the driver process ``driver`` is gone, whatever
-    signal ended it (the worker's own parent, the driver or the fork server, which exits with the
-    driver, is then gone too: the worker is re-parented and ``os.getppid()`` changes); and leave
-    Ctrl-C to the driver, which stops the pool itself (no traceback from every worker)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    parent = os.getppid()
+def _exit_with_driver(alive: Connection) -> None:
+    """Pool worker initializer: exit as soon as the driver is gone, whatever signal ended it; and
+    leave Ctrl-C to the driver, which stops the pool itself (no traceback from every worker).
 
-    def alive() -> bool:
-        if os.getppid() != parent:
-            return False
-        try:
-            os.kill(driver, 0)  # (signal 0: only whether it exists)
-        except ProcessLookupError:
-            return False
-        except PermissionError:  # it exists, as someone else's: not ours to judge
-            pass
-        return True
+    ``alive`` is the read end of a pipe whose write end only the driver holds: the kernel closes
+    it when the driver dies, reaped or not, so the read sees end-of-file. (The driver's pid tells
+    less: a killed driver its parent has not reaped is a zombie that ``os.kill(pid, 0)`` still
+    finds, and the fork server, the worker's parent, lives on as long as any worker holds its
+    own "alive" pipe.)"""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def watch() -> None:
-        while alive():
-            time.sleep(PARENT_POLL_S)
+        with contextlib.suppress(OSError):
+            alive.poll(None)  # returns at end-of-file: the driver never writes
         os._exit(1)
 
-    if not alive():
-        os._exit(1)
-    threading.Thread(target=watch, name="batchik-parent-watch", daemon=True).start()
+    if alive.poll(0):
+        os._exit(1)  # the driver died before this worker started
+    threading.Thread(target=watch, name="batchik-driver-watch", daemon=True).start()
 
 
 class LocalPoolEngine(Engine):
@@ -143,8 +136,11 @@ class LocalPoolEngine(Engine):
         context = multiprocessing.get_context(_START_METHOD)
         if _START_METHOD == "forkserver":
             context.set_forkserver_preload(_PRELOAD)  # (read when the server starts: the first pool)
+        # The write end stays in this process alone (never sent to a worker, not inheritable):
+        # each worker gets the read end and exits when it sees end-of-file.
+        self._alive_r, self._alive_w = multiprocessing.Pipe(duplex=False)
         self._pool = ProcessPoolExecutor(workers, mp_context=context,
-                                         initializer=_exit_with_parent, initargs=(os.getpid(),))
+                                         initializer=_exit_with_driver, initargs=(self._alive_r,))
         self._started = False
 
     def run(self, fn, tasks):
@@ -179,13 +175,53 @@ class LocalPoolEngine(Engine):
                 if p.is_alive():
                     p.terminate()
         self._pool.shutdown(wait=True, cancel_futures=True)
+        # After the shutdown, not before: a worker seeing end-of-file mid-task would exit with it.
+        self._alive_w.close()
+        self._alive_r.close()
+
+
+RAY_CONNECT_TIMEOUT_S = 5.0
+"""How long the Ray engine waits for a cluster's address to accept a connection [s] (Ray itself
+retries a dead address for minutes, printing a warning every few seconds)."""
+
+
+class ClusterError(RuntimeError):
+    """The Ray cluster at the given address cannot be reached (nothing answers, or Ray refuses
+    to connect): the run failed, not its input (the CLI exits with status 1)."""
+
+
+def _ray_endpoint(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` of a concrete Ray address (``"host:port"``, ``"ray://host:port"``,
+    ``"[::1]:port"``); None for ``"auto"``, ``"local"`` or a form left to Ray to judge."""
+    rest = address.strip().removeprefix("ray://")
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def _check_answers(address: str) -> None:
+    """Raise :class:`ClusterError` unless something accepts a TCP connection at ``address``
+    within :data:`RAY_CONNECT_TIMEOUT_S`."""
+    endpoint = _ray_endpoint(address)
+    if endpoint is None:
+        return
+    try:
+        socket.create_connection(endpoint, timeout=RAY_CONNECT_TIMEOUT_S).close()
+    except TimeoutError as exc:
+        raise ClusterError(f"address: no Ray cluster answers at {address!r} (no reply within "
+                           f"{RAY_CONNECT_TIMEOUT_S:g} s)") from exc
+    except OSError as exc:  # refused, unknown host, unreachable network
+        raise ClusterError(f"address: no Ray cluster answers at {address!r} ({exc.strerror or exc})") from exc
 
 
 class RayEngine(Engine):
     """Ray tasks of one CPU each, on the cluster at ``address`` or on a local Ray started here.
 
     A local Ray gets ``workers`` CPUs (default: this machine's CPU count). When Ray is already
-    initialised in this process, that session is used and left running.
+    initialised in this process, that session is used and left running. An ``address`` where
+    nothing answers within :data:`RAY_CONNECT_TIMEOUT_S` raises :class:`ClusterError` at once,
+    as does a failed connection (its error in one line).
     """
 
     def __init__(self, workers: int | None, address: str | None):
@@ -199,7 +235,14 @@ class RayEngine(Engine):
             if address is None:
                 ray.init(num_cpus=workers or os.cpu_count() or 1, include_dashboard=False)
             else:
-                ray.init(address=address)
+                _check_answers(address)
+                try:
+                    ray.init(address=address)
+                except Exception as exc:  # noqa: BLE001  (Ray's ConnectionError, RuntimeError, TimeoutError...)
+                    with contextlib.suppress(Exception):
+                        ray.shutdown()
+                    first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                    raise ClusterError(f"address: cannot connect to the Ray cluster at {address!r}: {first}") from exc
         self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
         self._remote: dict = {}
 
@@ -226,7 +269,8 @@ class RayEngine(Engine):
 
 def check_engine(engine: str, workers: int | None = None, address: str | None = None) -> None:
     """Raise :class:`~batchik.errors.InputError` (or ``InputTypeError``) unless :func:`make_engine` can start an engine of
-    these arguments (without starting it: no processes, no Ray)."""
+    these arguments (without starting it: no processes, no Ray); :class:`ClusterError` when nothing
+    answers at a Ray ``address``."""
     check_choice("engine", engine, ENGINES)
     if engine == "local" and workers != 1 and _in_a_rerun_of_the_main_script():
         raise DatasetError(_GUARD)  # before anything is written: this worker would only race its parent
@@ -238,6 +282,8 @@ def check_engine(engine: str, workers: int | None = None, address: str | None = 
         raise InputTypeError(f"address: expected a Ray address string, got {type(address).__name__}")
     if engine == "ray" and importlib.util.find_spec("ray") is None:
         raise InputError(_NO_RAY)
+    if engine == "ray" and address is not None:
+        _check_answers(address)  # a TCP connect, before anything is loaded or written
 
 
 def make_engine(engine: str, workers: int | None = None, address: str | None = None) -> Engine:

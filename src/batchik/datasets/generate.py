@@ -362,8 +362,15 @@ def _open(directory: Path, settings: DatasetSettings) -> tuple[Manifest, int, Da
         try:
             directory.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise StorageError(f"cannot create {str(directory)!r}: {exc.strerror or exc}", path=directory) from exc
-    lock = lock_dataset(directory)
+            raise StorageError(f"out: cannot create the folder {str(directory)!r} ({exc.strerror or exc}); "
+                               "nothing was written", path=directory) from exc
+    try:
+        lock = lock_dataset(directory)
+    except StorageError as exc:  # its first file: the folder itself cannot be written (read-only, full)
+        cause = exc.__cause__
+        why = getattr(cause, "strerror", None) or str(cause or exc)
+        raise StorageError(f"out: the folder {str(directory)!r} cannot be written ({why}); nothing was written",
+                           path=directory) from exc
     try:
         # Under the lock, from the start: another run may have written the directory meanwhile.
         if manifest_path(directory) is None:
@@ -458,7 +465,9 @@ def generate_dataset(
             ``"identity"``. ``base_box`` and ``base_rotation`` are recorded in the settings
             (``base_sampling``); both are refused for a fixed base or given targets.
         engine: ``"local"`` (a process pool of ``workers``, default the CPU count; 1 runs in this
-            process) or ``"ray"`` (``address`` of a cluster, else a local Ray of ``workers`` CPUs).
+            process) or ``"ray"`` (``address`` of a cluster, else a local Ray of ``workers`` CPUs;
+            an address where nothing answers within 5 s raises
+            :class:`~batchik.datasets.engines.ClusterError` before anything is written).
         distinct_tol: [rad or m], see ``solutions``.
         config, solve_settings: the :class:`SolveConfig` of the solves, and fields overriding it
             (not ``costs``: cost terms are refused, see :func:`dataset_settings`).
@@ -482,7 +491,8 @@ def generate_dataset(
     Every argument is checked before anything is written: bad input raises
     :class:`~batchik.errors.InputError` / :class:`~batchik.errors.InputTypeError` and leaves
     ``out`` untouched. A file that cannot be written (a full disk) raises
-    :class:`~batchik.errors.StorageError` naming it; the run can be resumed once there is room.
+    :class:`~batchik.errors.StorageError` naming it; the run can be resumed once there is room. A
+    folder that cannot be written at all (read-only) raises it naming the folder, nothing written.
 
     Each task runs torch on one thread, so results are bit-identical across engines and resumes
     on the CPU (CUDA kernels are not guaranteed to be deterministic).
@@ -528,25 +538,29 @@ def _run(directory: Path, settings: DatasetSettings, manifest: Manifest, target7
 
     Ctrl-C (or SIGTERM, which the CLI turns into one) once every shard is written, while the
     workers are being stopped, does not interrupt anything: the dataset is done."""
-    todo = [s for s in range(settings.n_shards) if s not in manifest.shards]
-    pieces = {s: settings.pieces(s) for s in todo}
+    # Planned lazily: the shards to do, and each shard's pieces, are computed as the engine asks
+    # for tasks (it keeps a bounded window in flight), so a run of 10^12 targets starts at once.
+    done_before = set(manifest.shards)
+    todo = (s for s in range(settings.n_shards) if s not in done_before)
     tasks = (
         ((s, p), (settings, s, p, None if target7 is None else target7[a:b]))
         for s in todo
-        for p, (a, b) in enumerate(pieces[s])
+        for p, (a, b) in enumerate(settings.pieces(s))
     )
     bar = Progress(settings.n, manifest.targets, manifest.rows, manifest.solved, mode=progress)
-    waiting: dict[int, dict[int, pa.Table]] = {s: {} for s in todo}
+    waiting: dict[int, dict[int, pa.Table]] = {}  # the shards in flight only
     written = rows_written = 0
+    finished = False
     try:
-        if todo:  # a finished dataset starts no workers (nor a Ray cluster)
+        if not manifest.complete:  # a finished dataset starts no workers (nor a Ray cluster)
             with make_engine(engine, workers, address) as eng:
                 for (s, p), table in eng.run(solve_piece, tasks):
-                    waiting[s][p] = table
+                    waiting.setdefault(s, {})[p] = table
                     ok = table.column("success").to_numpy()
                     solved = len(np.unique(table.column("target_index").to_numpy()[ok]))
-                    bar.update(pieces[s][p][1] - pieces[s][p][0], table.num_rows, solved)
-                    if len(waiting[s]) == len(pieces[s]):
+                    pieces = settings.pieces(s)
+                    bar.update(pieces[p][1] - pieces[p][0], table.num_rows, solved)
+                    if len(waiting[s]) == len(pieces):
                         parts = waiting.pop(s)
                         shard = pa.concat_tables([parts[i] for i in range(len(parts))])
                         shard = shard.replace_schema_metadata(shard_schema(settings, s).metadata)
@@ -555,10 +569,12 @@ def _run(directory: Path, settings: DatasetSettings, manifest: Manifest, target7
                         manifest = manifest.with_shard(record)  # only once it is on disk
                         written += 1
                         rows_written += shard.num_rows
+        finished = True
     except KeyboardInterrupt:
         if not manifest.complete:
             raise
+        finished = True
     finally:
-        bar.close()
+        bar.close(summary=finished)
     return manifest, written, rows_written
 

@@ -130,15 +130,24 @@ def read_manifest(directory: str | Path) -> Manifest:
         raise DatasetError(f"dataset: {str(directory)!r} has no {MANIFEST}; not a batchik dataset (or not started)")
     try:
         d = json.loads(path.read_text())
+        if not isinstance(d, dict):
+            raise ValueError(f"expected a JSON object, got a JSON {_json_kind(d)}")
         if d.get("format") != FORMAT:
             raise ValueError(f"format {d.get('format')!r}, expected {FORMAT!r}")
         if d.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"format_version {d.get('format_version')!r}, expected {FORMAT_VERSION}")
         settings = DatasetSettings.from_json(d["settings"])
         shards = {int(s["index"]): ShardRecord(**s) for s in d["shards"]}
-    except (ValueError, KeyError, TypeError) as exc:
-        raise DatasetError(f"dataset: cannot read {str(path)!r}: {exc}") from exc
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:  # (AttributeError: a list for a dict inside)
+        why = f"missing key {exc}" if isinstance(exc, KeyError) else " ".join(str(exc).split())
+        raise DatasetError(f"dataset: cannot read {str(path)!r}: {why}") from exc
+    except OSError as exc:
+        raise DatasetError(f"dataset: cannot read {str(path)!r}: {exc.strerror or exc}") from exc
     return Manifest(settings, shards)
+
+
+def _json_kind(value) -> str:
+    return {list: "list", str: "string", bool: "boolean", type(None): "null"}.get(type(value), "number")
 
 
 def _atomic_write(path: Path, write) -> None:

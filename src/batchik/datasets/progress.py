@@ -103,8 +103,10 @@ class Progress:
             self._last_log = time.perf_counter()
             print(self._line(), file=self.stream, flush=True)
 
-    def close(self) -> None:
+    def close(self, summary: bool = True) -> None:
+        """End the bar; in log mode write the last line unless ``summary`` is False (a run that
+        failed: its error is the one line to read)."""
         if self._bar is not None:
             self._bar.close()
-        elif self.mode == "log":
+        elif self.mode == "log" and summary:
             print(self._line(), file=self.stream, flush=True)

@@ -12,13 +12,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
 from ..solve.config import SolveConfig
 
-__all__ = ["DatasetSettings", "SOLUTION_MODES", "BASE_ROTATIONS", "BASE_BOX", "piece_seeds", "sha256_text"]
+__all__ = ["DatasetSettings", "Pieces", "SOLUTION_MODES", "BASE_ROTATIONS", "BASE_BOX", "piece_seeds", "sha256_text"]
 
 SOLUTION_MODES = ("best", "all")
 
@@ -127,10 +128,11 @@ class DatasetSettings:
         start = shard * self.shard_size
         return start, min(self.n, start + self.shard_size)
 
-    def pieces(self, shard: int) -> list[tuple[int, int]]:
-        """Global target ranges ``[start, stop)`` of a shard's pieces, in order."""
+    def pieces(self, shard: int) -> Pieces:
+        """Global target ranges ``[start, stop)`` of a shard's pieces, in order: a sequence that
+        computes each from its index (a shard of 10^12 targets in pieces of one costs nothing)."""
         start, stop = self.shard_range(shard)
-        return [(a, min(stop, a + self.batch_size)) for a in range(start, stop, self.batch_size)]
+        return Pieces(start, stop, self.batch_size)
 
     def to_json(self) -> dict:
         """A JSON-ready dict (the solve config as a dict of its fields)."""
@@ -157,6 +159,30 @@ class DatasetSettings:
         a, b = _flat(self.to_json()), _flat(other.to_json())
         keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         return [f"{k}: {_short(a.get(k))} != {_short(b.get(k))}" for k in keys]
+
+
+class Pieces(Sequence):
+    """The pieces ``[start, stop)`` of one shard, ``size`` targets each (the last one shorter),
+    computed from their index as :class:`range` does."""
+
+    def __init__(self, start: int, stop: int, size: int):
+        self._starts = range(start, stop, size)
+        self._stop, self._size = stop, size
+
+    def __len__(self) -> int:
+        return len(self._starts)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        a = self._starts[i]  # IndexError past the end, negative indices as a list's
+        return a, min(self._stop, a + self._size)
+
+    def __eq__(self, other) -> bool:
+        return list(self) == list(other) if isinstance(other, (Pieces, list, tuple)) else NotImplemented
+
+    def __repr__(self) -> str:
+        return f"Pieces({self._starts.start}, {self._stop}, {self._size})"
 
 
 def _short(v) -> str:

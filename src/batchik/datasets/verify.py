@@ -14,7 +14,7 @@ from ..errors import DatasetError
 from ..kinematics import base_coordinates
 from ..lie import pose7_to_matrix
 from ..tasks import frame_task, frames_task, kind_arguments
-from .manifest import file_sha256, read_manifest, shard_file
+from .manifest import DATA, file_sha256, is_legacy, read_manifest, shard_file
 from .piece import check_srdf_hash, dataset_collision_task, settings_robot
 from .progress import plural
 from .schema import BASE_POSE, column_numpy, dataset_columns, shard_schema
@@ -63,6 +63,10 @@ class VerifyReport:
         colliding_rows: rows whose ``q`` collides on the real meshes (Pinocchio + coal, the
             recorded pairs, world and margin), recorded failures included; a recorded success
             among them is a failure.
+        stray_files: files (and folders) in the shards' folder that the manifest does not list,
+            relative to the directory (``data/shard-00001 (copy).parquet``): a Parquet reader of
+            the folder would read their rows too. Hidden names (``.NAME``: a killed run's
+            temporaries) are not counted: readers skip them.
     """
 
     path: Path
@@ -81,11 +85,13 @@ class VerifyReport:
     rot_tol: float | None = None
     collision: dict = field(default_factory=dict)
     colliding_rows: int = 0
+    stray_files: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        """True when every shard is there and intact and every row is what it says."""
-        return not self.bad_shards and self.n_failures == 0
+        """True when every shard is there and intact, every row is what it says, and the shards'
+        folder holds nothing else."""
+        return not self.bad_shards and self.n_failures == 0 and not self.stray_files
 
     def lines(self) -> list[str]:
         """A human-readable report."""
@@ -110,21 +116,56 @@ class VerifyReport:
                            f"max {p['max']:.2e}")
         for s, why in sorted(self.bad_shards.items()):
             out.append(f"  BAD SHARD  {s}: {why}")
+        for name in self.stray_files:
+            out.append(f"  STRAY FILE {name}: not a shard of the manifest (a Parquet reader of the folder would "
+                       "read it too); move it out of the dataset")
         for f in self.failures:
             out.append(f"  BAD ROW    shard {f.shard}, target {f.target_index}, solution {f.solution_index}: "
                        f"{f.reason} (pos_err {f.pos_err:.3e} m, rot_err {f.rot_err:.3e} rad)")
         if self.n_failures > len(self.failures):
             out.append(f"  ... {plural(self.n_failures - len(self.failures), 'more bad row')}")
+        stray = f", {plural(len(self.stray_files), 'stray file')}" if self.stray_files else ""
         out.append("  OK" if self.ok else f"  FAILED: {plural(len(self.bad_shards), 'bad shard')}, "
-                   f"{plural(self.n_failures, 'bad row')}")
+                   f"{plural(self.n_failures, 'bad row')}{stray}")
         return out
+
+
+def _describe_field(f: pa.Field) -> str:
+    return f"{f.type}{'' if f.nullable else ' not null'}"
+
+
+def _schema_difference(actual: pa.Schema, expected: pa.Schema, settings) -> str:
+    """How a shard's schema differs from the dataset's, in one line: the columns when they differ,
+    else the first column whose type or nullability does (the names alone would read the same)."""
+    if actual.names != expected.names:
+        return f"schema {actual.names} is not the dataset's {list(dataset_columns(settings))}"
+    for a, e in zip(actual, expected):
+        if a.equals(e):
+            continue
+        if a.type.equals(e.type):
+            null = {True: "nullable", False: "not null"}
+            return (f"column {a.name!r} is {null[a.nullable]} (nullable={a.nullable}), "
+                    f"the dataset's is {null[e.nullable]}")
+        return f"column {a.name!r} is {_describe_field(a)}, the dataset's is {_describe_field(e)}"
+    return f"schema {actual} is not the dataset's {expected}"  # (not reached: equal fields make equal schemas)
+
+
+def _stray_files(directory: Path, manifest) -> list[str]:
+    """The entries of the shards' folder that the manifest does not list (hidden names aside)."""
+    listed = {rec.file for rec in manifest.shards.values()}
+    if is_legacy(directory):  # shards beside the manifest: the folder holds other files too
+        found = [p.name for p in directory.glob("*.parquet")]
+    else:
+        folder = directory / DATA
+        found = [f"{DATA}/{p.name}" for p in folder.iterdir()] if folder.is_dir() else []
+    return sorted(f for f in found if f not in listed and not Path(f).name.startswith("."))
 
 
 def _check_structure(table: pa.Table, settings, shard: int) -> str | None:
     """Why a shard's table is not the shard it should be, or None."""
     expected = shard_schema(settings, shard)
     if not table.schema.equals(expected, check_metadata=False):
-        return f"schema {table.schema.names} is not the dataset's {list(dataset_columns(settings))}"
+        return _schema_difference(table.schema, expected, settings)
     meta = table.schema.metadata or {}
     for key in (b"batchik.joint_names", b"batchik.frames", b"batchik.floating_base"):
         if meta.get(key) != expected.metadata.get(key):
@@ -258,5 +299,5 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
         path=directory, n_shards=st.n_shards, shards_checked=checked, bad_shards=bad, rows=rows,
         targets=n_targets, solved_targets=solved, recorded_failures=recorded_failed, n_failures=n_failures,
         failures=failures, pos_err=pct(pos_all), rot_err=pct(rot_all), pos_tol=cfg.pos_tol, rot_tol=rot_tol,
-        collision=dict(st.collision), colliding_rows=collides_rows,
+        collision=dict(st.collision), colliding_rows=collides_rows, stray_files=_stray_files(directory, manifest),
     )
