@@ -3,7 +3,7 @@
 Every method solves the same reachable targets (FK of uniform random configurations) at two
 tolerance settings, 1e-5 m / 1e-4 rad and 1e-4 m / 1e-3 rad, and ends in the same Pinocchio
 float64 polish and judge; times include them. A table is printed and written, with the raw
-numbers, to benchmarks/results/bench_autograd.{md,json}.
+numbers, to benchmarks/out/bench_autograd.{md,json} (--out DIR).
 
     python benchmarks/bench_autograd.py [--n 1000] [--robot panda] [--threads 0] [--repeats 1]
 """
@@ -21,7 +21,7 @@ import torch
 import batchik
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_ik import RESULTS, environment, header_lines, repeat  # noqa: E402
+from bench_ik import OUT, environment, header_lines, repeat  # noqa: E402
 
 TOLS = {"1e-5/1e-4": (1e-5, 1e-4), "1e-4/1e-3": (1e-4, 1e-3)}
 METHODS = {
@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--robot", default="panda")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--repeats", type=int, default=1, help="timed runs per row (the fastest is reported)")
+    ap.add_argument("--out", type=Path, default=OUT, help="folder for bench_autograd.json and .md (default benchmarks/out)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -78,9 +79,9 @@ def main(argv: list[str] | None = None) -> None:
     md += ["| " + " | ".join(b) + " |" for b in body]
     md += ["", "Each solve runs the same seeds per target (6) and ends in the same Pinocchio float64 polish and judge.",
            "`all seeds run`: `stop_when_solved=False, fallback_seeds=5`."]
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "bench_autograd.md").write_text("\n".join(md) + "\n")
-    (RESULTS / "bench_autograd.json").write_text(json.dumps({"env": env, "rows": rows}, indent=1, default=str))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_autograd.md").write_text("\n".join(md) + "\n")
+    (args.out / "bench_autograd.json").write_text(json.dumps({"env": env, "rows": rows}, indent=1, default=str))
     print("\n".join(md))
 
 

@@ -41,10 +41,9 @@ sys.path.insert(0, str(HERE))
 
 import batchik  # noqa: E402
 from batchik.solve import threads as solve_threads  # noqa: E402
-from bench_ik import (RTBModel, check_rtb, environment, header_lines, judge, log, md_table,  # noqa: E402
+from bench_ik import (OUT, RTBModel, check_rtb, environment, header_lines, judge, log, md_table,  # noqa: E402
                       run_rtb, text_table)
 
-RESULTS = HERE / "results"
 SOLVERS = {"batchik auto": None, "batchik 2": 2, "batchik 1": 1, "rtb": "rtb"}
 
 
@@ -206,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="quiet 1-vs-2-thread sweep (empty: none)")
     ap.add_argument("--threshold-repeats", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="smoke run: B = 200, no threshold sweep")
-    ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--out", default=str(OUT), help="results folder (default benchmarks/out)")
     args = ap.parse_args(argv)
     if args.quick:
         args.sizes, args.threshold_sizes = "200", ""

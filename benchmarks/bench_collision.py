@@ -52,10 +52,9 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(ROOT))
 
 import batchik  # noqa: E402
-from bench_ik import environment, header_lines, log, pin_dls, repeat  # noqa: E402
+from bench_ik import OUT, environment, header_lines, log, pin_dls, repeat  # noqa: E402
 from tests.collision_reference import reference_model, srdf_path  # noqa: E402
 
-RESULTS = HERE / "results"
 SCENE_DIR = HERE / "scenes"
 SCENES = {
     "panda_self": ("panda", "panda_self.json", "Panda, self-collision only"),
@@ -296,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=2, help="timed runs of batchik (fastest shown)")
     ap.add_argument("--loop-repeats", type=int, default=1, help="timed runs of the per-target loop")
     ap.add_argument("--rate-samples", type=int, default=2000, help="random configurations for the collision rates")
-    ap.add_argument("--out", default=str(RESULTS), help="folder for bench_collision.json and .md")
+    ap.add_argument("--out", default=str(OUT), help="folder for bench_collision.json and .md (default benchmarks/out)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     scenes = [s for s in args.scenes.split(",") if s]

@@ -30,7 +30,7 @@ import batchik
 from batchik.datasets import read_manifest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_ik import RESULTS, _version, environment, header_lines, log  # noqa: E402
+from bench_ik import OUT, _version, environment, header_lines, log  # noqa: E402
 
 
 def one_run(name: str, robot: str, n: int, out: Path, **kw) -> dict:
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--shard-size", type=int, default=100_000)
     ap.add_argument("--quick", action="store_true", help="n 2000, big-n 5000, all-n 50")
-    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--out", type=Path, default=OUT, help="results folder (default benchmarks/out)")
     args = ap.parse_args(argv)
     if args.quick:
         args.n, args.big_n, args.all_n = 2000, 5000, 50

@@ -15,7 +15,7 @@ cuRoboV2 G1 ~3,200/s (B=100).
 
 Run:  .venv/bin/python benchmarks/bench_gpu.py                       # cuda if present, else cpu
       .venv/bin/python benchmarks/bench_gpu.py --device cpu --sizes 1000 --robots panda   # smoke run
-Results: benchmarks/results/bench_gpu.{json,md} (--out DIR).
+Results: benchmarks/out/bench_gpu.{json,md} (--out DIR).
 """
 
 from __future__ import annotations
@@ -32,9 +32,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import batchik  # noqa: E402
-from bench_ik import environment, header_lines, log  # noqa: E402
+from bench_ik import OUT, environment, header_lines, log  # noqa: E402
 
-RESULTS = HERE / "results"
 SIZES = (1_000, 10_000, 100_000, 1_000_000)
 ROBOTS = ("panda", "ur5", "talos")
 PUBLISHED = [
@@ -122,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-refine", action="store_true", help="skip the Pinocchio polish (the judge still runs)")
     ap.add_argument("--bytes-per-problem", type=float, default=None,
                     help="device memory per problem for the skip rule (default: measured at the first size)")
-    ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--out", default=str(OUT), help="results folder (default benchmarks/out)")
     args = ap.parse_args(argv)
     device = batchik.checks.check_device("device", args.device)
     env = environment()

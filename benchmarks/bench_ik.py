@@ -49,7 +49,9 @@ import torch
 import batchik
 
 HERE = Path(__file__).resolve().parent
-RESULTS = HERE / "results"
+# Where every benchmark writes by default: untracked (.gitignore). The recorded results the README
+# quotes are in benchmarks/results, written only when asked (--out benchmarks/results).
+OUT = HERE / "out"
 TOLS = {"loose": (1e-3, 1e-2), "tight": (1e-5, 1e-4)}
 ALL_PEERS = ("batchik", "pk", "rtb", "pin", "pk_tight", "rtb_tight")
 DEFAULT_PEERS = ("batchik", "pk", "rtb", "pin")
@@ -521,7 +523,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="timed runs of each batched solver (batchik, pk); the table shows the fastest")
     ap.add_argument("--loop-repeats", type=int, default=2,
                     help="timed runs of each per-target loop (rtb, pin); the table shows the fastest")
-    ap.add_argument("--out", default=str(RESULTS), help="folder for bench_ik.json and bench_ik.md")
+    ap.add_argument("--out", default=str(OUT), help="folder for bench_ik.json and bench_ik.md (default benchmarks/out)")
     args = ap.parse_args(argv)
 
     robots = [s for s in args.robots.split(",") if s]

@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--solvers", default=",".join(SOLVERS), help=f"comma list from {','.join(SOLVERS)}")
     ap.add_argument("--quick", action="store_true", help="smoke run: a tenth of the calls")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the process (1: the per-call default)")
-    ap.add_argument("--out", default=str(bench_ik.RESULTS), help="folder for bench_latency.json and .md")
+    ap.add_argument("--out", default=str(bench_ik.OUT), help="folder for bench_latency.json and .md (default benchmarks/out)")
     args = ap.parse_args(argv)
     solvers = [s for s in args.solvers.split(",") if s]
     bad = sorted(set(solvers) - set(SOLVERS))

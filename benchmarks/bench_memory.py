@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--engines", default="auto,batched", help="SolveConfig.engine values, one row each")
     ap.add_argument("--quick", action="store_true", help="smoke run: B = 1,000")
-    ap.add_argument("--out", default=str(bench_ik.RESULTS), help="folder for bench_memory.json and .md")
+    ap.add_argument("--out", default=str(bench_ik.OUT), help="folder for bench_memory.json and .md (default benchmarks/out)")
     args = ap.parse_args(argv)
     sizes = [1000] if args.quick else [int(s) for s in args.sizes.split(",") if s]
     env = bench_ik.environment()

@@ -9,7 +9,7 @@ Every waypoint's success is Pinocchio's float64 check at 1e-5 m / 1e-4 rad.
     .venv/bin/python benchmarks/bench_paths.py                   # K = 256, W = 50, loop over 32 paths
     .venv/bin/python benchmarks/bench_paths.py --paths 64 --loop-paths 8 --waypoints 20   # quick
 
-Results go to benchmarks/results/bench_paths.json and .md.
+Results go to benchmarks/out/bench_paths.json and .md (--out DIR).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ sys.path.insert(0, str(HERE))
 
 import batchik  # noqa: E402
 from batchik import paths  # noqa: E402
-from bench_ik import environment, header_lines, log  # noqa: E402
+from bench_ik import OUT, environment, header_lines, log  # noqa: E402
 
 PANDA_READY = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
 HEADERS = ["robot", "dtype", "mode", "paths", "waypoints", "time [s]", "paths/s", "waypoints/s",
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loop-paths", type=int, default=32, help="paths solved one at a time (the first ones)")
     ap.add_argument("--waypoints", type=int, default=50, help="W, waypoints per path")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
-    ap.add_argument("--out", default=str(HERE / "results"))
+    ap.add_argument("--out", default=str(OUT), help="results folder (default benchmarks/out)")
     args = ap.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))
     env = environment()

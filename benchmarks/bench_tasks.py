@@ -33,7 +33,7 @@ import torch
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-RESULTS = HERE / "results"
+OUT = HERE / "out"  # as bench_ik.OUT: untracked; --out benchmarks/results replaces the recorded results
 DEFAULT_BASE = "04448de"  # main before the task layer (SolveConfig.residual_weights)
 
 
@@ -149,7 +149,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--n-kinds", type=int, default=1000, help="targets per target-kind row (default 1000)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 100 targets, 1 repeat")
-    ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--out", default=str(OUT), help="results folder (default benchmarks/out)")
     args = ap.parse_args()
     if args.quick:
         args.sizes, args.repeats, args.n_kinds = "1000", 1, 100

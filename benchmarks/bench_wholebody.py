@@ -56,11 +56,10 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(ROOT))
 
-from bench_ik import environment, header_lines, log, repeat  # noqa: E402
+from bench_ik import OUT, environment, header_lines, log, repeat  # noqa: E402
 from wholebody_peer import (ROBOTS, judge_tree, pin_dls_tree, reachable_tree_targets, robot_setup,  # noqa: E402
                             within_limits_tree)
 
-RESULTS = HERE / "results"
 SOLVERS = ("pin_dls", "pin_dls_stall", "batchik")
 LOOP_SOLVERS = {"pin_dls": {}, "pin_dls_stall": {"stall": 50}}  # pin_dls_tree keyword arguments
 SIZES = (1000, 10000)
@@ -240,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the per-target loops on the first N targets only (default 200; 0 = all)")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs of batchik (fastest shown)")
     ap.add_argument("--loop-repeats", type=int, default=1, help="timed runs of the per-target loops")
-    ap.add_argument("--out", default=str(RESULTS), help="folder for bench_wholebody.json and .md")
+    ap.add_argument("--out", default=str(OUT), help="folder for bench_wholebody.json and .md (default benchmarks/out)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     robots = [r for r in args.robots.split(",") if r]

@@ -39,7 +39,8 @@ def _targets(n: int, name: str = "ur5") -> torch.Tensor:
 
 
 @pytest.mark.parametrize("threads", [1, 3])
-def test_the_setting_holds_during_the_solve_and_is_restored_after(seen_threads, threads):
+def test_the_setting_holds_during_the_solve_and_is_restored_after(seen_threads, threads, monkeypatch):
+    monkeypatch.setattr(th, "usable_cores", lambda: 4)  # so that 3 threads are not capped on a 2-core machine
     r = robot("ur5", torch.float32)
     assert torch.get_num_threads() == 2  # conftest
     res = batchik.solve(r, _targets(8), generator=0, threads=threads, seeds_per_target=2)
@@ -141,7 +142,8 @@ def test_the_own_share_follows_this_process_cpu_time():
     assert 0 < own < 0.02
 
 
-def test_a_gpu_solve_leaves_the_threads_alone_unless_asked():
+def test_a_gpu_solve_leaves_the_threads_alone_unless_asked(monkeypatch):
+    monkeypatch.setattr(th, "usable_cores", lambda: 4)
     assert th.solve_threads(None, 10**6, torch.device("cuda")) is None
     assert th.solve_threads(3, 10**6, torch.device("cuda")) == 3
     assert th.solve_threads(None, 10, torch.device("cpu")) == 1

@@ -6,14 +6,15 @@
 >>> res = batchik.solve(robot, robot.fk(q), seeds_per_target=8)
 >>> res.success.float().mean()  # judged by Pinocchio in float64
 
-``batchik.viz`` (3D viewer, extra ``viz``), ``batchik.plots`` and ``batchik.report`` (extra
-``plots``) are imported on first use, so ``import batchik`` needs neither meshcat nor matplotlib.
+Every name is imported on first use (``import batchik`` itself loads neither torch nor Pinocchio),
+so ``batchik.viz`` (3D viewer, extra ``viz``), ``batchik.plots`` and ``batchik.report`` (extra
+``plots``) need meshcat or matplotlib only when used.
 """
 
-from . import collision, datasets, diagnostics, lie, paths, velocity
-from .collision import CollisionModel, World, collision_model
-from .datasets import DatasetInfo, VerifyReport, generate_dataset, read_dataset, verify_dataset
-from .diagnostics import JacobianDiagnostics, diagnose
+import importlib.util as _util
+import sys as _sys
+import types as _types
+
 from .errors import (
     BatchikError,
     BatchikWarning,
@@ -24,46 +25,65 @@ from .errors import (
     InputTypeError,
     PrecisionWarning,
     RobotError,
+    SRDFWarning,
+    StaticCollisionWarning,
     StorageError,
     UnknownRobotError,
     UnsupportedJointError,
     URDFError,
 )
-from .kinematics import fk, fk_and_jacobian, jacobian
-from .oracle import Judgement, Oracle
-from .paths import PathConfig, PathResult, interpolate_path, solve_path
 from .registry import BUNDLED_ROBOTS, bundled_names, example_robot_data_dir
-from .robots import Robot, load_robot
-from .solve import (
-    CostTerm,
-    IKResult,
-    LimitMarginCost,
-    PostureCost,
-    ResidualCost,
-    ScalarCost,
-    SolveConfig,
-    UnsolvedTargetWarning,
-    solve,
-)
-from .solve.distinct import DistinctSolutions, distinct_solutions
-from .velocity import TrackResult, track
 
 __version__ = "0.1.0"
 
-_LAZY_MODULES = ("viz", "plots", "report")  # need optional packages: imported on first attribute access
+# The rest of the public API is imported on first use: torch, Pinocchio and numba take seconds to
+# import, and ``batchik robots`` (the registry alone) or ``batchik --help`` need none of them.
+_LAZY_NAMES = {
+    "collision": ("CollisionModel", "World", "collision_model"),
+    "datasets": ("DatasetInfo", "VerifyReport", "generate_dataset", "read_dataset", "verify_dataset"),
+    "diagnostics": ("JacobianDiagnostics", "diagnose"),
+    "kinematics": ("fk", "fk_and_jacobian", "jacobian"),
+    "oracle": ("Judgement", "Oracle"),
+    "paths": ("PathConfig", "PathResult", "interpolate_path", "solve_path"),
+    "robots": ("Robot", "load_robot"),
+    "solve": ("CostTerm", "IKResult", "LimitMarginCost", "PostureCost", "ResidualCost", "ScalarCost",
+              "SolveConfig", "UnsolvedTargetWarning", "solve"),
+    "solve.distinct": ("DistinctSolutions", "distinct_solutions"),
+    "velocity": ("TrackResult", "track"),
+}
+_HOME = {name: module for module, names in _LAZY_NAMES.items() for name in names}
+_LAZY_MODULES = ("collision", "datasets", "diagnostics", "lie", "paths", "velocity", "viz", "plots", "report")
+"""Submodules that are public names (``viz``, ``plots`` and ``report`` need optional packages)."""
 
 
 def __getattr__(name: str):
-    if name in _LAZY_MODULES:
-        import importlib
+    import importlib
 
-        return importlib.import_module(f"{__name__}.{name}")
+    if name in _HOME:
+        value = getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+        globals()[name] = value  # once: the next access does not come here
+        return value
+    if name.isidentifier() and not name.startswith("__") and _util.find_spec(f"{__name__}.{name}") is not None:
+        return importlib.import_module(f"{__name__}.{name}")  # any submodule, as when all were imported
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_LAZY_MODULES))
+    return sorted(set(globals()) | set(_HOME) | set(_LAZY_MODULES))
 
+
+class _Package(_types.ModuleType):
+    """The package's module type: importing the subpackage ``batchik.solve`` binds the attribute
+    ``solve`` of the package to it (the import system does), where the public name is the function
+    ``batchik.solve.solve``; keep the function."""
+
+    def __setattr__(self, name: str, value) -> None:
+        if name == "solve" and isinstance(value, _types.ModuleType) and value.__name__ == f"{__name__}.solve":
+            value = value.solve
+        super().__setattr__(name, value)
+
+
+_sys.modules[__name__].__class__ = _Package
 
 __all__ = [
     "BUNDLED_ROBOTS",
@@ -90,8 +110,10 @@ __all__ = [
     "ResidualCost",
     "Robot",
     "RobotError",
+    "SRDFWarning",
     "ScalarCost",
     "SolveConfig",
+    "StaticCollisionWarning",
     "StorageError",
     "TrackResult",
     "URDFError",

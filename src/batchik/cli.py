@@ -4,6 +4,7 @@
     batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] [--lock NAME=VALUE] ...
                   [--self-collision] [--world W.json] [--srdf S.srdf] [--margin M] [--min-distance]
     batchik demo --robot panda --n 10000 [--threads N]
+    batchik targets --robot panda --n 1000 --out T.npy [--q-out Q.npy] [--world W.json] [--seed S]
     batchik dataset --robot panda --n 1000000 --out DIR [--shard-size 100000] [--solutions all|best] ...
     batchik verify DIR
     batchik report --robot panda ur5 [--out DIR] [--n 1000] [--format html|md]
@@ -20,7 +21,9 @@ same way (``batchik: terminated``) with exit status 143.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import signal
 import sys
 from pathlib import Path
@@ -74,7 +77,7 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("robots", help="list the bundled robots: name, dof, base and default end frame, "
                    "locked (zero-range) and mimic joints")
 
-    def robot_args(sp, package_dirs=True):
+    def robot_args(sp, package_dirs=True, dtype_help="solver dtype"):
         sp.add_argument("--robot", required=True, help="bundled robot name, URDF, xacro or MJCF path")
         sp.add_argument("--ee", default=None, nargs="+", metavar="FRAME",
                         help="end frame (link name), or several: a whole-body robot whose targets are (B, F, 4, 4) "
@@ -84,7 +87,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="the root link floats in the world (its pose is solved too; targets in the world "
                         "frame); default: the robot's (talos and g1 float)")
         sp.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ...")
-        sp.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="solver dtype")
+        sp.add_argument("--dtype", default="float32", choices=["float32", "float64"], help=dtype_help)
         sp.add_argument("--lock", action="append", default=None, metavar="NAME=VALUE",
                         help="hold a joint fixed at VALUE [rad or m] (repeatable): e.g. --lock torso_lift_joint=0.15")
         if package_dirs:
@@ -145,6 +148,24 @@ def _parser() -> argparse.ArgumentParser:
     solve_args(d)
     task_args(d)
     collision_args(d)
+
+    t = sub.add_parser("targets", help="write n reachable targets: the float64 FK of random configurations in "
+                       "the limits, as a .npy that solve --targets reads")
+    robot_args(t, dtype_help="dtype the configurations are drawn in (their FK is float64)")
+    t.add_argument("--n", type=int, required=True, help="number of targets")
+    t.add_argument("--out", required=True, metavar="T.npy", help="output .npy: (n, 7) [x y z qx qy qz qw] in the base frame, "
+                   "(n, F, 7) for several end frames (a floating base at the identity: the world frame)")
+    t.add_argument("--q-out", default=None, metavar="Q.npy", help="also write the configurations, (n, dof) float64")
+    t.add_argument("--seed", type=int, default=0, help="random seed (the targets demo --seed solves)")
+    t.add_argument("--self-collision", action="store_true",
+                   help="only configurations clear of the robot itself (the SRDF's pairs, adjacent links excluded)")
+    t.add_argument("--world", default=None, metavar="W.json",
+                   help="only configurations clear of these obstacles and of the robot itself (Pinocchio + coal "
+                        'on the meshes): {"spheres": [...], "boxes": [...], "capsules": [...]} in the base frame')
+    t.add_argument("--srdf", default=None, help="SRDF of the self-collision pairs to skip (default: the one "
+                   "example-robot-data ships for a bundled robot, else chosen automatically)")
+    t.add_argument("--margin", type=float, default=None,
+                   help="clearance required from the world's obstacles [m] (default 0; needs --world)")
 
     ds = sub.add_parser("dataset", help="solve n targets into a sharded Parquet dataset (resumable)")
     robot_args(ds, package_dirs=False)  # workers reload the robot by its path alone
@@ -318,35 +339,121 @@ def _print_summary(robot, res) -> None:
     print(res.summary(header=False))
 
 
-def _cmd_robots(args) -> None:
-    import batchik
+def _bundled_row(spec) -> tuple[str, str, str, str, str]:
+    """``(name, dof, base, ends, description)`` of a bundled robot for ``batchik robots``, read from
+    its URDF with the standard library: loading every robot (torch, pytorch-kinematics, Pinocchio)
+    took seconds for a table. The variables are counted as ``load_robot`` makes them (movable
+    joints on the base-to-frame paths, a mimic follower driven by its root leader, a variable of
+    zero range locked); tests/test_field_cli.py holds every row equal to the loaded robot's."""
+    import math
+    import xml.etree.ElementTree as ET
 
-    rows = []
-    for spec in batchik.BUNDLED_ROBOTS.values():
-        r = batchik.load_robot(spec.name)
-        note = _joints_note(r)
-        ends = ", ".join(r.frames) if r.frame_dim else r.ee
-        base = r.base + (" (floating)" if r.floating else "")
-        rows.append((spec.name, str(r.dof), base, ends, spec.description + (f" [{note}]" if note else "")))
+    from .registry import example_robot_data_dir
+
+    urdf = ET.parse(example_robot_data_dir() / spec.urdf).getroot()
+    joints = {j.get("name"): j for j in urdf.findall("joint")}
+    parent_joint = {j.find("child").get("link"): j for j in joints.values()}
+    root = next(link.get("name") for link in urdf.findall("link") if link.get("name") not in parent_joint)
+    base = spec.base or root
+    frames = spec.ee if isinstance(spec.ee, tuple) else (spec.ee,)
+
+    def limits(j) -> list[float]:
+        if j.get("type") == "continuous":
+            return [-math.inf, math.inf]
+        lim = j.find("limit")
+        return [float(lim.get("lower", 0)), float(lim.get("upper", 0))]
+
+    movable: dict[str, object] = {}  # the chain's movable joints, each once, in path order
+    for frame in frames:
+        path, link = [], frame
+        while link != base:
+            path.append(parent_joint[link])
+            link = path[-1].find("parent").get("link")
+        movable.update((j.get("name"), j) for j in reversed(path) if j.get("type") != "fixed")
+    variables: dict[str, list[float]] = {}
+    mimic: dict[str, str] = {}  # follower -> root leader
+    for name, j in movable.items():
+        leader, mult, off = j, 1.0, 0.0
+        while leader.find("mimic") is not None:
+            m = leader.find("mimic")
+            k, o = float(m.get("multiplier", 1)), float(m.get("offset", 0))
+            mult, off = mult * k, mult * o + off
+            leader = joints[m.get("joint")]
+        var = variables.setdefault(leader.get("name"), limits(leader))
+        if leader is not j:
+            mimic[name] = leader.get("name")
+            a, b = ((v - off) / mult for v in limits(j))  # the follower's limits on the leader
+            var[0], var[1] = max(var[0], min(a, b)), min(var[1], max(a, b))
+    locked = {n: lo for n, (lo, hi) in variables.items() if lo == hi}
+    parts = []
+    if locked:
+        parts.append("locked: " + ", ".join(f"{n}={v:g}" for n, v in locked.items()))
+    if mimic:
+        leaders: dict[str, list[str]] = {}
+        for follower, leader in mimic.items():
+            leaders.setdefault(leader, []).append(follower)
+        parts.append("mimic: " + "; ".join(f"{', '.join(f)} follow {ld}" for ld, f in leaders.items()))
+    note = "; ".join(parts)
+    return (spec.name, str(len(variables) - len(locked)), base + (" (floating)" if spec.floating else ""),
+            ", ".join(frames), spec.description + (f" [{note}]" if note else ""))
+
+
+def _cmd_robots(args) -> None:
+    from .registry import BUNDLED_ROBOTS
+
+    rows = [_bundled_row(spec) for spec in BUNDLED_ROBOTS.values()]
     widths = [max(len(row[i]) for row in rows + [("name", "dof", "base", "ee", "")]) for i in range(4)]
     print(f"{'name':{widths[0]}}  {'dof':>{widths[1]}}  {'base':{widths[2]}}  {'ee':{widths[3]}}  description")
     for row in rows:
         print(f"{row[0]:{widths[0]}}  {row[1]:>{widths[1]}}  {row[2]:{widths[2]}}  {row[3]:{widths[3]}}  {row[4]}")
 
 
+def _out_file(flag: str, path: str, suffix: str) -> Path:
+    """The file an output flag names, with ``suffix`` added as numpy adds it, checked before any
+    work: not a folder, in a folder that exists (a mistyped parent is not created) and that can be
+    written (:class:`StorageError` otherwise: the run's failure, not its input). An existing file
+    is replaced, as ``np.save`` does."""
+    from .errors import StorageError
+
+    out = Path(path)
+    if out.suffix != suffix:
+        out = out.with_name(out.name + suffix)
+    for p in dict.fromkeys((Path(path), out)):
+        if p.is_dir():
+            raise _CliError(f"{flag}: {str(p)!r} is a directory; give the path of the {suffix} file to write")
+    folder = out.parent
+    if not folder.is_dir():
+        what = "is a file" if folder.exists() else "does not exist; create it first"
+        raise _CliError(f"{flag}: the folder {str(folder)!r} of {str(out)!r} {what}")
+    if not os.access(folder, os.W_OK):
+        raise StorageError(f"cannot write {str(out)!r}: the folder {str(folder)!r} is not writable", path=out)
+    return out
+
+
+def _write_atomic(out: Path, write) -> None:
+    """``write(tmp)`` into a temporary file beside ``out``, then renamed to ``out``: a complete file
+    or none. A failure raises :class:`StorageError` naming ``out`` (the file the user asked for)."""
+    from .errors import StorageError
+
+    tmp = out.with_name(out.name + ".part" + out.suffix)
+    try:
+        write(tmp)
+        tmp.replace(out)
+    except OSError as exc:
+        reason = str(exc.strerror or exc).replace(str(tmp), str(out))
+        raise StorageError(f"cannot write {str(out)!r}: {reason}", path=out) from exc
+    finally:
+        with contextlib.suppress(OSError):  # a read-only file system refuses even to unlink a missing file
+            tmp.unlink(missing_ok=True)
+
+
 def _cmd_solve(args) -> None:
     import batchik
 
     from .checks import check_poses
-    from .errors import StorageError
     from .io import load_npy
 
-    out = Path(args.out)  # refused now if it cannot be written, not after the solve
-    if out.suffix != ".npz":
-        out = out.with_name(out.name + ".npz")
-    for path in dict.fromkeys((Path(args.out), out)):
-        if path.is_dir():
-            raise _CliError(f"--out: {str(path)!r} is a directory; give the path of the .npz file to write")
+    out = _out_file("--out", args.out, ".npz")  # refused now if it cannot be written, not after the solve
     targets = check_poses("targets", load_npy(args.targets, "--targets"), dims=None)  # before the robot loads
     collision = _collision(args)
     robot = _load(args)
@@ -361,33 +468,25 @@ def _cmd_solve(args) -> None:
         extra["frames"] = np.array(res.frames)
     if res.base_pose is not None:
         extra["base_pose"] = res.base_pose.double().cpu().numpy()
-    tmp = out.with_name(out.name + ".part.npz")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(
-            tmp,
-            q=res.q.double().cpu().numpy(),
-            success=res.success.cpu().numpy(),
-            pos_err=res.pos_err.cpu().numpy(),
-            rot_err=res.rot_err.cpu().numpy(),
-            within_limits=res.within_limits.cpu().numpy(),
-            iterations=res.iterations.cpu().numpy(),
-            joint_names=np.array(robot.joint_names),
-            locked_names=np.array(list(res.locked), dtype=str),
-            locked_values=np.array(list(res.locked.values()), dtype=np.float64),
-            ee=np.array(robot.ee),
-            base=np.array(robot.base),
-            pos_tol=np.array(res.pos_tol),
-            rot_tol=np.array(np.nan if res.rot_tol is None else res.rot_tol),
-            task=np.array(json.dumps(res.task)),
-            collision=np.array(json.dumps(res.collision)),  # "null": no collision checked
-            **extra,
-        )
-        tmp.replace(out)  # a complete file or none
-    except OSError as exc:
-        raise StorageError(f"cannot write {str(out)!r}: {exc.strerror or exc}", path=out) from exc
-    finally:
-        tmp.unlink(missing_ok=True)
+    _write_atomic(out, lambda tmp: np.savez(
+        tmp,
+        q=res.q.double().cpu().numpy(),
+        success=res.success.cpu().numpy(),
+        pos_err=res.pos_err.cpu().numpy(),
+        rot_err=res.rot_err.cpu().numpy(),
+        within_limits=res.within_limits.cpu().numpy(),
+        iterations=res.iterations.cpu().numpy(),
+        joint_names=np.array(robot.joint_names),
+        locked_names=np.array(list(res.locked), dtype=str),
+        locked_values=np.array(list(res.locked.values()), dtype=np.float64),
+        ee=np.array(robot.ee),
+        base=np.array(robot.base),
+        pos_tol=np.array(res.pos_tol),
+        rot_tol=np.array(np.nan if res.rot_tol is None else res.rot_tol),
+        task=np.array(json.dumps(res.task)),
+        collision=np.array(json.dumps(res.collision)),  # "null": no collision checked
+        **extra,
+    ))
     _print_summary(robot, res)
     print(f"  wrote      {out}")
 
@@ -410,6 +509,49 @@ def _cmd_demo(args) -> None:
                   **collision)  # warm-up
     res = batchik.solve(robot, targets, generator=args.seed, **_settings(args), **_task(args), **collision)
     _print_summary(robot, res)
+
+
+def _cmd_targets(args) -> None:
+    import torch
+
+    from .checks import check_int
+    from .lie import matrix_to_pose7
+    from .tasks.collision import check_collision_arguments
+
+    n = check_int("n", args.n, low=1)
+    out = _out_file("--out", args.out, ".npy")
+    q_out = None if args.q_out is None else _out_file("--q-out", args.q_out, ".npy")
+    if q_out is not None and q_out.resolve() == out.resolve():
+        raise _CliError(f"--q-out: the same file as --out ({str(out)!r})")
+    # A target should come from a configuration the robot can take: with obstacles, clear of itself too.
+    checked = check_collision_arguments(
+        args.self_collision or args.world is not None, args.world, 0.0 if args.margin is None else args.margin,
+        args.srdf,
+    )
+    collision = {} if checked is None else checked.solve_kwargs()
+    robot = _load(args)
+    draws = (args.seed + 1) % 2**64  # as demo and report draw theirs: not the solver's own stream
+    if collision:
+        from .datasets.piece import clear_configurations
+
+        q = clear_configurations(robot, collision, n, draws)
+    else:
+        q = robot.sample(n, generator=draws)
+    q = q.double().cpu()
+    poses = matrix_to_pose7(robot.to(dtype=torch.float64, device="cpu").fk(q)).numpy()  # (n, 7) or (n, F, 7)
+    _write_atomic(out, lambda tmp: np.save(tmp, poses))
+    if q_out is not None:
+        _write_atomic(q_out, lambda tmp: np.save(tmp, q.numpy()))
+    clear = ""
+    if collision:
+        what = " and ".join(x for x in ("itself" if collision["self_collision"] else "",
+                                        "the world" if collision["world"] is not None else "") if x)
+        clear = f", clear of {what} (margin {collision['margin']:g} m)"
+    frames = f"{robot.n_frames} frames " if poses.ndim == 3 else ""
+    also = "" if q_out is None else (f"; and {q_out}: those {tuple(q.shape)} float64 configurations (columns: "
+                                     "the joint_names solve writes)")
+    print(f"wrote {out}: {poses.shape} float64 {frames}[x y z qx qy qz qw] poses of {robot.name} "
+          f"({_frames_text(robot)}), the FK of random configurations in the limits (seed {args.seed}){clear}{also}")
 
 
 def _cmd_dataset(args) -> None:
@@ -470,6 +612,7 @@ def _cmd_report(args) -> None:
 
     if importlib.util.find_spec("matplotlib") is None:
         raise _CliError("report: needs matplotlib; pip install 'batchik[plots]'")
+    out = report.check_report_dir(args.out)  # before the evaluation, not after
     device = _device(args.device)
     robots = [batchik.load_robot(name, dtype=getattr(torch, args.dtype), device=device) for name in args.robot]
     evaluations = []
@@ -479,8 +622,8 @@ def _cmd_report(args) -> None:
         print(f"{robot.name}: {100 * s['success_rate']:.2f}% of {s['targets']} targets, "
               f"{s['targets_per_s']:,.0f} targets/s (evaluation {e.wall:.1f} s)")
         evaluations.append(e)
-    path = report.write_report(evaluations, args.out, fmt=args.format)
-    print(f"wrote {path}")
+    path = report.write_report(evaluations, out, fmt=args.format)
+    print(f"wrote {path}, {out / 'report.json'} and the PNG figures beside them")
 
 
 def _cmd_inspect(args) -> None:
@@ -609,7 +752,8 @@ def _print_collision_model(robot, collision: dict) -> None:
 
 # Library argument names whose flag is spelt otherwise (the rest: ``n`` -> ``--n``, ``shard_size``
 # -> ``--shard-size``, when the command has that flag).
-_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format", "locked": "lock", "package_dirs": "package_dir", "urdf": "robot"}
+_FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format", "locked": "lock", "package_dirs": "package_dir",
+            "urdf": "robot", "out_dir": "out"}
 
 
 def _one_line(exc: BaseException) -> str:
@@ -651,10 +795,24 @@ def _warning_line(message, category, filename, lineno, file=None, line=None) -> 
 
 def _check_common(args) -> None:
     """Flags that several commands share, checked before any work (the seed: a 64-bit int)."""
-    from .checks import check_seed
-
     if getattr(args, "seed", None) is not None:
+        from .checks import check_seed  # not at the top: it imports torch, which `robots` does without
+
         check_seed("seed", args.seed)
+
+
+def _resume_hint(args) -> str:
+    """The hint after a ``dataset`` run that failed, only when there is something to resume (its
+    settings recorded in the folder): a folder that could not be written holds nothing."""
+    if args is None or args.command != "dataset":
+        return ""
+    from .datasets.manifest import manifest_path
+
+    try:
+        started = manifest_path(args.out) is not None
+    except OSError:
+        started = False
+    return "; run the same command again to resume" if started else ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -682,11 +840,16 @@ def main(argv: list[str] | None = None) -> int:
             warnings.showwarning = _warning_line
             args = _parser().parse_args(argv)
             _check_common(args)
-            commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "dataset": _cmd_dataset,
+            commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "targets": _cmd_targets,
+                        "dataset": _cmd_dataset,
                         "verify": _cmd_verify, "report": _cmd_report, "inspect": _cmd_inspect}
             return commands[args.command](args) or 0
+    except BrokenPipeError:  # `batchik ... | head`: the reader is gone, as for any Unix filter
+        # Python would report the broken pipe again when it flushes stdout at exit.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a filter its reader left
     except StorageError as exc:  # a full disk, a read-only folder: the run failed, not its input
-        resume = "; run the same command again to resume" if args is not None and args.command == "dataset" else ""
+        resume = _resume_hint(args)
         print(f"batchik: error: {_one_short_line(exc)}{resume}", file=sys.stderr)
         return 1
     except BatchikError as exc:

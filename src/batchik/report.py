@@ -34,11 +34,11 @@ import numpy as np
 import torch
 
 from .checks import check_choice, check_int
-from .errors import InputError, InputTypeError
+from .errors import InputError, InputTypeError, StorageError
 from .robots import Robot, load_robot
 from .solve import IKResult, SolveConfig, solve
 
-__all__ = ["RobotEvaluation", "evaluate_robot", "evaluate", "write_report", "REPORT_FORMATS"]
+__all__ = ["RobotEvaluation", "evaluate_robot", "evaluate", "write_report", "check_report_dir", "REPORT_FORMATS"]
 
 REPORT_FORMATS = ("html", "md")
 DEFAULT_SEEDS = (1, 2, 4, 8)
@@ -198,18 +198,58 @@ def _rows(evaluations: list[RobotEvaluation]) -> tuple[list[str], list[list[str]
     return head, rows
 
 
+_REPORT_FILES = ("index.html", "report.md", "report.json")
+
+
+def check_report_dir(out_dir: str | os.PathLike) -> Path:
+    """``out_dir`` as :func:`write_report` takes it: a folder to create (its parent must exist), an
+    empty folder, or a previous report's (``report.json`` beside nothing but ``index.html``,
+    ``report.md`` and PNG files), which is written over. Any other folder is refused
+    (:class:`InputError`): the figures written among a dataset's shards made pandas fail to read
+    the dataset. A folder that cannot be written raises :class:`StorageError`."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"out_dir: {str(out)!r} is a file; give a folder for the report", argument="out_dir")
+    if not out.exists() and not out.parent.is_dir():
+        raise InputError(f"out_dir: the folder {str(out.parent)!r} does not exist; create it first, "
+                         f"or give another place for the report {str(out)!r}", argument="out_dir")
+    writes = out if out.exists() else out.parent
+    if not os.access(writes, os.W_OK):  # known now, not after the evaluation
+        raise StorageError(f"cannot write the report into {str(out)!r}: the folder {str(writes)!r} is not writable",
+                           path=out)
+    if not out.exists():
+        return out
+    names = sorted(p.name for p in out.iterdir())
+    previous = "report.json" in names and all(n in _REPORT_FILES or n.endswith(".png") for n in names)
+    if names and not previous:
+        shown = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+        raise InputError(f"out_dir: {str(out)!r} already holds other files ({shown}); give a new or empty "
+                         "folder (or a previous report's, which is written over)", argument="out_dir")
+    return out
+
+
 def write_report(
     evaluations: Sequence[RobotEvaluation], out_dir: str | os.PathLike, *, fmt: str = "html", dpi: int = 90
 ) -> Path:
-    """Write the report for ``evaluations`` into ``out_dir``: ``index.html`` (``fmt="html"``) or
-    ``report.md`` (``fmt="md"``), the PNG figures beside it and ``report.json``. Returns the
-    report file's path."""
+    """Write the report for ``evaluations`` into ``out_dir`` (see :func:`check_report_dir`: a new,
+    empty or previous report's folder): ``index.html`` (``fmt="html"``) or ``report.md``
+    (``fmt="md"``), the PNG figures beside it and ``report.json``. Returns the report file's path.
+    A file that cannot be written (a read-only folder, a full disk) raises :class:`StorageError`."""
     check_choice("fmt", fmt, REPORT_FORMATS)
     evaluations = list(evaluations)
     if not evaluations or not all(isinstance(e, RobotEvaluation) for e in evaluations):
         raise InputTypeError("evaluations: expected a non-empty sequence of RobotEvaluation (from evaluate)")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_report_dir(out_dir)
+    try:
+        return _write(evaluations, out, fmt, dpi)
+    except OSError as exc:
+        where = exc.filename if exc.filename is not None else out
+        raise StorageError(f"cannot write the report into {str(out)!r}: {exc.strerror or exc} ({where})",
+                           path=where) from exc
+
+
+def _write(evaluations: list[RobotEvaluation], out: Path, fmt: str, dpi: int) -> Path:
+    out.mkdir(exist_ok=True)
     figures = _plots(evaluations, out, dpi)
     config: SolveConfig = evaluations[0].main.config
     meta = {

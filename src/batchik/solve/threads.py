@@ -20,6 +20,9 @@ than free cores costs at most the parallel speedup (1.3-1.4x at 10,000 targets o
 The load average lags: a load that ended within the last minute or two still counts, and the
 choice stays at fewer threads until it has decayed.
 
+A ``threads`` asked for is capped at the usable cores, with a warning (a thread per core is the
+most that helps, and a huge number crashed the process in OpenMP).
+
 ``torch.set_num_threads`` is process-wide: solves running at the same time in several Python
 threads of one process share (and overwrite) it.
 """
@@ -29,7 +32,11 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
+
 import torch
+
+from ..errors import BatchikWarning
 
 __all__ = ["SMALL_PROBLEMS", "usable_cores", "other_load", "auto_threads", "solve_threads", "torch_threads"]
 
@@ -139,10 +146,17 @@ def auto_threads(problems: int) -> int:
 
 
 def solve_threads(threads: int | None, problems: int, device: torch.device) -> int | None:
-    """The torch threads a solve of ``problems`` problems runs on: ``threads`` when given; else the
+    """The torch threads a solve of ``problems`` problems runs on: ``threads`` when given, at most
+    :func:`usable_cores` (a :class:`~batchik.errors.BatchikWarning` says so when it caps); else the
     automatic choice on the CPU, and None (leave torch's setting alone) on another device, where
     the threads run only the CPU-side bookkeeping."""
     if threads is not None:
+        cores = usable_cores()
+        if threads > cores:  # OpenMP crashed the process at threads=100000; beyond the cores none helps
+            s = "s" if cores != 1 else ""
+            warnings.warn(f"threads: {threads} asked for, but this process may run on {cores} core{s}; the solve "
+                          f"runs on {cores} thread{s}", BatchikWarning, stacklevel=3)
+            return cores
         return threads
     if torch.device(device).type != "cpu":
         return None
