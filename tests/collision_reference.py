@@ -11,7 +11,7 @@ Pinocchio's neutral, as ``robot.oracle.to_pinocchio`` does), ``pin.buildGeomFrom
 COLLISION)`` with ``package://`` resolved against example-robot-data (as ``batchik.viz``),
 ``addAllCollisionPairs`` then ``removeCollisionPairs(srdf)``; world obstacles (given in the robot's
 base frame, placed at ``oMbase * pose``) are GeometryObjects on the universe joint, paired with
-every robot geometry that one of the robot's variables moves (a base bolted to a table is not). World format (as issue 12):
+every robot geometry that a joint of the chain carries, a locked one included (a base bolted to a table is not). World format (as issue 12):
 ``{"spheres": [{"center": [x, y, z], "radius": r}], "boxes": [{"pose": [x, y, z, qx, qy, qz, qw],
 "size": [sx, sy, sz]}], "capsules": [{"pose": [...], "radius": r, "length": l}]}``; box size = full
 edge lengths, capsule axis = local z, length = distance between the hemisphere centres
@@ -175,10 +175,11 @@ def reference_model(robot, srdf, world=None, margin: float = 0.0, self_collision
             pin.removeCollisionPairs(model, geom, str(srdf))
     n_self = len(geom.collisionPairs)
     oMbase = robot.oracle.oMbase
-    # A geometry no variable moves (the base on its table) is not paired with the world: its contact
-    # cannot change. Variables: the robot's joints, looked up by name in this model.
-    variables = {model.getJointId(n) for n in robot.joint_names}
-    moves = [bool(variables & set(model.supports[g.parentJoint])) for g in geom.geometryObjects]
+    # A geometry that no joint of the chain carries (the base on its table) is not paired with the
+    # world: its contact cannot change. One that a locked joint holds is: the user placed it there, and
+    # where it touches an obstacle no answer is clear. Chain joints looked up by name in this model.
+    chain = {model.getJointId(n) for n in robot.chain_joint_names}
+    moves = [bool(chain & set(model.supports[g.parentJoint])) for g in geom.geometryObjects]
     for name, shape, pose in _world_objects(world):
         placement = oMbase * pin.XYZQUATToSE3(np.asarray(pose, dtype=np.float64))
         wid = geom.addGeometryObject(pin.GeometryObject(name, 0, 0, placement, shape))

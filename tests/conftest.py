@@ -56,3 +56,62 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+# Several ``batchik`` commands in one fresh interpreter, each with file descriptors 1 and 2 captured
+# on their own and its own working directory: every case still sees a real process's stderr (what a
+# C library or the logging module's last-resort handler prints, which pytest's capture would hide),
+# while the ~1.5 s of imports (torch, pinocchio, ...) is paid once instead of once per command.
+_CLI_CASES = r"""
+import json, os, sys, tempfile, traceback
+from batchik import cli
+results = []
+for cwd, argv in json.load(sys.stdin):
+    os.chdir(cwd)
+    with tempfile.TemporaryFile(mode="w+") as out, tempfile.TemporaryFile(mode="w+") as err:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        saved = os.dup(1), os.dup(2)
+        os.dup2(out.fileno(), 1)
+        os.dup2(err.fileno(), 2)
+        try:
+            try:
+                rc = cli.main(argv)
+            except SystemExit as exc:  # argparse's errors and --help: the status the process would exit with
+                if exc.code is None or isinstance(exc.code, int):
+                    rc = exc.code or 0
+                else:  # a message: printed, and status 1, as the interpreter does
+                    print(exc.code, file=sys.stderr)
+                    rc = 1
+            except BaseException:
+                traceback.print_exc()
+                rc = None
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+        out.seek(0)
+        err.seek(0)
+        results.append([rc, out.read(), err.read()])
+print(json.dumps(results))
+"""
+
+
+def run_cli_cases(cases) -> list:
+    """``[(argv, cwd), ...]`` -> one ``subprocess.CompletedProcess`` per case (``returncode`` is the
+    command's exit status, ``None`` where it raised), all run in one new ``python`` process."""
+    import json
+    import subprocess
+    import sys
+
+    cases = [(str(cwd), [str(a) for a in argv]) for argv, cwd in cases]
+    out = subprocess.run([sys.executable, "-c", _CLI_CASES], input=json.dumps(cases), capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    results = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(results) == len(cases)
+    return [subprocess.CompletedProcess(["batchik", *argv], rc, stdout, stderr)
+            for (_, argv), (rc, stdout, stderr) in zip(cases, results)]

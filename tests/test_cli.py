@@ -12,7 +12,7 @@ import torch
 
 import batchik
 
-from .conftest import robot
+from .conftest import robot, run_cli_cases
 
 
 def run(*args: str, cwd=None) -> subprocess.CompletedProcess:
@@ -29,17 +29,27 @@ def test_robots_lists_every_bundled_robot():
     assert "panda_hand_tcp" in out.stdout
 
 
-@pytest.mark.parametrize("form", ["matrix", "pose7"])
-def test_solve_writes_the_public_npz_contract(tmp_path, form):
+@pytest.fixture(scope="module")
+def solved_forms(tmp_path_factory) -> dict:
+    """``{form: (folder, CompletedProcess)}``: ``batchik solve`` of 20 UR5 targets given as (4, 4)
+    matrices and as pose7 rows, both in one real process."""
+    import pinocchio as pin
+
     r = robot("ur5", torch.float32)
     T = r.fk(r.sample(20, generator=0)).double().numpy()
-    if form == "pose7":
-        import pinocchio as pin
+    cases = {}
+    for form, targets in (("matrix", T), ("pose7", np.stack([pin.SE3ToXYZQUAT(pin.SE3(t)) for t in T]))):
+        d = tmp_path_factory.mktemp(form)
+        np.save(d / "T.npy", targets)
+        cases[form] = (["solve", "--robot", "ur5", "--targets", d / "T.npy", "--out", d / "S.npz",
+                        "--seeds", "4", "--pos-tol", "1e-4", "--rot-tol", "1e-3"], d)
+    return {form: (d, out) for (form, (_, d)), out in zip(cases.items(), run_cli_cases(cases.values()))}
 
-        T = np.stack([pin.SE3ToXYZQUAT(pin.SE3(t)) for t in T])
-    np.save(tmp_path / "T.npy", T)
-    out = run("solve", "--robot", "ur5", "--targets", str(tmp_path / "T.npy"), "--out", str(tmp_path / "S.npz"),
-              "--seeds", "4", "--pos-tol", "1e-4", "--rot-tol", "1e-3")
+
+@pytest.mark.parametrize("form", ["matrix", "pose7"])
+def test_solve_writes_the_public_npz_contract(solved_forms, form):
+    r = robot("ur5", torch.float32)
+    tmp_path, out = solved_forms[form]
     assert out.returncode == 0, out.stderr
     assert "success" in out.stdout
     S = np.load(tmp_path / "S.npz")
@@ -48,27 +58,37 @@ def test_solve_writes_the_public_npz_contract(tmp_path, form):
     assert S["success"].mean() >= 0.95 and float(S["pos_tol"]) == 1e-4
 
 
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["solve", "--robot", "nope", "--targets", "T.npy", "--out", "S.npz"], "--targets: no file"),
-        (["solve", "--robot", "pandaa", "--targets", "T.npy", "--out", "S.npz"], "did you mean panda"),
-        (["solve", "--robot", "panda", "--ee", "panda_hnd", "--targets", "T.npy", "--out", "S.npz"], "close names"),
-        (["solve", "--robot", "panda", "--targets", "bad.npy", "--out", "S.npz"], "targets: expected shape"),
-        (["solve", "--robot", "panda", "--targets", "nan.npy", "--out", "S.npz"], "non-finite"),
-        (["demo", "--robot", "panda", "--n", "0"], "--n"),
-        (["demo", "--robot", "panda", "--n", "5", "--device", "cuda:7"], "device"),
-    ],
-)
-def test_bad_input_is_one_line_and_a_nonzero_exit(tmp_path, args, message):
-    np.save(tmp_path / "T.npy", np.tile(np.eye(4), (2, 1, 1)))
-    np.save(tmp_path / "bad.npy", np.zeros((2, 5)))
-    np.save(tmp_path / "nan.npy", np.full((2, 7), np.nan))
-    if "pandaa" in args or "panda_hnd" in args:
-        pass
-    elif args[2] == "nope":
-        args = [a if a != "T.npy" else "missing.npy" for a in args]
-    out = run(*args, cwd=tmp_path)
+_BAD_ARGS = [
+    (["solve", "--robot", "nope", "--targets", "T.npy", "--out", "S.npz"], "--targets: no file"),
+    (["solve", "--robot", "pandaa", "--targets", "T.npy", "--out", "S.npz"], "did you mean panda"),
+    (["solve", "--robot", "panda", "--ee", "panda_hnd", "--targets", "T.npy", "--out", "S.npz"], "close names"),
+    (["solve", "--robot", "panda", "--targets", "bad.npy", "--out", "S.npz"], "targets: expected shape"),
+    (["solve", "--robot", "panda", "--targets", "nan.npy", "--out", "S.npz"], "non-finite"),
+    (["demo", "--robot", "panda", "--n", "0"], "--n"),
+    (["demo", "--robot", "panda", "--n", "5", "--device", "cuda:7"], "device"),
+]
+
+
+@pytest.fixture(scope="module")
+def bad_input_runs(tmp_path_factory) -> dict:
+    """Every case of the test below, each in a folder of its own, run in one real process."""
+    cases = []
+    for args, message in _BAD_ARGS:
+        cwd = tmp_path_factory.mktemp("bad_input")
+        np.save(cwd / "T.npy", np.tile(np.eye(4), (2, 1, 1)))
+        np.save(cwd / "bad.npy", np.zeros((2, 5)))
+        np.save(cwd / "nan.npy", np.full((2, 7), np.nan))
+        if "pandaa" in args or "panda_hnd" in args:
+            pass
+        elif args[2] == "nope":
+            args = [a if a != "T.npy" else "missing.npy" for a in args]
+        cases.append((args, cwd))
+    return {message: out for (_, message), out in zip(_BAD_ARGS, run_cli_cases(cases))}
+
+
+@pytest.mark.parametrize("args, message", _BAD_ARGS)
+def test_bad_input_is_one_line_and_a_nonzero_exit(bad_input_runs, args, message):
+    out = bad_input_runs[message]
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("batchik: error:"), out.stderr
@@ -271,34 +291,8 @@ def test_the_license_file_is_the_declared_bsd_3_clause():
 
 # Every command, fed bad input, answers with exactly one short line on stderr and a non-zero exit:
 # no traceback, no library chatter (yourdfpy/lxml logging, torch's dispatcher dumps, numpy advice).
-# The cases run in one fresh process (cli.main per case, file descriptor 2 captured per case), so
-# that what a C library or the logging module's last-resort handler prints is caught too.
-_DRIVER = r"""
-import json, os, sys, tempfile, traceback
-from batchik import cli
-results = []
-for argv in json.load(sys.stdin):
-    with tempfile.TemporaryFile(mode="w+") as err:
-        sys.stderr.flush()
-        saved = os.dup(2)
-        os.dup2(err.fileno(), 2)
-        try:
-            try:
-                rc = cli.main(argv)
-            except SystemExit as exc:
-                rc = exc.code
-            except BaseException:
-                traceback.print_exc()
-                rc = None
-            sys.stderr.flush()
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-        err.seek(0)
-        results.append([rc, err.read()])
-print(json.dumps(results))
-"""
-
+# The cases run in one fresh process (conftest.run_cli_cases: file descriptor 2 captured per case),
+# so that what a C library or the logging module's last-resort handler prints is caught too.
 _S = ["--targets", "T.npy", "--out", "S.npz"]
 _BAD_INPUT = {
     "no command": [],
@@ -339,8 +333,6 @@ _BAD_INPUT = {
 
 
 def test_every_command_answers_bad_input_with_exactly_one_short_line(tmp_path):
-    import json
-
     urdf = (batchik.registry.example_robot_data_dir() / batchik.BUNDLED_ROBOTS["ur5"].urdf).read_text()
     (tmp_path / "trunc.urdf").write_text(urdf[: len(urdf) // 3])
     (tmp_path / "empty.urdf").write_text("")
@@ -348,12 +340,10 @@ def test_every_command_answers_bad_input_with_exactly_one_short_line(tmp_path):
     np.save(tmp_path / "T.npy", np.tile(np.eye(4), (2, 1, 1)))
     np.save(tmp_path / "bad.npy", np.zeros((2, 5)))
     np.save(tmp_path / "nan.npy", np.full((2, 7), np.nan))
-    out = subprocess.run([sys.executable, "-c", _DRIVER], input=json.dumps(list(_BAD_INPUT.values())),
-                         capture_output=True, text=True, cwd=tmp_path, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
-    results = json.loads(out.stdout.strip().splitlines()[-1])
+    results = run_cli_cases([(argv, tmp_path) for argv in _BAD_INPUT.values()])
     bad = {}
-    for (case, argv), (rc, err) in zip(_BAD_INPUT.items(), results):
+    for case, out in zip(_BAD_INPUT, results):
+        rc, err = out.returncode, out.stderr
         lines = err.strip().splitlines()
         if not (rc not in (0, None) and len(lines) == 1 and lines[0].startswith("batchik: error: ")
                 and len(lines[0]) <= 300 and "Traceback" not in err):

@@ -15,7 +15,7 @@ import torch
 import batchik
 
 from .collision_reference import reference_model, srdf_path
-from .conftest import robot
+from .conftest import robot, run_cli_cases
 
 SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "scenes" / "panda_cell.json"
 
@@ -62,11 +62,22 @@ def test_solve_writes_collision_fields_that_the_reference_confirms(tmp_path):
     assert (S["min_distance"][clear] > 0).all()
 
 
-def test_solve_without_collision_flags_records_none(tmp_path):
+@pytest.fixture(scope="module")
+def plain_and_demo(tmp_path_factory) -> tuple:
+    """``(folder, solve without collision flags, demo with them)``: the two commands of the tests
+    below, in one real process (the imports are paid once)."""
+    d = tmp_path_factory.mktemp("plain")
     r = robot("ur5")
-    np.save(tmp_path / "T.npy", r.fk(r.sample(5, generator=3)).numpy())
-    out = run("solve", "--robot", "ur5", "--targets", str(tmp_path / "T.npy"), "--out", str(tmp_path / "S.npz"),
-              "--seeds", "2")
+    np.save(d / "T.npy", r.fk(r.sample(5, generator=3)).numpy())
+    plain, demo = run_cli_cases([
+        (["solve", "--robot", "ur5", "--targets", d / "T.npy", "--out", d / "S.npz", "--seeds", "2"], d),
+        (["demo", "--robot", "panda", "--n", "20", "--seeds", "4", "--self-collision", "--world", SCENE], d),
+    ])
+    return d, plain, demo
+
+
+def test_solve_without_collision_flags_records_none(plain_and_demo):
+    tmp_path, out, _ = plain_and_demo
     assert out.returncode == 0, out.stderr
     S = np.load(tmp_path / "S.npz")
     assert json.loads(str(S["collision"])) is None
@@ -74,26 +85,39 @@ def test_solve_without_collision_flags_records_none(tmp_path):
     assert "  collision  " not in out.stdout
 
 
-@pytest.mark.parametrize(
-    "extra, message",
-    [
-        (["--world", "missing.json"], "--world: no such file 'missing.json'"),
-        (["--world", "bad.json"], "--world: 'bad.json' is not valid JSON"),
-        (["--world", "wrong.json"], "--world:"),
-        (["--srdf", "panda.srdf"], "--srdf: given without self_collision"),
-        (["--self-collision", "--margin", "-0.01"], "--margin:"),
-        (["--margin", "0.01"], "--margin: 0.01 m given without a world"),
-        (["--self-collision", "--margin", "0.01"], "--margin: 0.01 m given without a world"),
-        (["--min-distance"], "--min-distance: asked without"),
-        (["--self-collision", "--srdf", "nope.srdf"], "--srdf: no file 'nope.srdf'"),
-    ],
-)
-def test_bad_collision_input_is_one_line_and_exit_2(tmp_path, extra, message):
-    np.save(tmp_path / "T.npy", np.tile(np.eye(4), (2, 1, 1)))
-    (tmp_path / "bad.json").write_text('{"spheres": [')
-    (tmp_path / "wrong.json").write_text('{"spheres": [{"center": [0, 0], "radius": 0.1}]}')
-    (tmp_path / "panda.srdf").write_text("<robot/>")
-    out = run("solve", "--robot", "panda", "--targets", "T.npy", "--out", "S.npz", *extra, cwd=tmp_path)
+_BAD_COLLISION = [
+    (["--world", "missing.json"], "--world: no such file 'missing.json'"),
+    (["--world", "bad.json"], "--world: 'bad.json' is not valid JSON"),
+    (["--world", "wrong.json"], "--world:"),
+    (["--srdf", "panda.srdf"], "--srdf: given without self_collision"),
+    (["--self-collision", "--margin", "-0.01"], "--margin:"),
+    (["--margin", "0.01"], "--margin: 0.01 m given without a world"),
+    (["--self-collision", "--margin", "0.01"], "--margin: 0.01 m given without a world"),
+    (["--min-distance"], "--min-distance: asked without"),
+    (["--self-collision", "--srdf", "nope.srdf"], "--srdf: no file 'nope.srdf'"),
+]
+
+
+@pytest.fixture(scope="module")
+def bad_collision_runs(tmp_path_factory) -> list:
+    """Every case of the test below, each in a folder of its own, run in one real process:
+    ``[(folder, the command's CompletedProcess), ...]``."""
+    cases = []
+    for extra, _ in _BAD_COLLISION:
+        cwd = tmp_path_factory.mktemp("bad_collision")
+        np.save(cwd / "T.npy", np.tile(np.eye(4), (2, 1, 1)))
+        (cwd / "bad.json").write_text('{"spheres": [')
+        (cwd / "wrong.json").write_text('{"spheres": [{"center": [0, 0], "radius": 0.1}]}')
+        (cwd / "panda.srdf").write_text("<robot/>")
+        cases.append((["solve", "--robot", "panda", "--targets", "T.npy", "--out", "S.npz", *extra], cwd))
+    return list(zip([cwd for _, cwd in cases], run_cli_cases(cases)))
+
+
+@pytest.mark.parametrize("case", range(len(_BAD_COLLISION)),
+                         ids=[f"extra{k}-{m}" for k, (_, m) in enumerate(_BAD_COLLISION)])
+def test_bad_collision_input_is_one_line_and_exit_2(bad_collision_runs, case):
+    message = _BAD_COLLISION[case][1]
+    tmp_path, out = bad_collision_runs[case]
     assert out.returncode == 2, (out.stdout, out.stderr)
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("batchik: error:"), out.stderr
@@ -104,7 +128,12 @@ def test_bad_collision_input_is_one_line_and_exit_2(tmp_path, extra, message):
 
 def test_inspect_prints_the_collision_model_and_collisions_at_q():
     q = ["0", "-0.8", "0", "-2.4", "0", "1.6", "0.8"]
-    out = run("inspect", "--robot", "panda", "--self-collision", "--world", str(SCENE), "--q", *q)
+    # one process for the three commands (the imports are paid once)
+    out, only, none = run_cli_cases([
+        (["inspect", "--robot", "panda", "--self-collision", "--world", SCENE, "--q", *q], "."),
+        (["inspect", "--robot", "panda", "--self-collision"], "."),
+        (["inspect", "--robot", "panda"], "."),
+    ])
     assert out.returncode == 0, out.stderr
     model = batchik.collision_model(robot("panda")).describe()
     assert f"{model['spheres']} spheres on {len(model['spheres_per_link'])} links" in out.stdout
@@ -118,14 +147,12 @@ def test_inspect_prints_the_collision_model_and_collisions_at_q():
     verdict = "yes" if not ref.collides(np.array([[float(v) for v in q]]))[0] else "NO"
     assert out.stdout.strip().splitlines()[-1].split()[1] == verdict
     # Without q: the model only; without anything to show: an error line.
-    only = run("inspect", "--robot", "panda", "--self-collision")
     assert only.returncode == 0 and "collision model of panda" in only.stdout and "sigma_min" not in only.stdout
-    none = run("inspect", "--robot", "panda")
     assert none.returncode == 2 and none.stderr.startswith("batchik: error:") and "--q" in none.stderr
 
 
-def test_demo_draws_collision_free_targets_and_reports_them():
-    out = run("demo", "--robot", "panda", "--n", "20", "--seeds", "4", "--self-collision", "--world", str(SCENE))
+def test_demo_draws_collision_free_targets_and_reports_them(plain_and_demo):
+    _, _, out = plain_and_demo
     assert out.returncode == 0, out.stderr
     assert "20 targets" in out.stdout and "collision  self and world" in out.stdout
     success = float(out.stdout.split("success")[1].split("%")[0])

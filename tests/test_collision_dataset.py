@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +19,7 @@ from batchik.datasets import column_numpy, read_manifest
 from batchik.datasets.manifest import file_sha256
 
 from .collision_reference import reference_model, srdf_path
-from .conftest import robot
+from .conftest import robot, run_cli_cases
 
 SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "scenes" / "panda_cell.json"
 # 40 Panda targets in the cell: 2 shards of 20, one piece each, 4 seeds per target.
@@ -77,7 +75,7 @@ def colliding_q(r, ref) -> np.ndarray:
     return q[ref.collides(q)][0]
 
 
-def test_verify_flags_a_row_rewritten_into_a_colliding_configuration(cell, tmp_path):
+def test_verify_flags_a_row_rewritten_into_a_colliding_configuration(cell, tmp_path, capsys):
     out, _ = cell
     bad = tmp_path / "bad"
     shutil.copytree(out, bad)
@@ -116,8 +114,13 @@ def test_verify_flags_a_row_rewritten_into_a_colliding_configuration(cell, tmp_p
     f = report.failures[0]
     assert (f.shard, f.target_index, f.solution_index) == (1, 20 + row, 0)
     assert "collides" in f.reason and f.pos_err <= 1e-5
-    no = subprocess.run([sys.executable, "-m", "batchik.cli", "verify", str(bad)], capture_output=True, text=True)
-    assert no.returncode == 1 and "collides" in no.stdout and "BAD ROW" in no.stdout
+    from batchik import cli
+
+    # in this process (tests/test_dataset.py runs `batchik verify` as a real process)
+    capsys.readouterr()
+    status = cli.main(["verify", str(bad)])
+    stdout = capsys.readouterr().out
+    assert status == 1 and "collides" in stdout and "BAD ROW" in stdout
 
 
 @pytest.mark.parametrize(
@@ -173,21 +176,14 @@ def test_all_solutions_keep_only_clear_ones_and_pool_workers_agree(tmp_path):
 
 
 def test_the_dataset_command_takes_the_collision_flags(tmp_path):
-    out = subprocess.run(
-        [sys.executable, "-m", "batchik.cli", "dataset", "--robot", "panda", "--n", "10", "--out", str(tmp_path / "d"),
-         "--seeds", "4", "--workers", "1", "--progress", "none", "--self-collision", "--world", str(SCENE),
-         "--margin", "0.002"],
-        capture_output=True, text=True, timeout=300,
-    )
+    dataset = ["dataset", "--robot", "panda", "--n", "10", "--out", tmp_path / "d", "--seeds", "4", "--workers", "1",
+               "--progress", "none", "--self-collision", "--world", SCENE]
+    # the two commands one after the other in one process (the imports are paid once)
+    out, bad = run_cli_cases([([*dataset, "--margin", "0.002"], tmp_path), (dataset, tmp_path)])
     assert out.returncode == 0, out.stderr
     assert "collision  self and world (margin 0.002 m)" in out.stdout
     st = read_manifest(tmp_path / "d").settings
     assert st.collision["margin"] == 0.002 and st.collision["world"] == batchik.World.from_json(SCENE).to_dict()
-    bad = subprocess.run(
-        [sys.executable, "-m", "batchik.cli", "dataset", "--robot", "panda", "--n", "10", "--out", str(tmp_path / "d"),
-         "--seeds", "4", "--workers", "1", "--progress", "none", "--self-collision", "--world", str(SCENE)],
-        capture_output=True, text=True, timeout=300,
-    )
     assert bad.returncode == 2 and bad.stderr.startswith("batchik: error: --out:")
     assert "collision.margin: 0.002 != 0.0" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
@@ -199,16 +195,7 @@ def test_a_scene_where_nothing_is_clear_is_an_error_naming_the_margin(tmp_path):
         batchik.generate_dataset("panda", 5, tmp_path / "x", **{**SMALL, "world": walled, "margin": 0.01})
 
 
-def test_ray_workers_get_the_collision_settings_and_write_the_local_dataset(cell, tmp_path):
-    ray = pytest.importorskip("ray")
-    out, _ = cell
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    try:
-        batchik.generate_dataset("panda", 40, tmp_path / "ray", **{**SMALL, "workers": None, "engine": "ray"})
-    finally:
-        ray.shutdown()
-    assert batchik.read_dataset(out).equals(batchik.read_dataset(tmp_path / "ray"), check_metadata=True)
-    assert read_manifest(tmp_path / "ray") == read_manifest(out)
+# Ray workers with the collision settings: tests/test_dataset_ray.py (it shares that module's Ray session).
 
 
 def test_colliding_solutions_are_dropped_and_a_target_left_without_keeps_one_failed_row():

@@ -24,7 +24,7 @@ from batchik.datasets.manifest import file_sha256
 from batchik.datasets.progress import Progress
 from batchik.datasets.settings import piece_seeds
 
-from .conftest import robot
+from .conftest import robot, run_cli_cases
 
 # A small UR5 dataset: 3 shards of 40 targets, pieces of 20, 4 seeds per target.
 SMALL = dict(shard_size=40, batch_size=20, seeds_per_target=4, seed=7, workers=1, progress="none")
@@ -307,14 +307,13 @@ def test_progress_shows_rate_success_and_eta():
 
 def test_the_commands_refuse_bad_input_in_one_line(small, tmp_path):
     out, _ = small
-
-    def cli(*args):
-        return subprocess.run([sys.executable, "-m", "batchik.cli", *args], capture_output=True, text=True, timeout=300)
-
-    other = cli("dataset", "--robot", "ur5", "--n", "120", "--out", str(out), "--seeds", "5", "--progress", "none")
+    # both commands in one real process (the imports are paid once)
+    other, missing = run_cli_cases([
+        (["dataset", "--robot", "ur5", "--n", "120", "--out", out, "--seeds", "5", "--progress", "none"], tmp_path),
+        (["verify", tmp_path], tmp_path),
+    ])
     assert other.returncode == 2 and other.stderr.startswith("batchik: error: --out:")
     assert "other settings" in other.stderr and len(other.stderr.strip().splitlines()) == 1
-    missing = cli("verify", str(tmp_path))
     assert missing.returncode == 2 and "no _manifest.json" in missing.stderr
 
 
@@ -538,7 +537,7 @@ def test_leaving_a_pool_on_an_exception_stops_its_running_task_at_once():
     assert time.monotonic() - t0 < 120 and running.done()
 
 
-def test_a_really_full_disk_exits_1_naming_the_shard_and_resumes_once_there_is_room(tmp_path):
+def test_a_really_full_disk_exits_1_naming_the_shard_and_resumes_once_there_is_room(tmp_path, capsys):
     """The same on a real 12 KiB tmpfs (root only; skipped where mounting is not allowed): room for
     the lock and the manifest, not for the first shard; grown, the same command finishes."""
     import os
@@ -559,8 +558,10 @@ def test_a_really_full_disk_exits_1_naming_the_shard_and_resumes_once_there_is_r
             "run the same command again to resume"]
         assert not list((disk / "d").rglob("*.tmp"))
         subprocess.run(["mount", "-o", "remount,size=1m", str(disk)], check=True)
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        assert done.returncode == 0, done.stderr
+        from batchik import cli
+
+        # the resume in this process: the real process's exit status and stderr were checked above
+        assert cli.main(cmd[3:]) == 0, capsys.readouterr().err
         assert batchik.verify_dataset(disk / "d").ok
     finally:
         subprocess.run(["umount", str(disk)], capture_output=True)

@@ -41,3 +41,16 @@ def test_ray_all_solutions_equal_local(ray_session, tmp_path):
     batchik.generate_dataset("panda", 40, tmp_path / "local", workers=1, **settings)
     batchik.generate_dataset("panda", 40, tmp_path / "ray", engine="ray", **settings)
     same_dataset(tmp_path / "local", tmp_path / "ray")
+
+
+def test_ray_workers_get_the_collision_settings_and_write_the_local_dataset(ray_session, tmp_path):
+    """The Panda in the cell of tests/test_collision_dataset.py (its SMALL settings), on Ray and locally."""
+    from batchik.datasets import read_manifest
+
+    from .test_collision_dataset import SMALL
+
+    local = tmp_path / "local"
+    batchik.generate_dataset("panda", 40, local, **SMALL)
+    batchik.generate_dataset("panda", 40, tmp_path / "ray", **{**SMALL, "workers": None, "engine": "ray"})
+    assert batchik.read_dataset(local).equals(batchik.read_dataset(tmp_path / "ray"), check_metadata=True)
+    assert read_manifest(tmp_path / "ray") == read_manifest(local)

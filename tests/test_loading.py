@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import pytest
 import torch
 
 import batchik
 from batchik.errors import InputError, URDFError
 from batchik.loading import read_description
+
+from .conftest import run_cli_cases
 
 pytest.importorskip("xacro")
 
@@ -134,16 +133,18 @@ def test_a_plain_urdf_reads_as_it_is_and_bundled_robots_are_plain(workspace):
 
 
 def test_the_command_takes_package_dirs(workspace):
-    def run(*args):
-        cmd = ["inspect", "--robot", str(workspace / "arm.urdf.xacro"), "--q", "0", "0", "0", *args]
-        return subprocess.run([sys.executable, "-m", "batchik.cli", *cmd], capture_output=True, text=True, timeout=300)
+    def inspect(*args):
+        return ["inspect", "--robot", str(workspace / "arm.urdf.xacro"), "--q", "0", "0", "0", *args]
 
-    ok = run("--package-dir", str(workspace / "nowhere_else"), "--package-dir", str(workspace / "ws"))
-    assert ok.returncode == 2 and "--package-dir: " in ok.stderr and "is not a directory" in ok.stderr
     (workspace / "nowhere_else").mkdir()
-    ok = run("--package-dir", str(workspace / "nowhere_else"), "--package-dir", str(workspace / "ws"))
+    # the three commands in one real process (the imports are paid once)
+    bad, ok, missing = run_cli_cases([
+        (inspect("--package-dir", str(workspace / "nowhere"), "--package-dir", str(workspace / "ws")), workspace),
+        (inspect("--package-dir", str(workspace / "nowhere_else"), "--package-dir", str(workspace / "ws")), workspace),
+        (inspect(), workspace),
+    ])
+    assert bad.returncode == 2 and "--package-dir: " in bad.stderr and "is not a directory" in bad.stderr
     assert ok.returncode == 0, ok.stderr
     assert "arm.urdf" in ok.stdout and "3 dof" in ok.stdout and "base -> tool" in ok.stdout
-    missing = run()
     assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1
     assert "package 'arm_description' not found" in missing.stderr

@@ -4,8 +4,6 @@ shared linear algebra, and the free-axis / bounds acceptance runs (checked witho
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pinocchio as pin
@@ -28,7 +26,7 @@ from batchik.tasks import (
     pseudo_inverse,
 )
 
-from .conftest import robot
+from .conftest import robot, run_cli_cases
 
 
 def _targets(r, n, seed):
@@ -242,13 +240,38 @@ def _independent_frames(name, q):
     return np.stack(out)
 
 
-def _run_cli(tmp_path, robot_name, targets, *flags):
-    tpath, out = tmp_path / "T.npy", tmp_path / "S.npz"
-    np.save(tpath, targets.numpy())
-    cmd = [sys.executable, "-m", "batchik.cli", "solve", "--robot", robot_name, "--targets", str(tpath), "--out", str(out), *flags]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    return dict(np.load(out, allow_pickle=False))
+def _free_axis_targets(name):
+    r = robot(name)
+    T = r.fk(r.sample(400, generator=21))
+    spin = torch.zeros(400, 6, dtype=T.dtype)
+    spin[:, 5] = torch.rand(400, generator=torch.Generator().manual_seed(22), dtype=T.dtype) * 2 * math.pi - math.pi
+    return T @ se3_exp(spin)
+
+
+def _bounds_targets():
+    r = robot("ur5")
+    T = r.fk(r.sample(400, generator=31))
+    back = torch.zeros(400, 6, dtype=T.dtype)
+    back[:, 2] = -0.08 * torch.rand(400, generator=torch.Generator().manual_seed(32), dtype=T.dtype)
+    return T @ se3_exp(back)  # the reached frame lies 0-8 cm along the target's +z
+
+
+@pytest.fixture(scope="module")
+def cli_solved(tmp_path_factory) -> dict:
+    """``{case: (targets, the npz's arrays)}`` of the ``batchik solve`` commands of the tests
+    below, run one after the other in one real process (the imports are paid once)."""
+    cases = {("free z", name): (name, _free_axis_targets(name), ["--free-axis", "z"]) for name in ("panda", "so101")}
+    cases["bounds"] = ("ur5", _bounds_targets(), ["--pos-bounds", "0", "0", "0", "0", "0", "0.08"])
+    commands = []
+    for robot_name, targets, flags in cases.values():
+        d = tmp_path_factory.mktemp("solve")
+        np.save(d / "T.npy", targets.numpy())
+        commands.append((["solve", "--robot", robot_name, "--targets", d / "T.npy", "--out", d / "S.npz", *flags], d))
+    solved = {}
+    for case, (argv, d), proc in zip(cases, commands, run_cli_cases(commands)):
+        assert proc.returncode == 0, proc.stderr
+        solved[case] = (cases[case][1], dict(np.load(d / "S.npz", allow_pickle=False)))
+    return solved
 
 
 def _within_limits(name, q):
@@ -257,15 +280,10 @@ def _within_limits(name, q):
 
 
 @pytest.mark.parametrize("name", ["panda", "so101"])
-def test_cli_free_axis_z_solves_995_percent_checked_independently(tmp_path, name):
+def test_cli_free_axis_z_solves_995_percent_checked_independently(cli_solved, name):
     """400 reachable poses turned by random angles about their own z; >= 99.5% at 1e-5 m /
     1e-4 rad (position and the angle between the z axes), inside the limits, no false claim."""
-    r = robot(name)
-    T = r.fk(r.sample(400, generator=21))
-    spin = torch.zeros(400, 6, dtype=T.dtype)
-    spin[:, 5] = torch.rand(400, generator=torch.Generator().manual_seed(22), dtype=T.dtype) * 2 * math.pi - math.pi
-    T = T @ se3_exp(spin)
-    out = _run_cli(tmp_path, name, T, "--free-axis", "z")
+    T, out = cli_solved[("free z", name)]
     F = _independent_frames(name, out["q"].astype(np.float64))
     Tn = T.numpy()
     pos = np.linalg.norm(F[:, :3, 3] - Tn[:, :3, 3], axis=-1)
@@ -276,15 +294,10 @@ def test_cli_free_axis_z_solves_995_percent_checked_independently(tmp_path, name
     np.testing.assert_allclose(out["rot_err"], angle, atol=2e-7)
 
 
-def test_cli_position_bounds_solve_995_percent_inside_the_box(tmp_path):
+def test_cli_position_bounds_solve_995_percent_inside_the_box(cli_solved):
     """UR5: 400 targets that a configuration reaches 0-8 cm short along the target's z; the box
     [0, 0, 0] - [0, 0, 0.08] in the target frame; every answer inside it (within the tolerances)."""
-    r = robot("ur5")
-    T = r.fk(r.sample(400, generator=31))
-    back = torch.zeros(400, 6, dtype=T.dtype)
-    back[:, 2] = -0.08 * torch.rand(400, generator=torch.Generator().manual_seed(32), dtype=T.dtype)
-    T = T @ se3_exp(back)  # the reached frame lies 0-8 cm along the target's +z
-    out = _run_cli(tmp_path, "ur5", T, "--pos-bounds", "0", "0", "0", "0", "0", "0.08")
+    T, out = cli_solved["bounds"]
     F = _independent_frames("ur5", out["q"].astype(np.float64))
     Tn = T.numpy()
     dp = np.einsum("nji,nj->ni", Tn[:, :3, :3], F[:, :3, 3] - Tn[:, :3, 3])
