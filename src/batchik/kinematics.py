@@ -33,14 +33,16 @@ coordinates directly (:func:`frame_states`).
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 
 from . import checks
 from .errors import InputError
 from .lie import matrix_to_quat, pose7_to_matrix, so3_exp, so3_left_jacobian, so3_log
-from .robots import Robot, chain_values
+
+if TYPE_CHECKING:  # robots imports this module (Robot.fk, .jacobian, .expand): the arrow points here
+    from .robots import Robot
 
 __all__ = ["fk", "jacobian", "fk_and_jacobian", "frame_states", "FrameJacobians", "base_coordinates", "base_pose7", "wrap_base_rotation", "solver_variables",
            "SegmentFrames", "segment_frames", "end_frame", "point_jacobians"]
@@ -51,6 +53,19 @@ def check_q(robot: Robot, q: object, name: str = "q") -> torch.Tensor:
     :func:`batchik.checks.check_q`: any float tensor or array, converted to the robot's dtype; a
     tensor on another device is refused)."""
     return checks.check_q(name, q, robot)
+
+
+def chain_values(robot: Robot, q: torch.Tensor) -> torch.Tensor:
+    """``q (..., dof)`` -> chain joints ``(..., n_chain)``, unchecked (see :meth:`Robot.expand`);
+    no product at all when nothing is locked or mimicked; a floating base's coordinates are
+    dropped. Public-internal."""
+    if robot.base_coordinates:
+        q = q[..., 6:]
+        if not robot.locked and not robot.mimic:
+            return q
+    elif robot.chain_is_identity:
+        return q
+    return q @ robot.chain_map.T + robot.chain_offset
 
 
 def _forward(robot: Robot, q: torch.Tensor, with_jacobian: bool, segments: list | None = None):

@@ -431,6 +431,14 @@ def _rigid_verdict(t: torch.Tensor, tol: float) -> tuple[bool, bool]:
     return bool(bad.any()), exact
 
 
+def load_pose_check() -> None:
+    """Load the compiled pose check (:func:`as_poses`'s, which every solve runs) from numba's cache,
+    compiling it where there is none, and start numba with it (its typing registries: ~0.3 s). For a
+    process that forks workers (the dataset pool's fork server), so that no worker pays it again:
+    numpy only, no torch, no thread."""
+    _rigid_verdict_kernel(np.eye(4)[None].copy(), 1e-5, _ORTHONORMAL)
+
+
 @njit(cache=True, nogil=True)
 def _rigid_verdict_kernel(a, tol, exact_tol):
     """:func:`_rigid_verdict` of ``a (N, 4, 4)``."""

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -35,8 +36,10 @@ from numba import njit
 
 from .errors import InputError, RobotError
 from .loading import mesh_package_dirs
-from .robots import Robot
 from .tasks import FramesTask, FrameTask, frame_task, held_step
+
+if TYPE_CHECKING:  # Robot.oracle builds the oracle: Robot for annotations only
+    from .robots import Robot
 
 __all__ = ["Oracle", "Judgement"]
 

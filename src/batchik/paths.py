@@ -61,7 +61,7 @@ from .solve.lm import lm_solve
 from .solve.seeding import solver_generator
 from .tasks import frame_task, frames_task, tolerance_score
 from .tasks.collision import CollisionTask, check_collision_arguments, collision_task
-from .velocity import _control
+from .velocity import task_velocity
 
 __all__ = ["PathConfig", "PathResult", "solve_path", "interpolate_path"]
 
@@ -654,7 +654,7 @@ def _posture_steps(robot: Robot, q: torch.Tensor, base: torch.Tensor | None, tas
         pull = pull * (cap / pull.abs().amax(-1, keepdim=True).clamp_min(cap))
         if base is not None:
             pull = torch.cat([torch.zeros_like(x[:, :6]), pull], dim=-1)  # no pull on the base
-        v, _, _, _ = _control(solver, x, task, 1.0, 1e-8, x + pull, 1.0, hold_limits=True)
+        v, _, _, _ = task_velocity(solver, x, task, 1.0, 1e-8, x + pull, 1.0, hold_limits=True)
         x = torch.minimum(torch.maximum(x + v, solver.lower), solver.upper)
     if base is None:
         return x, None

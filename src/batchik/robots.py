@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from . import checks
+from . import checks, kinematics
 from .checks import check_number
 from .errors import (
     EndFrameWarning,
@@ -48,6 +48,7 @@ from .errors import (
     UnsupportedJointError,
     close_names,
 )
+from .host import from_host, host64  # noqa: F401  (re-exported: the solver modules import them from here)
 from .loading import (DESCRIPTION_SUFFIXES, captured_stderr, chain_to_urdf, check_description_file, is_chain,
                       parser_complaint, read_description)
 from .registry import example_robot_data_dir, robot_spec
@@ -291,18 +292,20 @@ class Robot:
         return tuple(sorted(tuple(sorted(fs)) for fs, _ in groups))
 
     def sub_robot(self, frames: tuple[str, ...], frame_dim: bool) -> Robot:
-        """The robot of some of this robot's end frames (a group of :attr:`frame_groups`), on the
-        same base, its locked joints kept, in this robot's dtype and device: ``frame_dim=False`` for
-        one frame gives the single-frame robot (the serial fast path). Built once per choice."""
+        """The robot of some of this robot's end frames (a group of :attr:`frame_groups`), or of any
+        links of its URDF, on the same base (floating if this one's is), its locked joints kept, in
+        this robot's dtype and device: ``frame_dim=False`` for one frame on a fixed base gives the
+        single-frame robot (the serial fast path). Built once per choice."""
         cache = self.__dict__.setdefault("_sub_robots", {})
         key = (tuple(frames), frame_dim)
         if key not in cache:
-            if self.floating:
-                raise RobotError(f"robot: {self.name}'s floating base joins all its frames; it has no sub-robots")
+            if self.base_coordinates:
+                raise RobotError(f"robot: {self.name}'s solver view has no sub-robots; ask the robot you loaded")
             urdf = _read_urdf(self.urdf_xml, self.name)
             paths = [_chain_path(urdf, self.base, f, self.name) for f in frames]
             part = _robot_from_paths(self.name, self.urdf_path, self.urdf_xml, self.base, tuple(frames), paths,
-                                     torch.float64, torch.device("cpu"), urdf, frame_dim=frame_dim)
+                                     torch.float64, torch.device("cpu"), urdf, frame_dim=frame_dim,
+                                     floating=self.floating)
             locks = {n: v for n, v in self.locked.items() if n in part.joint_names}
             cache[key] = (part.lock(locks) if locks else part).to(self.dtype, self.device)
         return cache[key]
@@ -330,7 +333,7 @@ class Robot:
     @functools.cached_property
     def _rounding_limits64(self) -> tuple[np.ndarray, np.ndarray]:
         """:attr:`limits64` with a continuous joint's ``[-pi, pi]`` (its wrapped range) in place of
-        its infinite limits: the bounds :func:`round_inside` keeps a rounded value within."""
+        its infinite limits: the bounds :meth:`round_inside` keeps a rounded value within."""
         lo, hi = (np.array(a) for a in self.limits64)
         if self._continuous64 is not None:
             lo[self._continuous64], hi[self._continuous64] = -math.pi, math.pi
@@ -364,9 +367,7 @@ class Robot:
     def expand(self, q: torch.Tensor) -> torch.Tensor:
         """The chain joints ``(..., n_chain)`` [rad, m] for the variables ``q (..., dof)``:
         ``q @ chain_map.T + chain_offset`` (``q`` itself when nothing is locked or mimicked)."""
-        from .kinematics import check_q
-
-        return chain_values(self, check_q(self, q))
+        return kinematics.chain_values(self, kinematics.check_q(self, q))
 
     def lock(self, locked: Mapping[str, float]) -> Robot:
         """A copy of this robot with the variables in ``locked`` (``{name: value [rad or m]}``)
@@ -444,11 +445,40 @@ class Robot:
         """``(...)`` bool: every joint of ``q (..., dof)`` within ``[lower - tol, upper + tol]``."""
         return ((q >= self.lower - tol) & (q <= self.upper + tol)).all(-1)
 
+    def wrap_continuous(self, q: torch.Tensor) -> torch.Tensor:
+        """``q (..., dof)`` [rad, m] with the continuous joints wrapped to ``(-pi, pi]`` (bounded
+        joints untouched, even where their limits span more than 2 pi). Any device and dtype; ``q``
+        itself where no joint is continuous."""
+        return q if self._continuous64 is None else wrap_angles(q, self.continuous)
+
+    def joint_difference(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """``a - b`` ``(..., dof)`` (broadcast) [rad, m], the continuous joints' differences taken
+        the short way round (in ``(-pi, pi]``); ``batchik.velocity`` re-exports it as a function."""
+        return self.wrap_continuous(a - b)
+
+    def round_inside(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """``q64 (..., dof)`` float64 configurations inside the exact limits (``lower64``,
+        ``upper64``) as a CPU tensor of ``dtype`` (default the robot's), continuous joints wrapped
+        to ``(-pi, pi]`` and every rounded value that lands outside its limit (a continuous
+        joint's: outside ``(-pi, pi]``) moved back by one ulp, so that the result stays inside the
+        limits Pinocchio judges."""
+        q = np.array(q64, dtype=np.float64)
+        wrap = self._continuous64
+        if wrap is not None:  # as wrap_angles: atan2(sin q, cos q), -pi to pi
+            w = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
+            q[..., wrap] = np.where(w <= -math.pi, w + 2 * math.pi, w)
+        if (dtype or self.dtype) == torch.float64:  # nothing is rounded
+            return torch.from_numpy(q)
+        lo, hi = self._rounding_limits64
+        return torch.from_numpy(_float32_inside(q.reshape(-1, q.shape[-1]), lo, hi).reshape(q.shape))
+
     @functools.cached_property
     def closed_form(self):
         """The robot's closed-form IK geometry, found from its kinematics once
         (:func:`batchik.solve.analytic.closed_form_geometry`: the UR family's or the Panda's), or
         None. The seeding starts from its branches (``SolveConfig.seeding="library"``)."""
+        # Imported on first use (the closed forms import Robot for annotations only: the arrow
+        # points one way), not at import: `import batchik.robots` stays free of the solver package.
         from .solve.analytic import closed_form_geometry
 
         return closed_form_geometry(self)
@@ -456,7 +486,7 @@ class Robot:
     @functools.cached_property
     def oracle(self):
         """The Pinocchio float64 model of this chain (:class:`batchik.Oracle`), built on first use."""
-        from .oracle import Oracle
+        from .oracle import Oracle  # on first use: Pinocchio takes seconds to import
 
         return Oracle(self)
 
@@ -466,35 +496,18 @@ class Robot:
         base frame, or ``(..., F, 4, 4)`` in ``robot.frames`` order when the robot was loaded with a
         list of frames. A floating base's pose in the world, ``base_pose (..., 7)`` ``[x, y, z, qx,
         qy, qz, qw]`` or ``(..., 4, 4)`` (default the identity), places the poses in the world frame."""
-        from .kinematics import fk
-
-        return fk(self, q, base_pose)
+        return kinematics.fk(self, q, base_pose)
 
     def jacobian(self, q: torch.Tensor, base_pose: torch.Tensor | None = None) -> torch.Tensor:
         """Geometric Jacobians in LOCAL_WORLD_ALIGNED (see ``kinematics.jacobian``): ``(..., 6, dof)``,
         or ``(..., F, 6, dof)`` for a list of frames; for a floating base the joints' columns (the
         base held; :attr:`solver_robot`'s Jacobian also has the base coordinates')."""
-        from .kinematics import jacobian
-
-        return jacobian(self, q, base_pose=base_pose)
+        return kinematics.jacobian(self, q, base_pose=base_pose)
 
 
 BASE_COORDINATES = ("base_x", "base_y", "base_z", "base_rx", "base_ry", "base_rz")
 """The six variables of a floating base in :attr:`Robot.solver_robot`: the root link's position in
 the world [m] and its rotation vector ``w`` [rad] (``R = exp(w)``, the SO(3) exponential map)."""
-
-
-def chain_values(robot: Robot, q: torch.Tensor) -> torch.Tensor:
-    """``q (..., dof)`` -> chain joints ``(..., n_chain)``, unchecked (see :meth:`Robot.expand`);
-    no product at all when nothing is locked or mimicked; a floating base's coordinates are
-    dropped. Public-internal."""
-    if robot.base_coordinates:
-        q = q[..., 6:]
-        if not robot.locked and not robot.mimic:
-            return q
-    elif robot.chain_is_identity:
-        return q
-    return q @ robot.chain_map.T + robot.chain_offset
 
 
 def require_single_frame(robot: Robot, what: str) -> None:
@@ -627,7 +640,7 @@ def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     (``atan2(sin q, cos q)``, differentiable), exactly as float64 reads it: ``-pi`` becomes ``pi``, and in
     float32 (whose nearest value to pi lies above it) the ends become the largest float32 below pi
     and its negative; the others unchanged. Public-internal: the one wrapping of the package;
-    :func:`wrap_continuous` applies it to a robot's continuous joints."""
+    :meth:`Robot.wrap_continuous` applies it to a robot's continuous joints."""
     mask = mask.to(device=q.device)
     if not bool(mask.any()):
         return q
@@ -639,56 +652,17 @@ def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(mask, w, q)
 
 
-def wrap_continuous(robot: Robot, q: torch.Tensor) -> torch.Tensor:
-    """``q (..., dof)`` [rad, m] with ``robot``'s continuous joints wrapped to ``(-pi, pi]``
-    (bounded joints untouched, even where their limits span more than 2 pi). Any device and
-    dtype; public-internal (not in ``__all__``). ``q`` itself where no joint is continuous."""
-    return q if robot._continuous64 is None else wrap_angles(q, robot.continuous)
-
-
-def joint_difference(robot: Robot, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a - b`` ``(..., dof)`` (broadcast) [rad, m], the continuous joints' differences taken
-    the short way round (in ``(-pi, pi]``). Public-internal; ``batchik.velocity`` re-exports it."""
-    return wrap_continuous(robot, a - b)
-
-
-def host64(t: torch.Tensor) -> np.ndarray:
-    """``t`` as a float64 numpy array on the host (detached): its own memory where it is one already
-    (a CPU float64 tensor: no copy, and none of the three no-op conversions, ~0.5 us each).
-    Public-internal."""
-    if t.device.type != "cpu" or t.dtype != torch.float64 or t.requires_grad:
-        t = t.detach().cpu().double()
-    return t.numpy()
-
-
-def from_host(x: np.ndarray, device: torch.device) -> torch.Tensor:
-    """A host array as a tensor on ``device`` (sharing its memory on the CPU: ``torch.as_tensor``
-    costs twice as much there, and a one-target solve makes a dozen). Public-internal."""
-    t = torch.from_numpy(np.asarray(x))
-    return t if device.type == "cpu" else t.to(device)
-
-
-def round_inside(robot: Robot, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
-    """``q64 (..., dof)`` float64 configurations inside the exact limits (``robot.lower64``,
-    ``robot.upper64``) as a CPU tensor of ``dtype`` (default the robot's), continuous joints
-    wrapped to ``(-pi, pi]`` and every rounded value that lands outside its limit (a continuous
-    joint's: outside ``(-pi, pi]``) moved back by one ulp, so that the result stays inside the
-    limits Pinocchio judges. Public-internal."""
-    q = np.array(q64, dtype=np.float64)
-    wrap = robot._continuous64
-    if wrap is not None:  # as wrap_angles: atan2(sin q, cos q), -pi to pi
-        w = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
-        q[..., wrap] = np.where(w <= -math.pi, w + 2 * math.pi, w)
-    if (dtype or robot.dtype) == torch.float64:  # nothing is rounded
-        return torch.from_numpy(q)
-    lo, hi = robot._rounding_limits64
-    return torch.from_numpy(_float32_inside(q.reshape(-1, q.shape[-1]), lo, hi).reshape(q.shape))
+# The joint-space methods as functions of the robot (``joint_difference(robot, a, b)``), the
+# spelling of callers that take the robot as their first argument: the same objects, not twins.
+wrap_continuous = Robot.wrap_continuous
+joint_difference = Robot.joint_difference
+round_inside = Robot.round_inside
 
 
 @njit(cache=True, nogil=True)
 def _float32_inside(q, lo, hi):
     """``q (N, dof)`` float64 rounded to float32, a value rounded past its limit ``lo``/``hi``
-    ``(dof,)`` moved back by one ulp (:func:`round_inside`; compiled: a few rows cost a
+    ``(dof,)`` moved back by one ulp (:meth:`Robot.round_inside`; compiled: a few rows cost a
     microsecond, not numpy's eight operations)."""
     out = np.empty(q.shape, dtype=np.float32)
     for i in range(q.shape[0]):

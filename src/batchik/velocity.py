@@ -189,12 +189,12 @@ def velocity(
     P = None if posture is None else _posture(robot, posture, batch)
     x = _variables(robot, q, base_pose, batch)
     solver = robot.solver_robot
-    v, e, _, _ = _control(solver, x, _task(robot, T), gain, damping, _posture_variables(robot, x, P), posture_gain,
-                          rcond)
+    v, e, _, _ = task_velocity(solver, x, _task(robot, T), gain, damping, _posture_variables(robot, x, P), posture_gain,
+                               rcond)
     return v.reshape(*batch, solver.dof), e.reshape(*batch, *_error_shape(robot))
 
 
-def _control(robot, q, task, gain, damping, posture, posture_gain, rcond=None, hold_limits=False, limits=None):
+def task_velocity(robot, q, task, gain, damping, posture, posture_gain, rcond=None, hold_limits=False, limits=None):
     """``v (N, n)``, ``e (N, m)``, ``pos_err (N,)``, ``rot_err (N,)`` for the flat variables
     ``q (N, n)`` of ``robot`` (a ``solver_robot``: a floating base's coordinates first), the frame
     task ``task`` of ``N`` rows (``batchik.tasks``: a frame task, or a ``FramesTask`` for several
@@ -203,7 +203,10 @@ def _control(robot, q, task, gain, damping, posture, posture_gain, rcond=None, h
 
     ``hold_limits``: a joint on a limit (``limits``, default :func:`_inside_limits`) that ``v`` would
     push outwards is held (its column of ``Je`` and its posture pull dropped) and ``v`` solved again,
-    so the other joints take over its share of the motion (as the batched LM does)."""
+    so the other joints take over its share of the motion (as the batched LM does).
+
+    The one control step of :func:`velocity`, :func:`step`, :func:`track` and the paths' posture
+    steps (``batchik.paths``). Public-internal (not in ``__all__``)."""
     gain = _positive("gain", gain, allow_zero=True)
     damping = _positive("damping", damping, allow_zero=True)
     posture_gain = _positive("posture_gain", posture_gain, allow_zero=True)
@@ -278,8 +281,8 @@ def step(
     x = _variables(robot, q, base_pose, batch)
     solver = robot.solver_robot
     limits = _inside_limits(solver)
-    v, _, _, _ = _control(solver, x, _task(robot, T), gain, damping, _posture_variables(robot, x, P), posture_gain,
-                          hold_limits=True, limits=limits)
+    v, _, _, _ = task_velocity(solver, x, _task(robot, T), gain, damping, _posture_variables(robot, x, P), posture_gain,
+                               hold_limits=True, limits=limits)
     x_next = _integrate(solver, x, v, dt, velocity_limits, limits)
     q_next = x_next[:, -robot.dof:].reshape(*batch, robot.dof)
     if not robot.floating:
@@ -393,7 +396,7 @@ def track(
     for k in range(max_steps + 1):
         if Px is not None and robot.floating:
             Px = _posture_variables(robot, x, P)  # the base follows x: no pull on it
-        v, e, pe, re = _control(solver, x, task, gain, damping, Px, posture_gain, hold_limits=True, limits=limits)
+        v, e, pe, re = task_velocity(solver, x, task, gain, damping, Px, posture_gain, hold_limits=True, limits=limits)
         pe_h.append(pe)
         re_h.append(re)
         e_h.append(e.norm(dim=-1))

@@ -10,15 +10,14 @@ single-threaded for its forks to be safe.
 
 from __future__ import annotations
 
-import numpy as np
 import pytorch_kinematics  # noqa: F401  (robots.py imports it on first use)
 import yourdfpy  # noqa: F401  (the URDF reader, likewise)
 
 import batchik  # noqa: F401
 import batchik.datasets.piece  # noqa: F401  (the task functions)
-from batchik.lie import _rigid_verdict_kernel
+from batchik.lie import load_pose_check
 
 try:  # numba's start: its registries and one cached kernel (every solve checks its poses with it)
-    _rigid_verdict_kernel(np.eye(4)[None].copy(), 1e-5, 1e-14)
+    load_pose_check()
 except Exception:  # noqa: BLE001  (never break the fork server: a worker then starts numba itself)
     pass

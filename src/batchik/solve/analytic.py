@@ -30,13 +30,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from numba import njit
 
 from ..errors import InputError
-from ..robots import Robot, host64, round_inside
+from ..host import host64
+
+if TYPE_CHECKING:  # Robot.closed_form finds the geometry here: Robot for annotations only
+    from ..robots import Robot
 
 __all__ = ["URGeometry", "ur_geometry", "ur_fk", "ur_ik", "ur_seeds", "BRANCHES", "PandaGeometry",
            "panda_geometry", "panda_fk", "panda_ik", "panda_seeds", "closed_form_geometry", "closed_form_seeds",
@@ -459,7 +463,7 @@ def _poses64(T: torch.Tensor | np.ndarray) -> np.ndarray:
 
 
 def _as_seeds(robot: Robot, q: np.ndarray, valid: np.ndarray, dtype: torch.dtype | None):
-    seeds = round_inside(robot, q, dtype)  # float32: a value rounded past a limit goes back inside
+    seeds = robot.round_inside(q, dtype)  # float32: a value rounded past a limit goes back inside
     return seeds.to(robot.device), torch.from_numpy(valid).to(robot.device)
 
 

@@ -45,8 +45,11 @@ from .seeding import align_base, random_seeds
 
 __all__ = ["LMOutput", "lm_solve", "restart_seeds", "prefer_clear", "evaluate_tasks"]
 
-_STALL_PATIENCE = 5  # iterations without 0.1% progress before a problem counts as stalled
-_MIN_ITERS_FOR_RESTART = 10  # a restart needs this many iterations left to be worth it
+# The stall rules every LM follows (this batched one and the per-target one of pinocchio_lm):
+STALL_PATIENCE = 5
+"""Iterations without 0.1% progress before a problem counts as stalled (and may restart)."""
+MIN_ITERS_FOR_RESTART = 10
+"""Iterations a restart needs left to be worth it: with fewer, a stalled problem stops instead."""
 _TAIL_WIDTH = 1024  # spare problems for the last unsolved targets (added when fewer than half are active)
 _TAIL_EXTRA = 8  # extra problems per unsolved target at a time
 _TAIL_START = 10  # not before this iteration: most targets are solved by then
@@ -255,7 +258,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
                 depth[ask[cleared]] = 0.0  # clear on the meshes: as good as clear spheres
         conv &= depth <= 0
         solved[tgt[conv]] = True
-        stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~torch.isfinite(cost))
+        stalled = ~conv & ((patience >= STALL_PATIENCE) | (lam > cfg.max_damping) | ~torch.isfinite(cost))
         if cfg.restarts:
             stalled |= ~conv & (age >= cfg.attempt_iters)
         if verify is not None:
@@ -271,7 +274,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         stop = conv | stalled | last
         if cfg.stop_when_solved:
             stop |= solved[tgt]
-        restart = stalled & ~solved[tgt] if cfg.restarts and cfg.max_iters - it >= _MIN_ITERS_FOR_RESTART else None
+        restart = stalled & ~solved[tgt] if cfg.restarts and cfg.max_iters - it >= MIN_ITERS_FOR_RESTART else None
         if bool(stop.any()):
             record(stop)
         if restart is not None and bool(restart.any()):
@@ -304,7 +307,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
                 joining = None
         if joining is None and idx.numel() == 0:
             break
-        tail = idx.numel() < _TAIL_WIDTH // 2 and _TAIL_START <= it <= cfg.max_iters - _MIN_ITERS_FOR_RESTART
+        tail = idx.numel() < _TAIL_WIDTH // 2 and _TAIL_START <= it <= cfg.max_iters - MIN_ITERS_FOR_RESTART
         if joining is None and tail and next_spare < N + spare:
             new_tgt = torch.unique(tgt).repeat_interleave(_TAIL_EXTRA)[: N + spare - next_spare]
             k = len(new_tgt)

@@ -33,7 +33,7 @@ from ..robots import Robot
 from ..tasks import FrameTask, held_step
 from ..tasks.frame import PoseTask
 from .config import CONVERGE_MARGIN, SolveConfig
-from .lm import _MIN_ITERS_FOR_RESTART, _STALL_PATIENCE, LMOutput, restart_seeds
+from .lm import MIN_ITERS_FOR_RESTART, STALL_PATIENCE, LMOutput, restart_seeds
 
 __all__ = ["pinocchio_lm", "first_seeds_converged", "PINOCCHIO_MAX_TARGETS"]
 
@@ -41,12 +41,16 @@ PINOCCHIO_MAX_TARGETS = 256
 """``SolveConfig(engine="auto")`` solves up to this many targets on the Pinocchio LM (measured: see
 ``benchmarks/bench_latency.py``)."""
 
-_MIN_DAMPING = 1e-10  # float64's floor of the damping (the batched LM's for float64)
+MIN_DAMPING = 1e-10
+"""Float64's floor of the LM damping (the batched LM's for float64), shared by the float64 LMs of this
+module and of ``solve.compiled``."""
+POLISHED_COST = 1e-26
+"""``|e|^2`` at which a float64 polish stops: ``|e| <= 1e-13``, near float64's floor (gradcheck
+differences it)."""
 _ONE_BY_ONE_MAX = 8  # full-pose targets up to which a plain loop over targets beats arrays of problems
 _TAIL_START = 6  # from this iteration on, the last unsolved targets get more problems at once
 _TAIL_PROBLEMS = 64  # ... while fewer problems than this are running (an iteration is then mostly overhead)
 _TAIL_EXTRA = 4  # ... up to this many per target
-_POLISHED_COST = 1e-26  # |e|^2 at which the polish stops: |e| <= 1e-13, near float64's floor (gradcheck differences it)
 
 
 def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConfig,
@@ -130,7 +134,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
         conv = rows.score(pe, re, ptol, rtol) <= 1
         polished = np.where(conv, polished + 1, -1)
         done = conv & _polish_done(cost, polished, accept, polish_iters)
-        stalled = ~conv & ((patience >= _STALL_PATIENCE) | (lam > cfg.max_damping) | ~np.isfinite(cost))
+        stalled = ~conv & ((patience >= STALL_PATIENCE) | (lam > cfg.max_damping) | ~np.isfinite(cost))
         if cfg.restarts:
             stalled |= ~conv & (age >= cfg.attempt_iters)
         stalled |= ~conv & (age >= cfg.max_iters)  # a seed's own budget, as a batched problem's
@@ -141,7 +145,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
             stop |= solved[tgt]
         add = None
         if widen and it >= _TAIL_START and len(tgt) < _TAIL_PROBLEMS:  # a wider search for the last targets
-            unsolved = np.unique(tgt[~stop & ~solved[tgt] & (left >= _MIN_ITERS_FOR_RESTART)])
+            unsolved = np.unique(tgt[~stop & ~solved[tgt] & (left >= MIN_ITERS_FOR_RESTART)])
             if len(unsolved):
                 running = np.bincount(tgt[~stop], minlength=B)[unsolved]
                 add = np.repeat(unsolved, np.maximum(_TAIL_EXTRA - running, 0))
@@ -152,7 +156,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
             # without stop_when_solved, converged), and to random draws while the target is unsolved.
             unsolved = ~solved[tgt[s]]
             next_seed = (next_draw[tgt[s]] < S) & (unsolved | (not cfg.stop_when_solved))
-            more = (stalled[s] | (done[s] & (not cfg.stop_when_solved))) & (left[s] >= _MIN_ITERS_FOR_RESTART)
+            more = (stalled[s] | (done[s] & (not cfg.stop_when_solved))) & (left[s] >= MIN_ITERS_FOR_RESTART)
             more &= next_seed | (stalled[s] & unsolved & cfg.restarts)
             go = s[more]
             if len(go):
@@ -186,14 +190,14 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
         iterations += running
         np.add.at(work, tgt, 1)
         age += 1
-        dq = held_step(J, e, lam * cost + _MIN_DAMPING, q, lo, hi)
+        dq = held_step(J, e, lam * cost + MIN_DAMPING, q, lo, hi)
         big = np.abs(dq).max(-1, keepdims=True)
         dq *= cfg.max_step / np.maximum(big, cfg.max_step)
         q_t = np.clip(q + dq, lo, hi)
         e_t, J_t, cost_t, pe_t, re_t = evaluate(rows, q_t)
         accept = cost_t < cost
         patience = np.where(accept & (cost - cost_t > 1e-3 * cost), 0, patience + 1)
-        lam = np.where(accept, np.maximum(lam / 3, _MIN_DAMPING), lam * 4)
+        lam = np.where(accept, np.maximum(lam / 3, MIN_DAMPING), lam * 4)
         a = np.nonzero(accept)[0]
         q[a], e[a], J[a], cost[a], pe[a], re[a] = q_t[a], e_t[a], J_t[a], cost_t[a], pe_t[a], re_t[a]
 
@@ -268,7 +272,7 @@ def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveCon
             iterations[b] += used
             slots.keep(b, draw, q, pe, re, task64.score(pe, re, cfg.pos_tol, cfg.rot_tol), conv)
             solved = solved or conv
-            if budget - iterations[b] < _MIN_ITERS_FOR_RESTART:
+            if budget - iterations[b] < MIN_ITERS_FOR_RESTART:
                 break
             next_seed = draw + 1 < S and (not solved or not cfg.stop_when_solved)
             if not (next_seed or (not solved and cfg.restarts)):
@@ -303,7 +307,7 @@ def _polish_done(cost, polished, accepted, polish_iters: int):
     converged: polished to |e| <= 1e-13, its ``polish_iters`` spent, or its last step rejected
     (floats or numpy arrays alike: the one-by-one loop's and the array path's one rule)."""
     rejected = accepted == False  # noqa: E712  (elementwise for arrays; np.logical_not costs a one-target solve 1 us)
-    return (cost <= _POLISHED_COST) | (polished >= polish_iters) | ((polished > 0) & rejected)
+    return (cost <= POLISHED_COST) | (polished >= polish_iters) | ((polished > 0) & rejected)
 
 
 def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: np.ndarray, budget: int,
@@ -324,7 +328,7 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
             polished += 1
             if _stops(cfg, pe, re, cost, polished, accepted):
                 break
-        elif (it or first) and (patience >= _STALL_PATIENCE or lam > cfg.max_damping or not math.isfinite(cost)
+        elif (it or first) and (patience >= STALL_PATIENCE or lam > cfg.max_damping or not math.isfinite(cost)
                                 or (cfg.restarts and it >= cfg.attempt_iters)):
             break  # (a later seed takes a step first, as the batched LM's restarts do: the budget shrinks)
         if it >= budget:
@@ -333,7 +337,7 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
         if Je is None:
             M, J = oracle.placement(q, jacobian=True)
             e, Je = row.residual(M, J)
-        dq = held_step(Je[None], e[None], np.array([lam * cost + _MIN_DAMPING]), q[None], lo, hi)[0]
+        dq = held_step(Je[None], e[None], np.array([lam * cost + MIN_DAMPING]), q[None], lo, hi)[0]
         big = np.abs(dq).max()
         if big > cfg.max_step:
             dq *= cfg.max_step / big
@@ -344,7 +348,7 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
         accepted = cost_t < cost
         if accepted:
             patience = 0 if cost - cost_t > 1e-3 * cost else patience + 1
-            lam = max(lam / 3, _MIN_DAMPING)
+            lam = max(lam / 3, MIN_DAMPING)
             q, M, e, Je, cost = q_t, M_t, e_t, Je_t, cost_t
         else:
             patience += 1

@@ -46,7 +46,7 @@ from ..checks import show_value
 from ..errors import InputError, InputTypeError
 from ..kinematics import fk, fk_and_jacobian, frame_states
 from ..lie import rotation_angle, se3_log_blocks, skew, so3_jlog, so3_log
-from ..robots import host64
+from ..host import host64
 
 __all__ = [
     "Evaluation",

@@ -24,12 +24,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from ..checks import check_number
 from ..errors import InputError, InputTypeError
-from ..robots import Robot, joint_difference
+
+if TYPE_CHECKING:  # the oracle imports the tasks and Robot.oracle the oracle: Robot for annotations only
+    from ..robots import Robot
 
 __all__ = ["CostTerm", "PostureCost", "LimitMarginCost", "ResidualCost", "ScalarCost", "check_costs", "total_cost"]
 
@@ -115,7 +118,7 @@ class PostureCost(CostTerm):
         return s if self.joint_weights is None else s * self.joint_weights.to(q).sqrt()
 
     def residual(self, robot: Robot, q: torch.Tensor) -> torch.Tensor:
-        return joint_difference(robot, q, self.reference.to(q)) * self._scale(q)
+        return robot.joint_difference(q, self.reference.to(q)) * self._scale(q)
 
     def residual_and_jacobian(self, robot, q):
         s = self._scale(q)

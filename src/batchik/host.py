@@ -1,0 +1,26 @@
+"""Host arrays and torch tensors: the two conversions every float64 stage makes, written once at
+the bottom of the package (robots, tasks, the closed forms and the solver pipeline use them; this
+module imports nothing of batchik).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["host64", "from_host"]
+
+
+def host64(t: torch.Tensor) -> np.ndarray:
+    """``t`` as a float64 numpy array on the host (detached): its own memory where it is one already
+    (a CPU float64 tensor: no copy, and none of the three no-op conversions, ~0.5 us each)."""
+    if t.device.type != "cpu" or t.dtype != torch.float64 or t.requires_grad:
+        t = t.detach().cpu().double()
+    return t.numpy()
+
+
+def from_host(x: np.ndarray, device: torch.device) -> torch.Tensor:
+    """A host array as a tensor on ``device`` (sharing its memory on the CPU: ``torch.as_tensor``
+    costs twice as much there, and a one-target solve makes a dozen)."""
+    t = torch.from_numpy(np.asarray(x))
+    return t if device.type == "cpu" else t.to(device)
