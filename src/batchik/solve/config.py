@@ -131,8 +131,12 @@ class SolveConfig:
     CPU: far less overhead per iteration); ``"auto"``: ``"pinocchio"`` up to
     ``batchik.solve.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets, and for a robot with a closed
     form (``Robot.closed_form``, with ``seeding="library"``: its exact branches are the seeds, most
-    targets need no iteration), else ``"batched"``. Collision tasks, costs and several frames
-    always take the batched LM."""
+    targets need no iteration), ``"compiled"`` past that many targets on the CPU for a full pose or a
+    position, else ``"batched"``; ``"compiled"``: every target's whole LM in one compiled function,
+    the targets in parallel on the solve's threads (``batchik.solve.compiled``, float64) for full-pose
+    and position-only targets of a single-frame chain on the CPU (other target kinds, or a robot on a
+    GPU, take the engine ``"auto"`` would). Collision tasks, costs and several frames always take
+    the batched LM."""
 
     threads: int | None = None
     """Torch intra-op threads of the solve, set for its duration and restored after (the CPU's
@@ -156,7 +160,7 @@ class SolveConfig:
             object.__setattr__(self, name, check_bool(name, getattr(self, name)))
         check_choice("seeding", self.seeding, ("library", "uniform", "sobol"))
         check_choice("method", self.method, ("lm", "autograd"))
-        check_choice("engine", self.engine, ("auto", "batched", "pinocchio"))
+        check_choice("engine", self.engine, ("auto", "batched", "pinocchio", "compiled"))
         check_choice("optimizer", self.optimizer, ("adam", "lbfgs"))
         if not isinstance(self.costs, (tuple, list)):
             raise InputTypeError(f"costs: expected a list or tuple of cost terms, got {type(self.costs).__name__}")
