@@ -45,6 +45,7 @@ _LAZY_NAMES = {
     "kinematics": ("fk", "fk_and_jacobian", "jacobian"),
     "oracle": ("Judgement", "Oracle"),
     "paths": ("PathConfig", "PathResult", "interpolate_path", "solve_path"),
+    "problem": ("Bounds", "FreeAxis", "LimitMargin", "Obstacles", "Pose", "Position", "Posture", "SelfCollision"),
     "robots": ("Robot", "load_robot"),
     "solve": ("CostTerm", "IKResult", "LimitMarginCost", "PostureCost", "ResidualCost", "ScalarCost",
               "SolveConfig", "UnsolvedTargetWarning", "solve"),
@@ -52,7 +53,8 @@ _LAZY_NAMES = {
     "velocity": ("TrackResult", "track"),
 }
 _HOME = {name: module for module, names in _LAZY_NAMES.items() for name in names}
-_LAZY_MODULES = ("collision", "datasets", "diagnostics", "lie", "paths", "velocity", "viz", "plots", "report")
+_LAZY_MODULES = ("collision", "datasets", "diagnostics", "lie", "paths", "problem", "velocity", "viz", "plots",
+                 "report")
 """Submodules that are public names (``viz``, ``plots`` and ``report`` need optional packages)."""
 
 
@@ -89,6 +91,7 @@ __all__ = [
     "BUNDLED_ROBOTS",
     "BatchikError",
     "BatchikWarning",
+    "Bounds",
     "CollisionModel",
     "CostTerm",
     "DatasetError",
@@ -96,15 +99,21 @@ __all__ = [
     "DistinctSolutions",
     "EndFrameWarning",
     "FrameNotFoundError",
+    "FreeAxis",
     "IKResult",
     "InputError",
     "InputTypeError",
     "JacobianDiagnostics",
     "Judgement",
+    "LimitMargin",
     "LimitMarginCost",
+    "Obstacles",
     "Oracle",
     "PathConfig",
     "PathResult",
+    "Pose",
+    "Position",
+    "Posture",
     "PostureCost",
     "PrecisionWarning",
     "ResidualCost",
@@ -112,6 +121,7 @@ __all__ = [
     "RobotError",
     "SRDFWarning",
     "ScalarCost",
+    "SelfCollision",
     "SolveConfig",
     "StaticCollisionWarning",
     "StorageError",
@@ -138,6 +148,7 @@ __all__ = [
     "lie",
     "load_robot",
     "paths",
+    "problem",
     "read_dataset",
     "solve",
     "solve_path",

@@ -3,6 +3,7 @@
     batchik robots
     batchik solve --robot panda --targets T.npy --out S.npz [--ee FRAME] [--seeds 8] [--lock NAME=VALUE] ...
                   [--self-collision] [--world W.json] [--srdf S.srdf] [--margin M] [--min-distance]
+    batchik solve --robot talos --problem P.json --out S.npz   (tasks and settings in a file: batchik.problem)
     batchik demo --robot panda --n 10000 [--threads N]
     batchik targets --robot panda --n 1000 --out T.npy [--q-out Q.npy] [--world W.json] [--seed S]
     batchik dataset --robot panda --n 1000000 --out DIR [--shard-size 100000] [--solutions all|best] ...
@@ -103,9 +104,10 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--rot-weight", type=float, default=None, help="0 solves for position only")
         sp.add_argument("--no-refine", action="store_true", help="skip the Pinocchio float64 polish")
         sp.add_argument("--seed", type=int, default=0, help="random seed (reproducible results)")
-        sp.add_argument("--lm-engine", choices=["auto", "batched", "pinocchio"], default=None,
+        sp.add_argument("--lm-engine", choices=["auto", "batched", "pinocchio", "compiled"], default=None,
                         help="where the LM iterates (SolveConfig.engine): the batched torch LM, the per-target "
-                             "Pinocchio LM, or auto (default: per-target for few targets and closed-form arms)")
+                             "Pinocchio LM, the compiled per-target LM (CPU; one frame, pose or position), or auto "
+                             "(default: per-target for few targets and closed-form arms, compiled for the rest)")
         if threads:
             sp.add_argument("--threads", type=int, default=None,
                             help="torch threads of the solve (default: 1 for small batches, else the free cores)")
@@ -134,7 +136,10 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("solve", help="solve IK for the poses in a .npy file and write a .npz")
     robot_args(s)
-    s.add_argument("--targets", required=True, help=".npy of (B, 4, 4) poses or (B, 7) [x y z qx qy qz qw]")
+    what = s.add_mutually_exclusive_group(required=True)
+    what.add_argument("--targets", help=".npy of (B, 4, 4) poses or (B, 7) [x y z qx qy qz qw]")
+    what.add_argument("--problem", metavar="P.json", help="a problem file: {\"tasks\": [{\"kind\": \"pose\", \"frame\": "
+                      "NAME, \"targets\": \"T.npy\"}, ...], \"settings\": {...}} (see batchik.problem.load_problem)")
     s.add_argument("--out", required=True, help="output .npz: q, success, pos_err, rot_err, joint_names ... "
                    "(collision_free with collision checking)")
     solve_args(s)
@@ -331,8 +336,9 @@ def _device(name: str):
     return check_device("device", name)
 
 
-def _print_summary(robot, res) -> None:
-    print(f"robot {robot.name} ({robot.dof} dof, {_frames_text(robot)}), {len(res.q)} targets, "
+def _print_summary(robot, res, solved_on: str | None = None) -> None:
+    """``solved_on``: the dof and frames of the robot solved on, where they are not ``robot``'s."""
+    print(f"robot {robot.name} ({solved_on or f'{robot.dof} dof, {_frames_text(robot)}'}), {len(res.q)} targets, "
           f"{res.all_q.shape[1]} seeds each, {robot.dtype}, {robot.device}")
     if robot.mimic:  # the locked joints are in the summary
         print(f"  joints     {_joints_note(robot, locked=False)}")
@@ -454,11 +460,14 @@ def _cmd_solve(args) -> None:
     from .io import load_npy
 
     out = _out_file("--out", args.out, ".npz")  # refused now if it cannot be written, not after the solve
-    targets = check_poses("targets", load_npy(args.targets, "--targets"), dims=None)  # before the robot loads
-    collision = _collision(args)
-    robot = _load(args)
-    res = batchik.solve(robot, targets.to(robot.device), generator=args.seed, **_settings(args), **_task(args),
-                        **collision)
+    if args.problem is not None:
+        robot, res = _solve_problem(args)
+    else:
+        targets = check_poses("targets", load_npy(args.targets, "--targets"), dims=None)  # before the robot loads
+        collision = _collision(args)
+        robot = _load(args)
+        res = batchik.solve(robot, targets.to(robot.device), generator=args.seed, **_settings(args), **_task(args),
+                            **collision)
     extra = {}
     if res.collision_free is not None:
         extra["collision_free"] = res.collision_free.cpu().numpy()
@@ -476,10 +485,10 @@ def _cmd_solve(args) -> None:
         rot_err=res.rot_err.cpu().numpy(),
         within_limits=res.within_limits.cpu().numpy(),
         iterations=res.iterations.cpu().numpy(),
-        joint_names=np.array(robot.joint_names),
+        joint_names=np.array(res.joint_names or robot.joint_names),
         locked_names=np.array(list(res.locked), dtype=str),
         locked_values=np.array(list(res.locked.values()), dtype=np.float64),
-        ee=np.array(robot.ee),
+        ee=np.array(res.frames[0] if args.problem is not None else robot.ee),
         base=np.array(robot.base),
         pos_tol=np.array(res.pos_tol),
         rot_tol=np.array(np.nan if res.rot_tol is None else res.rot_tol),
@@ -487,8 +496,43 @@ def _cmd_solve(args) -> None:
         collision=np.array(json.dumps(res.collision)),  # "null": no collision checked
         **extra,
     ))
-    _print_summary(robot, res)
+    solved_on = None
+    if args.problem is not None:
+        solved_on = (f"{len(res.joint_names)} dof, {robot.base}{' (floating)' if robot.floating else ''} -> "
+                     f"[{', '.join(res.frames)}]")
+    _print_summary(robot, res, solved_on)
     print(f"  wrote      {out}")
+
+
+_PROBLEM_STATES = ("self_collision", "srdf", "world", "margin", "costs", "frame_options", "frame_mask", "free_axis",
+                   "pos_bounds", "rot_bounds")
+"""The keywords of ``solve`` that a problem file's tasks give: an error about one is about the file."""
+
+
+def _solve_problem(args):
+    """``batchik solve --problem P.json``: the file's tasks and settings (the flags' settings over
+    them) solved on the robot; returns the robot as loaded and the result."""
+    import batchik
+
+    from .errors import BatchikError, InputError
+    from .problem import load_problem
+
+    for flag in ("free_axis", "pos_bounds", "rot_bounds", "world", "srdf", "margin"):
+        if getattr(args, flag) is not None:
+            raise _CliError(f"--{flag.replace('_', '-')}: with --problem, the problem file states it (as a task)")
+    if args.self_collision:
+        raise _CliError("--self-collision: with --problem, the problem file states it (a 'self_collision' task)")
+    tasks, settings = load_problem(args.problem, name="problem")  # before the robot loads
+    robot = _load(args)
+    try:
+        res = batchik.solve(robot, tasks, generator=args.seed, min_distance=args.min_distance,
+                            **{**settings, **_settings(args)})
+    except BatchikError as exc:  # a task's frame or values the robot refuses: the file's fault
+        arg = str(getattr(exc, "argument", None) or "")
+        if not (arg.startswith("tasks") or arg in _PROBLEM_STATES):
+            raise
+        raise InputError(f"problem: {str(args.problem)!r}: {_one_short_line(exc)}", argument="problem") from None
+    return robot, res
 
 
 def _cmd_demo(args) -> None:

@@ -97,7 +97,7 @@ class FrameNotFoundError(RobotError):
         self.available = sorted(available)
         close = close_names(name, self.available)
         hint = f"close names: {', '.join(close)}" if close else f"links: {', '.join(self.available[:20])}"
-        super().__init__(f"{argument}: no link named {name!r} in the URDF; {hint}")
+        super().__init__(f"{argument}: no link named {name!r} in the URDF; {hint}", argument=argument)
 
 
 class DatasetError(BatchikError, ValueError):

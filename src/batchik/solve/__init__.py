@@ -37,10 +37,12 @@ from ..tasks.frame import PoseTask
 from ..tasks.frames import FRAME_NUMBERS
 from .lm import LMOutput, lm_solve, prefer_clear
 from .pinocchio_lm import PINOCCHIO_MAX_TARGETS, first_seeds_converged, pinocchio_lm
+from .compiled import compiled_lm, supports as compiled_supports
 from .result import IKResult
 from .secondary import lower_costs_in_null_space
 from .seeding import make_seeds, random_seeds, solver_generator
 from .threads import solve_threads, torch_threads
+from ..problem import is_task_list, to_arguments
 
 __all__ = [
     "solve",
@@ -88,7 +90,10 @@ def solve(
         robot: from :func:`batchik.load_robot`; its dtype and device are the solver's.
         targets: ``(B, 4, 4)`` homogeneous poses or ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` of the
             end frame in the robot's base frame [m]; a single pose ``(4, 4)`` / ``(7,)`` is ``B = 1``.
-            Tensors must be on the robot's device; any float dtype is accepted.
+            Tensors must be on the robot's device; any float dtype is accepted. Or a list of tasks
+            (``[Pose(frame, T), FreeAxis(...), SelfCollision(), Posture(q, w)]``, :mod:`batchik.problem`)
+            in place of ``targets`` and of the keywords they state; the result then reports the
+            frame tasks in their order (``frames``, ``pos_err (B, F)``).
         config: a :class:`SolveConfig`; ``settings`` override its fields by name
             (``solve(robot, T, seeds_per_target=16, pos_tol=1e-4)``).
         initial_q: ``(B, dof)`` or ``(B, K, dof)`` user seeds (a warm start), inside the limits;
@@ -167,6 +172,13 @@ def solve(
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
+    if is_task_list(targets):  # a problem as data: turned once into the keyword call it stands for
+        args = to_arguments(robot, targets, config=config, settings=settings, locked=locked, given=dict(
+            free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds, self_collision=self_collision,
+            world=world, margin=margin, srdf=srdf, frame_mask=frame_mask, frame_options=frame_options))
+        return args.result(solve(args.robot, args.targets, config, initial_q=initial_q, generator=generator,
+                                 differentiable=differentiable, min_distance=min_distance,
+                                 initial_base_pose=initial_base_pose, **args.keywords, **args.settings))
     if locked is not None:
         robot = robot.lock(locked)
     config = _config(config, settings)
@@ -420,7 +432,8 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
         poses64, free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
         pos_weight=config.pos_weight, rot_weight=config.rot_weight,
     )
-    per_target = _per_target_engine(robot, config, B, collision)
+    compiled = _compiled_engine(robot, config, task64, B, collision)
+    per_target = compiled or _per_target_engine(robot, config, B, collision)
     poses = poses64 if per_target else poses64.to(robot.dtype)  # the per-target LM works in float64
     task = task64 if per_target else task64.to(robot.dtype)
     seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size,
@@ -435,7 +448,8 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
                 and not config.judge_all_seeds and isinstance(task64, PoseTask) and task64.rot_weight > 0):
             result = _exact_answers(robot, task64, seeds64, config, t_start)
         if result is None:
-            lm, seed_cost = pinocchio_lm(robot, task64.to(torch.float64, "cpu"), seeds64, config, gen), None
+            engine = compiled_lm if compiled else pinocchio_lm
+            lm, seed_cost = engine(robot, task64.to(torch.float64, "cpu"), seeds64, config, gen), None
     else:
         lm, seed_cost = _iterate(robot, task, seeds, config, gen, None, all_seeds=collision is not None)
     if result is None:
@@ -513,6 +527,19 @@ def _per_target_engine(robot, config: SolveConfig, n_targets: int, collision) ->
         return False
     return (config.engine == "pinocchio" or n_targets <= PINOCCHIO_MAX_TARGETS
             or (config.seeding == "library" and robot.closed_form is not None))
+
+
+def _compiled_engine(robot, config: SolveConfig, task64: FrameTask, n_targets: int, collision) -> bool:
+    """Whether a single-frame solve iterates in the compiled kernel (``batchik.solve.compiled``), on the
+    CPU, for a task it knows: asked for (``engine="compiled"``), or with ``"auto"`` past
+    ``PINOCCHIO_MAX_TARGETS`` targets on a robot without a closed form (where ``auto`` took the batched
+    LM: 1,000 targets of Kinova, TIAGo, xArm7, Z1 4-7x faster at the same judged success,
+    benchmarks/bench_compiled.py). Otherwise the engine ``auto`` would take."""
+    if (config.method != "lm" or config.costs or collision is not None or robot.device.type != "cpu"
+            or config.engine not in ("compiled", "auto") or not compiled_supports(robot, task64)):
+        return False
+    return config.engine == "compiled" or (
+        n_targets > PINOCCHIO_MAX_TARGETS and not (config.seeding == "library" and robot.closed_form is not None))
 
 
 _DEFAULTS = SolveConfig()  # immutable: built once, as its validation costs a one-target solve ~50 us

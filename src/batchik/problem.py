@@ -1,0 +1,744 @@
+"""A problem as data: what each frame must do, what the robot must not touch, what to prefer.
+
+``batchik.solve(robot, tasks, **settings)`` takes a list of these tasks in place of its keyword
+arguments::
+
+    solve(robot, [Pose("left_sole_link", T_l), Pose("right_sole_link", T_r),
+                  Position("gripper_left_base_link", T_g), FreeAxis("gripper_right_base_link", T_h, axis="z")])
+
+* frame tasks, one per frame: :class:`Pose`, :class:`Position`, :class:`FreeAxis`, :class:`Bounds`,
+  each with its targets ``(B, 4, 4)`` / ``(B, 7)`` (tensors or arrays; a tensor's graph is kept for
+  ``differentiable=True``), its own tolerances and weights (``None``: the solve's settings), and an
+  optional ``mask (B,)`` (False: that row has no target for the frame);
+* collision tasks, at most one of each: :class:`SelfCollision`, :class:`Obstacles`;
+* costs, any number: :class:`Posture`, :class:`LimitMargin` (lowered among the solutions).
+
+:func:`to_arguments` turns the list, once, into the keyword call it stands for: the robot of exactly
+the frames the tasks name (its variables are the joints that move one of them; the robot itself when
+it has those frames, else ``robot.sub_robot``, built once per frame set), the targets stacked in that
+robot's frame order, ``frame_options`` / ``frame_mask`` or, for one frame on a fixed base, the
+single-frame keywords and settings, and the collision and cost keywords. The result reports the frames
+in the task order: ``res.frames`` the frame tasks' frames, ``res.pos_err``, ``res.rot_err`` ``(B, F)``
+(also for one frame task), ``res.task["frames"][k]`` the kind of frame task ``k``; ``res.q`` holds the
+variables ``res.joint_names`` of the robot solved on.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from .checks import check_bool, check_choice, check_number, check_poses, is_real, show_value
+from .errors import FrameNotFoundError, InputError, InputTypeError, close_names
+
+__all__ = [
+    "Task",
+    "FrameTask",
+    "Pose",
+    "Position",
+    "FreeAxis",
+    "Bounds",
+    "SelfCollision",
+    "Obstacles",
+    "Posture",
+    "LimitMargin",
+    "Arguments",
+    "is_task_list",
+    "to_arguments",
+    "load_problem",
+    "MAX_PROBLEM_FILE_BYTES",
+]
+
+
+class Task:
+    """Base of the public task classes (what :func:`batchik.solve` recognises as a task list)."""
+
+    __slots__ = ()
+
+
+# ----- frame tasks --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class FrameTask(Task):
+    """What one end frame (a link of the URDF) must reach, for ``B`` targets.
+
+    Attributes:
+        frame: the link name.
+        targets: ``(B, 4, 4)`` poses or ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` in the robot's base
+            frame (the world frame for a floating base) [m]; a tensor (its graph kept) or an array;
+            one pose ``(4, 4)`` / ``(7,)`` is ``B = 1``.
+        mask: ``(B,)`` bool or None: False where a row has no target for this frame.
+        pos_tol, rot_tol: this frame's tolerances [m], [rad] (None: the solve's).
+        pos_weight, rot_weight: this frame's residual weights (None: the solve's).
+    """
+
+    frame: str
+    targets: object
+    mask: object = field(default=None, kw_only=True)
+
+    _numbers = ()  # (not annotated: class constants, no fields) the numbers options() passes on
+
+    def __post_init__(self) -> None:
+        cls = type(self).__name__
+        if not isinstance(self.frame, str) or not self.frame:
+            raise InputTypeError(f"{cls}.frame: expected a link name (non-empty str), got {show_value(self.frame)}",
+                                 argument=f"{cls}.frame")
+        targets = self.targets
+        if not isinstance(targets, (torch.Tensor, np.ndarray)):
+            try:
+                targets = np.asarray(targets, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputTypeError(f"{cls}.targets: expected a tensor or array of poses (B, 4, 4) or (B, 7), got "
+                                     f"{show_value(self.targets)}", argument=f"{cls}.targets") from None
+        try:
+            check_poses(f"{cls}.targets", targets, single=True, dtype=None)  # values too: finite, rigid
+        except (InputError, InputTypeError) as exc:
+            exc.argument = f"{cls}.targets"  # (the value checks of lie.as_poses name no argument)
+            raise
+        if tuple(targets.shape) in ((4, 4), (7,)):
+            targets = targets[None]
+        object.__setattr__(self, "targets", targets)
+        for name in self._numbers:
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, check_number(f"{cls}.{name}", value, low=0.0,
+                                                            strict=name.endswith("_tol")))
+        if self.mask is not None:
+            object.__setattr__(self, "mask", _check_mask(f"{cls}.mask", self.mask, self.rows))
+
+    @property
+    def rows(self) -> int:
+        """``B``, the number of targets."""
+        return int(self.targets.shape[0])
+
+    def options(self) -> dict:
+        """This frame's ``frame_options`` (``batchik.solve``): its kind and the numbers given."""
+        return {name: getattr(self, name) for name in self._numbers if getattr(self, name) is not None}
+
+    def describe(self) -> str:
+        return f"{type(self).__name__}({self.frame!r})"
+
+
+@dataclass(frozen=True, eq=False)
+class Pose(FrameTask):
+    """The frame's full pose: ``pos_err <= pos_tol`` and ``rot_err <= rot_tol``."""
+
+    pos_tol: float | None = None
+    rot_tol: float | None = None
+    pos_weight: float | None = None
+    rot_weight: float | None = None
+
+    _numbers = ("pos_tol", "rot_tol", "pos_weight", "rot_weight")
+
+
+@dataclass(frozen=True, eq=False)
+class Position(FrameTask):
+    """The frame's position only (its rotation free): ``pos_err <= pos_tol``; ``rot_err`` is reported,
+    not judged."""
+
+    pos_tol: float | None = None
+    pos_weight: float | None = None
+
+    _numbers = ("pos_tol", "pos_weight")
+
+    def options(self) -> dict:
+        return {"rot_weight": 0.0, **super().options()}
+
+
+@dataclass(frozen=True, eq=False)
+class FreeAxis(FrameTask):
+    """The frame's position and one axis (``"x"``, ``"y"`` or ``"z"`` of the target frame): its
+    rotation about that axis is free (a symmetric gripper, a suction cup); ``rot_err`` is the angle
+    between the frame's axis and the target's."""
+
+    axis: str = "z"
+    pos_tol: float | None = None
+    rot_tol: float | None = None
+    pos_weight: float | None = None
+    rot_weight: float | None = None
+
+    _numbers = Pose._numbers
+
+    def __post_init__(self) -> None:
+        check_choice("FreeAxis.axis", self.axis, ("x", "y", "z"))
+        super().__post_init__()
+
+    def options(self) -> dict:
+        return {"free_axis": self.axis, **super().options()}
+
+
+@dataclass(frozen=True, eq=False)
+class Bounds(FrameTask):
+    """The frame anywhere in a box of the target frame: ``dp = R_t^T (p - p_t)`` within ``pos_bounds``
+    ``(lo, hi)`` [m] and ``log3(R_t^T R)`` within ``rot_bounds`` [rad] (each ``(3,)`` or ``(B, 3)``,
+    component-wise, within the tolerances); one of the two boxes given, the other is zero-width."""
+
+    pos_bounds: object = None
+    rot_bounds: object = None
+    pos_tol: float | None = None
+    rot_tol: float | None = None
+    pos_weight: float | None = None
+    rot_weight: float | None = None
+
+    _numbers = Pose._numbers
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.pos_bounds is None and self.rot_bounds is None:
+            raise InputError("Bounds.pos_bounds: expected pos_bounds and/or rot_bounds ((lo x3), (hi x3)), got neither",
+                             argument="Bounds.pos_bounds")
+        for name in ("pos_bounds", "rot_bounds"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, _check_box(f"Bounds.{name}", value, self.rows))
+
+    def options(self) -> dict:
+        box = {name: getattr(self, name) for name in ("pos_bounds", "rot_bounds") if getattr(self, name) is not None}
+        return {**box, **super().options()}
+
+
+# ----- collision tasks and costs ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class SelfCollision(Task):
+    """The robot's link pairs must not touch (``solve(self_collision=True)``); ``srdf``: the SRDF of
+    the pairs to skip (default: a bundled robot's own)."""
+
+    srdf: str | None = None
+
+    def __post_init__(self) -> None:
+        import os
+
+        if self.srdf is not None and not isinstance(self.srdf, (str, os.PathLike)):
+            raise InputTypeError(f"SelfCollision.srdf: expected an SRDF path or None, got {show_value(self.srdf)}",
+                                 argument="SelfCollision.srdf")
+
+
+@dataclass(frozen=True, eq=False)
+class Obstacles(Task):
+    """The robot must keep ``margin`` [m] from the obstacles of ``world`` (a :class:`batchik.World`,
+    its dict or list of dicts, or a JSON path; one world for every row, or one per row)."""
+
+    world: object
+    margin: float = 0.0
+
+    def __post_init__(self) -> None:
+        from .collision.world import check_world
+
+        world = check_world("Obstacles.world", self.world)
+        if world is None:
+            raise InputTypeError("Obstacles.world: expected a World, a dict, a list of dicts or a JSON path, got None",
+                                 argument="Obstacles.world")
+        object.__setattr__(self, "world", world)
+        object.__setattr__(self, "margin", check_number("Obstacles.margin", self.margin, low=0.0, high=1.0))
+
+
+@dataclass(frozen=True, eq=False)
+class Posture(Task):
+    """Prefer solutions near the posture ``q`` (``PostureCost``): ``(dof,)`` in the joint order of
+    the robot passed to ``solve`` (``robot.joint_names``), or ``{joint name: value}`` (joints not
+    named: free) [rad or m]; ``weight >= 0``. A joint that moves no task's frame is no variable: its
+    value is not used."""
+
+    q: object
+    weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        q = self.q
+        if isinstance(q, Mapping):
+            bad = [k for k, v in q.items() if not isinstance(k, str) or not is_real(v) or not math.isfinite(float(v))]
+            if bad or not q:
+                raise InputTypeError(f"Posture.q: expected {{joint name: finite number}}, got "
+                                     f"{show_value(bad[0]) if bad else 'an empty dict'}", argument="Posture.q")
+            q = {k: float(v) for k, v in q.items()}
+        else:
+            try:
+                a = np.asarray(q.detach().cpu() if isinstance(q, torch.Tensor) else q, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputTypeError(f"Posture.q: expected a (dof,) array or a dict of joint values, got "
+                                     f"{show_value(q)}", argument="Posture.q") from None
+            if a.ndim != 1 or not a.size or not np.isfinite(a).all():
+                raise InputError(f"Posture.q: expected a (dof,) array of finite values, got shape {a.shape}",
+                                 argument="Posture.q")
+            q = a
+        object.__setattr__(self, "q", q)
+        object.__setattr__(self, "weight", check_number("Posture.weight", self.weight, low=0.0))
+
+
+@dataclass(frozen=True, eq=False)
+class LimitMargin(Task):
+    """Prefer solutions at least ``margin`` [rad or m] from every joint limit (``LimitMarginCost``)."""
+
+    margin: float
+    weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "margin", check_number("LimitMargin.margin", self.margin, low=0.0))
+        object.__setattr__(self, "weight", check_number("LimitMargin.weight", self.weight, low=0.0))
+
+
+# ----- the list turned into a keyword call --------------------------------------------------------------
+
+_KEYWORD_TASK = {"free_axis": "FreeAxis", "pos_bounds": "Bounds", "rot_bounds": "Bounds",
+                 "frame_options": "the frame tasks' own tolerances and weights", "frame_mask": "a frame task's mask",
+                 "self_collision": "SelfCollision", "srdf": "SelfCollision(srdf=...)", "world": "Obstacles",
+                 "margin": "Obstacles(margin=...)"}
+"""The keywords of ``solve`` that a task list states itself, and what states them."""
+
+_LOCKED_VIEWS = 8
+"""Locked copies of a robot :func:`to_arguments` keeps (each holds its sub-robots and their models)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Arguments:
+    """The keyword call a task list stands for (:func:`to_arguments`).
+
+    Attributes:
+        robot: the robot solved on: exactly the tasks' frames, its locked joints applied.
+        targets: ``(B, F, 4, 4)`` / ``(B, F, 7)`` in ``robot.frames`` order, or the one frame task's
+            own targets ``(B, 4, 4)`` / ``(B, 7)`` for a single-frame robot.
+        keywords: ``free_axis``, ``pos_bounds``, ``rot_bounds``, ``frame_options``, ``frame_mask``,
+            ``self_collision``, ``srdf``, ``world``, ``margin`` as ``solve`` takes them.
+        settings: ``SolveConfig`` fields (the caller's, a single frame's tolerances and weights,
+            ``costs`` with the cost tasks appended).
+        frames: the frame tasks' frames, in the task order.
+        order: ``(F,)`` the column of ``robot.frames`` of each frame task.
+    """
+
+    robot: object
+    targets: object
+    keywords: dict
+    settings: dict
+    frames: tuple[str, ...]
+    order: tuple[int, ...]
+
+    def result(self, res):
+        """``res`` (the solve of these arguments) reported per frame task, in the task order:
+        ``pos_err``, ``rot_err`` ``(B, F)``, ``frames``, and ``task`` as a frames description."""
+        pos_err, rot_err, task = res.pos_err, res.rot_err, res.task
+        if pos_err.ndim == 1:  # a single-frame solve (a floating one's task describes its frames already)
+            pos_err, rot_err = pos_err[:, None], rot_err[:, None]
+            if task.get("kind") != "frames":
+                task = {"kind": "frames", "frames": [task], "pos_scale": [1.0], "rot_scale": [1.0], "masked": False}
+        elif self.order != tuple(range(len(self.order))):
+            cols = list(self.order)
+            pos_err, rot_err = pos_err[:, cols], rot_err[:, cols]
+            task = {**task, **{key: [task[key][c] for c in cols] for key in ("frames", "pos_scale", "rot_scale")}}
+        return replace(res, pos_err=pos_err, rot_err=rot_err, frames=self.frames, task=task)
+
+
+def is_task_list(value: object) -> bool:
+    """Whether ``value`` (``solve``'s second argument) is a task list rather than targets."""
+    return isinstance(value, (list, tuple)) and any(isinstance(t, Task) for t in value)
+
+
+def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
+                 locked: Mapping[str, float] | None = None, given: Mapping | None = None) -> Arguments:
+    """The keyword call of ``batchik.solve`` that ``tasks`` stand for (see the module's docstring).
+
+    Args:
+        robot: the robot passed to ``solve``.
+        tasks: the list of :class:`Task`.
+        config, settings: the call's ``SolveConfig`` and setting overrides (for ``costs``).
+        locked: the call's ``locked`` joints, applied before the frames are chosen.
+        given: the call's other keywords that a task list states itself (refused unless at their
+            defaults: ``free_axis=None``, ``self_collision=False``, ``margin=0``...).
+
+    Raises:
+        InputTypeError: an entry that is no task.
+        InputError: no frame task, two frame tasks on one frame, two collision tasks of a kind,
+            frame tasks of different ``B``, a row no frame task has a target in, a keyword of
+            ``given`` that the tasks state, a bad ``Posture.q``.
+        FrameNotFoundError: a frame that is no link of the robot's URDF.
+    """
+    for name, value in (given or {}).items():
+        default = value is None or value is False or (name == "margin" and is_real(value) and value == 0)
+        if not default:
+            raise InputError(f"{name}: given beside a task list; with tasks, say it with {_KEYWORD_TASK[name]}",
+                             argument=name)
+    frame_tasks: list[tuple[int, FrameTask]] = []
+    collision: dict = {}
+    costs: list = []
+    seen: dict[str, int] = {}
+    for i, task in enumerate(tasks):
+        if not isinstance(task, Task):
+            raise InputTypeError(f"tasks[{i}]: expected a task (Pose, Position, FreeAxis, Bounds, SelfCollision, "
+                                 f"Obstacles, Posture, LimitMargin), got {show_value(task)}", argument=f"tasks[{i}]")
+        if isinstance(task, FrameTask):
+            if task.frame in seen:
+                raise InputError(f"tasks[{i}]: a second frame task on {task.frame!r} (tasks[{seen[task.frame]}] is "
+                                 "one); give each frame one task", argument=f"tasks[{i}]")
+            seen[task.frame] = i
+            frame_tasks.append((i, task))
+        elif isinstance(task, (SelfCollision, Obstacles)):
+            kind = type(task).__name__
+            if kind in collision:
+                what = "one World holding every obstacle" if kind == "Obstacles" else "one SelfCollision"
+                raise InputError(f"tasks[{i}]: a second {kind} task (tasks[{collision[kind][0]}] is one); give {what}",
+                                 argument=f"tasks[{i}]")
+            collision[kind] = (i, task)
+        else:
+            costs.append((i, task))
+    if not frame_tasks:
+        raise InputError("tasks: no frame task (Pose, Position, FreeAxis, Bounds): nothing to reach", argument="tasks")
+    first_i, first = frame_tasks[0]
+    for i, task in frame_tasks[1:]:
+        if task.rows != first.rows:
+            raise InputError(f"tasks[{i}]: {task.describe()} has {task.rows} targets, {first.describe()} (tasks[{first_i}]) "
+                             f"{first.rows}; every frame task needs one target per row (a mask for rows without one)",
+                             argument=f"tasks[{i}]")
+    B = first.rows
+
+    base_robot = _locked_view(robot, locked)
+    task_frames = tuple(t.frame for _, t in frame_tasks)
+    solver = _frames_robot(base_robot, task_frames, frame_tasks)
+    order = tuple(solver.frames.index(f) for f in task_frames)
+    by_column = [frame_tasks[order.index(c)][1] for c in range(len(order))]
+
+    mask = None
+    if any(t.mask is not None for _, t in frame_tasks):
+        mask = np.stack([np.ones(B, dtype=bool) if t.mask is None else t.mask for t in by_column], axis=1)
+        empty = np.nonzero(~mask.any(1))[0]
+        if len(empty):
+            raise InputError(f"tasks: row {int(empty[0])} has no target in any frame task (every mask False there)",
+                             argument="tasks")
+        if mask.all():
+            mask = None
+
+    keywords: dict = {}
+    own: dict = {}
+    if solver.serial:
+        task = by_column[0]
+        targets = task.targets
+        options = task.options()
+        for key in ("free_axis", "pos_bounds", "rot_bounds"):
+            if key in options:
+                keywords[key] = options.pop(key)
+        own = options  # numbers: the single frame's settings
+    else:
+        index = [frame_tasks[order.index(c)][0] for c in range(len(order))]
+        # (a floating robot of one frame, loaded without a list, takes that frame's targets as they are)
+        targets = _stack([t.targets for t in by_column], solver.device, index) if solver.frame_dim else first.targets
+        frame_options = {t.frame: t.options() for t in by_column if t.options()}
+        keywords["frame_options"] = frame_options or None
+        keywords["frame_mask"] = None if mask is None else torch.from_numpy(mask)
+    if "SelfCollision" in collision:
+        keywords["self_collision"] = True
+        keywords["srdf"] = collision["SelfCollision"][1].srdf
+    if "Obstacles" in collision:
+        keywords["world"] = collision["Obstacles"][1].world
+        keywords["margin"] = collision["Obstacles"][1].margin
+
+    settings = dict(settings or {})
+    if costs:
+        before = settings.get("costs", () if config is None else config.costs)
+        if not isinstance(before, (list, tuple)):
+            raise InputTypeError(f"costs: expected a list or tuple of cost terms, got {type(before).__name__}",
+                                 argument="costs")
+        settings["costs"] = (*before, *(_cost(robot, solver, i, t) for i, t in costs))
+    settings.update(own)
+    return Arguments(solver, targets, keywords, settings, task_frames, order)
+
+
+def _locked_view(robot, locked):
+    """``robot.lock(locked)``, kept on ``robot`` for the next call with the same values (with the
+    sub-robots built on it)."""
+    if locked is None:
+        return robot
+    try:
+        key = tuple(sorted((k, float(v)) for k, v in locked.items()))
+    except (AttributeError, TypeError, ValueError):
+        return robot.lock(locked)  # refused there, with the reason
+    views = robot.__dict__.setdefault("_locked_views", {})
+    if key not in views:
+        if len(views) >= _LOCKED_VIEWS:
+            views.pop(next(iter(views)))
+        views[key] = robot.lock(locked)
+    return views[key]
+
+
+def _frames_robot(robot, frames: tuple[str, ...], frame_tasks):
+    """The robot of exactly ``frames``: ``robot`` itself when it has them (in its own frame order,
+    so that ``q`` keeps its columns), else ``robot.sub_robot`` (the frames it has first, in its
+    order, then the others in the task order); one frame on a fixed base: the single-frame robot."""
+    from .errors import RobotError
+
+    mine = [f for f in robot.frames if f in frames]
+    wanted = tuple(mine + [f for f in frames if f not in robot.frames])
+    if wanted == tuple(robot.frames):
+        return robot
+    one = len(wanted) == 1 and not robot.floating
+    try:
+        return robot.sub_robot(wanted, frame_dim=not one)
+    except FrameNotFoundError as exc:
+        i = next((i for i, t in frame_tasks if t.frame == exc.name), None)
+        if i is None:
+            raise
+        raise FrameNotFoundError(f"tasks[{i}].frame", exc.name, exc.available) from None
+    except RobotError as exc:  # a frame that is no descendant of the base
+        raise type(exc)(f"tasks: {exc}", argument="tasks") from None
+
+
+def _stack(targets: list, device: torch.device, index: list[int]):
+    """The frame tasks' targets ``(B, 4, 4)`` / ``(B, 7)`` stacked into ``(B, F, ...)``: numpy arrays
+    as numpy, else tensors (on the robot's device, a common dtype, their graphs kept); of mixed
+    forms as ``4 x 4`` matrices."""
+    tensors = any(isinstance(t, torch.Tensor) for t in targets)
+    for i, t in zip(index, targets):
+        if isinstance(t, torch.Tensor) and t.device != device:
+            raise InputTypeError(f"tasks[{i}].targets: on device {t.device}, the robot on {device}; move one of them",
+                                 argument=f"tasks[{i}].targets")
+    same = len({tuple(t.shape[1:]) for t in targets}) == 1
+    if not tensors:
+        if same:
+            return np.stack([np.asarray(t) for t in targets], axis=1)
+        return np.stack([check_poses("targets", t).numpy() for t in targets], axis=1)
+    ts = [t if isinstance(t, torch.Tensor) else torch.from_numpy(np.asarray(t)).to(device) for t in targets]
+    dtype = ts[0].dtype
+    for t in ts[1:]:
+        dtype = torch.promote_types(dtype, t.dtype)
+    ts = [t.to(dtype) for t in ts]
+    if not same:
+        from .lie import as_poses
+
+        ts = [as_poses(t, dtype=dtype) for t in ts]  # (differentiable in the tensors)
+    return torch.stack(ts, dim=1)
+
+
+def _cost(robot, solver, i: int, task: Task):
+    """The cost term of a :class:`Posture` / :class:`LimitMargin` task on ``solver``'s variables
+    (a posture given in ``robot``'s joint order, or by name)."""
+    from .tasks.joint import LimitMarginCost, PostureCost
+
+    if isinstance(task, LimitMargin):
+        return LimitMarginCost(margin=task.margin, weight=task.weight)
+    if isinstance(task, Posture):
+        if isinstance(task.q, dict):
+            values = task.q
+            unknown = [n for n in values if n not in solver.joint_names and n not in robot.chain_joint_names]
+            if unknown:
+                close = close_names(unknown[0], robot.joint_names)
+                hint = f"; close names: {', '.join(close)}" if close else ""
+                raise InputError(f"tasks[{i}]: Posture.q: {unknown[0]!r} is no joint of {robot.name}{hint}",
+                                 argument=f"tasks[{i}].q")
+        else:
+            if task.q.shape != (robot.dof,):
+                raise InputError(f"tasks[{i}]: Posture.q: expected ({robot.dof},) values for {robot.name}'s joints "
+                                 f"{list(robot.joint_names)}, got shape {task.q.shape}", argument=f"tasks[{i}].q")
+            values = dict(zip(robot.joint_names, task.q.tolist()))
+        neutral = solver.neutral().tolist()
+        ref = [values.get(n, neutral[k]) for k, n in enumerate(solver.joint_names)]
+        named = [n in values for n in solver.joint_names]
+        weights = None if all(named) else torch.tensor(named, dtype=solver.dtype, device=solver.device)
+        return PostureCost(torch.tensor(ref, dtype=solver.dtype, device=solver.device), weight=task.weight,
+                           joint_weights=weights)
+    raise InputTypeError(f"tasks[{i}]: {show_value(task)} is no cost task", argument=f"tasks[{i}]")
+
+
+def _check_mask(name: str, mask: object, rows: int) -> np.ndarray:
+    """A frame task's ``mask`` as a ``(rows,)`` bool numpy array."""
+    a = mask.detach().cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
+    if a.dtype != np.bool_ or a.shape != (rows,):
+        raise InputError(f"{name}: expected a bool array of shape ({rows},) (one per target), got "
+                         f"{a.dtype} {a.shape}", argument=name)
+    return a
+
+
+def _check_box(name: str, value: object, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)``, each ``(3,)`` or ``(rows, 3)`` finite, ``lo <= hi``: as two float64 arrays."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise InputTypeError(f"{name}: expected a pair (lo, hi), each of 3 numbers or ({rows}, 3), got "
+                             f"{show_value(value)}", argument=name)
+    out = []
+    for part, x in zip(("lo", "hi"), value):
+        try:
+            a = np.asarray(x.detach().cpu() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputTypeError(f"{name}: {part} is not an array of numbers", argument=name) from None
+        if a.shape not in ((3,), (rows, 3)):
+            raise InputError(f"{name}: {part} has shape {a.shape}, expected (3,) or ({rows}, 3)", argument=name)
+        if not np.isfinite(a).all():
+            raise InputError(f"{name}: {part} holds NaN or inf", argument=name)
+        out.append(a)
+    if (out[0] > out[1]).any():
+        raise InputError(f"{name}: lo > hi in some component", argument=name)
+    return out[0], out[1]
+
+
+# ----- the problem file ---------------------------------------------------------------------------------
+
+MAX_PROBLEM_FILE_BYTES = 16 << 20
+"""Largest problem JSON file :func:`load_problem` reads (its targets are ``.npy`` files beside it)."""
+
+_FRAME_KEYS = ("frame", "targets", "mask", "pos_tol", "rot_tol", "pos_weight", "rot_weight")
+_FILE_KEYS = {
+    "pose": _FRAME_KEYS,
+    "position": ("frame", "targets", "mask", "pos_tol", "pos_weight"),
+    "free_axis": (*_FRAME_KEYS, "axis"),
+    "bounds": (*_FRAME_KEYS, "pos_bounds", "rot_bounds"),
+    "self_collision": ("srdf",),
+    "obstacles": ("world", "margin"),
+    "posture": ("q", "weight"),
+    "limit_margin": ("margin", "weight"),
+}
+"""Per task kind of a problem file, its keys besides ``kind`` (the first ones required)."""
+_REQUIRED = {"pose": 2, "position": 2, "free_axis": 2, "bounds": 2, "self_collision": 0, "obstacles": 1,
+             "posture": 1, "limit_margin": 1}
+_CLASSES = {"pose": Pose, "position": Position, "free_axis": FreeAxis, "bounds": Bounds,
+            "self_collision": SelfCollision, "obstacles": Obstacles, "posture": Posture, "limit_margin": LimitMargin}
+
+
+def load_problem(path, *, name: str = "problem") -> tuple[list[Task], dict]:
+    """The tasks and settings of a problem JSON file ``path``::
+
+        {"tasks": [{"kind": "pose", "frame": "left_sole_link", "targets": "T_left.npy", "pos_tol": 1e-4},
+                   {"kind": "free_axis", "frame": "gripper_right_base_link", "targets": "T_grip.npy", "axis": "z"},
+                   {"kind": "obstacles", "world": "world.json", "margin": 0.01},
+                   {"kind": "posture", "q": [0.0, ...], "weight": 0.01}],
+         "settings": {"seeds_per_target": 8}}
+
+    Kinds: ``pose``, ``position``, ``free_axis`` (``axis``), ``bounds`` (``pos_bounds`` /
+    ``rot_bounds`` as ``[[lo x3], [hi x3]]``), ``self_collision`` (``srdf``), ``obstacles``
+    (``world``: a World JSON path or its dict; ``margin``), ``posture`` (``q``: a list, a ``.npy``
+    path or ``{joint: value}``; ``weight``), ``limit_margin`` (``margin``, ``weight``); a frame
+    task's ``targets`` is a ``.npy`` path of ``(B, 4, 4)`` / ``(B, 7)`` poses (or the list itself),
+    its ``mask`` a list of booleans. Relative paths are relative to the file's folder. ``settings``
+    are :class:`batchik.SolveConfig` fields. Returns ``(tasks, settings)`` for
+    ``batchik.solve(robot, tasks, **settings)``.
+
+    Raises:
+        InputError, InputTypeError: (``argument`` ``name``) the file is missing, no regular file,
+            too large, not UTF-8 JSON; an unknown kind, key or setting (close names said), a missing
+            key, a value its task refuses.
+    """
+    import json
+    import os
+    from pathlib import Path
+
+    from .io import read_regular_file
+
+    p = Path(os.fspath(path))
+    shown = repr(str(p))
+    data = read_regular_file(p, name, what="problem JSON file", limit=MAX_PROBLEM_FILE_BYTES, missing="no such file")
+
+    def refuse(message: str, err: type = InputError):
+        return err(f"{name}: {shown}: {message}", argument=name)
+
+    try:
+        spec = json.loads(data.decode("utf-8"), parse_int=lambda t: int(t) if len(t) <= 300 else float(t))
+    except UnicodeDecodeError as exc:
+        raise refuse(f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except json.JSONDecodeError as exc:
+        raise refuse(f"not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    except RecursionError:
+        raise refuse("nests lists or objects too deeply to be a problem") from None
+    if not isinstance(spec, dict):
+        raise refuse(f"expected an object {{\"tasks\": [...], \"settings\": {{...}}}}, got {type(spec).__name__}",
+                     InputTypeError)
+    for key in spec:
+        if key not in ("tasks", "settings"):
+            raise refuse(_unknown_key(key, ("tasks", "settings")))
+    entries = spec.get("tasks")
+    if not isinstance(entries, list) or not entries:
+        raise refuse(f"\"tasks\": expected a non-empty list of task objects, got {_shown_json(entries)}",
+                     InputTypeError if not isinstance(entries, list) else InputError)
+    folder = p.parent
+    tasks = []
+    for i, entry in enumerate(entries):
+        try:
+            tasks.append(_task_from_json(entry, folder))
+        except (InputError, InputTypeError) as exc:
+            raise refuse(f"tasks[{i}]: {exc}", type(exc)) from None
+    settings = spec.get("settings", {})
+    if not isinstance(settings, dict):
+        raise refuse(f"\"settings\": expected an object of SolveConfig fields, got {_shown_json(settings)}",
+                     InputTypeError)
+    from .solve.config import SolveConfig
+
+    fields = SolveConfig.field_names()
+    for key in settings:
+        if key == "costs":
+            raise refuse("settings: 'costs' are tasks in a problem file (kinds 'posture', 'limit_margin')")
+        if key not in fields:
+            raise refuse(f"settings: {_unknown_key(key, fields)}")
+    try:
+        SolveConfig(**settings)
+    except (InputError, InputTypeError) as exc:
+        raise refuse(f"settings: {exc}", type(exc)) from None
+    return tasks, dict(settings)
+
+
+def _task_from_json(entry: object, folder) -> Task:
+    """One task of a problem file (see :func:`load_problem`); errors name the key at fault."""
+    if not isinstance(entry, dict):
+        raise InputTypeError(f"expected a task object {{\"kind\": ..., ...}}, got {_shown_json(entry)}")
+    if "kind" not in entry:
+        raise InputError(f"missing key 'kind' (one of {', '.join(repr(k) for k in _FILE_KEYS)})")
+    kind = entry["kind"]
+    if kind not in _FILE_KEYS:
+        close = close_names(str(kind), _FILE_KEYS, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise InputError(f"unknown kind {_shown_json(kind)}{hint}; kinds: {', '.join(repr(k) for k in _FILE_KEYS)}")
+    keys = _FILE_KEYS[kind]
+    for key in entry:
+        if key != "kind" and key not in keys:
+            raise InputError(f"{kind}: {_unknown_key(key, keys)}")
+    for key in keys[:_REQUIRED[kind]]:
+        if key not in entry:
+            raise InputError(f"{kind}: missing key {key!r} (a {kind} task has {', '.join(repr(k) for k in keys)})")
+    values = {k: v for k, v in entry.items() if k != "kind"}
+    if "targets" in values:
+        values["targets"] = _array(values["targets"], folder, "targets")
+    if "q" in values and not isinstance(values["q"], dict):
+        values["q"] = _array(values["q"], folder, "q")
+    if "mask" in values:
+        m = values["mask"]
+        if not isinstance(m, list):
+            raise InputTypeError(f"{kind}: mask: expected a list of true / false (one per target), got {_shown_json(m)}")
+        values["mask"] = np.array([check_bool(f"{kind}: mask[{i}]", b) for i, b in enumerate(m)], dtype=bool)
+    for key in ("world", "srdf"):
+        if isinstance(values.get(key), str):
+            values[key] = str(_relative(values[key], folder))
+    if kind == "self_collision" and values.get("srdf") is not None and not _is_file(values["srdf"]):
+        raise InputError(f"self_collision: srdf: no such file {values['srdf']!r}")
+    return _CLASSES[kind](**values)
+
+
+def _array(value: object, folder, key: str):
+    """A ``.npy`` path (relative to ``folder``) read as an array, or a JSON list as it is."""
+    if isinstance(value, str):
+        from .io import load_npy
+
+        return load_npy(_relative(value, folder), key)
+    return value
+
+
+def _relative(value: str, folder):
+    from pathlib import Path
+
+    p = Path(value)
+    return p if p.is_absolute() else folder / p
+
+
+def _is_file(path: str) -> bool:
+    from pathlib import Path
+
+    return Path(path).is_file()
+
+
+def _unknown_key(key: object, allowed) -> str:
+    close = close_names(str(key), allowed, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return f"unknown key {_shown_json(key)}{hint}; expected {', '.join(repr(k) for k in allowed)}"
+
+
+def _shown_json(value: object) -> str:
+    if isinstance(value, (dict, list)):
+        return f"a JSON {'object' if isinstance(value, dict) else 'array'} of {len(value)} items"
+    return show_value(value)
