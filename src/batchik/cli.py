@@ -146,8 +146,11 @@ def _parser() -> argparse.ArgumentParser:
     task_args(s)
     collision_args(s)
 
+    sampled_problem = ("a problem file whose frame tasks carry no \"targets\" (they are drawn): {\"tasks\": "
+                       "[{\"kind\": \"pose\", \"frame\": NAME}, ...], \"settings\": {...}}")
     d = sub.add_parser("demo", help="solve n reachable random targets (FK of random q) and print a summary")
     robot_args(d)
+    d.add_argument("--problem", metavar="P.json", default=None, help=sampled_problem)
     d.add_argument("--n", type=int, default=10000, help="number of targets (with collision checking: FK of "
                    "collision-free random q)")
     solve_args(d)
@@ -176,7 +179,9 @@ def _parser() -> argparse.ArgumentParser:
     robot_args(ds, package_dirs=False)  # workers reload the robot by its path alone
     ds.add_argument("--n", type=int, default=None, help="number of targets (default: all of --targets)")
     ds.add_argument("--out", required=True, help="dataset directory; run the same command again to resume")
-    ds.add_argument("--targets", default=None, help=".npy of (N, 4, 4) or (N, 7) poses; default: FK of random q")
+    ds_what = ds.add_mutually_exclusive_group()
+    ds_what.add_argument("--targets", default=None, help=".npy of (N, 4, 4) or (N, 7) poses; default: FK of random q")
+    ds_what.add_argument("--problem", metavar="P.json", default=None, help=sampled_problem)
     ds.add_argument("--shard-size", type=int, default=100_000, help="targets per Parquet shard (default 100000)")
     ds.add_argument("--batch-size", type=int, default=5_000, help="targets per task (default 5000)")
     ds.add_argument("--solutions", choices=["best", "all"], default="best",
@@ -509,12 +514,9 @@ _PROBLEM_STATES = ("self_collision", "srdf", "world", "margin", "costs", "frame_
 """The keywords of ``solve`` that a problem file's tasks give: an error about one is about the file."""
 
 
-def _solve_problem(args):
-    """``batchik solve --problem P.json``: the file's tasks and settings (the flags' settings over
-    them) solved on the robot; returns the robot as loaded and the result."""
-    import batchik
-
-    from .errors import BatchikError, InputError
+def _read_problem(args, sampled: bool = False):
+    """``--problem P.json``'s tasks and settings (``sampled``: frame tasks without targets), the
+    flags the file states refused."""
     from .problem import load_problem
 
     for flag in ("free_axis", "pos_bounds", "rot_bounds", "world", "srdf", "margin"):
@@ -522,17 +524,71 @@ def _solve_problem(args):
             raise _CliError(f"--{flag.replace('_', '-')}: with --problem, the problem file states it (as a task)")
     if args.self_collision:
         raise _CliError("--self-collision: with --problem, the problem file states it (a 'self_collision' task)")
-    tasks, settings = load_problem(args.problem, name="problem")  # before the robot loads
-    robot = _load(args)
+    if getattr(args, "ee", None) is not None:
+        raise _CliError("--ee: with --problem, the problem file's frame tasks name the frames")
+    return load_problem(args.problem, name="problem", sampled=sampled)
+
+
+@contextlib.contextmanager
+def _problem_errors(args):
+    """A task's frame or values that the robot refuses: the problem file's fault, said as such."""
+    from .errors import BatchikError, InputError
+
     try:
-        res = batchik.solve(robot, tasks, generator=args.seed, min_distance=args.min_distance,
-                            **{**settings, **_settings(args)})
-    except BatchikError as exc:  # a task's frame or values the robot refuses: the file's fault
+        yield
+    except BatchikError as exc:
         arg = str(getattr(exc, "argument", None) or "")
         if not (arg.startswith("tasks") or arg in _PROBLEM_STATES):
             raise
         raise InputError(f"problem: {str(args.problem)!r}: {_one_short_line(exc)}", argument="problem") from None
+
+
+def _solve_problem(args):
+    """``batchik solve --problem P.json``: the file's tasks and settings (the flags' settings over
+    them) solved on the robot; returns the robot as loaded and the result."""
+    import batchik
+
+    tasks, settings = _read_problem(args)  # before the robot loads
+    robot = _load(args)
+    with _problem_errors(args):
+        res = batchik.solve(robot, tasks, generator=args.seed, min_distance=args.min_distance,
+                            **{**settings, **_settings(args)})
     return robot, res
+
+
+def _demo_problem(args):
+    """``batchik demo --problem P.json``: ``n`` targets drawn for the file's frame tasks (the float64
+    FK of random configurations of the robot of those frames, clear of the file's collision tasks),
+    solved as the task list; returns the robot as loaded and the result."""
+    from dataclasses import replace
+
+    import batchik
+
+    from .problem import FrameTask, to_arguments
+
+    tasks, settings = _read_problem(args, sampled=True)
+    robot = _load(args)
+    with _problem_errors(args):
+        drawn = to_arguments(robot, tasks, form="sampled", entry="demo")
+        sub = drawn.robot
+        kw = drawn.keywords
+        seed = (args.seed + 1) % 2**64
+        if kw.get("self_collision") or kw.get("world") is not None:  # targets a collision-free answer reaches
+            from .datasets.piece import clear_configurations
+
+            collision = {"self_collision": bool(kw.get("self_collision")), "world": kw.get("world"),
+                         "margin": kw.get("margin", 0.0), "srdf": kw.get("srdf")}
+            q = clear_configurations(sub, collision, args.n, seed)
+        else:
+            q = sub.sample(args.n, generator=seed)
+        T = sub.fk(q)
+        T = T if sub.frame_dim else T[:, None]  # (n, F, 4, 4) in sub.frames order
+        full = [replace(t, targets=T[:, sub.frames.index(t.frame)]) if isinstance(t, FrameTask) else t for t in tasks]
+        options = {**settings, **_settings(args)}
+        warm = [replace(t, targets=t.targets[: min(64, args.n)]) if isinstance(t, FrameTask) else t for t in full]
+        batchik.solve(robot, warm, generator=args.seed, **options)  # warm-up
+        res = batchik.solve(robot, full, generator=args.seed, **options)
+    return robot, res, sub
 
 
 def _cmd_demo(args) -> None:
@@ -540,6 +596,11 @@ def _cmd_demo(args) -> None:
 
     if args.n < 1:
         raise _CliError(f"--n: expected a positive number of targets, got {args.n}")
+    if args.problem is not None:
+        robot, res, sub = _demo_problem(args)
+        _print_summary(robot, res, f"{sub.dof} dof, {robot.base}{' (floating)' if robot.floating else ''} -> "
+                                   f"[{', '.join(res.frames)}]")
+        return
     collision = _collision(args)
     robot = _load(args)
     if collision:  # targets a collision-free answer reaches
@@ -606,14 +667,20 @@ def _cmd_dataset(args) -> None:
     from .datasets.progress import plural
 
     box = None if args.base_box is None else (args.base_box[0::2], args.base_box[1::2])  # XLO XHI ... -> (lo, hi)
-    info = batchik.generate_dataset(
-        args.robot, args.n, args.out, targets=args.targets, shard_size=args.shard_size,
-        batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, ee=_ee(args.ee), base=args.base,
-        floating_base=args.floating_base, base_box=box, base_rotation=args.base_rotation,
-        dtype=getattr(torch, args.dtype), device=_device(args.device), engine=args.engine,
-        workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
-        locked=_locked(args), **_settings(args), **_task(args), **_collision(args),
-    )
+    if args.problem is not None:
+        tasks, settings = _read_problem(args, sampled=True)
+        described = {"tasks": tasks, **settings, **_settings(args)}
+    else:
+        described = {"ee": _ee(args.ee), **_settings(args), **_task(args), **_collision(args)}
+    with _problem_errors(args) if args.problem is not None else contextlib.nullcontext():
+        info = batchik.generate_dataset(
+            args.robot, args.n, args.out, targets=args.targets, shard_size=args.shard_size,
+            batch_size=args.batch_size, solutions=args.solutions, seed=args.seed, base=args.base,
+            floating_base=args.floating_base, base_box=box, base_rotation=args.base_rotation,
+            dtype=getattr(torch, args.dtype), device=_device(args.device), engine=args.engine,
+            workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
+            locked=_locked(args), **described,
+        )
     st = info.settings
     ends = "[" + ", ".join(st.frames) + "]" if st.whole_body else st.ee
     print(f"dataset {info.path}: robot {st.robot} ({len(st.joint_names)} dof, "

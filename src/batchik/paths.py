@@ -54,6 +54,7 @@ from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
 from .kinematics import base_coordinates, base_pose7, check_q, segment_frames
 from .lie import matrix_to_pose7, pose7_to_matrix, se3_interpolate, so3_log
+from .problem import is_task_list, to_arguments
 from .robots import Robot, joint_difference
 from .solve import SolveConfig, solve
 from .solve.finish import mesh_check, polish_and_judge
@@ -404,6 +405,12 @@ def solve_path(
         frame_options: ``{frame: {setting: value}}`` for a robot of several frames, as in
             :func:`batchik.solve` (each frame's kind and tolerances, at every waypoint).
 
+    Or a list of tasks in place of ``waypoints`` and of the keywords they state (as for
+    :func:`batchik.solve`, :mod:`batchik.problem`): each frame task's targets are its waypoints
+    ``(K, W, 4, 4)`` / ``(K, W, 7)``; the paths are solved on the robot of exactly those frames
+    (``q_start``, ``posture`` and the result's ``q`` are its variables), and ``pos_err``,
+    ``rot_err`` are ``(K, W, F)`` in the task order (``frames``).
+
     Returns:
         :class:`PathResult`; unreachable waypoints (and those without a collision-free solution
         found) come back with ``success`` False.
@@ -411,6 +418,16 @@ def solve_path(
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
+    if is_task_list(waypoints):  # turned once into the keyword call it stands for
+        solve_cfg = config.solve if isinstance(config, PathConfig) else None
+        args = to_arguments(robot, waypoints, config=solve_cfg, settings=settings, form="waypoints",
+                            entry="solve_path", given=dict(
+                                free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
+                                self_collision=self_collision, world=world, margin=margin, srdf=srdf,
+                                frame_options=frame_options))
+        keywords = {k: v for k, v in args.keywords.items() if k != "frame_mask"}  # (no masks: refused above)
+        return args.result(solve_path(args.robot, args.targets, q_start, config, posture=posture, generator=generator,
+                                      base_start=base_start, **keywords, **args.settings))
     cfg = _path_config(config, settings)
     if isinstance(waypoints, torch.Tensor):
         waypoints = waypoints.detach()

@@ -50,6 +50,8 @@ __all__ = [
     "is_task_list",
     "to_arguments",
     "load_problem",
+    "tasks_from_json",
+    "problem_json",
     "MAX_PROBLEM_FILE_BYTES",
 ]
 
@@ -78,7 +80,7 @@ class FrameTask(Task):
     """
 
     frame: str
-    targets: object
+    targets: object = None
     mask: object = field(default=None, kw_only=True)
 
     _numbers = ()  # (not annotated: class constants, no fields) the numbers options() passes on
@@ -89,32 +91,52 @@ class FrameTask(Task):
             raise InputTypeError(f"{cls}.frame: expected a link name (non-empty str), got {show_value(self.frame)}",
                                  argument=f"{cls}.frame")
         targets = self.targets
+        if targets is None:  # drawn by the entry point (generate_dataset), not given
+            self._check_numbers(cls)
+            if self.mask is not None:
+                raise InputError(f"{cls}.mask: a mask goes with targets (one per target), and none are given",
+                                 argument=f"{cls}.mask")
+            return
         if not isinstance(targets, (torch.Tensor, np.ndarray)):
             try:
                 targets = np.asarray(targets, dtype=np.float64)
             except (TypeError, ValueError):
                 raise InputTypeError(f"{cls}.targets: expected a tensor or array of poses (B, 4, 4) or (B, 7), got "
                                      f"{show_value(self.targets)}", argument=f"{cls}.targets") from None
+        shape = tuple(targets.shape)
+        # (B, W, 4, 4) / (B, W, 7): B paths of W waypoints (solve_path)
+        dims = ("B", "W") if len(shape) == (4 if shape[-2:] == (4, 4) else 3) else ("B",)
         try:
-            check_poses(f"{cls}.targets", targets, single=True, dtype=None)  # values too: finite, rigid
+            check_poses(f"{cls}.targets", targets, dims=dims, single=True, dtype=None)  # values too: finite, rigid
         except (InputError, InputTypeError) as exc:
             exc.argument = f"{cls}.targets"  # (the value checks of lie.as_poses name no argument)
             raise
-        if tuple(targets.shape) in ((4, 4), (7,)):
+        if shape in ((4, 4), (7,)):
             targets = targets[None]
         object.__setattr__(self, "targets", targets)
+        self._check_numbers(cls)
+        if self.mask is not None:
+            object.__setattr__(self, "mask", _check_mask(f"{cls}.mask", self.mask, self.rows))
+
+    def _check_numbers(self, cls: str) -> None:
         for name in self._numbers:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, check_number(f"{cls}.{name}", value, low=0.0,
                                                             strict=name.endswith("_tol")))
-        if self.mask is not None:
-            object.__setattr__(self, "mask", _check_mask(f"{cls}.mask", self.mask, self.rows))
 
     @property
-    def rows(self) -> int:
-        """``B``, the number of targets."""
-        return int(self.targets.shape[0])
+    def rows(self) -> int | None:
+        """``B``, the number of targets (of paths for waypoints); None without targets."""
+        return None if self.targets is None else int(self.targets.shape[0])
+
+    @property
+    def waypoints(self) -> int | None:
+        """``W`` for targets ``(B, W, 4, 4)`` / ``(B, W, 7)`` (paths of waypoints), else None."""
+        t = self.targets
+        if t is None or t.ndim != (4 if tuple(t.shape[-2:]) == (4, 4) else 3):
+            return None
+        return int(t.shape[1])
 
     def options(self) -> dict:
         """This frame's ``frame_options`` (``batchik.solve``): its kind and the numbers given."""
@@ -309,6 +331,7 @@ class Arguments:
             ``costs`` with the cost tasks appended).
         frames: the frame tasks' frames, in the task order.
         order: ``(F,)`` the column of ``robot.frames`` of each frame task.
+        axis: the frame axis of ``targets`` (and of the result's errors): 1, or 2 for waypoints.
     """
 
     robot: object
@@ -317,20 +340,47 @@ class Arguments:
     settings: dict
     frames: tuple[str, ...]
     order: tuple[int, ...]
+    axis: int = 1
 
     def result(self, res):
-        """``res`` (the solve of these arguments) reported per frame task, in the task order:
-        ``pos_err``, ``rot_err`` ``(B, F)``, ``frames``, and ``task`` as a frames description."""
-        pos_err, rot_err, task = res.pos_err, res.rot_err, res.task
-        if pos_err.ndim == 1:  # a single-frame solve (a floating one's task describes its frames already)
-            pos_err, rot_err = pos_err[:, None], rot_err[:, None]
-            if task.get("kind") != "frames":
+        """``res`` (the solve of these arguments: an ``IKResult``, or a ``PathResult`` of waypoints)
+        reported per frame task, in the task order: ``pos_err``, ``rot_err`` ``(B, F)`` (``(K, W, F)``),
+        ``frames``, and an ``IKResult``'s ``task`` as a frames description."""
+        pos_err, rot_err = res.pos_err, res.rot_err
+        task = getattr(res, "task", None)
+        if pos_err.ndim == self.axis:  # a single-frame solve (a floating one's task describes its frames already)
+            pos_err, rot_err = pos_err[..., None], rot_err[..., None]
+            if task is not None and task.get("kind") != "frames":
                 task = {"kind": "frames", "frames": [task], "pos_scale": [1.0], "rot_scale": [1.0], "masked": False}
         elif self.order != tuple(range(len(self.order))):
             cols = list(self.order)
-            pos_err, rot_err = pos_err[:, cols], rot_err[:, cols]
-            task = {**task, **{key: [task[key][c] for c in cols] for key in ("frames", "pos_scale", "rot_scale")}}
-        return replace(res, pos_err=pos_err, rot_err=rot_err, frames=self.frames, task=task)
+            pos_err, rot_err = pos_err[..., cols], rot_err[..., cols]
+            if task is not None:
+                task = {**task, **{key: [task[key][c] for c in cols] for key in ("frames", "pos_scale", "rot_scale")}}
+        changes = {"task": task} if task is not None else {}
+        return replace(res, pos_err=pos_err, rot_err=rot_err, frames=self.frames, **changes)
+
+    def keyword_result(self, res):
+        """The inverse of :meth:`result`: ``res`` (reported in the task order) as the keyword call
+        returned it (for an entry point that reads a solve's result, ``distinct_solutions``)."""
+        pos_err, rot_err = res.pos_err, res.rot_err
+        if tuple(res.frames) != self.frames or pos_err.ndim != self.axis + 1 or pos_err.shape[-1] != len(self.order):
+            raise InputError(f"result: not the solve of these tasks (frames {list(res.frames)}, errors "
+                             f"{tuple(pos_err.shape)}; the tasks' frames {list(self.frames)})", argument="result")
+        task = getattr(res, "task", None)
+        if self.robot.serial or not self.robot.frame_dim:  # a single-frame solve
+            pos_err, rot_err = pos_err[..., 0], rot_err[..., 0]
+            if task is not None and self.robot.serial:
+                task = task["frames"][0]
+            frames = tuple(self.robot.frames) if not self.robot.serial else ()
+        else:
+            back = [self.order.index(c) for c in range(len(self.order))]
+            pos_err, rot_err = pos_err[..., back], rot_err[..., back]
+            if task is not None:
+                task = {**task, **{key: [task[key][c] for c in back] for key in ("frames", "pos_scale", "rot_scale")}}
+            frames = tuple(self.robot.frames)
+        changes = {"task": task} if task is not None else {}
+        return replace(res, pos_err=pos_err, rot_err=rot_err, frames=frames, **changes)
 
 
 def is_task_list(value: object) -> bool:
@@ -339,7 +389,8 @@ def is_task_list(value: object) -> bool:
 
 
 def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
-                 locked: Mapping[str, float] | None = None, given: Mapping | None = None) -> Arguments:
+                 locked: Mapping[str, float] | None = None, given: Mapping | None = None,
+                 form: str = "targets", entry: str = "solve") -> Arguments:
     """The keyword call of ``batchik.solve`` that ``tasks`` stand for (see the module's docstring).
 
     Args:
@@ -349,6 +400,11 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
         locked: the call's ``locked`` joints, applied before the frames are chosen.
         given: the call's other keywords that a task list states itself (refused unless at their
             defaults: ``free_axis=None``, ``self_collision=False``, ``margin=0``...).
+        form: what the frame tasks' targets must be: ``"targets"`` ``(B, 4, 4)`` / ``(B, 7)``
+            (``solve``, the velocity law), ``"waypoints"`` ``(K, W, 4, 4)`` / ``(K, W, 7)``
+            (``solve_path``: the arguments' targets ``(K, W, [F,] ...)``, no masks), or
+            ``"sampled"``: none (the entry point draws them; the arguments' targets are None).
+        entry: the entry point's name, for the errors.
 
     Raises:
         InputTypeError: an entry that is no task.
@@ -387,11 +443,18 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
             costs.append((i, task))
     if not frame_tasks:
         raise InputError("tasks: no frame task (Pose, Position, FreeAxis, Bounds): nothing to reach", argument="tasks")
+    check_choice("form", form, ("targets", "waypoints", "sampled"))
+    for i, task in frame_tasks:
+        _check_form(i, task, form, entry)
     first_i, first = frame_tasks[0]
     for i, task in frame_tasks[1:]:
         if task.rows != first.rows:
             raise InputError(f"tasks[{i}]: {task.describe()} has {task.rows} targets, {first.describe()} (tasks[{first_i}]) "
                              f"{first.rows}; every frame task needs one target per row (a mask for rows without one)",
+                             argument=f"tasks[{i}]")
+        if task.waypoints != first.waypoints:
+            raise InputError(f"tasks[{i}]: {task.describe()} has {task.waypoints} waypoints, {first.describe()} "
+                             f"(tasks[{first_i}]) {first.waypoints}; every path needs one target per waypoint and frame",
                              argument=f"tasks[{i}]")
     B = first.rows
 
@@ -413,6 +476,7 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
 
     keywords: dict = {}
     own: dict = {}
+    axis = 2 if form == "waypoints" else 1  # the frame axis of the stacked targets
     if solver.serial:
         task = by_column[0]
         targets = task.targets
@@ -424,7 +488,12 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
     else:
         index = [frame_tasks[order.index(c)][0] for c in range(len(order))]
         # (a floating robot of one frame, loaded without a list, takes that frame's targets as they are)
-        targets = _stack([t.targets for t in by_column], solver.device, index) if solver.frame_dim else first.targets
+        if form == "sampled":
+            targets = None
+        elif solver.frame_dim:
+            targets = _stack([t.targets for t in by_column], solver.device, index, axis)
+        else:
+            targets = first.targets
         frame_options = {t.frame: t.options() for t in by_column if t.options()}
         keywords["frame_options"] = frame_options or None
         keywords["frame_mask"] = None if mask is None else torch.from_numpy(mask)
@@ -443,7 +512,32 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
                                  argument="costs")
         settings["costs"] = (*before, *(_cost(robot, solver, i, t) for i, t in costs))
     settings.update(own)
-    return Arguments(solver, targets, keywords, settings, task_frames, order)
+    return Arguments(solver, targets, keywords, settings, task_frames, order, axis)
+
+
+def _check_form(i: int, task: FrameTask, form: str, entry: str) -> None:
+    """Refuse frame task ``i`` unless its targets are of ``form`` (see :func:`to_arguments`)."""
+    shape = None if task.targets is None else tuple(task.targets.shape)
+    where = f"tasks[{i}]"
+    if form == "sampled":
+        if shape is not None:
+            raise InputError(f"{where}: {task.describe()} has targets {shape}; {entry} draws the targets (FK of random "
+                             f"configurations): give {type(task).__name__}({task.frame!r}) without targets",
+                             argument=where)
+        return
+    if shape is None:
+        raise InputError(f"{where}: {task.describe()} has no targets; {entry} needs them (only a dataset, or the demo, "
+                         "draws its targets)", argument=where)
+    if form == "waypoints":
+        if task.waypoints is None:
+            raise InputError(f"{where}: {task.describe()}: expected waypoints (K, W, 4, 4) or (K, W, 7) for {entry}, "
+                             f"got targets {shape}", argument=where)
+        if task.mask is not None:
+            raise InputError(f"{where}: {task.describe()}: {entry} takes no mask (every waypoint needs a target for "
+                             "every frame)", argument=where)
+    elif task.waypoints is not None:
+        raise InputError(f"{where}: {task.describe()}: targets {shape} are waypoints (K, W, ...); {entry} takes "
+                         "(B, 4, 4) or (B, 7) (paths: batchik.solve_path)", argument=where)
 
 
 def _locked_view(robot, locked):
@@ -485,7 +579,7 @@ def _frames_robot(robot, frames: tuple[str, ...], frame_tasks):
         raise type(exc)(f"tasks: {exc}", argument="tasks") from None
 
 
-def _stack(targets: list, device: torch.device, index: list[int]):
+def _stack(targets: list, device: torch.device, index: list[int], axis: int = 1):
     """The frame tasks' targets ``(B, 4, 4)`` / ``(B, 7)`` stacked into ``(B, F, ...)``: numpy arrays
     as numpy, else tensors (on the robot's device, a common dtype, their graphs kept); of mixed
     forms as ``4 x 4`` matrices."""
@@ -497,8 +591,8 @@ def _stack(targets: list, device: torch.device, index: list[int]):
     same = len({tuple(t.shape[1:]) for t in targets}) == 1
     if not tensors:
         if same:
-            return np.stack([np.asarray(t) for t in targets], axis=1)
-        return np.stack([check_poses("targets", t).numpy() for t in targets], axis=1)
+            return np.stack([np.asarray(t) for t in targets], axis=axis)
+        return np.stack([check_poses("targets", t, dims=None).numpy() for t in targets], axis=axis)
     ts = [t if isinstance(t, torch.Tensor) else torch.from_numpy(np.asarray(t)).to(device) for t in targets]
     dtype = ts[0].dtype
     for t in ts[1:]:
@@ -508,7 +602,7 @@ def _stack(targets: list, device: torch.device, index: list[int]):
         from .lie import as_poses
 
         ts = [as_poses(t, dtype=dtype) for t in ts]  # (differentiable in the tensors)
-    return torch.stack(ts, dim=1)
+    return torch.stack(ts, dim=axis)
 
 
 def _cost(robot, solver, i: int, task: Task):
@@ -555,14 +649,16 @@ def _check_box(name: str, value: object, rows: int) -> tuple[np.ndarray, np.ndar
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
         raise InputTypeError(f"{name}: expected a pair (lo, hi), each of 3 numbers or ({rows}, 3), got "
                              f"{show_value(value)}", argument=name)
+    shapes = ((3,),) if rows is None else ((3,), (rows, 3))  # (no targets: one box for every drawn target)
     out = []
     for part, x in zip(("lo", "hi"), value):
         try:
             a = np.asarray(x.detach().cpu() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
         except (TypeError, ValueError):
             raise InputTypeError(f"{name}: {part} is not an array of numbers", argument=name) from None
-        if a.shape not in ((3,), (rows, 3)):
-            raise InputError(f"{name}: {part} has shape {a.shape}, expected (3,) or ({rows}, 3)", argument=name)
+        if a.shape not in shapes:
+            raise InputError(f"{name}: {part} has shape {a.shape}, expected {' or '.join(map(str, shapes))}",
+                             argument=name)
         if not np.isfinite(a).all():
             raise InputError(f"{name}: {part} holds NaN or inf", argument=name)
         out.append(a)
@@ -594,7 +690,7 @@ _CLASSES = {"pose": Pose, "position": Position, "free_axis": FreeAxis, "bounds":
             "self_collision": SelfCollision, "obstacles": Obstacles, "posture": Posture, "limit_margin": LimitMargin}
 
 
-def load_problem(path, *, name: str = "problem") -> tuple[list[Task], dict]:
+def load_problem(path, *, name: str = "problem", sampled: bool = False) -> tuple[list[Task], dict]:
     """The tasks and settings of a problem JSON file ``path``::
 
         {"tasks": [{"kind": "pose", "frame": "left_sole_link", "targets": "T_left.npy", "pos_tol": 1e-4},
@@ -610,7 +706,8 @@ def load_problem(path, *, name: str = "problem") -> tuple[list[Task], dict]:
     task's ``targets`` is a ``.npy`` path of ``(B, 4, 4)`` / ``(B, 7)`` poses (or the list itself),
     its ``mask`` a list of booleans. Relative paths are relative to the file's folder. ``settings``
     are :class:`batchik.SolveConfig` fields. Returns ``(tasks, settings)`` for
-    ``batchik.solve(robot, tasks, **settings)``.
+    ``batchik.solve(robot, tasks, **settings)``. ``sampled``: the file of a dataset or a demo, whose
+    frame tasks carry no ``targets`` (they are drawn; one given is refused).
 
     Raises:
         InputError, InputTypeError: (``argument`` ``name``) the file is missing, no regular file,
@@ -648,13 +745,10 @@ def load_problem(path, *, name: str = "problem") -> tuple[list[Task], dict]:
     if not isinstance(entries, list) or not entries:
         raise refuse(f"\"tasks\": expected a non-empty list of task objects, got {_shown_json(entries)}",
                      InputTypeError if not isinstance(entries, list) else InputError)
-    folder = p.parent
-    tasks = []
-    for i, entry in enumerate(entries):
-        try:
-            tasks.append(_task_from_json(entry, folder))
-        except (InputError, InputTypeError) as exc:
-            raise refuse(f"tasks[{i}]: {exc}", type(exc)) from None
+    try:
+        tasks = tasks_from_json(entries, p.parent, sampled=sampled)
+    except (InputError, InputTypeError) as exc:
+        raise refuse(str(exc), type(exc)) from None
     settings = spec.get("settings", {})
     if not isinstance(settings, dict):
         raise refuse(f"\"settings\": expected an object of SolveConfig fields, got {_shown_json(settings)}",
@@ -674,7 +768,59 @@ def load_problem(path, *, name: str = "problem") -> tuple[list[Task], dict]:
     return tasks, dict(settings)
 
 
-def _task_from_json(entry: object, folder) -> Task:
+def tasks_from_json(entries: list, folder=None, *, sampled: bool = False) -> list[Task]:
+    """The tasks of a problem file's ``"tasks"`` list (see :func:`load_problem`; relative paths
+    relative to ``folder``); ``sampled``: frame tasks without ``targets``. Errors start with
+    ``tasks[i]: `` and name the key at fault."""
+    from pathlib import Path
+
+    folder = Path(".") if folder is None else folder
+    tasks = []
+    for i, entry in enumerate(entries):
+        try:
+            tasks.append(_task_from_json(entry, folder, sampled))
+        except (InputError, InputTypeError) as exc:
+            raise type(exc)(f"tasks[{i}]: {exc}", argument=f"tasks[{i}]") from None
+    return tasks
+
+
+def problem_json(tasks) -> list[dict]:
+    """The ``"tasks"`` list of a problem file that ``tasks`` (frame tasks without targets: the
+    tasks of a dataset) are: plain JSON values, the World as its dict, :func:`tasks_from_json`
+    turns it back into the same tasks (recorded in a dataset's manifest)."""
+    import os
+
+    kinds = {cls: kind for kind, cls in _CLASSES.items()}
+    out = []
+    for i, task in enumerate(tasks):
+        if not isinstance(task, Task):
+            raise InputTypeError(f"tasks[{i}]: expected a task (Pose, Position, FreeAxis, Bounds, SelfCollision, "
+                                 f"Obstacles, Posture, LimitMargin), got {show_value(task)}", argument=f"tasks[{i}]")
+        kind = kinds[type(task)]
+        entry: dict = {"kind": kind}
+        for key in _FILE_KEYS[kind]:
+            value = getattr(task, key)
+            if key == "targets":
+                if value is not None:
+                    raise InputError(f"tasks[{i}]: {task.describe()} has targets; a recorded problem's targets are "
+                                     "drawn (give the task without them)", argument=f"tasks[{i}]")
+                continue
+            if value is None:
+                continue
+            if key in ("pos_bounds", "rot_bounds"):
+                value = [np.asarray(v, dtype=np.float64).tolist() for v in value]
+            elif key == "world":
+                value = value.to_dict()
+            elif key == "srdf":
+                value = str(os.path.abspath(os.fspath(value)))
+            elif key == "q":
+                value = dict(value) if isinstance(value, dict) else np.asarray(value, dtype=np.float64).tolist()
+            entry[key] = value
+        out.append(entry)
+    return out
+
+
+def _task_from_json(entry: object, folder, sampled: bool = False) -> Task:
     """One task of a problem file (see :func:`load_problem`); errors name the key at fault."""
     if not isinstance(entry, dict):
         raise InputTypeError(f"expected a task object {{\"kind\": ..., ...}}, got {_shown_json(entry)}")
@@ -689,7 +835,13 @@ def _task_from_json(entry: object, folder) -> Task:
     for key in entry:
         if key != "kind" and key not in keys:
             raise InputError(f"{kind}: {_unknown_key(key, keys)}")
-    for key in keys[:_REQUIRED[kind]]:
+    required = keys[:_REQUIRED[kind]]
+    if sampled and "targets" in required:
+        if "targets" in entry:
+            raise InputError(f"{kind}: 'targets' given, but this problem's targets are drawn (FK of random "
+                             "configurations); drop the key")
+        required = tuple(k for k in required if k != "targets")
+    for key in required:
         if key not in entry:
             raise InputError(f"{kind}: missing key {key!r} (a {kind} task has {', '.join(repr(k) for k in keys)})")
     values = {k: v for k, v in entry.items() if k != "kind"}

@@ -38,7 +38,7 @@ pulls the joints only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -46,6 +46,7 @@ import torch
 from .checks import check_bool, check_int, check_number, check_poses
 from .errors import InputError
 from .kinematics import base_pose7, check_q, solver_variables, wrap_base_rotation
+from .problem import FrameTask, Pose, Task, is_task_list, to_arguments
 from .robots import Robot, joint_difference
 from .tasks import PoseTask, evaluate_frame_task, frames_task, held_joints, null_space_projector, pseudo_inverse
 
@@ -140,6 +141,46 @@ def _posture(robot: Robot, posture: object, batch: torch.Size) -> torch.Tensor:
         return posture.expand(*batch, robot.dof).reshape(-1, robot.dof)
     except RuntimeError as exc:
         raise InputError(f"posture: shape {tuple(posture.shape)} does not broadcast to q's {tuple(batch)} + ({robot.dof},)") from exc
+
+
+def _from_tasks(robot: Robot, tasks, entry: str):
+    """The robot of a task list's frames, its targets (``robot.frames`` order) and the columns of
+    ``robot.joint_names`` its variables are (None: ``robot`` itself), through the one translation
+    of :func:`batchik.problem.to_arguments`. The control law drives full poses: only :class:`Pose`
+    tasks, without tolerances, weights or masks of their own, are taken."""
+    for i, task in enumerate(tasks):
+        if not isinstance(task, FrameTask):
+            continue  # a task that is no frame task is refused below, or by to_arguments
+        if type(task) is not Pose:
+            raise InputError(f"tasks[{i}]: {task.describe()}: {entry} drives full poses only (the velocity law has no "
+                             f"{type(task).__name__} task); give Pose tasks, or batchik.solve for this kind",
+                             argument=f"tasks[{i}]")
+        own = task.options() or (task.mask is not None and {"mask": 1})
+        if own:
+            raise InputError(f"tasks[{i}]: {task.describe()}: {entry} takes no per-frame {', '.join(own)} (the law "
+                             "weighs every frame alike; track's pos_tol and rot_tol judge them)", argument=f"tasks[{i}]")
+    for i, task in enumerate(tasks):
+        if isinstance(task, Task) and not isinstance(task, FrameTask):
+            raise InputError(f"tasks[{i}]: {type(task).__name__}: {entry} takes frame tasks only (no collision or "
+                             "cost terms in the velocity law)", argument=f"tasks[{i}]")
+    args = to_arguments(robot, tasks, entry=entry)
+    sub = args.robot
+    if sub is robot:
+        return robot, args.targets, None
+    missing = [n for n in sub.joint_names if n not in robot.joint_names]
+    if missing:
+        raise InputError(f"tasks: {', '.join(args.frames)} move {missing[0]!r}, no joint of {robot.name}'s q "
+                         f"{list(robot.joint_names)}; load the robot with those frames", argument="tasks")
+    cols = torch.tensor([robot.joint_names.index(n) for n in sub.joint_names], device=robot.device)
+    return sub, args.targets, cols
+
+
+def _scatter(q: torch.Tensor, cols: torch.Tensor, part: torch.Tensor) -> torch.Tensor:
+    """``q (..., dof)`` with its columns ``cols`` replaced by ``part (..., len(cols))`` (the joints
+    that move none of the tasks' frames stay where they are)."""
+    out = q.detach().to(part.dtype).expand(*part.shape[:-1], q.shape[-1]).clone()
+    out[..., cols] = part
+    return out
 
 
 def _error_shape(robot: Robot) -> tuple[int, ...]:
@@ -271,7 +312,24 @@ def step(
     For a floating base it returns ``(q_next, base_pose_next)``: the base's coordinates
     integrated as well, ``base_pose_next (..., 7)`` ``[x, y, z, qx, qy, qz, qw]`` (``qw >= 0``) in
     the robot's dtype.
+
+    ``target`` may be a list of :class:`batchik.Pose` tasks (targets ``(B, 4, 4)`` / ``(B, 7)``,
+    :mod:`batchik.problem`; the law takes no other kind): the step of the robot of exactly those
+    frames, ``q`` and ``posture`` still in ``robot.joint_names`` order (the joints that move none
+    of the frames are held).
     """
+    if is_task_list(target):  # turned once into the keyword call it stands for
+        sub, T, cols = _from_tasks(robot, target, "velocity.step")
+        if cols is None:
+            return step(sub, q, T, dt, gain, damping, posture=posture, posture_gain=posture_gain,
+                        velocity_limits=velocity_limits, base_pose=base_pose)
+        q = check_q(robot, q)
+        P = None if posture is None else check_q(robot, posture, "posture")[..., cols]
+        out = step(sub, q[..., cols], T, dt, gain, damping, posture=P, posture_gain=posture_gain,
+                   velocity_limits=velocity_limits, base_pose=base_pose)
+        if isinstance(out, tuple):
+            return _scatter(q, cols, out[0]), out[1]
+        return _scatter(q, cols, out)
     dt = _positive("dt", dt)
     velocity_limits = check_bool("velocity_limits", velocity_limits)
     q = _finite_q(robot, check_q(robot, q), "q")
@@ -372,7 +430,22 @@ def track(
     under a tolerance) keeps moving and is nominated again. The robots still moving after the last
     step (every robot, with a ``posture``) are judged once at the end. So Pinocchio sees each robot
     about once per run, never every row at every step.
+
+    ``target`` may be a list of :class:`batchik.Pose` tasks, as for :func:`step` (``q``,
+    ``q_history`` in ``robot.joint_names`` order; the errors of the frames in ``robot.frames`` order
+    of the robot of those frames).
     """
+    if is_task_list(target):  # turned once into the keyword call it stands for
+        sub, T, cols = _from_tasks(robot, target, "velocity.track")
+        kw = dict(max_steps=max_steps, pos_tol=pos_tol, rot_tol=rot_tol, posture_gain=posture_gain,
+                  velocity_limits=velocity_limits, keep_history=keep_history, base_pose=base_pose)
+        if cols is None:
+            return track(sub, q0, T, dt, gain, damping, posture=posture, **kw)
+        q0 = check_q(robot, q0, "q0")
+        P = None if posture is None else check_q(robot, posture, "posture")[..., cols]
+        res = track(sub, q0[..., cols], T, dt, gain, damping, posture=P, **kw)
+        hist = None if res.q_history is None else _scatter(q0[:, None], cols, res.q_history)
+        return replace(res, q=_scatter(q0, cols, res.q), q_history=hist)
     q = _finite_q(robot, check_q(robot, q0, "q0"), "q0").detach()
     if q.ndim != 2:
         raise InputError(f"q0: expected shape (B, {robot.dof}), got {tuple(q.shape)}")

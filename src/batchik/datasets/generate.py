@@ -38,7 +38,7 @@ from .progress import PROGRESS_MODES, Progress, plural
 from .schema import shard_schema
 from .settings import BASE_BOX, BASE_ROTATIONS, SOLUTION_MODES, DatasetSettings, sha256_text
 
-__all__ = ["generate_dataset", "DatasetInfo", "dataset_settings"]
+__all__ = ["generate_dataset", "DatasetInfo", "dataset_settings", "problem_differences"]
 
 DEFAULT_SEEDS_ALL = 32
 """Seeds per target with ``solutions="all"`` (``"best"`` uses :class:`SolveConfig`'s default)."""
@@ -152,7 +152,74 @@ def _describe(costs) -> str:
     return type(costs).__name__
 
 
-def dataset_settings(
+_TASK_KEYWORDS = ("ee", "free_axis", "pos_bounds", "rot_bounds", "self_collision", "world", "margin", "srdf",
+                  "targets", "frame_options")
+"""The keywords of a dataset that its task list states (refused beside one)."""
+
+
+def dataset_settings(robot: str | Path | Robot, n: int | None, *, tasks: list | None = None, **kwargs,
+                     ) -> tuple[DatasetSettings, np.ndarray | None]:
+    """The :class:`DatasetSettings` of a run (see :func:`generate_dataset` for the arguments) and
+    the user's targets as ``(n, 7)`` float64, or None when targets are drawn.
+
+    ``tasks``: a task list whose frame tasks carry no targets (``[Pose("left_sole_link"),
+    Position("gripper_left_base_link")]``: drawn targets for those frames), turned once
+    (:func:`batchik.problem.to_arguments`) into the keyword call it stands for: ``ee`` the robot of
+    exactly those frames (in its frame order), the kinds as ``free_axis`` / ``frame_options`` /
+    settings, the collision tasks as ``self_collision``, ``world``, ``margin``, ``srdf``; the list
+    is recorded (``DatasetSettings.problem``). What that keyword call refuses stays refused.
+
+    Cost terms (``costs``, in ``config`` or as a setting; ``Posture`` and ``LimitMargin`` tasks)
+    are refused: they hold tensors and callables that the recorded settings cannot store nor a
+    resume compare.
+    """
+    if tasks is None:
+        return _keyword_settings(robot, n, **kwargs)
+    from ..problem import is_task_list, problem_json, to_arguments
+
+    if not is_task_list(tasks):
+        raise InputTypeError(f"tasks: expected a list of tasks (Pose(frame), Position(frame), ..., SelfCollision()), "
+                             f"got {type(tasks).__name__}", argument="tasks")
+    for name in _TASK_KEYWORDS:
+        value = kwargs.get(name)
+        if value is not None and value is not False and not (name == "margin" and value == 0):
+            what = "the frame tasks name the frames" if name == "ee" else (
+                "the targets are drawn for the frame tasks" if name == "targets" else "the tasks state it")
+            raise InputError(f"{name}: given beside a task list; {what}", argument=name)
+    keys = ("base", "floating_base", "dtype", "device", "locked")
+    r, _, _ = _settings_robot(robot, None, **{k: kwargs.get(k) for k in keys})
+    config, settings = kwargs.pop("config", None), {k: v for k, v in kwargs.items() if k in SolveConfig.field_names()}
+    args = to_arguments(r, tasks, config=config, settings=settings, form="sampled", entry="generate_dataset")
+    record = problem_json(tasks)
+    rest = {k: v for k, v in kwargs.items() if k not in settings and k not in _TASK_KEYWORDS}
+    ee = list(args.robot.frames) if args.robot.frame_dim else args.robot.ee
+    keywords = {k: v for k, v in args.keywords.items() if k != "frame_mask"}  # (no targets: no mask)
+    return _keyword_settings(robot, n, ee=ee, config=config, problem=record, **keywords, **rest, **args.settings)
+
+
+def _settings_robot(robot, ee, *, base=None, floating_base=None, dtype=None, device=None, locked=None):
+    """The robot a dataset is made on, its dtype and device (the robot's when it is a Robot, else
+    float32 on the CPU)."""
+    if isinstance(robot, Robot):
+        if robot.base_coordinates:
+            raise InputError("robot: pass the robot you loaded, not its solver view (robot.solver_robot)",
+                             argument="robot")
+        dtype, device = dtype or robot.dtype, device or robot.device
+        own_ee = list(robot.frames) if robot.frame_dim else robot.ee
+        r = load_robot(_robot_source(robot), ee=ee or own_ee, base=base or robot.base, dtype=dtype, device=device,
+                       floating_base=robot.floating if floating_base is None else floating_base,
+                       locked=dict(robot.locked) or None)  # the robot's own locks are kept
+        r = r if locked is None else r.lock(locked)
+    elif isinstance(robot, (str, Path)):
+        dtype, device = dtype or torch.float32, device or "cpu"
+        r = load_robot(robot, ee=ee, base=base, floating_base=floating_base, dtype=dtype, device=device,
+                       locked=locked)
+    else:
+        raise InputTypeError(f"robot: expected a Robot, a bundled name or a URDF path, got {type(robot).__name__}")
+    return r, dtype, device
+
+
+def _keyword_settings(
     robot: str | Path | Robot,
     n: int | None,
     *,
@@ -179,14 +246,11 @@ def dataset_settings(
     world=None,
     margin: float = 0.0,
     srdf: str | Path | None = None,
+    frame_options: dict | None = None,
+    problem: list | None = None,
     **solve_settings,
 ) -> tuple[DatasetSettings, np.ndarray | None]:
-    """The :class:`DatasetSettings` of a run (see :func:`generate_dataset` for the arguments) and
-    the user's targets as ``(n, 7)`` float64, or None when targets are drawn.
-
-    Cost terms (``costs``, in ``config`` or as a setting) are refused: they hold tensors and
-    callables that the recorded settings cannot store nor a resume compare.
-    """
+    """:func:`dataset_settings` of the keyword call (``frame_options``, ``problem``: from a task list)."""
     if config is not None and not isinstance(config, SolveConfig):
         raise InputTypeError(f"config: expected a SolveConfig, got {type(config).__name__}")
     for where, costs in (("costs", solve_settings.get("costs")), ("config.costs", getattr(config, "costs", None))):
@@ -196,22 +260,8 @@ def dataset_settings(
             f"{where}: datasets do not take cost terms (got {_describe(costs)}): the recorded settings "
             "cannot store tensors or callables; solve with batchik.solve(..., costs=...) instead"
         )
-    if isinstance(robot, Robot):
-        if robot.base_coordinates:
-            raise InputError("robot: pass the robot you loaded, not its solver view (robot.solver_robot)",
-                             argument="robot")
-        dtype, device = dtype or robot.dtype, device or robot.device
-        own_ee = list(robot.frames) if robot.frame_dim else robot.ee
-        r = load_robot(_robot_source(robot), ee=ee or own_ee, base=base or robot.base, dtype=dtype, device=device,
-                       floating_base=robot.floating if floating_base is None else floating_base,
-                       locked=dict(robot.locked) or None)  # the robot's own locks are kept
-        r = r if locked is None else r.lock(locked)
-    elif isinstance(robot, (str, Path)):
-        dtype, device = dtype or torch.float32, device or "cpu"
-        r = load_robot(robot, ee=ee, base=base, floating_base=floating_base, dtype=dtype, device=device,
-                       locked=locked)
-    else:
-        raise InputTypeError(f"robot: expected a Robot, a bundled name or a URDF path, got {type(robot).__name__}")
+    r, dtype, device = _settings_robot(robot, ee, base=base, floating_base=floating_base, dtype=dtype, device=device,
+                                       locked=locked)
     device = r.device
     check_choice("solutions", solutions, SOLUTION_MODES)
     _check_whole_body(r, solutions, self_collision, world)
@@ -249,6 +299,8 @@ def dataset_settings(
                          f"and resumes), got {cfg.threads}; set the parallelism with workers", argument="threads")
     cfg = replace(cfg, threads=None)  # recorded as such: 1 and None are the same dataset
     task = _task_kind(cfg, free_axis, pos_bounds, rot_bounds)
+    if frame_options:
+        task["frame_options"] = _frame_options(r, cfg, frame_options, task)
     collision = _collision_settings(r, self_collision, world, margin, srdf)
     warn_if_beyond_dtype(cfg, r.dtype, stacklevel=4)  # here, once: the workers' solves stay quiet
     from .. import __version__
@@ -276,8 +328,60 @@ def dataset_settings(
         frames=() if r.serial else tuple(r.frames),
         floating_base=r.floating,
         base_sampling=base_sampling,
+        problem=problem,
     )
     return settings, target7
+
+
+def _frame_options(robot: Robot, cfg: SolveConfig, frame_options: dict, task: dict) -> dict:
+    """A whole-body dataset's ``frame_options`` (each frame's own kind and numbers) as plain JSON
+    values, checked by building the frames' task on a probe."""
+    from ..tasks import frames_task
+
+    if robot.serial:
+        raise InputError(f"frame_options: {robot.name} has one end frame ({robot.ee!r})", argument="frame_options")
+    probe = torch.eye(4, dtype=torch.float64).expand(1, robot.n_frames, 4, 4)
+    frames_task(probe, robot.frames, pos_tol=cfg.pos_tol, rot_tol=cfg.rot_tol, pos_weight=cfg.pos_weight,
+                rot_weight=cfg.rot_weight, frame_options=frame_options, **kind_arguments(task))
+    out = {}
+    for frame, options in frame_options.items():
+        out[frame] = {k: [np.asarray(v, dtype=np.float64).tolist() for v in value] if k.endswith("_bounds")
+                      else value for k, value in options.items()}
+    return out
+
+
+def problem_differences(settings: DatasetSettings) -> list[str]:
+    """How a dataset's recorded settings differ from the translation of its recorded task list
+    (``settings.problem``): ``"key: recorded != translated"`` lines, ``[]`` when they agree or no
+    task list is recorded (``verify`` reports them)."""
+    if settings.problem is None:
+        return []
+    from ..problem import tasks_from_json
+
+    from .piece import settings_robot
+
+    try:
+        tasks = tasks_from_json(settings.problem, sampled=True)
+        robot = settings_robot(settings, "float64", "cpu")
+        fresh, _ = dataset_settings(robot, settings.n, tasks=tasks, shard_size=settings.shard_size,
+                                    batch_size=settings.batch_size, solutions=settings.solutions, seed=settings.seed,
+                                    distinct_tol=settings.distinct_tol, config=replace(settings.solve, costs=()),
+                                    base_box=settings.base_sampling.get("box"),
+                                    base_rotation=settings.base_sampling.get("rotation"), dtype=torch.float64)
+    except (InputError, InputTypeError) as exc:
+        return [f"problem: the recorded task list is refused ({exc})"]
+    keys = ("ee", "frames", "joint_names", "task", "collision", "solve")
+    a = {k: v for k, v in settings.to_json().items() if k in keys}
+    b = {k: v for k, v in fresh.to_json().items() if k in keys}
+    return [f"{k}: recorded {json_short(a.get(k))} != the task list's {json_short(b.get(k))}"
+            for k in keys if a.get(k) != b.get(k)]
+
+
+def json_short(value) -> str:
+    import json
+
+    text = json.dumps(value, sort_keys=True, default=str)
+    return text if len(text) <= 120 else text[:117] + "..."
 
 
 def _task_kind(cfg: SolveConfig, free_axis, pos_bounds, rot_bounds) -> dict:
@@ -416,6 +520,8 @@ def generate_dataset(
     world=None,
     margin: float = 0.0,
     srdf: str | Path | None = None,
+    frame_options: dict | None = None,
+    tasks: list | None = None,
     **solve_settings,
 ) -> DatasetInfo:
     """Solve IK for ``n`` targets and write them as a sharded Parquet dataset in ``out``.
@@ -484,6 +590,13 @@ def generate_dataset(
             ``solutions="all"`` colliding solutions are dropped. The world (``World.to_dict()``),
             the margin and the SRDF path (with its hash) are recorded in the settings: a resume
             with other collision settings is refused, and ``verify`` re-checks every row with coal.
+        frame_options: ``{frame: {setting: value}}`` of a whole-body dataset, as in
+            :func:`batchik.solve` (each frame's kind and tolerances); recorded in ``task``.
+        tasks: a task list (:mod:`batchik.problem`) in place of ``ee`` and of the kind and
+            collision keywords: frame tasks WITHOUT targets (drawn for those frames), e.g.
+            ``[Pose("left_sole_link"), Position("gripper_left_base_link")]``, and ``SelfCollision``,
+            ``Obstacles``; see :func:`dataset_settings`. Recorded in the manifest as a problem
+            file's ``"tasks"`` (``settings.problem``), which ``verify`` translates again.
 
     Returns:
         :class:`DatasetInfo` with the totals and this run's rate.
@@ -507,8 +620,8 @@ def generate_dataset(
         seeds_per_target=seeds_per_target, seed=seed, ee=ee, base=base, floating_base=floating_base,
         base_box=base_box, base_rotation=base_rotation, dtype=dtype, device=device,
         distinct_tol=distinct_tol, config=config, locked=locked, free_axis=free_axis, pos_bounds=pos_bounds,
-        rot_bounds=rot_bounds, self_collision=self_collision, world=world, margin=margin, srdf=srdf,
-        **solve_settings,
+        rot_bounds=rot_bounds, self_collision=self_collision, world=world, margin=margin, srdf=srdf, tasks=tasks,
+        **({} if frame_options is None else {"frame_options": frame_options}), **solve_settings,
     )
     # Every argument is valid from here on: only now is the disk touched.
     directory = Path(out)

@@ -26,7 +26,7 @@ from ..tasks import kind_arguments
 from .schema import rows_table
 from .settings import DatasetSettings, piece_seeds, sha256_text
 
-__all__ = ["solve_piece", "dataset_robot", "settings_robot", "draw_base_poses", "collision_arguments",
+__all__ = ["solve_piece", "task_arguments", "dataset_robot", "settings_robot", "draw_base_poses", "collision_arguments",
            "dataset_collision_task", "clear_configurations"]
 
 _MAX_DRAW_ROUNDS = 50
@@ -50,6 +50,17 @@ def dataset_robot(
             f"the dataset was made with (sha256 {urdf_sha256[:12]}...)"
         )
     return r
+
+
+def task_arguments(task: dict) -> dict:
+    """The ``solve`` (and ``frames_task``) keywords of a dataset's recorded ``task``: the kind of
+    every frame (``kind_arguments``) and, in a whole-body dataset of a task list, each frame's own
+    (``frame_options``)."""
+    out = kind_arguments(task)
+    if task.get("frame_options"):
+        out["frame_options"] = {f: {k: tuple(v) if isinstance(v, list) else v for k, v in o.items()}
+                                for f, o in task["frame_options"].items()}
+    return out
 
 
 def collision_arguments(collision: dict) -> dict:
@@ -237,7 +248,7 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
         poses = pose7_to_matrix(pose7)  # (m, 4, 4) or (m, F, 4, 4) float64, exactly the stored targets
         with warnings.catch_warnings():  # generate_dataset has warned once already
             warnings.simplefilter("ignore", PrecisionWarning)
-            res = solve(robot, poses, settings.solve, threads=1, generator=solver_seed, **kind_arguments(settings.task),
+            res = solve(robot, poses, settings.solve, threads=1, generator=solver_seed, **task_arguments(settings.task),
                         **collision_arguments(settings.collision))
         pose7_np = pose7.cpu().numpy()
         if settings.solutions == "best":

@@ -76,6 +76,9 @@ class DatasetSettings:
         base_sampling: how drawn targets place a floating base, ``{"box": [lo, hi]`` (each a
             3-list [m]: the position uniform in that box), ``"rotation": "uniform" | "yaw" |
             "identity"}`` (see :data:`BASE_ROTATIONS`); ``{}`` for a fixed base or user targets.
+        problem: the task list the dataset was made from (``generate_dataset(tasks=...)``), in a
+            problem file's JSON form (``batchik.problem.problem_json``); None (not recorded) when
+            made from keywords. The other settings are its translation, which ``verify`` re-checks.
 
     ``frames``, ``floating_base`` and ``base_sampling`` are recorded (in the manifest and the
     schema metadata's ``batchik.settings``) only in a whole-body dataset, so a single-frame
@@ -104,6 +107,7 @@ class DatasetSettings:
     frames: tuple[str, ...] = ()
     floating_base: bool = False
     base_sampling: dict = field(default_factory=dict)
+    problem: list | None = None
 
     @property
     def dof(self) -> int:
@@ -143,6 +147,8 @@ class DatasetSettings:
         else:
             for k in _WHOLE_BODY_KEYS:
                 del d[k]
+        if self.problem is None:  # a dataset of keywords: its JSON as before task lists
+            del d["problem"]
         return d
 
     @classmethod

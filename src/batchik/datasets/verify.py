@@ -14,8 +14,9 @@ from ..errors import DatasetError
 from ..kinematics import base_coordinates
 from ..lie import pose7_to_matrix
 from ..tasks import frame_task, frames_task, kind_arguments
+from .generate import problem_differences
 from .manifest import DATA, file_sha256, is_legacy, read_manifest, shard_file
-from .piece import check_srdf_hash, dataset_collision_task, settings_robot
+from .piece import check_srdf_hash, dataset_collision_task, settings_robot, task_arguments
 from .progress import plural
 from .schema import BASE_POSE, column_numpy, dataset_columns, shard_schema
 
@@ -63,6 +64,8 @@ class VerifyReport:
         colliding_rows: rows whose ``q`` collides on the real meshes (Pinocchio + coal, the
             recorded pairs, world and margin), recorded failures included; a recorded success
             among them is a failure.
+        problem: in a dataset made from a task list, how its recorded settings differ from the
+            list's translation (``generate.problem_differences``); ``[]`` when they agree.
         stray_files: files (and folders) in the shards' folder that the manifest does not list,
             relative to the directory (``data/shard-00001 (copy).parquet``): a Parquet reader of
             the folder would read their rows too. Hidden names (``.NAME``: a killed run's
@@ -86,12 +89,13 @@ class VerifyReport:
     collision: dict = field(default_factory=dict)
     colliding_rows: int = 0
     stray_files: list[str] = field(default_factory=list)
+    problem: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        """True when every shard is there and intact, every row is what it says, and the shards'
-        folder holds nothing else."""
-        return not self.bad_shards and self.n_failures == 0 and not self.stray_files
+        """True when every shard is there and intact, every row is what it says, the shards'
+        folder holds nothing else, and a recorded task list translates to the recorded settings."""
+        return not self.bad_shards and self.n_failures == 0 and not self.stray_files and not self.problem
 
     def lines(self) -> list[str]:
         """A human-readable report."""
@@ -114,6 +118,8 @@ class VerifyReport:
             if p:
                 out.append(f"  {name:10} p50 {p['p50']:.2e} {unit}  p90 {p['p90']:.2e}  p99 {p['p99']:.2e}  "
                            f"max {p['max']:.2e}")
+        for line in self.problem:
+            out.append(f"  BAD TASKS  {line}")
         for s, why in sorted(self.bad_shards.items()):
             out.append(f"  BAD SHARD  {s}: {why}")
         for name in self.stray_files:
@@ -125,6 +131,7 @@ class VerifyReport:
         if self.n_failures > len(self.failures):
             out.append(f"  ... {plural(self.n_failures - len(self.failures), 'more bad row')}")
         stray = f", {plural(len(self.stray_files), 'stray file')}" if self.stray_files else ""
+        stray += ", the task list differs from the settings" if self.problem else ""
         out.append("  OK" if self.ok else f"  FAILED: {plural(len(self.bad_shards), 'bad shard')}, "
                    f"{plural(self.n_failures, 'bad row')}{stray}")
         return out
@@ -241,7 +248,7 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
         bad_base = np.zeros(len(q), dtype=bool)
         if st.whole_body:
             task = frames_task(T, st.frames, pos_tol=cfg.pos_tol, rot_tol=cfg.rot_tol, pos_weight=cfg.pos_weight,
-                               rot_weight=cfg.rot_weight, **kind_arguments(st.task))
+                               rot_weight=cfg.rot_weight, **task_arguments(st.task))
             x = q
             if st.floating_base:
                 base = column_numpy(table, BASE_POSE)
@@ -300,4 +307,5 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
         targets=n_targets, solved_targets=solved, recorded_failures=recorded_failed, n_failures=n_failures,
         failures=failures, pos_err=pct(pos_all), rot_err=pct(rot_all), pos_tol=cfg.pos_tol, rot_tol=rot_tol,
         collision=dict(st.collision), colliding_rows=collides_rows, stray_files=_stray_files(directory, manifest),
+        problem=problem_differences(st),
     )

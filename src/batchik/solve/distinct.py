@@ -19,6 +19,7 @@ import torch
 from ..checks import check_number, check_poses
 from ..collision.world import check_world
 from ..errors import InputError, InputTypeError
+from ..problem import is_task_list, to_arguments
 from ..robots import Robot, require_single_frame, wrap_angles
 from ..tasks import frame_task, kind_arguments
 from ..tasks.collision import CollisionTask, collision_task
@@ -78,7 +79,9 @@ def distinct_solutions(
     Args:
         robot: the robot ``result`` was solved for.
         targets: the ``B`` poses that were solved, ``(B, 4, 4)`` or ``(B, 7)``
-            ``[x, y, z, qx, qy, qz, qw]`` (end frame in the base frame [m]), tensor or array.
+            ``[x, y, z, qx, qy, qz, qw]`` (end frame in the base frame [m]), tensor or array; or
+            the task list solved (``solve(robot, tasks)``, one frame task on a fixed base: the
+            robot of that frame, the result as the task list reports it).
         result: from :func:`batchik.solve` on those targets; its ``all_q (B, S, dof)`` are the
             candidates, with the best ``q`` (already polished and judged) among them. The problem
             each candidate is judged on is the one the solve recorded: its settings
@@ -97,6 +100,10 @@ def distinct_solutions(
     if not isinstance(result, IKResult):
         raise InputTypeError(f"result: expected the IKResult of batchik.solve on these targets, got "
                              f"{type(result).__name__}", argument="result")
+    if is_task_list(targets):  # the task list solved: turned once into the keyword call it stands for
+        extra = {k: v for k, v in result.locked.items() if k not in robot.locked}
+        args = to_arguments(robot, targets, locked=extra or None, entry="distinct_solutions")
+        return distinct_solutions(args.robot, args.targets, args.keyword_result(result), tol=tol)
     require_single_frame(robot, "distinct_solutions")
     tol = check_number("tol", tol, low=0, strict=True)
     if result.locked and dict(robot.locked) != result.locked:
