@@ -35,8 +35,9 @@ from ..robots import Robot
 from ..kinematics import segment_frames
 from ..tasks import FrameTask, evaluate_frame_task, total_cost
 from ..tasks.collision import CollisionTask, collision_score
-from .config import CONVERGE_MARGIN, SolveConfig
+from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
+from .step import converge_tolerances, within
 
 __all__ = ["autograd_solve", "task_loss"]
 
@@ -85,8 +86,9 @@ def autograd_solve(
         return torch.where(bounded, torch.asin(((q - mid) / half).clamp(-_EDGE, _EDGE)), q)
 
     # Hand-off errors [m], [rad]: never tighter than half the tolerances (the LM's convergence test).
-    hand_p = max(cfg.handoff_tol, CONVERGE_MARGIN * cfg.pos_tol) if cfg.refine else CONVERGE_MARGIN * cfg.pos_tol
-    hand_r = max(10 * cfg.handoff_tol, CONVERGE_MARGIN * cfg.rot_tol) if cfg.refine else CONVERGE_MARGIN * cfg.rot_tol
+    conv_p, conv_r = converge_tolerances(cfg)
+    hand_p = max(cfg.handoff_tol, conv_p) if cfg.refine else conv_p
+    hand_r = max(10 * cfg.handoff_tol, conv_r) if cfg.refine else conv_r
     early_exit = not cfg.costs
 
     tgt = torch.arange(N, device=device) // S
@@ -132,9 +134,7 @@ def autograd_solve(
             break
         keep = torch.isfinite(sc)
         if early_exit:
-            near = (pe <= hand_p) & (depth <= 0)
-            if judge_rot:
-                near &= re <= hand_r
+            near = within(pe, re, hand_p, hand_r, judge_rot) & (depth <= 0)
             # A joint pressed on a limit short of the target is a local minimum the polish cannot leave.
             pressed = (bounded & ((q - mid).abs() >= half * _PRESSED)).any(-1)
             near &= ~pressed | (sc <= 1)

@@ -18,7 +18,8 @@ capped at ``max_step`` per joint and clipped into the limits; damping ``lambda |
 ``lambda`` /3 on an accepted trial (one that lowers ``|e|^2``) and x4 on a rejected one; a seed
 stops when it meets the tolerances x ``CONVERGE_MARGIN`` and is polished (``|e| <= 1e-13``,
 ``refine_iters`` spent or a step rejected), or stalls (5 iterations without 0.1% progress, ``lambda
-> max_damping``, a non-finite error, ``attempt_iters`` with ``restarts``). A target runs its seeds
+> max_damping``, a non-finite error, ``attempt_iters`` with ``restarts``): ``batchik.solve.step``'s
+rules, their compiled twins called from the kernel. A target runs its seeds
 one after the other, then random restarts while it is unsolved (``restarts``), until it has spent
 ``S x max_iters`` iterations; with ``stop_when_solved`` it stops at its first converged seed.
 
@@ -50,9 +51,10 @@ from numba import njit, prange
 from ..robots import Robot
 from ..tasks import FrameTask
 from ..tasks.frame import PoseTask, PositionTask
-from .config import CONVERGE_MARGIN, SolveConfig
-from .lm import MIN_ITERS_FOR_RESTART, STALL_PATIENCE, LMOutput, restart_seeds
-from .pinocchio_lm import MIN_DAMPING, POLISHED_COST
+from .config import SolveConfig
+from .lm import LMOutput, restart_seeds
+from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, clip_trial_jit, converge_tolerances,
+                   held_joint_jit, next_damping_jit, next_patience_jit, polish_done_jit, stalled_jit, within_jit)
 
 __all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time"]
 
@@ -142,12 +144,13 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
     out_from_seed = np.ones((B, S), dtype=np.bool_)
     out_iters = np.zeros(B, dtype=np.int64)
     polish_iters = cfg.refine_iters if cfg.refine else 0
+    ptol, rtol = converge_tolerances(cfg)
     with _threads():
         _solve_kernel(
             chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, chain.lo, chain.hi, chain.slo,
             chain.sspan, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams,
             cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping, cfg.max_damping,
-            cfg.max_step, cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN, cfg.pos_tol, cfg.rot_tol,
+            cfg.max_step, ptol, rtol, cfg.pos_tol, cfg.rot_tol,
             polish_iters, out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters,
         )
 
@@ -478,29 +481,21 @@ def _damped_solve(Je, e, m, d, free, dq, A, x):
 
 @njit(cache=True, nogil=True)
 def _held_step(Je, e, m, d, q, lo, hi, max_step, free, dq, A, x):
-    """:func:`batchik.tasks.held_step` with one round, then the ``max_step`` cap; returns ``max |dq|``
-    before the cap (NaN for a step that is not finite)."""
+    """:func:`batchik.tasks.held_step` with one round (its held-joint rule, compiled), then the
+    ``max_step`` cap (:func:`batchik.solve.step.cap_step_jit`); returns ``max |dq|`` before the cap
+    (NaN for a step that is not finite)."""
     n = q.shape[0]
     for j in range(n):
         free[j] = True
     _damped_solve(Je, e, m, d, free, dq, A, x)
     held = False
     for j in range(n):
-        if (q[j] <= lo[j] and dq[j] < 0) or (q[j] >= hi[j] and dq[j] > 0):
+        if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
             free[j] = False
             held = True
     if held:
         _damped_solve(Je, e, m, d, free, dq, A, x)
-    big = 0.0
-    for j in range(n):
-        a = abs(dq[j])
-        if a > big or a != a:
-            big = a
-    if big > max_step:
-        f = max_step / big
-        for j in range(n):
-            dq[j] *= f
-    return big
+    return cap_step_jit(dq, max_step)
 
 
 @njit(cache=True, nogil=True)
@@ -531,12 +526,12 @@ def _run_seed(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, judge_ro
     lam, patience, polished, accepted, it = init_damping, 0, -1, True, 0
     conv = False
     while True:
-        conv = pe <= ptol and (not judge_rot or re <= rtol)
+        conv = within_jit(pe, re, ptol, rtol, judge_rot)
         if conv:
             polished += 1
-            if cost <= POLISHED_COST or polished >= polish_iters or (polished > 0 and not accepted):
+            if polish_done_jit(cost, polished, accepted, polish_iters):
                 break
-        elif (it > 0 or first) and (patience >= STALL_PATIENCE or lam > max_damping or cost == math.inf
+        elif (it > 0 or first) and (stalled_jit(patience, lam, cost, max_damping)
                                     or (restarts and it >= attempt_iters)):
             break  # (a later seed takes a step first, as the batched LM's restarts do)
         if it >= budget:
@@ -549,14 +544,15 @@ def _run_seed(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, judge_ro
         big = _held_step(Je, e, m, lam * cost + MIN_DAMPING, q, lo, hi, max_step, free, dq, Ms, xs)
         cost_t, pe_t, re_t = math.inf, 0.0, 0.0
         if big == big:
-            for j in range(n):
-                qt[j] = min(max(q[j] + dq[j], lo[j]), hi[j])
+            clip_trial_jit(q, dq, lo, hi, qt)
             cost_t, pe_t, re_t = _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt, pt, qt, qc,
                                            Rb, pb, Zb, Ob, eb, Ab, Db)
         accepted = cost_t < cost
+        # The verdict's rules inside each branch: computed before the branch, LLVM's code for this
+        # loop runs ~20% slower (measured on Kinova, whatever the form of the call).
         if accepted:
-            patience = 0 if cost - cost_t > 1e-3 * cost else patience + 1
-            lam = max(lam / 3, MIN_DAMPING)
+            lam = next_damping_jit(lam, True, MIN_DAMPING)
+            patience = next_patience_jit(cost, cost_t, patience)
             for j in range(n):
                 q[j] = qt[j]
             R, Rb = Rb, R
@@ -569,8 +565,8 @@ def _run_seed(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, judge_ro
             cost, pe, re = cost_t, pe_t, re_t
             jac = False
         else:
-            patience += 1
-            lam *= 4
+            lam = next_damping_jit(lam, False, MIN_DAMPING)
+            patience = next_patience_jit(cost, cost_t, patience)
     if kind == _POSITION:
         re = _angle(Rt, R)
     return pe, re, conv, it
@@ -699,8 +695,7 @@ def _iterate_kernel(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, Rt
             _lwa_jacobian(prismatic, cmap, identity, p, Z, O, Jc, J)
             _task_jacobian(kind, wp, wr, R, A, D, J, Je)
             _held_step(Je, e, m, lam * cost + MIN_DAMPING, q, lo, hi, 1.0, free, dq, Ms, xs)
-            for j in range(n):
-                q[j] = min(max(q[j] + dq[j], lo[j]), hi[j])
+            clip_trial_jit(q, dq, lo, hi, q)
             cost, _, _ = _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt[s], pt[s], q, qc, R, p, Z,
                                    O, e, A, D)
         total += cost

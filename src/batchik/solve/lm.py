@@ -8,7 +8,8 @@ with the damping
 through the smaller of the two equal forms ``-J^T (J J^T + d I)^-1 e`` / ``-(J^T J + d I)^-1 J^T e``.
 Joints on a limit that the step would push outwards are held (their columns dropped), the step is
 capped at ``max_step`` per joint and projected into the limits. A trial is accepted only if it
-lowers ``|e|^2``: accepted, lambda shrinks (/3); rejected, it grows (x4), per problem.
+lowers ``|e|^2``: accepted, lambda shrinks (/3); rejected, it grows (x4), per problem. These rules
+and the convergence test are every engine's, written once in ``batchik.solve.step``.
 
 A problem stops when it meets the tolerances, when it stalls (no 0.1% progress for several
 iterations, lambda past ``max_damping``, or ``attempt_iters`` spent), or when the budget ends. A
@@ -38,18 +39,15 @@ import torch
 
 from ..kinematics import end_frame, segment_frames, wrap_base_rotation
 from ..robots import Robot
-from ..tasks import FrameTask, evaluate_frame_task, held_step
+from ..tasks import FrameTask, evaluate_frame_task
 from ..tasks.collision import CollisionTask, collision_score
-from .config import CONVERGE_MARGIN, SolveConfig
+from .config import SolveConfig
 from .seeding import align_base, random_seeds
+from .step import (MIN_ITERS_FOR_RESTART, converge_tolerances, converged, damping_floor, lm_trial,
+                   stalled as stall_rule, trial_verdict, within)
 
 __all__ = ["LMOutput", "lm_solve", "restart_seeds", "prefer_clear", "evaluate_tasks"]
 
-# The stall rules every LM follows (this batched one and the per-target one of pinocchio_lm):
-STALL_PATIENCE = 5
-"""Iterations without 0.1% progress before a problem counts as stalled (and may restart)."""
-MIN_ITERS_FOR_RESTART = 10
-"""Iterations a restart needs left to be worth it: with fewer, a stalled problem stops instead."""
 _TAIL_WIDTH = 1024  # spare problems for the last unsolved targets (added when fewer than half are active)
 _TAIL_EXTRA = 8  # extra problems per unsolved target at a time
 _TAIL_START = 10  # not before this iteration: most targets are solved by then
@@ -88,7 +86,7 @@ class LMOutput:
     ) -> LMOutput:
         """From the flat ``(B S, dof)``, ``(B S,)`` best records; converged = half the tolerances met
         (and the spheres clear)."""
-        conv = task.score(pos_err, rot_err, config.pos_tol * CONVERGE_MARGIN, config.rot_tol * CONVERGE_MARGIN) <= 1
+        conv = converged(task, pos_err, rot_err, config)
         depth = torch.zeros_like(pos_err) if depth is None else depth
         conv &= depth <= 0
         B = q.shape[0] // S
@@ -190,10 +188,9 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
     N = B * S
     dtype, device = robot.dtype, robot.device
     lo, hi = robot.lower, robot.upper
-    ptol = cfg.pos_tol * CONVERGE_MARGIN
-    rtol = cfg.rot_tol * CONVERGE_MARGIN
+    ptol, rtol = converge_tolerances(cfg)
     judge_rot = task.judges_rotation
-    min_damping = 1e-6 if dtype == torch.float32 else 1e-10
+    min_damping = damping_floor(dtype)
 
     # Per-problem records, written when a problem stops or restarts. Slots past N are spare: once
     # few problems are left, each costs almost nothing more than the iteration's fixed overhead, so
@@ -248,9 +245,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         best_orig[ids] = orig[sel]
 
     for it in range(cfg.max_iters + 1):
-        conv = pe <= ptol
-        if judge_rot:
-            conv &= re <= rtol
+        conv = within(pe, re, ptol, rtol, judge_rot)
         if verify is not None:
             ask = torch.nonzero(conv & (depth > 0))[:, 0]
             if ask.numel():
@@ -258,7 +253,7 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
                 depth[ask[cleared]] = 0.0  # clear on the meshes: as good as clear spheres
         conv &= depth <= 0
         solved[tgt[conv]] = True
-        stalled = ~conv & ((patience >= STALL_PATIENCE) | (lam > cfg.max_damping) | ~torch.isfinite(cost))
+        stalled = ~conv & stall_rule(patience, lam, cost, cfg.max_damping)
         if cfg.restarts:
             stalled |= ~conv & (age >= cfg.attempt_iters)
         if verify is not None:
@@ -334,21 +329,12 @@ def _lm_solve(robot, task: FrameTask, q0, cfg: SolveConfig, generator, collision
         iterations[tgt] = it + 1
         age += 1
 
-        damping = lam * cost + min_damping  # vanishes with the error: Gauss-Newton near a solution
-        # Joints on a limit that the step would push out are held (their columns dropped), so the
-        # others still move instead of the projected step stalling.
-        dq = held_step(J, e, damping, q, lo, hi)
-        big = dq.abs().amax(-1, keepdim=True)
-        dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
-        q_t = torch.minimum(torch.maximum(q + dq, lo), hi)
+        q_t = lm_trial(J, e, lam, cost, q, lo, hi, cfg.max_step, min_damping)
         if robot.base_coordinates:
             q_t = wrap_base_rotation(q_t)
         e_t, J_t, pe_t, re_t, cost_t, depth_t = evaluate_tasks(robot, rows, crows, q_t, use)
 
-        accept = cost_t < cost
-        progress = accept & (cost - cost_t > 1e-3 * cost)
-        patience = torch.where(progress, torch.zeros_like(patience), patience + 1)
-        lam = torch.where(accept, (lam / 3).clamp_min(min_damping), lam * 4)
+        accept, lam, patience = trial_verdict(cost, cost_t, lam, patience, min_damping)
         a1 = accept[:, None]
         q = torch.where(a1, q_t, q)
         e = torch.where(a1, e_t, e)

@@ -9,9 +9,10 @@ configuration's end frame and Jacobian in a few microseconds, so a loop over the
 The iteration is the batched LM's: the same residuals (the frame task's float64 mirror,
 ``FrameTask.residual64``), the same step (:func:`batchik.tasks.held_step` on numpy arrays), the same
 damping ``lambda |e|^2 + d_min`` (/3 on an accepted trial, x4 on a rejected one), step cap and stall
-rules. A target starts with one problem, on its first seed (a closed form's branch, or the nearest
-library pose); a seed that stalls, or spends ``attempt_iters`` (``restarts``) or ``max_iters``, gives
-way to the target's next seed, then to random draws (``restarts``), until the target converges or has
+rules (``batchik.solve.step``'s numpy and scalar twins of the batched LM's). A target starts with
+one problem, on its first seed (a closed form's branch, or the nearest library pose); a seed that
+stalls, or spends ``attempt_iters`` (``restarts``) or ``max_iters``, gives way to the target's next
+seed, then to random draws (``restarts``), until the target converges or has
 spent ``S x max_iters`` problem-iterations (what the batched LM may give it: ``S`` problems of
 ``max_iters``). Without ``stop_when_solved`` every one of its ``S`` seeds runs. Most targets converge
 on their first seed, so a target costs one seed's iterations, not ``S``; the last unsolved ones run
@@ -24,16 +25,16 @@ finishes the batched LM's, without a second polish.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
 from ..robots import Robot
-from ..tasks import FrameTask, held_step
+from ..tasks import FrameTask
 from ..tasks.frame import PoseTask
-from .config import CONVERGE_MARGIN, SolveConfig
-from .lm import MIN_ITERS_FOR_RESTART, STALL_PATIENCE, LMOutput, restart_seeds
+from .config import SolveConfig
+from .lm import LMOutput, restart_seeds
+from .step import (MIN_ITERS_FOR_RESTART, converge_tolerances, lm_trial64, polish_done, stalled64, stalled_scalar,
+                   trial_verdict64, trial_verdict_scalar, within)
 
 __all__ = ["pinocchio_lm", "first_seeds_converged", "PINOCCHIO_MAX_TARGETS"]
 
@@ -41,12 +42,6 @@ PINOCCHIO_MAX_TARGETS = 256
 """``SolveConfig(engine="auto")`` solves up to this many targets on the Pinocchio LM (measured: see
 ``benchmarks/bench_latency.py``)."""
 
-MIN_DAMPING = 1e-10
-"""Float64's floor of the LM damping (the batched LM's for float64), shared by the float64 LMs of this
-module and of ``solve.compiled``."""
-POLISHED_COST = 1e-26
-"""``|e|^2`` at which a float64 polish stops: ``|e| <= 1e-13``, near float64's floor (gradcheck
-differences it)."""
 _ONE_BY_ONE_MAX = 8  # full-pose targets up to which a plain loop over targets beats arrays of problems
 _TAIL_START = 6  # from this iteration on, the last unsolved targets get more problems at once
 _TAIL_PROBLEMS = 64  # ... while fewer problems than this are running (an iteration is then mostly overhead)
@@ -71,7 +66,8 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     if isinstance(task64, PoseTask) and task64.rot_weight > 0 and B <= _ONE_BY_ONE_MAX:
         return _one_by_one(robot, task64, seeds, cfg, generator)
     lo, hi = robot.limits64
-    ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
+    ptol, rtol = converge_tolerances(cfg)
+    judge_rot = task64.judges_rotation
     polish_iters = cfg.refine_iters if cfg.refine else 0
     budget = S * cfg.max_iters
 
@@ -114,7 +110,7 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     q = seeds[:, 0].copy()
     if cfg.stop_when_solved and robot.closed_form is not None:  # exact first seeds (its branches) need no Jacobian
         _, _, cost, pe, re = evaluate(rows, q, jacobian=False)
-        ready = (rows.score(pe, re, ptol, rtol) <= 1) & _polish_done(cost, 0, True, polish_iters)
+        ready = within(pe, re, ptol, rtol, judge_rot) & polish_done(cost, 0, True, polish_iters)
         if ready.any():
             record(np.nonzero(ready)[0], np.ones(int(ready.sum()), dtype=bool))
             solved[ready] = True
@@ -131,10 +127,10 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
     widen = cfg.restarts and cfg.stop_when_solved  # (as the batched LM's spare problems: random draws)
 
     while len(tgt):
-        conv = rows.score(pe, re, ptol, rtol) <= 1
+        conv = within(pe, re, ptol, rtol, judge_rot)
         polished = np.where(conv, polished + 1, -1)
-        done = conv & _polish_done(cost, polished, accept, polish_iters)
-        stalled = ~conv & ((patience >= STALL_PATIENCE) | (lam > cfg.max_damping) | ~np.isfinite(cost))
+        done = conv & polish_done(cost, polished, accept, polish_iters)
+        stalled = ~conv & stalled64(patience, lam, cost, cfg.max_damping)
         if cfg.restarts:
             stalled |= ~conv & (age >= cfg.attempt_iters)
         stalled |= ~conv & (age >= cfg.max_iters)  # a seed's own budget, as a batched problem's
@@ -190,14 +186,9 @@ def pinocchio_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveC
         iterations += running
         np.add.at(work, tgt, 1)
         age += 1
-        dq = held_step(J, e, lam * cost + MIN_DAMPING, q, lo, hi)
-        big = np.abs(dq).max(-1, keepdims=True)
-        dq *= cfg.max_step / np.maximum(big, cfg.max_step)
-        q_t = np.clip(q + dq, lo, hi)
+        q_t = lm_trial64(J, e, lam, cost, q, lo, hi, cfg.max_step)
         e_t, J_t, cost_t, pe_t, re_t = evaluate(rows, q_t)
-        accept = cost_t < cost
-        patience = np.where(accept & (cost - cost_t > 1e-3 * cost), 0, patience + 1)
-        lam = np.where(accept, np.maximum(lam / 3, MIN_DAMPING), lam * 4)
+        accept, lam, patience = trial_verdict64(cost, cost_t, lam, patience)
         a = np.nonzero(accept)[0]
         q[a], e[a], J[a], cost[a], pe[a], re[a] = q_t[a], e_t[a], J_t[a], cost_t[a], pe_t[a], re_t[a]
 
@@ -296,18 +287,11 @@ def first_seeds_converged(robot: Robot, task64: PoseTask, q: np.ndarray, cfg: So
 
 
 def _stops(cfg: SolveConfig, pos_err: float, rot_err: float, cost: float, polished: int, accepted: bool) -> bool:
-    """Whether one converged seed's LM stops (:func:`_polish_done`); False for a seed not converged."""
-    if not (pos_err <= cfg.pos_tol * CONVERGE_MARGIN and rot_err <= cfg.rot_tol * CONVERGE_MARGIN):
+    """Whether one converged seed of a full-pose target stops (:func:`~batchik.solve.step.polish_done`);
+    False for a seed not converged."""
+    if not within(pos_err, rot_err, *converge_tolerances(cfg), True):
         return False
-    return bool(_polish_done(cost, polished, accepted, cfg.refine_iters if cfg.refine else 0))
-
-
-def _polish_done(cost, polished, accepted, polish_iters: int):
-    """Whether a converged problem's polish is over at its ``polished``-th evaluation since it
-    converged: polished to |e| <= 1e-13, its ``polish_iters`` spent, or its last step rejected
-    (floats or numpy arrays alike: the one-by-one loop's and the array path's one rule)."""
-    rejected = accepted == False  # noqa: E712  (elementwise for arrays; np.logical_not costs a one-target solve 1 us)
-    return (cost <= POLISHED_COST) | (polished >= polish_iters) | ((polished > 0) & rejected)
+    return bool(polish_done(cost, polished, accepted, cfg.refine_iters if cfg.refine else 0))
 
 
 def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: np.ndarray, budget: int,
@@ -315,7 +299,7 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
     """One seed's LM on one target (the iteration of :func:`pinocchio_lm`): returns its last
     ``q (dof,)``, ``pos_err``, ``rot_err``, whether it converged, and the iterations it ran. The
     target's ``first`` seed may stall before its first step; a later one steps once first."""
-    ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
+    ptol, rtol = converge_tolerances(cfg)
     q = np.array(q, dtype=np.float64)
     M, _ = oracle.placement(q)  # the Jacobian only once a step is taken: an exact seed needs none
     e, Je = row.residual(M)
@@ -323,12 +307,12 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
     lam, patience, polished, accepted, it = cfg.init_damping, 0, -1, True, 0
     while True:
         pe, re = row.errors(M, e)
-        conv = pe <= ptol and re <= rtol
+        conv = within(pe, re, ptol, rtol, True)  # (a full pose: its rotation judged)
         if conv:
             polished += 1
             if _stops(cfg, pe, re, cost, polished, accepted):
                 break
-        elif (it or first) and (patience >= STALL_PATIENCE or lam > cfg.max_damping or not math.isfinite(cost)
+        elif (it or first) and (stalled_scalar(patience, lam, cost, cfg.max_damping)
                                 or (cfg.restarts and it >= cfg.attempt_iters)):
             break  # (a later seed takes a step first, as the batched LM's restarts do: the budget shrinks)
         if it >= budget:
@@ -337,20 +321,11 @@ def _run_seed(oracle, row, q: np.ndarray, cfg: SolveConfig, lo: np.ndarray, hi: 
         if Je is None:
             M, J = oracle.placement(q, jacobian=True)
             e, Je = row.residual(M, J)
-        dq = held_step(Je[None], e[None], np.array([lam * cost + MIN_DAMPING]), q[None], lo, hi)[0]
-        big = np.abs(dq).max()
-        if big > cfg.max_step:
-            dq *= cfg.max_step / big
-        q_t = np.clip(q + dq, lo, hi)
+        q_t = lm_trial64(Je, e, lam, cost, q, lo, hi, cfg.max_step)
         M_t, J_t = oracle.placement(q_t, jacobian=True)
         e_t, Je_t = row.residual(M_t, J_t)
         cost_t = float(e_t @ e_t)
-        accepted = cost_t < cost
+        accepted, lam, patience = trial_verdict_scalar(cost, cost_t, lam, patience)
         if accepted:
-            patience = 0 if cost - cost_t > 1e-3 * cost else patience + 1
-            lam = max(lam / 3, MIN_DAMPING)
             q, M, e, Je, cost = q_t, M_t, e_t, Je_t, cost_t
-        else:
-            patience += 1
-            lam *= 4
     return q, pe, re, conv, it

@@ -24,7 +24,8 @@ import torch
 
 from ..robots import Robot
 from ..tasks import FrameTask, damped_step, evaluate_frame_task, null_space_projector, pseudo_inverse, stacked_residuals
-from .config import CONVERGE_MARGIN, SolveConfig
+from .config import SolveConfig
+from .step import capped_trial, converge_tolerances, damping_floor, damping_update, within
 
 __all__ = ["lower_costs_in_null_space"]
 
@@ -52,14 +53,11 @@ def lower_costs_in_null_space(
 def _descend(robot, task: FrameTask, q, cfg: SolveConfig, iters: int, S: int) -> torch.Tensor:
     dtype, device = robot.dtype, robot.device
     judge_rot = task.judges_rotation
-    ptol, rtol = cfg.pos_tol * CONVERGE_MARGIN, cfg.rot_tol * CONVERGE_MARGIN
+    ptol, rtol = converge_tolerances(cfg)
     band_p, band_r = max(_BAND_POS, ptol), max(_BAND_ROT, rtol)
     lo, hi = robot.lower, robot.upper
     tgt = torch.arange(q.shape[0], device=device) // S
-    min_damping = 1e-6 if dtype == torch.float32 else 1e-10
-
-    def within(pe, re, tp, tr):
-        return (pe <= tp) & (re <= tr) if judge_rot else pe <= tp
+    min_damping = damping_floor(dtype)
 
     def evaluate(qx, rows):
         e, J, pe, re = evaluate_frame_task(robot, rows, qx)
@@ -67,7 +65,7 @@ def _descend(robot, task: FrameTask, q, cfg: SolveConfig, iters: int, S: int) ->
         return e, J, pe, re, r, C, (r * r).sum(-1)
 
     _, _, pe, re, _, _, _ = evaluate(q, task.take(tgt))
-    idx = torch.nonzero(within(pe, re, ptol, rtol))[:, 0]  # the problems worked on: solved ones
+    idx = torch.nonzero(within(pe, re, ptol, rtol, judge_rot))[:, 0]  # the problems worked on: solved ones
     qa = q[idx]
     rows = task.take(tgt[idx])
     e, J, pe, re, r, C, cost = evaluate(qa, rows)
@@ -79,9 +77,10 @@ def _descend(robot, task: FrameTask, q, cfg: SolveConfig, iters: int, S: int) ->
         N = null_space_projector(J, P)  # (M, n, n) the frame task's null space
         z = damped_step(C @ N, r + (C @ dq_pose[..., None])[..., 0], mu)
         dq = dq_pose + (N @ z[..., None])[..., 0]
-        q_t, accept, e, J, pe, re, r, C, cost = _trial(qa, dq, cfg, lo, hi, evaluate, rows, (e, J, pe, re, r, C, cost),
-                                                      lambda t: within(t[2], t[3], band_p, band_r) & (t[6] < cost))
-        mu = torch.where(accept, mu / 3, (mu * 4).clamp_max(_MAX_MU))
+        q_t, accept, e, J, pe, re, r, C, cost = _trial(
+            qa, dq, cfg, lo, hi, evaluate, rows, (e, J, pe, re, r, C, cost),
+            lambda t: within(t[2], t[3], band_p, band_r, judge_rot) & (t[6] < cost))
+        mu = damping_update(mu, accept, cap=_MAX_MU)  # (no floor: mu damps the cost step, not the pose's)
         qa = q_t
     # Back onto the pose exactly (Gauss-Newton, minimum-norm steps that barely move the costs).
     for _ in range(_RESTORE_ITERS if len(idx) else 0):
@@ -89,17 +88,16 @@ def _descend(robot, task: FrameTask, q, cfg: SolveConfig, iters: int, S: int) ->
         qa, _, e, J, pe, re, r, C, cost = _trial(qa, damped_step(J, e, d), cfg, lo, hi, evaluate, rows,
                                                 (e, J, pe, re, r, C, cost), lambda t: (t[0] * t[0]).sum(-1) < ee)
     q_out = q.clone()
-    done = within(pe, re, ptol, rtol)  # a problem that did not get back keeps its LM solution
+    done = within(pe, re, ptol, rtol, judge_rot)  # a problem that did not get back keeps its LM solution
     q_out[idx[done]] = qa[done]
     return q_out
 
 
 def _trial(q, dq, cfg, lo, hi, evaluate, rows, current, accept_fn):
-    """Try ``q + dq`` (capped at ``max_step``, clamped into the limits); keep it where ``accept_fn``
-    of the new evaluation is True. Returns the kept ``q``, the mask, and the kept evaluation."""
-    big = dq.abs().amax(-1, keepdim=True)
-    dq = dq * (cfg.max_step / big.clamp_min(cfg.max_step))
-    q_t = torch.minimum(torch.maximum(q + dq, lo), hi)
+    """Try ``q + dq`` (capped at ``max_step``, clamped into the limits: the LM's trial,
+    :func:`~batchik.solve.step.capped_trial`); keep it where ``accept_fn`` of the new evaluation is
+    True. Returns the kept ``q``, the mask, and the kept evaluation."""
+    q_t = capped_trial(q, dq, cfg.max_step, lo, hi)
     trial = evaluate(q_t, rows)
     accept = accept_fn(trial)
     out = [torch.where(accept.reshape(-1, *[1] * (t.ndim - 1)), t, c) for t, c in zip(trial, current)]
