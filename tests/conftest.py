@@ -42,6 +42,32 @@ def any_robot_name(request) -> str:
     return request.param
 
 
+_WARMUP: list = []  # the numba warm-up process of this session
+
+
+def pytest_sessionstart(session):
+    """Compile batchik's slowest numba kernels (tests/numba_warmup.py) in a process of their own on
+    the second core while the session runs: on a fresh checkout numba's on-disk cache is empty and
+    the session would otherwise compile them itself, one after another, on its own core. A kernel
+    the session reaches first it compiles as usual (numba writes its cache atomically); on a warm
+    cache the script only loads what is there."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if os.environ.get("BATCHIK_TEST_NUMBA_WARMUP", "1") == "0":  # (to time the session without it)
+        return
+    _WARMUP.append(subprocess.Popen([sys.executable, str(Path(__file__).with_name("numba_warmup.py"))],
+                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+
+
+def pytest_sessionfinish(session):
+    for proc in _WARMUP:
+        if proc.poll() is None:
+            proc.kill()  # (numba writes a cache file under a temporary name, then renames it)
+        proc.wait()
+
+
 @pytest.fixture(autouse=True)
 def _two_threads():
     torch.set_num_threads(2)
