@@ -36,7 +36,8 @@ from numba import njit
 
 from .checks import check_number
 from .kinematics import check_q, jacobian
-from .robots import Robot, from_host
+from .host import from_host
+from .robots import Robot
 
 __all__ = ["JacobianDiagnostics", "diagnose", "near_singular", "NEAR_SINGULAR_THRESHOLD"]
 

@@ -48,7 +48,6 @@ from .errors import (
     UnsupportedJointError,
     close_names,
 )
-from .host import from_host, host64  # noqa: F401  (re-exported: the solver modules import them from here)
 from .loading import (DESCRIPTION_SUFFIXES, captured_stderr, chain_to_urdf, check_description_file, is_chain,
                       parser_complaint, read_description)
 from .registry import example_robot_data_dir, robot_spec

@@ -10,12 +10,12 @@ import numpy as np
 import torch
 
 from ..checks import check_base_pose, check_on_device, check_poses, check_q
-from ..errors import StaticCollisionWarning
 from ..collision.world import World
 from ..diagnostics import near_singular
-from ..errors import InputError, InputTypeError
+from ..errors import InputError, InputTypeError, StaticCollisionWarning
 from ..kinematics import base_coordinates, base_pose7, segment_frames
-from ..robots import Robot, from_host, host64, wrap_continuous
+from ..host import from_host, host64
+from ..robots import Robot, wrap_continuous
 from ..tasks import (
     CostTerm,
     FrameTask,

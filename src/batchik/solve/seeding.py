@@ -11,7 +11,8 @@ import torch
 
 from ..checks import check_q
 from ..errors import InputError
-from ..robots import Robot, from_host, make_generator, round_inside
+from ..host import from_host
+from ..robots import Robot, make_generator, round_inside
 from .analytic import closed_form_branches
 
 __all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "tree_library_seeds", "make_seeds", "align_base",
