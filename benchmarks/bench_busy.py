@@ -13,7 +13,7 @@ on the targets of bench_ik.py (float64 FK of robot.sample(B, generator=1234)), j
 
 Also (``--threshold-sizes``, quiet machine): batchik with 1 and with 2 threads at small batch sizes,
 interleaved, the fastest of ``--threshold-repeats``: where 2 threads start to pay off, the value of
-``batchik.solve.threads.SMALL_PROBLEMS``.
+``batchik.solver.threads.SMALL_PROBLEMS``.
 
 Timing: the fastest of ``--repeats`` runs after an untimed warm-up (every run in the JSON); a row
 whose first run takes longer than ``--slow-s`` is not repeated (two threads beside the competing
@@ -40,7 +40,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import batchik  # noqa: E402
-from batchik.solve import threads as solve_threads  # noqa: E402
+from batchik.solver import threads as solve_threads  # noqa: E402
 from bench_ik import (OUT, RTBModel, check_rtb, environment, header_lines, judge, log, md_table,  # noqa: E402
                       run_rtb, text_table)
 

@@ -11,7 +11,7 @@ interleaved in one process (the host is shared and noisy: engine A, B, C, A, B, 
 untimed warm-up (numba's compilation, the oracle's library); the table shows the fastest run. Success
 is Pinocchio's verdict (``batchik.Oracle.judge``) on the returned q at 1e-5 m / 1e-4 rad, limits
 included. "floor": the compiled kernel's own time for one LM iteration (Jacobian, step, trial) of one
-problem on one thread, without any bookkeeping (``batchik.solve.compiled.kernel_iteration_time``).
+problem on one thread, without any bookkeeping (``batchik.solver.compiled.kernel_iteration_time``).
 
 Run:  .venv/bin/python benchmarks/bench_compiled.py                  (kinova, tiago, xarm7, z1; B = 1000, 10000)
       .venv/bin/python benchmarks/bench_compiled.py --quick          (B = 200, 1 repeat)
@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 import batchik
-from batchik.solve import compiled
+from batchik.solver import compiled
 from batchik.tasks import frame_task
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -3,7 +3,7 @@
 
 Solvers:
   batchik          batchik.solve(robot, T, generator=0): default settings (engine "auto": a few targets
-                   go to the per-target Pinocchio LM, batchik.solve.pinocchio_lm; up to 8 targets of a
+                   go to the per-target Pinocchio LM, batchik.solver.pinocchio_lm; up to 8 targets of a
                    closed-form robot whose first branch is exact take the LM's result without its
                    machinery, solve._exact_answers), float32 robot, pos_tol 1e-5 m, rot_tol 1e-4 rad,
                    Pinocchio's polish and judge included. The warm-up call (untimed) pays numba's

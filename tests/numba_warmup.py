@@ -16,7 +16,7 @@ def _panda_closed_form():  # (the session's first minute needs it: first)
     import numpy as np
 
     import batchik
-    from batchik.solve import analytic
+    from batchik.solver import analytic
 
     r = batchik.load_robot("panda")
     T = r.fk(r.sample(4, generator=0))
@@ -37,7 +37,7 @@ def _compiled_kinematics():
     import torch
 
     import batchik
-    from batchik.solve import compiled
+    from batchik.solver import compiled
     from batchik.tasks import frame_task
 
     r = batchik.load_robot("kinova", dtype=torch.float64)

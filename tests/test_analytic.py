@@ -1,4 +1,4 @@
-"""The batched closed-form IK of the UR geometry (``batchik.solve.analytic``) against Pinocchio.
+"""The batched closed-form IK of the UR geometry (``batchik.solver.analytic``) against Pinocchio.
 
 Ground truth: the targets are Pinocchio's float64 FK of random configurations, and every branch
 ``ur_ik`` calls valid must reproduce its target under Pinocchio's FK; the branch counts are those of
@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import batchik
-from batchik.solve.analytic import BRANCHES, URGeometry, ur_fk, ur_geometry, ur_ik, ur_seeds
+from batchik.solver.analytic import BRANCHES, URGeometry, ur_fk, ur_geometry, ur_ik, ur_seeds
 
 from . import ur5_analytic
 from .conftest import robot

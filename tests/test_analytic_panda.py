@@ -1,4 +1,4 @@
-"""The batched closed-form IK of the Panda geometry (``batchik.solve.analytic``, joint 7's angle as
+"""The batched closed-form IK of the Panda geometry (``batchik.solver.analytic``, joint 7's angle as
 the free parameter) against Pinocchio.
 
 Ground truth: the targets are Pinocchio's float64 FK of random configurations; every branch
@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import batchik
-from batchik.solve.analytic import (
+from batchik.solver.analytic import (
     PandaGeometry,
     URGeometry,
     closed_form_geometry,

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import batchik
-from batchik.solve.autograd import task_loss
+from batchik.solver.autograd import task_loss
 from batchik.tasks import PoseTask, evaluate_frame_task
 
 from .conftest import oracle, robot
@@ -93,7 +93,7 @@ def test_autograd_settings_are_validated():
 def test_restarts_draw_as_the_seeding_asks_in_both_solvers(monkeypatch, method, engine, seeding, drawn):
     """Restarts (an unreachable target: every attempt fails) draw through the one helper the LM
     and the autograd solver share: Sobol points with seeding="sobol", else uniform."""
-    from batchik.solve import lm
+    from batchik.solver import lm
 
     calls = []
     draw = lm.random_seeds

@@ -200,7 +200,7 @@ def test_a_scene_where_nothing_is_clear_is_an_error_naming_the_margin(tmp_path):
 
 def test_colliding_solutions_are_dropped_and_a_target_left_without_keeps_one_failed_row():
     from batchik.datasets.piece import _drop_colliding
-    from batchik.solve.distinct import DistinctSolutions
+    from batchik.solver.distinct import DistinctSolutions
 
     r, ref = robot("panda"), reference()
     q = r.sample(200, generator=98).numpy()

@@ -1,4 +1,4 @@
-"""The compiled LM engine (``batchik.solve.compiled``, ``engine="compiled"``): its kinematics against
+"""The compiled LM engine (``batchik.solver.compiled``, ``engine="compiled"``): its kinematics against
 Pinocchio, its step against the batched LM's, and its solves judged by Pinocchio."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import batchik
-from batchik.solve import compiled
+from batchik.solver import compiled
 from batchik.tasks import evaluate_frame_task, frame_task, held_step
 from batchik.tasks.linalg import damped_step
 

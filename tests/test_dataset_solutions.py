@@ -16,7 +16,7 @@ import torch
 
 import batchik
 from batchik.datasets import column_numpy
-from batchik.solve.distinct import joint_distance
+from batchik.solver.distinct import joint_distance
 
 from . import ur5_analytic
 from .conftest import robot

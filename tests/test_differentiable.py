@@ -7,9 +7,9 @@ import torch
 
 import batchik
 from batchik import lie
-from batchik.solve.config import SolveConfig
-from batchik.solve.implicit import solution_sensitivity
-from batchik.solve.lm import lm_solve
+from batchik.solver.config import SolveConfig
+from batchik.solver.implicit import solution_sensitivity
+from batchik.solver.lm import lm_solve
 from batchik.tasks import frame_task
 
 from .conftest import robot

@@ -18,7 +18,7 @@ import torch
 
 import batchik
 from batchik import cli
-from batchik.solve import threads as th
+from batchik.solver import threads as th
 
 from .collision_reference import reference_model, srdf_path
 from .conftest import robot
@@ -223,15 +223,16 @@ def test_import_batchik_is_light():
     assert run.returncode == 0 and run.stdout.strip() == "[]", (run.stdout, run.stderr)
 
 
-def test_the_public_solve_stays_the_function_when_its_subpackage_is_imported():
-    """Importing ``batchik.solve.X`` makes the import system bind the package's ``solve`` to the
-    subpackage; with the names imported lazily, nothing rebinds it to the function after."""
+def test_batchik_solve_is_only_the_function():
+    """The solver's subpackage is ``batchik.solver``: importing any of its modules leaves the public
+    ``batchik.solve`` the function, and no module ``batchik.solve`` exists."""
     import importlib
+    import importlib.util
 
-    function = batchik.solve
-    assert callable(function) and function is importlib.import_module("batchik.solve").solve
-    batchik.solve = importlib.import_module("batchik.solve")  # what the import system does
-    assert batchik.solve is function
+    import batchik.solver.lm  # noqa: F401
+
+    assert callable(batchik.solve) and batchik.solve is importlib.import_module("batchik.solver").solve
+    assert importlib.util.find_spec("batchik.solve") is None
     from batchik import Robot, SolveConfig, World, load_robot  # noqa: F401  (lazy names, ``from`` form)
 
     for name in batchik.__all__:

@@ -18,7 +18,7 @@ from batchik import InputError
 from batchik.collision import collision_model
 from batchik import SRDFWarning, StaticCollisionWarning
 from batchik.robots import round_inside, wrap_angles
-from batchik.solve.seeding import make_seeds, solver_generator
+from batchik.solver.seeding import make_seeds, solver_generator
 
 from .conftest import robot
 

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from batchik import lie
-from batchik.solve.config import SolveConfig
-from batchik.solve.lm import lm_solve
+from batchik.solver.config import SolveConfig
+from batchik.solver.lm import lm_solve
 from batchik.tasks import PoseTask, PositionTask, damped_step, evaluate_frame_task, frame_task, spd_solve
 
 from .conftest import robot

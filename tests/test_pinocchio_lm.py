@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import batchik
-from batchik.solve import SolveConfig
-from batchik.solve.pinocchio_lm import PINOCCHIO_MAX_TARGETS, pinocchio_lm
+from batchik.solver import SolveConfig
+from batchik.solver.pinocchio_lm import PINOCCHIO_MAX_TARGETS, pinocchio_lm
 from batchik.tasks import damped_step, frame_task, held_step
 from batchik.tasks.linalg import damped_step64
 
@@ -61,7 +61,7 @@ def test_engines_solve_the_same_targets():
 
 
 def test_auto_engine_takes_few_targets_and_closed_forms():
-    from batchik.solve import _per_target_engine
+    from batchik.solver import _per_target_engine
 
     panda, ur5 = robot("panda", torch.float32), robot("ur5", torch.float32)
     cfg = SolveConfig()

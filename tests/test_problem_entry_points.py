@@ -133,7 +133,7 @@ def test_velocity_refuses_the_kinds_its_law_has_not():
 
 
 def test_distinct_solutions_of_a_task_list_equal_the_keyword_call():
-    from batchik.solve.distinct import distinct_solutions
+    from batchik.solver.distinct import distinct_solutions
 
     r = robot("ur5")
     T = r.fk(r.sample(3, generator=4))

@@ -312,7 +312,7 @@ def test_any_reachable_pose_is_solved_and_verified(name, seed):
 
 
 def test_polish_and_judge_clips_polishes_only_when_asked_and_judges_what_it_returns(monkeypatch):
-    from batchik.solve.finish import polish_and_judge
+    from batchik.solver.finish import polish_and_judge
 
     r = robot("kinova", torch.float32)  # continuous joints: wrapped on the way out
     q_true = r.sample(6, generator=3)

@@ -1,4 +1,4 @@
-"""The LM step and the convergence test of ``batchik.solve.step``: its torch, numpy, scalar and
+"""The LM step and the convergence test of ``batchik.solver.step``: its torch, numpy, scalar and
 numba twins give the same answers, the test agrees with ``FrameTask.score`` for every target kind,
 and every engine's ``converged`` is that test on its own errors (Pinocchio confirming the
 configurations)."""
@@ -10,12 +10,12 @@ import pinocchio as pin
 import pytest
 import torch
 
-from batchik.solve import SolveConfig, step
-from batchik.solve.autograd import autograd_solve
-from batchik.solve.compiled import compiled_lm
-from batchik.solve.config import CONVERGE_MARGIN
-from batchik.solve.lm import lm_solve
-from batchik.solve.pinocchio_lm import pinocchio_lm
+from batchik.solver import SolveConfig, step
+from batchik.solver.autograd import autograd_solve
+from batchik.solver.compiled import compiled_lm
+from batchik.solver.config import CONVERGE_MARGIN
+from batchik.solver.lm import lm_solve
+from batchik.solver.pinocchio_lm import pinocchio_lm
 from batchik.tasks import frame_task, held_joints, held_step
 from batchik.tasks.frames import FramesTask
 

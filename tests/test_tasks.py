@@ -333,7 +333,7 @@ def test_numpy_seeds_work_with_differentiable_and_a_single_target():
 
 
 def test_distinct_solutions_of_a_locked_solve_take_the_unlocked_robot():
-    from batchik.solve.distinct import distinct_solutions
+    from batchik.solver.distinct import distinct_solutions
 
     tiago = batchik.load_robot("tiago")
     q = tiago.sample(4, generator=2)

@@ -10,7 +10,7 @@ import torch
 
 import batchik
 from batchik import cli
-from batchik.solve import threads as th
+from batchik.solver import threads as th
 
 from .conftest import robot
 

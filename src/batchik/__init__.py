@@ -12,8 +12,6 @@ so ``batchik.viz`` (3D viewer, extra ``viz``), ``batchik.plots`` and ``batchik.r
 """
 
 import importlib.util as _util
-import sys as _sys
-import types as _types
 
 from .errors import (
     BatchikError,
@@ -47,9 +45,9 @@ _LAZY_NAMES = {
     "paths": ("PathConfig", "PathResult", "interpolate_path", "solve_path"),
     "problem": ("Bounds", "FreeAxis", "LimitMargin", "Obstacles", "Pose", "Position", "Posture", "SelfCollision"),
     "robots": ("Robot", "load_robot"),
-    "solve": ("CostTerm", "IKResult", "LimitMarginCost", "PostureCost", "ResidualCost", "ScalarCost",
+    "solver": ("CostTerm", "IKResult", "LimitMarginCost", "PostureCost", "ResidualCost", "ScalarCost",
               "SolveConfig", "UnsolvedTargetWarning", "solve"),
-    "solve.distinct": ("DistinctSolutions", "distinct_solutions"),
+    "solver.distinct": ("DistinctSolutions", "distinct_solutions"),
     "velocity": ("TrackResult", "track"),
 }
 _HOME = {name: module for module, names in _LAZY_NAMES.items() for name in names}
@@ -74,18 +72,6 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_HOME) | set(_LAZY_MODULES))
 
 
-class _Package(_types.ModuleType):
-    """The package's module type: importing the subpackage ``batchik.solve`` binds the attribute
-    ``solve`` of the package to it (the import system does), where the public name is the function
-    ``batchik.solve.solve``; keep the function."""
-
-    def __setattr__(self, name: str, value) -> None:
-        if name == "solve" and isinstance(value, _types.ModuleType) and value.__name__ == f"{__name__}.solve":
-            value = value.solve
-        super().__setattr__(name, value)
-
-
-_sys.modules[__name__].__class__ = _Package
 
 __all__ = [
     "BUNDLED_ROBOTS",

@@ -56,10 +56,10 @@ from .kinematics import base_coordinates, base_pose7, check_q, segment_frames
 from .lie import matrix_to_pose7, pose7_to_matrix, se3_interpolate, so3_log
 from .problem import is_task_list, to_arguments
 from .robots import Robot, joint_difference
-from .solve import SolveConfig, solve
-from .solve.finish import mesh_check, polish_and_judge
-from .solve.lm import lm_solve
-from .solve.seeding import solver_generator
+from .solver import SolveConfig, solve
+from .solver.finish import mesh_check, polish_and_judge
+from .solver.lm import lm_solve
+from .solver.seeding import solver_generator
 from .tasks import frame_task, frames_task, tolerance_score
 from .tasks.collision import CollisionTask, check_collision_arguments, collision_task
 from .velocity import task_velocity
@@ -682,7 +682,7 @@ def _deflect(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: Sol
              ctask: CollisionTask) -> _Answers:
     """The batched LM from ``prev (n, dof)`` towards ``targets64 (n, 4, 4)`` with the collision task
     ``ctask`` (``n`` rows) stacked under the frame task, then polished and judged by Pinocchio with
-    coal (:func:`batchik.solve.finish.polish_and_judge`); a single-frame fixed-base robot."""
+    coal (:func:`batchik.solver.finish.polish_and_judge`); a single-frame fixed-base robot."""
     task64 = frame_task(targets64, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind)
     lm = lm_solve(robot, task64.to(robot.dtype), prev[:, None, :], cfg, gen, ctask, mesh_check(robot, ctask))
     q_new, v = polish_and_judge(robot, lm.q[:, 0], task64, cfg, collision=ctask)

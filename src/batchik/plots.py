@@ -35,7 +35,7 @@ import torch
 
 from .checks import check_poses
 from .errors import InputError, InputTypeError
-from .solve.result import IKResult
+from .solver.result import IKResult
 
 __all__ = [
     "Outcomes",

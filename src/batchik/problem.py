@@ -753,7 +753,7 @@ def load_problem(path, *, name: str = "problem", sampled: bool = False) -> tuple
     if not isinstance(settings, dict):
         raise refuse(f"\"settings\": expected an object of SolveConfig fields, got {_shown_json(settings)}",
                      InputTypeError)
-    from .solve.config import SolveConfig
+    from .solver.config import SolveConfig
 
     fields = SolveConfig.field_names()
     for key in settings:

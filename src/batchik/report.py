@@ -36,7 +36,7 @@ import torch
 from .checks import check_choice, check_int
 from .errors import InputError, InputTypeError, StorageError
 from .robots import Robot, load_robot
-from .solve import IKResult, SolveConfig, solve
+from .solver import IKResult, SolveConfig, solve
 
 __all__ = ["RobotEvaluation", "evaluate_robot", "evaluate", "write_report", "check_report_dir", "REPORT_FORMATS"]
 

@@ -474,11 +474,11 @@ class Robot:
     @functools.cached_property
     def closed_form(self):
         """The robot's closed-form IK geometry, found from its kinematics once
-        (:func:`batchik.solve.analytic.closed_form_geometry`: the UR family's or the Panda's), or
+        (:func:`batchik.solver.analytic.closed_form_geometry`: the UR family's or the Panda's), or
         None. The seeding starts from its branches (``SolveConfig.seeding="library"``)."""
         # Imported on first use (the closed forms import Robot for annotations only: the arrow
         # points one way), not at import: `import batchik.robots` stays free of the solver package.
-        from .solve.analytic import closed_form_geometry
+        from .solver.analytic import closed_form_geometry
 
         return closed_form_geometry(self)
 
@@ -615,7 +615,7 @@ def canonical_device(device: torch.device | str) -> torch.device:
 def make_generator(generator: torch.Generator | int | None, device: torch.device) -> torch.Generator | None:
     """A ``torch.Generator`` on ``device`` from a generator, an int seed or ``None`` (global RNG)
     (:func:`batchik.checks.check_generator`): :meth:`Robot.sample`'s stream. A solve draws from its
-    own, derived from it (:func:`batchik.solve.seeding.solver_generator`)."""
+    own, derived from it (:func:`batchik.solver.seeding.solver_generator`)."""
     return checks.check_generator("generator", generator, device)
 
 

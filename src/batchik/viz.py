@@ -460,7 +460,7 @@ def view(robot: Robot, q=None, targets=None, success=None, *, base_pose=None, wo
 
     ``show`` passes ``max_robots`` to :meth:`Viewer.show`.
     """
-    from .solve.result import IKResult
+    from .solver.result import IKResult
 
     if isinstance(q, IKResult):
         if base_pose is not None:

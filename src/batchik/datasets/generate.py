@@ -18,7 +18,7 @@ from ..io import load_npy
 from ..lie import matrix_to_pose7
 from ..robots import Robot, load_robot
 from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
-from ..solve.config import SolveConfig, warn_if_beyond_dtype
+from ..solver.config import SolveConfig, warn_if_beyond_dtype
 from ..tasks import frame_task, kind_arguments
 from .engines import check_engine, make_engine
 from .lock import LOCK, DatasetLock, lock_dataset

@@ -20,8 +20,8 @@ import torch
 from ..errors import DatasetError, PrecisionWarning
 from ..lie import matrix_to_pose7, pose7_to_matrix
 from ..robots import Robot, load_robot, make_generator
-from ..solve import solve
-from ..solve.distinct import distinct_solutions
+from ..solver import solve
+from ..solver.distinct import distinct_solutions
 from ..tasks import kind_arguments
 from .schema import rows_table
 from .settings import DatasetSettings, piece_seeds, sha256_text

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from ..solve.config import SolveConfig
+from ..solver.config import SolveConfig
 
 __all__ = ["DatasetSettings", "Pieces", "SOLUTION_MODES", "BASE_ROTATIONS", "BASE_BOX", "piece_seeds", "sha256_text"]
 

@@ -339,7 +339,7 @@ class PoseTask(FrameTask):
 
 class PoseRow64(NamedTuple):
     """One target of a :class:`PoseTask` on Pinocchio's objects, for a loop over one configuration
-    at a time (``batchik.solve.pinocchio_lm``): :meth:`PoseTask.residual64` for one row, without the
+    at a time (``batchik.solver.pinocchio_lm``): :meth:`PoseTask.residual64` for one row, without the
     arrays around it. The tests hold the two equal. (A named tuple: a one-target solve builds one,
     and a frozen dataclass's construction costs three times as much.)
 

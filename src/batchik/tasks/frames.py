@@ -169,7 +169,7 @@ class FramesTask:
 
     def with_targets(self, R: torch.Tensor, p: torch.Tensor) -> FramesTask:
         """The same kinds, parameters, mask and tolerances for other targets ``R (N, F, 3, 3)``,
-        ``p (N, F, 3)`` (differentiable in them: ``batchik.solve.implicit``)."""
+        ``p (N, F, 3)`` (differentiable in them: ``batchik.solver.implicit``)."""
         return replace(self, tasks=tuple(t.with_targets(R[:, f], p[:, f]) for f, t in enumerate(self.tasks)))
 
     def describe(self) -> dict:

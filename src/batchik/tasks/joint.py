@@ -14,7 +14,7 @@ batched Jacobian.
 * :class:`ScalarCost` -- any differentiable user cost (``method="autograd"`` only).
 
 How they enter the solvers (see ``solve(..., costs=...)``): the Gauss-Newton path first solves the
-pose, then lowers the costs in the null space of the pose task (``batchik.solve.secondary``), so the
+pose, then lowers the costs in the null space of the pose task (``batchik.solver.secondary``), so the
 pose stays within tolerance and the costs choose among the solutions (for a 6-DoF arm, among the
 seeds' solution branches only). The autograd path adds ``sum(cost)`` to its pose loss.
 """

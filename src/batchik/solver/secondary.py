@@ -95,7 +95,7 @@ def _descend(robot, task: FrameTask, q, cfg: SolveConfig, iters: int, S: int) ->
 
 def _trial(q, dq, cfg, lo, hi, evaluate, rows, current, accept_fn):
     """Try ``q + dq`` (capped at ``max_step``, clamped into the limits: the LM's trial,
-    :func:`~batchik.solve.step.capped_trial`); keep it where ``accept_fn`` of the new evaluation is
+    :func:`~batchik.solver.step.capped_trial`); keep it where ``accept_fn`` of the new evaluation is
     True. Returns the kept ``q``, the mask, and the kept evaluation."""
     q_t = capped_trial(q, dq, cfg.max_step, lo, hi)
     trial = evaluate(q_t, rows)

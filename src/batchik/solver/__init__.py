@@ -100,13 +100,13 @@ def solve(
             they are the first of each target's seeds.
         generator: ``torch.Generator`` or int seed for the random seeds; the same generator
             gives the same result. The solve draws from its own generator derived from it
-            (:func:`batchik.solve.seeding.solver_generator`), so ``robot.sample(B, generator=s)`` and
+            (:func:`batchik.solver.seeding.solver_generator`), so ``robot.sample(B, generator=s)`` and
             ``solve(..., generator=s)`` never share draws.
         differentiable: return ``q`` carrying gradients with respect to ``targets`` (and to
             ``initial_q``) by the implicit function theorem at the solution: ``dq/dT = -P dr/dT``
             with ``P`` the minimum-norm inverse of the task residual's Jacobian (the least joint
             change for a redundant arm); unsolved targets get zero gradient and an
-            :class:`UnsolvedTargetWarning`. See ``batchik.solve.implicit``.
+            :class:`UnsolvedTargetWarning`. See ``batchik.solver.implicit``.
         free_axis: ``"x"``, ``"y"`` or ``"z"``: the rotation about that axis of each target frame
             is free (a symmetric gripper, a suction cup). Success: ``pos_err <= pos_tol`` and the
             angle between the end frame's axis and the target's ``<= rot_tol``; ``rot_err`` is
@@ -144,7 +144,7 @@ def solve(
             target's seeds) or ``(B, K, 7)`` / ``(B, K, 4, 4)`` (one per seed of ``initial_q (B, K,
             dof)``). Those seeds start from it (a warm start: the previous waypoint's base); without
             it, and for every drawn seed, the base is placed on the targets
-            (``batchik.solve.seeding.align_base``).
+            (``batchik.solver.seeding.align_base``).
 
     Several frames (``load_robot(ee=[...])``): ``targets`` are ``(B, F, 4, 4)`` / ``(B, F, 7)`` in
     ``robot.frames`` order (a single ``(F, 4, 4)`` is ``B = 1``); ``success`` needs every frame
@@ -153,7 +153,7 @@ def solve(
     targets or from ``initial_base_pose``; ``initial_q`` holds the joints only. ``differentiable``:
     ``q`` and ``base_pose`` carry the gradients (the theorem on the base's coordinates and the joints
     together; ``initial_base_pose`` gets the null-space part, as ``initial_q``; see
-    ``batchik.solve.implicit``).
+    ``batchik.solver.implicit``).
 
     With ``self_collision`` or a ``world``, the batched solver stacks the collision task (a hinge on
     the spheres' signed distances, ``batchik.tasks.collision``) under the frame task, prefers
@@ -530,7 +530,7 @@ def _per_target_engine(robot, config: SolveConfig, n_targets: int, collision) ->
 
 
 def _compiled_engine(robot, config: SolveConfig, task64: FrameTask, n_targets: int, collision) -> bool:
-    """Whether a single-frame solve iterates in the compiled kernel (``batchik.solve.compiled``), on the
+    """Whether a single-frame solve iterates in the compiled kernel (``batchik.solver.compiled``), on the
     CPU, for a task it knows: asked for (``engine="compiled"``), or with ``"auto"`` past
     ``PINOCCHIO_MAX_TARGETS`` targets on a robot without a closed form (where ``auto`` took the batched
     LM: 1,000 targets of Kinova, TIAGo, xArm7, Z1 4-7x faster at the same judged success,
@@ -569,7 +569,7 @@ def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collisi
              all_seeds: bool = False):
     """The batched LM (or autograd) on ``seeds (B, S, dof)``, in chunks that bound the memory of
     B x S problems, then the costs' null-space pass; returns the :class:`LMOutput` and the costs of
-    every seed ``(B, S)`` (``None`` without costs). ``verify``: see :func:`batchik.solve.lm.lm_solve`
+    every seed ``(B, S)`` (``None`` without costs). ``verify``: see :func:`batchik.solver.lm.lm_solve`
     (``targets`` index ``task``'s rows). ``all_seeds``: every seed runs from the first iteration
     (collisions judged later pick among them), not :data:`_FIRST_WAVE` first."""
     B, S = seeds.shape[:2]

@@ -89,7 +89,7 @@ def polish_and_judge(
 
 
 def mesh_check(robot: Robot, collision: CollisionTask):
-    """The ``verify`` callback of :func:`batchik.solve.lm.lm_solve` for the problems of
+    """The ``verify`` callback of :func:`batchik.solver.lm.lm_solve` for the problems of
     ``collision``: ``(rows (n,), q (n, dof)) -> (n,)`` bool, clear on the real meshes (the oracle's
     :meth:`~batchik.Oracle.collisions`, Pinocchio + coal)."""
 

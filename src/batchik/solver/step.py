@@ -28,7 +28,7 @@ kernel calls: the same definition for the Python per-seed loop and the kernel. t
 the twins equal.
 
 The kernels of ``solve.compiled`` inline the compiled twins when they are compiled, and numba's cache
-checks the caller's file only: after changing a rule here, touch ``solve/compiled.py`` (or clear its
+checks the caller's file only: after changing a rule here, touch ``solver/compiled.py`` (or clear its
 cache) so that the kernels take the change.
 """
 

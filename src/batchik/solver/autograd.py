@@ -14,14 +14,14 @@ pairs and step length shared by all problems.
 
 Adam's rate decays from ``learning_rate`` to 1% over cycles of ``_CYCLE`` steps; between cycles
 (``restarts``) the problems still far from their targets are re-seeded at random (drawn as
-``seeding`` asks, as the LM's restarts: :func:`~batchik.solve.lm.restart_seeds`). Every
+``seeding`` asks, as the LM's restarts: :func:`~batchik.solver.lm.restart_seeds`). Every
 ``_CHECK_EVERY`` steps the errors are measured and each problem's best configuration is kept.
 Without costs a problem stops once it is within ``handoff_tol`` (3 mm, 0.03 rad: the float64
 Pinocchio polish that ``solve`` runs next finishes it in a few Gauss-Newton steps) unless a joint
 is pressed on a limit (a local minimum there is not a solution), and with ``stop_when_solved``
 once any seed of its target has. With costs every problem runs the whole budget, since a pose
 hand-off would cut the descent of the cost short.
-The result is the same :class:`~batchik.solve.lm.LMOutput` as the LM's, so ``solve`` picks, polishes
+The result is the same :class:`~batchik.solver.lm.LMOutput` as the LM's, so ``solve`` picks, polishes
 and judges it exactly as it does the LM's.
 """
 

@@ -1,6 +1,6 @@
 """Levenberg-Marquardt on Pinocchio's C++ kinematics in float64: the per-target path of ``solve()``.
 
-The batched torch LM (``batchik.solve.lm``) costs its ~250 small torch operations per iteration
+The batched torch LM (``batchik.solver.lm``) costs its ~250 small torch operations per iteration
 whatever the batch: ~2.5 ms an iteration, ~12 ms for one target. Pinocchio evaluates one
 configuration's end frame and Jacobian in a few microseconds, so a loop over the problems in numpy
 (one Pinocchio call per problem, one vectorised numpy step for all of them) solves one target in
@@ -9,7 +9,7 @@ configuration's end frame and Jacobian in a few microseconds, so a loop over the
 The iteration is the batched LM's: the same residuals (the frame task's float64 mirror,
 ``FrameTask.residual64``), the same step (:func:`batchik.tasks.held_step` on numpy arrays), the same
 damping ``lambda |e|^2 + d_min`` (/3 on an accepted trial, x4 on a rejected one), step cap and stall
-rules (``batchik.solve.step``'s numpy and scalar twins of the batched LM's). A target starts with
+rules (``batchik.solver.step``'s numpy and scalar twins of the batched LM's). A target starts with
 one problem, on its first seed (a closed form's branch, or the nearest library pose); a seed that
 stalls, or spends ``attempt_iters`` (``restarts``) or ``max_iters``, gives way to the target's next
 seed, then to random draws (``restarts``), until the target converges or has
@@ -19,7 +19,7 @@ on their first seed, so a target costs one seed's iterations, not ``S``; the las
 several seeds at once. A converged problem goes on with the polish's iterations (to ``|e| <= 1e-13``).
 
 Success is still Pinocchio's float64 verdict on the returned (rounded) ``q``: the output is an
-:class:`~batchik.solve.lm.LMOutput` in float64 (``polished``) that ``solve()`` finishes as it
+:class:`~batchik.solver.lm.LMOutput` in float64 (``polished``) that ``solve()`` finishes as it
 finishes the batched LM's, without a second polish.
 """
 
@@ -287,7 +287,7 @@ def first_seeds_converged(robot: Robot, task64: PoseTask, q: np.ndarray, cfg: So
 
 
 def _stops(cfg: SolveConfig, pos_err: float, rot_err: float, cost: float, polished: int, accepted: bool) -> bool:
-    """Whether one converged seed of a full-pose target stops (:func:`~batchik.solve.step.polish_done`);
+    """Whether one converged seed of a full-pose target stops (:func:`~batchik.solver.step.polish_done`);
     False for a seed not converged."""
     if not within(pos_err, rot_err, *converge_tolerances(cfg), True):
         return False

@@ -1,14 +1,14 @@
 """Levenberg-Marquardt compiled whole (numba): the ``engine="compiled"`` path of ``solve()``.
 
-The batched torch LM (``batchik.solve.lm``) spends ~150-250 small torch operations on an iteration
-whatever the batch, and the per-target Pinocchio LM (``batchik.solve.pinocchio_lm``) a few Python
+The batched torch LM (``batchik.solver.lm``) spends ~150-250 small torch operations on an iteration
+whatever the batch, and the per-target Pinocchio LM (``batchik.solver.pinocchio_lm``) a few Python
 and C++ calls per problem. Here one compiled function runs a target's whole solve, iteration after
 iteration, on scalars and 6 x 7 arrays: chain FK and the LOCAL_WORLD_ALIGNED Jacobian (the chain as
 ``robot.constants`` holds it, every joint axis on local z, locked and mimic joints folded through
 ``robot.chain_map`` / ``chain_offset``), the frame task's residual, the damped step, and the
 stopping and restart rules; the targets run in parallel (``numba.prange``) on the solve's threads.
 
-The iteration is the per-target Pinocchio LM's (:func:`batchik.solve.pinocchio_lm._run_seed`) and
+The iteration is the per-target Pinocchio LM's (:func:`batchik.solver.pinocchio_lm._run_seed`) and
 so the batched LM's: the residual of :class:`~batchik.tasks.frame.PoseTask` (``W log6(oMdes^-1
 oMf)``, its Jacobian ``W Jlog6 J_local``, :func:`batchik.lie.se3_log_blocks`' formulas and series)
 or :class:`~batchik.tasks.frame.PositionTask` (``w_p (p - p_t)``, ``w_p Jv``); the step of
@@ -18,18 +18,18 @@ capped at ``max_step`` per joint and clipped into the limits; damping ``lambda |
 ``lambda`` /3 on an accepted trial (one that lowers ``|e|^2``) and x4 on a rejected one; a seed
 stops when it meets the tolerances x ``CONVERGE_MARGIN`` and is polished (``|e| <= 1e-13``,
 ``refine_iters`` spent or a step rejected), or stalls (5 iterations without 0.1% progress, ``lambda
-> max_damping``, a non-finite error, ``attempt_iters`` with ``restarts``): ``batchik.solve.step``'s
+> max_damping``, a non-finite error, ``attempt_iters`` with ``restarts``): ``batchik.solver.step``'s
 rules, their compiled twins called from the kernel. A target runs its seeds
 one after the other, then random restarts while it is unsolved (``restarts``), until it has spent
 ``S x max_iters`` iterations; with ``stop_when_solved`` it stops at its first converged seed.
 
 Restart draws: ``S`` per target drawn up front from the solve's generator
-(:func:`batchik.solve.lm.restart_seeds`, so Sobol restarts stay Sobol), the rest uniform in the
+(:func:`batchik.solver.lm.restart_seeds`, so Sobol restarts stay Sobol), the rest uniform in the
 sampling bounds from a SplitMix64 stream per target whose seed is drawn from the same generator:
 the same generator gives the same answer whatever the threads.
 
 The kernel works in float64 whatever the robot's dtype (scalar code: float32 would not be faster)
-and its answers are polished already: the output is an :class:`~batchik.solve.lm.LMOutput` with
+and its answers are polished already: the output is an :class:`~batchik.solver.lm.LMOutput` with
 ``polished=True``, which ``solve()`` judges with Pinocchio as the per-target engine's.
 
 Not here (:func:`supports` is False, ``solve()`` takes the engine it would take otherwise): several
@@ -482,7 +482,7 @@ def _damped_solve(Je, e, m, d, free, dq, A, x):
 @njit(cache=True, nogil=True)
 def _held_step(Je, e, m, d, q, lo, hi, max_step, free, dq, A, x):
     """:func:`batchik.tasks.held_step` with one round (its held-joint rule, compiled), then the
-    ``max_step`` cap (:func:`batchik.solve.step.cap_step_jit`); returns ``max |dq|`` before the cap
+    ``max_step`` cap (:func:`batchik.solver.step.cap_step_jit`); returns ``max |dq|`` before the cap
     (NaN for a step that is not finite)."""
     n = q.shape[0]
     for j in range(n):
@@ -518,7 +518,7 @@ def _run_seed(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, judge_ro
               attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
               qt, qc, R, p, Z, O, e, A, D, Rb, pb, Zb, Ob, eb, Ab, Db, Jc, J, Je, free, dq, Ms, xs):
     """One seed's LM on one target from ``q`` (updated in place): returns ``(pos_err, rot_err,
-    converged, iterations)`` (:func:`batchik.solve.pinocchio_lm._run_seed`'s loop: the same stops)."""
+    converged, iterations)`` (:func:`batchik.solver.pinocchio_lm._run_seed`'s loop: the same stops)."""
     m = 6 if kind == _POSE else 3
     n = q.shape[0]
     cost, pe, re = _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt, pt, q, qc, R, p, Z, O, e, A, D)

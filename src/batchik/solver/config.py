@@ -98,7 +98,7 @@ class SolveConfig:
 
     method: str = "lm"
     """``"lm"``: the batched Levenberg-Marquardt (Gauss-Newton) solver; ``"autograd"``: a torch
-    optimiser on a differentiable pose loss (``batchik.solve.autograd``). Both end in the same
+    optimiser on a differentiable pose loss (``batchik.solver.autograd``). Both end in the same
     Pinocchio polish and judge."""
 
     optimizer: str = "adam"
@@ -126,14 +126,14 @@ class SolveConfig:
 
     engine: str = "auto"
     """Where ``method="lm"`` iterates on a single-frame robot: ``"batched"``, the torch LM over every
-    target x seed at once (``batchik.solve.lm``, on the robot's device); ``"pinocchio"``, one problem
-    per target at a time on Pinocchio's float64 C++ kinematics (``batchik.solve.pinocchio_lm``, on the
+    target x seed at once (``batchik.solver.lm``, on the robot's device); ``"pinocchio"``, one problem
+    per target at a time on Pinocchio's float64 C++ kinematics (``batchik.solver.pinocchio_lm``, on the
     CPU: far less overhead per iteration); ``"auto"``: ``"pinocchio"`` up to
-    ``batchik.solve.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets, and for a robot with a closed
+    ``batchik.solver.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets, and for a robot with a closed
     form (``Robot.closed_form``, with ``seeding="library"``: its exact branches are the seeds, most
     targets need no iteration), ``"compiled"`` past that many targets on the CPU for a full pose or a
     position, else ``"batched"``; ``"compiled"``: every target's whole LM in one compiled function,
-    the targets in parallel on the solve's threads (``batchik.solve.compiled``, float64) for full-pose
+    the targets in parallel on the solve's threads (``batchik.solver.compiled``, float64) for full-pose
     and position-only targets of a single-frame chain on the CPU (other target kinds, or a robot on a
     GPU, take the engine ``"auto"`` would). Collision tasks, costs and several frames always take
     the batched LM."""
@@ -141,9 +141,9 @@ class SolveConfig:
     threads: int | None = None
     """Torch intra-op threads of the solve, set for its duration and restored after (the CPU's
     operations; on a GPU only its CPU-side bookkeeping). None: automatic, one thread below
-    ``batchik.solve.threads.SMALL_PROBLEMS`` problems (targets x seeds), else the cores that are
+    ``batchik.solver.threads.SMALL_PROBLEMS`` problems (targets x seeds), else the cores that are
     free (usable cores less the other processes' load), at least 1 and at most
-    ``torch.get_num_threads()``. See ``batchik.solve.threads``."""
+    ``torch.get_num_threads()``. See ``batchik.solver.threads``."""
 
     def __post_init__(self) -> None:
         ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0,

@@ -69,7 +69,7 @@ class IKResult:
             (Pinocchio's free-flyer ``q[:7]``, ``qw >= 0``) that goes with ``q``, float64 (the pose
             Pinocchio judged, not rounded to the robot's dtype), or ``None`` for a fixed base.
             ``all_q`` then holds the joints only. With ``differentiable=True`` it carries the
-            base's implicit gradients, as ``q`` does (``batchik.solve.implicit``).
+            base's implicit gradients, as ``q`` does (``batchik.solver.implicit``).
         all_base_pose: ``(B, S, 7)`` float64, the floating base's pose that goes with each of
             ``all_q``'s slots (unpolished, like them), or ``None`` for a fixed base.
     """

@@ -9,7 +9,7 @@ through the smaller of the two equal forms ``-J^T (J J^T + d I)^-1 e`` / ``-(J^T
 Joints on a limit that the step would push outwards are held (their columns dropped), the step is
 capped at ``max_step`` per joint and projected into the limits. A trial is accepted only if it
 lowers ``|e|^2``: accepted, lambda shrinks (/3); rejected, it grows (x4), per problem. These rules
-and the convergence test are every engine's, written once in ``batchik.solve.step``.
+and the convergence test are every engine's, written once in ``batchik.solver.step``.
 
 A problem stops when it meets the tolerances, when it stalls (no 0.1% progress for several
 iterations, lambda past ``max_damping``, or ``attempt_iters`` spent), or when the budget ends. A
@@ -68,7 +68,7 @@ class LMOutput:
         depth: ``(B, S)`` [m] the collision task's depth at ``q`` (0: the spheres are clear; all 0
             when no collision task was given).
         polished: ``q`` is float64 and went through the polish's iterations already (the per-target
-            Pinocchio LM, ``batchik.solve.pinocchio_lm``).
+            Pinocchio LM, ``batchik.solver.pinocchio_lm``).
     """
 
     q: torch.Tensor
