@@ -90,7 +90,7 @@ def _counting(monkeypatch):
         calls.append(args[2].shape)
         return compiled.compiled_lm(*args, **kwargs)
 
-    monkeypatch.setattr(importlib.import_module("batchik.solve"), "compiled_lm", wrapped)
+    monkeypatch.setattr(importlib.import_module("batchik.solver.pipeline"), "compiled_lm", wrapped)
     return calls
 
 

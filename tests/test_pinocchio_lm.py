@@ -61,7 +61,7 @@ def test_engines_solve_the_same_targets():
 
 
 def test_auto_engine_takes_few_targets_and_closed_forms():
-    from batchik.solver import _per_target_engine
+    from batchik.solver.pipeline import _per_target_engine
 
     panda, ur5 = robot("panda", torch.float32), robot("ur5", torch.float32)
     cfg = SolveConfig()

@@ -367,7 +367,7 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
     gradients too; a batch it cannot answer (an unreachable target) goes to the engine as before."""
     import sys
 
-    solve_module = sys.modules["batchik.solve"]  # (batchik.solve is also the function)
+    solve_module = sys.modules["batchik.solver.pipeline"]
     r = robot(name, dtype)
     T = robot(name).fk(robot(name).sample(40, generator=31)).numpy()
     T[34, :3, 3] += 5.0  # out of reach: that batch is the engine's

@@ -14,7 +14,7 @@ from batchik.solver import threads as th
 
 from .conftest import robot
 
-solve_module = importlib.import_module("batchik.solve")  # ``batchik.solve`` is the function
+solve_module = importlib.import_module("batchik.solver.pipeline")  # ``batchik.solve`` is the function
 
 
 @pytest.fixture
