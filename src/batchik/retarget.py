@@ -1,0 +1,688 @@
+"""Motion retargeting: human keypoint clips -> humanoid joint trajectories, batched over clips.
+
+>>> from batchik import retarget
+>>> out = retarget("g1", ["walk", "turn"])          # shipped clips, the shipped G1 mapping
+>>> out.q.shape, out.base_pose.shape                  # (C, T, dof), (C, T, 7)
+>>> out.metrics[0]["foot_sliding_max"]                # [m per frame], judged in float64
+
+How a clip becomes targets (a :class:`Mapping`, shipped as YAML for the bundled humanoids):
+
+* **scale**: with ``"segment"`` (the default) each mapped keypoint keeps its direction from its
+  nearest mapped ancestor in the human skeleton, at the robot's distance between the two frames (at
+  the URDF's zero configuration), starting from the root keypoint, whose height is scaled by the legs'
+  ratio and whose ground position by the same; ``"global"`` scales every keypoint about the floor by
+  the robot's leg length over the human's; a number scales by it.
+* **feet**: a foot stands while its source keypoint is within ``contact.height`` of the clip's floor
+  (the lowest it gets) and slower than ``contact.speed``. Its target is then held: position and yaw
+  fixed at their mean over the stance, level, on the floor (the frame at its sole height: the lowest
+  point of the collision geometry the frame carries, so the sole touches ``z = 0``). A swinging foot
+  follows the scaled source, level, its yaw the source foot's heading (ankle to toe).
+* **frames**: the other keypoints are position targets of their frames, with the mapping's tolerance
+  and weight (an entry without a tolerance is used for scaling only).
+
+Frame ``t`` of every clip is one batched :func:`batchik.solve` (the task list above), seeded with the
+clip's answer at ``t - 1`` (its base pose too), so the answers vary smoothly along time; frame 0
+starts from the robot's zero configuration standing under the source's pelvis. ``success (C, T)`` is
+Pinocchio's float64 verdict on every task at its tolerance, and the metrics are measured in float64
+on the answers: foot sliding (how far a standing foot's frame moves between frames, m), floor
+penetration (the lowest point of any collision geometry below ``z = 0``, m), joint-limit and
+velocity-limit violations (URDF limits; velocities between frames), jitter (mean ``|q''|``,
+rad/s^2) and per-keypoint tracking errors (m).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checks import check_number, is_real
+from .errors import InputError, InputTypeError
+from .motion import Motion, load_motion
+
+__all__ = ["Mapping", "FrameMap", "FootMap", "RetargetResult", "load_mapping", "retarget", "MAPPINGS"]
+
+_DATA = Path(__file__).parent / "data" / "retarget"
+MAPPINGS = ("g1", "talos")
+"""Robots with a shipped mapping (``load_mapping(name)``)."""
+
+
+# ----- the mapping ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FrameMap:
+    """One keypoint -> one robot frame: a position task (``pos_tol`` [m], ``weight``), or with
+    ``pos_tol=None`` a frame used for scaling only."""
+
+    keypoint: str
+    frame: str
+    pos_tol: float | None = None
+    weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class FootMap:
+    """A foot: the source ``keypoint`` (its ankle) and ``toe`` (its heading), the robot's ``frame``."""
+
+    keypoint: str
+    toe: str
+    frame: str
+
+
+@dataclass(frozen=True)
+class Mapping:
+    """How a human clip drives a robot (see the module docstring); :func:`load_mapping` reads it.
+
+    Attributes:
+        robot: the robot's name (bundled) or URDF path the mapping is written for.
+        scale: ``"segment"``, ``"global"`` or a positive number.
+        root_keypoint, root_frame: the source keypoint the base follows and the robot's base frame.
+        feet: the feet (held on the floor while they stand).
+        frames: the other keypoints.
+        contact_height, contact_speed: a source foot stands within this height of the clip's floor [m]
+            and below this speed [m/s].
+        foot_pos_tol, foot_rot_tol: the feet's pose tolerances [m], [rad].
+    """
+
+    robot: str
+    feet: tuple[FootMap, ...]
+    frames: tuple[FrameMap, ...]
+    scale: str | float = "segment"
+    root_keypoint: str = "pelvis"
+    root_frame: str = "pelvis"
+    contact_height: float = 0.03
+    contact_speed: float = 0.25
+    foot_pos_tol: float = 0.002
+    foot_rot_tol: float = 0.02
+
+    @property
+    def tasks(self) -> tuple[FrameMap, ...]:
+        """The frames with a task (a tolerance)."""
+        return tuple(f for f in self.frames if f.pos_tol is not None)
+
+
+def _get(d: dict, key: str, kind, where: str, default=None):
+    if key not in d:
+        if default is not None:
+            return default
+        raise InputError(f"mapping: {where} lacks {key!r}", argument="mapping")
+    value = d[key]
+    if not isinstance(value, kind):
+        raise InputError(f"mapping: {where}.{key}: expected {getattr(kind, '__name__', kind)}, got {value!r}",
+                         argument="mapping")
+    return value
+
+
+def load_mapping(source: str | Path | dict | Mapping) -> Mapping:
+    """A :class:`Mapping` from a shipped robot's name (:data:`MAPPINGS`), a YAML file or its dict."""
+    if isinstance(source, Mapping):
+        return source
+    if isinstance(source, str) and source in MAPPINGS:
+        source = _DATA / f"{source}.yaml"
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise InputError(f"mapping: no file {str(path)!r}; shipped mappings: {', '.join(MAPPINGS)}",
+                             argument="mapping")
+        import yaml
+
+        try:
+            source = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise InputError(f"mapping: {path.name} is not valid YAML ({str(exc).splitlines()[0]})",
+                             argument="mapping") from None
+    if not isinstance(source, dict):
+        raise InputTypeError(f"mapping: expected a robot name, a YAML path or a dict, got {type(source).__name__}",
+                             argument="mapping")
+    known = {"robot", "scale", "root", "feet", "contact", "foot_tol", "frames"}
+    unknown = sorted(set(source) - known)
+    if unknown:
+        raise InputError(f"mapping: unknown keys {unknown}; known: {sorted(known)}", argument="mapping")
+    scale = source.get("scale", "segment")
+    if not (scale in ("segment", "global") or (is_real(scale) and scale > 0)):
+        raise InputError(f"mapping: scale: expected 'segment', 'global' or a number > 0, got {scale!r}",
+                         argument="mapping")
+    root = _get(source, "root", dict, "mapping", {"keypoint": "pelvis", "frame": "pelvis"})
+    feet = tuple(FootMap(_get(f, "keypoint", str, "feet[]"), _get(f, "toe", str, "feet[]"), _get(f, "frame", str, "feet[]"))
+                 for f in _get(source, "feet", list, "mapping"))
+    frames = []
+    for k, f in enumerate(_get(source, "frames", list, "mapping")):
+        where = f"frames[{k}]"
+        if not isinstance(f, dict):
+            raise InputError(f"mapping: {where}: expected a mapping of keypoint, frame, pos_tol, weight", argument="mapping")
+        extra = sorted(set(f) - {"keypoint", "frame", "pos_tol", "weight"})
+        if extra:
+            raise InputError(f"mapping: {where}: unknown keys {extra}", argument="mapping")
+        tol = f.get("pos_tol")
+        tol = None if tol is None else check_number(f"mapping.{where}.pos_tol", tol, low=0.0, strict=True)
+        frames.append(FrameMap(_get(f, "keypoint", str, where), _get(f, "frame", str, where), tol,
+                               check_number(f"mapping.{where}.weight", f.get("weight", 1.0), low=0.0)))
+    contact = _get(source, "contact", dict, "mapping", {})
+    tol = _get(source, "foot_tol", dict, "mapping", {})
+    return Mapping(
+        robot=str(_get(source, "robot", str, "mapping")), feet=feet, frames=tuple(frames), scale=scale,
+        root_keypoint=_get(root, "keypoint", str, "root"), root_frame=_get(root, "frame", str, "root"),
+        contact_height=check_number("mapping.contact.height", contact.get("height", 0.03), low=0.0),
+        contact_speed=check_number("mapping.contact.speed", contact.get("speed", 0.25), low=0.0),
+        foot_pos_tol=check_number("mapping.foot_tol.pos", tol.get("pos", 0.002), low=0.0, strict=True),
+        foot_rot_tol=check_number("mapping.foot_tol.rot", tol.get("rot", 0.02), low=0.0, strict=True),
+    )
+
+
+# ----- the robot's body in float64 (Pinocchio) -------------------------------------------------------------------
+
+
+class _Body:
+    """The robot's Pinocchio model with a free flyer, its collision geometry, and the placements of
+    named frames: the retargeting's float64 reference for scaling, sole heights and metrics."""
+
+    def __init__(self, robot):
+        import pinocchio as pin
+
+        self.pin = pin
+        self.robot = robot
+        self.model = pin.buildModelFromXML(robot.urdf_xml, pin.JointModelFreeFlyer())
+        self.data = self.model.createData()
+        from .pinocchio_model import mesh_package_dirs
+
+        self.geometry = pin.buildGeomFromUrdfString(self.model, robot.urdf_xml, pin.GeometryType.COLLISION,
+                                                    package_dirs=mesh_package_dirs(robot.urdf_path))
+        self.geometry_data = pin.GeometryData(self.geometry)
+        self.iq = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in robot.joint_names])
+        self._vertices: dict[int, np.ndarray] = {}  # a mesh's vertices by object index, read once
+
+    def frame_id(self, name: str) -> int:
+        if not self.model.existFrame(name):
+            from .errors import FrameNotFoundError, close_names
+
+            raise FrameNotFoundError(f"mapping: frame {name!r} is not a frame of {self.robot.name}"
+                                     f"{close_names(name, [f.name for f in self.model.frames])}", argument="mapping")
+        return self.model.getFrameId(name)
+
+    def configuration(self, q: np.ndarray, base_pose: np.ndarray) -> np.ndarray:
+        x = self.pin.neutral(self.model)
+        x[:7] = base_pose
+        x[self.iq] = q
+        return x
+
+    def placements(self, x: np.ndarray, frames: list[int]) -> np.ndarray:
+        """``(F, 4, 4)`` world placements of frame ids ``frames`` at Pinocchio configuration ``x``."""
+        pin = self.pin
+        pin.forwardKinematics(self.model, self.data, x)
+        return np.stack([pin.updateFramePlacement(self.model, self.data, f).homogeneous for f in frames])
+
+    def lowest_point(self, x: np.ndarray) -> float:
+        """The lowest z [m] of the collision geometry at ``x`` (exact for spheres, boxes, capsules and
+        meshes: a mesh's lowest point is one of its vertices)."""
+        pin = self.pin
+        pin.updateGeometryPlacements(self.model, self.data, self.geometry, self.geometry_data, x)
+        low = math.inf
+        for k, g in enumerate(self.geometry.geometryObjects):
+            low = min(low, _lowest_z(g, self.geometry_data.oMg[k], self._vertices, k))
+        return low
+
+    def sole_height(self, frame: str) -> float:
+        """How far above the floor the frame's origin is when it is level and its lowest geometry (what
+        the frame's joint carries) touches the floor."""
+        pin = self.pin
+        fid = self.frame_id(frame)
+        joint = self.model.frames[fid].parentJoint
+        x = pin.neutral(self.model)
+        pin.forwardKinematics(self.model, self.data, x)
+        oMf = pin.updateFramePlacement(self.model, self.data, fid)
+        pin.updateGeometryPlacements(self.model, self.data, self.geometry, self.geometry_data, x)
+        low = math.inf
+        for k, g in enumerate(self.geometry.geometryObjects):
+            if g.parentJoint == joint:  # the geometry in the frame's own axes: the frame level
+                low = min(low, _lowest_z(g, oMf.actInv(self.geometry_data.oMg[k]), self._vertices, k))
+        if not math.isfinite(low):
+            raise InputError(f"mapping: foot frame {frame!r} carries no collision geometry to stand on",
+                             argument="mapping")
+        return -low
+
+
+def _lowest_z(geom, placement, vertices_cache: dict, index: int) -> float:
+    """The lowest world z [m] of geometry object ``geom`` (number ``index`` of its model) at ``placement``."""
+    import coal
+
+    R, p = placement.rotation, placement.translation
+    shape = geom.geometry
+    if isinstance(shape, coal.Sphere):
+        return float(p[2] - shape.radius)
+    if isinstance(shape, coal.Box):
+        h = np.asarray(shape.halfSide)
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
+        return float((corners @ R.T + p)[:, 2].min())
+    if isinstance(shape, coal.Capsule):
+        a = R[:, 2] * shape.halfLength
+        return float(min(p[2] + a[2], p[2] - a[2]) - shape.radius)
+    if isinstance(shape, coal.Cylinder):
+        a = R[:, 2]
+        return float(p[2] - abs(a[2]) * shape.halfLength - shape.radius * math.sqrt(max(0.0, 1 - a[2] ** 2)))
+    key = index
+    if key not in vertices_cache:
+        from .collision.spheres import geometry_mesh
+
+        vertices_cache[key] = geometry_mesh(geom)[0]
+    return float((vertices_cache[key] @ R.T + p)[:, 2].min())
+
+
+# ----- the clip's targets --------------------------------------------------------------------------------------
+
+
+def _yaw_rotation(yaw: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.zeros(yaw.shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def _contacts(motion: Motion, foot: FootMap, mapping: Mapping) -> np.ndarray:
+    """``(T,)`` whether the source foot stands (see the module docstring)."""
+    p = motion.positions[:, motion.index(foot.keypoint)]
+    height = p[:, 2] - p[:, 2].min()
+    speed = np.zeros(len(p))
+    if len(p) > 1:
+        v = np.linalg.norm(np.diff(p, axis=0), axis=-1) * motion.fps
+        speed = np.maximum(np.concatenate([v[:1], v]), np.concatenate([v, v[-1:]]))  # both neighbours
+    return (height <= mapping.contact_height) & (speed <= mapping.contact_speed)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]))
+
+
+@dataclass(frozen=True)
+class _ClipTargets:
+    """One clip's targets: feet ``(T, K, 4, 4)``, positions ``(T, P, 3)``, contacts ``(T, K)``, the root
+    ``(T, 3)`` and its yaw ``(T,)``."""
+
+    feet: np.ndarray
+    positions: np.ndarray
+    contact: np.ndarray
+    root: np.ndarray
+    root_yaw: np.ndarray
+
+
+def _targets(motion: Motion, mapping: Mapping, body: _Body, sole: dict[str, float], calib: dict) -> _ClipTargets:
+    T = motion.frames
+    src = motion.positions - np.array([0.0, 0.0, _floor(motion, mapping)])
+    scaled = _scaled(src, motion, mapping, calib)
+    feet, contact = [], []
+    for foot in mapping.feet:
+        ka, kt = motion.index(foot.keypoint), motion.index(foot.toe)
+        heading = src[:, kt, :2] - src[:, ka, :2]
+        yaw = np.unwrap(np.arctan2(heading[:, 1], heading[:, 0]))
+        pos = scaled[:, ka].copy()
+        pos[:, 2] = np.maximum(pos[:, 2] - calib["ankle_rest"][foot.keypoint], 0.0) + sole[foot.frame]
+        stands = _contacts(motion, foot, mapping)
+        for a, b in _runs(stands):  # a standing foot is held where it stands, on the floor
+            pos[a:b, :2] = pos[a:b, :2].mean(axis=0)
+            pos[a:b, 2] = sole[foot.frame]
+            yaw[a:b] = yaw[a:b].mean()
+        M = np.zeros((T, 4, 4))
+        M[:, :3, :3] = _yaw_rotation(yaw) @ calib["foot_rest"][foot.frame]
+        M[:, :3, 3] = pos
+        M[:, 3, 3] = 1.0
+        feet.append(M)
+        contact.append(stands)
+    positions = np.stack([scaled[:, motion.index(f.keypoint)] for f in mapping.tasks], axis=1) if mapping.tasks else \
+        np.zeros((T, 0, 3))
+    kr = motion.index(mapping.root_keypoint)
+    fwd = src[:, motion.index(mapping.feet[0].toe)] - src[:, motion.index(mapping.feet[0].keypoint)] if mapping.feet \
+        else np.tile([1.0, 0.0, 0.0], (T, 1))
+    return _ClipTargets(np.stack(feet, axis=1), positions, np.stack(contact, axis=1), scaled[:, kr],
+                        np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0])))
+
+
+def _floor(motion: Motion, mapping: Mapping) -> float:
+    """The clip's floor: the lowest its feet get, less their rest height above the sole (the human's
+    ankle-over-floor height is not known; the lowest ankle stands for the floor plus that height,
+    which the robot's sole height replaces)."""
+    return float(min(motion.positions[:, motion.index(f.keypoint), 2].min() for f in mapping.feet))
+
+
+def _calibrate(motion: Motion, mapping: Mapping, body: _Body) -> dict:
+    """The robot's distances between mapped frames at its zero configuration, the human's at the
+    clip's first frame, and the feet's rest orientation (level, heading +x)."""
+    pin = body.pin
+    names = [mapping.root_frame] + [f.frame for f in mapping.frames] + [f.frame for f in mapping.feet]
+    ids = [body.frame_id(n) for n in names]
+    M = body.placements(pin.neutral(body.model), ids)
+    robot_at = {n: M[k, :3, 3] for k, n in enumerate(names)}
+    foot_rest = {}
+    for f in mapping.feet:
+        R = M[names.index(f.frame), :3, :3]
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        foot_rest[f.frame] = _yaw_rotation(np.array(-yaw)) @ R  # its tilt at rest kept, its yaw removed
+    kp = {f.keypoint: f.frame for f in mapping.frames}
+    kp.update({f.keypoint: f.frame for f in mapping.feet})
+    kp[mapping.root_keypoint] = mapping.root_frame
+    # the legs' ratio: root-to-ankle heights of the robot over the human's
+    first = motion.positions[0]
+    robot_leg = np.mean([robot_at[mapping.root_frame][2] - robot_at[f.frame][2] for f in mapping.feet])
+    human_leg = np.mean([first[motion.index(mapping.root_keypoint), 2] - first[motion.index(f.keypoint), 2]
+                         for f in mapping.feet])
+    if not human_leg > 0:
+        raise InputError(f"motion: {motion.name}'s root keypoint {mapping.root_keypoint!r} is not above its feet at "
+                         "frame 0", argument="motion")
+    leg_ratio = float(robot_leg / human_leg)
+    ankle_rest = {f.keypoint: 0.0 for f in mapping.feet}
+    return {"robot_at": robot_at, "keypoint_frames": kp, "leg_ratio": leg_ratio, "foot_rest": foot_rest,
+            "ankle_rest": ankle_rest}
+
+
+def _scaled(src: np.ndarray, motion: Motion, mapping: Mapping, calib: dict) -> np.ndarray:
+    """The source keypoints ``(T, J, 3)`` (floor at z = 0) scaled to the robot (see the module docstring)."""
+    if mapping.scale != "segment":
+        s = calib["leg_ratio"] if mapping.scale == "global" else float(mapping.scale)
+        return src * s
+    if motion.parents is None:
+        raise InputError(f"mapping: scale 'segment' needs the clip's skeleton (parents); {motion.name} has none: "
+                         "use scale 'global'", argument="mapping")
+    kp, robot_at = calib["keypoint_frames"], calib["robot_at"]
+    out = src * calib["leg_ratio"]  # unmapped keypoints: the global scale
+    root = motion.index(mapping.root_keypoint)
+    order = _topological(motion.parents)
+    for j in order:
+        name = motion.joint_names[j]
+        if j == root or name not in kp:
+            continue
+        a = motion.parents[j]
+        while a >= 0 and motion.joint_names[a] not in kp:
+            a = motion.parents[a]
+        if a < 0:
+            continue
+        d = src[:, j] - src[:, a]
+        human = np.linalg.norm(d, axis=-1, keepdims=True)
+        robot = np.linalg.norm(robot_at[kp[name]] - robot_at[kp[motion.joint_names[a]]])
+        out[:, j] = out[:, a] + d * (robot / np.maximum(human, 1e-9))
+    return out
+
+
+def _topological(parents: tuple[int, ...]) -> list[int]:
+    depth = []
+    for j in range(len(parents)):
+        d, a = 0, parents[j]
+        while a >= 0:
+            d, a = d + 1, parents[a]
+        depth.append(d)
+    return sorted(range(len(parents)), key=lambda j: depth[j])
+
+
+# ----- the result --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class RetargetResult:
+    """Joint trajectories of ``C`` clips of up to ``T`` frames (shorter clips: rows past their end
+    are NaN and ``valid`` False).
+
+    Attributes:
+        q: ``(C, T, dof)`` float64 joints in ``joint_names`` order [rad].
+        base_pose: ``(C, T, 7)`` the floating base ``[x, y, z, qx, qy, qz, qw]`` in the world.
+        success: ``(C, T)`` bool, Pinocchio's float64 verdict on every task at its tolerance.
+        contact: ``(C, T, K)`` bool, the feet held on the floor (``contact_frames`` order).
+        valid: ``(C, T)`` bool, frames that exist in the clip.
+        pos_err: ``(C, T, F)`` float64 every task frame's position error [m] (``frames`` order: the
+            feet first, then the mapping's position tasks).
+        target_feet: ``(C, T, K, 4, 4)`` the feet's targets (held while they stand).
+        target_positions: ``(C, T, P, 3)`` the position tasks' targets (the scaled keypoints).
+        metrics: one dict per clip (see :func:`retarget`).
+        clips, frames, joint_names, contact_frames: names; fps: the clips' frame rate.
+        timings: ``{"solve": s, "total": s}``.
+    """
+
+    q: np.ndarray
+    base_pose: np.ndarray
+    success: np.ndarray
+    contact: np.ndarray
+    valid: np.ndarray
+    pos_err: np.ndarray
+    target_feet: np.ndarray
+    target_positions: np.ndarray
+    metrics: list[dict]
+    clips: tuple[str, ...]
+    frames: tuple[str, ...]
+    joint_names: tuple[str, ...]
+    contact_frames: tuple[str, ...]
+    fps: float
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def frames_per_s(self) -> float:
+        """Frames retargeted per second of the whole call."""
+        return float(self.valid.sum() / max(self.timings.get("total", 0.0), 1e-12))
+
+    def save(self, out: str | Path) -> Path:
+        """Write ``out/retarget.parquet`` (one row per frame: ``clip``, ``frame``, ``q``, ``base_pose``
+        ``[x, y, z, qx, qy, qz, qw]``, ``contact`` (one flag per ``contact_frames``), ``success``,
+        ``pos_err`` (one per ``frames``); metadata ``batchik.joint_names``, ``batchik.contact_frames``,
+        ``batchik.frames``, ``batchik.fps``) and ``out/metrics.json`` (one dict per clip). ``out`` is
+        created; an existing file of those names is replaced (written whole, then renamed)."""
+        import json
+
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        out = Path(out)
+        if out.exists() and not out.is_dir():
+            raise InputError(f"out: {out} is a file; expected a folder", argument="out")
+        if not out.parent.is_dir():
+            raise InputError(f"out: the parent folder of {out} does not exist", argument="out")
+        out.mkdir(exist_ok=True)
+        c, t = np.nonzero(self.valid)
+
+        def rows(a):  # (C, T, n) -> a list column of the valid rows
+            flat = a[c, t].reshape(len(c), -1)
+            return pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), flat.shape[1])
+
+        table = pa.table({
+            "clip": pa.array([self.clips[i] for i in c]), "frame": pa.array(t.astype(np.int32)),
+            "q": rows(self.q), "base_pose": rows(self.base_pose), "contact": rows(self.contact),
+            "success": pa.array(self.success[c, t]), "pos_err": rows(self.pos_err),
+        })
+        meta = {"batchik.joint_names": self.joint_names, "batchik.contact_frames": self.contact_frames,
+                "batchik.frames": self.frames, "batchik.fps": self.fps}
+        table = table.replace_schema_metadata({k: json.dumps(v) for k, v in meta.items()})
+        for name, write in (("retarget.parquet", lambda p: pq.write_table(table, p)),
+                            ("metrics.json", lambda p: p.write_text(json.dumps(self.metrics, indent=1) + "\n"))):
+            tmp = out / f".{name}.tmp"
+            write(tmp)
+            tmp.replace(out / name)
+        return out
+
+
+def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64,
+             device=None, generator: int = 0, **solve_settings) -> RetargetResult:
+    """Retarget clips of human keypoints to a floating-base humanoid (see the module docstring).
+
+    Args:
+        robot: a bundled robot name (``"g1"``, ``"talos"``) or a loaded floating-base :class:`Robot`.
+        motions: a :class:`Motion`, a clip name or file (:func:`batchik.motion.load_motion`), or a list of
+            them (one frame rate).
+        mapping: a :class:`Mapping`, a YAML path, a dict, or None: the robot's shipped mapping.
+        dtype, device: the solver's.
+        generator: the solves' random stream (an int).
+        solve_settings: passed on to every frame's :func:`batchik.solve` (by default frame 0 gets 8
+            seeds and restarts, the others the previous answer alone, 40 iterations, no restarts).
+
+    Returns:
+        A :class:`RetargetResult`; ``metrics[c]`` holds ``frames``, ``success_rate``,
+        ``foot_sliding_max`` / ``foot_sliding_mean`` [m per frame, standing feet],
+        ``floor_penetration_max`` [m], ``limit_violations`` (joint values outside the URDF limits),
+        ``velocity_violations`` (joint steps faster than the URDF velocity limits), ``jitter``
+        [rad/s^2], ``tracking_error`` ``{keypoint: mean m}``.
+    """
+    from . import loading, problem
+    from .solver import solve
+
+    started = time.perf_counter()
+    if not isinstance(motions, (list, tuple)):
+        motions = [motions]
+    if not motions:
+        raise InputError("motions: expected at least one clip", argument="motions")
+    motions = [load_motion(m) for m in motions]
+    fps = motions[0].fps
+    if any(abs(m.fps - fps) > 1e-9 for m in motions):
+        raise InputError(f"motions: clips of one call share a frame rate, got {sorted({m.fps for m in motions})}",
+                         argument="motions")
+    if mapping is None:
+        name = robot if isinstance(robot, str) else robot.name
+        if name not in MAPPINGS:
+            raise InputError(f"mapping: {name} has no shipped mapping ({', '.join(MAPPINGS)}); give one",
+                             argument="mapping")
+        mapping = name
+    mapping = load_mapping(mapping)
+    task_frames = [f.frame for f in mapping.feet] + [f.frame for f in mapping.tasks]
+    if isinstance(robot, str):
+        robot = loading.load_robot(robot, task_frames, floating_base=True, dtype=dtype,
+                                   **({} if device is None else {"device": device}))
+    if not robot.floating:
+        raise InputError(f"robot: retargeting moves a floating base; {robot.name} is loaded with a fixed one",
+                         argument="robot")
+    body = _Body(robot)
+    sole = {f.frame: body.sole_height(f.frame) for f in mapping.feet}
+    clips = []
+    for m in motions:
+        calib = _calibrate(m, mapping, body)
+        clips.append((_targets(m, mapping, body, sole, calib), calib))
+    C, T = len(motions), max(m.frames for m in motions)
+    dof = robot.dof
+    q = np.full((C, T, dof), np.nan)
+    base = np.full((C, T, 7), np.nan)
+    success = np.zeros((C, T), dtype=bool)
+    valid = np.array([[t < m.frames for t in range(T)] for m in motions])
+    F = len(task_frames)
+    pos_err = np.full((C, T, F), np.nan)
+    # frame 0: the zero configuration standing under the source's pelvis, facing its heading
+    q_prev = torch.zeros(C, dof, dtype=robot.dtype, device=robot.device)
+    lo, hi = (torch.tensor(x, dtype=robot.dtype, device=robot.device) for x in robot.limits64)
+    q_prev = torch.clamp(q_prev, lo, hi)
+    base_prev = np.zeros((C, 7))
+    standing = body.placements(body.pin.neutral(body.model), [body.frame_id(mapping.root_frame)])[0]
+    for c, (tg, _) in enumerate(clips):
+        base_prev[c, :2] = tg.root[0, :2]
+        base_prev[c, 2] = standing[2, 3] + np.mean([sole[f.frame] for f in mapping.feet]) - \
+            np.mean([body.placements(body.pin.neutral(body.model), [body.frame_id(f.frame)])[0][2, 3]
+                     for f in mapping.feet])
+        half = 0.5 * tg.root_yaw[0]
+        base_prev[c, 3:] = [0.0, 0.0, math.sin(half), math.cos(half)]
+    base_prev = torch.as_tensor(base_prev, dtype=robot.dtype, device=robot.device)
+    t_solve = 0.0
+    for t in range(T):
+        rows = np.nonzero(valid[:, t])[0]
+        feet_t = np.stack([clips[c][0].feet[t] for c in rows])  # (n, K, 4, 4)
+        pos_t = np.stack([clips[c][0].positions[t] for c in rows])  # (n, P, 3)
+
+        def frame_tasks(index):  # the task list of rows ``index`` of this frame
+            tasks = [problem.Pose(f.frame, feet_t[index, k], pos_tol=mapping.foot_pos_tol,
+                                  rot_tol=mapping.foot_rot_tol) for k, f in enumerate(mapping.feet)]
+            for k, f in enumerate(mapping.tasks):
+                M = np.tile(np.eye(4), (len(index), 1, 1))
+                M[:, :3, 3] = pos_t[index, k]
+                tasks.append(problem.Position(f.frame, M, pos_tol=f.pos_tol, pos_weight=f.weight))
+            return tasks
+
+        sel = torch.as_tensor(rows, device=robot.device)
+        s0 = time.perf_counter()
+        # frame 0 searches (restarts, seeds); a later frame refines the previous answer alone (a restart
+        # from a random seed could land on another solution branch: a jump in time), and only the rows
+        # that this does not solve search from it with restarts
+        search = {"seeds_per_target": 8}
+        refine = search if t == 0 else {"seeds_per_target": 1, "restarts": False, "max_iters": 40, "max_step": 0.2}
+        every = np.arange(len(rows))
+        answers = [(every, solve(robot, frame_tasks(every), initial_q=q_prev[sel], initial_base_pose=base_prev[sel],
+                                 generator=generator + t, **{**refine, **solve_settings}))]
+        # rows the refinement leaves unsolved get a longer one, then (still unsolved) the search
+        for fallback in ({"seeds_per_target": 1, "restarts": False, "max_iters": 300}, search):
+            failed = np.nonzero(~answers[-1][1].success.cpu().numpy())[0]
+            if t == 0 or not failed.size:
+                break
+            failed = answers[-1][0][failed]
+            fsel = sel[torch.as_tensor(failed, device=robot.device)]
+            answers.append((failed, solve(robot, frame_tasks(failed), initial_q=q_prev[fsel],
+                                          initial_base_pose=base_prev[fsel], generator=generator + t,
+                                          **{**fallback, **solve_settings})))
+        t_solve += time.perf_counter() - s0
+        q_prev, base_prev = q_prev.clone(), base_prev.clone()
+        for index, res in answers:  # (the search's rows overwrite the refinement's)
+            r = rows[index]
+            q[r, t] = res.q.detach().to(torch.float64).cpu().numpy()
+            base[r, t] = res.base_pose.detach().to(torch.float64).cpu().numpy()
+            success[r, t] = res.success.cpu().numpy()
+            pos_err[r, t] = res.pos_err.detach().to(torch.float64).cpu().numpy()
+            at = torch.as_tensor(r, device=robot.device)
+            q_prev[at] = res.q.detach().to(robot.dtype)
+            base_prev[at] = res.base_pose.detach().to(robot.dtype)
+    contact = np.zeros((C, T, len(mapping.feet)), dtype=bool)
+    for c, (tg, _) in enumerate(clips):
+        contact[c, : motions[c].frames] = tg.contact
+    metrics = [_metrics(body, robot, mapping, motions[c], clips[c][0], q[c, : motions[c].frames],
+                        base[c, : motions[c].frames], success[c, : motions[c].frames]) for c in range(C)]
+    target_feet = np.full((C, T, len(mapping.feet), 4, 4), np.nan)
+    target_positions = np.full((C, T, len(mapping.tasks), 3), np.nan)
+    for c, (tg, _) in enumerate(clips):
+        target_feet[c, : motions[c].frames], target_positions[c, : motions[c].frames] = tg.feet, tg.positions
+    return RetargetResult(q, base, success, contact, valid, pos_err, target_feet, target_positions, metrics,
+                          tuple(m.name for m in motions),
+                          tuple(task_frames), tuple(robot.joint_names), tuple(f.frame for f in mapping.feet), fps,
+                          {"solve": t_solve, "total": time.perf_counter() - started})
+
+
+def _velocity_limits(robot) -> np.ndarray:
+    """``(dof,)`` the URDF's joint velocity limits [rad/s or m/s] (inf where none is given)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(robot.urdf_xml)
+    limit = {}
+    for j in root.iter("joint"):
+        el = j.find("limit")
+        v = None if el is None else el.get("velocity")
+        limit[j.get("name")] = float(v) if v is not None and float(v) > 0 else math.inf
+    return np.array([limit.get(n, math.inf) for n in robot.joint_names])
+
+
+def _metrics(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTargets, q: np.ndarray,
+             base: np.ndarray, success: np.ndarray) -> dict:
+    """One clip's quality, measured in float64 on the answers (see :func:`retarget`)."""
+    T = len(q)
+    foot_ids = [body.frame_id(f.frame) for f in mapping.feet]
+    task_ids = [body.frame_id(f.frame) for f in mapping.tasks]
+    feet = np.zeros((T, len(foot_ids), 3))
+    tracked = np.zeros((T, len(task_ids), 3))
+    lowest = np.zeros(T)
+    for t in range(T):
+        x = body.configuration(q[t], base[t])
+        M = body.placements(x, foot_ids + task_ids)
+        feet[t], tracked[t] = M[: len(foot_ids), :3, 3], M[len(foot_ids):, :3, 3]
+        lowest[t] = body.lowest_point(x)
+    slide = []
+    for k in range(len(foot_ids)):
+        both = tg.contact[1:, k] & tg.contact[:-1, k]
+        slide.append(np.linalg.norm(np.diff(feet[:, k], axis=0), axis=-1)[both])
+    slide = np.concatenate(slide) if slide else np.zeros(0)
+    lo, hi = robot.limits64
+    dt = 1.0 / motion.fps
+    vel = np.abs(np.diff(q, axis=0)) / dt
+    vmax = _velocity_limits(robot)
+    acc = np.abs(np.diff(q, n=2, axis=0)) / dt**2 if T > 2 else np.zeros((0, q.shape[1]))
+    return {
+        "clip": motion.name,
+        "frames": T,
+        "success_rate": float(success.mean()),
+        "foot_sliding_max": float(slide.max()) if slide.size else 0.0,
+        "foot_sliding_mean": float(slide.mean()) if slide.size else 0.0,
+        "floor_penetration_max": float(max(0.0, -lowest.min())),
+        "limit_violations": int(((q < lo) | (q > hi)).sum()),
+        "velocity_violations": int((vel > vmax).sum()),
+        "jitter": float(acc.mean()) if acc.size else 0.0,
+        "tracking_error": {f.keypoint: float(np.linalg.norm(tracked[:, k] - tg.positions[:, k], axis=-1).mean())
+                           for k, f in enumerate(mapping.tasks)},
+    }
