@@ -1,0 +1,181 @@
+"""Motion retargeting: batchik (clips batched, frame by frame) beside mink (the per-frame differential
+IK loop a user runs today, one clip at a time), same clips, same targets, same metrics.
+
+batchik retargets the clips with the shipped mapping (``batchik.retarget``); its per-frame targets
+(``target_feet``, ``target_positions``) are then handed to mink unchanged: a ``FrameTask`` per foot
+(position and orientation), a ``FrameTask`` without orientation per position target (the mapping's
+weight as its cost), a small ``PostureTask``, joint limits; each frame runs ``--mink-iters`` QP steps
+(``solve_ik`` with daqp, integrated at dt = 1/fps) from the previous frame's answer, as GMR does. Both
+answers are measured by the same float64 code (``batchik.retarget``'s metrics, on a Pinocchio model
+of the URDF): frames within the mapping's tolerances, foot sliding, floor penetration, velocity-limit
+violations, jitter. The robot is loaded into MuJoCo from the same URDF (a free joint added at its root).
+
+Run:  .venv/bin/python benchmarks/bench_retarget.py [--robot g1] [--clips 20] [--seconds 4] [--mink-clips 2]
+Needs: pip install -e ".[bench]" (mink, a benchmark peer only). Results:
+benchmarks/out/bench_retarget.md and .json (``--out`` to change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE / "out"
+CLIP_NAMES = ("walk", "turn", "squat")
+
+
+def _mujoco_model(robot, folder: Path):
+    """The robot's URDF in MuJoCo, with a free joint at its root, every link a body."""
+    import mujoco
+
+    import batchik
+
+    xml = robot.urdf_xml.replace("package://example-robot-data/robots/",
+                                 str(Path(batchik.example_robot_data_dir())) + "/")
+    i = xml.index(">", xml.index("<robot")) + 1
+    xml = xml[:i] + '<mujoco><compiler discardvisual="true" fusestatic="false" strippath="false"/></mujoco>' + xml[i:]
+    path = folder / f"{robot.name}.urdf"
+    path.write_text(xml)
+    spec = mujoco.MjSpec.from_file(str(path))
+    spec.worldbody.first_body().add_freejoint()
+    return spec.compile()
+
+
+def run_mink(robot, out, mapping, clips: list[int], iters: int, folder: Path) -> dict:
+    """mink on clips ``clips`` of batchik's result ``out`` (its targets): q, base poses and the time."""
+    import mink
+    import mujoco
+
+    model = _mujoco_model(robot, folder)
+    names = [model.joint(j).name for j in range(model.njnt)]
+    adr = np.array([model.jnt_qposadr[names.index(n)] for n in out.joint_names])
+    dt = 1.0 / out.fps
+    qs, bases, wall = [], [], 0.0
+    for c in clips:
+        T = int(out.valid[c].sum())
+        config = mink.Configuration(model)
+        qpos = model.qpos0.copy()
+        qpos[:3] = out.base_pose[c, 0, :3]
+        x, y, z, w = out.base_pose[c, 0, 3:]
+        qpos[3:7] = [w, x, y, z]  # MuJoCo's quaternion is scalar first
+        qpos[adr] = out.q[c, 0]  # both start from batchik's first frame
+        config.update(qpos)
+        feet = [mink.FrameTask(f.frame, "body", position_cost=1.0, orientation_cost=1.0, lm_damping=1.0)
+                for f in mapping.feet]
+        points = [mink.FrameTask(f.frame, "body", position_cost=f.weight, orientation_cost=0.0, lm_damping=1.0)
+                  for f in mapping.tasks]
+        posture = mink.PostureTask(model, cost=1e-2)
+        posture.set_target_from_configuration(config)
+        limits = [mink.ConfigurationLimit(model)]
+        q_c, b_c = np.zeros((T, len(adr))), np.zeros((T, 7))
+        start = time.perf_counter()
+        for t in range(T):
+            for k, task in enumerate(feet):
+                task.set_target(mink.SE3.from_matrix(out.target_feet[c, t, k]))
+            for k, task in enumerate(points):
+                M = np.eye(4)
+                M[:3, 3] = out.target_positions[c, t, k]
+                task.set_target(mink.SE3.from_matrix(M))
+            for _ in range(iters):
+                v = mink.solve_ik(config, [*feet, *points, posture], dt, solver="daqp", damping=1e-3, limits=limits)
+                config.integrate_inplace(v, dt)
+            q_c[t] = config.q[adr]
+            w, x, y, z = config.q[3:7]
+            b_c[t] = [*config.q[:3], x, y, z, w]
+        wall += time.perf_counter() - start
+        qs.append(q_c)
+        bases.append(b_c)
+    return {"q": qs, "base_pose": bases, "wall_s": wall}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robot", default="g1")
+    ap.add_argument("--clips", type=int, default=12, help="clips batchik retargets in one call (walk/turn/squat in turn)")
+    ap.add_argument("--seconds", type=float, default=4.0, help="length of each clip [s] (30 fps)")
+    ap.add_argument("--mink-clips", type=int, default=3, help="of those, how many mink retargets (one at a time)")
+    ap.add_argument("--mink-iters", type=int, default=5, help="mink QP steps per frame")
+    ap.add_argument("--out", default=str(OUT))
+    args = ap.parse_args()
+    import tempfile
+
+    import torch
+
+    import batchik
+    from batchik.motion import synthetic_clip
+    from batchik.retarget import _Body, _metrics, _ClipTargets, load_mapping, retarget
+
+    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    clips = [synthetic_clip(CLIP_NAMES[k % 3], seconds=args.seconds)[0] for k in range(args.clips)]
+    clips = [batchik.motion.Motion(f"{m.name}_{k}", m.positions, m.joint_names, m.fps, m.orientations, m.parents)
+             for k, m in enumerate(clips)]
+    mapping = load_mapping(args.robot)
+    retarget(args.robot, [synthetic_clip("squat", seconds=0.2)[0]])  # warm-up: imports, numba, the model
+    out = retarget(args.robot, clips)
+    robot = batchik.load_robot(args.robot, [f.frame for f in mapping.feet] + [f.frame for f in mapping.tasks],
+                               floating_base=True, dtype=torch.float64)
+    body = _Body(robot)
+    frames = int(out.valid.sum())
+    picked = list(range(min(args.mink_clips, len(clips))))
+    with tempfile.TemporaryDirectory() as tmp:
+        mk = run_mink(robot, out, mapping, picked, args.mink_iters, Path(tmp))
+    tols = np.array([mapping.foot_pos_tol] * len(mapping.feet) + [f.pos_tol for f in mapping.tasks])
+
+    def summary(label, qs, bases, wall, nframes, clip_ids):
+        rows = []
+        within = 0
+        for c, q, b in zip(clip_ids, qs, bases):
+            T = len(q)
+            tg = _ClipTargets(out.target_feet[c, :T], out.target_positions[c, :T], out.contact[c, :T], None, None)
+            m = _metrics(body, robot, mapping, clips[c], tg, q, b, np.ones(T, dtype=bool))
+            ids = [body.frame_id(f) for f in out.frames]
+            for t in range(T):
+                M = body.placements(body.configuration(q[t], b[t]), ids)
+                err = np.concatenate([np.linalg.norm(M[:len(mapping.feet), :3, 3] - out.target_feet[c, t, :, :3, 3], axis=-1),
+                                      np.linalg.norm(M[len(mapping.feet):, :3, 3] - out.target_positions[c, t], axis=-1)])
+                within += bool(np.all(err <= tols))
+            rows.append(m)
+        agg = lambda k, f=max: f(r[k] for r in rows)  # noqa: E731
+        return {"solver": label, "clips": len(clip_ids), "frames": nframes, "wall_s": wall,
+                "frames_per_s": nframes / wall, "within_tolerances": within / nframes,
+                "foot_sliding_max_mm": 1000 * agg("foot_sliding_max"),
+                "floor_penetration_max_mm": 1000 * agg("floor_penetration_max"),
+                "velocity_violations": sum(r["velocity_violations"] for r in rows),
+                "jitter": float(np.mean([r["jitter"] for r in rows]))}
+
+    bq = [out.q[c, : int(out.valid[c].sum())] for c in range(len(clips))]
+    bb = [out.base_pose[c, : int(out.valid[c].sum())] for c in range(len(clips))]
+    table = [summary("batchik", bq, bb, out.timings["total"], frames, list(range(len(clips)))),
+             summary(f"mink ({args.mink_iters} QP steps/frame)", mk["q"], mk["base_pose"], mk["wall_s"],
+                     sum(len(q) for q in mk["q"]), picked)]
+    ratio = table[0]["frames_per_s"] / table[1]["frames_per_s"]
+    env = {"date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "cpus": os.cpu_count(),
+           "robot": args.robot, "clip_seconds": args.seconds, "fps": out.fps, "torch_threads": torch.get_num_threads()}
+    lines = [f"# Retargeting {args.robot}: batchik beside mink, same targets, same float64 metrics", "",
+             f"- {env['date']}; {env['cpus']} CPUs; clips of {args.seconds:g} s at {out.fps:g} fps (walk, turn, "
+             f"squat in turn); batchik: {args.clips} clips in one call; mink: {len(picked)} of them, one at a time", "",
+             "| solver | clips | frames | wall s | frames/s | within tolerances | foot sliding max mm | "
+             "floor penetration max mm | velocity violations | jitter rad/s^2 |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in table:
+        lines.append(f"| {r['solver']} | {r['clips']} | {r['frames']:,} | {r['wall_s']:.1f} | {r['frames_per_s']:,.1f} | "
+                     f"{100 * r['within_tolerances']:.1f}% | {r['foot_sliding_max_mm']:.2f} | "
+                     f"{r['floor_penetration_max_mm']:.2f} | {r['velocity_violations']} | {r['jitter']:.1f} |")
+    lines += ["", f"batchik / mink frames/s: {ratio:.1f}x"]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    folder = Path(args.out)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "bench_retarget.md").write_text(text)
+    (folder / "bench_retarget.json").write_text(json.dumps({"environment": env, "rows": table, "ratio": ratio}, indent=1))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
