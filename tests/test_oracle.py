@@ -34,10 +34,11 @@ def test_joints_off_the_chain_do_not_move_the_end_frame(name):
     assert o.model.nq > robot(name).dof  # the whole robot is modelled
     q = robot(name).sample(3, generator=0).numpy()
     T = o.fk(q)
-    o._q_ref = pin.randomConfiguration(o.model)  # move every other joint, the base link too
-    pin.forwardKinematics(o.model, o.data, o._q_ref)
-    pin.updateFramePlacements(o.model, o.data)
-    o.oMbase = o.data.oMf[o.base_id].copy()
+    m = o.pinocchio  # (the model the oracle computes on)
+    m._q_ref = pin.randomConfiguration(m.model)  # move every other joint, the base link too
+    pin.forwardKinematics(m.model, m.data, m._q_ref)
+    pin.updateFramePlacements(m.model, m.data)
+    m.oMbase = m.data.oMf[m.base_id].copy()
     np.testing.assert_allclose(o.fk(q), T, atol=1e-12)
 
 

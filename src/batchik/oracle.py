@@ -1,31 +1,13 @@
-"""Pinocchio, in float64, as the ground truth: FK, Jacobians, final refinement and judging.
+"""Pinocchio, in float64, as the ground truth: the final refinement, the judge and collisions.
 
-The oracle builds a Pinocchio model of the robot's whole URDF and holds every joint that is not
-on the robot's base-to-end chain at its neutral value; the chain's joints are found by name and
-read and written through index maps (``buildReducedModel`` is not used: it fails on URDFs where
-a link and a joint share a name, as in the SO-ARM100). Continuous joints, which Pinocchio stores as ``(cos, sin)``
-(``nq = 2``, ``nv = 1``), are converted here: callers only ever see one angle per joint.
-
-Locked and mimic joints: the model is built as Pinocchio's plain URDF parser does by default
-(``mimic=False``), a mimic follower being an independent joint. ``to_pinocchio`` writes every
-chain joint from ``robot.expand(q)`` in float64 (locked values and followers included) and the
-off-chain leaders from ``q``; Jacobians are folded onto the variables with :meth:`Oracle.fold`.
-
-Poses are expressed in the robot's base link: ``baseMf = oMbase^-1 oMf``, where ``oMbase`` is
-constant because no joint above the base is a variable.
-
-Several frames and a floating base: with ``robot.frame_dim`` the placements and Jacobians of every
-end frame come from one Pinocchio pass (``R (n, F, 3, 3)``, ``J (n, F, 6, dof)``). A floating
-robot's model has Pinocchio's free-flyer root joint; for its ``solver_robot`` the variables start
-with the base's position and rotation vector ``w``, written as the free flyer's ``[x, y, z, qx,
-qy, qz, qw]``, and the free flyer's columns (its velocity is in the root's local axes) are turned
-into those coordinates' columns: ``J_v R^T`` for the position, ``J_w Jexp3(w)`` for ``w``
-(Pinocchio's right Jacobian of ``exp3``). The user's floating robot has its base at the origin.
+The verdict is computed on the robot's Pinocchio model (:class:`batchik.pinocchio_model.
+PinocchioModel`: placements and Jacobians of the end frames in the base frame, the conversions of
+``q``, geometry models); :class:`Oracle` keeps that model's methods and attributes as its own
+(delegating), so that ``robot.oracle.fk(q)`` is ``robot.pinocchio.fk(q)``.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -34,8 +16,8 @@ import pinocchio as pin
 import torch
 from numba import njit
 
-from .errors import InputError, RobotError
-from .loading import mesh_package_dirs
+from .errors import InputError
+from .pinocchio_model import PinocchioModel
 from .tasks import FramesTask, FrameTask, frame_task, held_step
 
 if TYPE_CHECKING:  # Robot.oracle builds the oracle: Robot for annotations only
@@ -75,103 +57,65 @@ class Judgement:
 
 
 class Oracle:
-    """Pinocchio float64 model of the robot's URDF, with the robot's chain as the only variables.
+    """The Pinocchio float64 verdict on the robot's chain: refinement, judging and collisions, on
+    its Pinocchio model (:class:`batchik.pinocchio_model.PinocchioModel`), whose methods and
+    attributes (``fk``, ``jacobian``, ``frames``, ``placement``, ``to_pinocchio``, ``model``,
+    ``data``, ``oMbase``...) are the oracle's too.
 
     Args:
         robot: the robot; its URDF text, base, end frame and joint names are used.
+        model: the robot's Pinocchio model to judge on (``robot.oracle`` shares ``robot.pinocchio``);
+            default a model of its own (a private copy: its ``data`` is not shared).
     """
 
-    def __init__(self, robot: Robot):
+    def __init__(self, robot: Robot, model: PinocchioModel | None = None):
+        if model is not None and model.robot is not robot:
+            raise InputError(f"model: a Pinocchio model of {model.robot!r}, not of {robot!r}", argument="model")
         self.robot = robot
-        # The full model with joints off the chain held at neutral: the same kinematics as a
-        # reduced model, without buildReducedModel's trouble with links named like joints.
-        self.model = (pin.buildModelFromXML(robot.urdf_xml, pin.JointModelFreeFlyer()) if robot.floating
-                      else pin.buildModelFromXML(robot.urdf_xml))
-        self.data = self.model.createData()
-        self._nb = 6 if robot.base_coordinates else 0  # the floating base's coordinates, in front
-        self._frame_dim = robot.frame_dim
-        joint_names = robot.joint_names[self._nb:]
-        src = robot.source or robot
-        self._plain_map = robot.chain_is_identity
-        self._map = src.chain_map.double().cpu().numpy()  # (n_chain, dof), float64 exactly
-        self._offset = src.chain_offset.double().cpu().numpy()
-        # Written joints: the chain's, then the variables off the chain (leaders of chain followers).
-        self._off_chain = np.array([i for i, n in enumerate(joint_names) if n not in robot.chain_joint_names],
-                                   dtype=int)
-        written = [*robot.chain_joint_names, *(joint_names[i] for i in self._off_chain)]
-        idx_q, idx_v, unbounded = [], [], []
-        for name in written:
-            if not self.model.existJointName(name):
-                raise RobotError(f"robot: Pinocchio's model of {robot.name} lacks the joint {name!r}")
-            joint = self.model.joints[self.model.getJointId(name)]
-            if joint.nv != 1 or joint.nq not in (1, 2):
-                raise RobotError(f"robot: joint {name!r} has nq={joint.nq}, nv={joint.nv} in Pinocchio")
-            idx_q.append(joint.idx_q)
-            idx_v.append(joint.idx_v)
-            unbounded.append(joint.nq == 2)
-        n_chain = len(robot.chain_joint_names)
-        pos = {n: k for k, n in enumerate(written)}
-        self._var_at = np.array([pos[n] for n in joint_names], dtype=int)  # variable -> written joint
-        self._idx_q = np.array(idx_q)
-        self._idx_v = np.array(idx_v)[:n_chain]  # the chain's velocity columns
-        self._unbounded = np.array(unbounded, dtype=bool)
-        self._plain = ~self._unbounded
-        self._iq_plain = self._idx_q[self._plain]
-        self._iq_cos = self._idx_q[self._unbounded]
-        self._n_unbounded = int(self._unbounded.sum())
-        # The variables are Pinocchio's first q and v coordinates (a plain arm, perhaps with fingers
-        # after it: most robots): slices instead of index arrays; no mapping at all when they are all.
-        plain_arm = not self._nb and self._plain_map and not self._n_unbounded and len(self._off_chain) == 0
-        self._q_slice = (slice(0, robot.dof) if plain_arm and np.array_equal(self._iq_plain, np.arange(robot.dof))
-                         else None)
-        self._q_is_pinocchio = self._q_slice is not None and self.model.nq == robot.dof
-        self._v_slice = (slice(0, n_chain) if not self._nb and np.array_equal(self._idx_v, np.arange(n_chain))
-                         else self._idx_v)
-        self._v_is_pinocchio = not self._nb and self._plain_map and self.model.nv == n_chain and isinstance(
-            self._v_slice, slice)
-        for link in (robot.base, *robot.frames):
-            if not self.model.existFrame(link, pin.BODY):
-                raise RobotError(f"robot: Pinocchio's model of {robot.name} has no link frame {link!r}")
-        self.frame_ids = [self.model.getFrameId(f, pin.BODY) for f in robot.frames]
-        self.ee_id = self.frame_ids[0]
-        self.base_id = self.model.getFrameId(robot.base, pin.BODY)
-        self._q_ref = pin.neutral(self.model)
-        pin.forwardKinematics(self.model, self.data, self._q_ref)
-        pin.updateFramePlacements(self.model, self.data)
-        self.oMbase = self.data.oMf[self.base_id].copy()
-        above_base = set(self.model.supports[self.model.frames[self.base_id].parentJoint])
-        for i in self._off_chain:  # writing it would move the base, which is held constant
-            if self.model.getJointId(joint_names[i]) in above_base:
-                raise RobotError(f"robot: the mimic leader {joint_names[i]!r} is above the base {robot.base!r}")
+        self.pinocchio = PinocchioModel(robot) if model is None else model
         self.lower, self.upper = robot.limits64  # (the robot's read-only host copies)
-        self._Rbase_t = self.oMbase.rotation.T.copy()
-        self._base_is_world = bool(np.array_equal(self._Rbase_t, np.eye(3)))
-        self._base_at_origin = self.oMbase.isIdentity()  # placements need no change of frame
-        self._libraries: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+
+    # The model's attributes, read through: one model, one Pinocchio Data, whoever computes into it.
+    @property
+    def model(self) -> pin.Model:
+        """Pinocchio's ``Model`` of the whole URDF (:attr:`PinocchioModel.model`)."""
+        return self.pinocchio.model
+
+    @property
+    def data(self) -> pin.Data:
+        """The model's one ``Data`` (:attr:`PinocchioModel.data`)."""
+        return self.pinocchio.data
+
+    @property
+    def oMbase(self) -> pin.SE3:
+        """The base link's placement in the model's world (:attr:`PinocchioModel.oMbase`)."""
+        return self.pinocchio.oMbase
+
+    @property
+    def frame_ids(self) -> list[int]:
+        """The model's frame ids of ``robot.frames``."""
+        return self.pinocchio.frame_ids
+
+    @property
+    def ee_id(self) -> int:
+        """The model's frame id of the (first) end frame."""
+        return self.pinocchio.ee_id
+
+    @property
+    def base_id(self) -> int:
+        """The model's frame id of the base link."""
+        return self.pinocchio.base_id
 
     def geometry_model(self, kind: str = "collision") -> pin.GeometryModel:
-        """Pinocchio's ``GeometryModel`` of the URDF's ``"collision"`` or ``"visual"`` geometry on
-        this oracle's model (its frames and joints), mesh paths resolved to files on this machine
-        (:func:`batchik.loading.mesh_package_dirs`); built once per kind."""
-        cache = self.__dict__.setdefault("_geometry_models", {})
-        if kind not in cache:
-            gtype = {"collision": pin.GeometryType.COLLISION, "visual": pin.GeometryType.VISUAL}[kind]
-            try:
-                cache[kind] = pin.buildGeomFromUrdfString(
-                    self.model, self.robot.urdf_xml, gtype, package_dirs=mesh_package_dirs(self.robot.urdf_path)
-                )
-            except (RuntimeError, ValueError) as exc:  # a mesh that cannot be found or read
-                raise InputError(
-                    f"robot: cannot build the {kind} model of {self.robot.name}: {exc}".replace("\n", " "),
-                    argument="robot",
-                ) from exc
-        return cache[kind]
+        """:meth:`PinocchioModel.geometry_model`: the URDF's collision or visual geometry on the model."""
+        return self.pinocchio.geometry_model(kind)
 
     def _collision_geometry(self, task, row: int | None) -> tuple[pin.GeometryModel, pin.GeometryData]:
         """The collision model with the task's pairs: the checked link pairs' geometry pairs (with
         self-collision) and every robot geometry checked against the world (``geometry_world``: above
-        a chain joint, a locked one too) against every obstacle of world row ``row``,
-        coal's security margin set to the task's margin. Built once per model, world and row."""
+        a chain joint, a locked one too; every one for a floating base) against every obstacle of
+        world row ``row``, except the links an obstacle allows (``World`` ``allowed_links``), coal's
+        security margin set to the task's margin. Built once per model, world and row."""
         cache = self.__dict__.setdefault("_collision_cache", {})
         key = (id(task.model), id(task.world), task.self_collision, task.margin)
         if key not in cache:
@@ -193,10 +137,13 @@ class Oracle:
                         gm.addCollisionPair(pin.CollisionPair(ga, gb))
         n_self = len(gm.collisionPairs)
         if task.world is not None and row is not None:
+            allowed = task.world.allowed_links(row)
             for name, shape, pose in task.world.coal_objects(row):
                 gid = gm.addGeometryObject(pin.GeometryObject(f"world/{name}", 0, 0, self.oMbase * pose, shape))
+                free_to_touch = task.model.allowed_geometry_links(allowed.get(name, ()))  # a floor under the soles
                 for gi in range(n_robot):
-                    if task.model.geometry_world[gi]:  # a static base's contact cannot change
+                    # a static base's contact cannot change; an allowed one is no collision
+                    if task.model.geometry_world[gi] and task.model.geometry_links[gi] not in free_to_touch:
                         gm.addCollisionPair(pin.CollisionPair(gi, gid))
         gd = gm.createData()
         for k, req in enumerate(gd.collisionRequests):  # the margin is a clearance from obstacles
@@ -255,134 +202,40 @@ class Oracle:
                     blocked[rows == row] = True
         return blocked, tuple(sorted(links))
 
-    # ----- configuration conversion -------------------------------------------------------
+    # ----- the model's conversions and kinematics (PinocchioModel's, delegated) -------------
     def to_pinocchio(self, q: np.ndarray) -> np.ndarray:
-        """``(dof,)`` one angle per variable -> Pinocchio's ``(nq,)`` (``cos, sin`` for continuous):
-        every chain joint from ``expand(q)`` (float64), the off-chain leaders from ``q``; a floating
-        base's coordinates as the free flyer's ``[x, y, z, qx, qy, qz, qw]``."""
-        q = np.asarray(q, dtype=np.float64)
-        if self._q_is_pinocchio:
-            return np.ascontiguousarray(q)
-        out = self._q_ref.copy()
-        if self._q_slice is not None:
-            out[self._q_slice] = q
-            return out
-        if self._nb:
-            out[:3] = q[:3]
-            out[3:7] = pin.Quaternion(pin.exp3(q[3:6])).coeffs()
-            q = q[6:]
-        if not self._plain_map:
-            q = np.concatenate([self._map @ q + self._offset, q[self._off_chain]])
-        out[self._iq_plain] = q[self._plain]
-        if self._n_unbounded:
-            qc = q[self._unbounded]
-            out[self._iq_cos] = np.cos(qc)
-            out[self._iq_cos + 1] = np.sin(qc)
-        return out
+        """:meth:`PinocchioModel.to_pinocchio`: ``(dof,)`` one angle per variable -> Pinocchio's ``(nq,)``."""
+        return self.pinocchio.to_pinocchio(q)
 
     def from_pinocchio(self, qp: np.ndarray) -> np.ndarray:
-        """Pinocchio's ``(nq,)`` -> ``(dof,)`` one angle per variable (read from its own joint)."""
-        joints = np.array(
-            [math.atan2(qp[iq + 1], qp[iq]) if unb else qp[iq]
-             for iq, unb in zip(self._idx_q[self._var_at], self._unbounded[self._var_at])]
-        )
-        if not self._nb:
-            return joints
-        R = pin.Quaternion(np.asarray(qp[3:7], dtype=np.float64)).normalized().matrix()
-        return np.concatenate([qp[:3], pin.log3(R), joints])
+        """:meth:`PinocchioModel.from_pinocchio`: Pinocchio's ``(nq,)`` -> ``(dof,)``."""
+        return self.pinocchio.from_pinocchio(qp)
 
     def fold(self, J: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
-        """A model Jacobian ``(..., 6, nv)`` -> the variables' ``(..., 6, dof)``: ``J[:, chain] @ chain_map``
-        in float64 (the chain's columns, when nothing is locked or mimicked); a floating base's
-        columns in front, turned into its coordinates' at ``q`` (see the module docstring)."""
-        if self._v_is_pinocchio:
-            return J  # (the caller's array: Pinocchio's own is copied before it is folded)
-        Jc = J[..., self._v_slice]
-        Jc = Jc if self._plain_map else Jc @ self._map
-        if not self._nb:
-            return Jc
-        w = np.asarray(q[3:6], dtype=np.float64)
-        return np.concatenate([J[..., :3] @ pin.exp3(w).T, J[..., 3:6] @ pin.Jexp3(w), Jc], axis=-1)
+        """:meth:`PinocchioModel.fold`: a model Jacobian ``(..., 6, nv)`` -> the variables' ``(..., 6, dof)``."""
+        return self.pinocchio.fold(J, q)
 
-    # ----- kinematics -----------------------------------------------------------------------
     def placement(self, q: np.ndarray, jacobian: bool = False) -> tuple[pin.SE3, np.ndarray | None]:
-        """The end frame of one configuration ``q (dof,)`` of a single-frame, fixed-base robot: its
-        placement in the base frame (a ``pin.SE3``) and, if asked, its Jacobian ``(6, dof)`` in the
-        LOCAL frame (end-frame axes, ``[v; w]``). The per-target solver's one call per iteration."""
-        qp = self.to_pinocchio(q)
-        if jacobian:
-            pin.computeJointJacobians(self.model, self.data, qp)
-        else:
-            pin.forwardKinematics(self.model, self.data, qp)
-        M = pin.updateFramePlacement(self.model, self.data, self.ee_id)
-        if not self._base_at_origin:
-            M = self.oMbase.actInv(M)
-        if not jacobian:
-            return M, None
-        # (Pinocchio returns a model of one velocity's Jacobian as a (6,) vector: reshaped to (6, 1).)
-        return M, self.fold(pin.getFrameJacobian(self.model, self.data, self.ee_id, pin.LOCAL).reshape(6, -1), q)
+        """:meth:`PinocchioModel.placement`: the end frame of one ``q (dof,)`` in the base frame and
+        its LOCAL Jacobian ``(6, dof)`` if asked."""
+        return self.pinocchio.placement(q, jacobian)
 
     def frames(self, q: np.ndarray, jacobian: bool = False):
-        """End-frame rotations ``R (n, 3, 3)``, positions ``p (n, 3)`` [m] in the base frame and, if
-        asked, Jacobians ``J (n, 6, dof)`` (LOCAL_WORLD_ALIGNED, base-frame axes) of ``q (n, dof)``,
-        float64 numpy: one Pinocchio pass per configuration. With ``robot.frame_dim``: every end
-        frame, ``R (n, F, 3, 3)``, ``p (n, F, 3)``, ``J (n, F, 6, dof)``."""
-        q = np.asarray(q, dtype=np.float64).reshape(-1, self.robot.dof)
-        # Computed as (n, F, ...); F squeezed without frame_dim, except for a floating base's solver
-        # robot, whose solves always carry it.
-        n, F = len(q), len(self.frame_ids)
-        R, p = np.empty((n, F, 3, 3)), np.empty((n, F, 3))
-        J = np.empty((n, F, 6, self.robot.dof)) if jacobian else None
-        Jf = np.empty((F, 6, self.model.nv))
-        for b in range(n):
-            qp = self.to_pinocchio(q[b])
-            if jacobian:
-                pin.computeJointJacobians(self.model, self.data, qp)
-            else:
-                pin.forwardKinematics(self.model, self.data, qp)
-            for f, fid in enumerate(self.frame_ids):
-                m = pin.updateFramePlacement(self.model, self.data, fid)
-                if not self._base_at_origin:
-                    m = self.oMbase.actInv(m)
-                R[b, f], p[b, f] = m.rotation, m.translation
-                if jacobian:
-                    Jf[f] = pin.getFrameJacobian(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED).reshape(6, -1)
-            if jacobian:  # every frame's columns folded at once
-                J[b] = self.fold(Jf, q[b])
-        if jacobian and not self._base_is_world:
-            J = np.concatenate([self._Rbase_t @ J[:, :, :3], self._Rbase_t @ J[:, :, 3:]], axis=2)
-        if not self._frame_dim and not self._nb:  # the user's view of one frame; the solver's keeps F
-            return R[:, 0], p[:, 0], None if J is None else J[:, 0]
-        return R, p, J
+        """:meth:`PinocchioModel.frames`: end-frame ``R``, ``p`` [m] and, if asked, ``J``
+        (LOCAL_WORLD_ALIGNED, base-frame axes) of ``q (n, dof)``."""
+        return self.pinocchio.frames(q, jacobian)
 
     def fk(self, q: np.ndarray) -> np.ndarray:
-        """End-frame poses ``(..., 4, 4)`` (``(..., F, 4, 4)`` for several frames) in the base frame
-        for ``q (..., dof)``, float64."""
-        q = np.asarray(q, dtype=np.float64)
-        R, p, _ = self.frames(q)
-        out = np.zeros((*p.shape[:-1], 4, 4))
-        out[..., :3, :3], out[..., :3, 3], out[..., 3, 3] = R, p, 1.0
-        return out.reshape(*q.shape[:-1], *out.shape[1:])
+        """:meth:`PinocchioModel.fk`: end-frame poses ``(..., 4, 4)`` (``(..., F, 4, 4)``) in the base frame."""
+        return self.pinocchio.fk(q)
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
-        """Jacobians ``(..., 6, dof)`` (``(..., F, 6, dof)``) in LOCAL_WORLD_ALIGNED with base-frame
-        axes, float64."""
-        q = np.asarray(q, dtype=np.float64)
-        _, _, J = self.frames(q, jacobian=True)
-        return J.reshape(*q.shape[:-1], *J.shape[1:])
+        """:meth:`PinocchioModel.jacobian`: ``(..., 6, dof)`` (``(..., F, 6, dof)``), LOCAL_WORLD_ALIGNED."""
+        return self.pinocchio.jacobian(q)
 
     def seed_library(self, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``size`` configurations drawn uniformly in the robot's sampling bounds (once per oracle,
-        from a fixed seed) and their end frames: ``q (size, dof)``, positions ``(size, 3)`` [m] and
-        rotations flattened ``(size, 9)`` (row-major) in the base frame, float64 CPU tensors. The
-        per-target solver looks its first seeds up here instead of drawing and evaluating a library
-        every call."""
-        if size not in self._libraries:
-            lo, hi = (np.asarray(b.double().cpu()) for b in self.robot.sampling_bounds())
-            q = np.random.default_rng(0).uniform(lo, hi, size=(size, self.robot.dof))
-            T = torch.from_numpy(self.fk(q))
-            self._libraries[size] = (torch.from_numpy(q), T[:, :3, 3].contiguous(), T[:, :3, :3].reshape(size, 9))
-        return self._libraries[size]
+        """:meth:`PinocchioModel.seed_library`: ``size`` configurations and their end frames."""
+        return self.pinocchio.seed_library(size)
 
     # ----- refinement and judging -------------------------------------------------------------
     def task(self, targets: np.ndarray | FrameTask, rot_weight: float = 1.0, pos_weight: float = 1.0) -> FrameTask:
@@ -423,7 +276,11 @@ class Oracle:
 
         def evaluate(rows: np.ndarray, qx: np.ndarray, jac: bool):
             R, p, J = self.frames(qx, jacobian=jac)
-            e, Je = task.take(torch.as_tensor(rows)).residual64(R, p, J)
+            rows_task = task.take(torch.as_tensor(rows))
+            if getattr(rows_task, "extras", ()):  # (tasks on the whole robot: its configurations too)
+                e, Je = rows_task.residual64(R, p, J, qx, self)
+            else:
+                e, Je = rows_task.residual64(R, p, J)
             cost = (e * e).sum(-1)
             return e, Je, np.where(np.isfinite(cost), cost, np.inf)
 
@@ -479,7 +336,7 @@ class Oracle:
         if len(q) != task.rows:
             raise InputError(f"q: {len(q)} configurations for {task.rows} targets", argument="q")
         R, p, J = self.frames(q, jacobian=jacobian)
-        pos_err, rot_err = task.judge(R, p)
+        pos_err, rot_err = task.judge(R, p, q, self) if getattr(task, "extras", ()) else task.judge(R, p)
         if pos_err.ndim == 2:  # several frames: each within its own tolerances
             within = ((q >= self.lower) & (q <= self.upper)).all(-1)
             finite = np.isfinite(pos_err).all(-1) & np.isfinite(rot_err).all(-1)

@@ -35,7 +35,8 @@ import torch
 
 from .checks import check_choice, check_int
 from .errors import InputError, InputTypeError, StorageError
-from .robots import Robot, load_robot
+from .loading import load_robot
+from .robots import Robot
 from .solver import IKResult, SolveConfig, solve
 
 __all__ = ["RobotEvaluation", "evaluate_robot", "evaluate", "write_report", "check_report_dir", "REPORT_FORMATS"]

@@ -1,4 +1,6 @@
-"""Robots: URDF reading (yourdfpy), base-to-end chain extraction, the pytorch-kinematics chain.
+"""Robots as plain data: the joints from a base link to one or several end frames of a URDF, their
+limits, locked and mimic joints, an optional floating base (reading a URDF into one:
+:mod:`batchik.loading`).
 
 A :class:`Robot` is one serial chain from a base link to an end frame inside a URDF, which may be
 a tree (a humanoid, a mobile manipulator): only the movable joints on the path between the two
@@ -21,16 +23,11 @@ from __future__ import annotations
 
 import copy
 import functools
-import io
-import logging
 import math
-import re
-import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -38,26 +35,9 @@ from numba import njit
 
 from . import checks, kinematics
 from .checks import check_number
-from .errors import (
-    EndFrameWarning,
-    FrameNotFoundError,
-    InputError,
-    InputTypeError,
-    RobotError,
-    URDFError,
-    UnsupportedJointError,
-    close_names,
-)
-from .loading import (DESCRIPTION_SUFFIXES, captured_stderr, chain_to_urdf, check_description_file, is_chain,
-                      parser_complaint, read_description)
-from .registry import example_robot_data_dir, robot_spec
+from .errors import InputError, InputTypeError, RobotError, close_names
 
-if TYPE_CHECKING:
-    import pytorch_kinematics
-
-__all__ = ["Robot", "ChainConstants", "load_robot"]
-
-_SUPPORTED = ("revolute", "continuous", "prismatic", "fixed")
+__all__ = ["Robot", "ChainConstants"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,7 +106,7 @@ class Robot:
     Attributes:
         name: bundled name, or the description file's stem (``"chain"`` for a pytorch-kinematics chain).
         urdf_path: the description file, URDF, xacro or MJCF (``None`` when built from a string or a chain).
-        urdf_xml: the URDF text (the oracle builds its Pinocchio model from it).
+        urdf_xml: the URDF text (``robot.pinocchio``, its Pinocchio model, is built from it).
         base: root link of the chain; poses are expressed in this frame.
         ee: end frame (a link name); the first of ``frames`` for a tree.
         joint_names: ``(dof,)`` the variables, the order of ``q``: the chain's movable joints that
@@ -290,25 +270,6 @@ class Robot:
             groups.append(mine)
         return tuple(sorted(tuple(sorted(fs)) for fs, _ in groups))
 
-    def sub_robot(self, frames: tuple[str, ...], frame_dim: bool) -> Robot:
-        """The robot of some of this robot's end frames (a group of :attr:`frame_groups`), or of any
-        links of its URDF, on the same base (floating if this one's is), its locked joints kept, in
-        this robot's dtype and device: ``frame_dim=False`` for one frame on a fixed base gives the
-        single-frame robot (the serial fast path). Built once per choice."""
-        cache = self.__dict__.setdefault("_sub_robots", {})
-        key = (tuple(frames), frame_dim)
-        if key not in cache:
-            if self.base_coordinates:
-                raise RobotError(f"robot: {self.name}'s solver view has no sub-robots; ask the robot you loaded")
-            urdf = _read_urdf(self.urdf_xml, self.name)
-            paths = [_chain_path(urdf, self.base, f, self.name) for f in frames]
-            part = _robot_from_paths(self.name, self.urdf_path, self.urdf_xml, self.base, tuple(frames), paths,
-                                     torch.float64, torch.device("cpu"), urdf, frame_dim=frame_dim,
-                                     floating=self.floating)
-            locks = {n: v for n, v in self.locked.items() if n in part.joint_names}
-            cache[key] = (part.lock(locks) if locks else part).to(self.dtype, self.device)
-        return cache[key]
-
     @property
     def dof(self) -> int:
         """Number of joint variables."""
@@ -383,13 +344,13 @@ class Robot:
         values = _check_locked(self, locked)
         if not values:
             return self
-        return _lock_variables(self.source or self, values).to(self.dtype, self.device)
+        return lock_variables(self.source or self, values).to(self.dtype, self.device)
 
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> Robot:
         """A copy of this robot whose tensors have ``dtype`` and live on ``device``."""
         dtype = dtype or self.dtype
         device = canonical_device(device) if device is not None else self.device
-        _check_dtype(dtype)
+        check_dtype(dtype)
         src = self.source or self
         robot = replace(
             src,
@@ -483,11 +444,21 @@ class Robot:
         return closed_form_geometry(self)
 
     @functools.cached_property
-    def oracle(self):
-        """The Pinocchio float64 model of this chain (:class:`batchik.Oracle`), built on first use."""
-        from .oracle import Oracle  # on first use: Pinocchio takes seconds to import
+    def pinocchio(self):
+        """The Pinocchio float64 model of this robot's URDF with its variables
+        (:class:`batchik.pinocchio_model.PinocchioModel`: placements, Jacobians, geometry), built on
+        first use."""
+        from .pinocchio_model import PinocchioModel  # on first use: Pinocchio takes seconds to import
 
-        return Oracle(self)
+        return PinocchioModel(self)
+
+    @functools.cached_property
+    def oracle(self):
+        """The Pinocchio float64 verdict on this chain (:class:`batchik.Oracle`: polish, judge,
+        collisions) on :attr:`pinocchio`, built on first use."""
+        from .oracle import Oracle
+
+        return Oracle(self, self.pinocchio)
 
     def fk(self, q: torch.Tensor, base_pose: torch.Tensor | None = None) -> torch.Tensor:
         """End-frame poses for ``q (..., dof)`` [rad, m] (a tensor or array of any float dtype,
@@ -570,8 +541,9 @@ def _check_locked(robot: Robot, locked: object) -> dict[str, float]:
     return out
 
 
-def _lock_variables(src: Robot, values: dict[str, float]) -> Robot:
-    """The float64 CPU robot ``src`` with the variables ``values`` turned into constants (checked)."""
+def lock_variables(src: Robot, values: dict[str, float]) -> Robot:
+    """The float64 CPU robot ``src`` with the variables ``values`` turned into constants (checked:
+    :meth:`Robot.lock` checks them; the loader locks the joints of zero range). Public-internal."""
     drop = [src.joint_names.index(n) for n in values]
     keep = [i for i in range(src.dof) if i not in drop]
     x = torch.tensor([values[n] for n in values], dtype=torch.float64)
@@ -675,472 +647,8 @@ def _float32_inside(q, lo, hi):
     return out
 
 
-def _check_dtype(dtype: torch.dtype) -> None:
+def check_dtype(dtype: torch.dtype) -> None:
+    """Raise :class:`InputTypeError` unless ``dtype`` is one a robot's tensors may have (float32,
+    float64). Public-internal: :func:`batchik.loading.load_robot` checks its argument with it."""
     if dtype not in (torch.float32, torch.float64):
-        raise InputTypeError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
-
-
-def _read_urdf(xml: str, source: str):
-    import yourdfpy
-    from lxml import etree
-
-    try:
-        etree.fromstring(xml.encode())
-    except etree.XMLSyntaxError as exc:  # truncated, empty, not XML: say so before yourdfpy retries
-        raise URDFError(f"urdf: cannot parse {source}: not well-formed XML ({exc})") from exc
-    quiet = logging.getLogger("yourdfpy")  # it logs lxml's complaint, then retries: our error says it
-    level = quiet.level
-    quiet.setLevel(logging.CRITICAL + 1)
-    try:
-        urdf = yourdfpy.URDF.load(
-            io.BytesIO(xml.encode()),
-            build_scene_graph=False,
-            load_meshes=False,
-            build_collision_scene_graph=False,
-            load_collision_meshes=False,
-        )
-    except Exception as exc:  # lxml, KeyError, ValueError...: all mean the file is not a usable URDF
-        raise URDFError(f"urdf: cannot parse {source}: {type(exc).__name__}: {exc}") from exc
-    finally:
-        quiet.setLevel(level)
-    if urdf.robot is None or not urdf.robot.links:
-        raise URDFError(f"urdf: {source} has no <link>")
-    return urdf
-
-
-def _chain_path(urdf, base: str, ee: str, source: str) -> list:
-    robot = urdf.robot
-    for kind, names in (("link", [lk.name for lk in robot.links]), ("joint", [j.name for j in robot.joints])):
-        dup = sorted({x for x in names if names.count(x) > 1})
-        if dup:
-            raise URDFError(f"urdf: {source} has duplicate {kind} names {dup}")
-    links = {link.name for link in robot.links}
-    parent_joint: dict[str, object] = {}
-    for j in robot.joints:
-        for end in (j.parent, j.child):
-            if end not in links:
-                raise URDFError(f"urdf: joint {j.name!r} of {source} names a missing link {end!r}")
-        if j.child in parent_joint:
-            raise URDFError(
-                f"urdf: link {j.child!r} of {source} has two parent joints "
-                f"({parent_joint[j.child].name!r}, {j.name!r}): closed kinematic loops are not supported"
-            )
-        parent_joint[j.child] = j
-    if ee not in links:
-        raise FrameNotFoundError("ee", ee, links)
-    if base not in links:
-        raise FrameNotFoundError("base", base, links)
-    path = []
-    link = ee
-    seen = set()
-    while link != base:
-        if link in seen:
-            raise URDFError(f"urdf: {source} has a cycle through link {link!r}")
-        seen.add(link)
-        j = parent_joint.get(link)
-        if j is None:
-            raise URDFError(f"base: link {base!r} is not an ancestor of ee {ee!r} in {source}")
-        path.append(j)
-        link = j.parent
-    return path[::-1]
-
-
-def _rotation_z_to(axis: np.ndarray) -> np.ndarray:
-    """A rotation ``A`` with ``A @ [0, 0, 1] = axis`` (unit)."""
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(axis @ z)
-    if c > 1 - 1e-12:
-        return np.eye(3)
-    if c < -1 + 1e-12:
-        return np.diag([1.0, -1.0, -1.0])
-    v = np.cross(z, axis)
-    s = np.linalg.norm(v)
-    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / s
-    ang = math.atan2(s, c)
-    return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
-
-
-def _homog(R: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    return T
-
-
-def _shown(frames: tuple[str, ...]) -> str:
-    return repr(frames[0]) if len(frames) == 1 else str(list(frames))
-
-
-def _build_pk_chain(paths: list[list], base: str, frames: tuple[str, ...], axes: dict[str, np.ndarray]):
-    """The pytorch-kinematics chain of the paths: a ``SerialChain`` for one frame, else the tree
-    ``Chain`` of every link on the paths."""
-    import pytorch_kinematics as pk
-    from pytorch_kinematics.transforms import Transform3d
-
-    root = pk.Frame(base, link=pk.Link(base), joint=pk.Joint())
-    made = {base: root}
-    for path in paths:
-        parent = root
-        for j in path:
-            if j.child in made:
-                parent = made[j.child]
-                continue
-            parent = made[j.child] = _pk_frame(pk, Transform3d, j, axes, parent)
-    chain = pk.Chain(root, dtype=torch.float64)
-    return pk.SerialChain(chain, frames[0], dtype=torch.float64) if len(frames) == 1 else chain
-
-
-def _pk_frame(pk, Transform3d, j, axes: dict[str, np.ndarray], parent):
-    """A pk ``Frame`` for URDF joint ``j`` under ``parent``."""
-    origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
-    kind = {"continuous": "revolute"}.get(j.type, j.type)
-    axis = axes[j.name] if kind != "fixed" else (0.0, 0.0, 1.0)
-    limits = None if j.limit is None or j.type == "continuous" else (j.limit.lower, j.limit.upper)
-    joint = pk.Joint(
-        j.name,
-        offset=Transform3d(matrix=torch.tensor(origin, dtype=torch.float64), dtype=torch.float64),
-        joint_type=kind,
-        axis=torch.tensor(axis, dtype=torch.float64),
-        dtype=torch.float64,
-        limits=limits,
-    )
-    frame = pk.Frame(j.child, link=pk.Link(j.child), joint=joint)
-    parent.children = [*parent.children, frame]
-    return frame
-
-
-def load_robot(
-    robot: str | Path | pytorch_kinematics.Chain,
-    ee: str | Sequence[str] | None = None,
-    base: str | None = None,
-    *,
-    floating_base: bool | None = None,
-    dtype: torch.dtype = torch.float32,
-    device: torch.device | str = "cpu",
-    locked: Mapping[str, float] | None = None,
-    package_dirs: str | Path | list[str | Path] | None = None,
-) -> Robot:
-    """Load a bundled robot by name (``batchik robots`` lists them), any URDF, xacro or MJCF file,
-    or a pytorch-kinematics chain.
-
-    Args:
-        robot: a bundled name (``"panda"``, ``"ur5"``...), the path of a ``.urdf`` file, a
-            ``.xacro`` file (expanded) or an MJCF ``.xml`` / ``.mjcf`` file (converted: hinge and
-            slide joints, named after the file), or a ``pytorch_kinematics.Chain`` (a
-            ``SerialChain``: its own frames), named ``"chain"`` (see :mod:`batchik.loading`).
-        ee: end frame (link name); a bundled robot's default, or the URDF's last link of the
-            longest chain when not given for a plain URDF (an :class:`EndFrameWarning` lists the
-            other leaf links that joints move and the links named as tool frames, ``*tool*``,
-            ``*tcp*``, ``*ee*``, ``*end_effector*``..., when there are any: pass ``ee`` to choose).
-            A list of link names makes a robot of several end frames of the tree (``robot.frames``,
-            in that order): the variables are the movable joints on every path base -> frame, a
-            shared trunk once, in order of first appearance; FK, Jacobians, targets and errors gain
-            an ``F`` dimension (also for a list of one).
-        base: root link of the chain; the bundled default or the URDF's root link.
-        floating_base: the root link floats in the world: six more variables (its pose, see
-            ``Robot.solver_robot``), targets and poses in the world frame, results with
-            ``base_pose``. Needs ``base`` to be the root link. Default: the bundled robot's
-            setting (``talos``, ``g1``), else False.
-        dtype: ``torch.float32`` or ``torch.float64`` for the robot's tensors.
-        device: where they live (``"cpu"``, ``"cuda"``, ``"cuda:1"``...).
-        locked: ``{joint name: value [rad or m]}`` variables to hold fixed (see
-            :meth:`Robot.lock`); joints of zero range (``lower == upper``) are locked anyway.
-        package_dirs: folders holding the packages a xacro file names (``$(find PKG)``,
-            ``package://PKG/...`` includes): ``PKG`` is looked up as ``DIR/PKG``.
-
-    Raises:
-        UnknownRobotError: neither a bundled name nor an existing file (close names are listed).
-        FrameNotFoundError: ``ee`` or ``base`` is not a link (close names are listed).
-        URDFError: the file is malformed, holds xacro without being a ``.xacro`` file, ``base`` is
-            not an ancestor of ``ee``, a mimic leader's limits and its followers' have no value in
-            common, or every joint has zero range.
-        UnsupportedJointError: the chain holds a floating or planar joint (or a mimic of one).
-        InputError, InputTypeError: a bad ``locked`` (see :meth:`Robot.lock`).
-    """
-    _check_dtype(dtype)
-    chain = is_chain(robot)
-    if not chain:
-        robot = checks.check_robot_name("robot", robot)
-    device = canonical_device(device)
-    frame_list = None
-    if ee is not None and not isinstance(ee, str):
-        if not isinstance(ee, (list, tuple)) or not ee:
-            raise InputTypeError(f"ee: expected a link name or a non-empty list of them, got {checks.show_value(ee)}",
-                                 argument="ee")
-        frame_list = tuple(ee)
-        dup = sorted({f for f in frame_list if frame_list.count(f) > 1})
-        if dup:
-            raise InputError(f"ee: frames listed twice: {dup}", argument="ee")
-    for arg, value in (("base", base), *(("ee", f) for f in (frame_list or (ee,)))):
-        if value is not None and (not isinstance(value, str) or not value):
-            raise InputTypeError(f"{arg}: expected a link name (non-empty str), got {value!r}", argument=arg)
-    if floating_base is not None:
-        floating_base = checks.check_bool("floating_base", floating_base)
-    path = None if chain else Path(robot)
-    if chain:  # a pytorch-kinematics Chain: no file, the URDF text it converts to
-        name, urdf_path = "chain", None
-        default_ee, default_base, default_floating = None, None, False
-    elif path.suffix.lower() in DESCRIPTION_SUFFIXES or path.is_file():
-        check_description_file(path)  # missing, a directory, a FIFO, empty: said as it is
-        name, urdf_path = path.stem, path.resolve()
-        default_ee, default_base, default_floating = None, None, False
-    else:
-        spec = robot_spec(str(robot))
-        name, urdf_path = spec.name, example_robot_data_dir() / spec.urdf
-        default_ee, default_base, default_floating = spec.ee, spec.base, spec.floating
-    xml = chain_to_urdf(robot, "chain") if chain else read_description(urdf_path, package_dirs)
-    source = "the chain" if chain else str(urdf_path)
-    urdf = _read_urdf(xml, source)
-    root = _root_link(urdf, source)
-    floating = default_floating if floating_base is None else floating_base
-    base = base or default_base or root
-    if floating and base != root:
-        raise InputError(
-            f"base: a floating base is the URDF's root link {root!r}, got base={base!r}", argument="base"
-        )
-    if frame_list is None:
-        if ee is None and isinstance(default_ee, tuple):
-            frame_list = default_ee
-        else:
-            frame_list = (ee or default_ee or _deepest_link(urdf),)
-    frame_dim = not isinstance(ee, str) and (ee is not None or isinstance(default_ee, tuple))
-    paths = [_chain_path(urdf, base, f, source) for f in frame_list]
-    robot = _robot_from_paths(name, urdf_path, xml, base, frame_list, paths, dtype, device, urdf,
-                              frame_dim=frame_dim, floating=floating)
-    return robot if locked is None else robot.lock(locked)
-
-
-def _root_link(urdf, source: str) -> str:
-    children = {j.child for j in urdf.robot.joints}
-    roots = [link.name for link in urdf.robot.links if link.name not in children]
-    if len(roots) != 1:
-        raise URDFError(f"urdf: {source} must have exactly one root link, found {roots}")
-    return roots[0]
-
-
-def _deepest_link(urdf) -> str:
-    children: dict[str, list[str]] = {}
-    for j in urdf.robot.joints:
-        children.setdefault(j.parent, []).append(j.child)
-
-    def depth(link: str) -> tuple[int, str]:
-        kids = children.get(link, [])
-        if not kids:
-            return 0, link
-        d, leaf = max(depth(k) for k in kids)
-        return d + 1, leaf
-
-    leaf = depth(_root_link(urdf, "the URDF"))[1]
-    # Leaves that movable joints drive are the candidate end frames: several means a guess.
-    parent = {j.child: j for j in urdf.robot.joints}
-
-    def driven(link: str) -> bool:
-        while link in parent:
-            if parent[link].type != "fixed":
-                return True
-            link = parent[link].parent
-        return False
-
-    leaves = sorted(lk.name for lk in urdf.robot.links if lk.name not in children and driven(lk.name))
-    # A tool frame is often not a leaf (TIAGo Pro's arm_right_tool_link carries the gripper): links
-    # named as one are candidates too (listed apart from the leaves).
-    tools = sorted(lk.name for lk in urdf.robot.links
-                   if lk.name in children and driven(lk.name) and _names_tool_frame(lk.name))
-    if len(leaves) + len(tools) > 1:
-        def show(names):
-            return ", ".join(names[:12]) + (f" and {len(names) - 12} more" if len(names) > 12 else "")
-
-        which = (f"the deepest of the {len(leaves)} leaf links that joints move ({show(leaves)})" if len(leaves) > 1
-                 else "the only leaf link that joints move")
-        named = f"; links named as tool frames: {show(tools)}" if tools else ""
-        warnings.warn(f"ee: not given; took {leaf!r}, {which}{named}; pass ee= (--ee) to choose",
-                      EndFrameWarning, stacklevel=3)
-    return leaf
-
-
-_TOOL_WORDS = frozenset({"tool", "tcp", "ee", "eef", "end", "effector", "endeffector", "flange"})
-"""Words of a link name (split at ``_``, ``-``, ``.``, digits and camelCase) that name a tool frame."""
-
-
-def _names_tool_frame(name: str) -> bool:
-    """Whether a link's name says it is a tool frame: ``arm_tool_link``, ``tool0``, ``panda_hand_tcp``,
-    ``link_eef``, ``ee_link``, ``j2s6s200_end_effector``, ``EndEffector`` (not ``gripper_finger``)."""
-    words = re.split(r"[^a-z]+", re.sub(r"([a-z])([A-Z])", r"\1_\2", name).lower())
-    return not _TOOL_WORDS.isdisjoint(words)
-
-
-def _root_leader(urdf, j, source: str) -> tuple[object, float, float]:
-    """The joint that ``j`` (a mimic follower) finally follows, and the composed ``multiplier``
-    and ``offset``: ``q_j = multiplier * q_leader + offset``."""
-    joints = {x.name: x for x in urdf.robot.joints}
-    mult, off, seen, cur = 1.0, 0.0, [j.name], j
-    while cur.mimic is not None:
-        m = 1.0 if cur.mimic.multiplier is None else float(cur.mimic.multiplier)
-        o = 0.0 if cur.mimic.offset is None else float(cur.mimic.offset)
-        if not (math.isfinite(m) and math.isfinite(o)) or m == 0.0:
-            raise URDFError(f"urdf: joint {cur.name!r} of {source} has <mimic multiplier={m} offset={o}>; "
-                            "wanted finite values and a non-zero multiplier")
-        mult, off = mult * m, mult * o + off  # q_cur = m q_next + o, composed into q_j
-        nxt = joints.get(cur.mimic.joint)
-        if nxt is None:
-            raise URDFError(f"urdf: joint {cur.name!r} of {source} mimics {cur.mimic.joint!r}, which is not a joint")
-        if nxt.name in seen:
-            raise URDFError(f"urdf: the mimic joints {seen} of {source} follow each other in a cycle")
-        seen.append(nxt.name)
-        cur = nxt
-    if cur.type not in ("revolute", "continuous", "prismatic"):
-        raise UnsupportedJointError(f"urdf: joint {j.name!r} mimics {cur.name!r} of type {cur.type!r}; "
-                                    "a leader must be revolute, continuous or prismatic")
-    return cur, mult, off
-
-
-def _own_limits(j) -> tuple[float, float, float]:
-    """``lower, upper, velocity`` of one movable URDF joint (continuous: infinite limits)."""
-    if j.type == "continuous":
-        lo, hi = -math.inf, math.inf
-    else:
-        if j.limit is None or j.limit.lower is None or j.limit.upper is None:
-            raise URDFError(f"urdf: {j.type} joint {j.name!r} has no <limit lower= upper=>")
-        lo, hi = float(j.limit.lower), float(j.limit.upper)
-        if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
-            raise URDFError(f"urdf: joint {j.name!r} has limits [{lo}, {hi}]; wanted finite lower <= upper")
-    v = j.limit.velocity if j.limit is not None and j.limit.velocity else math.inf
-    return lo, hi, float(v)
-
-
-def _tree_joints(base: str, frames: tuple[str, ...], paths: list[list]):
-    """The movable joints of the paths base -> frame, each once in order of first appearance, with
-    the constant transforms of :class:`ChainConstants`: ``(joints, axes, parents, offsets,
-    frame_parents, frame_offsets)``."""
-    index: dict[str, int] = {}
-    joints, axes, parents, offsets = [], [], [], []
-    frame_parents, frame_offsets = [], []
-    for ee, path in zip(frames, paths):
-        acc, parent = np.eye(4), -1  # the transform since the last movable joint's segment frame
-        for j in path:
-            if j.type not in _SUPPORTED:
-                raise UnsupportedJointError(
-                    f"urdf: joint {j.name!r} is of type {j.type!r} on the chain {base!r} -> {ee!r}; "
-                    f"supported: {', '.join(_SUPPORTED)}"
-                )
-            acc = acc @ (np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64))
-            if j.type == "fixed":
-                continue
-            if j.name not in index:
-                axis = np.asarray(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=np.float64)
-                norm = np.linalg.norm(axis)
-                if not np.isfinite(norm) or norm < 1e-9:
-                    raise URDFError(f"urdf: joint {j.name!r} has a zero or invalid axis {axis.tolist()}")
-                index[j.name] = len(joints)
-                joints.append(j)
-                axes.append(axis / norm)
-                parents.append(parent)
-                offsets.append(acc @ _homog(_rotation_z_to(axes[-1])))
-            i = index[j.name]
-            acc, parent = _homog(_rotation_z_to(axes[i])).T.copy(), i
-        frame_parents.append(parent)
-        frame_offsets.append(acc)
-    return joints, axes, parents, offsets, frame_parents, frame_offsets
-
-
-def _robot_from_paths(name, urdf_path, xml, base, frames, paths, dtype, device, urdf, frame_dim=False,
-                      floating=False) -> Robot:
-    ee = frames[0]
-    chain_names, chain_types = [], []
-    prismatic = []
-    # Variables in order of the first chain joint they drive: name -> [type, lo, hi, vel, integral]
-    variables: dict[str, list] = {}
-    drive: list[tuple[str, float, float]] = []  # per chain joint: (variable, multiplier, offset)
-    mimic: dict[str, tuple[str, float, float]] = {}
-    movable, axes, parents, offsets, frame_parents, frame_offsets = _tree_joints(base, frames, paths)
-    for j in movable:
-        lo, hi, v = _own_limits(j)
-        if j.mimic is None:
-            leader, mult, off = j, 1.0, 0.0
-        else:
-            leader, mult, off = _root_leader(urdf, j, str(urdf_path))
-            mimic[j.name] = (leader.name, mult, off)
-        if leader.name not in variables:
-            variables[leader.name] = [leader.type, *_own_limits(leader), True]
-        var = variables[leader.name]
-        if j is not leader:
-            # the follower's limits, mapped back onto the leader: both must hold
-            a, b = (lo - off) / mult, (hi - off) / mult
-            var[1], var[2] = max(var[1], min(a, b)), min(var[2], max(a, b))
-            var[3] = min(var[3], abs(v / mult))
-            var[4] = var[4] and j.type == "continuous" and float(mult).is_integer()
-            if var[1] > var[2]:
-                raise URDFError(
-                    f"urdf: joint {leader.name!r} cannot keep its mimic follower {j.name!r} inside its "
-                    f"limits [{lo}, {hi}]: no value of {leader.name!r} satisfies both"
-                )
-        drive.append((leader.name, mult, off))
-        chain_names.append(j.name)
-        chain_types.append(j.type)
-        prismatic.append(j.type == "prismatic")
-    if not chain_names:
-        raise URDFError(f"urdf: no movable joint between base {base!r} and ee {_shown(frames)}")
-    names = list(variables)
-    types = []
-    for n in names:  # a continuous leader that must not be wrapped is a revolute joint without limits
-        t, lo, hi, _, integral = variables[n]
-        types.append("revolute" if t == "continuous" and not (integral and math.isinf(lo) and math.isinf(hi)) else t)
-    chain_map = torch.zeros(len(chain_names), len(names), dtype=torch.float64)
-    chain_offset = torch.zeros(len(chain_names), dtype=torch.float64)
-    for i, (n, mult, off) in enumerate(drive):
-        chain_map[i, names.index(n)] = mult
-        chain_offset[i] = off
-    constants = ChainConstants(
-        frames=torch.tensor(np.stack(offsets + frame_offsets), dtype=torch.float64),
-        prismatic=torch.tensor(prismatic, dtype=torch.bool),
-        parents=tuple(parents),
-        frame_parents=tuple(frame_parents),
-    )
-    chain = _build_pk_chain(paths, base, frames, dict(zip(chain_names, axes)))
-    lower = [variables[n][1] for n in names]
-    upper = [variables[n][2] for n in names]
-    robot = Robot(
-        name=name,
-        urdf_path=urdf_path,
-        urdf_xml=xml,
-        base=base,
-        ee=ee,
-        joint_names=tuple(names),
-        joint_types=tuple(types),
-        lower=torch.tensor(lower, dtype=torch.float64),
-        upper=torch.tensor(upper, dtype=torch.float64),
-        lower64=tuple(lower),
-        upper64=tuple(upper),
-        velocity_limits=torch.tensor([variables[n][3] for n in names], dtype=torch.float64),
-        chain_joint_names=tuple(chain_names),
-        chain_joint_types=tuple(chain_types),
-        chain_map=chain_map,
-        chain_offset=chain_offset,
-        locked=MappingProxyType({}),
-        mimic=MappingProxyType(mimic),
-        constants=constants,
-        chain=chain,
-        dtype=torch.float64,
-        device=torch.device("cpu"),
-        frames=tuple(frames),
-        frame_dim=frame_dim,
-        floating=floating,
-    )
-    zero = {n: lo for n, lo, hi in zip(names, lower, upper) if lo == hi}  # zero range: locked at that value
-    if zero and len(zero) == len(names):
-        raise URDFError(
-            f"urdf: every movable joint between base {base!r} and ee {_shown(frames)} has zero range (lower == upper: "
-            f"{', '.join(f'{n} = {v!r}' for n, v in zero.items())}); there is nothing to solve"
-        )
-    if zero:
-        robot = _lock_variables(robot, zero)
-    robot = robot.to(dtype=dtype, device=device)
-    chatter: list[str] = []
-    try:
-        with captured_stderr() as chatter:  # urdfdom's own lines: the first goes into the error
-            robot.oracle  # Pinocchio must read the same URDF: fail here, not at the first solve
-    except RobotError:  # the oracle's own verdict (a mimic leader above the base...): as it is
-        raise
-    except Exception as exc:  # Pinocchio raises plain ValueError/RuntimeError for bad XML
-        raise URDFError(f"urdf: Pinocchio cannot build a model of {urdf_path}: {exc}{parser_complaint(chatter)}"
-                        ) from exc
-    return robot
+        raise InputTypeError(f"dtype: expected torch.float32 or torch.float64, got {dtype}", argument="dtype")

@@ -8,7 +8,7 @@ the URDF's ``package://`` paths under example-robot-data's share folder (and the
 Targets are poses in the robot's base frame, as everywhere in batchik, and are drawn at
 ``oMbase @ target`` so that they sit where the end frame reaches them. Joints that are not on the
 robot's chain (the other arm, a head, fingers) are drawn at Pinocchio's neutral configuration, as
-the oracle holds them.
+its Pinocchio model (``robot.pinocchio``) holds them.
 
 Several end frames and a floating base (``load_robot(ee=[...])``, ``robot.floating``): targets are
 ``(B, F, 4, 4)`` / ``(B, F, 7)``, one marker per frame and row. A floating robot is drawn on its
@@ -62,12 +62,12 @@ def _require_meshcat():
 
 
 def visual_model(robot: Robot):
-    """Pinocchio ``GeometryModel`` of the robot's visual meshes, for the oracle's model.
+    """Pinocchio ``GeometryModel`` of the robot's visual meshes, for its Pinocchio model.
 
     Built with ``pinocchio.buildGeomFromUrdfString`` on ``robot.urdf_xml`` so that its frames are
-    those of ``robot.oracle.model``; mesh paths are absolute files on this machine.
+    those of ``robot.pinocchio.model``; mesh paths are absolute files on this machine.
     """
-    return robot.oracle.geometry_model("visual")
+    return robot.pinocchio.geometry_model("visual")
 
 
 def _as_q(robot: Robot, q, name: str = "q") -> np.ndarray:
@@ -147,7 +147,7 @@ class Viewer:
         self._visual_model = visual_model(robot)
         self._copies: list = []  # one Pinocchio MeshcatVisualizer per robot drawn
         self._q = np.zeros((0, robot.dof))
-        self._qp = np.zeros((0, robot.oracle.model.nq))  # the drawn configurations, Pinocchio's (K, nq)
+        self._qp = np.zeros((0, robot.pinocchio.model.nq))  # the drawn configurations, Pinocchio's (K, nq)
         self._target_points = np.zeros((0, 3))
         self._obstacles: dict[str, np.ndarray] = {}
         self.visualizer = meshcat.Visualizer(zmq_url=zmq_url)  # prints the URL, as meshcat does
@@ -157,7 +157,7 @@ class Viewer:
     # ----- drawing ------------------------------------------------------------------------
     def _pinocchio_q(self, qs: np.ndarray, base: np.ndarray | None) -> np.ndarray:
         """Pinocchio's ``(K, nq)`` of ``qs (K, dof)``, a floating base's free flyer set to ``base (K, 7)``."""
-        qp = np.stack([self.robot.oracle.to_pinocchio(qk) for qk in qs])
+        qp = np.stack([self.robot.pinocchio.to_pinocchio(qk) for qk in qs])
         if base is not None:
             qp[:, :7] = base  # the user's robot holds its free flyer at the origin: write the pose drawn
         return qp
@@ -177,9 +177,9 @@ class Viewer:
         if not 1 <= len(qs) <= max_robots:
             raise InputError(f"q: expected 1 to max_robots={max_robots} configurations, got {len(qs)}")
         qp = self._pinocchio_q(qs, _as_base(self.robot, base_pose, len(qs)))
-        oracle = self.robot.oracle
+        pm = self.robot.pinocchio
         while len(self._copies) < len(qs):
-            copy = MeshcatVisualizer(oracle.model, None, self._visual_model)
+            copy = MeshcatVisualizer(pm.model, None, self._visual_model)
             copy.initViewer(viewer=self.visualizer)
             copy.loadViewerModel(rootNodeName=f"{_ROOT}/robots/{len(self._copies)}")
             self._copies.append(copy)
@@ -256,7 +256,7 @@ class Viewer:
     def _target_world(self) -> np.ndarray:
         """``(4, 4)`` the placement in Pinocchio's world of the frame targets are given in: the base
         link (``oMbase``) for a fixed base, the world itself for a floating one."""
-        return np.eye(4) if self.robot.floating else self.robot.oracle.oMbase.homogeneous
+        return np.eye(4) if self.robot.floating else self.robot.pinocchio.oMbase.homogeneous
 
     def show_world(self, world, *, row: int | None = None, color: int = OBSTACLE_COLOR,
                    opacity: float = 0.35) -> Viewer:
@@ -288,7 +288,7 @@ class Viewer:
         material = mg.MeshLambertMaterial(color=color, opacity=float(opacity), transparent=bool(opacity < 1))
         node = self.visualizer[f"{_ROOT}/world"]
         node.delete()
-        oMbase = self.robot.oracle.oMbase.homogeneous
+        oMbase = self.robot.pinocchio.oMbase.homogeneous
         drawn = {}
         for name, geom, placement in world.coal_objects(row):
             T = oMbase @ placement.homogeneous
@@ -353,17 +353,17 @@ class Viewer:
         """Centre the scene on the robot and the targets, and put the camera where it sees both."""
         import pinocchio as pin
 
-        oracle = self.robot.oracle
-        model, data = oracle.model, oracle.model.createData()
+        pm = self.robot.pinocchio
+        model, data = pm.model, pm.model.createData()
         if self.robot.serial:  # the chain's joints: an arm on a larger robot is framed alone
             joint_ids = [model.getJointId(n) for n in self.robot.joint_names]
         else:  # a tree (a humanoid, two arms): every joint of the whole robot, the free flyer included
             joint_ids = list(range(1, model.njoints))
-        pts = [self._target_points.reshape(-1, 3), oracle.oMbase.translation[None]]
+        pts = [self._target_points.reshape(-1, 3), pm.oMbase.translation[None]]
         for qpk in self._qp:
             pin.forwardKinematics(model, data, qpk)
             pts.append(np.array([data.oMi[j].translation for j in joint_ids]))
-            pts.append(np.array([pin.updateFramePlacement(model, data, f).translation for f in oracle.frame_ids]))
+            pts.append(np.array([pin.updateFramePlacement(model, data, f).translation for f in pm.frame_ids]))
         pts = np.concatenate([p for p in pts if len(p)])
         lo, hi = pts.min(0), pts.max(0)
         if not self.robot.serial:  # meshes reach past the outer joints (a head, hands, feet)

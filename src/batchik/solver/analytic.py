@@ -191,8 +191,8 @@ def _axes_at_zero(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     and the end-frame pose ``(4, 4)``, in the base frame at ``q = 0``, from Pinocchio: a revolute
     column of the LOCAL_WORLD_ALIGNED Jacobian is ``[w x (p - c); w]``, so ``c = p + w x v``."""
     q0 = np.zeros((1, 6))
-    T0 = robot.oracle.fk(q0)[0]
-    J = robot.oracle.jacobian(q0)[0]  # (6, 6)
+    T0 = robot.pinocchio.fk(q0)[0]
+    J = robot.pinocchio.jacobian(q0)[0]  # (6, 6)
     w = J[3:].T
     w = w / np.linalg.norm(w, axis=1, keepdims=True)
     c = T0[:3, 3] + np.cross(w, J[:3].T)
@@ -260,7 +260,7 @@ def _verified(robot: Robot, geometry, fk):
     """``geometry`` if its closed-form FK ``fk(geometry, q)`` equals Pinocchio's on random
     configurations of ``robot`` (to :data:`_VERIFY_TOL`), else None."""
     q = robot.sample(_VERIFY_SAMPLES, generator=0).detach().cpu().double().numpy()
-    err = np.abs(fk(geometry, q) - robot.oracle.fk(q)).max()
+    err = np.abs(fk(geometry, q) - robot.pinocchio.fk(q)).max()
     return geometry if err <= _VERIFY_TOL else None
 
 
@@ -529,16 +529,16 @@ def _joint_frames_at_zero(robot: Robot) -> tuple[list[np.ndarray], list[np.ndarr
     unless every variable is a one-column Pinocchio joint on the path to the end frame."""
     import pinocchio as pin
 
-    oracle = robot.oracle
-    model, data = oracle.model, oracle.data
+    pm = robot.pinocchio
+    model, data = pm.model, pm.data
     ids = [model.getJointId(name) for name in robot.joint_names]
     if any(j >= model.njoints or model.nvs[j] != 1 for j in ids):
         return None
-    pin.computeJointJacobians(model, data, oracle.to_pinocchio(np.zeros(robot.dof)))
-    base_inv = oracle.oMbase.inverse()
+    pin.computeJointJacobians(model, data, pm.to_pinocchio(np.zeros(robot.dof)))
+    base_inv = pm.oMbase.inverse()
     frames = [(base_inv * data.oMi[j]).homogeneous for j in ids]
     axes = [pin.getJointJacobian(model, data, j, pin.LOCAL)[3:, model.idx_vs[j]] for j in ids]
-    end = (base_inv * pin.updateFramePlacement(model, data, oracle.ee_id)).homogeneous
+    end = (base_inv * pin.updateFramePlacement(model, data, pm.ee_id)).homogeneous
     return frames, axes, end
 
 
