@@ -165,8 +165,7 @@ def _hand_written_number_checks(path: Path) -> list[str]:
 
 
 def test_number_and_flag_checks_are_written_once_in_checks_py():
-    # solver/pipeline.py's ``differentiable`` check is left to the solver rewrite that owns that file.
-    allowed = {"checks.py", "solver/pipeline.py"}
+    allowed = {"checks.py"}
     found = [hit for p in sorted(SRC.rglob("*.py")) if str(p.relative_to(SRC)) not in allowed
              for hit in _hand_written_number_checks(p)]
     assert found == []

@@ -61,17 +61,21 @@ def test_engines_solve_the_same_targets():
 
 
 def test_auto_engine_takes_few_targets_and_closed_forms():
-    from batchik.solver.pipeline import _per_target_engine
+    from batchik.solver.engines import select_engine
+    from batchik.solver.problem import Problem
+
+    def engine(r, n, cfg=SolveConfig()):  # the engine of n targets (their poses do not count)
+        return select_engine(Problem(r, frame_task(torch.eye(4, dtype=torch.float64).expand(n, 4, 4))), cfg).name
 
     panda, ur5 = robot("panda", torch.float32), robot("ur5", torch.float32)
-    cfg = SolveConfig()
-    assert _per_target_engine(panda, cfg, PINOCCHIO_MAX_TARGETS, None)
-    assert not _per_target_engine(robot("kinova", torch.float32), cfg, PINOCCHIO_MAX_TARGETS + 1, None)
-    assert _per_target_engine(ur5, cfg, 10**6, None)  # the UR5's closed form seeds every target
-    assert not _per_target_engine(ur5, SolveConfig(seeding="uniform"), 10**6, None)
-    assert not _per_target_engine(panda, SolveConfig(engine="batched"), 1, None)
-    assert not _per_target_engine(panda, SolveConfig(method="autograd"), 1, None)
-    assert _per_target_engine(panda, SolveConfig(engine="pinocchio"), 10**6, None)
+    many = PINOCCHIO_MAX_TARGETS + 1
+    assert engine(panda, PINOCCHIO_MAX_TARGETS) == "pinocchio"
+    assert engine(robot("kinova", torch.float32), many) == "compiled"  # past the limit: not the per-target LM
+    assert engine(ur5, many) == "pinocchio"  # the UR5's closed form seeds every target
+    assert engine(ur5, many, SolveConfig(seeding="uniform")) == "compiled"
+    assert engine(panda, 1, SolveConfig(engine="batched")) == "batched"
+    assert engine(panda, 1, SolveConfig(method="autograd")) == "autograd"
+    assert engine(panda, many, SolveConfig(engine="pinocchio")) == "pinocchio"
     with pytest.raises(ValueError, match="engine"):
         SolveConfig(engine="gpu")
 

@@ -363,16 +363,17 @@ _RESULT_VALUES = ("all_success", "pos_tol", "rot_tol", "task", "locked", "joint_
 @pytest.mark.parametrize("name, dtype", [("ur5", torch.float32), ("panda", torch.float32), ("ur10", torch.float64)])
 def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatch):
     """A few targets whose first closed-form branch is exact skip the per-target LM's machinery
-    (``solve._exact_answers``): the result is the engine's, field by field and bit for bit, its
-    gradients too; a batch it cannot answer (an unreachable target) goes to the engine as before."""
+    (``batchik.solver.engines.exact_answers``): the result is the engine's, field by field and bit
+    for bit, its gradients too; a batch it cannot answer (an unreachable target) goes to the engine
+    as before."""
     import sys
 
-    solve_module = sys.modules["batchik.solver.pipeline"]
+    engines = sys.modules["batchik.solver.engines"]
     r = robot(name, dtype)
     T = robot(name).fk(robot(name).sample(40, generator=31)).numpy()
     T[34, :3, 3] += 5.0  # out of reach: that batch is the engine's
     batches = [T[k] for k in range(30)] + [T[30:33], T[33:40]]  # one target at a time, 3, 7
-    exact = solve_module._exact_answers
+    exact = engines.exact_answers
     answered = []
 
     def recording(*args):
@@ -380,9 +381,9 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
         answered.append(result is not None)
         return result
 
-    monkeypatch.setattr(solve_module, "_exact_answers", recording)
+    monkeypatch.setattr(engines, "exact_answers", recording)
     fast = [batchik.solve(r, t, generator=0) for t in batches]
-    monkeypatch.setattr(solve_module, "_exact_answers", lambda *args: None)
+    monkeypatch.setattr(engines, "exact_answers", lambda *args: None)
     engine = [batchik.solve(r, t, generator=0) for t in batches]
     assert len(answered) == len(batches) and sum(answered) >= 0.9 * len(batches) and not answered[-1]
     for a, b in zip(fast, engine):
@@ -395,7 +396,7 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
     # differentiable: the same gradients through either path
     grads = []
     for path in (recording, lambda *args: None):
-        monkeypatch.setattr(solve_module, "_exact_answers", path)
+        monkeypatch.setattr(engines, "exact_answers", path)
         target = torch.as_tensor(T[0], dtype=dtype).requires_grad_(True)
         batchik.solve(r, target, generator=0, differentiable=True).q.sum().backward()
         grads.append(target.grad)

@@ -15,6 +15,7 @@ from batchik.solver import threads as th
 from .conftest import robot
 
 solve_module = importlib.import_module("batchik.solver.pipeline")  # ``batchik.solve`` is the function
+engines = importlib.import_module("batchik.solver.engines")  # where the solve calls the engines
 
 
 @pytest.fixture
@@ -22,14 +23,14 @@ def seen_threads(monkeypatch) -> list[int]:
     """The torch threads each solver stage of a solve ran on (the batched LM, the per-target one, or
     the closed form's exact answers, which a few targets of a UR take without an LM)."""
     seen: list[int] = []
-    for name in ("lm_solve", "pinocchio_lm", "_exact_answers"):
-        real = getattr(solve_module, name)
+    for name in ("lm_solve", "pinocchio_lm", "exact_answers"):
+        real = getattr(engines, name)
 
         def spy(*args, real=real, **kwargs):
             seen.append(torch.get_num_threads())
             return real(*args, **kwargs)
 
-        monkeypatch.setattr(solve_module, name, spy)
+        monkeypatch.setattr(engines, name, spy)
     return seen
 
 
@@ -61,8 +62,8 @@ def test_the_setting_is_restored_when_the_solve_raises(monkeypatch):
         assert torch.get_num_threads() == 1
         raise RuntimeError("boom")
 
-    for name in ("lm_solve", "pinocchio_lm", "_exact_answers"):
-        monkeypatch.setattr(solve_module, name, boom)
+    for name in ("lm_solve", "pinocchio_lm", "exact_answers"):
+        monkeypatch.setattr(engines, name, boom)
     with pytest.raises(RuntimeError, match="boom"):
         batchik.solve(robot("ur5", torch.float32), _targets(4), threads=1)
     assert torch.get_num_threads() == 2

@@ -21,6 +21,14 @@ like any other (the nearest collision-free seed wins). The posture steps' start 
 back to the previous waypoint's (clear) solution where the steps put the spheres in contact. The
 world is one for every waypoint of every path, or one per path (``K`` rows).
 
+Nearest (``nearest=``, or a :class:`batchik.Nearest` task in a task list): every waypoint is solved
+with ``retry_seeds`` seeds (the previous waypoint's answer first, then the solve's own seeding, which
+holds a closed form's every branch), every seed judged, and the answer is the success nearest the
+previous waypoint's answer in ``Nearest``'s metric (Euclidean norm of the joint difference,
+continuous joints the short way) rather than wherever the warm start converged: a path stays on its
+branch of solutions. The first waypoint's answer is the success nearest ``q_start`` or the given
+reference (``Nearest.q``); without either, the multi-start solve's.
+
 Continuous joints are unwrapped along each path (each waypoint's angle is the previous one plus
 the short-way change), so the joint path is continuous for them too.
 
@@ -54,11 +62,12 @@ from .diagnostics import near_singular
 from .errors import InputError, InputTypeError
 from .kinematics import base_coordinates, base_pose7, check_q, segment_frames
 from .lie import matrix_to_pose7, pose7_to_matrix, se3_interpolate, so3_log
-from .problem import is_task_list, to_arguments
+from .problem import Nearest, is_task_list, to_arguments
 from .robots import Robot, joint_difference
 from .solver import SolveConfig, solve
+from .solver.engines import BATCHED
 from .solver.finish import mesh_check, polish_and_judge
-from .solver.lm import lm_solve
+from .solver.problem import Problem
 from .solver.seeding import solver_generator
 from .tasks import frame_task, frames_task, tolerance_score
 from .tasks.collision import CollisionTask, check_collision_arguments, collision_task
@@ -355,6 +364,64 @@ def _continuous_quaternions(base: torch.Tensor) -> torch.Tensor:
     return base
 
 
+def _nearest_task(tasks: list, nearest, q_start) -> tuple[list, tuple | None]:
+    """A path's task list without its :class:`batchik.Nearest` task, and ``(that task, its index)``
+    (None without one); a second one, a weight, ``nearest=`` or ``q_start`` beside it are refused."""
+    at = [i for i, t in enumerate(tasks) if isinstance(t, Nearest)]
+    if not at:
+        return tasks, None
+    i = at[0]
+    if len(at) > 1:
+        raise InputError(f"tasks[{at[1]}]: a second Nearest task (tasks[{i}] is one); give one", argument=f"tasks[{at[1]}]")
+    nt = tasks[i]
+    if nt.weight > 0:
+        raise InputError(f"tasks[{i}]: Nearest.weight: solve_path takes weight 0 only, got {nt.weight:g} (no pull "
+                         "toward one q: each waypoint's answer is the success nearest the previous one's)",
+                         argument=f"tasks[{i}].weight")
+    if nearest is not False:
+        raise InputError(f"nearest: given beside a Nearest task (tasks[{i}]); say it once", argument="nearest")
+    if q_start is not None:
+        raise InputError(f"q_start: given beside a Nearest task (tasks[{i}]), whose q is where the first waypoint's "
+                         "answer is chosen from; give one of them (q_start with nearest=True)", argument="q_start")
+    return tasks[:i] + tasks[i + 1:], (nt, i)
+
+
+def _reference_columns(robot: Robot, solver: Robot, nt: Nearest, at: int) -> np.ndarray:
+    """``Nearest.q`` (``robot.joint_names`` order) in the variables of ``solver`` (the robot of the
+    task list's frames): ``(dof,)`` or ``(K, dof)`` float64."""
+    if nt.q.shape[-1] != robot.dof:
+        raise InputError(f"tasks[{at}]: Nearest.q: expected (K, {robot.dof}) or ({robot.dof},) values for "
+                         f"{robot.name}'s joints {list(robot.joint_names)}, got shape {nt.q.shape}",
+                         argument=f"tasks[{at}].q")
+    cols = [robot.joint_names.index(n) for n in solver.joint_names]
+    return np.ascontiguousarray(nt.q[..., cols])
+
+
+def _check_nearest(robot: Robot, nearest, K: int, start, posture) -> tuple[bool, torch.Tensor | None]:
+    """Whether ``nearest`` is on, and the first waypoint's reference ``(K, dof)`` (robot dtype, clipped
+    into the limits: it is also that waypoint's first seed) or None."""
+    if isinstance(nearest, (bool, np.bool_)):
+        on, ref = bool(nearest), None
+    else:
+        q = check_q(robot, nearest, "nearest")
+        if tuple(q.shape) not in ((robot.dof,), (K, robot.dof)):
+            raise InputError(f"nearest: expected True, False or a reference of shape ({robot.dof},) or "
+                             f"({K}, {robot.dof}), got shape {tuple(q.shape)}", argument="nearest")
+        q64 = q.detach().double().cpu().numpy()
+        if not np.isfinite(q64).all():
+            raise InputError("nearest: the reference holds NaN or inf", argument="nearest")
+        if start is not None:
+            raise InputError("nearest: a reference beside q_start (the first waypoint's answer is the success "
+                             "nearest q_start); give nearest=True", argument="nearest")
+        lo, hi = robot.limits64
+        q64 = np.clip(np.broadcast_to(q64, (K, robot.dof)), lo, hi)
+        on, ref = True, robot.round_inside(q64).to(robot.device)
+    if on and posture is not None:
+        raise InputError("posture: not with nearest (the posture pulls each waypoint away from the previous "
+                         "answer, which nearest keeps)", argument="posture")
+    return on, ref
+
+
 def solve_path(
     robot: Robot,
     waypoints: torch.Tensor | np.ndarray,
@@ -372,6 +439,7 @@ def solve_path(
     srdf: str | None = None,
     base_start: torch.Tensor | np.ndarray | None = None,
     frame_options: dict | None = None,
+    nearest: bool | torch.Tensor | np.ndarray = False,
     **settings,
 ) -> PathResult:
     """Solve ``K`` Cartesian paths of ``W`` waypoints each, all paths in parallel.
@@ -404,12 +472,18 @@ def solve_path(
             on its targets.
         frame_options: ``{frame: {setting: value}}`` for a robot of several frames, as in
             :func:`batchik.solve` (each frame's kind and tolerances, at every waypoint).
+        nearest: True: each waypoint's answer is the judged success nearest the previous waypoint's
+            (see the module's docstring; ``q_start``'s for the first waypoint, else the first is the
+            multi-start solve's answer); or a reference ``(dof,)`` / ``(K, dof)`` [rad or m]: as True,
+            and the first waypoint's answer is the success nearest it (without ``q_start``). Not
+            with ``posture`` (which pulls away from the previous answer).
 
     Or a list of tasks in place of ``waypoints`` and of the keywords they state (as for
     :func:`batchik.solve`, :mod:`batchik.problem`): each frame task's targets are its waypoints
     ``(K, W, 4, 4)`` / ``(K, W, 7)``; the paths are solved on the robot of exactly those frames
     (``q_start``, ``posture`` and the result's ``q`` are its variables), and ``pos_err``,
-    ``rot_err`` are ``(K, W, F)`` in the task order (``frames``).
+    ``rot_err`` are ``(K, W, F)`` in the task order (``frames``). A :class:`batchik.Nearest` task
+    there is ``nearest=Nearest.q`` (``q`` in ``robot.joint_names`` order, weight 0).
 
     Returns:
         :class:`PathResult`; unreachable waypoints (and those without a collision-free solution
@@ -420,14 +494,17 @@ def solve_path(
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
     if is_task_list(waypoints):  # turned once into the keyword call it stands for
         solve_cfg = config.solve if isinstance(config, PathConfig) else None
+        waypoints, near_task = _nearest_task(list(waypoints), nearest, q_start)
         args = to_arguments(robot, waypoints, config=solve_cfg, settings=settings, form="waypoints",
                             entry="solve_path", given=dict(
                                 free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
                                 self_collision=self_collision, world=world, margin=margin, srdf=srdf,
                                 frame_options=frame_options))
         keywords = {k: v for k, v in args.keywords.items() if k != "frame_mask"}  # (no masks: refused above)
+        if near_task is not None:
+            nearest = _reference_columns(robot, args.robot, *near_task)
         return args.result(solve_path(args.robot, args.targets, q_start, config, posture=posture, generator=generator,
-                                      base_start=base_start, **keywords, **args.settings))
+                                      base_start=base_start, nearest=nearest, **keywords, **args.settings))
     cfg = _path_config(config, settings)
     if isinstance(waypoints, torch.Tensor):
         waypoints = waypoints.detach()
@@ -446,6 +523,7 @@ def solve_path(
         if tuple(posture.shape) not in ((robot.dof,), (K, robot.dof)):
             raise InputError(f"posture: expected shape ({robot.dof},) or ({K}, {robot.dof}), got {tuple(posture.shape)}")
         P = posture.to(dtype=robot.dtype).expand(K, robot.dof)
+    near_on, ref0 = _check_nearest(robot, nearest, K, start, P)
     gen = solver_generator(generator, robot.device)  # (its retries draw from the solve's streams too)
     kind = {k: v for k, v in (("free_axis", free_axis), ("pos_bounds", pos_bounds), ("rot_bounds", rot_bounds))
             if v is not None}
@@ -484,6 +562,9 @@ def solve_path(
         max_iters=min(cfg.solve.max_iters, cfg.retry_iters), seeding=cfg.retry_seeding,
     )
     deflect_cfg = replace(warm_cfg, max_iters=min(cfg.solve.max_iters, cfg.retry_iters))
+    # Nearest: the solve's own seeding (a closed form's every branch where the robot has one).
+    near_cfg = replace(retry_cfg, seeding=cfg.solve.seeding)
+    first_cfg = replace(cfg.solve, stop_when_solved=False, judge_all_seeds=True)
     poses = poses64.to(robot.dtype)
     dev, n = robot.device, robot.dof
     every = torch.arange(K, device=dev)
@@ -512,7 +593,13 @@ def solve_path(
     lost = torch.zeros(K, dtype=torch.bool, device=dev)  # the previous waypoint failed, after its retry
     prev_q, prev_b = start, base0
     for w in range(W):
-        if prev_q is None:  # the first waypoint, from scratch
+        if near_on and (prev_q is not None or ref0 is not None):
+            # Every seed judged and the success nearest the previous answer kept: the warm start
+            # alone may converge on another branch within the jump threshold, and keep it.
+            ref, scfg = (prev_q, near_cfg) if prev_q is not None else (ref0, first_cfg)
+            ans = _retry(robot, poses64[:, w], ref, prev_b, scfg, gen, kind_frames, make_task,
+                         None if coll is None else (coll.solve_args(None), coll.task), metric="norm")
+        elif prev_q is None:  # the first waypoint, from scratch
             _, ans = solve_rows(None, poses64[:, w], cfg.solve)
         else:
             init, init_b = prev_q, prev_b
@@ -570,8 +657,15 @@ def solve_path(
             cfg.solve, seeds_per_target=cfg.recovery_seeds, max_iters=min(cfg.solve.max_iters, cfg.recovery_iters),
             engine=engine if len(k) > _RECOVERY_PER_TARGET_ROWS else cfg.solve.engine,
         )
-        res, cand = solve_rows(k, poses64[k, w], recover_cfg, near, near_b)
-        cand = cand._replace(q=_unwrap(robot, cand.q, near))
+        if near_on:  # of its judged successes, the one nearest the previous answer (or the reference)
+            if ref0 is not None and start is None:
+                near = torch.where(first, ref0[k].to(near.dtype), near)
+            cand = _retry(robot, poses64[k, w], near, near_b,
+                          replace(recover_cfg, stop_when_solved=False, judge_all_seeds=True), gen, kind_frames,
+                          make_task, None if coll is None else (coll.solve_args(k), coll.take(k)), metric="norm")
+        else:
+            res, cand = solve_rows(k, poses64[k, w], recover_cfg, near, near_b)
+            cand = cand._replace(q=_unwrap(robot, cand.q, near))
         chosen = _take_nearer(robot, out.take(here), cand, torch.arange(len(k), device=dev), near, near_b, score)
         out.put(here, chosen)
         retried[k, w] = True
@@ -680,11 +774,13 @@ def _posture_steps(robot: Robot, q: torch.Tensor, base: torch.Tensor | None, tas
 
 def _deflect(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen, kind: dict,
              ctask: CollisionTask) -> _Answers:
-    """The batched LM from ``prev (n, dof)`` towards ``targets64 (n, 4, 4)`` with the collision task
-    ``ctask`` (``n`` rows) stacked under the frame task, then polished and judged by Pinocchio with
-    coal (:func:`batchik.solver.finish.polish_and_judge`); a single-frame fixed-base robot."""
+    """The solver's batched engine (:data:`batchik.solver.engines.BATCHED`) from ``prev (n, dof)``
+    towards ``targets64 (n, 4, 4)`` with the collision task ``ctask`` (``n`` rows) stacked under the
+    frame task, then polished and judged by Pinocchio with coal
+    (:func:`batchik.solver.finish.polish_and_judge`); a single-frame fixed-base robot."""
     task64 = frame_task(targets64, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind)
-    lm = lm_solve(robot, task64.to(robot.dtype), prev[:, None, :], cfg, gen, ctask, mesh_check(robot, ctask))
+    problem = Problem(robot, task64, collision=ctask)
+    lm = BATCHED.run(problem, prev[:, None, :], cfg, gen, ctask, mesh_check(robot, ctask))
     q_new, v = polish_and_judge(robot, lm.q[:, 0], task64, cfg, collision=ctask)
     dev = prev.device
     return _Answers(_unwrap(robot, q_new.to(dev), prev), None, torch.as_tensor(v.success, device=dev),
@@ -693,20 +789,26 @@ def _deflect(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: Sol
 
 
 def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, prev_base: torch.Tensor | None,
-           cfg: SolveConfig, gen, kind: dict, make_task, coll: tuple[dict, CollisionTask] | None = None) -> _Answers:
+           cfg: SolveConfig, gen, kind: dict, make_task, coll: tuple[dict, CollisionTask] | None = None,
+           metric: str = "max") -> _Answers:
     """Multi-start solves of ``targets64 (n, [F,] 4, 4)`` seeded with ``prev (n, dof)`` (and a
     floating base's ``prev_base (n, 7)``); per row, the successful seed nearest the previous
     waypoint's answer (else the best one), polished and judged by Pinocchio. ``make_task``: the
     frame task of targets; ``coll``: the collision arguments of :func:`batchik.solve` for these
     ``n`` targets and their collision task: every seed's success then includes coal's verdict, and
-    so does the polished one's. Continuous joints come back unwrapped next to ``prev``."""
+    so does the polished one's. Continuous joints come back unwrapped next to ``prev``. ``metric``:
+    ``"max"`` the :func:`_distance` (largest joint change, or the base's motion), ``"norm"``
+    :class:`batchik.Nearest`'s (Euclidean norm of the joint difference; the base not counted)."""
     args, ctask = ({}, None) if coll is None else coll
     if prev_base is not None:
         args = {**args, "initial_base_pose": prev_base}
     res = solve(robot, targets64, cfg, initial_q=prev, generator=gen, **kind, **args)
     cand = _unwrap(robot, res.all_q, prev[:, None, :])  # (n, S, dof)
     cand_b = res.all_base_pose  # (n, S, 7) float64 or None
-    dist = _distance(robot, cand, cand_b, prev[:, None, :], None if prev_base is None else prev_base[:, None, :])
+    if metric == "norm":
+        dist = joint_difference(robot, cand, prev[:, None, :]).double().norm(dim=-1)
+    else:
+        dist = _distance(robot, cand, cand_b, prev[:, None, :], None if prev_base is None else prev_base[:, None, :])
     dist = torch.where(res.all_success, dist, torch.full_like(dist, math.inf))
     nearest = dist.argmin(-1)
     any_ok = res.all_success.any(-1)

@@ -25,7 +25,22 @@ FLOAT32_ROT_TOL = 1e-6
 
 @dataclass(frozen=True)
 class SolveConfig:
-    """Settings of :func:`batchik.solve`. Every field can also be passed to ``solve`` by keyword."""
+    """Settings of :func:`batchik.solve`. Every field can also be passed to ``solve`` by keyword
+    (``solve(robot, T, seeds_per_target=16)``), and datasets store them by name.
+
+    The fields come in the order of the solve's stages:
+
+    - seeds: ``seeds_per_target``, ``seeding``, ``library_size``;
+    - engine: ``method``, ``engine``, ``threads``, ``max_problems``;
+    - iteration (LM): ``max_iters``, ``restarts``, ``attempt_iters``, ``stop_when_solved``,
+      ``init_damping``, ``max_damping``, ``max_step``;
+    - iteration (autograd): ``optimizer``, ``learning_rate``, ``autograd_steps``, ``handoff_tol``;
+    - tolerances and weights: ``pos_tol``, ``rot_tol``, ``pos_weight``, ``rot_weight``;
+    - finish: ``refine``, ``refine_iters``, ``fallback_seeds``, ``judge_all_seeds``;
+    - costs: ``costs``, ``cost_iters``.
+    """
+
+    # ----- Seeds: the starts of each target's problems (``batchik.solver.seeding``).
 
     seeds_per_target: int = 6
     """Problems started per target ``S``: user seeds first, then random draws within the limits."""
@@ -38,6 +53,44 @@ class SolveConfig:
     library_size: int = 1024
     """Configurations in the ``"library"`` seeding's lookup table (drawn per solve)."""
 
+    # ----- Engine: what iterates, where, how much at once (``batchik.solver.engines``).
+
+    method: str = "lm"
+    """``"lm"``: the batched Levenberg-Marquardt (Gauss-Newton) solver; ``"autograd"``: a torch
+    optimiser on a differentiable pose loss (``batchik.solver.autograd``). Both end in the same
+    Pinocchio polish and judge."""
+
+    engine: str = "auto"
+    """Where ``method="lm"`` iterates on a single-frame robot: ``"batched"``, the torch LM over every
+    target x seed at once (``batchik.solver.lm``, on the robot's device); ``"pinocchio"``, one problem
+    per target at a time on Pinocchio's float64 C++ kinematics (``batchik.solver.pinocchio_lm``, on the
+    CPU: far less overhead per iteration); ``"auto"``: ``"pinocchio"`` up to
+    ``batchik.solver.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets, and for a robot with a closed
+    form (``Robot.closed_form``, with ``seeding="library"``: its exact branches are the seeds, most
+    targets need no iteration), ``"compiled"`` past that many targets on the CPU for a full pose or a
+    position, else ``"batched"``; ``"compiled"``: every target's whole LM in one compiled function,
+    the targets in parallel on the solve's threads (``batchik.solver.compiled``, float64) for full-pose
+    and position-only targets of a single-frame chain on the CPU (other target kinds, or a robot on a
+    GPU, take the engine ``"auto"`` would). Several frames or a floating base: ``"compiled"``, and
+    ``"auto"`` from ``batchik.solver.engines.COMPILED_TREE_MIN_TARGETS`` targets, run the compiled
+    tree kernel on the CPU where every frame is a full pose or a position, else the batched LM
+    (``"pinocchio"`` too). Collision tasks and costs always take the batched LM."""
+
+    threads: int | None = None
+    """Torch intra-op threads of the solve, set for its duration and restored after (the CPU's
+    operations; on a GPU only its CPU-side bookkeeping). None: automatic, one thread below
+    ``batchik.solver.threads.SMALL_PROBLEMS`` problems (targets x seeds), else the cores that are
+    free (usable cores less the other processes' load), at least 1 and at most
+    ``torch.get_num_threads()``. See ``batchik.solver.threads``."""
+
+    max_problems: int = 262144
+    """Largest number of problems (targets x seeds) iterated at once; larger batches are chunked."""
+
+    # ----- Iteration of the LM engines (``batchik.solver.step``: one step and converged test for all).
+
+    max_iters: int = 150
+    """Iteration budget of the batched Levenberg-Marquardt loop (each iteration: one FK + Jacobian)."""
+
     restarts: bool = True
     """Re-seed a problem at random when it stalls in a local minimum, or has not converged within
     ``attempt_iters``, while its target is unsolved: S problems per target, any number of seeds."""
@@ -46,8 +99,38 @@ class SolveConfig:
     """Iterations one seed gets before it is replaced (with ``restarts``): seeds that converge
     almost all do so within ~15 iterations."""
 
-    max_iters: int = 150
-    """Iteration budget of the batched Levenberg-Marquardt loop (each iteration: one FK + Jacobian)."""
+    stop_when_solved: bool = True
+    """Stop all of a target's seeds as soon as one reaches the tolerances (per-target early exit);
+    False lets every seed run to its own convergence (for multi-solution use)."""
+
+    init_damping: float = 1e-2
+    """Initial ``lambda`` of the Levenberg damping ``lambda |e|^2`` (per problem, adapted)."""
+
+    max_damping: float = 1e4
+    """A problem whose ``lambda`` grows past this has stalled (no step lowers its error)."""
+
+    max_step: float = 1.0
+    """Largest change of any joint in one iteration [rad or m]."""
+
+    # ----- Iteration of ``method="autograd"`` (``batchik.solver.autograd``).
+
+    optimizer: str = "adam"
+    """Optimiser of ``method="autograd"``: ``"adam"`` or ``"lbfgs"`` (strong-Wolfe line search)."""
+
+    learning_rate: float = 0.1
+    """Adam's initial step [rad in the reparameterised joints]; it decays to 1% over each cycle of 100
+    steps, after which the problems still far from their targets are re-seeded (``restarts``)."""
+
+    autograd_steps: int = 300
+    """Optimiser steps of ``method="autograd"`` (L-BFGS: iterations, each one or more evaluations)."""
+
+    handoff_tol: float = 3e-3
+    """[m] ``method="autograd"`` hands a problem to the Pinocchio polish once ``pos_err <=
+    handoff_tol`` and ``rot_err <= 10 handoff_tol`` [rad] (or half the tolerances, if looser;
+    only those when ``refine`` is off). Looser hand-offs let local minima on a joint limit, whose
+    residual the polish cannot remove, pass for solutions."""
+
+    # ----- Tolerances and weights: what success is (judged by Pinocchio) and how the residual weighs it.
 
     pos_tol: float = 1e-5
     """Success tolerance on ``|p - p_target|`` [m], judged by Pinocchio in float64."""
@@ -63,18 +146,7 @@ class SolveConfig:
     """Weight of the rotational rows [1/rad]; 0 solves for position only (``rot_err`` is reported
     but not part of ``success``)."""
 
-    stop_when_solved: bool = True
-    """Stop all of a target's seeds as soon as one reaches the tolerances (per-target early exit);
-    False lets every seed run to its own convergence (for multi-solution use)."""
-
-    init_damping: float = 1e-2
-    """Initial ``lambda`` of the Levenberg damping ``lambda |e|^2`` (per problem, adapted)."""
-
-    max_damping: float = 1e4
-    """A problem whose ``lambda`` grows past this has stalled (no step lowers its error)."""
-
-    max_step: float = 1.0
-    """Largest change of any joint in one iteration [rad or m]."""
+    # ----- Finish: the float64 polish and the verdict (``batchik.solver.finish``).
 
     refine: bool = True
     """Polish each target's best solution with Pinocchio in float64 before judging it."""
@@ -93,29 +165,7 @@ class SolveConfig:
     """Also judge every seed's solution with Pinocchio (fills ``IKResult.all_success``; costs B x S
     float64 checks)."""
 
-    max_problems: int = 262144
-    """Largest number of problems (targets x seeds) iterated at once; larger batches are chunked."""
-
-    method: str = "lm"
-    """``"lm"``: the batched Levenberg-Marquardt (Gauss-Newton) solver; ``"autograd"``: a torch
-    optimiser on a differentiable pose loss (``batchik.solver.autograd``). Both end in the same
-    Pinocchio polish and judge."""
-
-    optimizer: str = "adam"
-    """Optimiser of ``method="autograd"``: ``"adam"`` or ``"lbfgs"`` (strong-Wolfe line search)."""
-
-    learning_rate: float = 0.1
-    """Adam's initial step [rad in the reparameterised joints]; it decays to 1% over each cycle of 100
-    steps, after which the problems still far from their targets are re-seeded (``restarts``)."""
-
-    autograd_steps: int = 300
-    """Optimiser steps of ``method="autograd"`` (L-BFGS: iterations, each one or more evaluations)."""
-
-    handoff_tol: float = 3e-3
-    """[m] ``method="autograd"`` hands a problem to the Pinocchio polish once ``pos_err <=
-    handoff_tol`` and ``rot_err <= 10 handoff_tol`` [rad] (or half the tolerances, if looser;
-    only those when ``refine`` is off). Looser hand-offs let local minima on a joint limit, whose
-    residual the polish cannot remove, pass for solutions."""
+    # ----- Costs on q, lowered among the pose solutions (``batchik.tasks.joint``, ``batchik.solver.secondary``).
 
     costs: tuple = ()
     """Extra cost terms on q (``batchik.PostureCost``, ``LimitMarginCost``, ``ResidualCost``,
@@ -123,27 +173,6 @@ class SolveConfig:
 
     cost_iters: int = 30
     """Null-space iterations that lower ``costs`` at the LM's pose solutions (``method="lm"``)."""
-
-    engine: str = "auto"
-    """Where ``method="lm"`` iterates on a single-frame robot: ``"batched"``, the torch LM over every
-    target x seed at once (``batchik.solver.lm``, on the robot's device); ``"pinocchio"``, one problem
-    per target at a time on Pinocchio's float64 C++ kinematics (``batchik.solver.pinocchio_lm``, on the
-    CPU: far less overhead per iteration); ``"auto"``: ``"pinocchio"`` up to
-    ``batchik.solver.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets, and for a robot with a closed
-    form (``Robot.closed_form``, with ``seeding="library"``: its exact branches are the seeds, most
-    targets need no iteration), ``"compiled"`` past that many targets on the CPU for a full pose or a
-    position, else ``"batched"``; ``"compiled"``: every target's whole LM in one compiled function,
-    the targets in parallel on the solve's threads (``batchik.solver.compiled``, float64) for full-pose
-    and position-only targets of a single-frame chain on the CPU (other target kinds, or a robot on a
-    GPU, take the engine ``"auto"`` would). Collision tasks, costs and several frames always take
-    the batched LM."""
-
-    threads: int | None = None
-    """Torch intra-op threads of the solve, set for its duration and restored after (the CPU's
-    operations; on a GPU only its CPU-side bookkeeping). None: automatic, one thread below
-    ``batchik.solver.threads.SMALL_PROBLEMS`` problems (targets x seeds), else the cores that are
-    free (usable cores less the other processes' load), at least 1 and at most
-    ``torch.get_num_threads()``. See ``batchik.solver.threads``."""
 
     def __post_init__(self) -> None:
         ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0,

@@ -1,9 +1,13 @@
 """Polish and judge: the last stage of every solve, shared by ``solve()``, ``solve_path``'s retries
-and ``distinct_solutions``.
+and ``distinct_solutions``; and the one place where Pinocchio's verdict becomes an :class:`IKResult`.
 
 Candidates are clipped into the joint limits, polished by the Pinocchio float64 refine (when
 ``cfg.refine``), rounded to the output dtype so that they stay inside the exact limits (continuous
-joints wrapped to ``(-pi, pi]``), and judged by Pinocchio in float64 on exactly the returned values.
+joints wrapped to ``(-pi, pi]``), and judged by Pinocchio in float64 on exactly the returned values
+(:func:`polish_and_judge`). :func:`finish` ranks an engine's seeds, judges the best (and the next
+ones where it fails) and builds the result (:func:`make_result`); :func:`exact_result` does it for
+the closed form's exact answers, :func:`merge_rows` takes a second pass's rows into a result, and
+:func:`on_robot` turns a result on a floating base's solver variables into the robot's.
 """
 
 from __future__ import annotations
@@ -15,15 +19,21 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from ..robots import Robot, round_inside
+from ..diagnostics import near_singular
+from ..host import from_host
+from ..kinematics import base_pose7
+from ..robots import Robot, round_inside, wrap_continuous
 from ..tasks import FrameTask
-from ..tasks.collision import CollisionTask
+from ..tasks.collision import CollisionTask, collision_score
 from .config import SolveConfig
+from .pinocchio_lm import PINOCCHIO_MAX_TARGETS
+from .result import IKResult
 
 if TYPE_CHECKING:
     from ..oracle import Judgement
+    from .lm import LMOutput
 
-__all__ = ["polish_and_judge", "mesh_check"]
+__all__ = ["polish_and_judge", "mesh_check", "finish", "make_result", "exact_result", "merge_rows", "on_robot"]
 
 
 def polish_and_judge(
@@ -97,3 +107,204 @@ def mesh_check(robot: Robot, collision: CollisionTask):
         return robot.oracle.collisions(q.double().cpu().numpy(), collision.take(rows))[0]
 
     return check
+
+
+def finish(
+    robot, task64: FrameTask, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float, seed_cost=None,
+    collision=None, distances: bool = False,
+) -> IKResult:
+    """The :class:`IKResult` of an engine's output ``lm`` (``(B, S)`` seed slots): each target's seeds
+    ranked, the best polished and judged by Pinocchio in float64, the next ones where it fails
+    (``cfg.fallback_seeds``; every seed with a collision task, whose clear one may be any); every
+    seed judged too with ``cfg.judge_all_seeds``. ``seed_cost (B, S)``: the costs, which pick among
+    the converged seeds; ``collision``: the collision task of the ``B`` targets, judged on the meshes
+    (``distances``: with coal's distances). ``t_start``, ``t_iter``: when the solve and its iterating ended."""
+    B, S, dof = lm.q.shape
+    task64 = task64.to(torch.float64, "cpu")
+
+    def score(pe, re):
+        return task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
+
+    def verdict_score(pe, re, rows):  # Pinocchio's errors of task64's rows: (n,), or (n, F) for several frames
+        if pe.ndim == 2:  # (the frame mask's rows too)
+            return task64.take(torch.as_tensor(rows)).frame_score(pe, re, cfg.pos_tol, cfg.rot_tol)
+        return score(pe, re)
+
+    # The seeds' ranking (B, S), best first, on the host (a few targets' in microseconds): the seeds
+    # within tolerance first, in slot order (the user's seeds, then the closed form's branches, as the
+    # per-target engine stops at its first converged seed: among exact answers the working dtype's
+    # errors are rounding noise, and ranking by them would jump between branches as a target moves);
+    # with costs, the cheapest of those first. Then the others by score.
+    score_all = score(lm.pos_err.detach().cpu().numpy(), lm.rot_err.detach().cpu().numpy())
+    if collision is not None:
+        score_all = collision_score(torch.from_numpy(score_all), lm.depth.detach().cpu().double()).numpy()
+    order = np.argsort(np.where(score_all <= 1, 0.0, score_all), axis=1, kind="stable")
+    if seed_cost is not None:
+        key = np.where(score_all <= 1, seed_cost.detach().cpu().double().numpy(), np.inf)
+        order = np.take_along_axis(order, np.argsort(np.take_along_axis(key, order, 1), axis=1, kind="stable"), 1)
+    all_q = wrap_continuous(robot, lm.q)
+    all_q64 = all_q.double().cpu().numpy()
+
+    spent = {"refine": 0.0, "judge": 0.0}
+    # A few targets' near_singular from the Jacobians of the judge's own Pinocchio pass (cheaper than
+    # batchik's batched Jacobian there; rotating the axes leaves the singular values).
+    judge_jacobian = robot.serial and B <= PINOCCHIO_MAX_TARGETS
+
+    def polish(rows: np.ndarray, rank: int):
+        seed = order[rows, rank]
+        q_out, verdict = polish_and_judge(
+            robot, all_q64[rows, seed], task64 if len(rows) == B else task64.take(torch.as_tensor(rows)), cfg,
+            timings=spent,
+            collision=None if collision is None else collision.take(torch.as_tensor(rows, device=robot.device)),
+            distances=distances, polished=lm.polished, jacobian=judge_jacobian,
+        )
+        return seed, q_out, verdict
+
+    rows = np.arange(B)
+    seed, q_out, v = polish(rows, 0)
+    seed_index = seed.copy()
+    q_best = q_out.clone()
+    pos_err, rot_err, within, success = v.pos_err.copy(), v.rot_err.copy(), v.within_limits.copy(), v.success.copy()
+    free = None if v.collision_free is None else v.collision_free.copy()
+    dist = None if v.min_distance is None else v.min_distance.copy()
+    J_best = None if v.jacobian is None else v.jacobian.copy()
+    # A best seed that fails in float64 (rare) gives way to the next-best ones.
+    # With collisions judged, every seed is a candidate: another solution may be the clear one.
+    for rank in range(1, S if collision is not None else min(S, 1 + cfg.fallback_seeds)):
+        failed = np.nonzero(~success)[0]
+        if len(failed) == 0:
+            break
+        s2, q2, v2 = polish(failed, rank)
+        before = verdict_score(pos_err[failed], rot_err[failed], failed)
+        better = v2.success | (verdict_score(v2.pos_err, v2.rot_err, failed) < before)
+        take = failed[better]
+        seed_index[take] = s2[better]
+        q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]
+        pos_err[take], rot_err[take] = v2.pos_err[better], v2.rot_err[better]
+        within[take], success[take] = v2.within_limits[better], v2.success[better]
+        if free is not None:
+            free[take] = v2.collision_free[better]
+        if dist is not None:
+            dist[take] = v2.min_distance[better]
+        if J_best is not None:
+            J_best[take] = v2.jacobian[better]
+
+    all_success = None
+    if cfg.judge_all_seeds:
+        t_all = time.perf_counter()  # every seed as it is (no polish), all of it judging time
+        every = task64.take(torch.arange(B).repeat_interleave(S))
+        # all_q becomes the judged copy (clipped into the exact limits, rounded inside them): the
+        # verdict is on exactly the returned values, not on a neighbour a float32 ulp away.
+        all_q, vj = polish_and_judge(
+            robot, all_q64.reshape(-1, dof), every, replace(cfg, refine=False),
+            collision=None if collision is None else collision.take(
+                torch.arange(B, device=robot.device).repeat_interleave(S)),
+        )
+        all_q = all_q.reshape(B, S, dof)
+        all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
+        spent["judge"] += time.perf_counter() - t_all
+    timings = {"iterate": t_iter - t_start, "refine": spent["refine"], "judge": spent["judge"]}
+    return make_result(robot, task64, cfg, q_best, success, pos_err, rot_err, within, lm.iterations, seed_index, all_q,
+                   lm.converged, all_success, timings, t_start, J_best, free, dist, collision)
+
+
+def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success: np.ndarray, pos_err: np.ndarray,
+            rot_err: np.ndarray, within: np.ndarray, iterations: torch.Tensor, seed_index: np.ndarray,
+            all_q: torch.Tensor, all_converged: torch.Tensor, all_success: torch.Tensor | None, timings: dict,
+            t_start: float, J: np.ndarray | None = None, free: np.ndarray | None = None, dist: np.ndarray | None = None,
+            collision=None, frames: tuple[str, ...] = ()) -> IKResult:
+    """The :class:`IKResult` of a solve's chosen answers (Pinocchio's verdict on them: ``success``,
+    ``pos_err``, ``rot_err``, ``within``, ``free``, ``dist`` numpy ``(B,)``; ``J`` their Jacobians, for
+    ``near_singular``), on the robot's device; ``timings`` gets its ``"total"``. ``frames``: the
+    end frames of a whole-body robot (``IKResult.frames``)."""
+    dev = robot.device
+    timings["total"] = time.perf_counter() - t_start
+    q = q if q.device == dev else q.to(dev)  # (a no-op .to() costs a one-target solve 0.7 us, twice)
+    if all_q.dtype != robot.dtype:  # (the per-target LM's are float64; the exact answers' on the host)
+        # wrapped again once rounded: a float64 angle just above -pi becomes float32's -pi, below it
+        all_q = wrap_continuous(robot, all_q.to(dev, robot.dtype))
+    return IKResult(
+        q=q,
+        success=from_host(success, dev),
+        pos_err=from_host(pos_err, dev),
+        rot_err=from_host(rot_err, dev),
+        within_limits=from_host(within, dev),
+        iterations=iterations,
+        seed_index=from_host(seed_index, dev),
+        all_q=all_q.to(dev),
+        all_converged=all_converged,
+        all_success=all_success,
+        pos_tol=cfg.pos_tol,
+        rot_tol=task64.rot_tol(cfg.rot_tol),
+        config=cfg,
+        timings=timings,
+        near_singular=None if not robot.serial else near_singular(robot, q, J=J),
+        task=task64.describe(),
+        locked=dict(robot.locked),
+        joint_names=robot.joint_names,
+        collision_free=None if free is None else from_host(free, dev),
+        min_distance=None if dist is None else from_host(dist, dev),
+        collision=None if collision is None else collision.describe(),
+        frames=frames,
+    )
+
+
+def exact_result(robot: Robot, task64: FrameTask, all_q: torch.Tensor, q0: np.ndarray, cfg: SolveConfig,
+                 t_start: float) -> IKResult | None:
+    """The result of exact first seeds (``all_q (B, S, dof)`` float64 on the CPU, continuous joints
+    wrapped, ``q0 = all_q[:, 0]`` as an array; ``batchik.solver.engines.exact_answers`` has found them
+    converged): slot 0 judged as :func:`finish` would judge the per-target engine's output on them
+    (polished, every other slot's seed kept, no iteration); None where Pinocchio rejects one of them."""
+    t_iter = time.perf_counter()
+    spent = {"refine": 0.0, "judge": 0.0}
+    q, v = polish_and_judge(robot, q0, task64, cfg, timings=spent, polished=True, jacobian=True)
+    if not v.success.all():
+        return None
+    B, S = all_q.shape[:2]
+    converged = np.zeros((B, S), dtype=bool)
+    converged[:, 0] = True
+    timings = {"iterate": t_iter - t_start, **spent}
+    return make_result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits,
+                       from_host(np.zeros(B, dtype=np.int64), robot.device), np.zeros(B, dtype=np.int64), all_q,
+                       from_host(converged, robot.device), None, timings, t_start, v.jacobian)
+
+
+def on_robot(robot: Robot, result: IKResult, t_start: float) -> IKResult:
+    """``result``, a solve's on ``robot.solver_robot`` (for a floating base, the base's six coordinates
+    ahead of the joints), as ``robot``'s: ``base_pose`` / ``all_base_pose`` split from ``q`` /
+    ``all_q`` (float64: the pose judged, not rounded again, with its gradient), the errors ``(B,)``
+    of a single frame, the robot's frames and joint names, the total time."""
+    base_pose = all_base_pose = None
+    q, all_q = result.q, result.all_q
+    if robot.solver_robot is not robot:
+        base_pose = base_pose7(q[:, :6].double())
+        all_base_pose = base_pose7(all_q[..., :6].double())
+        q, all_q = q[:, 6:], all_q[..., 6:]
+    errors = {} if robot.frame_dim else {"pos_err": result.pos_err[:, 0], "rot_err": result.rot_err[:, 0]}
+    return replace(
+        result, q=q, all_q=all_q, base_pose=base_pose, all_base_pose=all_base_pose, frames=robot.frames,
+        joint_names=robot.joint_names, **errors,
+        timings={**result.timings, "total": time.perf_counter() - t_start},
+    )
+
+
+def merge_rows(result: IKResult, rows: torch.Tensor, sub: IKResult, extra_iterate: float) -> IKResult:
+    """``result`` with the targets ``rows`` taken from ``sub`` (a solve of just those) where ``sub``
+    succeeded; the iterations add up, and so do the timings."""
+    take = sub.success.to(rows.device)
+    dst, src = rows[take], torch.nonzero(take)[:, 0]
+    out = {}
+    for f in ("q", "success", "pos_err", "rot_err", "within_limits", "seed_index", "all_q", "all_converged",
+              "all_success", "near_singular", "collision_free", "min_distance"):
+        mine, theirs = getattr(result, f), getattr(sub, f)
+        if mine is None or theirs is None:
+            continue
+        mine = mine.clone()
+        mine[dst.to(mine.device)] = theirs[src.to(theirs.device)].to(mine.dtype)
+        out[f] = mine
+    iterations = result.iterations.clone()
+    iterations[rows.to(iterations.device)] += sub.iterations.to(iterations.device)
+    t, ts = result.timings, sub.timings
+    timings = {**t, "iterate": t["iterate"] + extra_iterate, "refine": t["refine"] + ts["refine"],
+               "judge": t["judge"] + ts["judge"]}
+    return replace(result, **out, iterations=iterations, timings=timings)

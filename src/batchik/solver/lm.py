@@ -112,22 +112,25 @@ def restart_seeds(
         q = align_base(robot, q, targets)
     if collision is None or n == 0:
         return q
-    return prefer_clear(robot, collision, q, lambda k: random_seeds(robot, k, kind, generator))
+    return prefer_clear(robot, collision, q, lambda k: random_seeds(robot, k, kind, generator), targets)
 
 
 _CLEAR_DRAWS = 4
 
 
-def prefer_clear(robot: Robot, collision: CollisionTask, q: torch.Tensor, draw) -> torch.Tensor:
+def prefer_clear(robot: Robot, collision: CollisionTask, q: torch.Tensor, draw, targets=None) -> torch.Tensor:
     """``q (n, dof)`` with every configuration whose spheres collide replaced by a clear draw of
     ``draw(k) -> (k, dof)`` where one of ``_CLEAR_DRAWS - 1`` more draws is clear (else the least
-    deep of them). ``collision`` has ``n`` rows."""
+    deep of them). ``collision`` has ``n`` rows; so has the frame task ``targets``, on which a
+    floating base's draws are placed (``seeding.align_base``)."""
     depth = collision.evaluate(robot, segment_frames(robot, q), jacobian=False).depth
     for _ in range(_CLEAR_DRAWS - 1):
         bad = torch.nonzero(depth > 0)[:, 0]
         if bad.numel() == 0:
             break
         q_new = draw(bad.numel())
+        if robot.base_coordinates and targets is not None:
+            q_new = align_base(robot, q_new, targets.take(bad))
         d_new = collision.take(bad).evaluate(robot, segment_frames(robot, q_new), jacobian=False).depth
         better = d_new < depth[bad]
         q[bad[better]], depth[bad[better]] = q_new[better], d_new[better]
@@ -173,6 +176,8 @@ def evaluate_tasks(
         return e, J, pe, re, (e * e).sum(-1), torch.zeros_like(pe)
     frames = segment_frames(robot, q)
     R, p, J_ee = end_frame(robot, frames)
+    if not robot.serial and isinstance(task, FrameTask):  # a tree's one frame
+        R, p, J_ee = R[:, 0], p[:, 0], J_ee.dense()[:, 0]
     e, J, pe, re = task.evaluate(R, p, J_ee)
     c = collision.evaluate(robot, frames)
     res, jac, cost = c.residual, c.jacobian, c.cost

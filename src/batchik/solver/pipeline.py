@@ -1,46 +1,54 @@
-"""``solve()``: validate -> seed -> batched LM (or autograd) -> pick the best seed -> Pinocchio refine and judge."""
+"""``solve()``: the solver's stages in order, each in its own module.
+
+1. problem (``problem.py``): the targets, the user's seeds, the costs and the collision arguments
+   checked once, and the float64 frame task built from them (:class:`~batchik.solver.problem.Problem`);
+2. engine (``engines.py``): :func:`~batchik.solver.engines.select_engine` picks the engine for the
+   problem and the settings (``SolveConfig.engine``, ``method``);
+3. seeds (``seeding.py``): the user's seeds first, then the closed form's branches, the library's
+   nearest poses, uniform draws; float64 for the per-target engines;
+4. the engine's pass (:meth:`Engine.run <batchik.solver.engines.Engine.run>`, the torch engines in
+   chunks here, then the costs' null-space pass), and with a collision task a second pass with it
+   stacked for the targets without a clear answer;
+5. finish (``finish.py``): the seeds ranked, the best polished and judged by Pinocchio in float64,
+   the result built; ``implicit.py`` attaches the gradients of ``differentiable``.
+
+A robot of several frames or a floating base takes the same stages on ``robot.solver_robot``; frame
+groups that share no variable are solved apart (re-entering :func:`solve`), then judged together.
+"""
 
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import fields, replace
 
 import numpy as np
 import torch
 
-from ..checks import check_base_pose, check_on_device, check_poses, check_q
+from ..checks import check_base_pose, check_poses
 from ..collision.world import World
-from ..diagnostics import near_singular
-from ..errors import InputError, InputTypeError, StaticCollisionWarning
-from ..kinematics import base_coordinates, base_pose7, segment_frames
-from ..host import from_host, host64
-from ..robots import Robot, wrap_continuous
+from ..errors import InputError, InputTypeError
+from ..kinematics import base_coordinates, segment_frames
+from ..host import host64
+from ..loading import sub_robot
+from ..robots import Robot
 from ..tasks import (
     CostTerm,
-    FrameTask,
     LimitMarginCost,
     PostureCost,
     ResidualCost,
     ScalarCost,
-    check_costs,
-    frame_task,
-    frames_task,
     total_cost,
 )
-from .autograd import autograd_solve
-from .config import SolveConfig, warn_if_beyond_dtype
-from .finish import mesh_check, polish_and_judge
+from .config import SolveConfig
+from .engines import Engine, ExactAnswers, select_engine
+from .finish import finish, make_result, merge_rows, mesh_check, on_robot, polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
-from ..tasks.collision import check_collision_arguments, collision_score, collision_task
-from ..tasks.frame import PoseTask
 from ..tasks.frames import FRAME_NUMBERS
-from .lm import LMOutput, lm_solve, prefer_clear
-from .pinocchio_lm import PINOCCHIO_MAX_TARGETS, first_seeds_converged, pinocchio_lm
-from .compiled import compiled_lm, supports as compiled_supports
+from .lm import LMOutput, prefer_clear
+from .problem import Problem, frame_problem, frames_problem
 from .result import IKResult
 from .secondary import lower_costs_in_null_space
-from .seeding import make_seeds, random_seeds, solver_generator
+from .seeding import align_base, make_seeds, random_seeds, solver_generator
 from .threads import solve_threads, torch_threads
 from ..problem import is_task_list, to_arguments
 
@@ -82,6 +90,7 @@ def solve(
     frame_mask: torch.Tensor | np.ndarray | None = None,
     frame_options: dict | None = None,
     initial_base_pose: torch.Tensor | np.ndarray | None = None,
+    extra_tasks: tuple | None = None,
     **settings,
 ) -> IKResult:
     """Solve inverse kinematics for ``B`` targets at once, ``S`` seeds each, judged by Pinocchio.
@@ -139,6 +148,10 @@ def solve(
         frame_options: ``{frame: {setting: value}}``, for a robot of several frames: that frame's own
             kind and tolerances (keys ``free_axis``, ``pos_bounds``, ``rot_bounds``, ``pos_weight``,
             ``rot_weight``, ``pos_tol``, ``rot_tol``), over the solve's.
+        extra_tasks: ``batchik.problem.Relative`` / ``CenterOfMass`` tasks for a robot of several frames
+            (the frames they name among ``robot.frames``; a task list states them itself): stacked after
+            the frame tasks, their errors ``pos_err[:, F + k]``, ``rot_err[:, F + k]`` (``batchik.tasks.relative``,
+            ``batchik.tasks.com``).
         initial_base_pose: for a floating base, with ``initial_q``: the base pose of each user seed
             in the world, ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` / ``(B, 4, 4)`` (one for all of a
             target's seeds) or ``(B, K, 7)`` / ``(B, K, 4, 4)`` (one per seed of ``initial_q (B, K,
@@ -173,9 +186,19 @@ def solve(
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot: expected a batchik Robot (from load_robot), got {type(robot).__name__}")
     if is_task_list(targets):  # a problem as data: turned once into the keyword call it stands for
+        from .goalset import chooses, solve_choosing
+
+        if chooses(targets):  # a GoalSet or a Nearest: solves of the plain tasks, then a choice
+            return solve_choosing(robot, targets, config, initial_q=initial_q, generator=generator,
+                                  differentiable=differentiable, locked=locked, min_distance=min_distance,
+                                  initial_base_pose=initial_base_pose, given=dict(
+                free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds, self_collision=self_collision,
+                world=world, margin=margin, srdf=srdf, frame_mask=frame_mask, frame_options=frame_options),
+                                  solve=solve, **settings)
         args = to_arguments(robot, targets, config=config, settings=settings, locked=locked, given=dict(
             free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds, self_collision=self_collision,
-            world=world, margin=margin, srdf=srdf, frame_mask=frame_mask, frame_options=frame_options))
+            world=world, margin=margin, srdf=srdf, frame_mask=frame_mask, frame_options=frame_options,
+            extra_tasks=extra_tasks))
         return args.result(solve(args.robot, args.targets, config, initial_q=initial_q, generator=generator,
                                  differentiable=differentiable, min_distance=min_distance,
                                  initial_base_pose=initial_base_pose, **args.keywords, **args.settings))
@@ -189,7 +212,12 @@ def solve(
         if not robot.serial:
             return _solve_tree(robot, targets, config, t_start, initial_q, generator, differentiable, free_axis,
                                pos_bounds, rot_bounds, self_collision, world, frame_mask, frame_options,
-                               initial_base_pose)
+                               initial_base_pose, margin=margin, srdf=srdf, min_distance=min_distance,
+                               extra_tasks=extra_tasks)
+        if extra_tasks:
+            raise InputError(f"extra_tasks: {robot.name} has one end frame on a fixed base; a Relative or "
+                             "CenterOfMass task needs the frames it names (a task list loads them)",
+                             argument="extra_tasks")
         if frame_mask is not None or frame_options is not None:
             name = "frame_mask" if frame_mask is not None else "frame_options"
             raise InputError(f"{name}: {robot.name} has one end frame ({robot.ee!r}); load it with a list of frames",
@@ -200,107 +228,99 @@ def solve(
 
 def _solve_tree(robot, targets, config: SolveConfig, t_start: float, initial_q, generator, differentiable, free_axis,
                 pos_bounds, rot_bounds, self_collision, world, frame_mask, frame_options,
-                initial_base_pose=None) -> IKResult:
+                initial_base_pose=None, *, margin=0.0, srdf=None, min_distance=False, extra_tasks=None) -> IKResult:
     """:func:`solve` for a robot of several frames or a floating base: the frame tasks of every frame
-    stacked (``batchik.tasks.FramesTask``) on the solver's variables (``robot.solver_robot``)."""
-    warn_if_beyond_dtype(config, robot.dtype, stacklevel=4)
-    if self_collision:
-        raise InputError(f"self_collision: not supported yet for a robot of several frames or a floating base "
-                         f"({robot.name})", argument="self_collision")
-    if not isinstance(differentiable, bool):
-        raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}",
-                             argument="differentiable")
-    if differentiable and not isinstance(targets, torch.Tensor):
-        raise InputTypeError(f"targets: differentiable=True needs a torch.Tensor, got {type(targets).__name__}",
-                             argument="targets")
-    if world is not None:
-        raise InputError(f"world: not supported yet for a robot of several frames or a floating base ({robot.name})",
-                         argument="world")
+    stacked (``batchik.tasks.FramesTask``) on the solver's variables (``robot.solver_robot``). With
+    collisions, as :func:`_solve`: the frame tasks alone first, coal judging every seed, then the
+    collision task stacked under them for the targets without a clear answer (a floating base's
+    spheres move with its coordinates: the same task on ``solver_robot``)."""
     if config.costs and robot.floating:
         raise InputError("costs: not supported yet with a floating base", argument="costs")
-    graph_targets = None
-    if isinstance(targets, torch.Tensor):
-        check_on_device("targets", targets, robot.device)
-        graph_targets = targets
-        targets = targets.detach()  # the solve itself is not differentiated (see differentiable)
-    F = robot.n_frames
-    dims = ("B", "F") if robot.frame_dim else ("B",)
-    shape = tuple(np.shape(targets))
-    single = shape in (((F, 4, 4), (F, 7)) if robot.frame_dim else ((4, 4), (7,)))
-    poses64 = check_poses("targets", targets[None] if single else targets, dims=dims, device=robot.device)
-    if robot.frame_dim and poses64.shape[1] != F:
-        raise InputError(f"targets: expected {F} frames {list(robot.frames)} in dimension 1, got shape {shape}",
-                         argument="targets")
-    if not robot.frame_dim:
-        poses64 = poses64[:, None]
+    if extra_tasks and (differentiable or self_collision or world is not None or config.method != "lm"):
+        what = "differentiable=True" if differentiable else "method=" + repr(config.method) if config.method != "lm" \
+            else "collisions"
+        raise InputError(f"extra_tasks: Relative / CenterOfMass tasks are not supported yet with {what}",
+                         argument="extra_tasks")
+    problem = frames_problem(robot, targets, config, initial_q, differentiable, free_axis, pos_bounds, rot_bounds,
+                             frame_mask, frame_options, self_collision, world, margin, srdf, min_distance, stacklevel=4,
+                             extra_tasks=extra_tasks)
     gen = solver_generator(generator, robot.device)
-    if frame_mask is not None and isinstance(frame_mask, torch.Tensor):
-        frame_mask = frame_mask.detach().cpu()
-    task64 = frames_task(
-        poses64, robot.frames, mask=frame_mask,
-        frame_options=frame_options, pos_tol=config.pos_tol, rot_tol=config.rot_tol, free_axis=free_axis,
-        pos_bounds=pos_bounds, rot_bounds=rot_bounds, pos_weight=config.pos_weight, rot_weight=config.rot_weight,
-    )
-    solver = robot.solver_robot
-    task = task64.to(robot.dtype)
-    check_costs(config.costs, solver, config.method)
-    q_user = None  # the user's joint seeds (B, dof) or (B, K, dof), with their graph
-    if initial_q is not None:
-        if single and np.ndim(initial_q) == 1:
-            initial_q = initial_q[None] if isinstance(initial_q, torch.Tensor) else np.asarray(initial_q)[None]
-        q_user = check_q("initial_q", initial_q, robot)
-        B = poses64.shape[0]
-        if q_user.ndim not in (2, 3) or q_user.shape[0] != B:
-            raise InputError(f"initial_q: expected shape ({B}, {robot.dof}) or ({B}, K, {robot.dof}), got "
-                             f"{tuple(q_user.shape)}", argument="initial_q")
+    solver, task64, poses64, collision = problem.robot, problem.task64, problem.poses64, problem.collision
     # Groups of frames that share no variable are solved apart when some frame's rotation is judged: a
     # seed rarely fits two arms' poses at once (Baxter 1,000: 2.3x faster apart), while position-only
     # fingertips converge together in a few iterations (Allegro 10,000: 1.9x slower apart).
     if (len(robot.frame_groups) > 1 and task64.judges_rotation and not differentiable and not config.costs
-            and not config.judge_all_seeds):
-        return _solve_groups(robot, poses64, task64, config, t_start, None if q_user is None else q_user.detach(),
-                             gen, frame_mask, frame_options, free_axis, pos_bounds, rot_bounds)
-    if initial_base_pose is not None and initial_q is None:
+            and not config.judge_all_seeds and collision is None  # (apart, one arm would not see the other)
+            and not task64.extras):  # (nor a relative target the other frame)
+        return _solve_groups(robot, poses64, task64, config, t_start, problem.initial_q, gen, frame_mask,
+                             frame_options, free_axis, pos_bounds, rot_bounds)
+    if initial_base_pose is not None and problem.initial_q is None:
         raise InputError("initial_base_pose: goes with initial_q (the joints of the seeds it places)",
                          argument="initial_base_pose")
-    graph_q0 = graph_base = None  # the user's seeds (joints, base coordinates) with their graph, for differentiable
-    if q_user is not None:
-        graph_q0, q_user = q_user, q_user.detach()
-        if solver is not robot:
-            coords = q_user.new_zeros(*q_user.shape[:-1], 6)
-            if initial_base_pose is not None:
-                graph_base = _user_base(initial_base_pose, q_user.shape[:-1], single, robot)
-                coords = graph_base.detach()
-            q_user = torch.cat([coords, q_user], dim=-1)
-        initial_q = q_user
-    seeds = make_seeds(solver, poses64[:, 0].to(robot.dtype), config.seeds_per_target, initial_q, config.seeding, gen,
-                       config.library_size, task=task, user_base=initial_base_pose is not None)
-    lm, seed_cost = _iterate(solver, task, seeds, config, gen, None)
-    result = _finish(solver, task64, lm, config, t_start, time.perf_counter(), seed_cost)
+    graph_base = None  # the user's seeds' base coordinates with their graph, for differentiable
+    q_user = problem.initial_q
+    if q_user is not None and solver is not robot:
+        coords = q_user.new_zeros(*q_user.shape[:-1], 6)
+        if initial_base_pose is not None:
+            graph_base = _user_base(initial_base_pose, q_user.shape[:-1], problem.single, robot)
+            coords = graph_base.detach()
+        q_user = torch.cat([coords, q_user], dim=-1)
+    engine = select_engine(problem, config)
+    seeds = make_seeds(solver, poses64[:, 0].to(robot.dtype), config.seeds_per_target, q_user, config.seeding, gen,
+                       config.library_size, task=problem.task, user_base=initial_base_pose is not None)
+    lm, seed_cost = _iterate(problem, engine, seeds, config, gen, None)
+    result = finish(solver, task64, lm, config, t_start, time.perf_counter(), seed_cost, collision, min_distance)
+    from_seed = lm.from_seed
+    unsolved = None if collision is None else ~result.success
+    if problem.blocked is not None:  # no seed can clear them: not worth a second pass
+        unsolved = unsolved & ~problem.blocked
+    if unsolved is not None and bool(unsolved.any()):
+        result, from_seed = _second_pass_tree(problem, engine, seeds, q_user, unsolved, config, gen, result,
+                                              from_seed, min_distance)
+        result.timings["total"] = time.perf_counter() - t_start
     if differentiable:  # on the solver's variables: the base's coordinates carry gradients too
-        result = attach_gradients(solver, result, graph_targets, task64, graph_q0, lm.from_seed, graph_base)
-    base_pose = all_base_pose = None
-    q, all_q = result.q, result.all_q
-    if solver is not robot:
-        base_pose = base_pose7(q[:, :6].double())  # float64: the pose judged, not rounded again (and its gradient)
-        all_base_pose = base_pose7(all_q[..., :6].double())
-        q, all_q = q[:, 6:], all_q[..., 6:]
-    if not robot.frame_dim:
-        result = replace(result, pos_err=result.pos_err[:, 0], rot_err=result.rot_err[:, 0])
-    return replace(
-        result, q=q, all_q=all_q, base_pose=base_pose, all_base_pose=all_base_pose, frames=robot.frames,
-        joint_names=robot.joint_names,
-        timings={**result.timings, "total": time.perf_counter() - t_start},
-    )
+        result = attach_gradients(solver, result, problem.graph_targets, task64, problem.graph_q0, from_seed,
+                                  graph_base)
+    return on_robot(robot, result, t_start)
 
 
+def _second_pass_tree(problem: Problem, engine, seeds, initial_q, unsolved, config: SolveConfig, gen, result,
+                      from_seed, min_distance):
+    """:func:`_solve`'s second pass for a tree (``problem.robot``: the solver robot): the targets
+    ``unsolved (B,)`` again with the collision task stacked, from the user's seeds and fresh ones
+    whose spheres are clear (a floating base placed on the targets). Returns the merged result and
+    ``from_seed``."""
+    solver, task, collision = problem.robot, problem.task, problem.collision
+    t2 = time.perf_counter()
+    failed = torch.nonzero(unsolved)[:, 0]
+    S = seeds.shape[1]
+    every = failed.repeat_interleave(S)
+    rows2, targets2 = collision.take(every), task.take(every)
+    q2 = random_seeds(solver, len(every), "uniform", gen)
+    if solver.base_coordinates:
+        q2 = align_base(solver, q2, targets2)
+    q2 = prefer_clear(solver, rows2, q2, lambda k: random_seeds(solver, k, "uniform", gen), targets2)
+    q2 = q2.reshape(len(failed), S, -1)
+    if initial_q is not None:  # the user's seeds first again (a warm start stays on its branch)
+        n_user = min(S, 1 if initial_q.ndim == 2 else int(initial_q.shape[1]))
+        q2[:, :n_user] = seeds[failed, :n_user]
+    part = problem.take(failed)
+    coll2 = part.collision
+    config2 = replace(config, max_iters=min(config.max_iters, _SECOND_PASS_ITERS))
+    lm2, cost2 = _iterate(part, engine, q2, config2, gen, coll2, mesh_check(solver, coll2))
+    t2_iter = time.perf_counter()
+    sub = finish(solver, problem.task64.take(failed.cpu()), lm2, config, t2, t2_iter, cost2, coll2, min_distance)
+    result = merge_rows(result, failed, sub, t2_iter - t2)
+    from_seed = from_seed.clone()
+    from_seed[failed[sub.success.to(failed.device)]] = False  # random draws, not the user's seeds
+    return result, from_seed
 
 
 def _solve_groups(robot, poses64, task64, config: SolveConfig, t_start: float, user: torch.Tensor | None, gen,
                   frame_mask, frame_options, free_axis, pos_bounds, rot_bounds) -> IKResult:
     """:func:`solve` for a robot whose frames fall into groups that share no variable
     (``robot.frame_groups``: Baxter's two arms, a hand's fingers): each group is solved on its own
-    (``robot.sub_robot``; one frame takes the single-frame path), every row where one of its frames
+    (``batchik.loading.sub_robot``; one frame takes the single-frame path), every row where one of its frames
     has a target, so that no seed must fit every arm at once; Pinocchio then judges the assembled
     answers on the whole robot. ``seed_index`` and the per-seed records are each group's slot
     ``s``, side by side. ``user``: the checked joint seeds ``(B, dof)`` / ``(B, K, dof)`` or None."""
@@ -318,7 +338,7 @@ def _solve_groups(robot, poses64, task64, config: SolveConfig, t_start: float, u
     for k, group in enumerate(robot.frame_groups):
         frames = tuple(robot.frames[f] for f in group)
         one = len(group) == 1
-        part = robot.sub_robot(frames, frame_dim=not one)
+        part = sub_robot(robot, frames, frame_dim=not one)
         rows = torch.arange(B) if mask is None else torch.nonzero(mask[:, list(group)].any(1))[:, 0]
         if rows.numel() == 0:
             continue
@@ -349,18 +369,9 @@ def _solve_groups(robot, poses64, task64, config: SolveConfig, t_start: float, u
     t_judge = time.perf_counter()  # the assembled answers, judged on the whole robot
     q_out, v = polish_and_judge(robot, q, task64, replace(config, refine=False))
     spent["judge"] += time.perf_counter() - t_judge
-    dev = robot.device
-    pos_err, rot_err = torch.as_tensor(v.pos_err, device=dev), torch.as_tensor(v.rot_err, device=dev)
-    if not robot.frame_dim:
-        pos_err, rot_err = pos_err[:, 0], rot_err[:, 0]
-    return IKResult(
-        q=q_out.to(dev), success=torch.as_tensor(v.success, device=dev), pos_err=pos_err, rot_err=rot_err,
-        within_limits=torch.as_tensor(v.within_limits, device=dev), iterations=iterations, seed_index=seed_index,
-        all_q=all_q, all_converged=all_converged, all_success=None, pos_tol=config.pos_tol,
-        rot_tol=task64.rot_tol(config.rot_tol), config=config,
-        timings={**spent, "total": time.perf_counter() - t_start}, near_singular=None, task=task64.describe(),
-        locked=dict(robot.locked), joint_names=robot.joint_names, frames=robot.frames,
-    )
+    pos_err, rot_err = (v.pos_err, v.rot_err) if robot.frame_dim else (v.pos_err[:, 0], v.rot_err[:, 0])
+    return make_result(robot, task64, config, q_out, v.success, pos_err, rot_err, v.within_limits, iterations,
+                       seed_index.cpu().numpy(), all_q, all_converged, None, spent, t_start, frames=robot.frames)
 
 
 def _user_base(base_pose, batch: torch.Size, single: bool, robot: Robot) -> torch.Tensor:
@@ -393,75 +404,40 @@ def _target_count(targets) -> int:
 
 def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, generator, differentiable, free_axis,
            pos_bounds, rot_bounds, self_collision, world, margin, srdf, min_distance) -> IKResult:
-    """:func:`solve` after the robot, the locked joints and the settings are resolved."""
-    warn_if_beyond_dtype(config, robot.dtype, stacklevel=4)
-    if not isinstance(differentiable, bool):
-        raise InputTypeError(f"differentiable: expected a bool, got {type(differentiable).__name__}")
-    if differentiable and not isinstance(targets, torch.Tensor):
-        raise InputTypeError(f"targets: differentiable=True needs a torch.Tensor, got {type(targets).__name__}")
-    graph_targets = None
-    if isinstance(targets, torch.Tensor):
-        if targets.device != robot.device:
-            raise InputTypeError(f"targets: on device {targets.device}, the robot on {robot.device}; move one of them")
-        graph_targets = targets
-        targets = targets.detach()  # the solve itself is not differentiated (see differentiable)
-    poses64 = check_poses("targets", targets, single=True, device=robot.device)
-    single = poses64.ndim == 2
-    if single:
-        poses64 = poses64[None]
-    B = poses64.shape[0]
+    """:func:`solve` after the robot, the locked joints and the settings are resolved, on a single-frame
+    fixed-base robot: the problem, its engine, the seeds, the engine's pass, the finish; with a
+    collision task, a second pass for the targets without a collision-free answer."""
+    problem = frame_problem(robot, targets, config, initial_q, differentiable, free_axis, pos_bounds, rot_bounds,
+                            self_collision, world, margin, srdf, min_distance, stacklevel=4)
     gen = solver_generator(generator, robot.device)
-    if initial_q is not None and single and np.ndim(initial_q) == 1:
-        initial_q = initial_q[None] if isinstance(initial_q, torch.Tensor) else np.asarray(initial_q)[None]
-    graph_q0 = initial_q if isinstance(initial_q, torch.Tensor) else None  # only a tensor carries a graph
-    if isinstance(initial_q, torch.Tensor):
-        initial_q = initial_q.detach()
-    check_costs(config.costs, robot, config.method)
-    checked = check_collision_arguments(self_collision, world, margin, srdf, min_distance, rows=B)
-    collision = None if checked is None else collision_task(robot, B, **checked.solve_kwargs())
-    blocked = None  # (B,) targets whose world touches a link that a locked joint holds: never clear
-    if collision is not None:
-        blocked, held = robot.oracle.held_contacts(collision)
-        if held:
-            warnings.warn(
-                f"world: link(s) {', '.join(held)}, which no variable moves (locked: {', '.join(robot.locked)}), "
-                f"touch an obstacle in the world of {int(blocked.sum())} of {B} targets: those can have no "
-                f"collision-free answer", StaticCollisionWarning, stacklevel=3)
-        blocked = torch.from_numpy(blocked).to(robot.device) if held else None
-    task64 = frame_task(
-        poses64, free_axis=free_axis, pos_bounds=pos_bounds, rot_bounds=rot_bounds,
-        pos_weight=config.pos_weight, rot_weight=config.rot_weight,
-    )
-    compiled = _compiled_engine(robot, config, task64, B, collision)
-    per_target = compiled or _per_target_engine(robot, config, B, collision)
-    poses = poses64 if per_target else poses64.to(robot.dtype)  # the per-target LM works in float64
-    task = task64 if per_target else task64.to(robot.dtype)
-    seeds = make_seeds(robot, poses, config.seeds_per_target, initial_q, config.seeding, gen, config.library_size,
-                       fixed_library=per_target, dtype=torch.float64 if per_target else None)
+    engine = select_engine(problem, config)
+    host = engine.host  # the per-target engines work in float64
+    seeds = make_seeds(robot, problem.poses64 if host else problem.poses64.to(robot.dtype), config.seeds_per_target,
+                       problem.initial_q, config.seeding, gen, config.library_size, fixed_library=host,
+                       dtype=torch.float64 if host else None)
 
     # First pass: the frame task alone (most answers are clear); coal judges each target's candidates
     # best first until one is clear.
     result = None
-    if per_target:
+    if host:
         seeds64 = host64(seeds)
-        if (initial_q is None and robot.closed_form is not None and B <= _EXACT_MAX_TARGETS and config.stop_when_solved
-                and not config.judge_all_seeds and isinstance(task64, PoseTask) and task64.rot_weight > 0):
-            result = _exact_answers(robot, task64, seeds64, config, t_start)
+        if isinstance(engine, ExactAnswers):
+            result = engine.answers(problem, seeds64, config, t_start)
         if result is None:
-            engine = compiled_lm if compiled else pinocchio_lm
-            lm, seed_cost = engine(robot, task64.to(torch.float64, "cpu"), seeds64, config, gen), None
+            lm, seed_cost = engine.run(problem, seeds64, config, gen), None
     else:
-        lm, seed_cost = _iterate(robot, task, seeds, config, gen, None, all_seeds=collision is not None)
+        lm, seed_cost = _iterate(problem, engine, seeds, config, gen, None)
+    collision = problem.collision
     if result is None:
         from_seed = lm.from_seed
         t_iter = time.perf_counter()
-        result = _finish(robot, task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
+        result = finish(robot, problem.task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
     elif differentiable:
         from_seed = torch.ones(seeds.shape[:2], dtype=torch.bool, device=robot.device)  # every slot its seed
 
     unsolved = None if collision is None else ~result.success
-    if blocked is not None:  # no seed can clear them: not worth a second pass
-        unsolved = unsolved & ~blocked
+    if problem.blocked is not None:  # no seed can clear them: not worth a second pass
+        unsolved = unsolved & ~problem.blocked
     if unsolved is not None and bool(unsolved.any()):
         # Second pass for the targets without a collision-free answer: the collision task stacked
         # under the frame task, from the user's seeds and fresh ones whose spheres are clear.
@@ -471,75 +447,23 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
         rows2 = collision.take(failed.repeat_interleave(S))
         q2 = prefer_clear(robot, rows2, random_seeds(robot, len(failed) * S, "uniform", gen),
                           lambda k: random_seeds(robot, k, "uniform", gen)).reshape(len(failed), S, -1)
-        if initial_q is not None:  # the user's seeds first again (a warm start stays on its branch)
-            n_user = min(S, 1 if initial_q.ndim == 2 else int(initial_q.shape[1]))
+        user = problem.initial_q
+        if user is not None:  # the user's seeds first again (a warm start stays on its branch)
+            n_user = min(S, 1 if user.ndim == 2 else int(user.shape[1]))
             q2[:, :n_user] = seeds[failed, :n_user]
-        coll2 = collision.take(failed)
+        part = problem.take(failed)
         config2 = replace(config, max_iters=min(config.max_iters, _SECOND_PASS_ITERS))
-        lm2, cost2 = _iterate(robot, task.take(failed), q2, config2, gen, coll2,
-                              mesh_check(robot, coll2))
+        lm2, cost2 = _iterate(part, engine, q2, config2, gen, part.collision, mesh_check(robot, part.collision))
         t2_iter = time.perf_counter()
-        sub = _finish(robot, task64.take(failed.cpu()), lm2, config, t2, t2_iter, cost2, collision.take(failed),
-                      min_distance)
-        result = _merge_rows(result, failed, sub, t2_iter - t2)
+        sub = finish(robot, problem.task64.take(failed.cpu()), lm2, config, t2, t2_iter, cost2, part.collision,
+                     min_distance)
+        result = merge_rows(result, failed, sub, t2_iter - t2)
         from_seed = from_seed.clone()
         from_seed[failed[sub.success.to(failed.device)]] = False  # random draws, not the user's seeds
-    result.timings["total"] = time.perf_counter() - t_start  # (the result's own dict, built by _finish)
+    result.timings["total"] = time.perf_counter() - t_start  # (the result's own dict, built by finish)
     if differentiable:
-        result = attach_gradients(robot, result, graph_targets, task64, graph_q0, from_seed)
+        result = attach_gradients(robot, result, problem.graph_targets, problem.task64, problem.graph_q0, from_seed)
     return result
-
-
-_EXACT_MAX_TARGETS = 8
-"""Targets up to which a closed-form robot's solve first tries :func:`_exact_answers` (the per-target
-LM's loop over a few targets, ``pinocchio_lm._one_by_one``, is what it stands in for)."""
-
-
-def _exact_answers(robot, task64: PoseTask, seeds64: np.ndarray, cfg: SolveConfig, t_start: float) -> IKResult | None:
-    """The per-target engine's result, without its machinery, where every target's first seed
-    ``seeds64[:, 0]`` (the closed form's first branch inside the limits) is exact and Pinocchio
-    accepts it; None otherwise (the engine then runs as usual). The same result: the LM would stop
-    on those seeds at its first evaluation (:func:`first_seeds_converged`), keep every other slot's
-    seed, and :func:`_finish` would pick slot 0 and judge it as here; a one-target solve costs a
-    third of the engine's path (its bookkeeping is most of a call where nothing iterates)."""
-    all_q = wrap_continuous(robot, torch.from_numpy(seeds64))
-    q0 = all_q.numpy()[:, 0]
-    if not first_seeds_converged(robot, task64, q0, cfg):
-        return None
-    t_iter = time.perf_counter()
-    spent = {"refine": 0.0, "judge": 0.0}
-    q, v = polish_and_judge(robot, q0, task64, cfg, timings=spent, polished=True, jacobian=True)
-    if not v.success.all():
-        return None
-    B, S = seeds64.shape[:2]
-    converged = np.zeros((B, S), dtype=bool)
-    converged[:, 0] = True
-    timings = {"iterate": t_iter - t_start, **spent}
-    return _result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits,
-                   from_host(np.zeros(B, dtype=np.int64), robot.device), np.zeros(B, dtype=np.int64), all_q,
-                   from_host(converged, robot.device), None, timings, t_start, v.jacobian)
-
-
-def _per_target_engine(robot, config: SolveConfig, n_targets: int, collision) -> bool:
-    """Whether a single-frame solve iterates on the per-target Pinocchio LM (``SolveConfig.engine``):
-    a few targets, or a robot whose closed form seeds every target with exact branches."""
-    if config.method != "lm" or config.costs or collision is not None or config.engine == "batched":
-        return False
-    return (config.engine == "pinocchio" or n_targets <= PINOCCHIO_MAX_TARGETS
-            or (config.seeding == "library" and robot.closed_form is not None))
-
-
-def _compiled_engine(robot, config: SolveConfig, task64: FrameTask, n_targets: int, collision) -> bool:
-    """Whether a single-frame solve iterates in the compiled kernel (``batchik.solver.compiled``), on the
-    CPU, for a task it knows: asked for (``engine="compiled"``), or with ``"auto"`` past
-    ``PINOCCHIO_MAX_TARGETS`` targets on a robot without a closed form (where ``auto`` took the batched
-    LM: 1,000 targets of Kinova, TIAGo, xArm7, Z1 4-7x faster at the same judged success,
-    benchmarks/bench_compiled.py). Otherwise the engine ``auto`` would take."""
-    if (config.method != "lm" or config.costs or collision is not None or robot.device.type != "cpu"
-            or config.engine not in ("compiled", "auto") or not compiled_supports(robot, task64)):
-        return False
-    return config.engine == "compiled" or (
-        n_targets > PINOCCHIO_MAX_TARGETS and not (config.seeding == "library" and robot.closed_form is not None))
 
 
 _DEFAULTS = SolveConfig()  # immutable: built once, as its validation costs a one-target solve ~50 us
@@ -558,43 +482,29 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
     return replace(config, **settings) if settings else config
 
 
-_FIRST_WAVE = 2
-"""Seeds per target the batched LM starts with (the rest join for the targets unsolved after a few
-iterations: ``lm_solve(first_wave=)``): one of the first two (the nearest library poses) solves
-most targets, and each problem less makes every iteration cheaper (a humanoid's problem-iteration
-costs ~10x a single arm's; Panda 1,000 / 10,000 targets: 1.15x / 1.2-1.4x faster than all six at once)."""
-
-
-def _iterate(robot, task, seeds: torch.Tensor, config: SolveConfig, gen, collision, verify=None,
-             all_seeds: bool = False):
-    """The batched LM (or autograd) on ``seeds (B, S, dof)``, in chunks that bound the memory of
-    B x S problems, then the costs' null-space pass; returns the :class:`LMOutput` and the costs of
-    every seed ``(B, S)`` (``None`` without costs). ``verify``: see :func:`batchik.solver.lm.lm_solve`
-    (``targets`` index ``task``'s rows). ``all_seeds``: every seed runs from the first iteration
-    (collisions judged later pick among them), not :data:`_FIRST_WAVE` first."""
+def _iterate(problem: Problem, engine: Engine, seeds: torch.Tensor, config: SolveConfig, gen, collision,
+             verify=None):
+    """A torch engine (:data:`~batchik.solver.engines.BATCHED`, ``AUTOGRAD``) on ``seeds (B, S, dof)``,
+    in chunks that bound the memory of B x S problems, then the costs' null-space pass; returns the
+    :class:`LMOutput` and the costs of every seed ``(B, S)`` (``None`` without costs). ``collision``:
+    the collision task of this pass (None: the frame task alone); ``verify``: see
+    :func:`batchik.solver.lm.lm_solve` (``targets`` index ``problem``'s rows)."""
     B, S = seeds.shape[:2]
     per_chunk = max(1, config.max_problems // S)
-    # Every seed from the start where they all count: a cost picks among the converged ones, the
-    # collision pass among the clear ones, and stop_when_solved=False asks for all of them.
-    every = robot.serial and (all_seeds or collision is not None or bool(config.costs) or not config.stop_when_solved)
-    first_wave = None if every else _FIRST_WAVE
     outs = []
     for i in range(0, B, per_chunk):
         chunk = slice(i, i + per_chunk)
         ctask = None if collision is None else collision.take(chunk)
-        if config.method == "lm":
-            check = None if verify is None else (lambda t, q, i=i: verify(t + i, q))
-            outs.append(lm_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask, check,
-                                 first_wave=first_wave))
-        else:
-            outs.append(autograd_solve(robot, task.take(chunk), seeds[chunk], config, gen, ctask))
+        check = None if verify is None else (lambda t, q, i=i: verify(t + i, q))
+        outs.append(engine.run(problem.take(chunk), seeds[chunk], config, gen, ctask, check))
     lm = outs[0] if len(outs) == 1 else replace(outs[0], **{  # the chunks' tensors end to end (``polished`` alike)
         f.name: torch.cat([getattr(o, f.name) for o in outs]) for f in fields(LMOutput)
         if isinstance(getattr(outs[0], f.name), torch.Tensor)})
     seed_cost = None
     if config.costs:
+        robot = problem.robot
         if config.method == "lm" and config.cost_iters:
-            lm = replace(lm, q=lower_costs_in_null_space(robot, task, lm.q, config, config.cost_iters))
+            lm = replace(lm, q=lower_costs_in_null_space(robot, problem.task, lm.q, config, config.cost_iters))
             if collision is not None:  # the null-space moves may have changed the contacts
                 lm = replace(lm, depth=_depth(robot, collision, lm.q))
         with torch.no_grad():
@@ -608,157 +518,3 @@ def _depth(robot, collision, q: torch.Tensor) -> torch.Tensor:
     every = collision.take(torch.arange(B, device=q.device).repeat_interleave(S))
     with torch.no_grad():
         return every.evaluate(robot, segment_frames(robot, q.reshape(B * S, dof)), jacobian=False).depth.reshape(B, S)
-
-
-def _merge_rows(result: IKResult, rows: torch.Tensor, sub: IKResult, extra_iterate: float) -> IKResult:
-    """``result`` with the targets ``rows`` taken from ``sub`` (a solve of just those) where ``sub``
-    succeeded; the iterations add up, and so do the timings."""
-    take = sub.success.to(rows.device)
-    dst, src = rows[take], torch.nonzero(take)[:, 0]
-    out = {}
-    for f in ("q", "success", "pos_err", "rot_err", "within_limits", "seed_index", "all_q", "all_converged",
-              "all_success", "near_singular", "collision_free", "min_distance"):
-        mine, theirs = getattr(result, f), getattr(sub, f)
-        if mine is None or theirs is None:
-            continue
-        mine = mine.clone()
-        mine[dst.to(mine.device)] = theirs[src.to(theirs.device)].to(mine.dtype)
-        out[f] = mine
-    iterations = result.iterations.clone()
-    iterations[rows.to(iterations.device)] += sub.iterations.to(iterations.device)
-    t, ts = result.timings, sub.timings
-    timings = {**t, "iterate": t["iterate"] + extra_iterate, "refine": t["refine"] + ts["refine"],
-               "judge": t["judge"] + ts["judge"]}
-    return replace(result, **out, iterations=iterations, timings=timings)
-
-
-def _finish(
-    robot, task64: FrameTask, lm: LMOutput, cfg: SolveConfig, t_start: float, t_iter: float, seed_cost=None,
-    collision=None, distances: bool = False,
-) -> IKResult:
-    B, S, dof = lm.q.shape
-    task64 = task64.to(torch.float64, "cpu")
-
-    def score(pe, re):
-        return task64.score(pe, re, cfg.pos_tol, cfg.rot_tol)
-
-    def verdict_score(pe, re, rows):  # Pinocchio's errors of task64's rows: (n,), or (n, F) for several frames
-        if pe.ndim == 2:  # (the frame mask's rows too)
-            return task64.take(torch.as_tensor(rows)).frame_score(pe, re, cfg.pos_tol, cfg.rot_tol)
-        return score(pe, re)
-
-    # The seeds' ranking (B, S), best first, on the host (a few targets' in microseconds): the seeds
-    # within tolerance first, in slot order (the user's seeds, then the closed form's branches, as the
-    # per-target engine stops at its first converged seed: among exact answers the working dtype's
-    # errors are rounding noise, and ranking by them would jump between branches as a target moves);
-    # with costs, the cheapest of those first. Then the others by score.
-    score_all = score(lm.pos_err.detach().cpu().numpy(), lm.rot_err.detach().cpu().numpy())
-    if collision is not None:
-        score_all = collision_score(torch.from_numpy(score_all), lm.depth.detach().cpu().double()).numpy()
-    order = np.argsort(np.where(score_all <= 1, 0.0, score_all), axis=1, kind="stable")
-    if seed_cost is not None:
-        key = np.where(score_all <= 1, seed_cost.detach().cpu().double().numpy(), np.inf)
-        order = np.take_along_axis(order, np.argsort(np.take_along_axis(key, order, 1), axis=1, kind="stable"), 1)
-    all_q = wrap_continuous(robot, lm.q)
-    all_q64 = all_q.double().cpu().numpy()
-
-    spent = {"refine": 0.0, "judge": 0.0}
-    # A few targets' near_singular from the Jacobians of the judge's own Pinocchio pass (cheaper than
-    # batchik's batched Jacobian there; rotating the axes leaves the singular values).
-    judge_jacobian = robot.serial and B <= PINOCCHIO_MAX_TARGETS
-
-    def polish(rows: np.ndarray, rank: int):
-        seed = order[rows, rank]
-        q_out, verdict = polish_and_judge(
-            robot, all_q64[rows, seed], task64 if len(rows) == B else task64.take(torch.as_tensor(rows)), cfg,
-            timings=spent,
-            collision=None if collision is None else collision.take(torch.as_tensor(rows, device=robot.device)),
-            distances=distances, polished=lm.polished, jacobian=judge_jacobian,
-        )
-        return seed, q_out, verdict
-
-    rows = np.arange(B)
-    seed, q_out, v = polish(rows, 0)
-    seed_index = seed.copy()
-    q_best = q_out.clone()
-    pos_err, rot_err, within, success = v.pos_err.copy(), v.rot_err.copy(), v.within_limits.copy(), v.success.copy()
-    free = None if v.collision_free is None else v.collision_free.copy()
-    dist = None if v.min_distance is None else v.min_distance.copy()
-    J_best = None if v.jacobian is None else v.jacobian.copy()
-    # A best seed that fails in float64 (rare) gives way to the next-best ones.
-    # With collisions judged, every seed is a candidate: another solution may be the clear one.
-    for rank in range(1, S if collision is not None else min(S, 1 + cfg.fallback_seeds)):
-        failed = np.nonzero(~success)[0]
-        if len(failed) == 0:
-            break
-        s2, q2, v2 = polish(failed, rank)
-        before = verdict_score(pos_err[failed], rot_err[failed], failed)
-        better = v2.success | (verdict_score(v2.pos_err, v2.rot_err, failed) < before)
-        take = failed[better]
-        seed_index[take] = s2[better]
-        q_best[torch.as_tensor(take)] = q2[torch.as_tensor(np.nonzero(better)[0])]
-        pos_err[take], rot_err[take] = v2.pos_err[better], v2.rot_err[better]
-        within[take], success[take] = v2.within_limits[better], v2.success[better]
-        if free is not None:
-            free[take] = v2.collision_free[better]
-        if dist is not None:
-            dist[take] = v2.min_distance[better]
-        if J_best is not None:
-            J_best[take] = v2.jacobian[better]
-
-    all_success = None
-    if cfg.judge_all_seeds:
-        t_all = time.perf_counter()  # every seed as it is (no polish), all of it judging time
-        every = task64.take(torch.arange(B).repeat_interleave(S))
-        # all_q becomes the judged copy (clipped into the exact limits, rounded inside them): the
-        # verdict is on exactly the returned values, not on a neighbour a float32 ulp away.
-        all_q, vj = polish_and_judge(
-            robot, all_q64.reshape(-1, dof), every, replace(cfg, refine=False),
-            collision=None if collision is None else collision.take(
-                torch.arange(B, device=robot.device).repeat_interleave(S)),
-        )
-        all_q = all_q.reshape(B, S, dof)
-        all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
-        spent["judge"] += time.perf_counter() - t_all
-    timings = {"iterate": t_iter - t_start, "refine": spent["refine"], "judge": spent["judge"]}
-    return _result(robot, task64, cfg, q_best, success, pos_err, rot_err, within, lm.iterations, seed_index, all_q,
-                   lm.converged, all_success, timings, t_start, J_best, free, dist, collision)
-
-
-def _result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success: np.ndarray, pos_err: np.ndarray,
-            rot_err: np.ndarray, within: np.ndarray, iterations: torch.Tensor, seed_index: np.ndarray,
-            all_q: torch.Tensor, all_converged: torch.Tensor, all_success: torch.Tensor | None, timings: dict,
-            t_start: float, J: np.ndarray | None = None, free: np.ndarray | None = None, dist: np.ndarray | None = None,
-            collision=None) -> IKResult:
-    """The :class:`IKResult` of a solve's chosen answers (Pinocchio's verdict on them: ``success``,
-    ``pos_err``, ``rot_err``, ``within``, ``free``, ``dist`` numpy ``(B,)``; ``J`` their Jacobians, for
-    ``near_singular``), on the robot's device; ``timings`` gets its ``"total"``."""
-    dev = robot.device
-    timings["total"] = time.perf_counter() - t_start
-    q = q if q.device == dev else q.to(dev)  # (a no-op .to() costs a one-target solve 0.7 us, twice)
-    if all_q.dtype != robot.dtype:  # (the per-target LM's are float64; the exact answers' on the host)
-        # wrapped again once rounded: a float64 angle just above -pi becomes float32's -pi, below it
-        all_q = wrap_continuous(robot, all_q.to(dev, robot.dtype))
-    return IKResult(
-        q=q,
-        success=from_host(success, dev),
-        pos_err=from_host(pos_err, dev),
-        rot_err=from_host(rot_err, dev),
-        within_limits=from_host(within, dev),
-        iterations=iterations,
-        seed_index=from_host(seed_index, dev),
-        all_q=all_q.to(dev),
-        all_converged=all_converged,
-        all_success=all_success,
-        pos_tol=cfg.pos_tol,
-        rot_tol=task64.rot_tol(cfg.rot_tol),
-        config=cfg,
-        timings=timings,
-        near_singular=None if not robot.serial else near_singular(robot, q, J=J),
-        task=task64.describe(),
-        locked=dict(robot.locked),
-        joint_names=robot.joint_names,
-        collision_free=None if free is None else from_host(free, dev),
-        min_distance=None if dist is None else from_host(dist, dev),
-        collision=None if collision is None else collision.describe(),
-    )
