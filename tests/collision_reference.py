@@ -82,6 +82,7 @@ class CollisionReference:
     n_self_pairs: int   # the first n_self_pairs collision pairs are robot-robot, the rest robot-world
     margin: float = 0.0
     world: dict = field(default_factory=dict)
+    floating: bool = False  # q is then (B, 6 + dof): base position, rotation vector, joints
 
     def _rows(self, q) -> np.ndarray:
         try:
@@ -94,11 +95,23 @@ class CollisionReference:
         q = np.asarray(q, dtype=np.float64)
         return q[None] if q.ndim == 1 else q
 
+    def to_pinocchio(self, qb: np.ndarray) -> np.ndarray:
+        """One configuration as this model's ``(nq,)``: for a floating base, the free flyer from the
+        base's position and rotation vector (Pinocchio's exp3) and the joints by name
+        (tests/wholebody_reference.py), not through the oracle."""
+        if not self.floating:
+            return self.robot.oracle.to_pinocchio(qb)
+        import pinocchio as pin
+
+        from .wholebody_reference import to_pinocchio_q
+
+        base = np.concatenate([qb[:3], pin.Quaternion(pin.exp3(np.asarray(qb[3:6]))).coeffs()])
+        return to_pinocchio_q(self.model, self.robot.joint_names, qb[6:], base)
+
     def _update(self, qb: np.ndarray) -> None:
         import pinocchio as pin
 
-        pin.updateGeometryPlacements(self.model, self.data, self.geom_model, self.geom_data,
-                                     self.robot.oracle.to_pinocchio(qb))
+        pin.updateGeometryPlacements(self.model, self.data, self.geom_model, self.geom_data, self.to_pinocchio(qb))
 
     def _collide_pairs(self, qb: np.ndarray, pairs: range) -> bool:
         import pinocchio as pin
@@ -114,7 +127,7 @@ class CollisionReference:
         out = np.zeros(len(rows), dtype=bool)
         for b, qb in enumerate(rows):
             out[b] = pin.computeCollisions(self.model, self.data, self.geom_model, self.geom_data,
-                                           self.robot.oracle.to_pinocchio(qb), True)
+                                           self.to_pinocchio(qb), True)
         return out
 
     def self_collides(self, q) -> np.ndarray:
@@ -149,8 +162,7 @@ class CollisionReference:
         if not len(self.geom_model.collisionPairs):
             return out
         for b, qb in enumerate(rows):
-            pin.computeDistances(self.model, self.data, self.geom_model, self.geom_data,
-                                 self.robot.oracle.to_pinocchio(qb))
+            pin.computeDistances(self.model, self.data, self.geom_model, self.geom_data, self.to_pinocchio(qb))
             out[b] = min(r.min_distance for r in self.geom_data.distanceResults)
         return out
 
@@ -159,13 +171,20 @@ def reference_model(robot, srdf, world=None, margin: float = 0.0, self_collision
     """Build the judge. ``srdf``: a path (its disabled pairs are removed) or None (no pair removed);
     ``world``: dict / JSON path / None; ``margin`` [m]: coal's ``security_margin`` of every robot-world
     collision request (a pair closer than it counts as colliding; robot-robot pairs collide on contact,
-    as batchik's margin is a clearance from obstacles); ``self_collision=False``: world pairs only."""
+    as batchik's margin is a clearance from obstacles); ``self_collision=False``: world pairs only.
+
+    A floating robot (``robot.floating``): the model has Pinocchio's free flyer, every geometry is
+    paired with the world (the base moves too), and ``q`` holds the base's coordinates in front. An
+    obstacle's ``"allowed_links"`` are not paired with it: each named link's geometry, or, for a link
+    without any, the geometry of the body its Pinocchio frame hangs from (a sole: its foot)."""
     import pinocchio as pin
 
-    from batchik.loading import mesh_package_dirs
+    from batchik.pinocchio_model import mesh_package_dirs
 
     world = load_world(world)
-    model = pin.buildModelFromXML(robot.urdf_xml)
+    floating = bool(robot.floating)
+    model = (pin.buildModelFromXML(robot.urdf_xml, pin.JointModelFreeFlyer()) if floating
+             else pin.buildModelFromXML(robot.urdf_xml))
     geom = pin.buildGeomFromUrdfString(model, robot.urdf_xml, pin.GeometryType.COLLISION,
                                        package_dirs=mesh_package_dirs(robot.urdf_path))
     n_robot = len(geom.geometryObjects)
@@ -179,16 +198,30 @@ def reference_model(robot, srdf, world=None, margin: float = 0.0, self_collision
     # world: its contact cannot change. One that a locked joint holds is: the user placed it there, and
     # where it touches an obstacle no answer is clear. Chain joints looked up by name in this model.
     chain = {model.getJointId(n) for n in robot.chain_joint_names}
-    moves = [bool(chain & set(model.supports[g.parentJoint])) for g in geom.geometryObjects]
-    for name, shape, pose in _world_objects(world):
+    moves = [floating or bool(chain & set(model.supports[g.parentJoint])) for g in geom.geometryObjects]
+    geom_frames = [g.parentFrame for g in geom.geometryObjects]
+    oMbase = pin.SE3.Identity() if floating else oMbase
+    for (name, shape, pose), allowed in zip(_world_objects(world), _allowed(world)):
         placement = oMbase * pin.XYZQUATToSE3(np.asarray(pose, dtype=np.float64))
         wid = geom.addGeometryObject(pin.GeometryObject(name, 0, 0, placement, shape))
+        free = set()
+        for link in allowed:
+            fid = model.getFrameId(link)
+            while fid not in geom_frames and model.frames[fid].parentFrame != fid and fid != 0:
+                fid = model.frames[fid].parentFrame
+            free.add(fid)
         for k in range(n_robot):
-            if moves[k]:
+            if moves[k] and geom_frames[k] not in free:
                 geom.addCollisionPair(pin.CollisionPair(k, wid))
     data = model.createData()
     gdata = geom.createData()
     for k, req in enumerate(gdata.collisionRequests):
         req.security_margin = float(margin) if k >= n_self else 0.0
     return CollisionReference(robot=robot, model=model, data=data, geom_model=geom, geom_data=gdata,
-                              n_robot_geoms=n_robot, n_self_pairs=n_self, margin=float(margin), world=world)
+                              n_robot_geoms=n_robot, n_self_pairs=n_self, margin=float(margin), world=world,
+                              floating=floating)
+
+
+def _allowed(world: dict) -> list[list[str]]:
+    """Every obstacle's ``allowed_links`` in the order of :func:`_world_objects`."""
+    return [list(o.get("allowed_links", ())) for kind in ("spheres", "boxes", "capsules") for o in world.get(kind, [])]

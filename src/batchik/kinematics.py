@@ -45,7 +45,7 @@ if TYPE_CHECKING:  # robots imports this module (Robot.fk, .jacobian, .expand): 
     from .robots import Robot
 
 __all__ = ["fk", "jacobian", "fk_and_jacobian", "frame_states", "FrameJacobians", "base_coordinates", "base_pose7", "wrap_base_rotation", "solver_variables",
-           "SegmentFrames", "segment_frames", "end_frame", "point_jacobians"]
+           "SegmentFrames", "segment_frames", "segment_ancestors", "end_frame", "point_jacobians"]
 
 
 def check_q(robot: Robot, q: object, name: str = "q") -> torch.Tensor:
@@ -333,7 +333,9 @@ class SegmentFrames(NamedTuple):
 
     Segment 0 is the base link (identity); segment ``k >= 1`` is the body that chain joint ``k - 1``
     moves last (its child link and everything rigidly attached, joints off the chain held), with its
-    frame the joint's frame after the joint's motion (the joint axis on its local z).
+    frame the joint's frame after the joint's motion (the joint axis on its local z). For a tree the
+    same holds joint by joint (``robot.constants.parents``); for a floating base's solver robot,
+    segment 0 is the root link at the base's pose and every frame is in the world.
 
     Attributes:
         R: ``(N, n_chain + 1, 3, 3)`` segment rotations.
@@ -357,9 +359,7 @@ def segment_frames(robot: Robot, q: torch.Tensor) -> SegmentFrames:
     if q.ndim != 2:
         raise InputError(f"q: expected (N, {robot.dof}), got {tuple(q.shape)}", argument="q")
     if not robot.serial:
-        raise InputError(f"robot: collision spheres need one end frame on a fixed base; {robot.name} has "
-                         f"frames {list(robot.frames)}{' and a floating base' if robot.floating else ''}",
-                         argument="robot")
+        return _tree_segments(robot, q)
     segs: list = []
     _, _, axes, origins = _forward(robot, chain_values(robot, q), with_jacobian=True, segments=segs)
     n = q.shape[0]
@@ -373,10 +373,78 @@ def segment_frames(robot: Robot, q: torch.Tensor) -> SegmentFrames:
     )
 
 
-def end_frame(robot: Robot, frames: SegmentFrames) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _tree_segments(robot: Robot, x: torch.Tensor) -> SegmentFrames:
+    """:func:`segment_frames` of a tree (a floating base's solver robot: ``x`` starts with the base's
+    coordinates, segment 0 at the base's pose; the user's floating robot: the base at the origin),
+    the pass of :func:`frame_states`."""
+    c = robot.constants
+    n = x.shape[0]
+    q = chain_values(robot, x)
+    if robot.base_coordinates:
+        Rb, pb = so3_exp(x[:, 3:6]), x[:, :3]
+    else:
+        Rb, pb = torch.eye(3, dtype=x.dtype, device=x.device).expand(n, 3, 3), x.new_zeros(n, 3)
+    cos, sin = torch.cos(q), torch.sin(q)
+    seg_R, seg_p, axes, origins = [Rb], [pb], [], []
+    for i, parent in enumerate(c.parents):
+        Rp, pp = seg_R[parent + 1], seg_p[parent + 1]
+        F = c.frames[i]
+        R, p = Rp @ F[:3, :3], pp + Rp @ F[:3, 3]
+        z = R[:, :, 2]
+        axes.append(z)
+        origins.append(p)
+        if c.prismatic_flags[i]:
+            p = p + q[:, i : i + 1] * z
+        else:
+            co, si = cos[:, i : i + 1], sin[:, i : i + 1]
+            xa, ya = R[:, :, 0], R[:, :, 1]
+            R = torch.stack([co * xa + si * ya, co * ya - si * xa, z], dim=-1)
+        seg_R.append(R)
+        seg_p.append(p)
+    empty = x.new_zeros(n, 0, 3)
+    return SegmentFrames(
+        R=torch.stack(seg_R, dim=1), p=torch.stack(seg_p, dim=1),
+        axes=torch.stack(axes, dim=1) if axes else empty, origins=torch.stack(origins, dim=1) if origins else empty,
+        q=x,
+    )
+
+
+def segment_ancestors(robot: Robot) -> torch.Tensor:
+    """``(n_chain + 1, n_chain)`` bool: the chain joints that move segment ``k`` (its own joint
+    ``k - 1`` and those above it in the tree; none for the base's segment 0). Built once per robot."""
+    cache = robot.__dict__.setdefault("_segment_ancestors", {})
+    if robot.device not in cache:
+        parents = robot.constants.parents
+        anc = torch.zeros(len(parents) + 1, len(parents), dtype=torch.bool)
+        for k in range(1, len(parents) + 1):
+            j = k - 1
+            while j >= 0:
+                anc[k, j] = True
+                j = parents[j]
+        cache[robot.device] = anc.to(robot.device)
+    return cache[robot.device]
+
+
+def end_frame(robot: Robot, frames: SegmentFrames):
     """The end frame's ``R (N, 3, 3)``, ``p (N, 3)`` and Jacobian ``(N, 6, dof)``
     (LOCAL_WORLD_ALIGNED, as :func:`fk_and_jacobian`) from the segment frames: the same pass serves
-    the frame task and the collision spheres."""
+    the frame task and the collision spheres. A tree's (not ``robot.serial``): every end frame,
+    ``R (N, F, 3, 3)``, ``p (N, F, 3)`` and its Jacobians as :class:`FrameJacobians` (as
+    :func:`frame_states` with ``compact``)."""
+    if not robot.serial:
+        c = robot.constants
+        n_chain = len(c.parents)
+        Rf, pf = [], []
+        for f, parent in enumerate(c.frame_parents):
+            Rp, pp = frames.R[:, parent + 1], frames.p[:, parent + 1]
+            F = c.frames[n_chain + f]
+            Rf.append(Rp @ F[:3, :3])
+            pf.append(pp + Rp @ F[:3, 3])
+        R, p = torch.stack(Rf, dim=1), torch.stack(pf, dim=1)
+        x = frames.q
+        J = _compact_jacobians(robot, x, p, frames.axes.transpose(1, 2), frames.origins.transpose(1, 2),
+                               frames.p[:, 0], x[:, 3:6] if robot.base_coordinates else None)
+        return R, p, J
     F = robot.constants.frames[-1]
     R_last, p_last = frames.R[:, -1], frames.p[:, -1]
     p = p_last + R_last @ F[:3, 3]
@@ -389,14 +457,27 @@ def point_jacobians(robot: Robot, frames: SegmentFrames, points: torch.Tensor, s
     """Jacobians ``(N, m, 3, dof)`` of the base-frame velocity of points ``points (N, m, 3)`` [m]
     rigidly attached to segments ``segment (N, m)`` (long), with respect to the variables:
     column ``j`` is ``axis_j x (x - origin_j)`` (revolute) or ``axis_j`` (prismatic) for the chain
-    joints before the point's segment (``j < segment``), zero after it, folded through
-    ``robot.chain_map``."""
+    joints before the point's segment (``j < segment``; in a tree, those above it), zero after it,
+    folded through ``robot.chain_map``; a floating base's solver robot has its six columns in front
+    (see the module docstring)."""
     n_chain = frames.axes.shape[1]
     z = frames.axes[:, None]  # (N, 1, n_chain, 3)
     lever = points[:, :, None, :] - frames.origins[:, None]  # (N, m, n_chain, 3)
     cols = torch.cross(z.expand_as(lever), lever, dim=-1)
     if any(robot.constants.prismatic_flags):
         cols = torch.where(robot.constants.prismatic[:, None], z, cols)
-    moves = torch.arange(n_chain, device=points.device) < segment[..., None]  # (N, m, n_chain)
+    if robot.serial:
+        moves = torch.arange(n_chain, device=points.device) < segment[..., None]  # (N, m, n_chain)
+    else:  # a tree: the joints above the point's segment
+        moves = segment_ancestors(robot)[segment]
     J = (cols * moves[..., None]).transpose(-1, -2)  # (N, m, 3, n_chain)
-    return J if robot.chain_is_identity else J @ robot.chain_map
+    if not robot.base_coordinates:
+        return J if robot.chain_is_identity else J @ robot.chain_map
+    if robot.locked or robot.mimic:
+        J = J @ robot.chain_map
+    # The floating base: [I, -[x - p_b]x J_l(w)] for its position and rotation vector.
+    x = frames.q
+    Jl = so3_left_jacobian(x[:, 3:6])[:, None].expand(*points.shape[:2], 3, 3)  # (N, m, 3, 3)
+    d = (points - x[:, None, :3])[..., None].expand_as(Jl)
+    eye = torch.eye(3, dtype=points.dtype, device=points.device).expand_as(Jl)
+    return torch.cat([eye, -torch.cross(d, Jl, dim=-2), J], dim=-1)

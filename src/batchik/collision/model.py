@@ -13,8 +13,11 @@ achieved bound: 2 cm for the Panda, 3 cm for the UR5 at ``tolerance=0.01``). The
 
 Segments (see :class:`batchik.kinematics.SegmentFrames`): a link belongs to the segment of the last
 chain joint above it (segment 0, the base, when none is); joints off the chain are held where the
-oracle holds them, so the link is rigid in its segment. Links moved by a variable that is not on the
-chain (an off-chain mimic leader) are left out of the sphere model; the oracle still checks them.
+oracle holds them, so the link is rigid in its segment. In a tree (several frames) the same holds
+joint by joint, and "rigid" pairs are those with no variable on the tree path between them; with a
+floating base the base's segment moves too, so every link is checked against the world. Links moved
+by a variable that is not on the chain (an off-chain mimic leader) are left out of the sphere model;
+the oracle still checks them.
 
 Link pairs checked for self-collision are all pairs of links with geometry except (``excluded``,
 with the reason): ``"srdf"`` (the SRDF's ``disable_collisions``), ``"adjacent"`` (joined by a
@@ -39,7 +42,7 @@ import json
 import os
 import warnings
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
@@ -84,6 +87,9 @@ class CollisionModel:
             them), whose contact cannot change (a robot bolted to a table touches the table).
             Geometry that a locked joint holds is checked although no variable moves it: the user
             placed it, and where it touches an obstacle no answer is clear.
+        welded: read-only ``{link: link}``, every link without collision geometry that fixed joints
+            weld to one with geometry (a sole to its foot): what an obstacle's ``allowed_links``
+            naming it stands for.
         tolerance: requested bound [m] on how far the spheres reach beyond the geometry.
         overshoot: achieved bound [m] (the largest over the geometry objects).
         srdf: the SRDF file used, or ``None``.
@@ -104,6 +110,12 @@ class CollisionModel:
     tolerance: float
     overshoot: float
     srdf: Path | None
+    welded: Mapping[str, str] = field(default_factory=lambda: MappingProxyType({}))
+
+    def allowed_geometry_links(self, names) -> set[str]:
+        """The links whose geometry the allowed links ``names`` of an obstacle stand for: each
+        itself, or, without geometry of its own, the link it is welded to (``welded``)."""
+        return {self.welded.get(n, n) for n in names}
 
     @property
     def n_spheres(self) -> int:
@@ -165,9 +177,9 @@ def collision_model(robot, srdf: str | Path | None | bool = None, tolerance: flo
 
 @functools.lru_cache(maxsize=32)
 def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
-    oracle = robot.oracle
-    gmodel = oracle.geometry_model("collision")
-    model = oracle.model
+    pm = robot.pinocchio
+    gmodel = pm.geometry_model("collision")
+    model = pm.model
     geometry_links = tuple(model.frames[g.parentFrame].name for g in gmodel.geometryObjects)
     if not geometry_links:
         raise InputError(f"robot: {robot.name}'s URDF has no collision geometry", argument="robot")
@@ -187,13 +199,13 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
 
     # Geometry placements in their segment frames, at the reference configuration.
     q_ref = robot.to(torch.float64).neutral()
-    from ..kinematics import segment_frames
+    from ..kinematics import segment_ancestors, segment_frames
 
     seg = segment_frames(robot.to(torch.float64), q_ref[None])
     seg_R, seg_p = seg.R[0].numpy(), seg.p[0].numpy()
     gdata = gmodel.createData()
-    pin.forwardKinematics(model, oracle.data, oracle.to_pinocchio(q_ref.numpy()))
-    pin.updateGeometryPlacements(model, oracle.data, gmodel, gdata)
+    pin.forwardKinematics(model, pm.data, pm.to_pinocchio(q_ref.numpy()))
+    pin.updateGeometryPlacements(model, pm.data, gmodel, gdata)
 
     fits = _cached_fits(robot, gmodel, tolerance)
     links, sphere_link, sphere_segment, centers, radii = [], [], [], [], []
@@ -205,7 +217,7 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
             skipped.add(link)
             continue
         c_geom, r = fits[gi]
-        base_M_g = oracle.oMbase.actInv(gdata.oMg[gi])
+        base_M_g = pm.oMbase.actInv(gdata.oMg[gi])
         x_base = c_geom @ base_M_g.rotation.T + base_M_g.translation
         x_seg = (x_base - seg_p[k]) @ seg_R[k]  # S_k^-1 x
         if link not in link_segment:
@@ -227,6 +239,7 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
     excluded: dict[tuple[str, str], str] = {}
     adjacent = _adjacent_links(robot.urdf_xml)
     movable = np.abs(robot.chain_map.double().cpu().numpy()).sum(1) > 0  # (n_chain,) a variable drives it
+    anc = segment_ancestors(robot).cpu().numpy()  # (n_chain + 1, n_chain): the joints above each segment
     srdf_pairs = _srdf_disabled(srdf, _urdf_links(robot.urdf_xml)) if srdf is not None else set()
     for ia, a in enumerate(all_links):
         for b in all_links[ia + 1 :]:
@@ -236,7 +249,7 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
             elif pair in adjacent:
                 excluded[pair] = "adjacent"
             elif a in link_segment and b in link_segment and not _moves_between(
-                movable, link_segment[a], link_segment[b]
+                movable, anc, link_segment[a], link_segment[b]
             ):
                 excluded[pair] = "rigid"
     candidates = [(a, b) for ia, a in enumerate(all_links) for b in all_links[ia + 1 :] if (a, b) not in excluded]
@@ -244,9 +257,11 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
         excluded.update(_auto_excluded(robot, gmodel, geometry_links, candidates))
     link_pairs = tuple(p for p in candidates if p not in excluded)
 
+    # A floating base moves every link in the world, its own segment too: all are checked against it.
+    floating = robot.floating
     return CollisionModel(
         links=tuple(links),
-        link_moves=tuple(_moves_between(movable, 0, link_segment[link]) for link in links),
+        link_moves=tuple(floating or _moves_between(movable, anc, 0, link_segment[link]) for link in links),
         sphere_link=sphere_link,
         sphere_segment=sphere_segment,
         centers=centers,
@@ -255,18 +270,40 @@ def _build(robot, srdf: Path | None, tolerance: float) -> CollisionModel:
         excluded=MappingProxyType(excluded),
         skipped=tuple(sorted(skipped)),
         geometry_links=geometry_links,
-        geometry_moves=tuple(k is None or _moves_between(movable, 0, k) for k in segment_of_geom),
-        geometry_world=tuple(k is None or k > 0 for k in segment_of_geom),
+        geometry_moves=tuple(k is None or floating or _moves_between(movable, anc, 0, k) for k in segment_of_geom),
+        geometry_world=tuple(k is None or floating or k > 0 for k in segment_of_geom),
         tolerance=tolerance,
         overshoot=overshoot,
         srdf=srdf,
+        welded=MappingProxyType(_welded_links(robot.urdf_xml, set(geometry_links))),
     )
 
 
-def _moves_between(movable: np.ndarray, ka: int, kb: int) -> bool:
-    """Whether a variable drives a chain joint between segments ``ka`` and ``kb``."""
-    lo, hi = sorted((ka, kb))
-    return bool(movable[lo:hi].any())
+def _moves_between(movable: np.ndarray, anc: np.ndarray, ka: int, kb: int) -> bool:
+    """Whether a variable drives a chain joint between segments ``ka`` and ``kb``: one above one of
+    them and not the other (``anc``: :func:`batchik.kinematics.segment_ancestors`)."""
+    return bool((movable & (anc[ka] ^ anc[kb])).any())
+
+
+def _welded_links(urdf_xml: str, with_geometry: set[str]) -> dict[str, str]:
+    """``{link: the link with collision geometry it is welded to}`` for every link without geometry
+    of its own that fixed joints join to one (``left_sole_link`` -> ``leg_left_6_link``): the
+    geometry an allowed contact of that link stands for."""
+    root = ET.fromstring(urdf_xml)
+    parent_of = {}
+    for j in root.iter("joint"):
+        parent, child = j.find("parent"), j.find("child")
+        if j.get("type") == "fixed" and parent is not None and child is not None:
+            parent_of[child.get("link")] = parent.get("link")
+    out = {}
+    for link in _urdf_links(urdf_xml) - with_geometry:
+        seen, up = {link}, parent_of.get(link)
+        while up is not None and up not in with_geometry and up not in seen:
+            seen.add(up)
+            up = parent_of.get(up)
+        if up in with_geometry:
+            out[link] = up
+    return out
 
 
 def _adjacent_links(urdf_xml: str) -> set[tuple[str, str]]:
@@ -332,9 +369,14 @@ def _cached_fits(robot, gmodel, tolerance: float) -> dict:
         except (ValueError, KeyError, TypeError):  # a damaged cache file is refitted
             pass
     out: dict = {"overshoot": []}
+    done: dict[str, object] = {}  # a humanoid's left and right parts share meshes: each shape fitted once
     for gi, g in enumerate(gmodel.geometryObjects):
         vertices, faces = geometry_mesh(g)
-        fit = fit_spheres(vertices, faces, tolerance=tolerance)
+        shape = hashlib.sha256(np.ascontiguousarray(vertices, dtype=np.float64).tobytes()
+                               + np.ascontiguousarray(faces, dtype=np.int64).tobytes()).hexdigest()
+        if shape not in done:  # (the fit is seeded: the same shape gives the same spheres)
+            done[shape] = fit_spheres(vertices, faces, tolerance=tolerance)
+        fit = done[shape]
         out[gi] = (np.asarray(fit.centers, dtype=np.float64), np.asarray(fit.radii, dtype=np.float64))
         out["overshoot"].append(float(fit.overshoot))
     try:
@@ -370,7 +412,7 @@ def _fits_from_json(data: dict, n: int) -> dict:
 def _auto_excluded(robot, gmodel, geometry_links, candidates) -> dict[tuple[str, str], str]:
     """MoveIt-style exclusion for a URDF without an SRDF: pairs in contact on the real meshes at the
     reference configuration, or in most of ``_AUTO_SAMPLES`` random ones."""
-    oracle = robot.oracle
+    pm = robot.pinocchio
     gm = gmodel.copy()  # built without collision pairs: only the candidates are added
     pair_links = []
     by_link: dict[str, list[int]] = {}
@@ -387,7 +429,7 @@ def _auto_excluded(robot, gmodel, geometry_links, candidates) -> dict[tuple[str,
     hits = np.zeros((len(qs), len(candidates)), dtype=bool)
     col = {p: i for i, p in enumerate(candidates)}
     for s, q in enumerate(qs):
-        pin.computeCollisions(oracle.model, oracle.data, gm, gd, oracle.to_pinocchio(q), False)
+        pin.computeCollisions(pm.model, pm.data, gm, gd, pm.to_pinocchio(q), False)
         for k, res in enumerate(gd.collisionResults):
             if res.isCollision():
                 hits[s, col[pair_links[k]]] = True

@@ -13,7 +13,10 @@ quaternion). JSON / dict format, one row::
 (box ``size`` = full edge lengths; a capsule's axis is its local z and ``length`` the distance
 between its two hemisphere centres, as coal's ``Capsule(radius, length)``). A list of such dicts
 is a per-row world, one dict per batch element. Every key of a row is optional; unknown keys are
-refused.
+refused. Any obstacle may also name ``"allowed_links": ["leg_left_6_link", ...]``: links allowed to
+touch it (a floor under a humanoid's soles): neither the solver nor the judge counts their contact
+with that obstacle, while every other link must clear it. A link without collision geometry of its
+own stands for the link it is welded to by fixed joints (``left_sole_link`` for ``leg_left_6_link``).
 
 Bounds, checked before any obstacle reaches coal or the solver:
 
@@ -157,6 +160,8 @@ class World:
         capsule_lengths: ``(R, Nc)`` [m] distance between the hemisphere centres (coal's Capsule).
         sphere_present, box_present, capsule_present: ``(R, N*)`` bool; False = padding.
         per_row: row ``b`` belongs to batch element ``b`` (else the one row is shared).
+        sphere_allowed, box_allowed, capsule_allowed: ``(R, N*)`` object arrays of sorted tuples of
+            link names allowed to touch each obstacle (default all empty; see the module docstring).
     """
 
     sphere_centers: np.ndarray | None = None
@@ -170,6 +175,9 @@ class World:
     box_present: np.ndarray | None = None
     capsule_present: np.ndarray | None = None
     per_row: bool | None = None
+    sphere_allowed: np.ndarray | None = None
+    box_allowed: np.ndarray | None = None
+    capsule_allowed: np.ndarray | None = None
     _tensor_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -227,11 +235,13 @@ class World:
             mask = mask.copy()
             arrs = [a.copy() for a in arrs]
             _check_values(kind, names, arrs, mask)
-            for a in arrs + [mask]:
+            allowed = _allowed_array(f"{kind}_allowed", getattr(self, f"{kind}_allowed"), R, n, mask)
+            for a in arrs + [mask, allowed]:
                 a.flags.writeable = False
             for nm, a in zip(names, arrs):
                 out[nm] = a
             out[mask_name] = mask
+            out[f"{kind}_allowed"] = allowed
         present = sum(out[f"{kind}_present"].sum(1) for kind in _FIELDS)  # (R,)
         if present.size and present.max() > MAX_WORLD_OBSTACLES:
             r = int(np.argmax(present))
@@ -311,7 +321,7 @@ class World:
         fields = {}
         for kind, names in _FIELDS.items():
             n = max(getattr(w, f"{kind}_present").shape[1] for w in worlds)
-            for nm in names + (f"{kind}_present",):
+            for nm in names + (f"{kind}_present", f"{kind}_allowed"):
                 parts = []
                 for w in worlds:
                     a = getattr(w, nm)
@@ -414,7 +424,28 @@ class World:
             {"pose": _floats(p), "radius": float(rad), "length": float(ln)}
             for p, rad, ln in zip(self.capsule_poses[r][cp], self.capsule_radii[r][cp], self.capsule_lengths[r][cp])
         ]
+        for kind, many, present in (("sphere", "spheres", sp), ("box", "boxes", bp), ("capsule", "capsules", cp)):
+            for item, links in zip(out[many], getattr(self, f"{kind}_allowed")[r][present]):
+                if links:  # (written only where given: a world without any reads as before)
+                    item["allowed_links"] = list(links)
         return out
+
+    def allowed_links(self, row: int = 0) -> dict[str, tuple[str, ...]]:
+        """``{coal object name: links allowed to touch it}`` of row ``row`` (the names of
+        :meth:`coal_objects`; obstacles that allow none are left out)."""
+        r = self._row_index(row)
+        out = {}
+        for kind in _FIELDS:
+            present, allowed = getattr(self, f"{kind}_present")[r], getattr(self, f"{kind}_allowed")[r]
+            for j in np.nonzero(present)[0]:
+                if allowed[j]:
+                    out[f"world_{kind}_{j}"] = allowed[j]
+        return out
+
+    def allowed_columns(self) -> np.ndarray:
+        """``(R, M)`` object array: the links allowed to touch every obstacle column, in the column
+        order of :class:`WorldTensors` (spheres, boxes, capsules)."""
+        return np.concatenate([getattr(self, f"{kind}_allowed") for kind in _FIELDS], axis=1)
 
     def to_dict(self) -> dict | list[dict]:
         """The JSON form: a dict for a shared world, a list of dicts (one per row) for a per-row one.
@@ -485,7 +516,7 @@ class World:
 
     def _arrays(self) -> dict:
         return {nm: getattr(self, nm) for names in _FIELDS.values() for nm in names} | {
-            f"{k}_present": getattr(self, f"{k}_present") for k in _FIELDS
+            f"{k}_{what}": getattr(self, f"{k}_{what}") for k in _FIELDS for what in ("present", "allowed")
         }
 
     def _select(self, idx: np.ndarray) -> World:
@@ -499,7 +530,7 @@ class World:
             keep = arrays[f"{kind}_present"].any(0)
             if not keep.all():
                 changed = True
-                for nm in names + (f"{kind}_present",):
+                for nm in names + (f"{kind}_present", f"{kind}_allowed"):
                     arrays[nm] = arrays[nm][:, keep]
         return World(**arrays, per_row=self.per_row) if changed else self
 
@@ -609,6 +640,8 @@ def _as_array(name: str, value: object, tail: tuple[int, ...]) -> tuple[np.ndarr
 
 
 def _padding(name: str, rows: int, n: int) -> np.ndarray:
+    if name.endswith("_allowed"):
+        return _empty_allowed(rows, n)
     if name.endswith("_present"):
         return np.zeros((rows, n), dtype=bool)
     if name.endswith("_poses"):
@@ -648,6 +681,65 @@ def _check_values(kind: str, names: tuple[str, ...], arrs: list[np.ndarray], mas
         else:
             _check_positive(nm, a, mask, strict=True)
             _check_extent(nm, a, mask, "sizes")
+
+
+def nonempty(allowed: np.ndarray) -> np.ndarray:
+    """Where an object array of allowed-link tuples (``World.*_allowed``) names any link, as a bool
+    array of its shape (element by element in C, not a Python loop over a large per-row world)."""
+    if allowed.size == 0:
+        return np.zeros(allowed.shape, dtype=bool)
+    return np.frompyfunc(bool, 1, 1)(allowed).astype(bool)
+
+
+def _empty_allowed(rows: int, n: int) -> np.ndarray:
+    out = np.empty((rows, n), dtype=object)
+    out.fill(())
+    return out
+
+
+def _link_names(name: str, value: object) -> tuple[str, ...]:
+    """One obstacle's allowed links as a sorted tuple of names (a list or tuple of strings)."""
+    if isinstance(value, str) or not isinstance(value, (list, tuple)) or not all(isinstance(v, str) and v
+                                                                                 for v in value):
+        raise InputTypeError(f"{name}: expected a list of link names, got {show_value(value)}", argument=name)
+    return tuple(sorted(set(value)))
+
+
+def _allowed_array(name: str, value: object, R: int, n: int, present: np.ndarray) -> np.ndarray:
+    """``(R, n)`` object array of sorted name tuples from ``value``: None (none allowed), one list of
+    names per obstacle ``(n,)`` (every row alike) or ``(R, n)`` (an object array, or nested lists);
+    absent obstacles allow none."""
+    out = _empty_allowed(R, n)
+    if value is None:
+        return out
+    if isinstance(value, np.ndarray) and value.dtype == object and value.shape == (R, n):
+        # (another world's own array, rows taken or stacked: only its non-empty entries are read)
+        for r, j in zip(*np.nonzero(nonempty(value) & present)):
+            out[r, j] = _link_names(f"{name}[{r}, {j}]", value[r, j])
+        return out
+
+    def links_item(x) -> bool:
+        return isinstance(x, (list, tuple)) and all(isinstance(v, str) for v in x)
+
+    if isinstance(value, np.ndarray) and value.ndim == 2:  # (R, n): another world's own array
+        grid = [list(row) for row in value]
+    elif isinstance(value, (list, tuple, np.ndarray)):
+        items = list(value)
+        if all(links_item(x) for x in items):  # one list per obstacle, every row alike
+            grid = [items] * R
+        else:
+            grid = [list(x) if isinstance(x, (list, tuple, np.ndarray)) else [x] for x in items]
+    else:
+        raise InputTypeError(f"{name}: expected one list of link names per obstacle, got {show_value(value)}",
+                             argument=name)
+    if len(grid) != R or any(len(g) != n for g in grid):
+        raise InputError(f"{name}: expected shape ({R}, {n}) or ({n},), one list of link names per obstacle",
+                         argument=name)
+    for r in range(R):
+        for j in range(n):
+            if present[r, j]:
+                out[r, j] = _link_names(f"{name}[{r}, {j}]", grid[r][j])
+    return out
 
 
 def _check_positive(nm: str, a: np.ndarray, mask: np.ndarray, strict: bool) -> None:
@@ -737,13 +829,18 @@ def _row_from_dict(spec: dict, where: str, argument: str | None = None) -> World
                 keys = ", ".join(repr(k) for k in _KEYS[kind])
                 raise InputTypeError(f"{at}: expected a dict with keys {keys}, got {show_value(item)}", argument=argument)
             for k in item:
-                if k not in _KEYS[kind]:
-                    raise InputError(_unknown(at, k, _KEYS[kind]), argument=argument)
+                if k not in _KEYS[kind] and k != "allowed_links":
+                    raise InputError(_unknown(at, k, _KEYS[kind] + ("allowed_links",)), argument=argument)
             for k in _KEYS[kind]:
                 if k not in item:
                     keys = ", ".join(repr(k) for k in _KEYS[kind])
                     raise InputError(f"{at}: missing key {k!r} (a {_ONE[kind]} has {keys})", argument=argument)
             parsed.append({k: _value(f"{at}.{k}", item[k], k, argument) for k in _KEYS[kind]})
+            if "allowed_links" in item:
+                try:
+                    parsed[-1]["allowed_links"] = _link_names(f"{at}.allowed_links", item["allowed_links"])
+                except InputTypeError as exc:
+                    raise InputTypeError(str(exc), argument=argument) from None
         out[kind] = parsed
     sp, bx, cp = out["spheres"], out["boxes"], out["capsules"]
     return World(
@@ -755,6 +852,7 @@ def _row_from_dict(spec: dict, where: str, argument: str | None = None) -> World
         capsule_radii=np.array([c["radius"] for c in cp], dtype=float),
         capsule_lengths=np.array([c["length"] for c in cp], dtype=float),
         per_row=False,
+        **{f"{_ONE[kind]}_allowed": [o.get("allowed_links", ()) for o in out[kind]] for kind in _KINDS},
     )
 
 

@@ -10,7 +10,9 @@ each the hinge of its deepest sphere pair; a pair whose bounding spheres are cle
 without looking at its spheres. The task's cost is ``weight^2 sum h^2`` over the rows; its
 residual rows, for a Gauss-Newton step, are the ``_MAX_ROWS`` largest (``weight * h``) with their
 exact Jacobians ``-weight * grad_d . (J_a - J_b)`` (``J_a``, ``J_b`` the point Jacobians of the two
-sphere centres, ``batchik.kinematics.point_jacobians``; ``J_b = 0`` for an obstacle). ``depth`` is
+sphere centres, ``batchik.kinematics.point_jacobians``, a floating base's coordinates included;
+``J_b = 0`` for an obstacle). A (link, obstacle) row whose obstacle allows the link
+(``World`` ``allowed_links``: a floor under the soles) is not a candidate. ``depth`` is
 the largest hinge: 0 means the spheres are clear, and so the real geometry (the spheres cover it).
 
 The float64 judgement is not here but in the oracle (Pinocchio + coal on the real meshes,
@@ -69,6 +71,9 @@ class CollisionTask:
         obstacles: ``world.tensors(dtype, device)`` or ``None``.
         weight: weight of the hinge rows (dimensionless: a hinge in metres weighs as a position
             error does with ``pos_weight = 1``).
+        allowed: ``(R, L, M)`` bool, the world's row, link (``geometry``'s order) and obstacle
+            column where the obstacle allows the link's contact (``World`` ``allowed_links``: a
+            floor under the soles), or ``None`` where no obstacle allows any.
     """
 
     model: CollisionModel
@@ -79,6 +84,7 @@ class CollisionTask:
     geometry: SphereGeometry
     obstacles: object | None
     weight: float = 1.0
+    allowed: torch.Tensor | None = None
 
     @property
     def rows(self) -> int:
@@ -101,6 +107,7 @@ class CollisionTask:
             world_row=self.world_row.to(device),
             geometry=self.geometry.to(dtype, device),
             obstacles=None if self.world is None else self.world.tensors(dtype, device),
+            allowed=_allowed_mask(self.model, self.world, self.geometry.link_names, device),
         )
 
     def world_rows64(self) -> np.ndarray:
@@ -155,23 +162,19 @@ class CollisionTask:
             gap = (bc[:, g.pair_a] - bc[:, g.pair_b]).norm(dim=-1) - g.link_radius[g.pair_a] - g.link_radius[g.pair_b]
             pn, pl = torch.nonzero(gap < 0, as_tuple=True)  # (A,) problem, link pair
             if pn.numel():
-                sa, sb = g.link_spheres[g.pair_a[pl]], g.link_spheres[g.pair_b[pl]]  # (A, Kmax)
-                xa, xb = x[pn[:, None], sa], x[pn[:, None], sb]
-                d = torch.cdist(xa, xb, compute_mode="donot_use_mm_for_euclid_dist") - g.pair_radii[pl]
-                d_min, arg = d.flatten(1).min(dim=-1)  # the deepest sphere pair
-                h = (-d_min).clamp_min(0.0)
+                pn, pl, a, b = _deepest_sphere_pairs(g, x, bc, pn, pl)
+                diff = x[pn, a] - x[pn, b]
+                h = (g.radii[a] + g.radii[b] - diff.norm(dim=-1)).clamp_min(0.0)
                 h_rows = h_rows.index_put((pn, pl), h)
                 if jacobian:
-                    kmax = sa.shape[1]
-                    a = sa.gather(1, (arg // kmax)[:, None])[:, 0]
-                    b = sb.gather(1, (arg % kmax)[:, None])[:, 0]
                     row_a[pn, pl], row_b[pn, pl] = a, b
-                    diff = x[pn, a] - x[pn, b]
                     row_g[pn, pl] = diff / diff.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # dd/dx_a
         if M:
             with torch.no_grad():  # the broad phase only selects the pairs to look at
                 gap_w, _ = world_distances(bc, g.link_radius, self.obstacles, self.world_row, with_grad=False)
             near = (gap_w < self.margin) & g.link_moves[:, None]
+            if self.allowed is not None:  # contacts the obstacle allows are no collision
+                near = near & ~self.allowed[self.world_row]
             wn, wl, wm = torch.nonzero(near, as_tuple=True)  # (A,) problem, link, obstacle
             if wn.numel():
                 sph = g.link_spheres[wl]  # (A, Kmax)
@@ -232,6 +235,7 @@ class SphereGeometry:
             which the oracle still judges on the meshes.
         sphere_groups, link_groups: ``(segment, start, end)`` of the runs of ``segment`` and of
             ``link_segment``, read once so that an evaluation needs no device round trip.
+        link_names: ``(L,)`` the links in this order.
         pair_a, pair_b: ``(Lp,)`` long link indices of the checked link pairs (empty without
             self-collision); ``pair_radii (Lp, Kmax, Kmax)`` [m] the sums of their spheres' radii
             (padding: ``-2e6``).
@@ -252,6 +256,7 @@ class SphereGeometry:
     pair_radii: torch.Tensor
     sphere_groups: tuple
     link_groups: tuple
+    link_names: tuple = ()
 
     def to(self, dtype: torch.dtype, device: torch.device) -> SphereGeometry:
         return SphereGeometry(
@@ -295,6 +300,7 @@ class SphereGeometry:
             link_radii=t(link_r),
             link_moves=t(np.array(model.link_moves, dtype=bool)[link_order]),
             sphere_groups=_segment_groups(seg), link_groups=_segment_groups(link_seg[link_order]),
+            link_names=tuple(model.links[i] for i in link_order),
             pair_a=t(np.array([a for a, _ in pairs], dtype=np.int64)),
             pair_b=t(np.array([b for _, b in pairs], dtype=np.int64)),
             pair_radii=t(np.stack([link_r[a][:, None] + link_r[b][None, :] for a, b in pairs])
@@ -318,6 +324,90 @@ class _WorldDistance(torch.autograd.Function):
         (grad,) = ctx.saved_tensors  # (..., K, M, 3): zero for absent obstacles
         d_out = torch.nan_to_num(d_out, nan=0.0, posinf=0.0, neginf=0.0)
         return (d_out[..., None] * grad).sum(-2), None, None, None
+
+
+def _deepest_sphere_pairs(g: SphereGeometry, x: torch.Tensor, bc: torch.Tensor, pn: torch.Tensor, pl: torch.Tensor):
+    """The link pairs ``pl (A,)`` of problems ``pn (A,)`` (bounding spheres overlapping) whose spheres
+    overlap, and the deepest sphere pair of each: ``(pn, pl, a, b)`` (sphere indices ``a``, ``b``).
+
+    A sphere of one link farther from the other link's bounding sphere than its radius cannot touch
+    any of that link's spheres (they lie inside it), so only the sphere pairs near both are measured,
+    as one flat list (Talos: ~70 of a pair's 32 x 32 on average): the minimum of every pair, at a
+    fraction of the padded ``(A, Kmax, Kmax)`` table's memory traffic. Selection only (no graph):
+    the callers recompute the chosen pairs' distances."""
+    with torch.no_grad():
+        K, L = x.shape[1], bc.shape[1]
+        A = pn.shape[0]
+        pa, pb = g.pair_a[pl], g.pair_b[pl]
+        flat, bflat = x.reshape(-1, 3), bc.reshape(-1, 3)
+
+        def near(link, other):  # (E,) pair, sphere index of ``link``'s spheres near ``other``'s bounding sphere
+            s = g.link_spheres[link]  # (A, Kmax)
+            xs = flat.index_select(0, (pn[:, None] * K + s).reshape(-1)).reshape(A, -1, 3)
+            c = bflat.index_select(0, pn * L + other)[:, None]
+            ok = (xs - c).norm(dim=-1) < g.link_radii[link] + g.link_radius[other][:, None]  # (padding: never)
+            i, j = torch.nonzero(ok, as_tuple=True)
+            return i, s[i, j], ok.sum(1)
+
+        ia, sa, _ = near(pa, pb)
+        ib, sb, nb = near(pb, pa)
+        # every (sphere of a, sphere of b) of the same pair: a's entries repeated, b's run of the pair
+        rep = nb[ia]
+        ea = torch.repeat_interleave(torch.arange(ia.shape[0], device=x.device), rep)  # (T,)
+        start_b = torch.cumsum(nb, 0) - nb
+        within = torch.arange(ea.shape[0], device=x.device) - torch.repeat_interleave(torch.cumsum(rep, 0) - rep, rep)
+        eb = start_b[ia[ea]] + within
+        ti, a_t, b_t = ia[ea], sa[ea], sb[eb]
+        p_t = pn[ti]
+        d_t = (flat.index_select(0, p_t * K + a_t) - flat.index_select(0, p_t * K + b_t)).norm(dim=-1) \
+            - g.radii[a_t] - g.radii[b_t]
+        best = d_t.new_full((A,), torch.inf).scatter_reduce(0, ti, d_t, "amin")
+        at_best = torch.nonzero(d_t <= best[ti])[:, 0]  # the first candidate at each pair's minimum
+        first = torch.full((A,), max(d_t.shape[0] - 1, 0), dtype=torch.long, device=x.device).scatter_reduce(
+            0, ti[at_best], at_best, "amin")
+        hit = torch.nonzero(best < 0)[:, 0]
+        pick = first[hit]
+    return pn[hit], pl[hit], a_t[pick], b_t[pick]
+
+
+def _allowed_mask(model: CollisionModel, world: World | None, links: tuple, device) -> torch.Tensor | None:
+    """``(R, L, M)`` bool :attr:`CollisionTask.allowed` of ``world`` for the links ``links``, or
+    ``None`` where no obstacle allows a contact."""
+    if world is None:
+        return None
+    from ..collision.world import nonempty
+
+    columns = world.allowed_columns()  # (R, M) tuples of names
+    given = nonempty(columns)
+    if not given.any():
+        return None
+    out = np.zeros((columns.shape[0], len(links), columns.shape[1]), dtype=bool)
+    index = {name: i for i, name in enumerate(links)}
+    for r, m in zip(*np.nonzero(given)):
+        for link in model.allowed_geometry_links(columns[r, m]):
+            if link in index:
+                out[r, index[link], m] = True
+    return torch.as_tensor(out, device=device)
+
+
+def check_allowed_links(model: CollisionModel, world: World | None, robot_name: str) -> None:
+    """Refuse a world whose ``allowed_links`` name a link without collision geometry (of its own or
+    welded to it: ``CollisionModel.welded``): a misspelt link would silently allow nothing."""
+    if world is None:
+        return
+    from ..collision.world import nonempty
+
+    known = set(model.geometry_links) | set(model.welded)
+    columns = world.allowed_columns()
+    for names in set(columns[nonempty(columns)].tolist()):
+        for link in names:
+            if link not in known:
+                from ..errors import InputError, close_names
+
+                close = close_names(link, sorted(known), n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise InputError(f"world: allowed_links names {link!r}{hint}, which is no link of {robot_name} with "
+                                 "collision geometry (of its own or welded to it by fixed joints)", argument="world")
 
 
 def _segment_groups(segment) -> tuple[tuple[int, int, int], ...]:
@@ -435,6 +525,7 @@ def collision_task(
     if not self_collision and world is None:
         return None
     model = collision_model(robot, srdf=srdf, tolerance=tolerance)
+    check_allowed_links(model, world, robot.name)
     dev = robot.device
     if world is not None and world.per_row:
         if world.rows != rows:
