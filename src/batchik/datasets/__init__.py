@@ -9,7 +9,10 @@
 Modules: ``settings`` (what decides the content, how it is cut into shards and pieces), ``schema``
 (columns and metadata), ``piece`` (the task: draw, solve, rows), ``manifest`` (atomic files, the
 record of finished shards), ``engines`` (inline, process pool, Ray), ``progress``, ``generate``
-(the driver and resume), ``verify``, ``read``.
+(the driver and resume), ``worlds`` (per-row worlds: a file of worlds, a sampler), ``verify``, ``read``.
+
+The settings are one object: ``generate_dataset("panda", dataset_settings("panda", 10_000,
+shard_size=1_000), "panda_ds", workers=8)``; the keyword call builds the same one.
 
 Whole-body robots (several end frames, a floating base: ``"talos"``, ``"baxter"``) make datasets
 whose ``target`` is ``(F, 7)`` per row, with per-frame errors and, for a floating base, a
@@ -17,7 +20,7 @@ whose ``target`` is ``(F, 7)`` per row, with per-frame errors and, for a floatin
 """
 
 from .engines import ENGINES, ClusterError, make_engine
-from .generate import DatasetInfo, dataset_settings, generate_dataset
+from .generate import DatasetInfo, DatasetPlan, dataset_settings, generate_dataset
 from .manifest import Manifest, ShardRecord, read_manifest
 from .read import read_dataset
 from .schema import COLUMNS, column_numpy, dataset_columns, shard_schema
@@ -29,6 +32,7 @@ __all__ = [
     "ENGINES",
     "ClusterError",
     "DatasetInfo",
+    "DatasetPlan",
     "DatasetSettings",
     "Manifest",
     "RowFailure",

@@ -7,6 +7,7 @@ import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pyarrow as pa
@@ -16,7 +17,8 @@ from ..checks import SEED_MAX, check_choice, check_int, check_number, check_pose
 from ..errors import DatasetError, InputError, InputTypeError, StorageError
 from ..io import load_npy
 from ..lie import matrix_to_pose7
-from ..robots import Robot, load_robot
+from ..loading import load_robot
+from ..robots import Robot
 from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
 from ..solver.config import SolveConfig, warn_if_beyond_dtype
 from ..tasks import frame_task, kind_arguments
@@ -38,10 +40,24 @@ from .progress import PROGRESS_MODES, Progress, plural
 from .schema import shard_schema
 from .settings import BASE_BOX, BASE_ROTATIONS, SOLUTION_MODES, DatasetSettings, sha256_text
 
-__all__ = ["generate_dataset", "DatasetInfo", "dataset_settings", "problem_differences"]
+__all__ = ["generate_dataset", "DatasetInfo", "DatasetPlan", "dataset_settings", "problem_differences"]
 
 DEFAULT_SEEDS_ALL = 32
 """Seeds per target with ``solutions="all"`` (``"best"`` uses :class:`SolveConfig`'s default)."""
+
+
+class DatasetPlan(NamedTuple):
+    """What :func:`dataset_settings` returns and :func:`generate_dataset` makes: the recorded
+    settings and the user's targets (a tuple, so ``settings, targets = dataset_settings(...)``).
+
+    Attributes:
+        settings: the :class:`DatasetSettings` (everything that decides the content).
+        targets: ``(n, 7)`` float64 ``[x, y, z, qx, qy, qz, qw]`` user targets (``(n, F, 7)`` for a
+            whole-body robot), or None when targets are drawn.
+    """
+
+    settings: DatasetSettings
+    targets: np.ndarray | None
 
 
 @dataclass(frozen=True)
@@ -132,7 +148,7 @@ def _base_sampling(robot: Robot, drawn: bool, base_box, base_rotation) -> dict:
     return {"box": [lo.tolist(), hi.tolist()], "rotation": rotation}
 
 
-def _check_whole_body(robot: Robot, solutions: str, self_collision, world) -> None:
+def _check_whole_body(robot: Robot, solutions: str, self_collision, world, worlds=None) -> None:
     """Refuse what a whole-body dataset (several frames or a floating base) does not support yet."""
     if robot.serial:
         return
@@ -141,9 +157,9 @@ def _check_whole_body(robot: Robot, solutions: str, self_collision, world) -> No
         raise InputError(
             f"solutions: 'all' takes a robot of one end frame on a fixed base (distinct_solutions), not {what}; "
             "use solutions='best'", argument="solutions")
-    if self_collision or world is not None:
-        name = "self_collision" if self_collision else "world"
-        raise InputError(f"{name}: collision checking is not supported yet in a dataset of {what}", argument=name)
+    if worlds is not None:
+        raise InputError(f"worlds: per-row worlds are not supported yet in a dataset of {what}; give one world",
+                         argument="worlds")
 
 
 def _describe(costs) -> str:
@@ -158,9 +174,16 @@ _TASK_KEYWORDS = ("ee", "free_axis", "pos_bounds", "rot_bounds", "self_collision
 
 
 def dataset_settings(robot: str | Path | Robot, n: int | None, *, tasks: list | None = None, **kwargs,
-                     ) -> tuple[DatasetSettings, np.ndarray | None]:
-    """The :class:`DatasetSettings` of a run (see :func:`generate_dataset` for the arguments) and
-    the user's targets as ``(n, 7)`` float64, or None when targets are drawn.
+                     ) -> DatasetPlan:
+    """The settings of a dataset, checked, to pass to :func:`generate_dataset`: a
+    :class:`DatasetPlan` of the :class:`DatasetSettings` and the user's targets as ``(n, 7)``
+    float64 (None when targets are drawn). ``kwargs``: every keyword of :func:`generate_dataset`
+    that decides the content (``targets``, ``shard_size``, ``batch_size``, ``solutions``, ``seed``,
+    ``worlds``, the solve settings...), not the engine's (``engine``, ``workers``, ``address``,
+    ``progress``)::
+
+        plan = dataset_settings("ur5", 10_000, shard_size=1_000, worlds={"sampler": "spheres", ...})
+        generate_dataset("ur5", plan, "ur5_ds", workers=8)
 
     ``tasks``: a task list whose frame tasks carry no targets (``[Pose("left_sole_link"),
     Position("gripper_left_base_link")]``: drawn targets for those frames), turned once
@@ -174,7 +197,7 @@ def dataset_settings(robot: str | Path | Robot, n: int | None, *, tasks: list | 
     resume compare.
     """
     if tasks is None:
-        return _keyword_settings(robot, n, **kwargs)
+        return DatasetPlan(*_keyword_settings(robot, n, **kwargs))
     from ..problem import is_task_list, problem_json, to_arguments
 
     if not is_task_list(tasks):
@@ -194,7 +217,8 @@ def dataset_settings(robot: str | Path | Robot, n: int | None, *, tasks: list | 
     rest = {k: v for k, v in kwargs.items() if k not in settings and k not in _TASK_KEYWORDS}
     ee = list(args.robot.frames) if args.robot.frame_dim else args.robot.ee
     keywords = {k: v for k, v in args.keywords.items() if k != "frame_mask"}  # (no targets: no mask)
-    return _keyword_settings(robot, n, ee=ee, config=config, problem=record, **keywords, **rest, **args.settings)
+    return DatasetPlan(*_keyword_settings(robot, n, ee=ee, config=config, problem=record, **keywords, **rest,
+                                          **args.settings))
 
 
 def _settings_robot(robot, ee, *, base=None, floating_base=None, dtype=None, device=None, locked=None):
@@ -248,6 +272,7 @@ def _keyword_settings(
     srdf: str | Path | None = None,
     frame_options: dict | None = None,
     problem: list | None = None,
+    worlds=None,
     **solve_settings,
 ) -> tuple[DatasetSettings, np.ndarray | None]:
     """:func:`dataset_settings` of the keyword call (``frame_options``, ``problem``: from a task list)."""
@@ -264,7 +289,7 @@ def _keyword_settings(
                                        locked=locked)
     device = r.device
     check_choice("solutions", solutions, SOLUTION_MODES)
-    _check_whole_body(r, solutions, self_collision, world)
+    _check_whole_body(r, solutions, self_collision, world, worlds)
     seed = check_int("seed", seed, low=0, high=SEED_MAX)
     target7 = None
     if targets is not None:
@@ -301,7 +326,7 @@ def _keyword_settings(
     task = _task_kind(cfg, free_axis, pos_bounds, rot_bounds)
     if frame_options:
         task["frame_options"] = _frame_options(r, cfg, frame_options, task)
-    collision = _collision_settings(r, self_collision, world, margin, srdf)
+    collision = _collision_settings(r, self_collision, world, margin, srdf, worlds)
     warn_if_beyond_dtype(cfg, r.dtype, stacklevel=4)  # here, once: the workers' solves stay quiet
     from .. import __version__
 
@@ -363,7 +388,9 @@ def problem_differences(settings: DatasetSettings) -> list[str]:
     try:
         tasks = tasks_from_json(settings.problem, sampled=True)
         robot = settings_robot(settings, "float64", "cpu")
-        fresh, _ = dataset_settings(robot, settings.n, tasks=tasks, shard_size=settings.shard_size,
+        worlds = settings.collision.get("worlds")  # not a task: given beside the list
+        worlds = worlds.get("file", worlds) if worlds else None
+        fresh, _ = dataset_settings(robot, settings.n, tasks=tasks, worlds=worlds, shard_size=settings.shard_size,
                                     batch_size=settings.batch_size, solutions=settings.solutions, seed=settings.seed,
                                     distinct_tol=settings.distinct_tol, config=replace(settings.solve, costs=()),
                                     base_box=settings.base_sampling.get("box"),
@@ -396,33 +423,43 @@ def _task_kind(cfg: SolveConfig, free_axis, pos_bounds, rot_bounds) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in args.items()}  # as the manifest reads it back
 
 
-def _collision_settings(robot: Robot, self_collision, world, margin, srdf) -> dict:
+def _collision_settings(robot: Robot, self_collision, world, margin, srdf, worlds=None) -> dict:
     """The collision settings as plain JSON values (``{}``: nothing checked), checked here: one
-    world for every target, an SRDF only with self-collision, a margin in [0, 1] m only with
-    something to keep it from. The collision model is built once (its sphere fit cached on disk
-    for the workers)."""
+    shared world, per-row ``worlds`` (a file of worlds or a sampler spec, :mod:`.worlds`), an SRDF
+    only with self-collision, a margin in [0, 1] m only with something to keep it from. The
+    collision model is built once (its sphere fit cached on disk for the workers)."""
     from ..tasks.collision import check_collision_arguments, collision_task
+    from .worlds import worlds_record
 
-    checked = check_collision_arguments(self_collision, world, margin, srdf)
-    if checked is None:
-        return {}
-    self_collision, w, margin = checked.self_collision, checked.world, checked.margin
+    record = None if worlds is None else worlds_record(worlds)
+    if record is not None:  # obstacles in every row: a margin needs no shared world
+        margin = check_number("margin", margin, low=0.0, high=1.0)
+        checked = check_collision_arguments(self_collision, world, 0.0, srdf)
+        self_collision = False if checked is None else checked.self_collision
+        w = None if checked is None else checked.world
+    else:
+        checked = check_collision_arguments(self_collision, world, margin, srdf)
+        if checked is None:
+            return {}
+        self_collision, w, margin = checked.self_collision, checked.world, checked.margin
     if w is not None and w.per_row:
         raise InputError(
-            f"world: a per-row world ({w.rows} rows) is not supported in datasets: give one world for every "
-            "target (per-row worlds are for batchik.solve)", argument="world")
+            f"world: a per-row world ({w.rows} rows) is the shared world of every target here; give per-row "
+            "worlds as worlds= (a file of worlds or a sampler spec)", argument="world")
     srdf_path = None
     if srdf is not None:
         if not isinstance(srdf, (str, os.PathLike)):
             raise InputTypeError(f"srdf: expected a path to an SRDF file, got {type(srdf).__name__}", argument="srdf")
         srdf_path = Path(srdf).expanduser().resolve()
-    collision_task(robot, 1, self_collision=self_collision, world=w, margin=margin, srdf=srdf_path)  # checks srdf
+    collision_task(robot.solver_robot, 1, self_collision=self_collision, world=w, margin=margin,
+                   srdf=srdf_path)  # checks srdf
     return {
         "self_collision": self_collision,
         "world": None if w is None else w.to_dict(),
         "margin": float(margin),
         "srdf": None if srdf_path is None else str(srdf_path),
         "srdf_sha256": None if srdf_path is None else sha256_text(srdf_path.read_bytes()),
+        **({} if record is None else {"worlds": record}),
     }
 
 
@@ -490,7 +527,7 @@ def _open(directory: Path, settings: DatasetSettings) -> tuple[Manifest, int, Da
 
 def generate_dataset(
     robot: str | Path | Robot,
-    n: int | None,
+    n: int | DatasetPlan | DatasetSettings | None,
     out: str | Path,
     *,
     targets: np.ndarray | str | Path | None = None,
@@ -522,9 +559,21 @@ def generate_dataset(
     srdf: str | Path | None = None,
     frame_options: dict | None = None,
     tasks: list | None = None,
+    worlds=None,
     **solve_settings,
 ) -> DatasetInfo:
     """Solve IK for ``n`` targets and write them as a sharded Parquet dataset in ``out``.
+
+    The documented call takes the dataset's settings as one object, built and checked by
+    :func:`dataset_settings`, and only the engine's choices (``engine``, ``workers``, ``address``,
+    ``progress``) as keywords::
+
+        generate_dataset(robot, dataset_settings(robot, n, tasks=[...], shard_size=...), out, workers=8)
+
+    ``generate_dataset(robot, n, out, **keywords)`` builds the same object from the keywords below
+    (the same manifest, the same rows). A :class:`DatasetSettings` alone (``read_manifest(out)
+    .settings``: resume a dataset) is accepted too, with ``targets`` again when it was made of
+    given targets.
 
     Running it again with the same arguments on the same ``out`` resumes where a killed run
     stopped and leaves exactly the dataset an uninterrupted run would have (same rows, order and
@@ -534,7 +583,8 @@ def generate_dataset(
 
     Args:
         robot: a bundled name, a URDF path or a :class:`Robot` (workers reload it by name or path).
-        n: number of targets; with ``targets``, the first ``n`` of them (None: all).
+        n: number of targets; with ``targets``, the first ``n`` of them (None: all); or the
+            :class:`DatasetPlan` of :func:`dataset_settings` (then no content keyword beside it).
         out: the dataset directory (created; must be new, empty, or this dataset's); the shards go
             to ``out/data`` (see :mod:`batchik.datasets.manifest`).
         targets: ``(N, 4, 4)`` / ``(N, 7)`` ``[x, y, z, qx, qy, qz, qw]`` poses [m] of the end frame
@@ -585,11 +635,17 @@ def generate_dataset(
             ``(3,)`` each, one box for every target); recorded in the settings, re-judged by verify.
         self_collision, world, margin, srdf: collision checking, as in :func:`batchik.solve` (one
             world for every target: a :class:`~batchik.World`, its dict or a JSON path; per-row
-            worlds are refused). A row then succeeds only when collision-free on the real meshes
+            worlds are ``worlds``). A row then succeeds only when collision-free on the real meshes
             (Pinocchio + coal), drawn targets are FK of collision-free configurations, and with
             ``solutions="all"`` colliding solutions are dropped. The world (``World.to_dict()``),
             the margin and the SRDF path (with its hash) are recorded in the settings: a resume
             with other collision settings is refused, and ``verify`` re-checks every row with coal.
+        worlds: per-row worlds, each target its own obstacles (beside the shared ``world``): a
+            JSON file of a list of world dicts or a directory of world JSON files (a ``world_index``
+            column), or a sampler spec ``{"sampler": "spheres", "count": [lo, hi], "radius": [lo,
+            hi], "box": [lo3, hi3], "seed": k}`` (or a JSON file of one); recorded in
+            ``collision["worlds"]`` (the file's SHA-256, or the spec), see :mod:`.worlds`. A fixed
+            base and one end frame only, for now.
         frame_options: ``{frame: {setting: value}}`` of a whole-body dataset, as in
             :func:`batchik.solve` (each frame's kind and tolerances); recorded in ``task``.
         tasks: a task list (:mod:`batchik.problem`) in place of ``ee`` and of the kind and
@@ -615,14 +671,22 @@ def generate_dataset(
     check_engine(engine, workers, address)
     if not isinstance(out, (str, os.PathLike)):
         raise InputTypeError(f"out: expected a directory path, got {type(out).__name__}")
-    settings, target7 = dataset_settings(
-        robot, n, targets=targets, shard_size=shard_size, batch_size=batch_size, solutions=solutions,
-        seeds_per_target=seeds_per_target, seed=seed, ee=ee, base=base, floating_base=floating_base,
-        base_box=base_box, base_rotation=base_rotation, dtype=dtype, device=device,
-        distinct_tol=distinct_tol, config=config, locked=locked, free_axis=free_axis, pos_bounds=pos_bounds,
-        rot_bounds=rot_bounds, self_collision=self_collision, world=world, margin=margin, srdf=srdf, tasks=tasks,
-        **({} if frame_options is None else {"frame_options": frame_options}), **solve_settings,
+    content = dict(
+        shard_size=shard_size, batch_size=batch_size, solutions=solutions, seeds_per_target=seeds_per_target,
+        seed=seed, ee=ee, base=base, floating_base=floating_base, base_box=base_box, base_rotation=base_rotation,
+        dtype=dtype, device=device, distinct_tol=distinct_tol, config=config, locked=locked, free_axis=free_axis,
+        pos_bounds=pos_bounds, rot_bounds=rot_bounds, self_collision=self_collision, world=world, margin=margin,
+        srdf=srdf, tasks=tasks, worlds=worlds, **({} if frame_options is None else {"frame_options": frame_options}),
+        **solve_settings,
     )
+    if isinstance(n, (DatasetPlan, DatasetSettings)):
+        given = [k for k, v in content.items() if not _is_default(v, _CONTENT_DEFAULTS.get(k))]
+        if given:
+            raise InputError(f"{given[0]}: given beside the dataset's settings, which state it; build them with "
+                             f"dataset_settings(robot, n, {given[0]}=...)", argument=given[0])
+        settings, target7 = _planned(robot, n, targets)
+    else:
+        settings, target7 = dataset_settings(robot, n, targets=targets, **content)
     # Every argument is valid from here on: only now is the disk touched.
     directory = Path(out)
     manifest, kept, lock = _open(directory, settings)
@@ -642,6 +706,51 @@ def generate_dataset(
         rows_written=rows_written,
         elapsed_s=time.perf_counter() - t0,
     )
+
+
+_CONTENT_DEFAULTS = {"shard_size": 100_000, "batch_size": 5_000, "solutions": "best", "seed": 0, "distinct_tol": 1e-3,
+                     "self_collision": False, "margin": 0.0}
+"""The defaults of :func:`generate_dataset`'s content keywords that are not None."""
+
+
+def _is_default(value, default) -> bool:
+    return value is default or (default is not None and type(value) is type(default) and value == default)
+
+
+def _planned(robot, plan: DatasetPlan | DatasetSettings, targets) -> tuple[DatasetSettings, np.ndarray | None]:
+    """The settings and targets of ``generate_dataset(robot, plan, out)``, checked: made for this
+    robot, and a bare :class:`DatasetSettings` of user targets given them (``targets``) again."""
+    settings, target7 = (plan.settings, plan.targets) if isinstance(plan, DatasetPlan) else (plan, None)
+    if not isinstance(settings, DatasetSettings):
+        raise InputTypeError(f"n: expected a DatasetPlan of a DatasetSettings, got {type(settings).__name__}",
+                             argument="n")
+    if isinstance(robot, Robot):
+        same = _robot_source(robot) == settings.robot and sha256_text(robot.urdf_xml) == settings.urdf_sha256
+    elif isinstance(robot, (str, os.PathLike)):
+        same = str(robot) == settings.robot or (Path(robot).is_file() and str(Path(robot).resolve()) == settings.robot)
+    else:
+        raise InputTypeError(f"robot: expected a Robot, a bundled name or a URDF path, got {type(robot).__name__}",
+                             argument="robot")
+    if not same:
+        raise InputError(f"robot: {getattr(robot, 'name', str(robot))!r} is not the robot of the settings "
+                         f"({settings.robot!r})", argument="robot")
+    if isinstance(plan, DatasetPlan) and targets is not None:
+        raise InputError("targets: given beside a DatasetPlan, which holds its targets", argument="targets")
+    if target7 is None and targets is not None:
+        if settings.targets_sha256 is None:
+            raise InputError("targets: given for settings of drawn targets", argument="targets")
+        from .piece import settings_robot
+
+        target7 = _targets7(targets, settings_robot(settings))[: settings.n]
+    want = settings.targets_sha256
+    got = None if target7 is None else sha256_text(np.ascontiguousarray(target7).tobytes())
+    if want != got:
+        if got is None:
+            raise InputError("targets: the settings were made for given targets; pass them again as targets=",
+                             argument="targets")
+        raise InputError(f"targets: not the targets the settings were made for (sha256 {got[:12]}... != "
+                         f"{str(want)[:12]}...)", argument="targets")
+    return settings, target7
 
 
 def _run(directory: Path, settings: DatasetSettings, manifest: Manifest, target7: np.ndarray | None,

@@ -19,12 +19,14 @@ import torch
 
 from ..errors import DatasetError, PrecisionWarning
 from ..lie import matrix_to_pose7, pose7_to_matrix
-from ..robots import Robot, load_robot, make_generator
+from ..loading import load_robot
+from ..robots import Robot, make_generator
 from ..solver import solve
 from ..solver.distinct import distinct_solutions
 from ..tasks import kind_arguments
 from .schema import rows_table
 from .settings import DatasetSettings, piece_seeds, sha256_text
+from .worlds import piece_worlds
 
 __all__ = ["solve_piece", "task_arguments", "dataset_robot", "settings_robot", "draw_base_poses", "collision_arguments",
            "dataset_collision_task", "clear_configurations"]
@@ -87,27 +89,49 @@ def check_srdf_hash(collision: dict) -> None:
                            f"was made with (sha256 {str(collision.get('srdf_sha256'))[:12]}...)")
 
 
-def dataset_collision_task(robot: Robot, rows: int, collision: dict):
+def dataset_collision_task(robot: Robot, rows: int, collision: dict, world=None):
     """The :class:`~batchik.tasks.collision.CollisionTask` of ``rows`` problems under a dataset's
-    recorded ``collision`` settings (one world shared by every row), or None when nothing is checked."""
+    recorded ``collision`` settings (one world shared by every row, or ``world``: a
+    :class:`~batchik.World` in its place, per-row of ``rows`` rows), or None when nothing is checked."""
     from ..collision import check_world
     from ..tasks.collision import collision_task
 
     args = collision_arguments(collision)
     if not args:
         return None
-    world = check_world("world", args.pop("world"))
-    return collision_task(robot, rows, world=world, **args)
+    shared = args.pop("world")
+    return collision_task(robot, rows, world=world if world is not None else check_world("world", shared), **args)
 
 
-def clear_configurations(robot: Robot, collision: dict, m: int, generator) -> torch.Tensor:
+def _clear_per_row(robot: Robot, collision: dict, world, m: int, gen) -> torch.Tensor:
+    """:func:`clear_configurations` of a per-row ``world`` of ``m`` rows: row ``i``'s configuration
+    clear in row ``i``'s world. All ``m`` drawn at once, then, round by round, the rows that collide
+    drawn again (in row order); a row still colliding after the rounds keeps its last draw."""
+    task = dataset_collision_task(robot, m, collision, world)
+    q = robot.sample(m, generator=gen)
+    pending = np.arange(m)
+    for _ in range(_MAX_DRAW_ROUNDS):
+        free, _ = robot.oracle.collisions(q[pending].double().cpu().numpy(), task.take(torch.as_tensor(pending)))
+        pending = pending[~free]
+        if not len(pending):
+            break
+        q[torch.as_tensor(pending, device=q.device)] = robot.sample(len(pending), generator=gen)
+    return q
+
+
+def clear_configurations(robot: Robot, collision: dict, m: int, generator, world=None) -> torch.Tensor:
     """``(m, dof)`` configurations uniform in the joint limits that are collision-free on the real
     meshes (Pinocchio + coal) under ``collision`` (a dataset's recorded settings, or
     ``batchik.solve``'s keyword arguments ``self_collision``/``world``/``margin``/``srdf``):
     rejection sampling, the same ``generator`` giving the same draws. Raises
-    :class:`DatasetError` when too few draws are clear (a scene that fills the workspace)."""
+    :class:`DatasetError` when too few draws are clear (a scene that fills the workspace).
+    ``world``: a per-row :class:`~batchik.World` of ``m`` rows in place of the recorded world, each
+    configuration clear in its own row (see :func:`_clear_per_row`: no error, a row that stays
+    blocked keeps a colliding draw)."""
     gen = make_generator(generator, robot.device)
-    one = dataset_collision_task(robot, 1, collision)
+    if world is not None and world.per_row:
+        return _clear_per_row(robot, collision, world, m, gen)
+    one = dataset_collision_task(robot, 1, collision, world)
     if one is None:
         return robot.sample(m, generator=gen)
     kept: list[torch.Tensor] = []
@@ -122,21 +146,60 @@ def clear_configurations(robot: Robot, collision: dict, m: int, generator) -> to
         have += int(free.sum())
         drawn += k
     if have < m:
-        margin = float(collision.get("margin", 0.0))
-        raise DatasetError(
-            f"cannot draw {m:,} targets from collision-free configurations: only {have:,} of {drawn:,} random "
-            f"ones are clear (margin {margin:g} m); a link that never moves, such as the base, within the margin "
-            "of an obstacle or of another link makes every configuration collide"
-        )
+        _too_few(collision, m, have, drawn)
     return torch.cat(kept)[:m]
 
 
-def _drop_colliding(robot: Robot, collision: dict, sols):
+def _too_few(collision: dict, m: int, have: int, drawn: int):
+    margin = float(collision.get("margin", 0.0))
+    raise DatasetError(
+        f"cannot draw {m:,} targets from collision-free configurations: only {have:,} of {drawn:,} random "
+        f"ones are clear (margin {margin:g} m); a link that never moves, such as the base, within the margin "
+        "of an obstacle or of another link makes every configuration collide"
+    )
+
+
+def _clear_floating(robot: Robot, collision: dict, base_sampling: dict, m: int, gen) -> tuple[torch.Tensor,
+                                                                                             torch.Tensor]:
+    """:func:`clear_configurations` of a floating base: ``(m, dof)`` configurations and ``(m, 7)``
+    base poses (:func:`draw_base_poses`), each round's drawn one after the other from ``gen``, that
+    are clear together (the world's obstacles are in the world frame), judged on the solver robot
+    (the base's coordinates in front of the joints) as ``solve`` judges."""
+    from ..kinematics import base_coordinates
+
+    solver = robot.solver_robot
+    one = dataset_collision_task(solver, 1, collision)
+    kept_q, kept_b = [], []
+    have = drawn = 0
+    for _ in range(_MAX_DRAW_ROUNDS):
+        if have >= m:
+            break
+        k = max(16, 2 * (m - have))
+        q = robot.sample(k, generator=gen)
+        base = draw_base_poses(base_sampling, k, gen, robot.device)
+        x = torch.cat([base_coordinates(base).to(q.dtype), q], dim=1)
+        free, _ = solver.oracle.collisions(x.double().cpu().numpy(), one.take(torch.zeros(k, dtype=torch.long)))
+        free = torch.as_tensor(free, device=q.device)
+        kept_q.append(q[free])
+        kept_b.append(base[free])
+        have += int(free.sum())
+        drawn += k
+    if have < m:
+        _too_few(collision, m, have, drawn)
+    return torch.cat(kept_q)[:m], torch.cat(kept_b)[:m]
+
+
+def _drop_colliding(robot: Robot, collision: dict, sols, world=None):
     """``sols`` (:class:`DistinctSolutions`) without the successful rows that collide (coal):
-    ``distinct_solutions`` judges poses only. A target left with no row keeps its first one,
-    marked failed; solution indices are renumbered 0, 1, ... within each target."""
-    task = dataset_collision_task(robot, int(sols.success.sum()), collision)
-    if task is None or not sols.success.any():
+    ``distinct_solutions`` judges poses only (``world``: the piece's per-row world, one row per
+    target). A target left with no row keeps its first one, marked failed; solution indices are
+    renumbered 0, 1, ... within each target."""
+    if not sols.success.any():
+        return sols
+    if world is not None and world.per_row:
+        world = world.take(sols.target_index[sols.success])
+    task = dataset_collision_task(robot, int(sols.success.sum()), collision, world)
+    if task is None:
         return sols
     ok = sols.success.copy()
     free, _ = robot.oracle.collisions(sols.q[ok], task)
@@ -200,14 +263,18 @@ def draw_base_poses(base_sampling: dict, m: int, generator: torch.Generator, dev
     return torch.cat([pos, quat], dim=1)
 
 
-def _drawn_targets(settings: DatasetSettings, m: int, target_seed: int) -> torch.Tensor:
+def _drawn_targets(settings: DatasetSettings, m: int, target_seed: int, world=None) -> torch.Tensor:
     """The float64 FK of ``m`` configurations uniform in the joint limits (collision-free under the
     dataset's collision settings), ``(m, 7)``; in a whole-body dataset every frame's ``(m, F, 7)``,
     with a floating base placed by :func:`draw_base_poses` (from the same generator, after the
-    configurations)."""
+    configurations); ``world``: the piece's per-row world (each configuration clear in its row's)."""
     robot64 = settings_robot(settings, "float64")
+    if settings.collision and settings.floating_base:  # clear configurations at clear base poses
+        q, base = _clear_floating(robot64, settings.collision, settings.base_sampling, m,
+                                  make_generator(target_seed, robot64.device))
+        return matrix_to_pose7(robot64.fk(q, base))
     if settings.collision:  # FK of collision-free configurations: targets a clear answer reaches
-        return matrix_to_pose7(robot64.fk(clear_configurations(robot64, settings.collision, m, target_seed)))
+        return matrix_to_pose7(robot64.fk(clear_configurations(robot64, settings.collision, m, target_seed, world)))
     if not settings.floating_base:
         return matrix_to_pose7(robot64.fk(robot64.sample(m, generator=target_seed)))
     gen = make_generator(target_seed, robot64.device)
@@ -234,9 +301,14 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
     check_srdf_hash(settings.collision)
     robot = settings_robot(settings)
     target_seed, solver_seed = piece_seeds(settings.seed, shard, piece)
+    collision = collision_arguments(settings.collision)
+    world = world_index = None
+    if settings.collision.get("worlds"):  # each target its own obstacles
+        world, world_index = piece_worlds(settings.collision, settings.seed, shard, piece, m)
+        collision["world"] = world
     with _one_thread():
         if targets is None:
-            pose7 = _drawn_targets(settings, m, target_seed)
+            pose7 = _drawn_targets(settings, m, target_seed, world)
         else:
             # a copy: the arrays Ray hands over are read-only
             pose7 = torch.tensor(np.asarray(targets, dtype=np.float64), device=robot.device)
@@ -249,7 +321,7 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
         with warnings.catch_warnings():  # generate_dataset has warned once already
             warnings.simplefilter("ignore", PrecisionWarning)
             res = solve(robot, poses, settings.solve, threads=1, generator=solver_seed, **task_arguments(settings.task),
-                        **collision_arguments(settings.collision))
+                        **collision)
         pose7_np = pose7.cpu().numpy()
         if settings.solutions == "best":
             return rows_table(
@@ -262,9 +334,10 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
                 pos_err=res.pos_err.cpu().numpy(),
                 rot_err=res.rot_err.cpu().numpy(),
                 base_pose=None if res.base_pose is None else res.base_pose.double().cpu().numpy(),
+                world_index=world_index,
             )
         sols = _drop_colliding(robot, settings.collision,
-                               distinct_solutions(robot, poses, res, tol=settings.distinct_tol))
+                               distinct_solutions(robot, poses, res, tol=settings.distinct_tol), world)
         return rows_table(
             settings,
             target_index=start + sols.target_index,
@@ -274,4 +347,5 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
             success=sols.success,
             pos_err=sols.pos_err,
             rot_err=sols.rot_err,
+            world_index=None if world_index is None else world_index[sols.target_index],
         )

@@ -29,6 +29,10 @@ A whole-body dataset (a robot of several end frames, or a floating base; ``setti
                                                                     qx, qy, qz, qw]`` (``qw >= 0``)
 =================  ===============================================  ================================
 
+A dataset of per-row worlds from a file of worlds (``settings.collision["worlds"]["file"]``) has
+one more column, last: ``world_index`` int64, the row's world in the file (see
+:mod:`batchik.datasets.worlds`).
+
 ``success`` then means every frame within its tolerances (and the joints within their limits).
 Its metadata adds ``batchik.frames`` (JSON list) and ``batchik.floating_base`` (JSON bool);
 ``batchik.ee`` is the first frame. A single-frame dataset's schema and metadata are unchanged.
@@ -43,16 +47,24 @@ import pyarrow as pa
 
 from .settings import DatasetSettings, canonical_json
 
-__all__ = ["COLUMNS", "BASE_POSE", "dataset_columns", "shard_schema", "rows_table", "column_numpy"]
+__all__ = ["COLUMNS", "BASE_POSE", "WORLD_INDEX", "dataset_columns", "has_world_index", "shard_schema", "rows_table",
+           "column_numpy"]
 
 COLUMNS = ("target_index", "solution_index", "target", "q", "success", "pos_err", "rot_err")
 """The columns of every dataset (a floating base adds :data:`BASE_POSE` after them)."""
 BASE_POSE = "base_pose"
+WORLD_INDEX = "world_index"
+
+
+def has_world_index(settings: DatasetSettings) -> bool:
+    """Whether the rows of ``settings`` name their world in a file of worlds (a ``world_index``)."""
+    return "file" in (settings.collision.get("worlds") or {})
 
 
 def dataset_columns(settings: DatasetSettings) -> tuple[str, ...]:
     """The columns of a dataset of ``settings``, in order."""
-    return COLUMNS + ((BASE_POSE,) if settings.floating_base else ())
+    return COLUMNS + ((BASE_POSE,) if settings.floating_base else ()) + (
+        (WORLD_INDEX,) if has_world_index(settings) else ())
 
 
 def shard_schema(settings: DatasetSettings, shard: int | None = None) -> pa.Schema:
@@ -87,6 +99,8 @@ def shard_schema(settings: DatasetSettings, shard: int | None = None) -> pa.Sche
                                nullable=False))
     if settings.floating_base:
         fields.append(pa.field(BASE_POSE, pose, nullable=False))
+    if has_world_index(settings):
+        fields.append(pa.field(WORLD_INDEX, pa.int64(), nullable=False))
     return pa.schema(fields, metadata=meta)
 
 
@@ -115,12 +129,15 @@ def rows_table(
     pos_err: np.ndarray,
     rot_err: np.ndarray,
     base_pose: np.ndarray | None = None,
+    world_index: np.ndarray | None = None,
 ) -> pa.Table:
     """A table of ``R`` rows in the shard schema (without the shard index) from ``(R,)`` /
     ``(R, 7)`` / ``(R, dof)`` arrays; in a whole-body dataset ``target (R, F, 7)``, ``pos_err``
     and ``rot_err (R, F)``, and for a floating base ``base_pose (R, 7)``."""
     if settings.floating_base != (base_pose is not None):
         raise ValueError("rows_table: base_pose is given exactly for a floating base")
+    if has_world_index(settings) != (world_index is not None):
+        raise ValueError("rows_table: world_index is given exactly for a file of worlds")
     columns = [
         pa.array(np.asarray(target_index, dtype=np.int64)),
         pa.array(np.asarray(solution_index, dtype=np.int32)),
@@ -132,6 +149,8 @@ def rows_table(
     ]
     if base_pose is not None:
         columns.append(_fixed_list(base_pose, 7))
+    if world_index is not None:
+        columns.append(pa.array(np.asarray(world_index, dtype=np.int64)))
     return pa.Table.from_arrays(columns, schema=shard_schema(settings))
 
 

@@ -65,9 +65,11 @@ class DatasetSettings:
         collision: what every row must be clear of, ``{}`` when nothing is checked (and in
             datasets from before collision checking), else ``{"self_collision": bool, "world":
             World.to_dict() or None, "margin": [m], "srdf": the SRDF path given or None,
-            "srdf_sha256": its SHA-256 or None}``; every piece solves with it (a row succeeds only
-            collision-free, judged by Pinocchio + coal), drawn targets are FK of collision-free
-            configurations, and ``verify`` re-checks every row with coal.
+            "srdf_sha256": its SHA-256 or None}``, and with per-row worlds ``"worlds"``: ``{"file":
+            path, "sha256", "count": K}`` or a sampler spec (:mod:`batchik.datasets.worlds`); every
+            piece solves with it (a row succeeds only collision-free, judged by Pinocchio + coal),
+            drawn targets are FK of collision-free configurations (each in its row's world), and
+            ``verify`` re-checks every row with coal.
         frames: ``(F,)`` the end frames of a whole-body dataset (a robot loaded with a list of
             frames, or with a floating base), in ``robot.frames`` order: targets are ``(F, 7)``
             per row and errors ``(F,)``; ``()`` for the single-frame layout (one ``ee``).

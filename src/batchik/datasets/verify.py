@@ -18,7 +18,8 @@ from .generate import problem_differences
 from .manifest import DATA, file_sha256, is_legacy, read_manifest, shard_file
 from .piece import check_srdf_hash, dataset_collision_task, settings_robot, task_arguments
 from .progress import plural
-from .schema import BASE_POSE, column_numpy, dataset_columns, shard_schema
+from .schema import BASE_POSE, WORLD_INDEX, column_numpy, dataset_columns, shard_schema
+from .worlds import file_rows_world, piece_worlds
 
 __all__ = ["verify_dataset", "VerifyReport", "RowFailure"]
 
@@ -111,7 +112,8 @@ class VerifyReport:
         if self.collision:
             c = self.collision
             what = " and ".join(x for x in ("self" if c.get("self_collision") else "",
-                                            "world" if c.get("world") is not None else "") if x)
+                                            "world" if c.get("world") is not None else "",
+                                            "per-row worlds" if c.get("worlds") else "") if x)
             out.append(f"  collision  {what} (margin {c.get('margin', 0.0):g} m), re-checked by Pinocchio + coal: "
                        f"{plural(self.colliding_rows, 'row')} collide")
         for name, unit, p in (("pos_err", "m", self.pos_err), ("rot_err", "rad", self.rot_err)):
@@ -191,6 +193,29 @@ def _check_structure(table: pa.Table, settings, shard: int) -> str | None:
     return None
 
 
+def _per_row_collisions(st, shard: int, table: pa.Table, x: np.ndarray, robot) -> tuple[np.ndarray, np.ndarray]:
+    """``free (R,)``: each row's ``x`` clear in its own world (re-drawn from the sampler spec, or
+    the file's world at the row's ``world_index``), and ``wrong (R,)``: a ``world_index`` that is
+    not the one drawn for its target. Piece by piece: the judge's collision models of one piece's
+    worlds at a time."""
+    ti = column_numpy(table, "target_index")
+    wi = column_numpy(table, WORLD_INDEX) if WORLD_INDEX in table.column_names else None
+    count = int(st.collision["worlds"]["count"]) if wi is not None else 0  # (a sampler's count is [lo, hi])
+    free, wrong = np.ones(len(ti), dtype=bool), np.zeros(len(ti), dtype=bool)
+    for p, (a, b) in enumerate(st.pieces(shard)):
+        rows = np.nonzero((ti >= a) & (ti < b))[0]
+        if not len(rows):
+            continue
+        drawn, expect = piece_worlds(st.collision, st.seed, shard, p, b - a)
+        if expect is None:
+            worlds = drawn.take(ti[rows] - a)
+        else:
+            wrong[rows] = (wi[rows] != expect[ti[rows] - a]) | (wi[rows] < 0) | (wi[rows] >= count)
+            worlds = file_rows_world(st.collision, np.clip(wi[rows], 0, count - 1))
+        free[rows], _ = robot.oracle.collisions(x[rows], dataset_collision_task(robot, len(rows), st.collision, worlds))
+    return free, wrong
+
+
 def verify_dataset(directory: str | Path) -> VerifyReport:
     """Re-check every row of the dataset in ``directory`` with Pinocchio in float64.
 
@@ -261,9 +286,15 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
             task = frame_task(T, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind_arguments(st.task))
             v = oracle.judge(q, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol))
         collides = np.zeros(len(q), dtype=bool)
+        ti = column_numpy(table, "target_index")
+        wrong_world = np.zeros(len(q), dtype=bool)
         if st.collision:  # every row's q on the real meshes (coal); a success must be clear
-            ctask = dataset_collision_task(robot64, len(q), st.collision)
-            free, _ = oracle.collisions(q, ctask)
+            # on the solver robot (a floating base's coordinates in front of the joints), as solve judges
+            xq = x if st.whole_body else q
+            if st.collision.get("worlds"):
+                free, wrong_world = _per_row_collisions(st, s, table, xq, robot64.solver_robot)
+            else:
+                free, _ = oracle.collisions(xq, dataset_collision_task(robot64.solver_robot, len(q), st.collision))
             collides = ~free
             v = replace(v, success=v.success & free)
         ok_rec = column_numpy(table, "success")
@@ -271,15 +302,17 @@ def verify_dataset(directory: str | Path) -> VerifyReport:
         differ = ~np.isclose(pe_rec, v.pos_err, rtol=1e-6, atol=_ERR_AGREE) | ~np.isclose(
             re_rec, v.rot_err, rtol=1e-6, atol=_ERR_AGREE
         )
-        lies = (ok_rec != v.success) | bad_base | (differ.any(-1) if differ.ndim == 2 else differ)
+        lies = (ok_rec != v.success) | bad_base | wrong_world | (differ.any(-1) if differ.ndim == 2 else differ)
         pe_row = v.pos_err.max(-1) if v.pos_err.ndim == 2 else v.pos_err  # the worst frame's
         re_row = v.rot_err.max(-1) if v.rot_err.ndim == 2 else v.rot_err
-        ti, si = column_numpy(table, "target_index"), column_numpy(table, "solution_index")
+        si = column_numpy(table, "solution_index")
         for r in np.nonzero(lies)[0]:
             n_failures += 1
             if len(failures) < 100:
                 if bad_base[r]:
                     reason = "base_pose is not a finite pose with a unit quaternion"
+                elif wrong_world[r]:
+                    reason = "world_index is not the world drawn for this target"
                 elif ok_rec[r] and collides[r]:
                     reason = "recorded as a success, collides (Pinocchio + coal on the collision meshes)"
                 elif ok_rec[r] and not v.success[r]:
