@@ -15,7 +15,7 @@ import pytest
 import torch
 
 import batchik
-from batchik.datasets import column_numpy
+from batchik.datasets import column_numpy, dataset_settings, read_manifest
 from batchik.solver.distinct import joint_distance
 
 from . import ur5_analytic
@@ -122,3 +122,49 @@ def test_distinct_solutions_takes_pose7_targets_and_compares_by_identity():
     assert from_matrix == from_matrix and from_matrix != from_pose7
     with pytest.raises(batchik.InputError, match=r"targets: expected the solved poses, shape \(4, 4, 4\) or \(4, 7\)"):
         batchik.distinct_solutions(r, batchik.lie.matrix_to_pose7(T)[:3], res)
+
+
+def _summed_spread_pick(x: np.ndarray, k: int) -> list[int]:
+    """The greedy spread of ``x (n, dof)`` (rows best first), re-derived: the first row, then each time
+    the row of the largest summed Euclidean distance to those picked (no continuous joint here)."""
+    picked, total = [0], np.linalg.norm(x - x[0], axis=1)
+    while len(picked) < min(k, len(x)):
+        free = np.where(np.isin(np.arange(len(x)), picked), -np.inf, total)
+        j = int(np.argmax(free))
+        picked.append(j)
+        total = total + np.linalg.norm(x - x[j], axis=1)
+    return picked
+
+
+def test_all_mode_with_a_cap_keeps_the_spread_pick(tmp_path):
+    common = dict(solutions="all", seeds_per_target=32, seed=3, shard_size=6, batch_size=6, workers=1,
+                  progress="none")
+    batchik.generate_dataset("ur5", 6, tmp_path / "every", **common)
+    K = 3
+    info = batchik.generate_dataset("ur5", 6, tmp_path / "capped", max_solutions=K, **common)
+    assert info.settings.max_solutions == K
+    assert read_manifest(tmp_path / "capped").settings.max_solutions == K
+    every, capped = batchik.read_dataset(tmp_path / "every"), batchik.read_dataset(tmp_path / "capped")
+    ti_e, q_e, ok_e, si_e = (column_numpy(every, c) for c in ("target_index", "q", "success", "solution_index"))
+    ti_c, q_c, ok_c, si_c = (column_numpy(capped, c) for c in ("target_index", "q", "success", "solution_index"))
+    targets = batchik.lie.pose7_to_matrix(torch.from_numpy(column_numpy(capped, "target"))).numpy()
+    spread_sum = lowest_sum = 0.0
+    for b in range(6):
+        rows = np.nonzero((ti_e == b) & ok_e)[0]
+        pool = q_e[rows[np.argsort(si_e[rows])]]  # every distinct success, best first
+        mine = q_c[ti_c == b][np.argsort(si_c[ti_c == b])]
+        assert ok_c[ti_c == b].all() and len(pool) > K and len(mine) == K
+        assert np.allclose(mine, pool[_summed_spread_pick(pool, K)], atol=1e-12)  # not the K lowest-error rows
+        spread_sum += np.mean([np.linalg.norm(a - c) for i, a in enumerate(mine) for c in mine[i + 1:]])
+        lowest_sum += np.mean([np.linalg.norm(a - c) for i, a in enumerate(pool[:K]) for c in pool[i + 1:K]])
+        # every capped row is one of the closed form's branches (modulo 2 pi)
+        for q, T in zip(mine, targets[ti_c == b]):
+            assert min(angle_diff(q, br).max() for br in ur5_analytic.ik(T)) < 1e-4
+    assert spread_sum > lowest_sum
+    assert batchik.verify_dataset(tmp_path / "capped").ok
+    with pytest.raises(batchik.InputError) as e:
+        dataset_settings("ur5", 6, max_solutions=K)  # solutions="best": one row per target already
+    assert e.value.argument == "max_solutions"
+    with pytest.raises(batchik.InputError) as e:
+        dataset_settings("ur5", 6, solutions="all", max_solutions=0)
+    assert e.value.argument == "max_solutions"

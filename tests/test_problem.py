@@ -12,6 +12,7 @@ import torch
 import batchik
 from batchik import Bounds, FreeAxis, LimitMargin, Obstacles, Pose, Position, Posture, SelfCollision
 from batchik.errors import FrameNotFoundError, InputError, InputTypeError
+from batchik.loading import sub_robot
 
 from .conftest import robot
 
@@ -106,7 +107,7 @@ def test_talos_task_list_equals_its_keyword_call_and_a_subset_solves_the_legs(ta
     legs = batchik.solve(r, tasks[:2], generator=0, seeds_per_target=4)  # a floating robot of the two soles
     assert legs.frames == ("left_sole_link", "right_sole_link") and legs.q.shape == (30, 12)
     assert all(n.startswith("leg_") for n in legs.joint_names) and bool(legs.success.all())
-    one = r.sub_robot(("left_sole_link",), frame_dim=False)  # floating, one frame, no frame dimension
+    one = sub_robot(r, ("left_sole_link",), frame_dim=False)  # floating, one frame, no frame dimension
     sole = batchik.solve(one, tasks[:1], generator=0, seeds_per_target=2)
     assert sole.pos_err.shape == (30, 1) and sole.task["frames"][0]["kind"] == "pose" and bool(sole.success.all())
 

@@ -12,6 +12,7 @@ import torch
 import batchik
 from batchik import FreeAxis, Pose, Position, SelfCollision, paths, velocity
 from batchik.errors import InputError
+from batchik.loading import sub_robot
 
 from .conftest import robot
 
@@ -60,7 +61,7 @@ def test_solve_path_task_list_on_talos_solves_the_robot_of_its_frames():
     legs = ("left_sole_link", "right_sole_link")
     tasks = [Pose(f, wp[:, :, col[f]]) for f in legs]
     res = paths.solve_path(r, tasks, generator=0)
-    sub = r.sub_robot(legs, frame_dim=True)
+    sub = sub_robot(r, legs, frame_dim=True)
     ref = paths.solve_path(sub, wp[:, :, [col[f] for f in legs]], generator=0)
     assert torch.equal(res.q, ref.q) and torch.equal(res.base_pose, ref.base_pose)
     assert res.q.shape == (2, 3, 12) and res.frames == legs and bool(res.success.all())
@@ -98,7 +99,7 @@ def test_velocity_step_and_track_task_list_equal_the_keyword_call(name):
         assert torch.equal(got_step, ref_step) and torch.equal(got.q, ref.q) and torch.equal(got.error, ref.error)
         return
     # Baxter's left arm alone: its 7 joints move, the right arm's stay where they are
-    left = r.sub_robot(("left_gripper",), frame_dim=False)
+    left = sub_robot(r, ("left_gripper",), frame_dim=False)
     cols = [r.joint_names.index(n) for n in left.joint_names]
     tasks = [Pose("left_gripper", T[:, 0])]
     ref_step = velocity.step(left, q0[:, cols], T[:, 0], dt=0.1)
@@ -115,21 +116,23 @@ def test_velocity_step_and_track_task_list_equal_the_keyword_call(name):
     assert torch.equal(both, velocity.step(r, q0, T, dt=0.1))
 
 
-def test_velocity_refuses_the_kinds_its_law_has_not():
+def test_velocity_refuses_the_tasks_its_law_has_not():
     r = robot("panda")
     q0 = r.sample(2, generator=1)
     T = r.fk(r.sample(2, generator=2))
     cases = [
-        ([Position("panda_hand_tcp", T)], "velocity.step drives full poses only (the velocity law has no Position task)"),
-        ([Pose("panda_hand_tcp", T, pos_tol=1e-3)], "velocity.step takes no per-frame pos_tol"),
-        ([Pose("panda_hand_tcp", T), SelfCollision()], "velocity.step takes frame tasks only"),
+        ([Pose("panda_hand_tcp", T), batchik.Posture(r.neutral())], "velocity.step takes frame tasks (Pose, Position, "
+         "FreeAxis, Bounds) and collision tasks (SelfCollision, Obstacles) only: a cost ranks the solutions"),
+        ([Position("panda_hand_tcp", T), batchik.LimitMargin(0.1)], "LimitMargin: velocity.step takes frame tasks"),
     ]
     for tasks, text in cases:
         with pytest.raises(InputError) as info:
             velocity.step(r, q0, tasks)
         assert text in str(info.value) and "\n" not in str(info.value), str(info.value)
-    with pytest.raises(InputError, match="velocity.track drives full poses only"):
-        velocity.track(r, q0, [FreeAxis("panda_hand_tcp", T)])
+    b = robot("baxter")  # one arm's frame: the other arm's joints are no variables, its links not placed
+    with pytest.raises(InputError, match="leave 'right_s0' and 6 other joint.s. of q still"):
+        velocity.track(b, b.sample(2, generator=1), [FreeAxis("left_gripper", b.fk(b.sample(2, generator=2))[:, 0]),
+                                                     SelfCollision()])
 
 
 def test_distinct_solutions_of_a_task_list_equal_the_keyword_call():
@@ -214,8 +217,6 @@ def test_dataset_task_lists_refuse_what_the_keyword_call_refuses(tmp_path):
         assert text in str(info.value), str(info.value)
     with pytest.raises(InputError, match="ee: given beside a task list"):
         batchik.generate_dataset("panda", 3, tmp_path / "x", tasks=[Pose("panda_hand_tcp")], ee="panda_hand_tcp")
-    with pytest.raises(InputError, match="collision checking is not supported yet in a dataset of talos"):
-        batchik.generate_dataset("talos", 3, tmp_path / "x", tasks=[Pose("left_sole_link"), SelfCollision()])
     assert not (tmp_path / "x").exists()
 
 

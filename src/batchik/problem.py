@@ -15,7 +15,7 @@ arguments::
 
 :func:`to_arguments` turns the list, once, into the keyword call it stands for: the robot of exactly
 the frames the tasks name (its variables are the joints that move one of them; the robot itself when
-it has those frames, else ``robot.sub_robot``, built once per frame set), the targets stacked in that
+it has those frames, else ``batchik.loading.sub_robot``, built once per frame set), the targets stacked in that
 robot's frame order, ``frame_options`` / ``frame_mask`` or, for one frame on a fixed base, the
 single-frame keywords and settings, and the collision and cost keywords. The result reports the frames
 in the task order: ``res.frames`` the frame tasks' frames, ``res.pos_err``, ``res.rot_err`` ``(B, F)``
@@ -42,10 +42,14 @@ __all__ = [
     "Position",
     "FreeAxis",
     "Bounds",
+    "Relative",
+    "CenterOfMass",
     "SelfCollision",
     "Obstacles",
     "Posture",
     "LimitMargin",
+    "GoalSet",
+    "Nearest",
     "Arguments",
     "is_task_list",
     "to_arguments",
@@ -224,6 +228,148 @@ class Bounds(FrameTask):
         return {**box, **super().options()}
 
 
+# ----- tasks on several frames, or on the whole robot -----------------------------------------------------
+
+_RELATIVE_KINDS = ("pose", "position", "free_axis")
+
+
+@dataclass(frozen=True, eq=False)
+class Relative(Task):
+    """Frame ``frame``'s pose seen from frame ``relative_to`` (both links of the robot): the error of
+    ``T_B^-1 T_A`` against ``targets`` ``(B, 4, 4)`` / ``(B, 7)`` (A in B's axes [m]), as the frame
+    task of ``kind`` defines it (``"pose"``, ``"position"``, ``"free_axis"`` with ``axis``);
+    ``pos_err`` / ``rot_err`` are those of the relative pose (``batchik.tasks.relative``). Its own
+    tolerances and weights (None: the solve's). Reported in ``res.frames`` as ``"A@B"``."""
+
+    frame: str
+    relative_to: str
+    targets: object = None
+    kind: str = "pose"
+    axis: str = "z"
+    pos_tol: float | None = None
+    rot_tol: float | None = None
+    pos_weight: float | None = None
+    rot_weight: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("frame", "relative_to"):
+            value = getattr(self, name)
+            if not isinstance(value, str) or not value:
+                raise InputTypeError(f"Relative.{name}: expected a link name (non-empty str), got {show_value(value)}",
+                                     argument=f"Relative.{name}")
+        if self.frame == self.relative_to:
+            raise InputError(f"Relative.relative_to: {self.frame!r} seen from itself is always the identity; "
+                             "expected another frame", argument="Relative.relative_to")
+        check_choice("Relative.kind", self.kind, _RELATIVE_KINDS)
+        check_choice("Relative.axis", self.axis, ("x", "y", "z"))
+        targets = self.targets
+        if targets is None:
+            raise InputError("Relative.targets: expected poses (B, 4, 4) or (B, 7) of the frame in relative_to, "
+                             "got None", argument="Relative.targets")
+        if not isinstance(targets, (torch.Tensor, np.ndarray)):
+            try:
+                targets = np.asarray(targets, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputTypeError(f"Relative.targets: expected a tensor or array of poses (B, 4, 4) or (B, 7), "
+                                     f"got {show_value(self.targets)}", argument="Relative.targets") from None
+        if isinstance(targets, torch.Tensor):
+            targets = targets.detach()  # (not differentiable: the implicit gradients take frame targets only)
+        try:
+            check_poses("Relative.targets", targets, dims=("B",), single=True, dtype=None)
+        except (InputError, InputTypeError) as exc:
+            exc.argument = "Relative.targets"
+            raise
+        if tuple(targets.shape) in ((4, 4), (7,)):
+            targets = targets[None]
+        object.__setattr__(self, "targets", targets)
+        for name in ("pos_tol", "rot_tol", "pos_weight", "rot_weight"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, check_number(f"Relative.{name}", value, low=0.0,
+                                                            strict=name.endswith("_tol")))
+
+    @property
+    def rows(self) -> int:
+        return int(self.targets.shape[0])
+
+    @property
+    def frames(self) -> tuple[str, ...]:
+        return (self.frame, self.relative_to)
+
+    @property
+    def name(self) -> str:
+        return f"{self.frame}@{self.relative_to}"
+
+    def describe(self) -> str:
+        return f"Relative({self.frame!r}, {self.relative_to!r})"
+
+
+@dataclass(frozen=True, eq=False)
+class CenterOfMass(Task):
+    """A floating-base robot's centre of mass (``pinocchio.centerOfMass``'s, from the URDF's inertias):
+    at ``targets`` ``(B, 3)`` (or ``(3,)`` for every row) [m, world frame], or, with ``support``
+    (link names), its ground projection (world xy) at least ``margin`` [m] inside the convex hull of
+    those frames' sole rectangles (a link's collision box, else ``batchik.tasks.com.DEFAULT_SOLE``,
+    0.20 x 0.10 m, centred on the frame); one of the two. ``tol`` [m]: its ``pos_err`` tolerance
+    (None: the solve's ``pos_tol``); ``weight``: its residual's (None: 1). Reported in
+    ``res.frames`` as ``"com"`` (``rot_err`` 0). The joints that move no task's frame are no variables
+    and stay at zero (Pinocchio's neutral) for the CoM too: a task on a hand makes its arm a variable.
+    See ``batchik.tasks.com``."""
+
+    targets: object = None
+    support: object = None
+    margin: float = 0.0
+    tol: float | None = None
+    weight: float | None = None
+
+    def __post_init__(self) -> None:
+        if (self.targets is None) == (self.support is None):
+            raise InputError("CenterOfMass: expected targets (B, 3) [m] or support (frame names), exactly one of "
+                             f"the two, got {'both' if self.targets is not None else 'neither'}",
+                             argument="CenterOfMass.targets")
+        if self.targets is not None:
+            t = self.targets
+            try:
+                a = np.asarray(t.detach().cpu() if isinstance(t, torch.Tensor) else t, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputTypeError(f"CenterOfMass.targets: expected points (B, 3) [m], got {show_value(t)}",
+                                     argument="CenterOfMass.targets") from None
+            if a.ndim not in (1, 2) or a.shape[-1] != 3 or not a.size:
+                raise InputError(f"CenterOfMass.targets: expected points (B, 3) [m], got shape {a.shape}",
+                                 argument="CenterOfMass.targets")
+            if not np.isfinite(a).all():
+                raise InputError("CenterOfMass.targets: holds NaN or inf", argument="CenterOfMass.targets")
+            object.__setattr__(self, "targets", a.reshape(-1, 3))
+        if self.support is not None:
+            s = self.support
+            if isinstance(s, str) or not isinstance(s, (list, tuple)) or not s or not all(
+                    isinstance(f, str) and f for f in s):
+                raise InputTypeError(f"CenterOfMass.support: expected a list of contact frame names (links), got "
+                                     f"{show_value(s)}", argument="CenterOfMass.support")
+            if len(set(s)) != len(s):
+                raise InputError(f"CenterOfMass.support: a frame twice in {list(s)}", argument="CenterOfMass.support")
+            object.__setattr__(self, "support", tuple(s))
+        object.__setattr__(self, "margin", check_number("CenterOfMass.margin", self.margin, low=0.0))
+        if self.tol is not None:
+            object.__setattr__(self, "tol", check_number("CenterOfMass.tol", self.tol, low=0.0, strict=True))
+        if self.weight is not None:
+            object.__setattr__(self, "weight", check_number("CenterOfMass.weight", self.weight, low=0.0))
+
+    @property
+    def rows(self) -> int | None:
+        """``B`` of point targets (one point is every row's: None); None for a support polygon."""
+        return None if self.targets is None or len(self.targets) == 1 else int(len(self.targets))
+
+    @property
+    def frames(self) -> tuple[str, ...]:
+        return () if self.support is None else tuple(self.support)
+
+    name = "com"
+
+    def describe(self) -> str:
+        return "CenterOfMass()"
+
+
 # ----- collision tasks and costs ------------------------------------------------------------------------
 
 
@@ -245,7 +391,10 @@ class SelfCollision(Task):
 @dataclass(frozen=True, eq=False)
 class Obstacles(Task):
     """The robot must keep ``margin`` [m] from the obstacles of ``world`` (a :class:`batchik.World`,
-    its dict or list of dicts, or a JSON path; one world for every row, or one per row)."""
+    its dict or list of dicts, or a JSON path; one world for every row, or one per row). An obstacle's
+    ``"allowed_links"`` may touch it (a floor under the soles: ``{"pose": ..., "size": ...,
+    "allowed_links": ["left_sole_link", "right_sole_link"]}``); every other link must clear it. For a
+    robot of several frames or a floating base too (obstacles in the world frame)."""
 
     world: object
     margin: float = 0.0
@@ -305,12 +454,135 @@ class LimitMargin(Task):
         object.__setattr__(self, "weight", check_number("LimitMargin.weight", self.weight, low=0.0))
 
 
+# ----- choices among goals and among solutions (batchik.solver.goalset) ---------------------------------
+
+_GOAL_KINDS = ("pose", "position", "free_axis")
+
+
+@dataclass(frozen=True, eq=False)
+class GoalSet(Task):
+    """The frame must reach any one of ``K`` goals per row (a part grasped from any of several poses).
+
+    Success when one goal of a row is reached; ``IKResult.goal_index (B,)`` says which (-1 where none;
+    of several reached, the one of the least error over the tolerances). Solved by
+    :func:`batchik.solver.goalset.solve_choosing`: the goals ranked, then the solve's seeds on each
+    row's most promising goal, then the other goals of the rows left unsolved.
+
+    Attributes:
+        frame: the link name.
+        targets: ``(B, K, 4, 4)`` / ``(B, K, 7)`` goals in the robot's base frame (world for a floating
+            base) [m]; one row ``(K, 4, 4)`` / ``(K, 7)`` is ``B = 1``.
+        kind: ``"pose"``, ``"position"`` or ``"free_axis"`` (with ``axis``): what reaching a goal means,
+            as :class:`Pose`, :class:`Position`, :class:`FreeAxis`.
+        axis: the free axis of ``kind="free_axis"``.
+        pos_tol, rot_tol, pos_weight, rot_weight: as the frame task's (None: the solve's).
+    """
+
+    frame: str
+    targets: object
+    kind: str = "pose"
+    axis: str = "z"
+    pos_tol: float | None = None
+    rot_tol: float | None = None
+    pos_weight: float | None = None
+    rot_weight: float | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.frame, str) or not self.frame:
+            raise InputTypeError(f"GoalSet.frame: expected a link name (non-empty str), got {show_value(self.frame)}",
+                                 argument="GoalSet.frame")
+        check_choice("GoalSet.kind", self.kind, _GOAL_KINDS)
+        check_choice("GoalSet.axis", self.axis, ("x", "y", "z"))
+        targets = self.targets
+        if not isinstance(targets, (torch.Tensor, np.ndarray)):
+            try:
+                targets = np.asarray(targets, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputTypeError(f"GoalSet.targets: expected a tensor or array of goals (B, K, 4, 4) or "
+                                     f"(B, K, 7), got {show_value(self.targets)}", argument="GoalSet.targets") from None
+        if isinstance(targets, torch.Tensor):
+            targets = targets.detach()
+        shape = tuple(targets.shape)
+        if len(shape) == (3 if shape[-2:] == (4, 4) else 2):  # one row of K goals
+            targets = targets[None]
+        try:
+            poses = check_poses("GoalSet.targets", targets, dims=("B", "K"))  # float64 matrices
+        except (InputError, InputTypeError) as exc:
+            exc.argument = "GoalSet.targets"
+            raise
+        object.__setattr__(self, "targets", poses.cpu())
+        for name in ("pos_tol", "rot_tol", "pos_weight", "rot_weight"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, check_number(f"GoalSet.{name}", value, low=0.0,
+                                                            strict=name.endswith("_tol")))
+
+    @property
+    def rows(self) -> int:
+        """``B``."""
+        return int(self.targets.shape[0])
+
+    @property
+    def goals(self) -> int:
+        """``K``, the goals of each row."""
+        return int(self.targets.shape[1])
+
+    def frame_task(self, rows, goals) -> FrameTask:
+        """The frame task (:class:`Pose`, :class:`Position` or :class:`FreeAxis`) of goal ``goals[i]``
+        of row ``rows[i]`` (two ``(n,)`` index arrays), with this task's tolerances and weights."""
+        targets = self.targets[torch.as_tensor(rows), torch.as_tensor(goals)]
+        numbers = {n: getattr(self, n) for n in ("pos_tol", "pos_weight")}
+        if self.kind == "position":
+            return Position(self.frame, targets, **numbers)
+        numbers.update(rot_tol=self.rot_tol, rot_weight=self.rot_weight)
+        if self.kind == "free_axis":
+            return FreeAxis(self.frame, targets, axis=self.axis, **numbers)
+        return Pose(self.frame, targets, **numbers)
+
+    def describe(self) -> str:
+        return f"GoalSet({self.frame!r})"
+
+
+@dataclass(frozen=True, eq=False)
+class Nearest(Task):
+    """Of a row's solutions, the answer is the one nearest ``q``: every seed is judged (Pinocchio), and
+    among the successful ones the least ``|robot.joint_difference(q_s, q)|`` (Euclidean norm over the
+    joints, continuous joints' differences wrapped to ``(-pi, pi]``, a floating base's pose not
+    counted) is returned.
+
+    Attributes:
+        q: ``(B, dof)`` per row, or ``(dof,)`` for every row, in the joint order of the robot passed
+            to ``solve`` (``robot.joint_names``) [rad or m]; a joint that moves no frame task's frame
+            is not compared.
+        weight: ``>= 0``; above 0 the solve is also pulled toward ``q``: each row's ``q`` is its first
+            seed (clipped into the limits; unless ``initial_q`` is given) and, when one ``q`` serves
+            every row on a fixed base, a :class:`Posture` cost of this weight lowers the distance among
+            the solutions (the costs take one reference, and none goes with a floating base yet).
+    """
+
+    q: object
+    weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        q = self.q
+        try:
+            a = np.asarray(q.detach().cpu() if isinstance(q, torch.Tensor) else q, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputTypeError(f"Nearest.q: expected a (B, dof) or (dof,) array of joint values, got "
+                                 f"{show_value(q)}", argument="Nearest.q") from None
+        if a.ndim not in (1, 2) or not a.size or not np.isfinite(a).all():
+            raise InputError(f"Nearest.q: expected a (B, dof) or (dof,) array of finite values, got shape {a.shape}"
+                             + ("" if np.isfinite(a).all() else " holding NaN or inf"), argument="Nearest.q")
+        object.__setattr__(self, "q", a)
+        object.__setattr__(self, "weight", check_number("Nearest.weight", self.weight, low=0.0))
+
+
 # ----- the list turned into a keyword call --------------------------------------------------------------
 
 _KEYWORD_TASK = {"free_axis": "FreeAxis", "pos_bounds": "Bounds", "rot_bounds": "Bounds",
                  "frame_options": "the frame tasks' own tolerances and weights", "frame_mask": "a frame task's mask",
                  "self_collision": "SelfCollision", "srdf": "SelfCollision(srdf=...)", "world": "Obstacles",
-                 "margin": "Obstacles(margin=...)"}
+                 "margin": "Obstacles(margin=...)", "extra_tasks": "Relative / CenterOfMass"}
 """The keywords of ``solve`` that a task list states itself, and what states them."""
 
 _LOCKED_VIEWS = 8
@@ -332,6 +604,9 @@ class Arguments:
         frames: the frame tasks' frames, in the task order.
         order: ``(F,)`` the column of ``robot.frames`` of each frame task.
         axis: the frame axis of ``targets`` (and of the result's errors): 1, or 2 for waypoints.
+        columns: with Relative / CenterOfMass tasks, the column of the solve's errors (``robot.frames``,
+            then those tasks') of each task in ``frames``, which then lists them too (``"A@B"``,
+            ``"com"``) in the task order; None without them.
     """
 
     robot: object
@@ -341,6 +616,7 @@ class Arguments:
     frames: tuple[str, ...]
     order: tuple[int, ...]
     axis: int = 1
+    columns: tuple[int, ...] | None = None
 
     def result(self, res):
         """``res`` (the solve of these arguments: an ``IKResult``, or a ``PathResult`` of waypoints)
@@ -348,6 +624,12 @@ class Arguments:
         ``frames``, and an ``IKResult``'s ``task`` as a frames description."""
         pos_err, rot_err = res.pos_err, res.rot_err
         task = getattr(res, "task", None)
+        if self.columns is not None:  # with Relative / CenterOfMass: every task's column, in the task order
+            cols = list(self.columns)
+            if task is not None:
+                task = {**task, **{key: [task[key][c] for c in cols] for key in ("frames", "pos_scale", "rot_scale")}}
+            return replace(res, pos_err=pos_err[..., cols], rot_err=rot_err[..., cols], frames=self.frames,
+                           **({"task": task} if task is not None else {}))
         if pos_err.ndim == self.axis:  # a single-frame solve (a floating one's task describes its frames already)
             pos_err, rot_err = pos_err[..., None], rot_err[..., None]
             if task is not None and task.get("kind") != "frames":
@@ -363,6 +645,9 @@ class Arguments:
     def keyword_result(self, res):
         """The inverse of :meth:`result`: ``res`` (reported in the task order) as the keyword call
         returned it (for an entry point that reads a solve's result, ``distinct_solutions``)."""
+        if self.columns is not None:
+            raise InputError("result: a solve with Relative or CenterOfMass tasks is read by batchik.solve only",
+                             argument="result")
         pos_err, rot_err = res.pos_err, res.rot_err
         if tuple(res.frames) != self.frames or pos_err.ndim != self.axis + 1 or pos_err.shape[-1] != len(self.order):
             raise InputError(f"result: not the solve of these tasks (frames {list(res.frames)}, errors "
@@ -419,6 +704,7 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
             raise InputError(f"{name}: given beside a task list; with tasks, say it with {_KEYWORD_TASK[name]}",
                              argument=name)
     frame_tasks: list[tuple[int, FrameTask]] = []
+    extras: list[tuple[int, Task]] = []  # Relative, CenterOfMass: stacked after the frame tasks
     collision: dict = {}
     costs: list = []
     seen: dict[str, int] = {}
@@ -439,14 +725,24 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
                 raise InputError(f"tasks[{i}]: a second {kind} task (tasks[{collision[kind][0]}] is one); give {what}",
                                  argument=f"tasks[{i}]")
             collision[kind] = (i, task)
+        elif isinstance(task, (GoalSet, Nearest)):  # (batchik.solve resolves them before it comes here)
+            raise InputError(f"tasks[{i}]: {entry} takes no {type(task).__name__} task (batchik.solve does)",
+                             argument=f"tasks[{i}]")
+        elif isinstance(task, (Relative, CenterOfMass)):
+            extras.append((i, task))
         else:
             costs.append((i, task))
-    if not frame_tasks:
-        raise InputError("tasks: no frame task (Pose, Position, FreeAxis, Bounds): nothing to reach", argument="tasks")
+    if not frame_tasks and not any(isinstance(t, Relative) for _, t in extras):
+        raise InputError("tasks: no frame task (Pose, Position, FreeAxis, Bounds, Relative): nothing to reach",
+                         argument="tasks")
     check_choice("form", form, ("targets", "waypoints", "sampled"))
     for i, task in frame_tasks:
         _check_form(i, task, form, entry)
-    first_i, first = frame_tasks[0]
+    if extras and (form != "targets" or entry != "solve"):
+        i, task = extras[0]
+        raise InputError(f"tasks[{i}]: {task.describe()}: {entry} does not take it (only batchik.solve does)",
+                         argument=f"tasks[{i}]")
+    first_i, first = frame_tasks[0] if frame_tasks else extras[0]
     for i, task in frame_tasks[1:]:
         if task.rows != first.rows:
             raise InputError(f"tasks[{i}]: {task.describe()} has {task.rows} targets, {first.describe()} (tasks[{first_i}]) "
@@ -460,15 +756,22 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
 
     base_robot = _locked_view(robot, locked)
     task_frames = tuple(t.frame for _, t in frame_tasks)
-    solver = _frames_robot(base_robot, task_frames, frame_tasks)
+    all_frames = task_frames
+    if extras:
+        B = _check_extras(extras, B, first_i, first, base_robot)
+        all_frames = tuple(dict.fromkeys((*task_frames, *(f for _, t in extras for f in t.frames))))
+    solver = _frames_robot(base_robot, all_frames, frame_tasks + [
+        (i, _Named(f)) for i, t in extras for f in t.frames])
     order = tuple(solver.frames.index(f) for f in task_frames)
-    by_column = [frame_tasks[order.index(c)][1] for c in range(len(order))]
+    # (a frame that only a Relative or CenterOfMass names has no frame task: None, its column masked)
+    by_column = [frame_tasks[order.index(c)][1] if c in order else None for c in range(len(solver.frames))]
 
     mask = None
-    if any(t.mask is not None for _, t in frame_tasks):
-        mask = np.stack([np.ones(B, dtype=bool) if t.mask is None else t.mask for t in by_column], axis=1)
+    if any(t is None or t.mask is not None for t in by_column):
+        mask = np.stack([np.zeros(B, dtype=bool) if t is None else np.ones(B, dtype=bool) if t.mask is None
+                         else t.mask for t in by_column], axis=1)
         empty = np.nonzero(~mask.any(1))[0]
-        if len(empty):
+        if len(empty) and not extras:
             raise InputError(f"tasks: row {int(empty[0])} has no target in any frame task (every mask False there)",
                              argument="tasks")
         if mask.all():
@@ -486,15 +789,16 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
                 keywords[key] = options.pop(key)
         own = options  # numbers: the single frame's settings
     else:
-        index = [frame_tasks[order.index(c)][0] for c in range(len(order))]
+        index = [frame_tasks[order.index(c)][0] if c in order else first_i for c in range(len(by_column))]
         # (a floating robot of one frame, loaded without a list, takes that frame's targets as they are)
         if form == "sampled":
             targets = None
         elif solver.frame_dim:
-            targets = _stack([t.targets for t in by_column], solver.device, index, axis)
+            unused = np.broadcast_to(np.eye(4), (B, 4, 4)).copy()  # (masked: any valid pose)
+            targets = _stack([unused if t is None else t.targets for t in by_column], solver.device, index, axis)
         else:
             targets = first.targets
-        frame_options = {t.frame: t.options() for t in by_column if t.options()}
+        frame_options = {t.frame: t.options() for t in by_column if t is not None and t.options()}
         keywords["frame_options"] = frame_options or None
         keywords["frame_mask"] = None if mask is None else torch.from_numpy(mask)
     if "SelfCollision" in collision:
@@ -512,7 +816,40 @@ def to_arguments(robot, tasks, *, config=None, settings: Mapping | None = None,
                                  argument="costs")
         settings["costs"] = (*before, *(_cost(robot, solver, i, t) for i, t in costs))
     settings.update(own)
-    return Arguments(solver, targets, keywords, settings, task_frames, order, axis)
+    if not extras:
+        return Arguments(solver, targets, keywords, settings, task_frames, order, axis)
+    keywords["extra_tasks"] = tuple(t for _, t in extras)
+    F = len(solver.frames)
+    reported = sorted([(i, t.frame, solver.frames.index(t.frame)) for i, t in frame_tasks]
+                      + [(i, t.name, F + k) for k, (i, t) in enumerate(extras)])
+    return Arguments(solver, targets, keywords, settings, tuple(name for _, name, _ in reported), order, axis,
+                     columns=tuple(c for _, _, c in reported))
+
+
+@dataclass(frozen=True)
+class _Named:
+    """A frame name where :func:`_frames_robot` reads a frame task's ``frame`` (the frames that a
+    Relative or CenterOfMass task names, for its errors)."""
+
+    frame: str
+
+
+def _check_extras(extras, B, first_i: int, first, robot) -> int:
+    """The rows ``B`` of the solve, checked against the Relative / CenterOfMass tasks ``extras``
+    (``first``: the first frame task, or the first of ``extras``); a CenterOfMass on a fixed base
+    refused."""
+    for i, task in extras:
+        if isinstance(task, CenterOfMass) and not robot.floating:
+            raise InputError(f"tasks[{i}]: CenterOfMass: {robot.name} has a fixed base, which holds any centre of "
+                             "mass; balance is a floating base's task (load the robot with floating_base=True)",
+                             argument=f"tasks[{i}]")
+        rows = task.rows
+        if B is None:
+            B = rows
+        elif rows is not None and rows != B:
+            raise InputError(f"tasks[{i}]: {task.describe()} has {rows} targets, {first.describe()} (tasks[{first_i}]) "
+                             f"{B}; every task needs one target per row", argument=f"tasks[{i}]")
+    return 1 if B is None else B
 
 
 def _check_form(i: int, task: FrameTask, form: str, entry: str) -> None:
@@ -559,9 +896,10 @@ def _locked_view(robot, locked):
 
 def _frames_robot(robot, frames: tuple[str, ...], frame_tasks):
     """The robot of exactly ``frames``: ``robot`` itself when it has them (in its own frame order,
-    so that ``q`` keeps its columns), else ``robot.sub_robot`` (the frames it has first, in its
+    so that ``q`` keeps its columns), else ``batchik.loading.sub_robot`` (the frames it has first, in its
     order, then the others in the task order); one frame on a fixed base: the single-frame robot."""
     from .errors import RobotError
+    from .loading import sub_robot
 
     mine = [f for f in robot.frames if f in frames]
     wanted = tuple(mine + [f for f in frames if f not in robot.frames])
@@ -569,7 +907,7 @@ def _frames_robot(robot, frames: tuple[str, ...], frame_tasks):
         return robot
     one = len(wanted) == 1 and not robot.floating
     try:
-        return robot.sub_robot(wanted, frame_dim=not one)
+        return sub_robot(robot, wanted, frame_dim=not one)
     except FrameNotFoundError as exc:
         i = next((i for i, t in frame_tasks if t.frame == exc.name), None)
         if i is None:
@@ -678,16 +1016,22 @@ _FILE_KEYS = {
     "position": ("frame", "targets", "mask", "pos_tol", "pos_weight"),
     "free_axis": (*_FRAME_KEYS, "axis"),
     "bounds": (*_FRAME_KEYS, "pos_bounds", "rot_bounds"),
+    "relative": ("frame", "relative_to", "targets", "relative_kind", "axis", "pos_tol", "rot_tol", "pos_weight",
+                 "rot_weight"),
+    "com": ("targets", "support", "margin", "tol", "weight"),
     "self_collision": ("srdf",),
     "obstacles": ("world", "margin"),
     "posture": ("q", "weight"),
     "limit_margin": ("margin", "weight"),
+    "goal_set": ("frame", "targets", "goal_kind", "axis", "pos_tol", "rot_tol", "pos_weight", "rot_weight"),
+    "nearest": ("q", "weight"),
 }
 """Per task kind of a problem file, its keys besides ``kind`` (the first ones required)."""
-_REQUIRED = {"pose": 2, "position": 2, "free_axis": 2, "bounds": 2, "self_collision": 0, "obstacles": 1,
-             "posture": 1, "limit_margin": 1}
-_CLASSES = {"pose": Pose, "position": Position, "free_axis": FreeAxis, "bounds": Bounds,
-            "self_collision": SelfCollision, "obstacles": Obstacles, "posture": Posture, "limit_margin": LimitMargin}
+_REQUIRED = {"pose": 2, "position": 2, "free_axis": 2, "bounds": 2, "relative": 3, "com": 0, "self_collision": 0,
+             "obstacles": 1, "posture": 1, "limit_margin": 1, "goal_set": 2, "nearest": 1}
+_CLASSES = {"pose": Pose, "position": Position, "free_axis": FreeAxis, "bounds": Bounds, "relative": Relative,
+            "com": CenterOfMass, "self_collision": SelfCollision, "obstacles": Obstacles, "posture": Posture,
+            "limit_margin": LimitMargin, "goal_set": GoalSet, "nearest": Nearest}
 
 
 def load_problem(path, *, name: str = "problem", sampled: bool = False) -> tuple[list[Task], dict]:
@@ -700,9 +1044,16 @@ def load_problem(path, *, name: str = "problem", sampled: bool = False) -> tuple
          "settings": {"seeds_per_target": 8}}
 
     Kinds: ``pose``, ``position``, ``free_axis`` (``axis``), ``bounds`` (``pos_bounds`` /
-    ``rot_bounds`` as ``[[lo x3], [hi x3]]``), ``self_collision`` (``srdf``), ``obstacles``
+    ``rot_bounds`` as ``[[lo x3], [hi x3]]``), ``relative`` (``frame``, ``relative_to``, ``targets``:
+    the frame's poses in ``relative_to``; ``relative_kind`` ``"pose"`` / ``"position"`` /
+    ``"free_axis"``, ``axis``), ``com`` (``support``: a list of contact frames, or ``targets``: a
+    ``.npy`` path or list of ``(B, 3)`` points; ``margin``, ``tol``, ``weight``),
+    ``self_collision`` (``srdf``), ``obstacles``
     (``world``: a World JSON path or its dict; ``margin``), ``posture`` (``q``: a list, a ``.npy``
-    path or ``{joint: value}``; ``weight``), ``limit_margin`` (``margin``, ``weight``); a frame
+    path or ``{joint: value}``; ``weight``), ``limit_margin`` (``margin``, ``weight``), ``goal_set``
+    (``frame``, ``targets``: a ``.npy`` path of ``(B, K, 4, 4)`` / ``(B, K, 7)`` goals; ``goal_kind``
+    ``"pose"`` / ``"position"`` / ``"free_axis"``, ``axis``, the tolerances and weights), ``nearest``
+    (``q``: a ``.npy`` path or list of ``(B, dof)`` / ``(dof,)``; ``weight``); a frame
     task's ``targets`` is a ``.npy`` path of ``(B, 4, 4)`` / ``(B, 7)`` poses (or the list itself),
     its ``mask`` a list of booleans. Relative paths are relative to the file's folder. ``settings``
     are :class:`batchik.SolveConfig` fields. Returns ``(tasks, settings)`` for
@@ -845,6 +1196,10 @@ def _task_from_json(entry: object, folder, sampled: bool = False) -> Task:
         if key not in entry:
             raise InputError(f"{kind}: missing key {key!r} (a {kind} task has {', '.join(repr(k) for k in keys)})")
     values = {k: v for k, v in entry.items() if k != "kind"}
+    if "relative_kind" in values:  # (Relative.kind: "kind" names the task kind in a file)
+        values["kind"] = values.pop("relative_kind")
+    if "goal_kind" in values:  # (GoalSet.kind, likewise)
+        values["kind"] = values.pop("goal_kind")
     if "targets" in values:
         values["targets"] = _array(values["targets"], folder, "targets")
     if "q" in values and not isinstance(values["q"], dict):

@@ -72,6 +72,10 @@ class IKResult:
             base's implicit gradients, as ``q`` does (``batchik.solver.implicit``).
         all_base_pose: ``(B, S, 7)`` float64, the floating base's pose that goes with each of
             ``all_q``'s slots (unpolished, like them), or ``None`` for a fixed base.
+        goal_index: ``(B,)`` int64, for a solve with a ``GoalSet`` task: which of a row's ``K`` goals
+            ``q`` reaches (of several reached, the one of the least error over the tolerances), -1
+            where none is reached (``q`` then the best try at the most promising goal); ``pos_err``,
+            ``rot_err``, ``all_q`` are those of that goal's solve. ``None`` without a goal set.
     """
 
     q: torch.Tensor
@@ -98,6 +102,7 @@ class IKResult:
     frames: tuple[str, ...] = ()
     base_pose: torch.Tensor | None = None
     all_base_pose: torch.Tensor | None = None
+    goal_index: torch.Tensor | None = None
 
     @property
     def success_rate(self) -> float:

@@ -58,7 +58,7 @@ def solver_generator(generator: torch.Generator | int | None, device: torch.devi
     return torch.Generator(device=device).manual_seed(_splitmix64((seed & _MASK64) ^ _STREAM_KEY))
 
 
-_ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
+ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
 _ALIGN_ROT_WEIGHT = 0.05  # [m^2]: a frame's orientation weighs like points ~0.2 m around it
 
 
@@ -166,7 +166,7 @@ def _pose_distances(p_t, r_t, p_l, r_l, rotation: bool) -> torch.Tensor:
     cos angle)`` is ``angle^2`` to 4th order, and the trace is the flattened rotations' dot product,
     so the whole distance is one matrix product of augmented rows; the position term alone without
     ``rotation``."""
-    s2 = _ROT_SCALE**2 if rotation else 0.0
+    s2 = ROT_SCALE**2 if rotation else 0.0
     one_t, one_l = p_t.new_ones(p_t.shape[0], 1), p_l.new_ones(p_l.shape[0], 1)
     left = torch.cat([-2 * p_t, -s2 * r_t, one_t, (p_t * p_t).sum(-1, keepdim=True) + 3 * s2], dim=1)
     right = torch.cat([p_l, r_l, (p_l * p_l).sum(-1, keepdim=True), one_l], dim=1)

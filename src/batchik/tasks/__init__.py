@@ -5,6 +5,9 @@
   and the oracle's float64 judgement), built by :func:`frame_task`.
 * :mod:`~batchik.tasks.frames` -- several end frames of a tree at once: :class:`FramesTask`, one
   frame task per frame, stacked, with a mask and per-frame tolerances.
+* :mod:`~batchik.tasks.relative` -- one end frame's pose in another's: :class:`RelativeTask`;
+  :mod:`~batchik.tasks.com` -- the centre of mass at a point or over a support polygon:
+  :class:`CenterOfMassTask`; both stacked after a :class:`FramesTask`'s frames.
 * :mod:`~batchik.tasks.joint` -- terms on the configuration itself: :class:`PostureCost`,
   :class:`LimitMarginCost`, :class:`ResidualCost` (user residual), :class:`ScalarCost`.
 * :mod:`~batchik.tasks.linalg` -- the damped least-squares step, the pseudo-inverse, the null-space
@@ -27,7 +30,9 @@ from .frame import (
     kind_arguments,
     tolerance_score,
 )
-from .frames import FramesTask, frames_task
+from .com import CenterOfMassTask, mass_model
+from .frames import FramesTask, extra_tasks, frames_task
+from .relative import RelativeTask
 from .joint import CostTerm, LimitMarginCost, PostureCost, ResidualCost, ScalarCost, check_costs, stacked_residuals, total_cost
 from .linalg import damped_step, held_joints, held_step, null_space_projector, pseudo_inverse, spd_solve
 
@@ -37,6 +42,10 @@ __all__ = [
     "FrameTask",
     "FramesTask",
     "frames_task",
+    "extra_tasks",
+    "RelativeTask",
+    "CenterOfMassTask",
+    "mass_model",
     "PoseTask",
     "PositionTask",
     "FreeAxisTask",

@@ -673,6 +673,8 @@ def evaluate_frame_task(robot, task: FrameTask, q: torch.Tensor, jacobian: bool 
         if isinstance(task, FrameTask):
             R, p, J = frame_states(robot, q, jacobian)
             return task.evaluate(R[:, 0], p[:, 0], None if J is None else J[:, 0])
+        if getattr(task, "extras", ()):  # (a centre of mass needs the variables, not only the frames)
+            return task.evaluate(*frame_states(robot, q, jacobian, compact=True), x=q, robot=robot)
         return task.evaluate(*frame_states(robot, q, jacobian, compact=True))
     if jacobian:
         T, J = fk_and_jacobian(robot, q)

@@ -24,7 +24,7 @@ import torch
 
 from .frame import Evaluation, FrameTask, tolerance_score
 
-__all__ = ["FramesTask", "frames_task"]
+__all__ = ["FramesTask", "frames_task", "extra_tasks"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,12 +37,17 @@ class FramesTask:
             its errors 0); ``None``: every frame has a target.
         pos_scale, rot_scale: ``(F,)`` the solve's tolerance over each frame's own (1 where a frame
             keeps the solve's tolerances).
+        extras: ``E`` tasks on several frames or on the whole robot, stacked after the frames' rows
+            (``batchik.tasks.relative.RelativeTask``, ``batchik.tasks.com.CenterOfMassTask``, ``N``
+            rows each, their own ``pos_scale``, ``rot_scale``); :meth:`judge` reports them as
+            columns ``F .. F + E - 1``.
     """
 
     tasks: tuple[FrameTask, ...]
     mask: torch.Tensor | None = None
     pos_scale: tuple[float, ...] = ()
     rot_scale: tuple[float, ...] = ()
+    extras: tuple = ()
 
     def __post_init__(self) -> None:
         F = len(self.tasks)
@@ -52,10 +57,12 @@ class FramesTask:
             object.__setattr__(self, "rot_scale", (1.0,) * F)
 
     # ----- what the solvers use --------------------------------------------------------------
-    def evaluate(self, R: torch.Tensor, p: torch.Tensor, J: torch.Tensor | None = None) -> Evaluation:
+    def evaluate(self, R: torch.Tensor, p: torch.Tensor, J: torch.Tensor | None = None, x: torch.Tensor | None = None,
+                 robot=None) -> Evaluation:
         """Residual ``(N, sum m_f)``, its Jacobian ``(N, sum m_f, n)`` (if ``J``, ``(N, F, 6, n)`` or
         ``kinematics.FrameJacobians``, is given) and the worst frame's scaled errors ``(N,)`` at the
-        states ``R (N, F, 3, 3)``, ``p (N, F, 3)``."""
+        states ``R (N, F, 3, 3)``, ``p (N, F, 3)``; the ``extras``' rows after them (a centre of mass
+        needs the variables ``x (N, n)`` and the ``robot``)."""
         from ..kinematics import FrameJacobians
 
         compact = isinstance(J, FrameJacobians)
@@ -74,7 +81,8 @@ class FramesTask:
             Js.append(Je)
             pes.append(pe)
             res.append(re)
-        e = torch.cat(es, dim=1)
+        extra = [t.evaluate(R, p, J, x, robot) for t in self.extras]
+        e = torch.cat(es + [ev.residual for ev in extra], dim=1)
         if J is None:
             Jall = None
         elif compact:  # each frame's rows hold its own columns, the rest zero
@@ -83,14 +91,23 @@ class FramesTask:
             for f, Je in enumerate(Js):
                 J.place(Jall, slice(r0, r0 + Je.shape[1]), Je, f)
                 r0 += Je.shape[1]
+            for ev in extra:  # (dense already: they span several frames' columns)
+                Jall[:, r0 : r0 + ev.jacobian.shape[1]] = ev.jacobian
+                r0 += ev.jacobian.shape[1]
         else:
-            Jall = torch.cat(Js, dim=1)
+            Jall = torch.cat(Js + [ev.jacobian for ev in extra], dim=1)
+        for t, ev in zip(self.extras, extra):
+            pes.append(ev.pos_err * t.pos_scale)
+            res.append(ev.rot_err * t.rot_scale if t.judges_rotation else torch.zeros_like(ev.rot_err))
         return Evaluation(e, Jall, torch.stack(pes, -1).amax(-1), torch.stack(res, -1).amax(-1))
 
-    def judge(self, R: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def judge(self, R: np.ndarray, p: np.ndarray, q: np.ndarray | None = None, oracle=None
+              ) -> tuple[np.ndarray, np.ndarray]:
         """``pos_err (N, F)`` [m], ``rot_err (N, F)`` [rad] in float64 numpy of the placements
         ``R (N, F, 3, 3)``, ``p (N, F, 3)`` (Pinocchio's): each frame's kind judges it; a masked
-        frame's errors are 0, a position-only frame's ``rot_err`` is reported but not judged."""
+        frame's errors are 0, a position-only frame's ``rot_err`` is reported but not judged. With
+        ``extras``, ``(N, F + E)``, their columns last (judged on the configurations ``q (N, n)`` by
+        the ``oracle``'s Pinocchio model where they need it)."""
         pe = np.empty(p.shape[:2])
         re = np.empty(p.shape[:2])
         for f, task in enumerate(self.tasks):
@@ -98,11 +115,16 @@ class FramesTask:
         if self.mask is not None:
             m = self.mask.cpu().numpy()
             pe, re = np.where(m, pe, 0.0), np.where(m, re, 0.0)
+        if self.extras:
+            judged = [t.judge(R, p, q, oracle) for t in self.extras]
+            pe = np.concatenate([pe, np.stack([a for a, _ in judged], 1)], 1)
+            re = np.concatenate([re, np.stack([b for _, b in judged], 1)], 1)
         return pe, re
 
-    def residual64(self, R: np.ndarray, p: np.ndarray, J: np.ndarray | None = None):
+    def residual64(self, R: np.ndarray, p: np.ndarray, J: np.ndarray | None = None, q: np.ndarray | None = None,
+                   oracle=None):
         """The float64 mirror of :meth:`evaluate` for the Pinocchio polish: ``e (N, sum m_f)`` and,
-        with ``J (N, F, 6, n)``, ``de/dx``, numpy."""
+        with ``J (N, F, 6, n)``, ``de/dx``, numpy (the ``extras`` on ``q (N, n)`` and the ``oracle``)."""
         es, Js = [], []
         m = None if self.mask is None else self.mask.cpu().numpy().astype(np.float64)
         for f, task in enumerate(self.tasks):
@@ -112,12 +134,16 @@ class FramesTask:
                 Je = None if Je is None else Je * m[:, f, None, None]
             es.append(e)
             Js.append(Je)
+        for t in self.extras:
+            e, Je = t.residual64(R, p, J, q, oracle)
+            es.append(e)
+            Js.append(Je)
         return np.concatenate(es, axis=1), (None if J is None else np.concatenate(Js, axis=1))
 
     @property
     def judges_rotation(self) -> bool:
         """Whether any frame's rotation is part of success."""
-        return any(t.judges_rotation for t in self.tasks)
+        return any(t.judges_rotation for t in self.tasks) or any(t.judges_rotation for t in self.extras)
 
     def rot_tol(self, rot_tol: float) -> float | None:
         """``rot_tol`` where some frame's rotation is judged, else None."""
@@ -133,12 +159,17 @@ class FramesTask:
         """:meth:`score` for per-frame errors ``(N, F)`` (:meth:`judge`'s): the worst frame's
         ``max(pos_err_f / pos_tol_f, rot_err_f / rot_tol_f)`` ``(N,)``, a frame's rotation counted
         where its kind judges it, masked frames not at all. Numpy."""
-        judged = np.array([t.judges_rotation for t in self.tasks])
-        s = pos_err * np.asarray(self.pos_scale) / pos_tol
-        r = np.where(judged, rot_err * np.asarray(self.rot_scale) / rot_tol, 0.0)
+        judged = np.array([t.judges_rotation for t in (*self.tasks, *self.extras)])
+        pos_scale = np.asarray((*self.pos_scale, *(t.pos_scale for t in self.extras)))
+        rot_scale = np.asarray((*self.rot_scale, *(t.rot_scale for t in self.extras)))
+        s = pos_err * pos_scale / pos_tol
+        r = np.where(judged, rot_err * rot_scale / rot_tol, 0.0)
         out = np.maximum(s, r)
         if self.mask is not None:
-            out = np.where(self.mask.cpu().numpy(), out, 0.0)
+            m = self.mask.cpu().numpy()
+            if self.extras:
+                m = np.concatenate([m, np.ones((len(m), len(self.extras)), dtype=bool)], 1)
+            out = np.where(m, out, 0.0)
         return out.max(-1)
 
     # ----- rows, dtype, device ---------------------------------------------------------------
@@ -151,7 +182,8 @@ class FramesTask:
         """The rows ``index`` (an index tensor, a mask or a slice) of every frame."""
         mask = None if self.mask is None else self.mask[index.to(self.mask.device) if isinstance(index, torch.Tensor)
                                                        else index]
-        return replace(self, tasks=tuple(t.take(index) for t in self.tasks), mask=mask)
+        return replace(self, tasks=tuple(t.take(index) for t in self.tasks), mask=mask,
+                       extras=tuple(t.take(index) for t in self.extras))
 
     def cat(self, other: FramesTask) -> FramesTask:
         """This task's rows followed by ``other``'s."""
@@ -160,12 +192,14 @@ class FramesTask:
             mine = self.mask if self.mask is not None else torch.ones(self.rows, len(self.tasks), dtype=torch.bool)
             theirs = other.mask if other.mask is not None else torch.ones(other.rows, len(other.tasks), dtype=torch.bool)
             mask = torch.cat([mine, theirs.to(mine.device)])
-        return replace(self, tasks=tuple(a.cat(b) for a, b in zip(self.tasks, other.tasks)), mask=mask)
+        return replace(self, tasks=tuple(a.cat(b) for a, b in zip(self.tasks, other.tasks)), mask=mask,
+                       extras=tuple(a.cat(b) for a, b in zip(self.extras, other.extras)))
 
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> FramesTask:
         """Every frame's task in ``dtype`` on ``device``."""
         mask = None if self.mask is None else self.mask.to(device=device)
-        return replace(self, tasks=tuple(t.to(dtype, device) for t in self.tasks), mask=mask)
+        return replace(self, tasks=tuple(t.to(dtype, device) for t in self.tasks), mask=mask,
+                       extras=tuple(t.to(dtype, device) for t in self.extras))
 
     def with_targets(self, R: torch.Tensor, p: torch.Tensor) -> FramesTask:
         """The same kinds, parameters, mask and tolerances for other targets ``R (N, F, 3, 3)``,
@@ -176,9 +210,9 @@ class FramesTask:
         """Each frame's kind and parameters, and its tolerance scales, as plain JSON values."""
         return {
             "kind": "frames",
-            "frames": [t.describe() for t in self.tasks],
-            "pos_scale": list(self.pos_scale),
-            "rot_scale": list(self.rot_scale),
+            "frames": [t.describe() for t in (*self.tasks, *self.extras)],
+            "pos_scale": [*self.pos_scale, *(t.pos_scale for t in self.extras)],
+            "rot_scale": [*self.rot_scale, *(t.rot_scale for t in self.extras)],
             "masked": self.mask is not None,
         }
 
@@ -201,6 +235,7 @@ def frames_task(
     frame_options: dict | None = None,
     pos_tol: float,
     rot_tol: float,
+    extras: tuple = (),
     **kind,
 ) -> FramesTask:
     """The :class:`FramesTask` of targets ``poses (B, F, 4, 4)`` for the end frames ``frames``.
@@ -209,6 +244,8 @@ def frames_task(
     :func:`batchik.tasks.frame_task` takes them) applies to every frame; ``frame_options`` maps a
     frame name to its own values of those keys and of ``pos_tol`` / ``rot_tol`` (that frame's
     tolerances, [m] / [rad]). ``mask (B, F)`` bool: False where a row has no target for a frame.
+    ``extras``: the tasks on several frames or on the whole robot (:class:`FramesTask`), stacked
+    after the frames (a row may then have no frame target).
     """
     from ..checks import check_number
     from ..errors import InputError, InputTypeError
@@ -252,8 +289,31 @@ def frames_task(
         if mask.dtype != torch.bool or tuple(mask.shape) != tuple(poses.shape[:2]):
             raise InputError(f"frame_mask: expected a bool array of shape {tuple(poses.shape[:2])} (targets, frames), "
                              f"got {mask.dtype} {tuple(mask.shape)}", argument="frame_mask")
-        if not bool(mask.any(1).all()):
+        if not extras and not bool(mask.any(1).all()):
             row = int(torch.nonzero(~mask.any(1))[0])
             raise InputError(f"frame_mask: row {row} has no frame with a target", argument="frame_mask")
         mask = mask.to(poses.device)
-    return FramesTask(tuple(tasks), mask, tuple(pos_scale), tuple(rot_scale))
+    return FramesTask(tuple(tasks), mask, tuple(pos_scale), tuple(rot_scale), tuple(extras))
+
+
+def extra_tasks(robot, specs, rows: int, *, pos_tol: float, rot_tol: float, pos_weight: float = 1.0,
+                rot_weight: float = 1.0) -> tuple:
+    """The float64 tasks (:class:`FramesTask`'s ``extras``) of ``specs``, ``batchik.problem``'s
+    :class:`~batchik.problem.Relative` and :class:`~batchik.problem.CenterOfMass` tasks, for
+    ``robot`` (the robot of several frames solved on), ``rows`` targets."""
+    from ..errors import InputTypeError
+    from .com import center_of_mass_task
+    from .relative import relative_task
+
+    out = []
+    for k, spec in enumerate(specs):
+        where = f"extra_tasks[{k}]"
+        kind = type(spec).__name__
+        if kind == "Relative":
+            out.append(relative_task(robot, spec, rows, pos_tol=pos_tol, rot_tol=rot_tol, pos_weight=pos_weight,
+                                     rot_weight=rot_weight, where=where))
+        elif kind == "CenterOfMass":
+            out.append(center_of_mass_task(robot, spec, rows, pos_tol=pos_tol, where=where))
+        else:
+            raise InputTypeError(f"{where}: expected a Relative or CenterOfMass task, got {kind}", argument=where)
+    return tuple(out)
