@@ -16,7 +16,7 @@ NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 def test_there_are_the_five_notebooks():
     assert [p.name for p in NOTEBOOKS] == ["01_quick_start.ipynb", "02_batch_evaluation.ipynb", "03_trajectory.ipynb",
-                                           "04_cluttered_cell.ipynb", "05_whole_body.ipynb"]
+                                           "04_cluttered_cell.ipynb", "05_whole_body.ipynb", "reachability.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -45,6 +45,8 @@ __all__ = [
     "error_histograms",
     "time_vs_batch",
     "failures_in_workspace",
+    "reach_slice",
+    "reach_scatter",
 ]
 
 _ERR_FLOOR = 1e-16  # errors of exactly 0 are drawn here on log axes
@@ -465,4 +467,62 @@ def failures_in_workspace(data, targets=None, *, max_solved: int = 3000, title: 
     n_failed = int((~o.success).sum())
     which = "; red: the frames out of tolerance" if o.frames else ""
     fig.suptitle(title or f"Failed targets: {n_failed} of {len(o)} ({100 * n_failed / max(len(o), 1):.2f}%){which}")
+    return fig
+
+
+# ----- reachability maps ----------------------------------------------------------------------
+def _reach_map(m):
+    from .reach import ReachMap
+
+    if not isinstance(m, ReachMap):
+        raise InputTypeError(f"reach_map: expected a batchik.ReachMap (ReachMap.load(DIR)), got {type(m).__name__}",
+                             argument="reach_map")
+    return m
+
+
+def reach_slice(reach_map, axis: str = "z", value: float | None = None, *, title: str | None = None):
+    """A plane of a reachability map: each voxel's reached fraction of orientations, at the plane
+    of voxels nearest ``axis = value`` [m] (default: through the reach sphere's centre), base frame;
+    blank where no voxel was solved (outside the reach sphere).
+
+    Args:
+        reach_map: a :class:`batchik.ReachMap`.
+        axis: ``"x"``, ``"y"`` or ``"z"``, the plane's normal.
+    """
+    m = _reach_map(reach_map)
+    frac, u, v, at = m.slice(axis, value)
+    names = [a for a in "xyz" if a != axis]
+    res = m.settings.resolution
+    fig = _figure(size=(5.4, 4.4))
+    ax = fig.add_subplot(1, 1, 1)
+    img = ax.imshow(frac.T, origin="lower", cmap="viridis", vmin=0, vmax=1, interpolation="nearest",
+                    extent=(u[0] - res / 2, u[-1] + res / 2, v[0] - res / 2, v[-1] + res / 2))
+    fig.colorbar(img, ax=ax, label="reached fraction of orientations")
+    ax.set_xlabel(f"{names[0]} [m]")
+    ax.set_ylabel(f"{names[1]} [m]")
+    ax.set_aspect("equal")
+    fig.suptitle(title or f"Reachability of {m.settings.robot}: {axis} = {at:.3f} m "
+                 f"({m.settings.resolution:g} m voxels, {m.settings.orientations} orientations)")
+    return fig
+
+
+def reach_scatter(reach_map, *, min_fraction: float = 0.0, max_points: int = 20_000, title: str | None = None):
+    """A reachability map in 3D: the centres of the voxels reached in more than ``min_fraction`` of
+    their orientations, coloured by that fraction (base frame, [m]); at most ``max_points`` of them,
+    evenly subsampled."""
+    m = _reach_map(reach_map)
+    keep = np.nonzero(m.fraction > min_fraction)[0]
+    if len(keep) > max_points:
+        keep = keep[np.linspace(0, len(keep) - 1, max_points).astype(int)]
+    c = m.centers[keep]
+    fig = _figure(size=(5.6, 4.8))
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    pts = ax.scatter(c[:, 0], c[:, 1], c[:, 2], c=m.fraction[keep], cmap="viridis", vmin=0, vmax=1, s=6,
+                     alpha=0.6, depthshade=False)
+    fig.colorbar(pts, ax=ax, label="reached fraction of orientations", shrink=0.7)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    fig.suptitle(title or f"Reachability of {m.settings.robot}: {len(keep):,} of {len(m.voxels):,} voxels "
+                 f"(fraction > {min_fraction:g})")
     return fig
