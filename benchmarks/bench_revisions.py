@@ -50,7 +50,9 @@ def _git(*args: str) -> str:
 
 def _rows(name: str, data: dict) -> list[dict]:
     """The batchik rows of one benchmark's JSON, as ``{key, targets_per_s, success}``."""
-    rows = data["kinds"] if name == "tasks" else data["results"]
+    # the rows: the list of per-row dicts (bench_tasks' target kinds, the others' solver rows)
+    marker = "target" if name == "tasks" else "solver"
+    rows = next(v for v in data.values() if isinstance(v, list) and v and isinstance(v[0], dict) and marker in v[0])
     keys = BENCHES[name][2]
     out = []
     for r in rows:

@@ -39,20 +39,23 @@ __version__ = "0.1.0"
 _LAZY_NAMES = {
     "collision": ("CollisionModel", "World", "collision_model"),
     "datasets": ("DatasetInfo", "VerifyReport", "generate_dataset", "read_dataset", "verify_dataset"),
+    "reach": ("ReachMap", "reachability"),
     "diagnostics": ("JacobianDiagnostics", "diagnose"),
     "kinematics": ("fk", "fk_and_jacobian", "jacobian"),
     "oracle": ("Judgement", "Oracle"),
     "paths": ("PathConfig", "PathResult", "interpolate_path", "solve_path"),
-    "problem": ("Bounds", "FreeAxis", "LimitMargin", "Obstacles", "Pose", "Position", "Posture", "SelfCollision"),
-    "robots": ("Robot", "load_robot"),
+    "problem": ("Bounds", "CenterOfMass", "FreeAxis", "GoalSet", "LimitMargin", "Nearest", "Obstacles", "Pose",
+                "Position", "Posture", "Relative", "SelfCollision"),
+    "loading": ("load_robot",),
+    "robots": ("Robot",),
     "solver": ("CostTerm", "IKResult", "LimitMarginCost", "PostureCost", "ResidualCost", "ScalarCost",
               "SolveConfig", "UnsolvedTargetWarning", "solve"),
     "solver.distinct": ("DistinctSolutions", "distinct_solutions"),
     "velocity": ("TrackResult", "track"),
 }
 _HOME = {name: module for module, names in _LAZY_NAMES.items() for name in names}
-_LAZY_MODULES = ("collision", "datasets", "diagnostics", "lie", "paths", "problem", "velocity", "viz", "plots",
-                 "report")
+_LAZY_MODULES = ("collision", "datasets", "diagnostics", "lie", "paths", "problem", "reach", "velocity", "viz",
+                 "plots", "report")
 """Submodules that are public names (``viz``, ``plots`` and ``report`` need optional packages)."""
 
 
@@ -78,6 +81,7 @@ __all__ = [
     "BatchikError",
     "BatchikWarning",
     "Bounds",
+    "CenterOfMass",
     "CollisionModel",
     "CostTerm",
     "DatasetError",
@@ -86,6 +90,7 @@ __all__ = [
     "EndFrameWarning",
     "FrameNotFoundError",
     "FreeAxis",
+    "GoalSet",
     "IKResult",
     "InputError",
     "InputTypeError",
@@ -93,6 +98,7 @@ __all__ = [
     "Judgement",
     "LimitMargin",
     "LimitMarginCost",
+    "Nearest",
     "Obstacles",
     "Oracle",
     "PathConfig",
@@ -102,6 +108,8 @@ __all__ = [
     "Posture",
     "PostureCost",
     "PrecisionWarning",
+    "ReachMap",
+    "Relative",
     "ResidualCost",
     "Robot",
     "RobotError",
@@ -135,6 +143,8 @@ __all__ = [
     "load_robot",
     "paths",
     "problem",
+    "reach",
+    "reachability",
     "read_dataset",
     "solve",
     "solve_path",

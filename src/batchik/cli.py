@@ -7,6 +7,7 @@
     batchik demo --robot panda --n 10000 [--threads N]
     batchik targets --robot panda --n 1000 --out T.npy [--q-out Q.npy] [--world W.json] [--seed S]
     batchik dataset --robot panda --n 1000000 --out DIR [--shard-size 100000] [--solutions all|best] ...
+    batchik reach --robot panda --resolution 0.05 --orientations 50 --out DIR [--workers N] ...
     batchik verify DIR
     batchik report --robot panda ur5 [--out DIR] [--n 1000] [--format html|md]
     batchik inspect --robot panda --q 0 -0.8 0 -2.4 0 1.6 0.8 | --q-file Q.npy
@@ -198,13 +199,48 @@ def _parser() -> argparse.ArgumentParser:
     ds.add_argument("--base-rotation", choices=["uniform", "yaw", "identity"], default=None,
                     help="a floating base's drawn orientation: uniform on SO(3) (default), a yaw about the world's "
                          "z axis, or the identity")
+    ds.add_argument("--worlds", default=None, metavar="W",
+                    help="per-row worlds, each target its own obstacles (beside --world's): a JSON file of a list of "
+                         "world dicts, a directory of world JSON files, or a sampler spec (a JSON file or inline: "
+                         '\'{"sampler": "spheres", "count": [1, 3], "radius": [0.05, 0.1], "box": [[lo], [hi]]}\')')
     solve_args(ds, f"default {_SEEDS_DEFAULT} with --solutions best, {_SEEDS_DEFAULT_ALL} with --solutions all",
                threads=False)  # each task runs on one torch thread; --workers sets the parallelism
     task_args(ds)
     collision_args(ds, distances=False)
 
-    v = sub.add_parser("verify", help="re-check every row of a dataset with Pinocchio in float64")
-    v.add_argument("dir", help="dataset directory")
+    rt = sub.add_parser("retarget", help="retarget human motion clips to a humanoid (floating base) and write "
+                                         "retarget.parquet and metrics.json")
+    rt.add_argument("--robot", required=True, help="a robot with a shipped mapping (g1, talos) or any with --mapping")
+    rt.add_argument("--motion", required=True, nargs="+",
+                    help="clips: shipped names (walk, turn, squat), .bvh or .npz keypoint files")
+    rt.add_argument("--mapping", default=None, help="a mapping YAML (default: the robot's shipped one)")
+    rt.add_argument("--out", required=True, help="output folder")
+    rm = sub.add_parser("reach", help="a reachability map: every (voxel, orientation) of a grid over the arm's reach "
+                        "solved and judged, written as resumable Parquet shards (batchik.reachability)")
+    rm.add_argument("--robot", required=True, help="bundled robot name or URDF path (one end frame, a fixed base)")
+    rm.add_argument("--ee", default=None, help="end frame (link name); default: the robot's")
+    rm.add_argument("--base", default=None, help="root link of the chain; default: the robot's")
+    rm.add_argument("--lock", action="append", default=None, metavar="NAME=VALUE",
+                    help="hold a joint fixed at VALUE [rad or m] (repeatable)")
+    rm.add_argument("--resolution", type=float, default=0.05, help="voxel edge [m] (default 0.05)")
+    rm.add_argument("--orientations", type=int, default=50, help="orientations per voxel (default 50)")
+    rm.add_argument("--out", required=True, help="map directory; run the same command again to resume")
+    rm.add_argument("--seed", type=int, default=0, help="random seed of the solves (reproducible maps)")
+    rm.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 2)")
+    rm.add_argument("--max-iters", type=int, default=None, help="LM iteration budget per cell (default 20)")
+    rm.add_argument("--pos-tol", type=float, default=None, help="position tolerance [m] (default 1e-5)")
+    rm.add_argument("--rot-tol", type=float, default=None, help="rotation tolerance [rad] (default 1e-4)")
+    rm.add_argument("--shard-size", type=int, default=2000, help="voxels per Parquet shard (default 2000)")
+    rm.add_argument("--batch-size", type=int, default=200, help="voxels per task (default 200)")
+    rm.add_argument("--engine", choices=["local", "ray"], default="local", help="local process pool or Ray")
+    rm.add_argument("--workers", type=int, default=None, help="local processes (1: in this process) or local Ray CPUs")
+    rm.add_argument("--address", default=None, help="with --engine ray: address of an existing Ray cluster")
+    rm.add_argument("--progress", choices=["auto", "bar", "log", "none"], default="auto",
+                    help="a bar on a terminal, log lines otherwise (auto)")
+
+    v = sub.add_parser("verify", help="re-check every row of a dataset with Pinocchio in float64 (a reachability "
+                       "map: its rows, and a sample of cells re-solved)")
+    v.add_argument("dir", help="dataset or reachability map directory")
     r = sub.add_parser("report", help="evaluate robots on random reachable targets; write an HTML/Markdown report "
                        "with plots (needs batchik[plots])")
     r.add_argument("--robot", required=True, nargs="+", help="bundled robot names or URDF paths")
@@ -482,6 +518,8 @@ def _cmd_solve(args) -> None:
         extra["frames"] = np.array(res.frames)
     if res.base_pose is not None:
         extra["base_pose"] = res.base_pose.double().cpu().numpy()
+    if res.goal_index is not None:  # a goal set: which goal each row reached (-1: none)
+        extra["goal_index"] = res.goal_index.cpu().numpy()
     _write_atomic(out, lambda tmp: np.savez(
         tmp,
         q=res.q.double().cpu().numpy(),
@@ -659,6 +697,18 @@ def _cmd_targets(args) -> None:
           f"({_frames_text(robot)}), the FK of random configurations in the limits (seed {args.seed}){clear}{also}")
 
 
+def _worlds(text: str | None):
+    """``--worlds``: a path, or a sampler spec given inline as JSON (it starts with ``{``)."""
+    from .errors import InputError
+
+    if text is None or not text.lstrip().startswith("{"):
+        return text
+    try:
+        return json.loads(text)
+    except ValueError as exc:
+        raise InputError(f"worlds: the inline sampler spec is not valid JSON ({exc})", argument="worlds") from None
+
+
 def _cmd_dataset(args) -> None:
     import torch
 
@@ -679,7 +729,7 @@ def _cmd_dataset(args) -> None:
             floating_base=args.floating_base, base_box=box, base_rotation=args.base_rotation,
             dtype=getattr(torch, args.dtype), device=_device(args.device), engine=args.engine,
             workers=args.workers, address=args.address, distinct_tol=args.distinct_tol, progress=args.progress,
-            locked=_locked(args), **described,
+            locked=_locked(args), worlds=_worlds(args.worlds), **described,
         )
     st = info.settings
     ends = "[" + ", ".join(st.frames) + "]" if st.whole_body else st.ee
@@ -695,7 +745,8 @@ def _cmd_dataset(args) -> None:
     if st.collision:
         c = st.collision
         what = " and ".join(x for x in ("self" if c["self_collision"] else "",
-                                        "world" if c["world"] is not None else "") if x)
+                                        "world" if c["world"] is not None else "",
+                                        "per-row worlds" if c.get("worlds") else "") if x)
         print(f"  collision  {what} (margin {c['margin']:g} m{', srdf ' + c['srdf'] if c['srdf'] else ''}): "
               "a row succeeds only collision-free (Pinocchio + coal)")
     print(f"  targets    {info.targets:,} in {plural(st.n_shards, 'shard')}, {plural(info.rows, 'row')}, "
@@ -705,9 +756,52 @@ def _cmd_dataset(args) -> None:
           f"{plural(info.rows_written, 'row')} in {info.elapsed_s:.1f} s ({rate})")
 
 
-def _cmd_verify(args) -> int:
+def _cmd_reach(args) -> None:
     import batchik
 
+    from .datasets.progress import plural
+
+    settings = {k: v for k, v in (("seeds_per_target", args.seeds), ("max_iters", args.max_iters),
+                                  ("pos_tol", args.pos_tol), ("rot_tol", args.rot_tol)) if v is not None}
+    m = batchik.reachability(args.robot, args.resolution, args.orientations, args.out, args.seed, ee=args.ee,
+                             base=args.base, locked=_locked(args), shard_size=args.shard_size,
+                             batch_size=args.batch_size, engine=args.engine, workers=args.workers,
+                             address=args.address, progress=args.progress, **settings)
+    st, run = m.settings, m.run
+    cells = len(m.voxels) * st.orientations
+    print(f"reachability map {m.path}: robot {st.robot} ({len(st.joint_names)} dof, {st.base} -> {st.ee}), "
+          f"{st.resolution:g} m voxels, {st.orientations} orientations each")
+    print(f"  voxels     {len(m.voxels):,} inside the reach sphere (radius {st.radius:.3f} m about "
+          f"[{', '.join(f'{v:.3f}' for v in st.centre)}]), {100 * m.reached.mean() if cells else 0:.2f}% of "
+          f"{plural(cells, 'cell')} reached (judged by Pinocchio in float64)")
+    rate = f"{run.cells_per_s:,.0f} cells/s" if run.cells_written else "nothing left to do"
+    print(f"  this run   {plural(run.shards_written, 'shard')} written, {run.shards_kept:,} kept from before, "
+          f"{plural(run.cells_written, 'cell')} in {run.elapsed_s:.1f} s ({rate})")
+
+
+def _cmd_retarget(args) -> None:
+    from .retarget import retarget
+
+    out = retarget(args.robot, list(args.motion), args.mapping)
+    path = out.save(args.out)
+    frames = int(out.valid.sum())
+    print(f"retargeted {len(out.clips)} clip(s), {frames:,} frames to {args.robot} in {out.timings['total']:.1f} s "
+          f"({out.frames_per_s:,.1f} frames/s): {100 * out.success[out.valid].mean():.1f}% of frames within the "
+          f"mapping's tolerances (Pinocchio, float64) -> {path / 'retarget.parquet'}")
+    for m in out.metrics:
+        print(f"  {m['clip']}: {m['frames']} frames, foot sliding max {1000 * m['foot_sliding_max']:.2f} mm, floor "
+              f"penetration max {1000 * m['floor_penetration_max']:.2f} mm, {m['velocity_violations']} velocity-limit "
+              f"violations, jitter {m['jitter']:.1f} rad/s^2")
+
+
+def _cmd_verify(args) -> int:
+    import batchik
+    from .reach import is_reach_map
+
+    if is_reach_map(args.dir):
+        report = batchik.reach.verify_reachability(args.dir)
+        print("\n".join(report.lines()))
+        return 0 if report.ok else 1
     report = batchik.verify_dataset(args.dir)
     print("\n".join(report.lines()))
     return 0 if report.ok else 1
@@ -915,7 +1009,7 @@ def _check_common(args) -> None:
 def _resume_hint(args) -> str:
     """The hint after a ``dataset`` run that failed, only when there is something to resume (its
     settings recorded in the folder): a folder that could not be written holds nothing."""
-    if args is None or args.command != "dataset":
+    if args is None or args.command not in ("dataset", "reach"):
         return ""
     from .datasets.manifest import manifest_path
 
@@ -952,7 +1046,7 @@ def main(argv: list[str] | None = None) -> int:
             args = _parser().parse_args(argv)
             _check_common(args)
             commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "targets": _cmd_targets,
-                        "dataset": _cmd_dataset,
+                        "dataset": _cmd_dataset, "reach": _cmd_reach, "retarget": _cmd_retarget,
                         "verify": _cmd_verify, "report": _cmd_report, "inspect": _cmd_inspect}
             return commands[args.command](args) or 0
     except BrokenPipeError:  # `batchik ... | head`: the reader is gone, as for any Unix filter
@@ -977,7 +1071,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"batchik: error: {type(exc).__name__}: {_one_short_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (_Terminated)
-        resume = "; run the same command again to resume" if args is not None and args.command == "dataset" else ""
+        resume = ("; run the same command again to resume" if args is not None and args.command in ("dataset", "reach")
+                  else "")
         what, status = ("terminated", 143) if isinstance(exc, _Terminated) else ("interrupted", 130)
         print(f"batchik: {what}{resume}", file=sys.stderr)
         return status
