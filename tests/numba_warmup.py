@@ -46,6 +46,23 @@ def _compiled_kinematics():
     compiled.lm_steps(r, frame_task(r.fk(q)), q.numpy(), q.new_full((4,), 0.1).numpy(), 0.3)
 
 
+def _compiled_tree():
+    import batchik
+    from batchik.kinematics import base_pose7
+    from batchik.solver import compiled
+    from batchik.tasks import frames_task
+
+    r = batchik.load_robot("talos")  # a floating base and four frames: the tree kernels (float64 whatever the dtype)
+    solver = r.solver_robot
+    x = solver.sample(4, generator=0)
+    T = r.fk(x[:, 6:], base_pose7(x[:, :6]))
+    batchik.solve(r, T, seeds_per_target=2, engine="compiled")
+    task = frames_task(T.double(), r.frames, pos_tol=1e-5, rot_tol=1e-4)
+    compiled.tree_states(solver, x.double().numpy())
+    compiled.tree_residuals(solver, task, x.double().numpy())
+    compiled.tree_steps(solver, task, x.double().numpy(), x.new_full((4,), 0.1).double().numpy(), 0.3)
+
+
 def _diagnostics():
     import numpy as np
 
@@ -61,7 +78,7 @@ def main() -> None:
     import warnings
 
     warnings.simplefilter("ignore")
-    for stage in (_panda_closed_form, _compiled_lm, _compiled_kinematics, _diagnostics):
+    for stage in (_panda_closed_form, _compiled_lm, _compiled_kinematics, _compiled_tree, _diagnostics):
         try:
             stage()
         except Exception:  # noqa: BLE001  (the session compiles what this did not)

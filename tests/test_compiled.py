@@ -90,7 +90,7 @@ def _counting(monkeypatch):
         calls.append(args[2].shape)
         return compiled.compiled_lm(*args, **kwargs)
 
-    monkeypatch.setattr(importlib.import_module("batchik.solver.pipeline"), "compiled_lm", wrapped)
+    monkeypatch.setattr(importlib.import_module("batchik.solver.engines"), "compiled_lm", wrapped)
     return calls
 
 
@@ -171,3 +171,182 @@ def test_auto_takes_the_compiled_engine_past_the_per_target_range_without_a_clos
     p = robot("panda")  # a closed form: its branches, on the per-target engine
     batchik.solve(p, p.fk(p.sample(300, generator=1)), generator=0)
     assert len(calls) == 1
+
+
+# ----- trees: several frames, a floating base ------------------------------------------------------
+
+from batchik.kinematics import base_pose7, frame_states  # noqa: E402
+from batchik.solver.seeding import align_base  # noqa: E402
+from batchik.tasks import frames_task  # noqa: E402
+
+from . import wholebody_reference as ref  # noqa: E402
+
+
+def _locked_baxter() -> batchik.Robot:
+    """Baxter with two joints of each arm locked: 10 variables for 12 rows (the normal system's column
+    form) and the chain's joints folded through ``chain_map``."""
+    r = robot("baxter")
+    names = [n for n in r.joint_names if n.endswith(("_s0", "_w2"))]
+    return r.lock({n: 0.0 for n in names})  # (0: where the reference holds a joint it is not given)
+
+
+def _tree_point(name: str, N: int, seed: int):
+    """The solver robot of ``name`` (float64) and variables ``x (N, n)`` there: joints inside the
+    limits, a floating base's coordinates up to ~2.5 rad."""
+    r = _locked_baxter() if name == "baxter-locked" else robot(name).solver_robot
+    gen = torch.Generator().manual_seed(seed)
+    x = r.sample(N, generator=gen)
+    if r.base_coordinates:
+        x[:, :6] = torch.randn(N, 6, generator=gen, dtype=torch.float64)
+    return r, x
+
+
+def _reference(r, x: torch.Tensor, what):
+    """``ref.frame_poses`` / ``ref.frame_jacobians`` (Pinocchio from the URDF text) at the variables ``x``."""
+    nb = 6 if r.base_coordinates else 0
+    base = base_pose7(x[:, :6]).numpy() if nb else None
+    return what(str(r.urdf_path), r.floating, r.frames, r.joint_names[nb:], x[:, nb:].numpy(), base)
+
+
+@pytest.mark.parametrize("name", ["talos", "baxter", "baxter-locked"])
+def test_tree_kernel_fk_and_jacobians_equal_pinocchios_and_finite_differences(name):
+    r, x = _tree_point(name, 6, seed=3)
+    R, p, J = compiled.tree_states(r, x.numpy())
+    T0 = _reference(r, x, ref.frame_poses)
+    assert np.abs(R - T0[..., :3, :3]).max() < 1e-12 and np.abs(p - T0[..., :3, 3]).max() < 1e-12
+    nb = 6 if r.base_coordinates else 0
+    assert np.abs(J[..., nb:] - _reference(r, x, ref.frame_jacobians)).max() < 1e-12  # the joints' columns
+    _, _, Jt = frame_states(r, x)  # the torch path the batched LM iterates on: every column
+    assert np.abs(J - Jt.numpy()).max() < 1e-12
+    if nb:  # the base's columns against central differences of the reference's placements
+        eps = 1e-6
+        for k in range(6):
+            dx = torch.zeros_like(x)
+            dx[:, k] = eps
+            T1, T2 = _reference(r, x + dx, ref.frame_poses), _reference(r, x - dx, ref.frame_poses)
+            v = (T1[..., :3, 3] - T2[..., :3, 3]) / (2 * eps)
+            W = (T1[..., :3, :3] - T2[..., :3, :3]) / (2 * eps) @ np.swapaxes(T0[..., :3, :3], -1, -2)
+            omega = np.stack([W[..., 2, 1], W[..., 0, 2], W[..., 1, 0]], axis=-1)
+            assert np.abs(J[..., :3, k] - v).max() < 1e-7
+            assert np.abs(J[..., 3:, k] - omega).max() < 1e-7
+
+
+@pytest.mark.parametrize("name", ["talos", "baxter"])
+def test_tree_residuals_equal_the_frames_tasks(name):
+    r, xt = _tree_point(name, 12, seed=4)
+    Rt, pt, _ = frame_states(r, xt, jacobian=False)
+    T = torch.zeros(12, r.n_frames, 4, 4, dtype=torch.float64)
+    T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = Rt, pt, 1.0
+    x = xt + 0.3 * torch.randn(xt.shape, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    mask = torch.rand(12, r.n_frames, generator=torch.Generator().manual_seed(6)) > 0.3
+    mask[:, 0] = True
+    options = {r.frames[1]: {"rot_weight": 0.0, "pos_weight": 2.0}, r.frames[0]: {"pos_tol": 1e-4, "rot_weight": 0.5}}
+    task = frames_task(T, r.frames, mask=mask, frame_options=options, pos_tol=1e-5, rot_tol=1e-4)
+    e, Je, pe, re = compiled.tree_residuals(r, task, x.numpy())
+    ev = task.evaluate(*frame_states(r, x))
+    assert np.abs(e - ev.residual.numpy()).max() < 1e-12
+    assert np.abs(Je - ev.jacobian.numpy()).max() < 1e-12
+    assert np.abs(pe - ev.pos_err.numpy()).max() < 1e-14 and np.abs(re - ev.rot_err.numpy()).max() < 1e-14
+
+
+def test_the_kernels_restart_placement_is_align_base():
+    r, x = _tree_point("talos", 6, seed=8)
+    _, xt = _tree_point("talos", 6, seed=9)
+    Rt, pt, _ = frame_states(r, xt, jacobian=False)
+    T = torch.zeros(6, r.n_frames, 4, 4, dtype=torch.float64)
+    T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = Rt, pt, 1.0
+    mask = torch.ones(6, r.n_frames, dtype=torch.bool)
+    mask[::2, 3] = False
+    task = frames_task(T, r.frames, mask=mask, frame_options={r.frames[2]: {"rot_weight": 0.0}}, pos_tol=1e-5,
+                       rot_tol=1e-4)
+    want = align_base(r, x, task).numpy()
+    tree = compiled._tree(r)
+    kinds, Rt64, pt64, mask64 = compiled._frames_arrays(task)
+    got = x.numpy().copy()
+    for b in range(6):
+        compiled._align_base(tree.arrays, tree.identity, kinds, Rt64[b], pt64[b], mask64[b], got[b],
+                             compiled._tree_state(tree.arrays, 24))
+    assert np.abs(got - want).max() < 1e-9
+
+
+def _tree_solve_checked(name, monkeypatch, dtype=torch.float32, **kw):
+    r = robot(name, dtype)
+    calls = _counting(monkeypatch)
+    q, base, T = ref.reachable_targets(str(r.urdf_path), r.floating, r.frames, r.joint_names, 32, seed=21)
+    res = batchik.solve(r, torch.as_tensor(T), generator=3, engine="compiled", **kw)
+    assert calls and calls[0][-1] == r.solver_robot.dof  # the tree kernel ran, on the solver's variables
+    assert bool(res.success.all())
+    ok, _, _ = ref.reference_success(str(r.urdf_path), r.floating, r.frames, r.joint_names, res.q.double().numpy(),
+                                     res.base_pose.double().numpy() if r.floating else None, T, 1e-5,
+                                     None if kw.get("rot_weight") == 0.0 else 1e-4)
+    assert ok.all()  # every answer within 1e-5 m / 1e-4 rad and the limits by the independent model
+    return res
+
+
+def test_tree_kernel_solves_talos_floating_four_frames(monkeypatch):
+    _tree_solve_checked("talos", monkeypatch)
+
+
+def test_tree_kernel_solves_baxters_two_arms_in_one_problem(monkeypatch):
+    _tree_solve_checked("baxter", monkeypatch, rot_weight=0.0)  # position only: one tree problem
+    # full pose, not split by arm (judge_all_seeds keeps them together): a seed must fit both arms at once
+    _tree_solve_checked("baxter", monkeypatch, torch.float64, judge_all_seeds=True)
+
+
+def test_tree_kernel_gives_the_same_answer_whatever_the_threads():
+    r = robot("talos", torch.float32)
+    _, _, T = ref.reachable_targets(str(r.urdf_path), r.floating, r.frames, r.joint_names, 16, seed=5)
+    a = batchik.solve(r, torch.as_tensor(T), generator=9, engine="compiled", threads=1)
+    b = batchik.solve(r, torch.as_tensor(T), generator=9, engine="compiled", threads=2)
+    assert torch.equal(a.all_q, b.all_q) and torch.equal(a.iterations, b.iterations)
+
+
+def test_a_tree_with_an_unsupported_kind_takes_the_batched_engine(monkeypatch):
+    r = robot("talos", torch.float32)
+    calls = _counting(monkeypatch)
+    _, _, T = ref.reachable_targets(str(r.urdf_path), r.floating, r.frames, r.joint_names, 4, seed=6)
+    res = batchik.solve(r, torch.as_tensor(T), generator=1, engine="compiled", free_axis="z")
+    assert not calls
+    assert bool(res.success.all())
+
+
+def test_auto_takes_the_tree_kernel_past_its_size(monkeypatch):
+    from batchik.solver.engines import COMPILED_TREE_MIN_TARGETS
+
+    r = robot("talos", torch.float32)
+    calls = _counting(monkeypatch)
+    _, _, T = ref.reachable_targets(str(r.urdf_path), r.floating, r.frames, r.joint_names,
+                                    COMPILED_TREE_MIN_TARGETS, seed=7)
+    T = torch.as_tensor(T)
+    batchik.solve(r, T[:-1], generator=0)
+    assert not calls  # up to the size: the batched LM
+    assert batchik.solve(r, T, generator=0).success.double().mean() >= 0.99 and len(calls) == 1
+
+
+@pytest.mark.parametrize("name, rot_weight", [("talos", 1.0), ("baxter", 1.0), ("baxter", 0.0),
+                                              ("baxter-locked", 1.0)])
+def test_tree_kernels_step_equals_the_batched_lms_step(name, rot_weight):
+    r, xt = _tree_point(name, 24, seed=10)
+    Rt, pt, _ = frame_states(r, xt, jacobian=False)
+    T = torch.zeros(24, r.n_frames, 4, 4, dtype=torch.float64)
+    T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = Rt, pt, 1.0
+    _, x = _tree_point(name, 24, seed=11)
+    nb = 6 if r.base_coordinates else 0
+    j1, j2 = nb + 1, nb + 3
+    x[::3, j1] = r.lower[j1]  # joints on a limit: the held rule
+    x[1::3, j2] = r.upper[j2]
+    mask = torch.ones(24, r.n_frames, dtype=torch.bool)
+    mask[2::4, -1] = False
+    task = frames_task(T, r.frames, mask=mask, pos_tol=1e-5, rot_tol=1e-4, rot_weight=rot_weight,
+                       pos_weight=2.0 if rot_weight else 1.0)
+    lam = torch.rand(24, dtype=torch.float64, generator=torch.Generator().manual_seed(4)) * 0.1
+    ev = task.evaluate(*frame_states(r, x))
+    e, J = ev.residual, ev.jacobian
+    damping = lam * (e * e).sum(-1) + 1e-10
+    dq = held_step(J, e, damping, x, r.lower, r.upper)
+    dq = dq * (0.3 / dq.abs().amax(-1, keepdim=True).clamp_min(0.3))
+    mine = compiled.tree_steps(r, task, x.numpy(), lam.numpy(), 0.3)
+    assert np.abs(mine - dq.numpy()).max() < 1e-9
+    plain = damped_step(J, e, damping)
+    plain = plain * (0.3 / plain.abs().amax(-1, keepdim=True).clamp_min(0.3))
+    assert np.abs(mine - plain.numpy()).max(-1).max() > 1e-6  # the held rule did act

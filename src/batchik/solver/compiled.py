@@ -32,8 +32,14 @@ The kernel works in float64 whatever the robot's dtype (scalar code: float32 wou
 and its answers are polished already: the output is an :class:`~batchik.solver.lm.LMOutput` with
 ``polished=True``, which ``solve()`` judges with Pinocchio as the per-target engine's.
 
-Not here (:func:`supports` is False, ``solve()`` takes the engine it would take otherwise): several
-frames, a floating base, free-axis and bounds targets, collisions, costs.
+Trees (several frames, a floating base) run the same iteration in a kernel of their own (see
+"trees" below): every frame's FK and Jacobian on the solver's variables, the frames' residuals
+stacked as :class:`~batchik.tasks.FramesTask` stacks them, a floating base's rotation vector wrapped
+as the batched LM wraps it, and restarts past the drawn ones placed on the targets
+(``seeding.align_base``'s Kabsch fit, in the kernel).
+
+Not here (:func:`supports` is False, ``solve()`` takes the engine it would take otherwise): free-axis
+and bounds targets, relative and centre-of-mass tasks, collisions, costs.
 """
 
 from __future__ import annotations
@@ -51,22 +57,29 @@ from numba import njit, prange
 from ..robots import Robot
 from ..tasks import FrameTask
 from ..tasks.frame import PoseTask, PositionTask
+from ..tasks.frames import FramesTask
 from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
+from .seeding import ALIGN_ROT_WEIGHT
 from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, clip_trial_jit, converge_tolerances,
                    held_joint_jit, next_damping_jit, next_patience_jit, polish_done_jit, stalled_jit, within_jit)
 
-__all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time"]
+__all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
+           "tree_residuals", "tree_steps"]
 
 _POSE, _POSITION = 0, 1  # the task kinds the kernel knows
 _CHUNK = 8  # targets a thread takes at a time: a hard target costs 100x an easy one, static halves would idle a core
 _LOCK = threading.Lock()  # numba's workqueue layer aborts on concurrent parallel calls; the others only share cores
 
 
-def supports(robot: Robot, task: FrameTask) -> bool:
-    """Whether the compiled engine solves ``task`` on ``robot``: a single-frame serial chain on a fixed
-    base, and a full-pose or position-only target."""
-    return robot.serial and type(task) in (PoseTask, PositionTask)
+def supports(robot: Robot, task) -> bool:
+    """Whether the compiled engine solves ``task`` on ``robot``: a full-pose or position-only target
+    of a single-frame serial chain on a fixed base; or, on a tree of several frames or a floating
+    base (``robot`` its solver robot), a :class:`~batchik.tasks.FramesTask` whose frames are each a
+    full pose or a position (masks, per-frame weights and tolerances; no extra tasks)."""
+    if robot.serial:
+        return type(task) in (PoseTask, PositionTask)
+    return (robot.base_coordinates or not robot.floating) and _frames_supported(task)
 
 
 class _Chain:
@@ -128,7 +141,10 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
     docstring). Returns the :class:`LMOutput` of the ``S`` seed slots, float64, ``polished``: a slot's
     ``q`` is the best its seeds reached (a slot no seed ran keeps its seed, ``converged`` False);
     restarts take the slots in turn (``from_seed`` False there). ``iterations (B,)``: the iterations
-    the target ran."""
+    the target ran. A tree's :class:`~batchik.tasks.FramesTask` (``robot`` the solver robot, ``seeds``
+    on its variables) runs the tree kernel."""
+    if not robot.serial:
+        return _tree_lm(robot, task64, seeds, cfg, generator)
     chain = _chain(robot)
     kind, Rt, pt, wp, wr, judge_rot = _task_arrays(task64)
     seeds = np.ascontiguousarray(seeds, dtype=np.float64)
@@ -700,3 +716,661 @@ def _iterate_kernel(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, Rt
                                    O, e, A, D)
         total += cost
     return total
+
+
+# ----- trees, several frames, a floating base ----------------------------------------------------
+# The same iteration on a robot of several end frames (``robot.constants``' tree: joint ``i`` hangs
+# from ``parents[i]``, end frame ``f`` from ``frame_parents[f]``) and, for a floating base's solver
+# robot, its six coordinates ``[p_b, w]`` first (``R_b = exp(w)``): every frame's FK, its
+# LOCAL_WORLD_ALIGNED Jacobian on the solver's variables (the base's columns ``[I; 0]`` and
+# ``[J_l(w) x (p - p_b); J_l(w)]``, as ``kinematics._compact_jacobians``), each frame's residual
+# (:class:`PoseTask` / :class:`PositionTask`, its own weights, the row's mask), stacked as
+# :meth:`batchik.tasks.FramesTask.evaluate` does, and the worst frame's scaled errors for the stops.
+# The arrays travel as tuples: ``tree`` (constants), ``kinds`` (the frames' task kinds) and a state
+# ``(qc, Rb, pb, SR, Sp, Z, O, FR, Fp, e, A, D)`` whose trial twin is swapped in on acceptance.
+
+
+def _frames_supported(task) -> bool:
+    return (isinstance(task, FramesTask) and not task.extras
+            and all(type(t) in (PoseTask, PositionTask) for t in task.tasks))
+
+
+class _Tree:
+    """A tree robot's constants as the kernel reads them (float64, contiguous), built once per robot."""
+
+    __slots__ = ("arrays", "identity", "nb", "lo", "hi", "slo", "sspan")
+
+    def __init__(self, robot: Robot):
+        src = robot.source or robot
+        c = src.constants
+        anc = c.ancestors.cpu().numpy()
+        nf, nc = anc.shape
+        width = max(1, int(anc.sum(1).max()))
+        lists = np.full((nf, width), -1, dtype=np.int64)
+        counts = np.zeros(nf, dtype=np.int64)
+        for f in range(nf):
+            js = np.nonzero(anc[f])[0]
+            lists[f, : len(js)], counts[f] = js, len(js)
+        parents = np.array(c.parents, dtype=np.int64)
+        assert all(p < i for i, p in enumerate(parents))  # (the one pass over the joints needs parents first)
+        # The variables that move each frame, and those two frames share: the normal system's
+        # products run over them only (Talos: 15 or 12 of 34 columns a frame, 6 to 8 shared).
+        cols = [v.cpu().numpy() for _, v, _ in robot.frame_columns]
+        n_cols = max(len(v) for v in cols)
+        fcols, fcount = np.zeros((nf, n_cols), dtype=np.int64), np.zeros(nf, dtype=np.int64)
+        pair, pcount = np.zeros((nf, nf, n_cols), dtype=np.int64), np.zeros((nf, nf), dtype=np.int64)
+        for f in range(nf):
+            fcols[f, : len(cols[f])], fcount[f] = cols[f], len(cols[f])
+            for g in range(nf):
+                shared = np.intersect1d(cols[f], cols[g])
+                pair[f, g, : len(shared)], pcount[f, g] = shared, len(shared)
+        self.arrays = (
+            np.ascontiguousarray(c.frames.detach().double().cpu().numpy()),  # (n_chain + F, 4, 4)
+            parents, np.array(c.frame_parents, dtype=np.int64), np.array(c.prismatic_flags, dtype=np.bool_),
+            lists, counts,
+            np.ascontiguousarray(src.chain_map.detach().double().cpu().numpy()),  # (n_chain, joints)
+            np.ascontiguousarray(src.chain_offset.detach().double().cpu().numpy()),
+            fcols, fcount, pair, pcount,
+        )
+        self.identity = not robot.locked and not robot.mimic
+        self.nb = 6 if robot.base_coordinates else 0
+        self.lo, self.hi = (np.ascontiguousarray(a) for a in robot.limits64)
+        slo, shi = (t.detach().double().cpu().numpy() for t in src.sampling_bounds())
+        self.slo, self.sspan = np.ascontiguousarray(slo), np.ascontiguousarray(shi - slo)
+
+
+_TREES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _tree(robot: Robot) -> _Tree:
+    t = _TREES.get(robot)
+    if t is None:
+        t = _TREES[robot] = _Tree(robot)
+    return t
+
+
+def _frames_arrays(task) -> tuple[tuple, np.ndarray, np.ndarray, np.ndarray]:
+    """``(kinds, R_t (N, F, 3, 3), p_t (N, F, 3), mask (N, F))`` of a supported :class:`FramesTask`;
+    ``kinds = (kind, w_p, w_r, judges rotation, pos_scale, rot_scale, row offsets (F + 1,))`` per frame."""
+    tasks = task.tasks
+    kind = np.array([_POSE if isinstance(t, PoseTask) else _POSITION for t in tasks], dtype=np.int64)
+    wp = np.array([float(t.pos_weight) for t in tasks])
+    wr = np.array([float(t.rot_weight) if k == _POSE else 0.0 for t, k in zip(tasks, kind)])
+    judge = np.array([bool(t.judges_rotation) for t in tasks], dtype=np.bool_)
+    rows = np.concatenate([[0], np.cumsum(np.where(kind == _POSE, 6, 3))]).astype(np.int64)
+    kinds = (kind, wp, wr, judge, np.array(task.pos_scale, dtype=np.float64),
+             np.array(task.rot_scale, dtype=np.float64), rows)
+    Rt = np.ascontiguousarray(torch.stack([t.R for t in tasks], 1).detach().double().cpu().numpy())
+    pt = np.ascontiguousarray(torch.stack([t.p for t in tasks], 1).detach().double().cpu().numpy())
+    if task.mask is None:
+        mask = np.ones((task.rows, len(tasks)), dtype=np.bool_)
+    else:
+        mask = np.ascontiguousarray(task.mask.cpu().numpy().astype(np.bool_))
+    return kinds, Rt, pt, mask
+
+
+def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generator: torch.Generator | None) -> LMOutput:
+    """:func:`compiled_lm` of a tree robot's :class:`FramesTask` (``robot``: the solver robot)."""
+    tree = _tree(robot)
+    kinds, Rt, pt, mask = _frames_arrays(task64)
+    seeds = np.ascontiguousarray(seeds, dtype=np.float64)
+    B, S, n = seeds.shape
+    K = S if cfg.restarts else 0
+    rows = task64.take(torch.arange(B, device=task64.tasks[0].R.device).repeat_interleave(K)) if tree.nb and K else None
+    pool = restart_seeds(robot, B * K, cfg, generator, targets=rows).double().cpu().numpy().reshape(B, K, n)
+    pool = np.ascontiguousarray(np.clip(pool, tree.lo, tree.hi))
+    streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
+    streams = np.ascontiguousarray(streams.random_(-(1 << 63), None, generator=generator).cpu().numpy().view(np.uint64))
+    out_q = seeds.copy()
+    out_pe, out_re, out_score = (np.full((B, S), np.inf) for _ in range(3))
+    out_conv = np.zeros((B, S), dtype=np.bool_)
+    out_from_seed = np.ones((B, S), dtype=np.bool_)
+    out_iters = np.zeros(B, dtype=np.int64)
+    polish_iters = cfg.refine_iters if cfg.refine else 0
+    ptol, rtol = converge_tolerances(cfg)
+    with _threads():
+        _tree_solve_kernel(
+            tree.arrays, tree.identity, tree.nb, tree.lo, tree.hi, tree.slo, tree.sspan, kinds,
+            bool(task64.judges_rotation), Rt, pt, mask, seeds, pool, streams,
+            cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping, cfg.max_damping,
+            cfg.max_step, ptol, rtol, cfg.pos_tol, cfg.rot_tol, polish_iters,
+            out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters,
+        )
+
+    def out(x):
+        return torch.from_numpy(x).to(robot.device)
+
+    return LMOutput(q=out(out_q), pos_err=out(out_pe), rot_err=out(out_re), converged=out(out_conv),
+                    iterations=out(out_iters), from_seed=out(out_from_seed), depth=out(np.zeros((B, S))),
+                    polished=True)
+
+
+def tree_states(robot: Robot, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The kernel's end frames ``R (N, F, 3, 3)``, ``p (N, F, 3)`` [m] and LOCAL_WORLD_ALIGNED
+    Jacobians ``J (N, F, 6, n)`` on the solver robot ``robot``'s variables ``x (N, n)`` (float64; a
+    floating base's coordinates first), for the tests against Pinocchio and the torch path."""
+    t = _tree(robot)
+    return _tree_states_kernel(t.arrays, t.identity, t.nb, np.ascontiguousarray(x, dtype=np.float64))
+
+
+def tree_residuals(robot: Robot, task64, x: np.ndarray):
+    """The kernel's stacked residual ``e (N, m)``, its Jacobian ``(N, m, n)`` and the worst frame's
+    scaled ``pos_err``, ``rot_err`` ``(N,)`` of a :class:`FramesTask` at ``x (N, n)`` (the solver
+    robot's variables), for the tests against :meth:`FramesTask.evaluate`."""
+    t = _tree(robot)
+    kinds, Rt, pt, mask = _frames_arrays(task64)
+    return _tree_residuals_kernel(t.arrays, t.identity, t.nb, kinds, Rt, pt, mask,
+                                  np.ascontiguousarray(x, dtype=np.float64))
+
+
+def tree_steps(robot: Robot, task64, x: np.ndarray, lam: np.ndarray, max_step: float) -> np.ndarray:
+    """The tree kernel's LM step ``dx (N, n)`` at ``x (N, n)`` with ``lambda (N,)`` (as
+    :func:`lm_steps`: damping ``lambda |e|^2 + 1e-10``, held joints, the ``max_step`` cap), for the
+    tests against the batched LM's."""
+    t = _tree(robot)
+    kinds, Rt, pt, mask = _frames_arrays(task64)
+    return _tree_steps_kernel(t.arrays, t.identity, t.nb, t.lo, t.hi, kinds, Rt, pt, mask,
+                              np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(lam, dtype=np.float64),
+                              float(max_step))
+
+
+@njit(cache=True, nogil=True)
+def _rodrigues(w0, w1, w2, M, left):
+    """``M = I + a K + b K^2`` (``K = [w]x``): ``exp(w)`` (``a = sin t / t``, ``b = (1 - cos t) / t^2``)
+    or, with ``left``, the left Jacobian ``J_l(w)`` (``a = (1 - cos t) / t^2``, ``b = (t - sin t) /
+    t^3``), ``batchik.lie``'s series below 0.1 rad."""
+    t2 = w0 * w0 + w1 * w1 + w2 * w2
+    if t2 < 0.01:
+        s_ = 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72)))
+        c_ = 0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90)))
+        l_ = 1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110)))
+    else:
+        th = math.sqrt(t2)
+        sn, cs = math.sin(th), math.cos(th)
+        s_, c_, l_ = sn / th, (1 - cs) / t2, (th - sn) / (th * t2)
+    a, b = (c_, l_) if left else (s_, c_)
+    M[0, 0] = 1.0 + b * (w0 * w0 - t2)
+    M[1, 1] = 1.0 + b * (w1 * w1 - t2)
+    M[2, 2] = 1.0 + b * (w2 * w2 - t2)
+    M[0, 1] = -a * w2 + b * w0 * w1
+    M[1, 0] = a * w2 + b * w0 * w1
+    M[0, 2] = a * w1 + b * w0 * w2
+    M[2, 0] = -a * w1 + b * w0 * w2
+    M[1, 2] = -a * w0 + b * w1 * w2
+    M[2, 1] = a * w0 + b * w1 * w2
+
+
+@njit(cache=True, nogil=True)
+def _tree_state(tree, m):
+    F, parents = tree[0], tree[1]
+    nc = parents.shape[0]
+    nf = F.shape[0] - nc
+    return (np.empty(nc), np.empty((3, 3)), np.empty(3), np.empty((nc, 3, 3)), np.empty((nc, 3)), np.empty((3, nc)),
+            np.empty((3, nc)), np.empty((nf, 3, 3)), np.empty((nf, 3)), np.zeros(m), np.zeros((nf, 3, 3)),
+            np.zeros((nf, 3, 3)))
+
+
+@njit(cache=True, nogil=True)
+def _tree_fk(tree, identity, nb, x, st):
+    """Every end frame ``FR``, ``Fp`` (and every joint's segment ``SR``, ``Sp``, axis ``Z[:, k]``,
+    origin ``O[:, k]``) at the variables ``x``, in one pass over the tree, into the state ``st``."""
+    F, parents, fparents, prismatic, cmap, coff = tree[0], tree[1], tree[2], tree[3], tree[6], tree[7]
+    qc, Rb, pb, SR, Sp, Z, O, FR, Fp = st[0], st[1], st[2], st[3], st[4], st[5], st[6], st[7], st[8]
+    nc = parents.shape[0]
+    if identity:
+        for i in range(nc):
+            qc[i] = x[nb + i]
+    else:
+        for i in range(nc):
+            s = coff[i]
+            for j in range(cmap.shape[1]):
+                s += cmap[i, j] * x[nb + j]
+            qc[i] = s
+    if nb:
+        _rodrigues(x[3], x[4], x[5], Rb, False)
+        pb[0], pb[1], pb[2] = x[0], x[1], x[2]
+    else:
+        for i in range(3):
+            pb[i] = 0.0
+            for j in range(3):
+                Rb[i, j] = 1.0 if i == j else 0.0
+    for i in range(nc + fparents.shape[0]):
+        par = parents[i] if i < nc else fparents[i - nc]
+        Rp = Rb if par < 0 else SR[par]
+        pp = pb if par < 0 else Sp[par]
+        R = SR[i] if i < nc else FR[i - nc]
+        p = Sp[i] if i < nc else Fp[i - nc]
+        for r in range(3):
+            a0, a1, a2 = Rp[r, 0], Rp[r, 1], Rp[r, 2]
+            p[r] = pp[r] + a0 * F[i, 0, 3] + a1 * F[i, 1, 3] + a2 * F[i, 2, 3]
+            for j in range(3):
+                R[r, j] = a0 * F[i, 0, j] + a1 * F[i, 1, j] + a2 * F[i, 2, j]
+        if i >= nc:
+            continue
+        for r in range(3):
+            Z[r, i] = R[r, 2]
+            O[r, i] = p[r]
+        if prismatic[i]:
+            for r in range(3):
+                p[r] += qc[i] * R[r, 2]
+        else:
+            c, s = math.cos(qc[i]), math.sin(qc[i])
+            for r in range(3):
+                xa, ya = R[r, 0], R[r, 1]
+                R[r, 0] = c * xa + s * ya
+                R[r, 1] = c * ya - s * xa
+
+
+@njit(cache=True, nogil=True)
+def _frame_jacobian(tree, identity, nb, f, st, Jl, J6):
+    """End frame ``f``'s LOCAL_WORLD_ALIGNED Jacobian ``J6 (6, n)`` on the variables (``Jl``: the
+    base's ``J_l(w)``, already computed): the columns of the variables that move it (``fcols[f]``),
+    the others left as they are."""
+    prismatic, lists, counts, cmap, fcols, fcount = tree[3], tree[4], tree[5], tree[6], tree[8], tree[9]
+    pb, Z, O, Fp = st[2], st[5], st[6], st[8]
+    if not identity:  # (accumulated below)
+        for t in range(fcount[f]):
+            j = fcols[f, t]
+            for r in range(6):
+                J6[r, j] = 0.0
+    p0, p1, p2 = Fp[f, 0], Fp[f, 1], Fp[f, 2]
+    if nb:
+        d0, d1, d2 = p0 - pb[0], p1 - pb[1], p2 - pb[2]
+        for k in range(3):
+            for r in range(6):
+                J6[r, k] = 1.0 if r == k else 0.0
+            j0, j1, j2 = Jl[0, k], Jl[1, k], Jl[2, k]
+            J6[0, 3 + k] = j1 * d2 - j2 * d1
+            J6[1, 3 + k] = j2 * d0 - j0 * d2
+            J6[2, 3 + k] = j0 * d1 - j1 * d0
+            J6[3, 3 + k], J6[4, 3 + k], J6[5, 3 + k] = j0, j1, j2
+    for t in range(counts[f]):
+        k = lists[f, t]
+        z0, z1, z2 = Z[0, k], Z[1, k], Z[2, k]
+        if prismatic[k]:
+            c0, c1, c2, c3, c4, c5 = z0, z1, z2, 0.0, 0.0, 0.0
+        else:
+            a0, a1, a2 = p0 - O[0, k], p1 - O[1, k], p2 - O[2, k]
+            c0, c1, c2 = z1 * a2 - z2 * a1, z2 * a0 - z0 * a2, z0 * a1 - z1 * a0
+            c3, c4, c5 = z0, z1, z2
+        if identity:
+            j = nb + k
+            J6[0, j], J6[1, j], J6[2, j], J6[3, j], J6[4, j], J6[5, j] = c0, c1, c2, c3, c4, c5
+        else:
+            for v in range(cmap.shape[1]):
+                w = cmap[k, v]
+                if w != 0.0:
+                    j = nb + v
+                    J6[0, j] += w * c0
+                    J6[1, j] += w * c1
+                    J6[2, j] += w * c2
+                    J6[3, j] += w * c3
+                    J6[4, j] += w * c4
+                    J6[5, j] += w * c5
+
+
+@njit(cache=True, nogil=True)
+def _tree_task_jacobian(tree, identity, nb, kinds, mask_b, x, st, Jl, J6, Je):
+    """The stacked task Jacobian ``Je (m, n)`` at the state ``st`` (its residual's ``A``, ``D``
+    computed): each frame's ``W Jlog6 J_local`` or ``w_p Jv`` in its rows, a masked frame's zero. Only
+    a frame's own columns are written: the others of its rows stay zero from the start."""
+    kind, wp, wr, _, _, _, rows = kinds
+    FR, A, D = st[7], st[10], st[11]
+    if nb:
+        _rodrigues(x[3], x[4], x[5], Jl, True)
+    for f in range(kind.shape[0]):
+        r0, r1 = rows[f], rows[f + 1]
+        if not mask_b[f]:
+            for r in range(r0, r1):
+                for t in range(tree[9][f]):
+                    Je[r, tree[8][f, t]] = 0.0
+            continue
+        _frame_jacobian(tree, identity, nb, f, st, Jl, J6)
+        _frame_task_jacobian(kind[f], wp[f], wr[f], FR[f], A[f], D[f], J6, Je[r0:r1], tree[8][f], tree[9][f])
+
+
+@njit(cache=True, nogil=True)
+def _tree_evaluate(tree, identity, nb, kinds, Rt, pt, mask_b, x, st):
+    """FK and the stacked residual at ``x``: returns ``(cost |e|^2, pos_err, rot_err)``, the worst
+    frame's errors scaled by its tolerances (a rotation where its kind judges it; masked frames 0)."""
+    kind, wp, wr, judge, pscale, rscale, rows = kinds
+    _tree_fk(tree, identity, nb, x, st)
+    FR, Fp, e, A, D = st[7], st[8], st[9], st[10], st[11]
+    pe_w, re_w = 0.0, 0.0
+    for f in range(kind.shape[0]):
+        r0, r1 = rows[f], rows[f + 1]
+        if not mask_b[f]:
+            for r in range(r0, r1):
+                e[r] = 0.0
+            continue
+        pe, re = _residual(kind[f], wp[f], wr[f], Rt[f], pt[f], FR[f], Fp[f], e[r0:r1], A[f], D[f])
+        pe_w = max(pe_w, pe * pscale[f])
+        if judge[f]:
+            re_w = max(re_w, re * rscale[f])
+    cost = 0.0
+    for i in range(e.shape[0]):
+        cost += e[i] * e[i]
+    if cost != cost:
+        cost = math.inf
+    return cost, pe_w, re_w
+
+
+@njit(cache=True, nogil=True)
+def _wrap_base(x):
+    """``kinematics.wrap_base_rotation`` of one problem's variables, in place: a rotation vector
+    longer than pi turned into the same rotation's of angle in [-pi, pi]."""
+    a = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
+    if a > math.pi:
+        f = ((a + math.pi) % (2 * math.pi) - math.pi) / max(a, 1e-12)
+        x[3] *= f
+        x[4] *= f
+        x[5] *= f
+
+
+@njit(cache=True, nogil=True)
+def _align_base(tree, identity, kinds, Rt, pt, mask_b, x, st):
+    """``seeding.align_base`` of one problem in place: the floating base's coordinates that best lay
+    the frames (at ``x``'s joints, the base at the origin) onto the row's targets (Kabsch, with the
+    judged frames' rotations weighted ``ALIGN_ROT_WEIGHT``)."""
+    judge = kinds[3]
+    for j in range(6):
+        x[j] = 0.0
+    _tree_fk(tree, identity, 6, x, st)
+    FR, Fp = st[7], st[8]
+    nf = Fp.shape[0]
+    ws, cb, tb = 0.0, np.zeros(3), np.zeros(3)
+    for f in range(nf):
+        if mask_b[f]:
+            ws += 1.0
+            for i in range(3):
+                cb[i] += Fp[f, i]
+                tb[i] += pt[f, i]
+    ws = max(ws, 1e-12)
+    for i in range(3):
+        cb[i] /= ws
+        tb[i] /= ws
+    H = np.zeros((3, 3))
+    for f in range(nf):
+        if not mask_b[f]:
+            continue
+        a = ALIGN_ROT_WEIGHT if judge[f] else 0.0
+        for i in range(3):
+            for j in range(3):
+                H[i, j] += (Fp[f, i] - cb[i]) * (pt[f, j] - tb[j])
+                if a:
+                    H[i, j] += a * (FR[f, i, 0] * Rt[f, j, 0] + FR[f, i, 1] * Rt[f, j, 1] + FR[f, i, 2] * Rt[f, j, 2])
+    U, _, Vh = np.linalg.svd(H)
+    R = np.empty((3, 3))  # V diag(1, 1, det(V U^T)) U^T
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = Vh[0, i] * U[j, 0] + Vh[1, i] * U[j, 1] + Vh[2, i] * U[j, 2]
+    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
+    if det < 0:
+        for i in range(3):
+            for j in range(3):
+                R[i, j] -= 2.0 * Vh[2, i] * U[j, 2]
+    w0, w1, w2 = _log3(R)
+    for i in range(3):
+        x[i] = tb[i] - (R[i, 0] * cb[0] + R[i, 1] * cb[1] + R[i, 2] * cb[2])
+    x[3], x[4], x[5] = w0, w1, w2
+
+
+@njit(cache=True, nogil=True)
+def _tree_run_seed(tree, identity, nb, lo, hi, kinds, judge_rot, Rt, pt, mask_b, q, budget, first,
+                   attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
+                   qt, st, sb, Jl, J6, Je, free, dq, Ms, xs):
+    """:func:`_run_seed` on a tree: one seed's LM from ``q`` (updated in place); returns ``(pos_err,
+    rot_err, converged, iterations)``."""
+    m = Je.shape[0]
+    n = q.shape[0]
+    cost, pe, re = _tree_evaluate(tree, identity, nb, kinds, Rt, pt, mask_b, q, st)
+    jac = False
+    lam, patience, polished, accepted, it = init_damping, 0, -1, True, 0
+    conv = False
+    while True:
+        conv = within_jit(pe, re, ptol, rtol, judge_rot)
+        if conv:
+            polished += 1
+            if polish_done_jit(cost, polished, accepted, polish_iters):
+                break
+        elif (it > 0 or first) and (stalled_jit(patience, lam, cost, max_damping)
+                                    or (restarts and it >= attempt_iters)):
+            break
+        if it >= budget:
+            break
+        it += 1
+        if not jac:
+            _tree_task_jacobian(tree, identity, nb, kinds, mask_b, q, st, Jl, J6, Je)
+            jac = True
+        big = _tree_held_step(tree, kinds[6], Je, st[9], lam * cost + MIN_DAMPING, q, lo, hi, max_step, free, dq,
+                              Ms, xs)
+        cost_t, pe_t, re_t = math.inf, 0.0, 0.0
+        if big == big:
+            clip_trial_jit(q, dq, lo, hi, qt)
+            if nb:
+                _wrap_base(qt)
+            cost_t, pe_t, re_t = _tree_evaluate(tree, identity, nb, kinds, Rt, pt, mask_b, qt, sb)
+        accepted = cost_t < cost
+        if accepted:
+            lam = next_damping_jit(lam, True, MIN_DAMPING)
+            patience = next_patience_jit(cost, cost_t, patience)
+            for j in range(n):
+                q[j] = qt[j]
+            st, sb = sb, st
+            cost, pe, re = cost_t, pe_t, re_t
+            jac = False
+        else:
+            lam = next_damping_jit(lam, False, MIN_DAMPING)
+            patience = next_patience_jit(cost, cost_t, patience)
+    return pe, re, conv, it
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _tree_solve_kernel(tree, identity, nb, lo, hi, slo, sspan, kinds, judge_rot, Rt, pt, mask, seeds, pool, streams,
+                       max_iters, attempt_iters, restarts, stop_when_solved, init_damping, max_damping, max_step,
+                       ptol, rtol, pos_tol, rot_tol, polish_iters,
+                       out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
+    B, S, n = seeds.shape
+    K = pool.shape[1]
+    m = kinds[6][-1]
+    budget = S * max_iters
+    for b in prange(B):
+        q, qt = np.empty(n), np.empty(n)
+        st, sb = _tree_state(tree, m), _tree_state(tree, m)
+        Jl, J6, Je = np.empty((3, 3)), np.empty((6, n)), np.zeros((m, n))
+        free, dq = np.empty(n, dtype=np.bool_), np.empty(n)
+        k = max(n, m)
+        Ms, xs = np.empty((k, k)), np.empty(k)
+        draw, solved, iters = 0, False, 0
+        while True:
+            if draw < S:
+                for j in range(n):
+                    q[j] = seeds[b, draw, j]
+            elif draw - S < K:
+                for j in range(n):
+                    q[j] = pool[b, draw - S, j]
+            else:
+                for j in range(n):
+                    q[j] = slo[j] + _uniform(streams, b) * sspan[j]
+                if nb:
+                    _align_base(tree, identity, kinds, Rt[b], pt[b], mask[b], q, st)
+            left = min(max_iters, budget - iters)
+            pe, re, conv, used = _tree_run_seed(
+                tree, identity, nb, lo, hi, kinds, judge_rot, Rt[b], pt[b], mask[b], q, left, draw == 0,
+                attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
+                qt, st, sb, Jl, J6, Je, free, dq, Ms, xs)
+            iters += used
+            score = pe / pos_tol
+            if judge_rot:
+                score = max(score, re / rot_tol)
+            slot = draw % S
+            if score < out_score[b, slot]:
+                for j in range(n):
+                    out_q[b, slot, j] = q[j]
+                out_score[b, slot], out_pe[b, slot], out_re[b, slot] = score, pe, re
+                out_conv[b, slot], out_from_seed[b, slot] = conv, draw < S
+            solved = solved or conv
+            if budget - iters < MIN_ITERS_FOR_RESTART:
+                break
+            next_seed = draw + 1 < S and (not solved or not stop_when_solved)
+            if not (next_seed or (not solved and restarts)):
+                break
+            draw += 1
+        out_iters[b] = iters
+
+
+@njit(cache=True, nogil=True)
+def _tree_states_kernel(tree, identity, nb, x):
+    N, n = x.shape
+    nc = tree[1].shape[0]
+    nf = tree[0].shape[0] - nc
+    R_out, p_out, J_out = np.empty((N, nf, 3, 3)), np.empty((N, nf, 3)), np.empty((N, nf, 6, n))
+    st = _tree_state(tree, 6 * nf)
+    Jl, J6 = np.empty((3, 3)), np.empty((6, n))
+    for s in range(N):
+        _tree_fk(tree, identity, nb, x[s], st)
+        if nb:
+            _rodrigues(x[s, 3], x[s, 4], x[s, 5], Jl, True)
+        for f in range(nf):
+            J6[:] = 0.0
+            _frame_jacobian(tree, identity, nb, f, st, Jl, J6)
+            J_out[s, f] = J6
+        R_out[s], p_out[s] = st[7], st[8]
+    return R_out, p_out, J_out
+
+
+@njit(cache=True, nogil=True)
+def _tree_residuals_kernel(tree, identity, nb, kinds, Rt, pt, mask, x):
+    N, n = x.shape
+    m = kinds[6][-1]
+    e_out, J_out, pe_out, re_out = np.empty((N, m)), np.empty((N, m, n)), np.empty(N), np.empty(N)
+    st = _tree_state(tree, m)
+    Jl, J6, Je = np.empty((3, 3)), np.empty((6, n)), np.zeros((m, n))
+    for s in range(N):
+        _, pe_out[s], re_out[s] = _tree_evaluate(tree, identity, nb, kinds, Rt[s], pt[s], mask[s], x[s], st)
+        _tree_task_jacobian(tree, identity, nb, kinds, mask[s], x[s], st, Jl, J6, Je)
+        e_out[s], J_out[s] = st[9], Je
+    return e_out, J_out, pe_out, re_out
+
+
+@njit(cache=True, nogil=True)
+def _frame_task_jacobian(kind, wp, wr, R, A, D, J, Je, cols, count):
+    """:func:`_task_jacobian` on the columns ``cols[:count]`` only (a frame's own)."""
+    if kind == _POSITION:
+        for r in range(3):
+            for t in range(count):
+                j = cols[t]
+                Je[r, j] = wp * J[r, j]
+        return
+    g00 = A[0, 0] * R[0, 0] + A[0, 1] * R[0, 1] + A[0, 2] * R[0, 2]
+    g01 = A[0, 0] * R[1, 0] + A[0, 1] * R[1, 1] + A[0, 2] * R[1, 2]
+    g02 = A[0, 0] * R[2, 0] + A[0, 1] * R[2, 1] + A[0, 2] * R[2, 2]
+    g10 = A[1, 0] * R[0, 0] + A[1, 1] * R[0, 1] + A[1, 2] * R[0, 2]
+    g11 = A[1, 0] * R[1, 0] + A[1, 1] * R[1, 1] + A[1, 2] * R[1, 2]
+    g12 = A[1, 0] * R[2, 0] + A[1, 1] * R[2, 1] + A[1, 2] * R[2, 2]
+    g20 = A[2, 0] * R[0, 0] + A[2, 1] * R[0, 1] + A[2, 2] * R[0, 2]
+    g21 = A[2, 0] * R[1, 0] + A[2, 1] * R[1, 1] + A[2, 2] * R[1, 2]
+    g22 = A[2, 0] * R[2, 0] + A[2, 1] * R[2, 1] + A[2, 2] * R[2, 2]
+    for t in range(count):
+        j = cols[t]
+        v0, v1, v2 = J[0, j], J[1, j], J[2, j]
+        a0, a1, a2 = J[3, j], J[4, j], J[5, j]
+        c0 = g00 * a0 + g01 * a1 + g02 * a2
+        c1 = g10 * a0 + g11 * a1 + g12 * a2
+        c2 = g20 * a0 + g21 * a1 + g22 * a2
+        Je[0, j] = wp * (g00 * v0 + g01 * v1 + g02 * v2 + D[0, 0] * c0 + D[0, 1] * c1 + D[0, 2] * c2)
+        Je[1, j] = wp * (g10 * v0 + g11 * v1 + g12 * v2 + D[1, 0] * c0 + D[1, 1] * c1 + D[1, 2] * c2)
+        Je[2, j] = wp * (g20 * v0 + g21 * v1 + g22 * v2 + D[2, 0] * c0 + D[2, 1] * c1 + D[2, 2] * c2)
+        Je[3, j], Je[4, j], Je[5, j] = wr * c0, wr * c1, wr * c2
+
+
+@njit(cache=True, nogil=True)
+def _tree_damped_solve(tree, rows, Je, e, d, free, dq, A, x):
+    """:func:`_damped_solve` of a tree's stacked ``Je (m, n)``: in the row form (``n >= m``) the
+    products of two frames' rows over the variables they share only (the others are zero in one of
+    them); the column form as :func:`_damped_solve` (on ``Je``'s zeros)."""
+    m, n = Je.shape
+    if n < m:
+        _damped_solve(Je, e, m, d, free, dq, A, x)
+        return
+    fcols, fcount, pair, pcount = tree[8], tree[9], tree[10], tree[11]
+    nf = rows.shape[0] - 1
+    for f in range(nf):
+        for i in range(rows[f], rows[f + 1]):
+            for g in range(f + 1):
+                for c in range(rows[g], min(rows[g + 1], i + 1)):
+                    s = 0.0
+                    for t in range(pcount[f, g]):
+                        j = pair[f, g, t]
+                        if free[j]:
+                            s += Je[i, j] * Je[c, j]
+                    A[i, c] = s
+            A[i, i] += d
+            x[i] = e[i]
+    for j in range(m):  # A = L L^T in place (lower triangle), L[j, j] kept as its inverse
+        s = A[j, j]
+        for c in range(j):
+            s -= A[j, c] * A[j, c]
+        inv = 1.0 / math.sqrt(max(s, 2.2250738585072014e-308))
+        A[j, j] = inv
+        for i in range(j + 1, m):
+            s = A[i, j]
+            for c in range(j):
+                s -= A[i, c] * A[j, c]
+            A[i, j] = s * inv
+    for i in range(m):  # L y = b
+        s = x[i]
+        for c in range(i):
+            s -= A[i, c] * x[c]
+        x[i] = s * A[i, i]
+    for i in range(m - 1, -1, -1):  # L^T x = y
+        s = x[i]
+        for c in range(i + 1, m):
+            s -= A[c, i] * x[c]
+        x[i] = s * A[i, i]
+    for j in range(n):
+        dq[j] = 0.0
+    for f in range(nf):  # dq = -Je^T x, frame by frame over its own columns
+        for t in range(fcount[f]):
+            j = fcols[f, t]
+            if free[j]:
+                s = 0.0
+                for i in range(rows[f], rows[f + 1]):
+                    s += Je[i, j] * x[i]
+                dq[j] -= s
+
+
+@njit(cache=True, nogil=True)
+def _tree_held_step(tree, rows, Je, e, d, q, lo, hi, max_step, free, dq, A, x):
+    """:func:`_held_step` on a tree's stacked system (:func:`_tree_damped_solve`)."""
+    n = q.shape[0]
+    for j in range(n):
+        free[j] = True
+    _tree_damped_solve(tree, rows, Je, e, d, free, dq, A, x)
+    held = False
+    for j in range(n):
+        if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
+            free[j] = False
+            held = True
+    if held:
+        _tree_damped_solve(tree, rows, Je, e, d, free, dq, A, x)
+    return cap_step_jit(dq, max_step)
+
+
+@njit(cache=True, nogil=True)
+def _tree_steps_kernel(tree, identity, nb, lo, hi, kinds, Rt, pt, mask, x, lam, max_step):
+    N, n = x.shape
+    m = kinds[6][-1]
+    out = np.empty((N, n))
+    st = _tree_state(tree, m)
+    Jl, J6, Je = np.empty((3, 3)), np.empty((6, n)), np.zeros((m, n))
+    k = max(n, m)
+    free, dq, Ms, xs = np.empty(n, dtype=np.bool_), np.empty(n), np.empty((k, k)), np.empty(k)
+    for s in range(N):
+        cost, _, _ = _tree_evaluate(tree, identity, nb, kinds, Rt[s], pt[s], mask[s], x[s], st)
+        _tree_task_jacobian(tree, identity, nb, kinds, mask[s], x[s], st, Jl, J6, Je)
+        _tree_held_step(tree, kinds[6], Je, st[9], lam[s] * cost + MIN_DAMPING, x[s], lo, hi, max_step, free, dq, Ms,
+                        xs)
+        out[s] = dq
+    return out

@@ -55,10 +55,10 @@ costs ~10x a single arm's; Panda 1,000 / 10,000 targets: 1.15x / 1.2-1.4x faster
 
 COMPILED_TREE_MIN_TARGETS = 100
 """Targets from which ``engine="auto"`` takes the compiled engine for a tree (several frames, a
-floating base) on the CPU: benchmarks/bench_compiled.py, 2 cores, Talos (floating, 4 frames) 5.8x /
-2.7x / 2.2x the batched LM's targets/s at 100 / 1,000 / 10,000 targets, Baxter's two arms' positions
-6.9x / 3.0x / 1.6x, at the same judged success (fewer targets were faster too, 10: 3.3x, but the
-batched LM stays the rule there)."""
+floating base) on the CPU: benchmarks/bench_compiled.py, 2 cores, Talos (floating, 4 frames) 5.5x /
+2.7x / 1.9x the batched LM's targets/s at 100 / 1,000 / 10,000 targets, Baxter's two arms' positions
+2.8x / 2.5x / 1.5x, at the same judged success (100%). Fewer targets were faster too (Talos 10, 30:
+3.3x, 5.4x), but below this the batched LM stays the rule."""
 
 EXACT_MAX_TARGETS = 8
 """Targets up to which a closed-form robot's solve first tries :func:`exact_answers` (the per-target

@@ -59,7 +59,7 @@ def solver_generator(generator: torch.Generator | int | None, device: torch.devi
 
 
 ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
-_ALIGN_ROT_WEIGHT = 0.05  # [m^2]: a frame's orientation weighs like points ~0.2 m around it
+ALIGN_ROT_WEIGHT = 0.05  # [m^2]: a frame's orientation weighs like points ~0.2 m around it
 
 
 def align_base(robot: Robot, x: torch.Tensor, task) -> torch.Tensor:
@@ -90,7 +90,7 @@ def align_base(robot: Robot, x: torch.Tensor, task) -> torch.Tensor:
     c_bar = (w[..., None] * c).sum(1) / wsum
     t_bar = (w[..., None] * p_t).sum(1) / wsum
     H = torch.einsum("nf,nfi,nfj->nij", w, c - c_bar[:, None], p_t - t_bar[:, None])
-    H = H + _ALIGN_ROT_WEIGHT * torch.einsum("nf,nfik,nfjk->nij", w * rot, R_c, R_t)
+    H = H + ALIGN_ROT_WEIGHT * torch.einsum("nf,nfik,nfjk->nij", w * rot, R_c, R_t)
     U, _, Vh = torch.linalg.svd(H)
     V = Vh.transpose(-1, -2)
     d = torch.linalg.det(V @ U.transpose(-1, -2))
