@@ -147,22 +147,20 @@ class FrameJacobians(NamedTuple):
             out[:, rows, first:end] = block[..., offset : offset + end - first]
 
 
-def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True, compact: bool = False):
-    """Every end frame of ``robot`` at ``x (N, n)``, ``robot``'s variables unchecked (for a floating
-    base, ``robot`` is the ``solver_robot`` and ``x`` starts with the base's coordinates): rotations
-    ``R (N, F, 3, 3)``, positions ``p (N, F, 3)`` [m] and, when asked, Jacobians ``J (N, F, 6, n)``
-    (LOCAL_WORLD_ALIGNED), from one pass over the tree; with ``compact`` the Jacobians as
-    :class:`FrameJacobians` (their non-zero columns only: what the solvers use). Plain
-    differentiable torch code."""
+def tree_segments(robot: Robot, x: torch.Tensor):
+    """The one pass over ``robot``'s tree at its variables ``x (N, n)`` (a floating base's solver robot:
+    the base's coordinates first, else the base at the origin): per chain joint ``i`` the pose of its
+    segment after the joint, ``seg_R[i] (N, 3, 3)``, ``seg_p[i] (N, 3)``, and the joint's axis
+    ``axes[i]`` and origin ``origins[i]`` ``(N, 3)`` (lists, in chain order); the base's ``Rb (N, 3, 3)``,
+    ``pb (N, 3)``; the chain joints' values ``q (N, n_chain)``. Plain differentiable torch code, shared by
+    the frames' FK and Jacobians, the collision spheres' frames and the centre of mass."""
     c = robot.constants
     n = x.shape[0]
     q = chain_values(robot, x)
     if robot.base_coordinates:
-        pb, w = x[:, :3], x[:, 3:6]
-        Rb = so3_exp(w)
+        Rb, pb = so3_exp(x[:, 3:6]), x[:, :3]
     else:
-        Rb = torch.eye(3, dtype=x.dtype, device=x.device).expand(n, 3, 3)
-        pb = x.new_zeros(n, 3)
+        Rb, pb = torch.eye(3, dtype=x.dtype, device=x.device).expand(n, 3, 3), x.new_zeros(n, 3)
     cos, sin = torch.cos(q), torch.sin(q)
     seg_R, seg_p, axes, origins = [], [], [], []
     for i, parent in enumerate(c.parents):
@@ -180,6 +178,18 @@ def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True, compact: 
             R = torch.stack([co * xa + si * ya, co * ya - si * xa, z], dim=-1)
         seg_R.append(R)
         seg_p.append(p)
+    return seg_R, seg_p, axes, origins, Rb, pb, q
+
+
+def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True, compact: bool = False):
+    """Every end frame of ``robot`` at ``x (N, n)``, ``robot``'s variables unchecked (for a floating
+    base, ``robot`` is the ``solver_robot`` and ``x`` starts with the base's coordinates): rotations
+    ``R (N, F, 3, 3)``, positions ``p (N, F, 3)`` [m] and, when asked, Jacobians ``J (N, F, 6, n)``
+    (LOCAL_WORLD_ALIGNED), from one pass over the tree; with ``compact`` the Jacobians as
+    :class:`FrameJacobians` (their non-zero columns only: what the solvers use). Plain
+    differentiable torch code."""
+    c = robot.constants
+    seg_R, seg_p, axes, origins, Rb, pb, q = tree_segments(robot, x)
     n_chain = len(c.parents)
     Rf, pf = [], []
     for f, parent in enumerate(c.frame_parents):
@@ -191,7 +201,7 @@ def frame_states(robot: Robot, x: torch.Tensor, jacobian: bool = True, compact: 
     if not jacobian:
         return R, p, None
     J = _compact_jacobians(robot, x, p, torch.stack(axes, dim=-1), torch.stack(origins, dim=-1), pb,
-                           w if robot.base_coordinates else None)
+                           x[:, 3:6] if robot.base_coordinates else None)
     return R, p, (J if compact else J.dense())
 
 
@@ -377,30 +387,8 @@ def _tree_segments(robot: Robot, x: torch.Tensor) -> SegmentFrames:
     """:func:`segment_frames` of a tree (a floating base's solver robot: ``x`` starts with the base's
     coordinates, segment 0 at the base's pose; the user's floating robot: the base at the origin),
     the pass of :func:`frame_states`."""
-    c = robot.constants
-    n = x.shape[0]
-    q = chain_values(robot, x)
-    if robot.base_coordinates:
-        Rb, pb = so3_exp(x[:, 3:6]), x[:, :3]
-    else:
-        Rb, pb = torch.eye(3, dtype=x.dtype, device=x.device).expand(n, 3, 3), x.new_zeros(n, 3)
-    cos, sin = torch.cos(q), torch.sin(q)
-    seg_R, seg_p, axes, origins = [Rb], [pb], [], []
-    for i, parent in enumerate(c.parents):
-        Rp, pp = seg_R[parent + 1], seg_p[parent + 1]
-        F = c.frames[i]
-        R, p = Rp @ F[:3, :3], pp + Rp @ F[:3, 3]
-        z = R[:, :, 2]
-        axes.append(z)
-        origins.append(p)
-        if c.prismatic_flags[i]:
-            p = p + q[:, i : i + 1] * z
-        else:
-            co, si = cos[:, i : i + 1], sin[:, i : i + 1]
-            xa, ya = R[:, :, 0], R[:, :, 1]
-            R = torch.stack([co * xa + si * ya, co * ya - si * xa, z], dim=-1)
-        seg_R.append(R)
-        seg_p.append(p)
+    seg_R, seg_p, axes, origins, Rb, pb, _ = tree_segments(robot, x)
+    seg_R, seg_p, n = [Rb, *seg_R], [pb, *seg_p], x.shape[0]  # segment 0 the base
     empty = x.new_zeros(n, 0, 3)
     return SegmentFrames(
         R=torch.stack(seg_R, dim=1), p=torch.stack(seg_p, dim=1),

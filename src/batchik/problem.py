@@ -69,6 +69,16 @@ class Task:
 # ----- frame tasks --------------------------------------------------------------------------------------
 
 
+def _check_numbers(task, cls: str, names) -> None:
+    """``task``'s tolerances (``*_tol``: > 0) and weights (>= 0) among ``names`` checked, None left as
+    None (the solve's settings), each error naming ``cls.name``."""
+    for name in names:
+        value = getattr(task, name)
+        if value is not None:
+            object.__setattr__(task, name, check_number(f"{cls}.{name}", value, low=0.0, strict=name.endswith("_tol")))
+
+
+
 @dataclass(frozen=True, eq=False)
 class FrameTask(Task):
     """What one end frame (a link of the URDF) must reach, for ``B`` targets.
@@ -123,11 +133,7 @@ class FrameTask(Task):
             object.__setattr__(self, "mask", _check_mask(f"{cls}.mask", self.mask, self.rows))
 
     def _check_numbers(self, cls: str) -> None:
-        for name in self._numbers:
-            value = getattr(self, name)
-            if value is not None:
-                object.__setattr__(self, name, check_number(f"{cls}.{name}", value, low=0.0,
-                                                            strict=name.endswith("_tol")))
+        _check_numbers(self, cls, self._numbers)
 
     @property
     def rows(self) -> int | None:
@@ -282,11 +288,7 @@ class Relative(Task):
         if tuple(targets.shape) in ((4, 4), (7,)):
             targets = targets[None]
         object.__setattr__(self, "targets", targets)
-        for name in ("pos_tol", "rot_tol", "pos_weight", "rot_weight"):
-            value = getattr(self, name)
-            if value is not None:
-                object.__setattr__(self, name, check_number(f"Relative.{name}", value, low=0.0,
-                                                            strict=name.endswith("_tol")))
+        _check_numbers(self, "Relative", ("pos_tol", "rot_tol", "pos_weight", "rot_weight"))
 
     @property
     def rows(self) -> int:
@@ -511,11 +513,7 @@ class GoalSet(Task):
             exc.argument = "GoalSet.targets"
             raise
         object.__setattr__(self, "targets", poses.cpu())
-        for name in ("pos_tol", "rot_tol", "pos_weight", "rot_weight"):
-            value = getattr(self, name)
-            if value is not None:
-                object.__setattr__(self, name, check_number(f"GoalSet.{name}", value, low=0.0,
-                                                            strict=name.endswith("_tol")))
+        _check_numbers(self, "GoalSet", ("pos_tol", "rot_tol", "pos_weight", "rot_weight"))
 
     @property
     def rows(self) -> int:

@@ -430,6 +430,33 @@ def _task_jacobian(kind, wp, wr, R, A, D, J, Je):
 
 
 @njit(cache=True, nogil=True)
+def _cholesky_solve(A, x, k):
+    """``x <- A^-1 x`` for the symmetric positive definite ``A[:k, :k]`` (its lower triangle read),
+    in place: ``A`` becomes its Cholesky factor ``L`` (``L[j, j]`` kept as its inverse)."""
+    for j in range(k):  # A = L L^T in place (lower triangle)
+        s = A[j, j]
+        for c in range(j):
+            s -= A[j, c] * A[j, c]
+        inv = 1.0 / math.sqrt(max(s, 2.2250738585072014e-308))
+        A[j, j] = inv
+        for i in range(j + 1, k):
+            s = A[i, j]
+            for c in range(j):
+                s -= A[i, c] * A[j, c]
+            A[i, j] = s * inv
+    for i in range(k):  # L y = b
+        s = x[i]
+        for c in range(i):
+            s -= A[i, c] * x[c]
+        x[i] = s * A[i, i]
+    for i in range(k - 1, -1, -1):  # L^T x = y
+        s = x[i]
+        for c in range(i + 1, k):
+            s -= A[c, i] * x[c]
+        x[i] = s * A[i, i]
+
+
+@njit(cache=True, nogil=True)
 def _damped_solve(Je, e, m, d, free, dq, A, x):
     """``dq (n,)`` minimising ``|e + Je dq|^2 + d |dq|^2`` over the joints ``free`` (the others 0):
     the smaller normal system, ``Je Je^T + d I`` (m x m) when ``n >= m`` else ``Je^T Je + d I``,
@@ -462,27 +489,7 @@ def _damped_solve(Je, e, m, d, free, dq, A, x):
                 for r in range(m):
                     s += Je[r, i] * e[r]
             x[i] = s
-    for j in range(k):  # A = L L^T in place (lower triangle), L[j, j] kept as its inverse
-        s = A[j, j]
-        for c in range(j):
-            s -= A[j, c] * A[j, c]
-        inv = 1.0 / math.sqrt(max(s, 2.2250738585072014e-308))
-        A[j, j] = inv
-        for i in range(j + 1, k):
-            s = A[i, j]
-            for c in range(j):
-                s -= A[i, c] * A[j, c]
-            A[i, j] = s * inv
-    for i in range(k):  # L y = b
-        s = x[i]
-        for c in range(i):
-            s -= A[i, c] * x[c]
-        x[i] = s * A[i, i]
-    for i in range(k - 1, -1, -1):  # L^T x = y
-        s = x[i]
-        for c in range(i + 1, k):
-            s -= A[c, i] * x[c]
-        x[i] = s * A[i, i]
+    _cholesky_solve(A, x, k)
     if row_form:
         for j in range(n):
             s = 0.0
@@ -1308,27 +1315,7 @@ def _tree_damped_solve(tree, rows, Je, e, d, free, dq, A, x):
                     A[i, c] = s
             A[i, i] += d
             x[i] = e[i]
-    for j in range(m):  # A = L L^T in place (lower triangle), L[j, j] kept as its inverse
-        s = A[j, j]
-        for c in range(j):
-            s -= A[j, c] * A[j, c]
-        inv = 1.0 / math.sqrt(max(s, 2.2250738585072014e-308))
-        A[j, j] = inv
-        for i in range(j + 1, m):
-            s = A[i, j]
-            for c in range(j):
-                s -= A[i, c] * A[j, c]
-            A[i, j] = s * inv
-    for i in range(m):  # L y = b
-        s = x[i]
-        for c in range(i):
-            s -= A[i, c] * x[c]
-        x[i] = s * A[i, i]
-    for i in range(m - 1, -1, -1):  # L^T x = y
-        s = x[i]
-        for c in range(i + 1, m):
-            s -= A[c, i] * x[c]
-        x[i] = s * A[i, i]
+    _cholesky_solve(A, x, m)
     for j in range(n):
         dq[j] = 0.0
     for f in range(nf):  # dq = -Je^T x, frame by frame over its own columns

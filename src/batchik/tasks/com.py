@@ -39,8 +39,8 @@ import numpy as np
 import pinocchio as pin
 import torch
 
-from ..kinematics import chain_values
-from ..lie import so3_exp, so3_left_jacobian
+from ..kinematics import tree_segments
+from ..lie import so3_left_jacobian
 from .frame import Evaluation
 
 __all__ = ["MassModel", "mass_model", "CenterOfMassTask", "sole_corners", "DEFAULT_SOLE", "com_and_jacobian"]
@@ -79,28 +79,7 @@ def _segments(robot, x: torch.Tensor):
     coordinates first): ``R (N, n_chain, 3, 3)``, ``p (N, n_chain, 3)``, the joint axes and origins
     ``(N, n_chain, 3)``, the base's ``R_b (N, 3, 3)``, ``p_b (N, 3)`` (the pass of
     ``kinematics.frame_states``, keeping the segments)."""
-    c = robot.constants
-    n = x.shape[0]
-    q = chain_values(robot, x)
-    pb, w = x[:, :3], x[:, 3:6]
-    Rb = so3_exp(w)
-    cos, sin = torch.cos(q), torch.sin(q)
-    seg_R, seg_p, axes, origins = [], [], [], []
-    for i, parent in enumerate(c.parents):
-        Rp, pp = (Rb, pb) if parent < 0 else (seg_R[parent], seg_p[parent])
-        F = c.frames[i]
-        R, p = Rp @ F[:3, :3], pp + Rp @ F[:3, 3]
-        z = R[:, :, 2]
-        axes.append(z)
-        origins.append(p)
-        if c.prismatic_flags[i]:
-            p = p + q[:, i : i + 1] * z
-        else:
-            co, si = cos[:, i : i + 1], sin[:, i : i + 1]
-            xa, ya = R[:, :, 0], R[:, :, 1]
-            R = torch.stack([co * xa + si * ya, co * ya - si * xa, z], dim=-1)
-        seg_R.append(R)
-        seg_p.append(p)
+    seg_R, seg_p, axes, origins, Rb, pb, _ = tree_segments(robot, x)
     return torch.stack(seg_R, 1), torch.stack(seg_p, 1), torch.stack(axes, 1), torch.stack(origins, 1), Rb, pb
 
 
