@@ -1,12 +1,12 @@
 """Motion retargeting: batchik (clips batched, frame by frame) beside mink (the per-frame differential
 IK loop a user runs today, one clip at a time), same clips, same targets, same metrics.
 
-batchik retargets the clips with the shipped mapping (``batchik.retarget``); its per-frame targets
+batchik retargets the clips with the shipped mapping (``batchik.retargeting``); its per-frame targets
 (``target_feet``, ``target_positions``) are then handed to mink unchanged: a ``FrameTask`` per foot
 (position and orientation), a ``FrameTask`` without orientation per position target (the mapping's
 weight as its cost), a small ``PostureTask``, joint limits; each frame runs ``--mink-iters`` QP steps
 (``solve_ik`` with daqp, integrated at dt = 1/fps) from the previous frame's answer, as GMR does. Both
-answers are measured by the same float64 code (``batchik.retarget``'s metrics, on a Pinocchio model
+answers are measured by the same float64 code (``batchik.retargeting``'s metrics, on a Pinocchio model
 of the URDF): frames within the mapping's tolerances, foot sliding, floor penetration, velocity-limit
 violations, jitter. The robot is loaded into MuJoCo from the same URDF (a free joint added at its root).
 
@@ -111,7 +111,7 @@ def main() -> None:
 
     import batchik
     from batchik.motion import synthetic_clip
-    from batchik.retarget import _Body, _metrics, _ClipTargets, load_mapping, retarget
+    from batchik.retargeting import _Body, _metrics, _ClipTargets, load_mapping, retarget
 
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     clips = [synthetic_clip(CLIP_NAMES[k % 3], seconds=args.seconds)[0] for k in range(args.clips)]

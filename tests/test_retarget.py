@@ -1,4 +1,4 @@
-"""Motion retargeting (``batchik.retarget``): every frame's answer checked by an independent Pinocchio
+"""Motion retargeting (``batchik.retargeting``): every frame's answer checked by an independent Pinocchio
 model built here from the URDF text (a free flyer, the frames' placements), against the targets the
 mapping states, and the clip's quality (standing feet still, nothing under the floor, limits kept)."""
 
@@ -12,7 +12,7 @@ import pytest
 
 from batchik.errors import InputError
 from batchik.motion import synthetic_clip
-from batchik.retarget import load_mapping, retarget
+from batchik.retargeting import load_mapping, retarget
 
 pytest.importorskip("yaml")
 

@@ -40,6 +40,8 @@ _LAZY_NAMES = {
     "collision": ("CollisionModel", "World", "collision_model"),
     "datasets": ("DatasetInfo", "VerifyReport", "generate_dataset", "read_dataset", "verify_dataset"),
     "reach": ("ReachMap", "reachability"),
+    "motion": ("Motion", "load_motion"),
+    "retargeting": ("RetargetResult", "load_mapping", "retarget"),
     "diagnostics": ("JacobianDiagnostics", "diagnose"),
     "kinematics": ("fk", "fk_and_jacobian", "jacobian"),
     "oracle": ("Judgement", "Oracle"),
@@ -54,8 +56,8 @@ _LAZY_NAMES = {
     "velocity": ("TrackResult", "track"),
 }
 _HOME = {name: module for module, names in _LAZY_NAMES.items() for name in names}
-_LAZY_MODULES = ("collision", "datasets", "diagnostics", "lie", "paths", "problem", "reach", "velocity", "viz",
-                 "plots", "report")
+_LAZY_MODULES = ("collision", "datasets", "diagnostics", "lie", "motion", "paths", "problem", "reach", "retargeting",
+                 "velocity", "viz", "plots", "report")
 """Submodules that are public names (``viz``, ``plots`` and ``report`` need optional packages)."""
 
 
@@ -98,6 +100,7 @@ __all__ = [
     "Judgement",
     "LimitMargin",
     "LimitMarginCost",
+    "Motion",
     "Nearest",
     "Obstacles",
     "Oracle",
@@ -111,6 +114,7 @@ __all__ = [
     "ReachMap",
     "Relative",
     "ResidualCost",
+    "RetargetResult",
     "Robot",
     "RobotError",
     "SRDFWarning",
@@ -140,12 +144,17 @@ __all__ = [
     "interpolate_path",
     "jacobian",
     "lie",
+    "load_mapping",
+    "load_motion",
     "load_robot",
+    "motion",
     "paths",
     "problem",
     "reach",
     "reachability",
     "read_dataset",
+    "retarget",
+    "retargeting",
     "solve",
     "solve_path",
     "track",

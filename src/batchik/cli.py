@@ -780,7 +780,7 @@ def _cmd_reach(args) -> None:
 
 
 def _cmd_retarget(args) -> None:
-    from .retarget import retarget
+    from .retargeting import retarget
 
     out = retarget(args.robot, list(args.motion), args.mapping)
     path = out.save(args.out)

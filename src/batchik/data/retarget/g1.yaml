@@ -1,5 +1,5 @@
 # Human keypoints (batchik.motion's skeleton names) -> Unitree G1 (g1_29dof_rev_1_0) frames.
-# Read by batchik.retarget.load_mapping; the default mapping of `batchik retarget --robot g1`.
+# Read by batchik.retargeting.load_mapping; the default mapping of `batchik retarget --robot g1`.
 robot: g1
 # The human's segments are scaled to the robot's: each mapped keypoint keeps its direction from the
 # nearest mapped ancestor, at the robot's distance between the two frames ("segment"), or every

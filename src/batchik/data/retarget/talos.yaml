@@ -1,5 +1,5 @@
 # Human keypoints (batchik.motion's skeleton names) -> PAL Talos (talos_reduced) frames.
-# Read by batchik.retarget.load_mapping; the default mapping of `batchik retarget --robot talos`.
+# Read by batchik.retargeting.load_mapping; the default mapping of `batchik retarget --robot talos`.
 robot: talos
 scale: segment   # see g1.yaml
 root: {keypoint: pelvis, frame: base_link}
