@@ -400,7 +400,7 @@ def _reference_columns(robot: Robot, solver: Robot, nt: Nearest, at: int) -> np.
 def _check_nearest(robot: Robot, nearest, K: int, start, posture) -> tuple[bool, torch.Tensor | None]:
     """Whether ``nearest`` is on, and the first waypoint's reference ``(K, dof)`` (robot dtype, clipped
     into the limits: it is also that waypoint's first seed) or None."""
-    if isinstance(nearest, (bool, np.bool_)):
+    if nearest is True or nearest is False or type(nearest) is np.bool_:  # a flag, not a reference q
         on, ref = bool(nearest), None
     else:
         q = check_q(robot, nearest, "nearest")

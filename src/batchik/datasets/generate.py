@@ -261,6 +261,7 @@ def _keyword_settings(
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
     distinct_tol: float = 1e-3,
+    max_solutions: int | None = None,
     config: SolveConfig | None = None,
     locked: dict[str, float] | None = None,
     free_axis: str | None = None,
@@ -306,6 +307,11 @@ def _keyword_settings(
     shard_size = _check_int("shard_size", shard_size, 1)
     batch_size = min(_check_int("batch_size", batch_size, 1), shard_size)
     distinct_tol = check_number("distinct_tol", distinct_tol, low=0, strict=True)
+    if max_solutions is not None:
+        if solutions != "all":
+            raise InputError(f"max_solutions: caps the rows per target of solutions='all'; solutions={solutions!r} "
+                             "gives one row per target", argument="max_solutions")
+        max_solutions = _check_int("max_solutions", max_solutions, 1)
     cfg = config if config is not None else SolveConfig()
     if solutions == "all":
         # Every seed runs to its own convergence: the point is to find the other branches too.
@@ -354,6 +360,7 @@ def _keyword_settings(
         floating_base=r.floating,
         base_sampling=base_sampling,
         problem=problem,
+        max_solutions=max_solutions,
     )
     return settings, target7
 
@@ -547,6 +554,7 @@ def generate_dataset(
     workers: int | None = None,
     address: str | None = None,
     distinct_tol: float = 1e-3,
+    max_solutions: int | None = None,
     config: SolveConfig | None = None,
     progress: str = "auto",
     locked: dict[str, float] | None = None,
@@ -625,6 +633,9 @@ def generate_dataset(
             an address where nothing answers within 5 s raises
             :class:`~batchik.datasets.engines.ClusterError` before anything is written).
         distinct_tol: [rad or m], see ``solutions``.
+        max_solutions: with ``solutions="all"``, at most this many rows per target, spread over its
+            distinct solutions (``distinct_solutions(k=)``: the best, then greedy farthest-point),
+            not the lowest-error ones; recorded in the settings (None: every distinct solution).
         config, solve_settings: the :class:`SolveConfig` of the solves, and fields overriding it
             (not ``costs``: cost terms are refused, see :func:`dataset_settings`).
         progress: ``"auto"`` (a bar on a terminal, log lines otherwise), ``"bar"``, ``"log"``, ``"none"``.
@@ -674,7 +685,8 @@ def generate_dataset(
     content = dict(
         shard_size=shard_size, batch_size=batch_size, solutions=solutions, seeds_per_target=seeds_per_target,
         seed=seed, ee=ee, base=base, floating_base=floating_base, base_box=base_box, base_rotation=base_rotation,
-        dtype=dtype, device=device, distinct_tol=distinct_tol, config=config, locked=locked, free_axis=free_axis,
+        dtype=dtype, device=device, distinct_tol=distinct_tol, max_solutions=max_solutions, config=config,
+        locked=locked, free_axis=free_axis,
         pos_bounds=pos_bounds, rot_bounds=rot_bounds, self_collision=self_collision, world=world, margin=margin,
         srdf=srdf, tasks=tasks, worlds=worlds, **({} if frame_options is None else {"frame_options": frame_options}),
         **solve_settings,

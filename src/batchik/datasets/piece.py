@@ -337,7 +337,8 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
                 world_index=world_index,
             )
         sols = _drop_colliding(robot, settings.collision,
-                               distinct_solutions(robot, poses, res, tol=settings.distinct_tol), world)
+                               distinct_solutions(robot, poses, res, tol=settings.distinct_tol,
+                                                  k=settings.max_solutions), world)
         return rows_table(
             settings,
             target_index=start + sols.target_index,

@@ -81,6 +81,10 @@ class DatasetSettings:
         problem: the task list the dataset was made from (``generate_dataset(tasks=...)``), in a
             problem file's JSON form (``batchik.problem.problem_json``); None (not recorded) when
             made from keywords. The other settings are its translation, which ``verify`` re-checks.
+        max_solutions: with ``solutions="all"``, at most this many rows per target: the spread pick
+            of ``distinct_solutions(k=max_solutions)`` (the best, then greedy farthest-point by the
+            summed joint distance), not the lowest-error ones; None (not recorded): every distinct
+            solution.
 
     ``frames``, ``floating_base`` and ``base_sampling`` are recorded (in the manifest and the
     schema metadata's ``batchik.settings``) only in a whole-body dataset, so a single-frame
@@ -110,6 +114,7 @@ class DatasetSettings:
     floating_base: bool = False
     base_sampling: dict = field(default_factory=dict)
     problem: list | None = None
+    max_solutions: int | None = None
 
     @property
     def dof(self) -> int:
@@ -151,6 +156,8 @@ class DatasetSettings:
                 del d[k]
         if self.problem is None:  # a dataset of keywords: its JSON as before task lists
             del d["problem"]
+        if self.max_solutions is None:  # uncapped: the JSON of before the cap
+            del d["max_solutions"]
         return d
 
     @classmethod
