@@ -438,11 +438,20 @@ def _task_step(robot, q, task, gain, damping, posture, posture_gain, rcond=None,
     return v, e, pe, re, Je
 
 
+_CHOLESKY_MIN_DAMPING = 1e-7
+"""The least damping (float64; x1,000 in float32) at which the task's damped inverse is solved by
+Cholesky rather than by an SVD."""
+
+
 def _damped_velocity(Je, e, z, gain: float, damping: float, rcond: float | None) -> torch.Tensor:
     """``-gain Je^+_damping e + (I - Je^+ Je) z`` ``(N, dof)`` for ``Je (N, 6, dof)``: the damped
     pseudo-inverse for the task, the undamped (rank-cut at ``rcond``) one for the projector."""
     if z is None:
-        return -gain * (pseudo_inverse(Je, damping, rcond) @ e[..., None])[..., 0]
+        # Without a projector the damped inverse alone is needed: the normal equations (Cholesky) give
+        # it ~10x faster than the SVD for large batches, wherever the damping keeps them definite in the
+        # dtype (1e-8 in float32 would round away against |J|^2 ~ 1); below that, the SVD.
+        definite = damping >= (_CHOLESKY_MIN_DAMPING if Je.dtype == torch.float64 else 1e3 * _CHOLESKY_MIN_DAMPING)
+        return -gain * (pseudo_inverse(Je, damping, rcond, cholesky=definite) @ e[..., None])[..., 0]
     P, P0 = pseudo_inverse(Je, damping, rcond, with_undamped=True)  # one SVD for both
     return -gain * (P @ e[..., None])[..., 0] + (null_space_projector(Je, P0) @ z[..., None])[..., 0]
 
