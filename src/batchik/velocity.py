@@ -295,6 +295,19 @@ def _error_shape(robot: Robot) -> tuple[int, ...]:
     return (robot.n_frames, 6) if robot.frame_dim else (6,)
 
 
+def _entry(robot: Robot, target, entry: str, max_velocity, velocity_limits, collision_gain, collision_distance):
+    """What :func:`step` and :func:`track` check and build alike: the collision gains, the robot the
+    law runs on with its targets, the columns of its joints in ``robot``'s (None without a task list),
+    the tasks' kinds and the velocity limits."""
+    gains = _check_collision_numbers(collision_gain, collision_distance)
+    cols, spec = None, _POSES
+    if is_task_list(target):  # turned once into the call of the tasks' robot
+        sub, target, cols, spec = _from_tasks(robot, target, entry)
+    else:
+        sub = robot
+    return gains, sub, target, cols, spec, _max_velocity(robot, max_velocity, velocity_limits, cols)
+
+
 def _max_velocity(robot: Robot, max_velocity: object, velocity_limits: bool, cols: torch.Tensor | None = None):
     """The joint velocity limits ``(dof,)`` of the robot of the step (``cols`` of ``robot``'s, for a
     task list's robot) in its dtype, or None (``velocity_limits=False``): ``max_velocity`` (a number
@@ -640,13 +653,8 @@ def step(
     ``posture`` and ``max_velocity`` still in ``robot.joint_names`` order (the joints that move
     none of the frames are held). Cost tasks are refused (give ``posture``).
     """
-    gains = _check_collision_numbers(collision_gain, collision_distance)
-    cols, spec = None, _POSES
-    if is_task_list(target):  # turned once into the call of the tasks' robot
-        sub, target, cols, spec = _from_tasks(robot, target, "velocity.step")
-    else:
-        sub = robot
-    vmax = _max_velocity(robot, max_velocity, velocity_limits, cols)
+    gains, sub, target, cols, spec, vmax = _entry(robot, target, "velocity.step", max_velocity, velocity_limits,
+                                                  collision_gain, collision_distance)
     if cols is None:
         return _step(sub, q, target, dt, gain, damping, posture, posture_gain, vmax, base_pose, spec, gains)
     q = check_q(robot, q)
@@ -787,13 +795,8 @@ def track(
     those frames): each frame judged by its kind, within its own tolerances where its task gives
     them (one frame's replace ``pos_tol`` / ``rot_tol``).
     """
-    gains = _check_collision_numbers(collision_gain, collision_distance)
-    cols, spec = None, _POSES
-    if is_task_list(target):  # turned once into the call of the tasks' robot
-        sub, target, cols, spec = _from_tasks(robot, target, "velocity.track")
-    else:
-        sub = robot
-    vmax = _max_velocity(robot, max_velocity, velocity_limits, cols)
+    gains, sub, target, cols, spec, vmax = _entry(robot, target, "velocity.track", max_velocity, velocity_limits,
+                                                  collision_gain, collision_distance)
     keep_history = check_bool("keep_history", keep_history)
     if cols is None:
         return _track(sub, q0, target, dt, gain, damping, max_steps, pos_tol, rot_tol, posture, posture_gain, vmax,

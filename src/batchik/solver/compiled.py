@@ -606,6 +606,32 @@ def _uniform(streams, b):
     return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
+@njit(cache=True, nogil=True)
+def _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
+               out_conv, out_from_seed):
+    """Target ``b``'s answer from draw ``draw`` kept in its slot (``draw % S``) when it scores better
+    there (its largest error over its tolerance) than what the slot holds."""
+    score = pe / pos_tol
+    if judge_rot:
+        score = max(score, re / rot_tol)
+    slot = draw % S
+    if score < out_score[b, slot]:
+        for j in range(q.shape[0]):
+            out_q[b, slot, j] = q[j]
+        out_score[b, slot], out_pe[b, slot], out_re[b, slot] = score, pe, re
+        out_conv[b, slot], out_from_seed[b, slot] = conv, draw < S
+
+
+@njit(cache=True, nogil=True)
+def _draws_again(draw, S, solved, stop_when_solved, restarts, budget_left):
+    """Whether a target runs another draw after ``draw``: its next seed (unless solved and
+    ``stop_when_solved``) or, unsolved, a restart, while ``MIN_ITERS_FOR_RESTART`` iterations are left."""
+    if budget_left < MIN_ITERS_FOR_RESTART:
+        return False
+    next_seed = draw + 1 < S and (not solved or not stop_when_solved)
+    return next_seed or (not solved and restarts)
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _solve_kernel(F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr, judge_rot, Rt, pt, seeds,
                   pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping, max_damping,
@@ -641,20 +667,10 @@ def _solve_kernel(F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, 
                 draw == 0, attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
                 qt, qc, R, p, Z, O, e, A, D, Rb, pb, Zb, Ob, eb, Ab, Db, Jc, J, Je, free, dq, Ms, xs)
             iters += used
-            score = pe / pos_tol
-            if judge_rot:
-                score = max(score, re / rot_tol)
-            slot = draw % S
-            if score < out_score[b, slot]:
-                for j in range(n):
-                    out_q[b, slot, j] = q[j]
-                out_score[b, slot], out_pe[b, slot], out_re[b, slot] = score, pe, re
-                out_conv[b, slot], out_from_seed[b, slot] = conv, draw < S
+            _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
+                       out_conv, out_from_seed)
             solved = solved or conv
-            if budget - iters < MIN_ITERS_FOR_RESTART:
-                break
-            next_seed = draw + 1 < S and (not solved or not stop_when_solved)
-            if not (next_seed or (not solved and restarts)):
+            if not _draws_again(draw, S, solved, stop_when_solved, restarts, budget - iters):
                 break
             draw += 1
         out_iters[b] = iters
@@ -1208,20 +1224,10 @@ def _tree_solve_kernel(tree, identity, nb, lo, hi, slo, sspan, kinds, judge_rot,
                 attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
                 qt, st, sb, Jl, J6, Je, free, dq, Ms, xs)
             iters += used
-            score = pe / pos_tol
-            if judge_rot:
-                score = max(score, re / rot_tol)
-            slot = draw % S
-            if score < out_score[b, slot]:
-                for j in range(n):
-                    out_q[b, slot, j] = q[j]
-                out_score[b, slot], out_pe[b, slot], out_re[b, slot] = score, pe, re
-                out_conv[b, slot], out_from_seed[b, slot] = conv, draw < S
+            _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
+                       out_conv, out_from_seed)
             solved = solved or conv
-            if budget - iters < MIN_ITERS_FOR_RESTART:
-                break
-            next_seed = draw + 1 < S and (not solved or not stop_when_solved)
-            if not (next_seed or (not solved and restarts)):
+            if not _draws_again(draw, S, solved, stop_when_solved, restarts, budget - iters):
                 break
             draw += 1
         out_iters[b] = iters
