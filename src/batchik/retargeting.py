@@ -636,19 +636,6 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
                           {"solve": t_solve, "total": time.perf_counter() - started})
 
 
-def _velocity_limits(robot) -> np.ndarray:
-    """``(dof,)`` the URDF's joint velocity limits [rad/s or m/s] (inf where none is given)."""
-    import xml.etree.ElementTree as ET
-
-    root = ET.fromstring(robot.urdf_xml)
-    limit = {}
-    for j in root.iter("joint"):
-        el = j.find("limit")
-        v = None if el is None else el.get("velocity")
-        limit[j.get("name")] = float(v) if v is not None and float(v) > 0 else math.inf
-    return np.array([limit.get(n, math.inf) for n in robot.joint_names])
-
-
 def _metrics(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTargets, q: np.ndarray,
              base: np.ndarray, success: np.ndarray) -> dict:
     """One clip's quality, measured in float64 on the answers (see :func:`retarget`)."""
@@ -671,7 +658,7 @@ def _metrics(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTarg
     lo, hi = robot.limits64
     dt = 1.0 / motion.fps
     vel = np.abs(np.diff(q, axis=0)) / dt
-    vmax = _velocity_limits(robot)
+    vmax = robot.velocity_limits.double().cpu().numpy()  # the URDF's, a mimic leader's the least of its followers'
     acc = np.abs(np.diff(q, n=2, axis=0)) / dt**2 if T > 2 else np.zeros((0, q.shape[1]))
     return {
         "clip": motion.name,
