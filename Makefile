@@ -37,8 +37,10 @@ install-bench: install
 demo: install
 	$(VENV)/bin/batchik demo --robot panda --n 10000
 
+# Two pytest workers (pytest-xdist), a test file each at a time: the suite is mostly single-threaded
+# Python and process start-up, so the 2 cores of this project's machines halve its time.
 test: install-test
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 bench: install-bench
 	$(PY) benchmarks/bench_ik.py
