@@ -16,7 +16,8 @@ NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 def test_there_are_the_five_notebooks():
     assert [p.name for p in NOTEBOOKS] == ["01_quick_start.ipynb", "02_batch_evaluation.ipynb", "03_trajectory.ipynb",
-                                           "04_cluttered_cell.ipynb", "05_whole_body.ipynb", "reachability.ipynb"]
+                                           "04_cluttered_cell.ipynb", "05_whole_body.ipynb", "reachability.ipynb",
+                                           "retargeting.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
@@ -36,6 +37,7 @@ SHRINK = {
     "01_quick_start": [("q_true = robot.sample(10_000, generator=1)", "q_true = robot.sample(2_000, generator=1)")],
     "03_trajectory": [("K, W = 64, 41\n", "K, W = 16, 41\n")],
     "04_cluttered_cell": [("N = 300\n", "N = 100\n")],
+    "retargeting": [("synthetic_clip(name, seconds=1.0)", "synthetic_clip(name, seconds=0.5)")],
 }
 
 

@@ -23,6 +23,11 @@ at the solve's tolerances gives its verdict. The histograms then draw one series
 (labelled by its name), the success-vs-tolerance plot every frame's own curve beside the curve of
 all frames, and the failure plot the target positions of every frame (red: the frames out of
 tolerance in the failed targets). Targets are then ``(B, F, 4, 4)`` or ``(B, F, 7)``.
+
+Motion retargeting (a :class:`batchik.RetargetResult`, with the robot it was retargeted to where
+its kinematics are needed): :func:`foot_contacts` (feet heights, stances, sliding), :func:`joint_trajectories`
+(joints against their URDF position and velocity limits), :func:`tracking_errors` (per task frame) and
+:func:`retarget_summary` (the per-clip metrics of many clips, also from a folder ``RetargetResult.save`` wrote).
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from .checks import check_poses
+from .checks import check_choice, check_int, check_poses, is_integer, is_real
 from .errors import InputError, InputTypeError
 from .solver.result import IKResult
 
@@ -47,6 +52,10 @@ __all__ = [
     "failures_in_workspace",
     "reach_slice",
     "reach_scatter",
+    "foot_contacts",
+    "joint_trajectories",
+    "tracking_errors",
+    "retarget_summary",
 ]
 
 _ERR_FLOOR = 1e-16  # errors of exactly 0 are drawn here on log axes
@@ -525,4 +534,335 @@ def reach_scatter(reach_map, *, min_fraction: float = 0.0, max_points: int = 20_
     ax.set_zlabel("z [m]")
     fig.suptitle(title or f"Reachability of {m.settings.robot}: {len(keep):,} of {len(m.voxels):,} voxels "
                  f"(fraction > {min_fraction:g})")
+    return fig
+
+
+# ----- motion retargeting ---------------------------------------------------------------------
+_FLOOR = 1e-12  # [m] tracking errors of exactly 0 are drawn here on log axes
+
+
+def _retarget_result(result):
+    from .retargeting import RetargetResult
+
+    if not isinstance(result, RetargetResult):
+        raise InputTypeError(f"result: expected a batchik.RetargetResult (from batchik.retarget), got "
+                             f"{type(result).__name__}", argument="result")
+    return result
+
+
+def _clip_of(result, clip) -> tuple[int, int]:
+    """``(c, T)``: the index of ``clip`` (an index or a clip name) in ``result`` and its frame count."""
+    names = result.clips
+    if isinstance(clip, str):
+        if names.count(clip) != 1:
+            raise InputError(f"clip: {clip!r} names {names.count(clip)} of the result's clips {list(names)}; "
+                             "expected exactly one (pass its index)", argument="clip")
+        c = names.index(clip)
+    elif is_integer(clip):
+        c = int(clip)
+        if not 0 <= c < len(names):
+            raise InputError(f"clip: expected an index in [0, {len(names) - 1}] or a name of {list(names)}, "
+                             f"got {c}", argument="clip")
+    else:
+        raise InputTypeError(f"clip: expected an index or a clip name, got {type(clip).__name__}", argument="clip")
+    return c, int(result.valid[c].sum())
+
+
+def _retarget_robot(robot, result):
+    """The floating robot ``result`` was retargeted to (a :class:`Robot` or a bundled name) and the
+    ``(dof,)`` columns of ``result.q`` in its ``joint_names`` order."""
+    from .robots import Robot
+
+    if isinstance(robot, str):
+        from .loading import load_robot
+
+        robot = load_robot(robot, list(result.frames), floating_base=True, dtype=torch.float64)
+    if not isinstance(robot, Robot):
+        raise InputTypeError(f"robot: expected a batchik Robot or a bundled robot's name, got {type(robot).__name__}",
+                             argument="robot")
+    if not robot.floating:
+        raise InputError(f"robot: a retargeted clip moves a floating base; {robot.name} is loaded with a fixed one",
+                         argument="robot")
+    if sorted(robot.joint_names) != sorted(result.joint_names):
+        missing = sorted(set(result.joint_names) - set(robot.joint_names))
+        extra = sorted(set(robot.joint_names) - set(result.joint_names))
+        raise InputError(f"robot: {robot.name}'s joints are not the result's (the result's it lacks: {missing}; "
+                         f"its own the result lacks: {extra})", argument="robot")
+    return robot, np.array([result.joint_names.index(n) for n in robot.joint_names])
+
+
+def _frame_positions(robot, columns, q, base, frames) -> np.ndarray:
+    """``(T, K, 3)`` world positions [m] of the named frames at ``q (T, dof)`` (the result's column
+    order) and ``base (T, 7)``, by Pinocchio in float64."""
+    import pinocchio as pin
+
+    pm = robot.pinocchio
+    model, data = pm.model, pm.model.createData()
+    ids = []
+    for name in frames:
+        if not model.existFrame(name):
+            raise InputError(f"robot: {robot.name} has no frame {name!r} (a frame of the result)", argument="robot")
+        ids.append(model.getFrameId(name))
+    out = np.zeros((len(q), len(frames), 3))
+    for t in range(len(q)):
+        x = pm.to_pinocchio(q[t, columns])
+        x[:7] = base[t]
+        pin.forwardKinematics(model, data, x)
+        out[t] = [pin.updateFramePlacement(model, data, f).translation for f in ids]
+    return out
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """``[(start, stop)]`` of the runs of True in ``mask (T,)``."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.nonzero(edges == 1)[0].tolist(), np.nonzero(edges == -1)[0].tolist()))
+
+
+def foot_contacts(result, robot, clip=0, *, title: str | None = None):
+    """A clip's feet over time: each contact frame's height above the floor (top) with the frames
+    where it stands shaded in its colour and the floor line at 0, and how far a standing foot moves
+    between two standing frames (bottom, [mm]: the clip's foot sliding).
+
+    A foot's height is its frame's world height (Pinocchio, float64, at ``q`` and ``base_pose``) less
+    its standing height: where the retargeting holds that frame while the sole is on the floor (the
+    height of its held targets, ``target_feet``), so that a foot standing on the floor is at 0 and a
+    negative height sinks into it.
+
+    Args:
+        result: a :class:`batchik.RetargetResult`.
+        robot: the robot it was retargeted to: a floating-base :class:`batchik.Robot` or a bundled
+            name (``"g1"``), its joints those of the result.
+        clip: the clip, by index or name.
+    """
+    res = _retarget_result(result)
+    c, T = _clip_of(res, clip)
+    robot, columns = _retarget_robot(robot, res)
+    feet = res.contact_frames
+    if not feet:
+        raise InputError("result: it has no contact frames (its mapping has no feet)", argument="result")
+    K = len(feet)
+    p = _frame_positions(robot, columns, res.q[c, :T], res.base_pose[c, :T], feet)  # (T, K, 3)
+    contact = res.contact[c, :T]  # (T, K)
+    z_target = res.target_feet[..., 2, 3]  # (C, T, K)
+    stand = np.zeros(K)
+    for k in range(K):  # the held targets of any clip, else the lowest target (a clip with no stance)
+        held = z_target[..., k][res.contact[..., k] & res.valid]
+        stand[k] = np.median(held) if held.size else np.nanmin(z_target[..., k][res.valid])
+    t = np.arange(T) / res.fps
+    fig = _figure(nrows=2, size=(8.0, 2.8))
+    ax_h, ax_s = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2)
+    ax_s.sharex(ax_h)
+    worst = 0.0
+    for k, name in enumerate(feet):
+        (line,) = ax_h.plot(t, p[:, k, 2] - stand[k], label=name)
+        color = line.get_color()
+        for a, b in _runs(contact[:, k]):
+            ax_h.axvspan(t[a] - 0.5 / res.fps, t[b - 1] + 0.5 / res.fps, color=color, alpha=0.15, lw=0,
+                         gid=f"contact:{name}")
+        both = contact[1:, k] & contact[:-1, k]
+        slide = np.linalg.norm(np.diff(p[:, k], axis=0), axis=-1)[both]
+        worst = max(worst, float(slide.max(initial=0.0)))
+        ax_s.plot(t[1:][both], 1000 * slide, ls="none", marker="o", ms=3, color=color, label=name)
+    ax_h.axhline(0.0, color="k", lw=1, label="floor", gid="floor")
+    ax_h.set_ylabel("height above the floor [m]")
+    ax_h.legend(fontsize="small", loc="upper right")
+    ax_s.set_ylabel("sliding per standing frame [mm]")
+    ax_s.set_xlabel("time [s]")
+    ax_s.set_ylim(bottom=0)
+    for ax in (ax_h, ax_s):
+        ax.grid(True, alpha=0.3)
+    fig.suptitle(title or f"{res.clips[c]}: feet (shaded: standing), sliding at most {1000 * worst:.2f} mm per frame")
+    return fig
+
+
+def joint_trajectories(result, robot, joints, clip=0, *, title: str | None = None):
+    """Chosen joints of a clip over time: their values with their URDF limits (top; dashed, in the
+    joint's colour) and their velocity usage ``|dq/dt| / v_max`` between frames (bottom; the limit at
+    1, dotted), ``v_max`` the URDF's velocity limit (a joint without one has no usage line drawn).
+
+    Args:
+        result: a :class:`batchik.RetargetResult`.
+        robot: the robot it was retargeted to (a floating-base :class:`batchik.Robot` or a bundled
+            name): its limits.
+        joints: a joint name or a sequence of them (``result.joint_names``).
+        clip: the clip, by index or name.
+    """
+    res = _retarget_result(result)
+    c, T = _clip_of(res, clip)
+    robot, _ = _retarget_robot(robot, res)
+    if isinstance(joints, str):
+        joints = [joints]
+    if not isinstance(joints, Sequence) or not joints or not all(isinstance(j, str) for j in joints):
+        raise InputTypeError(f"joints: expected a joint name or a non-empty sequence of them, got {joints!r}",
+                             argument="joints")
+    from .errors import close_names
+
+    for j in joints:
+        if j not in res.joint_names:
+            raise InputError(f"joints: {j!r} is not a joint of the result; close names: "
+                             f"{close_names(j, res.joint_names)}", argument="joints")
+    lo, hi = robot.limits64
+    vmax = robot.velocity_limits.double().cpu().numpy()
+    t = np.arange(T) / res.fps
+    fig = _figure(nrows=2, size=(8.0, 2.8))
+    ax_q, ax_v = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2)
+    ax_v.sharex(ax_q)
+    for name in joints:
+        q = res.q[c, :T, res.joint_names.index(name)]
+        (line,) = ax_q.plot(t, q, label=name, gid=f"joint:{name}")
+        color = line.get_color()
+        k = robot.joint_names.index(name)
+        for bound, value in (("lower", lo[k]), ("upper", hi[k])):
+            if np.isfinite(value):
+                ax_q.axhline(value, color=color, ls="--", lw=1, gid=f"limit:{name}:{bound}")
+        usage = np.abs(np.diff(q)) * res.fps / vmax[k] if np.isfinite(vmax[k]) and vmax[k] > 0 else \
+            np.full(T - 1, np.nan)
+        ax_v.plot(t[1:] - 0.5 / res.fps, usage, color=color, marker=".", label=name, gid=f"usage:{name}")
+    ax_v.axhline(1.0, color="k", ls=":", lw=1, gid="velocity limit")
+    ax_q.set_ylabel("q [rad, m]")
+    ax_v.set_ylabel("|dq/dt| / v_max")
+    ax_v.set_xlabel("time [s]")
+    ax_v.set_ylim(bottom=0)
+    ax_q.legend(fontsize="small", loc="upper right", ncol=2 if len(joints) > 4 else 1)
+    for ax in (ax_q, ax_v):
+        ax.grid(True, alpha=0.3)
+    fig.suptitle(title or f"{res.clips[c]}: joints (dashed: URDF limits) and velocity usage (dotted: the limit)")
+    return fig
+
+
+def _task_labels(res) -> list[str]:
+    """The task frames' labels: a foot's frame name, a position task's keypoint (from the metrics,
+    in the mapping's order) where it is known."""
+    K = len(res.contact_frames)
+    keypoints = list(res.metrics[0].get("tracking_error", {})) if res.metrics else []
+    tasks = list(res.frames[K:])
+    if len(keypoints) == len(tasks):
+        tasks = [f"{kp} ({f})" for kp, f in zip(keypoints, tasks)]
+    return list(res.frames[:K]) + tasks
+
+
+def tracking_errors(result, clip=None, *, kind: str = "box", title: str | None = None):
+    """Each task frame's position error [m] (Pinocchio, float64; the feet first, then the mapped
+    keypoints), on a log axis.
+
+    Args:
+        result: a :class:`batchik.RetargetResult`.
+        clip: the clip (index or name); ``None``: every frame of every clip (``kind="box"``).
+        kind: ``"box"``, a box per task frame over the frames; ``"lines"``, one line per task frame
+            over time (one clip).
+    """
+    res = _retarget_result(result)
+    kind = check_choice("kind", kind, ("box", "lines"))
+    if clip is None and kind == "lines":
+        if len(res.clips) != 1:
+            raise InputError(f"clip: kind='lines' draws one clip; pick one of {list(res.clips)}", argument="clip")
+        clip = 0
+    labels = _task_labels(res)
+    fig = _figure(size=(8.0, 3.8))
+    ax = fig.add_subplot()
+    if kind == "box":
+        rows = res.valid if clip is None else np.arange(len(res.clips))[:, None] == _clip_of(res, clip)[0]
+        rows = rows & res.valid
+        errors = [np.maximum(res.pos_err[..., f][rows], _FLOOR) for f in range(len(res.frames))]
+        ax.boxplot(errors, whis=(0, 100))
+        ax.set_xticks(np.arange(1, len(labels) + 1), labels)  # (boxplot's own label keyword was renamed in 3.9)
+        ax.tick_params(axis="x", labelrotation=60, labelsize="small")
+        ax.set_ylabel("position error [m]")
+        where = "every clip" if clip is None else res.clips[_clip_of(res, clip)[0]]
+    else:
+        c, T = _clip_of(res, clip)
+        t = np.arange(T) / res.fps
+        for f, label in enumerate(labels):
+            ax.plot(t, np.maximum(res.pos_err[c, :T, f], _FLOOR), label=label)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("position error [m]")
+        ax.legend(fontsize="x-small", ncol=2)
+        where = res.clips[c]
+    ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle(title or f"Tracking error per task frame: {where}")
+    return fig
+
+
+_SUMMARY = (("foot_sliding_max", "foot sliding, max [mm per frame]", 1000.0),
+            ("floor_penetration_max", "floor penetration, max [mm]", 1000.0),
+            ("jitter", "jitter, mean |q''| [rad/s^2]", 1.0),
+            ("success_rate", "frames within tolerance [%]", 100.0))
+
+
+def _clip_metrics(data) -> list[dict]:
+    """One metrics dict per clip from a result, results, the dicts themselves, or a folder (or the
+    ``metrics.json`` file) that :meth:`batchik.RetargetResult.save` wrote."""
+    import json
+    from pathlib import Path
+
+    from .retargeting import RetargetResult
+
+    if isinstance(data, RetargetResult):
+        return list(data.metrics)
+    if isinstance(data, (str, Path)):
+        path = Path(data)
+        if path.is_dir():
+            path = path / "metrics.json"
+        if not path.is_file():
+            raise InputError(f"data: no file {str(path)!r} (RetargetResult.save writes DIR/metrics.json)",
+                             argument="data")
+        try:
+            data = json.loads(path.read_text())
+        except (ValueError, OSError) as exc:
+            raise InputError(f"data: {path} is not readable JSON ({exc})", argument="data") from None
+    if hasattr(data, "column_names") or hasattr(data, "to_numpy") or (isinstance(data, Mapping) and "jitter" in data):
+        names, column = _columns(data)  # a table of one row per clip: read_retarget(DIR)'s metrics, say
+        keys = [k for k in ("clip", "frames", "success_rate", "foot_sliding_max", "floor_penetration_max", "jitter",
+                            "limit_violations", "velocity_violations") if k in names]
+        cols = {k: np.asarray(column(k)) for k in keys}
+        n = len(next(iter(cols.values()))) if cols else 0
+        if not n:
+            raise InputError(f"data: the metrics table has no rows or none of the metric columns (it has {names})",
+                             argument="data")
+        return [{k: v[i].item() if hasattr(v[i], "item") else v[i] for k, v in cols.items()} for i in range(n)]
+    if isinstance(data, Sequence) and not isinstance(data, str) and data:
+        if all(isinstance(r, RetargetResult) for r in data):
+            return [m for r in data for m in r.metrics]
+        if all(isinstance(m, Mapping) for m in data):
+            return list(data)
+    raise InputTypeError(f"data: expected a RetargetResult, a non-empty sequence of them or of per-clip metrics "
+                         f"dicts, a folder RetargetResult.save wrote or a metrics table, got {type(data).__name__}",
+                         argument="data")
+
+
+def retarget_summary(data, *, bins: int = 20, title: str | None = None):
+    """Per-clip quality over many clips: histograms of the clips' foot sliding (max, mm per frame),
+    floor penetration (max, mm), jitter (mean ``|q''|``, rad/s^2) and share of frames within the
+    mapping's tolerances (%), as :func:`batchik.retarget` measures them in float64.
+
+    Args:
+        data: a :class:`batchik.RetargetResult`, a sequence of them, a sequence of per-clip metrics
+            dicts (``RetargetResult.metrics``), the folder (or its ``metrics.json``) written by
+            :meth:`batchik.RetargetResult.save`, or a table of one row per clip with the metrics as
+            columns (a pyarrow ``Table``, a pandas ``DataFrame`` or a mapping of column to array: the
+            metrics table of a retargeting dataset, say).
+        bins: bins per histogram.
+    """
+    metrics = _clip_metrics(data)
+    bins = check_int("bins", bins, low=1)
+    for i, m in enumerate(metrics):
+        missing = [k for k, _, _ in _SUMMARY if not is_real(m.get(k))]
+        if missing:
+            raise InputError(f"data: clip {i} ({m.get('clip', '?')}) lacks the metric(s) {missing} (numbers)",
+                             argument="data")
+    fig = _figure(ncols=2, nrows=2, size=(4.2, 3.0))
+    for k, (key, label, scale) in enumerate(_SUMMARY):
+        ax = fig.add_subplot(2, 2, k + 1)
+        values = np.array([float(m[key]) for m in metrics]) * scale
+        ax.hist(values, bins=bins, color="#1f77b4", alpha=0.8)
+        ax.set_xlabel(label)
+        ax.set_ylabel("clips")
+        ax.grid(True, alpha=0.3)
+    frames = np.array([float(m.get("frames", 1)) for m in metrics])
+    rate = float((np.array([m["success_rate"] for m in metrics]) * frames).sum() / max(frames.sum(), 1.0))
+    slow = sum(int(m.get("velocity_violations", 0)) > 0 for m in metrics)
+    out = sum(int(m.get("limit_violations", 0)) > 0 for m in metrics)
+    fig.suptitle(title or f"{len(metrics)} clips: {100 * rate:.1f}% of frames within tolerance\n"
+                 f"clips with velocity-limit violations: {slow}, with joint-limit violations: {out}")
     return fig

@@ -23,6 +23,8 @@ limits at the origin.
 >>> viewer.show_world(world)                  # obstacles (batchik.World), semi-transparent
 >>> viewer.save_html("scene.html")          # a standalone page, the scene embedded
 >>> viewer.notebook()                        # the same page inline in a Jupyter cell
+>>> viewer = batchik.viz.view_retarget("g1", out, clip_motion, offset=1.0)  # a RetargetResult, animated
+...                                            # beside the human's keypoints (Viewer.show_keypoints)
 """
 
 from __future__ import annotations
@@ -42,13 +44,14 @@ from .errors import InputError, InputTypeError
 from .lie import matrix_to_pose7
 from .robots import Robot
 
-__all__ = ["Viewer", "view", "visual_model", "screenshot", "find_browser", "SUCCESS_COLOR", "FAILURE_COLOR",
-           "TARGET_COLOR", "OBSTACLE_COLOR"]
+__all__ = ["Viewer", "view", "view_retarget", "visual_model", "screenshot", "find_browser", "SUCCESS_COLOR",
+           "FAILURE_COLOR", "TARGET_COLOR", "OBSTACLE_COLOR", "KEYPOINT_COLOR"]
 
 SUCCESS_COLOR = 0x2CA02C  # targets judged solved
 FAILURE_COLOR = 0xD62728  # targets judged failed
 TARGET_COLOR = 0x1F77B4  # targets without a verdict
 OBSTACLE_COLOR = 0xFF7F0E  # world obstacles (drawn semi-transparent)
+KEYPOINT_COLOR = 0x9467BD  # a human motion's keypoints and segments
 
 _ROOT = "batchik"  # every node this module draws lives under this one
 
@@ -124,6 +127,62 @@ def _as_base(robot: Robot, base_pose, k: int, name: str = "base_pose", q_name: s
     return matrix_to_pose7(check_base_pose(name, base_pose, robot, (k,)).cpu()).numpy()  # qw >= 0, as IKResult's
 
 
+def _as_keypoints(positions, name: str, *, frames: bool) -> np.ndarray:
+    """``positions`` as finite float64 ``(T, J, 3)`` (``frames``) or ``(J, 3)``, checked."""
+    if isinstance(positions, torch.Tensor):
+        positions = positions.detach().double().cpu().numpy()
+    try:
+        arr = np.asarray(positions, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputTypeError(f"{name}: expected an array of numbers, got {type(positions).__name__}",
+                             argument=name) from None
+    want = "(T, J, 3)" if frames else "(J, 3)"
+    if arr.ndim != (3 if frames else 2) or arr.shape[-1] != 3 or 0 in arr.shape:
+        raise InputError(f"{name}: expected shape {want} with J >= 1, got {arr.shape}", argument=name)
+    if not np.isfinite(arr).all():
+        raise InputError(f"{name}: has non-finite values", argument=name)
+    return arr
+
+
+def _as_parents(parents, n: int) -> tuple[int, ...] | None:
+    """``parents`` as ``n`` indices in ``[-1, n)`` (-1: a root), or None."""
+    if parents is None:
+        return None
+    try:
+        out = tuple(int(i) for i in parents)
+    except (TypeError, ValueError):
+        raise InputTypeError(f"parents: expected {n} integers (-1 for a root), got {type(parents).__name__}",
+                             argument="parents") from None
+    if len(out) != n or any(not -1 <= i < n for i in out) or any(i == j for j, i in enumerate(out)):
+        raise InputError(f"parents: expected {n} indices in [-1, {n - 1}], none its own, got {out}", argument="parents")
+    return out
+
+
+def _keypoint_transforms(p: np.ndarray, parents: tuple[int, ...] | None) -> dict[str, tuple[np.ndarray, float]]:
+    """``{node: ((4, 4) placement, length)}`` of keypoints ``p (J, 3)``: ``points/<j>`` at each
+    keypoint (length 1), ``segments/<j>`` at the middle of keypoint ``j`` and its parent, its y axis
+    (meshcat's cylinder's) along the segment, the segment's length [m] (the y scale of a unit cylinder)."""
+    out = {}
+    for j, pj in enumerate(p):
+        T = np.eye(4)
+        T[:3, 3] = pj
+        out[f"points/{j}"] = (T, 1.0)
+    for j, a in enumerate(parents or ()):
+        if a < 0:
+            continue
+        d = p[a] - p[j]
+        length = float(np.linalg.norm(d))
+        y = d / length if length > 1e-12 else np.array([0.0, 1.0, 0.0])
+        helper = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+        x = np.cross(y, helper)
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([x, y, np.cross(x, y)], axis=1)
+        T[:3, 3] = (p[j] + p[a]) / 2
+        out[f"segments/{j}"] = (T, max(length, 1e-6))
+    return out
+
+
 class Viewer:
     """A meshcat scene of one robot: configurations, target markers and animations.
 
@@ -149,6 +208,9 @@ class Viewer:
         self._q = np.zeros((0, robot.dof))
         self._qp = np.zeros((0, robot.pinocchio.model.nq))  # the drawn configurations, Pinocchio's (K, nq)
         self._target_points = np.zeros((0, 3))
+        self._keypoints = np.zeros((0, 3))  # the keypoints drawn (J, 3), world [m]
+        self._parents: tuple[int, ...] | None = None
+        self._extra_points = np.zeros((0, 3))  # the camera keeps these in view too: an animation's path
         self._obstacles: dict[str, np.ndarray] = {}
         self.visualizer = meshcat.Visualizer(zmq_url=zmq_url)  # prints the URL, as meshcat does
         self._owns_server = zmq_url is None
@@ -319,12 +381,45 @@ class Viewer:
         :meth:`show_world` (``oMbase @ pose`` of each; a capsule's is its centre)."""
         return {k: v.copy() for k, v in self._obstacles.items()}
 
+    def show_keypoints(self, positions, parents=None, *, radius: float = 0.025,
+                       color: int = KEYPOINT_COLOR) -> Viewer:
+        """Draw keypoints ``(J, 3)`` (Pinocchio's world frame, [m]) as spheres of ``radius`` [m] and,
+        with ``parents (J,)`` (each keypoint's parent index, -1 for a root: ``Motion.parents``), a
+        segment from each keypoint to its parent; under ``batchik/keypoints/points/<j>`` and
+        ``batchik/keypoints/segments/<j>``. Replaces the keypoints drawn before."""
+        import meshcat.geometry as mg
+
+        p = _as_keypoints(positions, "positions", frames=False)
+        parents = _as_parents(parents, len(p))
+        radius = check_number("radius", radius, low=0, strict=True)
+        color = check_int("color", color, low=0)
+        material = mg.MeshLambertMaterial(color=color)
+        node = self.visualizer[f"{_ROOT}/keypoints"]
+        node.delete()
+        for j in range(len(p)):
+            node["points"][str(j)].set_object(mg.Sphere(float(radius)), material)
+            if parents is not None and parents[j] >= 0:  # a unit cylinder, stretched to the segment
+                node["segments"][str(j)].set_object(mg.Cylinder(1.0, 0.4 * float(radius)), material)
+        for name, (T, scale) in _keypoint_transforms(p, parents).items():
+            node[name].set_transform(T @ np.diag([1.0, scale, 1.0, 1.0]))
+        self._keypoints, self._parents = p, parents
+        self._frame_camera()
+        return self
+
+    @property
+    def keypoint_positions(self) -> np.ndarray:
+        """``(J, 3)`` where the keypoint spheres are (Pinocchio's world frame, [m])."""
+        return self._keypoints.copy()
+
     def animate(self, q_path, *, base_path=None, fps: float = 10.0, repetitions: int = 1,
-                play: bool = True) -> Viewer:
+                play: bool = True, keypoints=None, parents=None) -> Viewer:
         """Animate the first robot copy along ``q_path (T, dof)``, one configuration per frame; a
         floating robot's base along ``base_path (T, 7)`` / ``(T, 4, 4)`` (one pose: held).
 
-        The animation is part of the scene (and of ``static_html()``): meshcat's controls replay it.
+        ``keypoints (T, J, 3)`` (world, [m]; a human motion's, say) move along with it, drawn as in
+        :meth:`show_keypoints` (with their segments from ``parents (J,)``; ``None``: the parents of
+        the keypoints drawn before, when there are as many). The animation is part of the scene (and
+        of ``static_html()``): meshcat's controls replay it; the camera frames the whole path.
         """
         import meshcat.animation as ma
         import pinocchio as pin
@@ -334,8 +429,18 @@ class Viewer:
         qps = self._pinocchio_q(qs, _as_base(self.robot, base_path, len(qs), "base_path", "q_path"))
         fps = check_number("fps", fps, low=0, strict=True)
         repetitions, play = check_int("repetitions", repetitions, low=1), check_bool("play", play)
+        if keypoints is not None:
+            kp = _as_keypoints(keypoints, "keypoints", frames=True)
+            if len(kp) != len(qs):
+                raise InputError(f"keypoints: expected {len(qs)} frames (one per row of q_path), got {len(kp)}",
+                                 argument="keypoints")
+            if parents is None and self._parents is not None and len(self._parents) == kp.shape[1]:
+                parents = self._parents
+            parents = _as_parents(parents, kp.shape[1])
         if not self._copies:
             self.show(qs[0], base_pose=qps[0, :7] if self.robot.floating else None)
+        if keypoints is not None:
+            self.show_keypoints(kp[0], parents)
         copy = self._copies[0]
         anim = ma.Animation(default_framerate=fps)
         for k, qpk in enumerate(qps):
@@ -346,7 +451,18 @@ class Viewer:
                     name = copy.getViewerNodeName(geom, pin.GeometryType.VISUAL)
                     T = copy.visual_data.oMg[gid].homogeneous  # meshcat takes the mesh scale in the transform:
                     frame[name].set_transform(applyScalingOnHomegeneousTransform(T, geom.meshScale))
+                if keypoints is not None:
+                    # meshcat's tracks carry position and rotation: a segment's length is its own track
+                    for name, (T, scale) in _keypoint_transforms(kp[k], parents).items():
+                        frame[f"{_ROOT}/keypoints/{name}"].set_transform(T)
+                        if name.startswith("segments/"):
+                            frame[f"{_ROOT}/keypoints/{name}"].set_property("scale", "vector3", [1.0, scale, 1.0])
         self.visualizer.set_animation(anim, play=play, repetitions=repetitions)
+        path = [kp.reshape(-1, 3)] if keypoints is not None else []
+        if self.robot.floating:
+            path.append(qps[:, :3])
+        self._extra_points = np.concatenate(path) if path else np.zeros((0, 3))
+        self._frame_camera()
         return self
 
     def _frame_camera(self) -> None:
@@ -359,7 +475,7 @@ class Viewer:
             joint_ids = [model.getJointId(n) for n in self.robot.joint_names]
         else:  # a tree (a humanoid, two arms): every joint of the whole robot, the free flyer included
             joint_ids = list(range(1, model.njoints))
-        pts = [self._target_points.reshape(-1, 3), pm.oMbase.translation[None]]
+        pts = [self._target_points.reshape(-1, 3), pm.oMbase.translation[None], self._keypoints, self._extra_points]
         for qpk in self._qp:
             pin.forwardKinematics(model, data, qpk)
             pts.append(np.array([data.oMi[j].translation for j in joint_ids]))
@@ -475,6 +591,83 @@ def view(robot: Robot, q=None, targets=None, success=None, *, base_pose=None, wo
             viewer.show_targets(targets, success)
         if world is not None:
             viewer.show_world(world, row=world_row)
+    except BaseException:
+        viewer.close()
+        raise
+    return viewer
+
+
+def view_retarget(robot, result, motion, clip=None, *, offset=1.0, fps: float | None = None, repetitions: int = 1,
+                  play: bool = True, zmq_url: str | None = None) -> Viewer:
+    """A :class:`Viewer` of a retargeted clip: the robot animated along its ``q`` and ``base_pose``
+    (:class:`batchik.RetargetResult`) beside the human's keypoints (spheres, and segments from
+    ``motion.parents``) moving with it, at the clip's frame rate; the scene shows its first frame.
+
+    Args:
+        robot: the robot the clip was retargeted to: a floating-base :class:`batchik.Robot` or a
+            bundled name (``"g1"``), its joints the result's.
+        result: a :class:`batchik.RetargetResult`.
+        motion: the clip's source: a :class:`batchik.motion.Motion`, a clip name or file
+            (:func:`batchik.motion.load_motion`); its frames are the clip's.
+        clip: which clip of ``result`` (an index or a name); ``None``: the one named ``motion.name``.
+        offset: where the keypoints are drawn relative to their own positions [m]: a number (along
+            the world's y, sideways to the shipped clips' walk; ``0``: overlaid on the robot) or an
+            ``(x, y, z)``.
+        fps: the playback's frame rate; ``None``: the clip's (real time).
+    """
+    from .motion import load_motion
+    from .retargeting import RetargetResult
+
+    if not isinstance(result, RetargetResult):
+        raise InputTypeError(f"result: expected a batchik.RetargetResult (from batchik.retarget), got "
+                             f"{type(result).__name__}", argument="result")
+    motion = load_motion(motion)
+    names = result.clips
+    if clip is None:
+        clip = motion.name
+    if isinstance(clip, str):
+        if names.count(clip) != 1:
+            raise InputError(f"clip: {clip!r} names {names.count(clip)} of the result's clips {list(names)}; "
+                             "expected one (pass clip= by index)", argument="clip")
+        clip = names.index(clip)
+    c = check_int("clip", clip, low=0, high=len(names) - 1)
+    T = int(result.valid[c].sum())
+    if motion.frames != T:
+        raise InputError(f"motion: {motion.name} has {motion.frames} frames, the result's clip {names[c]!r} {T}: "
+                         "expected the clip's own source", argument="motion")
+    if abs(motion.fps - result.fps) > 1e-9:
+        raise InputError(f"motion: {motion.name} runs at {motion.fps} fps, the result at {result.fps}",
+                         argument="motion")
+    if isinstance(offset, torch.Tensor):
+        offset = offset.detach().cpu().numpy()
+    try:
+        shift = np.asarray(offset, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputTypeError(f"offset: expected a number or (x, y, z) [m], got {type(offset).__name__}",
+                             argument="offset") from None
+    if shift.ndim == 0:
+        shift = np.array([0.0, float(shift), 0.0])
+    if shift.shape != (3,) or not np.isfinite(shift).all():
+        raise InputError(f"offset: expected a finite number or (x, y, z) [m], got {offset!r}", argument="offset")
+    fps = result.fps if fps is None else fps
+    if isinstance(robot, str):
+        from .loading import load_robot
+
+        robot = load_robot(robot, list(result.frames), floating_base=True, dtype=torch.float64)
+    if not isinstance(robot, Robot):
+        raise InputTypeError(f"robot: expected a batchik Robot or a bundled robot's name, got {type(robot).__name__}",
+                             argument="robot")
+    if not robot.floating or sorted(robot.joint_names) != sorted(result.joint_names):
+        raise InputError(f"robot: expected the floating-base robot the result was retargeted to (its joints "
+                         f"{len(result.joint_names)}, {result.joint_names[0]!r}...), got {robot!r}", argument="robot")
+    q = result.q[c, :T][:, [result.joint_names.index(n) for n in robot.joint_names]]
+    base = result.base_pose[c, :T]
+    keypoints = motion.positions + shift
+    viewer = Viewer(robot, zmq_url=zmq_url)
+    try:
+        viewer.show(q[0], base_pose=base[0]).show_keypoints(keypoints[0], motion.parents)
+        viewer.animate(q, base_path=base, fps=fps, repetitions=repetitions, play=play, keypoints=keypoints,
+                       parents=motion.parents)
     except BaseException:
         viewer.close()
         raise
