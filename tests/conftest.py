@@ -57,6 +57,8 @@ def pytest_sessionstart(session):
 
     if os.environ.get("BATCHIK_TEST_NUMBA_WARMUP", "1") == "0":  # (to time the session without it)
         return
+    if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: its controller started the one process
+        return
     _WARMUP.append(subprocess.Popen([sys.executable, str(Path(__file__).with_name("numba_warmup.py"))],
                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
 
