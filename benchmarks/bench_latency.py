@@ -45,26 +45,32 @@ SOLVERS = ("batchik", "batchik_batched", "rtb", "rtb_1e-8")
 CALLS = {1: 400, 10: 60, 100: 12}
 
 
-def _rtb_solve(model, robot, T: np.ndarray, rng: np.random.Generator, tol: float) -> np.ndarray:
+def rtb_solve(model, robot, T: np.ndarray, rng: np.random.Generator, tol: float,
+              iterations: list | None = None) -> np.ndarray:
+    """rtb's ``ik_LM`` (C++) once per target of ``T (n, 4, 4)``, the settings of the module's docstring:
+    ``q (n, dof)`` in batchik's joint order; each call's iterations appended to ``iterations``."""
     lo, hi = model.qlim[0], model.qlim[1]
     out = np.empty((len(T), robot.dof))
     for b in range(len(T)):
         sol = model.ets.ik_LM(T[b], q0=rng.uniform(lo, hi), ilimit=30, slimit=100, tol=tol, joint_limits=True)
         out[b] = np.asarray(sol.q)[model.to_batchik]
+        if iterations is not None:
+            iterations.append(int(sol.iterations))
     return out
 
 
-def run(name: str, sizes: list[int], calls_scale: float, solvers: list[str]) -> list[dict]:
-    robot = batchik.load_robot(name)
-    robot64 = batchik.load_robot(name, dtype=torch.float64)
+def run(name: str, sizes: list[int], calls_scale: float, solvers: list[str], load=batchik.load_robot) -> list[dict]:
+    """The rows of robot ``name`` (``load(name, dtype=...)``: a registry name by default)."""
+    robot = load(name)
+    robot64 = load(name, dtype=torch.float64)
     oracle = batchik.Oracle(robot)
     model = bench_ik.RTBModel(robot) if any(s.startswith("rtb") for s in solvers) else None
     rng = np.random.default_rng(0)
     solve = {
         "batchik": lambda T: batchik.solve(robot, T, generator=0).q.double().numpy(),
         "batchik_batched": lambda T: batchik.solve(robot, T, generator=0, engine="batched").q.double().numpy(),
-        "rtb": lambda T: _rtb_solve(model, robot, T, rng, 1e-6),
-        "rtb_1e-8": lambda T: _rtb_solve(model, robot, T, rng, 1e-8),
+        "rtb": lambda T: rtb_solve(model, robot, T, rng, 1e-6),
+        "rtb_1e-8": lambda T: rtb_solve(model, robot, T, rng, 1e-8),
     }
     rows = []
     for B in sizes:

@@ -63,6 +63,26 @@ def _compiled_tree():
     compiled.tree_steps(solver, task, x.double().numpy(), x.new_full((4,), 0.1).double().numpy(), 0.3)
 
 
+def _compiled_tree_collision():
+    import batchik
+    from batchik.collision import World
+    from batchik.kinematics import base_pose7
+    from batchik.solver import compiled
+    from batchik.tasks.collision import collision_task
+
+    r = batchik.load_robot("talos")  # the tree's collision rows and pass (float64 whatever the dtype)
+    solver = r.solver_robot
+    x = solver.sample(4, generator=0)
+    T = r.fk(x[:, 6:], base_pose7(x[:, :6]))
+    world = World.from_dict({"boxes": [{"pose": [0, 0, 0, 0, 0, 0, 1], "size": [1, 1, 0.1]}]})
+    task = collision_task(solver, 4, self_collision=True, world=world)
+    compiled.tree_collision_rows(solver, task, x.double().numpy())
+    from batchik.tasks import frames_task
+
+    frames = frames_task(T.double(), r.frames, pos_tol=1e-5, rot_tol=1e-4)
+    compiled.tree_collision_lm(solver, frames, task, x.double().numpy()[:, None], batchik.SolveConfig(max_iters=2))
+
+
 def _diagnostics():
     import numpy as np
 
@@ -78,7 +98,8 @@ def main() -> None:
     import warnings
 
     warnings.simplefilter("ignore")
-    for stage in (_panda_closed_form, _compiled_lm, _compiled_kinematics, _compiled_tree, _diagnostics):
+    for stage in (_panda_closed_form, _compiled_lm, _compiled_kinematics, _compiled_tree, _compiled_tree_collision,
+                  _diagnostics):
         try:
             stage()
         except Exception:  # noqa: BLE001  (the session compiles what this did not)

@@ -350,3 +350,54 @@ def test_tree_kernels_step_equals_the_batched_lms_step(name, rot_weight):
     plain = damped_step(J, e, damping)
     plain = plain * (0.3 / plain.abs().amax(-1, keepdim=True).clamp_min(0.3))
     assert np.abs(mine - plain.numpy()).max(-1).max() > 1e-6  # the held rule did act
+
+
+@pytest.mark.parametrize("n", [6, 7, 8])
+def test_the_pose_solve_equals_numpys_on_random_damped_systems(n):
+    # The 6-row damped solve of the serial kernel against numpy.linalg.solve of the same normal
+    # system (held joints' columns zeroed): well and badly conditioned, light and heavy damping.
+    rng = np.random.default_rng(n)
+    for trial in range(40):
+        Je = rng.standard_normal((6, n))
+        if trial % 4 == 1:  # nearly rank-deficient: two rows almost alike
+            Je[5] = Je[4] + 1e-7 * rng.standard_normal(n)
+        e = rng.standard_normal(6)
+        d = [1e-10, 1e-4, 1.0][trial % 3]
+        free = rng.random(n) > (0.0 if trial % 2 else 0.3)
+        Jf = Je * free
+        M = Jf @ Jf.T + d * np.eye(6)
+        want = -Jf.T @ np.linalg.solve(M, e)
+        dq, A, x, W = np.empty(n), np.empty((n, n)), np.empty(n), np.empty((6, n))
+        compiled._pose_solve(Je, e, d, free, dq, A, x, W)
+        # (forward error of a backward-stable solve: the conditioning times the rounding)
+        assert np.abs(dq - want).max() <= 1e-14 * np.linalg.cond(M) * max(1.0, np.abs(want).max())
+        assert np.all(dq[~free] == 0.0)
+        # the same sums in the same order as the general row form
+        dq0 = np.empty(n)
+        compiled._damped_solve(Je, e, 6, d, free, dq0, np.empty((n, n)), np.empty(n))
+        assert np.array_equal(dq, dq0)
+
+
+def test_the_compiled_answers_are_judged_not_polished(monkeypatch):
+    # The kernel's answers are float64 and polished already: finish judges them (Pinocchio's verdict
+    # on exactly the returned q) without the oracle's polish.
+    r = robot("kinova")
+
+    def no_polish(*args, **kwargs):
+        raise AssertionError("the compiled engine's answers were polished again")
+
+    monkeypatch.setattr(type(r.oracle), "refine", no_polish)
+    T = r.fk(r.sample(32, generator=21))
+    res = batchik.solve(r, T, generator=3, engine="compiled")
+    v = r.oracle.judge(res.q.double().numpy(), r.oracle.task(T.double().numpy()), 1e-5, 1e-4)
+    assert np.array_equal(v.success, res.success.numpy()) and v.success.mean() >= 0.99
+
+
+@pytest.mark.parametrize("name", ["kinova", "tiago", "xarm7", "pr2_right_finger"])  # continuous, prismatic, mimic
+def test_the_judges_conversion_of_all_rows_equals_one_row_at_a_time(name):
+    # The judge converts every answer to Pinocchio's configuration at once: the same values as the
+    # per-row conversion, so its verdict is Pinocchio's on exactly the returned q.
+    r = robot(name)
+    pm = r.oracle.pinocchio
+    q = r.sample(50, generator=6).numpy()
+    assert np.array_equal(pm.to_pinocchio_rows(q), np.stack([pm.to_pinocchio(x) for x in q]))

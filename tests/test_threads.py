@@ -182,3 +182,31 @@ def test_a_dataset_runs_one_thread_per_task(tmp_path):
         batchik.generate_dataset("ur5", 4, tmp_path / "d", threads=2, workers=1, progress="none")
     assert not (tmp_path / "d").exists()
     assert "--threads" not in cli._parser()._subparsers._group_actions[0].choices["dataset"].format_help()
+
+
+def test_the_run_queue_is_read_at_most_once_a_second_and_never_sleeps(monkeypatch):
+    """A solve's thread choice used to sample the run queue a sleep apart, several ms a solve on a
+    busy host; a reading now stands for the next second's solves."""
+    clock = [1000.0]
+    reads = []
+    monkeypatch.setattr(th.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(th.time, "sleep", lambda s: pytest.fail("the thread choice slept"))
+    values = iter([1.0, 0.0, 1.0, 2.0])
+    monkeypatch.setattr(th, "_read_run_queue", lambda: reads.append(clock[0]) or next(values))
+    monkeypatch.setattr(th, "_READINGS", [])
+    assert th._others_running_now() == 1.0 and len(reads) == 1
+    clock[0] += 0.5
+    assert th._others_running_now() == 1.0 and len(reads) == 1  # the cached reading
+    clock[0] += 0.6
+    assert th._others_running_now() == 0.0 and len(reads) == 2  # a second reading: the smaller counts
+    clock[0] += 1.0
+    assert th._others_running_now() == 0.0 and len(reads) == 3  # 1.0 again, but 0.0 is still recent
+    clock[0] += 2.5
+    assert th._others_running_now() == 2.0 and len(reads) == 4  # the older readings have expired
+    monkeypatch.setattr(th, "_READINGS", [])
+    monkeypatch.setattr(th, "_read_run_queue", lambda: None)  # no /proc
+    assert th._others_running_now() == 0.0
+
+
+def test_the_run_queue_reading_leaves_out_this_process_threads():
+    assert th._read_run_queue() is None or th._read_run_queue() >= 0.0

@@ -25,6 +25,10 @@ if TYPE_CHECKING:  # Robot.oracle builds the oracle: Robot for annotations only
 
 __all__ = ["Oracle", "Judgement"]
 
+_BROAD_PHASE_MIN = 2
+"""Configurations of one world row from which :meth:`Oracle.collisions` judges through the broad
+phase (its manager built once per row; a per-row world's one target a row keeps the pair loop)."""
+
 
 @dataclass(frozen=True)
 class Judgement:
@@ -167,16 +171,39 @@ class Oracle:
         free = np.ones(len(q), dtype=bool)
         dist = np.full(len(q), np.inf) if distances else None
         for row in np.unique(rows):
-            gm, gd = self._collision_geometry(task, int(row) if task.world is not None else None)
+            row_key = int(row) if task.world is not None else None
+            gm, gd = self._collision_geometry(task, row_key)
             if gm.collisionPairs.__len__() == 0:
                 continue
-            for b in np.nonzero(rows == row)[0]:
+            at = np.nonzero(rows == row)[0]
+            if not distances and len(at) >= _BROAD_PHASE_MIN:
+                free[at] = ~self._collide_many(task, row_key, gm, gd, q[at])
+                continue
+            for b in at:
                 qp = self.to_pinocchio(q[b])
                 free[b] = not pin.computeCollisions(self.model, self.data, gm, gd, qp, True)
                 if distances:
                     pin.computeDistances(self.model, self.data, gm, gd, qp)
                     dist[b] = min(r.min_distance for r in gd.distanceResults)
         return free, dist
+
+    def _collide_many(self, task, row, gm: pin.GeometryModel, gd: pin.GeometryData, q: np.ndarray) -> np.ndarray:
+        """``(n,)`` whether each of ``q (n, dof)`` collides on the pairs of ``gm`` (world row ``row``),
+        :meth:`collisions`' verdict through Pinocchio's broad phase: coal's dynamic AABB tree over
+        the geometries (each box inflated by its pairs' security margin) hands only the pairs whose
+        boxes overlap to coal's exact test, the same test on the same requests (``gd``'s). Talos with
+        self-collision, a floor and a table (985 pairs): ~0.3 ms a configuration against ~0.5-1 ms for
+        every pair's own test, the verdict the same (tests/test_collision_speed.py). One manager per
+        row, built in ~0.1 ms (a pool of them per thread copies every mesh: ~0.2 s)."""
+        managers = self.__dict__.setdefault("_collision_cache", {})[
+            (id(task.model), id(task.world), task.self_collision, task.margin)].setdefault("managers", {})
+        manager = managers.get(row)
+        if manager is None:
+            manager = managers[row] = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(self.model, gm, gd)
+        out = np.empty(len(q), dtype=bool)
+        for b in range(len(q)):
+            out[b] = pin.computeCollisions(self.model, self.data, manager, self.to_pinocchio(q[b]), True)
+        return out
 
     def held_contacts(self, task) -> tuple[np.ndarray, tuple[str, ...]]:
         """The problems of a :class:`batchik.tasks.CollisionTask` that no configuration makes clear: a

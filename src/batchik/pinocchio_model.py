@@ -185,6 +185,25 @@ class PinocchioModel:
             out[self._iq_cos + 1] = np.sin(qc)
         return out
 
+    def to_pinocchio_rows(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`to_pinocchio` of every row of ``q (n, dof)`` at once, ``(n, nq)``: the same values
+        (element by element; a mimic map or a floating base row by row), without a Python call per row."""
+        q = np.asarray(q, dtype=np.float64)
+        if self._q_is_pinocchio:
+            return np.ascontiguousarray(q)
+        if self._nb or not self._plain_map:
+            return np.array([self.to_pinocchio(x) for x in q]).reshape(len(q), self.model.nq)
+        out = np.repeat(self._q_ref[None], len(q), axis=0)
+        if self._q_slice is not None:
+            out[:, self._q_slice] = q
+            return out
+        out[:, self._iq_plain] = q[:, self._plain]
+        if self._n_unbounded:
+            qc = q[:, self._unbounded]
+            out[:, self._iq_cos] = np.cos(qc)
+            out[:, self._iq_cos + 1] = np.sin(qc)
+        return out
+
     def from_pinocchio(self, qp: np.ndarray) -> np.ndarray:
         """Pinocchio's ``(nq,)`` -> ``(dof,)`` one angle per variable (read from its own joint)."""
         joints = np.array(
@@ -239,8 +258,9 @@ class PinocchioModel:
         R, p = np.empty((n, F, 3, 3)), np.empty((n, F, 3))
         J = np.empty((n, F, 6, self.robot.dof)) if jacobian else None
         Jf = np.empty((F, 6, self.model.nv))
+        qps = self.to_pinocchio_rows(q)  # (a row at a time, the conversion was up to 2/3 of the judge)
         for b in range(n):
-            qp = self.to_pinocchio(q[b])
+            qp = qps[b]
             if jacobian:
                 pin.computeJointJacobians(self.model, self.data, qp)
             else:

@@ -38,8 +38,11 @@ stacked as :class:`~batchik.tasks.FramesTask` stacks them, a floating base's rot
 as the batched LM wraps it, and restarts past the drawn ones placed on the targets
 (``seeding.align_base``'s Kabsch fit, in the kernel).
 
+A tree's collision pass (:func:`tree_collision_lm`, "trees with a collision task" below) stacks the
+collision task's rows (:mod:`batchik.solver.compiled_collision`) under the frames' in the same way.
+
 Not here (:func:`supports` is False, ``solve()`` takes the engine it would take otherwise): free-axis
-and bounds targets, relative and centre-of-mass tasks, collisions, costs.
+and bounds targets, relative and centre-of-mass tasks, a serial chain's collisions, costs.
 """
 
 from __future__ import annotations
@@ -53,11 +56,14 @@ import numba
 import numpy as np
 import torch
 from numba import njit, prange
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from ..robots import Robot
 from ..tasks import FrameTask
 from ..tasks.frame import PoseTask, PositionTask
 from ..tasks.frames import FramesTask
+from .compiled_collision import collision_jacobian_jit, collision_rows_jit, held_step_jit
 from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
 from .seeding import ALIGN_ROT_WEIGHT
@@ -65,7 +71,7 @@ from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, clip_trial_
                    held_joint_jit, next_damping_jit, next_patience_jit, polish_done_jit, stalled_jit, within_jit)
 
 __all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
-           "tree_residuals", "tree_steps"]
+           "tree_residuals", "tree_steps", "tree_collision_lm", "tree_collision_rows"]
 
 _POSE, _POSITION = 0, 1  # the task kinds the kernel knows
 _CHUNK = 8  # targets a thread takes at a time: a hard target costs 100x an easy one, static halves would idle a core
@@ -124,13 +130,20 @@ class _threads:  # noqa: N801  (a context manager)
 
     def __enter__(self):
         _LOCK.acquire()
+        self.torch_threads = torch.get_num_threads()
         self.before = numba.get_num_threads()
-        numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+        # numba starts its pool on its first call, and its OpenMP layer then sets OpenMP's (so torch's)
+        # thread count to numba's: a caller on one torch thread (a dataset's worker: identical shards)
+        # would be on two from here on
+        torch.set_num_threads(self.torch_threads)
+        numba.set_num_threads(max(1, min(self.torch_threads, numba.config.NUMBA_NUM_THREADS)))
         self.chunk = numba.set_parallel_chunksize(_CHUNK)
 
     def __exit__(self, *exc):
         numba.set_parallel_chunksize(self.chunk)
         numba.set_num_threads(self.before)
+        if torch.get_num_threads() != self.torch_threads:
+            torch.set_num_threads(self.torch_threads)
         _LOCK.release()
 
 
@@ -161,14 +174,16 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
     out_iters = np.zeros(B, dtype=np.int64)
     polish_iters = cfg.refine_iters if cfg.refine else 0
     ptol, rtol = converge_tolerances(cfg)
-    with _threads():
-        _solve_kernel(
-            chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, chain.lo, chain.hi, chain.slo,
+    args = (chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, chain.lo, chain.hi, chain.slo,
             chain.sspan, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams,
             cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping, cfg.max_damping,
             cfg.max_step, ptol, rtol, cfg.pos_tol, cfg.rot_tol,
-            polish_iters, out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters,
-        )
+            polish_iters, out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+    if B <= _CHUNK or torch.get_num_threads() == 1:  # one thread's work: no parallel launch
+        _solve_serial(*args)
+    else:
+        with _threads():
+            _solve_kernel(*args)
 
     def out(x):
         return torch.from_numpy(x).to(robot.device)
@@ -216,9 +231,37 @@ def kernel_iteration_time(robot: Robot, task64: FrameTask, q: np.ndarray, repeat
 # ----- the kernel ------------------------------------------------------------------------------------
 # One evaluation's state lives in a few small arrays per target: R (3, 3), p (3,), the joint axes Z and
 # origins O (3, n_chain) in base axes, the residual e (6,) and the log's Jacobian blocks A, D (3, 3).
+#
+# The serial kernel hands its arrays to the helpers as unowned views (``_unowned``): numba counts
+# every array passed to a call, with an atomic add and subtract on its owner, ~100 of them an
+# iteration, which cost a third of its time; an unowned view's count is a null check. Its owner is
+# held (``_alive``) until the views are done with. The serial kernel's own helpers are inlined
+# (``inline="always"``): a call passes each array as nine words, and LLVM inlines none of them.
 
 
-@njit(cache=True, nogil=True)
+@intrinsic
+def _unowned(typingctx, a):
+    """A view of array ``a`` that numba does not reference-count (no owner): valid while ``a`` is."""
+    def codegen(context, builder, sig, args):
+        view = context.make_array(sig.args[0])(context, builder, args[0])
+        view.meminfo = cgutils.get_null_value(view.meminfo.type)
+        view.parent = cgutils.get_null_value(view.parent.type)
+        return view._getvalue()
+
+    return a(a), codegen
+
+
+@intrinsic
+def _alive(typingctx, a):
+    """Nothing, but a use of ``a`` (a tuple of arrays) here: numba frees an array after its last use,
+    and an unowned view is none of them."""
+    def codegen(context, builder, sig, args):
+        return context.get_dummy_value()
+
+    return numba.types.none(a), codegen
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _chain_values(q, cmap, coff, identity, qc):
     """``qc = cmap q + coff`` (the chain joints of the variables ``q``)."""
     if identity:
@@ -232,7 +275,7 @@ def _chain_values(q, cmap, coff, identity, qc):
         qc[i] = s
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _fk(F, prismatic, qc, R, p, Z, O):
     """End frame ``R``, ``p`` of ``T = F[0] M(qc_0) F[1] ... M(qc_{n-1}) F[n]`` (``M``: about / along
     local z), with each joint's axis ``Z[:, k]`` and origin ``O[:, k]`` in base axes."""
@@ -371,7 +414,7 @@ def _residual(kind, wp, wr, Rt, pt, R, p, e, A, D):
     return pe, math.sqrt(t2)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _lwa_jacobian(prismatic, cmap, identity, p, Z, O, Jc, J):
     """The end frame's LOCAL_WORLD_ALIGNED Jacobian ``J (6, dof)`` of the variables (``Jc (6,
     n_chain)``: the chain joints', folded through ``cmap``)."""
@@ -397,7 +440,7 @@ def _lwa_jacobian(prismatic, cmap, identity, p, Z, O, Jc, J):
                 J[r, j] = s
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _task_jacobian(kind, wp, wr, R, A, D, J, Je):
     """``Je = W Jlog6 J_local`` (pose; ``J_local = diag(R^T, R^T) J``) or ``w_p Jv`` (position) from
     the LOCAL_WORLD_ALIGNED ``J (6, dof)``."""
@@ -503,25 +546,78 @@ def _damped_solve(Je, e, m, d, free, dq, A, x):
 
 
 @njit(cache=True, nogil=True)
-def _held_step(Je, e, m, d, q, lo, hi, max_step, free, dq, A, x):
+def _pose_solve(Je, e, d, free, dq, A, x, W):
+    """:func:`_damped_solve`'s row form for a full pose (``Je (6, n)``, ``n >= 6``), the same sums in
+    the same order: the rows' size a constant, so that the normal system's products and its Cholesky
+    unroll, and the held joints' columns zeroed in ``W (6, n)`` once instead of tested in each sum."""
+    n = Je.shape[1]
+    for j in range(n):
+        f = 1.0 if free[j] else 0.0
+        for i in range(6):
+            W[i, j] = Je[i, j] * f
+    for i in range(6):
+        for c in range(i + 1):
+            s = 0.0
+            for j in range(n):
+                s += W[i, j] * W[c, j]
+            A[i, c] = s
+        A[i, i] += d
+        x[i] = e[i]
+    for j in range(6):  # _cholesky_solve of the 6 x 6
+        s = A[j, j]
+        for c in range(j):
+            s -= A[j, c] * A[j, c]
+        inv = 1.0 / math.sqrt(max(s, 2.2250738585072014e-308))
+        A[j, j] = inv
+        for i in range(j + 1, 6):
+            s = A[i, j]
+            for c in range(j):
+                s -= A[i, c] * A[j, c]
+            A[i, j] = s * inv
+    for i in range(6):
+        s = x[i]
+        for c in range(i):
+            s -= A[i, c] * x[c]
+        x[i] = s * A[i, i]
+    for i in range(5, -1, -1):
+        s = x[i]
+        for c in range(i + 1, 6):
+            s -= A[c, i] * x[c]
+        x[i] = s * A[i, i]
+    for j in range(n):
+        s = 0.0
+        for i in range(6):
+            s += W[i, j] * x[i]
+        dq[j] = -s
+
+
+@njit(cache=True, nogil=True)
+def _held_step(Je, e, m, d, q, lo, hi, max_step, free, dq, A, x, W):
     """:func:`batchik.tasks.held_step` with one round (its held-joint rule, compiled), then the
     ``max_step`` cap (:func:`batchik.solver.step.cap_step_jit`); returns ``max |dq|`` before the cap
-    (NaN for a step that is not finite)."""
+    (NaN for a step that is not finite). ``W (6, n)``: :func:`_pose_solve`'s scratch."""
     n = q.shape[0]
+    pose = m == 6 and n >= 6
     for j in range(n):
         free[j] = True
-    _damped_solve(Je, e, m, d, free, dq, A, x)
+    if pose:
+        _pose_solve(Je, e, d, free, dq, A, x, W)
+    else:
+        _damped_solve(Je, e, m, d, free, dq, A, x)
     held = False
     for j in range(n):
         if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
             free[j] = False
             held = True
     if held:
-        _damped_solve(Je, e, m, d, free, dq, A, x)
+        if pose:
+            _pose_solve(Je, e, d, free, dq, A, x, W)
+        else:
+            _damped_solve(Je, e, m, d, free, dq, A, x)
     return cap_step_jit(dq, max_step)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt, pt, q, qc, R, p, Z, O, e, A, D):
     """FK (with the joint axes) and the residual at ``q``: returns ``(cost |e|^2, pos_err, rot_err)``."""
     _chain_values(q, cmap, coff, identity, qc)
@@ -539,7 +635,7 @@ def _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt, pt, q, qc, R
 @njit(cache=True, nogil=True)
 def _run_seed(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, judge_rot, Rt, pt, q, budget, first,
               attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
-              qt, qc, R, p, Z, O, e, A, D, Rb, pb, Zb, Ob, eb, Ab, Db, Jc, J, Je, free, dq, Ms, xs):
+              qt, qc, R, p, Z, O, e, A, D, Rb, pb, Zb, Ob, eb, Ab, Db, Jc, J, Je, free, dq, Ms, xs, W):
     """One seed's LM on one target from ``q`` (updated in place): returns ``(pos_err, rot_err,
     converged, iterations)`` (:func:`batchik.solver.pinocchio_lm._run_seed`'s loop: the same stops)."""
     m = 6 if kind == _POSE else 3
@@ -564,7 +660,7 @@ def _run_seed(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, judge_ro
             _lwa_jacobian(prismatic, cmap, identity, p, Z, O, Jc, J)
             _task_jacobian(kind, wp, wr, R, A, D, J, Je)
             jac = True
-        big = _held_step(Je, e, m, lam * cost + MIN_DAMPING, q, lo, hi, max_step, free, dq, Ms, xs)
+        big = _held_step(Je, e, m, lam * cost + MIN_DAMPING, q, lo, hi, max_step, free, dq, Ms, xs, W)
         cost_t, pe_t, re_t = math.inf, 0.0, 0.0
         if big == big:
             clip_trial_jit(q, dq, lo, hi, qt)
@@ -637,43 +733,85 @@ def _solve_kernel(F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, 
                   pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping, max_damping,
                   max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
-    B, S, n = seeds.shape
+    for b in prange(seeds.shape[0]):
+        _solve_target(b, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr, judge_rot, Rt, pt,
+                      seeds, pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping,
+                      max_damping, max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
+                      out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+
+
+@njit(cache=True, nogil=True)
+def _solve_serial(F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr, judge_rot, Rt, pt, seeds,
+                  pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping, max_damping,
+                  max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
+                  out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
+    """:func:`_solve_kernel` on the calling thread: a few targets or one thread (a parallel launch
+    costs ~10 us, and ms where the pool's other thread waits for a busy core)."""
+    for b in range(seeds.shape[0]):
+        _solve_target(b, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr, judge_rot, Rt, pt,
+                      seeds, pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping,
+                      max_damping, max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
+                      out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+
+
+@njit(cache=True, nogil=True)
+def _solve_target(b, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr, judge_rot, Rt, pt, seeds,
+                  pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping, max_damping,
+                  max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
+                  out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
+    """Target ``b``'s seeds and restarts (the kernels' loop body)."""
+    S, n = seeds.shape[1], seeds.shape[2]
     K = pool.shape[1]
     nc = F.shape[0] - 1
     budget = S * max_iters
-    for b in prange(B):
-        q, qt, qc = np.empty(n), np.empty(n), np.empty(nc)
-        R, p, Z, O, e = np.empty((3, 3)), np.empty(3), np.empty((3, nc)), np.empty((3, nc)), np.empty(6)
-        Rb, pb, Zb, Ob, eb = np.empty((3, 3)), np.empty(3), np.empty((3, nc)), np.empty((3, nc)), np.empty(6)
-        A, D, Ab, Db = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3))
-        Jc, J, Je = np.empty((6, nc)), np.empty((6, n)), np.empty((6, n))
-        free, dq = np.empty(n, dtype=np.bool_), np.empty(n)
-        k = max(n, 6)
-        Ms, xs = np.empty((k, k)), np.empty(k)
-        draw, solved, iters = 0, False, 0
-        while True:
-            if draw < S:
-                for j in range(n):
-                    q[j] = seeds[b, draw, j]
-            elif draw - S < K:
-                for j in range(n):
-                    q[j] = pool[b, draw - S, j]
-            else:
-                for j in range(n):
-                    q[j] = slo[j] + _uniform(streams, b) * sspan[j]
-            left = min(max_iters, budget - iters)  # a seed's own budget, as a batched problem's
-            pe, re, conv, used = _run_seed(
-                F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, judge_rot, Rt[b], pt[b], q, left,
-                draw == 0, attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
-                qt, qc, R, p, Z, O, e, A, D, Rb, pb, Zb, Ob, eb, Ab, Db, Jc, J, Je, free, dq, Ms, xs)
-            iters += used
-            _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
-                       out_conv, out_from_seed)
-            solved = solved or conv
-            if not _draws_again(draw, S, solved, stop_when_solved, restarts, budget - iters):
-                break
-            draw += 1
-        out_iters[b] = iters
+    k = max(n, 6)
+    # The scratch carved from one buffer (two allocations a target, not 25: ~1 us of a few).
+    work, free_ = np.zeros(21 * n + 19 * nc + 72 + k * k + k), np.empty(n, dtype=np.bool_)
+    w = _unowned(work)
+    q, qt, dq, qc = w[:n], w[n:2 * n], w[2 * n:3 * n], w[3 * n:3 * n + nc]
+    o = 3 * n + nc
+    R, p, e = w[o:o + 9].reshape((3, 3)), w[o + 9:o + 12], w[o + 12:o + 18]
+    Rb, pb, eb = w[o + 18:o + 27].reshape((3, 3)), w[o + 27:o + 30], w[o + 30:o + 36]
+    A, D, Ab, Db = (w[o + 36:o + 45].reshape((3, 3)), w[o + 45:o + 54].reshape((3, 3)),
+                    w[o + 54:o + 63].reshape((3, 3)), w[o + 63:o + 72].reshape((3, 3)))
+    o += 72
+    Z, O, Zb, Ob = (w[o:o + 3 * nc].reshape((3, nc)), w[o + 3 * nc:o + 6 * nc].reshape((3, nc)),
+                    w[o + 6 * nc:o + 9 * nc].reshape((3, nc)), w[o + 9 * nc:o + 12 * nc].reshape((3, nc)))
+    o += 12 * nc
+    Jc, J, Je, W = (w[o:o + 6 * nc].reshape((6, nc)), w[o + 6 * nc:o + 6 * nc + 6 * n].reshape((6, n)),
+                    w[o + 6 * nc + 6 * n:o + 6 * nc + 12 * n].reshape((6, n)),
+                    w[o + 6 * nc + 12 * n:o + 6 * nc + 18 * n].reshape((6, n)))
+    o += 6 * nc + 18 * n
+    Ms, xs = w[o:o + k * k].reshape((k, k)), w[o + k * k:o + k * k + k]
+    free = _unowned(free_)
+    Fu, pru, cmu, cou, lou, hiu = (_unowned(F), _unowned(prismatic), _unowned(cmap), _unowned(coff), _unowned(lo),
+                                   _unowned(hi))
+    Rtb, ptb = _unowned(Rt[b]), _unowned(pt[b])
+    draw, solved, iters = 0, False, 0
+    while True:
+        if draw < S:
+            for j in range(n):
+                q[j] = seeds[b, draw, j]
+        elif draw - S < K:
+            for j in range(n):
+                q[j] = pool[b, draw - S, j]
+        else:
+            for j in range(n):
+                q[j] = slo[j] + _uniform(streams, b) * sspan[j]
+        left = min(max_iters, budget - iters)  # a seed's own budget, as a batched problem's
+        pe, re, conv, used = _run_seed(
+            Fu, pru, cmu, cou, identity, lou, hiu, kind, wp, wr, judge_rot, Rtb, ptb, q, left,
+            draw == 0, attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
+            qt, qc, R, p, Z, O, e, A, D, Rb, pb, Zb, Ob, eb, Ab, Db, Jc, J, Je, free, dq, Ms, xs, W)
+        iters += used
+        _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
+                   out_conv, out_from_seed)
+        solved = solved or conv
+        if not _draws_again(draw, S, solved, stop_when_solved, restarts, budget - iters):
+            break
+        draw += 1
+    out_iters[b] = iters
+    _alive((work, free_))
 
 
 @njit(cache=True, nogil=True)
@@ -700,13 +838,13 @@ def _steps_kernel(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, Rt, 
     qc, R, p, Z, O, e = np.empty(nc), np.empty((3, 3)), np.empty(3), np.empty((3, nc)), np.empty((3, nc)), np.empty(6)
     A, D, Jc, J, Je = np.zeros((3, 3)), np.zeros((3, 3)), np.empty((6, nc)), np.empty((6, n)), np.empty((6, n))
     k = max(n, 6)
-    free, dq, Ms, xs = np.empty(n, dtype=np.bool_), np.empty(n), np.empty((k, k)), np.empty(k)
+    free, dq, Ms, xs, W = np.empty(n, dtype=np.bool_), np.empty(n), np.empty((k, k)), np.empty(k), np.empty((6, n))
     for s in range(N):
         cost, _, _ = _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt[s], pt[s], q[s], qc, R, p, Z, O,
                                e, A, D)
         _lwa_jacobian(prismatic, cmap, identity, p, Z, O, Jc, J)
         _task_jacobian(kind, wp, wr, R, A, D, J, Je)
-        _held_step(Je, e, m, lam[s] * cost + MIN_DAMPING, q[s], lo, hi, max_step, free, dq, Ms, xs)
+        _held_step(Je, e, m, lam[s] * cost + MIN_DAMPING, q[s], lo, hi, max_step, free, dq, Ms, xs, W)
         out[s] = dq
     return out
 
@@ -714,30 +852,37 @@ def _steps_kernel(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, Rt, 
 @njit(cache=True, nogil=True)
 def _iterate_kernel(F, prismatic, cmap, coff, identity, lo, hi, kind, wp, wr, Rt, pt, q0, repeats):
     """``repeats`` LM iterations (Jacobian, step, trial evaluation) of each problem of ``q0``, all
-    accepted as far as the arithmetic goes (the kernel's floor per iteration); returns a checksum."""
+    accepted as far as the arithmetic goes (the kernel's floor per iteration, on the solve's unowned
+    views); returns a checksum."""
     N, n = q0.shape
     nc = F.shape[0] - 1
     m = 6 if kind == _POSE else 3
-    qc, R, p, Z, O, e = np.empty(nc), np.empty((3, 3)), np.empty(3), np.empty((3, nc)), np.empty((3, nc)), np.empty(6)
-    A, D, Jc, J, Je = np.zeros((3, 3)), np.zeros((3, 3)), np.empty((6, nc)), np.empty((6, n)), np.empty((6, n))
+    qc_, R_, p_, Z_, O_ = np.empty(nc), np.empty((3, 3)), np.empty(3), np.empty((3, nc)), np.empty((3, nc))
+    e_, A_, D_, Jc_, J_, Je_ = np.empty(6), np.zeros((3, 3)), np.zeros((3, 3)), np.empty((6, nc)), np.empty((6, n)), \
+        np.empty((6, n))
     k = max(n, 6)
-    free, dq, Ms, xs = np.empty(n, dtype=np.bool_), np.empty(n), np.empty((k, k)), np.empty(k)
-    q = np.empty(n)
+    free_, dq_, Ms_, xs_, W_ = np.empty(n, dtype=np.bool_), np.empty(n), np.empty((k, k)), np.empty(k), np.empty((6, n))
+    q_ = np.empty(n)
+    qc, R, p, Z, O, e = _unowned(qc_), _unowned(R_), _unowned(p_), _unowned(Z_), _unowned(O_), _unowned(e_)
+    A, D, Jc, J, Je = _unowned(A_), _unowned(D_), _unowned(Jc_), _unowned(J_), _unowned(Je_)
+    free, dq, Ms, xs, W, q = _unowned(free_), _unowned(dq_), _unowned(Ms_), _unowned(xs_), _unowned(W_), _unowned(q_)
+    Fu, pru, cmu, cou, lou, hiu = _unowned(F), _unowned(prismatic), _unowned(cmap), _unowned(coff), _unowned(lo), \
+        _unowned(hi)
     total = 0.0
     for s in range(N):
         for j in range(n):
             q[j] = q0[s, j]
-        cost, _, _ = _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt[s], pt[s], q, qc, R, p, Z, O,
-                               e, A, D)
+        Rts, pts = _unowned(Rt[s]), _unowned(pt[s])
+        cost, _, _ = _evaluate(Fu, pru, cmu, cou, identity, kind, wp, wr, Rts, pts, q, qc, R, p, Z, O, e, A, D)
         lam = 1e-2
         for _ in range(repeats):
-            _lwa_jacobian(prismatic, cmap, identity, p, Z, O, Jc, J)
+            _lwa_jacobian(pru, cmu, identity, p, Z, O, Jc, J)
             _task_jacobian(kind, wp, wr, R, A, D, J, Je)
-            _held_step(Je, e, m, lam * cost + MIN_DAMPING, q, lo, hi, 1.0, free, dq, Ms, xs)
-            clip_trial_jit(q, dq, lo, hi, q)
-            cost, _, _ = _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt[s], pt[s], q, qc, R, p, Z,
-                                   O, e, A, D)
+            _held_step(Je, e, m, lam * cost + MIN_DAMPING, q, lou, hiu, 1.0, free, dq, Ms, xs, W)
+            clip_trial_jit(q, dq, lou, hiu, q)
+            cost, _, _ = _evaluate(Fu, pru, cmu, cou, identity, kind, wp, wr, Rts, pts, q, qc, R, p, Z, O, e, A, D)
         total += cost
+    _alive((qc_, R_, p_, Z_, O_, e_, A_, D_, Jc_, J_, Je_, free_, dq_, Ms_, xs_, W_, q_))
     return total
 
 
@@ -1367,3 +1512,219 @@ def _tree_steps_kernel(tree, identity, nb, lo, hi, kinds, Rt, pt, mask, x, lam, 
                         xs)
         out[s] = dq
     return out
+
+
+# ----- trees with a collision task -------------------------------------------------------------
+# The collision pass of a tree (``batchik.solver.pipeline``'s second pass): each seed's LM on the
+# frame task with the collision task's hinge rows stacked under it (``compiled_collision``: the torch
+# task's rows and exact Jacobians), as the batched LM stacks them. The spheres cover the meshes with
+# centimetres to spare (Talos's overlap at every configuration clear on the meshes), so a seed whose
+# rows stall, or that has spent half its budget with them, drops them and finishes on the frame task
+# alone, the meshes deciding afterwards (the batched LM's release). Every one of the ``S`` seeds is
+# iterated (each converged one a candidate for the meshes), without restarts.
+
+
+def tree_collision_lm(robot: Robot, task64, collision, seeds: np.ndarray, cfg: SolveConfig) -> LMOutput:
+    """The collision pass on a tree (``robot``: the solver robot) from ``seeds (B, S, n)``: the
+    :class:`FramesTask` ``task64`` with ``collision``'s rows stacked (see above); ``depth`` is each
+    answer's sphere depth (its ranking among the candidates)."""
+    from .compiled_collision import collision_arrays
+
+    tree = _tree(robot)
+    kinds, Rt, pt, mask = _frames_arrays(task64)
+    geo, wld, wrow, mc = collision_arrays(robot, collision)
+    seeds = np.ascontiguousarray(np.clip(seeds, tree.lo, tree.hi), dtype=np.float64)
+    B, S, n = seeds.shape
+    out_q = seeds.copy()
+    out_pe, out_re, out_depth = (np.full((B, S), np.inf) for _ in range(3))
+    out_conv = np.zeros((B, S), dtype=np.bool_)
+    out_iters = np.zeros(B, dtype=np.int64)
+    polish_iters = cfg.refine_iters if cfg.refine else 0
+    ptol, rtol = converge_tolerances(cfg)
+    with _threads():
+        _tree_collision_kernel(
+            tree.arrays, tree.identity, tree.nb, tree.lo, tree.hi, kinds, bool(task64.judges_rotation), Rt, pt, mask,
+            seeds, geo, wld, wrow, mc, float(collision.margin), float(collision.weight), cfg.max_iters,
+            max(1, cfg.max_iters // 2), cfg.init_damping, cfg.max_damping, cfg.max_step, ptol, rtol, polish_iters,
+            out_q, out_pe, out_re, out_depth, out_conv, out_iters)
+
+    def out(x):
+        return torch.from_numpy(x).to(robot.device)
+
+    return LMOutput(q=out(out_q), pos_err=out(out_pe), rot_err=out(out_re), converged=out(out_conv),
+                    iterations=out(out_iters), from_seed=out(np.ones((B, S), dtype=np.bool_)), depth=out(out_depth),
+                    polished=True)
+
+
+def tree_collision_rows(robot: Robot, collision, x: np.ndarray):
+    """The compiled collision rows at the solver robot's variables ``x (N, n)`` (float64): ``residual
+    (N, m)`` (the deepest ``weight * h``, in no order, zeros past the active ones), its Jacobian ``(N,
+    m, n)``, ``cost (N,)`` and ``depth (N,)``, for the tests against the torch task and finite
+    differences."""
+    from .compiled_collision import collision_arrays
+
+    t = _tree(robot)
+    geo, wld, wrow, mc = collision_arrays(robot, collision)
+    return _tree_collision_rows_kernel(t.arrays, t.identity, t.nb, geo, wld, wrow, mc, float(collision.margin),
+                                       float(collision.weight), np.ascontiguousarray(x, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _tree_collision_work(geo, mc):
+    K, L = geo[1].shape[0], geo[4].shape[0]
+    return (np.empty((K, 3)), np.empty((L, 3)), np.zeros(mc), np.zeros(mc, dtype=np.int64),
+            np.zeros(mc, dtype=np.int64), np.zeros((mc, 3)), np.zeros(mc, dtype=np.bool_))
+
+
+@njit(cache=True, nogil=True)
+def _tree_collision_evaluate(tree, identity, nb, kinds, Rt, pt, mask_b, x, st, geo, wld, row, margin, use, cs):
+    """FK, the frame residual and (with ``use``) the collision rows at ``x``: returns ``(frame cost,
+    sum h^2, depth, rows kept, pos_err, rot_err)`` (no rows: ``0, 0, 0``)."""
+    cost_f, pe, re = _tree_evaluate(tree, identity, nb, kinds, Rt, pt, mask_b, x, st)
+    if not use:
+        return cost_f, 0.0, 0.0, 0, pe, re
+    sq, depth, count = collision_rows_jit(geo, wld, row, margin, st[1], st[2], st[3], st[4], cs[0], cs[1], cs[2],
+                                          cs[3], cs[4], cs[5], cs[6])
+    return cost_f, sq, depth, count, pe, re
+
+
+@njit(cache=True, nogil=True)
+def _tree_collision_system(tree, identity, nb, kinds, mask_b, x, st, geo, weight, use, cs, count, Jl, J6, E, JE,
+                           Ja, Jb):
+    """The stacked residual ``E`` and Jacobian ``JE`` (frame rows, then the collision rows; zero
+    without ``use``)."""
+    mf = kinds[6][-1]
+    _tree_task_jacobian(tree, identity, nb, kinds, mask_b, x, st, Jl, J6, JE[:mf])
+    e = st[9]
+    for i in range(mf):
+        E[i] = e[i]
+    mc = E.shape[0] - mf
+    if use:
+        collision_jacobian_jit(geo, tree[3], tree[6], identity, nb, st[2], st[5], st[6], Jl, cs[0], cs[3], cs[4],
+                               cs[5], cs[6], count, weight, JE[mf:], Ja, Jb)
+    for r in range(mc):
+        E[mf + r] = weight * cs[2][r] if use and r < count else 0.0
+        if not use:
+            for j in range(JE.shape[1]):
+                JE[mf + r, j] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def _tree_collision_run_seed(tree, identity, nb, lo, hi, kinds, judge_rot, Rt, pt, mask_b, geo, wld, row, margin,
+                             weight, q, budget, collision_iters, init_damping, max_damping, max_step, ptol, rtol,
+                             polish_iters, qt, st, sb, cs, cb, Jl, J6, E, JE, Ja, Jb, free, dq, Ms, xs):
+    """One seed's LM with the collision rows stacked until they stall or ``collision_iters`` pass,
+    then on the frame task alone; returns ``(pos_err, rot_err, converged, iterations, depth)``
+    (``depth`` at the answer, the rows evaluated there)."""
+    n = q.shape[0]
+    use = True
+    cost_f, sq, depth, count, pe, re = _tree_collision_evaluate(tree, identity, nb, kinds, Rt, pt, mask_b, q, st, geo,
+                                                               wld, row, margin, use, cs)
+    w2 = weight * weight
+    cost = cost_f + w2 * sq
+    jac = False
+    lam, patience, polished, accepted, it = init_damping, 0, -1, True, 0
+    conv = False
+    while True:
+        conv = within_jit(pe, re, ptol, rtol, judge_rot) and (not use or depth <= 0.0)
+        if conv:
+            polished += 1
+            if polish_done_jit(cost, polished, accepted, polish_iters):
+                break
+        elif it > 0 and (stalled_jit(patience, lam, cost, max_damping) or (use and it >= collision_iters)):
+            if not use:
+                break
+            use = False  # the frame task alone from here: the meshes decide
+            cost = cost_f
+            lam, patience, jac = init_damping, 0, False
+        if it >= budget:
+            break
+        it += 1
+        if not jac:
+            _tree_collision_system(tree, identity, nb, kinds, mask_b, q, st, geo, weight, use, cs, count, Jl, J6, E,
+                                   JE, Ja, Jb)
+            jac = True
+        big = held_step_jit(JE, E, lam * cost + MIN_DAMPING, q, lo, hi, max_step, free, dq, Ms, xs)
+        cost_t, cf_t, sq_t, d_t, c_t, pe_t, re_t = math.inf, math.inf, 0.0, 0.0, 0, 0.0, 0.0
+        if big == big:
+            clip_trial_jit(q, dq, lo, hi, qt)
+            if nb:
+                _wrap_base(qt)
+            cf_t, sq_t, d_t, c_t, pe_t, re_t = _tree_collision_evaluate(tree, identity, nb, kinds, Rt, pt, mask_b, qt,
+                                                                       sb, geo, wld, row, margin, use, cb)
+            cost_t = cf_t + w2 * sq_t
+            if cost_t != cost_t:
+                cost_t = math.inf
+        accepted = cost_t < cost
+        if accepted:
+            lam = next_damping_jit(lam, True, MIN_DAMPING)
+            patience = next_patience_jit(cost, cost_t, patience)
+            for j in range(n):
+                q[j] = qt[j]
+            st, sb = sb, st
+            cs, cb = cb, cs
+            cost, cost_f, sq, depth, count, pe, re = cost_t, cf_t, sq_t, d_t, c_t, pe_t, re_t
+            jac = False
+        else:
+            lam = next_damping_jit(lam, False, MIN_DAMPING)
+            patience = next_patience_jit(cost, cost_t, patience)
+    if not use:  # the answer's own depth, for its ranking
+        _, _, depth, _, _, _ = _tree_collision_evaluate(tree, identity, nb, kinds, Rt, pt, mask_b, q, sb, geo, wld,
+                                                        row, margin, True, cb)
+    return pe, re, conv, it, depth
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _tree_collision_kernel(tree, identity, nb, lo, hi, kinds, judge_rot, Rt, pt, mask, seeds, geo, wld, wrow, mc,
+                           margin, weight, max_iters, collision_iters, init_damping, max_damping, max_step, ptol, rtol,
+                           polish_iters, out_q, out_pe, out_re, out_depth, out_conv, out_iters):
+    B, S, n = seeds.shape
+    mf = kinds[6][-1]
+    m = mf + mc
+    for b in prange(B):
+        q, qt = np.empty(n), np.empty(n)
+        st, sb = _tree_state(tree, mf), _tree_state(tree, mf)
+        cs, cb = _tree_collision_work(geo, mc), _tree_collision_work(geo, mc)
+        Jl, J6 = np.empty((3, 3)), np.empty((6, n))
+        E, JE, Ja, Jb = np.zeros(m), np.zeros((m, n)), np.empty((3, n)), np.empty((3, n))
+        free, dq = np.empty(n, dtype=np.bool_), np.empty(n)
+        k = max(n, m)
+        Ms, xs = np.empty((k, k)), np.empty(k)
+        iters = 0
+        for s in range(S):
+            for j in range(n):
+                q[j] = seeds[b, s, j]
+            for i in range(m):
+                for j in range(n):
+                    JE[i, j] = 0.0
+            pe, re, conv, used, depth = _tree_collision_run_seed(
+                tree, identity, nb, lo, hi, kinds, judge_rot, Rt[b], pt[b], mask[b], geo, wld, wrow[b], margin,
+                weight, q, max_iters, collision_iters, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
+                qt, st, sb, cs, cb, Jl, J6, E, JE, Ja, Jb, free, dq, Ms, xs)
+            iters += used
+            for j in range(n):
+                out_q[b, s, j] = q[j]
+            out_pe[b, s], out_re[b, s], out_conv[b, s], out_depth[b, s] = pe, re, conv, depth
+        out_iters[b] = iters
+
+
+@njit(cache=True, nogil=True)
+def _tree_collision_rows_kernel(tree, identity, nb, geo, wld, wrow, mc, margin, weight, x):
+    N, n = x.shape
+    st = _tree_state(tree, 6)
+    cs = _tree_collision_work(geo, mc)
+    Jl, Ja, Jb = np.empty((3, 3)), np.empty((3, n)), np.empty((3, n))
+    e_out, J_out = np.zeros((N, mc)), np.zeros((N, mc, n))
+    cost_out, depth_out = np.empty(N), np.empty(N)
+    for s in range(N):
+        _tree_fk(tree, identity, nb, x[s], st)
+        sq, depth, count = collision_rows_jit(geo, wld, wrow[s], margin, st[1], st[2], st[3], st[4], cs[0], cs[1],
+                                              cs[2], cs[3], cs[4], cs[5], cs[6])
+        if nb:
+            _rodrigues(x[s, 3], x[s, 4], x[s, 5], Jl, True)
+        collision_jacobian_jit(geo, tree[3], tree[6], identity, nb, st[2], st[5], st[6], Jl, cs[0], cs[3], cs[4],
+                               cs[5], cs[6], count, weight, J_out[s], Ja, Jb)
+        for r in range(count):
+            e_out[s, r] = weight * cs[2][r]
+        cost_out[s], depth_out[s] = weight * weight * sq, depth
+    return e_out, J_out, cost_out, depth_out

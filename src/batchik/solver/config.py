@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import warnings
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import torch
 
@@ -11,7 +12,7 @@ from ..checks import check_bool, check_choice, check_int, check_number
 from ..errors import InputTypeError, PrecisionWarning
 from ..tasks import tolerance_score
 
-__all__ = ["SolveConfig", "CONVERGE_MARGIN", "warn_if_beyond_dtype"]
+__all__ = ["SolveConfig", "CONVERGE_MARGIN", "warn_if_beyond_dtype", "updated"]
 
 CONVERGE_MARGIN = 0.5
 """The solvers stop at this fraction of the tolerances, leaving room to rounding and the polish."""
@@ -68,7 +69,8 @@ class SolveConfig:
     ``batchik.solver.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets, and for a robot with a closed
     form (``Robot.closed_form``, with ``seeding="library"``: its exact branches are the seeds, most
     targets need no iteration), ``"compiled"`` past that many targets on the CPU for a full pose or a
-    position, else ``"batched"``; ``"compiled"``: every target's whole LM in one compiled function,
+    position, else ``"batched"``; ``"compiled"``: every target's whole LM in one compiled function
+    (faster from one target on, but its first call without numba's cache compiles it),
     the targets in parallel on the solve's threads (``batchik.solver.compiled``, float64) for full-pose
     and position-only targets of a single-frame chain on the CPU (other target kinds, or a robot on a
     GPU, take the engine ``"auto"`` would). Several frames or a floating base: ``"compiled"``, and
@@ -175,18 +177,23 @@ class SolveConfig:
     """Null-space iterations that lower ``costs`` at the LM's pose solutions (``method="lm"``)."""
 
     def __post_init__(self) -> None:
-        ints = {"seeds_per_target": 1, "library_size": 1, "attempt_iters": 1, "max_iters": 0, "refine_iters": 0,
-                "fallback_seeds": 0, "max_problems": 1, "autograd_steps": 0, "cost_iters": 0}
-        for name, least in ints.items():
-            object.__setattr__(self, name, check_int(name, getattr(self, name), low=least))
-        for name in ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate",
-                     "handoff_tol"):
-            object.__setattr__(self, name, check_number(name, getattr(self, name), low=0, strict=True))
-        if self.threads is not None:
+        # A value of the exact type and in range is what its check would return: only the others are
+        # checked (and converted): a config costs 6 us to build, not 34 (under load).
+        for name, least in _INTS:
+            v = getattr(self, name)
+            if type(v) is not int or v < least:
+                object.__setattr__(self, name, check_int(name, v, low=least))
+        for name in _POSITIVE:
+            v = getattr(self, name)
+            if type(v) is not float or not 0.0 < v < math.inf:
+                object.__setattr__(self, name, check_number(name, v, low=0, strict=True))
+        if self.threads is not None and (type(self.threads) is not int or self.threads < 1):
             object.__setattr__(self, "threads", check_int("threads", self.threads, low=1))
-        object.__setattr__(self, "rot_weight", check_number("rot_weight", self.rot_weight, low=0))
+        if type(self.rot_weight) is not float or not 0.0 <= self.rot_weight < math.inf:
+            object.__setattr__(self, "rot_weight", check_number("rot_weight", self.rot_weight, low=0))
         for name in ("restarts", "stop_when_solved", "refine", "judge_all_seeds"):
-            object.__setattr__(self, name, check_bool(name, getattr(self, name)))
+            if type(getattr(self, name)) is not bool:
+                object.__setattr__(self, name, check_bool(name, getattr(self, name)))
         check_choice("seeding", self.seeding, ("library", "uniform", "sobol"))
         check_choice("method", self.method, ("lm", "autograd"))
         check_choice("engine", self.engine, ("auto", "batched", "pinocchio", "compiled"))
@@ -208,7 +215,37 @@ class SolveConfig:
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
+        if cls is SolveConfig and _FIELD_NAMES:  # (asked by every solve with settings)
+            return _FIELD_NAMES
         return tuple(f.name for f in fields(cls))
+
+
+_INTS = (("seeds_per_target", 1), ("library_size", 1), ("attempt_iters", 1), ("max_iters", 0), ("refine_iters", 0),
+         ("fallback_seeds", 0), ("max_problems", 1), ("autograd_steps", 0), ("cost_iters", 0))
+_POSITIVE = ("pos_tol", "rot_tol", "init_damping", "max_damping", "max_step", "pos_weight", "learning_rate",
+             "handoff_tol")
+_FIELD_NAMES = tuple(f.name for f in fields(SolveConfig))
+_PLAIN = (int, float, str, bool, type(None))
+_UPDATED: dict = {}
+_UPDATED_MAX = 256
+
+
+def updated(config: SolveConfig, settings: dict) -> SolveConfig:
+    """``dataclasses.replace(config, **settings)``, checked, and kept for the next call with the same
+    ``config`` (the same object) and settings of plain values (int, float, str, bool, None, of the
+    same types): a solve's keyword settings cost a one-target call ~50 us of ``replace`` and
+    checks. Other values (a tuple of costs, a numpy number) are checked anew each call."""
+    if not all(type(v) in _PLAIN for v in settings.values()):
+        return replace(config, **settings)
+    key = (id(config), *((k, type(v), v) for k, v in settings.items()))
+    hit = _UPDATED.get(key)
+    if hit is not None and hit[0] is config:  # (the same object: an id is reused once one is freed)
+        return hit[1]
+    out = replace(config, **settings)
+    if len(_UPDATED) >= _UPDATED_MAX:
+        _UPDATED.clear()
+    _UPDATED[key] = (config, out)
+    return out
 
 
 def warn_if_beyond_dtype(config: SolveConfig, dtype: torch.dtype, stacklevel: int = 3) -> None:

@@ -6,7 +6,7 @@ seed slots (the one output type of every engine); ``finish`` then picks, polishe
 The adapters call the engines' own modules, unchanged:
 
 - :data:`BATCHED`: the torch LM over every target x seed at once (``batchik.solver.lm``), on the
-  robot's device and dtype; the only one for collision tasks and costs.
+  robot's device and dtype; the only one iterating on costs and a serial chain's collision tasks.
 - :data:`AUTOGRAD`: a torch optimiser (``batchik.solver.autograd``), ``method="autograd"``.
 - :data:`PER_TARGET`: one target at a time on Pinocchio's float64 kinematics (``batchik.solver.pinocchio_lm``).
 - :data:`COMPILED`: every target's LM in one numba function (``batchik.solver.compiled``), a serial
@@ -32,7 +32,7 @@ from ..robots import wrap_continuous
 from ..tasks.collision import CollisionTask
 from ..tasks.frame import PoseTask
 from .autograd import autograd_solve
-from .compiled import compiled_lm, supports as compiled_supports
+from .compiled import compiled_lm, supports as compiled_supports, tree_collision_lm
 from .config import SolveConfig
 from .finish import exact_result
 from .lm import LMOutput, lm_solve
@@ -132,12 +132,17 @@ class _Compiled:
     host = True
 
     def supports(self, problem: Problem, config: SolveConfig) -> bool:
-        return (config.method == "lm" and not config.costs and problem.collision is None
+        # A tree's collisions: its answers judged on the meshes, the colliding ones solved again from
+        # fresh seeds, then with the collision task stacked (``run``'s ``collision``).
+        return (config.method == "lm" and not config.costs
+                and (problem.collision is None or not problem.robot.serial)
                 and problem.robot.device.type == "cpu" and compiled_supports(problem.robot, problem.task64))
 
     def run(self, problem, seeds, config, generator, collision=None, verify=None) -> LMOutput:
         if isinstance(seeds, torch.Tensor):  # a tree's seeds come in the robot's dtype (the torch engines' pass)
             seeds = seeds.detach().double().cpu().numpy()
+        if collision is not None:  # a tree's collision pass: every seed with the rows stacked (the meshes decide)
+            return tree_collision_lm(problem.robot, problem.host_task, collision, seeds, config)
         return compiled_lm(problem.robot, problem.host_task, seeds, config, generator)
 
 
@@ -179,12 +184,16 @@ _EXACT = {PER_TARGET.name: ExactAnswers(PER_TARGET), COMPILED.name: ExactAnswers
 def select_engine(problem: Problem, config: SolveConfig) -> Engine:
     """The engine of ``config.engine`` / ``config.method`` for ``problem`` (see ``SolveConfig.engine``).
 
-    ``method="autograd"``: :data:`AUTOGRAD`. Collision tasks and costs: :data:`BATCHED`. Several
-    frames or a floating base: :data:`COMPILED` for ``"compiled"``, or ``"auto"`` from
-    ``COMPILED_TREE_MIN_TARGETS`` targets, where it supports the problem (on the CPU, every frame a
-    full pose or a position), else :data:`BATCHED`. A serial chain: ``"compiled"``, or ``"auto"``
-    past ``PINOCCHIO_MAX_TARGETS`` targets on a robot without closed-form seeds: :data:`COMPILED`
-    where it supports the problem (on the CPU, a full pose or a position: 1,000 targets of Kinova,
+    ``method="autograd"``: :data:`AUTOGRAD`. Costs, and a serial chain's collision tasks:
+    :data:`BATCHED`. Several frames or a floating base: :data:`COMPILED` for ``"compiled"``, or
+    ``"auto"`` from ``COMPILED_TREE_MIN_TARGETS`` targets, where it supports the problem (on the CPU,
+    every frame a full pose or a position), else :data:`BATCHED`. With a collision task ``"auto"``
+    takes it at any number of targets: its first passes iterate the frame task alone (the pipeline
+    judges the answers on the meshes and solves the colliding ones again from fresh seeds), its last
+    the collision task stacked (``batchik.solver.compiled.tree_collision_lm``); Talos (floating, 4
+    frames) with self-collision, a floor and a table, 100 targets: 0.6 s against the batched LM's
+    7 s (benchmarks/bench_wholebody_collision.py, under load). A serial chain: ``"compiled"``, or ``"auto"``
+    past ``PINOCCHIO_MAX_TARGETS`` targets on a robot without closed-form seeds: :data:`COMPILED` where it supports the problem (on the CPU, a full pose or a position: 1,000 targets of Kinova,
     TIAGo, xArm7, Z1 4-7x faster than the batched LM at the same judged success,
     benchmarks/bench_compiled.py), else the engine ``"auto"`` would take. ``"pinocchio"``, or
     ``"auto"`` up to that many targets or with a closed form's seeds (``seeding="library"``: its
@@ -196,7 +205,8 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
     if config.engine == "batched":
         return BATCHED
     if not problem.robot.serial:  # a tree: the compiled kernel where it is faster, else the batched LM
-        many = config.engine == "auto" and problem.n_targets >= COMPILED_TREE_MIN_TARGETS
+        many = config.engine == "auto" and (problem.n_targets >= COMPILED_TREE_MIN_TARGETS
+                                            or problem.collision is not None)
         if (config.engine == "compiled" or many) and COMPILED.supports(problem, config):
             return COMPILED
         return BATCHED
@@ -204,6 +214,7 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
         return BATCHED
     closed = config.seeding == "library" and problem.robot.closed_form is not None
     n = problem.n_targets
+    # (A rule of the call alone: which engine ran earlier in the process must not change an answer.)
     if (config.engine == "compiled" or (config.engine == "auto" and n > PINOCCHIO_MAX_TARGETS and not closed)) \
             and COMPILED.supports(problem, config):
         engine = COMPILED

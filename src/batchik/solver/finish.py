@@ -21,7 +21,7 @@ import torch
 
 from ..diagnostics import near_singular
 from ..host import from_host
-from ..kinematics import base_pose7
+from ..kinematics import base_pose7, jacobian
 from ..robots import Robot, round_inside, wrap_continuous
 from ..tasks import FrameTask
 from ..tasks.collision import CollisionTask, collision_score
@@ -135,7 +135,7 @@ def finish(
     # per-target engine stops at its first converged seed: among exact answers the working dtype's
     # errors are rounding noise, and ranking by them would jump between branches as a target moves);
     # with costs, the cheapest of those first. Then the others by score.
-    score_all = score(lm.pos_err.detach().cpu().numpy(), lm.rot_err.detach().cpu().numpy())
+    score_all = pose_all = score(lm.pos_err.detach().cpu().numpy(), lm.rot_err.detach().cpu().numpy())
     if collision is not None:
         score_all = collision_score(torch.from_numpy(score_all), lm.depth.detach().cpu().double()).numpy()
     order = np.argsort(np.where(score_all <= 1, 0.0, score_all), axis=1, kind="stable")
@@ -174,6 +174,13 @@ def finish(
         failed = np.nonzero(~success)[0]
         if len(failed) == 0:
             break
+        if collision is not None and lm.polished:
+            # Where the answer so far is within the tolerances and only collides, a candidate is
+            # another solution: a polished float64 slot outside the tolerances cannot be one.
+            within_tol = verdict_score(pos_err[failed], rot_err[failed], failed) <= 1
+            failed = failed[~within_tol | (pose_all[failed, order[failed, rank]] <= 1)]
+            if len(failed) == 0:
+                continue
         s2, q2, v2 = polish(failed, rank)
         before = verdict_score(pos_err[failed], rot_err[failed], failed)
         better = v2.success | (verdict_score(v2.pos_err, v2.rot_err, failed) < before)
@@ -220,6 +227,10 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
     dev = robot.device
     timings["total"] = time.perf_counter() - t_start
     q = q if q.device == dev else q.to(dev)  # (a no-op .to() costs a one-target solve 0.7 us, twice)
+    if J is None and robot.serial and q.device.type == "cpu":
+        # The host's Cholesky test of J J^T (near_singular given J) flags as svdvals does at a
+        # seventh of its cost (10,000 Kinova targets: 10 against 70 ms, the Jacobians included).
+        J = jacobian(robot, q.detach().to(robot.dtype))
     if all_q.dtype != robot.dtype:  # (the per-target LM's are float64; the exact answers' on the host)
         # wrapped again once rounded: a float64 angle just above -pi becomes float32's -pi, below it
         all_q = wrap_continuous(robot, all_q.to(dev, robot.dtype))

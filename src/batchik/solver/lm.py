@@ -108,7 +108,7 @@ def restart_seeds(
     of the ``n`` rows of ``targets`` (the frame task, see ``seeding.align_base``)."""
     kind = "sobol" if config.seeding == "sobol" else "uniform"
     q = random_seeds(robot, n, kind, generator)
-    if robot.base_coordinates:
+    if robot.base_coordinates and n:  # (no rows: no targets to place a base on)
         q = align_base(robot, q, targets)
     if collision is None or n == 0:
         return q

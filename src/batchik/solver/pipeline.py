@@ -39,7 +39,7 @@ from ..tasks import (
     ScalarCost,
     total_cost,
 )
-from .config import SolveConfig
+from .config import SolveConfig, updated
 from .engines import Engine, ExactAnswers, select_engine
 from .finish import finish, make_result, merge_rows, mesh_check, on_robot, polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
@@ -63,6 +63,10 @@ __all__ = [
     "ScalarCost",
     "UnsolvedTargetWarning",
 ]
+
+_RESOLVE_ROUNDS = 5
+"""Rounds of fresh seeds a tree's colliding targets get on the compiled kernel before the collision
+task's pass (:func:`_resolve_tree`)."""
 
 _SECOND_PASS_ITERS = 60
 """Iteration budget of the collision-aware second pass: its targets that are solved at all are
@@ -288,18 +292,25 @@ def _second_pass_tree(problem: Problem, engine, seeds, initial_q, unsolved, conf
                       from_seed, min_distance):
     """:func:`_solve`'s second pass for a tree (``problem.robot``: the solver robot): the targets
     ``unsolved (B,)`` again with the collision task stacked, from the user's seeds and fresh ones
-    whose spheres are clear (a floating base placed on the targets). Returns the merged result and
-    ``from_seed``."""
+    whose spheres are clear (a floating base placed on the targets); on the compiled engine first
+    fresh seeds on the frame task alone (:func:`_resolve_tree`), then the collision task stacked for
+    those still colliding. Returns the merged result and ``from_seed``."""
     solver, task, collision = problem.robot, problem.task, problem.collision
+    S = seeds.shape[1]
+    if engine.host:  # the compiled kernel: colliding answers solved again, the collision task's pass after
+        result, from_seed, unsolved = _resolve_tree(problem, engine, S, unsolved, config, gen, result, from_seed,
+                                                    min_distance)
+        if not bool(unsolved.any()):
+            return result, from_seed
     t2 = time.perf_counter()
     failed = torch.nonzero(unsolved)[:, 0]
-    S = seeds.shape[1]
     every = failed.repeat_interleave(S)
     rows2, targets2 = collision.take(every), task.take(every)
     q2 = random_seeds(solver, len(every), "uniform", gen)
     if solver.base_coordinates:
         q2 = align_base(solver, q2, targets2)
-    q2 = prefer_clear(solver, rows2, q2, lambda k: random_seeds(solver, k, "uniform", gen), targets2)
+    if not engine.host:  # (the compiled pass's stacked rows push its draws clear: no torch evaluations)
+        q2 = prefer_clear(solver, rows2, q2, lambda k: random_seeds(solver, k, "uniform", gen), targets2)
     q2 = q2.reshape(len(failed), S, -1)
     if initial_q is not None:  # the user's seeds first again (a warm start stays on its branch)
         n_user = min(S, 1 if initial_q.ndim == 2 else int(initial_q.shape[1]))
@@ -314,6 +325,43 @@ def _second_pass_tree(problem: Problem, engine, seeds, initial_q, unsolved, conf
     from_seed = from_seed.clone()
     from_seed[failed[sub.success.to(failed.device)]] = False  # random draws, not the user's seeds
     return result, from_seed
+
+
+def _resolve_tree(problem: Problem, engine, S: int, unsolved, config: SolveConfig, gen, result, from_seed,
+                  min_distance):
+    """:func:`_second_pass_tree`'s first stage on a host engine (the compiled kernel, which iterates the
+    frame task alone): the targets ``unsolved (B,)`` solved again from ``S`` fresh seeds each, every
+    seed iterated (``stop_when_solved=False``: each converged one is a candidate), the candidates
+    judged on the meshes best first, up to ``_RESOLVE_ROUNDS`` rounds while some stay without a clear
+    answer; as a per-target loop re-solves a colliding answer from another start, for all of them at
+    once. Talos with self-collision, a floor and a table (benchmarks/bench_wholebody_collision.py,
+    1,000 targets): 24% of the first answers collide, 0.7% after five rounds (every seed of a round
+    iterated left 7 targets, the first converged seed only in eight rounds 17: the few that collide
+    again and again are the collision pass's, ~0.1 s a target). Returns the merged result,
+    ``from_seed`` and the targets still unsolved."""
+    solver, task = problem.robot, problem.task
+    every_seed = replace(config, stop_when_solved=False)
+    for _ in range(_RESOLVE_ROUNDS):
+        failed = torch.nonzero(unsolved)[:, 0]
+        if failed.numel() == 0:
+            break
+        t2 = time.perf_counter()
+        every = failed.repeat_interleave(S)
+        q2 = random_seeds(solver, len(every), "uniform", gen)
+        if solver.base_coordinates:
+            q2 = align_base(solver, q2, task.take(every))
+        part = problem.take(failed)
+        lm2 = engine.run(part, q2.reshape(len(failed), S, -1), every_seed, gen)
+        t2_iter = time.perf_counter()
+        sub = finish(solver, problem.task64.take(failed.cpu()), lm2, config, t2, t2_iter, None, part.collision,
+                     min_distance)
+        result = merge_rows(result, failed, sub, t2_iter - t2)
+        solved = failed[sub.success.to(failed.device)]
+        from_seed = from_seed.clone()
+        from_seed[solved] = False  # random draws, not the user's seeds
+        unsolved = unsolved.clone()
+        unsolved[solved] = False
+    return result, from_seed, unsolved
 
 
 def _solve_groups(robot, poses64, task64, config: SolveConfig, t_start: float, user: torch.Tensor | None, gen,
@@ -479,7 +527,7 @@ def _config(config: SolveConfig | None, settings: dict) -> SolveConfig:
         raise InputTypeError(
             f"solve: unknown setting(s) {unknown}; SolveConfig has {', '.join(SolveConfig.field_names())}"
         )
-    return replace(config, **settings) if settings else config
+    return updated(config, settings) if settings else config  # (a repeated call's checked config kept)
 
 
 def _iterate(problem: Problem, engine: Engine, seeds: torch.Tensor, config: SolveConfig, gen, collision,

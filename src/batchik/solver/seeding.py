@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from numba import njit
 
 from ..checks import check_q
 from ..errors import InputError
@@ -142,8 +143,56 @@ def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size:
     evaluated by Pinocchio), nearest first: no library FK per call, which is most of a one-target
     solve's seeding time."""
     lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
-    idx = _nearest(poses.detach().to("cpu", torch.float64), p_l, r_l, k)
-    return lib_q[idx].to(dtype=robot.dtype, device=robot.device)
+    T = poses.detach().to("cpu", torch.float64).numpy()
+    idx = _nearest64(np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3].reshape(-1, 9)),
+                     p_l.numpy(), r_l.numpy(), min(k, p_l.shape[0]), ROT_SCALE**2)
+    return lib_q[torch.from_numpy(idx)].to(dtype=robot.dtype, device=robot.device)
+
+
+@njit(cache=True, nogil=True)
+def _nearest64(p_t, r_t, p_l, r_l, k, s2):
+    """``(B, k)`` indices of the library poses nearest to ``B`` target poses, nearest first, by
+    :func:`_pose_distances`' distance in float64 (the same ranking as :func:`_nearest`'s): positions
+    ``p_t (B, 3)``, ``p_l (M, 3)``, flattened rotations ``r_t (B, 9)``, ``r_l (M, 9)``; ``s2`` the
+    rotation term's weight [m^2]. The position term first, for every library pose; the rotation
+    term only where the position term alone is nearer than the k-th nearest so far (the rotation
+    term is >= 0), and the k nearest kept sorted by insertion: no ``(B, M)`` distance matrix nor
+    ``topk`` over it (10,000 Kinova targets, M = 1,024, k = 3: 54 against 122 ms, under load)."""
+    B, M = p_t.shape[0], p_l.shape[0]
+    out = np.empty((B, k), dtype=np.int64)
+    if k == 0:
+        return out
+    best = np.empty(k)
+    dp2 = np.empty(M)
+    for b in range(B):
+        x, y, z = p_t[b, 0], p_t[b, 1], p_t[b, 2]
+        for m in range(M):
+            dx, dy, dz = p_l[m, 0] - x, p_l[m, 1] - y, p_l[m, 2] - z
+            dp2[m] = dx * dx + dy * dy + dz * dz
+        n = 0
+        worst = np.inf
+        for m in range(M):
+            d = dp2[m]
+            if d >= worst:
+                continue
+            tr = 0.0
+            for c in range(9):
+                tr += r_t[b, c] * r_l[m, c]
+            d += s2 * (3.0 - tr)
+            if d >= worst:
+                continue
+            j = n if n < k else k - 1
+            while j > 0 and best[j - 1] > d:  # (strict: among equal distances the first entry first)
+                best[j] = best[j - 1]
+                out[b, j] = out[b, j - 1]
+                j -= 1
+            best[j] = d
+            out[b, j] = m
+            if n < k:
+                n += 1
+            if n == k:
+                worst = best[k - 1]
+    return out
 
 
 def _nearest(poses: torch.Tensor, p_l: torch.Tensor, r_l: torch.Tensor, k: int) -> torch.Tensor:

@@ -19,6 +19,9 @@ than free cores costs at most the parallel speedup (1.3-1.4x at 10,000 targets o
 
 The load average lags: a load that ended within the last minute or two still counts, and the
 choice stays at fewer threads until it has decayed.
+A load that began seconds ago, not yet in the average, is seen in the run queue: read at most once
+a second (the reading stands for the solves of the next second, so no solve waits on a sample), the
+smallest of the last two seconds' readings counting (a passing blip does not).
 
 A ``threads`` asked for is capped at the usable cores, with a warning (a thread per core is the
 most that helps, and a huge number crashed the process in OpenMP).
@@ -51,8 +54,14 @@ threads run many times slower than one."""
 _LOAD_TAU = 60.0
 """[s] Time constant of the kernel's 1-minute load average (and of this process's share of it)."""
 
-_INSTANT_SAMPLES = 3
-_INSTANT_GAP = 5e-4  # [s] between the samples of the run queue
+_RUN_QUEUE_TTL = 1.0
+"""[s] How long a reading of the run queue stands for the next solves: reading it (a /proc file per
+thread of this process) costs a solve ~0.1-1 ms on a busy host, and a load that began within the
+last second changes the choice one second later at most."""
+
+_RUN_QUEUE_WINDOW = 2.0
+"""[s] The readings of the run queue kept: their smallest is the load, so that a passing blip (a
+process runnable for a few ms) is not taken for load for longer than one reading's TTL."""
 
 
 def usable_cores() -> int:
@@ -101,26 +110,40 @@ def _process_start() -> float:
 _OWN = _OwnShare()
 
 
+def _read_run_queue() -> float | None:
+    """Runnable threads of other processes right now: the run queue (``/proc/loadavg``'s 4th field)
+    less this process's running threads; None where /proc is missing."""
+    try:
+        running = int(open("/proc/loadavg").read().split()[3].split("/")[0])
+        mine = 0
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                mine += open(f"/proc/self/task/{tid}/stat").read().rsplit(")", 1)[1].split()[0] == "R"
+            except OSError:  # the thread ended meanwhile
+                pass
+    except (OSError, ValueError, IndexError):
+        return None
+    return float(max(0, running - max(mine, 1)))  # this thread runs while it reads
+
+
+_READINGS: list[tuple[float, float]] = []  # (time.monotonic(), reading), oldest first
+
+
 def _others_running_now() -> float:
-    """Runnable threads of other processes right now (the run queue, ``/proc/loadavg``'s 4th field,
-    less this process's running threads): the smallest of a few samples, so that a passing blip is
-    not taken for load. 0 where /proc is missing."""
-    seen = []
-    for k in range(_INSTANT_SAMPLES):
-        if k:
-            time.sleep(_INSTANT_GAP)
-        try:
-            running = int(open("/proc/loadavg").read().split()[3].split("/")[0])
-            mine = 0
-            for tid in os.listdir("/proc/self/task"):
-                try:
-                    mine += open(f"/proc/self/task/{tid}/stat").read().rsplit(")", 1)[1].split()[0] == "R"
-                except OSError:  # the thread ended meanwhile
-                    pass
-        except (OSError, ValueError, IndexError):
+    """Runnable threads of other processes (:func:`_read_run_queue`): the smallest of the readings
+    of the last :data:`_RUN_QUEUE_WINDOW` seconds, read again only once the latest is older than
+    :data:`_RUN_QUEUE_TTL` (a solve never waits for a sample: the readings spread over the solves,
+    where a few samples a sleep apart used to cost every solve ~1.5-5 ms on a busy host). 0 where
+    /proc is missing."""
+    now = time.monotonic()
+    if not _READINGS or now - _READINGS[-1][0] >= _RUN_QUEUE_TTL:
+        reading = _read_run_queue()
+        if reading is None:
             return 0.0
-        seen.append(max(0, running - max(mine, 1)))  # this thread runs while it reads
-    return float(min(seen))
+        _READINGS.append((now, reading))
+        while now - _READINGS[0][0] > _RUN_QUEUE_WINDOW:
+            del _READINGS[0]
+    return min(r for _, r in _READINGS)
 
 
 def other_load() -> float:
