@@ -44,15 +44,7 @@ MEANINGLESS: list = []
 
 # Refusals of combinations that mean something but are not implemented yet: these cases are xfail
 # (strict), so that implementing them flips the test. (predicate, the message's text, what is missing)
-NOT_YET = [
-    (lambda rk, k, c, e: e == "dataset" and c == "world_per_row",
-     "a per-row world (8 rows) is the shared world of every target here; give per-row worlds as worlds=",
-     "generate_dataset(tasks=[Obstacles([w0, w1, ...])]): one world per row through the task list "
-     "(the keyword worlds= takes them)"),
-    (lambda rk, k, c, e: e == "solve_path" and rk in MULTI and c != "none",
-     "not supported yet for a robot of several frames or a floating base",
-     "solve_path with collisions (self or a world) for a robot of several frames or a floating base"),
-]
+NOT_YET: list = []
 
 
 def _design() -> list[tuple[str, str, str, str, str]]:
@@ -76,7 +68,7 @@ def _design() -> list[tuple[str, str, str, str, str]]:
 
 
 DESIGN = _design()
-# one case of each refusal that NOT_YET lists but the design does not reach
+# cases the design does not reach, of combinations that were refused (paths of trees with collisions)
 EXTRA = [("talos", "mix", "self", "solve_path", "float32"), ("baxter", "pose", "world", "solve_path", "float64")]
 
 

@@ -316,9 +316,6 @@ def test_the_cli_records_the_base_box_and_rotation(tmp_path, capsys):
 @pytest.mark.parametrize(
     "robot, kwargs, argument, message",
     [
-        ("talos", dict(solutions="all"), "solutions", "'all' takes a robot of one end frame"),
-        ("talos", dict(worlds={"sampler": "spheres", "count": [1, 1], "radius": [0.1, 0.1], "box": [[0] * 3, [1] * 3]}),
-         "worlds", "not supported yet"),
         ("baxter", dict(base_box=((0, 0, 0), (1, 1, 1))), "base_box", "fixed base"),
         ("baxter", dict(base_rotation="yaw"), "base_rotation", "fixed base"),
         ("talos", dict(base_rotation="tilted"), "base_rotation", "expected one of"),

@@ -297,6 +297,3 @@ def test_a_floating_humanoid_dataset_checks_self_collision(tmp_path):
     assert not ref.collides(x[d["success"]]).any()
     report = batchik.verify_dataset(out)
     assert report.ok and report.collision["self_collision"], report.lines()
-    with pytest.raises(batchik.InputError, match="per-row worlds are not supported yet") as exc:
-        batchik.generate_dataset("talos", 4, tmp_path / "never", worlds=SPEC, workers=1)
-    assert exc.value.argument == "worlds" and not (tmp_path / "never").exists()

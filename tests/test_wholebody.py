@@ -193,8 +193,6 @@ def test_bad_whole_body_input_names_the_argument():
         batchik.solve(talos, torch.as_tensor(T), frame_mask=np.zeros((3, 4), dtype=bool))
     with pytest.raises(InputError, match="frame_options: \\['hand'\\] are not end frames"):
         batchik.solve(talos, torch.as_tensor(T), frame_options={"hand": {}})
-    with pytest.raises(InputError, match="self_collision: not supported yet"):
-        batchik.solve_path(talos, torch.as_tensor(T[None]), self_collision=True)
     with pytest.raises(InputError, match="base: a floating base is the URDF's root link"):
         batchik.load_robot("talos", base="torso_2_link", floating_base=True)
     with pytest.raises(InputError, match="ee: frames listed twice"):

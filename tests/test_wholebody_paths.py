@@ -244,8 +244,6 @@ def test_bad_whole_body_path_input_is_named():
     with pytest.raises(InputError, match="base_start: baxter has a fixed base"):
         paths.solve_path(baxter, baxter.fk(baxter.neutral())[None, None].double(), q_start=baxter.neutral()[None],
                          base_start=bp0[:1])
-    with pytest.raises(InputError, match="self_collision: not supported yet"):
-        paths.solve_path(talos, wp, self_collision=True)
     with pytest.raises(InputError, match="frame_options: panda has one end frame"):
         paths.solve_path(panda, panda.fk(panda.neutral())[None, None], frame_options={})
 

@@ -19,7 +19,9 @@ arguments, so a waypoint's ``success`` is Pinocchio's verdict including coal's o
 collision geometry (``collision_free``); a warm-started answer that collides is a failure, retried
 like any other (the nearest collision-free seed wins). The posture steps' start for a waypoint falls
 back to the previous waypoint's (clear) solution where the steps put the spheres in contact. The
-world is one for every waypoint of every path, or one per path (``K`` rows).
+world is one for every waypoint of every path, or one per path (``K`` rows). A robot of several frames
+or a floating base is checked the same way, on the solver's variables (a floating base's spheres and
+meshes move with its pose: the world is in the world frame).
 
 Nearest (``nearest=``, or a :class:`batchik.Nearest` task in a task list): every waypoint is solved
 with ``retry_seeds`` seeds (the previous waypoint's answer first, then the solve's own seeding, which
@@ -43,7 +45,7 @@ same at every waypoint holds still (the feet on the floor). A floating base is s
 joints: each waypoint is warm-started from the previous waypoint's joints *and* base pose
 (``batchik.solve(..., initial_base_pose=)``), the base's motion between waypoints counts towards a
 jump (``base_step``: its displacement [m] or rotation angle [rad], whichever is larger), and the
-result carries the base pose of every waypoint. Collisions are not available for these robots yet.
+result carries the base pose of every waypoint.
 """
 
 from __future__ import annotations
@@ -258,7 +260,8 @@ class _PathCollision:
 
     def __init__(self, robot: Robot, K: int, self_collision: bool, world: World | None, margin: float, srdf):
         self.self_collision, self.world, self.margin, self.srdf = self_collision, world, margin, srdf
-        self.task: CollisionTask = collision_task(robot, K, self_collision=self_collision, world=world,
+        # on the solver's variables, as solve() builds it: a floating base's spheres move with its coordinates
+        self.task: CollisionTask = collision_task(robot.solver_robot, K, self_collision=self_collision, world=world,
                                                   margin=margin, srdf=srdf)
 
     def solve_args(self, paths: torch.Tensor | None = None) -> dict:
@@ -274,10 +277,6 @@ class _PathCollision:
 
 def _check_collision(robot: Robot, K: int, self_collision, world, margin, srdf) -> _PathCollision | None:
     checked = check_collision_arguments(self_collision, world, margin, srdf, rows=K, rows_are="paths")
-    if checked is not None and not robot.serial:
-        name = "self_collision" if self_collision else "world"
-        raise InputError(f"{name}: not supported yet for a robot of several frames or a floating base ({robot.name})",
-                         argument=name)
     return None if checked is None else _PathCollision(robot, K, **checked.solve_kwargs())
 
 
@@ -465,8 +464,8 @@ def solve_path(
         self_collision, world, margin, srdf: as in :func:`batchik.solve`: every waypoint must be
             collision-free (judged by Pinocchio + coal on the real collision geometry) to count as
             solved. ``world``: one for all paths, or a per-row world of ``K`` rows (one per path,
-            shared by its waypoints). ``q_start`` itself is not checked. Single-frame fixed-base
-            robots only, for now.
+            shared by its waypoints). ``q_start`` itself is not checked. Any robot: several
+            frames, a floating base (the world then in the world frame).
         base_start: ``(K, 7)`` / ``(K, 4, 4)`` a floating base's pose with ``q_start`` (the first
             waypoint is warm-started from both); without it the first waypoint's base is placed
             on its targets.
@@ -606,18 +605,22 @@ def solve_path(
             if P is not None and (prev_b is not None or not robot.floating):  # a base to step from
                 init, init_b = _posture_steps(robot, prev_q, prev_b, make_task(poses[:, w]), P, cfg)
                 if coll is not None:  # steps into contact: start from the previous (clear) solution
-                    with torch.no_grad():
-                        depth = coll.task.evaluate(robot, segment_frames(robot, init), jacobian=False).depth
+                    depth = _depth(robot, coll.task, init, init_b)
                     init = torch.where((depth > 0)[:, None], prev_q, init)
+                    if init_b is not None:
+                        init_b = torch.where((depth > 0)[:, None], prev_b, init_b)
             res, ans = solve_rows(None, poses64[:, w], warm_cfg, init, init_b)
             ans = ans._replace(q=_unwrap(robot, ans.q, prev_q))
-            if coll is not None and not bool(ans.fr.all()):
+            if coll is not None and not bool((ans.fr | lost).all()):
                 # A warm answer in contact: the LM again from the previous (clear) solution with the
                 # collision task stacked, which slides the arm off the obstacle along the path
                 # (the solve's own collision pass starts from random seeds, off the path's branch).
+                # A path whose previous waypoint failed has no clear solution to slide from: it is
+                # left to the final recovery pass, as its other failures are.
                 t0 = time.perf_counter()
-                rows = torch.nonzero(~ans.fr)[:, 0]
-                cand = _deflect(robot, poses64[rows, w], prev_q[rows], deflect_cfg, gen, kind, coll.take(rows))
+                rows = torch.nonzero(~ans.fr & ~lost)[:, 0]
+                cand = _deflect(robot, poses64[rows, w], prev_q[rows], None if prev_b is None else prev_b[rows],
+                                deflect_cfg, gen, make_task, coll.take(rows))
                 ans = _take_nearer(robot, ans, cand, rows, prev_q, prev_b, score)
                 t_retry += time.perf_counter() - t0
             d = _distance(robot, ans.q, ans.base, prev_q, ans.base if prev_b is None else prev_b)
@@ -680,7 +683,7 @@ def solve_path(
         v = robot.solver_robot.oracle.judge(x_flat, task, cfg.solve.pos_tol, task.rot_tol(cfg.solve.rot_tol))
         ok_flat = v.success
         if coll is not None:
-            fr_flat, _ = robot.oracle.collisions(x_flat, coll.take(every.repeat_interleave(W)))
+            fr_flat, _ = robot.solver_robot.oracle.collisions(x_flat, coll.take(every.repeat_interleave(W)))
             out.fr[:] = torch.as_tensor(fr_flat, device=dev)
             ok_flat = ok_flat & fr_flat
         pe, re = v.pos_err, v.rot_err
@@ -772,20 +775,36 @@ def _posture_steps(robot: Robot, q: torch.Tensor, base: torch.Tensor | None, tas
     return x[:, 6:], base_pose7(x[:, :6].double())
 
 
-def _deflect(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, cfg: SolveConfig, gen, kind: dict,
-             ctask: CollisionTask) -> _Answers:
-    """The solver's batched engine (:data:`batchik.solver.engines.BATCHED`) from ``prev (n, dof)``
-    towards ``targets64 (n, 4, 4)`` with the collision task ``ctask`` (``n`` rows) stacked under the
-    frame task, then polished and judged by Pinocchio with coal
-    (:func:`batchik.solver.finish.polish_and_judge`); a single-frame fixed-base robot."""
-    task64 = frame_task(targets64, pos_weight=cfg.pos_weight, rot_weight=cfg.rot_weight, **kind)
-    problem = Problem(robot, task64, collision=ctask)
-    lm = BATCHED.run(problem, prev[:, None, :], cfg, gen, ctask, mesh_check(robot, ctask))
-    q_new, v = polish_and_judge(robot, lm.q[:, 0], task64, cfg, collision=ctask)
+def _depth(robot: Robot, ctask: CollisionTask, q: torch.Tensor, base: torch.Tensor | None) -> torch.Tensor:
+    """``(n,)`` the collision depth of the spheres at ``q (n, dof)`` (and a floating base at ``base (n,
+    7)``), on the solver's variables as ``ctask`` is (0: clear)."""
+    solver = robot.solver_robot
+    x = q if base is None else torch.cat([base_coordinates(base).to(q.dtype), q], dim=-1)
+    with torch.no_grad():
+        return ctask.evaluate(solver, segment_frames(solver, x), jacobian=False).depth
+
+
+def _deflect(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, prev_base: torch.Tensor | None,
+             cfg: SolveConfig, gen, make_task, ctask: CollisionTask) -> _Answers:
+    """The solver's batched engine (:data:`batchik.solver.engines.BATCHED`) from ``prev (n, dof)`` (and a
+    floating base's ``prev_base (n, 7)``) towards ``targets64 (n, [F,] 4, 4)`` with the collision task
+    ``ctask`` (``n`` rows) stacked under the frame task ``make_task(targets64)``, on the solver's
+    variables (a floating base's coordinates first), then polished and judged by Pinocchio with coal
+    (:func:`batchik.solver.finish.polish_and_judge`)."""
+    solver = robot.solver_robot
+    task64 = make_task(targets64)
+    x0 = prev if prev_base is None else torch.cat([base_coordinates(prev_base).to(prev.dtype), prev], dim=-1)
+    problem = Problem(solver, task64, collision=ctask)
+    lm = BATCHED.run(problem, x0[:, None, :], cfg, gen, ctask, mesh_check(solver, ctask))
+    x_new, v = polish_and_judge(solver, lm.q[:, 0], task64, cfg, collision=ctask)
     dev = prev.device
-    return _Answers(_unwrap(robot, q_new.to(dev), prev), None, torch.as_tensor(v.success, device=dev),
-                    torch.as_tensor(v.pos_err, device=dev), torch.as_tensor(v.rot_err, device=dev),
-                    torch.as_tensor(v.collision_free, device=dev))
+    x_new = x_new.to(dev)
+    pe, re = torch.as_tensor(v.pos_err, device=dev), torch.as_tensor(v.rot_err, device=dev)
+    if not robot.frame_dim and pe.ndim == 2:  # a floating base with one end frame
+        pe, re = pe[:, 0], re[:, 0]
+    base = None if prev_base is None else base_pose7(x_new[:, :6].double())
+    return _Answers(_unwrap(robot, x_new[:, -robot.dof:], prev), base, torch.as_tensor(v.success, device=dev),
+                    pe, re, torch.as_tensor(v.collision_free, device=dev))
 
 
 def _retry(robot: Robot, targets64: torch.Tensor, prev: torch.Tensor, prev_base: torch.Tensor | None,

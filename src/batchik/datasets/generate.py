@@ -148,20 +148,6 @@ def _base_sampling(robot: Robot, drawn: bool, base_box, base_rotation) -> dict:
     return {"box": [lo.tolist(), hi.tolist()], "rotation": rotation}
 
 
-def _check_whole_body(robot: Robot, solutions: str, self_collision, world, worlds=None) -> None:
-    """Refuse what a whole-body dataset (several frames or a floating base) does not support yet."""
-    if robot.serial:
-        return
-    what = f"{robot.name} (frames {list(robot.frames)}{', a floating base' if robot.floating else ''})"
-    if solutions == "all":
-        raise InputError(
-            f"solutions: 'all' takes a robot of one end frame on a fixed base (distinct_solutions), not {what}; "
-            "use solutions='best'", argument="solutions")
-    if worlds is not None:
-        raise InputError(f"worlds: per-row worlds are not supported yet in a dataset of {what}; give one world",
-                         argument="worlds")
-
-
 def _describe(costs) -> str:
     if isinstance(costs, (tuple, list)):
         return f"{len(costs)} term(s): {', '.join(type(c).__name__ for c in costs)}"
@@ -290,7 +276,6 @@ def _keyword_settings(
                                        locked=locked)
     device = r.device
     check_choice("solutions", solutions, SOLUTION_MODES)
-    _check_whole_body(r, solutions, self_collision, world, worlds)
     seed = check_int("seed", seed, low=0, high=SEED_MAX)
     target7 = None
     if targets is not None:
@@ -332,7 +317,7 @@ def _keyword_settings(
     task = _task_kind(cfg, free_axis, pos_bounds, rot_bounds)
     if frame_options:
         task["frame_options"] = _frame_options(r, cfg, frame_options, task)
-    collision = _collision_settings(r, self_collision, world, margin, srdf, worlds)
+    collision = _collision_settings(r, self_collision, world, margin, srdf, worlds, n)
     warn_if_beyond_dtype(cfg, r.dtype, stacklevel=4)  # here, once: the workers' solves stay quiet
     from .. import __version__
 
@@ -396,7 +381,7 @@ def problem_differences(settings: DatasetSettings) -> list[str]:
         tasks = tasks_from_json(settings.problem, sampled=True)
         robot = settings_robot(settings, "float64", "cpu")
         worlds = settings.collision.get("worlds")  # not a task: given beside the list
-        worlds = worlds.get("file", worlds) if worlds else None
+        worlds = None if not worlds or "rows" in worlds else worlds.get("file", worlds)  # (rows: the list's own)
         fresh, _ = dataset_settings(robot, settings.n, tasks=tasks, worlds=worlds, shard_size=settings.shard_size,
                                     batch_size=settings.batch_size, solutions=settings.solutions, seed=settings.seed,
                                     distinct_tol=settings.distinct_tol, config=replace(settings.solve, costs=()),
@@ -430,13 +415,15 @@ def _task_kind(cfg: SolveConfig, free_axis, pos_bounds, rot_bounds) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in args.items()}  # as the manifest reads it back
 
 
-def _collision_settings(robot: Robot, self_collision, world, margin, srdf, worlds=None) -> dict:
+def _collision_settings(robot: Robot, self_collision, world, margin, srdf, worlds=None, n: int = 1) -> dict:
     """The collision settings as plain JSON values (``{}``: nothing checked), checked here: one
-    shared world, per-row ``worlds`` (a file of worlds or a sampler spec, :mod:`.worlds`), an SRDF
-    only with self-collision, a margin in [0, 1] m only with something to keep it from. The
-    collision model is built once (its sphere fit cached on disk for the workers)."""
+    shared world, per-row ``worlds`` (a file of worlds or a sampler spec, :mod:`.worlds`), or a
+    per-row ``world`` of ``n`` rows (a task list's ``Obstacles([w0, w1, ...])``: target ``i`` in row
+    ``i``, the rows recorded), an SRDF only with self-collision, a margin in [0, 1] m only with
+    something to keep it from. The collision model is built once (its sphere fit cached on disk for
+    the workers)."""
     from ..tasks.collision import check_collision_arguments, collision_task
-    from .worlds import worlds_record
+    from .worlds import rows_record, worlds_record
 
     record = None if worlds is None else worlds_record(worlds)
     if record is not None:  # obstacles in every row: a margin needs no shared world
@@ -449,17 +436,20 @@ def _collision_settings(robot: Robot, self_collision, world, margin, srdf, world
         if checked is None:
             return {}
         self_collision, w, margin = checked.self_collision, checked.world, checked.margin
-    if w is not None and w.per_row:
-        raise InputError(
-            f"world: a per-row world ({w.rows} rows) is the shared world of every target here; give per-row "
-            "worlds as worlds= (a file of worlds or a sampler spec)", argument="world")
+    if w is not None and w.per_row:  # one world per target, as solve() takes it
+        if record is not None:
+            raise InputError(f"world: a per-row world ({w.rows} rows) beside worlds=; give each target's world one "
+                             "way", argument="world")
+        record, rows, w = rows_record(w, n), w, None
+    else:
+        rows = None
     srdf_path = None
     if srdf is not None:
         if not isinstance(srdf, (str, os.PathLike)):
             raise InputTypeError(f"srdf: expected a path to an SRDF file, got {type(srdf).__name__}", argument="srdf")
         srdf_path = Path(srdf).expanduser().resolve()
-    collision_task(robot.solver_robot, 1, self_collision=self_collision, world=w, margin=margin,
-                   srdf=srdf_path)  # checks srdf
+    collision_task(robot.solver_robot, 1 if rows is None else rows.rows, self_collision=self_collision,
+                   world=w if rows is None else rows, margin=margin, srdf=srdf_path)  # checks srdf, allowed links
     return {
         "self_collision": self_collision,
         "world": None if w is None else w.to_dict(),
@@ -607,9 +597,8 @@ def generate_dataset(
             row with ``success`` False). ``"all"``: every distinct successful solution among the
             seeds (each seed polished and judged by Pinocchio in float64, deduplicated within
             ``distinct_tol``, continuous joints modulo 2 pi), each a row with its
-            ``solution_index``; a target with none keeps one failed row. ``"all"`` takes a robot
-            of one end frame on a fixed base (as ``distinct_solutions`` does): refused for a
-            whole-body robot.
+            ``solution_index``; a target with none keeps one failed row. Any robot, a whole-body one
+            too (as ``distinct_solutions``: a floating base's pose counts in the distances).
         seeds_per_target: seeds per target (default: ``config``'s, else 6 for ``"best"`` and 32
             for ``"all"``).
         seed: root of all randomness (targets and solver seeds of piece ``p`` of shard ``s``
@@ -645,8 +634,10 @@ def generate_dataset(
         free_axis, pos_bounds, rot_bounds: the target kind, as in :func:`batchik.solve` (bounds
             ``(3,)`` each, one box for every target); recorded in the settings, re-judged by verify.
         self_collision, world, margin, srdf: collision checking, as in :func:`batchik.solve` (one
-            world for every target: a :class:`~batchik.World`, its dict or a JSON path; per-row
-            worlds are ``worlds``). A row then succeeds only when collision-free on the real meshes
+            world for every target: a :class:`~batchik.World`, its dict or a JSON path; or, as
+            ``solve`` takes it, a per-row world of ``n`` rows, target ``i`` in row ``i``: a task
+            list's ``Obstacles([w0, w1, ...])``, its rows recorded in ``collision["worlds"]``; worlds
+            to draw from are ``worlds``). A row then succeeds only when collision-free on the real meshes
             (Pinocchio + coal), drawn targets are FK of collision-free configurations, and with
             ``solutions="all"`` colliding solutions are dropped. The world (``World.to_dict()``),
             the margin and the SRDF path (with its hash) are recorded in the settings: a resume
@@ -655,8 +646,8 @@ def generate_dataset(
             JSON file of a list of world dicts or a directory of world JSON files (a ``world_index``
             column), or a sampler spec ``{"sampler": "spheres", "count": [lo, hi], "radius": [lo,
             hi], "box": [lo3, hi3], "seed": k}`` (or a JSON file of one); recorded in
-            ``collision["worlds"]`` (the file's SHA-256, or the spec), see :mod:`.worlds`. A fixed
-            base and one end frame only, for now.
+            ``collision["worlds"]`` (the file's SHA-256, or the spec), see :mod:`.worlds`. Any robot
+            (a floating base's obstacles in the world frame).
         frame_options: ``{frame: {setting: value}}`` of a whole-body dataset, as in
             :func:`batchik.solve` (each frame's kind and tolerances); recorded in ``task``.
         tasks: a task list (:mod:`batchik.problem`) in place of ``ee`` and of the kind and

@@ -159,15 +159,31 @@ def _too_few(collision: dict, m: int, have: int, drawn: int):
     )
 
 
-def _clear_floating(robot: Robot, collision: dict, base_sampling: dict, m: int, gen) -> tuple[torch.Tensor,
-                                                                                             torch.Tensor]:
+def _clear_floating(robot: Robot, collision: dict, base_sampling: dict, m: int, gen,
+                    world=None) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`clear_configurations` of a floating base: ``(m, dof)`` configurations and ``(m, 7)``
     base poses (:func:`draw_base_poses`), each round's drawn one after the other from ``gen``, that
     are clear together (the world's obstacles are in the world frame), judged on the solver robot
-    (the base's coordinates in front of the joints) as ``solve`` judges."""
+    (the base's coordinates in front of the joints) as ``solve`` judges. ``world``: a per-row world
+    of ``m`` rows, each pair clear in its own row (as :func:`_clear_per_row`)."""
     from ..kinematics import base_coordinates
 
     solver = robot.solver_robot
+    if world is not None and world.per_row:
+        task = dataset_collision_task(solver, m, collision, world)
+        q = robot.sample(m, generator=gen)
+        base = draw_base_poses(base_sampling, m, gen, robot.device)
+        pending = np.arange(m)
+        for _ in range(_MAX_DRAW_ROUNDS):
+            x = torch.cat([base_coordinates(base[pending]).to(q.dtype), q[pending]], dim=1)
+            free, _ = solver.oracle.collisions(x.double().cpu().numpy(), task.take(torch.as_tensor(pending)))
+            pending = pending[~free]
+            if not len(pending):
+                break
+            rows = torch.as_tensor(pending, device=q.device)
+            q[rows] = robot.sample(len(pending), generator=gen)
+            base[rows] = draw_base_poses(base_sampling, len(pending), gen, robot.device)
+        return q, base
     one = dataset_collision_task(solver, 1, collision)
     kept_q, kept_b = [], []
     have = drawn = 0
@@ -190,12 +206,12 @@ def _clear_floating(robot: Robot, collision: dict, base_sampling: dict, m: int, 
 
 
 def _drop_colliding(robot: Robot, collision: dict, sols, world=None):
-    """``sols`` (:class:`DistinctSolutions`) without the successful rows that collide (coal):
-    ``distinct_solutions`` judges poses only (``world``: the piece's per-row world, one row per
-    target). A target left with no row keeps its first one, marked failed; solution indices are
-    renumbered 0, 1, ... within each target."""
-    if not sols.success.any():
-        return sols
+    """``sols`` (:class:`DistinctSolutions`) without the successful rows that collide (coal), where
+    ``distinct_solutions`` judged poses only (``sols.collision_free`` None; ``world``: the piece's
+    per-row world, one row per target). A target left with no row keeps its first one, marked failed;
+    solution indices are renumbered 0, 1, ... within each target."""
+    if not sols.success.any() or sols.collision_free is not None:
+        return sols  # (distinct_solutions judged the solve's collision task on the meshes already)
     if world is not None and world.per_row:
         world = world.take(sols.target_index[sols.success])
     task = dataset_collision_task(robot, int(sols.success.sum()), collision, world)
@@ -271,7 +287,7 @@ def _drawn_targets(settings: DatasetSettings, m: int, target_seed: int, world=No
     robot64 = settings_robot(settings, "float64")
     if settings.collision and settings.floating_base:  # clear configurations at clear base poses
         q, base = _clear_floating(robot64, settings.collision, settings.base_sampling, m,
-                                  make_generator(target_seed, robot64.device))
+                                  make_generator(target_seed, robot64.device), world)
         return matrix_to_pose7(robot64.fk(q, base))
     if settings.collision:  # FK of collision-free configurations: targets a clear answer reaches
         return matrix_to_pose7(robot64.fk(clear_configurations(robot64, settings.collision, m, target_seed, world)))
@@ -304,7 +320,7 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
     collision = collision_arguments(settings.collision)
     world = world_index = None
     if settings.collision.get("worlds"):  # each target its own obstacles
-        world, world_index = piece_worlds(settings.collision, settings.seed, shard, piece, m)
+        world, world_index = piece_worlds(settings.collision, settings.seed, shard, piece, m, start)
         collision["world"] = world
     with _one_thread():
         if targets is None:
@@ -348,5 +364,6 @@ def solve_piece(settings: DatasetSettings, shard: int, piece: int, targets: np.n
             success=sols.success,
             pos_err=sols.pos_err,
             rot_err=sols.rot_err,
+            base_pose=sols.base_pose,
             world_index=None if world_index is None else world_index[sols.target_index],
         )

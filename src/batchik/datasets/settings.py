@@ -66,7 +66,8 @@ class DatasetSettings:
             datasets from before collision checking), else ``{"self_collision": bool, "world":
             World.to_dict() or None, "margin": [m], "srdf": the SRDF path given or None,
             "srdf_sha256": its SHA-256 or None}``, and with per-row worlds ``"worlds"``: ``{"file":
-            path, "sha256", "count": K}`` or a sampler spec (:mod:`batchik.datasets.worlds`); every
+            path, "sha256", "count": K}``, a sampler spec, or ``{"rows": [world dicts], "count": n}``
+            (target ``i`` in row ``i``, :mod:`batchik.datasets.worlds`); every
             piece solves with it (a row succeeds only collision-free, judged by Pinocchio + coal),
             drawn targets are FK of collision-free configurations (each in its row's world), and
             ``verify`` re-checks every row with coal.

@@ -206,7 +206,7 @@ def _per_row_collisions(st, shard: int, table: pa.Table, x: np.ndarray, robot) -
         rows = np.nonzero((ti >= a) & (ti < b))[0]
         if not len(rows):
             continue
-        drawn, expect = piece_worlds(st.collision, st.seed, shard, p, b - a)
+        drawn, expect = piece_worlds(st.collision, st.seed, shard, p, b - a, a)
         if expect is None:
             worlds = drawn.take(ti[rows] - a)
         else:

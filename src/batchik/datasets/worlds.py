@@ -17,6 +17,10 @@ A learning pipeline that randomises scenes gives ``generate_dataset(..., worlds=
   0), as :func:`sampled_world` says: their count uniform in ``[lo, hi]``, centres uniform in the
   box (base frame) [m], radii uniform in ``[lo, hi]`` [m]. The spec itself is recorded, so a row's
   obstacles are re-drawn exactly (:func:`row_world`).
+- a **per-row world of ``n`` rows** given as the shared ``world`` (through a task list,
+  ``Obstacles([w0, w1, ...])``, as ``batchik.solve`` takes one world per target): target ``i``'s
+  world is row ``i``, as in a solve; the rows themselves are recorded (``{"rows": [world dicts],
+  "count": n}``, :func:`rows_record`), so a dataset of per-row worlds needs no file beside it.
 
 A shared ``world`` given beside ``worlds`` is in every row too (a table under random clutter).
 The drawn targets are FK of configurations clear in their own row's world; a row whose world
@@ -39,7 +43,7 @@ from ..errors import DatasetError, InputError, InputTypeError
 from .schema import WORLD_INDEX
 from .settings import sha256_text
 
-__all__ = ["SAMPLERS", "WORLD_INDEX", "worlds_record", "piece_worlds", "sampled_world", "row_world",
+__all__ = ["SAMPLERS", "WORLD_INDEX", "worlds_record", "rows_record", "piece_worlds", "sampled_world", "row_world",
            "file_rows_world", "load_worlds"]
 
 SAMPLERS = ("spheres",)
@@ -72,6 +76,15 @@ def worlds_record(worlds: object) -> dict:
         raise InputError(f"worlds: {str(path)!r}: no such file or directory", argument=name)
     world, digest = _read_worlds(path)
     return {"file": str(path), "sha256": digest, "count": world.rows}
+
+
+def rows_record(world: World, n: int) -> dict:
+    """The recorded ``collision["worlds"]`` of a per-row ``world`` given for ``n`` targets (target
+    ``i`` in row ``i``): its rows' dicts (every attribute an obstacle has) and their count."""
+    if world.rows != n:
+        raise InputError(f"world: {world.rows} rows of obstacles for {n} targets; a per-row world has one row per "
+                         "target (worlds= takes a file of worlds to draw each target's from)", argument="world")
+    return {"rows": [world.row_dict(r) for r in range(world.rows)], "count": int(world.rows)}
 
 
 def _json_dict_or_none(path: Path):
@@ -158,7 +171,9 @@ def _digest(path: Path) -> str:
 
 def load_worlds(record: dict) -> World:
     """The per-row world (``K`` rows) of a recorded file of worlds, checked to be the one the
-    dataset was made with (raises :class:`DatasetError` otherwise)."""
+    dataset was made with (raises :class:`DatasetError` otherwise), or of recorded rows."""
+    if "rows" in record:
+        return _recorded_rows(record)
     path = Path(record["file"])
     try:
         stamp = tuple((p.name, p.stat().st_mtime_ns, p.stat().st_size)
@@ -183,6 +198,19 @@ def _load_checked(path: str, sha256: str, count: int, stamp: tuple) -> World:
     if world.rows != count:
         raise DatasetError(f"worlds: {path!r} holds {world.rows} worlds, the dataset recorded {count}")
     return world
+
+
+def _recorded_rows(record: dict, start: int = 0, stop: int | None = None) -> World:
+    """The per-row world of the recorded rows (:func:`rows_record`) ``start .. stop - 1`` (only
+    those read: a piece's), checked against the recorded count."""
+    rows = record["rows"]
+    if len(rows) != int(record["count"]):
+        raise DatasetError(f"worlds: {len(rows)} recorded rows, the dataset recorded {record['count']}")
+    try:
+        world = World.from_dict(list(rows[start:stop]), name="worlds")
+    except (InputError, InputTypeError) as exc:
+        raise DatasetError(f"worlds: the recorded rows are not a world: {exc}") from exc
+    return world if world.per_row else World.stack([world])
 
 
 def _rng(seed: int, shard: int, piece: int, extra: int = 0) -> np.random.Generator:
@@ -219,14 +247,18 @@ def _with_shared(world: World, shared: World | None) -> World:
     return World.from_dict(rows)
 
 
-def piece_worlds(collision: dict, seed: int, shard: int, piece: int, m: int) -> tuple[World, np.ndarray | None]:
+def piece_worlds(collision: dict, seed: int, shard: int, piece: int, m: int,
+                 start: int) -> tuple[World, np.ndarray | None]:
     """A piece's per-row world (``m`` rows, the shared world's obstacles included) under a
     dataset's recorded ``collision`` settings (with ``"worlds"``), and its ``world_index (m,)``
-    int64 for a file of worlds (None for a sampler)."""
+    int64 for a file of worlds (None for a sampler, or recorded rows: the piece's targets
+    ``start .. start + m - 1`` in those rows)."""
     record = collision["worlds"]
     shared = None if collision.get("world") is None else World.from_dict(collision["world"])
     if "sampler" in record:
         return _with_shared(sampled_world(record, seed, shard, piece, m), shared), None
+    if "rows" in record:
+        return _with_shared(_recorded_rows(record, start, start + m), shared), None
     index = _rng(seed, shard, piece).integers(0, int(record["count"]), size=m).astype(np.int64)
     return _with_shared(load_worlds(record).take(index), shared), index
 
@@ -240,8 +272,9 @@ def file_rows_world(collision: dict, world_index: np.ndarray) -> World:
 
 def row_world(settings, target_index: int, world_index: int | None = None) -> World:
     """The world (shared, one row) of the target ``target_index`` of a dataset of per-row worlds
-    (its :class:`DatasetSettings`): re-drawn from the recorded sampler spec, or for a file of worlds
-    the row's ``world_index`` (default: the one drawn for that target, as the column holds)."""
+    (its :class:`DatasetSettings`): re-drawn from the recorded sampler spec, the recorded row of that
+    target, or for a file of worlds the row's ``world_index`` (default: the one drawn for that
+    target, as the column holds)."""
     collision = settings.collision
     if not collision.get("worlds"):
         raise InputError("settings: the dataset has no per-row worlds", argument="settings")
@@ -250,7 +283,7 @@ def row_world(settings, target_index: int, world_index: int | None = None) -> Wo
     pieces = settings.pieces(shard)
     p = (t - pieces[0][0]) // settings.batch_size
     a, b = pieces[p]
-    world, index = piece_worlds(collision, settings.seed, shard, p, b - a)
+    world, index = piece_worlds(collision, settings.seed, shard, p, b - a, a)
     if world_index is not None and index is not None:
         k = check_int("world_index", world_index, low=0, high=int(collision["worlds"]["count"]) - 1)
         return file_rows_world(collision, np.array([k])).take(0)
