@@ -176,8 +176,11 @@ class Judge:
         if kind == "position":
             return np.linalg.norm(p - pt) <= POS_TOL + SLACK
         if kind == "free_axis":
-            c = float(np.clip(R[:, 2] @ Rt[:, 2], -1.0, 1.0))
-            return np.linalg.norm(p - pt) <= POS_TOL + SLACK and math.acos(c) <= ROT_TOL + SLACK
+            # the angle between the directions (a float32 target's axis is a hair off unit length, and
+            # acos near 1 would turn that into 1e-4 rad)
+            a, b = R[:, 2], Rt[:, 2]
+            angle = math.atan2(np.linalg.norm(np.cross(a, b)), float(a @ b))
+            return np.linalg.norm(p - pt) <= POS_TOL + SLACK and angle <= ROT_TOL + SLACK
         if kind == "bounds":
             dp, w = Rt.T @ (p - pt), pin.log3(Rt.T @ R)
             lo, hi = np.array(BOX_LO), np.array(BOX_HI)
@@ -401,7 +404,8 @@ def _np(x):
 
 
 def _judge_rows(p: Problem, J: Judge, joint_names, q, base, success, targets, worlds) -> tuple[int, int, int]:
-    """(claimed, verified, false claims) over the rows."""
+    """(claimed, verified, false claims) over the rows, against ``targets``: those the entry point was
+    handed (a float32 robot's: the float64 targets rounded to float32, what batchik was asked to reach)."""
     claimed = verified = false = 0
     for i in range(len(q)):
         if not bool(success[i]):
@@ -423,7 +427,7 @@ def run_solve(p, robot, J, seeds, differentiable=False):
     out = Outcome("works", rows=len(p.q))
     out.claimed, out.verified, out.false_claims = _judge_rows(
         p, J, res.joint_names or robot.joint_names, _np(res.q), _np(res.base_pose), _np(res.success).astype(bool),
-        p.targets, p.worlds)
+        _np(targets), p.worlds)
     if differentiable:
         loss = res.q.sum() + (res.base_pose.sum() if res.base_pose is not None and res.base_pose.requires_grad else 0)
         loss.backward()
@@ -446,7 +450,7 @@ def run_path(p, robot, J, seeds):
     out = Outcome("works", rows=K * W)
     out.claimed, out.verified, out.false_claims = _judge_rows(
         p, J, getattr(res, "joint_names", None) or robot.joint_names, q, base,
-        _np(res.success).reshape(-1).astype(bool), p.targets.reshape(K * W, *p.targets.shape[2:]), worlds)
+        _np(res.success).reshape(-1).astype(bool), _np(targets).reshape(K * W, *p.targets.shape[2:]), worlds)
     return out
 
 
@@ -467,7 +471,7 @@ def run_track(p, robot, J, seeds):
         ok &= _np(res.collision_free).astype(bool)
     out = Outcome("works", rows=len(p.q))
     out.claimed, out.verified, out.false_claims = _judge_rows(
-        p, J, robot.joint_names, _np(res.q), _np(res.base_pose), ok, p.targets, p.worlds)
+        p, J, robot.joint_names, _np(res.q), _np(res.base_pose), ok, _np(targets), p.worlds)
     return out
 
 
@@ -512,8 +516,8 @@ def run_dataset(p, robot, J, seeds, tmp: Path):
     worlds = None
     if p.collision == "world":
         worlds = [p.shared_world] * len(targets)
-    elif p.collision == "world_per_row":
-        raise AssertionError("a per-row world reached the dataset's rows")
+    elif p.collision == "world_per_row":  # target i in row i of the task list's per-row world
+        worlds = [p.worlds[int(t)] for t in rows["target_index"]]
     base = rows.get("base_pose")
     out = Outcome("works", rows=len(p.q))
     out.claimed, out.verified, out.false_claims = _judge_rows(

@@ -726,9 +726,11 @@ class TrackResult:
             tolerance that the float64 error is just over.)
         steps: ``(B,)`` int64 steps taken (a converged robot stops moving; its later entries repeat).
         q_history: ``(B, T + 1, dof)`` configurations, when ``keep_history`` was asked, else None.
-        base_pose: ``(B, 7)`` the floating base's final pose ``[x, y, z, qx, qy, qz, qw]`` (robot
-            dtype), or None for a fixed base.
-        base_history: ``(B, T + 1, 7)`` the base's poses, for a floating base with
+        base_pose: ``(B, 7)`` float64, the floating base's final pose ``[x, y, z, qx, qy, qz, qw]``
+            (the quaternion of the base coordinates ``converged`` judged: rounded to float32 it would
+            move a frame a metre away by ~1e-8 m, enough to break a verdict at its tolerance, as
+            :func:`batchik.solve`'s ``base_pose``), or None for a fixed base.
+        base_history: ``(B, T + 1, 7)`` float64, the base's poses, for a floating base with
             ``keep_history``, else None.
         collision_free: ``(B,)`` bool with collision tasks: Pinocchio + coal's verdict on ``q`` (the
             URDF's collision geometry clear of the obstacles by the margin, and of itself with
@@ -879,8 +881,8 @@ def _track(robot: Robot, q0, target, dt, gain, damping, max_steps, pos_tol, rot_
         converged=torch.from_numpy(converged).to(robot.device),
         steps=steps,
         q_history=None if hist is None else hist[..., -robot.dof:],  # (B, T + 1, dof)
-        base_pose=base_pose7(x[:, :6]) if floating else None,
-        base_history=base_pose7(hist[..., :6]) if floating and hist is not None else None,
+        base_pose=base_pose7(x[:, :6].double()) if floating else None,
+        base_history=base_pose7(hist[..., :6].double()) if floating and hist is not None else None,
         collision_free=None if free is None else free.to(robot.device),
     )
 
