@@ -1,6 +1,14 @@
 """Motion retargeting: batchik (clips batched, frame by frame) beside mink (the per-frame differential
 IK loop a user runs today, one clip at a time), same clips, same targets, same metrics.
 
+The clips are ``--clips`` variants of the shipped ones (walk, turn, squat in turn, each turned about
+the vertical by its own yaw and moved on the floor by its own offset), all retargeted by
+batchik in one call; mink retargets ``--mink-clips`` of them one at a time (its cost per frame does
+not depend on how many clips there are, so its frames/s from a few clips is its frames/s for all).
+batchik's frames/s is given two ways: its per-frame solving loop (``timings["solve"]``: the solves,
+their Pinocchio verdicts and the fallbacks, what mink's loop does) and the whole call (loading the
+model, the targets, the float64 metrics with coal's self-collision check: ``timings["total"]``).
+
 batchik retargets the clips with the shipped mapping (``batchik.retargeting``); its per-frame targets
 (``target_feet``, ``target_positions``) are then handed to mink unchanged: a ``FrameTask`` per foot
 (position and orientation), a ``FrameTask`` without orientation per position target (the mapping's
@@ -10,7 +18,7 @@ answers are measured by the same float64 code (``batchik.retargeting``'s metrics
 of the URDF): frames within the mapping's tolerances, foot sliding, floor penetration, velocity-limit
 violations, jitter. The robot is loaded into MuJoCo from the same URDF (a free joint added at its root).
 
-Run:  .venv/bin/python benchmarks/bench_retarget.py [--robot g1] [--clips 20] [--seconds 4] [--mink-clips 2]
+Run:  .venv/bin/python benchmarks/bench_retarget.py [--robot g1] [--clips 64] [--seconds 4] [--mink-clips 3]
 Needs: pip install -e ".[bench]" (mink, a benchmark peer only). Results:
 benchmarks/out/bench_retarget.md and .json (``--out`` to change).
 """
@@ -96,10 +104,33 @@ def run_mink(robot, out, mapping, clips: list[int], iters: int, folder: Path) ->
     return {"q": qs, "base_pose": bases, "wall_s": wall}
 
 
+def variants(n: int, seconds: float) -> list:
+    """``n`` variants of the shipped clips: walk, turn, squat in turn, each turned about the vertical
+    axis by its own yaw and moved on the floor by its own offset (a rigid motion of the world: the same
+    motion, other targets). (Clips cut at another phase, a walk mid-stride or a squat at its bottom,
+    are harder: frame 0 is searched from a standing robot; see docs/DESIGN.md.)"""
+    from scipy.spatial.transform import Rotation
+
+    import batchik
+    from batchik.motion import synthetic_clip
+
+    rng = np.random.default_rng(0)
+    out = []
+    for k in range(n):
+        name = CLIP_NAMES[k % 3]
+        clip, _ = synthetic_clip(name, seconds=seconds)
+        turn = Rotation.from_euler("z", rng.uniform(-np.pi, np.pi))
+        p = turn.apply(clip.positions.reshape(-1, 3)).reshape(clip.positions.shape)
+        p[..., :2] += rng.uniform(-2.0, 2.0, size=2)
+        o = (turn * Rotation.from_quat(clip.orientations.reshape(-1, 4))).as_quat().reshape(clip.orientations.shape)
+        out.append(batchik.motion.Motion(f"{name}_{k}", p, clip.joint_names, clip.fps, o, clip.parents))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robot", default="g1")
-    ap.add_argument("--clips", type=int, default=12, help="clips batchik retargets in one call (walk/turn/squat in turn)")
+    ap.add_argument("--clips", type=int, default=64, help="clips batchik retargets in one call (walk/turn/squat in turn)")
     ap.add_argument("--seconds", type=float, default=4.0, help="length of each clip [s] (30 fps)")
     ap.add_argument("--mink-clips", type=int, default=3, help="of those, how many mink retargets (one at a time)")
     ap.add_argument("--mink-iters", type=int, default=5, help="mink QP steps per frame")
@@ -111,18 +142,17 @@ def main() -> None:
 
     import batchik
     from batchik.motion import synthetic_clip
-    from batchik.retargeting import _Body, _metrics, _ClipTargets, load_mapping, retarget
+    from batchik.retargeting import _Body, _metrics, _ClipTargets, _self_collision_task, load_mapping, retarget
 
     torch.set_num_threads(min(2, os.cpu_count() or 1))
-    clips = [synthetic_clip(CLIP_NAMES[k % 3], seconds=args.seconds)[0] for k in range(args.clips)]
-    clips = [batchik.motion.Motion(f"{m.name}_{k}", m.positions, m.joint_names, m.fps, m.orientations, m.parents)
-             for k, m in enumerate(clips)]
+    clips = variants(args.clips, args.seconds)
     mapping = load_mapping(args.robot)
     retarget(args.robot, [synthetic_clip("squat", seconds=0.2)[0]])  # warm-up: imports, numba, the model
     out = retarget(args.robot, clips)
     robot = batchik.load_robot(args.robot, [f.frame for f in mapping.feet] + [f.frame for f in mapping.tasks],
                                floating_base=True, dtype=torch.float64)
     body = _Body(robot)
+    collide = _self_collision_task(robot, int(out.valid.sum(1).max()))
     frames = int(out.valid.sum())
     picked = list(range(min(args.mink_clips, len(clips))))
     with tempfile.TemporaryDirectory() as tmp:
@@ -135,13 +165,15 @@ def main() -> None:
         for c, q, b in zip(clip_ids, qs, bases):
             T = len(q)
             tg = _ClipTargets(out.target_feet[c, :T], out.target_positions[c, :T], out.contact[c, :T], None, None)
-            m = _metrics(body, robot, mapping, clips[c], tg, q, b, np.ones(T, dtype=bool))
+            m = _metrics(body, robot, mapping, clips[c], tg, q, b, np.ones(T, dtype=bool), collide)
             ids = [body.frame_id(f) for f in out.frames]
+            K = len(mapping.feet)
             for t in range(T):
                 M = body.placements(body.configuration(q[t], b[t]), ids)
-                err = np.concatenate([np.linalg.norm(M[:len(mapping.feet), :3, 3] - out.target_feet[c, t, :, :3, 3], axis=-1),
-                                      np.linalg.norm(M[len(mapping.feet):, :3, 3] - out.target_positions[c, t], axis=-1)])
-                within += bool(np.all(err <= tols))
+                err = np.concatenate([np.linalg.norm(M[:K, :3, 3] - out.target_feet[c, t, :, :3, 3], axis=-1),
+                                      np.linalg.norm(M[K:, :3, 3] - out.target_positions[c, t], axis=-1)])
+                rot = [np.linalg.norm(body.pin.log3(out.target_feet[c, t, k, :3, :3].T @ M[k, :3, :3])) for k in range(K)]
+                within += bool(np.all(err <= tols) and np.all(np.array(rot) <= mapping.foot_rot_tol))
             rows.append(m)
         agg = lambda k, f=max: f(r[k] for r in rows)  # noqa: E731
         return {"solver": label, "clips": len(clip_ids), "frames": nframes, "wall_s": wall,
@@ -149,32 +181,45 @@ def main() -> None:
                 "foot_sliding_max_mm": 1000 * agg("foot_sliding_max"),
                 "floor_penetration_max_mm": 1000 * agg("floor_penetration_max"),
                 "velocity_violations": sum(r["velocity_violations"] for r in rows),
+                "self_collisions": sum(r["self_collisions"] for r in rows),
                 "jitter": float(np.mean([r["jitter"] for r in rows]))}
 
     bq = [out.q[c, : int(out.valid[c].sum())] for c in range(len(clips))]
     bb = [out.base_pose[c, : int(out.valid[c].sum())] for c in range(len(clips))]
-    table = [summary("batchik", bq, bb, out.timings["total"], frames, list(range(len(clips)))),
+    every = list(range(len(clips)))
+    table = [summary("batchik (whole call)", bq, bb, out.timings["total"], frames, every),
+             summary("batchik (solving loop)", bq, bb, out.timings["solve"], frames, every),
              summary(f"mink ({args.mink_iters} QP steps/frame)", mk["q"], mk["base_pose"], mk["wall_s"],
                      sum(len(q) for q in mk["q"]), picked)]
-    ratio = table[0]["frames_per_s"] / table[1]["frames_per_s"]
+    ratio = table[1]["frames_per_s"] / table[2]["frames_per_s"]
+    ratio_call = table[0]["frames_per_s"] / table[2]["frames_per_s"]
     env = {"date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "cpus": os.cpu_count(),
            "robot": args.robot, "clip_seconds": args.seconds, "fps": out.fps, "torch_threads": torch.get_num_threads()}
     lines = [f"# Retargeting {args.robot}: batchik beside mink, same targets, same float64 metrics", "",
              f"- {env['date']}; {env['cpus']} CPUs; clips of {args.seconds:g} s at {out.fps:g} fps (walk, turn, "
-             f"squat in turn); batchik: {args.clips} clips in one call; mink: {len(picked)} of them, one at a time", "",
+             f"squat in turn, variants); batchik: {args.clips} clips in one call; mink: {len(picked)} of them, one at a "
+             "time (its cost per frame does not depend on the number of clips)", "",
              "| solver | clips | frames | wall s | frames/s | within tolerances | foot sliding max mm | "
-             "floor penetration max mm | velocity violations | jitter rad/s^2 |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "floor penetration max mm | velocity violations | self-collision frames | jitter rad/s^2 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         lines.append(f"| {r['solver']} | {r['clips']} | {r['frames']:,} | {r['wall_s']:.1f} | {r['frames_per_s']:,.1f} | "
                      f"{100 * r['within_tolerances']:.1f}% | {r['foot_sliding_max_mm']:.2f} | "
-                     f"{r['floor_penetration_max_mm']:.2f} | {r['velocity_violations']} | {r['jitter']:.1f} |")
-    lines += ["", f"batchik / mink frames/s: {ratio:.1f}x"]
+                     f"{r['floor_penetration_max_mm']:.2f} | {r['velocity_violations']} | {r['self_collisions']} | "
+                     f"{r['jitter']:.1f} |")
+    fallback = sum(m["fallback_frames"] for m in out.metrics)
+    unsolved = int((out.valid & ~out.success).sum())
+    lines += ["", f"batchik / mink frames/s: {ratio:.1f}x (solving loop), {ratio_call:.1f}x (whole call)",
+              "batchik's call: " + ", ".join(f"{k} {v:.2f} s" for k, v in out.timings.items())
+              + f"; {fallback} frames solved again by velocity-capped differential IK, {unsolved} left unsolved"]
     text = "\n".join(lines) + "\n"
     print(text)
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "bench_retarget.md").write_text(text)
-    (folder / "bench_retarget.json").write_text(json.dumps({"environment": env, "rows": table, "ratio": ratio}, indent=1))
+    (folder / "bench_retarget.json").write_text(json.dumps({"environment": env, "rows": table, "ratio": ratio,
+                                                            "ratio_whole_call": ratio_call, "timings": out.timings},
+                                                           indent=1))
 
 
 if __name__ == "__main__":

@@ -119,14 +119,14 @@ def test_the_cli_writes_one_row_per_frame_with_the_names_in_the_metadata(tmp_pat
 
     save_motion(synthetic_clip("squat", seconds=0.5)[0], clip)
     assert cli.main(["retarget", "--robot", "g1", "--motion", str(clip), "--out", str(tmp_path / "out")]) == 0
-    assert "100.0% of frames within the mapping's tolerances" in capsys.readouterr().out
-    table = pq.read_table(tmp_path / "out" / "retarget.parquet")
+    assert "100.00% of frames within the mapping's tolerances" in capsys.readouterr().out
+    table = pq.read_table(tmp_path / "out" / "data" / "shard-00000.parquet")  # the dataset layout
     meta = {k.decode(): json.loads(v) for k, v in table.schema.metadata.items()}
     assert table.num_rows == 15 and table.column("frame").to_pylist() == list(range(15))
     assert len(table.column("q")[0]) == len(meta["batchik.joint_names"]) == 29
     assert len(table.column("contact")[0]) == len(meta["batchik.contact_frames"]) == 2
     assert all(table.column("success").to_pylist())
-    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    metrics = pq.read_table(tmp_path / "out" / "metrics" / "shard-00000.parquet").to_pylist()
     assert metrics[0]["clip"] == "squat" and metrics[0]["frames"] == 15
     assert cli.main(["retarget", "--robot", "g1", "--motion", "jog", "--out", str(tmp_path / "o2")]) == 2
-    assert "no file 'jog'" in capsys.readouterr().err
+    assert "'jog' is no shipped clip" in capsys.readouterr().err

@@ -208,13 +208,21 @@ def _parser() -> argparse.ArgumentParser:
     task_args(ds)
     collision_args(ds, distances=False)
 
-    rt = sub.add_parser("retarget", help="retarget human motion clips to a humanoid (floating base) and write "
-                                         "retarget.parquet and metrics.json")
+    rt = sub.add_parser("retarget", help="retarget human motion clips to a humanoid (floating base): resumable "
+                                         "Parquet shards of a row per frame and per-clip metrics, with a manifest")
     rt.add_argument("--robot", required=True, help="a robot with a shipped mapping (g1, talos) or any with --mapping")
     rt.add_argument("--motion", required=True, nargs="+",
-                    help="clips: shipped names (walk, turn, squat), .bvh or .npz keypoint files")
+                    help="clips: shipped names (walk, turn, squat), .bvh or .npz keypoint files, folders of them, "
+                         "or the generated library library:N, library:NxT or library:NxT:SEED (N clips of T frames)")
     rt.add_argument("--mapping", default=None, help="a mapping YAML (default: the robot's shipped one)")
-    rt.add_argument("--out", required=True, help="output folder")
+    rt.add_argument("--out", required=True, help="dataset directory; run the same command again to resume")
+    rt.add_argument("--clips-per-shard", type=int, default=10, help="clips per Parquet shard and per task (default 10)")
+    rt.add_argument("--seed", type=int, default=0, help="random seed of the solves (reproducible shards)")
+    rt.add_argument("--engine", choices=["local", "ray"], default="local", help="local process pool or Ray")
+    rt.add_argument("--workers", type=int, default=None, help="local processes (1: in this process) or local Ray CPUs")
+    rt.add_argument("--address", default=None, help="with --engine ray: address of an existing Ray cluster")
+    rt.add_argument("--progress", choices=["auto", "bar", "log", "none"], default="auto",
+                    help="a bar on a terminal, log lines otherwise (auto); counts clips")
     rm = sub.add_parser("reach", help="a reachability map: every (voxel, orientation) of a grid over the arm's reach "
                         "solved and judged, written as resumable Parquet shards (batchik.reachability)")
     rm.add_argument("--robot", required=True, help="bundled robot name or URDF path (one end frame, a fixed base)")
@@ -780,18 +788,26 @@ def _cmd_reach(args) -> None:
 
 
 def _cmd_retarget(args) -> None:
-    from .retargeting import retarget
+    from .datasets.progress import plural
+    from .datasets.retarget import read_retarget, retarget_dataset, summary
 
-    out = retarget(args.robot, list(args.motion), args.mapping)
-    path = out.save(args.out)
-    frames = int(out.valid.sum())
-    print(f"retargeted {len(out.clips)} clip(s), {frames:,} frames to {args.robot} in {out.timings['total']:.1f} s "
-          f"({out.frames_per_s:,.1f} frames/s): {100 * out.success[out.valid].mean():.1f}% of frames within the "
-          f"mapping's tolerances (Pinocchio, float64) -> {path / 'retarget.parquet'}")
-    for m in out.metrics:
-        print(f"  {m['clip']}: {m['frames']} frames, foot sliding max {1000 * m['foot_sliding_max']:.2f} mm, floor "
-              f"penetration max {1000 * m['floor_penetration_max']:.2f} mm, {m['velocity_violations']} velocity-limit "
-              f"violations, jitter {m['jitter']:.1f} rad/s^2")
+    motion = args.motion[0] if len(args.motion) == 1 else list(args.motion)
+    run = retarget_dataset(args.robot, motion, args.out, mapping=args.mapping, clips_per_shard=args.clips_per_shard,
+                           workers=args.workers, engine=args.engine, address=args.address, progress=args.progress,
+                           seed=args.seed)
+    _, metrics = read_retarget(run.path)
+    s = summary(metrics)
+    w = s["worst"]
+    rate = f"{run.frames_per_s:,.1f} frames/s" if run.frames_written else "nothing left to do"
+    print(f"retargeting dataset {run.path}: {plural(s['clips'], 'clip')}, {plural(s['frames'], 'frame')} to "
+          f"{args.robot}; {100 * s['success_rate']:.2f}% of frames within the mapping's tolerances (Pinocchio, "
+          "float64)")
+    print(f"  this run   {plural(run.shards_written, 'shard')} written, {run.shards_kept:,} kept from before, "
+          f"{plural(run.frames_written, 'frame')} in {run.elapsed_s:.1f} s ({rate})")
+    print(f"  worst clip foot sliding {1000 * w['foot_sliding_max']['value']:.2f} mm, floor penetration "
+          f"{1000 * w['floor_penetration_max']['value']:.2f} mm, jitter {w['jitter']['value']:.1f} rad/s^2, "
+          f"tracking error {1000 * w['tracking_error']['value']:.1f} mm; {s['sum']['limit_violations']:,} "
+          f"joint-limit and {s['sum']['velocity_violations']:,} velocity-limit violations in all")
 
 
 def _cmd_verify(args) -> int:
@@ -800,6 +816,12 @@ def _cmd_verify(args) -> int:
 
     if is_reach_map(args.dir):
         report = batchik.reach.verify_reachability(args.dir)
+        print("\n".join(report.lines()))
+        return 0 if report.ok else 1
+    from .datasets.retarget import is_retarget_dataset, verify_retarget
+
+    if is_retarget_dataset(args.dir):
+        report = verify_retarget(args.dir)
         print("\n".join(report.lines()))
         return 0 if report.ok else 1
     report = batchik.verify_dataset(args.dir)
@@ -958,7 +980,7 @@ def _print_collision_model(robot, collision: dict) -> None:
 # Library argument names whose flag is spelt otherwise (the rest: ``n`` -> ``--n``, ``shard_size``
 # -> ``--shard-size``, when the command has that flag).
 _FLAG_OF = {"seeds_per_target": "seeds", "fmt": "format", "locked": "lock", "package_dirs": "package_dir",
-            "urdf": "robot", "out_dir": "out"}
+            "urdf": "robot", "out_dir": "out", "clips": "motion"}
 
 
 def _one_line(exc: BaseException) -> str:
@@ -1009,7 +1031,7 @@ def _check_common(args) -> None:
 def _resume_hint(args) -> str:
     """The hint after a ``dataset`` run that failed, only when there is something to resume (its
     settings recorded in the folder): a folder that could not be written holds nothing."""
-    if args is None or args.command not in ("dataset", "reach"):
+    if args is None or args.command not in ("dataset", "reach", "retarget"):
         return ""
     from .datasets.manifest import manifest_path
 
@@ -1071,8 +1093,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"batchik: error: {type(exc).__name__}: {_one_short_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (_Terminated)
-        resume = ("; run the same command again to resume" if args is not None and args.command in ("dataset", "reach")
-                  else "")
+        resume = ("; run the same command again to resume"
+                  if args is not None and args.command in ("dataset", "reach", "retarget") else "")
         what, status = ("terminated", 143) if isinstance(exc, _Terminated) else ("interrupted", 130)
         print(f"batchik: {what}{resume}", file=sys.stderr)
         return status

@@ -21,8 +21,10 @@ How a clip becomes targets (a :class:`Mapping`, shipped as YAML for the bundled 
   and weight (an entry without a tolerance is used for scaling only).
 
 Frame ``t`` of every clip is one batched :func:`batchik.solve` (the task list above), seeded with the
-clip's answer at ``t - 1`` (its base pose too), so the answers vary smoothly along time; frame 0
-starts from the robot's zero configuration standing under the source's pelvis. ``success (C, T)`` is
+clip's answer at ``t - 1`` (its base pose too), so the answers vary smoothly along time; each joint
+stays within ``q[t - 1] +- v_max / fps`` (the URDF's velocity limits: a frame out of reach inside that
+box is reported unsolved, see :func:`_boxed_steps`); frame 0 starts from the robot's zero
+configuration standing under the source's pelvis. ``success (C, T)`` is
 Pinocchio's float64 verdict on every task at its tolerance, and the metrics are measured in float64
 on the answers: foot sliding (how far a standing foot's frame moves between frames, m), floor
 penetration (the lowest point of any collision geometry below ``z = 0``, m), joint-limit and
@@ -40,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checks import check_number, is_real
+from .checks import check_bool, check_number, is_real
 from .errors import InputError, InputTypeError
 from .motion import Motion, load_motion
 
@@ -49,6 +51,29 @@ __all__ = ["Mapping", "FrameMap", "FootMap", "RetargetResult", "load_mapping", "
 _DATA = Path(__file__).parent / "data" / "retarget"
 MAPPINGS = ("g1", "talos")
 """Robots with a shipped mapping (``load_mapping(name)``)."""
+
+_REFINE = {"seeds_per_target": 1, "restarts": False, "max_iters": 40, "max_step": 0.2, "engine": "compiled"}
+"""A later frame's solve: the previous answer alone refined, no restart (a random seed could land on
+another solution branch: a jump in time), on the compiled tree kernel where it applies (one call of
+C targets is a few ms; the batched LM's ~150 small torch operations per iteration cost more at
+retargeting's batch sizes). ``solve_settings`` override these."""
+
+_BOX_MARGIN = 1e-6
+"""The velocity box is ``v_max dt (1 - _BOX_MARGIN)``: a float32 robot's limits round up to 6e-8
+relative, and the metrics measure the steps in float64 against the URDF's."""
+
+_TRACK_STEPS = 5
+"""Differential-IK steps of ``dt / 5`` (gain ``5 / dt``: a full damped Gauss-Newton step each) for a
+frame whose refined answer is unsolved or leaves the velocity box; mink's GMR-style loop takes 5 too."""
+
+_TRACK_DAMPING = 1e-4
+"""Their damping (``velocity.track``'s default)."""
+
+_BOX_ITERS = 8
+"""Gauss-Newton steps of :func:`_boxed_steps` (from the previous frame: a few are enough)."""
+
+_BOX_DAMPING = 1e-4
+"""Their damping (of the normal equations, as ``velocity``'s law)."""
 
 
 # ----- the mapping ---------------------------------------------------------------------------------------------
@@ -87,6 +112,9 @@ class Mapping:
         contact_height, contact_speed: a source foot stands within this height of the clip's floor [m]
             and below this speed [m/s].
         foot_pos_tol, foot_rot_tol: the feet's pose tolerances [m], [rad].
+        foot_weight: the feet's residual weight (position and rotation) against the position tasks'
+            ``weight``: a foot is a contact, and at weight 1 the compromise with the other keypoints
+            leaves a third of G1's walk frames a few tenths of a mm past the 2 mm tolerance.
     """
 
     robot: str
@@ -99,6 +127,7 @@ class Mapping:
     contact_speed: float = 0.25
     foot_pos_tol: float = 0.002
     foot_rot_tol: float = 0.02
+    foot_weight: float = 10.0
 
     @property
     def tasks(self) -> tuple[FrameMap, ...]:
@@ -139,7 +168,7 @@ def load_mapping(source: str | Path | dict | Mapping) -> Mapping:
     if not isinstance(source, dict):
         raise InputTypeError(f"mapping: expected a robot name, a YAML path or a dict, got {type(source).__name__}",
                              argument="mapping")
-    known = {"robot", "scale", "root", "feet", "contact", "foot_tol", "frames"}
+    known = {"robot", "scale", "root", "feet", "contact", "foot_tol", "foot_weight", "frames"}
     unknown = sorted(set(source) - known)
     if unknown:
         raise InputError(f"mapping: unknown keys {unknown}; known: {sorted(known)}", argument="mapping")
@@ -171,6 +200,7 @@ def load_mapping(source: str | Path | dict | Mapping) -> Mapping:
         contact_speed=check_number("mapping.contact.speed", contact.get("speed", 0.25), low=0.0),
         foot_pos_tol=check_number("mapping.foot_tol.pos", tol.get("pos", 0.002), low=0.0, strict=True),
         foot_rot_tol=check_number("mapping.foot_tol.rot", tol.get("rot", 0.02), low=0.0, strict=True),
+        foot_weight=check_number("mapping.foot_weight", source.get("foot_weight", 10.0), low=0.0, strict=True),
     )
 
 
@@ -216,14 +246,29 @@ class _Body:
         pin.forwardKinematics(self.model, self.data, x)
         return np.stack([pin.updateFramePlacement(self.model, self.data, f).homogeneous for f in frames])
 
-    def lowest_point(self, x: np.ndarray) -> float:
-        """The lowest z [m] of the collision geometry at ``x`` (exact for spheres, boxes, capsules and
-        meshes: a mesh's lowest point is one of its vertices)."""
-        pin = self.pin
-        pin.updateGeometryPlacements(self.model, self.data, self.geometry, self.geometry_data, x)
-        low = math.inf
+    def joint_placements(self, q: np.ndarray, base_pose: np.ndarray) -> np.ndarray:
+        """``(T, J, 4, 4)`` every joint's world placement (``oMi``) at ``q (T, dof)``, ``base_pose (T, 7)``."""
+        pin, model, data = self.pin, self.model, self.data
+        out = np.empty((len(q), model.njoints, 4, 4))
+        for t in range(len(q)):
+            pin.forwardKinematics(model, data, self.configuration(q[t], base_pose[t]))
+            for j, M in enumerate(data.oMi):
+                out[t, j] = M.homogeneous
+        return out
+
+    def frame_placements(self, oMi: np.ndarray, frames: list[int]) -> np.ndarray:
+        """``(T, F, 4, 4)`` world placements of frame ids ``frames`` from :meth:`joint_placements`."""
+        fs = [self.model.frames[f] for f in frames]
+        return oMi[:, [f.parentJoint for f in fs]] @ np.stack([f.placement.homogeneous for f in fs])
+
+    def lowest_points(self, oMi: np.ndarray) -> np.ndarray:
+        """``(T,)`` the lowest z [m] of the collision geometry at each of :meth:`joint_placements`
+        (exact for spheres, boxes, capsules, cylinders and meshes: a mesh's lowest point is one of
+        its convex hull's vertices)."""
+        low = np.full(len(oMi), np.inf)
         for k, g in enumerate(self.geometry.geometryObjects):
-            low = min(low, _lowest_z(g, self.geometry_data.oMg[k], self._vertices, k))
+            oMg = oMi[:, g.parentJoint] @ g.placement.homogeneous  # (T, 4, 4)
+            low = np.minimum(low, _lowest_z(g, oMg[:, :3, :3], oMg[:, :3, 3], self._vertices, k))
         return low
 
     def sole_height(self, frame: str) -> float:
@@ -239,37 +284,44 @@ class _Body:
         low = math.inf
         for k, g in enumerate(self.geometry.geometryObjects):
             if g.parentJoint == joint:  # the geometry in the frame's own axes: the frame level
-                low = min(low, _lowest_z(g, oMf.actInv(self.geometry_data.oMg[k]), self._vertices, k))
+                fMg = oMf.actInv(self.geometry_data.oMg[k])
+                low = min(low, float(_lowest_z(g, fMg.rotation[None], fMg.translation[None], self._vertices, k)[0]))
         if not math.isfinite(low):
             raise InputError(f"mapping: foot frame {frame!r} carries no collision geometry to stand on",
                              argument="mapping")
         return -low
 
 
-def _lowest_z(geom, placement, vertices_cache: dict, index: int) -> float:
-    """The lowest world z [m] of geometry object ``geom`` (number ``index`` of its model) at ``placement``."""
+def _lowest_z(geom, R: np.ndarray, p: np.ndarray, vertices_cache: dict, index: int) -> np.ndarray:
+    """``(T,)`` the lowest world z [m] of geometry object ``geom`` (number ``index`` of its model) at
+    the placements ``R (T, 3, 3)``, ``p (T, 3)``."""
     import coal
 
-    R, p = placement.rotation, placement.translation
     shape = geom.geometry
+    up = R[:, 2]  # (T, 3): the world z row, z = up . v + p_z for a point v of the shape
     if isinstance(shape, coal.Sphere):
-        return float(p[2] - shape.radius)
-    if isinstance(shape, coal.Box):
-        h = np.asarray(shape.halfSide)
-        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
-        return float((corners @ R.T + p)[:, 2].min())
+        return p[:, 2] - shape.radius
     if isinstance(shape, coal.Capsule):
-        a = R[:, 2] * shape.halfLength
-        return float(min(p[2] + a[2], p[2] - a[2]) - shape.radius)
+        return p[:, 2] - np.abs(up[:, 2]) * shape.halfLength - shape.radius
     if isinstance(shape, coal.Cylinder):
-        a = R[:, 2]
-        return float(p[2] - abs(a[2]) * shape.halfLength - shape.radius * math.sqrt(max(0.0, 1 - a[2] ** 2)))
-    key = index
-    if key not in vertices_cache:
-        from .collision.spheres import geometry_mesh
+        a = up[:, 2]
+        return p[:, 2] - np.abs(a) * shape.halfLength - shape.radius * np.sqrt(np.maximum(0.0, 1 - a**2))
+    if index not in vertices_cache:
+        if isinstance(shape, coal.Box):
+            h = np.asarray(shape.halfSide)
+            points = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
+        else:
+            from .collision.spheres import geometry_mesh
 
-        vertices_cache[key] = geometry_mesh(geom)[0]
-    return float((vertices_cache[key] @ R.T + p)[:, 2].min())
+            points = geometry_mesh(geom)[0]
+            from scipy.spatial import ConvexHull, QhullError
+
+            try:  # a linear function's minimum over the points is at a hull vertex: fewer to test
+                points = points[ConvexHull(points).vertices]
+            except QhullError:  # (a flat or degenerate mesh: all its vertices)
+                pass
+        vertices_cache[index] = np.ascontiguousarray(points)
+    return (up @ vertices_cache[index].T).min(axis=1) + p[:, 2]
 
 
 # ----- the clip's targets --------------------------------------------------------------------------------------
@@ -500,7 +552,8 @@ class RetargetResult:
 
 
 def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64,
-             device=None, generator: int = 0, **solve_settings) -> RetargetResult:
+             device=None, generator: int = 0, velocity_limits: bool = True, self_collision: bool = False,
+             check_collisions: bool = True, **solve_settings) -> RetargetResult:
     """Retarget clips of human keypoints to a floating-base humanoid (see the module docstring).
 
     Args:
@@ -510,18 +563,34 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         mapping: a :class:`Mapping`, a YAML path, a dict, or None: the robot's shipped mapping.
         dtype, device: the solver's.
         generator: the solves' random stream (an int).
+        velocity_limits: keep every frame after the first within ``q_prev +- v_max / fps`` of the
+            clip's previous one (``robot.velocity_limits``, the URDF's); a frame that cannot be
+            reached inside that box is reported unsolved, never solved by breaking it. False: no box.
+        self_collision: add :class:`batchik.SelfCollision` to every frame's tasks (its answers then
+            kept clear of the robot's own links; the batched LM, several times slower).
+        check_collisions: measure ``self_collisions`` (coal on the URDF's meshes, ~0.5 ms a frame);
+            False leaves it None.
         solve_settings: passed on to every frame's :func:`batchik.solve` (by default frame 0 gets 8
-            seeds and restarts, the others the previous answer alone, 40 iterations, no restarts).
+            seeds and restarts, the others the previous answer alone, 40 iterations, no restarts, on
+            the compiled tree kernel where it applies).
 
     Returns:
         A :class:`RetargetResult`; ``metrics[c]`` holds ``frames``, ``success_rate``,
         ``foot_sliding_max`` / ``foot_sliding_mean`` [m per frame, standing feet],
         ``floor_penetration_max`` [m], ``limit_violations`` (joint values outside the URDF limits),
         ``velocity_violations`` (joint steps faster than the URDF velocity limits), ``jitter``
-        [rad/s^2], ``tracking_error`` ``{keypoint: mean m}``.
+        [rad/s^2], ``tracking_error`` ``{keypoint: mean m}``, ``self_collisions`` (frames whose
+        answer touches itself on the URDF's collision meshes, SRDF pairs excepted; Pinocchio + coal),
+        ``fallback_frames`` (frames whose refined answer was unsolved or outside the velocity box,
+        solved again by velocity-capped differential IK). ``timings``: ``solve``, ``metrics``,
+        ``total`` [s].
     """
-    from . import loading, problem
+    from . import loading, problem, velocity
     from .solver import solve
+
+    velocity_limits = check_bool("velocity_limits", velocity_limits)
+    self_collision = check_bool("self_collision", self_collision)
+    check_collisions = check_bool("check_collisions", check_collisions)
 
     started = time.perf_counter()
     if not isinstance(motions, (list, tuple)):
@@ -576,6 +645,12 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         base_prev[c, 3:] = [0.0, 0.0, math.sin(half), math.cos(half)]
     base_prev = torch.as_tensor(base_prev, dtype=robot.dtype, device=robot.device)
     t_solve = 0.0
+    # the velocity box of a frame: each joint within q_prev +- v_max dt (a hair inside, so that the
+    # float64 steps the metrics measure stay under the limit after rounding)
+    step_max = (robot.velocity_limits.double() / fps * (1.0 - _BOX_MARGIN)).to(robot.device)
+    if not velocity_limits:
+        step_max = torch.full_like(step_max, math.inf)
+    fallbacks = np.zeros(C, dtype=np.int64)
     for t in range(T):
         rows = np.nonzero(valid[:, t])[0]
         feet_t = np.stack([clips[c][0].feet[t] for c in rows])  # (n, K, 4, 4)
@@ -583,49 +658,79 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
 
         def frame_tasks(index):  # the task list of rows ``index`` of this frame
             tasks = [problem.Pose(f.frame, feet_t[index, k], pos_tol=mapping.foot_pos_tol,
-                                  rot_tol=mapping.foot_rot_tol) for k, f in enumerate(mapping.feet)]
+                                  rot_tol=mapping.foot_rot_tol, pos_weight=mapping.foot_weight,
+                                  rot_weight=mapping.foot_weight) for k, f in enumerate(mapping.feet)]
             for k, f in enumerate(mapping.tasks):
                 M = np.tile(np.eye(4), (len(index), 1, 1))
                 M[:, :3, 3] = pos_t[index, k]
                 tasks.append(problem.Position(f.frame, M, pos_tol=f.pos_tol, pos_weight=f.weight))
+            if self_collision:
+                tasks.append(problem.SelfCollision())
             return tasks
 
         sel = torch.as_tensor(rows, device=robot.device)
         s0 = time.perf_counter()
-        # frame 0 searches (restarts, seeds); a later frame refines the previous answer alone (a restart
-        # from a random seed could land on another solution branch: a jump in time), and only the rows
-        # that this does not solve search from it with restarts
-        search = {"seeds_per_target": 8}
-        refine = search if t == 0 else {"seeds_per_target": 1, "restarts": False, "max_iters": 40, "max_step": 0.2}
         every = np.arange(len(rows))
-        answers = [(every, solve(robot, frame_tasks(every), initial_q=q_prev[sel], initial_base_pose=base_prev[sel],
-                                 generator=generator + t, **{**refine, **solve_settings}))]
-        # rows the refinement leaves unsolved get a longer one, then (still unsolved) the search
-        for fallback in ({"seeds_per_target": 1, "restarts": False, "max_iters": 300}, search):
-            failed = np.nonzero(~answers[-1][1].success.cpu().numpy())[0]
-            if t == 0 or not failed.size:
-                break
-            failed = answers[-1][0][failed]
-            fsel = sel[torch.as_tensor(failed, device=robot.device)]
-            answers.append((failed, solve(robot, frame_tasks(failed), initial_q=q_prev[fsel],
-                                          initial_base_pose=base_prev[fsel], generator=generator + t,
-                                          **{**fallback, **solve_settings})))
+        if t == 0:
+            # no previous frame, no velocity box: the standing start refined first (a random seed can
+            # land on a twisted branch: the waist yawed by 100 degrees, unwound over the next frames),
+            # a search (seeds, restarts) only for the rows it leaves unsolved
+            res = solve(robot, frame_tasks(every), initial_q=q_prev[sel], initial_base_pose=base_prev[sel],
+                        generator=generator, **{**_REFINE, "max_iters": 150, **solve_settings})
+            q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
+            redo = np.nonzero(~ok)[0]
+            if redo.size:
+                at = sel[torch.as_tensor(redo, device=robot.device)]
+                res = solve(robot, frame_tasks(redo), initial_q=q_prev[at], initial_base_pose=base_prev[at],
+                            generator=generator, **{"seeds_per_target": 8, "engine": _REFINE["engine"], **solve_settings})
+                back = torch.as_tensor(redo, device=robot.device)
+                q_t[back], base_t[back] = res.q.detach().to(q_t.dtype), res.base_pose.detach().to(base_t.dtype)
+                ok[redo] = res.success.cpu().numpy()
+        else:
+            # the previous answer refined (the nearest solution: no jump to another branch), kept where
+            # it is solved inside the velocity box
+            res = solve(robot, frame_tasks(every), initial_q=q_prev[sel], initial_base_pose=base_prev[sel],
+                        generator=generator + t, **{**_REFINE, **solve_settings})
+            q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
+            inside = ((q_t.to(torch.float64) - q_prev[sel].to(torch.float64)).abs() <= step_max).all(-1).cpu().numpy()
+            redo = np.nonzero(~(ok & inside))[0]
+            if redo.size:
+                fallbacks[rows[redo]] += 1
+                at = sel[torch.as_tensor(redo, device=robot.device)]
+                back = torch.as_tensor(redo, device=robot.device)
+                tasks = frame_tasks(redo)
+                boxed = None if self_collision else _boxed_steps(robot, q_prev[at], base_prev[at], tasks, step_max)
+                if boxed is not None:
+                    q_t[back], base_t[back], ok[redo] = boxed
+                else:
+                    # (collision tasks, or a robot of other frames than the mapping's: the velocity law,
+                    # v scaled down as a whole to v_max over K steps of dt / K, inside the box too)
+                    tr = velocity.track(robot, q_prev[at], tasks, dt=1.0 / (fps * _TRACK_STEPS),
+                                        gain=_TRACK_STEPS * fps, damping=_TRACK_DAMPING, max_steps=_TRACK_STEPS,
+                                        base_pose=base_prev[at], velocity_limits=velocity_limits,
+                                        **({"max_velocity": step_max.to(robot.dtype) * fps} if velocity_limits else {}))
+                    q_t[back], base_t[back] = tr.q.detach().to(q_t.dtype), tr.base_pose.detach().to(base_t.dtype)
+                    ok[redo] = tr.converged.cpu().numpy()
+                    if tr.collision_free is not None:
+                        ok[redo] &= tr.collision_free.cpu().numpy()
         t_solve += time.perf_counter() - s0
+        q[rows, t] = q_t.to(torch.float64).cpu().numpy()
+        base[rows, t] = base_t.to(torch.float64).cpu().numpy()
+        success[rows, t] = ok
         q_prev, base_prev = q_prev.clone(), base_prev.clone()
-        for index, res in answers:  # (the search's rows overwrite the refinement's)
-            r = rows[index]
-            q[r, t] = res.q.detach().to(torch.float64).cpu().numpy()
-            base[r, t] = res.base_pose.detach().to(torch.float64).cpu().numpy()
-            success[r, t] = res.success.cpu().numpy()
-            pos_err[r, t] = res.pos_err.detach().to(torch.float64).cpu().numpy()
-            at = torch.as_tensor(r, device=robot.device)
-            q_prev[at] = res.q.detach().to(robot.dtype)
-            base_prev[at] = res.base_pose.detach().to(robot.dtype)
+        q_prev[sel], base_prev[sel] = q_t.to(robot.dtype), base_t.to(robot.dtype)
     contact = np.zeros((C, T, len(mapping.feet)), dtype=bool)
     for c, (tg, _) in enumerate(clips):
         contact[c, : motions[c].frames] = tg.contact
-    metrics = [_metrics(body, robot, mapping, motions[c], clips[c][0], q[c, : motions[c].frames],
-                        base[c, : motions[c].frames], success[c, : motions[c].frames]) for c in range(C)]
+    s0 = time.perf_counter()
+    collide = _self_collision_task(robot, int(valid.sum(1).max())) if check_collisions else None
+    metrics = []
+    for c in range(C):
+        n = motions[c].frames
+        m, pos_err[c, :n] = _measure(body, robot, mapping, motions[c], clips[c][0], q[c, :n], base[c, :n],
+                                     success[c, :n], collide)
+        metrics.append({**m, "fallback_frames": int(fallbacks[c])})
+    t_metrics = time.perf_counter() - s0
     target_feet = np.full((C, T, len(mapping.feet), 4, 4), np.nan)
     target_positions = np.full((C, T, len(mapping.tasks), 3), np.nan)
     for c, (tg, _) in enumerate(clips):
@@ -633,23 +738,99 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
     return RetargetResult(q, base, success, contact, valid, pos_err, target_feet, target_positions, metrics,
                           tuple(m.name for m in motions),
                           tuple(task_frames), tuple(robot.joint_names), tuple(f.frame for f in mapping.feet), fps,
-                          {"solve": t_solve, "total": time.perf_counter() - started})
+                          {"solve": t_solve, "metrics": t_metrics, "total": time.perf_counter() - started})
+
+
+def _boxed_steps(robot, q_prev: torch.Tensor, base_prev: torch.Tensor, tasks: list, step_max: torch.Tensor):
+    """The frame's answer for rows whose refined one is unsolved or outside the velocity box: damped
+    Gauss-Newton steps from the previous answer ``q_prev (n, dof)``, ``base_prev (n, 7)`` on the
+    frame tasks ``tasks``, each joint inside its box ``[max(lower, q_prev - step_max), min(upper,
+    q_prev + step_max)]`` (a joint on a side of its box that the step pushes outwards is held and the
+    step solved again without it: the other joints take over, as the LM does at the limits; then the
+    step is clipped into the box; a trial that raises the cost is retried at a quarter of the step).
+    A box per joint, not ``v`` scaled down as a whole: a joint at its limit does not slow the others
+    down (on Talos's clips 72% of the frames solved, against 36% by ``velocity.track``).
+
+    Returns ``(q (n, dof), base_pose (n, 7), success (n,))`` (Pinocchio's float64 verdict on every
+    task at its tolerance), or None where the tasks' robot is not ``robot`` itself."""
+    from .kinematics import base_pose7, solver_variables, wrap_base_rotation
+    from .problem import to_arguments
+    from .tasks import frames_task
+    from .velocity import task_velocity
+
+    args = to_arguments(robot, tasks, entry="retarget")
+    if args.robot is not robot:
+        return None
+    solver, x = solver_variables(robot, q_prev, base_prev)
+    x = x.detach().clone()
+    lower, upper = (torch.tensor(np.array(v), dtype=torch.float64) for v in robot.limits64)
+    q64 = q_prev.detach().to(torch.float64).cpu()
+    free = torch.full((len(x), 6), math.inf, dtype=torch.float64)
+    lo = torch.cat([-free, torch.maximum(lower, q64 - step_max.cpu())], dim=1)
+    hi = torch.cat([free, torch.minimum(upper, q64 + step_max.cpu())], dim=1)
+    lo_t, hi_t = lo.to(x.dtype).to(x.device), hi.to(x.dtype).to(x.device)
+    # (float32: each side rounded inwards, so that the float64 step stays inside the float64 box)
+    if x.dtype != torch.float64:
+        lo_t = torch.where(lo_t.double().cpu().to(x.device) < lo.to(x.device), torch.nextafter(lo_t, hi_t), lo_t)
+        hi_t = torch.where(hi_t.double().cpu().to(x.device) > hi.to(x.device), torch.nextafter(hi_t, lo_t), hi_t)
+    opts = {k: v for k, v in args.keywords.items() if k == "frame_options" and v}
+    targets = torch.as_tensor(args.targets)
+    if targets.shape[-1] == 7:
+        from .lie import pose7_to_matrix
+
+        targets = pose7_to_matrix(targets)
+    task = frames_task(targets.to(x.dtype).to(x.device), robot.frames, pos_tol=1.0, rot_tol=1.0, **opts)
+    def step(x):  # the damped Gauss-Newton step at x and the cost |e|^2 there
+        v, e, _, _ = task_velocity(solver, x, task, 1.0, _BOX_DAMPING, None, 0.0, hold_limits=True,
+                                   limits=(lo_t, hi_t))
+        return v, e.reshape(len(x), -1).square().sum(-1)
+
+    v, cost = step(x)
+    scale = torch.ones(len(x), 1, dtype=x.dtype, device=x.device)
+    for _ in range(_BOX_ITERS):
+        # a row keeps a trial that lowers its cost (and lengthens its next step), else it tries a
+        # quarter of the step again from where it was: the cost never rises, the base cannot run off
+        trial = wrap_base_rotation(torch.minimum(torch.maximum(x + scale * v, lo_t), hi_t))
+        v_trial, cost_trial = step(trial)
+        better = (cost_trial < cost)[:, None]
+        x = torch.where(better, trial, x)
+        v = torch.where(better, v_trial, v)
+        cost = torch.where(better[:, 0], cost_trial, cost)
+        scale = torch.where(better, (2 * scale).clamp_max(1.0), scale / 4)
+    task64 = frames_task(targets.to(torch.float64).cpu(), robot.frames, pos_tol=1.0, rot_tol=1.0, **opts)
+    verdict = solver.oracle.judge(x.detach().double().cpu().numpy(), task64, 1.0, task64.rot_tol(1.0))
+    return x[:, 6:], base_pose7(x[:, :6]), verdict.success
+
+
+def _self_collision_task(robot, rows: int):
+    """The self-collision task of ``rows`` configurations of ``robot``'s solver robot: the link pairs
+    its collision model checks (SRDF-disabled, adjacent and rigidly joined ones excepted), what
+    :meth:`batchik.Oracle.collisions` judges on the URDF's meshes."""
+    from .tasks.collision import collision_task
+
+    return collision_task(robot.solver_robot, rows, self_collision=True)
 
 
 def _metrics(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTargets, q: np.ndarray,
-             base: np.ndarray, success: np.ndarray) -> dict:
-    """One clip's quality, measured in float64 on the answers (see :func:`retarget`)."""
+             base: np.ndarray, success: np.ndarray, collide=None) -> dict:
+    """One clip's quality, measured in float64 on the answers (see :func:`retarget`); ``collide``: a
+    :func:`_self_collision_task` of at least ``len(q)`` rows to count ``self_collisions``, or None."""
+    return _measure(body, robot, mapping, motion, tg, q, base, success, collide)[0]
+
+
+def _measure(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTargets, q: np.ndarray,
+             base: np.ndarray, success: np.ndarray, collide=None) -> tuple[dict, np.ndarray]:
+    """:func:`_metrics` and the task frames' position errors ``(T, F)`` [m] (feet first), one
+    Pinocchio pass over the clip's frames."""
     T = len(q)
     foot_ids = [body.frame_id(f.frame) for f in mapping.feet]
     task_ids = [body.frame_id(f.frame) for f in mapping.tasks]
-    feet = np.zeros((T, len(foot_ids), 3))
-    tracked = np.zeros((T, len(task_ids), 3))
-    lowest = np.zeros(T)
-    for t in range(T):
-        x = body.configuration(q[t], base[t])
-        M = body.placements(x, foot_ids + task_ids)
-        feet[t], tracked[t] = M[: len(foot_ids), :3, 3], M[len(foot_ids):, :3, 3]
-        lowest[t] = body.lowest_point(x)
+    oMi = body.joint_placements(q, base)  # (T, J, 4, 4)
+    M = body.frame_placements(oMi, foot_ids + task_ids)  # (T, F, 4, 4)
+    feet, tracked = M[:, : len(foot_ids), :3, 3], M[:, len(foot_ids):, :3, 3]
+    lowest = body.lowest_points(oMi)
+    pos_err = np.concatenate([np.linalg.norm(feet - tg.feet[:, :, :3, 3], axis=-1),
+                              np.linalg.norm(tracked - tg.positions, axis=-1)], axis=1)
     slide = []
     for k in range(len(foot_ids)):
         both = tg.contact[1:, k] & tg.contact[:-1, k]
@@ -660,6 +841,15 @@ def _metrics(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTarg
     vel = np.abs(np.diff(q, axis=0)) / dt
     vmax = robot.velocity_limits.double().cpu().numpy()  # the URDF's, a mimic leader's the least of its followers'
     acc = np.abs(np.diff(q, n=2, axis=0)) / dt**2 if T > 2 else np.zeros((0, q.shape[1]))
+    collisions = None
+    if collide is not None:
+        from scipy.spatial.transform import Rotation
+
+        # the solver robot's variables: the base's position and rotation vector (``kinematics.
+        # base_coordinates``'s, here in numpy: torch's small-op overhead cost more than the check)
+        x = np.concatenate([base[:, :3], Rotation.from_quat(base[:, 3:]).as_rotvec(), q], axis=1)
+        free, _ = robot.solver_robot.oracle.collisions(x, collide.take(slice(0, T)))
+        collisions = int((~free).sum())
     return {
         "clip": motion.name,
         "frames": T,
@@ -672,4 +862,5 @@ def _metrics(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTarg
         "jitter": float(acc.mean()) if acc.size else 0.0,
         "tracking_error": {f.keypoint: float(np.linalg.norm(tracked[:, k] - tg.positions[:, k], axis=-1).mean())
                            for k, f in enumerate(mapping.tasks)},
-    }
+        "self_collisions": collisions,
+    }, pos_err
