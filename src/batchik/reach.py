@@ -67,7 +67,8 @@ from .checks import SEED_MAX, check_choice, check_int, check_number, check_poses
 from .datasets.engines import check_engine, make_engine
 from .datasets.generate import dataset_settings
 from .datasets.lock import LOCK, lock_dataset
-from .datasets.manifest import MANIFEST, remove_temporaries, shard_file, write_manifest, write_shard
+from .datasets.manifest import (MANIFEST, manifest_format, read_job_manifest, remove_temporaries, shard_file,
+                                write_manifest, write_shard)
 from .datasets.piece import dataset_robot
 from .datasets.progress import PROGRESS_MODES, Progress, plural
 from .datasets.schema import column_numpy
@@ -451,29 +452,14 @@ class _Manifest:
 
 def is_reach_map(directory: str | Path) -> bool:
     """Whether ``directory`` holds a reachability map (its manifest says so)."""
-    try:
-        return json.loads((Path(directory) / MANIFEST).read_text()).get("format") == FORMAT
-    except (OSError, ValueError, AttributeError):
-        return False
+    return manifest_format(directory) == FORMAT
 
 
 def _read_manifest(directory: Path) -> _Manifest:
-    path = Path(directory) / MANIFEST
-    if not path.is_file():
-        raise DatasetError(f"map: {str(directory)!r} has no {MANIFEST}; not a batchik reachability map "
-                           "(or not started)")
-    try:
-        d = json.loads(path.read_text())
-        if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise ValueError(f"format {d.get('format') if isinstance(d, dict) else None!r}, expected {FORMAT!r}")
-        if d.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"format_version {d.get('format_version')!r}, expected {FORMAT_VERSION}")
-        settings = ReachSettings.from_json(d["settings"])
-        shards = {int(s["index"]): dict(s) for s in d["shards"]}
-    except (ValueError, KeyError, TypeError, AttributeError) as exc:
-        why = f"missing key {exc}" if isinstance(exc, KeyError) else " ".join(str(exc).split())
-        raise DatasetError(f"map: cannot read {str(path)!r}: {why}") from exc
-    return _Manifest(settings, shards)
+    return read_job_manifest(
+        directory, FORMAT, FORMAT_VERSION, prefix="map", noun="a batchik reachability map",
+        parse=lambda d: _Manifest(ReachSettings.from_json(d["settings"]),
+                                  {int(s["index"]): dict(s) for s in d["shards"]}))
 
 
 def _intact(directory: Path, manifest: _Manifest) -> dict:

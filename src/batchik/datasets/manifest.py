@@ -37,7 +37,7 @@ from ..io import file_sha256
 from .settings import DatasetSettings, canonical_json
 
 __all__ = ["Manifest", "ShardRecord", "MANIFEST", "DATA", "OLD_MANIFEST", "is_legacy", "manifest_path", "shard_file",
-           "read_manifest", "write_manifest", "write_shard"]
+           "read_manifest", "write_manifest", "write_shard", "manifest_format", "read_job_manifest", "atomic_write"]
 
 MANIFEST = "_manifest.json"
 DATA = "data"
@@ -146,11 +146,42 @@ def read_manifest(directory: str | Path) -> Manifest:
     return Manifest(settings, shards)
 
 
+def manifest_format(directory: str | Path) -> str | None:
+    """The ``format`` that ``directory``'s ``_manifest.json`` names (``"batchik-dataset"``,
+    ``"batchik-reachmap"``, ...), or None where there is no readable manifest."""
+    try:
+        d = json.loads((Path(directory) / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    return d.get("format") if isinstance(d, dict) else None
+
+
+def read_job_manifest(directory: str | Path, fmt: str, version: int, parse, *, prefix: str, noun: str):
+    """``parse(d)`` of the JSON object in ``directory``'s ``_manifest.json`` of format ``fmt``, version
+    ``version`` (the other jobs written in this layout: reachability maps, retargeting datasets).
+    :class:`DatasetError` ``"{prefix}: ..."`` when there is none (``noun``: what a directory with one
+    would be), or when it is of another format or version, or ``parse`` finds it malformed
+    (``ValueError``, ``KeyError``, ``TypeError``, ``AttributeError``)."""
+    path = Path(directory) / MANIFEST
+    if not path.is_file():
+        raise DatasetError(f"{prefix}: {str(directory)!r} has no {MANIFEST}; not {noun} (or not started)")
+    try:
+        d = json.loads(path.read_text())
+        if not isinstance(d, dict) or d.get("format") != fmt:
+            raise ValueError(f"format {d.get('format') if isinstance(d, dict) else None!r}, expected {fmt!r}")
+        if d.get("format_version") != version:
+            raise ValueError(f"format_version {d.get('format_version')!r}, expected {version}")
+        return parse(d)
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        why = f"missing key {exc}" if isinstance(exc, KeyError) else " ".join(str(exc).split())
+        raise DatasetError(f"{prefix}: cannot read {str(path)!r}: {why}") from exc
+
+
 def _json_kind(value) -> str:
     return {list: "list", str: "string", bool: "boolean", type(None): "null"}.get(type(value), "number")
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
     """``write(f)`` into a temporary file beside ``path``, flushed to disk and renamed to ``path``;
     :class:`StorageError` naming ``path`` when the disk refuses (full, read-only, I/O error)."""
     tmp = path.with_name("." + path.name + _TMP)  # a hidden name: readers of the directory skip it
@@ -176,7 +207,7 @@ def write_manifest(directory: Path, manifest: Manifest) -> bool:
     with contextlib.suppress(OSError):
         if path.read_text() == text:
             return False
-    _atomic_write(path, lambda f: f.write(text.encode()))
+    atomic_write(path, lambda f: f.write(text.encode()))
     return True
 
 
@@ -189,7 +220,7 @@ def write_shard(directory: Path, index: int, table: pa.Table) -> ShardRecord:
         path.parent.mkdir(exist_ok=True)
     except OSError as exc:
         raise StorageError(f"cannot create {str(path.parent)!r}: {exc.strerror or exc}", path=path.parent) from exc
-    _atomic_write(path, lambda f: pq.write_table(table, f, compression="zstd"))
+    atomic_write(path, lambda f: pq.write_table(table, f, compression="zstd"))
     solved = int(pc.count_distinct(table.filter(table.column("success")).column("target_index")).as_py())
     n_targets = int(pc.count_distinct(table.column("target_index")).as_py())
     return ShardRecord(index, file, n_targets, table.num_rows, solved, file_sha256(path))

@@ -56,7 +56,8 @@ from ..errors import DatasetError, InputError, InputTypeError, StorageError
 from ..io import file_sha256
 from .engines import check_engine, make_engine
 from .lock import LOCK, lock_dataset
-from .manifest import MANIFEST, remove_temporaries, shard_file
+from .manifest import (MANIFEST, atomic_write, manifest_format, read_job_manifest, remove_temporaries, shard_file,
+                       write_manifest)
 from .progress import PROGRESS_MODES, Progress, plural
 from .schema import column_numpy
 from .settings import canonical_json, piece_seeds, sha256_text
@@ -467,19 +468,12 @@ def metrics_file(index: int) -> str:
 
 
 def _atomic_parquet(path: Path, table: pa.Table) -> str:
-    """Write ``table`` to a hidden temporary beside ``path``, flushed, then renamed; its SHA-256."""
-    tmp = path.with_name("." + path.name + ".tmp")  # the datasets' temporaries: removed on resume
+    """Write ``table`` atomically (the datasets' temporaries, removed on resume); its SHA-256."""
     try:
         path.parent.mkdir(exist_ok=True)
-        with open(tmp, "wb") as f:
-            pq.write_table(table, f, compression="zstd")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
         raise StorageError(f"cannot write {str(path)!r}: {exc.strerror or exc}", path=path) from exc
+    atomic_write(path, lambda f: pq.write_table(table, f, compression="zstd"))
     return file_sha256(path)
 
 
@@ -505,44 +499,16 @@ class _Manifest:
                 "shards": [self.shards[i] for i in sorted(self.shards)]}
 
 
-def _write_manifest(directory: Path, manifest: _Manifest) -> None:
-    path = directory / MANIFEST
-    tmp = directory / f".{MANIFEST}.tmp"
-    try:
-        with open(tmp, "w") as f:
-            f.write(canonical_json(manifest.to_json()) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise StorageError(f"cannot write {str(path)!r}: {exc.strerror or exc}", path=path) from exc
-
-
 def is_retarget_dataset(directory: str | Path) -> bool:
     """Whether ``directory`` holds a retargeting dataset (its manifest says so)."""
-    try:
-        return json.loads((Path(directory) / MANIFEST).read_text()).get("format") == FORMAT
-    except (OSError, ValueError, AttributeError):
-        return False
+    return manifest_format(directory) == FORMAT
 
 
 def _read_manifest(directory: Path) -> _Manifest:
-    path = Path(directory) / MANIFEST
-    if not path.is_file():
-        raise DatasetError(f"dataset: {str(directory)!r} has no {MANIFEST}; not a batchik retargeting dataset "
-                           "(or not started)")
-    try:
-        d = json.loads(path.read_text())
-        if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise ValueError(f"format {d.get('format') if isinstance(d, dict) else None!r}, expected {FORMAT!r}")
-        if d.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"format_version {d.get('format_version')!r}, expected {FORMAT_VERSION}")
-        settings = RetargetSettings.from_json(d["settings"])
-        shards = {int(s["index"]): dict(s) for s in d["shards"]}
-    except (ValueError, KeyError, TypeError, AttributeError) as exc:
-        why = f"missing key {exc}" if isinstance(exc, KeyError) else " ".join(str(exc).split())
-        raise DatasetError(f"dataset: cannot read {str(path)!r}: {why}") from exc
-    return _Manifest(settings, shards)
+    return read_job_manifest(
+        directory, FORMAT, FORMAT_VERSION, prefix="dataset", noun="a batchik retargeting dataset",
+        parse=lambda d: _Manifest(RetargetSettings.from_json(d["settings"]),
+                                  {int(s["index"]): dict(s) for s in d["shards"]}))
 
 
 def _shard_intact(directory: Path, rec: dict) -> bool:
@@ -660,7 +626,7 @@ def retarget_dataset(robot, clips, out, *, mapping=None, clips_per_shard: int = 
     written = clips_done = frames_done = 0
     with lock or contextlib.nullcontext():
         if lock is not None:
-            _write_manifest(directory, manifest)  # a run killed before its first shard still records its settings
+            write_manifest(directory, manifest)  # a run killed before its first shard still records its settings
         todo = [s for s in range(settings.n_shards) if s not in manifest.shards]
         tasks = ((s, (settings, s, {i: m for i, m in in_memory.items() if settings.shard_range(s)[0] <= i
                                     < settings.shard_range(s)[1]})) for s in todo)
@@ -678,7 +644,7 @@ def retarget_dataset(robot, clips, out, *, mapping=None, clips_per_shard: int = 
                         rec["metrics_sha256"] = _atomic_parquet(directory / rec["metrics_file"], metrics)
                         rec["sha256"] = _atomic_parquet(directory / rec["file"], frames)
                         manifest = manifest.with_shard(rec)
-                        _write_manifest(directory, manifest)
+                        write_manifest(directory, manifest)
                         written += 1
                         clips_done += rec["clips"]
                         frames_done += rec["rows"]

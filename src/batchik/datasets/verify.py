@@ -10,7 +10,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from ..errors import DatasetError
 from ..kinematics import base_coordinates
 from ..lie import pose7_to_matrix
 from ..tasks import frame_task, frames_task, kind_arguments
