@@ -66,14 +66,12 @@ import torch
 from .checks import SEED_MAX, check_choice, check_int, check_number, check_poses
 from .datasets.engines import check_engine, make_engine
 from .datasets.generate import dataset_settings
-from .datasets.lock import LOCK, lock_dataset
-from .datasets.manifest import (MANIFEST, manifest_format, read_job_manifest, remove_temporaries, shard_file,
-                                write_manifest, write_shard)
+from .datasets.manifest import manifest_format, open_job, read_job_manifest, shard_file, write_manifest, write_shard
 from .datasets.piece import dataset_robot
 from .datasets.progress import PROGRESS_MODES, Progress, plural
 from .datasets.schema import column_numpy
 from .datasets.settings import Pieces, canonical_json, piece_seeds
-from .errors import DatasetError, InputError, InputTypeError, StorageError
+from .errors import DatasetError, InputError, InputTypeError
 from .io import file_sha256
 from .robots import Robot
 from .solver.config import SolveConfig
@@ -462,46 +460,13 @@ def _read_manifest(directory: Path) -> _Manifest:
                                   {int(s["index"]): dict(s) for s in d["shards"]}))
 
 
-def _intact(directory: Path, manifest: _Manifest) -> dict:
-    return {i: r for i, r in manifest.shards.items()
-            if (directory / r["file"]).is_file() and file_sha256(directory / r["file"]) == r["sha256"]}
-
-
-def _recorded(directory: Path, settings: ReachSettings) -> _Manifest:
-    manifest = _read_manifest(directory)
-    diff = manifest.settings.differences(settings)
-    if diff:
-        raise DatasetError(f"out: {str(directory)!r} holds a map made with other settings; refusing to resume it "
-                           f"(recorded != asked: {'; '.join(diff)}). Use another --out directory, or the same "
-                           "settings.")
-    return manifest
+def _intact(directory: Path, record: dict) -> bool:
+    return (directory / record["file"]).is_file() and file_sha256(directory / record["file"]) == record["sha256"]
 
 
 def _open(directory: Path, settings: ReachSettings):
     """The manifest to continue from and the directory's lock (None: a finished map, left as it is)."""
-    if (directory / MANIFEST).is_file():
-        manifest = _recorded(directory, settings)
-        if manifest.complete and len(_intact(directory, manifest)) == len(manifest.shards):
-            return manifest, None
-    elif directory.exists() and (not directory.is_dir() or any(p.name != LOCK for p in directory.iterdir())):
-        raise DatasetError(f"out: {str(directory)!r} exists and is not a batchik reachability map (no {MANIFEST}); "
-                           "give a new or empty directory")
-    else:
-        try:
-            directory.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise StorageError(f"out: cannot create the folder {str(directory)!r} ({exc.strerror or exc}); "
-                               "nothing was written", path=directory) from exc
-    lock = lock_dataset(directory)
-    try:
-        if not (directory / MANIFEST).is_file():
-            return _Manifest(settings), lock
-        manifest = _recorded(directory, settings)
-        remove_temporaries(directory)
-        return _Manifest(settings, _intact(directory, manifest)), lock
-    except BaseException:
-        lock.release()
-        raise
+    return open_job(directory, _Manifest(settings), _read_manifest, _intact, noun="a batchik reachability map")
 
 
 # ----- the run --------------------------------------------------------------------------------

@@ -34,10 +34,11 @@ import pyarrow.parquet as pq
 
 from ..errors import DatasetError, StorageError
 from ..io import file_sha256
+from .lock import LOCK, DatasetLock, lock_dataset
 from .settings import DatasetSettings, canonical_json
 
 __all__ = ["Manifest", "ShardRecord", "MANIFEST", "DATA", "OLD_MANIFEST", "is_legacy", "manifest_path", "shard_file",
-           "read_manifest", "write_manifest", "write_shard", "manifest_format", "read_job_manifest", "atomic_write"]
+           "read_manifest", "write_manifest", "write_shard", "manifest_format", "read_job_manifest", "open_job", "atomic_write"]
 
 MANIFEST = "_manifest.json"
 DATA = "data"
@@ -177,6 +178,54 @@ def read_job_manifest(directory: str | Path, fmt: str, version: int, parse, *, p
         raise DatasetError(f"{prefix}: cannot read {str(path)!r}: {why}") from exc
 
 
+def open_job(directory: str | Path, fresh, read, intact, *, noun: str, folders: tuple[str, ...] = ()):
+    """Where a job in this layout (a reachability map, a retargeting dataset) goes on from:
+    ``(manifest, lock)``.
+
+    ``fresh`` is the job's manifest with no shard (its ``settings`` the ones asked), ``read(directory)``
+    the recorded one (``.settings`` with ``differences(other)``, ``.shards`` ``{index: record}``,
+    ``.complete``; ``type(fresh)(settings, shards)`` builds one), ``intact(directory, record)`` whether a
+    shard's files are whole. A finished job with every shard intact: the recorded manifest and no lock
+    (left as it is). Else the directory's lock and the manifest of the intact shards (``fresh`` for a
+    new or empty directory), the temporaries of a killed run removed (``folders``: the job's other
+    folders than ``data/``). :class:`DatasetError` for a directory of something else (``noun``: what
+    it would be) or of other settings; :class:`StorageError` when it cannot be created."""
+    directory, settings = Path(directory), fresh.settings
+
+    def recorded():
+        manifest = read(directory)
+        diff = manifest.settings.differences(settings)
+        if diff:
+            raise DatasetError(f"out: {str(directory)!r} holds {noun} made with other settings; refusing to resume "
+                               f"it (recorded != asked: {'; '.join(diff)}). Use another --out directory, or the "
+                               "same settings.")
+        return manifest
+
+    if (directory / MANIFEST).is_file():
+        manifest = recorded()
+        if manifest.complete and all(intact(directory, r) for r in manifest.shards.values()):
+            return manifest, None
+    elif directory.exists() and (not directory.is_dir() or any(p.name != LOCK for p in directory.iterdir())):
+        raise DatasetError(f"out: {str(directory)!r} exists and is not {noun} (no {MANIFEST}); give a new or empty "
+                           "directory")
+    else:
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StorageError(f"out: cannot create the folder {str(directory)!r} ({exc.strerror or exc}); "
+                               "nothing was written", path=directory) from exc
+    lock: DatasetLock = lock_dataset(directory)
+    try:
+        if not (directory / MANIFEST).is_file():
+            return fresh, lock
+        manifest = recorded()
+        remove_temporaries(directory, folders)
+        return type(fresh)(settings, {i: r for i, r in manifest.shards.items() if intact(directory, r)}), lock
+    except BaseException:
+        lock.release()
+        raise
+
+
 def _json_kind(value) -> str:
     return {list: "list", str: "string", bool: "boolean", type(None): "null"}.get(type(value), "number")
 
@@ -226,10 +275,10 @@ def write_shard(directory: Path, index: int, table: pa.Table) -> ShardRecord:
     return ShardRecord(index, file, n_targets, table.num_rows, solved, file_sha256(path))
 
 
-def remove_temporaries(directory: Path) -> None:
+def remove_temporaries(directory: Path, folders: tuple[str, ...] = ()) -> None:
     """Delete the half-written files a killed run left behind (``.NAME.tmp``; ``NAME.tmp`` in the
-    older layout)."""
-    for folder in (Path(directory), Path(directory) / DATA):
+    older layout), in ``directory``, ``data/`` and ``folders``."""
+    for folder in (Path(directory), Path(directory) / DATA, *(Path(directory) / f for f in folders)):
         if not folder.is_dir():
             continue
         for p in folder.iterdir():

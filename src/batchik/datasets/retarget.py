@@ -55,9 +55,7 @@ from ..checks import SEED_MAX, check_choice, check_int
 from ..errors import DatasetError, InputError, InputTypeError, StorageError
 from ..io import file_sha256
 from .engines import check_engine, make_engine
-from .lock import LOCK, lock_dataset
-from .manifest import (MANIFEST, atomic_write, manifest_format, read_job_manifest, remove_temporaries, shard_file,
-                       write_manifest)
+from .manifest import atomic_write, manifest_format, open_job, read_job_manifest, shard_file, write_manifest
 from .progress import PROGRESS_MODES, Progress, plural
 from .schema import column_numpy
 from .settings import canonical_json, piece_seeds, sha256_text
@@ -516,44 +514,10 @@ def _shard_intact(directory: Path, rec: dict) -> bool:
                for f, h in (("file", "sha256"), ("metrics_file", "metrics_sha256")))
 
 
-def _recorded(directory: Path, settings: RetargetSettings) -> _Manifest:
-    manifest = _read_manifest(directory)
-    diff = manifest.settings.differences(settings)
-    if diff:
-        raise DatasetError(f"out: {str(directory)!r} holds a retargeting dataset of other settings; refusing to "
-                           f"resume it (recorded != asked: {'; '.join(diff)}). Use another --out, or the same "
-                           "settings.")
-    return manifest
-
-
 def _open(directory: Path, settings: RetargetSettings):
     """The manifest to continue from and the directory's lock (None: finished, left as it is)."""
-    if (directory / MANIFEST).is_file():
-        manifest = _recorded(directory, settings)
-        if manifest.complete and all(_shard_intact(directory, r) for r in manifest.shards.values()):
-            return manifest, None
-    elif directory.exists() and (not directory.is_dir() or any(p.name != LOCK for p in directory.iterdir())):
-        raise DatasetError(f"out: {str(directory)!r} exists and is not a batchik retargeting dataset (no "
-                           f"{MANIFEST}); give a new or empty directory")
-    else:
-        try:
-            directory.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise StorageError(f"out: cannot create the folder {str(directory)!r} ({exc.strerror or exc}); "
-                               "nothing was written", path=directory) from exc
-    lock = lock_dataset(directory)
-    try:
-        if not (directory / MANIFEST).is_file():
-            return _Manifest(settings), lock
-        manifest = _recorded(directory, settings)
-        remove_temporaries(directory)
-        for folder in (directory / METRICS,):  # (the datasets' cleaner knows data/ only)
-            for p in folder.glob(".*.tmp") if folder.is_dir() else ():
-                p.unlink()
-        return _Manifest(settings, {i: r for i, r in manifest.shards.items() if _shard_intact(directory, r)}), lock
-    except BaseException:
-        lock.release()
-        raise
+    return open_job(directory, _Manifest(settings), _read_manifest, _shard_intact,
+                    noun="a batchik retargeting dataset", folders=(METRICS,))
 
 
 # ----- the run --------------------------------------------------------------------------------------------------
