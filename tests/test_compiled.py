@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import batchik
-from batchik.solver import compiled
+from batchik.solver import compiled, step
 from batchik.tasks import evaluate_frame_task, frame_task, held_step
 from batchik.tasks.linalg import damped_step
 
@@ -374,7 +374,7 @@ def test_the_pose_solve_equals_numpys_on_random_damped_systems(n):
         assert np.all(dq[~free] == 0.0)
         # the same sums in the same order as the general row form
         dq0 = np.empty(n)
-        compiled._damped_solve(Je, e, 6, d, free, dq0, np.empty((n, n)), np.empty(n))
+        step.damped_solve_jit(Je, e, 6, d, free, dq0, np.empty((n, n)), np.empty(n))
         assert np.array_equal(dq, dq0)
 
 

@@ -67,8 +67,9 @@ from .compiled_collision import collision_jacobian_jit, collision_rows_jit, held
 from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
 from .seeding import ALIGN_ROT_WEIGHT
-from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, clip_trial_jit, converge_tolerances,
-                   held_joint_jit, next_damping_jit, next_patience_jit, polish_done_jit, stalled_jit, within_jit)
+from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, cholesky_solve_jit, clip_trial_jit,
+                   converge_tolerances, damped_solve_jit, held_joint_jit, next_damping_jit, next_patience_jit,
+                   polish_done_jit, stalled_jit, within_jit)
 
 __all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
            "tree_residuals", "tree_steps", "tree_collision_lm", "tree_collision_rows"]
@@ -473,81 +474,8 @@ def _task_jacobian(kind, wp, wr, R, A, D, J, Je):
 
 
 @njit(cache=True, nogil=True)
-def _cholesky_solve(A, x, k):
-    """``x <- A^-1 x`` for the symmetric positive definite ``A[:k, :k]`` (its lower triangle read),
-    in place: ``A`` becomes its Cholesky factor ``L`` (``L[j, j]`` kept as its inverse)."""
-    for j in range(k):  # A = L L^T in place (lower triangle)
-        s = A[j, j]
-        for c in range(j):
-            s -= A[j, c] * A[j, c]
-        inv = 1.0 / math.sqrt(max(s, 2.2250738585072014e-308))
-        A[j, j] = inv
-        for i in range(j + 1, k):
-            s = A[i, j]
-            for c in range(j):
-                s -= A[i, c] * A[j, c]
-            A[i, j] = s * inv
-    for i in range(k):  # L y = b
-        s = x[i]
-        for c in range(i):
-            s -= A[i, c] * x[c]
-        x[i] = s * A[i, i]
-    for i in range(k - 1, -1, -1):  # L^T x = y
-        s = x[i]
-        for c in range(i + 1, k):
-            s -= A[c, i] * x[c]
-        x[i] = s * A[i, i]
-
-
-@njit(cache=True, nogil=True)
-def _damped_solve(Je, e, m, d, free, dq, A, x):
-    """``dq (n,)`` minimising ``|e + Je dq|^2 + d |dq|^2`` over the joints ``free`` (the others 0):
-    the smaller normal system, ``Je Je^T + d I`` (m x m) when ``n >= m`` else ``Je^T Je + d I``,
-    by Cholesky (a pivot that is not positive clamped to the smallest normal number, as
-    :func:`batchik.tasks.linalg.spd_solve`)."""
-    n = Je.shape[1]
-    row_form = n >= m
-    k = m if row_form else n
-    if row_form:
-        for i in range(m):
-            for c in range(i + 1):
-                s = 0.0
-                for j in range(n):
-                    if free[j]:
-                        s += Je[i, j] * Je[c, j]
-                A[i, c] = s
-            A[i, i] += d
-            x[i] = e[i]
-    else:
-        for i in range(n):
-            for c in range(i + 1):
-                s = 0.0
-                if free[i] and free[c]:
-                    for r in range(m):
-                        s += Je[r, i] * Je[r, c]
-                A[i, c] = s
-            A[i, i] += d
-            s = 0.0
-            if free[i]:
-                for r in range(m):
-                    s += Je[r, i] * e[r]
-            x[i] = s
-    _cholesky_solve(A, x, k)
-    if row_form:
-        for j in range(n):
-            s = 0.0
-            if free[j]:
-                for i in range(m):
-                    s += Je[i, j] * x[i]
-            dq[j] = -s
-    else:
-        for j in range(n):
-            dq[j] = -x[j]
-
-
-@njit(cache=True, nogil=True)
 def _pose_solve(Je, e, d, free, dq, A, x, W):
-    """:func:`_damped_solve`'s row form for a full pose (``Je (6, n)``, ``n >= 6``), the same sums in
+    """:func:`batchik.solver.step.damped_solve_jit`'s row form for a full pose (``Je (6, n)``, ``n >= 6``), the same sums in
     the same order: the rows' size a constant, so that the normal system's products and its Cholesky
     unroll, and the held joints' columns zeroed in ``W (6, n)`` once instead of tested in each sum."""
     n = Je.shape[1]
@@ -563,7 +491,7 @@ def _pose_solve(Je, e, d, free, dq, A, x, W):
             A[i, c] = s
         A[i, i] += d
         x[i] = e[i]
-    for j in range(6):  # _cholesky_solve of the 6 x 6
+    for j in range(6):  # cholesky_solve_jit of the 6 x 6
         s = A[j, j]
         for c in range(j):
             s -= A[j, c] * A[j, c]
@@ -603,7 +531,7 @@ def _held_step(Je, e, m, d, q, lo, hi, max_step, free, dq, A, x, W):
     if pose:
         _pose_solve(Je, e, d, free, dq, A, x, W)
     else:
-        _damped_solve(Je, e, m, d, free, dq, A, x)
+        damped_solve_jit(Je, e, m, d, free, dq, A, x)
     held = False
     for j in range(n):
         if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
@@ -613,7 +541,7 @@ def _held_step(Je, e, m, d, q, lo, hi, max_step, free, dq, A, x, W):
         if pose:
             _pose_solve(Je, e, d, free, dq, A, x, W)
         else:
-            _damped_solve(Je, e, m, d, free, dq, A, x)
+            damped_solve_jit(Je, e, m, d, free, dq, A, x)
     return cap_step_jit(dq, max_step)
 
 
@@ -1444,13 +1372,13 @@ def _frame_task_jacobian(kind, wp, wr, R, A, D, J, Je, cols, count):
 
 
 @njit(cache=True, nogil=True)
-def _tree_damped_solve(tree, rows, Je, e, d, free, dq, A, x):
-    """:func:`_damped_solve` of a tree's stacked ``Je (m, n)``: in the row form (``n >= m``) the
+def _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x):
+    """:func:`batchik.solver.step.damped_solve_jit` of a tree's stacked ``Je (m, n)``: in the row form (``n >= m``) the
     products of two frames' rows over the variables they share only (the others are zero in one of
-    them); the column form as :func:`_damped_solve` (on ``Je``'s zeros)."""
+    them); the column form as :func:`batchik.solver.step.damped_solve_jit` (on ``Je``'s zeros)."""
     m, n = Je.shape
     if n < m:
-        _damped_solve(Je, e, m, d, free, dq, A, x)
+        damped_solve_jit(Je, e, m, d, free, dq, A, x)
         return
     fcols, fcount, pair, pcount = tree[8], tree[9], tree[10], tree[11]
     nf = rows.shape[0] - 1
@@ -1466,7 +1394,7 @@ def _tree_damped_solve(tree, rows, Je, e, d, free, dq, A, x):
                     A[i, c] = s
             A[i, i] += d
             x[i] = e[i]
-    _cholesky_solve(A, x, m)
+    cholesky_solve_jit(A, x, m)
     for j in range(n):
         dq[j] = 0.0
     for f in range(nf):  # dq = -Je^T x, frame by frame over its own columns
@@ -1485,14 +1413,14 @@ def _tree_held_step(tree, rows, Je, e, d, q, lo, hi, max_step, free, dq, A, x):
     n = q.shape[0]
     for j in range(n):
         free[j] = True
-    _tree_damped_solve(tree, rows, Je, e, d, free, dq, A, x)
+    _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x)
     held = False
     for j in range(n):
         if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
             free[j] = False
             held = True
     if held:
-        _tree_damped_solve(tree, rows, Je, e, d, free, dq, A, x)
+        _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x)
     return cap_step_jit(dq, max_step)
 
 

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from .step import cap_step_jit, held_joint_jit
+from .step import cap_step_jit, damped_solve_jit, held_joint_jit
 
 __all__ = ["collision_arrays", "collision_rows_jit", "collision_jacobian_jit", "point_jacobian_jit", "held_step_jit"]
 
@@ -282,67 +282,6 @@ def collision_jacobian_jit(geo, prismatic, cmap, identity, nb, pb, Z, O, Jl, X, 
 
 
 @njit(cache=True, nogil=True)
-def _normal_solve(Je, e, d, free, dq, A, x):
-    """``dq (n,)`` minimising ``|e + Je dq|^2 + d |dq|^2`` over the joints ``free`` (the others 0), by
-    the smaller normal system (``Je Je^T + d I`` when ``n >= m``, else ``Je^T Je + d I``) and
-    Cholesky, a pivot that is not positive clamped to the smallest normal number
-    (:func:`batchik.tasks.linalg.spd_solve`'s rule)."""
-    m, n = Je.shape
-    row_form = n >= m
-    k = m if row_form else n
-    for i in range(k):
-        for c in range(i + 1):
-            s = 0.0
-            if row_form:
-                for j in range(n):
-                    if free[j]:
-                        s += Je[i, j] * Je[c, j]
-            elif free[i] and free[c]:
-                for r in range(m):
-                    s += Je[r, i] * Je[r, c]
-            A[i, c] = s
-        A[i, i] += d
-        if row_form:
-            x[i] = e[i]
-        else:
-            s = 0.0
-            if free[i]:
-                for r in range(m):
-                    s += Je[r, i] * e[r]
-            x[i] = s
-    for j in range(k):  # A = L L^T in place, then L y = x, L^T z = y
-        s = A[j, j]
-        for c in range(j):
-            s -= A[j, c] * A[j, c]
-        inv = 1.0 / math.sqrt(max(s, 2.2250738585072014e-308))
-        A[j, j] = inv
-        for i in range(j + 1, k):
-            s = A[i, j]
-            for c in range(j):
-                s -= A[i, c] * A[j, c]
-            A[i, j] = s * inv
-    for i in range(k):
-        s = x[i]
-        for c in range(i):
-            s -= A[i, c] * x[c]
-        x[i] = s * A[i, i]
-    for i in range(k - 1, -1, -1):
-        s = x[i]
-        for c in range(i + 1, k):
-            s -= A[c, i] * x[c]
-        x[i] = s * A[i, i]
-    for j in range(n):
-        s = 0.0
-        if free[j]:
-            if row_form:
-                for i in range(m):
-                    s += Je[i, j] * x[i]
-            else:
-                s = x[j]
-        dq[j] = -s
-
-
-@njit(cache=True, nogil=True)
 def held_step_jit(Je, e, d, q, lo, hi, max_step, free, dq, A, x):
     """The damped step of the stacked system ``Je (m, n)``, ``e (m,)`` with ``batchik.tasks.held_step``'s
     one round (a joint on a limit that the step pushes outwards held, the step solved again without
@@ -350,12 +289,12 @@ def held_step_jit(Je, e, d, q, lo, hi, max_step, free, dq, A, x):
     n = q.shape[0]
     for j in range(n):
         free[j] = True
-    _normal_solve(Je, e, d, free, dq, A, x)
+    damped_solve_jit(Je, e, Je.shape[0], d, free, dq, A, x)
     held = False
     for j in range(n):
         if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
             free[j] = False
             held = True
     if held:
-        _normal_solve(Je, e, d, free, dq, A, x)
+        damped_solve_jit(Je, e, Je.shape[0], d, free, dq, A, x)
     return cap_step_jit(dq, max_step)

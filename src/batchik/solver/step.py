@@ -51,6 +51,7 @@ __all__ = [
     "damping_update", "damping_update64", "trial_verdict", "trial_verdict64", "trial_verdict_scalar",
     "next_damping_scalar", "next_patience_scalar", "next_damping_jit", "next_patience_jit",
     "stalled", "stalled64", "stalled_scalar", "stalled_jit", "polish_done", "polish_done_jit",
+    "cholesky_solve_jit", "damped_solve_jit",
 ]
 
 STALL_PATIENCE = 5
@@ -267,3 +268,77 @@ next_damping_jit = njit(cache=True, inline="always")(next_damping_scalar)
 next_patience_jit = njit(cache=True, inline="always")(next_patience_scalar)
 stalled_jit = njit(cache=True, inline="always")(stalled_scalar)
 polish_done_jit = njit(cache=True, inline="always")(polish_done)
+
+
+# ----- the damped solve of the compiled kernels (the serial chain's, the tree's, the collision pass') -----
+@njit(cache=True, nogil=True)
+def cholesky_solve_jit(A, x, k):
+    """``x <- A^-1 x`` for the symmetric positive definite ``A[:k, :k]`` (its lower triangle read),
+    in place: ``A`` becomes its Cholesky factor ``L`` (``L[j, j]`` kept as its inverse)."""
+    for j in range(k):  # A = L L^T in place (lower triangle)
+        s = A[j, j]
+        for c in range(j):
+            s -= A[j, c] * A[j, c]
+        inv = 1.0 / math.sqrt(max(s, 2.2250738585072014e-308))
+        A[j, j] = inv
+        for i in range(j + 1, k):
+            s = A[i, j]
+            for c in range(j):
+                s -= A[i, c] * A[j, c]
+            A[i, j] = s * inv
+    for i in range(k):  # L y = b
+        s = x[i]
+        for c in range(i):
+            s -= A[i, c] * x[c]
+        x[i] = s * A[i, i]
+    for i in range(k - 1, -1, -1):  # L^T x = y
+        s = x[i]
+        for c in range(i + 1, k):
+            s -= A[c, i] * x[c]
+        x[i] = s * A[i, i]
+
+
+@njit(cache=True, nogil=True)
+def damped_solve_jit(Je, e, m, d, free, dq, A, x):
+    """``dq (n,)`` minimising ``|e + Je dq|^2 + d |dq|^2`` over the joints ``free`` (the others 0):
+    the smaller normal system, ``Je Je^T + d I`` (m x m) when ``n >= m`` else ``Je^T Je + d I``,
+    by Cholesky (a pivot that is not positive clamped to the smallest normal number, as
+    :func:`batchik.tasks.linalg.spd_solve`)."""
+    n = Je.shape[1]
+    row_form = n >= m
+    k = m if row_form else n
+    if row_form:
+        for i in range(m):
+            for c in range(i + 1):
+                s = 0.0
+                for j in range(n):
+                    if free[j]:
+                        s += Je[i, j] * Je[c, j]
+                A[i, c] = s
+            A[i, i] += d
+            x[i] = e[i]
+    else:
+        for i in range(n):
+            for c in range(i + 1):
+                s = 0.0
+                if free[i] and free[c]:
+                    for r in range(m):
+                        s += Je[r, i] * Je[r, c]
+                A[i, c] = s
+            A[i, i] += d
+            s = 0.0
+            if free[i]:
+                for r in range(m):
+                    s += Je[r, i] * e[r]
+            x[i] = s
+    cholesky_solve_jit(A, x, k)
+    if row_form:
+        for j in range(n):
+            s = 0.0
+            if free[j]:
+                for i in range(m):
+                    s += Je[i, j] * x[i]
+            dq[j] = -s
+    else:
+        for j in range(n):
+            dq[j] = -x[j]
