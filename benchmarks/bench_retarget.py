@@ -6,8 +6,10 @@ the vertical by its own yaw and moved on the floor by its own offset), all retar
 batchik in one call; mink retargets ``--mink-clips`` of them one at a time (its cost per frame does
 not depend on how many clips there are, so its frames/s from a few clips is its frames/s for all).
 batchik's frames/s is given two ways: its per-frame solving loop (``timings["solve"]``: the solves,
-their Pinocchio verdicts and the fallbacks, what mink's loop does) and the whole call (loading the
-model, the targets, the float64 metrics with coal's self-collision check: ``timings["total"]``).
+their Pinocchio verdicts and the fallbacks, what mink's loop does) and the whole call (the targets,
+the float64 metrics with coal's self-collision check: ``timings["total"]``), after a warm-up call
+that loads what ``retarget`` keeps between calls of a robot (the model, its meshes, coal's managers;
+that first call's time is reported apart).
 
 batchik retargets the clips with the shipped mapping (``batchik.retargeting``); its per-frame targets
 (``target_feet``, ``target_positions``) are then handed to mink unchanged: a ``FrameTask`` per foot
@@ -147,7 +149,9 @@ def main() -> None:
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     clips = variants(args.clips, args.seconds)
     mapping = load_mapping(args.robot)
+    cold = time.perf_counter()
     retarget(args.robot, [synthetic_clip("squat", seconds=0.2)[0]])  # warm-up: imports, numba, the model
+    cold = time.perf_counter() - cold
     out = retarget(args.robot, clips)
     robot = batchik.load_robot(args.robot, [f.frame for f in mapping.feet] + [f.frame for f in mapping.tasks],
                                floating_base=True, dtype=torch.float64)
@@ -211,14 +215,16 @@ def main() -> None:
     unsolved = int((out.valid & ~out.success).sum())
     lines += ["", f"batchik / mink frames/s: {ratio:.1f}x (solving loop), {ratio_call:.1f}x (whole call)",
               "batchik's call: " + ", ".join(f"{k} {v:.2f} s" for k, v in out.timings.items())
-              + f"; {fallback} frames solved again by velocity-capped differential IK, {unsolved} left unsolved"]
+              + f"; {fallback} frames solved again by velocity-capped differential IK, {unsolved} left unsolved",
+              f"the warm-up call (6 frames; loads the model, meshes, collision model, compiles): {cold:.1f} s"]
     text = "\n".join(lines) + "\n"
     print(text)
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "bench_retarget.md").write_text(text)
     (folder / "bench_retarget.json").write_text(json.dumps({"environment": env, "rows": table, "ratio": ratio,
-                                                            "ratio_whole_call": ratio_call, "timings": out.timings},
+                                                            "ratio_whole_call": ratio_call, "timings": out.timings,
+                                                            "warm_up_s": cold},
                                                            indent=1))
 
 

@@ -130,3 +130,18 @@ def test_the_cli_writes_one_row_per_frame_with_the_names_in_the_metadata(tmp_pat
     assert metrics[0]["clip"] == "squat" and metrics[0]["frames"] == 15
     assert cli.main(["retarget", "--robot", "g1", "--motion", "jog", "--out", str(tmp_path / "o2")]) == 2
     assert "'jog' is no shipped clip" in capsys.readouterr().err
+
+
+def test_the_smoothing_seed_lowers_jitter_at_equal_success():
+    # the squat, retarget from the previous answer (smooth=0) and from the motion carried on: the
+    # LM stops near its seed, so the seed decides how the answers wander inside the tolerances
+    clip, _ = synthetic_clip("squat", seconds=1.5)
+    plain = retarget("g1", clip, check_collisions=False, smooth=0.0)
+    smooth = retarget("g1", clip, check_collisions=False, smooth=0.7)
+    for out in (plain, smooth):
+        assert out.success[out.valid].all()
+        assert out.metrics[0]["velocity_violations"] == 0
+    # (jitter measured here from the joint angles: mean |q''|)
+    jitter = [np.abs(np.diff(out.q[0], n=2, axis=0)).mean() * out.fps**2 for out in (plain, smooth)]
+    assert jitter[1] < 0.5 * jitter[0]
+    assert jitter[1] == pytest.approx(smooth.metrics[0]["jitter"])

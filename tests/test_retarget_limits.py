@@ -173,3 +173,19 @@ def test_the_lowest_point_of_the_geometry_is_its_lowest_vertex_or_surface_point(
         if meshes < primitives - 1e-3:
             assert abs(low[t] - meshes) < 1e-12
         assert low[t] <= meshes + 1e-12 and low[t] >= min(meshes, primitives) - 1e-12
+
+
+def test_a_frame_the_refinement_leaves_behind_is_caught_up_inside_the_velocity_box():
+    # G1's squat bends the waist to its pitch limit: the refinement stalls at the previous answer
+    # while the wrists fall behind (33 mm past their 30 mm at frame 28 once), and the boxed
+    # Gauss-Newton steps must catch up inside the box (smooth=0: the previous answer as the seed,
+    # the case that stalls)
+    clip, _ = synthetic_clip("squat", seconds=2.0)
+    out = retarget("g1", clip, check_collisions=False, smooth=0.0)
+    assert out.metrics[0]["fallback_frames"] >= 1, "the boxed steps were not exercised"
+    model, data = _model("g1")
+    vmax, _, _ = _limits(model, out.joint_names)
+    mapping = load_mapping("g1")
+    T = int(out.valid[0].sum())
+    assert np.all(np.abs(np.diff(out.q[0, :T], axis=0)) <= vmax / out.fps)
+    assert [_verdict(model, data, out, 0, t, mapping) for t in range(T)] == [True] * T

@@ -21,7 +21,8 @@ How a clip becomes targets (a :class:`Mapping`, shipped as YAML for the bundled 
   and weight (an entry without a tolerance is used for scaling only).
 
 Frame ``t`` of every clip is one batched :func:`batchik.solve` (the task list above), seeded with the
-clip's answer at ``t - 1`` (its base pose too), so the answers vary smoothly along time; each joint
+clip's answer at ``t - 1`` (its base pose too; carried on by a fraction of its last step with
+``smooth``), so the answers vary smoothly along time; each joint
 stays within ``q[t - 1] +- v_max / fps`` (the URDF's velocity limits: a frame out of reach inside that
 box is reported unsolved, see :func:`_boxed_steps`); frame 0 starts from the robot's zero
 configuration standing under the source's pelvis. ``success (C, T)`` is
@@ -34,6 +35,7 @@ rad/s^2) and per-keypoint tracking errors (m).
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -69,8 +71,14 @@ frame whose refined answer is unsolved or leaves the velocity box; mink's GMR-st
 _TRACK_DAMPING = 1e-4
 """Their damping (``velocity.track``'s default)."""
 
-_BOX_ITERS = 8
-"""Gauss-Newton steps of :func:`_boxed_steps` (from the previous frame: a few are enough)."""
+_BOX_ITERS = 20
+"""Gauss-Newton steps of :func:`_boxed_steps`. The frames it gets are those the refinement left
+behind (a joint on a limit, the LM stalled at the previous answer: G1's squat bends the waist to
+its pitch limit and the wrists lag 33 mm, past their 30 mm): 8 steps leave such a frame unsolved,
+20 catch up (a cost per fallback frame only)."""
+
+_BOX_CHECK = 8
+"""After this many of those steps the rows are judged, and the steps stop if all are solved."""
 
 _BOX_DAMPING = 1e-4
 """Their damping (of the normal equations, as ``velocity``'s law)."""
@@ -216,15 +224,11 @@ class _Body:
 
         self.pin = pin
         self.robot = robot
-        self.model = pin.buildModelFromXML(robot.urdf_xml, pin.JointModelFreeFlyer())
+        # the model, its meshes and their hulls are read once per URDF; the data are this body's own
+        self.model, self.geometry, self._vertices, self._spheres = _body_model(robot.urdf_xml, robot.urdf_path)
         self.data = self.model.createData()
-        from .pinocchio_model import mesh_package_dirs
-
-        self.geometry = pin.buildGeomFromUrdfString(self.model, robot.urdf_xml, pin.GeometryType.COLLISION,
-                                                    package_dirs=mesh_package_dirs(robot.urdf_path))
         self.geometry_data = pin.GeometryData(self.geometry)
         self.iq = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in robot.joint_names])
-        self._vertices: dict[int, np.ndarray] = {}  # a mesh's vertices by object index, read once
 
     def frame_id(self, name: str) -> int:
         if not self.model.existFrame(name):
@@ -249,11 +253,13 @@ class _Body:
     def joint_placements(self, q: np.ndarray, base_pose: np.ndarray) -> np.ndarray:
         """``(T, J, 4, 4)`` every joint's world placement (``oMi``) at ``q (T, dof)``, ``base_pose (T, 7)``."""
         pin, model, data = self.pin, self.model, self.data
+        x = np.tile(pin.neutral(model), (len(q), 1))
+        x[:, :7] = base_pose
+        x[:, self.iq] = q
         out = np.empty((len(q), model.njoints, 4, 4))
         for t in range(len(q)):
-            pin.forwardKinematics(model, data, self.configuration(q[t], base_pose[t]))
-            for j, M in enumerate(data.oMi):
-                out[t, j] = M.homogeneous
+            pin.forwardKinematics(model, data, x[t])
+            out[t] = [M.homogeneous for M in data.oMi]
         return out
 
     def frame_placements(self, oMi: np.ndarray, frames: list[int]) -> np.ndarray:
@@ -266,9 +272,21 @@ class _Body:
         (exact for spheres, boxes, capsules, cylinders and meshes: a mesh's lowest point is one of
         its convex hull's vertices)."""
         low = np.full(len(oMi), np.inf)
+        meshes = []
         for k, g in enumerate(self.geometry.geometryObjects):
             oMg = oMi[:, g.parentJoint] @ g.placement.homogeneous  # (T, 4, 4)
-            low = np.minimum(low, _lowest_z(g, oMg[:, :3, :3], oMg[:, :3, 3], self._vertices, k))
+            if k in self._vertices:
+                # a bound from below: the lowest point of the sphere about the vertices' centre
+                centre, radius = self._spheres[k]
+                meshes.append((oMg[:, 2, :3] @ centre + oMg[:, 2, 3] - radius, k, g, oMg))
+            else:
+                low = np.minimum(low, _lowest_z(g, oMg[:, :3, :3], oMg[:, :3, 3], self._vertices, k))
+        # the meshes lowest first; a mesh's vertices tested only at the frames where its bound is
+        # below the lowest point so far (the feet's: the arms and the torso are skipped)
+        for bound, k, g, oMg in sorted(meshes, key=lambda m: float(m[0].min())):
+            at = np.nonzero(bound < low)[0]
+            if at.size:
+                low[at] = np.minimum(low[at], _lowest_z(g, oMg[at, :3, :3], oMg[at, :3, 3], self._vertices, k))
         return low
 
     def sole_height(self, frame: str) -> float:
@@ -292,13 +310,38 @@ class _Body:
         return -low
 
 
+@functools.lru_cache(maxsize=4)
+def _body_model(urdf_xml: str, urdf_path):
+    """A URDF's Pinocchio model with a free flyer, its collision geometry, the vertices
+    :func:`_lowest_z` tests (a mesh's convex hull's, a box's corners) by object index and a sphere
+    ``(centre, radius)`` about each of those vertex sets: loading the
+    meshes and their hulls costs ~0.4 s, once per URDF (read-only once built: each :class:`_Body`
+    makes its own data)."""
+    import pinocchio as pin
+
+    from .pinocchio_model import mesh_package_dirs
+
+    model = pin.buildModelFromXML(urdf_xml, pin.JointModelFreeFlyer())
+    geometry = pin.buildGeomFromUrdfString(model, urdf_xml, pin.GeometryType.COLLISION,
+                                           package_dirs=mesh_package_dirs(urdf_path))
+    vertices: dict[int, np.ndarray] = {}
+    for k, g in enumerate(geometry.geometryObjects):
+        _lowest_z(g, np.eye(3)[None], np.zeros((1, 3)), vertices, k)
+    spheres = {}  # a sphere about each vertex set (its centre, its radius): a cheap bound from below
+    for k, v in vertices.items():
+        centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        spheres[k] = (centre, float(np.linalg.norm(v - centre, axis=1).max()) + 1e-9)
+    return model, geometry, vertices, spheres
+
+
 def _lowest_z(geom, R: np.ndarray, p: np.ndarray, vertices_cache: dict, index: int) -> np.ndarray:
     """``(T,)`` the lowest world z [m] of geometry object ``geom`` (number ``index`` of its model) at
     the placements ``R (T, 3, 3)``, ``p (T, 3)``."""
     import coal
 
     shape = geom.geometry
-    up = R[:, 2]  # (T, 3): the world z row, z = up . v + p_z for a point v of the shape
+    up = np.ascontiguousarray(R[:, 2])  # (T, 3): the world z row, z = up . v + p_z for a point v of the shape
+    # (contiguous: a strided row view takes numpy's slow matmul loop, not BLAS)
     if isinstance(shape, coal.Sphere):
         return p[:, 2] - shape.radius
     if isinstance(shape, coal.Capsule):
@@ -553,7 +596,7 @@ class RetargetResult:
 
 def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64,
              device=None, generator: int = 0, velocity_limits: bool = True, self_collision: bool = False,
-             check_collisions: bool = True, **solve_settings) -> RetargetResult:
+             check_collisions: bool = True, smooth: float = 0.0, **solve_settings) -> RetargetResult:
     """Retarget clips of human keypoints to a floating-base humanoid (see the module docstring).
 
     Args:
@@ -568,8 +611,17 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
             reached inside that box is reported unsolved, never solved by breaking it. False: no box.
         self_collision: add :class:`batchik.SelfCollision` to every frame's tasks (its answers then
             kept clear of the robot's own links; the batched LM, several times slower).
-        check_collisions: measure ``self_collisions`` (coal on the URDF's meshes, ~0.5 ms a frame);
-            False leaves it None.
+        check_collisions: measure ``self_collisions`` (coal's broad phase on the URDF's meshes, one
+            pass over every clip's frames: ~0.1-0.2 ms a frame, and ~1 s to load the meshes on a
+            robot's first call); False leaves it None.
+        smooth: in ``[0, 1]``: a later frame's refinement starts from the previous answer moved on by
+            this fraction of its last step (inside the velocity box), not from the previous answer:
+            the LM stops at the first answer within the tolerances near its seed, and a seed that
+            keeps the motion's velocity lands where the motion goes, not where it was. On 12 G1
+            variants of the shipped clips (4 s) 0.7 takes the jitter from 38 to 20 rad/s^2 (the
+            squat's 42 -> 1.4) at 100% success, but the arms then swing through the torso more
+            often (self-collision frames 184 -> 521 of 1440), the lowest point 0.8 mm under the
+            floor (0.2), and the solves take 3x as long: 0 (the previous answer) by default.
         solve_settings: passed on to every frame's :func:`batchik.solve` (by default frame 0 gets 8
             seeds and restarts, the others the previous answer alone, 40 iterations, no restarts, on
             the compiled tree kernel where it applies).
@@ -585,12 +637,13 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         solved again by velocity-capped differential IK). ``timings``: ``solve``, ``metrics``,
         ``total`` [s].
     """
-    from . import loading, problem, velocity
+    from . import problem, velocity
     from .solver import solve
 
     velocity_limits = check_bool("velocity_limits", velocity_limits)
     self_collision = check_bool("self_collision", self_collision)
     check_collisions = check_bool("check_collisions", check_collisions)
+    smooth = check_number("smooth", smooth, low=0.0, high=1.0)
 
     started = time.perf_counter()
     if not isinstance(motions, (list, tuple)):
@@ -611,8 +664,7 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
     mapping = load_mapping(mapping)
     task_frames = [f.frame for f in mapping.feet] + [f.frame for f in mapping.tasks]
     if isinstance(robot, str):
-        robot = loading.load_robot(robot, task_frames, floating_base=True, dtype=dtype,
-                                   **({} if device is None else {"device": device}))
+        robot = _loaded_robot(robot, tuple(task_frames), dtype, device, _file_stamp(robot))
     if not robot.floating:
         raise InputError(f"robot: retargeting moves a floating base; {robot.name} is loaded with a fixed one",
                          argument="robot")
@@ -651,6 +703,7 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
     if not velocity_limits:
         step_max = torch.full_like(step_max, math.inf)
     fallbacks = np.zeros(C, dtype=np.int64)
+    q_prev2, base_prev2 = q_prev, base_prev
     for t in range(T):
         rows = np.nonzero(valid[:, t])[0]
         feet_t = np.stack([clips[c][0].feet[t] for c in rows])  # (n, K, 4, 4)
@@ -689,7 +742,11 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         else:
             # the previous answer refined (the nearest solution: no jump to another branch), kept where
             # it is solved inside the velocity box
-            res = solve(robot, frame_tasks(every), initial_q=q_prev[sel], initial_base_pose=base_prev[sel],
+            seed_q, seed_base = q_prev[sel], base_prev[sel]
+            if smooth and t >= 2:
+                seed_q, seed_base = _predicted(q_prev[sel], q_prev2[sel], base_prev[sel], base_prev2[sel],
+                                               step_max, lo, hi, smooth)
+            res = solve(robot, frame_tasks(every), initial_q=seed_q, initial_base_pose=seed_base,
                         generator=generator + t, **{**_REFINE, **solve_settings})
             q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
             inside = ((q_t.to(torch.float64) - q_prev[sel].to(torch.float64)).abs() <= step_max).all(-1).cpu().numpy()
@@ -717,18 +774,23 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         q[rows, t] = q_t.to(torch.float64).cpu().numpy()
         base[rows, t] = base_t.to(torch.float64).cpu().numpy()
         success[rows, t] = ok
+        q_prev2, base_prev2 = q_prev, base_prev
         q_prev, base_prev = q_prev.clone(), base_prev.clone()
         q_prev[sel], base_prev[sel] = q_t.to(robot.dtype), base_t.to(robot.dtype)
     contact = np.zeros((C, T, len(mapping.feet)), dtype=bool)
     for c, (tg, _) in enumerate(clips):
         contact[c, : motions[c].frames] = tg.contact
     s0 = time.perf_counter()
-    collide = _self_collision_task(robot, int(valid.sum(1).max())) if check_collisions else None
+    collided = None
+    if check_collisions:  # one broad-phase pass over every clip's frames
+        at = np.nonzero(valid)
+        collided = np.zeros((C, T), dtype=bool)
+        collided[at] = _colliding(robot, q[at], base[at])
     metrics = []
     for c in range(C):
         n = motions[c].frames
         m, pos_err[c, :n] = _measure(body, robot, mapping, motions[c], clips[c][0], q[c, :n], base[c, :n],
-                                     success[c, :n], collide)
+                                     success[c, :n], collided=None if collided is None else collided[c, :n])
         metrics.append({**m, "fallback_frames": int(fallbacks[c])})
     t_metrics = time.perf_counter() - s0
     target_feet = np.full((C, T, len(mapping.feet), 4, 4), np.nan)
@@ -739,6 +801,17 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
                           tuple(m.name for m in motions),
                           tuple(task_frames), tuple(robot.joint_names), tuple(f.frame for f in mapping.feet), fps,
                           {"solve": t_solve, "metrics": t_metrics, "total": time.perf_counter() - started})
+
+
+def _predicted(q1, q2, b1, b2, step_max, lo, hi, gain: float):
+    """The seed of a frame: the previous answer ``q1`` moved on by ``gain`` times its last step
+    ``q1 - q2`` (inside the velocity box and the limits), the base's position likewise and its
+    rotation the previous one's."""
+    step = (gain * (q1 - q2).to(torch.float64)).clamp(-step_max, step_max).to(q1.dtype)
+    q = torch.minimum(torch.maximum(q1 + step, lo), hi)
+    b = b1.clone()
+    b[:, :3] = b1[:, :3] + gain * (b1[:, :3] - b2[:, :3])
+    return q, b
 
 
 def _boxed_steps(robot, q_prev: torch.Tensor, base_prev: torch.Tensor, tasks: list, step_max: torch.Tensor):
@@ -787,7 +860,11 @@ def _boxed_steps(robot, q_prev: torch.Tensor, base_prev: torch.Tensor, tasks: li
 
     v, cost = step(x)
     scale = torch.ones(len(x), 1, dtype=x.dtype, device=x.device)
-    for _ in range(_BOX_ITERS):
+    task64 = frames_task(targets.to(torch.float64).cpu(), robot.frames, pos_tol=1.0, rot_tol=1.0, **opts)
+    for i in range(_BOX_ITERS):
+        if i == _BOX_CHECK and solver.oracle.judge(x.detach().double().cpu().numpy(), task64, 1.0,
+                                                   task64.rot_tol(1.0)).success.all():
+            break  # (a step costs ~0.1 s on a loaded machine: most frames are caught up by then)
         # a row keeps a trial that lowers its cost (and lengthens its next step), else it tries a
         # quarter of the step again from where it was: the cost never rises, the base cannot run off
         trial = wrap_base_rotation(torch.minimum(torch.maximum(x + scale * v, lo_t), hi_t))
@@ -797,9 +874,40 @@ def _boxed_steps(robot, q_prev: torch.Tensor, base_prev: torch.Tensor, tasks: li
         v = torch.where(better, v_trial, v)
         cost = torch.where(better[:, 0], cost_trial, cost)
         scale = torch.where(better, (2 * scale).clamp_max(1.0), scale / 4)
-    task64 = frames_task(targets.to(torch.float64).cpu(), robot.frames, pos_tol=1.0, rot_tol=1.0, **opts)
     verdict = solver.oracle.judge(x.detach().double().cpu().numpy(), task64, 1.0, task64.rot_tol(1.0))
     return x[:, 6:], base_pose7(x[:, :6]), verdict.success
+
+
+@functools.lru_cache(maxsize=4)
+def _loaded_robot(name: str, frames: tuple[str, ...], dtype: torch.dtype, device, stamp):
+    """``load_robot(name, frames)`` with a floating base, kept for the next call: the robot carries
+    its Pinocchio model, collision model and coal's broad-phase managers, which cost seconds to
+    build (``stamp``: a URDF file's modification time, so that an edited file is read again)."""
+    from . import loading
+
+    return loading.load_robot(name, list(frames), floating_base=True, dtype=dtype,
+                              **({} if device is None else {"device": device}))
+
+
+def _file_stamp(name: str):
+    try:
+        return Path(name).stat().st_mtime_ns
+    except (OSError, ValueError):
+        return None  # a bundled name
+
+
+def _colliding(robot, q: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """``(n,)`` whether each answer ``q (n, dof)``, ``base (n, 7)`` touches itself on the URDF's
+    meshes (:meth:`batchik.Oracle.collisions` with :func:`_self_collision_task`, one call)."""
+    from scipy.spatial.transform import Rotation
+
+    if not len(q):
+        return np.zeros(0, dtype=bool)
+    # the solver robot's variables: the base's position and rotation vector (``kinematics.
+    # base_coordinates``'s, here in numpy: torch's small-op overhead cost more than the check)
+    x = np.concatenate([base[:, :3], Rotation.from_quat(base[:, 3:]).as_rotvec(), q], axis=1)
+    free, _ = robot.solver_robot.oracle.collisions(x, _self_collision_task(robot, len(q)))
+    return ~free
 
 
 def _self_collision_task(robot, rows: int):
@@ -814,14 +922,16 @@ def _self_collision_task(robot, rows: int):
 def _metrics(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTargets, q: np.ndarray,
              base: np.ndarray, success: np.ndarray, collide=None) -> dict:
     """One clip's quality, measured in float64 on the answers (see :func:`retarget`); ``collide``: a
-    :func:`_self_collision_task` of at least ``len(q)`` rows to count ``self_collisions``, or None."""
+    :func:`_self_collision_task` (or anything but None) to count ``self_collisions`` (by
+    :func:`_colliding`, which makes its own of ``len(q)`` rows), or None."""
     return _measure(body, robot, mapping, motion, tg, q, base, success, collide)[0]
 
 
 def _measure(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTargets, q: np.ndarray,
-             base: np.ndarray, success: np.ndarray, collide=None) -> tuple[dict, np.ndarray]:
+             base: np.ndarray, success: np.ndarray, collide=None, collided=None) -> tuple[dict, np.ndarray]:
     """:func:`_metrics` and the task frames' position errors ``(T, F)`` [m] (feet first), one
-    Pinocchio pass over the clip's frames."""
+    Pinocchio pass over the clip's frames; ``collided (T,)``: :func:`_colliding`'s verdicts, measured
+    already (then no ``collide``)."""
     T = len(q)
     foot_ids = [body.frame_id(f.frame) for f in mapping.feet]
     task_ids = [body.frame_id(f.frame) for f in mapping.tasks]
@@ -842,14 +952,10 @@ def _measure(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTarg
     vmax = robot.velocity_limits.double().cpu().numpy()  # the URDF's, a mimic leader's the least of its followers'
     acc = np.abs(np.diff(q, n=2, axis=0)) / dt**2 if T > 2 else np.zeros((0, q.shape[1]))
     collisions = None
-    if collide is not None:
-        from scipy.spatial.transform import Rotation
-
-        # the solver robot's variables: the base's position and rotation vector (``kinematics.
-        # base_coordinates``'s, here in numpy: torch's small-op overhead cost more than the check)
-        x = np.concatenate([base[:, :3], Rotation.from_quat(base[:, 3:]).as_rotvec(), q], axis=1)
-        free, _ = robot.solver_robot.oracle.collisions(x, collide.take(slice(0, T)))
-        collisions = int((~free).sum())
+    if collided is not None:
+        collisions = int(np.sum(collided))
+    elif collide is not None:
+        collisions = int(_colliding(robot, q, base).sum())
     return {
         "clip": motion.name,
         "frames": T,
