@@ -58,7 +58,11 @@ constrained directions: the pairs' directions are not orthogonal, and clamping o
 in. The velocity limits then scale ``v`` down as a whole, which keeps every constraint (each
 bound is >= 0). The pairs are found from the spheres at the start of the step: keep the distance a
 step moves any sphere (``max_velocity`` times ``dt``, roughly) below ``collision_distance``, or a pair
-further away can close the whole gap in one step unseen. Trees and floating bases too (the collision
+further away can close the whole gap in one step unseen. In :func:`track`, a robot whose links are
+clear on the meshes at the start (coal) while its spheres overlap (a loose sphere model: Tiago's,
+Talos's) lets its own pairs overlap up to twice its deepest overlap there (``_Damping.at_start``),
+rather than hold each overlapping pair where it is, which stalled robots short of clear targets.
+Trees and floating bases too (the collision
 task of ``robot.solver_robot``, as ``solve`` builds it), when the tasks' frames are the robot's own
 (a task list of some of a tree's frames holds its other joints, whose links the model cannot place).
 
@@ -432,7 +436,8 @@ def task_velocity(robot, q, task, gain, damping, posture, posture_gain, rcond=No
 def _task_step(robot, q, task, gain, damping, posture, posture_gain, rcond=None, hold_limits=False, limits=None):
     """:func:`task_velocity` and the task's Jacobian ``Je (N, m, n)`` (for the collision QP's metric)."""
     gain = _positive("gain", gain, allow_zero=True)
-    damping = _positive("damping", damping, allow_zero=True)
+    if not isinstance(damping, torch.Tensor):  # (N,): track's own schedule, > 0
+        damping = _positive("damping", damping, allow_zero=True)
     posture_gain = _positive("posture_gain", posture_gain, allow_zero=True)
     with torch.no_grad():
         e, Je, pe, re = evaluate_frame_task(robot, task, q.detach())
@@ -447,7 +452,8 @@ def _task_step(robot, q, task, gain, damping, posture, posture_gain, rcond=None,
             if rows.numel():
                 free = (~blocked[rows]).to(Je.dtype)
                 z_r = None if z is None else z[rows] * free
-                v[rows] = _damped_velocity(Je[rows] * free[:, None, :], e[rows], z_r, gain, damping, rcond) * free
+                d_r = damping[rows] if isinstance(damping, torch.Tensor) else damping
+                v[rows] = _damped_velocity(Je[rows] * free[:, None, :], e[rows], z_r, gain, d_r, rcond) * free
     return v, e, pe, re, Je
 
 
@@ -463,7 +469,8 @@ def _damped_velocity(Je, e, z, gain: float, damping: float, rcond: float | None)
         # Without a projector the damped inverse alone is needed: the normal equations (Cholesky) give
         # it ~10x faster than the SVD for large batches, wherever the damping keeps them definite in the
         # dtype (1e-8 in float32 would round away against |J|^2 ~ 1); below that, the SVD.
-        definite = damping >= (_CHOLESKY_MIN_DAMPING if Je.dtype == torch.float64 else 1e3 * _CHOLESKY_MIN_DAMPING)
+        definite = not isinstance(damping, torch.Tensor) and damping >= (
+            _CHOLESKY_MIN_DAMPING if Je.dtype == torch.float64 else 1e3 * _CHOLESKY_MIN_DAMPING)
         return -gain * (pseudo_inverse(Je, damping, rcond, cholesky=definite) @ e[..., None])[..., 0]
     P, P0 = pseudo_inverse(Je, damping, rcond, with_undamped=True)  # one SVD for both
     return -gain * (P @ e[..., None])[..., 0] + (null_space_projector(Je, P0) @ z[..., None])[..., 0]
@@ -484,46 +491,92 @@ def limit_velocity(robot: Robot, v: torch.Tensor, max_velocity: torch.Tensor | N
 # ----- collisions: velocity damping --------------------------------------------------------------------
 
 
+_ALLOWANCE = 2.0
+"""How deep, in units of its deepest sphere overlap at a clear start, a robot's own sphere pairs may
+go in :func:`track` (:meth:`_Damping.at_start`): 1 would hold the deepest pair where it starts, which
+stalls the robots whose motion needs it to close a little (Tiago: 2 of 8 targets)."""
+
+
 @dataclass(frozen=True, eq=False)
 class _Damping:
     """The collision tasks of a step as velocity-damping constraints ``G v <= h`` (module docstring).
 
     Attributes:
-        wide: the collision task with every pair's safety distance widened by ``distance`` (the
-            spheres grown by ``distance / 2``, the world's margin raised by as much): its hinge
+        wide: the collision tasks (the robot's own links, the world: one task each, so that each
+            keeps its own closest pairs) with every pair's safety distance widened by ``distance``
+            (the spheres grown by ``distance / 2``, the world's margin raised by as much): the hinge
             ``h_w = d_safe + distance - d`` is positive exactly for the pairs within ``distance`` of
             their safety distance, its Jacobian ``-dd/dx`` (its residual and Jacobian rows: the
             closest pairs).
         judge: the task as given, for the oracle's verdict on the answers.
         gain: ``collision_gain`` (0, 1].
         distance: ``collision_distance`` [m].
+        allowance: ``(N,)`` [m] or None: how far the robot's own sphere pairs may overlap
+            (:meth:`at_start`), for the self task's rows (the first of ``wide`` with self-collision).
+        own: the self-collision task as given (None without one), for :meth:`at_start`.
     """
 
-    wide: object
+    wide: tuple
     judge: object
     gain: float
     distance: float
+    own: object = None
+    allowance: torch.Tensor | None = None
 
     @classmethod
     def of(cls, solver: Robot, rows: int, collision: dict, gain: float, distance: float) -> _Damping:
         from .tasks.collision import collision_task
 
         judge = collision_task(solver, rows, **collision)
+        own = collision_task(solver, rows, **{**collision, "world": None}) if collision["self_collision"] else None
+        parts = [] if own is None else [own]
+        if collision["world"] is not None:
+            parts.append(collision_task(solver, rows, **{**collision, "self_collision": False}))
+        return cls(tuple(cls._widen(t, distance) for t in parts), judge, gain, distance, own)
+
+    @staticmethod
+    def _widen(task, distance: float):
         # Every sphere grown by distance / 2 (and the bounding spheres with them): a pair of the robot's
         # own spheres is then distance closer, a sphere and an obstacle distance / 2, which the margin
         # raised by distance / 2 makes distance too.
-        g, grow = judge.geometry, distance / 2
+        g, grow = task.geometry, distance / 2
         geometry = replace(g, radii=g.radii + grow, link_radius=g.link_radius + grow, link_radii=g.link_radii + grow,
                            pair_radii=g.pair_radii + distance)
-        return cls(replace(judge, margin=judge.margin + grow, geometry=geometry), judge, gain, distance)
+        return replace(task, margin=task.margin + grow, geometry=geometry)
+
+    def at_start(self, solver: Robot, x: torch.Tensor) -> _Damping:
+        """The damping of a run from ``x (N, n)``: a robot whose real geometry is clear of itself there
+        (coal) while its spheres overlap (the sphere model covers the meshes loosely: Talos's and
+        Tiago's overlap at clear configurations) may let its pairs overlap up to ``_ALLOWANCE`` times
+        its deepest overlap at the start, rather than hold every overlapping pair where it is (which
+        stalls the robots whose motion needs such a pair to close a little). A robot whose start is
+        in contact on the meshes keeps the strict rule. The answers are still judged on the meshes
+        (``collision_free``)."""
+        if self.own is None:
+            return self
+        depth = self.own.evaluate(solver, segment_frames(solver, x), jacobian=False).depth  # (N,) sphere overlap
+        if not bool((depth > 0).any()):
+            return self
+        clear = torch.from_numpy(solver.oracle.collisions(x.detach().double().cpu().numpy(), self.own)[0])
+        allowance = torch.where(clear.to(x.device) & (depth > 0), depth * _ALLOWANCE, torch.zeros_like(depth))
+        return replace(self, allowance=allowance)
 
     def constraints(self, solver: Robot, x: torch.Tensor, dt: float, rows=None) -> tuple[torch.Tensor, torch.Tensor]:
         """``G (N, m, n)``, ``h (N, m)`` at the variables ``x (N, n)`` (of the task's ``rows``):
         ``G v <= h`` is ``d_dot >= -gain (d - d_safe) / dt`` for the closest pairs, with
-        ``d - d_safe = distance - h_w`` (rows of clear pairs: ``0 <= gain distance / dt``)."""
-        task = self.wide if rows is None else self.wide.take(rows)
-        ev = task.evaluate(solver, segment_frames(solver, x), jacobian=True)
-        return ev.jacobian, self.gain * (self.distance - ev.residual) / dt
+        ``d - d_safe = distance - h_w`` (rows of clear pairs: ``0 <= gain distance / dt``); the
+        robot's own pairs with ``d_safe`` lowered by the allowance."""
+        frames = segment_frames(solver, x)
+        G, h = [], []
+        for k, wide in enumerate(self.wide):
+            task = wide if rows is None else wide.take(rows)
+            ev = task.evaluate(solver, frames, jacobian=True)
+            room = self.distance - ev.residual
+            if k == 0 and self.allowance is not None:
+                room = room + (self.allowance if rows is None else self.allowance[rows])[:, None]
+            G.append(ev.jacobian)
+            h.append(self.gain * room / dt)
+        return torch.cat(G, dim=1), torch.cat(h, dim=1)
 
 
 def _avoid(solver: Robot, x: torch.Tensor, v: torch.Tensor, Je: torch.Tensor, damping: float, dt: float,
@@ -566,7 +619,19 @@ def _project(v0: torch.Tensor, H: torch.Tensor, G: torch.Tensor, h: torch.Tensor
     a robot still moving after ``3 m`` rounds keeps its last one. A bound below 0 (a pair already
     inside its safety distance) counts as 0: the pair may not approach further."""
     N, m, _ = G.shape
-    h = h.clamp_min(0.0)
+    # The problem is positively homogeneous in (v0, h): solved for v0 / s, h / s and scaled back by
+    # s, so that the tolerances below are relative to v0. Absolute, they took a small v0 (a robot
+    # close to its target, ~1e-6 in float32) for v = 0 at the start and stalled it short of the
+    # tolerances.
+    s = v0.abs().amax(-1, keepdim=True).clamp(min=torch.finfo(v0.dtype).tiny, max=1.0)  # (N, 1)
+    v0 = v0 / s
+    h = (h.clamp_min(0.0) / s).clamp(max=torch.finfo(v0.dtype).max / 1e8)
+    return s * _project_scaled(v0, H, G, h)
+
+
+def _project_scaled(v0: torch.Tensor, H: torch.Tensor, G: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """:func:`_project` for ``h >= 0`` and ``v0`` of size ~1 or more (its tolerances' scale)."""
+    N, m, _ = G.shape
     L = torch.linalg.cholesky(H)
     M = torch.cholesky_solve(G.transpose(1, 2), L)  # (N, n, m) H^-1 G^T
     S = G @ M  # (N, m, m)
@@ -578,13 +643,16 @@ def _project(v0: torch.Tensor, H: torch.Tensor, G: torch.Tensor, h: torch.Tensor
     v = torch.zeros_like(v0)
     rows = torch.arange(N, device=v0.device)
     inf = torch.full_like(h, torch.inf)
+    # A full step reaches the working set's optimum: the next p is 0 but for round-off, which with a
+    # few active rows in float32 can stay just above eps (the robot then ran out every round)
+    arrived = torch.zeros(N, dtype=torch.bool, device=v0.device)
     for _ in range(3 * m):
         A = W.to(v0.dtype)
         S_W = S * A[:, :, None] * A[:, None, :] + torch.diag_embed(1 - A + reg[:, None] * A)
         # the step to the working set's optimum, along G_W p = 0 (W's constraints stay exactly active)
         mu = torch.linalg.solve(S_W, (G @ (v0 - v)[..., None])[..., 0] * A) * A
         p = v0 - v - (M @ mu[..., None])[..., 0]  # (N, n)
-        at = p.abs().amax(-1) <= eps * scale
+        at = arrived | (p.abs().amax(-1) <= eps * scale)
         negative = W & (mu < -eps * (1 + mu.abs().amax(-1, keepdim=True)))
         drop = ~done & at & negative.any(-1)
         done |= at & ~negative.any(-1)
@@ -598,6 +666,7 @@ def _project(v0: torch.Tensor, H: torch.Tensor, G: torch.Tensor, h: torch.Tensor
         alpha = alpha.clamp(max=1.0)
         v = torch.where(move[:, None], v + alpha[:, None] * p, v)
         add = move & (alpha < 1)
+        arrived = move & ~add
         W[rows[add], j[add]] = True
         out = torch.where(negative, mu, inf).argmin(-1)
         W[rows[drop], out[drop]] = False
@@ -792,6 +861,10 @@ def track(
     step (every robot, with a ``posture``) are judged once at the end. So Pinocchio sees each robot
     about once per run, never every row at every step.
 
+    A robot whose error ``|e|`` is below ``sqrt(damping)`` is stepped with the damping ``|e|^2``
+    (``_final_damping``): near a singularity a fixed damping all but stops the last ~1e-5 of the
+    error, and ``|e|^2`` still bounds ``|v|`` by ``gain / 2``.
+
     ``target`` may be a task list, as for :func:`step` (``q``, ``q_history`` in
     ``robot.joint_names`` order; the errors of the frames in ``robot.frames`` order of the robot of
     those frames): each frame judged by its kind, within its own tolerances where its task gives
@@ -831,7 +904,7 @@ def _track(robot: Robot, q0, target, dt, gain, damping, max_steps, pos_tol, rot_
     task64 = _task64(robot, _targets(robot, target, q.shape[:-1], torch.float64).cpu(), _cpu(spec.kind), pos_tol,
                      rot_tol)
     judges_rotation = task.judges_rotation
-    damper = None if spec.collision is None else _Damping.of(solver, B, spec.collision, *gains)
+    damper = None if spec.collision is None else _Damping.of(solver, B, spec.collision, *gains).at_start(solver, x)
     vmax = _solver_limits(robot, vmax)
     Px = _posture_variables(robot, x, P)
     steps = torch.zeros(B, dtype=torch.long, device=robot.device)
@@ -841,8 +914,8 @@ def _track(robot: Robot, q0, target, dt, gain, damping, max_steps, pos_tol, rot_
     for k in range(max_steps + 1):
         if Px is not None and robot.floating:
             Px = _posture_variables(robot, x, P)  # the base follows x: no pull on it
-        v, e, pe, re, Je = _task_step(solver, x, task, gain, damping, Px, posture_gain, hold_limits=True,
-                                      limits=limits)
+        v, e, pe, re, Je = _task_step(solver, x, task, gain, _final_damping(damping, e_h), Px, posture_gain,
+                                      hold_limits=True, limits=limits)
         pe_h.append(pe)
         re_h.append(re)
         e_h.append(e.norm(dim=-1))
@@ -885,6 +958,21 @@ def _track(robot: Robot, q0, target, dt, gain, damping, max_steps, pos_tol, rot_
         base_history=base_pose7(hist[..., :6].double()) if floating and hist is not None else None,
         collision_free=None if free is None else free.to(robot.device),
     )
+
+
+def _final_damping(damping: float, errors: list) -> float | torch.Tensor:
+    """The damping of a step of :func:`track`: ``damping``, or per robot ``|e|^2`` (the error before
+    the last step) where that is smaller, as Levenberg-Marquardt's schedules do. Near a singularity
+    a fixed damping all but stops the weak directions (the error along a singular value ``s`` decays
+    by ``gain dt s^2 / (s^2 + damping)`` a step: Tiago's wrist, ``s ~ 2e-3``, 3 % of the rate), and
+    the last ~1e-5 of the error there takes thousands of steps; ``|e|^2`` keeps ``|v|`` within
+    ``gain / 2`` [rad/s] all the same (``gain |e| / (2 sqrt(|e|^2))``)."""
+    if not errors or damping <= 0:
+        return damping
+    e2 = errors[-1].detach().square()
+    if not bool((e2 < damping).any()):
+        return damping
+    return e2.clamp(min=1e-20, max=damping)
 
 
 def _cpu(kind: dict) -> dict:
