@@ -455,14 +455,24 @@ def run_path(p, robot, J, seeds):
 
 
 def run_track(p, robot, J, seeds):
+    # Each robot starts near its target's configuration (joints +-0.03 rad, base +-1 cm), at a start the
+    # reference finds clear too (drawn again, up to 20 times, where it is not): tracking from inside an
+    # obstacle is another problem than reaching a clear target.
     g = np.random.default_rng(7)
     lo, hi = np.array(robot.lower64), np.array(robot.upper64)
-    q0 = np.clip(p.q + g.uniform(-0.03, 0.03, p.q.shape), lo, hi)
-    kw = {}
-    if p.base_pose is not None:
-        b0 = p.base_pose.copy()
-        b0[:, :3] += g.uniform(-0.01, 0.01, (len(b0), 3))
-        kw["base_pose"] = torch.as_tensor(b0, dtype=robot.dtype)
+    q0, b0 = p.q.copy(), None if p.base_pose is None else p.base_pose.copy()
+    for i in range(len(p.q)):
+        for _ in range(20):
+            qi = np.clip(p.q[i] + g.uniform(-0.03, 0.03, p.q.shape[1:]), lo, hi)
+            bi = None if b0 is None else np.concatenate([p.base_pose[i, :3] + g.uniform(-0.01, 0.01, 3),
+                                                          p.base_pose[i, 3:]])
+            if not J.collides(robot.joint_names, qi, bi, p.worlds[i] if p.worlds is not None else p.shared_world,
+                              p.self_collision):
+                break
+        q0[i] = qi
+        if b0 is not None:
+            b0[i] = bi
+    kw = {} if b0 is None else {"base_pose": torch.as_tensor(b0, dtype=robot.dtype)}
     targets = torch.as_tensor(p.targets, dtype=robot.dtype)
     res = batchik.velocity.track(robot, torch.as_tensor(q0, dtype=robot.dtype), tasks_of(p, targets, robot),
                                  max_steps=100, **kw)
