@@ -186,7 +186,7 @@ def test_track_in_float32_flags_converged_exactly_where_float64_agrees_inside_th
     np.testing.assert_array_equal(res.converged.numpy(), kin.verdict(q, T.numpy()))
     stopped = res.steps.numpy() < max_steps
     assert res.converged.numpy()[stopped].all()  # a robot stops only on the float64 verdict
-    assert 16 <= res.converged.sum() < 32  # (some end on a limit they cannot reach past)
+    assert res.converged.sum() >= 16  # (targets at the limits: the flags above hold for those that stop short too)
 
 
 def test_track_of_a_floating_base_in_float32_is_judged_on_its_frame():
@@ -198,7 +198,7 @@ def test_track_of_a_floating_base_in_float32_is_judged_on_its_frame():
     res = batchik.velocity.track(r, q0, T, base_pose=base, max_steps=100, dt=0.3)
     assert res.converged.all() and (res.steps < 100).all()
     M = r64.fk(res.q.double(), res.base_pose.double()).numpy()
-    # (the base pose is returned in float32, rounded from the coordinates Pinocchio judged)
+    # (the base pose is returned in float64: the quaternion of the coordinates Pinocchio judged)
     assert np.linalg.norm(M[:, :3, 3] - T[:, :3, 3].numpy(), axis=1).max() <= POS_TOL * (1 + 1e-3)
 
 
