@@ -44,9 +44,10 @@ for the robot's own links), the rate of approach is limited:
 
 so that to first order ``d_next - d_safe >= (1 - collision_gain) (d - d_safe)``: a pair approaches
 the safety distance geometrically and never crosses it (a pair already inside is pushed out). The
-constraints, at most 12 (the closest pairs) plus the position limits ``lower <= q + v dt <= upper``,
-are solved with the damped least squares as one small QP per robot: ``v`` is the law's ``v0`` (task,
-posture, held joints) projected onto the constraints in the metric of the damped least squares,
+constraints, the closest pairs of each collision task (the robot's own and the world's apart) plus
+the position limits ``lower <= q + v dt <= upper``, are solved with the damped least squares as one
+small QP per robot: ``v`` is the law's ``v0`` (task, posture, held joints) projected onto the
+constraints in the metric of the damped least squares,
 ``min (v - v0)^T (Je^T Je + damping I) (v - v0)`` s.t. ``G v <= h``, which without a posture is
 exactly ``min |Je v + gain e|^2 + damping |v|^2`` under the constraints (the motion the task does not
 need, the null space, is the cheapest to give up). It is solved by the primal active-set method
