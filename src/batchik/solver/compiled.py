@@ -630,6 +630,25 @@ def _uniform(streams, b):
     return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _draw_seed(b, draw, seeds, pool, slo, sspan, streams, q):
+    """Target ``b``'s seed number ``draw`` into ``q``: its ``S`` given seeds, then its ``K`` pool
+    entries, then uniform draws in ``slo + [0, sspan)`` from its stream; returns whether it was drawn."""
+    S, K = seeds.shape[1], pool.shape[1]
+    n = q.shape[0]
+    if draw < S:
+        for j in range(n):
+            q[j] = seeds[b, draw, j]
+        return False
+    if draw - S < K:
+        for j in range(n):
+            q[j] = pool[b, draw - S, j]
+        return False
+    for j in range(n):
+        q[j] = slo[j] + _uniform(streams, b) * sspan[j]
+    return True
+
+
 @njit(cache=True, nogil=True)
 def _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
                out_conv, out_from_seed):
@@ -689,7 +708,6 @@ def _solve_target(b, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kin
                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
     """Target ``b``'s seeds and restarts (the kernels' loop body)."""
     S, n = seeds.shape[1], seeds.shape[2]
-    K = pool.shape[1]
     nc = F.shape[0] - 1
     budget = S * max_iters
     k = max(n, 6)
@@ -717,15 +735,7 @@ def _solve_target(b, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kin
     Rtb, ptb = _unowned(Rt[b]), _unowned(pt[b])
     draw, solved, iters = 0, False, 0
     while True:
-        if draw < S:
-            for j in range(n):
-                q[j] = seeds[b, draw, j]
-        elif draw - S < K:
-            for j in range(n):
-                q[j] = pool[b, draw - S, j]
-        else:
-            for j in range(n):
-                q[j] = slo[j] + _uniform(streams, b) * sspan[j]
+        _draw_seed(b, draw, seeds, pool, slo, sspan, streams, q)
         left = min(max_iters, budget - iters)  # a seed's own budget, as a batched problem's
         pe, re, conv, used = _run_seed(
             Fu, pru, cmu, cou, identity, lou, hiu, kind, wp, wr, judge_rot, Rtb, ptb, q, left,
@@ -1268,7 +1278,6 @@ def _tree_solve_kernel(tree, identity, nb, lo, hi, slo, sspan, kinds, judge_rot,
                        ptol, rtol, pos_tol, rot_tol, polish_iters,
                        out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
     B, S, n = seeds.shape
-    K = pool.shape[1]
     m = kinds[6][-1]
     budget = S * max_iters
     for b in prange(B):
@@ -1280,17 +1289,8 @@ def _tree_solve_kernel(tree, identity, nb, lo, hi, slo, sspan, kinds, judge_rot,
         Ms, xs = np.empty((k, k)), np.empty(k)
         draw, solved, iters = 0, False, 0
         while True:
-            if draw < S:
-                for j in range(n):
-                    q[j] = seeds[b, draw, j]
-            elif draw - S < K:
-                for j in range(n):
-                    q[j] = pool[b, draw - S, j]
-            else:
-                for j in range(n):
-                    q[j] = slo[j] + _uniform(streams, b) * sspan[j]
-                if nb:
-                    _align_base(tree, identity, kinds, Rt[b], pt[b], mask[b], q, st)
+            if _draw_seed(b, draw, seeds, pool, slo, sspan, streams, q) and nb:
+                _align_base(tree, identity, kinds, Rt[b], pt[b], mask[b], q, st)
             left = min(max_iters, budget - iters)
             pe, re, conv, used = _tree_run_seed(
                 tree, identity, nb, lo, hi, kinds, judge_rot, Rt[b], pt[b], mask[b], q, left, draw == 0,
