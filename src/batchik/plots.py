@@ -38,7 +38,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from .checks import check_choice, check_int, check_poses, is_integer, is_real
+from .checks import check_choice, check_int, check_poses, is_real
 from .errors import InputError, InputTypeError
 from .solver.result import IKResult
 
@@ -552,19 +552,7 @@ def _retarget_result(result):
 
 def _clip_of(result, clip) -> tuple[int, int]:
     """``(c, T)``: the index of ``clip`` (an index or a clip name) in ``result`` and its frame count."""
-    names = result.clips
-    if isinstance(clip, str):
-        if names.count(clip) != 1:
-            raise InputError(f"clip: {clip!r} names {names.count(clip)} of the result's clips {list(names)}; "
-                             "expected exactly one (pass its index)", argument="clip")
-        c = names.index(clip)
-    elif is_integer(clip):
-        c = int(clip)
-        if not 0 <= c < len(names):
-            raise InputError(f"clip: expected an index in [0, {len(names) - 1}] or a name of {list(names)}, "
-                             f"got {c}", argument="clip")
-    else:
-        raise InputTypeError(f"clip: expected an index or a clip name, got {type(clip).__name__}", argument="clip")
+    c = result.clip_index(clip)
     return c, int(result.valid[c].sum())
 
 

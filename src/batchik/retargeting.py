@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checks import check_bool, check_number, is_real
+from .checks import check_bool, check_int, check_number, is_integer, is_real
 from .errors import InputError, InputTypeError
 from .motion import Motion, load_motion
 
@@ -549,6 +549,18 @@ class RetargetResult:
     contact_frames: tuple[str, ...]
     fps: float
     timings: dict = field(default_factory=dict)
+
+    def clip_index(self, clip: int | str) -> int:
+        """The index in ``clips`` of ``clip``: an index, or the name of exactly one of the clips."""
+        if isinstance(clip, str):
+            if self.clips.count(clip) != 1:
+                raise InputError(f"clip: {clip!r} names {self.clips.count(clip)} of the result's clips "
+                                 f"{list(self.clips)}; expected exactly one (pass its index)", argument="clip")
+            return self.clips.index(clip)
+        if not is_integer(clip):
+            raise InputTypeError(f"clip: expected an index or a clip name, got {type(clip).__name__}",
+                                 argument="clip")
+        return check_int("clip", clip, low=0, high=len(self.clips) - 1)
 
     @property
     def frames_per_s(self) -> float:

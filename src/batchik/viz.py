@@ -622,18 +622,10 @@ def view_retarget(robot, result, motion, clip=None, *, offset=1.0, fps: float | 
         raise InputTypeError(f"result: expected a batchik.RetargetResult (from batchik.retarget), got "
                              f"{type(result).__name__}", argument="result")
     motion = load_motion(motion)
-    names = result.clips
-    if clip is None:
-        clip = motion.name
-    if isinstance(clip, str):
-        if names.count(clip) != 1:
-            raise InputError(f"clip: {clip!r} names {names.count(clip)} of the result's clips {list(names)}; "
-                             "expected one (pass clip= by index)", argument="clip")
-        clip = names.index(clip)
-    c = check_int("clip", clip, low=0, high=len(names) - 1)
+    c = result.clip_index(motion.name if clip is None else clip)
     T = int(result.valid[c].sum())
     if motion.frames != T:
-        raise InputError(f"motion: {motion.name} has {motion.frames} frames, the result's clip {names[c]!r} {T}: "
+        raise InputError(f"motion: {motion.name} has {motion.frames} frames, the result's clip {result.clips[c]!r} {T}: "
                          "expected the clip's own source", argument="motion")
     if abs(motion.fps - result.fps) > 1e-9:
         raise InputError(f"motion: {motion.name} runs at {motion.fps} fps, the result at {result.fps}",
