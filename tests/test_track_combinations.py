@@ -104,3 +104,10 @@ def test_tiago_near_singular_target_converges():
     # the wrist's smallest singular value ~2e-3: a fixed damping of 1e-4 left 1.6e-5 m after 100 steps
     ok, verified = _track("tiago_locked", "pose", "none", "float64", [6])
     assert ok.all() and verified.all()
+
+
+def test_baxter_world_spheres_deeper_than_the_start_do_not_stall_the_run():
+    # the forearm's spheres reach 6.4 mm into the obstacle at this clear start and 8.4 mm at its
+    # clear target: holding the world's pairs at their start depth stopped it 1.9 mm short
+    ok, verified = _track("baxter", "pose", "world", "float64", [4])
+    assert ok.all() and verified.all()

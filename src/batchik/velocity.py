@@ -61,8 +61,9 @@ bound is >= 0). The pairs are found from the spheres at the start of the step: k
 step moves any sphere (``max_velocity`` times ``dt``, roughly) below ``collision_distance``, or a pair
 further away can close the whole gap in one step unseen. In :func:`track`, a robot whose links are
 clear on the meshes at the start (coal) while its spheres overlap (a loose sphere model: Tiago's,
-Talos's) lets its own pairs overlap up to twice its deepest overlap there (``_Damping.at_start``),
-rather than hold each overlapping pair where it is, which stalled robots short of clear targets.
+Talos's; Baxter's forearm near an obstacle) lets that task's pairs (its own, the world's) overlap up
+to twice its deepest overlap there (``_Damping.at_start``), rather than hold each overlapping pair
+where it is, which stalled robots short of clear targets.
 Trees and floating bases too (the collision
 task of ``robot.solver_robot``, as ``solve`` builds it), when the tasks' frames are the robot's own
 (a task list of some of a tree's frames holds its other joints, whose links the model cannot place).
@@ -493,9 +494,10 @@ def limit_velocity(robot: Robot, v: torch.Tensor, max_velocity: torch.Tensor | N
 
 
 _ALLOWANCE = 2.0
-"""How deep, in units of its deepest sphere overlap at a clear start, a robot's own sphere pairs may
-go in :func:`track` (:meth:`_Damping.at_start`): 1 would hold the deepest pair where it starts, which
-stalls the robots whose motion needs it to close a little (Tiago: 2 of 8 targets)."""
+"""How deep, in units of its deepest sphere overlap at a clear start, a collision task's sphere pairs
+may go in :func:`track` (:meth:`_Damping.at_start`): 1 would hold the deepest pair where it starts,
+which stalls the robots whose motion needs it to close a little (Tiago's own pairs: 2 of 8 targets;
+Baxter's forearm in a world: 1 of 8, its target 8.4 mm deep in the spheres from 6.4 mm)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -512,17 +514,17 @@ class _Damping:
         judge: the task as given, for the oracle's verdict on the answers.
         gain: ``collision_gain`` (0, 1].
         distance: ``collision_distance`` [m].
-        allowance: ``(N,)`` [m] or None: how far the robot's own sphere pairs may overlap
-            (:meth:`at_start`), for the self task's rows (the first of ``wide`` with self-collision).
-        own: the self-collision task as given (None without one), for :meth:`at_start`.
+        given: the tasks of ``wide`` as given (unwidened), for :meth:`at_start`.
+        allowance: one ``(N,)`` [m] or None per task of ``wide``: how far its sphere pairs may
+            overlap (:meth:`at_start`), None: not at all.
     """
 
     wide: tuple
     judge: object
     gain: float
     distance: float
-    own: object = None
-    allowance: torch.Tensor | None = None
+    given: tuple = ()
+    allowance: tuple = ()
 
     @classmethod
     def of(cls, solver: Robot, rows: int, collision: dict, gain: float, distance: float) -> _Damping:
@@ -533,7 +535,8 @@ class _Damping:
         parts = [] if own is None else [own]
         if collision["world"] is not None:
             parts.append(collision_task(solver, rows, **{**collision, "self_collision": False}))
-        return cls(tuple(cls._widen(t, distance) for t in parts), judge, gain, distance, own)
+        parts = tuple(parts)
+        return cls(tuple(cls._widen(t, distance) for t in parts), judge, gain, distance, parts, (None,) * len(parts))
 
     @staticmethod
     def _widen(task, distance: float):
@@ -546,21 +549,23 @@ class _Damping:
         return replace(task, margin=task.margin + grow, geometry=geometry)
 
     def at_start(self, solver: Robot, x: torch.Tensor) -> _Damping:
-        """The damping of a run from ``x (N, n)``: a robot whose real geometry is clear of itself there
-        (coal) while its spheres overlap (the sphere model covers the meshes loosely: Talos's and
-        Tiago's overlap at clear configurations) may let its pairs overlap up to ``_ALLOWANCE`` times
-        its deepest overlap at the start, rather than hold every overlapping pair where it is (which
-        stalls the robots whose motion needs such a pair to close a little). A robot whose start is
-        in contact on the meshes keeps the strict rule. The answers are still judged on the meshes
-        (``collision_free``)."""
-        if self.own is None:
-            return self
-        depth = self.own.evaluate(solver, segment_frames(solver, x), jacobian=False).depth  # (N,) sphere overlap
-        if not bool((depth > 0).any()):
-            return self
-        clear = torch.from_numpy(solver.oracle.collisions(x.detach().double().cpu().numpy(), self.own)[0])
-        allowance = torch.where(clear.to(x.device) & (depth > 0), depth * _ALLOWANCE, torch.zeros_like(depth))
-        return replace(self, allowance=allowance)
+        """The damping of a run from ``x (N, n)``: a robot whose real geometry is clear at the start
+        (coal: of itself for the self task, of the world for the world's) while its spheres overlap
+        there (the sphere model covers the meshes loosely: Talos's and Tiago's own spheres overlap at
+        clear configurations, Baxter's forearm reaches into an obstacle the meshes clear) may let
+        that task's pairs overlap up to ``_ALLOWANCE`` times its deepest overlap at the start,
+        rather than hold every overlapping pair where it is (which stalls the robots whose motion
+        needs such a pair to close a little). A robot whose start is in contact on the meshes keeps
+        the strict rule. The answers are still judged on the meshes (``collision_free``)."""
+        allowance = []
+        for task in self.given:
+            depth = task.evaluate(solver, segment_frames(solver, x), jacobian=False).depth  # (N,) sphere overlap
+            if not bool((depth > 0).any()):
+                allowance.append(None)
+                continue
+            clear = torch.from_numpy(solver.oracle.collisions(x.detach().double().cpu().numpy(), task)[0])
+            allowance.append(torch.where(clear.to(x.device) & (depth > 0), depth * _ALLOWANCE, torch.zeros_like(depth)))
+        return replace(self, allowance=tuple(allowance))
 
     def constraints(self, solver: Robot, x: torch.Tensor, dt: float, rows=None) -> tuple[torch.Tensor, torch.Tensor]:
         """``G (N, m, n)``, ``h (N, m)`` at the variables ``x (N, n)`` (of the task's ``rows``):
@@ -573,8 +578,9 @@ class _Damping:
             task = wide if rows is None else wide.take(rows)
             ev = task.evaluate(solver, frames, jacobian=True)
             room = self.distance - ev.residual
-            if k == 0 and self.allowance is not None:
-                room = room + (self.allowance if rows is None else self.allowance[rows])[:, None]
+            allowance = self.allowance[k] if self.allowance else None
+            if allowance is not None:
+                room = room + (allowance if rows is None else allowance[rows])[:, None]
             G.append(ev.jacobian)
             h.append(self.gain * room / dt)
         return torch.cat(G, dim=1), torch.cat(h, dim=1)
