@@ -38,9 +38,10 @@ demo: install
 	$(VENV)/bin/batchik demo --robot panda --n 10000
 
 # Two pytest workers (pytest-xdist), a test file each at a time: the suite is mostly single-threaded
-# Python and process start-up, so the 2 cores of this project's machines halve its time.
+# Python and process start-up, so the 2 cores of this project's machines halve its time. The files
+# go out in tests/conftest.py's order (the slowest first, so that neither worker ends alone on one).
 test: install-test
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 bench: install-bench
 	$(PY) benchmarks/bench_ik.py

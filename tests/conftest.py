@@ -42,25 +42,70 @@ def any_robot_name(request) -> str:
     return request.param
 
 
-_WARMUP: list = []  # the numba warm-up process of this session
+_WARMUP: list = []  # the numba warm-up processes of this session
+_WARMUP_DONE = "BATCHIK_TEST_NUMBA_WARMUP_DONE"  # (the files they write when they end, for the xdist workers)
+_WARMUP_WAIT_S = 300.0  # the longest a worker waits for them (a quiet core compiles each group in ~90 s)
 
 
 def pytest_sessionstart(session):
-    """Compile batchik's slowest numba kernels (tests/numba_warmup.py) in a process of their own on
-    the second core while the session runs: on a fresh checkout numba's on-disk cache is empty and
-    the session would otherwise compile them itself, one after another, on its own core. A kernel
-    the session reaches first it compiles as usual (numba writes its cache atomically); on a warm
-    cache the script only loads what is there."""
+    """Compile batchik's slowest numba kernels (tests/numba_warmup.py) in processes of their own:
+    on a fresh checkout numba's on-disk cache is empty and the session would otherwise compile them
+    itself, one after another. Under pytest-xdist (``make test``: two workers) the controller starts
+    two processes, one per core, each a group of the stages, and the workers wait for both before
+    their first test (:func:`pytest_runtestloop`; they collect meanwhile): a worker that reached a
+    kernel the warm-up was still compiling compiled it too, three compilers on two cores. A serial
+    session starts one process with every stage and goes on beside it (a kernel it reaches first
+    it compiles as usual; numba writes its cache atomically). On a warm cache the processes only
+    load what is there (a few seconds)."""
     import subprocess
     import sys
     from pathlib import Path
 
+    from .numba_warmup import GROUPS
+
     if os.environ.get("BATCHIK_TEST_NUMBA_WARMUP", "1") == "0":  # (to time the session without it)
         return
-    if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: its controller started the one process
+    if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: its controller started the processes
         return
-    _WARMUP.append(subprocess.Popen([sys.executable, str(Path(__file__).with_name("numba_warmup.py"))],
-                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    script = str(Path(__file__).with_name("numba_warmup.py"))
+    if not getattr(session.config.option, "numprocesses", None):
+        groups = [[]]  # every stage, in one process
+    else:
+        marks = Path(tempfile.mkdtemp(prefix="batchik-numba-warmup-"))
+        groups = [[str(g), "--done", str(marks / f"group{g}")] for g in range(len(GROUPS))]
+        os.environ[_WARMUP_DONE] = os.pathsep.join(args[-1] for args in groups)  # (the workers inherit it)
+    for args in groups:
+        _WARMUP.append(subprocess.Popen([sys.executable, script, *args], stdin=subprocess.DEVNULL,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+
+
+_SLOW_FILES = ("test_readme.py", "test_composition.py", "test_dataset.py", "test_dataset_kill.py", "test_cli.py",
+               "test_retarget_dataset.py", "test_notebooks.py", "test_field_inputs.py", "test_collision_cli.py",
+               "test_lm.py", "test_autograd_solver.py", "test_paths.py", "test_tasks.py", "test_dataset_ray.py",
+               "test_track_combinations.py", "test_viz.py", "test_collision.py", "test_field_datasets.py")
+"""The test files of the most seconds, slowest first (``--durations``, per file, on 2 busy cores):
+``make test`` hands files to its two workers in this order (``--no-loadscope-reorder``), so that
+the long ones start early and the short ones fill in, rather than one worker ending alone on a
+long file (pytest-xdist's own order is by the number of tests)."""
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # (stable: each file keeps its order)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtestloop(session):
+    """A pytest-xdist worker: wait (collected, before the first test) for the warm-up processes."""
+    import time
+    from pathlib import Path
+
+    marks = os.environ.get(_WARMUP_DONE)
+    if not marks or not hasattr(session.config, "workerinput"):
+        return
+    deadline = time.monotonic() + _WARMUP_WAIT_S
+    while not all(Path(m).exists() for m in marks.split(os.pathsep)) and time.monotonic() < deadline:
+        time.sleep(0.2)
 
 
 def pytest_sessionfinish(session):

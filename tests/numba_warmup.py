@@ -1,13 +1,18 @@
 """Compile batchik's slowest numba kernels into numba's on-disk cache, in a process of its own.
 
-On a fresh clone every ``@njit(cache=True)`` kernel compiles once, the compiled LM alone 15-30 s of
-one core, while the test session leaves the machine's second core mostly idle (one Python thread).
-``conftest.py`` starts this script when the session starts; the session then finds these kernels in
-numba's cache when it reaches them (or, reaching one first, compiles it itself, as without the script).
+On a fresh clone every ``@njit(cache=True)`` kernel compiles once (each signature apart), the
+compiled LM alone 15-30 s of one core, the whole set ~90-130 s. ``conftest.py`` starts this script
+when the session starts, as two processes that split the stages (``GROUPS``, balanced by their
+compile times on this project's 2-core machine: ``python tests/numba_warmup.py --time`` prints
+them); under pytest-xdist the workers wait for both before their first test, so that no test
+compiles a kernel the warm-up is compiling (two processes compiling one kernel on two cores while
+the other worker waits: 105 s for one composition test), and a serial session goes on beside them
+(reaching a kernel first, it compiles it itself, as without the script).
 
-The kernels come from small public calls, so that they get the argument types the library passes;
-a call that fails (an API that changed) is skipped. Order: the kernels the session needs first are
-compiled first.
+The kernels come from small public calls, so that they get the argument types the library passes
+(float32 and float64 robots, one target and a batch: the serial and the parallel kernel, a generator
+seed and none); a call that fails (an API that changed) is skipped. Within a group, the kernels the
+session needs first are compiled first.
 """
 
 from __future__ import annotations
@@ -24,13 +29,39 @@ def _panda_closed_form():  # (the session's first minute needs it: first)
     batchik.solve(r, T, seeds_per_target=2)
 
 
+def _closed_forms():
+    import torch
+
+    import batchik
+
+    for name in ("panda", "ur5"):
+        for dtype in (torch.float32, torch.float64):
+            r = batchik.load_robot(name, dtype=dtype)
+            T = r.fk(r.sample(16, generator=0))
+            batchik.solve(r, T, seeds_per_target=2)
+            batchik.solve(r, T[:4], seeds_per_target=2, generator=0)
+
+
 def _compiled_lm():
     import batchik
 
     for name in ("kinova", "xarm7"):  # float32 (the default) and float64 robots: one kernel signature
         r = batchik.load_robot(name)
         T = r.fk(r.sample(4, generator=0))
-        batchik.solve(r, T, seeds_per_target=2, engine="compiled")
+        batchik.solve(r, T, seeds_per_target=2, engine="compiled")  # the serial kernel (<= 8 targets)
+        batchik.solve(r, T, seeds_per_target=2, engine="compiled", generator=0)
+
+
+def _compiled_lm_parallel():
+    import torch
+
+    import batchik
+
+    torch.set_num_threads(2)  # as the test session: more than 8 targets on 2 threads, the parallel kernel
+    r = batchik.load_robot("kinova")
+    T = r.fk(r.sample(16, generator=0))
+    batchik.solve(r, T, seeds_per_target=2, engine="compiled")
+    batchik.solve(r, T, seeds_per_target=2, engine="compiled", generator=0)
 
 
 def _compiled_kinematics():
@@ -94,17 +125,40 @@ def _diagnostics():
     _singular_values64(np.ones((2, 6, 7)))
 
 
-def main() -> None:
+GROUPS = (
+    (_panda_closed_form, _compiled_tree, _compiled_kinematics, _closed_forms, _diagnostics),
+    (_compiled_lm, _compiled_lm_parallel, _compiled_tree_collision),
+)
+"""The stages of each warm-up process, ~70 and ~85 s of compiling on a quiet core."""
+
+
+def main(argv: list[str]) -> None:
+    """``numba_warmup.py [GROUP] [--time] [--done PATH]``: the stages of ``GROUPS[GROUP]`` (all, in
+    order, without one), each timed on stdout with ``--time``; PATH is written when it ends, however
+    it ends (what the test session's workers wait for)."""
+    import time
     import warnings
+    from pathlib import Path
 
     warnings.simplefilter("ignore")
-    for stage in (_panda_closed_form, _compiled_lm, _compiled_kinematics, _compiled_tree, _compiled_tree_collision,
-                  _diagnostics):
-        try:
-            stage()
-        except Exception:  # noqa: BLE001  (the session compiles what this did not)
-            pass
+    done = Path(argv[argv.index("--done") + 1]) if "--done" in argv else None
+    picked = [a for i, a in enumerate(argv) if not a.startswith("--") and (i == 0 or argv[i - 1] != "--done")]
+    stages = GROUPS[int(picked[0])] if picked else tuple(st for g in GROUPS for st in g)
+    try:
+        for stage in stages:
+            t0 = time.perf_counter()
+            try:
+                stage()
+            except Exception:  # noqa: BLE001  (the session compiles what this did not)
+                pass
+            if "--time" in argv:
+                print(f"{stage.__name__}: {time.perf_counter() - t0:.1f} s", flush=True)
+    finally:
+        if done is not None:
+            done.write_text("done\n")
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    main(sys.argv[1:])
