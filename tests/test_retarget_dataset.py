@@ -248,3 +248,9 @@ def test_library_bad_input_names_its_argument():
         library_clip(0, frames=1)
     assert info.value.argument == "frames"
 
+
+
+def test_progress_counts_clips(tmp_path, capsys):
+    retarget_dataset("g1", "library:1x3", tmp_path / "d", workers=1, progress="log")
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("batchik retarget: 1/1 clip (100.0%), rows 3,"), last

@@ -1,6 +1,6 @@
 """Progress of a dataset run: a tqdm bar on a terminal, plain periodic log lines otherwise.
 
-Both show targets done of the total, rows written, rows/s and the success rate so far (targets
+Both show targets (or the run's own unit: a retargeting run's clips) done of the total, rows written, rows/s and the success rate so far (targets
 with at least one successful row), and an ETA; rates count this run's work only (a resumed run's
 earlier shards are in the totals, not in the rate).
 """
@@ -36,6 +36,8 @@ class Progress:
         mode: ``"auto"`` (a bar when ``stream`` is a terminal, else log lines), ``"bar"``,
             ``"log"`` or ``"none"``.
         interval: seconds between log lines (one is always written at the end).
+        unit: what ``total`` counts (``"target"``; a retargeting run: ``"clip"``).
+        name: the command the lines start with.
     """
 
     def __init__(
@@ -48,8 +50,11 @@ class Progress:
         mode: str = "auto",
         stream: TextIO | None = None,
         interval: float = 10.0,
+        unit: str = "target",
+        name: str = "batchik dataset",
     ):
         self.stream = stream or sys.stderr
+        self.unit, self.name = unit, name
         if mode == "auto":
             mode = "bar" if getattr(self.stream, "isatty", lambda: False)() else "log"
         self.mode = mode
@@ -61,8 +66,8 @@ class Progress:
         if mode == "bar":
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, initial=done, unit="target", unit_scale=True, file=self.stream,
-                             dynamic_ncols=True, desc="batchik dataset")
+            self._bar = tqdm(total=total, initial=done, unit=unit, unit_scale=True, file=self.stream,
+                             dynamic_ncols=True, desc=name)
             self._bar.set_postfix_str(self._postfix())
 
     @property
@@ -88,7 +93,7 @@ class Progress:
         rate = new / self.elapsed if self.elapsed > 0 else 0.0
         eta = (self.total - self.done) / rate if rate > 0 else float("inf")
         pct = 100 * self.done / self.total if self.total else 100.0
-        return (f"batchik dataset: {self.done:,}/{plural(self.total, 'target')} ({pct:.1f}%), {self._postfix()}, "
+        return (f"{self.name}: {self.done:,}/{plural(self.total, self.unit)} ({pct:.1f}%), {self._postfix()}, "
                 f"elapsed {_duration(self.elapsed)}, ETA {_duration(eta)}")
 
     def update(self, targets: int, rows: int, solved: int) -> None:

@@ -595,7 +595,7 @@ def retarget_dataset(robot, clips, out, *, mapping=None, clips_per_shard: int = 
         tasks = ((s, (settings, s, {i: m for i, m in in_memory.items() if settings.shard_range(s)[0] <= i
                                     < settings.shard_range(s)[1]})) for s in todo)
         bar = Progress(settings.n_clips, manifest.total("clips"), manifest.total("rows"),
-                       manifest.total("clips_solved"), mode=progress)
+                       manifest.total("clips_solved"), mode=progress, unit="clip", name="batchik retarget")
         finished = False
         try:
             if todo:
