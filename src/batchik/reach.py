@@ -153,7 +153,7 @@ def reach_sphere(robot: Robot) -> tuple[np.ndarray, float]:
         jid = model.getJointId(name)
         J = pin.getJointJacobian(model, data, jid, pin.LOCAL_WORLD_ALIGNED).reshape(6, -1)[:, model.joints[jid].idx_v]
         M = bMo * data.oMi[jid]
-        lin, ang = bMo.rotation @ J[:3], bMo.rotation @ J[3:]
+        ang = bMo.rotation @ J[3:]  # (a prismatic joint's column is linear only: no angular part)
         origins.append(M.translation.copy())
         if np.linalg.norm(ang) > 1e-12:  # revolute (or continuous)
             axes.append(ang / np.linalg.norm(ang))

@@ -14,7 +14,7 @@ import pyarrow as pa
 import torch
 
 from ..checks import SEED_MAX, check_choice, check_int, check_number, check_poses
-from ..errors import DatasetError, InputError, InputTypeError, StorageError
+from ..errors import InputError, InputTypeError
 from ..io import load_npy
 from ..lie import matrix_to_pose7
 from ..loading import load_robot
@@ -23,15 +23,13 @@ from ..registry import BUNDLED_ROBOTS, example_robot_data_dir
 from ..solver.config import SolveConfig, warn_if_beyond_dtype
 from ..tasks import frame_task, kind_arguments
 from .engines import check_engine, make_engine
-from .lock import LOCK, DatasetLock, lock_dataset
+from .lock import DatasetLock
 from .manifest import (
-    MANIFEST,
     Manifest,
     ShardRecord,
     file_sha256,
-    manifest_path,
+    open_job,
     read_manifest,
-    remove_temporaries,
     write_manifest,
     write_shard,
 )
@@ -460,66 +458,20 @@ def _collision_settings(robot: Robot, self_collision, world, margin, srdf, world
     }
 
 
-def _recorded(directory: Path, settings: DatasetSettings) -> Manifest:
-    """The directory's manifest, refused unless it was made with ``settings``."""
-    manifest = read_manifest(directory)
-    diff = manifest.settings.differences(settings)
-    if diff:
-        raise DatasetError(
-            f"out: {str(directory)!r} holds a dataset made with other settings; refusing to resume it "
-            f"(recorded != asked: {'; '.join(diff)}). Use another --out directory, or the same settings."
-        )
-    return manifest
-
-
-def _intact(directory: Path, manifest: Manifest) -> dict[int, ShardRecord]:
-    """The manifest's shards whose file is there with its recorded hash (the others are made again)."""
-    kept = {}
-    for i, rec in manifest.shards.items():
-        path = directory / rec.file
-        if path.is_file() and file_sha256(path) == rec.sha256:
-            kept[i] = rec
-    return kept
+def _intact(directory: Path, rec: ShardRecord) -> bool:
+    """Whether a shard's file is there with its recorded hash (else it is made again)."""
+    path = directory / rec.file
+    return path.is_file() and file_sha256(path) == rec.sha256
 
 
 def _open(directory: Path, settings: DatasetSettings) -> tuple[Manifest, int, DatasetLock | None]:
     """The manifest to continue from (a new one for a new dataset), how many finished shards it
-    keeps, and the directory's lock, held from here on; refuses a directory of something else, of
-    other settings, or that another run is writing.
-
-    A complete dataset whose shards are intact is left as it is: no lock taken, nothing written
-    (so a finished dataset in a read-only folder "resumes" to nothing to do)."""
-    if manifest_path(directory) is not None:
-        manifest = _recorded(directory, settings)
-        if manifest.complete and len(_intact(directory, manifest)) == len(manifest.shards):
-            return manifest, len(manifest.shards), None
-    elif directory.exists() and (not directory.is_dir() or any(p.name != LOCK for p in directory.iterdir())):
-        raise DatasetError(f"out: {str(directory)!r} exists and is not a batchik dataset (no {MANIFEST}); "
-                           "give a new or empty directory")
-    else:
-        try:
-            directory.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise StorageError(f"out: cannot create the folder {str(directory)!r} ({exc.strerror or exc}); "
-                               "nothing was written", path=directory) from exc
-    try:
-        lock = lock_dataset(directory)
-    except StorageError as exc:  # its first file: the folder itself cannot be written (read-only, full)
-        cause = exc.__cause__
-        why = getattr(cause, "strerror", None) or str(cause or exc)
-        raise StorageError(f"out: the folder {str(directory)!r} cannot be written ({why}); nothing was written",
-                           path=directory) from exc
-    try:
-        # Under the lock, from the start: another run may have written the directory meanwhile.
-        if manifest_path(directory) is None:
-            return Manifest(settings), 0, lock
-        manifest = _recorded(directory, settings)
-        remove_temporaries(directory)
-        kept = _intact(directory, manifest)
-        return Manifest(settings, kept), len(kept), lock
-    except BaseException:
-        lock.release()
-        raise
+    keeps, and the directory's lock, held from here on (:func:`open_job`: refused for a directory of
+    something else, of other settings, or that another run is writing; a complete dataset whose
+    shards are intact is left as it is, no lock taken, so that a finished dataset in a read-only
+    folder "resumes" to nothing to do)."""
+    manifest, lock = open_job(directory, Manifest(settings), read_manifest, _intact, noun="a batchik dataset")
+    return manifest, len(manifest.shards), lock
 
 
 def generate_dataset(

@@ -201,7 +201,7 @@ def open_job(directory: str | Path, fresh, read, intact, *, noun: str, folders: 
                                "same settings.")
         return manifest
 
-    if (directory / MANIFEST).is_file():
+    if manifest_path(directory) is not None:
         manifest = recorded()
         if manifest.complete and all(intact(directory, r) for r in manifest.shards.values()):
             return manifest, None
@@ -214,9 +214,16 @@ def open_job(directory: str | Path, fresh, read, intact, *, noun: str, folders: 
         except OSError as exc:
             raise StorageError(f"out: cannot create the folder {str(directory)!r} ({exc.strerror or exc}); "
                                "nothing was written", path=directory) from exc
-    lock: DatasetLock = lock_dataset(directory)
     try:
-        if not (directory / MANIFEST).is_file():
+        lock: DatasetLock = lock_dataset(directory)
+    except StorageError as exc:  # its first file: the folder itself cannot be written (read-only, full)
+        cause = exc.__cause__
+        why = getattr(cause, "strerror", None) or str(cause or exc)
+        raise StorageError(f"out: the folder {str(directory)!r} cannot be written ({why}); nothing was written",
+                           path=directory) from exc
+    try:
+        # Under the lock, from the start: another run may have written the directory meanwhile.
+        if manifest_path(directory) is None:
             return fresh, lock
         manifest = recorded()
         remove_temporaries(directory, folders)
