@@ -202,9 +202,9 @@ def test_the_cli_writes_resumes_verifies_and_refuses_in_one_line(reference, tmp_
 
 def test_shard_tasks_are_pure(reference):
     """The task run twice in this process gives equal tables (what the engines rely on)."""
-    from batchik.datasets.retarget import _read_manifest
+    from batchik.datasets.retarget import RetargetSettings
 
-    st = _read_manifest(reference[0]).settings
+    st = RetargetSettings.from_json(json.loads((reference[0] / "_manifest.json").read_text())["settings"])
     a, b = retarget_shard(st, 1), retarget_shard(st, 1)
     assert a[0].equals(b[0], check_metadata=True) and a[1].equals(b[1])
 

@@ -66,7 +66,7 @@ import torch
 from .checks import SEED_MAX, check_choice, check_int, check_number, check_poses
 from .datasets.engines import check_engine, make_engine
 from .datasets.generate import dataset_settings
-from .datasets.manifest import manifest_format, open_job, read_job_manifest, shard_file, write_manifest, write_shard
+from .datasets.manifest import JobManifest, manifest_format, open_job, shard_file, write_manifest, write_shard
 from .datasets.piece import dataset_robot
 from .datasets.progress import PROGRESS_MODES, Progress, plural
 from .datasets.schema import column_numpy
@@ -420,44 +420,26 @@ def reach_piece(settings: ReachSettings, shard: int, piece: int) -> pa.Table:
 
 # ----- the manifest ---------------------------------------------------------------------------
 @dataclass(frozen=True)
-class _Manifest:
+class _Manifest(JobManifest):
     """``_manifest.json`` of a map: its settings and finished shards (each a dataset's
     :class:`~batchik.datasets.ShardRecord` plus ``reached``, the cells reached)."""
 
-    settings: ReachSettings
-    shards: dict = field(default_factory=dict)
-
-    @property
-    def complete(self) -> bool:
-        return len(self.shards) == self.settings.n_shards
+    FORMAT, FORMAT_VERSION, SETTINGS = FORMAT, FORMAT_VERSION, ReachSettings
+    TOTALS = (("voxels", "rows"), ("reached_cells", "reached"))
+    PREFIX, NOUN = "map", "a batchik reachability map"
 
     @property
     def voxels(self) -> int:
-        return sum(s["rows"] for s in self.shards.values())
+        return self.total("rows")
 
     @property
     def reached(self) -> int:
-        return sum(s["reached"] for s in self.shards.values())
-
-    def with_shard(self, record: dict) -> _Manifest:
-        return replace(self, shards={**self.shards, record["index"]: record})
-
-    def to_json(self) -> dict:
-        return {"format": FORMAT, "format_version": FORMAT_VERSION, "settings": self.settings.to_json(),
-                "n_shards": self.settings.n_shards, "complete": self.complete, "voxels": self.voxels,
-                "reached_cells": self.reached, "shards": [self.shards[i] for i in sorted(self.shards)]}
+        return self.total("reached")
 
 
 def is_reach_map(directory: str | Path) -> bool:
     """Whether ``directory`` holds a reachability map (its manifest says so)."""
     return manifest_format(directory) == FORMAT
-
-
-def _read_manifest(directory: Path) -> _Manifest:
-    return read_job_manifest(
-        directory, FORMAT, FORMAT_VERSION, prefix="map", noun="a batchik reachability map",
-        parse=lambda d: _Manifest(ReachSettings.from_json(d["settings"]),
-                                  {int(s["index"]): dict(s) for s in d["shards"]}))
 
 
 def _intact(directory: Path, record: dict) -> bool:
@@ -466,7 +448,7 @@ def _intact(directory: Path, record: dict) -> bool:
 
 def _open(directory: Path, settings: ReachSettings):
     """The manifest to continue from and the directory's lock (None: a finished map, left as it is)."""
-    return open_job(directory, _Manifest(settings), _read_manifest, _intact, noun="a batchik reachability map")
+    return open_job(directory, _Manifest(settings), _Manifest.read, _intact, noun=_Manifest.NOUN)
 
 
 # ----- the run --------------------------------------------------------------------------------
@@ -651,7 +633,7 @@ class ReachMap:
             raise InputTypeError(f"directory: expected a directory path, got {type(directory).__name__}",
                                  argument="directory")
         directory = Path(directory)
-        manifest = _read_manifest(directory)
+        manifest = _Manifest.read(directory)
         st = manifest.settings
         if not manifest.complete and not partial:
             raise DatasetError(f"map: {str(directory)!r} is unfinished ({len(manifest.shards):,}/"
@@ -846,7 +828,7 @@ def verify_reachability(directory: str | Path, *, sample: int = 200, seed: int =
     seeds_per_target = check_int("seeds_per_target", seeds_per_target, low=1)
     max_missed = check_number("max_missed", max_missed, low=0, high=1)
     directory = Path(directory)
-    manifest = _read_manifest(directory)
+    manifest = _Manifest.read(directory)
     st = manifest.settings
     cfg = st.solve
     robot = settings_robot(st)

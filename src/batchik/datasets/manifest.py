@@ -27,6 +27,7 @@ import json
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import ClassVar
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -38,7 +39,7 @@ from .lock import LOCK, DatasetLock, lock_dataset
 from .settings import DatasetSettings, canonical_json
 
 __all__ = ["Manifest", "ShardRecord", "MANIFEST", "DATA", "OLD_MANIFEST", "is_legacy", "manifest_path", "shard_file",
-           "read_manifest", "write_manifest", "write_shard", "manifest_format", "read_job_manifest", "open_job", "atomic_write"]
+           "read_manifest", "write_manifest", "write_shard", "manifest_format", "read_job_manifest", "JobManifest", "open_job", "atomic_write"]
 
 MANIFEST = "_manifest.json"
 DATA = "data"
@@ -176,6 +177,51 @@ def read_job_manifest(directory: str | Path, fmt: str, version: int, parse, *, p
     except (ValueError, KeyError, TypeError, AttributeError) as exc:
         why = f"missing key {exc}" if isinstance(exc, KeyError) else " ".join(str(exc).split())
         raise DatasetError(f"{prefix}: cannot read {str(path)!r}: {why}") from exc
+
+
+@dataclass(frozen=True)
+class JobManifest:
+    """``_manifest.json`` of a job written in this layout other than a dataset (a reachability map,
+    a retargeting dataset): its settings and finished shards ``{index: record}``, each record the
+    JSON object of a shard (``index``, ``file``, ``sha256``, ``rows`` and the job's own counts).
+
+    A job's subclass names its ``FORMAT`` and ``FORMAT_VERSION``, its ``SETTINGS`` class (with
+    ``from_json`` / ``to_json``), the ``TOTALS`` its JSON carries (the JSON's key, the records' key
+    summed) and, for its errors, the ``PREFIX`` and the ``NOUN`` of such a directory."""
+
+    settings: object
+    shards: dict = field(default_factory=dict)
+
+    FORMAT: ClassVar[str] = ""
+    FORMAT_VERSION: ClassVar[int] = 1
+    SETTINGS: ClassVar[type] = object
+    TOTALS: ClassVar[tuple[tuple[str, str], ...]] = ()
+    PREFIX: ClassVar[str] = "dataset"
+    NOUN: ClassVar[str] = "a batchik job"
+
+    @property
+    def complete(self) -> bool:
+        return len(self.shards) == self.settings.n_shards
+
+    def total(self, key: str) -> int:
+        """The records' ``key`` summed over the finished shards."""
+        return sum(s[key] for s in self.shards.values())
+
+    def with_shard(self, record: dict) -> JobManifest:
+        return replace(self, shards={**self.shards, record["index"]: record})
+
+    def to_json(self) -> dict:
+        return {"format": self.FORMAT, "format_version": self.FORMAT_VERSION, "settings": self.settings.to_json(),
+                "n_shards": self.settings.n_shards, "complete": self.complete,
+                **{name: self.total(key) for name, key in self.TOTALS},
+                "shards": [self.shards[i] for i in sorted(self.shards)]}
+
+    @classmethod
+    def read(cls, directory: str | Path) -> JobManifest:
+        """The manifest recorded in ``directory`` (:func:`read_job_manifest`'s errors)."""
+        return read_job_manifest(
+            directory, cls.FORMAT, cls.FORMAT_VERSION, prefix=cls.PREFIX, noun=cls.NOUN,
+            parse=lambda d: cls(cls.SETTINGS.from_json(d["settings"]), {int(s["index"]): dict(s) for s in d["shards"]}))
 
 
 def open_job(directory: str | Path, fresh, read, intact, *, noun: str, folders: tuple[str, ...] = ()):

@@ -43,7 +43,7 @@ import numbers
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +55,7 @@ from ..checks import SEED_MAX, check_choice, check_int
 from ..errors import DatasetError, InputError, InputTypeError, StorageError
 from ..io import file_sha256
 from .engines import check_engine, make_engine
-from .manifest import atomic_write, manifest_format, open_job, read_job_manifest, shard_file, write_manifest
+from .manifest import JobManifest, atomic_write, manifest_format, open_job, shard_file, write_manifest
 from .progress import PROGRESS_MODES, Progress, plural
 from .schema import column_numpy
 from .settings import canonical_json, piece_seeds, sha256_text
@@ -476,37 +476,18 @@ def _atomic_parquet(path: Path, table: pa.Table) -> str:
 
 
 @dataclass(frozen=True)
-class _Manifest:
-    settings: RetargetSettings
-    shards: dict = field(default_factory=dict)
+class _Manifest(JobManifest):
+    """``_manifest.json`` of a retargeting dataset: its settings and finished shards (a record each:
+    its two files and their hashes, ``rows`` frames, ``clips``, ``solved`` frames, ``clips_solved``)."""
 
-    @property
-    def complete(self) -> bool:
-        return len(self.shards) == self.settings.n_shards
-
-    def total(self, key: str) -> int:
-        return sum(s[key] for s in self.shards.values())
-
-    def with_shard(self, record: dict) -> _Manifest:
-        return replace(self, shards={**self.shards, record["index"]: record})
-
-    def to_json(self) -> dict:
-        return {"format": FORMAT, "format_version": FORMAT_VERSION, "settings": self.settings.to_json(),
-                "n_shards": self.settings.n_shards, "complete": self.complete, "clips": self.total("clips"),
-                "frames": self.total("rows"), "solved": self.total("solved"),
-                "shards": [self.shards[i] for i in sorted(self.shards)]}
+    FORMAT, FORMAT_VERSION, SETTINGS = FORMAT, FORMAT_VERSION, RetargetSettings
+    TOTALS = (("clips", "clips"), ("frames", "rows"), ("solved", "solved"))
+    PREFIX, NOUN = "dataset", "a batchik retargeting dataset"
 
 
 def is_retarget_dataset(directory: str | Path) -> bool:
     """Whether ``directory`` holds a retargeting dataset (its manifest says so)."""
     return manifest_format(directory) == FORMAT
-
-
-def _read_manifest(directory: Path) -> _Manifest:
-    return read_job_manifest(
-        directory, FORMAT, FORMAT_VERSION, prefix="dataset", noun="a batchik retargeting dataset",
-        parse=lambda d: _Manifest(RetargetSettings.from_json(d["settings"]),
-                                  {int(s["index"]): dict(s) for s in d["shards"]}))
 
 
 def _shard_intact(directory: Path, rec: dict) -> bool:
@@ -516,8 +497,8 @@ def _shard_intact(directory: Path, rec: dict) -> bool:
 
 def _open(directory: Path, settings: RetargetSettings):
     """The manifest to continue from and the directory's lock (None: finished, left as it is)."""
-    return open_job(directory, _Manifest(settings), _read_manifest, _shard_intact,
-                    noun="a batchik retargeting dataset", folders=(METRICS,))
+    return open_job(directory, _Manifest(settings), _Manifest.read, _shard_intact,
+                    noun=_Manifest.NOUN, folders=(METRICS,))
 
 
 # ----- the run --------------------------------------------------------------------------------------------------
@@ -629,7 +610,7 @@ def read_retarget(directory: str | Path, *, partial: bool = False) -> tuple[pa.T
         raise InputTypeError(f"directory: expected a directory path, got {type(directory).__name__}",
                              argument="directory")
     directory = Path(directory)
-    manifest = _read_manifest(directory)
+    manifest = _Manifest.read(directory)
     if not manifest.complete and not partial:
         raise DatasetError(f"dataset: {str(directory)!r} is unfinished ({len(manifest.shards):,}/"
                            f"{plural(manifest.settings.n_shards, 'shard')}); run the same command again to finish it, "
@@ -761,7 +742,7 @@ def verify_retarget(directory: str | Path, *, sample: int = 200, seed: int = 0) 
     sample = check_int("sample", sample, low=0)
     seed = check_int("seed", seed, low=0, high=SEED_MAX)
     directory = Path(directory)
-    manifest = _read_manifest(directory)
+    manifest = _Manifest.read(directory)
     st = manifest.settings
     mapping = _mapping_from_json(st.mapping)
     judge = _Judge(st)
