@@ -11,14 +11,22 @@ How a clip becomes targets (a :class:`Mapping`, shipped as YAML for the bundled 
   nearest mapped ancestor in the human skeleton, at the robot's distance between the two frames (at
   the URDF's zero configuration), starting from the root keypoint, whose height is scaled by the legs'
   ratio and whose ground position by the same; ``"global"`` scales every keypoint about the floor by
-  the robot's leg length over the human's; a number scales by it.
+  the robot's leg length over the human's; a number scales by it. The legs' ratio is the root's height
+  over the ankles (``legs: height``, at the clip's first frame) or the mapped leg segments' lengths
+  (``legs: segments``); the robot's root is ``root.point`` in its root frame (the frame's origin by
+  default). A frame entry's ``shift`` (m, in the clip's heading frame: the feet's mean) moves its
+  keypoint and those below it.
 * **feet**: a foot stands while its source keypoint is within ``contact.height`` of the clip's floor
   (the lowest it gets) and slower than ``contact.speed``. Its target is then held: position and yaw
   fixed at their mean over the stance, level, on the floor (the frame at its sole height: the lowest
   point of the collision geometry the frame carries, so the sole touches ``z = 0``). A swinging foot
-  follows the scaled source, level, its yaw the source foot's heading (ankle to toe).
+  follows the scaled source, level, its yaw the source foot's heading (ankle to toe), its height the
+  scaled ankle's above where it stands, its ground position and yaw blended from the stance it left
+  to the one it reaches (no jump at lift-off or touch-down).
 * **frames**: the other keypoints are position targets of their frames, with the mapping's tolerance
   and weight (an entry without a tolerance is used for scaling only).
+* **root** (with ``root.pos_tol`` and ``root.rot_tol``): a pose task of the root frame, level and
+  facing the clip's heading, its point at the scaled root keypoint.
 
 Frame ``t`` of every clip is one batched :func:`batchik.solve` (the task list above), seeded with the
 clip's answer at ``t - 1`` (its base pose too; carried on by a fraction of its last step with
@@ -96,6 +104,10 @@ class FrameMap:
     frame: str
     pos_tol: float | None = None
     weight: float = 1.0
+    shift: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """[m] added to the scaled keypoint and to every keypoint below it, in the clip's heading frame
+    (x the feet's mean heading, y to the left, z up): where the robot's body differs from a scaled
+    human's in a way the segments' directions do not carry (Talos's hands kept off its wide thighs)."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +127,17 @@ class Mapping:
         robot: the robot's name (bundled) or URDF path the mapping is written for.
         scale: ``"segment"``, ``"global"`` or a positive number.
         root_keypoint, root_frame: the source keypoint the base follows and the robot's base frame.
+        root_point: the robot's point [m] in ``root_frame``'s axes that stands for the root keypoint
+            in the scaling (a human's pelvis keypoint sits ~7 cm above the hips; Talos's base frame
+            27 cm), the frame's origin by default.
+        legs: how the legs' ratio (the root's height and travel, ``scale: global``'s factor) is
+            measured: ``"height"``, the root's height over the ankles at the clip's first frame over
+            the robot's at the URDF's zero configuration; ``"segments"``, the mapped segments' lengths
+            from the root to the feet (the same for every clip of one skeleton: a walk's first frame
+            has a bent leg, which ``"height"`` compares with the robot's straight one).
+        root_pos_tol, root_rot_tol, root_weight: with both tolerances, a pose task of the root frame:
+            its point at the scaled root keypoint and its axes level, facing the clip's heading (the
+            feet's mean), within them [m], [rad]; None (the default): the base is free.
         feet: the feet (held on the floor while they stand).
         frames: the other keypoints.
         contact_height, contact_speed: a source foot stands within this height of the clip's floor [m]
@@ -131,6 +154,11 @@ class Mapping:
     scale: str | float = "segment"
     root_keypoint: str = "pelvis"
     root_frame: str = "pelvis"
+    root_point: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    root_pos_tol: float | None = None
+    root_rot_tol: float | None = None
+    root_weight: float = 1.0
+    legs: str = "height"
     contact_height: float = 0.03
     contact_speed: float = 0.25
     foot_pos_tol: float = 0.002
@@ -141,6 +169,11 @@ class Mapping:
     def tasks(self) -> tuple[FrameMap, ...]:
         """The frames with a task (a tolerance)."""
         return tuple(f for f in self.frames if f.pos_tol is not None)
+
+    @property
+    def root_task(self) -> bool:
+        """Whether the root frame has a pose task (``root_pos_tol`` and ``root_rot_tol``)."""
+        return self.root_pos_tol is not None and self.root_rot_tol is not None
 
 
 def _get(d: dict, key: str, kind, where: str, default=None):
@@ -153,6 +186,15 @@ def _get(d: dict, key: str, kind, where: str, default=None):
         raise InputError(f"mapping: {where}.{key}: expected {getattr(kind, '__name__', kind)}, got {value!r}",
                          argument="mapping")
     return value
+
+
+def _vector3(d: dict, key: str, where: str) -> tuple[float, float, float]:
+    value = d.get(key, (0.0, 0.0, 0.0))
+    if not (isinstance(value, (list, tuple)) and len(value) == 3
+            and all(is_real(v) and math.isfinite(v) for v in value)):
+        raise InputError(f"mapping: {where}.{key}: expected [x, y, z] (3 finite numbers, m), got {value!r}",
+                         argument="mapping")
+    return tuple(float(v) for v in value)
 
 
 def load_mapping(source: str | Path | dict | Mapping) -> Mapping:
@@ -176,7 +218,7 @@ def load_mapping(source: str | Path | dict | Mapping) -> Mapping:
     if not isinstance(source, dict):
         raise InputTypeError(f"mapping: expected a robot name, a YAML path or a dict, got {type(source).__name__}",
                              argument="mapping")
-    known = {"robot", "scale", "root", "feet", "contact", "foot_tol", "foot_weight", "frames"}
+    known = {"robot", "scale", "legs", "root", "feet", "contact", "foot_tol", "foot_weight", "frames"}
     unknown = sorted(set(source) - known)
     if unknown:
         raise InputError(f"mapping: unknown keys {unknown}; known: {sorted(known)}", argument="mapping")
@@ -184,6 +226,9 @@ def load_mapping(source: str | Path | dict | Mapping) -> Mapping:
     if not (scale in ("segment", "global") or (is_real(scale) and scale > 0)):
         raise InputError(f"mapping: scale: expected 'segment', 'global' or a number > 0, got {scale!r}",
                          argument="mapping")
+    legs = source.get("legs", "height")
+    if legs not in ("height", "segments"):
+        raise InputError(f"mapping: legs: expected 'height' or 'segments', got {legs!r}", argument="mapping")
     root = _get(source, "root", dict, "mapping", {"keypoint": "pelvis", "frame": "pelvis"})
     feet = tuple(FootMap(_get(f, "keypoint", str, "feet[]"), _get(f, "toe", str, "feet[]"), _get(f, "frame", str, "feet[]"))
                  for f in _get(source, "feet", list, "mapping"))
@@ -192,18 +237,30 @@ def load_mapping(source: str | Path | dict | Mapping) -> Mapping:
         where = f"frames[{k}]"
         if not isinstance(f, dict):
             raise InputError(f"mapping: {where}: expected a mapping of keypoint, frame, pos_tol, weight", argument="mapping")
-        extra = sorted(set(f) - {"keypoint", "frame", "pos_tol", "weight"})
+        extra = sorted(set(f) - {"keypoint", "frame", "pos_tol", "weight", "shift"})
         if extra:
             raise InputError(f"mapping: {where}: unknown keys {extra}", argument="mapping")
         tol = f.get("pos_tol")
         tol = None if tol is None else check_number(f"mapping.{where}.pos_tol", tol, low=0.0, strict=True)
         frames.append(FrameMap(_get(f, "keypoint", str, where), _get(f, "frame", str, where), tol,
-                               check_number(f"mapping.{where}.weight", f.get("weight", 1.0), low=0.0)))
+                               check_number(f"mapping.{where}.weight", f.get("weight", 1.0), low=0.0),
+                               _vector3(f, "shift", where)))
+    extra = sorted(set(root) - {"keypoint", "frame", "point", "pos_tol", "rot_tol", "weight"})
+    if extra:
+        raise InputError(f"mapping: root: unknown keys {extra}", argument="mapping")
+    if ("pos_tol" in root) != ("rot_tol" in root):
+        raise InputError(f"mapping: root: a root task takes pos_tol and rot_tol both, got "
+                         f"{'pos_tol' if 'pos_tol' in root else 'rot_tol'} alone", argument="mapping")
+    root_tol = {k: check_number(f"mapping.root.{k}", root[k], low=0.0, strict=True)
+                for k in ("pos_tol", "rot_tol") if k in root}
     contact = _get(source, "contact", dict, "mapping", {})
     tol = _get(source, "foot_tol", dict, "mapping", {})
     return Mapping(
         robot=str(_get(source, "robot", str, "mapping")), feet=feet, frames=tuple(frames), scale=scale,
         root_keypoint=_get(root, "keypoint", str, "root"), root_frame=_get(root, "frame", str, "root"),
+        root_point=_vector3(root, "point", "root"), root_pos_tol=root_tol.get("pos_tol"),
+        root_rot_tol=root_tol.get("rot_tol"), legs=legs,
+        root_weight=check_number("mapping.root.weight", root.get("weight", 1.0), low=0.0),
         contact_height=check_number("mapping.contact.height", contact.get("height", 0.03), low=0.0),
         contact_speed=check_number("mapping.contact.speed", contact.get("speed", 0.25), low=0.0),
         foot_pos_tol=check_number("mapping.foot_tol.pos", tol.get("pos", 0.002), low=0.0, strict=True),
@@ -396,13 +453,14 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 @dataclass(frozen=True)
 class _ClipTargets:
     """One clip's targets: feet ``(T, K, 4, 4)``, positions ``(T, P, 3)``, contacts ``(T, K)``, the root
-    ``(T, 3)`` and its yaw ``(T,)``."""
+    ``(T, 3)`` and its yaw ``(T,)``, the root frame's pose ``(T, 4, 4)`` (with a root task)."""
 
     feet: np.ndarray
     positions: np.ndarray
     contact: np.ndarray
     root: np.ndarray
     root_yaw: np.ndarray
+    root_pose: np.ndarray | None = None
 
 
 def _targets(motion: Motion, mapping: Mapping, body: _Body, sole: dict[str, float], calib: dict) -> _ClipTargets:
@@ -415,12 +473,20 @@ def _targets(motion: Motion, mapping: Mapping, body: _Body, sole: dict[str, floa
         heading = src[:, kt, :2] - src[:, ka, :2]
         yaw = np.unwrap(np.arctan2(heading[:, 1], heading[:, 0]))
         pos = scaled[:, ka].copy()
-        pos[:, 2] = np.maximum(pos[:, 2] - calib["ankle_rest"][foot.keypoint], 0.0) + sole[foot.frame]
         stands = _contacts(motion, foot, mapping)
-        for a, b in _runs(stands):  # a standing foot is held where it stands, on the floor
+        # a swinging foot's height is the scaled ankle's above where the scaled ankle stands: the
+        # scaled legs need not put a standing ankle at z = 0 (the root's height is scaled by the
+        # legs' ratio, the legs segment by segment: 5-6 cm up on G1's and Talos's walks), and from
+        # z = 0 a foot jumped by that at every lift-off (a step out of Talos's velocity box)
+        rest = float(np.median(pos[stands, 2])) if stands.any() else float(pos[:, 2].min())
+        pos[:, 2] = np.maximum(pos[:, 2] - rest, 0.0) + sole[foot.frame]
+        free_xy, free_yaw = pos[:, :2].copy(), yaw.copy()
+        runs = _runs(stands)
+        for a, b in runs:  # a standing foot is held where it stands, on the floor
             pos[a:b, :2] = pos[a:b, :2].mean(axis=0)
             pos[a:b, 2] = sole[foot.frame]
             yaw[a:b] = yaw[a:b].mean()
+        _blend_swings(pos, yaw, free_xy, free_yaw, runs)
         M = np.zeros((T, 4, 4))
         M[:, :3, :3] = _yaw_rotation(yaw) @ calib["foot_rest"][foot.frame]
         M[:, :3, 3] = pos
@@ -432,8 +498,47 @@ def _targets(motion: Motion, mapping: Mapping, body: _Body, sole: dict[str, floa
     kr = motion.index(mapping.root_keypoint)
     fwd = src[:, motion.index(mapping.feet[0].toe)] - src[:, motion.index(mapping.feet[0].keypoint)] if mapping.feet \
         else np.tile([1.0, 0.0, 0.0], (T, 1))
+    root_pose = None
+    if mapping.root_task:  # level, facing the clip's heading, its point at the scaled root keypoint
+        root_pose = np.tile(np.eye(4), (T, 1, 1))
+        root_pose[:, :3, :3] = _yaw_rotation(_heading(src, motion, mapping)) @ calib["root_rest"]
+        root_pose[:, :3, 3] = scaled[:, kr] - root_pose[:, :3, :3] @ np.asarray(mapping.root_point, dtype=float)
     return _ClipTargets(np.stack(feet, axis=1), positions, np.stack(contact, axis=1), scaled[:, kr],
-                        np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0])))
+                        np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0])), root_pose)
+
+
+def _blend_swings(pos: np.ndarray, yaw: np.ndarray, free_xy: np.ndarray, free_yaw: np.ndarray,
+                  runs: list[tuple[int, int]]) -> None:
+    """A swinging foot's ground position and yaw (``pos (T, 3)``, ``yaw (T,)``, in place) go from where
+    it stood to where it will stand: the scaled source's (``free_xy``, ``free_yaw``) plus the held
+    stances' offsets from it at both ends, blended linearly over the swing. The scaled legs do not
+    keep a standing ankle still (the root's travel is scaled by the legs' ratio, the legs segment by
+    segment), so a held stance differs from the scaled path at its ends: 2.4 cm on Talos's walk, a
+    jump at lift-off and touch-down that its joints cannot make inside the velocity box."""
+    T = len(pos)
+    for k in range(len(runs) + 1):
+        lo = runs[k - 1][1] if k > 0 else 0  # the swing's first frame
+        hi = runs[k][0] if k < len(runs) else T  # the next stance's first frame
+        if hi <= lo:
+            continue
+        o0 = (pos[lo - 1, :2] - free_xy[lo - 1], yaw[lo - 1] - free_yaw[lo - 1]) if k > 0 else None
+        o1 = (pos[hi, :2] - free_xy[hi], yaw[hi] - free_yaw[hi]) if k < len(runs) else None
+        o0, o1 = o0 or o1, o1 or o0
+        if o0 is None:
+            continue  # (no stance in the clip)
+        w = ((np.arange(lo, hi) - (lo - 1)) / (hi - (lo - 1)))[:, None]
+        pos[lo:hi, :2] = free_xy[lo:hi] + (1 - w) * o0[0] + w * o1[0]
+        yaw[lo:hi] = free_yaw[lo:hi] + (1 - w[:, 0]) * o0[1] + w[:, 0] * o1[1]
+
+
+def _heading(src: np.ndarray, motion: Motion, mapping: Mapping) -> np.ndarray:
+    """``(T,)`` the clip's heading [rad]: the mean of the feet's ankle-to-toe directions (a foot turned
+    out is offset by the other), 0 without feet."""
+    fwd = np.zeros((len(src), 2))
+    for f in mapping.feet:
+        d = src[:, motion.index(f.toe), :2] - src[:, motion.index(f.keypoint), :2]
+        fwd += d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+    return np.arctan2(fwd[:, 1], fwd[:, 0]) if mapping.feet else np.zeros(len(src))
 
 
 def _floor(motion: Motion, mapping: Mapping) -> float:
@@ -451,6 +556,9 @@ def _calibrate(motion: Motion, mapping: Mapping, body: _Body) -> dict:
     ids = [body.frame_id(n) for n in names]
     M = body.placements(pin.neutral(body.model), ids)
     robot_at = {n: M[k, :3, 3] for k, n in enumerate(names)}
+    robot_at[mapping.root_frame] = M[0, :3, :3] @ np.asarray(mapping.root_point, dtype=float) + M[0, :3, 3]
+    R0 = M[0, :3, :3]
+    root_rest = _yaw_rotation(np.array(-math.atan2(R0[1, 0], R0[0, 0]))) @ R0
     foot_rest = {}
     for f in mapping.feet:
         R = M[names.index(f.frame), :3, :3]
@@ -467,17 +575,46 @@ def _calibrate(motion: Motion, mapping: Mapping, body: _Body) -> dict:
     if not human_leg > 0:
         raise InputError(f"motion: {motion.name}'s root keypoint {mapping.root_keypoint!r} is not above its feet at "
                          "frame 0", argument="motion")
-    leg_ratio = float(robot_leg / human_leg)
-    ankle_rest = {f.keypoint: 0.0 for f in mapping.feet}
+    chain = _leg_chain_ratio(motion, mapping, kp, robot_at) if mapping.legs == "segments" else None
+    leg_ratio = float(robot_leg / human_leg) if chain is None else chain
     return {"robot_at": robot_at, "keypoint_frames": kp, "leg_ratio": leg_ratio, "foot_rest": foot_rest,
-            "ankle_rest": ankle_rest}
+            "root_rest": root_rest}
+
+
+def _leg_chain_ratio(motion: Motion, mapping: Mapping, kp: dict, robot_at: dict) -> float | None:
+    """``legs: segments``: the robot's legs over the human's as the lengths of their mapped segments
+    from the root to the feet (the robot's at the URDF's zero configuration, the human's at frame 0:
+    a skeleton's segments keep their lengths), or None without a skeleton (then the heights). The
+    heights at a walk's first frame compare a bent human leg with the robot's straight one: Talos's
+    scaled pelvis then stood as high as its straight legs reach, a swinging foot in front of it out
+    of reach inside the velocity box."""
+    if motion.parents is None:
+        return None
+    first = motion.positions[0]
+    root = motion.index(mapping.root_keypoint)
+    robot_leg, human_leg = [], []
+    for f in mapping.feet:
+        r = h = 0.0
+        j = motion.index(f.keypoint)
+        while j != root:
+            a = motion.parents[j]
+            while a >= 0 and motion.joint_names[a] not in kp:
+                a = motion.parents[a]
+            if a < 0:
+                return None
+            r += float(np.linalg.norm(robot_at[kp[motion.joint_names[j]]] - robot_at[kp[motion.joint_names[a]]]))
+            h += float(np.linalg.norm(first[j] - first[a]))
+            j = a
+        robot_leg.append(r)
+        human_leg.append(h)
+    return float(np.mean(robot_leg) / np.mean(human_leg)) if np.mean(human_leg) > 0 else None
 
 
 def _scaled(src: np.ndarray, motion: Motion, mapping: Mapping, calib: dict) -> np.ndarray:
     """The source keypoints ``(T, J, 3)`` (floor at z = 0) scaled to the robot (see the module docstring)."""
     if mapping.scale != "segment":
         s = calib["leg_ratio"] if mapping.scale == "global" else float(mapping.scale)
-        return src * s
+        return _shifted(src * s, src, motion, mapping)
     if motion.parents is None:
         raise InputError(f"mapping: scale 'segment' needs the clip's skeleton (parents); {motion.name} has none: "
                          "use scale 'global'", argument="mapping")
@@ -498,7 +635,24 @@ def _scaled(src: np.ndarray, motion: Motion, mapping: Mapping, calib: dict) -> n
         human = np.linalg.norm(d, axis=-1, keepdims=True)
         robot = np.linalg.norm(robot_at[kp[name]] - robot_at[kp[motion.joint_names[a]]])
         out[:, j] = out[:, a] + d * (robot / np.maximum(human, 1e-9))
-    return out
+    return _shifted(out, src, motion, mapping)
+
+
+def _shifted(out: np.ndarray, src: np.ndarray, motion: Motion, mapping: Mapping) -> np.ndarray:
+    """The scaled keypoints ``out (T, J, 3)`` with the mapping's shifts: each keypoint moved by its
+    own and its ancestors' (``FrameMap.shift``), turned by the clip's heading at each frame
+    (:func:`_heading`)."""
+    own = {motion.index(f.keypoint): np.asarray(f.shift, dtype=float) for f in mapping.frames if any(f.shift)}
+    if not own:
+        return out
+    J = out.shape[1]
+    total = np.zeros((J, 3))
+    for j in range(J):
+        a = j
+        while a >= 0:
+            total[j] += own.get(a, 0.0)
+            a = motion.parents[a] if motion.parents is not None else -1
+    return out + np.einsum("tab,jb->tja", _yaw_rotation(_heading(src, motion, mapping)), total)
 
 
 def _topological(parents: tuple[int, ...]) -> list[int]:
@@ -675,8 +829,10 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         mapping = name
     mapping = load_mapping(mapping)
     task_frames = [f.frame for f in mapping.feet] + [f.frame for f in mapping.tasks]
+    # (a root task's frame is solved for last; the result's frames and errors are the others')
+    solve_frames = task_frames + [mapping.root_frame] * mapping.root_task
     if isinstance(robot, str):
-        robot = _loaded_robot(robot, tuple(task_frames), dtype, device, _file_stamp(robot))
+        robot = _loaded_robot(robot, tuple(solve_frames), dtype, device, _file_stamp(robot))
     if not robot.floating:
         raise InputError(f"robot: retargeting moves a floating base; {robot.name} is loaded with a fixed one",
                          argument="robot")
@@ -720,6 +876,7 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         rows = np.nonzero(valid[:, t])[0]
         feet_t = np.stack([clips[c][0].feet[t] for c in rows])  # (n, K, 4, 4)
         pos_t = np.stack([clips[c][0].positions[t] for c in rows])  # (n, P, 3)
+        root_t = np.stack([clips[c][0].root_pose[t] for c in rows]) if mapping.root_task else None
 
         def frame_tasks(index):  # the task list of rows ``index`` of this frame
             tasks = [problem.Pose(f.frame, feet_t[index, k], pos_tol=mapping.foot_pos_tol,
@@ -729,6 +886,10 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
                 M = np.tile(np.eye(4), (len(index), 1, 1))
                 M[:, :3, 3] = pos_t[index, k]
                 tasks.append(problem.Position(f.frame, M, pos_tol=f.pos_tol, pos_weight=f.weight))
+            if mapping.root_task:
+                tasks.append(problem.Pose(mapping.root_frame, root_t[index], pos_tol=mapping.root_pos_tol,
+                                          rot_tol=mapping.root_rot_tol, pos_weight=mapping.root_weight,
+                                          rot_weight=mapping.root_weight))
             if self_collision:
                 tasks.append(problem.SelfCollision())
             return tasks
@@ -834,7 +995,8 @@ def _boxed_steps(robot, q_prev: torch.Tensor, base_prev: torch.Tensor, tasks: li
     step solved again without it: the other joints take over, as the LM does at the limits; then the
     step is clipped into the box; a trial that raises the cost is retried at a quarter of the step).
     A box per joint, not ``v`` scaled down as a whole: a joint at its limit does not slow the others
-    down (on Talos's clips 72% of the frames solved, against 36% by ``velocity.track``).
+    down (measured on Talos's clips with the mapping of that time: 72% of the frames solved, against
+    36% by ``velocity.track``'s ``v`` scaled as a whole).
 
     Returns ``(q (n, dof), base_pose (n, 7), success (n,))`` (Pinocchio's float64 verdict on every
     task at its tolerance), or None where the tasks' robot is not ``robot`` itself."""
