@@ -247,10 +247,9 @@ class RTBModel:
         joint_ets = list(self.ets.joints())
         if len(joint_ets) != robot.dof or len(path) != robot.dof:
             raise RuntimeError(f"rtb: {len(joint_ets)} joint ETs / {len(path)} path joints for dof {robot.dof}")
-        # q_ets[jindex_k] = q_batchik[index of name_k]
-        self.to_ets = np.zeros(robot.dof, dtype=int)  # q_ets = q_b[self.to_ets]
-        for e, name in zip(joint_ets, path):
-            self.to_ets[e.jindex] = robot.joint_names.index(name)
+        # q_ets[k] = q_batchik[index of name_k]: rtb's "compact" q, positional in the ETS's joints (on a
+        # branch of a larger robot, such as Tiago's arm, the joints' jindex are the whole robot's)
+        self.to_ets = np.array([robot.joint_names.index(name) for name in path], dtype=int)  # q_ets = q_b[self.to_ets]
         self.to_batchik = np.argsort(self.to_ets)  # q_b = q_ets[self.to_batchik]
         self.names_ets = [robot.joint_names[i] for i in self.to_ets]
         self.qlim = self.ets.qlim  # (2, n) in ETS order
