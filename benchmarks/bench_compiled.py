@@ -167,6 +167,9 @@ def latency(names: list[str], scale: float, rtb: bool) -> list[dict]:
     return rows
 
 
+LATENCY_NOTE = ("bench_latency.py's rows at B = 1 for these robots: batchik.solve(robot, T, generator=0) (default "
+                "engine, float32 robot, Pinocchio's judge included) against rtb ik_LM at tol 1e-8, call by call in "
+                "turn; x rtb ik_LM: median latency / rtb's.")
 LATENCY_HEADERS = ["robot", "solver", "calls", "median ms/call", "p90 ms/call", "x rtb ik_LM", "ok% 1e-5/1e-4"]
 
 
@@ -263,10 +266,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-rtb", action="store_true", help="leave roboticstoolbox out even if installed")
     ap.add_argument("--latency-calls", type=float, default=1.0,
                     help="scale of bench_latency.py's one-target calls (400 a robot); 0: no latency rows")
+    ap.add_argument("--latency-only", action="store_true",
+                    help="only the one-target table (no engine or tree rows), written as bench_compiled_latency.md")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
     if args.quick:
         args.B, args.tree_B, args.repeats, args.latency_calls = [200], [200], 1, min(args.latency_calls, 0.1)
+    if args.latency_only:
+        args.B, args.trees, args.latency_calls = [], [], args.latency_calls or 1.0
     rtb = not args.no_rtb and _rtb_available()
     env = environment()
     import numba
@@ -311,13 +318,15 @@ def main(argv: list[str] | None = None) -> int:
         "the ratios are of runs interleaved in one process.",
         f"numba threading layer: {env['numba']['threading_layer']}, {env['numba']['threads']} threads available.",
     ]
+    if args.latency_only:  # (its own report: the engine rows' file is left as it is)
+        write_results(args.out, "bench_compiled_latency", "One target per call (median latency)", env, argv,
+                      LATENCY_HEADERS, latency_table(lat), lat, [LATENCY_NOTE, notes[-2], notes[-1]])
+        return 0
     write_results(args.out, "bench_compiled", "LM engines: batched, pinocchio, compiled", env, argv, HEADERS,
                   table(rows), rows + lat, notes)
     if lat:  # the one-target rows: a second table in the same report (their rows are in the JSON above)
         md = ["", "## One target per call (median latency)", ""] + md_table(LATENCY_HEADERS, latency_table(lat))
-        md += ["", "- bench_latency.py's rows at B = 1 for these robots: batchik.solve(robot, T, generator=0) "
-               "(default engine, float32 robot, Pinocchio's judge included) against rtb ik_LM at tol 1e-8, call by "
-               "call in turn; x rtb ik_LM: median latency / rtb's."]
+        md += ["", f"- {LATENCY_NOTE}"]
         with open(Path(args.out) / "bench_compiled.md", "a") as f:
             f.write("\n".join(md) + "\n")
         print("\n".join(text_table(LATENCY_HEADERS, latency_table(lat))))

@@ -356,15 +356,21 @@ def as_poses(
             f"{name}: expected shape (..., 4, 4) or (..., 7) [x, y, z, qx, qy, qz, qw], got {shape}"
         )
     if kind == "pose7":
+        if t.dtype == torch.float64 and t.device.type == "cpu" and not t.requires_grad and t.numel():
+            x = np.ascontiguousarray(t.numpy().reshape(-1, 7))
+            T, ok = _pose7_kernel(x, _Q2M_D, _Q2M_d)  # (torch's operations: ~40 us for one pose)
+            if ok:
+                return torch.from_numpy(T.reshape(*shape[:-1], 4, 4))
         finite = torch.isfinite(t).all(-1)
         if not bool(finite.all()):
-            raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {torch.nonzero(~finite)[0].tolist()}")
+            where = _at(torch.nonzero(~finite)[0].tolist())
+            raise InputError(f"{name}: non-finite value (NaN or inf) in the pose{where}")
         qn = t[..., 3:].norm(dim=-1)
         bad_q = qn < 1e-6
         if bool(bad_q.any()):
             idx = torch.nonzero(bad_q)[0].tolist()
             raise InputError(
-                f"{name}: quaternion [qx, qy, qz, qw] of norm {qn[tuple(idx)].item():.3g} at index {idx}; "
+                f"{name}: quaternion [qx, qy, qz, qw] of norm {qn[tuple(idx)].item():.3g}{_at(idx)}; "
                 "a unit quaternion is wanted"
             )
         return pose7_to_matrix(t)
@@ -382,8 +388,92 @@ def _checked_matrices(name: str, t: torch.Tensor, tol: float, bad: bool, exact: 
     # (Not for a tensor that carries gradients: they go through the projection.)
     if not t.requires_grad and t.numel() and exact:
         return t if own else t.clone()  # (never the caller's own memory)
+    if t.dtype == torch.float64 and t.device.type == "cpu" and not t.requires_grad and t.numel():
+        # (A float32 FK's pose, the common input, is projected: torch's dozen small operations cost
+        # a one-target solve ~80 us, the compiled twin of the same arithmetic ~1 us.)
+        a = np.ascontiguousarray(t.numpy().reshape(-1, 4, 4))
+        return torch.from_numpy(_projected_kernel(a, _M2Q_C, _M2Q_c, _Q2M_D, _Q2M_d).reshape(t.shape))
     R = t[..., :3, :3]
     return _homogeneous(quat_to_matrix(matrix_to_quat(R)), t[..., :3, 3])
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _projected_kernel(a, C, c, D, d):
+    """:func:`_checked_matrices`' projection of float64 poses ``a (N, 4, 4)``, ``quat_to_matrix(
+    matrix_to_quat(R))`` with the position kept and the last row ``[0, 0, 0, 1]``: the torch
+    functions' operations in their order (the maps ``C, c, D, d`` of :func:`_quat_maps`, sums and
+    norms accumulated first to last), so the same values to the bit (the tests hold them equal)."""
+    tiny = np.finfo(np.float64).tiny
+    out = np.empty_like(a)
+    K, v, o = np.empty(16), np.empty(4), np.empty(16)
+    for b in range(a.shape[0]):
+        for j in range(16):  # Shepperd's matrix, R.flat @ C + c
+            s = 0.0
+            for k in range(9):
+                s += a[b, k // 3, k % 3] * C[k, j]
+            K[j] = s + c[j]
+        best = 0  # its largest diagonal entry's row (the first of equal ones, as argmax)
+        for i in range(1, 4):
+            if K[5 * i] > K[5 * best]:
+                best = i
+        n = 0.0
+        for i in range(4):
+            v[i] = K[4 * best + i]
+            n += v[i] * v[i]
+        n = max(math.sqrt(n), tiny)
+        for i in range(4):
+            v[i] /= n
+        if v[3] < 0:
+            for i in range(4):
+                v[i] = -v[i]
+        _quat_pose_jit(v, a[b, :3, 3], D, d, o, out[b])
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _pose7_kernel(x, D, d):
+    """:func:`pose7_to_matrix` of float64 ``x (N, 7)`` (the same values to the bit, as
+    :func:`_projected_kernel`), and whether every row is finite with a quaternion of norm >= 1e-6
+    (:func:`as_poses`' test; where one is not, its torch path says which)."""
+    out = np.empty((x.shape[0], 4, 4))
+    v, o = np.empty(4), np.empty(16)
+    ok = True
+    for b in range(x.shape[0]):
+        n = 0.0
+        for i in range(4):
+            v[i] = x[b, 3 + i]
+            n += v[i] * v[i]
+        for i in range(7):
+            ok = ok and math.isfinite(x[b, i])
+        ok = ok and math.sqrt(n) >= 1e-6
+        if not ok:  # (the torch path says which and why)
+            break
+        _quat_pose_jit(v, x[b, :3], D, d, o, out[b])
+    return out, ok
+
+
+@njit(nogil=True, inline="always", error_model="numpy")
+def _quat_pose_jit(v, p, D, d, o, T):
+    """``T (4, 4)`` = ``[quat_to_matrix(v), p; 0, 0, 0, 1]`` for the quaternion ``v (4,)`` (of any
+    norm, normalised in place; ``o (16,)`` scratch), :func:`quat_to_matrix`'s operations in order."""
+    n = 0.0
+    for i in range(4):
+        n += v[i] * v[i]
+    n = math.sqrt(n)
+    for i in range(4):
+        v[i] /= n
+    for i in range(4):
+        for j in range(4):
+            o[4 * i + j] = v[i] * v[j]
+    for j in range(9):  # (q q^T).flat @ D + d
+        s = 0.0
+        for k in range(16):
+            s += o[k] * D[k, j]
+        T[j // 3, j % 3] = s + d[j]
+    for i in range(3):
+        T[i, 3] = p[i]
+        T[3, i] = 0.0
+    T[3, 3] = 1.0
 
 
 def _refuse_poses(name: str, t: torch.Tensor, tol: float) -> None:
@@ -391,10 +481,10 @@ def _refuse_poses(name: str, t: torch.Tensor, tol: float) -> None:
     (:func:`_rigid_verdict` found one)."""
     finite, ortho, det, bottom_err = _rigid_errors(t)
     if not bool(finite.all()):
-        raise InputError(f"{name}: non-finite value (NaN or inf) in the pose at index {_first(~finite)}")
+        raise InputError(f"{name}: non-finite value (NaN or inf) in the pose{_at(_first(~finite))}")
     idx = tuple(_first(_not_rigid(ortho, det, bottom_err, tol)))
     raise InputError(
-        f"{name}: the pose at index {list(idx)} is not a rigid transform "
+        f"{name}: the pose{_at(list(idx))} is not a rigid transform "
         f"(|R^T R - I| = {float(ortho[idx]):.3g}, det R = {float(det[idx]):.4g}, "
         f"last row error {float(bottom_err[idx]):.3g}; wanted a rotation within {tol:g} and "
         "last row [0, 0, 0, 1])"
@@ -403,6 +493,12 @@ def _refuse_poses(name: str, t: torch.Tensor, tol: float) -> None:
 
 _ORTHONORMAL = 1e-14  # |R^T R - I| below which as_poses keeps a rotation block as it is
 _NUMPY_FLOATS = {torch.float32: np.float32, torch.float64: np.float64}
+
+
+def _at(index: list[int]) -> str:
+    """`` at index [i, ...]`` of a refused pose in a batch; nothing for a single pose (its index is
+    ``[]``, which says nothing)."""
+    return f" at index {index}" if index else ""
 
 
 def _first(mask) -> list[int]:

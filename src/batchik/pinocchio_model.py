@@ -112,6 +112,16 @@ class PinocchioModel:
         self._iq_plain = self._idx_q[self._plain]
         self._iq_cos = self._idx_q[self._unbounded]
         self._n_unbounded = int(self._unbounded.sum())
+        # (Integer positions: numpy's boolean-mask indexing is dearer.) Rows of Pinocchio's q are
+        # gathered from [written values, cos, sin of the continuous ones, neutral q] (:meth:`_written`):
+        # one take, not numpy's fancy assignments (a one-target judge's conversion 8 -> 3 us).
+        n_w, nu = len(written), self._n_unbounded
+        self._at_plain, self._at_unbounded = np.flatnonzero(self._plain), np.flatnonzero(self._unbounded)
+        self._iq_sin = self._iq_cos + 1
+        self._gather = n_w + 2 * nu + np.arange(self.model.nq)
+        self._gather[self._iq_plain] = self._at_plain
+        self._gather[self._iq_cos] = n_w + np.arange(nu)
+        self._gather[self._iq_sin] = n_w + nu + np.arange(nu)
         # The variables are Pinocchio's first q and v coordinates (a plain arm, perhaps with fingers
         # after it: most robots): slices instead of index arrays; no mapping at all when they are all.
         plain_arm = not self._nb and self._plain_map and not self._n_unbounded and len(self._off_chain) == 0
@@ -178,11 +188,11 @@ class PinocchioModel:
             q = q[6:]
         if not self._plain_map:
             q = np.concatenate([self._map @ q + self._offset, q[self._off_chain]])
-        out[self._iq_plain] = q[self._plain]
+        out[self._iq_plain] = q.take(self._at_plain)
         if self._n_unbounded:
-            qc = q[self._unbounded]
+            qc = q.take(self._at_unbounded)
             out[self._iq_cos] = np.cos(qc)
-            out[self._iq_cos + 1] = np.sin(qc)
+            out[self._iq_sin] = np.sin(qc)
         return out
 
     def to_pinocchio_rows(self, q: np.ndarray) -> np.ndarray:
@@ -193,16 +203,25 @@ class PinocchioModel:
             return np.ascontiguousarray(q)
         if self._nb or not self._plain_map:
             return np.array([self.to_pinocchio(x) for x in q]).reshape(len(q), self.model.nq)
+        if self._q_slice is None:
+            return self._written(q)
         out = np.repeat(self._q_ref[None], len(q), axis=0)
-        if self._q_slice is not None:
-            out[:, self._q_slice] = q
-            return out
-        out[:, self._iq_plain] = q[:, self._plain]
-        if self._n_unbounded:
-            qc = q[:, self._unbounded]
-            out[:, self._iq_cos] = np.cos(qc)
-            out[:, self._iq_cos + 1] = np.sin(qc)
+        out[:, self._q_slice] = q
         return out
+
+    def _written(self, q: np.ndarray) -> np.ndarray:
+        """Pinocchio's ``(n, nq)`` from the written joints' values ``q (n, n_written)`` (float64):
+        a plain joint's value, a continuous joint's ``cos, sin``, the neutral value elsewhere."""
+        n, n_w = q.shape
+        nu = self._n_unbounded
+        ext = np.empty((n, n_w + 2 * nu + len(self._q_ref)))
+        ext[:, :n_w] = q
+        if nu:
+            qc = q.take(self._at_unbounded, axis=1)
+            np.cos(qc, out=ext[:, n_w:n_w + nu])
+            np.sin(qc, out=ext[:, n_w + nu:n_w + 2 * nu])
+        ext[:, n_w + 2 * nu:] = self._q_ref
+        return ext.take(self._gather, axis=1)
 
     def from_pinocchio(self, qp: np.ndarray) -> np.ndarray:
         """Pinocchio's ``(nq,)`` -> ``(dof,)`` one angle per variable (read from its own joint)."""

@@ -59,6 +59,7 @@ from numba import njit, prange
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from ..host import from_host, host64
 from ..robots import Robot
 from ..tasks import FrameTask
 from ..tasks.frame import PoseTask, PositionTask
@@ -119,8 +120,7 @@ def _chain(robot: Robot) -> _Chain:
 def _task_arrays(task: FrameTask):
     """``(kind, R_t (N, 3, 3), p_t (N, 3), w_p, w_r, judges rotation)`` of a supported task."""
     kind = _POSE if isinstance(task, PoseTask) else _POSITION
-    Rt = np.ascontiguousarray(task.R.detach().double().cpu().numpy())
-    pt = np.ascontiguousarray(task.p.detach().double().cpu().numpy())
+    Rt, pt = np.ascontiguousarray(host64(task.R)), np.ascontiguousarray(host64(task.p))
     wr = float(task.rot_weight) if kind == _POSE else 0.0
     return kind, Rt, pt, float(task.pos_weight), wr, bool(task.judges_rotation)
 
@@ -164,12 +164,14 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
     seeds = np.ascontiguousarray(seeds, dtype=np.float64)
     B, S, dof = seeds.shape
     K = S if cfg.restarts else 0  # restart draws taken from the generator; past them the per-target streams
-    pool = restart_seeds(robot, B * K, cfg, generator).double().cpu().numpy().reshape(B, K, dof)
-    pool = np.ascontiguousarray(np.clip(pool, chain.lo, chain.hi))  # (a float32 draw may round past a limit)
+    pool = host64(restart_seeds(robot, B * K, cfg, generator)).reshape(B, K, dof)
+    # (a float32 draw may round past a limit; np.clip's wrapper costs a one-target solve ~8 us)
+    pool = np.ascontiguousarray(np.minimum(np.maximum(pool, chain.lo), chain.hi))
     streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
     streams = np.ascontiguousarray(streams.random_(-(1 << 63), None, generator=generator).cpu().numpy().view(np.uint64))
     out_q = seeds.copy()
-    out_pe, out_re, out_score = (np.full((B, S), np.inf) for _ in range(3))
+    out_pe = np.full((B, S), np.inf)
+    out_re, out_score = out_pe.copy(), out_pe.copy()
     out_conv = np.zeros((B, S), dtype=np.bool_)
     out_from_seed = np.ones((B, S), dtype=np.bool_)
     out_iters = np.zeros(B, dtype=np.int64)
@@ -186,12 +188,10 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
         with _threads():
             _solve_kernel(*args)
 
-    def out(x):
-        return torch.from_numpy(x).to(robot.device)
-
-    return LMOutput(q=out(out_q), pos_err=out(out_pe), rot_err=out(out_re), converged=out(out_conv),
-                    iterations=out(out_iters), from_seed=out(out_from_seed), depth=out(np.zeros((B, S))),
-                    polished=True)
+    dev = robot.device
+    return LMOutput(q=from_host(out_q, dev), pos_err=from_host(out_pe, dev), rot_err=from_host(out_re, dev),
+                    converged=from_host(out_conv, dev), iterations=from_host(out_iters, dev),
+                    from_seed=from_host(out_from_seed, dev), depth=from_host(np.zeros((B, S)), dev), polished=True)
 
 
 # ----- what the tests and the benchmark ask of the kernel directly -----------------------------------

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ..diagnostics import near_singular
-from ..host import from_host
+from ..host import from_host, host64
 from ..kinematics import base_pose7, jacobian
 from ..robots import Robot, round_inside, wrap_continuous
 from ..tasks import FrameTask
@@ -143,7 +143,7 @@ def finish(
         key = np.where(score_all <= 1, seed_cost.detach().cpu().double().numpy(), np.inf)
         order = np.take_along_axis(order, np.argsort(np.take_along_axis(key, order, 1), axis=1, kind="stable"), 1)
     all_q = wrap_continuous(robot, lm.q)
-    all_q64 = all_q.double().cpu().numpy()
+    all_q64 = host64(all_q)
 
     spent = {"refine": 0.0, "judge": 0.0}
     # A few targets' near_singular from the Jacobians of the judge's own Pinocchio pass (cheaper than
@@ -162,12 +162,10 @@ def finish(
 
     rows = np.arange(B)
     seed, q_out, v = polish(rows, 0)
-    seed_index = seed.copy()
-    q_best = q_out.clone()
-    pos_err, rot_err, within, success = v.pos_err.copy(), v.rot_err.copy(), v.within_limits.copy(), v.success.copy()
-    free = None if v.collision_free is None else v.collision_free.copy()
-    dist = None if v.min_distance is None else v.min_distance.copy()
-    J_best = None if v.jacobian is None else v.jacobian.copy()
+    # (The first verdict's arrays and q_out are this call's own, updated in place below: no copies.)
+    seed_index, q_best = seed, q_out
+    pos_err, rot_err, within, success = v.pos_err, v.rot_err, v.within_limits, v.success
+    free, dist, J_best = v.collision_free, v.min_distance, v.jacobian
     # A best seed that fails in float64 (rare) gives way to the next-best ones.
     # With collisions judged, every seed is a candidate: another solution may be the clear one.
     for rank in range(1, S if collision is not None else min(S, 1 + cfg.fallback_seeds)):
@@ -242,7 +240,7 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         within_limits=from_host(within, dev),
         iterations=iterations,
         seed_index=from_host(seed_index, dev),
-        all_q=all_q.to(dev),
+        all_q=all_q if all_q.device == dev else all_q.to(dev),
         all_converged=all_converged,
         all_success=all_success,
         pos_tol=cfg.pos_tol,

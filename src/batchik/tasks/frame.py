@@ -171,6 +171,10 @@ class FrameTask:
 
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> FrameTask:
         """The task with every tensor in ``dtype`` on ``device`` (this task itself when they are)."""
+        asked = (dtype, device)
+        as_is = self.__dict__.get("_as_is")  # not a field: replace() starts afresh
+        if as_is is not None and asked in as_is:  # (a solve asks the same no-op two to four times)
+            return self
         device = None if device is None else torch.device(device)
         out = {}
         for name in self._field_names():
@@ -182,7 +186,10 @@ class FrameTask:
                 w = v.to(dtype=dtype if v.is_floating_point() else None, device=device)
                 if w is not v:
                     out[name] = w
-        return replace(self, **out) if out else self
+        if out:
+            return replace(self, **out)
+        self.__dict__.setdefault("_as_is", set()).add(asked)  # (a tensor's dtype and device never change)
+        return self
 
     @classmethod
     def _field_names(cls) -> tuple[str, ...]:

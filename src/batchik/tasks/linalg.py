@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from numba import njit
 from scipy.linalg.lapack import dposv as _dposv
 
 __all__ = ["spd_solve", "damped_step", "pseudo_inverse", "null_space_projector", "held_joints", "held_step", "damped_step64"]
@@ -184,9 +185,16 @@ def held_step(
     or float64 numpy arrays (the Pinocchio LM's few problems, where a torch call's overhead would
     cost more than the arithmetic).
     """
-    step = damped_step64 if isinstance(J, np.ndarray) else damped_step
+    host = isinstance(J, np.ndarray)
+    step = damped_step64 if host else damped_step
     dq = step(J, e, damping)
-    held = held_joints(q, lower, upper, dq)
+    if host and isinstance(q, np.ndarray) and isinstance(lower, np.ndarray) and isinstance(upper, np.ndarray):
+        # (the Pinocchio LM's every iteration: numpy's seven operations on a few joints cost ~5 us)
+        held = _held_joints64(q, lower, upper, dq, 0.0)
+        if not held.any():
+            return dq
+    else:
+        held = held_joints(q, lower, upper, dq)
     for r in range(rounds):
         rows = held.any(-1)
         if not bool(rows.any()):
@@ -200,6 +208,10 @@ def held_step(
             break
         held[rows] |= more
     return dq
+
+
+_held_joints64 = njit(cache=True, nogil=True)(held_joints)
+""":func:`held_joints` compiled for float64 numpy arrays (the same rule, the same booleans)."""
 
 
 def damped_step64(J: np.ndarray, e: np.ndarray, damping: np.ndarray) -> np.ndarray:
