@@ -47,15 +47,17 @@ def _problem(r, n: int, collision=None, **kind) -> Problem:
 
 
 def _rule_before(r, cfg: SolveConfig, task64, n: int, collision, user_seeds: bool) -> str:
-    """``engine="auto"``'s choice as ``solve`` made it before the engines had a module of their own
-    (its ``_compiled_engine``, ``_per_target_engine``, ``_iterate`` and ``_EXACT_MAX_TARGETS`` test),
-    written out again here: the name of the engine, ``exact-`` ahead of it for the exact answers."""
+    """``engine="auto"``'s choice written out again here, as ``solve`` made it before the engines had
+    a module of their own (its ``_compiled_engine``, ``_per_target_engine``, ``_iterate`` and
+    ``_EXACT_MAX_TARGETS`` test), but for one change since: a chain without closed-form seeds takes
+    the compiled engine at any number of targets (it took the per-target LM up to
+    ``PINOCCHIO_MAX_TARGETS``). The name of the engine, ``exact-`` ahead of it for the exact answers."""
     if not r.serial:
         return "batched" if cfg.method == "lm" else "autograd"
     closed = cfg.seeding == "library" and r.closed_form is not None
     compiled = (cfg.method == "lm" and not cfg.costs and collision is None and r.device.type == "cpu"
                 and cfg.engine in ("compiled", "auto") and compiled_supports(r, task64)
-                and (cfg.engine == "compiled" or (n > PINOCCHIO_MAX_TARGETS and not closed)))
+                and (cfg.engine == "compiled" or not closed))
     per_target = compiled or (cfg.method == "lm" and not cfg.costs and collision is None and cfg.engine != "batched"
                               and (cfg.engine == "pinocchio" or n <= PINOCCHIO_MAX_TARGETS or closed))
     if not per_target:
@@ -99,7 +101,10 @@ def test_select_engine_for_the_usual_robots_and_sizes():
     # 1,000 UR5 targets: the per-target LM from the closed form's branches (exact answers are for <= 8)
     assert select_engine(_problem(robot("ur5", torch.float32), 1000), auto) is PER_TARGET
     assert select_engine(_problem(robot("kinova", torch.float32), 1000), auto) is COMPILED  # on the CPU
-    assert select_engine(_problem(robot("kinova", torch.float32), 10), auto) is PER_TARGET
+    assert select_engine(_problem(robot("kinova", torch.float32), 10), auto) is COMPILED  # few targets too
+    # a kind the compiled engine does not take: the per-target LM for few targets, the batched one past them
+    assert select_engine(_problem(robot("kinova", torch.float32), 10, free_axis="z"), auto) is PER_TARGET
+    assert select_engine(_problem(robot("kinova", torch.float32), 1000, free_axis="z"), auto) is BATCHED
     talos = robot("talos", torch.float32)
     T = talos.fk(talos.sample(2, generator=0))
     problem = frames_problem(talos, T, auto, None, False, None, None, None, None, None, False, None, 0.0, None, False,

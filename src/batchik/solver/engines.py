@@ -192,12 +192,14 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
     judges the answers on the meshes and solves the colliding ones again from fresh seeds), its last
     the collision task stacked (``batchik.solver.compiled.tree_collision_lm``); Talos (floating, 4
     frames) with self-collision, a floor and a table, 100 targets: 0.6 s against the batched LM's
-    7 s (benchmarks/bench_wholebody_collision.py, under load). A serial chain: ``"compiled"``, or ``"auto"``
-    past ``PINOCCHIO_MAX_TARGETS`` targets on a robot without closed-form seeds: :data:`COMPILED` where it supports the problem (on the CPU, a full pose or a position: 1,000 targets of Kinova,
-    TIAGo, xArm7, Z1 4-7x faster than the batched LM at the same judged success,
-    benchmarks/bench_compiled.py), else the engine ``"auto"`` would take. ``"pinocchio"``, or
-    ``"auto"`` up to that many targets or with a closed form's seeds (``seeding="library"``: its
-    exact branches are the seeds, most targets need no iteration): :data:`PER_TARGET`. Else
+    7 s (benchmarks/bench_wholebody_collision.py, under load). A serial chain: ``"compiled"``, or
+    ``"auto"`` on a robot without closed-form seeds, at any number of targets: :data:`COMPILED` where
+    it supports the problem (on the CPU, a full pose or a position: 1,000 targets of Kinova, TIAGo,
+    xArm7, Z1 4-7x faster than the batched LM at the same judged success; 1 to 256 targets of Kinova
+    and xArm7 1.7-8x faster than the per-target Pinocchio LM, benchmarks/bench_compiled.py), else the
+    engine ``"auto"`` would take. ``"pinocchio"``, or ``"auto"`` up to ``PINOCCHIO_MAX_TARGETS``
+    targets the compiled engine does not take, or with a closed form's seeds (``seeding="library"``:
+    its exact branches are the seeds, most targets need no iteration): :data:`PER_TARGET`. Else
     :data:`BATCHED`. A per-target engine on a closed-form robot's few full-pose targets comes as
     :class:`ExactAnswers` ahead of it."""
     if config.method != "lm":
@@ -215,8 +217,7 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
     closed = config.seeding == "library" and problem.robot.closed_form is not None
     n = problem.n_targets
     # (A rule of the call alone: which engine ran earlier in the process must not change an answer.)
-    if (config.engine == "compiled" or (config.engine == "auto" and n > PINOCCHIO_MAX_TARGETS and not closed)) \
-            and COMPILED.supports(problem, config):
+    if (config.engine == "compiled" or (config.engine == "auto" and not closed)) and COMPILED.supports(problem, config):
         engine = COMPILED
     elif config.engine == "pinocchio" or n <= PINOCCHIO_MAX_TARGETS or closed:
         engine = PER_TARGET
