@@ -221,6 +221,26 @@ def run_pk(robot, targets64: np.ndarray, warm: np.ndarray, tight: bool = False, 
 # --------------------------------------------------------------------------------------------
 # roboticstoolbox-python ik_LM
 # --------------------------------------------------------------------------------------------
+def _sequential(ets):
+    """``ets`` with its joints numbered 0, 1, ... in order. On a branch of a larger robot (Tiago's arm
+    in its mobile base's URDF) rtb numbers them as in the whole robot (2, 5, 6, ...); its FK takes a
+    q of the branch's length anyway, but its C++ ik_LM then iterates on the wrong joints (0% solved,
+    residual ~5 from 0.01 rad away)."""
+    from roboticstoolbox import ET, ETS
+
+    if [e.jindex for e in ets.joints()] == list(range(ets.n)):
+        return ets
+    parts, k = [], 0
+    for et in ets:
+        if et.isjoint:
+            new = getattr(ET, et.kind)(flip=et.isflip, qlim=et.qlim, jindex=k)
+            if et.offset != 0:
+                new.offset = et.offset
+            et, k = new, k + 1
+        parts.append(et)
+    return ETS(parts)
+
+
 class RTBModel:
     """The rtb ETS from robot.base to robot.ee, built from the same URDF file, with a joint map."""
 
@@ -235,7 +255,7 @@ class RTBModel:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # Robot.URDF is deprecated, still works
             self.robot_rtb = rtb.Robot.URDF(str(robot.urdf_path))
-        self.ets = self.robot_rtb.ets(start=robot.base, end=robot.ee)
+        self.ets = _sequential(self.robot_rtb.ets(start=robot.base, end=robot.ee))
         # joint names along the path, base to ee, = the order of the ETS's joint ETs
         links = {link.name: link for link in self.robot_rtb.links}
         path, link = [], links[robot.ee]
@@ -247,8 +267,7 @@ class RTBModel:
         joint_ets = list(self.ets.joints())
         if len(joint_ets) != robot.dof or len(path) != robot.dof:
             raise RuntimeError(f"rtb: {len(joint_ets)} joint ETs / {len(path)} path joints for dof {robot.dof}")
-        # q_ets[k] = q_batchik[index of name_k]: rtb's "compact" q, positional in the ETS's joints (on a
-        # branch of a larger robot, such as Tiago's arm, the joints' jindex are the whole robot's)
+        # q_ets[k] = q_batchik[index of name_k], k the joint's place in the ETS (see _sequential)
         self.to_ets = np.array([robot.joint_names.index(name) for name in path], dtype=int)  # q_ets = q_b[self.to_ets]
         self.to_batchik = np.argsort(self.to_ets)  # q_b = q_ets[self.to_batchik]
         self.names_ets = [robot.joint_names[i] for i in self.to_ets]
