@@ -135,7 +135,7 @@ def test_the_cli_writes_one_row_per_frame_with_the_names_in_the_metadata(tmp_pat
 def test_the_smoothing_seed_lowers_jitter_at_equal_success():
     # the squat, retarget from the previous answer (smooth=0) and from the motion carried on: the
     # LM stops near its seed, so the seed decides how the answers wander inside the tolerances
-    clip, _ = synthetic_clip("squat", seconds=1.5)
+    clip, _ = synthetic_clip("squat", seconds=3.0)
     plain = retarget("g1", clip, check_collisions=False, smooth=0.0)
     smooth = retarget("g1", clip, check_collisions=False, smooth=0.7)
     for out in (plain, smooth):

@@ -179,13 +179,19 @@ def test_a_frame_the_refinement_leaves_behind_is_caught_up_inside_the_velocity_b
     # G1's squat bends the waist to its pitch limit: the refinement stalls at the previous answer
     # while the wrists fall behind (33 mm past their 30 mm at frame 28 once), and the boxed
     # Gauss-Newton steps must catch up inside the box (smooth=0: the previous answer as the seed,
-    # the case that stalls)
+    # the case that stalls). The shipped mapping's arms (shoulders at the roll joints, elbows shifted
+    # out) no longer stall there: the arms as they were mapped before, from the pitch joints
+    from dataclasses import replace
+
+    shipped = load_mapping("g1")
+    mapping = replace(shipped, frames=tuple(
+        replace(f, frame=f.frame.replace("shoulder_roll", "shoulder_pitch"), shift=(0.0, 0.0, 0.0))
+        for f in shipped.frames))
     clip, _ = synthetic_clip("squat", seconds=2.0)
-    out = retarget("g1", clip, check_collisions=False, smooth=0.0)
+    out = retarget("g1", clip, mapping, check_collisions=False, smooth=0.0)
     assert out.metrics[0]["fallback_frames"] >= 1, "the boxed steps were not exercised"
     model, data = _model("g1")
     vmax, _, _ = _limits(model, out.joint_names)
-    mapping = load_mapping("g1")
     T = int(out.valid[0].sum())
     assert np.all(np.abs(np.diff(out.q[0, :T], axis=0)) <= vmax / out.fps)
     assert [_verdict(model, data, out, 0, t, mapping) for t in range(T)] == [True] * T
