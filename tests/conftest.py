@@ -79,11 +79,11 @@ def pytest_sessionstart(session):
                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
 
 
-_SLOW_FILES = ("test_readme.py", "test_composition.py", "test_dataset.py", "test_dataset_kill.py", "test_cli.py",
-               "test_retarget_dataset.py", "test_notebooks.py", "test_field_inputs.py", "test_collision_cli.py",
-               "test_lm.py", "test_autograd_solver.py", "test_paths.py", "test_tasks.py", "test_dataset_ray.py",
-               "test_track_combinations.py", "test_viz.py", "test_collision.py", "test_field_datasets.py")
-"""The test files of the most seconds, slowest first (``--durations``, per file, on 2 busy cores):
+_SLOW_FILES = ("test_readme.py", "test_composition.py", "test_dataset_kill.py", "test_dataset.py", "test_notebooks.py",
+               "test_collision.py", "test_cli.py", "test_collision_cli.py", "test_field_datasets.py", "test_paths.py",
+               "test_dataset_ray.py", "test_viz.py", "test_compiled.py", "test_dataset_wholebody.py",
+               "test_field_inputs.py", "test_report.py", "test_collision_dataset.py")
+"""The test files of the most seconds, slowest first (junit times per file, a fresh clone, 2 quiet cores):
 ``make test`` hands files to its two workers in this order (``--no-loadscope-reorder``), so that
 the long ones start early and the short ones fill in, rather than one worker ending alone on a
 long file (pytest-xdist's own order is by the number of tests)."""

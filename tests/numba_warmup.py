@@ -53,15 +53,12 @@ def _compiled_lm():
 
 
 def _compiled_lm_parallel():
-    import torch
-
     import batchik
 
-    torch.set_num_threads(2)  # as the test session: more than 8 targets on 2 threads, the parallel kernel
-    r = batchik.load_robot("kinova")
-    T = r.fk(r.sample(16, generator=0))
-    batchik.solve(r, T, seeds_per_target=2, engine="compiled")
-    batchik.solve(r, T, seeds_per_target=2, engine="compiled", generator=0)
+    r = batchik.load_robot("kinova")  # more than 8 targets on 2 threads: the parallel kernel (the solve's own
+    T = r.fk(r.sample(16, generator=0))  # thread choice would take one thread for so few)
+    batchik.solve(r, T, seeds_per_target=2, engine="compiled", threads=2)
+    batchik.solve(r, T, seeds_per_target=2, engine="compiled", threads=2, generator=0)
 
 
 def _compiled_kinematics():
@@ -129,7 +126,7 @@ GROUPS = (
     (_panda_closed_form, _compiled_tree, _compiled_kinematics, _closed_forms, _diagnostics),
     (_compiled_lm, _compiled_lm_parallel, _compiled_tree_collision),
 )
-"""The stages of each warm-up process, ~70 and ~85 s of compiling on a quiet core."""
+"""The stages of each warm-up process: ~61 and ~67 s of compiling, side by side on 2 quiet cores."""
 
 
 def main(argv: list[str]) -> None:
