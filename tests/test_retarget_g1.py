@@ -18,6 +18,8 @@ from batchik.motion import synthetic_clip
 from batchik.retargeting import load_mapping, retarget
 
 from .collision_reference import reference_model
+from .wholebody_reference import reference_model as pinocchio_reference
+from .wholebody_reference import to_pinocchio_q
 
 pytest.importorskip("yaml")
 
@@ -36,19 +38,12 @@ def g1_pieces():
 
 
 def _model():
+    """The robot (floating) and the independent reference's Pinocchio model of its URDF, with its data."""
     import batchik
 
     robot = batchik.load_robot("g1", floating_base=True)
-    model = pin.buildModelFromXML(robot.urdf_xml, pin.JointModelFreeFlyer())
+    model = pinocchio_reference(robot.urdf_path, True)
     return robot, model, model.createData()
-
-
-def _configuration(model, joint_names, q, base):
-    x = pin.neutral(model)
-    x[:7] = base
-    for name, v in zip(joint_names, q):
-        x[model.idx_qs[model.getJointId(name)]] = v
-    return x
 
 
 def _unchecked_pairs_srdf(urdf_xml: str, path) -> None:
@@ -108,7 +103,7 @@ def test_g1_frames_meet_the_mappings_tolerances_checked_independently(g1_pieces)
         T = int(out.valid[c].sum())
         assert np.all(np.abs(np.diff(out.q[c, :T], axis=0)) <= vmax / out.fps)
         for t in range(T):
-            x = _configuration(model, out.joint_names, out.q[c, t], out.base_pose[c, t])
+            x = to_pinocchio_q(model, out.joint_names, out.q[c, t], out.base_pose[c, t])
             assert np.all(x[7:] >= lo[7:]) and np.all(x[7:] <= hi[7:])
             pin.framesForwardKinematics(model, data, x)
             M = [data.oMf[model.getFrameId(f)] for f in out.frames]

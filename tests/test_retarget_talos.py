@@ -19,24 +19,19 @@ from batchik.motion import synthetic_clip
 from batchik.retargeting import load_mapping, retarget
 
 from .collision_reference import reference_model
+from .wholebody_reference import reference_model as pinocchio_reference
+from .wholebody_reference import to_pinocchio_q
 
 pytest.importorskip("yaml")
 
 
 def _model():
+    """The robot (floating) and the independent reference's Pinocchio model of its URDF, with its data."""
     import batchik
 
     robot = batchik.load_robot("talos", floating_base=True)
-    model = pin.buildModelFromXML(robot.urdf_xml, pin.JointModelFreeFlyer())
+    model = pinocchio_reference(robot.urdf_path, True)
     return robot, model, model.createData()
-
-
-def _configuration(model, joint_names, q, base):
-    x = pin.neutral(model)
-    x[:7] = base
-    for name, v in zip(joint_names, q):
-        x[model.idx_qs[model.getJointId(name)]] = v
-    return x
 
 
 def _heading(clip, mapping) -> np.ndarray:
@@ -78,7 +73,7 @@ def test_talos_frames_meet_the_mappings_tolerances_checked_independently(talos_w
     floor = min(a[:, 2].min() for a in ankles)
     yaw = _heading(clip, mapping)
     for t in range(clip.frames):
-        x = _configuration(model, out.joint_names, out.q[0, t], out.base_pose[0, t])
+        x = to_pinocchio_q(model, out.joint_names, out.q[0, t], out.base_pose[0, t])
         assert np.all(x[7:] >= lo[7:]) and np.all(x[7:] <= hi[7:])
         pin.framesForwardKinematics(model, data, x)
         M = [data.oMf[model.getFrameId(f)] for f in out.frames]
@@ -124,7 +119,7 @@ def test_talos_steps_keep_the_urdf_velocity_limits_and_the_feet_stay_put(talos_w
     assert m["floor_penetration_max"] < 2e-3
     feet = np.array([[data.oMf[model.getFrameId(f.frame)].translation.copy() for f in mapping.feet]
                      for t in range(T)
-                     if pin.framesForwardKinematics(model, data, _configuration(model, out.joint_names, out.q[0, t],
+                     if pin.framesForwardKinematics(model, data, to_pinocchio_q(model, out.joint_names, out.q[0, t],
                                                                                out.base_pose[0, t])) is None])
     for k in range(len(mapping.feet)):
         both = out.contact[0, 1:T, k] & out.contact[0, : T - 1, k]
