@@ -558,12 +558,14 @@ class _Damping:
         needs such a pair to close a little). A robot whose start is in contact on the meshes keeps
         the strict rule. The answers are still judged on the meshes (``collision_free``)."""
         allowance = []
+        frames, x64 = segment_frames(solver, x), None  # (the start's frames, for every task)
         for task in self.given:
-            depth = task.evaluate(solver, segment_frames(solver, x), jacobian=False).depth  # (N,) sphere overlap
+            depth = task.evaluate(solver, frames, jacobian=False).depth  # (N,) sphere overlap
             if not bool((depth > 0).any()):
                 allowance.append(None)
                 continue
-            clear = torch.from_numpy(solver.oracle.collisions(x.detach().double().cpu().numpy(), task)[0])
+            x64 = x.detach().double().cpu().numpy() if x64 is None else x64
+            clear = torch.from_numpy(solver.oracle.collisions(x64, task)[0])
             allowance.append(torch.where(clear.to(x.device) & (depth > 0), depth * _ALLOWANCE, torch.zeros_like(depth)))
         return replace(self, allowance=tuple(allowance))
 
