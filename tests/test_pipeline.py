@@ -49,11 +49,16 @@ def _problem(r, n: int, collision=None, **kind) -> Problem:
 def _rule_before(r, cfg: SolveConfig, task64, n: int, collision, user_seeds: bool) -> str:
     """``engine="auto"``'s choice written out again here, as ``solve`` made it before the engines had
     a module of their own (its ``_compiled_engine``, ``_per_target_engine``, ``_iterate`` and
-    ``_EXACT_MAX_TARGETS`` test), but for one change since: a chain without closed-form seeds takes
+    ``_EXACT_MAX_TARGETS`` test), but for two changes since: a chain without closed-form seeds takes
     the compiled engine at any number of targets (it took the per-target LM up to
-    ``PINOCCHIO_MAX_TARGETS``). The name of the engine, ``exact-`` ahead of it for the exact answers."""
+    ``PINOCCHIO_MAX_TARGETS``), and a chain's collisions take it where it supports the frame task (they
+    took the batched LM). The name of the engine, ``exact-`` ahead of it for the exact answers."""
     if not r.serial:
         return "batched" if cfg.method == "lm" else "autograd"
+    if collision is not None:
+        takes = (cfg.method == "lm" and not cfg.costs and r.device.type == "cpu" and cfg.engine in ("compiled", "auto")
+                 and compiled_supports(r, task64))
+        return "compiled" if takes else "batched" if cfg.method == "lm" else "autograd"
     closed = cfg.seeding == "library" and r.closed_form is not None
     compiled = (cfg.method == "lm" and not cfg.costs and collision is None and r.device.type == "cpu"
                 and cfg.engine in ("compiled", "auto") and compiled_supports(r, task64)

@@ -35,14 +35,16 @@ and its answers are polished already: the output is an :class:`~batchik.solver.l
 Trees (several frames, a floating base) run the same iteration in a kernel of their own (see
 "trees" below): every frame's FK and Jacobian on the solver's variables, the frames' residuals
 stacked as :class:`~batchik.tasks.FramesTask` stacks them, a floating base's rotation vector wrapped
-as the batched LM wraps it, and restarts past the drawn ones placed on the targets
+as the batched LM wraps it, and every restart's floating base placed on the targets
 (``seeding.align_base``'s Kabsch fit, in the kernel).
 
 A tree's collision pass (:func:`tree_collision_lm`, "trees with a collision task" below) stacks the
-collision task's rows (:mod:`batchik.solver.compiled_collision`) under the frames' in the same way.
+collision task's rows (:mod:`batchik.solver.compiled_collision`) under the frames' in the same way; a
+serial chain's runs that kernel as a tree of one frame, in rounds of fresh seeds
+(:func:`chain_collision_lm`).
 
 Not here (:func:`supports` is False, ``solve()`` takes the engine it would take otherwise): free-axis
-and bounds targets, relative and centre-of-mass tasks, a serial chain's collisions, costs.
+and bounds targets, relative and centre-of-mass tasks, costs.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ import math
 import threading
 import time
 import weakref
+from dataclasses import replace
 
 import numba
 import numpy as np
@@ -67,13 +70,13 @@ from ..tasks.frames import FramesTask
 from .compiled_collision import collision_jacobian_jit, collision_rows_jit, held_step_jit
 from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
-from .seeding import ALIGN_ROT_WEIGHT
+from .seeding import ALIGN_ROT_WEIGHT, random_seeds
 from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, cholesky_solve_jit, clip_trial_jit,
                    converge_tolerances, damped_solve_jit, held_joint_jit, next_damping_jit, next_patience_jit,
                    polish_done_jit, stalled_jit, within_jit)
 
 __all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
-           "tree_residuals", "tree_steps", "tree_collision_lm", "tree_collision_rows"]
+           "tree_residuals", "tree_steps", "tree_collision_lm", "tree_collision_rows", "chain_collision_lm"]
 
 _POSE, _POSITION = 0, 1  # the task kinds the kernel knows
 _CHUNK = 8  # targets a thread takes at a time: a hard target costs 100x an easy one, static halves would idle a core
@@ -915,6 +918,15 @@ def _frames_arrays(task) -> tuple[tuple, np.ndarray, np.ndarray, np.ndarray]:
     return kinds, Rt, pt, mask
 
 
+def _one_frame_arrays(task) -> tuple[tuple, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_frames_arrays` of a serial chain's single-frame task, as a tree of one frame reads it."""
+    kind, Rt, pt, wp, wr, judge_rot = _task_arrays(task)
+    kinds = (np.array([kind], dtype=np.int64), np.array([wp]), np.array([wr]), np.array([judge_rot], dtype=np.bool_),
+             np.ones(1), np.ones(1), np.array([0, 6 if kind == _POSE else 3], dtype=np.int64))
+    N = Rt.shape[0]
+    return kinds, np.ascontiguousarray(Rt[:, None]), np.ascontiguousarray(pt[:, None]), np.ones((N, 1), dtype=np.bool_)
+
+
 def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generator: torch.Generator | None) -> LMOutput:
     """:func:`compiled_lm` of a tree robot's :class:`FramesTask` (``robot``: the solver robot)."""
     tree = _tree(robot)
@@ -922,9 +934,10 @@ def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generato
     seeds = np.ascontiguousarray(seeds, dtype=np.float64)
     B, S, n = seeds.shape
     K = S if cfg.restarts else 0
-    rows = task64.take(torch.arange(B, device=task64.tasks[0].R.device).repeat_interleave(K)) if tree.nb and K else None
-    pool = restart_seeds(robot, B * K, cfg, generator, targets=rows).double().cpu().numpy().reshape(B, K, n)
-    pool = np.ascontiguousarray(np.clip(pool, tree.lo, tree.hi))
+    # (restart_seeds' draws; a floating base is placed on the targets in the kernel, when a draw is
+    # taken: most targets take none, and the batched fit of them all cost Talos 10,000 ~10% of a solve)
+    pool = random_seeds(robot, B * K, "sobol" if cfg.seeding == "sobol" else "uniform", generator)
+    pool = np.ascontiguousarray(np.clip(pool.double().cpu().numpy().reshape(B, K, n), tree.lo, tree.hi))
     streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
     streams = np.ascontiguousarray(streams.random_(-(1 << 63), None, generator=generator).cpu().numpy().view(np.uint64))
     out_q = seeds.copy()
@@ -1040,31 +1053,38 @@ def _tree_fk(tree, identity, nb, x, st):
             pb[i] = 0.0
             for j in range(3):
                 Rb[i, j] = 1.0 if i == j else 0.0
+    # (On indices, not views: numba counts each view on its owner, four of them a joint were ~half of
+    # the pass; the products in the same order, so the same floats.)
     for i in range(nc + fparents.shape[0]):
         par = parents[i] if i < nc else fparents[i - nc]
-        Rp = Rb if par < 0 else SR[par]
-        pp = pb if par < 0 else Sp[par]
-        R = SR[i] if i < nc else FR[i - nc]
-        p = Sp[i] if i < nc else Fp[i - nc]
+        joint = i < nc
+        f = i - nc
         for r in range(3):
-            a0, a1, a2 = Rp[r, 0], Rp[r, 1], Rp[r, 2]
-            p[r] = pp[r] + a0 * F[i, 0, 3] + a1 * F[i, 1, 3] + a2 * F[i, 2, 3]
-            for j in range(3):
-                R[r, j] = a0 * F[i, 0, j] + a1 * F[i, 1, j] + a2 * F[i, 2, j]
-        if i >= nc:
-            continue
-        for r in range(3):
-            Z[r, i] = R[r, 2]
-            O[r, i] = p[r]
-        if prismatic[i]:
-            for r in range(3):
-                p[r] += qc[i] * R[r, 2]
-        else:
+            if par < 0:
+                a0, a1, a2, pr = Rb[r, 0], Rb[r, 1], Rb[r, 2], pb[r]
+            else:
+                a0, a1, a2, pr = SR[par, r, 0], SR[par, r, 1], SR[par, r, 2], Sp[par, r]
+            v = pr + a0 * F[i, 0, 3] + a1 * F[i, 1, 3] + a2 * F[i, 2, 3]
+            c0 = a0 * F[i, 0, 0] + a1 * F[i, 1, 0] + a2 * F[i, 2, 0]
+            c1 = a0 * F[i, 0, 1] + a1 * F[i, 1, 1] + a2 * F[i, 2, 1]
+            c2 = a0 * F[i, 0, 2] + a1 * F[i, 1, 2] + a2 * F[i, 2, 2]
+            if not joint:
+                Fp[f, r], FR[f, r, 0], FR[f, r, 1], FR[f, r, 2] = v, c0, c1, c2
+                continue
+            Z[r, i], O[r, i] = c2, v
+            SR[i, r, 2] = c2
+            if prismatic[i]:
+                SR[i, r, 0], SR[i, r, 1] = c0, c1
+                Sp[i, r] = v + qc[i] * c2
+            else:
+                Sp[i, r] = v
+                SR[i, r, 0], SR[i, r, 1] = c0, c1
+        if joint and not prismatic[i]:
             c, s = math.cos(qc[i]), math.sin(qc[i])
             for r in range(3):
-                xa, ya = R[r, 0], R[r, 1]
-                R[r, 0] = c * xa + s * ya
-                R[r, 1] = c * ya - s * xa
+                xa, ya = SR[i, r, 0], SR[i, r, 1]
+                SR[i, r, 0] = c * xa + s * ya
+                SR[i, r, 1] = c * ya - s * xa
 
 
 @njit(cache=True, nogil=True)
@@ -1225,13 +1245,12 @@ def _align_base(tree, identity, kinds, Rt, pt, mask_b, x, st):
 @njit(cache=True, nogil=True)
 def _tree_run_seed(tree, identity, nb, lo, hi, kinds, judge_rot, Rt, pt, mask_b, q, budget, first,
                    attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
-                   qt, st, sb, Jl, J6, Je, free, dq, Ms, xs):
+                   qt, st, sb, Jl, J6, Je, free, dq, Ms, xs, Gs):
     """:func:`_run_seed` on a tree: one seed's LM from ``q`` (updated in place); returns ``(pos_err,
     rot_err, converged, iterations)``."""
-    m = Je.shape[0]
     n = q.shape[0]
     cost, pe, re = _tree_evaluate(tree, identity, nb, kinds, Rt, pt, mask_b, q, st)
-    jac = False
+    jac, normal = False, False  # (Gs holds Je Je^T once a step at this Je was taken)
     lam, patience, polished, accepted, it = init_damping, 0, -1, True, 0
     conv = False
     while True:
@@ -1248,9 +1267,10 @@ def _tree_run_seed(tree, identity, nb, lo, hi, kinds, judge_rot, Rt, pt, mask_b,
         it += 1
         if not jac:
             _tree_task_jacobian(tree, identity, nb, kinds, mask_b, q, st, Jl, J6, Je)
-            jac = True
-        big = _tree_held_step(tree, kinds[6], Je, st[9], lam * cost + MIN_DAMPING, q, lo, hi, max_step, free, dq,
-                              Ms, xs)
+            jac, normal = True, False
+        big = _tree_held_step_cached(tree, kinds[6], Je, st[9], lam * cost + MIN_DAMPING, q, lo, hi, max_step, free,
+                                     dq, Ms, xs, Gs, normal)
+        normal = True
         cost_t, pe_t, re_t = math.inf, 0.0, 0.0
         if big == big:
             clip_trial_jit(q, dq, lo, hi, qt)
@@ -1286,16 +1306,17 @@ def _tree_solve_kernel(tree, identity, nb, lo, hi, slo, sspan, kinds, judge_rot,
         Jl, J6, Je = np.empty((3, 3)), np.empty((6, n)), np.zeros((m, n))
         free, dq = np.empty(n, dtype=np.bool_), np.empty(n)
         k = max(n, m)
-        Ms, xs = np.empty((k, k)), np.empty(k)
+        Ms, xs, Gs = np.empty((k, k)), np.empty(k), np.empty((m, m))
         draw, solved, iters = 0, False, 0
         while True:
-            if _draw_seed(b, draw, seeds, pool, slo, sspan, streams, q) and nb:
+            drawn = _draw_seed(b, draw, seeds, pool, slo, sspan, streams, q)
+            if nb and (drawn or draw >= S):  # a restart, the pool's or the stream's: placed on the targets
                 _align_base(tree, identity, kinds, Rt[b], pt[b], mask[b], q, st)
             left = min(max_iters, budget - iters)
             pe, re, conv, used = _tree_run_seed(
                 tree, identity, nb, lo, hi, kinds, judge_rot, Rt[b], pt[b], mask[b], q, left, draw == 0,
                 attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
-                qt, st, sb, Jl, J6, Je, free, dq, Ms, xs)
+                qt, st, sb, Jl, J6, Je, free, dq, Ms, xs, Gs)
             iters += used
             _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
                        out_conv, out_from_seed)
@@ -1372,15 +1393,10 @@ def _frame_task_jacobian(kind, wp, wr, R, A, D, J, Je, cols, count):
 
 
 @njit(cache=True, nogil=True)
-def _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x):
-    """:func:`batchik.solver.step.damped_solve_jit` of a tree's stacked ``Je (m, n)``: in the row form (``n >= m``) the
-    products of two frames' rows over the variables they share only (the others are zero in one of
-    them); the column form as :func:`batchik.solver.step.damped_solve_jit` (on ``Je``'s zeros)."""
-    m, n = Je.shape
-    if n < m:
-        damped_solve_jit(Je, e, m, d, free, dq, A, x)
-        return
-    fcols, fcount, pair, pcount = tree[8], tree[9], tree[10], tree[11]
+def _tree_normal_rows(tree, rows, Je, free, A):
+    """The row form's ``Je Je^T`` (lower triangle) over the ``free`` variables into ``A``: the products
+    of two frames' rows over the variables they share only (the others are zero in one of them)."""
+    pair, pcount = tree[10], tree[11]
     nf = rows.shape[0] - 1
     for f in range(nf):
         for i in range(rows[f], rows[f + 1]):
@@ -1392,12 +1408,21 @@ def _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x):
                         if free[j]:
                             s += Je[i, j] * Je[c, j]
                     A[i, c] = s
-            A[i, i] += d
-            x[i] = e[i]
+
+
+@njit(cache=True, nogil=True)
+def _tree_rows_solve(tree, rows, Je, e, d, free, dq, A, x):
+    """The row form's solve, ``A`` holding :func:`_tree_normal_rows`: ``(A + d I) x = e`` by Cholesky,
+    then ``dq = -Je^T x`` frame by frame over its own columns."""
+    m, n = Je.shape
+    fcols, fcount = tree[8], tree[9]
+    for i in range(m):
+        A[i, i] += d
+        x[i] = e[i]
     cholesky_solve_jit(A, x, m)
     for j in range(n):
         dq[j] = 0.0
-    for f in range(nf):  # dq = -Je^T x, frame by frame over its own columns
+    for f in range(rows.shape[0] - 1):
         for t in range(fcount[f]):
             j = fcols[f, t]
             if free[j]:
@@ -1408,12 +1433,51 @@ def _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x):
 
 
 @njit(cache=True, nogil=True)
+def _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x):
+    """:func:`batchik.solver.step.damped_solve_jit` of a tree's stacked ``Je (m, n)``: in the row form (``n >= m``) the
+    products of two frames' rows over the variables they share only (the others are zero in one of
+    them); the column form as :func:`batchik.solver.step.damped_solve_jit` (on ``Je``'s zeros)."""
+    m, n = Je.shape
+    if n < m:
+        damped_solve_jit(Je, e, m, d, free, dq, A, x)
+        return
+    _tree_normal_rows(tree, rows, Je, free, A)
+    _tree_rows_solve(tree, rows, Je, e, d, free, dq, A, x)
+
+
+@njit(cache=True, nogil=True)
 def _tree_held_step(tree, rows, Je, e, d, q, lo, hi, max_step, free, dq, A, x):
     """:func:`_held_step` on a tree's stacked system (:func:`_tree_damped_solve`)."""
     n = q.shape[0]
     for j in range(n):
         free[j] = True
     _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x)
+    held = False
+    for j in range(n):
+        if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
+            free[j] = False
+            held = True
+    if held:
+        _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x)
+    return cap_step_jit(dq, max_step)
+
+
+@njit(cache=True, nogil=True)
+def _tree_held_step_cached(tree, rows, Je, e, d, q, lo, hi, max_step, free, dq, A, x, G, have):
+    """:func:`_tree_held_step` with the row form's ``Je Je^T`` kept in ``G (m, m)`` (computed unless
+    ``have``): a rejected trial's next step changes the damping only (a quarter of the iterations),
+    and the products were half of a step. The same floats as :func:`_tree_held_step`."""
+    m, n = Je.shape
+    if n < m:
+        return _tree_held_step(tree, rows, Je, e, d, q, lo, hi, max_step, free, dq, A, x)
+    for j in range(n):
+        free[j] = True
+    if not have:
+        _tree_normal_rows(tree, rows, Je, free, G)
+    for i in range(m):
+        for c in range(i + 1):
+            A[i, c] = G[i, c]
+    _tree_rows_solve(tree, rows, Je, e, d, free, dq, A, x)
     held = False
     for j in range(n):
         if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
@@ -1455,11 +1519,12 @@ def _tree_steps_kernel(tree, identity, nb, lo, hi, kinds, Rt, pt, mask, x, lam, 
 def tree_collision_lm(robot: Robot, task64, collision, seeds: np.ndarray, cfg: SolveConfig) -> LMOutput:
     """The collision pass on a tree (``robot``: the solver robot) from ``seeds (B, S, n)``: the
     :class:`FramesTask` ``task64`` with ``collision``'s rows stacked (see above); ``depth`` is each
-    answer's sphere depth (its ranking among the candidates)."""
+    answer's sphere depth (its ranking among the candidates). A serial chain's :class:`PoseTask` or
+    :class:`PositionTask` runs the same kernel as a tree of one frame (its constants are a tree's)."""
     from .compiled_collision import collision_arrays
 
     tree = _tree(robot)
-    kinds, Rt, pt, mask = _frames_arrays(task64)
+    kinds, Rt, pt, mask = _one_frame_arrays(task64) if robot.serial else _frames_arrays(task64)
     geo, wld, wrow, mc = collision_arrays(robot, collision)
     seeds = np.ascontiguousarray(np.clip(seeds, tree.lo, tree.hi), dtype=np.float64)
     B, S, n = seeds.shape
@@ -1482,6 +1547,85 @@ def tree_collision_lm(robot: Robot, task64, collision, seeds: np.ndarray, cfg: S
     return LMOutput(q=out(out_q), pos_err=out(out_pe), rot_err=out(out_re), converged=out(out_conv),
                     iterations=out(out_iters), from_seed=out(np.ones((B, S), dtype=np.bool_)), depth=out(out_depth),
                     polished=True)
+
+
+_CHAIN_FRAME_ROUNDS = 3
+_CHAIN_COLLISION_ROUNDS = 3
+"""Rounds of a serial chain's collision pass (:func:`chain_collision_lm`): first on the frame task
+alone (every seed to its end, a few microseconds a seed), then with the collision task stacked
+(~100x that a seed). Panda in a cell (a table, a shelf, spheres, a capsule), 10,000 targets: ~400
+without a clear first answer, ~50 after the first round, 9, 2, none after the first stacked round;
+stacked rounds alone, S seeds each, left 2 colliding after four, at ~15 ms a target (under load)."""
+
+_CHAIN_ROUND_WIDTH = 512
+_CHAIN_ROUND_SEEDS = (64, 16)
+"""Seeds a round after the first spreads over the targets left, and the most a target takes on the
+frame task alone / stacked (never fewer than ``S``): the last few targets, whose answers collide
+again and again, get a wider search at little cost, as the batched LM's spare problems give them."""
+
+
+def chain_collision_lm(robot: Robot, task64: FrameTask, collision, seeds: np.ndarray, cfg: SolveConfig,
+                       generator: torch.Generator | None, verify=None) -> LMOutput:
+    """A serial chain's collision pass from ``seeds (B, S, dof)``, in rounds while ``verify`` (the
+    meshes' check, as :func:`batchik.solver.lm.lm_solve` takes it) clears no converged answer of a
+    target: ``_CHAIN_FRAME_ROUNDS`` on the frame task alone (:func:`compiled_lm`, every seed iterated,
+    each converged one a candidate), then ``_CHAIN_COLLISION_ROUNDS`` with the collision task stacked
+    (:func:`tree_collision_lm`); each round after the first from fresh seeds
+    (:func:`~batchik.solver.lm.restart_seeds`, clear spheres for a stacked round), ``_CHAIN_ROUND_WIDTH``
+    of them over the targets left, as a per-target loop re-solves a colliding answer. A target keeps
+    the ``S`` best slots of its round with a clear answer (else the first round's), the cleared answers
+    first, with depth 0, so that the finish judges them first; a target that no frame round brings to
+    its pose takes no stacked one. Without ``verify``: :func:`tree_collision_lm` alone."""
+    if verify is None:
+        return tree_collision_lm(robot, task64, collision, seeds, cfg)
+    every_seed = replace(cfg, stop_when_solved=False)
+    B, S, dof = seeds.shape
+    todo = torch.arange(B)
+    reached = torch.zeros(B, dtype=torch.bool)
+    out: dict = {}
+    for rnd in range(_CHAIN_FRAME_ROUNDS + _CHAIN_COLLISION_ROUNDS):
+        stacked = rnd >= _CHAIN_FRAME_ROUNDS
+        W = S
+        if rnd:
+            W = max(S, min(_CHAIN_ROUND_SEEDS[stacked], _CHAIN_ROUND_WIDTH // len(todo)))
+            every = todo.repeat_interleave(W)
+            fresh = restart_seeds(robot, len(every), cfg, generator,
+                                  collision.take(every.to(robot.device)) if stacked else None)
+            seeds = host64(fresh).reshape(len(todo), W, dof)
+        rows = task64.take(todo.to(task64.R.device))
+        cur = (tree_collision_lm(robot, rows, collision.take(todo.to(robot.device)), seeds, cfg) if stacked
+               else compiled_lm(robot, rows, seeds, every_seed, generator))
+        conv = cur.converged.cpu()
+        b, s = torch.nonzero(conv, as_tuple=True)  # (b indexes todo)
+        clear = np.asarray(verify(todo[b], cur.q.cpu()[b, s]), dtype=bool) if len(b) else np.zeros(0, dtype=bool)
+        cleared = torch.from_numpy(clear)
+        ok = torch.zeros(len(todo), W, dtype=torch.bool)
+        ok[b[cleared], s[cleared]] = True
+        found = ok.any(1)
+        depth = torch.where(ok, 0.0, cur.depth.cpu())
+        keep = torch.arange(S).expand(len(todo), S)
+        if W > S:  # the cleared answers first, then the converged ones, then the others by their errors
+            score = torch.maximum(cur.pos_err.cpu() / cfg.pos_tol, cur.rot_err.cpu() / cfg.rot_tol)
+            keep = torch.argsort(torch.where(ok, -1.0, torch.where(conv, 0.0, 1.0 + score)), dim=1, stable=True)[:, :S]
+        picked = {"q": torch.gather(cur.q.cpu(), 1, keep[..., None].expand(-1, -1, dof)),
+                  "depth": torch.gather(depth, 1, keep), "converged": torch.gather(conv, 1, keep)}
+        for name in ("pos_err", "rot_err"):
+            picked[name] = torch.gather(getattr(cur, name).cpu(), 1, keep)
+        if rnd == 0:
+            out = {**picked, "iterations": cur.iterations.cpu().clone(), "from_seed": cur.from_seed.cpu().clone()}
+        else:  # this round's slots for the targets it cleared
+            t, r = todo[found], torch.nonzero(found)[:, 0]
+            for name, v in picked.items():
+                out[name][t] = v[r]
+            out["from_seed"][t] = False
+            out["iterations"][todo] += cur.iterations.cpu()
+        reached[todo[conv.any(1)]] = True
+        todo = todo[~found]
+        if rnd == _CHAIN_FRAME_ROUNDS - 1:  # the stacked rounds (~100x a seed) for the answers that collide:
+            todo = todo[reached[todo]]  # a target no frame round reached is most likely out of reach
+        if len(todo) == 0:
+            break
+    return LMOutput(**out, polished=True)
 
 
 def tree_collision_rows(robot: Robot, collision, x: np.ndarray):

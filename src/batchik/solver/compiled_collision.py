@@ -81,37 +81,49 @@ def collision_arrays(robot, task) -> tuple[tuple, tuple, np.ndarray, int]:
     return geo, wld, rows, int(task.residual_rows)
 
 
-@njit(cache=True, nogil=True)
-def _place(Rb, pb, SR, Sp, k, c, out, i):
-    """``out[i] = S_k c``: a point ``c (3,)`` of segment ``k``'s frame in the world."""
-    R = Rb if k == 0 else SR[k - 1]
-    p = pb if k == 0 else Sp[k - 1]
-    for r in range(3):
-        out[i, r] = p[r] + R[r, 0] * c[0] + R[r, 1] * c[1] + R[r, 2] * c[2]
+@njit(cache=True, nogil=True, inline="always")
+def _place(Rb, pb, SR, Sp, k, C, c, out, i):
+    """``out[i] = S_k C[c]``: a point ``C[c] (3,)`` of segment ``k``'s frame in the world. (Inlined,
+    and on indices rather than views: numba counts each view and each array passed to a call on its
+    owner, and the placement of every sphere at every evaluation was most of the self-collision rows'
+    time.)"""
+    c0, c1, c2 = C[c, 0], C[c, 1], C[c, 2]
+    if k == 0:
+        for r in range(3):
+            out[i, r] = pb[r] + Rb[r, 0] * c0 + Rb[r, 1] * c1 + Rb[r, 2] * c2
+    else:
+        j = k - 1
+        for r in range(3):
+            out[i, r] = Sp[j, r] + SR[j, r, 0] * c0 + SR[j, r, 1] * c1 + SR[j, r, 2] * c2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _box_distance(rot, pos, half, rho, x0, x1, x2, g):
     """Signed distance [m] of the point ``x`` to the rounded box (``rot (3, 3)`` box to world,
     centre ``pos``, half edges ``half``, rounding ``rho``), its unit gradient into ``g (3,)``: outside
-    the inner box the offset from its nearest point, inside it the first nearest face's normal."""
+    the inner box the offset from its nearest point, inside it the first nearest face's normal.
+    (Scalars only: it runs for every sphere near an obstacle, and two small arrays a call were most
+    of its time.)"""
     c0, c1, c2 = x0 - pos[0], x1 - pos[1], x2 - pos[2]
-    p = np.empty(3)
-    e = np.empty(3)
-    for i in range(3):
-        p[i] = rot[0, i] * c0 + rot[1, i] * c1 + rot[2, i] * c2
-        e[i] = p[i] - min(max(p[i], -half[i]), half[i])
-    n = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    p0 = rot[0, 0] * c0 + rot[1, 0] * c1 + rot[2, 0] * c2
+    p1 = rot[0, 1] * c0 + rot[1, 1] * c1 + rot[2, 1] * c2
+    p2 = rot[0, 2] * c0 + rot[1, 2] * c1 + rot[2, 2] * c2
+    e0 = p0 - min(max(p0, -half[0]), half[0])
+    e1 = p1 - min(max(p1, -half[1]), half[1])
+    e2 = p2 - min(max(p2, -half[2]), half[2])
+    n = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     if n > 0.0:
         for r in range(3):
-            g[r] = (rot[r, 0] * e[0] + rot[r, 1] * e[1] + rot[r, 2] * e[2]) / n
+            g[r] = (rot[r, 0] * e0 + rot[r, 1] * e1 + rot[r, 2] * e2) / n
         return n - rho
-    axis, depth = 0, abs(p[0]) - half[0]
-    for i in range(1, 3):
-        v = abs(p[i]) - half[i]
-        if v > depth:
-            axis, depth = i, v
-    s = 1.0 if p[axis] >= 0 else -1.0
+    axis, depth, pa = 0, abs(p0) - half[0], p0
+    v = abs(p1) - half[1]
+    if v > depth:
+        axis, depth, pa = 1, v, p1
+    v = abs(p2) - half[2]
+    if v > depth:
+        axis, depth, pa = 2, v, p2
+    s = 1.0 if pa >= 0 else -1.0
     for r in range(3):
         g[r] = s * rot[r, axis]
     return depth - rho
@@ -149,35 +161,43 @@ def collision_rows_jit(geo, wld, row, margin, Rb, pb, SR, Sp, X, BC, topv, topa,
     rot, pos, half, rho, present, allowed = wld
     K, L = cen.shape[0], lcen.shape[0]
     for i in range(K):
-        _place(Rb, pb, SR, Sp, seg[i], cen[i], X, i)
+        _place(Rb, pb, SR, Sp, seg[i], cen, i, X, i)
     for i in range(L):
-        _place(Rb, pb, SR, Sp, lseg[i], lcen[i], BC, i)
+        _place(Rb, pb, SR, Sp, lseg[i], lcen, i, BC, i)
     sq, depth, count = 0.0, 0.0, 0
     g = np.empty(3)
     near = np.empty(lsph.shape[1], dtype=np.int64)
     for t in range(pa.shape[0]):
         la, lb = pa[t], pbi[t]
         d0, d1, d2 = BC[la, 0] - BC[lb, 0], BC[la, 1] - BC[lb, 1], BC[la, 2] - BC[lb, 2]
-        if math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) >= lrad[la] + lrad[lb]:
+        # (Squared distances against squared sums of radii: the same tests, without a square root
+        # for the many sphere pairs that are clear; only the overlapping ones make a row.)
+        ra = lrad[la] + lrad[lb]
+        if d0 * d0 + d1 * d1 + d2 * d2 >= ra * ra:
             continue
         # Only spheres near the other link's bounding sphere can touch its spheres (they lie in it).
         nn = 0
         for v in range(lcnt[lb]):
             j = lsph[lb, v]
             e0, e1, e2 = X[j, 0] - BC[la, 0], X[j, 1] - BC[la, 1], X[j, 2] - BC[la, 2]
-            if math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) < rad[j] + lrad[la]:
+            rj = rad[j] + lrad[la]
+            if e0 * e0 + e1 * e1 + e2 * e2 < rj * rj:
                 near[nn] = j
                 nn += 1
-        best, ba, bb = math.inf, -1, -1
+        best, ba, bb = 0.0, -1, -1  # (only a negative distance makes a row)
         for u in range(lcnt[la] if nn else 0):
             i = lsph[la, u]
             e0, e1, e2 = X[i, 0] - BC[lb, 0], X[i, 1] - BC[lb, 1], X[i, 2] - BC[lb, 2]
-            if math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) >= rad[i] + lrad[lb]:
+            ri = rad[i] + lrad[lb]
+            if e0 * e0 + e1 * e1 + e2 * e2 >= ri * ri:
                 continue
             for v in range(nn):
                 j = near[v]
                 f0, f1, f2 = X[i, 0] - X[j, 0], X[i, 1] - X[j, 1], X[i, 2] - X[j, 2]
-                d = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2) - rad[i] - rad[j]
+                f2s, rr = f0 * f0 + f1 * f1 + f2 * f2, rad[i] + rad[j] + best
+                if f2s >= rr * rr:  # (rr > 0: the pair is no deeper than the deepest so far)
+                    continue
+                d = math.sqrt(f2s) - rad[i] - rad[j]
                 if d < best:
                     best, ba, bb = d, i, j
         if best < 0.0:
@@ -194,14 +214,13 @@ def collision_rows_jit(geo, wld, row, margin, Rb, pb, SR, Sp, X, BC, topv, topa,
         for mo in range(M):
             if not present[row, mo] or allowed[row, li, mo]:
                 continue
-            if _box_distance(rot[row, mo], pos[row, mo], half[row, mo], rho[row, mo], BC[li, 0], BC[li, 1],
-                             BC[li, 2], g) - lrad[li] >= margin:
+            bR, bp, bh, br = rot[row, mo], pos[row, mo], half[row, mo], rho[row, mo]  # (the views once)
+            if _box_distance(bR, bp, bh, br, BC[li, 0], BC[li, 1], BC[li, 2], g) - lrad[li] >= margin:
                 continue
             best, ba, b0, b1, b2 = math.inf, -1, 0.0, 0.0, 0.0
             for u in range(lcnt[li]):
                 i = lsph[li, u]
-                d = _box_distance(rot[row, mo], pos[row, mo], half[row, mo], rho[row, mo], X[i, 0], X[i, 1],
-                                  X[i, 2], g) - rad[i]
+                d = _box_distance(bR, bp, bh, br, X[i, 0], X[i, 1], X[i, 2], g) - rad[i]
                 if d < best:
                     best, ba, b0, b1, b2 = d, i, g[0], g[1], g[2]
             h = margin - best

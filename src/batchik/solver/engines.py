@@ -6,11 +6,11 @@ seed slots (the one output type of every engine); ``finish`` then picks, polishe
 The adapters call the engines' own modules, unchanged:
 
 - :data:`BATCHED`: the torch LM over every target x seed at once (``batchik.solver.lm``), on the
-  robot's device and dtype; the only one iterating on costs and a serial chain's collision tasks.
+  robot's device and dtype; the only one iterating on costs, and on collision tasks off the CPU.
 - :data:`AUTOGRAD`: a torch optimiser (``batchik.solver.autograd``), ``method="autograd"``.
 - :data:`PER_TARGET`: one target at a time on Pinocchio's float64 kinematics (``batchik.solver.pinocchio_lm``).
 - :data:`COMPILED`: every target's LM in one numba function (``batchik.solver.compiled``), a serial
-  chain's or a tree's (several frames, a floating base).
+  chain's or a tree's (several frames, a floating base), with or without a collision task.
 - :class:`ExactAnswers`: the closed form's exact branches (``batchik.solver.analytic`` gives them as
   the first seeds) answered without iterating, ahead of a per-target engine that runs when one of
   them is not exact.
@@ -32,7 +32,7 @@ from ..robots import wrap_continuous
 from ..tasks.collision import CollisionTask
 from ..tasks.frame import PoseTask
 from .autograd import autograd_solve
-from .compiled import compiled_lm, supports as compiled_supports, tree_collision_lm
+from .compiled import chain_collision_lm, compiled_lm, supports as compiled_supports, tree_collision_lm
 from .config import SolveConfig
 from .finish import exact_result
 from .lm import LMOutput, lm_solve
@@ -132,18 +132,22 @@ class _Compiled:
     host = True
 
     def supports(self, problem: Problem, config: SolveConfig) -> bool:
-        # A tree's collisions: its answers judged on the meshes, the colliding ones solved again from
-        # fresh seeds, then with the collision task stacked (``run``'s ``collision``).
+        # Collisions: the answers judged on the meshes, the colliding ones solved again (a tree's first
+        # from fresh seeds), then with the collision task stacked (``run``'s ``collision``).
         return (config.method == "lm" and not config.costs
-                and (problem.collision is None or not problem.robot.serial)
                 and problem.robot.device.type == "cpu" and compiled_supports(problem.robot, problem.task64))
 
     def run(self, problem, seeds, config, generator, collision=None, verify=None) -> LMOutput:
         if isinstance(seeds, torch.Tensor):  # a tree's seeds come in the robot's dtype (the torch engines' pass)
             seeds = seeds.detach().double().cpu().numpy()
-        if collision is not None:  # a tree's collision pass: every seed with the rows stacked (the meshes decide)
-            return tree_collision_lm(problem.robot, problem.host_task, collision, seeds, config)
-        return compiled_lm(problem.robot, problem.host_task, seeds, config, generator)
+        robot = problem.robot
+        if collision is not None:  # the collision pass: every seed with the rows stacked (the meshes decide)
+            if robot.serial:  # (the chain's pipeline has no rounds of fresh seeds of its own: the engine's)
+                return chain_collision_lm(robot, problem.host_task, collision, seeds, config, generator, verify)
+            return tree_collision_lm(robot, problem.host_task, collision, seeds, config)
+        # (A chain's first pass with collisions stops at a target's first answer too: its colliding
+        # ones cost less in the collision pass's rounds than every seed of every target iterated here.)
+        return compiled_lm(robot, problem.host_task, seeds, config, generator)
 
 
 BATCHED: Engine = _Batched()
@@ -184,11 +188,15 @@ _EXACT = {PER_TARGET.name: ExactAnswers(PER_TARGET), COMPILED.name: ExactAnswers
 def select_engine(problem: Problem, config: SolveConfig) -> Engine:
     """The engine of ``config.engine`` / ``config.method`` for ``problem`` (see ``SolveConfig.engine``).
 
-    ``method="autograd"``: :data:`AUTOGRAD`. Costs, and a serial chain's collision tasks:
-    :data:`BATCHED`. Several frames or a floating base: :data:`COMPILED` for ``"compiled"``, or
-    ``"auto"`` from ``COMPILED_TREE_MIN_TARGETS`` targets, where it supports the problem (on the CPU,
-    every frame a full pose or a position), else :data:`BATCHED`. With a collision task ``"auto"``
-    takes it at any number of targets: its first passes iterate the frame task alone (the pipeline
+    ``method="autograd"``: :data:`AUTOGRAD`. Costs: :data:`BATCHED`. A serial chain's collision
+    tasks: :data:`COMPILED` for ``"auto"`` and ``"compiled"`` where it supports the problem (its
+    collision pass in rounds of fresh seeds, ``batchik.solver.compiled.chain_collision_lm``; Panda in
+    a cell, 10,000 targets, benchmarks/bench_collision.py: 100% success, none colliding, 3.6-6x the
+    batched LM's targets/s in the same runs, under load), else :data:`BATCHED`. Several frames or a
+    floating base: :data:`COMPILED` for ``"compiled"``, or ``"auto"`` from
+    ``COMPILED_TREE_MIN_TARGETS`` targets, where it supports the problem (on the CPU, every frame a
+    full pose or a position), else :data:`BATCHED`. With a collision task ``"auto"`` takes it at any
+    number of targets: its first passes iterate the frame task alone (the pipeline
     judges the answers on the meshes and solves the colliding ones again from fresh seeds), its last
     the collision task stacked (``batchik.solver.compiled.tree_collision_lm``); Talos (floating, 4
     frames) with self-collision, a floor and a table, 100 targets: 0.6 s against the batched LM's
@@ -210,6 +218,10 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
         many = config.engine == "auto" and (problem.n_targets >= COMPILED_TREE_MIN_TARGETS
                                             or problem.collision is not None)
         if (config.engine == "compiled" or many) and COMPILED.supports(problem, config):
+            return COMPILED
+        return BATCHED
+    if problem.collision is not None:  # a chain's collisions: no per-target engine, no exact shortcut
+        if config.engine in ("auto", "compiled") and COMPILED.supports(problem, config):
             return COMPILED
         return BATCHED
     if not PER_TARGET.supports(problem, config):
