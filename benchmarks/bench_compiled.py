@@ -25,6 +25,7 @@ serial kernel) and Baxter position only (both arms in one tree kernel); targets
 
 Run:  .venv/bin/python benchmarks/bench_compiled.py                  (kinova, tiago, xarm7, z1; B = 1000, 10000; trees)
       .venv/bin/python benchmarks/bench_compiled.py --quick          (B = 200, 1 repeat)
+      .venv/bin/python benchmarks/bench_compiled.py --latency-only   (one target per call, these robots and panda, ur5)
       .venv/bin/python benchmarks/bench_compiled.py --robots --trees talos --tree-B 100 1000   (one tree only)
 """
 
@@ -268,6 +269,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="scale of bench_latency.py's one-target calls (400 a robot); 0: no latency rows")
     ap.add_argument("--latency-only", action="store_true",
                     help="only the one-target table (no engine or tree rows), written as bench_compiled_latency.md")
+    ap.add_argument("--latency-robots", nargs="*", default=None,
+                    help="robots of the one-target rows (default: --robots, then panda and ur5, the closed forms "
+                         "whose bar is rtb's own latency)")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
     if args.quick:
@@ -284,7 +288,9 @@ def main(argv: list[str] | None = None) -> int:
         for B in args.B:
             rows += bench(name, B, args.repeats, rtb)
             print(f"{name} B={B} done", file=sys.stderr)
-    lat = latency(args.robots, args.latency_calls, rtb) if args.latency_calls > 0 else []
+    latency_robots = args.latency_robots if args.latency_robots is not None else (
+        args.robots + [r for r in ("panda", "ur5") if r not in args.robots])
+    lat = latency(latency_robots, args.latency_calls, rtb) if args.latency_calls > 0 else []
     for name in args.trees:
         for B in args.tree_B:
             rows += bench_tree(name, B, args.repeats)

@@ -167,3 +167,112 @@ def test_the_compiled_held_joints_rule_is_numpy_s():
     dq[::11, 0] = np.nan
     assert np.array_equal(_held_joints64(q, lo, hi, dq, 0.0), held_joints(q, lo, hi, dq))
     assert held_joints(q, lo, hi, dq)[::3].any()
+
+
+def _angles(dtype: torch.dtype, seed: int) -> torch.Tensor:
+    """``(600, 7)`` angles [rad] of every kind a wrap meets: uniform over several turns, the ends
+    (+-pi and their neighbours in ``dtype``, odd multiples of pi), zeros of both signs, inf and NaN."""
+    g = torch.Generator().manual_seed(seed)
+    q = (torch.rand(600, 7, generator=g, dtype=torch.float64) * 40 - 20).to(dtype)
+    pi = torch.tensor(math.pi, dtype=dtype)
+    ends = [pi, -pi, 3 * pi, -3 * pi, 0.0 * pi, -0.0 * pi, float("inf"), float("-inf"), float("nan")]
+    for k in range(1, 5):
+        ends += [torch.nextafter(pi, pi.new_tensor(0.0)) * (-1) ** k, torch.nextafter(pi, pi.new_tensor(9.0)) * (-1) ** k]
+    ends_t = torch.stack([torch.as_tensor(e, dtype=dtype) for e in ends])
+    q.view(-1)[: ends_t.numel() * 7 : 7] = ends_t  # in every column, at every offset of torch's vector loop
+    for c in range(1, 7):
+        q[c * 20 : c * 20 + len(ends_t), c] = ends_t
+    return q
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_host_wrap_is_torch_s_to_the_bit(dtype):
+    """``wrap_angles`` on a host tensor without a graph (numpy finishes torch's atan2) gives the
+    values of torch's own path (a tensor that carries gradients) bit for bit, for one row, one
+    target's seed slots and a batch, contiguous or not, every end case included."""
+    from batchik.robots import wrap_angles
+
+    q_all = _angles(dtype, seed=5)
+    mask = torch.tensor([True, False, True, True, False, False, True])
+    for q in (q_all, q_all[:1], q_all[:6].reshape(1, 6, 7), q_all[:, ::2], q_all.T.contiguous().T):
+        m = mask[: q.shape[-1]]
+        got = wrap_angles(q, m)
+        want = wrap_angles(q.detach().requires_grad_(), m).detach()
+        assert got.dtype == dtype and got.shape == q.shape
+        bits = [np.ascontiguousarray(t.numpy()).view(np.uint8) for t in (got, want)]
+        assert np.array_equal(*bits)
+        assert not np.shares_memory(got.numpy(), q.numpy())
+    assert wrap_angles(q_all, torch.zeros(7, dtype=torch.bool)) is q_all
+    r = robot("kinova", dtype)  # a robot's own wrap (its host mask) is the same function
+    q = q_all[:12, :r.dof].reshape(2, 6, r.dof)
+    want = wrap_angles(q.detach().requires_grad_(), r.continuous).detach()
+    assert np.array_equal(r.wrap_continuous(q).numpy().view(np.uint8), want.numpy().view(np.uint8))
+    # inside torch.func's transforms (tensors without storage, or carrying gradients) torch's own path
+    rows = q.reshape(-1, r.dof)
+    mapped = torch.func.vmap(r.wrap_continuous)(rows)
+    assert np.array_equal(mapped.numpy().view(np.uint8), r.wrap_continuous(rows).numpy().view(np.uint8))
+    grad = torch.func.grad(lambda x: r.wrap_continuous(x).sum())(rows[0].clone())
+    assert torch.allclose(grad, torch.ones_like(grad), rtol=0, atol=1e-6)  # (d wrap / dq = 1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rounding_inside_the_limits_wraps_as_numpy_did_to_the_bit(dtype):
+    """``round_inside``'s wrap (numpy's trig on every joint, one compiled pass for the ends) gives
+    what numpy's operations on the continuous joints alone gave, bit for bit, then the same rounding
+    into the limits, for one row and a batch, every end case included."""
+    from batchik.robots import _float32_inside
+
+    r = robot("kinova", dtype)
+    lo, hi = r.limits64
+    q = _angles(torch.float64, seed=6)[:, : r.dof].numpy()
+    q = np.where(np.isinf(q), 0.5, np.where(np.isfinite(lo), np.clip(q, lo, hi), q))  # inside the limits
+    wrap = r._continuous64
+    for rows in (q[:1], q[0], q[:6].reshape(1, 6, r.dof), q, np.asfortranarray(q)):
+        want = np.array(rows, dtype=np.float64)  # numpy's wrap of the continuous joints alone
+        w = np.arctan2(np.sin(want[..., wrap]), np.cos(want[..., wrap]))
+        want[..., wrap] = np.where(w <= -math.pi, w + 2 * math.pi, w)
+        got = r.round_inside(rows, torch.float64).numpy()
+        assert got.shape == want.shape and np.array_equal(np.ascontiguousarray(got).view(np.uint8),
+                                                          np.ascontiguousarray(want).view(np.uint8))
+        assert not np.shares_memory(got, rows)
+        out = r.round_inside(rows).numpy()
+        if dtype == torch.float32:
+            lo32, hi32 = r._rounding_limits64
+            ref = _float32_inside(np.ascontiguousarray(want).reshape(-1, r.dof), lo32, hi32).reshape(want.shape)
+            assert out.dtype == np.float32 and np.array_equal(out.view(np.uint8), ref.view(np.uint8))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_host_seeds_are_torch_s_to_the_bit(dtype):
+    """The per-target engines' seeds put together in numpy (uniform draws scaled in numpy, library
+    picks gathered there) are the torch path's values bit for bit, and the generator ends in the
+    same state."""
+    from batchik.solver.seeding import fixed_library_seeds, make_seeds, random_seeds
+
+    r = robot("kinova", dtype)
+    for n in (1, 3, 500):
+        g1, g2 = torch.Generator().manual_seed(n), torch.Generator().manual_seed(n)
+        a, b = random_seeds(r, n, "uniform", g1), random_seeds(r, n, "uniform", g2, host=True)
+        assert isinstance(b, np.ndarray) and b.dtype == a.numpy().dtype and np.array_equal(a.numpy(), b)
+        assert torch.equal(g1.get_state(), g2.get_state())
+    T = robot("kinova", torch.float64).fk(r.sample(40, generator=8).double())
+    T[20:, :3, 3] += 0.3  # (some far from every library pose)
+    want = fixed_library_seeds(r, T.to(dtype), 3, 1024)
+    got = fixed_library_seeds(r, T, 3, 1024, host=True)
+    assert want.dtype == dtype and np.array_equal(want.numpy(), got) and got.dtype == want.numpy().dtype
+    user = r.sample(40, generator=9)
+    # The host assembly (one compiled pass without the user's seeds) against the general one (a torch
+    # engine's parts, cast), for several numbers of seeds; the generator left in the same state.
+    for q0, S in ((None, 6), (None, 1), (None, 2), (None, 11), (user, 6), (user, 1)):
+        g_host, g_ref = torch.Generator().manual_seed(S), torch.Generator().manual_seed(S)
+        host = make_seeds(r, T, S, q0, "library", g_host, fixed_library=True, dtype=torch.float64)
+        k = 0 if q0 is None else 1
+        n_near = (S - k + 1) // 2
+        parts = [] if q0 is None else [q0[:, None]]
+        if S > k:
+            parts += [fixed_library_seeds(r, T, n_near, 1024)]
+        if S - k - n_near > 0:
+            parts += [random_seeds(r, 40 * (S - k - n_near), "uniform", g_ref).reshape(40, -1, r.dof)]
+        want = torch.cat([p.double() for p in parts], dim=1)
+        assert host.dtype == torch.float64 and host.shape == (40, S, r.dof) and torch.equal(host, want), (q0, S)
+        assert torch.equal(g_host.get_state(), g_ref.get_state())

@@ -229,6 +229,28 @@ class Oracle:
                     blocked[rows == row] = True
         return blocked, tuple(sorted(links))
 
+    # ----- the finish's worker processes -------------------------------------------------------
+    def finish_pool(self):
+        """The worker processes that share this robot's finish (:class:`batchik.solver.finish_pool.
+        FinishPool`, each holding a copy of the robot and its own Pinocchio model): made on first
+        use, its workers started as runs ask for them and kept for the next solves, closed by
+        :meth:`close_finish_pool`, when this oracle is collected, or at exit."""
+        pool = self.__dict__.get("_finish_pool")
+        if pool is None or pool.closed:
+            import weakref
+
+            from .solver.finish_pool import FinishPool  # (on first use: most processes never start one)
+
+            pool = self._finish_pool = FinishPool(self.robot)
+            weakref.finalize(self, pool.close)
+        return pool
+
+    def close_finish_pool(self) -> None:
+        """Stop the finish's worker processes, if any (a later parallel finish starts new ones)."""
+        pool = self.__dict__.pop("_finish_pool", None)
+        if pool is not None:
+            pool.close()
+
     # ----- the model's conversions and kinematics (PinocchioModel's, delegated) -------------
     def to_pinocchio(self, q: np.ndarray) -> np.ndarray:
         """:meth:`PinocchioModel.to_pinocchio`: ``(dof,)`` one angle per variable -> Pinocchio's ``(nq,)``."""

@@ -409,7 +409,14 @@ class Robot:
         """``q (..., dof)`` [rad, m] with the continuous joints wrapped to ``(-pi, pi]`` (bounded
         joints untouched, even where their limits span more than 2 pi). Any device and dtype; ``q``
         itself where no joint is continuous."""
-        return q if self._continuous64 is None else wrap_angles(q, self.continuous)
+        mask = self._continuous64
+        if mask is None:
+            return q
+        if q.device.type == "cpu" and q.dtype in _HOST_WRAP and not q.requires_grad:
+            out = _host_wrap(q, mask)  # (wrap_angles' own host path, without its mask's conversions)
+            if out is not None:
+                return out
+        return wrap_angles(q, self.continuous)
 
     def joint_difference(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         """``a - b`` ``(..., dof)`` (broadcast) [rad, m], the continuous joints' differences taken
@@ -422,11 +429,15 @@ class Robot:
         to ``(-pi, pi]`` and every rounded value that lands outside its limit (a continuous
         joint's: outside ``(-pi, pi]``) moved back by one ulp, so that the result stays inside the
         limits Pinocchio judges."""
-        q = np.array(q64, dtype=np.float64)
         wrap = self._continuous64
         if wrap is not None:  # as wrap_angles: atan2(sin q, cos q), -pi to pi
-            w = np.arctan2(np.sin(q[..., wrap]), np.cos(q[..., wrap]))
-            q[..., wrap] = np.where(w <= -math.pi, w + 2 * math.pi, w)
+            q = np.ascontiguousarray(q64, dtype=np.float64)
+            flat = q.reshape(-1, q.shape[-1])
+            sub = flat[:, wrap]  # numpy's trig of the continuous joints, then one pass for the ends
+            w = np.ascontiguousarray(np.arctan2(np.sin(sub), np.cos(sub)))  # (one compiled signature)
+            q = _wrapped64(flat, w, wrap).reshape(q.shape)
+        else:
+            q = np.array(q64, dtype=np.float64)
         if (dtype or self.dtype) == torch.float64:  # nothing is rounded
             return torch.from_numpy(q)
         lo, hi = self._rounding_limits64
@@ -606,6 +617,53 @@ def _below_pi(dtype: torch.dtype) -> float:
     return float(t)
 
 
+_HOST_WRAP = (torch.float32, torch.float64)
+"""The dtypes :func:`wrap_angles` finishes on the host."""
+
+
+def _host_wrap(q: torch.Tensor, mask: np.ndarray) -> torch.Tensor | None:
+    """:func:`wrap_angles` of a host tensor ``q`` (float32 or float64, no graph) with a host ``mask
+    (dof,)`` that has a True: torch's own sin, cos and atan2 on ``q`` as it is (their bits, which
+    numpy's and libm's differ from, and which depend on where an element falls in torch's vector
+    loop), the ends in :func:`_wrapped_ends`, whose IEEE operations in ``q``'s dtype round as torch's
+    do: the same values to the bit (the tests hold them equal), a third of torch's time for a few rows.
+    None for a tensor without storage (inside ``torch.func.vmap``): torch's own path takes it."""
+    dof = q.shape[-1]
+    try:
+        x = np.ascontiguousarray(q.numpy().reshape(-1, dof))
+    except RuntimeError:
+        return None
+    w = np.ascontiguousarray(torch.atan2(torch.sin(q), torch.cos(q)).numpy().reshape(-1, dof))
+    if q.dtype == torch.float32:
+        out = _wrapped_ends(w, x, mask, np.float32(-math.pi), np.float32(2 * math.pi), np.float32(_below_pi(q.dtype)),
+                            True)
+    else:  # (float64's pi is below pi: no end to move)
+        out = _wrapped_ends(w, x, mask, -math.pi, 2 * math.pi, math.pi, False)
+    return torch.from_numpy(out.reshape(q.shape))
+
+
+@njit(cache=True, nogil=True)
+def _wrapped_ends(w, q, mask, minus_pi, two_pi, top, below_top):
+    """:func:`wrap_angles` after its ``atan2``: ``w = atan2(sin q, cos q)`` and ``q`` ``(N, dof)``, both
+    float32 or float64, and the constants in that dtype (torch rounds a Python scalar to the tensor's
+    dtype): ``w + 2 pi`` where ``w <= -pi``, then with ``below_top`` ``w - max(w - top, 0)`` (``top``:
+    the largest value of the dtype not above pi; NaN kept as torch's ``clamp_min`` keeps it), ``q``
+    where ``mask`` is False."""
+    out = q.copy()
+    zero = top - top
+    for i in range(w.shape[0]):
+        for j in range(w.shape[1]):
+            if mask[j]:
+                v = w[i, j]
+                if v <= minus_pi:
+                    v = v + two_pi
+                if below_top:
+                    d = v - top
+                    v = v - (d if d > zero or d != d else zero)
+                out[i, j] = v
+    return out
+
+
 def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """``q (..., dof)`` with the joints where ``mask (dof,)`` (bool) is True wrapped to ``(-pi, pi]``
     (``atan2(sin q, cos q)``, differentiable), exactly as float64 reads it: ``-pi`` becomes ``pi``, and in
@@ -613,6 +671,14 @@ def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     and its negative; the others unchanged. Public-internal: the one wrapping of the package;
     :meth:`Robot.wrap_continuous` applies it to a robot's continuous joints."""
     mask = mask.to(device=q.device)
+    if q.device.type == "cpu" and q.dtype in _HOST_WRAP and not q.requires_grad:
+        m = np.ascontiguousarray(mask.numpy())
+        if not m.any():
+            return q
+        m.flags.writeable = False  # (a view of its own: the robots' masks' compiled signature)
+        out = _host_wrap(q, m)
+        if out is not None:
+            return out
     if not bool(mask.any()):
         return q
     w = torch.atan2(torch.sin(q), torch.cos(q))  # [-pi, pi] in q's dtype
@@ -628,6 +694,22 @@ def wrap_angles(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 wrap_continuous = Robot.wrap_continuous
 joint_difference = Robot.joint_difference
 round_inside = Robot.round_inside
+
+
+@njit(cache=True, nogil=True)
+def _wrapped64(q, w, mask):
+    """:meth:`Robot.round_inside`'s wrap: ``q (N, dof)`` float64 with its joints where ``mask (dof,)``
+    replaced by ``w (N, n_mask)``, their ``atan2(sin q, cos q)`` (numpy's), ``-pi`` moved to ``pi``:
+    numpy's ``where`` and masked assignment (a one-target solve's ~15 us) in one pass; a new array."""
+    out = q.copy()
+    for i in range(q.shape[0]):
+        c = 0
+        for j in range(q.shape[1]):
+            if mask[j]:
+                v = w[i, c]
+                c += 1
+                out[i, j] = v + 2 * math.pi if v <= -math.pi else v
+    return out
 
 
 @njit(cache=True, nogil=True)

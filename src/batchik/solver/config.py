@@ -37,7 +37,7 @@ class SolveConfig:
       ``init_damping``, ``max_damping``, ``max_step``;
     - iteration (autograd): ``optimizer``, ``learning_rate``, ``autograd_steps``, ``handoff_tol``;
     - tolerances and weights: ``pos_tol``, ``rot_tol``, ``pos_weight``, ``rot_weight``;
-    - finish: ``refine``, ``refine_iters``, ``fallback_seeds``, ``judge_all_seeds``;
+    - finish: ``refine``, ``refine_iters``, ``fallback_seeds``, ``judge_all_seeds``, ``finish_workers``;
     - costs: ``costs``, ``cost_iters``.
     """
 
@@ -167,6 +167,16 @@ class SolveConfig:
     """Also judge every seed's solution with Pinocchio (fills ``IKResult.all_success``; costs B x S
     float64 checks)."""
 
+    finish_workers: int | None = 1
+    """Processes the finish (the float64 polish, Pinocchio's judge, coal's collision verdict) runs on,
+    the calling process counted: its rows split into contiguous slices, one per process, the answer
+    the same bit for bit (``batchik.solver.finish_pool``; the workers, each holding the robot's
+    Pinocchio model, stay alive for later solves). None: automatic, 1 below
+    ``batchik.solver.finish_pool.FINISH_MIN_ROWS`` rows, else the free cores (as ``threads``), never
+    waiting for workers to start (the first large finish starts them in the background). An int is
+    taken, capped at the usable cores with a warning; 1 (the default: no process is started unless
+    asked for) finishes in the calling process."""
+
     # ----- Costs on q, lowered among the pose solutions (``batchik.tasks.joint``, ``batchik.solver.secondary``).
 
     costs: tuple = ()
@@ -189,6 +199,8 @@ class SolveConfig:
                 object.__setattr__(self, name, check_number(name, v, low=0, strict=True))
         if self.threads is not None and (type(self.threads) is not int or self.threads < 1):
             object.__setattr__(self, "threads", check_int("threads", self.threads, low=1))
+        if self.finish_workers is not None and (type(self.finish_workers) is not int or self.finish_workers < 1):
+            object.__setattr__(self, "finish_workers", check_int("finish_workers", self.finish_workers, low=1))
         if type(self.rot_weight) is not float or not 0.0 <= self.rot_weight < math.inf:
             object.__setattr__(self, "rot_weight", check_number("rot_weight", self.rot_weight, low=0))
         for name in ("restarts", "stop_when_solved", "refine", "judge_all_seeds"):

@@ -13,7 +13,7 @@ the closed form's exact answers, :func:`merge_rows` takes a second pass's rows i
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -26,6 +26,7 @@ from ..robots import Robot, round_inside, wrap_continuous
 from ..tasks import FrameTask
 from ..tasks.collision import CollisionTask, collision_score
 from .config import SolveConfig
+from .finish_pool import FINISH_MIN_ROWS, finish_workers, slice_bounds
 from .pinocchio_lm import PINOCCHIO_MAX_TARGETS
 from .result import IKResult
 
@@ -33,7 +34,16 @@ if TYPE_CHECKING:
     from ..oracle import Judgement
     from .lm import LMOutput
 
-__all__ = ["polish_and_judge", "mesh_check", "finish", "make_result", "exact_result", "merge_rows", "on_robot"]
+__all__ = ["polish_and_judge", "finish_rows", "mesh_check", "finish", "make_result", "exact_result", "merge_rows",
+           "on_robot"]
+
+_NUMPY = {torch.float32: np.float32, torch.float64: np.float64}
+
+
+def _host(t: torch.Tensor) -> np.ndarray:
+    """``t``'s values as a host array in its dtype (a host tensor's own memory, without the two
+    no-op conversions)."""
+    return t.numpy() if t.device.type == "cpu" and not t.requires_grad else t.detach().cpu().numpy()
 
 
 def polish_and_judge(
@@ -79,6 +89,48 @@ def polish_and_judge(
         q = q.detach().double().cpu().numpy()
     if isinstance(targets64, torch.Tensor):
         targets64 = targets64.detach().double().cpu().numpy()
+    n = len(q)
+    workers = 1 if n < 2 or (cfg.finish_workers is None and n < FINISH_MIN_ROWS) else finish_workers(
+        cfg.finish_workers, n)
+    if workers > 1:
+        pool = robot.oracle.finish_pool()
+        if cfg.finish_workers is None and not pool.ready(workers - 1):
+            workers = 1  # (the automatic choice never waits for workers to start: this finish is the caller's)
+    if workers == 1:
+        q_out, verdict, t_refine, t_judge = finish_rows(robot, q, targets64, cfg, dtype, collision, distances,
+                                                        polished, jacobian)
+    else:
+        task = robot.oracle.task(targets64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
+        jobs = []
+        for a, b in slice_bounds(n, workers):
+            rows = torch.arange(a, b)
+            part = None if collision is None else collision.take(rows.to(collision.world_row.device))
+            jobs.append((q[a:b], task.take(rows), cfg, dtype or robot.dtype, part, distances, polished, jacobian))
+        keep = () if collision is None else tuple(x for x in (collision.model, collision.world) if x is not None)
+        parts = pool.run(robot, finish_rows, jobs, keep)
+        q_out = torch.cat([p[0] for p in parts])
+        first = parts[0][1]  # (a Judgement: its class read from it, Pinocchio's import left to the oracle)
+        verdict = type(first)(*(None if getattr(first, f.name) is None else
+                                np.concatenate([getattr(p[1], f.name) for p in parts]) for f in fields(first)))
+        # The wall time, split as the slices spent it (the workers' own clocks).
+        spent_refine, spent_judge = sum(p[2] for p in parts), sum(p[3] for p in parts)
+        wall = time.perf_counter() - t0
+        t_refine = wall * spent_refine / max(spent_refine + spent_judge, 1e-12)
+        t_judge = wall - t_refine
+    if timings is not None:
+        timings["refine"] = timings.get("refine", 0.0) + t_refine
+        timings["judge"] = timings.get("judge", 0.0) + t_judge
+    return q_out, verdict
+
+
+def finish_rows(
+    robot: Robot, q: np.ndarray, targets64: np.ndarray | FrameTask, cfg: SolveConfig, dtype: torch.dtype | None,
+    collision: CollisionTask | None, distances: bool, polished: bool, jacobian: bool,
+) -> tuple[torch.Tensor, Judgement, float, float]:
+    """:func:`polish_and_judge`'s work on rows ``q (n, dof)`` (float64 numpy) in this process, the
+    same for every row wherever it runs (a finish worker runs it on its slice of the rows): ``q_out``,
+    the verdict and the seconds spent clipping, polishing and rounding, and judging."""
+    t0 = time.perf_counter()
     oracle = robot.oracle
     task = oracle.task(targets64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
     lo, hi = robot.limits64
@@ -92,10 +144,7 @@ def polish_and_judge(
     if collision is not None:
         free, dist = oracle.collisions(q_judged, collision, distances=distances)
         verdict = replace(verdict, success=verdict.success & free, collision_free=free, min_distance=dist)
-    if timings is not None:
-        timings["refine"] = timings.get("refine", 0.0) + (t1 - t0)
-        timings["judge"] = timings.get("judge", 0.0) + (time.perf_counter() - t1)
-    return q_out, verdict
+    return q_out, verdict, t1 - t0, time.perf_counter() - t1
 
 
 def mesh_check(robot: Robot, collision: CollisionTask):
@@ -135,7 +184,7 @@ def finish(
     # per-target engine stops at its first converged seed: among exact answers the working dtype's
     # errors are rounding noise, and ranking by them would jump between branches as a target moves);
     # with costs, the cheapest of those first. Then the others by score.
-    score_all = pose_all = score(lm.pos_err.detach().cpu().numpy(), lm.rot_err.detach().cpu().numpy())
+    score_all = pose_all = score(_host(lm.pos_err), _host(lm.rot_err))
     if collision is not None:
         score_all = collision_score(torch.from_numpy(score_all), lm.depth.detach().cpu().double()).numpy()
     order = np.argsort(np.where(score_all <= 1, 0.0, score_all), axis=1, kind="stable")
@@ -231,7 +280,12 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         J = jacobian(robot, q.detach().to(robot.dtype))
     if all_q.dtype != robot.dtype:  # (the per-target LM's are float64; the exact answers' on the host)
         # wrapped again once rounded: a float64 angle just above -pi becomes float32's -pi, below it
-        all_q = wrap_continuous(robot, all_q.to(dev, robot.dtype))
+        if dev.type == "cpu" and all_q.device.type == "cpu" and not all_q.requires_grad:
+            # (numpy's cast rounds as torch's; torch's .to() costs a one-target solve ~3 us)
+            all_q = torch.from_numpy(all_q.numpy().astype(_NUMPY[robot.dtype]))
+        else:
+            all_q = all_q.to(dev, robot.dtype)
+        all_q = wrap_continuous(robot, all_q)
     return IKResult(
         q=q,
         success=from_host(success, dev),

@@ -6,6 +6,8 @@ starts with its frames around their targets."""
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import torch
 from numba import njit
@@ -103,12 +105,14 @@ def align_base(robot: Robot, x: torch.Tensor, task) -> torch.Tensor:
 
 
 def random_seeds(
-    robot: Robot, n: int, method: str = "uniform", generator: torch.Generator | None = None
-) -> torch.Tensor:
+    robot: Robot, n: int, method: str = "uniform", generator: torch.Generator | None = None, host: bool = False
+) -> torch.Tensor | np.ndarray:
     """``(n, dof)`` configurations inside the limits (continuous joints in ``[-pi, pi]``).
 
     ``"uniform"``: i.i.d. uniform. ``"sobol"``: a scrambled Sobol sequence (even coverage of the
-    joint box), its scrambling drawn from ``generator``.
+    joint box), its scrambling drawn from ``generator``. ``host`` (a CPU robot): the same values as a
+    numpy array, scaled in numpy (a one-target solve's few draws: torch's two small operations cost
+    more than the draw).
     """
     lo, span = robot.sampling_bounds()[0], robot._sampling_span
     if robot.base_coordinates:  # a floating base is placed by align_base, not drawn: 0 until then
@@ -120,7 +124,16 @@ def random_seeds(
         u = engine.draw(n, dtype=torch.float64).to(dtype=robot.dtype, device=robot.device)
     else:
         u = torch.rand(n, robot.dof, generator=generator, dtype=robot.dtype, device=robot.device)
+    if host:  # (numpy's operations in the same dtype round as torch's: the same values to the bit)
+        return lo.numpy() + u.numpy() * span.numpy()
     return lo + u * span
+
+
+def _host_draws(robot: Robot, n: int, generator: torch.Generator | None) -> np.ndarray:
+    """:func:`random_seeds`' ``(n, dof)`` uniform draws as a host array."""
+    if robot.device.type == "cpu":
+        return random_seeds(robot, n, "uniform", generator, host=True)
+    return random_seeds(robot, n, "uniform", generator).cpu().numpy()
 
 
 def library_seeds(
@@ -137,16 +150,83 @@ def library_seeds(
     return lib_q[_nearest(poses.to(lib_T.dtype), lib_T[:, :3, 3], lib_T[:, :3, :3].reshape(-1, 9), k)]
 
 
-def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size: int) -> torch.Tensor:
+def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size: int,
+                        host: bool = False) -> torch.Tensor | np.ndarray:
     """``(B, k, dof)`` in the robot's dtype and device: :func:`library_seeds` from the library of
     :meth:`batchik.Oracle.seed_library` (``library_size`` configurations drawn once per robot and
     evaluated by Pinocchio), nearest first: no library FK per call, which is most of a one-target
-    solve's seeding time."""
+    solve's seeding time. ``host``: the same values as a numpy array in the robot's dtype."""
     lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
-    T = poses.detach().to("cpu", torch.float64).numpy()
+    T = poses.detach().numpy() if poses.dtype == torch.float64 and poses.device.type == "cpu" else (
+        poses.detach().to("cpu", torch.float64).numpy())
     idx = _nearest64(np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3].reshape(-1, 9)),
                      p_l.numpy(), r_l.numpy(), min(k, p_l.shape[0]), ROT_SCALE**2)
-    return lib_q[torch.from_numpy(idx)].to(dtype=robot.dtype, device=robot.device)
+    seeds = lib_q.numpy()[idx].astype(_NUMPY[robot.dtype], copy=False)  # (numpy's rounding is torch's)
+    return seeds if host else torch.from_numpy(seeds).to(robot.device)
+
+
+_NUMPY = {torch.float32: np.float32, torch.float64: np.float64}
+
+
+def _host_library_and_uniform(robot: Robot, poses: torch.Tensor, n_near: int, n_uniform: int, library_size: int,
+                              generator: torch.Generator | None) -> np.ndarray:
+    """``(B, n_near + n_uniform, dof)`` float64: :func:`fixed_library_seeds`' ``n_near`` nearest library
+    poses of each of ``poses (B, 4, 4)`` (float64, on the CPU), then :func:`random_seeds`' ``n_uniform``
+    uniform draws, drawn from ``generator`` as it draws them and scaled in the robot's dtype, in one
+    compiled pass (:func:`_library_and_uniform_kernel`): the same values to the bit (the tests hold
+    them equal), without a one-target solve's dozen small array operations."""
+    lib, p_l, r_l, lo, span = _host_arrays(robot, library_size)
+    T = np.ascontiguousarray(poses.detach().to("cpu", torch.float64).numpy())
+    if n_uniform:
+        u = torch.rand(T.shape[0] * n_uniform, robot.dof, generator=generator, dtype=robot.dtype,
+                       device=robot.device).numpy()
+    else:
+        u = np.empty((0, robot.dof), dtype=lib.dtype)
+    return _library_and_uniform_kernel(T, p_l, r_l, lib, min(n_near, lib.shape[0]), ROT_SCALE**2, u, n_uniform, lo, span)
+
+
+_HOST_ARRAYS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _host_arrays(robot: Robot, library_size: int) -> tuple[np.ndarray, ...]:
+    """The seed library of ``library_size`` (its configurations rounded to the robot's dtype, as
+    :func:`fixed_library_seeds` rounds each pick, and its end frames) and the sampling bounds' ``lo``,
+    ``span`` in the robot's dtype, as host arrays, built once per robot and size."""
+    cache = _HOST_ARRAYS.get(robot)
+    if cache is None:
+        cache = _HOST_ARRAYS[robot] = {}
+    if library_size not in cache:
+        lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
+        lo = robot.sampling_bounds()[0]
+        dt = _NUMPY[robot.dtype]
+        cache[library_size] = (np.ascontiguousarray(lib_q.numpy().astype(dt)), np.ascontiguousarray(p_l.numpy()),
+                               np.ascontiguousarray(r_l.numpy()), np.ascontiguousarray(lo.cpu().numpy()),
+                               np.ascontiguousarray(robot._sampling_span.cpu().numpy()))
+    return cache[library_size]
+
+
+@njit(cache=True, nogil=True)
+def _library_and_uniform_kernel(T, p_l, r_l, lib, k, s2, u, n_u, lo, span):
+    """:func:`_host_library_and_uniform`'s pass: the ``k`` nearest of the library (:func:`_nearest64`,
+    positions and flattened rotations of ``T (B, 4, 4)``) gathered from ``lib (M, dof)``, then
+    ``lo + u * span`` for the rows of ``u (B * n_u, dof)`` (in their dtype, as torch computes it)."""
+    B, dof = T.shape[0], lib.shape[1]
+    p_t, r_t = np.empty((B, 3)), np.empty((B, 9))
+    for b in range(B):
+        for i in range(3):
+            p_t[b, i] = T[b, i, 3]
+            for j in range(3):
+                r_t[b, 3 * i + j] = T[b, i, j]
+    idx = _nearest64(p_t, r_t, p_l, r_l, k, s2)
+    out = np.empty((B, k + n_u, dof))
+    for b in range(B):
+        for j in range(k):
+            for d in range(dof):
+                out[b, j, d] = lib[idx[b, j], d]
+        for j in range(n_u):
+            for d in range(dof):
+                out[b, k + j, d] = lo[d] + u[b * n_u + j, d] * span[d]
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -392,31 +472,44 @@ def make_seeds(
                     near[rows] = nearest(rows, k_cf)
                 rows = np.nonzero(missing.any(1) & ~lookup)[0]
                 if rows.size:
-                    near[rows] = random_seeds(robot, rows.size * k_cf, "uniform", generator).reshape(
-                        rows.size, k_cf, dof).cpu().numpy()
+                    near[rows] = _host_draws(robot, rows.size * k_cf, generator).reshape(rows.size, k_cf, dof)
             none = np.nonzero(missing.all(1))[0]  # no branch at all: half library, half uniform, as without one
             n_lib = (k_cf + 1) // 2
             if none.size and k_cf > n_lib:
-                drawn = random_seeds(robot, none.size * (k_cf - n_lib), "uniform", generator)
-                near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.size, k_cf - n_lib, dof).cpu().numpy()
+                drawn = _host_draws(robot, none.size * (k_cf - n_lib), generator)
+                near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.size, k_cf - n_lib, dof)
             branches = np.where(missing[..., None], near[:, n_near:n_near + k_cf], branches)
         parts += [from_host(np.ascontiguousarray(a), poses.device)
                   for a in ([branches] if n_near == 0 else [branches, near[:, :n_near]])]
         n_drawn -= k_cf + n_near
         method = "uniform"
+    # A per-target engine's seeds on the host are put together in numpy (a one-target solve's few
+    # rows: torch's small operations cost more than the values), the same values as torch's.
+    host = fixed_library and not tree and robot.device.type == "cpu" and not robot.base_coordinates
     if method == "library" and n_drawn > 0:
         n_near = min((n_drawn + 1) // 2, library_size)
+        if host and not parts and (dtype or robot.dtype) == torch.float64:  # (no floating base: placed as drawn)
+            return torch.from_numpy(_host_library_and_uniform(robot, poses, n_near, n_drawn - n_near, library_size,
+                                                              generator))
         if tree:
             parts.append(tree_library_seeds(robot, task, n_near, library_size, generator))
         elif fixed_library:
-            parts.append(fixed_library_seeds(robot, poses, n_near, library_size))
+            parts.append(fixed_library_seeds(robot, poses, n_near, library_size, host=host))
         else:
             parts.append(library_seeds(robot, poses, n_near, library_size, generator))
         n_drawn -= n_near
         method = "uniform"
     if n_drawn > 0 or not parts:
-        parts.append(random_seeds(robot, n_targets * n_drawn, method, generator).reshape(n_targets, n_drawn, dof))
-    if len(parts) == 1 and user is None:  # (the closed form's branches alone: a fresh tensor already)
+        parts.append(random_seeds(robot, n_targets * n_drawn, method, generator, host=host).reshape(
+            n_targets, n_drawn, dof))
+    if host and not (len(parts) == 1 and isinstance(parts[0], torch.Tensor)):
+        want = _NUMPY[dtype or robot.dtype]
+        arrays = [p.numpy() if isinstance(p, torch.Tensor) else p for p in parts]
+        if len(arrays) == 1 and user is None:  # (a fresh array already, but for the dtype)
+            seeds = torch.from_numpy(np.ascontiguousarray(arrays[0], dtype=want))
+        else:  # (a copy, never the user's tensor)
+            seeds = torch.from_numpy(np.concatenate([a.astype(want, copy=False) for a in arrays], axis=1))
+    elif len(parts) == 1 and user is None:  # (the closed form's branches alone: a fresh tensor already)
         seeds = parts[0] if parts[0].dtype == (dtype or robot.dtype) else parts[0].to(dtype or robot.dtype)
     else:
         seeds = torch.cat([p.to(dtype or robot.dtype) for p in parts], dim=1)  # (a copy, never the user's tensor)

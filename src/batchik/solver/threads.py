@@ -41,7 +41,8 @@ import torch
 
 from ..errors import BatchikWarning
 
-__all__ = ["SMALL_PROBLEMS", "usable_cores", "other_load", "auto_threads", "solve_threads", "torch_threads"]
+__all__ = ["SMALL_PROBLEMS", "usable_cores", "other_load", "free_cores", "capped_at_cores", "auto_threads",
+           "solve_threads", "torch_threads"]
 
 SMALL_PROBLEMS = 6000
 """Problems (targets x seeds) below which the automatic choice is one thread. Measured on a quiet
@@ -158,14 +159,31 @@ def other_load() -> float:
     return max(0.0, averaged, _others_running_now())
 
 
+def free_cores() -> int:
+    """The cores free for this process's work: :func:`usable_cores` less :func:`other_load`,
+    rounded, at least 1 (the automatic choice of torch threads and of finish workers)."""
+    return max(1, int(usable_cores() - other_load() + 0.5))
+
+
+def capped_at_cores(name: str, n: int, stacklevel: int = 3, what: str = "the solve runs on {n} thread{s}") -> int:
+    """``n`` asked for as setting ``name``, at most :func:`usable_cores` (a
+    :class:`~batchik.errors.BatchikWarning` says so when it caps, ``what`` formatted with the cores)."""
+    cores = usable_cores()
+    if n > cores:  # OpenMP crashed the process at threads=100000; beyond the cores none helps
+        s = "s" if cores != 1 else ""
+        warnings.warn(f"{name}: {n} asked for, but this process may run on {cores} core{s}; "
+                      + what.format(n=cores, s=s), BatchikWarning, stacklevel=stacklevel + 1)
+        return cores
+    return n
+
+
 def auto_threads(problems: int) -> int:
     """The automatic ``threads``: 1 below :data:`SMALL_PROBLEMS` problems (targets x seeds), else
-    the free cores (:func:`usable_cores` less :func:`other_load`, rounded), at least 1 and at most
-    ``torch.get_num_threads()``."""
+    the free cores (:func:`free_cores`), at most ``torch.get_num_threads()``."""
     cap = torch.get_num_threads()
     if problems < SMALL_PROBLEMS or cap <= 1:
         return 1
-    return max(1, min(cap, int(usable_cores() - other_load() + 0.5)))
+    return min(cap, free_cores())
 
 
 def solve_threads(threads: int | None, problems: int, device: torch.device) -> int | None:
@@ -174,13 +192,7 @@ def solve_threads(threads: int | None, problems: int, device: torch.device) -> i
     automatic choice on the CPU, and None (leave torch's setting alone) on another device, where
     the threads run only the CPU-side bookkeeping."""
     if threads is not None:
-        cores = usable_cores()
-        if threads > cores:  # OpenMP crashed the process at threads=100000; beyond the cores none helps
-            s = "s" if cores != 1 else ""
-            warnings.warn(f"threads: {threads} asked for, but this process may run on {cores} core{s}; the solve "
-                          f"runs on {cores} thread{s}", BatchikWarning, stacklevel=3)
-            return cores
-        return threads
+        return capped_at_cores("threads", threads, stacklevel=3)
     if torch.device(device).type != "cpu":
         return None
     return auto_threads(problems)
