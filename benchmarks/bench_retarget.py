@@ -22,7 +22,8 @@ violations, jitter. The robot is loaded into MuJoCo from the same URDF (a free j
 
 Run:  .venv/bin/python benchmarks/bench_retarget.py [--robot g1] [--clips 64] [--seconds 4] [--mink-clips 3]
 Needs: pip install -e ".[bench]" (mink, a benchmark peer only). Results:
-benchmarks/out/bench_retarget.md and .json (``--out`` to change).
+benchmarks/out/bench_retarget.md and .json for G1, bench_retarget_ROBOT.md and .json for another robot
+(``--out`` to change the folder).
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "out"
 CLIP_NAMES = ("walk", "turn", "squat")
+BAR = 50
+"""Issue 28's acceptance bar: batchik's frames/s over mink's."""
 
 
 def _mujoco_model(robot, folder: Path):
@@ -213,7 +216,10 @@ def main() -> None:
                      f"{r['jitter']:.1f} |")
     fallback = sum(m["fallback_frames"] for m in out.metrics)
     unsolved = int((out.valid & ~out.success).sum())
-    lines += ["", f"batchik / mink frames/s: {ratio:.1f}x (solving loop), {ratio_call:.1f}x (whole call)",
+    bar = "met" if ratio_call >= BAR else f"not met: {BAR / max(ratio_call, 1e-9):,.0f}x short (whole call), " \
+        f"{BAR / max(ratio, 1e-9):,.0f}x short (solving loop)"
+    lines += ["", f"batchik / mink frames/s: {ratio:.1f}x (solving loop), {ratio_call:.1f}x (whole call); "
+              f"the bar, batchik >= {BAR}x mink's frames/s at equal or better metrics: {bar}",
               "batchik's call: " + ", ".join(f"{k} {v:.2f} s" for k, v in out.timings.items())
               + f"; {fallback} frames solved again by velocity-capped differential IK, {unsolved} left unsolved",
               f"the warm-up call (6 frames; loads the model, meshes, collision model, compiles): {cold:.1f} s"]
@@ -221,8 +227,9 @@ def main() -> None:
     print(text)
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "bench_retarget.md").write_text(text)
-    (folder / "bench_retarget.json").write_text(json.dumps({"environment": env, "rows": table, "ratio": ratio,
+    stem = "bench_retarget" if args.robot == "g1" else f"bench_retarget_{Path(args.robot).stem}"
+    (folder / f"{stem}.md").write_text(text)
+    (folder / f"{stem}.json").write_text(json.dumps({"environment": env, "rows": table, "ratio": ratio,
                                                             "ratio_whole_call": ratio_call, "timings": out.timings,
                                                             "warm_up_s": cold},
                                                            indent=1))

@@ -145,3 +145,22 @@ def test_the_smoothing_seed_lowers_jitter_at_equal_success():
     jitter = [np.abs(np.diff(out.q[0], n=2, axis=0)).mean() * out.fps**2 for out in (plain, smooth)]
     assert jitter[1] < 0.5 * jitter[0]
     assert jitter[1] == pytest.approx(smooth.metrics[0]["jitter"])
+
+
+def test_the_metrics_collision_pool_gives_the_oracles_verdict():
+    """``self_collisions`` counts answers through Pinocchio's pool of broad-phase managers: on G1
+    configurations of which about half touch themselves, the verdicts are the oracle's, one by one."""
+    import torch
+
+    from batchik.retargeting import _POOL_MIN, _colliding, _loaded_robot, _self_collision_task, _solver_variables64
+
+    mapping = load_mapping("g1")
+    robot = _loaded_robot("g1", tuple(f.frame for f in (*mapping.feet, *mapping.tasks)), torch.float64, None, None)
+    g = torch.Generator().manual_seed(3)
+    n = max(_POOL_MIN, 160)
+    q = (0.5 * robot.sample(n, generator=g)).double().numpy()
+    base = np.tile([0.1, -0.2, 0.8, 0.0, 0.0, math.sin(0.3), math.cos(0.3)], (n, 1))
+    free, _ = robot.solver_robot.oracle.collisions(_solver_variables64(q, base), _self_collision_task(robot, n))
+    got = _colliding(robot, q, base)
+    assert 0.2 < got.mean() < 0.8
+    np.testing.assert_array_equal(got, ~free)

@@ -223,6 +223,9 @@ def _parser() -> argparse.ArgumentParser:
     rt.add_argument("--address", default=None, help="with --engine ray: address of an existing Ray cluster")
     rt.add_argument("--progress", choices=["auto", "bar", "log", "none"], default="auto",
                     help="a bar on a terminal, log lines otherwise (auto); counts clips")
+    rt.add_argument("--com", nargs="?", const=True, default=None, type=_margin, metavar="MARGIN",
+                    help="where both feet stand, the centre of mass over their soles' support polygon, MARGIN [m] "
+                         "inside it (default 0.02; batchik.retarget's com)")
     rm = sub.add_parser("reach", help="a reachability map: every (voxel, orientation) of a grid over the arm's reach "
                         "solved and judged, written as resumable Parquet shards (batchik.reachability)")
     rm.add_argument("--robot", required=True, help="bundled robot name or URDF path (one end frame, a fixed base)")
@@ -787,6 +790,17 @@ def _cmd_reach(args) -> None:
           f"{plural(run.cells_written, 'cell')} in {run.elapsed_s:.1f} s ({rate})")
 
 
+def _margin(text: str) -> float:
+    """``--com``'s margin [m]: a number >= 0 (argparse reports anything else in one line)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a margin [m] >= 0, got {text!r}") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected a margin [m] >= 0, got {text!r}")
+    return value
+
+
 def _cmd_retarget(args) -> None:
     from .datasets.progress import plural
     from .datasets.retarget import read_retarget, retarget_dataset, summary
@@ -794,7 +808,7 @@ def _cmd_retarget(args) -> None:
     motion = args.motion[0] if len(args.motion) == 1 else list(args.motion)
     run = retarget_dataset(args.robot, motion, args.out, mapping=args.mapping, clips_per_shard=args.clips_per_shard,
                            workers=args.workers, engine=args.engine, address=args.address, progress=args.progress,
-                           seed=args.seed)
+                           seed=args.seed, **({} if args.com is None else {"com": args.com}))
     _, metrics = read_retarget(run.path)
     s = summary(metrics)
     w = s["worst"]
@@ -808,6 +822,9 @@ def _cmd_retarget(args) -> None:
           f"{1000 * w['floor_penetration_max']['value']:.2f} mm, jitter {w['jitter']['value']:.1f} rad/s^2, "
           f"tracking error {1000 * w['tracking_error']['value']:.1f} mm; {s['sum']['limit_violations']:,} "
           f"joint-limit and {s['sum']['velocity_violations']:,} velocity-limit violations in all")
+    if "com_frames" in s["sum"]:
+        print(f"  centre of mass over the soles on {s['sum']['com_met']:,} of the {s['sum']['com_frames']:,} frames "
+              f"where both feet stand; worst {1000 * w['com_outside_max']['value']:.2f} mm outside")
 
 
 def _cmd_verify(args) -> int:

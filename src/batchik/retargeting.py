@@ -27,6 +27,8 @@ How a clip becomes targets (a :class:`Mapping`, shipped as YAML for the bundled 
   and weight (an entry without a tolerance is used for scaling only).
 * **root** (with ``root.pos_tol`` and ``root.rot_tol``): a pose task of the root frame, level and
   facing the clip's heading, its point at the scaled root keypoint.
+* **centre of mass** (``retarget(com=margin)``, an option): where every foot stands, the CoM's ground
+  projection ``margin`` inside the convex hull of the soles (``batchik.problem.CenterOfMass``).
 
 Frame ``t`` of every clip is one batched :func:`batchik.solve` (the task list above), seeded with the
 clip's answer at ``t - 1`` (its base pose too; carried on by a fraction of its last step with
@@ -72,6 +74,9 @@ _BOX_MARGIN = 1e-6
 """The velocity box is ``v_max dt (1 - _BOX_MARGIN)``: a float32 robot's limits round up to 6e-8
 relative, and the metrics measure the steps in float64 against the URDF's."""
 
+_POOL_MIN = 64
+"""From this many answers :func:`_colliding` checks them through a pool of broad-phase managers."""
+
 _TRACK_STEPS = 5
 """Differential-IK steps of ``dt / 5`` (gain ``5 / dt``: a full damped Gauss-Newton step each) for a
 frame whose refined answer is unsolved or leaves the velocity box; mink's GMR-style loop takes 5 too."""
@@ -90,6 +95,18 @@ _BOX_CHECK = 8
 
 _BOX_DAMPING = 1e-4
 """Their damping (of the normal equations, as ``velocity``'s law)."""
+
+COM_MARGIN = 0.02
+"""``retarget(com=True)``'s margin [m]: the CoM's ground projection at least this far inside the
+support polygon of both soles (the URDF's masses and their centres are a model of the robot's: the
+margin is room for them to be off)."""
+
+_COM_TOL = 1e-4
+"""[m] how far past the margin a CoM may be and still count as met (the LM stops within a tolerance;
+its hinge residual is zero inside)."""
+
+_COM_WEIGHT = 10.0
+"""The CoM residual's weight, as the feet's (``foot_weight``): a balance constraint, not a preference."""
 
 
 # ----- the mapping ---------------------------------------------------------------------------------------------
@@ -685,7 +702,7 @@ class RetargetResult:
         target_positions: ``(C, T, P, 3)`` the position tasks' targets (the scaled keypoints).
         metrics: one dict per clip (see :func:`retarget`).
         clips, frames, joint_names, contact_frames: names; fps: the clips' frame rate.
-        timings: ``{"solve": s, "total": s}``.
+        timings: ``{"solve": s, "metrics": s, "self_collisions": s (of the metrics'), "total": s}``.
     """
 
     q: np.ndarray
@@ -762,7 +779,8 @@ class RetargetResult:
 
 def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64,
              device=None, generator: int = 0, velocity_limits: bool = True, self_collision: bool = False,
-             check_collisions: bool = True, smooth: float = 0.0, **solve_settings) -> RetargetResult:
+             check_collisions: bool = True, smooth: float = 0.0, com: float | bool | None = None,
+             **solve_settings) -> RetargetResult:
     """Retarget clips of human keypoints to a floating-base humanoid (see the module docstring).
 
     Args:
@@ -780,6 +798,11 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         check_collisions: measure ``self_collisions`` (coal's broad phase on the URDF's meshes, one
             pass over every clip's frames: ~0.1-0.2 ms a frame, and ~1 s to load the meshes on a
             robot's first call); False leaves it None.
+        com: on frames where every source foot stands, the centre of mass's ground projection at least
+            this margin [m] inside the convex hull of the feet's soles (``True``: :data:`COM_MARGIN`;
+            None or False: not asked), solved as part of the frame's problem and judged by Pinocchio
+            (``success`` needs it there); see docs/DESIGN.md, "Retargeting: the centre of mass". Not
+            with ``self_collision``.
         smooth: in ``[0, 1]``: a later frame's refinement starts from the previous answer moved on by
             this fraction of its last step (inside the velocity box), not from the previous answer:
             the LM stops at the first answer within the tolerances near its seed, and a seed that
@@ -800,7 +823,9 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         [rad/s^2], ``tracking_error`` ``{keypoint: mean m}``, ``self_collisions`` (frames whose
         answer touches itself on the URDF's collision meshes, SRDF pairs excepted; Pinocchio + coal),
         ``fallback_frames`` (frames whose refined answer was unsolved or outside the velocity box,
-        solved again by velocity-capped differential IK). ``timings``: ``solve``, ``metrics``,
+        solved again by velocity-capped differential IK); with ``com``, ``com_frames`` (frames where
+        it is asked), ``com_met`` and ``com_outside_max`` [m] (the CoM's ground projection's worst
+        distance past the margin). ``timings``: ``solve``, ``metrics`` (``self_collisions`` of it),
         ``total`` [s].
     """
     from . import problem, velocity
@@ -810,6 +835,10 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
     self_collision = check_bool("self_collision", self_collision)
     check_collisions = check_bool("check_collisions", check_collisions)
     smooth = check_number("smooth", smooth, low=0.0, high=1.0)
+    com_margin = _com_margin(com)
+    if com_margin is not None and self_collision:
+        raise InputError("com: not supported with self_collision yet (the solver takes no centre-of-mass task "
+                         "beside a collision task); drop one of the two", argument="com")
 
     started = time.perf_counter()
     if not isinstance(motions, (list, tuple)):
@@ -828,6 +857,10 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
                              argument="mapping")
         mapping = name
     mapping = load_mapping(mapping)
+    if com_margin is not None and len(mapping.feet) < 2:
+        raise InputError(f"com: the support polygon is the feet's soles; the mapping has {len(mapping.feet)} "
+                         "foot (expected 2 or more)", argument="com")
+    com_spec = None if com_margin is None else _com_spec(mapping, com_margin)
     task_frames = [f.frame for f in mapping.feet] + [f.frame for f in mapping.tasks]
     # (a root task's frame is solved for last; the result's frames and errors are the others')
     solve_frames = task_frames + [mapping.root_frame] * mapping.root_task
@@ -870,15 +903,18 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
     step_max = (robot.velocity_limits.double() / fps * (1.0 - _BOX_MARGIN)).to(robot.device)
     if not velocity_limits:
         step_max = torch.full_like(step_max, math.inf)
-    fallbacks = np.zeros(C, dtype=np.int64)
+    fell_back = np.zeros((C, T), dtype=bool)  # (a frame solved again for its CoM counted once)
     q_prev2, base_prev2 = q_prev, base_prev
     for t in range(T):
         rows = np.nonzero(valid[:, t])[0]
         feet_t = np.stack([clips[c][0].feet[t] for c in rows])  # (n, K, 4, 4)
         pos_t = np.stack([clips[c][0].positions[t] for c in rows])  # (n, P, 3)
         root_t = np.stack([clips[c][0].root_pose[t] for c in rows]) if mapping.root_task else None
+        # the rows whose feet all stand: where the CoM is asked
+        stands = np.zeros(len(rows), dtype=bool) if com_spec is None else \
+            np.array([bool(clips[c][0].contact[t].all()) for c in rows])
 
-        def frame_tasks(index):  # the task list of rows ``index`` of this frame
+        def frame_tasks(index, with_com=False):  # the task list of rows ``index`` (of ``rows``) of this frame
             tasks = [problem.Pose(f.frame, feet_t[index, k], pos_tol=mapping.foot_pos_tol,
                                   rot_tol=mapping.foot_rot_tol, pos_weight=mapping.foot_weight,
                                   rot_weight=mapping.foot_weight) for k, f in enumerate(mapping.feet)]
@@ -892,57 +928,83 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
                                           rot_weight=mapping.root_weight))
             if self_collision:
                 tasks.append(problem.SelfCollision())
+            if with_com:
+                tasks.append(com_spec)
             return tasks
 
-        sel = torch.as_tensor(rows, device=robot.device)
+        def solve_rows(every, with_com=False):  # this frame's answers of rows ``every`` (of ``rows``): q, base, ok
+            sel = torch.as_tensor(rows[every], device=robot.device)
+            if t == 0:
+                # no previous frame, no velocity box: the standing start refined first (a random seed can
+                # land on a twisted branch: the waist yawed by 100 degrees, unwound over the next frames),
+                # a search (seeds, restarts) only for the rows it leaves unsolved
+                res = solve(robot, frame_tasks(every, with_com), initial_q=q_prev[sel],
+                            initial_base_pose=base_prev[sel], generator=generator,
+                            **{**_REFINE, "max_iters": 150, **solve_settings})
+                q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
+                redo = np.nonzero(~ok)[0]
+                if redo.size:
+                    at = sel[torch.as_tensor(redo, device=robot.device)]
+                    res = solve(robot, frame_tasks(every[redo], with_com), initial_q=q_prev[at],
+                                initial_base_pose=base_prev[at], generator=generator,
+                                **{"seeds_per_target": 8, "engine": _REFINE["engine"], **solve_settings})
+                    back = torch.as_tensor(redo, device=robot.device)
+                    q_t[back] = res.q.detach().to(q_t.dtype)
+                    base_t[back] = res.base_pose.detach().to(base_t.dtype)
+                    ok[redo] = res.success.cpu().numpy()
+            else:
+                # the previous answer refined (the nearest solution: no jump to another branch), kept where
+                # it is solved inside the velocity box
+                seed_q, seed_base = q_prev[sel], base_prev[sel]
+                if smooth and t >= 2:
+                    seed_q, seed_base = _predicted(q_prev[sel], q_prev2[sel], base_prev[sel], base_prev2[sel],
+                                                   step_max, lo, hi, smooth)
+                res = solve(robot, frame_tasks(every, with_com), initial_q=seed_q, initial_base_pose=seed_base,
+                            generator=generator + t, **{**_REFINE, **solve_settings})
+                q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
+                step = (q_t.to(torch.float64) - q_prev[sel].to(torch.float64)).abs()
+                inside = (step <= step_max).all(-1).cpu().numpy()
+                redo = np.nonzero(~(ok & inside))[0]
+                if redo.size:
+                    fell_back[rows[every[redo]], t] = True
+                    at = sel[torch.as_tensor(redo, device=robot.device)]
+                    back = torch.as_tensor(redo, device=robot.device)
+                    tasks = frame_tasks(every[redo], with_com)
+                    boxed = None if self_collision else _boxed_steps(robot, q_prev[at], base_prev[at], tasks, step_max)
+                    if boxed is not None:
+                        q_t[back], base_t[back], ok[redo] = boxed
+                    else:
+                        # (collision tasks, or a robot of other frames than the mapping's: the velocity law,
+                        # v scaled down as a whole to v_max over K steps of dt / K, inside the box too)
+                        # (without the CoM, which it does not take: the CoM's verdict after the loop judges it)
+                        tasks = [k for k in tasks if k is not com_spec]
+                        tr = velocity.track(robot, q_prev[at], tasks, dt=1.0 / (fps * _TRACK_STEPS),
+                                            gain=_TRACK_STEPS * fps, damping=_TRACK_DAMPING, max_steps=_TRACK_STEPS,
+                                            base_pose=base_prev[at], velocity_limits=velocity_limits,
+                                            **({"max_velocity": step_max.to(robot.dtype) * fps}
+                                               if velocity_limits else {}))
+                        q_t[back] = tr.q.detach().to(q_t.dtype)
+                        base_t[back] = tr.base_pose.detach().to(base_t.dtype)
+                        ok[redo] = tr.converged.cpu().numpy()
+                        if tr.collision_free is not None:
+                            ok[redo] &= tr.collision_free.cpu().numpy()
+            return q_t, base_t, ok
+
         s0 = time.perf_counter()
-        every = np.arange(len(rows))
-        if t == 0:
-            # no previous frame, no velocity box: the standing start refined first (a random seed can
-            # land on a twisted branch: the waist yawed by 100 degrees, unwound over the next frames),
-            # a search (seeds, restarts) only for the rows it leaves unsolved
-            res = solve(robot, frame_tasks(every), initial_q=q_prev[sel], initial_base_pose=base_prev[sel],
-                        generator=generator, **{**_REFINE, "max_iters": 150, **solve_settings})
-            q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
-            redo = np.nonzero(~ok)[0]
-            if redo.size:
-                at = sel[torch.as_tensor(redo, device=robot.device)]
-                res = solve(robot, frame_tasks(redo), initial_q=q_prev[at], initial_base_pose=base_prev[at],
-                            generator=generator, **{"seeds_per_target": 8, "engine": _REFINE["engine"], **solve_settings})
-                back = torch.as_tensor(redo, device=robot.device)
-                q_t[back], base_t[back] = res.q.detach().to(q_t.dtype), res.base_pose.detach().to(base_t.dtype)
-                ok[redo] = res.success.cpu().numpy()
-        else:
-            # the previous answer refined (the nearest solution: no jump to another branch), kept where
-            # it is solved inside the velocity box
-            seed_q, seed_base = q_prev[sel], base_prev[sel]
-            if smooth and t >= 2:
-                seed_q, seed_base = _predicted(q_prev[sel], q_prev2[sel], base_prev[sel], base_prev2[sel],
-                                               step_max, lo, hi, smooth)
-            res = solve(robot, frame_tasks(every), initial_q=seed_q, initial_base_pose=seed_base,
-                        generator=generator + t, **{**_REFINE, **solve_settings})
-            q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
-            inside = ((q_t.to(torch.float64) - q_prev[sel].to(torch.float64)).abs() <= step_max).all(-1).cpu().numpy()
-            redo = np.nonzero(~(ok & inside))[0]
-            if redo.size:
-                fallbacks[rows[redo]] += 1
-                at = sel[torch.as_tensor(redo, device=robot.device)]
-                back = torch.as_tensor(redo, device=robot.device)
-                tasks = frame_tasks(redo)
-                boxed = None if self_collision else _boxed_steps(robot, q_prev[at], base_prev[at], tasks, step_max)
-                if boxed is not None:
-                    q_t[back], base_t[back], ok[redo] = boxed
-                else:
-                    # (collision tasks, or a robot of other frames than the mapping's: the velocity law,
-                    # v scaled down as a whole to v_max over K steps of dt / K, inside the box too)
-                    tr = velocity.track(robot, q_prev[at], tasks, dt=1.0 / (fps * _TRACK_STEPS),
-                                        gain=_TRACK_STEPS * fps, damping=_TRACK_DAMPING, max_steps=_TRACK_STEPS,
-                                        base_pose=base_prev[at], velocity_limits=velocity_limits,
-                                        **({"max_velocity": step_max.to(robot.dtype) * fps} if velocity_limits else {}))
-                    q_t[back], base_t[back] = tr.q.detach().to(q_t.dtype), tr.base_pose.detach().to(base_t.dtype)
-                    ok[redo] = tr.converged.cpu().numpy()
-                    if tr.collision_free is not None:
-                        ok[redo] &= tr.collision_free.cpu().numpy()
+        sel = torch.as_tensor(rows, device=robot.device)
+        q_t, base_t, ok = solve_rows(np.arange(len(rows)))
+        if stands.any():
+            # an answer of the frame tasks alone whose CoM is where it is asked solves the frame's whole
+            # problem; the others are solved again with the CoM task stacked (the batched LM: the
+            # compiled kernel takes no such task, and most standing frames need none)
+            part = np.nonzero(stands)[0]
+            out = _com_outside(robot, com_spec, q_t[part].double().cpu().numpy(),
+                               base_t[part].double().cpu().numpy())
+            part = part[out > com_spec.tol]
+            if part.size:
+                back = torch.as_tensor(part, device=robot.device)
+                q_p, base_p, ok[part] = solve_rows(part, with_com=True)
+                q_t[back], base_t[back] = q_p.to(q_t.dtype), base_p.to(base_t.dtype)
         t_solve += time.perf_counter() - s0
         q[rows, t] = q_t.to(torch.float64).cpu().numpy()
         base[rows, t] = base_t.to(torch.float64).cpu().numpy()
@@ -959,12 +1021,24 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         at = np.nonzero(valid)
         collided = np.zeros((C, T), dtype=bool)
         collided[at] = _colliding(robot, q[at], base[at])
+    t_collisions = time.perf_counter() - s0
+    com_asked = valid & contact.all(-1) if com_spec is not None else None
+    if com_asked is not None:  # Pinocchio's verdict on every frame where it is asked, whatever solved it
+        com_out = np.zeros((C, T))
+        at = np.nonzero(com_asked)
+        com_out[at] = _com_outside(robot, com_spec, q[at], base[at])
+        success &= ~com_asked | (com_out <= com_spec.tol)
     metrics = []
     for c in range(C):
         n = motions[c].frames
         m, pos_err[c, :n] = _measure(body, robot, mapping, motions[c], clips[c][0], q[c, :n], base[c, :n],
                                      success[c, :n], collided=None if collided is None else collided[c, :n])
-        metrics.append({**m, "fallback_frames": int(fallbacks[c])})
+        m["fallback_frames"] = int(fell_back[c].sum())
+        if com_asked is not None:
+            asked = com_asked[c, :n]
+            m.update(com_frames=int(asked.sum()), com_met=int((asked & (com_out[c, :n] <= com_spec.tol)).sum()),
+                     com_outside_max=float(com_out[c, :n][asked].max()) if asked.any() else 0.0)
+        metrics.append(m)
     t_metrics = time.perf_counter() - s0
     target_feet = np.full((C, T, len(mapping.feet), 4, 4), np.nan)
     target_positions = np.full((C, T, len(mapping.tasks), 3), np.nan)
@@ -973,7 +1047,55 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
     return RetargetResult(q, base, success, contact, valid, pos_err, target_feet, target_positions, metrics,
                           tuple(m.name for m in motions),
                           tuple(task_frames), tuple(robot.joint_names), tuple(f.frame for f in mapping.feet), fps,
-                          {"solve": t_solve, "metrics": t_metrics, "total": time.perf_counter() - started})
+                          {"solve": t_solve, "metrics": t_metrics, "self_collisions": t_collisions,
+                           "total": time.perf_counter() - started})
+
+
+def _com_margin(com) -> float | None:
+    """``retarget``'s ``com``: None / False (not asked), True (:data:`COM_MARGIN`) or a margin [m]."""
+    if com is None or com is False:
+        return None
+    if com is True:
+        return COM_MARGIN
+    return check_number("com", com, low=0.0)
+
+
+def _com_spec(mapping: Mapping, margin: float):
+    """The CoM task of a frame whose feet all stand: its ground projection ``margin`` [m] inside the
+    convex hull of the feet's soles (:func:`batchik.tasks.com.sole_corners`)."""
+    from .problem import CenterOfMass
+
+    return CenterOfMass(support=[f.frame for f in mapping.feet], margin=margin, tol=_COM_TOL, weight=_COM_WEIGHT)
+
+
+def _com_outside(robot, spec, q: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """``(n,)`` how far [m] the CoM's ground projection of each answer ``q (n, dof)``, ``base (n, 7)``
+    lies outside the feet's support polygon shrunk by the margin (0 inside): the task's own judge,
+    ``pinocchio.centerOfMass`` and Pinocchio's placements of the soles, float64."""
+    from dataclasses import replace
+
+    from .tasks.frames import extra_tasks
+
+    if not len(q):
+        return np.zeros(0)
+    oracle = robot.solver_robot.oracle
+    cache = robot.__dict__.setdefault("_retarget_com", {})  # (the soles are read from the URDF's text)
+    if spec not in cache:
+        cache.clear()
+        cache[spec] = extra_tasks(robot, [spec], 1, pos_tol=1.0, rot_tol=1.0)[0].to(torch.float64, "cpu")
+    task = replace(cache[spec], n_rows=len(q))  # (a polygon's task has no per-row data)
+    x = _solver_variables64(q, base)
+    R, p, _ = oracle.frames(x)
+    return task.judge(R, p, x, oracle)[0]
+
+
+def _solver_variables64(q: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """``(n, 6 + dof)`` the solver robot's variables of answers ``q (n, dof)``, ``base (n, 7)``: the
+    base's position and rotation vector (``kinematics.base_coordinates``'s, in numpy: torch's
+    small-op overhead cost more than the checks), then the joints."""
+    from scipy.spatial.transform import Rotation
+
+    return np.concatenate([base[:, :3], Rotation.from_quat(base[:, 3:]).as_rotvec(), q], axis=1)
 
 
 def _predicted(q1, q2, b1, b2, step_max, lo, hi, gain: float):
@@ -1001,11 +1123,14 @@ def _boxed_steps(robot, q_prev: torch.Tensor, base_prev: torch.Tensor, tasks: li
     Returns ``(q (n, dof), base_pose (n, 7), success (n,))`` (Pinocchio's float64 verdict on every
     task at its tolerance), or None where the tasks' robot is not ``robot`` itself."""
     from .kinematics import base_pose7, solver_variables, wrap_base_rotation
-    from .problem import to_arguments
+    from .problem import CenterOfMass, to_arguments
     from .tasks import frames_task
+    from .tasks.frames import extra_tasks
     from .velocity import task_velocity
 
-    args = to_arguments(robot, tasks, entry="retarget")
+    # (the CoM stacked after the frames, as the solve does; to_arguments takes it for batchik.solve only)
+    specs = [t for t in tasks if isinstance(t, CenterOfMass)]
+    args = to_arguments(robot, [t for t in tasks if not isinstance(t, CenterOfMass)], entry="retarget")
     if args.robot is not robot:
         return None
     solver, x = solver_variables(robot, q_prev, base_prev)
@@ -1021,12 +1146,14 @@ def _boxed_steps(robot, q_prev: torch.Tensor, base_prev: torch.Tensor, tasks: li
         lo_t = torch.where(lo_t.double().cpu().to(x.device) < lo.to(x.device), torch.nextafter(lo_t, hi_t), lo_t)
         hi_t = torch.where(hi_t.double().cpu().to(x.device) > hi.to(x.device), torch.nextafter(hi_t, lo_t), hi_t)
     opts = {k: v for k, v in args.keywords.items() if k == "frame_options" and v}
+    extras = extra_tasks(robot, specs, len(x), pos_tol=1.0, rot_tol=1.0) if specs else ()
     targets = torch.as_tensor(args.targets)
     if targets.shape[-1] == 7:
         from .lie import pose7_to_matrix
 
         targets = pose7_to_matrix(targets)
-    task = frames_task(targets.to(x.dtype).to(x.device), robot.frames, pos_tol=1.0, rot_tol=1.0, **opts)
+    task = frames_task(targets.to(x.dtype).to(x.device), robot.frames, pos_tol=1.0, rot_tol=1.0,
+                       extras=tuple(e.to(x.dtype, x.device) for e in extras), **opts)
     def step(x):  # the damped Gauss-Newton step at x and the cost |e|^2 there
         v, e, _, _ = task_velocity(solver, x, task, 1.0, _BOX_DAMPING, None, 0.0, hold_limits=True,
                                    limits=(lo_t, hi_t))
@@ -1034,7 +1161,8 @@ def _boxed_steps(robot, q_prev: torch.Tensor, base_prev: torch.Tensor, tasks: li
 
     v, cost = step(x)
     scale = torch.ones(len(x), 1, dtype=x.dtype, device=x.device)
-    task64 = frames_task(targets.to(torch.float64).cpu(), robot.frames, pos_tol=1.0, rot_tol=1.0, **opts)
+    task64 = frames_task(targets.to(torch.float64).cpu(), robot.frames, pos_tol=1.0, rot_tol=1.0,
+                         extras=tuple(e.to(torch.float64, "cpu") for e in extras), **opts)
     for i in range(_BOX_ITERS):
         if i == _BOX_CHECK and solver.oracle.judge(x.detach().double().cpu().numpy(), task64, 1.0,
                                                    task64.rot_tol(1.0)).success.all():
@@ -1072,16 +1200,50 @@ def _file_stamp(name: str):
 
 def _colliding(robot, q: np.ndarray, base: np.ndarray) -> np.ndarray:
     """``(n,)`` whether each answer ``q (n, dof)``, ``base (n, 7)`` touches itself on the URDF's
-    meshes (:meth:`batchik.Oracle.collisions` with :func:`_self_collision_task`, one call)."""
-    from scipy.spatial.transform import Rotation
+    meshes: :meth:`batchik.Oracle.collisions`' verdict with :func:`_self_collision_task` (a few
+    answers: that call), from :data:`_POOL_MIN` answers the same pairs through Pinocchio's pool of
+    broad-phase managers, every configuration in one call on torch's thread count (the same coal
+    tests on the same pairs, without a Python call per configuration; tests/test_retarget.py checks
+    the verdicts are the oracle's)."""
+    import pinocchio as pin
 
     if not len(q):
         return np.zeros(0, dtype=bool)
-    # the solver robot's variables: the base's position and rotation vector (``kinematics.
-    # base_coordinates``'s, here in numpy: torch's small-op overhead cost more than the check)
-    x = np.concatenate([base[:, :3], Rotation.from_quat(base[:, 3:]).as_rotvec(), q], axis=1)
-    free, _ = robot.solver_robot.oracle.collisions(x, _self_collision_task(robot, len(q)))
-    return ~free
+    x = _solver_variables64(q, base)
+    oracle = robot.solver_robot.oracle
+    if len(q) < _POOL_MIN:
+        free, _ = oracle.collisions(x, _self_collision_task(robot, len(q)))
+        return ~free
+    threads = max(1, torch.get_num_threads())  # (Pinocchio sets OpenMP's count to it: torch's own)
+    pool = _collision_pool(robot, threads)
+    configurations = np.empty((oracle.model.nq, len(x)), order="F")
+    for k, row in enumerate(x):
+        configurations[:, k] = oracle.to_pinocchio(row)
+    return np.asarray(pin.computeCollisionsInParallel(threads, pool, configurations, True, False), dtype=bool)
+
+
+def _collision_pool(robot, threads: int):
+    """A pool of ``threads`` broad-phase managers over ``robot``'s solver robot's collision geometry
+    with :func:`_self_collision_task`'s geometry pairs (as :meth:`batchik.Oracle.collisions` builds
+    them: coal's default requests, no security margin between the robot's own links), kept on the
+    robot: a pool copies the meshes (~0.1 s)."""
+    import pinocchio as pin
+
+    cache = robot.__dict__.setdefault("_retarget_collision_pool", {})
+    if threads not in cache:
+        oracle = robot.solver_robot.oracle
+        model = _self_collision_task(robot, 1).model
+        geometry = oracle.geometry_model("collision").copy()
+        by_link: dict[str, list[int]] = {}
+        for gi, link in enumerate(model.geometry_links):
+            by_link.setdefault(link, []).append(gi)
+        for a, b in model.link_pairs:
+            for ga in by_link.get(a, ()):
+                for gb in by_link.get(b, ()):
+                    geometry.addCollisionPair(pin.CollisionPair(ga, gb))
+        cache.clear()
+        cache[threads] = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(oracle.model, geometry, threads)
+    return cache[threads]
 
 
 def _self_collision_task(robot, rows: int):

@@ -16,8 +16,9 @@ Tasks (:class:`CenterOfMassTask`):
 * a target point ``c_t (N, 3)`` [m]: ``e = w (c - c_t)``, ``pos_err = |c - c_t|``;
 * a support polygon: the convex hull, in the ground plane (world xy), of the sole rectangles of
   the contact frames at their current placements (a rectangle is the bottom face of the link's
-  URDF collision box when it has one, else :data:`DEFAULT_SOLE` centred on the frame, in its xy
-  plane), shrunk by ``margin``. With ``d`` the signed distance of the CoM's projection to the hull
+  URDF collision box when it has one, else the bottom points of its contact spheres where its
+  collision geometry is three or more spheres, else :data:`DEFAULT_SOLE` centred on the frame, in
+  its xy plane), shrunk by ``margin``. With ``d`` the signed distance of the CoM's projection to the hull
   (negative inside: the largest of the edges' line distances; outside: the distance to the nearest
   edge), the residual is the inequality ``e = w max(0, d + margin)`` (zero inside), its Jacobian
   ``w u^T (J_c - (1 - s) J_i - s J_j)`` (xy rows): ``u`` the unit direction from the nearest
@@ -154,12 +155,16 @@ def com_and_jacobian(robot, mass: MassModel, x: torch.Tensor, jacobian: bool = T
 
 
 def sole_corners(robot, frame: str) -> np.ndarray:
-    """``(4, 3)`` the corners [m] of ``frame``'s sole rectangle in the frame's axes: the bottom face
-    of the link's URDF collision box if it has one, else :data:`DEFAULT_SOLE` centred on its origin."""
+    """``(K, 3)`` the corners [m] of ``frame``'s sole in the frame's axes: the bottom face of the
+    link's URDF collision box if it has one (``K = 4``); else, for a link whose collision geometry
+    holds three or more spheres, the bottom points of its lowest spheres (G1's feet: four 5 mm contact
+    spheres, 17 x 5-6 cm, 12 cm of it ahead of the ankle, which a rectangle centred on the frame
+    misplaces); else :data:`DEFAULT_SOLE` centred on its origin."""
     root = ET.fromstring(robot.urdf_xml)
     for link in root.iter("link"):
         if link.get("name") != frame:
             continue
+        spheres = _contact_spheres(link)
         for col in link.findall("collision"):
             box = col.find("geometry/box")
             if box is None:
@@ -171,8 +176,27 @@ def sole_corners(robot, frame: str) -> np.ndarray:
             Rb = pin.rpy.rpyToMatrix(*rpy)
             local = np.array([[sx / 2 * a, sy / 2 * b, -sz / 2] for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))])
             return xyz + local @ Rb.T
+        if len(spheres) >= 3:
+            return spheres
     lx, ly = DEFAULT_SOLE
     return np.array([[lx / 2 * a, ly / 2 * b, 0.0] for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))])
+
+
+def _contact_spheres(link) -> np.ndarray:
+    """``(K, 3)`` the bottom points (in the link's axes) of a URDF link's collision spheres that lie
+    lowest (within 1 mm of the lowest), none where it has other collision geometry."""
+    points = []
+    for col in link.findall("collision"):
+        sphere = col.find("geometry/sphere")
+        if sphere is None:
+            return np.zeros((0, 3))
+        origin = col.find("origin")
+        xyz = np.zeros(3) if origin is None else np.array([float(v) for v in origin.get("xyz", "0 0 0").split()])
+        points.append(xyz - [0.0, 0.0, float(sphere.get("radius"))])
+    if not points:
+        return np.zeros((0, 3))
+    points = np.array(points)
+    return points[points[:, 2] <= points[:, 2].min() + 1e-3]
 
 
 def _polygon_distance(c: torch.Tensor, P: torch.Tensor):
@@ -227,7 +251,8 @@ class CenterOfMassTask:
         mass: the robot's :class:`MassModel`.
         target: ``(N, 3)`` target points [m], or None for a support polygon.
         support: the support frames' indices in the robot's end frames.
-        corners: ``(len(support), 4, 3)`` each support frame's sole corners in its axes [m].
+        corners: ``(len(support), K, 3)`` each support frame's sole corners in its axes [m]
+            (:func:`sole_corners`).
         margin: [m] the CoM's projection at least this far inside the polygon.
         weight: the residual's weight [1/m].
         n_rows: ``N`` (a polygon's task has no per-row data).
@@ -408,7 +433,6 @@ def center_of_mass_task(robot, spec, rows: int, *, pos_tol: float, where: str = 
                          "balance is a floating base's task (load the robot with floating_base=True)", argument=where)
     solver = robot.solver_robot
     mass = mass_model(solver)
-    dtype = solver.dtype
     target = None
     if spec.targets is not None:
         t = spec.targets
@@ -427,8 +451,10 @@ def center_of_mass_task(robot, spec, rows: int, *, pos_tol: float, where: str = 
             raise InputError(f"{where}: CenterOfMass: support frame {missing[0]!r} is no end frame of this robot "
                              f"(frames: {list(robot.frames)}); give the task in a task list", argument=where)
         support = tuple(robot.frames.index(f) for f in spec.support)
-        corners = torch.tensor(np.stack([sole_corners(robot, f) for f in spec.support]), dtype=torch.float64,
-                               device=robot.device)
+        soles = [sole_corners(robot, f) for f in spec.support]
+        K = max(len(s) for s in soles)  # (a sole of fewer corners padded with its last: the hull is the same)
+        soles = [np.concatenate([s, np.repeat(s[-1:], K - len(s), 0)]) for s in soles]
+        corners = torch.tensor(np.stack(soles), dtype=torch.float64, device=robot.device)
     weight = 1.0 if spec.weight is None else float(spec.weight)
     return CenterOfMassTask(mass.to(torch.float64), target, support, corners, float(spec.margin), weight, rows,
                             pos_tol / (spec.tol or pos_tol))
