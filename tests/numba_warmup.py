@@ -43,6 +43,8 @@ def _closed_forms():
 
 
 def _compiled_lm():
+    import torch
+
     import batchik
 
     for name in ("kinova", "xarm7"):  # float32 (the default) and float64 robots: one kernel signature
@@ -50,6 +52,10 @@ def _compiled_lm():
         T = r.fk(r.sample(4, generator=0))
         batchik.solve(r, T, seeds_per_target=2, engine="compiled")  # the serial kernel (<= 8 targets)
         batchik.solve(r, T, seeds_per_target=2, engine="compiled", generator=0)
+    # The host seeding and the continuous joints' wrap compile a signature per dtype (Kinova has
+    # continuous joints): a float64 robot's too.
+    r = batchik.load_robot("kinova", dtype=torch.float64)
+    batchik.solve(r, r.fk(r.sample(1, generator=0)), generator=0)
 
 
 def _compiled_lm_parallel():
