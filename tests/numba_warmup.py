@@ -129,10 +129,11 @@ def _diagnostics():
 
 
 GROUPS = (
-    (_panda_closed_form, _compiled_tree, _compiled_kinematics, _closed_forms, _diagnostics),
-    (_compiled_lm, _compiled_lm_parallel, _compiled_tree_collision),
+    (_panda_closed_form, _compiled_tree, _compiled_kinematics, _closed_forms, _diagnostics, _compiled_lm_parallel),
+    (_compiled_lm, _compiled_tree_collision),
 )
-"""The stages of each warm-up process: ~61 and ~67 s of compiling, side by side on 2 quiet cores."""
+"""The stages of each warm-up process: ~93 and ~92 s of compiling, side by side on 2 quiet cores (the
+tree collision kernel alone ~57 s, the tree kernel ~42 s, the serial LM in both dtypes ~34 s)."""
 
 
 def main(argv: list[str]) -> None:

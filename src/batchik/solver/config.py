@@ -76,7 +76,9 @@ class SolveConfig:
     GPU, take the engine ``"auto"`` would). Several frames or a floating base: ``"compiled"``, and
     ``"auto"`` from ``batchik.solver.engines.COMPILED_TREE_MIN_TARGETS`` targets, run the compiled
     tree kernel on the CPU where every frame is a full pose or a position, else the batched LM
-    (``"pinocchio"`` too). Collision tasks and costs always take the batched LM."""
+    (``"pinocchio"`` too). Costs always take the batched LM; collision tasks take the compiled
+    kernel on the CPU where it supports the frame task (``"auto"`` and ``"compiled"``; a chain's or a
+    tree's), else the batched LM."""
 
     threads: int | None = None
     """Torch intra-op threads of the solve, set for its duration and restored after (the CPU's

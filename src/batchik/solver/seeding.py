@@ -6,8 +6,6 @@ starts with its frames around their targets."""
 
 from __future__ import annotations
 
-import weakref
-
 import numpy as np
 import torch
 from numba import njit
@@ -185,24 +183,21 @@ def _host_library_and_uniform(robot: Robot, poses: torch.Tensor, n_near: int, n_
     return _library_and_uniform_kernel(T, p_l, r_l, lib, min(n_near, lib.shape[0]), ROT_SCALE**2, u, n_uniform, lo, span)
 
 
-_HOST_ARRAYS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
 def _host_arrays(robot: Robot, library_size: int) -> tuple[np.ndarray, ...]:
     """The seed library of ``library_size`` (its configurations rounded to the robot's dtype, as
     :func:`fixed_library_seeds` rounds each pick, and its end frames) and the sampling bounds' ``lo``,
-    ``span`` in the robot's dtype, as host arrays, built once per robot and size."""
-    cache = _HOST_ARRAYS.get(robot)
-    if cache is None:
-        cache = _HOST_ARRAYS[robot] = {}
-    if library_size not in cache:
+    ``span`` in the robot's dtype, as host arrays, built once per robot and size (kept beside the
+    library itself, on the robot's oracle)."""
+    cache = robot.oracle.__dict__.setdefault("_host_seed_arrays", {})
+    key = (library_size, robot.dtype)
+    if key not in cache:
         lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
         lo = robot.sampling_bounds()[0]
         dt = _NUMPY[robot.dtype]
-        cache[library_size] = (np.ascontiguousarray(lib_q.numpy().astype(dt)), np.ascontiguousarray(p_l.numpy()),
-                               np.ascontiguousarray(r_l.numpy()), np.ascontiguousarray(lo.cpu().numpy()),
-                               np.ascontiguousarray(robot._sampling_span.cpu().numpy()))
-    return cache[library_size]
+        cache[key] = (np.ascontiguousarray(lib_q.numpy().astype(dt)), np.ascontiguousarray(p_l.numpy()),
+                      np.ascontiguousarray(r_l.numpy()), np.ascontiguousarray(lo.cpu().numpy()),
+                      np.ascontiguousarray(robot._sampling_span.cpu().numpy()))
+    return cache[key]
 
 
 @njit(cache=True, nogil=True)
