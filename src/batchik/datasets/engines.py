@@ -36,6 +36,7 @@ from multiprocessing.connection import Connection
 
 from ..checks import check_choice, check_int
 from ..errors import DatasetError, InputError, InputTypeError
+from ..solver.finish_pool import main_lacks_the_guard
 
 __all__ = ["ClusterError", "Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "check_engine", "make_engine",
            "ENGINES"]
@@ -44,8 +45,8 @@ ENGINES = ("local", "ray")
 _NO_RAY = "engine: 'ray' needs the ray package: pip install 'batchik[ray]'"
 _GUARD = (
     "workers: the local engine's worker processes died at start: a script that calls generate_dataset with "
-    "workers > 1 must do it under `if __name__ == \"__main__\":` (each worker runs the script again as it starts, "
-    "script again in each of them), or pass workers=1"
+    "workers > 1 must do it under `if __name__ == \"__main__\":` (each worker runs the script again as it starts), "
+    "or pass workers=1"
 )
 
 
@@ -54,20 +55,6 @@ def _in_a_rerun_of_the_main_script() -> bool:
     it as ``__mp_main__`` while the worker starts): a pool started there can never work."""
     starting = getattr(multiprocessing.current_process(), "_inheriting", False)  # multiprocessing's own test
     return bool(starting) and "__mp_main__" in sys.modules  # runpy's module of the script, while it runs
-
-
-def _main_lacks_the_guard() -> bool:
-    """True when ``__main__`` is a script file (not a REPL, ``python -c``, or a module run with
-    ``-m``) whose text has no ``__main__`` guard: pool workers running it again die at start."""
-    main = sys.modules.get("__main__")
-    path = getattr(main, "__file__", None)
-    if path is None or getattr(main, "__spec__", None) is not None:
-        return False
-    try:
-        with open(path, encoding="utf-8") as f:
-            return "__main__" not in f.read()
-    except (OSError, UnicodeDecodeError):
-        return False
 
 
 class Engine:
@@ -158,7 +145,7 @@ class LocalPoolEngine(Engine):
                 try:
                     result = fut.result()
                 except BrokenProcessPool as exc:  # the workers died before any result came back
-                    if not self._started and _main_lacks_the_guard():
+                    if not self._started and main_lacks_the_guard():
                         raise DatasetError(_GUARD) from exc
                     raise
                 self._started = True

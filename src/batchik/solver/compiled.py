@@ -72,7 +72,7 @@ from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
 from .seeding import ALIGN_ROT_WEIGHT, random_seeds
 from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, cholesky_solve_jit, clip_trial_jit,
-                   converge_tolerances, damped_solve_jit, held_joint_jit, next_damping_jit, next_patience_jit,
+                   converge_tolerances, damped_solve_jit, hold_pushed_joints_jit, next_damping_jit, next_patience_jit,
                    polish_done_jit, stalled_jit, within_jit)
 
 __all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
@@ -535,12 +535,7 @@ def _held_step(Je, e, m, d, q, lo, hi, max_step, free, dq, A, x, W):
         _pose_solve(Je, e, d, free, dq, A, x, W)
     else:
         damped_solve_jit(Je, e, m, d, free, dq, A, x)
-    held = False
-    for j in range(n):
-        if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
-            free[j] = False
-            held = True
-    if held:
+    if hold_pushed_joints_jit(q, lo, hi, dq, free):
         if pose:
             _pose_solve(Je, e, d, free, dq, A, x, W)
         else:
@@ -1452,12 +1447,7 @@ def _tree_held_step(tree, rows, Je, e, d, q, lo, hi, max_step, free, dq, A, x):
     for j in range(n):
         free[j] = True
     _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x)
-    held = False
-    for j in range(n):
-        if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
-            free[j] = False
-            held = True
-    if held:
+    if hold_pushed_joints_jit(q, lo, hi, dq, free):
         _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x)
     return cap_step_jit(dq, max_step)
 
@@ -1478,12 +1468,7 @@ def _tree_held_step_cached(tree, rows, Je, e, d, q, lo, hi, max_step, free, dq, 
         for c in range(i + 1):
             A[i, c] = G[i, c]
     _tree_rows_solve(tree, rows, Je, e, d, free, dq, A, x)
-    held = False
-    for j in range(n):
-        if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
-            free[j] = False
-            held = True
-    if held:
+    if hold_pushed_joints_jit(q, lo, hi, dq, free):
         _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x)
     return cap_step_jit(dq, max_step)
 

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from .step import cap_step_jit, damped_solve_jit, held_joint_jit
+from .step import cap_step_jit, damped_solve_jit, hold_pushed_joints_jit
 
 __all__ = ["collision_arrays", "collision_rows_jit", "collision_jacobian_jit", "point_jacobian_jit", "held_step_jit"]
 
@@ -309,11 +309,6 @@ def held_step_jit(Je, e, d, q, lo, hi, max_step, free, dq, A, x):
     for j in range(n):
         free[j] = True
     damped_solve_jit(Je, e, Je.shape[0], d, free, dq, A, x)
-    held = False
-    for j in range(n):
-        if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
-            free[j] = False
-            held = True
-    if held:
+    if hold_pushed_joints_jit(q, lo, hi, dq, free):
         damped_solve_jit(Je, e, Je.shape[0], d, free, dq, A, x)
     return cap_step_jit(dq, max_step)

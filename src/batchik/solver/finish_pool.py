@@ -45,7 +45,8 @@ import torch
 from ..errors import BatchikError, BatchikWarning
 from .threads import capped_at_cores, free_cores, torch_threads
 
-__all__ = ["FINISH_MIN_ROWS", "FinishPool", "FinishWorkerError", "finish_workers", "slice_bounds"]
+__all__ = ["FINISH_MIN_ROWS", "FinishPool", "FinishWorkerError", "finish_workers", "slice_bounds",
+           "main_lacks_the_guard"]
 
 FINISH_MIN_ROWS = 10000
 """Rows below which the automatic ``finish_workers`` finishes in the calling process. Measured on a
@@ -68,11 +69,13 @@ def _workers_unwelcome() -> bool:
     (a dataset's pool worker, already one of several), or where ``__main__`` is a script file
     without a ``__main__`` guard (each worker runs it again as it starts, and would solve and start
     workers of its own)."""
-    return multiprocessing.parent_process() is not None or _main_unguarded()
+    return multiprocessing.parent_process() is not None or main_lacks_the_guard()
 
 
-def _main_unguarded() -> bool:
-    """True when ``__main__`` is a script file whose text has no ``__main__`` guard."""
+def main_lacks_the_guard() -> bool:
+    """True when ``__main__`` is a script file (not a REPL, ``python -c``, or a module run with
+    ``-m``) whose text has no ``__main__`` guard: worker processes (this pool's, a dataset pool's)
+    import it again as they start, and would run it. The one test of it."""
     main = sys.modules.get("__main__")
     path = getattr(main, "__file__", None)
     if path is None or getattr(main, "__spec__", None) is not None:
@@ -409,7 +412,7 @@ class FinishPool:
             code = self._workers[k].process.exitcode
             if attempt:
                 hint = (" (each worker imports the main script again as it starts: a script that starts them "
-                        "must solve under `if __name__ == \"__main__\":`)" if _main_unguarded() else "")
+                        "must solve under `if __name__ == \"__main__\":`)" if main_lacks_the_guard() else "")
                 raise FinishWorkerError(
                     f"finish_workers: a finish worker process died twice on the same slice of rows "
                     f"(exit code {code}){hint}; finish_workers=1 finishes in the calling process",

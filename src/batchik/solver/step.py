@@ -48,6 +48,7 @@ __all__ = [
     "STALL_PATIENCE", "MIN_ITERS_FOR_RESTART", "PROGRESS", "MIN_DAMPING", "MIN_DAMPING32", "POLISHED_COST",
     "damping_floor", "converge_tolerances", "within", "within_jit", "converged",
     "capped_trial", "capped_trial64", "lm_trial", "lm_trial64", "cap_step_jit", "clip_trial_jit", "held_joint_jit",
+    "hold_pushed_joints_jit",
     "damping_update", "damping_update64", "trial_verdict", "trial_verdict64", "trial_verdict_scalar",
     "next_damping_scalar", "next_patience_scalar", "next_damping_jit", "next_patience_jit",
     "stalled", "stalled64", "stalled_scalar", "stalled_jit", "polish_done", "polish_done_jit",
@@ -154,6 +155,19 @@ def lm_trial64(J: np.ndarray, e: np.ndarray, lam, cost, q: np.ndarray, lower: np
 held_joint_jit = njit(cache=True, inline="always")(held_joints)
 """:func:`batchik.tasks.linalg.held_joints` compiled, for one joint's scalars ``(q, lower, upper,
 motion)``: the held-joint rule of :func:`batchik.tasks.held_step`, which the kernel's step uses."""
+
+
+@njit(cache=True, inline="always")
+def hold_pushed_joints_jit(q, lo, hi, dq, free):
+    """The held-joint round's test on one problem's step ``dq (n,)`` from ``q (n,)``: every joint that
+    :data:`held_joint_jit` holds (on a limit, the step pushing outwards) marked not ``free``; True
+    when one was (the step is then solved again without them). The compiled steps' one copy of it."""
+    held = False
+    for j in range(q.shape[0]):
+        if held_joint_jit(q[j], lo[j], hi[j], dq[j]):
+            free[j] = False
+            held = True
+    return held
 
 
 @njit(cache=True, inline="always")
