@@ -8,7 +8,16 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["host64", "from_host"]
+__all__ = ["NUMPY_DTYPES", "host", "host64", "from_host"]
+
+NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
+"""The numpy dtype of each torch float dtype the package computes in (numpy's casts round as torch's)."""
+
+
+def host(t: torch.Tensor) -> np.ndarray:
+    """``t``'s values as a numpy array on the host in ``t``'s dtype (detached): a host tensor's own
+    memory, without the no-op conversions."""
+    return t.numpy() if t.device.type == "cpu" and not t.requires_grad else t.detach().cpu().numpy()
 
 
 def host64(t: torch.Tensor) -> np.ndarray:

@@ -70,7 +70,7 @@ from ..tasks.frames import FramesTask
 from .compiled_collision import collision_jacobian_jit, collision_rows_jit, held_step_jit
 from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
-from .seeding import ALIGN_ROT_WEIGHT, random_seeds
+from .seeding import ALIGN_ROT_WEIGHT
 from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, cholesky_solve_jit, clip_trial_jit,
                    converge_tolerances, damped_solve_jit, hold_pushed_joints_jit, next_damping_jit, next_patience_jit,
                    polish_done_jit, stalled_jit, within_jit)
@@ -929,9 +929,9 @@ def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generato
     seeds = np.ascontiguousarray(seeds, dtype=np.float64)
     B, S, n = seeds.shape
     K = S if cfg.restarts else 0
-    # (restart_seeds' draws; a floating base is placed on the targets in the kernel, when a draw is
-    # taken: most targets take none, and the batched fit of them all cost Talos 10,000 ~10% of a solve)
-    pool = random_seeds(robot, B * K, "sobol" if cfg.seeding == "sobol" else "uniform", generator)
+    # (No targets: a floating base is placed on the targets in the kernel, when a draw is taken: most
+    # targets take none, and the batched fit of them all cost Talos 10,000 ~10% of a solve.)
+    pool = restart_seeds(robot, B * K, cfg, generator)
     pool = np.ascontiguousarray(np.clip(pool.double().cpu().numpy().reshape(B, K, n), tree.lo, tree.hi))
     streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
     streams = np.ascontiguousarray(streams.random_(-(1 << 63), None, generator=generator).cpu().numpy().view(np.uint64))

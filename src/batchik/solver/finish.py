@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ..diagnostics import near_singular
-from ..host import from_host, host64
+from ..host import NUMPY_DTYPES, from_host, host, host64
 from ..kinematics import base_pose7, jacobian
 from ..robots import Robot, round_inside, wrap_continuous
 from ..tasks import FrameTask
@@ -36,14 +36,6 @@ if TYPE_CHECKING:
 
 __all__ = ["polish_and_judge", "finish_rows", "mesh_check", "finish", "make_result", "exact_result", "merge_rows",
            "on_robot"]
-
-_NUMPY = {torch.float32: np.float32, torch.float64: np.float64}
-
-
-def _host(t: torch.Tensor) -> np.ndarray:
-    """``t``'s values as a host array in its dtype (a host tensor's own memory, without the two
-    no-op conversions)."""
-    return t.numpy() if t.device.type == "cpu" and not t.requires_grad else t.detach().cpu().numpy()
 
 
 def polish_and_judge(
@@ -184,7 +176,7 @@ def finish(
     # per-target engine stops at its first converged seed: among exact answers the working dtype's
     # errors are rounding noise, and ranking by them would jump between branches as a target moves);
     # with costs, the cheapest of those first. Then the others by score.
-    score_all = pose_all = score(_host(lm.pos_err), _host(lm.rot_err))
+    score_all = pose_all = score(host(lm.pos_err), host(lm.rot_err))
     if collision is not None:
         score_all = collision_score(torch.from_numpy(score_all), lm.depth.detach().cpu().double()).numpy()
     order = np.argsort(np.where(score_all <= 1, 0.0, score_all), axis=1, kind="stable")
@@ -282,7 +274,7 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         # wrapped again once rounded: a float64 angle just above -pi becomes float32's -pi, below it
         if dev.type == "cpu" and all_q.device.type == "cpu" and not all_q.requires_grad:
             # (numpy's cast rounds as torch's; torch's .to() costs a one-target solve ~3 us)
-            all_q = torch.from_numpy(all_q.numpy().astype(_NUMPY[robot.dtype]))
+            all_q = torch.from_numpy(all_q.numpy().astype(NUMPY_DTYPES[robot.dtype]))
         else:
             all_q = all_q.to(dev, robot.dtype)
         all_q = wrap_continuous(robot, all_q)

@@ -105,10 +105,11 @@ def restart_seeds(
     start: a restart replaces a seed that failed, and wants one unlike the library's nearest).
     With a collision task (``n`` rows), a seed whose spheres collide is redrawn, up to
     ``_CLEAR_DRAWS`` draws in all (the least deep kept). A floating base is placed on the targets
-    of the ``n`` rows of ``targets`` (the frame task, see ``seeding.align_base``)."""
+    of the ``n`` rows of ``targets`` (the frame task, see ``seeding.align_base``); without
+    ``targets`` its coordinates stay 0, as drawn (the compiled tree kernel places them itself)."""
     kind = "sobol" if config.seeding == "sobol" else "uniform"
     q = random_seeds(robot, n, kind, generator)
-    if robot.base_coordinates and n:  # (no rows: no targets to place a base on)
+    if robot.base_coordinates and n and targets is not None:  # (no rows: no targets to place a base on)
         q = align_base(robot, q, targets)
     if collision is None or n == 0:
         return q

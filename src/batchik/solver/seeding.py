@@ -12,7 +12,7 @@ from numba import njit
 
 from ..checks import check_q
 from ..errors import InputError
-from ..host import from_host
+from ..host import NUMPY_DTYPES, from_host
 from ..robots import Robot, make_generator, round_inside
 from .analytic import closed_form_branches
 
@@ -159,11 +159,8 @@ def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size:
         poses.detach().to("cpu", torch.float64).numpy())
     idx = _nearest64(np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3].reshape(-1, 9)),
                      p_l.numpy(), r_l.numpy(), min(k, p_l.shape[0]), ROT_SCALE**2)
-    seeds = lib_q.numpy()[idx].astype(_NUMPY[robot.dtype], copy=False)  # (numpy's rounding is torch's)
+    seeds = lib_q.numpy()[idx].astype(NUMPY_DTYPES[robot.dtype], copy=False)  # (numpy's rounding is torch's)
     return seeds if host else torch.from_numpy(seeds).to(robot.device)
-
-
-_NUMPY = {torch.float32: np.float32, torch.float64: np.float64}
 
 
 def _host_library_and_uniform(robot: Robot, poses: torch.Tensor, n_near: int, n_uniform: int, library_size: int,
@@ -193,7 +190,7 @@ def _host_arrays(robot: Robot, library_size: int) -> tuple[np.ndarray, ...]:
     if key not in cache:
         lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
         lo = robot.sampling_bounds()[0]
-        dt = _NUMPY[robot.dtype]
+        dt = NUMPY_DTYPES[robot.dtype]
         cache[key] = (np.ascontiguousarray(lib_q.numpy().astype(dt)), np.ascontiguousarray(p_l.numpy()),
                       np.ascontiguousarray(r_l.numpy()), np.ascontiguousarray(lo.cpu().numpy()),
                       np.ascontiguousarray(robot._sampling_span.cpu().numpy()))
@@ -498,7 +495,7 @@ def make_seeds(
         parts.append(random_seeds(robot, n_targets * n_drawn, method, generator, host=host).reshape(
             n_targets, n_drawn, dof))
     if host and not (len(parts) == 1 and isinstance(parts[0], torch.Tensor)):
-        want = _NUMPY[dtype or robot.dtype]
+        want = NUMPY_DTYPES[dtype or robot.dtype]
         arrays = [p.numpy() if isinstance(p, torch.Tensor) else p for p in parts]
         if len(arrays) == 1 and user is None:  # (a fresh array already, but for the dtype)
             seeds = torch.from_numpy(np.ascontiguousarray(arrays[0], dtype=want))
