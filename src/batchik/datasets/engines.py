@@ -27,7 +27,6 @@ import multiprocessing
 import os
 import signal
 import socket
-import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -36,7 +35,7 @@ from multiprocessing.connection import Connection
 
 from ..checks import check_choice, check_int
 from ..errors import DatasetError, InputError, InputTypeError
-from ..solver.finish_pool import main_lacks_the_guard
+from ..solver.finish_pool import in_a_rerun_of_the_main_script, main_lacks_the_guard, worker_context
 
 __all__ = ["ClusterError", "Engine", "InlineEngine", "LocalPoolEngine", "RayEngine", "check_engine", "make_engine",
            "ENGINES"]
@@ -48,13 +47,6 @@ _GUARD = (
     "workers > 1 must do it under `if __name__ == \"__main__\":` (each worker runs the script again as it starts), "
     "or pass workers=1"
 )
-
-
-def _in_a_rerun_of_the_main_script() -> bool:
-    """True in a pool worker that is running the user's main script again (multiprocessing runs
-    it as ``__mp_main__`` while the worker starts): a pool started there can never work."""
-    starting = getattr(multiprocessing.current_process(), "_inheriting", False)  # multiprocessing's own test
-    return bool(starting) and "__mp_main__" in sys.modules  # runpy's module of the script, while it runs
 
 
 class Engine:
@@ -88,10 +80,6 @@ class InlineEngine(Engine):
             yield key, fn(*args)
 
 
-_START_METHOD = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-_PRELOAD = ["batchik.datasets.worker_start"]  # what the fork server imports once for every worker
-
-
 def _exit_with_driver(alive: Connection) -> None:
     """Pool worker initializer: exit as soon as the driver is gone, whatever signal ended it; and
     leave Ctrl-C to the driver, which stops the pool itself (no traceback from every worker).
@@ -120,9 +108,7 @@ class LocalPoolEngine(Engine):
 
     def __init__(self, workers: int):
         self.workers = workers
-        context = multiprocessing.get_context(_START_METHOD)
-        if _START_METHOD == "forkserver":
-            context.set_forkserver_preload(_PRELOAD)  # (read when the server starts: the first pool)
+        context = worker_context()
         # The write end stays in this process alone (never sent to a worker, not inheritable):
         # each worker gets the read end and exits when it sees end-of-file.
         self._alive_r, self._alive_w = multiprocessing.Pipe(duplex=False)
@@ -259,7 +245,7 @@ def check_engine(engine: str, workers: int | None = None, address: str | None = 
     these arguments (without starting it: no processes, no Ray); :class:`ClusterError` when nothing
     answers at a Ray ``address``."""
     check_choice("engine", engine, ENGINES)
-    if engine == "local" and workers != 1 and _in_a_rerun_of_the_main_script():
+    if engine == "local" and workers != 1 and in_a_rerun_of_the_main_script():
         raise DatasetError(_GUARD)  # before anything is written: this worker would only race its parent
     if workers is not None:
         check_int("workers", workers, low=1)

@@ -46,7 +46,7 @@ from ..errors import BatchikError, BatchikWarning
 from .threads import capped_at_cores, free_cores, torch_threads
 
 __all__ = ["FINISH_MIN_ROWS", "FinishPool", "FinishWorkerError", "finish_workers", "slice_bounds",
-           "main_lacks_the_guard"]
+           "in_a_rerun_of_the_main_script", "main_lacks_the_guard", "worker_context"]
 
 FINISH_MIN_ROWS = 10000
 """Rows below which the automatic ``finish_workers`` finishes in the calling process. Measured on a
@@ -56,7 +56,18 @@ Talos' four frames and ~25-60 us for the polish; below 10,000 rows a second proc
 milliseconds at most, and loses more beside other work on the cores."""
 
 _START_METHOD = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-_PRELOAD = ["batchik.datasets.worker_start"]  # (the dataset pool's: one fork server serves both)
+_PRELOAD = ["batchik.datasets.worker_start"]  # what the fork server imports once for every worker
+
+
+def worker_context():
+    """The ``multiprocessing`` context of batchik's worker processes, the finish's and a dataset's
+    local pool (one fork server serves both): ``forkserver`` (``spawn`` where the platform lacks it),
+    its server preloading :mod:`batchik.datasets.worker_start` (read when the server starts: the
+    first pool's workers)."""
+    context = multiprocessing.get_context(_START_METHOD)
+    if _START_METHOD == "forkserver":
+        context.set_forkserver_preload(_PRELOAD)
+    return context
 
 
 class FinishWorkerError(BatchikError, RuntimeError):
@@ -87,6 +98,14 @@ def main_lacks_the_guard() -> bool:
         return False
 
 
+def in_a_rerun_of_the_main_script() -> bool:
+    """True in a worker process (this pool's, a dataset pool's) that is running the user's main
+    script again (multiprocessing runs it as ``__mp_main__`` while the worker starts): a pool
+    started there can never work."""
+    starting = getattr(multiprocessing.current_process(), "_inheriting", False)  # multiprocessing's own test
+    return bool(starting) and "__mp_main__" in sys.modules  # runpy's module of the script, while it runs
+
+
 def finish_workers(requested: int | None, rows: int) -> int:
     """The processes a finish of ``rows`` rows runs on (the caller counts as one): ``requested``
     when given (at most the usable cores, with a :class:`~batchik.errors.BatchikWarning`; at most
@@ -99,7 +118,7 @@ def finish_workers(requested: int | None, rows: int) -> int:
             return 1
         n = free_cores()
         return 1 if n <= 1 or _workers_unwelcome() else min(n, rows)
-    if getattr(multiprocessing.current_process(), "_inheriting", False):
+    if in_a_rerun_of_the_main_script():
         return 1  # (a worker importing an unguarded main script again as it starts: it can start none)
     return max(1, capped_at_cores("finish_workers", min(requested, rows), stacklevel=4,
                                   what="the finish uses {n} process(es)"))
@@ -250,7 +269,7 @@ class FinishPool:
     def __init__(self, robot):
         self._robot = weakref.ref(robot)
         self._robot_type = type(robot)
-        self._context = multiprocessing.get_context(_START_METHOD)
+        self._context = worker_context()
         self._workers: list[_Worker] = []
         self._lock = threading.Lock()  # one run, start or close at a time
         self._robot_bytes: bytes | None = None
@@ -273,8 +292,6 @@ class FinishPool:
     def _start(self, n: int) -> None:
         if self.closed:
             raise FinishWorkerError("finish_workers: the finish pool is closed", argument="finish_workers")
-        if _START_METHOD == "forkserver":
-            self._context.set_forkserver_preload(_PRELOAD)  # (read when the server starts)
         if self.failed is not None:
             raise self.failed
         if self._robot_bytes is None:
