@@ -14,9 +14,12 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 
+# The last step compiles batchik's numba kernels into numba's cache (1-2 min on 2 cores; a few seconds
+# when the cache is already there): no solve, worker or test waits for the compiler afterwards.
 install: $(PY)
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet "$(TORCH)"
 	$(PY) -m pip install --quiet -e .
+	$(VENV)/bin/batchik precompile
 
 install-test: install install-browser
 	$(PY) -m pip install --quiet -e ".[test]"

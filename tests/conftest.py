@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import os
 import tempfile
+from pathlib import Path
 
 import pytest
 import torch
@@ -48,35 +49,33 @@ _WARMUP_WAIT_S = 300.0  # the longest a worker waits for them (a quiet core comp
 
 
 def pytest_sessionstart(session):
-    """Compile batchik's slowest numba kernels (tests/numba_warmup.py) in processes of their own:
-    on a fresh checkout numba's on-disk cache is empty and the session would otherwise compile them
-    itself, one after another. Under pytest-xdist (``make test``: two workers) the controller starts
-    two processes, one per core, each a group of the stages, and the workers wait for both before
-    their first test (:func:`pytest_runtestloop`; they collect meanwhile): a worker that reached a
-    kernel the warm-up was still compiling compiled it too, three compilers on two cores. A serial
-    session starts one process with every stage and goes on beside it (a kernel it reaches first
-    it compiles as usual; numba writes its cache atomically). On a warm cache the processes only
-    load what is there (a few seconds)."""
+    """Compile batchik's numba kernels (``batchik.precompile``) in processes of their own: ``make
+    test`` compiles them before the session (``batchik precompile``), and on that warm cache these
+    processes only load them (a few seconds); after an edit of a kernel's module the cache is cold
+    and the session would otherwise compile them itself, one after another. Under pytest-xdist
+    (``make test``: two workers) the controller starts one process per group of stages, and the
+    workers wait for them before their first test (:func:`pytest_runtestloop`; they collect
+    meanwhile): a worker that reached a kernel a process was still compiling compiled it too, three
+    compilers on two cores. A serial session starts one process with every stage and goes on beside
+    it (a kernel it reaches first it compiles as usual; numba writes its cache atomically)."""
     import subprocess
-    import sys
-    from pathlib import Path
 
-    from .numba_warmup import GROUPS
+    from batchik.precompile import GROUPS, group_command
 
     if os.environ.get("BATCHIK_TEST_NUMBA_WARMUP", "1") == "0":  # (to time the session without it)
         return
     if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: its controller started the processes
         return
-    script = str(Path(__file__).with_name("numba_warmup.py"))
     if not getattr(session.config.option, "numprocesses", None):
-        groups = [[]]  # every stage, in one process
+        commands = [group_command(keep_going=True)]  # every stage, in one process
     else:
         marks = Path(tempfile.mkdtemp(prefix="batchik-numba-warmup-"))
-        groups = [[str(g), "--done", str(marks / f"group{g}")] for g in range(len(GROUPS))]
-        os.environ[_WARMUP_DONE] = os.pathsep.join(args[-1] for args in groups)  # (the workers inherit it)
-    for args in groups:
-        _WARMUP.append(subprocess.Popen([sys.executable, script, *args], stdin=subprocess.DEVNULL,
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        dones = [str(marks / f"group{g}") for g in range(len(GROUPS))]
+        os.environ[_WARMUP_DONE] = os.pathsep.join(dones)  # (the workers inherit it)
+        commands = [group_command(g, keep_going=True, done=d) for g, d in enumerate(dones)]
+    for command in commands:
+        _WARMUP.append(subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.DEVNULL))
 
 
 _SLOW_FILES = ("test_readme.py", "test_composition.py", "test_dataset_kill.py", "test_dataset.py", "test_notebooks.py",
@@ -98,7 +97,6 @@ def pytest_collection_modifyitems(config, items):
 def pytest_runtestloop(session):
     """A pytest-xdist worker: wait (collected, before the first test) for the warm-up processes."""
     import time
-    from pathlib import Path
 
     marks = os.environ.get(_WARMUP_DONE)
     if not marks or not hasattr(session.config, "workerinput"):

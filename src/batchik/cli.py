@@ -12,6 +12,7 @@
     batchik report --robot panda ur5 [--out DIR] [--n 1000] [--format html|md]
     batchik inspect --robot panda --q 0 -0.8 0 -2.4 0 1.6 0.8 | --q-file Q.npy
     batchik inspect --robot panda --self-collision [--world W.json] [--q ...]   (the collision model)
+    batchik precompile [--jobs N]   (numba's kernels compiled into its cache ahead of the first solve)
 
 Errors in the input are printed as one line (``batchik: error: ...``, naming the flag at fault)
 with exit status 2; a failure of the run itself (a missing optional package, a torch or CUDA
@@ -270,6 +271,10 @@ def _parser() -> argparse.ArgumentParser:
     group.add_argument("--q", type=float, nargs="+", help="one configuration: dof joint values [rad or m]")
     group.add_argument("--q-file", default=None, help=".npy of (N, dof) configurations")
     i.add_argument("--threshold", type=float, default=None, help="near-singular threshold on sigma_min (default 1e-2)")
+    pc = sub.add_parser("precompile", help="compile batchik's numba kernels into numba's on-disk cache now (1-2 min), "
+                        "so that no later solve waits for the compiler (make install runs it)")
+    pc.add_argument("--jobs", type=int, default=None,
+                    help="processes side by side (default: one per group of kernels, at most the usable cores)")
     return p
 
 
@@ -870,6 +875,12 @@ def _cmd_report(args) -> None:
     print(f"wrote {path}, {out / 'report.json'} and the PNG figures beside them")
 
 
+def _cmd_precompile(args) -> None:
+    from .precompile import precompile
+
+    precompile(args.jobs)
+
+
 def _cmd_inspect(args) -> None:
     import torch
 
@@ -1086,7 +1097,8 @@ def main(argv: list[str] | None = None) -> int:
             _check_common(args)
             commands = {"robots": _cmd_robots, "solve": _cmd_solve, "demo": _cmd_demo, "targets": _cmd_targets,
                         "dataset": _cmd_dataset, "reach": _cmd_reach, "retarget": _cmd_retarget,
-                        "verify": _cmd_verify, "report": _cmd_report, "inspect": _cmd_inspect}
+                        "verify": _cmd_verify, "report": _cmd_report, "inspect": _cmd_inspect,
+                        "precompile": _cmd_precompile}
             return commands[args.command](args) or 0
     except BrokenPipeError:  # `batchik ... | head`: the reader is gone, as for any Unix filter
         # Python would report the broken pipe again when it flushes stdout at exit.

@@ -1,21 +1,22 @@
-"""Compile batchik's slowest numba kernels into numba's on-disk cache, in a process of its own.
+"""Compile batchik's numba kernels into numba's on-disk cache ahead of the first solve.
 
-On a fresh clone every ``@njit(cache=True)`` kernel compiles once (each signature apart), the
-compiled LM alone 15-30 s of one core, the whole set ~90-130 s. ``conftest.py`` starts this script
-when the session starts, as two processes that split the stages (``GROUPS``, balanced by their
-compile times on this project's 2-core machine: ``python tests/numba_warmup.py --time`` prints
-them); under pytest-xdist the workers wait for both before their first test, so that no test
-compiles a kernel the warm-up is compiling (two processes compiling one kernel on two cores while
-the other worker waits: 105 s for one composition test), and a serial session goes on beside them
-(reaching a kernel first, it compiles it itself, as without the script).
+Every ``@njit(cache=True)`` kernel compiles on its first call, each signature (float32 / float64,
+serial / parallel) apart: the compiled LM 15-30 s of one core, the tree collision kernel ~60 s, the
+whole set ~90-130 s on each of 2 cores. ``batchik precompile`` (``make install`` runs it) pays that
+once, so that no solve, dataset worker or test waits for a compiler; numba keeps the result beside
+the modules (``__pycache__``), valid until a kernel's source file changes. It runs the stages in
+``GROUPS``, one process per group (balanced by their compile times on this project's 2-core
+machine; ``python -m batchik.precompile --time`` prints them); the test session starts the same
+processes when it starts (``tests/conftest.py``: on a warm cache they only load, a few seconds).
 
 The kernels come from small public calls, so that they get the argument types the library passes
 (float32 and float64 robots, one target and a batch: the serial and the parallel kernel, a generator
-seed and none); a call that fails (an API that changed) is skipped. Within a group, the kernels the
-session needs first are compiled first.
+seed and none). Within a group, the kernels a test session needs first are compiled first.
 """
 
 from __future__ import annotations
+
+__all__ = ["GROUPS", "precompile", "run_group", "group_command", "main"]
 
 def _panda_closed_form():  # (the session's first minute needs it: first)
     import numpy as np
@@ -121,42 +122,86 @@ def _diagnostics():
     import numpy as np
 
     import batchik
-    from batchik.diagnostics import _singular_values64
+    from batchik.diagnostics import near_singular
 
     r = batchik.load_robot("panda")
     batchik.diagnose(r, r.sample(4, generator=0))
-    _singular_values64(np.ones((2, 6, 7)))
+    near_singular(r, r.sample(2, generator=0), J=np.ones((2, 6, 7)))  # one frame's host path
+    r = batchik.load_robot("baxter")  # several frames': every singular value on the host
+    near_singular(r, r.sample(2, generator=0), J=np.ones((2, len(r.frames), 6, r.dof)))
 
 
 GROUPS = (
     (_panda_closed_form, _compiled_tree, _compiled_kinematics, _closed_forms, _diagnostics, _compiled_lm_parallel),
     (_compiled_lm, _compiled_tree_collision),
 )
-"""The stages of each warm-up process: ~93 and ~92 s of compiling, side by side on 2 quiet cores (the
+"""The stages of each process: ~93 and ~92 s of compiling, side by side on 2 quiet cores (the
 tree collision kernel alone ~57 s, the tree kernel ~42 s, the serial LM in both dtypes ~34 s)."""
 
 
-def main(argv: list[str]) -> None:
-    """``numba_warmup.py [GROUP] [--time] [--done PATH]``: the stages of ``GROUPS[GROUP]`` (all, in
-    order, without one), each timed on stdout with ``--time``; PATH is written when it ends, however
-    it ends (what the test session's workers wait for)."""
+def run_group(stages, *, timed: bool = False, keep_going: bool = False) -> list[str]:
+    """Run ``stages`` (functions of ``GROUPS``) in this process; the names of those that failed.
+
+    ``timed`` prints each stage's seconds; ``keep_going`` goes on past a stage that raises (the test
+    session: a kernel this did not compile, the session compiles itself), else the first failure
+    is raised."""
     import time
     import warnings
-    from pathlib import Path
 
-    warnings.simplefilter("ignore")
-    done = Path(argv[argv.index("--done") + 1]) if "--done" in argv else None
-    picked = [a for i, a in enumerate(argv) if not a.startswith("--") and (i == 0 or argv[i - 1] != "--done")]
-    stages = GROUPS[int(picked[0])] if picked else tuple(st for g in GROUPS for st in g)
-    try:
+    failed = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
         for stage in stages:
             t0 = time.perf_counter()
             try:
                 stage()
-            except Exception:  # noqa: BLE001  (the session compiles what this did not)
-                pass
-            if "--time" in argv:
-                print(f"{stage.__name__}: {time.perf_counter() - t0:.1f} s", flush=True)
+            except Exception:
+                if not keep_going:
+                    raise
+                failed.append(stage.__name__.lstrip("_"))
+            if timed:
+                print(f"{stage.__name__.lstrip('_')}: {time.perf_counter() - t0:.1f} s", flush=True)
+    return failed
+
+
+def group_command(group: int | None = None, *, timed: bool = False, keep_going: bool = False,
+                  done: str | None = None) -> list[str]:
+    """The command line of a process compiling ``GROUPS[group]`` (every stage: None)."""
+    import sys
+
+    args = [sys.executable, "-m", "batchik.precompile"] + ([] if group is None else [str(group)])
+    return args + ["--time"] * timed + ["--keep-going"] * keep_going + ([] if done is None else ["--done", done])
+
+
+def precompile(jobs: int | None = None, *, timed: bool = True) -> None:
+    """Compile every kernel of ``GROUPS`` into numba's cache: ``jobs`` processes side by side (None:
+    one per group, at most the usable cores; 1: every stage in one process). Raises
+    ``RuntimeError`` naming a group whose process failed (its stderr is the caller's)."""
+    import os
+    import subprocess
+
+    from .checks import check_int
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    jobs = min(len(GROUPS), cores) if jobs is None else check_int("jobs", jobs, low=1)
+    groups = [None] if jobs == 1 else list(range(len(GROUPS)))
+    procs = [subprocess.Popen(group_command(g, timed=timed), stdin=subprocess.DEVNULL) for g in groups]
+    failed = [g for g, proc in zip(groups, procs) if proc.wait() != 0]
+    if failed:
+        raise RuntimeError(f"precompile: the process of group(s) {failed} failed (its error is above)")
+
+
+def main(argv: list[str]) -> None:
+    """``python -m batchik.precompile [GROUP] [--time] [--keep-going] [--done PATH]``: the stages of
+    ``GROUPS[GROUP]`` (all, in order, without one), each timed on stdout with ``--time``; PATH is
+    written when it ends, however it ends (what the test session's workers wait for)."""
+    from pathlib import Path
+
+    done = Path(argv[argv.index("--done") + 1]) if "--done" in argv else None
+    picked = [a for i, a in enumerate(argv) if not a.startswith("--") and (i == 0 or argv[i - 1] != "--done")]
+    stages = GROUPS[int(picked[0])] if picked else tuple(st for g in GROUPS for st in g)
+    try:
+        run_group(stages, timed="--time" in argv, keep_going="--keep-going" in argv)
     finally:
         if done is not None:
             done.write_text("done\n")
