@@ -82,6 +82,8 @@ def _compiled_kinematics():
 
 
 def _compiled_tree():
+    import torch
+
     import batchik
     from batchik.kinematics import base_pose7
     from batchik.solver import compiled
@@ -92,6 +94,8 @@ def _compiled_tree():
     x = solver.sample(4, generator=0)
     T = r.fk(x[:, 6:], base_pose7(x[:, :6]))
     batchik.solve(r, T, seeds_per_target=2, engine="compiled")
+    # (the host seeding's kernels compile a signature per dtype: a float64 robot's too)
+    batchik.solve(batchik.load_robot("talos", dtype=torch.float64), T.double(), seeds_per_target=2, engine="compiled")
     task = frames_task(T.double(), r.frames, pos_tol=1e-5, rot_tol=1e-4)
     compiled.tree_states(solver, x.double().numpy())
     compiled.tree_residuals(solver, task, x.double().numpy())

@@ -15,6 +15,8 @@ from ..errors import InputError
 from ..host import NUMPY_DTYPES, from_host
 from ..robots import Robot, make_generator, round_inside
 from .analytic import closed_form_branches
+from .compiled_seeding import (frames_kernel, host_tree, in_slices, nearest_into, place_bases_kernel,
+                               tree_library_kernel)
 
 __all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "tree_library_seeds", "make_seeds", "align_base",
            "solver_generator"]
@@ -71,7 +73,9 @@ def align_base(robot: Robot, x: torch.Tensor, task) -> torch.Tensor:
     R_t,f|^2`` over the frames with a target (positions ``c_f``, rotations ``R_f`` of the frames
     with the base at the origin; the rotation term for the frames whose rotation is judged,
     ``a = 0.05 m^2``): the closed form of Kabsch's problem, one 3x3 SVD per row. ``robot`` is a
-    ``solver_robot`` (``robot.base_coordinates``); ``task`` a frame task or a ``FramesTask``."""
+    ``solver_robot`` (``robot.base_coordinates``); ``task`` a frame task or a ``FramesTask``.
+    Differentiable torch code; :func:`make_seeds` places its draws on the CPU with the compiled twin
+    (``compiled_seeding.place_bases_kernel``, float64, held equal to this by the tests)."""
     from ..kinematics import frame_states
     from ..lie import so3_log
 
@@ -100,6 +104,53 @@ def align_base(robot: Robot, x: torch.Tensor, task) -> torch.Tensor:
     x[:, :3] = t_bar - (R @ c_bar[..., None])[..., 0]
     x[:, 3:6] = so3_log(R)
     return x
+
+
+def _host_targets(robot: Robot, task) -> tuple[np.ndarray, ...] | None:
+    """``task``'s targets as :func:`align_base` reads them, float64 host arrays ``(R_t (N, F, 3, 3),
+    p_t (N, F, 3), weights (N, F), judges_rotation (F,))``, for the compiled seeding
+    (:mod:`.compiled_seeding`); None where the torch rule runs instead: a robot off the CPU, or
+    targets that carry a graph (``align_base`` is differentiable in them)."""
+    if robot.device.type != "cpu":
+        return None
+    if hasattr(task, "tasks"):
+        R_t, p_t = task.targets
+        mask, judge = task.mask, [t.judges_rotation for t in task.tasks]
+    else:
+        R_t, p_t = task.R[:, None], task.p[:, None]
+        mask, judge = None, [task.judges_rotation]
+    if torch.is_grad_enabled() and (R_t.requires_grad or p_t.requires_grad):
+        return None
+    Rt = np.ascontiguousarray(R_t.detach().to("cpu", torch.float64).numpy())
+    pt = np.ascontiguousarray(p_t.detach().to("cpu", torch.float64).numpy())
+    w = np.ones(Rt.shape[:2]) if mask is None else np.ascontiguousarray(mask.cpu().numpy(), dtype=np.float64)
+    return Rt, pt, w, np.array(judge, dtype=np.bool_)
+
+
+def _host_tree_library_seeds(robot: Robot, task, targets: tuple[np.ndarray, ...], k: int, library_size: int,
+                             generator: torch.Generator | None) -> torch.Tensor:
+    """:func:`tree_library_seeds` on the CPU, in one compiled pass over the targets
+    (:func:`~.compiled_seeding.tree_library_kernel`): the same library draws, picks and base fits in
+    float64 (the torch rule's in the robot's dtype: a near tie of two library poses may rank the
+    other way, and a float32 robot's base coordinates differ in their last bits)."""
+    tree = host_tree(robot)
+    lib = random_seeds(robot, library_size, "uniform", generator).numpy()  # (M, n), the base (if any) at 0
+    R_l, p_l = frames_kernel(tree.arrays, tree.identity, tree.nb, lib.astype(np.float64))  # (M, F, ...)
+    M, F = R_l.shape[:2]
+    p_l = np.ascontiguousarray(p_l.transpose(1, 2, 0))  # (F, 3, M): by frame and component
+    r_l = np.ascontiguousarray(R_l.reshape(M, F, 9).transpose(1, 2, 0))
+    s2 = np.array([ROT_SCALE**2 if t.judges_rotation else 0.0 for t in task.tasks])
+    users, n_users = np.zeros((robot.dof, F), dtype=np.int64), np.zeros(robot.dof, dtype=np.int64)
+    for f, (_, variables, _) in enumerate(robot.frame_columns):
+        for v in variables.tolist():
+            users[v, n_users[v]] = f
+            n_users[v] += 1
+    mid = robot.neutral().double().numpy()
+    Rt, pt, w, judge = targets
+    out = np.empty((Rt.shape[0], k, robot.dof), dtype=lib.dtype)
+    in_slices(tree_library_kernel, Rt.shape[0], tree.arrays, tree.identity, tree.nb, lib, p_l, r_l, s2, users,
+              n_users, mid, Rt, pt, w, judge, ALIGN_ROT_WEIGHT, out)
+    return torch.from_numpy(out)
 
 
 def random_seeds(
@@ -154,12 +205,12 @@ def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size:
     :meth:`batchik.Oracle.seed_library` (``library_size`` configurations drawn once per robot and
     evaluated by Pinocchio), nearest first: no library FK per call, which is most of a one-target
     solve's seeding time. ``host``: the same values as a numpy array in the robot's dtype."""
-    lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
+    lib, p_l, r_l, _, _ = _host_arrays(robot, library_size)
     T = poses.detach().numpy() if poses.dtype == torch.float64 and poses.device.type == "cpu" else (
         poses.detach().to("cpu", torch.float64).numpy())
-    idx = _nearest64(np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3].reshape(-1, 9)),
-                     p_l.numpy(), r_l.numpy(), min(k, p_l.shape[0]), ROT_SCALE**2)
-    seeds = lib_q.numpy()[idx].astype(NUMPY_DTYPES[robot.dtype], copy=False)  # (numpy's rounding is torch's)
+    idx = _nearest_by_component(np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3].reshape(-1, 9)),
+                                p_l, r_l, min(k, p_l.shape[1]), ROT_SCALE**2)
+    seeds = lib[idx]
     return seeds if host else torch.from_numpy(seeds).to(robot.device)
 
 
@@ -181,26 +232,28 @@ def _host_library_and_uniform(robot: Robot, poses: torch.Tensor, n_near: int, n_
 
 
 def _host_arrays(robot: Robot, library_size: int) -> tuple[np.ndarray, ...]:
-    """The seed library of ``library_size`` (its configurations rounded to the robot's dtype, as
-    :func:`fixed_library_seeds` rounds each pick, and its end frames) and the sampling bounds' ``lo``,
-    ``span`` in the robot's dtype, as host arrays, built once per robot and size (kept beside the
-    library itself, on the robot's oracle)."""
-    cache = robot.oracle.__dict__.setdefault("_host_seed_arrays", {})
+    """The seed library of ``library_size`` (its configurations rounded to the robot's dtype, as torch
+    rounds them; its end frames' positions ``(3, M)`` and flattened rotations ``(9, M)`` by component,
+    as :func:`~.compiled_seeding.nearest_into` reads them) and the sampling bounds' ``lo``, ``span`` in
+    the robot's dtype, as host arrays, built once per robot and size (kept beside the library itself,
+    on the robot's oracle)."""
+    cache = robot.oracle.__dict__.setdefault("_host_seed_arrays_by_component", {})
     key = (library_size, robot.dtype)
     if key not in cache:
         lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
         lo = robot.sampling_bounds()[0]
         dt = NUMPY_DTYPES[robot.dtype]
-        cache[key] = (np.ascontiguousarray(lib_q.numpy().astype(dt)), np.ascontiguousarray(p_l.numpy()),
-                      np.ascontiguousarray(r_l.numpy()), np.ascontiguousarray(lo.cpu().numpy()),
+        cache[key] = (np.ascontiguousarray(lib_q.numpy().astype(dt)), np.ascontiguousarray(p_l.numpy().T),
+                      np.ascontiguousarray(r_l.numpy().T), np.ascontiguousarray(lo.cpu().numpy()),
                       np.ascontiguousarray(robot._sampling_span.cpu().numpy()))
     return cache[key]
 
 
 @njit(cache=True, nogil=True)
 def _library_and_uniform_kernel(T, p_l, r_l, lib, k, s2, u, n_u, lo, span):
-    """:func:`_host_library_and_uniform`'s pass: the ``k`` nearest of the library (:func:`_nearest64`,
-    positions and flattened rotations of ``T (B, 4, 4)``) gathered from ``lib (M, dof)``, then
+    """:func:`_host_library_and_uniform`'s pass: the ``k`` nearest of the library
+    (:func:`_nearest_by_component`, positions and flattened rotations of ``T (B, 4, 4)``; the
+    library's ``p_l (3, M)``, ``r_l (9, M)``) gathered from ``lib (M, dof)``, then
     ``lo + u * span`` for the rows of ``u (B * n_u, dof)`` (in their dtype, as torch computes it)."""
     B, dof = T.shape[0], lib.shape[1]
     p_t, r_t = np.empty((B, 3)), np.empty((B, 9))
@@ -209,7 +262,7 @@ def _library_and_uniform_kernel(T, p_l, r_l, lib, k, s2, u, n_u, lo, span):
             p_t[b, i] = T[b, i, 3]
             for j in range(3):
                 r_t[b, 3 * i + j] = T[b, i, j]
-    idx = _nearest64(p_t, r_t, p_l, r_l, k, s2)
+    idx = _nearest_by_component(p_t, r_t, p_l, r_l, k, s2)
     out = np.empty((B, k + n_u, dof))
     for b in range(B):
         for j in range(k):
@@ -226,44 +279,23 @@ def _nearest64(p_t, r_t, p_l, r_l, k, s2):
     """``(B, k)`` indices of the library poses nearest to ``B`` target poses, nearest first, by
     :func:`_pose_distances`' distance in float64 (the same ranking as :func:`_nearest`'s): positions
     ``p_t (B, 3)``, ``p_l (M, 3)``, flattened rotations ``r_t (B, 9)``, ``r_l (M, 9)``; ``s2`` the
-    rotation term's weight [m^2]. The position term first, for every library pose; the rotation
-    term only where the position term alone is nearer than the k-th nearest so far (the rotation
-    term is >= 0), and the k nearest kept sorted by insertion: no ``(B, M)`` distance matrix nor
-    ``topk`` over it (10,000 Kinova targets, M = 1,024, k = 3: 54 against 122 ms, under load)."""
-    B, M = p_t.shape[0], p_l.shape[0]
+    rotation term's weight [m^2]: :func:`_nearest_by_component` of the library by component."""
+    return _nearest_by_component(p_t, r_t, np.ascontiguousarray(p_l.T), np.ascontiguousarray(r_l.T), k, s2)
+
+
+@njit(cache=True, nogil=True)
+def _nearest_by_component(p_t, r_t, p_l, r_l, k, s2):
+    """:func:`_nearest64` of the library by component, ``p_l (3, M)``, ``r_l (9, M)``: each target's
+    search is :func:`~.compiled_seeding.nearest_into`'s, no ``(B, M)`` distance matrix nor ``topk``
+    over it (10,000 Kinova targets, M = 1,024, k = 3: 33 ms, against 65 ms for the search over the
+    library's rows that skips most rotation terms and 122 ms for the matrix and ``topk``, under load)."""
+    B, M = p_t.shape[0], p_l.shape[1]
     out = np.empty((B, k), dtype=np.int64)
     if k == 0:
         return out
-    best = np.empty(k)
-    dp2 = np.empty(M)
+    best, d = np.empty(k), np.empty(M)
     for b in range(B):
-        x, y, z = p_t[b, 0], p_t[b, 1], p_t[b, 2]
-        for m in range(M):
-            dx, dy, dz = p_l[m, 0] - x, p_l[m, 1] - y, p_l[m, 2] - z
-            dp2[m] = dx * dx + dy * dy + dz * dz
-        n = 0
-        worst = np.inf
-        for m in range(M):
-            d = dp2[m]
-            if d >= worst:
-                continue
-            tr = 0.0
-            for c in range(9):
-                tr += r_t[b, c] * r_l[m, c]
-            d += s2 * (3.0 - tr)
-            if d >= worst:
-                continue
-            j = n if n < k else k - 1
-            while j > 0 and best[j - 1] > d:  # (strict: among equal distances the first entry first)
-                best[j] = best[j - 1]
-                out[b, j] = out[b, j - 1]
-                j -= 1
-            best[j] = d
-            out[b, j] = m
-            if n < k:
-                n += 1
-            if n == k:
-                worst = best[k - 1]
+        nearest_into(p_t[b, 0], p_t[b, 1], p_t[b, 2], r_t[b], p_l, r_l, k, s2, d, best, out[b])
     return out
 
 
@@ -306,12 +338,18 @@ def tree_library_seeds(robot: Robot, task, k: int, library_size: int, generator:
     middle of the limits, then from the base of the first composition. A humanoid's limbs are
     independent given the base, so this finds each limb near its branch, which one uniform draw
     of all of them together rarely does.
+
+    On the CPU (targets without a graph) the same rule runs compiled, in float64, one pass per target
+    (:func:`_host_tree_library_seeds`); the torch code below is the rule on other devices.
     """
     from ..kinematics import frame_states
     from ..lie import so3_exp
 
     B, F = task.rows, len(task.tasks)
     k = min(k, library_size)
+    targets = _host_targets(robot, task)
+    if targets is not None:
+        return _host_tree_library_seeds(robot, task, targets, k, library_size, generator)
     lib = random_seeds(robot, library_size, "uniform", generator)  # the base (if any) at the origin
     R_l, p_l, _ = frame_states(robot, lib, jacobian=False)  # (M, F, ...), in the base frame
     r_l = R_l.reshape(*R_l.shape[:-2], 9)
@@ -511,7 +549,13 @@ def make_seeds(
         place[: k if user_base else 0] = False  # the user's bases are kept
         place[k : S - n_drawn] = False  # the library's are placed already
         slots = torch.nonzero(place)[:, 0].to(seeds.device)
-        if slots.numel():
+        targets = _host_targets(robot, task) if slots.numel() and not seeds.requires_grad else None
+        if targets is not None:  # the compiled align_base, in place
+            seeds = seeds.contiguous()
+            tree = host_tree(robot)
+            in_slices(place_bases_kernel, n_targets, tree.arrays, tree.identity, *targets, ALIGN_ROT_WEIGHT,
+                      seeds.numpy(), slots.numpy())
+        elif slots.numel():
             m = slots.numel()
             rows = task.take(torch.arange(n_targets, device=seeds.device).repeat_interleave(m))
             seeds[:, slots] = align_base(robot, seeds[:, slots].reshape(n_targets * m, dof), rows).reshape(
