@@ -276,3 +276,101 @@ def test_the_host_seeds_are_torch_s_to_the_bit(dtype):
         want = torch.cat([p.double() for p in parts], dim=1)
         assert host.dtype == torch.float64 and host.shape == (40, S, r.dof) and torch.equal(host, want), (q0, S)
         assert torch.equal(g_host.get_state(), g_ref.get_state())
+
+
+@pytest.mark.parametrize("name", ["kinova", "tiago", "panda", "ur5"])
+def test_the_one_row_judge_is_the_batch_judge_to_the_bit(name):
+    """One configuration of a single end frame is judged on its placement alone (``Oracle.placement``);
+    the errors, the limits and the verdict are the batch judge's (``Oracle.frames``) to the bit, row by
+    row, near the tolerances and past the limits, on the robot and on it with a joint locked."""
+    r = robot(name, torch.float64)
+    mid = float((r.lower64[1] + r.upper64[1]) / 2)
+    for rr in (r, r.lock({r.joint_names[1]: mid})):
+        o = rr.oracle
+        q = rr.sample(60, generator=5).numpy()
+        T = o.fk(q)
+        g = np.random.default_rng(0)
+        q = q + g.normal(scale=1e-5, size=q.shape) * g.random((len(q), 1))  # either side of the tolerances
+        j = int(np.nonzero(np.isfinite(rr.upper64))[0][0])
+        q[:10, j] = rr.upper64[j] + 1e-9  # past a limit
+        task = o.task(T)
+        for rot_tol in (1e-4, None):
+            batch = o.judge(q, task, 1e-5, rot_tol)
+            assert 0 < batch.success.sum() < len(q)
+            for b in range(len(q)):
+                row = task.take(torch.tensor([b]))
+                for one in (o.judge(q[b:b + 1], row, 1e-5, rot_tol), o.judge(q[b], T[b:b + 1], 1e-5, rot_tol)):
+                    assert one.jacobian is None
+                    for f in ("pos_err", "rot_err", "within_limits", "success"):
+                        assert np.array_equal(getattr(one, f), getattr(batch, f)[b:b + 1]), (f, b)
+                with_J = o.judge(q[b:b + 1], row, 1e-5, rot_tol, jacobian=True)  # (the batch's path)
+                assert np.array_equal(with_J.pos_err, batch.pos_err[b:b + 1])
+                assert np.array_equal(with_J.jacobian, o.jacobian(q[b:b + 1]))
+
+
+@pytest.mark.parametrize("name", ["kinova", "panda"])
+def test_the_deferred_result_fields_are_the_eager_values(name):
+    """``all_q`` (rounded to the robot's dtype from the host engine's float64) and ``near_singular``
+    are computed where read: until then the result holds the function; read, replaced, copied or
+    pickled, they are what the eager computation gives (``near_singular`` from the judge's Jacobians at
+    exactly the returned ``q``, even once the caller has changed ``q``)."""
+    import copy
+    import pickle
+    from dataclasses import FrozenInstanceError
+
+    from batchik.diagnostics import near_singular
+    from batchik.solver.result import Later
+
+    r = robot(name, torch.float32)
+    T = robot(name, torch.float64).fk(r.sample(3, generator=4).double())
+    for k in range(3):
+        res = batchik.solve(r, T[k], generator=k)
+        assert type(res.__dict__["all_q"]) is Later and type(res.__dict__["near_singular"]) is Later
+        J = r.oracle.jacobian(res.q.double().numpy())
+        want_singular = near_singular(r, res.q, J=J)
+        res.q[:] = 0.0  # the caller's own tensor: the deferred values are the returned q's
+        for got in (res, copy.copy(res), pickle.loads(pickle.dumps(res)), replace(res, pos_tol=1.0)):
+            assert torch.equal(got.near_singular, want_singular)
+            assert got.all_q.dtype == torch.float32 and got.all_q.shape == (1, res.config.seeds_per_target, r.dof)
+        assert type(res.__dict__["all_q"]) is torch.Tensor and res.all_q is res.all_q  # computed once
+        with pytest.raises(FrozenInstanceError):
+            res.all_q = res.all_q
+
+
+def test_a_cpu_tensor_target_is_checked_as_its_array():
+    """A float32 or float64 CPU tensor of matrices takes the host arrays' check: the same poses (exact
+    ones as they are, others projected) and the same refusals as its array, in either dtype asked."""
+    T = _rotations(40, seed=3)
+    for t in (T, T.float(), T[:1].float(), T.float().double()):
+        for dtype in (None, torch.float32, torch.float64):
+            got = lie.as_poses(t, dtype=dtype)
+            assert torch.equal(got, lie.as_poses(t.numpy(), dtype=dtype)) and got.data_ptr() != t.data_ptr()
+            want = lie.as_poses(t.clone().requires_grad_(), dtype=dtype).detach()  # torch's own path
+            assert got.dtype == want.dtype and torch.allclose(got, want, rtol=0, atol=1e-6)
+    bad = T.clone()
+    bad[3, :3, :3] *= 1.01
+    with pytest.raises(InputError) as tensor_refusal:
+        lie.as_poses(bad)
+    with pytest.raises(InputError) as array_refusal:
+        lie.as_poses(bad.numpy())
+    assert str(tensor_refusal.value) == str(array_refusal.value) and "[3]" in str(tensor_refusal.value)
+
+
+def test_the_compiled_ranking_of_seeds_is_numpy_s_rule():
+    """``finish``'s seed ranking of float64 errors (one compiled pass) is ``tolerance_score`` and the
+    stable argsort of the scores with those within tolerance as 0: the same scores and orders to the
+    bit, with ties, exact tolerances, infinities and NaN, position only too."""
+    from batchik.solver.finish import ranked_seeds
+    from batchik.tasks import tolerance_score
+
+    g = np.random.default_rng(7)
+    B, S = 400, 7
+    pe = g.choice([0.0, 5e-6, 1e-5, 2e-5, 1.0, np.inf, np.nan], size=(B, S)) * g.choice([1.0, 0.5, 3.0], size=(B, S))
+    re = g.choice([0.0, 1e-4, 3e-4, np.inf, np.nan], size=(B, S)) * g.random((B, S))
+    pe[:50], re[:50] = 1e-5 * g.random((50, S)) * 2, 1e-4 * g.random((50, S)) * 2  # around the tolerances
+    for rot_tol in (1e-4, None):
+        want = tolerance_score(pe, re, 1e-5, rot_tol)
+        score, order = ranked_seeds(pe, re, 1e-5, rot_tol)
+        assert np.array_equal(score, want, equal_nan=True)
+        assert order.dtype == np.int64
+        assert np.array_equal(order, np.argsort(np.where(want <= 1, 0.0, want), axis=1, kind="stable"))

@@ -324,6 +324,12 @@ def as_poses(
     input (the default dtype for integer arrays).
     """
     tol = 1e-5 if rot_tol is None else rot_tol
+    if (isinstance(targets, torch.Tensor) and targets.device.type == "cpu" and not targets.requires_grad
+            and targets.dtype in (torch.float32, torch.float64)):
+        try:  # (its values as they are: the host path below, ~2 us less than torch's .to())
+            targets = targets.numpy()
+        except RuntimeError:  # (a tensor without storage, inside torch.func: torch's path)
+            pass
     host = isinstance(targets, np.ndarray) and targets.dtype in (np.float32, np.float64)
     if host and targets.shape[-2:] == (4, 4) and (device is None or torch.device(device).type == "cpu") and (
             dtype in (None, torch.float32, torch.float64)):

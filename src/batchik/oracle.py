@@ -19,6 +19,7 @@ from numba import njit
 from .errors import InputError
 from .pinocchio_model import PinocchioModel
 from .tasks import FramesTask, FrameTask, frame_task, held_step
+from .tasks.frame import PoseTask, PositionTask, pose_errors_jit
 
 if TYPE_CHECKING:  # Robot.oracle builds the oracle: Robot for annotations only
     from .robots import Robot
@@ -384,7 +385,18 @@ class Oracle:
         task = self.task(targets)
         if len(q) != task.rows:
             raise InputError(f"q: {len(q)} configurations for {task.rows} targets", argument="q")
-        R, p, J = self.frames(q, jacobian=jacobian)
+        if len(q) == 1 and not jacobian and self.robot.serial:
+            # One configuration of one end frame: its placement alone, the same Pinocchio calls as
+            # frames' on the same values, without the batch's arrays (a one-target solve's ~4 us).
+            M, _ = self.placement(q[0])
+            R, p, J = np.ascontiguousarray(M.rotation[None]), M.translation[None], None
+            if type(task).judge in _POSE_JUDGES:  # the errors and the verdict in one compiled call
+                pos_err, rot_err, within, ok = _pose_verdict_kernel(
+                    task.numpy64("R"), task.numpy64("p"), R, np.ascontiguousarray(p), np.ascontiguousarray(q),
+                    self.lower, self.upper, float(pos_tol), -1.0 if rot_tol is None else float(rot_tol))
+                return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok)
+        else:
+            R, p, J = self.frames(q, jacobian=jacobian)
         pos_err, rot_err = task.judge(R, p, q, self) if getattr(task, "extras", ()) else task.judge(R, p)
         if pos_err.ndim == 2:  # several frames: each within its own tolerances
             within = ((q >= self.lower) & (q <= self.upper)).all(-1)
@@ -394,6 +406,20 @@ class Oracle:
         within, ok = _verdict_kernel(np.ascontiguousarray(q), self.lower, self.upper, pos_err, rot_err, float(pos_tol),
                                      -1.0 if rot_tol is None else float(rot_tol))
         return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok, jacobian=J)
+
+
+_POSE_JUDGES = (PoseTask.judge, PositionTask.judge)
+"""The judges whose errors are ``pose_errors_jit``'s (the one-row verdict's compiled call)."""
+
+
+@njit(cache=True, nogil=True)
+def _pose_verdict_kernel(R_t, p_t, R, p, q, lower, upper, pos_tol, rot_tol):
+    """:meth:`Oracle.judge` of a pose or position task at placements ``R (N, 3, 3)``, ``p (N, 3)``:
+    ``pos_err``, ``rot_err`` (``pose_errors_jit``, as the task's judge) and ``within``, ``success``
+    (:func:`_verdict_kernel`), the same functions in one call."""
+    pos_err, rot_err = pose_errors_jit(R_t, p_t, R, p)
+    within, ok = _verdict_kernel(q, lower, upper, pos_err, rot_err, pos_tol, rot_tol)
+    return pos_err, rot_err, within, ok
 
 
 @njit(cache=True, nogil=True)

@@ -62,7 +62,8 @@ from numba import njit, prange
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from ..host import from_host, host64
+from ..errors import InputError
+from ..host import from_host, host, host64
 from ..robots import Robot
 from ..tasks import FrameTask
 from ..tasks.frame import PoseTask, PositionTask
@@ -123,7 +124,7 @@ def _chain(robot: Robot) -> _Chain:
 def _task_arrays(task: FrameTask):
     """``(kind, R_t (N, 3, 3), p_t (N, 3), w_p, w_r, judges rotation)`` of a supported task."""
     kind = _POSE if isinstance(task, PoseTask) else _POSITION
-    Rt, pt = np.ascontiguousarray(host64(task.R)), np.ascontiguousarray(host64(task.p))
+    Rt, pt = task.numpy64("R"), task.numpy64("p")  # (the task's float64 mirrors, kept: the judge reads them too)
     wr = float(task.rot_weight) if kind == _POSE else 0.0
     return kind, Rt, pt, float(task.pos_weight), wr, bool(task.judges_rotation)
 
@@ -152,29 +153,33 @@ class _threads:  # noqa: N801  (a context manager)
 
 
 def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConfig,
-                generator: torch.Generator | None) -> LMOutput:
+                generator: torch.Generator | None, bounds: tuple[np.ndarray, np.ndarray] | None = None) -> LMOutput:
     """Solve ``task64``'s ``B`` targets (a :class:`PoseTask` or :class:`PositionTask`, :func:`supports`)
     from ``seeds (B, S, dof)`` (float64, inside the limits) in the compiled kernel (see the module's
     docstring). Returns the :class:`LMOutput` of the ``S`` seed slots, float64, ``polished``: a slot's
     ``q`` is the best its seeds reached (a slot no seed ran keeps its seed, ``converged`` False);
     restarts take the slots in turn (``from_seed`` False there). ``iterations (B,)``: the iterations
     the target ran. A tree's :class:`~batchik.tasks.FramesTask` (``robot`` the solver robot, ``seeds``
-    on its variables) runs the tree kernel."""
+    on its variables) runs the tree kernel. ``bounds``: a tree's ``(lo, hi)``, each ``(B, n)`` float64
+    inside the limits, every target's own box in place of the limits (the seeds inside it)."""
     if not robot.serial:
-        return _tree_lm(robot, task64, seeds, cfg, generator)
+        return _tree_lm(robot, task64, seeds, cfg, generator, bounds)
+    if bounds is not None:
+        raise InputError(f"bounds: per-target bounds are taken by the tree kernel only; {robot.name} is a serial "
+                         "chain", argument="bounds")
     chain = _chain(robot)
     kind, Rt, pt, wp, wr, judge_rot = _task_arrays(task64)
     seeds = np.ascontiguousarray(seeds, dtype=np.float64)
     B, S, dof = seeds.shape
     K = S if cfg.restarts else 0  # restart draws taken from the generator; past them the per-target streams
-    pool = host64(restart_seeds(robot, B * K, cfg, generator)).reshape(B, K, dof)
-    # (a float32 draw may round past a limit; np.clip's wrapper costs a one-target solve ~8 us)
-    pool = np.ascontiguousarray(np.minimum(np.maximum(pool, chain.lo), chain.hi))
+    # (a float32 draw may round past a limit; np.clip's wrapper costs a one-target solve ~8 us; the
+    # float32 draws widen to float64 exactly in the comparisons, as torch's .double() would)
+    pool = np.minimum(np.maximum(host(restart_seeds(robot, B * K, cfg, generator)), chain.lo), chain.hi)
+    pool = pool.reshape(B, K, dof)
     streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
-    streams = np.ascontiguousarray(streams.random_(-(1 << 63), None, generator=generator).cpu().numpy().view(np.uint64))
+    streams = host(streams.random_(-(1 << 63), None, generator=generator)).view(np.uint64)
     out_q = seeds.copy()
-    out_pe = np.full((B, S), np.inf)
-    out_re, out_score = out_pe.copy(), out_pe.copy()
+    out_pe, out_re, out_score = np.full((3, B, S), np.inf)  # (one allocation: each a contiguous block)
     out_conv = np.zeros((B, S), dtype=np.bool_)
     out_from_seed = np.ones((B, S), dtype=np.bool_)
     out_iters = np.zeros(B, dtype=np.int64)
@@ -192,6 +197,11 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
             _solve_kernel(*args)
 
     dev = robot.device
+    if dev.type == "cpu":  # (from_host's seven calls, and an array for the depth, cost a one-target solve ~4 us)
+        return LMOutput(q=torch.from_numpy(out_q), pos_err=torch.from_numpy(out_pe), rot_err=torch.from_numpy(out_re),
+                        converged=torch.from_numpy(out_conv), iterations=torch.from_numpy(out_iters),
+                        from_seed=torch.from_numpy(out_from_seed), depth=torch.zeros((B, S), dtype=torch.float64),
+                        polished=True)
     return LMOutput(q=from_host(out_q, dev), pos_err=from_host(out_pe, dev), rot_err=from_host(out_re, dev),
                     converged=from_host(out_conv, dev), iterations=from_host(out_iters, dev),
                     from_seed=from_host(out_from_seed, dev), depth=from_host(np.zeros((B, S)), dev), polished=True)
@@ -922,17 +932,21 @@ def _one_frame_arrays(task) -> tuple[tuple, np.ndarray, np.ndarray, np.ndarray]:
     return kinds, np.ascontiguousarray(Rt[:, None]), np.ascontiguousarray(pt[:, None]), np.ones((N, 1), dtype=np.bool_)
 
 
-def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generator: torch.Generator | None) -> LMOutput:
+def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generator: torch.Generator | None,
+             bounds: tuple[np.ndarray, np.ndarray] | None = None) -> LMOutput:
     """:func:`compiled_lm` of a tree robot's :class:`FramesTask` (``robot``: the solver robot)."""
     tree = _tree(robot)
     kinds, Rt, pt, mask = _frames_arrays(task64)
     seeds = np.ascontiguousarray(seeds, dtype=np.float64)
     B, S, n = seeds.shape
+    # (one kernel signature: the limits as every target's box when none is given)
+    lo, hi = (np.broadcast_to(tree.lo, (B, n)), np.broadcast_to(tree.hi, (B, n))) if bounds is None else bounds
+    lo, hi = (np.ascontiguousarray(a, dtype=np.float64) for a in (lo, hi))
     K = S if cfg.restarts else 0
     # (No targets: a floating base is placed on the targets in the kernel, when a draw is taken: most
     # targets take none, and the batched fit of them all cost Talos 10,000 ~10% of a solve.)
     pool = restart_seeds(robot, B * K, cfg, generator)
-    pool = np.ascontiguousarray(np.clip(pool.double().cpu().numpy().reshape(B, K, n), tree.lo, tree.hi))
+    pool = np.ascontiguousarray(np.clip(pool.double().cpu().numpy().reshape(B, K, n), lo[:, None], hi[:, None]))
     streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
     streams = np.ascontiguousarray(streams.random_(-(1 << 63), None, generator=generator).cpu().numpy().view(np.uint64))
     out_q = seeds.copy()
@@ -944,7 +958,7 @@ def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generato
     ptol, rtol = converge_tolerances(cfg)
     with _threads():
         _tree_solve_kernel(
-            tree.arrays, tree.identity, tree.nb, tree.lo, tree.hi, tree.slo, tree.sspan, kinds,
+            tree.arrays, tree.identity, tree.nb, lo, hi, tree.slo, tree.sspan, kinds,
             bool(task64.judges_rotation), Rt, pt, mask, seeds, pool, streams,
             cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping, cfg.max_damping,
             cfg.max_step, ptol, rtol, cfg.pos_tol, cfg.rot_tol, polish_iters,
@@ -1292,10 +1306,12 @@ def _tree_solve_kernel(tree, identity, nb, lo, hi, slo, sspan, kinds, judge_rot,
                        max_iters, attempt_iters, restarts, stop_when_solved, init_damping, max_damping, max_step,
                        ptol, rtol, pos_tol, rot_tol, polish_iters,
                        out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
+    """Every target's LM; ``lo``, ``hi (B, n)``: each target's box (the limits, or a narrower one)."""
     B, S, n = seeds.shape
     m = kinds[6][-1]
     budget = S * max_iters
     for b in prange(B):
+        lob, hib = lo[b], hi[b]
         q, qt = np.empty(n), np.empty(n)
         st, sb = _tree_state(tree, m), _tree_state(tree, m)
         Jl, J6, Je = np.empty((3, 3)), np.empty((6, n)), np.zeros((m, n))
@@ -1305,11 +1321,14 @@ def _tree_solve_kernel(tree, identity, nb, lo, hi, slo, sspan, kinds, judge_rot,
         draw, solved, iters = 0, False, 0
         while True:
             drawn = _draw_seed(b, draw, seeds, pool, slo, sspan, streams, q)
+            if drawn:  # (a draw in the sampling bounds, into a box narrower than the limits; else a no-op)
+                for j in range(n):
+                    q[j] = min(max(q[j], lob[j]), hib[j])
             if nb and (drawn or draw >= S):  # a restart, the pool's or the stream's: placed on the targets
                 _align_base(tree, identity, kinds, Rt[b], pt[b], mask[b], q, st)
             left = min(max_iters, budget - iters)
             pe, re, conv, used = _tree_run_seed(
-                tree, identity, nb, lo, hi, kinds, judge_rot, Rt[b], pt[b], mask[b], q, left, draw == 0,
+                tree, identity, nb, lob, hib, kinds, judge_rot, Rt[b], pt[b], mask[b], q, left, draw == 0,
                 attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
                 qt, st, sb, Jl, J6, Je, free, dq, Ms, xs, Gs)
             iters += used

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from numba import njit
 
 from ..diagnostics import near_singular
 from ..host import NUMPY_DTYPES, from_host, host, host64
@@ -28,14 +29,14 @@ from ..tasks.collision import CollisionTask, collision_score
 from .config import SolveConfig
 from .finish_pool import FINISH_MIN_ROWS, finish_workers, slice_bounds
 from .pinocchio_lm import PINOCCHIO_MAX_TARGETS
-from .result import IKResult
+from .result import IKResult, Later
 
 if TYPE_CHECKING:
     from ..oracle import Judgement
     from .lm import LMOutput
 
 __all__ = ["polish_and_judge", "finish_rows", "mesh_check", "finish", "make_result", "exact_result", "merge_rows",
-           "on_robot"]
+           "on_robot", "ranked_seeds"]
 
 
 def polish_and_judge(
@@ -176,10 +177,16 @@ def finish(
     # per-target engine stops at its first converged seed: among exact answers the working dtype's
     # errors are rounding noise, and ranking by them would jump between branches as a target moves);
     # with costs, the cheapest of those first. Then the others by score.
-    score_all = pose_all = score(host(lm.pos_err), host(lm.rot_err))
-    if collision is not None:
-        score_all = collision_score(torch.from_numpy(score_all), lm.depth.detach().cpu().double()).numpy()
-    order = np.argsort(np.where(score_all <= 1, 0.0, score_all), axis=1, kind="stable")
+    pe, re = host(lm.pos_err), host(lm.rot_err)
+    if collision is None and pe.dtype == re.dtype == np.float64 and type(task64).score is FrameTask.score:
+        # (the host engines' float64 errors: the score and the order in one compiled pass)
+        score_all, order = ranked_seeds(pe, re, cfg.pos_tol, task64.rot_tol(cfg.rot_tol))
+        pose_all = score_all
+    else:
+        score_all = pose_all = score(pe, re)
+        if collision is not None:
+            score_all = collision_score(torch.from_numpy(score_all), lm.depth.detach().cpu().double()).numpy()
+        order = np.argsort(np.where(score_all <= 1, 0.0, score_all), axis=1, kind="stable")
     if seed_cost is not None:
         key = np.where(score_all <= 1, seed_cost.detach().cpu().double().numpy(), np.inf)
         order = np.take_along_axis(order, np.argsort(np.take_along_axis(key, order, 1), axis=1, kind="stable"), 1)
@@ -188,7 +195,8 @@ def finish(
 
     spent = {"refine": 0.0, "judge": 0.0}
     # A few targets' near_singular from the Jacobians of the judge's own Pinocchio pass (cheaper than
-    # batchik's batched Jacobian there; rotating the axes leaves the singular values).
+    # batchik's batched Jacobian there; rotating the axes leaves the singular values), at the answers
+    # chosen, when it is read.
     judge_jacobian = robot.serial and B <= PINOCCHIO_MAX_TARGETS
 
     def polish(rows: np.ndarray, rank: int):
@@ -197,7 +205,7 @@ def finish(
             robot, all_q64[rows, seed], task64 if len(rows) == B else task64.take(torch.as_tensor(rows)), cfg,
             timings=spent,
             collision=None if collision is None else collision.take(torch.as_tensor(rows, device=robot.device)),
-            distances=distances, polished=lm.polished, jacobian=judge_jacobian,
+            distances=distances, polished=lm.polished,
         )
         return seed, q_out, verdict
 
@@ -206,7 +214,7 @@ def finish(
     # (The first verdict's arrays and q_out are this call's own, updated in place below: no copies.)
     seed_index, q_best = seed, q_out
     pos_err, rot_err, within, success = v.pos_err, v.rot_err, v.within_limits, v.success
-    free, dist, J_best = v.collision_free, v.min_distance, v.jacobian
+    free, dist = v.collision_free, v.min_distance
     # A best seed that fails in float64 (rare) gives way to the next-best ones.
     # With collisions judged, every seed is a candidate: another solution may be the clear one.
     for rank in range(1, S if collision is not None else min(S, 1 + cfg.fallback_seeds)):
@@ -232,8 +240,6 @@ def finish(
             free[take] = v2.collision_free[better]
         if dist is not None:
             dist[take] = v2.min_distance[better]
-        if J_best is not None:
-            J_best[take] = v2.jacobian[better]
 
     all_success = None
     if cfg.judge_all_seeds:
@@ -251,7 +257,48 @@ def finish(
         spent["judge"] += time.perf_counter() - t_all
     timings = {"iterate": t_iter - t_start, "refine": spent["refine"], "judge": spent["judge"]}
     return make_result(robot, task64, cfg, q_best, success, pos_err, rot_err, within, lm.iterations, seed_index, all_q,
-                   lm.converged, all_success, timings, t_start, J_best, free, dist, collision)
+                   lm.converged, all_success, timings, t_start,
+                   judged_jacobian(robot, q_best) if judge_jacobian else None, free, dist, collision)
+
+
+def ranked_seeds(pos_err: np.ndarray, rot_err: np.ndarray, pos_tol: float, rot_tol: float | None):
+    """:func:`finish`'s ranking of the seeds of float64 errors ``(B, S)``: ``tolerance_score`` ``(B, S)``
+    and ``np.argsort(np.where(score <= 1, 0, score), axis=1, kind="stable")`` (NaN last), in one
+    compiled pass (numpy's four operations cost a one-target solve ~3 us); the tests hold it equal to
+    that rule."""
+    pe, re = (np.ascontiguousarray(e, dtype=np.float64) for e in (pos_err, rot_err))
+    return _ranked_kernel(pe, re, float(pos_tol), -1.0 if rot_tol is None else float(rot_tol))
+
+
+@njit(cache=True, nogil=True)
+def _ranked_kernel(pos_err, rot_err, pos_tol, rot_tol):
+    """:func:`ranked_seeds`: ``max(pos_err / pos_tol, rot_err / rot_tol)`` (the position term alone
+    where ``rot_tol < 0``; NaN where either is, as ``np.maximum``), and each row's stable insertion
+    sort of the keys (the score, 0 where it is <= 1; NaN after every number)."""
+    B, S = pos_err.shape
+    score = np.empty((B, S))
+    order = np.empty((B, S), dtype=np.int64)
+    key = np.empty(S)
+    for b in range(B):
+        for s in range(S):
+            v = pos_err[b, s] / pos_tol
+            if rot_tol >= 0:
+                r = rot_err[b, s] / rot_tol
+                if v != v or r != r:
+                    v = np.nan
+                elif r > v:
+                    v = r
+            score[b, s] = v
+            key[s] = 0.0 if v <= 1 else v
+            k = s
+            while k > 0:
+                prev = key[order[b, k - 1]]
+                if not (key[s] < prev or (prev != prev and key[s] == key[s])):
+                    break
+                order[b, k] = order[b, k - 1]
+                k -= 1
+            order[b, k] = s
+    return score, order
 
 
 def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success: np.ndarray, pos_err: np.ndarray,
@@ -260,9 +307,9 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
             t_start: float, J: np.ndarray | None = None, free: np.ndarray | None = None, dist: np.ndarray | None = None,
             collision=None, frames: tuple[str, ...] = ()) -> IKResult:
     """The :class:`IKResult` of a solve's chosen answers (Pinocchio's verdict on them: ``success``,
-    ``pos_err``, ``rot_err``, ``within``, ``free``, ``dist`` numpy ``(B,)``; ``J`` their Jacobians, for
-    ``near_singular``), on the robot's device; ``timings`` gets its ``"total"``. ``frames``: the
-    end frames of a whole-body robot (``IKResult.frames``)."""
+    ``pos_err``, ``rot_err``, ``within``, ``free``, ``dist`` numpy ``(B,)``; ``J`` their Jacobians, or a
+    function giving them (:func:`judged_jacobian`), for ``near_singular``), on the robot's device;
+    ``timings`` gets its ``"total"``. ``frames``: the end frames of a whole-body robot (``IKResult.frames``)."""
     dev = robot.device
     timings["total"] = time.perf_counter() - t_start
     q = q if q.device == dev else q.to(dev)  # (a no-op .to() costs a one-target solve 0.7 us, twice)
@@ -270,38 +317,62 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         # The host's Cholesky test of J J^T (near_singular given J) flags as svdvals does at a
         # seventh of its cost (10,000 Kinova targets: 10 against 70 ms, the Jacobians included).
         J = jacobian(robot, q.detach().to(robot.dtype))
+    singular = None
+    if robot.serial:  # (computed where read, from what it reads now: the Jacobians are q's own)
+        singular = Later(lambda: near_singular(robot, q, J=J() if callable(J) else J))
     if all_q.dtype != robot.dtype:  # (the per-target LM's are float64; the exact answers' on the host)
-        # wrapped again once rounded: a float64 angle just above -pi becomes float32's -pi, below it
-        if dev.type == "cpu" and all_q.device.type == "cpu" and not all_q.requires_grad:
-            # (numpy's cast rounds as torch's; torch's .to() costs a one-target solve ~3 us)
-            all_q = torch.from_numpy(all_q.numpy().astype(NUMPY_DTYPES[robot.dtype]))
-        else:
-            all_q = all_q.to(dev, robot.dtype)
-        all_q = wrap_continuous(robot, all_q)
+        all_q = Later(lambda given=all_q: _in_robot_dtype(robot, given))
+    elif all_q.device != dev:
+        all_q = all_q.to(dev)
+    here = dev.type == "cpu"
+
+    def tensor(x):  # (a host array's own memory on the CPU: from_host's conversions cost ~0.5 us each)
+        return torch.from_numpy(x) if here and type(x) is np.ndarray else from_host(x, dev)
+
     return IKResult(
         q=q,
-        success=from_host(success, dev),
-        pos_err=from_host(pos_err, dev),
-        rot_err=from_host(rot_err, dev),
-        within_limits=from_host(within, dev),
+        success=tensor(success),
+        pos_err=tensor(pos_err),
+        rot_err=tensor(rot_err),
+        within_limits=tensor(within),
         iterations=iterations,
-        seed_index=from_host(seed_index, dev),
-        all_q=all_q if all_q.device == dev else all_q.to(dev),
+        seed_index=tensor(seed_index),
+        all_q=all_q,
         all_converged=all_converged,
         all_success=all_success,
         pos_tol=cfg.pos_tol,
         rot_tol=task64.rot_tol(cfg.rot_tol),
         config=cfg,
         timings=timings,
-        near_singular=None if not robot.serial else near_singular(robot, q, J=J),
+        near_singular=singular,
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,
-        collision_free=None if free is None else from_host(free, dev),
-        min_distance=None if dist is None else from_host(dist, dev),
+        collision_free=None if free is None else tensor(free),
+        min_distance=None if dist is None else tensor(dist),
         collision=None if collision is None else collision.describe(),
         frames=frames,
     )
+
+
+def _in_robot_dtype(robot: Robot, all_q: torch.Tensor) -> torch.Tensor:
+    """``all_q (B, S, dof)`` (float64: the per-target LM's, the exact answers') in the robot's dtype on its
+    device, wrapped again once rounded: a float64 angle just above -pi becomes float32's -pi, below it."""
+    dev = robot.device
+    if dev.type == "cpu" and all_q.device.type == "cpu" and not all_q.requires_grad:
+        # (numpy's cast rounds as torch's; torch's .to() costs a one-target solve ~3 us)
+        all_q = torch.from_numpy(all_q.numpy().astype(NUMPY_DTYPES[robot.dtype]))
+    else:
+        all_q = all_q.to(dev, robot.dtype)
+    return wrap_continuous(robot, all_q)
+
+
+def judged_jacobian(robot: Robot, q: torch.Tensor):
+    """A function giving the Jacobians ``(n, 6, dof)`` of the judge's Pinocchio pass at ``q (n, dof)``
+    (a polish's ``q_out``, as :func:`finish_rows` judges it: its float64 values), the same values as the
+    judge's ``jacobian=True``: ``make_result``'s ``J``, computed only where ``near_singular`` is read."""
+    q64 = np.array(q.detach().cpu().numpy(), dtype=np.float64)  # (a copy: the caller's q may change)
+    return lambda: robot.oracle.frames(q64, jacobian=True)[2]
 
 
 def exact_result(robot: Robot, task64: FrameTask, all_q: torch.Tensor, q0: np.ndarray, cfg: SolveConfig,
@@ -312,7 +383,7 @@ def exact_result(robot: Robot, task64: FrameTask, all_q: torch.Tensor, q0: np.nd
     (polished, every other slot's seed kept, no iteration); None where Pinocchio rejects one of them."""
     t_iter = time.perf_counter()
     spent = {"refine": 0.0, "judge": 0.0}
-    q, v = polish_and_judge(robot, q0, task64, cfg, timings=spent, polished=True, jacobian=True)
+    q, v = polish_and_judge(robot, q0, task64, cfg, timings=spent, polished=True)
     if not v.success.all():
         return None
     B, S = all_q.shape[:2]
@@ -321,7 +392,7 @@ def exact_result(robot: Robot, task64: FrameTask, all_q: torch.Tensor, q0: np.nd
     timings = {"iterate": t_iter - t_start, **spent}
     return make_result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits,
                        from_host(np.zeros(B, dtype=np.int64), robot.device), np.zeros(B, dtype=np.int64), all_q,
-                       from_host(converged, robot.device), None, timings, t_start, v.jacobian)
+                       from_host(converged, robot.device), None, timings, t_start, judged_jacobian(robot, q))
 
 
 def on_robot(robot: Robot, result: IKResult, t_start: float) -> IKResult:

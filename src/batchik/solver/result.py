@@ -2,13 +2,49 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
+from typing import Callable
 
 import torch
 
 from .config import SolveConfig
 
-__all__ = ["IKResult"]
+__all__ = ["IKResult", "Later"]
+
+
+class Later:
+    """A field value of an :class:`IKResult` given as the function that computes it: read, it is
+    computed once and kept (a one-target solve whose caller reads ``q`` alone skips the work of the
+    fields it never reads, ~15 us of Kinova's ~250). The value is the one the eager computation gives."""
+
+    __slots__ = ("compute",)
+
+    def __init__(self, compute: Callable[[], object]):
+        self.compute = compute
+
+
+class _Deferrable:
+    """A dataclass field that may be given as :class:`Later`; reading it gives the value either way
+    (a data descriptor: the frozen class's own ``__init__`` sets it, nothing else can)."""
+
+    def __init__(self, default=MISSING):
+        self.default = default
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            if self.default is MISSING:
+                raise AttributeError(self.name)  # (dataclasses: a field without a default)
+            return self.default
+        v = obj.__dict__[self.name]
+        if type(v) is Later:
+            v = obj.__dict__[self.name] = v.compute()
+        return v
+
+    def __set__(self, obj, value) -> None:
+        obj.__dict__[self.name] = value
 
 
 @dataclass(frozen=True, eq=False)
@@ -17,7 +53,8 @@ class IKResult:
 
     ``q`` is in the robot's dtype and on its device; errors are float64 values computed by
     Pinocchio for exactly that ``q``. Failing to reach a target is a result (``success`` False,
-    ``q`` the closest solution found), not an exception.
+    ``q`` the closest solution found), not an exception. ``all_q`` and ``near_singular`` may be
+    computed where first read (:class:`Later`): the same values, from the returned ``q``'s own.
 
     Attributes:
         q: ``(B, dof)`` best solution per target, inside the joint limits.
@@ -85,14 +122,14 @@ class IKResult:
     within_limits: torch.Tensor
     iterations: torch.Tensor
     seed_index: torch.Tensor
-    all_q: torch.Tensor
+    all_q: torch.Tensor = _Deferrable()
     all_converged: torch.Tensor
     all_success: torch.Tensor | None
     pos_tol: float
     rot_tol: float | None
     config: SolveConfig
     timings: dict[str, float] = field(default_factory=dict)
-    near_singular: torch.Tensor | None = None
+    near_singular: torch.Tensor | None = _Deferrable(None)
     task: dict = field(default_factory=lambda: {"kind": "pose"})
     locked: dict[str, float] = field(default_factory=dict)
     joint_names: tuple[str, ...] = ()
@@ -103,6 +140,9 @@ class IKResult:
     base_pose: torch.Tensor | None = None
     all_base_pose: torch.Tensor | None = None
     goal_index: torch.Tensor | None = None
+
+    def __getstate__(self) -> dict:
+        return {f: getattr(self, f) for f in self.__dict__}  # (deferred values computed: no closures pickled)
 
     @property
     def success_rate(self) -> float:

@@ -137,6 +137,8 @@ class FrameTask:
             cache[name] = np.ascontiguousarray(host64(getattr(self, name)))
         return cache[name]
 
+    numpy64 = _numpy  # (the same method, for the oracle's one-row verdict)
+
     def _weights64(self, m: int, n_pos: int = 3) -> np.ndarray:
         """``(m,)`` the residual's weights, ``[pos_weight] * n_pos + [rot_weight] * (m - n_pos)``
         (read-only, built once per weights and shape)."""
@@ -275,6 +277,10 @@ def _pose_errors_kernel(R_t, p_t, R, p):
                 M[i, j] = R_t[n, 0, i] * R[n, 0, j] + R_t[n, 1, i] * R[n, 1, j] + R_t[n, 2, i] * R[n, 2, j]
         rot_err[n] = _angle_of(M)
     return pos_err, rot_err
+
+
+pose_errors_jit = _pose_errors_kernel
+"""The pose errors' kernel, for other kernels (``batchik.oracle``'s one-row verdict): one rule."""
 
 
 def _pose_errors64(task: FrameTask, R: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
