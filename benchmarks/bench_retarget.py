@@ -147,13 +147,14 @@ def main() -> None:
 
     import batchik
     from batchik.motion import synthetic_clip
-    from batchik.retargeting import _Body, _metrics, _ClipTargets, _self_collision_task, load_mapping, retarget
+    from batchik.retargeting import _POOL_MIN, _Body, _metrics, _ClipTargets, _self_collision_task, load_mapping, retarget
 
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     clips = variants(args.clips, args.seconds)
     mapping = load_mapping(args.robot)
     cold = time.perf_counter()
-    retarget(args.robot, [synthetic_clip("squat", seconds=0.2)[0]])  # warm-up: imports, numba, the model
+    # warm-up: imports, numba, the model, and coal's pool of managers (built from _POOL_MIN frames)
+    retarget(args.robot, [synthetic_clip("squat", seconds=(_POOL_MIN + 2) / 30)[0]])
     cold = time.perf_counter() - cold
     out = retarget(args.robot, clips)
     robot = batchik.load_robot(args.robot, [f.frame for f in mapping.feet] + [f.frame for f in mapping.tasks],
@@ -222,7 +223,8 @@ def main() -> None:
               f"the bar, batchik >= {BAR}x mink's frames/s at equal or better metrics: {bar}",
               "batchik's call: " + ", ".join(f"{k} {v:.2f} s" for k, v in out.timings.items())
               + f"; {fallback} frames solved again by velocity-capped differential IK, {unsolved} left unsolved",
-              f"the warm-up call (6 frames; loads the model, meshes, collision model, compiles): {cold:.1f} s"]
+              f"the warm-up call ({_POOL_MIN + 2} frames; loads the model, meshes, collision model and its pool of "
+              f"managers, compiles): {cold:.1f} s"]
     text = "\n".join(lines) + "\n"
     print(text)
     folder = Path(args.out)

@@ -108,9 +108,9 @@ def test_retarget_com_g1_walk_double_support_no_false_claims():
 
 
 def test_retarget_com_talos_squat_no_false_claims():
-    # the squat's first 6 frames: both feet down throughout, the CoM 7.3 cm inside at frame 5 without the
-    # option
-    out = _check("talos", _piece("squat", 0, 6), 0.08)
+    # the squat's first 6 frames: both feet down throughout, the CoM 8.2-8.8 cm inside without the option
+    # (the refinement inside the velocity box)
+    out = _check("talos", _piece("squat", 0, 6), 0.09)
     assert out.metrics[0]["velocity_violations"] == 0
 
 

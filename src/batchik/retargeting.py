@@ -33,8 +33,10 @@ How a clip becomes targets (a :class:`Mapping`, shipped as YAML for the bundled 
 Frame ``t`` of every clip is one batched :func:`batchik.solve` (the task list above), seeded with the
 clip's answer at ``t - 1`` (its base pose too; carried on by a fraction of its last step with
 ``smooth``), so the answers vary smoothly along time; each joint
-stays within ``q[t - 1] +- v_max / fps`` (the URDF's velocity limits: a frame out of reach inside that
-box is reported unsolved, see :func:`_boxed_steps`); frame 0 starts from the robot's zero
+stays within ``q[t - 1] +- v_max / fps`` (the URDF's velocity limits: the box is each row's joint
+bounds in the compiled tree kernel's refinement, :func:`_solve_in_box`, and is checked again in
+float64 after it; a frame out of reach inside that box is reported unsolved, see
+:func:`_boxed_steps`); frame 0 starts from the robot's zero
 configuration standing under the source's pelvis. ``success (C, T)`` is
 Pinocchio's float64 verdict on every task at its tolerance, and the metrics are measured in float64
 on the answers: foot sliding (how far a standing foot's frame moves between frames, m), floor
@@ -806,11 +808,13 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         smooth: in ``[0, 1]``: a later frame's refinement starts from the previous answer moved on by
             this fraction of its last step (inside the velocity box), not from the previous answer:
             the LM stops at the first answer within the tolerances near its seed, and a seed that
-            keeps the motion's velocity lands where the motion goes, not where it was. On 12 G1
-            variants of the shipped clips (4 s) 0.7 takes the jitter from 38 to 20 rad/s^2 (the
-            squat's 42 -> 1.4) at 100% success, but the arms then swing through the torso more
-            often (self-collision frames 184 -> 521 of 1440), the lowest point 0.8 mm under the
-            floor (0.2), and the solves take 3x as long: 0 (the previous answer) by default.
+            keeps the motion's velocity lands where the motion goes, not where it was. With the
+            refinement inside the velocity box, on 4 s variants of the shipped clips, 0.5 against 0
+            (the previous answer, the default): G1's (64 clips) jitter 29.6 -> 12.5 rad/s^2, foot
+            sliding 1.45 -> 1.14 mm, but its lowest point 0.44 mm under the floor (0.10) and 3-10
+            self-collision frames of 7,680 (0); Talos's (16 clips) sliding 1.8 -> 1.0 mm, jitter
+            9.0 -> 14.9, one frame of 1,920 left unsolved (none). At 0.7 G1's arms swing through
+            its torso more often (33 self-collision frames of 1,920).
         solve_settings: passed on to every frame's :func:`batchik.solve` (by default frame 0 gets 8
             seeds and restarts, the others the previous answer alone, 40 iterations, no restarts, on
             the compiled tree kernel where it applies).
@@ -830,6 +834,7 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
     """
     from . import problem, velocity
     from .solver import solve
+    from .solver.threads import solve_threads, torch_threads
 
     velocity_limits = check_bool("velocity_limits", velocity_limits)
     self_collision = check_bool("self_collision", self_collision)
@@ -904,6 +909,10 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
     if not velocity_limits:
         step_max = torch.full_like(step_max, math.inf)
     fell_back = np.zeros((C, T), dtype=bool)  # (a frame solved again for its CoM counted once)
+    # the solves' own rule for the loop's torch threads, its fallbacks' included (one below
+    # SMALL_PROBLEMS rows): beside other load two threads made a batched Cholesky of 6 rows 13 ms
+    # against 0.03 ms on one, and the fallbacks' Gauss-Newton steps ran at that pace
+    loop_threads = torch_threads(solve_threads(solve_settings.get("threads"), C, robot.device))
     q_prev2, base_prev2 = q_prev, base_prev
     for t in range(T):
         rows = np.nonzero(valid[:, t])[0]
@@ -959,9 +968,15 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
                 if smooth and t >= 2:
                     seed_q, seed_base = _predicted(q_prev[sel], q_prev2[sel], base_prev[sel], base_prev2[sel],
                                                    step_max, lo, hi, smooth)
-                res = solve(robot, frame_tasks(every, with_com), initial_q=seed_q, initial_base_pose=seed_base,
-                            generator=generator + t, **{**_REFINE, **solve_settings})
-                q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
+                boxed = _solve_in_box(
+                    robot, frame_tasks(every, with_com), seed_q, seed_base, q_prev[sel], step_max, generator + t,
+                    solve_settings)
+                if boxed is not None:
+                    q_t, base_t, ok = (boxed[0].to(robot.device), boxed[1].to(robot.device), boxed[2])
+                else:
+                    res = solve(robot, frame_tasks(every, with_com), initial_q=seed_q, initial_base_pose=seed_base,
+                                generator=generator + t, **{**_REFINE, **solve_settings})
+                    q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
                 step = (q_t.to(torch.float64) - q_prev[sel].to(torch.float64)).abs()
                 inside = (step <= step_max).all(-1).cpu().numpy()
                 redo = np.nonzero(~(ok & inside))[0]
@@ -992,7 +1007,8 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
 
         s0 = time.perf_counter()
         sel = torch.as_tensor(rows, device=robot.device)
-        q_t, base_t, ok = solve_rows(np.arange(len(rows)))
+        with loop_threads:
+            q_t, base_t, ok = solve_rows(np.arange(len(rows)))
         if stands.any():
             # an answer of the frame tasks alone whose CoM is where it is asked solves the frame's whole
             # problem; the others are solved again with the CoM task stacked (the batched LM: the
@@ -1003,7 +1019,8 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
             part = part[out > com_spec.tol]
             if part.size:
                 back = torch.as_tensor(part, device=robot.device)
-                q_p, base_p, ok[part] = solve_rows(part, with_com=True)
+                with loop_threads:
+                    q_p, base_p, ok[part] = solve_rows(part, with_com=True)
                 q_t[back], base_t[back] = q_p.to(q_t.dtype), base_p.to(base_t.dtype)
         t_solve += time.perf_counter() - s0
         q[rows, t] = q_t.to(torch.float64).cpu().numpy()
@@ -1107,6 +1124,76 @@ def _predicted(q1, q2, b1, b2, step_max, lo, hi, gain: float):
     b = b1.clone()
     b[:, :3] = b1[:, :3] + gain * (b1[:, :3] - b2[:, :3])
     return q, b
+
+
+_DEEPER = 1.0
+""":func:`_solve_in_box`'s kernel stops at this fraction of every tolerance (the verdict is at the
+tolerances themselves). 0.5 (answers deeper inside, so the next frame, seeded there, starts further
+from the edges), measured at ``smooth=0.5`` on 4 s variants of the shipped clips: G1's (64 clips) foot
+sliding 1.14 -> 0.95 mm, floor penetration 0.44 -> 0.02 mm, jitter 12.5 -> 10.2 rad/s^2, but its
+solving loop 2.2x as long (the LM runs on to its stall rule); Talos's (16) sliding 1.0 -> 0.6 mm."""
+
+_BOX_SETTINGS = frozenset({"max_iters", "max_step", "init_damping", "max_damping", "refine", "refine_iters",
+                           "pos_tol", "rot_tol", "engine", "seeds_per_target", "restarts", "threads"})
+"""The solve settings :func:`_solve_in_box` takes (the compiled kernel's); others go to ``batchik.solve``."""
+
+
+def _solve_in_box(robot, tasks: list, seed_q: torch.Tensor, seed_base: torch.Tensor, q_prev: torch.Tensor,
+                  step_max: torch.Tensor, generator: int, settings: dict):
+    """A later frame's refinement: the compiled tree kernel from the seed ``seed_q (n, dof)``,
+    ``seed_base (n, 7)`` with each joint's bounds its velocity box ``[max(lower, q_prev - step_max),
+    min(upper, q_prev + step_max)]`` (the LM's held-joint rule at those sides, as at the limits: its
+    answers never leave the box, and a joint on a side lets the others take over), judged by
+    Pinocchio in float64 as ``batchik.solve`` judges (its finish, without the per-call checks,
+    seeding and result building that cost more than the kernel at retargeting's batch sizes).
+
+    Returns ``(q (n, dof), base_pose (n, 7), success (n,))`` (float64), or None where the kernel
+    does not take the tasks or the settings (then ``batchik.solve``, boxed after)."""
+    from dataclasses import replace
+
+    from .kinematics import base_pose7
+    from .problem import CenterOfMass, to_arguments
+    from .solver.compiled import compiled_lm, supports
+    from .solver.config import SolveConfig, updated
+    from .solver.problem import frames_problem
+    from .solver.seeding import solver_generator
+
+    settings = {**_REFINE, **settings}
+    if any(isinstance(t, CenterOfMass) for t in tasks):  # (the kernel takes no such task)
+        return None
+    if set(settings) - _BOX_SETTINGS or settings["engine"] != "compiled" or settings["seeds_per_target"] != 1 \
+            or settings["restarts"]:
+        return None
+    args = to_arguments(robot, tasks, entry="retarget")
+    if args.robot is not robot or set(args.keywords) - {"frame_options", "frame_mask"}:
+        return None
+    cfg = updated(SolveConfig(), settings)
+    problem = frames_problem(robot, args.targets, cfg, None, False, None, None, None, args.keywords.get("frame_mask"),
+                             args.keywords.get("frame_options"), False, None, 0.0, None, False, stacklevel=2)
+    solver, task64 = problem.robot, problem.task64.to(torch.float64, "cpu")
+    if not supports(solver, task64):
+        return None
+    x = _solver_variables64(seed_q.detach().double().cpu().numpy(), seed_base.detach().double().cpu().numpy())
+    lower, upper = (np.asarray(v, dtype=np.float64) for v in robot.limits64)
+    prev = q_prev.detach().double().cpu().numpy()
+    box = step_max.double().cpu().numpy()
+    free = np.full((len(x), x.shape[1] - prev.shape[1]), np.inf)
+    lo, hi = np.maximum(lower, prev - box), np.minimum(upper, prev + box)
+    # (each side rounded inwards where it rounded out: an answer on a side must pass the float64
+    # check |q - q_prev| <= step_max after the solve, or it is solved again by the fallback)
+    lo = np.where(prev - lo > box, np.nextafter(lo, np.inf), lo)
+    hi = np.where(hi - prev > box, np.nextafter(hi, -np.inf), hi)
+    lo, hi = np.concatenate([-free, lo], axis=1), np.concatenate([free, hi], axis=1)
+    x = np.minimum(np.maximum(x, lo), hi)  # (the kernel's seeds inside their box)
+    gen = solver_generator(generator, robot.device)
+    oracle = solver.oracle
+    task = oracle.task(task64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
+    deeper = cfg if _DEEPER == 1.0 else replace(cfg, pos_tol=cfg.pos_tol * _DEEPER, rot_tol=cfg.rot_tol * _DEEPER)
+    lm = compiled_lm(solver, task64, x[:, None], deeper, gen, bounds=(lo, hi))
+    x = np.minimum(np.maximum(lm.q[:, 0].double().cpu().numpy(), lo), hi)
+    ok = np.asarray(oracle.judge(x, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol)).success, dtype=bool)
+    x = torch.from_numpy(x)
+    return x[:, 6:], base_pose7(x[:, :6]), ok  # (the base pose as batchik.solve reports it)
 
 
 def _boxed_steps(robot, q_prev: torch.Tensor, base_prev: torch.Tensor, tasks: list, step_max: torch.Tensor):
