@@ -25,6 +25,7 @@ from .errors import InputError, InputTypeError
 
 __all__ = [
     "skew",
+    "quat_log_jit",
     "so3_exp",
     "so3_log",
     "so3_jlog",
@@ -401,6 +402,20 @@ def _checked_matrices(name: str, t: torch.Tensor, tol: float, bad: bool, exact: 
         return torch.from_numpy(_projected_kernel(a, _M2Q_C, _M2Q_c, _Q2M_D, _Q2M_d).reshape(t.shape))
     R = t[..., :3, :3]
     return _homogeneous(quat_to_matrix(matrix_to_quat(R)), t[..., :3, 3])
+
+
+@njit(cache=True, nogil=True)
+def quat_log_jit(x, y, z, w):
+    """The rotation vector of the unit quaternion ``(x, y, z, w)``, ``w >= 0`` (:func:`so3_log`'s
+    rule, for compiled callers): ``2 atan2(|v|, w) v / |v|``, its series below ``|v|^2 = 1e-6``."""
+    n2 = x * x + y * y + z * z
+    if n2 < 1e-6:
+        x2 = n2 / max(w * w, 1e-30)
+        scale = 2.0 / max(w, 1e-30) * (1.0 - x2 / 3.0 + x2 * x2 / 5.0)
+    else:
+        n = math.sqrt(n2)
+        scale = 2.0 * math.atan2(n, w) / n
+    return scale * x, scale * y, scale * z
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

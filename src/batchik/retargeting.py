@@ -1168,8 +1168,10 @@ def _solve_in_box(robot, tasks: list, seed_q: torch.Tensor, seed_base: torch.Ten
     if args.robot is not robot or set(args.keywords) - {"frame_options", "frame_mask"}:
         return None
     cfg = updated(SolveConfig(), settings)
-    problem = frames_problem(robot, args.targets, cfg, None, False, None, None, None, args.keywords.get("frame_mask"),
-                             args.keywords.get("frame_options"), False, None, 0.0, None, False, stacklevel=2)
+    problem = frames_problem(robot, args.targets, cfg, initial_q=None, differentiable=False, free_axis=None,
+                             pos_bounds=None, rot_bounds=None, frame_mask=args.keywords.get("frame_mask"),
+                             frame_options=args.keywords.get("frame_options"), self_collision=False, world=None,
+                             margin=0.0, srdf=None, min_distance=False, stacklevel=2)
     solver, task64 = problem.robot, problem.task64.to(torch.float64, "cpu")
     if not supports(solver, task64):
         return None

@@ -64,6 +64,7 @@ from numba.extending import intrinsic
 
 from ..errors import InputError
 from ..host import from_host, host, host64
+from ..lie import quat_log_jit
 from ..robots import Robot
 from ..tasks import FrameTask
 from ..tasks.frame import PoseTask, PositionTask
@@ -346,14 +347,7 @@ def _quaternion(M):
 def _log3(M):
     """The rotation vector of ``M (3, 3)`` (:func:`batchik.lie.so3_log`: through the quaternion)."""
     x, y, z, w = _quaternion(M)
-    n2 = x * x + y * y + z * z
-    if n2 < 1e-6:
-        x2 = n2 / max(w * w, 1e-30)
-        scale = 2.0 / max(w, 1e-30) * (1.0 - x2 / 3.0 + x2 * x2 / 5.0)
-    else:
-        n = math.sqrt(n2)
-        scale = 2.0 * math.atan2(n, w) / n
-    return scale * x, scale * y, scale * z
+    return quat_log_jit(x, y, z, w)
 
 
 @njit(cache=True, nogil=True)

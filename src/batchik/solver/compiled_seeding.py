@@ -35,6 +35,8 @@ import numpy as np
 import torch
 from numba import njit
 
+from ..lie import quat_log_jit
+
 __all__ = ["host_tree", "in_slices", "SLICE_ROWS", "nearest_into", "frames_at_origin", "kabsch_into", "frames_kernel",
            "place_bases_kernel", "tree_library_kernel"]
 
@@ -311,14 +313,7 @@ def kabsch_into(FR, Fp, Rt, pt, w, judge, a, H, N, V, qv, R, t):
     t[0] = tb0 - (R[0, 0] * cb0 + R[0, 1] * cb1 + R[0, 2] * cb2)
     t[1] = tb1 - (R[1, 0] * cb0 + R[1, 1] * cb1 + R[1, 2] * cb2)
     t[2] = tb2 - (R[2, 0] * cb0 + R[2, 1] * cb1 + R[2, 2] * cb2)
-    n2 = qx * qx + qy * qy + qz * qz
-    if n2 < 1e-6:
-        x2 = n2 / max(qw * qw, 1e-30)
-        scale = 2.0 / max(qw, 1e-30) * (1.0 - x2 / 3.0 + x2 * x2 / 5.0)
-    else:
-        n = math.sqrt(n2)
-        scale = 2.0 * math.atan2(n, qw) / n
-    return scale * qx, scale * qy, scale * qz
+    return quat_log_jit(qx, qy, qz, qw)
 
 
 @njit(cache=True, nogil=True)
