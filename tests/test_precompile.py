@@ -81,3 +81,44 @@ def test_bad_jobs_is_one_line_and_exit_2(jobs, capsys):
 def test_the_command_is_listed_in_the_help():
     out = subprocess.run([sys.executable, "-m", "batchik.cli", "--help"], capture_output=True, text=True, timeout=60)
     assert "precompile" in out.stdout
+
+
+def test_a_kernel_input_is_a_read_only_c_contiguous_view_and_the_callers_array_keeps_its_flags():
+    import numpy as np
+
+    from batchik.host import kernel_input
+
+    mine = np.arange(12.0).reshape(3, 4)[:, ::2]  # (strided, writable)
+    out = kernel_input(mine)
+    assert out.flags.c_contiguous and not out.flags.writeable and out.dtype == np.float64
+    np.testing.assert_array_equal(out, mine)
+    assert mine.flags.writeable
+    contiguous = np.ones((2, 3))
+    view = kernel_input(contiguous)
+    assert np.shares_memory(view, contiguous) and contiguous.flags.writeable and not view.flags.writeable
+    assert kernel_input(np.broadcast_to(np.zeros(3), (2, 3))).flags.c_contiguous
+
+
+def test_one_target_and_a_batch_run_one_signature_of_the_tree_and_closed_form_kernels():
+    # an array's numba type includes whether it is writable: a one-target tree solve passed the limits
+    # as a read-only broadcast, a batch as a fresh copy, and the tree LM compiled twice (~45 s)
+    import numpy as np
+
+    import batchik
+    from batchik.kinematics import base_pose7
+    from batchik.solver import analytic, compiled
+
+    talos = batchik.load_robot("talos")
+    x = talos.solver_robot.sample(3, generator=0)
+    T = talos.fk(x[:, 6:], base_pose7(x[:, :6]))
+    batchik.solve(talos, T[:1], engine="compiled")
+    batchik.solve(talos, T, engine="compiled")
+    assert len(compiled._tree_solve_kernel.signatures) == 1
+    panda = batchik.load_robot("panda")
+    T = panda.fk(panda.sample(2, generator=0)).double().numpy()
+    geometry = analytic.panda_geometry(panda)
+    frozen = np.zeros((2, 1))
+    frozen.flags.writeable = False
+    analytic.panda_ik(geometry, T, np.zeros((2, 1)))
+    analytic.panda_ik(geometry, T, frozen)
+    assert len(analytic._panda_rows.signatures) == 1

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["NUMPY_DTYPES", "host", "host64", "from_host"]
+__all__ = ["NUMPY_DTYPES", "host", "host64", "from_host", "kernel_input"]
 
 NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 """The numpy dtype of each torch float dtype the package computes in (numpy's casts round as torch's)."""
@@ -33,3 +33,13 @@ def from_host(x: np.ndarray, device: torch.device) -> torch.Tensor:
     costs twice as much there, and a one-target solve makes a dozen)."""
     t = torch.from_numpy(np.asarray(x))
     return t if device.type == "cpu" else t.to(device)
+
+
+def kernel_input(a, dtype=np.float64) -> np.ndarray:
+    """``a`` as a compiled kernel's read-only input: C-contiguous, in ``dtype``, and read-only (a view;
+    the caller's array keeps its flags). numba compiles a kernel once per argument type, and an
+    array's type includes whether it is writable: a broadcast or cached array is read-only, a fresh
+    one is not, and the same call would compile the kernel twice (the tree LM ~45 s)."""
+    view = np.ascontiguousarray(a, dtype=dtype).view()
+    view.flags.writeable = False
+    return view

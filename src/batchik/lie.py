@@ -336,7 +336,8 @@ def as_poses(
             dtype in (None, torch.float32, torch.float64)):
         # A host array of matrices, the common input: converted in numpy (one copy, its own) and
         # judged there (the tensor path's conversions cost a one-target solve 3 us).
-        out = np.array(targets, dtype=targets.dtype if dtype is None else _NUMPY_FLOATS[dtype])
+        # (C order whatever the input's strides: a kernel compiles once per array layout)
+        out = np.array(targets, dtype=targets.dtype if dtype is None else _NUMPY_FLOATS[dtype], order="C")
         verdict = _rigid_verdict_kernel(out.reshape(-1, 4, 4), tol, _ORTHONORMAL)
         return _checked_matrices(name, torch.from_numpy(out), tol, *verdict, own=True)
     if isinstance(targets, torch.Tensor):

@@ -53,6 +53,7 @@ def _compiled_lm():
         T = r.fk(r.sample(4, generator=0))
         batchik.solve(r, T, seeds_per_target=2, engine="compiled")  # the serial kernel (<= 8 targets)
         batchik.solve(r, T, seeds_per_target=2, engine="compiled", generator=0)
+        batchik.solve(r, T[0], generator=0)  # one target: the host seeding and wrap, the one-row judge
     # The host seeding and the continuous joints' wrap compile a signature per dtype (Kinova has
     # continuous joints): a float64 robot's too.
     r = batchik.load_robot("kinova", dtype=torch.float64)

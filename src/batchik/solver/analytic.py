@@ -37,7 +37,7 @@ import torch
 from numba import njit
 
 from ..errors import InputError
-from ..host import host64
+from ..host import host64, kernel_input
 
 if TYPE_CHECKING:  # Robot.closed_form finds the geometry here: Robot for annotations only
     from ..robots import Robot
@@ -640,7 +640,7 @@ def panda_ik(geometry: PandaGeometry, T: np.ndarray, q7: np.ndarray) -> tuple[np
     B, K = q7.shape
     M = np.repeat(_chain_poses(geometry, T), K, axis=0)
     q, valid = np.empty((B * K, 8, 7)), np.empty((B * K, 8), dtype=bool)
-    _panda_rows(geometry._lengths, geometry.sign, M, np.ascontiguousarray(q7.reshape(-1)), *_limits(None, 7),
+    _panda_rows(geometry._lengths, geometry.sign, M, kernel_input(q7.reshape(-1)), *_limits(None, 7),
                 False, q, valid)
     q[..., :6] = np.where(q[..., :6] <= -math.pi, q[..., :6] + 2 * math.pi, q[..., :6])  # (-pi, pi]
     return q.reshape(B, K, 8, 7), valid.reshape(B, K, 8)

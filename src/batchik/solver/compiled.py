@@ -63,7 +63,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ..errors import InputError
-from ..host import from_host, host, host64
+from ..host import from_host, host, host64, kernel_input
 from ..lie import quat_log_jit
 from ..robots import Robot
 from ..tasks import FrameTask
@@ -933,9 +933,9 @@ def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generato
     kinds, Rt, pt, mask = _frames_arrays(task64)
     seeds = np.ascontiguousarray(seeds, dtype=np.float64)
     B, S, n = seeds.shape
-    # (one kernel signature: the limits as every target's box when none is given)
+    # (one kernel signature: the limits as every target's box when none is given, read-only either way)
     lo, hi = (np.broadcast_to(tree.lo, (B, n)), np.broadcast_to(tree.hi, (B, n))) if bounds is None else bounds
-    lo, hi = (np.ascontiguousarray(a, dtype=np.float64) for a in (lo, hi))
+    lo, hi = kernel_input(lo), kernel_input(hi)
     K = S if cfg.restarts else 0
     # (No targets: a floating base is placed on the targets in the kernel, when a draw is taken: most
     # targets take none, and the batched fit of them all cost Talos 10,000 ~10% of a solve.)
