@@ -32,6 +32,7 @@ Run:  .venv/bin/python benchmarks/bench_compiled.py                  (kinova, ti
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -320,8 +321,8 @@ def main(argv: list[str] | None = None) -> int:
         "extra); left out.",
         "iiwa14: rtb-data's generated URDF of the KUKA LBR iiwa 14 R820 (tool0), loaded by path (not in the "
         "registry).",
-        "Host shared with other jobs (load average ~10 on 2 cores during the run): absolute times are under load, "
-        "the ratios are of runs interleaved in one process.",
+        f"Load average at the end of the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (the host is shared: "
+        "absolute times depend on it; the ratios are of runs interleaved in one process).",
         f"numba threading layer: {env['numba']['threading_layer']}, {env['numba']['threads']} threads available.",
     ]
     if args.latency_only:  # (its own report: the engine rows' file is left as it is)

@@ -781,7 +781,7 @@ class RetargetResult:
 
 def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64,
              device=None, generator: int = 0, velocity_limits: bool = True, self_collision: bool = False,
-             check_collisions: bool = True, smooth: float = 0.0, com: float | bool | None = None,
+             check_collisions: bool = True, smooth: float = 0.5, com: float | bool | None = None,
              **solve_settings) -> RetargetResult:
     """Retarget clips of human keypoints to a floating-base humanoid (see the module docstring).
 
@@ -809,12 +809,12 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
             this fraction of its last step (inside the velocity box), not from the previous answer:
             the LM stops at the first answer within the tolerances near its seed, and a seed that
             keeps the motion's velocity lands where the motion goes, not where it was. With the
-            refinement inside the velocity box, on 4 s variants of the shipped clips, 0.5 against 0
-            (the previous answer, the default): G1's (64 clips) jitter 29.6 -> 12.5 rad/s^2, foot
-            sliding 1.45 -> 1.14 mm, but its lowest point 0.44 mm under the floor (0.10) and 3-10
-            self-collision frames of 7,680 (0); Talos's (16 clips) sliding 1.8 -> 1.0 mm, jitter
-            9.0 -> 14.9, one frame of 1,920 left unsolved (none). At 0.7 G1's arms swing through
-            its torso more often (33 self-collision frames of 1,920).
+            refinement inside the velocity box, on 4 s variants of the shipped clips, 0.5 (the
+            default) against 0 (the previous answer): Talos's (16 clips) frames left unsolved 15 ->
+            1 of 1,920, 4x faster (112 -> 30 frames solved again), sliding 2.0 -> 1.0 mm; G1's (64
+            clips) jitter 29.6 -> 12.5 rad/s^2, sliding 1.45 -> 1.14 mm, but its lowest point 0.44
+            mm under the floor (0.10) and 3-10 self-collision frames of 7,680 (0). At 0.7 G1's arms
+            swing through its torso more often (33 self-collision frames of 1,920).
         solve_settings: passed on to every frame's :func:`batchik.solve` (by default frame 0 gets 8
             seeds and restarts, the others the previous answer alone, 40 iterations, no restarts, on
             the compiled tree kernel where it applies).
