@@ -70,6 +70,7 @@ from ..tasks import FrameTask
 from ..tasks.frame import PoseTask, PositionTask
 from ..tasks.frames import FramesTask
 from .compiled_collision import collision_jacobian_jit, collision_rows_jit, held_step_jit
+from .compiled_seeding import chain_values_jit
 from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
 from .seeding import ALIGN_ROT_WEIGHT
@@ -274,20 +275,6 @@ def _alive(typingctx, a):
         return context.get_dummy_value()
 
     return numba.types.none(a), codegen
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _chain_values(q, cmap, coff, identity, qc):
-    """``qc = cmap q + coff`` (the chain joints of the variables ``q``)."""
-    if identity:
-        for i in range(q.shape[0]):
-            qc[i] = q[i]
-        return
-    for i in range(cmap.shape[0]):
-        s = coff[i]
-        for j in range(cmap.shape[1]):
-            s += cmap[i, j] * q[j]
-        qc[i] = s
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -550,7 +537,7 @@ def _held_step(Je, e, m, d, q, lo, hi, max_step, free, dq, A, x, W):
 @njit(cache=True, nogil=True, inline="always")
 def _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt, pt, q, qc, R, p, Z, O, e, A, D):
     """FK (with the joint axes) and the residual at ``q``: returns ``(cost |e|^2, pos_err, rot_err)``."""
-    _chain_values(q, cmap, coff, identity, qc)
+    chain_values_jit(q, 0, cmap, coff, identity, qc)
     _fk(F, prismatic, qc, R, p, Z, O)
     pe, re = _residual(kind, wp, wr, Rt, pt, R, p, e, A, D)
     m = 6 if kind == _POSE else 3
@@ -762,7 +749,7 @@ def _states_kernel(F, prismatic, cmap, coff, identity, q):
     qc, Z, O, Jc = np.empty(nc), np.empty((3, nc)), np.empty((3, nc)), np.empty((6, nc))
     R, p, J = np.empty((3, 3)), np.empty(3), np.empty((6, n))
     for s in range(N):
-        _chain_values(q[s], cmap, coff, identity, qc)
+        chain_values_jit(q[s], 0, cmap, coff, identity, qc)
         _fk(F, prismatic, qc, R, p, Z, O)
         _lwa_jacobian(prismatic, cmap, identity, p, Z, O, Jc, J)
         R_out[s], p_out[s], J_out[s] = R, p, J
@@ -1039,15 +1026,7 @@ def _tree_fk(tree, identity, nb, x, st):
     F, parents, fparents, prismatic, cmap, coff = tree[0], tree[1], tree[2], tree[3], tree[6], tree[7]
     qc, Rb, pb, SR, Sp, Z, O, FR, Fp = st[0], st[1], st[2], st[3], st[4], st[5], st[6], st[7], st[8]
     nc = parents.shape[0]
-    if identity:
-        for i in range(nc):
-            qc[i] = x[nb + i]
-    else:
-        for i in range(nc):
-            s = coff[i]
-            for j in range(cmap.shape[1]):
-                s += cmap[i, j] * x[nb + j]
-            qc[i] = s
+    chain_values_jit(x, nb, cmap, coff, identity, qc)
     if nb:
         _rodrigues(x[3], x[4], x[5], Rb, False)
         pb[0], pb[1], pb[2] = x[0], x[1], x[2]

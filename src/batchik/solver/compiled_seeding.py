@@ -37,8 +37,8 @@ from numba import njit
 
 from ..lie import quat_log_jit
 
-__all__ = ["host_tree", "in_slices", "SLICE_ROWS", "nearest_into", "frames_at_origin", "kabsch_into", "frames_kernel",
-           "place_bases_kernel", "tree_library_kernel"]
+__all__ = ["chain_values_jit", "host_tree", "in_slices", "SLICE_ROWS", "nearest_into", "frames_at_origin",
+           "kabsch_into", "frames_kernel", "place_bases_kernel", "tree_library_kernel"]
 
 SLICE_ROWS = 512
 """Targets below which a pass runs in the calling thread alone, and the least a thread takes at a
@@ -141,6 +141,22 @@ def nearest_into(x, y, z, r, p_l, r_l, k, s2, d, best, idx):
             worst = best[k - 1]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def chain_values_jit(x, nb, cmap, coff, identity, qc):
+    """``qc = cmap x[nb:] + coff``: the chain joints ``qc (nc,)`` of the variables ``x`` past a floating
+    base's ``nb`` coordinates (a locked or mimic joint folded in; ``identity``: ``qc = x[nb:]``), for
+    every compiled FK of a chain or tree."""
+    if identity:
+        for i in range(qc.shape[0]):
+            qc[i] = x[nb + i]
+        return
+    for i in range(qc.shape[0]):
+        s = coff[i]
+        for j in range(cmap.shape[1]):
+            s += cmap[i, j] * x[nb + j]
+        qc[i] = s
+
+
 @njit(cache=True, nogil=True)
 def frames_at_origin(tree, identity, nb, x, qc, SR, Sp, FR, Fp):
     """Every end frame ``FR (F, 3, 3)``, ``Fp (F, 3)`` at the joints of the variables ``x (n,)`` with
@@ -149,15 +165,7 @@ def frames_at_origin(tree, identity, nb, x, qc, SR, Sp, FR, Fp):
     its rotation about, or translation along, local z); ``qc``, ``SR``, ``Sp``: work."""
     F, parents, fparents, prismatic, cmap, coff = tree
     nc = parents.shape[0]
-    if identity:
-        for i in range(nc):
-            qc[i] = x[nb + i]
-    else:
-        for i in range(nc):
-            s = coff[i]
-            for j in range(cmap.shape[1]):
-                s += cmap[i, j] * x[nb + j]
-            qc[i] = s
+    chain_values_jit(x, nb, cmap, coff, identity, qc)
     for i in range(nc + fparents.shape[0]):
         par = parents[i] if i < nc else fparents[i - nc]
         for r in range(3):
