@@ -30,8 +30,9 @@ def host64(t: torch.Tensor) -> np.ndarray:
 
 def from_host(x: np.ndarray, device: torch.device) -> torch.Tensor:
     """A host array as a tensor on ``device`` (sharing its memory on the CPU: ``torch.as_tensor``
-    costs twice as much there, and a one-target solve makes a dozen)."""
-    t = torch.from_numpy(np.asarray(x))
+    costs twice as much there, and a one-target solve makes a dozen; an array is taken as it is, without
+    ``np.asarray``'s call)."""
+    t = torch.from_numpy(x if type(x) is np.ndarray else np.asarray(x))
     return t if device.type == "cpu" else t.to(device)
 
 

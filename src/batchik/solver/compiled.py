@@ -70,7 +70,7 @@ from ..tasks import FrameTask
 from ..tasks.frame import PoseTask, PositionTask
 from ..tasks.frames import FramesTask
 from .compiled_collision import collision_jacobian_jit, collision_rows_jit, held_step_jit
-from .compiled_seeding import chain_values_jit
+from .compiled_seeding import chain_values_jit, turn_about_z_jit
 from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
 from .seeding import ALIGN_ROT_WEIGHT
@@ -199,11 +199,6 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
             _solve_kernel(*args)
 
     dev = robot.device
-    if dev.type == "cpu":  # (from_host's seven calls, and an array for the depth, cost a one-target solve ~4 us)
-        return LMOutput(q=torch.from_numpy(out_q), pos_err=torch.from_numpy(out_pe), rot_err=torch.from_numpy(out_re),
-                        converged=torch.from_numpy(out_conv), iterations=torch.from_numpy(out_iters),
-                        from_seed=torch.from_numpy(out_from_seed), depth=torch.zeros((B, S), dtype=torch.float64),
-                        polished=True)
     return LMOutput(q=from_host(out_q, dev), pos_err=from_host(out_pe, dev), rot_err=from_host(out_re, dev),
                     converged=from_host(out_conv, dev), iterations=from_host(out_iters, dev),
                     from_seed=from_host(out_from_seed, dev), depth=from_host(np.zeros((B, S)), dev), polished=True)
@@ -1062,11 +1057,7 @@ def _tree_fk(tree, identity, nb, x, st):
                 Sp[i, r] = v
                 SR[i, r, 0], SR[i, r, 1] = c0, c1
         if joint and not prismatic[i]:
-            c, s = math.cos(qc[i]), math.sin(qc[i])
-            for r in range(3):
-                xa, ya = SR[i, r, 0], SR[i, r, 1]
-                SR[i, r, 0] = c * xa + s * ya
-                SR[i, r, 1] = c * ya - s * xa
+            turn_about_z_jit(SR, i, qc[i])
 
 
 @njit(cache=True, nogil=True)

@@ -37,8 +37,8 @@ from numba import njit
 
 from ..lie import quat_log_jit
 
-__all__ = ["chain_values_jit", "host_tree", "in_slices", "SLICE_ROWS", "nearest_into", "frames_at_origin",
-           "kabsch_into", "frames_kernel", "place_bases_kernel", "tree_library_kernel"]
+__all__ = ["chain_values_jit", "turn_about_z_jit", "host_tree", "in_slices", "SLICE_ROWS", "nearest_into",
+           "frames_at_origin", "kabsch_into", "frames_kernel", "place_bases_kernel", "tree_library_kernel"]
 
 SLICE_ROWS = 512
 """Targets below which a pass runs in the calling thread alone, and the least a thread takes at a
@@ -157,6 +157,17 @@ def chain_values_jit(x, nb, cmap, coff, identity, qc):
         qc[i] = s
 
 
+@njit(cache=True, nogil=True, inline="always")
+def turn_about_z_jit(SR, i, angle):
+    """``SR[i] <- SR[i] Rz(angle)``: a revolute joint's segment ``SR (nc, 3, 3)`` turned by its angle
+    about its local z, in place (every compiled FK of a tree)."""
+    c, s = math.cos(angle), math.sin(angle)
+    for r in range(3):
+        xa, ya = SR[i, r, 0], SR[i, r, 1]
+        SR[i, r, 0] = c * xa + s * ya
+        SR[i, r, 1] = c * ya - s * xa
+
+
 @njit(cache=True, nogil=True)
 def frames_at_origin(tree, identity, nb, x, qc, SR, Sp, FR, Fp):
     """Every end frame ``FR (F, 3, 3)``, ``Fp (F, 3)`` at the joints of the variables ``x (n,)`` with
@@ -185,11 +196,7 @@ def frames_at_origin(tree, identity, nb, x, qc, SR, Sp, FR, Fp):
             else:
                 SR[i, r, 0], SR[i, r, 1], SR[i, r, 2], Sp[i, r] = c0, c1, c2, v
         if i < nc and not prismatic[i]:
-            c, s = math.cos(qc[i]), math.sin(qc[i])
-            for r in range(3):
-                xa, ya = SR[i, r, 0], SR[i, r, 1]
-                SR[i, r, 0] = c * xa + s * ya
-                SR[i, r, 1] = c * ya - s * xa
+            turn_about_z_jit(SR, i, qc[i])
 
 
 @njit(cache=True, nogil=True)

@@ -324,19 +324,14 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         all_q = Later(lambda given=all_q: _in_robot_dtype(robot, given))
     elif all_q.device != dev:
         all_q = all_q.to(dev)
-    here = dev.type == "cpu"
-
-    def tensor(x):  # (a host array's own memory on the CPU: from_host's conversions cost ~0.5 us each)
-        return torch.from_numpy(x) if here and type(x) is np.ndarray else from_host(x, dev)
-
     return IKResult(
         q=q,
-        success=tensor(success),
-        pos_err=tensor(pos_err),
-        rot_err=tensor(rot_err),
-        within_limits=tensor(within),
+        success=from_host(success, dev),
+        pos_err=from_host(pos_err, dev),
+        rot_err=from_host(rot_err, dev),
+        within_limits=from_host(within, dev),
         iterations=iterations,
-        seed_index=tensor(seed_index),
+        seed_index=from_host(seed_index, dev),
         all_q=all_q,
         all_converged=all_converged,
         all_success=all_success,
@@ -348,8 +343,8 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,
-        collision_free=None if free is None else tensor(free),
-        min_distance=None if dist is None else tensor(dist),
+        collision_free=None if free is None else from_host(free, dev),
+        min_distance=None if dist is None else from_host(dist, dev),
         collision=None if collision is None else collision.describe(),
         frames=frames,
     )
