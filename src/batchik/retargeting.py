@@ -1126,13 +1126,6 @@ def _predicted(q1, q2, b1, b2, step_max, lo, hi, gain: float):
     return q, b
 
 
-_DEEPER = 1.0
-""":func:`_solve_in_box`'s kernel stops at this fraction of every tolerance (the verdict is at the
-tolerances themselves). 0.5 (answers deeper inside, so the next frame, seeded there, starts further
-from the edges), measured at ``smooth=0.5`` on 4 s variants of the shipped clips: G1's (64 clips) foot
-sliding 1.14 -> 0.95 mm, floor penetration 0.44 -> 0.02 mm, jitter 12.5 -> 10.2 rad/s^2, but its
-solving loop 2.2x as long (the LM runs on to its stall rule); Talos's (16) sliding 1.0 -> 0.6 mm."""
-
 _BOX_SETTINGS = frozenset({"max_iters", "max_step", "init_damping", "max_damping", "refine", "refine_iters",
                            "pos_tol", "rot_tol", "engine", "seeds_per_target", "restarts", "threads"})
 """The solve settings :func:`_solve_in_box` takes (the compiled kernel's); others go to ``batchik.solve``."""
@@ -1149,8 +1142,6 @@ def _solve_in_box(robot, tasks: list, seed_q: torch.Tensor, seed_base: torch.Ten
 
     Returns ``(q (n, dof), base_pose (n, 7), success (n,))`` (float64), or None where the kernel
     does not take the tasks or the settings (then ``batchik.solve``, boxed after)."""
-    from dataclasses import replace
-
     from .kinematics import base_pose7
     from .problem import CenterOfMass, to_arguments
     from .solver.compiled import compiled_lm, supports
@@ -1190,8 +1181,7 @@ def _solve_in_box(robot, tasks: list, seed_q: torch.Tensor, seed_base: torch.Ten
     gen = solver_generator(generator, robot.device)
     oracle = solver.oracle
     task = oracle.task(task64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
-    deeper = cfg if _DEEPER == 1.0 else replace(cfg, pos_tol=cfg.pos_tol * _DEEPER, rot_tol=cfg.rot_tol * _DEEPER)
-    lm = compiled_lm(solver, task64, x[:, None], deeper, gen, bounds=(lo, hi))
+    lm = compiled_lm(solver, task64, x[:, None], cfg, gen, bounds=(lo, hi))
     x = np.minimum(np.maximum(lm.q[:, 0].double().cpu().numpy(), lo), hi)
     ok = np.asarray(oracle.judge(x, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol)).success, dtype=bool)
     x = torch.from_numpy(x)
