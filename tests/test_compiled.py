@@ -84,13 +84,19 @@ def test_one_step_equals_the_batched_lms_step(name, rot_weight):
 
 
 def _counting(monkeypatch):
+    """The seeds' shapes of every compiled chain solve: the engine's, and a few targets' arrays that
+    ``solve()`` finishes as they are (``finish_few``)."""
     calls = []
 
-    def wrapped(*args, **kwargs):
-        calls.append(args[2].shape)
-        return compiled.compiled_lm(*args, **kwargs)
+    def counted(run):
+        def wrapped(*args, **kwargs):
+            calls.append(args[2].shape)
+            return run(*args, **kwargs)
+        return wrapped
 
-    monkeypatch.setattr(importlib.import_module("batchik.solver.engines"), "compiled_lm", wrapped)
+    monkeypatch.setattr(importlib.import_module("batchik.solver.engines"), "compiled_lm", counted(compiled.compiled_lm))
+    monkeypatch.setattr(importlib.import_module("batchik.solver.pipeline"), "serial_lm_arrays",
+                        counted(compiled.serial_lm_arrays))
     return calls
 
 
@@ -404,3 +410,47 @@ def test_the_judges_conversion_of_all_rows_equals_one_row_at_a_time(name):
     pm = r.oracle.pinocchio
     q = r.sample(50, generator=6).numpy()
     assert np.array_equal(pm.to_pinocchio_rows(q), np.stack([pm.to_pinocchio(x) for x in q]))
+
+
+def _kernel_arrays(r, T, generator):
+    from batchik.solver.config import SolveConfig
+    from batchik.solver.problem import frame_problem
+    from batchik.solver.seeding import make_seeds, solver_generator
+
+    cfg = SolveConfig()
+    problem = frame_problem(r, T, cfg, None, False, None, None, None, False, None, 0.0, None, False, stacklevel=2)
+    gen = solver_generator(generator, r.device)
+    seeds = make_seeds(r, problem.poses64, cfg.seeds_per_target, None, cfg.seeding, gen, cfg.library_size,
+                       fixed_library=True, dtype=torch.float64).numpy()
+    return problem, cfg, compiled.serial_lm_arrays(r, problem.host_task, seeds, cfg, gen)
+
+
+@pytest.mark.parametrize("name,dtype", [("kinova", torch.float32), ("xarm7", torch.float64)])
+def test_the_few_targets_finish_is_finish_on_the_kernels_arrays(name, dtype):
+    from batchik.solver.finish import finish, finish_few
+
+    r = batchik.load_robot(name, dtype=dtype)
+    T = robot(name).fk(robot(name).sample(5, generator=11))
+    problem, cfg, arrays = _kernel_arrays(r, T, 3)
+    few = finish_few(r, problem.task64, arrays, cfg, 0.0, 0.0)
+    full = finish(r, problem.task64, compiled.lm_output(arrays, r.device), cfg, 0.0, 0.0)
+    assert few is not None and bool(few.success.all())
+    for field in ("q", "success", "pos_err", "rot_err", "within_limits", "seed_index", "iterations", "all_q",
+                  "all_converged", "near_singular"):
+        assert torch.equal(getattr(few, field), getattr(full, field)), field
+    assert few.q.dtype == dtype
+    # and it is Pinocchio's verdict on the q returned
+    v = r.oracle.judge(few.q.double().numpy(), problem.task64, cfg.pos_tol, cfg.rot_tol)
+    assert np.array_equal(v.success, few.success.numpy()) and np.array_equal(v.pos_err, few.pos_err.numpy())
+
+
+def test_the_few_targets_finish_hands_a_failing_target_to_finish():
+    from batchik.solver.finish import finish_few
+
+    r = robot("kinova")
+    T = r.fk(r.sample(2, generator=12))
+    T[1, 0, 3] += 5.0  # out of reach: its best seed fails in float64
+    problem, cfg, arrays = _kernel_arrays(r, T, 4)
+    assert finish_few(r, problem.task64, arrays, cfg, 0.0, 0.0) is None
+    res = batchik.solve(r, T, generator=4)  # finish then judges every target, the next seeds too
+    assert res.success.tolist() == [True, False]

@@ -429,19 +429,25 @@ class Robot:
         to ``(-pi, pi]`` and every rounded value that lands outside its limit (a continuous
         joint's: outside ``(-pi, pi]``) moved back by one ulp, so that the result stays inside the
         limits Pinocchio judges."""
-        wrap = self._continuous64
-        if wrap is not None:  # as wrap_angles: atan2(sin q, cos q), -pi to pi
-            q = np.ascontiguousarray(q64, dtype=np.float64)
-            flat = q.reshape(-1, q.shape[-1])
-            sub = flat[:, wrap]  # numpy's trig of the continuous joints, then one pass for the ends
-            w = np.ascontiguousarray(np.arctan2(np.sin(sub), np.cos(sub)))  # (one compiled signature)
-            q = _wrapped64(flat, w, wrap).reshape(q.shape)
-        else:
-            q = np.array(q64, dtype=np.float64)
+        q = self.wrap_host(q64)
         if (dtype or self.dtype) == torch.float64:  # nothing is rounded
             return torch.from_numpy(q)
         lo, hi = self._rounding_limits64
         return torch.from_numpy(_float32_inside(q.reshape(-1, q.shape[-1]), lo, hi).reshape(q.shape))
+
+    def wrap_host(self, q64: np.ndarray) -> np.ndarray:
+        """``q64 (..., dof)`` as a new float64 array with the continuous joints wrapped to ``(-pi, pi]``
+        (numpy's ``atan2(sin q, cos q)``, ``-pi`` moved to ``pi``): :meth:`round_inside`'s wrap, and the
+        finish's on the candidates it clips into the limits (a few rows: a fifth of
+        :meth:`wrap_continuous`'s three torch operations)."""
+        wrap = self._continuous64
+        if wrap is None:
+            return np.array(q64, dtype=np.float64)
+        q = np.ascontiguousarray(q64, dtype=np.float64)
+        flat = q.reshape(-1, q.shape[-1])
+        sub = flat[:, wrap]  # numpy's trig of the continuous joints, then one pass for the ends
+        w = np.ascontiguousarray(np.arctan2(np.sin(sub), np.cos(sub)))  # (one compiled signature)
+        return _wrapped64(flat, w, wrap).reshape(q.shape)
 
     @functools.cached_property
     def closed_form(self):

@@ -78,7 +78,7 @@ from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, cholesky_so
                    converge_tolerances, damped_solve_jit, hold_pushed_joints_jit, next_damping_jit, next_patience_jit,
                    polish_done_jit, stalled_jit, within_jit)
 
-__all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
+__all__ = ["compiled_lm", "serial_lm_arrays", "lm_output", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
            "tree_residuals", "tree_steps", "tree_collision_lm", "tree_collision_rows", "chain_collision_lm"]
 
 _POSE, _POSITION = 0, 1  # the task kinds the kernel knows
@@ -169,6 +169,23 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
     if bounds is not None:
         raise InputError(f"bounds: per-target bounds are taken by the tree kernel only; {robot.name} is a serial "
                          "chain", argument="bounds")
+    return lm_output(serial_lm_arrays(robot, task64, seeds, cfg, generator), robot.device)
+
+
+def lm_output(arrays: tuple[np.ndarray, ...], device: torch.device) -> LMOutput:
+    """The :class:`LMOutput` (on ``device``, ``polished``) of :func:`serial_lm_arrays`' arrays."""
+    q, pos_err, rot_err, conv, from_seed, iters = arrays
+    return LMOutput(q=from_host(q, device), pos_err=from_host(pos_err, device), rot_err=from_host(rot_err, device),
+                    converged=from_host(conv, device), iterations=from_host(iters, device),
+                    from_seed=from_host(from_seed, device), depth=from_host(np.zeros(conv.shape), device),
+                    polished=True)
+
+
+def serial_lm_arrays(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConfig,
+                     generator: torch.Generator | None) -> tuple[np.ndarray, ...]:
+    """:func:`compiled_lm` on a serial chain, its output as the kernel leaves it: host arrays ``q (B, S,
+    dof)``, ``pos_err``, ``rot_err`` (float64), ``converged``, ``from_seed`` ``(B, S)`` and ``iterations
+    (B,)`` (the few-target finish, :func:`batchik.solver.finish.finish_few`, reads them without tensors)."""
     chain = _chain(robot)
     kind, Rt, pt, wp, wr, judge_rot = _task_arrays(task64)
     seeds = np.ascontiguousarray(seeds, dtype=np.float64)
@@ -176,7 +193,7 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
     K = S if cfg.restarts else 0  # restart draws taken from the generator; past them the per-target streams
     # (a float32 draw may round past a limit; np.clip's wrapper costs a one-target solve ~8 us; the
     # float32 draws widen to float64 exactly in the comparisons, as torch's .double() would)
-    pool = np.minimum(np.maximum(host(restart_seeds(robot, B * K, cfg, generator)), chain.lo), chain.hi)
+    pool = np.minimum(np.maximum(restart_seeds(robot, B * K, cfg, generator, host=True), chain.lo), chain.hi)
     pool = pool.reshape(B, K, dof)
     streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
     streams = host(streams.random_(-(1 << 63), None, generator=generator)).view(np.uint64)
@@ -197,11 +214,7 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
     else:
         with _threads():
             _solve_kernel(*args)
-
-    dev = robot.device
-    return LMOutput(q=from_host(out_q, dev), pos_err=from_host(out_pe, dev), rot_err=from_host(out_re, dev),
-                    converged=from_host(out_conv, dev), iterations=from_host(out_iters, dev),
-                    from_seed=from_host(out_from_seed, dev), depth=from_host(np.zeros((B, S)), dev), polished=True)
+    return out_q, out_pe, out_re, out_conv, out_from_seed, out_iters
 
 
 # ----- what the tests and the benchmark ask of the kernel directly -----------------------------------

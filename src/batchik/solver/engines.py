@@ -28,7 +28,6 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from ..robots import wrap_continuous
 from ..tasks.collision import CollisionTask
 from ..tasks.frame import PoseTask
 from .autograd import autograd_solve
@@ -248,8 +247,7 @@ def exact_answers(robot: Robot, task64: FrameTask, seeds64: np.ndarray, cfg: Sol
     seed, and ``finish`` would pick slot 0 and judge it as :func:`batchik.solver.finish.exact_result`
     does; a one-target solve costs a third of the engine's path (its bookkeeping is most of a call
     where nothing iterates)."""
-    all_q = wrap_continuous(robot, torch.from_numpy(seeds64))
-    q0 = all_q.numpy()[:, 0]
+    q0 = robot.wrap_host(seeds64[:, 0])
     if not first_seeds_converged(robot, task64, q0, cfg):
         return None
-    return exact_result(robot, task64, all_q, q0, cfg, t_start)
+    return exact_result(robot, task64, seeds64, q0, cfg, t_start)

@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from ..oracle import Judgement
     from .lm import LMOutput
 
-__all__ = ["polish_and_judge", "finish_rows", "mesh_check", "finish", "make_result", "exact_result", "merge_rows",
+__all__ = ["polish_and_judge", "finish_rows", "mesh_check", "finish", "finish_few", "FEW_TARGETS", "make_result", "exact_result", "merge_rows",
            "on_robot", "ranked_seeds"]
 
 
@@ -127,7 +127,9 @@ def finish_rows(
     oracle = robot.oracle
     task = oracle.task(targets64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
     lo, hi = robot.limits64
-    q64 = np.minimum(np.maximum(np.asarray(q, dtype=np.float64), lo), hi)  # (np.clip's wrapper costs more)
+    # The continuous joints wrapped before the clip (a candidate's are the engine's, any angle), then
+    # clipped (np.clip's wrapper costs more).
+    q64 = np.minimum(np.maximum(robot.wrap_host(q), lo), hi)
     if cfg.refine and not polished:
         q64 = oracle.refine(q64, task, max_iters=cfg.refine_iters)
     q_out = round_inside(robot, q64, dtype)
@@ -190,8 +192,10 @@ def finish(
     if seed_cost is not None:
         key = np.where(score_all <= 1, seed_cost.detach().cpu().double().numpy(), np.inf)
         order = np.take_along_axis(order, np.argsort(np.take_along_axis(key, order, 1), axis=1, kind="stable"), 1)
-    all_q = wrap_continuous(robot, lm.q)
-    all_q64 = host64(all_q)
+    # Each seed's q as the engine left it: the polish wraps the candidates it takes; the result's
+    # all_q, wrapped, is computed where it is read (a one-target solve's three torch operations).
+    all_q64 = host64(lm.q)
+    all_q = Later(lambda q=lm.q: _seeds_q(robot, q))
 
     spent = {"refine": 0.0, "judge": 0.0}
     # A few targets' near_singular from the Jacobians of the judge's own Pinocchio pass (cheaper than
@@ -261,6 +265,34 @@ def finish(
                    judged_jacobian(robot, q_best) if judge_jacobian else None, free, dist, collision)
 
 
+FEW_TARGETS = 8
+"""Targets up to which ``solve()`` finishes the compiled chain kernel's output with :func:`finish_few`."""
+
+
+def finish_few(robot: Robot, task64: FrameTask, arrays: tuple[np.ndarray, ...], cfg: SolveConfig, t_start: float,
+               t_iter: float) -> IKResult | None:
+    """:func:`finish` of a few targets of a chain solved by the compiled kernel, without a collision task
+    or costs, on the kernel's host arrays (``batchik.solver.compiled.serial_lm_arrays``: ``q (B, S,
+    dof)``, ``pos_err``, ``rot_err``, ``converged``, ``from_seed`` ``(B, S)``, ``iterations (B,)``): each
+    target's best seed (:func:`ranked_seeds`) polished and judged as :func:`finish` judges it, the same
+    result without its tensors in between (a one-target solve's ~10 us); None where one of them fails in
+    float64, whose next seeds :func:`finish` then tries."""
+    q, pos_err, rot_err, conv, _, iters = arrays
+    B = q.shape[0]
+    _, order = ranked_seeds(pos_err, rot_err, cfg.pos_tol, task64.rot_tol(cfg.rot_tol))
+    seed = order[:, 0].copy()
+    spent = {"refine": 0.0, "judge": 0.0}
+    q_out, v = polish_and_judge(robot, q[np.arange(B), seed], task64, cfg, timings=spent, polished=True)
+    if not v.success.all():
+        return None
+    dev = robot.device
+    timings = {"iterate": t_iter - t_start, "refine": spent["refine"], "judge": spent["judge"]}
+    return make_result(robot, task64, cfg, q_out, v.success, v.pos_err, v.rot_err, v.within_limits,
+                       from_host(iters, dev), seed, Later(lambda: _seeds_q(robot, torch.from_numpy(q))),
+                       from_host(conv, dev), None, timings, t_start,
+                       judged_jacobian(robot, q_out) if B <= PINOCCHIO_MAX_TARGETS else None)
+
+
 def ranked_seeds(pos_err: np.ndarray, rot_err: np.ndarray, pos_tol: float, rot_tol: float | None):
     """:func:`finish`'s ranking of the seeds of float64 errors ``(B, S)``: ``tolerance_score`` ``(B, S)``
     and ``np.argsort(np.where(score <= 1, 0, score), axis=1, kind="stable")`` (NaN last), in one
@@ -320,7 +352,9 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
     singular = None
     if robot.serial:  # (computed where read, from what it reads now: the Jacobians are q's own)
         singular = Later(lambda: near_singular(robot, q, J=J() if callable(J) else J))
-    if all_q.dtype != robot.dtype:  # (the per-target LM's are float64; the exact answers' on the host)
+    if type(all_q) is Later:  # (computed where read, in the robot's dtype on its device)
+        pass
+    elif all_q.dtype != robot.dtype:  # (the per-target LM's are float64; the exact answers' on the host)
         all_q = Later(lambda given=all_q: _in_robot_dtype(robot, given))
     elif all_q.device != dev:
         all_q = all_q.to(dev)
@@ -350,6 +384,15 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
     )
 
 
+def _seeds_q(robot: Robot, q: torch.Tensor) -> torch.Tensor:
+    """``IKResult.all_q`` of an engine's seed slots ``q (B, S, dof)``: continuous joints wrapped, in the
+    robot's dtype on its device."""
+    q = wrap_continuous(robot, q)
+    if q.dtype != robot.dtype:
+        return _in_robot_dtype(robot, q)
+    return q if q.device == robot.device else q.to(robot.device)
+
+
 def _in_robot_dtype(robot: Robot, all_q: torch.Tensor) -> torch.Tensor:
     """``all_q (B, S, dof)`` (float64: the per-target LM's, the exact answers') in the robot's dtype on its
     device, wrapped again once rounded: a float64 angle just above -pi becomes float32's -pi, below it."""
@@ -370,10 +413,10 @@ def judged_jacobian(robot: Robot, q: torch.Tensor):
     return lambda: robot.oracle.frames(q64, jacobian=True)[2]
 
 
-def exact_result(robot: Robot, task64: FrameTask, all_q: torch.Tensor, q0: np.ndarray, cfg: SolveConfig,
+def exact_result(robot: Robot, task64: FrameTask, seeds64: np.ndarray, q0: np.ndarray, cfg: SolveConfig,
                  t_start: float) -> IKResult | None:
-    """The result of exact first seeds (``all_q (B, S, dof)`` float64 on the CPU, continuous joints
-    wrapped, ``q0 = all_q[:, 0]`` as an array; ``batchik.solver.engines.exact_answers`` has found them
+    """The result of exact first seeds (``seeds64 (B, S, dof)`` float64, ``q0`` their first slot with
+    the continuous joints wrapped; ``batchik.solver.engines.exact_answers`` has found them
     converged): slot 0 judged as :func:`finish` would judge the per-target engine's output on them
     (polished, every other slot's seed kept, no iteration); None where Pinocchio rejects one of them."""
     t_iter = time.perf_counter()
@@ -381,7 +424,8 @@ def exact_result(robot: Robot, task64: FrameTask, all_q: torch.Tensor, q0: np.nd
     q, v = polish_and_judge(robot, q0, task64, cfg, timings=spent, polished=True)
     if not v.success.all():
         return None
-    B, S = all_q.shape[:2]
+    B, S = seeds64.shape[:2]
+    all_q = Later(lambda: _seeds_q(robot, torch.from_numpy(seeds64)))
     converged = np.zeros((B, S), dtype=bool)
     converged[:, 0] = True
     timings = {"iterate": t_iter - t_start, **spent}

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..kinematics import end_frame, segment_frames, wrap_base_rotation
@@ -98,16 +99,20 @@ class LMOutput:
 
 def restart_seeds(
     robot: Robot, n: int, config: SolveConfig, generator: torch.Generator | None, collision: CollisionTask | None = None,
-    targets=None,
-) -> torch.Tensor:
+    targets=None, host: bool = False,
+) -> torch.Tensor | np.ndarray:
     """``(n, dof)`` fresh seeds for restarts, drawn as ``config.seeding`` asks: scrambled Sobol
     points with ``"sobol"``, else uniform in the limits (``"library"`` seeds are only drawn at the
     start: a restart replaces a seed that failed, and wants one unlike the library's nearest).
     With a collision task (``n`` rows), a seed whose spheres collide is redrawn, up to
     ``_CLEAR_DRAWS`` draws in all (the least deep kept). A floating base is placed on the targets
     of the ``n`` rows of ``targets`` (the frame task, see ``seeding.align_base``); without
-    ``targets`` its coordinates stay 0, as drawn (the compiled tree kernel places them itself)."""
+    ``targets`` its coordinates stay 0, as drawn (the compiled tree kernel places them itself).
+    ``host`` (a CPU robot, no ``collision`` nor ``targets``): the same values as a numpy array
+    (:func:`~batchik.solver.seeding.random_seeds`' ``host``)."""
     kind = "sobol" if config.seeding == "sobol" else "uniform"
+    if host and collision is None and targets is None and robot.device.type == "cpu":
+        return random_seeds(robot, n, kind, generator, host=True)
     q = random_seeds(robot, n, kind, generator)
     if robot.base_coordinates and n and targets is not None:  # (no rows: no targets to place a base on)
         q = align_base(robot, q, targets)
