@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pinocchio as pin
 import torch
+from numba import njit
 
 from .errors import InputError, RobotError
 from .registry import example_robot_data_dir
@@ -43,7 +44,7 @@ from .registry import example_robot_data_dir
 if TYPE_CHECKING:  # Robot.pinocchio builds the model: Robot for annotations only
     from .robots import Robot
 
-__all__ = ["PinocchioModel", "mesh_package_dirs"]
+__all__ = ["PinocchioModel", "mesh_package_dirs", "free_flyer_quaternions"]
 
 
 def mesh_package_dirs(urdf_path: Path | None) -> list[str]:
@@ -56,6 +57,22 @@ def mesh_package_dirs(urdf_path: Path | None) -> list[str]:
         p = Path(urdf_path).resolve().parent
         dirs += [str(p), str(p.parent), str(p.parent.parent)]
     return dirs
+
+
+@njit(cache=True, nogil=True)
+def free_flyer_quaternions(w: np.ndarray) -> np.ndarray:
+    """Pinocchio's free-flyer quaternions ``[qx, qy, qz, qw] (n, 4)`` of rotation vectors ``w (n, 3)``
+    [rad] (C-contiguous): ``(sin(t/2) w / t, cos(t/2))``, ``t = |w|`` (``sin(t/2) / t``'s series below
+    0.01 rad, where the quotient loses digits); ``qw >= 0`` for ``t <= pi``, as
+    ``kinematics.base_pose7``'s. Compiled: one row in ~1 us (numpy's dozen operations took 20)."""
+    out = np.empty((w.shape[0], 4))
+    for i in range(w.shape[0]):
+        w0, w1, w2 = w[i, 0], w[i, 1], w[i, 2]
+        t2 = w0 * w0 + w1 * w1 + w2 * w2
+        t = math.sqrt(t2)
+        half = 0.5 - t2 / 48 + t2 * t2 / 3840 if t2 < 1e-4 else math.sin(t / 2) / t
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = w0 * half, w1 * half, w2 * half, math.cos(t / 2)
+    return out
 
 
 class PinocchioModel:
@@ -85,9 +102,12 @@ class PinocchioModel:
         self._frame_dim = robot.frame_dim
         joint_names = robot.joint_names[self._nb:]
         src = robot.source or robot
-        self._plain_map = robot.chain_is_identity
         self._map = src.chain_map.double().cpu().numpy()  # (n_chain, dof), float64 exactly
         self._offset = src.chain_offset.double().cpu().numpy()
+        # (A floating base's solver robot without a lock or a mimic: its joints are the chain's as they are.)
+        self._plain_map = robot.chain_is_identity or (
+            self._map.shape[0] == self._map.shape[1] and np.array_equal(self._map, np.eye(len(self._map)))
+            and not self._offset.any())
         # Written joints: the chain's, then the variables off the chain (leaders of chain followers).
         self._off_chain = np.array([i for i, n in enumerate(joint_names) if n not in robot.chain_joint_names],
                                    dtype=int)
@@ -184,7 +204,7 @@ class PinocchioModel:
             return out
         if self._nb:
             out[:3] = q[:3]
-            out[3:7] = pin.Quaternion(pin.exp3(q[3:6])).coeffs()
+            out[3:7] = free_flyer_quaternions(np.ascontiguousarray(q[None, 3:6]))[0]
             q = q[6:]
         if not self._plain_map:
             q = np.concatenate([self._map @ q + self._offset, q[self._off_chain]])
@@ -197,14 +217,20 @@ class PinocchioModel:
 
     def to_pinocchio_rows(self, q: np.ndarray) -> np.ndarray:
         """:meth:`to_pinocchio` of every row of ``q (n, dof)`` at once, ``(n, nq)``: the same values
-        (element by element; a mimic map or a floating base row by row), without a Python call per row."""
+        (element by element), in a few array operations (a Python call per row was half of the judge
+        of 10,000 Talos answers)."""
         q = np.asarray(q, dtype=np.float64)
         if self._q_is_pinocchio:
             return np.ascontiguousarray(q)
-        if self._nb or not self._plain_map:
-            return np.array([self.to_pinocchio(x) for x in q]).reshape(len(q), self.model.nq)
         if self._q_slice is None:
-            return self._written(q)
+            joints = q[:, self._nb:] if self._nb else q
+            if not self._plain_map:  # (a mimic map has one leader a row: the product's sums are exact in any order)
+                joints = np.concatenate([joints @ self._map.T + self._offset, joints[:, self._off_chain]], axis=1)
+            out = self._written(joints)
+            if self._nb:
+                out[:, :3] = q[:, :3]
+                out[:, 3:7] = free_flyer_quaternions(np.ascontiguousarray(q[:, 3:6]))
+            return out
         out = np.repeat(self._q_ref[None], len(q), axis=0)
         out[:, self._q_slice] = q
         return out
@@ -274,7 +300,7 @@ class PinocchioModel:
         # Computed as (n, F, ...); F squeezed without frame_dim, except for a floating base's solver
         # robot, whose solves always carry it.
         n, F = len(q), len(self.frame_ids)
-        R, p = np.empty((n, F, 3, 3)), np.empty((n, F, 3))
+        H = np.empty((n, F, 4, 4))
         J = np.empty((n, F, 6, self.robot.dof)) if jacobian else None
         Jf = np.empty((F, 6, self.model.nv))
         qps = self.to_pinocchio_rows(q)  # (a row at a time, the conversion was up to 2/3 of the judge)
@@ -288,11 +314,12 @@ class PinocchioModel:
                 m = pin.updateFramePlacement(self.model, self.data, fid)
                 if not self._base_at_origin:
                     m = self.oMbase.actInv(m)
-                R[b, f], p[b, f] = m.rotation, m.translation
+                H[b, f] = m.homogeneous  # (one conversion: .rotation and .translation were 2/3 of the loop)
                 if jacobian:
                     Jf[f] = pin.getFrameJacobian(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED).reshape(6, -1)
             if jacobian:  # every frame's columns folded at once
                 J[b] = self.fold(Jf, q[b])
+        R, p = np.ascontiguousarray(H[:, :, :3, :3]), np.ascontiguousarray(H[:, :, :3, 3])
         if jacobian and not self._base_is_world:
             J = np.concatenate([self._Rbase_t @ J[:, :, :3], self._Rbase_t @ J[:, :, 3:]], axis=2)
         if not self._frame_dim and not self._nb:  # the user's view of one frame; the solver's keeps F

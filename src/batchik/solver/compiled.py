@@ -1138,7 +1138,7 @@ def _tree_task_jacobian(tree, identity, nb, kinds, mask_b, x, st, Jl, J6, Je):
                     Je[r, tree[8][f, t]] = 0.0
             continue
         _frame_jacobian(tree, identity, nb, f, st, Jl, J6)
-        _frame_task_jacobian(kind[f], wp[f], wr[f], FR[f], A[f], D[f], J6, Je[r0:r1], tree[8][f], tree[9][f])
+        _frame_task_jacobian(kind[f], wp[f], wr[f], f, r0, FR, A, D, J6, Je, tree[8], tree[9][f])
 
 
 @njit(cache=True, nogil=True)
@@ -1353,52 +1353,96 @@ def _tree_residuals_kernel(tree, identity, nb, kinds, Rt, pt, mask, x):
 
 
 @njit(cache=True, nogil=True)
-def _frame_task_jacobian(kind, wp, wr, R, A, D, J, Je, cols, count):
-    """:func:`_task_jacobian` on the columns ``cols[:count]`` only (a frame's own)."""
+def _frame_task_jacobian(kind, wp, wr, f, r0, FR, A, D, J, Je, cols, count):
+    """:func:`_task_jacobian` of frame ``f`` (its ``FR[f]``, ``A[f]``, ``D[f]``) into its rows ``Je[r0:r0 +
+    6]`` (3 for a position), on its own columns ``cols[f, :count]`` only. (On indices, not views: the
+    five views a frame were ~40% of the stacked Jacobian.)"""
     if kind == _POSITION:
         for r in range(3):
             for t in range(count):
-                j = cols[t]
-                Je[r, j] = wp * J[r, j]
+                j = cols[f, t]
+                Je[r0 + r, j] = wp * J[r, j]
         return
-    g00 = A[0, 0] * R[0, 0] + A[0, 1] * R[0, 1] + A[0, 2] * R[0, 2]
-    g01 = A[0, 0] * R[1, 0] + A[0, 1] * R[1, 1] + A[0, 2] * R[1, 2]
-    g02 = A[0, 0] * R[2, 0] + A[0, 1] * R[2, 1] + A[0, 2] * R[2, 2]
-    g10 = A[1, 0] * R[0, 0] + A[1, 1] * R[0, 1] + A[1, 2] * R[0, 2]
-    g11 = A[1, 0] * R[1, 0] + A[1, 1] * R[1, 1] + A[1, 2] * R[1, 2]
-    g12 = A[1, 0] * R[2, 0] + A[1, 1] * R[2, 1] + A[1, 2] * R[2, 2]
-    g20 = A[2, 0] * R[0, 0] + A[2, 1] * R[0, 1] + A[2, 2] * R[0, 2]
-    g21 = A[2, 0] * R[1, 0] + A[2, 1] * R[1, 1] + A[2, 2] * R[1, 2]
-    g22 = A[2, 0] * R[2, 0] + A[2, 1] * R[2, 1] + A[2, 2] * R[2, 2]
+    g00 = A[f, 0, 0] * FR[f, 0, 0] + A[f, 0, 1] * FR[f, 0, 1] + A[f, 0, 2] * FR[f, 0, 2]
+    g01 = A[f, 0, 0] * FR[f, 1, 0] + A[f, 0, 1] * FR[f, 1, 1] + A[f, 0, 2] * FR[f, 1, 2]
+    g02 = A[f, 0, 0] * FR[f, 2, 0] + A[f, 0, 1] * FR[f, 2, 1] + A[f, 0, 2] * FR[f, 2, 2]
+    g10 = A[f, 1, 0] * FR[f, 0, 0] + A[f, 1, 1] * FR[f, 0, 1] + A[f, 1, 2] * FR[f, 0, 2]
+    g11 = A[f, 1, 0] * FR[f, 1, 0] + A[f, 1, 1] * FR[f, 1, 1] + A[f, 1, 2] * FR[f, 1, 2]
+    g12 = A[f, 1, 0] * FR[f, 2, 0] + A[f, 1, 1] * FR[f, 2, 1] + A[f, 1, 2] * FR[f, 2, 2]
+    g20 = A[f, 2, 0] * FR[f, 0, 0] + A[f, 2, 1] * FR[f, 0, 1] + A[f, 2, 2] * FR[f, 0, 2]
+    g21 = A[f, 2, 0] * FR[f, 1, 0] + A[f, 2, 1] * FR[f, 1, 1] + A[f, 2, 2] * FR[f, 1, 2]
+    g22 = A[f, 2, 0] * FR[f, 2, 0] + A[f, 2, 1] * FR[f, 2, 1] + A[f, 2, 2] * FR[f, 2, 2]
+    d00, d01, d02 = D[f, 0, 0], D[f, 0, 1], D[f, 0, 2]
+    d10, d11, d12 = D[f, 1, 0], D[f, 1, 1], D[f, 1, 2]
+    d20, d21, d22 = D[f, 2, 0], D[f, 2, 1], D[f, 2, 2]
     for t in range(count):
-        j = cols[t]
+        j = cols[f, t]
         v0, v1, v2 = J[0, j], J[1, j], J[2, j]
         a0, a1, a2 = J[3, j], J[4, j], J[5, j]
         c0 = g00 * a0 + g01 * a1 + g02 * a2
         c1 = g10 * a0 + g11 * a1 + g12 * a2
         c2 = g20 * a0 + g21 * a1 + g22 * a2
-        Je[0, j] = wp * (g00 * v0 + g01 * v1 + g02 * v2 + D[0, 0] * c0 + D[0, 1] * c1 + D[0, 2] * c2)
-        Je[1, j] = wp * (g10 * v0 + g11 * v1 + g12 * v2 + D[1, 0] * c0 + D[1, 1] * c1 + D[1, 2] * c2)
-        Je[2, j] = wp * (g20 * v0 + g21 * v1 + g22 * v2 + D[2, 0] * c0 + D[2, 1] * c1 + D[2, 2] * c2)
-        Je[3, j], Je[4, j], Je[5, j] = wr * c0, wr * c1, wr * c2
+        Je[r0, j] = wp * (g00 * v0 + g01 * v1 + g02 * v2 + d00 * c0 + d01 * c1 + d02 * c2)
+        Je[r0 + 1, j] = wp * (g10 * v0 + g11 * v1 + g12 * v2 + d10 * c0 + d11 * c1 + d12 * c2)
+        Je[r0 + 2, j] = wp * (g20 * v0 + g21 * v1 + g22 * v2 + d20 * c0 + d21 * c1 + d22 * c2)
+        Je[r0 + 3, j], Je[r0 + 4, j], Je[r0 + 5, j] = wr * c0, wr * c1, wr * c2
 
 
 @njit(cache=True, nogil=True)
-def _tree_normal_rows(tree, rows, Je, free, A):
+def _tree_normal_rows(tree, rows, Je, free, A, G, reuse):
     """The row form's ``Je Je^T`` (lower triangle) over the ``free`` variables into ``A``: the products
-    of two frames' rows over the variables they share only (the others are zero in one of them)."""
+    of two frames' rows over the variables they share only (the others are zero in one of them).
+    ``reuse``: ``G`` holds the products over every variable, and a block of two frames that share no
+    held variable is copied from it (the same sums): a held joint is a limb's, its frame's blocks
+    only are summed again (Talos: 3 of 4 steps hold a joint on a limit and solve again).
+
+    Six sums side by side, three rows (a frame has 6 or 3) by two columns, each summed in the order
+    of one at a time (the same floats): one sum's chain of dependent additions was latency-bound,
+    twice as slow."""
     pair, pcount = tree[10], tree[11]
     nf = rows.shape[0] - 1
     for f in range(nf):
-        for i in range(rows[f], rows[f + 1]):
+        for i in range(rows[f], rows[f + 1], 3):
             for g in range(f + 1):
-                for c in range(rows[g], min(rows[g + 1], i + 1)):
-                    s = 0.0
+                c1 = min(rows[g + 1], i + 3)  # (the diagonal block: its lower triangle stored below)
+                if reuse:
+                    every = True
+                    for t in range(pcount[f, g]):
+                        if not free[pair[f, g, t]]:
+                            every = False
+                            break
+                    if every:
+                        for c in range(rows[g], c1):
+                            for r in range(3):
+                                if c <= i + r:
+                                    A[i + r, c] = G[i + r, c]
+                        continue
+                for c in range(rows[g], c1, 2):
+                    two = c + 1 < c1
+                    d = c + 1 if two else c
+                    s0, s1, s2, u0, u1, u2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
                     for t in range(pcount[f, g]):
                         j = pair[f, g, t]
                         if free[j]:
-                            s += Je[i, j] * Je[c, j]
-                    A[i, c] = s
+                            v, w = Je[c, j], Je[d, j]
+                            a0, a1, a2 = Je[i, j], Je[i + 1, j], Je[i + 2, j]
+                            s0 += a0 * v
+                            s1 += a1 * v
+                            s2 += a2 * v
+                            u0 += a0 * w
+                            u1 += a1 * w
+                            u2 += a2 * w
+                    if c <= i:
+                        A[i, c] = s0
+                    if c <= i + 1:
+                        A[i + 1, c] = s1
+                    A[i + 2, c] = s2
+                    if two:
+                        if d <= i:
+                            A[i, d] = u0
+                        if d <= i + 1:
+                            A[i + 1, d] = u1
+                        A[i + 2, d] = u2
 
 
 @njit(cache=True, nogil=True)
@@ -1432,7 +1476,7 @@ def _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x):
     if n < m:
         damped_solve_jit(Je, e, m, d, free, dq, A, x)
         return
-    _tree_normal_rows(tree, rows, Je, free, A)
+    _tree_normal_rows(tree, rows, Je, free, A, A, False)
     _tree_rows_solve(tree, rows, Je, e, d, free, dq, A, x)
 
 
@@ -1459,13 +1503,14 @@ def _tree_held_step_cached(tree, rows, Je, e, d, q, lo, hi, max_step, free, dq, 
     for j in range(n):
         free[j] = True
     if not have:
-        _tree_normal_rows(tree, rows, Je, free, G)
+        _tree_normal_rows(tree, rows, Je, free, G, G, False)
     for i in range(m):
         for c in range(i + 1):
             A[i, c] = G[i, c]
     _tree_rows_solve(tree, rows, Je, e, d, free, dq, A, x)
-    if hold_pushed_joints_jit(q, lo, hi, dq, free):
-        _treedamped_solve_jit(tree, rows, Je, e, d, free, dq, A, x)
+    if hold_pushed_joints_jit(q, lo, hi, dq, free):  # (solved again: G's blocks without a held variable kept)
+        _tree_normal_rows(tree, rows, Je, free, A, G, True)
+        _tree_rows_solve(tree, rows, Je, e, d, free, dq, A, x)
     return cap_step_jit(dq, max_step)
 
 
@@ -1478,11 +1523,13 @@ def _tree_steps_kernel(tree, identity, nb, lo, hi, kinds, Rt, pt, mask, x, lam, 
     Jl, J6, Je = np.empty((3, 3)), np.empty((6, n)), np.zeros((m, n))
     k = max(n, m)
     free, dq, Ms, xs = np.empty(n, dtype=np.bool_), np.empty(n), np.empty((k, k)), np.empty(k)
+    Gs = np.empty((m, m))
     for s in range(N):
         cost, _, _ = _tree_evaluate(tree, identity, nb, kinds, Rt[s], pt[s], mask[s], x[s], st)
         _tree_task_jacobian(tree, identity, nb, kinds, mask[s], x[s], st, Jl, J6, Je)
-        _tree_held_step(tree, kinds[6], Je, st[9], lam[s] * cost + MIN_DAMPING, x[s], lo, hi, max_step, free, dq, Ms,
-                        xs)
+        # (the solve kernel's own step: a held joint's second solve reuses the blocks it leaves alone)
+        _tree_held_step_cached(tree, kinds[6], Je, st[9], lam[s] * cost + MIN_DAMPING, x[s], lo, hi, max_step, free,
+                               dq, Ms, xs, Gs, False)
         out[s] = dq
     return out
 
