@@ -216,13 +216,15 @@ def main() -> None:
                      f"{r['floor_penetration_max_mm']:.2f} | {r['velocity_violations']} | {r['self_collisions']} | "
                      f"{r['jitter']:.1f} |")
     fallback = sum(m["fallback_frames"] for m in out.metrics)
+    retries = sum(m.get("collision_retries", 0) for m in out.metrics)
     unsolved = int((out.valid & ~out.success).sum())
     bar = "met" if ratio_call >= BAR else f"not met: {BAR / max(ratio_call, 1e-9):,.0f}x short (whole call), " \
         f"{BAR / max(ratio, 1e-9):,.0f}x short (solving loop)"
     lines += ["", f"batchik / mink frames/s: {ratio:.1f}x (solving loop), {ratio_call:.1f}x (whole call); "
               f"the bar, batchik >= {BAR}x mink's frames/s at equal or better metrics: {bar}",
               "batchik's call: " + ", ".join(f"{k} {v:.2f} s" for k, v in out.timings.items())
-              + f"; {fallback} frames solved again by velocity-capped differential IK, {unsolved} left unsolved",
+              + f"; {fallback} frames solved again by velocity-capped differential IK, {retries} with the "
+              f"self-collision task (their answers touching themselves), {unsolved} left unsolved",
               f"the warm-up call ({_POOL_MIN + 2} frames; loads the model, meshes, collision model and its pool of "
               f"managers, compiles): {cold:.1f} s"]
     text = "\n".join(lines) + "\n"

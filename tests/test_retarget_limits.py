@@ -188,7 +188,8 @@ def test_a_frame_the_refinement_leaves_behind_is_caught_up_inside_the_velocity_b
         replace(f, frame=f.frame.replace("shoulder_roll", "shoulder_pitch"), shift=(0.0, 0.0, 0.0))
         for f in shipped.frames))
     clip, _ = synthetic_clip("squat", seconds=2.0)
-    out = retarget("g1", clip, mapping, check_collisions=False, smooth=0.0)
+    # (and the refinement damped as a one-target solve is: the retargeting's own damping no longer stalls)
+    out = retarget("g1", clip, mapping, check_collisions=False, smooth=0.0, init_damping=0.01, refine_iters=16)
     assert out.metrics[0]["fallback_frames"] >= 1, "the boxed steps were not exercised"
     model, data = _model("g1")
     vmax, _, _ = _limits(model, out.joint_names)

@@ -32,16 +32,21 @@ How a clip becomes targets (a :class:`Mapping`, shipped as YAML for the bundled 
 
 Frame ``t`` of every clip is one batched :func:`batchik.solve` (the task list above), seeded with the
 clip's answer at ``t - 1`` (its base pose too; carried on by a fraction of its last step with
-``smooth``), so the answers vary smoothly along time; each joint
+``smooth``; the refinement damped as mink's loop is, :data:`_DAMPED`), so the answers vary smoothly
+along time; each joint
 stays within ``q[t - 1] +- v_max / fps`` (the URDF's velocity limits: the box is each row's joint
 bounds in the compiled tree kernel's refinement, :func:`_solve_in_box`, and is checked again in
 float64 after it; a frame out of reach inside that box is reported unsolved, see
 :func:`_boxed_steps`); frame 0 starts from the robot's zero
-configuration standing under the source's pelvis. ``success (C, T)`` is
-Pinocchio's float64 verdict on every task at its tolerance, and the metrics are measured in float64
-on the answers: foot sliding (how far a standing foot's frame moves between frames, m), floor
-penetration (the lowest point of any collision geometry below ``z = 0``, m), joint-limit and
-velocity-limit violations (URDF limits; velocities between frames), jitter (mean ``|q''|``,
+configuration standing under the source's pelvis. With ``check_collisions`` (the default) coal then
+judges every answer on the meshes, and a clip whose answer touches itself is solved again from that
+frame on (that frame with the self-collision task, each later answer judged as it comes); a frame
+still touching is reported unsolved. ``success (C, T)`` is
+Pinocchio's float64 verdict on every task at its tolerance (and coal's, with ``check_collisions``),
+and the metrics are measured in float64 on the answers (one forward-kinematics pass over every
+frame): foot sliding (how far a standing foot's frame moves between frames, m), floor penetration
+(the lowest point of any collision geometry below ``z = 0``, m), joint-limit and velocity-limit
+violations (URDF limits; velocities between frames), jitter (mean ``|q''|``,
 rad/s^2) and per-keypoint tracking errors (m).
 """
 
@@ -71,6 +76,21 @@ _REFINE = {"seeds_per_target": 1, "restarts": False, "max_iters": 40, "max_step"
 another solution branch: a jump in time), on the compiled tree kernel where it applies (one call of
 C targets is a few ms; the batched LM's ~150 small torch operations per iteration cost more at
 retargeting's batch sizes). ``solve_settings`` override these."""
+
+_DAMPED = {"init_damping": 100.0, "refine_iters": 1}
+"""A later frame's refinement in the kernel (:func:`_solve_in_box`): damped as mink's loop is (its
+tasks' ``lm_damping``), not as a one-target solve. The kernel damps its step by ``init_damping |e|^2``
+(divided by 3 at each accepted step); at ``solve``'s 0.01 and the millimetre errors of a frame seeded
+from the last, that is a bare Gauss-Newton step, which moves the joints the tasks leave free (wrist
+pitch and yaw, shoulder and hip yaw) as far as it likes, and the answers jump about inside the
+tolerances from frame to frame. The polish after the tolerances are met is one step (``solve``'s 16
+polish a one-target answer towards its rounding, which the next frame's seed does not need; 4 were
+no faster and jittered more). Measured side by side on 4 s variants of the shipped clips (64 of
+G1, 16 of Talos), with the feet's 0.5 mm tolerance (the mappings'), against ``solve``'s 0.01 and 16
+with the 2 mm of before: G1's jitter
+12.5 -> 6.4 rad/s^2, mean sliding 0.17 -> 0.04 mm, lowest point 0.44 -> 0.05 mm under the floor, its
+solving loop as long; Talos's jitter 14.9 -> 8.8, frames solved again by the boxed steps 30 -> 0
+(unsolved 1 -> 0), its loop 2-3x faster. ``solve_settings`` override these."""
 
 _BOX_MARGIN = 1e-6
 """The velocity box is ``v_max dt (1 - _BOX_MARGIN)``: a float32 robot's limits round up to 6e-8
@@ -161,7 +181,9 @@ class Mapping:
         frames: the other keypoints.
         contact_height, contact_speed: a source foot stands within this height of the clip's floor [m]
             and below this speed [m/s].
-        foot_pos_tol, foot_rot_tol: the feet's pose tolerances [m], [rad].
+        foot_pos_tol, foot_rot_tol: the feet's pose tolerances [m], [rad] (2 mm by default; the
+            shipped mappings' 0.5 mm, tighter than any other task's: a standing foot is held where it
+            stands and may move by up to twice it between frames, the foot sliding).
         foot_weight: the feet's residual weight (position and rotation) against the position tasks'
             ``weight``: a foot is a contact, and at weight 1 the compromise with the other keypoints
             leaves a third of G1's walk frames a few tenths of a mm past the 2 mm tolerance.
@@ -327,16 +349,58 @@ class _Body:
         return np.stack([pin.updateFramePlacement(self.model, self.data, f).homogeneous for f in frames])
 
     def joint_placements(self, q: np.ndarray, base_pose: np.ndarray) -> np.ndarray:
-        """``(T, J, 4, 4)`` every joint's world placement (``oMi``) at ``q (T, dof)``, ``base_pose (T, 7)``."""
+        """``(T, J, 4, 4)`` every joint's world placement (``oMi``) at ``q (T, dof)``, ``base_pose (T, 7)``:
+        Pinocchio's forward kinematics, all frames at once (each joint its parent's placement times
+        the model's ``jointPlacements`` times its motion, numpy over the frames: Pinocchio's own FK is
+        ~2 us a frame, but reading its ``oMi`` back ~30 us; tests/test_retarget_quality.py checks them
+        equal), or Pinocchio's per-frame loop for a joint kind not written here."""
         pin, model, data = self.pin, self.model, self.data
         x = np.tile(pin.neutral(model), (len(q), 1))
         x[:, :7] = base_pose
         x[:, self.iq] = q
         out = np.empty((len(q), model.njoints, 4, 4))
-        for t in range(len(q)):
-            pin.forwardKinematics(model, data, x[t])
-            out[t] = [M.homogeneous for M in data.oMi]
+        plan = self._fk_plan()
+        if plan is None:
+            for t in range(len(q)):
+                pin.forwardKinematics(model, data, x[t])
+                out[t] = [M.homogeneous for M in data.oMi]
+            return out
+        out[:, 0] = np.eye(4)
+        for j, parent, kind, axis, iq, M in plan:
+            motion = np.zeros((len(q), 4, 4))
+            motion[:, 3, 3] = 1.0
+            if kind == "free":
+                from scipy.spatial.transform import Rotation
+
+                motion[:, :3, :3] = Rotation.from_quat(x[:, iq + 3: iq + 7]).as_matrix()
+                motion[:, :3, 3] = x[:, iq: iq + 3]
+            elif kind == "R":
+                c, s = np.cos(x[:, iq]), np.sin(x[:, iq])
+                a, b = [(1, 2), (2, 0), (0, 1)][axis]  # the plane the rotation turns
+                motion[:, axis, axis] = 1.0
+                motion[:, a, a], motion[:, a, b], motion[:, b, a], motion[:, b, b] = c, -s, s, c
+            else:  # "P"
+                motion[:, :3, :3] = np.eye(3)
+                motion[:, axis, 3] = x[:, iq]
+            out[:, j] = out[:, parent] @ (M @ motion)
         return out
+
+    def _fk_plan(self):
+        """Each joint's ``(index, parent, kind, axis, q index, jointPlacement)`` for
+        :meth:`joint_placements`, or None where a joint is of a kind it does not write out."""
+        if not hasattr(self, "_plan"):
+            kinds = {"JointModelFreeFlyer": ("free", 0), **{f"JointModelR{a}": ("R", k) for k, a in enumerate("XYZ")},
+                     **{f"JointModelP{a}": ("P", k) for k, a in enumerate("XYZ")}}
+            model, plan = self.model, []
+            for j in range(1, model.njoints):
+                kind = kinds.get(model.joints[j].shortname())
+                if kind is None:
+                    plan = None
+                    break
+                plan.append((j, model.parents[j], kind[0], kind[1], model.idx_qs[j],
+                             model.jointPlacements[j].homogeneous))
+            self._plan = plan
+        return self._plan
 
     def frame_placements(self, oMi: np.ndarray, frames: list[int]) -> np.ndarray:
         """``(T, F, 4, 4)`` world placements of frame ids ``frames`` from :meth:`joint_placements`."""
@@ -695,7 +759,8 @@ class RetargetResult:
     Attributes:
         q: ``(C, T, dof)`` float64 joints in ``joint_names`` order [rad].
         base_pose: ``(C, T, 7)`` the floating base ``[x, y, z, qx, qy, qz, qw]`` in the world.
-        success: ``(C, T)`` bool, Pinocchio's float64 verdict on every task at its tolerance.
+        success: ``(C, T)`` bool, Pinocchio's float64 verdict on every task at its tolerance (and, with
+            ``check_collisions``, coal's that the answer does not touch itself).
         contact: ``(C, T, K)`` bool, the feet held on the floor (``contact_frames`` order).
         valid: ``(C, T)`` bool, frames that exist in the clip.
         pos_err: ``(C, T, F)`` float64 every task frame's position error [m] (``frames`` order: the
@@ -704,7 +769,9 @@ class RetargetResult:
         target_positions: ``(C, T, P, 3)`` the position tasks' targets (the scaled keypoints).
         metrics: one dict per clip (see :func:`retarget`).
         clips, frames, joint_names, contact_frames: names; fps: the clips' frame rate.
-        timings: ``{"solve": s, "metrics": s, "self_collisions": s (of the metrics'), "total": s}``.
+        timings: ``{"solve": s, "metrics": s, "self_collisions": s (of the metrics'), "total": s}``
+            (``solve``: the solves, their Pinocchio verdicts, fallbacks and re-solves; ``self_collisions``:
+            coal's verdicts, those of re-solved frames included).
     """
 
     q: np.ndarray
@@ -797,9 +864,11 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
             reached inside that box is reported unsolved, never solved by breaking it. False: no box.
         self_collision: add :class:`batchik.SelfCollision` to every frame's tasks (its answers then
             kept clear of the robot's own links; the batched LM, several times slower).
-        check_collisions: measure ``self_collisions`` (coal's broad phase on the URDF's meshes, one
-            pass over every clip's frames: ~0.1-0.2 ms a frame, and ~1 s to load the meshes on a
-            robot's first call); False leaves it None.
+        check_collisions: judge every answer on the URDF's meshes (coal's broad phase, one pass over
+            every clip's frames: ~0.1-0.2 ms a frame, and ~1 s to load the meshes on a robot's first
+            call), solve a clip again from its first answer that touches itself (that frame with the
+            self-collision task; a frame still touching is not ``success``) and count
+            ``self_collisions``; False: none of it (``self_collisions`` None).
         com: on frames where every source foot stands, the centre of mass's ground projection at least
             this margin [m] inside the convex hull of the feet's soles (``True``: :data:`COM_MARGIN`;
             None or False: not asked), solved as part of the frame's problem and judged by Pinocchio
@@ -813,11 +882,13 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
             default) against 0 (the previous answer): Talos's (16 clips) frames left unsolved 15 ->
             1 of 1,920, 4x faster (112 -> 30 frames solved again), sliding 2.0 -> 1.0 mm; G1's (64
             clips) jitter 29.6 -> 12.5 rad/s^2, sliding 1.45 -> 1.14 mm, but its lowest point 0.44
-            mm under the floor (0.10) and 3-10 self-collision frames of 7,680 (0). At 0.7 G1's arms
-            swing through its torso more often (33 self-collision frames of 1,920).
+            mm under the floor (0.10) and 3-10 self-collision frames of 7,680 (0; now solved again,
+            ``check_collisions``). At 0.7 G1's arms swing through its torso more often (33
+            self-collision frames of 1,920). (Measured before the refinement was damped,
+            :data:`_DAMPED`.)
         solve_settings: passed on to every frame's :func:`batchik.solve` (by default frame 0 gets 8
             seeds and restarts, the others the previous answer alone, 40 iterations, no restarts, on
-            the compiled tree kernel where it applies).
+            the compiled tree kernel where it applies, damped by :data:`_DAMPED`).
 
     Returns:
         A :class:`RetargetResult`; ``metrics[c]`` holds ``frames``, ``success_rate``,
@@ -827,7 +898,8 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         [rad/s^2], ``tracking_error`` ``{keypoint: mean m}``, ``self_collisions`` (frames whose
         answer touches itself on the URDF's collision meshes, SRDF pairs excepted; Pinocchio + coal),
         ``fallback_frames`` (frames whose refined answer was unsolved or outside the velocity box,
-        solved again by velocity-capped differential IK); with ``com``, ``com_frames`` (frames where
+        solved again by velocity-capped differential IK), ``collision_retries`` (frames whose answer
+        touched itself, solved again with the self-collision task); with ``com``, ``com_frames`` (frames where
         it is asked), ``com_met`` and ``com_outside_max`` [m] (the CoM's ground projection's worst
         distance past the margin). ``timings``: ``solve``, ``metrics`` (``self_collisions`` of it),
         ``total`` [s].
@@ -909,136 +981,187 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
     if not velocity_limits:
         step_max = torch.full_like(step_max, math.inf)
     fell_back = np.zeros((C, T), dtype=bool)  # (a frame solved again for its CoM counted once)
+    resolved = np.zeros((C, T), dtype=bool)  # frames solved again with the self-collision task
+    collided = np.zeros((C, T), dtype=bool) if check_collisions else None  # coal's verdicts on the answers
+    t_collisions = 0.0
     # the solves' own rule for the loop's torch threads, its fallbacks' included (one below
     # SMALL_PROBLEMS rows): beside other load two threads made a batched Cholesky of 6 rows 13 ms
     # against 0.03 ms on one, and the fallbacks' Gauss-Newton steps ran at that pace
     loop_threads = torch_threads(solve_threads(solve_settings.get("threads"), C, robot.device))
-    q_prev2, base_prev2 = q_prev, base_prev
-    for t in range(T):
-        rows = np.nonzero(valid[:, t])[0]
-        feet_t = np.stack([clips[c][0].feet[t] for c in rows])  # (n, K, 4, 4)
-        pos_t = np.stack([clips[c][0].positions[t] for c in rows])  # (n, P, 3)
-        root_t = np.stack([clips[c][0].root_pose[t] for c in rows]) if mapping.root_task else None
-        # the rows whose feet all stand: where the CoM is asked
-        stands = np.zeros(len(rows), dtype=bool) if com_spec is None else \
-            np.array([bool(clips[c][0].contact[t].all()) for c in rows])
+    q_start, base_start = q_prev, base_prev
 
-        def frame_tasks(index, with_com=False):  # the task list of rows ``index`` (of ``rows``) of this frame
-            tasks = [problem.Pose(f.frame, feet_t[index, k], pos_tol=mapping.foot_pos_tol,
-                                  rot_tol=mapping.foot_rot_tol, pos_weight=mapping.foot_weight,
-                                  rot_weight=mapping.foot_weight) for k, f in enumerate(mapping.feet)]
-            for k, f in enumerate(mapping.tasks):
-                M = np.tile(np.eye(4), (len(index), 1, 1))
-                M[:, :3, 3] = pos_t[index, k]
-                tasks.append(problem.Position(f.frame, M, pos_tol=f.pos_tol, pos_weight=f.weight))
-            if mapping.root_task:
-                tasks.append(problem.Pose(mapping.root_frame, root_t[index], pos_tol=mapping.root_pos_tol,
-                                          rot_tol=mapping.root_rot_tol, pos_weight=mapping.root_weight,
-                                          rot_weight=mapping.root_weight))
-            if self_collision:
-                tasks.append(problem.SelfCollision())
-            if with_com:
-                tasks.append(com_spec)
-            return tasks
+    def prev_answers(t: int, back: int):  # every clip's answers at frame t - back (the standing start before 0)
+        if t - back < 0:
+            return q_start, base_start
+        return (torch.as_tensor(q[:, t - back], dtype=robot.dtype, device=robot.device),
+                torch.as_tensor(base[:, t - back], dtype=robot.dtype, device=robot.device))
 
-        def solve_rows(every, with_com=False):  # this frame's answers of rows ``every`` (of ``rows``): q, base, ok
-            sel = torch.as_tensor(rows[every], device=robot.device)
-            if t == 0:
-                # no previous frame, no velocity box: the standing start refined first (a random seed can
-                # land on a twisted branch: the waist yawed by 100 degrees, unwound over the next frames),
-                # a search (seeds, restarts) only for the rows it leaves unsolved
-                res = solve(robot, frame_tasks(every, with_com), initial_q=q_prev[sel],
-                            initial_base_pose=base_prev[sel], generator=generator,
-                            **{**_REFINE, "max_iters": 150, **solve_settings})
-                q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
-                redo = np.nonzero(~ok)[0]
-                if redo.size:
-                    at = sel[torch.as_tensor(redo, device=robot.device)]
-                    res = solve(robot, frame_tasks(every[redo], with_com), initial_q=q_prev[at],
-                                initial_base_pose=base_prev[at], generator=generator,
-                                **{"seeds_per_target": 8, "engine": _REFINE["engine"], **solve_settings})
-                    back = torch.as_tensor(redo, device=robot.device)
-                    q_t[back] = res.q.detach().to(q_t.dtype)
-                    base_t[back] = res.base_pose.detach().to(base_t.dtype)
-                    ok[redo] = res.success.cpu().numpy()
-            else:
-                # the previous answer refined (the nearest solution: no jump to another branch), kept where
-                # it is solved inside the velocity box
-                seed_q, seed_base = q_prev[sel], base_prev[sel]
-                if smooth and t >= 2:
-                    seed_q, seed_base = _predicted(q_prev[sel], q_prev2[sel], base_prev[sel], base_prev2[sel],
-                                                   step_max, lo, hi, smooth)
-                boxed = _solve_in_box(
-                    robot, frame_tasks(every, with_com), seed_q, seed_base, q_prev[sel], step_max, generator + t,
-                    solve_settings)
-                if boxed is not None:
-                    q_t, base_t, ok = (boxed[0].to(robot.device), boxed[1].to(robot.device), boxed[2])
-                else:
-                    res = solve(robot, frame_tasks(every, with_com), initial_q=seed_q, initial_base_pose=seed_base,
-                                generator=generator + t, **{**_REFINE, **solve_settings})
+    def frames_from(start: np.ndarray, check: bool) -> None:
+        # every clip's frames from its ``start`` on, in time (each from the clip's answer at t - 1);
+        # ``check``: coal's verdict on each answer as it comes, one touching itself solved again
+        nonlocal t_solve, t_collisions
+        for t in range(int(start.min()), T):
+            rows = np.nonzero(valid[:, t] & (start <= t))[0]
+            if not rows.size:
+                continue
+            (q_prev, base_prev), (q_prev2, base_prev2) = prev_answers(t, 1), prev_answers(t, 2)
+            fell_back[rows, t] = resolved[rows, t] = False
+            feet_t = np.stack([clips[c][0].feet[t] for c in rows])  # (n, K, 4, 4)
+            pos_t = np.stack([clips[c][0].positions[t] for c in rows])  # (n, P, 3)
+            root_t = np.stack([clips[c][0].root_pose[t] for c in rows]) if mapping.root_task else None
+            # the rows whose feet all stand: where the CoM is asked
+            stands = np.zeros(len(rows), dtype=bool) if com_spec is None else \
+                np.array([bool(clips[c][0].contact[t].all()) for c in rows])
+
+            def frame_tasks(index, with_com=False, with_collision=False):  # the tasks of rows ``index`` (of ``rows``)
+                tasks = [problem.Pose(f.frame, feet_t[index, k], pos_tol=mapping.foot_pos_tol,
+                                      rot_tol=mapping.foot_rot_tol, pos_weight=mapping.foot_weight,
+                                      rot_weight=mapping.foot_weight) for k, f in enumerate(mapping.feet)]
+                for k, f in enumerate(mapping.tasks):
+                    M = np.tile(np.eye(4), (len(index), 1, 1))
+                    M[:, :3, 3] = pos_t[index, k]
+                    tasks.append(problem.Position(f.frame, M, pos_tol=f.pos_tol, pos_weight=f.weight))
+                if mapping.root_task:
+                    tasks.append(problem.Pose(mapping.root_frame, root_t[index], pos_tol=mapping.root_pos_tol,
+                                              rot_tol=mapping.root_rot_tol, pos_weight=mapping.root_weight,
+                                              rot_weight=mapping.root_weight))
+                if self_collision or with_collision:
+                    tasks.append(problem.SelfCollision())
+                if with_com:
+                    tasks.append(com_spec)
+                return tasks
+
+            def solve_rows(every, with_com=False, with_collision=False):  # this frame's answers of rows ``every``
+                # (of ``rows``): q, base, ok; ``with_collision``: the self-collision task stacked, seeded with the
+                # previous answer itself (clear of itself: the carried-on seed is what led the arms into the body)
+                sel = torch.as_tensor(rows[every], device=robot.device)
+                collision = self_collision or with_collision
+                if t == 0:
+                    # no previous frame, no velocity box: the standing start refined first (a random seed can
+                    # land on a twisted branch: the waist yawed by 100 degrees, unwound over the next frames),
+                    # a search (seeds, restarts) only for the rows it leaves unsolved
+                    res = solve(robot, frame_tasks(every, with_com, with_collision), initial_q=q_prev[sel],
+                                initial_base_pose=base_prev[sel], generator=generator,
+                                **{**_REFINE, "max_iters": 150, **solve_settings})
                     q_t, base_t, ok = res.q.detach().clone(), res.base_pose.detach().clone(), res.success.cpu().numpy()
-                step = (q_t.to(torch.float64) - q_prev[sel].to(torch.float64)).abs()
-                inside = (step <= step_max).all(-1).cpu().numpy()
-                redo = np.nonzero(~(ok & inside))[0]
-                if redo.size:
-                    fell_back[rows[every[redo]], t] = True
-                    at = sel[torch.as_tensor(redo, device=robot.device)]
-                    back = torch.as_tensor(redo, device=robot.device)
-                    tasks = frame_tasks(every[redo], with_com)
-                    boxed = None if self_collision else _boxed_steps(robot, q_prev[at], base_prev[at], tasks, step_max)
+                    redo = np.nonzero(~ok)[0]
+                    if redo.size:
+                        at = sel[torch.as_tensor(redo, device=robot.device)]
+                        res = solve(robot, frame_tasks(every[redo], with_com, with_collision), initial_q=q_prev[at],
+                                    initial_base_pose=base_prev[at], generator=generator,
+                                    **{"seeds_per_target": 8, "engine": _REFINE["engine"], **solve_settings})
+                        back = torch.as_tensor(redo, device=robot.device)
+                        q_t[back] = res.q.detach().to(q_t.dtype)
+                        base_t[back] = res.base_pose.detach().to(base_t.dtype)
+                        ok[redo] = res.success.cpu().numpy()
+                else:
+                    # the previous answer refined (the nearest solution: no jump to another branch), kept where
+                    # it is solved inside the velocity box
+                    seed_q, seed_base = q_prev[sel], base_prev[sel]
+                    if smooth and t >= 2 and not with_collision:
+                        seed_q, seed_base = _predicted(q_prev[sel], q_prev2[sel], base_prev[sel], base_prev2[sel],
+                                                       step_max, lo, hi, smooth)
+                    boxed = _solve_in_box(
+                        robot, frame_tasks(every, with_com, with_collision), seed_q, seed_base, q_prev[sel], step_max,
+                        generator + t, solve_settings)
                     if boxed is not None:
-                        q_t[back], base_t[back], ok[redo] = boxed
+                        q_t, base_t, ok = (boxed[0].to(robot.device), boxed[1].to(robot.device), boxed[2])
                     else:
-                        # (collision tasks, or a robot of other frames than the mapping's: the velocity law,
-                        # v scaled down as a whole to v_max over K steps of dt / K, inside the box too)
-                        # (without the CoM, which it does not take: the CoM's verdict after the loop judges it)
-                        tasks = [k for k in tasks if k is not com_spec]
-                        tr = velocity.track(robot, q_prev[at], tasks, dt=1.0 / (fps * _TRACK_STEPS),
-                                            gain=_TRACK_STEPS * fps, damping=_TRACK_DAMPING, max_steps=_TRACK_STEPS,
-                                            base_pose=base_prev[at], velocity_limits=velocity_limits,
-                                            **({"max_velocity": step_max.to(robot.dtype) * fps}
-                                               if velocity_limits else {}))
-                        q_t[back] = tr.q.detach().to(q_t.dtype)
-                        base_t[back] = tr.base_pose.detach().to(base_t.dtype)
-                        ok[redo] = tr.converged.cpu().numpy()
-                        if tr.collision_free is not None:
-                            ok[redo] &= tr.collision_free.cpu().numpy()
-            return q_t, base_t, ok
+                        res = solve(robot, frame_tasks(every, with_com, with_collision), initial_q=seed_q,
+                                    initial_base_pose=seed_base, generator=generator + t,
+                                    **{**_REFINE, **solve_settings})
+                        q_t, base_t = res.q.detach().clone(), res.base_pose.detach().clone()
+                        ok = res.success.cpu().numpy()
+                    step = (q_t.to(torch.float64) - q_prev[sel].to(torch.float64)).abs()
+                    inside = (step <= step_max).all(-1).cpu().numpy()
+                    redo = np.nonzero(~(ok & inside))[0]
+                    if redo.size:
+                        fell_back[rows[every[redo]], t] = True
+                        at = sel[torch.as_tensor(redo, device=robot.device)]
+                        back = torch.as_tensor(redo, device=robot.device)
+                        tasks = frame_tasks(every[redo], with_com, with_collision)
+                        boxed = None if collision else _boxed_steps(robot, q_prev[at], base_prev[at], tasks, step_max)
+                        if boxed is not None:
+                            q_t[back], base_t[back], ok[redo] = boxed
+                        else:
+                            # (collision tasks, or a robot of other frames than the mapping's: the velocity law,
+                            # v scaled down as a whole to v_max over K steps of dt / K, inside the box too)
+                            # (without the CoM, which it does not take: the CoM's verdict after the loop judges it)
+                            tasks = [k for k in tasks if k is not com_spec]
+                            tr = velocity.track(robot, q_prev[at], tasks, dt=1.0 / (fps * _TRACK_STEPS),
+                                                gain=_TRACK_STEPS * fps, damping=_TRACK_DAMPING, max_steps=_TRACK_STEPS,
+                                                base_pose=base_prev[at], velocity_limits=velocity_limits,
+                                                **({"max_velocity": step_max.to(robot.dtype) * fps}
+                                                   if velocity_limits else {}))
+                            q_t[back] = tr.q.detach().to(q_t.dtype)
+                            base_t[back] = tr.base_pose.detach().to(base_t.dtype)
+                            ok[redo] = tr.converged.cpu().numpy()
+                            if tr.collision_free is not None:
+                                ok[redo] &= tr.collision_free.cpu().numpy()
+                return q_t, base_t, ok
 
+            s0 = time.perf_counter()
+            sel = torch.as_tensor(rows, device=robot.device)
+            with loop_threads:
+                q_t, base_t, ok = solve_rows(np.arange(len(rows)))
+            if stands.any():
+                # an answer of the frame tasks alone whose CoM is where it is asked solves the frame's whole
+                # problem; the others are solved again with the CoM task stacked (the batched LM: the
+                # compiled kernel takes no such task, and most standing frames need none)
+                part = np.nonzero(stands)[0]
+                out = _com_outside(robot, com_spec, q_t[part].double().cpu().numpy(),
+                                   base_t[part].double().cpu().numpy())
+                part = part[out > com_spec.tol]
+                if part.size:
+                    back = torch.as_tensor(part, device=robot.device)
+                    with loop_threads:
+                        q_p, base_p, ok[part] = solve_rows(part, with_com=True)
+                    q_t[back], base_t[back] = q_p.to(q_t.dtype), base_p.to(base_t.dtype)
+            t_solve += time.perf_counter() - s0
+            q[rows, t] = q_t.to(torch.float64).cpu().numpy()
+            base[rows, t] = base_t.to(torch.float64).cpu().numpy()
+            if check:
+                # the next frame starts from this one: an answer touching itself is solved again now, with
+                # the self-collision task, and one still touching is reported unsolved
+                s0 = time.perf_counter()
+                hit = _colliding(robot, q[rows, t], base[rows, t])
+                t_collisions += time.perf_counter() - s0
+                part = np.nonzero(hit)[0]
+                if part.size:
+                    s0 = time.perf_counter()
+                    back = torch.as_tensor(part, device=robot.device)
+                    with loop_threads:
+                        q_p, base_p, ok_p = solve_rows(part, with_collision=True)
+                    q_t[back], base_t[back] = q_p.to(q_t.dtype), base_p.to(base_t.dtype)
+                    q[rows[part], t] = q_p.to(torch.float64).cpu().numpy()
+                    base[rows[part], t] = base_p.to(torch.float64).cpu().numpy()
+                    resolved[rows[part], t] = True
+                    t_solve += time.perf_counter() - s0
+                    s0 = time.perf_counter()
+                    hit[part] = _colliding(robot, q[rows[part], t], base[rows[part], t])
+                    t_collisions += time.perf_counter() - s0
+                    ok[part] = ok_p & ~hit[part]
+                collided[rows, t] = hit
+            success[rows, t] = ok
+
+    frames_from(np.zeros(C, dtype=np.int64), False)
+    if check_collisions:
+        # coal's verdict on the meshes, one broad-phase pass over every clip's frames. Nothing in the loop
+        # looks at collisions (the mapping keeps the arms clear by where it puts the keypoints, and the
+        # carried-on seed of ``smooth`` can still swing a forearm into the hips): a clip with an answer
+        # touching itself is solved again from that frame on, that frame with the self-collision task, each
+        # answer checked as it comes (a few clips: a pass per frame costs more than one over every frame)
         s0 = time.perf_counter()
-        sel = torch.as_tensor(rows, device=robot.device)
-        with loop_threads:
-            q_t, base_t, ok = solve_rows(np.arange(len(rows)))
-        if stands.any():
-            # an answer of the frame tasks alone whose CoM is where it is asked solves the frame's whole
-            # problem; the others are solved again with the CoM task stacked (the batched LM: the
-            # compiled kernel takes no such task, and most standing frames need none)
-            part = np.nonzero(stands)[0]
-            out = _com_outside(robot, com_spec, q_t[part].double().cpu().numpy(),
-                               base_t[part].double().cpu().numpy())
-            part = part[out > com_spec.tol]
-            if part.size:
-                back = torch.as_tensor(part, device=robot.device)
-                with loop_threads:
-                    q_p, base_p, ok[part] = solve_rows(part, with_com=True)
-                q_t[back], base_t[back] = q_p.to(q_t.dtype), base_p.to(base_t.dtype)
-        t_solve += time.perf_counter() - s0
-        q[rows, t] = q_t.to(torch.float64).cpu().numpy()
-        base[rows, t] = base_t.to(torch.float64).cpu().numpy()
-        success[rows, t] = ok
-        q_prev2, base_prev2 = q_prev, base_prev
-        q_prev, base_prev = q_prev.clone(), base_prev.clone()
-        q_prev[sel], base_prev[sel] = q_t.to(robot.dtype), base_t.to(robot.dtype)
+        at = np.nonzero(valid)
+        collided[at] = _colliding(robot, q[at], base[at])
+        t_collisions += time.perf_counter() - s0
+        touched = collided.any(axis=1)
+        if touched.any():
+            frames_from(np.where(touched, collided.argmax(axis=1), T), True)
     contact = np.zeros((C, T, len(mapping.feet)), dtype=bool)
     for c, (tg, _) in enumerate(clips):
         contact[c, : motions[c].frames] = tg.contact
     s0 = time.perf_counter()
-    collided = None
-    if check_collisions:  # one broad-phase pass over every clip's frames
-        at = np.nonzero(valid)
-        collided = np.zeros((C, T), dtype=bool)
-        collided[at] = _colliding(robot, q[at], base[at])
-    t_collisions = time.perf_counter() - s0
     com_asked = valid & contact.all(-1) if com_spec is not None else None
     if com_asked is not None:  # Pinocchio's verdict on every frame where it is asked, whatever solved it
         com_out = np.zeros((C, T))
@@ -1046,17 +1169,22 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
         com_out[at] = _com_outside(robot, com_spec, q[at], base[at])
         success &= ~com_asked | (com_out <= com_spec.tol)
     metrics = []
+    at = np.nonzero(valid)  # (clip by clip, each clip's frames in order)
+    M_all, low_all = _placed(body, mapping, q[at], base[at])
+    ends = np.cumsum([0] + [m.frames for m in motions])
     for c in range(C):
         n = motions[c].frames
         m, pos_err[c, :n] = _measure(body, robot, mapping, motions[c], clips[c][0], q[c, :n], base[c, :n],
-                                     success[c, :n], collided=None if collided is None else collided[c, :n])
+                                     success[c, :n], collided=None if collided is None else collided[c, :n],
+                                     placed=(M_all[ends[c]:ends[c + 1]], low_all[ends[c]:ends[c + 1]]))
         m["fallback_frames"] = int(fell_back[c].sum())
+        m["collision_retries"] = int(resolved[c].sum())
         if com_asked is not None:
             asked = com_asked[c, :n]
             m.update(com_frames=int(asked.sum()), com_met=int((asked & (com_out[c, :n] <= com_spec.tol)).sum()),
                      com_outside_max=float(com_out[c, :n][asked].max()) if asked.any() else 0.0)
         metrics.append(m)
-    t_metrics = time.perf_counter() - s0
+    t_metrics = time.perf_counter() - s0 + t_collisions  # (coal's verdicts, taken in the loop, are metrics)
     target_feet = np.full((C, T, len(mapping.feet), 4, 4), np.nan)
     target_positions = np.full((C, T, len(mapping.tasks), 3), np.nan)
     for c, (tg, _) in enumerate(clips):
@@ -1149,7 +1277,7 @@ def _solve_in_box(robot, tasks: list, seed_q: torch.Tensor, seed_base: torch.Ten
     from .solver.problem import frames_problem
     from .solver.seeding import solver_generator
 
-    settings = {**_REFINE, **settings}
+    settings = {**_REFINE, **_DAMPED, **settings}
     if any(isinstance(t, CenterOfMass) for t in tasks):  # (the kernel takes no such task)
         return None
     if set(settings) - _BOX_SETTINGS or settings["engine"] != "compiled" or settings["seeds_per_target"] != 1 \
@@ -1295,9 +1423,8 @@ def _colliding(robot, q: np.ndarray, base: np.ndarray) -> np.ndarray:
         return ~free
     threads = max(1, torch.get_num_threads())  # (Pinocchio sets OpenMP's count to it: torch's own)
     pool = _collision_pool(robot, threads)
-    configurations = np.empty((oracle.model.nq, len(x)), order="F")
-    for k, row in enumerate(x):
-        configurations[:, k] = oracle.to_pinocchio(row)
+    # (every row at once: a Python call per row was 0.4 s of G1's 7,680 frames, the same values)
+    configurations = np.asfortranarray(oracle.pinocchio.to_pinocchio_rows(x).T)
     return np.asarray(pin.computeCollisionsInParallel(threads, pool, configurations, True, False), dtype=bool)
 
 
@@ -1334,6 +1461,15 @@ def _self_collision_task(robot, rows: int):
     return collision_task(robot.solver_robot, rows, self_collision=True)
 
 
+def _placed(body: _Body, mapping: Mapping, q: np.ndarray, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The task frames' world placements ``(T, F, 4, 4)`` (feet first) and the collision geometry's
+    lowest points ``(T,)`` [m] at ``q (T, dof)``, ``base (T, 7)``: one forward-kinematics pass that
+    feeds every metric."""
+    oMi = body.joint_placements(q, base)  # (T, J, 4, 4)
+    ids = [body.frame_id(f.frame) for f in (*mapping.feet, *mapping.tasks)]
+    return body.frame_placements(oMi, ids), body.lowest_points(oMi)
+
+
 def _metrics(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTargets, q: np.ndarray,
              base: np.ndarray, success: np.ndarray, collide=None) -> dict:
     """One clip's quality, measured in float64 on the answers (see :func:`retarget`); ``collide``: a
@@ -1343,21 +1479,20 @@ def _metrics(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTarg
 
 
 def _measure(body: _Body, robot, mapping: Mapping, motion: Motion, tg: _ClipTargets, q: np.ndarray,
-             base: np.ndarray, success: np.ndarray, collide=None, collided=None) -> tuple[dict, np.ndarray]:
-    """:func:`_metrics` and the task frames' position errors ``(T, F)`` [m] (feet first), one
-    Pinocchio pass over the clip's frames; ``collided (T,)``: :func:`_colliding`'s verdicts, measured
-    already (then no ``collide``)."""
+             base: np.ndarray, success: np.ndarray, collide=None, collided=None,
+             placed=None) -> tuple[dict, np.ndarray]:
+    """:func:`_metrics` and the task frames' position errors ``(T, F)`` [m] (feet first), from one
+    forward-kinematics pass over the clip's frames; ``collided (T,)``: :func:`_colliding`'s verdicts, measured
+    already (then no ``collide``); ``placed``: the task frames' placements ``(T, F, 4, 4)`` and the
+    lowest points ``(T,)`` of :func:`_placed`, measured already (every clip's frames in one pass)."""
     T = len(q)
-    foot_ids = [body.frame_id(f.frame) for f in mapping.feet]
-    task_ids = [body.frame_id(f.frame) for f in mapping.tasks]
-    oMi = body.joint_placements(q, base)  # (T, J, 4, 4)
-    M = body.frame_placements(oMi, foot_ids + task_ids)  # (T, F, 4, 4)
-    feet, tracked = M[:, : len(foot_ids), :3, 3], M[:, len(foot_ids):, :3, 3]
-    lowest = body.lowest_points(oMi)
+    M, lowest = _placed(body, mapping, q, base) if placed is None else placed
+    K = len(mapping.feet)
+    feet, tracked = M[:, :K, :3, 3], M[:, K:, :3, 3]
     pos_err = np.concatenate([np.linalg.norm(feet - tg.feet[:, :, :3, 3], axis=-1),
                               np.linalg.norm(tracked - tg.positions, axis=-1)], axis=1)
     slide = []
-    for k in range(len(foot_ids)):
+    for k in range(K):
         both = tg.contact[1:, k] & tg.contact[:-1, k]
         slide.append(np.linalg.norm(np.diff(feet[:, k], axis=0), axis=-1)[both])
     slide = np.concatenate(slide) if slide else np.zeros(0)
