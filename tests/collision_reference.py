@@ -25,6 +25,7 @@ verdict and ``min_distance`` only as clearance.
 from __future__ import annotations
 
 import json
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -225,3 +226,26 @@ def reference_model(robot, srdf, world=None, margin: float = 0.0, self_collision
 def _allowed(world: dict) -> list[list[str]]:
     """Every obstacle's ``allowed_links`` in the order of :func:`_world_objects`."""
     return [list(o.get("allowed_links", ())) for kind in ("spheres", "boxes", "capsules") for o in world.get(kind, [])]
+
+
+def unchecked_pairs_srdf(urdf_xml: str, path) -> None:
+    """An SRDF disabling the link pairs that a URDF joint joins and those no joint moves apart (links
+    welded by fixed joints), as a robot without its own SRDF is judged."""
+    root = ET.fromstring(urdf_xml)
+    links = [link.get("name") for link in root.iter("link")]
+    group = {name: name for name in links}
+
+    def find(a):
+        while group[a] != a:
+            a = group[a]
+        return a
+
+    pairs = set()
+    for j in root.iter("joint"):
+        a, b = j.find("parent").get("link"), j.find("child").get("link")
+        pairs.add(tuple(sorted((a, b))))
+        if j.get("type") == "fixed":
+            group[find(a)] = find(b)
+    pairs |= {(a, b) for a in links for b in links if a < b and find(a) == find(b)}
+    lines = [f'  <disable_collisions link1="{a}" link2="{b}" reason="Adjacent"/>' for a, b in sorted(pairs)]
+    path.write_text('<?xml version="1.0"?>\n<robot name="g1">\n' + "\n".join(lines) + "\n</robot>\n")

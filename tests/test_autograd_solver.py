@@ -98,9 +98,9 @@ def test_restarts_draw_as_the_seeding_asks_in_both_solvers(monkeypatch, method, 
     calls = []
     draw = lm.random_seeds
 
-    def spy(robot, n, how="uniform", generator=None):
+    def spy(robot, n, how="uniform", generator=None, host=False):
         calls.append(how)
-        return draw(robot, n, how, generator)
+        return draw(robot, n, how, generator, host=host)
 
     monkeypatch.setattr(lm, "random_seeds", spy)
     r = robot("ur5")

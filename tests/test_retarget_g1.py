@@ -7,7 +7,6 @@ the URDF's text); every step inside the URDF's velocity limits."""
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from dataclasses import replace
 
 import numpy as np
@@ -17,7 +16,7 @@ import pytest
 from batchik.motion import synthetic_clip
 from batchik.retargeting import load_mapping, retarget
 
-from .collision_reference import reference_model
+from .collision_reference import reference_model, unchecked_pairs_srdf
 from .wholebody_reference import reference_model as pinocchio_reference
 from .wholebody_reference import to_pinocchio_q
 
@@ -46,34 +45,11 @@ def _model():
     return robot, model, model.createData()
 
 
-def _unchecked_pairs_srdf(urdf_xml: str, path) -> None:
-    """An SRDF disabling the link pairs that a URDF joint joins and those no joint moves apart (links
-    welded by fixed joints), as a robot without its own SRDF is judged."""
-    root = ET.fromstring(urdf_xml)
-    links = [link.get("name") for link in root.iter("link")]
-    group = {name: name for name in links}
-
-    def find(a):
-        while group[a] != a:
-            a = group[a]
-        return a
-
-    pairs = set()
-    for j in root.iter("joint"):
-        a, b = j.find("parent").get("link"), j.find("child").get("link")
-        pairs.add(tuple(sorted((a, b))))
-        if j.get("type") == "fixed":
-            group[find(a)] = find(b)
-    pairs |= {(a, b) for a in links for b in links if a < b and find(a) == find(b)}
-    lines = [f'  <disable_collisions link1="{a}" link2="{b}" reason="Adjacent"/>' for a, b in sorted(pairs)]
-    path.write_text('<?xml version="1.0"?>\n<robot name="g1">\n' + "\n".join(lines) + "\n</robot>\n")
-
-
 def test_g1_answers_are_clear_of_themselves_by_coal(g1_pieces, tmp_path):
     out = g1_pieces
     robot, _, _ = _model()
     srdf = tmp_path / "g1.srdf"
-    _unchecked_pairs_srdf(robot.urdf_xml, srdf)
+    unchecked_pairs_srdf(robot.urdf_xml, srdf)
     ref = reference_model(robot, srdf)
     order = [list(out.joint_names).index(n) for n in robot.joint_names]
     for c in range(len(PIECES)):

@@ -10,7 +10,6 @@ independent Pinocchio model of the URDF and coal on its meshes (tests/collision_
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from dataclasses import replace
 
 import numpy as np
@@ -20,34 +19,11 @@ import pytest
 from batchik.motion import synthetic_clip
 from batchik.retargeting import load_mapping, retarget
 
-from .collision_reference import reference_model
+from .collision_reference import reference_model, unchecked_pairs_srdf
 from .wholebody_reference import reference_model as pinocchio_reference
 from .wholebody_reference import to_pinocchio_q
 
 pytest.importorskip("yaml")
-
-
-def _adjacent_srdf(urdf_xml: str, path) -> None:
-    """An SRDF disabling the link pairs a URDF joint joins and those welded by fixed joints (G1 ships
-    no SRDF: those are the pairs a robot without one is not judged on)."""
-    root = ET.fromstring(urdf_xml)
-    links = [link.get("name") for link in root.iter("link")]
-    group = {name: name for name in links}
-
-    def find(a):
-        while group[a] != a:
-            a = group[a]
-        return a
-
-    pairs = set()
-    for j in root.iter("joint"):
-        a, b = j.find("parent").get("link"), j.find("child").get("link")
-        pairs.add(tuple(sorted((a, b))))
-        if j.get("type") == "fixed":
-            group[find(a)] = find(b)
-    pairs |= {(a, b) for a in links for b in links if a < b and find(a) == find(b)}
-    lines = [f'  <disable_collisions link1="{a}" link2="{b}" reason="Adjacent"/>' for a, b in sorted(pairs)]
-    path.write_text('<?xml version="1.0"?>\n<robot name="g1">\n' + "\n".join(lines) + "\n</robot>\n")
 
 
 def _reference_x(robot, out, c: int) -> np.ndarray:
@@ -70,7 +46,7 @@ def test_a_frame_touching_itself_is_solved_again_and_none_claimed_solved_touches
     clip = replace(clip, positions=clip.positions[50:64], orientations=clip.orientations[50:64])
     robot = batchik.load_robot("g1", floating_base=True)
     srdf = tmp_path / "g1.srdf"
-    _adjacent_srdf(robot.urdf_xml, srdf)
+    unchecked_pairs_srdf(robot.urdf_xml, srdf)
     ref = reference_model(robot, srdf)
     # the loop without coal's check (as it ran before): answers claimed solved that touch themselves
     blind = retarget("g1", clip, mapping, check_collisions=False)

@@ -1101,7 +1101,6 @@ def retarget(robot, motions, mapping=None, *, dtype: torch.dtype = torch.float64
                 return q_t, base_t, ok
 
             s0 = time.perf_counter()
-            sel = torch.as_tensor(rows, device=robot.device)
             with loop_threads:
                 q_t, base_t, ok = solve_rows(np.arange(len(rows)))
             if stands.any():
