@@ -168,7 +168,7 @@ def test_differentiable_solve_on_the_compiled_engine(one_thread):
     assert torch.isfinite(T.grad).all() and T.grad.abs().sum() > 0
 
 
-def test_auto_takes_the_compiled_engine_at_any_size_without_a_closed_form(monkeypatch):
+def test_auto_takes_the_compiled_engine_at_any_size(monkeypatch):
     calls = _counting(monkeypatch)
     r = robot("kinova")
     T = r.fk(r.sample(300, generator=1))
@@ -177,9 +177,9 @@ def test_auto_takes_the_compiled_engine_at_any_size_without_a_closed_form(monkey
     assert batchik.solve(r, T, generator=0).success.double().mean() >= 0.995 and len(calls) == 3
     batchik.solve(r, T[:10], generator=0, free_axis="z")  # a kind it does not take: the per-target LM
     assert len(calls) == 3
-    p = robot("panda")  # a closed form: its branches, on the per-target engine
+    p = robot("panda")  # a closed form: its branches, on the compiled engine too
     batchik.solve(p, p.fk(p.sample(300, generator=1)), generator=0)
-    assert len(calls) == 3
+    assert len(calls) == 4
 
 
 # ----- trees: several frames, a floating base ------------------------------------------------------

@@ -69,9 +69,9 @@ def test_auto_engine_takes_few_targets_and_closed_forms():
 
     panda, ur5 = robot("panda", torch.float32), robot("ur5", torch.float32)
     many = PINOCCHIO_MAX_TARGETS + 1
-    assert engine(panda, PINOCCHIO_MAX_TARGETS) == "pinocchio"
+    assert engine(panda, PINOCCHIO_MAX_TARGETS) == "compiled"  # the closed form's seeds: the compiled kernel
     assert engine(robot("kinova", torch.float32), many) == "compiled"  # past the limit: not the per-target LM
-    assert engine(ur5, many) == "pinocchio"  # the UR5's closed form seeds every target
+    assert engine(ur5, many) == "compiled"  # the UR5's closed form seeds every target
     assert engine(ur5, many, SolveConfig(seeding="uniform")) == "compiled"
     assert engine(panda, 1, SolveConfig(engine="batched")) == "batched"
     assert engine(panda, 1, SolveConfig(method="autograd")) == "autograd"

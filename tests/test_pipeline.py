@@ -49,10 +49,10 @@ def _problem(r, n: int, collision=None, **kind) -> Problem:
 def _rule_before(r, cfg: SolveConfig, task64, n: int, collision, user_seeds: bool) -> str:
     """``engine="auto"``'s choice written out again here, as ``solve`` made it before the engines had
     a module of their own (its ``_compiled_engine``, ``_per_target_engine``, ``_iterate`` and
-    ``_EXACT_MAX_TARGETS`` test), but for two changes since: a chain without closed-form seeds takes
+    ``_EXACT_MAX_TARGETS`` test), but for three changes since: a chain without closed-form seeds takes
     the compiled engine at any number of targets (it took the per-target LM up to
-    ``PINOCCHIO_MAX_TARGETS``), and a chain's collisions take it where it supports the frame task (they
-    took the batched LM). The name of the engine, ``exact-`` ahead of it for the exact answers."""
+    ``PINOCCHIO_MAX_TARGETS``), a chain's collisions take it where it supports the frame task (they
+    took the batched LM), and so does a closed form's (it took the per-target LM). The name of the engine, ``exact-`` ahead of it for the exact answers."""
     if not r.serial:
         return "batched" if cfg.method == "lm" else "autograd"
     if collision is not None:
@@ -61,8 +61,7 @@ def _rule_before(r, cfg: SolveConfig, task64, n: int, collision, user_seeds: boo
         return "compiled" if takes else "batched" if cfg.method == "lm" else "autograd"
     closed = cfg.seeding == "library" and r.closed_form is not None
     compiled = (cfg.method == "lm" and not cfg.costs and collision is None and r.device.type == "cpu"
-                and cfg.engine in ("compiled", "auto") and compiled_supports(r, task64)
-                and (cfg.engine == "compiled" or not closed))
+                and cfg.engine in ("compiled", "auto") and compiled_supports(r, task64))
     per_target = compiled or (cfg.method == "lm" and not cfg.costs and collision is None and cfg.engine != "batched"
                               and (cfg.engine == "pinocchio" or n <= PINOCCHIO_MAX_TARGETS or closed))
     if not per_target:
@@ -101,10 +100,10 @@ def test_select_engine_is_the_rule_auto_followed(name):
 def test_select_engine_for_the_usual_robots_and_sizes():
     auto = SolveConfig()
     one = select_engine(_problem(robot("panda", torch.float32), 1), auto)
-    assert isinstance(one, ExactAnswers) and one.fallback is PER_TARGET  # per target, closed form first
+    assert isinstance(one, ExactAnswers) and one.fallback is COMPILED  # the closed form first
     assert select_engine(_problem(robot("ur5", torch.float32), 3), auto).name == "exact"
-    # 1,000 UR5 targets: the per-target LM from the closed form's branches (exact answers are for <= 8)
-    assert select_engine(_problem(robot("ur5", torch.float32), 1000), auto) is PER_TARGET
+    # 1,000 UR5 targets: the compiled kernel from the closed form's branches (exact answers are for <= 8)
+    assert select_engine(_problem(robot("ur5", torch.float32), 1000), auto) is COMPILED
     assert select_engine(_problem(robot("kinova", torch.float32), 1000), auto) is COMPILED  # on the CPU
     assert select_engine(_problem(robot("kinova", torch.float32), 10), auto) is COMPILED  # few targets too
     # a kind the compiled engine does not take: the per-target LM for few targets, the batched one past them
@@ -181,7 +180,7 @@ def test_exact_answers_adapter_runs_its_fallback():
     res = exact.answers(problem, seeds, SolveConfig(), 0.0)
     assert res is not None and bool(res.success.all()) and int(res.iterations.sum()) == 0
     _assert_same(exact.run(problem, seeds, SolveConfig(), torch.Generator().manual_seed(1)),
-                 pinocchio_lm(r, problem.host_task, seeds, SolveConfig(), torch.Generator().manual_seed(1)))
+                 compiled_lm(r, problem.host_task, seeds, SolveConfig(), torch.Generator().manual_seed(1)))
 
 
 def test_only_finish_builds_an_ikresult():

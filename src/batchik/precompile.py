@@ -41,6 +41,8 @@ def _closed_forms():
             T = r.fk(r.sample(16, generator=0))
             batchik.solve(r, T, seeds_per_target=2)
             batchik.solve(r, T[:4], seeds_per_target=2, generator=0)
+            # the torch engine's seeds: the closed form's branches filled in the robot's dtype
+            batchik.solve(r, T[:4], seeds_per_target=2, engine="batched")
 
 
 def _compiled_lm():

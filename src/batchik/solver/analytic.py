@@ -38,6 +38,7 @@ from numba import njit
 
 from ..errors import InputError
 from ..host import host64, kernel_input
+from .compiled_seeding import SLICE_ROWS, in_slices
 
 if TYPE_CHECKING:  # Robot.closed_form finds the geometry here: Robot for annotations only
     from ..robots import Robot
@@ -322,12 +323,12 @@ def _joint_angle(theta, sign, mid, lo, hi, limits):
 
 
 @njit(cache=True, nogil=True)
-def _ur_kernel(M, d1, a2, a3, d4, d5, d6, offset, sign, lo, hi, mid, limits, q, valid):
-    """:func:`ur_ik` on ``M (B, 4, 4)`` (:func:`_chain_poses`: DH frame 6 in DH frame 0), into
-    ``q (B, 8, 6)`` and ``valid (B, 8)``; with ``limits`` each angle is centred on ``mid`` where
-    the limits are finite and ``valid`` asks it inside ``[lo, hi]`` (:func:`ur_seeds`), else it is
-    wrapped to ``(-pi, pi]``."""
-    for b in range(M.shape[0]):
+def _ur_kernel(M, d1, a2, a3, d4, d5, d6, offset, sign, lo, hi, mid, limits, q, valid, b0, b1):
+    """:func:`ur_ik` on the rows ``[b0, b1)`` of ``M (B, 4, 4)`` (:func:`_chain_poses`: DH frame 6 in
+    DH frame 0), into ``q (B, 8, 6)`` and ``valid (B, 8)``; with ``limits`` each angle is centred on
+    ``mid`` where the limits are finite and ``valid`` asks it inside ``[lo, hi]`` (:func:`ur_seeds`),
+    else it is wrapped to ``(-pi, pi]``."""
+    for b in range(b0, b1):
         nx, ny, nz_ = M[b, 0, 0], M[b, 1, 0], M[b, 2, 0]
         ox, oy, oz_ = M[b, 0, 1], M[b, 1, 1], M[b, 2, 1]
         ax, ay, az_ = M[b, 0, 2], M[b, 1, 2], M[b, 2, 2]
@@ -411,9 +412,19 @@ def _ur_branches(geometry: URGeometry, T: np.ndarray, robot: Robot | None) -> tu
     M = _chain_poses(geometry, T)
     q, valid = np.empty((M.shape[0], 8, 6)), np.empty((M.shape[0], 8), dtype=bool)
     g = geometry
-    _ur_kernel(M, g.d1, g.a2, g.a3, g.d4, g.d5, g.d6, g.offset, g.sign, *_limits(robot, 6), robot is not None,
-               q, valid)
+    _in_slices(_ur_kernel, M.shape[0], M, g.d1, g.a2, g.a3, g.d4, g.d5, g.d6, g.offset, g.sign, *_limits(robot, 6),
+               robot is not None, q, valid)
     return q, valid
+
+
+def _in_slices(kernel, rows: int, *args) -> None:
+    """``kernel(*args, b0, b1)`` over the rows: a large batch in slices on the solve's threads
+    (:func:`~.compiled_seeding.in_slices`: rows are independent, the answer the same), a few rows
+    directly (a one-target solve's microsecond)."""
+    if rows < 2 * SLICE_ROWS:
+        kernel(*args, 0, rows)
+    else:
+        in_slices(kernel, rows, *args)
 
 
 def ur_ik(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -478,6 +489,10 @@ _PANDA_FREE_D = (False, False, True, False, True, False, False)
 # middle first, then halving the gaps). On 20,000 random Panda targets 99.7% / 99.94% / 99.98% have
 # exact seeds after 32 / 64 / 128 tries (~3 on average: one finds ~37%).
 _PANDA_Q7_FRACTIONS = np.array([(int(f"{k:07b}"[::-1], 2) / 128 + 0.5) % 1.0 + 1 / 256 for k in range(128)])
+# The few targets none of those gives a branch (a window of q7 narrower than the grid's step, near the
+# limits: 6 of 10,000 random reachable targets, which then start from library poses and cost the LM
+# hundreds of iterations, one of them left unsolved) try 1,024 values between them, in the same order.
+_PANDA_Q7_FINE_FRACTIONS = np.array([(int(f"{k:010b}"[::-1], 2) / 1024 + 0.5) % 1.0 + 1 / 2048 for k in range(1024)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -658,16 +673,15 @@ def _panda_row(lengths, sign, M, q7, lo, hi, mid, limits, q, valid):
     x7 = _joint_angle(q7 * sign[6], sign[6], mid[6], lo[6], hi[6], limits)[0]
     t7 = q7 * sign[6]
     c7, s7 = math.cos(t7), math.sin(t7)
-    # Frame 6's axes (R6 = Rm Rz(-theta7) Rx(-pi/2)) and origin, and the shoulder seen from frame 6.
-    x6, y6, z6 = np.empty(3), np.empty(3), np.empty(3)
-    for i in range(3):
-        x6[i] = c7 * M[i, 0] - s7 * M[i, 1]
-        y6[i] = -M[i, 2]
-        z6[i] = s7 * M[i, 0] + c7 * M[i, 1]
-    p6x, p6y, p6z = M[0, 3] - a7 * x6[0], M[1, 3] - a7 * x6[1], M[2, 3] - a7 * x6[2]
-    sx = -(x6[0] * p6x + x6[1] * p6y + x6[2] * p6z)
-    sy = -(y6[0] * p6x + y6[1] * p6y + y6[2] * p6z)
-    sz = -(z6[0] * p6x + z6[1] * p6y + z6[2] * p6z)
+    # Frame 6's axes (R6 = Rm Rz(-theta7) Rx(-pi/2)) and origin, and the shoulder seen from frame 6
+    # (scalars: three small arrays a try were a fifth of a large batch's time).
+    x60, x61, x62 = c7 * M[0, 0] - s7 * M[0, 1], c7 * M[1, 0] - s7 * M[1, 1], c7 * M[2, 0] - s7 * M[2, 1]
+    y60, y61, y62 = -M[0, 2], -M[1, 2], -M[2, 2]
+    z60, z61, z62 = s7 * M[0, 0] + c7 * M[0, 1], s7 * M[1, 0] + c7 * M[1, 1], s7 * M[2, 0] + c7 * M[2, 1]
+    p6x, p6y, p6z = M[0, 3] - a7 * x60, M[1, 3] - a7 * x61, M[2, 3] - a7 * x62
+    sx = -(x60 * p6x + x61 * p6y + x62 * p6z)
+    sy = -(y60 * p6x + y61 * p6y + y62 * p6z)
+    sz = -(z60 * p6x + z61 * p6y + z62 * p6z)
     # Elbow: |P6|^2 = a4^2 + a5^2 + d3^2 + d5^2 + A cos4 + Bs sin4.
     A = 2.0 * (a4 * a5 + d3 * d5)
     Bs = 2.0 * (d3 * a5 - a4 * d5)
@@ -713,13 +727,13 @@ def _panda_row(lengths, sign, M, q7, lo, hi, mid, limits, q, valid):
             C00, C01, C02 = c4 * c5c6 - s4 * s6, -c4 * c5s6 - s4 * c6, c4 * s5
             C10, C11, C12 = s5 * c6, -s5 * s6, -c5
             C20, C21, C22 = s4 * c5c6 + c4 * s6, c4 * c6 - s4 * c5s6, s4 * s5
-            r00 = x6[0] * C00 + y6[0] * C01 + z6[0] * C02
-            r01 = x6[0] * C10 + y6[0] * C11 + z6[0] * C12
-            r10 = x6[1] * C00 + y6[1] * C01 + z6[1] * C02
-            r11 = x6[1] * C10 + y6[1] * C11 + z6[1] * C12
-            r02 = x6[0] * C20 + y6[0] * C21 + z6[0] * C22
-            r12 = x6[1] * C20 + y6[1] * C21 + z6[1] * C22
-            r22 = x6[2] * C20 + y6[2] * C21 + z6[2] * C22
+            r00 = x60 * C00 + y60 * C01 + z60 * C02
+            r01 = x60 * C10 + y60 * C11 + z60 * C12
+            r10 = x61 * C00 + y61 * C01 + z61 * C02
+            r11 = x61 * C10 + y61 * C11 + z61 * C12
+            r02 = x60 * C20 + y60 * C21 + z60 * C22
+            r12 = x61 * C20 + y61 * C21 + z61 * C22
+            r22 = x62 * C20 + y62 * C21 + z62 * C22
             # ZYZ: theta1 from the third column; theta3 from theta1 +- theta3, which the 2x2 block
             # gives well conditioned ((1 + cos2) cos(theta1 + theta3) = r00 + r11, ...), so that
             # near theta2 = 0 (axes 1 and 3 nearly in line) the pair stays exact although each
@@ -749,15 +763,35 @@ def _panda_rows(lengths, sign, M, q7, lo, hi, mid, limits, q, valid):
 
 
 @njit(cache=True, nogil=True)
-def _panda_first_found(lengths, sign, M, hint, grid, lo, hi, mid, q, valid):
-    """For each target ``M[b]`` the branches (inside the limits) at the first angle of joint 7 that
-    gives one, trying its ``hint[b] (k,)`` angles, then ``grid (K,)``'s, into ``q (B, 8, 7)``,
-    ``valid (B, 8)``; a target no try finds keeps its first try's branches, all invalid."""
+def _panda_elbow_reaches(lengths, M):
+    """Whether the elbow can reach the wrist of target ``M (4, 4)`` at some angle of joint 7 (limits
+    aside): :func:`_panda_row`'s elbow needs ``|rhs| <= hypot(A, Bs)``, and as theta7 turns, the
+    wrist ``p - a7 x6`` runs round a circle of radius ``|a7|`` on which ``|p6|^2`` spans ``|p|^2 +
+    a7^2 -+ 2 |a7| |(p . M_x, p . M_y)|``. A necessary condition (with a margin), not a sufficient one."""
+    d3, a4, a5, d5, a7 = lengths[0], lengths[1], lengths[2], lengths[3], lengths[4]
+    px, py, pz = M[0, 3], M[1, 3], M[2, 3]
+    dx = px * M[0, 0] + py * M[1, 0] + pz * M[2, 0]
+    dy = px * M[0, 1] + py * M[1, 1] + pz * M[2, 1]
+    mid = px * px + py * py + pz * pz + a7 * a7 - (a4 * a4 + a5 * a5 + d3 * d3 + d5 * d5)
+    amp = 2.0 * abs(a7) * math.hypot(dx, dy)
+    bound = math.hypot(2.0 * (a4 * a5 + d3 * d5), 2.0 * (d3 * a5 - a4 * d5)) + 1e-9
+    return mid - amp <= bound and mid + amp >= -bound
+
+
+@njit(cache=True, nogil=True)
+def _panda_first_found(lengths, sign, M, hint, grid, fine, lo, hi, mid, q, valid, b0, b1):
+    """For each target ``M[b]`` of the rows ``[b0, b1)`` the branches (inside the limits) at the first
+    angle of joint 7 that gives one, trying its ``hint[b] (k,)`` angles, then ``grid (K,)``'s, then
+    ``fine (L,)``'s (where the elbow can reach the wrist at some angle of joint 7,
+    :func:`_panda_elbow_reaches`: a target out of reach would try them all in vain), into ``q (B, 8,
+    7)``, ``valid (B, 8)``; a target no try finds keeps its first try's branches, all invalid."""
     q_try, valid_try = np.empty((8, 7)), np.empty(8, dtype=np.bool_)
-    n_hint = hint.shape[1]
-    for b in range(M.shape[0]):
-        for t in range(n_hint + grid.shape[0]):
-            q7 = hint[b, t] if t < n_hint else grid[t - n_hint]
+    n_hint, n_grid = hint.shape[1], grid.shape[0]
+    for b in range(b0, b1):
+        for t in range(n_hint + n_grid + fine.shape[0]):
+            if t == n_hint + n_grid and not _panda_elbow_reaches(lengths, M[b]):
+                break
+            q7 = hint[b, t] if t < n_hint else grid[t - n_hint] if t < n_hint + n_grid else fine[t - n_hint - n_grid]
             found = _panda_row(lengths, sign, M[b], q7, lo, hi, mid, True, q_try, valid_try)
             if t == 0 or found:
                 q[b], valid[b] = q_try, valid_try
@@ -773,8 +807,12 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
 
     The angles of joint 7 tried, in turn, target by target (compiled): ``hint``'s, if given
     (``(B, k, 7)`` configurations near each target), then 128 values spread over joint 7's limits
-    (van der Corput order: the middle first, then halving the gaps). On 20,000 random reachable
-    Panda targets 99.98% get exact seeds, after ~3 tries on average (one try finds ~37%).
+    (van der Corput order: the middle first, then halving the gaps), then, where none of those gives
+    one, 1,024 values between them in the same order. On 20,000 random reachable Panda targets 99.98%
+    get exact seeds from the 128, after ~3 tries on average (one try finds ~37%); with the 1,024 every
+    one of 50,000 (three draws) does (~0.5 ms more for a target that has none; none for one whose
+    wrist the elbow cannot reach at any angle of joint 7). A large batch runs in slices on the
+    solve's threads (``compiled_seeding.in_slices``).
 
     Returns:
         seeds: ``(B, 8, 7)`` in ``dtype`` (default the robot's) on the robot's device, angles moved
@@ -797,19 +835,22 @@ def _panda_first_branches(robot: Robot, geometry: PandaGeometry, T: np.ndarray,
         hint64 = hint.detach().cpu().double().numpy() if isinstance(hint, torch.Tensor) else np.asarray(hint)
         hint7 = np.ascontiguousarray(hint64[..., 6].reshape(B, -1), dtype=np.float64)
     q, valid = np.empty((B, 8, 7)), np.empty((B, 8), dtype=bool)
-    _panda_first_found(geometry._lengths, geometry.sign, M, hint7, _panda_grid(robot), lo, hi, mid, q, valid)
+    grid, fine = _panda_grid(robot)
+    _in_slices(_panda_first_found, B, geometry._lengths, geometry.sign, M, hint7, grid, fine, lo, hi, mid, q, valid)
     return q, valid
 
 
-def _panda_grid(robot: Robot) -> np.ndarray:
-    """``(128,)`` the angles of joint 7 the Panda closed form tries (built once per robot)."""
-    if "_panda_grid" not in robot.__dict__:
+def _panda_grid(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """``(128,)`` the angles of joint 7 the Panda closed form tries, and ``(1024,)`` those it tries
+    next where none of them gives a branch (built once per robot)."""
+    if "_panda_grids" not in robot.__dict__:
         lo, hi, _ = _limits(robot, 7)
-        grid = (lo[6] + _PANDA_Q7_FRACTIONS * (hi[6] - lo[6]) if np.isfinite(hi[6] - lo[6])
-                else _PANDA_Q7_FRACTIONS * (2 * math.pi) - math.pi)
-        grid.flags.writeable = False
-        robot.__dict__["_panda_grid"] = grid
-    return robot.__dict__["_panda_grid"]
+        grids = tuple(lo[6] + f * (hi[6] - lo[6]) if np.isfinite(hi[6] - lo[6]) else f * (2 * math.pi) - math.pi
+                      for f in (_PANDA_Q7_FRACTIONS, _PANDA_Q7_FINE_FRACTIONS))
+        for grid in grids:
+            grid.flags.writeable = False
+        robot.__dict__["_panda_grids"] = grids
+    return robot.__dict__["_panda_grids"]
 
 
 def closed_form_geometry(robot: Robot) -> URGeometry | PandaGeometry | None:

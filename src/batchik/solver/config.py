@@ -65,10 +65,10 @@ class SolveConfig:
     """Where ``method="lm"`` iterates on a single-frame robot: ``"batched"``, the torch LM over every
     target x seed at once (``batchik.solver.lm``, on the robot's device); ``"pinocchio"``, one problem
     per target at a time on Pinocchio's float64 C++ kinematics (``batchik.solver.pinocchio_lm``, on the
-    CPU: far less overhead per iteration); ``"auto"``: ``"pinocchio"`` for a robot with a closed
-    form (``Robot.closed_form``, with ``seeding="library"``: its exact branches are the seeds, most
-    targets need no iteration), else ``"compiled"`` on the CPU for a full pose or a position, else
-    ``"pinocchio"`` up to ``batchik.solver.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets and
+    CPU: far less overhead per iteration); ``"auto"``: ``"compiled"`` on the CPU for a full pose or a
+    position (a robot with a closed form too: ``Robot.closed_form``, with ``seeding="library"``, gives
+    its exact branches as the first seeds, and most targets need no iteration), else ``"pinocchio"``
+    (a closed form's other target kinds) or ``"pinocchio"`` up to ``batchik.solver.pinocchio_lm.PINOCCHIO_MAX_TARGETS`` targets and
     ``"batched"`` past them; ``"compiled"``: every target's whole LM in one compiled function
     (faster from one target on, but its first call without numba's cache compiles it),
     the targets in parallel on the solve's threads (``batchik.solver.compiled``, float64) for full-pose

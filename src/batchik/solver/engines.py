@@ -60,8 +60,9 @@ floating base) on the CPU: benchmarks/bench_compiled.py, 2 cores, Talos (floatin
 3.3x, 5.4x), but below this the batched LM stays the rule."""
 
 EXACT_MAX_TARGETS = 8
-"""Targets up to which a closed-form robot's solve first tries :func:`exact_answers` (the per-target
-LM's loop over a few targets, ``pinocchio_lm._one_by_one``, is what it stands in for)."""
+"""Targets up to which a closed-form robot's solve first tries :func:`exact_answers` (the host
+engines' few-target paths, the compiled kernel's finished by ``finish.finish_few`` and the per-target
+LM's ``pinocchio_lm._one_by_one``, are what it stands in for)."""
 
 
 @runtime_checkable
@@ -159,7 +160,7 @@ COMPILED: Engine = _Compiled()
 class ExactAnswers:
     """A closed-form robot's few targets answered by their first seeds, the closed form's first
     branch inside the limits, when every one of them is exact and Pinocchio accepts it
-    (:meth:`answers`); otherwise ``fallback``, the per-target engine, runs as usual (:meth:`run`).
+    (:meth:`answers`); otherwise ``fallback``, the host engine, runs as usual (:meth:`run`).
     :meth:`supports` is the shortcut's own condition: :func:`select_engine` puts it only ahead of a
     fallback that supports the problem."""
 
@@ -199,14 +200,16 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
     judges the answers on the meshes and solves the colliding ones again from fresh seeds), its last
     the collision task stacked (``batchik.solver.compiled.tree_collision_lm``); Talos (floating, 4
     frames) with self-collision, a floor and a table, 100 targets: 0.6 s against the batched LM's
-    7 s (benchmarks/bench_wholebody_collision.py, under load). A serial chain: ``"compiled"``, or
-    ``"auto"`` on a robot without closed-form seeds, at any number of targets: :data:`COMPILED` where
-    it supports the problem (on the CPU, a full pose or a position: 1,000 targets of Kinova, TIAGo,
-    xArm7, Z1 4-7x faster than the batched LM at the same judged success; 1 to 256 targets of Kinova
-    and xArm7 1.7-8x faster than the per-target Pinocchio LM, benchmarks/bench_compiled.py), else the
-    engine ``"auto"`` would take. ``"pinocchio"``, or ``"auto"`` up to ``PINOCCHIO_MAX_TARGETS``
-    targets the compiled engine does not take, or with a closed form's seeds (``seeding="library"``:
-    its exact branches are the seeds, most targets need no iteration): :data:`PER_TARGET`. Else
+    7 s (benchmarks/bench_wholebody_collision.py, under load). A serial chain: ``"compiled"`` or
+    ``"auto"``, at any number of targets: :data:`COMPILED` where it supports the problem (on the CPU,
+    a full pose or a position: 1,000 targets of Kinova, TIAGo, xArm7, Z1 4-7x faster than the batched
+    LM at the same judged success; 1 to 256 targets of Kinova and xArm7 1.7-8x faster than the
+    per-target Pinocchio LM, benchmarks/bench_compiled.py; a closed form's exact seeds too, on which it
+    stops at their first evaluation as the per-target LM does: Panda and UR5, 9 to 10,000 targets,
+    1.2-1.5x the per-target LM's targets/s at the same judged success, under load), else the engine
+    ``"auto"`` would take. ``"pinocchio"``, or ``"auto"`` up to ``PINOCCHIO_MAX_TARGETS`` targets the
+    compiled engine does not take, or with a closed form's seeds (``seeding="library"``: its exact
+    branches are the seeds, most targets need no iteration): :data:`PER_TARGET`. Else
     :data:`BATCHED`. A per-target engine on a closed-form robot's few full-pose targets comes as
     :class:`ExactAnswers` ahead of it."""
     if config.method != "lm":
@@ -228,7 +231,7 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
     closed = config.seeding == "library" and problem.robot.closed_form is not None
     n = problem.n_targets
     # (A rule of the call alone: which engine ran earlier in the process must not change an answer.)
-    if (config.engine == "compiled" or (config.engine == "auto" and not closed)) and COMPILED.supports(problem, config):
+    if config.engine in ("compiled", "auto") and COMPILED.supports(problem, config):
         engine = COMPILED
     elif config.engine == "pinocchio" or n <= PINOCCHIO_MAX_TARGETS or closed:
         engine = PER_TARGET
@@ -240,10 +243,12 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
 
 def exact_answers(robot: Robot, task64: FrameTask, seeds64: np.ndarray, cfg: SolveConfig,
                   t_start: float) -> IKResult | None:
-    """The per-target engine's result, without its machinery, where every target's first seed
+    """A host engine's result, without its machinery, where every target's first seed
     ``seeds64[:, 0]`` (the closed form's first branch inside the limits) is exact and Pinocchio
     accepts it; None otherwise (the engine then runs as usual). The same result: the LM would stop
-    on those seeds at its first evaluation (:func:`first_seeds_converged`), keep every other slot's
+    on those seeds at its first evaluation (:func:`first_seeds_converged`, the per-target LM's test on
+    Pinocchio's kinematics; the compiled kernel's own, on its float64 chain, agrees but where ``|e|``
+    lies within rounding of the polish's bound), keep every other slot's
     seed, and ``finish`` would pick slot 0 and judge it as :func:`batchik.solver.finish.exact_result`
     does; a one-target solve costs a third of the engine's path (its bookkeeping is most of a call
     where nothing iterates)."""

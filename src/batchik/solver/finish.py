@@ -347,8 +347,9 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
     q = q if q.device == dev else q.to(dev)  # (a no-op .to() costs a one-target solve 0.7 us, twice)
     if J is None and robot.serial and q.device.type == "cpu":
         # The host's Cholesky test of J J^T (near_singular given J) flags as svdvals does at a
-        # seventh of its cost (10,000 Kinova targets: 10 against 70 ms, the Jacobians included).
-        J = jacobian(robot, q.detach().to(robot.dtype))
+        # seventh of its cost (10,000 Kinova targets: 10 against 70 ms, the Jacobians included); the
+        # Jacobians where it is read, at a copy of q as it is now (a caller may change q in place).
+        J = lambda q_now=q.detach().to(robot.dtype).clone(): jacobian(robot, q_now)  # noqa: E731
     singular = None
     if robot.serial:  # (computed where read, from what it reads now: the Jacobians are q's own)
         singular = Later(lambda: near_singular(robot, q, J=J() if callable(J) else J))

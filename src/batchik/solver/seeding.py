@@ -401,6 +401,74 @@ def tree_library_seeds(robot: Robot, task, k: int, library_size: int, generator:
     return seeds
 
 
+def _lookup_rows(valid: np.ndarray, k: int, fixed_library: bool) -> np.ndarray:
+    """``(B,)`` the targets whose stand-ins for missing branches are library lookups (without a library
+    lookup of every target already): with the fixed library those without any valid branch, else
+    those with fewer than ``k``."""
+    n_valid = np.count_nonzero(valid, axis=1)
+    return n_valid == 0 if fixed_library else n_valid < k
+
+
+@njit(cache=True, nogil=True)
+def _stand_in_counts(valid, k, near, fixed_library):
+    """How many targets of ``valid (B, 8)`` (their closed form's valid branches) take library lookups
+    (:func:`_lookup_rows`; none with ``near``, the library's nearest of every target drawn already),
+    ``k`` uniform draws (with the fixed library, those with some but fewer than ``k`` branches), and
+    uniform draws for half their seeds (those without any branch), in :func:`make_seeds`' rule."""
+    n_look = n_uniform = n_none = 0
+    for b in range(valid.shape[0]):
+        n = 0
+        for j in range(valid.shape[1]):
+            n += valid[b, j]
+        if n >= k:
+            continue
+        if n == 0:
+            n_none += 1
+        if not near:
+            if n == 0 or not fixed_library:
+                n_look += 1
+            else:
+                n_uniform += 1
+    return n_look, n_uniform, n_none
+
+
+@njit(cache=True, nogil=True)
+def _closed_form_fill(branches, valid, near, n_near, looked, uniform, drawn, fixed_library, n_lib, out):
+    """:func:`make_seeds`' closed-form seeds ``out (B, k, dof)``: each target's valid branches of
+    ``branches (B, 8, dof)`` (``valid (B, 8)``) in their order, then in the slots left the stand-ins:
+    ``near[b, n_near + slot]`` where ``near (B, n_near + k, dof)`` is given (the library's nearest of
+    every target), else the next row of ``looked`` (lookups, :func:`_lookup_rows`) or of ``uniform``
+    (draws), as :func:`_stand_in_counts` counts them, target by target; a target without any branch
+    takes the next row of ``drawn`` for its slots from ``n_lib`` on (rows in the targets' order).
+    The same values as the valid-first stable sort and the masked replacement in numpy."""
+    k = out.shape[1]
+    i_look = i_uniform = i_none = 0
+    for b in range(out.shape[0]):
+        n = 0
+        for j in range(valid.shape[1]):
+            if valid[b, j] and n < k:
+                out[b, n] = branches[b, j]
+                n += 1
+        if n == k:
+            continue
+        if near.shape[0]:
+            src, row = near, b
+        elif n == 0 or not fixed_library:
+            src, row = looked, i_look
+            i_look += 1
+        else:
+            src, row = uniform, i_uniform
+            i_uniform += 1
+        off = n_near if near.shape[0] else 0
+        for s in range(n, k):
+            if n == 0 and s >= n_lib:
+                out[b, s] = drawn[i_none, s - n_lib]
+            else:
+                out[b, s] = src[row, off + s]
+        if n == 0 and k > n_lib:
+            i_none += 1
+
+
 def make_seeds(
     robot: Robot,
     poses: torch.Tensor,
@@ -474,7 +542,6 @@ def make_seeds(
                 seeds = torch.cat([seeds, extra.to(seeds)], dim=1)
             return seeds.cpu().numpy()
 
-        # (The bookkeeping on the host, in numpy: a few targets' in microseconds.)
         k_cf = min(8, n_drawn)
         # The library's nearest poses and the stand-ins for missing branches are drawn together
         # from it: at most library_size of them (the rest of the seeds are uniform draws).
@@ -487,28 +554,28 @@ def make_seeds(
         first = valid[:, :k_cf]
         if np.count_nonzero(first) == first.size:  # all valid, the common case for a UR: nothing to move or replace
             branches = branches[:, :k_cf]
-        else:
-            order = np.argsort(~valid, axis=1, kind="stable")[:, :k_cf]  # valid ones first
-            each = np.arange(n_targets)[:, None]
-            missing, branches = ~valid[each, order], branches[each, order]
-            if near is None:
-                near = np.empty((n_targets, k_cf, dof), dtype=branches.dtype)
-                # With the fixed library (the per-target engine, which stops at its first converged
-                # seed: an exact branch) a target that has a branch fills the missing ones with uniform
-                # draws, rarely run: a lookup would cost a third of a one-target solve's seeding.
-                lookup = missing.all(1) if fixed_library else missing.any(1)
-                rows = np.nonzero(lookup)[0]
-                if rows.size:
-                    near[rows] = nearest(rows, k_cf)
-                rows = np.nonzero(missing.any(1) & ~lookup)[0]
-                if rows.size:
-                    near[rows] = _host_draws(robot, rows.size * k_cf, generator).reshape(rows.size, k_cf, dof)
-            none = np.nonzero(missing.all(1))[0]  # no branch at all: half library, half uniform, as without one
+        else:  # the valid branches first, the missing ones' stand-ins after them, in one compiled pass
+            dt = branches.dtype
+            empty = np.empty((0, k_cf, dof), dtype=dt)
+            # A target's stand-ins: with the fixed library (the per-target engines, which stop at their
+            # first converged seed: an exact branch) one that has a branch fills the missing ones with
+            # uniform draws, rarely run: a lookup would cost a third of a one-target solve's seeding;
+            # one without any branch takes half library, half uniform, as a robot without a closed form.
+            n_look, n_uniform, n_none = _stand_in_counts(valid, k_cf, near is not None, fixed_library)
+            looked = uniform = drawn = empty
+            if n_look:
+                rows = np.nonzero(_lookup_rows(valid, k_cf, fixed_library))[0]
+                looked = np.ascontiguousarray(nearest(rows, k_cf), dtype=dt)
+            if n_uniform:
+                uniform = _host_draws(robot, n_uniform * k_cf, generator).reshape(n_uniform, k_cf, dof).astype(dt)
             n_lib = (k_cf + 1) // 2
-            if none.size and k_cf > n_lib:
-                drawn = _host_draws(robot, none.size * (k_cf - n_lib), generator)
-                near[none, n_near + n_lib:n_near + k_cf] = drawn.reshape(none.size, k_cf - n_lib, dof)
-            branches = np.where(missing[..., None], near[:, n_near:n_near + k_cf], branches)
+            if n_none and k_cf > n_lib:
+                drawn = _host_draws(robot, n_none * (k_cf - n_lib), generator).reshape(n_none, k_cf - n_lib, dof)
+                drawn = drawn.astype(dt)
+            out = np.empty((n_targets, k_cf, dof), dtype=dt)
+            _closed_form_fill(branches, valid, empty if near is None else near, n_near, looked, uniform, drawn,
+                              fixed_library, n_lib, out)
+            branches = out
         parts += [from_host(np.ascontiguousarray(a), poses.device)
                   for a in ([branches] if n_near == 0 else [branches, near[:, :n_near]])]
         n_drawn -= k_cf + n_near
