@@ -79,9 +79,10 @@ def pytest_sessionstart(session):
 
 
 _SLOW_FILES = ("test_readme.py", "test_composition.py", "test_dataset_kill.py", "test_dataset.py", "test_notebooks.py",
-               "test_collision.py", "test_cli.py", "test_collision_cli.py", "test_field_datasets.py", "test_paths.py",
-               "test_dataset_ray.py", "test_viz.py", "test_compiled.py", "test_dataset_wholebody.py",
-               "test_field_inputs.py", "test_report.py", "test_collision_dataset.py")
+               "test_collision.py", "test_cli.py", "test_collision_cli.py", "test_viz.py", "test_field_inputs.py",
+               "test_field_datasets.py", "test_dataset_wholebody.py", "test_dataset_ray.py", "test_report.py",
+               "test_cli_inspect.py", "test_retarget_dataset.py", "test_autograd_solver.py", "test_collision_dataset.py",
+               "test_retarget.py", "test_tasks.py")
 """The test files of the most seconds, slowest first (junit times per file, a fresh clone, 2 quiet cores):
 ``make test`` hands files to its two workers in this order (``--no-loadscope-reorder``), so that
 the long ones start early and the short ones fill in, rather than one worker ending alone on a
