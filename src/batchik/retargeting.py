@@ -86,7 +86,7 @@ pitch and yaw, shoulder and hip yaw) as far as it likes, and the answers jump ab
 tolerances from frame to frame. The polish after the tolerances are met is one step (``solve``'s 16
 polish a one-target answer towards its rounding, which the next frame's seed does not need; 4 were
 no faster and jittered more). Measured side by side on 4 s variants of the shipped clips (64 of
-G1, 16 of Talos), with the feet's 0.5 mm tolerance (the mappings'), against ``solve``'s 0.01 and 16
+G1, 16 of Talos), with the feet's 0.5 mm tolerance (the mappings' then; 1 mm now), against ``solve``'s 0.01 and 16
 with the 2 mm of before: G1's jitter
 12.5 -> 6.4 rad/s^2, mean sliding 0.17 -> 0.04 mm, lowest point 0.44 -> 0.05 mm under the floor, its
 solving loop as long; Talos's jitter 14.9 -> 8.8, frames solved again by the boxed steps 30 -> 0
@@ -182,7 +182,7 @@ class Mapping:
         contact_height, contact_speed: a source foot stands within this height of the clip's floor [m]
             and below this speed [m/s].
         foot_pos_tol, foot_rot_tol: the feet's pose tolerances [m], [rad] (2 mm by default; the
-            shipped mappings' 0.5 mm, tighter than any other task's: a standing foot is held where it
+            shipped mappings' 1 mm, tighter than any other task's: a standing foot is held where it
             stands and may move by up to twice it between frames, the foot sliding).
         foot_weight: the feet's residual weight (position and rotation) against the position tasks'
             ``weight``: a foot is a contact, and at weight 1 the compromise with the other keypoints

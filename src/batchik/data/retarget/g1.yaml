@@ -12,11 +12,13 @@ feet:        # held on the floor while the source foot stands (contact detected 
   - {keypoint: left_ankle, toe: left_toe, frame: left_ankle_roll_link}
   - {keypoint: right_ankle, toe: right_toe, frame: right_ankle_roll_link}
 contact: {height: 0.03, speed: 0.25}   # [m] above the clip's floor, [m/s]
-# The feet's pose tolerances [m], [rad]: 0.5 mm, tighter than every other task's, because a standing
+# The feet's pose tolerances [m], [rad]: 1 mm, tighter than every other task's, because a standing
 # foot moves by up to twice it between frames (it is held where it stands, and the solver stops once
 # inside the tolerance): on 32 4 s walk/turn/squat variants the feet slid up to 0.9 mm a frame at 2 mm,
-# 0.24 mm at 0.5 mm, for ~3% more solving time (docs/DESIGN.md, "Retargeting: contacts and smoothness").
-foot_tol: {pos: 0.0005, rot: 0.02}
+# 0.24 mm at 0.5 mm; 0.5 mm lost one clip of 1,000 library walks from its fifth frame on (its feet's
+# targets out of reach inside the velocity box), 1 mm none (docs/DESIGN.md, "Retargeting: contacts and
+# smoothness").
+foot_tol: {pos: 0.001, rot: 0.02}
 frames:      # position tasks: tolerance [m] and residual weight
   - {keypoint: left_hip, frame: left_hip_pitch_link}          # (scaling only: no task)
   - {keypoint: right_hip, frame: right_hip_pitch_link}

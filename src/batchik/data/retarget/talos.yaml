@@ -21,10 +21,10 @@ feet:
   - {keypoint: left_ankle, toe: left_toe, frame: left_sole_link}
   - {keypoint: right_ankle, toe: right_toe, frame: right_sole_link}
 contact: {height: 0.03, speed: 0.25}
-# The feet's tolerances: 0.5 mm (a standing foot moves by up to twice it between frames; at 2 mm the
-# feet slid up to 0.75 mm a frame, at 0.5 mm 0.24 mm), 0.02 rad. See docs/DESIGN.md, "Retargeting:
-# contacts and smoothness".
-foot_tol: {pos: 0.0005, rot: 0.02}
+# The feet's tolerances: 1 mm (a standing foot moves by up to twice it between frames; at 2 mm the
+# feet slid up to 0.75 mm a frame, at 0.5 mm 0.24 mm, which lost a G1 library clip), 0.02 rad. See
+# docs/DESIGN.md, "Retargeting: contacts and smoothness".
+foot_tol: {pos: 0.001, rot: 0.02}
 frames:
   - {keypoint: left_hip, frame: leg_left_1_link}
   - {keypoint: right_hip, frame: leg_right_1_link}
