@@ -277,14 +277,11 @@ def first_seeds_converged(robot: Robot, task64: PoseTask, q: np.ndarray, cfg: So
     first evaluation, converged and polished (an exact answer, a closed form's branch): its output
     is then the seeds themselves, slot 0 converged, no iteration (as :func:`_one_by_one` returns)."""
     placement = robot.oracle.placement
-    ptol, rtol = converge_tolerances(cfg)  # (:func:`_stops` at the first evaluation, its settings read once)
-    polish_iters = cfg.refine_iters if cfg.refine else 0
     for b in range(len(q)):
         row = task64.row64(b)
         M, _ = placement(q[b])
         e, _ = row.residual(M)
-        pos_err, rot_err = row.errors(M, e)
-        if not (pos_err <= ptol and rot_err <= rtol and polish_done(float(e @ e), 0, True, polish_iters)):
+        if not _stops(cfg, *row.errors(M, e), float(e @ e), 0, True):
             return False
     return True
 
