@@ -84,8 +84,7 @@ def test_one_step_equals_the_batched_lms_step(name, rot_weight):
 
 
 def _counting(monkeypatch):
-    """The seeds' shapes of every compiled chain solve: the engine's, and a few targets' arrays that
-    ``solve()`` finishes as they are (``finish_few``)."""
+    """The seeds' shapes of every compiled chain solve (the engine's)."""
     calls = []
 
     def counted(run):
@@ -95,8 +94,6 @@ def _counting(monkeypatch):
         return wrapped
 
     monkeypatch.setattr(importlib.import_module("batchik.solver.engines"), "compiled_lm", counted(compiled.compiled_lm))
-    monkeypatch.setattr(importlib.import_module("batchik.solver.pipeline"), "serial_lm_arrays",
-                        counted(compiled.serial_lm_arrays))
     return calls
 
 
@@ -412,7 +409,7 @@ def test_the_judges_conversion_of_all_rows_equals_one_row_at_a_time(name):
     assert np.array_equal(pm.to_pinocchio_rows(q), np.stack([pm.to_pinocchio(x) for x in q]))
 
 
-def _kernel_arrays(r, T, generator):
+def _kernel_output(r, T, generator):
     from batchik.solver.config import SolveConfig
     from batchik.solver.problem import frame_problem
     from batchik.solver.seeding import make_seeds, solver_generator
@@ -422,35 +419,56 @@ def _kernel_arrays(r, T, generator):
     gen = solver_generator(generator, r.device)
     seeds = make_seeds(r, problem.poses64, cfg.seeds_per_target, None, cfg.seeding, gen, cfg.library_size,
                        fixed_library=True, dtype=torch.float64).numpy()
-    return problem, cfg, compiled.serial_lm_arrays(r, problem.host_task, seeds, cfg, gen)
+    return problem, cfg, compiled.compiled_lm(r, problem.host_task, seeds, cfg, gen)
+
+
+def _as_tensors(lm):
+    """``lm`` with every field a tensor (as a torch engine gives it), read through its own attributes."""
+    from dataclasses import fields, replace
+
+    return replace(lm, **{f.name: getattr(lm, f.name).clone() for f in fields(lm)
+                          if isinstance(getattr(lm, f.name), torch.Tensor)}, device=None)
 
 
 @pytest.mark.parametrize("name,dtype", [("kinova", torch.float32), ("xarm7", torch.float64)])
-def test_the_few_targets_finish_is_finish_on_the_kernels_arrays(name, dtype):
-    from batchik.solver.finish import finish, finish_few
+def test_finish_on_the_kernels_host_arrays_is_finish_on_its_tensors(name, dtype):
+    """The compiled kernel's output keeps its numpy arrays (``LMOutput.from_host``): ``finish`` reads
+    them without making tensors, and gives what it gives on the same values as tensors."""
+    from batchik.solver.finish import finish
 
     r = batchik.load_robot(name, dtype=dtype)
     T = robot(name).fk(robot(name).sample(5, generator=11))
-    problem, cfg, arrays = _kernel_arrays(r, T, 3)
-    few = finish_few(r, problem.task64, arrays, cfg, 0.0, 0.0)
-    full = finish(r, problem.task64, compiled.lm_output(arrays, r.device), cfg, 0.0, 0.0)
-    assert few is not None and bool(few.success.all())
+    problem, cfg, lm = _kernel_output(r, T, 3)
+    assert all(type(lm.__dict__[k]) is np.ndarray for k in ("q", "pos_err", "rot_err", "converged"))
+    on_host = finish(r, problem.task64, lm, cfg, 0.0, 0.0)
+    assert type(lm.__dict__["q"]) is np.ndarray  # (finish made no tensor of the seeds' q)
+    full = finish(r, problem.task64, _as_tensors(lm), cfg, 0.0, 0.0)
+    assert bool(on_host.success.all())
     for field in ("q", "success", "pos_err", "rot_err", "within_limits", "seed_index", "iterations", "all_q",
                   "all_converged", "near_singular"):
-        assert torch.equal(getattr(few, field), getattr(full, field)), field
-    assert few.q.dtype == dtype
+        assert torch.equal(getattr(on_host, field), getattr(full, field)), field
+    assert on_host.q.dtype == dtype
     # and it is Pinocchio's verdict on the q returned
-    v = r.oracle.judge(few.q.double().numpy(), problem.task64, cfg.pos_tol, cfg.rot_tol)
-    assert np.array_equal(v.success, few.success.numpy()) and np.array_equal(v.pos_err, few.pos_err.numpy())
+    v = r.oracle.judge(on_host.q.double().numpy(), problem.task64, cfg.pos_tol, cfg.rot_tol)
+    assert np.array_equal(v.success, on_host.success.numpy()) and np.array_equal(v.pos_err, on_host.pos_err.numpy())
 
 
-def test_the_few_targets_finish_hands_a_failing_target_to_finish():
-    from batchik.solver.finish import finish_few
+def test_a_host_output_field_is_its_array_as_a_tensor_on_the_device_once_read():
+    from batchik.solver.lm import LMOutput
 
+    q, e = np.arange(12.0).reshape(1, 2, 6), np.array([[1e-3, 2e-3]])
+    lm = LMOutput.from_host(torch.device("cpu"), q=q, pos_err=e, rot_err=e, converged=np.array([[False, True]]),
+                            iterations=np.array([3]))
+    assert lm.on_host("q") is q and type(lm.__dict__["q"]) is np.ndarray
+    t = lm.q
+    assert isinstance(t, torch.Tensor) and lm.q is t and np.shares_memory(t.numpy(), q)
+    assert lm.on_host("q") is not q and np.array_equal(lm.on_host("q"), q)  # (the tensor's own values now)
+    assert lm.from_seed.tolist() == [[True, True]] and lm.depth.tolist() == [[0.0, 0.0]] and lm.polished
+
+
+def test_a_target_whose_best_seed_fails_gets_its_next_seeds():
     r = robot("kinova")
     T = r.fk(r.sample(2, generator=12))
     T[1, 0, 3] += 5.0  # out of reach: its best seed fails in float64
-    problem, cfg, arrays = _kernel_arrays(r, T, 4)
-    assert finish_few(r, problem.task64, arrays, cfg, 0.0, 0.0) is None
-    res = batchik.solve(r, T, generator=4)  # finish then judges every target, the next seeds too
+    res = batchik.solve(r, T, generator=4)  # finish judges every target, the next seeds of the failing one too
     assert res.success.tolist() == [True, False]

@@ -23,10 +23,10 @@ rules, their compiled twins called from the kernel. A target runs its seeds
 one after the other, then random restarts while it is unsolved (``restarts``), until it has spent
 ``S x max_iters`` iterations; with ``stop_when_solved`` it stops at its first converged seed.
 
-Restart draws: ``S`` per target drawn up front from the solve's generator
-(:func:`batchik.solver.lm.restart_seeds`, so Sobol restarts stay Sobol), the rest uniform in the
-sampling bounds from a SplitMix64 stream per target whose seed is drawn from the same generator:
-the same generator gives the same answer whatever the threads.
+Restart draws: a chain's uniform in the sampling bounds from a SplitMix64 stream per target whose
+seed is drawn from the solve's generator (with ``seeding="sobol"`` its first ``S`` drawn up front
+from that generator, :func:`batchik.solver.lm.restart_seeds`, so Sobol restarts stay Sobol); a
+tree's first ``S`` always up front: the same generator gives the same answer whatever the threads.
 
 The kernel works in float64 whatever the robot's dtype (scalar code: float32 would not be faster)
 and its answers are polished already: the output is an :class:`~batchik.solver.lm.LMOutput` with
@@ -63,7 +63,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ..errors import InputError
-from ..host import from_host, host, host64, kernel_input
+from ..host import host, host64, kernel_input
 from ..lie import quat_log_jit
 from ..robots import Robot
 from ..tasks import FrameTask
@@ -78,7 +78,7 @@ from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, cholesky_so
                    converge_tolerances, damped_solve_jit, hold_pushed_joints_jit, next_damping_jit, next_patience_jit,
                    polish_done_jit, stalled_jit, within_jit)
 
-__all__ = ["compiled_lm", "serial_lm_arrays", "lm_output", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
+__all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
            "tree_residuals", "tree_steps", "tree_collision_lm", "tree_collision_rows", "chain_collision_lm"]
 
 _POSE, _POSITION = 0, 1  # the task kinds the kernel knows
@@ -169,38 +169,36 @@ def compiled_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveCo
     if bounds is not None:
         raise InputError(f"bounds: per-target bounds are taken by the tree kernel only; {robot.name} is a serial "
                          "chain", argument="bounds")
-    return lm_output(serial_lm_arrays(robot, task64, seeds, cfg, generator), robot.device)
+    return _chain_lm(robot, task64, seeds, cfg, generator)
 
 
-def lm_output(arrays: tuple[np.ndarray, ...], device: torch.device) -> LMOutput:
-    """The :class:`LMOutput` (on ``device``, ``polished``) of :func:`serial_lm_arrays`' arrays."""
-    q, pos_err, rot_err, conv, from_seed, iters = arrays
-    return LMOutput(q=from_host(q, device), pos_err=from_host(pos_err, device), rot_err=from_host(rot_err, device),
-                    converged=from_host(conv, device), iterations=from_host(iters, device),
-                    from_seed=from_host(from_seed, device), depth=from_host(np.zeros(conv.shape), device),
-                    polished=True)
-
-
-def serial_lm_arrays(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConfig,
-                     generator: torch.Generator | None) -> tuple[np.ndarray, ...]:
-    """:func:`compiled_lm` on a serial chain, its output as the kernel leaves it: host arrays ``q (B, S,
-    dof)``, ``pos_err``, ``rot_err`` (float64), ``converged``, ``from_seed`` ``(B, S)`` and ``iterations
-    (B,)`` (the few-target finish, :func:`batchik.solver.finish.finish_few`, reads them without tensors)."""
+def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConfig,
+              generator: torch.Generator | None) -> LMOutput:
+    """:func:`compiled_lm` on a serial chain: the kernel's arrays as they are (``LMOutput.from_host``:
+    the finish reads them without tensors)."""
     chain = _chain(robot)
     kind, Rt, pt, wp, wr, judge_rot = _task_arrays(task64)
     seeds = np.ascontiguousarray(seeds, dtype=np.float64)
     B, S, dof = seeds.shape
-    K = S if cfg.restarts else 0  # restart draws taken from the generator; past them the per-target streams
-    # (a float32 draw may round past a limit; np.clip's wrapper costs a one-target solve ~8 us; the
-    # float32 draws widen to float64 exactly in the comparisons, as torch's .double() would)
-    pool = np.minimum(np.maximum(restart_seeds(robot, B * K, cfg, generator, host=True), chain.lo), chain.hi)
-    pool = pool.reshape(B, K, dof)
+    # Restarts: Sobol points from the generator where the seeding asks for them, else uniform draws from
+    # each target's own stream in the kernel (drawing S x dof of them up front through torch cost a
+    # one-target solve ~12 us and 10,000 targets ~2 ms, for restarts most targets never take).
+    if cfg.restarts and cfg.seeding == "sobol":
+        # (a float32 draw may round past a limit; np.clip's wrapper costs more; the float32 draws
+        # widen to float64 exactly in the comparisons, as torch's .double() would)
+        pool = np.minimum(np.maximum(restart_seeds(robot, B * S, cfg, generator, host=True), chain.lo), chain.hi)
+        pool = pool.reshape(B, S, dof)
+    else:
+        pool = np.empty((B, 0, dof))
     streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
     streams = host(streams.random_(-(1 << 63), None, generator=generator)).view(np.uint64)
     out_q = seeds.copy()
-    out_pe, out_re, out_score = np.full((3, B, S), np.inf)  # (one allocation: each a contiguous block)
+    errors = np.empty((3, B, S))  # (one allocation, each a contiguous block; np.full's wrapper costs ~2 us)
+    errors.fill(np.inf)
+    out_pe, out_re, out_score = errors
     out_conv = np.zeros((B, S), dtype=np.bool_)
-    out_from_seed = np.ones((B, S), dtype=np.bool_)
+    out_from_seed = np.empty((B, S), dtype=np.bool_)
+    out_from_seed.fill(True)
     out_iters = np.zeros(B, dtype=np.int64)
     polish_iters = cfg.refine_iters if cfg.refine else 0
     ptol, rtol = converge_tolerances(cfg)
@@ -214,7 +212,8 @@ def serial_lm_arrays(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: So
     else:
         with _threads():
             _solve_kernel(*args)
-    return out_q, out_pe, out_re, out_conv, out_from_seed, out_iters
+    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
+                              iterations=out_iters, from_seed=out_from_seed)
 
 
 # ----- what the tests and the benchmark ask of the kernel directly -----------------------------------
@@ -954,12 +953,8 @@ def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generato
             out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters,
         )
 
-    def out(x):
-        return torch.from_numpy(x).to(robot.device)
-
-    return LMOutput(q=out(out_q), pos_err=out(out_pe), rot_err=out(out_re), converged=out(out_conv),
-                    iterations=out(out_iters), from_seed=out(out_from_seed), depth=out(np.zeros((B, S))),
-                    polished=True)
+    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
+                              iterations=out_iters, from_seed=out_from_seed)
 
 
 def tree_states(robot: Robot, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1569,12 +1564,8 @@ def tree_collision_lm(robot: Robot, task64, collision, seeds: np.ndarray, cfg: S
             max(1, cfg.max_iters // 2), cfg.init_damping, cfg.max_damping, cfg.max_step, ptol, rtol, polish_iters,
             out_q, out_pe, out_re, out_depth, out_conv, out_iters)
 
-    def out(x):
-        return torch.from_numpy(x).to(robot.device)
-
-    return LMOutput(q=out(out_q), pos_err=out(out_pe), rot_err=out(out_re), converged=out(out_conv),
-                    iterations=out(out_iters), from_seed=out(np.ones((B, S), dtype=np.bool_)), depth=out(out_depth),
-                    polished=True)
+    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
+                              iterations=out_iters, depth=out_depth)
 
 
 _CHAIN_FRAME_ROUNDS = 3

@@ -155,7 +155,6 @@ def _distinct(robot: Robot, targets, result: IKResult, tol: float, k: int | None
     B, S, dof = result.all_q.shape
     if isinstance(targets, torch.Tensor):
         targets = targets.detach()
-    cfg = result.config
     cont = robot.continuous.cpu().numpy()
     take = np.take_along_axis
 

@@ -61,8 +61,8 @@ floating base) on the CPU: benchmarks/bench_compiled.py, 2 cores, Talos (floatin
 
 EXACT_MAX_TARGETS = 8
 """Targets up to which a closed-form robot's solve first tries :func:`exact_answers` (the host
-engines' few-target paths, the compiled kernel's finished by ``finish.finish_few`` and the per-target
-LM's ``pinocchio_lm._one_by_one``, are what it stands in for)."""
+engines' few-target paths, the compiled kernel's and the per-target LM's ``pinocchio_lm._one_by_one``,
+are what it stands in for)."""
 
 
 @runtime_checkable

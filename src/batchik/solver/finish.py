@@ -21,7 +21,7 @@ import torch
 from numba import njit
 
 from ..diagnostics import near_singular
-from ..host import NUMPY_DTYPES, from_host, host, host64
+from ..host import NUMPY_DTYPES, from_host
 from ..kinematics import base_pose7, jacobian
 from ..robots import Robot, round_inside, wrap_continuous
 from ..tasks import FrameTask
@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from ..oracle import Judgement
     from .lm import LMOutput
 
-__all__ = ["polish_and_judge", "finish_rows", "mesh_check", "finish", "finish_few", "FEW_TARGETS", "make_result", "exact_result", "merge_rows",
+__all__ = ["polish_and_judge", "finish_rows", "mesh_check", "finish", "make_result", "exact_result", "merge_rows",
            "on_robot", "ranked_seeds"]
 
 
@@ -163,7 +163,8 @@ def finish(
     seed judged too with ``cfg.judge_all_seeds``. ``seed_cost (B, S)``: the costs, which pick among
     the converged seeds; ``collision``: the collision task of the ``B`` targets, judged on the meshes
     (``distances``: with coal's distances). ``t_start``, ``t_iter``: when the solve and its iterating ended."""
-    B, S, dof = lm.q.shape
+    all_q64 = lm.on_host("q")  # (a host engine's own arrays: finish makes no tensor of them)
+    B, S, dof = all_q64.shape
     task64 = task64.to(torch.float64, "cpu")
 
     def score(pe, re):
@@ -179,7 +180,7 @@ def finish(
     # per-target engine stops at its first converged seed: among exact answers the working dtype's
     # errors are rounding noise, and ranking by them would jump between branches as a target moves);
     # with costs, the cheapest of those first. Then the others by score.
-    pe, re = host(lm.pos_err), host(lm.rot_err)
+    pe, re = lm.on_host("pos_err"), lm.on_host("rot_err")
     if collision is None and pe.dtype == re.dtype == np.float64 and type(task64).score is FrameTask.score:
         # (the host engines' float64 errors: the score and the order in one compiled pass)
         score_all, order = ranked_seeds(pe, re, cfg.pos_tol, task64.rot_tol(cfg.rot_tol))
@@ -194,8 +195,9 @@ def finish(
         order = np.take_along_axis(order, np.argsort(np.take_along_axis(key, order, 1), axis=1, kind="stable"), 1)
     # Each seed's q as the engine left it: the polish wraps the candidates it takes; the result's
     # all_q, wrapped, is computed where it is read (a one-target solve's three torch operations).
-    all_q64 = host64(lm.q)
-    all_q = Later(lambda q=lm.q: _seeds_q(robot, q))
+    if all_q64.dtype != np.float64:  # (the torch engines' working dtype)
+        all_q64 = all_q64.astype(np.float64)
+    all_q = Later(lambda: _seeds_q(robot, lm.q))
 
     spent = {"refine": 0.0, "judge": 0.0}
     # A few targets' near_singular from the Jacobians of the judge's own Pinocchio pass (cheaper than
@@ -222,9 +224,9 @@ def finish(
     # A best seed that fails in float64 (rare) gives way to the next-best ones.
     # With collisions judged, every seed is a candidate: another solution may be the clear one.
     for rank in range(1, S if collision is not None else min(S, 1 + cfg.fallback_seeds)):
-        failed = np.nonzero(~success)[0]
-        if len(failed) == 0:
+        if success.all():  # (every target's first candidate, as most calls: no index arrays)
             break
+        failed = np.nonzero(~success)[0]
         if collision is not None and lm.polished:
             # Where the answer so far is within the tolerances and only collides, a candidate is
             # another solution: a polished float64 slot outside the tolerances cannot be one.
@@ -263,34 +265,6 @@ def finish(
     return make_result(robot, task64, cfg, q_best, success, pos_err, rot_err, within, lm.iterations, seed_index, all_q,
                    lm.converged, all_success, timings, t_start,
                    judged_jacobian(robot, q_best) if judge_jacobian else None, free, dist, collision)
-
-
-FEW_TARGETS = 8
-"""Targets up to which ``solve()`` finishes the compiled chain kernel's output with :func:`finish_few`."""
-
-
-def finish_few(robot: Robot, task64: FrameTask, arrays: tuple[np.ndarray, ...], cfg: SolveConfig, t_start: float,
-               t_iter: float) -> IKResult | None:
-    """:func:`finish` of a few targets of a chain solved by the compiled kernel, without a collision task
-    or costs, on the kernel's host arrays (``batchik.solver.compiled.serial_lm_arrays``: ``q (B, S,
-    dof)``, ``pos_err``, ``rot_err``, ``converged``, ``from_seed`` ``(B, S)``, ``iterations (B,)``): each
-    target's best seed (:func:`ranked_seeds`) polished and judged as :func:`finish` judges it, the same
-    result without its tensors in between (a one-target solve's ~10 us); None where one of them fails in
-    float64, whose next seeds :func:`finish` then tries."""
-    q, pos_err, rot_err, conv, _, iters = arrays
-    B = q.shape[0]
-    _, order = ranked_seeds(pos_err, rot_err, cfg.pos_tol, task64.rot_tol(cfg.rot_tol))
-    seed = order[:, 0].copy()
-    spent = {"refine": 0.0, "judge": 0.0}
-    q_out, v = polish_and_judge(robot, q[np.arange(B), seed], task64, cfg, timings=spent, polished=True)
-    if not v.success.all():
-        return None
-    dev = robot.device
-    timings = {"iterate": t_iter - t_start, "refine": spent["refine"], "judge": spent["judge"]}
-    return make_result(robot, task64, cfg, q_out, v.success, v.pos_err, v.rot_err, v.within_limits,
-                       from_host(iters, dev), seed, Later(lambda: _seeds_q(robot, torch.from_numpy(q))),
-                       from_host(conv, dev), None, timings, t_start,
-                       judged_jacobian(robot, q_out) if B <= PINOCCHIO_MAX_TARGETS else None)
 
 
 def ranked_seeds(pos_err: np.ndarray, rot_err: np.ndarray, pos_tol: float, rot_tol: float | None):

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..host import from_host, host
 from ..kinematics import end_frame, segment_frames, wrap_base_rotation
 from ..robots import Robot
 from ..tasks import FrameTask, evaluate_frame_task
@@ -55,9 +56,30 @@ _TAIL_START = 10  # not before this iteration: most targets are solved by then
 _WAVE_AT = 6  # iteration at which a target's held-back seeds join, if it is still unsolved
 
 
+class _OnDevice:
+    """An :class:`LMOutput` field that a host engine gives as its numpy array: read, it is that array
+    as a tensor on the output's ``device`` (sharing its memory on the CPU), made once; the finish reads
+    the array itself (:meth:`LMOutput.on_host`), so a few targets' solve makes none of the seven
+    tensors (~7 us of a one-target solve)."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            raise AttributeError(self.name)  # (dataclasses: a field without a default)
+        v = obj.__dict__[self.name]
+        if type(v) is np.ndarray:
+            v = obj.__dict__[self.name] = from_host(v, obj.device)
+        return v
+
+    def __set__(self, obj, value) -> None:
+        obj.__dict__[self.name] = value
+
+
 @dataclass(frozen=True, eq=False)
 class LMOutput:
-    """Per-seed outcome of :func:`lm_solve`.
+    """Per-seed outcome of an engine (:func:`lm_solve`, ``batchik.solver.engines``).
 
     Attributes:
         q: ``(B, S, dof)`` best configuration each seed reached (over its restarts).
@@ -69,17 +91,40 @@ class LMOutput:
         depth: ``(B, S)`` [m] the collision task's depth at ``q`` (0: the spheres are clear; all 0
             when no collision task was given).
         polished: ``q`` is float64 and went through the polish's iterations already (the per-target
-            Pinocchio LM, ``batchik.solver.pinocchio_lm``).
+            Pinocchio LM, ``batchik.solver.pinocchio_lm``, and the compiled kernels).
+        device: where the fields' tensors are, for a host engine's output (:meth:`from_host`), whose
+            fields are its numpy arrays until read; None for the torch engines' (tensors given).
     """
 
-    q: torch.Tensor
-    pos_err: torch.Tensor
-    rot_err: torch.Tensor
-    converged: torch.Tensor
-    iterations: torch.Tensor
-    from_seed: torch.Tensor
-    depth: torch.Tensor
+    q: torch.Tensor = _OnDevice()
+    pos_err: torch.Tensor = _OnDevice()
+    rot_err: torch.Tensor = _OnDevice()
+    converged: torch.Tensor = _OnDevice()
+    iterations: torch.Tensor = _OnDevice()
+    from_seed: torch.Tensor = _OnDevice()
+    depth: torch.Tensor = _OnDevice()
     polished: bool = False
+    device: torch.device | None = None
+
+    @classmethod
+    def from_host(cls, device: torch.device, *, q: np.ndarray, pos_err: np.ndarray, rot_err: np.ndarray,
+                  converged: np.ndarray, iterations: np.ndarray, from_seed: np.ndarray | None = None,
+                  depth: np.ndarray | None = None) -> LMOutput:
+        """A host engine's ``polished`` output from its float64 numpy arrays (the shapes of the
+        attributes), each a tensor on ``device`` where read; ``from_seed`` all True and ``depth`` 0
+        where not given."""
+        shape = pos_err.shape
+        if from_seed is None:
+            from_seed = np.ones(shape, dtype=np.bool_)
+        return cls(q=q, pos_err=pos_err, rot_err=rot_err, converged=converged, iterations=iterations,
+                   from_seed=from_seed, depth=np.zeros(shape) if depth is None else depth, polished=True,
+                   device=device)
+
+    def on_host(self, name: str) -> np.ndarray:
+        """Field ``name``'s values as a host array: a host engine's own array (no tensor made), else
+        the tensor's (:func:`batchik.host.host`)."""
+        v = self.__dict__[name]
+        return v if type(v) is np.ndarray else host(v)
 
     @classmethod
     def from_best(

@@ -231,15 +231,8 @@ class _Slots:
         self.converged[b, slot], self.from_seed[b, slot] = conv[better], draw[better] < S
 
     def output(self, robot: Robot, iterations: np.ndarray) -> LMOutput:
-        def out(x):
-            return torch.from_numpy(x).to(robot.device)
-
-        return LMOutput(
-            q=out(self.q), pos_err=out(self.pos_err), rot_err=out(self.rot_err), converged=out(self.converged),
-            iterations=out(np.asarray(iterations)), from_seed=out(self.from_seed),
-            depth=out(np.zeros(self.pos_err.shape)),
-            polished=True,
-        )
+        return LMOutput.from_host(robot.device, q=self.q, pos_err=self.pos_err, rot_err=self.rot_err,
+                                  converged=self.converged, iterations=np.asarray(iterations), from_seed=self.from_seed)
 
 
 def _one_by_one(robot: Robot, task64: PoseTask, seeds: np.ndarray, cfg: SolveConfig,

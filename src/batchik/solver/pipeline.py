@@ -40,9 +40,8 @@ from ..tasks import (
     total_cost,
 )
 from .config import SolveConfig, updated
-from .compiled import lm_output, serial_lm_arrays
-from .engines import COMPILED, Engine, ExactAnswers, select_engine
-from .finish import FEW_TARGETS, finish, finish_few, make_result, merge_rows, mesh_check, on_robot, polish_and_judge
+from .engines import Engine, ExactAnswers, select_engine
+from .finish import finish, make_result, merge_rows, mesh_check, on_robot, polish_and_judge
 from .implicit import UnsolvedTargetWarning, attach_gradients
 from ..tasks.frames import FRAME_NUMBERS
 from .lm import LMOutput, prefer_clear
@@ -472,14 +471,7 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
         seeds64 = host64(seeds)
         if isinstance(engine, ExactAnswers):
             result = engine.answers(problem, seeds64, config, t_start)
-        runs = engine.fallback if isinstance(engine, ExactAnswers) else engine
-        if result is None and runs is COMPILED and problem.collision is None and not differentiable and (
-                problem.n_targets <= FEW_TARGETS and not config.judge_all_seeds):
-            # A few targets: the kernel's arrays finished as they are, into tensors only where one fails.
-            arrays = serial_lm_arrays(robot, problem.host_task, seeds64, config, gen)
-            result = finish_few(robot, problem.task64, arrays, config, t_start, time.perf_counter())
-            lm, seed_cost = (None if result is not None else lm_output(arrays, robot.device)), None
-        elif result is None:
+        if result is None:
             lm, seed_cost = engine.run(problem, seeds64, config, gen), None
     else:
         lm, seed_cost = _iterate(problem, engine, seeds, config, gen, None)
