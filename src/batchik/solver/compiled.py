@@ -133,7 +133,11 @@ def _task_arrays(task: FrameTask):
 
 class _threads:  # noqa: N801  (a context manager)
     """numba's threads set to the solve's torch threads (``SolveConfig.threads``, already applied by
-    ``solve()``) for the kernel's duration, and the parallel chunk size; both restored after."""
+    ``solve()``) for the kernel's duration, and the parallel chunk size (``chunk`` iterations of the
+    kernel's ``prange``: ``_CHUNK`` targets, or one block of them); both restored after."""
+
+    def __init__(self, chunk: int = _CHUNK):
+        self.iterations = chunk
 
     def __enter__(self):
         _LOCK.acquire()
@@ -144,7 +148,7 @@ class _threads:  # noqa: N801  (a context manager)
         # would be on two from here on
         torch.set_num_threads(self.torch_threads)
         numba.set_num_threads(max(1, min(self.torch_threads, numba.config.NUMBA_NUM_THREADS)))
-        self.chunk = numba.set_parallel_chunksize(_CHUNK)
+        self.chunk = numba.set_parallel_chunksize(self.iterations)
 
     def __exit__(self, *exc):
         numba.set_parallel_chunksize(self.chunk)
@@ -210,7 +214,7 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
     if B <= _CHUNK or torch.get_num_threads() == 1:  # one thread's work: no parallel launch
         _solve_serial(*args)
     else:
-        with _threads():
+        with _threads(chunk=1):  # (its prange takes blocks of _CHUNK targets)
             _solve_kernel(*args)
     return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
                               iterations=out_iters, from_seed=out_from_seed)
@@ -676,11 +680,12 @@ def _solve_kernel(F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, 
                   pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping, max_damping,
                   max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
-    for b in prange(seeds.shape[0]):
-        _solve_target(b, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr, judge_rot, Rt, pt,
-                      seeds, pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping,
-                      max_damping, max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
-                      out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+    B = seeds.shape[0]
+    for c in prange((B + _CHUNK - 1) // _CHUNK):  # (blocks of _CHUNK targets, one scratch each)
+        _solve_targets(c * _CHUNK, min(B, (c + 1) * _CHUNK), F, prismatic, cmap, coff, identity, lo, hi, slo, sspan,
+                       kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams, max_iters, attempt_iters, restarts,
+                       stop_when_solved, init_damping, max_damping, max_step, ptol, rtol, pos_tol, rot_tol,
+                       polish_iters, out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
 
 
 @njit(cache=True, nogil=True)
@@ -690,24 +695,24 @@ def _solve_serial(F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, 
                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
     """:func:`_solve_kernel` on the calling thread: a few targets or one thread (a parallel launch
     costs ~10 us, and ms where the pool's other thread waits for a busy core)."""
-    for b in range(seeds.shape[0]):
-        _solve_target(b, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr, judge_rot, Rt, pt,
-                      seeds, pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping,
-                      max_damping, max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
-                      out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+    _solve_targets(0, seeds.shape[0], F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr,
+                   judge_rot, Rt, pt, seeds, pool, streams, max_iters, attempt_iters, restarts, stop_when_solved,
+                   init_damping, max_damping, max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
+                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
 
 
 @njit(cache=True, nogil=True)
-def _solve_target(b, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr, judge_rot, Rt, pt, seeds,
-                  pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping, max_damping,
-                  max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
-                  out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
-    """Target ``b``'s seeds and restarts (the kernels' loop body)."""
+def _solve_targets(b0, b1, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr, judge_rot, Rt, pt,
+                   seeds, pool, streams, max_iters, attempt_iters, restarts, stop_when_solved, init_damping,
+                   max_damping, max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
+                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
+    """Targets ``b0`` to ``b1 - 1``'s seeds and restarts, one after the other (the kernels' loop body)."""
     S, n = seeds.shape[1], seeds.shape[2]
     nc = F.shape[0] - 1
     budget = S * max_iters
     k = max(n, 6)
-    # The scratch carved from one buffer (two allocations a target, not 25: ~1 us of a few).
+    # The scratch carved from one buffer once for the block, zeroed for each target (two allocations
+    # and ~25 views a block, not a target: carving them cost an exact seed's target ~1 us of its ~2.7).
     work, free_ = np.zeros(21 * n + 19 * nc + 72 + k * k + k), np.empty(n, dtype=np.bool_)
     w = _unowned(work)
     q, qt, dq, qc = w[:n], w[n:2 * n], w[2 * n:3 * n], w[3 * n:3 * n + nc]
@@ -728,23 +733,26 @@ def _solve_target(b, F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kin
     free = _unowned(free_)
     Fu, pru, cmu, cou, lou, hiu = (_unowned(F), _unowned(prismatic), _unowned(cmap), _unowned(coff), _unowned(lo),
                                    _unowned(hi))
-    Rtb, ptb = _unowned(Rt[b]), _unowned(pt[b])
-    draw, solved, iters = 0, False, 0
-    while True:
-        _draw_seed(b, draw, seeds, pool, slo, sspan, streams, q)
-        left = min(max_iters, budget - iters)  # a seed's own budget, as a batched problem's
-        pe, re, conv, used = _run_seed(
-            Fu, pru, cmu, cou, identity, lou, hiu, kind, wp, wr, judge_rot, Rtb, ptb, q, left,
-            draw == 0, attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
-            qt, qc, R, p, Z, O, e, A, D, Rb, pb, Zb, Ob, eb, Ab, Db, Jc, J, Je, free, dq, Ms, xs, W)
-        iters += used
-        _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
-                   out_conv, out_from_seed)
-        solved = solved or conv
-        if not _draws_again(draw, S, solved, stop_when_solved, restarts, budget - iters):
-            break
-        draw += 1
-    out_iters[b] = iters
+    for b in range(b0, b1):
+        if b > b0:
+            work[:] = 0.0  # (each target starts from the scratch a fresh allocation gives)
+        Rtb, ptb = _unowned(Rt[b]), _unowned(pt[b])
+        draw, solved, iters = 0, False, 0
+        while True:
+            _draw_seed(b, draw, seeds, pool, slo, sspan, streams, q)
+            left = min(max_iters, budget - iters)  # a seed's own budget, as a batched problem's
+            pe, re, conv, used = _run_seed(
+                Fu, pru, cmu, cou, identity, lou, hiu, kind, wp, wr, judge_rot, Rtb, ptb, q, left,
+                draw == 0, attempt_iters, restarts, init_damping, max_damping, max_step, ptol, rtol, polish_iters,
+                qt, qc, R, p, Z, O, e, A, D, Rb, pb, Zb, Ob, eb, Ab, Db, Jc, J, Je, free, dq, Ms, xs, W)
+            iters += used
+            _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
+                       out_conv, out_from_seed)
+            solved = solved or conv
+            if not _draws_again(draw, S, solved, stop_when_solved, restarts, budget - iters):
+                break
+            draw += 1
+        out_iters[b] = iters
     _alive((work, free_))
 
 
