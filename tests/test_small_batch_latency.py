@@ -216,6 +216,27 @@ def test_the_host_wrap_is_torch_s_to_the_bit(dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rounding_rows_wrapped_already_skips_only_the_wrap(dtype):
+    """``round_inside(..., wrapped=True)`` (the finish's, on candidates it wrapped and clipped) is the
+    rounding of those rows into the limits, bit for bit, without a second wrap."""
+    from batchik.robots import _float32_inside
+
+    r = robot("kinova", dtype)
+    lo, hi = r.limits64
+    q = _angles(torch.float64, seed=7)[:, : r.dof].numpy() * 3.0  # continuous joints well past pi
+    w = np.minimum(np.maximum(r.wrap_host(np.where(np.isfinite(q), q, 0.5)), lo), hi)
+    got = r.round_inside(w, wrapped=True).numpy()
+    if dtype == torch.float64:
+        assert np.array_equal(got, w)
+    else:
+        lo32, hi32 = r._rounding_limits64
+        assert np.array_equal(got.view(np.uint8), _float32_inside(w, lo32, hi32).view(np.uint8))
+    cont = r._continuous64
+    assert (got[:, cont] > -math.pi).all() and (got[:, cont] <= math.pi).all()
+    assert ((got >= lo) | ~np.isfinite(lo)).all() and ((got <= hi) | ~np.isfinite(hi)).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_rounding_inside_the_limits_wraps_as_numpy_did_to_the_bit(dtype):
     """``round_inside``'s wrap (numpy's trig on every joint, one compiled pass for the ends) gives
     what numpy's operations on the continuous joints alone gave, bit for bit, then the same rounding

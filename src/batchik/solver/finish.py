@@ -130,9 +130,10 @@ def finish_rows(
     # The continuous joints wrapped before the clip (a candidate's are the engine's, any angle), then
     # clipped (np.clip's wrapper costs more).
     q64 = np.minimum(np.maximum(robot.wrap_host(q), lo), hi)
-    if cfg.refine and not polished:
+    refined = cfg.refine and not polished
+    if refined:
         q64 = oracle.refine(q64, task, max_iters=cfg.refine_iters)
-    q_out = round_inside(robot, q64, dtype)
+    q_out = round_inside(robot, q64, dtype, wrapped=not refined)  # (the polish may turn a joint past pi)
     t1 = time.perf_counter()
     q_judged = np.asarray(q_out.numpy(), dtype=np.float64)  # (numpy's cast: a third of torch's for a few)
     verdict = oracle.judge(q_judged, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol), jacobian=jacobian)
