@@ -92,7 +92,8 @@ def test_autograd_settings_are_validated():
 @pytest.mark.parametrize("seeding,drawn", [("sobol", "sobol"), ("uniform", "uniform"), ("library", "uniform")])
 def test_restarts_draw_as_the_seeding_asks_in_both_solvers(monkeypatch, method, engine, seeding, drawn):
     """Restarts (an unreachable target: every attempt fails) draw through the one helper the LM
-    and the autograd solver share: Sobol points with seeding="sobol", else uniform."""
+    and the autograd solver share: Sobol points with seeding="sobol", else uniform (the compiled
+    kernel's uniform restarts are its own streams')."""
     from batchik.solver import lm
 
     calls = []
@@ -109,4 +110,7 @@ def test_restarts_draw_as_the_seeding_asks_in_both_solvers(monkeypatch, method, 
     res = batchik.solve(r, T, generator=0, method=method, seeding=seeding, seeds_per_target=2, autograd_steps=210,
                         engine=engine)
     assert not bool(res.success.any())
+    if (method, engine, drawn) == ("lm", "auto", "uniform"):  # UR5's engine, the compiled kernel:
+        assert calls == []  # its uniform restarts come from each target's own stream (tests/test_compiled.py)
+        return
     assert calls and set(calls) == {drawn}

@@ -466,6 +466,43 @@ def test_a_host_output_field_is_its_array_as_a_tensor_on_the_device_once_read():
     assert lm.from_seed.tolist() == [[True, True]] and lm.depth.tolist() == [[0.0, 0.0]] and lm.polished
 
 
+@pytest.mark.parametrize("seeding", ["uniform", "sobol"])
+def test_restarts_are_drawn_as_the_seeding_asks(monkeypatch, seeding):
+    """An unreachable target restarts until its budget is spent: with uniform seeding from its own
+    stream in the kernel (no draw through the solver's helper; the same generator, the same draws),
+    with Sobol seeding from the helper's Sobol points, ``S`` a target up front; inside the limits."""
+    from batchik.solver import lm as lm_module
+    from batchik.solver.config import SolveConfig
+
+    calls = []
+    draw = lm_module.random_seeds
+
+    def spy(robot_, n, how="uniform", generator=None, host=False):
+        calls.append((n, how))
+        return draw(robot_, n, how, generator, host=host)
+
+    monkeypatch.setattr(lm_module, "random_seeds", spy)
+    r = robot("kinova")
+    T = r.fk(r.sample(3, generator=2))
+    T[:, :3, 3] += 5.0  # 5 m out of reach
+    cfg = SolveConfig(seeds_per_target=2, seeding=seeding)
+    task = frame_task(T.double())
+    seeds = r.sample(6, generator=3).reshape(3, 2, r.dof).numpy()
+
+    def run(generator):
+        return compiled.compiled_lm(r, task, seeds, cfg, torch.Generator().manual_seed(generator))
+
+    out = run(4)
+    assert calls == ([] if seeding == "uniform" else [(3 * 2, "sobol")])
+    assert not bool(out.from_seed.all())  # restart draws won slots
+    assert int(out.iterations.min()) >= cfg.max_iters  # the budget spent in restarts
+    lo, hi = r.limits64
+    q = out.on_host("q")
+    assert ((q >= lo) & (q <= hi)).all()
+    again, other = run(4), run(5)
+    assert np.array_equal(again.on_host("q"), q) and not np.array_equal(other.on_host("q"), q)
+
+
 def test_a_target_whose_best_seed_fails_gets_its_next_seeds():
     r = robot("kinova")
     T = r.fk(r.sample(2, generator=12))
