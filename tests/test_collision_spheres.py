@@ -334,3 +334,69 @@ def test_malformed_arguments_are_refused_by_name(kwargs, argument):
     with pytest.raises((InputError, InputTypeError)) as info:
         fit_spheres(**args)
     assert info.value.argument == argument
+
+
+def test_the_inside_test_is_trimeshs_where_it_decides_and_the_same_in_every_call():
+    """The fit's "inside" test (``spheres._contains``) answers as ``Trimesh.contains`` on points its rays
+    decide, and its retry for the others is a fixed ray, not trimesh's draw from the OS: a UR5 link,
+    whose fit differed from process to process before, fits to the same spheres twice."""
+    from batchik.collision.spheres import _contains
+
+    box = trimesh.creation.box(extents=(0.3, 0.2, 0.1))
+    pts = np.random.default_rng(0).uniform(-0.2, 0.2, size=(2000, 3))
+    want = (np.abs(pts) < np.array([0.15, 0.1, 0.05])).all(axis=1)
+    assert np.array_equal(_contains(box, pts), want) and np.array_equal(box.contains(pts), want)
+    geoms = collision_objects("ur5")
+    g = geoms[sorted(geoms)[2]]
+    a, b = fit_geometry(g), fit_geometry(g)
+    assert np.array_equal(a.centers, b.centers) and np.array_equal(a.radii, b.radii)
+
+
+# ----- the bundled robots' fits, shipped with the package -----------------------------------------
+
+
+def _fresh_model(r):
+    """``collision_model(r)`` built anew (not the process's cached model), as the cache directory and
+    the shipped files now give it."""
+    from batchik.collision import model
+    from batchik.registry import bundled_srdf
+
+    srdf = bundled_srdf(r.name, r.urdf_path)
+    return model._build.__wrapped__(r.source or r, None if srdf is None else srdf.resolve(), 0.01)
+
+
+def test_the_shipped_fit_is_the_fit(monkeypatch, tmp_path):
+    """A bundled robot's shipped sphere fit (``collision.model.SHIPPED_FITS``) is what fitting its
+    meshes afresh gives, sphere for sphere."""
+    from batchik.collision import model
+
+    r = robot("ur5")
+    monkeypatch.setenv("BATCHIK_CACHE_DIR", str(tmp_path))
+    shipped = _fresh_model(r)
+    assert not list(tmp_path.rglob("*.json")), "ur5's fit is not shipped (collision.model.write_shipped_fits)"
+    monkeypatch.setattr(model, "SHIPPED_FITS", tmp_path / "none")
+    fitted = _fresh_model(r)
+    assert list(tmp_path.rglob("*.json"))  # fitted this time, and cached
+    for name in ("centers", "radii", "sphere_link", "sphere_segment"):
+        a, b = np.asarray(getattr(shipped, name)), np.asarray(getattr(fitted, name))
+        assert a.shape == b.shape and np.allclose(a, b, rtol=0, atol=1e-12), name
+    assert shipped.overshoot == pytest.approx(fitted.overshoot, abs=1e-12)
+
+
+@pytest.mark.parametrize("name", ["tiago_arm", "talos", "g1", "baxter_left_arm"])
+def test_a_bundled_robot_finds_its_fit_shipped(monkeypatch, tmp_path, name):
+    """No bundled robot fits spheres for its default collision model (a fit is seconds: TIAGo's arm
+    12 s): its fit ships with the package, by the key of its URDF and meshes, whatever part of the
+    robot is loaded (an arm, a floating base)."""
+    import batchik
+    from batchik.collision import model
+
+    monkeypatch.setenv("BATCHIK_CACHE_DIR", str(tmp_path))
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError(f"{name}: a fit ran; its shipped file is missing (collision.model.write_shipped_fits)")
+
+    monkeypatch.setattr(model, "fit_spheres", no_fit)
+    r = batchik.load_robot(name, floating_base=True) if name in ("talos", "g1") else robot(name)
+    m = _fresh_model(r.solver_robot if r.floating else r)
+    assert len(m.radii) > 0 and not list(tmp_path.rglob("*.json"))

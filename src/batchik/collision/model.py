@@ -9,7 +9,9 @@ object of Pinocchio's ``GeometryModel`` of the URDF, so that their union contain
 configuration whose spheres are clear is clear on the real meshes. They reach at most ``tolerance``
 beyond it where 32 spheres per geometry allow, else as little as they can (``overshoot``, the
 achieved bound: 2 cm for the Panda, 3 cm for the UR5 at ``tolerance=0.01``). The fits are cached on disk, keyed by a hash of the URDF text and its mesh files
-(``$BATCHIK_CACHE_DIR``, default ``~/.cache/batchik``).
+(``$BATCHIK_CACHE_DIR``, default ``~/.cache/batchik``); the bundled robots' fits at the default
+tolerance ship with the package (:data:`SHIPPED_FITS`, read where the cache has none: a bundled
+robot's first collision model fits nothing; TIAGo's arm took 12 s).
 
 Segments (see :class:`batchik.kinematics.SegmentFrames`): a link belongs to the segment of the last
 chain joint above it (segment 0, the base, when none is); joints off the chain are held where the
@@ -37,6 +39,7 @@ a solve whose world it touches warns (:class:`StaticCollisionWarning`, from
 from __future__ import annotations
 
 import functools
+import gzip
 import hashlib
 import json
 import os
@@ -57,9 +60,13 @@ from ..io import file_sha256
 from ..registry import bundled_srdf
 from .spheres import fit_spheres, geometry_mesh
 
-__all__ = ["CollisionModel", "collision_model", "cache_dir"]
+__all__ = ["CollisionModel", "collision_model", "cache_dir", "SHIPPED_FITS", "write_shipped_fits"]
 
-_FIT_VERSION = 1  # bump when the fit changes: cached fits of another version are ignored
+SHIPPED_FITS = Path(__file__).resolve().parent.parent / "data" / "spheres"
+"""The bundled robots' sphere fits, gzipped, each named by its cache key (:func:`write_shipped_fits`
+makes them): an edited URDF, another mesh or another tolerance has another key, finds none and fits."""
+
+_FIT_VERSION = 2  # bump when the fit changes: cached fits of another version are ignored (2: a deterministic inside test)
 _AUTO_SAMPLES = 200  # random configurations for the auto-exclusion of a URDF without an SRDF
 _AUTO_OFTEN = 0.5  # a pair in contact in more than this fraction of them is excluded
 
@@ -362,12 +369,13 @@ def _cached_fits(robot, gmodel, tolerance: float) -> dict:
             h.update(file_sha256(g.meshPath).encode())
     key = h.hexdigest()[:32]
     path = cache_dir() / "spheres" / f"{robot.name}-{key}.json"
-    if path.is_file():
-        try:
-            data = json.loads(path.read_text())
-            return _fits_from_json(data, len(gmodel.geometryObjects))
-        except (ValueError, KeyError, TypeError):  # a damaged cache file is refitted
-            pass
+    shipped = SHIPPED_FITS / f"{key}.json.gz"  # (by key alone: a robot's arm shares its whole URDF's)
+    for source, read in ((path, Path.read_text), (shipped, lambda f: gzip.decompress(f.read_bytes()).decode())):
+        if source.is_file():
+            try:
+                return _fits_from_json(json.loads(read(source)), len(gmodel.geometryObjects))
+            except (ValueError, KeyError, TypeError, OSError):  # a damaged file is refitted
+                pass
     out: dict = {"overshoot": []}
     done: dict[str, object] = {}  # a humanoid's left and right parts share meshes: each shape fitted once
     for gi, g in enumerate(gmodel.geometryObjects):
@@ -387,6 +395,40 @@ def _cached_fits(robot, gmodel, tolerance: float) -> dict:
     except OSError:  # a read-only home: fit again next time
         pass
     return out
+
+
+def write_shipped_fits(names=None, folder: str | Path | None = None) -> list[Path]:
+    """Fit the spheres of the bundled robots ``names`` (default: every one, ``batchik.BUNDLED_ROBOTS``)
+    whose default collision model finds no shipped fit of its key, and write them gzipped to
+    ``folder`` (default :data:`SHIPPED_FITS`): a maintainer's step after a change of the fit
+    (``_FIT_VERSION``) or of example-robot-data, whose old files no key names any more, ``python -c
+    "from batchik.collision.model import write_shipped_fits; write_shipped_fits()"``. A shipped fit
+    that is found is kept: its key is the same URDF, meshes and tolerance, the same fit. Returns the
+    files written."""
+    import tempfile
+
+    from ..loading import load_robot
+    from ..registry import BUNDLED_ROBOTS
+
+    folder = Path(SHIPPED_FITS if folder is None else folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    before = os.environ.get("BATCHIK_CACHE_DIR")
+    written = []
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["BATCHIK_CACHE_DIR"] = tmp  # (what is fitted lands here, not in the user's cache)
+        try:
+            for name in names or BUNDLED_ROBOTS:
+                collision_model(load_robot(name))
+        finally:
+            if before is None:
+                os.environ.pop("BATCHIK_CACHE_DIR", None)
+            else:
+                os.environ["BATCHIK_CACHE_DIR"] = before
+        for fit in sorted((Path(tmp) / "spheres").glob("*.json")):
+            target = folder / f"{fit.name.rsplit('-', 1)[1]}.gz"  # (the cache's name less the robot's)
+            target.write_bytes(gzip.compress(fit.read_bytes(), compresslevel=9, mtime=0))
+            written.append(target)
+    return written
 
 
 def _fits_to_json(fits: dict, n: int) -> dict:

@@ -287,6 +287,36 @@ def _reference(mesh):
     return hull
 
 
+# Rays of the "inside" test: trimesh's own fixed direction, then a fixed second one for the points
+# whose two rays disagree (trimesh draws that one from the OS, so a fit differed from process to process).
+_INSIDE_DIRECTIONS = (np.array([0.4395064455, 0.617598629942, 0.652231566745]),
+                      np.array([-0.5773502691896258, 0.3015113445777636, 0.7592566023652966]))
+
+
+def _contains(mesh, points: np.ndarray) -> np.ndarray:
+    """``(n,)`` whether ``mesh`` (watertight) contains each of ``points (n, 3)``: trimesh's parity test
+    (``Trimesh.contains``: a ray each way, an odd number of hits inside where both agree; one ray
+    hitting nothing: outside), its retry along :data:`_INSIDE_DIRECTIONS`' second direction, and a
+    point still undecided outside, as trimesh leaves it: the same answer in every process."""
+    import trimesh
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    inside = np.zeros(len(points), dtype=bool)
+    todo = np.nonzero(trimesh.bounds.contains(mesh.bounds, points))[0]
+    for direction in _INSIDE_DIRECTIONS:
+        if len(todo) == 0:
+            break
+        p = points[todo]
+        d = np.tile(direction, (len(p), 1))
+        _, ray, _ = mesh.ray.intersects_location(np.vstack((p, p)), np.vstack((d, -d)), multiple_hits=True)
+        hits = np.bincount(ray, minlength=2 * len(p)).reshape(2, -1)
+        odd = hits % 2 == 1
+        agree = odd[0] == odd[1]
+        inside[todo[agree]] = odd[0][agree]
+        todo = todo[~agree & ~(hits == 0).any(axis=0)]
+    return inside
+
+
 def _problem(vertices: np.ndarray, faces: np.ndarray, tolerance: float, rng: np.random.Generator) -> _Problem:
     import trimesh
 
@@ -307,7 +337,7 @@ def _problem(vertices: np.ndarray, faces: np.ndarray, tolerance: float, rng: np.
     step = max(2 * tolerance, float((hi - lo).max()) / _GRID_CELLS)
     axes = [np.arange(a + step / 2, b, step) if b - a > step else np.array([(a + b) / 2]) for a, b in zip(lo, hi)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    grid = grid[reference.contains(grid)]
+    grid = grid[_contains(reference, grid)]
 
     # near-medial centres: midpoints of chords cast inward from random surface points
     fidx = np.sort(rng.permutation(len(reference.faces))[:_MAX_RAYS])
@@ -322,7 +352,7 @@ def _problem(vertices: np.ndarray, faces: np.ndarray, tolerance: float, rng: np.
     offsets = np.concatenate([reference.vertices - k * tolerance * reference.vertex_normals for k in (1.0, 2.0, 4.0)])
 
     cand = np.concatenate([mids, offsets, grid])
-    cand = cand[reference.contains(cand)]
+    cand = cand[_contains(reference, cand)]
     if len(cand) > _MAX_CANDIDATES:
         cand = cand[np.sort(rng.permutation(len(cand))[:_MAX_CANDIDATES])]
     _, depth, _ = trimesh.proximity.closest_point(reference, cand) if len(cand) else (None, np.zeros(0), None)
