@@ -38,7 +38,7 @@ from numba import njit
 
 from ..errors import InputError
 from ..host import host64, kernel_input
-from .compiled_seeding import SLICE_ROWS, in_slices
+from .compiled_seeding import in_slices
 
 if TYPE_CHECKING:  # Robot.closed_form finds the geometry here: Robot for annotations only
     from ..robots import Robot
@@ -412,19 +412,9 @@ def _ur_branches(geometry: URGeometry, T: np.ndarray, robot: Robot | None) -> tu
     M = _chain_poses(geometry, T)
     q, valid = np.empty((M.shape[0], 8, 6)), np.empty((M.shape[0], 8), dtype=bool)
     g = geometry
-    _in_slices(_ur_kernel, M.shape[0], M, g.d1, g.a2, g.a3, g.d4, g.d5, g.d6, g.offset, g.sign, *_limits(robot, 6),
-               robot is not None, q, valid)
+    in_slices(_ur_kernel, M.shape[0], M, g.d1, g.a2, g.a3, g.d4, g.d5, g.d6, g.offset, g.sign, *_limits(robot, 6),
+              robot is not None, q, valid)
     return q, valid
-
-
-def _in_slices(kernel, rows: int, *args) -> None:
-    """``kernel(*args, b0, b1)`` over the rows: a large batch in slices on the solve's threads
-    (:func:`~.compiled_seeding.in_slices`: rows are independent, the answer the same), a few rows
-    directly (a one-target solve's microsecond)."""
-    if rows < 2 * SLICE_ROWS:
-        kernel(*args, 0, rows)
-    else:
-        in_slices(kernel, rows, *args)
 
 
 def ur_ik(geometry: URGeometry, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -836,7 +826,7 @@ def _panda_first_branches(robot: Robot, geometry: PandaGeometry, T: np.ndarray,
         hint7 = np.ascontiguousarray(hint64[..., 6].reshape(B, -1), dtype=np.float64)
     q, valid = np.empty((B, 8, 7)), np.empty((B, 8), dtype=bool)
     grid, fine = _panda_grid(robot)
-    _in_slices(_panda_first_found, B, geometry._lengths, geometry.sign, M, hint7, grid, fine, lo, hi, mid, q, valid)
+    in_slices(_panda_first_found, B, geometry._lengths, geometry.sign, M, hint7, grid, fine, lo, hi, mid, q, valid)
     return q, valid
 
 

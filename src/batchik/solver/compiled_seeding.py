@@ -88,7 +88,8 @@ def in_slices(kernel, rows: int, *args) -> None:
     thread count and whose workqueue pool aborts on calls from two threads at once; the rows are
     independent, so the answer does not depend on the slicing. Four slices a thread: a core taken
     by another process holds up a quarter of a thread's share, not half the pass."""
-    n = min(torch.get_num_threads(), rows // SLICE_ROWS)
+    # (a few rows, a one-target solve's: not even the thread count read)
+    n = 1 if rows < 2 * SLICE_ROWS else min(torch.get_num_threads(), rows // SLICE_ROWS)
     if n <= 1:
         kernel(*args, 0, rows)
         return
