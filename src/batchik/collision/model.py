@@ -60,13 +60,14 @@ from ..io import file_sha256
 from ..registry import bundled_srdf
 from .spheres import fit_spheres, geometry_mesh
 
-__all__ = ["CollisionModel", "collision_model", "cache_dir", "SHIPPED_FITS", "write_shipped_fits"]
+__all__ = ["CollisionModel", "collision_model", "cache_dir", "DEFAULT_TOLERANCE", "SHIPPED_FITS", "write_shipped_fits"]
 
 SHIPPED_FITS = Path(__file__).resolve().parent.parent / "data" / "spheres"
 """The bundled robots' sphere fits, gzipped, each named by its cache key (:func:`write_shipped_fits`
 makes them): an edited URDF, another mesh or another tolerance has another key, finds none and fits."""
 
-_FIT_VERSION = 2  # bump when the fit changes: cached fits of another version are ignored (2: a deterministic inside test)
+# Bump when the fit changes: cached fits of another version are ignored (2: a deterministic inside test).
+_FIT_VERSION = 2
 _AUTO_SAMPLES = 200  # random configurations for the auto-exclusion of a URDF without an SRDF
 _AUTO_OFTEN = 0.5  # a pair in contact in more than this fraction of them is excluded
 
@@ -155,7 +156,12 @@ def cache_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "batchik"
 
 
-def collision_model(robot, srdf: str | Path | None | bool = None, tolerance: float = 0.01) -> CollisionModel:
+DEFAULT_TOLERANCE = 0.01
+"""[m] :func:`collision_model`'s default ``tolerance``, the one the shipped fits are made at."""
+
+
+def collision_model(robot, srdf: str | Path | None | bool = None,
+                    tolerance: float = DEFAULT_TOLERANCE) -> CollisionModel:
     """The collision model of ``robot`` (see the module docstring).
 
     Args:
@@ -359,23 +365,19 @@ def _srdf_disabled(srdf: Path, links: set[str]) -> set[tuple[str, str]]:
     return out
 
 
-def _cached_fits(robot, gmodel, tolerance: float) -> dict:
-    """Sphere fits ``{geometry index: (centers (k, 3) in the geometry's frame, radii (k,))}`` and
-    ``"overshoot": [per geometry]``, from the disk cache when the URDF and its meshes are unchanged."""
+def _fit_key(robot, gmodel, tolerance: float) -> str:
+    """The fits' key: a hash of the fit's version, ``tolerance``, the URDF text and its meshes (names,
+    scales, the files' contents), which the cache and :data:`SHIPPED_FITS` name their files by."""
     h = hashlib.sha256(f"{_FIT_VERSION} {tolerance!r}\n{robot.urdf_xml}".encode())
     for g in gmodel.geometryObjects:
         h.update(f"{g.name} {list(g.meshScale)} ".encode())
         if g.meshPath and os.path.isfile(g.meshPath):
             h.update(file_sha256(g.meshPath).encode())
-    key = h.hexdigest()[:32]
-    path = cache_dir() / "spheres" / f"{robot.name}-{key}.json"
-    shipped = SHIPPED_FITS / f"{key}.json.gz"  # (by key alone: a robot's arm shares its whole URDF's)
-    for source, read in ((path, Path.read_text), (shipped, lambda f: gzip.decompress(f.read_bytes()).decode())):
-        if source.is_file():
-            try:
-                return _fits_from_json(json.loads(read(source)), len(gmodel.geometryObjects))
-            except (ValueError, KeyError, TypeError, OSError):  # a damaged file is refitted
-                pass
+    return h.hexdigest()[:32]
+
+
+def _fit(gmodel, tolerance: float) -> dict:
+    """Sphere fits of every geometry object of ``gmodel`` (see :func:`_cached_fits`)."""
     out: dict = {"overshoot": []}
     done: dict[str, object] = {}  # a humanoid's left and right parts share meshes: each shape fitted once
     for gi, g in enumerate(gmodel.geometryObjects):
@@ -387,6 +389,22 @@ def _cached_fits(robot, gmodel, tolerance: float) -> dict:
         fit = done[shape]
         out[gi] = (np.asarray(fit.centers, dtype=np.float64), np.asarray(fit.radii, dtype=np.float64))
         out["overshoot"].append(float(fit.overshoot))
+    return out
+
+
+def _cached_fits(robot, gmodel, tolerance: float) -> dict:
+    """Sphere fits ``{geometry index: (centers (k, 3) in the geometry's frame, radii (k,))}`` and
+    ``"overshoot": [per geometry]``, from the disk cache when the URDF and its meshes are unchanged."""
+    key = _fit_key(robot, gmodel, tolerance)
+    path = cache_dir() / "spheres" / f"{robot.name}-{key}.json"
+    shipped = SHIPPED_FITS / f"{key}.json.gz"  # (by key alone: a robot's arm shares its whole URDF's)
+    for source, read in ((path, Path.read_text), (shipped, lambda f: gzip.decompress(f.read_bytes()).decode())):
+        if source.is_file():
+            try:
+                return _fits_from_json(json.loads(read(source)), len(gmodel.geometryObjects))
+            except (ValueError, KeyError, TypeError, OSError):  # a damaged file is refitted
+                pass
+    out = _fit(gmodel, tolerance)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".tmp{os.getpid()}")
@@ -399,35 +417,27 @@ def _cached_fits(robot, gmodel, tolerance: float) -> dict:
 
 def write_shipped_fits(names=None, folder: str | Path | None = None) -> list[Path]:
     """Fit the spheres of the bundled robots ``names`` (default: every one, ``batchik.BUNDLED_ROBOTS``)
-    whose default collision model finds no shipped fit of its key, and write them gzipped to
-    ``folder`` (default :data:`SHIPPED_FITS`): a maintainer's step after a change of the fit
-    (``_FIT_VERSION``) or of example-robot-data, whose old files no key names any more, ``python -c
-    "from batchik.collision.model import write_shipped_fits; write_shipped_fits()"``. A shipped fit
-    that is found is kept: its key is the same URDF, meshes and tolerance, the same fit. Returns the
-    files written."""
-    import tempfile
-
+    at the default tolerance where ``folder`` (default :data:`SHIPPED_FITS`) has no file of their key,
+    and write them there gzipped: a maintainer's step after a change of the fit (``_FIT_VERSION``) or
+    of example-robot-data, whose old files no key names any more, ``python -c "from
+    batchik.collision.model import write_shipped_fits; write_shipped_fits()"``. A file that is found is
+    kept: its key is the same URDF, meshes and tolerance, the same fit. Returns the files written."""
     from ..loading import load_robot
     from ..registry import BUNDLED_ROBOTS
 
     folder = Path(SHIPPED_FITS if folder is None else folder)
     folder.mkdir(parents=True, exist_ok=True)
-    before = os.environ.get("BATCHIK_CACHE_DIR")
     written = []
-    with tempfile.TemporaryDirectory() as tmp:
-        os.environ["BATCHIK_CACHE_DIR"] = tmp  # (what is fitted lands here, not in the user's cache)
-        try:
-            for name in names or BUNDLED_ROBOTS:
-                collision_model(load_robot(name))
-        finally:
-            if before is None:
-                os.environ.pop("BATCHIK_CACHE_DIR", None)
-            else:
-                os.environ["BATCHIK_CACHE_DIR"] = before
-        for fit in sorted((Path(tmp) / "spheres").glob("*.json")):
-            target = folder / f"{fit.name.rsplit('-', 1)[1]}.gz"  # (the cache's name less the robot's)
-            target.write_bytes(gzip.compress(fit.read_bytes(), compresslevel=9, mtime=0))
-            written.append(target)
+    for name in names or BUNDLED_ROBOTS:
+        robot = load_robot(name)
+        src = robot.source or robot  # (what collision_model builds on)
+        gmodel = src.pinocchio.geometry_model("collision")
+        target = folder / f"{_fit_key(src, gmodel, DEFAULT_TOLERANCE)}.json.gz"
+        if target.is_file():  # (a robot's arm and the whole robot: one URDF, one file)
+            continue
+        fits = _fits_to_json(_fit(gmodel, DEFAULT_TOLERANCE), len(gmodel.geometryObjects))
+        target.write_bytes(gzip.compress(json.dumps(fits).encode(), compresslevel=9, mtime=0))
+        written.append(target)
     return written
 
 
