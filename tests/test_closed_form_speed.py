@@ -15,7 +15,7 @@ from batchik.solver import analytic
 from batchik.solver.config import SolveConfig
 from batchik.solver.engines import COMPILED, ExactAnswers, select_engine
 from batchik.solver.problem import Problem
-from batchik.solver.seeding import _closed_form_fill, _lookup_rows, _stand_in_counts, make_seeds
+from batchik.solver.seeding import _closed_form_fill, _stand_in_counts, make_seeds
 from batchik.tasks import frame_task
 
 from .conftest import robot
@@ -58,10 +58,11 @@ def test_the_compiled_bookkeeping_is_the_numpy_rule(fixed_library, with_near, k)
         branches = rng.standard_normal((B, 8, dof)).astype(dtype)
         valid = rng.random((B, 8)) < rng.choice([0.0, 0.1, 0.5, 0.95, 1.0], size=(B, 1))
         near = rng.standard_normal((B, n_near + k, dof)).astype(dtype) if with_near else None
-        n_look, n_uniform, n_none = _stand_in_counts(valid, k, with_near, fixed_library)
+        n_look, n_uniform, n_none, rows = _stand_in_counts(valid, k, with_near, fixed_library)
         n_valid = valid.sum(1)
         assert n_none == int((n_valid == 0).sum())
-        lookup = _lookup_rows(valid, k, fixed_library)
+        lookup = n_valid == 0 if fixed_library else n_valid < k
+        assert np.array_equal(rows, lookup & (not with_near))
         assert n_look == (0 if with_near else int(lookup.sum()))
         assert n_uniform == (0 if with_near else int(((n_valid < k) & ~lookup).sum()))
         looked = rng.standard_normal((n_look, k, dof)).astype(dtype)

@@ -401,20 +401,15 @@ def tree_library_seeds(robot: Robot, task, k: int, library_size: int, generator:
     return seeds
 
 
-def _lookup_rows(valid: np.ndarray, k: int, fixed_library: bool) -> np.ndarray:
-    """``(B,)`` the targets whose stand-ins for missing branches are library lookups (without a library
-    lookup of every target already): with the fixed library those without any valid branch, else
-    those with fewer than ``k``."""
-    n_valid = np.count_nonzero(valid, axis=1)
-    return n_valid == 0 if fixed_library else n_valid < k
-
-
 @njit(cache=True, nogil=True)
 def _stand_in_counts(valid, k, near, fixed_library):
     """How many targets of ``valid (B, 8)`` (their closed form's valid branches) take library lookups
-    (:func:`_lookup_rows`; none with ``near``, the library's nearest of every target drawn already),
-    ``k`` uniform draws (with the fixed library, those with some but fewer than ``k`` branches), and
-    uniform draws for half their seeds (those without any branch), in :func:`make_seeds`' rule."""
+    (none with ``near``, the library's nearest of every target drawn already; else, with the fixed
+    library, those without any valid branch, otherwise those with fewer than ``k``), ``k`` uniform
+    draws (with the fixed library, those with some but fewer than ``k`` branches), and uniform draws
+    for half their seeds (those without any branch), in :func:`make_seeds`' rule; and ``(B,)`` which
+    take the lookups."""
+    lookup = np.zeros(valid.shape[0], dtype=np.bool_)
     n_look = n_uniform = n_none = 0
     for b in range(valid.shape[0]):
         n = 0
@@ -427,9 +422,10 @@ def _stand_in_counts(valid, k, near, fixed_library):
         if not near:
             if n == 0 or not fixed_library:
                 n_look += 1
+                lookup[b] = True
             else:
                 n_uniform += 1
-    return n_look, n_uniform, n_none
+    return n_look, n_uniform, n_none, lookup
 
 
 @njit(cache=True, nogil=True)
@@ -437,7 +433,7 @@ def _closed_form_fill(branches, valid, near, n_near, looked, uniform, drawn, fix
     """:func:`make_seeds`' closed-form seeds ``out (B, k, dof)``: each target's valid branches of
     ``branches (B, 8, dof)`` (``valid (B, 8)``) in their order, then in the slots left the stand-ins:
     ``near[b, n_near + slot]`` where ``near (B, n_near + k, dof)`` is given (the library's nearest of
-    every target), else the next row of ``looked`` (lookups, :func:`_lookup_rows`) or of ``uniform``
+    every target), else the next row of ``looked`` (lookups) or of ``uniform``
     (draws), as :func:`_stand_in_counts` counts them, target by target; a target without any branch
     takes the next row of ``drawn`` for its slots from ``n_lib`` on (rows in the targets' order).
     The same values as the valid-first stable sort and the masked replacement in numpy."""
@@ -561,11 +557,10 @@ def make_seeds(
             # first converged seed: an exact branch) one that has a branch fills the missing ones with
             # uniform draws, rarely run: a lookup would cost a third of a one-target solve's seeding;
             # one without any branch takes half library, half uniform, as a robot without a closed form.
-            n_look, n_uniform, n_none = _stand_in_counts(valid, k_cf, near is not None, fixed_library)
+            n_look, n_uniform, n_none, lookup = _stand_in_counts(valid, k_cf, near is not None, fixed_library)
             looked = uniform = drawn = empty
             if n_look:
-                rows = np.nonzero(_lookup_rows(valid, k_cf, fixed_library))[0]
-                looked = np.ascontiguousarray(nearest(rows, k_cf), dtype=dt)
+                looked = np.ascontiguousarray(nearest(np.nonzero(lookup)[0], k_cf), dtype=dt)
             if n_uniform:
                 uniform = _host_draws(robot, n_uniform * k_cf, generator).reshape(n_uniform, k_cf, dof).astype(dt)
             n_lib = (k_cf + 1) // 2
