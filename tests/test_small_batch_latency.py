@@ -216,24 +216,29 @@ def test_the_host_wrap_is_torch_s_to_the_bit(dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_rounding_rows_wrapped_already_skips_only_the_wrap(dtype):
-    """``round_inside(..., wrapped=True)`` (the finish's, on candidates it wrapped and clipped) is the
-    rounding of those rows into the limits, bit for bit, without a second wrap."""
+def test_the_finish_wraps_each_candidate_once_after_its_clip(dtype):
+    """``finish_rows`` clips a candidate and lets ``round_inside`` wrap it: a continuous joint has
+    infinite limits (the loader's rule), so that is the wrap before the clip, bit for bit, and the
+    answer lies inside the limits with its continuous joints in ``(-pi, pi]``."""
     from batchik.robots import _float32_inside
+    from batchik.solver.config import SolveConfig
+    from batchik.solver.finish import finish_rows
 
     r = robot("kinova", dtype)
     lo, hi = r.limits64
-    q = _angles(torch.float64, seed=7)[:, : r.dof].numpy() * 3.0  # continuous joints well past pi
-    w = np.minimum(np.maximum(r.wrap_host(np.where(np.isfinite(q), q, 0.5)), lo), hi)
-    got = r.round_inside(w, wrapped=True).numpy()
-    if dtype == torch.float64:
-        assert np.array_equal(got, w)
-    else:
-        lo32, hi32 = r._rounding_limits64
-        assert np.array_equal(got.view(np.uint8), _float32_inside(w, lo32, hi32).view(np.uint8))
     cont = r._continuous64
-    assert (got[:, cont] > -math.pi).all() and (got[:, cont] <= math.pi).all()
-    assert ((got >= lo) | ~np.isfinite(lo)).all() and ((got <= hi) | ~np.isfinite(hi)).all()
+    assert np.isinf(lo[cont]).all() and np.isinf(hi[cont]).all()
+    q = _angles(torch.float64, seed=7)[:, : r.dof].numpy() * 3.0  # continuous joints well past pi
+    q = np.where(np.isfinite(q), q, 0.5)
+    T = r.fk(torch.as_tensor(np.clip(q, np.where(np.isinf(lo), -9, lo), np.where(np.isinf(hi), 9, hi))).to(dtype))
+    got, _, _, _ = finish_rows(r, q, T.double().numpy(), SolveConfig(), None, None, False, True, False)
+    want = np.minimum(np.maximum(r.wrap_host(q), lo), hi)  # wrapped, then clipped, then rounded alone
+    if dtype == torch.float32:
+        want = _float32_inside(want, *r._rounding_limits64)
+    assert got.numpy().dtype == want.dtype and np.array_equal(got.numpy().view(np.uint8), want.view(np.uint8))
+    out = got.double().numpy()
+    assert (out[:, cont] > -math.pi).all() and (out[:, cont] <= math.pi).all()
+    assert ((out >= lo) & (out <= hi)).all()
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

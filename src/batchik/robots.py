@@ -423,15 +423,13 @@ class Robot:
         the short way round (in ``(-pi, pi]``); ``batchik.velocity`` re-exports it as a function."""
         return self.wrap_continuous(a - b)
 
-    def round_inside(self, q64: np.ndarray, dtype: torch.dtype | None = None, wrapped: bool = False) -> torch.Tensor:
+    def round_inside(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
         """``q64 (..., dof)`` float64 configurations inside the exact limits (``lower64``,
         ``upper64``) as a CPU tensor of ``dtype`` (default the robot's), continuous joints wrapped
         to ``(-pi, pi]`` and every rounded value that lands outside its limit (a continuous
         joint's: outside ``(-pi, pi]``) moved back by one ulp, so that the result stays inside the
-        limits Pinocchio judges. ``wrapped``: ``q64`` is a float64 array whose continuous joints
-        :meth:`wrap_host` wrapped already (the finish wraps its candidates before their clip): taken
-        as it is, not wrapped again (a one-target solve's ~4 us; in float64 the tensor is ``q64``'s memory)."""
-        q = q64 if wrapped and type(q64) is np.ndarray and q64.dtype == np.float64 else self.wrap_host(q64)
+        limits Pinocchio judges."""
+        q = self.wrap_host(q64)
         if (dtype or self.dtype) == torch.float64:  # nothing is rounded
             return torch.from_numpy(q)
         lo, hi = self._rounding_limits64

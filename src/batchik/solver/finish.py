@@ -127,13 +127,12 @@ def finish_rows(
     oracle = robot.oracle
     task = oracle.task(targets64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
     lo, hi = robot.limits64
-    # The continuous joints wrapped before the clip (a candidate's are the engine's, any angle), then
-    # clipped (np.clip's wrapper costs more).
-    q64 = np.minimum(np.maximum(robot.wrap_host(q), lo), hi)
-    refined = cfg.refine and not polished
-    if refined:
-        q64 = oracle.refine(q64, task, max_iters=cfg.refine_iters)
-    q_out = round_inside(robot, q64, dtype, wrapped=not refined)  # (the polish may turn a joint past pi)
+    # Clipped (np.clip's wrapper costs more), then wrapped once, by round_inside: a continuous joint,
+    # any angle as the engine left it, has infinite limits, so the clip leaves it to the wrap.
+    q64 = np.minimum(np.maximum(q, lo), hi)
+    if cfg.refine and not polished:
+        q64 = oracle.refine(robot.wrap_host(q64), task, max_iters=cfg.refine_iters)  # (from the wrapped angles)
+    q_out = round_inside(robot, q64, dtype)
     t1 = time.perf_counter()
     q_judged = np.asarray(q_out.numpy(), dtype=np.float64)  # (numpy's cast: a third of torch's for a few)
     verdict = oracle.judge(q_judged, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol), jacobian=jacobian)
