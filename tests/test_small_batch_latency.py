@@ -19,6 +19,17 @@ from batchik.tasks.frame import frame_task
 from .conftest import robot
 
 
+def _float32_inside(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """float32 rounding with each value rounded past ``lo``/``hi`` moved back one ulp, in numpy
+    (``round_inside``'s definition; ``test_solve`` checks the same rule on limits' end cases)."""
+    out = np.asarray(q, dtype=np.float64).astype(np.float32)
+    back = out.astype(np.float64)
+    above, below = back > hi, back < lo
+    out[above] = np.nextafter(out[above], np.float32(-np.inf))
+    out[below] = np.nextafter(out[below], np.float32(np.inf))
+    return out
+
+
 def _rotations(n: int, seed: int) -> torch.Tensor:
     """``(n, 4, 4)`` float64 poses whose rotation blocks are not orthonormal to float64 rounding (so
     ``as_poses`` projects them): float32-rounded, noisy, near pi and near the identity."""
@@ -220,7 +231,6 @@ def test_the_finish_wraps_each_candidate_once_after_its_clip(dtype):
     """``finish_rows`` clips a candidate and lets ``round_inside`` wrap it: a continuous joint has
     infinite limits (the loader's rule), so that is the wrap before the clip, bit for bit, and the
     answer lies inside the limits with its continuous joints in ``(-pi, pi]``."""
-    from batchik.robots import _float32_inside
     from batchik.solver.config import SolveConfig
     from batchik.solver.finish import finish_rows
 
@@ -246,12 +256,11 @@ def test_rounding_inside_the_limits_wraps_as_numpy_did_to_the_bit(dtype):
     """``round_inside``'s wrap (numpy's trig on every joint, one compiled pass for the ends) gives
     what numpy's operations on the continuous joints alone gave, bit for bit, then the same rounding
     into the limits, for one row and a batch, every end case included."""
-    from batchik.robots import _float32_inside
-
     r = robot("kinova", dtype)
     lo, hi = r.limits64
     q = _angles(torch.float64, seed=6)[:, : r.dof].numpy()
-    q = np.where(np.isinf(q), 0.5, np.where(np.isfinite(lo), np.clip(q, lo, hi), q))  # inside the limits
+    q = np.where(np.isinf(q), 0.5, q)
+    q = np.where(np.isfinite(lo), np.clip(q, lo, hi), q)  # inside the limits (round_inside clips the rest)
     wrap = r._continuous64
     for rows in (q[:1], q[0], q[:6].reshape(1, 6, r.dof), q, np.asfortranarray(q)):
         want = np.array(rows, dtype=np.float64)  # numpy's wrap of the continuous joints alone

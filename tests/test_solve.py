@@ -404,7 +404,7 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
 
 
 def test_round_inside_is_float32_rounding_with_each_value_past_a_limit_moved_back_one_ulp():
-    """round_inside's compiled rounding (robots._float32_inside) against its definition in numpy:
+    """round_inside's compiled rounding (robots._inside_kernel) against its definition in numpy:
     values on, just inside and just outside the limits, random ones, NaN, any batch shape."""
     from batchik.robots import round_inside
 
@@ -426,3 +426,21 @@ def test_round_inside_is_float32_rounding_with_each_value_past_a_limit_moved_bac
     assert got.dtype == torch.float32 and np.array_equal(got.numpy(), want, equal_nan=True)
     assert np.array_equal(round_inside(r, q.reshape(4, 10, 6)).numpy(), want.reshape(4, 10, 6), equal_nan=True)
     assert np.array_equal(round_inside(r, q[0]).numpy(), want[0])
+
+
+def test_round_inside_clips_a_value_past_a_limit_onto_it():
+    """round_inside clips into the exact limits first (the finish hands it the engines' raw candidates):
+    a value past a limit comes back as the limit (float64) or the float32 value inside it nearest to it,
+    a value inside is kept, NaN stays NaN."""
+    from batchik.robots import round_inside
+
+    for dtype in (torch.float64, torch.float32):
+        r = robot("ur5", dtype)
+        lo, hi = np.array(r.lower64), np.array(r.upper64)
+        q = np.stack([hi + 0.25, lo - 0.25, (lo + hi) / 2, np.full(6, np.nan)])
+        got = round_inside(r, q).double().numpy()
+        assert (got[0] <= hi).all() and (got[1] >= lo).all() and np.isnan(got[3]).all()
+        assert np.allclose(got[:2], np.stack([hi, lo]), rtol=0, atol=1e-6)
+        assert np.array_equal(got[2], np.asarray(q[2], dtype=np.float32 if dtype == torch.float32 else np.float64))
+        if dtype == torch.float64:
+            assert np.array_equal(got[:2], np.stack([hi, lo]))

@@ -302,6 +302,21 @@ class Robot:
         return lo, hi
 
     @functools.cached_property
+    def _no_wrap(self) -> np.ndarray:
+        """A read-only all-False ``(dof,)`` mask: :meth:`round_inside`'s, where no joint is continuous."""
+        mask = np.zeros(self.dof, dtype=bool)
+        mask.flags.writeable = False
+        return mask
+
+    @functools.cached_property
+    def _unbounded(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(-inf, +inf)`` ``(dof,)`` each: :meth:`wrap_host`'s limits (it wraps and clips nothing)."""
+        lo, hi = np.full(self.dof, -np.inf), np.full(self.dof, np.inf)
+        for a in (lo, hi):
+            a.flags.writeable = False
+        return lo, hi
+
+    @functools.cached_property
     def _continuous64(self) -> np.ndarray | None:
         """:attr:`continuous` as a read-only host bool array, or None where no joint is continuous."""
         mask = np.array([t == "continuous" for t in self.joint_types], dtype=bool)
@@ -424,30 +439,37 @@ class Robot:
         return self.wrap_continuous(a - b)
 
     def round_inside(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
-        """``q64 (..., dof)`` float64 configurations inside the exact limits (``lower64``,
-        ``upper64``) as a CPU tensor of ``dtype`` (default the robot's), continuous joints wrapped
-        to ``(-pi, pi]`` and every rounded value that lands outside its limit (a continuous
-        joint's: outside ``(-pi, pi]``) moved back by one ulp, so that the result stays inside the
-        limits Pinocchio judges."""
-        q = self.wrap_host(q64)
-        if (dtype or self.dtype) == torch.float64:  # nothing is rounded
-            return torch.from_numpy(q)
-        lo, hi = self._rounding_limits64
-        return torch.from_numpy(_float32_inside(q.reshape(-1, q.shape[-1]), lo, hi).reshape(q.shape))
+        """``q64 (..., dof)`` float64 configurations clipped into the exact limits (``lower64``,
+        ``upper64``; a value inside them is kept) as a new CPU tensor of ``dtype`` (default the
+        robot's), continuous joints wrapped to ``(-pi, pi]`` (:meth:`wrap_host`'s values) and every
+        rounded value that lands outside its limit (a continuous joint's: outside ``(-pi, pi]``)
+        moved back by one ulp, so that the result stays inside the limits Pinocchio judges."""
+        return torch.from_numpy(self._inside(q64, self.limits64, (dtype or self.dtype) != torch.float64))
 
     def wrap_host(self, q64: np.ndarray) -> np.ndarray:
         """``q64 (..., dof)`` as a new float64 array with the continuous joints wrapped to ``(-pi, pi]``
         (numpy's ``atan2(sin q, cos q)``, ``-pi`` moved to ``pi``): :meth:`round_inside`'s wrap, and the
         finish's on the candidates it clips into the limits (a few rows: a fifth of
         :meth:`wrap_continuous`'s three torch operations)."""
-        wrap = self._continuous64
-        if wrap is None:
+        if self._continuous64 is None:
             return np.array(q64, dtype=np.float64)
+        return self._inside(q64, self._unbounded, False)
+
+    def _inside(self, q64: np.ndarray, limits: tuple[np.ndarray, np.ndarray], single: bool) -> np.ndarray:
+        """``q64 (..., dof)`` clipped into ``limits`` ``(lo, hi)``, its continuous joints wrapped by numpy's
+        trig (the wrap's definition), rounded to float32 inside the limits where ``single``: a new
+        array, the rest of the work in one compiled pass (:func:`_inside_kernel`)."""
         q = np.ascontiguousarray(q64, dtype=np.float64)
         flat = q.reshape(-1, q.shape[-1])
-        sub = flat[:, wrap]  # numpy's trig of the continuous joints, then one pass for the ends
-        w = np.ascontiguousarray(np.arctan2(np.sin(sub), np.cos(sub)))  # (one compiled signature)
-        return _wrapped64(flat, w, wrap).reshape(q.shape)
+        wrap = self._continuous64
+        if wrap is None:
+            w, wrap = _NOTHING_WRAPPED, self._no_wrap
+        else:
+            sub = flat[:, wrap]
+            w = np.ascontiguousarray(np.arctan2(np.sin(sub), np.cos(sub)))  # (one compiled signature)
+        out = np.empty(flat.shape, dtype=np.float32 if single else np.float64)
+        _inside_kernel(flat, *limits, w, wrap, single, *self._rounding_limits64, out)
+        return out.reshape(q.shape)
 
     @functools.cached_property
     def closed_form(self):
@@ -624,6 +646,7 @@ def _below_pi(dtype: torch.dtype) -> float:
 
 
 _HOST_WRAP = (torch.float32, torch.float64)
+_NOTHING_WRAPPED = np.empty((0, 0))  # (_inside_kernel's w where no joint is continuous: never read)
 """The dtypes :func:`wrap_angles` finishes on the host."""
 
 
@@ -703,36 +726,36 @@ round_inside = Robot.round_inside
 
 
 @njit(cache=True, nogil=True)
-def _wrapped64(q, w, mask):
-    """:meth:`Robot.round_inside`'s wrap: ``q (N, dof)`` float64 with its joints where ``mask (dof,)``
-    replaced by ``w (N, n_mask)``, their ``atan2(sin q, cos q)`` (numpy's), ``-pi`` moved to ``pi``:
-    numpy's ``where`` and masked assignment (a one-target solve's ~15 us) in one pass; a new array."""
-    out = q.copy()
+def _inside_kernel(q, lo, hi, w, mask, single, round_lo, round_hi, out):
+    """:meth:`Robot.round_inside` into ``out (N, dof)``: each joint of ``q (N, dof)`` float64 clipped
+    into ``[lo, hi]`` (NaN kept, as numpy's ``minimum(maximum(.))``), a joint where ``mask`` taken from
+    ``w (N, n_mask)`` instead, its ``atan2(sin q, cos q)`` (numpy's), ``-pi`` moved to ``pi`` (a
+    continuous joint's limits are infinite: the clip would keep it); ``single``: rounded to float32
+    with a value rounded past ``round_lo``/``round_hi`` moved back by one ulp. The clip, the wrap's
+    ends and the rounding of a one-target solve in one call, not numpy's and two kernels' ~5 us."""
     for i in range(q.shape[0]):
         c = 0
         for j in range(q.shape[1]):
             if mask[j]:
                 v = w[i, c]
                 c += 1
-                out[i, j] = v + 2 * math.pi if v <= -math.pi else v
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _float32_inside(q, lo, hi):
-    """``q (N, dof)`` float64 rounded to float32, a value rounded past its limit ``lo``/``hi``
-    ``(dof,)`` moved back by one ulp (:meth:`Robot.round_inside`; compiled: a few rows cost a
-    microsecond, not numpy's eight operations)."""
-    out = np.empty(q.shape, dtype=np.float32)
-    for i in range(q.shape[0]):
-        for j in range(q.shape[1]):
-            v = np.float32(q[i, j])
-            if np.float64(v) > hi[j]:
-                v = np.nextafter(v, np.float32(-np.inf))
-            elif np.float64(v) < lo[j]:
-                v = np.nextafter(v, np.float32(np.inf))
-            out[i, j] = v
-    return out
+                if v <= -math.pi:
+                    v = v + 2 * math.pi
+            else:
+                v = q[i, j]
+                if v < lo[j]:
+                    v = lo[j]
+                elif v > hi[j]:
+                    v = hi[j]
+            if single:
+                r = np.float32(v)
+                if np.float64(r) > round_hi[j]:
+                    r = np.nextafter(r, np.float32(-np.inf))
+                elif np.float64(r) < round_lo[j]:
+                    r = np.nextafter(r, np.float32(np.inf))
+                out[i, j] = r
+            else:
+                out[i, j] = v
 
 
 def check_dtype(dtype: torch.dtype) -> None:

@@ -196,14 +196,11 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
         pool = np.empty((B, 0, dof))
     streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
     streams = host(streams.random_(-(1 << 63), None, generator=generator)).view(np.uint64)
-    out_q = seeds.copy()
-    errors = np.empty((3, B, S))  # (one allocation, each a contiguous block; np.full's wrapper costs ~2 us)
-    errors.fill(np.inf)
-    out_pe, out_re, out_score = errors
-    out_conv = np.zeros((B, S), dtype=np.bool_)
-    out_from_seed = np.empty((B, S), dtype=np.bool_)
-    out_from_seed.fill(True)
-    out_iters = np.zeros(B, dtype=np.int64)
+    # The outputs, each a contiguous block of one allocation, set by the kernel (numpy's fills cost ~2 us)
+    out_q = np.empty_like(seeds)
+    out_pe, out_re, out_score = np.empty((3, B, S))
+    out_conv, out_from_seed = np.empty((2, B, S), dtype=np.bool_)
+    out_iters = np.empty(B, dtype=np.int64)
     polish_iters = cfg.refine_iters if cfg.refine else 0
     ptol, rtol = converge_tolerances(cfg)
     args = (chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, chain.lo, chain.hi, chain.slo,
@@ -736,6 +733,11 @@ def _solve_targets(b0, b1, F, prismatic, cmap, coff, identity, lo, hi, slo, sspa
     for b in range(b0, b1):
         if b > b0:
             work[:] = 0.0  # (each target starts from the scratch a fresh allocation gives)
+        for s in range(S):  # (a slot no seed runs keeps its seed, unconverged, at infinite errors)
+            out_pe[b, s] = out_re[b, s] = out_score[b, s] = np.inf
+            out_conv[b, s], out_from_seed[b, s] = False, True
+            for j in range(n):
+                out_q[b, s, j] = seeds[b, s, j]
         Rtb, ptb = _unowned(Rt[b]), _unowned(pt[b])
         draw, solved, iters = 0, False, 0
         while True:

@@ -126,13 +126,13 @@ def finish_rows(
     t0 = time.perf_counter()
     oracle = robot.oracle
     task = oracle.task(targets64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
-    lo, hi = robot.limits64
-    # Clipped (np.clip's wrapper costs more), then wrapped once, by round_inside: a continuous joint,
-    # any angle as the engine left it, has infinite limits, so the clip leaves it to the wrap.
-    q64 = np.minimum(np.maximum(q, lo), hi)
+    # Clipped into the limits and wrapped once, by round_inside (a continuous joint, any angle as the
+    # engine left it, has infinite limits: the clip leaves it to the wrap); a polish starts from the
+    # clipped, wrapped angles (np.clip's wrapper costs more).
     if cfg.refine and not polished:
-        q64 = oracle.refine(robot.wrap_host(q64), task, max_iters=cfg.refine_iters)  # (from the wrapped angles)
-    q_out = round_inside(robot, q64, dtype)
+        lo, hi = robot.limits64
+        q = oracle.refine(robot.wrap_host(np.minimum(np.maximum(q, lo), hi)), task, max_iters=cfg.refine_iters)
+    q_out = round_inside(robot, q, dtype)
     t1 = time.perf_counter()
     q_judged = np.asarray(q_out.numpy(), dtype=np.float64)  # (numpy's cast: a third of torch's for a few)
     verdict = oracle.judge(q_judged, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol), jacobian=jacobian)
@@ -224,7 +224,8 @@ def finish(
     # A best seed that fails in float64 (rare) gives way to the next-best ones.
     # With collisions judged, every seed is a candidate: another solution may be the clear one.
     for rank in range(1, S if collision is not None else min(S, 1 + cfg.fallback_seeds)):
-        if success.all():  # (every target's first candidate, as most calls: no index arrays)
+        if np.count_nonzero(success) == B:  # (every target's first candidate, as most calls: no index
+            # arrays; ndarray.all()'s wrapper costs a one-target solve ~1.5 us)
             break
         failed = np.nonzero(~success)[0]
         if collision is not None and lm.polished:
@@ -333,14 +334,15 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         all_q = Later(lambda given=all_q: _in_robot_dtype(robot, given))
     elif all_q.device != dev:
         all_q = all_q.to(dev)
+    tensor = torch.from_numpy if dev.type == "cpu" else (lambda a: from_host(a, dev))  # (the host's: ~0.7 us less each)
     return IKResult(
         q=q,
-        success=from_host(success, dev),
-        pos_err=from_host(pos_err, dev),
-        rot_err=from_host(rot_err, dev),
-        within_limits=from_host(within, dev),
+        success=tensor(success),
+        pos_err=tensor(pos_err),
+        rot_err=tensor(rot_err),
+        within_limits=tensor(within),
         iterations=iterations,
-        seed_index=from_host(seed_index, dev),
+        seed_index=tensor(seed_index),
         all_q=all_q,
         all_converged=all_converged,
         all_success=all_success,
@@ -352,8 +354,8 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         task=task64.describe(),
         locked=dict(robot.locked),
         joint_names=robot.joint_names,
-        collision_free=None if free is None else from_host(free, dev),
-        min_distance=None if dist is None else from_host(dist, dev),
+        collision_free=None if free is None else tensor(free),
+        min_distance=None if dist is None else tensor(dist),
         collision=None if collision is None else collision.describe(),
         frames=frames,
     )
@@ -397,7 +399,7 @@ def exact_result(robot: Robot, task64: FrameTask, seeds64: np.ndarray, q0: np.nd
     t_iter = time.perf_counter()
     spent = {"refine": 0.0, "judge": 0.0}
     q, v = polish_and_judge(robot, q0, task64, cfg, timings=spent, polished=True)
-    if not v.success.all():
+    if np.count_nonzero(v.success) < len(v.success):
         return None
     B, S = seeds64.shape[:2]
     all_q = Later(lambda: _seeds_q(robot, torch.from_numpy(seeds64)))
