@@ -116,9 +116,13 @@ class LMOutput:
         shape = pos_err.shape
         if from_seed is None:
             from_seed = np.ones(shape, dtype=np.bool_)
-        return cls(q=q, pos_err=pos_err, rot_err=rot_err, converged=converged, iterations=iterations,
-                   from_seed=from_seed, depth=np.zeros(shape) if depth is None else depth, polished=True,
-                   device=device)
+        # The fields' own storage filled at once: what the frozen __init__ does through each field's
+        # descriptor (seven Python calls, ~2 us of a one-target solve); the fields are this class's.
+        out = object.__new__(cls)
+        out.__dict__.update(q=q, pos_err=pos_err, rot_err=rot_err, converged=converged, iterations=iterations,
+                            from_seed=from_seed, depth=np.zeros(shape) if depth is None else depth, polished=True,
+                            device=device)
+        return out
 
     def on_host(self, name: str) -> np.ndarray:
         """Field ``name``'s values as a host array: a host engine's own array (no tensor made), else
