@@ -194,8 +194,7 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
         pool = pool.reshape(B, S, dof)
     else:
         pool = np.empty((B, 0, dof))
-    streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
-    streams = host(streams.random_(-(1 << 63), None, generator=generator)).view(np.uint64)
+    streams = _stream_starts(B, generator)
     # The outputs, each a contiguous block of one allocation, set by the kernel (numpy's fills cost ~2 us)
     out_q = np.empty_like(seeds)
     out_pe, out_re, out_score = np.empty((3, B, S))
@@ -215,6 +214,18 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
             _solve_kernel(*args)
     return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
                               iterations=out_iters, from_seed=out_from_seed)
+
+
+def _stream_starts(n: int, generator: torch.Generator | None) -> np.ndarray:
+    """``(n,)`` uint64: the first states of ``n`` targets' SplitMix streams, one 64-bit draw each from
+    ``generator`` (drawn into a host array where the generator is the CPU's: ~1.5 us of a one-target
+    solve less than a tensor made and converted)."""
+    if generator is None or generator.device.type == "cpu":
+        out = np.empty(n, dtype=np.int64)
+        torch.from_numpy(out).random_(-(1 << 63), None, generator=generator)
+        return out.view(np.uint64)
+    return host(torch.empty(n, dtype=torch.int64, device=generator.device).random_(
+        -(1 << 63), None, generator=generator)).view(np.uint64)
 
 
 # ----- what the tests and the benchmark ask of the kernel directly -----------------------------------
@@ -945,8 +956,7 @@ def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generato
     # targets take none, and the batched fit of them all cost Talos 10,000 ~10% of a solve.)
     pool = restart_seeds(robot, B * K, cfg, generator)
     pool = np.ascontiguousarray(np.clip(pool.double().cpu().numpy().reshape(B, K, n), lo[:, None], hi[:, None]))
-    streams = torch.empty(B, dtype=torch.int64, device=generator.device if generator is not None else "cpu")
-    streams = np.ascontiguousarray(streams.random_(-(1 << 63), None, generator=generator).cpu().numpy().view(np.uint64))
+    streams = _stream_starts(B, generator)
     out_q = seeds.copy()
     out_pe, out_re, out_score = (np.full((B, S), np.inf) for _ in range(3))
     out_conv = np.zeros((B, S), dtype=np.bool_)

@@ -21,7 +21,7 @@ import torch
 from numba import njit
 
 from ..diagnostics import near_singular
-from ..host import NUMPY_DTYPES, from_host
+from ..host import NUMPY_DTYPES, from_host, host
 from ..kinematics import base_pose7, jacobian
 from ..robots import Robot, round_inside, wrap_continuous
 from ..tasks import FrameTask
@@ -386,7 +386,7 @@ def judged_jacobian(robot: Robot, q: torch.Tensor):
     """A function giving the Jacobians ``(n, 6, dof)`` of the judge's Pinocchio pass at ``q (n, dof)``
     (a polish's ``q_out``, as :func:`finish_rows` judges it: its float64 values), the same values as the
     judge's ``jacobian=True``: ``make_result``'s ``J``, computed only where ``near_singular`` is read."""
-    q64 = np.array(q.detach().cpu().numpy(), dtype=np.float64)  # (a copy: the caller's q may change)
+    q64 = host(q).astype(np.float64)  # (a copy: the caller's q may change)
     return lambda: robot.oracle.frames(q64, jacobian=True)[2]
 
 
