@@ -477,7 +477,7 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
         lm, seed_cost = _iterate(problem, engine, seeds, config, gen, None)
     collision = problem.collision
     if result is None:
-        from_seed = lm.from_seed
+        from_seed = None  # (lm.from_seed, read where a gradient or a second pass needs it: a tensor made)
         t_iter = time.perf_counter()
         result = finish(robot, problem.task64, lm, config, t_start, t_iter, seed_cost, collision, min_distance)
     elif differentiable:
@@ -506,11 +506,12 @@ def _solve(robot, targets, config: SolveConfig, t_start: float, initial_q, gener
         sub = finish(robot, problem.task64.take(failed.cpu()), lm2, config, t2, t2_iter, cost2, part.collision,
                      min_distance)
         result = merge_rows(result, failed, sub, t2_iter - t2)
-        from_seed = from_seed.clone()
+        from_seed = (lm.from_seed if from_seed is None else from_seed).clone()
         from_seed[failed[sub.success.to(failed.device)]] = False  # random draws, not the user's seeds
     result.timings["total"] = time.perf_counter() - t_start  # (the result's own dict, built by finish)
     if differentiable:
-        result = attach_gradients(robot, result, problem.graph_targets, problem.task64, problem.graph_q0, from_seed)
+        result = attach_gradients(robot, result, problem.graph_targets, problem.task64, problem.graph_q0,
+                                  lm.from_seed if from_seed is None else from_seed)
     return result
 
 
