@@ -78,8 +78,9 @@ from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, cholesky_so
                    converge_tolerances, damped_solve_jit, hold_pushed_joints_jit, next_damping_jit, next_patience_jit,
                    polish_done_jit, stalled_jit, within_jit)
 
-__all__ = ["compiled_lm", "supports", "chain_states", "lm_steps", "kernel_iteration_time", "tree_states",
-           "tree_residuals", "tree_steps", "tree_collision_lm", "tree_collision_rows", "chain_collision_lm"]
+__all__ = ["compiled_lm", "first_seeds_stop", "supports", "chain_states", "lm_steps", "kernel_iteration_time",
+           "tree_states", "tree_residuals", "tree_steps", "tree_collision_lm", "tree_collision_rows",
+           "chain_collision_lm"]
 
 _POSE, _POSITION = 0, 1  # the task kinds the kernel knows
 _CHUNK = 8  # targets a thread takes at a time: a hard target costs 100x an easy one, static halves would idle a core
@@ -226,6 +227,20 @@ def _stream_starts(n: int, generator: torch.Generator | None) -> np.ndarray:
         return out.view(np.uint64)
     return host(torch.empty(n, dtype=torch.int64, device=generator.device).random_(
         -(1 << 63), None, generator=generator)).view(np.uint64)
+
+
+def first_seeds_stop(robot: Robot, task64: FrameTask, q: np.ndarray, cfg: SolveConfig) -> bool:
+    """Whether the kernel stops on every target's first seed ``q (B, dof)`` (float64, as the kernel
+    is given it) at its first evaluation, converged and polished (a closed form's exact branch): it
+    then keeps the seeds, slot 0 converged, no iteration. The kernel's own test, on its own float64
+    chain (``_run_seed``'s first stop), in one call: what the exact shortcut
+    (``batchik.solver.engines.exact_answers``) stands in for, without the kernel's setup."""
+    c = _chain(robot)
+    kind, Rt, pt, wp, wr, judge_rot = _task_arrays(task64)
+    ptol, rtol = converge_tolerances(cfg)
+    return bool(_first_stops_kernel(c.F, c.prismatic, c.cmap, c.coff, c.identity, kind, wp, wr, judge_rot, Rt, pt,
+                                    np.ascontiguousarray(q, dtype=np.float64), ptol, rtol,
+                                    cfg.refine_iters if cfg.refine else 0))
 
 
 # ----- what the tests and the benchmark ask of the kernel directly -----------------------------------
@@ -767,6 +782,22 @@ def _solve_targets(b0, b1, F, prismatic, cmap, coff, identity, lo, hi, slo, sspa
             draw += 1
         out_iters[b] = iters
     _alive((work, free_))
+
+
+@njit(cache=True, nogil=True)
+def _first_stops_kernel(F, prismatic, cmap, coff, identity, kind, wp, wr, judge_rot, Rt, pt, q, ptol, rtol,
+                        polish_iters):
+    """:func:`first_seeds_stop`: ``_run_seed``'s first test (converged, and the polish done at once) at
+    every row of ``q (B, n)``, each from fresh zeroed scratch as the kernel's."""
+    nc = F.shape[0] - 1
+    for b in range(q.shape[0]):
+        qc, R, p, Z, O = np.zeros(nc), np.zeros((3, 3)), np.zeros(3), np.zeros((3, nc)), np.zeros((3, nc))
+        e, A, D = np.zeros(6), np.zeros((3, 3)), np.zeros((3, 3))
+        cost, pe, re = _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt[b], pt[b], q[b], qc, R, p, Z,
+                                 O, e, A, D)
+        if not (within_jit(pe, re, ptol, rtol, judge_rot) and polish_done_jit(cost, 0, True, polish_iters)):
+            return False
+    return True
 
 
 @njit(cache=True, nogil=True)

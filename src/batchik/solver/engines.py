@@ -31,7 +31,8 @@ import torch
 from ..tasks.collision import CollisionTask
 from ..tasks.frame import PoseTask
 from .autograd import autograd_solve
-from .compiled import chain_collision_lm, compiled_lm, supports as compiled_supports, tree_collision_lm
+from .compiled import (chain_collision_lm, compiled_lm, first_seeds_stop, supports as compiled_supports,
+                       tree_collision_lm)
 from .config import SolveConfig
 from .finish import exact_result
 from .lm import LMOutput, lm_solve
@@ -126,6 +127,12 @@ class _PerTarget:
     def run(self, problem, seeds, config, generator, collision=None, verify=None) -> LMOutput:
         return pinocchio_lm(problem.robot, problem.host_task, seeds, config, generator)
 
+    @staticmethod
+    def stops_at_first_seeds(robot, task64, q: np.ndarray, cfg: SolveConfig) -> bool:
+        """Whether :meth:`run` stops on every target's first seed ``q (B, dof)`` at its first
+        evaluation (:class:`ExactAnswers`' test): the per-target LM's own, on Pinocchio's kinematics."""
+        return first_seeds_converged(robot, task64, robot.wrap_host(q), cfg)
+
 
 class _Compiled:
     name = "compiled"
@@ -148,6 +155,11 @@ class _Compiled:
         # (A chain's first pass with collisions stops at a target's first answer too: its colliding
         # ones cost less in the collision pass's rounds than every seed of every target iterated here.)
         return compiled_lm(robot, problem.host_task, seeds, config, generator)
+
+    @staticmethod
+    def stops_at_first_seeds(robot, task64, q: np.ndarray, cfg: SolveConfig) -> bool:
+        """:meth:`_PerTarget.stops_at_first_seeds` for the kernel: its own test, on its float64 chain."""
+        return first_seeds_stop(robot, task64, q, cfg)
 
 
 BATCHED: Engine = _Batched()
@@ -176,7 +188,8 @@ class ExactAnswers:
 
     def answers(self, problem: Problem, seeds64: np.ndarray, config: SolveConfig, t_start: float) -> IKResult | None:
         """The finished result where every target's first seed is exact, else None."""
-        return exact_answers(problem.robot, problem.task64, seeds64, config, t_start)
+        return exact_answers(problem.robot, problem.task64, seeds64, config, t_start,
+                             self.fallback.stops_at_first_seeds)
 
     def run(self, problem, seeds, config, generator, collision=None, verify=None) -> LMOutput:
         return self.fallback.run(problem, seeds, config, generator, collision, verify)
@@ -241,18 +254,16 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
     return exact if exact.supports(problem, config) else engine
 
 
-def exact_answers(robot: Robot, task64: FrameTask, seeds64: np.ndarray, cfg: SolveConfig,
-                  t_start: float) -> IKResult | None:
+def exact_answers(robot: Robot, task64: FrameTask, seeds64: np.ndarray, cfg: SolveConfig, t_start: float,
+                  stops=None) -> IKResult | None:
     """A host engine's result, without its machinery, where every target's first seed
     ``seeds64[:, 0]`` (the closed form's first branch inside the limits) is exact and Pinocchio
-    accepts it; None otherwise (the engine then runs as usual). The same result: the LM would stop
-    on those seeds at its first evaluation (:func:`first_seeds_converged`, the per-target LM's test on
-    Pinocchio's kinematics; the compiled kernel's own, on its float64 chain, agrees but where ``|e|``
-    lies within rounding of the polish's bound), keep every other slot's
-    seed, and ``finish`` would pick slot 0 and judge it as :func:`batchik.solver.finish.exact_result`
-    does; a one-target solve costs a third of the engine's path (its bookkeeping is most of a call
-    where nothing iterates)."""
-    q0 = robot.wrap_host(seeds64[:, 0])
-    if not first_seeds_converged(robot, task64, q0, cfg):
+    accepts it; None otherwise (the engine then runs as usual). The same result: the engine would stop
+    on those seeds at its first evaluation (``stops(robot, task64, seeds64[:, 0], cfg)``, the engine's
+    own test, :meth:`_PerTarget.stops_at_first_seeds` by default), keep every other slot's seed, and
+    ``finish`` would pick slot 0 and judge it as :func:`batchik.solver.finish.exact_result` does; a
+    one-target solve costs a third of the engine's path (its bookkeeping is most of a call where
+    nothing iterates)."""
+    if not (stops or _PerTarget.stops_at_first_seeds)(robot, task64, seeds64[:, 0], cfg):
         return None
-    return exact_result(robot, task64, seeds64, q0, cfg, t_start)
+    return exact_result(robot, task64, seeds64, robot.wrap_host(seeds64[:, 0]), cfg, t_start)
