@@ -38,7 +38,9 @@ def _numpy_rule(branches, valid, k, near, n_near, looked, uniform, drawn, fixed_
         rows = np.nonzero(lookup)[0]
         near[rows] = looked[: rows.size]
         rows = np.nonzero(missing.any(1) & ~lookup)[0]
-        near[rows] = uniform[: rows.size]
+        slots = np.zeros((rows.size, k, dof), dtype=branches.dtype)
+        slots[missing[rows]] = uniform  # (a row per missing slot, target by target, slot by slot)
+        near[rows] = slots
     else:
         near = near.copy()
     none = np.nonzero(missing.all(1))[0]
@@ -64,9 +66,9 @@ def test_the_compiled_bookkeeping_is_the_numpy_rule(fixed_library, with_near, k)
         lookup = n_valid == 0 if fixed_library else n_valid < k
         assert np.array_equal(rows, lookup & (not with_near))
         assert n_look == (0 if with_near else int(lookup.sum()))
-        assert n_uniform == (0 if with_near else int(((n_valid < k) & ~lookup).sum()))
+        assert n_uniform == (0 if with_near else int(np.where((n_valid < k) & ~lookup, k - n_valid, 0).sum()))
         looked = rng.standard_normal((n_look, k, dof)).astype(dtype)
-        uniform = rng.standard_normal((n_uniform, k, dof)).astype(dtype)
+        uniform = rng.standard_normal((n_uniform, dof)).astype(dtype)
         drawn = rng.standard_normal((n_none, max(k - (k + 1) // 2, 0), dof)).astype(dtype)
         empty = np.empty((0, k, dof), dtype=dtype)
         out = np.empty((B, k, dof), dtype=dtype)

@@ -228,7 +228,7 @@ def test_the_host_wrap_is_torch_s_to_the_bit(dtype):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_the_finish_wraps_each_candidate_once_after_its_clip(dtype):
-    """``finish_rows`` clips a candidate and lets ``round_inside`` wrap it: a continuous joint has
+    """``finish_rows`` clips a candidate and wraps it once (``clipped_inside``): a continuous joint has
     infinite limits (the loader's rule), so that is the wrap before the clip, bit for bit, and the
     answer lies inside the limits with its continuous joints in ``(-pi, pi]``."""
     from batchik.solver.config import SolveConfig
@@ -260,7 +260,7 @@ def test_rounding_inside_the_limits_wraps_as_numpy_did_to_the_bit(dtype):
     lo, hi = r.limits64
     q = _angles(torch.float64, seed=6)[:, : r.dof].numpy()
     q = np.where(np.isinf(q), 0.5, q)
-    q = np.where(np.isfinite(lo), np.clip(q, lo, hi), q)  # inside the limits (round_inside clips the rest)
+    q = np.where(np.isfinite(lo), np.clip(q, lo, hi), q)  # inside the limits
     wrap = r._continuous64
     for rows in (q[:1], q[0], q[:6].reshape(1, 6, r.dof), q, np.asfortranarray(q)):
         want = np.array(rows, dtype=np.float64)  # numpy's wrap of the continuous joints alone

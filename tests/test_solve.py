@@ -428,19 +428,21 @@ def test_round_inside_is_float32_rounding_with_each_value_past_a_limit_moved_bac
     assert np.array_equal(round_inside(r, q[0]).numpy(), want[0])
 
 
-def test_round_inside_clips_a_value_past_a_limit_onto_it():
-    """round_inside clips into the exact limits first (the finish hands it the engines' raw candidates):
-    a value past a limit comes back as the limit (float64) or the float32 value inside it nearest to it,
-    a value inside is kept, NaN stays NaN."""
+def test_clipped_inside_clips_a_value_past_a_limit_onto_it_then_rounds_as_round_inside():
+    """clipped_inside (the finish's rounding of an engine's raw candidates) clips into the exact limits
+    first: a value past a limit comes back as the limit (float64) or the float32 value inside it
+    nearest to it, a value inside is round_inside's, NaN stays NaN."""
     from batchik.robots import round_inside
 
     for dtype in (torch.float64, torch.float32):
         r = robot("ur5", dtype)
         lo, hi = np.array(r.lower64), np.array(r.upper64)
         q = np.stack([hi + 0.25, lo - 0.25, (lo + hi) / 2, np.full(6, np.nan)])
-        got = round_inside(r, q).double().numpy()
-        assert (got[0] <= hi).all() and (got[1] >= lo).all() and np.isnan(got[3]).all()
-        assert np.allclose(got[:2], np.stack([hi, lo]), rtol=0, atol=1e-6)
-        assert np.array_equal(got[2], np.asarray(q[2], dtype=np.float32 if dtype == torch.float32 else np.float64))
+        got = r.clipped_inside(q).numpy()
+        assert np.array_equal(got, round_inside(r, np.clip(q, lo, hi)).numpy(), equal_nan=True)
+        assert np.array_equal(got[2], round_inside(r, q[2]).numpy())
+        back = got.astype(np.float64)
+        assert (back[0] <= hi).all() and (back[1] >= lo).all() and np.isnan(back[3]).all()
         if dtype == torch.float64:
             assert np.array_equal(got[:2], np.stack([hi, lo]))
+    assert not np.array_equal(round_inside(r, q[:1]).numpy(), r.clipped_inside(q[:1]).numpy())  # no clip there

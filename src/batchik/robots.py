@@ -303,14 +303,14 @@ class Robot:
 
     @functools.cached_property
     def _no_wrap(self) -> np.ndarray:
-        """A read-only all-False ``(dof,)`` mask: :meth:`round_inside`'s, where no joint is continuous."""
+        """A read-only all-False ``(dof,)`` mask: :meth:`_inside`'s, where no joint is continuous."""
         mask = np.zeros(self.dof, dtype=bool)
         mask.flags.writeable = False
         return mask
 
     @functools.cached_property
     def _unbounded(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(-inf, +inf)`` ``(dof,)`` each: :meth:`wrap_host`'s limits (it wraps and clips nothing)."""
+        """``(-inf, +inf)`` ``(dof,)`` each: :meth:`round_inside`'s and :meth:`wrap_host`'s limits (no clip)."""
         lo, hi = np.full(self.dof, -np.inf), np.full(self.dof, np.inf)
         for a in (lo, hi):
             a.flags.writeable = False
@@ -439,11 +439,17 @@ class Robot:
         return self.wrap_continuous(a - b)
 
     def round_inside(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
-        """``q64 (..., dof)`` float64 configurations clipped into the exact limits (``lower64``,
-        ``upper64``; a value inside them is kept) as a new CPU tensor of ``dtype`` (default the
-        robot's), continuous joints wrapped to ``(-pi, pi]`` (:meth:`wrap_host`'s values) and every
-        rounded value that lands outside its limit (a continuous joint's: outside ``(-pi, pi]``)
-        moved back by one ulp, so that the result stays inside the limits Pinocchio judges."""
+        """``q64 (..., dof)`` float64 configurations inside the exact limits (``lower64``,
+        ``upper64``) as a new CPU tensor of ``dtype`` (default the robot's), continuous joints wrapped
+        to ``(-pi, pi]`` (:meth:`wrap_host`'s values) and every rounded value that lands outside its
+        limit (a continuous joint's: outside ``(-pi, pi]``) moved back by one ulp, so that the result
+        stays inside the limits Pinocchio judges."""
+        return torch.from_numpy(self._inside(q64, self._unbounded, (dtype or self.dtype) != torch.float64))
+
+    def clipped_inside(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """:meth:`round_inside` of ``q64`` clipped into the exact limits first (numpy's ``minimum(maximum(.))``:
+        NaN kept; a continuous joint's limits are infinite, so it is wrapped as it is), in the same
+        compiled pass: the finish's rounding of an engine's candidates."""
         return torch.from_numpy(self._inside(q64, self.limits64, (dtype or self.dtype) != torch.float64))
 
     def wrap_host(self, q64: np.ndarray) -> np.ndarray:
@@ -727,10 +733,11 @@ round_inside = Robot.round_inside
 
 @njit(cache=True, nogil=True)
 def _inside_kernel(q, lo, hi, w, mask, single, round_lo, round_hi, out):
-    """:meth:`Robot.round_inside` into ``out (N, dof)``: each joint of ``q (N, dof)`` float64 clipped
-    into ``[lo, hi]`` (NaN kept, as numpy's ``minimum(maximum(.))``), a joint where ``mask`` taken from
-    ``w (N, n_mask)`` instead, its ``atan2(sin q, cos q)`` (numpy's), ``-pi`` moved to ``pi`` (a
-    continuous joint's limits are infinite: the clip would keep it); ``single``: rounded to float32
+    """:meth:`Robot.clipped_inside` into ``out (N, dof)`` (with infinite limits :meth:`Robot.round_inside`'s,
+    :meth:`Robot.wrap_host`'s): each joint of ``q (N, dof)`` float64 clipped into ``[lo, hi]`` (NaN kept,
+    as numpy's ``minimum(maximum(.))``), a joint where ``mask`` taken from ``w (N, n_mask)`` instead, its
+    ``atan2(sin q, cos q)`` (numpy's), ``-pi`` moved to ``pi`` (a continuous joint's limits are
+    infinite: the clip would keep it); ``single``: rounded to float32
     with a value rounded past ``round_lo``/``round_hi`` moved back by one ulp. The clip, the wrap's
     ends and the rounding of a one-target solve in one call, not numpy's and two kernels' ~5 us."""
     for i in range(q.shape[0]):

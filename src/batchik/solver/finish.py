@@ -23,7 +23,7 @@ from numba import njit
 from ..diagnostics import near_singular
 from ..host import NUMPY_DTYPES, from_host, host
 from ..kinematics import base_pose7, jacobian
-from ..robots import Robot, round_inside, wrap_continuous
+from ..robots import Robot, wrap_continuous
 from ..tasks import FrameTask
 from ..tasks.collision import CollisionTask, collision_score
 from .config import SolveConfig
@@ -126,13 +126,13 @@ def finish_rows(
     t0 = time.perf_counter()
     oracle = robot.oracle
     task = oracle.task(targets64, rot_weight=cfg.rot_weight, pos_weight=cfg.pos_weight)
-    # Clipped into the limits and wrapped once, by round_inside (a continuous joint, any angle as the
+    # Clipped into the limits and wrapped once, by clipped_inside (a continuous joint, any angle as the
     # engine left it, has infinite limits: the clip leaves it to the wrap); a polish starts from the
     # clipped, wrapped angles (np.clip's wrapper costs more).
     if cfg.refine and not polished:
         lo, hi = robot.limits64
         q = oracle.refine(robot.wrap_host(np.minimum(np.maximum(q, lo), hi)), task, max_iters=cfg.refine_iters)
-    q_out = round_inside(robot, q, dtype)
+    q_out = robot.clipped_inside(q, dtype)
     t1 = time.perf_counter()
     q_judged = np.asarray(q_out.numpy(), dtype=np.float64)  # (numpy's cast: a third of torch's for a few)
     verdict = oracle.judge(q_judged, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol), jacobian=jacobian)

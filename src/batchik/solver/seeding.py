@@ -405,10 +405,10 @@ def tree_library_seeds(robot: Robot, task, k: int, library_size: int, generator:
 def _stand_in_counts(valid, k, near, fixed_library):
     """How many targets of ``valid (B, 8)`` (their closed form's valid branches) take library lookups
     (none with ``near``, the library's nearest of every target drawn already; else, with the fixed
-    library, those without any valid branch, otherwise those with fewer than ``k``), ``k`` uniform
-    draws (with the fixed library, those with some but fewer than ``k`` branches), and uniform draws
-    for half their seeds (those without any branch), in :func:`make_seeds`' rule; and ``(B,)`` which
-    take the lookups."""
+    library, those without any valid branch, otherwise those with fewer than ``k``), how many uniform
+    draws fill the missing slots of the others (with the fixed library, those with some but fewer than
+    ``k`` branches: one draw per missing slot), and how many targets take uniform draws for half their
+    seeds (those without any branch), in :func:`make_seeds`' rule; and ``(B,)`` which take the lookups."""
     lookup = np.zeros(valid.shape[0], dtype=np.bool_)
     n_look = n_uniform = n_none = 0
     for b in range(valid.shape[0]):
@@ -424,7 +424,7 @@ def _stand_in_counts(valid, k, near, fixed_library):
                 n_look += 1
                 lookup[b] = True
             else:
-                n_uniform += 1
+                n_uniform += k - n
     return n_look, n_uniform, n_none, lookup
 
 
@@ -433,10 +433,11 @@ def _closed_form_fill(branches, valid, near, n_near, looked, uniform, drawn, fix
     """:func:`make_seeds`' closed-form seeds ``out (B, k, dof)``: each target's valid branches of
     ``branches (B, 8, dof)`` (``valid (B, 8)``) in their order, then in the slots left the stand-ins:
     ``near[b, n_near + slot]`` where ``near (B, n_near + k, dof)`` is given (the library's nearest of
-    every target), else the next row of ``looked`` (lookups) or of ``uniform``
-    (draws), as :func:`_stand_in_counts` counts them, target by target; a target without any branch
-    takes the next row of ``drawn`` for its slots from ``n_lib`` on (rows in the targets' order).
-    The same values as the valid-first stable sort and the masked replacement in numpy."""
+    every target), else the next row of ``looked (n, k, dof)`` (lookups, a row per target) or, slot
+    by slot, the next rows of ``uniform (m, dof)`` (draws, one per missing slot), as
+    :func:`_stand_in_counts` counts them, target by target; a target without any branch takes the
+    next row of ``drawn`` for its slots from ``n_lib`` on (rows in the targets' order). The same values
+    as the valid-first stable sort and the masked replacement in numpy."""
     k = out.shape[1]
     i_look = i_uniform = i_none = 0
     for b in range(out.shape[0]):
@@ -447,14 +448,16 @@ def _closed_form_fill(branches, valid, near, n_near, looked, uniform, drawn, fix
                 n += 1
         if n == k:
             continue
+        if n > 0 and not near.shape[0] and fixed_library:  # uniform draws, one per missing slot
+            for s in range(n, k):
+                out[b, s] = uniform[i_uniform]
+                i_uniform += 1
+            continue
         if near.shape[0]:
             src, row = near, b
-        elif n == 0 or not fixed_library:
+        else:
             src, row = looked, i_look
             i_look += 1
-        else:
-            src, row = uniform, i_uniform
-            i_uniform += 1
         off = n_near if near.shape[0] else 0
         for s in range(n, k):
             if n == 0 and s >= n_lib:
@@ -558,11 +561,12 @@ def make_seeds(
             # uniform draws, rarely run: a lookup would cost a third of a one-target solve's seeding;
             # one without any branch takes half library, half uniform, as a robot without a closed form.
             n_look, n_uniform, n_none, lookup = _stand_in_counts(valid, k_cf, near is not None, fixed_library)
-            looked = uniform = drawn = empty
+            looked = drawn = empty
+            uniform = empty[:, 0]  # ((0, dof): a row per missing slot)
             if n_look:
                 looked = np.ascontiguousarray(nearest(np.nonzero(lookup)[0], k_cf), dtype=dt)
             if n_uniform:
-                uniform = _host_draws(robot, n_uniform * k_cf, generator).reshape(n_uniform, k_cf, dof).astype(dt)
+                uniform = _host_draws(robot, n_uniform, generator).astype(dt)  # (a row per missing slot)
             n_lib = (k_cf + 1) // 2
             if n_none and k_cf > n_lib:
                 drawn = _host_draws(robot, n_none * (k_cf - n_lib), generator).reshape(n_none, k_cf - n_lib, dof)
