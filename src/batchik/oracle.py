@@ -389,12 +389,12 @@ class Oracle:
             # One configuration of one end frame: its placement alone, the same Pinocchio calls as
             # frames' on the same values, without the batch's arrays (a one-target solve's ~4 us).
             M, _ = self.placement(q[0])
-            R, p, J = np.ascontiguousarray(M.rotation[None]), M.translation[None], None
             if type(task).judge in _POSE_JUDGES:  # the errors and the verdict in one compiled call
                 pos_err, rot_err, within, ok = _pose_verdict_kernel(
-                    task.numpy64("R"), task.numpy64("p"), R, np.ascontiguousarray(p), np.ascontiguousarray(q),
+                    task.numpy64("R"), task.numpy64("p"), M.homogeneous[None], np.ascontiguousarray(q),
                     self.lower, self.upper, float(pos_tol), -1.0 if rot_tol is None else float(rot_tol))
                 return Judgement(pos_err=pos_err, rot_err=rot_err, within_limits=within, success=ok)
+            R, p, J = np.ascontiguousarray(M.rotation[None]), M.translation[None], None
         else:
             R, p, J = self.frames(q, jacobian=jacobian)
         pos_err, rot_err = task.judge(R, p, q, self) if getattr(task, "extras", ()) else task.judge(R, p)
@@ -413,11 +413,11 @@ _POSE_JUDGES = (PoseTask.judge, PositionTask.judge)
 
 
 @njit(cache=True, nogil=True)
-def _pose_verdict_kernel(R_t, p_t, R, p, q, lower, upper, pos_tol, rot_tol):
-    """:meth:`Oracle.judge` of a pose or position task at placements ``R (N, 3, 3)``, ``p (N, 3)``:
-    ``pos_err``, ``rot_err`` (``pose_errors_jit``, as the task's judge) and ``within``, ``success``
-    (:func:`_verdict_kernel`), the same functions in one call."""
-    pos_err, rot_err = pose_errors_jit(R_t, p_t, R, p)
+def _pose_verdict_kernel(R_t, p_t, H, q, lower, upper, pos_tol, rot_tol):
+    """:meth:`Oracle.judge` of a pose or position task at placements ``H (N, 4, 4)`` (Pinocchio's
+    homogeneous matrices, one conversion each): ``pos_err``, ``rot_err`` (``pose_errors_jit``, as the
+    task's judge) and ``within``, ``success`` (:func:`_verdict_kernel`), the same functions in one call."""
+    pos_err, rot_err = pose_errors_jit(R_t, p_t, H[:, :3, :3], H[:, :3, 3])
     within, ok = _verdict_kernel(q, lower, upper, pos_err, rot_err, pos_tol, rot_tol)
     return pos_err, rot_err, within, ok
 

@@ -273,8 +273,9 @@ def ranked_seeds(pos_err: np.ndarray, rot_err: np.ndarray, pos_tol: float, rot_t
     and ``np.argsort(np.where(score <= 1, 0, score), axis=1, kind="stable")`` (NaN last), in one
     compiled pass (numpy's four operations cost a one-target solve ~3 us); the tests hold it equal to
     that rule."""
-    pe, re = (np.ascontiguousarray(e, dtype=np.float64) for e in (pos_err, rot_err))
-    return _ranked_kernel(pe, re, float(pos_tol), -1.0 if rot_tol is None else float(rot_tol))
+    return _ranked_kernel(np.ascontiguousarray(pos_err, dtype=np.float64),
+                          np.ascontiguousarray(rot_err, dtype=np.float64), float(pos_tol),
+                          -1.0 if rot_tol is None else float(rot_tol))
 
 
 @njit(cache=True, nogil=True)

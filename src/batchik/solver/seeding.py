@@ -6,6 +6,8 @@ starts with its frames around their targets."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from numba import njit
@@ -25,6 +27,7 @@ _STREAM_KEY = 0x6261_7463_6869_6B21  # "batchik!" in ASCII: the solver's streams
 _MASK64 = (1 << 64) - 1
 
 
+@functools.lru_cache(maxsize=1024)  # (a solve's seed is most often one of a few ints: 0, the user's)
 def _splitmix64(x: int) -> int:
     """SplitMix64's output function of the 64-bit state ``x + golden gamma`` (Steele, Lea and Flood,
     2014): a bijection of 64-bit ints whose nearby inputs give unrelated outputs."""
@@ -58,7 +61,8 @@ def solver_generator(generator: torch.Generator | int | None, device: torch.devi
         else:
             seed = int(torch.empty((), dtype=torch.int64, device=device if g is None else g.device).random_(
                 -(1 << 63), None, generator=g))
-    return torch.Generator(device=device).manual_seed(_splitmix64((seed & _MASK64) ^ _STREAM_KEY))
+    g = torch.Generator() if device.type == "cpu" else torch.Generator(device=device)  # (the keyword: ~0.2 us)
+    return g.manual_seed(_splitmix64((seed & _MASK64) ^ _STREAM_KEY))
 
 
 ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
