@@ -188,12 +188,37 @@ def test_only_finish_builds_an_ikresult():
     found = []
     for p in sorted(src.rglob("*.py")):
         text = p.read_text()
-        if "IKResult(" not in text:  # (parsing every module costs seconds)
+        if "IKResult(" not in text and "IKResult._of(" not in text:  # (parsing every module costs seconds)
             continue
         for node in ast.walk(ast.parse(text)):
-            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "IKResult":
+            func = node.func if isinstance(node, ast.Call) else None
+            if getattr(func, "id", None) == "IKResult" or (
+                    isinstance(func, ast.Attribute) and getattr(func.value, "id", None) == "IKResult"):
                 found.append(str(p.relative_to(src)))
     assert found and set(found) == {"solver/finish.py"}, found
+
+
+def test_the_finishs_constructor_is_the_dataclasss():
+    """``IKResult._of`` (the finish's constructor) gives what ``IKResult(...)`` gives, field by field, its
+    defaults fresh per result (a mutable default is never shared), a deferred field computed where
+    read; a required field missing is refused."""
+    from dataclasses import fields
+
+    from batchik.solver.result import IKResult, Later
+
+    t = torch.arange(3.0)
+    given = dict(q=t, success=t > 0, pos_err=t, rot_err=t, within_limits=t > -1, iterations=t.long(),
+                 seed_index=t.long(), all_converged=t > 0, all_success=None, pos_tol=1e-5, rot_tol=1e-4,
+                 config=SolveConfig(), frames=("a",))
+    a = IKResult._of(all_q=Later(lambda: t[:, None]), **given)
+    b = IKResult(all_q=t[:, None], **given)
+    for f in fields(IKResult):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        assert type(x) is type(y) and (torch.equal(x, y) if isinstance(x, torch.Tensor) else x == y), f.name
+    a.timings["total"] = 1.0
+    assert IKResult._of(all_q=t, **given).timings == {} and a.task is not IKResult._of(all_q=t, **given).task
+    with pytest.raises(TypeError, match="all_q"):
+        IKResult._of(**given)
 
 
 def test_the_float64_engines_get_float64_seeds_on_the_host():

@@ -336,7 +336,7 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
     elif all_q.device != dev:
         all_q = all_q.to(dev)
     tensor = torch.from_numpy if dev.type == "cpu" else (lambda a: from_host(a, dev))  # (the host's: ~0.7 us less each)
-    return IKResult(
+    return IKResult._of(
         q=q,
         success=tensor(success),
         pos_err=tensor(pos_err),

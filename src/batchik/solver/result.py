@@ -144,6 +144,18 @@ class IKResult:
     def __getstate__(self) -> dict:
         return {f: getattr(self, f) for f in self.__dict__}  # (deferred values computed: no closures pickled)
 
+    @classmethod
+    def _of(cls, **values) -> IKResult:
+        """The result of ``values`` (field names; every field without a default given, the others
+        defaulting as the dataclass's), its fields' storage filled at once: what ``__init__`` does
+        through each frozen field (26 calls, ~6 us of a one-target solve). The finish's constructor."""
+        missing = _REQUIRED - values.keys()
+        if missing:
+            raise TypeError(f"IKResult: missing field(s) {sorted(missing)}")
+        out = object.__new__(cls)
+        out.__dict__.update({name: make() for name, make in _DEFAULTS}, **values)
+        return out
+
     @property
     def success_rate(self) -> float:
         """Fraction of targets solved."""
@@ -213,3 +225,22 @@ class IKResult:
             out["iterations_mean"] = float(self.iterations.double().mean())
         out.update({f"{k}_s": v for k, v in self.timings.items()})
         return out
+
+
+def _field_defaults() -> tuple[frozenset, tuple]:
+    """:meth:`IKResult._of`'s table: the fields without a default, and ``(name, make)`` for the others
+    (``make()`` a fresh default, as the dataclass's factory makes one)."""
+    from dataclasses import fields
+
+    required, defaults = [], []
+    for f in fields(IKResult):
+        if f.default_factory is not MISSING:
+            defaults.append((f.name, f.default_factory))
+        elif f.default is not MISSING:  # (a _Deferrable field's is its descriptor's own default)
+            defaults.append((f.name, lambda v=f.default: v))
+        else:
+            required.append(f.name)
+    return frozenset(required), tuple(defaults)
+
+
+_REQUIRED, _DEFAULTS = _field_defaults()
