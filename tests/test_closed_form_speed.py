@@ -183,36 +183,17 @@ def test_the_panda_reach_check_holds_for_reachable_targets_and_skips_far_ones():
 
 
 @pytest.mark.parametrize("name", ["panda", "ur5"])
-def test_first_seeds_converged_is_the_per_target_lms_own_stop(name):
-    """Exact branches, branches a little off (converged, maybe not polished) and far off: the shortcut's
-    test says True exactly where the per-target LM stops at its first evaluation on slot 0."""
-    from batchik.solver.pinocchio_lm import first_seeds_converged, pinocchio_lm
+@pytest.mark.parametrize("engine", ["pinocchio", "compiled"])
+def test_the_first_seed_test_is_the_engines_own_stop(name, engine):
+    """Exact branches, branches a little off (converged, maybe not polished) and far off: the exact
+    shortcut's test (``Engine.stops_at_first_seeds``: the per-target LM's on Pinocchio, the kernel's
+    on its float64 chain) says True exactly where that engine stops at its first evaluation on slot 0
+    (no iteration, slot 0 converged), target by target and for the batch."""
+    from batchik.solver.compiled import compiled_lm
+    from batchik.solver.engines import PER_TARGET
+    from batchik.solver.pinocchio_lm import pinocchio_lm
 
-    r = robot(name, torch.float32)
-    T = robot(name).fk(r.sample(12, generator=4).double())
-    seeds = make_seeds(r, T, 2, None, "library", torch.Generator().manual_seed(0), 256, fixed_library=True,
-                       dtype=torch.float64).numpy()
-    task64 = frame_task(T)
-    lo, hi = r.limits64
-    cfg = SolveConfig()
-    for shift in (0.0, 3e-14, 1e-13, 1e-9, 1e-5, 1e-2):  # (near 1e-13: polished or not, target by target)
-        s = seeds.copy()
-        s[:, 0] = np.clip(s[:, 0] + shift * np.cos(np.arange(r.dof) + 1.0), lo, hi)
-        for b in range(len(T)):
-            one = s[b:b + 1]
-            lm = pinocchio_lm(r, task64.take(torch.tensor([b])), one, cfg, torch.Generator().manual_seed(0))
-            stops = int(lm.iterations[0]) == 0 and bool(lm.converged[0, 0])
-            assert first_seeds_converged(r, task64.take(torch.tensor([b])), r.wrap_host(one[:, 0]), cfg) == stops, (
-                shift, b)
-
-
-@pytest.mark.parametrize("name", ["panda", "ur5"])
-def test_the_kernels_first_seed_test_is_its_own_stop(name):
-    """The compiled engine's shortcut test (``compiled.first_seeds_stop``) on exact branches, branches a
-    little off and far off: True exactly where the kernel stops at its first evaluation on slot 0 (no
-    iteration, slot 0 converged), target by target and for the batch (all of them)."""
-    from batchik.solver.compiled import compiled_lm, first_seeds_stop
-
+    stops_at, run = (PER_TARGET, pinocchio_lm) if engine == "pinocchio" else (COMPILED, compiled_lm)
     r = robot(name, torch.float32)
     T = robot(name).fk(r.sample(12, generator=4).double())
     seeds = make_seeds(r, T, 2, None, "library", torch.Generator().manual_seed(0), 256, fixed_library=True,
@@ -221,13 +202,14 @@ def test_the_kernels_first_seed_test_is_its_own_stop(name):
     lo, hi = r.limits64
     cfg = SolveConfig()
     seen = set()
-    for shift in (0.0, 3e-14, 1e-13, 1e-9, 1e-5, 1e-2):
+    for shift in (0.0, 3e-14, 1e-13, 1e-9, 1e-5, 1e-2):  # (near 1e-13: polished or not, target by target)
         s = seeds.copy()
         s[:, 0] = np.clip(s[:, 0] + shift * np.cos(np.arange(r.dof) + 1.0), lo, hi)
-        lm = compiled_lm(r, task64, s, cfg, torch.Generator().manual_seed(0))
+        lm = run(r, task64, s, cfg, torch.Generator().manual_seed(0))
         stops = (lm.on_host("iterations") == 0) & lm.on_host("converged")[:, 0]
         for b in range(len(T)):
-            assert first_seeds_stop(r, task64.take(torch.tensor([b])), s[b:b + 1, 0], cfg) == stops[b], (shift, b)
-        assert first_seeds_stop(r, task64, s[:, 0], cfg) == bool(stops.all())
+            one = task64.take(torch.tensor([b]))
+            assert stops_at.stops_at_first_seeds(r, one, s[b:b + 1, 0], cfg) == stops[b], (shift, b)
+        assert stops_at.stops_at_first_seeds(r, task64, s[:, 0], cfg) == bool(stops.all())
         seen.update(stops.tolist())
     assert seen == {True, False}

@@ -652,8 +652,8 @@ def _below_pi(dtype: torch.dtype) -> float:
 
 
 _HOST_WRAP = (torch.float32, torch.float64)
-_NOTHING_WRAPPED = np.empty((0, 0))  # (_inside_kernel's w where no joint is continuous: never read)
 """The dtypes :func:`wrap_angles` finishes on the host."""
+_NOTHING_WRAPPED = np.empty((0, 0))  # (_inside_kernel's w where no joint is continuous: never read)
 
 
 def _host_wrap(q: torch.Tensor, mask: np.ndarray) -> torch.Tensor | None:
@@ -737,9 +737,9 @@ def _inside_kernel(q, lo, hi, w, mask, single, round_lo, round_hi, out):
     :meth:`Robot.wrap_host`'s): each joint of ``q (N, dof)`` float64 clipped into ``[lo, hi]`` (NaN kept,
     as numpy's ``minimum(maximum(.))``), a joint where ``mask`` taken from ``w (N, n_mask)`` instead, its
     ``atan2(sin q, cos q)`` (numpy's), ``-pi`` moved to ``pi`` (a continuous joint's limits are
-    infinite: the clip would keep it); ``single``: rounded to float32
-    with a value rounded past ``round_lo``/``round_hi`` moved back by one ulp. The clip, the wrap's
-    ends and the rounding of a one-target solve in one call, not numpy's and two kernels' ~5 us."""
+    infinite: the clip would keep it); ``single``: rounded to float32 with a value rounded past
+    ``round_lo``/``round_hi`` moved back by one ulp. The clip, the wrap's ends and the rounding of a
+    one-target solve in one call, not numpy's and two kernels' ~5 us."""
     for i in range(q.shape[0]):
         c = 0
         for j in range(q.shape[1]):

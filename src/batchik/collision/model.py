@@ -32,7 +32,7 @@ every pair does, an ``InputError``.
 
 Against the world, every geometry above a joint of the chain is checked, not the base's segment
 (``geometry_world``); a link that a locked joint holds is checked although no variable moves it, and
-a solve whose world it touches warns (:class:`StaticCollisionWarning`, from
+a solve whose world it touches warns (:class:`batchik.errors.StaticCollisionWarning`, from
 :meth:`batchik.Oracle.held_contacts`).
 """
 
@@ -55,7 +55,7 @@ import pinocchio as pin
 import torch
 
 from ..checks import check_number
-from ..errors import InputError, InputTypeError, SRDFWarning, StaticCollisionWarning
+from ..errors import InputError, InputTypeError, SRDFWarning
 from ..io import file_sha256
 from ..registry import bundled_srdf
 from .spheres import fit_spheres, geometry_mesh

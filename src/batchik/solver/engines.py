@@ -23,7 +23,7 @@ chunks of ``SolveConfig.max_problems`` problems (``batchik.solver.pipeline``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Callable, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -255,7 +255,7 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
 
 
 def exact_answers(robot: Robot, task64: FrameTask, seeds64: np.ndarray, cfg: SolveConfig, t_start: float,
-                  stops=None) -> IKResult | None:
+                  stops: Callable[..., bool] | None = None) -> IKResult | None:
     """A host engine's result, without its machinery, where every target's first seed
     ``seeds64[:, 0]`` (the closed form's first branch inside the limits) is exact and Pinocchio
     accepts it; None otherwise (the engine then runs as usual). The same result: the engine would stop
