@@ -160,8 +160,8 @@ def test_dataset_of_a_task_list_equals_the_keyword_call_verifies_and_resumes(tmp
     kw = dict(seed=3, shard_size=4, batch_size=4, seeds_per_target=2, workers=1, progress="none")
     tasks = [Pose("left_gripper"), FreeAxis("right_gripper", axis="x", rot_tol=1e-3)]
     a = batchik.generate_dataset("baxter", 6, tmp_path / "a", tasks=tasks, **kw)
-    b = batchik.generate_dataset("baxter", 6, tmp_path / "b", frame_options={"right_gripper": {"free_axis": "x",
-                                 "rot_tol": 1e-3}}, **kw)
+    batchik.generate_dataset("baxter", 6, tmp_path / "b", frame_options={"right_gripper": {"free_axis": "x",
+                             "rot_tol": 1e-3}}, **kw)
     ra, rb = _rows(tmp_path / "a"), _rows(tmp_path / "b")
     assert all(np.array_equal(ra[k], rb[k]) for k in rb) and a.solved == 6
     problem = read_manifest(tmp_path / "a").settings.problem

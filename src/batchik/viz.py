@@ -113,8 +113,6 @@ def _as_base(robot: Robot, base_pose, k: int, name: str = "base_pose", q_name: s
     """``base_pose`` of a floating robot as float64 ``(k, 7)`` ``[x, y, z, qx, qy, qz, qw]`` (the
     quaternion normalised, as Pinocchio's free flyer takes it, ``qw >= 0``); one pose is used for every row.
     ``None`` for a fixed base (which refuses a ``base_pose``)."""
-    import pinocchio as pin
-
     if not robot.floating and base_pose is None:
         return None
     if base_pose is None:
