@@ -18,7 +18,11 @@ weight as its cost), a small ``PostureTask``, joint limits; each frame runs ``--
 (``solve_ik`` with daqp, integrated at dt = 1/fps) from the previous frame's answer, as GMR does. Both
 answers are measured by the same float64 code (``batchik.retargeting``'s metrics, on a Pinocchio model
 of the URDF): frames within the mapping's tolerances, foot sliding, floor penetration, velocity-limit
-violations, jitter. The robot is loaded into MuJoCo from the same URDF (a free joint added at its root).
+violations, jitter, tracking error (each keypoint task's mean distance to its target over a clip's
+frames, averaged over keypoints and clips). The robot is loaded into MuJoCo from the same URDF (a free
+joint added at its root). The last row is batchik's metrics on the clips mink ran (from the same batched
+call, not timed apart): a maximum over 64 clips is no measure beside one over 3, so the metrics are
+compared on that row.
 
 Run:  .venv/bin/python benchmarks/bench_retarget.py [--robot g1] [--clips 64] [--seconds 4] [--mink-clips 3]
 Needs: pip install -e ".[bench]" (mink, a benchmark peer only). Results:
@@ -185,12 +189,14 @@ def main() -> None:
             rows.append(m)
         agg = lambda k, f=max: f(r[k] for r in rows)  # noqa: E731
         return {"solver": label, "clips": len(clip_ids), "frames": nframes, "wall_s": wall,
-                "frames_per_s": nframes / wall, "within_tolerances": within / nframes,
+                "frames_per_s": None if wall is None else nframes / wall, "within_tolerances": within / nframes,
                 "foot_sliding_max_mm": 1000 * agg("foot_sliding_max"),
                 "floor_penetration_max_mm": 1000 * agg("floor_penetration_max"),
                 "velocity_violations": sum(r["velocity_violations"] for r in rows),
                 "self_collisions": sum(r["self_collisions"] for r in rows),
-                "jitter": float(np.mean([r["jitter"] for r in rows]))}
+                "jitter": float(np.mean([r["jitter"] for r in rows])),
+                # (each clip's mean error over its frames, per keypoint task: the mean over keypoints and clips)
+                "tracking_mean_mm": 1000 * float(np.mean([np.mean(list(r["tracking_error"].values())) for r in rows]))}
 
     bq = [out.q[c, : int(out.valid[c].sum())] for c in range(len(clips))]
     bb = [out.base_pose[c, : int(out.valid[c].sum())] for c in range(len(clips))]
@@ -198,7 +204,11 @@ def main() -> None:
     table = [summary("batchik (whole call)", bq, bb, out.timings["total"], frames, every),
              summary("batchik (solving loop)", bq, bb, out.timings["solve"], frames, every),
              summary(f"mink ({args.mink_iters} QP steps/frame)", mk["q"], mk["base_pose"], mk["wall_s"],
-                     sum(len(q) for q in mk["q"]), picked)]
+                     sum(len(q) for q in mk["q"]), picked),
+             # (the metrics of the clips mink ran, from the same batched call: maxima and means over the same
+             # clips; over every clip the maxima can only be larger)
+             summary("batchik, mink's clips (same call)", [bq[c] for c in picked], [bb[c] for c in picked], None,
+                     sum(len(bq[c]) for c in picked), picked)]
     ratio = table[1]["frames_per_s"] / table[2]["frames_per_s"]
     ratio_call = table[0]["frames_per_s"] / table[2]["frames_per_s"]
     env = {"date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "cpus": os.cpu_count(),
@@ -208,20 +218,32 @@ def main() -> None:
              f"squat in turn, variants); batchik: {args.clips} clips in one call; mink: {len(picked)} of them, one at a "
              "time (its cost per frame does not depend on the number of clips)", "",
              "| solver | clips | frames | wall s | frames/s | within tolerances | foot sliding max mm | "
-             "floor penetration max mm | velocity violations | self-collision frames | jitter rad/s^2 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "floor penetration max mm | velocity violations | self-collision frames | jitter rad/s^2 | "
+             "tracking mean mm |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in table:
-        lines.append(f"| {r['solver']} | {r['clips']} | {r['frames']:,} | {r['wall_s']:.1f} | {r['frames_per_s']:,.1f} | "
+        wall, rate = ("-", "-") if r["wall_s"] is None else (f"{r['wall_s']:.1f}", f"{r['frames_per_s']:,.1f}")
+        lines.append(f"| {r['solver']} | {r['clips']} | {r['frames']:,} | {wall} | {rate} | "
                      f"{100 * r['within_tolerances']:.1f}% | {r['foot_sliding_max_mm']:.2f} | "
                      f"{r['floor_penetration_max_mm']:.2f} | {r['velocity_violations']} | {r['self_collisions']} | "
-                     f"{r['jitter']:.1f} |")
+                     f"{r['jitter']:.1f} | {r['tracking_mean_mm']:.1f} |")
     fallback = sum(m["fallback_frames"] for m in out.metrics)
     retries = sum(m.get("collision_retries", 0) for m in out.metrics)
     unsolved = int((out.valid & ~out.success).sum())
     bar = "met" if ratio_call >= BAR else f"not met: {BAR / max(ratio_call, 1e-9):,.0f}x short (whole call), " \
         f"{BAR / max(ratio, 1e-9):,.0f}x short (solving loop)"
+    ours, theirs = table[3], table[2]
+    compared = []  # (lower is better for every one of them)
+    for key, label in (("foot_sliding_max_mm", "foot sliding"), ("floor_penetration_max_mm", "penetration"),
+                       ("velocity_violations", "velocity violations"), ("self_collisions", "self-collisions"),
+                       ("jitter", "jitter"), ("tracking_mean_mm", "tracking")):
+        word = "equal" if ours[key] == theirs[key] else "better" if ours[key] < theirs[key] else "worse"
+        compared.append(f"{label} {word} ({ours[key]:.3g} vs {theirs[key]:.3g})")
+    within = "equal" if ours["within_tolerances"] == theirs["within_tolerances"] else \
+        "better" if ours["within_tolerances"] > theirs["within_tolerances"] else "worse"
     lines += ["", f"batchik / mink frames/s: {ratio:.1f}x (solving loop), {ratio_call:.1f}x (whole call); "
               f"the bar, batchik >= {BAR}x mink's frames/s at equal or better metrics: {bar}",
+              f"batchik's metrics on mink's clips against mink's: within tolerances {within}, " + ", ".join(compared),
               "batchik's call: " + ", ".join(f"{k} {v:.2f} s" for k, v in out.timings.items())
               + f"; {fallback} frames solved again by velocity-capped differential IK, {retries} with the "
               f"self-collision task (their answers touching themselves), {unsolved} left unsolved",
@@ -234,6 +256,7 @@ def main() -> None:
     stem = "bench_retarget" if args.robot == "g1" else f"bench_retarget_{Path(args.robot).stem}"
     (folder / f"{stem}.md").write_text(text)
     (folder / f"{stem}.json").write_text(json.dumps({"environment": env, "rows": table, "ratio": ratio,
+                                                            "metrics_on_minks_clips": compared,
                                                             "ratio_whole_call": ratio_call, "timings": out.timings,
                                                             "warm_up_s": cold},
                                                            indent=1))
