@@ -213,3 +213,36 @@ def test_the_first_seed_test_is_the_engines_own_stop(name, engine):
         assert stops_at.stops_at_first_seeds(r, task64, s[:, 0], cfg) == bool(stops.all())
         seen.update(stops.tolist())
     assert seen == {True, False}
+
+
+@pytest.mark.parametrize("name", ["panda", "ur5"])
+@pytest.mark.parametrize("kind", ["pose", "position"])
+def test_the_kernels_first_pass_leaves_the_records_the_kernel_leaves(name, kind, monkeypatch):
+    """From ``compiled.FIRST_PASS_MIN_TARGETS`` targets a closed-form robot's chain kernel runs only on
+    the targets whose first seed it would not stop on at once; the others get their records from
+    the lean first pass. Every record (q, errors, scores, flags, iterations of every slot) is the
+    kernel's own, bit for bit, on a batch that mixes exact first seeds, seeds a little off (converged,
+    polished or not), seeds far off (iterated, restarted) and unreachable targets, with and without
+    restarts."""
+    from batchik.solver import compiled
+
+    r = robot(name, torch.float32)
+    B = 2 * compiled.FIRST_PASS_MIN_TARGETS
+    T = robot(name).fk(r.sample(B, generator=5).double())
+    T[::7, :3, 3] *= 3.0  # (out of reach: the kernel iterates and restarts, and fails)
+    seeds = make_seeds(r, T, 3, None, "library", torch.Generator().manual_seed(0), 256, fixed_library=True,
+                       dtype=torch.float64).numpy()
+    lo, hi = r.limits64
+    shifts = np.array([0.0, 0.0, 0.0, 3e-14, 1e-13, 1e-9, 1e-5, 1e-2])[np.arange(B) % 8]
+    seeds[:, 0] = np.clip(seeds[:, 0] + shifts[:, None] * np.cos(np.arange(r.dof) + 1.0), lo, hi)
+    task64 = frame_task(T, rot_weight=1.0 if kind == "pose" else 0.0)  # (0: a position task)
+    for cfg in (SolveConfig(), SolveConfig(restarts=False)):
+        fields = ("q", "pos_err", "rot_err", "converged", "iterations", "from_seed")
+        with_pass = compiled.compiled_lm(r, task64, seeds, cfg, torch.Generator().manual_seed(1))
+        monkeypatch.setattr(compiled, "FIRST_PASS_MIN_TARGETS", 10 ** 9)
+        kernel = compiled.compiled_lm(r, task64, seeds, cfg, torch.Generator().manual_seed(1))
+        monkeypatch.undo()
+        for f in fields:
+            assert np.array_equal(with_pass.on_host(f), kernel.on_host(f), equal_nan=True), (cfg.restarts, f)
+        stopped = kernel.on_host("iterations") == 0
+        assert 0 < stopped.sum() < B  # (both kinds of target in the batch)

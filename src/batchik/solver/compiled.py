@@ -203,6 +203,43 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
     out_iters = np.empty(B, dtype=np.int64)
     polish_iters = cfg.refine_iters if cfg.refine else 0
     ptol, rtol = converge_tolerances(cfg)
+    rest = None
+    if (robot.closed_form is not None and cfg.seeding == "library" and cfg.stop_when_solved
+            and B >= FIRST_PASS_MIN_TARGETS):
+        # A closed form's first seeds are its exact branches: the targets whose first seed the kernel
+        # would stop on at its first evaluation get that evaluation's record from one lean pass, and
+        # only the others run the kernel (an exact target cost it ~1.3-1.9 us against ~0.5 us for the
+        # evaluation alone; the same records, bit for bit).
+        stop = _first_records(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, ptol, rtol, polish_iters, cfg,
+                              out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+        if np.count_nonzero(stop) == B:
+            rest = np.zeros(0, dtype=np.int64)
+        else:
+            rest = np.nonzero(~stop)[0]
+    if rest is None:
+        _run_chain_kernel(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams, cfg, ptol, rtol, polish_iters,
+                          out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+    elif len(rest):
+        part = [np.ascontiguousarray(a[rest]) for a in (out_q, out_pe, out_re, out_score, out_conv, out_from_seed,
+                                                          out_iters)]
+        _run_chain_kernel(chain, kind, wp, wr, judge_rot, np.ascontiguousarray(Rt[rest]),
+                          np.ascontiguousarray(pt[rest]), np.ascontiguousarray(seeds[rest]),
+                          np.ascontiguousarray(pool[rest]), streams[rest], cfg, ptol, rtol, polish_iters, *part)
+        for whole, mine in zip((out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters), part):
+            whole[rest] = mine
+    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
+                              iterations=out_iters, from_seed=out_from_seed)
+
+
+FIRST_PASS_MIN_TARGETS = 64
+"""Targets from which a closed-form robot's chain kernel is preceded by :func:`_first_records`' lean
+pass (below, the kernel's own first evaluation costs about as much as the pass's set-up)."""
+
+
+def _run_chain_kernel(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams, cfg: SolveConfig, ptol, rtol,
+                      polish_iters, out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters) -> None:
+    """The chain kernel on the targets of ``seeds (B, S, dof)``, its records into the ``out_*`` arrays."""
+    B = seeds.shape[0]
     args = (chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, chain.lo, chain.hi, chain.slo,
             chain.sspan, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams,
             cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping, cfg.max_damping,
@@ -213,8 +250,23 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
     else:
         with _threads(chunk=1):  # (its prange takes blocks of _CHUNK targets)
             _solve_kernel(*args)
-    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
-                              iterations=out_iters, from_seed=out_from_seed)
+
+
+def _first_records(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, ptol, rtol, polish_iters, cfg: SolveConfig,
+                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters) -> np.ndarray:
+    """``(B,)`` whether the kernel stops on each target's first seed ``seeds[:, 0]`` at its first
+    evaluation (:func:`_first_stops_kernel`'s test), and, for those targets, the ``out_*`` records the
+    kernel leaves (slot 0 converged with that evaluation's errors, every other slot its seed
+    unconverged at infinite errors, no iteration); the other targets' records are not written.
+    In slices on the solve's threads (``compiled_seeding.in_slices``)."""
+    from .compiled_seeding import in_slices
+
+    B = seeds.shape[0]
+    stop = np.empty(B, dtype=np.bool_)
+    in_slices(_first_records_kernel, B, chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, kind, wp,
+              wr, judge_rot, Rt, pt, seeds, ptol, rtol, polish_iters, cfg.pos_tol, cfg.rot_tol, stop, out_q, out_pe,
+              out_re, out_score, out_conv, out_from_seed, out_iters)
+    return stop
 
 
 def _stream_starts(n: int, generator: torch.Generator | None) -> np.ndarray:
@@ -784,20 +836,61 @@ def _solve_targets(b0, b1, F, prismatic, cmap, coff, identity, lo, hi, slo, sspa
     _alive((work, free_))
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _first_stop_jit(F, prismatic, cmap, coff, identity, kind, wp, wr, judge_rot, Rt, pt, q, ptol, rtol,
+                    polish_iters, qc, R, p, Z, O, e, A, D):
+    """``_run_seed``'s first test at ``q`` (converged, and the polish done at once): returns ``(stops,
+    pos_err, rot_err)``, ``rot_err`` as ``_run_seed`` reports it. The scratch needs no zeroing: the
+    evaluation writes all it reads."""
+    cost, pe, re = _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt, pt, q, qc, R, p, Z, O, e, A, D)
+    stops = within_jit(pe, re, ptol, rtol, judge_rot) and polish_done_jit(cost, 0, True, polish_iters)
+    if kind == _POSITION:
+        re = _angle(Rt, R)
+    return stops, pe, re
+
+
 @njit(cache=True, nogil=True)
 def _first_stops_kernel(F, prismatic, cmap, coff, identity, kind, wp, wr, judge_rot, Rt, pt, q, ptol, rtol,
                         polish_iters):
-    """:func:`first_seeds_stop`: ``_run_seed``'s first test (converged, and the polish done at once) at
-    every row of ``q (B, n)``, each from fresh zeroed scratch as the kernel's."""
+    """:func:`first_seeds_stop`: ``_run_seed``'s first test at every row of ``q (B, n)``."""
     nc = F.shape[0] - 1
+    qc, R, p, Z, O = np.empty(nc), np.empty((3, 3)), np.empty(3), np.empty((3, nc)), np.empty((3, nc))
+    e, A, D = np.empty(6), np.empty((3, 3)), np.empty((3, 3))
     for b in range(q.shape[0]):
-        qc, R, p, Z, O = np.zeros(nc), np.zeros((3, 3)), np.zeros(3), np.zeros((3, nc)), np.zeros((3, nc))
-        e, A, D = np.zeros(6), np.zeros((3, 3)), np.zeros((3, 3))
-        cost, pe, re = _evaluate(F, prismatic, cmap, coff, identity, kind, wp, wr, Rt[b], pt[b], q[b], qc, R, p, Z,
-                                 O, e, A, D)
-        if not (within_jit(pe, re, ptol, rtol, judge_rot) and polish_done_jit(cost, 0, True, polish_iters)):
+        stops, _, _ = _first_stop_jit(F, prismatic, cmap, coff, identity, kind, wp, wr, judge_rot, Rt[b], pt[b], q[b],
+                                      ptol, rtol, polish_iters, qc, R, p, Z, O, e, A, D)
+        if not stops:
             return False
     return True
+
+
+@njit(cache=True, nogil=True)
+def _first_records_kernel(F, prismatic, cmap, coff, identity, kind, wp, wr, judge_rot, Rt, pt, seeds, ptol, rtol,
+                          polish_iters, pos_tol, rot_tol, stop, out_q, out_pe, out_re, out_score, out_conv,
+                          out_from_seed, out_iters, b0, b1):
+    """:func:`_first_records` on the targets ``b0`` to ``b1 - 1``: ``stop[b]``, and the kernel's records
+    (``_solve_targets``' slots as it sets them, ``_keep_seed``'s of draw 0) where it is True."""
+    S, n = seeds.shape[1], seeds.shape[2]
+    nc = F.shape[0] - 1
+    qc, R, p, Z, O = np.empty(nc), np.empty((3, 3)), np.empty(3), np.empty((3, nc)), np.empty((3, nc))
+    e, A, D = np.empty(6), np.empty((3, 3)), np.empty((3, 3))
+    for b in range(b0, b1):
+        q = seeds[b, 0]
+        stops, pe, re = _first_stop_jit(F, prismatic, cmap, coff, identity, kind, wp, wr, judge_rot, Rt[b], pt[b], q,
+                                        ptol, rtol, polish_iters, qc, R, p, Z, O, e, A, D)
+        stop[b] = stops
+        if not stops:
+            continue
+        for s in range(S):
+            out_pe[b, s] = out_re[b, s] = out_score[b, s] = np.inf
+            out_conv[b, s], out_from_seed[b, s] = False, True
+            for j in range(n):
+                out_q[b, s, j] = seeds[b, s, j]
+        score = pe / pos_tol
+        if judge_rot:
+            score = max(score, re / rot_tol)
+        out_score[b, 0], out_pe[b, 0], out_re[b, 0], out_conv[b, 0] = score, pe, re, True
+        out_iters[b] = 0
 
 
 @njit(cache=True, nogil=True)
