@@ -220,7 +220,7 @@ def test_the_first_seed_test_is_the_engines_own_stop(name, engine):
 def test_the_kernels_first_pass_leaves_the_records_the_kernel_leaves(name, kind, monkeypatch):
     """From ``compiled.FIRST_PASS_MIN_TARGETS`` targets a closed-form robot's chain kernel runs only on
     the targets whose first seed it would not stop on at once; the others get their records from
-    the lean first pass. Every record (q, errors, scores, flags, iterations of every slot) is the
+    the lean first pass. Every record (q, errors, flags and iterations of every slot) is the
     kernel's own, bit for bit, on a batch that mixes exact first seeds, seeds a little off (converged,
     polished or not), seeds far off (iterated, restarted) and unreachable targets, with and without
     restarts."""
