@@ -513,6 +513,31 @@ def test_a_second_writer_is_refused_at_once_naming_the_first(tmp_path, capsys):
     lock_dataset(out).release()  # ...and it blocks nobody: the flock died with its process
 
 
+def test_a_second_writer_while_the_first_writes_its_manifest_is_refused_by_the_lock(tmp_path):
+    """The window between a run's lock and its manifest (``atomic_write``'s temporary beside the lock,
+    the only other file then): a second run there is refused as a second writer, naming the first, not
+    as a directory of something else; and once the first is gone the directory is a new one."""
+    from batchik.datasets.lock import lock_dataset
+    from batchik.datasets.manifest import MANIFEST
+
+    out = tmp_path / "d"
+    out.mkdir()
+    first = lock_dataset(out)
+    (out / f".{MANIFEST}.tmp").write_text("{")  # (half written)
+    try:
+        with pytest.raises(batchik.DatasetError, match="being written by another batchik dataset run"):
+            batchik.generate_dataset("ur5", 20, out, shard_size=10, seeds_per_target=2, progress="none")
+    finally:
+        first.release()  # (as if that run had been killed before its manifest was renamed into place)
+    info = batchik.generate_dataset("ur5", 20, out, shard_size=10, seeds_per_target=2, progress="none")
+    assert info.rows == 20 and read_manifest(out).complete
+    (out / "other.txt").write_text("x")  # (a directory that holds anything else is still refused)
+    shutil.rmtree(out / "data")
+    (out / MANIFEST).unlink()
+    with pytest.raises(batchik.DatasetError, match="exists and is not a batchik dataset"):
+        batchik.generate_dataset("ur5", 20, out, shard_size=10, seeds_per_target=2, progress="none")
+
+
 def test_progress_shows_no_success_rate_before_the_first_target():
     log = io.StringIO()
     p = Progress(1, mode="log", stream=log, interval=0.0)

@@ -50,6 +50,11 @@ FORMAT = "batchik-dataset"
 FORMAT_VERSION = 1
 _TMP = ".tmp"
 
+_STARTING = (LOCK, "." + MANIFEST + _TMP)
+"""What a job's directory holds before its manifest is there: the lock, then the manifest's temporary
+(:func:`atomic_write`'s name). A second run that comes in between is refused by the lock, naming the
+first, not as a directory of something else."""
+
 
 @dataclass(frozen=True)
 class ShardRecord:
@@ -251,7 +256,7 @@ def open_job(directory: str | Path, fresh, read, intact, *, noun: str, folders: 
         manifest = recorded()
         if manifest.complete and all(intact(directory, r) for r in manifest.shards.values()):
             return manifest, None
-    elif directory.exists() and (not directory.is_dir() or any(p.name != LOCK for p in directory.iterdir())):
+    elif directory.exists() and (not directory.is_dir() or any(p.name not in _STARTING for p in directory.iterdir())):
         raise DatasetError(f"out: {str(directory)!r} exists and is not {noun} (no {MANIFEST}); give a new or empty "
                            "directory")
     else:
