@@ -136,6 +136,34 @@ def test_a_failing_run_is_one_line_and_its_own_exit_status(monkeypatch, capsys, 
     assert line.startswith("batchik: ") and message in line, line
 
 
+@pytest.mark.parametrize("terminated", [False, True])
+def test_an_interrupt_that_a_kernel_wrapped_is_still_an_interrupt(monkeypatch, capsys, tmp_path, terminated):
+    """Ctrl-C or SIGTERM landing while a numba kernel calls back into Python (its ``_numba_unpickle``)
+    comes out of the kernel as a ``SystemError`` whose cause is the ``KeyboardInterrupt`` (seen in a
+    fresh-clone CI, ``test_ctrl_c_stops_a_huge_cli_run_promptly_with_the_resume_message``): still the
+    interruption's one line and status; any other ``SystemError`` is not turned into one."""
+    from batchik import cli
+
+    def wrapped(args):
+        try:
+            raise cli._Terminated if terminated else KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("<function _numba_unpickle at 0x0> returned a result with an exception set") from exc
+
+    monkeypatch.setattr(cli, "_cmd_dataset", wrapped)
+    args = ["dataset", "--robot", "ur5", "--n", "10", "--out", str(tmp_path / "d")]
+    assert cli.main(args) == (143 if terminated else 130)
+    what = "terminated" if terminated else "interrupted"
+    assert _one_line_error(capsys) == f"batchik: {what}; run the same command again to resume"
+
+    def other(args):
+        raise SystemError("a bug")
+
+    monkeypatch.setattr(cli, "_cmd_dataset", other)
+    with pytest.raises(SystemError, match="a bug"):
+        cli.main(args)
+
+
 def test_an_interrupted_command_other_than_dataset_says_so_in_one_line(monkeypatch, capsys):
     from batchik import cli
 

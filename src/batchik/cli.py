@@ -49,6 +49,29 @@ def _on_sigterm(signum, frame):
     raise _Terminated
 
 
+def _interrupt_behind(exc: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C or SIGTERM that ``exc`` stands for, or None: ``exc`` itself, or the one at the root of
+    a ``SystemError`` from a numba kernel (a signal that lands while compiled code calls back into
+    Python, numba's ``_numba_unpickle``, comes out of the kernel as ``SystemError: ... returned a result
+    with an exception set``, the ``KeyboardInterrupt`` its cause)."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def _stopped(interrupt: KeyboardInterrupt, args) -> int:
+    """The one line and the exit status of a run stopped by Ctrl-C (130) or SIGTERM (143)."""
+    resume = ("; run the same command again to resume"
+              if args is not None and args.command in ("dataset", "reach", "retarget") else "")
+    what, status = ("terminated", 143) if isinstance(interrupt, _Terminated) else ("interrupted", 130)
+    print(f"batchik: {what}{resume}", file=sys.stderr)
+    return status
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -1121,12 +1144,13 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as exc:  # torch / CUDA, BrokenProcessPool, Ray
         print(f"batchik: error: {type(exc).__name__}: {_one_short_line(exc)}", file=sys.stderr)
         return 1
+    except SystemError as exc:  # (a Ctrl-C or SIGTERM that a numba kernel wrapped; anything else goes on)
+        interrupt = _interrupt_behind(exc)
+        if interrupt is None:
+            raise
+        return _stopped(interrupt, args)
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (_Terminated)
-        resume = ("; run the same command again to resume"
-                  if args is not None and args.command in ("dataset", "reach", "retarget") else "")
-        what, status = ("terminated", 143) if isinstance(exc, _Terminated) else ("interrupted", 130)
-        print(f"batchik: {what}{resume}", file=sys.stderr)
-        return status
+        return _stopped(exc, args)
     finally:
         if handled:
             signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
