@@ -212,11 +212,8 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
         # evaluation alone; the same records, bit for bit).
         stop = _first_records(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, ptol, rtol, polish_iters, cfg,
                               out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
-        if np.count_nonzero(stop) == B:
-            rest = np.zeros(0, dtype=np.int64)
-        else:
-            rest = np.nonzero(~stop)[0]
-    if rest is None:
+        rest = np.nonzero(~stop)[0]
+    if rest is None or len(rest) == B:  # (every target: the kernel on the arrays as they are)
         _run_chain_kernel(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams, cfg, ptol, rtol, polish_iters,
                           out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
     elif len(rest):
@@ -724,6 +721,17 @@ def _draw_seed(b, draw, seeds, pool, slo, sspan, streams, q):
     return True
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _fresh_slots(b, seeds, out_q, out_pe, out_re, out_score, out_conv, out_from_seed):
+    """Target ``b``'s slots before any draw: each its seed, unconverged, at infinite errors (what a slot
+    no seed runs keeps)."""
+    for s in range(seeds.shape[1]):
+        out_pe[b, s] = out_re[b, s] = out_score[b, s] = np.inf
+        out_conv[b, s], out_from_seed[b, s] = False, True
+        for j in range(seeds.shape[2]):
+            out_q[b, s, j] = seeds[b, s, j]
+
+
 @njit(cache=True, nogil=True)
 def _keep_seed(b, draw, S, q, pe, re, conv, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
                out_conv, out_from_seed):
@@ -811,11 +819,7 @@ def _solve_targets(b0, b1, F, prismatic, cmap, coff, identity, lo, hi, slo, sspa
     for b in range(b0, b1):
         if b > b0:
             work[:] = 0.0  # (each target starts from the scratch a fresh allocation gives)
-        for s in range(S):  # (a slot no seed runs keeps its seed, unconverged, at infinite errors)
-            out_pe[b, s] = out_re[b, s] = out_score[b, s] = np.inf
-            out_conv[b, s], out_from_seed[b, s] = False, True
-            for j in range(n):
-                out_q[b, s, j] = seeds[b, s, j]
+        _fresh_slots(b, seeds, out_q, out_pe, out_re, out_score, out_conv, out_from_seed)
         Rtb, ptb = _unowned(Rt[b]), _unowned(pt[b])
         draw, solved, iters = 0, False, 0
         while True:
@@ -870,7 +874,7 @@ def _first_records_kernel(F, prismatic, cmap, coff, identity, kind, wp, wr, judg
                           out_from_seed, out_iters, b0, b1):
     """:func:`_first_records` on the targets ``b0`` to ``b1 - 1``: ``stop[b]``, and the kernel's records
     (``_solve_targets``' slots as it sets them, ``_keep_seed``'s of draw 0) where it is True."""
-    S, n = seeds.shape[1], seeds.shape[2]
+    S = seeds.shape[1]
     nc = F.shape[0] - 1
     qc, R, p, Z, O = np.empty(nc), np.empty((3, 3)), np.empty(3), np.empty((3, nc)), np.empty((3, nc))
     e, A, D = np.empty(6), np.empty((3, 3)), np.empty((3, 3))
@@ -881,15 +885,9 @@ def _first_records_kernel(F, prismatic, cmap, coff, identity, kind, wp, wr, judg
         stop[b] = stops
         if not stops:
             continue
-        for s in range(S):
-            out_pe[b, s] = out_re[b, s] = out_score[b, s] = np.inf
-            out_conv[b, s], out_from_seed[b, s] = False, True
-            for j in range(n):
-                out_q[b, s, j] = seeds[b, s, j]
-        score = pe / pos_tol
-        if judge_rot:
-            score = max(score, re / rot_tol)
-        out_score[b, 0], out_pe[b, 0], out_re[b, 0], out_conv[b, 0] = score, pe, re, True
+        _fresh_slots(b, seeds, out_q, out_pe, out_re, out_score, out_conv, out_from_seed)
+        _keep_seed(b, 0, S, q, pe, re, True, pos_tol, rot_tol, judge_rot, out_q, out_score, out_pe, out_re,
+                   out_conv, out_from_seed)
         out_iters[b] = 0
 
 
