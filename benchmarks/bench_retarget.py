@@ -233,17 +233,19 @@ def main() -> None:
     bar = "met" if ratio_call >= BAR else f"not met: {BAR / max(ratio_call, 1e-9):,.0f}x short (whole call), " \
         f"{BAR / max(ratio, 1e-9):,.0f}x short (solving loop)"
     ours, theirs = table[3], table[2]
-    compared = []  # (lower is better for every one of them)
-    for key, label in (("foot_sliding_max_mm", "foot sliding"), ("floor_penetration_max_mm", "penetration"),
-                       ("velocity_violations", "velocity violations"), ("self_collisions", "self-collisions"),
-                       ("jitter", "jitter"), ("tracking_mean_mm", "tracking")):
-        word = "equal" if ours[key] == theirs[key] else "better" if ours[key] < theirs[key] else "worse"
+    compared = []
+    for key, label, higher_better in (("within_tolerances", "within tolerances", True),
+                                      ("foot_sliding_max_mm", "foot sliding", False),
+                                      ("floor_penetration_max_mm", "penetration", False),
+                                      ("velocity_violations", "velocity violations", False),
+                                      ("self_collisions", "self-collisions", False), ("jitter", "jitter", False),
+                                      ("tracking_mean_mm", "tracking", False)):
+        a, b = (ours[key], theirs[key]) if not higher_better else (theirs[key], ours[key])
+        word = "equal" if a == b else "better" if a < b else "worse"
         compared.append(f"{label} {word} ({ours[key]:.3g} vs {theirs[key]:.3g})")
-    within = "equal" if ours["within_tolerances"] == theirs["within_tolerances"] else \
-        "better" if ours["within_tolerances"] > theirs["within_tolerances"] else "worse"
     lines += ["", f"batchik / mink frames/s: {ratio:.1f}x (solving loop), {ratio_call:.1f}x (whole call); "
               f"the bar, batchik >= {BAR}x mink's frames/s at equal or better metrics: {bar}",
-              f"batchik's metrics on mink's clips against mink's: within tolerances {within}, " + ", ".join(compared),
+              "batchik's metrics on mink's clips against mink's: " + ", ".join(compared),
               "batchik's call: " + ", ".join(f"{k} {v:.2f} s" for k, v in out.timings.items())
               + f"; {fallback} frames solved again by velocity-capped differential IK, {retries} with the "
               f"self-collision task (their answers touching themselves), {unsolved} left unsolved",
