@@ -84,7 +84,8 @@ def test_one_step_equals_the_batched_lms_step(name, rot_weight):
 
 
 def _counting(monkeypatch):
-    """The seeds' shapes of every compiled chain solve (the engine's)."""
+    """The seeds' shapes of every compiled chain solve (the engine's, and the one-target lane's:
+    ``batchik.solver.one_target``)."""
     calls = []
 
     def counted(run):
@@ -93,7 +94,8 @@ def _counting(monkeypatch):
             return run(*args, **kwargs)
         return wrapped
 
-    monkeypatch.setattr(importlib.import_module("batchik.solver.engines"), "compiled_lm", counted(compiled.compiled_lm))
+    for module in ("batchik.solver.engines", "batchik.solver.one_target"):
+        monkeypatch.setattr(importlib.import_module(module), "compiled_lm", counted(compiled.compiled_lm))
     return calls
 
 

@@ -216,7 +216,13 @@ def finish(
         return seed, q_out, verdict
 
     rows = np.arange(B)
-    seed, q_out, v = polish(rows, 0)
+    if B == 1 and collision is None:  # (one row: polish_and_judge's own work, without its slices' bookkeeping)
+        seed = order[:, 0]
+        q_out, v, t_refine, t_judge = finish_rows(robot, all_q64[0, seed], task64, cfg, None, None, distances,
+                                                  lm.polished, False)
+        spent["refine"], spent["judge"] = t_refine, t_judge
+    else:
+        seed, q_out, v = polish(rows, 0)
     # (The first verdict's arrays and q_out are this call's own, updated in place below: no copies.)
     seed_index, q_best = seed, q_out
     pos_err, rot_err, within, success = v.pos_err, v.rot_err, v.within_limits, v.success
@@ -325,7 +331,8 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         # The host's Cholesky test of J J^T (near_singular given J) flags as svdvals does at a
         # seventh of its cost (10,000 Kinova targets: 10 against 70 ms, the Jacobians included); the
         # Jacobians where it is read, at a copy of q as it is now (a caller may change q in place).
-        J = lambda q_now=q.detach().to(robot.dtype).clone(): jacobian(robot, q_now)  # noqa: E731
+        # (A numpy copy: a third of torch's detach, cast and clone.)
+        J = lambda q_now=q.detach().numpy().copy(): jacobian(robot, torch.from_numpy(q_now).to(robot.dtype))  # noqa: E731
     singular = None
     if robot.serial:  # (computed where read, from what it reads now: the Jacobians are q's own)
         singular = Later(lambda: near_singular(robot, q, J=J() if callable(J) else J))

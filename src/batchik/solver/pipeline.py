@@ -45,6 +45,7 @@ from .finish import finish, make_result, merge_rows, mesh_check, on_robot, polis
 from .implicit import UnsolvedTargetWarning, attach_gradients
 from ..tasks.frames import FRAME_NUMBERS
 from .lm import LMOutput, prefer_clear
+from .one_target import solve_one_target, takes_one_target
 from .problem import Problem, frame_problem, frames_problem
 from .result import IKResult
 from .secondary import lower_costs_in_null_space
@@ -209,6 +210,12 @@ def solve(
     if locked is not None:
         robot = robot.lock(locked)
     config = _config(config, settings)
+    if (initial_q is None and differentiable is False and free_axis is None and pos_bounds is None
+            and rot_bounds is None and self_collision is False and world is None and type(margin) is float
+            and margin == 0.0 and srdf is None and min_distance is False and frame_mask is None
+            and frame_options is None and initial_base_pose is None and extra_tasks is None
+            and takes_one_target(robot, targets, config)):  # the common one-target call, by its stages directly
+        return solve_one_target(robot, targets, config, generator, t_start)
     n_threads = solve_threads(config.threads, _target_count(targets) * config.seeds_per_target, robot.device)
     with torch_threads(n_threads):
         if initial_base_pose is not None and not robot.floating:

@@ -153,7 +153,12 @@ class IKResult:
         if missing:
             raise TypeError(f"IKResult: missing field(s) {sorted(missing)}")
         out = object.__new__(cls)
-        out.__dict__.update({name: make() for name, make in _DEFAULTS}, **values)
+        storage = out.__dict__
+        storage.update(_CONSTANT_DEFAULTS)  # (immutable defaults: shared, as the dataclass shares them)
+        for name, make in _FACTORIES:  # (a fresh dict for each mutable default the caller left out)
+            if name not in values:
+                storage[name] = make()
+        storage.update(values)
         return out
 
     @property
@@ -227,20 +232,21 @@ class IKResult:
         return out
 
 
-def _field_defaults() -> tuple[frozenset, tuple]:
-    """:meth:`IKResult._of`'s table: the fields without a default, and ``(name, make)`` for the others
-    (``make()`` a fresh default, as the dataclass's factory makes one)."""
+def _field_defaults() -> tuple[frozenset, dict, tuple]:
+    """:meth:`IKResult._of`'s tables: the fields without a default, ``{name: value}`` of the fields whose
+    default is a value (immutable: None, ``()``), and ``(name, make)`` of those whose default a
+    factory makes (``make()`` a fresh one, as the dataclass's factory makes it)."""
     from dataclasses import fields
 
-    required, defaults = [], []
+    required, constant, factories = [], {}, []
     for f in fields(IKResult):
         if f.default_factory is not MISSING:
-            defaults.append((f.name, f.default_factory))
+            factories.append((f.name, f.default_factory))
         elif f.default is not MISSING:  # (a _Deferrable field's is its descriptor's own default)
-            defaults.append((f.name, lambda v=f.default: v))
+            constant[f.name] = f.default
         else:
             required.append(f.name)
-    return frozenset(required), tuple(defaults)
+    return frozenset(required), constant, tuple(factories)
 
 
-_REQUIRED, _DEFAULTS = _field_defaults()
+_REQUIRED, _CONSTANT_DEFAULTS, _FACTORIES = _field_defaults()

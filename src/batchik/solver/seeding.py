@@ -20,8 +20,8 @@ from .analytic import closed_form_branches
 from .compiled_seeding import (frames_kernel, host_tree, in_slices, nearest_into, place_bases_kernel,
                                tree_library_kernel)
 
-__all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "tree_library_seeds", "make_seeds", "align_base",
-           "solver_generator"]
+__all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "host_library_seeds", "tree_library_seeds",
+           "make_seeds", "align_base", "solver_generator"]
 
 _STREAM_KEY = 0x6261_7463_6869_6B21  # "batchik!" in ASCII: the solver's streams' key (see solver_generator)
 _MASK64 = (1 << 64) - 1
@@ -216,6 +216,16 @@ def fixed_library_seeds(robot: Robot, poses: torch.Tensor, k: int, library_size:
                                 p_l, r_l, min(k, p_l.shape[1]), ROT_SCALE**2)
     seeds = lib[idx]
     return seeds if host else torch.from_numpy(seeds).to(robot.device)
+
+
+def host_library_seeds(robot: Robot, poses: torch.Tensor, n_drawn: int, library_size: int,
+                       generator: torch.Generator | None) -> np.ndarray:
+    """``(B, n_drawn, dof)`` float64 seeds of ``poses (B, 4, 4)`` (float64, on the CPU): :func:`make_seeds`'
+    ``"library"`` draws for a per-target engine on the host (``fixed_library``, float64, no user seeds,
+    no closed form): half of them (rounded up) the fixed library's nearest, the rest uniform draws from
+    ``generator`` (:func:`_host_library_and_uniform`)."""
+    n_near = min((n_drawn + 1) // 2, library_size)
+    return _host_library_and_uniform(robot, poses, n_near, n_drawn - n_near, library_size, generator)
 
 
 def _host_library_and_uniform(robot: Robot, poses: torch.Tensor, n_near: int, n_uniform: int, library_size: int,
@@ -587,10 +597,9 @@ def make_seeds(
     # rows: torch's small operations cost more than the values), the same values as torch's.
     host = fixed_library and not tree and robot.device.type == "cpu" and not robot.base_coordinates
     if method == "library" and n_drawn > 0:
-        n_near = min((n_drawn + 1) // 2, library_size)
         if host and not parts and (dtype or robot.dtype) == torch.float64:  # (no floating base: placed as drawn)
-            return torch.from_numpy(_host_library_and_uniform(robot, poses, n_near, n_drawn - n_near, library_size,
-                                                              generator))
+            return torch.from_numpy(host_library_seeds(robot, poses, n_drawn, library_size, generator))
+        n_near = min((n_drawn + 1) // 2, library_size)
         if tree:
             parts.append(tree_library_seeds(robot, task, n_near, library_size, generator))
         elif fixed_library:

@@ -1,0 +1,67 @@
+"""One target per call: the pipeline's stages for a single pose on a serial chain, called directly.
+
+A one-target solve spends most of its time around the work, not in it (Kinova: the compiled kernel
+~11 us of a ~350 us call; roboticstoolbox's C++ ``ik_LM`` ~150 us). For the common call -- one
+pose of a serial chain without a closed form, the compiled engine, library seeds, no other task nor
+keyword -- :func:`solve_one_target` runs the stages :func:`batchik.solve` runs (the pose's check,
+its frame task, the solve's generator, the seeds, the compiled LM, the finish) without what the
+general call needs around them: the :class:`~batchik.solver.problem.Problem`, the engine's selection,
+``make_seeds``' other cases, the threads' setting (one target runs on the calling thread). The
+result is the pipeline's, field for field (``tests/test_one_target.py`` holds it equal on many
+targets of several robots, a target Pinocchio refuses included).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from ..checks import check_poses
+from ..robots import Robot
+from ..tasks import frame_task
+from .compiled import compiled_lm
+from .config import SolveConfig, warn_if_beyond_dtype
+from .finish import finish
+from .result import IKResult
+from .seeding import host_library_seeds, solver_generator
+
+__all__ = ["takes_one_target", "solve_one_target"]
+
+_ONE_POSE = ((4, 4), (7,), (1, 4, 4), (1, 7))
+
+
+def takes_one_target(robot: Robot, targets, config: SolveConfig) -> bool:
+    """Whether :func:`solve_one_target` answers ``solve(robot, targets, config)`` as the pipeline
+    would: one pose (``(4, 4)``, ``(7,)``, ``(1, 4, 4)``, ``(1, 7)``; a host array or a CPU tensor
+    without a graph) of a serial chain without a closed form on the CPU, the compiled engine's
+    settings (``method="lm"``, engine ``"auto"`` or ``"compiled"``), library seeds, a full pose, no
+    costs, no judging of every seed, the automatic threads. The keywords of :func:`batchik.solve`
+    beyond ``config`` and ``generator`` are the caller's to check (their defaults only)."""
+    if type(targets) is np.ndarray:
+        if targets.shape not in _ONE_POSE:
+            return False
+    elif not (isinstance(targets, torch.Tensor) and targets.device.type == "cpu" and not targets.requires_grad
+              and tuple(targets.shape) in _ONE_POSE):
+        return False
+    return (robot.serial and robot.device.type == "cpu" and config.method == "lm"
+            and config.engine in ("auto", "compiled") and config.seeding == "library" and not config.costs
+            and not config.judge_all_seeds and config.threads is None and config.rot_weight > 0
+            and robot.closed_form is None)
+
+
+def solve_one_target(robot: Robot, targets, config: SolveConfig, generator, t_start: float) -> IKResult:
+    """:func:`batchik.solve`'s result for a call :func:`takes_one_target` takes (``t_start``: when the
+    call began), by the pipeline's own stages."""
+    warn_if_beyond_dtype(config, robot.dtype, stacklevel=4)  # (this function, solve, the user's frame)
+    poses64 = check_poses("targets", targets, single=True, device=robot.device)
+    if poses64.ndim == 2:
+        poses64 = poses64[None]
+    task64 = frame_task(poses64, pos_weight=config.pos_weight, rot_weight=config.rot_weight)
+    gen = solver_generator(generator, robot.device)
+    seeds = host_library_seeds(robot, poses64, config.seeds_per_target, config.library_size, gen)
+    lm = compiled_lm(robot, task64, seeds, config, gen)
+    result = finish(robot, task64, lm, config, t_start, time.perf_counter())
+    result.timings["total"] = time.perf_counter() - t_start
+    return result
