@@ -467,14 +467,9 @@ class Robot:
         array, the rest of the work in one compiled pass (:func:`_inside_kernel`)."""
         q = np.ascontiguousarray(q64, dtype=np.float64)
         flat = q.reshape(-1, q.shape[-1])
-        wrap = self._continuous64
-        if wrap is None:
-            w, wrap = _NOTHING_WRAPPED, self._no_wrap
-        else:
-            sub = flat[:, wrap]
-            w = np.ascontiguousarray(np.arctan2(np.sin(sub), np.cos(sub)))  # (one compiled signature)
+        wrap = self._no_wrap if self._continuous64 is None else self._continuous64
         out = np.empty(flat.shape, dtype=np.float32 if single else np.float64)
-        _inside_kernel(flat, *limits, w, wrap, single, *self._rounding_limits64, out)
+        _inside_kernel(flat, *limits, wrap, single, *self._rounding_limits64, out)
         return out.reshape(q.shape)
 
     @functools.cached_property
@@ -653,7 +648,6 @@ def _below_pi(dtype: torch.dtype) -> float:
 
 _HOST_WRAP = (torch.float32, torch.float64)
 """The dtypes :func:`wrap_angles` finishes on the host."""
-_NOTHING_WRAPPED = np.empty((0, 0))  # (_inside_kernel's w where no joint is continuous: never read)
 
 
 def _host_wrap(q: torch.Tensor, mask: np.ndarray) -> torch.Tensor | None:
@@ -732,20 +726,20 @@ round_inside = Robot.round_inside
 
 
 @njit(cache=True, nogil=True)
-def _inside_kernel(q, lo, hi, w, mask, single, round_lo, round_hi, out):
+def _inside_kernel(q, lo, hi, mask, single, round_lo, round_hi, out):
     """:meth:`Robot.clipped_inside` into ``out (N, dof)`` (with infinite limits :meth:`Robot.round_inside`'s,
     :meth:`Robot.wrap_host`'s): each joint of ``q (N, dof)`` float64 clipped into ``[lo, hi]`` (NaN kept,
-    as numpy's ``minimum(maximum(.))``), a joint where ``mask`` taken from ``w (N, n_mask)`` instead, its
-    ``atan2(sin q, cos q)`` (numpy's), ``-pi`` moved to ``pi`` (a continuous joint's limits are
-    infinite: the clip would keep it); ``single``: rounded to float32 with a value rounded past
-    ``round_lo``/``round_hi`` moved back by one ulp. The clip, the wrap's ends and the rounding of a
-    one-target solve in one call, not numpy's and two kernels' ~5 us."""
+    as numpy's ``minimum(maximum(.))``), a joint where ``mask`` wrapped instead, ``atan2(sin q, cos q)``
+    (the C library's functions, numpy's: the tests hold the two and torch's wrap equal), ``-pi`` moved
+    to ``pi`` (a continuous joint's limits are infinite: the clip would keep it); ``single``: rounded
+    to float32 with a value rounded past ``round_lo``/``round_hi`` moved back by one ulp. The clip, the
+    wrap and the rounding of a one-target solve in one call, not numpy's five small operations and a
+    kernel's (~15 us of a one-target solve on an arm with continuous joints)."""
     for i in range(q.shape[0]):
-        c = 0
         for j in range(q.shape[1]):
             if mask[j]:
-                v = w[i, c]
-                c += 1
+                x = q[i, j]
+                v = math.atan2(math.sin(x), math.cos(x))
                 if v <= -math.pi:
                     v = v + 2 * math.pi
             else:
