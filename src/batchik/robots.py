@@ -98,6 +98,11 @@ class ChainConstants:
         )
 
 
+_NO_ROWS = np.empty((0, 0))
+"""``Robot._inside``'s ``out64`` where the caller wants no float64 copy (no rows: never written; writable,
+as the copies it stands for are, so that the kernel compiles once)."""
+
+
 @dataclass(frozen=True, eq=False)
 class Robot:
     """A URDF's joints from ``base`` to one end frame ``ee`` (a serial chain) or to several
@@ -452,6 +457,13 @@ class Robot:
         compiled pass: the finish's rounding of an engine's candidates."""
         return torch.from_numpy(self._inside(q64, self.limits64, (dtype or self.dtype) != torch.float64))
 
+    def clipped_inside_judged(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, np.ndarray]:
+        """:meth:`clipped_inside` of ``q64 (n, dof)`` and the float64 values of the result (what the
+        judge reads: a float32 ``q`` widened exactly), from the same compiled pass."""
+        q = np.ascontiguousarray(q64, dtype=np.float64)
+        out64 = np.empty(q.shape)
+        return torch.from_numpy(self._inside(q, self.limits64, (dtype or self.dtype) != torch.float64, out64)), out64
+
     def wrap_host(self, q64: np.ndarray) -> np.ndarray:
         """``q64 (..., dof)`` as a new float64 array with the continuous joints wrapped to ``(-pi, pi]``
         (numpy's ``atan2(sin q, cos q)``, ``-pi`` moved to ``pi``): :meth:`round_inside`'s wrap, and the
@@ -461,15 +473,17 @@ class Robot:
             return np.array(q64, dtype=np.float64)
         return self._inside(q64, self._unbounded, False)
 
-    def _inside(self, q64: np.ndarray, limits: tuple[np.ndarray, np.ndarray], single: bool) -> np.ndarray:
+    def _inside(self, q64: np.ndarray, limits: tuple[np.ndarray, np.ndarray], single: bool,
+                out64: np.ndarray = _NO_ROWS) -> np.ndarray:
         """``q64 (..., dof)`` clipped into ``limits`` ``(lo, hi)``, its continuous joints wrapped by numpy's
         trig (the wrap's definition), rounded to float32 inside the limits where ``single``: a new
-        array, the rest of the work in one compiled pass (:func:`_inside_kernel`)."""
+        array, the rest of the work in one compiled pass (:func:`_inside_kernel`); ``out64`` (``(N, dof)``
+        float64, or no rows): also given the float64 values of the result."""
         q = np.ascontiguousarray(q64, dtype=np.float64)
         flat = q.reshape(-1, q.shape[-1])
         wrap = self._no_wrap if self._continuous64 is None else self._continuous64
         out = np.empty(flat.shape, dtype=np.float32 if single else np.float64)
-        _inside_kernel(flat, *limits, wrap, single, *self._rounding_limits64, out)
+        _inside_kernel(flat, *limits, wrap, single, *self._rounding_limits64, out, out64)
         return out.reshape(q.shape)
 
     @functools.cached_property
@@ -726,7 +740,7 @@ round_inside = Robot.round_inside
 
 
 @njit(cache=True, nogil=True)
-def _inside_kernel(q, lo, hi, mask, single, round_lo, round_hi, out):
+def _inside_kernel(q, lo, hi, mask, single, round_lo, round_hi, out, out64):
     """:meth:`Robot.clipped_inside` into ``out (N, dof)`` (with infinite limits :meth:`Robot.round_inside`'s,
     :meth:`Robot.wrap_host`'s): each joint of ``q (N, dof)`` float64 clipped into ``[lo, hi]`` (NaN kept,
     as numpy's ``minimum(maximum(.))``), a joint where ``mask`` wrapped instead, ``atan2(sin q, cos q)``
@@ -734,7 +748,9 @@ def _inside_kernel(q, lo, hi, mask, single, round_lo, round_hi, out):
     to ``pi`` (a continuous joint's limits are infinite: the clip would keep it); ``single``: rounded
     to float32 with a value rounded past ``round_lo``/``round_hi`` moved back by one ulp. The clip, the
     wrap and the rounding of a one-target solve in one call, not numpy's five small operations and a
-    kernel's (~15 us of a one-target solve on an arm with continuous joints)."""
+    kernel's (~15 us of a one-target solve on an arm with continuous joints). ``out64``: where it has
+    rows, also each result's float64 value."""
+    wide = out64.shape[0] > 0
     for i in range(q.shape[0]):
         for j in range(q.shape[1]):
             if mask[j]:
@@ -755,8 +771,12 @@ def _inside_kernel(q, lo, hi, mask, single, round_lo, round_hi, out):
                 elif np.float64(r) < round_lo[j]:
                     r = np.nextafter(r, np.float32(np.inf))
                 out[i, j] = r
+                if wide:
+                    out64[i, j] = np.float64(r)
             else:
                 out[i, j] = v
+                if wide:
+                    out64[i, j] = v
 
 
 def check_dtype(dtype: torch.dtype) -> None:

@@ -132,9 +132,8 @@ def finish_rows(
     if cfg.refine and not polished:
         lo, hi = robot.limits64
         q = oracle.refine(robot.wrap_host(np.minimum(np.maximum(q, lo), hi)), task, max_iters=cfg.refine_iters)
-    q_out = robot.clipped_inside(q, dtype)
+    q_out, q_judged = robot.clipped_inside_judged(q, dtype)  # (and its float64 values, from the same pass)
     t1 = time.perf_counter()
-    q_judged = np.asarray(q_out.numpy(), dtype=np.float64)  # (numpy's cast: a third of torch's for a few)
     verdict = oracle.judge(q_judged, task, cfg.pos_tol, task.rot_tol(cfg.rot_tol), jacobian=jacobian)
     if collision is not None:
         free, dist = oracle.collisions(q_judged, collision, distances=distances)
@@ -215,14 +214,14 @@ def finish(
         )
         return seed, q_out, verdict
 
-    rows = np.arange(B)
     if B == 1 and collision is None:  # (one row: polish_and_judge's own work, without its slices' bookkeeping)
         seed = order[:, 0]
-        q_out, v, t_refine, t_judge = finish_rows(robot, all_q64[0, seed], task64, cfg, None, None, distances,
+        s = int(seed[0])
+        q_out, v, t_refine, t_judge = finish_rows(robot, all_q64[0, s:s + 1], task64, cfg, None, None, distances,
                                                   lm.polished, False)
         spent["refine"], spent["judge"] = t_refine, t_judge
     else:
-        seed, q_out, v = polish(rows, 0)
+        seed, q_out, v = polish(np.arange(B), 0)
     # (The first verdict's arrays and q_out are this call's own, updated in place below: no copies.)
     seed_index, q_best = seed, q_out
     pos_err, rot_err, within, success = v.pos_err, v.rot_err, v.within_limits, v.success

@@ -14,7 +14,7 @@ from numba import njit
 
 from ..checks import check_q
 from ..errors import InputError
-from ..host import NUMPY_DTYPES, from_host
+from ..host import NUMPY_DTYPES, from_host, host64
 from ..robots import Robot, make_generator, round_inside
 from .analytic import closed_form_branches
 from .compiled_seeding import (frames_kernel, host_tree, in_slices, nearest_into, place_bases_kernel,
@@ -236,7 +236,7 @@ def _host_library_and_uniform(robot: Robot, poses: torch.Tensor, n_near: int, n_
     compiled pass (:func:`_library_and_uniform_kernel`): the same values to the bit (the tests hold
     them equal), without a one-target solve's dozen small array operations."""
     lib, p_l, r_l, lo, span = _host_arrays(robot, library_size)
-    T = np.ascontiguousarray(poses.detach().to("cpu", torch.float64).numpy())
+    T = np.ascontiguousarray(host64(poses))
     if n_uniform:
         u = torch.rand(T.shape[0] * n_uniform, robot.dof, generator=generator, dtype=robot.dtype,
                        device=robot.device).numpy()
