@@ -268,8 +268,9 @@ def finish(
         all_success = torch.as_tensor(vj.success.reshape(B, S), device=robot.device)
         spent["judge"] += time.perf_counter() - t_all
     timings = {"iterate": t_iter - t_start, "refine": spent["refine"], "judge": spent["judge"]}
-    return make_result(robot, task64, cfg, q_best, success, pos_err, rot_err, within, lm.iterations, seed_index, all_q,
-                   lm.converged, all_success, timings, t_start,
+    # (The engine's iterations and converged flags as tensors where the result's fields are read.)
+    return make_result(robot, task64, cfg, q_best, success, pos_err, rot_err, within, Later(lambda: lm.iterations),
+                   seed_index, all_q, Later(lambda: lm.converged), all_success, timings, t_start,
                    judged_jacobian(robot, q_best) if judge_jacobian else None, free, dist, collision)
 
 
@@ -315,7 +316,7 @@ def _ranked_kernel(pos_err, rot_err, pos_tol, rot_tol):
 
 
 def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, success: np.ndarray, pos_err: np.ndarray,
-            rot_err: np.ndarray, within: np.ndarray, iterations: torch.Tensor, seed_index: np.ndarray,
+            rot_err: np.ndarray, within: np.ndarray, iterations: torch.Tensor | Later, seed_index: np.ndarray,
             all_q: torch.Tensor, all_converged: torch.Tensor, all_success: torch.Tensor | None, timings: dict,
             t_start: float, J: np.ndarray | None = None, free: np.ndarray | None = None, dist: np.ndarray | None = None,
             collision=None, frames: tuple[str, ...] = ()) -> IKResult:
@@ -341,15 +342,18 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         all_q = Later(lambda given=all_q: _in_robot_dtype(robot, given))
     elif all_q.device != dev:
         all_q = all_q.to(dev)
-    tensor = torch.from_numpy if dev.type == "cpu" else (lambda a: from_host(a, dev))  # (the host's: ~0.7 us less each)
+    if dev.type == "cpu":  # (the host's tensors: the arrays' own memory, made where read but success)
+        tensor, later = torch.from_numpy, _later_tensor
+    else:
+        tensor = later = (lambda a: from_host(a, dev))
     return IKResult._of(
         q=q,
         success=tensor(success),
-        pos_err=tensor(pos_err),
-        rot_err=tensor(rot_err),
-        within_limits=tensor(within),
+        pos_err=later(pos_err),
+        rot_err=later(rot_err),
+        within_limits=later(within),
         iterations=iterations,
-        seed_index=tensor(seed_index),
+        seed_index=later(seed_index),
         all_q=all_q,
         all_converged=all_converged,
         all_success=all_success,
@@ -366,6 +370,11 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         collision=None if collision is None else collision.describe(),
         frames=frames,
     )
+
+
+def _later_tensor(a: np.ndarray) -> Later:
+    """A host array's tensor (its own memory), made where the result's field is read."""
+    return Later(lambda: torch.from_numpy(a))
 
 
 def _seeds_q(robot: Robot, q: torch.Tensor) -> torch.Tensor:

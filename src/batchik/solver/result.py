@@ -14,8 +14,9 @@ __all__ = ["IKResult", "Later"]
 
 class Later:
     """A field value of an :class:`IKResult` given as the function that computes it: read, it is
-    computed once and kept (a one-target solve whose caller reads ``q`` alone skips the work of the
-    fields it never reads, ~15 us of Kinova's ~250). The value is the one the eager computation gives."""
+    computed once and kept (a one-target solve whose caller reads ``q`` and ``success`` skips the
+    work of the fields it never reads: the Jacobians for ``near_singular``, ``all_q``'s rounding, the
+    tensors of the other arrays). The value is the one the eager computation gives."""
 
     __slots__ = ("compute",)
 
@@ -54,7 +55,9 @@ class IKResult:
     ``q`` is in the robot's dtype and on its device; errors are float64 values computed by
     Pinocchio for exactly that ``q``. Failing to reach a target is a result (``success`` False,
     ``q`` the closest solution found), not an exception. ``all_q`` and ``near_singular`` may be
-    computed where first read (:class:`Later`): the same values, from the returned ``q``'s own.
+    computed where first read (:class:`Later`): the same values, from the returned ``q``'s own; so
+    may the tensors of the verdict's and the engine's arrays (``pos_err``, ``rot_err``,
+    ``within_limits``, ``iterations``, ``seed_index``, ``all_converged``), made where read.
 
     Attributes:
         q: ``(B, dof)`` best solution per target, inside the joint limits.
@@ -117,13 +120,13 @@ class IKResult:
 
     q: torch.Tensor
     success: torch.Tensor
-    pos_err: torch.Tensor
-    rot_err: torch.Tensor
-    within_limits: torch.Tensor
-    iterations: torch.Tensor
-    seed_index: torch.Tensor
+    pos_err: torch.Tensor = _Deferrable()
+    rot_err: torch.Tensor = _Deferrable()
+    within_limits: torch.Tensor = _Deferrable()
+    iterations: torch.Tensor = _Deferrable()
+    seed_index: torch.Tensor = _Deferrable()
     all_q: torch.Tensor = _Deferrable()
-    all_converged: torch.Tensor
+    all_converged: torch.Tensor = _Deferrable()
     all_success: torch.Tensor | None
     pos_tol: float
     rot_tol: float | None
