@@ -661,8 +661,21 @@ def frame_task(
             raise InputError("rot_bounds: components of log3 lie in [-pi, pi]; got bounds outside", argument="rot_bounds")
         return BoundsTask(R, p, pos_lo=plo, pos_hi=phi, rot_lo=rlo, rot_hi=rhi, **weights)
     if rot_weight == 0:
-        return PositionTask(R, p, pos_weight=float(pos_weight))
-    return PoseTask(R, p, **weights)
+        return _with_host_mirrors(PositionTask(R, p, pos_weight=float(pos_weight)))
+    return _with_host_mirrors(PoseTask(R, p, **weights))
+
+
+def _with_host_mirrors(task: FrameTask) -> FrameTask:
+    """``task`` with its float64 host mirrors of ``R`` and ``p`` (:meth:`FrameTask._numpy`) taken from
+    the tensors' own memory where they are float64 CPU arrays already (the compiled engine and the
+    judge read them: a one-target solve's two conversions less)."""
+    R, p = task.R, task.p
+    if R.dtype == p.dtype == torch.float64 and R.device.type == p.device.type == "cpu" and not (
+            R.requires_grad or p.requires_grad):
+        a, b = R.numpy(), p.numpy()
+        if a.flags.c_contiguous and b.flags.c_contiguous:
+            task.__dict__["_numpy_cache"] = {"R": a, "p": b}
+    return task
 
 
 def _rotations_positions(poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
