@@ -93,7 +93,7 @@ def test_pinocchio_configuration_rows_are_the_per_row_conversion_and_give_batchi
     mid = float((r.lower64[1] + r.upper64[1]) / 2)
     for rr in (r, r.lock({r.joint_names[1]: mid})):
         pm = rr.oracle.pinocchio
-        q = rr.sample(5, generator=2).numpy()
+        q = rr.sample(200, generator=2).numpy()  # (many angles: the compiled and numpy trig alike)
         rows = pm.to_pinocchio_rows(q)
         assert np.array_equal(rows, np.stack([pm.to_pinocchio(x) for x in q]))
         np.testing.assert_allclose(pm.fk(q), rr.fk(torch.from_numpy(q)).numpy(), rtol=0, atol=1e-12)

@@ -198,6 +198,11 @@ class PinocchioModel:
         q = np.asarray(q, dtype=np.float64)
         if self._q_is_pinocchio:
             return np.ascontiguousarray(q)
+        if not self._nb and self._plain_map and self._q_slice is None:
+            # (one compiled call: numpy's copy, takes, fancy writes and trig cost a one-target judge
+            # of an arm with continuous joints ~15 us; the C library's cos and sin, as numpy's)
+            return _to_pinocchio_kernel(q, self._q_ref, self._iq_plain, self._at_plain, self._iq_cos, self._iq_sin,
+                                        self._at_unbounded)
         out = self._q_ref.copy()
         if self._q_slice is not None:
             out[self._q_slice] = q
@@ -362,3 +367,18 @@ class PinocchioModel:
             T = torch.from_numpy(self.fk(q))
             self._libraries[size] = (torch.from_numpy(q), T[:, :3, 3].contiguous(), T[:, :3, :3].reshape(size, 9))
         return self._libraries[size]
+
+
+@njit(cache=True, nogil=True)
+def _to_pinocchio_kernel(q, q_ref, iq_plain, at_plain, iq_cos, iq_sin, at_unbounded):
+    """:meth:`PinocchioModel.to_pinocchio` of one configuration ``q (dof,)`` of a fixed-base robot whose
+    variables are its written joints (no mimic map): the neutral ``q_ref (nq,)`` with each plain
+    joint's value at ``iq_plain`` and each continuous joint's ``cos, sin`` at ``iq_cos``, ``iq_sin``."""
+    out = q_ref.copy()
+    for k in range(iq_plain.shape[0]):
+        out[iq_plain[k]] = q[at_plain[k]]
+    for k in range(at_unbounded.shape[0]):
+        x = q[at_unbounded[k]]
+        out[iq_cos[k]] = math.cos(x)
+        out[iq_sin[k]] = math.sin(x)
+    return out
