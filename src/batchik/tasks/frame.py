@@ -638,7 +638,7 @@ def frame_task(
             (position only; a free axis or rotation bounds then make no sense and are refused).
     """
     B = poses.shape[0]
-    R, p = _rotations_positions(poses)
+    R, p, mirrors = _rotations_positions(poses)
     weights = {"pos_weight": float(pos_weight), "rot_weight": float(rot_weight)}
     if free_axis is not None:
         if not isinstance(free_axis, str) or free_axis not in AXES:
@@ -660,32 +660,22 @@ def frame_task(
         if bool((rlo < -math.pi).any()) or bool((rhi > math.pi).any()):
             raise InputError("rot_bounds: components of log3 lie in [-pi, pi]; got bounds outside", argument="rot_bounds")
         return BoundsTask(R, p, pos_lo=plo, pos_hi=phi, rot_lo=rlo, rot_hi=rhi, **weights)
-    if rot_weight == 0:
-        return _with_host_mirrors(PositionTask(R, p, pos_weight=float(pos_weight)))
-    return _with_host_mirrors(PoseTask(R, p, **weights))
-
-
-def _with_host_mirrors(task: FrameTask) -> FrameTask:
-    """``task`` with its float64 host mirrors of ``R`` and ``p`` (:meth:`FrameTask._numpy`) taken from
-    the tensors' own memory where they are float64 CPU arrays already (the compiled engine and the
-    judge read them: a one-target solve's two conversions less)."""
-    R, p = task.R, task.p
-    if R.dtype == p.dtype == torch.float64 and R.device.type == p.device.type == "cpu" and not (
-            R.requires_grad or p.requires_grad):
-        a, b = R.numpy(), p.numpy()
-        if a.flags.c_contiguous and b.flags.c_contiguous:
-            task.__dict__["_numpy_cache"] = {"R": a, "p": b}
+    task = PositionTask(R, p, pos_weight=float(pos_weight)) if rot_weight == 0 else PoseTask(R, p, **weights)
+    if mirrors is not None:  # (the compiled engine and the judge read them: a one-target solve's conversions less)
+        task.__dict__["_numpy_cache"] = mirrors
     return task
 
 
-def _rotations_positions(poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _rotations_positions(poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict | None]:
     """``R (B, 3, 3)`` and ``p (B, 3)`` of ``poses (B, 4, 4)``: views, carrying their graph; for a
     CPU tensor without one, contiguous copies made in numpy (a fifth of torch's two slicings for a
-    few targets, and the task's float64 mirrors, :meth:`FrameTask._numpy`, need no copy then)."""
+    few targets), and for a float64 one those arrays as the task's float64 mirrors
+    (:meth:`FrameTask._numpy`'s cache, ``{"R": ..., "p": ...}``; None otherwise)."""
     if poses.device.type != "cpu" or poses.requires_grad:
-        return poses[:, :3, :3], poses[:, :3, 3]
+        return poses[:, :3, :3], poses[:, :3, 3], None
     a = poses.numpy()
-    return torch.from_numpy(np.ascontiguousarray(a[:, :3, :3])), torch.from_numpy(np.ascontiguousarray(a[:, :3, 3]))
+    R, p = np.ascontiguousarray(a[:, :3, :3]), np.ascontiguousarray(a[:, :3, 3])
+    return torch.from_numpy(R), torch.from_numpy(p), {"R": R, "p": p} if a.dtype == np.float64 else None
 
 
 
