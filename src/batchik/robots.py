@@ -307,8 +307,11 @@ class Robot:
         return lo, hi
 
     @functools.cached_property
-    def _no_wrap(self) -> np.ndarray:
-        """A read-only all-False ``(dof,)`` mask: :meth:`_inside`'s, where no joint is continuous."""
+    def _wrapped(self) -> np.ndarray:
+        """:attr:`_continuous64`, or a read-only all-False ``(dof,)`` mask where no joint is continuous:
+        :func:`_inside_kernel`'s joints to wrap."""
+        if self._continuous64 is not None:
+            return self._continuous64
         mask = np.zeros(self.dof, dtype=bool)
         mask.flags.writeable = False
         return mask
@@ -460,9 +463,11 @@ class Robot:
     def clipped_inside_judged(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, np.ndarray]:
         """:meth:`clipped_inside` of ``q64 (n, dof)`` and the float64 values of the result (what the
         judge reads: a float32 ``q`` widened exactly), from the same compiled pass."""
-        q = np.ascontiguousarray(q64, dtype=np.float64)
-        out64 = np.empty(q.shape)
-        return torch.from_numpy(self._inside(q, self.limits64, (dtype or self.dtype) != torch.float64, out64)), out64
+        q = np.ascontiguousarray(q64, dtype=np.float64)  # (n, dof): the kernel's rows as they are
+        single = (dtype or self.dtype) != torch.float64
+        out, out64 = np.empty(q.shape, dtype=np.float32 if single else np.float64), np.empty(q.shape)
+        _inside_kernel(q, *self.limits64, self._wrapped, single, *self._rounding_limits64, out, out64)
+        return torch.from_numpy(out), out64
 
     def wrap_host(self, q64: np.ndarray) -> np.ndarray:
         """``q64 (..., dof)`` as a new float64 array with the continuous joints wrapped to ``(-pi, pi]``
@@ -481,9 +486,8 @@ class Robot:
         float64, or no rows): also given the float64 values of the result."""
         q = np.ascontiguousarray(q64, dtype=np.float64)
         flat = q.reshape(-1, q.shape[-1])
-        wrap = self._no_wrap if self._continuous64 is None else self._continuous64
         out = np.empty(flat.shape, dtype=np.float32 if single else np.float64)
-        _inside_kernel(flat, *limits, wrap, single, *self._rounding_limits64, out, out64)
+        _inside_kernel(flat, *limits, self._wrapped, single, *self._rounding_limits64, out, out64)
         return out.reshape(q.shape)
 
     @functools.cached_property

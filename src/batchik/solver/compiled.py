@@ -270,12 +270,13 @@ def _stream_starts(n: int, generator: torch.Generator | None) -> np.ndarray:
     """``(n,)`` uint64: the first states of ``n`` targets' SplitMix streams, one 64-bit draw each from
     ``generator`` (drawn into a host array where the generator is the CPU's: ~1.5 us of a one-target
     solve less than a tensor made and converted)."""
-    if generator is None or generator.device.type == "cpu":
-        out = np.empty(n, dtype=np.int64)
+    out = np.empty(n, dtype=np.int64)
+    try:  # (a CPU generator, as the compiled engines' are: its device not asked, ~2 us of a one-target solve)
         torch.from_numpy(out).random_(-(1 << 63), None, generator=generator)
         return out.view(np.uint64)
-    return host(torch.empty(n, dtype=torch.int64, device=generator.device).random_(
-        -(1 << 63), None, generator=generator)).view(np.uint64)
+    except RuntimeError:  # another device's generator: drawn there
+        return host(torch.empty(n, dtype=torch.int64, device=generator.device).random_(
+            -(1 << 63), None, generator=generator)).view(np.uint64)
 
 
 def first_seeds_stop(robot: Robot, task64: FrameTask, q: np.ndarray, cfg: SolveConfig) -> bool:
