@@ -480,8 +480,8 @@ class Robot:
 
     def _inside(self, q64: np.ndarray, limits: tuple[np.ndarray, np.ndarray], single: bool,
                 out64: np.ndarray = _NO_ROWS) -> np.ndarray:
-        """``q64 (..., dof)`` clipped into ``limits`` ``(lo, hi)``, its continuous joints wrapped by numpy's
-        trig (the wrap's definition), rounded to float32 inside the limits where ``single``: a new
+        """``q64 (..., dof)`` clipped into ``limits`` ``(lo, hi)``, its continuous joints wrapped
+        (``atan2(sin q, cos q)``, numpy's values), rounded to float32 inside the limits where ``single``: a new
         array, the rest of the work in one compiled pass (:func:`_inside_kernel`); ``out64`` (``(N, dof)``
         float64, or no rows): also given the float64 values of the result."""
         q = np.ascontiguousarray(q64, dtype=np.float64)

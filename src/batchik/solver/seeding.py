@@ -224,8 +224,14 @@ def host_library_seeds(robot: Robot, poses: torch.Tensor, n_drawn: int, library_
     ``"library"`` draws for a per-target engine on the host (``fixed_library``, float64, no user seeds,
     no closed form): half of them (rounded up) the fixed library's nearest, the rest uniform draws from
     ``generator`` (:func:`_host_library_and_uniform`)."""
-    n_near = min((n_drawn + 1) // 2, library_size)
+    n_near = _library_share(n_drawn, library_size)
     return _host_library_and_uniform(robot, poses, n_near, n_drawn - n_near, library_size, generator)
+
+
+def _library_share(n_drawn: int, library_size: int) -> int:
+    """How many of ``n_drawn`` library-seeded draws are the library's nearest: half (rounded up), at
+    most the library; the rest are uniform."""
+    return min((n_drawn + 1) // 2, library_size)
 
 
 def _host_library_and_uniform(robot: Robot, poses: torch.Tensor, n_near: int, n_uniform: int, library_size: int,
@@ -599,7 +605,7 @@ def make_seeds(
     if method == "library" and n_drawn > 0:
         if host and not parts and (dtype or robot.dtype) == torch.float64:  # (no floating base: placed as drawn)
             return torch.from_numpy(host_library_seeds(robot, poses, n_drawn, library_size, generator))
-        n_near = min((n_drawn + 1) // 2, library_size)
+        n_near = _library_share(n_drawn, library_size)
         if tree:
             parts.append(tree_library_seeds(robot, task, n_near, library_size, generator))
         elif fixed_library:
