@@ -291,6 +291,8 @@ def _native(value: object) -> object:
 
 
 def _shape_of(name: str, value: object) -> tuple[int, ...]:
+    if type(value) is np.ndarray:
+        return value.shape
     try:
         return tuple(np.shape(value))
     except (TypeError, ValueError) as exc:  # ragged lists

@@ -663,6 +663,8 @@ def frame_task(
     task = PositionTask(R, p, pos_weight=float(pos_weight)) if rot_weight == 0 else PoseTask(R, p, **weights)
     if mirrors is not None:  # (the compiled engine and the judge read them: a one-target solve's conversions less)
         task.__dict__["_numpy_cache"] = mirrors
+        if type(task) in (PoseTask, PositionTask):  # (its tensors are float64 on the CPU: the finish's to() a no-op)
+            task.__dict__["_as_is"] = {(torch.float64, "cpu")}
     return task
 
 
