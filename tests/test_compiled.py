@@ -84,18 +84,20 @@ def test_one_step_equals_the_batched_lms_step(name, rot_weight):
 
 
 def _counting(monkeypatch):
-    """The seeds' shapes of every compiled chain solve (the engine's, and the one-target lane's:
-    ``batchik.solver.one_target``)."""
+    """The seeds' shapes of every compiled chain solve (the engine's, and the one-target lane's, whose
+    kernel makes its library seeds: ``batchik.solver.one_target``)."""
     calls = []
 
-    def counted(run):
+    def counted(run, shape):
         def wrapped(*args, **kwargs):
-            calls.append(args[2].shape)
+            calls.append(shape(args[2]))
             return run(*args, **kwargs)
         return wrapped
 
-    for module in ("batchik.solver.engines", "batchik.solver.one_target"):
-        monkeypatch.setattr(importlib.import_module(module), "compiled_lm", counted(compiled.compiled_lm))
+    monkeypatch.setattr(importlib.import_module("batchik.solver.engines"), "compiled_lm",
+                        counted(compiled.compiled_lm, lambda seeds: seeds.shape))
+    monkeypatch.setattr(importlib.import_module("batchik.solver.one_target"), "library_chain_lm",
+                        counted(compiled.library_chain_lm, lambda d: (d[0].shape[0], d[4] + d[7], d[3].shape[1])))
     return calls
 
 

@@ -73,14 +73,14 @@ from .compiled_collision import collision_jacobian_jit, collision_rows_jit, held
 from .compiled_seeding import chain_values_jit, turn_about_z_jit
 from .config import SolveConfig
 from .lm import LMOutput, restart_seeds
-from .seeding import ALIGN_ROT_WEIGHT
+from .seeding import ALIGN_ROT_WEIGHT, library_and_uniform_jit
 from .step import (MIN_DAMPING, MIN_ITERS_FOR_RESTART, cap_step_jit, cholesky_solve_jit, clip_trial_jit,
                    converge_tolerances, damped_solve_jit, hold_pushed_joints_jit, next_damping_jit, next_patience_jit,
                    polish_done_jit, stalled_jit, within_jit)
 
-__all__ = ["compiled_lm", "first_seeds_stop", "supports", "chain_states", "lm_steps", "kernel_iteration_time",
-           "tree_states", "tree_residuals", "tree_steps", "tree_collision_lm", "tree_collision_rows",
-           "chain_collision_lm"]
+__all__ = ["compiled_lm", "library_chain_lm", "first_seeds_stop", "supports", "chain_states", "lm_steps",
+           "kernel_iteration_time", "tree_states", "tree_residuals", "tree_steps", "tree_collision_lm",
+           "tree_collision_rows", "chain_collision_lm"]
 
 _POSE, _POSITION = 0, 1  # the task kinds the kernel knows
 _CHUNK = 8  # targets a thread takes at a time: a hard target costs 100x an easy one, static halves would idle a core
@@ -196,11 +196,7 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
     else:
         pool = np.empty((B, 0, dof))
     streams = _stream_starts(B, generator)
-    # The outputs, each a contiguous block of one allocation, set by the kernel (numpy's fills cost ~2 us)
-    out_q = np.empty_like(seeds)
-    out_pe, out_re, out_score = np.empty((3, B, S))
-    out_conv, out_from_seed = np.empty((2, B, S), dtype=np.bool_)
-    out_iters = np.empty(B, dtype=np.int64)
+    out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters = _chain_records(B, S, dof)
     polish_iters = cfg.refine_iters if cfg.refine else 0
     ptol, rtol = converge_tolerances(cfg)
     rest = None
@@ -224,6 +220,40 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
                           np.ascontiguousarray(pool[rest]), streams[rest], cfg, ptol, rtol, polish_iters, *part)
         for whole, mine in zip((out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters), part):
             whole[rest] = mine
+    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
+                              iterations=out_iters, from_seed=out_from_seed)
+
+
+def _chain_records(B: int, S: int, dof: int) -> tuple[np.ndarray, ...]:
+    """The chain kernel's record arrays for ``B`` targets of ``S`` slots, each a contiguous block of a
+    few allocations, set by the kernel (numpy's fills cost ~2 us): ``q (B, S, dof)``, ``pos_err``,
+    ``rot_err``, ``score`` ``(B, S)``, ``converged``, ``from_seed`` ``(B, S)`` bool, ``iterations (B,)``."""
+    out_q = np.empty((B, S, dof))
+    out_pe, out_re, out_score = np.empty((3, B, S))
+    out_conv, out_from_seed = np.empty((2, B, S), dtype=np.bool_)
+    return out_q, out_pe, out_re, out_score, out_conv, out_from_seed, np.empty(B, dtype=np.int64)
+
+
+def library_chain_lm(robot: Robot, task64: FrameTask, draws: tuple, cfg: SolveConfig,
+                     generator: torch.Generator | None) -> LMOutput:
+    """:func:`compiled_lm`'s records on a serial chain without a closed form, from the seeds
+    ``seeding.library_and_uniform_jit(*draws)`` makes (``draws``: :func:`~.seeding.host_library_draws`'),
+    the seeds made in the kernel's own call on the calling thread: a few targets' solve (a one-target
+    call's separate seed pass and its conversions less). Library seeds have no Sobol restarts and no
+    closed form's first pass: the same records as :func:`compiled_lm` on those seeds."""
+    chain = _chain(robot)
+    kind, Rt, pt, wp, wr, judge_rot = _task_arrays(task64)
+    T, lib, k, n_u = draws[0], draws[3], draws[4], draws[7]
+    B, S, dof = T.shape[0], k + n_u, lib.shape[1]
+    streams = _stream_starts(B, generator)
+    records = _chain_records(B, S, dof)
+    ptol, rtol = converge_tolerances(cfg)
+    _library_serial(*draws, chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, chain.lo, chain.hi,
+                    chain.slo, chain.sspan, kind, wp, wr, judge_rot, Rt, pt, np.empty((B, 0, dof)), streams,
+                    cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping,
+                    cfg.max_damping, cfg.max_step, ptol, rtol, cfg.pos_tol, cfg.rot_tol,
+                    cfg.refine_iters if cfg.refine else 0, *records)
+    out_q, out_pe, out_re, _, out_conv, out_from_seed, out_iters = records
     return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
                               iterations=out_iters, from_seed=out_from_seed)
 
@@ -779,6 +809,20 @@ def _solve_serial(F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, 
                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
     """:func:`_solve_kernel` on the calling thread: a few targets or one thread (a parallel launch
     costs ~10 us, and ms where the pool's other thread waits for a busy core)."""
+    _solve_targets(0, seeds.shape[0], F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr,
+                   judge_rot, Rt, pt, seeds, pool, streams, max_iters, attempt_iters, restarts, stop_when_solved,
+                   init_damping, max_damping, max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
+                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+
+
+@njit(cache=True, nogil=True)
+def _library_serial(T, p_l, r_l, lib, k, s2, u, n_u, seed_lo, seed_span, F, prismatic, cmap, coff, identity, lo, hi,
+                    slo, sspan, kind, wp, wr, judge_rot, Rt, pt, pool, streams, max_iters, attempt_iters, restarts,
+                    stop_when_solved, init_damping, max_damping, max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,
+                    out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters):
+    """:func:`library_chain_lm`'s call: the library seeds (``library_and_uniform_jit``), then
+    :func:`_solve_serial`'s targets on them."""
+    seeds = library_and_uniform_jit(T, p_l, r_l, lib, k, s2, u, n_u, seed_lo, seed_span)
     _solve_targets(0, seeds.shape[0], F, prismatic, cmap, coff, identity, lo, hi, slo, sspan, kind, wp, wr,
                    judge_rot, Rt, pt, seeds, pool, streams, max_iters, attempt_iters, restarts, stop_when_solved,
                    init_damping, max_damping, max_step, ptol, rtol, pos_tol, rot_tol, polish_iters,

@@ -4,7 +4,8 @@ A one-target solve spends most of its time around the work, not in it (Kinova: t
 ~11 us of a ~350 us call; roboticstoolbox's C++ ``ik_LM`` ~150 us). For the common call -- one
 pose of a serial chain without a closed form, the compiled engine, library seeds, no other task nor
 keyword -- :func:`solve_one_target` runs the stages :func:`batchik.solve` runs (the pose's check,
-its frame task, the solve's generator, the seeds, the compiled LM, the finish) without what the
+its frame task, the solve's generator, the seeds and the compiled LM in one compiled call, the
+finish) without what the
 general call needs around them: the :class:`~batchik.solver.problem.Problem`, the engine's selection,
 ``make_seeds``' other cases, the threads' setting (one target runs on the calling thread). The
 result is the pipeline's, field for field (``tests/test_one_target.py`` holds it equal on many
@@ -21,11 +22,11 @@ import torch
 from ..checks import check_poses
 from ..robots import Robot
 from ..tasks import frame_task
-from .compiled import compiled_lm
+from .compiled import library_chain_lm
 from .config import SolveConfig, warn_if_beyond_dtype
 from .finish import finish
 from .result import IKResult
-from .seeding import host_library_seeds, solver_generator
+from .seeding import host_library_draws, solver_generator
 
 __all__ = ["takes_one_target", "solve_one_target"]
 
@@ -60,8 +61,8 @@ def solve_one_target(robot: Robot, targets, config: SolveConfig, generator, t_st
         poses64 = poses64[None]
     task64 = frame_task(poses64, pos_weight=config.pos_weight, rot_weight=config.rot_weight)
     gen = solver_generator(generator, robot.device)
-    seeds = host_library_seeds(robot, poses64, config.seeds_per_target, config.library_size, gen)
-    lm = compiled_lm(robot, task64, seeds, config, gen)
+    draws = host_library_draws(robot, poses64.numpy(), config.seeds_per_target, config.library_size, gen)
+    lm = library_chain_lm(robot, task64, draws, config, gen)
     result = finish(robot, task64, lm, config, t_start, time.perf_counter())
     result.timings["total"] = time.perf_counter() - t_start
     return result

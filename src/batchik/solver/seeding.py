@@ -20,8 +20,8 @@ from .analytic import closed_form_branches
 from .compiled_seeding import (frames_kernel, host_tree, in_slices, nearest_into, place_bases_kernel,
                                tree_library_kernel)
 
-__all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "host_library_seeds", "tree_library_seeds",
-           "make_seeds", "align_base", "solver_generator"]
+__all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "host_library_seeds", "host_library_draws",
+           "library_and_uniform_jit", "tree_library_seeds", "make_seeds", "align_base", "solver_generator"]
 
 _STREAM_KEY = 0x6261_7463_6869_6B21  # "batchik!" in ASCII: the solver's streams' key (see solver_generator)
 _MASK64 = (1 << 64) - 1
@@ -222,33 +222,34 @@ def host_library_seeds(robot: Robot, poses: torch.Tensor, n_drawn: int, library_
                        generator: torch.Generator | None) -> np.ndarray:
     """``(B, n_drawn, dof)`` float64 seeds of ``poses (B, 4, 4)`` (float64, on the CPU): :func:`make_seeds`'
     ``"library"`` draws for a per-target engine on the host (``fixed_library``, float64, no user seeds,
-    no closed form): half of them (rounded up) the fixed library's nearest, the rest uniform draws from
-    ``generator`` (:func:`_host_library_and_uniform`)."""
+    no closed form): half of them (rounded up) the fixed library's nearest poses' configurations, then
+    uniform draws from ``generator`` as :func:`random_seeds` draws them, scaled in the robot's dtype; in
+    one compiled pass (:func:`library_and_uniform_jit` of :func:`host_library_draws`): the same values to
+    the bit (the tests hold them equal), without a one-target solve's dozen small array operations."""
+    return library_and_uniform_jit(*host_library_draws(robot, poses, n_drawn, library_size, generator))
+
+
+def host_library_draws(robot: Robot, poses: torch.Tensor | np.ndarray, n_drawn: int, library_size: int,
+                       generator: torch.Generator | None) -> tuple:
+    """:func:`library_and_uniform_jit`'s arguments for :func:`host_library_seeds` (``poses`` also as a
+    float64 host array): the targets, the library's arrays, the uniform draws (drawn from ``generator``
+    here) and the sampling bounds; a compiled caller makes the seeds in its own pass."""
     n_near = _library_share(n_drawn, library_size)
-    return _host_library_and_uniform(robot, poses, n_near, n_drawn - n_near, library_size, generator)
+    n_uniform = n_drawn - n_near
+    lib, p_l, r_l, lo, span = _host_arrays(robot, library_size)
+    T = np.ascontiguousarray(poses if type(poses) is np.ndarray else host64(poses))
+    if n_uniform:
+        u = torch.rand(T.shape[0] * n_uniform, robot.dof, generator=generator, dtype=robot.dtype,
+                       device=robot.device).numpy()
+    else:
+        u = np.empty((0, robot.dof), dtype=lib.dtype)
+    return T, p_l, r_l, lib, min(n_near, lib.shape[0]), ROT_SCALE**2, u, n_uniform, lo, span
 
 
 def _library_share(n_drawn: int, library_size: int) -> int:
     """How many of ``n_drawn`` library-seeded draws are the library's nearest: half (rounded up), at
     most the library; the rest are uniform."""
     return min((n_drawn + 1) // 2, library_size)
-
-
-def _host_library_and_uniform(robot: Robot, poses: torch.Tensor, n_near: int, n_uniform: int, library_size: int,
-                              generator: torch.Generator | None) -> np.ndarray:
-    """``(B, n_near + n_uniform, dof)`` float64: :func:`fixed_library_seeds`' ``n_near`` nearest library
-    poses of each of ``poses (B, 4, 4)`` (float64, on the CPU), then :func:`random_seeds`' ``n_uniform``
-    uniform draws, drawn from ``generator`` as it draws them and scaled in the robot's dtype, in one
-    compiled pass (:func:`_library_and_uniform_kernel`): the same values to the bit (the tests hold
-    them equal), without a one-target solve's dozen small array operations."""
-    lib, p_l, r_l, lo, span = _host_arrays(robot, library_size)
-    T = np.ascontiguousarray(host64(poses))
-    if n_uniform:
-        u = torch.rand(T.shape[0] * n_uniform, robot.dof, generator=generator, dtype=robot.dtype,
-                       device=robot.device).numpy()
-    else:
-        u = np.empty((0, robot.dof), dtype=lib.dtype)
-    return _library_and_uniform_kernel(T, p_l, r_l, lib, min(n_near, lib.shape[0]), ROT_SCALE**2, u, n_uniform, lo, span)
 
 
 def _host_arrays(robot: Robot, library_size: int) -> tuple[np.ndarray, ...]:
@@ -270,8 +271,8 @@ def _host_arrays(robot: Robot, library_size: int) -> tuple[np.ndarray, ...]:
 
 
 @njit(cache=True, nogil=True)
-def _library_and_uniform_kernel(T, p_l, r_l, lib, k, s2, u, n_u, lo, span):
-    """:func:`_host_library_and_uniform`'s pass: the ``k`` nearest of the library
+def library_and_uniform_jit(T, p_l, r_l, lib, k, s2, u, n_u, lo, span):
+    """:func:`host_library_seeds`' pass, ``(B, k + n_u, dof)`` float64: the ``k`` nearest of the library
     (:func:`_nearest_by_component`, positions and flattened rotations of ``T (B, 4, 4)``; the
     library's ``p_l (3, M)``, ``r_l (9, M)``) gathered from ``lib (M, dof)``, then
     ``lo + u * span`` for the rows of ``u (B * n_u, dof)`` (in their dtype, as torch computes it)."""
