@@ -1,15 +1,15 @@
 """One target per call: the pipeline's stages for a single pose on a serial chain, called directly.
 
 A one-target solve spends most of its time around the work, not in it (Kinova: the compiled kernel
-~11 us of a ~350 us call; roboticstoolbox's C++ ``ik_LM`` ~150 us). For the common call -- one
-pose of a serial chain without a closed form, the compiled engine, library seeds, no other task nor
-keyword -- :func:`solve_one_target` runs the stages :func:`batchik.solve` runs (the pose's check,
-its frame task, the solve's generator, the seeds and the compiled LM in one compiled call, the
-finish) without what the
-general call needs around them: the :class:`~batchik.solver.problem.Problem`, the engine's selection,
-``make_seeds``' other cases, the threads' setting (one target runs on the calling thread). The
-result is the pipeline's, field for field (``tests/test_one_target.py`` holds it equal on many
-targets of several robots, a target Pinocchio refuses included).
+~11 us of a ~350 us call through the general path; roboticstoolbox's C++ ``ik_LM`` ~140 us). For the
+common call -- one pose of a serial chain without a closed form, the compiled engine, library seeds,
+no other task nor keyword -- :func:`solve_one_target` runs the stages :func:`batchik.solve` runs (the
+pose's check, its frame task, the solve's generator, the seeds and the compiled LM in one compiled
+call, the finish) without what the general call needs around them: the
+:class:`~batchik.solver.problem.Problem`, the engine's selection, ``make_seeds``' other cases, the
+threads' setting (one target runs on the calling thread). The result is the pipeline's, field for
+field (``tests/test_one_target.py`` holds it equal on many targets of several robots, a target
+Pinocchio refuses included).
 """
 
 from __future__ import annotations
