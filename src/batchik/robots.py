@@ -463,11 +463,8 @@ class Robot:
     def clipped_inside_judged(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, np.ndarray]:
         """:meth:`clipped_inside` of ``q64 (n, dof)`` and the float64 values of the result (what the
         judge reads: a float32 ``q`` widened exactly), from the same compiled pass."""
-        q = np.ascontiguousarray(q64, dtype=np.float64)  # (n, dof): the kernel's rows as they are
-        single = (dtype or self.dtype) != torch.float64
-        out, out64 = np.empty(q.shape, dtype=np.float32 if single else np.float64), np.empty(q.shape)
-        _inside_kernel(q, *self.limits64, self._wrapped, single, *self._rounding_limits64, out, out64)
-        return torch.from_numpy(out), out64
+        out64 = np.empty(np.shape(q64))
+        return torch.from_numpy(self._inside(q64, self.limits64, (dtype or self.dtype) != torch.float64, out64)), out64
 
     def wrap_host(self, q64: np.ndarray) -> np.ndarray:
         """``q64 (..., dof)`` as a new float64 array with the continuous joints wrapped to ``(-pi, pi]``

@@ -196,9 +196,8 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
     else:
         pool = np.empty((B, 0, dof))
     streams = _stream_starts(B, generator)
-    out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters = _chain_records(B, S, dof)
-    polish_iters = cfg.refine_iters if cfg.refine else 0
-    ptol, rtol = converge_tolerances(cfg)
+    records = _chain_records(B, S, dof)
+    settings = _lm_settings(cfg)
     rest = None
     if (robot.closed_form is not None and cfg.seeding == "library" and cfg.stop_when_solved
             and B >= FIRST_PASS_MIN_TARGETS):
@@ -206,22 +205,18 @@ def _chain_lm(robot: Robot, task64: FrameTask, seeds: np.ndarray, cfg: SolveConf
         # would stop on at its first evaluation get that evaluation's record from one lean pass, and
         # only the others run the kernel (an exact target cost it ~1.3-1.9 us against ~0.5 us for the
         # evaluation alone; the same records, bit for bit).
-        stop = _first_records(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, ptol, rtol, polish_iters, cfg,
-                              out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+        stop = _first_records(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, settings, records)
         rest = np.nonzero(~stop)[0]
     if rest is None or len(rest) == B:  # (every target: the kernel on the arrays as they are)
-        _run_chain_kernel(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams, cfg, ptol, rtol, polish_iters,
-                          out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+        _run_chain_kernel(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams, settings, records)
     elif len(rest):
-        part = [np.ascontiguousarray(a[rest]) for a in (out_q, out_pe, out_re, out_score, out_conv, out_from_seed,
-                                                          out_iters)]
+        part = [np.ascontiguousarray(a[rest]) for a in records]
         _run_chain_kernel(chain, kind, wp, wr, judge_rot, np.ascontiguousarray(Rt[rest]),
                           np.ascontiguousarray(pt[rest]), np.ascontiguousarray(seeds[rest]),
-                          np.ascontiguousarray(pool[rest]), streams[rest], cfg, ptol, rtol, polish_iters, *part)
-        for whole, mine in zip((out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters), part):
+                          np.ascontiguousarray(pool[rest]), streams[rest], settings, part)
+        for whole, mine in zip(records, part):
             whole[rest] = mine
-    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
-                              iterations=out_iters, from_seed=out_from_seed)
+    return _output(robot, *records)
 
 
 def _chain_records(B: int, S: int, dof: int) -> tuple[np.ndarray, ...]:
@@ -232,6 +227,21 @@ def _chain_records(B: int, S: int, dof: int) -> tuple[np.ndarray, ...]:
     out_pe, out_re, out_score = np.empty((3, B, S))
     out_conv, out_from_seed = np.empty((2, B, S), dtype=np.bool_)
     return out_q, out_pe, out_re, out_score, out_conv, out_from_seed, np.empty(B, dtype=np.int64)
+
+
+def _lm_settings(cfg: SolveConfig) -> tuple:
+    """The kernels' settings arguments, in their order after the targets' arrays: the iteration
+    budgets, restarts and stop rule, the damping and step bounds, the convergence and success
+    tolerances, the polish's iterations (0 without the refine)."""
+    ptol, rtol = converge_tolerances(cfg)
+    return (cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping, cfg.max_damping,
+            cfg.max_step, ptol, rtol, cfg.pos_tol, cfg.rot_tol, cfg.refine_iters if cfg.refine else 0)
+
+
+def _output(robot: Robot, out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters) -> LMOutput:
+    """The :class:`LMOutput` of the chain kernel's records (:func:`_chain_records`), its arrays as they are."""
+    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
+                              iterations=out_iters, from_seed=out_from_seed)
 
 
 def library_chain_lm(robot: Robot, task64: FrameTask, draws: tuple, cfg: SolveConfig,
@@ -247,15 +257,10 @@ def library_chain_lm(robot: Robot, task64: FrameTask, draws: tuple, cfg: SolveCo
     B, S, dof = T.shape[0], k + n_u, lib.shape[1]
     streams = _stream_starts(B, generator)
     records = _chain_records(B, S, dof)
-    ptol, rtol = converge_tolerances(cfg)
     _library_serial(*draws, chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, chain.lo, chain.hi,
                     chain.slo, chain.sspan, kind, wp, wr, judge_rot, Rt, pt, np.empty((B, 0, dof)), streams,
-                    cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping,
-                    cfg.max_damping, cfg.max_step, ptol, rtol, cfg.pos_tol, cfg.rot_tol,
-                    cfg.refine_iters if cfg.refine else 0, *records)
-    out_q, out_pe, out_re, _, out_conv, out_from_seed, out_iters = records
-    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
-                              iterations=out_iters, from_seed=out_from_seed)
+                    *_lm_settings(cfg), *records)
+    return _output(robot, *records)
 
 
 FIRST_PASS_MIN_TARGETS = 64
@@ -263,15 +268,13 @@ FIRST_PASS_MIN_TARGETS = 64
 pass (below, the kernel's own first evaluation costs about as much as the pass's set-up)."""
 
 
-def _run_chain_kernel(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams, cfg: SolveConfig, ptol, rtol,
-                      polish_iters, out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters) -> None:
-    """The chain kernel on the targets of ``seeds (B, S, dof)``, its records into the ``out_*`` arrays."""
+def _run_chain_kernel(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams, settings: tuple,
+                      records) -> None:
+    """The chain kernel on the targets of ``seeds (B, S, dof)`` with :func:`_lm_settings`' ``settings``, its
+    records into ``records`` (:func:`_chain_records`' arrays)."""
     B = seeds.shape[0]
     args = (chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, chain.lo, chain.hi, chain.slo,
-            chain.sspan, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams,
-            cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping, cfg.max_damping,
-            cfg.max_step, ptol, rtol, cfg.pos_tol, cfg.rot_tol,
-            polish_iters, out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
+            chain.sspan, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, streams, *settings, *records)
     if B <= _CHUNK or torch.get_num_threads() == 1:  # one thread's work: no parallel launch
         _solve_serial(*args)
     else:
@@ -279,8 +282,7 @@ def _run_chain_kernel(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, pool, strea
             _solve_kernel(*args)
 
 
-def _first_records(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, ptol, rtol, polish_iters, cfg: SolveConfig,
-                   out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters) -> np.ndarray:
+def _first_records(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, settings: tuple, records) -> np.ndarray:
     """``(B,)`` whether the kernel stops on each target's first seed ``seeds[:, 0]`` at its first
     evaluation (:func:`_first_stops_kernel`'s test), and, for those targets, the ``out_*`` records the
     kernel leaves (slot 0 converged with that evaluation's errors, every other slot its seed
@@ -290,9 +292,9 @@ def _first_records(chain, kind, wp, wr, judge_rot, Rt, pt, seeds, ptol, rtol, po
 
     B = seeds.shape[0]
     stop = np.empty(B, dtype=np.bool_)
+    *_, ptol, rtol, pos_tol, rot_tol, polish_iters = settings  # (_lm_settings' last five)
     in_slices(_first_records_kernel, B, chain.F, chain.prismatic, chain.cmap, chain.coff, chain.identity, kind, wp,
-              wr, judge_rot, Rt, pt, seeds, ptol, rtol, polish_iters, cfg.pos_tol, cfg.rot_tol, stop, out_q, out_pe,
-              out_re, out_score, out_conv, out_from_seed, out_iters)
+              wr, judge_rot, Rt, pt, seeds, ptol, rtol, polish_iters, pos_tol, rot_tol, stop, *records)
     return stop
 
 
@@ -1129,19 +1131,14 @@ def _tree_lm(robot: Robot, task64, seeds: np.ndarray, cfg: SolveConfig, generato
     out_conv = np.zeros((B, S), dtype=np.bool_)
     out_from_seed = np.ones((B, S), dtype=np.bool_)
     out_iters = np.zeros(B, dtype=np.int64)
-    polish_iters = cfg.refine_iters if cfg.refine else 0
-    ptol, rtol = converge_tolerances(cfg)
     with _threads():
         _tree_solve_kernel(
             tree.arrays, tree.identity, tree.nb, lo, hi, tree.slo, tree.sspan, kinds,
-            bool(task64.judges_rotation), Rt, pt, mask, seeds, pool, streams,
-            cfg.max_iters, cfg.attempt_iters, cfg.restarts, cfg.stop_when_solved, cfg.init_damping, cfg.max_damping,
-            cfg.max_step, ptol, rtol, cfg.pos_tol, cfg.rot_tol, polish_iters,
+            bool(task64.judges_rotation), Rt, pt, mask, seeds, pool, streams, *_lm_settings(cfg),
             out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters,
         )
 
-    return LMOutput.from_host(robot.device, q=out_q, pos_err=out_pe, rot_err=out_re, converged=out_conv,
-                              iterations=out_iters, from_seed=out_from_seed)
+    return _output(robot, out_q, out_pe, out_re, out_score, out_conv, out_from_seed, out_iters)
 
 
 def tree_states(robot: Robot, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -197,18 +197,6 @@ def finish(
     if all_q64.dtype != np.float64:  # (the torch engines' working dtype)
         all_q64 = all_q64.astype(np.float64)
     all_q = Later(lambda: _seeds_q(robot, lm.q))
-    first = None
-    if B == 1 and collision is None:  # (one row: polish_and_judge's own work, without its slices' bookkeeping)
-        seed = order[:, 0]
-        s = int(seed[0])
-        first = (seed, *finish_rows(robot, all_q64[0, s:s + 1], task64, cfg, None, None, distances, lm.polished,
-                                    False))
-        v = first[2]
-        if v.success[0] and not cfg.judge_all_seeds:  # (accepted, as most are: the result at once)
-            return make_result(robot, task64, cfg, first[1], v.success, v.pos_err, v.rot_err, v.within_limits,
-                               Later(lambda: lm.iterations), seed, all_q, Later(lambda: lm.converged), None,
-                               {"iterate": t_iter - t_start, "refine": first[3], "judge": first[4]}, t_start,
-                               judged_jacobian(robot, first[1]) if robot.serial else None)
 
     spent = {"refine": 0.0, "judge": 0.0}
     # A few targets' near_singular from the Jacobians of the judge's own Pinocchio pass (cheaper than
@@ -226,8 +214,11 @@ def finish(
         )
         return seed, q_out, verdict
 
-    if first is not None:
-        seed, q_out, v, spent["refine"], spent["judge"] = first
+    if B == 1 and collision is None:  # (one row: polish_and_judge's own work, without its slices' bookkeeping)
+        seed = order[:, 0]
+        s = int(seed[0])
+        q_out, v, spent["refine"], spent["judge"] = finish_rows(robot, all_q64[0, s:s + 1], task64, cfg, None, None,
+                                                                distances, lm.polished, False)
     else:
         seed, q_out, v = polish(np.arange(B), 0)
     # (The first verdict's arrays and q_out are this call's own, updated in place below: no copies.)
