@@ -53,11 +53,12 @@ def lane_calls(monkeypatch):
     return calls
 
 
-@pytest.mark.parametrize("name", ["kinova", "xarm7", "z1", "tiago_arm"])
+@pytest.mark.parametrize("name", ["kinova", "xarm7", "z1", "tiago_arm", "ur5", "panda"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_the_lane_gives_the_pipelines_result_field_for_field(name, dtype, lane_calls):
     """Reachable targets, targets moved out of reach (Pinocchio refuses the best seed: the finish's
-    fallback seeds run), each pose as a matrix, a 7-vector, a batch of one and a tensor."""
+    fallback seeds run; a closed form finds no branch, its stand-ins are iterated), each pose as a
+    matrix, a 7-vector, a batch of one and a tensor."""
     r = robot(name, dtype)
     T = robot(name, torch.float64).fk(r.sample(12, generator=5).double())
     T[8:, :3, 3] += 10.0  # out of reach
@@ -84,11 +85,28 @@ def test_settings_and_locked_joints_go_through_the_lane(lane_calls):
     assert len(lane_calls) == 5
 
 
+@pytest.mark.parametrize("name", ["ur5", "panda"])
+def test_a_closed_forms_settings_go_through_the_lane(name, lane_calls):
+    """Its branches iterated rather than taken as they are (``stop_when_solved=False``), fewer seeds
+    than branches, as many as 8; more than 8 take library lookups too: the general path."""
+    r = robot(name, torch.float32)
+    T = robot(name).fk(r.sample(5, generator=11).double())
+    for i, settings in enumerate(({"stop_when_solved": False}, {"seeds_per_target": 1}, {"seeds_per_target": 8},
+                                  {"stop_when_solved": False, "max_iters": 3, "refine": False})):
+        one = batchik.solve(r, T[i], generator=i, **settings)
+        assert bool(one.success[0])
+        _assert_same_result(one, _general(r, T[i], generator=i, **settings))
+    assert len(lane_calls) == 4
+    _assert_same_result(batchik.solve(r, T[4], generator=4, seeds_per_target=9),
+                        _general(r, T[4], generator=4, seeds_per_target=9))
+    assert len(lane_calls) == 4
+
+
 def test_calls_the_lane_does_not_take_go_the_general_way(lane_calls):
     r = robot("kinova", torch.float32)
     T = robot("kinova").fk(r.sample(2, generator=9).double())
     batchik.solve(r, T, generator=0)  # two targets
-    batchik.solve(robot("panda", torch.float32), T[0], generator=0)  # a closed form: its exact branches
+    batchik.solve(robot("panda", torch.float32), T[0], generator=0, seeds_per_target=12)  # branches and lookups
     for keywords in ({"initial_q": r.sample(1, generator=1)}, {"free_axis": "z"}, {"self_collision": True},
                      {"engine": "batched"}, {"seeding": "uniform"}, {"threads": 1}, {"judge_all_seeds": True},
                      {"rot_weight": 0.0}, {"min_distance": False, "margin": 0}):

@@ -366,9 +366,11 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
     (``batchik.solver.engines.exact_answers``): the result is the engine's, field by field and bit
     for bit, its gradients too; a batch it cannot answer (an unreachable target) goes to the engine
     as before."""
-    import sys
+    import importlib
 
-    engines = sys.modules["batchik.solver.engines"]
+    # (Both callers of the shortcut: the pipeline's engine and the one-target lane.)
+    callers = [importlib.import_module(f"batchik.solver.{m}") for m in ("engines", "one_target")]
+    engines = callers[0]
     r = robot(name, dtype)
     T = robot(name).fk(robot(name).sample(40, generator=31)).numpy()
     T[34, :3, 3] += 5.0  # out of reach: that batch is the engine's
@@ -381,9 +383,13 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
         answered.append(result is not None)
         return result
 
-    monkeypatch.setattr(engines, "exact_answers", recording)
+    def use(path):
+        for module in callers:
+            monkeypatch.setattr(module, "exact_answers", path)
+
+    use(recording)
     fast = [batchik.solve(r, t, generator=0) for t in batches]
-    monkeypatch.setattr(engines, "exact_answers", lambda *args: None)
+    use(lambda *args: None)
     engine = [batchik.solve(r, t, generator=0) for t in batches]
     assert len(answered) == len(batches) and sum(answered) >= 0.9 * len(batches) and not answered[-1]
     for a, b in zip(fast, engine):
@@ -396,7 +402,7 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
     # differentiable: the same gradients through either path
     grads = []
     for path in (recording, lambda *args: None):
-        monkeypatch.setattr(engines, "exact_answers", path)
+        use(path)
         target = torch.as_tensor(T[0], dtype=dtype).requires_grad_(True)
         batchik.solve(r, target, generator=0, differentiable=True).q.sum().backward()
         grads.append(target.grad)

@@ -452,7 +452,11 @@ class Robot:
         to ``(-pi, pi]`` (:meth:`wrap_host`'s values) and every rounded value that lands outside its
         limit (a continuous joint's: outside ``(-pi, pi]``) moved back by one ulp, so that the result
         stays inside the limits Pinocchio judges."""
-        return torch.from_numpy(self._inside(q64, self._unbounded, (dtype or self.dtype) != torch.float64))
+        return torch.from_numpy(self.round_inside_host(q64, dtype))
+
+    def round_inside_host(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> np.ndarray:
+        """:meth:`round_inside`'s values as a new host array (of ``dtype``'s numpy type)."""
+        return self._inside(q64, self._unbounded, (dtype or self.dtype) != torch.float64)
 
     def clipped_inside(self, q64: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
         """:meth:`round_inside` of ``q64`` clipped into the exact limits first (numpy's ``minimum(maximum(.))``:

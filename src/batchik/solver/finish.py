@@ -417,13 +417,14 @@ def exact_result(robot: Robot, task64: FrameTask, seeds64: np.ndarray, q0: np.nd
     if np.count_nonzero(v.success) < len(v.success):
         return None
     B, S = seeds64.shape[:2]
+    dev = robot.device
     all_q = Later(lambda: _seeds_q(robot, torch.from_numpy(seeds64)))
-    converged = np.zeros((B, S), dtype=bool)
-    converged[:, 0] = True
+    # (No iteration, slot 0 converged: tensors made where read, as a one-target call's fields mostly are not.)
+    iterations = Later(lambda: torch.zeros(B, dtype=torch.long, device=dev))
+    converged = Later(lambda: torch.arange(S, device=dev).expand(B, S) == 0)
     timings = {"iterate": t_iter - t_start, **spent}
-    return make_result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits,
-                       from_host(np.zeros(B, dtype=np.int64), robot.device), np.zeros(B, dtype=np.int64), all_q,
-                       from_host(converged, robot.device), None, timings, t_start, judged_jacobian(robot, q))
+    return make_result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits, iterations,
+                       np.zeros(B, dtype=np.int64), all_q, converged, None, timings, t_start, judged_jacobian(robot, q))
 
 
 def on_robot(robot: Robot, result: IKResult, t_start: float) -> IKResult:

@@ -2,14 +2,20 @@
 
 A one-target solve spends most of its time around the work, not in it (Kinova: the compiled kernel
 ~11 us of a ~350 us call through the general path; roboticstoolbox's C++ ``ik_LM`` ~140 us). For the
-common call -- one pose of a serial chain without a closed form, the compiled engine, library seeds,
-no other task nor keyword -- :func:`solve_one_target` runs the stages :func:`batchik.solve` runs (the
-pose's check, its frame task, the solve's generator, the seeds and the compiled LM in one compiled
-call, the finish) without what the general call needs around them: the
-:class:`~batchik.solver.problem.Problem`, the engine's selection, ``make_seeds``' other cases, the
-threads' setting (one target runs on the calling thread). The result is the pipeline's, field for
-field (``tests/test_one_target.py`` holds it equal on many targets of several robots, a target
-Pinocchio refuses included).
+common call -- one pose of a serial chain, the compiled engine, library seeds, no other task nor
+keyword -- :func:`solve_one_target` runs the stages :func:`batchik.solve` runs without what the
+general call needs around them: the :class:`~batchik.solver.problem.Problem`, the engine's
+selection, ``make_seeds``' other cases, the threads' setting (one target runs on the calling thread).
+The stages: the pose's check, its frame task, the solve's generator, then
+
+- without a closed form, the library seeds and the compiled LM in one compiled call, and the finish;
+- with one (the UR and Panda families), the closed form's branches as the seeds
+  (:func:`~batchik.solver.seeding.closed_form_slots`), the exact answer where the first branch is
+  one (:func:`~batchik.solver.engines.exact_answers`, on the compiled engine's own test), else the
+  compiled LM and the finish.
+
+The result is the pipeline's, field for field (``tests/test_one_target.py`` holds it equal on many
+targets of several robots, targets Pinocchio refuses and closed forms without a branch included).
 """
 
 from __future__ import annotations
@@ -22,24 +28,27 @@ import torch
 from ..checks import check_poses
 from ..robots import Robot
 from ..tasks import frame_task
-from .compiled import library_chain_lm
+from .compiled import compiled_lm, first_seeds_stop, library_chain_lm
 from .config import SolveConfig, warn_if_beyond_dtype
+from .engines import exact_answers
 from .finish import finish
 from .result import IKResult
-from .seeding import host_library_draws, solver_generator
+from .seeding import closed_form_slots, host_library_draws, solver_generator
 
 __all__ = ["takes_one_target", "solve_one_target"]
 
 _ONE_POSE = ((4, 4), (7,), (1, 4, 4), (1, 7))
+_BRANCHES = 8  # a closed form's seeds: its branches alone up to this many (past it, library lookups too)
 
 
 def takes_one_target(robot: Robot, targets, config: SolveConfig) -> bool:
     """Whether :func:`solve_one_target` answers ``solve(robot, targets, config)`` as the pipeline
     would: one pose (``(4, 4)``, ``(7,)``, ``(1, 4, 4)``, ``(1, 7)``; a host array or a CPU tensor
-    without a graph) of a serial chain without a closed form on the CPU, the compiled engine's
-    settings (``method="lm"``, engine ``"auto"`` or ``"compiled"``), library seeds, a full pose, no
-    costs, no judging of every seed, the automatic threads. The keywords of :func:`batchik.solve`
-    beyond ``config`` and ``generator`` are the caller's to check (their defaults only)."""
+    without a graph) of a serial chain on the CPU, the compiled engine's settings (``method="lm"``,
+    engine ``"auto"`` or ``"compiled"``), library seeds (with a closed form, at most 8 a target: its
+    branches), a full pose, no costs, no judging of every seed, the automatic threads. The keywords
+    of :func:`batchik.solve` beyond ``config`` and ``generator`` are the caller's to check (their
+    defaults only)."""
     if type(targets) is np.ndarray:
         if targets.shape not in _ONE_POSE:
             return False
@@ -49,7 +58,7 @@ def takes_one_target(robot: Robot, targets, config: SolveConfig) -> bool:
     return (robot.serial and robot.device.type == "cpu" and config.method == "lm"
             and config.engine in ("auto", "compiled") and config.seeding == "library" and not config.costs
             and not config.judge_all_seeds and config.threads is None and config.rot_weight > 0
-            and robot.closed_form is None)
+            and (robot.closed_form is None or config.seeds_per_target <= _BRANCHES))
 
 
 def solve_one_target(robot: Robot, targets, config: SolveConfig, generator, t_start: float) -> IKResult:
@@ -61,8 +70,18 @@ def solve_one_target(robot: Robot, targets, config: SolveConfig, generator, t_st
         poses64 = poses64[None]
     task64 = frame_task(poses64, pos_weight=config.pos_weight, rot_weight=config.rot_weight)
     gen = solver_generator(generator, robot.device)
-    draws = host_library_draws(robot, poses64.numpy(), config.seeds_per_target, config.library_size, gen)
-    lm = library_chain_lm(robot, task64, draws, config, gen)
-    result = finish(robot, task64, lm, config, t_start, time.perf_counter())
+    closed_form, result = robot.closed_form, None
+    if closed_form is None:
+        draws = host_library_draws(robot, poses64.numpy(), config.seeds_per_target, config.library_size, gen)
+        lm = library_chain_lm(robot, task64, draws, config, gen)
+    else:  # (the pipeline's ExactAnswers ahead of the compiled engine; one target is within EXACT_MAX_TARGETS)
+        seeds64, = closed_form_slots(robot, closed_form, poses64, config.seeds_per_target, config.library_size, gen,
+                                     True, torch.float64)  # (make_seeds' for a host engine)
+        if config.stop_when_solved:
+            result = exact_answers(robot, task64, seeds64, config, t_start, first_seeds_stop)
+        if result is None:
+            lm = compiled_lm(robot, task64, seeds64, config, gen)
+    if result is None:
+        result = finish(robot, task64, lm, config, t_start, time.perf_counter())
     result.timings["total"] = time.perf_counter() - t_start
     return result

@@ -15,13 +15,13 @@ from numba import njit
 from ..checks import check_q
 from ..errors import InputError
 from ..host import NUMPY_DTYPES, from_host, host64
-from ..robots import Robot, make_generator, round_inside
+from ..robots import Robot, make_generator
 from .analytic import closed_form_branches
 from .compiled_seeding import (frames_kernel, host_tree, in_slices, nearest_into, place_bases_kernel,
                                tree_library_kernel)
 
 __all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "host_library_seeds", "host_library_draws",
-           "library_and_uniform_jit", "tree_library_seeds", "make_seeds", "align_base", "solver_generator"]
+           "library_and_uniform_jit", "tree_library_seeds", "make_seeds", "closed_form_slots", "align_base", "solver_generator"]
 
 _STREAM_KEY = 0x6261_7463_6869_6B21  # "batchik!" in ASCII: the solver's streams' key (see solver_generator)
 _MASK64 = (1 << 64) - 1
@@ -489,6 +489,65 @@ def _closed_form_fill(branches, valid, near, n_near, looked, uniform, drawn, fix
             i_none += 1
 
 
+def closed_form_slots(robot: Robot, closed_form, poses: torch.Tensor, n_drawn: int, library_size: int,
+                      generator: torch.Generator | None, fixed_library: bool, dtype: torch.dtype | None
+                      ) -> list[np.ndarray]:
+    """:func:`make_seeds`' seeds of a robot with a closed form (``closed_form``: its geometry) for
+    ``poses (B, 4, 4)`` with ``n_drawn`` slots to fill, as new C-order host arrays in ``dtype`` (default
+    the robot's): ``[branches (B, k, dof)]`` (``k = min(8, n_drawn)``: the exact branches inside the
+    limits first, stand-ins in the slots of missing ones) or, past 8 slots, ``[branches, near (B, m,
+    dof)]`` (the library's nearest poses, ``m`` of them, see :func:`make_seeds`); the slots left after
+    them are the caller's."""
+    dof = robot.dof
+    n_targets = poses.shape[0]
+
+    def nearest(rows: np.ndarray, k: int) -> np.ndarray:  # (len(rows), k, dof), uniform past the library
+        rows_t = torch.from_numpy(rows).to(poses.device)
+        m = min(k, library_size)
+        seeds = (fixed_library_seeds(robot, poses[rows_t], m, library_size) if fixed_library
+                 else library_seeds(robot, poses[rows_t], m, library_size, generator))
+        if m < k:
+            extra = random_seeds(robot, len(rows) * (k - m), "uniform", generator).reshape(len(rows), k - m, dof)
+            seeds = torch.cat([seeds, extra.to(seeds)], dim=1)
+        return seeds.cpu().numpy()
+
+    k_cf = min(8, n_drawn)
+    # The library's nearest poses and the stand-ins for missing branches are drawn together
+    # from it: at most library_size of them (the rest of the seeds are uniform draws).
+    n_near = max(0, min((n_drawn - k_cf + 1) // 2, library_size - k_cf))
+    near = nearest(np.arange(n_targets), n_near + k_cf) if n_near else None
+    q64, valid = closed_form_branches(robot, closed_form, poses)
+    branches = robot.round_inside_host(q64, dtype)  # float32: a value rounded past a limit goes back inside
+    if near is not None:
+        near = near.astype(branches.dtype)
+    first = valid[:, :k_cf]
+    if np.count_nonzero(first) == first.size:  # all valid, the common case for a UR: nothing to move or replace
+        branches = np.ascontiguousarray(branches[:, :k_cf])
+    else:  # the valid branches first, the missing ones' stand-ins after them, in one compiled pass
+        dt = branches.dtype
+        empty = np.empty((0, k_cf, dof), dtype=dt)
+        # A target's stand-ins: with the fixed library (the per-target engines, which stop at their
+        # first converged seed: an exact branch) one that has a branch fills the missing ones with
+        # uniform draws, rarely run: a lookup would cost a third of a one-target solve's seeding;
+        # one without any branch takes half library, half uniform, as a robot without a closed form.
+        n_look, n_uniform, n_none, lookup = _stand_in_counts(valid, k_cf, near is not None, fixed_library)
+        looked = drawn = empty
+        uniform = empty[:, 0]  # ((0, dof): a row per missing slot)
+        if n_look:
+            looked = np.ascontiguousarray(nearest(np.nonzero(lookup)[0], k_cf), dtype=dt)
+        if n_uniform:
+            uniform = _host_draws(robot, n_uniform, generator).astype(dt)  # (a row per missing slot)
+        n_lib = (k_cf + 1) // 2
+        if n_none and k_cf > n_lib:
+            drawn = _host_draws(robot, n_none * (k_cf - n_lib), generator).reshape(n_none, k_cf - n_lib, dof)
+            drawn = drawn.astype(dt)
+        out = np.empty((n_targets, k_cf, dof), dtype=dt)
+        _closed_form_fill(branches, valid, empty if near is None else near, n_near, looked, uniform, drawn,
+                          fixed_library, n_lib, out)
+        branches = out
+    return [branches] if n_near == 0 else [branches, np.ascontiguousarray(near[:, :n_near])]
+
+
 def make_seeds(
     robot: Robot,
     poses: torch.Tensor,
@@ -552,53 +611,10 @@ def make_seeds(
     parts = [] if user is None else [user]
     closed_form = robot.closed_form if method == "library" and n_drawn > 0 and not tree else None
     if closed_form is not None:  # the exact branches first; the library's nearest where one is missing
-        def nearest(rows: np.ndarray, k: int) -> np.ndarray:  # (len(rows), k, dof), uniform past the library
-            rows_t = torch.from_numpy(rows).to(poses.device)
-            m = min(k, library_size)
-            seeds = (fixed_library_seeds(robot, poses[rows_t], m, library_size) if fixed_library
-                     else library_seeds(robot, poses[rows_t], m, library_size, generator))
-            if m < k:
-                extra = random_seeds(robot, len(rows) * (k - m), "uniform", generator).reshape(len(rows), k - m, dof)
-                seeds = torch.cat([seeds, extra.to(seeds)], dim=1)
-            return seeds.cpu().numpy()
-
-        k_cf = min(8, n_drawn)
-        # The library's nearest poses and the stand-ins for missing branches are drawn together
-        # from it: at most library_size of them (the rest of the seeds are uniform draws).
-        n_near = max(0, min((n_drawn - k_cf + 1) // 2, library_size - k_cf))
-        near = nearest(np.arange(n_targets), n_near + k_cf) if n_near else None
-        q64, valid = closed_form_branches(robot, closed_form, poses)
-        branches = round_inside(robot, q64, dtype).numpy()  # float32: a value rounded past a limit goes back inside
-        if near is not None:
-            near = near.astype(branches.dtype)
-        first = valid[:, :k_cf]
-        if np.count_nonzero(first) == first.size:  # all valid, the common case for a UR: nothing to move or replace
-            branches = branches[:, :k_cf]
-        else:  # the valid branches first, the missing ones' stand-ins after them, in one compiled pass
-            dt = branches.dtype
-            empty = np.empty((0, k_cf, dof), dtype=dt)
-            # A target's stand-ins: with the fixed library (the per-target engines, which stop at their
-            # first converged seed: an exact branch) one that has a branch fills the missing ones with
-            # uniform draws, rarely run: a lookup would cost a third of a one-target solve's seeding;
-            # one without any branch takes half library, half uniform, as a robot without a closed form.
-            n_look, n_uniform, n_none, lookup = _stand_in_counts(valid, k_cf, near is not None, fixed_library)
-            looked = drawn = empty
-            uniform = empty[:, 0]  # ((0, dof): a row per missing slot)
-            if n_look:
-                looked = np.ascontiguousarray(nearest(np.nonzero(lookup)[0], k_cf), dtype=dt)
-            if n_uniform:
-                uniform = _host_draws(robot, n_uniform, generator).astype(dt)  # (a row per missing slot)
-            n_lib = (k_cf + 1) // 2
-            if n_none and k_cf > n_lib:
-                drawn = _host_draws(robot, n_none * (k_cf - n_lib), generator).reshape(n_none, k_cf - n_lib, dof)
-                drawn = drawn.astype(dt)
-            out = np.empty((n_targets, k_cf, dof), dtype=dt)
-            _closed_form_fill(branches, valid, empty if near is None else near, n_near, looked, uniform, drawn,
-                              fixed_library, n_lib, out)
-            branches = out
-        parts += [from_host(np.ascontiguousarray(a), poses.device)
-                  for a in ([branches] if n_near == 0 else [branches, near[:, :n_near]])]
-        n_drawn -= k_cf + n_near
+        branch_parts = closed_form_slots(robot, closed_form, poses, n_drawn, library_size, generator, fixed_library,
+                                         dtype)
+        parts += [from_host(a, poses.device) for a in branch_parts]
+        n_drawn -= sum(a.shape[1] for a in branch_parts)
         method = "uniform"
     # A per-target engine's seeds on the host are put together in numpy (a one-target solve's few
     # rows: torch's small operations cost more than the values), the same values as torch's.
