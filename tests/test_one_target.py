@@ -86,6 +86,24 @@ def test_settings_and_locked_joints_go_through_the_lane(lane_calls):
 
 
 @pytest.mark.parametrize("name", ["ur5", "panda"])
+def test_a_closed_forms_exact_branch_is_the_answer_without_an_iteration(name, lane_calls, monkeypatch):
+    """A reachable target's first valid branch (often not the first of the eight: Panda) is taken as
+    it is, without the LM; the result is still the pipeline's."""
+    from batchik.solver import one_target
+
+    iterated = []
+    run = one_target.compiled_lm
+    monkeypatch.setattr(one_target, "compiled_lm", lambda *args: iterated.append(1) or run(*args))
+    r = robot(name, torch.float32)
+    T = robot(name).fk(r.sample(8, generator=5).double())
+    for i in range(len(T)):
+        one = batchik.solve(r, T[i], generator=i)
+        assert bool(one.success[0]) and int(one.iterations[0]) == 0
+        _assert_same_result(one, _general(r, T[i], generator=i))
+    assert len(lane_calls) == len(T) and iterated == []
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda"])
 def test_a_closed_forms_settings_go_through_the_lane(name, lane_calls):
     """Its branches iterated rather than taken as they are (``stop_when_solved=False``), fewer seeds
     than branches, as many as 8; more than 8 take library lookups too: the general path."""

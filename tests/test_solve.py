@@ -378,8 +378,8 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
     exact = engines.exact_answers
     answered = []
 
-    def recording(*args):
-        result = exact(*args)
+    def recording(*args, **kwargs):
+        result = exact(*args, **kwargs)
         answered.append(result is not None)
         return result
 
@@ -389,7 +389,7 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
 
     use(recording)
     fast = [batchik.solve(r, t, generator=0) for t in batches]
-    use(lambda *args: None)
+    use(lambda *args, **kwargs: None)
     engine = [batchik.solve(r, t, generator=0) for t in batches]
     assert len(answered) == len(batches) and sum(answered) >= 0.9 * len(batches) and not answered[-1]
     for a, b in zip(fast, engine):
@@ -401,7 +401,7 @@ def test_exact_answers_are_the_per_target_engines_result(name, dtype, monkeypatc
         assert a.timings.keys() == b.timings.keys()
     # differentiable: the same gradients through either path
     grads = []
-    for path in (recording, lambda *args: None):
+    for path in (recording, lambda *args, **kwargs: None):
         use(path)
         target = torch.as_tensor(T[0], dtype=dtype).requires_grad_(True)
         batchik.solve(r, target, generator=0, differentiable=True).q.sum().backward()

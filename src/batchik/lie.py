@@ -338,6 +338,12 @@ def as_poses(
         # judged there (the tensor path's conversions cost a one-target solve 3 us).
         # (C order whatever the input's strides: a kernel compiles once per array layout)
         out = np.array(targets, dtype=targets.dtype if dtype is None else _NUMPY_FLOATS[dtype], order="C")
+        if out.dtype == np.float64:  # (the check and the projection in one compiled call)
+            bad, _, checked = _checked_projected_kernel(out.reshape(-1, 4, 4), tol, _ORTHONORMAL, _M2Q_C, _M2Q_c,
+                                                        _Q2M_D, _Q2M_d)
+            if bad:
+                _refuse_poses(name, torch.from_numpy(out), tol)
+            return torch.from_numpy(checked.reshape(out.shape))
         verdict = _rigid_verdict_kernel(out.reshape(-1, 4, 4), tol, _ORTHONORMAL)
         return _checked_matrices(name, torch.from_numpy(out), tol, *verdict, own=True)
     if isinstance(targets, torch.Tensor):
@@ -453,6 +459,17 @@ def _projected_kernel(a, C, c, D, d):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _checked_projected_kernel(a, tol, exact_tol, C, c, D, d):
+    """:func:`as_poses` of float64 matrices ``a (N, 4, 4)`` in one call: :func:`_rigid_verdict_kernel`'s
+    ``bad`` and ``exact``, and the poses to return: ``a`` itself where one is refused or all are exact,
+    else :func:`_projected_kernel`'s (what :func:`_checked_matrices` returns, the same functions)."""
+    bad, exact = _rigid_verdict_kernel(a, tol, exact_tol)
+    if bad or exact:
+        return bad, exact, a
+    return bad, exact, _projected_kernel(a, C, c, D, d)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _pose7_kernel(x, D, d):
     """:func:`pose7_to_matrix` of float64 ``x (N, 7)`` (the same values to the bit, as
     :func:`_projected_kernel`), and whether every row is finite with a quaternion of norm >= 1e-6
@@ -554,7 +571,7 @@ def load_pose_check() -> None:
     compiling it where there is none, and start numba with it (its typing registries: ~0.3 s). For a
     process that forks workers (the dataset pool's fork server), so that no worker pays it again:
     numpy only, no torch, no thread."""
-    _rigid_verdict_kernel(np.eye(4)[None].copy(), 1e-5, _ORTHONORMAL)
+    _checked_projected_kernel(np.eye(4)[None].copy(), 1e-5, _ORTHONORMAL, _M2Q_C, _M2Q_c, _Q2M_D, _Q2M_d)
 
 
 @njit(cache=True, nogil=True)

@@ -254,8 +254,9 @@ def select_engine(problem: Problem, config: SolveConfig) -> Engine:
     return exact if exact.supports(problem, config) else engine
 
 
-def exact_answers(robot: Robot, task64: FrameTask, seeds64: np.ndarray, cfg: SolveConfig, t_start: float,
-                  stops: Callable[..., bool] | None = None) -> IKResult | None:
+def exact_answers(robot: Robot, task64: FrameTask, seeds64: np.ndarray | Callable[[], np.ndarray], cfg: SolveConfig,
+                  t_start: float, stops: Callable[..., bool] | None = None,
+                  first64: np.ndarray | None = None) -> IKResult | None:
     """A host engine's result, without its machinery, where every target's first seed
     ``seeds64[:, 0]`` (the closed form's first branch inside the limits) is exact and Pinocchio
     accepts it; None otherwise (the engine then runs as usual). The same result: the engine would stop
@@ -263,7 +264,9 @@ def exact_answers(robot: Robot, task64: FrameTask, seeds64: np.ndarray, cfg: Sol
     own test, :meth:`_PerTarget.stops_at_first_seeds` by default), keep every other slot's seed, and
     ``finish`` would pick slot 0 and judge it as :func:`batchik.solver.finish.exact_result` does; a
     one-target solve costs a third of the engine's path (its bookkeeping is most of a call where
-    nothing iterates)."""
-    if not (stops or _PerTarget.stops_at_first_seeds)(robot, task64, seeds64[:, 0], cfg):
+    nothing iterates). ``seeds64`` may be the function that gives them (``IKResult.all_q``'s, called
+    where it is read: a closed form's stand-ins drawn only then), with ``first64`` their first slot."""
+    first64 = seeds64[:, 0] if first64 is None else first64
+    if not (stops or _PerTarget.stops_at_first_seeds)(robot, task64, first64, cfg):
         return None
-    return exact_result(robot, task64, seeds64, robot.wrap_host(seeds64[:, 0]), cfg, t_start)
+    return exact_result(robot, task64, seeds64, robot.wrap_host(first64), cfg, t_start)

@@ -12,7 +12,9 @@ the closed form's exact answers, :func:`merge_rows` takes a second pass's rows i
 
 from __future__ import annotations
 
+import functools
 import time
+from collections.abc import Callable
 from dataclasses import fields, replace
 from typing import TYPE_CHECKING
 
@@ -341,18 +343,19 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         all_q = Later(lambda given=all_q: _in_robot_dtype(robot, given))
     elif all_q.device != dev:
         all_q = all_q.to(dev)
-    if dev.type == "cpu":  # (the host's tensors: the arrays' own memory, made where read but success)
-        tensor, later = torch.from_numpy, _later_tensor
+    if dev.type == "cpu":  # (the host arrays as they are: IKResult makes a deferred field's tensor, their memory, where read)
+        tensor = torch.from_numpy
     else:
-        tensor = later = (lambda a: from_host(a, dev))
+        tensor = (lambda a: from_host(a, dev))
+        pos_err, rot_err, within, seed_index = (tensor(a) for a in (pos_err, rot_err, within, seed_index))
     return IKResult._of(
         q=q,
         success=tensor(success),
-        pos_err=later(pos_err),
-        rot_err=later(rot_err),
-        within_limits=later(within),
+        pos_err=pos_err,
+        rot_err=rot_err,
+        within_limits=within,
         iterations=iterations,
-        seed_index=later(seed_index),
+        seed_index=seed_index,
         all_q=all_q,
         all_converged=all_converged,
         all_success=all_success,
@@ -369,11 +372,6 @@ def make_result(robot, task64: FrameTask, cfg: SolveConfig, q: torch.Tensor, suc
         collision=None if collision is None else collision.describe(),
         frames=frames,
     )
-
-
-def _later_tensor(a: np.ndarray) -> Later:
-    """A host array's tensor (its own memory), made where the result's field is read."""
-    return Later(lambda: torch.from_numpy(a))
 
 
 def _seeds_q(robot: Robot, q: torch.Tensor) -> torch.Tensor:
@@ -405,23 +403,24 @@ def judged_jacobian(robot: Robot, q: torch.Tensor):
     return lambda: robot.oracle.frames(q64, jacobian=True)[2]
 
 
-def exact_result(robot: Robot, task64: FrameTask, seeds64: np.ndarray, q0: np.ndarray, cfg: SolveConfig,
-                 t_start: float) -> IKResult | None:
-    """The result of exact first seeds (``seeds64 (B, S, dof)`` float64, ``q0`` their first slot with
-    the continuous joints wrapped; ``batchik.solver.engines.exact_answers`` has found them
-    converged): slot 0 judged as :func:`finish` would judge the per-target engine's output on them
-    (polished, every other slot's seed kept, no iteration); None where Pinocchio rejects one of them."""
+def exact_result(robot: Robot, task64: FrameTask, seeds64: np.ndarray | Callable[[], np.ndarray], q0: np.ndarray,
+                 cfg: SolveConfig, t_start: float) -> IKResult | None:
+    """The result of exact first seeds (``seeds64 (B, S, dof)`` float64, or the function that gives
+    them, called once where a field needs them; ``q0`` their first slot with the continuous joints
+    wrapped; ``batchik.solver.engines.exact_answers`` has found them converged): slot 0 judged as
+    :func:`finish` would judge the per-target engine's output on them (polished, every other slot's
+    seed kept, no iteration); None where Pinocchio rejects one of them."""
     t_iter = time.perf_counter()
     spent = {"refine": 0.0, "judge": 0.0}
     q, v = polish_and_judge(robot, q0, task64, cfg, timings=spent, polished=True)
     if np.count_nonzero(v.success) < len(v.success):
         return None
-    B, S = seeds64.shape[:2]
-    dev = robot.device
-    all_q = Later(lambda: _seeds_q(robot, torch.from_numpy(seeds64)))
+    B, dev = len(q0), robot.device
+    seeds = functools.cache(seeds64) if callable(seeds64) else (lambda: seeds64)
+    all_q = Later(lambda: _seeds_q(robot, torch.from_numpy(seeds())))
     # (No iteration, slot 0 converged: tensors made where read, as a one-target call's fields mostly are not.)
     iterations = Later(lambda: torch.zeros(B, dtype=torch.long, device=dev))
-    converged = Later(lambda: torch.arange(S, device=dev).expand(B, S) == 0)
+    converged = Later(lambda: torch.arange(seeds().shape[1], device=dev).expand(B, -1) == 0)
     timings = {"iterate": t_iter - t_start, **spent}
     return make_result(robot, task64, cfg, q, v.success, v.pos_err, v.rot_err, v.within_limits, iterations,
                        np.zeros(B, dtype=np.int64), all_q, converged, None, timings, t_start, judged_jacobian(robot, q))

@@ -10,8 +10,9 @@ The stages: the pose's check, its frame task, the solve's generator, then
 
 - without a closed form, the library seeds and the compiled LM in one compiled call, and the finish;
 - with one (the UR and Panda families), the closed form's branches as the seeds
-  (:func:`~batchik.solver.seeding.closed_form_slots`), the exact answer where the first branch is
-  one (:func:`~batchik.solver.engines.exact_answers`, on the compiled engine's own test), else the
+  (:func:`~batchik.solver.seeding.closed_form_slots`' own two steps, the stand-ins of missing
+  branches drawn only where they are read), the exact answer where the first branch is one
+  (:func:`~batchik.solver.engines.exact_answers`, on the compiled engine's own test), else the
   compiled LM and the finish.
 
 The result is the pipeline's, field for field (``tests/test_one_target.py`` holds it equal on many
@@ -20,6 +21,7 @@ targets of several robots, targets Pinocchio refuses and closed forms without a 
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
@@ -33,7 +35,7 @@ from .config import SolveConfig, warn_if_beyond_dtype
 from .engines import exact_answers
 from .finish import finish
 from .result import IKResult
-from .seeding import closed_form_slots, host_library_draws, solver_generator
+from .seeding import closed_form_branches_inside, closed_form_fill, host_library_draws, solver_generator
 
 __all__ = ["takes_one_target", "solve_one_target"]
 
@@ -75,12 +77,17 @@ def solve_one_target(robot: Robot, targets, config: SolveConfig, generator, t_st
         draws = host_library_draws(robot, poses64.numpy(), config.seeds_per_target, config.library_size, gen)
         lm = library_chain_lm(robot, task64, draws, config, gen)
     else:  # (the pipeline's ExactAnswers ahead of the compiled engine; one target is within EXACT_MAX_TARGETS)
-        seeds64, = closed_form_slots(robot, closed_form, poses64, config.seeds_per_target, config.library_size, gen,
-                                     True, torch.float64)  # (make_seeds' for a host engine)
-        if config.stop_when_solved:
-            result = exact_answers(robot, task64, seeds64, config, t_start, first_seeds_stop)
+        branches, valid = closed_form_branches_inside(robot, closed_form, poses64, torch.float64)
+        # make_seeds' for a host engine (closed_form_slots), its stand-ins drawn where they are needed:
+        # nothing else draws from the solve's generator, so they are the same draws then.
+        seeds64 = functools.cache(lambda: closed_form_fill(robot, poses64, branches, valid, config.seeds_per_target,
+                                                           config.library_size, gen, True)[0])
+        if config.stop_when_solved:  # (the first slot: the first valid branch, known before any stand-in)
+            j = int(valid[0].argmax())
+            first = branches[:, j] if valid[0, j] else seeds64()[:, 0]
+            result = exact_answers(robot, task64, seeds64, config, t_start, first_seeds_stop, first64=first)
         if result is None:
-            lm = compiled_lm(robot, task64, seeds64, config, gen)
+            lm = compiled_lm(robot, task64, seeds64(), config, gen)
     if result is None:
         result = finish(robot, task64, lm, config, t_start, time.perf_counter())
     result.timings["total"] = time.perf_counter() - t_start

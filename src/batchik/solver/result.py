@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import MISSING, dataclass, field
 from typing import Callable
 
+import numpy as np
 import torch
 
 from .config import SolveConfig
@@ -25,8 +26,9 @@ class Later:
 
 
 class _Deferrable:
-    """A dataclass field that may be given as :class:`Later`; reading it gives the value either way
-    (a data descriptor: the frozen class's own ``__init__`` sets it, nothing else can)."""
+    """A dataclass field that may be given as :class:`Later`, or as a host array (its tensor, sharing
+    its memory, made where read: a CPU result's); reading it gives the value either way (a data
+    descriptor: the frozen class's own ``__init__`` sets it, nothing else can)."""
 
     def __init__(self, default=MISSING):
         self.default = default
@@ -42,6 +44,8 @@ class _Deferrable:
         v = obj.__dict__[self.name]
         if type(v) is Later:
             v = obj.__dict__[self.name] = v.compute()
+        elif type(v) is np.ndarray:
+            v = obj.__dict__[self.name] = torch.from_numpy(v)
         return v
 
     def __set__(self, obj, value) -> None:

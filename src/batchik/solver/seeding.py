@@ -21,7 +21,8 @@ from .compiled_seeding import (frames_kernel, host_tree, in_slices, nearest_into
                                tree_library_kernel)
 
 __all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "host_library_seeds", "host_library_draws",
-           "library_and_uniform_jit", "tree_library_seeds", "make_seeds", "closed_form_slots", "align_base", "solver_generator"]
+           "library_and_uniform_jit", "tree_library_seeds", "make_seeds", "closed_form_slots", "closed_form_branches_inside",
+           "closed_form_fill", "align_base", "solver_generator"]
 
 _STREAM_KEY = 0x6261_7463_6869_6B21  # "batchik!" in ASCII: the solver's streams' key (see solver_generator)
 _MASK64 = (1 << 64) - 1
@@ -178,7 +179,8 @@ def random_seeds(
     else:
         u = torch.rand(n, robot.dof, generator=generator, dtype=robot.dtype, device=robot.device)
     if host:  # (numpy's operations in the same dtype round as torch's: the same values to the bit)
-        return lo.numpy() + u.numpy() * span.numpy()
+        lo_h, span_h = (lo.numpy(), span.numpy()) if robot.base_coordinates else robot._sampling_host
+        return lo_h + u.numpy() * span_h
     return lo + u * span
 
 
@@ -497,7 +499,24 @@ def closed_form_slots(robot: Robot, closed_form, poses: torch.Tensor, n_drawn: i
     the robot's): ``[branches (B, k, dof)]`` (``k = min(8, n_drawn)``: the exact branches inside the
     limits first, stand-ins in the slots of missing ones) or, past 8 slots, ``[branches, near (B, m,
     dof)]`` (the library's nearest poses, ``m`` of them, see :func:`make_seeds`); the slots left after
-    them are the caller's."""
+    them are the caller's. :func:`closed_form_branches_inside`, then :func:`closed_form_fill`."""
+    branches, valid = closed_form_branches_inside(robot, closed_form, poses, dtype)
+    return closed_form_fill(robot, poses, branches, valid, n_drawn, library_size, generator, fixed_library)
+
+
+def closed_form_branches_inside(robot: Robot, closed_form, poses: torch.Tensor, dtype: torch.dtype | None
+                                ) -> tuple[np.ndarray, np.ndarray]:
+    """The closed form's branches of ``poses (B, 4, 4)`` rounded inside the limits, ``(B, 8, dof)`` in
+    ``dtype`` (default the robot's), and ``(B, 8)`` which are valid: no draw, so each target's first
+    slot is known before :func:`closed_form_fill` draws the stand-ins (its first valid branch)."""
+    q64, valid = closed_form_branches(robot, closed_form, poses)
+    return robot.round_inside_host(q64, dtype), valid  # (float32: a value rounded past a limit goes back inside)
+
+
+def closed_form_fill(robot: Robot, poses: torch.Tensor, branches: np.ndarray, valid: np.ndarray, n_drawn: int,
+                     library_size: int, generator: torch.Generator | None, fixed_library: bool) -> list[np.ndarray]:
+    """:func:`closed_form_slots` of the branches :func:`closed_form_branches_inside` gives: the valid
+    ones first, the stand-ins drawn (from ``generator``) or looked up for the missing ones."""
     dof = robot.dof
     n_targets = poses.shape[0]
 
@@ -515,11 +534,7 @@ def closed_form_slots(robot: Robot, closed_form, poses: torch.Tensor, n_drawn: i
     # The library's nearest poses and the stand-ins for missing branches are drawn together
     # from it: at most library_size of them (the rest of the seeds are uniform draws).
     n_near = max(0, min((n_drawn - k_cf + 1) // 2, library_size - k_cf))
-    near = nearest(np.arange(n_targets), n_near + k_cf) if n_near else None
-    q64, valid = closed_form_branches(robot, closed_form, poses)
-    branches = robot.round_inside_host(q64, dtype)  # float32: a value rounded past a limit goes back inside
-    if near is not None:
-        near = near.astype(branches.dtype)
+    near = nearest(np.arange(n_targets), n_near + k_cf).astype(branches.dtype) if n_near else None
     first = valid[:, :k_cf]
     if np.count_nonzero(first) == first.size:  # all valid, the common case for a UR: nothing to move or replace
         branches = np.ascontiguousarray(branches[:, :k_cf])
