@@ -12,7 +12,6 @@ the closed form's exact answers, :func:`merge_rows` takes a second pass's rows i
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable
 from dataclasses import fields, replace
@@ -31,7 +30,7 @@ from ..tasks.collision import CollisionTask, collision_score
 from .config import SolveConfig
 from .finish_pool import FINISH_MIN_ROWS, finish_workers, slice_bounds
 from .pinocchio_lm import PINOCCHIO_MAX_TARGETS
-from .result import IKResult, Later
+from .result import IKResult, Later, once
 
 if TYPE_CHECKING:
     from ..oracle import Judgement
@@ -416,7 +415,7 @@ def exact_result(robot: Robot, task64: FrameTask, seeds64: np.ndarray | Callable
     if np.count_nonzero(v.success) < len(v.success):
         return None
     B, dev = len(q0), robot.device
-    seeds = functools.cache(seeds64) if callable(seeds64) else (lambda: seeds64)
+    seeds = once(seeds64) if callable(seeds64) else (lambda: seeds64)
     all_q = Later(lambda: _seeds_q(robot, torch.from_numpy(seeds())))
     # (No iteration, slot 0 converged: tensors made where read, as a one-target call's fields mostly are not.)
     iterations = Later(lambda: torch.zeros(B, dtype=torch.long, device=dev))

@@ -21,7 +21,6 @@ targets of several robots, targets Pinocchio refuses and closed forms without a 
 
 from __future__ import annotations
 
-import functools
 import time
 
 import numpy as np
@@ -34,7 +33,7 @@ from .compiled import compiled_lm, first_seeds_stop, library_chain_lm
 from .config import SolveConfig, warn_if_beyond_dtype
 from .engines import exact_answers
 from .finish import finish
-from .result import IKResult
+from .result import IKResult, once
 from .seeding import closed_form_branches_inside, closed_form_fill, host_library_draws, solver_generator
 
 __all__ = ["takes_one_target", "solve_one_target"]
@@ -80,8 +79,8 @@ def solve_one_target(robot: Robot, targets, config: SolveConfig, generator, t_st
         branches, valid = closed_form_branches_inside(robot, closed_form, poses64, torch.float64)
         # make_seeds' for a host engine (closed_form_slots), its stand-ins drawn where they are needed:
         # nothing else draws from the solve's generator, so they are the same draws then.
-        seeds64 = functools.cache(lambda: closed_form_fill(robot, poses64, branches, valid, config.seeds_per_target,
-                                                           config.library_size, gen, True)[0])
+        seeds64 = once(lambda: closed_form_fill(robot, poses64, branches, valid, config.seeds_per_target,
+                                                config.library_size, gen, True)[0])
         if config.stop_when_solved:  # (the first slot: the first valid branch, known before any stand-in)
             j = int(valid[0].argmax())
             first = branches[:, j] if valid[0, j] else seeds64()[:, 0]

@@ -25,6 +25,20 @@ class Later:
         self.compute = compute
 
 
+def once(compute: Callable[[], object]) -> Callable[[], object]:
+    """``compute`` as a function that calls it on its first call only and gives that value ever after
+    (what :class:`Later` fields sharing one computation read; ``functools.cache``'s wrapper costs a
+    one-target solve ~5 us to make)."""
+    kept: list = []
+
+    def value():
+        if not kept:
+            kept.append(compute())
+        return kept[0]
+
+    return value
+
+
 class _Deferrable:
     """A dataclass field that may be given as :class:`Later`, or as a host array (its tensor, sharing
     its memory, made where read: a CPU result's); reading it gives the value either way (a data
