@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 # (or a range admitting a newer release) would pull a CUDA build of several GB.
 TORCH  ?= torch==2.13.0
 
-.PHONY: demo test bench install install-test install-bench install-browser
+.PHONY: demo test bench install install-test install-bench install-browser clean-cache
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -48,3 +48,9 @@ test: install-test
 
 bench: install-bench
 	$(PY) benchmarks/bench_ik.py
+
+# numba's cache: a kernel's entry is invalidated when its own file changes, not when a kernel it calls
+# from another file does (a stale entry can then fail as it loads: "NRT_adapt_ndarray_to_python
+# 'descr' is NULL"). After editing kernels, drop every entry; the next solve or precompile rebuilds them.
+clean-cache:
+	find src -name "*.nbi" -delete -o -name "*.nbc" -delete

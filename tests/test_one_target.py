@@ -120,6 +120,32 @@ def test_a_closed_forms_settings_go_through_the_lane(name, lane_calls):
     assert len(lane_calls) == 4
 
 
+@pytest.mark.parametrize("name", ["kinova", "panda"])
+def test_a_generator_or_none_is_drawn_from_as_the_pipeline_draws(name, lane_calls):
+    """The solve's generator derived from a ``torch.Generator`` (advanced by one draw) or from torch's
+    global one (``None``): the same result, and the caller's generator left in the same state; a
+    closed form's generator of an int seed is made only where something draws (an unreachable
+    target's stand-ins), the same draws."""
+    r = robot(name, torch.float32)
+    T = robot(name).fk(r.sample(2, generator=12).double())
+    T[1, :3, 3] += 10.0  # out of reach: its seeds are drawn, and iterated
+    for i in range(len(T)):
+        lane_gen, general_gen = torch.Generator().manual_seed(i), torch.Generator().manual_seed(i)
+        _assert_same_result(batchik.solve(r, T[i], generator=lane_gen), _general(r, T[i], generator=general_gen))
+        assert torch.equal(lane_gen.get_state(), general_gen.get_state())
+        torch.manual_seed(40 + i)
+        lane = batchik.solve(r, T[i])
+        torch.manual_seed(40 + i)
+        _assert_same_result(lane, _general(r, T[i]))
+        _assert_same_result(batchik.solve(r, T[i], generator=7), _general(r, T[i], generator=7))
+    assert len(lane_calls) == 3 * len(T)
+    with pytest.raises((batchik.InputError, batchik.InputTypeError)) as lane:
+        batchik.solve(r, T[0], generator="seven")
+    with pytest.raises((batchik.InputError, batchik.InputTypeError)) as general:
+        _general(r, T[0], generator="seven")
+    assert str(lane.value) == str(general.value)
+
+
 def test_calls_the_lane_does_not_take_go_the_general_way(lane_calls):
     r = robot("kinova", torch.float32)
     T = robot("kinova").fk(r.sample(2, generator=9).double())

@@ -34,7 +34,8 @@ from .config import SolveConfig, warn_if_beyond_dtype
 from .engines import exact_answers
 from .finish import finish
 from .result import IKResult, once
-from .seeding import closed_form_branches_inside, closed_form_fill, host_library_draws, solver_generator
+from .seeding import (closed_form_branches_inside, closed_form_fill, host_library_draws, solver_generator,
+                      solver_generator_when_drawn)
 
 __all__ = ["takes_one_target", "solve_one_target"]
 
@@ -70,23 +71,24 @@ def solve_one_target(robot: Robot, targets, config: SolveConfig, generator, t_st
     if poses64.ndim == 2:
         poses64 = poses64[None]
     task64 = frame_task(poses64, pos_weight=config.pos_weight, rot_weight=config.rot_weight)
-    gen = solver_generator(generator, robot.device)
     closed_form, result = robot.closed_form, None
     if closed_form is None:
+        gen = solver_generator(generator, robot.device)
         draws = host_library_draws(robot, poses64.numpy(), config.seeds_per_target, config.library_size, gen)
         lm = library_chain_lm(robot, task64, draws, config, gen)
     else:  # (the pipeline's ExactAnswers ahead of the compiled engine; one target is within EXACT_MAX_TARGETS)
+        # make_seeds' for a host engine (closed_form_slots), its stand-ins drawn where they are needed,
+        # the generator made then: nothing else draws from it, so they are the same draws then.
+        gen = solver_generator_when_drawn(generator, robot.device)
         branches, valid = closed_form_branches_inside(robot, closed_form, poses64, torch.float64)
-        # make_seeds' for a host engine (closed_form_slots), its stand-ins drawn where they are needed:
-        # nothing else draws from the solve's generator, so they are the same draws then.
         seeds64 = once(lambda: closed_form_fill(robot, poses64, branches, valid, config.seeds_per_target,
-                                                config.library_size, gen, True)[0])
+                                                config.library_size, gen(), True)[0])
         if config.stop_when_solved:  # (the first slot: the first valid branch, known before any stand-in)
             j = int(valid[0].argmax())
             first = branches[:, j] if valid[0, j] else seeds64()[:, 0]
             result = exact_answers(robot, task64, seeds64, config, t_start, first_seeds_stop, first64=first)
         if result is None:
-            lm = compiled_lm(robot, task64, seeds64(), config, gen)
+            lm = compiled_lm(robot, task64, seeds64(), config, gen())
     if result is None:
         result = finish(robot, task64, lm, config, t_start, time.perf_counter())
     result.timings["total"] = time.perf_counter() - t_start

@@ -7,6 +7,7 @@ starts with its frames around their targets."""
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -19,10 +20,12 @@ from ..robots import Robot, make_generator
 from .analytic import closed_form_branches
 from .compiled_seeding import (frames_kernel, host_tree, in_slices, nearest_into, place_bases_kernel,
                                tree_library_kernel)
+from .result import once
 
 __all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "host_library_seeds", "host_library_draws",
-           "library_and_uniform_jit", "tree_library_seeds", "make_seeds", "closed_form_slots", "closed_form_branches_inside",
-           "closed_form_fill", "align_base", "solver_generator"]
+           "library_and_uniform_jit", "tree_library_seeds", "make_seeds", "closed_form_slots",
+           "closed_form_branches_inside", "closed_form_fill", "align_base", "solver_generator",
+           "solver_generator_when_drawn"]
 
 _STREAM_KEY = 0x6261_7463_6869_6B21  # "batchik!" in ASCII: the solver's streams' key (see solver_generator)
 _MASK64 = (1 << 64) - 1
@@ -53,7 +56,7 @@ def solver_generator(generator: torch.Generator | int | None, device: torch.devi
     the targets and one for the solve, still give the solve other draws; ``None`` draws ``v`` from
     torch's global generator of the device. The same ``generator`` (the same seed, or a generator in
     the same state) gives the same solve. The checks are :func:`batchik.checks.check_generator`'s."""
-    if type(generator) is int and -(1 << 63) <= generator < (1 << 64):  # (the common case, checked cheaply)
+    if _plain_seed(generator):  # (the common case, checked cheaply)
         seed = generator
     else:
         g = make_generator(generator, device)
@@ -64,6 +67,22 @@ def solver_generator(generator: torch.Generator | int | None, device: torch.devi
                 -(1 << 63), None, generator=g))
     g = torch.Generator() if device.type == "cpu" else torch.Generator(device=device)  # (the keyword: ~0.2 us)
     return g.manual_seed(_splitmix64((seed & _MASK64) ^ _STREAM_KEY))
+
+
+def _plain_seed(generator) -> bool:
+    """Whether ``generator`` is an int seed in range: its solve's generator is a function of it alone."""
+    return type(generator) is int and -(1 << 63) <= generator < (1 << 64)
+
+
+def solver_generator_when_drawn(generator: torch.Generator | int | None, device: torch.device
+                                ) -> Callable[[], torch.Generator]:
+    """:func:`solver_generator` as a function giving it, made on its first call where it is a function
+    of an int seed alone (a solve that draws nothing skips it), at once otherwise (a generator or
+    ``None`` is drawn from, and a bad value refused, when the solve starts)."""
+    if _plain_seed(generator):
+        return once(lambda: solver_generator(generator, device))
+    made = solver_generator(generator, device)
+    return lambda: made
 
 
 ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
