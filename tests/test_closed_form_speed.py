@@ -83,11 +83,11 @@ def test_the_panda_finds_branches_where_the_coarse_tries_miss():
     q = r.sample(10_000, generator=1234)[_PANDA_MISSED].double()  # (the float32 robot's draw, as bench_ik's)
     T = robot("panda").fk(q).numpy()
     coarse, _ = analytic._panda_grid(r)
-    M = analytic._chain_poses(r.closed_form, T)
+    g = r.closed_form
     lo, hi, mid = analytic._limits(r, 7)
     qc, vc = np.empty((len(T), 8, 7)), np.empty((len(T), 8), dtype=bool)
-    analytic._panda_first_found(r.closed_form._lengths, r.closed_form.sign, M, np.empty((len(T), 0)), coarse,
-                                coarse[:0], lo, hi, mid, qc, vc, 0, len(T))
+    analytic._panda_first_found(g._lengths, g.sign, np.ascontiguousarray(T), g._base_inv, g._tool_inv,
+                                np.empty((len(T), 0)), coarse, coarse[:0], lo, hi, mid, qc, vc, 0, len(T))
     assert not vc.any()  # the 128 tries alone: none of them (why these targets)
     branches, valid = analytic.closed_form_branches(r, r.closed_form, T)
     assert valid.any(1).all()

@@ -129,15 +129,23 @@ def _chain_poses_kernel(base_inv, T, tool_inv):
     M = np.empty_like(T)
     left = np.empty((4, 4))
     for b in range(T.shape[0]):
-        for i in range(4):
-            for j in range(4):
-                left[i, j] = (base_inv[i, 0] * T[b, 0, j] + base_inv[i, 1] * T[b, 1, j]
-                              + base_inv[i, 2] * T[b, 2, j] + base_inv[i, 3] * T[b, 3, j])
-        for i in range(4):
-            for j in range(4):
-                M[b, i, j] = (left[i, 0] * tool_inv[0, j] + left[i, 1] * tool_inv[1, j]
-                              + left[i, 2] * tool_inv[2, j] + left[i, 3] * tool_inv[3, j])
+        _chain_pose_into(base_inv, T[b], tool_inv, left, M[b])
     return M
+
+
+@njit(cache=True, nogil=True)
+def _chain_pose_into(base_inv, T, tool_inv, left, M):
+    """``M = base_inv @ T @ tool_inv`` of one pose ``T (4, 4)`` (``left (4, 4)``: work): the closed
+    forms' kernels take the targets' poses and map each row themselves (a one-target solve's separate
+    call and its array less)."""
+    for i in range(4):
+        for j in range(4):
+            left[i, j] = (base_inv[i, 0] * T[0, j] + base_inv[i, 1] * T[1, j]
+                          + base_inv[i, 2] * T[2, j] + base_inv[i, 3] * T[3, j])
+    for i in range(4):
+        for j in range(4):
+            M[i, j] = (left[i, 0] * tool_inv[0, j] + left[i, 1] * tool_inv[1, j]
+                       + left[i, 2] * tool_inv[2, j] + left[i, 3] * tool_inv[3, j])
 
 
 # ----- geometry of lines and frames (float64, small) ------------------------------------------------
@@ -323,17 +331,19 @@ def _joint_angle(theta, sign, mid, lo, hi, limits):
 
 
 @njit(cache=True, nogil=True)
-def _ur_kernel(M, d1, a2, a3, d4, d5, d6, offset, sign, lo, hi, mid, limits, q, valid, b0, b1):
-    """:func:`ur_ik` on the rows ``[b0, b1)`` of ``M (B, 4, 4)`` (:func:`_chain_poses`: DH frame 6 in
-    DH frame 0), into ``q (B, 8, 6)`` and ``valid (B, 8)``; with ``limits`` each angle is centred on
-    ``mid`` where the limits are finite and ``valid`` asks it inside ``[lo, hi]`` (:func:`ur_seeds`),
-    else it is wrapped to ``(-pi, pi]``."""
+def _ur_kernel(T, base_inv, tool_inv, d1, a2, a3, d4, d5, d6, offset, sign, lo, hi, mid, limits, q, valid, b0, b1):
+    """:func:`ur_ik` on the rows ``[b0, b1)`` of ``T (B, 4, 4)`` (each mapped to DH frame 6 in DH
+    frame 0 as :func:`_chain_poses` maps it), into ``q (B, 8, 6)`` and ``valid (B, 8)``; with ``limits``
+    each angle is centred on ``mid`` where the limits are finite and ``valid`` asks it inside ``[lo,
+    hi]`` (:func:`ur_seeds`), else it is wrapped to ``(-pi, pi]``."""
+    M, left = np.empty((4, 4)), np.empty((4, 4))
     for b in range(b0, b1):
-        nx, ny, nz_ = M[b, 0, 0], M[b, 1, 0], M[b, 2, 0]
-        ox, oy, oz_ = M[b, 0, 1], M[b, 1, 1], M[b, 2, 1]
-        ax, ay, az_ = M[b, 0, 2], M[b, 1, 2], M[b, 2, 2]
+        _chain_pose_into(base_inv, T[b], tool_inv, left, M)
+        nx, ny, nz_ = M[0, 0], M[1, 0], M[2, 0]
+        ox, oy, oz_ = M[0, 1], M[1, 1], M[2, 1]
+        ax, ay, az_ = M[0, 2], M[1, 2], M[2, 2]
         # theta1: the wrist centre p05 lies in the plane at distance d4 from axis 1.
-        px05, py05, pz05 = M[b, 0, 3] - d6 * ax, M[b, 1, 3] - d6 * ay, M[b, 2, 3] - d6 * az_
+        px05, py05, pz05 = M[0, 3] - d6 * ax, M[1, 3] - d6 * ay, M[2, 3] - d6 * az_
         r = math.hypot(px05, py05)
         ok1 = r >= abs(d4) and r > 0.0  # r = 0 = d4: the wrist centre on axis 1, theta1 free
         phi = _acos_clamped(d4 / max(r, _DEGENERATE))[0]
@@ -409,11 +419,11 @@ def _limits(robot: Robot | None, dof: int) -> tuple[np.ndarray, np.ndarray, np.n
 def _ur_branches(geometry: URGeometry, T: np.ndarray, robot: Robot | None) -> tuple[np.ndarray, np.ndarray]:
     """``(B, 8, 6)`` branches and ``(B, 8)`` valid of ``T (B, 4, 4)``: :func:`ur_ik`'s without
     ``robot``, :func:`ur_seeds`' (centred in and checked against ``robot``'s limits) with it."""
-    M = _chain_poses(geometry, T)
-    q, valid = np.empty((M.shape[0], 8, 6)), np.empty((M.shape[0], 8), dtype=bool)
+    T = np.ascontiguousarray(T, dtype=np.float64)
+    q, valid = np.empty((T.shape[0], 8, 6)), np.empty((T.shape[0], 8), dtype=bool)
     g = geometry
-    in_slices(_ur_kernel, M.shape[0], M, g.d1, g.a2, g.a3, g.d4, g.d5, g.d6, g.offset, g.sign, *_limits(robot, 6),
-              robot is not None, q, valid)
+    in_slices(_ur_kernel, T.shape[0], T, g._base_inv, g._tool_inv, g.d1, g.a2, g.a3, g.d4, g.d5, g.d6, g.offset,
+              g.sign, *_limits(robot, 6), robot is not None, q, valid)
     return q, valid
 
 
@@ -769,20 +779,23 @@ def _panda_elbow_reaches(lengths, M):
 
 
 @njit(cache=True, nogil=True)
-def _panda_first_found(lengths, sign, M, hint, grid, fine, lo, hi, mid, q, valid, b0, b1):
-    """For each target ``M[b]`` of the rows ``[b0, b1)`` the branches (inside the limits) at the first
+def _panda_first_found(lengths, sign, T, base_inv, tool_inv, hint, grid, fine, lo, hi, mid, q, valid, b0, b1):
+    """For each target ``T[b]`` of the rows ``[b0, b1)`` (mapped as :func:`_chain_poses` maps it, ``M``
+    below) the branches (inside the limits) at the first
     angle of joint 7 that gives one, trying its ``hint[b] (k,)`` angles, then ``grid (K,)``'s, then
     ``fine (L,)``'s (where the elbow can reach the wrist at some angle of joint 7,
     :func:`_panda_elbow_reaches`: a target out of reach would try them all in vain), into ``q (B, 8,
     7)``, ``valid (B, 8)``; a target no try finds keeps its first try's branches, all invalid."""
     q_try, valid_try = np.empty((8, 7)), np.empty(8, dtype=np.bool_)
+    M, left = np.empty((4, 4)), np.empty((4, 4))
     n_hint, n_grid = hint.shape[1], grid.shape[0]
     for b in range(b0, b1):
+        _chain_pose_into(base_inv, T[b], tool_inv, left, M)
         for t in range(n_hint + n_grid + fine.shape[0]):
-            if t == n_hint + n_grid and not _panda_elbow_reaches(lengths, M[b]):
+            if t == n_hint + n_grid and not _panda_elbow_reaches(lengths, M):
                 break
             q7 = hint[b, t] if t < n_hint else grid[t - n_hint] if t < n_hint + n_grid else fine[t - n_hint - n_grid]
-            found = _panda_row(lengths, sign, M[b], q7, lo, hi, mid, True, q_try, valid_try)
+            found = _panda_row(lengths, sign, M, q7, lo, hi, mid, True, q_try, valid_try)
             if t == 0 or found:
                 q[b], valid[b] = q_try, valid_try
             if found:
@@ -816,8 +829,8 @@ def panda_seeds(robot: Robot, geometry: PandaGeometry, T: torch.Tensor | np.ndar
 def _panda_first_branches(robot: Robot, geometry: PandaGeometry, T: np.ndarray,
                           hint: torch.Tensor | np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`panda_seeds` as float64 host arrays: ``q (B, 8, 7)``, ``valid (B, 8)``."""
-    M = _chain_poses(geometry, T)
-    B = M.shape[0]
+    T = np.ascontiguousarray(T, dtype=np.float64)
+    B = T.shape[0]
     lo, hi, mid = _limits(robot, 7)
     if hint is None:
         hint7 = np.empty((B, 0))
@@ -826,7 +839,8 @@ def _panda_first_branches(robot: Robot, geometry: PandaGeometry, T: np.ndarray,
         hint7 = np.ascontiguousarray(hint64[..., 6].reshape(B, -1), dtype=np.float64)
     q, valid = np.empty((B, 8, 7)), np.empty((B, 8), dtype=bool)
     grid, fine = _panda_grid(robot)
-    in_slices(_panda_first_found, B, geometry._lengths, geometry.sign, M, hint7, grid, fine, lo, hi, mid, q, valid)
+    in_slices(_panda_first_found, B, geometry._lengths, geometry.sign, T, geometry._base_inv, geometry._tool_inv, hint7,
+              grid, fine, lo, hi, mid, q, valid)
     return q, valid
 
 
