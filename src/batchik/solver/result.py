@@ -170,9 +170,8 @@ class IKResult:
         """The result of ``values`` (field names; every field without a default given, the others
         defaulting as the dataclass's), its fields' storage filled at once: what ``__init__`` does
         through each frozen field (26 calls, ~6 us of a one-target solve). The finish's constructor."""
-        missing = _REQUIRED - values.keys()
-        if missing:
-            raise TypeError(f"IKResult: missing field(s) {sorted(missing)}")
+        if not _REQUIRED.issubset(values):  # (a membership test of each: no set made, as a difference makes)
+            raise TypeError(f"IKResult: missing field(s) {sorted(_REQUIRED - values.keys())}")
         out = object.__new__(cls)
         storage = out.__dict__
         storage.update(_CONSTANT_DEFAULTS)  # (immutable defaults: shared, as the dataclass shares them)
