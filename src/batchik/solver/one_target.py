@@ -11,9 +11,9 @@ The stages: the pose's check, its frame task, the solve's generator, then
 - without a closed form, the library seeds and the compiled LM in one compiled call, and the finish;
 - with one (the UR and Panda families), the closed form's branches as the seeds
   (:func:`~batchik.solver.seeding.closed_form_slots`' own two steps, the stand-ins of missing
-  branches drawn only where they are read), the exact answer where the first branch is one
-  (:func:`~batchik.solver.engines.exact_answers`, on the compiled engine's own test), else the
-  compiled LM and the finish.
+  branches and an int seed's generator made only where something draws), the exact answer where
+  the first valid branch is one (:func:`~batchik.solver.engines.exact_answers`, on the compiled
+  engine's own test), else the compiled LM and the finish.
 
 The result is the pipeline's, field for field (``tests/test_one_target.py`` holds it equal on many
 targets of several robots, targets Pinocchio refuses and closed forms without a branch included).
