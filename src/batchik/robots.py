@@ -415,9 +415,10 @@ class Robot:
 
     @functools.cached_property
     def _sampling_host(self) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`sampling_bounds`' ``lo`` and :attr:`_sampling_span` of a CPU robot as host arrays (their
-        memory: a one-target solve's draws scale by them without two conversions)."""
-        return self._sampling_bounds[0].numpy(), self._sampling_span.numpy()
+        """:meth:`sampling_bounds`' ``lo`` and :attr:`_sampling_span` as host arrays (a CPU robot's: their
+        memory; the seeding's host draws scale by them without two conversions a call)."""
+        lo, span = self._sampling_bounds[0], self._sampling_span
+        return np.ascontiguousarray(lo.cpu().numpy()), np.ascontiguousarray(span.cpu().numpy())
 
     def sample(self, n: int, generator: torch.Generator | int | None = None) -> torch.Tensor:
         """``(n, dof)`` configurations uniform within the limits (continuous joints in ``[-pi, pi]``).

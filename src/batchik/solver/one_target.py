@@ -34,13 +34,12 @@ from .config import SolveConfig, warn_if_beyond_dtype
 from .engines import exact_answers
 from .finish import finish
 from .result import IKResult, once
-from .seeding import (closed_form_branches_inside, closed_form_fill, host_library_draws, solver_generator,
-                      solver_generator_when_drawn)
+from .seeding import (CLOSED_FORM_SLOTS, closed_form_branches_inside, closed_form_fill, host_library_draws,
+                      solver_generator, solver_generator_when_drawn)
 
 __all__ = ["takes_one_target", "solve_one_target"]
 
 _ONE_POSE = ((4, 4), (7,), (1, 4, 4), (1, 7))
-_BRANCHES = 8  # a closed form's seeds: its branches alone up to this many (past it, library lookups too)
 
 
 def takes_one_target(robot: Robot, targets, config: SolveConfig) -> bool:
@@ -60,7 +59,7 @@ def takes_one_target(robot: Robot, targets, config: SolveConfig) -> bool:
     return (robot.serial and robot.device.type == "cpu" and config.method == "lm"
             and config.engine in ("auto", "compiled") and config.seeding == "library" and not config.costs
             and not config.judge_all_seeds and config.threads is None and config.rot_weight > 0
-            and (robot.closed_form is None or config.seeds_per_target <= _BRANCHES))
+            and (robot.closed_form is None or config.seeds_per_target <= CLOSED_FORM_SLOTS))
 
 
 def solve_one_target(robot: Robot, targets, config: SolveConfig, generator, t_start: float) -> IKResult:
@@ -79,16 +78,16 @@ def solve_one_target(robot: Robot, targets, config: SolveConfig, generator, t_st
     else:  # (the pipeline's ExactAnswers ahead of the compiled engine; one target is within EXACT_MAX_TARGETS)
         # make_seeds' for a host engine (closed_form_slots), its stand-ins drawn where they are needed,
         # the generator made then: nothing else draws from it, so they are the same draws then.
-        gen = solver_generator_when_drawn(generator, robot.device)
+        gen_when_drawn = solver_generator_when_drawn(generator, robot.device)
         branches, valid = closed_form_branches_inside(robot, closed_form, poses64, torch.float64)
         seeds64 = once(lambda: closed_form_fill(robot, poses64, branches, valid, config.seeds_per_target,
-                                                config.library_size, gen(), True)[0])
+                                                config.library_size, gen_when_drawn(), True)[0])
         if config.stop_when_solved:  # (the first slot: the first valid branch, known before any stand-in)
             j = int(valid[0].argmax())
             first = branches[:, j] if valid[0, j] else seeds64()[:, 0]
             result = exact_answers(robot, task64, seeds64, config, t_start, first_seeds_stop, first64=first)
         if result is None:
-            lm = compiled_lm(robot, task64, seeds64(), config, gen())
+            lm = compiled_lm(robot, task64, seeds64(), config, gen_when_drawn())
     if result is None:
         result = finish(robot, task64, lm, config, t_start, time.perf_counter())
     result.timings["total"] = time.perf_counter() - t_start

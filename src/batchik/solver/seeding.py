@@ -17,13 +17,13 @@ from ..checks import check_q
 from ..errors import InputError
 from ..host import NUMPY_DTYPES, from_host, host64
 from ..robots import Robot, make_generator
-from .analytic import closed_form_branches
+from .analytic import BRANCHES, closed_form_branches
 from .compiled_seeding import (frames_kernel, host_tree, in_slices, nearest_into, place_bases_kernel,
                                tree_library_kernel)
 from .result import once
 
 __all__ = ["random_seeds", "library_seeds", "fixed_library_seeds", "host_library_seeds", "host_library_draws",
-           "library_and_uniform_jit", "tree_library_seeds", "make_seeds", "closed_form_slots",
+           "library_and_uniform_jit", "tree_library_seeds", "make_seeds", "CLOSED_FORM_SLOTS", "closed_form_slots",
            "closed_form_branches_inside", "closed_form_fill", "align_base", "solver_generator",
            "solver_generator_when_drawn"]
 
@@ -84,6 +84,10 @@ def solver_generator_when_drawn(generator: torch.Generator | int | None, device:
     made = solver_generator(generator, device)
     return lambda: made
 
+
+CLOSED_FORM_SLOTS = len(BRANCHES)
+"""The seed slots a closed form's branches fill (its 8, the UR's and the Panda's alike); past them a
+target's seeds also take library lookups (:func:`closed_form_fill`)."""
 
 ROT_SCALE = 0.3  # [m/rad]: how much one radian of orientation weighs against a metre in seed lookup
 ALIGN_ROT_WEIGHT = 0.05  # [m^2]: a frame's orientation weighs like points ~0.2 m around it
@@ -283,11 +287,9 @@ def _host_arrays(robot: Robot, library_size: int) -> tuple[np.ndarray, ...]:
     key = (library_size, robot.dtype)
     if key not in cache:
         lib_q, p_l, r_l = robot.oracle.seed_library(library_size)
-        lo = robot.sampling_bounds()[0]
         dt = NUMPY_DTYPES[robot.dtype]
         cache[key] = (np.ascontiguousarray(lib_q.numpy().astype(dt)), np.ascontiguousarray(p_l.numpy().T),
-                      np.ascontiguousarray(r_l.numpy().T), np.ascontiguousarray(lo.cpu().numpy()),
-                      np.ascontiguousarray(robot._sampling_span.cpu().numpy()))
+                      np.ascontiguousarray(r_l.numpy().T), *robot._sampling_host)
     return cache[key]
 
 
@@ -549,7 +551,7 @@ def closed_form_fill(robot: Robot, poses: torch.Tensor, branches: np.ndarray, va
             seeds = torch.cat([seeds, extra.to(seeds)], dim=1)
         return seeds.cpu().numpy()
 
-    k_cf = min(8, n_drawn)
+    k_cf = min(CLOSED_FORM_SLOTS, n_drawn)
     # The library's nearest poses and the stand-ins for missing branches are drawn together
     # from it: at most library_size of them (the rest of the seeds are uniform draws).
     n_near = max(0, min((n_drawn - k_cf + 1) // 2, library_size - k_cf))
